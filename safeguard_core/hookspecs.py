@@ -1,0 +1,69 @@
+"""Hook specifications: one register-hook per component kind (the tox 4 / simonw-llm pattern).
+
+A plugin module implements any of these with ``@hookimpl`` and calls ``register(name, factory)`` once per
+component. ``factory`` is usually the class; it is called with the scenario's parameters as keywords.
+
+    from safeguard_core import hookimpl
+
+    @hookimpl
+    def safeguard_register_dynamics(register):
+        register("quadrotor", Quadrotor)
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import pluggy
+
+PROJECT = "safeguard"
+hookspec = pluggy.HookspecMarker(PROJECT)
+hookimpl = pluggy.HookimplMarker(PROJECT)
+
+Register = Callable[[str, Callable[..., object]], None]
+
+
+@hookspec
+def safeguard_register_dynamics(register: Register) -> None:
+    """Register motion models (``safeguard_core.interfaces.Dynamics``)."""
+
+
+@hookspec
+def safeguard_register_sensors(register: Register) -> None:
+    """Register measurement models (``Sensor``)."""
+
+
+@hookspec
+def safeguard_register_estimators(register: Register) -> None:
+    """Register state estimators (``Estimator``); factories may take ``dynamics=`` and ``sensor=``."""
+
+
+@hookspec
+def safeguard_register_controllers(register: Register) -> None:
+    """Register tracking controllers (``Controller``); factories may take ``dynamics=``."""
+
+
+@hookspec
+def safeguard_register_set_types(register: Register) -> None:
+    """Register set representations (``SetType``)."""
+
+
+@hookspec
+def safeguard_register_collision_checkers(register: Register) -> None:
+    """Register collision checkers (``CollisionChecker``)."""
+
+
+@hookspec
+def safeguard_register_planners(register: Register) -> None:
+    """Register planners (``Planner``); factories may take ``dynamics=``."""
+
+
+# kind -> hook name; the single source of truth for which kinds exist.
+HOOK_OF_KIND = {
+    "dynamics": "safeguard_register_dynamics",
+    "sensor": "safeguard_register_sensors",
+    "estimator": "safeguard_register_estimators",
+    "controller": "safeguard_register_controllers",
+    "set_type": "safeguard_register_set_types",
+    "collision_checker": "safeguard_register_collision_checkers",
+    "planner": "safeguard_register_planners",
+}

@@ -1,0 +1,333 @@
+"""The component kinds. One small interface each; everything numeric is float64 and batched.
+
+Batching rule (all kinds): leading dimensions are batch dimensions. ``x: (..., n_x)``, ``u: (..., n_u)``,
+``A: (..., n_x, n_x)``; the trailing dimensions are the ones named in each docstring. Implementations must
+broadcast over the leading dimensions and must not loop over them in Python.
+
+A plugin registers a *factory* (usually the class itself) per kind. The framework calls it with the
+scenario's parameters as keyword arguments; factories of estimators, controllers and planners may also
+declare the keyword-only dependencies ``dynamics``, ``sensor`` and ``m`` (the scenario's confidence
+level), which the framework injects.
+Parameter defaults are read from the factory's signature, so ``safeguard scenario show`` can print them.
+"""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+
+# Keyword arguments a factory may declare to receive already-built components (and the scenario's
+# confidence level ``m``) instead of scenario parameters.
+DEPENDENCY_ARGS = ("dynamics", "sensor", "m")
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A reference trajectory (or a batch of them): states ``x (..., N+1, n_x)``, inputs ``u (..., N, n_u)``.
+
+    ``segment_end`` is the index of the state where the planned segment ends and the fail-safe tail
+    begins; ``x[..., segment_end, :]`` is where the next segment starts.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    dt: float
+    segment_end: int
+
+    def __post_init__(self) -> None:
+        if self.x.shape[:-2] != self.u.shape[:-2] or self.x.shape[-2] != self.u.shape[-2] + 1:
+            from .errors import InputError
+
+            raise InputError(
+                f"Reference: expected x (..., N+1, n_x) and u (..., N, n_u), got {self.x.shape} and {self.u.shape}"
+            )
+
+    @property
+    def n_steps(self) -> int:
+        return self.u.shape[-2]
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return self.x.shape[:-2]
+
+    def __getitem__(self, index: Any) -> "Reference":
+        """Select candidates along the batch dimensions (time and state dims are kept)."""
+        return Reference(self.x[index], self.u[index], self.dt, self.segment_end)
+
+
+class Dynamics(abc.ABC):
+    """Discrete-time motion model ``x_{k+1} = f(x_k, u_k) + w``, its linearization and its manoeuvres."""
+
+    n_x: int
+    n_u: int
+    dt: float
+    position_dims: tuple[int, ...]
+    angle_dims: tuple[int, ...] = ()
+    Q: np.ndarray  # process-noise covariance (n_x, n_x)
+    n_params: int  # dimension of the planner's trajectory parameters
+    param_low: np.ndarray  # (n_params,)
+    param_high: np.ndarray  # (n_params,)
+    segment_steps: int  # steps per planned segment
+    fail_safe_steps: int  # steps of the fail-safe tail (fixed, so batches stay rectangular)
+
+    @abc.abstractmethod
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``f(x, u)``: ``(..., n_x), (..., n_u) -> (..., n_x)``, noise-free."""
+
+    @abc.abstractmethod
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B) = (df/dx, df/du)`` at ``(x, u)``: ``(..., n_x, n_x), (..., n_x, n_u)``."""
+
+    @abc.abstractmethod
+    def remainder_bound(
+        self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray
+    ) -> np.ndarray:
+        """Sound componentwise bound ``(..., n_x)`` on ``|f(x+δx, u+δu) − f(x,u) − A δx − B δu|``
+        over the box ``|δx| <= dx``, ``|δu| <= du`` (``dx (..., n_x)``, ``du (..., n_u)`` non-negative)."""
+
+    @abc.abstractmethod
+    def segment(self, x0: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Trajectory parameterization: ``x0 (..., n_x)``, ``params (..., n_params)`` ->
+        ``xs (..., segment_steps+1, n_x)``, ``us (..., segment_steps, n_u)``."""
+
+    @abc.abstractmethod
+    def fail_safe(self, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fail-safe tail from ``x_end (..., n_x)``: ``xs (..., fail_safe_steps+1, n_x)`` (``xs[...,0]`` is
+        ``x_end``) and ``us (..., fail_safe_steps, n_u)``; once stopped it holds still."""
+
+    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``a − b`` with the angle dimensions wrapped to ``[−π, π)``."""
+        d = np.asarray(a, dtype=float) - b
+        if self.angle_dims:
+            idx = list(self.angle_dims)
+            d[..., idx] = (d[..., idx] + np.pi) % (2 * np.pi) - np.pi
+        return d
+
+
+class Sensor(abc.ABC):
+    """Measurement model ``z = h(x) + b + ε`` with ``ε ~ N(0, R)`` and bounded bias ``|b| <= b̄(x)``."""
+
+    n_z: int
+    R: np.ndarray  # (n_z, n_z)
+
+    @abc.abstractmethod
+    def h(self, x: np.ndarray) -> np.ndarray:
+        """``(..., n_x) -> (..., n_z)``."""
+
+    @abc.abstractmethod
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``C = dh/dx``: ``(..., n_x) -> (..., n_z, n_x)``."""
+
+    @abc.abstractmethod
+    def bias_bound(self, x: np.ndarray) -> np.ndarray:
+        """``b̄(x)``, non-negative: ``(..., n_x) -> (..., n_z)`` (may depend on the region of the map)."""
+
+    def remainder_bound(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """Sound bound ``(..., n_z)`` on ``|h(x+δx) − h(x) − C δx|`` over ``|δx| <= dx``; 0 for linear ``h``."""
+        return np.zeros(np.broadcast_shapes(np.shape(x)[:-1], np.shape(dx)[:-1]) + (self.n_z,))
+
+    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Innovation ``a − b``; override to wrap angle components."""
+        return np.asarray(a, dtype=float) - b
+
+    def overbounded_R(self, x: np.ndarray, m: float) -> np.ndarray:
+        """``R̂`` of the paper: diagonal ``((b̄_i + m√R_ii)/m)²``, ``(..., n_z, n_z)`` (bias folded into noise)."""
+        b = self.bias_bound(x)
+        sd = (b + m * np.sqrt(np.diag(self.R))) / m
+        return sd[..., :, None] * np.eye(self.n_z) * sd[..., None, :]
+
+
+class Estimator(abc.ABC):
+    """State estimator: a batched runtime filter for the simulator/robot and its linear analysis gains."""
+
+    @abc.abstractmethod
+    def step(
+        self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One predict+correct: ``x̂ (..., n_x), P (..., n_x, n_x), u (..., n_u), z (..., n_z)`` -> ``(x̂, P)``."""
+
+    @abc.abstractmethod
+    def gains(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Analysis gains along a reference: ``L (..., N, n_x, n_z)`` where ``L[k]`` is the gain used at
+        step ``k+1``, and corrected covariances ``P (..., N+1, n_x, n_x)`` with ``P[0] = P0``."""
+
+
+class Controller(abc.ABC):
+    """Tracking controller ``u = ũ_k − K_k (x̂ − x̃_k)`` (angle-wrapped difference)."""
+
+    @abc.abstractmethod
+    def gains(self, reference: Reference) -> np.ndarray:
+        """``K (..., N, n_u, n_x)`` along the reference."""
+
+
+class ProbabilisticSet(abc.ABC):
+    """A batch of sets in ``R^d``: arrays with leading batch dims. Instances are immutable values.
+
+    Every set type is built from probabilistic-zonotope data ``Z(c, G, Σ)`` (``from_parts``) and decides on
+    entry what it keeps: a bounded zonotope encloses Σ at level m, a Gaussian turns G into a covariance, etc.
+    """
+
+    kind: ClassVar[str] = ""
+
+    @classmethod
+    @abc.abstractmethod
+    def from_parts(
+        cls, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None, **options: Any
+    ) -> "ProbabilisticSet":
+        """Build from ``c (..., d)``, ``G (..., d, g)`` (or None) and ``Σ (..., d, d)`` (or None)."""
+
+    @property
+    @abc.abstractmethod
+    def dim(self) -> int: ...
+
+    @property
+    @abc.abstractmethod
+    def center(self) -> np.ndarray: ...
+
+    @abc.abstractmethod
+    def linear_map(self, M: np.ndarray) -> "ProbabilisticSet":
+        """``{M x}``: ``M (..., d', d)``."""
+
+    @abc.abstractmethod
+    def minkowski_sum(self, other: "ProbabilisticSet") -> "ProbabilisticSet":
+        """``self ⊕ other`` (same set type, broadcastable batch dims)."""
+
+    @abc.abstractmethod
+    def translate(self, v: np.ndarray) -> "ProbabilisticSet":
+        """``self + v``, ``v (..., d)``."""
+
+    @abc.abstractmethod
+    def reduce(self, order: float) -> "ProbabilisticSet":
+        """A sound enclosure with at most ``order · d`` generators."""
+
+    @abc.abstractmethod
+    def project(self, dims: Sequence[int]) -> "ProbabilisticSet":
+        """Projection onto the listed coordinates."""
+
+    @abc.abstractmethod
+    def support(self, direction: np.ndarray, m: float) -> np.ndarray:
+        """Support function of the level-``m`` confidence set: ``direction (..., d) -> (...)``."""
+
+    @abc.abstractmethod
+    def contains(self, points: np.ndarray, m: float) -> np.ndarray:
+        """Whether ``points (..., d)`` lie in the level-``m`` confidence set: ``-> bool (...)``."""
+
+    @abc.abstractmethod
+    def confidence_parts(self, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The level-``m`` set as ``{c + G β + E u : |β|∞ <= 1, |u|₂ <= 1}``: ``c (..., d)``, ``G (..., d, g)``,
+        ``E (..., d, d)`` (``E = r Σ^{1/2}`` with ``r = √χ²_d⁻¹(erf(m/√2))``). Checkers consume this."""
+
+    def map_add(
+        self, M: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None
+    ) -> "ProbabilisticSet":
+        """``M·self ⊕ Z(0, generators, covariance)`` in one call — the reach hot loop; override to fuse it
+        (e.g. write into preallocated generator buffers). ``generators (..., d', g)``, ``covariance (..., d', d')``."""
+        out = self.linear_map(M)
+        if generators is None and covariance is None:
+            return out
+        zero = np.zeros(out.center.shape)
+        return out.minkowski_sum(type(self).from_parts(zero, generators, covariance))
+
+    def box(self, m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Interval hull ``(lo, hi)`` (each ``(..., d)``) used to bound linearization errors. Generic
+        fallback: the support function in ±unit directions (sound). Probabilistic zonotopes override it with
+        the per-coordinate m-sigma box of the paper."""
+        eye = np.eye(self.dim)
+        hi = np.stack([self.support(eye[i], m) for i in range(self.dim)], axis=-1)
+        lo = -np.stack([self.support(-eye[i], m) for i in range(self.dim)], axis=-1)
+        return lo, hi
+
+    @classmethod
+    def stack(cls, sets: Sequence["ProbabilisticSet"]) -> "ProbabilisticSet":
+        """Stack equal-batch sets along a new trailing batch axis (time); generator counts are zero-padded."""
+        raise NotImplementedError(f"{cls.__name__}.stack")
+
+    def confidence_enclosure(self, m: float) -> tuple[np.ndarray, np.ndarray]:
+        """A conservative zonotope ``(c, G)`` of the level-``m`` set: the ellipsoid boxed along its eigen-axes."""
+        c, G, E = self.confidence_parts(m)
+        # E E^T = r^2 Σ; its eigen-decomposition boxes the ellipsoid along its axes.
+        S = E @ np.swapaxes(E, -1, -2)
+        w, V = np.linalg.eigh(S)
+        axes = V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]
+        return c, np.concatenate([G, axes], axis=-1)
+
+
+class SetType(abc.ABC):
+    """Factory for one family of sets (registered under the ``set_type`` kind).
+
+    ``wrap(c, G, Σ)`` turns probabilistic-zonotope data into this family's set; ``order`` is the
+    reduction order reach analysis keeps.
+    """
+
+    set_class: type[ProbabilisticSet]
+    order: float = 20.0
+
+    def wrap(self, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None, m: float = 3.0) -> ProbabilisticSet:
+        return self.set_class.from_parts(center, generators, covariance, m=m)
+
+
+class Obstacle(abc.ABC):
+    """A convex unsafe region in position space; ``at(k)`` gives it at time index ``k`` (static: itself)."""
+
+    dim: int
+
+    def at(self, k: int) -> "Obstacle":
+        return self
+
+
+class CollisionChecker(abc.ABC):
+    """Decides whether level-``m`` position sets are disjoint from obstacles (sound: never a false "disjoint")."""
+
+    @abc.abstractmethod
+    def disjoint(
+        self,
+        sets: ProbabilisticSet,
+        obstacles: Sequence[Obstacle],
+        m: float,
+        time_indices: np.ndarray | None = None,
+        footprint: float = 0.0,
+    ) -> np.ndarray:
+        """``sets`` has batch shape ``(..., T)`` (candidates × time steps); returns ``bool (..., T)``, True
+        where the step's set, grown by a disk of radius ``footprint``, misses every obstacle.
+        ``time_indices (T,)`` selects time-indexed obstacles (default ``0..T-1``)."""
+
+
+@dataclass
+class TrajectoryDistribution(abc.ABC):
+    """What a planner proposes for one segment: a distribution over trajectory parameters."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    @abc.abstractmethod
+    def mode(self) -> np.ndarray:
+        """Most likely parameters ``(n_params,)``."""
+
+    @abc.abstractmethod
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` parameter samples ``(n, n_params)`` inside ``[low, high]``."""
+
+
+class Planner(abc.ABC):
+    """A (learned) planner: observation -> distribution over trajectory parameters."""
+
+    @abc.abstractmethod
+    def propose(self, observation: np.ndarray) -> TrajectoryDistribution:
+        """``observation (n_obs,)`` -> distribution for the next segment."""
+
+    @abc.abstractmethod
+    def observe(self, x_ref: np.ndarray, obstacles: Sequence[Obstacle]) -> np.ndarray:
+        """Build the planner's observation from the reference state and the obstacles."""
+
+
+KINDS: dict[str, type] = {
+    "dynamics": Dynamics,
+    "sensor": Sensor,
+    "estimator": Estimator,
+    "controller": Controller,
+    "set_type": SetType,
+    "collision_checker": CollisionChecker,
+    "planner": Planner,
+}

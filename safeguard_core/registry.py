@@ -1,0 +1,205 @@
+"""Plugin discovery and lookup. Each ``Session`` owns a fresh ``pluggy.PluginManager``: no global state.
+
+Entry points in the group ``safeguard`` are loaded unless ``SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD=1``;
+``SAFEGUARD_PLUGINS=a,b`` restricts loading to the named entry points. The reference plugins ship as
+entry points of the ``safeguard-core`` distribution and load exactly like a third party's.
+"""
+from __future__ import annotations
+
+import inspect
+import os
+from dataclasses import dataclass
+from importlib import metadata
+from types import ModuleType
+from typing import Any, Callable, Iterable, Mapping
+
+import pluggy
+
+from . import hookspecs
+from .errors import InputError, PluginError, ScenarioError
+from .hookspecs import HOOK_OF_KIND, PROJECT
+from .interfaces import DEPENDENCY_ARGS
+
+ENTRY_POINT_GROUP = "safeguard"
+AUTOLOAD_ENV = "SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD"
+ALLOW_ENV = "SAFEGUARD_PLUGINS"
+IN_PROCESS = "(in-process)"
+
+
+@dataclass(frozen=True)
+class Component:
+    """One registered component: what ``safeguard plugins`` lists."""
+
+    kind: str
+    name: str
+    factory: Callable[..., Any]
+    distribution: str
+    module: str
+    plugin: str
+
+    def describe(self) -> dict[str, str]:
+        return {"kind": self.kind, "name": self.name, "distribution": self.distribution, "module": self.module}
+
+    def parameters(self) -> dict[str, inspect.Parameter]:
+        """The factory's scenario parameters (dependencies and ``**kwargs`` excluded)."""
+        sig = inspect.signature(self.factory)
+        return {
+            n: p
+            for n, p in sig.parameters.items()
+            if n not in DEPENDENCY_ARGS and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+        }
+
+    def defaults(self) -> dict[str, Any]:
+        return {n: p.default for n, p in self.parameters().items() if p.default is not inspect.Parameter.empty}
+
+
+def _env_flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _allow_list() -> set[str] | None:
+    raw = os.environ.get(ALLOW_ENV)
+    if raw is None or not raw.strip():
+        return None
+    return {part.strip() for part in raw.split(",") if part.strip()}
+
+
+class Session:
+    """A plugin universe: its own ``PluginManager`` and the components its plugins registered.
+
+    ``autoload``: load entry points (default: unless ``SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD=1``).
+    ``allow``: entry-point names to load (default: ``SAFEGUARD_PLUGINS``, else all).
+    ``plugins``: extra plugin objects (modules or instances with hookimpls) registered in-process.
+    """
+
+    def __init__(
+        self,
+        *,
+        autoload: bool | None = None,
+        allow: Iterable[str] | None = None,
+        plugins: Iterable[object] = (),
+    ) -> None:
+        self.pm = pluggy.PluginManager(PROJECT)
+        self.pm.add_hookspecs(hookspecs)
+        self._distribution: dict[str, str] = {}
+        if autoload is None:
+            autoload = not _env_flag(AUTOLOAD_ENV)
+        allow_set = set(allow) if allow is not None else _allow_list()
+        if autoload:
+            self._load_entry_points(allow_set)
+        for plugin in plugins:
+            self.register_plugin(plugin)
+        self._components: dict[str, dict[str, Component]] | None = None
+
+    # -- discovery -------------------------------------------------------------------------------
+    def _load_entry_points(self, allow: set[str] | None) -> None:
+        seen: set[tuple[str, str]] = set()
+        for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+            dist = ep.dist.name if ep.dist is not None else "(unknown distribution)"
+            if allow is not None and ep.name not in allow:
+                continue
+            if (ep.name, ep.value) in seen:  # the same distribution visible twice on sys.path
+                continue
+            seen.add((ep.name, ep.value))
+            if self.pm.get_plugin(ep.name) is not None:
+                other = self._distribution.get(ep.name, "?")
+                raise PluginError(
+                    f"duplicate plugin entry point '{ep.name}': provided by {other} and by {dist}"
+                )
+            try:
+                obj = ep.load()
+            except Exception as exc:  # a broken third-party plugin must be named, not crash obscurely
+                raise PluginError(
+                    f"plugin '{ep.name}' from distribution {dist} failed to load ({ep.value}): "
+                    f"{type(exc).__name__}: {exc}"
+                ) from exc
+            self.pm.register(obj, name=ep.name)
+            self._distribution[ep.name] = dist
+
+    def register_plugin(self, plugin: object, name: str | None = None) -> None:
+        """Register a plugin object in-process (tests, notebooks); its distribution shows as in-process."""
+        registered = self.pm.register(plugin, name=name)
+        if registered is None:
+            raise PluginError(f"plugin {name or plugin!r} is already registered")
+        self._distribution.setdefault(registered, IN_PROCESS)
+        self._components = None
+
+    @property
+    def plugin_names(self) -> list[str]:
+        return [n for n, _ in self.pm.list_name_plugin()]
+
+    def _collect(self) -> dict[str, dict[str, Component]]:
+        table: dict[str, dict[str, Component]] = {kind: {} for kind in HOOK_OF_KIND}
+        for kind, hook_name in HOOK_OF_KIND.items():
+            hook = getattr(self.pm.hook, hook_name)
+            for impl in hook.get_hookimpls():
+                dist = self._distribution.get(impl.plugin_name, IN_PROCESS)
+
+                def register(name: str, factory: Callable[..., Any], *, _impl=impl, _dist=dist, _kind=kind) -> None:
+                    if not isinstance(name, str) or not name:
+                        raise PluginError(f"plugin '{_impl.plugin_name}' registered a {_kind} with an invalid name {name!r}")
+                    if not callable(factory):
+                        raise PluginError(f"plugin '{_impl.plugin_name}' registered {_kind} '{name}' with a non-callable")
+                    module = getattr(factory, "__module__", None) or getattr(_impl.plugin, "__name__", "?")
+                    new = Component(_kind, name, factory, _dist, module, _impl.plugin_name)
+                    old = table[_kind].get(name)
+                    if old is not None:
+                        raise PluginError(
+                            f"duplicate {_kind} '{name}': registered by {old.distribution} ({old.module}) "
+                            f"and by {new.distribution} ({new.module})"
+                        )
+                    table[_kind][name] = new
+
+                impl.function(register=register)
+        return table
+
+    @property
+    def components(self) -> dict[str, dict[str, Component]]:
+        if self._components is None:
+            self._components = self._collect()
+        return self._components
+
+    def list_components(self) -> list[Component]:
+        return [c for kind in HOOK_OF_KIND for c in sorted(self.components[kind].values(), key=lambda c: c.name)]
+
+    # -- lookup and construction ------------------------------------------------------------------
+    def get(self, kind: str, name: str) -> Component:
+        if kind not in HOOK_OF_KIND:
+            raise PluginError(f"unknown component kind '{kind}'; expected one of {', '.join(HOOK_OF_KIND)}")
+        found = self.components[kind].get(name)
+        if found is None:
+            installed = ", ".join(sorted(self.components[kind])) or "none"
+            raise PluginError(f"unknown {kind} '{name}'; installed: {installed}")
+        return found
+
+    def build(self, kind: str, name: str, params: Mapping[str, Any] | None = None, **deps: Any) -> Any:
+        """Construct component ``(kind, name)`` from scenario ``params``, injecting declared dependencies.
+
+        Unknown parameter keys are rejected (typos), listing the accepted ones.
+        """
+        comp = self.get(kind, name)
+        params = dict(params or {})
+        sig = inspect.signature(comp.factory)
+        accepts_any = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
+        accepted = comp.parameters()
+        unknown = sorted(set(params) - set(accepted))
+        if unknown and not accepts_any:
+            raise ScenarioError(
+                f"[{kind}] {name}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                f"accepted: {', '.join(accepted) or 'none'}"
+            )
+        wanted = {d: deps[d] for d in DEPENDENCY_ARGS if d in sig.parameters and d in deps}
+        try:
+            return comp.factory(**params, **wanted)
+        except InputError as exc:
+            msg = str(exc)
+            raise type(exc)(msg if msg.startswith("[") else f"[{kind}] {name}: {msg}") from None
+        except TypeError as exc:
+            raise ScenarioError(f"[{kind}] {name}: {exc}") from None
+
+
+def installed_distribution_version() -> str:
+    try:
+        return metadata.version("safeguard-core")
+    except metadata.PackageNotFoundError:  # running from a source tree
+        return "0+unknown"

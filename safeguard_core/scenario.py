@@ -1,0 +1,281 @@
+"""Scenario files (TOML): one component of each kind by plugin name with its parameters, plus the world.
+
+``load_scenario(path)`` parses and validates the plain data (sections, keys, world geometry);
+``Scenario.build(session)`` constructs the components, which validate their own parameters (shapes, PSD
+covariances, non-negative bias bounds, finite numbers). ``resolve`` fills in every default.
+"""
+from __future__ import annotations
+
+import copy
+import sys
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .checks import as_array, as_nonnegative, as_positive_scalar, as_vector
+from .errors import InputError, ScenarioError
+from .hookspecs import HOOK_OF_KIND
+from .obstacles import Box, Obstacle, obstacle_from_dict
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+KINDS = tuple(HOOK_OF_KIND)
+META_KEYS = {"name": str, "description": str, "m": float, "seed": int, "max_segments": int}
+WORLD_KEYS = ("bounds", "start", "goal", "footprint", "obstacles")
+ENV_KEYS = (
+    "start_x", "start_y", "start_theta", "obstacle_half_size", "obstacle_x",
+    "upper_obstacle_y", "lower_obstacle_y", "min_x_gap",
+)
+SIM_KEYS = ("rollouts", "bias_model", "reference_params")
+BIAS_MODELS = ("constant", "corners", "white", "walk")
+SECTIONS = ("scenario", "world", "environments", "simulation") + KINDS
+
+
+def _default_text() -> str:
+    return resources.files("safeguard_core").joinpath("scenarios/rover.toml").read_text(encoding="utf-8")
+
+
+def _parse(text: str, origin: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{origin}: not a valid TOML file ({exc})") from None
+
+
+@dataclass(frozen=True)
+class World:
+    """The static map: bounds ``(d, 2)``, start state, goal box, obstacles, robot footprint radius."""
+
+    bounds: np.ndarray
+    start: np.ndarray
+    goal: Box
+    obstacles: tuple[Obstacle, ...]
+    footprint: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: meta data, world, random-environment ranges, and one spec per component kind."""
+
+    name: str
+    description: str
+    m: float
+    seed: int
+    max_segments: int
+    world: World
+    environments: dict[str, Any]
+    simulation: dict[str, Any]
+    components: dict[str, dict[str, Any]]  # kind -> {"plugin": name, **params}
+    source: str = "<built-in>"
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def plugin(self, kind: str) -> str:
+        return self.components[kind]["plugin"]
+
+    def params(self, kind: str) -> dict[str, Any]:
+        return {k: v for k, v in self.components[kind].items() if k != "plugin"}
+
+    def with_params(self, kind: str, **changes: Any) -> "Scenario":
+        """A copy with some parameters of one component changed (used by the 27-scenario sweep)."""
+        comps = copy.deepcopy(self.components)
+        comps[kind].update(changes)
+        return _replace(self, components=comps)
+
+    def build(self, session: "Any", kinds: tuple[str, ...] = KINDS) -> "Stack":
+        """Construct the named components (validating their parameters) in dependency order."""
+        built: dict[str, Any] = {}
+        deps: dict[str, Any] = {"m": self.m}
+        for kind in kinds:
+            obj = session.build(kind, self.plugin(kind), self.params(kind), **deps)
+            built[kind] = obj
+            if kind in ("dynamics", "sensor"):
+                deps[kind] = obj
+        return Stack(self, built)
+
+    def resolve(self, session: "Any") -> dict[str, Any]:
+        """The scenario as plain data with every plugin default filled in (``safeguard scenario show``)."""
+        out = copy.deepcopy(self.raw)
+        for kind in KINDS:
+            comp = session.get(kind, self.plugin(kind))
+            merged = {"plugin": comp.name}
+            for key, value in comp.defaults().items():
+                merged[key] = _plain(value)
+            merged.update(self.components[kind])
+            out[kind] = merged
+        return out
+
+
+@dataclass
+class Stack:
+    """The built components of a scenario, by kind."""
+
+    scenario: Scenario
+    parts: dict[str, Any]
+
+    def __getattr__(self, kind: str) -> Any:
+        try:
+            return self.parts[kind]
+        except KeyError:
+            raise AttributeError(kind) from None
+
+
+def _replace(s: Scenario, **changes: Any) -> Scenario:
+    from dataclasses import replace
+
+    return replace(s, **changes)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+def _check_keys(section: str, table: Mapping[str, Any], allowed: tuple[str, ...] | set[str]) -> None:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ScenarioError(
+            f"[{section}]: unknown key(s) {', '.join(map(repr, unknown))}; accepted: {', '.join(allowed)}"
+        )
+
+
+def _range(section: str, key: str, value: Any) -> list[float]:
+    arr = as_array(f"[{section}] {key}", value, (2,))
+    if arr[0] > arr[1]:
+        raise ScenarioError(f"[{section}] {key}: expected [low, high] with low <= high, got {arr.tolist()}")
+    return arr.tolist()
+
+
+def _world(table: Mapping[str, Any]) -> World:
+    _check_keys("world", table, WORLD_KEYS)
+    missing = [k for k in ("bounds", "start", "goal") if k not in table]
+    if missing:
+        raise ScenarioError(f"[world]: missing key(s) {', '.join(missing)}")
+    try:
+        bounds = as_array("[world] bounds", table["bounds"], (None, 2))
+        if np.any(bounds[:, 0] >= bounds[:, 1]):
+            raise ScenarioError(f"[world] bounds: expected [low, high] rows with low < high, got {bounds.tolist()}")
+        d = bounds.shape[0]
+        start = as_vector("[world] start", table["start"])
+        goal_spec = table["goal"]
+        if not isinstance(goal_spec, Mapping):
+            raise ScenarioError(f"[world] goal: expected a table {{center, half_sizes}}, got {goal_spec!r}")
+        _check_keys("world.goal", goal_spec, ("center", "half_sizes"))
+        goal = Box(as_vector("[world] goal center", goal_spec.get("center"), d),
+                   as_nonnegative("[world] goal half_sizes", goal_spec.get("half_sizes"), d))
+        obs_specs = table.get("obstacles", [])
+        if not isinstance(obs_specs, list):
+            raise ScenarioError(f"[world] obstacles: expected a list of tables, got {type(obs_specs).__name__}")
+        obstacles = []
+        for i, spec in enumerate(obs_specs):
+            if not isinstance(spec, Mapping):
+                raise ScenarioError(f"[world] obstacles[{i}]: expected a table, got {spec!r}")
+            obs = obstacle_from_dict(spec, f"[world] obstacles[{i}]")
+            if obs.dim != d:
+                raise ScenarioError(f"[world] obstacles[{i}]: expected a {d}-D obstacle (bounds are {d}-D), got {obs.dim}-D")
+            obstacles.append(obs)
+        footprint = float(as_nonnegative("[world] footprint", [table.get("footprint", 0.0)], 1)[0])
+    except ScenarioError:
+        raise
+    except InputError as exc:
+        raise ScenarioError(str(exc)) from None
+    return World(bounds, start, goal, tuple(obstacles), footprint)
+
+
+def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
+    _check_keys("scenario", table, tuple(META_KEYS))
+    out = {}
+    for key, typ in META_KEYS.items():
+        value = table[key]
+        if typ is str and not isinstance(value, str):
+            raise ScenarioError(f"[scenario] {key}: expected a string, got {value!r}")
+        if typ is int and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ScenarioError(f"[scenario] {key}: expected an integer, got {value!r}")
+        out[key] = value
+    out["m"] = as_positive_scalar("[scenario] m", table["m"]) if not isinstance(table["m"], bool) else None
+    if out["m"] is None:
+        raise ScenarioError(f"[scenario] m: expected a positive number, got {table['m']!r}")
+    if out["max_segments"] < 1:
+        raise ScenarioError(f"[scenario] max_segments: expected an integer >= 1, got {out['max_segments']}")
+    if out["seed"] < 0:
+        raise ScenarioError(f"[scenario] seed: expected an integer >= 0, got {out['seed']}")
+    return out
+
+
+def _environments(table: Mapping[str, Any]) -> dict[str, Any]:
+    _check_keys("environments", table, ENV_KEYS)
+    out = {k: _range("environments", k, table[k]) for k in ENV_KEYS if k != "min_x_gap"}
+    out["min_x_gap"] = float(as_nonnegative("[environments] min_x_gap", [table["min_x_gap"]], 1)[0])
+    return out
+
+
+def _simulation(table: Mapping[str, Any]) -> dict[str, Any]:
+    _check_keys("simulation", table, SIM_KEYS)
+    rollouts = table["rollouts"]
+    if isinstance(rollouts, bool) or not isinstance(rollouts, int) or rollouts < 1:
+        raise ScenarioError(f"[simulation] rollouts: expected an integer >= 1, got {rollouts!r}")
+    bias = table["bias_model"]
+    if bias not in BIAS_MODELS:
+        raise ScenarioError(f"[simulation] bias_model: expected one of {', '.join(BIAS_MODELS)}, got {bias!r}")
+    params = as_vector("[simulation] reference_params", table["reference_params"]).tolist()
+    return {"rollouts": rollouts, "bias_model": bias, "reference_params": params}
+
+
+def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
+    """Validate plain scenario data; missing sections (and missing meta keys) come from the built-in default."""
+    default = _parse(_default_text(), "<built-in rover.toml>")
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise ScenarioError(
+            f"{source}: unknown section(s) {', '.join(map(repr, unknown))}; expected: {', '.join(SECTIONS)}"
+        )
+    merged: dict[str, Any] = {}
+    for section in SECTIONS:
+        given = data.get(section)
+        if given is not None and not isinstance(given, Mapping):
+            raise ScenarioError(f"{source}: [{section}] must be a table, got {type(given).__name__}")
+        if section in ("scenario", "world", "environments", "simulation"):
+            merged[section] = {**default[section], **(given or {})}
+        else:
+            merged[section] = dict(given) if given is not None else dict(default[section])
+    components: dict[str, dict[str, Any]] = {}
+    for kind in KINDS:
+        spec = merged[kind]
+        plugin = spec.get("plugin")
+        if not isinstance(plugin, str) or not plugin:
+            raise ScenarioError(f"[{kind}]: expected key 'plugin' naming an installed {kind}, got {plugin!r}")
+        components[kind] = spec
+    meta = _meta(merged["scenario"])
+    return Scenario(
+        name=meta["name"], description=meta["description"], m=meta["m"], seed=meta["seed"],
+        max_segments=meta["max_segments"], world=_world(merged["world"]),
+        environments=_environments(merged["environments"]), simulation=_simulation(merged["simulation"]),
+        components=components, source=source, raw=merged,
+    )
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Read a scenario file (``None``: the built-in reference rover scenario) and validate its data."""
+    if path is None:
+        return scenario_from_dict(_parse(_default_text(), "<built-in rover.toml>"), "<built-in rover.toml>")
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError(f"{p}: expected a scenario file, but no such file exists")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{p}: not a valid TOML file (not UTF-8 text)") from None
+    return scenario_from_dict(_parse(text, str(p)), str(p))
+
+
+def load_and_build(path: str | Path | None, session: Any, kinds: tuple[str, ...] = KINDS) -> Stack:
+    """Load a scenario and build its components: every validation error surfaces here."""
+    return load_scenario(path).build(session, kinds)

@@ -1,0 +1,16 @@
+"""Test configuration: hypothesis runs derandomized (fixed seeds) so a green suite stays green.
+
+Statistical tests state their false-alarm rate in their docstrings; with fixed seeds they are deterministic
+in CI, and a failure means the property is violated for that drawn case, not bad luck on this run.
+Set HYPOTHESIS_PROFILE=explore locally to search with fresh random seeds.
+"""
+import os
+
+from hypothesis import HealthCheck, settings
+
+settings.register_profile(
+    "ci", derandomize=True, deadline=None, max_examples=60, print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+settings.register_profile("explore", deadline=None, max_examples=500)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
