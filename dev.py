@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""Bootstrap and run safeguard-core with nothing but Python >= 3.10 and the package registries.
+
+    python3 dev.py demo   # set up .venv (once), run the safeguarded rover demo -> results/demo/
+    python3 dev.py test   # set up .venv (once), run the whole test suite
+
+Setup installs torch first, pinned to the CPU build this project is tested with (``torch==2.13.0``;
+override with SAFEGUARD_TORCH="torch==X" or SAFEGUARD_TORCH=skip), so that the project's own
+``torch>=2.2`` range is already satisfied and pip never pulls a multi-GB CUDA build on its own.
+Then ``pip install -e .[test]``. A stamp file makes later runs skip setup until pyproject.toml changes.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = Path(os.environ.get("SAFEGUARD_VENV", ROOT / ".venv"))
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+PY = BIN / ("python.exe" if os.name == "nt" else "python")
+STAMP = VENV / ".safeguard-installed"
+TORCH = os.environ.get("SAFEGUARD_TORCH", "torch==2.13.0")
+
+# The main job: the most complete pipeline that exists (see README).
+DEMO = ["safeguard", "simulate", "--out", "results/demo"]
+TEST = ["pytest", "-n", "2", "-q"]
+
+
+def _run(cmd: list[str], **kw) -> None:
+    print("+", " ".join(map(str, cmd)), flush=True)
+    subprocess.run(cmd, check=True, **kw)
+
+
+def _fingerprint() -> str:
+    h = hashlib.sha256((ROOT / "pyproject.toml").read_bytes())
+    h.update(TORCH.encode())
+    return h.hexdigest()
+
+
+def setup() -> None:
+    """Create the venv and install the project (skipped when the stamp matches)."""
+    if sys.version_info < (3, 10):
+        sys.exit(f"error: Python >= 3.10 is required, this is {sys.version.split()[0]}")
+    if not PY.exists():
+        print(f"creating virtual environment {VENV}", flush=True)
+        venv.create(VENV, with_pip=True)
+    if STAMP.exists() and STAMP.read_text() == _fingerprint():
+        return
+    pip = [str(PY), "-m", "pip", "install", "--disable-pip-version-check"]
+    has_torch = subprocess.run([str(PY), "-c", "import torch"], capture_output=True).returncode == 0
+    if TORCH != "skip" and not has_torch:
+        _run(pip + [TORCH])
+    _run(pip + ["-e", f"{ROOT}[test]"])
+    STAMP.write_text(_fingerprint())
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("demo", "test", "setup"):
+        print(__doc__.strip())
+        return 2
+    setup()
+    env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+    cmd = {"demo": DEMO, "test": TEST, "setup": None}[argv[0]]
+    if cmd is None:
+        return 0
+    cmd = [str(BIN / cmd[0])] + cmd[1:] + argv[1:]
+    return subprocess.run(cmd, cwd=ROOT, env=env).returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,4 @@
+"""``python -m safeguard_core`` = the ``safeguard`` command."""
+from .cli import entry
+
+entry()
