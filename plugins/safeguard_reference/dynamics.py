@@ -1,1 +1,184 @@
-"""Placeholder: filled in by its issue."""
+"""The ``dubins`` rover: state ``[x, y, θ, v]``, input ``[ω, a]``, Euler step ``dt`` (paper Sec. VI).
+
+``f(x, u) = [x + dt·v·cosθ, y + dt·v·sinθ, θ + dt·ω, v + dt·a]``. Only ``v·cosθ`` and ``v·sinθ`` are
+nonlinear; ``remainder_bound`` bounds their second-order Lagrange remainder over a box (see docs/rover.md).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, check_last_dim
+from safeguard_core.errors import InputError
+from safeguard_core.hookspecs import hookimpl
+from safeguard_core.interfaces import Dynamics
+
+__all__ = ["Dubins"]
+
+
+def _max_abs_cos(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``max |cos t|`` over ``[lo, hi]`` (elementwise): 1 if the interval holds a multiple of π."""
+    hits = np.floor(hi / np.pi) >= np.ceil(lo / np.pi)
+    return np.where(hits, 1.0, np.maximum(np.abs(np.cos(lo)), np.abs(np.cos(hi))))
+
+
+def _max_abs_sin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``max |sin t|`` over ``[lo, hi]`` (elementwise): 1 if the interval holds ``π/2 + kπ``."""
+    return _max_abs_cos(lo - np.pi / 2, hi - np.pi / 2)
+
+
+def _param_limits(value: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``param_limits``: ``[lim_ω, lim_v]`` (symmetric ``±lim``) or ``[[low, high], [low, high]]``."""
+    arr = as_array("param_limits", value)
+    if arr.shape == (2,):
+        if np.any(arr <= 0):
+            raise InputError(f"param_limits: expected positive limits |k| <= lim, got {arr.tolist()}")
+        return -arr, arr.copy()
+    if arr.shape == (2, 2):
+        if np.any(arr[:, 0] >= arr[:, 1]):
+            raise InputError(f"param_limits: expected [low, high] rows with low < high, got {arr.tolist()}")
+        return arr[:, 0].copy(), arr[:, 1].copy()
+    raise InputError(f"param_limits: expected shape (2,) or (2, 2), got shape {arr.shape}")
+
+
+class Dubins(Dynamics):
+    """Dubins rover with acceleration input; segments ``(kω, kv)`` and a braking fail-safe tail."""
+
+    n_x = 4
+    n_u = 2
+    n_params = 2
+    position_dims = (0, 1)
+    angle_dims = (2,)
+
+    def __init__(
+        self,
+        dt: float = 0.2,
+        accel_limit: float = 0.25,
+        segment_steps: int = 15,
+        param_limits: Any = (0.5, 0.5),
+        Q: Any = (1e-4, 1e-4, 5e-4, 1e-4),
+        fail_safe_steps: int | None = None,
+    ) -> None:
+        self.dt = as_positive_scalar("dt", dt)
+        self.accel_limit = as_positive_scalar("accel_limit", accel_limit)
+        if isinstance(segment_steps, bool) or not isinstance(segment_steps, (int, np.integer)) or segment_steps < 1:
+            raise InputError(f"segment_steps: expected an integer >= 1, got {segment_steps!r}")
+        self.segment_steps = int(segment_steps)
+        self.param_low, self.param_high = _param_limits(param_limits)
+        self.Q = as_covariance("Q", Q, 4)
+        vmax = float(max(abs(self.param_low[1]), abs(self.param_high[1])))
+        # Steps to brake from the fastest commanded speed; the tiny slack absorbs 0.5/0.05 = 10.000000000000002.
+        needed = max(1, math.ceil(vmax / (self.accel_limit * self.dt) - 1e-9))
+        if fail_safe_steps is None:
+            fail_safe_steps = needed
+        if isinstance(fail_safe_steps, bool) or not isinstance(fail_safe_steps, (int, np.integer)) or fail_safe_steps < needed:
+            raise InputError(
+                f"fail_safe_steps: expected an integer >= {needed} (steps to brake from |kv| = {vmax}), "
+                f"got {fail_safe_steps!r}"
+            )
+        self.fail_safe_steps = int(fail_safe_steps)
+
+    def __repr__(self) -> str:
+        return (f"Dubins(dt={self.dt}, accel_limit={self.accel_limit}, segment_steps={self.segment_steps}, "
+                f"fail_safe_steps={self.fail_safe_steps})")
+
+    # -- model ------------------------------------------------------------------------------------
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``f(x, u)`` (Euler step), batched."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        th, v = x[..., 2], x[..., 3]
+        dt = self.dt
+        out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (4,)))
+        out[..., 0] = x[..., 0] + dt * v * np.cos(th)
+        out[..., 1] = x[..., 1] + dt * v * np.sin(th)
+        out[..., 2] = th + dt * u[..., 0]
+        out[..., 3] = v + dt * u[..., 1]
+        return out
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic ``A = ∂f/∂x`` and ``B = ∂f/∂u`` at ``(x, u)``."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        th, v = x[..., 2], x[..., 3]
+        c, s = np.cos(th), np.sin(th)
+        dt = self.dt
+        A = np.zeros(batch + (4, 4))
+        A[..., 0, 0] = A[..., 1, 1] = A[..., 2, 2] = A[..., 3, 3] = 1.0
+        A[..., 0, 2] = -dt * v * s
+        A[..., 0, 3] = dt * c
+        A[..., 1, 2] = dt * v * c
+        A[..., 1, 3] = dt * s
+        B = np.zeros(batch + (4, 2))
+        B[..., 2, 0] = dt
+        B[..., 3, 1] = dt
+        return A, B
+
+    def remainder_bound(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
+        """Sound bound on the linearization error over ``|δx| <= dx, |δu| <= du``.
+
+        For ``g = v·cosθ``: ``g_θθ = −v cosθ``, ``g_θv = −sinθ``, ``g_vv = 0``, so the Lagrange remainder is
+        ``½ dt |g_θθ(ζ) δθ² + 2 g_θv(ζ) δθ δv| <= ½ dt (v̄·c̄·dθ² + 2·s̄·dθ·dv)`` with ``v̄ = |v|+dv`` and
+        ``c̄, s̄`` the maxima of ``|cos|, |sin|`` over the θ-interval (swapped for ``v·sinθ``). θ and v
+        are affine in the input, so ``du`` contributes nothing.
+        """
+        x = np.asarray(x, dtype=float)
+        dx = np.abs(np.asarray(dx, dtype=float))
+        batch = np.broadcast_shapes(x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1])
+        th, v = x[..., 2], x[..., 3]
+        dth, dv = dx[..., 2], dx[..., 3]
+        cmax = _max_abs_cos(th - dth, th + dth)
+        smax = _max_abs_sin(th - dth, th + dth)
+        vbar = np.abs(v) + dv
+        out = np.zeros(batch + (4,))
+        half = 0.5 * self.dt
+        out[..., 0] = half * (vbar * cmax * dth * dth + 2.0 * smax * dth * dv)
+        out[..., 1] = half * (vbar * smax * dth * dth + 2.0 * cmax * dth * dv)
+        return out
+
+    # -- manoeuvres -------------------------------------------------------------------------------
+    def _accel(self, target_v: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return np.clip((target_v - v) / self.dt, -self.accel_limit, self.accel_limit)
+
+    def segment(self, x0: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(kω, kv)`` -> ``segment_steps`` steps with ``ω = kω``, ``a = clip((kv − v)/dt, ±accel_limit)``."""
+        x0 = check_last_dim("x0", x0, 4)
+        params = check_last_dim("params", params, 2)
+        batch = np.broadcast_shapes(x0.shape[:-1], params.shape[:-1])
+        n = self.segment_steps
+        xs = np.empty(batch + (n + 1, 4))
+        us = np.empty(batch + (n, 2))
+        x = np.broadcast_to(x0, batch + (4,))
+        kw = np.broadcast_to(params[..., 0], batch)
+        kv = np.broadcast_to(params[..., 1], batch)
+        xs[..., 0, :] = x
+        for k in range(n):
+            us[..., k, 0] = kw
+            us[..., k, 1] = self._accel(kv, x[..., 3])
+            x = self.step(x, us[..., k, :])
+            xs[..., k + 1, :] = x
+        return xs, us
+
+    def fail_safe(self, x_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Braking: ``ω = 0``, ``a = clip(−v/dt, ±accel_limit)`` for ``fail_safe_steps`` steps."""
+        x_end = check_last_dim("x_end", x_end, 4)
+        batch = x_end.shape[:-1]
+        n = self.fail_safe_steps
+        xs = np.empty(batch + (n + 1, 4))
+        us = np.zeros(batch + (n, 2))
+        x = x_end
+        xs[..., 0, :] = x
+        for k in range(n):
+            us[..., k, 1] = self._accel(0.0, x[..., 3])
+            x = self.step(x, us[..., k, :])
+            xs[..., k + 1, :] = x
+        return xs, us
+
+
+@hookimpl
+def safeguard_register_dynamics(register) -> None:
+    """Register the reference rover model."""
+    register("dubins", Dubins)
