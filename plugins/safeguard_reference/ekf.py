@@ -1,1 +1,231 @@
-"""Placeholder: filled in by its issue."""
+"""The ``ekf`` estimator: the paper's EKF, Eqn (3), with the over-bounded measurement covariance ``R̂``.
+
+Runtime ``step`` (batched over rollouts; Jacobians at the estimate) drives the simulator; ``gains`` is the
+analysis along a reference (Jacobians at the reference) that Eqn (13) needs; ``RuntimeEKF`` is the
+one-robot, one-step-per-call wrapper a real robot runs.
+
+Per step: ``x̄ = f(x̂, u)``, ``P̄ = A P Aᵀ + Q`` (``A`` at ``(x̂, u)``), ``S = C P̄ Cᵀ + R̂`` (``C``, ``R̂`` at ``x̄``),
+``L = P̄ Cᵀ S⁻¹``, ``x̂ ← x̄ + L·(z ⊖ h(x̄))``, ``P ← P̄ − L C P̄``. For the rover stack (``dubins`` + ``pose``) a
+closed-form kernel on the 10 unique entries of ``P`` replaces the generic batched matrix products (same
+arithmetic, about 5x faster); any other dynamics/sensor pair takes the generic path.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance, check_last_dim
+from safeguard_core.errors import InputError
+from safeguard_core.hookspecs import hookimpl
+from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor
+
+from .dynamics import Dubins
+from .sensor import PoseSensor
+
+__all__ = ["EKF", "RuntimeEKF"]
+
+
+def _mT(a: np.ndarray) -> np.ndarray:
+    return np.swapaxes(a, -1, -2)
+
+
+def solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``S⁻¹ B`` for a batch of symmetric positive definite ``S (..., n, n)``; ``B (..., n, k)``.
+
+    Closed-form cofactor inverses for ``n <= 3`` (no LAPACK call per matrix), ``np.linalg.solve`` above.
+    """
+    n = S.shape[-1]
+    if n == 1:
+        return B / S[..., 0:1, 0:1]
+    if n == 2:
+        a, b, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
+        inv = np.empty(S.shape)
+        det = a * d - b * b
+        inv[..., 0, 0], inv[..., 0, 1], inv[..., 1, 0], inv[..., 1, 1] = d / det, -b / det, -b / det, a / det
+        return inv @ B
+    if n == 3:
+        return _inv3_sym(S) @ B
+    return np.linalg.solve(S, B)
+
+
+def _inv3_sym(S: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric 3x3 matrices by cofactors."""
+    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
+    d, e, f = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    c11 = a * f - c * c
+    c12 = b * c - a * e
+    c22 = a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    inv = np.empty(S.shape)
+    inv[..., 0, 0] = c00 / det
+    inv[..., 0, 1] = inv[..., 1, 0] = c01 / det
+    inv[..., 0, 2] = inv[..., 2, 0] = c02 / det
+    inv[..., 1, 1] = c11 / det
+    inv[..., 1, 2] = inv[..., 2, 1] = c12 / det
+    inv[..., 2, 2] = c22 / det
+    return inv
+
+
+class EKF(Estimator):
+    """Extended Kalman filter with ``R̂`` over-bounding the bias (``m``-sigma); ``P0`` is the initial covariance."""
+
+    def __init__(self, P0: Any = (1e-4, 1e-4, 1e-5, 0.0), *, dynamics: Dynamics, sensor: Sensor, m: float = 3.0) -> None:
+        if dynamics is None or sensor is None:
+            raise InputError("ekf: needs the dynamics and sensor components (dependencies dynamics=, sensor=)")
+        self.dynamics = dynamics
+        self.sensor = sensor
+        self.m = as_positive_scalar("m", m)
+        self.n_x = int(dynamics.n_x)
+        self.n_z = int(sensor.n_z)
+        self.P0 = as_covariance("P0", P0, self.n_x)
+        self.Q = np.asarray(dynamics.Q, dtype=float)
+        self._rover = type(dynamics) is Dubins and type(sensor) is PoseSensor
+
+    def __repr__(self) -> str:
+        return f"EKF(m={self.m}, dynamics={self.dynamics!r}, sensor={self.sensor!r})"
+
+    # -- runtime ----------------------------------------------------------------------------------
+    def step(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One predict + correct, batched: ``x̂ (..., n_x), P (..., n_x, n_x), u (..., n_u), z (..., n_z)``."""
+        x_hat = np.asarray(x_hat, dtype=float)
+        P = np.asarray(P, dtype=float)
+        u = np.asarray(u, dtype=float)
+        z = np.asarray(z, dtype=float)
+        if self._rover:
+            return self._step_rover(x_hat, P, u, z)
+        return self.step_generic(x_hat, P, u, z)
+
+    def step_generic(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The plain matrix form of :meth:`step` for any dynamics/sensor pair."""
+        dyn, sen = self.dynamics, self.sensor
+        A, _ = dyn.jacobians(x_hat, u)
+        x_bar = dyn.step(x_hat, u)
+        P_bar = A @ P @ _mT(A) + self.Q
+        C = sen.jacobian(x_bar)
+        PCt = P_bar @ _mT(C)
+        S = C @ PCt + sen.overbounded_R(x_bar, self.m)
+        L = _mT(solve_spd(S, _mT(PCt)))
+        innov = sen.difference(z, sen.h(x_bar))
+        x_new = x_bar + np.einsum("...ij,...j->...i", L, innov)
+        P_new = P_bar - L @ _mT(PCt)
+        return x_new, 0.5 * (P_new + _mT(P_new))
+
+    def _step_rover(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-form :meth:`step` for ``dubins`` + ``pose``: ``A = I + E`` with ``E`` nonzero in rows 0-1, cols 2-3,
+        ``C = [I₃ 0]``, ``R̂`` diagonal. Works on the 10 unique entries of the symmetric ``P``."""
+        dyn, sen, dt = self.dynamics, self.sensor, self.dynamics.dt
+        batch = np.broadcast_shapes(x_hat.shape[:-1], P.shape[:-2], u.shape[:-1], z.shape[:-1])
+        th, v = x_hat[..., 2], x_hat[..., 3]
+        cs, sn = np.cos(th), np.sin(th)
+        a02, a03, a12, a13 = -dt * v * sn, dt * cs, dt * v * cs, dt * sn
+        x_bar = np.empty(batch + (4,))
+        x_bar[..., 0] = x_hat[..., 0] + a03 * v
+        x_bar[..., 1] = x_hat[..., 1] + a13 * v
+        x_bar[..., 2] = th + dt * u[..., 0]
+        x_bar[..., 3] = v + dt * u[..., 1]
+        p = [[P[..., i, j] for j in range(4)] for i in range(4)]
+        # G = A P: rows 2, 3 unchanged.
+        g0 = [p[0][j] + a02 * p[2][j] + a03 * p[3][j] for j in range(4)]
+        g1 = [p[1][j] + a12 * p[2][j] + a13 * p[3][j] for j in range(4)]
+        Q = self.Q
+        # P̄ = G Aᵀ + Q (upper triangle).
+        b00 = g0[0] + a02 * g0[2] + a03 * g0[3] + Q[0, 0]
+        b01 = g0[1] + a12 * g0[2] + a13 * g0[3] + Q[0, 1]
+        b11 = g1[1] + a12 * g1[2] + a13 * g1[3] + Q[1, 1]
+        b02, b03 = g0[2] + Q[0, 2], g0[3] + Q[0, 3]
+        b12, b13 = g1[2] + Q[1, 2], g1[3] + Q[1, 3]
+        b22, b23, b33 = p[2][2] + Q[2, 2], p[2][3] + Q[2, 3], p[3][3] + Q[3, 3]
+        # S = P̄[:3,:3] + R̂(x̄) (diagonal).
+        sd = (sen.bias_bound(x_bar) + self.m * sen._sd) / self.m
+        s00, s11, s22 = b00 + sd[..., 0] ** 2, b11 + sd[..., 1] ** 2, b22 + sd[..., 2] ** 2
+        s01, s02, s12 = b01, b02, b12
+        c00 = s11 * s22 - s12 * s12
+        c01 = s02 * s12 - s01 * s22
+        c02 = s01 * s12 - s02 * s11
+        c11 = s00 * s22 - s02 * s02
+        c12 = s01 * s02 - s00 * s12
+        c22 = s00 * s11 - s01 * s01
+        rdet = 1.0 / (s00 * c00 + s01 * c01 + s02 * c02)
+        i00, i01, i02, i11, i12, i22 = c00 * rdet, c01 * rdet, c02 * rdet, c11 * rdet, c12 * rdet, c22 * rdet
+        # Columns of P̄[:, :3] (rows of P̄[:3, :] by symmetry), row j of P̄ as (col0, col1, col2).
+        rows = ((b00, b01, b02), (b01, b11, b12), (b02, b12, b22), (b03, b13, b23))
+        # L = P̄[:, :3] S⁻¹ (4 x 3).
+        L = [(r0 * i00 + r1 * i01 + r2 * i02, r0 * i01 + r1 * i11 + r2 * i12, r0 * i02 + r1 * i12 + r2 * i22)
+             for (r0, r1, r2) in rows]
+        y0 = z[..., 0] - x_bar[..., 0]
+        y1 = z[..., 1] - x_bar[..., 1]
+        y2 = (z[..., 2] - x_bar[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        x_new = np.empty(batch + (4,))
+        for i in range(4):
+            x_new[..., i] = x_bar[..., i] + L[i][0] * y0 + L[i][1] * y1 + L[i][2] * y2
+        full = ((b00, b01, b02, b03), (b01, b11, b12, b13), (b02, b12, b22, b23), (b03, b13, b23, b33))
+        P_new = np.empty(batch + (4, 4))
+        for i in range(4):
+            li = L[i]
+            for j in range(i, 4):
+                rj = rows[j]
+                val = full[i][j] - (li[0] * rj[0] + li[1] * rj[1] + li[2] * rj[2])
+                P_new[..., i, j] = val
+                if j != i:
+                    P_new[..., j, i] = val
+        return x_new, P_new
+
+    # -- analysis ---------------------------------------------------------------------------------
+    def gains(self, reference: Reference, P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``L (..., N, n_x, n_z)`` (``L[k]`` used at step ``k+1``) and ``P (..., N+1, n_x, n_x)`` along the reference.
+
+        ``A_k`` at ``(x̃_k, ũ_k)``, ``C_{k+1}`` and ``R̂_{k+1}`` at ``x̃_{k+1}``; batched over candidates, loop over time.
+        """
+        dyn, sen = self.dynamics, self.sensor
+        P0 = self.P0 if P0 is None else check_covariance("P0", np.asarray(P0, dtype=float))
+        xr, ur = reference.x, reference.u
+        batch, N = reference.batch_shape, reference.n_steps
+        A, _ = dyn.jacobians(xr[..., :-1, :], ur)
+        C = sen.jacobian(xr[..., 1:, :])
+        Rh = sen.overbounded_R(xr[..., 1:, :], self.m)
+        n, nz = self.n_x, self.n_z
+        L = np.empty(batch + (N, n, nz))
+        Ps = np.empty(batch + (N + 1, n, n))
+        P = np.broadcast_to(P0, batch + (n, n))
+        Ps[..., 0, :, :] = P
+        for k in range(N):
+            Ak, Ck = A[..., k, :, :], C[..., k, :, :]
+            P_bar = Ak @ P @ _mT(Ak) + self.Q
+            PCt = P_bar @ _mT(Ck)
+            S = Ck @ PCt + Rh[..., k, :, :]
+            Lk = _mT(solve_spd(S, _mT(PCt)))
+            P = P_bar - Lk @ _mT(PCt)
+            P = 0.5 * (P + _mT(P))
+            L[..., k, :, :] = Lk
+            Ps[..., k + 1, :, :] = P
+        return L, Ps
+
+
+class RuntimeEKF:
+    """One robot, one step per call: ``RuntimeEKF(ekf, x0, P0).update(u, z) -> x̂``."""
+
+    def __init__(self, ekf: EKF, x0: Any, P0: Any | None = None) -> None:
+        self.ekf = ekf
+        self.x = check_last_dim("x0", np.array(x0, dtype=float), ekf.n_x).copy()
+        if self.x.ndim != 1:
+            raise InputError(f"x0: expected shape ({ekf.n_x},), got shape {self.x.shape}")
+        self.P = ekf.P0.copy() if P0 is None else as_covariance("P0", P0, ekf.n_x)
+
+    def update(self, u: Any, z: Any) -> np.ndarray:
+        """Apply input ``u`` (the one used since the last call) and fuse measurement ``z``; returns ``x̂``."""
+        u = check_last_dim("u", np.asarray(u, dtype=float), self.ekf.dynamics.n_u)
+        z = check_last_dim("z", np.asarray(z, dtype=float), self.ekf.n_z)
+        if u.ndim != 1 or z.ndim != 1:
+            raise InputError(f"RuntimeEKF.update: expected one u and one z, got shapes {u.shape} and {z.shape}")
+        self.x, self.P = self.ekf.step(self.x, self.P, u, z)
+        return self.x.copy()
+
+
+@hookimpl
+def safeguard_register_estimators(register) -> None:
+    """Register the reference EKF."""
+    register("ekf", EKF)

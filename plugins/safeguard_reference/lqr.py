@@ -1,1 +1,198 @@
-"""Placeholder: filled in by its issue."""
+"""The ``lqr`` controller: time-varying LQR gains from the DARE at each reference point (paper's code).
+
+``K_k = (R + Bᵀ P B)⁻¹ Bᵀ P A`` with ``P`` the stabilizing solution of the DARE for ``(A_k, B_k)`` at
+``(x̃_k, ũ_k)``, solved by ``scipy.linalg.solve_discrete_are``.
+
+* Not stabilizable (the rover at ``v = 0``: its lateral position cannot be steered): the DARE has no
+  stabilizing solution (scipy returns a meaningless one without complaint), so we solve it on the
+  controllable subspace (Kalman decomposition from the SVD of ``[B, AB, …]``) and put zero gain on the
+  uncontrollable directions.
+* Fast path for the ``dubins`` rover with a rotation-invariant position weight (``Q_xx = Q_yy``, no
+  position cross terms): with ``T(θ) = blkdiag(Rot(−θ), I)``, ``A(θ, v) = T⁻¹ A(0, v) T`` and ``T⁻¹B = B``,
+  ``TᵀQT = Q``, so ``P(θ, v) = Tᵀ P(0, v) T`` and ``K(θ, v) = K_body(v) T(θ)`` exactly. ``K_body`` is
+  analytic in ``v`` on each side of 0 and is tabulated by Chebyshev interpolation on ``[−v_max, 0)`` and
+  ``(0, v_max]``; the table is verified against the DARE at independent points at construction and
+  speeds outside the table, or where the verification fails, fall back to the DARE.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from safeguard_core.checks import as_covariance, as_positive_scalar
+from safeguard_core.errors import InputError, SafeguardError
+from safeguard_core.hookspecs import hookimpl
+from safeguard_core.interfaces import Controller, Dynamics, Reference
+
+from .dynamics import Dubins
+
+__all__ = ["LQR", "dare_gain"]
+
+# Relative singular-value threshold of the controllability matrix below which a direction counts as
+# uncontrollable. For the rover σ_min/σ_max ≈ 0.214·|v|, so this treats |v| < ~1e-4 m/s as stopped: below it
+# scipy's DARE (even preconditioned) no longer gives K to 1e-8 (measured: 5e-9 at 1e-5 m/s, 5e-7 at 1e-7 m/s).
+CONTROLLABILITY_RTOL = 2e-5
+
+
+def _controllability_svd(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Left singular vectors ``U (n, n)`` and singular values ``s (n,)`` of ``[B, AB, …, Aⁿ⁻¹B]``."""
+    blocks, M = [], B
+    for _ in range(A.shape[0]):
+        blocks.append(M)
+        M = A @ M
+    U, s, _ = np.linalg.svd(np.concatenate(blocks, axis=1))
+    s = np.concatenate([s, np.zeros(A.shape[0] - s.size)]) if s.size < A.shape[0] else s[: A.shape[0]]
+    return U, s
+
+
+def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """LQR gain ``(n_u, n_x)`` for one ``(A, B)`` from scipy's DARE.
+
+    Preconditioned by the change of coordinates ``x = S x_s``, ``S = U diag(σ/σ₁) Uᵀ`` built from the
+    controllability matrix's SVD (exact in exact arithmetic: ``K = K_s S⁻¹``): it shrinks weakly
+    controllable directions (the rover's lateral position at small speed), where the plain DARE loses up to
+    8 digits. Directions with ``σ/σ₁ <= CONTROLLABILITY_RTOL`` are uncontrollable: the DARE is solved on the
+    controllable subspace and those directions get zero gain.
+    """
+    n, m = A.shape[0], B.shape[1]
+    U, s = _controllability_svd(A, B)
+    if s[0] <= 0:
+        return np.zeros((m, n))
+    scale = s / s[0]
+    keep = scale > CONTROLLABILITY_RTOL
+    V = U[:, keep] * scale[keep]  # S restricted to the controllable subspace: x = V x_s
+    Vinv = (U[:, keep] / scale[keep]).T  # left inverse on that subspace
+    Ac, Bc, Qc = Vinv @ A @ V, Vinv @ B, V.T @ Q @ V
+    try:
+        P = scipy.linalg.solve_discrete_are(Ac, Bc, Qc, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise SafeguardError(f"lqr: the DARE has no stabilizing solution at this reference point ({exc})") from None
+    Ks = np.linalg.solve(R + Bc.T @ P @ Bc, Bc.T @ P @ Ac)
+    return Ks @ Vinv
+
+
+class LQR(Controller):
+    """Time-varying LQR tracking gains with state weight ``Q`` and input weight ``R``."""
+
+    def __init__(self, Q: Any = (1.0, 1.0, 5.0, 50.0), R: Any = (5.0, 1.0), *, dynamics: Dynamics,
+                 fast: bool = True, table_nodes: int = 24, table_tol: float = 1e-9) -> None:
+        if dynamics is None:
+            raise InputError("lqr: needs the dynamics component (dependency dynamics=)")
+        self.dynamics = dynamics
+        self.Q = as_covariance("Q", Q, dynamics.n_x)
+        self.R = as_covariance("R", R, dynamics.n_u, positive_definite=True)
+        self.table_nodes = int(table_nodes)
+        self.table_tol = as_positive_scalar("table_tol", table_tol)
+        Qp = self.Q
+        self.fast = bool(fast) and type(dynamics) is Dubins and Qp[0, 0] == Qp[1, 1] and Qp[0, 1] == 0.0 \
+            and not np.any(Qp[0:2, 2:]) and not np.any(Qp[2:, 0:2])
+        self._table: dict[str, Any] | None = None
+
+    def __repr__(self) -> str:
+        return f"LQR(Q={np.diag(self.Q).tolist()}, R={np.diag(self.R).tolist()}, fast={self.fast})"
+
+    # -- exact path -------------------------------------------------------------------------------
+    def gain_at(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The DARE gain at one state/input pair."""
+        A, B = self.dynamics.jacobians(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
+        return dare_gain(A, B, self.Q, self.R)
+
+    def gains_exact(self, reference: Reference) -> np.ndarray:
+        """``K (..., N, n_u, n_x)`` by one DARE per distinct ``(A_k, B_k)`` (the trusted reference path)."""
+        A, B = self.dynamics.jacobians(reference.x[..., :-1, :], reference.u)
+        n, m = A.shape[-1], B.shape[-1]
+        flat = np.concatenate([A.reshape(-1, n * n), B.reshape(-1, n * m)], axis=1)
+        uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+        Ks = np.stack([dare_gain(r[: n * n].reshape(n, n), r[n * n:].reshape(n, m), self.Q, self.R) for r in uniq])
+        return Ks[np.ravel(inverse)].reshape(A.shape[:-2] + (m, n))
+
+    # -- fast path (rover) ------------------------------------------------------------------------
+    def _body_gain(self, v: float) -> np.ndarray:
+        A, B = self.dynamics.jacobians(np.array([0.0, 0.0, 0.0, v]), np.zeros(2))
+        return dare_gain(A, B, self.Q, self.R)
+
+    def _build_table(self) -> dict[str, Any]:
+        """Chebyshev tables of ``K_body(v)`` on ``[−v_max, 0)`` and ``(0, v_max]``, verified against the DARE."""
+        dyn = self.dynamics
+        vmax = float(max(abs(dyn.param_low[1]), abs(dyn.param_high[1])))
+        n = self.table_nodes
+        pieces = []
+        for lo, hi in ((-vmax, 0.0), (0.0, vmax)):
+            t = np.cos(np.pi * (np.arange(n) + 0.5) / n)  # Chebyshev points of the first kind
+            v = 0.5 * (hi + lo) + 0.5 * (hi - lo) * t
+            K = np.stack([self._body_gain(vi) for vi in v])  # (n, n_u, n_x)
+            coef = np.polynomial.chebyshev.chebfit(t, K.reshape(n, -1), n - 1)  # (n, n_u*n_x)
+            # Independent check at points between the nodes (and close to both ends).
+            tc = np.cos(np.pi * np.arange(1, n) / n)
+            vc = 0.5 * (hi + lo) + 0.5 * (hi - lo) * tc
+            Kc = np.stack([self._body_gain(vi) for vi in vc]).reshape(len(vc), -1)
+            err = float(np.max(np.abs(np.polynomial.chebyshev.chebval(tc, coef).T - Kc)))
+            pieces.append({"lo": lo, "hi": hi, "coef": coef, "verified_error": err, "ok": err <= self.table_tol})
+        return {"vmax": vmax, "pieces": pieces, "stopped": self._body_gain(0.0)}
+
+    @property
+    def table(self) -> dict[str, Any]:
+        """The fast path's ``K_body(v)`` tables (built on first use), with their verified error."""
+        if self._table is None:
+            self._table = self._build_table()
+        return self._table
+
+    def _gains_fast(self, reference: Reference) -> np.ndarray:
+        table = self.table
+        x, u = reference.x[..., :-1, :], reference.u
+        th, v = x[..., 2], x[..., 3]
+        shape = v.shape
+        n_u, n_x = 2, 4
+        Kb = np.full(shape + (n_u * n_x,), np.nan)
+        # Stopped (uncontrollable) points: the same controllability test as the exact path.
+        A0, B0 = self.dynamics.jacobians(np.stack([np.zeros_like(v), np.zeros_like(v), np.zeros_like(v), v], -1), u)
+        stopped = self._uncontrollable(A0, B0)
+        # Reduced-DARE gain at v = 0; it moves by about 0.25·|v|, so round-off speeds (~1e-17) share it and
+        # the rare 1e-10 < |v| < 1e-4 points take the DARE below.
+        at_rest = stopped & (np.abs(v) <= 1e-10)
+        Kb[at_rest] = table["stopped"].reshape(-1)
+        todo = ~at_rest
+        fallback = stopped & ~at_rest
+        todo &= ~fallback
+        for piece in table["pieces"]:
+            lo, hi = piece["lo"], piece["hi"]
+            sel = todo & (v >= lo) & (v <= hi) & ((v > 0) if lo == 0.0 else (v < 0))
+            if piece["ok"] and np.any(sel):
+                t = (2.0 * v[sel] - (hi + lo)) / (hi - lo)
+                Kb[sel] = np.polynomial.chebyshev.chebval(t, piece["coef"]).T
+                todo &= ~sel
+        todo |= fallback
+        if np.any(todo):  # outside the verified tables: exact DARE per distinct speed
+            vals, inv = np.unique(v[todo], return_inverse=True)
+            Kb[todo] = np.stack([self._body_gain(float(vi)).reshape(-1) for vi in vals])[np.ravel(inv)]
+        Kb = Kb.reshape(shape + (n_u, n_x))
+        c, s = np.cos(th), np.sin(th)
+        K = Kb.copy()
+        # K = K_body · blkdiag(Rot(−θ), I), Rot(−θ) = [[c, s], [−s, c]].
+        K[..., 0] = Kb[..., 0] * c[..., None] - Kb[..., 1] * s[..., None]
+        K[..., 1] = Kb[..., 0] * s[..., None] + Kb[..., 1] * c[..., None]
+        return K
+
+    @staticmethod
+    def _uncontrollable(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """Batched rank test of the controllability matrix (same threshold as :func:`dare_gain`)."""
+        blocks, M = [], B
+        for _ in range(A.shape[-1]):
+            blocks.append(M)
+            M = A @ M
+        s = np.linalg.svd(np.concatenate(blocks, axis=-1), compute_uv=False)[..., : A.shape[-1]]
+        return np.sum(s > CONTROLLABILITY_RTOL * s[..., :1], axis=-1) < A.shape[-1]
+
+    def gains(self, reference: Reference) -> np.ndarray:
+        """``K (..., N, n_u, n_x)`` along the reference(s)."""
+        if self.fast:
+            return self._gains_fast(reference)
+        return self.gains_exact(reference)
+
+
+@hookimpl
+def safeguard_register_controllers(register) -> None:
+    """Register the reference LQR controller."""
+    register("lqr", LQR)

@@ -1,1 +1,116 @@
-"""Placeholder: filled in by its issue."""
+"""The ``pose`` sensor: ``z = (x, y, θ) + b + ε`` with ``ε ~ N(0, R)`` and ``|b| <= b̄(x)``.
+
+``b̄`` is ``bias_bound`` everywhere except inside the optional ``bias_regions`` (axis-aligned boxes in the
+position plane), where the region's own bound applies; where regions overlap, the elementwise maximum.
+The innovation ``difference`` wraps the heading component to ``[−π, π)``.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from safeguard_core.checks import as_covariance, as_nonnegative, as_vector
+from safeguard_core.errors import InputError
+from safeguard_core.hookspecs import hookimpl
+from safeguard_core.interfaces import Sensor
+from safeguard_core.obstacles import Box
+
+__all__ = ["PoseSensor", "BiasRegion"]
+
+
+class BiasRegion:
+    """A box ``|p − center| <= half_sizes`` in the position plane with its own bias bound ``(3,)``."""
+
+    def __init__(self, center: Any, half_sizes: Any, bias_bound: Any, where: str = "bias_regions") -> None:
+        try:
+            self.box = Box(as_vector(f"{where} center", center, 2), as_nonnegative(f"{where} half_sizes", half_sizes, 2))
+        except InputError as exc:
+            raise InputError(f"{where}: {exc}") from None
+        self.bias_bound = as_nonnegative(f"{where} bias_bound", bias_bound, 3)
+
+    def describe(self) -> dict[str, list[float]]:
+        return {"center": self.box.center.tolist(), "half_sizes": self.box.half_sizes.tolist(),
+                "bias_bound": self.bias_bound.tolist()}
+
+
+def _regions(value: Sequence[Any]) -> tuple[BiasRegion, ...]:
+    if not isinstance(value, (list, tuple)):
+        raise InputError(f"bias_regions: expected a list of tables {{center, half_sizes, bias_bound}}, got {value!r}")
+    out = []
+    for i, spec in enumerate(value):
+        where = f"bias_regions[{i}]"
+        if isinstance(spec, BiasRegion):
+            out.append(spec)
+            continue
+        if not isinstance(spec, Mapping):
+            raise InputError(f"{where}: expected a table {{center, half_sizes, bias_bound}}, got {spec!r}")
+        keys = {"center", "half_sizes", "bias_bound"}
+        unknown, missing = sorted(set(spec) - keys), sorted(keys - set(spec))
+        if unknown or missing:
+            raise InputError(f"{where}: expected keys center, half_sizes, bias_bound; "
+                             f"unknown {unknown or 'none'}, missing {missing or 'none'}")
+        out.append(BiasRegion(spec["center"], spec["half_sizes"], spec["bias_bound"], where))
+    return tuple(out)
+
+
+class PoseSensor(Sensor):
+    """Direct pose measurement ``h(x) = x[..., :3]`` of a state whose first three entries are ``(x, y, θ)``."""
+
+    n_z = 3
+    angle_dims = (2,)
+
+    def __init__(self, R: Any = (0.01, 0.01, 0.001), bias_bound: Any = (0.1, 0.1, 0.0),
+                 bias_regions: Sequence[Any] = ()) -> None:
+        self.R = as_covariance("R", R, 3)
+        self.bias_bound_default = as_nonnegative("bias_bound", bias_bound, 3)
+        self.bias_regions = _regions(bias_regions)
+        self._sd = np.sqrt(np.diag(self.R))
+
+    def __repr__(self) -> str:
+        return f"PoseSensor(R={np.diag(self.R).tolist()}, bias_bound={self.bias_bound_default.tolist()}, regions={len(self.bias_regions)})"
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        """``(x, y, θ)`` of each state."""
+        x = np.asarray(x, dtype=float)
+        return x[..., :3].copy()
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``C = [I₃ 0]`` broadcast to the batch."""
+        x = np.asarray(x, dtype=float)
+        C = np.zeros(x.shape[:-1] + (3, x.shape[-1]))
+        C[..., 0, 0] = C[..., 1, 1] = C[..., 2, 2] = 1.0
+        return C
+
+    def bias_bound(self, x: np.ndarray) -> np.ndarray:
+        """``b̄(x)``: the default bound, replaced inside bias regions (elementwise max where they overlap)."""
+        x = np.asarray(x, dtype=float)
+        batch = x.shape[:-1]
+        out = np.broadcast_to(self.bias_bound_default, batch + (3,)).copy()
+        if not self.bias_regions:
+            return out
+        pos = x[..., :2]
+        region_max = np.full(batch + (3,), -np.inf)
+        for region in self.bias_regions:
+            inside = region.box.contains(pos)
+            region_max = np.where(inside[..., None], np.maximum(region_max, region.bias_bound), region_max)
+        return np.where(np.isfinite(region_max), region_max, out)
+
+    def overbounded_R(self, x: np.ndarray, m: float) -> np.ndarray:
+        """``R̂``: diagonal ``((b̄_i + m√R_ii)/m)²`` at ``x``."""
+        sd = (self.bias_bound(x) + m * self._sd) / m
+        out = np.zeros(sd.shape + (3,))
+        out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = sd[..., 0] ** 2, sd[..., 1] ** 2, sd[..., 2] ** 2
+        return out
+
+    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``a − b`` with the heading wrapped to ``[−π, π)``."""
+        d = np.asarray(a, dtype=float) - b
+        d[..., 2] = (d[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        return d
+
+
+@hookimpl
+def safeguard_register_sensors(register) -> None:
+    """Register the reference pose sensor."""
+    register("pose", PoseSensor)
