@@ -20,7 +20,7 @@ from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor
 
-from .dynamics import Dubins
+from .dynamics import Dubins, wrap_angle
 from .sensor import PoseSensor
 
 __all__ = ["EKF", "RuntimeEKF"]
@@ -122,11 +122,14 @@ class EKF(Estimator):
         th, v = x_hat[..., 2], x_hat[..., 3]
         cs, sn = np.cos(th), np.sin(th)
         a02, a03, a12, a13 = -dt * v * sn, dt * cs, dt * v * cs, dt * sn
-        x_bar = np.empty(batch + (4,))
-        x_bar[..., 0] = x_hat[..., 0] + a03 * v
-        x_bar[..., 1] = x_hat[..., 1] + a13 * v
-        x_bar[..., 2] = th + dt * u[..., 0]
-        x_bar[..., 3] = v + dt * u[..., 1]
+        # Outputs are component-major views (see Dubins.step): contiguous rows for the next call.
+        xb = np.empty((4,) + batch)
+        dv = dt * v  # same rounding as Dubins.step
+        xb[0] = x_hat[..., 0] + dv * cs
+        xb[1] = x_hat[..., 1] + dv * sn
+        xb[2] = th + dt * u[..., 0]
+        xb[3] = v + dt * u[..., 1]
+        x_bar = np.moveaxis(xb, 0, -1)
         p = [[P[..., i, j] for j in range(4)] for i in range(4)]
         # G = A P: rows 2, 3 unchanged.
         g0 = [p[0][j] + a02 * p[2][j] + a03 * p[3][j] for j in range(4)]
@@ -140,8 +143,11 @@ class EKF(Estimator):
         b12, b13 = g1[2] + Q[1, 2], g1[3] + Q[1, 3]
         b22, b23, b33 = p[2][2] + Q[2, 2], p[2][3] + Q[2, 3], p[3][3] + Q[3, 3]
         # S = P̄[:3,:3] + R̂(x̄) (diagonal).
-        sd = (sen.bias_bound(x_bar) + self.m * sen._sd) / self.m
-        s00, s11, s22 = b00 + sd[..., 0] ** 2, b11 + sd[..., 1] ** 2, b22 + sd[..., 2] ** 2
+        if sen.bias_regions:
+            sd = np.moveaxis((sen.bias_bound(x_bar) + self.m * sen._sd) / self.m, -1, 0)
+        else:  # state-independent bound: three constants
+            sd = (sen.bias_bound_default + self.m * sen._sd) / self.m
+        s00, s11, s22 = b00 + sd[0] ** 2, b11 + sd[1] ** 2, b22 + sd[2] ** 2
         s01, s02, s12 = b01, b02, b12
         c00 = s11 * s22 - s12 * s12
         c01 = s02 * s12 - s01 * s22
@@ -156,23 +162,22 @@ class EKF(Estimator):
         # L = P̄[:, :3] S⁻¹ (4 x 3).
         L = [(r0 * i00 + r1 * i01 + r2 * i02, r0 * i01 + r1 * i11 + r2 * i12, r0 * i02 + r1 * i12 + r2 * i22)
              for (r0, r1, r2) in rows]
-        y0 = z[..., 0] - x_bar[..., 0]
-        y1 = z[..., 1] - x_bar[..., 1]
-        y2 = (z[..., 2] - x_bar[..., 2] + np.pi) % (2 * np.pi) - np.pi
-        x_new = np.empty(batch + (4,))
+        y0 = z[..., 0] - xb[0]
+        y1 = z[..., 1] - xb[1]
+        y2 = wrap_angle(z[..., 2] - xb[2])
+        xn = np.empty((4,) + batch)
         for i in range(4):
-            x_new[..., i] = x_bar[..., i] + L[i][0] * y0 + L[i][1] * y1 + L[i][2] * y2
+            xn[i] = xb[i] + L[i][0] * y0 + L[i][1] * y1 + L[i][2] * y2
         full = ((b00, b01, b02, b03), (b01, b11, b12, b13), (b02, b12, b22, b23), (b03, b13, b23, b33))
-        P_new = np.empty(batch + (4, 4))
+        Pn = np.empty((4, 4) + batch)
         for i in range(4):
             li = L[i]
             for j in range(i, 4):
                 rj = rows[j]
-                val = full[i][j] - (li[0] * rj[0] + li[1] * rj[1] + li[2] * rj[2])
-                P_new[..., i, j] = val
+                Pn[i, j] = full[i][j] - (li[0] * rj[0] + li[1] * rj[1] + li[2] * rj[2])
                 if j != i:
-                    P_new[..., j, i] = val
-        return x_new, P_new
+                    Pn[j, i] = Pn[i, j]
+        return np.moveaxis(xn, 0, -1), np.moveaxis(Pn, (0, 1), (-2, -1))
 
     # -- analysis ---------------------------------------------------------------------------------
     def gains(self, reference: Reference, P0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,8 @@ from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Sensor
 from safeguard_core.obstacles import Box
 
+from .dynamics import wrap_angle
+
 __all__ = ["PoseSensor", "BiasRegion"]
 
 
@@ -73,7 +75,7 @@ class PoseSensor(Sensor):
     def h(self, x: np.ndarray) -> np.ndarray:
         """``(x, y, θ)`` of each state."""
         x = np.asarray(x, dtype=float)
-        return x[..., :3].copy()
+        return x[..., :3].copy(order="K")
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """``C = [I₃ 0]`` broadcast to the batch."""
@@ -106,7 +108,7 @@ class PoseSensor(Sensor):
     def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """``a − b`` with the heading wrapped to ``[−π, π)``."""
         d = np.asarray(a, dtype=float) - b
-        d[..., 2] = (d[..., 2] + np.pi) % (2 * np.pi) - np.pi
+        d[..., 2] = wrap_angle(d[..., 2])
         return d
 
 
