@@ -1,0 +1,193 @@
+"""``safeguard simulate`` (Monte Carlo along the scenario's fixed reference) and ``safeguard bench simulate``."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from safeguard_core.cli import emit_json, scenario_option
+
+from .errors import InputError, PluginError
+from .simulate import BIAS_MODELS, Rollouts, simulate
+
+STACK_KINDS = ("dynamics", "sensor", "estimator", "controller")
+
+
+def _setup(scenario_path: str | None) -> tuple[Any, Any, Any, np.ndarray]:
+    """Load and build the scenario; the fixed reference from the world start with ``reference_params``."""
+    from .references import make_references
+    from .registry import Session
+    from .scenario import load_scenario
+
+    scenario = load_scenario(scenario_path)
+    stack = scenario.build(Session(), kinds=STACK_KINDS)
+    params = np.asarray(scenario.simulation["reference_params"], dtype=float)
+    dyn = stack.dynamics
+    if params.shape != (dyn.n_params,):
+        raise InputError(f"[simulation] reference_params: expected {dyn.n_params} numbers for "
+                         f"{scenario.plugin('dynamics')}, got {params.tolist()}")
+    if np.any(params < dyn.param_low) or np.any(params > dyn.param_high):
+        raise InputError(f"[simulation] reference_params: expected values within [{dyn.param_low.tolist()}, "
+                         f"{dyn.param_high.tolist()}], got {params.tolist()}")
+    start = np.asarray(scenario.world.start, dtype=float)
+    if start.shape != (dyn.n_x,):
+        raise InputError(f"[world] start: expected {dyn.n_x} numbers (the {scenario.plugin('dynamics')} state), "
+                         f"got {start.tolist()}")
+    reference = make_references(dyn, start, params)
+    P0 = getattr(stack.estimator, "P0", None)
+    if P0 is None:
+        raise PluginError(f"estimator {scenario.plugin('estimator')!r} has no attribute P0 (initial covariance)")
+    return scenario, stack, reference, np.asarray(P0, dtype=float)
+
+
+def _check_bias(bias: str | None, default: str) -> str:
+    model = default if bias is None else bias
+    if model not in BIAS_MODELS:
+        raise InputError(f"--bias: expected one of {', '.join(BIAS_MODELS)}, got {model!r}")
+    return model
+
+
+def plot_rollouts(path: Path, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200) -> None:
+    """Write a PNG of the world (bounds, obstacles, goal), the reference and up to ``max_lines`` rollouts."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle, Polygon as PolygonPatch, Rectangle
+
+    from .obstacles import Box, Disk, Polygon
+
+    fig = Figure(figsize=(8, 5.5), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    i, j = dims[0], dims[1]
+    world = scenario.world
+
+    def draw(obs: Any, **style: Any) -> None:
+        obs = obs.at(0)
+        if isinstance(obs, Box):
+            lo = obs.center - obs.half_sizes
+            ax.add_patch(Rectangle((lo[0], lo[1]), 2 * obs.half_sizes[0], 2 * obs.half_sizes[1], **style))
+        elif isinstance(obs, Polygon):
+            ax.add_patch(PolygonPatch(obs.vertices[:, :2], closed=True, **style))
+        elif isinstance(obs, Disk):
+            ax.add_patch(Circle(tuple(obs.center[:2]), obs.radius, **style))
+
+    for obs in world.obstacles:
+        draw(obs, facecolor="0.35", edgecolor="k", alpha=0.8)
+    draw(world.goal, facecolor="tab:green", edgecolor="darkgreen", alpha=0.3)
+    x = result.x
+    show = np.arange(min(max_lines, x.shape[0]))
+    for r in show:
+        color = "tab:red" if result.collided[r] else "tab:blue"
+        ax.plot(x[r, :, i], x[r, :, j], color=color, lw=0.5, alpha=0.35)
+    ref = result.reference
+    ax.plot(ref.x[:, i], ref.x[:, j], "k-", lw=1.6, label="reference")
+    ax.plot(ref.x[ref.segment_end, i], ref.x[ref.segment_end, j], "ko", ms=4, label="segment end")
+    b = world.bounds
+    ax.set_xlim(b[0, 0], b[0, 1])
+    ax.set_ylim(b[1, 0], b[1, 1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{scenario.name}: {result.n_rollouts} rollouts, bias {result.bias_model}, "
+                 f"{int(result.collided.sum())} collided")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.savefig(str(path))
+
+
+def register(main: click.Group, bench: click.Group) -> None:
+    """Attach ``simulate`` and ``bench simulate``."""
+
+    @main.command("simulate")
+    @scenario_option
+    @click.option("--rollouts", type=int, default=None, help="Number of rollouts (default: [simulation] rollouts).")
+    @click.option("--bias", "bias", type=str, default=None,
+                  help=f"Bias model: {' | '.join(BIAS_MODELS)} (default: [simulation] bias_model).")
+    @click.option("--seed", type=int, default=None, help="Seed of the numpy Generator (default: [scenario] seed).")
+    @click.option("--out", "out", type=click.Path(file_okay=False), required=True,
+                  help="Directory for simulate.json and simulate.png.")
+    def simulate_cmd(scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None, out: str) -> None:
+        """Monte Carlo rollouts tracking the scenario's fixed reference; writes a JSON summary and a plot."""
+        scenario, stack, reference, P0 = _setup(scenario_path)
+        model = _check_bias(bias, scenario.simulation["bias_model"])
+        n = scenario.simulation["rollouts"] if rollouts is None else rollouts
+        if n < 1:
+            raise InputError(f"--rollouts: expected an integer >= 1, got {n}")
+        seed = scenario.seed if seed is None else seed
+        if seed < 0:
+            raise InputError(f"--seed: expected an integer >= 0, got {seed}")
+        dyn = stack.dynamics
+        result = simulate(reference, dyn, stack.sensor, stack.estimator, stack.controller, P0,
+                          np.random.default_rng(seed), n, model, scenario.world.obstacles, scenario.world.footprint)
+        out_dir = Path(out)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        dev = result.max_position_deviation(dyn)
+        summary = {
+            "scenario": scenario.name,
+            "source": scenario.source,
+            "rollouts": n,
+            "collisions": int(result.collided.sum()),
+            "collision_fraction": result.collision_fraction,
+            "seed": seed,
+            "bias_model": model,
+            "footprint": scenario.world.footprint,
+            "max_deviation": float(dev.max()),
+            "mean_max_deviation": float(dev.mean()),
+            "reference": {
+                "params": scenario.simulation["reference_params"],
+                "x0": reference.x[0].tolist(),
+                "n_steps": reference.n_steps,
+                "segment_end": reference.segment_end,
+                "dt": reference.dt,
+                "x_end": reference.x[-1].tolist(),
+            },
+            "png": "simulate.png",
+        }
+        (out_dir / "simulate.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        plot_rollouts(out_dir / "simulate.png", scenario, result, tuple(dyn.position_dims))
+        click.echo(f"{n} rollouts ({model} bias, seed {seed}): {summary['collisions']} collided "
+                   f"({summary['collision_fraction']:.1%}), max deviation {summary['max_deviation']:.3f} m "
+                   f"-> {out_dir / 'simulate.json'}, {out_dir / 'simulate.png'}")
+
+    @bench.command("simulate")
+    @scenario_option
+    @click.option("--rollouts", type=int, default=20000, show_default=True, help="Rollouts per batch.")
+    @click.option("--repeats", type=int, default=5, show_default=True, help="Timed repeats (median reported).")
+    @click.option("--bias", "bias", type=str, default="constant", show_default=True, help="Bias model.")
+    @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+    def bench_simulate(scenario_path: str | None, rollouts: int, repeats: int, bias: str, as_json: bool) -> None:
+        """Batched closed-loop Monte Carlo throughput (EKF + LQR + nonlinear step + noise + collision flag)."""
+        if rollouts < 1 or repeats < 1:
+            raise InputError(f"--rollouts/--repeats: expected integers >= 1, got {rollouts}, {repeats}")
+        model = _check_bias(bias, "constant")
+        scenario, stack, reference, P0 = _setup(scenario_path)
+        args = (reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, P0)
+        simulate(*args, np.random.default_rng(0), min(rollouts, 1000), model, scenario.world.obstacles)  # warm-up
+        times = []
+        for rep in range(repeats):
+            rng = np.random.default_rng(rep)
+            t0 = time.perf_counter()
+            simulate(*args, rng, rollouts, model, scenario.world.obstacles, scenario.world.footprint)
+            times.append(time.perf_counter() - t0)
+        med = float(np.median(times))
+        steps = rollouts * reference.n_steps
+        data = {
+            "benchmark": "simulate",
+            "rollout_steps_per_s": steps / med,
+            "rollouts": rollouts,
+            "steps_per_rollout": reference.n_steps,
+            "repeats": repeats,
+            "median_s": med,
+            "times_s": times,
+            "bias_model": model,
+            "includes": "controller.gains + per step: LQR law, nonlinear step, motion/sensor noise, bias, EKF, collision flag",
+            "target_rollout_steps_per_s": 2_000_000,
+        }
+        if as_json:
+            emit_json(data)
+        else:
+            click.echo(f"simulate: {data['rollout_steps_per_s']:,.0f} rollout-steps/s "
+                       f"({rollouts} rollouts x {reference.n_steps} steps, median of {repeats}: {med * 1e3:.1f} ms)")
