@@ -19,7 +19,7 @@ def _build(scenario_path: str | None, weights: str | None, kinds: tuple[str, ...
 def register(main: click.Group, bench: click.Group) -> None:
     @main.command("train")
     @click.option("--steps", type=click.IntRange(min=1), default=None,
-                  help="PPO transitions (segments) to train for [default: 1500000, ~4 min on 2 cores].")
+                  help="PPO transitions (segments) to train for [default: 3000000, about 6 min on 2 cores].")
     @click.option("--seed", type=int, default=0, show_default=True, help="Seed of PPO and of the environments.")
     @click.option("--out", "out", type=click.Path(dir_okay=False), required=True, help="Where to write the state dict (.pt).")
     @click.option("--envs", "n_envs", type=click.IntRange(min=1), default=None, help="Parallel environments [default: 32].")

@@ -22,7 +22,7 @@ from .errors import InputError, SafeguardError
 from .experiments.env import OUTCOME_NAMES, GOAL, COLLISION, RoverBatch, observation_bounds
 
 NET_ARCH = [64, 64, 64, 32]
-DEFAULT_STEPS = 1_500_000
+DEFAULT_STEPS = 3_000_000
 DEFAULT_ENVS = 32
 
 # PPO hyper-parameters (the ones the shipped weights were trained with; docs/planner.md).
@@ -71,6 +71,7 @@ def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = N
             lo, hi = observation_bounds(self.batch.scenario)
             obs_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
             act_space = gym.spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32), dtype=np.float32)
+            self.render_mode = None
             super().__init__(n_envs, obs_space, act_space)
             self.rng = np.random.default_rng(seed)
             self._actions: np.ndarray | None = None
@@ -143,6 +144,7 @@ class TrainResult:
     recent_mean_reward: float = float("nan")
     out: str | None = None
     hyperparameters: dict[str, Any] = field(default_factory=dict)
+    model: Any = field(default=None, repr=False)  # the sb3 PPO model (for tests and further training)
 
 
 def train(
@@ -227,7 +229,8 @@ def train(
     if out is not None:
         torch.save(sd, out)
     res = TrainResult(sd, seconds, int(model.num_timesteps), int(seed), cb.episodes, out=str(out) if out else None,
-                      hyperparameters={**kwargs, "n_envs": int(n_envs), "log_std_init": LOG_STD_INIT, "net_arch": NET_ARCH})
+                      hyperparameters={**kwargs, "n_envs": int(n_envs), "log_std_init": LOG_STD_INIT, "net_arch": NET_ARCH},
+                      model=model)
     if recent:
         res.recent_goal_rate = float(np.mean([o == OUTCOME_NAMES[GOAL] for o, _ in recent]))
         res.recent_collision_rate = float(np.mean([o == OUTCOME_NAMES[COLLISION] for o, _ in recent]))

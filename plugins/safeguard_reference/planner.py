@@ -69,20 +69,7 @@ def load_weights(weights: Any = "builtin") -> dict[str, np.ndarray]:
         where = f"planner weights {path}"
         if not path.is_file():
             raise WeightsError(f"{where}: expected a torch state dict file, but no such file exists")
-        import pickle
-
-        import torch
-
-        try:
-            raw = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            if "weights_only" in str(exc) or "global" in str(exc).lower():
-                raise WeightsError(f"{where}: expected a plain state dict of tensors, got a pickle with other objects (refused to unpickle: {first[:160]})") from None
-            raise WeightsError(f"{where}: expected a torch state dict file, got an unreadable pickle ({first[:160]})") from None
-        except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError, KeyError, TypeError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise WeightsError(f"{where}: expected a torch state dict file, got a truncated or corrupt file ({type(exc).__name__}: {first[:160]})") from None
+        raw = _torch_load(path, where)
     if not isinstance(raw, Mapping):
         raise WeightsError(f"{where}: expected a state dict (mapping of name -> tensor), got {type(raw).__name__}")
     want = expected_shapes()
@@ -108,6 +95,36 @@ def load_weights(weights: Any = "builtin") -> dict[str, np.ndarray]:
             raise WeightsError(f"{where}: {key}: expected finite numbers, got NaN or infinity")
         out[key] = arr
     return out
+
+
+def _torch_load(path: Path, where: str) -> Any:
+    """``torch.load(path, weights_only=True)`` with every failure turned into one ``WeightsError`` line."""
+    import pickle
+    import re
+    import warnings
+
+    import torch
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        text = str(exc)
+        m = re.search(r"WeightsUnpickler error:\s*([^\n]+)", text)
+        detail = (m.group(1) if m else (text.strip().splitlines() or [type(exc).__name__])[0]).strip()[:160]
+        g = re.search(r"GLOBAL (\S+)", detail)
+        if g or "Unsupported global" in detail or "Unsupported class" in detail:
+            what = g.group(1) if g else detail
+            raise WeightsError(f"{where}: expected a plain state dict of tensors, got a pickle of other objects "
+                               f"(refused to unpickle {what})") from None
+        raise WeightsError(f"{where}: expected a torch state dict file, got a file torch cannot read ({detail})") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError, KeyError, TypeError,
+            IndexError, UnicodeDecodeError) as exc:
+        detail = (str(exc).strip().splitlines() or [""])[0][:160]
+        kind = "an empty file" if path.stat().st_size == 0 else "a truncated or corrupt file"
+        raise WeightsError(f"{where}: expected a torch state dict file, got {kind} "
+                           f"({type(exc).__name__}{': ' + detail if detail else ''})") from None
 
 
 def _ndtr(x: np.ndarray) -> np.ndarray:

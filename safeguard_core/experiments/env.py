@@ -359,41 +359,59 @@ def evaluation_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng([EVAL_STREAM, int(seed)])
 
 
+def run_episodes(act: Any, envs: Environments, *, dynamics: Any = None, scenario: Any = None) -> dict[str, np.ndarray]:
+    """Run ``act(observations (B, 12)) -> params (B, 2)`` on every environment until each ends.
+
+    Returns arrays over environments: ``outcome`` (codes), ``segments`` and ``returns`` (undiscounted sum
+    of the training reward).
+    """
+    sc = _scenario(scenario)
+    n = len(envs)
+    batch = RoverBatch(n, dynamics=dynamics, scenario=sc)
+    batch.load(envs)
+    outcome = np.full(n, RUNNING)
+    segments = np.zeros(n, dtype=int)
+    returns = np.zeros(n)
+    for _ in range(batch.max_segments):
+        active = outcome == RUNNING
+        if not active.any():
+            break
+        params = np.asarray(act(batch.observe()), float)
+        _, reward, _, _, out = batch.step(params)
+        segments[active] += 1
+        returns[active] += reward[active]
+        outcome[active] = out[active]
+    outcome[outcome == RUNNING] = TIMEOUT
+    return {"outcome": outcome, "segments": segments, "returns": returns}
+
+
 def evaluate_planner(planner: Any, n_envs: int = 500, seed: int = 0, *, dynamics: Any = None, scenario: Any = None,
                      envs: Environments | None = None) -> dict[str, Any]:
-    """Run the planner alone (the mode of every segment, no uncertainty) on ``n_envs`` random environments.
+    """Run the planner alone (the mode of every segment, no uncertainty) on ``n_envs`` random environments
+    (drawn from ``evaluation_rng(seed)`` unless ``envs`` is given).
 
     Returns ``{"envs", "seed", "goal_rate", "collision_rate", "out_of_world_rate", "timeout_rate",
-    "mean_segments", "mean_segments_to_goal"}``; ``outcomes`` (per environment) is included as a list.
-    Planners with ``propose_batch`` are run batched over all environments.
+    "mean_segments", "mean_segments_to_goal", "mean_return", "outcomes"}`` (``outcomes`` per environment).
+    Planners with ``propose_batch`` run batched over all environments; others one observation at a time
+    through ``observe``/``propose``.
     """
     if isinstance(n_envs, bool) or int(n_envs) < 1:
         raise InputError(f"evaluate_planner: expected at least 1 environment, got {n_envs}")
     sc = _scenario(scenario)
     if envs is None:
         envs = sample_environments(evaluation_rng(seed), int(n_envs), sc)
-    n = len(envs)
-    batch = RoverBatch(n, dynamics=dynamics if dynamics is not None else getattr(planner, "dynamics", None), scenario=sc)
-    batch.load(envs)
-    outcome = np.full(n, RUNNING)
-    segments = np.zeros(n, dtype=int)
-    boxes = None
-    for _ in range(batch.max_segments):
-        active = outcome == RUNNING
-        if not active.any():
-            break
-        if hasattr(planner, "propose_batch"):
-            params = planner.propose_batch(batch.observe()).mode()
-        else:  # generic Planner: one observation at a time
-            boxes = boxes or [envs.boxes(i) for i in range(n)]
-            params = np.stack([planner.propose(planner.observe(batch.state[i], boxes[i])).mode() for i in range(n)])
-        _, _, _, _, out = batch.step(params)
-        segments[active] += 1
-        outcome[active] = out[active]
-    outcome[outcome == RUNNING] = TIMEOUT
+    dyn = dynamics if dynamics is not None else getattr(planner, "dynamics", None)
+    if hasattr(planner, "propose_batch"):
+        def act(obs: np.ndarray) -> np.ndarray:
+            return planner.propose_batch(obs).mode()
+    else:
+        def act(obs: np.ndarray) -> np.ndarray:  # generic Planner, one observation (this env's layout) at a time
+            return np.stack([planner.propose(o).mode() for o in obs])
+    res = run_episodes(act, envs, dynamics=dyn, scenario=sc)
+    outcome, segments = res["outcome"], res["segments"]
     goal = outcome == GOAL
     return {
-        "envs": n,
+        "envs": len(envs),
         "seed": int(seed),
         "goal_rate": float(goal.mean()),
         "collision_rate": float((outcome == COLLISION).mean()),
@@ -401,5 +419,6 @@ def evaluate_planner(planner: Any, n_envs: int = 500, seed: int = 0, *, dynamics
         "timeout_rate": float((outcome == TIMEOUT).mean()),
         "mean_segments": float(segments.mean()),
         "mean_segments_to_goal": float(segments[goal].mean()) if goal.any() else None,
+        "mean_return": float(res["returns"].mean()),
         "outcomes": [OUTCOME_NAMES[int(o)] for o in outcome],
     }
