@@ -1,1 +1,500 @@
-"""Placeholder: filled in by its issue."""
+"""Collision checkers: ``exact`` (batched numpy geometry) and ``fcl`` (python-fcl, conservative, slow).
+
+Both test the level-``m`` confidence set ``S = c + Gβ ⊕ {y : yᵀQ⁻¹y <= 1}`` (``Q = r²Σ``, see
+``safeguard_reference.sets``) grown by the footprint disk ``D_f`` against every obstacle, batched over
+candidates × time steps; the only Python loop is over the (few) obstacles — or, for ``Moving`` obstacles,
+over the distinct shapes they take (steps with the same shape kind are checked in one batched call).
+
+``exact``, 2-D
+    ``S ⊕ D_f`` meets a convex obstacle ``O`` iff ``c ∈ O ⊕ Z(0, G) ⊕ D_f ⊕ Ell(Q)`` (all summands but
+    ``O`` are centrally symmetric). ``P = O ⊕ Z(0, G)`` is a convex polygon built batched by merging the
+    edge directions of ``O`` and ``±2g_i`` sorted by angle. *No disk summand* (point robot and a polygon
+    or box): whiten with ``W = Q_ε^{-1/2}`` (closed-form 2×2); then collision iff
+    ``dist(Wc, WP) <= 1`` — exact. ``Q_ε = Q + εI`` with ``ε ≈ 1e-12·(tr Q + |G|²)``: singular ``Q`` (pure
+    zonotopes, rank-1 covariances) needs it, and it only grows the ellipsoid (conservative by a relative
+    ~1e-6). *With a disk summand* (footprint ``f > 0`` or a disk obstacle of radius ``ρ``; ``R = f + ρ``):
+    Ell ⊕ disk is no ellipse, so the whitened test (run with ``R = 0``, which can only say "disjoint" less
+    often... i.e. a collision there is a collision with ``R > 0`` too) is followed by a search for a
+    separating direction ``l``: disjoint iff ``max_{|l|=1} φ(l) > 0`` with
+    ``φ(l) = min_{o∈O} lᵀo − (lᵀc + |Gᵀl|₁ + √(lᵀQl) + R)`` — the exact support functions. The search
+    starts at the whitened test's separating direction, scans 64 directions and refines the best by 30
+    golden-section steps. A positive value is a certificate, so this path is *sound* always and exact up to
+    the search accuracy (φ is quasi-concave on the arc where it is positive, so the refinement finds the
+    maximum unless the positive arc is narrower than the scan step and misses both the start and the scan).
+``exact``, 3-D
+    separating-axis test with the same exact support function of ``S ⊕ D_f`` on the candidate axes of
+    the enclosing polytope (``G``, the ellipsoid's scaled eigen-axes and the unit axes — pairwise cross
+    products, which include the box normals and all edge×edge axes) plus ``c − o``. Sound; exact for a
+    zonotope (``Σ = 0``, no footprint) against a box; otherwise at least as tight as the exact polytope test
+    of the eigen-axis box enclosure of the ellipsoid (and the cube around a ball/footprint).
+``fcl``
+    the confidence set's conservative polytope enclosure (``confidence_enclosure``: the ellipsoid boxed on
+    its eigen-axes; the footprint disk boxed by a square/cube; 3-D enclosures first Girard-reduced to at
+    most 10 generators so their vertices can be enumerated) as an ``fcl.Convex`` against ``fcl.Box``,
+    ``fcl.Cylinder``/``fcl.Sphere`` and convex polygon prisms (2-D is extruded to ``z ∈ [−0.5, 0.5]``). The
+    enclosure is inflated by a relative 1e-7 so GJK round-off cannot report a touching pair disjoint.
+    Never less conservative than ``exact``; slow (one fcl call per set × obstacle).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+
+from safeguard_core.errors import InputError
+from safeguard_core.hookspecs import hookimpl
+from safeguard_core.interfaces import CollisionChecker, Obstacle, ProbabilisticSet
+from safeguard_core.obstacles import Box, Disk, Moving, Polygon
+
+from .sets import (
+    inv_sqrtm_pd,
+    min_eigenvalue,
+    minkowski_polygon_2d,
+    point_polygon_sqdist,
+    regularized_shape,
+)
+
+SCAN_DIRECTIONS = 64
+GOLDEN_STEPS = 30
+
+
+# ---------------------------------------------------------------------------------------------------
+# input handling shared by both checkers
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class _Parts:
+    c: np.ndarray  # (B, T, d)
+    G: np.ndarray  # (B, T, d, g)
+    Q: np.ndarray  # (B, T, d, d)
+    batch: tuple[int, ...]  # original batch shape (..., T)
+
+
+@dataclass
+class _Group:
+    """One obstacle shape kind over a set of time positions; parameters stacked per position (or shared)."""
+
+    kind: str  # "polygon" | "disk" | "box3" | "ball"
+    steps: np.ndarray | None  # positions along T (None: all)
+    verts: np.ndarray | None = None  # polygon vertices CCW (n, 2) or (S, n, 2)
+    center: np.ndarray | None = None  # (d,) or (S, d)
+    half: np.ndarray | None = None  # (d,) or (S, d)
+    radius: np.ndarray | float = 0.0  # () or (S,)
+
+
+def _set_parts(sets: ProbabilisticSet, m: float) -> _Parts:
+    if not isinstance(sets, ProbabilisticSet):
+        raise InputError(f"disjoint: expected a ProbabilisticSet, got {type(sets).__name__}")
+    if hasattr(sets, "confidence_shape"):
+        c, G, Q = sets.confidence_shape(m)
+    else:
+        c, G, E = sets.confidence_parts(m)
+        Q = E @ np.swapaxes(E, -1, -2)
+    c, G, Q = (np.asarray(a, dtype=float) for a in (c, G, Q))
+    if c.ndim < 2:
+        raise InputError(f"disjoint: expected sets with batch shape (..., T), got a centre of shape {c.shape}")
+    d = c.shape[-1]
+    if G.ndim < 2 or G.shape[-2] != d:
+        raise InputError(f"disjoint: expected generators of shape (..., {d}, g), got shape {G.shape}")
+    if Q.shape[-2:] != (d, d):
+        raise InputError(f"disjoint: expected covariance of shape (..., {d}, {d}), got shape {Q.shape}")
+    for name, a in (("centre", c), ("generators", G), ("covariance", Q)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"disjoint: expected finite set data, got NaN or infinity in the {name}")
+    try:
+        batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], Q.shape[:-2])
+    except ValueError:
+        raise InputError(f"disjoint: set batch shapes {c.shape[:-1]}, {G.shape[:-2]}, {Q.shape[:-2]} do not broadcast") from None
+    if Q.size:
+        scale = max(1.0, float(np.max(np.abs(Q))))
+        asym = float(np.max(np.abs(Q - np.swapaxes(Q, -1, -2))))
+        if asym > 1e-9 * scale:
+            raise InputError(f"disjoint: expected a symmetric covariance, got asymmetry {asym:.3g}")
+        low = float(np.min(min_eigenvalue(0.5 * (Q + np.swapaxes(Q, -1, -2)))))
+        if low < -1e-10 * scale:
+            raise InputError(f"disjoint: expected a positive semi-definite covariance, got eigenvalue {low:.3g}")
+    T = batch[-1]
+    B = int(np.prod(batch[:-1], dtype=int))
+    g = G.shape[-1]
+    c = np.broadcast_to(c, batch + (d,)).reshape(B, T, d)
+    G = np.broadcast_to(G, batch + (d, g)).reshape(B, T, d, g)
+    Q = np.broadcast_to(Q, batch + (d, d)).reshape(B, T, d, d)
+    return _Parts(c, G, Q, batch)
+
+
+def _check_scalars(m: Any, footprint: Any) -> tuple[float, float]:
+    try:
+        m = float(m)
+        footprint = float(footprint)
+    except (TypeError, ValueError):
+        raise InputError(f"disjoint: expected numbers for m and footprint, got {m!r} and {footprint!r}") from None
+    if not (math.isfinite(m) and m > 0):
+        raise InputError(f"disjoint: expected a confidence level m > 0, got {m}")
+    if not (math.isfinite(footprint) and footprint >= 0):
+        raise InputError(f"disjoint: expected a footprint radius >= 0, got {footprint}")
+    return m, footprint
+
+
+def _time_indices(time_indices: Any, T: int) -> np.ndarray:
+    if time_indices is None:
+        return np.arange(T)
+    ti = np.asarray(time_indices)
+    if ti.shape != (T,) or not np.issubdtype(ti.dtype, np.integer):
+        raise InputError(f"disjoint: expected integer time_indices of shape ({T},), got {ti.dtype} array of shape {ti.shape}")
+    return ti
+
+
+def _ccw_box(center: np.ndarray, half: np.ndarray) -> np.ndarray:
+    return center + half * np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+
+
+def _describe(obs: Obstacle, d: int, where: str) -> tuple[str, tuple]:
+    """(kind, parameters) of a static obstacle, validated against the set dimension ``d``."""
+    if not isinstance(obs, Obstacle):
+        raise InputError(f"{where}: expected an Obstacle, got {type(obs).__name__}")
+    dim = getattr(obs, "dim", None)
+    if dim != d:
+        raise InputError(f"{where}: expected a {d}-D obstacle for {d}-D sets, got a {dim}-D {type(obs).__name__}")
+    if isinstance(obs, Box):
+        if d == 2:
+            return "polygon", (_ccw_box(obs.center, obs.half_sizes),)
+        return "box3", (obs.center, obs.half_sizes)
+    if isinstance(obs, Disk):
+        return ("disk" if d == 2 else "ball"), (obs.center, obs.radius)
+    if isinstance(obs, Polygon):
+        return "polygon", (obs.vertices,)
+    raise InputError(f"{where}: unsupported obstacle type {type(obs).__name__}; expected Box, Polygon, Disk or Moving")
+
+
+def _groups(obstacles: Sequence[Obstacle], d: int, ti: np.ndarray) -> list[_Group]:
+    if isinstance(obstacles, Obstacle):
+        obstacles = [obstacles]
+    groups: list[_Group] = []
+    for i, obs in enumerate(obstacles):
+        where = f"obstacle {i}"
+        if not isinstance(obs, Moving):
+            kind, p = _describe(obs, d, where)
+            groups.append(_make_group(kind, None, [p], shared=True))
+            continue
+        if obs.dim != d:
+            raise InputError(f"{where}: expected a {d}-D obstacle for {d}-D sets, got a {obs.dim}-D Moving")
+        uniq, inv = np.unique(ti, return_inverse=True)
+        described = [_describe(obs.at(int(k)), d, f"{where} at time index {int(k)}") for k in uniq]
+        by_kind: dict[tuple, list[int]] = {}
+        for j, (kind, p) in enumerate(described):
+            key = (kind, p[0].shape[0]) if kind == "polygon" else (kind,)
+            by_kind.setdefault(key, []).append(j)
+        for key, js in by_kind.items():
+            steps = np.flatnonzero(np.isin(inv, js))
+            params = [described[inv[s]][1] for s in steps]
+            groups.append(_make_group(key[0], steps, params, shared=False))
+    return groups
+
+
+def _make_group(kind: str, steps: np.ndarray | None, params: list[tuple], shared: bool) -> _Group:
+    pick = (lambda k: params[0][k]) if shared else (lambda k: np.stack([np.asarray(p[k], dtype=float) for p in params]))
+    if kind == "polygon":
+        return _Group(kind, steps, verts=pick(0))
+    if kind in ("disk", "ball"):
+        return _Group(kind, steps, center=pick(0), radius=pick(1))
+    return _Group(kind, steps, center=pick(0), half=pick(1))
+
+
+class _BaseChecker(CollisionChecker):
+    exact: ClassVar[bool] = False  # claims: disjoint whenever the set truly misses the obstacles
+
+    def disjoint(
+        self,
+        sets: ProbabilisticSet,
+        obstacles: Sequence[Obstacle],
+        m: float,
+        time_indices: np.ndarray | None = None,
+        footprint: float = 0.0,
+    ) -> np.ndarray:
+        """``bool (..., T)``: True where the level-``m`` set grown by ``footprint`` misses every obstacle."""
+        m, footprint = _check_scalars(m, footprint)
+        parts = _set_parts(sets, m)
+        d = parts.c.shape[-1]
+        if d not in (2, 3):
+            raise InputError(f"disjoint: expected 2-D or 3-D position sets, got dimension {d}")
+        T = parts.batch[-1]
+        ti = _time_indices(time_indices, T)
+        free = np.ones(parts.c.shape[:2], dtype=bool)
+        for grp in _groups(obstacles, d, ti):
+            if grp.steps is None:
+                free &= self._check(parts.c, parts.G, parts.Q, grp, footprint)
+            elif grp.steps.size:
+                s = grp.steps
+                free[:, s] &= self._check(parts.c[:, s], parts.G[:, s], parts.Q[:, s], grp, footprint)
+        return free.reshape(parts.batch)
+
+    def _check(self, c: np.ndarray, G: np.ndarray, Q: np.ndarray, grp: _Group, footprint: float) -> np.ndarray:
+        raise NotImplementedError
+
+
+# ---------------------------------------------------------------------------------------------------
+# exact checker
+# ---------------------------------------------------------------------------------------------------
+def _support_set(l: np.ndarray, c: np.ndarray, G: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Support of ``c + Gβ ⊕ Ell(Q) ⊕ D_R`` in directions ``l (..., K, d)``; ``c (..., d)`` etc."""
+    h = np.einsum("...kd,...d->...k", l, c)
+    if G.shape[-1]:
+        h = h + np.sum(np.abs(np.einsum("...kd,...dg->...kg", l, G)), axis=-1)
+    q = np.einsum("...kd,...de,...ke->...k", l, Q, l)
+    nl = np.sqrt(np.sum(l * l, axis=-1))
+    return h + np.sqrt(np.clip(q, 0.0, None)) + R[..., None] * nl
+
+
+def _min_polygon(l: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """``min_j lᵀV_j``: ``l (..., K, 2)``, ``V (..., n, 2)`` -> ``(..., K)``."""
+    return np.min(np.einsum("...kd,...nd->...kn", l, V), axis=-1)
+
+
+def _exact_2d(c, G, Q, V, rho, footprint) -> np.ndarray:
+    """Batched exact 2-D test. ``V (..., n, 2)`` CCW obstacle vertices (``n = 1``: a disk centre),
+    ``rho`` disk radius (0 for polygons). Returns disjoint ``bool (...)``."""
+    batch = c.shape[:-1]
+    R = np.broadcast_to(np.asarray(rho, dtype=float) + footprint, batch)
+    # cheap certificates first: interval hulls apart -> disjoint; centre inside the obstacle -> collision
+    half = np.sum(np.abs(G), axis=-1) + np.sqrt(np.clip(np.einsum("...ii->...i", Q), 0.0, None)) + R[..., None]
+    lo_o, hi_o = np.min(V, axis=-2), np.max(V, axis=-2)
+    apart = np.any((c - half > hi_o) | (c + half < lo_o), axis=-1)
+    if V.shape[-2] >= 3:
+        e = np.roll(V, -1, axis=-2) - V
+        rel = c[..., None, :] - V
+        centre_in = np.all(e[..., 0] * rel[..., 1] - e[..., 1] * rel[..., 0] >= 0, axis=-1)
+    else:
+        centre_in = np.sum((c - V[..., 0, :]) ** 2, axis=-1) <= R * R
+    free = apart.copy()
+    todo = ~apart & ~centre_in
+    if not np.any(todo):
+        return free
+    idx = np.nonzero(todo)
+    Vb = np.broadcast_to(V, batch + V.shape[-2:])[idx]
+    free[idx] = _exact_2d_core(c[idx], G[idx], Q[idx], Vb, R[idx])
+    return free
+
+
+def _exact_2d_core(c, G, Q, V, R) -> np.ndarray:
+    """The exact test on a flat batch ``(n,)``: ``V (n, k, 2)``, total disk radius ``R (n,)``."""
+    batch = c.shape[:-1]
+    Qr = regularized_shape(Q, G, c)
+    W = inv_sqrtm_pd(Qr)
+    x = np.einsum("...ij,...j->...i", W, c)
+    Vw = np.einsum("...ij,...nj->...ni", W, V)
+    WG = W @ G
+    verts, edges = minkowski_polygon_2d(Vw, WG)
+    d2, closest = point_polygon_sqdist(x, verts, edges)
+    hit = d2 <= 1.0
+    todo = ~hit & (R > 0)
+    if not np.any(todo):
+        return ~hit
+    free = ~hit
+    idx = np.nonzero(todo)
+    cc, GG, QQ, RR, VV = c[idx], G[idx], Q[idx], R[idx], V[idx]
+    # separating direction of the R = 0 test, mapped back from whitened coordinates: l = W u
+    u = (x - closest)[idx]
+    l0 = np.einsum("nij,nj->ni", W[idx], u)
+    th0 = np.arctan2(l0[:, 1], l0[:, 0])
+    scale = 1.0 + np.abs(cc).sum(-1) + np.abs(GG).sum((-2, -1)) + np.sqrt(np.trace(QQ, axis1=-2, axis2=-1)) + RR
+    scale = scale + np.abs(VV).max(axis=(-2, -1))
+    tol = 1e-10 * scale
+
+    def phi(theta: np.ndarray) -> np.ndarray:
+        l = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+        return _min_polygon(l, VV) - _support_set(l, cc, GG, QQ, RR)
+
+    step = 2 * np.pi / SCAN_DIRECTIONS
+    grid = th0[:, None] + step * np.arange(SCAN_DIRECTIONS)
+    vals = phi(grid)
+    j = np.argmax(vals, axis=-1)
+    best = vals[np.arange(len(j)), j]
+    tb = grid[np.arange(len(j)), j]
+    lo, hi = tb - step, tb + step
+    gr = (math.sqrt(5) - 1) / 2
+    a, b = hi - gr * (hi - lo), lo + gr * (hi - lo)
+    fa, fb = phi(a[:, None])[:, 0], phi(b[:, None])[:, 0]
+    for _ in range(GOLDEN_STEPS):
+        best = np.maximum(best, np.maximum(fa, fb))
+        left = fa > fb  # keep [lo, b]
+        hi = np.where(left, b, hi)
+        lo = np.where(left, lo, a)
+        na = np.where(left, hi - gr * (hi - lo), b)
+        nb = np.where(left, a, lo + gr * (hi - lo))
+        fnew = phi(np.where(left, na, nb)[:, None])[:, 0]
+        fa, fb = np.where(left, fnew, fb), np.where(left, fa, fnew)
+        a, b = na, nb
+    best = np.maximum(best, np.maximum(fa, fb))
+    free[idx] = best > tol
+    return free
+
+
+def _sat_3d(c, G, Q, grp_center, half, rho, footprint, chunk: int = 128) -> np.ndarray:
+    """Sound 3-D separating-axis test against a box (``half``) or a ball (``rho``)."""
+    batch = c.shape[:-1]
+    n = int(np.prod(batch, dtype=int))
+    d = 3
+    cf = c.reshape(n, d)
+    Gf = G.reshape(n, d, -1)
+    Qf = Q.reshape(n, d, d)
+    o = np.broadcast_to(grp_center, batch + (d,)).reshape(n, d)
+    hb = None if half is None else np.broadcast_to(half, batch + (d,)).reshape(n, d)
+    rb = np.broadcast_to(np.asarray(rho, dtype=float), batch).reshape(n)
+    w, V = np.linalg.eigh(Qf)
+    axes = V * np.sqrt(np.clip(w, 0.0, None))[:, None, :]
+    enc = np.concatenate([Gf, axes, np.broadcast_to(np.eye(d), (n, d, d))], axis=-1)  # (n, 3, k)
+    k = enc.shape[-1]
+    iu, ju = np.triu_indices(k, 1)
+    free = np.zeros(n, dtype=bool)
+    R = np.full(n, footprint)
+    for s in range(0, n, chunk):
+        sl = slice(s, min(n, s + chunk))
+        e = np.swapaxes(enc[sl], -1, -2)  # (b, k, 3)
+        ax = np.cross(e[:, iu], e[:, ju])  # (b, P, 3)
+        ax = np.concatenate([ax, (cf[sl] - o[sl])[:, None, :]], axis=1)
+        ax = np.concatenate([ax, -ax], axis=1)
+        hS = _support_set(ax, cf[sl], Gf[sl], Qf[sl], R[sl])
+        lo = np.einsum("bpd,bd->bp", ax, o[sl])
+        if hb is not None:
+            lo = lo - np.einsum("bpd,bd->bp", np.abs(ax), hb[sl])
+        else:
+            lo = lo - rb[sl, None] * np.linalg.norm(ax, axis=-1)
+        scale = 1.0 + np.abs(cf[sl]).sum(-1) + np.abs(o[sl]).sum(-1) + np.abs(Gf[sl]).sum((-2, -1))
+        scale = scale + np.sqrt(np.trace(Qf[sl], axis1=-2, axis2=-1)) + footprint + rb[sl]
+        if hb is not None:
+            scale = scale + hb[sl].sum(-1)
+        gap = lo - hS - 1e-10 * scale[:, None] * np.linalg.norm(ax, axis=-1)
+        free[sl] = np.any(gap > 0, axis=-1)
+    return free.reshape(batch)
+
+
+class ExactChecker(_BaseChecker):
+    """Exact 2-D test of (zonotope ⊕ ellipsoid ⊕ footprint disk) against boxes, convex polygons and disks;
+    sound separating-axis test in 3-D."""
+
+    exact: ClassVar[bool] = True  # exact in 2-D (see the module docstring for the search accuracy)
+
+    def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
+        if grp.kind in ("polygon", "disk"):
+            if grp.kind == "polygon":
+                V = grp.verts if grp.steps is None else grp.verts[None]
+                rho = 0.0
+            else:
+                V = (grp.center[None, :] if grp.steps is None else grp.center[None, :, None, :])
+                rho = grp.radius if grp.steps is None else np.asarray(grp.radius)[None, :]
+            return _exact_2d(c, G, Q, V, rho, footprint)
+        center = grp.center if grp.steps is None else grp.center[None]
+        if grp.kind == "box3":
+            half = grp.half if grp.steps is None else grp.half[None]
+            return _sat_3d(c, G, Q, center, half, 0.0, footprint)
+        rho = grp.radius if grp.steps is None else np.asarray(grp.radius)[None]
+        return _sat_3d(c, G, Q, center, None, rho, footprint)
+
+
+# ---------------------------------------------------------------------------------------------------
+# fcl checker
+# ---------------------------------------------------------------------------------------------------
+FCL_THICKNESS = 1.0  # z-extent of 2-D prisms
+FCL_MAX_GENERATORS_3D = 10
+
+
+def _prism(poly: np.ndarray, h: float):
+    """``fcl.Convex`` prism over a CCW polygon ``(n, 2)`` with ``z ∈ [−h/2, h/2]``."""
+    import fcl
+
+    n = poly.shape[0]
+    verts = np.concatenate([np.c_[poly, np.full(n, -h / 2)], np.c_[poly, np.full(n, h / 2)]])
+    faces = [n, *range(n - 1, -1, -1), n, *range(n, 2 * n)]
+    for i in range(n):
+        j = (i + 1) % n
+        faces += [4, i, j, n + j, n + i]
+    return fcl.Convex(verts, n + 2, faces)
+
+
+def _zonotope_vertices_3d(c: np.ndarray, G: np.ndarray):
+    """Vertices and faces (fcl format) of the convex hull of a 3-D zonotope with few generators."""
+    from scipy.spatial import ConvexHull
+
+    g = G.shape[-1]
+    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * g, indexing="ij")).reshape(g, -1)
+    pts = c[:, None] + G @ signs
+    hull = ConvexHull(pts.T)
+    verts = pts.T[hull.vertices]
+    remap = {v: i for i, v in enumerate(hull.vertices)}
+    faces: list[int] = []
+    for simplex, eq in zip(hull.simplices, hull.equations):
+        a, b, cc = (pts.T[s] for s in simplex)
+        tri = [remap[s] for s in simplex]
+        if np.dot(np.cross(b - a, cc - a), eq[:3]) < 0:
+            tri = tri[::-1]
+        faces += [3, *tri]
+    return verts, len(hull.simplices), faces
+
+
+class FclChecker(_BaseChecker):
+    """python-fcl on the confidence set's polytope enclosure (conservative; one fcl call per check)."""
+
+    exact: ClassVar[bool] = False
+
+    def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
+        import fcl
+
+        from .sets import ProbZonotope
+
+        B, T, d = c.shape
+        Qs = 0.5 * (Q + np.swapaxes(Q, -1, -2))
+        # enclosure generators: G, the ellipsoid's eigen-axes, the footprint square/cube
+        w, V = np.linalg.eigh(Qs)
+        axes = V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]
+        parts = [G, axes]
+        if footprint > 0:
+            parts.append(np.broadcast_to(footprint * np.eye(d), (B, T, d, d)))
+        enc = np.concatenate(parts, axis=-1)
+        scale = 1.0 + np.abs(c).sum(-1) + np.abs(enc).sum((-2, -1))
+        enc = np.concatenate([enc, (1e-7 * scale)[..., None, None] * np.eye(d)], axis=-1)
+        if d == 3 and enc.shape[-1] > FCL_MAX_GENERATORS_3D:
+            enc = ProbZonotope(c, enc, np.zeros(Qs.shape)).reduce(FCL_MAX_GENERATORS_3D / 3).generators
+        free = np.ones((B, T), dtype=bool)
+        req = fcl.CollisionRequest()
+        obs_cache: dict[int, Any] = {}
+        for b in range(B):
+            for t in range(T):
+                if d == 2:
+                    verts, _ = minkowski_polygon_2d(c[b, t][None, :], enc[b, t])
+                    geom = _prism(verts, FCL_THICKNESS)
+                else:
+                    vv, nf, faces = _zonotope_vertices_3d(c[b, t], enc[b, t])
+                    geom = fcl.Convex(vv, nf, faces)
+                s_obj = fcl.CollisionObject(geom, fcl.Transform())
+                k = 0 if grp.steps is None else t
+                o_obj = obs_cache.get(k)
+                if o_obj is None:
+                    o_obj = obs_cache[k] = self._obstacle(grp, k, d)
+                res = fcl.CollisionResult()
+                if fcl.collide(s_obj, o_obj, req, res) > 0:
+                    free[b, t] = False
+        return free
+
+    @staticmethod
+    def _obstacle(grp: _Group, k: int, d: int):
+        import fcl
+
+        sel = (lambda a: a) if grp.steps is None else (lambda a: np.asarray(a)[k])
+        if grp.kind == "polygon":
+            return fcl.CollisionObject(_prism(sel(grp.verts), FCL_THICKNESS), fcl.Transform())
+        center = np.asarray(sel(grp.center), dtype=float)
+        pos = np.r_[center, 0.0] if d == 2 else center
+        if grp.kind == "disk":
+            return fcl.CollisionObject(fcl.Cylinder(float(sel(grp.radius)), FCL_THICKNESS), fcl.Transform(pos))
+        if grp.kind == "ball":
+            return fcl.CollisionObject(fcl.Sphere(float(sel(grp.radius))), fcl.Transform(pos))
+        hx, hy, hz = 2 * np.asarray(sel(grp.half), dtype=float)
+        return fcl.CollisionObject(fcl.Box(hx, hy, hz), fcl.Transform(pos))
+
+
+@hookimpl
+def safeguard_register_collision_checkers(register) -> None:
+    """Register ``exact`` and ``fcl``."""
+    register("exact", ExactChecker)
+    register("fcl", FclChecker)
