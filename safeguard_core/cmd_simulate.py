@@ -154,7 +154,7 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @bench.command("simulate")
     @scenario_option
-    @click.option("--rollouts", type=int, default=20000, show_default=True, help="Rollouts per batch.")
+    @click.option("--rollouts", type=int, default=10000, show_default=True, help="Rollouts per batch.")
     @click.option("--repeats", type=int, default=5, show_default=True, help="Timed repeats (median reported).")
     @click.option("--bias", "bias", type=str, default="constant", show_default=True, help="Bias model.")
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")

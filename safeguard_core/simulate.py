@@ -76,6 +76,14 @@ def covariance_factor(name: str, cov: np.ndarray) -> np.ndarray:
     return V * np.sqrt(np.clip(w, 0.0, None))
 
 
+def _mix(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``M @ X`` for a small ``M (a, b)`` and a wide ``X (b, n)`` without BLAS: a wide GEMM makes OpenBLAS
+    spin up threads, which costs more than the product on a busy machine. Diagonal ``M``: a row scaling."""
+    if M.shape[0] == M.shape[1] and not np.any(M - np.diag(np.diagonal(M))):
+        return np.diagonal(M)[:, None] * X
+    return np.einsum("ij,jn->in", M, X)
+
+
 def _soa(a: np.ndarray) -> np.ndarray:
     """``(n, d)`` -> ``(d, n)`` view (contiguous when ``a`` is component-major)."""
     return np.moveaxis(a, -1, 0)
@@ -143,7 +151,7 @@ def simulate(
     xr, ur = reference.x, reference.u
     X[0] = xr[0][:, None]
     if initial_noise:
-        X[0] += S0 @ rng.standard_normal((nx, n))
+        X[0] += _mix(S0, rng.standard_normal((nx, n)))
     Xh[0] = xr[0][:, None]
     Pb = np.empty((nx, nx, n))
     Pb[...] = P0[:, :, None]
@@ -172,11 +180,11 @@ def simulate(
     for k in range(T):
         d = _soa(dynamics.difference(x_hat, xr[k]))
         uk = U[k]
-        np.subtract(ur[k][:, None], K[k] @ d, out=uk)
+        np.subtract(ur[k][:, None], np.einsum("ij,jn->in", K[k], d), out=uk)
         u = uk.T
         xn = _soa(dynamics.step(x, u))
         if motion_noise:
-            X[k + 1] = xn + Sq @ rng.standard_normal((nx, n))
+            np.add(xn, _mix(Sq, rng.standard_normal((nx, n))), out=X[k + 1])
         else:
             X[k + 1] = xn
         x = X[k + 1].T
@@ -192,7 +200,7 @@ def simulate(
         zk = Z[k]
         np.add(_soa(sensor.h(x)), bk, out=zk)
         if sensor_noise:
-            zk += Sr @ rng.standard_normal((nz, n))
+            zk += _mix(Sr, rng.standard_normal((nz, n)))
         xh, P = estimator.step(x_hat, P, u, zk.T)
         Xh[k + 1] = _soa(xh)
         x_hat = Xh[k + 1].T
