@@ -55,8 +55,30 @@ def test_rollouts_are_consistent_with_the_runtime_filter_and_control_law(rover):
         u = ref.u[k] - K[k] @ s.dynamics.difference(r.x_hat[3, k], ref.x[k])
         np.testing.assert_allclose(r.u[3, k], u, atol=1e-12)
         np.testing.assert_allclose(f.update(r.u[3, k], r.z[3, k]), r.x_hat[3, k + 1], atol=1e-12)
-        np.testing.assert_allclose(r.z[3, k] - r.bias[3, k] - s.sensor.h(r.x[3, k + 1]), r.z[3, k] - r.bias[3, k] - r.x[3, k + 1, :3])
     assert np.all(r.x_hat[:, 0] == ref.x[0])
+
+
+def _zscores(samples: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """|z| of the sample covariance entries against ``S`` (Gaussian sampling variance), where defined."""
+    n = samples.shape[0]
+    emp = samples.T @ samples / n  # zero mean by construction
+    se = np.sqrt((np.outer(np.diag(S), np.diag(S)) + S * S) / n)
+    return np.abs(emp - S)[se > 0] / se[se > 0], emp[se == 0]
+
+
+def test_injected_noise_has_the_stated_covariances(rover):
+    """w = x_{k+1} − f(x_k, u_k) ~ N(0, Q), ε = z − h(x) − b ~ N(0, R), x_0 − x̃_0 ~ N(0, P0).
+
+    z-score threshold 4.5 per covariance entry: false-alarm rate < 7e-6 each, < 2e-4 for all. Fixed seed.
+    """
+    _, s, ref = rover
+    r = _run(rover, n=4000, bias_model="corners", seed=12)
+    w = (r.x[:, 1:] - s.dynamics.step(r.x[:, :-1], r.u)).reshape(-1, 4)
+    eps = (r.z - r.bias - s.sensor.h(r.x[:, 1:])).reshape(-1, 3)
+    for samples, S in ((w, s.dynamics.Q), (eps, s.sensor.R), (r.x[:, 0] - ref.x[0], s.estimator.P0)):
+        z, degenerate = _zscores(samples, S)
+        assert np.max(z) < 4.5
+        np.testing.assert_array_equal(degenerate, 0.0)  # zero-variance components get no noise
 
 
 def test_same_seed_same_rollouts_and_explicit_generator_required(rover):
