@@ -49,11 +49,11 @@ from safeguard_core.interfaces import CollisionChecker, Obstacle, ProbabilisticS
 from safeguard_core.obstacles import Box, Disk, Moving, Polygon
 
 from .sets import (
-    inv_sqrtm_pd,
+    WHITENED_SLACK,
     min_eigenvalue,
     minkowski_polygon_2d,
     point_polygon_sqdist,
-    regularized_shape,
+    whitening,
 )
 
 SCAN_DIRECTIONS = 64
@@ -279,14 +279,13 @@ def _exact_2d(c, G, Q, V, rho, footprint) -> np.ndarray:
 def _exact_2d_core(c, G, Q, V, R) -> np.ndarray:
     """The exact test on a flat batch ``(n,)``: ``V (n, k, 2)``, total disk radius ``R (n,)``."""
     batch = c.shape[:-1]
-    Qr = regularized_shape(Q, G, c)
-    W = inv_sqrtm_pd(Qr)
+    W = whitening(Q, G, c)
     x = np.einsum("...ij,...j->...i", W, c)
     Vw = np.einsum("...ij,...nj->...ni", W, V)
     WG = W @ G
     verts, edges = minkowski_polygon_2d(Vw, WG)
     d2, closest = point_polygon_sqdist(x, verts, edges)
-    hit = d2 <= 1.0
+    hit = d2 <= 1.0 + WHITENED_SLACK
     todo = ~hit & (R > 0)
     if not np.any(todo):
         return ~hit

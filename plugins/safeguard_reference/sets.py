@@ -132,17 +132,41 @@ def check_psd(name: str, S: np.ndarray) -> None:
         raise InputError(f"{name}: expected a positive semi-definite matrix, got eigenvalue {low:.3g}")
 
 
-def regularized_shape(Q: np.ndarray, G: np.ndarray | None, c: np.ndarray) -> np.ndarray:
-    """``Q + ε I`` with a tiny ``ε > 0`` that makes the ellipsoid shape ``Q`` invertible.
+def whitening(Q: np.ndarray, G: np.ndarray | None, c: np.ndarray) -> np.ndarray:
+    """``W = Q_ε^{-1/2}`` (symmetric, ``(..., d, d)``) of a slightly enlarged ellipsoid shape ``Q_ε ⪰ Q``.
 
-    ``ε = 1e-12 (tr Q + |G|²_F) + 1e-24 (1 + |c|²)``: the ellipsoid grows by at most ``√ε`` (a relative
-    1e-6 of the set's size plus 1e-12 (1+|c|) absolute) — conservative for collision checks.
+    Built from the eigen-decomposition (closed form for ``d = 2``) with eigenvalues raised to
+    ``λ_i + 1e-13 λ_max + ε₀``, ``ε₀ = 1e-14 |G|²_F + 1e-24 (1 + |c|²)``: the addition dominates the
+    round-off in ``λ_i`` (~1e-16 λ_max), so ``Q_ε ⊇ Q`` holds in floating point, the ellipsoid grows by a
+    relative ~3e-7 at most, and ``W Q_ε W = I`` to ~1e-9 however singular ``Q`` is (pure zonotopes, flat
+    covariances). Inverting ``Q + εI`` directly would lose ~1e-16·cond(Q) instead.
     """
     d = Q.shape[-1]
-    tr = np.trace(Q, axis1=-2, axis2=-1)
     gg = np.sum(G * G, axis=(-2, -1)) if G is not None and G.shape[-1] else 0.0
-    eps = 1e-12 * (tr + gg) + 1e-24 * (1.0 + np.sum(c * c, axis=-1))
-    return Q + eps[..., None, None] * np.eye(d)
+    eps0 = 1e-14 * gg + 1e-24 * (1.0 + np.sum(c * c, axis=-1))
+    if d == 2:
+        a, b, e = Q[..., 0, 0], 0.5 * (Q[..., 0, 1] + Q[..., 1, 0]), Q[..., 1, 1]
+        mid = 0.5 * (a + e)
+        rad = np.sqrt(0.25 * (a - e) ** 2 + b * b)
+        l1 = mid + rad
+        l2 = mid - rad
+        th = 0.5 * np.arctan2(2.0 * b, a - e)
+        floor = 1e-13 * np.abs(l1) + eps0
+        s1 = 1.0 / np.sqrt(np.clip(l1, 0.0, None) + floor)
+        s2 = 1.0 / np.sqrt(np.clip(l2, 0.0, None) + floor)
+        cs, sn = np.cos(th), np.sin(th)
+        W = np.empty(np.broadcast_shapes(Q.shape, np.shape(eps0) + (2, 2)))
+        W[..., 0, 0] = s1 * cs * cs + s2 * sn * sn
+        W[..., 1, 1] = s1 * sn * sn + s2 * cs * cs
+        W[..., 0, 1] = W[..., 1, 0] = (s1 - s2) * cs * sn
+        return W
+    w, V = np.linalg.eigh(Q)
+    floor = 1e-13 * np.max(np.abs(w), axis=-1) + eps0
+    sc = 1.0 / np.sqrt(np.clip(w, 0.0, None) + floor[..., None])
+    return (V * sc[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+WHITENED_SLACK = 1e-8  # relative slack on whitened unit-disk tests (covers W's ~1e-9 round-off)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -206,8 +230,11 @@ def point_polygon_sqdist(x: np.ndarray, verts: np.ndarray, edges: np.ndarray) ->
     rel = x[..., None, :] - verts
     ex, ey = edges[..., 0], edges[..., 1]
     cross = ex * rel[..., 1] - ey * rel[..., 0]
-    inside = np.all(cross >= 0, axis=-1)
     ee = ex * ex + ey * ey
+    # a flat polygon (segment, point) has no inside: rely on the distance alone there
+    area2 = np.sum(verts[..., 0] * ey - verts[..., 1] * ex, axis=-1)
+    perim2 = np.sum(np.sqrt(ee), axis=-1) ** 2
+    inside = np.all(cross >= 0, axis=-1) & (area2 > 1e-12 * perim2)
     t = (rel[..., 0] * ex + rel[..., 1] * ey) / np.where(ee > 0, ee, 1.0)
     np.clip(t, 0.0, 1.0, out=t)
     dx = rel[..., 0] - t * ex
@@ -478,7 +505,7 @@ class ProbZonotope(ProbabilisticSet):
     def _target_buffer(self, batch: tuple[int, ...], d: int, g: int) -> tuple[_Workspace, int]:
         ws = self._ws
         if ws is None or not ws.fits(batch, d, g):
-            cap = max(g, 2 * self.n_generators, 8)
+            cap = max(2 * g, 16)
             ws = _Workspace(batch, d, cap)
             slot = 0
         else:
@@ -600,13 +627,12 @@ class ProbZonotope(ProbabilisticSet):
             half = np.sum(np.abs(G[..., 0, :]), axis=-1) + np.sqrt(np.clip(Q[..., 0, 0], 0.0, None))
             return np.abs(y[..., 0]) <= half * (1 + 1e-12) + 1e-300
         batch = np.broadcast_shapes(y.shape[:-1], G.shape[:-2], Q.shape[:-2])
-        Qr = regularized_shape(Q, G, c)
-        W = inv_sqrtm_pd(Qr)
+        W = whitening(Q, G, c)
         yw = np.einsum("...ij,...j->...i", W, y)
         WG = W @ G
         if d == 2:
             d2, _ = point_polygon_sqdist(yw, *minkowski_polygon_2d(np.zeros(batch + (1, 2)), WG))
-            return d2 <= 1.0
+            return d2 <= 1.0 + WHITENED_SLACK
         return _contains_general(np.broadcast_to(yw, batch + (d,)), np.broadcast_to(WG, batch + WG.shape[-2:]))
 
     # -- batching -------------------------------------------------------------------------------------
@@ -652,7 +678,7 @@ def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400) -> np.ndar
     (inside) and dual (separating direction) certificates; undecided points go to scipy's BVLS."""
     shape = y.shape[:-1]
     y = y.reshape(-1, y.shape[-1])
-    A = A.reshape(-1, *A.shape[-2:])
+    A = A.reshape(y.shape[0], *A.shape[-2:])
     n, g = y.shape[0], A.shape[-1]
     out = np.zeros(n, dtype=bool)
     if g == 0:
@@ -673,7 +699,7 @@ def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400) -> np.ndar
         beta, tk = new, tn
         if it % 20 == 19 or it == iters - 1:
             r = y - np.einsum("nij,nj->ni", A, beta)
-            inside |= np.sum(r * r, axis=-1) <= 1.0
+            inside |= np.sum(r * r, axis=-1) <= 1.0 + WHITENED_SLACK
             nr = np.linalg.norm(r, axis=-1)
             k = r / np.where(nr > 0, nr, 1.0)[:, None]
             h = np.sum(np.abs(np.einsum("ni,nij->nj", k, A)), axis=-1) + 1.0
@@ -687,7 +713,7 @@ def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400) -> np.ndar
 
         for i in undecided:  # rare: points within the solver tolerance of the boundary
             sol = lsq_linear(A[i], y[i], bounds=(-1.0, 1.0), method="bvls", tol=1e-13)
-            out[i] = float(np.sum((y[i] - A[i] @ sol.x) ** 2)) <= 1.0
+            out[i] = float(np.sum((y[i] - A[i] @ sol.x) ** 2)) <= 1.0 + WHITENED_SLACK
     return out.reshape(shape)
 
 

@@ -1,0 +1,22 @@
+"""Reusable conformance checks and hypothesis strategies for plugin authors.
+
+Kept lightweight: submodules are imported on first use of a name (``from safeguard_core.testing import
+check_set_type`` imports ``safeguard_core.testing.sets``, which needs hypothesis).
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_SETS_NAMES = (
+    "check_set_type", "set_type_checks", "check_collision_checker", "collision_checker_checks",
+    "sample_level_set", "exact_parts", "brute_force_2d", "level_radius",
+)
+
+__all__ = list(_SETS_NAMES)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _SETS_NAMES:
+        return getattr(importlib.import_module(".sets", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
