@@ -1,0 +1,95 @@
+"""Collision checkers: the conformance suite for every registered checker, plus unit tests."""
+import numpy as np
+import pytest
+
+from safeguard_core.errors import InputError
+from safeguard_core.obstacles import Box, Disk, Moving, Polygon
+from safeguard_core.registry import Session
+from safeguard_core.testing import collision_checker_checks
+
+SESSION = Session()
+CHECKERS = sorted(SESSION.components["collision_checker"])
+REFERENCE = SESSION.build("collision_checker", "exact")
+PZ = SESSION.build("set_type", "probzonotope")
+
+
+def _cases():
+    out = []
+    for name in CHECKERS:
+        chk = SESSION.build("collision_checker", name)
+        slow = name == "fcl"
+        ref = REFERENCE if name != "exact" else None
+        for cname, fn in collision_checker_checks(chk, ref, examples=12 if slow else 40):
+            out.append((name, cname, fn))
+    return out
+
+
+CASES = _cases()
+
+
+@pytest.mark.parametrize("checker_name, check_name, check", CASES, ids=[f"{a}-{b}" for a, b, _ in CASES])
+def test_conformance(checker_name, check_name, check):
+    check()
+
+
+def test_reference_checkers_registered():
+    assert {"exact", "fcl"} <= set(CHECKERS)
+
+
+def test_exact_known_distances():
+    """A unit-covariance set at distance D from a box edge: disjoint iff D > r (3.4394) + footprint."""
+    box = Box([0.0, 0.0], [1.0, 1.0])
+    D = np.array([3.43, 3.45, 3.5, 3.6, 5.0])
+    c = np.stack([1.0 + D, np.zeros_like(D)], -1)[None]  # (1, 5, 2)
+    s = PZ.wrap(c, None, np.eye(2))
+    got = REFERENCE.disjoint(s, [box], 3.0)
+    np.testing.assert_array_equal(got[0], D > 3.4394)
+    got = REFERENCE.disjoint(s, [box], 3.0, footprint=0.1)
+    np.testing.assert_array_equal(got[0], D > 3.5394)
+    # a zonotope generator along x adds its length
+    s2 = PZ.wrap(c, np.array([[0.2], [0.0]]), np.eye(2))
+    np.testing.assert_array_equal(REFERENCE.disjoint(s2, [box], 3.0)[0], D > 3.6394)
+    # corner: diagonal distance counts, not the coordinate distance
+    cc = np.array([[[1 + 2.5, 1 + 2.5]]])
+    assert REFERENCE.disjoint(PZ.wrap(cc, None, np.eye(2)), [box], 3.0)[0, 0]  # |(2.5,2.5)| = 3.54 > 3.44
+
+
+def test_exact_disk_and_polygon():
+    disk = Disk([0.0, 0.0], 1.0)
+    c = np.array([[[1.5, 0.0], [1.4, 0.0]]])  # segment [1.05, 1.95] misses, [0.95, 1.85] hits
+    s = PZ.wrap(c, np.array([[0.5], [0.0]]) * 0.9, np.zeros((2, 2)))  # pure zonotope: segment of half 0.45
+    np.testing.assert_array_equal(REFERENCE.disjoint(s, [disk], 3.0)[0], [True, False])
+    tri = Polygon([[0, 0], [2, 0], [0, 2]])
+    p = np.array([[[1.2, 1.2], [1.05, 1.05]]])  # hypotenuse x + y = 2, distance (2.4−2)/√2 = 0.283, 0.0707
+    s = PZ.wrap(p, None, np.eye(2) * (0.05 / 3.4394) ** 2)  # ellipse radius 0.05
+    np.testing.assert_array_equal(REFERENCE.disjoint(s, [tri], 3.0)[0], [True, False])
+
+
+def test_singular_covariance_and_point_sets():
+    box = Box([0.0, 0.0], [1.0, 1.0])
+    c = np.array([[[1.0 + 1e-6, 0.0], [1.0 - 1e-9, 0.0], [3.0, 0.0]]])
+    s = PZ.wrap(c)
+    np.testing.assert_array_equal(REFERENCE.disjoint(s, [box], 3.0)[0], [True, False, True])
+    flat = PZ.wrap(np.array([[[2.0, 0.0]]]), None, np.diag([0.09, 0.0]))  # flat ellipse, half length 3.44*0.3
+    assert not REFERENCE.disjoint(flat, [box], 3.0)[0, 0]
+    flat_y = PZ.wrap(np.array([[[2.0, 0.0]]]), None, np.diag([0.0, 0.09]))
+    assert REFERENCE.disjoint(flat_y, [box], 3.0)[0, 0]
+
+
+def test_moving_and_time_indices():
+    mv = Moving(lambda k: Box([float(k), 0.0], [0.2, 0.2]))
+    c = np.zeros((3, 4, 2))
+    c[..., 0] = np.arange(4)
+    s = PZ.wrap(c, None, np.eye(2) * 1e-4)
+    assert not REFERENCE.disjoint(s, [mv], 3.0).any()  # obstacle sits on every step
+    assert REFERENCE.disjoint(s, [mv], 3.0, time_indices=np.arange(4) + 2).all()
+
+
+def test_bad_inputs():
+    s = PZ.wrap(np.zeros((2, 3, 2)))
+    with pytest.raises(InputError, match="time_indices"):
+        REFERENCE.disjoint(s, [Box([0, 0], [1, 1])], 3.0, time_indices=[0, 1])
+    with pytest.raises(InputError, match="3-D obstacle"):
+        REFERENCE.disjoint(PZ.wrap(np.zeros((1, 3))), [Box([0, 0], [1, 1])], 3.0)
+    with pytest.raises(InputError, match="footprint"):
+        REFERENCE.disjoint(s, [Box([0, 0], [1, 1])], 3.0, footprint=float("nan"))
