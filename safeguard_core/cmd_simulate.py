@@ -166,12 +166,13 @@ def register(main: click.Group, bench: click.Group) -> None:
         scenario, stack, reference, P0 = _setup(scenario_path)
         args = (reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, P0)
         simulate(*args, np.random.default_rng(0), min(rollouts, 1000), model, scenario.world.obstacles)  # warm-up
-        times = []
+        times, cpu = [], []
         for rep in range(repeats):
             rng = np.random.default_rng(rep)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             simulate(*args, rng, rollouts, model, scenario.world.obstacles, scenario.world.footprint)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         med = float(np.median(times))
         steps = rollouts * reference.n_steps
         data = {
@@ -182,6 +183,8 @@ def register(main: click.Group, bench: click.Group) -> None:
             "repeats": repeats,
             "median_s": med,
             "times_s": times,
+            # CPU time of this process: less sensitive to other load on the machine than wall-clock time.
+            "rollout_steps_per_cpu_s": steps / float(np.median(cpu)),
             "bias_model": model,
             "includes": "controller.gains + per step: LQR law, nonlinear step, motion/sensor noise, bias, EKF, collision flag",
             "target_rollout_steps_per_s": 2_000_000,

@@ -312,3 +312,20 @@ def test_components_need_their_dependencies():
         LQR(dynamics=None)
     with pytest.raises(InputError, match="sensor"):
         EKF(dynamics=Dubins(), sensor=None)
+
+
+def test_ekf_rover_kernel_with_bias_regions_matches_generic_path():
+    """R̂ is evaluated at the predicted state; regions make it differ between rollouts."""
+    sen = PoseSensor(bias_regions=[{"center": [0.0, 0.0], "half_sizes": [2.0, 3.0], "bias_bound": [0.4, 0.2, 0.05]}])
+    ekf = EKF(dynamics=Dubins(), sensor=sen, m=3.0)
+    rng = np.random.default_rng(8)
+    x = _random_states(rng, 200) * [0.5, 1, 1, 1]
+    P = np.broadcast_to(np.diag([1e-3, 2e-3, 1e-3, 1e-3]), (200, 4, 4)).copy()
+    u, z = rng.uniform(-0.5, 0.5, (200, 2)), x[:, :3] + rng.normal(0, 0.1, (200, 3))
+    bar = Dubins().step(x, u)
+    inside = np.all(np.abs(bar[:, :2]) <= [2.0, 3.0], axis=1)
+    assert inside.any() and (~inside).any()
+    xa, Pa = ekf.step(x, P, u, z)
+    xg, Pg = ekf.step_generic(x, P, u, z)
+    np.testing.assert_allclose(xa, xg, atol=1e-12)
+    np.testing.assert_allclose(Pa, Pg, atol=1e-12)

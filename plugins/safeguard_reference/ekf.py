@@ -115,68 +115,82 @@ class EKF(Estimator):
         return x_new, 0.5 * (P_new + _mT(P_new))
 
     def _step_rover(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closed-form :meth:`step` for ``dubins`` + ``pose``: ``A = I + E`` with ``E`` nonzero in rows 0-1, cols 2-3,
-        ``C = [I₃ 0]``, ``R̂`` diagonal. Works on the 10 unique entries of the symmetric ``P``."""
-        dyn, sen, dt = self.dynamics, self.sensor, self.dynamics.dt
+        """Closed-form :meth:`step` for ``dubins`` + ``pose`` on the 10 unique entries of the symmetric ``P``.
+
+        ``A = I + E`` with ``E`` nonzero only in rows 0-1, columns 2-3; ``C = [I₃ 0]``; ``R̂ = diag(r)``. With
+        ``P̄ = [[P̄₃, c], [cᵀ, p₃₃]]`` and ``S = P̄₃ + R̂``: ``L = [I − R̂S⁻¹; cᵀS⁻¹]``, so
+        ``P = [[R̂ − R̂S⁻¹R̂, R̂S⁻¹c], [·, p₃₃ − cᵀS⁻¹c]]`` and ``x̂ = x̄ + [y − R̂S⁻¹y; cᵀS⁻¹y]`` (``y`` the innovation).
+        """
+        sen, dt, Q = self.sensor, self.dynamics.dt, self.Q
         batch = np.broadcast_shapes(x_hat.shape[:-1], P.shape[:-2], u.shape[:-1], z.shape[:-1])
         th, v = x_hat[..., 2], x_hat[..., 3]
         cs, sn = np.cos(th), np.sin(th)
-        a02, a03, a12, a13 = -dt * v * sn, dt * cs, dt * v * cs, dt * sn
-        # Outputs are component-major views (see Dubins.step): contiguous rows for the next call.
-        xb = np.empty((4,) + batch)
         dv = dt * v  # same rounding as Dubins.step
+        a02, a03, a12, a13 = -dv * sn, dt * cs, dv * cs, dt * sn
+        p = [[P[..., i, j] for j in range(4)] for i in range(4)]
+        # G = rows 0, 1 of A P (rows 2, 3 of A P are those of P).
+        g0 = [p[0][j] + a02 * p[2][j] + a03 * p[3][j] for j in range(4)]
+        g1 = [p[1][j] + a12 * p[2][j] + a13 * p[3][j] for j in range(4)]
+
+        def q(i: int, j: int, val: np.ndarray) -> np.ndarray:
+            return val + Q[i, j] if Q[i, j] != 0.0 else val
+
+        # P̄ = G Aᵀ + Q, upper triangle.
+        b00 = q(0, 0, g0[0] + a02 * g0[2] + a03 * g0[3])
+        b01 = q(0, 1, g0[1] + a12 * g0[2] + a13 * g0[3])
+        b11 = q(1, 1, g1[1] + a12 * g1[2] + a13 * g1[3])
+        b02, b12, b22 = q(0, 2, g0[2]), q(1, 2, g1[2]), q(2, 2, p[2][2])
+        c0, c1, c2, b33 = q(0, 3, g0[3]), q(1, 3, g1[3]), q(2, 3, p[2][3]), q(3, 3, p[3][3])
+        # R̂(x̄): the bias bound is evaluated at the predicted state.
+        if sen.bias_regions:
+            xp = np.empty((2,) + batch)
+            xp[0] = x_hat[..., 0] + dv * cs
+            xp[1] = x_hat[..., 1] + dv * sn
+            sd = np.moveaxis((sen.bias_bound(np.moveaxis(xp, 0, -1)) + self.m * sen._sd) / self.m, -1, 0)
+        else:  # state-independent bound: three constants
+            sd = (sen.bias_bound_default + self.m * sen._sd) / self.m
+        r0, r1, r2 = sd[0] ** 2, sd[1] ** 2, sd[2] ** 2
+        s00, s11, s22 = b00 + r0, b11 + r1, b22 + r2
+        # S⁻¹ by cofactors.
+        k00 = s11 * s22 - b12 * b12
+        k01 = b02 * b12 - b01 * s22
+        k02 = b01 * b12 - b02 * s11
+        k11 = s00 * s22 - b02 * b02
+        k12 = b01 * b02 - s00 * b12
+        k22 = s00 * s11 - b01 * b01
+        rdet = 1.0 / (s00 * k00 + b01 * k01 + b02 * k02)
+        i00, i01, i02, i11, i12, i22 = k00 * rdet, k01 * rdet, k02 * rdet, k11 * rdet, k12 * rdet, k22 * rdet
+        # x̄ and the innovation y = z ⊖ h(x̄).
+        xb = np.empty((4,) + batch)
         xb[0] = x_hat[..., 0] + dv * cs
         xb[1] = x_hat[..., 1] + dv * sn
         xb[2] = th + dt * u[..., 0]
         xb[3] = v + dt * u[..., 1]
-        x_bar = np.moveaxis(xb, 0, -1)
-        p = [[P[..., i, j] for j in range(4)] for i in range(4)]
-        # G = A P: rows 2, 3 unchanged.
-        g0 = [p[0][j] + a02 * p[2][j] + a03 * p[3][j] for j in range(4)]
-        g1 = [p[1][j] + a12 * p[2][j] + a13 * p[3][j] for j in range(4)]
-        Q = self.Q
-        # P̄ = G Aᵀ + Q (upper triangle).
-        b00 = g0[0] + a02 * g0[2] + a03 * g0[3] + Q[0, 0]
-        b01 = g0[1] + a12 * g0[2] + a13 * g0[3] + Q[0, 1]
-        b11 = g1[1] + a12 * g1[2] + a13 * g1[3] + Q[1, 1]
-        b02, b03 = g0[2] + Q[0, 2], g0[3] + Q[0, 3]
-        b12, b13 = g1[2] + Q[1, 2], g1[3] + Q[1, 3]
-        b22, b23, b33 = p[2][2] + Q[2, 2], p[2][3] + Q[2, 3], p[3][3] + Q[3, 3]
-        # S = P̄[:3,:3] + R̂(x̄) (diagonal).
-        if sen.bias_regions:
-            sd = np.moveaxis((sen.bias_bound(x_bar) + self.m * sen._sd) / self.m, -1, 0)
-        else:  # state-independent bound: three constants
-            sd = (sen.bias_bound_default + self.m * sen._sd) / self.m
-        s00, s11, s22 = b00 + sd[0] ** 2, b11 + sd[1] ** 2, b22 + sd[2] ** 2
-        s01, s02, s12 = b01, b02, b12
-        c00 = s11 * s22 - s12 * s12
-        c01 = s02 * s12 - s01 * s22
-        c02 = s01 * s12 - s02 * s11
-        c11 = s00 * s22 - s02 * s02
-        c12 = s01 * s02 - s00 * s12
-        c22 = s00 * s11 - s01 * s01
-        rdet = 1.0 / (s00 * c00 + s01 * c01 + s02 * c02)
-        i00, i01, i02, i11, i12, i22 = c00 * rdet, c01 * rdet, c02 * rdet, c11 * rdet, c12 * rdet, c22 * rdet
-        # Columns of P̄[:, :3] (rows of P̄[:3, :] by symmetry), row j of P̄ as (col0, col1, col2).
-        rows = ((b00, b01, b02), (b01, b11, b12), (b02, b12, b22), (b03, b13, b23))
-        # L = P̄[:, :3] S⁻¹ (4 x 3).
-        L = [(r0 * i00 + r1 * i01 + r2 * i02, r0 * i01 + r1 * i11 + r2 * i12, r0 * i02 + r1 * i12 + r2 * i22)
-             for (r0, r1, r2) in rows]
         y0 = z[..., 0] - xb[0]
         y1 = z[..., 1] - xb[1]
         y2 = wrap_angle(z[..., 2] - xb[2])
+        w0 = i00 * c0 + i01 * c1 + i02 * c2  # w = S⁻¹ c (= L[3]ᵀ)
+        w1 = i01 * c0 + i11 * c1 + i12 * c2
+        w2 = i02 * c0 + i12 * c1 + i22 * c2
+        e0 = i00 * y0 + i01 * y1 + i02 * y2  # S⁻¹ y
+        e1 = i01 * y0 + i11 * y1 + i12 * y2
+        e2 = i02 * y0 + i12 * y1 + i22 * y2
         xn = np.empty((4,) + batch)
-        for i in range(4):
-            xn[i] = xb[i] + L[i][0] * y0 + L[i][1] * y1 + L[i][2] * y2
-        full = ((b00, b01, b02, b03), (b01, b11, b12, b13), (b02, b12, b22, b23), (b03, b13, b23, b33))
+        xn[0] = xb[0] + y0 - r0 * e0
+        xn[1] = xb[1] + y1 - r1 * e1
+        xn[2] = xb[2] + y2 - r2 * e2
+        xn[3] = xb[3] + w0 * y0 + w1 * y1 + w2 * y2
         Pn = np.empty((4, 4) + batch)
-        for i in range(4):
-            li = L[i]
-            for j in range(i, 4):
-                rj = rows[j]
-                Pn[i, j] = full[i][j] - (li[0] * rj[0] + li[1] * rj[1] + li[2] * rj[2])
-                if j != i:
-                    Pn[j, i] = Pn[i, j]
+        Pn[0, 0] = r0 - r0 * r0 * i00
+        Pn[1, 1] = r1 - r1 * r1 * i11
+        Pn[2, 2] = r2 - r2 * r2 * i22
+        Pn[0, 1] = Pn[1, 0] = -(r0 * r1) * i01
+        Pn[0, 2] = Pn[2, 0] = -(r0 * r2) * i02
+        Pn[1, 2] = Pn[2, 1] = -(r1 * r2) * i12
+        Pn[0, 3] = Pn[3, 0] = r0 * w0
+        Pn[1, 3] = Pn[3, 1] = r1 * w1
+        Pn[2, 3] = Pn[3, 2] = r2 * w2
+        Pn[3, 3] = b33 - (c0 * w0 + c1 * w1 + c2 * w2)
         return np.moveaxis(xn, 0, -1), np.moveaxis(Pn, (0, 1), (-2, -1))
 
     # -- analysis ---------------------------------------------------------------------------------
