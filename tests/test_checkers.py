@@ -60,7 +60,7 @@ def test_exact_disk_and_polygon():
     s = PZ.wrap(c, np.array([[0.5], [0.0]]) * 0.9, np.zeros((2, 2)))  # pure zonotope: segment of half 0.45
     np.testing.assert_array_equal(REFERENCE.disjoint(s, [disk], 3.0)[0], [True, False])
     tri = Polygon([[0, 0], [2, 0], [0, 2]])
-    p = np.array([[[1.2, 1.2], [1.05, 1.05]]])  # hypotenuse x + y = 2, distance (2.4−2)/√2 = 0.283, 0.0707
+    p = np.array([[[1.2, 1.2], [1.02, 1.02]]])  # hypotenuse x + y = 2: distances 0.283 and 0.028
     s = PZ.wrap(p, None, np.eye(2) * (0.05 / 3.4394) ** 2)  # ellipse radius 0.05
     np.testing.assert_array_equal(REFERENCE.disjoint(s, [tri], 3.0)[0], [True, False])
 
