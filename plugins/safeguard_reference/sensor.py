@@ -88,7 +88,9 @@ class PoseSensor(Sensor):
         """``b̄(x)``: the default bound, replaced inside bias regions (elementwise max where they overlap)."""
         x = np.asarray(x, dtype=float)
         batch = x.shape[:-1]
-        out = np.broadcast_to(self.bias_bound_default, batch + (3,)).copy()
+        comp = np.empty((3,) + batch)  # component-major, like Dubins.step (contiguous rows for the simulator)
+        comp[...] = self.bias_bound_default.reshape((3,) + (1,) * len(batch))
+        out = np.moveaxis(comp, 0, -1)
         if not self.bias_regions:
             return out
         pos = x[..., :2]
