@@ -272,6 +272,30 @@ def _exact_2d(c, G, Q, V, rho, footprint) -> np.ndarray:
         return free
     idx = np.nonzero(todo)
     Vb = np.broadcast_to(V, batch + V.shape[-2:])[idx]
+    # second collision certificate: the set's support point towards the obstacle's nearest point lies in it
+    cc, GG, QQ, RR = c[idx], G[idx], Q[idx], R[idx]
+    if Vb.shape[-2] >= 3:
+        eb = np.roll(Vb, -1, axis=-2) - Vb
+        _, near = point_polygon_sqdist(cc, Vb, eb)
+    else:
+        near = Vb[..., 0, :]
+    l = near - cc
+    nl = np.linalg.norm(l, axis=-1, keepdims=True)
+    l = l / np.where(nl > 0, nl, 1.0)
+    Ql = np.einsum("nij,nj->ni", QQ, l)
+    q = np.sqrt(np.clip(np.sum(Ql * l, axis=-1, keepdims=True), 0.0, None))
+    xs = cc + np.einsum("nig,ng->ni", GG, np.sign(np.einsum("ni,nig->ng", l, GG))) + Ql / np.where(q > 0, q, 1.0)
+    if Vb.shape[-2] >= 3:
+        xs = xs + footprint * l
+        rel = xs[:, None, :] - Vb
+        sure_hit = np.all(eb[..., 0] * rel[..., 1] - eb[..., 1] * rel[..., 0] > 0, axis=-1)
+    else:
+        sure_hit = np.sum((xs - near) ** 2, axis=-1) < RR * RR
+    rest = ~sure_hit
+    if not np.any(rest):
+        return free
+    idx = tuple(i[rest] for i in idx)
+    Vb = Vb[rest]
     free[idx] = _exact_2d_core(c[idx], G[idx], Q[idx], Vb, R[idx])
     return free
 

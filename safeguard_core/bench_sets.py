@@ -1,0 +1,130 @@
+"""``safeguard bench sets``: throughput of the collision checkers and cost of order reduction.
+
+Figures are medians over repeats, measured in one run (``time.perf_counter``). The scene mirrors the
+reference scenario: 1000 candidates × 26 steps of 2-D position sets (30 generators + covariance) against the
+scenario's two boxes.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+
+def _median_time(fn: Callable[[], Any], repeats: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def _scene(rng: np.random.Generator, n: int, T: int, g: int, near: bool):
+    """Rover-like position sets along random arcs (``near``: every set straddles an obstacle edge)."""
+    if near:
+        c = np.empty((n, T, 2))
+        side = rng.integers(0, 4, size=(n, T))
+        t = rng.uniform(-0.8, 0.8, size=(n, T))
+        off = 0.8 + rng.uniform(0.0, 0.3, size=(n, T))
+        base = np.where(rng.random((n, T)) < 0.5, 0, 1)
+        centres = np.array([[-1.5, 0.5], [1.5, -0.9]])[base]
+        ux = np.select([side == 0, side == 1, side == 2], [off, -off, t], t)
+        uy = np.select([side == 0, side == 1, side == 2], [t, t, off], -off)
+        c[..., 0] = centres[..., 0] + ux
+        c[..., 1] = centres[..., 1] + uy
+    else:
+        x0 = np.stack([rng.uniform(-7, -5, n), rng.uniform(-1, 1, n)], -1)
+        th0 = rng.uniform(-0.6, 0.6, n)
+        om = rng.uniform(-0.5, 0.5, n)
+        k = np.arange(T)
+        th = th0[:, None] + om[:, None] * 0.2 * k
+        c = x0[:, None, :] + np.cumsum(np.stack([np.cos(th), np.sin(th)], -1) * 0.5 * 0.2 * 3, axis=1)
+    G = rng.normal(size=(n, T, 2, g)) * 0.01
+    A = rng.normal(size=(n, T, 2, 2)) * 0.03
+    S = A @ np.swapaxes(A, -1, -2) + 1e-4 * np.eye(2)
+    return c, G, S
+
+
+def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
+    """Run the set/checker benchmark and return its figures."""
+    from safeguard_reference.checkers import ExactChecker, FclChecker
+    from safeguard_reference.sets import ProbZonotope
+
+    from .obstacles import Box
+
+    rng = np.random.default_rng(seed)
+    boxes = [Box([-1.5, 0.5], [0.8, 0.8]), Box([1.5, -0.9], [0.8, 0.8])]
+    n, T, g = 1000, 26, 30
+    exact = ExactChecker()
+    out: dict[str, Any] = {"seed": seed, "repeats": repeats, "candidates": n, "steps": T, "obstacles": 2,
+                           "generators": g}
+    for label, near in (("", False), ("_near", True)):
+        c, G, S = _scene(rng, n, T, g, near)
+        sets = ProbZonotope.from_parts(c, G, S)
+        dt = _median_time(lambda: exact.disjoint(sets, boxes, 3.0), repeats)
+        out[f"exact_checks_per_s{label}"] = n * T * len(boxes) / dt
+        out[f"exact_batch_s{label}"] = dt
+        out[f"exact_disjoint_fraction{label}"] = float(np.mean(exact.disjoint(sets, boxes, 3.0)))
+        if near:  # the exact geometry alone, every certificate bypassed (worst case)
+            from safeguard_reference.checkers import _ccw_box, _exact_2d_core
+
+            V = np.broadcast_to(_ccw_box(boxes[0].center, boxes[0].half_sizes), (n * T, 4, 2))
+            cf, Gf, Qf = c.reshape(-1, 2), G.reshape(-1, 2, g), 3.4394**2 * S.reshape(-1, 2, 2)
+            dt = _median_time(lambda: _exact_2d_core(cf, Gf, Qf, V, np.zeros(n * T)), repeats)
+            out["exact_core_checks_per_s"] = n * T / dt
+    # fcl on a slice of the realistic scene (one fcl call per set x obstacle)
+    c, G, S = _scene(rng, 20, T, g, False)
+    few = ProbZonotope.from_parts(c, G, S)
+    fcl = FclChecker()
+    dt = _median_time(lambda: fcl.disjoint(few, boxes, 3.0), max(1, repeats // 2))
+    out["fcl_checks_per_s"] = 20 * T * len(boxes) / dt
+    out["fcl_vs_exact_agree"] = float(np.mean(fcl.disjoint(few, boxes, 3.0) == exact.disjoint(few, boxes, 3.0)))
+    # order reduction of the reach hot loop: 8-D joint deviation, 80 + 8 generators -> order 10 (80)
+    d, gg, nb = 8, 88, 1000
+    Gb = rng.normal(size=(nb, d, gg)) * rng.uniform(0.01, 1.0, size=(nb, 1, gg))
+    zb = ProbZonotope.from_parts(np.zeros((nb, d)), Gb, None)
+    z1 = ProbZonotope.from_parts(np.zeros(d), Gb[0], None)
+    for method in ("girard", "pca"):
+        out[f"{method}_reduce_us_batched_per_set"] = 1e6 * _median_time(lambda: zb.reduce(10, method), repeats) / nb
+        out[f"{method}_reduce_us_single"] = 1e6 * _median_time(lambda: z1.reduce(10, method), repeats * 20)
+    # tightness: mean support over random directions, pca relative to girard (< 1: pca tighter)
+    L = rng.normal(size=(64, 1, d))
+    hg = zb.reduce(10, "girard").support(L, 3.0)
+    hp = zb.reduce(10, "pca").support(L, 3.0)
+    h0 = zb.support(L, 3.0)
+    out["girard_support_inflation"] = float(np.mean(hg / h0))
+    out["pca_support_inflation"] = float(np.mean(hp / h0))
+    out["girard_reduce_us"] = out["girard_reduce_us_batched_per_set"]
+    # fused map_add + reduce step of the hot loop (1000 candidates, 8-D)
+    M = np.eye(d) * 0.99 + rng.normal(size=(nb, d, d)) * 0.01
+    Gn = rng.normal(size=(nb, d, 8)) * 0.01
+    Sn = np.eye(d) * 1e-4
+    state = {"z": ProbZonotope.from_parts(np.zeros((nb, d)), Gb[..., :80], np.eye(d) * 1e-3)}
+
+    def step() -> None:
+        state["z"] = state["z"].map_add(M, Gn, Sn).reduce(10)
+
+    out["map_add_reduce_us_per_step_batch1000"] = 1e6 * _median_time(step, repeats * 4)
+    return out
+
+
+def register(main, bench) -> None:
+    """Attach ``safeguard bench sets``."""
+    import click
+
+    from .cli import emit_json
+
+    @bench.command("sets")
+    @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+    @click.option("--repeats", default=5, show_default=True, help="Timing repeats (medians are reported).")
+    def bench_sets_cmd(as_json: bool, repeats: int) -> None:
+        """Collision-check throughput (exact, fcl) and order-reduction cost."""
+        res = bench_sets(repeats=repeats)
+        if as_json:
+            emit_json(res)
+        else:
+            for k, v in res.items():
+                click.echo(f"{k:42s} {v:.6g}" if isinstance(v, float) else f"{k:42s} {v}")
