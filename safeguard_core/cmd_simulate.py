@@ -123,7 +123,10 @@ def register(main: click.Group, bench: click.Group) -> None:
         result = simulate(reference, dyn, stack.sensor, stack.estimator, stack.controller, P0,
                           np.random.default_rng(seed), n, model, scenario.world.obstacles, scenario.world.footprint)
         out_dir = Path(out)
-        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"--out: cannot create directory {out_dir} ({exc.strerror or exc})") from None
         dev = result.max_position_deviation(dyn)
         summary = {
             "scenario": scenario.name,
@@ -146,8 +149,11 @@ def register(main: click.Group, bench: click.Group) -> None:
             },
             "png": "simulate.png",
         }
-        (out_dir / "simulate.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-        plot_rollouts(out_dir / "simulate.png", scenario, result, tuple(dyn.position_dims))
+        try:
+            (out_dir / "simulate.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+            plot_rollouts(out_dir / "simulate.png", scenario, result, tuple(dyn.position_dims))
+        except OSError as exc:
+            raise InputError(f"--out: cannot write to {out_dir} ({exc.strerror or exc})") from None
         click.echo(f"{n} rollouts ({model} bias, seed {seed}): {summary['collisions']} collided "
                    f"({summary['collision_fraction']:.1%}), max deviation {summary['max_deviation']:.3f} m "
                    f"-> {out_dir / 'simulate.json'}, {out_dir / 'simulate.png'}")

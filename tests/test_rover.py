@@ -62,6 +62,8 @@ def test_segment_and_fail_safe_semantics(stack):
     # once stopped the tail holds still
     xs, us = dyn.fail_safe(np.array([1.0, 2.0, 0.3, 0.0]))
     np.testing.assert_allclose(xs, np.broadcast_to([1.0, 2.0, 0.3, 0.0], (11, 4)), atol=0)
+    longer = Dubins(fail_safe_steps=12)
+    assert make_references(longer, x0[0], params[0]).x.shape == (28, 4)
     # broadcasting x0 (4,) against params (3, 5, 2)
     assert make_references(dyn, x0[0], params[:15].reshape(3, 5, 2)).x.shape == (3, 5, 26, 4)
 
@@ -146,6 +148,7 @@ def test_pose_sensor_model_and_bias_regions():
     ("dynamics", {"Q": [1e-4, 1e-4, 1e-4]}, "Q"),
     ("dynamics", {"param_limits": [0.5, -0.5]}, "param_limits"),
     ("dynamics", {"dt": -0.2}, "dt"),
+    ("dynamics", {"fail_safe_steps": 5}, "fail_safe_steps"),
     ("sensor", {"bias_bound": [0.1, -0.1, 0.0]}, "bias_bound"),
     ("sensor", {"R": [[0.01, 0.0], [0.0, 0.01]]}, "R"),
     ("sensor", {"R": [0.01, -0.01, 0.001]}, "R"),

@@ -64,7 +64,7 @@ class Dubins(Dynamics):
         segment_steps: int = 15,
         param_limits: Any = (0.5, 0.5),
         Q: Any = (1e-4, 1e-4, 5e-4, 1e-4),
-        fail_safe_steps: int | None = None,
+        fail_safe_steps: int | str = "auto",
     ) -> None:
         self.dt = as_positive_scalar("dt", dt)
         self.accel_limit = as_positive_scalar("accel_limit", accel_limit)
@@ -76,7 +76,7 @@ class Dubins(Dynamics):
         vmax = float(max(abs(self.param_low[1]), abs(self.param_high[1])))
         # Steps to brake from the fastest commanded speed; the tiny slack absorbs 0.5/0.05 = 10.000000000000002.
         needed = max(1, math.ceil(vmax / (self.accel_limit * self.dt) - 1e-9))
-        if fail_safe_steps is None:
+        if fail_safe_steps == "auto":  # enough steps to brake from the fastest commanded speed
             fail_safe_steps = needed
         if isinstance(fail_safe_steps, bool) or not isinstance(fail_safe_steps, (int, np.integer)) or fail_safe_steps < needed:
             raise InputError(
