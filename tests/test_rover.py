@@ -269,6 +269,7 @@ def test_lqr_fast_path_equals_per_point_dare_on_random_references(stack):
     x0 = _random_states(rng, n)
     x0[:, 3] = rng.uniform(-0.5, 0.5, n)
     x0[:4, 3] = 0.0  # starting at rest, as every planned run does
+    x0[4:6, 3] = [0.7, -0.65]  # faster than the tables cover: the DARE fallback
     refs = make_references(dyn, x0, rng.uniform(-0.5, 0.5, (n, 2)))
     Kf = ctrl.gains(refs)
     Ke = ctrl.gains_exact(refs)
