@@ -10,12 +10,12 @@ over the distinct shapes they take (steps with the same shape kind are checked i
     ``O`` are centrally symmetric). ``P = O ⊕ Z(0, G)`` is a convex polygon built batched by merging the
     edge directions of ``O`` and ``±2g_i`` sorted by angle. *No disk summand* (point robot and a polygon
     or box): whiten with ``W = Q_ε^{-1/2}`` (closed-form 2×2); then collision iff
-    ``dist(Wc, WP) <= 1`` — exact. ``Q_ε = Q + εI`` with ``ε ≈ 1e-12·(tr Q + |G|²)``: singular ``Q`` (pure
-    zonotopes, rank-1 covariances) needs it, and it only grows the ellipsoid (conservative by a relative
-    ~1e-6). *With a disk summand* (footprint ``f > 0`` or a disk obstacle of radius ``ρ``; ``R = f + ρ``):
-    Ell ⊕ disk is no ellipse, so the whitened test (run with ``R = 0``, which can only say "disjoint" less
-    often... i.e. a collision there is a collision with ``R > 0`` too) is followed by a search for a
-    separating direction ``l``: disjoint iff ``max_{|l|=1} φ(l) > 0`` with
+    ``dist(Wc, WP)² <= 1 + 1e-8`` — exact. ``Q_ε ⪰ Q`` raises Q's eigenvalues by ``1e-13 λ_max + ε₀``
+    (``sets.whitening``): singular ``Q`` (pure zonotopes, flat covariances) needs it, and it only grows the
+    ellipsoid (conservative by a relative <= 3e-7). Cheap certificates run first (interval hulls apart;
+    centre inside; the support point towards the obstacle inside). *With a disk summand* (footprint ``f > 0`` or a disk obstacle of radius ``ρ``; ``R = f + ρ``):
+    Ell ⊕ disk is no ellipse. The whitened test is run with ``R = 0`` first (a collision there is a
+    collision with ``R > 0`` too); the rest goes to a search for a separating direction ``l``: disjoint iff ``max_{|l|=1} φ(l) > 0`` with
     ``φ(l) = min_{o∈O} lᵀo − (lᵀc + |Gᵀl|₁ + √(lᵀQl) + R)`` — the exact support functions. The search
     starts at the whitened test's separating direction, scans 64 directions and refines the best by 30
     golden-section steps. A positive value is a certificate, so this path is *sound* always and exact up to
