@@ -15,7 +15,12 @@ import click
 from .errors import SafeguardError
 
 # Modules that add commands (each owns its commands and their tests).
-COMMAND_MODULES: list[str] = ["safeguard_core.cmd_planner", "safeguard_core.cmd_simulate", "safeguard_core.bench_sets"]
+COMMAND_MODULES: list[str] = [
+    "safeguard_core.cmd_simulate",
+    "safeguard_core.cmd_reach",
+    "safeguard_core.cmd_planner",
+    "safeguard_core.bench_sets",
+]
 
 
 def emit_json(data: Any) -> None:

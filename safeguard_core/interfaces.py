@@ -186,6 +186,11 @@ class ProbabilisticSet(abc.ABC):
     @abc.abstractmethod
     def center(self) -> np.ndarray: ...
 
+    @property
+    def n_generators(self) -> int:
+        """Number of bounded generators (generic fallback: from ``confidence_parts``)."""
+        return int(self.confidence_parts(3.0)[1].shape[-1])
+
     @abc.abstractmethod
     def linear_map(self, M: np.ndarray) -> "ProbabilisticSet":
         """``{M x}``: ``M (..., d', d)``."""
@@ -238,6 +243,11 @@ class ProbabilisticSet(abc.ABC):
         hi = np.stack([self.support(eye[i], m) for i in range(self.dim)], axis=-1)
         lo = -np.stack([self.support(-eye[i], m) for i in range(self.dim)], axis=-1)
         return lo, hi
+
+    def copy(self) -> "ProbabilisticSet":
+        """An independent copy. Implementations that reuse buffers in ``map_add``/``reduce`` (the reference
+        probabilistic zonotope does) must return one that stays valid; immutable ones may return ``self``."""
+        return self
 
     @classmethod
     def stack(cls, sets: Sequence["ProbabilisticSet"]) -> "ProbabilisticSet":

@@ -8,15 +8,26 @@ The joint deviation ``ξ_k = [x_k − x̃_k; x̂_k − x̃_k] ∈ R^{2n}`` evolv
 with ``W = Z(0, ∅, Q)`` and ``V = Z(0, diag(b̄), R)``. Only step-k and step-(k+1) quantities appear, so the
 cost per step is constant and a segment starts from the stored set at the previous segment's end.
 
+Internally the joint set is kept in estimation-error coordinates ``ζ = [e; ε]`` with ``ε = ê − e``
+(``ζ = T ξ``, ``T = [[I, 0], [−I, I]]``), where the loop is block-triangular (the separation principle):
+
+    Φ^ζ_k = T Φ_k T⁻¹ = [[A − BK, −BK], [0, (I − LC) A]].
+
+This is the same set (an exact change of coordinates), but Girard's axis-aligned reduction in ζ keeps the
+strong correlation between ``e`` and ``ê``; reducing in ξ re-boxes that correlation away at every step and
+the sets of a 20-segment run grow without bound (the wrapping effect; see docs/math.md). Results are
+returned in ξ (``ReachResult.joint``); ``ReachStart.joint`` is stored in ζ.
+
 Everything that does not depend on the set (Φ_k, the noise maps, their covariances, the bias generators) is
 computed for all time steps at once; the loop over time steps does one fused map-and-add per step, a
 linearization-error bound from the set's interval hull, and a sound order reduction.
 
 Linearization errors (``linearization=``):
-- ``"zonotope"`` (default): the Lagrange-remainder bound over the set's m-sigma box enters as bounded
-  generators — sound, and on the rover it is tiny (only ``v cos θ``, ``v sin θ`` are nonlinear), so the
-  soundness costs almost nothing;
-- ``"gaussian"``: the paper's choice, a zero-mean Gaussian with ``σ = bound / m``;
+- ``"gaussian"`` (default, the paper's choice): a zero-mean Gaussian with ``σ = bound / m``;
+- ``"zonotope"``: the Lagrange-remainder bound over the set's m-sigma box enters as bounded generators —
+  a sound bound at each step, but the remainder is quadratic in the box and the box includes the
+  worst-case bias sequences, so over chained segments the two feed each other: on the rover the sets
+  diverge within about 6 segments (measured; docs/math.md). Use it for short horizons;
 - ``"off"``: ignore them (for linear systems and for the Table I timing baseline).
 """
 from __future__ import annotations
@@ -56,26 +67,36 @@ class ReachResult:
     end: ReachStart
 
 
+def error_coordinates(n_x: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, T⁻¹)`` with ``ζ = T ξ = [e; ê − e]``."""
+    eye, zero = np.eye(n_x), np.zeros((n_x, n_x))
+    return np.block([[eye, zero], [-eye, eye]]), np.block([[eye, zero], [eye, eye]])
+
+
 def initial_start(set_type: SetType, P0: np.ndarray, m: float, n_x: int) -> ReachStart:
-    """``ξ_0 = Z(0, ∅, blkdiag(P0, 0))``: the true state is uncertain, the estimate starts on the reference."""
+    """``ξ_0 = Z(0, ∅, blkdiag(P0, 0))`` (the true state is uncertain, the estimate starts on the reference),
+    stored in ζ coordinates: ``Σ_ζ = [[P0, −P0], [−P0, P0]]``."""
     P0 = np.asarray(P0, dtype=float)
     if P0.shape[-2:] != (n_x, n_x):
         raise InputError(f"P0: expected shape (..., {n_x}, {n_x}), got {P0.shape}")
     cov = np.zeros(P0.shape[:-2] + (2 * n_x, 2 * n_x))
     cov[..., :n_x, :n_x] = P0
+    cov[..., n_x:, n_x:] = P0
+    cov[..., :n_x, n_x:] = -P0
+    cov[..., n_x:, :n_x] = -P0
     return ReachStart(set_type.wrap(np.zeros(P0.shape[:-2] + (2 * n_x,)), None, cov, m=m), P0)
 
 
 @dataclass(frozen=True)
 class LoopMatrices:
-    """Set-independent matrices of Eqn (13) for every step: computed once per reference batch."""
+    """Set-independent matrices of Eqn (13) in ζ coordinates for every step, computed once per batch."""
 
-    Phi: np.ndarray  # (..., N, 2n, 2n)
-    noise_cov: np.ndarray  # (..., N, 2n, 2n): M_w Q M_wᵀ + M_v R M_vᵀ
-    bias_gens: np.ndarray  # (..., N, 2n, g_b): M_v diag(b̄_{k+1}) (all-zero columns dropped)
-    M_w: np.ndarray  # (..., N, 2n, n): [I; LC]
-    M_fbar: np.ndarray  # (..., N, 2n, n): [0; I − LC]
-    M_v: np.ndarray  # (..., N, 2n, n_z): [0; L]
+    Phi: np.ndarray  # (..., N, 2n, 2n): [[A − BK, −BK], [0, (I − LC) A]]
+    noise_cov: np.ndarray  # (..., N, 2n, 2n): T (M_w Q M_wᵀ + M_v R M_vᵀ) Tᵀ
+    bias_gens: np.ndarray  # (..., N, 2n, g_b): [0; L] diag(b̄_{k+1}) (all-zero columns dropped)
+    M_f: np.ndarray  # (..., N, 2n, n): T [I; LC] = [I; LC − I]   (motion noise and l^f)
+    M_fbar: np.ndarray  # (..., N, 2n, n): T [0; I − LC] = [0; I − LC]
+    M_v: np.ndarray  # (..., N, 2n, n_z): T [0; L] = [0; L]
     K: np.ndarray  # (..., N, n_u, n)
     A_cl: np.ndarray  # (..., N, n, n): A − BK
     P: np.ndarray  # (..., N+1, n, n)
@@ -85,7 +106,7 @@ def loop_matrices(
     reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator, controller: Controller,
     P0: np.ndarray,
 ) -> LoopMatrices:
-    """Φ_k, the noise maps and the bias generators for all ``k`` at once (batched over candidates and time)."""
+    """Φ^ζ_k, the noise maps and the bias generators for all ``k`` at once (batched over candidates and time)."""
     x, u = reference.x, reference.u
     n = dynamics.n_x
     A, B = dynamics.jacobians(x[..., :-1, :], u)
@@ -94,25 +115,30 @@ def loop_matrices(
     L, P = estimator.gains(reference, P0)
     BK = B @ K
     LC = L @ C
-    LCA = LC @ A
     A_cl = A - BK
     shape = A.shape[:-2]
-    Phi = np.empty(shape + (2 * n, 2 * n))
-    Phi[..., :n, :n] = A
+    eye = np.eye(n)
+    I_LC = eye - LC
+    Phi = np.zeros(shape + (2 * n, 2 * n))
+    Phi[..., :n, :n] = A_cl
     Phi[..., :n, n:] = -BK
-    Phi[..., n:, :n] = LCA
-    Phi[..., n:, n:] = A_cl - LCA
-    eye = np.broadcast_to(np.eye(n), shape + (n, n))
-    M_w = np.concatenate([eye, LC], axis=-2)
+    Phi[..., n:, n:] = I_LC @ A
+    M_f = np.concatenate([np.broadcast_to(eye, shape + (n, n)), -I_LC], axis=-2)
     M_v = np.concatenate([np.zeros(L.shape), L], axis=-2)
-    M_fbar = np.concatenate([np.zeros(shape + (n, n)), eye - LC], axis=-2)
+    M_fbar = np.concatenate([np.zeros(shape + (n, n)), I_LC], axis=-2)
     Q = np.asarray(dynamics.Q, dtype=float)
     R = np.asarray(sensor.R, dtype=float)
-    noise_cov = M_w @ Q @ np.swapaxes(M_w, -1, -2) + M_v @ R @ np.swapaxes(M_v, -1, -2)
+    # M_f Q M_fᵀ + M_v R M_vᵀ by blocks: [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + L R Lᵀ]].
+    IQ = I_LC @ Q
+    noise_cov = np.empty(shape + (2 * n, 2 * n))
+    noise_cov[..., :n, :n] = Q
+    noise_cov[..., n:, :n] = -IQ
+    noise_cov[..., :n, n:] = -np.swapaxes(IQ, -1, -2)
+    noise_cov[..., n:, n:] = IQ @ np.swapaxes(I_LC, -1, -2) + L @ R @ np.swapaxes(L, -1, -2)
     b = sensor.bias_bound(x[..., 1:, :])  # (..., N, n_z)
     active = np.any(b != 0, axis=tuple(range(b.ndim - 1)))
     bias_gens = M_v[..., :, active] * b[..., None, active]
-    return LoopMatrices(Phi, noise_cov, bias_gens, M_w, M_fbar, M_v, K, A_cl, P)
+    return LoopMatrices(Phi, noise_cov, bias_gens, M_f, M_fbar, M_v, K, A_cl, P)
 
 
 def _remainder_terms(
@@ -121,16 +147,19 @@ def _remainder_terms(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Linearization-error maps and bounds at step ``k``: ``(M (..., 2n, q), bound (..., q))``, so that the
     error set is ``M · {δ : |δ| <= bound}``."""
-    lo, hi = S.box(m)
+    lo, hi = S.box(m)  # in ζ = [e; ε]
     rad = np.maximum(np.abs(lo), np.abs(hi))
-    e_rad, ehat_rad = rad[..., :n], rad[..., n:]
+    e_rad = rad[..., :n]
+    # ê = e + ε: its own interval hull (much tighter than |e| + |ε|, the two are strongly anti-correlated).
+    lo_h, hi_h = S.linear_map(np.hstack([np.eye(n), np.eye(n)])).box(m)
+    ehat_rad = np.maximum(np.abs(lo_h), np.abs(hi_h))
     K = mats.K[..., k, :, :]
     du_rad = np.abs(K) @ ehat_rad[..., None]
     du_rad = du_rad[..., 0]
     xk, uk = reference.x[..., k, :], reference.u[..., k, :]
     lf = dynamics.remainder_bound(xk, uk, e_rad, du_rad)
     lfbar = dynamics.remainder_bound(xk, uk, ehat_rad, du_rad)
-    maps = [mats.M_w[..., k, :, :], mats.M_fbar[..., k, :, :]]
+    maps = [mats.M_f[..., k, :, :], mats.M_fbar[..., k, :, :]]
     bounds = [lf, lfbar]
     # Sensor remainders (zero for linear h, e.g. the pose sensor): about x̃_{k+1} over the predicted boxes.
     x_next = reference.x[..., k + 1, :]
@@ -158,14 +187,15 @@ def reach(
     m: float,
     start: ReachStart | None = None,
     P0: np.ndarray | None = None,
-    linearization: str = "zonotope",
+    linearization: str = "gaussian",
     keep: Sequence[str] = ("position",),
     order: float | None = None,
 ) -> ReachResult:
     """Eqn (13) along ``reference`` (batch shape ``(...)``) from ``start`` (default ``ξ_0`` built from ``P0``).
 
-    ``keep`` selects which per-step sets to return besides positions: ``"state"``, ``"joint"``.
-    ``order`` overrides the set type's reduction order.
+    ``keep`` selects which per-step sets to return besides positions: ``"state"``, ``"joint"`` (in ξ).
+    ``order`` overrides the set type's reduction order: when a step leaves more than ``order · 2n``
+    generators, Girard reduction brings them down to ``order · n``.
     """
     if linearization not in LINEARIZATION_MODES:
         raise InputError(f"linearization: expected one of {', '.join(LINEARIZATION_MODES)}, got {linearization!r}")
@@ -182,6 +212,9 @@ def reach(
             raise InputError("reach: expected a start set or an initial covariance P0, got neither")
         start = initial_start(set_type, P0, m, n)
     order = float(set_type.order if order is None else order)
+    if not order >= 2:
+        raise InputError(f"order: expected a reduction order >= 2, got {order}")
+    limit = order * 2 * n
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
     N = reference.n_steps
     pos_dims = list(dynamics.position_dims)
@@ -194,7 +227,7 @@ def reach(
     positions = [S.project(pos_dims)]
     states = [S.project(state_dims)] if "state" in keep else None
     joints = [S] if "joint" in keep else None
-    end = S if reference.segment_end == 0 else None
+    end = S.copy() if reference.segment_end == 0 else None
     for k in range(N):
         if linearization != "off":
             M_lin, bound = _remainder_terms(S, k, reference, mats, dynamics, sensor, m, n)
@@ -211,17 +244,21 @@ def reach(
                 sig = bound / m
                 Ml = M_lin * sig[..., None, :]
                 cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
-        S = S.map_add(mats.Phi[..., k, :, :], gens, cov).reduce(order)
+        S = S.map_add(mats.Phi[..., k, :, :], gens, cov)
+        if S.n_generators > limit:
+            # Hysteresis: reduce to half the limit, so a generator is re-boxed rarely (less wrapping) and
+            # the reduction's sort runs every few steps rather than every step.
+            S = S.reduce(order / 2)
         positions.append(S.project(pos_dims))
         if states is not None:
             states.append(S.project(state_dims))
         if joints is not None:
-            joints.append(S)
+            joints.append(S.copy())  # the loop's sets share buffers: keep independent copies
         if k + 1 == reference.segment_end:
-            end = S
+            end = S.copy()
     set_cls = type(positions[0])
     pos = set_cls.stack(positions).translate(reference.x[..., pos_dims])
     state = set_cls.stack(states).translate(reference.x) if states is not None else None
-    joint = set_cls.stack(joints) if joints is not None else None
+    joint = set_cls.stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None
     seg = reference.segment_end
     return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]))

@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import InputError
 from .interfaces import Controller, Dynamics, Estimator, Reference, Sensor, SetType
-from .reach import LINEARIZATION_MODES, LoopMatrices, ReachResult, ReachStart, loop_matrices
+from .reach import LINEARIZATION_MODES, ReachResult, ReachStart, error_coordinates, loop_matrices
 
 
 def _remainder(
@@ -23,12 +23,13 @@ def _remainder(
     dynamics: Dynamics, m: float, n: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     rad = np.abs(c) + np.sum(np.abs(G), axis=-1) + m * np.sqrt(np.clip(np.diagonal(S, axis1=-2, axis2=-1), 0, None))
+    e_rad, ehat_rad = rad[..., :n], rad[..., :n] + rad[..., n:]  # ζ = [e; ε], ê = e + ε
     K = mats.K[..., k, :, :]
-    du = (np.abs(K) @ rad[..., n:, None])[..., 0]
+    du = (np.abs(K) @ ehat_rad[..., None])[..., 0]
     xk, uk = reference.x[..., k, :], reference.u[..., k, :]
-    lf = dynamics.remainder_bound(xk, uk, rad[..., :n], du)
-    lfbar = dynamics.remainder_bound(xk, uk, rad[..., n:], du)
-    M = np.concatenate([mats.M_w[..., k, :, :], mats.M_fbar[..., k, :, :]], axis=-1)
+    lf = dynamics.remainder_bound(xk, uk, e_rad, du)
+    lfbar = dynamics.remainder_bound(xk, uk, ehat_rad, du)
+    M = np.concatenate([mats.M_f[..., k, :, :], mats.M_fbar[..., k, :, :]], axis=-1)
     return M, np.concatenate([lf, lfbar], axis=-1)
 
 
@@ -45,8 +46,8 @@ def reach_nonrecursive(
 ) -> ReachResult:
     """Sets along the whole run ``reference`` (from time 0) by the explicit sums of [14].
 
-    Same outputs as ``reach.reach`` with ``keep=("state", "joint")``. Sensor linearization errors are not
-    modelled (the baseline is run on the rover, whose sensor is linear).
+    Same outputs as ``reach.reach`` with ``keep=("state", "joint")`` (``joint`` in ξ, ``end`` in ζ). Sensor
+    linearization errors are not modelled (the baseline is run on the rover, whose sensor is linear).
     """
     if linearization not in LINEARIZATION_MODES:
         raise InputError(f"linearization: expected one of {', '.join(LINEARIZATION_MODES)}, got {linearization!r}")
@@ -56,8 +57,10 @@ def reach_nonrecursive(
     N = reference.n_steps
     batch = reference.batch_shape
     d = 2 * n
-    S0 = np.zeros(batch + (d, d))
-    S0[..., :n, :n] = P0
+    # Same coordinates as reach.reach (ζ = [e; ê − e]); no reduction, so the choice changes nothing here.
+    Tz, Tinv = error_coordinates(n)
+    S0 = Tz @ np.pad(P0, [(0, 0)] * (P0.ndim - 2) + [(0, n), (0, n)]) @ Tz.T
+    S0 = np.broadcast_to(S0, batch + (d, d))
     eye = np.broadcast_to(np.eye(d), batch + (d, d))
     # T[..., j] = T(k, j) for j = 0..k; the sources entering at step j are mapped by T(k, j+1).
     T = np.empty(batch + (N + 1, d, d))
@@ -93,7 +96,7 @@ def reach_nonrecursive(
     G = np.zeros(batch + (N + 1, d, g_max))
     for k, Gk in enumerate(gens):
         G[..., k, :, : Gk.shape[-1]] = Gk
-    joint = set_type.wrap(np.stack(centers, axis=-2), G, np.stack(covs, axis=-3), m=m)
+    joint = set_type.wrap(np.stack(centers, axis=-2), G, np.stack(covs, axis=-3), m=m).linear_map(Tinv)
     pos_dims = list(dynamics.position_dims)
     pos = joint.project(pos_dims).translate(reference.x[..., pos_dims])
     state = joint.project(list(range(n))).translate(reference.x)

@@ -26,7 +26,8 @@ else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
 KINDS = tuple(HOOK_OF_KIND)
-META_KEYS = {"name": str, "description": str, "m": float, "seed": int, "max_segments": int}
+META_KEYS = {"name": str, "description": str, "m": float, "seed": int, "max_segments": int, "linearization": str}
+LINEARIZATION_MODES = ("gaussian", "zonotope", "off")
 WORLD_KEYS = ("bounds", "start", "goal", "footprint", "obstacles")
 ENV_KEYS = (
     "start_x", "start_y", "start_theta", "obstacle_half_size", "obstacle_x",
@@ -68,6 +69,7 @@ class Scenario:
     m: float
     seed: int
     max_segments: int
+    linearization: str
     world: World
     environments: dict[str, Any]
     simulation: dict[str, Any]
@@ -86,6 +88,16 @@ class Scenario:
         comps = copy.deepcopy(self.components)
         comps[kind].update(changes)
         return _replace(self, components=comps)
+
+    def scaled_uncertainty(self, q: float = 1.0, r: float = 1.0, b: float = 1.0) -> "Scenario":
+        """A copy with the motion noise ``[dynamics] Q``, sensor noise ``[sensor] R`` and bias bound
+        ``[sensor] bias_bound`` multiplied by ``q``, ``r``, ``b`` (the paper's 27-scenario sweep). Components
+        that follow this naming convention take part; the scenario name records the factors."""
+        comps = copy.deepcopy(self.components)
+        for kind, key, factor in (("dynamics", "Q", q), ("sensor", "R", r), ("sensor", "bias_bound", b)):
+            if key in comps[kind]:
+                comps[kind][key] = (np.asarray(comps[kind][key], dtype=float) * factor).tolist()
+        return _replace(self, components=comps, name=f"{self.name} (Q x{q:g}, R x{r:g}, b x{b:g})")
 
     def build(self, session: "Any", kinds: tuple[str, ...] = KINDS) -> "Stack":
         """Construct the named components (validating their parameters) in dependency order."""
@@ -205,6 +217,10 @@ def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
         raise ScenarioError(f"[scenario] m: expected a positive number, got {table['m']!r}")
     if out["max_segments"] < 1:
         raise ScenarioError(f"[scenario] max_segments: expected an integer >= 1, got {out['max_segments']}")
+    if out["linearization"] not in LINEARIZATION_MODES:
+        raise ScenarioError(
+            f"[scenario] linearization: expected one of {', '.join(LINEARIZATION_MODES)}, got {out['linearization']!r}"
+        )
     if out["seed"] < 0:
         raise ScenarioError(f"[scenario] seed: expected an integer >= 0, got {out['seed']}")
     return out
@@ -256,7 +272,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
     meta = _meta(merged["scenario"])
     return Scenario(
         name=meta["name"], description=meta["description"], m=meta["m"], seed=meta["seed"],
-        max_segments=meta["max_segments"], world=_world(merged["world"]),
+        max_segments=meta["max_segments"], linearization=meta["linearization"], world=_world(merged["world"]),
         environments=_environments(merged["environments"]), simulation=_simulation(merged["simulation"]),
         components=components, source=source, raw=merged,
     )

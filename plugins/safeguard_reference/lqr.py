@@ -73,6 +73,10 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     return Ks @ Vinv
 
 
+# Speeds at or above this are controllable by a wide margin (the rank test fails only below ~1e-4 m/s).
+SLOW_SPEED = 1e-2
+
+
 class LQR(Controller):
     """Time-varying LQR tracking gains with state weight ``Q`` and input weight ``R``."""
 
@@ -147,8 +151,15 @@ class LQR(Controller):
         n_u, n_x = 2, 4
         Kb = np.full(shape + (n_u * n_x,), np.nan)
         # Stopped (uncontrollable) points: the same controllability test as the exact path.
-        A0, B0 = self.dynamics.jacobians(np.stack([np.zeros_like(v), np.zeros_like(v), np.zeros_like(v), v], -1), u)
-        stopped = self._uncontrollable(A0, B0)
+        # Only near-zero speeds can fail it (the body-frame pair loses rank only at v = 0, numerically below
+        # ~1e-4 m/s), so the SVD test runs on those points alone.
+        stopped = np.abs(v) <= 1e-10  # exactly at rest (up to round-off): rank-deficient by construction
+        slow = (np.abs(v) < SLOW_SPEED) & ~stopped
+        if np.any(slow):
+            vs = v[slow]
+            z = np.zeros_like(vs)
+            A0, B0 = self.dynamics.jacobians(np.stack([z, z, z, vs], -1), u[slow])
+            stopped[slow] = self._uncontrollable(A0, B0)
         # Reduced-DARE gain at v = 0; it moves by about 0.25·|v|, so round-off speeds (~1e-17) share it and
         # the rare 1e-10 < |v| < 1e-4 points take the DARE below.
         at_rest = stopped & (np.abs(v) <= 1e-10)

@@ -1,0 +1,254 @@
+"""CLI: ``safeguard reach``, ``safeguard validate`` and ``safeguard bench reach``."""
+from __future__ import annotations
+
+import itertools
+import time
+from typing import Any
+
+import click
+import numpy as np
+
+from .errors import InputError
+from .scenario import BIAS_MODELS, KINDS
+
+ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
+FACTORS = (1, 2, 3)
+
+
+def _stack(scenario_path: str | None, set_type: str | None = None, kinds: tuple[str, ...] = ANALYSIS_KINDS):
+    from .registry import Session
+    from .scenario import load_scenario
+
+    scenario = load_scenario(scenario_path)
+    if set_type is not None:
+        scenario = _with_plugin(scenario, "set_type", set_type)
+    return scenario.build(Session(), kinds)
+
+
+def _with_plugin(scenario, kind: str, plugin: str):
+    from dataclasses import replace
+
+    comps = dict(scenario.components)
+    comps[kind] = {"plugin": plugin}
+    return replace(scenario, components=comps)
+
+
+def _P0(stack) -> np.ndarray:
+    P0 = np.asarray(stack.estimator.P0, dtype=float)
+    return P0
+
+
+def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
+    """Position sets of one candidate (segment + braking tail) from the scenario's start, as JSON data."""
+    from .reach import reach
+    from .references import make_references
+
+    sc = stack.scenario
+    ref = make_references(stack.dynamics, sc.world.start, params)
+    res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
+                P0=_P0(stack), linearization=linearization)
+    c, G, E = res.position.confidence_parts(sc.m)
+    from scipy import stats
+    from math import erf, sqrt
+
+    d = c.shape[-1]
+    r = float(np.sqrt(stats.chi2.ppf(erf(sc.m / sqrt(2)), d)))
+    cov = E @ np.swapaxes(E, -1, -2) / (r * r)
+    steps = []
+    for k in range(c.shape[0]):
+        g = G[k]
+        g = g[:, np.any(g != 0, axis=0)]
+        steps.append({"k": k, "reference": ref.x[k].tolist(), "center": c[k].tolist(), "generators": g.tolist(),
+                      "covariance": cov[k].tolist(), "radius": r})
+    return {"params": np.asarray(params).tolist(), "m": sc.m, "segment_end": ref.segment_end,
+            "dt": ref.dt, "linearization": linearization, "steps": steps}
+
+
+def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: float, linearization: str,
+                      params: np.ndarray | None = None) -> dict[str, Any]:
+    """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
+    from .reach import reach
+    from .references import make_references
+    from .simulate import simulate
+    from .validate import coverage
+
+    sc = stack.scenario
+    p = np.asarray(sc.simulation["reference_params"] if params is None else params, dtype=float)
+    ref = make_references(stack.dynamics, sc.world.start, p)
+    res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
+                P0=_P0(stack), linearization=linearization, keep=("state",))
+    sim = simulate(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, _P0(stack),
+                   np.random.default_rng(seed), rollouts, bias_model)
+    rep = coverage(sim.x, res.state, res.position, list(stack.dynamics.position_dims), sc.m, alpha,
+                   angle_dims=tuple(stack.dynamics.angle_dims))
+    out = rep.as_dict()
+    out.update({"bias_model": bias_model, "seed": seed, "scenario": sc.name})
+    return out
+
+
+def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict[str, Any]:
+    """(a) one candidate unbatched, (b) ``batch`` candidates at once, (c) Table I: per-segment time of the
+    recursive and the non-recursive analysis at segments 1, 5, 10, 15, 20 of a ``segments``-segment run."""
+    from .reach import initial_start, reach
+    from .reach_nonrecursive import reach_nonrecursive
+    from .references import make_references
+
+    stack = _stack(None)
+    sc, dyn = stack.scenario, stack.dynamics
+    args = (stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m)
+    rng = np.random.default_rng(0)
+    x0 = np.asarray(sc.world.start, dtype=float)
+
+    def median_time(fn, n=repeats) -> float:
+        fn()
+        ts = []
+        for _ in range(n):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts))
+
+    one = make_references(dyn, x0, np.array([0.2, 0.5]))
+    P0 = _P0(stack)
+    single = median_time(lambda: reach(one, *args, P0=P0))
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
+    many = make_references(dyn, np.broadcast_to(x0, (batch, dyn.n_x)), params)
+    batched = median_time(lambda: reach(many, *args, P0=P0))
+
+    # Table I: a run of `segments` segments; segment s is analysed from the stored end of segment s-1
+    # (recursive) or from time 0 over the whole run so far plus the new segment's tail (non-recursive).
+    seg_params = np.column_stack([rng.uniform(-0.3, 0.3, segments), rng.uniform(0.2, 0.5, segments)])
+    refs, starts = [], []
+    start = initial_start(stack.set_type, P0, sc.m, dyn.n_x)
+    x = x0
+    for s in range(segments):
+        ref = make_references(dyn, x, seg_params[s])
+        refs.append(ref)
+        starts.append(start)
+        start = reach(ref, *args, start=start).end
+        x = ref.x[ref.segment_end]
+    table = []
+    for s in (1, 5, 10, 15, 20):
+        if s > segments:
+            continue
+        ref, st = refs[s - 1], starts[s - 1]
+        rec = median_time(lambda: reach(ref, *args, start=st), n=repeats)
+        # the whole run so far: segments 1..s-1 (their segment parts) + segment s with its tail
+        xs = [r.x[: r.segment_end] for r in refs[: s - 1]] + [ref.x]
+        us = [r.u[: r.segment_end] for r in refs[: s - 1]] + [ref.u]
+        from .interfaces import Reference
+
+        run = Reference(np.concatenate(xs), np.concatenate(us), ref.dt, sum(r.segment_end for r in refs[:s]))
+        nrep = max(1, min(repeats, 3))
+        non = median_time(lambda: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"), n=nrep)
+        table.append({"segment": s, "recursive_ms": rec * 1e3, "nonrecursive_ms": non * 1e3})
+    first, last = table[0], table[-1]
+    return {
+        "single_ms": single * 1e3,
+        "batched_us_per_candidate": batched / batch * 1e6,
+        "batch": batch,
+        "steps_per_candidate": int(one.n_steps),
+        "table1": table,
+        "recursive_ratio_last_first": last["recursive_ms"] / first["recursive_ms"],
+        "nonrecursive_ratio_last_first": last["nonrecursive_ms"] / first["nonrecursive_ms"],
+        "repeats": repeats,
+    }
+
+
+def register(main: click.Group, bench: click.Group) -> None:
+    from .cli import emit_json, scenario_option
+
+    @main.command("reach")
+    @scenario_option
+    @click.option("--kw", type=float, default=None, help="k_omega of the candidate (default: scenario's reference_params).")
+    @click.option("--kv", type=float, default=None, help="k_v of the candidate.")
+    @click.option("--linearization", type=click.Choice(["gaussian", "zonotope", "off"]), default=None,
+                  help="Override the scenario's linearization-error model.")
+    @click.option("--json", "as_json", is_flag=True, help="Print the per-step position sets as JSON.")
+    def reach_cmd(scenario_path, kw, kv, linearization, as_json):
+        """Position sets of one candidate (segment + braking tail) from the scenario's start."""
+        stack = _stack(scenario_path)
+        default = stack.scenario.simulation["reference_params"]
+        params = np.array([default[0] if kw is None else kw, default[1] if kv is None else kv])
+        lo, hi = stack.dynamics.param_low, stack.dynamics.param_high
+        if np.any(params < lo) or np.any(params > hi):
+            raise InputError(f"--kw/--kv: expected values within {lo.tolist()} .. {hi.tolist()}, got {params.tolist()}")
+        data = reach_json(stack, params, linearization or stack.scenario.linearization)
+        if as_json:
+            emit_json(data)
+            return
+        click.echo(f"{'k':>3} {'x_ref':>8} {'y_ref':>8} {'gens':>5} {'sd_x':>8} {'sd_y':>8}")
+        for s in data["steps"]:
+            cov = np.asarray(s["covariance"])
+            click.echo(f"{s['k']:>3} {s['reference'][0]:8.3f} {s['reference'][1]:8.3f} {len(s['generators'][0]):>5} "
+                       f"{np.sqrt(cov[0, 0]):8.4f} {np.sqrt(cov[1, 1]):8.4f}")
+
+    @main.command("validate")
+    @scenario_option
+    @click.option("--rollouts", type=click.IntRange(min=10), default=2000, show_default=True)
+    @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS) + ["all"]), default="all", show_default=True)
+    @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+    @click.option("--alpha", type=click.FloatRange(1e-9, 0.5), default=1e-3, show_default=True,
+                  help="False-alarm rate of each validation (Bonferroni over steps).")
+    @click.option("--set-type", default=None, help="Override the scenario's set type (e.g. gaussian).")
+    @click.option("--linearization", type=click.Choice(["gaussian", "zonotope", "off"]), default=None,
+                  help="Override the scenario's linearization-error model.")
+    @click.option("--sweep", is_flag=True, help="All 27 (Q, R, b) factor scenarios of the paper.")
+    @click.option("--json", "as_json", is_flag=True)
+    def validate_cmd(scenario_path, rollouts, bias_model, seed, alpha, set_type, linearization, sweep, as_json):
+        """Monte Carlo coverage of the m-level state and position sets; exits 1 when significantly below p."""
+        from .registry import Session
+        from .scenario import load_scenario
+
+        base = load_scenario(scenario_path)
+        if set_type is not None:
+            base = _with_plugin(base, "set_type", set_type)
+        models = list(BIAS_MODELS) if bias_model == "all" else [bias_model]
+        factors = list(itertools.product(FACTORS, repeat=3)) if sweep else [(1, 1, 1)]
+        session = Session()
+        results = []
+        for (q, r, b) in factors:
+            sc = base.scaled_uncertainty(q, r, b) if sweep else base
+            stack = sc.build(session, ANALYSIS_KINDS)
+            for model in models:
+                res = validate_scenario(stack, rollouts, model, seed, alpha, linearization or sc.linearization)
+                res.update({"q": q, "r": r, "b": b})
+                results.append(res)
+                if not as_json:
+                    mark = "ok  " if res["passed"] else "FAIL"
+                    click.echo(f"{mark} q={q} r={r} b={b} bias={model:<8} min_coverage={res['min_coverage']:.4f} "
+                               f"nominal={res['nominal']:.4f} lower_bound={res['lower_bound']:.4f}")
+        passed = all(r["passed"] for r in results)
+        summary = {
+            "passed": passed,
+            "min_coverage": min(r["min_coverage"] for r in results),
+            "nominal": results[0]["nominal"],
+            "lower_bound": min(r["lower_bound"] for r in results),
+            "rollouts": rollouts,
+            "alpha": alpha,
+            "set_type": base.plugin("set_type"),
+            "runs": results if (sweep or len(models) > 1) else None,
+        }
+        if len(results) == 1:
+            summary.update(results[0])
+        if as_json:
+            emit_json(summary)
+        else:
+            click.echo(f"{'passed' if passed else 'FAILED'}: {sum(r['passed'] for r in results)}/{len(results)} validations")
+        if not passed:
+            raise click.exceptions.Exit(1)
+
+    @bench.command("reach")
+    @click.option("--repeats", type=click.IntRange(min=1), default=7, show_default=True)
+    @click.option("--batch", type=click.IntRange(min=1), default=1000, show_default=True)
+    @click.option("--json", "as_json", is_flag=True)
+    def bench_reach_cmd(repeats, batch, as_json):
+        """Reach timing: single candidate, batched, and the paper's Table I (recursive vs non-recursive)."""
+        data = bench_reach(repeats, batch)
+        if as_json:
+            emit_json(data)
+        else:
+            click.echo(f"single: {data['single_ms']:.3f} ms; batched: {data['batched_us_per_candidate']:.2f} us/candidate")
+            for row in data["table1"]:
+                click.echo(f"segment {row['segment']:>2}: recursive {row['recursive_ms']:8.3f} ms, "
+                           f"non-recursive {row['nonrecursive_ms']:9.2f} ms")
