@@ -22,8 +22,14 @@ def _remainder(
     c: np.ndarray, G: np.ndarray, S: np.ndarray, k: int, reference: Reference, mats: LoopMatrices,
     dynamics: Dynamics, m: float, n: int,
 ) -> tuple[np.ndarray, np.ndarray]:
-    rad = np.abs(c) + np.sum(np.abs(G), axis=-1) + m * np.sqrt(np.clip(np.diagonal(S, axis1=-2, axis2=-1), 0, None))
-    e_rad, ehat_rad = rad[..., :n], rad[..., :n] + rad[..., n:]  # ζ = [e; ε], ê = e + ε
+    def hull(cc: np.ndarray, GG: np.ndarray, var: np.ndarray) -> np.ndarray:
+        return np.abs(cc) + np.sum(np.abs(GG), axis=-1) + m * np.sqrt(np.clip(var, 0, None))
+
+    diag = np.diagonal(S, axis1=-2, axis2=-1)
+    e_rad = hull(c[..., :n], G[..., :n, :], diag[..., :n])
+    # ζ = [e; ε] and ê = e + ε: the interval hull of ê itself, as reach.reach computes it.
+    cross = np.diagonal(S[..., :n, n:], axis1=-2, axis2=-1)
+    ehat_rad = hull(c[..., :n] + c[..., n:], G[..., :n, :] + G[..., n:, :], diag[..., :n] + diag[..., n:] + 2 * cross)
     K = mats.K[..., k, :, :]
     du = (np.abs(K) @ ehat_rad[..., None])[..., 0]
     xk, uk = reference.x[..., k, :], reference.u[..., k, :]

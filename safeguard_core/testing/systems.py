@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..checks import as_array, as_covariance, as_nonnegative
+from ..hookspecs import hookimpl
 from ..interfaces import Controller, Dynamics, Reference, Sensor
 
 
@@ -119,3 +120,20 @@ def random_closed_loop(rng: np.random.Generator, n: int = 3, n_u: int = 2, nonli
     C = np.eye(n)[:n_z]
     return {"A": A, "B": B, "Q": np.diag(q), "C": C, "R": np.diag(r), "bias_bound": b, "K": K,
             "P0": np.diag(rng.uniform(1e-5, 1e-3, size=n)), "nonlinearity": nonlinearity}
+
+
+class TestSystemsPlugin:
+    """Registers the test systems as components ``linear`` (dynamics, sensor) and ``constant-gain``
+    (controller): ``Session(plugins=[TestSystemsPlugin()])`` makes them available to scenarios."""
+
+    @hookimpl
+    def safeguard_register_dynamics(self, register):
+        register("linear", LinearDynamics)
+
+    @hookimpl
+    def safeguard_register_sensors(self, register):
+        register("linear", LinearSensor)
+
+    @hookimpl
+    def safeguard_register_controllers(self, register):
+        register("constant-gain", ConstantGain)

@@ -1,0 +1,177 @@
+"""Recursive reachability (Eqn 13): agreement with the non-recursive baseline, segment chaining, bounded
+generators, and Monte Carlo soundness on random linear / mildly nonlinear systems and on the rover.
+
+Statistical tests: each coverage validation rejects with probability at most alpha = 1e-3 when the sets
+are sound (one-sided binomial, Bonferroni over steps). All draws use fixed seeds (hypothesis profile "ci"
+is derandomized), so the suite is deterministic; a failure means the property failed on that drawn case.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from safeguard_core import InputError, Session, load_scenario
+from safeguard_core.cmd_reach import ANALYSIS_KINDS, validate_scenario
+from safeguard_core.interfaces import Reference
+from safeguard_core.reach import initial_start, reach
+from safeguard_core.reach_nonrecursive import reach_nonrecursive
+from safeguard_core.references import make_references
+from safeguard_core.testing.soundness import (
+    BIAS_MODELS, check_reach_soundness, linear_stack, reach_coverage, stacks_parts,
+)
+from safeguard_core.testing.systems import random_closed_loop
+
+M = 3.0
+
+
+@pytest.fixture(scope="module")
+def rover():
+    return load_scenario().build(Session(), ANALYSIS_KINDS)
+
+
+def rover_parts(stack):
+    return (stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type)
+
+
+def linear_reference(stack, seed: int = 0) -> Reference:
+    dyn = stack["dynamics"]
+    rng = np.random.default_rng(seed)
+    return make_references(dyn, rng.normal(size=dyn.n_x), rng.uniform(-0.5, 0.5, size=dyn.n_u))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_recursive_equals_nonrecursive_on_linear_system(seed):
+    stack = linear_stack(random_closed_loop(np.random.default_rng(seed)))
+    ref = linear_reference(stack, seed)
+    P0 = stack["estimator"].P0
+    a = reach(ref, *stacks_parts(stack), M, P0=P0, keep=("state", "joint"), order=1e9, linearization="off")
+    b = reach_nonrecursive(ref, *stacks_parts(stack), M, P0=P0, linearization="off")
+    np.testing.assert_allclose(a.joint.covariance, b.joint.covariance, atol=1e-12)
+    dirs = np.random.default_rng(seed).normal(size=(20, 2 * stack["dynamics"].n_x))
+    for d in dirs:
+        np.testing.assert_allclose(a.joint.support(d, M), b.joint.support(d, M), atol=1e-10, rtol=1e-10)
+        np.testing.assert_allclose(a.position.support(d[:2], M), b.position.support(d[:2], M), atol=1e-10)
+
+
+def test_recursive_equals_nonrecursive_on_rover_with_linearization(rover):
+    ref = make_references(rover.dynamics, np.array([-5.0, 0, 0, 0]), np.array([0.2, 0.5]))
+    for lin in ("gaussian", "zonotope"):
+        a = reach(ref, *rover_parts(rover), M, P0=rover.estimator.P0, keep=("joint",), order=1e9, linearization=lin)
+        b = reach_nonrecursive(ref, *rover_parts(rover), M, P0=rover.estimator.P0, linearization=lin)
+        for d in np.random.default_rng(1).normal(size=(10, 8)):
+            np.testing.assert_allclose(a.joint.support(d, M), b.joint.support(d, M), atol=1e-10)
+
+
+def test_chained_segments_equal_one_run(rover):
+    """A segment starts from the stored set at the previous segment's end (not its tail's end)."""
+    dyn = rover.dynamics
+    first = make_references(dyn, np.array([-6.0, 0.0, 0.0, 0.0]), np.array([0.3, 0.4]))
+    second = make_references(dyn, first.x[first.segment_end], np.array([-0.2, 0.5]))
+    seg = first.segment_end
+    run = Reference(np.concatenate([first.x[:seg], second.x]), np.concatenate([first.u[:seg], second.u]), first.dt, seg)
+    parts, P0 = rover_parts(rover), rover.estimator.P0
+    r1 = reach(first, *parts, M, P0=P0)
+    np.testing.assert_allclose(r1.end.P, r1.P[seg])
+    r2 = reach(second, *parts, M, start=r1.end)
+    whole = reach(run, *parts, M, P0=P0)
+    np.testing.assert_allclose(r2.P, whole.P[seg:], atol=1e-14)
+    for d in np.random.default_rng(0).normal(size=(8, 2)):
+        np.testing.assert_allclose(r2.position.support(d, M), whole.position.support(d, M)[seg:], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(r1.position.support(d, M)[: seg + 1], whole.position.support(d, M)[: seg + 1], rtol=1e-9)
+
+
+def test_twenty_segments_stay_bounded_and_close_to_unreduced(rover):
+    """Regression for the wrapping effect: reduced sets enclose the unreduced ones and stay within 1.6x."""
+    dyn, parts, P0 = rover.dynamics, rover_parts(rover), rover.estimator.P0
+    rng = np.random.default_rng(0)
+    start = initial_start(rover.set_type, P0, M, dyn.n_x)
+    exact = initial_start(rover.set_type, P0, M, dyn.n_x)
+    order = rover.set_type.order
+    x = np.array([-6.0, 0.0, 0.0, 0.0])
+    for s in range(20):
+        ref = make_references(dyn, x, np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.5)]))
+        r = reach(ref, *parts, M, start=start)
+        e = reach(ref, *parts, M, start=exact, order=1e9)
+        start, exact, x = r.end, e.end, ref.x[ref.segment_end]
+        assert start.joint.n_generators <= order * 2 * dyn.n_x
+    for d in np.random.default_rng(1).normal(size=(16, 8)):
+        hi, lo = start.joint.support(d, M), exact.joint.support(d, M)
+        assert hi >= lo - 1e-12
+        assert hi <= 1.6 * lo
+
+
+def test_reach_rejects_bad_input(rover):
+    ref = make_references(rover.dynamics, np.array([-5.0, 0, 0, 0]), np.array([0.2, 0.5]))
+    bad = Reference(ref.x.copy(), ref.u.copy(), ref.dt, ref.segment_end)
+    bad.x[3, 0] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        reach(bad, *rover_parts(rover), M, P0=rover.estimator.P0)
+    with pytest.raises(InputError, match="linearization"):
+        reach(ref, *rover_parts(rover), M, P0=rover.estimator.P0, linearization="taylor")
+    with pytest.raises(InputError, match="start set or an initial covariance"):
+        reach(ref, *rover_parts(rover), M)
+
+
+def test_batched_equals_one_by_one(rover):
+    dyn = rover.dynamics
+    params = np.random.default_rng(3).uniform(-0.5, 0.5, size=(6, 2))
+    refs = make_references(dyn, np.broadcast_to(np.array([-6.0, 0.5, 0.1, 0.0]), (6, 4)), params)
+    batch = reach(refs, *rover_parts(rover), M, P0=rover.estimator.P0)
+    d = np.array([0.6, -0.8])
+    for i in range(6):
+        one = reach(refs[i], *rover_parts(rover), M, P0=rover.estimator.P0)
+        np.testing.assert_allclose(batch.position.support(d, M)[i], one.position.support(d, M), rtol=1e-10)
+
+
+@settings(max_examples=6)
+@given(seed=st.integers(0, 2**31 - 1), nonlinear=st.booleans())
+def test_reach_sound_on_random_systems(seed, nonlinear):
+    """Random (mildly nonlinear) closed loops, random gains, noise and bias bounds, every bias model:
+    per-step coverage >= p. False-alarm rate <= 4e-3 per example (alpha 1e-3 per bias model)."""
+    rng = np.random.default_rng(seed)
+    params = random_closed_loop(rng, nonlinearity=0.05 if nonlinear else 0.0, bias_scale=0.1)
+    stack = linear_stack(params)
+    ref = linear_reference(stack, seed)
+    check_reach_soundness(ref, *stacks_parts(stack), M, stack["estimator"].P0, n_rollouts=1500, seed=seed,
+                          linearization="gaussian" if nonlinear else "off")
+
+
+FACTORS = [(q, r, b) for q in (1, 2, 3) for r in (1, 2, 3) for b in (1, 2, 3)]
+
+
+@pytest.mark.parametrize("q,r,b", FACTORS)
+def test_rover_sound_in_all_27_scenarios(q, r, b):
+    """The rover in every (Q, R, b̄) factor scenario of the paper, every bias model (1000 rollouts each in
+    CI; `safeguard validate --sweep` runs the full size). False-alarm rate <= 4e-3 per scenario."""
+    stack = load_scenario().scaled_uncertainty(q, r, b).build(Session(), ANALYSIS_KINDS)
+    for i, model in enumerate(BIAS_MODELS):
+        res = validate_scenario(stack, 1000, model, seed=100 * q + 10 * r + b + i, alpha=1e-3,
+                                linearization=stack.scenario.linearization)
+        assert res["passed"], (model, res["min_coverage"], res["worst"])
+
+
+def test_gaussian_set_type_is_caught_under_worst_case_bias():
+    """The `gaussian` type turns the bias into a Gaussian of equal variance: unsound against a constant
+    worst-case bias. Validation must reject it (it does by a wide margin: coverage ~0.8 at b x 3)."""
+    base = load_scenario().scaled_uncertainty(1, 1, 3)
+    from dataclasses import replace
+
+    comps = dict(base.components)
+    comps["set_type"] = {"plugin": "gaussian"}
+    stack = replace(base, components=comps).build(Session(), ANALYSIS_KINDS)
+    res = validate_scenario(stack, 2000, "corners", seed=0, alpha=1e-3, linearization="gaussian")
+    assert not res["passed"]
+    assert res["min_coverage"] < 0.95
+    # the same scenario with the sound probabilistic zonotope passes
+    sound = base.build(Session(), ANALYSIS_KINDS)
+    assert validate_scenario(sound, 2000, "corners", seed=0, alpha=1e-3, linearization="gaussian")["passed"]
+
+
+def test_coverage_test_can_fail():
+    """The binomial test rejects a coverage clearly below p (and accepts p itself)."""
+    from safeguard_core.validate import coverage_test
+
+    p = 0.9973
+    assert not coverage_test(np.array([990, 1000]), 1000, p, 1e-3)[3]
+    assert coverage_test(np.array([997, 998]), 1000, p, 1e-3)[3]
