@@ -26,7 +26,7 @@ STAMP = VENV / ".safeguard-installed"
 TORCH = os.environ.get("SAFEGUARD_TORCH", "torch==2.13.0")
 
 # The main job: the most complete pipeline that exists (see README).
-DEMO = ["safeguard", "simulate", "--out", "results/demo"]
+DEMO = ["safeguard", "run", "--out", "results/demo"]
 TEST = ["pytest", "-n", "2", "-q"]
 
 

@@ -18,6 +18,7 @@ from .errors import SafeguardError
 COMMAND_MODULES: list[str] = [
     "safeguard_core.cmd_simulate",
     "safeguard_core.cmd_reach",
+    "safeguard_core.cmd_run",
     "safeguard_core.cmd_planner",
     "safeguard_core.bench_sets",
 ]

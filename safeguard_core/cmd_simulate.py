@@ -53,45 +53,12 @@ def _check_bias(bias: str | None, default: str) -> str:
 
 def plot_rollouts(path: Path, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200) -> None:
     """Write a PNG of the world (bounds, obstacles, goal), the reference and up to ``max_lines`` rollouts."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Circle, Polygon as PolygonPatch, Rectangle
+    from .plotting import draw_reference, draw_rollouts, draw_world, new_figure
 
-    from .obstacles import Box, Disk, Polygon
-
-    fig = Figure(figsize=(8, 5.5), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    i, j = dims[0], dims[1]
-    world = scenario.world
-
-    def draw(obs: Any, **style: Any) -> None:
-        obs = obs.at(0)
-        if isinstance(obs, Box):
-            lo = obs.center - obs.half_sizes
-            ax.add_patch(Rectangle((lo[0], lo[1]), 2 * obs.half_sizes[0], 2 * obs.half_sizes[1], **style))
-        elif isinstance(obs, Polygon):
-            ax.add_patch(PolygonPatch(obs.vertices[:, :2], closed=True, **style))
-        elif isinstance(obs, Disk):
-            ax.add_patch(Circle(tuple(obs.center[:2]), obs.radius, **style))
-
-    for obs in world.obstacles:
-        draw(obs, facecolor="0.35", edgecolor="k", alpha=0.8)
-    draw(world.goal, facecolor="tab:green", edgecolor="darkgreen", alpha=0.3)
-    x = result.x
-    show = np.arange(min(max_lines, x.shape[0]))
-    for r in show:
-        color = "tab:red" if result.collided[r] else "tab:blue"
-        ax.plot(x[r, :, i], x[r, :, j], color=color, lw=0.5, alpha=0.35)
-    ref = result.reference
-    ax.plot(ref.x[:, i], ref.x[:, j], "k-", lw=1.6, label="reference")
-    ax.plot(ref.x[ref.segment_end, i], ref.x[ref.segment_end, j], "ko", ms=4, label="segment end")
-    b = world.bounds
-    ax.set_xlim(b[0, 0], b[0, 1])
-    ax.set_ylim(b[1, 0], b[1, 1])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    fig, (ax,) = new_figure()
+    draw_world(ax, scenario.world)
+    draw_rollouts(ax, result, (dims[0], dims[1]), max_lines)
+    draw_reference(ax, result.reference, (dims[0], dims[1]))
     ax.set_title(f"{scenario.name}: {result.n_rollouts} rollouts, bias {result.bias_model}, "
                  f"{int(result.collided.sum())} collided")
     ax.legend(loc="upper right", fontsize=8)

@@ -107,12 +107,13 @@ class Safeguard:
     """Algorithm 1 over a built scenario ``stack`` (dynamics, sensor, estimator, controller, set_type,
     collision_checker, planner)."""
 
-    def __init__(self, stack: Any, config: SafeguardConfig | None = None, *, obstacles: Sequence[Any] | None = None,
+    def __init__(self, stack: Any, config: SafeguardConfig | None = None, *, world: Any = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.stack = stack
         self.scenario = stack.scenario
         self.config = config or SafeguardConfig()
-        self.obstacles = tuple(self.scenario.world.obstacles if obstacles is None else obstacles)
+        self.world = self.scenario.world if world is None else world
+        self.obstacles = tuple(self.world.obstacles)
         self.clock = clock
         self.linearization = self.config.linearization or self.scenario.linearization
         P0 = np.asarray(stack.estimator.P0 if hasattr(stack.estimator, "P0") else self.scenario.params("estimator")["P0"])
@@ -125,7 +126,7 @@ class Safeguard:
         res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
                     start=start, linearization=self.linearization)
         return is_reach_safe(res, s.collision_checker, self.obstacles, self.scenario.m,
-                             footprint=self.scenario.world.footprint, time_offset=time_offset)
+                             footprint=self.world.footprint, time_offset=time_offset)
 
     def _end_of(self, ref: Reference, start: ReachStart) -> ReachStart:
         s = self.stack
@@ -182,7 +183,7 @@ class Safeguard:
         """Plan segment by segment from ``x0`` (default: the world's start) until goal or fail-safe."""
         s, sc = self.stack, self.scenario
         dyn = s.dynamics
-        x_ref = np.asarray(sc.world.start if x0 is None else x0, dtype=float)
+        x_ref = np.asarray(self.world.start if x0 is None else x0, dtype=float)
         start = initial_start(s.set_type, self.P0, sc.m, dyn.n_x)
         xs: list[np.ndarray] = [x_ref[None, :]]
         us: list[np.ndarray] = []
@@ -212,7 +213,7 @@ class Safeguard:
             start = self._end_of(ref, start)
             steps += seg
             x_ref = ref.x[seg]
-            if at_goal(sc.world.goal, x_ref[pos_dims]):
+            if at_goal(self.world.goal, x_ref[pos_dims]):
                 outcome = "goal"
                 break
         # Execute the last verified tail: braking after the goal / last segment, or the previous fail-safe.
@@ -222,17 +223,18 @@ class Safeguard:
         return Plan(reference, records, outcome, sum(r.fault is not None for r in records))
 
 
-def plan_direct(stack: Any, x0: np.ndarray | None = None) -> Plan:
+def plan_direct(stack: Any, world: Any = None) -> Plan:
     """The planner alone: the mode of every segment, planned from the reference state, until the goal or
     ``max_segments``; then brake. No safety check (the baseline of Fig. 4)."""
     sc, dyn, planner = stack.scenario, stack.dynamics, stack.planner
-    x_ref = np.asarray(sc.world.start if x0 is None else x0, dtype=float)
+    world = sc.world if world is None else world
+    x_ref = np.asarray(world.start, dtype=float)
     xs, us, records = [x_ref[None, :]], [], []
     steps, outcome = 0, "max-segments"
     tail_x, tail_u = x_ref[None, :], np.zeros((0, dyn.n_u))
     for n in range(sc.max_segments):
         t0 = time.perf_counter()
-        mode = np.asarray(planner.propose(planner.observe(x_ref, sc.world.obstacles)).mode(), dtype=float)
+        mode = np.asarray(planner.propose(planner.observe(x_ref, world.obstacles)).mode(), dtype=float)
         ref = make_references(dyn, x_ref, mode)
         records.append(SegmentRecord(n, "mode", mode.tolist(), 0, time.perf_counter() - t0))
         seg = ref.segment_end
@@ -241,7 +243,7 @@ def plan_direct(stack: Any, x0: np.ndarray | None = None) -> Plan:
         tail_x, tail_u = ref.x[seg:], ref.u[seg:]
         steps += seg
         x_ref = ref.x[seg]
-        if at_goal(sc.world.goal, x_ref[list(dyn.position_dims)]):
+        if at_goal(world.goal, x_ref[list(dyn.position_dims)]):
             outcome = "goal"
             break
     xs.append(tail_x)

@@ -1,0 +1,80 @@
+"""One environment of the paper's experiment: plan with the planner alone and safeguarded, then simulate
+Monte Carlo rollouts tracking each planned reference to its end (goal + braking, or the fail-safe).
+
+A rollout is *safe* when its true position never enters an obstacle (point robot unless the world has a
+footprint); it *reaches the goal* when it is safe and its true position enters the goal box.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from ..interfaces import Reference
+from ..safeguard import Plan, Safeguard, SafeguardConfig, plan_direct
+from ..scenario import World
+from ..simulate import simulate
+
+PLANNERS = ("direct", "safeguarded")
+
+
+@dataclass
+class EpisodeResult:
+    """Plans, rollouts and metrics of both planners in one world."""
+
+    world: World
+    plans: dict[str, Plan]
+    rollouts: dict[str, Any]
+    metrics: dict[str, dict[str, Any]]
+
+
+def world_from_environments(envs: Any, i: int, base: World) -> World:
+    """Environment ``i`` of ``experiments.env.Environments`` as a ``World`` (bounds/footprint from ``base``)."""
+    return replace(base, start=np.asarray(envs.start[i], dtype=float), obstacles=envs.boxes(i), goal=envs.goal_box())
+
+
+def path_length(reference: Reference, position_dims: list[int]) -> float:
+    p = reference.x[:, position_dims]
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=-1)))
+
+
+def rollout_metrics(rollouts: Any, world: World, position_dims: list[int]) -> dict[str, float]:
+    """Safe and goal fractions of a batch of rollouts."""
+    pos = rollouts.x[..., position_dims]  # (n, T+1, d)
+    in_goal = np.all(np.abs(pos - world.goal.center) <= world.goal.half_sizes, axis=-1)
+    safe = ~rollouts.collided
+    return {"safe_fraction": float(np.mean(safe)), "goal_fraction": float(np.mean(safe & np.any(in_goal, axis=-1)))}
+
+
+def run_episode(stack: Any, world: World, rng: np.random.Generator, n_rollouts: int, *,
+                bias_model: str | None = None, config: SafeguardConfig | None = None) -> EpisodeResult:
+    """Plan both ways in ``world`` and simulate ``n_rollouts`` rollouts of each plan (fixed-seed ``rng``)."""
+    sc, dyn = stack.scenario, stack.dynamics
+    pos_dims = list(dyn.position_dims)
+    bias = bias_model or sc.simulation["bias_model"]
+    t0 = time.perf_counter()
+    plans = {"direct": plan_direct(stack, world)}
+    t_direct = time.perf_counter() - t0
+    plans["safeguarded"] = Safeguard(stack, config, world=world).plan(rng)
+    P0 = np.asarray(stack.estimator.P0, dtype=float)
+    rollouts, metrics = {}, {}
+    for name, plan in plans.items():
+        sim = simulate(plan.reference, dyn, stack.sensor, stack.estimator, stack.controller, P0, rng, n_rollouts,
+                       bias, world.obstacles, world.footprint)
+        rollouts[name] = sim
+        summ = plan.summary()
+        n_seg = max(1, len(plan.segments))
+        m = rollout_metrics(sim, world, pos_dims)
+        m.update({
+            "outcome": plan.outcome,
+            "failsafe": plan.failsafe_used,
+            "segments": summ["segments"],
+            "path_length": path_length(plan.reference, pos_dims),
+            "planning_time_per_segment_s": summ["planning_time_per_segment_s"] if name == "safeguarded" else t_direct / n_seg,
+            "candidates_per_segment": summ["candidates_checked"] / n_seg,
+            "faults": summ["faults"],
+        })
+        metrics[name] = m
+    return EpisodeResult(world, plans, rollouts, metrics)
