@@ -201,6 +201,13 @@ class EKF(Estimator):
         """
         dyn, sen = self.dynamics, self.sensor
         P0 = self.P0 if P0 is None else check_covariance("P0", np.asarray(P0, dtype=float))
+        if self._rover:
+            return self._gains_rover(reference, P0)
+        return self.gains_generic(reference, P0)
+
+    def gains_generic(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The plain matrix form of :meth:`gains` for any dynamics/sensor pair."""
+        dyn, sen = self.dynamics, self.sensor
         xr, ur = reference.x, reference.u
         batch, N = reference.batch_shape, reference.n_steps
         A, _ = dyn.jacobians(xr[..., :-1, :], ur)
@@ -221,6 +228,108 @@ class EKF(Estimator):
             P = 0.5 * (P + _mT(P))
             L[..., k, :, :] = Lk
             Ps[..., k + 1, :, :] = P
+        return L, Ps
+
+    def _gains_rover(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed-form :meth:`gains` for ``dubins`` + ``pose`` (same formulas as :meth:`gains_generic`:
+        ``P̄ = A P Aᵀ + Q``, ``L = P̄Cᵀ S⁻¹``, ``P = P̄ − L C P̄`` with ``C = [I₃ 0]``), on the 10 unique entries of
+        ``P``, batched over candidates with a loop over time. One candidate runs on Python floats (a numpy call
+        per scalar operation would cost more than the arithmetic)."""
+        xr, ur = reference.x, reference.u
+        batch, N = reference.batch_shape, reference.n_steps
+        dt, Q, m, sen = self.dynamics.dt, self.Q, self.m, self.sensor
+        th, v = xr[..., :-1, 2], xr[..., :-1, 3]  # (..., N)
+        cs, sn = np.cos(th), np.sin(th)
+        # A = I + E: E[0, 2], E[0, 3], E[1, 2], E[1, 3] (same rounding as Dubins.jacobians).
+        coef = np.stack([-dt * v * sn, dt * cs, dt * v * cs, dt * sn], axis=0)  # (4, ..., N)
+        sd = (sen.bias_bound(xr[..., 1:, :]) + m * sen._sd) / m  # R̂ at x̃_{k+1}: (..., N, 3)
+        rr = np.moveaxis(sd * sd, -1, 0)  # (3, ..., N)
+        P0b = np.broadcast_to(P0, batch + (4, 4))
+        iu = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
+        scalar = not batch
+        if scalar:
+            coef_t = coef.T.tolist()  # N rows of 4 floats
+            rr_t = rr.T.tolist()
+            p = [float(P0b[i, j]) for i, j in iu]
+        else:
+            coef_t = np.ascontiguousarray(np.moveaxis(coef, -1, 0))  # (N, 4, ...)
+            rr_t = np.ascontiguousarray(np.moveaxis(rr, -1, 0))
+            p = [P0b[..., i, j] for i, j in iu]
+        q = [float(Q[i, j]) for i, j in iu]
+        Lout, Pout = [], []
+        for k in range(N):
+            a02, a03, a12, a13 = coef_t[k]
+            r0, r1, r2 = rr_t[k]
+            p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = p
+            # rows 0, 1 of A P (rows 2, 3 are those of P)
+            g00 = p00 + a02 * p02 + a03 * p03
+            g01 = p01 + a02 * p12 + a03 * p13
+            g02 = p02 + a02 * p22 + a03 * p23
+            g03 = p03 + a02 * p23 + a03 * p33
+            g11 = p11 + a12 * p12 + a13 * p13
+            g12 = p12 + a12 * p22 + a13 * p23
+            g13 = p13 + a12 * p23 + a13 * p33
+            # P̄ = (A P) Aᵀ + Q (upper triangle)
+            b00 = g00 + a02 * g02 + a03 * g03 + q[0]
+            b01 = g01 + a12 * g02 + a13 * g03 + q[1]
+            b11 = g11 + a12 * g12 + a13 * g13 + q[4]
+            b02, b03 = g02 + q[2], g03 + q[3]
+            b12, b13 = g12 + q[5], g13 + q[6]
+            b22, b23, b33 = p22 + q[7], p23 + q[8], p33 + q[9]
+            s00, s11, s22 = b00 + r0, b11 + r1, b22 + r2
+            k00 = s11 * s22 - b12 * b12
+            k01 = b02 * b12 - b01 * s22
+            k02 = b01 * b12 - b02 * s11
+            k11 = s00 * s22 - b02 * b02
+            k12 = b01 * b02 - s00 * b12
+            k22 = s00 * s11 - b01 * b01
+            det = s00 * k00 + b01 * k01 + b02 * k02
+            i00, i01, i02 = k00 / det, k01 / det, k02 / det
+            i11, i12, i22 = k11 / det, k12 / det, k22 / det
+            # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄)
+            l00 = b00 * i00 + b01 * i01 + b02 * i02
+            l01 = b00 * i01 + b01 * i11 + b02 * i12
+            l02 = b00 * i02 + b01 * i12 + b02 * i22
+            l10 = b01 * i00 + b11 * i01 + b12 * i02
+            l11 = b01 * i01 + b11 * i11 + b12 * i12
+            l12 = b01 * i02 + b11 * i12 + b12 * i22
+            l20 = b02 * i00 + b12 * i01 + b22 * i02
+            l21 = b02 * i01 + b12 * i11 + b22 * i12
+            l22 = b02 * i02 + b12 * i12 + b22 * i22
+            l30 = b03 * i00 + b13 * i01 + b23 * i02
+            l31 = b03 * i01 + b13 * i11 + b23 * i12
+            l32 = b03 * i02 + b13 * i12 + b23 * i22
+            # P = P̄ − L (P̄Cᵀ)ᵀ
+            p = [
+                b00 - (l00 * b00 + l01 * b01 + l02 * b02),
+                b01 - (l00 * b01 + l01 * b11 + l02 * b12),
+                b02 - (l00 * b02 + l01 * b12 + l02 * b22),
+                b03 - (l00 * b03 + l01 * b13 + l02 * b23),
+                b11 - (l10 * b01 + l11 * b11 + l12 * b12),
+                b12 - (l10 * b02 + l11 * b12 + l12 * b22),
+                b13 - (l10 * b03 + l11 * b13 + l12 * b23),
+                b22 - (l20 * b02 + l21 * b12 + l22 * b22),
+                b23 - (l20 * b03 + l21 * b13 + l22 * b23),
+                b33 - (l30 * b03 + l31 * b13 + l32 * b23),
+            ]
+            Lout.append((l00, l01, l02, l10, l11, l12, l20, l21, l22, l30, l31, l32))
+            Pout.append(p)
+        if scalar:
+            L = np.array(Lout).reshape(N, 4, 3)
+            Pu = np.array(Pout)  # (N, 10)
+            Ps = np.empty((N + 1, 4, 4))
+            Ps[0] = P0b
+            for idx, (i, j) in enumerate(iu):
+                Ps[1:, i, j] = Pu[:, idx]
+                Ps[1:, j, i] = Pu[:, idx]
+            return L, Ps
+        L = np.moveaxis(np.array(Lout), (0, 1), (-2, -1)).reshape(batch + (N, 4, 3))  # (N, 12, ...) -> (..., N, 4, 3)
+        Pu = np.moveaxis(np.array(Pout), (0, 1), (-2, -1))  # (..., N, 10)
+        Ps = np.empty(batch + (N + 1, 4, 4))
+        Ps[..., 0, :, :] = P0b
+        for idx, (i, j) in enumerate(iu):
+            Ps[..., 1:, i, j] = Pu[..., idx]
+            Ps[..., 1:, j, i] = Pu[..., idx]
         return L, Ps
 
 
