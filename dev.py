@@ -64,6 +64,9 @@ def main(argv: list[str]) -> int:
         return 2
     setup()
     env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+    # Small batched matrices never gain from BLAS threads, and idle OpenBLAS threads spinning against the
+    # worker processes of the tests/campaign cost up to 30x on 2 cores (measured on scipy's DARE).
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
     cmd = {"demo": DEMO, "test": TEST, "setup": None}[argv[0]]
     if cmd is None:
         return 0
