@@ -32,6 +32,7 @@ Linearization errors (``linearization=``):
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -87,19 +88,66 @@ def initial_start(set_type: SetType, P0: np.ndarray, m: float, n_x: int) -> Reac
     return ReachStart(set_type.wrap(np.zeros(P0.shape[:-2] + (2 * n_x,)), None, cov, m=m), P0)
 
 
-@dataclass(frozen=True)
 class LoopMatrices:
-    """Set-independent matrices of Eqn (13) in ζ coordinates for every step, computed once per batch."""
+    """Set-independent matrices of Eqn (13) in ζ coordinates for every step, computed once per batch.
+
+    ``Phi``, ``noise_cov``, ``bias_gens``, ``K``, ``A_cl`` and ``P`` are computed by :func:`loop_matrices`; the
+    noise maps ``M_f``, ``M_fbar``, ``M_v`` (and ``M_lin = [M_f, M_fbar]``, ``abs_K``) are derived from
+    ``J = I − LC`` and ``L`` on first access (the recursive loop needs only ``M_lin``).
+    """
 
     Phi: np.ndarray  # (..., N, 2n, 2n): [[A − BK, −BK], [0, (I − LC) A]]
     noise_cov: np.ndarray  # (..., N, 2n, 2n): T (M_w Q M_wᵀ + M_v R M_vᵀ) Tᵀ
     bias_gens: np.ndarray  # (..., N, 2n, g_b): [0; L] diag(b̄_{k+1}) (all-zero columns dropped)
-    M_f: np.ndarray  # (..., N, 2n, n): T [I; LC] = [I; LC − I]   (motion noise and l^f)
-    M_fbar: np.ndarray  # (..., N, 2n, n): T [0; I − LC] = [0; I − LC]
-    M_v: np.ndarray  # (..., N, 2n, n_z): T [0; L] = [0; L]
     K: np.ndarray  # (..., N, n_u, n)
     A_cl: np.ndarray  # (..., N, n, n): A − BK
     P: np.ndarray  # (..., N+1, n, n)
+    J: np.ndarray  # (..., N, n, n): I − LC
+    L: np.ndarray  # (..., N, n, n_z)
+
+    def __init__(self, Phi, noise_cov, bias_gens, K, A_cl, P, J, L) -> None:
+        self.Phi, self.noise_cov, self.bias_gens = Phi, noise_cov, bias_gens
+        self.K, self.A_cl, self.P, self.J, self.L = K, A_cl, P, J, L
+
+    @functools.cached_property
+    def M_f(self) -> np.ndarray:
+        """``(..., N, 2n, n)``: T [I; LC] = [I; LC − I]   (motion noise and l^f)."""
+        n = self.J.shape[-1]
+        out = np.empty(self.J.shape[:-2] + (2 * n, n))
+        out[..., :n, :] = np.eye(n)
+        np.negative(self.J, out=out[..., n:, :])
+        return out
+
+    @functools.cached_property
+    def M_fbar(self) -> np.ndarray:
+        """``(..., N, 2n, n)``: T [0; I − LC] = [0; I − LC]."""
+        n = self.J.shape[-1]
+        out = np.zeros(self.J.shape[:-2] + (2 * n, n))
+        out[..., n:, :] = self.J
+        return out
+
+    @functools.cached_property
+    def M_v(self) -> np.ndarray:
+        """``(..., N, 2n, n_z)``: T [0; L] = [0; L]."""
+        n = self.J.shape[-1]
+        out = np.zeros(self.L.shape[:-2] + (2 * n, self.L.shape[-1]))
+        out[..., n:, :] = self.L
+        return out
+
+    @functools.cached_property
+    def M_lin(self) -> np.ndarray:
+        """``(..., N, 2n, 2n)``: ``[M_f, M_fbar] = [[I, 0], [−J, J]]`` (maps of ``[l^f; l^f̄]``)."""
+        n = self.J.shape[-1]
+        out = np.empty(self.J.shape[:-2] + (2 * n, 2 * n))
+        out[..., :n, :n] = np.eye(n)
+        out[..., :n, n:] = 0.0
+        np.negative(self.J, out=out[..., n:, :n])
+        out[..., n:, n:] = self.J
+        return out
+
+    @functools.cached_property
+    def abs_K(self) -> np.ndarray:
+        return np.abs(self.K)
 
 
 def loop_matrices(
@@ -113,32 +161,37 @@ def loop_matrices(
     C = sensor.jacobian(x[..., 1:, :])
     K = controller.gains(reference)
     L, P = estimator.gains(reference, P0)
+    shape = np.broadcast_shapes(A.shape[:-2], B.shape[:-2], K.shape[:-2], L.shape[:-2], C.shape[:-2])
     BK = B @ K
     LC = L @ C
-    A_cl = A - BK
-    shape = A.shape[:-2]
-    eye = np.eye(n)
-    I_LC = eye - LC
-    Phi = np.zeros(shape + (2 * n, 2 * n))
-    Phi[..., :n, :n] = A_cl
-    Phi[..., :n, n:] = -BK
-    Phi[..., n:, n:] = I_LC @ A
-    M_f = np.concatenate([np.broadcast_to(eye, shape + (n, n)), -I_LC], axis=-2)
-    M_v = np.concatenate([np.zeros(L.shape), L], axis=-2)
-    M_fbar = np.concatenate([np.zeros(shape + (n, n)), I_LC], axis=-2)
+    d = 2 * n
+    Phi = np.empty(shape + (d, d))
+    np.subtract(A, BK, out=Phi[..., :n, :n])
+    np.negative(BK, out=Phi[..., :n, n:])
+    Phi[..., n:, :n] = 0.0
+    J = np.eye(n) - LC  # I − LC
+    Phi[..., n:, n:] = J @ A
+    A_cl = Phi[..., :n, :n]
     Q = np.asarray(dynamics.Q, dtype=float)
     R = np.asarray(sensor.R, dtype=float)
     # M_f Q M_fᵀ + M_v R M_vᵀ by blocks: [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + L R Lᵀ]].
-    IQ = I_LC @ Q
-    noise_cov = np.empty(shape + (2 * n, 2 * n))
+    # Products with the constant Q and R as one 2-D GEMM over all stacked rows.
+    J = np.broadcast_to(J, shape + (n, n))
+    JQ = (J.reshape(-1, n) @ Q).reshape(J.shape)
+    Lb = np.ascontiguousarray(np.broadcast_to(L, shape + L.shape[-2:]))
+    LR = (Lb.reshape(-1, Lb.shape[-1]) @ R).reshape(Lb.shape)
+    noise_cov = np.empty(shape + (d, d))
     noise_cov[..., :n, :n] = Q
-    noise_cov[..., n:, :n] = -IQ
-    noise_cov[..., :n, n:] = -np.swapaxes(IQ, -1, -2)
-    noise_cov[..., n:, n:] = IQ @ np.swapaxes(I_LC, -1, -2) + L @ R @ np.swapaxes(L, -1, -2)
+    np.negative(JQ, out=noise_cov[..., n:, :n])
+    noise_cov[..., :n, n:] = np.swapaxes(noise_cov[..., n:, :n], -1, -2)
+    JT = np.swapaxes(J, -1, -2)
+    np.matmul(JQ, JT, out=noise_cov[..., n:, n:])
+    noise_cov[..., n:, n:] += LR @ np.swapaxes(Lb, -1, -2)
     b = sensor.bias_bound(x[..., 1:, :])  # (..., N, n_z)
     active = np.any(b != 0, axis=tuple(range(b.ndim - 1)))
-    bias_gens = M_v[..., :, active] * b[..., None, active]
-    return LoopMatrices(Phi, noise_cov, bias_gens, M_f, M_fbar, M_v, K, A_cl, P)
+    bias_gens = np.zeros(shape + (d, int(np.count_nonzero(active))))
+    bias_gens[..., n:, :] = Lb[..., :, active] * b[..., None, active]
+    return LoopMatrices(Phi, noise_cov, bias_gens, K, A_cl, P, J, Lb)
 
 
 def _remainder_terms(
@@ -146,13 +199,11 @@ def _remainder_terms(
     m: float, n: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Linearization-error maps and bounds at step ``k``: ``(M (..., 2n, q), bound (..., q))``, so that the
-    error set is ``M · {δ : |δ| <= bound}``."""
+    error set is ``M · {δ : |δ| <= bound}`` (the general path, with sensor remainders)."""
     lo, hi = S.box(m)  # in ζ = [e; ε]
     rad = np.maximum(np.abs(lo), np.abs(hi))
     e_rad = rad[..., :n]
-    # ê = e + ε: its own interval hull (much tighter than |e| + |ε|, the two are strongly anti-correlated).
-    lo_h, hi_h = S.linear_map(np.hstack([np.eye(n), np.eye(n)])).box(m)
-    ehat_rad = np.maximum(np.abs(lo_h), np.abs(hi_h))
+    ehat_rad = _sum_hull_radius(S, m, n)
     K = mats.K[..., k, :, :]
     du_rad = np.abs(K) @ ehat_rad[..., None]
     du_rad = du_rad[..., 0]
@@ -175,6 +226,57 @@ def _remainder_terms(
     M = np.concatenate(maps, axis=-1)
     bound = np.concatenate([np.broadcast_to(b, np.broadcast_shapes(b.shape, bounds[0].shape)) for b in bounds], axis=-1)
     return M, bound
+
+
+def _sum_hull_radius(S: ProbabilisticSet, m: float, n: int) -> np.ndarray:
+    """Radius ``(..., n)`` of the interval hull of ``ê = e + ε`` (generic: map the set, take its box)."""
+    lo_h, hi_h = S.linear_map(np.hstack([np.eye(n), np.eye(n)])).box(m)
+    return np.maximum(np.abs(lo_h), np.abs(hi_h))
+
+
+def _hull_radii(S: ProbabilisticSet, m: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rad (..., 2n), rad_ê (..., n))``: radii about 0 of the interval hulls of ζ and of ``ê = e + ε``.
+
+    Uses the set's optional fast ``hull_radii(m, n)`` when present (same numbers)."""
+    fast = getattr(S, "hull_radii", None)
+    if fast is not None:
+        return fast(m, n)
+    lo, hi = S.box(m)
+    return np.maximum(np.abs(lo), np.abs(hi)), _sum_hull_radius(S, m, n)
+
+
+class _Recorder:
+    """Collects the per-step projections of the loop's sets. Generic: a list and ``stack``; sets with the
+    optional ``project_into`` / ``like`` methods write into arrays preallocated for all steps instead."""
+
+    def __init__(self, S: ProbabilisticSet, dims: list[int], steps: int, g_cap: int) -> None:
+        self.dims = dims
+        self.fast = hasattr(S, "project_into") and hasattr(S, "like")
+        if self.fast:
+            batch = S.center.shape[:-1]
+            p = len(dims)
+            self.c = np.empty(batch + (steps, p))
+            self.G = np.zeros(batch + (steps, p, g_cap))
+            self.S = np.empty(batch + (steps, p, p))
+            self.g_used = 0
+            self.k = 0
+            self.proto = S
+        else:
+            self.sets: list[ProbabilisticSet] = []
+
+    def add(self, S: ProbabilisticSet) -> None:
+        if self.fast:
+            g = S.project_into(self.dims, self.c, self.G, self.S, self.k)
+            self.g_used = max(self.g_used, g)
+            self.k += 1
+        else:
+            self.sets.append(S.project(self.dims))
+
+    def result(self) -> ProbabilisticSet:
+        if self.fast:
+            G = self.G if self.g_used == self.G.shape[-1] else np.ascontiguousarray(self.G[..., : self.g_used])
+            return self.proto.like(self.c, G, self.S)
+        return type(self.sets[0]).stack(self.sets)
 
 
 def reach(
@@ -224,41 +326,69 @@ def reach(
     S = start.joint
     if S.center.shape[:-1] != batch:
         S = S.translate(np.zeros(batch + (2 * n,)))
-    positions = [S.project(pos_dims)]
-    states = [S.project(state_dims)] if "state" in keep else None
+    # Generators added per step (bias, and the linearization bounds as generators) bound the recorded count.
+    q = mats.bias_gens.shape[-1] + (2 * n if linearization == "zonotope" else 0)
+    g0 = S.n_generators
+    g_cap = max(g0, int(min(g0 + N * q, limit)))
+    positions = _Recorder(S, pos_dims, N + 1, g_cap)
+    positions.add(S)
+    states = _Recorder(S, state_dims, N + 1, g_cap) if "state" in keep else None
+    if states is not None:
+        states.add(S)
     joints = [S] if "joint" in keep else None
     end = S.copy() if reference.segment_end == 0 else None
+    # Linear sensors (the base class's zero remainder) need no sensor-remainder terms: the fused path below.
+    general = linearization != "off" and type(sensor).remainder_bound is not Sensor.remainder_bound
+    if linearization != "off" and not general:
+        M_lin = mats.M_lin  # (..., N, 2n, 2n): [M_f, M_fbar]
+        abs_K = mats.abs_K
+        x_ref = reference.x[..., :-1, None, :]  # (..., N, 1, n): both bounds in one call
+        u_ref = reference.u[..., None, :]
+        dxb = np.empty(batch + (2, n))
+    Phi, noise_cov, bias_gens = mats.Phi, mats.noise_cov, mats.bias_gens
+    inv_m = 1.0 / m
     for k in range(N):
-        if linearization != "off":
-            M_lin, bound = _remainder_terms(S, k, reference, mats, dynamics, sensor, m, n)
+        gens = bias_gens[..., k, :, :]
+        cov = noise_cov[..., k, :, :]
+        if general:
+            M_l, bound = _remainder_terms(S, k, reference, mats, dynamics, sensor, m, n)
             active = np.any(bound > 0, axis=tuple(range(bound.ndim - 1)))
-        else:
-            active = None
-        gens = mats.bias_gens[..., k, :, :]
-        cov = mats.noise_cov[..., k, :, :]
-        if active is not None and np.any(active):
-            M_lin, bound = M_lin[..., active], bound[..., active]
+            if np.any(active):
+                M_l, bound = M_l[..., active], bound[..., active]
+                if linearization == "zonotope":
+                    gens = np.concatenate([gens, M_l * bound[..., None, :]], axis=-1)
+                else:
+                    Ml = M_l * (bound / m)[..., None, :]
+                    cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
+        elif linearization != "off":
+            rad, rad_h = _hull_radii(S, m, n)  # ζ and ê = e + ε
+            dxb[..., 0, :] = rad[..., :n]
+            dxb[..., 1, :] = rad_h
+            du = (abs_K[..., k, :, :] @ rad_h[..., :, None])[..., None, :, 0]  # (..., 1, n_u)
+            lfs = dynamics.remainder_bound(x_ref[..., k, :, :], u_ref[..., k, :, :], dxb, du)  # (..., 2, n)
+            bound = lfs.reshape(lfs.shape[:-2] + (2 * n,))
             if linearization == "zonotope":
-                gens = np.concatenate([gens, M_lin * bound[..., None, :]], axis=-1)
-            else:
-                sig = bound / m
-                Ml = M_lin * sig[..., None, :]
+                active = np.any(bound > 0, axis=tuple(range(bound.ndim - 1)))
+                if np.any(active):
+                    gens = np.concatenate([gens, (M_lin[..., k, :, :] * bound[..., None, :])[..., active]], axis=-1)
+            elif bound.any():
+                # Σ_i (l_i/m)² M_i M_iᵀ; columns with a zero bound add exact zeros.
+                Ml = M_lin[..., k, :, :] * (bound * inv_m)[..., None, :]
                 cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
-        S = S.map_add(mats.Phi[..., k, :, :], gens, cov)
+        S = S.map_add(Phi[..., k, :, :], gens, cov)
         if S.n_generators > limit:
             # Hysteresis: reduce to half the limit, so a generator is re-boxed rarely (less wrapping) and
             # the reduction's sort runs every few steps rather than every step.
             S = S.reduce(order / 2)
-        positions.append(S.project(pos_dims))
+        positions.add(S)
         if states is not None:
-            states.append(S.project(state_dims))
+            states.add(S)
         if joints is not None:
             joints.append(S.copy())  # the loop's sets share buffers: keep independent copies
         if k + 1 == reference.segment_end:
             end = S.copy()
-    set_cls = type(positions[0])
-    pos = set_cls.stack(positions).translate(reference.x[..., pos_dims])
-    state = set_cls.stack(states).translate(reference.x) if states is not None else None
-    joint = set_cls.stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None
+    pos = positions.result().translate(reference.x[..., pos_dims])
+    state = states.result().translate(reference.x) if states is not None else None
+    joint = type(joints[0]).stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None
     seg = reference.segment_end
     return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]))

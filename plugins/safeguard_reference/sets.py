@@ -487,12 +487,15 @@ class ProbZonotope(ProbabilisticSet):
         G = self.generators
         dp = M.shape[-2]
         nG, nS = self._entering(generators, covariance, dp)
-        c = np.einsum("...ij,...j->...i", M, self._c)
+        c = (M @ self._c[..., None])[..., 0]
         S = M @ self._S @ np.swapaxes(M, -1, -2)
         if nS.shape[-1]:
-            S = S + nS
+            if S.shape == nS.shape:
+                S += nS
+            else:
+                S = S + nS
         g, gn = G.shape[-1], nG.shape[-1]
-        batch = np.broadcast_shapes(M.shape[:-2], G.shape[:-2], nG.shape[:-2], c.shape[:-1])
+        batch = _bshape(M.shape[:-2], G.shape[:-2], nG.shape[:-2], c.shape[:-1])
         total = g + gn
         ws, slot = self._target_buffer(batch, dp, total)
         out = ws.bufs[slot][..., :total]
@@ -589,6 +592,50 @@ class ProbZonotope(ProbabilisticSet):
         q = np.einsum("...i,...ij,...j->...", l, self._S, l)
         return lin + gen + r * np.sqrt(np.clip(q, 0.0, None))
 
+    def hull_radii(self, m: float, split: int) -> tuple[np.ndarray, np.ndarray]:
+        """Radii about 0 of the m-sigma interval hulls of ``x`` and of ``x[:split] + x[split:2·split]``:
+        ``(|c| + Σ_j|G_ij| + m√Σ_ii  (..., d),  |c_a + c_b| + Σ_j|G_a,ij + G_b,ij| + m√(Σ_aa + Σ_bb + Σ_ab + Σ_ba)_ii
+        (..., split))`` — the same numbers as ``box`` of the set and of its image under ``[I I]``, without
+        forming that image (reach's linearization-error boxes, ``ê = e + ε``)."""
+        G, S, c = self.generators, self._S, self._c
+        d, n = c.shape[-1], split
+        rad = np.abs(G).sum(axis=-1)
+        Gs = G[..., :n, :] + G[..., n : 2 * n, :]
+        rad_s = np.abs(Gs, out=Gs).sum(axis=-1)
+        Sf = S.reshape(S.shape[:-2] + (d * d,))
+        dg = Sf[..., :: d + 1]  # diag(Σ)
+        var_s = dg[..., :n] + dg[..., n : 2 * n]
+        var_s += Sf[..., n : n + n * (d + 1) : d + 1]  # Σ_ab diagonal (entries (i, n+i))
+        var_s += Sf[..., n * d : n * d + n * (d + 1) : d + 1]  # Σ_ba diagonal (entries (n+i, i))
+        np.maximum(var_s, 0.0, out=var_s)
+        var = np.maximum(dg, 0.0)
+        rad += m * np.sqrt(var, out=var)
+        rad_s += m * np.sqrt(var_s, out=var_s)
+        if c.any():
+            rad += np.abs(c)
+            rad_s += np.abs(c[..., :n] + c[..., n : 2 * n])
+        return rad, rad_s
+
+    def project_into(self, dims: Sequence[int], c: np.ndarray, G: np.ndarray, S: np.ndarray, k: int) -> int:
+        """Write the projection onto ``dims`` into step ``k`` of preallocated ``c (..., T, p)``,
+        ``G (..., T, p, g_cap)`` (zero beyond this set's ``g`` columns) and ``S (..., T, p, p)``; returns ``g``.
+        The reach loop records its sets this way instead of ``project`` + ``stack``."""
+        idx = _dims_index(dims)
+        Gs = self.generators
+        g = Gs.shape[-1]
+        c[..., k, :] = self._c[..., idx]
+        if g:
+            G[..., k, :, :g] = Gs[..., idx, :]
+        if isinstance(idx, slice):
+            S[..., k, :, :] = self._S[..., idx, idx]
+        else:
+            S[..., k, :, :] = self._S[..., idx[:, None], idx]
+        return g
+
+    def like(self, c: np.ndarray, G: np.ndarray, S: np.ndarray) -> "ProbZonotope":
+        """A set of this type and options from raw parts (no validation, no entry conversion)."""
+        return self._new(c, G, S)
+
     def box(self, m: float) -> tuple[np.ndarray, np.ndarray]:
         """Per-coordinate m-sigma box: ``c ± (Σ_j|G_ij| + m √Σ_ii)`` (the paper's interval hull)."""
         half = np.sum(np.abs(self.generators), axis=-1) + m * np.sqrt(
@@ -662,6 +709,22 @@ class ProbZonotope(ProbabilisticSet):
             S[..., k, :, :] = s._S
         first = sets[0]
         return type(first)(c, G, S, m=first._m, method=first._method)
+
+
+def _dims_index(dims: Sequence[int]) -> "slice | np.ndarray":
+    """A contiguous ascending run of non-negative indices as a slice (views), otherwise an index array."""
+    dims = list(dims)
+    if dims and all(isinstance(i, (int, np.integer)) and i >= 0 for i in dims) and dims == list(range(dims[0], dims[0] + len(dims))):
+        return slice(int(dims[0]), int(dims[0]) + len(dims))
+    return np.asarray(dims, dtype=int)
+
+
+def _bshape(*shapes: tuple[int, ...]) -> tuple[int, ...]:
+    """``np.broadcast_shapes`` with a fast path for equal shapes (the common case in hot loops)."""
+    first = shapes[0]
+    if all(s == first for s in shapes):
+        return first
+    return np.broadcast_shapes(*shapes)
 
 
 def _concat_gens(A: np.ndarray, B: np.ndarray) -> np.ndarray:
