@@ -20,6 +20,7 @@ COMMAND_MODULES: list[str] = [
     "safeguard_core.cmd_reach",
     "safeguard_core.cmd_run",
     "safeguard_core.cmd_planner",
+    "safeguard_core.cmd_campaign",
     "safeguard_core.bench_sets",
 ]
 
