@@ -13,10 +13,17 @@ _SETS_NAMES = (
     "sample_level_set", "exact_parts", "brute_force_2d", "level_radius",
 )
 
-__all__ = list(_SETS_NAMES)
+_SOUNDNESS_NAMES = ("check_reach_soundness", "reach_coverage", "linear_stack")
+_SYSTEM_NAMES = ("LinearDynamics", "LinearSensor", "ConstantGain", "TestSystemsPlugin", "random_closed_loop")
+
+__all__ = list(_SETS_NAMES + _SOUNDNESS_NAMES + _SYSTEM_NAMES)
 
 
 def __getattr__(name: str) -> Any:
     if name in _SETS_NAMES:
         return getattr(importlib.import_module(".sets", __name__), name)
+    if name in _SOUNDNESS_NAMES:
+        return getattr(importlib.import_module(".soundness", __name__), name)
+    if name in _SYSTEM_NAMES:
+        return getattr(importlib.import_module(".systems", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
