@@ -136,16 +136,30 @@ class Dubins(Dynamics):
         """
         x = np.asarray(x, dtype=float)
         dx = np.abs(np.asarray(dx, dtype=float))
-        batch = np.broadcast_shapes(x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1])
         th, v = x[..., 2], x[..., 3]
         dth, dv = dx[..., 2], dx[..., 3]
-        cmax = _max_abs_cos(th - dth, th + dth)
-        smax = _max_abs_sin(th - dth, th + dth)
+        # One pass over [cos; sin] (|sin t| = |cos(t − π/2)|): rows 0 and 1 of lo/hi.
+        lo = np.subtract(th, dth)
+        shape = lo.shape
+        lo2 = np.empty((2,) + shape)
+        hi2 = np.empty((2,) + shape)
+        lo2[0] = lo
+        np.add(th, dth, out=hi2[0, ...])
+        np.subtract(lo, np.pi / 2, out=lo2[1, ...])
+        np.subtract(hi2[0, ...], np.pi / 2, out=hi2[1, ...])
+        cs = _max_abs_cos(lo2, hi2)
+        cmax, smax = cs[0], cs[1]
         vbar = np.abs(v) + dv
-        out = np.zeros(batch + (4,))
         half = 0.5 * self.dt
-        out[..., 0] = half * (vbar * cmax * dth * dth + 2.0 * smax * dth * dv)
-        out[..., 1] = half * (vbar * smax * dth * dth + 2.0 * cmax * dth * dv)
+        o0 = half * (vbar * cmax * dth * dth + 2.0 * smax * dth * dv)
+        o1 = half * (vbar * smax * dth * dth + 2.0 * cmax * dth * dv)
+        bshape = o0.shape
+        for other in (x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1]):
+            if other != bshape:
+                bshape = np.broadcast_shapes(bshape, other)
+        out = np.zeros(bshape + (4,))
+        out[..., 0] = o0
+        out[..., 1] = o1
         return out
 
     def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
