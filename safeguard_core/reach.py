@@ -138,12 +138,13 @@ class LoopMatrices:
     def M_lin(self) -> np.ndarray:
         """``(..., N, 2n, 2n)``: ``[M_f, M_fbar] = [[I, 0], [−J, J]]`` (maps of ``[l^f; l^f̄]``)."""
         n = self.J.shape[-1]
-        out = np.empty(self.J.shape[:-2] + (2 * n, 2 * n))
+        Jt = np.moveaxis(self.J, -3, 0)  # time-major, like the other loop arrays
+        out = np.empty(Jt.shape[:-2] + (2 * n, 2 * n))
         out[..., :n, :n] = np.eye(n)
         out[..., :n, n:] = 0.0
-        np.negative(self.J, out=out[..., n:, :n])
-        out[..., n:, n:] = self.J
-        return out
+        np.negative(Jt, out=out[..., n:, :n])
+        out[..., n:, n:] = Jt
+        return np.moveaxis(out, 0, -3)
 
     @functools.cached_property
     def abs_K(self) -> np.ndarray:
@@ -157,41 +158,48 @@ def loop_matrices(
     """Φ^ζ_k, the noise maps and the bias generators for all ``k`` at once (batched over candidates and time)."""
     x, u = reference.x, reference.u
     n = dynamics.n_x
-    A, B = dynamics.jacobians(x[..., :-1, :], u)
-    C = sensor.jacobian(x[..., 1:, :])
+    # Time-major internally ((N, ..., ·) contiguous): the reach loop reads one time step of every array per
+    # iteration, which is then one contiguous block. The fields are (..., N, ·) views of these arrays.
+    xt, ut = np.moveaxis(x, -2, 0), np.moveaxis(u, -2, 0)
+    A, B = dynamics.jacobians(xt[:-1], ut)
+    C = sensor.jacobian(xt[1:])
     K = controller.gains(reference)
     L, P = estimator.gains(reference, P0)
-    shape = np.broadcast_shapes(A.shape[:-2], B.shape[:-2], K.shape[:-2], L.shape[:-2], C.shape[:-2])
-    BK = B @ K
-    LC = L @ C
+    Kt, Lt = np.moveaxis(K, -3, 0), np.moveaxis(L, -3, 0)
+    shape = np.broadcast_shapes(A.shape[:-2], B.shape[:-2], Kt.shape[:-2], Lt.shape[:-2], C.shape[:-2])
+    BK = B @ Kt
+    LC = Lt @ C
     d = 2 * n
     Phi = np.empty(shape + (d, d))
     np.subtract(A, BK, out=Phi[..., :n, :n])
     np.negative(BK, out=Phi[..., :n, n:])
     Phi[..., n:, :n] = 0.0
-    J = np.eye(n) - LC  # I − LC
-    Phi[..., n:, n:] = J @ A
-    A_cl = Phi[..., :n, :n]
+    J = np.subtract(np.eye(n), LC, out=LC)  # I − LC
+    J = np.ascontiguousarray(np.broadcast_to(J, shape + (n, n)))
+    np.matmul(J, A, out=Phi[..., n:, n:])
     Q = np.asarray(dynamics.Q, dtype=float)
     R = np.asarray(sensor.R, dtype=float)
     # M_f Q M_fᵀ + M_v R M_vᵀ by blocks: [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + L R Lᵀ]].
     # Products with the constant Q and R as one 2-D GEMM over all stacked rows.
-    J = np.broadcast_to(J, shape + (n, n))
     JQ = (J.reshape(-1, n) @ Q).reshape(J.shape)
-    Lb = np.ascontiguousarray(np.broadcast_to(L, shape + L.shape[-2:]))
+    Lb = np.ascontiguousarray(np.broadcast_to(Lt, shape + L.shape[-2:]))
     LR = (Lb.reshape(-1, Lb.shape[-1]) @ R).reshape(Lb.shape)
     noise_cov = np.empty(shape + (d, d))
     noise_cov[..., :n, :n] = Q
     np.negative(JQ, out=noise_cov[..., n:, :n])
     noise_cov[..., :n, n:] = np.swapaxes(noise_cov[..., n:, :n], -1, -2)
-    JT = np.swapaxes(J, -1, -2)
-    np.matmul(JQ, JT, out=noise_cov[..., n:, n:])
-    noise_cov[..., n:, n:] += LR @ np.swapaxes(Lb, -1, -2)
-    b = sensor.bias_bound(x[..., 1:, :])  # (..., N, n_z)
+    np.matmul(JQ, np.swapaxes(J, -1, -2), out=JQ)
+    np.matmul(LR, np.swapaxes(Lb, -1, -2), out=noise_cov[..., n:, n:])
+    noise_cov[..., n:, n:] += JQ
+    b = sensor.bias_bound(xt[1:])  # (N, ..., n_z)
     active = np.any(b != 0, axis=tuple(range(b.ndim - 1)))
     bias_gens = np.zeros(shape + (d, int(np.count_nonzero(active))))
     bias_gens[..., n:, :] = Lb[..., :, active] * b[..., None, active]
-    return LoopMatrices(Phi, noise_cov, bias_gens, K, A_cl, P, J, Lb)
+
+    def back(a: np.ndarray) -> np.ndarray:  # (N, ..., r, c) -> (..., N, r, c) view
+        return np.moveaxis(a, 0, -3)
+
+    return LoopMatrices(back(Phi), back(noise_cov), back(bias_gens), K, back(Phi[..., :n, :n]), P, back(J), back(Lb))
 
 
 def _remainder_terms(
@@ -279,6 +287,109 @@ class _Recorder:
         return type(self.sets[0]).stack(self.sets)
 
 
+def _reach_parts(
+    S: ProbabilisticSet, reference: Reference, mats: LoopMatrices, dynamics: Dynamics, m: float, n: int,
+    order: float, limit: float, pos_dims: list[int], linearization: str,
+) -> tuple[ProbabilisticSet, ProbabilisticSet | None]:
+    """The loop of :func:`reach` on the raw parts ``(c, G, Σ)`` of a ``separable`` set (position sets only,
+    ``gaussian`` or ``off`` linearization, linear sensor). Same arithmetic as the generic loop, organised
+    for few numpy calls per step: generators are kept as rows (``Gᵀ``, so a map is ``Gᵀ Φᵀ`` on contiguous
+    blocks and a new step appends rows), covariances of every step are written in place into one
+    time-major array, and the position parts are recorded into arrays preallocated for all steps.
+    Returns ``(positions in ζ (before translation), end set)``."""
+    N = reference.n_steps
+    batch = reference.batch_shape
+    d = 2 * n
+    c0, G0, S0 = S.parts()
+    g = G0.shape[-1]
+    q = mats.bias_gens.shape[-1]
+    cap = max(g + q, int(min(g + N * q, limit + q)))
+    rec_cap = max(g, int(min(g + N * q, limit)))
+    GT = [np.empty(batch + (cap, d)), np.empty(batch + (cap, d))]
+    cur = 0
+    GT[0][..., :g, :] = np.swapaxes(G0, -1, -2)
+    Sig = np.empty((N + 1,) + batch + (d, d))  # time-major covariances of every step
+    Sig[0] = S0
+    c_zero = not np.any(c0)
+    c = np.broadcast_to(c0, batch + (d,))
+    ps = slice(pos_dims[0], pos_dims[0] + len(pos_dims)) if pos_dims == list(
+        range(pos_dims[0], pos_dims[0] + len(pos_dims))) else np.asarray(pos_dims)
+    p = len(pos_dims)
+    Gpos = np.zeros((N + 1,) + batch + (rec_cap, p))  # generator rows of the position sets
+    cpos = None if c_zero else np.empty((N + 1,) + batch + (p,))
+    if cpos is not None:
+        cpos[0] = c[..., ps]
+    Gpos[0][..., :g, :] = GT[0][..., :g, ps]
+    g_used = g
+    seg = reference.segment_end
+    end = S.copy() if seg == 0 else None
+    lin = linearization != "off"
+    if lin:
+        # rows of [e; ê] = Hx ζ, Hx = [[I, 0], [I, I]]; W picks diag(Hx Σ Hxᵀ) from the flattened Σ.
+        eye = np.eye(n)
+        HxT = np.block([[eye, eye], [np.zeros((n, n)), eye]])  # Hxᵀ (d, 2n)
+        W = np.zeros((d * d, 2 * n))
+        for i in range(n):
+            W[i * d + i, i] = 1.0
+            for a, b in ((i, i), (n + i, n + i), (i, n + i), (n + i, i)):
+                W[a * d + b, n + i] = 1.0
+        M_lin, abs_K = mats.M_lin, mats.abs_K
+        x_ref = reference.x[..., :-1, None, :]
+        u_ref = reference.u[..., None, :]
+        inv_m = 1.0 / m
+    Phi, noise, biasT = mats.Phi, mats.noise_cov, np.swapaxes(mats.bias_gens, -1, -2)
+    for k in range(N):
+        Gk = GT[cur][..., :g, :]
+        Sk = Sig[k]
+        Ph = Phi[..., k, :, :]
+        PhT = np.swapaxes(Ph, -1, -2)
+        out = Sig[k + 1]
+        np.matmul(Ph @ Sk, PhT, out=out)
+        out += noise[..., k, :, :]
+        if lin:
+            # interval-hull radii of e and ê = e + ε (generators + m-sigma of the covariance)
+            rad = (Sk.reshape(batch + (d * d,)) @ W)
+            np.maximum(rad, 0.0, out=rad)
+            np.sqrt(rad, out=rad)
+            rad *= m
+            if g:
+                Ax = Gk @ HxT
+                rad += np.abs(Ax, out=Ax).sum(axis=-2)
+            if not c_zero:
+                rad += np.abs(c @ HxT)
+            du = (abs_K[..., k, :, :] @ rad[..., n:, None])[..., None, :, 0]
+            lfs = dynamics.remainder_bound(x_ref[..., k, :, :], u_ref[..., k, :, :], rad.reshape(batch + (2, n)), du)
+            bound = lfs.reshape(lfs.shape[:-2] + (d,))
+            if bound.any():
+                Ml = M_lin[..., k, :, :] * (bound * inv_m)[..., None, :]
+                out += Ml @ np.swapaxes(Ml, -1, -2)
+        nxt = GT[1 - cur]
+        if g:
+            np.matmul(Gk, PhT, out=nxt[..., :g, :])
+        if q:
+            nxt[..., g : g + q, :] = biasT[..., k, :, :]
+        g += q
+        cur = 1 - cur
+        if not c_zero:
+            c = (Ph @ c[..., None])[..., 0]
+        if g > limit:
+            red = S.like(c, np.swapaxes(GT[cur][..., :g, :], -1, -2), out).reduce(order / 2)
+            Gr = red.parts()[1]
+            g = Gr.shape[-1]
+            GT[cur][..., :g, :] = np.swapaxes(Gr, -1, -2)
+        Gpos[k + 1][..., :g, :] = GT[cur][..., :g, ps]
+        g_used = max(g_used, g)
+        if cpos is not None:
+            cpos[k + 1] = c[..., ps]
+        if k + 1 == seg:
+            end = S.like(np.array(c), np.ascontiguousarray(np.swapaxes(GT[cur][..., :g, :], -1, -2)), out.copy())
+    # (N+1, ..., ·) -> (..., N+1, ·)
+    Gp = np.swapaxes(np.moveaxis(Gpos[..., :g_used, :], 0, -3), -1, -2)
+    Sp = np.moveaxis(Sig[..., ps, ps] if isinstance(ps, slice) else Sig[..., ps[:, None], ps], 0, -3)
+    cp = np.zeros(batch + (N + 1, p)) if cpos is None else np.moveaxis(cpos, 0, -2)
+    return S.like(cp, Gp, Sp), end
+
+
 def reach(
     reference: Reference,
     dynamics: Dynamics,
@@ -326,6 +437,13 @@ def reach(
     S = start.joint
     if S.center.shape[:-1] != batch:
         S = S.translate(np.zeros(batch + (2 * n,)))
+    general = linearization != "off" and type(sensor).remainder_bound is not Sensor.remainder_bound
+    if (getattr(S, "separable", False) and tuple(keep) == ("position",) and not general
+            and linearization in ("gaussian", "off")):
+        pos, end = _reach_parts(S, reference, mats, dynamics, m, n, order, limit, pos_dims, linearization)
+        seg = reference.segment_end
+        return ReachResult(pos.translate(reference.x[..., pos_dims]), None, None, mats.P,
+                           ReachStart(end, mats.P[..., seg, :, :]))
     # Generators added per step (bias, and the linearization bounds as generators) bound the recorded count.
     q = mats.bias_gens.shape[-1] + (2 * n if linearization == "zonotope" else 0)
     g0 = S.n_generators
@@ -338,7 +456,6 @@ def reach(
     joints = [S] if "joint" in keep else None
     end = S.copy() if reference.segment_end == 0 else None
     # Linear sensors (the base class's zero remainder) need no sensor-remainder terms: the fused path below.
-    general = linearization != "off" and type(sensor).remainder_bound is not Sensor.remainder_bound
     if linearization != "off" and not general:
         M_lin = mats.M_lin  # (..., N, 2n, 2n): [M_f, M_fbar]
         abs_K = mats.abs_K

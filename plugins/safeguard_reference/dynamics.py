@@ -29,6 +29,24 @@ def _max_abs_sin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return _max_abs_cos(lo - np.pi / 2, hi - np.pi / 2)
 
 
+def _broadcast_shape(*shapes: tuple[int, ...]) -> tuple[int, ...]:
+    """``np.broadcast_shapes`` with a fast path when every shape broadcasts into the longest one."""
+    big = max(shapes, key=len)
+    for s in shapes:
+        if s != big and not all(o == 1 or o == b for o, b in zip(s[::-1], big[::-1])):
+            return np.broadcast_shapes(*shapes)
+    return big
+
+
+def _rows(a: np.ndarray, shape: tuple[int, ...]) -> list[list[float]]:
+    """Rows of ``a (..., k)`` broadcast to ``shape + (k,)``, flattened, as Python lists."""
+    if a.shape[:-1] == shape:
+        return a.reshape(-1, a.shape[-1]).tolist()
+    if a.size == a.shape[-1]:
+        return [a.reshape(-1).tolist()] * math.prod(shape)
+    return np.broadcast_to(a, shape + a.shape[-1:]).reshape(-1, a.shape[-1]).tolist()
+
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Wrap angles to ``[−π, π)`` (a floor instead of ``%``: about 3x faster on large batches)."""
     return a - (2 * np.pi) * np.floor((a + np.pi) * (0.5 / np.pi))
@@ -136,6 +154,8 @@ class Dubins(Dynamics):
         """
         x = np.asarray(x, dtype=float)
         dx = np.abs(np.asarray(dx, dtype=float))
+        if dx.size <= 8 and x.size <= 8 and np.size(u) <= 4 and np.size(du) <= 4:
+            return self._remainder_small(x, u, dx, du)
         th, v = x[..., 2], x[..., 3]
         dth, dv = dx[..., 2], dx[..., 3]
         # One pass over [cos; sin] (|sin t| = |cos(t − π/2)|): rows 0 and 1 of lo/hi.
@@ -155,12 +175,39 @@ class Dubins(Dynamics):
         o1 = half * (vbar * smax * dth * dth + 2.0 * cmax * dth * dv)
         bshape = o0.shape
         for other in (x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1]):
-            if other != bshape:
+            if other != bshape and not (
+                len(other) <= len(bshape) and all(o == 1 or o == b for o, b in zip(other[::-1], bshape[::-1]))
+            ):
                 bshape = np.broadcast_shapes(bshape, other)
         out = np.zeros(bshape + (4,))
         out[..., 0] = o0
         out[..., 1] = o1
         return out
+
+    def _remainder_small(self, x: np.ndarray, u: Any, dx: np.ndarray, du: Any) -> np.ndarray:
+        """:meth:`remainder_bound` for at most two boxes (one candidate's ``l^f`` and ``l^f̄`` in reach) on Python
+        floats, the same formulas and operation order: numpy's per-call overhead dominates at this size."""
+        shape = _broadcast_shape(x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1])
+        xb = _rows(x, shape)
+        db = _rows(dx, shape)
+        half = 0.5 * self.dt
+        cos, pi, floor, ceil = math.cos, math.pi, math.floor, math.ceil
+        out = []
+        for (_, _, th, v), (_, _, dth, dv) in zip(xb, db):
+            lo, hi = th - dth, th + dth
+            if floor(hi / pi) >= ceil(lo / pi):
+                cmax = 1.0
+            else:
+                cmax = max(abs(cos(lo)), abs(cos(hi)))
+            lo_s, hi_s = lo - pi / 2, hi - pi / 2
+            if floor(hi_s / pi) >= ceil(lo_s / pi):
+                smax = 1.0
+            else:
+                smax = max(abs(cos(lo_s)), abs(cos(hi_s)))
+            vbar = abs(v) + dv
+            out.append((half * (vbar * cmax * dth * dth + 2.0 * smax * dth * dv),
+                        half * (vbar * smax * dth * dth + 2.0 * cmax * dth * dv), 0.0, 0.0))
+        return np.array(out).reshape(shape + (4,))
 
     def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """``a − b`` with the heading wrapped to ``[−π, π)``."""

@@ -286,7 +286,6 @@ class ProbZonotope(ProbabilisticSet):
     sound_for_bounded: ClassVar[bool] = True  # level-m set holds every c + Gβ (β in the box) ⊕ Gaussian part
     keeps_generators: ClassVar[bool] = True
     keeps_covariance: ClassVar[bool] = True
-
     __slots__ = ("_c", "_G", "_S", "_m", "_method", "_ws", "_slot", "_stamp")
 
     def __init__(self, c: np.ndarray, G: np.ndarray, S: np.ndarray, *, m: float = 3.0, method: str = "girard") -> None:
@@ -631,6 +630,18 @@ class ProbZonotope(ProbabilisticSet):
         else:
             S[..., k, :, :] = self._S[..., idx[:, None], idx]
         return g
+
+    @property
+    def separable(self) -> bool:
+        """True when entering parts are kept as they are (no ``_convert``): then linear maps act as
+        ``(Mc, MG, MΣMᵀ)``, sums add centres / concatenate generators / add covariances and ``reduce`` touches the
+        generators only, so reach may run its loop on :meth:`parts` directly."""
+        return type(self)._convert.__func__ is ProbZonotope._convert.__func__
+
+    def parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Raw ``(c, G, Σ)`` (not copies). With ``separable`` (this class, not the converting subclasses) the
+        set is exactly these parts under linear maps and sums, so reach may run its loop on them directly."""
+        return self._c, self.generators, self._S
 
     def like(self, c: np.ndarray, G: np.ndarray, S: np.ndarray) -> "ProbZonotope":
         """A set of this type and options from raw parts (no validation, no entry conversion)."""
