@@ -138,13 +138,13 @@ class LoopMatrices:
     def M_lin(self) -> np.ndarray:
         """``(..., N, 2n, 2n)``: ``[M_f, M_fbar] = [[I, 0], [−J, J]]`` (maps of ``[l^f; l^f̄]``)."""
         n = self.J.shape[-1]
-        Jt = np.moveaxis(self.J, -3, 0)  # time-major, like the other loop arrays
+        Jt = np.moveaxis(self.J, -3, 0) if self.J.ndim > 3 else self.J  # time-major, like the other loop arrays
         out = np.empty(Jt.shape[:-2] + (2 * n, 2 * n))
         out[..., :n, :n] = np.eye(n)
         out[..., :n, n:] = 0.0
         np.negative(Jt, out=out[..., n:, :n])
         out[..., n:, n:] = Jt
-        return np.moveaxis(out, 0, -3)
+        return np.moveaxis(out, 0, -3) if out.ndim > 3 else out
 
     @functools.cached_property
     def abs_K(self) -> np.ndarray:
@@ -160,13 +160,16 @@ def loop_matrices(
     n = dynamics.n_x
     # Time-major internally ((N, ..., ·) contiguous): the reach loop reads one time step of every array per
     # iteration, which is then one contiguous block. The fields are (..., N, ·) views of these arrays.
-    xt, ut = np.moveaxis(x, -2, 0), np.moveaxis(u, -2, 0)
+    tm = x.ndim > 2  # a batch: go time-major (one candidate already is)
+    xt, ut = (np.moveaxis(x, -2, 0), np.moveaxis(u, -2, 0)) if tm else (x, u)
     A, B = dynamics.jacobians(xt[:-1], ut)
     C = sensor.jacobian(xt[1:])
     K = controller.gains(reference)
     L, P = estimator.gains(reference, P0)
-    Kt, Lt = np.moveaxis(K, -3, 0), np.moveaxis(L, -3, 0)
-    shape = np.broadcast_shapes(A.shape[:-2], B.shape[:-2], Kt.shape[:-2], Lt.shape[:-2], C.shape[:-2])
+    Kt, Lt = (np.moveaxis(K, -3, 0), np.moveaxis(L, -3, 0)) if tm else (K, L)
+    shape = A.shape[:-2]
+    if not (B.shape[:-2] == Kt.shape[:-2] == Lt.shape[:-2] == C.shape[:-2] == shape):
+        shape = np.broadcast_shapes(A.shape[:-2], B.shape[:-2], Kt.shape[:-2], Lt.shape[:-2], C.shape[:-2])
     BK = B @ Kt
     LC = Lt @ C
     d = 2 * n
@@ -175,14 +178,16 @@ def loop_matrices(
     np.negative(BK, out=Phi[..., :n, n:])
     Phi[..., n:, :n] = 0.0
     J = np.subtract(np.eye(n), LC, out=LC)  # I − LC
-    J = np.ascontiguousarray(np.broadcast_to(J, shape + (n, n)))
+    if J.shape[:-2] != shape:
+        J = np.ascontiguousarray(np.broadcast_to(J, shape + (n, n)))
     np.matmul(J, A, out=Phi[..., n:, n:])
     Q = np.asarray(dynamics.Q, dtype=float)
     R = np.asarray(sensor.R, dtype=float)
     # M_f Q M_fᵀ + M_v R M_vᵀ by blocks: [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + L R Lᵀ]].
     # Products with the constant Q and R as one 2-D GEMM over all stacked rows.
     JQ = (J.reshape(-1, n) @ Q).reshape(J.shape)
-    Lb = np.ascontiguousarray(np.broadcast_to(Lt, shape + L.shape[-2:]))
+    Lb = Lt if Lt.shape[:-2] == shape and Lt.flags.c_contiguous else np.ascontiguousarray(
+        np.broadcast_to(Lt, shape + L.shape[-2:]))
     LR = (Lb.reshape(-1, Lb.shape[-1]) @ R).reshape(Lb.shape)
     noise_cov = np.empty(shape + (d, d))
     noise_cov[..., :n, :n] = Q
@@ -197,7 +202,7 @@ def loop_matrices(
     bias_gens[..., n:, :] = Lb[..., :, active] * b[..., None, active]
 
     def back(a: np.ndarray) -> np.ndarray:  # (N, ..., r, c) -> (..., N, r, c) view
-        return np.moveaxis(a, 0, -3)
+        return np.moveaxis(a, 0, -3) if a.ndim > 3 else a
 
     return LoopMatrices(back(Phi), back(noise_cov), back(bias_gens), K, back(Phi[..., :n, :n]), P, back(J), back(Lb))
 
@@ -287,6 +292,23 @@ class _Recorder:
         return type(self.sets[0]).stack(self.sets)
 
 
+@functools.lru_cache(maxsize=16)
+def _hull_maps(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``Hxᵀ (2n, 2n)`` with ``Hx ζ = [e; ê]`` (``Hx = [[I, 0], [I, I]]``) and ``W (4n², 2n)`` picking
+    ``diag(Hx Σ Hxᵀ)`` from the flattened ``Σ``: ``Σ_ii`` and ``Σ_ii + Σ_{n+i,n+i} + Σ_{i,n+i} + Σ_{n+i,i}``."""
+    d = 2 * n
+    eye = np.eye(n)
+    HxT = np.block([[eye, eye], [np.zeros((n, n)), eye]])
+    W = np.zeros((d * d, 2 * n))
+    for i in range(n):
+        W[i * d + i, i] = 1.0
+        for a, b in ((i, i), (n + i, n + i), (i, n + i), (n + i, i)):
+            W[a * d + b, n + i] = 1.0
+    HxT.setflags(write=False)
+    W.setflags(write=False)
+    return HxT, W
+
+
 def _reach_parts(
     S: ProbabilisticSet, reference: Reference, mats: LoopMatrices, dynamics: Dynamics, m: float, n: int,
     order: float, limit: float, pos_dims: list[int], linearization: str,
@@ -325,49 +347,59 @@ def _reach_parts(
     end = S.copy() if seg == 0 else None
     lin = linearization != "off"
     if lin:
-        # rows of [e; ê] = Hx ζ, Hx = [[I, 0], [I, I]]; W picks diag(Hx Σ Hxᵀ) from the flattened Σ.
-        eye = np.eye(n)
-        HxT = np.block([[eye, eye], [np.zeros((n, n)), eye]])  # Hxᵀ (d, 2n)
-        W = np.zeros((d * d, 2 * n))
-        for i in range(n):
-            W[i * d + i, i] = 1.0
-            for a, b in ((i, i), (n + i, n + i), (i, n + i), (n + i, i)):
-                W[a * d + b, n + i] = 1.0
+        HxT, W = _hull_maps(n)
         M_lin, abs_K = mats.M_lin, mats.abs_K
+        # Few candidates: the outer products M_i M_iᵀ of every step up front, so a step's linearization
+        # covariance Σ_i (l_i/m)² M_i M_iᵀ is one vector-matrix product.
+        outer = None
+        if int(np.prod(batch, dtype=np.int64)) * N * d * d * d <= 1 << 18:
+            outer = np.einsum("...ai,...bi->...iab", M_lin, M_lin).reshape(M_lin.shape[:-2] + (d, d * d))
+            outer_k = [outer[..., k, :, :] for k in range(N)]
+            sq = batch + (d, d)
         x_ref = reference.x[..., :-1, None, :]
         u_ref = reference.u[..., None, :]
         inv_m = 1.0 / m
-    Phi, noise, biasT = mats.Phi, mats.noise_cov, np.swapaxes(mats.bias_gens, -1, -2)
+    # Per-step views, made once (indexing a (..., N, ·) view costs more than the small ops it feeds).
+    Phi_k = [mats.Phi[..., k, :, :] for k in range(N)]
+    PhiT_k = [a.swapaxes(-1, -2) for a in Phi_k]
+    noise_k = [mats.noise_cov[..., k, :, :] for k in range(N)]
+    biasT_k = [mats.bias_gens[..., k, :, :].swapaxes(-1, -2) for k in range(N)]
+    flat = batch + (d * d,)
+    pair = batch + (2, n)
+    add_reduce, matmul = np.add.reduce, np.matmul
     for k in range(N):
         Gk = GT[cur][..., :g, :]
         Sk = Sig[k]
-        Ph = Phi[..., k, :, :]
-        PhT = np.swapaxes(Ph, -1, -2)
+        Ph, PhT = Phi_k[k], PhiT_k[k]
         out = Sig[k + 1]
-        np.matmul(Ph @ Sk, PhT, out=out)
-        out += noise[..., k, :, :]
+        matmul(matmul(Ph, Sk), PhT, out=out)
+        out += noise_k[k]
         if lin:
             # interval-hull radii of e and ê = e + ε (generators + m-sigma of the covariance)
-            rad = (Sk.reshape(batch + (d * d,)) @ W)
+            rad = matmul(Sk.reshape(flat), W)
             np.maximum(rad, 0.0, out=rad)
             np.sqrt(rad, out=rad)
             rad *= m
             if g:
-                Ax = Gk @ HxT
-                rad += np.abs(Ax, out=Ax).sum(axis=-2)
+                Ax = matmul(Gk, HxT)
+                rad += add_reduce(np.abs(Ax, out=Ax), axis=-2)
             if not c_zero:
                 rad += np.abs(c @ HxT)
-            du = (abs_K[..., k, :, :] @ rad[..., n:, None])[..., None, :, 0]
-            lfs = dynamics.remainder_bound(x_ref[..., k, :, :], u_ref[..., k, :, :], rad.reshape(batch + (2, n)), du)
-            bound = lfs.reshape(lfs.shape[:-2] + (d,))
-            if bound.any():
-                Ml = M_lin[..., k, :, :] * (bound * inv_m)[..., None, :]
-                out += Ml @ np.swapaxes(Ml, -1, -2)
+            du = matmul(abs_K[..., k, :, :], rad[..., n:, None])[..., None, :, 0]
+            lfs = dynamics.remainder_bound(x_ref[..., k, :, :], u_ref[..., k, :, :], rad.reshape(pair), du)
+            # Σ_i (l_i/m)² M_i M_iᵀ (columns with a zero bound add exact zeros)
+            if outer is not None:
+                s_ = lfs.reshape(lfs.shape[:-2] + (1, d)) * inv_m
+                s_ *= s_
+                out += matmul(s_, outer_k[k]).reshape(sq)
+            else:
+                Ml = M_lin[..., k, :, :] * (lfs.reshape(lfs.shape[:-2] + (1, d)) * inv_m)
+                out += matmul(Ml, Ml.swapaxes(-1, -2))
         nxt = GT[1 - cur]
         if g:
-            np.matmul(Gk, PhT, out=nxt[..., :g, :])
+            matmul(Gk, PhT, out=nxt[..., :g, :])
         if q:
-            nxt[..., g : g + q, :] = biasT[..., k, :, :]
+            nxt[..., g : g + q, :] = biasT_k[k]
         g += q
         cur = 1 - cur
         if not c_zero:

@@ -43,7 +43,7 @@ def _rows(a: np.ndarray, shape: tuple[int, ...]) -> list[list[float]]:
     if a.shape[:-1] == shape:
         return a.reshape(-1, a.shape[-1]).tolist()
     if a.size == a.shape[-1]:
-        return [a.reshape(-1).tolist()] * math.prod(shape)
+        return [a.reshape(-1).tolist()] * (math.prod(shape) if shape else 1)
     return np.broadcast_to(a, shape + a.shape[-1:]).reshape(-1, a.shape[-1]).tolist()
 
 
@@ -187,7 +187,12 @@ class Dubins(Dynamics):
     def _remainder_small(self, x: np.ndarray, u: Any, dx: np.ndarray, du: Any) -> np.ndarray:
         """:meth:`remainder_bound` for at most two boxes (one candidate's ``l^f`` and ``l^f̄`` in reach) on Python
         floats, the same formulas and operation order: numpy's per-call overhead dominates at this size."""
-        shape = _broadcast_shape(x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1])
+        xs, ds = x.shape[:-1], dx.shape[:-1]
+        if (xs == ds or (x.size == 4 and len(xs) <= len(ds))) and np.ndim(u) <= len(ds) + 1 and np.ndim(du) <= len(ds) + 1 \
+                and np.size(u) <= 2 and np.size(du) <= 2:
+            shape = ds  # the common case (reach: one state against its two boxes)
+        else:
+            shape = _broadcast_shape(xs, ds, np.shape(u)[:-1], np.shape(du)[:-1])
         xb = _rows(x, shape)
         db = _rows(dx, shape)
         half = 0.5 * self.dt

@@ -299,17 +299,12 @@ class EKF(Estimator):
             l30 = b03 * i00 + b13 * i01 + b23 * i02
             l31 = b03 * i01 + b13 * i11 + b23 * i12
             l32 = b03 * i02 + b13 * i12 + b23 * i22
-            # P = P̄ − L (P̄Cᵀ)ᵀ
+            # P = P̄ − L C P̄. With S = P̄₃ + R̂ its rows 0..2 are (I − P̄₃S⁻¹)[P̄₃, c] = R̂S⁻¹[P̄₃, c]
+            # = [L₃ R̂, R̂ L₃ᵀ... ] i.e. P_ij = l_ij r_j (i, j < 3) and P_i3 = r_i l_3i: no cancellation.
             p = [
-                b00 - (l00 * b00 + l01 * b01 + l02 * b02),
-                b01 - (l00 * b01 + l01 * b11 + l02 * b12),
-                b02 - (l00 * b02 + l01 * b12 + l02 * b22),
-                b03 - (l00 * b03 + l01 * b13 + l02 * b23),
-                b11 - (l10 * b01 + l11 * b11 + l12 * b12),
-                b12 - (l10 * b02 + l11 * b12 + l12 * b22),
-                b13 - (l10 * b03 + l11 * b13 + l12 * b23),
-                b22 - (l20 * b02 + l21 * b12 + l22 * b22),
-                b23 - (l20 * b03 + l21 * b13 + l22 * b23),
+                l00 * r0, l01 * r1, l02 * r2, r0 * l30,
+                l11 * r1, l12 * r2, r1 * l31,
+                l22 * r2, r2 * l32,
                 b33 - (l30 * b03 + l31 * b13 + l32 * b23),
             ]
             Lout.append((l00, l01, l02, l10, l11, l12, l20, l21, l22, l30, l31, l32))

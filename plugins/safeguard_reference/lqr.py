@@ -47,6 +47,14 @@ def _controllability_svd(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.n
     return U, s
 
 
+def _chebval_rows(t: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """``Σ_j coef[j] T_j(t)`` for points ``t (p,)`` in ``[−1, 1]`` and coefficient rows ``coef (n, k)`` -> ``(p, k)``:
+    ``T_j(t) = cos(j·arccos t)`` as one matrix product (agrees with Clenshaw's ``chebval`` to ~1e-15 on the
+    tables; a few numpy calls instead of ``2n`` for small batches)."""
+    T = np.cos(np.arccos(np.clip(t, -1.0, 1.0))[:, None] * np.arange(coef.shape[0]))
+    return T @ coef
+
+
 def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
     """LQR gain ``(n_u, n_x)`` for one ``(A, B)`` from scipy's DARE.
 
@@ -172,7 +180,7 @@ class LQR(Controller):
             sel = todo & (v >= lo) & (v <= hi) & ((v > 0) if lo == 0.0 else (v < 0))
             if piece["ok"] and np.any(sel):
                 t = (2.0 * v[sel] - (hi + lo)) / (hi - lo)
-                Kb[sel] = np.polynomial.chebyshev.chebval(t, piece["coef"]).T
+                Kb[sel] = _chebval_rows(t, piece["coef"])
                 todo &= ~sel
         todo |= fallback
         if np.any(todo):  # outside the verified tables: exact DARE per distinct speed

@@ -1,0 +1,194 @@
+"""The reach fast paths agree with the generic ones.
+
+``reach`` runs its loop on the raw parts of a ``separable`` set (``ProbZonotope.parts``), takes interval hulls
+from ``hull_radii`` and records per-step projections with ``project_into``/``like`` when a set offers them; the
+generic path uses only the ``ProbabilisticSet`` interface. A set type that hides those optional methods
+forces the generic path, and both must give the same sets. The closed-form EKF gains, the small-box
+remainder bound and the Chebyshev evaluation of the LQR table are checked against their generic forms.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safeguard_core import Session, load_scenario
+from safeguard_core.cmd_reach import ANALYSIS_KINDS
+from safeguard_core.reach import initial_start, reach
+from safeguard_core.references import make_references
+from safeguard_core.testing.soundness import linear_stack, stacks_parts
+from safeguard_core.testing.systems import random_closed_loop
+from safeguard_reference.lqr import _chebval_rows
+from safeguard_reference.sets import ProbZonotope, ProbZonotopeType
+
+M = 3.0
+TOL = 1e-10
+HIDDEN = frozenset({"hull_radii", "project_into", "like", "parts", "separable"})
+
+
+class HiddenZonotope(ProbZonotope):
+    """A probabilistic zonotope without the optional fast methods (reach must take the generic path)."""
+
+    kind = "hidden-probzonotope"
+    __slots__ = ()
+
+    def __getattribute__(self, name):
+        if name in HIDDEN:
+            raise AttributeError(name)
+        return super().__getattribute__(name)
+
+
+class HiddenType(ProbZonotopeType):
+    set_class = HiddenZonotope
+
+
+@pytest.fixture(scope="module")
+def rover():
+    return load_scenario().build(Session(), ANALYSIS_KINDS)
+
+
+def parts(stack, set_type=None):
+    return (stack.dynamics, stack.sensor, stack.estimator, stack.controller, set_type or stack.set_type)
+
+
+def hidden(set_type) -> HiddenType:
+    return HiddenType(order=set_type.order, method=set_type.method)
+
+
+def assert_same(a, b, what=""):
+    assert type(b) is HiddenZonotope and isinstance(a, ProbZonotope) and not isinstance(a, HiddenZonotope)
+    for name in ("center", "generators", "covariance"):
+        x = np.asarray(getattr(a, name))
+        y = np.asarray(getattr(b, name))
+        assert x.shape == y.shape, (what, name, x.shape, y.shape)
+        scale = max(1.0, float(np.max(np.abs(y)))) if y.size else 1.0
+        np.testing.assert_allclose(x, y, rtol=TOL, atol=TOL * scale, err_msg=f"{what} {name}")
+
+
+def compare(ref, stack, what, **kw):
+    fast = reach(ref, *parts(stack), M, **kw)
+    slow = reach(ref, *parts(stack, hidden(stack.set_type)), M, **{**kw, **(
+        {"start": _hide(kw["start"])} if "start" in kw else {})})
+    assert_same(fast.position, slow.position, what + " position")
+    assert_same(fast.end.joint, slow.end.joint, what + " end")
+    for name in ("state", "joint"):
+        if getattr(fast, name) is not None:
+            assert_same(getattr(fast, name), getattr(slow, name), f"{what} {name}")
+    np.testing.assert_allclose(fast.P, slow.P, rtol=0, atol=0)
+    return fast, slow
+
+
+def _hide(start):
+    from safeguard_core.reach import ReachStart
+
+    c, G, S = start.joint.center, start.joint.generators, start.joint.covariance
+    return ReachStart(HiddenZonotope(np.array(c), np.array(G), np.array(S), m=M), start.P)
+
+
+@pytest.mark.parametrize("linearization", ["gaussian", "off", "zonotope"])
+@pytest.mark.parametrize("batch", [None, 4])
+def test_rover_fast_loop_equals_generic(rover, linearization, batch):
+    dyn = rover.dynamics
+    rng = np.random.default_rng(3)
+    if batch is None:
+        ref = make_references(dyn, np.array([-5.0, 0.0, 0.3, 0.1]), np.array([0.2, 0.5]))
+    else:
+        params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
+        ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.0, 0.0, 0.0]), (batch, 4)), params)
+    compare(ref, rover, f"{linearization}/{batch}", P0=rover.estimator.P0, linearization=linearization)
+    compare(ref, rover, f"{linearization}/{batch}/state", P0=rover.estimator.P0, linearization=linearization,
+            keep=("state", "joint"))
+
+
+def test_rover_chained_segments_with_reductions_equal_generic(rover):
+    """Small order: Girard reductions happen inside the segments; the chain carries the generic end sets."""
+    dyn = rover.dynamics
+    rng = np.random.default_rng(7)
+    start = initial_start(rover.set_type, rover.estimator.P0, M, dyn.n_x)
+    x = np.array([-5.0, 0.0, 0.0, 0.0])
+    for s in range(4):
+        ref = make_references(dyn, x, np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.5)]))
+        fast, _ = compare(ref, rover, f"segment {s}", start=start, order=2.5)
+        start = fast.end
+        x = ref.x[ref.segment_end]
+    assert start.joint.n_generators <= 2.5 * 2 * dyn.n_x
+
+
+def test_nonzero_centre_start_equals_generic(rover):
+    dyn = rover.dynamics
+    rng = np.random.default_rng(11)
+    d = 2 * dyn.n_x
+    G = rng.normal(scale=0.01, size=(d, 5))
+    A = rng.normal(scale=0.01, size=(d, d))
+    start = initial_start(rover.set_type, rover.estimator.P0, M, dyn.n_x)
+    joint = rover.set_type.wrap(rng.normal(scale=0.01, size=d), G, A @ A.T + start.joint.covariance, m=M)
+    from safeguard_core.reach import ReachStart
+
+    st = ReachStart(joint, start.P)
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(3, dyn.n_params))
+    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.0, 0.0, 0.2]), (3, 4)), params)
+    for lin in ("gaussian", "off"):
+        compare(ref, rover, f"centre {lin}", start=st, linearization=lin)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_linear_system_fast_loop_equals_generic(seed):
+    stack = linear_stack(random_closed_loop(np.random.default_rng(seed)))
+    dyn = stack["dynamics"]
+    rng = np.random.default_rng(seed)
+    ref = make_references(dyn, rng.normal(size=(2, dyn.n_x)), rng.uniform(-0.5, 0.5, size=(2, dyn.n_u)))
+    set_type = stack["set_type"]
+    P0 = stack["estimator"].P0
+    for lin in ("gaussian", "off"):
+        a = reach(ref, *stacks_parts(stack), M, P0=P0, linearization=lin, order=3)
+        st = list(stacks_parts(stack))
+        st[-1] = hidden(set_type)
+        b = reach(ref, *st, M, P0=P0, linearization=lin, order=3)
+        assert_same(a.position, b.position, f"linear {lin}")
+        assert_same(a.end.joint, b.end.joint, f"linear {lin} end")
+
+
+def test_hull_radii_equal_box_of_the_set_and_of_the_sum(rover):
+    rng = np.random.default_rng(5)
+    n = 4
+    d = 2 * n
+    A = rng.normal(size=(6, d, d))
+    S = ProbZonotope.from_parts(rng.normal(size=(6, d)), rng.normal(size=(6, d, 7)), A @ np.swapaxes(A, -1, -2))
+    rad, rad_s = S.hull_radii(M, n)
+    lo, hi = S.box(M)
+    np.testing.assert_allclose(rad, np.maximum(np.abs(lo), np.abs(hi)), rtol=1e-13)
+    lo, hi = S.linear_map(np.hstack([np.eye(n), np.eye(n)])).box(M)
+    np.testing.assert_allclose(rad_s, np.maximum(np.abs(lo), np.abs(hi)), rtol=1e-13)
+
+
+def test_ekf_closed_form_gains_equal_generic(rover):
+    dyn, ekf = rover.dynamics, rover.estimator
+    rng = np.random.default_rng(2)
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(5, dyn.n_params))
+    refs = make_references(dyn, np.broadcast_to(np.array([-5.0, 1.0, 0.4, 0.2]), (5, 4)), params)
+    for ref in (refs, refs[2]):
+        L, P = ekf.gains(ref, ekf.P0)
+        Lg, Pg = ekf.gains_generic(ref, ekf.P0)
+        np.testing.assert_allclose(L, Lg, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(P, Pg, rtol=1e-10, atol=1e-14 * np.max(np.abs(Pg)))
+    np.testing.assert_allclose(ekf.gains(refs[2], ekf.P0)[0], ekf.gains(refs, ekf.P0)[0][2], rtol=1e-13, atol=0)
+
+
+def test_dubins_small_box_remainder_equals_vector_path(rover):
+    dyn = rover.dynamics
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        x = rng.normal(size=(1, 4)) * 4
+        dx = np.abs(rng.normal(size=(2, 4))) * rng.choice([1e-3, 0.1, 1.0, 4.0])
+        small = dyn.remainder_bound(x, np.zeros((1, 2)), dx, np.zeros((1, 2)))
+        big = dyn.remainder_bound(np.repeat(x, 8, axis=0), np.zeros(2), np.tile(dx, (4, 1)), np.zeros(2))
+        np.testing.assert_array_equal(small, big[:2])
+    # shapes: scalar batch and broadcasting
+    assert dyn.remainder_bound(np.zeros(4), np.zeros(2), np.ones(4), np.zeros(2)).shape == (4,)
+    assert dyn.remainder_bound(np.zeros(4), np.zeros((2, 2)), np.ones(4), np.zeros(2)).shape == (2, 4)
+
+
+def test_lqr_chebyshev_rows_equal_chebval(rover):
+    for piece in rover.controller.table["pieces"]:
+        t = np.linspace(-1.0, 1.0, 1001)
+        np.testing.assert_allclose(_chebval_rows(t, piece["coef"]),
+                                   np.polynomial.chebyshev.chebval(t, piece["coef"]).T, rtol=0, atol=1e-13)
