@@ -122,19 +122,32 @@ def _session() -> Any:
     return _WORKER["session"]
 
 
+def _stack(spec: dict[str, Any], si: int) -> Any:
+    cache = _WORKER.setdefault("stacks", {})
+    token = spec["token"]
+    if cache.get("token") != token:
+        cache.clear()
+        cache["token"] = token
+    if si not in cache:
+        q, r, b = spec["grid"][si]
+        cache[si] = spec["scenario"].scaled_uncertainty(q, r, b).build(_session())
+    return cache[si]
+
+
 def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
     """Run environment ``ei`` of scenario ``si``; returns the per-planner metrics (plain JSON data).
 
-    A fresh stack is built per unit (≈ 10 ms) so that no state carried between units can make a result
-    depend on which units a worker ran before.
+    The stack of each scenario is built once per worker process and reused: building it is cheap, but
+    its LQR gain table (≈ 0.2 s, a pure function of the controller parameters) would otherwise be rebuilt
+    for every unit. The stack's only state is such deterministic caches, so a unit's result does not
+    depend on which units the worker ran before (the Ray-vs-local test checks this).
     """
     from ..safeguard import SafeguardConfig
     from .episode import run_episode, world_from_environments
 
     t0 = time.perf_counter()
-    q, r, b = spec["grid"][si]
-    sc = spec["scenario"].scaled_uncertainty(q, r, b)
-    stack = sc.build(_session())
+    stack = _stack(spec, si)
+    sc = stack.scenario
     world = world_from_environments(spec["envs"], ei, sc.world)
     n = int(spec["rollouts"])
     res = run_episode(stack, world, unit_rng(spec["seed"], si, ei), n, bias_model=spec["bias_model"],
@@ -406,7 +419,8 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
 
     environments = sample_environments(np.random.default_rng(seed), n_envs, sc)
     spec = {"scenario": sc, "grid": grid, "envs": environments, "rollouts": rollouts, "seed": seed,
-            "candidates": candidates, "bias_model": bias}
+            "candidates": candidates, "bias_model": bias,
+            "token": hashlib.sha256(json.dumps(header, sort_keys=True).encode()).hexdigest()}
     total = len(grid) * n_envs
     bar = None
     if progress:
