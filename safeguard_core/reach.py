@@ -97,7 +97,6 @@ class LoopMatrices:
     """
 
     Phi: np.ndarray  # (..., N, 2n, 2n): [[A − BK, −BK], [0, (I − LC) A]]
-    noise_cov: np.ndarray  # (..., N, 2n, 2n): T (M_w Q M_wᵀ + M_v R M_vᵀ) Tᵀ
     bias_gens: np.ndarray  # (..., N, 2n, g_b): [0; L] diag(b̄_{k+1}) (all-zero columns dropped)
     K: np.ndarray  # (..., N, n_u, n)
     A_cl: np.ndarray  # (..., N, n, n): A − BK
@@ -105,9 +104,25 @@ class LoopMatrices:
     J: np.ndarray  # (..., N, n, n): I − LC
     L: np.ndarray  # (..., N, n, n_z)
 
-    def __init__(self, Phi, noise_cov, bias_gens, K, A_cl, P, J, L) -> None:
-        self.Phi, self.noise_cov, self.bias_gens = Phi, noise_cov, bias_gens
+    def __init__(self, Phi, noise_blocks, bias_gens, K, A_cl, P, J, L) -> None:
+        self.Phi, self.bias_gens = Phi, bias_gens
         self.K, self.A_cl, self.P, self.J, self.L = K, A_cl, P, J, L
+        # (Q (n, n), JQ = (I−LC)Q, NN = (I−LC)Q(I−LC)ᵀ + LRLᵀ), the last two (..., N, n, n): noise_cov's blocks
+        self.noise_blocks = noise_blocks
+
+    @functools.cached_property
+    def noise_cov(self) -> np.ndarray:
+        """``(..., N, 2n, 2n)``: T (M_w Q M_wᵀ + M_v R M_vᵀ) Tᵀ = [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + LRLᵀ]]."""
+        Q, JQ, NN = self.noise_blocks
+        n = Q.shape[-1]
+        tm = JQ.ndim > 3
+        JQt, NNt = (np.moveaxis(JQ, -3, 0), np.moveaxis(NN, -3, 0)) if tm else (JQ, NN)
+        out = np.empty(JQt.shape[:-2] + (2 * n, 2 * n))
+        out[..., :n, :n] = Q
+        np.negative(JQt, out=out[..., n:, :n])
+        out[..., :n, n:] = np.swapaxes(out[..., n:, :n], -1, -2)
+        out[..., n:, n:] = NNt
+        return np.moveaxis(out, 0, -3) if tm else out
 
     @functools.cached_property
     def M_f(self) -> np.ndarray:
@@ -189,13 +204,8 @@ def loop_matrices(
     Lb = Lt if Lt.shape[:-2] == shape and Lt.flags.c_contiguous else np.ascontiguousarray(
         np.broadcast_to(Lt, shape + L.shape[-2:]))
     LR = (Lb.reshape(-1, Lb.shape[-1]) @ R).reshape(Lb.shape)
-    noise_cov = np.empty(shape + (d, d))
-    noise_cov[..., :n, :n] = Q
-    np.negative(JQ, out=noise_cov[..., n:, :n])
-    noise_cov[..., :n, n:] = np.swapaxes(noise_cov[..., n:, :n], -1, -2)
-    np.matmul(JQ, np.swapaxes(J, -1, -2), out=JQ)
-    np.matmul(LR, np.swapaxes(Lb, -1, -2), out=noise_cov[..., n:, n:])
-    noise_cov[..., n:, n:] += JQ
+    NN = np.matmul(JQ, np.swapaxes(J, -1, -2))
+    NN += np.matmul(LR, np.swapaxes(Lb, -1, -2))
     b = sensor.bias_bound(xt[1:])  # (N, ..., n_z)
     active = np.any(b != 0, axis=tuple(range(b.ndim - 1)))
     bias_gens = np.zeros(shape + (d, int(np.count_nonzero(active))))
@@ -204,7 +214,8 @@ def loop_matrices(
     def back(a: np.ndarray) -> np.ndarray:  # (N, ..., r, c) -> (..., N, r, c) view
         return np.moveaxis(a, 0, -3) if a.ndim > 3 else a
 
-    return LoopMatrices(back(Phi), back(noise_cov), back(bias_gens), K, back(Phi[..., :n, :n]), P, back(J), back(Lb))
+    return LoopMatrices(back(Phi), (Q, back(JQ), back(NN)), back(bias_gens), K, back(Phi[..., :n, :n]), P, back(J),
+                        back(Lb))
 
 
 def _remainder_terms(
@@ -361,19 +372,34 @@ def _reach_parts(
         inv_m = 1.0 / m
     # Per-step views, made once (indexing a (..., N, ·) view costs more than the small ops it feeds).
     Phi_k = [mats.Phi[..., k, :, :] for k in range(N)]
-    PhiT_k = [a.swapaxes(-1, -2) for a in Phi_k]
-    noise_k = [mats.noise_cov[..., k, :, :] for k in range(N)]
+    if batch:  # Φᵀ of every step as contiguous blocks (BLAS reads them ~2x faster than transposed views)
+        PhiT = np.ascontiguousarray(np.moveaxis(mats.Phi, -3, 0).swapaxes(-1, -2))
+        PhiT_k = list(PhiT)
+    else:
+        PhiT_k = [a.swapaxes(-1, -2) for a in Phi_k]
+    if batch:  # add the noise by blocks (materializing all of noise_cov costs more than these adds)
+        Qn, JQ, NN = mats.noise_blocks
+        JQ_k = [JQ[..., k, :, :] for k in range(N)]
+        NN_k = [NN[..., k, :, :] for k in range(N)]
+    else:
+        noise_k = [mats.noise_cov[..., k, :, :] for k in range(N)]
     biasT_k = [mats.bias_gens[..., k, :, :].swapaxes(-1, -2) for k in range(N)]
     flat = batch + (d * d,)
     pair = batch + (2, n)
-    add_reduce, matmul = np.add.reduce, np.matmul
+    matmul = np.matmul
     for k in range(N):
         Gk = GT[cur][..., :g, :]
         Sk = Sig[k]
         Ph, PhT = Phi_k[k], PhiT_k[k]
         out = Sig[k + 1]
         matmul(matmul(Ph, Sk), PhT, out=out)
-        out += noise_k[k]
+        if batch:
+            out[..., :n, :n] += Qn
+            out[..., n:, :n] -= JQ_k[k]
+            out[..., :n, n:] -= JQ_k[k].swapaxes(-1, -2)
+            out[..., n:, n:] += NN_k[k]
+        else:
+            out += noise_k[k]
         if lin:
             # interval-hull radii of e and ê = e + ε (generators + m-sigma of the covariance)
             rad = matmul(Sk.reshape(flat), W)
@@ -382,7 +408,7 @@ def _reach_parts(
             rad *= m
             if g:
                 Ax = matmul(Gk, HxT)
-                rad += add_reduce(np.abs(Ax, out=Ax), axis=-2)
+                rad += np.einsum("...gi->...i", np.abs(Ax, out=Ax))
             if not c_zero:
                 rad += np.abs(c @ HxT)
             du = matmul(abs_K[..., k, :, :], rad[..., n:, None])[..., None, :, 0]

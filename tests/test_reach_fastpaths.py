@@ -189,6 +189,6 @@ def test_dubins_small_box_remainder_equals_vector_path(rover):
 
 def test_lqr_chebyshev_rows_equal_chebval(rover):
     for piece in rover.controller.table["pieces"]:
-        t = np.linspace(-1.0, 1.0, 1001)
-        np.testing.assert_allclose(_chebval_rows(t, piece["coef"]),
-                                   np.polynomial.chebyshev.chebval(t, piece["coef"]).T, rtol=0, atol=1e-13)
+        for t in (np.linspace(-1.0, 1.0, 7), np.linspace(-1.0, 1.0, 1001)):
+            np.testing.assert_allclose(_chebval_rows(t, piece["coef"]),
+                                       np.polynomial.chebyshev.chebval(t, piece["coef"]).T, rtol=0, atol=1e-13)

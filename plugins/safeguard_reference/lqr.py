@@ -49,10 +49,22 @@ def _controllability_svd(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.n
 
 def _chebval_rows(t: np.ndarray, coef: np.ndarray) -> np.ndarray:
     """``Σ_j coef[j] T_j(t)`` for points ``t (p,)`` in ``[−1, 1]`` and coefficient rows ``coef (n, k)`` -> ``(p, k)``:
-    ``T_j(t) = cos(j·arccos t)`` as one matrix product (agrees with Clenshaw's ``chebval`` to ~1e-15 on the
-    tables; a few numpy calls instead of ``2n`` for small batches)."""
-    T = np.cos(np.arccos(np.clip(t, -1.0, 1.0))[:, None] * np.arange(coef.shape[0]))
-    return T @ coef
+    one matrix product with the matrix of ``T_j(t)`` (agrees with Clenshaw's ``chebval`` to ~1e-15 on the tables;
+    a few numpy calls instead of ``2n`` for small batches, and one GEMM instead of ``n`` passes over ``(k, p)``)."""
+    n = coef.shape[0]
+    if t.size * n <= 4096:  # few points: T_j(t) = cos(j·arccos t), three calls
+        T = np.cos(np.arccos(np.clip(t, -1.0, 1.0))[:, None] * np.arange(n))
+        return T @ coef
+    # many points: the three-term recurrence T_{j+1} = 2t·T_j − T_{j−1} (2 calls per degree, no trigonometry)
+    T = np.empty((n, t.size))
+    T[0] = 1.0
+    if n > 1:
+        T[1] = t
+    t2 = 2.0 * t
+    for j in range(1, n - 1):
+        np.multiply(t2, T[j], out=T[j + 1])
+        T[j + 1] -= T[j - 1]
+    return T.T @ coef
 
 
 def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
