@@ -19,8 +19,18 @@ the sets of a 20-segment run grow without bound (the wrapping effect; see docs/m
 returned in ξ (``ReachResult.joint``); ``ReachStart.joint`` is stored in ζ.
 
 Everything that does not depend on the set (Φ_k, the noise maps, their covariances, the bias generators) is
-computed for all time steps at once; the loop over time steps does one fused map-and-add per step, a
-linearization-error bound from the set's interval hull, and a sound order reduction.
+computed for all time steps at once (time-major internally, so a step's matrices are one contiguous block);
+the loop over time steps does one fused map-and-add per step, a linearization-error bound from the set's
+interval hull (both bounds ``l^f``, ``l^f̄`` in one ``remainder_bound`` call), and a sound order reduction.
+
+Fast paths (same sets; tests/test_reach_fastpaths.py runs both against a set type that hides them):
+- a ``separable`` set (``ProbZonotope``: entering parts kept as they are) with position-only output,
+  ``gaussian``/``off`` linearization and a linear sensor runs the loop on its raw parts ``(c, G, Σ)``
+  (:func:`_reach_parts`): generators kept as rows, covariances written in place, the ê = e + ε hull from the
+  generator rows and four covariance entries instead of mapping the set;
+- otherwise the generic loop uses the set's optional ``hull_radii`` (interval hulls of ζ and ê) and
+  ``project_into``/``like`` (per-step projections written into preallocated arrays) when present, and
+  ``box``/``linear_map``/``project``/``stack`` when not.
 
 Linearization errors (``linearization=``):
 - ``"gaussian"`` (default, the paper's choice): a zero-mean Gaussian with ``σ = bound / m``;
@@ -365,10 +375,16 @@ def _reach_parts(
         outer = None
         if int(np.prod(batch, dtype=np.int64)) * N * d * d * d <= 1 << 18:
             outer = np.einsum("...ai,...bi->...iab", M_lin, M_lin).reshape(M_lin.shape[:-2] + (d, d * d))
+            outer *= 1.0 / (m * m)  # Σ_i l_i² (M_i M_iᵀ / m²)
             outer_k = [outer[..., k, :, :] for k in range(N)]
             sq = batch + (d, d)
+        W = W * (m * m)  # m·√v as √(m² v)
+        row = (1, d)
         x_ref = reference.x[..., :-1, None, :]
         u_ref = reference.u[..., None, :]
+        absK_k = [abs_K[..., k, :, :] for k in range(N)]
+        x_k = [x_ref[..., k, :, :] for k in range(N)]
+        u_k = [u_ref[..., k, :, :] for k in range(N)]
         inv_m = 1.0 / m
     # Per-step views, made once (indexing a (..., N, ·) view costs more than the small ops it feeds).
     Phi_k = [mats.Phi[..., k, :, :] for k in range(N)]
@@ -405,19 +421,16 @@ def _reach_parts(
             rad = matmul(Sk.reshape(flat), W)
             np.maximum(rad, 0.0, out=rad)
             np.sqrt(rad, out=rad)
-            rad *= m
             if g:
                 Ax = matmul(Gk, HxT)
                 rad += np.einsum("...gi->...i", np.abs(Ax, out=Ax))
             if not c_zero:
                 rad += np.abs(c @ HxT)
-            du = matmul(abs_K[..., k, :, :], rad[..., n:, None])[..., None, :, 0]
-            lfs = dynamics.remainder_bound(x_ref[..., k, :, :], u_ref[..., k, :, :], rad.reshape(pair), du)
+            du = matmul(absK_k[k], rad[..., n:, None])[..., None, :, 0]
+            lfs = dynamics.remainder_bound(x_k[k], u_k[k], rad.reshape(pair), du)
             # Σ_i (l_i/m)² M_i M_iᵀ (columns with a zero bound add exact zeros)
             if outer is not None:
-                s_ = lfs.reshape(lfs.shape[:-2] + (1, d)) * inv_m
-                s_ *= s_
-                out += matmul(s_, outer_k[k]).reshape(sq)
+                out += matmul(np.square(lfs.reshape(lfs.shape[:-2] + row)), outer_k[k]).reshape(sq)
             else:
                 Ml = M_lin[..., k, :, :] * (lfs.reshape(lfs.shape[:-2] + (1, d)) * inv_m)
                 out += matmul(Ml, Ml.swapaxes(-1, -2))
