@@ -39,7 +39,7 @@ JOURNAL_VERSION = 1
 BACKENDS = ("local", "ray")
 PLANNER_FIELDS = ("safe_fraction", "goal_fraction", "failsafe_fraction", "path_length",
                   "planning_time_per_segment_s", "candidates_per_segment")
-TIMING_FIELDS = ("planning_time_per_segment_s", "unit_s")  # wall-clock: differ between otherwise equal runs
+TIMING_FIELDS = ("planning_time_per_segment_s", "unit_s", "unit_cpu_s")  # wall-clock: differ between otherwise equal runs
 CSV_COLUMNS = ("scenario", "q", "r", "b", "planner") + PLANNER_FIELDS + ("collisions", "rollouts", "envs",
                                                                           "unsafe_envs")
 
@@ -145,7 +145,7 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
     from ..safeguard import SafeguardConfig
     from .episode import run_episode, world_from_environments
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     stack = _stack(spec, si)
     sc = stack.scenario
     world = world_from_environments(spec["envs"], ei, sc.world)
@@ -169,6 +169,7 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
             "faults": [str(f) for f in m["faults"]],
         }
     out["unit_s"] = time.perf_counter() - t0
+    out["unit_cpu_s"] = time.process_time() - c0
     return out
 
 
@@ -362,9 +363,10 @@ def plot_fig4a(path: Path, scenarios: list[dict[str, Any]], n_envs: int, rollout
     ax.set_xlabel("uncertainty scenario (Q, R, b̄ factors), ordered by total uncertainty")
     ax.set_ylabel("safe rollouts [%]")
     span = max(1.0, 100 * (1 - lo))
-    ax.set_ylim(max(0.0, 100 - 1.15 * span), 100 + 0.15 * span)
+    ax.set_ylim(max(0.0, 100 - 1.15 * span), 100 + 0.3 * span)  # zoomed: the axis does not start at 0
+    ax.set_xlim(-0.6, len(order) - 0.4)
     ax.axhline(100, color="k", lw=0.6)
-    ax.legend(loc="lower left")
+    ax.legend(loc="upper right", ncol=2, fontsize=9)
     ax.set_title(f"Fig. 4(a): {n_envs} environments × {rollouts} rollouts per scenario")
     fig.tight_layout()
     fig.savefig(str(path))
@@ -453,6 +455,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "backend": backend, "workers": workers, "units": total, "resumed_units": resumed,
         "computed_units": total - resumed,
         "unit_time_s": float(sum(u.get("unit_s", 0.0) for u in done.values())),
+        "unit_cpu_s": float(sum(u.get("unit_cpu_s", 0.0) for u in done.values())),
         "direct_collisions": int(sum(s["direct"]["collisions"] for s in scenarios)),
         "safeguarded_collisions": int(sum(s["safeguarded"]["collisions"] for s in scenarios)),
         "direct_unsafe_envs": int(sum(len(s["direct"]["unsafe_envs"]) for s in scenarios)),
