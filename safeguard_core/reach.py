@@ -198,7 +198,9 @@ def loop_matrices(
     BK = B @ Kt
     LC = Lt @ C
     d = 2 * n
-    Phi = np.empty(shape + (d, d))
+    # Stored as Φᵀ blocks (Phi is a transposed view): the loop's generator rows are mapped by Gᵀ Φᵀ, which BLAS
+    # reads fastest from contiguous Φᵀ; products with Φ itself take the transposed view at no cost.
+    Phi = np.empty(shape + (d, d)).swapaxes(-1, -2)
     np.subtract(A, BK, out=Phi[..., :n, :n])
     np.negative(BK, out=Phi[..., :n, n:])
     Phi[..., n:, :n] = 0.0
@@ -351,12 +353,15 @@ def _reach_parts(
     GT = [np.empty(batch + (cap, d)), np.empty(batch + (cap, d))]
     cur = 0
     GT[0][..., :g, :] = np.swapaxes(G0, -1, -2)
-    Sig = np.empty((N + 1,) + batch + (d, d))  # time-major covariances of every step
-    Sig[0] = S0
-    c_zero = not np.any(c0)
-    c = np.broadcast_to(c0, batch + (d,))
     ps = slice(pos_dims[0], pos_dims[0] + len(pos_dims)) if pos_dims == list(
         range(pos_dims[0], pos_dims[0] + len(pos_dims))) else np.asarray(pos_dims)
+    Sig = [np.empty(batch + (d, d)), np.empty(batch + (d, d))]  # ping-pong covariances
+    Sig[0][...] = S0
+    p_ = len(pos_dims)
+    Spos = np.empty((N + 1,) + batch + (p_, p_))  # time-major position covariances
+    Spos[0] = S0[..., ps, ps] if isinstance(ps, slice) else S0[..., ps[:, None], ps]
+    c_zero = not np.any(c0)
+    c = np.broadcast_to(c0, batch + (d,))
     p = len(pos_dims)
     Gpos = np.zeros((N + 1,) + batch + (rec_cap, p))  # generator rows of the position sets
     cpos = None if c_zero else np.empty((N + 1,) + batch + (p,))
@@ -369,15 +374,21 @@ def _reach_parts(
     lin = linearization != "off"
     if lin:
         HxT, W = _hull_maps(n)
-        M_lin, abs_K = mats.M_lin, mats.abs_K
+        abs_K = mats.abs_K
         # Few candidates: the outer products M_i M_iᵀ of every step up front, so a step's linearization
         # covariance Σ_i (l_i/m)² M_i M_iᵀ is one vector-matrix product.
         outer = None
         if int(np.prod(batch, dtype=np.int64)) * N * d * d * d <= 1 << 18:
+            M_lin = mats.M_lin
             outer = np.einsum("...ai,...bi->...iab", M_lin, M_lin).reshape(M_lin.shape[:-2] + (d, d * d))
             outer *= 1.0 / (m * m)  # Σ_i l_i² (M_i M_iᵀ / m²)
             outer_k = [outer[..., k, :, :] for k in range(N)]
             sq = batch + (d, d)
+        else:
+            J_k = [mats.J[..., k, :, :] for k in range(N)]
+
+            def diag_view(a: np.ndarray) -> np.ndarray:  # writable diagonal of the top-left block
+                return np.einsum("...ii->...i", a[..., :n, :n])
         W = W * (m * m)  # m·√v as √(m² v)
         row = (1, d)
         x_ref = reference.x[..., :-1, None, :]
@@ -388,11 +399,9 @@ def _reach_parts(
         inv_m = 1.0 / m
     # Per-step views, made once (indexing a (..., N, ·) view costs more than the small ops it feeds).
     Phi_k = [mats.Phi[..., k, :, :] for k in range(N)]
-    if batch:  # Φᵀ of every step as contiguous blocks (BLAS reads them ~2x faster than transposed views)
-        PhiT = np.ascontiguousarray(np.moveaxis(mats.Phi, -3, 0).swapaxes(-1, -2))
-        PhiT_k = list(PhiT)
-    else:
-        PhiT_k = [a.swapaxes(-1, -2) for a in Phi_k]
+    # Φᵀ of every step as contiguous blocks (BLAS reads them ~2x faster than transposed views); loop_matrices
+    # stores Φᵀ contiguously, so this is a view.
+    PhiT_k = list(np.ascontiguousarray(np.moveaxis(mats.Phi, -3, 0).swapaxes(-1, -2)))
     if batch:  # add the noise by blocks (materializing all of noise_cov costs more than these adds)
         Qn, JQ, NN = mats.noise_blocks
         JQ_k = [JQ[..., k, :, :] for k in range(N)]
@@ -405,9 +414,9 @@ def _reach_parts(
     matmul = np.matmul
     for k in range(N):
         Gk = GT[cur][..., :g, :]
-        Sk = Sig[k]
+        Sk = Sig[k & 1]
         Ph, PhT = Phi_k[k], PhiT_k[k]
-        out = Sig[k + 1]
+        out = Sig[(k + 1) & 1]
         matmul(matmul(Ph, Sk), PhT, out=out)
         if batch:
             out[..., :n, :n] += Qn
@@ -432,8 +441,16 @@ def _reach_parts(
             if outer is not None:
                 out += matmul(np.square(lfs.reshape(lfs.shape[:-2] + row)), outer_k[k]).reshape(sq)
             else:
-                Ml = M_lin[..., k, :, :] * (lfs.reshape(lfs.shape[:-2] + (1, d)) * inv_m)
-                out += matmul(Ml, Ml.swapaxes(-1, -2))
+                # M_lin = [[I, 0], [−J, J]]: Σ_i s_i² M_i M_iᵀ = [[D_a, −D_a Jᵀ], [−J D_a, J (D_a + D_b) Jᵀ]]
+                # with a = (l^f/m)², b = (l^f̄/m)² (no (..., N, 2n, 2n) array of M_lin needed)
+                ab = np.square(lfs * inv_m)  # (..., 2, n)
+                a_ = ab[..., 0, :]
+                Jk = J_k[k]
+                JDa = Jk * a_[..., None, :]
+                diag_view(out)[...] += a_
+                out[..., n:, :n] -= JDa
+                out[..., :n, n:] -= JDa.swapaxes(-1, -2)
+                out[..., n:, n:] += matmul(Jk * (a_ + ab[..., 1, :])[..., None, :], Jk.swapaxes(-1, -2))
         nxt = GT[1 - cur]
         if g:
             matmul(Gk, PhT, out=nxt[..., :g, :])
@@ -449,6 +466,7 @@ def _reach_parts(
             g = Gr.shape[-1]
             GT[cur][..., :g, :] = np.swapaxes(Gr, -1, -2)
         Gpos[k + 1][..., :g, :] = GT[cur][..., :g, ps]
+        Spos[k + 1] = out[..., ps, ps] if isinstance(ps, slice) else out[..., ps[:, None], ps]
         g_used = max(g_used, g)
         if cpos is not None:
             cpos[k + 1] = c[..., ps]
@@ -456,7 +474,7 @@ def _reach_parts(
             end = S.like(np.array(c), np.ascontiguousarray(np.swapaxes(GT[cur][..., :g, :], -1, -2)), out.copy())
     # (N+1, ..., ·) -> (..., N+1, ·)
     Gp = np.swapaxes(np.moveaxis(Gpos[..., :g_used, :], 0, -3), -1, -2)
-    Sp = np.moveaxis(Sig[..., ps, ps] if isinstance(ps, slice) else Sig[..., ps[:, None], ps], 0, -3)
+    Sp = np.moveaxis(Spos, 0, -3)
     cp = np.zeros(batch + (N + 1, p)) if cpos is None else np.moveaxis(cpos, 0, -2)
     return S.like(cp, Gp, Sp), end
 

@@ -85,7 +85,7 @@ def _hide(start):
 
 
 @pytest.mark.parametrize("linearization", ["gaussian", "off", "zonotope"])
-@pytest.mark.parametrize("batch", [None, 4])
+@pytest.mark.parametrize("batch", [None, 4, 30])
 def test_rover_fast_loop_equals_generic(rover, linearization, batch):
     dyn = rover.dynamics
     rng = np.random.default_rng(3)
