@@ -364,6 +364,7 @@ def plot_fig4a(path: Path, scenarios: list[dict[str, Any]], n_envs: int, rollout
     ax.set_ylabel("safe rollouts [%]")
     span = max(1.0, 100 * (1 - lo))
     ax.set_ylim(max(0.0, 100 - 1.15 * span), 100 + 0.3 * span)  # zoomed: the axis does not start at 0
+    ax.set_yticks([t for t in ax.get_yticks() if ax.get_ylim()[0] <= t <= 100])
     ax.set_xlim(-0.6, len(order) - 0.4)
     ax.axhline(100, color="k", lw=0.6)
     ax.legend(loc="upper right", ncol=2, fontsize=9)
