@@ -177,6 +177,23 @@ def _init_worker(spec: dict[str, Any]) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _WORKER["spec"] = spec
     _session()
+    _exit_with_parent()
+
+
+def _exit_with_parent(poll_s: float = 1.0) -> None:
+    """A pool worker whose campaign process was killed (SIGKILL: no shutdown) would otherwise live on,
+    blocked on its call queue; a daemon thread ends it once it has been re-parented."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="campaign-parent-watch", daemon=True).start()
 
 
 def _pool_unit(si: int, ei: int) -> dict[str, Any]:
