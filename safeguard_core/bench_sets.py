@@ -11,15 +11,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .timing import median_time
 
-def _median_time(fn: Callable[[], Any], repeats: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+
 
 
 def _scene(rng: np.random.Generator, n: int, T: int, g: int, near: bool):
@@ -64,7 +58,7 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     for label, near in (("", False), ("_near", True)):
         c, G, S = _scene(rng, n, T, g, near)
         sets = ProbZonotope.from_parts(c, G, S)
-        dt = _median_time(lambda: exact.disjoint(sets, boxes, 3.0), repeats)
+        dt = median_time(lambda: exact.disjoint(sets, boxes, 3.0), repeats)
         out[f"exact_checks_per_s{label}"] = n * T * len(boxes) / dt
         out[f"exact_batch_s{label}"] = dt
         out[f"exact_disjoint_fraction{label}"] = float(np.mean(exact.disjoint(sets, boxes, 3.0)))
@@ -73,13 +67,13 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
 
             V = np.broadcast_to(_ccw_box(boxes[0].center, boxes[0].half_sizes), (n * T, 4, 2))
             cf, Gf, Qf = c.reshape(-1, 2), G.reshape(-1, 2, g), 3.4394**2 * S.reshape(-1, 2, 2)
-            dt = _median_time(lambda: _exact_2d_core(cf, Gf, Qf, V, np.zeros(n * T)), repeats)
+            dt = median_time(lambda: _exact_2d_core(cf, Gf, Qf, V, np.zeros(n * T)), repeats)
             out["exact_core_checks_per_s"] = n * T / dt
     # fcl on a slice of the realistic scene (one fcl call per set x obstacle)
     c, G, S = _scene(rng, 20, T, g, False)
     few = ProbZonotope.from_parts(c, G, S)
     fcl = FclChecker()
-    dt = _median_time(lambda: fcl.disjoint(few, boxes, 3.0), max(1, repeats // 2))
+    dt = median_time(lambda: fcl.disjoint(few, boxes, 3.0), max(1, repeats // 2))
     out["fcl_checks_per_s"] = 20 * T * len(boxes) / dt
     out["fcl_vs_exact_agree"] = float(np.mean(fcl.disjoint(few, boxes, 3.0) == exact.disjoint(few, boxes, 3.0)))
     # order reduction of the reach hot loop: 8-D joint deviation, 80 + 8 generators -> order 10 (80)
@@ -88,8 +82,8 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     zb = ProbZonotope.from_parts(np.zeros((nb, d)), Gb, None)
     z1 = ProbZonotope.from_parts(np.zeros(d), Gb[0], None)
     for method in ("girard", "pca"):
-        out[f"{method}_reduce_us_batched_per_set"] = 1e6 * _median_time(lambda: zb.reduce(10, method), repeats) / nb
-        out[f"{method}_reduce_us_single"] = 1e6 * _median_time(lambda: z1.reduce(10, method), repeats * 20)
+        out[f"{method}_reduce_us_batched_per_set"] = 1e6 * median_time(lambda: zb.reduce(10, method), repeats) / nb
+        out[f"{method}_reduce_us_single"] = 1e6 * median_time(lambda: z1.reduce(10, method), repeats * 20)
     # tightness: mean support over random directions, pca relative to girard (< 1: pca tighter)
     L = rng.normal(size=(64, 1, d))
     hg = zb.reduce(10, "girard").support(L, 3.0)
@@ -107,7 +101,7 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     def step() -> None:
         state["z"] = state["z"].map_add(M, Gn, Sn).reduce(10)
 
-    out["map_add_reduce_us_per_step_batch1000"] = 1e6 * _median_time(step, repeats * 4)
+    out["map_add_reduce_us_per_step_batch1000"] = 1e6 * median_time(step, repeats * 4)
     return out
 
 

@@ -92,6 +92,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
     from .reach import initial_start, reach
     from .reach_nonrecursive import reach_nonrecursive
     from .references import make_references
+    from .timing import median_time
 
     stack = _stack(None)
     sc, dyn = stack.scenario, stack.dynamics
@@ -99,21 +100,13 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
     rng = np.random.default_rng(0)
     x0 = np.asarray(sc.world.start, dtype=float)
 
-    def median_time(fn, n=repeats) -> float:
-        fn()
-        ts = []
-        for _ in range(n):
-            t = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t)
-        return float(np.median(ts))
 
     one = make_references(dyn, x0, np.array([0.2, 0.5]))
     P0 = _P0(stack)
-    single = median_time(lambda: reach(one, *args, P0=P0))
+    single = median_time(lambda: reach(one, *args, P0=P0), repeats)
     params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
     many = make_references(dyn, np.broadcast_to(x0, (batch, dyn.n_x)), params)
-    batched = median_time(lambda: reach(many, *args, P0=P0))
+    batched = median_time(lambda: reach(many, *args, P0=P0), repeats)
 
     # Table I: a run of `segments` segments; segment s is analysed from the stored end of segment s-1
     # (recursive) or from time 0 over the whole run so far plus the new segment's tail (non-recursive).
@@ -132,7 +125,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
         if s > segments:
             continue
         ref, st = refs[s - 1], starts[s - 1]
-        rec = median_time(lambda: reach(ref, *args, start=st), n=repeats)
+        rec = median_time(lambda: reach(ref, *args, start=st), repeats)
         # the whole run so far: segments 1..s-1 (their segment parts) + segment s with its tail
         xs = [r.x[: r.segment_end] for r in refs[: s - 1]] + [ref.x]
         us = [r.u[: r.segment_end] for r in refs[: s - 1]] + [ref.u]
@@ -140,7 +133,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
 
         run = Reference(np.concatenate(xs), np.concatenate(us), ref.dt, sum(r.segment_end for r in refs[:s]))
         nrep = max(1, min(repeats, 3))
-        non = median_time(lambda: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"), n=nrep)
+        non = median_time(lambda: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"), nrep)
         table.append({"segment": s, "recursive_ms": rec * 1e3, "nonrecursive_ms": non * 1e3})
     first, last = table[0], table[-1]
     return {

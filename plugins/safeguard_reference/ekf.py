@@ -49,24 +49,30 @@ def solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.linalg.solve(S, B)
 
 
-def _inv3_sym(S: np.ndarray) -> np.ndarray:
-    """Inverse of symmetric 3x3 matrices by cofactors."""
-    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
-    d, e, f = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
+def sym3_inverse(a, b, c, d, e, f):
+    """Entries ``(i00, i01, i02, i11, i12, i22)`` of the inverse of the symmetric 3x3 matrix
+    ``[[a, b, c], [b, d, e], [c, e, f]]`` by cofactors; works on floats and on arrays alike."""
     c00 = d * f - e * e
     c01 = c * e - b * f
     c02 = b * e - c * d
     c11 = a * f - c * c
     c12 = b * c - a * e
     c22 = a * d - b * b
-    det = a * c00 + b * c01 + c * c02
+    r = 1.0 / (a * c00 + b * c01 + c * c02)
+    return c00 * r, c01 * r, c02 * r, c11 * r, c12 * r, c22 * r
+
+
+def _inv3_sym(S: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric 3x3 matrices ``(..., 3, 3)``."""
+    i00, i01, i02, i11, i12, i22 = sym3_inverse(S[..., 0, 0], S[..., 0, 1], S[..., 0, 2],
+                                                S[..., 1, 1], S[..., 1, 2], S[..., 2, 2])
     inv = np.empty(S.shape)
-    inv[..., 0, 0] = c00 / det
-    inv[..., 0, 1] = inv[..., 1, 0] = c01 / det
-    inv[..., 0, 2] = inv[..., 2, 0] = c02 / det
-    inv[..., 1, 1] = c11 / det
-    inv[..., 1, 2] = inv[..., 2, 1] = c12 / det
-    inv[..., 2, 2] = c22 / det
+    inv[..., 0, 0] = i00
+    inv[..., 0, 1] = inv[..., 1, 0] = i01
+    inv[..., 0, 2] = inv[..., 2, 0] = i02
+    inv[..., 1, 1] = i11
+    inv[..., 1, 2] = inv[..., 2, 1] = i12
+    inv[..., 2, 2] = i22
     return inv
 
 
@@ -151,15 +157,7 @@ class EKF(Estimator):
             sd = (sen.bias_bound_default + self.m * sen._sd) / self.m
         r0, r1, r2 = sd[0] ** 2, sd[1] ** 2, sd[2] ** 2
         s00, s11, s22 = b00 + r0, b11 + r1, b22 + r2
-        # S⁻¹ by cofactors.
-        k00 = s11 * s22 - b12 * b12
-        k01 = b02 * b12 - b01 * s22
-        k02 = b01 * b12 - b02 * s11
-        k11 = s00 * s22 - b02 * b02
-        k12 = b01 * b02 - s00 * b12
-        k22 = s00 * s11 - b01 * b01
-        rdet = 1.0 / (s00 * k00 + b01 * k01 + b02 * k02)
-        i00, i01, i02, i11, i12, i22 = k00 * rdet, k01 * rdet, k02 * rdet, k11 * rdet, k12 * rdet, k22 * rdet
+        i00, i01, i02, i11, i12, i22 = sym3_inverse(s00, b01, b02, s11, b12, s22)  # S⁻¹
         # x̄ and the innovation y = z ⊖ h(x̄).
         xb = np.empty((4,) + batch)
         xb[0] = x_hat[..., 0] + dv * cs
@@ -277,15 +275,7 @@ class EKF(Estimator):
             b12, b13 = g12 + q[5], g13 + q[6]
             b22, b23, b33 = p22 + q[7], p23 + q[8], p33 + q[9]
             s00, s11, s22 = b00 + r0, b11 + r1, b22 + r2
-            k00 = s11 * s22 - b12 * b12
-            k01 = b02 * b12 - b01 * s22
-            k02 = b01 * b12 - b02 * s11
-            k11 = s00 * s22 - b02 * b02
-            k12 = b01 * b02 - s00 * b12
-            k22 = s00 * s11 - b01 * b01
-            det = s00 * k00 + b01 * k01 + b02 * k02
-            i00, i01, i02 = k00 / det, k01 / det, k02 / det
-            i11, i12, i22 = k11 / det, k12 / det, k22 / det
+            i00, i01, i02, i11, i12, i22 = sym3_inverse(s00, b01, b02, s11, b12, s22)
             # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄)
             l00 = b00 * i00 + b01 * i01 + b02 * i02
             l01 = b00 * i01 + b01 * i11 + b02 * i12
