@@ -143,7 +143,7 @@ def test_killed_process_loses_no_finished_unit(tmp_path, monkeypatch, reference)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     finished = journal_units(out)
-    assert 1 <= len(finished) < SMALL["envs"]
+    assert 0 < len(finished) < SMALL["envs"]
     with open(journal, "a") as fh:  # a unit torn mid-write
         fh.write('{"scenario": 0, "env": 2, "dir')
 
