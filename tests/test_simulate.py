@@ -7,12 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safeguard_core import InputError, Session, hookimpl, load_scenario
+from safeguard_core import InputError, Session, load_scenario
 from safeguard_core.cli import run
-from safeguard_core.interfaces import Dynamics, Reference, Sensor
+from safeguard_core.interfaces import Reference
 from safeguard_core.obstacles import Box, Moving
 from safeguard_core.references import make_references
 from safeguard_core.simulate import BIAS_MODELS, simulate
+from safeguard_core.testing.systems import TestSystemsPlugin
 from safeguard_reference.ekf import RuntimeEKF
 from safeguard_reference.sensor import PoseSensor
 
@@ -169,71 +170,13 @@ def test_collision_flags_point_robot_footprint_and_moving_obstacles(rover):
 
 # -- linear-Gaussian statistics ---------------------------------------------------------------------
 
-class LinearDynamics(Dynamics):
-    """1-D double integrator ``p, v`` with acceleration input (test plugin)."""
-
-    n_x, n_u, n_params = 2, 1, 1
-    position_dims = (0,)
-    angle_dims = ()
-
-    def __init__(self, dt: float = 0.1, q: float = 1e-3, segment_steps: int = 12) -> None:
-        self.dt = dt
-        self.A = np.array([[1.0, dt], [0.0, 1.0]])
-        self.B = np.array([[0.5 * dt * dt], [dt]])
-        self.Q = np.array([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]]) + 1e-5 * np.eye(2)
-        self.param_low, self.param_high = np.array([-1.0]), np.array([1.0])
-        self.segment_steps, self.fail_safe_steps = segment_steps, 8
-
-    def step(self, x, u):
-        return x @ self.A.T + u @ self.B.T
-
-    def jacobians(self, x, u):
-        batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1])
-        return np.broadcast_to(self.A, batch + (2, 2)).copy(), np.broadcast_to(self.B, batch + (2, 1)).copy()
-
-    def remainder_bound(self, x, u, dx, du):
-        return np.zeros(np.broadcast_shapes(np.shape(x), np.shape(dx)))
-
-    def _run(self, x0, us):
-        xs = [x0]
-        for k in range(us.shape[-2]):
-            xs.append(self.step(xs[-1], us[..., k, :]))
-        return np.stack(xs, axis=-2), us
-
-    def segment(self, x0, params):
-        us = np.repeat(np.asarray(params, dtype=float)[..., None, :], self.segment_steps, axis=-2)
-        return self._run(np.asarray(x0, dtype=float), us)
-
-    def fail_safe(self, x_end):
-        return self._run(np.asarray(x_end, dtype=float), np.zeros(np.shape(x_end)[:-1] + (self.fail_safe_steps, 1)))
-
-
-class LinearSensor(Sensor):
-    """Position measurement ``z = p + ε`` (test plugin)."""
-
-    n_z = 1
-
-    def __init__(self, r: float = 4e-3) -> None:
-        self.R = np.array([[r]])
-
-    def h(self, x):
-        return np.asarray(x)[..., :1].copy()
-
-    def jacobian(self, x):
-        return np.broadcast_to(np.array([[1.0, 0.0]]), np.shape(x)[:-1] + (1, 2)).copy()
-
-    def bias_bound(self, x):
-        return np.zeros(np.shape(x)[:-1] + (1,))
-
-
-class LinearPlugin:
-    @hookimpl
-    def safeguard_register_dynamics(self, register):
-        register("linear-test", LinearDynamics)
-
-    @hookimpl
-    def safeguard_register_sensors(self, register):
-        register("linear-test", LinearSensor)
+def double_integrator(dt: float = 0.1, q: float = 1e-3) -> dict:
+    """1-D double integrator ``p, v`` with acceleration input, position measured (no bias)."""
+    return {
+        "A": [[1.0, dt], [0.0, 1.0]], "B": [[0.5 * dt * dt], [dt]], "dt": dt, "position_dims": (0,),
+        "Q": (np.array([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]]) + 1e-5 * np.eye(2)).tolist(),
+        "segment_steps": 12, "fail_safe_steps": 8,
+    }
 
 
 def test_linear_gaussian_error_covariance_matches_the_analytic_prediction():
@@ -243,9 +186,9 @@ def test_linear_gaussian_error_covariance_matches_the_analytic_prediction():
     the sampling distribution of a Gaussian sample covariance (var ≈ (Σ_ii Σ_jj + Σ_ij²)/n); |z| <= 4.5
     gives a false-alarm rate below 7e-6 per entry, below 5e-4 for all 56 together. Fixed seed.
     """
-    session = Session(plugins=[LinearPlugin()])
-    dyn = session.build("dynamics", "linear-test", {})
-    sen = session.build("sensor", "linear-test", {})
+    session = Session(plugins=[TestSystemsPlugin()])
+    dyn = session.build("dynamics", "linear", double_integrator())
+    sen = session.build("sensor", "linear", {"C": [[1.0, 0.0]], "R": [[4e-3]], "bias_bound": [0.0]})
     P0 = np.diag([4e-3, 1e-3])
     ekf = session.build("estimator", "ekf", {"P0": P0.tolist()}, dynamics=dyn, sensor=sen, m=3.0)
     ctrl = session.build("controller", "lqr", {"Q": [1.0, 0.5], "R": [2.0]}, dynamics=dyn)
