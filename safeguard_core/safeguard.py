@@ -10,7 +10,7 @@ the verified fail-safe and is reported: an unchecked reference is never returned
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -64,8 +64,10 @@ class Plan:
     reference: Reference
     segments: list[SegmentRecord]
     outcome: str  # "goal" | "fail-safe" | "max-segments"
-    fault_count: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def fault_count(self) -> int:
+        return sum(s.fault is not None for s in self.segments)
 
     @property
     def failsafe_used(self) -> bool:
@@ -84,10 +86,30 @@ class Plan:
         }
 
 
-def _concat(parts_x: list[np.ndarray], parts_u: list[np.ndarray], dt: float, segment_end: int) -> Reference:
-    x = np.concatenate([parts_x[0]] + [p[1:] for p in parts_x[1:]], axis=0)
-    u = np.concatenate(parts_u, axis=0) if parts_u else np.zeros((0, 0))
-    return Reference(x, u, dt, segment_end)
+class _Executed:
+    """The executed reference as it grows: segment parts, the last verified tail, and whether the last
+    segment ends in the goal. ``finish`` appends that tail (braking after the goal or the last segment, or
+    the previous fail-safe when nothing new was verified)."""
+
+    def __init__(self, x0: np.ndarray, n_u: int, goal: Any, position_dims: list[int]) -> None:
+        self.xs, self.us = [x0[None, :]], []
+        # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
+        self.tail_x, self.tail_u = np.zeros((0, x0.shape[-1])), np.zeros((0, n_u))
+        self.goal, self.pos_dims, self.steps = goal, position_dims, 0
+
+    def append(self, ref: Reference) -> bool:
+        """Add a verified segment; returns whether its end lies in the goal."""
+        seg = ref.segment_end
+        self.xs.append(ref.x[1 : seg + 1])
+        self.us.append(ref.u[:seg])
+        self.tail_x, self.tail_u = ref.x[seg + 1 :], ref.u[seg:]
+        self.steps += seg
+        return at_goal(self.goal, ref.x[seg, self.pos_dims])
+
+    def finish(self, dt: float) -> Reference:
+        x = np.concatenate(self.xs + [self.tail_x], axis=0)
+        u = np.concatenate(self.us + [self.tail_u], axis=0)
+        return Reference(x, u, dt, self.steps)
 
 
 def _distance(kind: str, cands: Reference, cand_params: np.ndarray, mode_ref: Reference, mode_params: np.ndarray,
@@ -116,8 +138,7 @@ class Safeguard:
         self.obstacles = tuple(self.world.obstacles)
         self.clock = clock
         self.linearization = self.config.linearization or self.scenario.linearization
-        P0 = np.asarray(stack.estimator.P0 if hasattr(stack.estimator, "P0") else self.scenario.params("estimator")["P0"])
-        self.P0 = P0 if P0.ndim == 2 else np.diag(P0)
+        self.P0 = np.asarray(stack.estimator.P0, dtype=float)  # the estimator's validated initial covariance
 
     # -- one candidate batch -----------------------------------------------------------------------
     def check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
@@ -185,19 +206,14 @@ class Safeguard:
         dyn = s.dynamics
         x_ref = np.asarray(self.world.start if x0 is None else x0, dtype=float)
         start = initial_start(s.set_type, self.P0, sc.m, dyn.n_x)
-        xs: list[np.ndarray] = [x_ref[None, :]]
-        us: list[np.ndarray] = []
-        tail_x = x_ref[None, :]  # verified fail-safe so far: stay at the start (the rover starts at rest)
-        tail_u = np.zeros((0, dyn.n_u))
+        executed = _Executed(x_ref, dyn.n_u, self.world.goal, list(dyn.position_dims))
         records: list[SegmentRecord] = []
-        pos_dims = list(dyn.position_dims)
-        steps = 0
         outcome = "max-segments"
         for n in range(sc.max_segments):
             t0 = self.clock()
             fault = None
             try:
-                ref, params, choice, checked = self.plan_segment(x_ref, start, steps, rng)
+                ref, params, choice, checked = self.plan_segment(x_ref, start, executed.steps, rng)
             except Exception as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
                 ref, params, choice, checked = None, None, "fail-safe", 0
                 fault = f"{type(exc).__name__}: {exc}"
@@ -206,21 +222,12 @@ class Safeguard:
             if ref is None:
                 outcome = "fail-safe"
                 break
-            seg = ref.segment_end
-            xs.append(ref.x[: seg + 1])
-            us.append(ref.u[:seg])
-            tail_x, tail_u = ref.x[seg:], ref.u[seg:]
             start = self._end_of(ref, start)
-            steps += seg
-            x_ref = ref.x[seg]
-            if at_goal(self.world.goal, x_ref[pos_dims]):
+            x_ref = ref.x[ref.segment_end]
+            if executed.append(ref):
                 outcome = "goal"
                 break
-        # Execute the last verified tail: braking after the goal / last segment, or the previous fail-safe.
-        xs.append(tail_x)
-        us.append(tail_u)
-        reference = _concat(xs, us, float(dyn.dt), steps)
-        return Plan(reference, records, outcome, sum(r.fault is not None for r in records))
+        return Plan(executed.finish(float(dyn.dt)), records, outcome)
 
 
 def plan_direct(stack: Any, world: Any = None) -> Plan:
@@ -229,23 +236,16 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
     sc, dyn, planner = stack.scenario, stack.dynamics, stack.planner
     world = sc.world if world is None else world
     x_ref = np.asarray(world.start, dtype=float)
-    xs, us, records = [x_ref[None, :]], [], []
-    steps, outcome = 0, "max-segments"
-    tail_x, tail_u = x_ref[None, :], np.zeros((0, dyn.n_u))
+    executed = _Executed(x_ref, dyn.n_u, world.goal, list(dyn.position_dims))
+    records: list[SegmentRecord] = []
+    outcome = "max-segments"
     for n in range(sc.max_segments):
         t0 = time.perf_counter()
         mode = np.asarray(planner.propose(planner.observe(x_ref, world.obstacles)).mode(), dtype=float)
         ref = make_references(dyn, x_ref, mode)
         records.append(SegmentRecord(n, "mode", mode.tolist(), 0, time.perf_counter() - t0))
-        seg = ref.segment_end
-        xs.append(ref.x[: seg + 1])
-        us.append(ref.u[:seg])
-        tail_x, tail_u = ref.x[seg:], ref.u[seg:]
-        steps += seg
-        x_ref = ref.x[seg]
-        if at_goal(world.goal, x_ref[list(dyn.position_dims)]):
+        x_ref = ref.x[ref.segment_end]
+        if executed.append(ref):
             outcome = "goal"
             break
-    xs.append(tail_x)
-    us.append(tail_u)
-    return Plan(_concat(xs, us, float(dyn.dt), steps), records, outcome)
+    return Plan(executed.finish(float(dyn.dt)), records, outcome)
