@@ -15,27 +15,11 @@ ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
 FACTORS = (1, 2, 3)
 
 
-def _stack(scenario_path: str | None, set_type: str | None = None, kinds: tuple[str, ...] = ANALYSIS_KINDS):
+def _stack(scenario_path: str | None):
     from .registry import Session
     from .scenario import load_scenario
 
-    scenario = load_scenario(scenario_path)
-    if set_type is not None:
-        scenario = _with_plugin(scenario, "set_type", set_type)
-    return scenario.build(Session(), kinds)
-
-
-def _with_plugin(scenario, kind: str, plugin: str):
-    from dataclasses import replace
-
-    comps = dict(scenario.components)
-    comps[kind] = {"plugin": plugin}
-    return replace(scenario, components=comps)
-
-
-def _P0(stack) -> np.ndarray:
-    P0 = np.asarray(stack.estimator.P0, dtype=float)
-    return P0
+    return load_scenario(scenario_path).build(Session(), ANALYSIS_KINDS)
 
 
 def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
@@ -46,13 +30,13 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
     sc = stack.scenario
     ref = make_references(stack.dynamics, sc.world.start, params)
     res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                P0=_P0(stack), linearization=linearization)
+                P0=stack.estimator.P0, linearization=linearization)
     c, G, E = res.position.confidence_parts(sc.m)
     from scipy import stats
-    from math import erf, sqrt
 
-    d = c.shape[-1]
-    r = float(np.sqrt(stats.chi2.ppf(erf(sc.m / sqrt(2)), d)))
+    from .validate import nominal_probability
+
+    r = float(np.sqrt(stats.chi2.ppf(nominal_probability(sc.m), c.shape[-1])))
     cov = E @ np.swapaxes(E, -1, -2) / (r * r)
     steps = []
     for k in range(c.shape[0]):
@@ -76,8 +60,8 @@ def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: f
     p = np.asarray(sc.simulation["reference_params"] if params is None else params, dtype=float)
     ref = make_references(stack.dynamics, sc.world.start, p)
     res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                P0=_P0(stack), linearization=linearization, keep=("state",))
-    sim = simulate(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, _P0(stack),
+                P0=stack.estimator.P0, linearization=linearization, keep=("state",))
+    sim = simulate(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.estimator.P0,
                    np.random.default_rng(seed), rollouts, bias_model)
     rep = coverage(sim.x, res.state, res.position, list(stack.dynamics.position_dims), sc.m, alpha,
                    angle_dims=tuple(stack.dynamics.angle_dims))
@@ -102,7 +86,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
 
 
     one = make_references(dyn, x0, np.array([0.2, 0.5]))
-    P0 = _P0(stack)
+    P0 = stack.estimator.P0
     single = median_time(lambda: reach(one, *args, P0=P0), repeats)
     params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
     many = make_references(dyn, np.broadcast_to(x0, (batch, dyn.n_x)), params)
@@ -195,7 +179,7 @@ def register(main: click.Group, bench: click.Group) -> None:
 
         base = load_scenario(scenario_path)
         if set_type is not None:
-            base = _with_plugin(base, "set_type", set_type)
+            base = base.with_component("set_type", set_type)
         models = list(BIAS_MODELS) if bias_model == "all" else [bias_model]
         factors = list(itertools.product(FACTORS, repeat=3)) if sweep else [(1, 1, 1)]
         session = Session()

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import copy
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
@@ -87,7 +87,13 @@ class Scenario:
         """A copy with some parameters of one component changed (used by the 27-scenario sweep)."""
         comps = copy.deepcopy(self.components)
         comps[kind].update(changes)
-        return _replace(self, components=comps)
+        return replace(self, components=comps)
+
+    def with_component(self, kind: str, plugin: str, **params: Any) -> "Scenario":
+        """A copy that uses another plugin for ``kind`` (with its defaults unless ``params`` are given)."""
+        comps = copy.deepcopy(self.components)
+        comps[kind] = {"plugin": plugin, **params}
+        return replace(self, components=comps)
 
     def scaled_uncertainty(self, q: float = 1.0, r: float = 1.0, b: float = 1.0) -> "Scenario":
         """A copy with the motion noise ``[dynamics] Q``, sensor noise ``[sensor] R`` and bias bound
@@ -97,7 +103,7 @@ class Scenario:
         for kind, key, factor in (("dynamics", "Q", q), ("sensor", "R", r), ("sensor", "bias_bound", b)):
             if key in comps[kind]:
                 comps[kind][key] = (np.asarray(comps[kind][key], dtype=float) * factor).tolist()
-        return _replace(self, components=comps, name=f"{self.name} (Q x{q:g}, R x{r:g}, b x{b:g})")
+        return replace(self, components=comps, name=f"{self.name} (Q x{q:g}, R x{r:g}, b x{b:g})")
 
     def build(self, session: "Any", kinds: tuple[str, ...] = KINDS) -> "Stack":
         """Construct the named components (validating their parameters) in dependency order."""
@@ -135,12 +141,6 @@ class Stack:
             return self.parts[kind]
         except KeyError:
             raise AttributeError(kind) from None
-
-
-def _replace(s: Scenario, **changes: Any) -> Scenario:
-    from dataclasses import replace
-
-    return replace(s, **changes)
 
 
 def _plain(value: Any) -> Any:

@@ -155,11 +155,7 @@ def test_gaussian_set_type_is_caught_under_worst_case_bias():
     """The `gaussian` type turns the bias into a Gaussian of equal variance: unsound against a constant
     worst-case bias. Validation must reject it (it does by a wide margin: coverage ~0.8 at b x 3)."""
     base = load_scenario().scaled_uncertainty(1, 1, 3)
-    from dataclasses import replace
-
-    comps = dict(base.components)
-    comps["set_type"] = {"plugin": "gaussian"}
-    stack = replace(base, components=comps).build(Session(), ANALYSIS_KINDS)
+    stack = base.with_component("set_type", "gaussian").build(Session(), ANALYSIS_KINDS)
     res = validate_scenario(stack, 2000, "corners", seed=0, alpha=1e-3, linearization="gaussian")
     assert not res["passed"]
     assert res["min_coverage"] < 0.95
