@@ -122,7 +122,8 @@ def _distance(kind: str, cands: Reference, cand_params: np.ndarray, mode_ref: Re
 
 
 def at_goal(goal: Any, position: np.ndarray) -> bool:
-    return bool(np.all(np.abs(position - goal.center) <= goal.half_sizes))
+    """Whether ``position`` lies in the goal region (any obstacle-like region with ``contains``)."""
+    return bool(goal.contains(position))
 
 
 class Safeguard:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from .interfaces import ProbabilisticSet
+from .interfaces import ProbabilisticSet, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ def coverage(
         idx = list(angle_dims)
         diff = states[..., idx] - centre[..., idx]
         states = states.copy()
-        states[..., idx] = centre[..., idx] + (diff + np.pi) % (2 * np.pi) - np.pi
+        states[..., idx] = centre[..., idx] + wrap_angle(diff)
     in_state = state_sets.contains(states, m)  # (N, T) by broadcasting over the time axis
     in_pos = position_sets.contains(states[..., position_dims], m)
     cov_state = in_state.mean(axis=0)

@@ -13,9 +13,9 @@ import numpy as np
 from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, check_last_dim
 from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Dynamics
+from safeguard_core.interfaces import Dynamics, wrap_angle
 
-__all__ = ["Dubins", "wrap_angle"]
+__all__ = ["Dubins"]
 
 
 def _max_abs_cos(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -45,11 +45,6 @@ def _rows(a: np.ndarray, shape: tuple[int, ...]) -> list[list[float]]:
     if a.size == a.shape[-1]:
         return [a.reshape(-1).tolist()] * (math.prod(shape) if shape else 1)
     return np.broadcast_to(a, shape + a.shape[-1:]).reshape(-1, a.shape[-1]).tolist()
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap angles to ``[−π, π)`` (a floor instead of ``%``: about 3x faster on large batches)."""
-    return a - (2 * np.pi) * np.floor((a + np.pi) * (0.5 / np.pi))
 
 
 def _param_limits(value: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -18,9 +18,9 @@ import numpy as np
 from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance, check_last_dim
 from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor
+from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor, wrap_angle
 
-from .dynamics import Dubins, wrap_angle
+from .dynamics import Dubins
 from .sensor import PoseSensor
 
 __all__ = ["EKF", "RuntimeEKF"]

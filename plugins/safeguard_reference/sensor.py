@@ -16,7 +16,7 @@ from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Sensor
 from safeguard_core.obstacles import Box
 
-from .dynamics import wrap_angle
+from safeguard_core.interfaces import wrap_angle
 
 __all__ = ["PoseSensor", "BiasRegion"]
 

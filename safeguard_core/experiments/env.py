@@ -22,6 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..interfaces import wrap_angle
 from ..obstacles import Box
 
 OBS_DIM = 12
@@ -113,10 +114,6 @@ def sample_environments(rng: np.random.Generator, n: int, scenario: Any = None) 
 
 
 # -- observations -----------------------------------------------------------------------------------------
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a, float) + np.pi) % (2 * np.pi) - np.pi
-
-
 def obstacle_rows(obstacles: Sequence[Any]) -> np.ndarray:
     """Obstacle objects -> ``(2, 4)`` rows ``(cx, cy, half_x, half_y)``. Boxes are taken as they are; other
     convex obstacles by their axis-aligned bounding box (conservative). Exactly two are expected."""

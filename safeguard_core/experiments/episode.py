@@ -43,7 +43,7 @@ def path_length(reference: Reference, position_dims: list[int]) -> float:
 def rollout_metrics(rollouts: Any, world: World, position_dims: list[int]) -> dict[str, float]:
     """Safe and goal fractions of a batch of rollouts."""
     pos = rollouts.x[..., position_dims]  # (n, T+1, d)
-    in_goal = np.all(np.abs(pos - world.goal.center) <= world.goal.half_sizes, axis=-1)
+    in_goal = world.goal.contains(pos)
     safe = ~rollouts.collided
     return {"safe_fraction": float(np.mean(safe)), "goal_fraction": float(np.mean(safe & np.any(in_goal, axis=-1)))}
 
