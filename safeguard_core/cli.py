@@ -27,17 +27,9 @@ COMMAND_MODULES: list[str] = [
 
 def emit_json(data: Any) -> None:
     """Print JSON (numpy scalars/arrays converted) to stdout."""
-    click.echo(json.dumps(data, indent=2, default=_json_default))
+    from .plain import to_plain
 
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+    click.echo(json.dumps(to_plain(data), indent=2))
 
 
 def scenario_option(f):

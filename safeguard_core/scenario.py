@@ -19,6 +19,7 @@ from .checks import as_array, as_nonnegative, as_positive_scalar, as_vector
 from .errors import InputError, ScenarioError
 from .hookspecs import HOOK_OF_KIND
 from .obstacles import Box, Obstacle, obstacle_from_dict
+from .plain import to_plain
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -123,7 +124,7 @@ class Scenario:
             comp = session.get(kind, self.plugin(kind))
             merged = {"plugin": comp.name}
             for key, value in comp.defaults().items():
-                merged[key] = _plain(value)
+                merged[key] = to_plain(value)
             merged.update(self.components[kind])
             out[kind] = merged
         return out
@@ -141,14 +142,6 @@ class Stack:
             return self.parts[kind]
         except KeyError:
             raise AttributeError(kind) from None
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, tuple):
-        return list(value)
-    return value
 
 
 def _check_keys(section: str, table: Mapping[str, Any], allowed: tuple[str, ...] | set[str]) -> None:

@@ -32,6 +32,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from ..errors import InputError, SafeguardError
+from ..plain import to_plain
 from .episode import PLANNERS
 
 JOURNAL = "journal.jsonl"
@@ -73,20 +74,6 @@ def unit_rng(seed: int, scenario_index: int, env_index: int) -> np.random.Genera
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(scenario_index), int(env_index)]))
 
 
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if hasattr(obj, "__dict__"):
-        return {"type": type(obj).__name__, **_plain(vars(obj))}
-    return obj
-
-
 def scenario_fingerprint(scenario: Any) -> str:
     """A hash of everything in a scenario that can change results (components, world, ranges, options)."""
     w = scenario.world
@@ -96,7 +83,7 @@ def scenario_fingerprint(scenario: Any) -> str:
         "components": scenario.components,
         "world": {"bounds": w.bounds, "goal": [w.goal.center, w.goal.half_sizes], "footprint": w.footprint},
     }
-    text = json.dumps(_plain(data), sort_keys=True, default=repr)
+    text = json.dumps(to_plain(data), sort_keys=True, default=repr)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -240,7 +227,7 @@ def _read_journal(path: Path, header: dict[str, Any]) -> dict[tuple[int, int], d
 
 
 def _append(fh: Any, record: dict[str, Any]) -> None:
-    fh.write(json.dumps(record, default=_plain) + "\n")
+    fh.write(json.dumps(record, default=to_plain) + "\n")
     fh.flush()
     os.fsync(fh.fileno())
 
@@ -485,5 +472,5 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     write_csv(out_dir / "campaign.csv", scenarios, n_envs)
     plot_fig4a(out_dir / "fig4a.png", scenarios, n_envs, rollouts)
     data["elapsed_s"] = time.perf_counter() - t0
-    (out_dir / "campaign.json").write_text(json.dumps(data, indent=2, default=_plain), encoding="utf-8")
+    (out_dir / "campaign.json").write_text(json.dumps(data, indent=2, default=to_plain), encoding="utf-8")
     return data
