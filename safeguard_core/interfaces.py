@@ -76,6 +76,11 @@ class Dynamics(abc.ABC):
     param_high: np.ndarray  # (n_params,)
     segment_steps: int  # steps per planned segment
     fail_safe_steps: int  # steps of the fail-safe tail (fixed, so batches stay rectangular)
+    # Optional: the state coordinates ``remainder_bound`` depends on (None: all of them), and whether it depends
+    # on ``du`` at all. reach then computes interval hulls for those coordinates only and may pass anything
+    # (e.g. partial sums, zeros) elsewhere. ``safeguard_core.testing.check_dynamics`` verifies both claims.
+    remainder_dims: tuple[int, ...] | None = None
+    remainder_uses_du: bool = True
 
     @abc.abstractmethod
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -78,10 +78,14 @@ class ReachResult:
     end: ReachStart
 
 
+@functools.lru_cache(maxsize=16)
 def error_coordinates(n_x: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(T, T⁻¹)`` with ``ζ = T ξ = [e; ê − e]``."""
+    """``(T, T⁻¹)`` with ``ζ = T ξ = [e; ê − e]`` (read-only, cached)."""
     eye, zero = np.eye(n_x), np.zeros((n_x, n_x))
-    return np.block([[eye, zero], [-eye, eye]]), np.block([[eye, zero], [eye, eye]])
+    T, Tinv = np.block([[eye, zero], [-eye, eye]]), np.block([[eye, zero], [eye, eye]])
+    T.setflags(write=False)
+    Tinv.setflags(write=False)
+    return T, Tinv
 
 
 def initial_start(set_type: SetType, P0: np.ndarray, m: float, n_x: int) -> ReachStart:
@@ -315,167 +319,326 @@ class _Recorder:
         return type(self.sets[0]).stack(self.sets)
 
 
-@functools.lru_cache(maxsize=16)
-def _hull_maps(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``Hxᵀ (2n, 2n)`` with ``Hx ζ = [e; ê]`` (``Hx = [[I, 0], [I, I]]``) and ``W (4n², 2n)`` picking
-    ``diag(Hx Σ Hxᵀ)`` from the flattened ``Σ``: ``Σ_ii`` and ``Σ_ii + Σ_{n+i,n+i} + Σ_{i,n+i} + Σ_{n+i,i}``."""
-    d = 2 * n
-    eye = np.eye(n)
-    HxT = np.block([[eye, eye], [np.zeros((n, n)), eye]])
-    W = np.zeros((d * d, 2 * n))
-    for i in range(n):
-        W[i * d + i, i] = 1.0
-        for a, b in ((i, i), (n + i, n + i), (i, n + i), (n + i, i)):
-            W[a * d + b, n + i] = 1.0
-    HxT.setflags(write=False)
-    W.setflags(write=False)
-    return HxT, W
+def _time_major(a: np.ndarray, lead: tuple[int, ...], batch_ndim: int) -> np.ndarray:
+    """``(..., N, r, c) -> (N, ..., r, c)``, broadcast to ``lead = (N, ...)`` and contiguous (free when the
+    producer already stored it time-major, as the reference EKF and LQR do)."""
+    t = np.moveaxis(a, -3, 0) if batch_ndim and a.ndim > 3 else a
+    return np.ascontiguousarray(np.broadcast_to(t, lead + a.shape[-2:]))
+
+
+def _constant_matrix(C: np.ndarray) -> np.ndarray | None:
+    """The single matrix behind ``C (..., r, c)`` when every batch entry is the same view of it, else None."""
+    if C.ndim == 2:
+        return C
+    if all(st == 0 for st in C.strides[:-2]):
+        return C[(0,) * (C.ndim - 2)]
+    return None
+
+
+# Whole-horizon precomputation of the fast loop's matrices up to this many (step x candidate) matrices; above
+# it each step's matrices are assembled just before use, per chunk of candidates, in reused buffers.
+_PRECOMPUTE_LIMIT = 2048
+class XiSteps:
+    """Set-independent matrices of the fast loop in ξ = [e; ê] coordinates, per step ``k``, for a batch of
+    candidates flattened to one axis (``B``).
+
+    ``W(k) = [Φ_k | E_k]`` ``(B, 2n, 2n + w)`` with ``Φ = [[A, −BK], [LCA, A − BK − LCA]]`` and the maps of
+    every Gaussian entering the step, ``E = [M_w U_q?, M_f, M_f̄, M_v U_r]`` (``M_w = M_f = [I; LC]``,
+    ``M_f̄ = [0; I − LC]``, ``M_v = [0; L]``; ``U_q``, ``U_r`` the eigenvectors of ``Q``, ``R``), so that
+
+        Σ_{k+1} = Φ Σ Φᵀ + E diag(D) Eᵀ,   D = [λ_q?, (l^f/m)², (l^f̄/m)², λ_r]
+
+    carries motion noise, sensor noise and the linearization errors in one product. With a diagonal ``Q``
+    (``U_q = I``) the motion noise shares the ``M_f`` columns: ``D = [q + (l^f/m)², (l^f̄/m)², λ_r]``.
+    ``bias[k] = L diag(b̄)`` (ê rows of the bias generators, active columns; their e rows are zero) and
+    ``abs_K[k] = |K_k|``. Small batches precompute ``W`` for every step at once; large ones assemble step
+    ``k`` of a chunk of candidates on demand into a reused buffer (same arithmetic)."""
+
+    def __init__(self, reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
+                 controller: Controller, P0: np.ndarray) -> None:
+        x, u = reference.x, reference.u
+        n, nb = dynamics.n_x, len(reference.batch_shape)
+        N = reference.n_steps
+        self.B = int(np.prod(reference.batch_shape, dtype=np.int64))
+        lead = (N,) + reference.batch_shape
+        xt, ut = (np.moveaxis(x, -2, 0), np.moveaxis(u, -2, 0)) if nb else (x, u)
+        A, Bm = dynamics.jacobians(xt[:-1], ut)
+        C = sensor.jacobian(xt[1:])
+        K = controller.gains(reference)
+        L, self.P = estimator.gains(reference, P0)
+
+        def flat(a: np.ndarray) -> np.ndarray:  # (N, ..., r, c) -> (N, B, r, c)
+            return a.reshape((N, self.B) + a.shape[-2:])
+
+        self.A, self.Bm = flat(_time_major(A, lead, 0)), flat(_time_major(Bm, lead, 0))
+        self.Kneg = np.negative(flat(_time_major(K, lead, nb)))
+        self.L = flat(_time_major(L, lead, nb))
+        self.C_const = _constant_matrix(C)
+        self.C = None if self.C_const is not None else flat(_time_major(C, lead, 0))
+        self.abs_K = np.abs(self.Kneg)
+        n_z = self.L.shape[-1]
+        Q = np.asarray(dynamics.Q, dtype=float)
+        R = np.asarray(sensor.R, dtype=float)
+        self.q_diagonal = not np.any(Q - np.diag(np.diag(Q)))
+        r_diagonal = not np.any(R - np.diag(np.diag(R)))
+        lam_r, self.Ur = (np.diag(R).copy(), None) if r_diagonal else np.linalg.eigh(R)
+        lam_q, self.Uq = (np.diag(Q).copy(), None) if self.q_diagonal else np.linalg.eigh(Q)
+        d = 2 * n
+        self.n, self.d, self.n_z = n, d, n_z
+        # column offsets in E: [M_w U_q (non-diagonal Q only)] M_f, M_f̄, M_v U_r
+        self.f = d if self.q_diagonal else d + n
+        self.v = self.f + 2 * n
+        self.width = self.v + n_z
+        D0 = np.zeros(self.width - d)
+        D0[:n] = np.clip(lam_q, 0.0, None)
+        D0[self.v - d:] = np.clip(lam_r, 0.0, None)
+        self.D0 = D0
+        self.lin_slice = slice(self.f - d, self.f - d + 2 * n)  # where (l^f/m)², (l^f̄/m)² are added in D
+        b = sensor.bias_bound(xt[1:])  # (N, ..., n_z)
+        active = np.any(b != 0, axis=tuple(range(b.ndim - 1)))
+        bb = np.broadcast_to(b, lead + b.shape[-1:]).reshape(N, self.B, -1)
+        self.bias = self.L[..., :, active] * bb[:, :, None, active]  # (N, B, n, q)
+        self.precomputed = N * self.B <= _PRECOMPUTE_LIMIT
+        self.W_all = None
+        if self.precomputed:
+            self.W_all = self._buffer((N, self.B))
+            self._assemble(self.W_all, slice(None), slice(None))
+
+    def _buffer(self, rows: tuple[int, ...]) -> np.ndarray:
+        """A ``W`` buffer with its constant blocks written (``I``, ``0``, ``U_q``)."""
+        n, d = self.n, self.d
+        W = np.zeros(rows + (d, self.width))
+        W[..., :n, self.f: self.f + n] = np.eye(n)
+        if not self.q_diagonal:
+            W[..., :n, d: d + n] = self.Uq
+        return W
+
+    def _assemble(self, W: np.ndarray, k: "int | slice", cs: slice) -> None:
+        """Write the step-dependent blocks of ``W`` for time index ``k`` (a step, or all) and candidates ``cs``."""
+        n, d, f = self.n, self.d, self.f
+        A, Bm, Kneg, L = self.A[k, cs], self.Bm[k, cs], self.Kneg[k, cs], self.L[k, cs]
+        LC = W[..., n:, f: f + n]
+        np.matmul(L, self.C_const if self.C is None else self.C[k, cs], out=LC)
+        W[..., :n, :n] = A
+        np.matmul(Bm, Kneg, out=W[..., :n, n:d])  # −BK
+        np.matmul(LC, A, out=W[..., n:, :n])  # LCA
+        np.add(A, W[..., :n, n:d], out=W[..., n:, n:d])
+        W[..., n:, n:d] -= W[..., n:, :n]  # A − BK − LCA
+        np.subtract(np.eye(n), LC, out=W[..., n:, f + n: f + 2 * n])  # I − LC
+        if self.Ur is None:
+            W[..., n:, self.v:] = L
+        else:
+            np.matmul(L, self.Ur, out=W[..., n:, self.v:])
+        if not self.q_diagonal:
+            np.matmul(LC, self.Uq, out=W[..., n:, d: d + n])
+
+    def stepper(self, rows: int):
+        """``W(k, cs)`` for chunks of at most ``rows`` candidates (views of the precomputed array, or a buffer
+        reassembled per call)."""
+        if self.precomputed:
+            return lambda k, cs: self.W_all[k, cs]
+        buf = self._buffer((rows,))
+
+        def W(k: int, cs: slice) -> np.ndarray:
+            out = buf[: cs.stop - cs.start]
+            self._assemble(out, k, cs)
+            return out
+
+        return W
+
+
+def _generator_schedule(g0: int, q: int, N: int, limit: float, order: float, d: int) -> list[tuple[int, bool]]:
+    """``(g after step k, reduced at step k)`` for k = 1..N: the count is the same for every candidate (each step
+    adds ``q`` bias generators; over ``limit`` Girard reduces to ``floor(order/2 · d)``)."""
+    target = int(np.floor(order / 2 * d + 1e-9))
+    out, g = [], g0
+    for _ in range(N):
+        g += q
+        red = g > limit and g > target
+        if red:
+            g = target
+        out.append((g, red))
+    return out
 
 
 def _reach_parts(
-    S: ProbabilisticSet, reference: Reference, mats: LoopMatrices, dynamics: Dynamics, m: float, n: int,
+    S: ProbabilisticSet, reference: Reference, mats: XiSteps, dynamics: Dynamics, m: float, n: int,
     order: float, limit: float, pos_dims: list[int], linearization: str,
 ) -> tuple[ProbabilisticSet, ProbabilisticSet | None]:
     """The loop of :func:`reach` on the raw parts ``(c, G, Σ)`` of a ``separable`` set (position sets only,
-    ``gaussian`` or ``off`` linearization, linear sensor). Same arithmetic as the generic loop, organised
-    for few numpy calls per step: generators are kept as rows (``Gᵀ``, so a map is ``Gᵀ Φᵀ`` on contiguous
-    blocks and a new step appends rows), covariances of every step are written in place into one
-    time-major array, and the position parts are recorded into arrays preallocated for all steps.
-    Returns ``(positions in ζ (before translation), end set)``."""
+    ``gaussian`` or ``off`` linearization, linear sensor). Same sets as the generic loop, organised for few,
+    large numpy calls per step:
+
+    - the set is carried in ξ = [e; ê] (the interval hulls of e and ê the remainder bound needs are then
+      row sums of ``|G|`` and the diagonal of Σ, no map); Girard reductions still act in ζ = [e; ê − e]
+      (converted for the reduction only), so this is the same arithmetic as the ζ loop up to rounding;
+    - ``Σ' = Φ Σ Φᵀ + E D Eᵀ`` (noise and linearization errors included) is one product ``[ΦΣ | E D] · [Φ | E]ᵀ``;
+    - generators are columns of ping-pong buffers; each step maps them in one product and appends the bias
+      columns; position rows are copied into arrays preallocated for all steps;
+    Returns ``(positions in ξ (before translation), end set in ζ)``."""
     N = reference.n_steps
     batch = reference.batch_shape
+    B = mats.B
     d = 2 * n
     c0, G0, S0 = S.parts()
-    g = G0.shape[-1]
-    q = mats.bias_gens.shape[-1]
-    cap = max(g + q, int(min(g + N * q, limit + q)))
-    rec_cap = max(g, int(min(g + N * q, limit)))
-    GT = [np.empty(batch + (cap, d)), np.empty(batch + (cap, d))]
-    cur = 0
-    GT[0][..., :g, :] = np.swapaxes(G0, -1, -2)
-    ps = slice(pos_dims[0], pos_dims[0] + len(pos_dims)) if pos_dims == list(
-        range(pos_dims[0], pos_dims[0] + len(pos_dims))) else np.asarray(pos_dims)
-    Sig = [np.empty(batch + (d, d)), np.empty(batch + (d, d))]  # ping-pong covariances
-    Sig[0][...] = S0
-    p_ = len(pos_dims)
-    Spos = np.empty((N + 1,) + batch + (p_, p_))  # time-major position covariances
-    Spos[0] = S0[..., ps, ps] if isinstance(ps, slice) else S0[..., ps[:, None], ps]
-    c_zero = not np.any(c0)
-    c = np.broadcast_to(c0, batch + (d,))
+    g0 = G0.shape[-1]
+    q = mats.bias.shape[-1]
+    schedule = _generator_schedule(g0, q, N, limit, order, d)
+    cap = max([g0] + [g for g, _ in schedule]) + q
+    g_used = max([g0] + [g for g, _ in schedule])
     p = len(pos_dims)
-    Gpos = np.zeros((N + 1,) + batch + (rec_cap, p))  # generator rows of the position sets
-    cpos = None if c_zero else np.empty((N + 1,) + batch + (p,))
-    if cpos is not None:
-        cpos[0] = c[..., ps]
-    Gpos[0][..., :g, :] = GT[0][..., :g, ps]
-    g_used = g
+    ps = slice(pos_dims[0], pos_dims[0] + p) if pos_dims == list(range(pos_dims[0], pos_dims[0] + p)) \
+        else np.asarray(pos_dims)
+    ps2 = (ps, ps) if isinstance(ps, slice) else (ps[:, None], ps)
+    c0 = np.broadcast_to(c0, batch + (d,)).reshape(B, d)
+    G0 = np.broadcast_to(G0, batch + (d, g0)).reshape(B, d, g0)
+    S0 = np.broadcast_to(S0, batch + (d, d)).reshape(B, d, d)
+    c_zero = not np.any(c0)
     seg = reference.segment_end
-    end = S.copy() if seg == 0 else None
+    # outputs for all candidates (time-major) and the end set
+    Gpos = np.empty((N + 1, B, p, g_used))
+    Spos = np.empty((N + 1, B, p, p))
+    cpos = None if c_zero else np.empty((N + 1, B, p))
+    g_end = g0 if seg == 0 else schedule[seg - 1][0]
+    c_end, G_end, S_end = np.zeros((B, d)), np.empty((B, d, g_end)), np.empty((B, d, d))
+    T, Tinv = error_coordinates(n)
     lin = linearization != "off"
-    if lin:
-        HxT, W = _hull_maps(n)
-        abs_K = mats.abs_K
-        # Few candidates: the outer products M_i M_iᵀ of every step up front, so a step's linearization
-        # covariance Σ_i (l_i/m)² M_i M_iᵀ is one vector-matrix product.
-        outer = None
-        if int(np.prod(batch, dtype=np.int64)) * N * d * d * d <= 1 << 18:
-            M_lin = mats.M_lin
-            outer = np.einsum("...ai,...bi->...iab", M_lin, M_lin).reshape(M_lin.shape[:-2] + (d, d * d))
-            outer *= 1.0 / (m * m)  # Σ_i l_i² (M_i M_iᵀ / m²)
-            outer_k = [outer[..., k, :, :] for k in range(N)]
-            sq = batch + (d, d)
-        else:
-            J_k = [mats.J[..., k, :, :] for k in range(N)]
+    w = mats.width - d
+    ones = np.ones(cap)
+    m2inv = 1.0 / (m * m)
+    # Rows of ξ whose interval hulls the remainder bound reads (Dynamics.remainder_dims, in e and in ê).
+    rd = getattr(dynamics, "remainder_dims", None)
+    hull_rows = None if rd is None else np.array(sorted(set(rd)) + [n + i for i in sorted(set(rd))], dtype=np.intp)
+    h = 0 if hull_rows is None else len(hull_rows)
+    if rd is not None and list(hull_rows[: h // 2]) == list(range(hull_rows[0], hull_rows[0] + h // 2)):
+        # a contiguous range a..b of e: the rows of e and ê as one strided view (ξ reshaped to (2, n))
+        a, b = int(hull_rows[0]), int(hull_rows[0]) + h // 2
+        hull_shape = (2, b - a)
 
-            def diag_view(a: np.ndarray) -> np.ndarray:  # writable diagonal of the top-left block
-                return np.einsum("...ii->...i", a[..., :n, :n])
-        W = W * (m * m)  # m·√v as √(m² v)
-        row = (1, d)
-        x_ref = reference.x[..., :-1, None, :]
-        u_ref = reference.u[..., None, :]
-        absK_k = [abs_K[..., k, :, :] for k in range(N)]
-        x_k = [x_ref[..., k, :, :] for k in range(N)]
-        u_k = [u_ref[..., k, :, :] for k in range(N)]
-        inv_m = 1.0 / m
-    # Per-step views, made once (indexing a (..., N, ·) view costs more than the small ops it feeds).
-    Phi_k = [mats.Phi[..., k, :, :] for k in range(N)]
-    # Φᵀ of every step as contiguous blocks (BLAS reads them ~2x faster than transposed views); loop_matrices
-    # stores Φᵀ contiguously, so this is a view.
-    PhiT_k = list(np.ascontiguousarray(np.moveaxis(mats.Phi, -3, 0).swapaxes(-1, -2)))
-    if batch:  # add the noise by blocks (materializing all of noise_cov costs more than these adds)
-        Qn, JQ, NN = mats.noise_blocks
-        JQ_k = [JQ[..., k, :, :] for k in range(N)]
-        NN_k = [NN[..., k, :, :] for k in range(N)]
-    else:
-        noise_k = [mats.noise_cov[..., k, :, :] for k in range(N)]
-    biasT_k = [mats.bias_gens[..., k, :, :].swapaxes(-1, -2) for k in range(N)]
-    flat = batch + (d * d,)
-    pair = batch + (2, n)
+        def hull_view(G: np.ndarray) -> np.ndarray:
+            return G.reshape(G.shape[0], 2, n, G.shape[-1])[:, :, a:b, :]
+
+        def add_hull(r: np.ndarray, v: np.ndarray) -> None:
+            r.reshape(r.shape[0], 2, n)[:, :, a:b] += v
+    elif rd is not None:
+        hull_shape = (h,)
+
+        def hull_view(G: np.ndarray) -> np.ndarray:
+            return G[:, hull_rows, :]
+
+        def add_hull(r: np.ndarray, v: np.ndarray) -> None:
+            r[:, hull_rows] += v
+    uses_du = getattr(dynamics, "remainder_uses_du", True)
+    xf = reference.x.reshape((B,) + reference.x.shape[-2:])
+    uf = reference.u.reshape((B,) + reference.u.shape[-2:])
+    x_ref = xf[:, :-1, None, :]  # (B, N, 1, n): both bounds in one call
+    u_ref = uf[:, :, None, :]
     matmul = np.matmul
-    for k in range(N):
-        Gk = GT[cur][..., :g, :]
-        Sk = Sig[k & 1]
-        Ph, PhT = Phi_k[k], PhiT_k[k]
-        out = Sig[(k + 1) & 1]
-        matmul(matmul(Ph, Sk), PhT, out=out)
-        if batch:
-            out[..., :n, :n] += Qn
-            out[..., n:, :n] -= JQ_k[k]
-            out[..., :n, n:] -= JQ_k[k].swapaxes(-1, -2)
-            out[..., n:, n:] += NN_k[k]
-        else:
-            out += noise_k[k]
-        if lin:
-            # interval-hull radii of e and ê = e + ε (generators + m-sigma of the covariance)
-            rad = matmul(Sk.reshape(flat), W)
-            np.maximum(rad, 0.0, out=rad)
-            np.sqrt(rad, out=rad)
-            if g:
-                Ax = matmul(Gk, HxT)
-                rad += np.einsum("...gi->...i", np.abs(Ax, out=Ax))
-            if not c_zero:
-                rad += np.abs(c @ HxT)
-            du = matmul(absK_k[k], rad[..., n:, None])[..., None, :, 0]
-            lfs = dynamics.remainder_bound(x_k[k], u_k[k], rad.reshape(pair), du)
-            # Σ_i (l_i/m)² M_i M_iᵀ (columns with a zero bound add exact zeros)
-            if outer is not None:
-                out += matmul(np.square(lfs.reshape(lfs.shape[:-2] + row)), outer_k[k]).reshape(sq)
-            else:
-                # M_lin = [[I, 0], [−J, J]]: Σ_i s_i² M_i M_iᵀ = [[D_a, −D_a Jᵀ], [−J D_a, J (D_a + D_b) Jᵀ]]
-                # with a = (l^f/m)², b = (l^f̄/m)² (no (..., N, 2n, 2n) array of M_lin needed)
-                ab = np.square(lfs * inv_m)  # (..., 2, n)
-                a_ = ab[..., 0, :]
-                Jk = J_k[k]
-                JDa = Jk * a_[..., None, :]
-                diag_view(out)[...] += a_
-                out[..., n:, :n] -= JDa
-                out[..., :n, n:] -= JDa.swapaxes(-1, -2)
-                out[..., n:, n:] += matmul(Jk * (a_ + ab[..., 1, :])[..., None, :], Jk.swapaxes(-1, -2))
-        nxt = GT[1 - cur]
+
+    def run_chunk(cs: slice) -> None:
+        """The whole time loop for candidates ``cs`` (with its own buffers)."""
+        nb = cs.stop - cs.start
+        Wstep = mats.stepper(nb)
+        Gb = [np.empty((nb, d, cap)), np.empty((nb, d, cap))]
+        absG = np.empty((nb, d, cap))
+        absflat = np.empty(nb * max(h, 1) * cap)
+        Sig = [np.empty((nb, d, d)), np.empty((nb, d, d))]
+        Y, Dvec, rad_c = np.empty((nb, d, d + w)), np.empty((nb, w)), np.empty((nb, d))
+        du0 = None if uses_du else np.zeros((nb, 1, mats.abs_K.shape[-2]))
+        lin_D = Dvec[:, mats.lin_slice]
+        diag = np.einsum("...ii->...i", Sig[0]), np.einsum("...ii->...i", Sig[1])
+        pair = (nb, 2, n)
+        # ζ -> ξ: ê = e + ε (rows n: += rows :n), Σ_ξ = T⁻¹ Σ_ζ T⁻ᵀ
+        g = g0
+        cur = 0
         if g:
-            matmul(Gk, PhT, out=nxt[..., :g, :])
-        if q:
-            nxt[..., g : g + q, :] = biasT_k[k]
-        g += q
-        cur = 1 - cur
-        if not c_zero:
-            c = (Ph @ c[..., None])[..., 0]
-        if g > limit:
-            red = S.like(c, np.swapaxes(GT[cur][..., :g, :], -1, -2), out).reduce(order / 2)
-            Gr = red.parts()[1]
-            g = Gr.shape[-1]
-            GT[cur][..., :g, :] = np.swapaxes(Gr, -1, -2)
-        Gpos[k + 1][..., :g, :] = GT[cur][..., :g, ps]
-        Spos[k + 1] = out[..., ps, ps] if isinstance(ps, slice) else out[..., ps[:, None], ps]
-        g_used = max(g_used, g)
-        if cpos is not None:
-            cpos[k + 1] = c[..., ps]
-        if k + 1 == seg:
-            end = S.like(np.array(c), np.ascontiguousarray(np.swapaxes(GT[cur][..., :g, :], -1, -2)), out.copy())
-    # (N+1, ..., ·) -> (..., N+1, ·)
-    Gp = np.swapaxes(np.moveaxis(Gpos[..., :g_used, :], 0, -3), -1, -2)
-    Sp = np.moveaxis(Spos, 0, -3)
-    cp = np.zeros(batch + (N + 1, p)) if cpos is None else np.moveaxis(cpos, 0, -2)
+            Gb[0][:, :, :g] = G0[cs]
+            Gb[0][:, n:, :g] += G0[cs, :n, :]
+        np.matmul(np.matmul(Tinv, S0[cs]), Tinv.T, out=Sig[0])
+        c = None if c_zero else c0[cs] @ Tinv.T
+
+        def record(k: int, G: np.ndarray, g: int, Sg: np.ndarray) -> None:
+            Gpos[k, cs, :, :g] = G[:, ps, :g]
+            if g < g_used:
+                Gpos[k, cs, :, g:] = 0.0
+            Spos[k, cs] = Sg[(Ellipsis,) + ps2]
+            if cpos is not None:
+                cpos[k, cs] = c[:, ps]
+
+        def to_zeta(G: np.ndarray, g: int, Sg: np.ndarray, out_c, out_G, out_S) -> None:
+            """The current set in ζ, written into the given arrays."""
+            out_G[...] = G[:, :, :g]
+            out_G[:, n:, :] -= out_G[:, :n, :]
+            np.matmul(np.matmul(T, Sg), T.T, out=out_S)
+            if c is not None:
+                out_c[...] = c @ T.T
+
+        record(0, Gb[0], g, Sig[0])
+        if seg == 0:
+            to_zeta(Gb[0], g, Sig[0], c_end[cs], G_end[cs], S_end[cs])
+        for k in range(N):
+            Wk = Wstep(k, cs)
+            Phi = Wk[..., :d]
+            Gk = Gb[cur][:, :, :g]
+            Sk = Sig[k & 1]
+            out = Sig[(k + 1) & 1]
+            Dvec[...] = mats.D0
+            if lin:
+                # interval-hull radii of e and ê (rows of ξ) about the reference: |c_i| + Σ_j |G_ij| + m √Σ_ii
+                np.maximum(diag[k & 1], 0.0, out=rad_c)
+                np.sqrt(rad_c, out=rad_c)
+                rad = rad_c * m
+                if g:
+                    # row sums of |G| (rows the remainder bound reads) as one matrix-vector product over all
+                    # (candidate, row) pairs
+                    if hull_rows is None:
+                        np.abs(Gk, out=absG[:, :, :g])
+                        rad += (absG[:, :, :g].reshape(-1, g) @ ones[:g]).reshape(rad.shape)
+                    else:
+                        sub = absflat[: nb * h * g].reshape((nb,) + hull_shape + (g,))
+                        np.abs(hull_view(Gk), out=sub)
+                        add_hull(rad, (sub.reshape(-1, g) @ ones[:g]).reshape((nb,) + hull_shape))
+                if c is not None:
+                    rad += np.abs(c)  # the hull about the reference includes the centre's offset
+                du = du0 if du0 is not None else matmul(mats.abs_K[k, cs], rad[:, n:, None])[:, None, :, 0]
+                lfs = dynamics.remainder_bound(x_ref[cs, k], u_ref[cs, k], rad.reshape(pair), du)
+                lfs *= lfs
+                lfs *= m2inv  # variances (l/m)² of the linearization errors
+                lin_D += lfs.reshape(nb, d)
+            # Σ' = [ΦΣ | E D] [Φ | E]ᵀ = Φ Σ Φᵀ + E D Eᵀ
+            matmul(Phi, Sk, out=Y[:, :, :d])
+            np.multiply(Wk[..., d:], Dvec[:, None, :], out=Y[:, :, d:])
+            matmul(Y, Wk.swapaxes(-1, -2), out=out)
+            nxt = Gb[1 - cur]
+            if g:
+                matmul(Phi, Gk, out=nxt[:, :, :g])
+            if q:
+                nxt[:, :n, g: g + q] = 0.0
+                nxt[:, n:, g: g + q] = mats.bias[k, cs]
+            g += q
+            cur = 1 - cur
+            if c is not None:
+                c = (Phi @ c[..., None])[..., 0]
+            if schedule[k][1]:
+                cz = np.zeros((nb, d))
+                Gz = np.empty((nb, d, g))
+                Sz = np.empty((nb, d, d))
+                to_zeta(Gb[cur], g, out, cz, Gz, Sz)
+                Gr = S.like(cz, Gz, Sz).reduce(order / 2).parts()[1]
+                g = Gr.shape[-1]
+                Gb[cur][:, :, :g] = Gr
+                Gb[cur][:, n:, :g] += Gr[:, :n, :]
+            record(k + 1, Gb[cur], g, out)
+            if k + 1 == seg:
+                to_zeta(Gb[cur], g, out, c_end[cs], G_end[cs], S_end[cs])
+
+    # One chunk: splitting the batch (for cache residency, or over threads) measured no faster on 2 cores.
+    run_chunk(slice(0, B))
+    # (N+1, B, ·) -> (..., N+1, ·)
+    Gp = np.moveaxis(Gpos, 0, 1).reshape(batch + Gpos.shape[:1] + Gpos.shape[2:])
+    Sp = np.moveaxis(Spos, 0, 1).reshape(batch + Spos.shape[:1] + Spos.shape[2:])
+    cp = np.zeros(batch + (N + 1, p)) if cpos is None else np.moveaxis(cpos, 0, 1).reshape(batch + (N + 1, p))
+    end = S.like(c_end.reshape(batch + (d,)), G_end.reshape(batch + (d, g_end)), S_end.reshape(batch + (d, d)))
     return S.like(cp, Gp, Sp), end
 
 
@@ -517,7 +680,6 @@ def reach(
     if not order >= 2:
         raise InputError(f"order: expected a reduction order >= 2, got {order}")
     limit = order * 2 * n
-    mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
     N = reference.n_steps
     pos_dims = list(dynamics.position_dims)
     state_dims = list(range(n))
@@ -529,10 +691,12 @@ def reach(
     general = linearization != "off" and type(sensor).remainder_bound is not Sensor.remainder_bound
     if (getattr(S, "separable", False) and tuple(keep) == ("position",) and not general
             and linearization in ("gaussian", "off")):
+        mats = XiSteps(reference, dynamics, sensor, estimator, controller, start.P)
         pos, end = _reach_parts(S, reference, mats, dynamics, m, n, order, limit, pos_dims, linearization)
         seg = reference.segment_end
         return ReachResult(pos.translate(reference.x[..., pos_dims]), None, None, mats.P,
                            ReachStart(end, mats.P[..., seg, :, :]))
+    mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
     # Generators added per step (bias, and the linearization bounds as generators) bound the recorded count.
     q = mats.bias_gens.shape[-1] + (2 * n if linearization == "zonotope" else 0)
     g0 = S.n_generators

@@ -18,15 +18,16 @@ from safeguard_core.interfaces import Dynamics, wrap_angle
 __all__ = ["Dubins"]
 
 
-def _max_abs_cos(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """``max |cos t|`` over ``[lo, hi]`` (elementwise): 1 if the interval holds a multiple of π."""
-    hits = np.floor(hi / np.pi) >= np.ceil(lo / np.pi)
-    return np.where(hits, 1.0, np.maximum(np.abs(np.cos(lo)), np.abs(np.cos(hi))))
+def _max_abs_cos_sin(th: np.ndarray, dth: np.ndarray) -> np.ndarray:
+    """``[max |cos t|, max |sin t|]`` over ``t ∈ [θ − δ, θ + δ]`` (elementwise, stacked on a new last axis).
 
-
-def _max_abs_sin(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """``max |sin t|`` over ``[lo, hi]`` (elementwise): 1 if the interval holds ``π/2 + kπ``."""
-    return _max_abs_cos(lo - np.pi / 2, hi - np.pi / 2)
+    ``|cos|`` falls off with the distance ``ρ ∈ [0, π/2]`` of ``t`` to the nearest multiple of π, so its maximum
+    over the interval is ``cos(max(0, ρ(θ) − δ))``; for ``|sin|`` the distance to the nearest ``π/2 + kπ`` is
+    ``π/2 − ρ(θ)``. One ``cos`` call for both."""
+    rho = np.abs(th - np.pi * np.rint(th / np.pi))
+    dist = np.stack([rho, np.pi / 2 - rho], axis=-1) - dth[..., None]
+    np.maximum(dist, 0.0, out=dist)
+    return np.cos(dist, out=dist)
 
 
 def _broadcast_shape(*shapes: tuple[int, ...]) -> tuple[int, ...]:
@@ -69,6 +70,8 @@ class Dubins(Dynamics):
     n_params = 2
     position_dims = (0, 1)
     angle_dims = (2,)
+    remainder_dims = (2, 3)  # the bound uses only the heading and speed intervals ...
+    remainder_uses_du = False  # ... and no input interval (θ and v are affine in the input)
 
     def __init__(
         self,
@@ -153,21 +156,13 @@ class Dubins(Dynamics):
             return self._remainder_small(x, u, dx, du)
         th, v = x[..., 2], x[..., 3]
         dth, dv = dx[..., 2], dx[..., 3]
-        # One pass over [cos; sin] (|sin t| = |cos(t − π/2)|): rows 0 and 1 of lo/hi.
-        lo = np.subtract(th, dth)
-        shape = lo.shape
-        lo2 = np.empty((2,) + shape)
-        hi2 = np.empty((2,) + shape)
-        lo2[0] = lo
-        np.add(th, dth, out=hi2[0, ...])
-        np.subtract(lo, np.pi / 2, out=lo2[1, ...])
-        np.subtract(hi2[0, ...], np.pi / 2, out=hi2[1, ...])
-        cs = _max_abs_cos(lo2, hi2)
-        cmax, smax = cs[0], cs[1]
+        cs = _max_abs_cos_sin(th, dth)  # (..., 2): max |cos|, max |sin| over the heading interval
         vbar = np.abs(v) + dv
         half = 0.5 * self.dt
-        o0 = half * (vbar * cmax * dth * dth + 2.0 * smax * dth * dv)
-        o1 = half * (vbar * smax * dth * dth + 2.0 * cmax * dth * dv)
+        a = (half * vbar) * (dth * dth)  # ½dt v̄ dθ²
+        b = (self.dt * dth) * dv  # ½dt · 2 dθ dv
+        o0 = a * cs[..., 0] + b * cs[..., 1]
+        o1 = a * cs[..., 1] + b * cs[..., 0]
         bshape = o0.shape
         for other in (x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1]):
             if other != bshape and not (
@@ -183,30 +178,26 @@ class Dubins(Dynamics):
         """:meth:`remainder_bound` for at most two boxes (one candidate's ``l^f`` and ``l^f̄`` in reach) on Python
         floats, the same formulas and operation order: numpy's per-call overhead dominates at this size."""
         xs, ds = x.shape[:-1], dx.shape[:-1]
-        if (xs == ds or (x.size == 4 and len(xs) <= len(ds))) and np.ndim(u) <= len(ds) + 1 and np.ndim(du) <= len(ds) + 1 \
+        if x.size == 4 and len(xs) <= len(ds) and np.ndim(u) <= len(ds) + 1 and np.ndim(du) <= len(ds) + 1 \
                 and np.size(u) <= 2 and np.size(du) <= 2:
             shape = ds  # the common case (reach: one state against its two boxes)
+            db = dx.reshape(-1, 4).tolist()
+            xb = [x.reshape(4).tolist()] * len(db)
         else:
             shape = _broadcast_shape(xs, ds, np.shape(u)[:-1], np.shape(du)[:-1])
-        xb = _rows(x, shape)
-        db = _rows(dx, shape)
-        half = 0.5 * self.dt
-        cos, pi, floor, ceil = math.cos, math.pi, math.floor, math.ceil
+            xb = _rows(x, shape)
+            db = _rows(dx, shape)
+        half, dt = 0.5 * self.dt, self.dt
+        cos, pi = math.cos, math.pi
         out = []
         for (_, _, th, v), (_, _, dth, dv) in zip(xb, db):
-            lo, hi = th - dth, th + dth
-            if floor(hi / pi) >= ceil(lo / pi):
-                cmax = 1.0
-            else:
-                cmax = max(abs(cos(lo)), abs(cos(hi)))
-            lo_s, hi_s = lo - pi / 2, hi - pi / 2
-            if floor(hi_s / pi) >= ceil(lo_s / pi):
-                smax = 1.0
-            else:
-                smax = max(abs(cos(lo_s)), abs(cos(hi_s)))
+            rho = abs(th - pi * round(th / pi))
+            cmax = cos(max(rho - dth, 0.0))
+            smax = cos(max(pi / 2 - rho - dth, 0.0))
             vbar = abs(v) + dv
-            out.append((half * (vbar * cmax * dth * dth + 2.0 * smax * dth * dv),
-                        half * (vbar * smax * dth * dth + 2.0 * cmax * dth * dv), 0.0, 0.0))
+            a = (half * vbar) * (dth * dth)
+            b = (dt * dth) * dv
+            out.append((a * cmax + b * smax, a * smax + b * cmax, 0.0, 0.0))
         return np.array(out).reshape(shape + (4,))
 
     def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -308,14 +308,15 @@ class EKF(Estimator):
                 Ps[1:, i, j] = Pu[:, idx]
                 Ps[1:, j, i] = Pu[:, idx]
             return L, Ps
-        L = np.moveaxis(np.array(Lout), (0, 1), (-2, -1)).reshape(batch + (N, 4, 3))  # (N, 12, ...) -> (..., N, 4, 3)
-        Pu = np.moveaxis(np.array(Pout), (0, 1), (-2, -1))  # (..., N, 10)
-        Ps = np.empty(batch + (N + 1, 4, 4))
-        Ps[..., 0, :, :] = P0b
-        for idx, (i, j) in enumerate(iu):
-            Ps[..., 1:, i, j] = Pu[..., idx]
-            Ps[..., 1:, j, i] = Pu[..., idx]
-        return L, Ps
+        # Time-major memory behind batch-first views: reach reads one time step of every candidate at a time, and
+        # (N, 12, ...) -> (N, ..., 12) is one transposing copy (no strided scatter into a (..., N, 4, 4) array).
+        Lt = np.moveaxis(np.array(Lout), 1, -1).reshape((N,) + batch + (4, 3))
+        Pu = np.array(Pout)  # (N, 10, ...)
+        full = [iu.index((min(i, j), max(i, j))) for i in range(4) for j in range(4)]
+        Pt = np.empty((N + 1,) + batch + (16,))
+        Pt[0] = P0b.reshape(batch + (16,))
+        Pt[1:] = np.moveaxis(Pu[:, full], 1, -1)
+        return np.moveaxis(Lt, 0, -3), np.moveaxis(Pt.reshape((N + 1,) + batch + (4, 4)), 0, -3)
 
 
 class RuntimeEKF:
