@@ -43,6 +43,7 @@ Linearization errors (``linearization=``):
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -323,7 +324,9 @@ def _time_major(a: np.ndarray, lead: tuple[int, ...], batch_ndim: int) -> np.nda
     """``(..., N, r, c) -> (N, ..., r, c)``, broadcast to ``lead = (N, ...)`` and contiguous (free when the
     producer already stored it time-major, as the reference EKF and LQR do)."""
     t = np.moveaxis(a, -3, 0) if batch_ndim and a.ndim > 3 else a
-    return np.ascontiguousarray(np.broadcast_to(t, lead + a.shape[-2:]))
+    if t.shape[:-2] != lead:
+        t = np.broadcast_to(t, lead + a.shape[-2:])
+    return np.ascontiguousarray(t)
 
 
 def _constant_matrix(C: np.ndarray) -> np.ndarray | None:
@@ -335,9 +338,39 @@ def _constant_matrix(C: np.ndarray) -> np.ndarray | None:
     return None
 
 
-# Whole-horizon precomputation of the fast loop's matrices up to this many (step x candidate) matrices; above
-# it each step's matrices are assembled just before use, per chunk of candidates, in reused buffers.
+# Whole-horizon precomputation of the fast loop's matrices up to this many (step x candidate) matrices; above it
+# each step is assembled just before use into a reused, cache-resident buffer (whole-horizon arrays of 1000
+# candidates measured ~2x slower per element on the rover).
 _PRECOMPUTE_LIMIT = 2048
+# Up to this many candidates the fast loop runs in two passes (all generators first, then the covariances; fewer
+# numpy calls per step), above it in one interleaved pass (smaller working set). Measured on the rover, min of
+# alternating runs: one candidate 0.96 vs 1.16 ms (two-pass faster), 50 candidates 7.1 vs 6.3 ms and 1000
+# candidates 88 vs 74 ms (interleaved faster).
+_TWO_PASS_MAX_BATCH = 4
+@functools.lru_cache(maxsize=32)
+def _noise_layout(Q_bytes: bytes, R_bytes: bytes, n: int, n_z: int):
+    """Column layout of ``E`` and the constant part of ``D`` for noise covariances ``Q``, ``R`` (see
+    :class:`XiSteps`): ``(q_diagonal, U_q, U_r, D0, f, v, width)``; cached per (Q, R)."""
+    Q = np.frombuffer(Q_bytes).reshape(n, n)
+    R = np.frombuffer(R_bytes).reshape(n_z, n_z)
+    q_diagonal = not np.any(Q - np.diag(np.diag(Q)))
+    r_diagonal = not np.any(R - np.diag(np.diag(R)))
+    lam_r, Ur = (np.diag(R).copy(), None) if r_diagonal else np.linalg.eigh(R)
+    lam_q, Uq = (np.diag(Q).copy(), None) if q_diagonal else np.linalg.eigh(Q)
+    d = 2 * n
+    # column offsets in E: [M_w U_q (non-diagonal Q only)] M_f, M_f̄, M_v U_r
+    f = d if q_diagonal else d + n
+    v = f + 2 * n
+    width = v + n_z
+    D0 = np.zeros(width - d)
+    D0[:n] = np.clip(lam_q, 0.0, None)
+    D0[v - d:] = np.clip(lam_r, 0.0, None)
+    for a in (Uq, Ur, D0):
+        if a is not None:
+            a.setflags(write=False)
+    return q_diagonal, Uq, Ur, D0, f, v, width
+
+
 class XiSteps:
     """Set-independent matrices of the fast loop in ξ = [e; ê] coordinates, per step ``k``, for a batch of
     candidates flattened to one axis (``B``).
@@ -359,7 +392,7 @@ class XiSteps:
         x, u = reference.x, reference.u
         n, nb = dynamics.n_x, len(reference.batch_shape)
         N = reference.n_steps
-        self.B = int(np.prod(reference.batch_shape, dtype=np.int64))
+        self.B = math.prod(reference.batch_shape)
         lead = (N,) + reference.batch_shape
         xt, ut = (np.moveaxis(x, -2, 0), np.moveaxis(u, -2, 0)) if nb else (x, u)
         A, Bm = dynamics.jacobians(xt[:-1], ut)
@@ -377,22 +410,12 @@ class XiSteps:
         self.C = None if self.C_const is not None else flat(_time_major(C, lead, 0))
         self.abs_K = np.abs(self.Kneg)
         n_z = self.L.shape[-1]
-        Q = np.asarray(dynamics.Q, dtype=float)
-        R = np.asarray(sensor.R, dtype=float)
-        self.q_diagonal = not np.any(Q - np.diag(np.diag(Q)))
-        r_diagonal = not np.any(R - np.diag(np.diag(R)))
-        lam_r, self.Ur = (np.diag(R).copy(), None) if r_diagonal else np.linalg.eigh(R)
-        lam_q, self.Uq = (np.diag(Q).copy(), None) if self.q_diagonal else np.linalg.eigh(Q)
         d = 2 * n
         self.n, self.d, self.n_z = n, d, n_z
-        # column offsets in E: [M_w U_q (non-diagonal Q only)] M_f, M_f̄, M_v U_r
-        self.f = d if self.q_diagonal else d + n
-        self.v = self.f + 2 * n
-        self.width = self.v + n_z
-        D0 = np.zeros(self.width - d)
-        D0[:n] = np.clip(lam_q, 0.0, None)
-        D0[self.v - d:] = np.clip(lam_r, 0.0, None)
-        self.D0 = D0
+        Q = np.asarray(dynamics.Q, dtype=float)
+        R = np.asarray(sensor.R, dtype=float)
+        (self.q_diagonal, self.Uq, self.Ur, self.D0, self.f, self.v, self.width) = _noise_layout(
+            Q.tobytes(), R.tobytes(), n, n_z)
         self.lin_slice = slice(self.f - d, self.f - d + 2 * n)  # where (l^f/m)², (l^f̄/m)² are added in D
         b = sensor.bias_bound(xt[1:])  # (N, ..., n_z)
         active = np.any(b != 0, axis=tuple(range(b.ndim - 1)))
@@ -432,17 +455,17 @@ class XiSteps:
         if not self.q_diagonal:
             np.matmul(LC, self.Uq, out=W[..., n:, d: d + n])
 
-    def stepper(self, rows: int):
-        """``W(k, cs)`` for chunks of at most ``rows`` candidates (views of the precomputed array, or a buffer
-        reassembled per call)."""
+    def stepper(self):
+        """``W(k)`` for step ``k`` of every candidate: a view of the precomputed array, or the step assembled into
+        one reused buffer (valid until the next call)."""
         if self.precomputed:
-            return lambda k, cs: self.W_all[k, cs]
-        buf = self._buffer((rows,))
+            return self.W_all.__getitem__
+        buf = self._buffer((self.B,))
+        everyone = slice(None)
 
-        def W(k: int, cs: slice) -> np.ndarray:
-            out = buf[: cs.stop - cs.start]
-            self._assemble(out, k, cs)
-            return out
+        def W(k: int) -> np.ndarray:
+            self._assemble(buf, k, everyone)
+            return buf
 
         return W
 
@@ -461,20 +484,49 @@ def _generator_schedule(g0: int, q: int, N: int, limit: float, order: float, d: 
     return out
 
 
+class _Hull:
+    """Rows of ξ whose interval hulls the remainder bound reads (``Dynamics.remainder_dims``, in e and in ê):
+    ``view(G)`` selects them from ``G (B, 2n, ·)`` (a strided view when they form one range), ``add(r, v)`` adds
+    row sums ``v`` into ``r (B, 2n)``."""
+
+    def __init__(self, dynamics: Dynamics, n: int) -> None:
+        rd = getattr(dynamics, "remainder_dims", None)
+        rd = list(range(n)) if rd is None else sorted(set(int(i) for i in rd))
+        self.n, self.rows = n, np.array(rd + [n + i for i in rd], dtype=np.intp)
+        self.h = len(self.rows)
+        self.range = (rd[0], rd[0] + len(rd)) if rd == list(range(rd[0], rd[0] + len(rd))) else None
+        self.shape = (2, len(rd)) if self.range else (self.h,)
+
+    def view(self, G: np.ndarray) -> np.ndarray:
+        if self.range:
+            a, b = self.range
+            return G.reshape(G.shape[:-2] + (2, self.n, G.shape[-1]))[..., a:b, :]
+        return G[..., self.rows, :]
+
+    def add(self, r: np.ndarray, v: np.ndarray) -> None:
+        if self.range:
+            a, b = self.range
+            r.reshape(r.shape[:-1] + (2, self.n))[..., a:b] += v
+        else:
+            r[..., self.rows] += v
+
+
 def _reach_parts(
     S: ProbabilisticSet, reference: Reference, mats: XiSteps, dynamics: Dynamics, m: float, n: int,
     order: float, limit: float, pos_dims: list[int], linearization: str,
 ) -> tuple[ProbabilisticSet, ProbabilisticSet | None]:
     """The loop of :func:`reach` on the raw parts ``(c, G, Σ)`` of a ``separable`` set (position sets only,
     ``gaussian`` or ``off`` linearization, linear sensor). Same sets as the generic loop, organised for few,
-    large numpy calls per step:
+    large numpy calls:
 
-    - the set is carried in ξ = [e; ê] (the interval hulls of e and ê the remainder bound needs are then
-      row sums of ``|G|`` and the diagonal of Σ, no map); Girard reductions still act in ζ = [e; ê − e]
-      (converted for the reduction only), so this is the same arithmetic as the ζ loop up to rounding;
-    - ``Σ' = Φ Σ Φᵀ + E D Eᵀ`` (noise and linearization errors included) is one product ``[ΦΣ | E D] · [Φ | E]ᵀ``;
-    - generators are columns of ping-pong buffers; each step maps them in one product and appends the bias
-      columns; position rows are copied into arrays preallocated for all steps;
+    - the set is carried in ξ = [e; ê], where the interval hulls of e and ê that the remainder bound needs are
+      row sums of ``|G|`` and the diagonal of Σ; Girard reductions still act in ζ = [e; ê − e] (converted for
+      the reduction only), so the sets equal the generic ζ loop up to rounding;
+    - ``Σ' = Φ Σ Φᵀ + E D Eᵀ = [ΦΣ | E D] · [Φ | E]ᵀ`` carries noise and linearization errors in one product;
+    - in Gaussian (or no) linearization the generators never depend on the covariance; the generator count after
+      each step is the same for every candidate (:func:`_generator_schedule`). One or a few candidates run in
+      two passes (all generators, then the covariances), batches in one interleaved pass (see
+      :data:`_TWO_PASS_MAX_BATCH`).
     Returns ``(positions in ξ (before translation), end set in ζ)``."""
     N = reference.n_steps
     batch = reference.batch_shape
@@ -489,123 +541,212 @@ def _reach_parts(
     p = len(pos_dims)
     ps = slice(pos_dims[0], pos_dims[0] + p) if pos_dims == list(range(pos_dims[0], pos_dims[0] + p)) \
         else np.asarray(pos_dims)
-    ps2 = (ps, ps) if isinstance(ps, slice) else (ps[:, None], ps)
+    ps2 = (Ellipsis, ps, ps) if isinstance(ps, slice) else (Ellipsis, ps[:, None], ps)
     c0 = np.broadcast_to(c0, batch + (d,)).reshape(B, d)
     G0 = np.broadcast_to(G0, batch + (d, g0)).reshape(B, d, g0)
     S0 = np.broadcast_to(S0, batch + (d, d)).reshape(B, d, d)
     c_zero = not np.any(c0)
     seg = reference.segment_end
-    # outputs for all candidates (time-major) and the end set
-    Gpos = np.empty((N + 1, B, p, g_used))
-    Spos = np.empty((N + 1, B, p, p))
-    cpos = None if c_zero else np.empty((N + 1, B, p))
+    k = _Kernel(S, reference, mats, dynamics, m, n, order, schedule, cap, g_used, ps, ps2, linearization)
+    if B <= _TWO_PASS_MAX_BATCH and mats.precomputed:
+        k.two_pass(c0, G0, S0, c_zero)
+    else:
+        k.interleaved(c0, G0, S0, c_zero)
+    # (N+1, B, ·) -> (..., N+1, ·)
+    Gp = np.moveaxis(k.Gpos, 0, 1).reshape(batch + k.Gpos.shape[:1] + k.Gpos.shape[2:])
+    Sp = np.moveaxis(k.Spos, 0, 1).reshape(batch + k.Spos.shape[:1] + k.Spos.shape[2:])
+    cp = np.zeros(batch + (N + 1, p)) if k.cpos is None else np.moveaxis(k.cpos, 0, 1).reshape(batch + (N + 1, p))
     g_end = g0 if seg == 0 else schedule[seg - 1][0]
-    c_end, G_end, S_end = np.zeros((B, d)), np.empty((B, d, g_end)), np.empty((B, d, d))
-    T, Tinv = error_coordinates(n)
-    lin = linearization != "off"
-    w = mats.width - d
-    ones = np.ones(cap)
-    m2inv = 1.0 / (m * m)
-    # Rows of ξ whose interval hulls the remainder bound reads (Dynamics.remainder_dims, in e and in ê).
-    rd = getattr(dynamics, "remainder_dims", None)
-    hull_rows = None if rd is None else np.array(sorted(set(rd)) + [n + i for i in sorted(set(rd))], dtype=np.intp)
-    h = 0 if hull_rows is None else len(hull_rows)
-    if rd is not None and list(hull_rows[: h // 2]) == list(range(hull_rows[0], hull_rows[0] + h // 2)):
-        # a contiguous range a..b of e: the rows of e and ê as one strided view (ξ reshaped to (2, n))
-        a, b = int(hull_rows[0]), int(hull_rows[0]) + h // 2
-        hull_shape = (2, b - a)
+    end = S.like(k.c_end.reshape(batch + (d,)), k.G_end.reshape(batch + (d, g_end)), k.S_end.reshape(batch + (d, d)))
+    return S.like(cp, Gp, Sp), end
 
-        def hull_view(G: np.ndarray) -> np.ndarray:
-            return G.reshape(G.shape[0], 2, n, G.shape[-1])[:, :, a:b, :]
 
-        def add_hull(r: np.ndarray, v: np.ndarray) -> None:
-            r.reshape(r.shape[0], 2, n)[:, :, a:b] += v
-    elif rd is not None:
-        hull_shape = (h,)
+class _Kernel:
+    """State and outputs of one fast-loop run (see :func:`_reach_parts`): the two loop organisations share it."""
 
-        def hull_view(G: np.ndarray) -> np.ndarray:
-            return G[:, hull_rows, :]
+    def __init__(self, S, reference, mats, dynamics, m, n, order, schedule, cap, g_used, ps, ps2, linearization):
+        self.S, self.mats, self.dynamics, self.m, self.n, self.order = S, mats, dynamics, m, n, order
+        self.schedule, self.cap, self.g_used, self.ps, self.ps2 = schedule, cap, g_used, ps, ps2
+        self.lin = linearization != "off"
+        B, N, d = mats.B, reference.n_steps, 2 * n
+        self.B, self.N, self.d, self.q = B, N, d, mats.bias.shape[-1]
+        self.seg = reference.segment_end
+        p = len(range(d)[ps]) if isinstance(ps, slice) else len(ps)
+        self.Gpos = np.empty((N + 1, B, p, g_used))
+        self.Spos = np.empty((N + 1, B, p, p))
+        self.cpos = None
+        g_end = schedule[self.seg - 1][0] if self.seg else None
+        self.c_end, self.S_end = np.zeros((B, d)), np.empty((B, d, d))
+        self.G_end = None if g_end is None else np.empty((B, d, g_end))
+        self.T, self.Tinv = error_coordinates(n)
+        self.hull = _Hull(dynamics, n)
+        self.uses_du = getattr(dynamics, "remainder_uses_du", True)
+        xf = reference.x.reshape((B,) + reference.x.shape[-2:])
+        uf = reference.u.reshape((B,) + reference.u.shape[-2:])
+        self.x_ref = xf[:, :-1, None, :]  # (B, N, 1, n): both bounds in one call
+        self.u_ref = uf[:, :, None, :]
+        self.D0_lin = mats.D0[mats.lin_slice]
 
-        def add_hull(r: np.ndarray, v: np.ndarray) -> None:
-            r[:, hull_rows] += v
-    uses_du = getattr(dynamics, "remainder_uses_du", True)
-    xf = reference.x.reshape((B,) + reference.x.shape[-2:])
-    uf = reference.u.reshape((B,) + reference.u.shape[-2:])
-    x_ref = xf[:, :-1, None, :]  # (B, N, 1, n): both bounds in one call
-    u_ref = uf[:, :, None, :]
-    matmul = np.matmul
+    # -- shared pieces ------------------------------------------------------------------------------
+    def to_zeta(self, G: np.ndarray) -> np.ndarray:
+        """Generators ``ξ -> ζ`` (copies): rows n: −= rows :n."""
+        Gz = np.array(G)
+        Gz[:, self.n:, :] -= Gz[:, : self.n, :]
+        return Gz
 
-    def run_chunk(cs: slice) -> None:
-        """The whole time loop for candidates ``cs`` (with its own buffers)."""
-        nb = cs.stop - cs.start
-        Wstep = mats.stepper(nb)
-        Gb = [np.empty((nb, d, cap)), np.empty((nb, d, cap))]
-        absG = np.empty((nb, d, cap))
-        absflat = np.empty(nb * max(h, 1) * cap)
-        Sig = [np.empty((nb, d, d)), np.empty((nb, d, d))]
-        Y, Dvec, rad_c = np.empty((nb, d, d + w)), np.empty((nb, w)), np.empty((nb, d))
-        du0 = None if uses_du else np.zeros((nb, 1, mats.abs_K.shape[-2]))
+    def reduce(self, G: np.ndarray) -> np.ndarray:
+        """Girard in ζ of the generators ``G (B, d, g)`` in ξ; returns the reduced generators in ξ."""
+        n, B, d = self.n, self.B, self.d
+        Gr = self.S.like(np.zeros((B, d)), self.to_zeta(G), np.zeros((B, d, d))).reduce(self.order / 2).parts()[1]
+        Gr = np.array(Gr)
+        Gr[:, n:, :] += Gr[:, :n, :]
+        return Gr
+
+    def start(self, c0, G0, S0, c_zero):
+        n, d = self.n, self.d
+        Sig0 = np.matmul(np.matmul(self.Tinv, S0), self.Tinv.T)
+        c = None if c_zero else c0 @ self.Tinv.T
+        if c is not None:
+            self.cpos = np.empty(self.Gpos.shape[:2] + (self.Gpos.shape[2],))
+        G = np.array(G0)
+        G[:, n:, :] += G0[:, :n, :]
+        if self.seg == 0:
+            self.G_end = np.array(G0)
+            self.S_end[...] = S0
+            self.c_end[...] = c0
+        return c, G, Sig0
+
+    def end_at(self, c, G, Sg) -> None:
+        T = self.T
+        self.G_end[...] = self.to_zeta(G)
+        np.matmul(np.matmul(T, Sg), T.T, out=self.S_end)
+        if c is not None:
+            self.c_end[...] = c @ T.T
+
+    def linearization_variances(self, k, rad, lin_D, du0):
+        """``D``'s linearization entries ``q + (l^f/m)², (l^f̄/m)²`` at step ``k`` from the hull radii ``rad``."""
+        mats, n, B = self.mats, self.n, self.B
+        du = du0 if du0 is not None else np.matmul(mats.abs_K[k], rad[:, n:, None])[:, None, :, 0]
+        lfs = self.dynamics.remainder_bound(self.x_ref[:, k], self.u_ref[:, k], rad.reshape(B, 2, n), du)
+        np.multiply(lfs, 1.0 / self.m, out=lfs)
+        np.add(self.D0_lin, np.square(lfs, out=lfs).reshape(B, 2 * n), out=lin_D)
+
+    # -- one or a few candidates: two passes --------------------------------------------------------
+    def two_pass(self, c0, G0, S0, c_zero):
+        mats, n, d, N, B, q, cap, m = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap, self.m
+        W = mats.W_all
+        c, G, Sig0 = self.start(c0, G0, S0, c_zero)
+        # pass 1: generators (and centres) of every step, in ξ; unused columns stay zero
+        g = G.shape[-1]
+        Gall = np.zeros((N + 1, B, d, cap))
+        Gall[0, :, :, :g] = G
+        call = None if c is None else np.empty((N + 1, B, d))
+        if call is not None:
+            call[0] = c
+        matmul = np.matmul
+        for k in range(N):
+            nxt = Gall[k + 1]
+            if g:
+                matmul(W[k, :, :, :d], Gall[k, :, :, :g], out=nxt[:, :, :g])
+            if q:
+                nxt[:, n:, g: g + q] = mats.bias[k]
+            g += q
+            if call is not None:
+                call[k + 1] = (W[k, :, :, :d] @ call[k][..., None])[..., 0]
+            if self.schedule[k][1]:
+                Gr = self.reduce(nxt[:, :, :g])
+                nxt[:, :, Gr.shape[-1]: g] = 0.0
+                g = Gr.shape[-1]
+                nxt[:, :, :g] = Gr
+            if k + 1 == self.seg:
+                self.G_end[...] = self.to_zeta(nxt[:, :, :g])
+                if call is not None:
+                    self.c_end[...] = call[k + 1] @ self.T.T
+        self.Gpos[...] = Gall[:, :, self.ps, : self.g_used]
+        if call is not None:
+            self.cpos[...] = call[:, :, self.ps]
+        if self.lin:  # interval-hull radii of the generators (and centre offsets), every step at once
+            radG = np.zeros((N + 1, B, d))
+            hs = np.abs(self.hull.view(Gall)).reshape(-1, cap) @ np.ones(cap)
+            self.hull.add(radG, hs.reshape((N + 1, B) + self.hull.shape))
+            if call is not None:
+                radG += np.abs(call)
+        # pass 2: covariances with the linearization feedback
+        Sig = [Sig0, np.empty((B, d, d))]
+        self.Spos[0] = Sig0[self.ps2]
+        Y = np.empty((B, d, mats.width))
+        Dvec = np.empty((B, mats.width - d))
+        Dvec[...] = mats.D0
         lin_D = Dvec[:, mats.lin_slice]
         diag = np.einsum("...ii->...i", Sig[0]), np.einsum("...ii->...i", Sig[1])
-        pair = (nb, 2, n)
-        # ζ -> ξ: ê = e + ε (rows n: += rows :n), Σ_ξ = T⁻¹ Σ_ζ T⁻ᵀ
-        g = g0
+        rad = np.empty((B, d))
+        du0 = None if self.uses_du else np.zeros((B, 1, mats.abs_K.shape[-2]))
+        for k in range(N):
+            Wk = W[k]
+            Sk, out = Sig[k & 1], Sig[(k + 1) & 1]
+            if self.lin:
+                np.maximum(diag[k & 1], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii
+                np.sqrt(rad, out=rad)
+                rad *= m
+                rad += radG[k]
+                self.linearization_variances(k, rad, lin_D, du0)
+            matmul(Wk[:, :, :d], Sk, out=Y[:, :, :d])
+            np.multiply(Wk[:, :, d:], Dvec[:, None, :], out=Y[:, :, d:])
+            matmul(Y, Wk.swapaxes(-1, -2), out=out)
+            self.Spos[k + 1] = out[self.ps2]
+            if k + 1 == self.seg:
+                np.matmul(np.matmul(self.T, out), self.T.T, out=self.S_end)
+
+    # -- batches: one interleaved pass --------------------------------------------------------------
+    def interleaved(self, c0, G0, S0, c_zero):
+        mats, n, d, N, B, q, cap, m = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap, self.m
+        hull, ps, g_used = self.hull, self.ps, self.g_used
+        W_at = mats.stepper()
+        c, G, Sig0 = self.start(c0, G0, S0, c_zero)
+        g = G.shape[-1]
+        Gb = [np.empty((B, d, cap)), np.empty((B, d, cap))]
+        Gb[0][:, :, :g] = G
         cur = 0
-        if g:
-            Gb[0][:, :, :g] = G0[cs]
-            Gb[0][:, n:, :g] += G0[cs, :n, :]
-        np.matmul(np.matmul(Tinv, S0[cs]), Tinv.T, out=Sig[0])
-        c = None if c_zero else c0[cs] @ Tinv.T
+        absbuf = np.empty(B * hull.h * cap)
+        hsum = np.empty(B * hull.h)
+        hsum_v = hsum.reshape((B,) + hull.shape)
+        ones = np.ones(cap)
+        Sig = [Sig0, np.empty((B, d, d))]
+        Y = np.empty((B, d, mats.width))
+        Dvec = np.empty((B, mats.width - d))
+        Dvec[...] = mats.D0
+        lin_D = Dvec[:, mats.lin_slice]
+        diag = np.einsum("...ii->...i", Sig[0]), np.einsum("...ii->...i", Sig[1])
+        rad = np.empty((B, d))
+        du0 = None if self.uses_du else np.zeros((B, 1, mats.abs_K.shape[-2]))
 
         def record(k: int, G: np.ndarray, g: int, Sg: np.ndarray) -> None:
-            Gpos[k, cs, :, :g] = G[:, ps, :g]
+            self.Gpos[k, :, :, :g] = G[:, ps, :g]
             if g < g_used:
-                Gpos[k, cs, :, g:] = 0.0
-            Spos[k, cs] = Sg[(Ellipsis,) + ps2]
-            if cpos is not None:
-                cpos[k, cs] = c[:, ps]
-
-        def to_zeta(G: np.ndarray, g: int, Sg: np.ndarray, out_c, out_G, out_S) -> None:
-            """The current set in ζ, written into the given arrays."""
-            out_G[...] = G[:, :, :g]
-            out_G[:, n:, :] -= out_G[:, :n, :]
-            np.matmul(np.matmul(T, Sg), T.T, out=out_S)
+                self.Gpos[k, :, :, g:] = 0.0
+            self.Spos[k] = Sg[self.ps2]
             if c is not None:
-                out_c[...] = c @ T.T
+                self.cpos[k] = c[:, ps]
 
         record(0, Gb[0], g, Sig[0])
-        if seg == 0:
-            to_zeta(Gb[0], g, Sig[0], c_end[cs], G_end[cs], S_end[cs])
+        matmul = np.matmul
         for k in range(N):
-            Wk = Wstep(k, cs)
+            Wk = W_at(k)
             Phi = Wk[..., :d]
             Gk = Gb[cur][:, :, :g]
-            Sk = Sig[k & 1]
-            out = Sig[(k + 1) & 1]
-            Dvec[...] = mats.D0
-            if lin:
-                # interval-hull radii of e and ê (rows of ξ) about the reference: |c_i| + Σ_j |G_ij| + m √Σ_ii
-                np.maximum(diag[k & 1], 0.0, out=rad_c)
-                np.sqrt(rad_c, out=rad_c)
-                rad = rad_c * m
-                if g:
-                    # row sums of |G| (rows the remainder bound reads) as one matrix-vector product over all
-                    # (candidate, row) pairs
-                    if hull_rows is None:
-                        np.abs(Gk, out=absG[:, :, :g])
-                        rad += (absG[:, :, :g].reshape(-1, g) @ ones[:g]).reshape(rad.shape)
-                    else:
-                        sub = absflat[: nb * h * g].reshape((nb,) + hull_shape + (g,))
-                        np.abs(hull_view(Gk), out=sub)
-                        add_hull(rad, (sub.reshape(-1, g) @ ones[:g]).reshape((nb,) + hull_shape))
+            Sk, out = Sig[k & 1], Sig[(k + 1) & 1]
+            if self.lin:
+                np.maximum(diag[k & 1], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii
+                np.sqrt(rad, out=rad)
+                rad *= m
+                if g:  # row sums of |G| as one matrix-vector product over all (candidate, row) pairs
+                    sub = absbuf[: B * hull.h * g].reshape((B,) + hull.shape + (g,))
+                    np.abs(hull.view(Gk), out=sub)
+                    matmul(sub.reshape(-1, g), ones[:g], out=hsum)
+                    hull.add(rad, hsum_v)
                 if c is not None:
-                    rad += np.abs(c)  # the hull about the reference includes the centre's offset
-                du = du0 if du0 is not None else matmul(mats.abs_K[k, cs], rad[:, n:, None])[:, None, :, 0]
-                lfs = dynamics.remainder_bound(x_ref[cs, k], u_ref[cs, k], rad.reshape(pair), du)
-                lfs *= lfs
-                lfs *= m2inv  # variances (l/m)² of the linearization errors
-                lin_D += lfs.reshape(nb, d)
-            # Σ' = [ΦΣ | E D] [Φ | E]ᵀ = Φ Σ Φᵀ + E D Eᵀ
+                    rad += np.abs(c)
+                self.linearization_variances(k, rad, lin_D, du0)
             matmul(Phi, Sk, out=Y[:, :, :d])
             np.multiply(Wk[..., d:], Dvec[:, None, :], out=Y[:, :, d:])
             matmul(Y, Wk.swapaxes(-1, -2), out=out)
@@ -614,32 +755,18 @@ def _reach_parts(
                 matmul(Phi, Gk, out=nxt[:, :, :g])
             if q:
                 nxt[:, :n, g: g + q] = 0.0
-                nxt[:, n:, g: g + q] = mats.bias[k, cs]
+                nxt[:, n:, g: g + q] = mats.bias[k]
             g += q
             cur = 1 - cur
             if c is not None:
                 c = (Phi @ c[..., None])[..., 0]
-            if schedule[k][1]:
-                cz = np.zeros((nb, d))
-                Gz = np.empty((nb, d, g))
-                Sz = np.empty((nb, d, d))
-                to_zeta(Gb[cur], g, out, cz, Gz, Sz)
-                Gr = S.like(cz, Gz, Sz).reduce(order / 2).parts()[1]
+            if self.schedule[k][1]:
+                Gr = self.reduce(Gb[cur][:, :, :g])
                 g = Gr.shape[-1]
                 Gb[cur][:, :, :g] = Gr
-                Gb[cur][:, n:, :g] += Gr[:, :n, :]
             record(k + 1, Gb[cur], g, out)
-            if k + 1 == seg:
-                to_zeta(Gb[cur], g, out, c_end[cs], G_end[cs], S_end[cs])
-
-    # One chunk: splitting the batch (for cache residency, or over threads) measured no faster on 2 cores.
-    run_chunk(slice(0, B))
-    # (N+1, B, ·) -> (..., N+1, ·)
-    Gp = np.moveaxis(Gpos, 0, 1).reshape(batch + Gpos.shape[:1] + Gpos.shape[2:])
-    Sp = np.moveaxis(Spos, 0, 1).reshape(batch + Spos.shape[:1] + Spos.shape[2:])
-    cp = np.zeros(batch + (N + 1, p)) if cpos is None else np.moveaxis(cpos, 0, 1).reshape(batch + (N + 1, p))
-    end = S.like(c_end.reshape(batch + (d,)), G_end.reshape(batch + (d, g_end)), S_end.reshape(batch + (d, d)))
-    return S.like(cp, Gp, Sp), end
+            if k + 1 == self.seg:
+                self.end_at(c, Gb[cur][:, :, :g], out)
 
 
 def reach(

@@ -99,18 +99,50 @@ def test_rover_fast_loop_equals_generic(rover, linearization, batch):
             keep=("state", "joint"))
 
 
-def test_rover_chained_segments_with_reductions_equal_generic(rover):
-    """Small order: Girard reductions happen inside the segments; the chain carries the generic end sets."""
+@pytest.mark.parametrize("batch", [None, 100])
+def test_rover_chained_segments_with_reductions_equal_generic(rover, batch):
+    """Small order: Girard reductions happen inside the segments; the chain carries the generic end sets.
+    One candidate takes the two-pass loop; 100 candidates the interleaved one with per-step assembly."""
     dyn = rover.dynamics
     rng = np.random.default_rng(7)
     start = initial_start(rover.set_type, rover.estimator.P0, M, dyn.n_x)
     x = np.array([-5.0, 0.0, 0.0, 0.0])
-    for s in range(4):
-        ref = make_references(dyn, x, np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.5)]))
-        fast, _ = compare(ref, rover, f"segment {s}", start=start, order=2.5)
-        start = fast.end
-        x = ref.x[ref.segment_end]
+    for s in range(3):
+        params = np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.5)])
+        if batch is None:
+            ref = make_references(dyn, x, params)
+        else:
+            spread = rng.uniform(-0.2, 0.2, size=(batch, 2))
+            ref = make_references(dyn, np.broadcast_to(x, (batch, 4)), np.clip(params + spread, -0.5, 0.5))
+        fast, _ = compare(ref, rover, f"segment {s}/{batch}", start=start, order=2.5)
+        start = fast.end if batch is None else _first(fast.end)
+        x = ref.x[ref.segment_end] if batch is None else ref.x[0, ref.segment_end]
     assert start.joint.n_generators <= 2.5 * 2 * dyn.n_x
+
+
+def _first(end):
+    """The end set of candidate 0 (a chain continues from one executed candidate)."""
+    from safeguard_core.reach import ReachStart
+
+    j = end.joint
+    return ReachStart(j.like(np.array(j.center[0]), np.array(j.generators[0]), np.array(j.covariance[0])),
+                      np.array(end.P[0]))
+
+
+def test_two_pass_and_interleaved_loops_agree(rover, monkeypatch):
+    """The two organisations of the fast loop give the same sets on the same batch."""
+    import safeguard_core.reach as reach_mod
+
+    dyn = rover.dynamics
+    rng = np.random.default_rng(12)
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(6, dyn.n_params))
+    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (6, 4)), params)
+    a = reach(ref, *parts(rover), M, P0=rover.estimator.P0, order=2.5)
+    monkeypatch.setattr(reach_mod, "_TWO_PASS_MAX_BATCH", 0)
+    b = reach(ref, *parts(rover), M, P0=rover.estimator.P0, order=2.5)
+    for x, y in ((a.position, b.position), (a.end.joint, b.end.joint)):
+        for name in ("center", "generators", "covariance"):
+            np.testing.assert_allclose(getattr(x, name), getattr(y, name), rtol=1e-12, atol=1e-15)
 
 
 def test_nonzero_centre_start_equals_generic(rover):
@@ -124,10 +156,11 @@ def test_nonzero_centre_start_equals_generic(rover):
     from safeguard_core.reach import ReachStart
 
     st = ReachStart(joint, start.P)
-    params = rng.uniform(dyn.param_low, dyn.param_high, size=(3, dyn.n_params))
-    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.0, 0.0, 0.2]), (3, 4)), params)
-    for lin in ("gaussian", "off"):
-        compare(ref, rover, f"centre {lin}", start=st, linearization=lin)
+    for batch in (3, 40):  # two-pass and interleaved loops
+        params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
+        ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.0, 0.0, 0.2]), (batch, 4)), params)
+        for lin in ("gaussian", "off"):
+            compare(ref, rover, f"centre {lin}/{batch}", start=st, linearization=lin)
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -151,9 +151,10 @@ class Dubins(Dynamics):
         are affine in the input, so ``du`` contributes nothing.
         """
         x = np.asarray(x, dtype=float)
-        dx = np.abs(np.asarray(dx, dtype=float))
+        dx = np.asarray(dx, dtype=float)
         if dx.size <= 8 and x.size <= 8 and np.size(u) <= 4 and np.size(du) <= 4:
             return self._remainder_small(x, u, dx, du)
+        dx = np.abs(dx)
         th, v = x[..., 2], x[..., 3]
         dth, dv = dx[..., 2], dx[..., 3]
         cs = _max_abs_cos_sin(th, dth)  # (..., 2): max |cos|, max |sin| over the heading interval
@@ -178,8 +179,8 @@ class Dubins(Dynamics):
         """:meth:`remainder_bound` for at most two boxes (one candidate's ``l^f`` and ``l^f̄`` in reach) on Python
         floats, the same formulas and operation order: numpy's per-call overhead dominates at this size."""
         xs, ds = x.shape[:-1], dx.shape[:-1]
-        if x.size == 4 and len(xs) <= len(ds) and np.ndim(u) <= len(ds) + 1 and np.ndim(du) <= len(ds) + 1 \
-                and np.size(u) <= 2 and np.size(du) <= 2:
+        if x.size == 4 and len(xs) <= len(ds) and np.size(u) <= 2 and np.size(du) <= 2 \
+                and np.ndim(u) <= len(ds) + 1 and np.ndim(du) <= len(ds) + 1:
             shape = ds  # the common case (reach: one state against its two boxes)
             db = dx.reshape(-1, 4).tolist()
             xb = [x.reshape(4).tolist()] * len(db)
@@ -191,6 +192,7 @@ class Dubins(Dynamics):
         cos, pi = math.cos, math.pi
         out = []
         for (_, _, th, v), (_, _, dth, dv) in zip(xb, db):
+            dth, dv = abs(dth), abs(dv)
             rho = abs(th - pi * round(th / pi))
             cmax = cos(max(rho - dth, 0.0))
             smax = cos(max(pi / 2 - rho - dth, 0.0))

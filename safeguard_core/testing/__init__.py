@@ -15,8 +15,9 @@ _SETS_NAMES = (
 
 _SOUNDNESS_NAMES = ("check_reach_soundness", "reach_coverage", "linear_stack")
 _SYSTEM_NAMES = ("LinearDynamics", "LinearSensor", "ConstantGain", "TestSystemsPlugin", "random_closed_loop")
+_DYNAMICS_NAMES = ("check_dynamics",)
 
-__all__ = list(_SETS_NAMES + _SOUNDNESS_NAMES + _SYSTEM_NAMES)
+__all__ = list(_SETS_NAMES + _SOUNDNESS_NAMES + _SYSTEM_NAMES + _DYNAMICS_NAMES)
 
 
 def __getattr__(name: str) -> Any:
@@ -26,4 +27,6 @@ def __getattr__(name: str) -> Any:
         return getattr(importlib.import_module(".soundness", __name__), name)
     if name in _SYSTEM_NAMES:
         return getattr(importlib.import_module(".systems", __name__), name)
+    if name in _DYNAMICS_NAMES:
+        return getattr(importlib.import_module(".dynamics", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

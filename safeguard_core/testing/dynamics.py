@@ -1,0 +1,91 @@
+"""Contract checks for a ``Dynamics`` plugin, reusable by plugin authors (a quadrotor, say).
+
+``check_dynamics(dyn)`` samples states along the plugin's own segments (random parameters within its limits)
+and checks, raising ``AssertionError`` with the case that failed:
+
+- shapes of ``step``, ``jacobians``, ``remainder_bound``, ``segment`` and ``fail_safe``;
+- the Jacobians against central differences of ``step``;
+- soundness of ``remainder_bound``: no sampled point of a random box (corners included) has a larger
+  linearization error than the bound;
+- the optional claims reach relies on for speed: the bound does not change when ``dx`` changes outside
+  ``remainder_dims``, nor when ``du`` changes if ``remainder_uses_du`` is False.
+
+Deterministic: every draw comes from ``numpy.random.default_rng(seed)``.
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from ..interfaces import Dynamics
+
+__all__ = ["check_dynamics"]
+
+
+def _states(dyn: Dynamics, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` (state, input) pairs from the plugin's own segments and fail-safe tails."""
+    x0 = np.zeros((count, dyn.n_x))
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(count, dyn.n_params))
+    xs, us = dyn.segment(x0, params)
+    assert xs.shape == (count, dyn.segment_steps + 1, dyn.n_x), f"segment: states have shape {xs.shape}"
+    assert us.shape == (count, dyn.segment_steps, dyn.n_u), f"segment: inputs have shape {us.shape}"
+    fx, fu = dyn.fail_safe(xs[:, -1])
+    assert fx.shape == (count, dyn.fail_safe_steps + 1, dyn.n_x), f"fail_safe: states have shape {fx.shape}"
+    assert fu.shape == (count, dyn.fail_safe_steps, dyn.n_u), f"fail_safe: inputs have shape {fu.shape}"
+    k = rng.integers(0, dyn.segment_steps, size=count)
+    return xs[np.arange(count), k], us[np.arange(count), k]
+
+
+def check_dynamics(dynamics: Dynamics, examples: int = 30, seed: int = 0, points: int = 200) -> None:
+    """Run every check on ``examples`` sampled (state, input, box) cases; see the module docstring."""
+    dyn = dynamics
+    rng = np.random.default_rng(seed)
+    n, nu = dyn.n_x, dyn.n_u
+    X, U = _states(dyn, rng, examples)
+    f = dyn.step(X, U)
+    assert f.shape == (examples, n), f"step: expected shape {(examples, n)}, got {f.shape}"
+    A, B = dyn.jacobians(X, U)
+    assert A.shape == (examples, n, n) and B.shape == (examples, n, nu), f"jacobians: shapes {A.shape}, {B.shape}"
+    h = 1e-6
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        fd = dyn.difference(dyn.step(X + e, U), dyn.step(X - e, U)) / (2 * h)
+        np.testing.assert_allclose(A[..., i], fd, rtol=1e-5, atol=1e-7, err_msg=f"jacobians: column {i} of A")
+    for j in range(nu):
+        e = np.zeros(nu)
+        e[j] = h
+        fd = dyn.difference(dyn.step(X, U + e), dyn.step(X, U - e)) / (2 * h)
+        np.testing.assert_allclose(B[..., j], fd, rtol=1e-5, atol=1e-7, err_msg=f"jacobians: column {j} of B")
+    dims = getattr(dyn, "remainder_dims", None)
+    uses_du = getattr(dyn, "remainder_uses_du", True)
+    others = [i for i in range(n) if dims is not None and i not in dims]
+    for case in range(examples):
+        x, u, a, b = X[case], U[case], A[case], B[case]
+        scale = 10.0 ** rng.uniform(-3, 0)
+        dx = scale * rng.uniform(0.0, 1.0, n)
+        du = scale * rng.uniform(0.0, 1.0, nu)
+        bound = dyn.remainder_bound(x, u, dx, du)
+        assert bound.shape == (n,), f"remainder_bound: expected shape ({n},), got {bound.shape}"
+        assert np.all(np.isfinite(bound)) and np.all(bound >= 0), f"remainder_bound: got {bound}"
+        corners = np.array(list(itertools.product((-1.0, 1.0), repeat=n + nu)))
+        unit = np.concatenate([rng.uniform(-1.0, 1.0, (points, n + nu)), corners[: 4 * points]])
+        ddx, ddu = unit[:, :n] * dx, unit[:, n:] * du
+        lin = dyn.step(x, u) + ddx @ a.T + ddu @ b.T
+        err = np.abs(dyn.difference(dyn.step(x + ddx, u + ddu), lin))
+        worst = err.max(axis=0)
+        tol = 1e-12 * (1.0 + np.abs(dyn.step(x, u)))
+        assert np.all(worst <= bound + tol), (
+            f"remainder_bound is not sound at x={x.tolist()}, u={u.tolist()}, dx={dx.tolist()}, du={du.tolist()}: "
+            f"sampled error {worst.tolist()} exceeds bound {bound.tolist()}")
+        if others:
+            dx2 = dx.copy()
+            dx2[others] = rng.uniform(0.0, 10.0, len(others))
+            np.testing.assert_array_equal(
+                dyn.remainder_bound(x, u, dx2, du), bound,
+                err_msg=f"remainder_dims={dims}: the bound changed when dx changed in dims {others}")
+        if not uses_du:
+            np.testing.assert_array_equal(
+                dyn.remainder_bound(x, u, dx, rng.uniform(0.0, 10.0, nu)), bound,
+                err_msg="remainder_uses_du=False: the bound changed when du changed")

@@ -1,0 +1,58 @@
+"""``safeguard_core.testing.check_dynamics`` passes on the shipped dynamics and catches broken ones."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safeguard_core.testing import LinearDynamics, check_dynamics
+from safeguard_reference.dynamics import Dubins
+
+
+def test_dubins_passes():
+    check_dynamics(Dubins(), examples=40)
+
+
+def test_mildly_nonlinear_linear_system_passes():
+    rng = np.random.default_rng(0)
+    A = np.eye(3) + 0.1 * rng.normal(size=(3, 3))
+    B = rng.normal(size=(3, 2))
+    check_dynamics(LinearDynamics(A, B, 1e-3 * np.eye(3), nonlinearity=0.2), examples=20)
+
+
+class _ClaimsTooFewDims(Dubins):
+    remainder_dims = (3,)  # wrong: the bound also reads the heading interval
+
+
+class _HalfBound(Dubins):
+    def remainder_bound(self, x, u, dx, du):
+        return 0.5 * super().remainder_bound(x, u, dx, du)
+
+
+class _ClaimsNoInput(LinearDynamics):
+    remainder_uses_du = False
+
+    def remainder_bound(self, x, u, dx, du):  # (depends on du, against its claim)
+        return super().remainder_bound(x, u, dx, du) + np.abs(np.asarray(du)).sum(axis=-1, keepdims=True)
+
+
+class _WrongJacobian(Dubins):
+    def jacobians(self, x, u):
+        A, B = super().jacobians(x, u)
+        return A, 2.0 * B
+
+
+@pytest.mark.parametrize("broken, message", [
+    (_ClaimsTooFewDims(), "remainder_dims"),
+    (_HalfBound(), "not sound"),
+    (_WrongJacobian(), "column"),
+])
+def test_broken_dynamics_are_caught(broken, message):
+    with pytest.raises(AssertionError, match=message):
+        check_dynamics(broken, examples=40)
+
+
+def test_claim_about_inputs_is_checked():
+    rng = np.random.default_rng(1)
+    broken = _ClaimsNoInput(np.eye(2), rng.normal(size=(2, 2)), 1e-3 * np.eye(2), nonlinearity=0.1)
+    with pytest.raises(AssertionError, match="remainder_uses_du"):
+        check_dynamics(broken, examples=10)
