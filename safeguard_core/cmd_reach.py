@@ -70,13 +70,23 @@ def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: f
     return out
 
 
+# Millisecond-scale timings (one candidate, recursive Table I rows) take this many times more samples than the
+# batched ones: their medians are then stable to a few percent on a noisy 2-core VM.
+CHEAP_REPEAT_FACTOR = 15
+
+
 def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict[str, Any]:
     """(a) one candidate unbatched, (b) ``batch`` candidates at once, (c) Table I: per-segment time of the
-    recursive and the non-recursive analysis at segments 1, 5, 10, 15, 20 of a ``segments``-segment run."""
+    recursive and the non-recursive analysis at segments 1, 5, 10, 15, 20 of a ``segments``-segment run.
+
+    Medians of ``repeats`` calls (``repeats`` x :data:`CHEAP_REPEAT_FACTOR` for (a) and the recursive rows of
+    (c)) after a warm-up; the rows of (c) are sampled round-robin, so their ratios survive slow phases of a
+    shared machine. ``batched_gains_ms`` is the part of (b) spent in the estimator's and controller's
+    ``gains`` (plugin code, the same for every set type)."""
     from .reach import initial_start, reach
     from .reach_nonrecursive import reach_nonrecursive
     from .references import make_references
-    from .timing import median_time
+    from .timing import median_time, median_times_interleaved
 
     stack = _stack(None)
     sc, dyn = stack.scenario, stack.dynamics
@@ -84,13 +94,14 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
     rng = np.random.default_rng(0)
     x0 = np.asarray(sc.world.start, dtype=float)
 
-
     one = make_references(dyn, x0, np.array([0.2, 0.5]))
     P0 = stack.estimator.P0
-    single = median_time(lambda: reach(one, *args, P0=P0), repeats)
+    cheap = repeats * CHEAP_REPEAT_FACTOR
+    single = median_time(lambda: reach(one, *args, P0=P0), cheap)
     params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
     many = make_references(dyn, np.broadcast_to(x0, (batch, dyn.n_x)), params)
     batched = median_time(lambda: reach(many, *args, P0=P0), repeats)
+    gains = median_time(lambda: (stack.estimator.gains(many, P0), stack.controller.gains(many)), repeats)
 
     # Table I: a run of `segments` segments; segment s is analysed from the stored end of segment s-1
     # (recursive) or from time 0 over the whole run so far plus the new segment's tail (non-recursive).
@@ -104,25 +115,26 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
         starts.append(start)
         start = reach(ref, *args, start=start).end
         x = ref.x[ref.segment_end]
-    table = []
-    for s in (1, 5, 10, 15, 20):
-        if s > segments:
-            continue
+    from .interfaces import Reference
+
+    rows = [s for s in (1, 5, 10, 15, 20) if s <= segments]
+    recursive, nonrecursive = [], []
+    for s in rows:
         ref, st = refs[s - 1], starts[s - 1]
-        rec = median_time(lambda: reach(ref, *args, start=st), repeats)
+        recursive.append(lambda ref=ref, st=st: reach(ref, *args, start=st))
         # the whole run so far: segments 1..s-1 (their segment parts) + segment s with its tail
         xs = [r.x[: r.segment_end] for r in refs[: s - 1]] + [ref.x]
         us = [r.u[: r.segment_end] for r in refs[: s - 1]] + [ref.u]
-        from .interfaces import Reference
-
         run = Reference(np.concatenate(xs), np.concatenate(us), ref.dt, sum(r.segment_end for r in refs[:s]))
-        nrep = max(1, min(repeats, 3))
-        non = median_time(lambda: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"), nrep)
-        table.append({"segment": s, "recursive_ms": rec * 1e3, "nonrecursive_ms": non * 1e3})
+        nonrecursive.append(lambda run=run: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"))
+    rec = median_times_interleaved(recursive, cheap)
+    non = median_times_interleaved(nonrecursive, max(1, min(repeats, 3)))
+    table = [{"segment": s, "recursive_ms": a * 1e3, "nonrecursive_ms": b * 1e3} for s, a, b in zip(rows, rec, non)]
     first, last = table[0], table[-1]
     return {
         "single_ms": single * 1e3,
         "batched_us_per_candidate": batched / batch * 1e6,
+        "batched_gains_ms": gains * 1e3,
         "batch": batch,
         "steps_per_candidate": int(one.n_steps),
         "table1": table,

@@ -585,7 +585,11 @@ class _Kernel:
         uf = reference.u.reshape((B,) + reference.u.shape[-2:])
         self.x_ref = xf[:, :-1, None, :]  # (B, N, 1, n): both bounds in one call
         self.u_ref = uf[:, :, None, :]
-        self.D0_lin = mats.D0[mats.lin_slice]
+        # Covariances are carried scaled by m² (Σ̃ = m²Σ): the hull's m·√Σ_ii is then √Σ̃_ii, and a
+        # linearization error l enters D̃ as l² (its variance (l/m)² times m²). Outputs are scaled back.
+        self.m2 = m * m
+        self.D0 = mats.D0 * self.m2
+        self.D0_lin = self.D0[mats.lin_slice]
 
     # -- shared pieces ------------------------------------------------------------------------------
     def to_zeta(self, G: np.ndarray) -> np.ndarray:
@@ -604,7 +608,7 @@ class _Kernel:
 
     def start(self, c0, G0, S0, c_zero):
         n, d = self.n, self.d
-        Sig0 = np.matmul(np.matmul(self.Tinv, S0), self.Tinv.T)
+        Sig0 = np.matmul(np.matmul(self.Tinv, S0 * self.m2), self.Tinv.T)  # Σ̃₀ in ξ
         c = None if c_zero else c0 @ self.Tinv.T
         if c is not None:
             self.cpos = np.empty(self.Gpos.shape[:2] + (self.Gpos.shape[2],))
@@ -619,16 +623,15 @@ class _Kernel:
     def end_at(self, c, G, Sg) -> None:
         T = self.T
         self.G_end[...] = self.to_zeta(G)
-        np.matmul(np.matmul(T, Sg), T.T, out=self.S_end)
+        np.matmul(np.matmul(T, Sg), T.T / self.m2, out=self.S_end)
         if c is not None:
             self.c_end[...] = c @ T.T
 
     def linearization_variances(self, k, rad, lin_D, du0):
-        """``D``'s linearization entries ``q + (l^f/m)², (l^f̄/m)²`` at step ``k`` from the hull radii ``rad``."""
+        """``D̃``'s linearization entries ``m²q + (l^f)², (l^f̄)²`` at step ``k`` from the hull radii ``rad``."""
         mats, n, B = self.mats, self.n, self.B
         du = du0 if du0 is not None else np.matmul(mats.abs_K[k], rad[:, n:, None])[:, None, :, 0]
         lfs = self.dynamics.remainder_bound(self.x_ref[:, k], self.u_ref[:, k], rad.reshape(B, 2, n), du)
-        np.multiply(lfs, 1.0 / self.m, out=lfs)
         np.add(self.D0_lin, np.square(lfs, out=lfs).reshape(B, 2 * n), out=lin_D)
 
     # -- one or a few candidates: two passes --------------------------------------------------------
@@ -671,31 +674,29 @@ class _Kernel:
             self.hull.add(radG, hs.reshape((N + 1, B) + self.hull.shape))
             if call is not None:
                 radG += np.abs(call)
-        # pass 2: covariances with the linearization feedback
-        Sig = [Sig0, np.empty((B, d, d))]
-        self.Spos[0] = Sig0[self.ps2]
+        # pass 2: covariances (scaled by m²) of every step, with the linearization feedback
+        Sall = np.empty((N + 1, B, d, d))
+        Sall[0] = Sig0
+        diag = np.einsum("...ii->...i", Sall)  # (N+1, B, d) view
         Y = np.empty((B, d, mats.width))
         Dvec = np.empty((B, mats.width - d))
-        Dvec[...] = mats.D0
+        Dvec[...] = self.D0
         lin_D = Dvec[:, mats.lin_slice]
-        diag = np.einsum("...ii->...i", Sig[0]), np.einsum("...ii->...i", Sig[1])
         rad = np.empty((B, d))
         du0 = None if self.uses_du else np.zeros((B, 1, mats.abs_K.shape[-2]))
         for k in range(N):
             Wk = W[k]
-            Sk, out = Sig[k & 1], Sig[(k + 1) & 1]
             if self.lin:
-                np.maximum(diag[k & 1], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii
+                np.maximum(diag[k], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii = ... + √Σ̃_ii
                 np.sqrt(rad, out=rad)
-                rad *= m
                 rad += radG[k]
                 self.linearization_variances(k, rad, lin_D, du0)
-            matmul(Wk[:, :, :d], Sk, out=Y[:, :, :d])
+            matmul(Wk[:, :, :d], Sall[k], out=Y[:, :, :d])
             np.multiply(Wk[:, :, d:], Dvec[:, None, :], out=Y[:, :, d:])
-            matmul(Y, Wk.swapaxes(-1, -2), out=out)
-            self.Spos[k + 1] = out[self.ps2]
-            if k + 1 == self.seg:
-                np.matmul(np.matmul(self.T, out), self.T.T, out=self.S_end)
+            matmul(Y, Wk.swapaxes(-1, -2), out=Sall[k + 1])
+        np.multiply(Sall[self.ps2], 1.0 / self.m2, out=self.Spos)
+        if self.seg:
+            np.matmul(np.matmul(self.T, Sall[self.seg]), self.T.T / self.m2, out=self.S_end)
 
     # -- batches: one interleaved pass --------------------------------------------------------------
     def interleaved(self, c0, G0, S0, c_zero):
@@ -714,17 +715,18 @@ class _Kernel:
         Sig = [Sig0, np.empty((B, d, d))]
         Y = np.empty((B, d, mats.width))
         Dvec = np.empty((B, mats.width - d))
-        Dvec[...] = mats.D0
+        Dvec[...] = self.D0
         lin_D = Dvec[:, mats.lin_slice]
         diag = np.einsum("...ii->...i", Sig[0]), np.einsum("...ii->...i", Sig[1])
         rad = np.empty((B, d))
         du0 = None if self.uses_du else np.zeros((B, 1, mats.abs_K.shape[-2]))
+        inv_m2 = 1.0 / self.m2
 
         def record(k: int, G: np.ndarray, g: int, Sg: np.ndarray) -> None:
             self.Gpos[k, :, :, :g] = G[:, ps, :g]
             if g < g_used:
                 self.Gpos[k, :, :, g:] = 0.0
-            self.Spos[k] = Sg[self.ps2]
+            np.multiply(Sg[self.ps2], inv_m2, out=self.Spos[k])
             if c is not None:
                 self.cpos[k] = c[:, ps]
 
@@ -736,9 +738,8 @@ class _Kernel:
             Gk = Gb[cur][:, :, :g]
             Sk, out = Sig[k & 1], Sig[(k + 1) & 1]
             if self.lin:
-                np.maximum(diag[k & 1], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii
+                np.maximum(diag[k & 1], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii = ... + √Σ̃_ii
                 np.sqrt(rad, out=rad)
-                rad *= m
                 if g:  # row sums of |G| as one matrix-vector product over all (candidate, row) pairs
                     sub = absbuf[: B * hull.h * g].reshape((B,) + hull.shape + (g,))
                     np.abs(hull.view(Gk), out=sub)

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -16,3 +16,17 @@ def median_time(fn: Callable[[], Any], repeats: int) -> float:
         fn()
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
+
+
+def median_times_interleaved(fns: Sequence[Callable[[], Any]], repeats: int) -> list[float]:
+    """Median wall-clock seconds of each of ``fns``, sampled round-robin (one call of each per round, after one
+    warm-up round), so that slow phases of a shared machine hit every function alike and their ratios hold."""
+    for fn in fns:
+        fn()
+    ts: list[list[float]] = [[] for _ in fns]
+    for _ in range(max(1, repeats)):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            ts[i].append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in ts]

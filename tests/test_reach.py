@@ -171,3 +171,20 @@ def test_coverage_test_can_fail():
     p = 0.9973
     assert not coverage_test(np.array([990, 1000]), 1000, p, 1e-3)[3]
     assert coverage_test(np.array([997, 998]), 1000, p, 1e-3)[3]
+
+
+def test_cli_bench_reach_json(capsys):
+    """The benchmark's JSON: every documented field, Table I at the five segments, ratios from its own rows."""
+    import json
+
+    from safeguard_core.cli import run
+
+    assert run(["bench", "reach", "--json", "--repeats", "1", "--batch", "20"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["batch"] == 20 and data["steps_per_candidate"] == 25 and data["repeats"] == 1
+    for key in ("single_ms", "batched_us_per_candidate", "batched_gains_ms"):
+        assert data[key] > 0, key
+    rows = data["table1"]
+    assert [r["segment"] for r in rows] == [1, 5, 10, 15, 20]
+    assert data["recursive_ratio_last_first"] == rows[-1]["recursive_ms"] / rows[0]["recursive_ms"]
+    assert data["nonrecursive_ratio_last_first"] == rows[-1]["nonrecursive_ms"] / rows[0]["nonrecursive_ms"]

@@ -152,8 +152,10 @@ class Dubins(Dynamics):
         """
         x = np.asarray(x, dtype=float)
         dx = np.asarray(dx, dtype=float)
-        if dx.size <= 8 and x.size <= 8 and np.size(u) <= 4 and np.size(du) <= 4:
-            return self._remainder_small(x, u, dx, du)
+        if dx.size <= 8 and x.size <= 8:
+            u, du = np.asarray(u), np.asarray(du)
+            if u.size <= 4 and du.size <= 4:
+                return self._remainder_small(x, u, dx, du)
         dx = np.abs(dx)
         th, v = x[..., 2], x[..., 3]
         dth, dv = dx[..., 2], dx[..., 3]
@@ -175,12 +177,12 @@ class Dubins(Dynamics):
         out[..., 1] = o1
         return out
 
-    def _remainder_small(self, x: np.ndarray, u: Any, dx: np.ndarray, du: Any) -> np.ndarray:
+    def _remainder_small(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """:meth:`remainder_bound` for at most two boxes (one candidate's ``l^f`` and ``l^f̄`` in reach) on Python
         floats, the same formulas and operation order: numpy's per-call overhead dominates at this size."""
         xs, ds = x.shape[:-1], dx.shape[:-1]
-        if x.size == 4 and len(xs) <= len(ds) and np.size(u) <= 2 and np.size(du) <= 2 \
-                and np.ndim(u) <= len(ds) + 1 and np.ndim(du) <= len(ds) + 1:
+        if x.size == 4 and len(xs) <= len(ds) and u.size <= 2 and du.size <= 2 \
+                and u.ndim <= len(ds) + 1 and du.ndim <= len(ds) + 1:
             shape = ds  # the common case (reach: one state against its two boxes)
             db = dx.reshape(-1, 4).tolist()
             xb = [x.reshape(4).tolist()] * len(db)

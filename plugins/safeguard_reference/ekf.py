@@ -87,7 +87,8 @@ class EKF(Estimator):
         self.m = as_positive_scalar("m", m)
         self.n_x = int(dynamics.n_x)
         self.n_z = int(sensor.n_z)
-        self.P0 = as_covariance("P0", P0, self.n_x)
+        self.P0 = np.array(as_covariance("P0", P0, self.n_x))  # own copy, validated once: gains() trusts it
+        self.P0.setflags(write=False)
         self.Q = np.asarray(dynamics.Q, dtype=float)
         self._rover = type(dynamics) is Dubins and type(sensor) is PoseSensor
 
@@ -197,8 +198,10 @@ class EKF(Estimator):
 
         ``A_k`` at ``(x̃_k, ũ_k)``, ``C_{k+1}`` and ``R̂_{k+1}`` at ``x̃_{k+1}``; batched over candidates, loop over time.
         """
-        dyn, sen = self.dynamics, self.sensor
-        P0 = self.P0 if P0 is None else check_covariance("P0", np.asarray(P0, dtype=float))
+        if P0 is None or P0 is self.P0:
+            P0 = self.P0  # validated at construction
+        else:
+            P0 = check_covariance("P0", np.asarray(P0, dtype=float))
         if self._rover:
             return self._gains_rover(reference, P0)
         return self.gains_generic(reference, P0)
