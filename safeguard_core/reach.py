@@ -424,6 +424,7 @@ class XiSteps:
         self.precomputed = N * self.B <= _PRECOMPUTE_LIMIT
         self.W_all = None
         if self.precomputed:
+            self._blocks()
             self.W_all = self._buffer((N, self.B))
             self._assemble(self.W_all, slice(None), slice(None))
 
@@ -436,12 +437,27 @@ class XiSteps:
             W[..., :n, d: d + n] = self.Uq
         return W
 
-    def _assemble(self, W: np.ndarray, k: "int | slice", cs: slice) -> None:
-        """Write the step-dependent blocks of ``W`` for time index ``k`` (a step, or all) and candidates ``cs``."""
+    def _blocks(self) -> None:
+        """The blocks of ``W`` for every step as contiguous arrays (products and sums on whole arrays; writing
+        them into ``W``'s strided blocks is then a copy each, the cheapest strided operation)."""
+        n = self.n
+        self.negBK = np.matmul(self.Bm, self.Kneg)  # −BK
+        C = self.C_const if self.C is None else self.C
+        self.LC = np.matmul(self.L, C)
+        self.LCA = np.matmul(self.LC, self.A)
+        self.BR = self.A + self.negBK
+        self.BR -= self.LCA  # A − BK − LCA
+        self.J = np.subtract(np.eye(n), self.LC)  # I − LC
+        self.LU = self.L if self.Ur is None else np.matmul(self.L, self.Ur)
+        self.LCU = None if self.q_diagonal else np.matmul(self.LC, self.Uq)
+
+    def _assemble_step(self, W: np.ndarray, k: int) -> None:
+        """Write the step-dependent blocks of ``W`` for step ``k`` of every candidate straight from the plugin
+        arrays (large batches: whole-horizon block arrays of 1000 candidates measured ~10% slower overall)."""
         n, d, f = self.n, self.d, self.f
-        A, Bm, Kneg, L = self.A[k, cs], self.Bm[k, cs], self.Kneg[k, cs], self.L[k, cs]
+        A, Bm, Kneg, L = self.A[k], self.Bm[k], self.Kneg[k], self.L[k]
         LC = W[..., n:, f: f + n]
-        np.matmul(L, self.C_const if self.C is None else self.C[k, cs], out=LC)
+        np.matmul(L, self.C_const if self.C is None else self.C[k], out=LC)
         W[..., :n, :n] = A
         np.matmul(Bm, Kneg, out=W[..., :n, n:d])  # −BK
         np.matmul(LC, A, out=W[..., n:, :n])  # LCA
@@ -455,16 +471,29 @@ class XiSteps:
         if not self.q_diagonal:
             np.matmul(LC, self.Uq, out=W[..., n:, d: d + n])
 
+    def _assemble(self, W: np.ndarray, k: "int | slice", cs: slice) -> None:
+        """Write the step-dependent blocks of ``W`` for time index ``k`` (a step, or all) and candidates ``cs``
+        from the contiguous block arrays of :meth:`_blocks`."""
+        n, d, f = self.n, self.d, self.f
+        W[..., :n, :n] = self.A[k, cs]
+        W[..., :n, n:d] = self.negBK[k, cs]
+        W[..., n:, :n] = self.LCA[k, cs]
+        W[..., n:, n:d] = self.BR[k, cs]
+        W[..., n:, f: f + n] = self.LC[k, cs]
+        W[..., n:, f + n: f + 2 * n] = self.J[k, cs]
+        W[..., n:, self.v:] = self.LU[k, cs]
+        if self.LCU is not None:
+            W[..., n:, d: d + n] = self.LCU[k, cs]
+
     def stepper(self):
         """``W(k)`` for step ``k`` of every candidate: a view of the precomputed array, or the step assembled into
         one reused buffer (valid until the next call)."""
         if self.precomputed:
             return self.W_all.__getitem__
         buf = self._buffer((self.B,))
-        everyone = slice(None)
 
         def W(k: int) -> np.ndarray:
-            self._assemble(buf, k, everyone)
+            self._assemble_step(buf, k)
             return buf
 
         return W

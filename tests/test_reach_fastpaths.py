@@ -225,3 +225,18 @@ def test_lqr_chebyshev_rows_equal_chebval(rover):
         for t in (np.linspace(-1.0, 1.0, 7), np.linspace(-1.0, 1.0, 1001)):
             np.testing.assert_allclose(_chebval_rows(t, piece["coef"]),
                                        np.polynomial.chebyshev.chebval(t, piece["coef"]).T, rtol=0, atol=1e-13)
+
+
+def test_lqr_stop_speed_equals_the_per_point_controllability_test(rover):
+    """The fast LQR path decides 'stopped' by one bisected speed; the exact path runs the SVD test per point."""
+    lqr, dyn = rover.controller, rover.dynamics
+    rng = np.random.default_rng(9)
+    for sign, v_stop in zip((-1.0, 1.0), lqr.table["stop_speeds"]):
+        assert 1e-6 < v_stop < 1e-3
+        speeds = np.concatenate([v_stop * (1 + np.array([-1e-9, -1e-12, 0.0, 1e-12, 1e-9])),
+                                 10.0 ** rng.uniform(-9, -2, 200)]) * sign
+        z = np.zeros_like(speeds)
+        A0, B0 = dyn.jacobians(np.stack([z, z, z, speeds], -1), np.zeros((speeds.size, 2)))
+        expected = lqr._uncontrollable(A0, B0)
+        got = np.abs(speeds) <= v_stop
+        assert np.array_equal(got, expected), speeds[got != expected]

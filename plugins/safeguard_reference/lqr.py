@@ -154,7 +154,29 @@ class LQR(Controller):
             Kc = np.stack([self._body_gain(vi) for vi in vc]).reshape(len(vc), -1)
             err = float(np.max(np.abs(np.polynomial.chebyshev.chebval(tc, coef).T - Kc)))
             pieces.append({"lo": lo, "hi": hi, "coef": coef, "verified_error": err, "ok": err <= self.table_tol})
-        return {"vmax": vmax, "pieces": pieces, "stopped": self._body_gain(0.0)}
+        return {"vmax": vmax, "pieces": pieces, "stopped": self._body_gain(0.0),
+                "stop_speeds": (self._stop_speed(-1.0), self._stop_speed(1.0))}
+
+    def _stop_speed(self, sign: float) -> float:
+        """Largest ``|v|`` (on the side ``sign``) at which the body-frame pair fails the controllability test of
+        :func:`dare_gain`, by bisection: the test's ``σ_min/σ_max`` grows with ``|v|`` (≈ 0.214·|v|), so a speed
+        is uncontrollable exactly when ``|v|`` is at most this. Replaces a per-point SVD for slow speeds."""
+        def fails(speed: float) -> bool:
+            A0, B0 = self.dynamics.jacobians(np.array([[0.0, 0.0, 0.0, sign * speed]]), np.zeros((1, 2)))
+            return bool(self._uncontrollable(A0, B0)[0])
+
+        lo, hi = 0.0, SLOW_SPEED  # fails(lo) (at rest), not fails(hi)
+        if not fails(1e-300) or fails(hi):
+            raise SafeguardError("lqr: the controllability test is not monotone in the speed near 0")
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if mid in (lo, hi):
+                break
+            if fails(mid):
+                lo = mid
+            else:
+                hi = mid
+        return lo
 
     @property
     def table(self) -> dict[str, Any]:
@@ -165,28 +187,23 @@ class LQR(Controller):
 
     def _gains_fast(self, reference: Reference) -> np.ndarray:
         table = self.table
-        x, u = reference.x[..., :-1, :], reference.u
-        th, v = x[..., 2], x[..., 3]
+        x = reference.x[..., :-1, :]
+        # Time-major memory behind the (..., N, n_u, n_x) result: reach reads one step of every candidate at a time.
+        xt = np.moveaxis(x, -2, 0) if x.ndim > 2 else x
+        th, v = xt[..., 2], xt[..., 3]  # (N, ...)
         shape = v.shape
         n_u, n_x = 2, 4
         Kb = np.full(shape + (n_u * n_x,), np.nan)
-        # Stopped (uncontrollable) points: the same controllability test as the exact path.
-        # Only near-zero speeds can fail it (the body-frame pair loses rank only at v = 0, numerically below
-        # ~1e-4 m/s), so the SVD test runs on those points alone.
-        stopped = np.abs(v) <= 1e-10  # exactly at rest (up to round-off): rank-deficient by construction
-        slow = (np.abs(v) < SLOW_SPEED) & ~stopped
-        if np.any(slow):
-            vs = v[slow]
-            z = np.zeros_like(vs)
-            A0, B0 = self.dynamics.jacobians(np.stack([z, z, z, vs], -1), u[slow])
-            stopped[slow] = self._uncontrollable(A0, B0)
+        # Stopped (uncontrollable) points: the same controllability test as the exact path, which fails exactly
+        # for |v| up to the table's stop speed (found once by bisection on that test).
+        neg, pos = table["stop_speeds"]
+        stopped = (v <= neg) & (v >= -neg) if neg == pos else ((v <= 0) & (-v <= neg)) | ((v >= 0) & (v <= pos))
         # Reduced-DARE gain at v = 0; it moves by about 0.25·|v|, so round-off speeds (~1e-17) share it and
-        # the rare 1e-10 < |v| < 1e-4 points take the DARE below.
+        # the rare 1e-10 < |v| < stop-speed points take the DARE below.
         at_rest = stopped & (np.abs(v) <= 1e-10)
         Kb[at_rest] = table["stopped"].reshape(-1)
-        todo = ~at_rest
         fallback = stopped & ~at_rest
-        todo &= ~fallback
+        todo = ~stopped
         for piece in table["pieces"]:
             lo, hi = piece["lo"], piece["hi"]
             sel = todo & (v >= lo) & (v <= hi) & ((v > 0) if lo == 0.0 else (v < 0))
@@ -204,7 +221,7 @@ class LQR(Controller):
         # K = K_body · blkdiag(Rot(−θ), I), Rot(−θ) = [[c, s], [−s, c]].
         K[..., 0] = Kb[..., 0] * c[..., None] - Kb[..., 1] * s[..., None]
         K[..., 1] = Kb[..., 0] * s[..., None] + Kb[..., 1] * c[..., None]
-        return K
+        return np.moveaxis(K, 0, -3) if x.ndim > 2 else K
 
     @staticmethod
     def _uncontrollable(A: np.ndarray, B: np.ndarray) -> np.ndarray:
