@@ -333,3 +333,18 @@ def test_ekf_rover_kernel_with_bias_regions_matches_generic_path():
     xg, Pg = ekf.step_generic(x, P, u, z)
     np.testing.assert_allclose(xa, xg, atol=1e-12)
     np.testing.assert_allclose(Pa, Pg, atol=1e-12)
+
+
+def test_ekf_gains_reject_a_bad_P0_every_time():
+    """gains() remembers valid P0s by content; an invalid one is rejected on every call."""
+    stack = load_scenario().build(Session(), ("dynamics", "sensor", "estimator"))
+    ref = make_references(stack.dynamics, np.array([-5.0, 0.0, 0.0, 0.0]), np.array([0.2, 0.5]))
+    good = np.diag([1e-4, 1e-4, 1e-5, 1e-6])
+    L1, _ = stack.estimator.gains(ref, good)
+    L2, _ = stack.estimator.gains(ref, good.copy())
+    np.testing.assert_array_equal(L1, L2)
+    bad = good.copy()
+    bad[0, 0] = -1e-3
+    for _ in range(2):
+        with pytest.raises(InputError, match="P0"):
+            stack.estimator.gains(ref, bad)

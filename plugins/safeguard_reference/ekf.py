@@ -89,6 +89,7 @@ class EKF(Estimator):
         self.n_z = int(sensor.n_z)
         self.P0 = np.array(as_covariance("P0", P0, self.n_x))  # own copy, validated once: gains() trusts it
         self.P0.setflags(write=False)
+        self._valid_P0: set[tuple[tuple[int, ...], bytes]] = set()  # contents of P0s already validated
         self.Q = np.asarray(dynamics.Q, dtype=float)
         self._rover = type(dynamics) is Dubins and type(sensor) is PoseSensor
 
@@ -201,7 +202,13 @@ class EKF(Estimator):
         if P0 is None or P0 is self.P0:
             P0 = self.P0  # validated at construction
         else:
-            P0 = check_covariance("P0", np.asarray(P0, dtype=float))
+            P0 = np.asarray(P0, dtype=float)
+            key = (P0.shape, P0.tobytes())
+            if key not in self._valid_P0:  # Algorithm 1 analyses every candidate of a segment from the same P0
+                check_covariance("P0", P0)
+                if len(self._valid_P0) >= 64:
+                    self._valid_P0.clear()
+                self._valid_P0.add(key)
         if self._rover:
             return self._gains_rover(reference, P0)
         return self.gains_generic(reference, P0)
