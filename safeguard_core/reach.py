@@ -26,8 +26,9 @@ interval hull (both bounds ``l^f``, ``l^f̄`` in one ``remainder_bound`` call), 
 Fast paths (same sets; tests/test_reach_fastpaths.py runs both against a set type that hides them):
 - a ``separable`` set (``ProbZonotope``: entering parts kept as they are) with position-only output,
   ``gaussian``/``off`` linearization and a linear sensor runs the loop on its raw parts ``(c, G, Σ)``
-  (:func:`_reach_parts`): generators kept as rows, covariances written in place, the ê = e + ε hull from the
-  generator rows and four covariance entries instead of mapping the set;
+  (:func:`_reach_parts`): carried in ξ (hulls of e and ê are row sums, Girard still in ζ), noise and
+  linearization errors in one ``[ΦΣ | E D] [Φ | E]ᵀ`` product per step (:class:`XiSteps`), two passes for one
+  or a few candidates and one interleaved pass for batches;
 - otherwise the generic loop uses the set's optional ``hull_radii`` (interval hulls of ζ and ê) and
   ``project_into``/``like`` (per-step projections written into preallocated arrays) when present, and
   ``box``/``linear_map``/``project``/``stack`` when not.
@@ -384,8 +385,8 @@ class XiSteps:
     carries motion noise, sensor noise and the linearization errors in one product. With a diagonal ``Q``
     (``U_q = I``) the motion noise shares the ``M_f`` columns: ``D = [q + (l^f/m)², (l^f̄/m)², λ_r]``.
     ``bias[k] = L diag(b̄)`` (ê rows of the bias generators, active columns; their e rows are zero) and
-    ``abs_K[k] = |K_k|``. Small batches precompute ``W`` for every step at once; large ones assemble step
-    ``k`` of a chunk of candidates on demand into a reused buffer (same arithmetic)."""
+    ``abs_K[k] = |K_k|``. Small batches precompute ``W`` for every step at once (from contiguous block arrays);
+    large ones assemble step ``k`` on demand into one reused buffer (same arithmetic)."""
 
     def __init__(self, reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
                  controller: Controller, P0: np.ndarray) -> None:
@@ -734,7 +735,9 @@ class _Kernel:
         W_at = mats.stepper()
         c, G, Sig0 = self.start(c0, G0, S0, c_zero)
         g = G.shape[-1]
-        Gb = [np.empty((B, d, cap)), np.empty((B, d, cap))]
+        # Invariant: in both buffers the e rows of every column at or beyond the current count are zero, so a
+        # step writes only the ê rows of its bias columns (kept through reductions below).
+        Gb = [np.zeros((B, d, cap)), np.zeros((B, d, cap))]
         Gb[0][:, :, :g] = G
         cur = 0
         absbuf = np.empty(B * hull.h * cap)
@@ -784,7 +787,6 @@ class _Kernel:
             if g:
                 matmul(Phi, Gk, out=nxt[:, :, :g])
             if q:
-                nxt[:, :n, g: g + q] = 0.0
                 nxt[:, n:, g: g + q] = mats.bias[k]
             g += q
             cur = 1 - cur
@@ -792,8 +794,10 @@ class _Kernel:
                 c = (Phi @ c[..., None])[..., 0]
             if self.schedule[k][1]:
                 Gr = self.reduce(Gb[cur][:, :, :g])
-                g = Gr.shape[-1]
+                g_old, g = g, Gr.shape[-1]
                 Gb[cur][:, :, :g] = Gr
+                Gb[cur][:, :n, g:g_old] = 0.0
+                Gb[1 - cur][:, :n, g:g_old] = 0.0
             record(k + 1, Gb[cur], g, out)
             if k + 1 == self.seg:
                 self.end_at(c, Gb[cur][:, :, :g], out)

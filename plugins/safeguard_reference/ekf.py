@@ -241,8 +241,8 @@ class EKF(Estimator):
     def _gains_rover(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-form :meth:`gains` for ``dubins`` + ``pose`` (same formulas as :meth:`gains_generic`:
         ``P̄ = A P Aᵀ + Q``, ``L = P̄Cᵀ S⁻¹``, ``P = P̄ − L C P̄`` with ``C = [I₃ 0]``), on the 10 unique entries of
-        ``P``, batched over candidates with a loop over time. One candidate runs on Python floats (a numpy call
-        per scalar operation would cost more than the arithmetic)."""
+        ``P``. One candidate runs on Python floats (a numpy call per scalar operation would cost more than the
+        arithmetic); a batch runs :meth:`_gains_rover_rows`."""
         xr, ur = reference.x, reference.u
         batch, N = reference.batch_shape, reference.n_steps
         dt, Q, m, sen = self.dynamics.dt, self.Q, self.m, self.sensor
@@ -254,15 +254,11 @@ class EKF(Estimator):
         rr = np.moveaxis(sd * sd, -1, 0)  # (3, ..., N)
         P0b = np.broadcast_to(P0, batch + (4, 4))
         iu = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
-        scalar = not batch
-        if scalar:
-            coef_t = coef.T.tolist()  # N rows of 4 floats
-            rr_t = rr.T.tolist()
-            p = [float(P0b[i, j]) for i, j in iu]
-        else:
-            coef_t = np.ascontiguousarray(np.moveaxis(coef, -1, 0))  # (N, 4, ...)
-            rr_t = np.ascontiguousarray(np.moveaxis(rr, -1, 0))
-            p = [P0b[..., i, j] for i, j in iu]
+        if batch:
+            return self._gains_rover_rows(coef, rr, P0b, N, batch)
+        coef_t = coef.T.tolist()  # N rows of 4 floats
+        rr_t = rr.T.tolist()
+        p = [float(P0b[i, j]) for i, j in iu]
         q = [float(Q[i, j]) for i, j in iu]
         Lout, Pout = [], []
         for k in range(N):
@@ -309,24 +305,76 @@ class EKF(Estimator):
             ]
             Lout.append((l00, l01, l02, l10, l11, l12, l20, l21, l22, l30, l31, l32))
             Pout.append(p)
-        if scalar:
-            L = np.array(Lout).reshape(N, 4, 3)
-            Pu = np.array(Pout)  # (N, 10)
-            Ps = np.empty((N + 1, 4, 4))
-            Ps[0] = P0b
-            for idx, (i, j) in enumerate(iu):
-                Ps[1:, i, j] = Pu[:, idx]
-                Ps[1:, j, i] = Pu[:, idx]
-            return L, Ps
-        # Time-major memory behind batch-first views: reach reads one time step of every candidate at a time, and
-        # (N, 12, ...) -> (N, ..., 12) is one transposing copy (no strided scatter into a (..., N, 4, 4) array).
-        Lt = np.moveaxis(np.array(Lout), 1, -1).reshape((N,) + batch + (4, 3))
-        Pu = np.array(Pout)  # (N, 10, ...)
-        full = [iu.index((min(i, j), max(i, j))) for i in range(4) for j in range(4)]
-        Pt = np.empty((N + 1,) + batch + (16,))
-        Pt[0] = P0b.reshape(batch + (16,))
-        Pt[1:] = np.moveaxis(Pu[:, full], 1, -1)
-        return np.moveaxis(Lt, 0, -3), np.moveaxis(Pt.reshape((N + 1,) + batch + (4, 4)), 0, -3)
+        L = np.array(Lout).reshape(N, 4, 3)
+        Pu = np.array(Pout)  # (N, 10)
+        Ps = np.empty((N + 1, 4, 4))
+        Ps[0] = P0b
+        for idx, (i, j) in enumerate(iu):
+            Ps[1:, i, j] = Pu[:, idx]
+            Ps[1:, j, i] = Pu[:, idx]
+        return L, Ps
+
+    def _gains_rover_rows(self, coef: np.ndarray, rr: np.ndarray, P0b: np.ndarray, N: int,
+                          batch: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_gains_rover` for a batch, on ``P`` stored as ``(4, 4, B)`` so that one numpy call updates a
+        whole row or column (``A = I + E`` touches rows/columns 0 and 1 only): about 60 calls per step instead
+        of 150 scalar-array ones. Same formulas, including the cancellation-free ``P`` update."""
+        B = int(np.prod(batch, dtype=np.int64))
+        Q = self.Q
+        a = np.ascontiguousarray(np.moveaxis(coef.reshape(4, B, N), -1, 0))  # (N, 4, B)
+        r = np.ascontiguousarray(np.moveaxis(rr.reshape(3, B, N), -1, 0))  # (N, 3, B)
+        Ps = np.empty((N + 1, 4, 4, B))
+        Ls = np.empty((N, 4, 3, B))
+        Ps[0] = np.moveaxis(P0b.reshape(B, 4, 4), 0, -1)
+        G = np.empty((4, 4, B))
+        Pb = np.empty((4, 4, B))
+        Si = np.empty((3, 3, B))
+        t = np.empty((4, 3, B))
+        Qc = Q[:, :, None]
+        for k in range(N):
+            P = Ps[k]
+            a02, a03, a12, a13 = a[k]
+            # G = A P: rows 0, 1 change (rows 2, 3 are those of P)
+            np.multiply(P[2], a02, out=G[0])
+            G[0] += P[0]
+            G[0] += P[3] * a03
+            np.multiply(P[2], a12, out=G[1])
+            G[1] += P[1]
+            G[1] += P[3] * a13
+            G[2:] = P[2:]
+            # P̄ = G Aᵀ + Q: columns 0, 1 change
+            np.multiply(G[:, 2], a02, out=Pb[:, 0])
+            Pb[:, 0] += G[:, 0]
+            Pb[:, 0] += G[:, 3] * a03
+            np.multiply(G[:, 2], a12, out=Pb[:, 1])
+            Pb[:, 1] += G[:, 1]
+            Pb[:, 1] += G[:, 3] * a13
+            Pb[:, 2:] = G[:, 2:]
+            Pb += Qc
+            r0, r1, r2 = r[k]
+            i00, i01, i02, i11, i12, i22 = sym3_inverse(Pb[0, 0] + r0, Pb[0, 1], Pb[0, 2], Pb[1, 1] + r1,
+                                                        Pb[1, 2], Pb[2, 2] + r2)  # S⁻¹ (upper triangle)
+            Si[0, 0], Si[0, 1], Si[0, 2] = i00, i01, i02
+            Si[1, 0], Si[1, 1], Si[1, 2] = i01, i11, i12
+            Si[2, 0], Si[2, 1], Si[2, 2] = i02, i12, i22
+            # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄, taken from its upper triangle as the scalar form does)
+            L = Ls[k]
+            np.multiply(Pb[0, :, None], Si[0][None], out=L)  # row i of P̄Cᵀ is (P̄_0i, P̄_1i, P̄_2i)ᵀ-symmetric
+            np.multiply(Pb[1, :, None], Si[1][None], out=t)
+            L += t
+            np.multiply(Pb[2, :, None], Si[2][None], out=t)
+            L += t
+            # P = P̄ − L C P̄ without cancellation: P_ij = l_ij r_j (i, j < 3), P_i3 = r_i l_3i, P_33 = p̄33 − Σ l_3k p̄_k3
+            Pn = Ps[k + 1]
+            np.multiply(L[:3], r[k][None], out=Pn[:3, :3])
+            np.multiply(L[3], r[k], out=Pn[:3, 3])
+            Pn[3, :3] = Pn[:3, 3]
+            Pn[3, 3] = Pb[3, 3] - (L[3, 0] * Pb[0, 3] + L[3, 1] * Pb[1, 3] + L[3, 2] * Pb[2, 3])
+            Pn[1, 0], Pn[2, 0], Pn[2, 1] = Pn[0, 1], Pn[0, 2], Pn[1, 2]  # mirror the upper triangle
+        # time-major memory behind batch-first views (reach reads one step of every candidate at a time)
+        Lt = np.ascontiguousarray(np.moveaxis(Ls, -1, 1)).reshape((N,) + batch + (4, 3))
+        Pt = np.ascontiguousarray(np.moveaxis(Ps, -1, 1)).reshape((N + 1,) + batch + (4, 4))
+        return np.moveaxis(Lt, 0, -3), np.moveaxis(Pt, 0, -3)
 
 
 class RuntimeEKF:
