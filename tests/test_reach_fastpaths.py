@@ -163,9 +163,18 @@ def test_nonzero_centre_start_equals_generic(rover):
             compare(ref, rover, f"centre {lin}/{batch}", start=st, linearization=lin)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_linear_system_fast_loop_equals_generic(seed):
-    stack = linear_stack(random_closed_loop(np.random.default_rng(seed)))
+@pytest.mark.parametrize("seed, correlated", [(0, False), (1, False), (2, True), (3, True)])
+def test_linear_system_fast_loop_equals_generic(seed, correlated):
+    """Also with non-diagonal Q and R (the fast loop then maps the noises through their eigenvectors)."""
+    params = random_closed_loop(np.random.default_rng(seed), nonlinearity=0.05 if correlated else 0.0)
+    if correlated:
+        g = np.random.default_rng(100 + seed)
+        n = params["A"].shape[0]
+        F = g.normal(size=(n, n))
+        params["Q"] = 1e-4 * (F @ F.T + 0.1 * np.eye(n))
+        F = g.normal(size=(n, n))
+        params["R"] = 1e-3 * (F @ F.T + 0.1 * np.eye(n))
+    stack = linear_stack(params)
     dyn = stack["dynamics"]
     rng = np.random.default_rng(seed)
     ref = make_references(dyn, rng.normal(size=(2, dyn.n_x)), rng.uniform(-0.5, 0.5, size=(2, dyn.n_u)))
