@@ -345,9 +345,11 @@ def _constant_matrix(C: np.ndarray) -> np.ndarray | None:
 _PRECOMPUTE_LIMIT = 2048
 # Up to this many candidates the fast loop runs in two passes (all generators first, then the covariances; fewer
 # numpy calls per step), above it in one interleaved pass (smaller working set). Measured on the rover, min of
-# alternating runs: one candidate 0.96 vs 1.16 ms (two-pass faster), 50 candidates 7.1 vs 6.3 ms and 1000
-# candidates 88 vs 74 ms (interleaved faster).
-_TWO_PASS_MAX_BATCH = 4
+# alternating runs, two-pass vs interleaved: 1 candidate 0.89 vs 1.05 ms, 4: 2.65 vs 2.84 ms, 16: 3.41 vs
+# 3.43 ms, 50: 6.68 vs 6.02 ms.
+_TWO_PASS_MAX_BATCH = 8
+
+
 @functools.lru_cache(maxsize=32)
 def _noise_layout(Q_bytes: bytes, R_bytes: bytes, n: int, n_z: int):
     """Column layout of ``E`` and the constant part of ``D`` for noise covariances ``Q``, ``R`` (see
@@ -637,7 +639,8 @@ class _Kernel:
         return Gr
 
     def start(self, c0, G0, S0, c_zero):
-        n, d = self.n, self.d
+        """Start parts in ξ: ``(c or None, G, Σ̃)``; the end set when the segment ends at step 0."""
+        n = self.n
         Sig0 = np.matmul(np.matmul(self.Tinv, S0 * self.m2), self.Tinv.T)  # Σ̃₀ in ξ
         c = None if c_zero else c0 @ self.Tinv.T
         if c is not None:
@@ -662,11 +665,11 @@ class _Kernel:
         mats, n, B = self.mats, self.n, self.B
         du = du0 if du0 is not None else np.matmul(mats.abs_K[k], rad[:, n:, None])[:, None, :, 0]
         lfs = self.dynamics.remainder_bound(self.x_ref[:, k], self.u_ref[:, k], rad.reshape(B, 2, n), du)
-        np.add(self.D0_lin, np.square(lfs, out=lfs).reshape(B, 2 * n), out=lin_D)
+        np.add(self.D0_lin, np.square(lfs).reshape(B, 2 * n), out=lin_D)  # (the plugin's array may be read-only)
 
     # -- one or a few candidates: two passes --------------------------------------------------------
     def two_pass(self, c0, G0, S0, c_zero):
-        mats, n, d, N, B, q, cap, m = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap, self.m
+        mats, n, d, N, B, q, cap = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap
         W = mats.W_all
         c, G, Sig0 = self.start(c0, G0, S0, c_zero)
         # pass 1: generators (and centres) of every step, in ξ; unused columns stay zero
@@ -700,8 +703,9 @@ class _Kernel:
             self.cpos[...] = call[:, :, self.ps]
         if self.lin:  # interval-hull radii of the generators (and centre offsets), every step at once
             radG = np.zeros((N + 1, B, d))
-            hs = np.abs(self.hull.view(Gall)).reshape(-1, cap) @ np.ones(cap)
-            self.hull.add(radG, hs.reshape((N + 1, B) + self.hull.shape))
+            if cap:
+                hs = np.abs(self.hull.view(Gall)).reshape(-1, cap) @ np.ones(cap)
+                self.hull.add(radG, hs.reshape((N + 1, B) + self.hull.shape))
             if call is not None:
                 radG += np.abs(call)
         # pass 2: covariances (scaled by m²) of every step, with the linearization feedback
@@ -730,7 +734,7 @@ class _Kernel:
 
     # -- batches: one interleaved pass --------------------------------------------------------------
     def interleaved(self, c0, G0, S0, c_zero):
-        mats, n, d, N, B, q, cap, m = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap, self.m
+        mats, n, d, N, B, q, cap = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap
         hull, ps, g_used = self.hull, self.ps, self.g_used
         W_at = mats.stepper()
         c, G, Sig0 = self.start(c0, G0, S0, c_zero)

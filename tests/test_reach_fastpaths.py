@@ -163,10 +163,14 @@ def test_nonzero_centre_start_equals_generic(rover):
             compare(ref, rover, f"centre {lin}/{batch}", start=st, linearization=lin)
 
 
-@pytest.mark.parametrize("seed, correlated", [(0, False), (1, False), (2, True), (3, True)])
-def test_linear_system_fast_loop_equals_generic(seed, correlated):
-    """Also with non-diagonal Q and R (the fast loop then maps the noises through their eigenvectors)."""
+@pytest.mark.parametrize("seed, correlated, unbiased", [(0, False, False), (1, False, True), (2, True, False),
+                                                        (3, True, True)])
+def test_linear_system_fast_loop_equals_generic(seed, correlated, unbiased):
+    """Also with non-diagonal Q and R (the fast loop then maps the noises through their eigenvectors), and with
+    an unbiased sensor (no generators at all)."""
     params = random_closed_loop(np.random.default_rng(seed), nonlinearity=0.05 if correlated else 0.0)
+    if unbiased:
+        params["bias_bound"] = np.zeros_like(params["bias_bound"])
     if correlated:
         g = np.random.default_rng(100 + seed)
         n = params["A"].shape[0]
@@ -177,16 +181,17 @@ def test_linear_system_fast_loop_equals_generic(seed, correlated):
     stack = linear_stack(params)
     dyn = stack["dynamics"]
     rng = np.random.default_rng(seed)
-    ref = make_references(dyn, rng.normal(size=(2, dyn.n_x)), rng.uniform(-0.5, 0.5, size=(2, dyn.n_u)))
+    refs = make_references(dyn, rng.normal(size=(12, dyn.n_x)), rng.uniform(-0.5, 0.5, size=(12, dyn.n_u)))
     set_type = stack["set_type"]
     P0 = stack["estimator"].P0
-    for lin in ("gaussian", "off"):
-        a = reach(ref, *stacks_parts(stack), M, P0=P0, linearization=lin, order=3)
-        st = list(stacks_parts(stack))
-        st[-1] = hidden(set_type)
-        b = reach(ref, *st, M, P0=P0, linearization=lin, order=3)
-        assert_same(a.position, b.position, f"linear {lin}")
-        assert_same(a.end.joint, b.end.joint, f"linear {lin} end")
+    for ref in (refs[:2], refs[0], refs):  # two-pass (a few, one) and interleaved (12 candidates)
+        for lin in ("gaussian", "off"):
+            a = reach(ref, *stacks_parts(stack), M, P0=P0, linearization=lin, order=3)
+            st = list(stacks_parts(stack))
+            st[-1] = hidden(set_type)
+            b = reach(ref, *st, M, P0=P0, linearization=lin, order=3)
+            assert_same(a.position, b.position, f"linear {lin} {ref.batch_shape}")
+            assert_same(a.end.joint, b.end.joint, f"linear {lin} {ref.batch_shape} end")
 
 
 def test_hull_radii_equal_box_of_the_set_and_of_the_sum(rover):
