@@ -2,14 +2,13 @@
 from __future__ import annotations
 
 import itertools
-import time
 from typing import Any
 
 import click
 import numpy as np
 
 from .errors import InputError
-from .scenario import BIAS_MODELS, KINDS
+from .scenario import BIAS_MODELS
 
 ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
 FACTORS = (1, 2, 3)

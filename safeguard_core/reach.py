@@ -597,7 +597,7 @@ class _Kernel:
     """State and outputs of one fast-loop run (see :func:`_reach_parts`): the two loop organisations share it."""
 
     def __init__(self, S, reference, mats, dynamics, m, n, order, schedule, cap, g_used, ps, ps2, linearization):
-        self.S, self.mats, self.dynamics, self.m, self.n, self.order = S, mats, dynamics, m, n, order
+        self.S, self.mats, self.dynamics, self.n, self.order = S, mats, dynamics, n, order
         self.schedule, self.cap, self.g_used, self.ps, self.ps2 = schedule, cap, g_used, ps, ps2
         self.lin = linearization != "off"
         B, N, d = mats.B, reference.n_steps, 2 * n
@@ -659,6 +659,14 @@ class _Kernel:
         np.matmul(np.matmul(T, Sg), T.T / self.m2, out=self.S_end)
         if c is not None:
             self.c_end[...] = c @ T.T
+
+    @staticmethod
+    def covariance_step(Wk: np.ndarray, Sk: np.ndarray, Dvec: np.ndarray, Y: np.ndarray, out: np.ndarray) -> None:
+        """``Σ̃' = [ΦΣ̃ | E D̃] · [Φ | E]ᵀ = Φ Σ̃ Φᵀ + E D̃ Eᵀ`` into ``out`` (``Y`` is scratch)."""
+        d = Sk.shape[-1]
+        np.matmul(Wk[..., :d], Sk, out=Y[..., :d])
+        np.multiply(Wk[..., d:], Dvec[..., None, :], out=Y[..., d:])
+        np.matmul(Y, Wk.swapaxes(-1, -2), out=out)
 
     def linearization_variances(self, k, rad, lin_D, du0):
         """``D̃``'s linearization entries ``m²q + (l^f)², (l^f̄)²`` at step ``k`` from the hull radii ``rad``."""
@@ -725,9 +733,7 @@ class _Kernel:
                 np.sqrt(rad, out=rad)
                 rad += radG[k]
                 self.linearization_variances(k, rad, lin_D, du0)
-            matmul(Wk[:, :, :d], Sall[k], out=Y[:, :, :d])
-            np.multiply(Wk[:, :, d:], Dvec[:, None, :], out=Y[:, :, d:])
-            matmul(Y, Wk.swapaxes(-1, -2), out=Sall[k + 1])
+            self.covariance_step(Wk, Sall[k], Dvec, Y, Sall[k + 1])
         np.multiply(Sall[self.ps2], 1.0 / self.m2, out=self.Spos)
         if self.seg:
             np.matmul(np.matmul(self.T, Sall[self.seg]), self.T.T / self.m2, out=self.S_end)
@@ -784,9 +790,7 @@ class _Kernel:
                 if c is not None:
                     rad += np.abs(c)
                 self.linearization_variances(k, rad, lin_D, du0)
-            matmul(Phi, Sk, out=Y[:, :, :d])
-            np.multiply(Wk[..., d:], Dvec[:, None, :], out=Y[:, :, d:])
-            matmul(Y, Wk.swapaxes(-1, -2), out=out)
+            self.covariance_step(Wk, Sk, Dvec, Y, out)
             nxt = Gb[1 - cur]
             if g:
                 matmul(Phi, Gk, out=nxt[:, :, :g])

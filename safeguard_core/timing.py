@@ -9,13 +9,7 @@ import numpy as np
 
 def median_time(fn: Callable[[], Any], repeats: int) -> float:
     """Median wall-clock seconds of ``repeats`` calls of ``fn`` after one warm-up call."""
-    fn()
-    ts = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return median_times_interleaved([fn], repeats)[0]
 
 
 def median_times_interleaved(fns: Sequence[Callable[[], Any]], repeats: int) -> list[float]:

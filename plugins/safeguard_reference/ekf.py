@@ -243,7 +243,7 @@ class EKF(Estimator):
         ``P̄ = A P Aᵀ + Q``, ``L = P̄Cᵀ S⁻¹``, ``P = P̄ − L C P̄`` with ``C = [I₃ 0]``), on the 10 unique entries of
         ``P``. One candidate runs on Python floats (a numpy call per scalar operation would cost more than the
         arithmetic); a batch runs :meth:`_gains_rover_rows`."""
-        xr, ur = reference.x, reference.u
+        xr = reference.x
         batch, N = reference.batch_shape, reference.n_steps
         dt, Q, m, sen = self.dynamics.dt, self.Q, self.m, self.sensor
         th, v = xr[..., :-1, 2], xr[..., :-1, 3]  # (..., N)

@@ -197,7 +197,7 @@ class LQR(Controller):
         # Stopped (uncontrollable) points: the same controllability test as the exact path, which fails exactly
         # for |v| up to the table's stop speed (found once by bisection on that test).
         neg, pos = table["stop_speeds"]
-        stopped = (v <= neg) & (v >= -neg) if neg == pos else ((v <= 0) & (-v <= neg)) | ((v >= 0) & (v <= pos))
+        stopped = np.where(v < 0, -v <= neg, v <= pos)
         # Reduced-DARE gain at v = 0; it moves by about 0.25·|v|, so round-off speeds (~1e-17) share it and
         # the rare 1e-10 < |v| < stop-speed points take the DARE below.
         at_rest = stopped & (np.abs(v) <= 1e-10)
