@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from safeguard_core import Session, load_scenario
 from safeguard_core.cmd_reach import ANALYSIS_KINDS
@@ -254,3 +255,37 @@ def test_lqr_stop_speed_equals_the_per_point_controllability_test(rover):
         expected = lqr._uncontrollable(A0, B0)
         got = np.abs(speeds) <= v_stop
         assert np.array_equal(got, expected), speeds[got != expected]
+
+
+@settings(max_examples=25)
+@given(seed=st.integers(0, 2**31 - 1), batch=st.sampled_from([None, 1, 3, 9, 14]),
+       order=st.sampled_from([2.0, 2.5, 4.0, 16.0]), lin=st.sampled_from(["gaussian", "off"]),
+       nonlinearity=st.sampled_from([0.0, 0.1]), correlated=st.booleans(), centred=st.booleans())
+def test_fast_loop_equals_generic_on_random_systems(seed, batch, order, lin, nonlinearity, correlated, centred):
+    """Property: on random closed loops, batch sizes on both sides of the two-pass/interleaved switch, reduction
+    orders with and without in-segment reductions, both linearization modes, (non-)diagonal noise and
+    (non-)zero start centres, the fast loop's position sets and end set equal the generic loop's."""
+    rng = np.random.default_rng(seed)
+    params = random_closed_loop(rng, nonlinearity=nonlinearity)
+    n = params["A"].shape[0]
+    if correlated:
+        F = rng.normal(size=(n, n))
+        params["Q"] = 1e-4 * (F @ F.T + 0.1 * np.eye(n))
+    stack = linear_stack(params)
+    dyn = stack["dynamics"]
+    shape = () if batch is None else (batch,)
+    ref = make_references(dyn, rng.normal(size=shape + (n,)), rng.uniform(-0.5, 0.5, size=shape + (dyn.n_u,)))
+    P0 = stack["estimator"].P0
+    start = initial_start(stack["set_type"], P0, M, n)
+    if centred:
+        from safeguard_core.reach import ReachStart
+
+        G = rng.normal(scale=0.01, size=(2 * n, 3))
+        j = start.joint
+        start = ReachStart(j.like(rng.normal(scale=0.01, size=2 * n), G, np.array(j.covariance)), start.P)
+    a = reach(ref, *stacks_parts(stack), M, start=start, linearization=lin, order=order)
+    st_ = list(stacks_parts(stack))
+    st_[-1] = hidden(stack["set_type"])
+    b = reach(ref, *st_, M, start=_hide(start), linearization=lin, order=order)
+    assert_same(a.position, b.position, "position")
+    assert_same(a.end.joint, b.end.joint, "end")
