@@ -169,3 +169,43 @@ def test_contains_2d_matches_3d_solver_on_embedded_sets():
     in3 = s3.contains(np.c_[pts, np.zeros(len(pts))], 3.0)
     assert 0 < in2.sum() < len(pts)
     np.testing.assert_array_equal(in2, in3)
+
+
+@pytest.mark.parametrize("d", [2, 4])
+@pytest.mark.parametrize("layout", ["points-first", "points-last"])
+def test_contains_many_points_per_set_equals_bvls(d, layout):
+    """``contains`` groups points by the set they are tested against (validate: rollouts x steps against one
+    set per step). Every decision equals scipy's BVLS on ``min_{|β|<=1} |W(y − c) − WGβ|`` for points drawn
+    across the boundary, in both broadcast layouts."""
+    from scipy.optimize import lsq_linear
+
+    from safeguard_reference.sets import ProbZonotope, whitening
+
+    rng = np.random.default_rng(d)
+    T, R, g = 3, 400, 5
+    c = rng.normal(size=(T, d))
+    G = rng.normal(scale=0.3, size=(T, d, g))
+    F = rng.normal(scale=0.2, size=(T, d, d))
+    S = F @ np.swapaxes(F, -1, -2) + 0.01 * np.eye(d)
+    s = ProbZonotope.from_parts(c, G, S)
+    # points at random directions and radii around each set (inside, near and beyond the boundary)
+    u = rng.normal(size=(R, T, d))
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    scale = np.sum(np.abs(G), axis=-1).max(axis=-1) + 3.5 * np.sqrt(np.linalg.eigvalsh(S)[:, -1])
+    pts = c + u * (rng.uniform(0.0, 1.3, size=(R, T, 1)) * scale[:, None])
+    if layout == "points-last":  # sets (T, 1) against points (T, R, d)
+        s = ProbZonotope.from_parts(c[:, None, :], G[:, None], S[:, None])
+        pts = np.swapaxes(pts, 0, 1)
+    got = s.contains(pts, 3.0)
+    assert got.shape == pts.shape[:-1]
+    cc, GG, QQ = s.confidence_shape(3.0)
+    W = whitening(QQ, GG, cc)
+    yw = np.einsum("...ij,...j->...i", W, pts - cc)
+    WG = W @ GG
+    flat_y = yw.reshape(-1, d)
+    flat_A = np.broadcast_to(WG, yw.shape[:-1] + WG.shape[-2:]).reshape(-1, d, g)
+    truth = np.array([np.sum((y - A @ lsq_linear(A, y, bounds=(-1, 1), method="bvls", tol=1e-13).x) ** 2)
+                      for y, A in zip(flat_y, flat_A)]).reshape(got.shape)
+    decided = np.abs(truth - 1.0) > 1e-6  # points on the boundary itself may go either way
+    assert decided.mean() > 0.99 and 0.1 < got.mean() < 0.95
+    np.testing.assert_array_equal(got[decided], truth[decided] <= 1.0)

@@ -224,9 +224,11 @@ def minkowski_polygon_2d(V: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.n
     return verts, edges
 
 
-def point_polygon_sqdist(x: np.ndarray, verts: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def point_polygon_sqdist(x: np.ndarray, verts: np.ndarray, edges: np.ndarray,
+                         closest: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Squared distance ``(...)`` from ``x (..., 2)`` to the convex CCW polygon (0 inside) and the
-    closest boundary point ``(..., 2)``."""
+    closest boundary point ``(..., 2)`` (None with ``closest=False``; the polygon may then be shared by
+    every point, ``verts``/``edges`` broadcasting against ``x``)."""
     rel = x[..., None, :] - verts
     ex, ey = edges[..., 0], edges[..., 1]
     cross = ex * rel[..., 1] - ey * rel[..., 0]
@@ -240,6 +242,8 @@ def point_polygon_sqdist(x: np.ndarray, verts: np.ndarray, edges: np.ndarray) ->
     dx = rel[..., 0] - t * ex
     dy = rel[..., 1] - t * ey
     d2 = dx * dx + dy * dy
+    if not closest:
+        return np.where(inside, 0.0, d2.min(axis=-1)), None
     j = np.argmin(d2, axis=-1)[..., None]
     best = np.take_along_axis(d2, j, axis=-1)[..., 0]
     tj = np.take_along_axis(t, j, axis=-1)
@@ -684,14 +688,21 @@ class ProbZonotope(ProbabilisticSet):
         if d == 1:
             half = np.sum(np.abs(G[..., 0, :]), axis=-1) + np.sqrt(np.clip(Q[..., 0, 0], 0.0, None))
             return np.abs(y[..., 0]) <= half * (1 + 1e-12) + 1e-300
-        batch = np.broadcast_shapes(y.shape[:-1], G.shape[:-2], Q.shape[:-2])
         W = whitening(Q, G, c)
         yw = np.einsum("...ij,...j->...i", W, y)
         WG = W @ G
+        # Points grouped by the set they are tested against: every set's polygon / matrix is built once, not
+        # once per point (validate tests (rollouts, T) points against T sets).
+        yg, restore = _group_by_set(yw, WG.shape[:-2])
+        Ag = WG.reshape((yg.shape[0],) + WG.shape[-2:])  # (S, d, g): the set axes, in order
         if d == 2:
-            d2, _ = point_polygon_sqdist(yw, *minkowski_polygon_2d(np.zeros(batch + (1, 2)), WG))
-            return d2 <= 1.0 + WHITENED_SLACK
-        return _contains_general(np.broadcast_to(yw, batch + (d,)), np.broadcast_to(WG, batch + WG.shape[-2:]))
+            verts, edges = minkowski_polygon_2d(np.zeros((yg.shape[0], 1, 2)), Ag)
+            inside = np.empty(yg.shape[:2], dtype=bool)
+            for i in range(yg.shape[0]):  # one set's points against its polygon (bounded memory)
+                d2, _ = point_polygon_sqdist(yg[i], verts[i], edges[i], closest=False)
+                inside[i] = d2 <= 1.0 + WHITENED_SLACK
+            return restore(inside)
+        return restore(_contains_general(yg, Ag))
 
     # -- batching -------------------------------------------------------------------------------------
     @classmethod
@@ -747,48 +758,97 @@ def _concat_gens(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.concatenate([np.broadcast_to(A, b + A.shape[-2:]), np.broadcast_to(B, b + B.shape[-2:])], axis=-1)
 
 
-def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400) -> np.ndarray:
-    """Whether ``min_{|β|∞<=1} |y − Aβ|₂ <= 1`` (batched): accelerated projected gradient with primal
-    (inside) and dual (separating direction) certificates; undecided points go to scipy's BVLS."""
-    shape = y.shape[:-1]
-    y = y.reshape(-1, y.shape[-1])
-    A = A.reshape(y.shape[0], *A.shape[-2:])
-    n, g = y.shape[0], A.shape[-1]
-    out = np.zeros(n, dtype=bool)
+def _group_by_set(y: np.ndarray, set_batch: tuple[int, ...]):
+    """Points ``y (..., d)`` tested against sets of batch shape ``set_batch`` as ``(S, P, d)``: ``S`` sets, each
+    with the same ``P`` points (the broadcast axes the sets do not have), and ``restore(r (S, P))`` giving
+    ``r`` back in the broadcast batch shape."""
+    full = np.broadcast_shapes(y.shape[:-1], set_batch)
+    k = len(full)
+    sbf = (1,) * (k - len(set_batch)) + tuple(set_batch)
+    set_axes = [i for i in range(k) if sbf[i] != 1]
+    point_axes = [i for i in range(k) if sbf[i] == 1]
+    perm = set_axes + point_axes
+    S = math.prod(full[i] for i in set_axes)
+    P = math.prod(full[i] for i in point_axes)
+    yg = np.broadcast_to(y, full + y.shape[-1:]).transpose(perm + [k]).reshape(S, P, y.shape[-1])
+
+    def restore(r: np.ndarray) -> np.ndarray:
+        return r.reshape([full[i] for i in perm]).transpose(np.argsort(perm))
+
+    return yg, restore
+
+
+def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400, grouped_iters: int = 10) -> np.ndarray:
+    """Whether ``min_{|β|∞<=1} |y − Aβ|₂ <= 1`` for points ``y (S, P, d)`` against their set's ``A (S, d, g)``:
+    accelerated projected gradient with primal (inside) and dual (separating direction) certificates.
+
+    The first ``grouped_iters`` iterations run on every point with one matrix product per set; most points are
+    decided by then. The rest continue on their own (per-point products), and points still undecided after
+    ``iters`` iterations (within the solver tolerance of the boundary) go to scipy's BVLS. -> ``bool (S, P)``."""
+    S, P = y.shape[:2]
+    g = A.shape[-1]
     if g == 0:
-        return (np.sum(y * y, axis=-1) <= 1.0).reshape(shape)
-    L = np.linalg.eigvalsh(A @ np.swapaxes(A, -1, -2))[..., -1]
-    step = 1.0 / np.where(L > 0, L, 1.0)
-    beta = np.zeros((n, g))
+        return np.sum(y * y, axis=-1) <= 1.0
+    At = np.swapaxes(A, -1, -2)
+    L = np.linalg.eigvalsh(A @ At)[..., -1]
+    step_s = 1.0 / np.where(L > 0, L, 1.0)
+
+    def certificates(yy, AA, beta, inside, outside):
+        r = yy - np.einsum("...ij,...j->...i", AA, beta)
+        inside |= np.sum(r * r, axis=-1) <= 1.0 + WHITENED_SLACK
+        nr = np.linalg.norm(r, axis=-1)
+        kdir = r / np.where(nr > 0, nr, 1.0)[..., None]
+        h = np.sum(np.abs(np.einsum("...i,...ij->...j", kdir, AA)), axis=-1) + 1.0
+        outside |= (np.sum(kdir * yy, axis=-1) > h * (1 + 1e-12)) & (nr > 0)
+
+    # phase 1: all points, grouped by set
+    step = step_s[:, None, None]
+    beta = np.zeros((S, P, g))
     z = beta.copy()
     tk = 1.0
-    inside = np.zeros(n, dtype=bool)
-    outside = np.zeros(n, dtype=bool)
-    for it in range(iters):
-        res = y - np.einsum("nij,nj->ni", A, z)
-        grad = -np.einsum("nij,ni->nj", A, res)
-        new = np.clip(z - step[:, None] * grad, -1.0, 1.0)
+    inside = np.zeros((S, P), dtype=bool)
+    outside = np.zeros((S, P), dtype=bool)
+    it = 0
+    for it in range(min(iters, grouped_iters)):
+        new = np.clip(z + step * ((y - z @ At) @ A), -1.0, 1.0)  # ∇½|y − Aβ|² = −Aᵀ(y − Aβ)
         tn = 0.5 * (1 + math.sqrt(1 + 4 * tk * tk))
         z = new + ((tk - 1) / tn) * (new - beta)
         beta, tk = new, tn
-        if it % 20 == 19 or it == iters - 1:
-            r = y - np.einsum("nij,nj->ni", A, beta)
+        if it in (grouped_iters // 2 - 1, grouped_iters - 1):
+            r = y - beta @ At
             inside |= np.sum(r * r, axis=-1) <= 1.0 + WHITENED_SLACK
             nr = np.linalg.norm(r, axis=-1)
-            k = r / np.where(nr > 0, nr, 1.0)[:, None]
-            h = np.sum(np.abs(np.einsum("ni,nij->nj", k, A)), axis=-1) + 1.0
-            outside |= (np.einsum("ni,ni->n", k, y) > h * (1 + 1e-12)) & (nr > 0)
-            if np.all(inside | outside):
+            kdir = r / np.where(nr > 0, nr, 1.0)[..., None]
+            h = np.sum(np.abs(kdir @ A), axis=-1) + 1.0
+            outside |= (np.sum(kdir * y, axis=-1) > h * (1 + 1e-12)) & (nr > 0)
+    out = inside.copy()
+    si, pi = np.nonzero(~(inside | outside))
+    if si.size == 0:
+        return out
+    # phase 2: the undecided points on their own
+    yu, Au, stepu = y[si, pi], A[si], step_s[si][:, None]
+    bu, zu = beta[si, pi], z[si, pi]
+    ins = np.zeros(si.size, dtype=bool)
+    outs = np.zeros(si.size, dtype=bool)
+    for it in range(it + 1, iters):
+        res = yu - np.einsum("nij,nj->ni", Au, zu)
+        new = np.clip(zu + stepu * np.einsum("nij,ni->nj", Au, res), -1.0, 1.0)
+        tn = 0.5 * (1 + math.sqrt(1 + 4 * tk * tk))
+        zu = new + ((tk - 1) / tn) * (new - bu)
+        bu, tk = new, tn
+        if it % 20 == 19 or it == iters - 1:
+            certificates(yu, Au, bu, ins, outs)
+            if np.all(ins | outs):
                 break
-    out[inside] = True
-    undecided = np.flatnonzero(~(inside | outside))
+    out[si[ins], pi[ins]] = True
+    undecided = np.flatnonzero(~(ins | outs))
     if undecided.size:
         from scipy.optimize import lsq_linear
 
-        for i in undecided:  # rare: points within the solver tolerance of the boundary
-            sol = lsq_linear(A[i], y[i], bounds=(-1.0, 1.0), method="bvls", tol=1e-13)
-            out[i] = float(np.sum((y[i] - A[i] @ sol.x) ** 2)) <= 1.0 + WHITENED_SLACK
-    return out.reshape(shape)
+        for u in undecided:  # rare: points within the solver tolerance of the boundary
+            sol = lsq_linear(Au[u], yu[u], bounds=(-1.0, 1.0), method="bvls", tol=1e-13)
+            out[si[u], pi[u]] = float(np.sum((yu[u] - Au[u] @ sol.x) ** 2)) <= 1.0 + WHITENED_SLACK
+    return out
 
 
 class Zonotope(ProbZonotope):
