@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, ClassVar, Sequence
+from typing import Any, Callable, ClassVar, Sequence
 
 import numpy as np
 from scipy.stats import chi2
@@ -778,76 +778,64 @@ def _group_by_set(y: np.ndarray, set_batch: tuple[int, ...]):
     return yg, restore
 
 
-def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400, grouped_iters: int = 10) -> np.ndarray:
-    """Whether ``min_{|β|∞<=1} |y − Aβ|₂ <= 1`` for points ``y (S, P, d)`` against their set's ``A (S, d, g)``:
-    accelerated projected gradient with primal (inside) and dual (separating direction) certificates.
-
-    The first ``grouped_iters`` iterations run on every point with one matrix product per set; most points are
-    decided by then. The rest continue on their own (per-point products), and points still undecided after
-    ``iters`` iterations (within the solver tolerance of the boundary) go to scipy's BVLS. -> ``bool (S, P)``."""
-    S, P = y.shape[:2]
-    g = A.shape[-1]
-    if g == 0:
-        return np.sum(y * y, axis=-1) <= 1.0
+def _apg_box_ls(y: np.ndarray, A: np.ndarray, beta: np.ndarray, z: np.ndarray, tk: float, its: range,
+                check: Callable[[int], bool], inside: np.ndarray, outside: np.ndarray):
+    """Accelerated projected gradient on ``min_{|β|∞<=1} ½|y − Aβ|²`` for points ``y (S, P, d)`` against
+    ``A (S, d, g)``, with the primal (inside) and dual (separating direction) certificates updated in place at
+    the iterations where ``check(it)``. Returns the iterate ``(beta, z, tk)`` to continue from."""
     At = np.swapaxes(A, -1, -2)
     L = np.linalg.eigvalsh(A @ At)[..., -1]
-    step_s = 1.0 / np.where(L > 0, L, 1.0)
-
-    def certificates(yy, AA, beta, inside, outside):
-        r = yy - np.einsum("...ij,...j->...i", AA, beta)
-        inside |= np.sum(r * r, axis=-1) <= 1.0 + WHITENED_SLACK
-        nr = np.linalg.norm(r, axis=-1)
-        kdir = r / np.where(nr > 0, nr, 1.0)[..., None]
-        h = np.sum(np.abs(np.einsum("...i,...ij->...j", kdir, AA)), axis=-1) + 1.0
-        outside |= (np.sum(kdir * yy, axis=-1) > h * (1 + 1e-12)) & (nr > 0)
-
-    # phase 1: all points, grouped by set
-    step = step_s[:, None, None]
-    beta = np.zeros((S, P, g))
-    z = beta.copy()
-    tk = 1.0
-    inside = np.zeros((S, P), dtype=bool)
-    outside = np.zeros((S, P), dtype=bool)
-    it = 0
-    for it in range(min(iters, grouped_iters)):
+    step = (1.0 / np.where(L > 0, L, 1.0))[:, None, None]
+    for it in its:
         new = np.clip(z + step * ((y - z @ At) @ A), -1.0, 1.0)  # ∇½|y − Aβ|² = −Aᵀ(y − Aβ)
         tn = 0.5 * (1 + math.sqrt(1 + 4 * tk * tk))
         z = new + ((tk - 1) / tn) * (new - beta)
         beta, tk = new, tn
-        if it in (grouped_iters // 2 - 1, grouped_iters - 1):
+        if check(it):
             r = y - beta @ At
             inside |= np.sum(r * r, axis=-1) <= 1.0 + WHITENED_SLACK
             nr = np.linalg.norm(r, axis=-1)
             kdir = r / np.where(nr > 0, nr, 1.0)[..., None]
             h = np.sum(np.abs(kdir @ A), axis=-1) + 1.0
             outside |= (np.sum(kdir * y, axis=-1) > h * (1 + 1e-12)) & (nr > 0)
+            if np.all(inside | outside):
+                break
+    return beta, z, tk
+
+
+def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400, grouped_iters: int = 10) -> np.ndarray:
+    """Whether ``min_{|β|∞<=1} |y − Aβ|₂ <= 1`` for points ``y (S, P, d)`` against their set's ``A (S, d, g)``.
+
+    The first ``grouped_iters`` iterations of :func:`_apg_box_ls` run on every point with one matrix product
+    per set; most points are decided by then. The rest continue on their own (each its own ``(1, d)`` problem),
+    and points still undecided after ``iters`` iterations (within the solver tolerance of the boundary) go to
+    scipy's BVLS. -> ``bool (S, P)``."""
+    S, P = y.shape[:2]
+    g = A.shape[-1]
+    if g == 0:
+        return np.sum(y * y, axis=-1) <= 1.0
+    inside = np.zeros((S, P), dtype=bool)
+    outside = np.zeros((S, P), dtype=bool)
+    first = min(iters, grouped_iters)
+    beta, z, tk = _apg_box_ls(y, A, np.zeros((S, P, g)), np.zeros((S, P, g)), 1.0, range(first),
+                              lambda it: it in (first // 2 - 1, first - 1), inside, outside)
     out = inside.copy()
     si, pi = np.nonzero(~(inside | outside))
     if si.size == 0:
         return out
-    # phase 2: the undecided points on their own
-    yu, Au, stepu = y[si, pi], A[si], step_s[si][:, None]
-    bu, zu = beta[si, pi], z[si, pi]
-    ins = np.zeros(si.size, dtype=bool)
-    outs = np.zeros(si.size, dtype=bool)
-    for it in range(it + 1, iters):
-        res = yu - np.einsum("nij,nj->ni", Au, zu)
-        new = np.clip(zu + stepu * np.einsum("nij,ni->nj", Au, res), -1.0, 1.0)
-        tn = 0.5 * (1 + math.sqrt(1 + 4 * tk * tk))
-        zu = new + ((tk - 1) / tn) * (new - bu)
-        bu, tk = new, tn
-        if it % 20 == 19 or it == iters - 1:
-            certificates(yu, Au, bu, ins, outs)
-            if np.all(ins | outs):
-                break
-    out[si[ins], pi[ins]] = True
-    undecided = np.flatnonzero(~(ins | outs))
+    yu, Au = y[si, pi][:, None, :], A[si]  # the undecided points, one problem each
+    ins = np.zeros((si.size, 1), dtype=bool)
+    outs = np.zeros((si.size, 1), dtype=bool)
+    _apg_box_ls(yu, Au, beta[si, pi][:, None, :], z[si, pi][:, None, :], tk, range(first, iters),
+                lambda it: it % 20 == 19 or it == iters - 1, ins, outs)
+    out[si, pi] = ins[:, 0]
+    undecided = np.flatnonzero(~(ins | outs)[:, 0])
     if undecided.size:
         from scipy.optimize import lsq_linear
 
         for u in undecided:  # rare: points within the solver tolerance of the boundary
-            sol = lsq_linear(Au[u], yu[u], bounds=(-1.0, 1.0), method="bvls", tol=1e-13)
-            out[si[u], pi[u]] = float(np.sum((yu[u] - Au[u] @ sol.x) ** 2)) <= 1.0 + WHITENED_SLACK
+            sol = lsq_linear(Au[u], yu[u, 0], bounds=(-1.0, 1.0), method="bvls", tol=1e-13)
+            out[si[u], pi[u]] = float(np.sum((yu[u, 0] - Au[u] @ sol.x) ** 2)) <= 1.0 + WHITENED_SLACK
     return out
 
 
