@@ -357,9 +357,9 @@ class EKF(Estimator):
             Si[0, 0], Si[0, 1], Si[0, 2] = i00, i01, i02
             Si[1, 0], Si[1, 1], Si[1, 2] = i01, i11, i12
             Si[2, 0], Si[2, 1], Si[2, 2] = i02, i12, i22
-            # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄, taken from its upper triangle as the scalar form does)
+            # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄; P̄ is symmetric, so its rows 0..2 are read, contiguous)
             L = Ls[k]
-            np.multiply(Pb[0, :, None], Si[0][None], out=L)  # row i of P̄Cᵀ is (P̄_0i, P̄_1i, P̄_2i)ᵀ-symmetric
+            np.multiply(Pb[0, :, None], Si[0][None], out=L)  # L_ij = Σ_k P̄_ki S⁻¹_kj
             np.multiply(Pb[1, :, None], Si[1][None], out=t)
             L += t
             np.multiply(Pb[2, :, None], Si[2][None], out=t)
