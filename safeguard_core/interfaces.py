@@ -81,6 +81,11 @@ class Dynamics(abc.ABC):
     # (e.g. partial sums, zeros) elsewhere. ``safeguard_core.testing.check_dynamics`` verifies both claims.
     remainder_dims: tuple[int, ...] | None = None
     remainder_uses_du: bool = True
+    # Optional: ``(fn, params)`` with ``fn`` an ``@numba.njit(safeguard_core.kernels.REMAINDER_SIGNATURE)``
+    # function computing ``remainder_bound`` for one state and its two boxes, ``fn(x, u, dx (2, n), du, params,
+    # out (2, n))``. reach then evaluates the bound inside its compiled loop; without it reach calls
+    # ``remainder_bound`` once per step for the whole batch. ``check_dynamics`` verifies the two agree.
+    remainder_kernel: tuple[Any, np.ndarray] | None = None
 
     @abc.abstractmethod
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

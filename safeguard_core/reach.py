@@ -51,6 +51,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InputError
+from .threads import for_each_range
 from .interfaces import Controller, Dynamics, Estimator, ProbabilisticSet, Reference, Sensor, SetType
 
 LINEARIZATION_MODES = ("zonotope", "gaussian", "off")
@@ -321,15 +322,6 @@ class _Recorder:
         return type(self.sets[0]).stack(self.sets)
 
 
-def _time_major(a: np.ndarray, lead: tuple[int, ...], batch_ndim: int) -> np.ndarray:
-    """``(..., N, r, c) -> (N, ..., r, c)``, broadcast to ``lead = (N, ...)`` and contiguous (free when the
-    producer already stored it time-major, as the reference EKF and LQR do)."""
-    t = np.moveaxis(a, -3, 0) if batch_ndim and a.ndim > 3 else a
-    if t.shape[:-2] != lead:
-        t = np.broadcast_to(t, lead + a.shape[-2:])
-    return np.ascontiguousarray(t)
-
-
 def _constant_matrix(C: np.ndarray) -> np.ndarray | None:
     """The single matrix behind ``C (..., r, c)`` when every batch entry is the same view of it, else None."""
     if C.ndim == 2:
@@ -339,167 +331,47 @@ def _constant_matrix(C: np.ndarray) -> np.ndarray | None:
     return None
 
 
-# Whole-horizon precomputation of the fast loop's matrices up to this many (step x candidate) matrices; above it
-# each step is assembled just before use into a reused, cache-resident buffer (whole-horizon arrays of 1000
-# candidates measured ~2x slower per element on the rover).
-_PRECOMPUTE_LIMIT = 2048
-# Up to this many candidates the fast loop runs in two passes (all generators first, then the covariances; fewer
-# numpy calls per step), above it in one interleaved pass (smaller working set). Measured on the rover, min of
-# alternating runs, two-pass vs interleaved: 1 candidate 0.89 vs 1.05 ms, 4: 2.65 vs 2.84 ms, 16: 3.41 vs
-# 3.43 ms, 50: 6.68 vs 6.02 ms.
-_TWO_PASS_MAX_BATCH = 8
+def _candidate_major(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` broadcast to ``shape`` as a C-contiguous, writable float64 array (the layout the compiled loop reads:
+    one candidate's steps are adjacent in memory); free when the producer already stored it that way."""
+    if a.shape != shape:
+        a = np.broadcast_to(a, shape)
+    if a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
 
 
-@functools.lru_cache(maxsize=32)
-def _noise_layout(Q_bytes: bytes, R_bytes: bytes, n: int, n_z: int):
-    """Column layout of ``E`` and the constant part of ``D`` for noise covariances ``Q``, ``R`` (see
-    :class:`XiSteps`): ``(q_diagonal, U_q, U_r, D0, f, v, width)``; cached per (Q, R)."""
-    Q = np.frombuffer(Q_bytes).reshape(n, n)
-    R = np.frombuffer(R_bytes).reshape(n_z, n_z)
-    q_diagonal = not np.any(Q - np.diag(np.diag(Q)))
-    r_diagonal = not np.any(R - np.diag(np.diag(R)))
-    lam_r, Ur = (np.diag(R).copy(), None) if r_diagonal else np.linalg.eigh(R)
-    lam_q, Uq = (np.diag(Q).copy(), None) if q_diagonal else np.linalg.eigh(Q)
-    d = 2 * n
-    # column offsets in E: [M_w U_q (non-diagonal Q only)] M_f, M_f̄, M_v U_r
-    f = d if q_diagonal else d + n
-    v = f + 2 * n
-    width = v + n_z
-    D0 = np.zeros(width - d)
-    D0[:n] = np.clip(lam_q, 0.0, None)
-    D0[v - d:] = np.clip(lam_r, 0.0, None)
-    for a in (Uq, Ur, D0):
-        if a is not None:
-            a.setflags(write=False)
-    return q_diagonal, Uq, Ur, D0, f, v, width
-
-
-class XiSteps:
-    """Set-independent matrices of the fast loop in ξ = [e; ê] coordinates, per step ``k``, for a batch of
-    candidates flattened to one axis (``B``).
-
-    ``W(k) = [Φ_k | E_k]`` ``(B, 2n, 2n + w)`` with ``Φ = [[A, −BK], [LCA, A − BK − LCA]]`` and the maps of
-    every Gaussian entering the step, ``E = [M_w U_q?, M_f, M_f̄, M_v U_r]`` (``M_w = M_f = [I; LC]``,
-    ``M_f̄ = [0; I − LC]``, ``M_v = [0; L]``; ``U_q``, ``U_r`` the eigenvectors of ``Q``, ``R``), so that
-
-        Σ_{k+1} = Φ Σ Φᵀ + E diag(D) Eᵀ,   D = [λ_q?, (l^f/m)², (l^f̄/m)², λ_r]
-
-    carries motion noise, sensor noise and the linearization errors in one product. With a diagonal ``Q``
-    (``U_q = I``) the motion noise shares the ``M_f`` columns: ``D = [q + (l^f/m)², (l^f̄/m)², λ_r]``.
-    ``bias[k] = L diag(b̄)`` (ê rows of the bias generators, active columns; their e rows are zero) and
-    ``abs_K[k] = |K_k|``. Small batches precompute ``W`` for every step at once (from contiguous block arrays);
-    large ones assemble step ``k`` on demand into one reused buffer (same arithmetic)."""
+class LoopInputs:
+    """Set-independent per-step inputs of the compiled loop (:mod:`safeguard_core.kernels`) for a batch of
+    candidates flattened to one axis ``B``, candidate-major ``(B, N, r, c)``: ``A``, ``Bm`` (Jacobians at the
+    reference), ``K`` (controller gains), ``L`` and ``P`` (estimator gains and covariances), ``C`` (sensor
+    Jacobian at ``x̃_{k+1}``; ``(1, 1, n_z, n)`` when the same for every step) and ``bias = L diag(b̄)`` (the ê rows
+    of the bias generators, active columns only)."""
 
     def __init__(self, reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
                  controller: Controller, P0: np.ndarray) -> None:
         x, u = reference.x, reference.u
-        n, nb = dynamics.n_x, len(reference.batch_shape)
-        N = reference.n_steps
-        self.B = math.prod(reference.batch_shape)
-        lead = (N,) + reference.batch_shape
-        xt, ut = (np.moveaxis(x, -2, 0), np.moveaxis(u, -2, 0)) if nb else (x, u)
-        A, Bm = dynamics.jacobians(xt[:-1], ut)
-        C = sensor.jacobian(xt[1:])
+        n, n_u, N = dynamics.n_x, dynamics.n_u, reference.n_steps
+        self.B = B = math.prod(reference.batch_shape)
+        lead = reference.batch_shape + (N,)
+        A, Bm = dynamics.jacobians(x[..., :-1, :], u)
+        C = sensor.jacobian(x[..., 1:, :])
         K = controller.gains(reference)
         L, self.P = estimator.gains(reference, P0)
+        n_z = L.shape[-1]
 
-        def flat(a: np.ndarray) -> np.ndarray:  # (N, ..., r, c) -> (N, B, r, c)
-            return a.reshape((N, self.B) + a.shape[-2:])
+        def flat(a: np.ndarray, r: int, c: int) -> np.ndarray:
+            return _candidate_major(a, lead + (r, c)).reshape(B, N, r, c)
 
-        self.A, self.Bm = flat(_time_major(A, lead, 0)), flat(_time_major(Bm, lead, 0))
-        self.Kneg = np.negative(flat(_time_major(K, lead, nb)))
-        self.L = flat(_time_major(L, lead, nb))
-        self.C_const = _constant_matrix(C)
-        self.C = None if self.C_const is not None else flat(_time_major(C, lead, 0))
-        self.abs_K = np.abs(self.Kneg)
-        n_z = self.L.shape[-1]
-        d = 2 * n
-        self.n, self.d, self.n_z = n, d, n_z
-        Q = np.asarray(dynamics.Q, dtype=float)
-        R = np.asarray(sensor.R, dtype=float)
-        (self.q_diagonal, self.Uq, self.Ur, self.D0, self.f, self.v, self.width) = _noise_layout(
-            Q.tobytes(), R.tobytes(), n, n_z)
-        self.lin_slice = slice(self.f - d, self.f - d + 2 * n)  # where (l^f/m)², (l^f̄/m)² are added in D
-        b = sensor.bias_bound(xt[1:])  # (N, ..., n_z)
+        self.A, self.Bm, self.K, self.L = flat(A, n, n), flat(Bm, n, n_u), flat(K, n_u, n), flat(L, n, n_z)
+        Cc = _constant_matrix(C)
+        self.C = flat(C, n_z, n) if Cc is None else _candidate_major(Cc, (1, 1, n_z, n))
+        b = sensor.bias_bound(x[..., 1:, :])  # (..., N, n_z)
         active = np.any(b != 0, axis=tuple(range(b.ndim - 1)))
-        bb = np.broadcast_to(b, lead + b.shape[-1:]).reshape(N, self.B, -1)
-        self.bias = self.L[..., :, active] * bb[:, :, None, active]  # (N, B, n, q)
-        self.precomputed = N * self.B <= _PRECOMPUTE_LIMIT
-        self.W_all = None
-        if self.precomputed:
-            self._blocks()
-            self.W_all = self._buffer((N, self.B))
-            self._assemble(self.W_all, slice(None), slice(None))
-
-    def _buffer(self, rows: tuple[int, ...]) -> np.ndarray:
-        """A ``W`` buffer with its constant blocks written (``I``, ``0``, ``U_q``)."""
-        n, d = self.n, self.d
-        W = np.zeros(rows + (d, self.width))
-        W[..., :n, self.f: self.f + n] = np.eye(n)
-        if not self.q_diagonal:
-            W[..., :n, d: d + n] = self.Uq
-        return W
-
-    def _blocks(self) -> None:
-        """The blocks of ``W`` for every step as contiguous arrays (products and sums on whole arrays; writing
-        them into ``W``'s strided blocks is then a copy each, the cheapest strided operation)."""
-        n = self.n
-        self.negBK = np.matmul(self.Bm, self.Kneg)  # −BK
-        C = self.C_const if self.C is None else self.C
-        self.LC = np.matmul(self.L, C)
-        self.LCA = np.matmul(self.LC, self.A)
-        self.BR = self.A + self.negBK
-        self.BR -= self.LCA  # A − BK − LCA
-        self.J = np.subtract(np.eye(n), self.LC)  # I − LC
-        self.LU = self.L if self.Ur is None else np.matmul(self.L, self.Ur)
-        self.LCU = None if self.q_diagonal else np.matmul(self.LC, self.Uq)
-
-    def _assemble_step(self, W: np.ndarray, k: int) -> None:
-        """Write the step-dependent blocks of ``W`` for step ``k`` of every candidate straight from the plugin
-        arrays (large batches: whole-horizon block arrays of 1000 candidates measured ~10% slower overall)."""
-        n, d, f = self.n, self.d, self.f
-        A, Bm, Kneg, L = self.A[k], self.Bm[k], self.Kneg[k], self.L[k]
-        LC = W[..., n:, f: f + n]
-        np.matmul(L, self.C_const if self.C is None else self.C[k], out=LC)
-        W[..., :n, :n] = A
-        np.matmul(Bm, Kneg, out=W[..., :n, n:d])  # −BK
-        np.matmul(LC, A, out=W[..., n:, :n])  # LCA
-        np.add(A, W[..., :n, n:d], out=W[..., n:, n:d])
-        W[..., n:, n:d] -= W[..., n:, :n]  # A − BK − LCA
-        np.subtract(np.eye(n), LC, out=W[..., n:, f + n: f + 2 * n])  # I − LC
-        if self.Ur is None:
-            W[..., n:, self.v:] = L
-        else:
-            np.matmul(L, self.Ur, out=W[..., n:, self.v:])
-        if not self.q_diagonal:
-            np.matmul(LC, self.Uq, out=W[..., n:, d: d + n])
-
-    def _assemble(self, W: np.ndarray, k: "int | slice", cs: slice) -> None:
-        """Write the step-dependent blocks of ``W`` for time index ``k`` (a step, or all) and candidates ``cs``
-        from the contiguous block arrays of :meth:`_blocks`."""
-        n, d, f = self.n, self.d, self.f
-        W[..., :n, :n] = self.A[k, cs]
-        W[..., :n, n:d] = self.negBK[k, cs]
-        W[..., n:, :n] = self.LCA[k, cs]
-        W[..., n:, n:d] = self.BR[k, cs]
-        W[..., n:, f: f + n] = self.LC[k, cs]
-        W[..., n:, f + n: f + 2 * n] = self.J[k, cs]
-        W[..., n:, self.v:] = self.LU[k, cs]
-        if self.LCU is not None:
-            W[..., n:, d: d + n] = self.LCU[k, cs]
-
-    def stepper(self):
-        """``W(k)`` for step ``k`` of every candidate: a view of the precomputed array, or the step assembled into
-        one reused buffer (valid until the next call)."""
-        if self.precomputed:
-            return self.W_all.__getitem__
-        buf = self._buffer((self.B,))
-
-        def W(k: int) -> np.ndarray:
-            self._assemble_step(buf, k)
-            return buf
-
-        return W
+        bb = np.broadcast_to(b, lead + b.shape[-1:]).reshape(B, N, n_z)
+        self.bias = np.ascontiguousarray(self.L[..., :, active] * bb[:, :, None, active])  # (B, N, n, q)
+        self.Q = np.asarray(dynamics.Q, dtype=float)
+        self.R = np.asarray(sensor.R, dtype=float)
 
 
 def _generator_schedule(g0: int, q: int, N: int, limit: float, order: float, d: int) -> list[tuple[int, bool]]:
@@ -516,299 +388,98 @@ def _generator_schedule(g0: int, q: int, N: int, limit: float, order: float, d: 
     return out
 
 
-class _Hull:
-    """Rows of ξ whose interval hulls the remainder bound reads (``Dynamics.remainder_dims``, in e and in ê):
-    ``view(G)`` selects them from ``G (B, 2n, ·)`` (a strided view when they form one range), ``add(r, v)`` adds
-    row sums ``v`` into ``r (B, 2n)``."""
+def _remainder_kernel(dynamics: Dynamics):
+    """``(function, params)`` of the dynamics' compiled remainder bound, or ``(None, _)`` when it has none."""
+    kern = getattr(dynamics, "remainder_kernel", None)
+    if kern is None:
+        return None, np.zeros(1)
+    fn, params = kern
+    from .kernels import first_class
 
-    def __init__(self, dynamics: Dynamics, n: int) -> None:
-        rd = getattr(dynamics, "remainder_dims", None)
-        rd = list(range(n)) if rd is None else sorted(set(int(i) for i in rd))
-        self.n, self.rows = n, np.array(rd + [n + i for i in rd], dtype=np.intp)
-        self.h = len(self.rows)
-        self.range = (rd[0], rd[0] + len(rd)) if rd == list(range(rd[0], rd[0] + len(rd))) else None
-        self.shape = (2, len(rd)) if self.range else (self.h,)
-
-    def view(self, G: np.ndarray) -> np.ndarray:
-        if self.range:
-            a, b = self.range
-            return G.reshape(G.shape[:-2] + (2, self.n, G.shape[-1]))[..., a:b, :]
-        return G[..., self.rows, :]
-
-    def add(self, r: np.ndarray, v: np.ndarray) -> None:
-        if self.range:
-            a, b = self.range
-            r.reshape(r.shape[:-1] + (2, self.n))[..., a:b] += v
-        else:
-            r[..., self.rows] += v
+    return first_class(fn), _candidate_major(np.atleast_1d(np.asarray(params, dtype=float)), (np.size(params),))
 
 
-def _reach_parts(
-    S: ProbabilisticSet, reference: Reference, mats: XiSteps, dynamics: Dynamics, m: float, n: int,
+def _reach_compiled(
+    S: ProbabilisticSet, reference: Reference, mats: LoopInputs, dynamics: Dynamics, m: float, n: int,
     order: float, limit: float, pos_dims: list[int], linearization: str,
-) -> tuple[ProbabilisticSet, ProbabilisticSet | None]:
-    """The loop of :func:`reach` on the raw parts ``(c, G, Σ)`` of a ``separable`` set (position sets only,
-    ``gaussian`` or ``off`` linearization, linear sensor). Same sets as the generic loop, organised for few,
-    large numpy calls:
+) -> tuple[ProbabilisticSet, ProbabilisticSet]:
+    """The loop of :func:`reach` on the raw parts ``(c, G, Σ)`` (in ζ) of a ``separable`` set, compiled
+    (:func:`safeguard_core.kernels.advance`): position sets only, ``gaussian`` or ``off`` linearization, linear
+    sensor. Same sets as the generic loop up to rounding.
 
-    - the set is carried in ξ = [e; ê], where the interval hulls of e and ê that the remainder bound needs are
-      row sums of ``|G|`` and the diagonal of Σ; Girard reductions still act in ζ = [e; ê − e] (converted for
-      the reduction only), so the sets equal the generic ζ loop up to rounding;
-    - ``Σ' = Φ Σ Φᵀ + E D Eᵀ = [ΦΣ | E D] · [Φ | E]ᵀ`` carries noise and linearization errors in one product;
-    - in Gaussian (or no) linearization the generators never depend on the covariance; the generator count after
-      each step is the same for every candidate (:func:`_generator_schedule`). One or a few candidates run in
-      two passes (all generators, then the covariances), batches in one interleaved pass (see
-      :data:`_TWO_PASS_MAX_BATCH`).
-    Returns ``(positions in ξ (before translation), end set in ζ)``."""
-    N = reference.n_steps
-    batch = reference.batch_shape
-    B = mats.B
-    d = 2 * n
+    - In Gaussian (or no) linearization the generators never depend on the covariance, so the generator count
+      after each step is the same for every candidate (:func:`_generator_schedule`); the kernel runs the steps
+      between Girard reductions in one call and the set type's own ``reduce`` acts in between.
+    - With the dynamics' compiled ``remainder_kernel`` the linearization bounds are computed inside the kernel;
+      without it the kernel runs one step per call and the plugin's numpy ``remainder_bound`` is called once per
+      step for the whole batch, on the hull radii from :func:`safeguard_core.kernels.hull_radii`.
+    Returns ``(positions (before translation), end set in ζ)``."""
+    from . import kernels
+
+    N, batch, B, d = reference.n_steps, reference.batch_shape, mats.B, 2 * n
     c0, G0, S0 = S.parts()
-    g0 = G0.shape[-1]
-    q = mats.bias.shape[-1]
+    g0, q = G0.shape[-1], mats.bias.shape[-1]
     schedule = _generator_schedule(g0, q, N, limit, order, d)
-    cap = max([g0] + [g for g, _ in schedule]) + q
     g_used = max([g0] + [g for g, _ in schedule])
-    p = len(pos_dims)
-    ps = slice(pos_dims[0], pos_dims[0] + p) if pos_dims == list(range(pos_dims[0], pos_dims[0] + p)) \
-        else np.asarray(pos_dims)
-    ps2 = (Ellipsis, ps, ps) if isinstance(ps, slice) else (Ellipsis, ps[:, None], ps)
-    c0 = np.broadcast_to(c0, batch + (d,)).reshape(B, d)
-    G0 = np.broadcast_to(G0, batch + (d, g0)).reshape(B, d, g0)
-    S0 = np.broadcast_to(S0, batch + (d, d)).reshape(B, d, d)
-    c_zero = not np.any(c0)
+    p, ps = len(pos_dims), np.asarray(pos_dims, dtype=np.intp)
+    m2 = m * m
+    # state, carried scaled Σ̃ = m²Σ (the hull's m·√Σ_ii is then √Σ̃_ii and a bound l enters Σ̃ as l²)
+    c = np.array(np.broadcast_to(c0, batch + (d,)).reshape(B, d))
+    c_nonzero = bool(np.any(c))
+    G = np.empty((B, d, g_used + q))
+    G[:, :, :g0] = np.broadcast_to(G0, batch + (d, g0)).reshape(B, d, g0)
+    Sg = np.broadcast_to(S0, batch + (d, d)).reshape(B, d, d) * m2
+    # outputs
+    Gpos, Spos = np.empty((B, N + 1, p, g_used)), np.empty((B, N + 1, p, p))
+    cpos = np.empty((B, N + 1 if c_nonzero else 1, p))
     seg = reference.segment_end
-    k = _Kernel(S, reference, mats, dynamics, m, n, order, schedule, cap, g_used, ps, ps2, linearization)
-    if B <= _TWO_PASS_MAX_BATCH and mats.precomputed:
-        k.two_pass(c0, G0, S0, c_zero)
-    else:
-        k.interleaved(c0, G0, S0, c_zero)
-    # (N+1, B, ·) -> (..., N+1, ·)
-    Gp = np.moveaxis(k.Gpos, 0, 1).reshape(batch + k.Gpos.shape[:1] + k.Gpos.shape[2:])
-    Sp = np.moveaxis(k.Spos, 0, 1).reshape(batch + k.Spos.shape[:1] + k.Spos.shape[2:])
-    cp = np.zeros(batch + (N + 1, p)) if k.cpos is None else np.moveaxis(k.cpos, 0, 1).reshape(batch + (N + 1, p))
     g_end = g0 if seg == 0 else schedule[seg - 1][0]
-    end = S.like(k.c_end.reshape(batch + (d,)), k.G_end.reshape(batch + (d, g_end)), k.S_end.reshape(batch + (d, d)))
-    return S.like(cp, Gp, Sp), end
+    G_end, S_end, c_end = np.empty((B, d, g_end)), np.empty((B, d, d)), np.empty((B, d))
+    rd = getattr(dynamics, "remainder_dims", None)
+    rd = np.array(range(n) if rd is None else sorted(set(int(i) for i in rd)), dtype=np.intp)
+    uses_du = bool(getattr(dynamics, "remainder_uses_du", True))
+    lin = linearization != "off"
+    fn, params = _remainder_kernel(dynamics) if lin else (None, np.zeros(1))
+    x_ref = _candidate_major(reference.x, reference.x.shape).reshape(B, N + 1, n)
+    u_ref = _candidate_major(reference.u, reference.u.shape).reshape(B, N, -1)
+    Qt, Rt = _candidate_major(mats.Q * m2, mats.Q.shape), _candidate_major(mats.R * m2, mats.R.shape)
+    dims = kernels.size_tag(n, mats.K.shape[2], mats.L.shape[3])
+    per_step = lin and fn is None
+    lin_in = np.zeros((B if per_step else 1, 2, n))
+    dx, du = (np.empty((B, 2, n)), np.empty((B, mats.K.shape[2]))) if per_step else (None, None)
 
+    def part(lo: int, hi: int, k0: int, k1: int, last: bool, g: int) -> None:
+        kernels.advance(dims, lo, hi, k0, k1, last, seg, g, mats.A, mats.Bm, mats.K, mats.L, mats.C, mats.bias, Qt,
+                        Rt, rd, lin, uses_du, x_ref, u_ref, fn, params, lin_in, c, c_nonzero, G, Sg, ps, 1.0 / m2,
+                        Gpos, Spos, cpos, G_end, S_end, c_end)
 
-class _Kernel:
-    """State and outputs of one fast-loop run (see :func:`_reach_parts`): the two loop organisations share it."""
+    def run(k0: int, k1: int, last: bool, g: int) -> None:
+        for_each_range(B, part, k0, k1, last, g)
 
-    def __init__(self, S, reference, mats, dynamics, m, n, order, schedule, cap, g_used, ps, ps2, linearization):
-        self.S, self.mats, self.dynamics, self.n, self.order = S, mats, dynamics, n, order
-        self.schedule, self.cap, self.g_used, self.ps, self.ps2 = schedule, cap, g_used, ps, ps2
-        self.lin = linearization != "off"
-        B, N, d = mats.B, reference.n_steps, 2 * n
-        self.B, self.N, self.d, self.q = B, N, d, mats.bias.shape[-1]
-        self.seg = reference.segment_end
-        p = len(range(d)[ps]) if isinstance(ps, slice) else len(ps)
-        self.Gpos = np.empty((N + 1, B, p, g_used))
-        self.Spos = np.empty((N + 1, B, p, p))
-        self.cpos = None
-        g_end = schedule[self.seg - 1][0] if self.seg else None
-        self.c_end, self.S_end = np.zeros((B, d)), np.empty((B, d, d))
-        self.G_end = None if g_end is None else np.empty((B, d, g_end))
-        self.T, self.Tinv = error_coordinates(n)
-        self.hull = _Hull(dynamics, n)
-        self.uses_du = getattr(dynamics, "remainder_uses_du", True)
-        xf = reference.x.reshape((B,) + reference.x.shape[-2:])
-        uf = reference.u.reshape((B,) + reference.u.shape[-2:])
-        self.x_ref = xf[:, :-1, None, :]  # (B, N, 1, n): both bounds in one call
-        self.u_ref = uf[:, :, None, :]
-        # Covariances are carried scaled by m² (Σ̃ = m²Σ): the hull's m·√Σ_ii is then √Σ̃_ii, and a
-        # linearization error l enters D̃ as l² (its variance (l/m)² times m²). Outputs are scaled back.
-        self.m2 = m * m
-        self.D0 = mats.D0 * self.m2
-        self.D0_lin = self.D0[mats.lin_slice]
-
-    # -- shared pieces ------------------------------------------------------------------------------
-    def to_zeta(self, G: np.ndarray) -> np.ndarray:
-        """Generators ``ξ -> ζ`` (copies): rows n: −= rows :n."""
-        Gz = np.array(G)
-        Gz[:, self.n:, :] -= Gz[:, : self.n, :]
-        return Gz
-
-    def reduce(self, G: np.ndarray) -> np.ndarray:
-        """Girard in ζ of the generators ``G (B, d, g)`` in ξ; returns the reduced generators in ξ."""
-        n, B, d = self.n, self.B, self.d
-        Gr = self.S.like(np.zeros((B, d)), self.to_zeta(G), np.zeros((B, d, d))).reduce(self.order / 2).parts()[1]
-        Gr = np.array(Gr)
-        Gr[:, n:, :] += Gr[:, :n, :]
-        return Gr
-
-    def start(self, c0, G0, S0, c_zero):
-        """Start parts in ξ: ``(c or None, G, Σ̃)``; the end set when the segment ends at step 0."""
-        n = self.n
-        Sig0 = np.matmul(np.matmul(self.Tinv, S0 * self.m2), self.Tinv.T)  # Σ̃₀ in ξ
-        c = None if c_zero else c0 @ self.Tinv.T
-        if c is not None:
-            self.cpos = np.empty(self.Gpos.shape[:2] + (self.Gpos.shape[2],))
-        G = np.array(G0)
-        G[:, n:, :] += G0[:, :n, :]
-        if self.seg == 0:
-            self.G_end = np.array(G0)
-            self.S_end[...] = S0
-            self.c_end[...] = c0
-        return c, G, Sig0
-
-    def end_at(self, c, G, Sg) -> None:
-        T = self.T
-        self.G_end[...] = self.to_zeta(G)
-        np.matmul(np.matmul(T, Sg), T.T / self.m2, out=self.S_end)
-        if c is not None:
-            self.c_end[...] = c @ T.T
-
-    @staticmethod
-    def covariance_step(Wk: np.ndarray, Sk: np.ndarray, Dvec: np.ndarray, Y: np.ndarray, out: np.ndarray) -> None:
-        """``Σ̃' = [ΦΣ̃ | E D̃] · [Φ | E]ᵀ = Φ Σ̃ Φᵀ + E D̃ Eᵀ`` into ``out`` (``Y`` is scratch)."""
-        d = Sk.shape[-1]
-        np.matmul(Wk[..., :d], Sk, out=Y[..., :d])
-        np.multiply(Wk[..., d:], Dvec[..., None, :], out=Y[..., d:])
-        np.matmul(Y, Wk.swapaxes(-1, -2), out=out)
-
-    def linearization_variances(self, k, rad, lin_D, du0):
-        """``D̃``'s linearization entries ``m²q + (l^f)², (l^f̄)²`` at step ``k`` from the hull radii ``rad``."""
-        mats, n, B = self.mats, self.n, self.B
-        du = du0 if du0 is not None else np.matmul(mats.abs_K[k], rad[:, n:, None])[:, None, :, 0]
-        lfs = self.dynamics.remainder_bound(self.x_ref[:, k], self.u_ref[:, k], rad.reshape(B, 2, n), du)
-        np.add(self.D0_lin, np.square(lfs).reshape(B, 2 * n), out=lin_D)  # (the plugin's array may be read-only)
-
-    # -- one or a few candidates: two passes --------------------------------------------------------
-    def two_pass(self, c0, G0, S0, c_zero):
-        mats, n, d, N, B, q, cap = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap
-        W = mats.W_all
-        c, G, Sig0 = self.start(c0, G0, S0, c_zero)
-        # pass 1: generators (and centres) of every step, in ξ; unused columns stay zero
-        g = G.shape[-1]
-        Gall = np.zeros((N + 1, B, d, cap))
-        Gall[0, :, :, :g] = G
-        call = None if c is None else np.empty((N + 1, B, d))
-        if call is not None:
-            call[0] = c
-        matmul = np.matmul
-        for k in range(N):
-            nxt = Gall[k + 1]
-            if g:
-                matmul(W[k, :, :, :d], Gall[k, :, :, :g], out=nxt[:, :, :g])
-            if q:
-                nxt[:, n:, g: g + q] = mats.bias[k]
-            g += q
-            if call is not None:
-                call[k + 1] = (W[k, :, :, :d] @ call[k][..., None])[..., 0]
-            if self.schedule[k][1]:
-                Gr = self.reduce(nxt[:, :, :g])
-                nxt[:, :, Gr.shape[-1]: g] = 0.0
-                g = Gr.shape[-1]
-                nxt[:, :, :g] = Gr
-            if k + 1 == self.seg:
-                self.G_end[...] = self.to_zeta(nxt[:, :, :g])
-                if call is not None:
-                    self.c_end[...] = call[k + 1] @ self.T.T
-        self.Gpos[...] = Gall[:, :, self.ps, : self.g_used]
-        if call is not None:
-            self.cpos[...] = call[:, :, self.ps]
-        if self.lin:  # interval-hull radii of the generators (and centre offsets), every step at once
-            radG = np.zeros((N + 1, B, d))
-            if cap:
-                hs = np.abs(self.hull.view(Gall)).reshape(-1, cap) @ np.ones(cap)
-                self.hull.add(radG, hs.reshape((N + 1, B) + self.hull.shape))
-            if call is not None:
-                radG += np.abs(call)
-        # pass 2: covariances (scaled by m²) of every step, with the linearization feedback
-        Sall = np.empty((N + 1, B, d, d))
-        Sall[0] = Sig0
-        diag = np.einsum("...ii->...i", Sall)  # (N+1, B, d) view
-        Y = np.empty((B, d, mats.width))
-        Dvec = np.empty((B, mats.width - d))
-        Dvec[...] = self.D0
-        lin_D = Dvec[:, mats.lin_slice]
-        rad = np.empty((B, d))
-        du0 = None if self.uses_du else np.zeros((B, 1, mats.abs_K.shape[-2]))
-        for k in range(N):
-            Wk = W[k]
-            if self.lin:
-                np.maximum(diag[k], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii = ... + √Σ̃_ii
-                np.sqrt(rad, out=rad)
-                rad += radG[k]
-                self.linearization_variances(k, rad, lin_D, du0)
-            self.covariance_step(Wk, Sall[k], Dvec, Y, Sall[k + 1])
-        np.multiply(Sall[self.ps2], 1.0 / self.m2, out=self.Spos)
-        if self.seg:
-            np.matmul(np.matmul(self.T, Sall[self.seg]), self.T.T / self.m2, out=self.S_end)
-
-    # -- batches: one interleaved pass --------------------------------------------------------------
-    def interleaved(self, c0, G0, S0, c_zero):
-        mats, n, d, N, B, q, cap = self.mats, self.n, self.d, self.N, self.B, self.q, self.cap
-        hull, ps, g_used = self.hull, self.ps, self.g_used
-        W_at = mats.stepper()
-        c, G, Sig0 = self.start(c0, G0, S0, c_zero)
-        g = G.shape[-1]
-        # Invariant: in both buffers the e rows of every column at or beyond the current count are zero, so a
-        # step writes only the ê rows of its bias columns (kept through reductions below).
-        Gb = [np.zeros((B, d, cap)), np.zeros((B, d, cap))]
-        Gb[0][:, :, :g] = G
-        cur = 0
-        absbuf = np.empty(B * hull.h * cap)
-        hsum = np.empty(B * hull.h)
-        hsum_v = hsum.reshape((B,) + hull.shape)
-        ones = np.ones(cap)
-        Sig = [Sig0, np.empty((B, d, d))]
-        Y = np.empty((B, d, mats.width))
-        Dvec = np.empty((B, mats.width - d))
-        Dvec[...] = self.D0
-        lin_D = Dvec[:, mats.lin_slice]
-        diag = np.einsum("...ii->...i", Sig[0]), np.einsum("...ii->...i", Sig[1])
-        rad = np.empty((B, d))
-        du0 = None if self.uses_du else np.zeros((B, 1, mats.abs_K.shape[-2]))
-        inv_m2 = 1.0 / self.m2
-
-        def record(k: int, G: np.ndarray, g: int, Sg: np.ndarray) -> None:
-            self.Gpos[k, :, :, :g] = G[:, ps, :g]
-            if g < g_used:
-                self.Gpos[k, :, :, g:] = 0.0
-            np.multiply(Sg[self.ps2], inv_m2, out=self.Spos[k])
-            if c is not None:
-                self.cpos[k] = c[:, ps]
-
-        record(0, Gb[0], g, Sig[0])
-        matmul = np.matmul
-        for k in range(N):
-            Wk = W_at(k)
-            Phi = Wk[..., :d]
-            Gk = Gb[cur][:, :, :g]
-            Sk, out = Sig[k & 1], Sig[(k + 1) & 1]
-            if self.lin:
-                np.maximum(diag[k & 1], 0.0, out=rad)  # |c| + Σ_j |G_ij| + m √Σ_ii = ... + √Σ̃_ii
-                np.sqrt(rad, out=rad)
-                if g:  # row sums of |G| as one matrix-vector product over all (candidate, row) pairs
-                    sub = absbuf[: B * hull.h * g].reshape((B,) + hull.shape + (g,))
-                    np.abs(hull.view(Gk), out=sub)
-                    matmul(sub.reshape(-1, g), ones[:g], out=hsum)
-                    hull.add(rad, hsum_v)
-                if c is not None:
-                    rad += np.abs(c)
-                self.linearization_variances(k, rad, lin_D, du0)
-            self.covariance_step(Wk, Sk, Dvec, Y, out)
-            nxt = Gb[1 - cur]
-            if g:
-                matmul(Phi, Gk, out=nxt[:, :, :g])
-            if q:
-                nxt[:, n:, g: g + q] = mats.bias[k]
-            g += q
-            cur = 1 - cur
-            if c is not None:
-                c = (Phi @ c[..., None])[..., 0]
-            if self.schedule[k][1]:
-                Gr = self.reduce(Gb[cur][:, :, :g])
-                g_old, g = g, Gr.shape[-1]
-                Gb[cur][:, :, :g] = Gr
-                Gb[cur][:, :n, g:g_old] = 0.0
-                Gb[1 - cur][:, :n, g:g_old] = 0.0
-            record(k + 1, Gb[cur], g, out)
-            if k + 1 == self.seg:
-                self.end_at(c, Gb[cur][:, :, :g], out)
+    # chunks between reductions: a reduction after step k makes state k+1 the start of the next chunk
+    cuts = [k + 1 for k, (_, red) in enumerate(schedule) if red]
+    g = g0
+    for k0, k1 in zip([0] + cuts, cuts + [N]):
+        last = k1 == N and (not cuts or cuts[-1] != N or k0 == N)
+        if per_step:
+            for k in range(k0, k1):
+                kernels.hull_radii(dims, k, rd, c, c_nonzero, G, g, Sg, mats.K, uses_du, dx, du)
+                lin_in[...] = dynamics.remainder_bound(x_ref[:, k, None, :], u_ref[:, k, None, :], dx, du[:, None, :])
+                run(k, k + 1, last and k + 1 == k1, g)
+                g += q
+            if k0 == k1 and last:
+                run(k0, k1, True, g)
+        else:
+            run(k0, k1, last, g)
+            g += q * (k1 - k0)
+        if k1 in cuts:
+            Gr = S.like(np.zeros((B, d)), G[:, :, :g], np.zeros((B, d, d))).reduce(order / 2).parts()[1]
+            g = Gr.shape[-1]
+            G[:, :, :g] = Gr
+    cp = cpos.reshape(batch + (N + 1, p)) if c_nonzero else np.zeros(batch + (N + 1, p))
+    pos = S.like(cp, Gpos.reshape(batch + Gpos.shape[1:]), Spos.reshape(batch + Spos.shape[1:]))
+    end = S.like(c_end.reshape(batch + (d,)), G_end.reshape(batch + (d, g_end)), S_end.reshape(batch + (d, d)))
+    return pos, end
 
 
 def reach(
@@ -860,8 +531,8 @@ def reach(
     general = linearization != "off" and type(sensor).remainder_bound is not Sensor.remainder_bound
     if (getattr(S, "separable", False) and tuple(keep) == ("position",) and not general
             and linearization in ("gaussian", "off")):
-        mats = XiSteps(reference, dynamics, sensor, estimator, controller, start.P)
-        pos, end = _reach_parts(S, reference, mats, dynamics, m, n, order, limit, pos_dims, linearization)
+        mats = LoopInputs(reference, dynamics, sensor, estimator, controller, start.P)
+        pos, end = _reach_compiled(S, reference, mats, dynamics, m, n, order, limit, pos_dims, linearization)
         seg = reference.segment_end
         return ReachResult(pos.translate(reference.x[..., pos_dims]), None, None, mats.P,
                            ReachStart(end, mats.P[..., seg, :, :]))

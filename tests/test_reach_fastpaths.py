@@ -4,7 +4,7 @@
 from ``hull_radii`` and records per-step projections with ``project_into``/``like`` when a set offers them; the
 generic path uses only the ``ProbabilisticSet`` interface. A set type that hides those optional methods
 forces the generic path, and both must give the same sets. The closed-form EKF gains, the small-box
-remainder bound and the Chebyshev evaluation of the LQR table are checked against their generic forms.
+remainder bound and the compiled evaluation of the LQR table are checked against their generic forms.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from safeguard_core.reach import initial_start, reach
 from safeguard_core.references import make_references
 from safeguard_core.testing.soundness import linear_stack, stacks_parts
 from safeguard_core.testing.systems import random_closed_loop
-from safeguard_reference.lqr import _chebval_rows
+from safeguard_reference.lqr import _compiled_table_gains
 from safeguard_reference.sets import ProbZonotope, ProbZonotopeType
 
 M = 3.0
@@ -102,8 +102,7 @@ def test_rover_fast_loop_equals_generic(rover, linearization, batch):
 
 @pytest.mark.parametrize("batch", [None, 100])
 def test_rover_chained_segments_with_reductions_equal_generic(rover, batch):
-    """Small order: Girard reductions happen inside the segments; the chain carries the generic end sets.
-    One candidate takes the two-pass loop; 100 candidates the interleaved one with per-step assembly."""
+    """Small order: Girard reductions happen inside the segments; the chain carries the generic end sets."""
     dyn = rover.dynamics
     rng = np.random.default_rng(7)
     start = initial_start(rover.set_type, rover.estimator.P0, M, dyn.n_x)
@@ -130,17 +129,18 @@ def _first(end):
                       np.array(end.P[0]))
 
 
-def test_two_pass_and_interleaved_loops_agree(rover, monkeypatch):
-    """The two organisations of the fast loop give the same sets on the same batch."""
-    import safeguard_core.reach as reach_mod
-
+@pytest.mark.parametrize("batch", [1, 6, 37])
+def test_compiled_remainder_and_per_step_numpy_remainder_agree(rover, monkeypatch, batch):
+    """The rover's compiled ``remainder_kernel`` (bounds inside the loop kernel) and its numpy ``remainder_bound``
+    (one kernel call per step, the bound between calls) give the same sets, with in-segment reductions."""
     dyn = rover.dynamics
     rng = np.random.default_rng(12)
-    params = rng.uniform(dyn.param_low, dyn.param_high, size=(6, dyn.n_params))
-    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (6, 4)), params)
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
+    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (batch, 4)), params)
     a = reach(ref, *parts(rover), M, P0=rover.estimator.P0, order=2.5)
-    monkeypatch.setattr(reach_mod, "_TWO_PASS_MAX_BATCH", 0)
+    monkeypatch.setattr(type(dyn), "remainder_kernel", None)
     b = reach(ref, *parts(rover), M, P0=rover.estimator.P0, order=2.5)
+    assert b.position.generators.shape == a.position.generators.shape
     for x, y in ((a.position, b.position), (a.end.joint, b.end.joint)):
         for name in ("center", "generators", "covariance"):
             np.testing.assert_allclose(getattr(x, name), getattr(y, name), rtol=1e-12, atol=1e-15)
@@ -157,7 +157,7 @@ def test_nonzero_centre_start_equals_generic(rover):
     from safeguard_core.reach import ReachStart
 
     st = ReachStart(joint, start.P)
-    for batch in (3, 40):  # two-pass and interleaved loops
+    for batch in (3, 40):
         params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
         ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.0, 0.0, 0.2]), (batch, 4)), params)
         for lin in ("gaussian", "off"):
@@ -167,8 +167,7 @@ def test_nonzero_centre_start_equals_generic(rover):
 @pytest.mark.parametrize("seed, correlated, unbiased", [(0, False, False), (1, False, True), (2, True, False),
                                                         (3, True, True)])
 def test_linear_system_fast_loop_equals_generic(seed, correlated, unbiased):
-    """Also with non-diagonal Q and R (the fast loop then maps the noises through their eigenvectors), and with
-    an unbiased sensor (no generators at all)."""
+    """Also with non-diagonal Q and R, and with an unbiased sensor (no generators at all)."""
     params = random_closed_loop(np.random.default_rng(seed), nonlinearity=0.05 if correlated else 0.0)
     if unbiased:
         params["bias_bound"] = np.zeros_like(params["bias_bound"])
@@ -185,7 +184,7 @@ def test_linear_system_fast_loop_equals_generic(seed, correlated, unbiased):
     refs = make_references(dyn, rng.normal(size=(12, dyn.n_x)), rng.uniform(-0.5, 0.5, size=(12, dyn.n_u)))
     set_type = stack["set_type"]
     P0 = stack["estimator"].P0
-    for ref in (refs[:2], refs[0], refs):  # two-pass (a few, one) and interleaved (12 candidates)
+    for ref in (refs[:2], refs[0], refs):
         for lin in ("gaussian", "off"):
             a = reach(ref, *stacks_parts(stack), M, P0=P0, linearization=lin, order=3)
             st = list(stacks_parts(stack))
@@ -235,11 +234,35 @@ def test_dubins_small_box_remainder_equals_vector_path(rover):
     assert dyn.remainder_bound(np.zeros(4), np.zeros((2, 2)), np.ones(4), np.zeros(2)).shape == (2, 4)
 
 
-def test_lqr_chebyshev_rows_equal_chebval(rover):
-    for piece in rover.controller.table["pieces"]:
-        for t in (np.linspace(-1.0, 1.0, 7), np.linspace(-1.0, 1.0, 1001)):
-            np.testing.assert_allclose(_chebval_rows(t, piece["coef"]),
-                                       np.polynomial.chebyshev.chebval(t, piece["coef"]).T, rtol=0, atol=1e-13)
+def test_lqr_compiled_table_gains_equal_chebval_and_flag_the_rest(rover):
+    """The compiled table evaluation equals numpy's ``chebval`` of the verified tables, rotated by θ, and flags for
+    the DARE exactly the points the tables do not cover (slow but not at rest, beyond the tables)."""
+    table = rover.controller.table
+    (neg, pos), (s_neg, s_pos) = table["pieces"], table["stop_speeds"]
+    vmax = table["vmax"]
+    rng = np.random.default_rng(3)
+    v = np.concatenate([rng.uniform(-vmax, vmax, 500), [0.0, 1e-12, -1e-12, 1e-10, -1e-10, s_pos, -s_neg,
+                        s_pos * 1.01, -s_neg * 1.01, s_pos * 0.5, vmax, -vmax, vmax * 1.5, -vmax * 1.5]])
+    th = rng.uniform(-4, 4, v.size)
+    K = np.empty((v.size, 2, 4))
+    todo = np.empty(v.size, dtype=bool)
+    _compiled_table_gains()(th, v, neg["coef"], pos["coef"], neg["lo"], pos["hi"], True, True, s_neg, s_pos,
+                            np.ascontiguousarray(table["stopped"]), K, todo)
+    stopped = np.where(v < 0, -v <= s_neg, v <= s_pos)
+    expected_todo = (stopped & (np.abs(v) > 1e-10)) | (np.abs(v) > vmax)
+    assert np.array_equal(todo, expected_todo)
+    Kb = np.empty((v.size, 8))
+    for piece, sel in ((pos, (v > 0) & ~todo & ~stopped), (neg, (v < 0) & ~todo & ~stopped)):
+        t = (2.0 * v[sel] - (piece["hi"] + piece["lo"])) / (piece["hi"] - piece["lo"])
+        Kb[sel] = np.polynomial.chebyshev.chebval(t, piece["coef"]).T
+    rest = stopped & ~todo
+    Kb[rest] = table["stopped"].reshape(-1)
+    Kb = Kb.reshape(-1, 2, 4)
+    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+    expected = Kb.copy()
+    expected[..., 0] = Kb[..., 0] * c - Kb[..., 1] * s
+    expected[..., 1] = Kb[..., 0] * s + Kb[..., 1] * c
+    np.testing.assert_allclose(K[~todo], expected[~todo], rtol=0, atol=1e-13)
 
 
 def test_lqr_stop_speed_equals_the_per_point_controllability_test(rover):
@@ -260,13 +283,17 @@ def test_lqr_stop_speed_equals_the_per_point_controllability_test(rover):
 @settings(max_examples=25)
 @given(seed=st.integers(0, 2**31 - 1), batch=st.sampled_from([None, 1, 3, 9, 14]),
        order=st.sampled_from([2.0, 2.5, 4.0, 16.0]), lin=st.sampled_from(["gaussian", "off"]),
-       nonlinearity=st.sampled_from([0.0, 0.1]), correlated=st.booleans(), centred=st.booleans())
-def test_fast_loop_equals_generic_on_random_systems(seed, batch, order, lin, nonlinearity, correlated, centred):
-    """Property: on random closed loops, batch sizes on both sides of the two-pass/interleaved switch, reduction
+       nonlinearity=st.sampled_from([0.0, 0.1]), correlated=st.booleans(), centred=st.booleans(),
+       compiled=st.booleans())
+def test_fast_loop_equals_generic_on_random_systems(seed, batch, order, lin, nonlinearity, correlated, centred,
+                                                    compiled):
+    """Property: on random closed loops, single candidates and batches, reduction
     orders with and without in-segment reductions, both linearization modes, (non-)diagonal noise and
-    (non-)zero start centres, the fast loop's position sets and end set equal the generic loop's."""
+    (non-)zero start centres, and the remainder bound inside the loop kernel or between its steps, the fast
+    loop's position sets and end set equal the generic loop's."""
     rng = np.random.default_rng(seed)
     params = random_closed_loop(rng, nonlinearity=nonlinearity)
+    params["compiled_remainder"] = compiled
     n = params["A"].shape[0]
     if correlated:
         F = rng.normal(size=(n, n))

@@ -5,6 +5,7 @@ nonlinear; ``remainder_bound`` bounds their second-order Lagrange remainder over
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -28,6 +29,35 @@ def _max_abs_cos_sin(th: np.ndarray, dth: np.ndarray) -> np.ndarray:
     dist = np.stack([rho, np.pi / 2 - rho], axis=-1) - dth[..., None]
     np.maximum(dist, 0.0, out=dist)
     return np.cos(dist, out=dist)
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_remainder():
+    """The compiled form of :meth:`Dubins.remainder_bound` for reach's loop kernel (compiled on first use, cached on
+    disk): same formulas and operation order, one candidate's two boxes per call; ``params = [dt]``."""
+    from numba import njit
+
+    from safeguard_core.kernels import REMAINDER_SIGNATURE
+
+    @njit(REMAINDER_SIGNATURE, cache=True)
+    def dubins_remainder(x, u, dx, du, params, out):  # noqa: ARG001 (u, du: θ and v are affine in the input)
+        dt = params[0]
+        half = 0.5 * dt
+        th, v = x[2], x[3]
+        rho = abs(th - np.pi * np.rint(th / np.pi))
+        for r in range(2):
+            dth, dv = abs(dx[r, 2]), abs(dx[r, 3])
+            cmax = math.cos(max(rho - dth, 0.0))
+            smax = math.cos(max(np.pi / 2 - rho - dth, 0.0))
+            vbar = abs(v) + dv
+            a = (half * vbar) * (dth * dth)
+            b = (dt * dth) * dv
+            out[r, 0] = a * cmax + b * smax
+            out[r, 1] = a * smax + b * cmax
+            out[r, 2] = 0.0
+            out[r, 3] = 0.0
+
+    return dubins_remainder
 
 
 def _broadcast_shape(*shapes: tuple[int, ...]) -> tuple[int, ...]:
@@ -72,6 +102,11 @@ class Dubins(Dynamics):
     angle_dims = (2,)
     remainder_dims = (2, 3)  # the bound uses only the heading and speed intervals ...
     remainder_uses_du = False  # ... and no input interval (θ and v are affine in the input)
+
+    @property
+    def remainder_kernel(self):
+        """``(compiled remainder bound, [dt])`` for reach's compiled loop (see ``Dynamics.remainder_kernel``)."""
+        return _compiled_remainder(), np.array([self.dt])
 
     def __init__(
         self,

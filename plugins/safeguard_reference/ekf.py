@@ -6,11 +6,13 @@ one-robot, one-step-per-call wrapper a real robot runs.
 
 Per step: ``x̄ = f(x̂, u)``, ``P̄ = A P Aᵀ + Q`` (``A`` at ``(x̂, u)``), ``S = C P̄ Cᵀ + R̂`` (``C``, ``R̂`` at ``x̄``),
 ``L = P̄ Cᵀ S⁻¹``, ``x̂ ← x̄ + L·(z ⊖ h(x̄))``, ``P ← P̄ − L C P̄``. For the rover stack (``dubins`` + ``pose``) a
-closed-form kernel on the 10 unique entries of ``P`` replaces the generic batched matrix products (same
-arithmetic, about 5x faster); any other dynamics/sensor pair takes the generic path.
+closed-form compiled kernel on the 10 unique entries of ``P`` replaces the generic batched matrix products (same
+arithmetic as one loop over candidates and steps); any other dynamics/sensor pair takes the generic path.
 """
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any
 
 import numpy as np
@@ -241,140 +243,89 @@ class EKF(Estimator):
     def _gains_rover(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-form :meth:`gains` for ``dubins`` + ``pose`` (same formulas as :meth:`gains_generic`:
         ``P̄ = A P Aᵀ + Q``, ``L = P̄Cᵀ S⁻¹``, ``P = P̄ − L C P̄`` with ``C = [I₃ 0]``), on the 10 unique entries of
-        ``P``. One candidate runs on Python floats (a numpy call per scalar operation would cost more than the
-        arithmetic); a batch runs :meth:`_gains_rover_rows`."""
+        ``P``, compiled (:func:`_compiled_rover_gains`). Outputs are candidate-major ``(..., N, ·, ·)`` memory."""
         xr = reference.x
         batch, N = reference.batch_shape, reference.n_steps
+        B = math.prod(batch)
         dt, Q, m, sen = self.dynamics.dt, self.Q, self.m, self.sensor
         th, v = xr[..., :-1, 2], xr[..., :-1, 3]  # (..., N)
         cs, sn = np.cos(th), np.sin(th)
         # A = I + E: E[0, 2], E[0, 3], E[1, 2], E[1, 3] (same rounding as Dubins.jacobians).
-        coef = np.stack([-dt * v * sn, dt * cs, dt * v * cs, dt * sn], axis=0)  # (4, ..., N)
+        coef = np.stack([-dt * v * sn, dt * cs, dt * v * cs, dt * sn], axis=-1).reshape(B, N, 4)
         sd = (sen.bias_bound(xr[..., 1:, :]) + m * sen._sd) / m  # R̂ at x̃_{k+1}: (..., N, 3)
-        rr = np.moveaxis(sd * sd, -1, 0)  # (3, ..., N)
-        P0b = np.broadcast_to(P0, batch + (4, 4))
-        iu = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
-        if batch:
-            return self._gains_rover_rows(coef, rr, P0b, N, batch)
-        coef_t = coef.T.tolist()  # N rows of 4 floats
-        rr_t = rr.T.tolist()
-        p = [float(P0b[i, j]) for i, j in iu]
-        q = [float(Q[i, j]) for i, j in iu]
-        Lout, Pout = [], []
-        for k in range(N):
-            a02, a03, a12, a13 = coef_t[k]
-            r0, r1, r2 = rr_t[k]
-            p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = p
-            # rows 0, 1 of A P (rows 2, 3 are those of P)
-            g00 = p00 + a02 * p02 + a03 * p03
-            g01 = p01 + a02 * p12 + a03 * p13
-            g02 = p02 + a02 * p22 + a03 * p23
-            g03 = p03 + a02 * p23 + a03 * p33
-            g11 = p11 + a12 * p12 + a13 * p13
-            g12 = p12 + a12 * p22 + a13 * p23
-            g13 = p13 + a12 * p23 + a13 * p33
-            # P̄ = (A P) Aᵀ + Q (upper triangle)
-            b00 = g00 + a02 * g02 + a03 * g03 + q[0]
-            b01 = g01 + a12 * g02 + a13 * g03 + q[1]
-            b11 = g11 + a12 * g12 + a13 * g13 + q[4]
-            b02, b03 = g02 + q[2], g03 + q[3]
-            b12, b13 = g12 + q[5], g13 + q[6]
-            b22, b23, b33 = p22 + q[7], p23 + q[8], p33 + q[9]
-            s00, s11, s22 = b00 + r0, b11 + r1, b22 + r2
-            i00, i01, i02, i11, i12, i22 = sym3_inverse(s00, b01, b02, s11, b12, s22)
-            # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄)
-            l00 = b00 * i00 + b01 * i01 + b02 * i02
-            l01 = b00 * i01 + b01 * i11 + b02 * i12
-            l02 = b00 * i02 + b01 * i12 + b02 * i22
-            l10 = b01 * i00 + b11 * i01 + b12 * i02
-            l11 = b01 * i01 + b11 * i11 + b12 * i12
-            l12 = b01 * i02 + b11 * i12 + b12 * i22
-            l20 = b02 * i00 + b12 * i01 + b22 * i02
-            l21 = b02 * i01 + b12 * i11 + b22 * i12
-            l22 = b02 * i02 + b12 * i12 + b22 * i22
-            l30 = b03 * i00 + b13 * i01 + b23 * i02
-            l31 = b03 * i01 + b13 * i11 + b23 * i12
-            l32 = b03 * i02 + b13 * i12 + b23 * i22
-            # P = P̄ − L C P̄. With S = P̄₃ + R̂ its rows 0..2 are (I − P̄₃S⁻¹)[P̄₃, c] = R̂S⁻¹[P̄₃, c]
-            # = [L₃ R̂, R̂ L₃ᵀ... ] i.e. P_ij = l_ij r_j (i, j < 3) and P_i3 = r_i l_3i: no cancellation.
-            p = [
-                l00 * r0, l01 * r1, l02 * r2, r0 * l30,
-                l11 * r1, l12 * r2, r1 * l31,
-                l22 * r2, r2 * l32,
-                b33 - (l30 * b03 + l31 * b13 + l32 * b23),
-            ]
-            Lout.append((l00, l01, l02, l10, l11, l12, l20, l21, l22, l30, l31, l32))
-            Pout.append(p)
-        L = np.array(Lout).reshape(N, 4, 3)
-        Pu = np.array(Pout)  # (N, 10)
-        Ps = np.empty((N + 1, 4, 4))
-        Ps[0] = P0b
-        for idx, (i, j) in enumerate(iu):
-            Ps[1:, i, j] = Pu[:, idx]
-            Ps[1:, j, i] = Pu[:, idx]
-        return L, Ps
+        rr = np.ascontiguousarray(np.broadcast_to(sd * sd, batch + (N, 3)), dtype=float).reshape(B, N, 3)
+        P0b = np.ascontiguousarray(np.broadcast_to(P0, batch + (4, 4)), dtype=float).reshape(B, 4, 4)
+        L = np.empty((B, N, 4, 3))
+        Ps = np.empty((B, N + 1, 4, 4))
+        _compiled_rover_gains()(coef, rr, P0b, np.ascontiguousarray(Q), L, Ps)
+        return L.reshape(batch + (N, 4, 3)), Ps.reshape(batch + (N + 1, 4, 4))
 
-    def _gains_rover_rows(self, coef: np.ndarray, rr: np.ndarray, P0b: np.ndarray, N: int,
-                          batch: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_gains_rover` for a batch, on ``P`` stored as ``(4, 4, B)`` so that one numpy call updates a
-        whole row or column (``A = I + E`` touches rows/columns 0 and 1 only): about 60 calls per step instead
-        of 150 scalar-array ones. Same formulas, including the cancellation-free ``P`` update."""
-        B = int(np.prod(batch, dtype=np.int64))
-        Q = self.Q
-        a = np.ascontiguousarray(np.moveaxis(coef.reshape(4, B, N), -1, 0))  # (N, 4, B)
-        r = np.ascontiguousarray(np.moveaxis(rr.reshape(3, B, N), -1, 0))  # (N, 3, B)
-        Ps = np.empty((N + 1, 4, 4, B))
-        Ls = np.empty((N, 4, 3, B))
-        Ps[0] = np.moveaxis(P0b.reshape(B, 4, 4), 0, -1)
-        G = np.empty((4, 4, B))
-        Pb = np.empty((4, 4, B))
-        Si = np.empty((3, 3, B))
-        t = np.empty((4, 3, B))
-        Qc = Q[:, :, None]
-        for k in range(N):
-            P = Ps[k]
-            a02, a03, a12, a13 = a[k]
-            # G = A P: rows 0, 1 change (rows 2, 3 are those of P)
-            np.multiply(P[2], a02, out=G[0])
-            G[0] += P[0]
-            G[0] += P[3] * a03
-            np.multiply(P[2], a12, out=G[1])
-            G[1] += P[1]
-            G[1] += P[3] * a13
-            G[2:] = P[2:]
-            # P̄ = G Aᵀ + Q: columns 0, 1 change
-            np.multiply(G[:, 2], a02, out=Pb[:, 0])
-            Pb[:, 0] += G[:, 0]
-            Pb[:, 0] += G[:, 3] * a03
-            np.multiply(G[:, 2], a12, out=Pb[:, 1])
-            Pb[:, 1] += G[:, 1]
-            Pb[:, 1] += G[:, 3] * a13
-            Pb[:, 2:] = G[:, 2:]
-            Pb += Qc
-            r0, r1, r2 = r[k]
-            i00, i01, i02, i11, i12, i22 = sym3_inverse(Pb[0, 0] + r0, Pb[0, 1], Pb[0, 2], Pb[1, 1] + r1,
-                                                        Pb[1, 2], Pb[2, 2] + r2)  # S⁻¹ (upper triangle)
-            Si[0, 0], Si[0, 1], Si[0, 2] = i00, i01, i02
-            Si[1, 0], Si[1, 1], Si[1, 2] = i01, i11, i12
-            Si[2, 0], Si[2, 1], Si[2, 2] = i02, i12, i22
-            # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄; P̄ is symmetric, so its rows 0..2 are read, contiguous)
-            L = Ls[k]
-            np.multiply(Pb[0, :, None], Si[0][None], out=L)  # L_ij = Σ_k P̄_ki S⁻¹_kj
-            np.multiply(Pb[1, :, None], Si[1][None], out=t)
-            L += t
-            np.multiply(Pb[2, :, None], Si[2][None], out=t)
-            L += t
-            # P = P̄ − L C P̄ without cancellation: P_ij = l_ij r_j (i, j < 3), P_i3 = r_i l_3i, P_33 = p̄33 − Σ l_3k p̄_k3
-            Pn = Ps[k + 1]
-            np.multiply(L[:3], r[k][None], out=Pn[:3, :3])
-            np.multiply(L[3], r[k], out=Pn[:3, 3])
-            Pn[3, :3] = Pn[:3, 3]
-            Pn[3, 3] = Pb[3, 3] - (L[3, 0] * Pb[0, 3] + L[3, 1] * Pb[1, 3] + L[3, 2] * Pb[2, 3])
-            Pn[1, 0], Pn[2, 0], Pn[2, 1] = Pn[0, 1], Pn[0, 2], Pn[1, 2]  # mirror the upper triangle
-        # time-major memory behind batch-first views (reach reads one step of every candidate at a time)
-        Lt = np.ascontiguousarray(np.moveaxis(Ls, -1, 1)).reshape((N,) + batch + (4, 3))
-        Pt = np.ascontiguousarray(np.moveaxis(Ps, -1, 1)).reshape((N + 1,) + batch + (4, 4))
-        return np.moveaxis(Lt, 0, -3), np.moveaxis(Pt, 0, -3)
+
+@functools.lru_cache(maxsize=1)
+def _compiled_rover_gains():
+    """The rover EKF recursion as one compiled loop over candidates and steps (compiled on first use, cached on
+    disk): ``f(coef (B, N, 4), rr (B, N, 3), P0 (B, 4, 4), Q (4, 4), L (B, N, 4, 3), P (B, N+1, 4, 4))`` with
+    ``coef = [A02, A03, A12, A13]`` (``A = I + E``) and ``rr`` the diagonal of ``R̂`` at each step."""
+    from numba import njit
+
+    inv3 = njit(inline="always")(sym3_inverse)
+
+    @njit(cache=True)
+    def rover_gains(coef, rr, P0, Q, Lout, Pout):
+        B, N = coef.shape[0], coef.shape[1]
+        q00, q01, q02, q03 = Q[0, 0], Q[0, 1], Q[0, 2], Q[0, 3]
+        q11, q12, q13, q22, q23, q33 = Q[1, 1], Q[1, 2], Q[1, 3], Q[2, 2], Q[2, 3], Q[3, 3]
+        for b in range(B):
+            P = P0[b]
+            p00, p01, p02, p03, p11 = P[0, 0], P[0, 1], P[0, 2], P[0, 3], P[1, 1]
+            p12, p13, p22, p23, p33 = P[1, 2], P[1, 3], P[2, 2], P[2, 3], P[3, 3]
+            Pout[b, 0] = P
+            for k in range(N):
+                a02, a03, a12, a13 = coef[b, k, 0], coef[b, k, 1], coef[b, k, 2], coef[b, k, 3]
+                r0, r1, r2 = rr[b, k, 0], rr[b, k, 1], rr[b, k, 2]
+                # rows 0, 1 of A P (rows 2, 3 are those of P)
+                g00 = p00 + a02 * p02 + a03 * p03
+                g01 = p01 + a02 * p12 + a03 * p13
+                g02 = p02 + a02 * p22 + a03 * p23
+                g03 = p03 + a02 * p23 + a03 * p33
+                g11 = p11 + a12 * p12 + a13 * p13
+                g12 = p12 + a12 * p22 + a13 * p23
+                g13 = p13 + a12 * p23 + a13 * p33
+                # P̄ = (A P) Aᵀ + Q (upper triangle)
+                b00 = g00 + a02 * g02 + a03 * g03 + q00
+                b01 = g01 + a12 * g02 + a13 * g03 + q01
+                b11 = g11 + a12 * g12 + a13 * g13 + q11
+                b02, b03 = g02 + q02, g03 + q03
+                b12, b13 = g12 + q12, g13 + q13
+                b22, b23, b33 = p22 + q22, p23 + q23, p33 + q33
+                i00, i01, i02, i11, i12, i22 = inv3(b00 + r0, b01, b02, b11 + r1, b12, b22 + r2)  # S⁻¹
+                # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄)
+                Lk = Lout[b, k]
+                Lk[0, 0] = l00 = b00 * i00 + b01 * i01 + b02 * i02
+                Lk[0, 1] = l01 = b00 * i01 + b01 * i11 + b02 * i12
+                Lk[0, 2] = l02 = b00 * i02 + b01 * i12 + b02 * i22
+                Lk[1, 0] = b01 * i00 + b11 * i01 + b12 * i02
+                Lk[1, 1] = l11 = b01 * i01 + b11 * i11 + b12 * i12
+                Lk[1, 2] = l12 = b01 * i02 + b11 * i12 + b12 * i22
+                Lk[2, 0] = b02 * i00 + b12 * i01 + b22 * i02
+                Lk[2, 1] = b02 * i01 + b12 * i11 + b22 * i12
+                Lk[2, 2] = l22 = b02 * i02 + b12 * i12 + b22 * i22
+                Lk[3, 0] = l30 = b03 * i00 + b13 * i01 + b23 * i02
+                Lk[3, 1] = l31 = b03 * i01 + b13 * i11 + b23 * i12
+                Lk[3, 2] = l32 = b03 * i02 + b13 * i12 + b23 * i22
+                # P = P̄ − L C P̄. With S = P̄₃ + R̂ its rows 0..2 are (I − P̄₃S⁻¹)[P̄₃, c] = R̂S⁻¹[P̄₃, c], i.e.
+                # P_ij = l_ij r_j (i, j < 3) and P_i3 = r_i l_3i: no cancellation.
+                p00, p01, p02, p03 = l00 * r0, l01 * r1, l02 * r2, r0 * l30
+                p11, p12, p13 = l11 * r1, l12 * r2, r1 * l31
+                p22, p23 = l22 * r2, r2 * l32
+                p33 = b33 - (l30 * b03 + l31 * b13 + l32 * b23)
+                Pk = Pout[b, k + 1]
+                Pk[0, 0], Pk[0, 1], Pk[0, 2], Pk[0, 3] = p00, p01, p02, p03
+                Pk[1, 0], Pk[1, 1], Pk[1, 2], Pk[1, 3] = p01, p11, p12, p13
+                Pk[2, 0], Pk[2, 1], Pk[2, 2], Pk[2, 3] = p02, p12, p22, p23
+                Pk[3, 0], Pk[3, 1], Pk[3, 2], Pk[3, 3] = p03, p13, p23, p33
+
+    return rover_gains
 
 
 class RuntimeEKF:

@@ -16,6 +16,7 @@
 """
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -45,26 +46,6 @@ def _controllability_svd(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.n
     U, s, _ = np.linalg.svd(np.concatenate(blocks, axis=1))
     s = np.concatenate([s, np.zeros(A.shape[0] - s.size)]) if s.size < A.shape[0] else s[: A.shape[0]]
     return U, s
-
-
-def _chebval_rows(t: np.ndarray, coef: np.ndarray) -> np.ndarray:
-    """``Σ_j coef[j] T_j(t)`` for points ``t (p,)`` in ``[−1, 1]`` and coefficient rows ``coef (n, k)`` -> ``(p, k)``:
-    one matrix product with the matrix of ``T_j(t)`` (agrees with Clenshaw's ``chebval`` to ~1e-15 on the tables;
-    a few numpy calls instead of ``2n`` for small batches, and one GEMM instead of ``n`` passes over ``(k, p)``)."""
-    n = coef.shape[0]
-    if t.size * n <= 4096:  # few points: T_j(t) = cos(j·arccos t), three calls
-        T = np.cos(np.arccos(np.clip(t, -1.0, 1.0))[:, None] * np.arange(n))
-        return T @ coef
-    # many points: the three-term recurrence T_{j+1} = 2t·T_j − T_{j−1} (2 calls per degree, no trigonometry)
-    T = np.empty((n, t.size))
-    T[0] = 1.0
-    if n > 1:
-        T[1] = t
-    t2 = 2.0 * t
-    for j in range(1, n - 1):
-        np.multiply(t2, T[j], out=T[j + 1])
-        T[j + 1] -= T[j - 1]
-    return T.T @ coef
 
 
 def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -186,42 +167,26 @@ class LQR(Controller):
         return self._table
 
     def _gains_fast(self, reference: Reference) -> np.ndarray:
+        """``K(θ, v) = K_body(v) T(θ)`` from the tables, compiled (:func:`_compiled_table_gains`); speeds the
+        tables do not cover (outside them, failed verification, or slow but not at rest) take the DARE."""
         table = self.table
         x = reference.x[..., :-1, :]
-        # Time-major memory behind the (..., N, n_u, n_x) result: reach reads one step of every candidate at a time.
-        xt = np.moveaxis(x, -2, 0) if x.ndim > 2 else x
-        th, v = xt[..., 2], xt[..., 3]  # (N, ...)
-        shape = v.shape
-        n_u, n_x = 2, 4
-        Kb = np.full(shape + (n_u * n_x,), np.nan)
-        # Stopped (uncontrollable) points: the same controllability test as the exact path, which fails exactly
-        # for |v| up to the table's stop speed (found once by bisection on that test).
-        neg, pos = table["stop_speeds"]
-        stopped = np.where(v < 0, -v <= neg, v <= pos)
-        # Reduced-DARE gain at v = 0; it moves by about 0.25·|v|, so round-off speeds (~1e-17) share it and
-        # the rare 1e-10 < |v| < stop-speed points take the DARE below.
-        at_rest = stopped & (np.abs(v) <= 1e-10)
-        Kb[at_rest] = table["stopped"].reshape(-1)
-        fallback = stopped & ~at_rest
-        todo = ~stopped
-        for piece in table["pieces"]:
-            lo, hi = piece["lo"], piece["hi"]
-            sel = todo & (v >= lo) & (v <= hi) & ((v > 0) if lo == 0.0 else (v < 0))
-            if piece["ok"] and np.any(sel):
-                t = (2.0 * v[sel] - (hi + lo)) / (hi - lo)
-                Kb[sel] = _chebval_rows(t, piece["coef"])
-                todo &= ~sel
-        todo |= fallback
-        if np.any(todo):  # outside the verified tables: exact DARE per distinct speed
+        th = np.ascontiguousarray(x[..., 2], dtype=float).reshape(-1)
+        v = np.ascontiguousarray(x[..., 3], dtype=float).reshape(-1)
+        (p_neg, p_pos), (neg, pos) = table["pieces"], table["stop_speeds"]
+        K = np.empty((v.size, 2, 4))
+        todo = np.empty(v.size, dtype=np.bool_)
+        _compiled_table_gains()(th, v, p_neg["coef"], p_pos["coef"], p_neg["lo"], p_pos["hi"], bool(p_neg["ok"]),
+                                bool(p_pos["ok"]), neg, pos, np.ascontiguousarray(table["stopped"]), K, todo)
+        if np.any(todo):  # exact DARE per distinct speed, rotated like the table gains
             vals, inv = np.unique(v[todo], return_inverse=True)
-            Kb[todo] = np.stack([self._body_gain(float(vi)).reshape(-1) for vi in vals])[np.ravel(inv)]
-        Kb = Kb.reshape(shape + (n_u, n_x))
-        c, s = np.cos(th), np.sin(th)
-        K = Kb.copy()
-        # K = K_body · blkdiag(Rot(−θ), I), Rot(−θ) = [[c, s], [−s, c]].
-        K[..., 0] = Kb[..., 0] * c[..., None] - Kb[..., 1] * s[..., None]
-        K[..., 1] = Kb[..., 0] * s[..., None] + Kb[..., 1] * c[..., None]
-        return np.moveaxis(K, 0, -3) if x.ndim > 2 else K
+            Kb = np.stack([self._body_gain(float(vi)) for vi in vals])[np.ravel(inv)]
+            c, s = np.cos(th[todo]), np.sin(th[todo])
+            Kt = Kb.copy()
+            Kt[..., 0] = Kb[..., 0] * c[:, None] - Kb[..., 1] * s[:, None]
+            Kt[..., 1] = Kb[..., 0] * s[:, None] + Kb[..., 1] * c[:, None]
+            K[todo] = Kt
+        return K.reshape(x.shape[:-1] + (2, 4))
 
     @staticmethod
     def _uncontrollable(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -238,6 +203,62 @@ class LQR(Controller):
         if self.fast:
             return self._gains_fast(reference)
         return self.gains_exact(reference)
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_table_gains():
+    """The rover's table gains as one compiled loop over reference points (compiled on first use, cached on disk):
+    ``f(θ, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K (P, 2, 4), todo (P,))``.
+
+    Per point, as the tables define it: stopped (``|v|`` up to the side's stop speed of the controllability test)
+    and at rest (``|v| <= 1e-10``) takes the reduced-DARE gain at rest; a moving speed inside a verified table
+    takes its Chebyshev sum (three-term recurrence); every other point is flagged in ``todo`` for the DARE. Then
+    ``K = K_body · blkdiag(Rot(−θ), I)``."""
+    from numba import njit
+
+    @njit(cache=True)
+    def table_gains(th, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K, todo):
+        nodes = coef_pos.shape[0]
+        for p in range(v.size):
+            vp = v[p]
+            todo[p] = False
+            stopped = -vp <= stop_neg if vp < 0 else vp <= stop_pos
+            if stopped:
+                if abs(vp) > 1e-10:
+                    todo[p] = True
+                    continue
+                k0, k1, k2, k3 = K_stopped[0, 0], K_stopped[0, 1], K_stopped[0, 2], K_stopped[0, 3]
+                k4, k5, k6, k7 = K_stopped[1, 0], K_stopped[1, 1], K_stopped[1, 2], K_stopped[1, 3]
+            else:
+                if vp > 0 and vp <= hi and ok_pos:
+                    coef, a, b = coef_pos, 0.0, hi
+                elif vp < 0 and vp >= lo and ok_neg:
+                    coef, a, b = coef_neg, lo, 0.0
+                else:
+                    todo[p] = True
+                    continue
+                t = min(max((2.0 * vp - (b + a)) / (b - a), -1.0), 1.0)
+                # Σ_j coef[j] T_j(t), T_{j+1} = 2t T_j − T_{j−1}; eight accumulators in registers
+                c = coef[0]
+                k0, k1, k2, k3, k4, k5, k6, k7 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+                t_prev, t_cur = 1.0, t
+                for j in range(1, nodes):
+                    c = coef[j]
+                    k0 += c[0] * t_cur
+                    k1 += c[1] * t_cur
+                    k2 += c[2] * t_cur
+                    k3 += c[3] * t_cur
+                    k4 += c[4] * t_cur
+                    k5 += c[5] * t_cur
+                    k6 += c[6] * t_cur
+                    k7 += c[7] * t_cur
+                    t_prev, t_cur = t_cur, 2.0 * t * t_cur - t_prev
+            cs, sn = np.cos(th[p]), np.sin(th[p])
+            Kp = K[p]
+            Kp[0, 0], Kp[0, 1], Kp[0, 2], Kp[0, 3] = k0 * cs - k1 * sn, k0 * sn + k1 * cs, k2, k3
+            Kp[1, 0], Kp[1, 1], Kp[1, 2], Kp[1, 3] = k4 * cs - k5 * sn, k4 * sn + k5 * cs, k6, k7
+
+    return table_gains
 
 
 @hookimpl

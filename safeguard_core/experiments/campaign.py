@@ -162,6 +162,7 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
 
 def _init_worker(spec: dict[str, Any]) -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ["SAFEGUARD_THREADS"] = "1"  # one process per core already: no kernel threads on top
     _WORKER["spec"] = spec
     _session()
     _exit_with_parent()
@@ -280,7 +281,8 @@ def _run_ray(spec: dict[str, Any], todo: list[tuple[int, int]], workers: int) ->
                              "(pip install 'safeguard-core[ray]') or use --backend local") from None
     if not ray.is_initialized():
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}})
+                 runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+                                           "SAFEGUARD_THREADS": "1"}})
     task = ray.remote(num_cpus=1)(_ray_unit)
     spec_ref = ray.put(spec)
     pending = {task.remote(spec_ref, si, ei): (si, ei) for si, ei in todo}

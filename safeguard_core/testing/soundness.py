@@ -69,7 +69,8 @@ def linear_stack(params: dict[str, Any], *, segment_steps: int = 10, fail_safe_s
     session = Session(plugins=[TestSystemsPlugin()])
     dyn = session.build("dynamics", "linear", {
         "A": params["A"], "B": params["B"], "Q": params["Q"], "nonlinearity": params.get("nonlinearity", 0.0),
-        "position_dims": (0, 1), "segment_steps": segment_steps, "fail_safe_steps": fail_safe_steps})
+        "position_dims": (0, 1), "segment_steps": segment_steps, "fail_safe_steps": fail_safe_steps,
+        "compiled_remainder": bool(params.get("compiled_remainder", False))})
     sen = session.build("sensor", "linear", {"C": params["C"], "R": params["R"], "bias_bound": params["bias_bound"]})
     est = session.build("estimator", "ekf", {"P0": params["P0"]}, dynamics=dyn, sensor=sen, m=m)
     ctl = session.build("controller", "constant-gain", {"K": params["K"]})

@@ -6,6 +6,7 @@ EKF run on them unchanged.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -15,16 +16,33 @@ from ..hookspecs import hookimpl
 from ..interfaces import Controller, Dynamics, Reference, Sensor
 
 
+@functools.lru_cache(maxsize=1)
+def _compiled_sine_remainder():
+    """:meth:`LinearDynamics.remainder_bound` as a ``remainder_kernel`` (``params = [|ε|]``)."""
+    from numba import njit
+
+    from ..kernels import REMAINDER_SIGNATURE
+
+    @njit(REMAINDER_SIGNATURE, cache=True)
+    def sine_remainder(x, u, dx, du, params, out):  # noqa: ARG001
+        for r in range(2):
+            for i in range(dx.shape[1]):
+                out[r, i] = 0.5 * params[0] * dx[r, i] ** 2
+
+    return sine_remainder
+
+
 class LinearDynamics(Dynamics):
     """``f(x, u) = A x + B u + ε·sin(x)`` (elementwise, ``ε = nonlinearity``): linear for ``ε = 0``.
 
     The sine term's Lagrange remainder is bounded by ``ε δ²/2`` per component (``|sin''| <= 1``).
-    Segments hold ``u = params`` constant; the fail-safe holds ``u = 0``.
+    Segments hold ``u = params`` constant; the fail-safe holds ``u = 0``. ``compiled_remainder`` also provides
+    that bound as a compiled ``remainder_kernel`` (reach then evaluates it inside its loop kernel).
     """
 
     def __init__(self, A: Any, B: Any, Q: Any, dt: float = 0.1, position_dims: tuple[int, ...] = (0, 1),
                  nonlinearity: float = 0.0, segment_steps: int = 10, fail_safe_steps: int = 5,
-                 param_limit: float = 1.0) -> None:
+                 param_limit: float = 1.0, compiled_remainder: bool = False) -> None:
         self.A = as_array("A", A, (None, None))
         n = self.A.shape[0]
         self.B = as_array("B", B, (n, None))
@@ -37,6 +55,8 @@ class LinearDynamics(Dynamics):
         self.param_low = -np.full(self.n_u, float(param_limit))
         self.param_high = np.full(self.n_u, float(param_limit))
         self.segment_steps, self.fail_safe_steps = int(segment_steps), int(fail_safe_steps)
+        if compiled_remainder:
+            self.remainder_kernel = (_compiled_sine_remainder(), np.array([abs(self.eps)]))
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         out = x @ self.A.T + u @ self.B.T
