@@ -20,7 +20,8 @@ Per candidate and step ``k`` (``J = I − LC``, ``Σ̃ = m²Σ``):
 - ``G' = [Φ G | [0; L diag(b̄)]]`` and ``c' = Φ c``;
 - the recorded position parts (``Σ`` scaled back by ``1/m²``) and the segment's end set.
 
-Girard reductions happen between chunks, in the caller, with the set type's own ``reduce``.
+Girard reductions happen inside the kernel when the set type reduces exactly by :func:`girard` (it says so with
+``reduces_by_girard``), otherwise between kernel calls with the set type's own ``reduce``.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import math
 import numpy as np
 from numba import njit, types
 
-__all__ = ["REMAINDER_SIGNATURE", "advance", "first_class", "hull_radii", "size_tag"]
+__all__ = ["REMAINDER_SIGNATURE", "advance", "first_class", "girard", "hull_radii", "size_tag"]
 
 #: Signature of a dynamics' compiled remainder bound (``Dynamics.remainder_kernel``):
 #: ``f(x (n,), u (n_u,), dx (2, n), du (n_u,), params (p,), out (2, n))`` writes into ``out[r]`` the bound of
@@ -142,6 +143,39 @@ def _record(k, seg, ps, c, c_nonzero, G, g, S, inv_m2, Gpos, Spos, cpos, G_end, 
 
 
 @njit(**_INLINE)
+def _girard(G, g, keep, out, metric):
+    """Girard's reduction of one candidate's ``G[:, :g]`` into ``out[:, :keep + d]``: the ``keep`` generators with
+    the largest ``|g|₁ − |g|∞`` (stable order), then the box ``diag(Σ|g_i|)·(1 + 1e-12)`` of the rest."""
+    d = G.shape[0]
+    for j in range(g):
+        s = 0.0
+        mx = 0.0
+        for i in range(d):  # the order of np.sum(np.abs(G), axis=-2) − np.max(..., axis=-2)
+            a = abs(G[i, j])
+            s += a
+            mx = max(mx, a)
+        metric[j] = s - mx
+    idx = np.argsort(metric[:g], kind="mergesort")  # stable, like np.argsort(kind="stable")
+    for i in range(d):
+        for t in range(keep):
+            out[i, t] = G[i, idx[g - keep + t]]
+        box = 0.0
+        for t in range(g - keep):
+            box += abs(G[i, idx[t]])
+        for t in range(d):
+            out[i, keep + t] = 0.0
+        out[i, keep + i] = box * (1.0 + 1e-12)
+
+
+@njit(**_OPTS)
+def girard(G, keep, out):
+    """Girard's reduction (:func:`_girard`) of every ``G (B, d, g)`` into ``out (B, d, keep + d)``."""
+    metric = np.empty(G.shape[2])
+    for b in range(G.shape[0]):
+        _girard(G[b], G.shape[2], keep, out[b], metric)
+
+
+@njit(**_INLINE)
 def _step_matrices(dims, Ak, Bk, Kk, Lk, Ck, Acl, BK, J, M):
     """``BK``, ``Acl = A − BK``, ``J = I − LC``, ``M = J A`` of one candidate and step."""
     n, n_u, n_z = len(dims[0]), len(dims[1]), len(dims[2])
@@ -239,8 +273,8 @@ def _map_generators(dims, Gc, g, Acl, BK, M, bk, q, Gn):
 
 @njit(nogil=True, **_OPTS)
 def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, Rt, rd, lin, uses_du, x_ref,
-                   u_ref, remainder, rem_params, lin_in, c, c_nonzero, G, S, ps, inv_m2, Gpos, Spos, cpos, G_end,
-                   S_end, c_end):
+            u_ref, remainder, rem_params, lin_in, reduce_at, keep, c, c_nonzero, G, S, ps, inv_m2, Gpos, Spos, cpos,
+            G_end, S_end, c_end):
     """Steps ``k0 … k1−1`` of candidates ``b_lo … b_hi−1``, in place on the state ``(c (B, 2n), G (B, 2n, cap),
     Σ̃ (B, 2n, 2n))`` (``G`` holds ``g0`` columns at ``k0``). Records states ``k0 … k1−1`` (and ``k1`` when
     ``last``) into ``Gpos (B, N+1, p, g_used)``, ``Spos``, ``cpos``, and the end set at step ``seg``.
@@ -248,6 +282,7 @@ def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, R
     Per-step inputs are candidate-major ``(B, N, ·, ·)``: ``A``, ``Bm``, ``K`` (the gain, ``δu = −Kê``), ``L``,
     ``C`` (``(1, 1, ·, ·)`` when constant), ``bias`` (ê rows of the bias generators). ``lin``: add the
     linearization errors; with ``remainder`` None they come from ``lin_in (B, 2, n)`` (one step per call).
+    ``reduce_at[k]``: Girard-reduce (:func:`_girard`) to ``keep + 2n`` generators after step ``k``.
     Releases the GIL: disjoint candidate ranges may run in parallel threads."""
     n, n_u, n_z = len(dims[0]), len(dims[1]), len(dims[2])
     d = 2 * n
@@ -260,11 +295,13 @@ def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, R
     U, V = np.empty((n, d)), np.empty((n, n))
     Qf, T, LR = np.empty((n, n)), np.empty((n, n)), np.empty((n, n_z))
     dx, du, lf = np.empty((2, n)), np.empty(n_u), np.zeros((2, n))
+    metric = np.empty(cap)
     for b in range(b_lo, b_hi):
         Gc, Gn = G[b], Gx
         Sc, Sn = S[b], Sx
         cc, cn = c[b], cx
         g = g0
+        swaps = k1 - k0  # buffer swaps of G (Σ and c swap once per step)
         for k in range(k0, k1):
             _record(k, seg, ps, cc, c_nonzero, Gc, g, Sc, inv_m2, Gpos[b], Spos[b], cpos[b], G_end[b], S_end[b],
                     c_end[b])
@@ -294,14 +331,21 @@ def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, R
             Gc, Gn = Gn, Gc
             Sc, Sn = Sn, Sc
             cc, cn = cn, cc
+            if reduce_at[k]:
+                _girard(Gc, g, keep, Gn, metric)
+                g = keep + d
+                Gc, Gn = Gn, Gc
+                swaps += 1
         if last:
             _record(k1, seg, ps, cc, c_nonzero, Gc, g, Sc, inv_m2, Gpos[b], Spos[b], cpos[b], G_end[b], S_end[b],
                     c_end[b])
-        if (k1 - k0) % 2 == 1:  # the state ended in the scratch buffers: copy it back
-            Gb, Sb, cb = G[b], S[b], c[b]
+        Gb, Sb, cb = G[b], S[b], c[b]
+        if swaps % 2 == 1:  # the state ended in the scratch buffers: copy it back
             for i in range(d):
                 for j in range(g):
                     Gb[i, j] = Gc[i, j]
+        if (k1 - k0) % 2 == 1:
+            for i in range(d):
                 for j in range(d):
                     Sb[i, j] = Sc[i, j]
                 cb[i] = cc[i]

@@ -408,8 +408,10 @@ def _reach_compiled(
     sensor. Same sets as the generic loop up to rounding.
 
     - In Gaussian (or no) linearization the generators never depend on the covariance, so the generator count
-      after each step is the same for every candidate (:func:`_generator_schedule`); the kernel runs the steps
-      between Girard reductions in one call and the set type's own ``reduce`` acts in between.
+      after each step is the same for every candidate (:func:`_generator_schedule`). A set type whose reduction
+      is the kernels' Girard (``reduces_by_girard``) is reduced inside the kernel (one call for the horizon);
+      otherwise the kernel runs the steps between reductions in one call and the set type's ``reduce`` acts
+      in between.
     - With the dynamics' compiled ``remainder_kernel`` the linearization bounds are computed inside the kernel;
       without it the kernel runs one step per call and the plugin's numpy ``remainder_bound`` is called once per
       step for the whole batch, on the hull radii from :func:`safeguard_core.kernels.hull_radii`.
@@ -448,16 +450,23 @@ def _reach_compiled(
     lin_in = np.zeros((B if per_step else 1, 2, n))
     dx, du = (np.empty((B, 2, n)), np.empty((B, mats.K.shape[2]))) if per_step else (None, None)
 
+    in_kernel = bool(getattr(S, "reduces_by_girard", False))
+    reduce_at = np.array([red and in_kernel for _, red in schedule], dtype=np.bool_)
+    keep = int(np.floor(order / 2 * d + 1e-9)) - d
+
     def part(lo: int, hi: int, k0: int, k1: int, last: bool, g: int) -> None:
         kernels.advance(dims, lo, hi, k0, k1, last, seg, g, mats.A, mats.Bm, mats.K, mats.L, mats.C, mats.bias, Qt,
-                        Rt, rd, lin, uses_du, x_ref, u_ref, fn, params, lin_in, c, c_nonzero, G, Sg, ps, 1.0 / m2,
-                        Gpos, Spos, cpos, G_end, S_end, c_end)
+                        Rt, rd, lin, uses_du, x_ref, u_ref, fn, params, lin_in, reduce_at, keep, c, c_nonzero, G, Sg,
+                        ps, 1.0 / m2, Gpos, Spos, cpos, G_end, S_end, c_end)
 
-    def run(k0: int, k1: int, last: bool, g: int) -> None:
+    def run(k0: int, k1: int, last: bool, g: int) -> int:
+        """Steps ``k0 … k1−1`` (every candidate); returns the generator count after them."""
         for_each_range(B, part, k0, k1, last, g)
+        return g0 if k1 == 0 else schedule[k1 - 1][0] if in_kernel else g + q * (k1 - k0)
 
-    # chunks between reductions: a reduction after step k makes state k+1 the start of the next chunk
-    cuts = [k + 1 for k, (_, red) in enumerate(schedule) if red]
+    # Chunks: the set type's own reduce runs between kernel calls (a reduction after step k makes state k+1 the
+    # start of the next chunk), unless the kernel reduces (reduces_by_girard); per-step remainders: one step a call.
+    cuts = [] if in_kernel else [k + 1 for k, (_, red) in enumerate(schedule) if red]
     g = g0
     for k0, k1 in zip([0] + cuts, cuts + [N]):
         last = k1 == N and (not cuts or cuts[-1] != N or k0 == N)
@@ -465,13 +474,11 @@ def _reach_compiled(
             for k in range(k0, k1):
                 kernels.hull_radii(dims, k, rd, c, c_nonzero, G, g, Sg, mats.K, uses_du, dx, du)
                 lin_in[...] = dynamics.remainder_bound(x_ref[:, k, None, :], u_ref[:, k, None, :], dx, du[:, None, :])
-                run(k, k + 1, last and k + 1 == k1, g)
-                g += q
+                g = run(k, k + 1, last and k + 1 == k1, g)
             if k0 == k1 and last:
                 run(k0, k1, True, g)
         else:
-            run(k0, k1, last, g)
-            g += q * (k1 - k0)
+            g = run(k0, k1, last, g)
         if k1 in cuts:
             Gr = S.like(np.zeros((B, d)), G[:, :, :g], np.zeros((B, d, d))).reduce(order / 2).parts()[1]
             g = Gr.shape[-1]

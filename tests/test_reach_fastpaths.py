@@ -47,6 +47,21 @@ def rover():
     return load_scenario().build(Session(), ANALYSIS_KINDS)
 
 
+class OwnReduceZonotope(ProbZonotope):
+    """A separable probabilistic zonotope with its own ``reduce`` (here: the same Girard, so the sets must agree):
+    reach cannot reduce it inside the kernel and calls ``reduce`` between kernel calls."""
+
+    kind = "own-reduce-probzonotope"
+    __slots__ = ()
+
+    def reduce(self, order, method=None):
+        return super().reduce(order, method)
+
+
+class OwnReduceType(ProbZonotopeType):
+    set_class = OwnReduceZonotope
+
+
 def parts(stack, set_type=None):
     return (stack.dynamics, stack.sensor, stack.estimator, stack.controller, set_type or stack.set_type)
 
@@ -57,6 +72,7 @@ def hidden(set_type) -> HiddenType:
 
 def assert_same(a, b, what=""):
     assert type(b) is HiddenZonotope and isinstance(a, ProbZonotope) and not isinstance(a, HiddenZonotope)
+    assert a.separable and b.kind == "hidden-probzonotope"
     for name in ("center", "generators", "covariance"):
         x = np.asarray(getattr(a, name))
         y = np.asarray(getattr(b, name))
@@ -284,13 +300,14 @@ def test_lqr_stop_speed_equals_the_per_point_controllability_test(rover):
 @given(seed=st.integers(0, 2**31 - 1), batch=st.sampled_from([None, 1, 3, 9, 14]),
        order=st.sampled_from([2.0, 2.5, 4.0, 16.0]), lin=st.sampled_from(["gaussian", "off"]),
        nonlinearity=st.sampled_from([0.0, 0.1]), correlated=st.booleans(), centred=st.booleans(),
-       compiled=st.booleans())
+       compiled=st.booleans(), own_reduce=st.booleans())
 def test_fast_loop_equals_generic_on_random_systems(seed, batch, order, lin, nonlinearity, correlated, centred,
-                                                    compiled):
+                                                    compiled, own_reduce):
     """Property: on random closed loops, single candidates and batches, reduction
     orders with and without in-segment reductions, both linearization modes, (non-)diagonal noise and
-    (non-)zero start centres, and the remainder bound inside the loop kernel or between its steps, the fast
-    loop's position sets and end set equal the generic loop's."""
+    (non-)zero start centres, the remainder bound inside the loop kernel or between its steps, and Girard
+    reductions inside the kernel or by the set type's own ``reduce`` between kernel calls, the fast loop's
+    position sets and end set equal the generic loop's."""
     rng = np.random.default_rng(seed)
     params = random_closed_loop(rng, nonlinearity=nonlinearity)
     params["compiled_remainder"] = compiled
@@ -299,6 +316,8 @@ def test_fast_loop_equals_generic_on_random_systems(seed, batch, order, lin, non
         F = rng.normal(size=(n, n))
         params["Q"] = 1e-4 * (F @ F.T + 0.1 * np.eye(n))
     stack = linear_stack(params)
+    if own_reduce:
+        stack["set_type"] = OwnReduceType(order=stack["set_type"].order)
     dyn = stack["dynamics"]
     shape = () if batch is None else (batch,)
     ref = make_references(dyn, rng.normal(size=shape + (n,)), rng.uniform(-0.5, 0.5, size=shape + (dyn.n_u,)))

@@ -57,6 +57,29 @@ def test_girard_reduction_count_and_box():
     np.testing.assert_allclose(red.box(3)[1], s.box(3)[1], rtol=1e-9)
 
 
+@pytest.mark.parametrize("shape", [(8, 30), (3, 8, 30), (2, 2, 6, 13)])
+def test_compiled_girard_equals_the_vectorised_formula(shape):
+    """The compiled Girard kernel picks and orders the kept generators exactly as a stable argsort of the metric
+    (ties included: duplicated and zero columns) and boxes the rest to the same sums."""
+    rng = np.random.default_rng(sum(shape))
+    G = rng.normal(size=shape)
+    G[..., 3] = G[..., 5]  # an exact tie in the metric
+    G[..., 7] = 0.0
+    d, g = shape[-2:]
+    order = 2.0
+    target = int(order * d)
+    keep = target - d
+    red = _pz().wrap(np.zeros(shape[:-1]), G).reduce(order)
+    metric = np.sum(np.abs(G), axis=-2) - np.max(np.abs(G), axis=-2)
+    idx = np.argsort(metric, axis=-1, kind="stable")
+    want_kept = np.take_along_axis(G, idx[..., g - keep:][..., None, :], axis=-1)
+    want_box = np.sum(np.abs(np.take_along_axis(G, idx[..., : g - keep][..., None, :], axis=-1)), axis=-1)
+    np.testing.assert_array_equal(red.generators[..., :keep], want_kept)
+    box = red.generators[..., keep:]
+    np.testing.assert_allclose(np.einsum("...ii->...i", box), want_box * (1 + 1e-12), rtol=1e-14)
+    assert np.all(box[..., ~np.eye(d, dtype=bool)] == 0.0)
+
+
 def test_pca_reduction_is_sound_and_counts():
     rng = np.random.default_rng(1)
     s = _pz(method="pca").wrap(np.zeros((3, 4)), rng.normal(size=(3, 4, 30)), np.eye(4) * 0.1)

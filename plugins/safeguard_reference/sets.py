@@ -283,6 +283,24 @@ def _as_float(name: str, value: Any, min_ndim: int) -> np.ndarray:
     return arr
 
 
+def _girard_into(G: np.ndarray, keep: int, out: np.ndarray) -> None:
+    """Girard's reduction of ``G (..., d, g)`` into ``out (..., d, keep + d)``: the ``keep`` generators with the
+    largest ``|g|₁ − |g|∞`` (stable order, as ``np.argsort(kind="stable")``), then ``diag(Σ|g_i|)·(1 + 1e-12)`` of
+    the rest. Compiled (:func:`safeguard_core.kernels.girard`, the routine reach's loop kernel also reduces with):
+    the ~15 numpy calls of the vectorised form cost more than the arithmetic at one candidate."""
+    from safeguard_core.kernels import girard
+
+    d, g = G.shape[-2], G.shape[-1]
+    Gf = np.ascontiguousarray(G, dtype=float).reshape(-1, d, g)
+    of = out.reshape(-1, d, out.shape[-1])
+    if np.shares_memory(of, out):
+        girard(Gf, keep, of)
+    else:  # out's layout does not flatten to a view: compute into a copy
+        tmp = np.empty(of.shape)
+        girard(Gf, keep, tmp)
+        out[...] = tmp.reshape(out.shape)
+
+
 class ProbZonotope(ProbabilisticSet):
     """Batch of probabilistic zonotopes ``Z(c, G, Σ)``: ``c (..., d)``, ``G (..., d, g)``, ``Σ (..., d, d)``."""
 
@@ -542,8 +560,6 @@ class ProbZonotope(ProbabilisticSet):
         if g <= target:
             return self
         keep = target - d
-        metric = np.sum(np.abs(G), axis=-2) - np.max(np.abs(G), axis=-2)
-        idx = np.argsort(metric, axis=-1, kind="stable")
         batch = G.shape[:-2]
         use_ws = self._ws is not None
         if use_ws:
@@ -551,16 +567,15 @@ class ProbZonotope(ProbabilisticSet):
             out = ws.bufs[slot][..., :target]
         else:
             out = np.empty(batch + (d, target))
-        red = idx[..., : g - keep]
-        Gr = np.take_along_axis(G, red[..., None, :], axis=-1)
-        if keep:
-            out[..., :keep] = np.take_along_axis(G, idx[..., g - keep:][..., None, :], axis=-1)
         if method == "girard":
-            box = np.sum(np.abs(Gr), axis=-1) * (1.0 + 1e-12)
-            out[..., keep:] = 0.0
-            diag = out[..., keep:]
-            np.einsum("...ii->...i", diag)[...] = box
+            _girard_into(G, keep, out)
         else:
+            metric = np.sum(np.abs(G), axis=-2) - np.max(np.abs(G), axis=-2)
+            idx = np.argsort(metric, axis=-1, kind="stable")
+            red = idx[..., : g - keep]
+            Gr = np.take_along_axis(G, red[..., None, :], axis=-1)
+            if keep:
+                out[..., :keep] = np.take_along_axis(G, idx[..., g - keep:][..., None, :], axis=-1)
             _, U = np.linalg.eigh(Gr @ np.swapaxes(Gr, -1, -2))
             w = np.sum(np.abs(np.swapaxes(U, -1, -2) @ Gr), axis=-1) * (1.0 + 1e-12)
             out[..., keep:] = U * w[..., None, :]
@@ -641,6 +656,12 @@ class ProbZonotope(ProbabilisticSet):
         ``(Mc, MG, MΣMᵀ)``, sums add centres / concatenate generators / add covariances and ``reduce`` touches the
         generators only, so reach may run its loop on :meth:`parts` directly."""
         return type(self)._convert.__func__ is ProbZonotope._convert.__func__
+
+    @property
+    def reduces_by_girard(self) -> bool:
+        """True when ``reduce`` is exactly :func:`safeguard_core.kernels.girard` (this class's ``reduce``, method
+        ``girard``): reach may then reduce inside its compiled loop."""
+        return self._method == "girard" and type(self).reduce is ProbZonotope.reduce
 
     def parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Raw ``(c, G, Σ)`` (not copies). With ``separable`` (this class, not the converting subclasses) the
