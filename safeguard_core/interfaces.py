@@ -82,9 +82,10 @@ class Dynamics(abc.ABC):
     remainder_dims: tuple[int, ...] | None = None
     remainder_uses_du: bool = True
     # Optional: ``(fn, params)`` with ``fn`` an ``@numba.njit(safeguard_core.kernels.REMAINDER_SIGNATURE)``
-    # function computing ``remainder_bound`` for one state and its two boxes, ``fn(x, u, dx (2, n), du, params,
-    # out (2, n))``. reach then evaluates the bound inside its compiled loop; without it reach calls
-    # ``remainder_bound`` once per step for the whole batch. ``check_dynamics`` verifies the two agree.
+    # function computing ``remainder_bound`` for a block of states and their two boxes each, ``fn(x (b, n),
+    # u (b, n_u), dx (b, 2, n), du (b, n_u), params, out (b, 2, n))``. reach then evaluates the bound inside its
+    # compiled loop; without it reach calls ``remainder_bound`` once per step for the whole batch.
+    # ``check_dynamics`` verifies the two agree.
     remainder_kernel: tuple[Any, np.ndarray] | None = None
 
     @abc.abstractmethod

@@ -33,15 +33,18 @@ from numba import njit, types
 
 __all__ = ["REMAINDER_SIGNATURE", "advance", "first_class", "girard", "hull_radii", "size_tag"]
 
-#: Signature of a dynamics' compiled remainder bound (``Dynamics.remainder_kernel``):
-#: ``f(x (n,), u (n_u,), dx (2, n), du (n_u,), params (p,), out (2, n))`` writes into ``out[r]`` the bound of
-#: ``remainder_bound(x, u, dx[r], du)`` for both boxes ``r = 0, 1``.
+#: Signature of a dynamics' compiled remainder bound (``Dynamics.remainder_kernel``), for a block of ``b``
+#: candidates: ``f(x (b, n), u (b, n_u), dx (b, 2, n), du (b, n_u), params (p,), out (b, 2, n))`` writes into
+#: ``out[i, r]`` the bound of ``remainder_bound(x[i], u[i], dx[i, r], du[i])`` for both boxes ``r = 0, 1``.
 REMAINDER_SIGNATURE = types.void(
-    types.float64[::1], types.float64[::1], types.float64[:, ::1], types.float64[::1], types.float64[::1],
-    types.float64[:, ::1],
+    types.float64[:, ::1], types.float64[:, ::1], types.float64[:, :, ::1], types.float64[:, ::1],
+    types.float64[::1], types.float64[:, :, ::1],
 )
 
 _OPTS = dict(cache=True, fastmath={"contract"})
+#: Candidates stepped in lockstep by :func:`advance`: the remainder kernel is called once per block and step
+#: (an opaque call inside the per-candidate step measured ~200 ns of lost optimisation per call).
+BLOCK = 16
 _INLINE = dict(_OPTS, inline="always")
 
 
@@ -289,63 +292,69 @@ def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, R
     q = bias.shape[3]
     cap = G.shape[2]
     const_C = C.shape[0] == 1 and C.shape[1] == 1  # (1, 1, n_z, n): the same C at every step
-    # per-candidate scratch, reused
-    Gx, Sx, cx = np.empty((d, cap)), np.empty((d, d)), np.empty(d)
+    # block state, double-buffered ([parity, candidate]); every candidate of a block steps in lockstep
+    Gw, Sw, cw = np.empty((2, BLOCK, d, cap)), np.empty((2, BLOCK, d, d)), np.zeros((2, BLOCK, d))
+    xb, ub = np.empty((BLOCK, n)), np.empty((BLOCK, n_u))
+    dxb, dub, lfb = np.empty((BLOCK, 2, n)), np.empty((BLOCK, n_u)), np.zeros((BLOCK, 2, n))
+    # per-candidate step scratch, reused
     Acl, BK, J, M = np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
     U, V = np.empty((n, d)), np.empty((n, n))
     Qf, T, LR = np.empty((n, n)), np.empty((n, n)), np.empty((n, n_z))
-    dx, du, lf = np.empty((2, n)), np.empty(n_u), np.zeros((2, n))
     metric = np.empty(cap)
-    for b in range(b_lo, b_hi):
-        Gc, Gn = G[b], Gx
-        Sc, Sn = S[b], Sx
-        cc, cn = c[b], cx
+    for b0 in range(b_lo, b_hi, BLOCK):
+        nb = min(BLOCK, b_hi - b0)
+        for i in range(nb):
+            Gw[0, i, :, :g0] = G[b0 + i, :, :g0]
+            Sw[0, i] = S[b0 + i]
+            cw[0, i] = c[b0 + i]
+        cur, scur = 0, 0  # parities of the generator and of the covariance/centre buffers
         g = g0
-        swaps = k1 - k0  # buffer swaps of G (Σ and c swap once per step)
         for k in range(k0, k1):
-            _record(k, seg, ps, cc, c_nonzero, Gc, g, Sc, inv_m2, Gpos[b], Spos[b], cpos[b], G_end[b], S_end[b],
-                    c_end[b])
-            Ak, Bk, Kk, Lk = A[b, k], Bm[b, k], K[b, k], L[b, k]
-            Ck = C[0, 0] if const_C else C[b, k]
+            for i in range(nb):
+                b = b0 + i
+                _record(k, seg, ps, cw[scur, i], c_nonzero, Gw[cur, i], g, Sw[scur, i], inv_m2, Gpos[b], Spos[b],
+                        cpos[b], G_end[b], S_end[b], c_end[b])
             if lin:
                 if remainder is None:
-                    for r in range(2):
-                        for i in range(n):
-                            lf[r, i] = lin_in[b, r, i]
-                else:
-                    _radii(dims, rd, cc, c_nonzero, Gc, g, Sc, Kk, uses_du, dx, du)
-                    remainder(x_ref[b, k], u_ref[b, k], dx, du, rem_params, lf)
-            _step_matrices(dims, Ak, Bk, Kk, Lk, Ck, Acl, BK, J, M)
-            _covariance(dims, Sc, Acl, BK, J, M, Lk, Qt, Rt, lf, U, V, Qf, T, LR, Sn)
-            _map_generators(dims, Gc, g, Acl, BK, M, bias[b, k], q, Gn)
-            if c_nonzero:
-                for i in range(n):
-                    s = 0.0
-                    t = 0.0
-                    for l in range(n):
-                        s += Acl[i, l] * cc[l] - BK[i, l] * cc[n + l]
-                        t += M[i, l] * cc[n + l]
-                    cn[i] = s
-                    cn[n + i] = t
+                    for i in range(nb):
+                        lfb[i] = lin_in[b0 + i]
+                else:  # one call for the block: the candidates' bounds are independent
+                    for i in range(nb):
+                        b = b0 + i
+                        _radii(dims, rd, cw[scur, i], c_nonzero, Gw[cur, i], g, Sw[scur, i], K[b, k], uses_du,
+                               dxb[i], dub[i])
+                        xb[i] = x_ref[b, k]
+                        ub[i] = u_ref[b, k]
+                    remainder(xb[:nb], ub[:nb], dxb[:nb], dub[:nb], rem_params, lfb[:nb])
+            for i in range(nb):
+                b = b0 + i
+                Ak, Bk, Kk, Lk = A[b, k], Bm[b, k], K[b, k], L[b, k]
+                Ck = C[0, 0] if const_C else C[b, k]
+                _step_matrices(dims, Ak, Bk, Kk, Lk, Ck, Acl, BK, J, M)
+                _covariance(dims, Sw[scur, i], Acl, BK, J, M, Lk, Qt, Rt, lfb[i], U, V, Qf, T, LR, Sw[1 - scur, i])
+                _map_generators(dims, Gw[cur, i], g, Acl, BK, M, bias[b, k], q, Gw[1 - cur, i])
+                if c_nonzero:
+                    cc, cn = cw[scur, i], cw[1 - scur, i]
+                    for r in range(n):
+                        s = 0.0
+                        t = 0.0
+                        for l in range(n):
+                            s += Acl[r, l] * cc[l] - BK[r, l] * cc[n + l]
+                            t += M[r, l] * cc[n + l]
+                        cn[r] = s
+                        cn[n + r] = t
             g += q
-            Gc, Gn = Gn, Gc
-            Sc, Sn = Sn, Sc
-            cc, cn = cn, cc
+            cur, scur = 1 - cur, 1 - scur
             if reduce_at[k]:
-                _girard(Gc, g, keep, Gn, metric)
+                for i in range(nb):
+                    _girard(Gw[cur, i], g, keep, Gw[1 - cur, i], metric)
                 g = keep + d
-                Gc, Gn = Gn, Gc
-                swaps += 1
-        if last:
-            _record(k1, seg, ps, cc, c_nonzero, Gc, g, Sc, inv_m2, Gpos[b], Spos[b], cpos[b], G_end[b], S_end[b],
-                    c_end[b])
-        Gb, Sb, cb = G[b], S[b], c[b]
-        if swaps % 2 == 1:  # the state ended in the scratch buffers: copy it back
-            for i in range(d):
-                for j in range(g):
-                    Gb[i, j] = Gc[i, j]
-        if (k1 - k0) % 2 == 1:
-            for i in range(d):
-                for j in range(d):
-                    Sb[i, j] = Sc[i, j]
-                cb[i] = cc[i]
+                cur = 1 - cur
+        for i in range(nb):
+            b = b0 + i
+            if last:
+                _record(k1, seg, ps, cw[scur, i], c_nonzero, Gw[cur, i], g, Sw[scur, i], inv_m2, Gpos[b], Spos[b],
+                        cpos[b], G_end[b], S_end[b], c_end[b])
+            G[b, :, :g] = Gw[cur, i, :, :g]
+            S[b] = Sw[scur, i]
+            c[b] = cw[scur, i]

@@ -262,7 +262,7 @@ def test_lqr_compiled_table_gains_equal_chebval_and_flag_the_rest(rover):
     th = rng.uniform(-4, 4, v.size)
     K = np.empty((v.size, 2, 4))
     todo = np.empty(v.size, dtype=bool)
-    _compiled_table_gains()(th, v, neg["coef"], pos["coef"], neg["lo"], pos["hi"], True, True, s_neg, s_pos,
+    _compiled_table_gains()(0, v.size, th, v, neg["coef"], pos["coef"], neg["lo"], pos["hi"], True, True, s_neg, s_pos,
                             np.ascontiguousarray(table["stopped"]), K, todo)
     stopped = np.where(v < 0, -v <= s_neg, v <= s_pos)
     expected_todo = (stopped & (np.abs(v) > 1e-10)) | (np.abs(v) > vmax)

@@ -34,7 +34,7 @@ def _max_abs_cos_sin(th: np.ndarray, dth: np.ndarray) -> np.ndarray:
 @functools.lru_cache(maxsize=1)
 def _compiled_remainder():
     """The compiled form of :meth:`Dubins.remainder_bound` for reach's loop kernel (compiled on first use, cached on
-    disk): same formulas and operation order, one candidate's two boxes per call; ``params = [dt]``."""
+    disk): same formulas and operation order, a block of candidates' two boxes per call; ``params = [dt]``."""
     from numba import njit
 
     from safeguard_core.kernels import REMAINDER_SIGNATURE
@@ -43,19 +43,20 @@ def _compiled_remainder():
     def dubins_remainder(x, u, dx, du, params, out):  # noqa: ARG001 (u, du: θ and v are affine in the input)
         dt = params[0]
         half = 0.5 * dt
-        th, v = x[2], x[3]
-        rho = abs(th - np.pi * np.rint(th / np.pi))
-        for r in range(2):
-            dth, dv = abs(dx[r, 2]), abs(dx[r, 3])
-            cmax = math.cos(max(rho - dth, 0.0))
-            smax = math.cos(max(np.pi / 2 - rho - dth, 0.0))
-            vbar = abs(v) + dv
-            a = (half * vbar) * (dth * dth)
-            b = (dt * dth) * dv
-            out[r, 0] = a * cmax + b * smax
-            out[r, 1] = a * smax + b * cmax
-            out[r, 2] = 0.0
-            out[r, 3] = 0.0
+        for i in range(x.shape[0]):
+            th, v = x[i, 2], x[i, 3]
+            rho = abs(th - np.pi * np.rint(th / np.pi))
+            for r in range(2):
+                dth, dv = abs(dx[i, r, 2]), abs(dx[i, r, 3])
+                cmax = math.cos(max(rho - dth, 0.0))
+                smax = math.cos(max(np.pi / 2 - rho - dth, 0.0))
+                vbar = abs(v) + dv
+                a = (half * vbar) * (dth * dth)
+                b = (dt * dth) * dv
+                out[i, r, 0] = a * cmax + b * smax
+                out[i, r, 1] = a * smax + b * cmax
+                out[i, r, 2] = 0.0
+                out[i, r, 3] = 0.0
 
     return dubins_remainder
 

@@ -21,6 +21,7 @@ from safeguard_core.checks import as_covariance, as_positive_scalar, check_covar
 from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor, wrap_angle
+from safeguard_core.threads import for_each_range
 
 from .dynamics import Dubins
 from .sensor import PoseSensor
@@ -253,29 +254,31 @@ class EKF(Estimator):
         # A = I + E: E[0, 2], E[0, 3], E[1, 2], E[1, 3] (same rounding as Dubins.jacobians).
         coef = np.stack([-dt * v * sn, dt * cs, dt * v * cs, dt * sn], axis=-1).reshape(B, N, 4)
         sd = (sen.bias_bound(xr[..., 1:, :]) + m * sen._sd) / m  # R̂ at x̃_{k+1}: (..., N, 3)
-        rr = np.ascontiguousarray(np.broadcast_to(sd * sd, batch + (N, 3)), dtype=float).reshape(B, N, 3)
-        P0b = np.ascontiguousarray(np.broadcast_to(P0, batch + (4, 4)), dtype=float).reshape(B, 4, 4)
+        # writable C-contiguous float64 throughout: one compiled specialization
+        rr = np.require(np.broadcast_to(sd * sd, batch + (N, 3)), float, ["C", "W"]).reshape(B, N, 3)
+        P0b = np.require(np.broadcast_to(P0, batch + (4, 4)), float, ["C", "W"]).reshape(B, 4, 4)
         L = np.empty((B, N, 4, 3))
         Ps = np.empty((B, N + 1, 4, 4))
-        _compiled_rover_gains()(coef, rr, P0b, np.ascontiguousarray(Q), L, Ps)
+        for_each_range(B, _compiled_rover_gains(), coef, rr, P0b, np.require(Q, float, ["C", "W"]), L, Ps)
         return L.reshape(batch + (N, 4, 3)), Ps.reshape(batch + (N + 1, 4, 4))
 
 
 @functools.lru_cache(maxsize=1)
 def _compiled_rover_gains():
     """The rover EKF recursion as one compiled loop over candidates and steps (compiled on first use, cached on
-    disk): ``f(coef (B, N, 4), rr (B, N, 3), P0 (B, 4, 4), Q (4, 4), L (B, N, 4, 3), P (B, N+1, 4, 4))`` with
-    ``coef = [A02, A03, A12, A13]`` (``A = I + E``) and ``rr`` the diagonal of ``R̂`` at each step."""
+    disk): ``f(lo, hi, coef (B, N, 4), rr (B, N, 3), P0 (B, 4, 4), Q (4, 4), L (B, N, 4, 3), P (B, N+1, 4, 4))``
+    for candidates ``lo … hi−1`` (it releases the GIL: shares run in threads), with ``coef = [A02, A03, A12, A13]``
+    (``A = I + E``) and ``rr`` the diagonal of ``R̂`` at each step."""
     from numba import njit
 
     inv3 = njit(inline="always")(sym3_inverse)
 
-    @njit(cache=True)
-    def rover_gains(coef, rr, P0, Q, Lout, Pout):
-        B, N = coef.shape[0], coef.shape[1]
+    @njit(cache=True, nogil=True)
+    def rover_gains(lo, hi, coef, rr, P0, Q, Lout, Pout):
+        N = coef.shape[1]
         q00, q01, q02, q03 = Q[0, 0], Q[0, 1], Q[0, 2], Q[0, 3]
         q11, q12, q13, q22, q23, q33 = Q[1, 1], Q[1, 2], Q[1, 3], Q[2, 2], Q[2, 3], Q[3, 3]
-        for b in range(B):
+        for b in range(lo, hi):
             P = P0[b]
             p00, p01, p02, p03, p11 = P[0, 0], P[0, 1], P[0, 2], P[0, 3], P[1, 1]
             p12, p13, p22, p23, p33 = P[1, 2], P[1, 3], P[2, 2], P[2, 3], P[3, 3]

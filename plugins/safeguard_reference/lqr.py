@@ -26,6 +26,7 @@ from safeguard_core.checks import as_covariance, as_positive_scalar
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Controller, Dynamics, Reference
+from safeguard_core.threads import for_each_range
 
 from .dynamics import Dubins
 
@@ -171,13 +172,14 @@ class LQR(Controller):
         tables do not cover (outside them, failed verification, or slow but not at rest) take the DARE."""
         table = self.table
         x = reference.x[..., :-1, :]
-        th = np.ascontiguousarray(x[..., 2], dtype=float).reshape(-1)
-        v = np.ascontiguousarray(x[..., 3], dtype=float).reshape(-1)
+        th = np.require(x[..., 2], float, ["C", "W"]).reshape(-1)  # one compiled specialization
+        v = np.require(x[..., 3], float, ["C", "W"]).reshape(-1)
         (p_neg, p_pos), (neg, pos) = table["pieces"], table["stop_speeds"]
         K = np.empty((v.size, 2, 4))
         todo = np.empty(v.size, dtype=np.bool_)
-        _compiled_table_gains()(th, v, p_neg["coef"], p_pos["coef"], p_neg["lo"], p_pos["hi"], bool(p_neg["ok"]),
-                                bool(p_pos["ok"]), neg, pos, np.ascontiguousarray(table["stopped"]), K, todo)
+        stopped_gain = np.require(table["stopped"], float, ["C", "W"])
+        for_each_range(v.size, _compiled_table_gains(), th, v, p_neg["coef"], p_pos["coef"], p_neg["lo"], p_pos["hi"],
+                       bool(p_neg["ok"]), bool(p_pos["ok"]), neg, pos, stopped_gain, K, todo)
         if np.any(todo):  # exact DARE per distinct speed, rotated like the table gains
             vals, inv = np.unique(v[todo], return_inverse=True)
             Kb = np.stack([self._body_gain(float(vi)) for vi in vals])[np.ravel(inv)]
@@ -208,7 +210,8 @@ class LQR(Controller):
 @functools.lru_cache(maxsize=1)
 def _compiled_table_gains():
     """The rover's table gains as one compiled loop over reference points (compiled on first use, cached on disk):
-    ``f(θ, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K (P, 2, 4), todo (P,))``.
+    ``f(p_lo, p_hi, θ, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K (P, 2, 4),
+    todo (P,))`` for points ``p_lo … p_hi−1`` (it releases the GIL: shares run in threads).
 
     Per point, as the tables define it: stopped (``|v|`` up to the side's stop speed of the controllability test)
     and at rest (``|v| <= 1e-10``) takes the reduced-DARE gain at rest; a moving speed inside a verified table
@@ -216,10 +219,11 @@ def _compiled_table_gains():
     ``K = K_body · blkdiag(Rot(−θ), I)``."""
     from numba import njit
 
-    @njit(cache=True)
-    def table_gains(th, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K, todo):
+    @njit(cache=True, nogil=True)
+    def table_gains(p_lo, p_hi, th, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K,
+                    todo):
         nodes = coef_pos.shape[0]
-        for p in range(v.size):
+        for p in range(p_lo, p_hi):
             vp = v[p]
             todo[p] = False
             stopped = -vp <= stop_neg if vp < 0 else vp <= stop_pos

@@ -6,6 +6,8 @@ The innovation ``difference`` wraps the heading component to ``[−π, π)``.
 """
 from __future__ import annotations
 
+import functools
+
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -56,6 +58,14 @@ def _regions(value: Sequence[Any]) -> tuple[BiasRegion, ...]:
     return tuple(out)
 
 
+@functools.lru_cache(maxsize=4)
+def _pose_jacobian(n: int) -> np.ndarray:
+    C = np.zeros((3, n))
+    C[0, 0] = C[1, 1] = C[2, 2] = 1.0
+    C.setflags(write=False)
+    return C
+
+
 class PoseSensor(Sensor):
     """Direct pose measurement ``h(x) = x[..., :3]`` of a state whose first three entries are ``(x, y, θ)``."""
 
@@ -78,11 +88,9 @@ class PoseSensor(Sensor):
         return x[..., :3].copy(order="K")
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """``C = [I₃ 0]`` broadcast to the batch."""
+        """``C = [I₃ 0]`` broadcast to the batch (a read-only view of one matrix: reach sees that it is constant)."""
         x = np.asarray(x, dtype=float)
-        C = np.zeros(x.shape[:-1] + (3, x.shape[-1]))
-        C[..., 0, 0] = C[..., 1, 1] = C[..., 2, 2] = 1.0
-        return C
+        return np.broadcast_to(_pose_jacobian(x.shape[-1]), x.shape[:-1] + (3, x.shape[-1]))
 
     def bias_bound(self, x: np.ndarray) -> np.ndarray:
         """``b̄(x)``: the default bound, replaced inside bias regions (elementwise max where they overlap)."""

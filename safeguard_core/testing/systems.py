@@ -25,9 +25,10 @@ def _compiled_sine_remainder():
 
     @njit(REMAINDER_SIGNATURE, cache=True)
     def sine_remainder(x, u, dx, du, params, out):  # noqa: ARG001
-        for r in range(2):
-            for i in range(dx.shape[1]):
-                out[r, i] = 0.5 * params[0] * dx[r, i] ** 2
+        for b in range(dx.shape[0]):
+            for r in range(2):
+                for i in range(dx.shape[2]):
+                    out[b, r, i] = 0.5 * params[0] * dx[b, r, i] ** 2
 
     return sine_remainder
 
