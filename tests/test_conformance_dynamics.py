@@ -12,11 +12,14 @@ def test_dubins_passes():
     check_dynamics(Dubins(), examples=40)
 
 
-def test_mildly_nonlinear_linear_system_passes():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_mildly_nonlinear_linear_system_passes(compiled):
     rng = np.random.default_rng(0)
     A = np.eye(3) + 0.1 * rng.normal(size=(3, 3))
     B = rng.normal(size=(3, 2))
-    check_dynamics(LinearDynamics(A, B, 1e-3 * np.eye(3), nonlinearity=0.2), examples=20)
+    dyn = LinearDynamics(A, B, 1e-3 * np.eye(3), nonlinearity=0.2, compiled_remainder=compiled)
+    assert (getattr(dyn, "remainder_kernel", None) is not None) == compiled
+    check_dynamics(dyn, examples=20)
 
 
 class _ClaimsTooFewDims(Dubins):
@@ -35,6 +38,19 @@ class _ClaimsNoInput(LinearDynamics):
         return super().remainder_bound(x, u, dx, du) + np.abs(np.asarray(du)).sum(axis=-1, keepdims=True)
 
 
+class _KernelWithWrongParams(Dubins):
+    @property
+    def remainder_kernel(self):
+        fn, params = super().remainder_kernel
+        return fn, 2.0 * params  # the compiled bound for another dt
+
+
+class _KernelNotCompiled(Dubins):
+    @property
+    def remainder_kernel(self):
+        return (lambda x, u, dx, du, params, out: None), np.array([self.dt])
+
+
 class _WrongJacobian(Dubins):
     def jacobians(self, x, u):
         A, B = super().jacobians(x, u)
@@ -45,6 +61,8 @@ class _WrongJacobian(Dubins):
     (_ClaimsTooFewDims(), "remainder_dims"),
     (_HalfBound(), "not sound"),
     (_WrongJacobian(), "column"),
+    (_KernelWithWrongParams(), "remainder_kernel: differs"),
+    (_KernelNotCompiled(), "remainder_kernel: expected a numba function"),
 ])
 def test_broken_dynamics_are_caught(broken, message):
     with pytest.raises(AssertionError, match=message):

@@ -8,7 +8,10 @@ and checks, raising ``AssertionError`` with the case that failed:
 - soundness of ``remainder_bound``: no sampled point of a random box (corners included) has a larger
   linearization error than the bound;
 - the optional claims reach relies on for speed: the bound does not change when ``dx`` changes outside
-  ``remainder_dims``, nor when ``du`` changes if ``remainder_uses_du`` is False.
+  ``remainder_dims``, nor when ``du`` changes if ``remainder_uses_du`` is False;
+- the optional compiled ``remainder_kernel``: compiled for ``safeguard_core.kernels.REMAINDER_SIGNATURE`` and
+  equal to ``remainder_bound`` (to 1e-12 relative) on every sampled case, both boxes, in blocks of 1 and of
+  many candidates.
 
 Deterministic: every draw comes from ``numpy.random.default_rng(seed)``.
 """
@@ -89,3 +92,37 @@ def check_dynamics(dynamics: Dynamics, examples: int = 30, seed: int = 0, points
             np.testing.assert_array_equal(
                 dyn.remainder_bound(x, u, dx, rng.uniform(0.0, 10.0, nu)), bound,
                 err_msg="remainder_uses_du=False: the bound changed when du changed")
+    if getattr(dyn, "remainder_kernel", None) is not None:
+        _check_remainder_kernel(dyn, X, U, rng)
+
+
+def _check_remainder_kernel(dyn: Dynamics, X: np.ndarray, U: np.ndarray, rng: np.random.Generator) -> None:
+    """The compiled bound equals ``remainder_bound`` on the sampled states, two random boxes each."""
+    from ..errors import InputError
+    from ..kernels import BLOCK
+
+    fn, params = dyn.remainder_kernel
+    try:
+        from ..kernels import first_class
+
+        first_class(fn)
+    except InputError as exc:
+        raise AssertionError(str(exc)) from None
+    count, n, nu = X.shape[0], dyn.n_x, dyn.n_u
+    scale = 10.0 ** rng.uniform(-3, 0, (count, 2, 1))
+    dx = scale * rng.uniform(0.0, 1.0, (count, 2, n))
+    du = 10.0 ** rng.uniform(-3, 0, (count, 1)) * rng.uniform(0.0, 1.0, (count, nu))
+    want = np.stack([dyn.remainder_bound(X, U, dx[:, r], du) for r in range(2)], axis=1)
+    params = np.require(np.atleast_1d(np.asarray(params, dtype=float)), float, ["C", "W"])
+    got = np.full((count, 2, n), np.nan)
+    for lo in range(0, count, BLOCK):  # blocks as reach passes them, and single candidates
+        hi = min(count, lo + BLOCK)
+        fn(np.ascontiguousarray(X[lo:hi]), np.ascontiguousarray(U[lo:hi]), np.ascontiguousarray(dx[lo:hi]),
+           np.ascontiguousarray(du[lo:hi]), params, got[lo:hi])
+    one = np.full((1, 2, n), np.nan)
+    fn(np.ascontiguousarray(X[-1:]), np.ascontiguousarray(U[-1:]), np.ascontiguousarray(dx[-1:]),
+       np.ascontiguousarray(du[-1:]), params, one)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15,
+                               err_msg="remainder_kernel: differs from remainder_bound (block calls)")
+    np.testing.assert_allclose(one[0], want[-1], rtol=1e-12, atol=1e-15,
+                               err_msg="remainder_kernel: differs from remainder_bound (one candidate)")
