@@ -81,10 +81,12 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
     Medians of ``repeats`` calls (``repeats`` x :data:`CHEAP_REPEAT_FACTOR` for (a) and the recursive rows of
     (c)) after a warm-up; the rows of (c) are sampled round-robin, so their ratios survive slow phases of a
     shared machine. ``batched_gains_ms`` is the part of (b) spent in the estimator's and controller's
-    ``gains`` (plugin code, the same for every set type)."""
+    ``gains`` (plugin code, the same for every set type). ``threads``: the kernels' thread count
+    (``SAFEGUARD_THREADS``; batches of 64 candidates and more are split over them)."""
     from .reach import initial_start, reach
     from .reach_nonrecursive import reach_nonrecursive
     from .references import make_references
+    from .threads import thread_count
     from .timing import median_time, median_times_interleaved
 
     stack = _stack(None)
@@ -140,6 +142,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
         "recursive_ratio_last_first": last["recursive_ms"] / first["recursive_ms"],
         "nonrecursive_ratio_last_first": last["nonrecursive_ms"] / first["nonrecursive_ms"],
         "repeats": repeats,
+        "threads": thread_count(),
     }
 
 

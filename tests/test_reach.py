@@ -182,6 +182,7 @@ def test_cli_bench_reach_json(capsys):
     assert run(["bench", "reach", "--json", "--repeats", "1", "--batch", "20"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["batch"] == 20 and data["steps_per_candidate"] == 25 and data["repeats"] == 1
+    assert isinstance(data["threads"], int) and data["threads"] >= 1
     for key in ("single_ms", "batched_us_per_candidate", "batched_gains_ms"):
         assert data[key] > 0, key
     rows = data["table1"]

@@ -335,3 +335,31 @@ def test_fast_loop_equals_generic_on_random_systems(seed, batch, order, lin, non
     b = reach(ref, *st_, M, start=_hide(start), linearization=lin, order=order)
     assert_same(a.position, b.position, "position")
     assert_same(a.end.joint, b.end.joint, "end")
+
+
+def test_results_do_not_depend_on_the_thread_count(rover, monkeypatch):
+    """The compiled kernels split candidates over SAFEGUARD_THREADS threads; each candidate's arithmetic is the
+    same, so the sets and gains are bit-identical for 1 and 3 threads (130 candidates: uneven shares)."""
+    dyn = rover.dynamics
+    rng = np.random.default_rng(21)
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(130, dyn.n_params))
+    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (130, 4)), params)
+    out = []
+    for threads in ("1", "3"):
+        monkeypatch.setenv("SAFEGUARD_THREADS", threads)
+        out.append(reach(ref, *parts(rover), M, P0=rover.estimator.P0, order=2.5))
+    a, b = out
+    for x, y in ((a.position, b.position), (a.end.joint, b.end.joint)):
+        for name in ("center", "generators", "covariance"):
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+    np.testing.assert_array_equal(a.P, b.P)
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two"])
+def test_bad_thread_count_is_a_clear_error(monkeypatch, value):
+    from safeguard_core.errors import InputError
+    from safeguard_core.threads import thread_count
+
+    monkeypatch.setenv("SAFEGUARD_THREADS", value)
+    with pytest.raises(InputError, match=f"SAFEGUARD_THREADS: expected a positive integer, got '{value}'"):
+        thread_count()
