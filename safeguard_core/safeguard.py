@@ -141,6 +141,15 @@ class Safeguard:
         self.linearization = self.config.linearization or self.scenario.linearization
         self.P0 = np.asarray(stack.estimator.P0, dtype=float)  # the estimator's validated initial covariance
 
+    def warm_up(self) -> None:
+        """Analyse one candidate from the world's start, untimed, so that reach's compiled kernels are loaded
+        (compiled, on a fresh install: seconds) before the first timed segment. :meth:`plan` calls it; a robot
+        calls it at start-up, before its first :meth:`plan_segment`. The collision checker is not called."""
+        dyn = self.stack.dynamics
+        ref = make_references(dyn, np.asarray(self.world.start, dtype=float)[None],
+                              0.5 * (np.asarray(dyn.param_low) + np.asarray(dyn.param_high))[None])
+        self._end_of(ref, initial_start(self.stack.set_type, self.P0, self.scenario.m, dyn.n_x))
+
     # -- one candidate batch -----------------------------------------------------------------------
     def check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
         """Eqn (14) for a batch of references from ``start``: ``bool (batch)``."""
@@ -210,6 +219,10 @@ class Safeguard:
         executed = _Executed(x_ref, dyn.n_u, self.world.goal, list(dyn.position_dims))
         records: list[SegmentRecord] = []
         outcome = "max-segments"
+        try:
+            self.warm_up()
+        except Exception:  # noqa: BLE001 - a broken stack faults in the first (timed, reported) segment instead
+            pass
         for n in range(sc.max_segments):
             t0 = self.clock()
             fault = None

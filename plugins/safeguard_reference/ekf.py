@@ -271,8 +271,7 @@ def _compiled_rover_gains():
     (``A = I + E``) and ``rr`` the diagonal of ``R̂`` at each step."""
     from numba import njit
 
-    inv3 = njit(inline="always")(sym3_inverse)
-
+    # (sym3_inverse is inlined below: a dispatcher captured by this closure would defeat the disk cache)
     @njit(cache=True, nogil=True)
     def rover_gains(lo, hi, coef, rr, P0, Q, Lout, Pout):
         N = coef.shape[1]
@@ -301,7 +300,16 @@ def _compiled_rover_gains():
                 b02, b03 = g02 + q02, g03 + q03
                 b12, b13 = g12 + q12, g13 + q13
                 b22, b23, b33 = p22 + q22, p23 + q23, p33 + q33
-                i00, i01, i02, i11, i12, i22 = inv3(b00 + r0, b01, b02, b11 + r1, b12, b22 + r2)  # S⁻¹
+                s00, s11, s22 = b00 + r0, b11 + r1, b22 + r2  # S = P̄₃ + R̂; S⁻¹ by cofactors (sym3_inverse)
+                c00 = s11 * s22 - b12 * b12
+                c01 = b02 * b12 - b01 * s22
+                c02 = b01 * b12 - b02 * s11
+                c11 = s00 * s22 - b02 * b02
+                c12 = b01 * b02 - s00 * b12
+                c22 = s00 * s11 - b01 * b01
+                det_inv = 1.0 / (s00 * c00 + b01 * c01 + b02 * c02)
+                i00, i01, i02 = c00 * det_inv, c01 * det_inv, c02 * det_inv
+                i11, i12, i22 = c11 * det_inv, c12 * det_inv, c22 * det_inv
                 # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄)
                 Lk = Lout[b, k]
                 Lk[0, 0] = l00 = b00 * i00 + b01 * i01 + b02 * i02
