@@ -251,27 +251,34 @@ def test_dubins_small_box_remainder_equals_vector_path(rover):
 
 
 def test_lqr_compiled_table_gains_equal_chebval_and_flag_the_rest(rover):
-    """The compiled table evaluation equals numpy's ``chebval`` of the verified tables, rotated by θ, and flags for
-    the DARE exactly the points the tables do not cover (slow but not at rest, beyond the tables)."""
+    """The compiled table evaluation equals numpy's ``chebval`` of the verified tables (moving and slow), rotated by
+    θ, and flags for the DARE exactly the points the tables do not cover (at the stop speed, beyond the tables)."""
     table = rover.controller.table
     (neg, pos), (s_neg, s_pos) = table["pieces"], table["stop_speeds"]
     vmax = table["vmax"]
     rng = np.random.default_rng(3)
-    v = np.concatenate([rng.uniform(-vmax, vmax, 500), [0.0, 1e-12, -1e-12, 1e-10, -1e-10, s_pos, -s_neg,
-                        s_pos * 1.01, -s_neg * 1.01, s_pos * 0.5, vmax, -vmax, vmax * 1.5, -vmax * 1.5]])
+    v = np.concatenate([rng.uniform(-vmax, vmax, 500), rng.uniform(-s_neg, s_pos, 50), [
+        0.0, 1e-12, -1e-12, 1e-10, -1e-10, 2e-10, s_pos, -s_neg, s_pos * 1.01, -s_neg * 1.01, s_pos * 0.5,
+        vmax, -vmax, vmax * 1.5, -vmax * 1.5]])
     th = rng.uniform(-4, 4, v.size)
     K = np.empty((v.size, 2, 4))
     todo = np.empty(v.size, dtype=bool)
-    _compiled_table_gains()(0, v.size, th, v, neg["coef"], pos["coef"], neg["lo"], pos["hi"], True, True, s_neg, s_pos,
+    slow_neg, slow_pos = table["slow"]
+    assert slow_neg["ok"] and slow_pos["ok"], (slow_neg["verified_error"], slow_pos["verified_error"])
+    _compiled_table_gains()(0, v.size, th, v, neg["coef"], pos["coef"], neg["lo"], pos["hi"], True, True,
+                            slow_neg["coef"], slow_pos["coef"], True, True, s_neg, s_pos,
                             np.ascontiguousarray(table["stopped"]), K, todo)
     stopped = np.where(v < 0, -v <= s_neg, v <= s_pos)
-    expected_todo = (stopped & (np.abs(v) > 1e-10)) | (np.abs(v) > vmax)
+    at_stop_speed = (v == s_pos) | (v == -s_neg)
+    expected_todo = at_stop_speed | (np.abs(v) > vmax)
     assert np.array_equal(todo, expected_todo)
     Kb = np.empty((v.size, 8))
-    for piece, sel in ((pos, (v > 0) & ~todo & ~stopped), (neg, (v < 0) & ~todo & ~stopped)):
+    rest = stopped & (np.abs(v) <= 1e-10)
+    slow = stopped & ~rest & ~todo
+    for piece, sel in ((pos, (v > 0) & ~todo & ~stopped), (neg, (v < 0) & ~todo & ~stopped),
+                       (slow_pos, slow & (v > 0)), (slow_neg, slow & (v < 0))):
         t = (2.0 * v[sel] - (piece["hi"] + piece["lo"])) / (piece["hi"] - piece["lo"])
         Kb[sel] = np.polynomial.chebyshev.chebval(t, piece["coef"]).T
-    rest = stopped & ~todo
     Kb[rest] = table["stopped"].reshape(-1)
     Kb = Kb.reshape(-1, 2, 4)
     c, s = np.cos(th)[:, None], np.sin(th)[:, None]
@@ -363,3 +370,20 @@ def test_bad_thread_count_is_a_clear_error(monkeypatch, value):
     monkeypatch.setenv("SAFEGUARD_THREADS", value)
     with pytest.raises(InputError, match=f"SAFEGUARD_THREADS: expected a positive integer, got '{value}'"):
         thread_count()
+
+
+def test_lqr_slow_speed_gains_equal_the_reduced_dare(rover):
+    """Speeds below the stop speed (braking tails end there) come from the verified slow table: equal to the DARE
+    on the controllable subspace at random such speeds, both signs, to the tables' tolerance."""
+    from safeguard_core.interfaces import Reference
+
+    lqr = rover.controller
+    s_neg, s_pos = lqr.table["stop_speeds"]
+    rng = np.random.default_rng(8)
+    v = np.concatenate([rng.uniform(1e-9, s_pos * 0.999, 20), -rng.uniform(1e-9, s_neg * 0.999, 20)])
+    th = rng.uniform(-3, 3, v.size)
+    x = np.zeros((v.size, 2, 4))
+    x[:, :, 2], x[:, :, 3] = th[:, None], v[:, None]
+    K = lqr.gains(Reference(x, np.zeros((v.size, 1, 2)), 0.2, 1))[:, 0]
+    for i in range(v.size):
+        np.testing.assert_allclose(K[i], lqr.gain_at(x[i, 0], np.zeros(2)), rtol=0, atol=lqr.table_tol)

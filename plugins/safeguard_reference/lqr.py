@@ -136,8 +136,23 @@ class LQR(Controller):
             Kc = np.stack([self._body_gain(vi) for vi in vc]).reshape(len(vc), -1)
             err = float(np.max(np.abs(np.polynomial.chebyshev.chebval(tc, coef).T - Kc)))
             pieces.append({"lo": lo, "hi": hi, "coef": coef, "verified_error": err, "ok": err <= self.table_tol})
-        return {"vmax": vmax, "pieces": pieces, "stopped": self._body_gain(0.0),
-                "stop_speeds": (self._stop_speed(-1.0), self._stop_speed(1.0))}
+        stop = (self._stop_speed(-1.0), self._stop_speed(1.0))
+        return {"vmax": vmax, "pieces": pieces, "stopped": self._body_gain(0.0), "stop_speeds": stop,
+                "slow": [self._slow_piece(-stop[0], 0.0), self._slow_piece(0.0, stop[1])]}
+
+    def _slow_piece(self, lo: float, hi: float, nodes: int = 4) -> dict[str, Any]:
+        """Chebyshev table of the reduced-DARE gain on the stopped speeds ``(lo, hi)`` strictly inside (``|v|``
+        below the stop speed: the controllability test fails and the DARE runs on the controllable subspace;
+        braking tails end there). Verified against the DARE at interior points and within 1e-3 of both ends."""
+        t = np.cos(np.pi * (np.arange(nodes) + 0.5) / nodes)
+        v = 0.5 * (hi + lo) + 0.5 * (hi - lo) * t
+        K = np.stack([self._body_gain(vi) for vi in v]).reshape(nodes, -1)
+        coef = np.polynomial.chebyshev.chebfit(t, K, nodes - 1)
+        tc = np.concatenate([np.cos(np.pi * np.arange(1, nodes) / nodes), [-0.999, 0.999]])
+        vc = 0.5 * (hi + lo) + 0.5 * (hi - lo) * tc
+        Kc = np.stack([self._body_gain(vi) for vi in vc]).reshape(len(vc), -1)
+        err = float(np.max(np.abs(np.polynomial.chebyshev.chebval(tc, coef).T - Kc)))
+        return {"lo": lo, "hi": hi, "coef": coef, "verified_error": err, "ok": err <= self.table_tol}
 
     def _stop_speed(self, sign: float) -> float:
         """Largest ``|v|`` (on the side ``sign``) at which the body-frame pair fails the controllability test of
@@ -174,12 +189,13 @@ class LQR(Controller):
         x = reference.x[..., :-1, :]
         th = np.require(x[..., 2], float, ["C", "W"]).reshape(-1)  # one compiled specialization
         v = np.require(x[..., 3], float, ["C", "W"]).reshape(-1)
-        (p_neg, p_pos), (neg, pos) = table["pieces"], table["stop_speeds"]
+        (p_neg, p_pos), (s_neg, s_pos), stop = table["pieces"], table["slow"], table["stop_speeds"]
         K = np.empty((v.size, 2, 4))
         todo = np.empty(v.size, dtype=np.bool_)
         stopped_gain = np.require(table["stopped"], float, ["C", "W"])
         for_each_range(v.size, _compiled_table_gains(), th, v, p_neg["coef"], p_pos["coef"], p_neg["lo"], p_pos["hi"],
-                       bool(p_neg["ok"]), bool(p_pos["ok"]), neg, pos, stopped_gain, K, todo)
+                       bool(p_neg["ok"]), bool(p_pos["ok"]), s_neg["coef"], s_pos["coef"], bool(s_neg["ok"]),
+                       bool(s_pos["ok"]), stop[0], stop[1], stopped_gain, K, todo)
         if np.any(todo):  # exact DARE per distinct speed, rotated like the table gains
             vals, inv = np.unique(v[todo], return_inverse=True)
             Kb = np.stack([self._body_gain(float(vi)) for vi in vals])[np.ravel(inv)]
@@ -210,33 +226,34 @@ class LQR(Controller):
 @functools.lru_cache(maxsize=1)
 def _compiled_table_gains():
     """The rover's table gains as one compiled loop over reference points (compiled on first use, cached on disk):
-    ``f(p_lo, p_hi, θ, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K (P, 2, 4),
-    todo (P,))`` for points ``p_lo … p_hi−1`` (it releases the GIL: shares run in threads).
+    ``f(p_lo, p_hi, θ, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, slow_neg, slow_pos, ok_slow_neg,
+    ok_slow_pos, stop_neg, stop_pos, K_stopped, K (P, 2, 4), todo (P,))`` for points ``p_lo … p_hi−1`` (it
+    releases the GIL: shares run in threads).
 
     Per point, as the tables define it: stopped (``|v|`` up to the side's stop speed of the controllability test)
-    and at rest (``|v| <= 1e-10``) takes the reduced-DARE gain at rest; a moving speed inside a verified table
-    takes its Chebyshev sum (three-term recurrence); every other point is flagged in ``todo`` for the DARE. Then
-    ``K = K_body · blkdiag(Rot(−θ), I)``."""
+    and at rest (``|v| <= 1e-10``) takes the reduced-DARE gain at rest; stopped and strictly below the stop speed
+    takes the verified slow table, a moving speed a verified moving table (Chebyshev sums, three-term
+    recurrence); every other point is flagged in ``todo`` for the DARE. Then ``K = K_body · blkdiag(Rot(−θ), I)``."""
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def table_gains(p_lo, p_hi, th, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, stop_neg, stop_pos, K_stopped, K,
-                    todo):
-        nodes = coef_pos.shape[0]
+    def table_gains(p_lo, p_hi, th, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, slow_neg, slow_pos, ok_slow_neg,
+                    ok_slow_pos, stop_neg, stop_pos, K_stopped, K, todo):
         for p in range(p_lo, p_hi):
             vp = v[p]
             todo[p] = False
             stopped = -vp <= stop_neg if vp < 0 else vp <= stop_pos
-            if stopped:
-                if abs(vp) > 1e-10:
-                    todo[p] = True
-                    continue
+            if stopped and abs(vp) <= 1e-10:
                 k0, k1, k2, k3 = K_stopped[0, 0], K_stopped[0, 1], K_stopped[0, 2], K_stopped[0, 3]
                 k4, k5, k6, k7 = K_stopped[1, 0], K_stopped[1, 1], K_stopped[1, 2], K_stopped[1, 3]
             else:
-                if vp > 0 and vp <= hi and ok_pos:
+                if stopped and vp > 0 and vp < stop_pos and ok_slow_pos:
+                    coef, a, b = slow_pos, 0.0, stop_pos
+                elif stopped and vp < 0 and vp > -stop_neg and ok_slow_neg:
+                    coef, a, b = slow_neg, -stop_neg, 0.0
+                elif not stopped and vp > 0 and vp <= hi and ok_pos:
                     coef, a, b = coef_pos, 0.0, hi
-                elif vp < 0 and vp >= lo and ok_neg:
+                elif not stopped and vp < 0 and vp >= lo and ok_neg:
                     coef, a, b = coef_neg, lo, 0.0
                 else:
                     todo[p] = True
@@ -246,7 +263,7 @@ def _compiled_table_gains():
                 c = coef[0]
                 k0, k1, k2, k3, k4, k5, k6, k7 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
                 t_prev, t_cur = 1.0, t
-                for j in range(1, nodes):
+                for j in range(1, coef.shape[0]):
                     c = coef[j]
                     k0 += c[0] * t_cur
                     k1 += c[1] * t_cur
