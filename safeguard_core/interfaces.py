@@ -77,8 +77,9 @@ class Dynamics(abc.ABC):
     segment_steps: int  # steps per planned segment
     fail_safe_steps: int  # steps of the fail-safe tail (fixed, so batches stay rectangular)
     # Optional: the state coordinates ``remainder_bound`` depends on (None: all of them), and whether it depends
-    # on ``du`` at all. reach then computes interval hulls for those coordinates only and may pass anything
-    # (e.g. partial sums, zeros) elsewhere. ``safeguard_core.testing.check_dynamics`` verifies both claims.
+    # on ``du`` at all. When it does not read ``du``, reach computes interval hulls for those coordinates only
+    # and may pass anything (e.g. zeros) elsewhere (``du = |K| r_ê`` needs every row, so with ``du`` all rows are
+    # formed). ``safeguard_core.testing.check_dynamics`` verifies both claims.
     remainder_dims: tuple[int, ...] | None = None
     remainder_uses_du: bool = True
     # Optional: ``(fn, params)`` with ``fn`` an ``@numba.njit(safeguard_core.kernels.REMAINDER_SIGNATURE)``

@@ -84,25 +84,25 @@ def size_tag(n: int, n_u: int, n_z: int) -> tuple:
 
 @njit(**_INLINE)
 def _radii(dims, rd, c, c_nonzero, G, g, S, K, uses_du, dx, du):
-    """Interval-hull radii of ``e`` (``dx[0]``) and ``ê`` (``dx[1]``) and ``du = |K| dx[1]``; ``|G|`` sums on the rows
-    ``rd`` only (the other rows carry the centre and covariance terms alone)."""
+    """Interval-hull radii of ``e`` (``dx[0]``) and ``ê`` (``dx[1]``) on the rows ``rd`` (zero elsewhere: the remainder
+    bound does not read them), and ``du = |K| dx[1]`` (the caller passes every row in ``rd`` when it is used)."""
     n, n_u = len(dims[0]), len(dims[1])
     for i in range(n):
-        dx[0, i] = math.sqrt(max(S[i, i], 0.0))
-        dx[1, i] = math.sqrt(max(S[i, i] + 2.0 * S[i, n + i] + S[n + i, n + i], 0.0))
-        if c_nonzero:
-            dx[0, i] += abs(c[i])
-            dx[1, i] += abs(c[i] + c[n + i])
+        dx[0, i] = 0.0
+        dx[1, i] = 0.0
     for r in rd:
-        s0 = 0.0
-        s1 = 0.0
+        s0 = math.sqrt(max(S[r, r], 0.0))
+        s1 = math.sqrt(max(S[r, r] + 2.0 * S[r, n + r] + S[n + r, n + r], 0.0))
+        if c_nonzero:
+            s0 += abs(c[r])
+            s1 += abs(c[r] + c[n + r])
         ge, gh = G[r], G[n + r]
         for j in range(g):
             a = ge[j]
             s0 += abs(a)
             s1 += abs(a + gh[j])
-        dx[0, r] += s0
-        dx[1, r] += s1
+        dx[0, r] = s0
+        dx[1, r] = s1
     for i in range(n_u):
         s = 0.0
         if uses_du:

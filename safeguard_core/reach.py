@@ -438,8 +438,9 @@ def _reach_compiled(
     g_end = g0 if seg == 0 else schedule[seg - 1][0]
     G_end, S_end, c_end = np.empty((B, d, g_end)), np.empty((B, d, d)), np.empty((B, d))
     rd = getattr(dynamics, "remainder_dims", None)
-    rd = np.array(range(n) if rd is None else sorted(set(int(i) for i in rd)), dtype=np.intp)
     uses_du = bool(getattr(dynamics, "remainder_uses_du", True))
+    # rows whose hulls are formed: the ones the bound reads, or all when it reads du = |K| r_ê
+    rd = np.array(range(n) if rd is None or uses_du else sorted(set(int(i) for i in rd)), dtype=np.intp)
     lin = linearization != "off"
     fn, params = _remainder_kernel(dynamics) if lin else (None, np.zeros(1))
     x_ref = _candidate_major(reference.x, reference.x.shape).reshape(B, N + 1, n)

@@ -387,3 +387,44 @@ def test_lqr_slow_speed_gains_equal_the_reduced_dare(rover):
     K = lqr.gains(Reference(x, np.zeros((v.size, 1, 2)), 0.2, 1))[:, 0]
     for i in range(v.size):
         np.testing.assert_allclose(K[i], lqr.gain_at(x[i, 0], np.zeros(2)), rtol=0, atol=lqr.table_tol)
+
+
+class _ReadsOneDimAndDu:
+    """Mixin: a remainder bound that reads ``dx`` on coordinate 0 only, and ``du`` (``du = |K| r_ê`` needs the
+    hulls of every row even though ``remainder_dims`` names one)."""
+
+    remainder_dims = (0,)
+    remainder_uses_du = True
+
+    def remainder_bound(self, x, u, dx, du):
+        dx, du = np.asarray(dx), np.asarray(du)
+        shape = np.broadcast_shapes(np.shape(x), dx.shape)
+        out = np.zeros(shape)
+        out[..., :] = (0.5 * abs(self.eps) * dx[..., :1] ** 2 + 0.05 * np.sum(du, axis=-1, keepdims=True))
+        return out
+
+
+@pytest.mark.parametrize("batch", [None, 7])
+def test_partial_remainder_dims_with_du_equal_generic(batch):
+    from safeguard_core.testing.systems import LinearDynamics
+
+    params = random_closed_loop(np.random.default_rng(31), nonlinearity=0.1)
+    stack = linear_stack(params)
+    base = stack["dynamics"]
+    dyn = type("ReadsOneDimAndDu", (_ReadsOneDimAndDu, LinearDynamics), {})(
+        base.A, base.B, base.Q, nonlinearity=0.1, segment_steps=base.segment_steps,
+        fail_safe_steps=base.fail_safe_steps)
+    stack["dynamics"] = dyn
+    rng = np.random.default_rng(5)
+    shape = () if batch is None else (batch,)
+    ref = make_references(dyn, rng.normal(size=shape + (dyn.n_x,)), rng.uniform(-0.5, 0.5, size=shape + (dyn.n_u,)))
+    P0 = stack["estimator"].P0
+    start = initial_start(stack["set_type"], P0, M, dyn.n_x)
+    start = type(start)(start.joint.like(np.array(start.joint.center), rng.normal(scale=0.01, size=(2 * dyn.n_x, 4)),
+                                         np.array(start.joint.covariance)), start.P)
+    a = reach(ref, *stacks_parts(stack), M, start=start, order=3)
+    st_ = list(stacks_parts(stack))
+    st_[-1] = hidden(stack["set_type"])
+    b = reach(ref, *st_, M, start=_hide(start), order=3)
+    assert_same(a.position, b.position, "position")
+    assert_same(a.end.joint, b.end.joint, "end")
