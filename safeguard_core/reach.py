@@ -50,7 +50,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, SafeguardError
 from .threads import for_each_range
 from .interfaces import Controller, Dynamics, Estimator, ProbabilisticSet, Reference, Sensor, SetType
 
@@ -411,7 +411,8 @@ def _reach_compiled(
       after each step is the same for every candidate (:func:`_generator_schedule`). A set type whose reduction
       is the kernels' Girard (``reduces_by_girard``) is reduced inside the kernel (one call for the horizon);
       otherwise the kernel runs the steps between reductions in one call and the set type's ``reduce`` acts
-      in between.
+      in between; a reduce that returns fewer than ``floor(order/2 · 2n)`` generators is padded with zero
+      columns (the same set), one that returns more is an error.
     - With the dynamics' compiled ``remainder_kernel`` the linearization bounds are computed inside the kernel;
       without it the kernel runs one step per call and the plugin's numpy ``remainder_bound`` is called once per
       step for the whole batch, on the hull radii from :func:`safeguard_core.kernels.hull_radii`.
@@ -482,8 +483,13 @@ def _reach_compiled(
             g = run(k0, k1, last, g)
         if k1 in cuts:
             Gr = S.like(np.zeros((B, d)), G[:, :, :g], np.zeros((B, d, d))).reduce(order / 2).parts()[1]
-            g = Gr.shape[-1]
-            G[:, :, :g] = Gr
+            target = keep + d  # the schedule (and the buffers) assume exactly this many after a reduction
+            if Gr.shape[-2:] != (d, Gr.shape[-1]) or Gr.shape[-1] > target:
+                raise SafeguardError(f"{type(S).__name__}.reduce({order / 2}): expected at most {target} generators "
+                                     f"of dimension {d}, got shape {Gr.shape[-2:]}")
+            g = target
+            G[:, :, :g] = 0.0  # fewer generators than the target: zero columns (the same set)
+            G[:, :, : Gr.shape[-1]] = Gr
     cp = cpos.reshape(batch + (N + 1, p)) if c_nonzero else np.zeros(batch + (N + 1, p))
     pos = S.like(cp, Gpos.reshape(batch + Gpos.shape[1:]), Spos.reshape(batch + Spos.shape[1:]))
     end = S.like(c_end.reshape(batch + (d,)), G_end.reshape(batch + (d, g_end)), S_end.reshape(batch + (d, d)))

@@ -428,3 +428,73 @@ def test_partial_remainder_dims_with_du_equal_generic(batch):
     b = reach(ref, *st_, M, start=_hide(start), order=3)
     assert_same(a.position, b.position, "position")
     assert_same(a.end.joint, b.end.joint, "end")
+
+
+class _BoxOnlyZonotope(ProbZonotope):
+    """A separable set whose own ``reduce`` returns fewer generators than the order allows (only the box)."""
+
+    kind = "box-only-probzonotope"
+    __slots__ = ()
+
+    def reduce(self, order, method=None):
+        G = self.generators
+        box = np.sum(np.abs(G), axis=-1) * (1.0 + 1e-12)
+        return self._new(self._c, box[..., :, None] * np.eye(G.shape[-2]), self._S)
+
+
+class _TooManyZonotope(ProbZonotope):
+    kind = "too-many-probzonotope"
+    __slots__ = ()
+
+    def reduce(self, order, method=None):
+        return self  # ignores the order: the fast loop's buffers cannot hold it
+
+
+def test_own_reduce_returning_fewer_generators_is_padded_with_zero_generators(rover):
+    """The fast loop's state after a reduction has the scheduled count: fewer generators are padded with zero
+    columns (the same set). Its sets equal the generic loop's with a reduce that pads itself."""
+    class BoxOnlyType(ProbZonotopeType):
+        set_class = _BoxOnlyZonotope
+
+    class HiddenPadded(ProbZonotope):
+        kind = "hidden-padded-box"
+        __slots__ = ()
+
+        def reduce(self, order, method=None):
+            G = self.generators
+            d = G.shape[-2]
+            out = np.zeros(G.shape[:-1] + (int(np.floor(order * d + 1e-9)),))
+            out[..., :d] = np.sum(np.abs(G), axis=-1)[..., :, None] * (1.0 + 1e-12) * np.eye(d)
+            return self._new(self._c, out, self._S)
+
+        def __getattribute__(self, name):
+            if name in HIDDEN:
+                raise AttributeError(name)
+            return super().__getattribute__(name)
+
+    class HiddenPaddedType(ProbZonotopeType):
+        set_class = HiddenPadded
+
+    dyn = rover.dynamics
+    rng = np.random.default_rng(13)
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(5, dyn.n_params))
+    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (5, 4)), params)
+    a = reach(ref, *parts(rover, BoxOnlyType(order=2.5)), M, P0=rover.estimator.P0)
+    b = reach(ref, *parts(rover, HiddenPaddedType(order=2.5)), M, P0=rover.estimator.P0)
+    assert a.position.separable and b.position.kind == "hidden-padded-box"
+    for x, y in ((a.position, b.position), (a.end.joint, b.end.joint)):
+        for name in ("center", "generators", "covariance"):
+            np.testing.assert_allclose(getattr(x, name), getattr(y, name), rtol=TOL, atol=1e-14)
+
+
+def test_own_reduce_returning_too_many_generators_is_a_clear_error(rover):
+    from safeguard_core.errors import SafeguardError
+
+    class TooManyType(ProbZonotopeType):
+        set_class = _TooManyZonotope
+
+    dyn = rover.dynamics
+    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (3, 4)),
+                          np.tile([0.1, 0.4], (3, 1)))
+    with pytest.raises(SafeguardError, match=r"_TooManyZonotope.reduce\(1.25\): expected at most 10 generators"):
+        reach(ref, *parts(rover, TooManyType(order=2.5)), M, P0=rover.estimator.P0)
