@@ -1,9 +1,10 @@
 """Compiled (numba) kernels of reach's fast loop: Eqn (13) on the raw parts ``(c, G, Σ)`` of a probabilistic
-zonotope in ζ = [e; ε] coordinates, one candidate at a time.
+zonotope in ζ = [e; ε] coordinates, a block of :data:`BLOCK` candidates at a time.
 
 Why compiled: in numpy the loop is memory-bound. Every call streams the whole batch through memory, so a step
 reads and writes each candidate's generators several times (measured: ~16 MB per step for 1000 candidates).
-Here one candidate's state (a few KB) stays in cache for a whole chunk of steps and each step touches it once.
+Here a block's state (a few KB per candidate) stays in cache for the whole horizon and each step touches it
+once. Candidates are independent: the kernels release the GIL and the caller may split a batch over threads.
 The state dimension ``n``, input dimension ``n_u`` and measurement dimension ``n_z`` reach the compiler as the
 lengths of the tuple ``dims`` (one compiled specialization per system size), so the small matrix loops have
 constant trip counts and are unrolled (measured 3x faster than the same loops with run-time bounds).
