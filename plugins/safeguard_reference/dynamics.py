@@ -18,6 +18,8 @@ from safeguard_core.interfaces import Dynamics, wrap_angle
 
 __all__ = ["Dubins"]
 
+_EYE4 = np.eye(4).reshape(16)
+
 
 def _max_abs_cos_sin(th: np.ndarray, dth: np.ndarray) -> np.ndarray:
     """``[max |cos t|, max |sin t|]`` over ``t ∈ [θ − δ, θ + δ]`` (elementwise, stacked on a new last axis).
@@ -167,16 +169,17 @@ class Dubins(Dynamics):
         th, v = x[..., 2], x[..., 3]
         c, s = np.cos(th), np.sin(th)
         dt = self.dt
-        A = np.zeros(batch + (4, 4))
-        A[..., 0, 0] = A[..., 1, 1] = A[..., 2, 2] = A[..., 3, 3] = 1.0
-        A[..., 0, 2] = -dt * v * s
-        A[..., 0, 3] = dt * c
-        A[..., 1, 2] = dt * v * c
-        A[..., 1, 3] = dt * s
-        B = np.zeros(batch + (4, 2))
-        B[..., 2, 0] = dt
-        B[..., 3, 1] = dt
-        return A, B
+        # constant parts by one broadcast copy each, then the four varying entries (strided writes are the cost)
+        A = np.empty(batch + (16,))
+        A[...] = _EYE4
+        np.multiply(-dt * v, s, out=A[..., 2])
+        np.multiply(dt, c, out=A[..., 3])
+        np.multiply(dt * v, c, out=A[..., 6])
+        np.multiply(dt, s, out=A[..., 7])
+        B = np.zeros(batch + (8,))
+        B[..., 4] = dt
+        B[..., 7] = dt
+        return A.reshape(batch + (4, 4)), B.reshape(batch + (4, 2))
 
     def remainder_bound(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """Sound bound on the linearization error over ``|δx| <= dx, |δu| <= du``.
