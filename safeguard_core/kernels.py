@@ -44,8 +44,10 @@ REMAINDER_SIGNATURE = types.void(
 
 _OPTS = dict(cache=True, fastmath={"contract"})
 #: Candidates stepped in lockstep by :func:`advance`: the remainder kernel is called once per block and step
-#: (an opaque call inside the per-candidate step measured ~200 ns of lost optimisation per call).
-BLOCK = 16
+#: (an opaque call inside the per-candidate step measured ~200 ns of lost optimisation per call). Measured on
+#: the rover bench batch, one thread, 31 alternating runs: 4, 6, 8 -> 24.3-24.4 ms, 16 -> 25.5, 32 -> 26.1
+#: (the block's double-buffered state then outgrows the 48 KB L1 cache).
+BLOCK = 8
 _INLINE = dict(_OPTS, inline="always")
 
 
