@@ -6,8 +6,7 @@ scenario's two boxes.
 """
 from __future__ import annotations
 
-import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

@@ -10,7 +10,6 @@ import inspect
 import os
 from dataclasses import dataclass
 from importlib import metadata
-from types import ModuleType
 from typing import Any, Callable, Iterable, Mapping
 
 import pluggy

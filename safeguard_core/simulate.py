@@ -18,7 +18,7 @@ Internally the per-step arrays are component-major (``(n, rollouts)``); the inte
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 

@@ -18,7 +18,7 @@ from safeguard_core.reach import initial_start, reach
 from safeguard_core.reach_nonrecursive import reach_nonrecursive
 from safeguard_core.references import make_references
 from safeguard_core.testing.soundness import (
-    BIAS_MODELS, check_reach_soundness, linear_stack, reach_coverage, stacks_parts,
+    BIAS_MODELS, check_reach_soundness, linear_stack, stacks_parts,
 )
 from safeguard_core.testing.systems import random_closed_loop
 

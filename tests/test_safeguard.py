@@ -176,7 +176,6 @@ def test_every_fault_ends_in_the_verified_fail_safe(base, fault):
         obstacles = [Box([-3.5, 0.0], [0.3, 3.0])]
     stack = stack_with(base, planner, obstacles, checker=checker, max_segments=4)
     config = SafeguardConfig(max_candidates=4)
-    clock = None
     if fault == "overrun":
         ticks = iter(np.arange(0.0, 1e6, 1.0))
         config = SafeguardConfig(max_candidates=4, max_seconds=1e9)

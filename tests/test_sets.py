@@ -1,5 +1,4 @@
 """Set types: the conformance suite for every registered set type, plus unit tests of the reference ones."""
-import math
 
 import numpy as np
 import pytest

@@ -9,7 +9,6 @@ import pytest
 
 from safeguard_core import InputError, Session, load_scenario
 from safeguard_core.cli import run
-from safeguard_core.interfaces import Reference
 from safeguard_core.obstacles import Box, Moving
 from safeguard_core.references import make_references
 from safeguard_core.simulate import BIAS_MODELS, simulate

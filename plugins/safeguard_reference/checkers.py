@@ -302,7 +302,6 @@ def _exact_2d(c, G, Q, V, rho, footprint) -> np.ndarray:
 
 def _exact_2d_core(c, G, Q, V, R) -> np.ndarray:
     """The exact test on a flat batch ``(n,)``: ``V (n, k, 2)``, total disk radius ``R (n,)``."""
-    batch = c.shape[:-1]
     W = whitening(Q, G, c)
     x = np.einsum("...ij,...j->...i", W, c)
     Vw = np.einsum("...ij,...nj->...ni", W, V)

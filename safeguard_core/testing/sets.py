@@ -37,7 +37,7 @@ from scipy.stats import binom, chi2
 
 from ..errors import InputError
 from ..interfaces import CollisionChecker, ProbabilisticSet, SetType
-from ..obstacles import Box, Disk, Moving, Polygon
+from ..obstacles import Box, Disk, Moving
 from .strategies import Parts, checker_cases, linear_maps, prob_zonotope_parts
 
 SHRINK = 1e-7
