@@ -25,10 +25,10 @@ interval hull (both bounds ``l^f``, ``l^f̄`` in one ``remainder_bound`` call), 
 
 Fast paths (same sets; tests/test_reach_fastpaths.py runs both against a set type that hides them):
 - a ``separable`` set (``ProbZonotope``: entering parts kept as they are) with position-only output,
-  ``gaussian``/``off`` linearization and a linear sensor runs the loop on its raw parts ``(c, G, Σ)``
-  (:func:`_reach_parts`): carried in ξ (hulls of e and ê are row sums, Girard still in ζ), noise and
-  linearization errors in one ``[ΦΣ | E D] [Φ | E]ᵀ`` product per step (:class:`XiSteps`), two passes for one
-  or a few candidates and one interleaved pass for batches;
+  ``gaussian``/``off`` linearization and a linear sensor runs the loop on its raw parts ``(c, G, Σ)`` in ζ in
+  a compiled kernel (:func:`_reach_compiled`, :mod:`safeguard_core.kernels`): blocks of candidates carried
+  through the whole horizon in cache, the noise in closed form, the remainder bound and Girard's reduction
+  inside the kernel when the plugins provide compiled forms, candidates split over threads;
 - otherwise the generic loop uses the set's optional ``hull_radii`` (interval hulls of ζ and ê) and
   ``project_into``/``like`` (per-step projections written into preallocated arrays) when present, and
   ``box``/``linear_map``/``project``/``stack`` when not.
@@ -51,8 +51,8 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InputError, SafeguardError
-from .threads import for_each_range
 from .interfaces import Controller, Dynamics, Estimator, ProbabilisticSet, Reference, Sensor, SetType
+from .threads import for_each_range
 
 LINEARIZATION_MODES = ("zonotope", "gaussian", "off")
 
