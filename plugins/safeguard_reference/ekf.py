@@ -270,8 +270,13 @@ def _compiled_rover_gains():
     for candidates ``lo … hi−1`` (it releases the GIL: shares run in threads), with ``coef = [A02, A03, A12, A13]``
     (``A = I + E``) and ``rr`` the diagonal of ``R̂`` at each step."""
     from numba import njit
+    from numba.extending import register_jitable
 
-    # (sym3_inverse is inlined below: a dispatcher captured by this closure would defeat the disk cache)
+    # sym3_inverse stays a plain Python function (the numpy paths call it on arrays) and becomes callable from
+    # compiled code too; referenced as a module global, it keeps the disk cache valid (a dispatcher captured by
+    # this closure did not: 3.6 s of recompilation per process)
+    register_jitable(sym3_inverse)
+
     @njit(cache=True, nogil=True)
     def rover_gains(lo, hi, coef, rr, P0, Q, Lout, Pout):
         N = coef.shape[1]
@@ -300,16 +305,7 @@ def _compiled_rover_gains():
                 b02, b03 = g02 + q02, g03 + q03
                 b12, b13 = g12 + q12, g13 + q13
                 b22, b23, b33 = p22 + q22, p23 + q23, p33 + q33
-                s00, s11, s22 = b00 + r0, b11 + r1, b22 + r2  # S = P̄₃ + R̂; S⁻¹ by cofactors (sym3_inverse)
-                c00 = s11 * s22 - b12 * b12
-                c01 = b02 * b12 - b01 * s22
-                c02 = b01 * b12 - b02 * s11
-                c11 = s00 * s22 - b02 * b02
-                c12 = b01 * b02 - s00 * b12
-                c22 = s00 * s11 - b01 * b01
-                det_inv = 1.0 / (s00 * c00 + b01 * c01 + b02 * c02)
-                i00, i01, i02 = c00 * det_inv, c01 * det_inv, c02 * det_inv
-                i11, i12, i22 = c11 * det_inv, c12 * det_inv, c22 * det_inv
+                i00, i01, i02, i11, i12, i22 = sym3_inverse(b00 + r0, b01, b02, b11 + r1, b12, b22 + r2)  # S⁻¹
                 # L = P̄Cᵀ S⁻¹ (P̄Cᵀ = columns 0..2 of P̄)
                 Lk = Lout[b, k]
                 Lk[0, 0] = l00 = b00 * i00 + b01 * i01 + b02 * i02
