@@ -456,7 +456,7 @@ def test_own_reduce_returning_fewer_generators_is_padded_with_zero_generators(ro
     class BoxOnlyType(ProbZonotopeType):
         set_class = _BoxOnlyZonotope
 
-    class HiddenPadded(ProbZonotope):
+    class HiddenPadded(HiddenZonotope):  # generic path, reduce padding itself
         kind = "hidden-padded-box"
         __slots__ = ()
 
@@ -466,11 +466,6 @@ def test_own_reduce_returning_fewer_generators_is_padded_with_zero_generators(ro
             out = np.zeros(G.shape[:-1] + (int(np.floor(order * d + 1e-9)),))
             out[..., :d] = np.sum(np.abs(G), axis=-1)[..., :, None] * (1.0 + 1e-12) * np.eye(d)
             return self._new(self._c, out, self._S)
-
-        def __getattribute__(self, name):
-            if name in HIDDEN:
-                raise AttributeError(name)
-            return super().__getattribute__(name)
 
     class HiddenPaddedType(ProbZonotopeType):
         set_class = HiddenPadded
