@@ -374,10 +374,9 @@ class LoopInputs:
         self.R = np.asarray(sensor.R, dtype=float)
 
 
-def _generator_schedule(g0: int, q: int, N: int, limit: float, order: float, d: int) -> list[tuple[int, bool]]:
+def _generator_schedule(g0: int, q: int, N: int, limit: float, target: int) -> list[tuple[int, bool]]:
     """``(g after step k, reduced at step k)`` for k = 1..N: the count is the same for every candidate (each step
-    adds ``q`` bias generators; over ``limit`` Girard reduces to ``floor(order/2 · d)``)."""
-    target = int(np.floor(order / 2 * d + 1e-9))
+    adds ``q`` bias generators; over ``limit`` Girard reduces to ``target = floor(order/2 · d)``)."""
     out, g = [], g0
     for _ in range(N):
         g += q
@@ -422,7 +421,8 @@ def _reach_compiled(
     N, batch, B, d = reference.n_steps, reference.batch_shape, mats.B, 2 * n
     c0, G0, S0 = S.parts()
     g0, q = G0.shape[-1], mats.bias.shape[-1]
-    schedule = _generator_schedule(g0, q, N, limit, order, d)
+    target = int(np.floor(order / 2 * d + 1e-9))  # generators after a reduction
+    schedule = _generator_schedule(g0, q, N, limit, target)
     g_used = max([g0] + [g for g, _ in schedule])
     p, ps = len(pos_dims), np.asarray(pos_dims, dtype=np.intp)
     m2 = m * m
@@ -454,7 +454,7 @@ def _reach_compiled(
 
     in_kernel = bool(getattr(S, "reduces_by_girard", False))
     reduce_at = np.array([red and in_kernel for _, red in schedule], dtype=np.bool_)
-    keep = int(np.floor(order / 2 * d + 1e-9)) - d
+    keep = target - d
 
     def part(lo: int, hi: int, k0: int, k1: int, last: bool, g: int) -> None:
         kernels.advance(dims, lo, hi, k0, k1, last, seg, g, mats.A, mats.Bm, mats.K, mats.L, mats.C, mats.bias, Qt,
@@ -464,14 +464,15 @@ def _reach_compiled(
     def run(k0: int, k1: int, last: bool, g: int) -> int:
         """Steps ``k0 … k1−1`` (every candidate); returns the generator count after them."""
         for_each_range(B, part, k0, k1, last, g)
-        return g0 if k1 == 0 else schedule[k1 - 1][0] if in_kernel else g + q * (k1 - k0)
+        return schedule[k1 - 1][0] if in_kernel and k1 > k0 else g + q * (k1 - k0)
 
     # Chunks: the set type's own reduce runs between kernel calls (a reduction after step k makes state k+1 the
     # start of the next chunk), unless the kernel reduces (reduces_by_girard); per-step remainders: one step a call.
     cuts = [] if in_kernel else [k + 1 for k, (_, red) in enumerate(schedule) if red]
     g = g0
-    for k0, k1 in zip([0] + cuts, cuts + [N]):
-        last = k1 == N and (not cuts or cuts[-1] != N or k0 == N)
+    chunks = list(zip([0] + cuts, cuts + [N]))
+    for i, (k0, k1) in enumerate(chunks):
+        last = i == len(chunks) - 1
         if per_step:
             for k in range(k0, k1):
                 kernels.hull_radii(dims, k, rd, c, c_nonzero, G, g, Sg, mats.K, uses_du, dx, du)
@@ -483,8 +484,7 @@ def _reach_compiled(
             g = run(k0, k1, last, g)
         if k1 in cuts:
             Gr = S.like(np.zeros((B, d)), G[:, :, :g], np.zeros((B, d, d))).reduce(order / 2).parts()[1]
-            target = keep + d  # the schedule (and the buffers) assume exactly this many after a reduction
-            if Gr.shape[-2:] != (d, Gr.shape[-1]) or Gr.shape[-1] > target:
+            if Gr.shape[-2] != d or Gr.shape[-1] > target:
                 raise SafeguardError(f"{type(S).__name__}.reduce({order / 2}): expected at most {target} generators "
                                      f"of dimension {d}, got shape {Gr.shape[-2:]}")
             g = target
