@@ -6,20 +6,37 @@ seconds) is spent, and take the safe sample closest to the mode; if none is safe
 verified fail-safe and stop. The next segment starts from the reach set and EKF covariance at the chosen
 segment's end. Any fault (planner exception, NaN parameters, a checker error, a budget overrun) ends in
 the verified fail-safe and is reported: an unchecked reference is never returned.
+
+Every plugin's answer is untrusted input. The mode must be a finite ``(n_params,)`` vector and samples a
+finite ``(n, n_params)`` array, both inside the dynamics' ``param_low/high``; references must start at the
+reference state and be finite; the checker must answer a boolean array of the batch shape (``safety``); the
+analysis state carried to the next segment (``ReachStart``: the set and the estimator covariance) must be
+finite and a covariance. Anything else is a fault. Everything after the planner call — checking, choosing,
+the end set of the chosen segment, the goal test — runs under the fault handler, and the executed plan only
+grows by a segment once all of it succeeded.
+
+``max_seconds`` bounds the time :meth:`Safeguard.plan_segment` takes to *answer*: with a budget, each segment
+is planned in a worker thread that is abandoned (its late answer discarded, the fail-safe taken) when the
+budget runs out, so a planner that hangs cannot block :meth:`Safeguard.plan`. It cannot *stop* that thread:
+abandoned work runs on until it returns (it stops drawing samples at its next budget check), and code that
+holds the GIL without releasing it (a C extension in a tight loop) blocks the whole process. For hard
+real-time guarantees run the safeguard in its own process under a robot-side watchdog (docs/user-guide.md).
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
-from .errors import InputError
+from .checks import check_covariance
+from .errors import InputError, PluginError
 from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
 from .references import make_references
-from .safety import is_reach_safe
+from .safety import finite_sets, is_reach_safe
 
 DISTANCES = ("parameter", "trajectory")
 
@@ -50,7 +67,7 @@ class SegmentRecord:
     """What happened when planning one segment."""
 
     index: int
-    choice: str  # "mode" | "sample" | "fail-safe"
+    choice: str  # "mode" | "sample" | "fail-safe" | "fault" (the planner alone: its planner faulted)
     params: list[float] | None
     candidates_checked: int
     planning_time_s: float
@@ -63,7 +80,7 @@ class Plan:
 
     reference: Reference
     segments: list[SegmentRecord]
-    outcome: str  # "goal" | "fail-safe" | "max-segments"
+    outcome: str  # "goal" | "fail-safe" | "max-segments" | "fault" (the planner alone only)
 
     @property
     def fault_count(self) -> int:
@@ -77,7 +94,7 @@ class Plan:
         times = [s.planning_time_s for s in self.segments]
         return {
             "outcome": self.outcome,
-            "segments": len([s for s in self.segments if s.choice != "fail-safe"]),
+            "segments": len([s for s in self.segments if s.choice in ("mode", "sample")]),
             "failsafe_used": self.failsafe_used,
             "faults": [s.fault for s in self.segments if s.fault],
             "candidates_checked": int(sum(s.candidates_checked for s in self.segments)),
@@ -87,24 +104,22 @@ class Plan:
 
 
 class _Executed:
-    """The executed reference as it grows: segment parts, the last verified tail, and whether the last
-    segment ends in the goal. ``finish`` appends that tail (braking after the goal or the last segment, or
-    the previous fail-safe when nothing new was verified)."""
+    """The executed reference as it grows: segment parts, the last verified tail, and the step count.
+    ``finish`` appends that tail (braking after the goal or the last segment, or the previous fail-safe when
+    nothing new was verified). ``append`` cannot fail: it is called only with references already checked."""
 
-    def __init__(self, x0: np.ndarray, n_u: int, goal: Any, position_dims: list[int]) -> None:
+    def __init__(self, x0: np.ndarray, n_u: int) -> None:
         self.xs, self.us = [x0[None, :]], []
         # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
         self.tail_x, self.tail_u = np.zeros((0, x0.shape[-1])), np.zeros((0, n_u))
-        self.goal, self.pos_dims, self.steps = goal, position_dims, 0
+        self.steps = 0
 
-    def append(self, ref: Reference) -> bool:
-        """Add a verified segment; returns whether its end lies in the goal."""
+    def append(self, ref: Reference) -> None:
         seg = ref.segment_end
         self.xs.append(ref.x[1 : seg + 1])
         self.us.append(ref.u[:seg])
         self.tail_x, self.tail_u = ref.x[seg + 1 :], ref.u[seg:]
         self.steps += seg
-        return at_goal(self.goal, ref.x[seg, self.pos_dims])
 
     def finish(self, dt: float) -> Reference:
         x = np.concatenate(self.xs + [self.tail_x], axis=0)
@@ -126,6 +141,58 @@ def at_goal(goal: Any, position: np.ndarray) -> bool:
     return bool(goal.contains(position))
 
 
+def checked_params(dynamics: Any, value: Any, shape: tuple[int, ...], who: str) -> np.ndarray:
+    """A planner's parameters as a fresh float64 array of exactly ``shape``, finite and inside the dynamics'
+    ``[param_low, param_high]``; anything else raises :class:`PluginError` (a planner fault)."""
+    try:
+        arr = np.array(value, dtype=float)  # a copy: a planner cannot change them after the check
+    except (TypeError, ValueError):
+        raise PluginError(f"{who}: expected numbers of shape {shape}, got {type(value).__name__}") from None
+    if arr.shape != shape:
+        raise PluginError(f"{who}: expected shape {shape}, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise PluginError(f"{who}: expected finite numbers, got {np.round(arr, 6).tolist() if arr.size <= 8 else 'NaN or infinity'}")
+    low, high = np.asarray(dynamics.param_low, dtype=float), np.asarray(dynamics.param_high, dtype=float)
+    tol = 1e-9 * np.maximum(1.0, np.maximum(np.abs(low), np.abs(high)))
+    bad = (arr < low - tol) | (arr > high + tol)
+    if np.any(bad):
+        worst = arr[int(np.argmax(np.any(bad, axis=-1)))] if arr.ndim > 1 else arr  # the first bad row
+        raise PluginError(f"{who}: expected values within the dynamics' limits [{low.tolist()}, {high.tolist()}], "
+                          f"got {np.round(worst, 6).tolist()}")
+    return arr
+
+
+def _check_references(dynamics: Any, refs: Reference, x_ref: np.ndarray) -> None:
+    """References built by the dynamics plugin must be finite and start at the reference state ``x_ref``
+    (the deviation sets are relative to them); anything else raises :class:`PluginError`."""
+    who = f"{type(dynamics).__name__}.segment/fail_safe"
+    if not (np.all(np.isfinite(refs.x)) and np.all(np.isfinite(refs.u))):
+        raise PluginError(f"{who}: expected finite references, got NaN or infinity")
+    gap = np.abs(dynamics.difference(refs.x[..., 0, :], x_ref))
+    if not np.all(gap <= 1e-9 * np.maximum(1.0, np.abs(x_ref))):
+        raise PluginError(f"{who}: expected references starting at the reference state "
+                          f"{np.round(x_ref, 6).tolist()}, got a start off by {float(np.max(gap)):.3g}")
+
+
+@dataclass(frozen=True)
+class _Step:
+    """A verified segment and everything needed to continue from it (all computed under the fault handler);
+    ``reference`` None: nothing verified safe within the budget."""
+
+    reference: Reference | None
+    params: np.ndarray | None
+    choice: str
+    checked: int
+    start: ReachStart | None = None
+    reached_goal: bool = False
+
+
+def _describe(exc: BaseException) -> str:
+    """A fault as one line: ``Type: message``."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
 class Safeguard:
     """Algorithm 1 over a built scenario ``stack`` (dynamics, sensor, estimator, controller, set_type,
     collision_checker, planner)."""
@@ -139,7 +206,15 @@ class Safeguard:
         self.obstacles = tuple(self.world.obstacles)
         self.clock = clock
         self.linearization = self.config.linearization or self.scenario.linearization
-        self.P0 = np.asarray(stack.estimator.P0, dtype=float)  # the estimator's validated initial covariance
+        n_x = int(stack.dynamics.n_x)
+        P0 = np.asarray(stack.estimator.P0, dtype=float)
+        if P0.shape != (n_x, n_x):
+            raise PluginError(f"estimator {type(stack.estimator).__name__}: P0: expected shape ({n_x}, {n_x}), "
+                              f"got shape {P0.shape}")
+        try:
+            self.P0 = check_covariance("P0", P0)  # the estimator's initial covariance, validated once
+        except InputError as exc:
+            raise PluginError(f"estimator {type(stack.estimator).__name__}: {exc}") from None
 
     def warm_up(self) -> None:
         """Analyse one candidate from the world's start, untimed, so that reach's compiled kernels are loaded
@@ -160,23 +235,39 @@ class Safeguard:
                              footprint=self.world.footprint, time_offset=time_offset)
 
     def _end_of(self, ref: Reference, start: ReachStart) -> ReachStart:
+        """The analysis state at ``ref``'s segment end, checked: a finite set and a valid covariance."""
         s = self.stack
-        return reach(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
-                     start=start, linearization=self.linearization).end
+        end = reach(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
+                    start=start, linearization=self.linearization).end
+        if not np.all(finite_sets(end.joint, self.scenario.m)):
+            raise PluginError("reach: the set at the segment end is not finite")
+        try:
+            check_covariance("estimator covariance at the segment end", np.asarray(end.P, dtype=float))
+        except InputError as exc:
+            raise PluginError(f"estimator {type(s.estimator).__name__}: {exc}") from None
+        return end
+
+    def _candidates(self, x_ref: np.ndarray, params: np.ndarray, start: ReachStart, time_offset: int
+                    ) -> tuple[Reference, np.ndarray]:
+        """References for ``params (..., n_params)`` (checked) and whether each is safe."""
+        dyn = self.stack.dynamics
+        refs = make_references(dyn, np.broadcast_to(x_ref, params.shape[:-1] + x_ref.shape), params)
+        _check_references(dyn, refs, x_ref)
+        return refs, self.check(refs, start, time_offset)
 
     def plan_segment(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator
                      ) -> tuple[Reference | None, np.ndarray | None, str, int]:
         """Mode first, then sample batches. Returns ``(reference, params, choice, checked)``; reference is
         None when nothing verified safe. Raises on faults (the caller turns them into the fail-safe)."""
         s, cfg = self.stack, self.config
+        dyn = s.dynamics
         t0 = self.clock()
         deadline = None if cfg.max_seconds is None else t0 + cfg.max_seconds
         dist = s.planner.propose(s.planner.observe(x_ref, self.obstacles))
-        mode = np.asarray(dist.mode(), dtype=float)
-        if not np.all(np.isfinite(mode)):
-            raise InputError(f"planner returned non-finite mode parameters {mode.tolist()}")
-        mode_ref = make_references(s.dynamics, x_ref, mode)
-        safe = bool(self.check(mode_ref, start, time_offset))
+        n_p = int(dyn.n_params)
+        mode = checked_params(dyn, dist.mode(), (n_p,), "planner mode")
+        mode_ref, ok = self._candidates(x_ref, mode, start, time_offset)
+        safe = bool(ok)
         if deadline is not None and self.clock() > deadline:
             raise TimeoutError(f"budget overrun: checking the mode took longer than {cfg.max_seconds} s")
         if safe:
@@ -188,19 +279,14 @@ class Safeguard:
             if deadline is not None and self.clock() >= deadline:
                 break
             n = min(cfg.batch_size, cfg.max_candidates - drawn)
-            params = np.asarray(dist.sample(rng, n), dtype=float)
+            params = checked_params(dyn, dist.sample(rng, n), (n, n_p), "planner samples")
             drawn += n
-            if params.shape != (n, s.dynamics.n_params) or not np.all(np.isfinite(params)):
-                raise InputError(f"planner samples: expected finite ({n}, {s.dynamics.n_params}), got {params.shape}")
-            if np.any(params < dist.low - 1e-12) or np.any(params > dist.high + 1e-12):
-                raise InputError("planner samples: outside the parameter limits")
-            refs = make_references(s.dynamics, np.broadcast_to(x_ref, (n, x_ref.shape[-1])), params)
-            ok = self.check(refs, start, time_offset)
+            refs, ok = self._candidates(x_ref, params, start, time_offset)
             if deadline is not None and self.clock() > deadline:
                 break  # this batch arrived too late: its results are discarded
             checked += n
             if np.any(ok):
-                d = _distance(cfg.distance, refs, params, mode_ref, mode, list(s.dynamics.position_dims))
+                d = _distance(cfg.distance, refs, params, mode_ref, mode, list(dyn.position_dims))
                 d = np.where(ok, d, np.inf)
                 i = int(np.argmin(d))
                 if best is None or d[i] < best[0]:
@@ -209,14 +295,56 @@ class Safeguard:
             return None, None, "fail-safe", checked
         return best[1], best[2], "sample", checked
 
+    def _step(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator
+              ) -> _Step:
+        """One segment under the fault handler's scope: plan it, then everything needed to continue from it."""
+        ref, params, choice, checked = self._plan_within_budget(x_ref, start, time_offset, rng)
+        if ref is None:
+            return _Step(None, None, "fail-safe", checked)
+        seg = ref.segment_end
+        if ref.batch_shape != () or not 0 < seg <= ref.n_steps:
+            raise PluginError(f"planned segment: expected one reference with 0 < segment_end <= {ref.n_steps}, "
+                              f"got batch shape {ref.batch_shape}, segment_end {seg}")
+        end = self._end_of(ref, start)
+        goal = at_goal(self.world.goal, ref.x[seg, list(self.stack.dynamics.position_dims)])
+        return _Step(ref, params, choice, checked, end, goal)
+
+    def _plan_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator
+                            ) -> tuple[Reference | None, np.ndarray | None, str, int]:
+        """``plan_segment``; with ``max_seconds`` in a worker thread that is abandoned when the budget is spent
+        (a hanging planner or checker ends in the fail-safe instead of blocking ``plan``)."""
+        budget = self.config.max_seconds
+        if budget is None:
+            return self.plan_segment(x_ref, start, time_offset, rng)
+        box: dict[str, Any] = {}
+        done = threading.Event()
+
+        def work() -> None:
+            try:
+                box["result"] = self.plan_segment(x_ref, start, time_offset, rng)
+            except BaseException as exc:  # noqa: BLE001 - handed to the planning thread
+                box["error"] = exc
+            finally:
+                done.set()
+
+        threading.Thread(target=work, name="safeguard-segment", daemon=True).start()
+        if not done.wait(budget):
+            raise TimeoutError(f"budget overrun: planning the segment did not return within {budget} s "
+                               "(the worker was abandoned)")
+        if "error" in box:
+            raise box["error"]
+        return box["result"]
+
     # -- the whole run ------------------------------------------------------------------------------
     def plan(self, rng: np.random.Generator, x0: np.ndarray | None = None) -> Plan:
-        """Plan segment by segment from ``x0`` (default: the world's start) until goal or fail-safe."""
+        """Plan segment by segment from ``x0`` (default: the world's start) until goal or fail-safe.
+
+        Never raises for a fault of a plugin: the fault is recorded and the last verified fail-safe taken."""
         s, sc = self.stack, self.scenario
         dyn = s.dynamics
-        x_ref = np.asarray(self.world.start if x0 is None else x0, dtype=float)
+        x_ref = np.array(self.world.start if x0 is None else x0, dtype=float)
         start = initial_start(s.set_type, self.P0, sc.m, dyn.n_x)
-        executed = _Executed(x_ref, dyn.n_u, self.world.goal, list(dyn.position_dims))
+        executed = _Executed(x_ref, dyn.n_u)
         records: list[SegmentRecord] = []
         outcome = "max-segments"
         try:
@@ -225,20 +353,18 @@ class Safeguard:
             pass
         for n in range(sc.max_segments):
             t0 = self.clock()
-            fault = None
             try:
-                ref, params, choice, checked = self.plan_segment(x_ref, start, executed.steps, rng)
+                step, fault = self._step(x_ref, start, executed.steps, rng), None
             except Exception as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
-                ref, params, choice, checked = None, None, "fail-safe", 0
-                fault = f"{type(exc).__name__}: {exc}"
-            records.append(SegmentRecord(n, choice, None if params is None else params.tolist(), checked,
-                                         self.clock() - t0, fault))
-            if ref is None:
+                step, fault = _Step(None, None, "fail-safe", 0), _describe(exc)
+            if step.reference is None or step.start is None:
+                records.append(SegmentRecord(n, "fail-safe", None, step.checked, self.clock() - t0, fault))
                 outcome = "fail-safe"
                 break
-            start = self._end_of(ref, start)
-            x_ref = ref.x[ref.segment_end]
-            if executed.append(ref):
+            records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
+            executed.append(step.reference)
+            start, x_ref = step.start, step.reference.x[step.reference.segment_end]
+            if step.reached_goal:
                 outcome = "goal"
                 break
         return Plan(executed.finish(float(dyn.dt)), records, outcome)
@@ -246,20 +372,32 @@ class Safeguard:
 
 def plan_direct(stack: Any, world: Any = None) -> Plan:
     """The planner alone: the mode of every segment, planned from the reference state, until the goal or
-    ``max_segments``; then brake. No safety check (the baseline of Fig. 4)."""
+    ``max_segments``; then brake. No safety check (the baseline of Fig. 4). A planner fault (an exception,
+    a mode that is not a finite ``(n_params,)`` vector inside the dynamics' limits) ends the plan there, with
+    outcome ``"fault"``: the segments before it and the last one's braking tail are what was executed."""
     sc, dyn, planner = stack.scenario, stack.dynamics, stack.planner
     world = sc.world if world is None else world
-    x_ref = np.asarray(world.start, dtype=float)
-    executed = _Executed(x_ref, dyn.n_u, world.goal, list(dyn.position_dims))
+    x_ref = np.array(world.start, dtype=float)
+    pos = list(dyn.position_dims)
+    executed = _Executed(x_ref, dyn.n_u)
     records: list[SegmentRecord] = []
     outcome = "max-segments"
     for n in range(sc.max_segments):
         t0 = time.perf_counter()
-        mode = np.asarray(planner.propose(planner.observe(x_ref, world.obstacles)).mode(), dtype=float)
-        ref = make_references(dyn, x_ref, mode)
+        try:
+            mode = checked_params(dyn, planner.propose(planner.observe(x_ref, world.obstacles)).mode(),
+                                  (int(dyn.n_params),), "planner mode")
+            ref = make_references(dyn, x_ref, mode)
+            _check_references(dyn, ref, x_ref)
+            goal = at_goal(world.goal, ref.x[ref.segment_end, pos])
+        except Exception as exc:  # noqa: BLE001 - the baseline records its fault and stops
+            records.append(SegmentRecord(n, "fault", None, 0, time.perf_counter() - t0, _describe(exc)))
+            outcome = "fault"
+            break
         records.append(SegmentRecord(n, "mode", mode.tolist(), 0, time.perf_counter() - t0))
+        executed.append(ref)
         x_ref = ref.x[ref.segment_end]
-        if executed.append(ref):
+        if goal:
             outcome = "goal"
             break
     return Plan(executed.finish(float(dyn.dt)), records, outcome)

@@ -1,12 +1,41 @@
-"""ISREACHSAFE, Eqn (14): a reference is safe when every step's m-level position set misses every obstacle."""
+"""ISREACHSAFE, Eqn (14): a reference is safe when every step's m-level position set misses every obstacle.
+
+The collision checker is a plugin, so its answer is untrusted input: anything but a boolean array of exactly
+the sets' batch shape is a fault (:class:`~safeguard_core.errors.PluginError`), never read as "safe". A set
+that is not finite (centre, generators or ellipsoid) is never safe, whatever a checker says about it.
+"""
 from __future__ import annotations
 
 from typing import Sequence
 
 import numpy as np
 
-from .interfaces import CollisionChecker, Obstacle
+from .errors import PluginError
+from .interfaces import CollisionChecker, Obstacle, ProbabilisticSet
 from .reach import ReachResult
+
+
+def finite_sets(sets: ProbabilisticSet, m: float) -> np.ndarray:
+    """``bool (batch)``: whether each set's level-``m`` parts ``(c, G, E)`` are all finite.
+
+    Uses the set's optional ``parts()`` (raw ``(c, G, Σ)``, no square root) when it has one."""
+    raw = getattr(sets, "parts", None)
+    c, G, E = raw() if callable(raw) else sets.confidence_parts(m)
+    ok = np.all(np.isfinite(c), axis=-1)
+    ok = ok & np.all(np.isfinite(G), axis=(-1, -2)) if G.size else ok
+    return ok & np.all(np.isfinite(E), axis=(-1, -2))
+
+
+def checked_answer(free: object, shape: tuple[int, ...], who: str) -> np.ndarray:
+    """``free`` if it is a boolean ``numpy`` array of exactly ``shape``; otherwise a :class:`PluginError`.
+
+    ``np.asarray(x, dtype=bool)`` would turn NaN, 0.5, -1 or a broadcastable row into True: never cast."""
+    if not isinstance(free, np.ndarray) or free.dtype != np.bool_:
+        kind = f"dtype {free.dtype}" if isinstance(free, np.ndarray) else type(free).__name__
+        raise PluginError(f"{who}: expected a boolean array of shape {shape}, got {kind}")
+    if free.shape != shape:
+        raise PluginError(f"{who}: expected a boolean array of shape {shape}, got shape {free.shape}")
+    return free
 
 
 def is_reach_safe(
@@ -19,15 +48,15 @@ def is_reach_safe(
 ) -> np.ndarray:
     """``bool (...)`` per candidate: True iff ``X_k^{mσ} ∩ X_k^unsafe = ∅`` for every step ``k`` of the
     reference (segment and fail-safe tail). ``time_offset`` is the global index of the reference's first
-    step, so time-indexed obstacles are evaluated at the right time. A non-finite set is never safe."""
+    step, so time-indexed obstacles are evaluated at the right time. A non-finite set is never safe; a
+    checker answer that is not a boolean array of the sets' batch shape raises :class:`PluginError`."""
     pos = result.position
-    T = pos.center.shape[-2]
-    finite = np.all(np.isfinite(pos.center), axis=(-1, -2))
+    batch = pos.center.shape[:-1]
+    T = batch[-1]
+    finite = np.all(finite_sets(pos, m), axis=-1)
     if not obstacles:
         return finite
     steps = np.arange(time_offset, time_offset + T)
     free = checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=footprint)
-    free = np.asarray(free, dtype=bool)
-    if free.shape[-1:] != (T,):
-        raise ValueError(f"collision checker returned shape {free.shape}, expected (..., {T})")
+    free = checked_answer(free, batch, f"collision checker {type(checker).__name__}.disjoint")
     return np.all(free, axis=-1) & finite

@@ -112,7 +112,7 @@ def simulate(
 
     ``gains`` overrides ``controller.gains(reference)`` (``(N, n_u, n_x)``). ``obstacles`` may be time-indexed
     (``Obstacle.at(k)``); a rollout collides when a disk of radius ``footprint`` around its true position
-    touches one at any index ``0..T``. The noise switches exist for tests (all off: the rollout is the reference).
+    touches one at any index ``0..T``, or when its true state stops being finite. The noise switches exist for tests (all off: the rollout is the reference).
     """
     if not isinstance(rng, np.random.Generator):
         raise InputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
@@ -169,9 +169,11 @@ def simulate(
     first = np.full(n, -1, dtype=np.int64)
 
     def check(k: int, xk: np.ndarray) -> None:
-        if not obstacles:
-            return
-        hit = any_contains(obstacles, xk[..., pos], footprint, k)
+        # A state that is not finite (a diverged estimator, an overflowing model) is nowhere in particular:
+        # it counts as a collision, never as safe (NaN compares False against every obstacle).
+        hit = ~np.all(np.isfinite(xk), axis=-1)
+        if obstacles:
+            hit |= any_contains(obstacles, xk[..., pos], footprint, k)
         new = hit & ~collided
         first[new] = k
         collided[:] |= hit

@@ -1,0 +1,406 @@
+"""The fault matrix: every planner, checker, estimator, controller and dynamics fault ends in a verified plan.
+
+Each row injects one fault into one plugin of the reference stack (a wrapper around the real component), at
+the first segment or after one verified segment, and runs Algorithm 1 through ``Safeguard.plan``. Whatever the
+fault, ``plan()`` must return (no exception escapes), report the fault, end in the fail-safe, and execute a
+reference that
+
+- re-verifies safe from ``P0`` with the *real* components (reach + the real exact checker, Eqn 14),
+- ends at rest (the rover's speed is 0), and
+- is exactly what was verified before the fault: the first segment and its braking tail, or the start.
+
+The faults are answers a buggy plugin really gives: exceptions, NaN and infinity, wrong shapes, wrong dtypes
+(floats, ints, lists where booleans belong), a row where a batch belongs, values outside the dynamics' limits,
+a hang. A fault "right for the mode, NaN for sample batches" is the case that once let a plan through with
+46 % of its rollouts colliding.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from safeguard_core import Session, load_scenario
+from safeguard_core.interfaces import Planner, TrajectoryDistribution
+from safeguard_core.obstacles import Box
+from safeguard_core.reach import reach
+from safeguard_core.references import make_references
+from safeguard_core.safeguard import Safeguard, SafeguardConfig, plan_direct
+from safeguard_core.safety import is_reach_safe
+from safeguard_core.scenario import Stack
+from safeguard_core.simulate import simulate
+
+START = np.array([-6.0, 0.0, 0.0, 0.0])
+STRAIGHT = np.array([0.0, 0.5])
+# Segment 1 (straight, 3 s) is safe; every continuation drives into this wall, so at segment 2 the mode is
+# unsafe and sample batches are drawn and checked (the checker and sampler faults need them).
+WALL = Box([-2.9, 0.0], [0.25, 3.0])
+
+
+class Dist(TrajectoryDistribution):
+    """A distribution whose mode and samples a fault may replace."""
+
+    def __init__(self, low, high, mode, sample):
+        super().__init__(low, high)
+        self._mode, self._sample = mode, sample
+
+    def mode(self):
+        return self._mode()
+
+    def sample(self, rng, n):
+        return self._sample(rng, n)
+
+
+class FaultyPlanner(Planner):
+    """Straight ahead with uniform samples; from segment ``at`` on, ``fault`` replaces one of its answers."""
+
+    def __init__(self, fault: str | None = None, at: int = 1):
+        self.fault, self.at, self.calls = fault, at, 0
+
+    def observe(self, x_ref, obstacles):
+        if self.fault == "observe-raises" and self.calls >= self.at:
+            raise RuntimeError("observation failed")
+        return np.asarray(x_ref, float)
+
+    def propose(self, observation):
+        seg, self.calls = self.calls, self.calls + 1
+        f = self.fault if seg >= self.at else None
+        if f == "propose-raises":
+            raise RuntimeError("policy exploded")
+        if f == "propose-hangs":
+            time.sleep(3.0)
+        low, high = np.array([-0.5, -0.5]), np.array([0.5, 0.5])
+        modes = {"mode-nan": [np.nan, 0.5], "mode-inf": [0.0, np.inf], "mode-shape-112": [[[0.0, 0.5]]],
+                 "mode-shape-3": [0.0, 0.5, 0.0], "mode-kv-5": [0.0, 5.0], "mode-string": "straight",
+                 "mode-none": None}
+
+        def mode():
+            if f == "mode-raises":
+                raise ValueError("no mode")
+            return modes.get(f, STRAIGHT.copy()) if f in modes else STRAIGHT.copy()
+
+        def sample(rng, n):
+            s = rng.uniform(low, high, (n, 2))
+            if f == "samples-raise":
+                raise RuntimeError("sampler exploded")
+            if f == "samples-nan":
+                s[n // 2, 0] = np.nan
+            elif f == "samples-shape":
+                s = np.concatenate([s, s[:, :1]], axis=1)
+            elif f == "samples-count":
+                s = s[:-1]
+            elif f == "samples-outside":
+                s[0] = [0.0, 0.9]
+            return s
+
+        return Dist(low, high, mode, sample)
+
+
+class FaultyChecker:
+    """The real checker whose answer a fault replaces (for sample batches only with ``only_batches``)."""
+
+    def __init__(self, inner, fault: str, only_batches: bool = False):
+        self.inner, self.fault, self.only_batches = inner, fault, only_batches
+
+    def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
+        free = self.inner.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint)
+        if self.only_batches and free.ndim == 1:  # the mode: one reference, (T,)
+            return free
+        f = self.fault
+        if f == "raises":
+            raise RuntimeError("checker crashed")
+        if f == "nan":
+            return np.full(free.shape, np.nan)
+        if f == "half":
+            return np.full(free.shape, 0.5)
+        if f == "minus-one":
+            return -np.ones(free.shape, dtype=int)
+        if f == "row":  # one candidate's row for a whole batch (for one reference that is the right shape)
+            return free if free.ndim == 1 else np.ones(free.shape[-1], dtype=bool)
+        if f == "list":
+            return np.ones(free.shape, dtype=bool).tolist()
+        if f == "scalar":
+            return True
+        if f == "short":
+            return np.ones(free.shape[:-1] + (free.shape[-1] - 1,), dtype=bool)
+        raise AssertionError(f)
+
+
+class FaultyEstimator:
+    """The real estimator whose analysis gains a fault replaces from the ``at``-th call on."""
+
+    def __init__(self, inner, fault: str, at: int):
+        self.inner, self.fault, self.at, self.calls = inner, fault, at, 0
+        self.P0 = inner.P0
+
+    def step(self, *a):
+        return self.inner.step(*a)
+
+    def gains(self, reference, P0):
+        L, P = self.inner.gains(reference, P0)
+        self.calls += 1
+        if self.calls < self.at:
+            return L, P
+        if self.fault == "raises":
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        if self.fault == "nan-gain":
+            L = L.copy()
+            L[..., 5, 0, 0] = np.nan
+        elif self.fault == "gain-shape":
+            L = L[..., :-1, :, :]
+        elif self.fault == "covariance-not-psd":
+            P = P.copy()
+            P[..., :, 0, 0] = -1.0
+        elif self.fault == "covariance-inf":
+            P = P.copy()
+            P[..., :, 1, 1] = np.inf
+        return L, P
+
+
+class FaultyController:
+    def __init__(self, inner, fault: str):
+        self.inner, self.fault = inner, fault
+
+    def gains(self, reference):
+        K = self.inner.gains(reference)
+        if self.fault == "nan":
+            return np.full(K.shape, np.nan)
+        raise RuntimeError("DARE did not converge")
+
+
+class FaultyDynamics:
+    """The real dynamics (every attribute delegated) whose segments a fault corrupts from the second on."""
+
+    def __init__(self, inner, fault: str):
+        self.__dict__["inner"], self.__dict__["fault"], self.__dict__["calls"] = inner, fault, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def segment(self, x0, params):
+        xs, us = self.inner.segment(x0, params)
+        self.__dict__["calls"] += 1
+        if self.calls > 2:  # warm-up and segment 1 pass
+            if self.fault == "nan-states":
+                xs = xs.copy()
+                xs[..., 5, 1] = np.nan
+            elif self.fault == "elsewhere":
+                xs = xs + np.array([0.0, 0.3, 0.0, 0.0])
+        return xs, us
+
+
+@pytest.fixture(scope="module")
+def base():
+    return load_scenario().build(Session())
+
+
+def stack_of(base, obstacles=(WALL,), max_segments=4, **parts):
+    sc = base.scenario
+    sc = replace(sc, world=replace(sc.world, start=START, obstacles=tuple(obstacles)), max_segments=max_segments)
+    return Stack(sc, dict(base.parts, **parts))
+
+
+def assert_verified_fail_safe(base, stack, plan, first_segment: bool):
+    """The plan failed safe with its fault reported, and the executed reference is what was verified."""
+    assert plan.outcome == "fail-safe", plan.segments
+    last = plan.segments[-1]
+    assert last.choice == "fail-safe" and last.fault, "the fault must be reported"
+    assert plan.summary()["faults"] == [last.fault]
+    ref = plan.reference
+    if first_segment:  # nothing verified yet: stay at rest at the start
+        assert ref.x.shape == (1, 4) and ref.u.shape == (0, 2)
+        np.testing.assert_array_equal(ref.x[0], START)
+        return
+    assert [s.choice for s in plan.segments] == ["mode", "fail-safe"]
+    first = make_references(base.dynamics, START, STRAIGHT)
+    np.testing.assert_array_equal(ref.x, first.x)  # segment 1 and its own verified braking tail
+    assert abs(ref.x[-1, 3]) < 1e-12  # at rest
+    # Independent re-verification with the real components from P0 (not the faulty ones).
+    sc = stack.scenario
+    res = reach(ref, base.dynamics, base.sensor, base.estimator, base.controller, base.set_type, sc.m,
+                P0=base.estimator.P0, linearization=sc.linearization)
+    assert bool(is_reach_safe(res, base.collision_checker, sc.world.obstacles, sc.m))
+
+
+PLANNER_FAULTS = ["propose-raises", "observe-raises", "mode-raises", "mode-nan", "mode-inf", "mode-shape-112",
+                  "mode-shape-3", "mode-kv-5", "mode-string", "mode-none"]
+SAMPLE_FAULTS = ["samples-raise", "samples-nan", "samples-shape", "samples-count", "samples-outside"]
+CHECKER_FAULTS = ["raises", "nan", "half", "minus-one", "row", "list", "scalar", "short"]
+
+
+@pytest.mark.parametrize("at", [0, 1])
+@pytest.mark.parametrize("fault", PLANNER_FAULTS)
+def test_planner_fault(base, fault, at):
+    stack = stack_of(base, planner=FaultyPlanner(fault, at))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=at == 0)
+
+
+@pytest.mark.parametrize("fault", SAMPLE_FAULTS)
+def test_sampler_fault(base, fault):
+    stack = stack_of(base, planner=FaultyPlanner(fault, 1))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=False)
+
+
+@pytest.mark.parametrize("only_batches", [False, True])
+@pytest.mark.parametrize("fault", CHECKER_FAULTS)
+def test_checker_fault(base, fault, only_batches):
+    checker = FaultyChecker(base.collision_checker, fault, only_batches)
+    stack = stack_of(base, planner=FaultyPlanner(), collision_checker=checker)
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
+    # With only_batches the mode checks are right: segment 1 passes and the fault hits segment 2's samples.
+    assert_verified_fail_safe(base, stack, plan, first_segment=not (only_batches or fault == "row"))
+
+
+def test_checker_right_for_the_mode_and_nan_for_samples_lets_nothing_through(base):
+    """The reported incident: NaN answers for sample batches were read as "safe" and 46 % of the executed
+    plan's rollouts collided. Now the plan fails safe and no rollout of it collides."""
+    checker = FaultyChecker(base.collision_checker, "nan", only_batches=True)
+    stack = stack_of(base, planner=FaultyPlanner(), collision_checker=checker)
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=50)).plan(np.random.default_rng(1))
+    assert "PluginError" in plan.segments[-1].fault and "boolean array" in plan.segments[-1].fault
+    sim = simulate(plan.reference, base.dynamics, base.sensor, base.estimator, base.controller, base.estimator.P0,
+                   np.random.default_rng(2), 300, "corners", stack.scenario.world.obstacles)
+    assert not sim.collided.any()
+
+
+@pytest.mark.parametrize("fault,at", [("raises", 1), ("nan-gain", 1), ("gain-shape", 1), ("raises", 3),
+                                      ("nan-gain", 3), ("gain-shape", 3), ("covariance-not-psd", 3),
+                                      ("covariance-inf", 3)])
+def test_estimator_fault(base, fault, at):
+    """``at``: the first faulty ``gains`` call (1: warm-up and segment 1 already; 3: after warm-up, the
+    mode check of segment 1; a bad covariance is caught where the segment's end state is formed)."""
+    est = FaultyEstimator(base.estimator, fault, at)
+    stack = stack_of(base, planner=FaultyPlanner(), estimator=est)
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=at < 4)
+
+
+@pytest.mark.parametrize("fault", ["nan", "raises"])
+def test_controller_fault(base, fault):
+    stack = stack_of(base, planner=FaultyPlanner(), controller=FaultyController(base.controller, fault))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=True)
+
+
+@pytest.mark.parametrize("fault", ["nan-states", "elsewhere"])
+def test_dynamics_fault(base, fault):
+    """Corrupted segments from segment 2 on: NaN states, or a segment that does not start at the reference
+    state (its deviation sets would describe another trajectory)."""
+    stack = stack_of(base, obstacles=(Box([0.0, 4.0], [0.5, 0.5]),), planner=FaultyPlanner(),
+                     dynamics=FaultyDynamics(base.dynamics, fault))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=False)
+
+
+def test_a_hanging_planner_cannot_block_plan_past_its_budget(base):
+    stack = stack_of(base, planner=FaultyPlanner("propose-hangs", 1))
+    t0 = time.perf_counter()
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, max_seconds=0.5)).plan(np.random.default_rng(0))
+    elapsed = time.perf_counter() - t0
+    assert_verified_fail_safe(base, stack, plan, first_segment=False)
+    assert "TimeoutError" in plan.segments[-1].fault
+    assert elapsed < 2.5, f"plan() waited {elapsed:.1f} s for a planner that sleeps 3 s with a 0.5 s budget"
+
+
+def test_the_planner_alone_records_its_fault_and_brakes(base):
+    """The unguarded baseline must not die with its planner: the fault is recorded, the plan stops after the
+    last good segment and brakes (its outcome says ``fault``)."""
+    stack = stack_of(base, obstacles=(), planner=FaultyPlanner("propose-raises", 1))
+    plan = plan_direct(stack)
+    assert plan.outcome == "fault" and [s.choice for s in plan.segments] == ["mode", "fault"]
+    assert "policy exploded" in plan.segments[-1].fault
+    np.testing.assert_array_equal(plan.reference.x, make_references(base.dynamics, START, STRAIGHT).x)
+    for fault in ("mode-kv-5", "mode-shape-112", "mode-nan"):
+        plan = plan_direct(stack_of(base, obstacles=(), planner=FaultyPlanner(fault, 0)))
+        assert plan.outcome == "fault" and plan.reference.x.shape == (1, 4), fault
+
+
+def test_a_broken_estimator_P0_is_one_clear_error(base):
+    from safeguard_core import SafeguardError
+
+    est = FaultyEstimator(base.estimator, "raises", 99)
+    est.P0 = np.array([[1.0, 2.0], [3.0, 4.0]])
+    with pytest.raises(SafeguardError, match=r"P0: expected shape \(4, 4\)"):
+        Safeguard(stack_of(base, estimator=est))
+    est.P0 = -np.eye(4)
+    with pytest.raises(SafeguardError, match="positive semi-definite"):
+        Safeguard(stack_of(base, estimator=est))
+
+
+def test_non_finite_rollouts_are_unsafe(base):
+    """A rollout whose true state stops being finite counts as collided (NaN compares False against every
+    obstacle, so it used to count as safe: ``--factors 1e300`` reported the planner alone 100 % safe)."""
+
+    class Diverging(FaultyDynamics):
+        def step(self, x, u):
+            out = self.inner.step(x, u)
+            return np.where(np.abs(out[..., :1]) > 5.5, np.nan, out)  # blows up once x passes 5.5 m
+
+    ref = make_references(base.dynamics, np.array([4.0, 0.0, 0.0, 0.5]), STRAIGHT)
+    dyn = Diverging(base.dynamics, "none")
+    sim = simulate(ref, dyn, base.sensor, base.estimator, base.controller, base.estimator.P0,
+                   np.random.default_rng(0), 50, "constant", ())
+    assert not np.all(np.isfinite(sim.x)) and sim.collided.all()
+    assert np.all(sim.first_collision > 0)
+
+
+# -- the same through `safeguard run`, with a misbehaving plugin installed like a third party's ---------------
+FAULT_SCENARIO = """
+[world]
+bounds = [[-8.0, 8.0], [-5.0, 5.0]]
+start = [-6.0, 0.0, 0.0, 0.0]
+goal = {{ center = [5.0, 0.0], half_sizes = [1.0, 2.0] }}
+obstacles = [{{ type = "box", center = [-2.9, 0.0], half_sizes = [0.25, 3.0] }}]
+
+[planner]
+plugin = "faulty"
+fault = "{fault}"
+after_x = {after_x}
+
+[collision_checker]
+plugin = "{checker}"
+"""
+
+
+@pytest.fixture
+def faulty_site(tmp_path, monkeypatch):
+    from tests.plugin_dists import install_dist
+
+    site = install_dist(tmp_path / "site", "safeguard-faulty-plugin", "faulty", "safeguard_faulty_plugin")
+    monkeypatch.syspath_prepend(str(site))
+    return site
+
+
+@pytest.mark.parametrize("fault,checker", [("raise", "exact"), ("nan", "exact"), ("kv", "exact"), ("shape", "exact"),
+                                           ("none", "nan-for-batches")])
+def test_safeguard_run_with_a_faulty_plugin(base, faulty_site, tmp_path, capsys, fault, checker):
+    """Faults from the second segment on (after one verified straight segment), through the CLI."""
+    import json
+
+    from safeguard_core.cli import run
+
+    scenario = tmp_path / "faulty.toml"
+    scenario.write_text(FAULT_SCENARIO.format(fault=fault, after_x=-5.9, checker=checker))
+    out = tmp_path / "out"
+    assert run(["run", "--scenario", str(scenario), "--out", str(out), "--rollouts", "40", "--candidates", "20"]) == 0
+    assert "Traceback" not in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    plan = json.loads((out / "plan.json").read_text())
+    sg = summary["safeguarded"]
+    assert sg["outcome"] == "fail-safe" and len(sg["faults"]) == 1 and sg["safe_fraction"] == 1.0
+    if checker == "exact":  # the baseline met the same planner fault: recorded, not fatal
+        assert summary["direct"]["outcome"] == "fault" and len(summary["direct"]["faults"]) == 1
+    x, u = np.array(plan["plans"]["safeguarded"]["x_ref"]), np.array(plan["plans"]["safeguarded"]["u_ref"])
+    from safeguard_core.interfaces import Reference
+
+    ref = Reference(x, u, plan["plans"]["safeguarded"]["dt"], plan["plans"]["safeguarded"]["tail_start"])
+    np.testing.assert_allclose(x, make_references(base.dynamics, START, STRAIGHT).x, atol=1e-9)
+    assert abs(x[-1, 3]) < 1e-9
+    sc = base.scenario
+    res = reach(ref, base.dynamics, base.sensor, base.estimator, base.controller, base.set_type, sc.m,
+                P0=base.estimator.P0, linearization=sc.linearization)
+    assert bool(is_reach_safe(res, base.collision_checker, (WALL,), sc.m))
