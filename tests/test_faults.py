@@ -404,3 +404,24 @@ def test_safeguard_run_with_a_faulty_plugin(base, faulty_site, tmp_path, capsys,
     res = reach(ref, base.dynamics, base.sensor, base.estimator, base.controller, base.set_type, sc.m,
                 P0=base.estimator.P0, linearization=sc.linearization)
     assert bool(is_reach_safe(res, base.collision_checker, (WALL,), sc.m))
+
+
+def test_finite_sets_finds_any_non_finite_entry(base):
+    """Brute force over every entry of a small batch: one NaN, +inf or −inf anywhere in c, G or Σ makes
+    exactly that set not finite (and no other)."""
+    from safeguard_core.safety import finite_sets
+
+    rng = np.random.default_rng(0)
+    c, G = rng.normal(size=(3, 2)), rng.normal(size=(3, 2, 4))
+    A = rng.normal(size=(3, 2, 2))
+    S = A @ np.swapaxes(A, -1, -2)
+    wrap = base.set_type.wrap
+    assert finite_sets(wrap(c, G, S), 3.0).tolist() == [True] * 3
+    for arr_name in ("c", "G", "S"):
+        for idx in np.ndindex({"c": c, "G": G, "S": S}[arr_name].shape):
+            for bad in (np.nan, np.inf, -np.inf):
+                parts = {"c": c.copy(), "G": G.copy(), "S": S.copy()}
+                parts[arr_name][idx] = bad
+                sets = type(wrap(c, G, S)).from_parts(parts["c"], parts["G"], parts["S"], validate=False)
+                expect = [i != idx[0] for i in range(3)]
+                assert finite_sets(sets, 3.0).tolist() == expect, (arr_name, idx, bad)
