@@ -231,6 +231,12 @@ class Safeguard:
         s = self.stack
         res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
                     start=start, linearization=self.linearization)
+        want = refs.batch_shape + (refs.n_steps + 1,)
+        got = np.shape(res.position.center)
+        if got[:-1] != want or got[-1:] != (len(s.dynamics.position_dims),):
+            # e.g. a set type that drops the candidate axis: one answer would then stand for every candidate
+            raise PluginError(f"set type {type(s.set_type).__name__}: expected position sets of batch shape {want} "
+                              f"in {len(s.dynamics.position_dims)}-D, got centres of shape {got}")
         return is_reach_safe(res, s.collision_checker, self.obstacles, self.scenario.m,
                              footprint=self.world.footprint, time_offset=time_offset)
 

@@ -425,3 +425,21 @@ def test_finite_sets_finds_any_non_finite_entry(base):
                 sets = type(wrap(c, G, S)).from_parts(parts["c"], parts["G"], parts["S"], validate=False)
                 expect = [i != idx[0] for i in range(3)]
                 assert finite_sets(sets, 3.0).tolist() == expect, (arr_name, idx, bad)
+
+
+def test_sets_that_lost_the_candidate_axis_are_a_fault(base, monkeypatch):
+    """Position sets of the wrong batch shape (a plugin set type or a reach extension that collapsed the
+    candidate axis) would let one candidate's verdict stand for a whole batch: a fault instead."""
+    import safeguard_core.safeguard as sg_mod
+
+    real = sg_mod.reach
+
+    def collapsing(refs, *a, **kw):
+        res = real(refs, *a, **kw)
+        return replace(res, position=res.position[0]) if refs.batch_shape else res
+
+    monkeypatch.setattr(sg_mod, "reach", collapsing)
+    stack = stack_of(base, planner=FaultyPlanner())
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=False)
+    assert "batch shape (10, 26)" in plan.segments[-1].fault
