@@ -60,10 +60,12 @@ def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = 96) -> np.nd
 
 
 def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, **style: Any) -> None:
-    """Outline every step's level-m position set (time is the last batch axis)."""
+    """Outline every step's level-m position set (time is the last batch axis). Sets with non-finite data
+    (reach sets that diverged and overflowed: unbounded, never safe) have no outline and are left out."""
     from matplotlib.collections import PolyCollection
 
     pts = boundary_points(sets, m).reshape(-1, 96, 2)
+    pts = pts[np.isfinite(pts).all(axis=(-2, -1))]
     ax.add_collection(PolyCollection(list(pts), **{"facecolor": "tab:orange", "edgecolor": "tab:orange",
                                                    "alpha": 0.25, "lw": 0.5, **style}))
 

@@ -290,10 +290,17 @@ def _hull_radii(S: ProbabilisticSet, m: float, n: int) -> tuple[np.ndarray, np.n
 
 class _Recorder:
     """Collects the per-step projections of the loop's sets. Generic: a list and ``stack``; sets with the
-    optional ``project_into`` / ``like`` methods write into arrays preallocated for all steps instead."""
+    optional ``project_into`` / ``like`` methods write into arrays preallocated for all steps instead.
 
-    def __init__(self, S: ProbabilisticSet, dims: list[int], steps: int, g_cap: int) -> None:
+    ``g_cap`` is only the initial generator capacity (reach's estimate from the bias and linearization
+    generators entering per step, exact for a ``probzonotope``); a set type that adds more per step (a
+    ``zonotope`` encloses every entering covariance by generators) grows the buffer, doubling up to
+    ``g_hint`` (the reduction limit) or to the set's own count when that is larger. Nothing here assumes a
+    set type's layout."""
+
+    def __init__(self, S: ProbabilisticSet, dims: list[int], steps: int, g_cap: int, g_hint: int = 0) -> None:
         self.dims = dims
+        self.g_hint = g_hint
         self.fast = hasattr(S, "project_into") and hasattr(S, "like")
         if self.fast:
             batch = S.center.shape[:-1]
@@ -307,8 +314,17 @@ class _Recorder:
         else:
             self.sets: list[ProbabilisticSet] = []
 
+    def _grow(self, g: int) -> None:
+        cap = self.G.shape[-1]
+        new_cap = max(g, min(2 * cap, self.g_hint))
+        G = np.zeros(self.G.shape[:-1] + (new_cap,))
+        G[..., : self.k, :, :cap] = self.G[..., : self.k, :, :]
+        self.G = G
+
     def add(self, S: ProbabilisticSet) -> None:
         if self.fast:
+            if S.n_generators > self.G.shape[-1]:
+                self._grow(S.n_generators)
             g = S.project_into(self.dims, self.c, self.G, self.S, self.k)
             self.g_used = max(self.g_used, g)
             self.k += 1
@@ -551,13 +567,15 @@ def reach(
         return ReachResult(pos.translate(reference.x[..., pos_dims]), None, None, mats.P,
                            ReachStart(end, mats.P[..., seg, :, :]))
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
-    # Generators added per step (bias, and the linearization bounds as generators) bound the recorded count.
+    # Initial capacity of the recorded generators: the bias generators (and the linearization bounds as
+    # generators) entering per step, up to the reduction limit. A set type may add more per step on entry (a
+    # zonotope encloses each entering covariance by generators): the recorder then grows its buffers.
     q = mats.bias_gens.shape[-1] + (2 * n if linearization == "zonotope" else 0)
     g0 = S.n_generators
     g_cap = max(g0, int(min(g0 + N * q, limit)))
-    positions = _Recorder(S, pos_dims, N + 1, g_cap)
+    positions = _Recorder(S, pos_dims, N + 1, g_cap, int(limit))
     positions.add(S)
-    states = _Recorder(S, state_dims, N + 1, g_cap) if "state" in keep else None
+    states = _Recorder(S, state_dims, N + 1, g_cap, int(limit)) if "state" in keep else None
     if states is not None:
         states.add(S)
     joints = [S] if "joint" in keep else None
@@ -571,46 +589,51 @@ def reach(
         dxb = np.empty(batch + (2, n))
     Phi, noise_cov, bias_gens = mats.Phi, mats.noise_cov, mats.bias_gens
     inv_m = 1.0 / m
-    for k in range(N):
-        gens = bias_gens[..., k, :, :]
-        cov = noise_cov[..., k, :, :]
-        if general:
-            M_l, bound = _remainder_terms(S, k, reference, mats, dynamics, sensor, m, n)
-            active = np.any(bound > 0, axis=tuple(range(bound.ndim - 1)))
-            if np.any(active):
-                M_l, bound = M_l[..., active], bound[..., active]
-                if linearization == "zonotope":
-                    gens = np.concatenate([gens, M_l * bound[..., None, :]], axis=-1)
-                else:
-                    Ml = M_l * (bound / m)[..., None, :]
-                    cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
-        elif linearization != "off":
-            rad, rad_h = _hull_radii(S, m, n)  # ζ and ê = e + ε
-            dxb[..., 0, :] = rad[..., :n]
-            dxb[..., 1, :] = rad_h
-            du = (abs_K[..., k, :, :] @ rad_h[..., :, None])[..., None, :, 0]  # (..., 1, n_u)
-            lfs = dynamics.remainder_bound(x_ref[..., k, :, :], u_ref[..., k, :, :], dxb, du)  # (..., 2, n)
-            bound = lfs.reshape(lfs.shape[:-2] + (2 * n,))
-            if linearization == "zonotope":
-                active = np.any(bound > 0, axis=tuple(range(bound.ndim - 1)))
+    # A set type whose sets diverge (the bounded zonotope on long nonlinear runs: worst-case noise and the
+    # quadratic remainder bound feed each other) overflows to inf/NaN in the affected candidates only; such
+    # sets are never safe (safety.is_reach_safe) and contain nothing. That is the result, not a fault: no
+    # floating-point warnings for it.
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(N):
+            gens = bias_gens[..., k, :, :]
+            cov = noise_cov[..., k, :, :]
+            if general:
+                M_l, bound = _remainder_terms(S, k, reference, mats, dynamics, sensor, m, n)
+                active = np.any(bound != 0, axis=tuple(range(bound.ndim - 1)))  # NaN (diverged) stays in
                 if np.any(active):
-                    gens = np.concatenate([gens, (M_lin[..., k, :, :] * bound[..., None, :])[..., active]], axis=-1)
-            elif bound.any():
-                # Σ_i (l_i/m)² M_i M_iᵀ; columns with a zero bound add exact zeros.
-                Ml = M_lin[..., k, :, :] * (bound * inv_m)[..., None, :]
-                cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
-        S = S.map_add(Phi[..., k, :, :], gens, cov)
-        if S.n_generators > limit:
-            # Hysteresis: reduce to half the limit, so a generator is re-boxed rarely (less wrapping) and
-            # the reduction's sort runs every few steps rather than every step.
-            S = S.reduce(order / 2)
-        positions.add(S)
-        if states is not None:
-            states.add(S)
-        if joints is not None:
-            joints.append(S.copy())  # the loop's sets share buffers: keep independent copies
-        if k + 1 == reference.segment_end:
-            end = S.copy()
+                    M_l, bound = M_l[..., active], bound[..., active]
+                    if linearization == "zonotope":
+                        gens = np.concatenate([gens, M_l * bound[..., None, :]], axis=-1)
+                    else:
+                        Ml = M_l * (bound / m)[..., None, :]
+                        cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
+            elif linearization != "off":
+                rad, rad_h = _hull_radii(S, m, n)  # ζ and ê = e + ε
+                dxb[..., 0, :] = rad[..., :n]
+                dxb[..., 1, :] = rad_h
+                du = (abs_K[..., k, :, :] @ rad_h[..., :, None])[..., None, :, 0]  # (..., 1, n_u)
+                lfs = dynamics.remainder_bound(x_ref[..., k, :, :], u_ref[..., k, :, :], dxb, du)  # (..., 2, n)
+                bound = lfs.reshape(lfs.shape[:-2] + (2 * n,))
+                if linearization == "zonotope":
+                    active = np.any(bound != 0, axis=tuple(range(bound.ndim - 1)))
+                    if np.any(active):
+                        gens = np.concatenate([gens, (M_lin[..., k, :, :] * bound[..., None, :])[..., active]], axis=-1)
+                elif bound.any():
+                    # Σ_i (l_i/m)² M_i M_iᵀ; columns with a zero bound add exact zeros.
+                    Ml = M_lin[..., k, :, :] * (bound * inv_m)[..., None, :]
+                    cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
+            S = S.map_add(Phi[..., k, :, :], gens, cov)
+            if S.n_generators > limit:
+                # Hysteresis: reduce to half the limit, so a generator is re-boxed rarely (less wrapping) and
+                # the reduction's sort runs every few steps rather than every step.
+                S = S.reduce(order / 2)
+            positions.add(S)
+            if states is not None:
+                states.add(S)
+            if joints is not None:
+                joints.append(S.copy())  # the loop's sets share buffers: keep independent copies
+            if k + 1 == reference.segment_end:
+                end = S.copy()
     pos = positions.result().translate(reference.x[..., pos_dims])
     state = states.result().translate(reference.x) if states is not None else None
     joint = type(joints[0]).stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None

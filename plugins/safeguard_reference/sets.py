@@ -69,6 +69,32 @@ def _radius(m: float, d: int) -> float:
     return chi2_radius(float(m), int(d))
 
 
+def eigh_batch(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh`` of a batch ``(..., d, d)`` of symmetric matrices, entry by entry: a non-finite matrix
+    (a set whose bounds overflowed, e.g. diverging reach sets) has NaN eigenvalues and eigenvectors instead of
+    LAPACK failing the whole batch (``LinAlgError: Eigenvalues did not converge``). The finite entries get
+    exactly ``np.linalg.eigh``'s result."""
+    ok = np.isfinite(S).all(axis=(-2, -1))
+    if ok.all():
+        return np.linalg.eigh(S)
+    w = np.full(S.shape[:-1], np.nan)
+    V = np.full(S.shape, np.nan)
+    if ok.any():
+        w[ok], V[ok] = np.linalg.eigh(S[ok])
+    return w, V
+
+
+def eigvalsh_batch(S: np.ndarray) -> np.ndarray:
+    """``np.linalg.eigvalsh`` entry by entry, NaN for non-finite matrices (as :func:`eigh_batch`)."""
+    ok = np.isfinite(S).all(axis=(-2, -1))
+    if ok.all():
+        return np.linalg.eigvalsh(S)
+    w = np.full(S.shape[:-1], np.nan)
+    if ok.any():
+        w[ok] = np.linalg.eigvalsh(S[ok])
+    return w
+
+
 def sqrtm_psd(S: np.ndarray) -> np.ndarray:
     """PSD square root of a batch ``(..., d, d)`` of PSD matrices (closed form for ``d <= 2``)."""
     d = S.shape[-1]
@@ -85,7 +111,7 @@ def sqrtm_psd(S: np.ndarray) -> np.ndarray:
         out[..., 1, 1] = (e + s) * inv_t
         out[..., 0, 1] = out[..., 1, 0] = b * inv_t
         return out
-    w, V = np.linalg.eigh(S)
+    w, V = eigh_batch(S)
     return (V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]) @ np.swapaxes(V, -1, -2)
 
 
@@ -102,7 +128,7 @@ def inv_sqrtm_pd(S: np.ndarray) -> np.ndarray:
         inv[..., 1, 1] = a / det
         inv[..., 0, 1] = inv[..., 1, 0] = -b / det
         return sqrtm_psd(inv)
-    w, V = np.linalg.eigh(S)
+    w, V = eigh_batch(S)
     return (V / np.sqrt(w)[..., None, :]) @ np.swapaxes(V, -1, -2)
 
 
@@ -160,7 +186,7 @@ def whitening(Q: np.ndarray, G: np.ndarray | None, c: np.ndarray) -> np.ndarray:
         W[..., 1, 1] = s1 * sn * sn + s2 * cs * cs
         W[..., 0, 1] = W[..., 1, 0] = (s1 - s2) * cs * sn
         return W
-    w, V = np.linalg.eigh(Q)
+    w, V = eigh_batch(Q)
     floor = 1e-13 * np.max(np.abs(w), axis=-1) + eps0
     sc = 1.0 / np.sqrt(np.clip(w, 0.0, None) + floor[..., None])
     return (V * sc[..., None, :]) @ np.swapaxes(V, -1, -2)
@@ -576,7 +602,7 @@ class ProbZonotope(ProbabilisticSet):
             Gr = np.take_along_axis(G, red[..., None, :], axis=-1)
             if keep:
                 out[..., :keep] = np.take_along_axis(G, idx[..., g - keep:][..., None, :], axis=-1)
-            _, U = np.linalg.eigh(Gr @ np.swapaxes(Gr, -1, -2))
+            _, U = eigh_batch(Gr @ np.swapaxes(Gr, -1, -2))
             w = np.sum(np.abs(np.swapaxes(U, -1, -2) @ Gr), axis=-1) * (1.0 + 1e-12)
             out[..., keep:] = U * w[..., None, :]
         if use_ws:
@@ -689,7 +715,7 @@ class ProbZonotope(ProbabilisticSet):
 
     def confidence_enclosure(self, m: float) -> tuple[np.ndarray, np.ndarray]:
         """Conservative zonotope ``(c, [G, r V √w])`` of the level-``m`` set (ellipsoid boxed on its axes)."""
-        w, V = np.linalg.eigh(self._S)
+        w, V = eigh_batch(self._S)
         axes = V * (self.radius(m) * np.sqrt(np.clip(w, 0.0, None)))[..., None, :]
         G = self.generators
         b = np.broadcast_shapes(G.shape[:-2], axes.shape[:-2])
@@ -805,7 +831,7 @@ def _apg_box_ls(y: np.ndarray, A: np.ndarray, beta: np.ndarray, z: np.ndarray, t
     ``A (S, d, g)``, with the primal (inside) and dual (separating direction) certificates updated in place at
     the iterations where ``check(it)``. Returns the iterate ``(beta, z, tk)`` to continue from."""
     At = np.swapaxes(A, -1, -2)
-    L = np.linalg.eigvalsh(A @ At)[..., -1]
+    L = eigvalsh_batch(A @ At)[..., -1]
     step = (1.0 / np.where(L > 0, L, 1.0))[:, None, None]
     for it in its:
         new = np.clip(z + step * ((y - z @ At) @ A), -1.0, 1.0)  # ∇½|y − Aβ|² = −Aᵀ(y − Aβ)
@@ -835,6 +861,14 @@ def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400, grouped_it
     g = A.shape[-1]
     if g == 0:
         return np.sum(y * y, axis=-1) <= 1.0
+    finite = np.isfinite(A).all(axis=(-2, -1))[:, None] & np.isfinite(y).all(axis=-1)
+    if not finite.all():  # non-finite set data (overflowed bounds) or points: not contained (nothing is certified)
+        out = np.zeros((S, P), dtype=bool)
+        sets = np.flatnonzero(finite.any(axis=1))
+        if sets.size:
+            y_ok = np.where(finite[sets, :, None], y[sets], 0.0)
+            out[sets] = _contains_general(y_ok, A[sets], iters, grouped_iters) & finite[sets]
+        return out
     inside = np.zeros((S, P), dtype=bool)
     outside = np.zeros((S, P), dtype=bool)
     first = min(iters, grouped_iters)
