@@ -189,3 +189,37 @@ def test_cli_bench_reach_json(capsys):
     assert [r["segment"] for r in rows] == [1, 5, 10, 15, 20]
     assert data["recursive_ratio_last_first"] == rows[-1]["recursive_ms"] / rows[0]["recursive_ms"]
     assert data["nonrecursive_ratio_last_first"] == rows[-1]["nonrecursive_ms"] / rows[0]["nonrecursive_ms"]
+
+
+@pytest.mark.parametrize("set_name", sorted(Session().components["set_type"]))
+@pytest.mark.parametrize("linearization", ["gaussian", "zonotope"])
+@pytest.mark.parametrize("order", [4, 1e9])
+def test_recorded_sets_are_the_loop_sets_for_every_set_type(set_name, linearization, order):
+    """Reach records the per-step sets in buffers sized from the generators entering per step; a set type that
+    adds more on entry (the bounded ``zonotope`` encloses every entering covariance by generators) grows them.
+    The recorded position and state sets equal the projections of the loop's own (joint) sets, step by step,
+    over a reference long enough for several reductions (order 4) or without any (order 1e9: the count grows
+    past the buffers' first estimate)."""
+    stack = load_scenario().with_component("set_type", set_name).build(Session(), ANALYSIS_KINDS)
+    dyn = stack.dynamics
+    first = make_references(dyn, np.array([-6.0, 0.0, 0.0, 0.0]), np.array([0.3, 0.4]))
+    second = make_references(dyn, first.x[first.segment_end], np.array([-0.2, 0.5]))
+    seg = first.segment_end
+    run = Reference(np.concatenate([first.x[:seg], second.x]), np.concatenate([first.u[:seg], second.u]), first.dt, seg)
+    res = reach(run, *rover_parts(stack), M, P0=stack.estimator.P0, keep=("state", "joint"), order=order,
+                linearization=linearization)
+    assert res.position.center.shape == (run.n_steps + 1, 2)
+    e = res.joint.project(list(range(dyn.n_x)))  # ξ = [e; ê]: the true-state deviation
+    rng = np.random.default_rng(0)
+    with np.errstate(invalid="ignore", over="ignore"):  # the zonotope's sets diverge on this run (finite ones compared)
+        for d in rng.normal(size=(6, dyn.n_x)):
+            want = e.support(d, M) + run.x @ d
+            got = res.state.support(d, M)
+            ok = np.isfinite(want)
+            assert ok[:10].all()
+            np.testing.assert_allclose(got[ok], want[ok], rtol=1e-9)
+        for d in rng.normal(size=(6, 2)):
+            want = e.project([0, 1]).support(d, M) + run.x[:, :2] @ d
+            got = res.position.support(d, M)
+            ok = np.isfinite(want)
+            np.testing.assert_allclose(got[ok], want[ok], rtol=1e-9)

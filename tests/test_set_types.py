@@ -2,9 +2,10 @@
 
 The set types are discovered from a fresh ``Session()`` (a new or third-party set type is covered without
 editing this file). For each one, a scenario file selecting it (``[set_type] plugin = "<name>"``) drives
-``reach --json``, ``validate``, ``simulate``, ``run`` and a tiny ``campaign``, and the outputs are checked for
-content, not only for the exit code:
+``scenario show``, ``reach --json``, ``validate``, ``simulate``, ``run`` and a tiny ``campaign``, and the outputs
+are checked for content, not only for the exit code (``bench`` and ``evaluate-planner`` take no set type):
 
+- ``scenario show --json``: the type and its parameters with their defaults;
 - ``reach --json``: one set per step, finite numbers, the same sets as the library's ``reach`` (support
   functions in 16 directions), each containing its reference position; a type that keeps no covariance
   (``keeps_covariance = False``, e.g. ``zonotope``) reports none, one that keeps no generators reports none;
@@ -78,6 +79,15 @@ def _support(c, G, S, r, l):
     """Support function of the level set ``c + Gβ ⊕ {y : yᵀΣ⁻¹y <= r²}`` (independent of the set classes)."""
     gen = np.abs(l @ G).sum(axis=-1) if G.size else 0.0
     return l @ c + gen + r * np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", l, S, l), 0.0))
+
+
+@pytest.mark.parametrize("name", SET_TYPES)
+def test_scenario_show(name, tmp_path, capsys):
+    assert run(["scenario", "show", scenario_file(tmp_path, name), "--json"]) == 0
+    shown = _strict_json(capsys.readouterr().out)["set_type"]
+    assert shown["plugin"] == name
+    defaults = SESSION.get("set_type", name).defaults()
+    assert {k: shown[k] for k in defaults} == defaults  # the type's parameters, defaults filled in
 
 
 @pytest.mark.parametrize("name", SET_TYPES)

@@ -1,5 +1,7 @@
 """Set types: the conformance suite for every registered set type, plus unit tests of the reference ones."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -231,3 +233,55 @@ def test_contains_many_points_per_set_equals_bvls(d, layout):
     decided = np.abs(truth - 1.0) > 1e-6  # points on the boundary itself may go either way
     assert decided.mean() > 0.99 and 0.1 < got.mean() < 0.95
     np.testing.assert_array_equal(got[decided], truth[decided] <= 1.0)
+
+
+def test_eigen_decompositions_take_non_finite_batch_entries_one_by_one():
+    """A non-finite covariance (a diverged reach set) gives NaN in its own batch entry; LAPACK does not fail the
+    whole batch ('Eigenvalues did not converge'), and the finite entries are exactly numpy's."""
+    from safeguard_reference.sets import eigh_batch, eigvalsh_batch, sqrtm_psd, whitening
+
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(4, 8, 8))
+    S = A @ np.swapaxes(A, -1, -2)
+    S[1, 2, 2] = np.nan
+    S[3] = np.inf
+    w, V = eigh_batch(S)
+    w0, V0 = np.linalg.eigh(S[[0, 2]])
+    np.testing.assert_array_equal(w[[0, 2]], w0)
+    np.testing.assert_array_equal(V[[0, 2]], V0)
+    assert np.all(np.isnan(w[[1, 3]])) and np.all(np.isnan(V[[1, 3]]))
+    np.testing.assert_array_equal(eigvalsh_batch(S)[[0, 2]], np.linalg.eigvalsh(S[[0, 2]]))
+    assert np.all(np.isnan(eigvalsh_batch(S)[[1, 3]]))
+    R = sqrtm_psd(S)
+    np.testing.assert_allclose(R[0] @ R[0], S[0], rtol=1e-9, atol=1e-9)
+    assert np.all(np.isnan(R[1]))
+    W = whitening(S, None, np.zeros((4, 8)))
+    assert np.all(np.isfinite(W[[0, 2]])) and not np.any(np.isfinite(W[[1, 3]]))
+
+
+@pytest.mark.parametrize("set_name", SET_TYPES)
+def test_non_finite_sets_contain_nothing_and_leave_the_batch_alone(set_name):
+    """Every set type: entering a non-finite covariance or generator in one batch entry does not raise, and the
+    level-m sets of the other entries are unchanged; points of a non-finite set (or non-finite points) are not
+    contained (d = 2 polygon and d = 4 iterative paths)."""
+    st = SESSION.build("set_type", set_name)
+    rng = np.random.default_rng(1)
+    for d in (2, 4):
+        A = rng.normal(size=(3, d, d)) * 0.1
+        s = st.wrap(np.zeros((3, d)), rng.normal(size=(3, d, 2)) * 0.1, A @ np.swapaxes(A, -1, -2))
+        cov = np.broadcast_to(np.eye(d) * 1e-2, (3, d, d)).copy()
+        cov[1, 0, 0] = np.inf
+        gens = np.zeros((3, d, 1))
+        gens[2, 0, 0] = np.nan
+        with np.errstate(invalid="ignore", over="ignore"):
+            t = s.map_add(np.broadcast_to(np.eye(d), (3, d, d)), gens, cov)
+        alone = s[0].map_add(np.eye(d), gens[0], cov[0])
+        for l in rng.normal(size=(5, d)):
+            np.testing.assert_allclose(t.support(l, 3.0)[0], alone.support(l, 3.0), rtol=1e-12)
+        pts = np.zeros((6, 3, d))  # the centre: inside every finite set
+        pts[5, 0, 0] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            inside = t.contains(pts, 3.0)
+        assert inside[:5, 0].all() and not inside[5, 0]
+        assert not inside[:, 1].any() and not inside[:, 2].any()

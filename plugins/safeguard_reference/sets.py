@@ -725,11 +725,20 @@ class ProbZonotope(ProbabilisticSet):
 
     def contains(self, points: np.ndarray, m: float) -> np.ndarray:
         """Whether ``points (..., d)`` lie in the level-``m`` set (exact up to a relative ~1e-6 regularization
-        of singular Σ): ``-> bool (...)``."""
+        of singular Σ): ``-> bool (...)``. A set with non-finite data (a diverged reach set) and a non-finite
+        point contain / are contained in nothing."""
         p = np.asarray(points, dtype=float)
         if p.ndim < 1 or p.shape[-1] != self.dim:
             raise InputError(f"contains: expected points of shape (..., {self.dim}), got shape {p.shape}")
         c, G, Q = self.confidence_shape(m)
+        finite = (np.isfinite(c).all(axis=-1) & np.isfinite(G).all(axis=(-2, -1)) & np.isfinite(Q).all(axis=(-2, -1))
+                  & np.isfinite(p).all(axis=-1))
+        if finite.all():
+            return self._contains(p, c, G, Q)
+        with np.errstate(invalid="ignore", over="ignore"):
+            return self._contains(p, c, G, Q) & finite
+
+    def _contains(self, p: np.ndarray, c: np.ndarray, G: np.ndarray, Q: np.ndarray) -> np.ndarray:
         y = p - c
         d = self.dim
         if d == 1:
