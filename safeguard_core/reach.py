@@ -33,6 +33,13 @@ Fast paths (same sets; tests/test_reach_fastpaths.py runs both against a set typ
   ``project_into``/``like`` (per-step projections written into preallocated arrays) when present, and
   ``box``/``linear_map``/``project``/``stack`` when not.
 
+Set types: the loop uses only the set API (``map_add``, ``reduce``, ``box``/``hull_radii``, ``project``), so any
+registered type runs; what a type keeps of the entering parts is its own business (a bounded ``zonotope``
+encloses each entering covariance by ``2n`` generators, a ``gaussian`` turns generators into covariance), and
+the buffers recording the per-step sets grow to the generator counts the type actually produces. A type whose
+sets diverge (the bounded zonotope on the rover: worst-case noise and the quadratic remainder bound feed each
+other) overflows to non-finite sets in the candidates concerned only; those sets are never safe.
+
 Linearization errors (``linearization=``):
 - ``"gaussian"`` (default, the paper's choice): a zero-mean Gaussian with ``σ = bound / m``;
 - ``"zonotope"``: the Lagrange-remainder bound over the set's m-sigma box enters as bounded generators —

@@ -19,7 +19,8 @@ Three registered set types share one implementation and differ only in what they
     Gaussian enters (e.g. 8 for the joint deviation ``ξ``), not of a later projection: each entering
     Gaussian is then enclosed with probability ``p`` in its own space, which is the weakest claim that
     does not depend on later projections. Every later noise term is treated as worst case, so the
-    sets grow linearly instead of with the square root of the step count: sound and much looser.
+    sets grow linearly instead of with the square root of the step count: sound and much looser (sound
+    at level m for sums of such terms too: ``Σ_j r_d |Σ_j^{1/2} l|₁ >= r_d √(lᵀ(Σ_j Σ_j) l)``, docs/sets.md).
 ``gaussian`` (``sound_for_bounded = False``, cheaper, deliberately unsound)
     covariance only: a generator ``g`` with ``β`` uniform on ``[−1, 1]`` becomes the covariance
     ``g gᵀ / 3`` (the same variance). This is exact in mean and covariance for a *random uniform* ``β``
