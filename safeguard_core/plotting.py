@@ -47,16 +47,18 @@ def draw_world(ax: Any, world: Any) -> None:
 
 def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = 96) -> np.ndarray:
     """Boundary points ``(..., n_dirs, 2)`` of 2-D level-m sets ``c + Gβ + E u``: the support point in each
-    direction (exact, so the drawn polygon is inscribed in the true set and converges to it)."""
-    c, G, E = sets.confidence_parts(m)
-    ang = np.linspace(0.0, 2 * np.pi, n_dirs, endpoint=False)
-    d = np.stack([np.cos(ang), np.sin(ang)], axis=-1)  # (D, 2)
-    gd = np.einsum("...ig,Di->...Dg", G, d)
-    zpart = np.einsum("...ig,...Dg->...Di", G, np.sign(gd))
-    Ed = np.einsum("...ij,Di->...Dj", E, d)  # Eᵀd
-    norm = np.linalg.norm(Ed, axis=-1, keepdims=True)
-    epart = np.einsum("...ij,...Dj->...Di", E, np.divide(Ed, norm, out=np.zeros_like(Ed), where=norm > 0))
-    return c[..., None, :] + zpart + epart
+    direction (exact, so the drawn polygon is inscribed in the true set and converges to it). Sets with
+    non-finite data (or too large for float64 arithmetic, ~1e150) give non-finite points, without warnings."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        c, G, E = sets.confidence_parts(m)
+        ang = np.linspace(0.0, 2 * np.pi, n_dirs, endpoint=False)
+        d = np.stack([np.cos(ang), np.sin(ang)], axis=-1)  # (D, 2)
+        gd = np.einsum("...ig,Di->...Dg", G, d)
+        zpart = np.einsum("...ig,...Dg->...Di", G, np.sign(gd))
+        Ed = np.einsum("...ij,Di->...Dj", E, d)  # Eᵀd
+        norm = np.linalg.norm(Ed, axis=-1, keepdims=True)
+        epart = np.einsum("...ij,...Dj->...Di", E, np.divide(Ed, norm, out=np.zeros_like(Ed), where=norm > 0))
+        return c[..., None, :] + zpart + epart
 
 
 def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, **style: Any) -> None:

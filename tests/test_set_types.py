@@ -235,3 +235,12 @@ def test_a_diverging_candidate_leaves_its_batch_alone(name, linearization):
     wide = both.position[1]
     assert np.all(np.isfinite(alone.position.support(np.array([1.0, 0.0]), m)))
     assert not np.all(np.isfinite(wide.support(np.array([1.0, 0.0]), m))) or linearization == "off"
+    # the pictures (safeguard run) draw the finite sets and leave the others out, quietly
+    from safeguard_core.plotting import boundary_points, draw_sets, new_figure
+
+    _, (ax,) = new_figure(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        drawable = int(np.isfinite(boundary_points(both.position, m)).all(axis=(-2, -1)).sum())
+        draw_sets(ax, both.position, m)
+    assert len(ax.collections[0].get_paths()) == drawable >= refs.n_steps + 1
