@@ -57,7 +57,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import InputError, SafeguardError
+from .errors import InputError, PluginError, SafeguardError
 from .interfaces import Controller, Dynamics, Estimator, ProbabilisticSet, Reference, Sensor, SetType
 from .threads import for_each_range
 
@@ -190,6 +190,33 @@ class LoopMatrices:
         return np.abs(self.K)
 
 
+def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
+                 controller: Controller, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``K, L, P`` from the controller and estimator plugins, checked as untrusted input: arrays of the shapes
+    their interfaces promise (batch dims broadcastable to the reference's) and finite. A gain that is NaN only
+    at a step no set depends on would otherwise pass unnoticed; anything wrong is a :class:`PluginError`."""
+    N, n, n_u, n_z = reference.n_steps, int(dynamics.n_x), int(dynamics.n_u), int(sensor.n_z)
+    K = controller.gains(reference)
+    L, P = estimator.gains(reference, P0)
+    for who, name, arr, tail in ((type(controller).__name__, "K", K, (N, n_u, n)),
+                                 (type(estimator).__name__, "L", L, (N, n, n_z)),
+                                 (type(estimator).__name__, "P", P, (N + 1, n, n))):
+        shape = np.shape(arr)
+        ok = isinstance(arr, np.ndarray) and arr.dtype == np.float64 and shape[-3:] == tail
+        if ok:
+            try:
+                np.broadcast_shapes(shape[:-3], reference.batch_shape)
+            except ValueError:
+                ok = False
+        if not ok:
+            raise PluginError(f"{who}.gains: expected {name} as a float64 array of shape (..., {', '.join(map(str, tail))}) "
+                              f"for references of batch shape {reference.batch_shape}, got "
+                              f"{'shape ' + str(shape) if isinstance(arr, np.ndarray) else type(arr).__name__}")
+        if not np.isfinite(np.einsum("...ij->...", arr)).all():  # one sum per matrix: NaN and inf survive it
+            raise PluginError(f"{who}.gains: expected finite {name}, got NaN or infinity")
+    return K, L, P
+
+
 def loop_matrices(
     reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator, controller: Controller,
     P0: np.ndarray,
@@ -203,8 +230,7 @@ def loop_matrices(
     xt, ut = (np.moveaxis(x, -2, 0), np.moveaxis(u, -2, 0)) if tm else (x, u)
     A, B = dynamics.jacobians(xt[:-1], ut)
     C = sensor.jacobian(xt[1:])
-    K = controller.gains(reference)
-    L, P = estimator.gains(reference, P0)
+    K, L, P = plugin_gains(reference, dynamics, sensor, estimator, controller, P0)
     Kt, Lt = (np.moveaxis(K, -3, 0), np.moveaxis(L, -3, 0)) if tm else (K, L)
     shape = A.shape[:-2]
     if not (B.shape[:-2] == Kt.shape[:-2] == Lt.shape[:-2] == C.shape[:-2] == shape):
@@ -379,8 +405,7 @@ class LoopInputs:
         lead = reference.batch_shape + (N,)
         A, Bm = dynamics.jacobians(x[..., :-1, :], u)
         C = sensor.jacobian(x[..., 1:, :])
-        K = controller.gains(reference)
-        L, self.P = estimator.gains(reference, P0)
+        K, L, self.P = plugin_gains(reference, dynamics, sensor, estimator, controller, P0)
         n_z = L.shape[-1]
 
         def flat(a: np.ndarray, r: int, c: int) -> np.ndarray:

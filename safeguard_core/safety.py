@@ -56,10 +56,18 @@ def is_reach_safe(
     pos = result.position
     batch = pos.center.shape[:-1]
     T = batch[-1]
-    finite = np.all(finite_sets(pos, m), axis=-1)
-    if not obstacles:
+    finite = np.all(finite_sets(pos, m), axis=-1)  # per candidate
+    if not obstacles or not np.any(finite):
         return finite
+    if not np.all(finite) and batch[:-1] and callable(getattr(pos, "__getitem__", None)):
+        # Only finite candidates go to the checker (it may rightly refuse NaN input, which would fault the
+        # whole batch); the others are unsafe already.
+        pos, batch = pos[finite], (int(np.count_nonzero(finite)), T)
     steps = np.arange(time_offset, time_offset + T)
     free = checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=footprint)
-    free = checked_answer(free, batch, f"collision checker {type(checker).__name__}.disjoint")
-    return np.all(free, axis=-1) & finite
+    free = np.all(checked_answer(free, batch, f"collision checker {type(checker).__name__}.disjoint"), axis=-1)
+    if free.shape == finite.shape:
+        return free & finite
+    out = np.zeros(finite.shape, dtype=bool)
+    out[finite] = free
+    return out

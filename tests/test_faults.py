@@ -443,3 +443,38 @@ def test_sets_that_lost_the_candidate_axis_are_a_fault(base, monkeypatch):
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
     assert_verified_fail_safe(base, stack, plan, first_segment=False)
     assert "batch shape (10, 26)" in plan.segments[-1].fault
+
+
+def test_a_diverged_candidate_does_not_cost_its_batch(base, monkeypatch):
+    """Candidates whose sets are not finite are unsafe on their own; the checker sees only the others (a
+    checker may rightly refuse NaN input, which would otherwise fault the whole batch)."""
+    import safeguard_core.safeguard as sg_mod
+
+    real, seen = sg_mod.reach, []
+
+    class Recording:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def disjoint(self, sets, *a, **kw):
+            seen.append(sets.center.shape)
+            assert np.all(np.isfinite(sets.parts()[1]))
+            return self.inner.disjoint(sets, *a, **kw)
+
+    def poison_first(refs, *a, **kw):  # the first candidate of every batch diverges
+        res = real(refs, *a, **kw)
+        if not refs.batch_shape:
+            return res
+        c, G, S = (x.copy() for x in res.position.parts())
+        G[0, 7] = np.nan
+        return replace(res, position=res.position.like(c, G, S))
+
+    monkeypatch.setattr(sg_mod, "reach", poison_first)
+    stack = stack_of(base, obstacles=(AHEAD_BOX,), planner=FaultyPlanner(), collision_checker=Recording(base.collision_checker),
+                     max_segments=1)
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
+    assert plan.segments[0].choice == "sample" and plan.segments[0].fault is None, plan.segments
+    assert (9, 26, 2) in seen and (10, 26, 2) not in seen
+
+
+AHEAD_BOX = Box([-4.3, 0.0], [0.3, 0.3])  # straight ahead of the start: the mode is unsafe, turns are not
