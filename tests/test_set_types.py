@@ -197,17 +197,17 @@ def test_campaign(name, tmp_path):
 def test_reach_is_sound_on_a_random_nonlinear_system(name):
     """Monte Carlo coverage >= p of every step's state and position set, on a random mildly nonlinear closed
     loop (Gaussian linearization-error model; reach's generic loop, as validation keeps the state sets) under
-    the worst-case ``corners`` bias. Only for types that claim it (``sound_for_bounded``).
+    the worst-case ``corners`` bias for types that claim soundness for bounded bias (``sound_for_bounded``),
+    and without bias for the others (what a Gaussian-only set type does claim).
 
     Statistics: 2000 rollouts, 16 steps x 2 sets, alpha = 1e-3 Bonferroni: false alarm <= 1e-3; power to detect
     a 1-point coverage shortfall (0.9873 instead of 0.9973) at one step: 0.95 (critical count 1982)."""
-    if not _claim(name, "sound_for_bounded"):
-        pytest.skip(f"{name} claims no soundness against bounded bias (test_validate_verdict_is_the_documented_claim)")
+    bias = ("corners",) if _claim(name, "sound_for_bounded") else ("none",)
     rng = np.random.default_rng(7)
     stack = linear_stack(random_closed_loop(rng, nonlinearity=0.05, bias_scale=0.1), set_type=name)
     dyn = stack["dynamics"]
     ref = make_references(dyn, rng.normal(size=dyn.n_x), rng.uniform(-0.5, 0.5, size=dyn.n_u))
-    check_reach_soundness(ref, *stacks_parts(stack), 3.0, stack["estimator"].P0, bias_models=("corners",),
+    check_reach_soundness(ref, *stacks_parts(stack), 3.0, stack["estimator"].P0, bias_models=bias,
                           n_rollouts=2000, seed=7, linearization="gaussian")
 
 
