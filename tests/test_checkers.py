@@ -5,7 +5,8 @@ import pytest
 from safeguard_core.errors import InputError
 from safeguard_core.obstacles import Box, Disk, Moving, Polygon
 from safeguard_core.registry import Session
-from safeguard_core.testing import collision_checker_checks
+from safeguard_core.testing import check_checker_brute_force, checker_oracle_counts, collision_checker_checks
+from safeguard_core.testing.sets import level_radius
 
 SESSION = Session()
 CHECKERS = sorted(SESSION.components["collision_checker"])
@@ -13,13 +14,19 @@ REFERENCE = SESSION.build("collision_checker", "exact")
 PZ = SESSION.build("set_type", "probzonotope")
 
 
+# Batched brute force (safeguard_core.testing.check_checker_brute_force): the exact checker gets the kit's
+# default sizes (24,000 2-D sets, 6,000 3-D; about 4 s + 1.5 s single-core); fcl makes one python-fcl call per
+# set and obstacle, so it gets 2,000 2-D sets (about 1.5 s) and 200 3-D sets (about 2 s).
+SIZES = {"fcl": {"examples": 12, "n_sets": 2000, "n_sets_3d": 200}}
+DEFAULT_SIZES = {"examples": 40}
+
+
 def _cases():
     out = []
     for name in CHECKERS:
         chk = SESSION.build("collision_checker", name)
-        slow = name == "fcl"
         ref = REFERENCE if name != "exact" else None
-        for cname, fn in collision_checker_checks(chk, ref, examples=12 if slow else 40):
+        for cname, fn in collision_checker_checks(chk, ref, set_type=PZ, **SIZES.get(name, DEFAULT_SIZES)):
             out.append((name, cname, fn))
     return out
 
@@ -93,3 +100,29 @@ def test_bad_inputs():
         REFERENCE.disjoint(PZ.wrap(np.zeros((1, 3))), [Box([0, 0], [1, 1])], 3.0)
     with pytest.raises(InputError, match="footprint"):
         REFERENCE.disjoint(s, [Box([0, 0], [1, 1])], 3.0, footprint=float("nan"))
+
+
+class _ShrunkEllipse:
+    """A subtly unsound checker: the exact checker on the set with its ellipse shrunk by ``k`` (radius)."""
+
+    exact = True
+
+    def __init__(self, k):
+        self.k = k
+
+    def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
+        c, G, E = sets.confidence_parts(m)
+        S = (self.k / level_radius(m, c.shape[-1])) ** 2 * E @ np.swapaxes(E, -1, -2)
+        return REFERENCE.disjoint(PZ.wrap(c, G, S), obstacles, m, time_indices=time_indices, footprint=footprint)
+
+
+def test_brute_force_oracle_decides_almost_every_case_and_catches_a_one_percent_shrink():
+    """The kit's batched oracle is not vacuous: on 6,000 random near-touching sets it proves a collision or a
+    separation for all but ~1 % (the near-touching rest), and it catches an ellipse shrunk by 1 %
+    (12 false "disjoint" with seed 0). About 3 s single-core."""
+    counts = checker_oracle_counts(REFERENCE, PZ, 6000, seed=1)
+    assert counts.false_disjoint == 0 and counts.missed_separation == 0, counts.examples
+    assert counts.surely_hit > 0.3 * counts.sets and counts.surely_free > 0.5 * counts.sets
+    assert counts.surely_hit + counts.surely_free > 0.99 * counts.sets
+    with pytest.raises(AssertionError, match="false 'disjoint'"):
+        check_checker_brute_force(_ShrunkEllipse(0.99), PZ, 6000, seed=0)

@@ -28,6 +28,7 @@ stated in their docstrings.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
@@ -37,7 +38,7 @@ from scipy.stats import binom, chi2
 
 from ..errors import InputError
 from ..interfaces import CollisionChecker, ProbabilisticSet, SetType
-from ..obstacles import Box, Disk, Moving
+from ..obstacles import Box, Disk, Moving, Polygon
 from .strategies import Parts, checker_cases, linear_maps, prob_zonotope_parts
 
 SHRINK = 1e-7
@@ -348,10 +349,28 @@ def check_set_type(set_type: SetType, examples: int | None = None) -> None:
 # ---------------------------------------------------------------------------------------------------
 # collision checker checks
 # ---------------------------------------------------------------------------------------------------
-def _default_set_type() -> SetType:
-    from safeguard_reference.sets import ProbZonotopeType
+def _set_type(set_type: SetType | None) -> SetType:
+    """The caller's set type, or the registered ``probzonotope`` found through a ``Session`` (the kit imports no
+    plugin; pass ``set_type`` when the reference plugins are not installed)."""
+    if set_type is not None:
+        return set_type
+    from ..registry import Session
 
-    return ProbZonotopeType()
+    return Session().build("set_type", "probzonotope")
+
+
+# --- brute-force oracles: explicit points of the set, tested by the obstacles' own geometry ---------
+#
+# A witness is an explicit point ``p = c + Gβ + E u`` (``|β|∞ <= 1``, ``|u|₂ <= 1``) of the level-m set ``S``, or a
+# convex combination of such points (``S`` is convex). ``S ⊕ D_f`` meets an obstacle ``O`` iff
+# ``dist(p, O) <= f`` for some ``p ∈ S``; a witness with signed distance ``< f − δ`` proves "not disjoint".
+# Nothing here calls a collision checker or shares its geometry: no Minkowski polygons, no whitening, no
+# direction search over a continuum.
+ORACLE_DIRECTIONS_2D = 256
+ORACLE_CHORD_POINTS = 2
+ORACLE_DIRECTIONS_3D = 400
+ORACLE_INTERIOR_3D = 64
+ORACLE_MARGIN = 1e-6
 
 
 def _signed_distance(obs: Any, p: np.ndarray) -> np.ndarray:
@@ -363,65 +382,32 @@ def _signed_distance(obs: Any, p: np.ndarray) -> np.ndarray:
         outside = np.linalg.norm(np.clip(q, 0, None), axis=-1)
         return outside + np.minimum(np.max(q, axis=-1), 0.0)
     N, b = obs.halfspaces()
-    slack = p @ N.T - b
-    depth = np.max(slack, axis=-1)
-    v = obs.vertices
+    depth = np.max(p @ N.T - b, axis=-1)
+    return np.where(depth <= 0, depth, _polygon_distance(obs, p))
+
+
+def _polygon_distance(obs: Any, p: np.ndarray) -> np.ndarray:
+    """Distance ``(...)`` from points ``(..., 2)`` to the boundary of a convex polygon (its edges)."""
+    v = _ccw_outline(obs)
     e = np.roll(v, -1, axis=0) - v
     rel = p[..., None, :] - v
     t = np.clip(np.einsum("...fd,fd->...f", rel, e) / np.einsum("fd,fd->f", e, e), 0, 1)
-    dist = np.min(np.linalg.norm(rel - t[..., None] * e, axis=-1), axis=-1)
-    return np.where(depth <= 0, depth, dist)
+    return np.min(np.linalg.norm(rel - t[..., None] * e, axis=-1), axis=-1)
 
 
-def _support_points_2d(c, G, E, f, K):
-    th = np.linspace(0, 2 * np.pi, K, endpoint=False)
-    L = np.stack([np.cos(th), np.sin(th)], -1)
-    x = c[..., None, :] + np.einsum("...dg,...kg->...kd", G, np.sign(np.einsum("kd,...dg->...kg", L, G)))
-    EL = np.einsum("...de,kd->...ke", E, L)
-    nEL = np.linalg.norm(EL, axis=-1, keepdims=True)
-    x = x + np.einsum("...de,...ke->...kd", E, EL / np.where(nEL > 0, nEL, 1.0)) + f * L
-    return x, L
-
-
-def _min_obstacle(obs: Any, L: np.ndarray) -> np.ndarray:
-    if isinstance(obs, Disk):
-        return L @ obs.center - obs.radius * np.linalg.norm(L, axis=-1)
-    if isinstance(obs, Box):
-        return L @ obs.center - np.abs(L) @ obs.half_sizes
-    return np.min(L @ obs.vertices.T, axis=-1)
-
-
-def brute_force_2d(s: ProbabilisticSet, obstacles: Sequence[Any], m: float, footprint: float,
-                   K: int = 1440) -> tuple[np.ndarray, np.ndarray]:
-    """Dense-sampling ground truth: ``(surely_hit, surely_free)`` each ``bool (...)``.
-
-    surely_hit: a boundary point of the set (``K`` support points, footprint included) is inside an
-    obstacle by more than ``δ``, or an obstacle's centre lies inside the sampled inner polygon by ``δ``.
-    surely_free: some direction among ``K`` and the obstacles' normals separates with margin ``δ``
-    (``δ = 1e-5 × scale``). Neither: a near-touching case; no claim."""
-    c, G, E = (np.asarray(a, float) for a in s.confidence_parts(m))
-    x, L = _support_points_2d(c, G, E, footprint, K)
-    scale = 1 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1)) + np.abs(E).sum((-2, -1)) + footprint
-    hit = np.zeros(c.shape[:-1], bool)
-    free = np.ones(c.shape[:-1], bool)
-    for obs in obstacles:
-        sc = scale + np.abs(_obstacle_anchor(obs)).sum()
-        delta = 1e-5 * sc
-        hit |= np.any(_signed_distance(obs, x) < -delta[..., None], axis=-1)
-        # obstacle centre inside the inner polygon (support points are CCW)
-        o = _obstacle_anchor(obs)
-        e = np.roll(x, -1, axis=-2) - x
-        rel = o - x
-        cross = (e[..., 0] * rel[..., 1] - e[..., 1] * rel[..., 0]) / np.maximum(np.linalg.norm(e, axis=-1), 1e-300)
-        hit |= np.all(cross > delta[..., None], axis=-1)
-        dirs = L
-        if not isinstance(obs, Disk):
-            N = obs.halfspaces()[0]
-            dirs = np.concatenate([L, -N])
-        hS = (np.einsum("kd,...d->...k", dirs, c) + np.sum(np.abs(np.einsum("kd,...dg->...kg", dirs, G)), -1)
-              + np.linalg.norm(np.einsum("kd,...de->...ke", dirs, E), axis=-1) + footprint)
-        free &= np.any(_min_obstacle(obs, dirs) - hS > delta[..., None], axis=-1)
-    return hit, free
+def _closer_than(obs: Any, p: np.ndarray, thr: np.ndarray) -> np.ndarray:
+    """``signed_distance(obs, p) < thr`` for points ``(..., d)``, ``thr`` broadcast to ``(...)``; for polygons the
+    edge distances are formed only for points outside by less than ``thr`` (the rest is decided by halfspaces)."""
+    if not isinstance(obs, Polygon):
+        return _signed_distance(obs, p) < thr
+    N, b = obs.halfspaces()
+    mx = np.max(p @ N.T - b, axis=-1)
+    thr = np.broadcast_to(thr, mx.shape)
+    out = mx < np.minimum(thr, 0.0)
+    near = (mx >= 0) & (mx < thr)
+    if np.any(near):
+        out[near] = _polygon_distance(obs, p[near]) < thr[near]
+    return out | ((mx < 0) & (thr > 0))
 
 
 def _obstacle_anchor(obs: Any) -> np.ndarray:
@@ -430,10 +416,170 @@ def _obstacle_anchor(obs: Any) -> np.ndarray:
     return obs.vertices.mean(axis=0)
 
 
+def _ccw_outline(obs: Any) -> np.ndarray:
+    """CCW vertices ``(n, 2)`` of a 2-D box or polygon."""
+    if isinstance(obs, Box):
+        return obs.center + obs.half_sizes * np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+    return np.asarray(obs.vertices, float)
+
+
+def _obstacle_inner_points_2d(obs: Any, depth: float) -> np.ndarray:
+    """Points ``(M, 2)`` of a 2-D obstacle at depth ``>= depth`` inside it (a disk: its centre, which the
+    caller tests against ``S ⊕ D_{f+ρ}``): the anchor, and the vertices and edge midpoints pulled towards it.
+    Depth is concave on a convex body, so ``p + τ(a − p)`` from a boundary point ``p`` is ``>= τ·depth(a)`` deep."""
+    a = _obstacle_anchor(obs)
+    if isinstance(obs, Disk):
+        return a[None]
+    v = _ccw_outline(obs)
+    ring = np.concatenate([v, 0.5 * (v + np.roll(v, -1, axis=0))])
+    da = -float(_signed_distance(obs, a))
+    tau = min(1.0, 2.0 * depth / da) if da > 0 else 1.0
+    return np.concatenate([a[None], ring + tau * (a - ring)])
+
+
+def _directions_2d(K: int) -> np.ndarray:
+    th = 2 * np.pi * np.arange(K) / K
+    return np.stack([np.cos(th), np.sin(th)], -1)
+
+
+def _directions_3d(K: int) -> np.ndarray:
+    """Fibonacci sphere: ``K`` nearly uniform unit vectors."""
+    i = np.arange(K) + 0.5
+    z = 1 - 2 * i / K
+    r = np.sqrt(1 - z * z)
+    ph = np.pi * (1 + math.sqrt(5)) * i
+    return np.stack([r * np.cos(ph), r * np.sin(ph), z], -1)
+
+
+def _extreme_points(c: np.ndarray, G: np.ndarray, E: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """``(n, K, d)``: for each direction ``l``, the point ``c + Gβ + E u`` with β the vertex ``sign(Gᵀl)`` and ``u``
+    the unit vector ``Eᵀl/|Eᵀl|`` (a boundary point of ``S``; ``u = 0`` where ``Eᵀl = 0``)."""
+    beta = np.sign(L @ G)  # (n, K, g)
+    u = L @ E
+    nu = np.linalg.norm(u, axis=-1, keepdims=True)
+    u = np.divide(u, nu, out=np.zeros_like(u), where=nu > 0)
+    return c[:, None, :] + beta @ np.swapaxes(G, -1, -2) + u @ np.swapaxes(E, -1, -2)
+
+
+def _flat_parts(s: ProbabilisticSet, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]:
+    c, G, E = (np.asarray(a, float) for a in s.confidence_parts(m))
+    batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], E.shape[:-2])
+    d, g = c.shape[-1], G.shape[-1]
+    n = int(np.prod(batch, dtype=int))
+    return (np.broadcast_to(c, batch + (d,)).reshape(n, d), np.broadcast_to(G, batch + (d, g)).reshape(n, d, g),
+            np.broadcast_to(E, batch + E.shape[-2:]).reshape(n, d, E.shape[-1]), batch)
+
+
+def _scale(c: np.ndarray, G: np.ndarray, E: np.ndarray, footprint: float) -> np.ndarray:
+    return 1 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1)) + np.abs(E).sum((-2, -1)) + footprint
+
+
+def _hits_2d(c, G, E, obs, f, K, J, margin):
+    """``(hit (n,), free (n,))`` against one static obstacle; flat batch ``n``."""
+    L = _directions_2d(K)
+    x = _extreme_points(c, G, E, L)  # CCW boundary points of S
+    delta = margin * (_scale(c, G, E, f) + np.abs(_obstacle_anchor(obs)).sum())
+    # (a) points of S on its boundary polygon (vertices and chord points): within f − δ of the obstacle
+    t = (np.arange(1, J + 1) / (J + 1))[None, None, :, None]
+    chords = x[:, :, None, :] + t * (np.roll(x, -1, axis=1) - x)[:, :, None, :]
+    pts = np.concatenate([x, chords.reshape(x.shape[0], -1, 2), c[:, None, :]], axis=1)
+    hit = np.any(_closer_than(obs, pts, (f - delta)[:, None]), axis=-1)
+    # (b) points of the obstacle (depth >= 2δ; a disk's centre) inside a triangle (c, y_k, y_{k+1}) of points
+    # of S ⊕ D_R, y_k = x_k + R l_k, R = f (+ ρ): barycentric coordinates >= −1e-9 (so within 2e-9 of the
+    # triangle's diameter of it, far below δ); slivers (angle at c below 1e-6) are skipped.
+    rest = np.flatnonzero(~hit)
+    if rest.size:
+        R = f + (obs.radius if isinstance(obs, Disk) else 0.0)
+        A = x[rest] + R * L - c[rest, None, :]  # (r, K, 2)
+        Bv = np.roll(A, -1, axis=1)
+        area2 = A[..., 0] * Bv[..., 1] - A[..., 1] * Bv[..., 0]
+        good = area2 > 1e-6 * np.linalg.norm(A, axis=-1) * np.linalg.norm(Bv, axis=-1)
+        area2 = np.where(good, area2, 1.0)[..., None]
+        q = _obstacle_inner_points_2d(obs, float(np.max(delta)))[None] - c[rest, None, :]  # (r, M, 2)
+        la = (q[:, None, :, 0] * Bv[..., None, 1] - q[:, None, :, 1] * Bv[..., None, 0]) / area2  # (r, K, M)
+        lb = (A[..., None, 0] * q[:, None, :, 1] - A[..., None, 1] * q[:, None, :, 0]) / area2
+        tol = -1e-9
+        inside = (la >= tol) & (lb >= tol) & (1.0 - la - lb >= tol) & good[..., None]
+        hit[rest] = np.any(inside, axis=(1, 2))
+    # surely free: a direction (of K, or an obstacle face normal) separating S ⊕ D_f from O by more than δ
+    free = np.zeros_like(hit)
+    rest = np.flatnonzero(~hit)
+    if rest.size:
+        if isinstance(obs, Disk):
+            dirs = L
+            lo = dirs @ obs.center - obs.radius
+        else:
+            dirs = np.concatenate([L, -obs.halfspaces()[0]])
+            lo = np.min(dirs @ _ccw_outline(obs).T, axis=-1)
+        cr, Gr, Er = c[rest], G[rest], E[rest]
+        hS = cr @ dirs.T + np.sum(np.abs(dirs @ Gr), -1) + np.linalg.norm(dirs @ Er, axis=-1) + f
+        free[rest] = np.any(lo[None, :] - hS > delta[rest, None], axis=-1)
+    return hit, free
+
+
+def brute_force_2d(s: ProbabilisticSet, obstacles: Sequence[Any], m: float, footprint: float,
+                   K: int = ORACLE_DIRECTIONS_2D, J: int = ORACLE_CHORD_POINTS, margin: float = ORACLE_MARGIN,
+                   chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth by explicit points: ``(surely_hit, surely_free)``, each ``bool`` of the set's batch shape.
+
+    surely_hit (a witness proves it): a point of the level-``m`` set ``S`` — one of the ``K`` boundary points
+    ``c + G sign(Gᵀl) + E Eᵀl/|Eᵀl|``, ``J`` points on each chord between neighbours, or ``c`` — has signed
+    distance ``< footprint − δ`` to an obstacle (its own point geometry); or a point at depth ``>= 2δ`` inside
+    an obstacle (anchor, pulled-in vertices and edge midpoints; a disk's centre against ``S ⊕ D_{f+ρ}``) lies
+    strictly inside the polygon of those boundary points grown by the footprint.
+    surely_free: one of the ``K`` directions or an obstacle's face normals separates ``S ⊕ D_f`` from every
+    obstacle by more than ``δ`` (exact support functions). ``δ = margin × scale`` (``1 + |c|₁ + |G|₁ + |E|₁ +
+    footprint + |anchor|₁``). Neither: a near-touching case; no claim. Vectorized over the batch (``chunk``
+    sets at a time); ``obstacles`` are static (resolve ``Moving`` with ``at(k)`` first)."""
+    c, G, E, batch = _flat_parts(s, m)
+    if c.shape[-1] != 2:
+        raise InputError(f"brute_force_2d: expected 2-D sets, got dimension {c.shape[-1]}")
+    n = c.shape[0]
+    hit, free = np.zeros(n, bool), np.ones(n, bool)
+    for i in range(0, n, chunk):
+        sl = slice(i, i + chunk)
+        fr = np.ones(c[sl].shape[0], bool)
+        for obs in obstacles:
+            h, f_ = _hits_2d(c[sl], G[sl], E[sl], obs, float(footprint), K, J, margin)
+            hit[sl] |= h
+            fr &= f_
+        free[sl] = fr
+    return hit.reshape(batch), free.reshape(batch)
+
+
+def brute_force_3d(s: ProbabilisticSet, obstacles: Sequence[Any], m: float, footprint: float,
+                   K: int = ORACLE_DIRECTIONS_3D, interior: int = ORACLE_INTERIOR_3D, margin: float = ORACLE_MARGIN,
+                   seed: int = 0, chunk: int = 512) -> np.ndarray:
+    """3-D ground truth by explicit points: ``surely_hit bool (batch)``. Witnesses: ``K`` boundary points
+    (Fibonacci directions, as in :func:`brute_force_2d`), ``interior`` points ``c + Gβ + E u`` (β at random
+    vertices, ``u`` uniform in the ball) and ``c``; one with signed distance ``< footprint − δ`` to an obstacle
+    proves "not disjoint"."""
+    c, G, E, batch = _flat_parts(s, m)
+    if c.shape[-1] != 3:
+        raise InputError(f"brute_force_3d: expected 3-D sets, got dimension {c.shape[-1]}")
+    n = c.shape[0]
+    L = _directions_3d(K)
+    rng = np.random.default_rng(seed)
+    hit = np.zeros(n, bool)
+    for i in range(0, n, chunk):
+        sl = slice(i, i + chunk)
+        cc, GG, EE = c[sl], G[sl], E[sl]
+        b = cc.shape[0]
+        beta = np.sign(rng.uniform(-1, 1, (b, interior, GG.shape[-1])))
+        u = rng.normal(size=(b, interior, EE.shape[-1]))
+        u *= rng.uniform(0, 1, (b, interior, 1)) ** (1 / 3) / np.linalg.norm(u, axis=-1, keepdims=True)
+        inner = cc[:, None, :] + np.einsum("ndg,nkg->nkd", GG, beta) + np.einsum("nde,nke->nkd", EE, u)
+        pts = np.concatenate([_extreme_points(cc, GG, EE, L), inner, cc[:, None, :]], axis=1)
+        for obs in obstacles:
+            delta = margin * (_scale(cc, GG, EE, footprint) + np.abs(_obstacle_anchor(obs)).sum())
+            hit[sl] |= np.any(_closer_than(obs, pts, (footprint - delta)[:, None]), axis=-1)
+    return hit.reshape(batch)
+
+
 def check_checker_sound_2d(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 40) -> None:
     """Never a false "disjoint" against dense sampling; if ``checker.exact``, also "disjoint" whenever a
     separating direction with margin exists."""
-    st_ = set_type or _default_set_type()
+    st_ = _set_type(set_type)
     exact = bool(getattr(checker, "exact", False))
 
     def body(case: Any) -> None:
@@ -451,7 +597,7 @@ def check_checker_sound_2d(checker: CollisionChecker, set_type: SetType | None =
 
 def check_checker_sound_3d(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 20) -> None:
     """3-D: no sampled point of the level set (grown by the footprint) inside an obstacle is called disjoint."""
-    st_ = set_type or _default_set_type()
+    st_ = _set_type(set_type)
 
     def body(case: Any, seed: int) -> None:
         p, obs, f = case
@@ -469,9 +615,168 @@ def check_checker_sound_3d(checker: CollisionChecker, set_type: SetType | None =
     _run(body, examples, checker_cases(d=3), st.integers(0, 2**31))
 
 
+# --- batched brute-force checks: thousands of random sets per checker call -------------------------
+@dataclass(frozen=True)
+class OracleCounts:
+    """Outcome of a batched brute-force comparison (see :func:`checker_oracle_counts`)."""
+
+    sets: int
+    surely_hit: int  # sets a witness point proves colliding
+    surely_free: int  # sets a direction separates by more than δ (2-D only)
+    false_disjoint: int  # "disjoint" although a witness proves a collision: unsound
+    missed_separation: int  # exact checkers: "not disjoint" although surely free
+    examples: tuple[str, ...] = ()  # a few of the false answers, for the error message
+
+
+def _random_obstacle(rng: np.random.Generator, d: int, kind: str) -> Any:
+    centre = rng.normal(size=d) * 0.3
+    if kind == "box":
+        return Box(centre, rng.uniform(0.1, 1.0, size=d))
+    if kind == "disk":
+        return Disk(centre, float(rng.uniform(0.1, 1.0)))
+    n = int(rng.integers(3, 8))
+    ang = np.sort(rng.uniform(0, 2 * np.pi, size=n))
+    return Polygon(centre + np.stack([np.cos(ang), np.sin(ang)], 1) * rng.uniform(0.3, 1.0, size=n)[:, None])
+
+
+def _obstacle_extent(obs: Any, l: np.ndarray) -> np.ndarray:
+    """``max_{o ∈ O} lᵀ(o − anchor)`` for unit directions ``l (n, d)``."""
+    if isinstance(obs, Disk):
+        return np.full(l.shape[0], obs.radius)
+    if isinstance(obs, Box):
+        return np.abs(l) @ obs.half_sizes
+    return np.max(l @ (obs.vertices - _obstacle_anchor(obs)).T, axis=-1)
+
+
+def random_sets_near(rng: np.random.Generator, n: int, obstacles: Sequence[Any], footprint: float, d: int = 2,
+                     max_generators: int = 5, m: float = M_LEVEL) -> Parts:
+    """``n`` random ``Z(c, G, Σ)`` (flat batch) around ``obstacles``: 0..``max_generators`` generators and a
+    covariance of any rank on independent scales. Half are placed touching a random obstacle along a random
+    direction up to a random gap of ±60 % of the set's extent there (near-touching, shallow and deep overlaps);
+    half have their centre normal around an obstacle (misses, centres inside, large sets)."""
+    g = rng.integers(0, max_generators + 1, n)
+    G = rng.normal(size=(n, d, max_generators)) * rng.choice([0.02, 0.2, 0.5], n)[:, None, None]
+    G *= np.arange(max_generators)[None, None, :] < g[:, None, None]
+    A = rng.normal(size=(n, d, d)) * rng.choice([0.02, 0.1, 0.3], n)[:, None, None]
+    A *= np.arange(d)[None, None, :] < rng.integers(0, d + 1, n)[:, None, None]
+    S = A @ np.swapaxes(A, -1, -2)
+    which = rng.integers(0, len(obstacles), n)
+    anchor = np.stack([_obstacle_anchor(o) for o in obstacles])[which]
+    l = rng.normal(size=(n, d))
+    l /= np.linalg.norm(l, axis=-1, keepdims=True)
+    ext = np.zeros(n)
+    for i, o in enumerate(obstacles):
+        sel = which == i
+        ext[sel] = _obstacle_extent(o, l[sel])
+    own = np.sum(np.abs(np.einsum("nd,ndg->ng", l, G)), -1) + level_radius(m, d) * np.sqrt(
+        np.einsum("nd,nde,ne->n", l, S, l))
+    gap = rng.uniform(-0.6, 0.6, n) * (own + footprint + 0.05)
+    c = anchor + l * (ext + own + footprint + gap)[:, None]
+    loose = rng.random(n) < 0.5
+    c[loose] = anchor[loose] + rng.normal(size=(int(loose.sum()), d)) * 1.2
+    return Parts(c, G, S)
+
+
+def _configs(rng: np.random.Generator, d: int, calls: int) -> list[tuple[list[Any], float]]:
+    kinds = ("box", "disk", "polygon") if d == 2 else ("box", "disk")
+    out = []
+    for i in range(calls):
+        obs = [_random_obstacle(rng, d, kinds[i % len(kinds)])]
+        if i % 4 == 3:
+            obs.append(_random_obstacle(rng, d, kinds[(i + 1) % len(kinds)]))
+        out.append((obs, (0.0, 0.05, 0.2)[(i // len(kinds)) % 3]))
+    return out
+
+
+def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: int = 24000, *, d: int = 2,
+                          seed: int = 0, per_call: int = 1000, moving_shapes: int = 6,
+                          margin: float = ORACLE_MARGIN) -> OracleCounts:
+    """Compare ``checker`` with the brute-force oracle (:func:`brute_force_2d` / :func:`brute_force_3d`) on
+    ``n_sets`` random sets (:func:`random_sets_near`), ``per_call`` sets per ``disjoint`` call (one vectorized call
+    per obstacle configuration: 1–2 boxes, disks, polygons; footprint 0, 0.05 or 0.2). The last call uses
+    ``moving_shapes`` shapes as one ``Moving`` obstacle over a time axis (the time-indexed path), unless
+    ``moving_shapes`` is 0. Only ``set_type`` (to wrap the data) and ``checker`` are used."""
+    rng = np.random.default_rng(seed)
+    exact = bool(getattr(checker, "exact", False)) and d == 2
+    calls = max(1, -(-int(n_sets) // int(per_call)))
+    configs = _configs(rng, d, calls)
+    tot = hits = frees = fd = miss = 0
+    examples: list[str] = []
+
+    def oracle(p: Parts, obs: Sequence[Any], f: float) -> tuple[np.ndarray, np.ndarray]:
+        s = set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL)
+        if d == 2:
+            h, fr = brute_force_2d(s, obs, M_LEVEL, f, margin=margin)
+            return h[0], fr[0]
+        return brute_force_3d(s, obs, M_LEVEL, f, margin=margin, seed=int(rng.integers(2**31)))[0], np.zeros(
+            p.c.shape[0], bool)
+
+    for i, (obs, f) in enumerate(configs):
+        n = min(int(per_call), int(n_sets) - tot)
+        if n <= 0:
+            break
+        moving = moving_shapes > 0 and i == len(configs) - 1 and len(configs) > 1
+        if moving:
+            shapes = [_random_obstacle(rng, d, ("box", "disk", "polygon")[k % (3 if d == 2 else 2)])
+                      for k in range(moving_shapes)]
+            T = len(shapes)
+            B = max(1, n // T)
+            n = B * T
+            ti = np.arange(T) + 7  # time indices differ from positions
+            p = random_sets_near(rng, n, shapes, f, d)
+            p = Parts(p.c.reshape(B, T, d), p.G.reshape(B, T, d, -1), p.S.reshape(B, T, d, d))
+            mv = Moving(lambda k, shapes=shapes: shapes[(k - 7) % T], dim=d)
+            res = np.asarray(checker.disjoint(set_type.wrap(p.c, p.G, p.S, m=M_LEVEL), [mv], M_LEVEL,
+                                              time_indices=ti, footprint=f))
+            if res.shape != (B, T):
+                raise AssertionError(f"disjoint returned shape {res.shape} for sets of batch shape {(B, T)}")
+            hit, free = np.zeros((B, T), bool), np.zeros((B, T), bool)
+            for t in range(T):
+                hit[:, t], free[:, t] = oracle(Parts(p.c[:, t], p.G[:, t], p.S[:, t]), [shapes[t]], f)
+            res, hit, free = res.ravel(), hit.ravel(), free.ravel()
+            what = f"moving obstacle ({T} shapes), footprint {f}"
+        else:
+            p = random_sets_near(rng, n, obs, f, d)
+            res = np.asarray(checker.disjoint(set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL), obs,
+                                              M_LEVEL, footprint=f))
+            if res.shape != (1, n):
+                raise AssertionError(f"disjoint returned shape {res.shape} for sets of batch shape {(1, n)}")
+            res = res[0]
+            hit, free = oracle(p, obs, f)
+            what = f"{', '.join(type(o).__name__ for o in obs)}, footprint {f}"
+        if res.dtype != np.bool_:
+            raise AssertionError(f"disjoint returned dtype {res.dtype}, expected bool")
+        bad = res & hit
+        missed = (free & ~res) if exact else np.zeros_like(bad)
+        for j in np.flatnonzero(bad | missed)[: max(0, 5 - len(examples))]:
+            cj = p.c.reshape(-1, d)[j]
+            examples.append(f"call {i} ({what}): set {j} centre {np.round(cj, 4).tolist()} "
+                            f"{'false disjoint' if bad[j] else 'missed separation'}")
+        tot += n
+        hits += int(hit.sum())
+        frees += int(free.sum())
+        fd += int(bad.sum())
+        miss += int(missed.sum())
+    return OracleCounts(tot, hits, frees, fd, miss, tuple(examples))
+
+
+def check_checker_brute_force(checker: CollisionChecker, set_type: SetType | None = None, n_sets: int = 24000,
+                              *, d: int = 2, seed: int = 0) -> OracleCounts:
+    """Batched soundness (and, for ``checker.exact`` in 2-D, exactness) against the brute-force oracle on
+    ``n_sets`` random near-touching sets: no false "disjoint" ever; an exact checker says "disjoint" whenever
+    a direction separates by more than δ. Deterministic for a given ``seed``. Returns the counts."""
+    counts = checker_oracle_counts(checker, _set_type(set_type), n_sets, d=d, seed=seed)
+    if counts.false_disjoint or counts.missed_separation:
+        raise AssertionError(
+            f"{d}-D brute force on {counts.sets} sets: {counts.false_disjoint} false 'disjoint' "
+            f"(of {counts.surely_hit} surely hit), {counts.missed_separation} missed separations "
+            f"(of {counts.surely_free} surely free); e.g. " + "; ".join(counts.examples))
+    return counts
+
+
 def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 10) -> None:
     """Batched results equal per-step results; a ``Moving`` obstacle equals its static shape per step."""
-    st_ = set_type or _default_set_type()
+    st_ = _set_type(set_type)
 
     def body(case: Any) -> None:
         p, obs, f = case
@@ -492,7 +797,7 @@ def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType 
 
 def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 1) -> None:
     """Wrong shapes, NaN, non-PSD covariance, negative footprint and wrong obstacle dimension raise ``InputError``."""
-    st_ = set_type or _default_set_type()
+    st_ = _set_type(set_type)
     good = st_.wrap(np.zeros((2, 3, 2)), np.ones((2, 3, 2, 1)) * 0.1, np.eye(2) * 0.01)
     box = Box([3.0, 0.0], [0.5, 0.5])
     calls = [
@@ -503,15 +808,16 @@ def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None 
         lambda: checker.disjoint(st_.wrap(np.zeros(2)), [box], M_LEVEL),
         lambda: checker.disjoint(good, ["not an obstacle"], M_LEVEL),
     ]
-    try:
-        from safeguard_reference.sets import ProbZonotope
-
-        calls.append(lambda: checker.disjoint(ProbZonotope(np.zeros((1, 2)), np.zeros((1, 2, 0)),
-                                                           np.array([[[1.0, 0.0], [0.0, -1.0]]])), [box], M_LEVEL))
-        calls.append(lambda: checker.disjoint(ProbZonotope(np.array([[np.nan, 0.0]]), np.zeros((1, 2, 0)),
-                                                           np.zeros((1, 2, 2))), [box], M_LEVEL))
-    except ImportError:
-        pass
+    # Corrupt data inside an already built set (the raw constructor of sets like ``ProbZonotope(c, G, Σ)``
+    # skips validation): the checker must not trust it. Skipped for set classes without such a constructor.
+    raw = type(good)
+    for c, G, S in ((np.zeros((1, 2)), np.zeros((1, 2, 0)), np.array([[[1.0, 0.0], [0.0, -1.0]]])),
+                    (np.array([[np.nan, 0.0]]), np.zeros((1, 2, 0)), np.zeros((1, 2, 2)))):
+        try:
+            bad_set = raw(c, G, S)
+        except Exception:  # noqa: BLE001 - no raw constructor: nothing to corrupt
+            continue
+        calls.append(lambda bad_set=bad_set: checker.disjoint(bad_set, [box], M_LEVEL))
     for i, call in enumerate(calls):
         try:
             call()
@@ -523,7 +829,7 @@ def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None 
 def check_checker_against_reference(checker: CollisionChecker, reference: CollisionChecker,
                                     set_type: SetType | None = None, examples: int = 20) -> None:
     """``checker`` is never less conservative than ``reference``: checker disjoint ⇒ reference disjoint."""
-    st_ = set_type or _default_set_type()
+    st_ = _set_type(set_type)
 
     def body(case: Any) -> None:
         p, obs, f = case
@@ -535,15 +841,31 @@ def check_checker_against_reference(checker: CollisionChecker, reference: Collis
     _run(body, examples, checker_cases(d=2))
 
 
+BRUTE_FORCE_SETS_2D = 24000
+BRUTE_FORCE_SETS_3D = 6000
+
+
 def collision_checker_checks(checker: CollisionChecker, reference_checker: CollisionChecker | None = None,
-                             set_type: SetType | None = None,
-                             examples: int | None = None) -> Iterator[tuple[str, Callable[[], None]]]:
-    """``(name, check)`` pairs for a collision checker (add ``reference_checker`` to compare conservatism)."""
+                             set_type: SetType | None = None, examples: int | None = None, *,
+                             n_sets: int = BRUTE_FORCE_SETS_2D, n_sets_3d: int = BRUTE_FORCE_SETS_3D,
+                             seed: int = 0) -> Iterator[tuple[str, Callable[[], None]]]:
+    """``(name, check)`` pairs for a collision checker (add ``reference_checker`` to compare conservatism).
+
+    ``examples`` sizes the hypothesis-driven checks; ``n_sets`` / ``n_sets_3d`` the batched brute-force checks
+    (:func:`check_checker_brute_force`). The defaults catch, on the reference ``exact`` checker, a ``min``
+    turned ``max`` in its direction search and its ellipse term scaled by 0.9 (tests/test_checkers.py reports
+    the counts); a slow checker (one call per set, like ``fcl``) may pass fewer and say so."""
     fns: list[Callable[..., None]] = [check_checker_sound_2d, check_checker_sound_3d,
                                       check_checker_batch_and_moving, check_checker_bad_input]
     for fn in fns:
         kw = {} if examples is None else {"examples": examples}
         yield fn.__name__, (lambda fn=fn, kw=kw: fn(checker, set_type, **kw))
+    if n_sets > 0:
+        yield "check_checker_brute_force_2d", (
+            lambda: check_checker_brute_force(checker, set_type, n_sets, d=2, seed=seed))
+    if n_sets_3d > 0:
+        yield "check_checker_brute_force_3d", (
+            lambda: check_checker_brute_force(checker, set_type, n_sets_3d, d=3, seed=seed))
     if reference_checker is not None:
         kw = {} if examples is None else {"examples": examples}
         yield "check_checker_against_reference", (
@@ -551,7 +873,9 @@ def collision_checker_checks(checker: CollisionChecker, reference_checker: Colli
 
 
 def check_collision_checker(checker: CollisionChecker, reference_checker: CollisionChecker | None = None,
-                            set_type: SetType | None = None, examples: int | None = None) -> None:
+                            set_type: SetType | None = None, examples: int | None = None, *,
+                            n_sets: int = BRUTE_FORCE_SETS_2D, n_sets_3d: int = BRUTE_FORCE_SETS_3D) -> None:
     """Run every collision-checker check."""
-    for _, check in collision_checker_checks(checker, reference_checker, set_type, examples):
+    for _, check in collision_checker_checks(checker, reference_checker, set_type, examples, n_sets=n_sets,
+                                             n_sets_3d=n_sets_3d):
         check()
