@@ -348,3 +348,108 @@ def test_ekf_gains_reject_a_bad_P0_every_time():
     for _ in range(2):
         with pytest.raises(InputError, match="P0"):
             stack.estimator.gains(ref, bad)
+
+
+# -- Monte Carlo soundness, sized by power (safeguard_core.stats) -----------------------------------
+#
+# Each test below rejects when some step's covered count c has P(Bin(n, p) <= c) < alpha / tests (one-sided
+# binomial, Bonferroni over its steps and set families); p = erf(3/√2). False-alarm rate <= alpha = 1e-3 for
+# sound sets; power = P(Bin(n, p − 0.01) <= c*), the probability to reject when one step covers only p − 0.01.
+# Every test asserts the power it states, so the docstrings cannot drift from the sizes. Seeds are fixed:
+# each test is deterministic; a failure means the property failed for these rollouts.
+
+from safeguard_core import stats  # noqa: E402
+from safeguard_core.cmd_reach import ANALYSIS_KINDS, validate_scenario  # noqa: E402
+from safeguard_core.testing.soundness import plan_coverage  # noqa: E402
+from safeguard_core.validate import nominal_probability  # noqa: E402
+
+ALPHA = 1e-3
+P_NOMINAL = nominal_probability(3.0)
+
+
+@pytest.fixture(scope="module")
+def analysis():
+    return load_scenario().build(Session(), ANALYSIS_KINDS)
+
+
+def _assert_power(n, tests, at_least):
+    assert stats.false_alarm_rate(n, P_NOMINAL, ALPHA, tests) <= ALPHA
+    assert stats.power(n, P_NOMINAL, ALPHA, 0.01, tests) >= at_least
+
+
+@pytest.fixture
+def compiled_calls(monkeypatch):
+    """Counts calls of reach's compiled fast path (the loop Algorithm 1 runs for the probabilistic zonotope)."""
+    import safeguard_core.reach as reach_mod
+
+    calls = []
+    inner = reach_mod._reach_compiled
+
+    def spy(*args, **kwargs):
+        calls.append(args[2].B)  # candidates in the call
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(reach_mod, "_reach_compiled", spy)
+    return calls
+
+
+N_COMPILED = 12000
+
+
+def test_rover_position_sets_sound_through_the_compiled_path(analysis, compiled_calls):
+    """DESIGN §6 reference (x₀ = (−5, 0, 0, 0), kω = 0.2, kv = 0.5), worst-case ("corners") bias: the position
+    sets exactly as Algorithm 1 computes them (reach with position sets only → the compiled kernel; the spy
+    proves it ran) cover 12,000 rollouts at every one of the 26 steps. False-alarm rate <= 1e-3 (Bonferroni
+    bound 8.1e-4); power 1.000 against a one-step coverage of p − 0.01 (1.000 at p − 0.005, 0.91 at
+    p − 0.003). About 0.5 s single-core."""
+    s = analysis
+    rep = plan_coverage(s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, s.scenario.m, s.estimator.P0,
+                        np.array([-5.0, 0.0, 0.0, 0.0]), np.array([[0.2, 0.5]]), bias_model="corners",
+                        n_rollouts=N_COMPILED, seed=7, alpha=ALPHA, linearization="gaussian")
+    assert compiled_calls == [1], "the analysis did not take reach's compiled path"
+    assert rep.tests == 26 and rep.rollouts == N_COMPILED
+    _assert_power(N_COMPILED, rep.tests, 0.999)
+    assert stats.power(N_COMPILED, P_NOMINAL, ALPHA, 0.003, rep.tests) >= 0.9
+    assert rep.passed, (rep.worst_step, rep.min_coverage, rep.min_p_value)
+
+
+N_LONG = 12000
+LONG_PARAMS = np.array([[0.2, 0.5], [-0.3, 0.4], [0.1, 0.5], [0.3, 0.3], [-0.2, 0.5], [0.0, 0.4], [-0.1, 0.5],
+                        [0.25, 0.35]])
+
+
+def test_rover_eight_segment_plan_sound_with_girard_reductions(analysis, compiled_calls):
+    """Eight segments chained as Algorithm 1 chains them (each from the previous segment's end set; 131 steps
+    of executed reference), corners bias: generators grow by 2 a step, pass the limit order·2n = 128 after
+    64 steps and Girard reduces them (the end-set counts drop), three times in this run; the position sets
+    still cover 12,000 rollouts at every step. False-alarm rate <= 1e-3 (Bonferroni bound 6.1e-4); power 1.000
+    against a one-step coverage of p − 0.01 (1.000 at p − 0.005, 0.83 at p − 0.003). About 2.5 s single-core."""
+    s = analysis
+    limit = s.set_type.order * 2 * s.dynamics.n_x
+    rep = plan_coverage(s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, s.scenario.m, s.estimator.P0,
+                        np.array([-7.0, 0.0, 0.0, 0.0]), LONG_PARAMS, bias_model="corners", n_rollouts=N_LONG,
+                        seed=8, alpha=ALPHA, linearization="gaussian")
+    assert compiled_calls == [1] * len(LONG_PARAMS)
+    g = np.array(rep.end_generators)
+    assert g.max() <= limit and np.any(np.diff(g) < 0), g  # reductions happened and kept the count bounded
+    assert np.any(g[:-1] + 2 * 15 > limit), g  # the count reached the limit before a reduction
+    assert rep.tests == 15 * len(LONG_PARAMS) + 11
+    _assert_power(N_LONG, rep.tests, 0.999)
+    assert stats.power(N_LONG, P_NOMINAL, ALPHA, 0.003, rep.tests) >= 0.8
+    assert rep.passed, (rep.worst_step, rep.min_coverage, rep.min_p_value)
+
+
+N_GENERIC = 4000
+
+
+@pytest.mark.parametrize("b", [1, 3])
+def test_rover_state_and_position_sets_sound_under_worst_case_bias(b):
+    """The scenario's reference with bias bound ×b, corners bias, state and position sets (reach's generic
+    loop: keep=("state",)) at 26 steps each: 52 tests on 4,000 rollouts. False-alarm rate <= 1e-3 (Bonferroni
+    bound 4.6e-4); power 1.000 against a one-step coverage of p − 0.01 (0.72 at p − 0.005). About 1.5 s each
+    single-core. (tests/test_reach.py's 27-scenario sweep uses 1,000 rollouts: power 0.50 there.)"""
+    stack = load_scenario().scaled_uncertainty(1, 1, b).build(Session(), ANALYSIS_KINDS)
+    res = validate_scenario(stack, N_GENERIC, "corners", seed=40 + b, alpha=ALPHA,
+                            linearization=stack.scenario.linearization)
+    _assert_power(N_GENERIC, 52, 0.999)
+    assert res["passed"], (res["min_coverage"], res["worst"], res["min_p_value"])

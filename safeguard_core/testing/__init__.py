@@ -14,7 +14,8 @@ _SETS_NAMES = (
     "check_checker_brute_force", "checker_oracle_counts", "random_sets_near", "OracleCounts",
 )
 
-_SOUNDNESS_NAMES = ("check_reach_soundness", "reach_coverage", "linear_stack")
+_SOUNDNESS_NAMES = ("check_reach_soundness", "reach_coverage", "linear_stack", "check_plan_soundness", "plan_coverage",
+                    "plan_references", "chained_reach", "contains_many", "sized_rollouts", "PlanCoverage")
 _SYSTEM_NAMES = ("LinearDynamics", "LinearSensor", "ConstantGain", "TestSystemsPlugin", "random_closed_loop")
 _DYNAMICS_NAMES = ("check_dynamics",)
 
