@@ -24,6 +24,14 @@ set (``β`` uniform in the box and at vertices; ``u`` on and inside the unit sph
 Samples are shrunk towards the centre by a relative 1e-7 before ``contains`` (boundary points are a
 knife edge in floating point). Statistical coverage checks use a binomial bound whose false-alarm rate is
 stated in their docstrings.
+
+Collision checkers (``collision_checker_checks``) are compared with a brute-force oracle that shares nothing
+with any checker: explicit points ``c + Gβ + E u`` of the level-``m`` set (boundary points, chord points, the
+centre) tested by the obstacles' own point geometry, and obstacle points tested inside triangles of set
+points (:func:`brute_force_2d`, :func:`brute_force_3d`). :func:`check_checker_brute_force` runs it on
+thousands of random near-touching sets per vectorized ``disjoint`` call (``n_sets``, default 24,000 in 2-D and
+6,000 in 3-D, about 4 s and 1.5 s for the reference ``exact`` checker); the kit uses only the checker and the
+set type it is given (none of the reference plugins' code).
 """
 from __future__ import annotations
 
