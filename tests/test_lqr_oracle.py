@@ -76,8 +76,8 @@ def check_points(ctrl: LQR, x: np.ndarray, u: np.ndarray, K: np.ndarray) -> dict
 
 
 def test_design_check_value_by_control_dlqr(stack):
-    """DESIGN §6: K ≈ [[0, 0.397, 1.108, 0], [0.510, 0, 0, 3.799]] at θ = 0, v = 0.5, by dlqr, by scipy's DARE and by
-    the plugin (its table along a reference through that state and its per-point DARE)."""
+    """DESIGN §6: K ≈ [[0, 0.397, 1.108, 0], [0.510, 0, 0, 3.799]] at θ = 0, v = 0.5, by dlqr, by scipy's DARE
+    and by the plugin (its table along a reference through that state and its per-point DARE)."""
     dyn, ctrl = stack.dynamics, stack.controller
     x = np.array([0.0, 0.0, 0.0, 0.5])
     A, B = dyn.jacobians(x, np.zeros(2))

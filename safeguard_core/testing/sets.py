@@ -31,7 +31,7 @@ centre) tested by the obstacles' own point geometry, and obstacle points tested 
 points (:func:`brute_force_2d`, :func:`brute_force_3d`). :func:`check_checker_brute_force` runs it on
 thousands of random near-touching sets per vectorized ``disjoint`` call (``n_sets``, default 24,000 in 2-D and
 6,000 in 3-D, about 4 s and 1.5 s for the reference ``exact`` checker); the kit uses only the checker and the
-set type it is given (none of the reference plugins' code).
+set type it is given (without one, the registered ``probzonotope`` through a ``Session``; no plugin import).
 """
 from __future__ import annotations
 
@@ -369,8 +369,8 @@ def _set_type(set_type: SetType | None) -> SetType:
 
 # --- brute-force oracles: explicit points of the set, tested by the obstacles' own geometry ---------
 #
-# A witness is an explicit point ``p = c + Gβ + E u`` (``|β|∞ <= 1``, ``|u|₂ <= 1``) of the level-m set ``S``, or a
-# convex combination of such points (``S`` is convex). ``S ⊕ D_f`` meets an obstacle ``O`` iff
+# A witness is an explicit point ``p = c + Gβ + E u`` (``|β|∞ <= 1``, ``|u|₂ <= 1``) of the level-m set
+# ``S``, or a convex combination of such points (``S`` is convex). ``S ⊕ D_f`` meets an obstacle ``O`` iff
 # ``dist(p, O) <= f`` for some ``p ∈ S``; a witness with signed distance ``< f − δ`` proves "not disjoint".
 # Nothing here calls a collision checker or shares its geometry: no Minkowski polygons, no whitening, no
 # direction search over a continuum.
@@ -434,7 +434,8 @@ def _ccw_outline(obs: Any) -> np.ndarray:
 def _obstacle_inner_points_2d(obs: Any, depth: float) -> np.ndarray:
     """Points ``(M, 2)`` of a 2-D obstacle at depth ``>= depth`` inside it (a disk: its centre, which the
     caller tests against ``S ⊕ D_{f+ρ}``): the anchor, and the vertices and edge midpoints pulled towards it.
-    Depth is concave on a convex body, so ``p + τ(a − p)`` from a boundary point ``p`` is ``>= τ·depth(a)`` deep."""
+    Depth is concave on a convex body, so ``p + τ(a − p)`` from a boundary point ``p`` is ``>= τ·depth(a)``
+    deep."""
     a = _obstacle_anchor(obs)
     if isinstance(obs, Disk):
         return a[None]

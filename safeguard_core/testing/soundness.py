@@ -166,7 +166,8 @@ def plan_references(dynamics: Dynamics, x0: np.ndarray, params: np.ndarray) -> t
         ref = make_references(dynamics, x, prm)
         segments.append(ref)
         x = ref.x[ref.segment_end]
-    xs = [segments[0].x[:1]] + [r.x[1: r.segment_end + 1] for r in segments] + [segments[-1].x[segments[-1].segment_end + 1:]]
+    last = segments[-1]
+    xs = [segments[0].x[:1]] + [r.x[1: r.segment_end + 1] for r in segments] + [last.x[last.segment_end + 1:]]
     us = [r.u[: r.segment_end] for r in segments] + [segments[-1].u[segments[-1].segment_end:]]
     steps = sum(r.segment_end for r in segments)
     return segments, Reference(np.concatenate(xs), np.concatenate(us), segments[0].dt, steps)
