@@ -1,17 +1,26 @@
-"""Plain data for JSON: numpy arrays and scalars, tuples and simple objects turned into lists/dicts."""
+"""Plain data for JSON: numpy arrays and scalars, tuples and simple objects turned into lists/dicts.
+
+JSON output is strict (RFC 8259 has no ``NaN``/``Infinity``): ``to_plain`` maps every non-finite float to
+``None`` (JSON ``null``), so ``json.dumps(to_plain(x), allow_nan=False)`` never fails on a number and never
+emits a token that other JSON readers reject.
+"""
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
 
 def to_plain(obj: Any) -> Any:
-    """Recursively convert ``obj`` to JSON-ready data (objects with ``__dict__`` become ``{"type", ...}``)."""
+    """Recursively convert ``obj`` to JSON-ready data (objects with ``__dict__`` become ``{"type", ...}``;
+    NaN and ±inf become ``None``)."""
     if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
+        return to_plain(obj.tolist())
+    if isinstance(obj, np.generic):  # numpy scalars (float64 is also a float: convert first)
+        obj = obj.item()
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
         return {str(k): to_plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -41,8 +41,9 @@ def journal_units(out: Path) -> list[dict]:
     return [json.loads(x) for x in lines[1:]]
 
 
-class Killed(Exception):
-    """Stands in for the process dying mid-campaign."""
+class Killed(BaseException):
+    """Stands in for the process dying mid-campaign (a BaseException, like KeyboardInterrupt: a unit's
+    ordinary exception becomes one SafeguardError line, a kill does not)."""
 
 
 class Counting:

@@ -9,17 +9,28 @@ only on the campaign parameters and its indices, never on the worker count, back
 (the timing fields are wall-clock measurements and naturally differ between runs).
 
 Finished units are appended (flushed and fsync'd, one JSON object per line) to ``journal.jsonl`` in the
-output directory, after a header line holding the campaign parameters. Rerunning with the same output
-directory and parameters skips the finished units; different parameters are refused. A torn last line
-(the process was killed mid-write) is discarded, as it was not a finished unit.
+output directory, after a header line holding the campaign parameters: the scenario fingerprint (its data,
+the SHA-256 of every file a component parameter names, and the versions of safeguard-core and of the
+plugins' distributions), factors, envs, rollouts, seed, candidates and bias model. Rerunning with the same
+output directory and parameters skips the finished units; different parameters are refused, and so is a
+``journal.jsonl`` that is not a campaign journal (nothing in it is changed). Only after the header has
+matched is a torn last line (the process was killed mid-write) cut off, as it was not a finished unit. Every
+record is validated on reading (indices in range, both planners' fields present with the right types).
 
-Outputs: ``campaign.json``, ``campaign.csv`` (one row per scenario × planner) and ``fig4a.png``.
+A campaign holds an exclusive ``flock`` on ``journal.lock`` in the output directory while it runs; a second
+campaign into the same directory fails at once. The operating system releases the lock when the process
+ends, however it ends, so a lock file left by a dead process never blocks.
+
+Outputs: ``campaign.json``, ``campaign.csv`` (one row per scenario × planner) and ``fig4a.png``, each written
+to a temporary file and renamed into place (``safeguard_core.atomic``), so that a full disk leaves the previous
+files intact. JSON is strict: no ``NaN``/``Infinity`` tokens.
 """
 from __future__ import annotations
 
 import contextlib
 import csv
 import hashlib
+import io
 import itertools
 import json
 import math
@@ -31,38 +42,77 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
+from ..atomic import Outputs, check_output_dir, make_output_dir, output_error, remove_created, write_atomic
 from ..errors import InputError, SafeguardError
 from ..plain import to_plain
 from .episode import PLANNERS
 
 JOURNAL = "journal.jsonl"
-JOURNAL_VERSION = 1
+LOCK = "journal.lock"
+# 2: the header gained "files" (SHA-256 of the files component parameters name) and "software" (versions),
+#    and the scenario fingerprint covers both.
+JOURNAL_VERSION = 2
 BACKENDS = ("local", "ray")
+OUTPUTS = ("campaign.json", "campaign.csv", "fig4a.png")
 PLANNER_FIELDS = ("safe_fraction", "goal_fraction", "failsafe_fraction", "path_length",
                   "planning_time_per_segment_s", "candidates_per_segment")
 TIMING_FIELDS = ("planning_time_per_segment_s", "unit_s", "unit_cpu_s")  # wall-clock: differ between otherwise equal runs
 CSV_COLUMNS = ("scenario", "q", "r", "b", "planner") + PLANNER_FIELDS + ("collisions", "rollouts", "envs",
                                                                           "unsafe_envs")
 
+# Bounds of the options, checked before anything is written. They are far beyond any useful campaign and
+# stop the ones that would otherwise overflow or exhaust memory/time with a traceback instead of one line.
+# Factors scale covariances and bias bounds: ×1000 turns the reference σ_R = 0.1 m into 3 m (σ ∝ √factor)
+# and b̄ = 0.1 m into 100 m on a 16 m × 10 m world — already meaningless — while ×1e300 overflows the
+# reach sets' arithmetic to inf/NaN.
+MAX_FACTOR = 1e3
+MAX_FACTORS = 100        # 100³ = 10⁶ scenarios, the unit limit below
+# A unit costs ≈ 0.37 CPU-s (docs/campaign.md): 10⁶ units ≈ 4 CPU-days; the to-do list, the futures and
+# the journal (≈ 1 kB per unit) grow with the unit count.
+MAX_UNITS = 1_000_000
+MAX_ENVS = 100_000
+# One rollout batch holds states, estimates, inputs, measurements and biases per step and rollout:
+# ≈ 40 kB per rollout for a 20-segment plan (plus temporaries), so 10⁵ rollouts need ≈ 4-10 GB per worker.
+MAX_ROLLOUTS = 100_000
+# Each checked candidate costs a reachability analysis and a collision check (≈ 1 ms); 10⁵ per segment is
+# minutes per segment.
+MAX_CANDIDATES = 100_000
+# Every local worker is a spawned interpreter holding numpy, numba and torch (≈ 300 MB resident):
+# 256 of them already need ≈ 75 GB.
+MAX_WORKERS = 256
+
 
 # -- parameters -----------------------------------------------------------------------------------------------
 def parse_factors(text: Any) -> tuple[float, ...]:
-    """``"1,2,3"`` (or a sequence of numbers) -> ``(1.0, 2.0, 3.0)``: positive finite, distinct, at least one."""
+    """``"1,2,3"`` (or a sequence of numbers) -> ``(1.0, 2.0, 3.0)``: in (0, 1000], distinct, 1 to 100 of them."""
     items = [s.strip() for s in text.split(",")] if isinstance(text, str) else list(text)
     if not items or any(isinstance(s, str) and not s for s in items):
         raise InputError(f"--factors: expected a comma-separated list of positive numbers such as 1,2,3, got {text!r}")
+    if len(items) > MAX_FACTORS:
+        raise InputError(f"--factors: expected at most {MAX_FACTORS} factors ({MAX_FACTORS}³ scenarios), "
+                         f"got {len(items)}")
     out = []
     for s in items:
         try:
             f = float(s)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise InputError(f"--factors: expected positive numbers, got {s!r} in {text!r}") from None
         if not (math.isfinite(f) and f > 0):
             raise InputError(f"--factors: expected positive finite numbers, got {s!r} in {text!r}")
+        if f > MAX_FACTOR:
+            raise InputError(f"--factors: expected factors in (0, {MAX_FACTOR:g}], got {s!r} in {text!r} (a larger "
+                             "scaling of Q, R and the bias bound has no physical meaning and overflows reach)")
         out.append(f)
     if len(set(out)) != len(out):
         raise InputError(f"--factors: expected distinct factors, got {text!r}")
     return tuple(out)
+
+
+def _check_int(name: str, v: Any, lo: int, hi: int | None, why: str = "") -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or (hi is not None and v > hi):
+        bound = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+        raise InputError(f"--{name}: expected {bound}{why}, got {v!r}")
+    return int(v)
 
 
 def scenario_grid(factors: Sequence[float]) -> list[tuple[float, float, float]]:
@@ -74,16 +124,82 @@ def unit_rng(seed: int, scenario_index: int, env_index: int) -> np.random.Genera
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(scenario_index), int(env_index)]))
 
 
-def scenario_fingerprint(scenario: Any) -> str:
-    """A hash of everything in a scenario that can change results (components, world, ranges, options)."""
+_MAX_PATH_CHARS = 4096  # longer strings are not file names (and would make stat() fail)
+
+
+def _named_files(value: Any, where: str) -> Iterator[tuple[str, Path]]:
+    """Every string inside a (nested) component parameter that names an existing regular file."""
+    if isinstance(value, (str, os.PathLike)):
+        text = os.fspath(value)
+        if isinstance(text, str) and 0 < len(text) <= _MAX_PATH_CHARS and "\0" not in text:
+            p = Path(text).expanduser()
+            try:
+                if p.is_file():
+                    yield where, p
+            except (OSError, ValueError):
+                pass
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield from _named_files(v, f"{where}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            yield from _named_files(v, f"{where}[{i}]")
+
+
+def file_digests(scenario: Any) -> dict[str, str]:
+    """``{"planner.weights": sha256, ...}``: the contents of every file a component parameter names.
+
+    Generic on purpose: any string parameter of any component that names an existing file (relative to the
+    working directory, as the plugins open it) is hashed — a weights file, a map, a lookup table — so that
+    changing such a file in place changes the fingerprint and a resume does not reuse old results.
+    """
+    out: dict[str, str] = {}
+    for kind in sorted(scenario.components):
+        params = {k: v for k, v in scenario.components[kind].items() if k != "plugin"}
+        for where, path in _named_files(params, kind):
+            h = hashlib.sha256()
+            try:
+                with open(path, "rb") as fh:
+                    for block in iter(lambda: fh.read(1 << 20), b""):
+                        h.update(block)
+            except OSError as exc:
+                raise InputError(f"[{kind}] {where.split('.', 1)[-1]}: cannot read {path} ({exc.strerror or exc})") from None
+            out[where] = h.hexdigest()
+    return out
+
+
+def software_versions(scenario: Any, session: Any = None) -> dict[str, str]:
+    """Versions of safeguard-core and of the distributions providing the scenario's plugins."""
+    from importlib import metadata
+
+    def version(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except (metadata.PackageNotFoundError, ValueError):
+            return "unknown"
+
+    out = {"safeguard-core": version("safeguard-core")}
+    if session is not None:
+        for kind in sorted(scenario.components):
+            dist = session.get(kind, scenario.plugin(kind)).distribution
+            if dist not in out:
+                out[dist] = version(dist) if not dist.startswith("(") else dist  # "(in-process)"
+    return out
+
+
+def scenario_fingerprint(scenario: Any, session: Any = None) -> str:
+    """A hash of everything in a scenario that can change results: components (with the *contents* of the
+    files their parameters name), world, ranges, options, and the software versions (of the plugins'
+    distributions too when ``session`` is given)."""
     w = scenario.world
     data = {
         "m": scenario.m, "max_segments": scenario.max_segments, "linearization": scenario.linearization,
         "environments": scenario.environments, "simulation": scenario.simulation,
         "components": scenario.components,
         "world": {"bounds": w.bounds, "goal": [w.goal.center, w.goal.half_sizes], "footprint": w.footprint},
+        "files": file_digests(scenario), "software": software_versions(scenario, session),
     }
-    text = json.dumps(to_plain(data), sort_keys=True, default=repr)
+    text = json.dumps(to_plain(data), sort_keys=True, default=repr, allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -193,44 +309,165 @@ def _ray_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
 
 
 # -- journal --------------------------------------------------------------------------------------------------------
-def _read_journal(path: Path, header: dict[str, Any]) -> dict[tuple[int, int], dict[str, Any]]:
-    """Finished units of an existing journal with the same header; a torn last line is cut off."""
-    if not path.exists() or path.stat().st_size == 0:
-        with open(path, "w", encoding="utf-8") as fh:
-            _append(fh, {"header": header})
+# Fields of one planner's result in a unit record: (check, what is expected). Extra fields are allowed (the
+# format may grow); these are the ones aggregation reads.
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+_RECORD_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "safe_fraction": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a number in [0, 1]"),
+    "goal_fraction": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a number in [0, 1]"),
+    "collisions": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "failsafe": (lambda v: isinstance(v, bool), "true or false"),
+    "outcome": (lambda v: isinstance(v, str), "a string"),
+    "segments": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "path_length": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
+    "planning_time_per_segment_s": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
+    "candidates_per_segment": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
+    "faults": (lambda v: isinstance(v, list) and all(isinstance(f, str) for f in v), "a list of strings"),
+}
+
+
+def check_record(rec: Any, n_scenarios: int, n_envs: int, rollouts: int) -> str | None:
+    """What is wrong with a unit record (``None``: nothing). A record is ``{"scenario", "env", "direct",
+    "safeguarded", ...}`` with indices in range and each planner's fields of the right type."""
+    if not isinstance(rec, dict):
+        return f"expected a JSON object, got {type(rec).__name__}"
+    for key, n in (("scenario", n_scenarios), ("env", n_envs)):
+        v = rec.get(key)
+        if not (_is_int(v) and 0 <= v < n):
+            return f"{key!r}: expected an index in [0, {n - 1}], got {v!r}"
+    for name in PLANNERS:
+        p = rec.get(name)
+        if not isinstance(p, dict):
+            return f"{name!r}: expected an object with the planner's results, got {p!r}"
+        for key, (ok, what) in _RECORD_FIELDS.items():
+            if key not in p:
+                return f"{name}.{key}: missing"
+            if not ok(p[key]):
+                return f"{name}.{key}: expected {what}, got {p[key]!r}"
+        if p["collisions"] > rollouts:
+            return f"{name}.collisions: expected at most {rollouts} (the rollouts), got {p['collisions']!r}"
+    for key in ("unit_s", "unit_cpu_s"):
+        if key in rec and not _is_real(rec[key]):
+            return f"{key!r}: expected a finite number, got {rec[key]!r}"
+    return None
+
+
+def _read_journal(path: Path, header: dict[str, Any], n_scenarios: int | None = None,
+                  n_envs: int | None = None) -> dict[tuple[int, int], dict[str, Any]]:
+    """Finished units of an existing journal with the same header (a new journal if there is none).
+
+    Nothing is written to a file that has not proved to be this campaign's journal: the header is read
+    and compared first, every record is validated, and only then is a torn last line cut off.
+    """
+    n_scenarios = len(header["factors"]) ** 3 if n_scenarios is None else n_scenarios
+    n_envs = int(header["envs"]) if n_envs is None else n_envs
+    if not (path.exists() or path.is_symlink()):
+        _create_journal(path, header)
         return {}
-    raw = path.read_bytes()
-    good = raw.rfind(b"\n") + 1  # everything after the last newline is a torn write
-    if good < len(raw):
-        with open(path, "r+b") as fh:
-            fh.truncate(good)
-            fh.flush()
-            os.fsync(fh.fileno())
-    lines = raw[:good].decode("utf-8", errors="replace").splitlines()
     try:
-        first = json.loads(lines[0])["header"] if lines else None
-    except (ValueError, KeyError, TypeError):
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise output_error(path, exc, "read") from None
+    not_ours = f"--out: {path} is not a campaign journal; use a new --out directory"
+    end = raw.find(b"\n")
+    if end < 0:  # no complete header line: someone else's file (ours is created whole, see _create_journal)
+        raise InputError(not_ours + (" (it is empty)" if not raw else ""))
+    try:
+        first = json.loads(raw[:end].decode("utf-8"))["header"]
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
         first = None
-    if first is None:
-        raise InputError(f"--out: {path} is not a campaign journal; use a new --out directory")
+    if not isinstance(first, dict):
+        raise InputError(not_ours)
     if first != header:
-        diff = [f"{k}: {first.get(k)!r} there, {header.get(k)!r} now" for k in header if first.get(k) != header.get(k)]
+        keys = list(header) + [k for k in first if k not in header]
+        diff = [f"{k}: {first.get(k)!r} there, {header.get(k)!r} now" for k in keys if first.get(k) != header.get(k)]
         raise InputError(f"--out {path.parent} holds a campaign with different parameters ({'; '.join(diff)}); "
                          "use a new --out directory or the matching options to resume it")
+    good = raw.rfind(b"\n") + 1  # everything after the last newline is a torn write
     done: dict[tuple[int, int], dict[str, Any]] = {}
-    for k, line in enumerate(lines[1:], start=2):
+    for k, line in enumerate(raw[end + 1:good].split(b"\n")[:-1], start=2):
         try:
-            rec = json.loads(line)
-            done[(int(rec["scenario"]), int(rec["env"]))] = rec
-        except (ValueError, KeyError, TypeError):
-            raise InputError(f"--out: {path} line {k} is corrupt; use a new --out directory") from None
+            rec = json.loads(line.decode("utf-8"))
+        except (ValueError, UnicodeDecodeError):
+            raise InputError(f"--out: {path} line {k} is corrupt (not JSON); use a new --out directory") from None
+        problem = check_record(rec, n_scenarios, n_envs, int(header["rollouts"]))
+        if problem:
+            raise InputError(f"--out: {path} line {k} is not a valid unit record ({problem}); "
+                             "use a new --out directory")
+        done[(rec["scenario"], rec["env"])] = rec
+    if good < len(raw):
+        try:
+            with open(path, "r+b") as fh:
+                fh.truncate(good)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:
+            raise output_error(path, exc, "truncate the torn last line of") from None
     return done
 
 
+def _create_journal(path: Path, header: dict[str, Any]) -> None:
+    """A new journal holding the header line, created whole (temporary file + rename): a kill can never
+    leave a journal with a torn header, which would look like someone else's file."""
+    write_atomic(path, _line({"header": header}))
+
+
+def _line(record: dict[str, Any]) -> str:
+    return json.dumps(to_plain(record), allow_nan=False) + "\n"
+
+
 def _append(fh: Any, record: dict[str, Any]) -> None:
-    fh.write(json.dumps(record, default=to_plain) + "\n")
+    fh.write(_line(record))
     fh.flush()
     os.fsync(fh.fileno())
+
+
+@contextlib.contextmanager
+def _campaign_lock(out_dir: Path) -> Iterator[None]:
+    """Hold an exclusive, non-blocking ``flock`` on ``out_dir/journal.lock`` (holding our pid) meanwhile.
+
+    ``flock`` belongs to the open file and the kernel drops it when the process ends, however it ends: a
+    lock file left by a dead process does not block (its stale pid is simply overwritten). The file is
+    never deleted — deleting it would let a third campaign lock a new file while the second still holds
+    the old one. Without ``fcntl`` (Windows) there is no lock.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - POSIX only
+        yield
+        return
+    path = out_dir / LOCK
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)  # not O_TRUNC: the holder's pid stays readable
+    except OSError as exc:
+        raise output_error(path, exc, "create the lock file") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
+            raise SafeguardError(f"--out {out_dir} is in use by another campaign (pid {pid}); wait for it to "
+                                 "finish or use another --out directory") from None
+        except OSError as exc:
+            raise output_error(path, exc, "lock") from None
+        old = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+        if old and not old.isdigit():
+            raise InputError(f"--out: {path} is not a campaign lock file; use a new --out directory")
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError as exc:
+            raise output_error(path, exc) from None
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 # -- backends -------------------------------------------------------------------------------------------------------
@@ -250,7 +487,7 @@ def _env_var(name: str, value: str) -> Iterator[None]:
 def _run_inline(spec: dict[str, Any], todo: list[tuple[int, int]]) -> Iterator[dict[str, Any]]:
     _limit_threads()
     for si, ei in todo:
-        yield _work_unit(spec, si, ei)
+        yield _result(lambda: _work_unit(spec, si, ei), si, ei)  # an error is one line, as from a pool worker
 
 
 def _run_pool(spec: dict[str, Any], todo: list[tuple[int, int]], workers: int) -> Iterator[dict[str, Any]]:
@@ -337,20 +574,31 @@ def aggregate(units: dict[tuple[int, int], dict[str, Any]], grid: list[tuple[flo
     return scenarios
 
 
+def csv_text(scenarios: list[dict[str, Any]], n_envs: int) -> str:
+    """``campaign.csv``: one row per scenario × planner."""
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(CSV_COLUMNS)
+    for s in scenarios:
+        for name in PLANNERS:
+            p = s[name]
+            w.writerow([s["index"], f"{s['q']:g}", f"{s['r']:g}", f"{s['b']:g}", name]
+                       + [repr(p[k]) for k in PLANNER_FIELDS]
+                       + [p["collisions"], p["rollouts"], n_envs, len(p["unsafe_envs"])])
+    return buf.getvalue()
+
+
 def write_csv(path: Path, scenarios: list[dict[str, Any]], n_envs: int) -> None:
-    with open(path, "w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(CSV_COLUMNS)
-        for s in scenarios:
-            for name in PLANNERS:
-                p = s[name]
-                w.writerow([s["index"], f"{s['q']:g}", f"{s['r']:g}", f"{s['b']:g}", name]
-                           + [repr(p[k]) for k in PLANNER_FIELDS]
-                           + [p["collisions"], p["rollouts"], n_envs, len(p["unsafe_envs"])])
+    write_atomic(path, csv_text(scenarios, n_envs))
 
 
 def plot_fig4a(path: Path, scenarios: list[dict[str, Any]], n_envs: int, rollouts: int) -> None:
-    """Fig. 4(a): safe fraction per scenario for both planners, scenarios ordered by total uncertainty."""
+    """Fig. 4(a) written to ``path`` (complete or not at all)."""
+    write_atomic(path, fig4a_png(scenarios, n_envs, rollouts))
+
+
+def fig4a_png(scenarios: list[dict[str, Any]], n_envs: int, rollouts: int) -> bytes:
+    """Fig. 4(a) as PNG bytes: safe fraction per scenario for both planners, ordered by total uncertainty."""
     from ..plotting import new_figure
 
     order = sorted(scenarios, key=lambda s: (s["total"], s["q"], s["r"], s["b"]))
@@ -376,7 +624,9 @@ def plot_fig4a(path: Path, scenarios: list[dict[str, Any]], n_envs: int, rollout
     ax.legend(loc="upper right", ncol=2, fontsize=9)
     ax.set_title(f"Fig. 4(a): {n_envs} environments × {rollouts} rollouts per scenario")
     fig.tight_layout()
-    fig.savefig(str(path))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
 
 
 # -- the campaign -----------------------------------------------------------------------------------------------------
@@ -389,6 +639,9 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     ``scenario``: a ``Scenario``, a TOML path, or None for the built-in one. ``seed`` defaults to the
     scenario's seed, ``workers`` to ``os.cpu_count()`` (``workers == 1`` with the local backend runs in this
     process), ``bias_model`` to ``[simulation] bias_model``. Returns the ``campaign.json`` data.
+
+    Every parameter (and ``out``) is checked before anything is created. If ``fig4a.png`` cannot be drawn,
+    ``campaign.json`` says so (``plot_error``) and the other outputs are still written.
     """
     from ..scenario import BIAS_MODELS, load_scenario
     from .env import sample_environments
@@ -396,41 +649,64 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     t0 = time.perf_counter()
     sc = load_scenario(scenario) if scenario is None or isinstance(scenario, (str, os.PathLike)) else scenario
     factors = parse_factors(factors)
-    for name, v, lo in (("envs", envs, 1), ("rollouts", rollouts, 1), ("candidates", candidates, 0)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-            raise InputError(f"--{name}: expected an integer >= {lo}, got {v!r}")
+    n_envs = _check_int("envs", envs, 1, MAX_ENVS)
+    rollouts = _check_int("rollouts", rollouts, 1, MAX_ROLLOUTS, " (each rollout batch is held in memory)")
+    candidates = _check_int("candidates", candidates, 0, MAX_CANDIDATES)
     if backend not in BACKENDS:
         raise InputError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
-    workers = int(workers if workers is not None else (os.cpu_count() or 1))
-    if workers < 1:
-        raise InputError(f"--workers: expected at least 1, got {workers}")
+    if workers is None:
+        workers = min(os.cpu_count() or 1, MAX_WORKERS)
+    workers = _check_int("workers", workers, 1, MAX_WORKERS, " (each worker is a process of its own)")
+    if seed is not None:
+        _check_int("seed", seed, 0, None)
     seed = int(sc.seed if seed is None else seed)
     bias = bias_model or sc.simulation["bias_model"]
     if bias not in BIAS_MODELS:
         raise InputError(f"bias_model: expected one of {', '.join(BIAS_MODELS)}, got {bias!r}")
+    total = len(factors) ** 3 * n_envs
+    if total > MAX_UNITS:
+        raise InputError(f"--factors/--envs: expected at most {MAX_UNITS} units (scenarios × environments), got "
+                         f"{len(factors)}³ × {n_envs} = {total}")
     grid = scenario_grid(factors)
-    n_envs, rollouts, candidates = int(envs), int(rollouts), int(candidates)
 
     out_dir = Path(out)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"--out: expected a writable directory, got {str(out)!r} ({exc.strerror})") from None
+    check_output_dir(out_dir, OUTPUTS + (JOURNAL, LOCK))
+    session = _WORKER.get("session")
+    if session is None:  # resolves the plugins (one line if one is missing) and is reused by in-process units
+        from ..registry import Session
+
+        session = _WORKER["session"] = Session()
     header = {
-        "version": JOURNAL_VERSION, "scenario": sc.name, "scenario_fingerprint": scenario_fingerprint(sc),
+        "version": JOURNAL_VERSION, "scenario": sc.name, "scenario_fingerprint": scenario_fingerprint(sc, session),
+        "files": file_digests(sc), "software": software_versions(sc, session),
         "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed, "candidates": candidates,
         "bias_model": bias,
     }
+    created = make_output_dir(out_dir)
+    try:
+        with _campaign_lock(out_dir):
+            created = []  # the directory now holds the lock file (and the journal): it stays
+            return _locked_campaign(sc, out_dir, header, grid, factors, n_envs, rollouts, seed, candidates, bias,
+                                    backend, workers, progress, t0, sample_environments)
+    finally:
+        remove_created(created)  # only if the lock could not even be taken
+
+
+def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[tuple[float, float, float]],
+                     factors: tuple[float, ...], n_envs: int, rollouts: int, seed: int, candidates: int, bias: str,
+                     backend: str, workers: int, progress: bool, t0: float, sample_environments: Any
+                     ) -> dict[str, Any]:
     journal = out_dir / JOURNAL
-    done = _read_journal(journal, header)
+    done = _read_journal(journal, header, len(grid), n_envs)
     resumed = len(done)
     todo = [(si, ei) for si in range(len(grid)) for ei in range(n_envs) if (si, ei) not in done]
 
     environments = sample_environments(np.random.default_rng(seed), n_envs, sc)
     spec = {"scenario": sc, "grid": grid, "envs": environments, "rollouts": rollouts, "seed": seed,
             "candidates": candidates, "bias_model": bias,
-            "token": hashlib.sha256(json.dumps(header, sort_keys=True).encode()).hexdigest()}
+            "token": hashlib.sha256(json.dumps(header, sort_keys=True, allow_nan=False).encode()).hexdigest()}
     total = len(grid) * n_envs
+    computed = 0
     bar = None
     if progress:
         from tqdm import tqdm
@@ -445,10 +721,22 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
             results = _run_inline(spec, todo)
         else:
             results = _run_pool(spec, todo, min(workers, len(todo)))
-        with open(journal, "a", encoding="utf-8") as fh:
+        try:
+            fh = open(journal, "a", encoding="utf-8")
+        except OSError as exc:
+            raise output_error(journal, exc) from None
+        with fh:
             for rec in results:
-                _append(fh, rec)
+                problem = check_record(rec, len(grid), n_envs, rollouts)
+                if problem:  # what is written must read back: refuse it now, not on resume
+                    raise SafeguardError(f"campaign unit (scenario {rec.get('scenario')}, env {rec.get('env')}) "
+                                         f"returned an invalid record ({problem})")
+                try:
+                    _append(fh, rec)
+                except OSError as exc:
+                    raise output_error(journal, exc) from None
                 done[(rec["scenario"], rec["env"])] = rec
+                computed += 1
                 if bar is not None:
                     bar.update(1)
     finally:
@@ -460,7 +748,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "scenario": sc.name, "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed,
         "candidates": candidates, "bias_model": bias, "m": sc.m, "linearization": sc.linearization,
         "backend": backend, "workers": workers, "units": total, "resumed_units": resumed,
-        "computed_units": total - resumed,
+        "computed_units": computed,
         "unit_time_s": float(sum(u.get("unit_s", 0.0) for u in done.values())),
         "unit_cpu_s": float(sum(u.get("unit_cpu_s", 0.0) for u in done.values())),
         "direct_collisions": int(sum(s["direct"]["collisions"] for s in scenarios)),
@@ -471,8 +759,22 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "scenarios": scenarios,
         "files": ["campaign.json", "campaign.csv", "fig4a.png", JOURNAL],
     }
-    write_csv(out_dir / "campaign.csv", scenarios, n_envs)
-    plot_fig4a(out_dir / "fig4a.png", scenarios, n_envs, rollouts)
-    data["elapsed_s"] = time.perf_counter() - t0
-    (out_dir / "campaign.json").write_text(json.dumps(data, indent=2, default=to_plain), encoding="utf-8")
+    # The figure is drawn in memory first: a plotting error must not cost the data. Then the three files are
+    # staged and renamed together, so that a failure (a full disk) leaves the previous set as it was.
+    try:
+        png: bytes | None = fig4a_png(scenarios, n_envs, rollouts)
+    except Exception as exc:
+        png = None
+        data["files"].remove("fig4a.png")
+        data["plot_error"] = f"fig4a.png not drawn: {type(exc).__name__}: {exc}"
+    with Outputs(out_dir) as outputs:
+        outputs.add("campaign.csv", csv_text(scenarios, n_envs))
+        if png is not None:
+            outputs.add("fig4a.png", png)
+        data["elapsed_s"] = time.perf_counter() - t0
+        outputs.add("campaign.json", json.dumps(to_plain(data), indent=2, allow_nan=False))
+        if png is None:  # a stale figure of an earlier run would contradict the new campaign.json
+            with contextlib.suppress(FileNotFoundError):
+                (out_dir / "fig4a.png").unlink()
+        outputs.commit()
     return data
