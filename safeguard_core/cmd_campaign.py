@@ -10,7 +10,7 @@ def register(main: click.Group, bench: click.Group) -> None:
     @main.command("campaign")
     @scenario_option
     @click.option("--factors", default="1,2,3", show_default=True,
-                  help="Comma-separated factors; each of Q, R and b̄ is scaled by each (len**3 scenarios).")
+                  help="Comma-separated factors in (0, 1000]; each of Q, R and b̄ is scaled by each (len**3 scenarios).")
     @click.option("--envs", type=click.IntRange(min=1), default=50, show_default=True,
                   help="Random environments (the same ones for every scenario).")
     @click.option("--rollouts", type=click.IntRange(min=1), default=100, show_default=True,
@@ -30,11 +30,13 @@ def register(main: click.Group, bench: click.Group) -> None:
                      as_json):
         """Fig. 4: for every (Q, R, b̄) factor scenario, plan with the planner alone and safeguarded in the
         same random environments and simulate rollouts; writes campaign.json, campaign.csv and fig4a.png
-        to OUT. Interrupted campaigns resume from OUT/journal.jsonl."""
+        to OUT. Interrupted campaigns resume from OUT/journal.jsonl; one campaign at a time per OUT."""
         from .experiments.campaign import parse_factors, run_campaign
 
         data = run_campaign(scenario_path, parse_factors(factors), envs, rollouts, seed, workers, backend, out,
                             candidates, progress=not no_progress)
+        if "plot_error" in data:
+            click.echo(f"warning: {data['plot_error']}", err=True)
         if as_json:
             emit_json(data)
             return
@@ -47,4 +49,4 @@ def register(main: click.Group, bench: click.Group) -> None:
         click.echo(f"collisions: direct {data['direct_collisions']}, safeguarded {data['safeguarded_collisions']}"
                    f" of {data['total_rollouts_per_planner']} rollouts each; {data['computed_units']} units computed,"
                    f" {data['resumed_units']} resumed; {data['elapsed_s']:.1f} s")
-        click.echo(f"wrote {out}/campaign.json, campaign.csv, fig4a.png")
+        click.echo(f"wrote {out}/{', '.join(f for f in data['files'] if f != 'journal.jsonl')}")

@@ -1,6 +1,7 @@
 """CLI: ``safeguard run`` — the main demo: the planner alone vs safeguarded on one world, with rollouts."""
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -9,8 +10,13 @@ from typing import Any
 import click
 import numpy as np
 
+from .atomic import Outputs, check_output_dir, make_output_dir, remove_created, write_atomic
 from .errors import InputError
+from .plain import to_plain
 from .scenario import BIAS_MODELS
+
+RUN_PNG = "run.png"
+RUN_OUTPUTS = ("summary.json", "plan.json", RUN_PNG)
 
 
 def plan_json(result: Any, stack: Any) -> dict[str, Any]:
@@ -43,26 +49,83 @@ def plan_json(result: Any, stack: Any) -> dict[str, Any]:
     }
 
 
-def plot_run(path: Path, result: Any, stack: Any) -> None:
-    """Fig. 3/4-style picture: both plans with their m-level position sets and rollouts."""
+def run_png(result: Any, stack: Any) -> bytes:
+    """Fig. 3/4-style picture as PNG bytes: both plans with their m-level position sets and rollouts.
+
+    A plan that failed safe at its first segment has a reference of one state and no input: its panel shows
+    the world, the start and the rollouts (which stay at the start), and no reachable sets.
+    """
+    import io
+
     from .plotting import draw_reference, draw_rollouts, draw_sets, draw_world, new_figure
     from .reach import reach
 
     sc = stack.scenario
+    dims = tuple(stack.dynamics.position_dims[:2])
     fig, axes = new_figure(2)
     P0 = np.asarray(stack.estimator.P0, dtype=float)
     for ax, name in zip(axes, ("direct", "safeguarded")):
         plan, sim, met = result.plans[name], result.rollouts[name], result.metrics[name]
         draw_world(ax, result.world)
-        res = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller,
-                    stack.set_type, sc.m, P0=P0, linearization=sc.linearization)
-        draw_sets(ax, res.position, sc.m)
-        draw_rollouts(ax, sim, tuple(stack.dynamics.position_dims[:2]), max_lines=100)
-        draw_reference(ax, plan.reference, tuple(stack.dynamics.position_dims[:2]))
+        if plan.reference.n_steps == 0:  # fail-safe at segment 0: nothing to reach; mark the start instead
+            start = np.asarray(result.world.start, dtype=float)
+            ax.plot(start[dims[0]], start[dims[1]], "k^", ms=6, label="start")
+        else:
+            res = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller,
+                        stack.set_type, sc.m, P0=P0, linearization=sc.linearization)
+            draw_sets(ax, res.position, sc.m)
+        draw_rollouts(ax, sim, dims, max_lines=100)
+        draw_reference(ax, plan.reference, dims)
         title = "planner alone" if name == "direct" else "safeguarded"
         ax.set_title(f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%}")
     fig.suptitle(f"{sc.name}: m = {sc.m:g} position sets (orange), rollouts (blue; red = collided)")
-    fig.savefig(str(path))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def plot_run(path: Path, result: Any, stack: Any) -> None:
+    """``run_png`` written to ``path`` (complete or not at all)."""
+    write_atomic(path, run_png(result, stack))
+
+
+def _json(data: Any) -> str:
+    return json.dumps(to_plain(data), indent=2, allow_nan=False)
+
+
+def write_run_outputs(out_dir: Path, result: Any, stack: Any, summary: dict[str, Any], t0: float) -> dict[str, Any]:
+    """summary.json and plan.json first (together), then run.png; returns the final summary.
+
+    The picture is drawn last so that a plotting failure cannot cost the results: it is recorded in
+    summary.json (``plot_error``; ``files`` lists what was written) instead. An ``OSError`` is one
+    ``InputError`` line; every file is complete or left as it was.
+    """
+    summary = dict(summary, files=["summary.json", "plan.json"])
+    created = make_output_dir(out_dir)
+    try:
+        with Outputs(out_dir) as outputs:
+            outputs.add("plan.json", json.dumps(to_plain(plan_json(result, stack)), indent=1, allow_nan=False))
+            summary["elapsed_s"] = time.perf_counter() - t0
+            outputs.add("summary.json", _json(summary))
+            outputs.commit()
+    except BaseException:
+        remove_created(created)
+        raise
+    stale = out_dir / RUN_PNG
+    try:
+        png: bytes | None = run_png(result, stack)
+    except Exception as exc:  # a drawing bug (a plugin's sets, matplotlib) must not lose the summary
+        png = None
+        summary["plot_error"] = f"{RUN_PNG} not drawn: {type(exc).__name__}: {exc}"
+    if png is not None:
+        write_atomic(stale, png)
+        summary["files"].append(RUN_PNG)
+    else:  # a picture of an earlier run would contradict the new summary
+        with contextlib.suppress(FileNotFoundError):
+            stale.unlink()
+    summary["elapsed_s"] = time.perf_counter() - t0
+    write_atomic(out_dir / "summary.json", _json(summary))
+    return summary
 
 
 def register(main: click.Group, bench: click.Group) -> None:
@@ -81,7 +144,9 @@ def register(main: click.Group, bench: click.Group) -> None:
     @click.option("--json", "as_json", is_flag=True, help="Also print summary.json.")
     def run_cmd(scenario_path, seed, rollouts, bias_model, candidates, out, as_json):
         """The main job: plan with the planner alone and safeguarded, simulate rollouts of both, write
-        summary.json, plan.json and run.png to OUT."""
+        summary.json and plan.json, then run.png, to OUT (if the picture cannot be drawn, summary.json
+        records why in plot_error)."""
+        from .experiments.campaign import MAX_CANDIDATES, MAX_ROLLOUTS
         from .experiments.episode import run_episode
         from .registry import Session
         from .safeguard import SafeguardConfig
@@ -92,12 +157,14 @@ def register(main: click.Group, bench: click.Group) -> None:
         stack = scenario.build(Session())
         seed = scenario.seed if seed is None else seed
         n = scenario.simulation["rollouts"] if rollouts is None else rollouts
+        if n > MAX_ROLLOUTS:  # the rollout batch is held in memory (≈ 40 kB per rollout, see campaign.py)
+            raise InputError(f"--rollouts: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is "
+                             f"held in memory), got {n}")
+        if candidates > MAX_CANDIDATES:
+            raise InputError(f"--candidates: expected an integer in [0, {MAX_CANDIDATES}], got {candidates}")
         bias = bias_model or scenario.simulation["bias_model"]
         out_dir = Path(out)
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(f"--out: expected a writable directory, got {out!r} ({exc.strerror})") from None
+        check_output_dir(out_dir, RUN_OUTPUTS)  # before any work: nothing is created for a bad --out
         rng = np.random.default_rng(seed)
         result = run_episode(stack, scenario.world, rng, n, bias_model=bias,
                              config=SafeguardConfig(max_candidates=candidates))
@@ -105,13 +172,9 @@ def register(main: click.Group, bench: click.Group) -> None:
             "scenario": scenario.name, "seed": seed, "rollouts": n, "bias_model": bias, "m": scenario.m,
             "linearization": scenario.linearization, "candidates_budget": candidates,
             "direct": result.metrics["direct"], "safeguarded": result.metrics["safeguarded"],
-            "elapsed_s": time.perf_counter() - t0,
-            "files": ["summary.json", "plan.json", "run.png"],
+            "elapsed_s": None, "files": [],  # filled in as the files are written
         }
-        (out_dir / "plan.json").write_text(json.dumps(plan_json(result, stack), indent=1))
-        plot_run(out_dir / "run.png", result, stack)
-        summary["elapsed_s"] = time.perf_counter() - t0
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        summary = write_run_outputs(out_dir, result, stack, summary, t0)
         if as_json:
             emit_json(summary)
         else:
@@ -120,4 +183,6 @@ def register(main: click.Group, bench: click.Group) -> None:
                 click.echo(f"{name:>11}: {m['outcome']:<12} safe {m['safe_fraction']:6.1%}  goal {m['goal_fraction']:6.1%}"
                            f"  segments {m['segments']:>2}  candidates/segment {m['candidates_per_segment']:7.1f}"
                            f"  planning {1e3 * m['planning_time_per_segment_s']:7.1f} ms/segment")
-            click.echo(f"wrote {out_dir}/summary.json, plan.json, run.png ({summary['elapsed_s']:.1f} s)")
+            click.echo(f"wrote {out_dir}/{', '.join(summary['files'])} ({summary['elapsed_s']:.1f} s)")
+        if "plot_error" in summary:
+            click.echo(f"warning: {summary['plot_error']}", err=True)
