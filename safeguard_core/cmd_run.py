@@ -158,7 +158,8 @@ def register(main: click.Group, bench: click.Group) -> None:
         seed = scenario.seed if seed is None else seed
         n = scenario.simulation["rollouts"] if rollouts is None else rollouts
         if n > MAX_ROLLOUTS:  # the rollout batch is held in memory (≈ 40 kB per rollout, see campaign.py)
-            raise InputError(f"--rollouts: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is "
+            where = "--rollouts" if rollouts is not None else f"{scenario.source}: [simulation] rollouts"
+            raise InputError(f"{where}: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is "
                              f"held in memory), got {n}")
         if candidates > MAX_CANDIDATES:
             raise InputError(f"--candidates: expected an integer in [0, {MAX_CANDIDATES}], got {candidates}")

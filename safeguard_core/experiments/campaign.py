@@ -453,7 +453,7 @@ def _campaign_lock(out_dir: Path) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
-            raise SafeguardError(f"--out {out_dir} is in use by another campaign (pid {pid}); wait for it to "
+            raise InputError(f"--out {out_dir} is in use by another campaign (pid {pid}); wait for it to "
                                  "finish or use another --out directory") from None
         except OSError as exc:
             raise output_error(path, exc, "lock") from None
