@@ -112,6 +112,28 @@ def test_other_campaigns_journal_with_torn_tail_is_left_alone(finished, capsys):
     assert journal.read_bytes() == before
 
 
+def test_journal_of_another_format_version_is_refused_untouched(finished, capsys):
+    journal = finished / C.JOURNAL
+    lines = journal.read_text().splitlines(keepends=True)
+    head = json.loads(lines[0])
+    head["header"]["version"] = 1
+    journal.write_text(json.dumps(head) + "\n" + "".join(lines[1:]) + '{"torn')
+    before = journal.read_bytes()
+    assert campaign(finished) == 2
+    assert "format version 1" in one_error_line(capsys.readouterr().err)
+    assert journal.read_bytes() == before
+
+
+def test_outputs_without_a_journal_are_not_overwritten(finished, capsys, monkeypatch):
+    (finished / C.JOURNAL).unlink()
+    before = {p.name: p.read_bytes() for p in finished.iterdir() if p.name != LOCK}
+    monkeypatch.setattr(C, "_work_unit", lambda *a: pytest.fail("computed into a foreign directory"))
+    assert campaign(finished) == 2
+    err = one_error_line(capsys.readouterr().err)
+    assert "holds campaign.json, campaign.csv, fig4a.png but no journal.jsonl" in err
+    assert {p.name: p.read_bytes() for p in finished.iterdir() if p.name != LOCK} == before
+
+
 def test_torn_tail_of_our_journal_is_cut_and_recomputed(finished, monkeypatch):
     journal = finished / C.JOURNAL
     lines = journal.read_bytes().splitlines(keepends=True)
@@ -384,6 +406,32 @@ def test_second_campaign_into_the_same_out_fails_at_once(finished, capsys, monke
         holder.close()
     monkeypatch.undo()
     assert campaign(finished) == 0  # released: runs
+
+
+def test_lock_held_by_another_process_blocks_until_that_process_dies(finished, capsys):
+    """A real second process holds the lock; once it is killed (SIGKILL: no clean-up, its pid stays in the
+    file) the kernel has released the flock and the campaign runs."""
+    import signal
+    import subprocess
+    import sys
+
+    pytest.importorskip("fcntl")
+    code = ("import fcntl, os, sys, time\n"
+            f"fh = open({str(finished / LOCK)!r}, 'a+')\n"
+            "fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)\n"
+            "fh.truncate(0); fh.write(f'{os.getpid()}\\n'); fh.flush()\n"
+            "print('locked', flush=True)\n"
+            "time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        assert campaign(finished) == 2
+        assert f"in use by another campaign (pid {proc.pid})" in one_error_line(capsys.readouterr().err)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert (finished / LOCK).read_text().strip() == str(proc.pid)  # stale pid file of a dead process
+    assert campaign(finished) == 0
 
 
 def test_lock_is_taken_while_running_and_released_after(tmp_path, monkeypatch):

@@ -385,6 +385,10 @@ def _read_journal(path: Path, header: dict[str, Any], n_scenarios: int | None = 
         first = None
     if not isinstance(first, dict):
         raise InputError(not_ours)
+    if first.get("version") != header["version"]:
+        raise InputError(f"--out {path.parent} holds a campaign journal of format version {first.get('version')!r}; "
+                         f"this safeguard-core writes version {header['version']} and cannot resume it: use a new "
+                         "--out directory")
     if first != header:
         keys = list(header) + [k for k in first if k not in header]
         diff = [f"{k}: {first.get(k)!r} there, {header.get(k)!r} now" for k in keys if first.get(k) != header.get(k)]
@@ -697,6 +701,12 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
                      backend: str, workers: int, progress: bool, t0: float, sample_environments: Any
                      ) -> dict[str, Any]:
     journal = out_dir / JOURNAL
+    if not journal.exists():
+        # Without a journal nothing proves that outputs already in --out are ours: do not overwrite them.
+        foreign = [name for name in OUTPUTS if (out_dir / name).exists()]
+        if foreign:
+            raise InputError(f"--out {out_dir} holds {', '.join(foreign)} but no {JOURNAL}: not this campaign's "
+                             "outputs; use a new --out directory (or remove those files)")
     done = _read_journal(journal, header, len(grid), n_envs)
     resumed = len(done)
     todo = [(si, ei) for si in range(len(grid)) for ei in range(n_envs) if (si, ei) not in done]
