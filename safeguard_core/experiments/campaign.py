@@ -71,8 +71,9 @@ MAX_FACTORS = 100        # 100³ = 10⁶ scenarios, the unit limit below
 # the journal (≈ 1 kB per unit) grow with the unit count.
 MAX_UNITS = 1_000_000
 MAX_ENVS = 100_000
-# One rollout batch holds states, estimates, inputs, measurements and biases per step and rollout:
-# ≈ 40 kB per rollout for a 20-segment plan (plus temporaries), so 10⁵ rollouts need ≈ 4-10 GB per worker.
+# One rollout batch holds states, estimates, inputs, measurements and biases per step and rollout: measured
+# ≈ 135 B per step and rollout (17.6 kB per rollout for the reference plan's 130 steps), ≈ 40 kB for a
+# 20-segment plan; both planners' batches are kept, so 10⁵ rollouts need ≈ 8 GB per worker.
 MAX_ROLLOUTS = 100_000
 # Each checked candidate costs a reachability analysis and a collision check (≈ 1 ms); 10⁵ per segment is
 # minutes per segment.
