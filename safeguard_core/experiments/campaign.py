@@ -459,7 +459,7 @@ def _campaign_lock(out_dir: Path) -> Iterator[None]:
         except BlockingIOError:
             pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
             raise InputError(f"--out {out_dir} is in use by another campaign (pid {pid}); wait for it to "
-                                 "finish or use another --out directory") from None
+                             "finish or use another --out directory") from None
         except OSError as exc:
             raise output_error(path, exc, "lock") from None
         old = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
@@ -784,8 +784,8 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
             outputs.add("fig4a.png", png)
         data["elapsed_s"] = time.perf_counter() - t0
         outputs.add("campaign.json", json.dumps(to_plain(data), indent=2, allow_nan=False))
-        if png is None:  # a stale figure of an earlier run would contradict the new campaign.json
-            with contextlib.suppress(FileNotFoundError):
-                (out_dir / "fig4a.png").unlink()
         outputs.commit()
+    if png is None:  # a stale figure of an earlier run would contradict the new campaign.json
+        with contextlib.suppress(FileNotFoundError):
+            (out_dir / "fig4a.png").unlink()
     return data
