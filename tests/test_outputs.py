@@ -308,6 +308,51 @@ def test_out_that_is_a_file_creates_nothing(tmp_path, capsys):
     assert f.read_text() == "mine" and sorted(p.name for p in tmp_path.iterdir()) == ["f"]
 
 
+def test_campaign_with_a_missing_weights_file_creates_nothing(tmp_path, capsys):
+    toml = tmp_path / "s.toml"
+    toml.write_text(f'[planner]\nplugin = "ppo"\nweights = "{tmp_path / "missing.pt"}"\n')
+    out = tmp_path / "c"
+    assert campaign(out, "--scenario", str(toml)) == 2
+    assert "missing.pt" in one_error_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_campaign_failing_before_its_first_unit_leaves_nothing(tmp_path, capsys, monkeypatch):
+    def broken(*a):
+        raise RuntimeError("planner exploded")
+
+    monkeypatch.setattr(C, "_work_unit", broken)
+    out = tmp_path / "new" / "c"
+    assert campaign(out) == 1
+    assert "planner exploded" in one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "new").exists()
+    existing = tmp_path / "mine"
+    existing.mkdir()
+    (existing / "notes.txt").write_text("keep")
+    assert campaign(existing) == 1
+    capsys.readouterr()
+    assert sorted(p.name for p in existing.iterdir()) == ["notes.txt"]
+
+
+def test_campaign_failing_after_a_unit_keeps_the_journal_to_resume(tmp_path, capsys, monkeypatch):
+    real, calls = C._work_unit, []
+
+    def second_fails(spec, si, ei):
+        calls.append(ei)
+        if len(calls) == 2:
+            raise RuntimeError("later failure")
+        return real(spec, si, ei)
+
+    monkeypatch.setattr(C, "_work_unit", second_fails)
+    out = tmp_path / "c"
+    assert campaign(out) == 1
+    one_error_line(capsys.readouterr().err)
+    assert len((out / C.JOURNAL).read_text().splitlines()) == 2  # header + the finished unit
+    monkeypatch.undo()
+    data = C.run_campaign(None, out=out, **SMALL)
+    assert (data["resumed_units"], data["computed_units"]) == (1, 1)
+
+
 def test_a_figure_that_cannot_be_drawn_is_recorded_not_fatal(finished, capsys, monkeypatch):
     def broken(*a):
         raise RuntimeError("no fonts")
@@ -377,7 +422,7 @@ def test_invalid_fresh_unit_result_is_refused_before_the_journal(tmp_path, monke
     out = tmp_path / "c"
     with pytest.raises(SafeguardError, match=r"invalid record \(direct.path_length"):
         C.run_campaign(None, out=out, **SMALL)
-    assert len((out / C.JOURNAL).read_text().splitlines()) == 1  # the header only
+    assert not out.exists()  # the record was not journaled (and the header-only journal was cleaned up)
 
 
 def _hold_lock(out: Path):

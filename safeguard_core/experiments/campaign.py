@@ -418,6 +418,15 @@ def _read_journal(path: Path, header: dict[str, Any], n_scenarios: int | None = 
     return done
 
 
+def _header_only(path: Path) -> bool:
+    """The journal exists and holds just its header line (no finished unit)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(1 << 16).count(b"\n") == 1 and fh.read(1) == b""
+    except OSError:
+        return False
+
+
 def _create_journal(path: Path, header: dict[str, Any]) -> None:
     """A new journal holding the header line, created whole (temporary file + rename): a kill can never
     leave a journal with a torn header, which would look like someone else's file."""
@@ -687,14 +696,27 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed, "candidates": candidates,
         "bias_model": bias,
     }
+    sc.build(session)  # every component validates its parameters (a missing weights file...) before --out is touched
+    journal, lock = out_dir / JOURNAL, out_dir / LOCK
+    fresh_journal, fresh_lock = not journal.exists(), not lock.exists()
     created = make_output_dir(out_dir)
     try:
         with _campaign_lock(out_dir):
-            created = []  # the directory now holds the lock file (and the journal): it stays
-            return _locked_campaign(sc, out_dir, header, grid, factors, n_envs, rollouts, seed, candidates, bias,
-                                    backend, workers, progress, t0, sample_environments)
+            try:
+                return _locked_campaign(sc, out_dir, header, grid, factors, n_envs, rollouts, seed, candidates,
+                                        bias, backend, workers, progress, t0, sample_environments)
+            except BaseException:
+                # Nothing half-written: a campaign that fails before its first finished unit leaves no journal
+                # (it held only our header) and no lock file it created; a journal with units stays (resume).
+                if fresh_journal and _header_only(journal):
+                    with contextlib.suppress(OSError):
+                        journal.unlink()
+                if fresh_lock and not journal.exists():
+                    with contextlib.suppress(OSError):
+                        lock.unlink()
+                raise
     finally:
-        remove_created(created)  # only if the lock could not even be taken
+        remove_created(created)  # the directories this call created, if they are empty again
 
 
 def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[tuple[float, float, float]],
