@@ -478,3 +478,24 @@ def test_a_diverged_candidate_does_not_cost_its_batch(base, monkeypatch):
 
 
 AHEAD_BOX = Box([-4.3, 0.0], [0.3, 0.3])  # straight ahead of the start: the mode is unsafe, turns are not
+
+
+def test_safeguard_campaign_with_a_planner_that_raises(faulty_site, tmp_path, capsys):
+    """The planner alone used to kill the campaign (a traceback with ``--workers 1``) before the safeguarded
+    plan ran: now both plans record the fault, the safeguarded rollouts are all safe, the campaign finishes."""
+    import json
+
+    from safeguard_core.cli import run
+
+    scenario = tmp_path / "faulty.toml"
+    scenario.write_text("[planner]\nplugin = \"faulty\"\nfault = \"raise\"\nafter_x = -100.0\n")
+    out = tmp_path / "campaign"
+    code = run(["campaign", "--scenario", str(scenario), "--out", str(out), "--factors", "1", "--envs", "2",
+                "--rollouts", "10", "--candidates", "5", "--workers", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 0 and "Traceback" not in err, err
+    data = json.loads((out / "campaign.json").read_text())
+    (entry,) = data["scenarios"]
+    assert entry["direct"]["outcomes"] == {"fault": 2} and entry["direct"]["faults"] == 2
+    assert entry["safeguarded"]["outcomes"] == {"fail-safe": 2} and entry["safeguarded"]["faults"] == 2
+    assert entry["safeguarded"]["safe_fraction"] == 1.0 and data["safeguarded_collisions"] == 0
