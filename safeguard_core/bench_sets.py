@@ -13,8 +13,6 @@ import numpy as np
 from .timing import median_time
 
 
-
-
 def _scene(rng: np.random.Generator, n: int, T: int, g: int, near: bool):
     """Rover-like position sets along random arcs (``near``: every set straddles an obstacle edge)."""
     if near:
@@ -42,7 +40,10 @@ def _scene(rng: np.random.Generator, n: int, T: int, g: int, near: bool):
 
 
 def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
-    """Run the set/checker benchmark and return its figures."""
+    """Run the set/checker benchmark and return its figures (``repeats >= 1``: a median of nothing is NaN)."""
+    from .checks import as_int
+
+    repeats = as_int("repeats", repeats, low=1)
     from safeguard_reference.checkers import ExactChecker, FclChecker
     from safeguard_reference.sets import ProbZonotope
 
@@ -112,7 +113,8 @@ def register(main, bench) -> None:
 
     @bench.command("sets")
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
-    @click.option("--repeats", default=5, show_default=True, help="Timing repeats (medians are reported).")
+    @click.option("--repeats", type=click.IntRange(min=1, max=1000), default=5, show_default=True,
+                  help="Timing repeats (medians are reported).")
     def bench_sets_cmd(as_json: bool, repeats: int) -> None:
         """Collision-check throughput (exact, fcl) and order-reduction cost."""
         res = bench_sets(repeats=repeats)

@@ -1,18 +1,27 @@
 """The ``safeguard`` command line. Errors print one line (``error: ...``) and exit non-zero, never a traceback.
 
+Exit codes: 0 success; 1 a failed result (``validate`` below the claimed probability) or a failure of the
+machine (disk full, out of memory, an internal error); 2 bad input (scenario, option, file, environment
+switch, plugin); 130 interrupted. ``docs/errors.md`` lists the one-line messages.
+
 Feature modules attach their own commands: each module in ``COMMAND_MODULES`` defines
 ``register(main: click.Group, bench: click.Group)``.
 """
 from __future__ import annotations
 
+import errno
 import importlib
 import json
+import math
+import os
+import shutil
 import sys
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
 import click
 
-from .errors import SafeguardError
+from .errors import InputError, SafeguardError
 
 # Modules that add commands (each owns its commands and their tests).
 COMMAND_MODULES: list[str] = [
@@ -25,11 +34,69 @@ COMMAND_MODULES: list[str] = [
 ]
 
 
+def _strict(obj: Any) -> Any:
+    """NaN and infinity have no JSON token: they become ``null``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_strict(v) for v in obj]
+    return obj
+
+
 def emit_json(data: Any) -> None:
-    """Print JSON (numpy scalars/arrays converted) to stdout."""
+    """Print strict JSON (numpy scalars/arrays converted; NaN and infinity as ``null``) to stdout."""
     from .plain import to_plain
 
-    click.echo(json.dumps(to_plain(data), indent=2))
+    click.echo(json.dumps(_strict(to_plain(data)), indent=2, allow_nan=False))
+
+
+def check_out_dir(option: str, out: str, files: tuple[str, ...] = ()) -> Path:
+    """Check ``--out`` before any work: it is (or can become) a directory, and none of ``files`` inside it
+    is something other than a regular file. Nothing is created here (see :func:`write_outputs`)."""
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"{option}: expected a directory, got an existing file {out}")
+    if out_dir.is_dir():
+        for name in files:
+            target = out_dir / name
+            if target.exists() and not target.is_file():
+                raise InputError(f"{option}: cannot write {target}: it exists and is not a regular file")
+        if not os.access(out_dir, os.W_OK | os.X_OK):
+            raise InputError(f"{option}: expected a writable directory, got {out} (permission denied)")
+        return out_dir
+    parent = out_dir.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{option}: cannot create directory {out}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{option}: cannot create directory {out}: {parent} is not writable")
+    return out_dir
+
+
+def write_outputs(option: str, out_dir: Path, writers: dict[str, Callable[[Path], None]]) -> None:
+    """Create ``out_dir`` and write every file atomically: each writer fills a temporary file next to its
+    target; only when all succeeded are they moved into place (``os.replace``). On failure nothing new is
+    left behind (a directory this call created is removed again) and the error is one line."""
+    created = not out_dir.exists()
+    temps: list[tuple[Path, Path]] = []
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name, write in writers.items():
+            target = out_dir / name
+            tmp = out_dir / f".{name}.{os.getpid()}.tmp{target.suffix}"
+            temps.append((tmp, target))
+            write(tmp)
+        for tmp, target in temps:
+            os.replace(tmp, target)
+    except OSError as exc:
+        for tmp, _ in temps:
+            tmp.unlink(missing_ok=True)
+        if created:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise InputError(f"{option}: cannot write to {out_dir} ({exc.strerror or exc})") from None
 
 
 def scenario_option(f):
@@ -43,6 +110,16 @@ def scenario_option(f):
 @click.version_option(package_name="safeguard-core", prog_name="safeguard")
 def main() -> None:
     """Safeguard learning-based planners with recursive reachability analysis."""
+    check_environment()
+
+
+def check_environment() -> None:
+    """Validate the environment switches before any command runs (one line, exit 2, on a bad value)."""
+    from .registry import check_environment as check_plugin_switches
+    from .threads import thread_count
+
+    thread_count()  # SAFEGUARD_THREADS
+    check_plugin_switches()  # SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD, SAFEGUARD_PLUGINS
 
 
 @main.group()
@@ -121,25 +198,51 @@ def _attach_command_modules() -> None:
 _attach_command_modules()
 
 
+def one_line(text: Any) -> str:
+    """``text`` on one line (messages may quote multi-line values)."""
+    return " ".join(str(text).split())
+
+
+#: ``OSError`` numbers that mean the user named a path that cannot be used (exit 2, like other bad input).
+BAD_PATH_ERRNOS = {errno.EACCES, errno.EPERM, errno.EISDIR, errno.ENOTDIR, errno.ENOENT, errno.EROFS,
+                   errno.EEXIST, errno.ENAMETOOLONG, errno.ELOOP, errno.EINVAL}
+
+
+def _fail(message: str, code: int) -> int:
+    click.echo(f"error: {one_line(message)}", err=True)
+    return code
+
+
 def run(argv: list[str] | None = None) -> int:
-    """Run the CLI, turning library errors into one line on stderr and an exit code."""
+    """Run the CLI, turning every error into one line on stderr and an exit code (see the module docstring).
+
+    A command's own exit code (``click.exceptions.Exit`` or an integer return value) is returned."""
     try:
-        main.main(args=argv, prog_name="safeguard", standalone_mode=False)
+        rv = main.main(args=argv, prog_name="safeguard", standalone_mode=False)
     except click.exceptions.Exit as exc:
         return exc.exit_code
-    except click.ClickException as exc:
-        exc.show()
-        return exc.exit_code
+    except click.UsageError as exc:  # BadParameter, NoSuchOption, MissingParameter, NoSuchCommand, ...
+        return _fail(exc.format_message(), 2)
+    except click.ClickException as exc:  # FileError and kin
+        return _fail(exc.format_message(), 2 if exc.exit_code in (1, 2) else exc.exit_code)
     except click.exceptions.Abort:
-        click.echo("error: aborted", err=True)
-        return 130
+        return _fail("aborted", 130)
     except SafeguardError as exc:
-        click.echo(f"error: {exc}", err=True)
-        return exc.exit_code
+        return _fail(str(exc), exc.exit_code)
     except KeyboardInterrupt:
-        click.echo("error: interrupted", err=True)
-        return 130
-    return 0
+        return _fail("interrupted", 130)
+    except MemoryError:
+        return _fail("out of memory: ask for fewer rollouts, candidates or environments", 1)
+    except OSError as exc:
+        where = f" {exc.filename}" if exc.filename else ""
+        return _fail(f"cannot use{where}: {exc.strerror or exc}", 2 if exc.errno in BAD_PATH_ERRNOS else 1)
+    except Exception as exc:  # noqa: BLE001 - the promise is one line, never a traceback
+        import traceback
+
+        frame = traceback.extract_tb(exc.__traceback__)[-1]
+        return _fail(f"internal error: {type(exc).__name__}: {exc} (at {frame.filename}:{frame.lineno}; "
+                     "please report it)", 1)
+    return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 
 def entry() -> None:  # console-script target

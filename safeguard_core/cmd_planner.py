@@ -1,9 +1,28 @@
 """CLI commands of the learned planner: ``safeguard train`` and ``safeguard evaluate-planner``."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from .cli import emit_json, scenario_option
+from .errors import InputError
+
+#: Most random environments ``evaluate-planner`` runs at once (about 6 KB of working memory each).
+MAX_EVAL_ENVS = 1_000_000
+#: Most torch threads ``train`` accepts.
+MAX_TRAIN_THREADS = 256
+
+
+def _check_weights_out(out: str) -> None:
+    """``train --out FILE``: checked before training starts (not after minutes of it)."""
+    p = Path(out)
+    if p.is_dir():
+        raise InputError(f"--out: expected a file name, got the directory {out}")
+    parent = p.parent
+    if not parent.is_dir():
+        raise InputError(f"--out: expected an existing directory for {out}, but {parent} "
+                         f"{'is not a directory' if parent.exists() else 'does not exist'}")
 
 
 def _build(scenario_path: str | None, weights: str | None, kinds: tuple[str, ...] = ("dynamics", "planner")):
@@ -20,10 +39,13 @@ def register(main: click.Group, bench: click.Group) -> None:
     @main.command("train")
     @click.option("--steps", type=click.IntRange(min=1), default=None,
                   help="PPO transitions (segments) to train for [default: 3000000, about 6 min on 2 cores].")
-    @click.option("--seed", type=int, default=0, show_default=True, help="Seed of PPO and of the environments.")
+    @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+                  help="Seed of PPO and of the environments.")
     @click.option("--out", "out", type=click.Path(dir_okay=False), required=True, help="Where to write the state dict (.pt).")
-    @click.option("--envs", "n_envs", type=click.IntRange(min=1), default=None, help="Parallel environments [default: 32].")
-    @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="torch CPU threads.")
+    @click.option("--envs", "n_envs", type=click.IntRange(min=1, max=4096), default=None,
+                  help="Parallel environments [default: 32].")
+    @click.option("--threads", type=click.IntRange(min=1, max=MAX_TRAIN_THREADS), default=1, show_default=True,
+                  help="torch CPU threads.")
     @click.option("--no-progress", is_flag=True, help="No progress bar.")
     @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
     @scenario_option
@@ -32,6 +54,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         from .scenario import load_scenario
         from .train import DEFAULT_ENVS, DEFAULT_STEPS, train
 
+        _check_weights_out(out)
         scenario = load_scenario(scenario_path)
         res = train(steps or DEFAULT_STEPS, seed, out, n_envs=n_envs or DEFAULT_ENVS, progress=not no_progress,
                     scenario=scenario, threads=threads)
@@ -47,8 +70,10 @@ def register(main: click.Group, bench: click.Group) -> None:
                        f"episodes: goal {res.recent_goal_rate:.3f}, collision {res.recent_collision_rate:.3f}")
 
     @main.command("evaluate-planner")
-    @click.option("--envs", "n_envs", type=click.IntRange(min=1), default=500, show_default=True, help="Random environments.")
-    @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the evaluation environments.")
+    @click.option("--envs", "n_envs", type=click.IntRange(min=1, max=MAX_EVAL_ENVS), default=500, show_default=True,
+                  help="Random environments.")
+    @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+                  help="Seed of the evaluation environments.")
     @click.option("--weights", default=None, help="Weights file (default: the scenario's [planner] weights).")
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
     @scenario_option

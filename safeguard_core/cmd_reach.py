@@ -7,7 +7,7 @@ from typing import Any
 import click
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, SafeguardError
 from .scenario import BIAS_MODELS
 
 ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
@@ -19,6 +19,26 @@ def _stack(scenario_path: str | None):
     from .scenario import load_scenario
 
     return load_scenario(scenario_path).build(Session(), ANALYSIS_KINDS)
+
+
+def check_candidate(stack, params: Any, name: str) -> np.ndarray:
+    """Trajectory parameters of one candidate: finite, ``(n_params,)``, within the dynamics' limits."""
+    dyn = stack.dynamics
+    p = np.asarray(params, dtype=float)
+    if p.shape != (int(dyn.n_params),):
+        raise InputError(f"{name}: expected {int(dyn.n_params)} numbers, got {p.tolist()}")
+    lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
+    if not np.all(np.isfinite(p)) or np.any(p < lo) or np.any(p > hi):
+        raise InputError(f"{name}: expected values within {lo.tolist()} .. {hi.tolist()}, got {p.tolist()}")
+    return p
+
+
+def check_finite_result(what: str, *arrays: np.ndarray) -> None:
+    """The analysis must not hand NaN or infinity to the user as if it were a set."""
+    for a in arrays:
+        if not np.all(np.isfinite(a)):
+            raise SafeguardError(f"{what}: the analysis produced NaN or infinity (the scenario's magnitudes are "
+                                 "beyond what float64 arithmetic can carry through the reach analysis)")
 
 
 def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
@@ -33,10 +53,11 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
     c, G, E = res.position.confidence_parts(sc.m)
     from scipy import stats
 
-    from .validate import nominal_probability
+    from .validate import tail_probability
 
-    r = float(np.sqrt(stats.chi2.ppf(nominal_probability(sc.m), c.shape[-1])))
+    r = float(np.sqrt(stats.chi2.isf(tail_probability(sc.m), c.shape[-1])))  # accurate where erf rounds to 1
     cov = E @ np.swapaxes(E, -1, -2) / (r * r)
+    check_finite_result("reach", c, G, cov, np.array(r))
     steps = []
     for k in range(c.shape[0]):
         g = G[k]
@@ -56,7 +77,8 @@ def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: f
     from .validate import coverage
 
     sc = stack.scenario
-    p = np.asarray(sc.simulation["reference_params"] if params is None else params, dtype=float)
+    p = check_candidate(stack, sc.simulation["reference_params"] if params is None else params,
+                        "[simulation] reference_params" if params is None else "params")
     ref = make_references(stack.dynamics, sc.world.start, p)
     res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
                 P0=stack.estimator.P0, linearization=linearization, keep=("state",))
@@ -72,6 +94,8 @@ def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: f
 # Millisecond-scale timings (one candidate, recursive Table I rows) take this many times more samples than the
 # batched ones: their medians are then stable to a few percent on a noisy 2-core VM.
 CHEAP_REPEAT_FACTOR = 15
+#: Largest ``bench reach --batch`` (memory of the batched analysis grows with it).
+MAX_BENCH_BATCH = 20_000
 
 
 def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict[str, Any]:
@@ -160,10 +184,16 @@ def register(main: click.Group, bench: click.Group) -> None:
         """Position sets of one candidate (segment + braking tail) from the scenario's start."""
         stack = _stack(scenario_path)
         default = stack.scenario.simulation["reference_params"]
-        params = np.array([default[0] if kw is None else kw, default[1] if kv is None else kv])
-        lo, hi = stack.dynamics.param_low, stack.dynamics.param_high
-        if np.any(params < lo) or np.any(params > hi):
-            raise InputError(f"--kw/--kv: expected values within {lo.tolist()} .. {hi.tolist()}, got {params.tolist()}")
+        if (kw is not None or kv is not None) and stack.dynamics.n_params != 2:
+            raise InputError(f"--kw/--kv: the dynamics '{stack.scenario.plugin('dynamics')}' have "
+                             f"{stack.dynamics.n_params} trajectory parameters, not (k_omega, k_v)")
+        params = np.array(default, dtype=float)
+        if kw is not None:
+            params[0] = kw
+        if kv is not None:
+            params[1] = kv
+        params = check_candidate(stack, params, "--kw/--kv" if kw is not None or kv is not None
+                                 else "[simulation] reference_params")
         data = reach_json(stack, params, linearization or stack.scenario.linearization)
         if as_json:
             emit_json(data)
@@ -191,16 +221,24 @@ def register(main: click.Group, bench: click.Group) -> None:
         from .registry import Session
         from .scenario import load_scenario
 
+        from .checks import check_rollouts
+
         base = load_scenario(scenario_path)
         if set_type is not None:
             base = base.with_component("set_type", set_type)
         models = list(BIAS_MODELS) if bias_model == "all" else [bias_model]
         factors = list(itertools.product(FACTORS, repeat=3)) if sweep else [(1, 1, 1)]
         session = Session()
+        # every scenario is built (and so validated) before the first Monte Carlo run
+        stacks = [(q, r, b, (base.scaled_uncertainty(q, r, b, session) if sweep else base).build(session, ANALYSIS_KINDS))
+                  for (q, r, b) in factors]
+        dyn, sensor = stacks[0][3].dynamics, stacks[0][3].sensor
+        check_rollouts("--rollouts", rollouts, int(dyn.segment_steps) + int(dyn.fail_safe_steps), dyn, sensor)
+        for _, _, _, st in stacks:
+            check_candidate(st, st.scenario.simulation["reference_params"], "[simulation] reference_params")
         results = []
-        for (q, r, b) in factors:
-            sc = base.scaled_uncertainty(q, r, b) if sweep else base
-            stack = sc.build(session, ANALYSIS_KINDS)
+        for (q, r, b, stack) in stacks:
+            sc = stack.scenario
             for model in models:
                 res = validate_scenario(stack, rollouts, model, seed, alpha, linearization or sc.linearization)
                 res.update({"q": q, "r": r, "b": b})
@@ -231,7 +269,7 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @bench.command("reach")
     @click.option("--repeats", type=click.IntRange(min=1), default=7, show_default=True)
-    @click.option("--batch", type=click.IntRange(min=1), default=1000, show_default=True)
+    @click.option("--batch", type=click.IntRange(min=1, max=MAX_BENCH_BATCH), default=1000, show_default=True)
     @click.option("--json", "as_json", is_flag=True)
     def bench_reach_cmd(repeats, batch, as_json):
         """Reach timing: single candidate, batched, and the paper's Table I (recursive vs non-recursive)."""

@@ -15,28 +15,21 @@ from .errors import InputError, PluginError
 from .simulate import BIAS_MODELS, Rollouts, simulate
 
 STACK_KINDS = ("dynamics", "sensor", "estimator", "controller")
+OUT_FILES = ("simulate.json", "simulate.png")
 
 
 def _setup(scenario_path: str | None) -> tuple[Any, Any, Any, np.ndarray]:
     """Load and build the scenario; the fixed reference from the world start with ``reference_params``."""
+    from .cmd_reach import check_candidate
     from .references import make_references
     from .registry import Session
     from .scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
-    stack = scenario.build(Session(), kinds=STACK_KINDS)
-    params = np.asarray(scenario.simulation["reference_params"], dtype=float)
+    stack = scenario.build(Session(), kinds=STACK_KINDS)  # also checks the start against the dynamics
+    params = check_candidate(stack, scenario.simulation["reference_params"], "[simulation] reference_params")
     dyn = stack.dynamics
-    if params.shape != (dyn.n_params,):
-        raise InputError(f"[simulation] reference_params: expected {dyn.n_params} numbers for "
-                         f"{scenario.plugin('dynamics')}, got {params.tolist()}")
-    if np.any(params < dyn.param_low) or np.any(params > dyn.param_high):
-        raise InputError(f"[simulation] reference_params: expected values within [{dyn.param_low.tolist()}, "
-                         f"{dyn.param_high.tolist()}], got {params.tolist()}")
     start = np.asarray(scenario.world.start, dtype=float)
-    if start.shape != (dyn.n_x,):
-        raise InputError(f"[world] start: expected {dyn.n_x} numbers (the {scenario.plugin('dynamics')} state), "
-                         f"got {start.tolist()}")
     reference = make_references(dyn, start, params)
     P0 = getattr(stack.estimator, "P0", None)
     if P0 is None:
@@ -70,30 +63,29 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @main.command("simulate")
     @scenario_option
-    @click.option("--rollouts", type=int, default=None, help="Number of rollouts (default: [simulation] rollouts).")
+    @click.option("--rollouts", type=click.IntRange(min=1), default=None,
+                  help="Number of rollouts (default: [simulation] rollouts).")
     @click.option("--bias", "bias", type=str, default=None,
                   help=f"Bias model: {' | '.join(BIAS_MODELS)} (default: [simulation] bias_model).")
-    @click.option("--seed", type=int, default=None, help="Seed of the numpy Generator (default: [scenario] seed).")
+    @click.option("--seed", type=click.IntRange(min=0), default=None,
+                  help="Seed of the numpy Generator (default: [scenario] seed).")
     @click.option("--out", "out", type=click.Path(file_okay=False), required=True,
                   help="Directory for simulate.json and simulate.png.")
     def simulate_cmd(scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None, out: str) -> None:
         """Monte Carlo rollouts tracking the scenario's fixed reference; writes a JSON summary and a plot."""
+        from .checks import check_rollouts
+        from .cli import check_out_dir, write_outputs
+
+        out_dir = check_out_dir("--out", out, OUT_FILES)
         scenario, stack, reference, P0 = _setup(scenario_path)
         model = _check_bias(bias, scenario.simulation["bias_model"])
         n = scenario.simulation["rollouts"] if rollouts is None else rollouts
-        if n < 1:
-            raise InputError(f"--rollouts: expected an integer >= 1, got {n}")
+        n = check_rollouts("--rollouts" if rollouts is not None else "[simulation] rollouts", n,
+                           reference.n_steps, stack.dynamics, stack.sensor)
         seed = scenario.seed if seed is None else seed
-        if seed < 0:
-            raise InputError(f"--seed: expected an integer >= 0, got {seed}")
         dyn = stack.dynamics
         result = simulate(reference, dyn, stack.sensor, stack.estimator, stack.controller, P0,
                           np.random.default_rng(seed), n, model, scenario.world.obstacles, scenario.world.footprint)
-        out_dir = Path(out)
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(f"--out: cannot create directory {out_dir} ({exc.strerror or exc})") from None
         dev = result.max_position_deviation(dyn)
         summary = {
             "scenario": scenario.name,
@@ -116,27 +108,29 @@ def register(main: click.Group, bench: click.Group) -> None:
             },
             "png": "simulate.png",
         }
-        try:
-            (out_dir / "simulate.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-            plot_rollouts(out_dir / "simulate.png", scenario, result, tuple(dyn.position_dims))
-        except OSError as exc:
-            raise InputError(f"--out: cannot write to {out_dir} ({exc.strerror or exc})") from None
+        text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        write_outputs("--out", out_dir, {
+            "simulate.json": lambda p: p.write_text(text, encoding="utf-8"),
+            "simulate.png": lambda p: plot_rollouts(p, scenario, result, tuple(dyn.position_dims)),
+        })
         click.echo(f"{n} rollouts ({model} bias, seed {seed}): {summary['collisions']} collided "
                    f"({summary['collision_fraction']:.1%}), max deviation {summary['max_deviation']:.3f} m "
                    f"-> {out_dir / 'simulate.json'}, {out_dir / 'simulate.png'}")
 
     @bench.command("simulate")
     @scenario_option
-    @click.option("--rollouts", type=int, default=10000, show_default=True, help="Rollouts per batch.")
-    @click.option("--repeats", type=int, default=5, show_default=True, help="Timed repeats (median reported).")
+    @click.option("--rollouts", type=click.IntRange(min=1), default=10000, show_default=True, help="Rollouts per batch.")
+    @click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
+                  help="Timed repeats (median reported).")
     @click.option("--bias", "bias", type=str, default="constant", show_default=True, help="Bias model.")
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
     def bench_simulate(scenario_path: str | None, rollouts: int, repeats: int, bias: str, as_json: bool) -> None:
         """Batched closed-loop Monte Carlo throughput (EKF + LQR + nonlinear step + noise + collision flag)."""
-        if rollouts < 1 or repeats < 1:
-            raise InputError(f"--rollouts/--repeats: expected integers >= 1, got {rollouts}, {repeats}")
+        from .checks import check_rollouts
+
         model = _check_bias(bias, "constant")
         scenario, stack, reference, P0 = _setup(scenario_path)
+        check_rollouts("--rollouts", rollouts, reference.n_steps, stack.dynamics, stack.sensor)
         args = (reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, P0)
         simulate(*args, np.random.default_rng(0), min(rollouts, 1000), model, scenario.world.obstacles)  # warm-up
         times, cpu = [], []

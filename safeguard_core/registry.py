@@ -15,7 +15,7 @@ from typing import Any, Callable, Iterable, Mapping
 import pluggy
 
 from . import hookspecs
-from .errors import InputError, PluginError, ScenarioError
+from .errors import InputError, PluginError, SafeguardError, ScenarioError
 from .hookspecs import HOOK_OF_KIND, PROJECT
 from .interfaces import DEPENDENCY_ARGS
 
@@ -52,15 +52,36 @@ class Component:
         return {n: p.default for n, p in self.parameters().items() if p.default is not inspect.Parameter.empty}
 
 
+TRUE_WORDS = ("1", "true", "yes", "on")
+FALSE_WORDS = ("", "0", "false", "no", "off")
+
+
 def _env_flag(name: str) -> bool:
-    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
+    """A boolean environment switch; any other value than the listed words is an error, not "off"."""
+    raw = os.environ.get(name, "")
+    word = raw.strip().lower()
+    if word in TRUE_WORDS:
+        return True
+    if word in FALSE_WORDS:
+        return False
+    raise InputError(f"{name}: expected one of {', '.join(TRUE_WORDS)} (or {', '.join(w for w in FALSE_WORDS if w)}, "
+                     f"or unset), got {raw!r}")
 
 
 def _allow_list() -> set[str] | None:
     raw = os.environ.get(ALLOW_ENV)
     if raw is None or not raw.strip():
         return None
-    return {part.strip() for part in raw.split(",") if part.strip()}
+    names = [part.strip() for part in raw.split(",")]
+    if any(not n for n in names):
+        raise InputError(f"{ALLOW_ENV}: expected comma-separated entry-point names such as dubins,pose, got {raw!r}")
+    return set(names)
+
+
+def check_environment() -> None:
+    """Validate the plugin switches up front (the CLI calls this before any command runs)."""
+    _env_flag(AUTOLOAD_ENV)
+    _allow_list()
 
 
 class Session:
@@ -83,17 +104,25 @@ class Session:
         self._distribution: dict[str, str] = {}
         if autoload is None:
             autoload = not _env_flag(AUTOLOAD_ENV)
+        from_env = allow is None
         allow_set = set(allow) if allow is not None else _allow_list()
         if autoload:
-            self._load_entry_points(allow_set)
+            self._load_entry_points(allow_set, ALLOW_ENV if from_env else "allow")
         for plugin in plugins:
             self.register_plugin(plugin)
         self._components: dict[str, dict[str, Component]] | None = None
 
     # -- discovery -------------------------------------------------------------------------------
-    def _load_entry_points(self, allow: set[str] | None) -> None:
+    def _load_entry_points(self, allow: set[str] | None, allow_name: str = ALLOW_ENV) -> None:
         seen: set[tuple[str, str]] = set()
-        for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        eps = list(metadata.entry_points(group=ENTRY_POINT_GROUP))
+        if allow is not None:
+            unknown = sorted(allow - {ep.name for ep in eps})
+            if unknown:
+                installed = ", ".join(sorted({ep.name for ep in eps})) or "none"
+                raise PluginError(f"{allow_name}: unknown entry point(s) {', '.join(map(repr, unknown))}; "
+                                  f"installed: {installed}")
+        for ep in eps:
             dist = ep.dist.name if ep.dist is not None else "(unknown distribution)"
             if allow is not None and ep.name not in allow:
                 continue
@@ -112,12 +141,19 @@ class Session:
                     f"plugin '{ep.name}' from distribution {dist} failed to load ({ep.value}): "
                     f"{type(exc).__name__}: {exc}"
                 ) from exc
-            self.pm.register(obj, name=ep.name)
+            try:
+                self.pm.register(obj, name=ep.name)
+            except (pluggy.PluginValidationError, ValueError) as exc:
+                raise PluginError(f"plugin '{ep.name}' from distribution {dist} is not a valid plugin: "
+                                  f"{_one_line(exc)}") from None
             self._distribution[ep.name] = dist
 
     def register_plugin(self, plugin: object, name: str | None = None) -> None:
         """Register a plugin object in-process (tests, notebooks); its distribution shows as in-process."""
-        registered = self.pm.register(plugin, name=name)
+        try:
+            registered = self.pm.register(plugin, name=name)
+        except pluggy.PluginValidationError as exc:
+            raise PluginError(f"plugin {name or plugin!r} is not a valid plugin: {_one_line(exc)}") from None
         if registered is None:
             raise PluginError(f"plugin {name or plugin!r} is already registered")
         self._distribution.setdefault(registered, IN_PROCESS)
@@ -149,7 +185,13 @@ class Session:
                         )
                     table[_kind][name] = new
 
-                impl.function(register=register)
+                try:
+                    impl.function(register=register)
+                except SafeguardError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
+                    raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
+                                      f"{type(exc).__name__}: {_one_line(exc)}") from None
         return table
 
     @property
@@ -193,8 +235,19 @@ class Session:
         except InputError as exc:
             msg = str(exc)
             raise type(exc)(msg if msg.startswith("[") else f"[{kind}] {name}: {msg}") from None
+        except SafeguardError:
+            raise
         except TypeError as exc:
-            raise ScenarioError(f"[{kind}] {name}: {exc}") from None
+            raise ScenarioError(f"[{kind}] {name}: {_one_line(exc)}") from None
+        except (MemoryError, KeyboardInterrupt):
+            raise
+        except Exception as exc:  # noqa: BLE001 - a plugin's constructor crashed on these parameters
+            raise PluginError(f"[{kind}] {name}: the plugin ({comp.distribution}, {comp.module}) failed to build "
+                              f"from these parameters: {type(exc).__name__}: {_one_line(exc)}") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def installed_distribution_version() -> str:

@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .checks import as_array, as_nonnegative, as_positive_scalar, as_vector
+from .checks import as_array, as_int, as_nonnegative, as_positive_scalar, as_vector, check_rollouts, is_number
 from .errors import InputError, ScenarioError
 from .hookspecs import HOOK_OF_KIND
 from .obstacles import Box, Obstacle, obstacle_from_dict
@@ -28,6 +28,11 @@ else:  # pragma: no cover - exercised on 3.10 only
 
 KINDS = tuple(HOOK_OF_KIND)
 META_KEYS = {"name": str, "description": str, "m": float, "seed": int, "max_segments": int, "linearization": str}
+#: ``m`` is accepted in ``(0, M_MAX]``: beyond about 8.3 the claimed probability ``erf(m/sqrt 2)`` rounds to 1 in
+#: float64 and every chi-square radius computed from it is infinite (``validate.nominal_probability``).
+M_MAX = 8.0
+#: Segments a plan may have (``[scenario] max_segments``): a bound on the run time of one episode.
+MAX_SEGMENTS = 10_000
 LINEARIZATION_MODES = ("gaussian", "zonotope", "off")
 WORLD_KEYS = ("bounds", "start", "goal", "footprint", "obstacles")
 ENV_KEYS = (
@@ -96,26 +101,85 @@ class Scenario:
         comps[kind] = {"plugin": plugin, **params}
         return replace(self, components=comps)
 
-    def scaled_uncertainty(self, q: float = 1.0, r: float = 1.0, b: float = 1.0) -> "Scenario":
+    def scaled_uncertainty(self, q: float = 1.0, r: float = 1.0, b: float = 1.0, session: Any = None) -> "Scenario":
         """A copy with the motion noise ``[dynamics] Q``, sensor noise ``[sensor] R`` and bias bound
         ``[sensor] bias_bound`` multiplied by ``q``, ``r``, ``b`` (the paper's 27-scenario sweep). Components
-        that follow this naming convention take part; the scenario name records the factors."""
+        that follow this naming convention take part; the scenario name records the factors.
+
+        A value the file does not write is the plugin's default (looked up in ``session``, a new ``Session``
+        when not given), and that is what is scaled. A factor other than 1 for a component that has no such
+        parameter at all is a ``ScenarioError``: the sweep would otherwise repeat one scenario silently."""
         comps = copy.deepcopy(self.components)
         for kind, key, factor in (("dynamics", "Q", q), ("sensor", "R", r), ("sensor", "bias_bound", b)):
+            where = f"[{kind}] {key}"
+            if not is_number(factor) or not np.isfinite(factor) or factor <= 0:
+                raise ScenarioError(f"{where}: expected a positive finite scale factor, got {factor!r}")
             if key in comps[kind]:
-                comps[kind][key] = (np.asarray(comps[kind][key], dtype=float) * factor).tolist()
+                value = comps[kind][key]
+            elif factor == 1:
+                continue
+            else:
+                if session is None:
+                    from .registry import Session
+
+                    session = Session()
+                defaults = session.get(kind, comps[kind]["plugin"]).defaults()
+                if key not in defaults:
+                    raise ScenarioError(f"{where}: cannot scale it by {factor:g}: {kind} "
+                                        f"'{comps[kind]['plugin']}' has no parameter {key!r} with a default; "
+                                        "write it in the scenario file")
+                value = to_plain(defaults[key])
+            arr = as_array(where, value)
+            comps[kind][key] = (arr * factor).tolist()
         return replace(self, components=comps, name=f"{self.name} (Q x{q:g}, R x{r:g}, b x{b:g})")
 
     def build(self, session: "Any", kinds: tuple[str, ...] = KINDS) -> "Stack":
-        """Construct the named components (validating their parameters) in dependency order."""
+        """Construct the named components (validating their parameters) in dependency order.
+
+        Each component must implement its kind's interface; once the dynamics are built, the world and
+        the simulation settings are checked against them (start length, position dimensions, start inside
+        the bounds and clear of the obstacles, reference parameters, rollouts that fit in memory)."""
         built: dict[str, Any] = {}
         deps: dict[str, Any] = {"m": self.m}
         for kind in kinds:
             obj = session.build(kind, self.plugin(kind), self.params(kind), **deps)
+            _check_interface(kind, self.plugin(kind), obj)
             built[kind] = obj
             if kind in ("dynamics", "sensor"):
                 deps[kind] = obj
+            if kind == "dynamics":
+                self._check_against_dynamics(obj)
+        if "dynamics" in built and "sensor" in built:
+            self._check_rollouts(built["dynamics"], built["sensor"])
         return Stack(self, built)
+
+    def _check_against_dynamics(self, dyn: Any) -> None:
+        name = self.plugin("dynamics")
+        w = self.world
+        n_x, pos = int(dyn.n_x), list(dyn.position_dims)
+        if w.start.shape != (n_x,):
+            raise ScenarioError(f"[world] start: expected {n_x} numbers (the state of dynamics '{name}'), "
+                                f"got {w.start.shape[0]}: {w.start.tolist()}")
+        d = w.bounds.shape[0]
+        if len(pos) != d:
+            raise ScenarioError(f"[world] bounds: expected {len(pos)} rows (the position dimensions of dynamics "
+                                f"'{name}'), got {d}")
+        p = w.start[pos]
+        if np.any(p < w.bounds[:, 0]) or np.any(p > w.bounds[:, 1]):
+            raise ScenarioError(f"[world] start: expected a position inside [world] bounds {w.bounds.tolist()}, "
+                                f"got {p.tolist()}")
+        for i, obs in enumerate(w.obstacles):
+            if bool(obs.at(0).contains(p, w.footprint)):
+                raise ScenarioError(f"[world] start: the start position {p.tolist()} is inside [world] "
+                                    f"obstacles[{i}] (the robot would start in collision)")
+        params = np.asarray(self.simulation["reference_params"])
+        if params.shape != (int(dyn.n_params),):
+            raise ScenarioError(f"[simulation] reference_params: expected {int(dyn.n_params)} numbers (the "
+                                f"trajectory parameters of dynamics '{name}'), got {params.tolist()}")
+
+    def _check_rollouts(self, dyn: Any, sensor: Any) -> None:
+        steps = self.max_segments * int(dyn.segment_steps) + int(dyn.fail_safe_steps)  # a whole episode
+        check_rollouts("[simulation] rollouts", self.simulation["rollouts"], steps, dyn, sensor)
 
     def resolve(self, session: "Any") -> dict[str, Any]:
         """The scenario as plain data with every plugin default filled in (``safeguard scenario show``)."""
@@ -142,6 +206,21 @@ class Stack:
             return self.parts[kind]
         except KeyError:
             raise AttributeError(kind) from None
+
+
+def _check_interface(kind: str, plugin: str, obj: Any) -> None:
+    from . import interfaces
+
+    want = getattr(interfaces, INTERFACE_OF_KIND[kind])
+    if not isinstance(obj, want):
+        raise ScenarioError(f"[{kind}] {plugin}: the plugin built a {type(obj).__name__}, expected a "
+                            f"safeguard_core.interfaces.{want.__name__} (subclass it)")
+
+
+INTERFACE_OF_KIND = {
+    "dynamics": "Dynamics", "sensor": "Sensor", "estimator": "Estimator", "controller": "Controller",
+    "set_type": "SetType", "collision_checker": "CollisionChecker", "planner": "Planner",
+}
 
 
 def _check_keys(section: str, table: Mapping[str, Any], allowed: tuple[str, ...] | set[str]) -> None:
@@ -174,8 +253,11 @@ def _world(table: Mapping[str, Any]) -> World:
         if not isinstance(goal_spec, Mapping):
             raise ScenarioError(f"[world] goal: expected a table {{center, half_sizes}}, got {goal_spec!r}")
         _check_keys("world.goal", goal_spec, ("center", "half_sizes"))
-        goal = Box(as_vector("[world] goal center", goal_spec.get("center"), d),
-                   as_nonnegative("[world] goal half_sizes", goal_spec.get("half_sizes"), d))
+        missing = [k for k in ("center", "half_sizes") if k not in goal_spec]
+        if missing:
+            raise ScenarioError(f"[world] goal: missing key(s) {', '.join(missing)}")
+        goal = Box(as_vector("[world] goal center", goal_spec["center"], d),
+                   as_nonnegative("[world] goal half_sizes", goal_spec["half_sizes"], d))
         obs_specs = table.get("obstacles", [])
         if not isinstance(obs_specs, list):
             raise ScenarioError(f"[world] obstacles: expected a list of tables, got {type(obs_specs).__name__}")
@@ -187,12 +269,28 @@ def _world(table: Mapping[str, Any]) -> World:
             if obs.dim != d:
                 raise ScenarioError(f"[world] obstacles[{i}]: expected a {d}-D obstacle (bounds are {d}-D), got {obs.dim}-D")
             obstacles.append(obs)
-        footprint = float(as_nonnegative("[world] footprint", [table.get("footprint", 0.0)], 1)[0])
+        footprint = _nonnegative_number("[world] footprint", table.get("footprint", 0.0))
     except ScenarioError:
         raise
     except InputError as exc:
         raise ScenarioError(str(exc)) from None
+    corners = goal.vertices
+    if np.any(goal.center - goal.half_sizes > bounds[:, 1]) or np.any(goal.center + goal.half_sizes < bounds[:, 0]):
+        raise ScenarioError(f"[world] goal: expected a box that meets [world] bounds {bounds.tolist()}, got center "
+                            f"{goal.center.tolist()}, half_sizes {goal.half_sizes.tolist()}")
+    for i, obs in enumerate(obstacles):
+        # obstacles (inflated by the footprint) are convex: the goal box is inside iff its corners are
+        if bool(np.all(obs.at(0).contains(corners, footprint))):
+            raise ScenarioError(f"[world] goal: the goal box (center {goal.center.tolist()}, half_sizes "
+                                f"{goal.half_sizes.tolist()}) lies entirely inside [world] obstacles[{i}]; "
+                                "no plan can reach it")
     return World(bounds, start, goal, tuple(obstacles), footprint)
+
+
+def _nonnegative_number(name: str, value: Any) -> float:
+    if not is_number(value):
+        raise ScenarioError(f"{name}: expected a non-negative number, got {value!r}")
+    return float(as_nonnegative(name, [value], 1)[0])
 
 
 def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
@@ -205,11 +303,15 @@ def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
         if typ is int and (isinstance(value, bool) or not isinstance(value, int)):
             raise ScenarioError(f"[scenario] {key}: expected an integer, got {value!r}")
         out[key] = value
-    out["m"] = as_positive_scalar("[scenario] m", table["m"]) if not isinstance(table["m"], bool) else None
-    if out["m"] is None:
-        raise ScenarioError(f"[scenario] m: expected a positive number, got {table['m']!r}")
-    if out["max_segments"] < 1:
-        raise ScenarioError(f"[scenario] max_segments: expected an integer >= 1, got {out['max_segments']}")
+    if not is_number(table["m"]):
+        raise ScenarioError(f"[scenario] m: expected a number in (0, {M_MAX:g}], got {table['m']!r}")
+    out["m"] = as_positive_scalar("[scenario] m", table["m"])
+    if out["m"] > M_MAX:
+        raise ScenarioError(f"[scenario] m: expected a number in (0, {M_MAX:g}] (beyond it the claimed probability "
+                            f"erf(m/sqrt 2) rounds to 1 in double precision), got {out['m']:g}")
+    if not 1 <= out["max_segments"] <= MAX_SEGMENTS:
+        raise ScenarioError(f"[scenario] max_segments: expected an integer in [1, {MAX_SEGMENTS}], "
+                            f"got {out['max_segments']}")
     if out["linearization"] not in LINEARIZATION_MODES:
         raise ScenarioError(
             f"[scenario] linearization: expected one of {', '.join(LINEARIZATION_MODES)}, got {out['linearization']!r}"
@@ -222,7 +324,7 @@ def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
 def _environments(table: Mapping[str, Any]) -> dict[str, Any]:
     _check_keys("environments", table, ENV_KEYS)
     out = {k: _range("environments", k, table[k]) for k in ENV_KEYS if k != "min_x_gap"}
-    out["min_x_gap"] = float(as_nonnegative("[environments] min_x_gap", [table["min_x_gap"]], 1)[0])
+    out["min_x_gap"] = _nonnegative_number("[environments] min_x_gap", table["min_x_gap"])
     return out
 
 

@@ -10,7 +10,7 @@ lower confidence bound (level ``1 − alpha/tests``) of the worst step's coverag
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import erf, sqrt
+from math import erf, erfc, sqrt
 from typing import Any
 
 import numpy as np
@@ -52,9 +52,19 @@ class CoverageReport:
         }
 
 
+def tail_probability(m: float) -> float:
+    """``1 − p = erfc(m/√2)``, computed directly (accurate where ``p`` itself rounds to 1)."""
+    return erfc(m / sqrt(2.0))
+
+
 def nominal_probability(m: float) -> float:
-    """``p = erf(m/√2)``: the per-step probability an m-level set claims."""
-    return erf(m / sqrt(2.0))
+    """``p = erf(m/√2)``: the per-step probability an m-level set claims (``1 − erfc`` in the tail)."""
+    x = m / sqrt(2.0)
+    return erf(x) if x < 1.0 else 1.0 - erfc(x)
+
+
+#: Rollouts whose containment is tested at once (bounds the memory of ``contains`` on long batches).
+COVERAGE_CHUNK = 2000
 
 
 def coverage_test(counts: np.ndarray, n: int, p: float, alpha: float) -> tuple[float, float, int, bool]:
@@ -82,18 +92,22 @@ def coverage(
     """
     states = np.asarray(states, dtype=float)
     n_roll = states.shape[0]
-    if angle_dims:
-        centre = state_sets.center
-        idx = list(angle_dims)
-        diff = states[..., idx] - centre[..., idx]
-        states = states.copy()
-        states[..., idx] = centre[..., idx] + wrap_angle(diff)
-    in_state = state_sets.contains(states, m)  # (N, T) by broadcasting over the time axis
-    in_pos = position_sets.contains(states[..., position_dims], m)
-    cov_state = in_state.mean(axis=0)
-    cov_pos = in_pos.mean(axis=0)
+    count_state = count_pos = 0
+    for lo in range(0, n_roll, COVERAGE_CHUNK):  # counts add up: the memory of `contains` stays bounded
+        block = states[lo:lo + COVERAGE_CHUNK]
+        if angle_dims:
+            centre = state_sets.center
+            idx = list(angle_dims)
+            diff = block[..., idx] - centre[..., idx]
+            block = block.copy()
+            block[..., idx] = centre[..., idx] + wrap_angle(diff)
+        count_state = count_state + state_sets.contains(block, m).sum(axis=0)  # (T,): broadcast over time
+        count_pos = count_pos + position_sets.contains(block[..., position_dims], m).sum(axis=0)
+    count_state, count_pos = np.asarray(count_state), np.asarray(count_pos)
+    cov_state = count_state / n_roll
+    cov_pos = count_pos / n_roll
     p = nominal_probability(m)
-    counts = np.concatenate([in_state.sum(axis=0), in_pos.sum(axis=0)])
+    counts = np.concatenate([count_state, count_pos])
     min_p, lower, worst, passed = coverage_test(counts, n_roll, p, alpha)
     T = cov_state.shape[0]
     return CoverageReport(

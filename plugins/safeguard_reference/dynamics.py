@@ -19,6 +19,8 @@ from safeguard_core.interfaces import Dynamics, wrap_angle
 __all__ = ["Dubins"]
 
 _EYE4 = np.eye(4).reshape(16)
+#: Most steps a segment or the fail-safe tail may have (every reference and rollout is allocated at this length).
+MAX_STEPS = 10_000
 
 
 def _max_abs_cos_sin(th: np.ndarray, dth: np.ndarray) -> np.ndarray:
@@ -122,20 +124,25 @@ class Dubins(Dynamics):
     ) -> None:
         self.dt = as_positive_scalar("dt", dt)
         self.accel_limit = as_positive_scalar("accel_limit", accel_limit)
-        if isinstance(segment_steps, bool) or not isinstance(segment_steps, (int, np.integer)) or segment_steps < 1:
-            raise InputError(f"segment_steps: expected an integer >= 1, got {segment_steps!r}")
+        if isinstance(segment_steps, bool) or not isinstance(segment_steps, (int, np.integer)) or \
+                not 1 <= segment_steps <= MAX_STEPS:
+            raise InputError(f"segment_steps: expected an integer in [1, {MAX_STEPS}], got {segment_steps!r}")
         self.segment_steps = int(segment_steps)
         self.param_low, self.param_high = _param_limits(param_limits)
         self.Q = as_covariance("Q", Q, 4)
         vmax = float(max(abs(self.param_low[1]), abs(self.param_high[1])))
         # Steps to brake from the fastest commanded speed; the tiny slack absorbs 0.5/0.05 = 10.000000000000002.
         needed = max(1, math.ceil(vmax / (self.accel_limit * self.dt) - 1e-9))
-        if fail_safe_steps == "auto":  # enough steps to brake from the fastest commanded speed
+        if needed > MAX_STEPS:
+            raise InputError(f"accel_limit: braking from |kv| = {vmax:g} at {self.accel_limit:g} m/s^2 takes {needed} "
+                             f"steps of dt = {self.dt:g}; expected at most {MAX_STEPS}")
+        if isinstance(fail_safe_steps, str) and fail_safe_steps == "auto":  # enough steps to brake from the fastest speed
             fail_safe_steps = needed
-        if isinstance(fail_safe_steps, bool) or not isinstance(fail_safe_steps, (int, np.integer)) or fail_safe_steps < needed:
+        if isinstance(fail_safe_steps, bool) or not isinstance(fail_safe_steps, (int, np.integer)) or \
+                not needed <= fail_safe_steps <= MAX_STEPS:
             raise InputError(
-                f"fail_safe_steps: expected an integer >= {needed} (steps to brake from |kv| = {vmax}), "
-                f"got {fail_safe_steps!r}"
+                f"fail_safe_steps: expected \"auto\" or an integer in [{needed}, {MAX_STEPS}] (steps to brake from "
+                f"|kv| = {vmax:g}), got {fail_safe_steps!r}"
             )
         self.fail_safe_steps = int(fail_safe_steps)
 

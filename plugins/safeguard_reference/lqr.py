@@ -89,6 +89,10 @@ class LQR(Controller):
         self.dynamics = dynamics
         self.Q = as_covariance("Q", Q, dynamics.n_x)
         self.R = as_covariance("R", R, dynamics.n_u, positive_definite=True)
+        if not isinstance(fast, (bool, np.bool_)):
+            raise InputError(f"fast: expected true or false, got {fast!r}")
+        if isinstance(table_nodes, bool) or not isinstance(table_nodes, (int, np.integer)) or not 2 <= table_nodes <= 200:
+            raise InputError(f"table_nodes: expected an integer in [2, 200], got {table_nodes!r}")
         self.table_nodes = int(table_nodes)
         self.table_tol = as_positive_scalar("table_tol", table_tol)
         Qp = self.Q
