@@ -16,6 +16,7 @@ import math
 import os
 import shutil
 import sys
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -218,7 +219,11 @@ def run(argv: list[str] | None = None) -> int:
 
     A command's own exit code (``click.exceptions.Exit`` or an integer return value) is returned."""
     try:
-        rv = main.main(args=argv, prog_name="safeguard", standalone_mode=False)
+        with warnings.catch_warnings():
+            # numeric RuntimeWarnings (overflow, invalid value) would add lines to the one-line promise; a
+            # non-finite result is caught where it matters (reach, validate) and reported as one line
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rv = main.main(args=argv, prog_name="safeguard", standalone_mode=False)
     except click.exceptions.Exit as exc:
         return exc.exit_code
     except click.UsageError as exc:  # BadParameter, NoSuchOption, MissingParameter, NoSuchCommand, ...

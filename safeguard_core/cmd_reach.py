@@ -7,7 +7,7 @@ from typing import Any
 import click
 import numpy as np
 
-from .errors import InputError, SafeguardError
+from .errors import InputError
 from .scenario import BIAS_MODELS
 
 ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
@@ -34,11 +34,12 @@ def check_candidate(stack, params: Any, name: str) -> np.ndarray:
 
 
 def check_finite_result(what: str, *arrays: np.ndarray) -> None:
-    """The analysis must not hand NaN or infinity to the user as if it were a set."""
+    """The analysis must not hand NaN or infinity to the user as if it were a set (exit 2: the scenario's
+    uncertainty is too large for the analysis, e.g. a heading variance whose linearization error diverges)."""
     for a in arrays:
-        if not np.all(np.isfinite(a)):
-            raise SafeguardError(f"{what}: the analysis produced NaN or infinity (the scenario's magnitudes are "
-                                 "beyond what float64 arithmetic can carry through the reach analysis)")
+        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+            raise InputError(f"{what}: the reach sets diverged to NaN or infinity (the uncertainty in Q, R, P0 or "
+                             "bias_bound is too large for the analysis to bound)")
 
 
 def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
@@ -82,6 +83,8 @@ def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: f
     ref = make_references(stack.dynamics, sc.world.start, p)
     res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
                 P0=stack.estimator.P0, linearization=linearization, keep=("state",))
+    c, G, E = res.position.confidence_parts(sc.m)
+    check_finite_result("validate", res.state.center, c, G, E)
     sim = simulate(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.estimator.P0,
                    np.random.default_rng(seed), rollouts, bias_model)
     rep = coverage(sim.x, res.state, res.position, list(stack.dynamics.position_dims), sc.m, alpha,

@@ -9,8 +9,6 @@ from typing import Any
 import click
 import numpy as np
 
-from safeguard_core.cli import emit_json, scenario_option
-
 from .errors import InputError, PluginError
 from .simulate import BIAS_MODELS, Rollouts, simulate
 
@@ -60,6 +58,7 @@ def plot_rollouts(path: Path, scenario: Any, result: Rollouts, dims: tuple[int, 
 
 def register(main: click.Group, bench: click.Group) -> None:
     """Attach ``simulate`` and ``bench simulate``."""
+    from .cli import emit_json, scenario_option
 
     @main.command("simulate")
     @scenario_option

@@ -102,10 +102,18 @@ class Session:
         self.pm = pluggy.PluginManager(PROJECT)
         self.pm.add_hookspecs(hookspecs)
         self._distribution: dict[str, str] = {}
+        autoload_from_env = autoload is None
         if autoload is None:
             autoload = not _env_flag(AUTOLOAD_ENV)
         from_env = allow is None
         allow_set = set(allow) if allow is not None else _allow_list()
+        self._why_few = ""  # said when a lookup fails: the switch that restricted discovery
+        if not autoload:
+            self._why_few = (f" (entry points not loaded: {AUTOLOAD_ENV}={os.environ[AUTOLOAD_ENV]!r})"
+                             if autoload_from_env else " (entry points not loaded: autoload=False)")
+        elif allow_set is not None:
+            self._why_few = (f" ({ALLOW_ENV}={os.environ[ALLOW_ENV]!r} restricts the entry points)"
+                             if from_env else " (allow= restricts the entry points)")
         if autoload:
             self._load_entry_points(allow_set, ALLOW_ENV if from_env else "allow")
         for plugin in plugins:
@@ -210,7 +218,7 @@ class Session:
         found = self.components[kind].get(name)
         if found is None:
             installed = ", ".join(sorted(self.components[kind])) or "none"
-            raise PluginError(f"unknown {kind} '{name}'; installed: {installed}")
+            raise PluginError(f"unknown {kind} '{name}'; installed: {installed}{self._why_few}")
         return found
 
     def build(self, kind: str, name: str, params: Mapping[str, Any] | None = None, **deps: Any) -> Any:

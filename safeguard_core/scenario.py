@@ -126,8 +126,8 @@ class Scenario:
                 defaults = session.get(kind, comps[kind]["plugin"]).defaults()
                 if key not in defaults:
                     raise ScenarioError(f"{where}: cannot scale it by {factor:g}: {kind} "
-                                        f"'{comps[kind]['plugin']}' has no parameter {key!r} with a default; "
-                                        "write it in the scenario file")
+                                        f"'{comps[kind]['plugin']}' has no parameter {key!r} with a default "
+                                        "(the sweep would repeat one scenario)")
                 value = to_plain(defaults[key])
             arr = as_array(where, value)
             comps[kind][key] = (arr * factor).tolist()
@@ -303,9 +303,10 @@ def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
         if typ is int and (isinstance(value, bool) or not isinstance(value, int)):
             raise ScenarioError(f"[scenario] {key}: expected an integer, got {value!r}")
         out[key] = value
-    if not is_number(table["m"]):
-        raise ScenarioError(f"[scenario] m: expected a number in (0, {M_MAX:g}], got {table['m']!r}")
-    out["m"] = as_positive_scalar("[scenario] m", table["m"])
+    m = table["m"]
+    if not is_number(m) or not 0 < m <= M_MAX and not m > M_MAX:  # strings, bools, <= 0, NaN
+        raise ScenarioError(f"[scenario] m: expected a number in (0, {M_MAX:g}], got {m!r}")
+    out["m"] = as_positive_scalar("[scenario] m", m)
     if out["m"] > M_MAX:
         raise ScenarioError(f"[scenario] m: expected a number in (0, {M_MAX:g}] (beyond it the claimed probability "
                             f"erf(m/sqrt 2) rounds to 1 in double precision), got {out['m']:g}")

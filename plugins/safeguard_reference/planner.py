@@ -67,6 +67,8 @@ def load_weights(weights: Any = "builtin") -> dict[str, np.ndarray]:
         else:
             raise WeightsError(f"planner weights: expected \"builtin\", a file path or a state dict, got {type(weights).__name__}")
         where = f"planner weights {path}"
+        if path.is_dir():
+            raise WeightsError(f"{where}: expected a torch state dict file, got a directory")
         if not path.is_file():
             raise WeightsError(f"{where}: expected a torch state dict file, but no such file exists")
         raw = _torch_load(path, where)
