@@ -42,6 +42,8 @@ ENV_KEYS = (
 SIM_KEYS = ("rollouts", "bias_model", "reference_params")
 BIAS_MODELS = ("constant", "corners", "white", "walk")
 SECTIONS = ("scenario", "world", "environments", "simulation") + KINDS
+#: Largest scenario file read (a scenario is a few hundred bytes; this bounds parse time and memory).
+MAX_SCENARIO_BYTES = 64 * 2**20
 
 
 def _default_text() -> str:
@@ -53,6 +55,8 @@ def _parse(text: str, origin: str) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{origin}: not a valid TOML file ({exc})") from None
+    except RecursionError:
+        raise ScenarioError(f"{origin}: not a usable TOML file (arrays or tables nested too deeply)") from None
 
 
 @dataclass(frozen=True)
@@ -379,12 +383,21 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     if path is None:
         return scenario_from_dict(_parse(_default_text(), "<built-in rover.toml>"), "<built-in rover.toml>")
     p = Path(path)
-    if not p.is_file():
+    if p.is_dir():
+        raise ScenarioError(f"{p}: expected a scenario file, got a directory")
+    if not p.exists():
         raise ScenarioError(f"{p}: expected a scenario file, but no such file exists")
+    if not p.is_file():
+        raise ScenarioError(f"{p}: expected a scenario file, got a device, pipe or socket")
+    if p.stat().st_size > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{p}: expected a scenario file of at most {MAX_SCENARIO_BYTES // 2**20} MiB, "
+                            f"got {p.stat().st_size / 2**20:.0f} MiB")
     try:
         text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise ScenarioError(f"{p}: not a valid TOML file (not UTF-8 text)") from None
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read the scenario file ({exc.strerror or exc})") from None
     return scenario_from_dict(_parse(text, str(p)), str(p))
 
 

@@ -344,6 +344,13 @@ def test_a_2m_entry_list_is_rejected_by_its_shape_before_any_allocation():
         as_covariance("S", long)  # no prescribed size: still no 2M x 2M matrix
 
 
+def test_a_scenario_nested_too_deeply_is_one_line(tmp_path):
+    s = tmp_path / "deep.toml"
+    s.write_text("[sensor]\nplugin = 'pose'\nR = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ScenarioError, match="nested too deeply"):
+        load_scenario(s)
+
+
 @pytest.mark.parametrize("value, fragment", [
     ("3", "expected numbers, got '3'"),
     (True, "expected numbers, got True"),

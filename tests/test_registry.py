@@ -132,3 +132,55 @@ def test_broken_plugin_names_its_distribution(tmp_path, monkeypatch):
 def test_every_kind_has_a_hook():
     assert set(HOOK_OF_KIND) == {"dynamics", "sensor", "estimator", "controller", "set_type",
                                  "collision_checker", "planner"}
+
+
+def test_allow_list_names_must_exist(monkeypatch):
+    with pytest.raises(PluginError, match=r"allow: unknown entry point\(s\) 'nope'; installed: .*dubins"):
+        Session(allow=["dubins", "nope"])
+    monkeypatch.setenv("SAFEGUARD_PLUGINS", "dubins,nope")
+    with pytest.raises(PluginError, match=r"SAFEGUARD_PLUGINS: unknown entry point\(s\) 'nope'"):
+        Session()
+
+
+@pytest.mark.parametrize("value, autoload", [("1", False), ("TRUE", False), (" on ", False), ("0", True),
+                                             ("off", True), ("", True)])
+def test_autoload_switch_accepts_the_usual_words(monkeypatch, value, autoload):
+    monkeypatch.setenv("SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD", value)
+    assert bool(Session().plugin_names) is autoload
+
+
+def test_autoload_switch_rejects_other_words(monkeypatch):
+    from safeguard_core import InputError
+
+    monkeypatch.setenv("SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD", "maybe")
+    with pytest.raises(InputError, match="SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD: expected one of 1, true"):
+        Session()
+
+
+def test_a_failing_hook_or_constructor_is_a_plugin_error_naming_the_plugin():
+    class Hook:
+        @hookimpl
+        def safeguard_register_planners(self, register):
+            raise KeyError("oops")
+
+    with pytest.raises(PluginError, match=r"failed in safeguard_register_planners: KeyError: 'oops'"):
+        Session(autoload=False, plugins=[Hook()]).list_components()
+
+    class Crashes:
+        def __init__(self, n: int = 1):
+            raise ValueError(f"bad n={n}\nsecond line")
+
+    class Ctor:
+        @hookimpl
+        def safeguard_register_planners(self, register):
+            register("crashes", Crashes)
+
+    with pytest.raises(PluginError) as err:
+        Session(autoload=False, plugins=[Ctor()]).build("planner", "crashes", {"n": 2})
+    assert "[planner] crashes: the plugin" in str(err.value) and "ValueError: bad n=2 second line" in str(err.value)
+
+
+def test_a_lookup_failure_says_which_switch_restricted_discovery(monkeypatch):
+    monkeypatch.setenv("SAFEGUARD_PLUGINS", "dubins")
+    with pytest.raises(PluginError, match=r"unknown sensor 'pose'; installed: none \(SAFEGUARD_PLUGINS='dubins'"):
+        Session().get("sensor", "pose")

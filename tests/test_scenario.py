@@ -80,7 +80,7 @@ BAD = {
     "nan": ("[sensor]\nplugin = 'pose'\nR = [0.01, nan, 0.001]\n", "finite"),
     "inf in world": ("[world]\nstart = [-6.0, inf, 0.0, 0.0]\n", "finite"),
     "bad obstacle type": ("[world]\nobstacles = [{type = 'blob', center = [0, 0]}]\n", "expected type one of box"),
-    "negative m": ("[scenario]\nm = -1.0\n", "[scenario] m: expected a positive number"),
+    "negative m": ("[scenario]\nm = -1.0\n", "[scenario] m: expected a number in (0, 8], got -1.0"),
     "bad bias model": ("[simulation]\nbias_model = 'worst'\n", "bias_model: expected one of constant"),
 }
 
