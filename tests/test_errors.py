@@ -41,6 +41,7 @@ TOY = Path(__file__).parent / "toy_plugin"
 XFAIL: dict[str, str] = {
     "run-rollouts-memory": "fixed on branch wt-data (cmd_run.py: check_rollouts before run_episode)",
     "set-type-order-string": "fixed on branch wt-zonotope (sets.py: _SetTypeBase rejects non-numbers for order)",
+    "set-type-order-bool": "fixed on branch wt-zonotope (sets.py: _SetTypeBase rejects non-numbers for order)",
 }
 # Rows that also run through a real subprocess of the console script (covers cli.entry and sys.exit).
 SUBPROCESS = {"option-unknown", "env-threads-zero", "sensor-R-string", "plugin-broken", "out-is-a-file",
