@@ -17,7 +17,7 @@ import contextlib
 import os
 import secrets
 from pathlib import Path
-from typing import IO, Any, Callable, Iterator, Union
+from typing import IO, Any, Callable, Union
 
 from .errors import InputError
 
@@ -164,15 +164,13 @@ def check_output_dir(directory: str | os.PathLike[str], names: tuple[str, ...] =
             if (p.exists() or p.is_symlink()) and not p.is_file():
                 raise InputError(f"{option}: cannot write {p}: it exists and is not a regular file")
         return
-    parent = d.absolute().parent
-    while not parent.exists():
-        if parent == parent.parent:
-            break
+    parent = d.parent  # the nearest existing ancestor, spelled as the user gave it (relative stays relative)
+    while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if not parent.is_dir():
-        raise InputError(f"{option}: cannot create {shown!r}: {parent} is a file, not a directory")
+        raise InputError(f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{option}: cannot create {shown!r}: {parent} is not writable (permission denied)")
+        raise InputError(f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is not writable (permission denied)")
 
 
 def make_output_dir(directory: str | os.PathLike[str], option: str = "--out") -> list[Path]:

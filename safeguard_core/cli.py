@@ -12,17 +12,13 @@ from __future__ import annotations
 import errno
 import importlib
 import json
-import math
-import os
-import shutil
 import sys
 import warnings
-from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import click
 
-from .errors import InputError, SafeguardError
+from .errors import SafeguardError
 
 # Modules that add commands (each owns its commands and their tests).
 COMMAND_MODULES: list[str] = [
@@ -35,69 +31,11 @@ COMMAND_MODULES: list[str] = [
 ]
 
 
-def _strict(obj: Any) -> Any:
-    """NaN and infinity have no JSON token: they become ``null``."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _strict(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_strict(v) for v in obj]
-    return obj
-
-
 def emit_json(data: Any) -> None:
     """Print strict JSON (numpy scalars/arrays converted; NaN and infinity as ``null``) to stdout."""
     from .plain import to_plain
 
-    click.echo(json.dumps(_strict(to_plain(data)), indent=2, allow_nan=False))
-
-
-def check_out_dir(option: str, out: str, files: tuple[str, ...] = ()) -> Path:
-    """Check ``--out`` before any work: it is (or can become) a directory, and none of ``files`` inside it
-    is something other than a regular file. Nothing is created here (see :func:`write_outputs`)."""
-    out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"{option}: expected a directory, got an existing file {out}")
-    if out_dir.is_dir():
-        for name in files:
-            target = out_dir / name
-            if target.exists() and not target.is_file():
-                raise InputError(f"{option}: cannot write {target}: it exists and is not a regular file")
-        if not os.access(out_dir, os.W_OK | os.X_OK):
-            raise InputError(f"{option}: expected a writable directory, got {out} (permission denied)")
-        return out_dir
-    parent = out_dir.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f"{option}: cannot create directory {out}: {parent} is not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{option}: cannot create directory {out}: {parent} is not writable")
-    return out_dir
-
-
-def write_outputs(option: str, out_dir: Path, writers: dict[str, Callable[[Path], None]]) -> None:
-    """Create ``out_dir`` and write every file atomically: each writer fills a temporary file next to its
-    target; only when all succeeded are they moved into place (``os.replace``). On failure nothing new is
-    left behind (a directory this call created is removed again) and the error is one line."""
-    created = not out_dir.exists()
-    temps: list[tuple[Path, Path]] = []
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for name, write in writers.items():
-            target = out_dir / name
-            tmp = out_dir / f".{name}.{os.getpid()}.tmp{target.suffix}"
-            temps.append((tmp, target))
-            write(tmp)
-        for tmp, target in temps:
-            os.replace(tmp, target)
-    except OSError as exc:
-        for tmp, _ in temps:
-            tmp.unlink(missing_ok=True)
-        if created:
-            shutil.rmtree(out_dir, ignore_errors=True)
-        raise InputError(f"{option}: cannot write to {out_dir} ({exc.strerror or exc})") from None
+    click.echo(json.dumps(to_plain(data), indent=2, allow_nan=False))
 
 
 def scenario_option(f):

@@ -42,8 +42,9 @@ def _check_bias(bias: str | None, default: str) -> str:
     return model
 
 
-def plot_rollouts(path: Path, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200) -> None:
-    """Write a PNG of the world (bounds, obstacles, goal), the reference and up to ``max_lines`` rollouts."""
+def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200) -> None:
+    """Write a PNG (to a path or a binary file) of the world (bounds, obstacles, goal), the reference and up
+    to ``max_lines`` rollouts."""
     from .plotting import draw_reference, draw_rollouts, draw_world, new_figure
 
     fig, (ax,) = new_figure()
@@ -53,7 +54,7 @@ def plot_rollouts(path: Path, scenario: Any, result: Rollouts, dims: tuple[int, 
     ax.set_title(f"{scenario.name}: {result.n_rollouts} rollouts, bias {result.bias_model}, "
                  f"{int(result.collided.sum())} collided")
     ax.legend(loc="upper right", fontsize=8)
-    fig.savefig(str(path))
+    fig.savefig(path, format="png")
 
 
 def register(main: click.Group, bench: click.Group) -> None:
@@ -72,10 +73,11 @@ def register(main: click.Group, bench: click.Group) -> None:
                   help="Directory for simulate.json and simulate.png.")
     def simulate_cmd(scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None, out: str) -> None:
         """Monte Carlo rollouts tracking the scenario's fixed reference; writes a JSON summary and a plot."""
+        from .atomic import Outputs, check_output_dir, make_output_dir, remove_created
         from .checks import check_rollouts
-        from .cli import check_out_dir, write_outputs
 
-        out_dir = check_out_dir("--out", out, OUT_FILES)
+        check_output_dir(out, OUT_FILES)
+        out_dir = Path(out)
         scenario, stack, reference, P0 = _setup(scenario_path)
         model = _check_bias(bias, scenario.simulation["bias_model"])
         n = scenario.simulation["rollouts"] if rollouts is None else rollouts
@@ -108,10 +110,15 @@ def register(main: click.Group, bench: click.Group) -> None:
             "png": "simulate.png",
         }
         text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
-        write_outputs("--out", out_dir, {
-            "simulate.json": lambda p: p.write_text(text, encoding="utf-8"),
-            "simulate.png": lambda p: plot_rollouts(p, scenario, result, tuple(dyn.position_dims)),
-        })
+        created = make_output_dir(out_dir)
+        try:
+            with Outputs(out_dir) as outputs:  # both complete, or neither replaced
+                outputs.add("simulate.json", text)
+                outputs.add("simulate.png", lambda fh: plot_rollouts(fh, scenario, result, tuple(dyn.position_dims)))
+                outputs.commit()
+        except BaseException:
+            remove_created(created)
+            raise
         click.echo(f"{n} rollouts ({model} bias, seed {seed}): {summary['collisions']} collided "
                    f"({summary['collision_fraction']:.1%}), max deviation {summary['max_deviation']:.3f} m "
                    f"-> {out_dir / 'simulate.json'}, {out_dir / 'simulate.png'}")

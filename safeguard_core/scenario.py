@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .checks import as_array, as_int, as_nonnegative, as_positive_scalar, as_vector, check_rollouts, is_number
+from .checks import as_array, as_nonnegative, as_positive_scalar, as_vector, check_rollouts, is_number
 from .errors import InputError, ScenarioError
 from .hookspecs import HOOK_OF_KIND
 from .obstacles import Box, Obstacle, obstacle_from_dict

@@ -27,10 +27,7 @@ def thread_count() -> int:
             return max(1, len(os.sched_getaffinity(0)))
         except (AttributeError, OSError):
             return max(1, os.cpu_count() or 1)
-    try:
-        n = int(raw)
-    except ValueError:
-        n = 0
+    n = int(raw) if raw.isascii() and raw.isdigit() else 0  # int() would take "2_0", " 3" or "+4"
     if n < 1:
         raise InputError(f"SAFEGUARD_THREADS: expected a positive integer, got {raw!r}")
     return n

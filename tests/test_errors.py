@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safeguard_core import InputError, ScenarioError, Session, hookimpl, load_scenario
+from safeguard_core import InputError, ScenarioError, Session, load_scenario
 from safeguard_core.cli import emit_json, run
 from safeguard_core.scenario import scenario_from_dict
 
@@ -37,12 +37,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "errors.md"
 TOY = Path(__file__).parent / "toy_plugin"
 
-# Rows whose fix lives in a file another branch owns: the row states the intended message.
-XFAIL: dict[str, str] = {
-    "run-rollouts-memory": "fixed on branch wt-data (cmd_run.py: check_rollouts before run_episode)",
-    "set-type-order-string": "fixed on branch wt-zonotope (sets.py: _SetTypeBase rejects non-numbers for order)",
-    "set-type-order-bool": "fixed on branch wt-zonotope (sets.py: _SetTypeBase rejects non-numbers for order)",
-}
 # Rows that also run through a real subprocess of the console script (covers cli.entry and sys.exit).
 SUBPROCESS = {"option-unknown", "env-threads-zero", "sensor-R-string", "plugin-broken", "out-is-a-file",
               "validate-rollouts-memory"}
@@ -285,8 +279,7 @@ def _check(row: Row, code: int, out: str, err: str) -> None:
 
 
 def _param(row: Row):
-    marks = [pytest.mark.xfail(strict=True, reason=XFAIL[row.id])] if row.id in XFAIL else []
-    return pytest.param(row, id=row.id, marks=marks)
+    return pytest.param(row, id=row.id)
 
 
 # -- the table's own checks -----------------------------------------------------------------------------------
@@ -297,7 +290,7 @@ def test_table_has_at_least_40_rows_in_every_category():
     sections = {r.section for r in ROWS}
     for want in ("Scenario keys", "CLI options", "Files", "Environment switches", "Plugins"):
         assert want in sections, f"docs/errors.md has no rows under '## {want}'"
-    assert set(XFAIL) <= set(ids) and SUBPROCESS <= set(ids)
+    assert SUBPROCESS <= set(ids)
 
 
 @pytest.mark.parametrize("row", [_param(r) for r in ROWS])
@@ -491,8 +484,6 @@ def _update() -> None:  # pragma: no cover - a maintenance tool
         msg = got[0] if len(got) == 1 else "?? " + " / ".join(got)
         flag = "" if code == 2 and not out and before == after else f"   <-- exit {code}, stdout {out[:40]!r}"
         print(f"{row.id:32s} {msg}{flag}")
-        if row.id in XFAIL:
-            continue  # keeps the intended message
         parts = re.split(r"(?<!\\)\|", lines[row.line - 1])
         parts[-2] = " `" + msg.replace("|", "\\|") + "` "
         lines[row.line - 1] = "|".join(parts)

@@ -42,7 +42,7 @@ from typing import Any, Callable, ClassVar, Sequence
 import numpy as np
 from scipy.stats import chi2
 
-from safeguard_core.checks import PSD_TOL, SYMMETRY_TOL
+from safeguard_core.checks import PSD_TOL, SYMMETRY_TOL, is_number
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import ProbabilisticSet, SetType
@@ -941,17 +941,18 @@ class Gaussian(ProbZonotope):
 # ---------------------------------------------------------------------------------------------------
 # factories (registered)
 # ---------------------------------------------------------------------------------------------------
+MAX_ORDER = 1000
+
+
 class _SetTypeBase(SetType):
     set_class: type[ProbZonotope] = ProbZonotope
 
     def __init__(self, order: float = 10.0, method: str = "girard") -> None:
         """``order``: generators kept per dimension by reduction; ``method``: ``girard`` or ``pca``."""
-        try:
-            order = float(order)
-        except (TypeError, ValueError):
-            raise InputError(f"order: expected a number >= 1, got {order!r}") from None
-        if not (np.isfinite(order) and order >= 1):
-            raise InputError(f"order: expected a number >= 1, got {order!r}")
+        # reach keeps order·2n generators of the joint set: below 2 it refuses, far above it only costs memory
+        if not is_number(order) or not (2 <= float(order) <= MAX_ORDER):
+            raise InputError(f"order: expected a number in [2, {MAX_ORDER}], got {order!r}")
+        order = float(order)
         if method not in REDUCTION_METHODS:
             raise InputError(f"method: expected one of {', '.join(REDUCTION_METHODS)}, got {method!r}")
         self.order = order
