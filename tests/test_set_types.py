@@ -140,10 +140,7 @@ def test_validate_verdict_is_the_documented_claim(name, tmp_path, capsys):
         f"{'failed' if sound else 'passed'} (min coverage {data['min_coverage']:.4f}, nominal {data['nominal']:.4f})")
     if not sound:
         assert data["min_coverage"] < 0.95
-    expected = 0 if data["passed"] else 1
-    if rc == 0 and expected == 1:
-        pytest.xfail("cli.run drops validate's exit code 1 (issue 12, item 13: fixed in another branch)")
-    assert rc == expected
+    assert rc == (0 if data["passed"] else 1)  # a failed validation exits 1
 
 
 @pytest.mark.parametrize("name", SET_TYPES)
