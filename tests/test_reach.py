@@ -17,10 +17,12 @@ from safeguard_core.interfaces import Reference
 from safeguard_core.reach import initial_start, reach
 from safeguard_core.reach_nonrecursive import reach_nonrecursive
 from safeguard_core.references import make_references
+from safeguard_core import stats
 from safeguard_core.testing.soundness import (
-    BIAS_MODELS, check_reach_soundness, linear_stack, stacks_parts,
+    BIAS_MODELS, check_reach_soundness, linear_stack, sized_rollouts, stacks_parts,
 )
 from safeguard_core.testing.systems import random_closed_loop
+from safeguard_core.validate import nominal_probability
 
 M = 3.0
 
@@ -128,12 +130,16 @@ def test_batched_equals_one_by_one(rover):
 @given(seed=st.integers(0, 2**31 - 1), nonlinear=st.booleans())
 def test_reach_sound_on_random_systems(seed, nonlinear):
     """Random (mildly nonlinear) closed loops, random gains, noise and bias bounds, every bias model:
-    per-step coverage >= p. False-alarm rate <= 4e-3 per example (alpha 1e-3 per bias model)."""
+    per-step coverage >= p. False-alarm rate <= 4e-3 per example (alpha 1e-3 per bias model, Bonferroni over
+    the steps). Rollouts sized by ``check_reach_soundness`` to power 0.9 per bias model against one step
+    covering only p − 0.01 (asserted below for the 16-step references used here)."""
     rng = np.random.default_rng(seed)
     params = random_closed_loop(rng, nonlinearity=0.05 if nonlinear else 0.0, bias_scale=0.1)
     stack = linear_stack(params)
     ref = linear_reference(stack, seed)
-    check_reach_soundness(ref, *stacks_parts(stack), M, stack["estimator"].P0, n_rollouts=1500, seed=seed,
+    n = sized_rollouts(M, 1e-3, 2 * (ref.n_steps + 1))
+    assert stats.power(n, nominal_probability(M), 1e-3, 0.01, 2 * (ref.n_steps + 1)) >= 0.9
+    check_reach_soundness(ref, *stacks_parts(stack), M, stack["estimator"].P0, n_rollouts=n, seed=seed,
                           linearization="gaussian" if nonlinear else "off")
 
 
@@ -142,11 +148,15 @@ FACTORS = [(q, r, b) for q in (1, 2, 3) for r in (1, 2, 3) for b in (1, 2, 3)]
 
 @pytest.mark.parametrize("q,r,b", FACTORS)
 def test_rover_sound_in_all_27_scenarios(q, r, b):
-    """The rover in every (Q, R, b̄) factor scenario of the paper, every bias model (1000 rollouts each in
-    CI; `safeguard validate --sweep` runs the full size). False-alarm rate <= 4e-3 per scenario."""
+    """The rover in every (Q, R, b̄) factor scenario of the paper, every bias model. False-alarm rate <= 4e-3
+    per scenario (alpha 1e-3 per bias model, Bonferroni over 26 steps x 2 sets). 1,765 rollouts per bias model:
+    power 0.90 to detect one step whose true coverage is p − 0.01 (1,000 rollouts, the earlier size, had 0.50:
+    removing the sensor bias entirely passed 8 of the 9 b x 1 scenarios)."""
     stack = load_scenario().scaled_uncertainty(q, r, b).build(Session(), ANALYSIS_KINDS)
+    n = sized_rollouts(M, 1e-3, 52)
+    assert n == 1765 and stats.power(n, nominal_probability(M), 1e-3, 0.01, 52) >= 0.9
     for i, model in enumerate(BIAS_MODELS):
-        res = validate_scenario(stack, 1000, model, seed=100 * q + 10 * r + b + i, alpha=1e-3,
+        res = validate_scenario(stack, n, model, seed=100 * q + 10 * r + b + i, alpha=1e-3,
                                 linearization=stack.scenario.linearization)
         assert res["passed"], (model, res["min_coverage"], res["worst"])
 
