@@ -226,8 +226,10 @@ def train(
     model.learn(total_timesteps=int(steps), callback=cb)
     seconds = time.perf_counter() - t0
     sd = export_state_dict(model)
-    if out is not None:
-        torch.save(sd, out)
+    if out is not None:  # complete or absent: a full disk must not leave a truncated weights file
+        from .atomic import write_atomic
+
+        write_atomic(out, lambda fh: torch.save(sd, fh))
     res = TrainResult(sd, seconds, int(model.num_timesteps), int(seed), cb.episodes, out=str(out) if out else None,
                       hyperparameters={**kwargs, "n_envs": int(n_envs), "log_std_init": LOG_STD_INIT, "net_arch": NET_ARCH},
                       model=model)
