@@ -598,7 +598,7 @@ def test_run_whose_plan_fails_safe_at_segment_0_writes_everything(boxed, tmp_pat
 
 
 def test_run_plot_failure_keeps_summary_and_plan(tmp_path, capsys, monkeypatch):
-    from safeguard_core import cmd_run
+    from safeguard_core.cli import cmd_run
 
     out = tmp_path / "o"
     out.mkdir()
@@ -620,7 +620,7 @@ def test_run_plot_failure_keeps_summary_and_plan(tmp_path, capsys, monkeypatch):
 
 
 def test_run_summary_is_written_before_the_picture_is_drawn(tmp_path, monkeypatch):
-    from safeguard_core import cmd_run
+    from safeguard_core.cli import cmd_run
 
     out = tmp_path / "o"
     real = cmd_run.run_png

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from safeguard_core import InputError, Session, load_scenario
-from safeguard_core.cmd_reach import ANALYSIS_KINDS, validate_scenario
+from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS, validate_scenario
 from safeguard_core.interfaces import Reference
 from safeguard_core.reach import initial_start, reach
 from safeguard_core.reach_nonrecursive import reach_nonrecursive

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.cmd_reach import ANALYSIS_KINDS
+from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
 from safeguard_core.reach import initial_start, reach
 from safeguard_core.references import make_references
 from safeguard_core.testing.soundness import linear_stack, stacks_parts

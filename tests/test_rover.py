@@ -359,7 +359,7 @@ def test_ekf_gains_reject_a_bad_P0_every_time():
 # each test is deterministic; a failure means the property failed for these rollouts.
 
 from safeguard_core import stats  # noqa: E402
-from safeguard_core.cmd_reach import ANALYSIS_KINDS, validate_scenario  # noqa: E402
+from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS, validate_scenario  # noqa: E402
 from safeguard_core.testing.soundness import plan_coverage  # noqa: E402
 from safeguard_core.validate import nominal_probability  # noqa: E402
 

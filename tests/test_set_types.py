@@ -30,7 +30,7 @@ import pytest
 
 from safeguard_core import Session, load_scenario
 from safeguard_core.cli import run
-from safeguard_core.cmd_reach import ANALYSIS_KINDS
+from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
 from safeguard_core.interfaces import Reference
 from safeguard_core.reach import ReachStart, initial_start, reach
 from safeguard_core.references import make_references

@@ -5,7 +5,7 @@ import click
 
 
 def register(main: click.Group, bench: click.Group) -> None:
-    from .cli import emit_json, scenario_option
+    from . import emit_json, scenario_option
 
     @main.command("campaign")
     @scenario_option
@@ -31,7 +31,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         """Fig. 4: for every (Q, R, b̄) factor scenario, plan with the planner alone and safeguarded in the
         same random environments and simulate rollouts; writes campaign.json, campaign.csv and fig4a.png
         to OUT. Interrupted campaigns resume from OUT/journal.jsonl; one campaign at a time per OUT."""
-        from .experiments.campaign import parse_factors, run_campaign
+        from ..experiments.campaign import parse_factors, run_campaign
 
         data = run_campaign(scenario_path, parse_factors(factors), envs, rollouts, seed, workers, backend, out,
                             candidates, progress=not no_progress)

@@ -10,10 +10,16 @@ from typing import Any
 import click
 import numpy as np
 
-from .atomic import Outputs, check_output_dir, make_output_dir, remove_created, write_atomic
-from .errors import InputError
-from .plain import to_plain
-from .scenario import BIAS_MODELS
+from ..atomic import (
+    Outputs,
+    check_output_dir,
+    make_output_dir,
+    remove_created,
+    write_atomic,
+)
+from ..errors import InputError
+from ..plain import to_plain
+from ..scenario import BIAS_MODELS
 
 RUN_PNG = "run.png"
 RUN_OUTPUTS = ("summary.json", "plan.json", RUN_PNG)
@@ -57,8 +63,14 @@ def run_png(result: Any, stack: Any) -> bytes:
     """
     import io
 
-    from .plotting import draw_reference, draw_rollouts, draw_sets, draw_world, new_figure
-    from .reach import reach
+    from ..plotting import (
+        draw_reference,
+        draw_rollouts,
+        draw_sets,
+        draw_world,
+        new_figure,
+    )
+    from ..reach import reach
 
     sc = stack.scenario
     dims = tuple(stack.dynamics.position_dims[:2])
@@ -129,7 +141,7 @@ def write_run_outputs(out_dir: Path, result: Any, stack: Any, summary: dict[str,
 
 
 def register(main: click.Group, bench: click.Group) -> None:
-    from .cli import emit_json, scenario_option
+    from . import emit_json, scenario_option
 
     @main.command("run")
     @scenario_option
@@ -146,11 +158,11 @@ def register(main: click.Group, bench: click.Group) -> None:
         """The main job: plan with the planner alone and safeguarded, simulate rollouts of both, write
         summary.json and plan.json, then run.png, to OUT (if the picture cannot be drawn, summary.json
         records why in plot_error)."""
-        from .experiments.campaign import MAX_CANDIDATES, MAX_ROLLOUTS
-        from .experiments.episode import run_episode
-        from .registry import Session
-        from .safeguard import SafeguardConfig
-        from .scenario import load_scenario
+        from ..experiments.campaign import MAX_CANDIDATES, MAX_ROLLOUTS
+        from ..experiments.episode import run_episode
+        from ..registry import Session
+        from ..safeguard import SafeguardConfig
+        from ..scenario import load_scenario
 
         t0 = time.perf_counter()
         scenario = load_scenario(scenario_path)

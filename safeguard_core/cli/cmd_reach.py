@@ -7,16 +7,16 @@ from typing import Any
 import click
 import numpy as np
 
-from .errors import InputError
-from .scenario import BIAS_MODELS
+from ..errors import InputError
+from ..scenario import BIAS_MODELS
 
 ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
 FACTORS = (1, 2, 3)
 
 
 def _stack(scenario_path: str | None):
-    from .registry import Session
-    from .scenario import load_scenario
+    from ..registry import Session
+    from ..scenario import load_scenario
 
     return load_scenario(scenario_path).build(Session(), ANALYSIS_KINDS)
 
@@ -44,8 +44,8 @@ def check_finite_result(what: str, *arrays: np.ndarray) -> None:
 
 def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
     """Position sets of one candidate (segment + braking tail) from the scenario's start, as JSON data."""
-    from .reach import reach
-    from .references import make_references
+    from ..reach import reach
+    from ..references import make_references
 
     sc = stack.scenario
     ref = make_references(stack.dynamics, sc.world.start, params)
@@ -54,7 +54,7 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
     c, G, E = res.position.confidence_parts(sc.m)
     from scipy import stats
 
-    from .validate import tail_probability
+    from ..validate import tail_probability
 
     r = float(np.sqrt(stats.chi2.isf(tail_probability(sc.m), c.shape[-1])))  # accurate where erf rounds to 1
     cov = E @ np.swapaxes(E, -1, -2) / (r * r)
@@ -72,10 +72,10 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
 def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: float, linearization: str,
                       params: np.ndarray | None = None) -> dict[str, Any]:
     """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
-    from .reach import reach
-    from .references import make_references
-    from .simulate import simulate
-    from .validate import coverage
+    from ..reach import reach
+    from ..references import make_references
+    from ..simulate import simulate
+    from ..validate import coverage
 
     sc = stack.scenario
     p = check_candidate(stack, sc.simulation["reference_params"] if params is None else params,
@@ -110,11 +110,11 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
     shared machine. ``batched_gains_ms`` is the part of (b) spent in the estimator's and controller's
     ``gains`` (plugin code, the same for every set type). ``threads``: the kernels' thread count
     (``SAFEGUARD_THREADS``; batches of 64 candidates and more are split over them)."""
-    from .reach import initial_start, reach
-    from .reach_nonrecursive import reach_nonrecursive
-    from .references import make_references
-    from .threads import thread_count
-    from .timing import median_time, median_times_interleaved
+    from ..reach import initial_start, reach
+    from ..reach_nonrecursive import reach_nonrecursive
+    from ..references import make_references
+    from ..threads import thread_count
+    from ..timing import median_time, median_times_interleaved
 
     stack = _stack(None)
     sc, dyn = stack.scenario, stack.dynamics
@@ -143,7 +143,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
         starts.append(start)
         start = reach(ref, *args, start=start).end
         x = ref.x[ref.segment_end]
-    from .interfaces import Reference
+    from ..interfaces import Reference
 
     rows = [s for s in (1, 5, 10, 15, 20) if s <= segments]
     recursive, nonrecursive = [], []
@@ -174,7 +174,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
 
 
 def register(main: click.Group, bench: click.Group) -> None:
-    from .cli import emit_json, scenario_option
+    from . import emit_json, scenario_option
 
     @main.command("reach")
     @scenario_option
@@ -221,10 +221,9 @@ def register(main: click.Group, bench: click.Group) -> None:
     @click.option("--json", "as_json", is_flag=True)
     def validate_cmd(scenario_path, rollouts, bias_model, seed, alpha, set_type, linearization, sweep, as_json):
         """Monte Carlo coverage of the m-level state and position sets; exits 1 when significantly below p."""
-        from .registry import Session
-        from .scenario import load_scenario
-
-        from .checks import check_rollouts
+        from ..checks import check_rollouts
+        from ..registry import Session
+        from ..scenario import load_scenario
 
         base = load_scenario(scenario_path)
         if set_type is not None:

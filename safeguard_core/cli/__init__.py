@@ -18,22 +18,22 @@ from typing import Any
 
 import click
 
-from .errors import SafeguardError
+from ..errors import SafeguardError
 
 # Modules that add commands (each owns its commands and their tests).
 COMMAND_MODULES: list[str] = [
-    "safeguard_core.cmd_simulate",
-    "safeguard_core.cmd_reach",
-    "safeguard_core.cmd_run",
-    "safeguard_core.cmd_planner",
-    "safeguard_core.cmd_campaign",
-    "safeguard_core.bench_sets",
+    "safeguard_core.cli.cmd_simulate",
+    "safeguard_core.cli.cmd_reach",
+    "safeguard_core.cli.cmd_run",
+    "safeguard_core.cli.cmd_planner",
+    "safeguard_core.cli.cmd_campaign",
+    "safeguard_core.cli.cmd_bench_sets",
 ]
 
 
 def emit_json(data: Any) -> None:
     """Print strict JSON (numpy scalars/arrays converted; NaN and infinity as ``null``) to stdout."""
-    from .plain import to_plain
+    from ..plain import to_plain
 
     click.echo(json.dumps(to_plain(data), indent=2, allow_nan=False))
 
@@ -54,8 +54,8 @@ def main() -> None:
 
 def check_environment() -> None:
     """Validate the environment switches before any command runs (one line, exit 2, on a bad value)."""
-    from .registry import check_environment as check_plugin_switches
-    from .threads import thread_count
+    from ..registry import check_environment as check_plugin_switches
+    from ..threads import thread_count
 
     thread_count()  # SAFEGUARD_THREADS
     check_plugin_switches()  # SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD, SAFEGUARD_PLUGINS
@@ -70,7 +70,7 @@ def bench() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON list of {kind, name, distribution, module}.")
 def plugins_cmd(as_json: bool) -> None:
     """List the installed components."""
-    from .registry import Session
+    from ..registry import Session
 
     comps = Session().list_components()
     if as_json:
@@ -92,8 +92,8 @@ def scenario_group() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML-like text.")
 def scenario_show(file: str | None, as_json: bool) -> None:
     """Validate FILE (default: the built-in scenario) and print it with every default filled in."""
-    from .registry import Session
-    from .scenario import load_scenario
+    from ..registry import Session
+    from ..scenario import load_scenario
 
     session = Session()
     scenario = load_scenario(file)

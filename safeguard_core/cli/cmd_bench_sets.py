@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .timing import median_time
+from ..timing import median_time
 
 
 def _scene(rng: np.random.Generator, n: int, T: int, g: int, near: bool):
@@ -41,13 +41,13 @@ def _scene(rng: np.random.Generator, n: int, T: int, g: int, near: bool):
 
 def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     """Run the set/checker benchmark and return its figures (``repeats >= 1``: a median of nothing is NaN)."""
-    from .checks import as_int
+    from ..checks import as_int
 
     repeats = as_int("repeats", repeats, low=1)
     from safeguard_reference.checkers import ExactChecker, FclChecker
     from safeguard_reference.sets import ProbZonotope
 
-    from .obstacles import Box
+    from ..obstacles import Box
 
     rng = np.random.default_rng(seed)
     boxes = [Box([-1.5, 0.5], [0.8, 0.8]), Box([1.5, -0.9], [0.8, 0.8])]
@@ -109,7 +109,7 @@ def register(main, bench) -> None:
     """Attach ``safeguard bench sets``."""
     import click
 
-    from .cli import emit_json
+    from . import emit_json
 
     @bench.command("sets")
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")

@@ -9,8 +9,8 @@ from typing import Any
 import click
 import numpy as np
 
-from .errors import InputError, PluginError
-from .simulate import BIAS_MODELS, Rollouts, simulate
+from ..errors import InputError, PluginError
+from ..simulate import BIAS_MODELS, Rollouts, simulate
 
 STACK_KINDS = ("dynamics", "sensor", "estimator", "controller")
 OUT_FILES = ("simulate.json", "simulate.png")
@@ -18,10 +18,10 @@ OUT_FILES = ("simulate.json", "simulate.png")
 
 def _setup(scenario_path: str | None) -> tuple[Any, Any, Any, np.ndarray]:
     """Load and build the scenario; the fixed reference from the world start with ``reference_params``."""
+    from ..references import make_references
+    from ..registry import Session
+    from ..scenario import load_scenario
     from .cmd_reach import check_candidate
-    from .references import make_references
-    from .registry import Session
-    from .scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
     stack = scenario.build(Session(), kinds=STACK_KINDS)  # also checks the start against the dynamics
@@ -45,7 +45,7 @@ def _check_bias(bias: str | None, default: str) -> str:
 def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200) -> None:
     """Write a PNG (to a path or a binary file) of the world (bounds, obstacles, goal), the reference and up
     to ``max_lines`` rollouts."""
-    from .plotting import draw_reference, draw_rollouts, draw_world, new_figure
+    from ..plotting import draw_reference, draw_rollouts, draw_world, new_figure
 
     fig, (ax,) = new_figure()
     draw_world(ax, scenario.world)
@@ -59,7 +59,7 @@ def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, .
 
 def register(main: click.Group, bench: click.Group) -> None:
     """Attach ``simulate`` and ``bench simulate``."""
-    from .cli import emit_json, scenario_option
+    from . import emit_json, scenario_option
 
     @main.command("simulate")
     @scenario_option
@@ -73,8 +73,8 @@ def register(main: click.Group, bench: click.Group) -> None:
                   help="Directory for simulate.json and simulate.png.")
     def simulate_cmd(scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None, out: str) -> None:
         """Monte Carlo rollouts tracking the scenario's fixed reference; writes a JSON summary and a plot."""
-        from .atomic import Outputs, check_output_dir, make_output_dir, remove_created
-        from .checks import check_rollouts
+        from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
+        from ..checks import check_rollouts
 
         check_output_dir(out, OUT_FILES)
         out_dir = Path(out)
@@ -132,7 +132,7 @@ def register(main: click.Group, bench: click.Group) -> None:
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
     def bench_simulate(scenario_path: str | None, rollouts: int, repeats: int, bias: str, as_json: bool) -> None:
         """Batched closed-loop Monte Carlo throughput (EKF + LQR + nonlinear step + noise + collision flag)."""
-        from .checks import check_rollouts
+        from ..checks import check_rollouts
 
         model = _check_bias(bias, "constant")
         scenario, stack, reference, P0 = _setup(scenario_path)

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import click
 
-from .cli import emit_json, scenario_option
-from .errors import InputError
+from ..errors import InputError
+from . import emit_json, scenario_option
 
 #: Most random environments ``evaluate-planner`` runs at once (about 6 KB of working memory each).
 MAX_EVAL_ENVS = 1_000_000
@@ -26,8 +26,8 @@ def _check_weights_out(out: str) -> None:
 
 
 def _build(scenario_path: str | None, weights: str | None, kinds: tuple[str, ...] = ("dynamics", "planner")):
-    from .registry import Session
-    from .scenario import load_scenario
+    from ..registry import Session
+    from ..scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
     if weights is not None:
@@ -51,8 +51,8 @@ def register(main: click.Group, bench: click.Group) -> None:
     @scenario_option
     def train_cmd(steps, seed, out, n_envs, threads, no_progress, as_json, scenario_path):
         """Train the PPO planner without uncertainty and save its policy as a plain torch state dict."""
-        from .scenario import load_scenario
-        from .train import DEFAULT_ENVS, DEFAULT_STEPS, train
+        from ..scenario import load_scenario
+        from ..train import DEFAULT_ENVS, DEFAULT_STEPS, train
 
         _check_weights_out(out)
         scenario = load_scenario(scenario_path)
@@ -79,7 +79,7 @@ def register(main: click.Group, bench: click.Group) -> None:
     @scenario_option
     def evaluate_cmd(n_envs, seed, weights, as_json, scenario_path):
         """Run the planner alone (mode of every segment, no uncertainty) on random environments."""
-        from .experiments.env import evaluate_planner
+        from ..experiments.env import evaluate_planner
 
         scenario, stack = _build(scenario_path, weights)
         res = evaluate_planner(stack.planner, n_envs, seed, dynamics=stack.dynamics, scenario=scenario)
