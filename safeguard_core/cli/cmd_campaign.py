@@ -7,7 +7,7 @@ import click
 def register(main: click.Group, bench: click.Group) -> None:
     from . import emit_json, scenario_option
 
-    @main.command("campaign")
+    @main.command("campaign", short_help="The paper's Fig. 4 campaign: every (Q, R, b̄) scenario, both planners, rollouts.")
     @scenario_option
     @click.option("--factors", default="1,2,3", show_default=True,
                   help="Comma-separated factors in (0, 1000]; each of Q, R and b̄ is scaled by each (len**3 scenarios).")
