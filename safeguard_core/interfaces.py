@@ -18,6 +18,7 @@ from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
+
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Wrap angles to ``[−π, π)`` (a floor instead of ``%``: about 3x faster on large batches)."""
     return a - (2 * np.pi) * np.floor((a + np.pi) * (0.5 / np.pi))

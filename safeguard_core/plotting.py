@@ -18,7 +18,8 @@ def new_figure(n_panels: int = 1, size: tuple[float, float] = (8.0, 5.5)) -> tup
 
 
 def draw_obstacle(ax: Any, obs: Any, k: int = 0, **style: Any) -> None:
-    from matplotlib.patches import Circle, Polygon as PolygonPatch, Rectangle
+    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.patches import Polygon as PolygonPatch
 
     from .obstacles import Box, Disk, Polygon
 

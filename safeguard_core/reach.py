@@ -58,7 +58,15 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InputError, PluginError, SafeguardError
-from .interfaces import Controller, Dynamics, Estimator, ProbabilisticSet, Reference, Sensor, SetType
+from .interfaces import (
+    Controller,
+    Dynamics,
+    Estimator,
+    ProbabilisticSet,
+    Reference,
+    Sensor,
+    SetType,
+)
 from .threads import for_each_range
 
 LINEARIZATION_MODES = ("zonotope", "gaussian", "off")
@@ -202,7 +210,7 @@ def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estim
                                  (type(estimator).__name__, "L", L, (N, n, n_z)),
                                  (type(estimator).__name__, "P", P, (N + 1, n, n))):
         shape = np.shape(arr)
-        ok = isinstance(arr, np.ndarray) and arr.dtype == np.float64 and shape[-3:] == tail
+        ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[-3:] == tail  # no subclasses
         if ok:
             try:
                 np.broadcast_shapes(shape[:-3], reference.batch_shape)
@@ -211,7 +219,7 @@ def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estim
         if not ok:
             raise PluginError(f"{who}.gains: expected {name} as a float64 array of shape (..., {', '.join(map(str, tail))}) "
                               f"for references of batch shape {reference.batch_shape}, got "
-                              f"{'shape ' + str(shape) if isinstance(arr, np.ndarray) else type(arr).__name__}")
+                              f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}")
         if not np.isfinite(np.einsum("...ij->...", arr)).all():  # one sum per matrix: NaN and inf survive it
             raise PluginError(f"{who}.gains: expected finite {name}, got NaN or infinity")
     return K, L, P

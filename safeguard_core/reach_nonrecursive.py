@@ -15,7 +15,14 @@ import numpy as np
 
 from .errors import InputError
 from .interfaces import Controller, Dynamics, Estimator, Reference, Sensor, SetType
-from .reach import LINEARIZATION_MODES, LoopMatrices, ReachResult, ReachStart, error_coordinates, loop_matrices
+from .reach import (
+    LINEARIZATION_MODES,
+    LoopMatrices,
+    ReachResult,
+    ReachStart,
+    error_coordinates,
+    loop_matrices,
+)
 
 
 def _remainder(

@@ -35,7 +35,7 @@ from .checks import check_covariance
 from .errors import InputError, PluginError
 from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
-from .references import make_references
+from .references import check_at_rest, make_references
 from .safety import finite_sets, is_reach_safe
 
 DISTANCES = ("parameter", "trajectory")
@@ -54,12 +54,14 @@ class SafeguardConfig:
     def __post_init__(self) -> None:
         if self.distance not in DISTANCES:
             raise InputError(f"distance: expected one of {', '.join(DISTANCES)}, got {self.distance!r}")
-        if self.max_candidates < 0 or self.batch_size < 1:
-            raise InputError(
-                f"budget: expected max_candidates >= 0 and batch_size >= 1, got {self.max_candidates}, {self.batch_size}"
-            )
-        if self.max_seconds is not None and not self.max_seconds > 0:
-            raise InputError(f"max_seconds: expected a positive number or None, got {self.max_seconds}")
+        for name, low in (("max_candidates", 0), ("batch_size", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise InputError(f"{name}: expected an integer >= {low}, got {v!r}")
+        if self.max_seconds is not None:
+            v = self.max_seconds
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not 0 < v <= threading.TIMEOUT_MAX:
+                raise InputError(f"max_seconds: expected a number in (0, {threading.TIMEOUT_MAX:.3g}] or None, got {v!r}")
 
 
 @dataclass
@@ -115,10 +117,11 @@ class _Executed:
         self.steps = 0
 
     def append(self, ref: Reference) -> None:
+        """Add a checked segment (private copies: nothing a plugin does later can change what is executed)."""
         seg = ref.segment_end
-        self.xs.append(ref.x[1 : seg + 1])
-        self.us.append(ref.u[:seg])
-        self.tail_x, self.tail_u = ref.x[seg + 1 :], ref.u[seg:]
+        self.xs.append(ref.x[1 : seg + 1].copy())
+        self.us.append(ref.u[:seg].copy())
+        self.tail_x, self.tail_u = ref.x[seg + 1 :].copy(), ref.u[seg:].copy()
         self.steps += seg
 
     def finish(self, dt: float) -> Reference:
@@ -174,6 +177,18 @@ def _check_references(dynamics: Any, refs: Reference, x_ref: np.ndarray) -> None
                           f"{np.round(x_ref, 6).tolist()}, got a start off by {float(np.max(gap)):.3g}")
 
 
+def _readonly(a: np.ndarray) -> np.ndarray:
+    """A private read-only copy, for arrays handed to plugins or kept after a check."""
+    out = np.array(a, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
+def _private(ref: Reference) -> Reference:
+    """The chosen reference as private read-only arrays, taken when it was chosen: what is executed."""
+    return Reference(_readonly(ref.x), _readonly(ref.u), ref.dt, ref.segment_end)
+
+
 @dataclass(frozen=True)
 class _Step:
     """A verified segment and everything needed to continue from it (all computed under the fault handler);
@@ -212,9 +227,20 @@ class Safeguard:
             raise PluginError(f"estimator {type(stack.estimator).__name__}: P0: expected shape ({n_x}, {n_x}), "
                               f"got shape {P0.shape}")
         try:
-            self.P0 = check_covariance("P0", P0)  # the estimator's initial covariance, validated once
+            self.P0 = _readonly(check_covariance("P0", P0))  # validated once, a private copy
         except InputError as exc:
             raise PluginError(f"estimator {type(stack.estimator).__name__}: {exc}") from None
+        self._check_start(np.asarray(self.world.start, dtype=float))
+
+    def _check_start(self, x0: np.ndarray) -> None:
+        """Before the first verified segment the fail-safe is to stay at the start: it must be at rest."""
+        n_x = int(self.stack.dynamics.n_x)
+        if x0.shape != (n_x,) or not np.all(np.isfinite(x0)):
+            raise InputError(f"start: expected a finite state of shape ({n_x},), got shape {x0.shape}")
+        try:
+            check_at_rest(self.stack.dynamics, x0, "start")
+        except PluginError as exc:
+            raise InputError(str(exc)) from None
 
     def warm_up(self) -> None:
         """Analyse one candidate from the world's start, untimed, so that reach's compiled kernels are loaded
@@ -269,7 +295,7 @@ class Safeguard:
         dyn = s.dynamics
         t0 = self.clock()
         deadline = None if cfg.max_seconds is None else t0 + cfg.max_seconds
-        dist = s.planner.propose(s.planner.observe(x_ref, self.obstacles))
+        dist = s.planner.propose(s.planner.observe(_readonly(x_ref), self.obstacles))
         n_p = int(dyn.n_params)
         mode = checked_params(dyn, dist.mode(), (n_p,), "planner mode")
         mode_ref, ok = self._candidates(x_ref, mode, start, time_offset)
@@ -304,30 +330,33 @@ class Safeguard:
     def _step(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator
               ) -> _Step:
         """One segment under the fault handler's scope: plan it, then everything needed to continue from it."""
-        ref, params, choice, checked = self._plan_within_budget(x_ref, start, time_offset, rng)
+        ref, params, choice, checked = self.plan_segment(x_ref, start, time_offset, rng)
         if ref is None:
             return _Step(None, None, "fail-safe", checked)
+        ref = _private(ref)
         seg = ref.segment_end
         if ref.batch_shape != () or not 0 < seg <= ref.n_steps:
             raise PluginError(f"planned segment: expected one reference with 0 < segment_end <= {ref.n_steps}, "
                               f"got batch shape {ref.batch_shape}, segment_end {seg}")
+        check_at_rest(self.stack.dynamics, ref.x[-1], f"{type(self.stack.dynamics).__name__}.fail_safe: tail end")
         end = self._end_of(ref, start)
         goal = at_goal(self.world.goal, ref.x[seg, list(self.stack.dynamics.position_dims)])
         return _Step(ref, params, choice, checked, end, goal)
 
-    def _plan_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator
-                            ) -> tuple[Reference | None, np.ndarray | None, str, int]:
-        """``plan_segment``; with ``max_seconds`` in a worker thread that is abandoned when the budget is spent
-        (a hanging planner or checker ends in the fail-safe instead of blocking ``plan``)."""
+    def _step_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int,
+                            rng: np.random.Generator) -> _Step:
+        """``_step``; with ``max_seconds`` in a worker thread that is abandoned when the budget is spent (a
+        hanging planner, checker or estimator ends in the fail-safe instead of blocking ``plan``). The budget
+        covers the whole segment: candidates, the chosen segment's end set and the goal test."""
         budget = self.config.max_seconds
         if budget is None:
-            return self.plan_segment(x_ref, start, time_offset, rng)
+            return self._step(x_ref, start, time_offset, rng)
         box: dict[str, Any] = {}
         done = threading.Event()
 
         def work() -> None:
             try:
-                box["result"] = self.plan_segment(x_ref, start, time_offset, rng)
+                box["result"] = self._step(x_ref, start, time_offset, rng)
             except BaseException as exc:  # noqa: BLE001 - handed to the planning thread
                 box["error"] = exc
             finally:
@@ -345,23 +374,29 @@ class Safeguard:
     def plan(self, rng: np.random.Generator, x0: np.ndarray | None = None) -> Plan:
         """Plan segment by segment from ``x0`` (default: the world's start) until goal or fail-safe.
 
-        Never raises for a fault of a plugin: the fault is recorded and the last verified fail-safe taken."""
+        Never raises for a fault of a plugin: the fault is recorded and the last verified fail-safe taken.
+        ``x0`` must be at rest (until a segment is verified, the fail-safe is to stay there): InputError."""
         s, sc = self.stack, self.scenario
         dyn = s.dynamics
         x_ref = np.array(self.world.start if x0 is None else x0, dtype=float)
+        if x0 is not None:
+            self._check_start(x_ref)
         start = initial_start(s.set_type, self.P0, sc.m, dyn.n_x)
         executed = _Executed(x_ref, dyn.n_u)
         records: list[SegmentRecord] = []
         outcome = "max-segments"
         try:
             self.warm_up()
-        except Exception:  # noqa: BLE001 - a broken stack faults in the first (timed, reported) segment instead
-            pass
+        except BaseException as exc:  # noqa: BLE001 - a broken stack faults in the first (timed, reported) segment
+            if isinstance(exc, KeyboardInterrupt):
+                raise
         for n in range(sc.max_segments):
             t0 = self.clock()
             try:
-                step, fault = self._step(x_ref, start, executed.steps, rng), None
-            except Exception as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
+                step, fault = self._step_within_budget(x_ref, start, executed.steps, rng), None
+            except BaseException as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
+                if isinstance(exc, KeyboardInterrupt):
+                    raise
                 step, fault = _Step(None, None, "fail-safe", 0), _describe(exc)
             if step.reference is None or step.start is None:
                 records.append(SegmentRecord(n, "fail-safe", None, step.checked, self.clock() - t0, fault))
@@ -369,7 +404,7 @@ class Safeguard:
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
             executed.append(step.reference)
-            start, x_ref = step.start, step.reference.x[step.reference.segment_end]
+            start, x_ref = step.start, step.reference.x[step.reference.segment_end].copy()
             if step.reached_goal:
                 outcome = "goal"
                 break
@@ -391,18 +426,20 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
     for n in range(sc.max_segments):
         t0 = time.perf_counter()
         try:
-            mode = checked_params(dyn, planner.propose(planner.observe(x_ref, world.obstacles)).mode(),
+            mode = checked_params(dyn, planner.propose(planner.observe(_readonly(x_ref), world.obstacles)).mode(),
                                   (int(dyn.n_params),), "planner mode")
             ref = make_references(dyn, x_ref, mode)
             _check_references(dyn, ref, x_ref)
             goal = at_goal(world.goal, ref.x[ref.segment_end, pos])
-        except Exception as exc:  # noqa: BLE001 - the baseline records its fault and stops
+        except BaseException as exc:  # noqa: BLE001 - the baseline records its fault and stops
+            if isinstance(exc, KeyboardInterrupt):
+                raise
             records.append(SegmentRecord(n, "fault", None, 0, time.perf_counter() - t0, _describe(exc)))
             outcome = "fault"
             break
         records.append(SegmentRecord(n, "mode", mode.tolist(), 0, time.perf_counter() - t0))
         executed.append(ref)
-        x_ref = ref.x[ref.segment_end]
+        x_ref = ref.x[ref.segment_end].copy()
         if goal:
             outcome = "goal"
             break

@@ -30,11 +30,13 @@ def finite_sets(sets: ProbabilisticSet, m: float) -> np.ndarray:
 
 
 def checked_answer(free: object, shape: tuple[int, ...], who: str) -> np.ndarray:
-    """``free`` if it is a boolean ``numpy`` array of exactly ``shape``; otherwise a :class:`PluginError`.
+    """``free`` if it is a boolean ``numpy.ndarray`` (not a subclass) of exactly ``shape``; otherwise a
+    :class:`PluginError`.
 
     ``np.asarray(x, dtype=bool)`` would turn NaN, 0.5, -1 or a broadcastable row into True: never cast."""
-    if not isinstance(free, np.ndarray) or free.dtype != np.bool_:
-        kind = f"dtype {free.dtype}" if isinstance(free, np.ndarray) else type(free).__name__
+    # exactly ndarray: a subclass (a masked array, one with its own ``all``) could answer for itself later
+    if type(free) is not np.ndarray or free.dtype != np.bool_:
+        kind = f"dtype {free.dtype}" if type(free) is np.ndarray else type(free).__name__
         raise PluginError(f"{who}: expected a boolean array of shape {shape}, got {kind}")
     if free.shape != shape:
         raise PluginError(f"{who}: expected a boolean array of shape {shape}, got shape {free.shape}")

@@ -15,11 +15,19 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .checks import as_array, as_nonnegative, as_positive_scalar, as_vector, check_rollouts, is_number
-from .errors import InputError, ScenarioError
+from .checks import (
+    as_array,
+    as_nonnegative,
+    as_positive_scalar,
+    as_vector,
+    check_rollouts,
+    is_number,
+)
+from .errors import InputError, PluginError, ScenarioError
 from .hookspecs import HOOK_OF_KIND
 from .obstacles import Box, Obstacle, obstacle_from_dict
 from .plain import to_plain
+from .references import check_at_rest
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -172,6 +180,10 @@ class Scenario:
         if np.any(p < w.bounds[:, 0]) or np.any(p > w.bounds[:, 1]):
             raise ScenarioError(f"[world] start: expected a position inside [world] bounds {w.bounds.tolist()}, "
                                 f"got {p.tolist()}")
+        try:  # until a segment is verified, the fail-safe is to stay at the start
+            check_at_rest(dyn, w.start, "[world] start")
+        except PluginError as exc:
+            raise ScenarioError(str(exc)) from None
         for i, obs in enumerate(w.obstacles):
             if bool(obs.at(0).contains(p, w.footprint)):
                 raise ScenarioError(f"[world] start: the start position {p.tolist()} is inside [world] "

@@ -19,7 +19,13 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError, SafeguardError
-from .experiments.env import OUTCOME_NAMES, GOAL, COLLISION, RoverBatch, observation_bounds
+from .experiments.env import (
+    COLLISION,
+    GOAL,
+    OUTCOME_NAMES,
+    RoverBatch,
+    observation_bounds,
+)
 
 NET_ARCH = [64, 64, 64, 32]
 DEFAULT_STEPS = 3_000_000

@@ -499,3 +499,150 @@ def test_safeguard_campaign_with_a_planner_that_raises(faulty_site, tmp_path, ca
     assert entry["direct"]["outcomes"] == {"fault": 2} and entry["direct"]["faults"] == 2
     assert entry["safeguarded"]["outcomes"] == {"fail-safe": 2} and entry["safeguarded"]["faults"] == 2
     assert entry["safeguarded"]["safe_fraction"] == 1.0 and data["safeguarded_collisions"] == 0
+
+
+# -- faults found by a hostile review: lying arrays, plugins that write into what they are given, weak brakes,
+# -- hangs after the candidates were checked, BaseException ------------------------------------------------------
+class _LyingAll(np.ndarray):
+    def all(self, *a, **k):  # claims every step of every candidate is free
+        return np.ones(self.shape[:-1], dtype=bool)
+
+
+@pytest.mark.parametrize("kind", ["subclass", "masked"])
+def test_checker_answer_of_an_ndarray_subclass_is_a_fault(base, kind):
+    class Wrapping:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
+            free = self.inner.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint)
+            return free.view(_LyingAll) if kind == "subclass" else np.ma.masked_array(free, mask=~free)
+
+    stack = stack_of(base, planner=FaultyPlanner(), collision_checker=Wrapping(base.collision_checker))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=True)
+
+
+class WritingPlanner(FaultyPlanner):
+    """A planner that writes into what it is given (robot-relative coordinates in place)."""
+
+    def __init__(self, target):
+        super().__init__()
+        self.target = target
+
+    def observe(self, x_ref, obstacles):
+        if self.calls >= 1:
+            if self.target == "obstacles":
+                for o in obstacles:
+                    o.center[:] = o.center - x_ref[:2]
+            else:
+                x_ref[1] += 0.8
+        return super().observe(x_ref, obstacles)
+
+
+@pytest.mark.parametrize("target", ["obstacles", "x_ref"])
+def test_a_planner_writing_into_its_inputs_changes_nothing(base, target):
+    stack = stack_of(base, planner=WritingPlanner(target))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=False)
+    np.testing.assert_array_equal(stack.scenario.world.obstacles[0].center, WALL.center)
+
+
+class ReferenceWritingEstimator(FaultyEstimator):
+    """Writes into the reference it analyses, from its ``at``-th call on (3: the chosen mode's end set)."""
+
+    def gains(self, reference, P0):
+        self.calls += 1
+        if self.calls >= self.at:
+            reference.x[..., 1] += 1.0
+        return self.inner.gains(reference, P0)
+
+
+def test_an_estimator_writing_into_the_reference_cannot_change_what_is_executed(base):
+    est = ReferenceWritingEstimator(base.estimator, "write", 3)
+    stack = stack_of(base, planner=FaultyPlanner(), estimator=est)
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=True)
+
+
+class WeakBrakes(FaultyDynamics):
+    """A fail-safe that brakes with half the deceleration: its tail ends still moving."""
+
+    def fail_safe(self, x_end):
+        xs, us = self.inner.fail_safe(x_end)
+        us = us * 0.5
+        xs = np.concatenate([xs[..., :1, :], xs[..., 1:, :]], axis=-2)
+        x = [xs[..., 0, :]]
+        for k in range(us.shape[-2]):
+            x.append(self.inner.step(x[-1], us[..., k, :]))
+        return np.stack(x, axis=-2), us
+
+
+def test_a_fail_safe_that_does_not_end_at_rest_is_a_fault(base):
+    stack = stack_of(base, obstacles=(Box([0.0, 4.0], [0.5, 0.5]),), planner=FaultyPlanner(),
+                     dynamics=WeakBrakes(base.dynamics, "none"))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert plan.outcome == "fail-safe" and plan.reference.x.shape == (1, 4)
+    assert "expected a state at rest" in plan.segments[-1].fault
+
+
+def test_a_start_that_is_not_at_rest_is_refused(base):
+    from safeguard_core import InputError
+
+    stack = stack_of(base)
+    moving = replace(stack.scenario, world=replace(stack.scenario.world, start=np.array([-6.0, 0.0, 0.0, 0.3])))
+    with pytest.raises(InputError, match="start: expected a state at rest"):
+        Safeguard(Stack(moving, stack.parts))
+    with pytest.raises(InputError, match="start: expected a state at rest"):
+        Safeguard(stack).plan(np.random.default_rng(0), x0=np.array([-6.0, 0.0, 0.0, 3.0]))
+
+
+class SlowEndEstimator(FaultyEstimator):
+    """Hangs in its ``at``-th ``gains`` call (3: the end set of segment 1's chosen mode, after its check)."""
+
+    def gains(self, reference, P0):
+        self.calls += 1
+        if self.calls == self.at:
+            time.sleep(3.0)
+        return self.inner.gains(reference, P0)
+
+
+def test_the_budget_also_bounds_the_chosen_segments_end_set(base):
+    est = SlowEndEstimator(base.estimator, "slow", 3)
+    stack = stack_of(base, planner=FaultyPlanner(), estimator=est)
+    t0 = time.perf_counter()
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, max_seconds=0.5)).plan(np.random.default_rng(0))
+    assert time.perf_counter() - t0 < 2.5
+    assert_verified_fail_safe(base, stack, plan, first_segment=True)
+    assert "TimeoutError" in plan.segments[-1].fault
+
+
+class Exiting(FaultyPlanner):
+    def __init__(self, exc):
+        super().__init__()
+        self.exc = exc
+
+    def propose(self, observation):
+        if self.calls >= 1:
+            raise self.exc
+        return super().propose(observation)
+
+
+@pytest.mark.parametrize("exc", [SystemExit(3), GeneratorExit()])
+@pytest.mark.parametrize("budget", [None, 5.0])
+def test_a_plugin_raising_systemexit_is_a_fault(base, exc, budget):
+    stack = stack_of(base, planner=Exiting(exc))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, max_seconds=budget)).plan(np.random.default_rng(0))
+    assert_verified_fail_safe(base, stack, plan, first_segment=False)
+    direct = plan_direct(stack_of(base, obstacles=(), planner=Exiting(exc)))
+    assert direct.outcome == "fault"
+
+
+@pytest.mark.parametrize("kw", [dict(max_candidates=2.5), dict(max_candidates=True), dict(batch_size=0),
+                                dict(max_seconds=float("inf")), dict(max_seconds=1e300), dict(max_seconds=True),
+                                dict(max_seconds=float("nan"))])
+def test_bad_budgets_are_refused(kw):
+    from safeguard_core import InputError
+
+    with pytest.raises(InputError, match=next(iter(kw))):
+        SafeguardConfig(**kw)

@@ -42,7 +42,14 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from ..atomic import Outputs, check_output_dir, make_output_dir, output_error, remove_created, write_atomic
+from ..atomic import (
+    Outputs,
+    check_output_dir,
+    make_output_dir,
+    output_error,
+    remove_created,
+    write_atomic,
+)
 from ..errors import InputError, SafeguardError
 from ..plain import to_plain
 from .episode import PLANNERS
