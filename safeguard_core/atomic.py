@@ -100,9 +100,20 @@ def _commit(staged: list[tuple[Path, Path]]) -> None:
         _fsync_dir(directory)
 
 
+def output_target(path: str | os.PathLike[str]) -> Path:
+    """The file a write to ``path`` replaces: a symlink is followed (its target is rewritten, the link kept);
+    anything that exists and is not a regular file (a FIFO, a device, a directory) is refused with one line.
+    A rename over such a name would replace the node itself (``--out /dev/full`` replaced the device)."""
+    p = Path(path)
+    target = Path(os.path.realpath(p)) if p.is_symlink() else p
+    if target.exists() and not target.is_file():
+        raise InputError(f"cannot write {os.fspath(path)}: it exists and is not a regular file")
+    return target
+
+
 def write_atomic(path: str | os.PathLike[str], content: Content) -> None:
     """Write one file completely or not at all (see the module docstring)."""
-    p = Path(path)
+    p = output_target(path)
     _commit([(_stage(p, content), p)])
 
 
@@ -119,7 +130,7 @@ class Outputs:
         self._staged: list[tuple[Path, Path]] = []
 
     def add(self, name: str, content: Content) -> None:
-        path = self.directory / name
+        path = output_target(self.directory / name)
         self._staged.append((_stage(path, content), path))
 
     @property
@@ -154,6 +165,8 @@ def check_output_dir(directory: str | os.PathLike[str], names: tuple[str, ...] =
     """
     d = Path(directory)
     shown = os.fspath(directory)
+    if not shown.strip():
+        raise InputError(f"{option}: expected a directory name, got {shown!r}")
     if d.exists() or d.is_symlink():
         if not d.is_dir():
             raise InputError(f"{option}: expected a directory, got {shown!r}, which is a file")

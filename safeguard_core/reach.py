@@ -552,6 +552,23 @@ def _reach_compiled(
     return pos, end
 
 
+def _reach_no_steps(S: ProbabilisticSet, start: ReachStart, reference: Reference, keep: Sequence[str], n: int,
+                    pos_dims: list[int]) -> ReachResult:
+    """``reach`` of a reference with no steps: the start set at step 0 (no plugin is called)."""
+    batch = reference.batch_shape
+    P = np.broadcast_to(np.asarray(start.P, dtype=float)[..., None, :, :], batch + (1, n, n)).copy()
+
+    def recorded(dims: list[int]) -> ProbabilisticSet:
+        rec = _Recorder(S, dims, 1, S.n_generators)
+        rec.add(S)
+        return rec.result()
+
+    pos = recorded(pos_dims).translate(reference.x[..., pos_dims])
+    state = recorded(list(range(n))).translate(reference.x) if "state" in keep else None
+    joint = type(S).stack([S]).linear_map(error_coordinates(n)[1]) if "joint" in keep else None
+    return ReachResult(pos, state, joint, P, ReachStart(S.copy(), P[..., 0, :, :]))
+
+
 def reach(
     reference: Reference,
     dynamics: Dynamics,
@@ -598,6 +615,8 @@ def reach(
     S = start.joint
     if S.center.shape[:-1] != batch:
         S = S.translate(np.zeros(batch + (2 * n,)))
+    if N == 0:  # one state (a plan that failed safe at once): the start set is the whole result
+        return _reach_no_steps(S, start, reference, keep, n, pos_dims)
     general = linearization != "off" and type(sensor).remainder_bound is not Sensor.remainder_bound
     if (getattr(S, "separable", False) and tuple(keep) == ("position",) and not general
             and linearization in ("gaussian", "off")):

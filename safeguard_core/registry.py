@@ -144,7 +144,9 @@ class Session:
                 )
             try:
                 obj = ep.load()
-            except Exception as exc:  # a broken third-party plugin must be named, not crash obscurely
+            except BaseException as exc:  # a broken third-party plugin must be named, not crash obscurely
+                if isinstance(exc, KeyboardInterrupt):  # (SystemExit too: a plugin calling sys.exit at import)
+                    raise
                 raise PluginError(
                     f"plugin '{ep.name}' from distribution {dist} failed to load ({ep.value}): "
                     f"{type(exc).__name__}: {exc}"
@@ -197,7 +199,9 @@ class Session:
                     impl.function(register=register)
                 except SafeguardError:
                     raise
-                except Exception as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
+                except BaseException as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
+                    if isinstance(exc, KeyboardInterrupt):
+                        raise
                     raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
                                       f"{type(exc).__name__}: {_one_line(exc)}") from None
         return table
@@ -249,7 +253,7 @@ class Session:
             raise ScenarioError(f"[{kind}] {name}: {_one_line(exc)}") from None
         except (MemoryError, KeyboardInterrupt):
             raise
-        except Exception as exc:  # noqa: BLE001 - a plugin's constructor crashed on these parameters
+        except BaseException as exc:  # noqa: BLE001 - a plugin's constructor crashed (SystemExit too)
             raise PluginError(f"[{kind}] {name}: the plugin ({comp.distribution}, {comp.module}) failed to build "
                               f"from these parameters: {type(exc).__name__}: {_one_line(exc)}") from None
 

@@ -342,6 +342,9 @@ def _environments(table: Mapping[str, Any]) -> dict[str, Any]:
     _check_keys("environments", table, ENV_KEYS)
     out = {k: _range("environments", k, table[k]) for k in ENV_KEYS if k != "min_x_gap"}
     out["min_x_gap"] = _nonnegative_number("[environments] min_x_gap", table["min_x_gap"])
+    if out["obstacle_half_size"][0] < 0:
+        raise ScenarioError(f"[environments] obstacle_half_size: expected non-negative half sizes, got "
+                            f"{out['obstacle_half_size']}")
     return out
 
 

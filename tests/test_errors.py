@@ -43,6 +43,12 @@ SUBPROCESS = {"option-unknown", "env-threads-zero", "sensor-R-string", "plugin-b
 
 # Plugin modules the setup can install as their own distributions (besides tests/toy_plugin/*.py).
 PLUGIN_SOURCES = {
+    "safeguard_exit_plugin": '''
+        """A plugin that calls sys.exit at import (it made `safeguard plugins` exit 0 with no output)."""
+        import sys
+
+        sys.exit(0)
+    ''',
     "safeguard_badhook_plugin": '''
         """A plugin whose registration hook raises."""
         from safeguard_core import hookimpl
@@ -94,6 +100,7 @@ PLUGIN_SOURCES = {
     ''',
 }
 PLUGIN_DISTS = {  # module -> (distribution, entry-point name)
+    "safeguard_exit_plugin": ("safeguard-exit-plugin", "exits"),
     "safeguard_quiet_plugin": ("safeguard-quiet-plugin", "quiet"),
     "safeguard_toy_plugin": ("safeguard-toy-plugin", "toy"),
     "safeguard_broken_plugin": ("safeguard-broken-plugin", "broken"),

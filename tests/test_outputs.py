@@ -728,3 +728,29 @@ def test_write_atomic_replaces_whole_or_not_at_all(tmp_path, monkeypatch):
         with pytest.raises(InputError, match="b.json"):
             outs.add("b.json", half)
     assert p.read_text() == '{"v": 3}' and sorted(x.name for x in tmp_path.iterdir()) == ["a.json"]
+
+
+def test_outputs_never_replace_a_fifo_or_device_and_write_through_symlinks(tmp_path):
+    """A rename over a FIFO or device node would replace the node itself (``train --out /dev/full`` replaced
+    the device): such targets are refused with one line; a symlink is followed and its target rewritten."""
+    import os
+
+    from safeguard_core import InputError
+    from safeguard_core.atomic import Outputs, write_atomic
+    from safeguard_core.cli import run
+
+    fifo = tmp_path / "fifo.pt"
+    os.mkfifo(fifo)
+    with pytest.raises(InputError, match="not a regular file"):
+        write_atomic(fifo, b"x")
+    with pytest.raises(InputError, match="not a regular file"):
+        Outputs(tmp_path).add("fifo.pt", b"x")
+    assert fifo.is_fifo()
+    assert run(["train", "--out", str(fifo), "--steps", "1", "--envs", "1", "--no-progress"]) == 2
+    assert fifo.is_fifo()
+    real = tmp_path / "real.json"
+    real.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    write_atomic(link, "new")
+    assert link.is_symlink() and real.read_text() == "new"

@@ -233,3 +233,21 @@ def test_recorded_sets_are_the_loop_sets_for_every_set_type(set_name, linearizat
             got = res.position.support(d, M)
             ok = np.isfinite(want)
             np.testing.assert_allclose(got[ok], want[ok], rtol=1e-9)
+
+
+@pytest.mark.parametrize("set_name", ["probzonotope", "zonotope", "gaussian"])
+def test_a_reference_without_steps_is_its_start_set(set_name):
+    """A plan that failed safe at once is one state: its reach result is the start set at step 0 (for the
+    re-verification of such plans), equal to step 0 of any longer reference from the same state."""
+    stack = load_scenario().with_component("set_type", set_name).build(Session(), ANALYSIS_KINDS)
+    x0 = np.array([-6.0, 0.0, 0.0, 0.0])
+    one = Reference(x0[None], np.zeros((0, 2)), 0.2, 0)
+    longer = make_references(stack.dynamics, x0, np.array([0.2, 0.5]))
+    parts = (stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type)
+    for keep in (("position",), ("position", "state", "joint")):
+        a = reach(one, *parts, M, P0=stack.estimator.P0, keep=keep)
+        b = reach(longer, *parts, M, P0=stack.estimator.P0, keep=keep)
+        assert a.position.center.shape == (1, 2) and a.P.shape == (1, 4, 4)
+        for d in (np.array([1.0, 0.0]), np.array([0.6, -0.8])):
+            np.testing.assert_allclose(a.position.support(d, M), b.position.support(d, M)[..., :1], rtol=1e-12)
+        np.testing.assert_allclose(a.P[0], stack.estimator.P0)

@@ -70,7 +70,8 @@ def load_weights(weights: Any = "builtin") -> dict[str, np.ndarray]:
         if path.is_dir():
             raise WeightsError(f"{where}: expected a torch state dict file, got a directory")
         if not path.is_file():
-            raise WeightsError(f"{where}: expected a torch state dict file, but no such file exists")
+            found = "it is not a regular file" if path.exists() else "no such file exists"
+            raise WeightsError(f"{where}: expected a torch state dict file, but {found}")
         raw = _torch_load(path, where)
     if not isinstance(raw, Mapping):
         raise WeightsError(f"{where}: expected a state dict (mapping of name -> tensor), got {type(raw).__name__}")

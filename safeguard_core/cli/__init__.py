@@ -174,6 +174,8 @@ def run(argv: list[str] | None = None) -> int:
         return _fail(str(exc), exc.exit_code)
     except KeyboardInterrupt:
         return _fail("interrupted", 130)
+    except SystemExit as exc:  # click exits with click.exceptions.Exit; this is code calling sys.exit
+        return _fail(f"a plugin or library called sys.exit({exc.code!r}) in the middle of the command", 1)
     except MemoryError:
         return _fail("out of memory: ask for fewer rollouts, candidates or environments", 1)
     except OSError as exc:

@@ -1,6 +1,7 @@
 """CLI commands of the learned planner: ``safeguard train`` and ``safeguard evaluate-planner``."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import click
@@ -19,6 +20,8 @@ def _check_weights_out(out: str) -> None:
     p = Path(out)
     if p.is_dir():
         raise InputError(f"--out: expected a file name, got the directory {out}")
+    if p.exists() and not Path(os.path.realpath(p)).is_file():
+        raise InputError(f"--out: expected a regular file name, got {out}, which exists and is not a regular file")
     parent = p.parent
     if not parent.is_dir():
         raise InputError(f"--out: expected an existing directory for {out}, but {parent} "

@@ -69,6 +69,10 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
             "dt": ref.dt, "linearization": linearization, "steps": steps}
 
 
+def _nan_option(name: str) -> float:
+    raise click.BadParameter("expected a number, got nan", param_hint=f"'{name}'")
+
+
 def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: float, linearization: str,
                       params: np.ndarray | None = None) -> dict[str, Any]:
     """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
@@ -213,6 +217,7 @@ def register(main: click.Group, bench: click.Group) -> None:
     @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS) + ["all"]), default="all", show_default=True)
     @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
     @click.option("--alpha", type=click.FloatRange(1e-9, 0.5), default=1e-3, show_default=True,
+                  callback=lambda ctx, param, v: v if v == v else _nan_option("--alpha"),  # NaN passes FloatRange
                   help="False-alarm rate of each validation (Bonferroni over steps).")
     @click.option("--set-type", default=None, help="Override the scenario's set type (e.g. gaussian).")
     @click.option("--linearization", type=click.Choice(["gaussian", "zonotope", "off"]), default=None,

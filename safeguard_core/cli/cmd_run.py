@@ -177,7 +177,7 @@ def register(main: click.Group, bench: click.Group) -> None:
             raise InputError(f"--candidates: expected an integer in [0, {MAX_CANDIDATES}], got {candidates}")
         bias = bias_model or scenario.simulation["bias_model"]
         out_dir = Path(out)
-        check_output_dir(out_dir, RUN_OUTPUTS)  # before any work: nothing is created for a bad --out
+        check_output_dir(out, RUN_OUTPUTS)  # before any work: nothing is created for a bad --out
         rng = np.random.default_rng(seed)
         result = run_episode(stack, scenario.world, rng, n, bias_model=bias,
                              config=SafeguardConfig(max_candidates=candidates))

@@ -691,7 +691,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     grid = scenario_grid(factors)
 
     out_dir = Path(out)
-    check_output_dir(out_dir, OUTPUTS + (JOURNAL, LOCK))
+    check_output_dir(out, OUTPUTS + (JOURNAL, LOCK))
     session = _WORKER.get("session")
     if session is None:  # resolves the plugins (one line if one is missing) and is reused by in-process units
         from ..registry import Session

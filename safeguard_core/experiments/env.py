@@ -109,8 +109,24 @@ def sample_environments(rng: np.random.Generator, n: int, scenario: Any = None) 
     obstacles[:, 0, 1] = uni("upper_obstacle_y", n)
     obstacles[:, 1, 1] = uni("lower_obstacle_y", n)
     obstacles[:, :, 2:] = uni("obstacle_half_size", (n, 2, 2))
+    _check_worlds(start, obstacles, world)
     goal = np.concatenate([world.goal.center, world.goal.half_sizes])
     return Environments(start, obstacles, goal, np.asarray(world.bounds, float))
+
+
+def _check_worlds(start: np.ndarray, obstacles: np.ndarray, world: Any) -> None:
+    """Ranges that draw a start outside the bounds or inside an obstacle make no valid environment (every
+    rollout would "collide" from its first state): one line naming the first such environment."""
+    b = np.asarray(world.bounds, float)
+    p = start[:, :2]
+    outside = np.any((p < b[:2, 0]) | (p > b[:2, 1]), axis=-1)
+    gap = np.clip(np.abs(p[:, None, :] - obstacles[:, :, :2]) - obstacles[:, :, 2:], 0.0, None)
+    inside = np.any(np.sum(gap * gap, axis=-1) <= float(world.footprint) ** 2, axis=-1)
+    for bad, what in ((outside, f"outside [world] bounds {b.tolist()}"), (inside, "inside one of its obstacles")):
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise InputError(f"[environments]: environment {i} starts at {np.round(p[i], 3).tolist()}, {what}; "
+                             "make the start and obstacle ranges exclusive")
 
 
 # -- observations -----------------------------------------------------------------------------------------
