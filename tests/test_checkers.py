@@ -126,3 +126,22 @@ def test_brute_force_oracle_decides_almost_every_case_and_catches_a_one_percent_
     assert counts.surely_hit + counts.surely_free > 0.99 * counts.sets
     with pytest.raises(AssertionError, match="false 'disjoint'"):
         check_checker_brute_force(_ShrunkEllipse(0.99), PZ, 6000, seed=0)
+
+
+@pytest.mark.parametrize("answer", ["floats", "list", "row"])
+def test_the_kit_catches_answers_the_safeguard_would_refuse(answer):
+    """``check_checker_answer_type`` fails for the answers that ``safety.checked_answer`` treats as faults,
+    and passes for the reference checker (the same kit, so a plugin author finds out before a robot does)."""
+    from safeguard_core import Session
+    from safeguard_core.testing.sets import check_checker_answer_type
+
+    exact = Session().build("collision_checker", "exact", {})
+    check_checker_answer_type(exact)
+
+    class Bad:
+        def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
+            free = exact.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint)
+            return {"floats": free.astype(float), "list": free.tolist(), "row": free.reshape(-1, free.shape[-1])[0]}[answer]
+
+    with pytest.raises(AssertionError, match="expected a boolean array"):
+        check_checker_answer_type(Bad())

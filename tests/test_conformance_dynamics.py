@@ -19,7 +19,7 @@ def test_mildly_nonlinear_linear_system_passes(compiled):
     B = rng.normal(size=(3, 2))
     dyn = LinearDynamics(A, B, 1e-3 * np.eye(3), nonlinearity=0.2, compiled_remainder=compiled)
     assert (getattr(dyn, "remainder_kernel", None) is not None) == compiled
-    check_dynamics(dyn, examples=20)
+    check_dynamics(dyn, examples=20, fail_safe_at_rest=False)  # no real fail-safe: analysis only
 
 
 class _ClaimsTooFewDims(Dubins):
@@ -74,3 +74,18 @@ def test_claim_about_inputs_is_checked():
     broken = _ClaimsNoInput(np.eye(2), rng.normal(size=(2, 2)), 1e-3 * np.eye(2), nonlinearity=0.1)
     with pytest.raises(AssertionError, match="remainder_uses_du"):
         check_dynamics(broken, examples=10)
+
+
+def test_check_dynamics_catches_a_fail_safe_that_does_not_stop():
+    """Half the braking deceleration: the rover's tail ends still moving, which the safeguard refuses."""
+    class WeakBrakes(Dubins):
+        def fail_safe(self, x_end):
+            xs, us = super().fail_safe(x_end)
+            us = us * 0.5
+            x = [xs[..., 0, :]]
+            for k in range(us.shape[-2]):
+                x.append(self.step(x[-1], us[..., k, :]))
+            return np.stack(x, axis=-2), us
+
+    with pytest.raises(AssertionError, match="expected a state at rest"):
+        check_dynamics(WeakBrakes(), examples=10)

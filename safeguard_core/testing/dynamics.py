@@ -9,6 +9,8 @@ and checks, raising ``AssertionError`` with the case that failed:
   linearization error than the bound;
 - the optional claims reach relies on for speed: the bound does not change when ``dx`` changes outside
   ``remainder_dims``, nor when ``du`` changes if ``remainder_uses_du`` is False;
+- every fail-safe tail ends at rest (the fail-safe from its last state holds still: the safeguard refuses a
+  tail that does not) and follows ``step``;
 - the optional compiled ``remainder_kernel``: compiled for ``safeguard_core.kernels.REMAINDER_SIGNATURE`` and
   equal to ``remainder_bound`` (to 1e-12 relative) on every sampled case, both boxes, in blocks of 1 and of
   many candidates.
@@ -40,8 +42,11 @@ def _states(dyn: Dynamics, rng: np.random.Generator, count: int) -> tuple[np.nda
     return xs[np.arange(count), k], us[np.arange(count), k]
 
 
-def check_dynamics(dynamics: Dynamics, examples: int = 30, seed: int = 0, points: int = 200) -> None:
-    """Run every check on ``examples`` sampled (state, input, box) cases; see the module docstring."""
+def check_dynamics(dynamics: Dynamics, examples: int = 30, seed: int = 0, points: int = 200, *,
+                   fail_safe_at_rest: bool = True) -> None:
+    """Run every check on ``examples`` sampled (state, input, box) cases; see the module docstring.
+    ``fail_safe_at_rest=False`` skips the at-rest check, for models without a real fail-safe (test systems
+    that only exercise the analysis; the safeguard refuses them)."""
     dyn = dynamics
     rng = np.random.default_rng(seed)
     n, nu = dyn.n_x, dyn.n_u
@@ -92,8 +97,28 @@ def check_dynamics(dynamics: Dynamics, examples: int = 30, seed: int = 0, points
             np.testing.assert_array_equal(
                 dyn.remainder_bound(x, u, dx, rng.uniform(0.0, 10.0, nu)), bound,
                 err_msg="remainder_uses_du=False: the bound changed when du changed")
+    if fail_safe_at_rest:
+        _check_fail_safe(dyn, rng, examples)
     if getattr(dyn, "remainder_kernel", None) is not None:
         _check_remainder_kernel(dyn, X, U, rng)
+
+
+def _check_fail_safe(dyn: Dynamics, rng: np.random.Generator, count: int) -> None:
+    """Tails from the ends of random segments follow ``step`` and end at rest."""
+    from ..errors import SafeguardError
+    from ..references import check_at_rest, make_references
+
+    x0 = _states(dyn, rng, 1)[0][0]
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(count, dyn.n_params))
+    ref = make_references(dyn, np.broadcast_to(x0, (count, dyn.n_x)), params)
+    seg = ref.segment_end
+    np.testing.assert_allclose(dyn.difference(dyn.step(ref.x[:, seg:-1], ref.u[:, seg:]), ref.x[:, seg + 1:]), 0.0,
+                               atol=1e-9, err_msg="fail_safe: its states do not follow step(x, u)")
+    for i in range(count):
+        try:
+            check_at_rest(dyn, ref.x[i, -1], "fail_safe: tail end")
+        except SafeguardError as exc:
+            raise AssertionError(f"{exc} (segment parameters {params[i].tolist()})") from None
 
 
 def _check_remainder_kernel(dyn: Dynamics, X: np.ndarray, U: np.ndarray, rng: np.random.Generator) -> None:

@@ -804,6 +804,24 @@ def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType 
     _run(body, examples, checker_cases(d=2))
 
 
+def check_checker_answer_type(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 1) -> None:
+    """The answer is exactly what the safeguard accepts (``safety.checked_answer``): a plain ``numpy.ndarray``
+    of dtype bool with the sets' batch shape, for a batch ``(B, T)``, one reference ``(T,)`` and a deeper batch.
+    Anything else (floats, a list, a subclass, a broadcastable row) is a fault there, so the safeguard would
+    only ever execute the fail-safe with this checker."""
+    from ..safety import checked_answer
+
+    st_ = _set_type(set_type)
+    box = Box([3.0, 0.0], [0.5, 0.5])
+    for batch in ((4, 3), (3,), (2, 2, 3)):
+        sets = st_.wrap(np.zeros(batch + (2,)), np.full(batch + (2, 1), 0.1), np.eye(2) * 0.01)
+        got = checker.disjoint(sets, [box], M_LEVEL)
+        try:
+            checked_answer(got, batch, f"{type(checker).__name__}.disjoint")
+        except Exception as exc:  # noqa: BLE001 - reported as the contract failure it is
+            raise AssertionError(str(exc)) from None
+
+
 def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 1) -> None:
     """Wrong shapes, NaN, non-PSD covariance, negative footprint and wrong obstacle dimension raise ``InputError``."""
     st_ = _set_type(set_type)
@@ -864,7 +882,7 @@ def collision_checker_checks(checker: CollisionChecker, reference_checker: Colli
     (:func:`check_checker_brute_force`). The defaults catch, on the reference ``exact`` checker, a ``min``
     turned ``max`` in its direction search and its ellipse term scaled by 0.9 (tests/test_checkers.py reports
     the counts); a slow checker (one call per set, like ``fcl``) may pass fewer and say so."""
-    fns: list[Callable[..., None]] = [check_checker_sound_2d, check_checker_sound_3d,
+    fns: list[Callable[..., None]] = [check_checker_answer_type, check_checker_sound_2d, check_checker_sound_3d,
                                       check_checker_batch_and_moving, check_checker_bad_input]
     for fn in fns:
         kw = {} if examples is None else {"examples": examples}
