@@ -11,10 +11,15 @@ from pathlib import Path
 HERE = Path(__file__).parent / "toy_plugin"
 
 
-def install_dist(target: Path, dist: str, entry_name: str, module: str, version: str = "1.0") -> Path:
-    """Copy ``module`` into ``target`` and write ``<dist>-<version>.dist-info`` declaring its entry point."""
+def install_dist(target: Path, dist: str, entry_name: str, module: str, version: str = "1.0",
+                 source: str | None = None) -> Path:
+    """Put ``module`` into ``target`` (``source`` text, else ``toy_plugin/<module>.py``) and write
+    ``<dist>-<version>.dist-info`` declaring its entry point."""
     target.mkdir(parents=True, exist_ok=True)
-    shutil.copy(HERE / f"{module}.py", target / f"{module}.py")
+    if source is None:
+        shutil.copy(HERE / f"{module}.py", target / f"{module}.py")
+    else:
+        (target / f"{module}.py").write_text(source)
     info = target / f"{dist.replace('-', '_')}-{version}.dist-info"
     info.mkdir()
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: {version}\n")

@@ -31,6 +31,7 @@ import pytest
 
 from safeguard_core import InputError, ScenarioError, Session, load_scenario
 from safeguard_core.cli import emit_json, run
+from tests.plugin_dists import install_dist
 from safeguard_core.scenario import scenario_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -181,16 +182,8 @@ ROWS = parse_rows(DOC.read_text(encoding="utf-8"))
 # -- setting up a row -----------------------------------------------------------------------------------------
 def _install_plugin(site: Path, module: str) -> None:
     dist, entry = PLUGIN_DISTS[module]
-    site.mkdir(exist_ok=True)
-    if module in PLUGIN_SOURCES:
-        (site / f"{module}.py").write_text(textwrap.dedent(PLUGIN_SOURCES[module]).lstrip())
-    else:
-        shutil.copy(TOY / f"{module}.py", site / f"{module}.py")
-    info = site / f"{dist.replace('-', '_')}-1.0.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: 1.0\n")
-    (info / "entry_points.txt").write_text(f"[safeguard]\n{entry} = {module}\n")
-    (info / "RECORD").write_text("")
+    source = textwrap.dedent(PLUGIN_SOURCES[module]).lstrip() if module in PLUGIN_SOURCES else None
+    install_dist(site, dist, entry, module, source=source)
 
 
 def prepare(row: Row, work: Path) -> tuple[dict[str, str], Path | None]:

@@ -8,53 +8,24 @@ about 1 s each (a few reach calls; the kernels are compiled and cached on disk).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.interfaces import Planner, TrajectoryDistribution
 from safeguard_core.obstacles import Box, Moving
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
 from safeguard_core.safeguard import Safeguard, SafeguardConfig
 from safeguard_core.safety import is_reach_safe
 from safeguard_core.scenario import Stack
+from tests.test_safeguard import ScriptedPlanner  # per segment a mode and its samples; the last repeats
 
 START = np.array([-6.0, 0.0, 0.0, 0.0])
-LOW, HIGH = np.array([-0.5, -0.5]), np.array([0.5, 0.5])
 STRAIGHT, STOP = (0.0, 0.5), (0.0, 0.0)
 SEGMENT = 15  # steps per segment (DESIGN §6); segment 2 starts at global step 15
 AWAY = Box([0.0, 100.0], [0.1, 0.1])  # where the moving obstacle is when it is "absent"
-
-
-@dataclass
-class _Scripted(TrajectoryDistribution):
-    the_mode: np.ndarray = None  # type: ignore[assignment]
-    samples: np.ndarray = None  # type: ignore[assignment]
-
-    def mode(self):
-        return self.the_mode
-
-    def sample(self, rng, n):
-        out, self.samples = self.samples[:n], self.samples[n:]
-        return out
-
-
-class ScriptedPlanner(Planner):
-    """Per segment a mode and its samples (the last entry repeats)."""
-
-    def __init__(self, script):
-        self.script, self.calls = script, 0
-
-    def observe(self, x_ref, obstacles):
-        return np.asarray(x_ref, float)
-
-    def propose(self, observation):
-        mode, samples = self.script[min(self.calls, len(self.script) - 1)]
-        self.calls += 1
-        return _Scripted(LOW, HIGH, np.asarray(mode, float), np.asarray(samples, float).reshape(-1, 2))
 
 
 @pytest.fixture(scope="module")
