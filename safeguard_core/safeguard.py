@@ -117,11 +117,11 @@ class _Executed:
         self.steps = 0
 
     def append(self, ref: Reference) -> None:
-        """Add a checked segment (private copies: nothing a plugin does later can change what is executed)."""
+        """Add a checked segment (read-only arrays no plugin holds: ``_private`` or fresh from the core)."""
         seg = ref.segment_end
-        self.xs.append(ref.x[1 : seg + 1].copy())
-        self.us.append(ref.u[:seg].copy())
-        self.tail_x, self.tail_u = ref.x[seg + 1 :].copy(), ref.u[seg:].copy()
+        self.xs.append(ref.x[1 : seg + 1])
+        self.us.append(ref.u[:seg])
+        self.tail_x, self.tail_u = ref.x[seg + 1 :], ref.u[seg:]
         self.steps += seg
 
     def finish(self, dt: float) -> Reference:
@@ -404,7 +404,7 @@ class Safeguard:
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
             executed.append(step.reference)
-            start, x_ref = step.start, step.reference.x[step.reference.segment_end].copy()
+            start, x_ref = step.start, step.reference.x[step.reference.segment_end]
             if step.reached_goal:
                 outcome = "goal"
                 break
@@ -439,7 +439,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
             break
         records.append(SegmentRecord(n, "mode", mode.tolist(), 0, time.perf_counter() - t0))
         executed.append(ref)
-        x_ref = ref.x[ref.segment_end].copy()
+        x_ref = ref.x[ref.segment_end]
         if goal:
             outcome = "goal"
             break
