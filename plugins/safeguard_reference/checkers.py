@@ -397,6 +397,12 @@ class ExactChecker(_BaseChecker):
 
     exact: ClassVar[bool] = True  # exact in 2-D (see the module docstring for the search accuracy)
 
+    def geometry_only(self, c: np.ndarray, G: np.ndarray, Q: np.ndarray, box: Any) -> np.ndarray:
+        """The exact 2-D geometry alone, every cheap certificate bypassed (the worst case ``safeguard bench
+        sets`` times): flat ``c (n, 2)``, ``G (n, 2, g)``, ellipsoid ``Q (n, 2, 2)`` against one box."""
+        V = np.broadcast_to(_ccw_box(box.center, box.half_sizes), (c.shape[0], 4, 2))
+        return _exact_2d_core(c, G, Q, V, np.zeros(c.shape[0]))
+
     def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
         if grp.kind in ("polygon", "disk"):
             if grp.kind == "polygon":

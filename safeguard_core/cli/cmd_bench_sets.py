@@ -43,44 +43,43 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     """Run the set/checker benchmark and return its figures (``repeats >= 1``: a median of nothing is NaN)."""
     from ..checks import as_int
 
-    repeats = as_int("repeats", repeats, low=1)
-    from safeguard_reference.checkers import ExactChecker, FclChecker
-    from safeguard_reference.sets import ProbZonotope
-
     from ..obstacles import Box
+    from ..registry import Session
+
+    repeats = as_int("repeats", repeats, low=1)
+    # the reference components, found by their registered names like any plugin's (the core imports none)
+    session = Session()
+    exact = session.build("collision_checker", "exact", {})
+    fcl = session.build("collision_checker", "fcl", {})
+    wrap = session.build("set_type", "probzonotope", {}).wrap
 
     rng = np.random.default_rng(seed)
     boxes = [Box([-1.5, 0.5], [0.8, 0.8]), Box([1.5, -0.9], [0.8, 0.8])]
     n, T, g = 1000, 26, 30
-    exact = ExactChecker()
     out: dict[str, Any] = {"seed": seed, "repeats": repeats, "candidates": n, "steps": T, "obstacles": 2,
                            "generators": g}
     for label, near in (("", False), ("_near", True)):
         c, G, S = _scene(rng, n, T, g, near)
-        sets = ProbZonotope.from_parts(c, G, S)
+        sets = wrap(c, G, S)
         dt = median_time(lambda: exact.disjoint(sets, boxes, 3.0), repeats)
         out[f"exact_checks_per_s{label}"] = n * T * len(boxes) / dt
         out[f"exact_batch_s{label}"] = dt
         out[f"exact_disjoint_fraction{label}"] = float(np.mean(exact.disjoint(sets, boxes, 3.0)))
-        if near:  # the exact geometry alone, every certificate bypassed (worst case)
-            from safeguard_reference.checkers import _ccw_box, _exact_2d_core
-
-            V = np.broadcast_to(_ccw_box(boxes[0].center, boxes[0].half_sizes), (n * T, 4, 2))
+        if near and hasattr(exact, "geometry_only"):  # the exact geometry alone, certificates bypassed
             cf, Gf, Qf = c.reshape(-1, 2), G.reshape(-1, 2, g), 3.4394**2 * S.reshape(-1, 2, 2)
-            dt = median_time(lambda: _exact_2d_core(cf, Gf, Qf, V, np.zeros(n * T)), repeats)
+            dt = median_time(lambda: exact.geometry_only(cf, Gf, Qf, boxes[0]), repeats)
             out["exact_core_checks_per_s"] = n * T / dt
     # fcl on a slice of the realistic scene (one fcl call per set x obstacle)
     c, G, S = _scene(rng, 20, T, g, False)
-    few = ProbZonotope.from_parts(c, G, S)
-    fcl = FclChecker()
+    few = wrap(c, G, S)
     dt = median_time(lambda: fcl.disjoint(few, boxes, 3.0), max(1, repeats // 2))
     out["fcl_checks_per_s"] = 20 * T * len(boxes) / dt
     out["fcl_vs_exact_agree"] = float(np.mean(fcl.disjoint(few, boxes, 3.0) == exact.disjoint(few, boxes, 3.0)))
     # order reduction of the reach hot loop: 8-D joint deviation, 80 + 8 generators -> order 10 (80)
     d, gg, nb = 8, 88, 1000
     Gb = rng.normal(size=(nb, d, gg)) * rng.uniform(0.01, 1.0, size=(nb, 1, gg))
-    zb = ProbZonotope.from_parts(np.zeros((nb, d)), Gb, None)
-    z1 = ProbZonotope.from_parts(np.zeros(d), Gb[0], None)
+    zb = wrap(np.zeros((nb, d)), Gb, None)
+    z1 = wrap(np.zeros(d), Gb[0], None)
     for method in ("girard", "pca"):
         out[f"{method}_reduce_us_batched_per_set"] = 1e6 * median_time(lambda: zb.reduce(10, method), repeats) / nb
         out[f"{method}_reduce_us_single"] = 1e6 * median_time(lambda: z1.reduce(10, method), repeats * 20)
@@ -96,7 +95,7 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     M = np.eye(d) * 0.99 + rng.normal(size=(nb, d, d)) * 0.01
     Gn = rng.normal(size=(nb, d, 8)) * 0.01
     Sn = np.eye(d) * 1e-4
-    state = {"z": ProbZonotope.from_parts(np.zeros((nb, d)), Gb[..., :80], np.eye(d) * 1e-3)}
+    state = {"z": wrap(np.zeros((nb, d)), Gb[..., :80], np.eye(d) * 1e-3)}
 
     def step() -> None:
         state["z"] = state["z"].map_add(M, Gn, Sn).reduce(10)
