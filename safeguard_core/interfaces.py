@@ -89,6 +89,10 @@ class Dynamics(abc.ABC):
     # compiled loop; without it reach calls ``remainder_bound`` once per step for the whole batch.
     # ``check_dynamics`` verifies the two agree.
     remainder_kernel: tuple[Any, np.ndarray] | None = None
+    # Optional: names of the trajectory parameters (default ``p0, p1, ...``) and of the state coordinates
+    # (default ``x0, x1, ...``), used by commands, JSON and plots.
+    param_names: tuple[str, ...] | None = None
+    state_names: tuple[str, ...] | None = None
 
     @abc.abstractmethod
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

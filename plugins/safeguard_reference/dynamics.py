@@ -105,6 +105,8 @@ class Dubins(Dynamics):
     n_params = 2
     position_dims = (0, 1)
     angle_dims = (2,)
+    param_names = ("k_omega", "k_v")
+    state_names = ("x", "y", "theta", "v")
     remainder_dims = (2, 3)  # the bound uses only the heading and speed intervals ...
     remainder_uses_du = False  # ... and no input interval (θ and v are affine in the input)
 

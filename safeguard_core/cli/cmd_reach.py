@@ -21,16 +21,61 @@ def _stack(scenario_path: str | None):
     return load_scenario(scenario_path).build(Session(), ANALYSIS_KINDS)
 
 
+def _names(dyn, attr: str, n: int, prefix: str) -> list[str]:
+    names = getattr(dyn, attr, None)
+    if names is None:
+        return [f"{prefix}{i}" for i in range(n)]
+    names = list(names)
+    if len(names) != n or not all(isinstance(s, str) and s for s in names):
+        raise InputError(f"dynamics {type(dyn).__name__}.{attr}: expected {n} names, got {names!r}")
+    return names
+
+
+def param_names(dyn) -> list[str]:
+    """Names of the trajectory parameters: the dynamics' ``param_names``, default ``p0, p1, ...``."""
+    return _names(dyn, "param_names", int(dyn.n_params), "p")
+
+
+def state_names(dyn) -> list[str]:
+    """Names of the state coordinates: the dynamics' ``state_names``, default ``x0, x1, ...``."""
+    return _names(dyn, "state_names", int(dyn.n_x), "x")
+
+
+def position_names(dyn) -> list[str]:
+    """Names of the position coordinates (``state_names`` at ``position_dims``)."""
+    names = state_names(dyn)
+    return [names[i] for i in dyn.position_dims]
+
+
+def _expected(dyn) -> str:
+    lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
+    n = int(dyn.n_params)
+    parts = ", ".join(f"{name} in [{a:g}, {b:g}]" for name, a, b in zip(param_names(dyn), lo, hi))
+    return f"{n} number{'s' if n != 1 else ''} ({parts})"
+
+
 def check_candidate(stack, params: Any, name: str) -> np.ndarray:
     """Trajectory parameters of one candidate: finite, ``(n_params,)``, within the dynamics' limits."""
     dyn = stack.dynamics
     p = np.asarray(params, dtype=float)
-    if p.shape != (int(dyn.n_params),):
-        raise InputError(f"{name}: expected {int(dyn.n_params)} numbers, got {p.tolist()}")
     lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
-    if not np.all(np.isfinite(p)) or np.any(p < lo) or np.any(p > hi):
-        raise InputError(f"{name}: expected values within {lo.tolist()} .. {hi.tolist()}, got {p.tolist()}")
+    if p.shape != (int(dyn.n_params),) or not np.all(np.isfinite(p)) or np.any(p < lo) or np.any(p > hi):
+        raise InputError(f"{name}: expected {_expected(dyn)}, got {p.tolist()}")
     return p
+
+
+def parse_params(stack, text: str, name: str = "--params") -> np.ndarray:
+    """``--params v1,v2,...``: the candidate's trajectory parameters, checked against the dynamics' names and
+    limits (wrong count, non-numbers, NaN and values outside the limits are one line naming both)."""
+    dyn = stack.dynamics
+    try:
+        values: Any = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = None
+    try:
+        return check_candidate(stack, values, name)
+    except InputError:
+        raise InputError(f"{name}: expected {_expected(dyn)}, got {text!r}") from None
 
 
 def check_finite_result(what: str, *arrays: np.ndarray) -> None:
@@ -65,7 +110,10 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
         g = g[:, np.any(g != 0, axis=0)]
         steps.append({"k": k, "reference": ref.x[k].tolist(), "center": c[k].tolist(), "generators": g.tolist(),
                       "covariance": cov[k].tolist(), "radius": r})
-    return {"params": np.asarray(params).tolist(), "m": sc.m, "segment_end": ref.segment_end,
+    dyn = stack.dynamics
+    return {"params": np.asarray(params).tolist(), "param_names": param_names(dyn),
+            "state_names": state_names(dyn), "position_dims": [int(i) for i in dyn.position_dims],
+            "position_names": position_names(dyn), "m": sc.m, "segment_end": ref.segment_end,
             "dt": ref.dt, "linearization": linearization, "steps": steps}
 
 
@@ -182,34 +230,33 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @main.command("reach")
     @scenario_option
-    @click.option("--kw", type=float, default=None, help="k_omega of the candidate (default: scenario's reference_params).")
-    @click.option("--kv", type=float, default=None, help="k_v of the candidate.")
+    @click.option("--params", "params_text", default=None, metavar="V1,V2,...",
+                  help="Trajectory parameters of the candidate, comma-separated, in the order of the dynamics' "
+                       "param_names (default: the scenario's [simulation] reference_params).")
     @click.option("--linearization", type=click.Choice(["gaussian", "zonotope", "off"]), default=None,
                   help="Override the scenario's linearization-error model.")
     @click.option("--json", "as_json", is_flag=True, help="Print the per-step position sets as JSON.")
-    def reach_cmd(scenario_path, kw, kv, linearization, as_json):
+    def reach_cmd(scenario_path, params_text, linearization, as_json):
         """Position sets of one candidate (segment + braking tail) from the scenario's start."""
         stack = _stack(scenario_path)
-        default = stack.scenario.simulation["reference_params"]
-        if (kw is not None or kv is not None) and stack.dynamics.n_params != 2:
-            raise InputError(f"--kw/--kv: the dynamics '{stack.scenario.plugin('dynamics')}' have "
-                             f"{stack.dynamics.n_params} trajectory parameters, not (k_omega, k_v)")
-        params = np.array(default, dtype=float)
-        if kw is not None:
-            params[0] = kw
-        if kv is not None:
-            params[1] = kv
-        params = check_candidate(stack, params, "--kw/--kv" if kw is not None or kv is not None
-                                 else "[simulation] reference_params")
+        if params_text is None:
+            params = check_candidate(stack, stack.scenario.simulation["reference_params"],
+                                     "[simulation] reference_params")
+        else:
+            params = parse_params(stack, params_text)
         data = reach_json(stack, params, linearization or stack.scenario.linearization)
         if as_json:
             emit_json(data)
             return
-        click.echo(f"{'k':>3} {'x_ref':>8} {'y_ref':>8} {'gens':>5} {'sd_x':>8} {'sd_y':>8}")
+        names = data["position_names"]
+        dims = data["position_dims"]
+        click.echo(f"{'k':>3} " + " ".join(f"{n + '_ref':>8}" for n in names) + f" {'gens':>5} "
+                   + " ".join(f"{'sd_' + n:>8}" for n in names))
         for s in data["steps"]:
-            cov = np.asarray(s["covariance"])
-            click.echo(f"{s['k']:>3} {s['reference'][0]:8.3f} {s['reference'][1]:8.3f} {len(s['generators'][0]):>5} "
-                       f"{np.sqrt(cov[0, 0]):8.4f} {np.sqrt(cov[1, 1]):8.4f}")
+            sd = np.sqrt(np.diagonal(np.asarray(s["covariance"])))
+            gens = len(s["generators"][0]) if s["generators"] else 0
+            click.echo(f"{s['k']:>3} " + " ".join(f"{s['reference'][i]:8.3f}" for i in dims) + f" {gens:>5} "
+                       + " ".join(f"{v:8.4f}" for v in sd))
 
     @main.command("validate")
     @scenario_option
