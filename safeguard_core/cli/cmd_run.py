@@ -27,6 +27,8 @@ RUN_OUTPUTS = ("summary.json", "plan.json", RUN_PNG)
 
 def plan_json(result: Any, stack: Any) -> dict[str, Any]:
     """Both planned references (x̃, ũ per step, dt) with start, obstacles and goal: replayable anywhere."""
+    from .cmd_reach import state_names
+
     world = result.world
 
     def obstacle(o: Any) -> dict[str, Any]:
@@ -46,7 +48,7 @@ def plan_json(result: Any, stack: Any) -> dict[str, Any]:
             "segments": [s.__dict__ for s in plan.segments],
         }
     return {
-        "state": ["x", "y", "theta", "v"] if stack.dynamics.n_x == 4 else list(range(stack.dynamics.n_x)),
+        "state": state_names(stack.dynamics),
         "start": np.asarray(world.start).tolist(),
         "obstacles": [obstacle(o) for o in world.obstacles],
         "goal": {"center": world.goal.center.tolist(), "half_sizes": world.goal.half_sizes.tolist()},

@@ -1,0 +1,128 @@
+"""Layering (DESIGN.md §8): the framework imports no plugin; plugins import only ``safeguard_core`` (and
+third-party libraries); ``contrib/*`` never imports the reference plugins' internals.
+
+Every ``.py`` file is parsed with ``ast``: ``import a.b``, ``from a.b import c`` (at any depth, lazy imports in
+functions included) and ``importlib.import_module("a.b")`` / ``__import__("a.b")`` calls with a string literal.
+"""
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CORE = ROOT / "safeguard_core"
+PLUGINS = ROOT / "plugins"
+CONTRIB = ROOT / "contrib"
+
+#: Top-level packages that are plugins shipped in this repository (what the framework must not import).
+PLUGIN_PACKAGES = sorted(p.name for p in PLUGINS.iterdir() if (p / "__init__.py").is_file())
+
+
+def imported_modules(source: str, filename: str = "<string>") -> list[tuple[int, str]]:
+    """``(line, module)`` for every absolute import in ``source`` (relative imports are the file's own
+    package and are left out), including ``importlib.import_module("...")`` and ``__import__("...")``."""
+    found: list[tuple[int, str]] = []
+    for node in ast.walk(ast.parse(source, filename)):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level == 0 and node.module:
+                found.append((node.lineno, node.module))
+        elif isinstance(node, ast.Call) and node.args:
+            f = node.func
+            name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
+            arg = node.args[0]
+            if name in ("import_module", "__import__") and isinstance(arg, ast.Constant) \
+                    and isinstance(arg.value, str) and not arg.value.startswith("."):
+                found.append((node.lineno, arg.value))
+    return found
+
+
+def violations(files: list[Path], allowed) -> list[str]:
+    """``file:line: module`` for every import of a module for which ``allowed(top_level_name)`` is false."""
+    bad = []
+    for path in files:
+        for line, module in imported_modules(path.read_text(encoding="utf-8"), str(path)):
+            if not allowed(module.split(".")[0]):
+                bad.append(f"{path.relative_to(ROOT)}:{line}: imports {module}")
+    return bad
+
+
+def py_files(root: Path) -> list[Path]:
+    return sorted(p for p in root.rglob("*.py") if ".venv" not in p.parts)
+
+
+def core_allows(top: str) -> bool:
+    return top not in PLUGIN_PACKAGES
+
+
+def plugin_allows(own: str):
+    """A plugin package may import itself, ``safeguard_core``, the standard library and third-party libraries,
+    but no other plugin of this repository."""
+    return lambda top: top == own or top not in PLUGIN_PACKAGES
+
+
+def test_there_are_files_and_plugins_to_check():
+    assert len(py_files(CORE)) > 20
+    assert "safeguard_reference" in PLUGIN_PACKAGES
+
+
+def test_framework_imports_no_plugin():
+    assert violations(py_files(CORE), core_allows) == []
+
+
+@pytest.mark.parametrize("package", PLUGIN_PACKAGES)
+def test_plugins_import_only_safeguard_core(package):
+    files = py_files(PLUGINS / package)
+    assert violations(files, plugin_allows(package)) == []
+    # and what they do import of the framework is safeguard_core (not e.g. the tests)
+    tops = {m.split(".")[0] for p in files for _, m in imported_modules(p.read_text(encoding="utf-8"))}
+    assert "tests" not in tops
+
+
+def test_contrib_imports_no_reference_internals():
+    """A contrib distribution is shaped like a third party's: it may find the reference components by their
+    registered names (a ``Session``), never by importing ``plugins/*``."""
+    if not CONTRIB.is_dir():
+        pytest.skip("no contrib/ folder yet")
+    assert violations(py_files(CONTRIB), core_allows) == []
+
+
+# --- the checker itself can fail ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("source", [
+    "import safeguard_reference\n",
+    "import safeguard_reference.dynamics as d\n",
+    "from safeguard_reference.sets import ProbZonotope\n",
+    "def f():\n    from safeguard_reference import ekf\n    return ekf\n",
+    "import importlib\nm = importlib.import_module('safeguard_reference.lqr')\n",
+    "from importlib import import_module\nm = import_module('safeguard_reference')\n",
+    "m = __import__('safeguard_reference.checkers')\n",
+    "try:\n    import numpy\nexcept ImportError:\n    import safeguard_reference\n",
+])
+def test_checker_catches_plugin_imports(tmp_path, source):
+    bad = tmp_path / "bad.py"
+    bad.write_text(source)
+    assert all(m.split(".")[0] == "safeguard_reference" or m in ("numpy", "importlib")
+               for _, m in imported_modules(source))
+    assert any(m.split(".")[0] == "safeguard_reference" for _, m in imported_modules(source))
+
+
+@pytest.mark.parametrize("source", [
+    "from . import sets\n",
+    "from .sets import x\n",
+    "import numpy as np\nfrom safeguard_core.interfaces import Dynamics\n",
+    "import importlib\nm = importlib.import_module('.sets', __name__)\n",
+    "s = 'import safeguard_reference'\n",  # a string, not an import
+])
+def test_checker_allows_framework_imports(source):
+    assert all(m.split(".")[0] != "safeguard_reference" for _, m in imported_modules(source))
+
+
+if __name__ == "__main__":  # pragma: no cover - a quick report from the command line
+    problems = violations(py_files(CORE), core_allows)
+    print("\n".join(problems) or "ok")
+    sys.exit(1 if problems else 0)
