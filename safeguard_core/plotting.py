@@ -1,11 +1,19 @@
-"""Matplotlib drawing helpers shared by the commands (Agg backend, no screen needed)."""
+"""Matplotlib drawing helpers shared by the commands (Agg backend, no screen needed).
+
+Robots with two position coordinates get one top view per picture; robots with three get a 3-D view plus the
+top (first–second coordinate) and side (first–third) projections (:func:`position_views`). ``dims`` of the
+world, obstacle and set helpers index the *position* coordinates (obstacles and sets live in position space);
+``dims`` of the rollout and reference helpers index the *state*.
+"""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from .interfaces import ProbabilisticSet
+
+N_DIRS = 96
 
 
 def new_figure(n_panels: int = 1, size: tuple[float, float] = (8.0, 5.5)) -> tuple[Any, list[Any]]:
@@ -17,43 +25,97 @@ def new_figure(n_panels: int = 1, size: tuple[float, float] = (8.0, 5.5)) -> tup
     return fig, [fig.add_subplot(1, n_panels, i + 1) for i in range(n_panels)]
 
 
-def draw_obstacle(ax: Any, obs: Any, k: int = 0, **style: Any) -> None:
+def position_views(n_pos: int) -> list[tuple[int, ...]]:
+    """The views of a position space: ``[(0, 1)]`` in 2-D; ``[(0, 1, 2), (0, 1), (0, 2)]`` (3-D view, top,
+    side) in 3-D; the first two coordinates otherwise."""
+    if n_pos == 3:
+        return [(0, 1, 2), (0, 1), (0, 2)]
+    if n_pos < 2:
+        raise ValueError(f"cannot draw a position space of dimension {n_pos} (expected 2 or 3)")
+    return [(0, 1)]
+
+
+def new_grid(rows: int, views: Sequence[tuple[int, ...]], size: tuple[float, float] = (6.0, 5.0)) -> tuple[Any, list[list[Any]]]:
+    """A figure of ``rows`` rows, one column per view (3-D axes for 3-coordinate views)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    cols = len(views)
+    fig = Figure(figsize=(size[0] * cols, size[1] * rows), dpi=110)
+    FigureCanvasAgg(fig)
+    axes = [[fig.add_subplot(rows, cols, r * cols + c + 1, **({"projection": "3d"} if len(v) == 3 else {}))
+             for c, v in enumerate(views)] for r in range(rows)]
+    return fig, axes
+
+
+def _cuboid_edges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The 12 edges ``(12, 2, 3)`` of the axis-aligned box ``[lo, hi]``."""
+    corners = np.array([[hi[i] if (v >> i) & 1 else lo[i] for i in range(3)] for v in range(8)])
+    edges = [(a, a | (1 << i)) for a in range(8) for i in range(3) if not (a >> i) & 1]
+    return np.array([[corners[a], corners[b]] for a, b in edges])
+
+
+def draw_obstacle(ax: Any, obs: Any, k: int = 0, dims: tuple[int, ...] = (0, 1), **style: Any) -> None:
+    """One obstacle at time ``k``: its projection onto position coordinates ``dims`` (a 2-D view), or, for three
+    ``dims``, a wireframe cuboid (boxes; other shapes have no 3-D drawing)."""
     from matplotlib.patches import Circle, Rectangle
     from matplotlib.patches import Polygon as PolygonPatch
 
     from .obstacles import Box, Disk, Polygon
 
     obs = obs.at(k)
+    if len(dims) == 3:
+        if isinstance(obs, Box) and obs.dim == 3:
+            from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+            color = style.get("edgecolor", "k")
+            ax.add_collection3d(Line3DCollection(list(_cuboid_edges(obs.center - obs.half_sizes,
+                                                                    obs.center + obs.half_sizes)),
+                                                 colors=color, linewidths=0.8))
+        return
+    i, j = dims
     if isinstance(obs, Box):
         lo = obs.center - obs.half_sizes
-        ax.add_patch(Rectangle((lo[0], lo[1]), 2 * obs.half_sizes[0], 2 * obs.half_sizes[1], **style))
+        ax.add_patch(Rectangle((lo[i], lo[j]), 2 * obs.half_sizes[i], 2 * obs.half_sizes[j], **style))
     elif isinstance(obs, Polygon):
-        ax.add_patch(PolygonPatch(obs.vertices[:, :2], closed=True, **style))
+        if tuple(dims) == (0, 1):  # a polygon is a region of the first two coordinates
+            ax.add_patch(PolygonPatch(obs.vertices[:, :2], closed=True, **style))
     elif isinstance(obs, Disk):
-        ax.add_patch(Circle(tuple(obs.center[:2]), obs.radius, **style))
+        if max(i, j) < obs.center.shape[0]:
+            ax.add_patch(Circle((obs.center[i], obs.center[j]), obs.radius, **style))
 
 
-def draw_world(ax: Any, world: Any) -> None:
-    """Bounds, obstacles (grey) and goal (green)."""
+def draw_world(ax: Any, world: Any, dims: tuple[int, ...] = (0, 1), names: Sequence[str] = ("x", "y", "z")) -> None:
+    """Bounds, obstacles (grey) and goal (green), in the view of position coordinates ``dims`` (``names``:
+    the position coordinates' names, for the axis labels)."""
     for obs in world.obstacles:
-        draw_obstacle(ax, obs, facecolor="0.35", edgecolor="k", alpha=0.8)
-    draw_obstacle(ax, world.goal, facecolor="tab:green", edgecolor="darkgreen", alpha=0.3)
+        draw_obstacle(ax, obs, dims=dims, facecolor="0.35", edgecolor="k", alpha=0.8)
+    draw_obstacle(ax, world.goal, dims=dims, facecolor="tab:green", edgecolor="darkgreen", alpha=0.3)
     b = world.bounds
-    ax.set_xlim(b[0, 0], b[0, 1])
-    ax.set_ylim(b[1, 0], b[1, 1])
+    if len(dims) == 3:
+        ax.set_xlim(b[dims[0], 0], b[dims[0], 1])
+        ax.set_ylim(b[dims[1], 0], b[dims[1], 1])
+        ax.set_zlim(b[dims[2], 0], b[dims[2], 1])
+        ax.set_box_aspect(tuple(float(b[d, 1] - b[d, 0]) for d in dims))
+        ax.set_xlabel(f"{names[dims[0]]} [m]")
+        ax.set_ylabel(f"{names[dims[1]]} [m]")
+        ax.set_zlabel(f"{names[dims[2]]} [m]")
+        return
+    i, j = dims
+    ax.set_xlim(b[i, 0], b[i, 1])
+    ax.set_ylim(b[j, 0], b[j, 1])
     ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    ax.set_xlabel(f"{names[i]} [m]")
+    ax.set_ylabel(f"{names[j]} [m]")
 
 
-def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = 96) -> np.ndarray:
-    """Boundary points ``(..., n_dirs, 2)`` of 2-D level-m sets ``c + Gβ + E u``: the support point in each
-    direction (exact, so the drawn polygon is inscribed in the true set and converges to it). Sets with
-    non-finite data (or too large for float64 arithmetic, ~1e150) give non-finite points, without warnings."""
+def support_points(sets: ProbabilisticSet, m: float, directions: np.ndarray) -> np.ndarray:
+    """Support points ``(..., D, d)`` of the level-m sets ``c + Gβ + E u`` in ``directions (D, d)``: points of
+    the sets (on their boundary) maximising ``dᵀx``. Sets with non-finite data (or too large for float64
+    arithmetic, ~1e150) give non-finite points, without warnings."""
     with np.errstate(over="ignore", invalid="ignore"):
         c, G, E = sets.confidence_parts(m)
-        ang = np.linspace(0.0, 2 * np.pi, n_dirs, endpoint=False)
-        d = np.stack([np.cos(ang), np.sin(ang)], axis=-1)  # (D, 2)
+        d = np.asarray(directions, dtype=float)
         gd = np.einsum("...ig,Di->...Dg", G, d)
         zpart = np.einsum("...ig,...Dg->...Di", G, np.sign(gd))
         Ed = np.einsum("...ij,Di->...Dj", E, d)  # Eᵀd
@@ -62,27 +124,77 @@ def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = 96) -> np.nd
         return c[..., None, :] + zpart + epart
 
 
-def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, **style: Any) -> None:
-    """Outline every step's level-m position set (time is the last batch axis). Sets with non-finite data
-    (reach sets that diverged and overflowed: unbounded, never safe) have no outline and are left out."""
+def _circle(n_dirs: int) -> np.ndarray:
+    ang = np.linspace(0.0, 2 * np.pi, n_dirs, endpoint=False)
+    return np.stack([np.cos(ang), np.sin(ang)], axis=-1)  # (D, 2)
+
+
+def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = N_DIRS) -> np.ndarray:
+    """Boundary points ``(..., n_dirs, 2)`` of 2-D level-m sets ``c + Gβ + E u``: the support point in each
+    direction (exact, so the drawn polygon is inscribed in the true set and converges to it). Sets with
+    non-finite data (or too large for float64 arithmetic, ~1e150) give non-finite points, without warnings."""
+    return support_points(sets, m, _circle(n_dirs))
+
+
+def outline_points(sets: ProbabilisticSet, m: float, dims: tuple[int, int] = (0, 1), n_dirs: int = N_DIRS) -> np.ndarray:
+    """Outline ``(..., n_dirs, 2)`` of the level-m sets seen along the other coordinates (their shadow on the
+    coordinates ``dims``): the sets' support points in the directions of that plane, projected onto it. Every
+    point is a point of the set (its shadow is exactly the image of the level-m set the checkers test, which is
+    larger than the level-m set of ``sets.project(dims)``: the confidence radius grows with the dimension), so
+    the polygon is inscribed in the shadow and converges to it. 2-D sets and ``dims = (0, 1)``: exactly
+    :func:`boundary_points`."""
+    dims = tuple(int(i) for i in dims)
+    if sets.dim == 2 and dims == (0, 1):
+        return boundary_points(sets, m, n_dirs)
+    d = np.zeros((n_dirs, sets.dim))
+    d[:, list(dims)] = _circle(n_dirs)
+    return support_points(sets, m, d)[..., list(dims)]
+
+
+def wireframe_points(sets: ProbabilisticSet, m: float, n_dirs: int = 48) -> np.ndarray:
+    """Three closed curves ``(..., 3, n_dirs, 3)`` on the boundary of 3-D level-m sets: the support points in
+    the directions of the three coordinate planes (each curve is the set's rim seen along one axis)."""
+    circle = _circle(n_dirs)
+    d = np.zeros((3, n_dirs, 3))
+    for r, (i, j) in enumerate(((0, 1), (0, 2), (1, 2))):
+        d[r][:, [i, j]] = circle
+    pts = support_points(sets, m, d.reshape(-1, 3))
+    return pts.reshape(pts.shape[:-2] + (3, n_dirs, 3))
+
+
+def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, dims: tuple[int, ...] = (0, 1), **style: Any) -> None:
+    """Outline every step's level-m position set (time is the last batch axis): its shadow on position
+    coordinates ``dims`` (two of them), or, for three ``dims`` of a 3-D set, a wireframe of three rims. Sets with
+    non-finite data (reach sets that diverged and overflowed: unbounded, never safe) have no outline and are
+    left out."""
+    if len(dims) == 3:
+        from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+        pts = wireframe_points(sets, m)
+        pts = pts.reshape(-1, pts.shape[-2], 3)
+        pts = pts[np.isfinite(pts).all(axis=(-2, -1))]
+        loops = [np.concatenate([p, p[:1]]) for p in pts]
+        ax.add_collection3d(Line3DCollection(loops, **{"colors": "tab:orange", "alpha": 0.35, "linewidths": 0.5,
+                                                       **style}))
+        return
     from matplotlib.collections import PolyCollection
 
-    pts = boundary_points(sets, m).reshape(-1, 96, 2)
+    pts = outline_points(sets, m, tuple(dims)).reshape(-1, N_DIRS, 2)
     pts = pts[np.isfinite(pts).all(axis=(-2, -1))]
     ax.add_collection(PolyCollection(list(pts), **{"facecolor": "tab:orange", "edgecolor": "tab:orange",
                                                    "alpha": 0.25, "lw": 0.5, **style}))
 
 
-def draw_rollouts(ax: Any, rollouts: Any, dims: tuple[int, int] = (0, 1), max_lines: int = 200) -> None:
-    """Rollouts in blue, collided ones in red."""
+def draw_rollouts(ax: Any, rollouts: Any, dims: tuple[int, ...] = (0, 1), max_lines: int = 200) -> None:
+    """Rollouts in blue, collided ones in red (state coordinates ``dims``: two, or three on 3-D axes)."""
     x = rollouts.x
-    i, j = dims
     for r in range(min(max_lines, x.shape[0])):
         color = "tab:red" if rollouts.collided[r] else "tab:blue"
-        ax.plot(x[r, :, i], x[r, :, j], color=color, lw=0.5, alpha=0.35)
+        ax.plot(*(x[r, :, i] for i in dims), color=color, lw=0.5, alpha=0.35)
 
 
-def draw_reference(ax: Any, reference: Any, dims: tuple[int, int] = (0, 1), label: str = "reference") -> None:
-    i, j = dims
-    ax.plot(reference.x[:, i], reference.x[:, j], "k-", lw=1.4, label=label)
-    ax.plot(reference.x[reference.segment_end, i], reference.x[reference.segment_end, j], "ko", ms=4)
+def draw_reference(ax: Any, reference: Any, dims: tuple[int, ...] = (0, 1), label: str = "reference") -> None:
+    """The reference (black) and the start of its fail-safe tail (dot), state coordinates ``dims``."""
+    x, e = reference.x, reference.segment_end
+    ax.plot(*(x[:, i] for i in dims), "k-", lw=1.4, label=label)
+    ax.plot(*(x[e, i] for i in dims), "ko", ms=4)

@@ -117,6 +117,20 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
             "dt": ref.dt, "linearization": linearization, "steps": steps}
 
 
+def reach_text(data: dict[str, Any]) -> list[str]:
+    """``reach``'s table: per step the reference's position coordinates, the number of generators and the
+    position set's standard deviations (one column per position coordinate, named by ``state_names``)."""
+    names, dims = data["position_names"], data["position_dims"]
+    lines = [f"{'k':>3} " + " ".join(f"{n + '_ref':>8}" for n in names) + f" {'gens':>5} "
+             + " ".join(f"{'sd_' + n:>8}" for n in names)]
+    for s in data["steps"]:
+        sd = np.sqrt(np.diagonal(np.asarray(s["covariance"])))
+        gens = len(s["generators"][0]) if s["generators"] else 0
+        lines.append(f"{s['k']:>3} " + " ".join(f"{s['reference'][i]:8.3f}" for i in dims) + f" {gens:>5} "
+                     + " ".join(f"{v:8.4f}" for v in sd))
+    return lines
+
+
 def _nan_option(name: str) -> float:
     raise click.BadParameter("expected a number, got nan", param_hint=f"'{name}'")
 
@@ -248,15 +262,8 @@ def register(main: click.Group, bench: click.Group) -> None:
         if as_json:
             emit_json(data)
             return
-        names = data["position_names"]
-        dims = data["position_dims"]
-        click.echo(f"{'k':>3} " + " ".join(f"{n + '_ref':>8}" for n in names) + f" {'gens':>5} "
-                   + " ".join(f"{'sd_' + n:>8}" for n in names))
-        for s in data["steps"]:
-            sd = np.sqrt(np.diagonal(np.asarray(s["covariance"])))
-            gens = len(s["generators"][0]) if s["generators"] else 0
-            click.echo(f"{s['k']:>3} " + " ".join(f"{s['reference'][i]:8.3f}" for i in dims) + f" {gens:>5} "
-                       + " ".join(f"{v:8.4f}" for v in sd))
+        for line in reach_text(data):
+            click.echo(line)
 
     @main.command("validate")
     @scenario_option

@@ -60,7 +60,9 @@ def plan_json(result: Any, stack: Any) -> dict[str, Any]:
 def run_png(result: Any, stack: Any) -> bytes:
     """Fig. 3/4-style picture as PNG bytes: both plans with their m-level position sets and rollouts.
 
-    A plan that failed safe at its first segment has a reference of one state and no input: its panel shows
+    Two position coordinates: one top view per plan (left: planner alone, right: safeguarded). Three: one row
+    per plan with a 3-D view, the top view (first–second coordinate) and the side view (first–third).
+    A plan that failed safe at its first segment has a reference of one state and no input: its panels show
     the world, the start and the rollouts (which stay at the start), and no reachable sets.
     """
     import io
@@ -71,27 +73,41 @@ def run_png(result: Any, stack: Any) -> bytes:
         draw_sets,
         draw_world,
         new_figure,
+        new_grid,
+        position_views,
     )
     from ..reach import reach
+    from .cmd_reach import position_names
 
-    sc = stack.scenario
-    dims = tuple(stack.dynamics.position_dims[:2])
-    fig, axes = new_figure(2)
+    sc, dyn = stack.scenario, stack.dynamics
+    pos = tuple(int(i) for i in dyn.position_dims)
+    names = position_names(dyn)
+    views = position_views(len(pos))
+    if len(views) == 1:
+        fig, axes = new_figure(2)
+        rows = [[ax] for ax in axes]
+    else:
+        fig, rows = new_grid(2, views)
     P0 = np.asarray(stack.estimator.P0, dtype=float)
-    for ax, name in zip(axes, ("direct", "safeguarded")):
+    for row, name in zip(rows, ("direct", "safeguarded")):
         plan, sim, met = result.plans[name], result.rollouts[name], result.metrics[name]
-        draw_world(ax, result.world)
-        if plan.reference.n_steps == 0:  # fail-safe at segment 0: nothing to reach; mark the start instead
-            start = np.asarray(result.world.start, dtype=float)
-            ax.plot(start[dims[0]], start[dims[1]], "k^", ms=6, label="start")
-        else:
-            res = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller,
+        res = None
+        if plan.reference.n_steps:
+            res = reach(plan.reference, dyn, stack.sensor, stack.estimator, stack.controller,
                         stack.set_type, sc.m, P0=P0, linearization=sc.linearization)
-            draw_sets(ax, res.position, sc.m)
-        draw_rollouts(ax, sim, dims, max_lines=100)
-        draw_reference(ax, plan.reference, dims)
         title = "planner alone" if name == "direct" else "safeguarded"
-        ax.set_title(f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%}")
+        for ax, view in zip(row, views):
+            sdims = tuple(pos[i] for i in view)  # state coordinates of this view
+            draw_world(ax, result.world, view, names)
+            if res is None:  # fail-safe at segment 0: nothing to reach; mark the start instead
+                start = np.asarray(result.world.start, dtype=float)
+                ax.plot(*(start[i] for i in sdims), "k^", ms=6, label="start")
+            else:
+                draw_sets(ax, res.position, sc.m, view)
+            draw_rollouts(ax, sim, sdims, max_lines=100)
+            draw_reference(ax, plan.reference, sdims)
+            ax.set_title(f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%}"
+                         if view == views[0] else ("top" if view == (0, 1) else "side"))
     fig.suptitle(f"{sc.name}: m = {sc.m:g} position sets (orange), rollouts (blue; red = collided)")
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

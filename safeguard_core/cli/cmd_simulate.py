@@ -42,18 +42,29 @@ def _check_bias(bias: str | None, default: str) -> str:
     return model
 
 
-def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200) -> None:
+def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200,
+                  names: Any = None) -> None:
     """Write a PNG (to a path or a binary file) of the world (bounds, obstacles, goal), the reference and up
-    to ``max_lines`` rollouts."""
-    from ..plotting import draw_reference, draw_rollouts, draw_world, new_figure
+    to ``max_lines`` rollouts. ``dims``: the dynamics' position dimensions (two: one top view; three: a 3-D
+    view, the top and the side view); ``names``: their names (default x, y, z)."""
+    from ..plotting import draw_reference, draw_rollouts, draw_world, new_figure, new_grid, position_views
 
-    fig, (ax,) = new_figure()
-    draw_world(ax, scenario.world)
-    draw_rollouts(ax, result, (dims[0], dims[1]), max_lines)
-    draw_reference(ax, result.reference, (dims[0], dims[1]))
-    ax.set_title(f"{scenario.name}: {result.n_rollouts} rollouts, bias {result.bias_model}, "
-                 f"{int(result.collided.sum())} collided")
-    ax.legend(loc="upper right", fontsize=8)
+    names = list(names) if names is not None else ["x", "y", "z"]
+    views = position_views(len(dims))
+    if len(views) == 1:
+        fig, (ax,) = new_figure()
+        axes = [ax]
+    else:
+        fig, (axes,) = new_grid(1, views)
+    title = (f"{scenario.name}: {result.n_rollouts} rollouts, bias {result.bias_model}, "
+             f"{int(result.collided.sum())} collided")
+    for ax, view in zip(axes, views):
+        sdims = tuple(dims[i] for i in view)
+        draw_world(ax, scenario.world, view, names)
+        draw_rollouts(ax, result, sdims, max_lines)
+        draw_reference(ax, result.reference, sdims)
+        ax.set_title(title if view == views[0] else ("top" if view == (0, 1) else "side"))
+    axes[0].legend(loc="upper right", fontsize=8)
     fig.savefig(path, format="png")
 
 
@@ -110,11 +121,15 @@ def register(main: click.Group, bench: click.Group) -> None:
             "png": "simulate.png",
         }
         text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        from .cmd_reach import position_names
+
+        pnames = position_names(dyn)
         created = make_output_dir(out_dir)
         try:
             with Outputs(out_dir) as outputs:  # both complete, or neither replaced
                 outputs.add("simulate.json", text)
-                outputs.add("simulate.png", lambda fh: plot_rollouts(fh, scenario, result, tuple(dyn.position_dims)))
+                outputs.add("simulate.png", lambda fh: plot_rollouts(fh, scenario, result, tuple(dyn.position_dims),
+                                                                    names=pnames))
                 outputs.commit()
         except BaseException:
             remove_created(created)
