@@ -7,7 +7,8 @@ world, obstacle and set helpers index the *position* coordinates (obstacles and 
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

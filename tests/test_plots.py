@@ -11,11 +11,22 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from safeguard_core.cli.cmd_reach import param_names, position_names, reach_json, reach_text, state_names
+from safeguard_core.cli.cmd_reach import (
+    param_names,
+    position_names,
+    reach_json,
+    reach_text,
+    state_names,
+)
 from safeguard_core.cli.cmd_run import plan_json, run_png
 from safeguard_core.cli.cmd_simulate import plot_rollouts
 from safeguard_core.obstacles import Box
-from safeguard_core.plotting import boundary_points, outline_points, support_points, wireframe_points
+from safeguard_core.plotting import (
+    boundary_points,
+    outline_points,
+    support_points,
+    wireframe_points,
+)
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
 from safeguard_core.registry import Session

@@ -47,7 +47,14 @@ def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, .
     """Write a PNG (to a path or a binary file) of the world (bounds, obstacles, goal), the reference and up
     to ``max_lines`` rollouts. ``dims``: the dynamics' position dimensions (two: one top view; three: a 3-D
     view, the top and the side view); ``names``: their names (default x, y, z)."""
-    from ..plotting import draw_reference, draw_rollouts, draw_world, new_figure, new_grid, position_views
+    from ..plotting import (
+        draw_reference,
+        draw_rollouts,
+        draw_world,
+        new_figure,
+        new_grid,
+        position_views,
+    )
 
     names = list(names) if names is not None else ["x", "y", "z"]
     views = position_views(len(dims))
