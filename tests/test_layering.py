@@ -41,13 +41,13 @@ def imported_modules(source: str, filename: str = "<string>") -> list[tuple[int,
     return found
 
 
-def violations(files: list[Path], allowed) -> list[str]:
+def violations(files: list[Path], allowed, root: Path = ROOT) -> list[str]:
     """``file:line: module`` for every import of a module for which ``allowed(top_level_name)`` is false."""
     bad = []
     for path in files:
         for line, module in imported_modules(path.read_text(encoding="utf-8"), str(path)):
             if not allowed(module.split(".")[0]):
-                bad.append(f"{path.relative_to(ROOT)}:{line}: imports {module}")
+                bad.append(f"{path.relative_to(root)}:{line}: imports {module}")
     return bad
 
 
@@ -83,12 +83,16 @@ def test_plugins_import_only_safeguard_core(package):
     assert "tests" not in tops
 
 
-def test_contrib_imports_no_reference_internals():
+def test_contrib_imports_no_reference_internals(tmp_path):
     """A contrib distribution is shaped like a third party's: it may find the reference components by their
-    registered names (a ``Session``), never by importing ``plugins/*``."""
-    if not CONTRIB.is_dir():
-        pytest.skip("no contrib/ folder yet")
-    assert violations(py_files(CONTRIB), core_allows) == []
+    registered names (a ``Session``), never by importing ``plugins/*``. (Before ``contrib/`` exists the scan
+    has nothing to read; the same scan must still catch a contrib-shaped file that does import them.)"""
+    assert violations(py_files(CONTRIB) if CONTRIB.is_dir() else [], core_allows) == []
+    fake = tmp_path / "contrib" / "safeguard-x" / "safeguard_x" / "plugin.py"
+    fake.parent.mkdir(parents=True)
+    fake.write_text("from safeguard_reference.sets import ProbZonotope\n")
+    assert violations(py_files(tmp_path / "contrib"), core_allows, tmp_path) == [
+        "contrib/safeguard-x/safeguard_x/plugin.py:1: imports safeguard_reference.sets"]
 
 
 # --- the checker itself can fail ----------------------------------------------------------------------
