@@ -53,8 +53,14 @@ def safeguard_register_collision_checkers(register: Register) -> None:
 
 
 @hookspec
+def safeguard_register_tasks(register: Register) -> None:
+    """Register planning tasks (``Task``): environment distribution, observation, goal test, training reward;
+    factories may take ``dynamics=`` and ``world=``."""
+
+
+@hookspec
 def safeguard_register_planners(register: Register) -> None:
-    """Register planners (``Planner``); factories may take ``dynamics=``."""
+    """Register planners (``Planner``); factories may take ``dynamics=`` and ``task=``."""
 
 
 # kind -> hook name; the single source of truth for which kinds exist.
@@ -65,5 +71,6 @@ HOOK_OF_KIND = {
     "controller": "safeguard_register_controllers",
     "set_type": "safeguard_register_set_types",
     "collision_checker": "safeguard_register_collision_checkers",
+    "task": "safeguard_register_tasks",  # before the planner: planners receive the task
     "planner": "safeguard_register_planners",
 }

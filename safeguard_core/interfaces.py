@@ -5,9 +5,9 @@ Batching rule (all kinds): leading dimensions are batch dimensions. ``x: (..., n
 broadcast over the leading dimensions and must not loop over them in Python.
 
 A plugin registers a *factory* (usually the class itself) per kind. The framework calls it with the
-scenario's parameters as keyword arguments; factories of estimators, controllers and planners may also
-declare the keyword-only dependencies ``dynamics``, ``sensor`` and ``m`` (the scenario's confidence
-level), which the framework injects.
+scenario's parameters as keyword arguments; factories may also declare the keyword-only dependencies
+``dynamics``, ``sensor``, ``task`` (built before the planner), ``world`` (the scenario's ``[world]``, a
+``safeguard_core.scenario.World``) and ``m`` (the scenario's confidence level), which the framework injects.
 Parameter defaults are read from the factory's signature, so ``safeguard scenario show`` can print them.
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 
 # Keyword arguments a factory may declare to receive already-built components (and the scenario's
 # confidence level ``m``) instead of scenario parameters.
-DEPENDENCY_ARGS = ("dynamics", "sensor", "m")
+DEPENDENCY_ARGS = ("dynamics", "sensor", "task", "world", "m")
 
 
 @dataclass(frozen=True)
@@ -158,7 +158,16 @@ class Sensor(abc.ABC):
 
 
 class Estimator(abc.ABC):
-    """State estimator: a batched runtime filter for the simulator/robot and its linear analysis gains."""
+    """State estimator: a batched runtime filter for the simulator/robot and its linear analysis gains.
+
+    ``P0`` (required attribute): the initial estimation-error covariance ``(n_x, n_x)``, symmetric positive
+    semi-definite (``x_0 − x̂_0 ~ N(0, P0)``). The framework reads it, never sets it: the ``Safeguard`` (start
+    set of the first segment, checked there with ``check_covariance``), the episode and ``run`` rollouts
+    (``simulate(..., P0, ...)``), and ``reach``/``simulate`` commands (``ξ_0`` of Eqn (13) and the rollouts'
+    initial estimate). It is the ``P0`` passed back to ``gains``.
+    """
+
+    P0: np.ndarray  # (n_x, n_x)
 
     @abc.abstractmethod
     def step(
@@ -339,15 +348,63 @@ class TrajectoryDistribution(abc.ABC):
 
 
 class Planner(abc.ABC):
-    """A (learned) planner: observation -> distribution over trajectory parameters."""
+    """A (learned) planner: observation -> distribution over trajectory parameters.
+
+    The observation is the task's (``Task.observe(world, x_ref)``); a planner that needs its size or layout
+    declares the keyword-only dependency ``task``. Optional: ``propose_batch(observations (B, n_obs))`` -> one
+    batched distribution (``mode() (B, n_params)``), used by ``evaluate-planner`` when present."""
 
     @abc.abstractmethod
     def propose(self, observation: np.ndarray) -> TrajectoryDistribution:
         """``observation (n_obs,)`` -> distribution for the next segment."""
 
+
+# Outcome of one training/evaluation segment (``Task.evaluate_segment``) and of an episode.
+RUNNING, GOAL, COLLISION, OUT_OF_WORLD, TIMEOUT = 0, 1, 2, 3, 4
+OUTCOME_NAMES = {RUNNING: "running", GOAL: "goal", COLLISION: "collision", OUT_OF_WORLD: "out_of_world", TIMEOUT: "timeout"}
+
+
+class Task(abc.ABC):
+    """One planning problem for a robot: the distribution of its worlds, the planner's observation of a world
+    and reference state, the goal test, and the reward and termination used for training.
+
+    A *world* is a ``safeguard_core.scenario.World`` (bounds, start state, goal box, obstacles, footprint).
+    The experiments (``campaign``, ``evaluate-planner``, ``train``, the gymnasium env) and the safeguard use
+    only this interface; nothing else in the framework knows what the worlds or observations look like.
+    """
+
+    observation_dim: int  # length of the observation vector
+
     @abc.abstractmethod
-    def observe(self, x_ref: np.ndarray, obstacles: Sequence[Obstacle]) -> np.ndarray:
-        """Build the planner's observation from the reference state and the obstacles."""
+    def sample(self, rng: np.random.Generator, n: int) -> list[Any]:
+        """``n`` random worlds (a list of ``World``) drawn with ``rng`` only (same seed, same worlds)."""
+
+    @abc.abstractmethod
+    def observe(self, world: Any, x_ref: np.ndarray) -> np.ndarray:
+        """The planner's observation ``(observation_dim,)`` (float64) in ``world`` at reference state ``x_ref (n_x,)``."""
+
+    def observe_batch(self, worlds: Sequence[Any], x_refs: np.ndarray) -> np.ndarray:
+        """Observations ``(B, observation_dim)`` of ``B`` worlds at ``x_refs (B, n_x)``; override to vectorise."""
+        if len(worlds) == 0:
+            return np.zeros((0, int(self.observation_dim)))
+        return np.stack([np.asarray(self.observe(w, x), dtype=float) for w, x in zip(worlds, x_refs)])
+
+    def at_goal(self, world: Any, position: np.ndarray) -> np.ndarray:
+        """Whether positions ``(..., d)`` are at the goal: ``-> bool (...)``. Default: inside ``world.goal``."""
+        return world.goal.contains(position)
+
+    @abc.abstractmethod
+    def evaluate_segment(self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Reward and outcome of one planned segment per world (training and ``evaluate-planner``):
+        ``x_start (B, n_x)``, segment states ``xs (B, T+1, n_x)`` -> ``reward (B,)`` float and ``outcome (B,)``
+        int, one of ``RUNNING``, ``GOAL``, ``COLLISION``, ``OUT_OF_WORLD`` (anything but ``RUNNING`` ends the
+        episode; the framework truncates after ``max_segments`` with ``TIMEOUT``)."""
+
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of the observation space (the gymnasium env clips to it); default unbounded."""
+        n = int(self.observation_dim)
+        return np.full(n, -np.inf), np.full(n, np.inf)
 
 
 KINDS: dict[str, type] = {
@@ -357,5 +414,6 @@ KINDS: dict[str, type] = {
     "controller": Controller,
     "set_type": SetType,
     "collision_checker": CollisionChecker,
+    "task": Task,
     "planner": Planner,
 }

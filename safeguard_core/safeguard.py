@@ -139,11 +139,6 @@ def _distance(kind: str, cands: Reference, cand_params: np.ndarray, mode_ref: Re
     return np.mean(np.linalg.norm(d, axis=-1), axis=-1)
 
 
-def at_goal(goal: Any, position: np.ndarray) -> bool:
-    """Whether ``position`` lies in the goal region (any obstacle-like region with ``contains``)."""
-    return bool(goal.contains(position))
-
-
 def checked_params(dynamics: Any, value: Any, shape: tuple[int, ...], who: str) -> np.ndarray:
     """A planner's parameters as a fresh float64 array of exactly ``shape``, finite and inside the dynamics'
     ``[param_low, param_high]``; anything else raises :class:`PluginError` (a planner fault)."""
@@ -210,7 +205,8 @@ def _describe(exc: BaseException) -> str:
 
 class Safeguard:
     """Algorithm 1 over a built scenario ``stack`` (dynamics, sensor, estimator, controller, set_type,
-    collision_checker, planner)."""
+    collision_checker, task, planner). The planner's observation is the task's (``task.observe(world, x_ref)``),
+    the goal test ``task.at_goal``."""
 
     def __init__(self, stack: Any, config: SafeguardConfig | None = None, *, world: Any = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
@@ -295,7 +291,7 @@ class Safeguard:
         dyn = s.dynamics
         t0 = self.clock()
         deadline = None if cfg.max_seconds is None else t0 + cfg.max_seconds
-        dist = s.planner.propose(s.planner.observe(_readonly(x_ref), self.obstacles))
+        dist = s.planner.propose(s.task.observe(self.world, _readonly(x_ref)))
         n_p = int(dyn.n_params)
         mode = checked_params(dyn, dist.mode(), (n_p,), "planner mode")
         mode_ref, ok = self._candidates(x_ref, mode, start, time_offset)
@@ -340,7 +336,7 @@ class Safeguard:
                               f"got batch shape {ref.batch_shape}, segment_end {seg}")
         check_at_rest(self.stack.dynamics, ref.x[-1], f"{type(self.stack.dynamics).__name__}.fail_safe: tail end")
         end = self._end_of(ref, start)
-        goal = at_goal(self.world.goal, ref.x[seg, list(self.stack.dynamics.position_dims)])
+        goal = bool(self.stack.task.at_goal(self.world, ref.x[seg, list(self.stack.dynamics.position_dims)]))
         return _Step(ref, params, choice, checked, end, goal)
 
     def _step_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int,
@@ -416,7 +412,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
     ``max_segments``; then brake. No safety check (the baseline of Fig. 4). A planner fault (an exception,
     a mode that is not a finite ``(n_params,)`` vector inside the dynamics' limits) ends the plan there, with
     outcome ``"fault"``: the segments before it and the last one's braking tail are what was executed."""
-    sc, dyn, planner = stack.scenario, stack.dynamics, stack.planner
+    sc, dyn, planner, task = stack.scenario, stack.dynamics, stack.planner, stack.task
     world = sc.world if world is None else world
     x_ref = np.array(world.start, dtype=float)
     pos = list(dyn.position_dims)
@@ -426,11 +422,11 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
     for n in range(sc.max_segments):
         t0 = time.perf_counter()
         try:
-            mode = checked_params(dyn, planner.propose(planner.observe(_readonly(x_ref), world.obstacles)).mode(),
+            mode = checked_params(dyn, planner.propose(task.observe(world, _readonly(x_ref))).mode(),
                                   (int(dyn.n_params),), "planner mode")
             ref = make_references(dyn, x_ref, mode)
             _check_references(dyn, ref, x_ref)
-            goal = at_goal(world.goal, ref.x[ref.segment_end, pos])
+            goal = bool(task.at_goal(world, ref.x[ref.segment_end, pos]))
         except BaseException as exc:  # noqa: BLE001 - the baseline records its fault and stops
             if isinstance(exc, KeyboardInterrupt):
                 raise

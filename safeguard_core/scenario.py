@@ -43,13 +43,9 @@ M_MAX = 8.0
 MAX_SEGMENTS = 10_000
 LINEARIZATION_MODES = ("gaussian", "zonotope", "off")
 WORLD_KEYS = ("bounds", "start", "goal", "footprint", "obstacles")
-ENV_KEYS = (
-    "start_x", "start_y", "start_theta", "obstacle_half_size", "obstacle_x",
-    "upper_obstacle_y", "lower_obstacle_y", "min_x_gap",
-)
 SIM_KEYS = ("rollouts", "bias_model", "reference_params")
 BIAS_MODELS = ("constant", "corners", "white", "walk")
-SECTIONS = ("scenario", "world", "environments", "simulation") + KINDS
+SECTIONS = ("scenario", "world", "simulation") + KINDS
 #: Largest scenario file read (a scenario is a few hundred bytes; this bounds parse time and memory).
 MAX_SCENARIO_BYTES = 64 * 2**20
 
@@ -80,7 +76,8 @@ class World:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A validated scenario: meta data, world, random-environment ranges, and one spec per component kind."""
+    """A validated scenario: meta data, world, simulation settings, and one spec per component kind (the
+    ``task`` among them: the distribution of random worlds, the planner's observation, the training reward)."""
 
     name: str
     description: str
@@ -89,7 +86,6 @@ class Scenario:
     max_segments: int
     linearization: str
     world: World
-    environments: dict[str, Any]
     simulation: dict[str, Any]
     components: dict[str, dict[str, Any]]  # kind -> {"plugin": name, **params}
     source: str = "<built-in>"
@@ -146,18 +142,21 @@ class Scenario:
         return replace(self, components=comps, name=f"{self.name} (Q x{q:g}, R x{r:g}, b x{b:g})")
 
     def build(self, session: "Any", kinds: tuple[str, ...] = KINDS) -> "Stack":
-        """Construct the named components (validating their parameters) in dependency order.
+        """Construct the named components (validating their parameters) in dependency order (``KINDS``:
+        the task before the planner), whatever the order of ``kinds``.
 
+        Factories receive the dependencies they declare (``dynamics``, ``sensor``, ``task``, ``world``, ``m``).
         Each component must implement its kind's interface; once the dynamics are built, the world and
         the simulation settings are checked against them (start length, position dimensions, start inside
         the bounds and clear of the obstacles, reference parameters, rollouts that fit in memory)."""
         built: dict[str, Any] = {}
-        deps: dict[str, Any] = {"m": self.m}
-        for kind in kinds:
+        deps: dict[str, Any] = {"m": self.m, "world": self.world}
+        order = sorted(kinds, key=lambda k: KINDS.index(k) if k in KINDS else len(KINDS))
+        for kind in order:
             obj = session.build(kind, self.plugin(kind), self.params(kind), **deps)
             _check_interface(kind, self.plugin(kind), obj)
             built[kind] = obj
-            if kind in ("dynamics", "sensor"):
+            if kind in ("dynamics", "sensor", "task"):
                 deps[kind] = obj
             if kind == "dynamics":
                 self._check_against_dynamics(obj)
@@ -235,7 +234,7 @@ def _check_interface(kind: str, plugin: str, obj: Any) -> None:
 
 INTERFACE_OF_KIND = {
     "dynamics": "Dynamics", "sensor": "Sensor", "estimator": "Estimator", "controller": "Controller",
-    "set_type": "SetType", "collision_checker": "CollisionChecker", "planner": "Planner",
+    "set_type": "SetType", "collision_checker": "CollisionChecker", "task": "Task", "planner": "Planner",
 }
 
 
@@ -245,13 +244,6 @@ def _check_keys(section: str, table: Mapping[str, Any], allowed: tuple[str, ...]
         raise ScenarioError(
             f"[{section}]: unknown key(s) {', '.join(map(repr, unknown))}; accepted: {', '.join(allowed)}"
         )
-
-
-def _range(section: str, key: str, value: Any) -> list[float]:
-    arr = as_array(f"[{section}] {key}", value, (2,))
-    if arr[0] > arr[1]:
-        raise ScenarioError(f"[{section}] {key}: expected [low, high] with low <= high, got {arr.tolist()}")
-    return arr.tolist()
 
 
 def _world(table: Mapping[str, Any]) -> World:
@@ -338,16 +330,6 @@ def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _environments(table: Mapping[str, Any]) -> dict[str, Any]:
-    _check_keys("environments", table, ENV_KEYS)
-    out = {k: _range("environments", k, table[k]) for k in ENV_KEYS if k != "min_x_gap"}
-    out["min_x_gap"] = _nonnegative_number("[environments] min_x_gap", table["min_x_gap"])
-    if out["obstacle_half_size"][0] < 0:
-        raise ScenarioError(f"[environments] obstacle_half_size: expected non-negative half sizes, got "
-                            f"{out['obstacle_half_size']}")
-    return out
-
-
 def _simulation(table: Mapping[str, Any]) -> dict[str, Any]:
     _check_keys("simulation", table, SIM_KEYS)
     rollouts = table["rollouts"]
@@ -373,7 +355,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
         given = data.get(section)
         if given is not None and not isinstance(given, Mapping):
             raise ScenarioError(f"{source}: [{section}] must be a table, got {type(given).__name__}")
-        if section in ("scenario", "world", "environments", "simulation"):
+        if section in ("scenario", "world", "simulation"):
             merged[section] = {**default[section], **(given or {})}
         else:
             merged[section] = dict(given) if given is not None else dict(default[section])
@@ -388,7 +370,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
     return Scenario(
         name=meta["name"], description=meta["description"], m=meta["m"], seed=meta["seed"],
         max_segments=meta["max_segments"], linearization=meta["linearization"], world=_world(merged["world"]),
-        environments=_environments(merged["environments"]), simulation=_simulation(merged["simulation"]),
+        simulation=_simulation(merged["simulation"]),
         components=components, source=source, raw=merged,
     )
 

@@ -1,13 +1,14 @@
 """Training of the reference PPO planner (the ``train`` extra: stable-baselines3 + gymnasium, imported lazily).
 
-``train(steps, seed, out)`` runs stable-baselines3 PPO on ``BatchedRoverVecEnv`` — all environments are one
-numpy ``RoverBatch`` stepped together — and returns (and optionally saves) a plain torch state dict of the
+``train(steps, seed, out)`` runs stable-baselines3 PPO on ``BatchedTaskVecEnv`` — all worlds of the scenario's
+task are one numpy ``TaskBatch`` stepped together — and returns (and optionally saves) a plain torch state dict of the
 policy: the MLP trunk, the action-mean head and ``log_std``. Keys (what the ``ppo`` planner plugin loads):
 
-    pi.0.weight (64, 12)  pi.0.bias (64,)   pi.2.*  (64, 64)  pi.4.* (64, 64)  pi.6.* (32, 64)
+    pi.0.weight (64, n_obs)  pi.0.bias (64,)   pi.2.*  (64, 64)  pi.4.* (64, 64)  pi.6.* (32, 64)
     mean.weight (2, 32)   mean.bias (2,)    log_std (2,)
 
-with LeakyReLU (slope 0.01) after every ``pi`` layer. Inference needs torch only.
+with LeakyReLU (slope 0.01) after every ``pi`` layer (``n_obs`` is the task's ``observation_dim``, 12 for the
+reference ``rover-boxes`` task; 2 actions are the reference dynamics' parameters). Inference needs torch only.
 """
 from __future__ import annotations
 
@@ -19,13 +20,8 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError, SafeguardError
-from .experiments.env import (
-    COLLISION,
-    GOAL,
-    OUTCOME_NAMES,
-    RoverBatch,
-    observation_bounds,
-)
+from .experiments.env import TaskBatch, observation_space_bounds
+from .interfaces import COLLISION, GOAL, OUTCOME_NAMES
 
 NET_ARCH = [64, 64, 64, 32]
 DEFAULT_STEPS = 3_000_000
@@ -64,17 +60,17 @@ def _require_training_extra() -> None:
         )
 
 
-def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = None) -> Any:
-    """An sb3 ``VecEnv`` over one batched numpy ``RoverBatch`` of ``n_envs`` environments."""
+def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = None, task: Any = None) -> Any:
+    """An sb3 ``VecEnv`` over one batched numpy ``TaskBatch`` of ``n_envs`` worlds of the task."""
     import gymnasium as gym
     from stable_baselines3.common.vec_env import VecEnv
 
-    class BatchedRoverVecEnv(VecEnv):
+    class BatchedTaskVecEnv(VecEnv):
         """All environments stepped as one numpy batch; auto-reset like sb3's ``DummyVecEnv``."""
 
         def __init__(self) -> None:
-            self.batch = RoverBatch(n_envs, dynamics=dynamics, scenario=scenario)
-            lo, hi = observation_bounds(self.batch.scenario)
+            self.batch = TaskBatch(n_envs, task=task, dynamics=dynamics, scenario=scenario)
+            lo, hi = observation_space_bounds(self.batch.task)
             obs_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
             act_space = gym.spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32), dtype=np.float32)
             self.render_mode = None
@@ -121,7 +117,7 @@ def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = N
         def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
             return [False] * len(self._get_indices(indices))
 
-    return BatchedRoverVecEnv()
+    return BatchedTaskVecEnv()
 
 
 def export_state_dict(model: Any) -> dict[str, Any]:
@@ -162,6 +158,7 @@ def train(
     progress: bool = True,
     scenario: Any = None,
     dynamics: Any = None,
+    task: Any = None,
     threads: int = 1,
 ) -> TrainResult:
     """Train the planner with PPO for ``steps`` transitions (segments); save the state dict to ``out``."""
@@ -181,7 +178,7 @@ def train(
         if out.parent and not out.parent.exists():
             raise InputError(f"train --out: expected an existing directory for {out}, but {out.parent} does not exist")
 
-    env = VecMonitor(make_vec_env(int(n_envs), seed, dynamics=dynamics, scenario=scenario))
+    env = VecMonitor(make_vec_env(int(n_envs), seed, dynamics=dynamics, scenario=scenario, task=task))
     env.seed(seed)
     kwargs = dict(PPO_KWARGS)
     kwargs["n_steps"] = max(8, min(kwargs["n_steps"], int(steps) // int(n_envs) or 8))

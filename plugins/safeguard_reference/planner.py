@@ -21,8 +21,9 @@ import numpy as np
 
 from safeguard_core import hookimpl
 from safeguard_core.errors import InputError, WeightsError
-from safeguard_core.experiments.env import OBS_DIM, make_observation, obstacle_rows
-from safeguard_core.interfaces import Obstacle, Planner, Reference, TrajectoryDistribution
+from safeguard_core.interfaces import Planner, Reference, TrajectoryDistribution
+
+from .task import OBS_DIM as ROVER_OBS_DIM
 
 HIDDEN = (64, 64, 64, 32)
 N_ACTIONS = 2
@@ -31,7 +32,7 @@ SAMPLING_MODES = ("fixed", "policy")
 MAX_REDRAWS = 100  # rejection rounds before the remaining draws use the inverse CDF (same distribution)
 
 
-def expected_shapes(n_obs: int = OBS_DIM, hidden: Sequence[int] = HIDDEN, n_act: int = N_ACTIONS) -> dict[str, tuple[int, ...]]:
+def expected_shapes(n_obs: int = ROVER_OBS_DIM, hidden: Sequence[int] = HIDDEN, n_act: int = N_ACTIONS) -> dict[str, tuple[int, ...]]:
     """Key -> shape of the state dict the planner loads (what ``safeguard train`` writes)."""
     shapes: dict[str, tuple[int, ...]] = {}
     width = n_obs
@@ -49,8 +50,9 @@ def builtin_weights_path() -> Path:
     return Path(str(resources.files("safeguard_reference").joinpath("weights/ppo_rover.pt")))
 
 
-def load_weights(weights: Any = "builtin") -> dict[str, np.ndarray]:
-    """Load and validate a state dict (path, ``"builtin"`` or an in-memory mapping of tensors/arrays).
+def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM) -> dict[str, np.ndarray]:
+    """Load and validate a state dict (path, ``"builtin"`` or an in-memory mapping of tensors/arrays) for
+    observations of ``n_obs`` floats (the task's ``observation_dim``).
 
     Raises ``WeightsError`` (one line: what was expected, what arrived) for a missing, unreadable or
     truncated file, a file that is not a plain state dict, missing/unexpected keys, wrong shapes or
@@ -75,7 +77,7 @@ def load_weights(weights: Any = "builtin") -> dict[str, np.ndarray]:
         raw = _torch_load(path, where)
     if not isinstance(raw, Mapping):
         raise WeightsError(f"{where}: expected a state dict (mapping of name -> tensor), got {type(raw).__name__}")
-    want = expected_shapes()
+    want = expected_shapes(n_obs)
     missing = [k for k in want if k not in raw]
     unexpected = [k for k in raw if k not in want]
     if missing or unexpected:
@@ -200,10 +202,12 @@ class PPODistribution(TrajectoryDistribution):
 
 
 class PPOPlanner(Planner):
-    """The learned planner. ``observe`` -> 12 floats; ``propose``/``propose_batch`` -> ``PPODistribution``;
+    """The learned planner. Observations are the injected task's (``task.observation_dim`` floats; 12 of the
+    ``rover-boxes`` task when built without a task); ``propose``/``propose_batch`` -> ``PPODistribution``;
     ``references(x0, params)`` -> segment + fail-safe tail via ``make_references``."""
 
-    def __init__(self, weights: Any = "builtin", sampling: str = "fixed", std: float = 0.5, *, dynamics: Any = None) -> None:
+    def __init__(self, weights: Any = "builtin", sampling: str = "fixed", std: float = 0.5, *, dynamics: Any = None,
+                 task: Any = None) -> None:
         if sampling not in SAMPLING_MODES:
             raise InputError(f"sampling: expected one of {', '.join(SAMPLING_MODES)}, got {sampling!r}")
         if isinstance(std, bool) or not isinstance(std, (int, float)) or not math.isfinite(std) or std <= 0:
@@ -211,6 +215,8 @@ class PPOPlanner(Planner):
         self.sampling = sampling
         self.std = float(std)
         self.dynamics = dynamics
+        self.task = task
+        self.n_obs = int(task.observation_dim) if task is not None else ROVER_OBS_DIM
         if dynamics is not None:
             self.low = np.asarray(dynamics.param_low, float).copy()
             self.high = np.asarray(dynamics.param_high, float).copy()
@@ -220,7 +226,7 @@ class PPOPlanner(Planner):
             self.low, self.high = np.full(N_ACTIONS, -0.5), np.full(N_ACTIONS, 0.5)
         self.weights_source = "builtin" if isinstance(weights, str) and weights == "builtin" else (
             "<state dict>" if isinstance(weights, Mapping) else str(weights))
-        self.params = load_weights(weights)
+        self.params = load_weights(weights, self.n_obs)
         self._layers = [(self.params[f"pi.{2 * i}.weight"], self.params[f"pi.{2 * i}.bias"]) for i in range(len(HIDDEN))]
         self.policy_std = np.exp(self.params["log_std"])
 
@@ -229,7 +235,7 @@ class PPOPlanner(Planner):
 
     # -- inference ----------------------------------------------------------------------------------
     def mean(self, observations: np.ndarray) -> np.ndarray:
-        """Raw (unclipped) policy mean ``(..., 2)`` for observations ``(..., 12)``."""
+        """Raw (unclipped) policy mean ``(..., 2)`` for observations ``(..., n_obs)``."""
         h = np.asarray(observations, float)
         for W, b in self._layers:
             h = h @ W.T + b
@@ -238,9 +244,9 @@ class PPOPlanner(Planner):
 
     def _check_obs(self, observation: Any, batched: bool) -> np.ndarray:
         obs = np.asarray(observation, dtype=float) if not isinstance(observation, np.ndarray) else observation.astype(float, copy=False)
-        ok = obs.shape[-1:] == (OBS_DIM,) and (obs.ndim >= 1 if batched else obs.ndim == 1)
+        ok = obs.shape[-1:] == (self.n_obs,) and (obs.ndim >= 1 if batched else obs.ndim == 1)
         if not ok:
-            want = f"(..., {OBS_DIM})" if batched else f"({OBS_DIM},)"
+            want = f"(..., {self.n_obs})" if batched else f"({self.n_obs},)"
             raise InputError(f"ppo planner: expected an observation of shape {want}, got shape {obs.shape}")
         if not np.all(np.isfinite(obs)):
             raise InputError("ppo planner: expected a finite observation, got NaN or infinity")
@@ -252,19 +258,12 @@ class PPOPlanner(Planner):
                                np.broadcast_to(self.policy_std, mean.shape).copy())
 
     def propose(self, observation: np.ndarray) -> PPODistribution:
-        """``observation (12,)`` -> the distribution for the next segment."""
+        """``observation (n_obs,)`` -> the distribution for the next segment."""
         return self._distribution(self.mean(self._check_obs(observation, batched=False)))
 
     def propose_batch(self, observations: np.ndarray) -> PPODistribution:
-        """Observations ``(..., 12)`` -> one batched distribution (``mode() (..., 2)``, ``sample -> (..., n, 2)``)."""
+        """Observations ``(..., n_obs)`` -> one batched distribution (``mode() (..., 2)``, ``sample -> (..., n, 2)``)."""
         return self._distribution(self.mean(self._check_obs(observations, batched=True)))
-
-    def observe(self, x_ref: np.ndarray, obstacles: Sequence[Obstacle]) -> np.ndarray:
-        """Reference state ``(4,)`` (or ``(..., 4)``) and the two obstacles -> observation ``(12,)``."""
-        x = np.asarray(x_ref, dtype=float)
-        if x.shape[-1:] != (4,) or not np.all(np.isfinite(x)):
-            raise InputError(f"ppo planner: expected a finite reference state (x, y, θ, v) of shape (4,), got {x.shape}")
-        return make_observation(x, obstacle_rows(obstacles))
 
     # -- parameters -> references ---------------------------------------------------------------------
     def references(self, x0: np.ndarray, params: np.ndarray) -> Reference:

@@ -28,7 +28,7 @@ def _check_weights_out(out: str) -> None:
                          f"{'is not a directory' if parent.exists() else 'does not exist'}")
 
 
-def _build(scenario_path: str | None, weights: str | None, kinds: tuple[str, ...] = ("dynamics", "planner")):
+def _build(scenario_path: str | None, weights: str | None, kinds: tuple[str, ...] = ("dynamics", "task", "planner")):
     from ..registry import Session
     from ..scenario import load_scenario
 
@@ -85,7 +85,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         from ..experiments.env import evaluate_planner
 
         scenario, stack = _build(scenario_path, weights)
-        res = evaluate_planner(stack.planner, n_envs, seed, dynamics=stack.dynamics, scenario=scenario)
+        res = evaluate_planner(stack.planner, n_envs, seed, task=stack.task, dynamics=stack.dynamics, scenario=scenario)
         res.pop("outcomes")
         if as_json:
             emit_json(res)

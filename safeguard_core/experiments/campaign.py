@@ -2,8 +2,8 @@
 
 ``run_campaign`` sweeps ``len(factors)**3`` uncertainty scenarios (``Scenario.scaled_uncertainty(q, r, b)``
 for every ``q, r, b`` in ``factors``, in ``itertools.product`` order — that order defines the scenario
-index). The environments are drawn once from ``default_rng(seed)`` with ``sample_environments`` and are the
-same for every scenario. One *work unit* is one (scenario, environment) pair: ``run_episode`` with the
+index). The environments (worlds) are drawn once from ``default_rng(seed)`` by the scenario's task
+(``Task.sample``) and are the same for every scenario. One *work unit* is one (scenario, environment) pair: ``run_episode`` with the
 generator ``default_rng(SeedSequence([seed, scenario_index, env_index]))``, so each unit's result depends
 only on the campaign parameters and its indices, never on the worker count, backend or completion order
 (the timing fields are wall-clock measurements and naturally differ between runs).
@@ -202,7 +202,7 @@ def scenario_fingerprint(scenario: Any, session: Any = None) -> str:
     w = scenario.world
     data = {
         "m": scenario.m, "max_segments": scenario.max_segments, "linearization": scenario.linearization,
-        "environments": scenario.environments, "simulation": scenario.simulation,
+        "simulation": scenario.simulation,
         "components": scenario.components,
         "world": {"bounds": w.bounds, "goal": [w.goal.center, w.goal.half_sizes], "footprint": w.footprint},
         "files": file_digests(scenario), "software": software_versions(scenario, session),
@@ -254,12 +254,12 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
     depend on which units the worker ran before (the Ray-vs-local test checks this).
     """
     from ..safeguard import SafeguardConfig
-    from .episode import run_episode, world_from_environments
+    from .episode import run_episode
 
     t0, c0 = time.perf_counter(), time.process_time()
     stack = _stack(spec, si)
     sc = stack.scenario
-    world = world_from_environments(spec["envs"], ei, sc.world)
+    world = spec["worlds"][ei]
     n = int(spec["rollouts"])
     res = run_episode(stack, world, unit_rng(spec["seed"], si, ei), n, bias_model=spec["bias_model"],
                       config=SafeguardConfig(max_candidates=int(spec["candidates"])))
@@ -665,7 +665,6 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     ``campaign.json`` says so (``plot_error``) and the other outputs are still written.
     """
     from ..scenario import BIAS_MODELS, load_scenario
-    from .env import sample_environments
 
     t0 = time.perf_counter()
     sc = load_scenario(scenario) if scenario is None or isinstance(scenario, (str, os.PathLike)) else scenario
@@ -703,7 +702,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed, "candidates": candidates,
         "bias_model": bias,
     }
-    sc.build(session)  # every component validates its parameters (a missing weights file...) before --out is touched
+    task = sc.build(session).task  # every component validates its parameters (a missing weights file...) before --out is touched
     journal, lock = out_dir / JOURNAL, out_dir / LOCK
     fresh_journal, fresh_lock = not journal.exists(), not lock.exists()
     created = make_output_dir(out_dir)
@@ -711,7 +710,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         with _campaign_lock(out_dir):
             try:
                 return _locked_campaign(sc, out_dir, header, grid, factors, n_envs, rollouts, seed, candidates,
-                                        bias, backend, workers, progress, t0, sample_environments)
+                                        bias, backend, workers, progress, t0, task)
             except BaseException:
                 # Nothing half-written: a campaign that fails before its first finished unit leaves no journal
                 # (it held only our header) and no lock file it created; a journal with units stays (resume).
@@ -728,7 +727,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
 
 def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[tuple[float, float, float]],
                      factors: tuple[float, ...], n_envs: int, rollouts: int, seed: int, candidates: int, bias: str,
-                     backend: str, workers: int, progress: bool, t0: float, sample_environments: Any
+                     backend: str, workers: int, progress: bool, t0: float, task: Any
                      ) -> dict[str, Any]:
     journal = out_dir / JOURNAL
     if not journal.exists():
@@ -741,8 +740,8 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
     resumed = len(done)
     todo = [(si, ei) for si in range(len(grid)) for ei in range(n_envs) if (si, ei) not in done]
 
-    environments = sample_environments(np.random.default_rng(seed), n_envs, sc)
-    spec = {"scenario": sc, "grid": grid, "envs": environments, "rollouts": rollouts, "seed": seed,
+    worlds = task.sample(np.random.default_rng(seed), n_envs)  # the task's worlds, the same for every scenario
+    spec = {"scenario": sc, "grid": grid, "worlds": list(worlds), "rollouts": rollouts, "seed": seed,
             "candidates": candidates, "bias_model": bias,
             "token": hashlib.sha256(json.dumps(header, sort_keys=True, allow_nan=False).encode()).hexdigest()}
     total = len(grid) * n_envs

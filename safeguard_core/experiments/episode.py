@@ -7,7 +7,7 @@ footprint); it *reaches the goal* when it is safe and its true position enters t
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,11 +28,6 @@ class EpisodeResult:
     plans: dict[str, Plan]
     rollouts: dict[str, Any]
     metrics: dict[str, dict[str, Any]]
-
-
-def world_from_environments(envs: Any, i: int, base: World) -> World:
-    """Environment ``i`` of ``experiments.env.Environments`` as a ``World`` (bounds/footprint from ``base``)."""
-    return replace(base, start=np.asarray(envs.start[i], dtype=float), obstacles=envs.boxes(i), goal=envs.goal_box())
 
 
 def path_length(reference: Reference, position_dims: list[int]) -> float:
