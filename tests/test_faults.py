@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.interfaces import Planner, TrajectoryDistribution
+from safeguard_core.interfaces import Planner, Task, TrajectoryDistribution
 from safeguard_core.obstacles import Box
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
@@ -58,11 +58,6 @@ class FaultyPlanner(Planner):
 
     def __init__(self, fault: str | None = None, at: int = 1):
         self.fault, self.at, self.calls = fault, at, 0
-
-    def observe(self, x_ref, obstacles):
-        if self.fault == "observe-raises" and self.calls >= self.at:
-            raise RuntimeError("observation failed")
-        return np.asarray(x_ref, float)
 
     def propose(self, observation):
         seg, self.calls = self.calls, self.calls + 1
@@ -196,9 +191,32 @@ def base():
     return load_scenario().build(Session())
 
 
+class FaultyTask(Task):
+    """The planner's observation (the reference state, any world); ``observe-raises`` from observation
+    ``at`` on (observation ``k`` is the one of segment ``k``)."""
+
+    observation_dim = 4
+
+    def __init__(self, fault=None, at=1):
+        self.fault, self.at, self.calls = fault, at, 0
+
+    def sample(self, rng, n):
+        raise NotImplementedError
+
+    def observe(self, world, x_ref):
+        seg, self.calls = self.calls, self.calls + 1
+        if self.fault == "observe-raises" and seg >= self.at:
+            raise RuntimeError("observation failed")
+        return np.array(x_ref, float)
+
+    def evaluate_segment(self, worlds, x_start, xs):
+        raise NotImplementedError
+
+
 def stack_of(base, obstacles=(WALL,), max_segments=4, **parts):
     sc = base.scenario
     sc = replace(sc, world=replace(sc.world, start=START, obstacles=tuple(obstacles)), max_segments=max_segments)
+    parts.setdefault("task", FaultyTask())
     return Stack(sc, dict(base.parts, **parts))
 
 
@@ -233,7 +251,7 @@ CHECKER_FAULTS = ["raises", "nan", "half", "minus-one", "row", "list", "scalar",
 @pytest.mark.parametrize("at", [0, 1])
 @pytest.mark.parametrize("fault", PLANNER_FAULTS)
 def test_planner_fault(base, fault, at):
-    stack = stack_of(base, planner=FaultyPlanner(fault, at))
+    stack = stack_of(base, planner=FaultyPlanner(fault, at), task=FaultyTask(fault, at))
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
     assert_verified_fail_safe(base, stack, plan, first_segment=at == 0)
 
@@ -355,6 +373,9 @@ bounds = [[-8.0, 8.0], [-5.0, 5.0]]
 start = [-6.0, 0.0, 0.0, 0.0]
 goal = {{ center = [5.0, 0.0], half_sizes = [1.0, 2.0] }}
 obstacles = [{{ type = "box", center = [-2.9, 0.0], half_sizes = [0.25, 3.0] }}]
+
+[task]
+plugin = "faulty-state"
 
 [planner]
 plugin = "faulty"
@@ -523,26 +544,26 @@ def test_checker_answer_of_an_ndarray_subclass_is_a_fault(base, kind):
     assert_verified_fail_safe(base, stack, plan, first_segment=True)
 
 
-class WritingPlanner(FaultyPlanner):
-    """A planner that writes into what it is given (robot-relative coordinates in place)."""
+class WritingTask(FaultyTask):
+    """A task whose observation writes into what it is given (robot-relative coordinates in place)."""
 
     def __init__(self, target):
         super().__init__()
         self.target = target
 
-    def observe(self, x_ref, obstacles):
+    def observe(self, world, x_ref):
         if self.calls >= 1:
             if self.target == "obstacles":
-                for o in obstacles:
+                for o in world.obstacles:
                     o.center[:] = o.center - x_ref[:2]
             else:
                 x_ref[1] += 0.8
-        return super().observe(x_ref, obstacles)
+        return super().observe(world, x_ref)
 
 
 @pytest.mark.parametrize("target", ["obstacles", "x_ref"])
-def test_a_planner_writing_into_its_inputs_changes_nothing(base, target):
-    stack = stack_of(base, planner=WritingPlanner(target))
+def test_a_task_writing_into_its_inputs_changes_nothing(base, target):
+    stack = stack_of(base, planner=FaultyPlanner(), task=WritingTask(target))
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
     assert_verified_fail_safe(base, stack, plan, first_segment=False)
     np.testing.assert_array_equal(stack.scenario.world.obstacles[0].center, WALL.center)

@@ -20,7 +20,7 @@ from safeguard_core.references import make_references
 from safeguard_core.safeguard import Safeguard, SafeguardConfig
 from safeguard_core.safety import is_reach_safe
 from safeguard_core.scenario import Stack
-from tests.test_safeguard import ScriptedPlanner  # per segment a mode and its samples; the last repeats
+from tests.test_safeguard import ScriptedPlanner, StateTask  # per segment a mode and its samples; the last repeats
 
 START = np.array([-6.0, 0.0, 0.0, 0.0])
 STRAIGHT, STOP = (0.0, 0.5), (0.0, 0.0)
@@ -36,7 +36,7 @@ def base():
 def _stack(base, planner, obstacles):
     world = replace(base.scenario.world, start=START, obstacles=tuple(obstacles))
     sc = replace(base.scenario, world=world, max_segments=2)
-    return Stack(sc, dict(base.parts, planner=planner))
+    return Stack(sc, dict(base.parts, planner=planner, task=StateTask()))
 
 
 def _segment2_safe(stack, offset):

@@ -1,4 +1,5 @@
-"""Issue 6: random environments, the gym env, PPO training, the ``ppo`` planner plugin and its commands."""
+"""Issue 6: random environments (the ``rover-boxes`` task), the gym env, PPO training, the ``ppo`` planner
+plugin and its commands."""
 from __future__ import annotations
 
 import json
@@ -16,6 +17,7 @@ from safeguard_core.scenario import load_scenario
 
 gym = pytest.importorskip("gymnasium")
 planner_mod = pytest.importorskip("safeguard_reference.planner")
+T = pytest.importorskip("safeguard_reference.task")
 PPOPlanner = planner_mod.PPOPlanner
 
 # Goal rate of the shipped weights on the 50 environments of evaluation seed 0 (measured: see
@@ -30,20 +32,37 @@ def scenario():
 
 
 @pytest.fixture(scope="module")
-def dynamics(scenario):
-    return E.default_dynamics(scenario)
+def built(scenario):
+    return E.build_task(scenario)
 
 
 @pytest.fixture(scope="module")
-def planner(dynamics):
-    return PPOPlanner(dynamics=dynamics)
+def dynamics(built):
+    return built[0]
+
+
+@pytest.fixture(scope="module")
+def task(built):
+    return built[1]
+
+
+@pytest.fixture(scope="module")
+def planner(dynamics, task):
+    return PPOPlanner(dynamics=dynamics, task=task)
+
+
+def arrays(worlds):
+    """Starts ``(n, 4)`` and obstacle rows ``(n, 2, 4)`` of rover-boxes worlds."""
+    return (np.stack([w.start for w in worlds]),
+            np.stack([[np.r_[o.center, o.half_sizes] for o in w.obstacles] for w in worlds]))
 
 
 # -- environments -------------------------------------------------------------------------------------------
-def test_random_environments_follow_the_scenario_ranges(scenario):
-    envs = E.sample_environments(np.random.default_rng(3), 2000, scenario)
-    r = scenario.environments
-    s, o = envs.start, envs.obstacles
+def test_random_environments_follow_the_scenario_ranges(scenario, task):
+    assert isinstance(task, T.RoverBoxesTask) and scenario.plugin("task") == "rover-boxes"
+    worlds = task.sample(np.random.default_rng(3), 2000)
+    r = scenario.params("task")
+    s, o = arrays(worlds)
     assert s.shape == (2000, 4) and o.shape == (2000, 2, 4)
     for col, key in ((0, "start_x"), (1, "start_y"), (2, "start_theta")):
         assert r[key][0] <= s[:, col].min() and s[:, col].max() <= r[key][1]
@@ -53,45 +72,49 @@ def test_random_environments_follow_the_scenario_ranges(scenario):
     assert np.all((o[:, 1, 1] >= -3.0) & (o[:, 1, 1] <= 0.25))
     assert np.all((o[:, :, 2:] >= 0.75) & (o[:, :, 2:] <= 0.85))
     assert np.all(np.abs(o[:, 0, 0] - o[:, 1, 0]) >= 2.0)
-    np.testing.assert_array_equal(envs.goal, [5.0, 0.0, 1.0, 2.0])
+    for w in worlds[:50]:
+        np.testing.assert_array_equal(np.r_[w.goal.center, w.goal.half_sizes], [5.0, 0.0, 1.0, 2.0])
+        np.testing.assert_array_equal(w.bounds, scenario.world.bounds)
     # explicit generator: same seed, same environments
-    again = E.sample_environments(np.random.default_rng(3), 2000, scenario)
-    np.testing.assert_array_equal(again.obstacles, envs.obstacles)
+    again = task.sample(np.random.default_rng(3), 2000)
+    np.testing.assert_array_equal(arrays(again)[1], o)
+    np.testing.assert_array_equal(arrays(again)[0], s)
 
 
-def test_sample_environments_requires_a_generator(scenario):
+def test_sample_environments_requires_a_generator(task):
     with pytest.raises(InputError, match="Generator"):
-        E.sample_environments(3, 5, scenario)
+        task.sample(3, 5)
 
 
 def test_check_env_passes(dynamics):
     from gymnasium.utils.env_checker import check_env
 
-    env = E.RoverNavEnv(dynamics=dynamics)
+    env = E.TaskEnv(dynamics=dynamics)
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=1)
     assert obs.shape == (12,) and env.observation_space.contains(obs)
 
 
-def test_env_terminates_on_collision_goal_and_world(dynamics, scenario):
-    goal = np.array([5.0, 0.0, 1.0, 2.0])
-    bounds = np.array([[-8.0, 8.0], [-5.0, 5.0]])
+def test_env_terminates_on_collision_goal_and_world(dynamics, task, scenario):
+    from dataclasses import replace
+
     far = np.array([[[0.0, 4.5, 0.8, 0.3], [0.0, -4.5, 0.8, 0.3]]])
 
     def one(start, obstacles):
-        return E.Environments(np.array([start], float), np.asarray(obstacles, float), goal, bounds)
+        return [replace(scenario.world, start=np.array(start, float),
+                        obstacles=tuple(Box(o[:2], o[2:]) for o in np.asarray(obstacles, float)[0]))]
 
-    def run(envs, params):
-        b = E.RoverBatch(1, dynamics=dynamics, scenario=scenario)
-        b.load(envs)
+    def run(worlds, params):
+        b = E.TaskBatch(1, task=task, dynamics=dynamics, scenario=scenario)
+        b.load(worlds)
         return b.step(np.array([params]))
 
     # straight into a box 1 m ahead: collision on the first segment, with the penalty
     _, r, term, trunc, out = run(one([-5, 0, 0, 0.5], [[[-3.8, 0.0, 0.8, 0.8], [3.0, -3.0, 0.8, 0.8]]]), [0.0, 0.5])
-    assert out[0] == E.COLLISION and term[0] and not trunc[0] and r[0] < -E.COLLISION_PENALTY + 2
+    assert out[0] == E.COLLISION and term[0] and not trunc[0] and r[0] < -T.COLLISION_PENALTY + 2
     # just in front of the goal: goal with the bonus
     _, r, term, _, out = run(one([3.5, 0, 0, 0.5], far), [0.0, 0.5])
-    assert out[0] == E.GOAL and term[0] and r[0] > E.GOAL_BONUS - 1
+    assert out[0] == E.GOAL and term[0] and r[0] > T.GOAL_BONUS - 1
     # driving out of the world
     _, r, term, _, out = run(one([-7.5, 0, np.pi, 0.5], far), [0.0, 0.5])
     assert out[0] == E.OUT_OF_WORLD and term[0] and r[0] < 0
@@ -104,7 +127,7 @@ def test_env_terminates_on_collision_goal_and_world(dynamics, scenario):
 
 
 def test_episode_truncates_after_max_segments(dynamics, scenario):
-    env = E.RoverNavEnv(dynamics=dynamics)
+    env = E.TaskEnv(dynamics=dynamics)
     env.reset(seed=0)
     # stand still: never reaches anything, so the episode is truncated after 20 segments
     for k in range(1, 21):
@@ -115,23 +138,28 @@ def test_episode_truncates_after_max_segments(dynamics, scenario):
 
 
 # -- observations and the planner ------------------------------------------------------------------------------
-def test_observation_layout_and_obstacle_order(planner):
+def test_observation_layout_and_obstacle_order(planner, task, scenario):
+    from dataclasses import replace
+
     a, b = Box([1.5, -0.9], [0.8, 0.7]), Box([-1.5, 0.5], [0.75, 0.85])
-    o1 = planner.observe(np.array([-6.0, 0.2, 2 * np.pi + 0.1, 0.3]), [a, b])
-    o2 = planner.observe(np.array([-6.0, 0.2, 0.1, 0.3]), [b, a])
+    o1 = task.observe(replace(scenario.world, obstacles=(a, b)), np.array([-6.0, 0.2, 2 * np.pi + 0.1, 0.3]))
+    o2 = task.observe(replace(scenario.world, obstacles=(b, a)), np.array([-6.0, 0.2, 0.1, 0.3]))
     np.testing.assert_allclose(o1, o2)
     np.testing.assert_allclose(o1, [-6.0, 0.2, 0.1, 0.3, -1.5, 0.5, 0.75, 0.85, 1.5, -0.9, 0.8, 0.7])
+    assert o1.shape == (task.observation_dim,) and planner.n_obs == task.observation_dim
     with pytest.raises(InputError, match="expected 2 obstacles"):
-        planner.observe(np.zeros(4), [a])
+        task.observe(replace(scenario.world, obstacles=(a,)), np.zeros(4))
     with pytest.raises(InputError, match="shape"):
         planner.propose(np.zeros(11))
 
 
-def test_shipped_weights_load_and_inference_shapes(planner):
+def test_shipped_weights_load_and_inference_shapes(planner, task):
     assert set(planner.params) == set(planner_mod.expected_shapes())
     rng = np.random.default_rng(0)
-    envs = E.sample_environments(rng, 7)
-    obs = E.make_observation(envs.start, envs.obstacles)
+    worlds = task.sample(rng, 7)
+    obs = T.make_observation(*arrays(worlds))
+    np.testing.assert_array_equal(obs, task.observe_batch(worlds, np.stack([w.start for w in worlds])))
+    np.testing.assert_array_equal(obs[3], task.observe(worlds[3], worlds[3].start))
     d = planner.propose(obs[0])
     assert d.mode().shape == (2,) and d.sample(rng, 5).shape == (5, 2)
     db = planner.propose_batch(obs)
@@ -153,13 +181,14 @@ def test_shipped_weights_load_and_inference_shapes(planner):
         ref = torch.nn.Sequential(*layers, head)(torch.as_tensor(obs, dtype=torch.float32)).numpy()
     np.testing.assert_allclose(planner.mean(obs), ref, atol=1e-4)
     # the planner comes through the registry like any plugin, with its parameters
-    stack = load_scenario().build(Session(), kinds=("dynamics", "planner"))
+    stack = load_scenario().build(Session(), kinds=("planner", "task", "dynamics"))  # built in dependency order
+    assert stack.planner.task is stack.task and stack.planner.dynamics is stack.dynamics
     assert isinstance(stack.planner, PPOPlanner) and stack.planner.sampling == "fixed" and stack.planner.std == 0.5
 
 
-def test_references_have_fail_safe_tails(planner, dynamics):
+def test_references_have_fail_safe_tails(planner, dynamics, task, scenario):
     x0 = np.array([-5.0, 0.0, 0.0, 0.0])
-    d = planner.propose(planner.observe(x0, [Box([-1.5, 0.5], [0.8, 0.8]), Box([1.5, -0.9], [0.8, 0.8])]))
+    d = planner.propose(task.observe(scenario.world, x0))
     params, ref = planner.distribution_references(x0, d, np.random.default_rng(1), n=4)
     assert params.shape == (5, 2)
     np.testing.assert_allclose(params[0], d.mode())
@@ -269,7 +298,7 @@ def test_short_training_beats_a_random_policy(dynamics, scenario):
 
     res = train(30_000, seed=0, n_envs=16, progress=False, scenario=scenario, dynamics=dynamics)
     trained = PPOPlanner(res.state_dict, dynamics=dynamics)
-    envs = E.sample_environments(E.evaluation_rng(123), 200, scenario)
+    envs = E.build_task(scenario)[1].sample(E.evaluation_rng(123), 200)
     rng = np.random.default_rng(0)
     random_ret = E.run_episodes(lambda o: rng.uniform(-0.5, 0.5, (len(o), 2)), envs, dynamics=dynamics, scenario=scenario)["returns"]
     trained_ret = E.run_episodes(lambda o: trained.propose_batch(o).mode(), envs, dynamics=dynamics, scenario=scenario)["returns"]
@@ -277,7 +306,7 @@ def test_short_training_beats_a_random_policy(dynamics, scenario):
     diff = trained_ret.mean() - random_ret.mean()
     se = np.sqrt(trained_ret.var() / len(envs) + random_ret.var() / len(envs))
     assert diff > 4 * se and diff > 2.0, (trained_ret.mean(), random_ret.mean(), se)
-    obs = E.make_observation(envs.start[:20], envs.obstacles[:20]).astype(np.float32)
+    obs = T.make_observation(*arrays(envs[:20])).astype(np.float32)
     sb3_action, _ = res.model.predict(obs, deterministic=True)
     np.testing.assert_allclose(trained.propose_batch(obs).mode(), sb3_action, atol=1e-5)
 

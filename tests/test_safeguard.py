@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.interfaces import Planner, TrajectoryDistribution
+from safeguard_core.interfaces import Planner, Task, TrajectoryDistribution
 from safeguard_core.obstacles import Box
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
@@ -35,14 +35,26 @@ class ListDistribution(TrajectoryDistribution):
         return out
 
 
+class StateTask(Task):
+    """A task whose observation is the reference state, in any world (the scripted planners ignore it)."""
+
+    observation_dim = 4
+
+    def sample(self, rng, n):
+        raise NotImplementedError("StateTask has no random worlds")
+
+    def observe(self, world, x_ref):
+        return np.array(x_ref, float)
+
+    def evaluate_segment(self, worlds, x_start, xs):
+        raise NotImplementedError("StateTask has no training reward")
+
+
 class ScriptedPlanner(Planner):
     """Per segment: a mode and a list of samples; ``fail`` injects a fault at a segment."""
 
     def __init__(self, script, fail=None):
         self.script, self.fail, self.calls = script, fail or {}, 0
-
-    def observe(self, x_ref, obstacles):
-        return np.asarray(x_ref, float)
 
     def propose(self, observation):
         i = min(self.calls, len(self.script) - 1)
@@ -64,7 +76,7 @@ def stack_with(base, planner, obstacles, checker=None, max_segments=20):
     sc = base.scenario
     world = replace(sc.world, start=START, obstacles=tuple(obstacles))
     sc = replace(sc, world=world, max_segments=max_segments)
-    parts = dict(base.parts, planner=planner)
+    parts = dict(base.parts, planner=planner, task=StateTask())
     if checker is not None:
         parts["collision_checker"] = checker
     return Stack(sc, parts)
@@ -204,7 +216,7 @@ def test_every_fault_ends_in_the_verified_fail_safe(base, fault):
 def test_reaching_the_goal_stops_and_brakes(base):
     sc = base.scenario
     world = replace(sc.world, start=np.array([3.5, 0.0, 0.0, 0.0]), obstacles=())
-    stack = Stack(replace(sc, world=world), dict(base.parts, planner=ScriptedPlanner([((0.0, 0.5), [])])))
+    stack = Stack(replace(sc, world=world), dict(base.parts, planner=ScriptedPlanner([((0.0, 0.5), [])]), task=StateTask()))
     plan = Safeguard(stack).plan(np.random.default_rng(0))
     assert plan.outcome == "goal" and len(plan.segments) == 1
     assert abs(plan.reference.x[-1, 3]) < 1e-12

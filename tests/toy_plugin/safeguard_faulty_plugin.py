@@ -1,10 +1,11 @@
 """A third-party plugin that misbehaves on purpose (tests/test_faults.py): a planner and a collision checker
-whose answers turn into a chosen fault from a chosen segment on. Installed as its own distribution, so
+whose answers turn into a chosen fault from a chosen segment on, and the task ``faulty-state`` its scenarios use
+(the observation is the reference state; one fixed world). Installed as its own distribution, so
 ``safeguard run`` meets the faults exactly as it would meet a buggy plugin of a user."""
 import numpy as np
 
 from safeguard_core import Session, hookimpl
-from safeguard_core.interfaces import CollisionChecker, Planner, TrajectoryDistribution
+from safeguard_core.interfaces import RUNNING, CollisionChecker, Planner, Task, TrajectoryDistribution
 
 
 class _Dist(TrajectoryDistribution):
@@ -27,9 +28,6 @@ class FaultyPlanner(Planner):
         self.fault, self.after_x = fault, float(after_x)
         self.low, self.high = np.asarray(dynamics.param_low), np.asarray(dynamics.param_high)
 
-    def observe(self, x_ref, obstacles):
-        return np.asarray(x_ref, float)
-
     def propose(self, observation):
         bad = observation[0] > self.after_x
         if bad and self.fault == "raise":
@@ -48,6 +46,27 @@ class FaultyChecker(CollisionChecker):
     def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
         free = self.inner.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint)
         return free if free.ndim == 1 else np.full(free.shape, np.nan)
+
+
+class StateTask(Task):
+    """Observation = the reference state (any world); ``sample`` repeats the scenario's world."""
+
+    def __init__(self, *, world, dynamics):
+        self.world, self.observation_dim = world, int(dynamics.n_x)
+
+    def sample(self, rng, n):
+        return [self.world] * int(n)
+
+    def observe(self, world, x_ref):
+        return np.array(x_ref, float)
+
+    def evaluate_segment(self, worlds, x_start, xs):
+        return np.zeros(len(worlds)), np.full(len(worlds), RUNNING)
+
+
+@hookimpl
+def safeguard_register_tasks(register):
+    register("faulty-state", StateTask)
 
 
 @hookimpl
