@@ -1,0 +1,234 @@
+"""Issue 13, item 1: the ``task`` kind. The reference ``rover-boxes`` task samples valid worlds, the same for
+the same seed; and ``evaluate-planner``, the gymnasium env and ``train`` run a 3-D toy robot through the task
+interface alone (no rover state, no two boxes, no 12-number observation in the framework)."""
+from __future__ import annotations
+
+import json
+import textwrap
+
+import numpy as np
+import pytest
+
+from safeguard_core.errors import InputError
+from safeguard_core.experiments import env as E
+from safeguard_core.interfaces import GOAL, Task
+from safeguard_core.obstacles import Box
+from safeguard_core.registry import Session
+from safeguard_core.scenario import World, load_scenario, scenario_from_dict
+
+
+# -- the reference task --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def rover():
+    stack = load_scenario().build(Session(), kinds=("dynamics", "task", "planner"))
+    return stack
+
+
+def test_the_reference_scenario_names_its_task_and_the_planner_receives_it(rover):
+    assert rover.scenario.plugin("task") == "rover-boxes"
+    assert isinstance(rover.task, Task) and rover.task.observation_dim == 12
+    assert rover.planner.task is rover.task
+
+
+@pytest.mark.parametrize("seed", [0, 7, 12345])
+def test_rover_sample_is_deterministic_per_seed_and_valid(rover, seed):
+    task, sc = rover.task, rover.scenario
+    a = task.sample(np.random.default_rng(seed), 300)
+    b = task.sample(np.random.default_rng(seed), 300)
+    c = task.sample(np.random.default_rng(seed + 1), 300)
+    assert len(a) == 300 and all(isinstance(w, World) for w in a)
+    for wa, wb in zip(a, b):
+        np.testing.assert_array_equal(wa.start, wb.start)
+        for oa, ob in zip(wa.obstacles, wb.obstacles):
+            np.testing.assert_array_equal(oa.center, ob.center)
+            np.testing.assert_array_equal(oa.half_sizes, ob.half_sizes)
+    assert not np.array_equal(np.stack([w.start for w in a]), np.stack([w.start for w in c]))
+    for w in a:
+        assert w.start.shape == (4,) and w.start[3] == 0.0
+        p = w.start[:2]
+        assert np.all(p >= w.bounds[:, 0]) and np.all(p <= w.bounds[:, 1])
+        assert len(w.obstacles) == 2 and all(isinstance(o, Box) for o in w.obstacles)
+        assert not any(bool(o.contains(p, w.footprint)) for o in w.obstacles)
+        np.testing.assert_array_equal(w.bounds, sc.world.bounds)
+        np.testing.assert_array_equal(w.goal.center, sc.world.goal.center)
+        obs = task.observe(w, w.start)
+        assert obs.shape == (12,) and obs.dtype == np.float64 and np.all(np.isfinite(obs))
+    assert task.sample(np.random.default_rng(seed), 0) == []
+
+
+def test_rover_task_parameters_come_from_the_task_section():
+    sc = scenario_from_dict({"task": {"plugin": "rover-boxes", "start_x": [-6.5, -6.5]}})
+    task = sc.build(Session(), kinds=("task",)).task
+    assert all(w.start[0] == -6.5 for w in task.sample(np.random.default_rng(0), 20))
+    assert task.ranges["start_y"] == (-1.0, 1.0)  # the defaults are the paper's (the old [environments] keys)
+    with pytest.raises(InputError, match="Generator"):
+        task.sample(0, 3)
+
+
+# -- a 3-D toy robot, installed like a third party's plugin ----------------------------------------------------------
+TOY_SOURCE = textwrap.dedent('''
+    """A 3-D single integrator, a task with one box obstacle and a goal box, and a go-to-goal planner."""
+    import numpy as np
+
+    from safeguard_core import hookimpl
+    from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, RUNNING, Planner, Task, TrajectoryDistribution
+    from safeguard_core.obstacles import Box
+    from safeguard_core.scenario import World
+    from safeguard_core.testing.systems import LinearDynamics
+
+
+    class Integrator3(LinearDynamics):
+        def __init__(self, dt=0.2):
+            super().__init__(np.eye(3), dt * np.eye(3), 1e-6 * np.eye(3), dt=dt, position_dims=(0, 1, 2),
+                             segment_steps=5, fail_safe_steps=1)
+
+
+    class Reach3(Task):
+        """Start near the origin, a box obstacle off the straight line, the goal box of [world]."""
+
+        observation_dim = 6  # position and goal centre
+
+        def __init__(self, spread=0.5, *, world, dynamics):
+            self.spread, self.world = float(spread), world
+            assert dynamics.n_x == 3
+            self.observed = 0
+
+        def sample(self, rng, n):
+            starts = rng.uniform(-self.spread, self.spread, (n, 3))
+            out = []
+            for s in starts:
+                ob = Box(np.array([2.0, 2.0, 2.0]) + rng.uniform(-0.2, 0.2, 3), np.full(3, 0.3))
+                out.append(World(self.world.bounds, s, self.world.goal, (ob,), 0.0))
+            return out
+
+        def observe(self, world, x_ref):
+            self.observed += 1
+            return np.concatenate([np.asarray(x_ref, float), world.goal.center])
+
+        def evaluate_segment(self, worlds, x_start, xs):
+            end = xs[:, -1]
+            outcome = np.full(len(worlds), RUNNING)
+            for i, w in enumerate(worlds):
+                if any(bool(np.any(o.contains(xs[i]))) for o in w.obstacles):
+                    outcome[i] = COLLISION
+                elif np.any(end[i] < w.bounds[:, 0]) or np.any(end[i] > w.bounds[:, 1]):
+                    outcome[i] = OUT_OF_WORLD
+                elif bool(w.goal.contains(end[i])):
+                    outcome[i] = GOAL
+            d0 = np.linalg.norm(x_start - np.stack([w.goal.center for w in worlds]), axis=-1)
+            d1 = np.linalg.norm(end - np.stack([w.goal.center for w in worlds]), axis=-1)
+            return d0 - d1 + 5.0 * (outcome == GOAL) - 5.0 * (outcome == COLLISION), outcome
+
+        def observation_bounds(self):
+            return np.full(6, -10.0), np.full(6, 10.0)
+
+
+    class Point(TrajectoryDistribution):
+        def __init__(self, low, high, m):
+            super().__init__(low, high)
+            self.m = m
+
+        def mode(self):
+            return self.m
+
+        def sample(self, rng, n):
+            return rng.uniform(self.low, self.high, (n, self.low.size))
+
+
+    class GoToGoal(Planner):
+        def __init__(self, *, dynamics, task):
+            self.low, self.high, self.task = dynamics.param_low, dynamics.param_high, task
+
+        def propose(self, observation):
+            assert observation.shape == (self.task.observation_dim,)
+            x, g = observation[:3], observation[3:]
+            return Point(self.low, self.high, np.clip(g - x, self.low, self.high))
+
+
+    @hookimpl
+    def safeguard_register_dynamics(register):
+        register("integrator3", Integrator3)
+
+
+    @hookimpl
+    def safeguard_register_tasks(register):
+        register("reach3", Reach3)
+
+
+    @hookimpl
+    def safeguard_register_planners(register):
+        register("go-to-goal", GoToGoal)
+''')
+
+TOY_SCENARIO = """
+[world]
+bounds = [[-4.0, 6.0], [-4.0, 6.0], [-4.0, 6.0]]
+start = [0.0, 0.0, 0.0]
+goal = { center = [4.0, 4.0, 4.0], half_sizes = [0.5, 0.5, 0.5] }
+obstacles = []
+
+[simulation]
+rollouts = 10
+bias_model = "constant"
+reference_params = [0.5, 0.5, 0.5]
+
+[dynamics]
+plugin = "integrator3"
+
+[task]
+plugin = "reach3"
+
+[planner]
+plugin = "go-to-goal"
+"""
+
+
+@pytest.fixture
+def toy(tmp_path, monkeypatch):
+    from tests.plugin_dists import install_dist
+
+    site = install_dist(tmp_path / "site", "safeguard-toy3", "toy3", "safeguard_toy3", source=TOY_SOURCE)
+    monkeypatch.syspath_prepend(str(site))
+    path = tmp_path / "toy3.toml"
+    path.write_text(TOY_SCENARIO)
+    return path
+
+
+def test_evaluate_planner_runs_a_3d_robot_through_the_task_only(toy, capsys):
+    from safeguard_core.cli import run
+
+    assert run(["evaluate-planner", "--scenario", str(toy), "--envs", "6", "--seed", "3", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["envs"] == 6 and res["goal_rate"] + res["collision_rate"] + res["out_of_world_rate"] \
+        + res["timeout_rate"] == pytest.approx(1.0)
+    assert res["goal_rate"] > 0  # the go-to-goal planner gets there in the worlds it does not collide in
+    # the same seed, the same worlds and results
+    assert run(["evaluate-planner", "--scenario", str(toy), "--envs", "6", "--seed", "3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == res
+
+
+def test_gym_env_and_training_run_a_3d_robot_through_the_task_only(toy):
+    gym = pytest.importorskip("gymnasium")  # noqa: F841
+    pytest.importorskip("stable_baselines3")
+    from gymnasium.utils.env_checker import check_env
+
+    from safeguard_core.train import train
+
+    sc = load_scenario(toy)
+    stack = sc.build(Session(), kinds=("dynamics", "task", "planner"))
+    env = E.TaskEnv(task=stack.task, dynamics=stack.dynamics, scenario=sc)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == (6,)
+    # the safeguard-free baseline gets the task's observation and goal test
+    from safeguard_core.safeguard import plan_direct
+
+    calls = stack.task.observed
+    plan = plan_direct(stack, stack.task.sample(np.random.default_rng(0), 1)[0])
+    assert stack.task.observed > calls and plan.outcome in ("goal", "max-segments")
+    res = train(64, seed=0, n_envs=2, progress=False, scenario=sc, task=stack.task, dynamics=stack.dynamics)
+    assert res.state_dict["pi.0.weight"].shape == (64, 6)
+    # evaluation with the outcome codes of the interface
+    out = E.evaluate_planner(stack.planner, 4, seed=0, scenario=sc)
+    assert out["envs"] == 4 and set(out["outcomes"]) <= {"goal", "collision", "out_of_world", "timeout"}
+    assert GOAL == 1
