@@ -40,7 +40,7 @@ def test_builtin_scenario_matches_design_numbers():
 def test_builtin_scenario_builds_every_kind():
     stack = load_scenario().build(Session())
     assert set(stack.parts) == {"dynamics", "sensor", "estimator", "controller", "set_type",
-                                "collision_checker", "planner"}
+                                "collision_checker", "task", "planner"}
 
 
 def test_show_fills_in_plugin_defaults(capsys, tmp_path):
