@@ -67,3 +67,13 @@ HOOK_OF_KIND = {
     "collision_checker": "safeguard_register_collision_checkers",
     "planner": "safeguard_register_planners",
 }
+
+
+@hookspec
+def safeguard_register_scenarios(register: Callable[..., None]) -> None:
+    """Register named scenario files: ``register(name, source, description=None)``.
+
+    ``source`` is a path (``str``, ``os.PathLike`` or an ``importlib.resources`` file) or a callable that
+    returns the TOML text. ``--scenario NAME`` and ``safeguard scenario list`` use the registered names;
+    two distributions registering one name is an error naming both. Not a component kind (not in
+    ``HOOK_OF_KIND``)."""

@@ -17,6 +17,10 @@ import pluggy
 from . import hookspecs
 from .errors import InputError, PluginError, SafeguardError, ScenarioError
 from .hookspecs import HOOK_OF_KIND, PROJECT
+
+#: The uncertainty a component may declare for the sweep (``Scenario.scaled_uncertainty``): a class
+#: attribute ``uncertainty = {"motion_noise": "Q"}`` on the factory maps each to one of its parameters.
+UNCERTAINTY_QUANTITIES = ("motion_noise", "sensor_noise", "bias_bound")
 from .interfaces import DEPENDENCY_ARGS
 
 ENTRY_POINT_GROUP = "safeguard"
@@ -50,6 +54,83 @@ class Component:
 
     def defaults(self) -> dict[str, Any]:
         return {n: p.default for n, p in self.parameters().items() if p.default is not inspect.Parameter.empty}
+
+    def uncertainty(self) -> dict[str, str]:
+        """The factory's declared uncertainty ``{quantity: parameter}`` (its ``uncertainty`` attribute; none:
+        ``{}``). Quantities are ``UNCERTAINTY_QUANTITIES``; each names a scenario parameter of the factory."""
+        decl = getattr(self.factory, "uncertainty", None)
+        if decl is None:
+            return {}
+        who = f"{self.kind} '{self.name}' ({self.distribution}, {self.module})"
+        example = "{'motion_noise': 'Q'}"
+        if not isinstance(decl, Mapping):
+            raise PluginError(f"{who}: uncertainty: expected a mapping such as {example} from "
+                              f"{', '.join(UNCERTAINTY_QUANTITIES)} to parameter names, got {decl!r}")
+        params = self.parameters()
+        out: dict[str, str] = {}
+        for quantity, key in decl.items():
+            if quantity not in UNCERTAINTY_QUANTITIES:
+                raise PluginError(f"{who}: uncertainty: unknown quantity {quantity!r}; expected one of "
+                                  f"{', '.join(UNCERTAINTY_QUANTITIES)}")
+            if not isinstance(key, str) or key not in params:
+                raise PluginError(f"{who}: uncertainty: {quantity} names {key!r}, which is not a parameter of "
+                                  f"the factory; parameters: {', '.join(params) or 'none'}")
+            out[quantity] = key
+        return out
+
+
+@dataclass(frozen=True)
+class NamedScenario:
+    """One registered scenario: what ``safeguard scenario list`` lists."""
+
+    name: str
+    source: Any  # a path (str, os.PathLike, importlib.resources Traversable) or a callable returning TOML text
+    distribution: str
+    module: str
+    plugin: str
+    description: str | None = None
+
+    @property
+    def path(self) -> str:
+        return "(loader)" if callable(self.source) else str(self.source)
+
+    def text(self) -> str:
+        """The TOML text (a ``ScenarioError`` naming the scenario and its distribution if it cannot be read)."""
+        where = f"scenario '{self.name}' ({self.distribution}, {self.path})"
+        try:
+            if callable(self.source):
+                text = self.source()
+            elif hasattr(self.source, "read_text") and not isinstance(self.source, (str, os.PathLike)):
+                text = self.source.read_text(encoding="utf-8")
+            else:
+                with open(self.source, encoding="utf-8") as fh:
+                    text = fh.read()
+        except UnicodeDecodeError:
+            raise ScenarioError(f"{where}: not a valid TOML file (not UTF-8 text)") from None
+        except OSError as exc:
+            raise ScenarioError(f"{where}: cannot read the scenario file ({exc.strerror or exc})") from None
+        except (KeyboardInterrupt, MemoryError):
+            raise
+        except BaseException as exc:  # noqa: BLE001 - a plugin's loader crashed
+            raise PluginError(f"{where}: the loader failed: {type(exc).__name__}: {_one_line(exc)}") from None
+        if not isinstance(text, str):
+            raise PluginError(f"{where}: the loader returned a {type(text).__name__}, expected the TOML text (str)")
+        return text
+
+    def describe(self) -> dict[str, str]:
+        """``{name, distribution, module, path, description}``; the description is the registered one, else
+        the file's ``[scenario] description`` (empty if the file cannot be read)."""
+        desc = self.description
+        if desc is None:
+            try:
+                from .scenario import _parse
+
+                meta = _parse(self.text(), self.name).get("scenario", {})
+                desc = meta.get("description", "") if isinstance(meta, Mapping) else ""
+            except SafeguardError:
+                desc = ""
+        return {"name": self.name, "distribution": self.distribution, "module": self.module, "path": self.path,
+                "description": str(desc)}
 
 
 TRUE_WORDS = ("1", "true", "yes", "on")
@@ -119,6 +200,7 @@ class Session:
         for plugin in plugins:
             self.register_plugin(plugin)
         self._components: dict[str, dict[str, Component]] | None = None
+        self._scenarios: dict[str, NamedScenario] | None = None
 
     # -- discovery -------------------------------------------------------------------------------
     def _load_entry_points(self, allow: set[str] | None, allow_name: str = ALLOW_ENV) -> None:
@@ -168,6 +250,7 @@ class Session:
             raise PluginError(f"plugin {name or plugin!r} is already registered")
         self._distribution.setdefault(registered, IN_PROCESS)
         self._components = None
+        self._scenarios = None
 
     @property
     def plugin_names(self) -> list[str]:
@@ -211,6 +294,59 @@ class Session:
         if self._components is None:
             self._components = self._collect()
         return self._components
+
+    @property
+    def scenarios(self) -> dict[str, NamedScenario]:
+        """Registered scenarios by name (``safeguard_register_scenarios``)."""
+        if self._scenarios is None:
+            self._scenarios = self._collect_scenarios()
+        return self._scenarios
+
+    @property
+    def why_few(self) -> str:
+        """What restricted plugin discovery (said in "unknown name" messages); empty if nothing did."""
+        return self._why_few
+
+    def _collect_scenarios(self) -> dict[str, NamedScenario]:
+        table: dict[str, NamedScenario] = {}
+        hook_name = "safeguard_register_scenarios"
+        for impl in getattr(self.pm.hook, hook_name).get_hookimpls():
+            dist = self._distribution.get(impl.plugin_name, IN_PROCESS)
+
+            def register(name: str, source: Any, description: str | None = None, *, _impl=impl, _dist=dist) -> None:
+                if not isinstance(name, str) or not name:
+                    raise PluginError(f"plugin '{_impl.plugin_name}' registered a scenario with an invalid name {name!r}")
+                if not (isinstance(source, (str, os.PathLike)) or hasattr(source, "read_text") or callable(source)):
+                    raise PluginError(f"plugin '{_impl.plugin_name}' registered scenario '{name}' with {source!r}; "
+                                      "expected a path or a callable returning the TOML text")
+                if description is not None and not isinstance(description, str):
+                    raise PluginError(f"plugin '{_impl.plugin_name}' registered scenario '{name}' with a "
+                                      f"non-string description {description!r}")
+                module = getattr(_impl.plugin, "__name__", "?")
+                new = NamedScenario(name, source, _dist, module, _impl.plugin_name, description)
+                old = table.get(name)
+                if old is not None:
+                    raise PluginError(f"duplicate scenario '{name}': registered by {old.distribution} ({old.module}) "
+                                      f"and by {new.distribution} ({new.module})")
+                table[name] = new
+
+            try:
+                impl.function(register=register)
+            except SafeguardError:
+                raise
+            except BaseException as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
+                if isinstance(exc, KeyboardInterrupt):
+                    raise
+                raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
+                                  f"{type(exc).__name__}: {_one_line(exc)}") from None
+        return table
+
+    def get_scenario(self, name: str) -> NamedScenario:
+        found = self.scenarios.get(name)
+        if found is None:
+            raise ScenarioError(f"unknown scenario '{name}'; registered: "
+                                f"{', '.join(sorted(self.scenarios)) or 'none'}{self._why_few}")
+        return found
 
     def list_components(self) -> list[Component]:
         return [c for kind in HOOK_OF_KIND for c in sorted(self.components[kind].values(), key=lambda c: c.name)]

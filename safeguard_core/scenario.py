@@ -7,6 +7,7 @@ covariances, non-negative bias bounds, finite numbers). ``resolve`` fills in eve
 from __future__ import annotations
 
 import copy
+import re
 import sys
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -114,36 +115,60 @@ class Scenario:
         return replace(self, components=comps)
 
     def scaled_uncertainty(self, q: float = 1.0, r: float = 1.0, b: float = 1.0, session: Any = None) -> "Scenario":
-        """A copy with the motion noise ``[dynamics] Q``, sensor noise ``[sensor] R`` and bias bound
-        ``[sensor] bias_bound`` multiplied by ``q``, ``r``, ``b`` (the paper's 27-scenario sweep). Components
-        that follow this naming convention take part; the scenario name records the factors.
+        """A copy with the motion noise, sensor noise and bias bound multiplied by ``q``, ``r``, ``b`` (the
+        paper's 27-scenario sweep); the scenario name records the factors.
 
-        A value the file does not write is the plugin's default (looked up in ``session``, a new ``Session``
-        when not given), and that is what is scaled. A factor other than 1 for a component that has no such
-        parameter at all is a ``ScenarioError``: the sweep would otherwise repeat one scenario silently."""
-        comps = copy.deepcopy(self.components)
-        for kind, key, factor in (("dynamics", "Q", q), ("sensor", "R", r), ("sensor", "bias_bound", b)):
-            where = f"[{kind}] {key}"
+        What is scaled is what the components *declare* (``uncertainty = {"motion_noise": "Q"}`` on the plugin
+        factory, read through ``session``, a new ``Session`` when not given; quantities in
+        ``registry.UNCERTAINTY_QUANTITIES``): the value the scenario writes, else the plugin's default. A factor
+        other than 1 for a quantity no component declares is a ``ScenarioError`` (the sweep would otherwise
+        repeat one scenario silently)."""
+        from .registry import UNCERTAINTY_QUANTITIES
+
+        factors = dict(zip(UNCERTAINTY_QUANTITIES, (q, r, b)))
+        for quantity, factor in factors.items():
             if not is_number(factor) or not np.isfinite(factor) or factor <= 0:
-                raise ScenarioError(f"{where}: expected a positive finite scale factor, got {factor!r}")
-            if key in comps[kind]:
-                value = comps[kind][key]
-            elif factor == 1:
-                continue
-            else:
-                if session is None:
-                    from .registry import Session
+                raise ScenarioError(f"{quantity}: expected a positive finite scale factor, got {factor!r}")
+        name = f"{self.name} (Q x{q:g}, R x{r:g}, b x{b:g})"
+        if all(f == 1 for f in factors.values()):
+            return replace(self, components=copy.deepcopy(self.components), name=name)
+        if session is None:
+            from .registry import Session
 
-                    session = Session()
-                defaults = session.get(kind, comps[kind]["plugin"]).defaults()
-                if key not in defaults:
-                    raise ScenarioError(f"{where}: cannot scale it by {factor:g}: {kind} "
-                                        f"'{comps[kind]['plugin']}' has no parameter {key!r} with a default "
-                                        "(the sweep would repeat one scenario)")
-                value = to_plain(defaults[key])
-            arr = as_array(where, value)
-            comps[kind][key] = (arr * factor).tolist()
-        return replace(self, components=comps, name=f"{self.name} (Q x{q:g}, R x{r:g}, b x{b:g})")
+            session = Session()
+        declared: dict[str, list[tuple[str, str, Any]]] = {quantity: [] for quantity in factors}
+        for kind in self.components:
+            try:
+                comp = session.get(kind, self.plugin(kind))
+            except PluginError:  # not installed: building the kind (if a command needs it) says so
+                continue
+            for quantity, key in comp.uncertainty().items():
+                declared[quantity].append((kind, key, comp))
+        comps = copy.deepcopy(self.components)
+        for quantity, factor in factors.items():
+            if factor == 1:
+                continue
+            if not declared[quantity]:
+                have = [f"{quantity_} ({kind} '{comps[kind]['plugin']}' {key})"
+                        for quantity_, entries in declared.items() for kind, key, _ in entries]
+                what = (f"it declares only {', '.join(have)}" if have else
+                        "nothing to scale: no component declares its uncertainty "
+                        "(a plugin factory attribute such as uncertainty = {'motion_noise': 'Q'})")
+                raise ScenarioError(f"uncertainty sweep: cannot scale {quantity} by {factor:g} in scenario "
+                                    f"'{self.name}': {what}; the sweep would repeat one scenario")
+            for kind, key, comp in declared[quantity]:
+                where = f"[{kind}] {key}"
+                if key in comps[kind]:
+                    value = comps[kind][key]
+                else:
+                    defaults = comp.defaults()
+                    if key not in defaults:
+                        raise ScenarioError(f"{where}: cannot scale {quantity} by {factor:g}: the scenario does not "
+                                            f"set it and {kind} '{comps[kind]['plugin']}' has no default for it")
+                    value = to_plain(defaults[key])
+                arr = as_array(where, value)
+                comps[kind][key] = (arr * factor).tolist()
+        return replace(self, components=comps, name=name)
 
     def build(self, session: "Any", kinds: tuple[str, ...] = KINDS) -> "Stack":
         """Construct the named components (validating their parameters) in dependency order.
@@ -393,10 +418,18 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
     )
 
 
-def load_scenario(path: str | Path | None = None) -> Scenario:
-    """Read a scenario file (``None``: the built-in reference rover scenario) and validate its data."""
+def load_scenario(path: "str | Path | Scenario | None" = None) -> Scenario:
+    """Read a scenario file (``None``: the built-in reference rover scenario) and validate its data. A
+    ``Scenario`` is returned as it is (the CLI resolves ``--scenario NAME|FILE`` and ``--set`` first)."""
+    if isinstance(path, Scenario):
+        return path
     if path is None:
         return scenario_from_dict(_parse(_default_text(), "<built-in rover.toml>"), "<built-in rover.toml>")
+    return scenario_from_dict(*_read_file(path))
+
+
+def _read_file(path: str | Path) -> tuple[dict[str, Any], str]:
+    """The parsed data of a scenario file and its name (one-line ``ScenarioError`` if it cannot be used)."""
     p = Path(path)
     if p.is_dir():
         raise ScenarioError(f"{p}: expected a scenario file, got a directory")
@@ -413,7 +446,135 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         raise ScenarioError(f"{p}: not a valid TOML file (not UTF-8 text)") from None
     except OSError as exc:
         raise ScenarioError(f"{p}: cannot read the scenario file ({exc.strerror or exc})") from None
-    return scenario_from_dict(_parse(text, str(p)), str(p))
+    return _parse(text, str(p)), str(p)
+
+
+# -- named scenarios and --set overrides (the CLI's --scenario NAME|FILE --set SECTION.KEY=VALUE) ----------------
+#: The scenario every command uses without ``--scenario``: resolved by name through the plugins; when no
+#: plugin registers it (e.g. ``SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD=1``), the framework's packaged copy.
+DEFAULT_SCENARIO = "rover"
+SET_SYNTAX = ("expected SECTION.KEY=VALUE with a TOML value (a number, true/false, a [list], an {inline table}, "
+              'a "quoted string", or a bare word such as zonotope, taken as a string)')
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+#: A value TOML cannot read that is taken as a string: a word starting with a letter (zonotope, python-fcl,
+#: builtin, walk, v1.2) or a path starting with / or ~; anything else must be quoted.
+_BARE_STRING = re.compile(r"(?:[A-Za-z_]|[/~])[A-Za-z0-9_.+/~:@%-]*")
+
+
+def parse_override(text: str) -> tuple[tuple[str, ...], Any]:
+    """``"SECTION.KEY=VALUE"`` -> ``((SECTION, KEY, ...), value)``; VALUE is TOML (``tomllib``), or a bare word
+    taken as a string. A one-line ``InputError`` names the override and the expected syntax."""
+    if not isinstance(text, str) or "=" not in text:
+        raise InputError(f"--set {text}: {SET_SYNTAX}")
+    lhs, raw = text.split("=", 1)
+    parts = tuple(lhs.strip().split("."))
+    if len(parts) < 2 or not all(_BARE_KEY.fullmatch(p) for p in parts):
+        raise InputError(f"--set {text}: expected SECTION.KEY before '=' (dotted bare keys, e.g. sensor.R or "
+                         f"world.goal.center), got {lhs.strip()!r}")
+    if parts[0] not in SECTIONS:
+        raise InputError(f"--set {text}: unknown section {parts[0]!r}; expected one of {', '.join(SECTIONS)}")
+    raw = raw.strip()
+    where = f"--set {'.'.join(parts)}={raw}"
+    try:
+        table = tomllib.loads(f"v = {raw}")
+    except tomllib.TOMLDecodeError as exc:
+        if _BARE_STRING.fullmatch(raw):
+            return parts, raw
+        reason = str(exc).replace("(at line 1, ", "(at ").replace("column ", "column ")
+        raise InputError(f"{where}: {SET_SYNTAX}; got {raw!r}, which is not one ({reason})") from None
+    except RecursionError:
+        raise InputError(f"{where}: {SET_SYNTAX}; got arrays or tables nested too deeply") from None
+    if set(table) != {"v"}:  # "1\nw = 2" would sneak in a second key
+        raise InputError(f"{where}: {SET_SYNTAX}; got more than one value")
+    return parts, table["v"]
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: "Any") -> dict[str, Any]:
+    """A copy of raw scenario ``data`` with ``overrides`` (``"SECTION.KEY=VALUE"`` strings or parsed pairs)
+    applied, before validation (so every check applies to the result).
+
+    Sections the data leaves out start from the built-in default (as ``scenario_from_dict`` would fill them).
+    ``KIND.plugin=NAME`` naming another plugin than the data's *replaces* that component's section: its other
+    keys no longer apply (they belong to the old plugin), only the other ``--set KIND.KEY`` of the same call,
+    whatever their order; the same plugin name keeps the section."""
+    parsed = [parse_override(o) if isinstance(o, str) else (tuple(o[0]), o[1]) for o in overrides]
+    out = copy.deepcopy(dict(data))
+    default = _parse(_default_text(), "<built-in rover.toml>")
+    for parts, value in parsed:
+        section = parts[0]
+        if section not in out:
+            out[section] = copy.deepcopy(default.get(section, {}))
+        if not isinstance(out[section], Mapping):
+            raise ScenarioError(f"--set {'.'.join(parts)}: [{section}] must be a table, got "
+                                f"{type(out[section]).__name__}")
+        out[section] = dict(out[section])
+    for parts, value in parsed:  # plugin changes first: they decide which section the other keys go to
+        if len(parts) == 2 and parts[0] in KINDS and parts[1] == "plugin" and out[parts[0]].get("plugin") != value:
+            out[parts[0]] = {"plugin": value}
+    for parts, value in parsed:
+        table, path = out, []
+        for key in parts[:-1]:
+            path.append(key)
+            if key not in table:
+                inherited = _lookup(default, path) if parts[0] not in KINDS else None
+                table[key] = copy.deepcopy(inherited) if isinstance(inherited, Mapping) else {}
+            elif not isinstance(table[key], Mapping):
+                raise ScenarioError(f"--set {'.'.join(parts)}: [{path[0]}] {'.'.join(path[1:])} is a "
+                                    f"{type(table[key]).__name__}, not a table")
+            else:
+                table[key] = dict(table[key])
+            table = table[key]
+        table[parts[-1]] = value
+    return out
+
+
+def _lookup(data: Mapping[str, Any], path: list[str]) -> Any:
+    for key in path:
+        if not isinstance(data, Mapping) or key not in data:
+            return None
+        data = data[key]
+    return data
+
+
+def resolve_scenario(spec: "str | Path | Scenario | None" = None, overrides: "Any" = (), session: Any = None,
+                     option: str = "--scenario") -> Scenario:
+    """The scenario ``--scenario SPEC --set ...`` means: an existing file is a file, anything else a registered
+    scenario name (``safeguard_register_scenarios``), ``None`` the default (``DEFAULT_SCENARIO`` by name, else
+    the packaged copy); then the ``--set`` overrides, then validation. Unknown: one line listing the names."""
+    if isinstance(spec, Scenario):
+        if not overrides:
+            return spec
+        data, source = copy.deepcopy(spec.raw), spec.source
+    else:
+        data, source = scenario_data(spec, session, option)
+    if overrides:
+        data = apply_overrides(data, overrides)
+    return scenario_from_dict(data, source)
+
+
+def scenario_data(spec: "str | Path | None", session: Any = None, option: str = "--scenario") -> tuple[dict[str, Any], str]:
+    """The raw data and source name of a scenario file or registered name (see ``resolve_scenario``)."""
+    if spec is not None and str(spec) == "":
+        raise InputError(f"{option}: expected a scenario file or a registered scenario name, got ''")
+    if spec is not None and (Path(spec).exists() or Path(spec).is_symlink()):
+        return _read_file(spec)
+    if session is None:
+        from .registry import Session
+
+        session = Session()
+    name = DEFAULT_SCENARIO if spec is None else str(spec)
+    entry = session.scenarios.get(name)
+    if entry is None:
+        if spec is None:  # no plugin registers the default: the framework's packaged copy
+            return _parse(_default_text(), "<built-in rover.toml>"), "<built-in rover.toml>"
+        names = ", ".join(sorted(session.scenarios)) or "none"
+        raise ScenarioError(f"{spec}: expected a scenario file or a registered scenario name, but no such file "
+                            f"exists and no scenario has that name; registered: {names}{session.why_few}")
+    source = f"scenario '{entry.name}'"
+    text = entry.text()
+    if len(text.encode("utf-8", "surrogatepass")) > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{source}: expected a scenario of at most {MAX_SCENARIO_BYTES // 2**20} MiB")
+    return _parse(text, source), source
 
 
 def load_and_build(path: str | Path | None, session: Any, kinds: tuple[str, ...] = KINDS) -> Stack:

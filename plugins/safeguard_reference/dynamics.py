@@ -107,6 +107,8 @@ class Dubins(Dynamics):
     angle_dims = (2,)
     remainder_dims = (2, 3)  # the bound uses only the heading and speed intervals ...
     remainder_uses_du = False  # ... and no input interval (θ and v are affine in the input)
+    #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): the motion-noise covariance.
+    uncertainty = {"motion_noise": "Q"}
 
     @property
     def remainder_kernel(self):
@@ -299,3 +301,14 @@ class Dubins(Dynamics):
 def safeguard_register_dynamics(register) -> None:
     """Register the reference rover model."""
     register("dubins", Dubins)
+
+
+@hookimpl
+def safeguard_register_scenarios(register) -> None:
+    """Register the reference rover scenario as ``rover`` (the default of every command).
+
+    The file stays packaged with the framework (``safeguard_core/scenarios/rover.toml``), which also
+    fills in the sections another scenario file leaves out; this registers that one file by name."""
+    from importlib import resources
+
+    register("rover", resources.files("safeguard_core").joinpath("scenarios", "rover.toml"))

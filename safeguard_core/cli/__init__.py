@@ -10,6 +10,7 @@ Feature modules attach their own commands: each module in ``COMMAND_MODULES`` de
 from __future__ import annotations
 
 import errno
+import functools
 import importlib
 import json
 import sys
@@ -38,11 +39,27 @@ def emit_json(data: Any) -> None:
     click.echo(json.dumps(to_plain(data), indent=2, allow_nan=False))
 
 
+SET_HELP = ("Override one scenario key, SECTION.KEY=VALUE with a TOML value (repeatable), e.g. "
+            "--set sensor.bias_bound=[0.3,0.3,0] --set set_type.plugin=zonotope.")
+
+
 def scenario_option(f):
+    """``--scenario NAME|FILE`` and ``--set SECTION.KEY=VALUE`` (repeatable) for a command whose function
+    takes ``scenario_path``: it receives the resolved, validated ``Scenario`` (``load_scenario`` passes a
+    ``Scenario`` through), so every command gets both options the same way."""
+
+    @functools.wraps(f)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from ..scenario import resolve_scenario
+
+        kwargs["scenario_path"] = resolve_scenario(kwargs["scenario_path"], kwargs.pop("scenario_sets"))
+        return f(*args, **kwargs)
+
+    wrapper = click.option("--set", "scenario_sets", multiple=True, metavar="SECTION.KEY=VALUE", help=SET_HELP)(wrapper)
     return click.option(
-        "--scenario", "scenario_path", type=click.Path(dir_okay=False), default=None,
-        help="Scenario TOML file (default: the built-in reference rover scenario).",
-    )(f)
+        "--scenario", "scenario_path", default=None, metavar="NAME|FILE",
+        help="A registered scenario (safeguard scenario list) or a scenario TOML file (default: rover).",
+    )(wrapper)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -84,19 +101,39 @@ def plugins_cmd(as_json: bool) -> None:
 
 @main.group("scenario")
 def scenario_group() -> None:
-    """Inspect scenario files."""
+    """List the registered scenarios; inspect one or a scenario file."""
+
+
+@scenario_group.command("list")
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON list of {name, distribution, module, path, description}.")
+def scenario_list(as_json: bool) -> None:
+    """List the scenarios the installed plugins register (names for --scenario NAME)."""
+    from ..registry import Session
+
+    session = Session()
+    rows = [session.scenarios[n].describe() for n in sorted(session.scenarios)]
+    if as_json:
+        emit_json(rows)
+        return
+    table = [("NAME", "DISTRIBUTION", "PATH", "DESCRIPTION")] + [
+        (r["name"], r["distribution"], r["path"], one_line(r["description"])) for r in rows]
+    widths = [max(len(r[i]) for r in table) for i in range(3)]
+    for r in table:
+        click.echo("  ".join([v.ljust(w) for v, w in zip(r[:3], widths)] + [r[3]]).rstrip())
 
 
 @scenario_group.command("show")
-@click.argument("file", required=False, type=click.Path(dir_okay=False))
+@click.argument("scenario", required=False, metavar="[NAME|FILE]")
+@click.option("--set", "scenario_sets", multiple=True, metavar="SECTION.KEY=VALUE", help=SET_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML-like text.")
-def scenario_show(file: str | None, as_json: bool) -> None:
-    """Validate FILE (default: the built-in scenario) and print it with every default filled in."""
+def scenario_show(scenario: str | None, scenario_sets: tuple[str, ...], as_json: bool) -> None:
+    """Validate a registered scenario or a scenario file (default: rover), with any --set applied, and print
+    it with every default filled in."""
     from ..registry import Session
-    from ..scenario import load_scenario
+    from ..scenario import resolve_scenario
 
     session = Session()
-    scenario = load_scenario(file)
+    scenario = resolve_scenario(scenario, scenario_sets, session, option="SCENARIO")
     scenario.build(session)  # validates every component's parameters
     resolved = scenario.resolve(session)
     if as_json:

@@ -241,7 +241,7 @@ def _stack(spec: dict[str, Any], si: int) -> Any:
         cache["token"] = token
     if si not in cache:
         q, r, b = spec["grid"][si]
-        cache[si] = spec["scenario"].scaled_uncertainty(q, r, b).build(_session())
+        cache[si] = spec["scenario"].scaled_uncertainty(q, r, b, _session()).build(_session())
     return cache[si]
 
 
