@@ -151,11 +151,14 @@ class Scenario:
             if not declared[quantity]:
                 have = [f"{quantity_} ({kind} '{comps[kind]['plugin']}' {key})"
                         for quantity_, entries in declared.items() for kind, key, _ in entries]
-                what = (f"it declares only {', '.join(have)}" if have else
-                        "nothing to scale: no component declares its uncertainty "
-                        "(a plugin factory attribute such as uncertainty = {'motion_noise': 'Q'})")
+                if not have:
+                    raise ScenarioError(f"uncertainty sweep: nothing to scale in scenario '{self.name}': none of its "
+                                        "components declares its uncertainty (a plugin factory attribute such as "
+                                        f"uncertainty = {{'motion_noise': 'Q'}}), so {quantity} cannot be scaled by "
+                                        f"{factor:g}")
                 raise ScenarioError(f"uncertainty sweep: cannot scale {quantity} by {factor:g} in scenario "
-                                    f"'{self.name}': {what}; the sweep would repeat one scenario")
+                                    f"'{self.name}': its components declare only {', '.join(have)}; the sweep "
+                                    "would repeat one scenario")
             for kind, key, comp in declared[quantity]:
                 where = f"[{kind}] {key}"
                 if key in comps[kind]:
@@ -480,7 +483,7 @@ def parse_override(text: str) -> tuple[tuple[str, ...], Any]:
     except tomllib.TOMLDecodeError as exc:
         if _BARE_STRING.fullmatch(raw):
             return parts, raw
-        reason = str(exc).replace("(at line 1, ", "(at ").replace("column ", "column ")
+        reason = str(exc).replace("(at line 1, ", "(at ")
         raise InputError(f"{where}: {SET_SYNTAX}; got {raw!r}, which is not one ({reason})") from None
     except RecursionError:
         raise InputError(f"{where}: {SET_SYNTAX}; got arrays or tables nested too deeply") from None

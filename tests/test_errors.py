@@ -85,24 +85,70 @@ PLUGIN_SOURCES = {
             register("crash", CrashSensor)
     ''',
     "safeguard_quiet_plugin": '''
-        """Dubins dynamics without a motion-noise parameter ``Q``: the (Q, R, b) sweep cannot scale it."""
+        """Components that declare no uncertainty: the (Q, R, b) sweep has nothing of theirs to scale.
+
+        ``quiet`` dynamics and ``quietpose`` sensor declare nothing; ``loud`` declares a quantity the sweep
+        does not know."""
         from safeguard_core import hookimpl
         from safeguard_reference.dynamics import Dubins
+        from safeguard_reference.sensor import PoseSensor
 
 
         class Quiet(Dubins):
+            uncertainty = {}
+
             def __init__(self, dt=0.2):
                 super().__init__(dt=dt)
+
+
+        class QuietPose(PoseSensor):
+            uncertainty = None
+
+
+        class Loud(Dubins):
+            uncertainty = {"process_noise": "Q"}
 
 
         @hookimpl
         def safeguard_register_dynamics(register):
             register("quiet", Quiet)
+            register("loud", Loud)
+
+
+        @hookimpl
+        def safeguard_register_sensors(register):
+            register("quietpose", QuietPose)
+    ''',
+    "safeguard_scenarios_plugin": '''
+        """Named scenarios: one clashing with the reference ``rover``."""
+        from safeguard_core import hookimpl
+
+
+        @hookimpl
+        def safeguard_register_scenarios(register):
+            register("rover", __file__)
+    ''',
+    "safeguard_badscen_plugin": '''
+        """Named scenarios that cannot be used: a missing file, a loader returning junk, one that crashes."""
+        from safeguard_core import hookimpl
+
+
+        def crash():
+            raise RuntimeError("no scenario today")
+
+
+        @hookimpl
+        def safeguard_register_scenarios(register):
+            register("nofile", "/nonexistent/scenario.toml")
+            register("junk", lambda: "this is = = not toml")
+            register("crash", crash)
     ''',
 }
 PLUGIN_DISTS = {  # module -> (distribution, entry-point name)
     "safeguard_exit_plugin": ("safeguard-exit-plugin", "exits"),
     "safeguard_quiet_plugin": ("safeguard-quiet-plugin", "quiet"),
+    "safeguard_scenarios_plugin": ("safeguard-scenarios-plugin", "scenarios"),
+    "safeguard_badscen_plugin": ("safeguard-badscen-plugin", "badscen"),
     "safeguard_toy_plugin": ("safeguard-toy-plugin", "toy"),
     "safeguard_broken_plugin": ("safeguard-broken-plugin", "broken"),
     "safeguard_clash_plugin": ("safeguard-clash-plugin", "clash"),
@@ -406,8 +452,13 @@ def test_sweep_refuses_a_component_without_the_parameter(tmp_path, monkeypatch):
     session = Session()
     sc = scenario_from_dict({"dynamics": {"plugin": "quiet"}})
     assert sc.scaled_uncertainty(1, 2, 3, session).params("sensor")["R"] == [0.02, 0.02, 0.002]
-    with pytest.raises(ScenarioError, match=r"\[dynamics\] Q: cannot scale it by 2: dynamics 'quiet' has no parameter 'Q'"):
+    with pytest.raises(ScenarioError, match=r"cannot scale motion_noise by 2 .*declare only sensor_noise "
+                                            r"\(sensor 'pose' R\), bias_bound \(sensor 'pose' bias_bound\)"):
         sc.scaled_uncertainty(2, 1, 1, session)
+    mute = scenario_from_dict({"dynamics": {"plugin": "quiet"}, "sensor": {"plugin": "quietpose"}})
+    assert mute.scaled_uncertainty(1, 1, 1, session).components == mute.components  # nothing asked, nothing scaled
+    with pytest.raises(ScenarioError, match="nothing to scale in scenario .*none of its components declares its uncertainty"):
+        mute.scaled_uncertainty(1, 1, 3, session)
 
 
 def test_json_output_is_strict(capsys):

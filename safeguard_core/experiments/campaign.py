@@ -704,6 +704,8 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "bias_model": bias,
     }
     sc.build(session)  # every component validates its parameters (a missing weights file...) before --out is touched
+    # and the sweep can scale what the factors ask for (it fails alike for every factor other than 1)
+    sc.scaled_uncertainty(*(next((f for f in factors if f != 1), 1.0) for _ in range(3)), session)
     journal, lock = out_dir / JOURNAL, out_dir / LOCK
     fresh_journal, fresh_lock = not journal.exists(), not lock.exists()
     created = make_output_dir(out_dir)
