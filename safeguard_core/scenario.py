@@ -467,24 +467,25 @@ _BARE_STRING = re.compile(r"(?:[A-Za-z_]|[/~])[A-Za-z0-9_.+/~:@%-]*")
 def parse_override(text: str) -> tuple[tuple[str, ...], Any]:
     """``"SECTION.KEY=VALUE"`` -> ``((SECTION, KEY, ...), value)``; VALUE is TOML (``tomllib``), or a bare word
     taken as a string. A one-line ``InputError`` names the override and the expected syntax."""
+    shown = " ".join(str(text).split())  # the message stays one line
     if not isinstance(text, str) or "=" not in text:
-        raise InputError(f"--set {text}: {SET_SYNTAX}")
+        raise InputError(f"--set {shown}: {SET_SYNTAX}")
     lhs, raw = text.split("=", 1)
     parts = tuple(lhs.strip().split("."))
     if len(parts) < 2 or not all(_BARE_KEY.fullmatch(p) for p in parts):
-        raise InputError(f"--set {text}: expected SECTION.KEY before '=' (dotted bare keys, e.g. sensor.R or "
+        raise InputError(f"--set {shown}: expected SECTION.KEY before '=' (dotted bare keys, e.g. sensor.R or "
                          f"world.goal.center), got {lhs.strip()!r}")
     if parts[0] not in SECTIONS:
-        raise InputError(f"--set {text}: unknown section {parts[0]!r}; expected one of {', '.join(SECTIONS)}")
+        raise InputError(f"--set {shown}: unknown section {parts[0]!r}; expected one of {', '.join(SECTIONS)}")
     raw = raw.strip()
-    where = f"--set {'.'.join(parts)}={raw}"
+    where = f"--set {shown}"
     try:
         table = tomllib.loads(f"v = {raw}")
     except tomllib.TOMLDecodeError as exc:
         if _BARE_STRING.fullmatch(raw):
             return parts, raw
         reason = str(exc).replace("(at line 1, ", "(at ")
-        raise InputError(f"{where}: {SET_SYNTAX}; got {raw!r}, which is not one ({reason})") from None
+        raise InputError(f"{where}: {SET_SYNTAX}; got {raw!r}, which is not one ({' '.join(reason.split())})") from None
     except RecursionError:
         raise InputError(f"{where}: {SET_SYNTAX}; got arrays or tables nested too deeply") from None
     if set(table) != {"v"}:  # "1\nw = 2" would sneak in a second key

@@ -124,14 +124,21 @@ def scenario_list(as_json: bool) -> None:
 
 @scenario_group.command("show")
 @click.argument("scenario", required=False, metavar="[NAME|FILE]")
+@click.option("--scenario", "scenario_opt", default=None, metavar="NAME|FILE",
+              help="The same as the NAME|FILE argument (as on every other command).")
 @click.option("--set", "scenario_sets", multiple=True, metavar="SECTION.KEY=VALUE", help=SET_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML-like text.")
-def scenario_show(scenario: str | None, scenario_sets: tuple[str, ...], as_json: bool) -> None:
+def scenario_show(scenario: str | None, scenario_opt: str | None, scenario_sets: tuple[str, ...], as_json: bool) -> None:
     """Validate a registered scenario or a scenario file (default: rover), with any --set applied, and print
     it with every default filled in."""
+    from ..errors import InputError
     from ..registry import Session
     from ..scenario import resolve_scenario
 
+    if scenario is not None and scenario_opt is not None and scenario != scenario_opt:
+        raise InputError(f"--scenario: expected one scenario, got the argument {scenario!r} and --scenario "
+                         f"{scenario_opt!r}")
+    scenario = scenario if scenario is not None else scenario_opt
     session = Session()
     scenario = resolve_scenario(scenario, scenario_sets, session, option="SCENARIO")
     scenario.build(session)  # validates every component's parameters
