@@ -74,3 +74,13 @@ HOOK_OF_KIND = {
     "task": "safeguard_register_tasks",  # before the planner: planners receive the task
     "planner": "safeguard_register_planners",
 }
+
+
+@hookspec
+def safeguard_register_scenarios(register: Callable[..., None]) -> None:
+    """Register named scenario files: ``register(name, source, description=None)``.
+
+    ``source`` is a path (``str``, ``os.PathLike`` or an ``importlib.resources`` file) or a callable that
+    returns the TOML text. ``--scenario NAME`` and ``safeguard scenario list`` use the registered names;
+    two distributions registering one name is an error naming both. Not a component kind (not in
+    ``HOOK_OF_KIND``)."""

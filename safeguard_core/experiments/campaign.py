@@ -241,7 +241,7 @@ def _stack(spec: dict[str, Any], si: int) -> Any:
         cache["token"] = token
     if si not in cache:
         q, r, b = spec["grid"][si]
-        cache[si] = spec["scenario"].scaled_uncertainty(q, r, b).build(_session())
+        cache[si] = spec["scenario"].scaled_uncertainty(q, r, b, _session()).build(_session())
     return cache[si]
 
 
@@ -703,6 +703,8 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "bias_model": bias,
     }
     task = sc.build(session).task  # every component validates its parameters (a missing weights file...) before --out is touched
+    # and the sweep can scale what the factors ask for (it fails alike for every factor other than 1)
+    sc.scaled_uncertainty(*(next((f for f in factors if f != 1), 1.0) for _ in range(3)), session)
     journal, lock = out_dir / JOURNAL, out_dir / LOCK
     fresh_journal, fresh_lock = not journal.exists(), not lock.exists()
     created = make_output_dir(out_dir)
