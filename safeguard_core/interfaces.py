@@ -168,7 +168,9 @@ class Estimator(abc.ABC):
     semi-definite (``x_0 − x̂_0 ~ N(0, P0)``). The framework reads it, never sets it: the ``Safeguard`` (start
     set of the first segment, checked there with ``check_covariance``), the episode and ``run`` rollouts
     (``simulate(..., P0, ...)``), and ``reach``/``simulate`` commands (``ξ_0`` of Eqn (13) and the rollouts'
-    initial estimate). It is the ``P0`` passed back to ``gains``.
+    initial estimate). It is the ``P0`` that ``gains`` receives for the first segment of a plan; later segments
+    pass the covariance carried from the previous segment's end (``ReachStart.P``), so ``gains`` must use its
+    argument, not this attribute.
     """
 
     P0: np.ndarray  # (n_x, n_x)
