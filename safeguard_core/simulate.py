@@ -129,7 +129,12 @@ def simulate(
     footprint = float(as_nonnegative("footprint", [footprint], 1)[0])
     walk_step = float(as_nonnegative("walk_step", [walk_step], 1)[0])
     n, T = int(n_rollouts), reference.n_steps
-    K = controller.gains(reference) if gains is None else np.asarray(gains, dtype=float)
+    if gains is not None:
+        K = np.asarray(gains, dtype=float)
+    elif T == 0:  # a plan that failed safe at once: the robot stays at rest, no controller is asked
+        K = np.zeros((0, nu, nx))
+    else:
+        K = controller.gains(reference)
     if K.shape != (T, nu, nx):
         raise InputError(f"gains: expected shape ({T}, {nu}, {nx}), got shape {K.shape}")
     P0 = np.asarray(P0, dtype=float)

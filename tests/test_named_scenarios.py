@@ -330,10 +330,11 @@ def test_campaign_checks_the_sweep_before_touching_out(tmp_path, monkeypatch):
         def safeguard_register_sensors(self, register):
             register("quietpose", QuietPose)
 
-    monkeypatch.setattr(campaign, "_WORKER", {"session": Session(plugins=[Mute()])})
+    monkeypatch.setattr(campaign, "_WORKER", {})
     sc = scenario_from_dict({"dynamics": {"plugin": "quiet"}, "sensor": {"plugin": "quietpose"}})
     with pytest.raises(ScenarioError, match="nothing to scale in scenario 'rover-reference'"):
-        campaign.run_campaign(sc, (1.0, 2.0), envs=1, rollouts=1, workers=1, out=tmp_path / "OUT", progress=False)
+        campaign.run_campaign(sc, (1.0, 2.0), envs=1, rollouts=1, workers=1, out=tmp_path / "OUT", progress=False,
+                              session=Session(plugins=[Mute()]))
     assert not (tmp_path / "OUT").exists()
 
 

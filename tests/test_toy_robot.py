@@ -104,6 +104,10 @@ def test_reach_gives_3d_sets_around_the_reference(toy, capsys):
     assert centers[10, 0] > centers[0, 0] + 0.3  # it moved along +x during the segment
     assert run(["reach", "--scenario", str(toy), "--params", "0.4,0.1"]) == 2  # three parameters, named
     assert "vx" in capsys.readouterr().err
+    # the reach benchmark times this robot's candidates (its own segment length, its own parameters)
+    assert run(["bench", "reach", "--scenario", str(toy), "--repeats", "1", "--batch", "16", "--json"]) == 0
+    bench = _json(capsys)
+    assert bench["steps_per_candidate"] == 18 and bench["batch"] == 16 and len(bench["table1"]) == 5
 
 
 def test_run_safeguards_the_toy_and_its_plan_reverifies(toy, tmp_path, capsys):
@@ -157,3 +161,20 @@ def test_a_short_train_on_the_toy(toy, tmp_path, capsys):
     sd = torch.load(out, weights_only=True)
     assert sd["pi.0.weight"].shape[1] == 9 + 6 * 2  # the toy task's observation
     assert any(v.shape[0] == 3 for v in sd.values() if v.ndim == 1)  # three trajectory parameters
+
+
+def test_the_ppo_planner_runs_the_toy_with_weights_trained_for_it(toy, tmp_path, capsys):
+    """``train`` writes a policy for the toy's observation and three parameters; the reference ``ppo`` planner
+    loads it for this robot (its sizes come from the task and the dynamics) and the safeguard runs with it;
+    the rover's built-in weights are refused for the toy with one line naming the shapes."""
+    weights = tmp_path / "toy.pt"
+    assert run(["train", "--scenario", str(toy), "--out", str(weights), "--steps", "64", "--envs", "2",
+                "--no-progress"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "run"
+    assert run(["run", "--scenario", str(toy), "--set", "planner.plugin=ppo", "--set", f"planner.weights={weights}",
+                "--out", str(out), "--rollouts", "10", "--candidates", "10"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["safeguarded"]["safe_fraction"] == 1.0 and summary["safeguarded"]["faults"] == []
+    assert run(["scenario", "show", "--scenario", str(toy), "--set", "planner.plugin=ppo"]) == 2
+    assert "expected shape" in capsys.readouterr().err

@@ -115,6 +115,8 @@ class LQR(Controller):
         n, m = A.shape[-1], B.shape[-1]
         flat = np.concatenate([A.reshape(-1, n * n), B.reshape(-1, n * m)], axis=1)
         uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+        if not len(uniq):  # a reference without steps has no gains
+            return np.zeros(reference.u.shape[:-1] + (m, n))
         Ks = np.stack([dare_gain(r[: n * n].reshape(n, n), r[n * n:].reshape(n, m), self.Q, self.R) for r in uniq])
         return Ks[np.ravel(inverse)].reshape(A.shape[:-2] + (m, n))
 

@@ -26,7 +26,7 @@ from safeguard_core.interfaces import Planner, Reference, TrajectoryDistribution
 from .task import OBS_DIM as ROVER_OBS_DIM
 
 HIDDEN = (64, 64, 64, 32)
-N_ACTIONS = 2
+N_ACTIONS = 2  # the rover's (k_omega, k_v); with dynamics injected, the dynamics' n_params
 LEAKY_SLOPE = 0.01  # torch.nn.LeakyReLU default, as trained
 SAMPLING_MODES = ("fixed", "policy")
 MAX_REDRAWS = 100  # rejection rounds before the remaining draws use the inverse CDF (same distribution)
@@ -50,9 +50,9 @@ def builtin_weights_path() -> Path:
     return Path(str(resources.files("safeguard_reference").joinpath("weights/ppo_rover.pt")))
 
 
-def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM) -> dict[str, np.ndarray]:
+def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM, n_act: int = N_ACTIONS) -> dict[str, np.ndarray]:
     """Load and validate a state dict (path, ``"builtin"`` or an in-memory mapping of tensors/arrays) for
-    observations of ``n_obs`` floats (the task's ``observation_dim``).
+    observations of ``n_obs`` floats (the task's ``observation_dim``) and ``n_act`` trajectory parameters.
 
     Raises ``WeightsError`` (one line: what was expected, what arrived) for a missing, unreadable or
     truncated file, a file that is not a plain state dict, missing/unexpected keys, wrong shapes or
@@ -77,7 +77,7 @@ def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM) -> dict[s
         raw = _torch_load(path, where)
     if not isinstance(raw, Mapping):
         raise WeightsError(f"{where}: expected a state dict (mapping of name -> tensor), got {type(raw).__name__}")
-    want = expected_shapes(n_obs)
+    want = expected_shapes(n_obs, n_act=n_act)
     missing = [k for k in want if k not in raw]
     unexpected = [k for k in raw if k not in want]
     if missing or unexpected:
@@ -220,13 +220,12 @@ class PPOPlanner(Planner):
         if dynamics is not None:
             self.low = np.asarray(dynamics.param_low, float).copy()
             self.high = np.asarray(dynamics.param_high, float).copy()
-            if self.low.shape != (N_ACTIONS,):
-                raise InputError(f"ppo planner: expected dynamics with {N_ACTIONS} trajectory parameters, got {self.low.shape[0]}")
         else:  # the reference scenario's limits
             self.low, self.high = np.full(N_ACTIONS, -0.5), np.full(N_ACTIONS, 0.5)
+        self.n_act = int(self.low.shape[0])
         self.weights_source = "builtin" if isinstance(weights, str) and weights == "builtin" else (
             "<state dict>" if isinstance(weights, Mapping) else str(weights))
-        self.params = load_weights(weights, self.n_obs)
+        self.params = load_weights(weights, self.n_obs, self.n_act)
         self._layers = [(self.params[f"pi.{2 * i}.weight"], self.params[f"pi.{2 * i}.bias"]) for i in range(len(HIDDEN))]
         self.policy_std = np.exp(self.params["log_std"])
 
@@ -235,7 +234,7 @@ class PPOPlanner(Planner):
 
     # -- inference ----------------------------------------------------------------------------------
     def mean(self, observations: np.ndarray) -> np.ndarray:
-        """Raw (unclipped) policy mean ``(..., 2)`` for observations ``(..., n_obs)``."""
+        """Raw (unclipped) policy mean ``(..., n_act)`` for observations ``(..., n_obs)``."""
         h = np.asarray(observations, float)
         for W, b in self._layers:
             h = h @ W.T + b
@@ -253,7 +252,7 @@ class PPOPlanner(Planner):
         return obs
 
     def _distribution(self, mean: np.ndarray) -> PPODistribution:
-        std = self.policy_std if self.sampling == "policy" else np.full(N_ACTIONS, self.std)
+        std = self.policy_std if self.sampling == "policy" else np.full(self.n_act, self.std)
         return PPODistribution(self.low, self.high, mean, np.broadcast_to(std, mean.shape).copy(),
                                np.broadcast_to(self.policy_std, mean.shape).copy())
 
@@ -274,8 +273,8 @@ class PPOPlanner(Planner):
         from safeguard_core.references import make_references
 
         p = np.asarray(params, dtype=float)
-        if p.shape[-1:] != (N_ACTIONS,):
-            raise InputError(f"ppo planner: expected parameters of shape (..., {N_ACTIONS}), got {p.shape}")
+        if p.shape[-1:] != (self.n_act,):
+            raise InputError(f"ppo planner: expected parameters of shape (..., {self.n_act}), got {p.shape}")
         if np.any(p < self.low - 1e-12) or np.any(p > self.high + 1e-12):
             raise InputError(f"ppo planner: expected parameters within [{self.low.tolist()}, {self.high.tolist()}], got values outside")
         return make_references(self.dynamics, x0, p)

@@ -167,7 +167,7 @@ CHEAP_REPEAT_FACTOR = 15
 MAX_BENCH_BATCH = 20_000
 
 
-def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict[str, Any]:
+def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenario: Any = None) -> dict[str, Any]:
     """(a) one candidate unbatched, (b) ``batch`` candidates at once, (c) Table I: per-segment time of the
     recursive and the non-recursive analysis at segments 1, 5, 10, 15, 20 of a ``segments``-segment run.
 
@@ -175,20 +175,25 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
     (c)) after a warm-up; the rows of (c) are sampled round-robin, so their ratios survive slow phases of a
     shared machine. ``batched_gains_ms`` is the part of (b) spent in the estimator's and controller's
     ``gains`` (plugin code, the same for every set type). ``threads``: the kernels' thread count
-    (``SAFEGUARD_THREADS``; batches of 64 candidates and more are split over them)."""
+    (``SAFEGUARD_THREADS``; batches of 64 candidates and more are split over them).
+
+    Any robot: ``scenario`` (a name, file or ``Scenario``; default the rover). The single candidate is the
+    scenario's ``[simulation] reference_params``; the batch is uniform in the dynamics' limits; Table I's
+    segments are drawn around the reference parameters (±15 % of each parameter's range)."""
     from ..reach import initial_start, reach
     from ..reach_nonrecursive import reach_nonrecursive
     from ..references import make_references
     from ..threads import thread_count
     from ..timing import median_time, median_times_interleaved
 
-    stack = _stack(None)
+    stack = _stack(scenario)
     sc, dyn = stack.scenario, stack.dynamics
     args = (stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m)
     rng = np.random.default_rng(0)
     x0 = np.asarray(sc.world.start, dtype=float)
 
-    one = make_references(dyn, x0, np.array([0.2, 0.5]))
+    ref_params = np.asarray(sc.simulation["reference_params"], dtype=float)
+    one = make_references(dyn, x0, ref_params)
     P0 = stack.estimator.P0
     cheap = repeats * CHEAP_REPEAT_FACTOR
     single = median_time(lambda: reach(one, *args, P0=P0), cheap)
@@ -199,7 +204,8 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20) -> dict
 
     # Table I: a run of `segments` segments; segment s is analysed from the stored end of segment s-1
     # (recursive) or from time 0 over the whole run so far plus the new segment's tail (non-recursive).
-    seg_params = np.column_stack([rng.uniform(-0.3, 0.3, segments), rng.uniform(0.2, 0.5, segments)])
+    lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
+    seg_params = np.clip(ref_params + 0.15 * (hi - lo) * rng.uniform(-1.0, 1.0, (segments, lo.size)), lo, hi)
     refs, starts = [], []
     start = initial_start(stack.set_type, P0, sc.m, dyn.n_x)
     x = x0
@@ -329,12 +335,13 @@ def register(main: click.Group, bench: click.Group) -> None:
             raise click.exceptions.Exit(1)
 
     @bench.command("reach")
+    @scenario_option
     @click.option("--repeats", type=click.IntRange(min=1), default=7, show_default=True)
     @click.option("--batch", type=click.IntRange(min=1, max=MAX_BENCH_BATCH), default=1000, show_default=True)
     @click.option("--json", "as_json", is_flag=True)
-    def bench_reach_cmd(repeats, batch, as_json):
+    def bench_reach_cmd(scenario_path, repeats, batch, as_json):
         """Reach timing: single candidate, batched, and the paper's Table I (recursive vs non-recursive)."""
-        data = bench_reach(repeats, batch)
+        data = bench_reach(repeats, batch, scenario=scenario_path)
         if as_json:
             emit_json(data)
         else:

@@ -654,12 +654,13 @@ def fig4a_png(scenarios: list[dict[str, Any]], n_envs: int, rollouts: int) -> by
 def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.0, 3.0), envs: int = 50,
                  rollouts: int = 100, seed: int | None = None, workers: int | None = None, backend: str = "local",
                  out: str | os.PathLike[str] = "campaign", candidates: int = 200, progress: bool = True,
-                 bias_model: str | None = None) -> dict[str, Any]:
+                 bias_model: str | None = None, session: Any = None) -> dict[str, Any]:
     """Run (or resume) the Fig. 4 campaign and write ``campaign.json``, ``campaign.csv``, ``fig4a.png`` to ``out``.
 
     ``scenario``: a ``Scenario``, a TOML path, or None for the built-in one. ``seed`` defaults to the
     scenario's seed, ``workers`` to ``os.cpu_count()`` (``workers == 1`` with the local backend runs in this
-    process), ``bias_model`` to ``[simulation] bias_model``. Returns the ``campaign.json`` data.
+    process), ``bias_model`` to ``[simulation] bias_model``, ``session`` to a fresh ``Session`` (pass one to use
+    in-process plugins; pool workers always discover their own). Returns the ``campaign.json`` data.
 
     Every parameter (and ``out``) is checked before anything is created. If ``fig4a.png`` cannot be drawn,
     ``campaign.json`` says so (``plot_error``) and the other outputs are still written.
@@ -691,11 +692,12 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
 
     out_dir = Path(out)
     check_output_dir(out, OUTPUTS + (JOURNAL, LOCK))
-    session = _WORKER.get("session")
-    if session is None:  # resolves the plugins (one line if one is missing) and is reused by in-process units
-        from ..registry import Session
+    from ..registry import Session
 
-        session = _WORKER["session"] = Session()
+    # A fresh session per campaign unless one is given (it sees the plugins installed now; a cached one from an
+    # earlier call in this process would not), shared with the in-process units (pool workers make their own).
+    session = _WORKER["session"] = Session() if session is None else session
+    _WORKER.pop("stacks", None)
     header = {
         "version": JOURNAL_VERSION, "scenario": sc.name, "scenario_fingerprint": scenario_fingerprint(sc, session),
         "files": file_digests(sc), "software": software_versions(sc, session),

@@ -111,8 +111,11 @@ class Boxes3D(Task):
                 for i in range(n)]
 
     def observe(self, world, x_ref):
-        rows = [np.concatenate([o.center, o.half_sizes]) for o in world.obstacles]
-        return np.concatenate([np.asarray(x_ref, float), world.goal.center, *rows])
+        """Always ``observation_dim`` floats: the first ``boxes`` obstacles, padded with empty boxes."""
+        rows = np.zeros((self.boxes, 6))
+        for i, o in enumerate(world.obstacles[: self.boxes]):
+            rows[i] = np.concatenate([o.center, o.half_sizes])
+        return np.concatenate([np.asarray(x_ref, float), world.goal.center, rows.ravel()])
 
     def evaluate_segment(self, worlds, x_start, xs):
         goal = np.stack([w.goal.center for w in worlds])
