@@ -258,7 +258,6 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
 
     t0, c0 = time.perf_counter(), time.process_time()
     stack = _stack(spec, si)
-    sc = stack.scenario
     world = spec["worlds"][ei]
     n = int(spec["rollouts"])
     res = run_episode(stack, world, unit_rng(spec["seed"], si, ei), n, bias_model=spec["bias_model"],
