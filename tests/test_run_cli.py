@@ -49,3 +49,18 @@ def test_run_bad_input_is_one_line(capsys, tmp_path):
     assert run(["run", "--scenario", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and "expected shape (3, 3)" in err
+
+
+def test_a_closed_pipe_is_not_an_error_line():
+    """``safeguard reach | head -1``: click ends the command on EPIPE with sys.exit(1); that is not a plugin
+    calling sys.exit and prints nothing (as click's own standalone mode does)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).parent / "safeguard"
+    proc = subprocess.Popen([str(exe), "reach"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # before the command writes anything: its first write meets a closed pipe
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=60)
+    assert err == "" and proc.returncode in (0, 1)

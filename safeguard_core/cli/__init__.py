@@ -219,6 +219,8 @@ def run(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return _fail("interrupted", 130)
     except SystemExit as exc:  # click exits with click.exceptions.Exit; this is code calling sys.exit
+        if type(sys.stdout).__name__ == "_PacifyFlushWrapper":  # click's own exit after a closed pipe (| head)
+            return 1
         return _fail(f"a plugin or library called sys.exit({exc.code!r}) in the middle of the command", 1)
     except MemoryError:
         return _fail("out of memory: ask for fewer rollouts, candidates or environments", 1)
