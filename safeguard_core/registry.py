@@ -278,15 +278,7 @@ class Session:
                         )
                     table[_kind][name] = new
 
-                try:
-                    impl.function(register=register)
-                except SafeguardError:
-                    raise
-                except BaseException as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
-                    if isinstance(exc, KeyboardInterrupt):
-                        raise
-                    raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
-                                      f"{type(exc).__name__}: {_one_line(exc)}") from None
+                _call_register_hook(impl, dist, hook_name, register)
         return table
 
     @property
@@ -330,15 +322,7 @@ class Session:
                                       f"and by {new.distribution} ({new.module})")
                 table[name] = new
 
-            try:
-                impl.function(register=register)
-            except SafeguardError:
-                raise
-            except BaseException as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
-                if isinstance(exc, KeyboardInterrupt):
-                    raise
-                raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
-                                  f"{type(exc).__name__}: {_one_line(exc)}") from None
+            _call_register_hook(impl, dist, hook_name, register)
         return table
 
     def get_scenario(self, name: str) -> NamedScenario:
@@ -396,6 +380,19 @@ class Session:
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _call_register_hook(impl: Any, dist: str, hook_name: str, register: Callable[..., None]) -> None:
+    """Call one plugin's register hook; anything it raises (SystemExit too) is one PluginError naming it."""
+    try:
+        impl.function(register=register)
+    except SafeguardError:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
+        if isinstance(exc, KeyboardInterrupt):
+            raise
+        raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
+                          f"{type(exc).__name__}: {_one_line(exc)}") from None
 
 
 def installed_distribution_version() -> str:
