@@ -172,6 +172,15 @@ def _check_references(dynamics: Any, refs: Reference, x_ref: np.ndarray) -> None
                           f"{np.round(x_ref, 6).tolist()}, got a start off by {float(np.max(gap)):.3g}")
 
 
+def checked_goal(task: Any, world: Any, position: np.ndarray) -> bool:
+    """The task's goal test for one position, which must answer a boolean (``bool(nan)`` would be True)."""
+    ans = task.at_goal(world, _readonly(position))
+    if isinstance(ans, (bool, np.bool_)) or (type(ans) is np.ndarray and ans.shape == () and ans.dtype == np.bool_):
+        return bool(ans)
+    raise PluginError(f"{type(task).__name__}.at_goal: expected a boolean for one position, got "
+                      f"{type(ans).__name__}{'' if not isinstance(ans, np.ndarray) else ' of shape ' + str(ans.shape)}")
+
+
 def _readonly(a: np.ndarray) -> np.ndarray:
     """A private read-only copy, for arrays handed to plugins or kept after a check."""
     out = np.array(a, dtype=float)
@@ -336,7 +345,7 @@ class Safeguard:
                               f"got batch shape {ref.batch_shape}, segment_end {seg}")
         check_at_rest(self.stack.dynamics, ref.x[-1], f"{type(self.stack.dynamics).__name__}.fail_safe: tail end")
         end = self._end_of(ref, start)
-        goal = bool(self.stack.task.at_goal(self.world, ref.x[seg, list(self.stack.dynamics.position_dims)]))
+        goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
         return _Step(ref, params, choice, checked, end, goal)
 
     def _step_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int,
@@ -426,7 +435,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
                                   (int(dyn.n_params),), "planner mode")
             ref = make_references(dyn, x_ref, mode)
             _check_references(dyn, ref, x_ref)
-            goal = bool(task.at_goal(world, ref.x[ref.segment_end, pos]))
+            goal = checked_goal(task, world, ref.x[ref.segment_end, pos])
         except BaseException as exc:  # noqa: BLE001 - the baseline records its fault and stops
             if isinstance(exc, KeyboardInterrupt):
                 raise

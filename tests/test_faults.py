@@ -667,3 +667,19 @@ def test_bad_budgets_are_refused(kw):
 
     with pytest.raises(InputError, match=next(iter(kw))):
         SafeguardConfig(**kw)
+
+
+@pytest.mark.parametrize("answer", [np.nan, 0.5, "yes", np.array([True, False])])
+def test_a_goal_test_that_does_not_answer_a_boolean_is_a_fault(base, answer):
+    """``bool(nan)`` is True: a task answering NaN would end every plan "at the goal"."""
+
+    class Vague(FaultyTask):
+        def at_goal(self, world, position):
+            return answer
+
+    stack = stack_of(base, obstacles=(Box([0.0, 4.0], [0.5, 0.5]),), planner=FaultyPlanner(), task=Vague())
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert plan.outcome == "fail-safe" and "at_goal: expected a boolean" in plan.segments[-1].fault
+    assert plan.reference.x.shape == (1, 4)
+    direct = plan_direct(stack)
+    assert direct.outcome == "fault" and "at_goal" in direct.segments[-1].fault
