@@ -75,6 +75,33 @@ class World:
     footprint: float = 0.0
 
 
+def check_world(w: "World", dyn: Any, where: str = "world", whose: str = "the dynamics",
+                error: type[InputError] = InputError) -> None:
+    """A world the dynamics can start in: a start state of the dynamics' shape, finite, at rest (until a segment
+    is verified the fail-safe is to stay there), inside the bounds (one row per position dimension) and clear
+    of every obstacle. For the scenario's ``[world]`` and for every world a task samples; one ``error`` line."""
+    n_x, pos = int(dyn.n_x), list(dyn.position_dims)
+    start = np.asarray(w.start, dtype=float)
+    if start.shape != (n_x,) or not np.all(np.isfinite(start)):
+        raise error(f"{where} start: expected {n_x} finite numbers (the state of {whose}), got "
+                    f"{start.tolist() if start.size <= 12 else 'shape ' + str(start.shape)}")
+    b = np.asarray(w.bounds, dtype=float)
+    if b.shape != (len(pos), 2):
+        raise error(f"{where} bounds: expected {len(pos)} rows (the position dimensions of {whose}), got "
+                    f"shape {b.shape}")
+    p = start[pos]
+    if np.any(p < b[:, 0]) or np.any(p > b[:, 1]):
+        raise error(f"{where} start: expected a position inside {where} bounds {b.tolist()}, got {p.tolist()}")
+    try:
+        check_at_rest(dyn, start, f"{where} start")
+    except PluginError as exc:
+        raise error(str(exc)) from None
+    for i, obs in enumerate(w.obstacles):
+        if bool(obs.at(0).contains(p, w.footprint)):
+            raise error(f"{where} start: the start position {p.tolist()} is inside {where} obstacles[{i}] (the "
+                        "robot would start in collision)")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A validated scenario: meta data, world, simulation settings, and one spec per component kind (the
@@ -193,28 +220,8 @@ class Scenario:
         return Stack(self, built)
 
     def _check_against_dynamics(self, dyn: Any) -> None:
+        check_world(self.world, dyn, "[world]", f"dynamics '{self.plugin('dynamics')}'", ScenarioError)
         name = self.plugin("dynamics")
-        w = self.world
-        n_x, pos = int(dyn.n_x), list(dyn.position_dims)
-        if w.start.shape != (n_x,):
-            raise ScenarioError(f"[world] start: expected {n_x} numbers (the state of dynamics '{name}'), "
-                                f"got {w.start.shape[0]}: {w.start.tolist()}")
-        d = w.bounds.shape[0]
-        if len(pos) != d:
-            raise ScenarioError(f"[world] bounds: expected {len(pos)} rows (the position dimensions of dynamics "
-                                f"'{name}'), got {d}")
-        p = w.start[pos]
-        if np.any(p < w.bounds[:, 0]) or np.any(p > w.bounds[:, 1]):
-            raise ScenarioError(f"[world] start: expected a position inside [world] bounds {w.bounds.tolist()}, "
-                                f"got {p.tolist()}")
-        try:  # until a segment is verified, the fail-safe is to stay at the start
-            check_at_rest(dyn, w.start, "[world] start")
-        except PluginError as exc:
-            raise ScenarioError(str(exc)) from None
-        for i, obs in enumerate(w.obstacles):
-            if bool(obs.at(0).contains(p, w.footprint)):
-                raise ScenarioError(f"[world] start: the start position {p.tolist()} is inside [world] "
-                                    f"obstacles[{i}] (the robot would start in collision)")
         params = np.asarray(self.simulation["reference_params"])
         if params.shape != (int(dyn.n_params),):
             raise ScenarioError(f"[simulation] reference_params: expected {int(dyn.n_params)} numbers (the "

@@ -232,3 +232,44 @@ def test_gym_env_and_training_run_a_3d_robot_through_the_task_only(toy):
     out = E.evaluate_planner(stack.planner, 4, seed=0, scenario=sc)
     assert out["envs"] == 4 and set(out["outcomes"]) <= {"goal", "collision", "out_of_world", "timeout"}
     assert GOAL == 1
+
+
+@pytest.mark.parametrize("bad", ["moving", "inside", "short", "count", "not-a-world"])
+def test_worlds_a_task_samples_are_checked_before_any_experiment(rover, bad):
+    """A task whose worlds the robot cannot start in (moving, inside an obstacle, the wrong state size), or
+    that returns the wrong number of them, is one PluginError naming the world: never a silent experiment."""
+    from dataclasses import replace
+
+    from safeguard_core.errors import PluginError
+    from safeguard_core.experiments.env import sample_worlds
+
+    inner = rover.task
+
+    class Bad(Task):
+        observation_dim = inner.observation_dim
+
+        def sample(self, rng, n):
+            worlds = inner.sample(rng, n)
+            w = worlds[-1]
+            if bad == "moving":
+                worlds[-1] = replace(w, start=np.concatenate([w.start[:3], [0.3]]))
+            elif bad == "inside":
+                worlds[-1] = replace(w, start=np.concatenate([w.obstacles[0].center, [0.0, 0.0]]))
+            elif bad == "short":
+                worlds[-1] = replace(w, start=w.start[:3])
+            elif bad == "count":
+                worlds = worlds[:-1]
+            else:
+                worlds[-1] = "a world"
+            return worlds
+
+        def observe(self, world, x_ref):
+            return inner.observe(world, x_ref)
+
+        def evaluate_segment(self, worlds, x_start, xs):
+            return inner.evaluate_segment(worlds, x_start, xs)
+
+    with pytest.raises(PluginError, match=r"Bad\.sample: (world 2|expected a list of 3 worlds)"):
+        sample_worlds(Bad(), rover.dynamics, np.random.default_rng(0), 3)
+    with pytest.raises(PluginError, match=r"Bad\.sample"):
+        E.evaluate_planner(rover.planner, 3, seed=0, task=Bad(), dynamics=rover.dynamics)

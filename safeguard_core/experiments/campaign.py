@@ -52,6 +52,7 @@ from ..atomic import (
 )
 from ..errors import InputError, SafeguardError
 from ..plain import to_plain
+from .env import sample_worlds
 from .episode import PLANNERS
 
 JOURNAL = "journal.jsonl"
@@ -703,7 +704,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed, "candidates": candidates,
         "bias_model": bias,
     }
-    task = sc.build(session).task  # every component validates its parameters (a missing weights file...) before --out is touched
+    built = sc.build(session)  # every component validates its parameters (a missing weights file...) before --out is touched
     # and the sweep can scale what the factors ask for (it fails alike for every factor other than 1)
     sc.scaled_uncertainty(*(next((f for f in factors if f != 1), 1.0) for _ in range(3)), session)
     journal, lock = out_dir / JOURNAL, out_dir / LOCK
@@ -713,7 +714,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         with _campaign_lock(out_dir):
             try:
                 return _locked_campaign(sc, out_dir, header, grid, factors, n_envs, rollouts, seed, candidates,
-                                        bias, backend, workers, progress, t0, task)
+                                        bias, backend, workers, progress, t0, built.task, built.dynamics)
             except BaseException:
                 # Nothing half-written: a campaign that fails before its first finished unit leaves no journal
                 # (it held only our header) and no lock file it created; a journal with units stays (resume).
@@ -730,7 +731,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
 
 def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[tuple[float, float, float]],
                      factors: tuple[float, ...], n_envs: int, rollouts: int, seed: int, candidates: int, bias: str,
-                     backend: str, workers: int, progress: bool, t0: float, task: Any
+                     backend: str, workers: int, progress: bool, t0: float, task: Any, dynamics: Any
                      ) -> dict[str, Any]:
     journal = out_dir / JOURNAL
     if not journal.exists():
@@ -743,7 +744,8 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
     resumed = len(done)
     todo = [(si, ei) for si in range(len(grid)) for ei in range(n_envs) if (si, ei) not in done]
 
-    worlds = task.sample(np.random.default_rng(seed), n_envs)  # the task's worlds, the same for every scenario
+    # the task's worlds (checked), the same for every scenario
+    worlds = sample_worlds(task, dynamics, np.random.default_rng(seed), n_envs)
     spec = {"scenario": sc, "grid": grid, "worlds": list(worlds), "rollouts": rollouts, "seed": seed,
             "candidates": candidates, "bias_model": bias,
             "token": hashlib.sha256(json.dumps(header, sort_keys=True, allow_nan=False).encode()).hexdigest()}

@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import InputError
 from ..interfaces import COLLISION, GOAL, OUT_OF_WORLD, OUTCOME_NAMES, RUNNING, TIMEOUT, Task
 
-__all__ = ["TaskBatch", "TaskEnv", "evaluate_planner", "evaluation_rng", "run_episodes", "build_task",
+__all__ = ["TaskBatch", "TaskEnv", "evaluate_planner", "evaluation_rng", "run_episodes", "build_task", "sample_worlds",
            "RUNNING", "GOAL", "COLLISION", "OUT_OF_WORLD", "TIMEOUT", "OUTCOME_NAMES"]
 
 
@@ -37,6 +37,28 @@ def build_task(scenario: Any = None) -> tuple[Any, Any]:
 
     stack = _scenario(scenario).build(Session(), kinds=("dynamics", "task"))
     return stack.dynamics, stack.task
+
+
+def sample_worlds(task: Task, dynamics: Any, rng: np.random.Generator, n: int) -> list[Any]:
+    """``task.sample(rng, n)``, checked: exactly ``n`` worlds, each one the dynamics can start in (its state's
+    shape, finite, at rest, inside the bounds, clear of the obstacles: ``scenario.check_world``). A task that
+    samples anything else is one ``PluginError`` naming the first bad world, never a wrong experiment."""
+    from ..errors import PluginError
+    from ..scenario import check_world
+
+    worlds = task.sample(rng, int(n))
+    who = f"task {type(task).__name__}.sample"
+    if not isinstance(worlds, (list, tuple)) or len(worlds) != int(n):
+        got = f"{len(worlds)} worlds" if isinstance(worlds, (list, tuple)) else type(worlds).__name__
+        raise PluginError(f"{who}: expected a list of {int(n)} worlds, got {got}")
+    for i, w in enumerate(worlds):
+        try:
+            check_world(w, dynamics, f"world {i}", f"dynamics {type(dynamics).__name__}", PluginError)
+        except AttributeError as exc:
+            raise PluginError(f"{who}: world {i} is not a World ({exc})") from None
+        except PluginError as exc:
+            raise PluginError(f"{who}: {exc}") from None
+    return list(worlds)
 
 
 # -- batched environment -------------------------------------------------------------------------------------
@@ -86,7 +108,7 @@ class TaskBatch:
 
     def reset(self, rng: np.random.Generator, mask: np.ndarray | None = None) -> np.ndarray:
         k = self.n if mask is None else int(np.count_nonzero(mask))
-        return self.load(self.task.sample(rng, k), mask)
+        return self.load(sample_worlds(self.task, self.dynamics, rng, k), mask)
 
     def observe(self) -> np.ndarray:
         return np.asarray(self.task.observe_batch(self.worlds, self.state), dtype=float)
@@ -222,7 +244,7 @@ def evaluate_planner(planner: Any, n_envs: int = 500, seed: int = 0, *, task: Ta
         d, t = build_task(sc)
         dyn, tsk = (d if dyn is None else dyn), (t if tsk is None else tsk)
     if worlds is None:
-        worlds = tsk.sample(evaluation_rng(seed), int(n_envs))
+        worlds = sample_worlds(tsk, dyn, evaluation_rng(seed), int(n_envs))
     if hasattr(planner, "propose_batch"):
         def act(obs: np.ndarray) -> np.ndarray:
             return planner.propose_batch(obs).mode()
