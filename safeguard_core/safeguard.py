@@ -238,14 +238,13 @@ class Safeguard:
         self._check_start(np.asarray(self.world.start, dtype=float))
 
     def _check_start(self, x0: np.ndarray) -> None:
-        """Before the first verified segment the fail-safe is to stay at the start: it must be at rest."""
-        n_x = int(self.stack.dynamics.n_x)
-        if x0.shape != (n_x,) or not np.all(np.isfinite(x0)):
-            raise InputError(f"start: expected a finite state of shape ({n_x},), got shape {x0.shape}")
-        try:
-            check_at_rest(self.stack.dynamics, x0, "start")
-        except PluginError as exc:
-            raise InputError(str(exc)) from None
+        """Before the first verified segment the fail-safe is to stay at the start: it must be a state the robot
+        can stay in (finite, at rest, inside the bounds, clear of every obstacle; ``scenario.check_world``)."""
+        from dataclasses import replace
+
+        from .scenario import check_world
+
+        check_world(replace(self.world, start=x0), self.stack.dynamics, "world", "the dynamics", InputError)
 
     def warm_up(self) -> None:
         """Analyse one candidate from the world's start, untimed, so that reach's compiled kernels are loaded

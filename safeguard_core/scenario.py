@@ -501,9 +501,13 @@ def apply_overrides(data: Mapping[str, Any], overrides: "Any") -> dict[str, Any]
             raise ScenarioError(f"--set {'.'.join(parts)}: [{section}] must be a table, got "
                                 f"{type(out[section]).__name__}")
         out[section] = dict(out[section])
-    for parts, value in parsed:  # plugin changes first: they decide which section the other keys go to
-        if len(parts) == 2 and parts[0] in KINDS and parts[1] == "plugin" and out[parts[0]].get("plugin") != value:
-            out[parts[0]] = {"plugin": value}
+    # plugin changes first: they decide which section the other keys go to. The last --set KIND.plugin of a
+    # kind is the one that counts (setting it away and back keeps the file's section).
+    final_plugin = {parts[0]: value for parts, value in parsed
+                    if len(parts) == 2 and parts[0] in KINDS and parts[1] == "plugin"}
+    for kind, value in final_plugin.items():
+        if out[kind].get("plugin") != value:
+            out[kind] = {"plugin": value}
     for parts, value in parsed:
         table, path = out, []
         for key in parts[:-1]:

@@ -616,6 +616,14 @@ def test_a_start_that_is_not_at_rest_is_refused(base):
         Safeguard(Stack(moving, stack.parts))
     with pytest.raises(InputError, match="start: expected a state at rest"):
         Safeguard(stack).plan(np.random.default_rng(0), x0=np.array([-6.0, 0.0, 0.0, 3.0]))
+    # staying at the start is only a fail-safe where the robot may stay: not inside an obstacle, not outside
+    inside = replace(stack.scenario, world=replace(stack.scenario.world, start=np.array([-2.9, 0.0, 0.0, 0.0])))
+    with pytest.raises(InputError, match="inside world obstacles"):
+        Safeguard(Stack(inside, stack.parts))
+    with pytest.raises(InputError, match="inside world bounds"):
+        Safeguard(stack).plan(np.random.default_rng(0), x0=np.array([-60.0, 0.0, 0.0, 0.0]))
+    with pytest.raises(InputError, match="finite numbers"):
+        Safeguard(stack).plan(np.random.default_rng(0), x0=np.array([np.nan, 0.0, 0.0, 0.0]))
 
 
 class SlowEndEstimator(FaultyEstimator):
