@@ -408,7 +408,9 @@ def test_safeguard_run_with_a_faulty_plugin(base, faulty_site, tmp_path, capsys,
     scenario.write_text(FAULT_SCENARIO.format(fault=fault, after_x=-5.9, checker=checker))
     out = tmp_path / "out"
     assert run(["run", "--scenario", str(scenario), "--out", str(out), "--rollouts", "40", "--candidates", "20"]) == 0
-    assert "Traceback" not in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err
+    assert "fault: " in captured.out  # the text output says why the plan failed safe
     summary = json.loads((out / "summary.json").read_text())
     plan = json.loads((out / "plan.json").read_text())
     sg = summary["safeguarded"]

@@ -273,3 +273,56 @@ def test_worlds_a_task_samples_are_checked_before_any_experiment(rover, bad):
         sample_worlds(Bad(), rover.dynamics, np.random.default_rng(0), 3)
     with pytest.raises(PluginError, match=r"Bad\.sample"):
         E.evaluate_planner(rover.planner, 3, seed=0, task=Bad(), dynamics=rover.dynamics)
+
+
+@pytest.mark.parametrize("bad", ["reward-nan", "reward-shape", "outcome-code", "outcome-float", "observe-nan",
+                                 "observe-short", "raises", "mode-outside", "mode-nan"])
+def test_evaluation_checks_what_the_task_and_planner_answer(rover, bad):
+    """evaluate-planner and training step through TaskBatch: a task's NaN reward, an outcome code that does not
+    exist, a short or NaN observation, an exception, or a planner mode outside the limits is one PluginError
+    naming the plugin (not a silent mean_return of NaN, a float cast to a code, or a clipped planner)."""
+    from safeguard_core.errors import PluginError
+
+    inner = rover.task
+
+    class Bad(Task):
+        observation_dim = inner.observation_dim
+
+        def sample(self, rng, n):
+            return inner.sample(rng, n)
+
+        def observe(self, world, x_ref):
+            obs = inner.observe(world, x_ref)
+            if bad == "observe-nan":
+                obs = obs.copy()
+                obs[0] = np.nan
+            return obs[:-1] if bad == "observe-short" else obs
+
+        def evaluate_segment(self, worlds, x_start, xs):
+            r, o = inner.evaluate_segment(worlds, x_start, xs)
+            if bad == "raises":
+                raise RuntimeError("scoring failed")
+            if bad == "reward-nan":
+                r = np.full_like(r, np.nan)
+            elif bad == "reward-shape":
+                r = r[:1]
+            elif bad == "outcome-code":
+                o = np.full_like(o, 9)
+            elif bad == "outcome-float":
+                o = o + 0.5
+            return r, o
+
+    class Raw:  # a distribution that hands its mode out as it is
+        def mode(self):
+            return np.array([np.nan, 0.1]) if bad == "mode-nan" else np.array([0.0, 5.0])
+
+    class Wild:
+        dynamics, task = rover.dynamics, Bad()
+
+        def propose(self, observation):
+            return Raw()
+
+    planner = Wild() if bad.startswith("mode") else rover.planner
+    match = "planner mode" if bad.startswith("mode") else r"task Bad\."
+    with pytest.raises(PluginError, match=match):
+        E.evaluate_planner(planner, 4, seed=0, task=Bad(), dynamics=rover.dynamics)

@@ -214,6 +214,8 @@ def register(main: click.Group, bench: click.Group) -> None:
                 click.echo(f"{name:>11}: {m['outcome']:<12} safe {m['safe_fraction']:6.1%}  goal {m['goal_fraction']:6.1%}"
                            f"  segments {m['segments']:>2}  candidates/segment {m['candidates_per_segment']:7.1f}"
                            f"  planning {1e3 * m['planning_time_per_segment_s']:7.1f} ms/segment")
+                for fault in m["faults"]:  # why a plan ended in the fail-safe (or the planner alone stopped)
+                    click.echo(f"{'':>11}  fault: {fault}")
             click.echo(f"wrote {out_dir}/{', '.join(summary['files'])} ({summary['elapsed_s']:.1f} s)")
         if "plot_error" in summary:
             click.echo(f"warning: {summary['plot_error']}", err=True)

@@ -110,16 +110,49 @@ class TaskBatch:
         k = self.n if mask is None else int(np.count_nonzero(mask))
         return self.load(sample_worlds(self.task, self.dynamics, rng, k), mask)
 
+    def _task(self, method: str, *args: Any) -> Any:
+        """Call a task method; anything it raises is one PluginError naming the task (a plugin's fault)."""
+        from ..errors import PluginError, SafeguardError
+
+        try:
+            return getattr(self.task, method)(*args)
+        except SafeguardError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a plugin's bug, named as such
+            raise PluginError(f"task {type(self.task).__name__}.{method}: {type(exc).__name__}: {exc}") from None
+
     def observe(self) -> np.ndarray:
-        return np.asarray(self.task.observe_batch(self.worlds, self.state), dtype=float)
+        """Observations ``(B, observation_dim)``, checked: finite, of the task's declared size."""
+        from ..errors import PluginError
+
+        obs = np.asarray(self._task("observe_batch", self.worlds, self.state), dtype=float)
+        want = (self.n, int(self.task.observation_dim))
+        if obs.shape != want or not np.all(np.isfinite(obs)):
+            raise PluginError(f"task {type(self.task).__name__}.observe: expected finite observations of shape "
+                              f"{want}, got {'shape ' + str(obs.shape) if obs.shape != want else 'NaN or infinity'}")
+        return obs
 
     def step(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One segment per world; reward and outcome are the task's (``Task.evaluate_segment``)."""
-        params = np.clip(np.asarray(params, float).reshape(self.n, -1), self.low, self.high)
+        """One segment per world; reward and outcome are the task's (``Task.evaluate_segment``), checked.
+        Actions are clipped into the dynamics' limits (a training policy's Gaussian samples exceed them);
+        non-finite actions are a PluginError."""
+        from ..errors import PluginError
+
+        params = np.asarray(params, float).reshape(self.n, -1)
+        if not np.all(np.isfinite(params)):
+            raise PluginError("planner actions: expected finite trajectory parameters, got NaN or infinity")
+        params = np.clip(params, self.low, self.high)
         xs, _ = self.dynamics.segment(self.state, params)
-        reward, outcome = self.task.evaluate_segment(self.worlds, self.state, xs)
-        reward = np.asarray(reward, dtype=float)
-        outcome = np.asarray(outcome)
+        reward, outcome = self._task("evaluate_segment", self.worlds, self.state, xs)
+        reward, outcome = np.asarray(reward), np.asarray(outcome)
+        who = f"task {type(self.task).__name__}.evaluate_segment"
+        if reward.shape != (self.n,) or not np.issubdtype(reward.dtype, np.number) or not np.all(np.isfinite(reward)):
+            raise PluginError(f"{who}: expected {self.n} finite rewards, got {reward.dtype} of shape {reward.shape}")
+        codes = (RUNNING, GOAL, COLLISION, OUT_OF_WORLD)
+        if outcome.shape != (self.n,) or not np.issubdtype(outcome.dtype, np.integer) or not np.all(np.isin(outcome, codes)):
+            raise PluginError(f"{who}: expected {self.n} integer outcomes in {list(codes)} (RUNNING, GOAL, COLLISION, "
+                              f"OUT_OF_WORLD), got {outcome.dtype} of shape {outcome.shape}")
+        reward = reward.astype(float)
         self.trajectory = [xs]
         self.state = xs[:, -1].copy()
         self.segments += 1
@@ -245,12 +278,17 @@ def evaluate_planner(planner: Any, n_envs: int = 500, seed: int = 0, *, task: Ta
         dyn, tsk = (d if dyn is None else dyn), (t if tsk is None else tsk)
     if worlds is None:
         worlds = sample_worlds(tsk, dyn, evaluation_rng(seed), int(n_envs))
-    if hasattr(planner, "propose_batch"):
-        def act(obs: np.ndarray) -> np.ndarray:
+    from ..safeguard import checked_params
+
+    def modes(obs: np.ndarray) -> np.ndarray:
+        if hasattr(planner, "propose_batch"):
             return planner.propose_batch(obs).mode()
-    else:
-        def act(obs: np.ndarray) -> np.ndarray:  # generic Planner, one observation at a time
-            return np.stack([planner.propose(o).mode() for o in obs])
+        return np.stack([planner.propose(o).mode() for o in obs])  # generic Planner, one observation at a time
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        # the planner alone executes its mode as it is: finite and inside the dynamics' limits, as plan_direct
+        # requires (a clip here would evaluate another planner than the one deployed)
+        return checked_params(dyn, modes(obs), (obs.shape[0], int(dyn.n_params)), "planner mode")
     res = run_episodes(act, worlds, task=tsk, dynamics=dyn, scenario=sc)
     outcome, segments = res["outcome"], res["segments"]
     goal = outcome == GOAL
