@@ -323,6 +323,10 @@ class Obstacle(abc.ABC):
 class CollisionChecker(abc.ABC):
     """Decides whether level-``m`` position sets are disjoint from obstacles (sound: never a false "disjoint")."""
 
+    # Optional: the position dimensions ``disjoint`` accepts (e.g. ``(2, 3)``); a scenario whose dynamics has
+    # another number of position dimensions is then refused when it is built, not at every planned segment.
+    position_dimensions: ClassVar[tuple[int, ...] | None] = None
+
     @abc.abstractmethod
     def disjoint(
         self,

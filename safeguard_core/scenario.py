@@ -217,6 +217,13 @@ class Scenario:
                 self._check_against_dynamics(obj)
         if "dynamics" in built and "sensor" in built:
             self._check_rollouts(built["dynamics"], built["sensor"])
+        if "dynamics" in built and "collision_checker" in built:
+            d = len(built["dynamics"].position_dims)
+            dims = getattr(built["collision_checker"], "position_dimensions", None)  # optional declaration
+            if dims is not None and d not in tuple(dims):
+                raise ScenarioError(f"[collision_checker] {self.plugin('collision_checker')}: checks "
+                                    f"{' or '.join(f'{k}-D' for k in dims)} position sets, but dynamics "
+                                    f"'{self.plugin('dynamics')}' has {d} position dimensions")
         return Stack(self, built)
 
     def _check_against_dynamics(self, dyn: Any) -> None:

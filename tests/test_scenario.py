@@ -136,3 +136,28 @@ def test_with_params_leaves_original_untouched():
     t = s.with_params("sensor", bias_bound=[0.3, 0.3, 0.0])
     assert s.params("sensor")["bias_bound"] == [0.1, 0.1, 0.0]
     assert t.params("sensor")["bias_bound"] == [0.3, 0.3, 0.0]
+
+
+def test_a_checker_that_cannot_check_the_robots_dimension_is_refused_at_build():
+    """The exact checker takes 2-D and 3-D position sets; a robot with 1 or 4 position dimensions would only
+    ever fault at every segment (every plan fails safe): one line when the stack is built instead."""
+    from safeguard_core import ScenarioError, Session, load_scenario
+    from safeguard_core.interfaces import CollisionChecker
+
+    class FlatChecker(CollisionChecker):
+        position_dimensions = (3,)
+
+        def disjoint(self, *a, **kw):
+            raise AssertionError("never called")
+
+    class OnlyThis:
+        from safeguard_core import hookimpl
+
+        @hookimpl
+        def safeguard_register_collision_checkers(self, register):
+            register("flat", FlatChecker)
+
+    sc = load_scenario().with_component("collision_checker", "flat")
+    with pytest.raises(ScenarioError, match="checks 3-D position sets, but dynamics 'dubins' has 2"):
+        sc.build(Session(plugins=[OnlyThis()]))
+    load_scenario().build(Session())  # the exact checker declares (2, 3): the rover builds

@@ -203,6 +203,7 @@ def _make_group(kind: str, steps: np.ndarray | None, params: list[tuple], shared
 
 class _BaseChecker(CollisionChecker):
     exact: ClassVar[bool] = False  # claims: disjoint whenever the set truly misses the obstacles
+    position_dimensions: ClassVar[tuple[int, ...]] = (2, 3)  # what disjoint accepts (checked when a stack is built)
 
     def disjoint(
         self,
