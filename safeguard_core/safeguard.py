@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -37,6 +37,7 @@ from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
 from .references import check_at_rest, make_references
 from .safety import finite_sets, is_reach_safe
+from .scenario import check_world
 
 DISTANCES = ("parameter", "trajectory")
 
@@ -240,10 +241,6 @@ class Safeguard:
     def _check_start(self, x0: np.ndarray) -> None:
         """Before the first verified segment the fail-safe is to stay at the start: it must be a state the robot
         can stay in (finite, at rest, inside the bounds, clear of every obstacle; ``scenario.check_world``)."""
-        from dataclasses import replace
-
-        from .scenario import check_world
-
         check_world(replace(self.world, start=x0), self.stack.dynamics, "world", "the dynamics", InputError)
 
     def warm_up(self) -> None:
