@@ -55,9 +55,11 @@ class Component:
     def defaults(self) -> dict[str, Any]:
         return {n: p.default for n, p in self.parameters().items() if p.default is not inspect.Parameter.empty}
 
-    def uncertainty(self) -> dict[str, str]:
-        """The factory's declared uncertainty ``{quantity: parameter}`` (its ``uncertainty`` attribute; none:
-        ``{}``). Quantities are ``UNCERTAINTY_QUANTITIES``; each names a scenario parameter of the factory."""
+    def uncertainty(self) -> dict[str, tuple[str, ...]]:
+        """The factory's declared uncertainty ``{quantity: parameters}`` (its ``uncertainty`` attribute; none:
+        ``{}``). Quantities are ``UNCERTAINTY_QUANTITIES``; each names one scenario parameter of the factory or
+        several (a list), and ``"table[].key"`` names ``key`` in every table of a list parameter (the pose
+        sensor's region bias bounds: ``"bias_regions[].bias_bound"``)."""
         decl = getattr(self.factory, "uncertainty", None)
         if decl is None:
             return {}
@@ -67,15 +69,17 @@ class Component:
             raise PluginError(f"{who}: uncertainty: expected a mapping such as {example} from "
                               f"{', '.join(UNCERTAINTY_QUANTITIES)} to parameter names, got {decl!r}")
         params = self.parameters()
-        out: dict[str, str] = {}
-        for quantity, key in decl.items():
+        out: dict[str, tuple[str, ...]] = {}
+        for quantity, keys in decl.items():
             if quantity not in UNCERTAINTY_QUANTITIES:
                 raise PluginError(f"{who}: uncertainty: unknown quantity {quantity!r}; expected one of "
                                   f"{', '.join(UNCERTAINTY_QUANTITIES)}")
-            if not isinstance(key, str) or key not in params:
-                raise PluginError(f"{who}: uncertainty: {quantity} names {key!r}, which is not a parameter of "
-                                  f"the factory; parameters: {', '.join(params) or 'none'}")
-            out[quantity] = key
+            keys = (keys,) if isinstance(keys, str) else keys
+            for key in keys if isinstance(keys, (list, tuple)) else (None,):
+                if not isinstance(key, str) or key.split("[]")[0] not in params:
+                    raise PluginError(f"{who}: uncertainty: {quantity} names {key!r}, which is not a parameter of "
+                                      f"the factory; parameters: {', '.join(params) or 'none'}")
+            out[quantity] = tuple(keys)
         return out
 
 

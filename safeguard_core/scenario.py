@@ -165,8 +165,8 @@ class Scenario:
                 comp = session.get(kind, self.plugin(kind))
             except PluginError:  # not installed: building the kind (if a command needs it) says so
                 continue
-            for quantity, key in comp.uncertainty().items():
-                declared[quantity].append((kind, key, comp))
+            for quantity, keys in comp.uncertainty().items():
+                declared[quantity] += [(kind, key, comp) for key in keys]
         comps = copy.deepcopy(self.components)
         for quantity, factor in factors.items():
             if factor == 1:
@@ -184,6 +184,14 @@ class Scenario:
                                     "would repeat one scenario")
             for kind, key, comp in declared[quantity]:
                 where = f"[{kind}] {key}"
+                if "[]." in key:  # a key of every table in a list parameter (none written: nothing to scale)
+                    param, sub = key.split("[].", 1)
+                    tables = comps[kind].get(param, to_plain(comp.defaults().get(param)) or [])
+                    if isinstance(tables, list) and tables:
+                        comps[kind][param] = [
+                            {**t, sub: (as_array(f"[{kind}] {param}[{i}].{sub}", t[sub]) * factor).tolist()}
+                            if isinstance(t, Mapping) and sub in t else t for i, t in enumerate(tables)]
+                    continue
                 if key in comps[kind]:
                     value = comps[kind][key]
                 else:

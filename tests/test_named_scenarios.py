@@ -243,8 +243,8 @@ def test_set_applies_on_every_command(name, capsys, tmp_path, monkeypatch):
 # -- the sweep scales declared uncertainty -------------------------------------------------------------------------
 def test_rover_declares_its_uncertainty():
     session = Session()
-    assert session.get("dynamics", "dubins").uncertainty() == {"motion_noise": "Q"}
-    assert session.get("sensor", "pose").uncertainty() == {"sensor_noise": "R", "bias_bound": "bias_bound"}
+    assert session.get("dynamics", "dubins").uncertainty() == {"motion_noise": ("Q",)}
+    assert session.get("sensor", "pose").uncertainty() == {"sensor_noise": ("R",), "bias_bound": ("bias_bound", "bias_regions[].bias_bound")}
     assert session.get("estimator", "ekf").uncertainty() == {}
 
 
@@ -342,3 +342,17 @@ def test_campaign_checks_the_sweep_before_touching_out(tmp_path, monkeypatch):
 def test_bad_factors_are_refused(factor):
     with pytest.raises(ScenarioError, match="motion_noise: expected a positive finite scale factor"):
         load_scenario().scaled_uncertainty(factor, 1, 1)
+
+
+def test_the_sweep_scales_region_bias_bounds_too():
+    """The pose sensor's bias bound inside ``bias_regions`` is bias too: "b x3" scales it with the rest
+    (it stayed at x1, so a campaign row labelled b x3 kept the region bias at x1)."""
+    from safeguard_core.scenario import resolve_scenario
+
+    sc = resolve_scenario(None, ["sensor.bias_regions=[{center=[0,0],half_sizes=[2,2],bias_bound=[0.3,0.3,0]}]"])
+    scaled = sc.scaled_uncertainty(1, 1, 3).components["sensor"]
+    np.testing.assert_allclose(scaled["bias_regions"][0]["bias_bound"], [0.9, 0.9, 0.0])
+    np.testing.assert_allclose(scaled["bias_bound"], [0.3, 0.3, 0.0])
+    assert sc.scaled_uncertainty(2, 2, 1).components["sensor"]["bias_regions"][0]["bias_bound"] == [0.3, 0.3, 0]
+    # no regions written: nothing is added to the scenario (its fingerprint, and so resuming, is unchanged)
+    assert "bias_regions" not in resolve_scenario(None, []).scaled_uncertainty(1, 1, 3).components["sensor"]

@@ -72,7 +72,7 @@ class PoseSensor(Sensor):
     n_z = 3
     angle_dims = (2,)
     #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): noise covariance and bias bound.
-    uncertainty = {"sensor_noise": "R", "bias_bound": "bias_bound"}
+    uncertainty = {"sensor_noise": "R", "bias_bound": ["bias_bound", "bias_regions[].bias_bound"]}
 
     def __init__(self, R: Any = (0.01, 0.01, 0.001), bias_bound: Any = (0.1, 0.1, 0.0),
                  bias_regions: Sequence[Any] = ()) -> None:
