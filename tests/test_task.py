@@ -4,7 +4,6 @@ interface alone (no rover state, no two boxes, no 12-number observation in the f
 from __future__ import annotations
 
 import json
-import textwrap
 
 import numpy as np
 import pytest
@@ -65,132 +64,16 @@ def test_rover_task_parameters_come_from_the_task_section():
         task.sample(0, 3)
 
 
-# -- a 3-D toy robot, installed like a third party's plugin ----------------------------------------------------------
-TOY_SOURCE = textwrap.dedent('''
-    """A 3-D single integrator, a task with one box obstacle and a goal box, and a go-to-goal planner."""
-    import numpy as np
-
-    from safeguard_core import hookimpl
-    from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, RUNNING, Planner, Task, TrajectoryDistribution
-    from safeguard_core.obstacles import Box
-    from safeguard_core.scenario import World
-    from safeguard_core.testing.systems import LinearDynamics
-
-
-    class Integrator3(LinearDynamics):
-        def __init__(self, dt=0.2):
-            super().__init__(np.eye(3), dt * np.eye(3), 1e-6 * np.eye(3), dt=dt, position_dims=(0, 1, 2),
-                             segment_steps=5, fail_safe_steps=1)
-
-
-    class Reach3(Task):
-        """Start near the origin, a box obstacle off the straight line, the goal box of [world]."""
-
-        observation_dim = 6  # position and goal centre
-
-        def __init__(self, spread=0.5, *, world, dynamics):
-            self.spread, self.world = float(spread), world
-            assert dynamics.n_x == 3
-            self.observed = 0
-
-        def sample(self, rng, n):
-            starts = rng.uniform(-self.spread, self.spread, (n, 3))
-            out = []
-            for s in starts:
-                ob = Box(np.array([2.0, 2.0, 2.0]) + rng.uniform(-0.2, 0.2, 3), np.full(3, 0.3))
-                out.append(World(self.world.bounds, s, self.world.goal, (ob,), 0.0))
-            return out
-
-        def observe(self, world, x_ref):
-            self.observed += 1
-            return np.concatenate([np.asarray(x_ref, float), world.goal.center])
-
-        def evaluate_segment(self, worlds, x_start, xs):
-            end = xs[:, -1]
-            outcome = np.full(len(worlds), RUNNING)
-            for i, w in enumerate(worlds):
-                if any(bool(np.any(o.contains(xs[i]))) for o in w.obstacles):
-                    outcome[i] = COLLISION
-                elif np.any(end[i] < w.bounds[:, 0]) or np.any(end[i] > w.bounds[:, 1]):
-                    outcome[i] = OUT_OF_WORLD
-                elif bool(w.goal.contains(end[i])):
-                    outcome[i] = GOAL
-            d0 = np.linalg.norm(x_start - np.stack([w.goal.center for w in worlds]), axis=-1)
-            d1 = np.linalg.norm(end - np.stack([w.goal.center for w in worlds]), axis=-1)
-            return d0 - d1 + 5.0 * (outcome == GOAL) - 5.0 * (outcome == COLLISION), outcome
-
-        def observation_bounds(self):
-            return np.full(6, -10.0), np.full(6, 10.0)
-
-
-    class Point(TrajectoryDistribution):
-        def __init__(self, low, high, m):
-            super().__init__(low, high)
-            self.m = m
-
-        def mode(self):
-            return self.m
-
-        def sample(self, rng, n):
-            return rng.uniform(self.low, self.high, (n, self.low.size))
-
-
-    class GoToGoal(Planner):
-        def __init__(self, *, dynamics, task):
-            self.low, self.high, self.task = dynamics.param_low, dynamics.param_high, task
-
-        def propose(self, observation):
-            assert observation.shape == (self.task.observation_dim,)
-            x, g = observation[:3], observation[3:]
-            return Point(self.low, self.high, np.clip(g - x, self.low, self.high))
-
-
-    @hookimpl
-    def safeguard_register_dynamics(register):
-        register("integrator3", Integrator3)
-
-
-    @hookimpl
-    def safeguard_register_tasks(register):
-        register("reach3", Reach3)
-
-
-    @hookimpl
-    def safeguard_register_planners(register):
-        register("go-to-goal", GoToGoal)
-''')
-
-TOY_SCENARIO = """
-[world]
-bounds = [[-4.0, 6.0], [-4.0, 6.0], [-4.0, 6.0]]
-start = [0.0, 0.0, 0.0]
-goal = { center = [4.0, 4.0, 4.0], half_sizes = [0.5, 0.5, 0.5] }
-obstacles = []
-
-[simulation]
-rollouts = 10
-bias_model = "constant"
-reference_params = [0.5, 0.5, 0.5]
-
-[dynamics]
-plugin = "integrator3"
-
-[task]
-plugin = "reach3"
-
-[planner]
-plugin = "go-to-goal"
-"""
-
-
+# -- a 3-D toy robot, installed like a third party's plugin (tests/toy_plugin/safeguard_toy3d_plugin.py) -----------
 @pytest.fixture
 def toy(tmp_path, monkeypatch):
     from tests.plugin_dists import install_dist
+    from tests.test_toy_robot import SCENARIO
 
-    site = install_dist(tmp_path / "site", "safeguard-toy3", "toy3", "safeguard_toy3", source=TOY_SOURCE)
+    site = install_dist(tmp_path / "site", "safeguard-toy3d", "toy3d", "safeguard_toy3d_plugin")
     monkeypatch.syspath_prepend(str(site))
     path = tmp_path / "toy3.toml"
-    path.write_text(TOY_SCENARIO)
+    path.write_text(SCENARIO)
     return path
 
 
@@ -219,15 +102,17 @@ def test_gym_env_and_training_run_a_3d_robot_through_the_task_only(toy):
     env = E.TaskEnv(task=stack.task, dynamics=stack.dynamics, scenario=sc)
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=1)
-    assert obs.shape == (6,)
+    assert obs.shape == (stack.task.observation_dim,) == (21,)
     # the safeguard-free baseline gets the task's observation and goal test
     from safeguard_core.safeguard import plan_direct
 
-    calls = stack.task.observed
+    seen = []
+    real = stack.task.observe
+    stack.task.observe = lambda world, x_ref: seen.append(x_ref) or real(world, x_ref)
     plan = plan_direct(stack, stack.task.sample(np.random.default_rng(0), 1)[0])
-    assert stack.task.observed > calls and plan.outcome in ("goal", "max-segments")
+    assert seen and plan.outcome in ("goal", "max-segments")
     res = train(64, seed=0, n_envs=2, progress=False, scenario=sc, task=stack.task, dynamics=stack.dynamics)
-    assert res.state_dict["pi.0.weight"].shape == (64, 6)
+    assert res.state_dict["pi.0.weight"].shape == (64, 21)
     # evaluation with the outcome codes of the interface
     out = E.evaluate_planner(stack.planner, 4, seed=0, scenario=sc)
     assert out["envs"] == 4 and set(out["outcomes"]) <= {"goal", "collision", "out_of_world", "timeout"}

@@ -117,6 +117,9 @@ class Boxes3D(Task):
             rows[i] = np.concatenate([o.center, o.half_sizes])
         return np.concatenate([np.asarray(x_ref, float), world.goal.center, rows.ravel()])
 
+    def observation_bounds(self):
+        return np.full(self.observation_dim, -20.0), np.full(self.observation_dim, 20.0)
+
     def evaluate_segment(self, worlds, x_start, xs):
         goal = np.stack([w.goal.center for w in worlds])
         p, end = xs[..., :3], xs[:, -1, :3]
