@@ -6,6 +6,7 @@ Set HYPOTHESIS_PROFILE=explore locally to search with fresh random seeds.
 """
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -14,3 +15,17 @@ settings.register_profile(
 )
 settings.register_profile("explore", deadline=None, max_examples=500)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture
+def toy(tmp_path, monkeypatch):
+    """The 3-D toy robot (tests/toy_plugin/safeguard_toy3d_plugin.py) installed as its own distribution, and
+    the path of its scenario file (tests/test_toy_robot.py SCENARIO)."""
+    from tests.plugin_dists import install_dist
+    from tests.test_toy_robot import SCENARIO
+
+    site = install_dist(tmp_path / "site", "safeguard-toy3d", "toy3d", "safeguard_toy3d_plugin")
+    monkeypatch.syspath_prepend(str(site))
+    path = tmp_path / "toy.toml"
+    path.write_text(SCENARIO)
+    return path

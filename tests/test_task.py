@@ -65,18 +65,6 @@ def test_rover_task_parameters_come_from_the_task_section():
 
 
 # -- a 3-D toy robot, installed like a third party's plugin (tests/toy_plugin/safeguard_toy3d_plugin.py) -----------
-@pytest.fixture
-def toy(tmp_path, monkeypatch):
-    from tests.plugin_dists import install_dist
-    from tests.test_toy_robot import SCENARIO
-
-    site = install_dist(tmp_path / "site", "safeguard-toy3d", "toy3d", "safeguard_toy3d_plugin")
-    monkeypatch.syspath_prepend(str(site))
-    path = tmp_path / "toy3.toml"
-    path.write_text(SCENARIO)
-    return path
-
-
 def test_evaluate_planner_runs_a_3d_robot_through_the_task_only(toy, capsys):
     from safeguard_core.cli import run
 

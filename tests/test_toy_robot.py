@@ -69,17 +69,7 @@ plugin = "go-to-goal-3d"
 """
 
 
-@pytest.fixture
-def toy(tmp_path, monkeypatch):
-    from tests.plugin_dists import install_dist
-
-    site = install_dist(tmp_path / "site", "safeguard-toy3d", "toy3d", "safeguard_toy3d_plugin")
-    monkeypatch.syspath_prepend(str(site))
-    path = tmp_path / "toy.toml"
-    path.write_text(SCENARIO)
-    return path
-
-
+# the `toy` fixture (tests/conftest.py) installs the toy and writes SCENARIO
 def _json(capsys):
     return json.loads(capsys.readouterr().out)
 
