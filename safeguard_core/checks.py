@@ -254,3 +254,10 @@ def check_rollouts(name: str, n: Any, steps: int, dynamics: Any, sensor: Any, li
 def _gib(n: float) -> str:
     return f"{n / 2**30:g} GiB"
 
+
+def readonly_copy(a: Any) -> np.ndarray:
+    """A private read-only float64 copy: for values handed to plugins or kept after a check, so that a plugin
+    writing into them gets an error instead of changing what the safeguard checked or executes."""
+    out = np.array(a, dtype=float)
+    out.setflags(write=False)
+    return out

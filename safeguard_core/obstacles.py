@@ -9,22 +9,16 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .checks import as_array, as_nonnegative, as_vector
+from .checks import as_array, as_nonnegative, as_vector, readonly_copy
 from .errors import InputError
 from .interfaces import Obstacle
 
 
-def _frozen(arr: np.ndarray) -> np.ndarray:
-    """A private read-only copy: obstacles are values; a plugin that writes into one (a planner turning the
-    world into robot-relative coordinates in place) gets an error instead of moving what the safeguard checks."""
-    out = np.array(arr, dtype=float)
-    out.setflags(write=False)
-    return out
-
-
 @dataclass(frozen=True)
 class Box(Obstacle):
-    """Axis-aligned box ``|p − center| <= half_sizes`` (2-D rectangle or 3-D cuboid)."""
+    """Axis-aligned box ``|p − center| <= half_sizes`` (2-D rectangle or 3-D cuboid). Obstacles are values:
+    their arrays are read-only copies (a planner turning the world into robot coordinates in place gets an
+    error instead of moving what the safeguard checks)."""
 
     center: np.ndarray
     half_sizes: np.ndarray
@@ -32,8 +26,8 @@ class Box(Obstacle):
     def __post_init__(self) -> None:
         c = as_vector("box center", self.center)
         h = as_nonnegative("box half_sizes", self.half_sizes, c.shape[0])
-        object.__setattr__(self, "center", _frozen(c))
-        object.__setattr__(self, "half_sizes", _frozen(h))
+        object.__setattr__(self, "center", readonly_copy(c))
+        object.__setattr__(self, "half_sizes", readonly_copy(h))
 
     @property
     def dim(self) -> int:
@@ -74,7 +68,7 @@ class Polygon(Obstacle):
             hull = ConvexHull(v)
         except QhullError:
             raise InputError("polygon vertices: expected a polygon with non-zero area, got collinear points") from None
-        object.__setattr__(self, "vertices", _frozen(v[hull.vertices]))
+        object.__setattr__(self, "vertices", readonly_copy(v[hull.vertices]))
 
     dim = 2
 
@@ -108,7 +102,7 @@ class Disk(Obstacle):
     radius: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _frozen(as_vector("disk center", self.center)))
+        object.__setattr__(self, "center", readonly_copy(as_vector("disk center", self.center)))
         object.__setattr__(self, "radius", float(as_nonnegative("disk radius", [self.radius], 1)[0]))
 
     @property

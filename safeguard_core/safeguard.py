@@ -31,7 +31,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .checks import check_covariance
+from .checks import check_covariance, readonly_copy
 from .errors import InputError, PluginError
 from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
@@ -175,23 +175,16 @@ def _check_references(dynamics: Any, refs: Reference, x_ref: np.ndarray) -> None
 
 def checked_goal(task: Any, world: Any, position: np.ndarray) -> bool:
     """The task's goal test for one position, which must answer a boolean (``bool(nan)`` would be True)."""
-    ans = task.at_goal(world, _readonly(position))
+    ans = task.at_goal(world, readonly_copy(position))
     if isinstance(ans, (bool, np.bool_)) or (type(ans) is np.ndarray and ans.shape == () and ans.dtype == np.bool_):
         return bool(ans)
     raise PluginError(f"{type(task).__name__}.at_goal: expected a boolean for one position, got "
                       f"{type(ans).__name__}{'' if not isinstance(ans, np.ndarray) else ' of shape ' + str(ans.shape)}")
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
-    """A private read-only copy, for arrays handed to plugins or kept after a check."""
-    out = np.array(a, dtype=float)
-    out.setflags(write=False)
-    return out
-
-
 def _private(ref: Reference) -> Reference:
     """The chosen reference as private read-only arrays, taken when it was chosen: what is executed."""
-    return Reference(_readonly(ref.x), _readonly(ref.u), ref.dt, ref.segment_end)
+    return Reference(readonly_copy(ref.x), readonly_copy(ref.u), ref.dt, ref.segment_end)
 
 
 @dataclass(frozen=True)
@@ -233,7 +226,7 @@ class Safeguard:
             raise PluginError(f"estimator {type(stack.estimator).__name__}: P0: expected shape ({n_x}, {n_x}), "
                               f"got shape {P0.shape}")
         try:
-            self.P0 = _readonly(check_covariance("P0", P0))  # validated once, a private copy
+            self.P0 = readonly_copy(check_covariance("P0", P0))  # validated once, a private copy
         except InputError as exc:
             raise PluginError(f"estimator {type(stack.estimator).__name__}: {exc}") from None
         self._check_start(np.asarray(self.world.start, dtype=float))
@@ -296,7 +289,7 @@ class Safeguard:
         dyn = s.dynamics
         t0 = self.clock()
         deadline = None if cfg.max_seconds is None else t0 + cfg.max_seconds
-        dist = s.planner.propose(s.task.observe(self.world, _readonly(x_ref)))
+        dist = s.planner.propose(s.task.observe(self.world, readonly_copy(x_ref)))
         n_p = int(dyn.n_params)
         mode = checked_params(dyn, dist.mode(), (n_p,), "planner mode")
         mode_ref, ok = self._candidates(x_ref, mode, start, time_offset)
@@ -427,7 +420,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
     for n in range(sc.max_segments):
         t0 = time.perf_counter()
         try:
-            mode = checked_params(dyn, planner.propose(task.observe(world, _readonly(x_ref))).mode(),
+            mode = checked_params(dyn, planner.propose(task.observe(world, readonly_copy(x_ref))).mode(),
                                   (int(dyn.n_params),), "planner mode")
             ref = make_references(dyn, x_ref, mode)
             _check_references(dyn, ref, x_ref)
