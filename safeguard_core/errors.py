@@ -4,6 +4,8 @@ The CLI prints ``str(error)`` (one line, what was expected and what arrived) and
 """
 from __future__ import annotations
 
+from typing import Any
+
 
 class SafeguardError(Exception):
     """Base class of every error safeguard-core raises on purpose."""
@@ -29,3 +31,14 @@ class PluginError(SafeguardError):
 
 class WeightsError(InputError):
     """A planner weights file is missing, truncated or not a plain state dict."""
+
+
+def one_line(text: Any) -> str:
+    """``text`` on one line (messages may quote multi-line values): the CLI's promise is one line per error."""
+    return " ".join(str(text).split())
+
+
+def describe_exception(exc: BaseException) -> str:
+    """``Type: message`` on one line (``Type`` alone when the message is empty): how a fault is reported."""
+    text = one_line(exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

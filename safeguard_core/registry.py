@@ -15,7 +15,7 @@ from typing import Any, Callable, Iterable, Mapping
 import pluggy
 
 from . import hookspecs
-from .errors import InputError, PluginError, SafeguardError, ScenarioError
+from .errors import InputError, PluginError, SafeguardError, ScenarioError, describe_exception, one_line
 from .hookspecs import HOOK_OF_KIND, PROJECT
 
 #: The uncertainty a component may declare for the sweep (``Scenario.scaled_uncertainty``): a class
@@ -116,7 +116,7 @@ class NamedScenario:
         except (KeyboardInterrupt, MemoryError):
             raise
         except BaseException as exc:  # noqa: BLE001 - a plugin's loader crashed
-            raise PluginError(f"{where}: the loader failed: {type(exc).__name__}: {_one_line(exc)}") from None
+            raise PluginError(f"{where}: the loader failed: {describe_exception(exc)}") from None
         if not isinstance(text, str):
             raise PluginError(f"{where}: the loader returned a {type(text).__name__}, expected the TOML text (str)")
         return text
@@ -241,7 +241,7 @@ class Session:
                 self.pm.register(obj, name=ep.name)
             except (pluggy.PluginValidationError, ValueError) as exc:
                 raise PluginError(f"plugin '{ep.name}' from distribution {dist} is not a valid plugin: "
-                                  f"{_one_line(exc)}") from None
+                                  f"{(one_line(exc) or type(exc).__name__)}") from None
             self._distribution[ep.name] = dist
 
     def register_plugin(self, plugin: object, name: str | None = None) -> None:
@@ -249,7 +249,7 @@ class Session:
         try:
             registered = self.pm.register(plugin, name=name)
         except pluggy.PluginValidationError as exc:
-            raise PluginError(f"plugin {name or plugin!r} is not a valid plugin: {_one_line(exc)}") from None
+            raise PluginError(f"plugin {name or plugin!r} is not a valid plugin: {(one_line(exc) or type(exc).__name__)}") from None
         if registered is None:
             raise PluginError(f"plugin {name or plugin!r} is already registered")
         self._distribution.setdefault(registered, IN_PROCESS)
@@ -374,16 +374,12 @@ class Session:
         except SafeguardError:
             raise
         except TypeError as exc:
-            raise ScenarioError(f"[{kind}] {name}: {_one_line(exc)}") from None
+            raise ScenarioError(f"[{kind}] {name}: {(one_line(exc) or type(exc).__name__)}") from None
         except (MemoryError, KeyboardInterrupt):
             raise
         except BaseException as exc:  # noqa: BLE001 - a plugin's constructor crashed (SystemExit too)
             raise PluginError(f"[{kind}] {name}: the plugin ({comp.distribution}, {comp.module}) failed to build "
-                              f"from these parameters: {type(exc).__name__}: {_one_line(exc)}") from None
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
+                              f"from these parameters: {describe_exception(exc)}") from None
 
 
 def _call_register_hook(impl: Any, dist: str, hook_name: str, register: Callable[..., None]) -> None:
@@ -396,7 +392,7 @@ def _call_register_hook(impl: Any, dist: str, hook_name: str, register: Callable
         if isinstance(exc, KeyboardInterrupt):
             raise
         raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
-                          f"{type(exc).__name__}: {_one_line(exc)}") from None
+                          f"{describe_exception(exc)}") from None
 
 
 def installed_distribution_version() -> str:

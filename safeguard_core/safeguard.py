@@ -32,7 +32,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .checks import check_covariance, readonly_copy
-from .errors import InputError, PluginError
+from .errors import InputError, PluginError, describe_exception
 from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
 from .references import check_at_rest, make_references
@@ -198,12 +198,6 @@ class _Step:
     checked: int
     start: ReachStart | None = None
     reached_goal: bool = False
-
-
-def _describe(exc: BaseException) -> str:
-    """A fault as one line: ``Type: message``."""
-    text = " ".join(str(exc).split())
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 class Safeguard:
@@ -391,7 +385,7 @@ class Safeguard:
             except BaseException as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
                 if isinstance(exc, KeyboardInterrupt):
                     raise
-                step, fault = _Step(None, None, "fail-safe", 0), _describe(exc)
+                step, fault = _Step(None, None, "fail-safe", 0), describe_exception(exc)
             if step.reference is None or step.start is None:
                 records.append(SegmentRecord(n, "fail-safe", None, step.checked, self.clock() - t0, fault))
                 outcome = "fail-safe"
@@ -428,7 +422,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
         except BaseException as exc:  # noqa: BLE001 - the baseline records its fault and stops
             if isinstance(exc, KeyboardInterrupt):
                 raise
-            records.append(SegmentRecord(n, "fault", None, 0, time.perf_counter() - t0, _describe(exc)))
+            records.append(SegmentRecord(n, "fault", None, 0, time.perf_counter() - t0, describe_exception(exc)))
             outcome = "fault"
             break
         records.append(SegmentRecord(n, "mode", mode.tolist(), 0, time.perf_counter() - t0))

@@ -24,7 +24,7 @@ from .checks import (
     check_rollouts,
     is_number,
 )
-from .errors import InputError, PluginError, ScenarioError
+from .errors import InputError, PluginError, ScenarioError, one_line
 from .hookspecs import HOOK_OF_KIND
 from .obstacles import Box, Obstacle, obstacle_from_dict
 from .plain import to_plain
@@ -471,7 +471,7 @@ _BARE_STRING = re.compile(r"(?:[A-Za-z_]|[/~])[A-Za-z0-9_.+/~:@%-]*")
 def parse_override(text: str) -> tuple[tuple[str, ...], Any]:
     """``"SECTION.KEY=VALUE"`` -> ``((SECTION, KEY, ...), value)``; VALUE is TOML (``tomllib``), or a bare word
     taken as a string. A one-line ``InputError`` names the override and the expected syntax."""
-    shown = " ".join(str(text).split())  # the message stays one line
+    shown = one_line(text)  # the message stays one line
     if not isinstance(text, str) or "=" not in text:
         raise InputError(f"--set {shown}: {SET_SYNTAX}")
     lhs, raw = text.split("=", 1)

@@ -19,7 +19,7 @@ from typing import Any
 
 import click
 
-from ..errors import SafeguardError
+from ..errors import SafeguardError, one_line
 
 # Modules that add commands (each owns its commands and their tests).
 COMMAND_MODULES: list[str] = [
@@ -179,11 +179,6 @@ def _attach_command_modules() -> None:
 
 
 _attach_command_modules()
-
-
-def one_line(text: Any) -> str:
-    """``text`` on one line (messages may quote multi-line values)."""
-    return " ".join(str(text).split())
 
 
 #: ``OSError`` numbers that mean the user named a path that cannot be used (exit 2, like other bad input).
