@@ -7,7 +7,9 @@
 Setup installs torch first, pinned to the CPU build this project is tested with (``torch==2.13.0``;
 override with SAFEGUARD_TORCH="torch==X" or SAFEGUARD_TORCH=skip), so that the project's own
 ``torch>=2.2`` range is already satisfied and pip never pulls a multi-GB CUDA build on its own.
-Then ``pip install -e .[test]``. A stamp file makes later runs skip setup until pyproject.toml changes.
+Then ``pip install -e .[test]`` together with every distribution under ``contrib/`` (each is shaped like a third
+party's plugin: its own ``pyproject.toml``, entry points and tests), all editable, in one pip call. A stamp file
+makes later runs skip setup until one of those ``pyproject.toml`` files changes.
 """
 from __future__ import annotations
 
@@ -35,8 +37,16 @@ def _run(cmd: list[str], **kw) -> None:
     subprocess.run(cmd, check=True, **kw)
 
 
+def contrib_dists() -> list[Path]:
+    """The distributions under ``contrib/`` (folders with a ``pyproject.toml``), sorted by name."""
+    return sorted(p.parent for p in (ROOT / "contrib").glob("*/pyproject.toml"))
+
+
 def _fingerprint() -> str:
     h = hashlib.sha256((ROOT / "pyproject.toml").read_bytes())
+    for dist in contrib_dists():
+        h.update(str(dist.relative_to(ROOT)).encode())
+        h.update((dist / "pyproject.toml").read_bytes())
     h.update(TORCH.encode())
     return h.hexdigest()
 
@@ -54,7 +64,10 @@ def setup() -> None:
     has_torch = subprocess.run([str(PY), "-c", "import torch"], capture_output=True).returncode == 0
     if TORCH != "skip" and not has_torch:
         _run(pip + [TORCH])
-    _run(pip + ["-e", f"{ROOT}[test]"])
+    editable = ["-e", f"{ROOT}[test]"]
+    for dist in contrib_dists():
+        editable += ["-e", str(dist)]
+    _run(pip + editable)
     STAMP.write_text(_fingerprint())
 
 
