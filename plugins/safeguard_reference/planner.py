@@ -5,7 +5,8 @@ the package), loaded with ``torch.load(..., weights_only=True)`` — nothing is 
 by key and shape by shape. Inference runs in numpy float64 on the loaded tensors (torch only loads; no
 stable-baselines3 at run time) and is batched: ``propose_batch`` takes many observations at once.
 
-Scenario parameters (``[planner]``): ``weights`` ("builtin" or a path), ``sampling`` ("fixed": std ``std``
+Scenario parameters (``[planner]``): ``weights`` ("builtin", a path, or ``"package:NAME/PATH"``: a file shipped
+inside an installed package, e.g. a plugin distribution's own trained weights), ``sampling`` ("fixed": std ``std``
 around the mean, the paper's code; "policy": the policy's own learned std), ``std`` (0.5).
 """
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from safeguard_core import hookimpl
 from safeguard_core.errors import InputError, WeightsError
 from safeguard_core.interfaces import Planner, Reference, TrajectoryDistribution
+from safeguard_core.resources import is_package_file, package_file
 
 from .task import OBS_DIM as ROVER_OBS_DIM
 
@@ -64,6 +66,11 @@ def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM, n_act: in
     else:
         if isinstance(weights, str) and weights == "builtin":
             path = builtin_weights_path()
+        elif is_package_file(weights):
+            try:
+                path = package_file(weights)
+            except InputError as exc:
+                raise WeightsError(f"planner weights: {exc}") from None
         elif isinstance(weights, (str, Path)):
             path = Path(weights).expanduser()
         else:

@@ -52,6 +52,7 @@ from ..atomic import (
 )
 from ..errors import InputError, SafeguardError
 from ..plain import to_plain
+from ..resources import is_package_file, package_file
 from .env import sample_worlds
 from .episode import PLANNERS
 
@@ -138,7 +139,14 @@ _MAX_PATH_CHARS = 4096  # longer strings are not file names (and would make stat
 
 def _named_files(value: Any, where: str) -> Iterator[tuple[str, Path]]:
     """Every string inside a (nested) component parameter that names an existing regular file."""
-    if isinstance(value, (str, os.PathLike)):
+    if isinstance(value, str) and is_package_file(value):
+        try:
+            p = package_file(value)
+        except InputError:
+            return  # the component reports it when it is built
+        if p.is_file():
+            yield where, p
+    elif isinstance(value, (str, os.PathLike)):
         text = os.fspath(value)
         if isinstance(text, str) and 0 < len(text) <= _MAX_PATH_CHARS and "\0" not in text:
             p = Path(text).expanduser()
