@@ -93,10 +93,23 @@ def test_plugins_register_paths_and_text_loaders(tmp_path):
     assert session.scenarios["tight"].distribution == "(in-process)"
 
 
+def _registered() -> str:
+    """What the error must list: every installed name, from `scenario list --json` (another code path)."""
+    import json
+    import subprocess
+    import sys
+
+    rows = json.loads(subprocess.run([sys.executable, "-m", "safeguard_core", "scenario", "list", "--json"],
+                                     capture_output=True, text=True, check=True).stdout)
+    names = sorted(r["name"] for r in rows)
+    assert "rover" in names
+    return "registered: " + ", ".join(names)
+
+
 def test_unknown_name_lists_the_registered_ones(capsys):
     code, out, err = cli(capsys, "reach", "--scenario", "rovr")
     assert code == 2 and out == ""
-    assert err.strip().endswith("no such file exists and no scenario has that name; registered: rover")
+    assert err.strip().endswith("no such file exists and no scenario has that name; " + _registered())
     code, _, err = cli(capsys, "scenario", "show", "rovr")
     assert code == 2 and "registered: rover" in err
 
@@ -236,7 +249,7 @@ def test_set_applies_on_every_command(name, capsys, tmp_path, monkeypatch):
     assert (code, out) == (2, ""), err
     assert err == "error: [scenario] m: expected a number in (0, 8], got 'abc'\n"
     code, out, err = cli(capsys, *argv, "--scenario", "rovr")
-    assert code == 2 and "registered: rover" in err
+    assert code == 2 and "registered: " in err and "rover" in err.rsplit("registered: ", 1)[1]
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 
