@@ -111,7 +111,7 @@ def test_unknown_name_lists_the_registered_ones(capsys):
     assert code == 2 and out == ""
     assert err.strip().endswith("no such file exists and no scenario has that name; " + _registered())
     code, _, err = cli(capsys, "scenario", "show", "rovr")
-    assert code == 2 and "registered: rover" in err
+    assert code == 2 and err.strip().endswith(_registered())
 
 
 @pytest.mark.parametrize("source", [42, None])
