@@ -17,8 +17,11 @@ CORE = ROOT / "safeguard_core"
 PLUGINS = ROOT / "plugins"
 CONTRIB = ROOT / "contrib"
 
-#: Top-level packages that are plugins shipped in this repository (what the framework must not import).
-PLUGIN_PACKAGES = sorted(p.name for p in PLUGINS.iterdir() if (p / "__init__.py").is_file())
+#: Top-level packages that are plugins shipped in this repository (what the framework must not import): the
+#: reference plugins and every contrib distribution's packages (``contrib/*/src/*`` or ``contrib/*/*``).
+CONTRIB_PACKAGES = sorted({p.parent.name for p in CONTRIB.glob("*/src/*/__init__.py")}
+                          | {p.parent.name for p in CONTRIB.glob("*/*/__init__.py")}) if CONTRIB.is_dir() else []
+PLUGIN_PACKAGES = sorted(p.name for p in PLUGINS.iterdir() if (p / "__init__.py").is_file()) + CONTRIB_PACKAGES
 
 
 def imported_modules(source: str, filename: str = "<string>") -> list[tuple[int, str]]:
@@ -67,7 +70,7 @@ def plugin_allows(own: str):
 
 def test_there_are_files_and_plugins_to_check():
     assert len(py_files(CORE)) > 20
-    assert "safeguard_reference" in PLUGIN_PACKAGES
+    assert "safeguard_reference" in PLUGIN_PACKAGES and "safeguard_quadrotor" in PLUGIN_PACKAGES
 
 
 def test_framework_imports_no_plugin():
