@@ -21,7 +21,8 @@ CONTRIB = ROOT / "contrib"
 #: reference plugins and every contrib distribution's packages (``contrib/*/src/*`` or ``contrib/*/*``).
 CONTRIB_PACKAGES = sorted({p.parent.name for p in CONTRIB.glob("*/src/*/__init__.py")}
                           | {p.parent.name for p in CONTRIB.glob("*/*/__init__.py")}) if CONTRIB.is_dir() else []
-PLUGIN_PACKAGES = sorted(p.name for p in PLUGINS.iterdir() if (p / "__init__.py").is_file()) + CONTRIB_PACKAGES
+REFERENCE_PACKAGES = sorted(p.name for p in PLUGINS.iterdir() if (p / "__init__.py").is_file())
+PLUGIN_PACKAGES = REFERENCE_PACKAGES + CONTRIB_PACKAGES
 
 
 def imported_modules(source: str, filename: str = "<string>") -> list[tuple[int, str]]:
@@ -90,11 +91,14 @@ def test_contrib_imports_no_reference_internals(tmp_path):
     """A contrib distribution is shaped like a third party's: it may find the reference components by their
     registered names (a ``Session``), never by importing ``plugins/*``. (Before ``contrib/`` exists the scan
     has nothing to read; the same scan must still catch a contrib-shaped file that does import them.)"""
-    assert violations(py_files(CONTRIB) if CONTRIB.is_dir() else [], core_allows) == []
+    def contrib_allows(top: str) -> bool:
+        return top not in REFERENCE_PACKAGES
+
+    assert violations(py_files(CONTRIB) if CONTRIB.is_dir() else [], contrib_allows) == []
     fake = tmp_path / "contrib" / "safeguard-x" / "safeguard_x" / "plugin.py"
     fake.parent.mkdir(parents=True)
     fake.write_text("from safeguard_reference.sets import ProbZonotope\n")
-    assert violations(py_files(tmp_path / "contrib"), core_allows, tmp_path) == [
+    assert violations(py_files(tmp_path / "contrib"), contrib_allows, tmp_path) == [
         "contrib/safeguard-x/safeguard_x/plugin.py:1: imports safeguard_reference.sets"]
 
 
