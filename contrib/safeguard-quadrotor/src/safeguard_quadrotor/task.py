@@ -10,8 +10,10 @@ State layout (the ``quadrotor`` dynamics): ``x (10,) = [px, py, pz, vx, vy, vz, 
   ``column_half_width``, spanning the full height like tree trunks) and ``boxes`` floating boxes (centre height in
   ``box_z``, each half size uniform in ``box_half_size``). Obstacles are placed one after the other, vectorised
   over worlds, by rejection: a candidate closer than ``min_gap`` (Euclidean box-to-box distance) to an earlier
-  obstacle, to the start region (the box of all possible starts) or to the goal box is redrawn. Only ``rng`` is
-  drawn from, in a fixed order: the same seed gives the same worlds.
+  obstacle, to the start region (the box of all possible starts) or to the goal box is rejected (the first
+  valid one of 16 candidates is taken, up to 64; a forest where some obstacle finds no room is drawn again from
+  scratch, so dense parameters do not skew the last obstacles). Only ``rng`` is drawn from, in a fixed order: the same seed gives
+  the same worlds.
 
   *Solvable*: every two obstacles are at least ``min_gap`` apart and ``min_gap >= 2·footprint`` (checked), so
   the robot's ball fits between any two of them; no single obstacle is as wide as the band. With
@@ -79,7 +81,9 @@ YAW, THRUST = 8, 9
 BASE_DIM = 12      # p, v, roll, pitch, T − T_hover, goal − p
 ROW = 7            # per observed obstacle: centre − p, half sizes, present
 SUBSTEPS = 4       # collision samples per dynamics step
-MAX_ROUNDS = 200   # rejection rounds per obstacle before the parameters are declared too dense
+CANDIDATES = 16    # candidates drawn per obstacle and rejection round
+MAX_ROUNDS = 4     # rounds per obstacle (64 candidates) before its forest is started again
+RESTARTS = 100     # forests started again before the parameters are declared too dense
 SLAB = 0.5         # thickness of the floor and ceiling slabs (m)
 CACHE_SIZE = 4096  # worlds whose obstacle arrays are kept
 FAR = 1e9          # centre of a padding obstacle (fewer obstacles in one world than in another of the batch)
@@ -351,35 +355,55 @@ class QuadrotorForestTask(Task):
         starts[:, YAW] = uni("start_yaw", n)
         M = self.columns + self.boxes
         C, H = np.zeros((n, M, 3)), np.zeros((n, M, 3))
+        todo = np.arange(n)  # worlds still to fill (all, then those whose forest got stuck)
+        for _ in range(RESTARTS):
+            stuck = self._place(uni, C, H, todo)
+            todo = todo[stuck]
+            if todo.size == 0:
+                break
+        else:
+            raise InputError(f"[task] quadrotor-forest: could not place {self.columns} columns and {self.boxes} boxes "
+                             f"at least min_gap = {self.min_gap:g} m apart and from the start region and the goal "
+                             f"({RESTARTS} attempts); use fewer or smaller obstacles, a smaller min_gap or a wider band")
+        bounds, goal, fp = self.bounds.copy(), Box(self.goal_c, self.goal_h), self.footprint
+        return [World(bounds, starts[i], goal, tuple(Box(C[i, j], H[i, j]) for j in range(M)) + self._slabs, fp)
+                for i in range(n)]
+
+    def _place(self, uni: Any, C: np.ndarray, H: np.ndarray, worlds: np.ndarray) -> np.ndarray:
+        """Place every obstacle of ``worlds`` (indices into ``C, H (n, M, 3)``) one after the other by rejection,
+        vectorised over the worlds: ``CANDIDATES`` candidates per world and round, the first valid one is taken,
+        at most ``MAX_ROUNDS`` rounds. Returns the mask of worlds that got stuck (some obstacle found no room:
+        the caller starts those forests again)."""
         zc, zh = self.bounds[2].mean(), (self.bounds[2, 1] - self.bounds[2, 0]) / 2
-        for j in range(M):
-            todo = np.arange(n)
+        stuck = np.zeros(worlds.size, bool)
+        S = CANDIDATES
+        for j in range(C.shape[1]):
+            todo = np.flatnonzero(~stuck)
             for _ in range(MAX_ROUNDS):
                 k = todo.size
                 if k == 0:
                     break
+                rows = worlds[todo]
+                c, h = np.empty((k, S, 3)), np.empty((k, S, 3))
+                c[..., 0], c[..., 1] = uni("band_x", (k, S)), uni("band_y", (k, S))
                 if j < self.columns:  # a trunk: square, full height
-                    w = uni("column_half_width", k)
-                    C[todo, j] = np.stack([uni("band_x", k), uni("band_y", k), np.full(k, zc)], 1)
-                    H[todo, j] = np.stack([w, w, np.full(k, zh)], 1)
+                    h[..., 0] = h[..., 1] = uni("column_half_width", (k, S))
+                    c[..., 2], h[..., 2] = zc, zh
                 else:
-                    C[todo, j] = np.stack([uni("band_x", k), uni("band_y", k), uni("box_z", k)], 1)
-                    H[todo, j] = uni("box_half_size", (k, 3))
-                c, h = C[todo, j], H[todo, j]
+                    c[..., 2], h[...] = uni("box_z", (k, S)), uni("box_half_size", (k, S, 3))
                 bad = box_distance(c, h, self.start_c, self.start_h) < self.min_gap
                 bad |= box_distance(c, h, self.goal_c, self.goal_h) < self.min_gap
                 if j:
-                    bad |= np.any(box_distance(c[:, None], h[:, None], C[todo, :j], H[todo, :j]) < self.min_gap, axis=1)
-                todo = todo[bad]
-            else:
-                if todo.size:
-                    raise InputError(f"[task] quadrotor-forest: could not place obstacle {j} of {M} at least min_gap = "
-                                     f"{self.min_gap:g} m from the others, the start region and the goal in "
-                                     f"{MAX_ROUNDS} draws; use fewer or smaller obstacles, a smaller min_gap or a "
-                                     "wider band")
-        bounds, goal, fp = self.bounds.copy(), Box(self.goal_c, self.goal_h), self.footprint
-        return [World(bounds, starts[i], goal, tuple(Box(C[i, j], H[i, j]) for j in range(M)) + self._slabs, fp)
-                for i in range(n)]
+                    bad |= np.any(box_distance(c[:, :, None], h[:, :, None], C[rows, None, :j], H[rows, None, :j])
+                                  < self.min_gap, axis=2)
+                ok = ~bad
+                found = ok.any(axis=1)
+                pick = ok.argmax(axis=1)[found]
+                C[rows[found], j] = c[found, pick]
+                H[rows[found], j] = h[found, pick]
+                todo = todo[~found]
+            stuck[todo] = True
+        return stuck
 
     # -- per-world arrays ---------------------------------------------------------------------------------------------
     def _arrays(self, world: Any) -> _Arrays:
