@@ -102,7 +102,7 @@ G = 9.81
 DEFAULT_WORLD = World(
     bounds=np.array([[-6.0, 6.0], [-3.0, 3.0], [0.0, 3.0]]),
     start=np.array([-5.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, G]),
-    goal=Box(np.array([5.0, 0.0, 1.5]), np.array([0.75, 1.5, 0.75])),
+    goal=Box(np.array([5.0, 0.0, 1.5]), np.array([0.75, 1.0, 0.75])),
     obstacles=(),
     footprint=0.1,
 )
