@@ -13,10 +13,28 @@
   analytic in ``v`` on each side of 0 and is tabulated by Chebyshev interpolation on ``[−v_max, 0)`` and
   ``(0, v_max]``; the table is verified against the DARE at independent points at construction and
   speeds outside the table, or where the verification fails, fall back to the DARE.
+
+``horizon`` chooses the gains for any dynamics:
+
+* ``"pointwise"`` (default, the paper's code): the DARE gain at each reference point, as above.
+* ``"finite"``: the finite-horizon time-varying LQR along the reference, the exact optimum of
+  ``Σ_{k<N} (δx_kᵀ Q δx_k + δu_kᵀ R δu_k) + δx_Nᵀ P_N δx_N`` for the deviation dynamics
+  ``δx_{k+1} = A_k δx_k + B_k δu_k``: the backward Riccati difference recursion
+  ``K_k = (R + B_kᵀP_{k+1}B_k)⁻¹B_kᵀP_{k+1}A_k``, ``P_k = Q + A_kᵀP_{k+1}A_k − A_kᵀP_{k+1}B_k K_k`` from the
+  terminal cost ``P_N``, the DARE solution at the reference's final point (``A, B`` at ``(x̃_N, ũ_{N−1})``: the
+  tail ends at rest holding its last input; on a pair that is not stabilizable the DARE on the controllable
+  subspace, zero cost on the uncontrollable directions, as in :func:`dare_cost`). Identical terminal pairs share
+  one DARE (a batch whose tails end in the same state costs one), and the recursion runs as one compiled loop
+  over candidates and steps (:func:`riccati_gains`, split over threads). Generic: it reads only the Jacobians.
+  One DARE per batch instead of one per distinct point: for a robot whose Jacobians vary along every
+  reference (a quadrotor), that is the difference between milliseconds and seconds per batch. The gains
+  differ from the pointwise ones (they look ahead along the reference); with a constant ``(A, B)`` they are
+  exactly the DARE gain (``P_N`` is the recursion's fixed point).
 """
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any
 
 import numpy as np
@@ -30,7 +48,7 @@ from safeguard_core.threads import for_each_range
 
 from .dynamics import Dubins
 
-__all__ = ["LQR", "dare_gain"]
+__all__ = ["HORIZONS", "LQR", "dare_cost", "dare_gain", "riccati_gains"]
 
 # Relative singular-value threshold of the controllability matrix below which a direction counts as
 # uncontrollable. For the rover σ_min/σ_max ≈ 0.214·|v|, so this treats |v| < ~1e-4 m/s as stopped: below it
@@ -49,19 +67,12 @@ def _controllability_svd(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.n
     return U, s
 
 
-def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """LQR gain ``(n_u, n_x)`` for one ``(A, B)`` from scipy's DARE.
-
-    Preconditioned by the change of coordinates ``x = S x_s``, ``S = U diag(σ/σ₁) Uᵀ`` built from the
-    controllability matrix's SVD (exact in exact arithmetic: ``K = K_s S⁻¹``): it shrinks weakly
-    controllable directions (the rover's lateral position at small speed), where the plain DARE loses up to
-    8 digits. Directions with ``σ/σ₁ <= CONTROLLABILITY_RTOL`` are uncontrollable: the DARE is solved on the
-    controllable subspace and those directions get zero gain.
-    """
-    n, m = A.shape[0], B.shape[1]
+def _dare_reduced(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
+    """``(P_s, A_c, B_c, V⁻¹)``: scipy's DARE on the preconditioned controllable subspace ``x = V x_s`` (see
+    :func:`dare_gain`), or None when nothing is controllable."""
     U, s = _controllability_svd(A, B)
     if s[0] <= 0:
-        return np.zeros((m, n))
+        return None
     scale = s / s[0]
     keep = scale > CONTROLLABILITY_RTOL
     V = U[:, keep] * scale[keep]  # S restricted to the controllable subspace: x = V x_s
@@ -71,19 +82,95 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
         P = scipy.linalg.solve_discrete_are(Ac, Bc, Qc, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise SafeguardError(f"lqr: the DARE has no stabilizing solution at this reference point ({exc})") from None
+    return P, Ac, Bc, Vinv
+
+
+def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """LQR gain ``(n_u, n_x)`` for one ``(A, B)`` from scipy's DARE.
+
+    Preconditioned by the change of coordinates ``x = S x_s``, ``S = U diag(σ/σ₁) Uᵀ`` built from the
+    controllability matrix's SVD (exact in exact arithmetic: ``K = K_s S⁻¹``): it shrinks weakly
+    controllable directions (the rover's lateral position at small speed), where the plain DARE loses up to
+    8 digits. Directions with ``σ/σ₁ <= CONTROLLABILITY_RTOL`` are uncontrollable: the DARE is solved on the
+    controllable subspace and those directions get zero gain.
+    """
+    reduced = _dare_reduced(A, B, Q, R)
+    if reduced is None:
+        return np.zeros((B.shape[1], A.shape[0]))
+    P, Ac, Bc, Vinv = reduced
     Ks = np.linalg.solve(R + Bc.T @ P @ Bc, Bc.T @ P @ Ac)
     return Ks @ Vinv
 
 
+def dare_cost(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The DARE solution ``P (n_x, n_x)`` for one ``(A, B)`` (the infinite-horizon cost-to-go ``xᵀPx``), by the
+    same preconditioned route as :func:`dare_gain`: ``P = S⁻ᵀ P_s S⁻¹``. On a pair that is not stabilizable it is
+    the cost-to-go of the controllable part alone (``V⁻ᵀ P_s V⁻¹`` on the controllable subspace, zero on the
+    uncontrollable directions; all zero when nothing is controllable). Symmetric."""
+    n = A.shape[0]
+    reduced = _dare_reduced(A, B, Q, R)
+    if reduced is None:
+        return np.zeros((n, n))
+    Ps, _, _, Vinv = reduced
+    P = Vinv.T @ Ps @ Vinv
+    return 0.5 * (P + P.T)
+
+
+def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray:
+    """Finite-horizon time-varying LQR gains ``K (..., N, n_u, n_x)`` by the backward Riccati recursion
+    ``K_k = (R + B_kᵀP_{k+1}B_k)⁻¹B_kᵀP_{k+1}A_k``, ``P_k = Q + A_kᵀP_{k+1}A_k − A_kᵀP_{k+1}B_k K_k`` from
+    ``P_N = P_terminal``: the optimal feedback ``δu_k = −K_k δx_k`` of ``Σ_{k<N} (δx_kᵀQδx_k + δu_kᵀRδu_k) +
+    δx_NᵀP_Nδx_N`` subject to ``δx_{k+1} = A_k δx_k + B_k δu_k``.
+
+    ``A (..., N, n, n)``, ``B (..., N, n, m)``, ``P_terminal (..., n, n)`` (batch dims broadcast), ``Q (n, n)``
+    symmetric PSD, ``R (m, m)`` symmetric PD, ``P_terminal`` symmetric PSD (trusted, not checked). One compiled
+    loop over candidates (split over threads) and steps; the ``m x m`` solve is a Cholesky factorization.
+    Raises :class:`SafeguardError` when ``R + BᵀPB`` is not numerically positive definite (``P`` overflowed)."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    P_terminal = np.asarray(P_terminal, dtype=float)
+    Q, R = np.asarray(Q, dtype=float), np.asarray(R, dtype=float)
+    n, m, N = A.shape[-1], B.shape[-1], A.shape[-3]
+    if A.shape[-2:] != (n, n) or B.shape[-3:] != (N, n, m) or P_terminal.shape[-2:] != (n, n) \
+            or Q.shape != (n, n) or R.shape != (m, m):
+        raise InputError(f"riccati_gains: expected A (..., N, n, n), B (..., N, n, m), Q (n, n), R (m, m) and "
+                         f"P_terminal (..., n, n), got {A.shape}, {B.shape}, {Q.shape}, {R.shape} and {P_terminal.shape}")
+    batch = np.broadcast_shapes(A.shape[:-3], B.shape[:-3], P_terminal.shape[:-2])
+    count = math.prod(batch)
+    K = np.empty((count, N, m, n))
+    if count == 0 or N == 0:
+        return K.reshape(batch + (N, m, n))
+
+    def flat(a: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:  # writable C-contiguous: one specialization
+        if a.shape != batch + tail:
+            a = np.broadcast_to(a, batch + tail)  # a read-only view: np.require copies it
+        return np.require(a, float, ["C", "W"]).reshape((count,) + tail)
+
+    if P_terminal.ndim == 2:  # one terminal cost for every candidate: no copies
+        P_end, index = np.require(P_terminal, float, ["C", "W"])[None], np.zeros(count, dtype=np.intp)
+    else:
+        P_end, index = flat(P_terminal, (n, n)), np.arange(count, dtype=np.intp)
+    failed = np.zeros(count, dtype=np.bool_)
+    for_each_range(count, _compiled_riccati(), ((0,) * n, (0,) * m), flat(A, (N, n, n)), flat(B, (N, n, m)),
+                   np.require(Q, float, ["C", "W"]), np.require(R, float, ["C", "W"]), P_end, index, K, failed)
+    if failed.any():
+        raise SafeguardError(f"lqr: the Riccati recursion lost positive definiteness of R + BᵀPB in "
+                             f"{int(failed.sum())} of {count} reference(s) (the cost-to-go overflowed)")
+    return K.reshape(batch + (N, m, n))
+
+
 # Speeds at or above this are controllable by a wide margin (the rank test fails only below ~1e-4 m/s).
 SLOW_SPEED = 1e-2
+
+#: The ``horizon`` modes: the DARE gain at each reference point, or the finite-horizon LQR along the reference.
+HORIZONS = ("pointwise", "finite")
 
 
 class LQR(Controller):
     """Time-varying LQR tracking gains with state weight ``Q`` and input weight ``R``."""
 
     def __init__(self, Q: Any = (1.0, 1.0, 5.0, 50.0), R: Any = (5.0, 1.0), *, dynamics: Dynamics,
-                 fast: bool = True, table_nodes: int = 24, table_tol: float = 1e-9) -> None:
+                 fast: bool = True, table_nodes: int = 24, table_tol: float = 1e-9,
+                 horizon: str = "pointwise") -> None:
         if dynamics is None:
             raise InputError("lqr: needs the dynamics component (dependency dynamics=)")
         self.dynamics = dynamics
@@ -91,17 +178,22 @@ class LQR(Controller):
         self.R = as_covariance("R", R, dynamics.n_u, positive_definite=True)
         if not isinstance(fast, (bool, np.bool_)):
             raise InputError(f"fast: expected true or false, got {fast!r}")
+        if not isinstance(horizon, str) or horizon not in HORIZONS:
+            raise InputError(f"horizon: expected one of {', '.join(HORIZONS)}, got {horizon!r}")
+        self.horizon = horizon
         if isinstance(table_nodes, bool) or not isinstance(table_nodes, (int, np.integer)) or not 2 <= table_nodes <= 200:
             raise InputError(f"table_nodes: expected an integer in [2, 200], got {table_nodes!r}")
         self.table_nodes = int(table_nodes)
         self.table_tol = as_positive_scalar("table_tol", table_tol)
         Qp = self.Q
-        self.fast = bool(fast) and type(dynamics) is Dubins and Qp[0, 0] == Qp[1, 1] and Qp[0, 1] == 0.0 \
-            and not np.any(Qp[0:2, 2:]) and not np.any(Qp[2:, 0:2])
+        # the rover's table path (pointwise gains only)
+        self.fast = bool(fast) and horizon == "pointwise" and type(dynamics) is Dubins and Qp[0, 0] == Qp[1, 1] \
+            and Qp[0, 1] == 0.0 and not np.any(Qp[0:2, 2:]) and not np.any(Qp[2:, 0:2])
         self._table: dict[str, Any] | None = None
 
     def __repr__(self) -> str:
-        return f"LQR(Q={np.diag(self.Q).tolist()}, R={np.diag(self.R).tolist()}, fast={self.fast})"
+        return (f"LQR(Q={np.diag(self.Q).tolist()}, R={np.diag(self.R).tolist()}, fast={self.fast}, "
+                f"horizon={self.horizon!r})")
 
     # -- exact path -------------------------------------------------------------------------------
     def gain_at(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -222,8 +314,44 @@ class LQR(Controller):
         s = np.linalg.svd(np.concatenate(blocks, axis=-1), compute_uv=False)[..., : A.shape[-1]]
         return np.sum(s > CONTROLLABILITY_RTOL * s[..., :1], axis=-1) < A.shape[-1]
 
+    # -- finite horizon ---------------------------------------------------------------------------
+    def terminal_cost(self, reference: Reference) -> np.ndarray:
+        """``P_N (..., n_x, n_x)``: the DARE solution (:func:`dare_cost`) at each reference's final point, with ``A, B``
+        at ``(x̃_N, ũ_{N−1})``; one DARE per distinct terminal pair. The references need at least one step."""
+        dyn = self.dynamics
+        A, B = dyn.jacobians(reference.x[..., -1, :], reference.u[..., -1, :])
+        n, m = A.shape[-1], B.shape[-1]
+        batch = np.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+        flat = np.concatenate([np.broadcast_to(A, batch + (n, n)).reshape(-1, n * n),
+                               np.broadcast_to(B, batch + (n, m)).reshape(-1, n * m)], axis=1)
+        if len(flat) > 1 and not (flat == flat[0]).all():
+            uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+        else:  # one terminal pair (one candidate, or a batch whose tails end in the same state): no sort
+            uniq, inverse = flat[:1], np.zeros(len(flat), dtype=np.intp)
+        Ps = np.stack([dare_cost(r[: n * n].reshape(n, n), r[n * n:].reshape(n, m), self.Q, self.R) for r in uniq])
+        if len(Ps) == 1:  # shared: a read-only broadcast view
+            return np.broadcast_to(Ps[0], batch + (n, n))
+        return Ps[np.ravel(inverse)].reshape(batch + (n, n))
+
+    def gains_finite(self, reference: Reference) -> np.ndarray:
+        """``K (..., N, n_u, n_x)`` of the finite-horizon LQR along each reference (``horizon = "finite"``):
+        :func:`riccati_gains` with ``A_k, B_k`` at ``(x̃_k, ũ_k)`` and the terminal cost :meth:`terminal_cost`."""
+        dyn = self.dynamics
+        n, m, N = int(dyn.n_x), int(dyn.n_u), reference.n_steps
+        if N == 0:  # a reference without steps has no gains
+            return np.zeros(reference.u.shape[:-1] + (m, n))
+        A, B = dyn.jacobians(reference.x[..., :-1, :], reference.u)
+        P_end = self.terminal_cost(reference)
+        if P_end.ndim > 2 and P_end.size and all(st == 0 for st in P_end.strides[:-2]):
+            P_end = P_end[(0,) * (P_end.ndim - 2)]
+        K = riccati_gains(A, B, self.Q, self.R, P_end)
+        batch = reference.batch_shape
+        return K if K.shape[:-3] == batch else np.ascontiguousarray(np.broadcast_to(K, batch + K.shape[-3:]))
+
     def gains(self, reference: Reference) -> np.ndarray:
         """``K (..., N, n_u, n_x)`` along the reference(s)."""
+        if self.horizon == "finite":
+            return self.gains_finite(reference)
         if self.fast:
             return self._gains_fast(reference)
         return self.gains_exact(reference)
@@ -286,6 +414,98 @@ def _compiled_table_gains():
             Kp[1, 0], Kp[1, 1], Kp[1, 2], Kp[1, 3] = k4 * cs - k5 * sn, k4 * sn + k5 * cs, k6, k7
 
     return table_gains
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_riccati():
+    """:func:`riccati_gains` as one compiled loop (compiled on first use, cached on disk):
+    ``f(lo, hi, dims, A (C, N, n, n), B (C, N, n, m), Q, R, P_end (·, n, n), index (C,), K (C, N, m, n), failed (C,))``
+    for candidates ``lo … hi−1`` (it releases the GIL: shares run in threads), starting candidate ``c`` from
+    ``P_end[index[c]]``. ``dims = ((0,)·n, (0,)·m)``: the sizes are compile-time constants (their tuple lengths),
+    so the small matrix loops unroll (one specialization per system size, as in ``safeguard_core.kernels``).
+
+    Per step, with ``P = P_{k+1}`` (symmetric): ``PB = P B``, ``H = (PB)ᵀ A = BᵀPA``, ``S = R + Bᵀ(PB)``, Cholesky
+    ``S = LLᵀ``, ``K = S⁻¹H`` by two triangular solves, ``P_k = Q + Aᵀ(PA) − HᵀK`` (upper triangle, mirrored)."""
+    from numba import njit
+
+    @njit(cache=True, nogil=True, fastmath={"contract"})
+    def riccati(lo, hi, dims, A, B, Q, R, P_end, index, K, failed):
+        n, m = len(dims[0]), len(dims[1])
+        N = A.shape[1]
+        P, PA, Pn = np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
+        PB, H, S = np.empty((n, m)), np.empty((m, n)), np.empty((m, m))
+        for c in range(lo, hi):
+            P0 = P_end[index[c]]
+            for i in range(n):
+                for j in range(n):
+                    P[i, j] = P0[i, j]
+            for k in range(N - 1, -1, -1):
+                Ak, Bk, Kk = A[c, k], B[c, k], K[c, k]
+                for i in range(n):
+                    for j in range(m):
+                        s = 0.0
+                        for l in range(n):
+                            s += P[i, l] * Bk[l, j]
+                        PB[i, j] = s
+                    for j in range(n):
+                        s = 0.0
+                        for l in range(n):
+                            s += P[i, l] * Ak[l, j]
+                        PA[i, j] = s
+                for i in range(m):
+                    for j in range(m):
+                        s = R[i, j]
+                        for l in range(n):
+                            s += Bk[l, i] * PB[l, j]
+                        S[i, j] = s
+                    for j in range(n):
+                        s = 0.0
+                        for l in range(n):
+                            s += PB[l, i] * Ak[l, j]
+                        H[i, j] = s
+                ok = True
+                for j in range(m):  # Cholesky S = L Lᵀ, L in the lower triangle of S
+                    s = S[j, j]
+                    for l in range(j):
+                        s -= S[j, l] * S[j, l]
+                    if not s > 0.0 or not s < np.inf:
+                        ok = False
+                        break
+                    dj = np.sqrt(s)
+                    S[j, j] = dj
+                    for i in range(j + 1, m):
+                        s = S[i, j]
+                        for l in range(j):
+                            s -= S[i, l] * S[j, l]
+                        S[i, j] = s / dj
+                if not ok:
+                    failed[c] = True
+                    break
+                for col in range(n):  # K = L⁻ᵀ L⁻¹ H, column by column
+                    for i in range(m):
+                        s = H[i, col]
+                        for l in range(i):
+                            s -= S[i, l] * Kk[l, col]
+                        Kk[i, col] = s / S[i, i]
+                    for i in range(m - 1, -1, -1):
+                        s = Kk[i, col]
+                        for l in range(i + 1, m):
+                            s -= S[l, i] * Kk[l, col]
+                        Kk[i, col] = s / S[i, i]
+                for i in range(n):
+                    for j in range(i, n):
+                        s = Q[i, j]
+                        for l in range(n):
+                            s += Ak[l, i] * PA[l, j]
+                        for l in range(m):
+                            s -= H[l, i] * Kk[l, j]
+                        Pn[i, j] = s
+                for i in range(n):
+                    for j in range(i, n):
+                        P[i, j] = Pn[i, j]
+                        P[j, i] = Pn[i, j]
+
+    return riccati
 
 
 @hookimpl

@@ -1,0 +1,189 @@
+"""Benchmark (not a test): the analysis gains and reach for a 10-state system with time-varying Jacobians.
+
+A quadrotor-shaped model stands in for the contrib quadrotor (issue #14) until it lands: state
+``[px, py, pz, vx, vy, vz, roll, pitch, yaw, T]`` (``T`` mass-normalized collective thrust), input
+``[T_cmd, roll_cmd, pitch_cmd, yaw_cmd]``, ``dt = 0.1``, ``v+ = v + dt (T R(roll, pitch, yaw) e3 − g e3)``, attitude
+and thrust follow their commands in one step (deadbeat first-order lag). Segments of 30 steps hold constant
+commands (the four trajectory parameters: thrust offset, roll, pitch, yaw), the 15-step fail-safe tail brakes
+through attitude commands and ends with the hover command, so every candidate's last reference point is the
+same hover attitude (``--yaw-spread`` gives each candidate its own final yaw instead: distinct terminal
+Jacobians). The sensor measures position and attitude (``n_z = 6``).
+
+    PYTHONPATH=.:plugins OPENBLAS_NUM_THREADS=1 python benchmarks/gains_10state.py [--batch 1000] [--repeats 7]
+
+Prints medians (ms): LQR gains pointwise (per-point DARE; timed on a subset and scaled, it takes seconds) and
+finite-horizon, EKF gains, and reach (single candidate and the batch) with the finite-horizon LQR.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from safeguard_core.checks import as_covariance
+from safeguard_core.interfaces import Dynamics
+from safeguard_core.references import make_references
+from safeguard_core.testing.systems import LinearSensor
+from safeguard_core.timing import median_time
+
+G = 9.81
+
+
+class QuadrotorLike(Dynamics):
+    """The quadrotor-shaped benchmark model (see the module docstring)."""
+
+    n_x, n_u, n_params = 10, 4, 4
+    position_dims = (0, 1, 2)
+    angle_dims = (6, 7, 8)
+    remainder_dims = (6, 7, 8, 9)
+    remainder_uses_du = False
+
+    def __init__(self, dt: float = 0.1, segment_steps: int = 30, fail_safe_steps: int = 15, yaw_spread: bool = False):
+        self.dt = float(dt)
+        self.segment_steps, self.fail_safe_steps = segment_steps, fail_safe_steps
+        self.Q = as_covariance("Q", [1e-6] * 3 + [1e-4] * 3 + [1e-5] * 3 + [1e-3], 10)
+        self.param_low = np.array([-1.0, -0.3, -0.3, -0.5])
+        self.param_high = np.array([1.0, 0.3, 0.3, 0.5])
+        self.yaw_spread = yaw_spread
+
+    @staticmethod
+    def _thrust_dir(x):
+        r, p, y = x[..., 6], x[..., 7], x[..., 8]
+        cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+        a = np.stack([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr], -1)
+        da = np.stack([  # da[..., i, j] = d a_i / d angle_j
+            np.stack([-cy * sp * sr + sy * cr, cy * cp * cr, -sy * sp * cr + cy * sr], -1),
+            np.stack([-sy * sp * sr - cy * cr, sy * cp * cr, cy * sp * cr + sy * sr], -1),
+            np.stack([-cp * sr, -sp * cr, np.zeros_like(r)], -1)], -2)
+        return a, da
+
+    def step(self, x, u):
+        x, u = np.asarray(x, float), np.asarray(u, float)
+        a, _ = self._thrust_dir(x)
+        out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (10,)))
+        out[..., :3] = x[..., :3] + self.dt * x[..., 3:6]
+        out[..., 3:6] = x[..., 3:6] + self.dt * (x[..., 9:10] * a - np.array([0.0, 0.0, G]))
+        out[..., 6:9] = u[..., 1:4]
+        out[..., 9] = u[..., 0]
+        return out
+
+    def jacobians(self, x, u):
+        x = np.asarray(x, float)
+        shape = np.broadcast_shapes(x.shape[:-1], np.shape(u)[:-1])
+        a, da = self._thrust_dir(x)
+        A = np.zeros(shape + (10, 10))
+        A[..., range(6), range(6)] = 1.0
+        A[..., range(3), range(3, 6)] = self.dt
+        A[..., 3:6, 6:9] = self.dt * x[..., 9, None, None] * da
+        A[..., 3:6, 9] = self.dt * a
+        B = np.zeros(shape + (10, 4))
+        B[..., 9, 0] = 1.0
+        B[..., 6, 1] = B[..., 7, 2] = B[..., 8, 3] = 1.0
+        return A, B
+
+    def remainder_bound(self, x, u, dx, du):  # crude (|second derivatives of T·a| <= T̄·3 and 2): for timing only
+        x, dx = np.asarray(x, float), np.asarray(dx, float)
+        da = dx[..., 6] + dx[..., 7] + dx[..., 8]
+        Tb = np.abs(x[..., 9]) + dx[..., 9]
+        r = 0.5 * self.dt * (3.0 * Tb * da * da + 4.0 * dx[..., 9] * da)
+        out = np.zeros(np.broadcast_shapes(x.shape, dx.shape))
+        out[..., 3:6] = r[..., None]
+        return out
+
+    def _roll(self, x0, cmd_fn, steps):
+        xs, us = [x0], []
+        for k in range(steps):
+            u = cmd_fn(xs[-1], k)
+            us.append(u)
+            xs.append(self.step(xs[-1], u))
+        return np.stack(xs, -2), np.stack(us, -2)
+
+    def segment(self, x0, params):
+        x0, params = np.asarray(x0, float), np.asarray(params, float)
+        shape = np.broadcast_shapes(x0.shape[:-1], params.shape[:-1])
+        x0, params = np.broadcast_to(x0, shape + (10,)), np.broadcast_to(params, shape + (4,))
+
+        def cmd(x, k):
+            u = np.empty(shape + (4,))
+            u[..., 0] = G / (np.cos(params[..., 1]) * np.cos(params[..., 2])) + params[..., 0]
+            u[..., 1:] = params[..., 1:]
+            return u
+        return self._roll(x0, cmd, self.segment_steps)
+
+    def fail_safe(self, x_end):
+        x_end = np.asarray(x_end, float)
+        steps = self.fail_safe_steps
+        yaw_end = x_end[..., 8] if self.yaw_spread else np.zeros(x_end.shape[:-1])
+
+        def cmd(x, k):
+            u = np.empty(x.shape[:-1] + (4,))
+            if k == steps - 1:  # the hover command: the last state is the same hover attitude
+                u[..., 0], u[..., 1], u[..., 2], u[..., 3] = G, 0.0, 0.0, yaw_end
+                return u
+            acc = np.clip(-x[..., 3:6] / 0.5, -3.0, 3.0)  # brake (body-frame tilt from the world acceleration)
+            acc[..., 2] += G
+            u[..., 0] = np.linalg.norm(acc, axis=-1)
+            cy, sy = np.cos(x[..., 8]), np.sin(x[..., 8])
+            ax, ay = cy * acc[..., 0] + sy * acc[..., 1], -sy * acc[..., 0] + cy * acc[..., 1]
+            u[..., 1] = np.arcsin(np.clip(-ay / u[..., 0], -0.5, 0.5))
+            u[..., 2] = np.arctan2(ax, acc[..., 2])
+            u[..., 3] = x[..., 8] + (yaw_end - x[..., 8]) / (steps - 1 - k)
+            return u
+        return self._roll(x_end, cmd, steps)
+
+
+def build(batch: int, yaw_spread: bool, seed: int = 0):
+    from safeguard_reference.ekf import EKF
+    from safeguard_reference.lqr import LQR
+    from safeguard_reference.sets import ProbZonotopeType
+
+    dyn = QuadrotorLike(yaw_spread=yaw_spread)
+    C = np.zeros((6, 10))
+    C[0:3, 0:3] = np.eye(3)
+    C[3:6, 6:9] = np.eye(3)
+    sen = LinearSensor(C, [1e-2] * 3 + [1e-4] * 3, [0.05] * 3 + [0.005] * 3)
+    ekf = EKF(P0=[1e-3] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-2], dynamics=dyn, sensor=sen)
+    Q, R = [1.0] * 3 + [0.5] * 3 + [0.2] * 3 + [0.1], [1.0, 2.0, 2.0, 2.0]
+    lqr_point = LQR(Q=Q, R=R, dynamics=dyn)
+    lqr_finite = LQR(Q=Q, R=R, dynamics=dyn, horizon="finite")
+    rng = np.random.default_rng(seed)
+    x0 = np.zeros(10)
+    x0[9] = G
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, 4))
+    many = make_references(dyn, np.broadcast_to(x0, (batch, 10)), params)
+    one = make_references(dyn, x0, params[0])
+    return dyn, sen, ekf, lqr_point, lqr_finite, ProbZonotopeType(), one, many
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--pointwise-subset", type=int, default=20, help="candidates the per-point DARE is timed on")
+    ap.add_argument("--yaw-spread", action="store_true", help="distinct final yaw per candidate")
+    args = ap.parse_args()
+    from safeguard_core.reach import reach
+
+    dyn, sen, ekf, lqr_point, lqr_finite, st, one, many = build(args.batch, args.yaw_spread)
+    sub = many[: args.pointwise_subset]
+    r = args.repeats
+    out = {"batch": args.batch, "steps": int(many.n_steps), "yaw_spread": args.yaw_spread}
+    t = median_time(lambda: lqr_point.gains(sub), max(1, r // 3))
+    out["lqr_pointwise_ms_scaled_to_batch"] = t * 1e3 * args.batch / len(sub.x)
+    out["lqr_pointwise_ms_one"] = median_time(lambda: lqr_point.gains(one), r) * 1e3
+    out["lqr_finite_ms"] = median_time(lambda: lqr_finite.gains(many), r) * 1e3
+    out["lqr_finite_ms_one"] = median_time(lambda: lqr_finite.gains(one), r * 5) * 1e3
+    out["ekf_ms"] = median_time(lambda: ekf.gains(many, ekf.P0), r) * 1e3
+    out["ekf_ms_one"] = median_time(lambda: ekf.gains(one, ekf.P0), r * 5) * 1e3
+    args_r = (dyn, sen, ekf, lqr_finite, st, 3.0)
+    out["reach_finite_ms_one"] = median_time(lambda: reach(one, *args_r, P0=ekf.P0), r * 5) * 1e3
+    tb = median_time(lambda: reach(many, *args_r, P0=ekf.P0), r)
+    out["reach_finite_ms_batch"] = tb * 1e3
+    out["reach_finite_us_per_candidate"] = tb / args.batch * 1e6
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
