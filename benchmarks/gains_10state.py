@@ -17,6 +17,7 @@ finite-horizon, EKF gains, and reach (single candidate and the batch) with the f
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 
@@ -31,6 +32,26 @@ from safeguard_core.timing import median_time
 G = 9.81
 
 
+@functools.lru_cache(maxsize=1)
+def _compiled_remainder():
+    """:meth:`QuadrotorLike.remainder_bound` as a ``remainder_kernel`` (``params = [dt]``)."""
+    from numba import njit
+
+    from safeguard_core.kernels import REMAINDER_SIGNATURE
+
+    @njit(REMAINDER_SIGNATURE, cache=True)
+    def remainder(x, u, dx, du, params, out):  # noqa: ARG001
+        for b in range(x.shape[0]):
+            for r in range(2):
+                da = dx[b, r, 6] + dx[b, r, 7] + dx[b, r, 8]
+                Tb = abs(x[b, 9]) + dx[b, r, 9]
+                v = 0.5 * params[0] * (3.0 * Tb * da * da + 4.0 * dx[b, r, 9] * da)
+                for i in range(10):
+                    out[b, r, i] = v if 3 <= i < 6 else 0.0
+
+    return remainder
+
+
 class QuadrotorLike(Dynamics):
     """The quadrotor-shaped benchmark model (see the module docstring)."""
 
@@ -40,10 +61,12 @@ class QuadrotorLike(Dynamics):
     remainder_dims = (6, 7, 8, 9)
     remainder_uses_du = False
 
-    def __init__(self, dt: float = 0.1, segment_steps: int = 30, fail_safe_steps: int = 15, yaw_spread: bool = False):
+    def __init__(self, dt: float = 0.1, segment_steps: int = 30, fail_safe_steps: int = 15, yaw_spread: bool = False,
+                 compiled: bool = True):
         self.dt = float(dt)
+        self.compiled = compiled
         self.segment_steps, self.fail_safe_steps = segment_steps, fail_safe_steps
-        self.Q = as_covariance("Q", [1e-6] * 3 + [1e-4] * 3 + [1e-5] * 3 + [1e-3], 10)
+        self.Q = as_covariance("Q", [1e-6] * 3 + [1e-5] * 3 + [1e-6] * 3 + [1e-4], 10)
         self.param_low = np.array([-1.0, -0.3, -0.3, -0.5])
         self.param_high = np.array([1.0, 0.3, 0.3, 0.5])
         self.yaw_spread = yaw_spread
@@ -82,6 +105,10 @@ class QuadrotorLike(Dynamics):
         B[..., 9, 0] = 1.0
         B[..., 6, 1] = B[..., 7, 2] = B[..., 8, 3] = 1.0
         return A, B
+
+    @property
+    def remainder_kernel(self):
+        return (_compiled_remainder(), np.array([self.dt])) if self.compiled else None
 
     def remainder_bound(self, x, u, dx, du):  # crude (|second derivatives of T·a| <= T̄·3 and 2): for timing only
         x, dx = np.asarray(x, float), np.asarray(dx, float)
@@ -134,17 +161,17 @@ class QuadrotorLike(Dynamics):
         return self._roll(x_end, cmd, steps)
 
 
-def build(batch: int, yaw_spread: bool, seed: int = 0):
+def build(batch: int, yaw_spread: bool, seed: int = 0, compiled: bool = True):
     from safeguard_reference.ekf import EKF
     from safeguard_reference.lqr import LQR
     from safeguard_reference.sets import ProbZonotopeType
 
-    dyn = QuadrotorLike(yaw_spread=yaw_spread)
+    dyn = QuadrotorLike(yaw_spread=yaw_spread, compiled=compiled)
     C = np.zeros((6, 10))
     C[0:3, 0:3] = np.eye(3)
     C[3:6, 6:9] = np.eye(3)
-    sen = LinearSensor(C, [1e-2] * 3 + [1e-4] * 3, [0.05] * 3 + [0.005] * 3)
-    ekf = EKF(P0=[1e-3] * 3 + [1e-3] * 3 + [1e-4] * 3 + [1e-2], dynamics=dyn, sensor=sen)
+    sen = LinearSensor(C, [1e-2] * 3 + [1e-5] * 3, [0.05] * 3 + [0.002] * 3)
+    ekf = EKF(P0=[1e-4] * 3 + [1e-4] * 3 + [1e-6] * 3 + [1e-4], dynamics=dyn, sensor=sen)
     Q, R = [1.0] * 3 + [0.5] * 3 + [0.2] * 3 + [0.1], [1.0, 2.0, 2.0, 2.0]
     lqr_point = LQR(Q=Q, R=R, dynamics=dyn)
     lqr_finite = LQR(Q=Q, R=R, dynamics=dyn, horizon="finite")

@@ -7,7 +7,10 @@ one-robot, one-step-per-call wrapper a real robot runs.
 Per step: ``x̄ = f(x̂, u)``, ``P̄ = A P Aᵀ + Q`` (``A`` at ``(x̂, u)``), ``S = C P̄ Cᵀ + R̂`` (``C``, ``R̂`` at ``x̄``),
 ``L = P̄ Cᵀ S⁻¹``, ``x̂ ← x̄ + L·(z ⊖ h(x̄))``, ``P ← P̄ − L C P̄``. For the rover stack (``dubins`` + ``pose``) a
 closed-form compiled kernel on the 10 unique entries of ``P`` replaces the generic batched matrix products (same
-arithmetic as one loop over candidates and steps); any other dynamics/sensor pair takes the generic path.
+arithmetic as one loop over candidates and steps); any other dynamics/sensor pair takes the generic path. The
+analysis ``gains`` of the generic path run as one compiled loop over candidates and steps too
+(:func:`_compiled_generic_gains`, any ``n_x``, ``n_z``: the ``S⁻¹`` by a Cholesky factorization); ``gains_generic``
+is the same recursion in plain batched numpy (the reference the tests compare it with).
 """
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance, check_last_dim
-from safeguard_core.errors import InputError
+from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor, wrap_angle
 from safeguard_core.threads import for_each_range
@@ -214,7 +217,7 @@ class EKF(Estimator):
                 self._valid_P0.add(key)
         if self._rover:
             return self._gains_rover(reference, P0)
-        return self.gains_generic(reference, P0)
+        return self._gains_compiled(reference, P0)
 
     def gains_generic(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The plain matrix form of :meth:`gains` for any dynamics/sensor pair."""
@@ -240,6 +243,64 @@ class EKF(Estimator):
             L[..., k, :, :] = Lk
             Ps[..., k + 1, :, :] = P
         return L, Ps
+
+    def _overbounded_R(self, x: np.ndarray) -> np.ndarray:
+        """``R̂`` at the states ``x (..., n_x)``: ``(1, n_z, n_z)`` when the sensor keeps the base class's ``R̂`` (which
+        reads the state only through ``bias_bound``) and the bias bound is the same at every state (then ``R̂`` is
+        too: computed once), else ``overbounded_R`` at every state, ``(..., n_z, n_z)``."""
+        sen = self.sensor
+        if type(sen).overbounded_R is Sensor.overbounded_R and x.size:
+            b = np.asarray(sen.bias_bound(x))
+            flat = b.reshape(-1, b.shape[-1]) if b.ndim > 1 and b.shape[-1] else None
+            if flat is not None and (all(st == 0 for st in b.strides[:-1]) or (flat == flat[0]).all()):
+                return sen.overbounded_R(x.reshape(-1, x.shape[-1])[:1], self.m)
+        return sen.overbounded_R(x, self.m)
+
+    def _gains_compiled(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`gains_generic` as one compiled loop over candidates and steps (:func:`_compiled_generic_gains`),
+        split over threads. A sensor Jacobian or ``R̂`` that is the same at every step is passed once."""
+        dyn, sen = self.dynamics, self.sensor
+        xr, ur = reference.x, reference.u
+        batch, N = reference.batch_shape, reference.n_steps
+        n, nz = self.n_x, self.n_z
+        count = math.prod(batch)
+        lead = batch + (N,)
+        L = np.empty((count, N, n, nz))
+        Ps = np.empty((count, N + 1, n, n))
+        if count == 0:
+            return L.reshape(batch + (N, n, nz)), Ps.reshape(batch + (N + 1, n, n))
+
+        def flat(a: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+            """``a`` as writable C-contiguous ``(count, N, ·, ·)`` (one compiled specialization), or ``(1, 1, ·, ·)``
+            when every candidate and step holds the same view of one matrix."""
+            a = np.asarray(a, dtype=float)
+            if math.prod(a.shape[:-2]) == 1 or all(st == 0 for st in a.strides[:-2]):
+                return np.require(a[(0,) * (a.ndim - 2)], float, ["C", "W"])[None, None]
+            if a.shape != lead + tail:
+                a = np.broadcast_to(a, lead + tail)  # a read-only view: np.require copies it
+            return np.require(a, float, ["C", "W"]).reshape((count, N) + tail)
+
+        if N:
+            A, _ = dyn.jacobians(xr[..., :-1, :], ur)
+            Af = flat(A, (n, n))
+            if Af.shape[0] == 1 and count > 1:  # the kernel reads A per candidate and step
+                Af = np.require(np.broadcast_to(Af, (count, N, n, n)), float, ["C", "W"])
+            Cf = flat(sen.jacobian(xr[..., 1:, :]), (nz, n))
+            Rf = flat(self._overbounded_R(xr[..., 1:, :]), (nz, nz))
+        else:
+            Af, Cf, Rf = np.zeros((count, 0, n, n)), np.zeros((1, 1, nz, n)), np.zeros((1, 1, nz, nz))
+        P0 = np.asarray(P0, dtype=float)
+        if P0.ndim == 2:
+            P0f = np.require(P0, float, ["C", "W"])[None]
+        else:
+            P0f = np.require(np.broadcast_to(P0, batch + (n, n)), float, ["C", "W"]).reshape(count, n, n)
+        failed = np.zeros(count, dtype=np.bool_)
+        for_each_range(count, _compiled_generic_gains(), ((0,) * n, (0,) * nz), Af, Cf, Rf,
+                       np.require(self.Q, float, ["C", "W"]), P0f, L, Ps, failed)
+        if failed.any():
+            raise SafeguardError(f"ekf: the innovation covariance C P̄ Cᵀ + R̂ is not numerically positive definite in "
+                                 f"{int(failed.sum())} of {count} reference(s)")
+        return L.reshape(batch + (N, n, nz)), Ps.reshape(batch + (N + 1, n, n))
 
     def _gains_rover(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-form :meth:`gains` for ``dubins`` + ``pose`` (same formulas as :meth:`gains_generic`:
@@ -333,6 +394,105 @@ def _compiled_rover_gains():
                 Pk[3, 0], Pk[3, 1], Pk[3, 2], Pk[3, 3] = p03, p13, p23, p33
 
     return rover_gains
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_generic_gains():
+    """The analysis EKF recursion (:meth:`EKF.gains_generic`) as one compiled loop over candidates and steps
+    (compiled on first use, cached on disk): ``f(lo, hi, dims, A (C, N, n, n), Cm, Rh, Q (n, n), P0, L (C, N, n, n_z),
+    P (C, N+1, n, n), failed (C,))`` for candidates ``lo … hi−1`` (it releases the GIL: shares run in threads).
+    ``Cm (·, ·, n_z, n)`` and ``Rh (·, ·, n_z, n_z)`` are per candidate and step, or ``(1, 1, ·, ·)`` when constant;
+    ``P0 (·, n, n)`` per candidate or ``(1, n, n)``. ``dims = ((0,)·n, (0,)·n_z)``: the sizes are compile-time
+    constants (their tuple lengths), so the small matrix loops unroll (one specialization per system size).
+
+    Per step: ``P̄ = A P Aᵀ + Q``, ``PCt = P̄ Cᵀ``, ``S = C PCt + R̂ = LLᵀ`` (Cholesky), ``L = PCt S⁻¹`` (two triangular
+    solves per row), ``P = P̄ − L PCtᵀ``; symmetric matrices as their upper triangle, mirrored."""
+    from numba import njit
+
+    @njit(cache=True, nogil=True, fastmath={"contract"})
+    def generic_gains(lo, hi, dims, A, Cm, Rh, Q, P0, Lout, Pout, failed):
+        n, nz = len(dims[0]), len(dims[1])
+        N = A.shape[1]
+        const_C = Cm.shape[0] == 1 and Cm.shape[1] == 1
+        const_R = Rh.shape[0] == 1 and Rh.shape[1] == 1
+        AP, Pb = np.empty((n, n)), np.empty((n, n))
+        PCt, S = np.empty((n, nz)), np.empty((nz, nz))
+        for c in range(lo, hi):
+            P = Pout[c, 0]
+            Pi = P0[0] if P0.shape[0] == 1 else P0[c]
+            for i in range(n):
+                for j in range(n):
+                    P[i, j] = Pi[i, j]
+            for k in range(N):
+                Ak = A[c, k]
+                Ck = Cm[0, 0] if const_C else Cm[c, k]
+                Rk = Rh[0, 0] if const_R else Rh[c, k]
+                for i in range(n):
+                    for j in range(n):
+                        s = 0.0
+                        for l in range(n):
+                            s += Ak[i, l] * P[l, j]
+                        AP[i, j] = s
+                for i in range(n):
+                    for j in range(i, n):
+                        s = Q[i, j]
+                        for l in range(n):
+                            s += AP[i, l] * Ak[j, l]
+                        Pb[i, j] = s
+                        Pb[j, i] = s
+                for i in range(n):
+                    for j in range(nz):
+                        s = 0.0
+                        for l in range(n):
+                            s += Pb[i, l] * Ck[j, l]
+                        PCt[i, j] = s
+                for i in range(nz):
+                    for j in range(i, nz):
+                        s = Rk[i, j]
+                        for l in range(n):
+                            s += Ck[i, l] * PCt[l, j]
+                        S[i, j] = s
+                        S[j, i] = s
+                ok = True
+                for j in range(nz):  # Cholesky S = L Lᵀ, L in the lower triangle of S
+                    s = S[j, j]
+                    for l in range(j):
+                        s -= S[j, l] * S[j, l]
+                    if not s > 0.0 or not s < np.inf:
+                        ok = False
+                        break
+                    dj = np.sqrt(s)
+                    S[j, j] = dj
+                    for i in range(j + 1, nz):
+                        s = S[i, j]
+                        for l in range(j):
+                            s -= S[i, l] * S[j, l]
+                        S[i, j] = s / dj
+                if not ok:
+                    failed[c] = True
+                    break
+                Lk = Lout[c, k]
+                for r in range(n):  # row r of L solves S Lᵣᵀ = PCtᵣᵀ
+                    for i in range(nz):
+                        s = PCt[r, i]
+                        for l in range(i):
+                            s -= S[i, l] * Lk[r, l]
+                        Lk[r, i] = s / S[i, i]
+                    for i in range(nz - 1, -1, -1):
+                        s = Lk[r, i]
+                        for l in range(i + 1, nz):
+                            s -= S[l, i] * Lk[r, l]
+                        Lk[r, i] = s / S[i, i]
+                P = Pout[c, k + 1]
+                for i in range(n):
+                    for j in range(i, n):
+                        s = Pb[i, j]
+                        for l in range(nz):
+                            s -= Lk[i, l] * PCt[j, l]
+                        P[i, j] = s
+                        P[j, i] = s
+
+    return generic_gains
 
 
 class RuntimeEKF:

@@ -163,6 +163,8 @@ SLOW_SPEED = 1e-2
 
 #: The ``horizon`` modes: the DARE gain at each reference point, or the finite-horizon LQR along the reference.
 HORIZONS = ("pointwise", "finite")
+#: Terminal costs (DARE solutions) a controller remembers for the finite horizon before it starts over.
+DARE_CACHE_SIZE = 4096
 
 
 class LQR(Controller):
@@ -190,6 +192,7 @@ class LQR(Controller):
         self.fast = bool(fast) and horizon == "pointwise" and type(dynamics) is Dubins and Qp[0, 0] == Qp[1, 1] \
             and Qp[0, 1] == 0.0 and not np.any(Qp[0:2, 2:]) and not np.any(Qp[2:, 0:2])
         self._table: dict[str, Any] | None = None
+        self._dare_cache: dict[bytes, np.ndarray] = {}  # terminal costs of the finite horizon, per exact (A, B)
 
     def __repr__(self) -> str:
         return (f"LQR(Q={np.diag(self.Q).tolist()}, R={np.diag(self.R).tolist()}, fast={self.fast}, "
@@ -328,10 +331,22 @@ class LQR(Controller):
             uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
         else:  # one terminal pair (one candidate, or a batch whose tails end in the same state): no sort
             uniq, inverse = flat[:1], np.zeros(len(flat), dtype=np.intp)
-        Ps = np.stack([dare_cost(r[: n * n].reshape(n, n), r[n * n:].reshape(n, m), self.Q, self.R) for r in uniq])
+        Ps = np.stack([self._terminal_dare(r, n, m) for r in uniq])
         if len(Ps) == 1:  # shared: a read-only broadcast view
             return np.broadcast_to(Ps[0], batch + (n, n))
         return Ps[np.ravel(inverse)].reshape(batch + (n, n))
+
+    def _terminal_dare(self, row: np.ndarray, n: int, m: int) -> np.ndarray:
+        """:func:`dare_cost` of the pair ``row = [A.ravel(), B.ravel()]``, remembered per exact pair (consecutive
+        segments of a plan usually end in the same state: their batches then cost no DARE at all)."""
+        key = row.tobytes()
+        P = self._dare_cache.get(key)
+        if P is None:
+            P = dare_cost(row[: n * n].reshape(n, n), row[n * n:].reshape(n, m), self.Q, self.R)
+            if len(self._dare_cache) >= DARE_CACHE_SIZE:
+                self._dare_cache.clear()
+            self._dare_cache[key] = P
+        return P
 
     def gains_finite(self, reference: Reference) -> np.ndarray:
         """``K (..., N, n_u, n_x)`` of the finite-horizon LQR along each reference (``horizon = "finite"``):
