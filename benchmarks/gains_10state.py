@@ -9,10 +9,14 @@ through attitude commands and ends with the hover command, so every candidate's 
 same hover attitude (``--yaw-spread`` gives each candidate its own final yaw instead: distinct terminal
 Jacobians). The sensor measures position and attitude (``n_z = 6``).
 
-    PYTHONPATH=.:plugins OPENBLAS_NUM_THREADS=1 python benchmarks/gains_10state.py [--batch 1000] [--repeats 7]
+    PYTHONPATH=.:plugins:contrib/safeguard-quadrotor/src OPENBLAS_NUM_THREADS=1 \
+        python benchmarks/gains_10state.py [--model quadrotor|like] [--batch 1000] [--repeats 9]
 
-Prints medians (ms): LQR gains pointwise (per-point DARE; timed on a subset and scaled, it takes seconds) and
-finite-horizon, EKF gains, and reach (single candidate and the batch) with the finite-horizon LQR.
+``--model quadrotor`` (default) uses the contrib quadrotor's dynamics with the ``quadrotor`` scenario's EKF, LQR
+and set settings and a linear stand-in for its sensor (position + attitude, ``n_z = 6``); ``--model like`` the
+model here. Prints medians (ms): LQR gains pointwise (per-point DARE; timed on a subset and scaled, it takes
+seconds) and finite-horizon (a cold batch pays its terminal DAREs, a warm one finds them remembered), EKF gains
+(compiled and the numpy form), and reach (single candidate and the batch).
 """
 from __future__ import annotations
 
@@ -161,54 +165,84 @@ class QuadrotorLike(Dynamics):
         return self._roll(x_end, cmd, steps)
 
 
-def build(batch: int, yaw_spread: bool, seed: int = 0, compiled: bool = True):
+def build(batch: int, model: str = "quadrotor", yaw_spread: bool = False, seed: int = 0, compiled: bool = True):
+    """The components and references: ``model = "quadrotor"`` (the contrib ``safeguard_quadrotor`` dynamics with the
+    scenario ``quadrotor``'s EKF ``P0``, LQR weights and set order) or ``"like"`` (the model above)."""
     from safeguard_reference.ekf import EKF
     from safeguard_reference.lqr import LQR
     from safeguard_reference.sets import ProbZonotopeType
 
-    dyn = QuadrotorLike(yaw_spread=yaw_spread, compiled=compiled)
     C = np.zeros((6, 10))
-    C[0:3, 0:3] = np.eye(3)
-    C[3:6, 6:9] = np.eye(3)
-    sen = LinearSensor(C, [1e-2] * 3 + [1e-5] * 3, [0.05] * 3 + [0.002] * 3)
-    ekf = EKF(P0=[1e-4] * 3 + [1e-4] * 3 + [1e-6] * 3 + [1e-4], dynamics=dyn, sensor=sen)
-    Q, R = [1.0] * 3 + [0.5] * 3 + [0.2] * 3 + [0.1], [1.0, 2.0, 2.0, 2.0]
+    C[0:3, 0:3] = np.eye(3)  # GNSS position
+    C[3:6, 6:9] = np.eye(3)  # attitude (AHRS)
+    if model == "quadrotor":  # needs contrib/safeguard-quadrotor/src on the path
+        from safeguard_quadrotor.dynamics import Quadrotor
+
+        dyn = Quadrotor()
+        sen = LinearSensor(C, [1e-3] * 3 + [1e-5] * 3, [0.05] * 3 + [0.005] * 3)  # stand-in for gnss-imu
+        P0 = [1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5, 1e-3]
+        Q, R = [4.0, 4.0, 4.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.1], [1.0, 5.0, 5.0, 5.0]
+        set_type = ProbZonotopeType(order=4)
+        x0 = dyn.hover(np.array([-5.0, 0.0, 1.5]))
+    else:
+        dyn = QuadrotorLike(yaw_spread=yaw_spread, compiled=compiled)
+        sen = LinearSensor(C, [1e-2] * 3 + [1e-5] * 3, [0.05] * 3 + [0.002] * 3)
+        P0 = [1e-4] * 3 + [1e-4] * 3 + [1e-6] * 3 + [1e-4]
+        Q, R = [1.0] * 3 + [0.5] * 3 + [0.2] * 3 + [0.1], [1.0, 2.0, 2.0, 2.0]
+        set_type = ProbZonotopeType()
+        x0 = np.zeros(10)
+        x0[9] = G
+    ekf = EKF(P0=P0, dynamics=dyn, sensor=sen)
     lqr_point = LQR(Q=Q, R=R, dynamics=dyn)
     lqr_finite = LQR(Q=Q, R=R, dynamics=dyn, horizon="finite")
     rng = np.random.default_rng(seed)
-    x0 = np.zeros(10)
-    x0[9] = G
-    params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, 4))
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
     many = make_references(dyn, np.broadcast_to(x0, (batch, 10)), params)
     one = make_references(dyn, x0, params[0])
-    return dyn, sen, ekf, lqr_point, lqr_finite, ProbZonotopeType(), one, many
+    return dyn, sen, ekf, lqr_point, lqr_finite, set_type, one, many
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", choices=["quadrotor", "like"], default="quadrotor")
     ap.add_argument("--batch", type=int, default=1000)
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--pointwise-subset", type=int, default=20, help="candidates the per-point DARE is timed on")
-    ap.add_argument("--yaw-spread", action="store_true", help="distinct final yaw per candidate")
+    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--pointwise-subset", type=int, default=25, help="candidates the per-point DARE is timed on")
+    ap.add_argument("--yaw-spread", action="store_true", help="(like) a distinct final yaw per candidate")
     args = ap.parse_args()
     from safeguard_core.reach import reach
+    from safeguard_core.threads import thread_count
 
-    dyn, sen, ekf, lqr_point, lqr_finite, st, one, many = build(args.batch, args.yaw_spread)
+    dyn, sen, ekf, lqr_point, lqr_finite, st, one, many = build(args.batch, args.model, args.yaw_spread)
     sub = many[: args.pointwise_subset]
     r = args.repeats
-    out = {"batch": args.batch, "steps": int(many.n_steps), "yaw_spread": args.yaw_spread}
+    A_end, B_end = dyn.jacobians(many.x[:, -1], many.u[:, -1])
+    out = {"model": args.model, "batch": args.batch, "steps": int(many.n_steps), "threads": thread_count(),
+           "distinct_terminal_pairs": int(len(np.unique(np.concatenate([A_end.reshape(args.batch, -1),
+                                                                        B_end.reshape(args.batch, -1)], 1), axis=0)))}
+
+    def cold():  # a fresh controller's first batch: every distinct terminal pair costs its DARE
+        lqr_finite._dare_cache.clear()
+        return lqr_finite.gains(many)
+
     t = median_time(lambda: lqr_point.gains(sub), max(1, r // 3))
-    out["lqr_pointwise_ms_scaled_to_batch"] = t * 1e3 * args.batch / len(sub.x)
+    out["lqr_pointwise_ms_batch (scaled from the subset)"] = t * 1e3 * args.batch / len(sub.x)
     out["lqr_pointwise_ms_one"] = median_time(lambda: lqr_point.gains(one), r) * 1e3
-    out["lqr_finite_ms"] = median_time(lambda: lqr_finite.gains(many), r) * 1e3
-    out["lqr_finite_ms_one"] = median_time(lambda: lqr_finite.gains(one), r * 5) * 1e3
-    out["ekf_ms"] = median_time(lambda: ekf.gains(many, ekf.P0), r) * 1e3
+    out["lqr_finite_ms_batch_cold"] = median_time(cold, r) * 1e3
+    out["lqr_finite_ms_batch_warm"] = median_time(lambda: lqr_finite.gains(many), r) * 1e3
+    out["lqr_finite_ms_one_warm"] = median_time(lambda: lqr_finite.gains(one), r * 5) * 1e3
+    out["ekf_ms_batch"] = median_time(lambda: ekf.gains(many, ekf.P0), r) * 1e3
+    out["ekf_numpy_ms_batch (gains_generic)"] = median_time(lambda: ekf.gains_generic(many, ekf.P0), max(1, r // 3)) * 1e3
     out["ekf_ms_one"] = median_time(lambda: ekf.gains(one, ekf.P0), r * 5) * 1e3
-    args_r = (dyn, sen, ekf, lqr_finite, st, 3.0)
-    out["reach_finite_ms_one"] = median_time(lambda: reach(one, *args_r, P0=ekf.P0), r * 5) * 1e3
-    tb = median_time(lambda: reach(many, *args_r, P0=ekf.P0), r)
+    args_f = (dyn, sen, ekf, lqr_finite, st, 3.0)
+    args_p = (dyn, sen, ekf, lqr_point, st, 3.0)
+    out["reach_pointwise_ms_one"] = median_time(lambda: reach(one, *args_p, P0=ekf.P0), r * 3) * 1e3
+    out["reach_finite_ms_one"] = median_time(lambda: reach(one, *args_f, P0=ekf.P0), r * 5) * 1e3
+    tb = median_time(lambda: reach(many, *args_f, P0=ekf.P0), r)
     out["reach_finite_ms_batch"] = tb * 1e3
     out["reach_finite_us_per_candidate"] = tb / args.batch * 1e6
+    c, G, S = reach(one, *args_f, P0=ekf.P0).position.parts()
+    out["position_3sigma_radius_end_m"] = float(np.max(np.abs(G[-1]).sum(-1) + 3 * np.sqrt(np.diag(S[-1]))))
     print(json.dumps(out, indent=1))
 
 

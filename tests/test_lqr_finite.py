@@ -26,7 +26,8 @@ from safeguard_core.interfaces import Reference
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
 from safeguard_core.testing.systems import LinearDynamics
-from safeguard_reference.lqr import CONTROLLABILITY_RTOL, HORIZONS, LQR, dare_cost, dare_gain, riccati_gains
+from safeguard_reference.lqr import (CONTROLLABILITY_RTOL, HORIZONS, LQR, TERMINAL_BITS, dare_cost, dare_gain,
+                                     riccati_gains, terminal_pair)
 
 
 def random_pd(rng: np.random.Generator, n: int, floor: float = 0.0) -> np.ndarray:
@@ -248,6 +249,39 @@ def test_identical_terminal_pairs_share_one_dare(monkeypatch):
     assert np.max(np.abs(K3[150, -1] - K[150, -1])) > 1e-6  # the last gains see the other terminal cost
     np.testing.assert_array_equal(ctrl.gains(Reference(x, u, 0.1, 6)), K3)
     assert len(calls) == 4
+
+
+def test_terminal_pairs_equal_up_to_rounding_share_one_dare(monkeypatch):
+    """Final states that differ only by rounding residue (a roll of 1e-32, a thrust some ulps off: what an exact
+    stop leaves behind) share one rounded terminal pair; the rounding is per pair (not per batch), moves an entry
+    by at most 2^−40 of the pair's largest one, and keeps pairs apart that differ by more than that."""
+    rng = np.random.default_rng(8)
+    A, B = rng.normal(size=(4, 4)), rng.normal(size=(4, 2))
+    scale = max(np.max(np.abs(A)), np.max(np.abs(B)))
+    jitter = np.stack([A + rng.normal(size=(4, 4)) * scale * 1e-15 for _ in range(50)] + [A * (1 + 1e-16)])
+    q = terminal_pair(jitter, np.broadcast_to(B, (51, 4, 2)))
+    assert len(np.unique(q, axis=0)) <= 2  # a residue straddling a grid point may split a group in two, no more
+    np.testing.assert_allclose(q[:, :16].reshape(-1, 4, 4), jitter, rtol=0, atol=scale * 2.0 ** -TERMINAL_BITS)
+    np.testing.assert_array_equal(terminal_pair(jitter[7:8], B[None]), q[7:8])  # the same alone as in a batch
+    far = terminal_pair(np.stack([A, A + scale * 1e-9]), np.stack([B, B]))
+    assert not np.array_equal(far[0], far[1])
+    zeros = terminal_pair(np.stack([np.zeros((4, 4)), -np.zeros((4, 4))]), np.stack([B, B]))
+    assert zeros[0].tobytes() == zeros[1].tobytes()
+    # through the controller: a batch whose final states agree up to rounding costs one DARE
+    dyn = nonlinear_system(5)
+    calls = []
+    dare = scipy.linalg.solve_discrete_are
+    monkeypatch.setattr(scipy.linalg, "solve_discrete_are", lambda *a, **k: calls.append(1) or dare(*a, **k))
+    x, u = rng.normal(size=(40, 6, 4)), rng.normal(size=(40, 5, 2))
+    x[:, -1] = [0.1, 0.2, 0.3, 0.4] + rng.normal(size=(40, 4)) * 1e-17
+    u[:, -1] = 0.5
+    assert len(np.unique(x[:, -1], axis=0)) > 1
+    ctrl = LQR(Q=np.eye(4), R=np.eye(2), dynamics=dyn, horizon="finite")
+    K = ctrl.gains(Reference(x, u, 0.1, 3))
+    assert len(calls) <= 2
+    for i in (0, 39):
+        Ko = loop_oracle(dyn, Reference(x[i], u[i], 0.1, 3), ctrl.Q, ctrl.R)
+        np.testing.assert_allclose(K[i], Ko, rtol=0, atol=1e-9 * np.max(np.abs(Ko)))
 
 
 def test_pointwise_stays_the_default_and_unknown_horizons_are_refused(rover):

@@ -23,9 +23,12 @@
   ``K_k = (R + B_kᵀP_{k+1}B_k)⁻¹B_kᵀP_{k+1}A_k``, ``P_k = Q + A_kᵀP_{k+1}A_k − A_kᵀP_{k+1}B_k K_k`` from the
   terminal cost ``P_N``, the DARE solution at the reference's final point (``A, B`` at ``(x̃_N, ũ_{N−1})``: the
   tail ends at rest holding its last input; on a pair that is not stabilizable the DARE on the controllable
-  subspace, zero cost on the uncontrollable directions, as in :func:`dare_cost`). Identical terminal pairs share
-  one DARE (a batch whose tails end in the same state costs one), and the recursion runs as one compiled loop
-  over candidates and steps (:func:`riccati_gains`, split over threads). Generic: it reads only the Jacobians.
+  subspace, zero cost on the uncontrollable directions, as in :func:`dare_cost`). Terminal pairs are rounded to
+  40 bits below their largest entry (:func:`terminal_pair`: tails that end at rest agree only up to rounding),
+  identical rounded pairs share one DARE (a batch whose tails end in the same state costs one) and a controller
+  remembers the DAREs it solved (the next segment's batch usually costs none). The recursion runs as one
+  compiled loop over candidates and steps (:func:`riccati_gains`, split over threads). Generic: it reads only the
+  Jacobians.
   One DARE per batch instead of one per distinct point: for a robot whose Jacobians vary along every
   reference (a quadrotor), that is the difference between milliseconds and seconds per batch. The gains
   differ from the pointwise ones (they look ahead along the reference); with a constant ``(A, B)`` they are
@@ -48,7 +51,7 @@ from safeguard_core.threads import for_each_range
 
 from .dynamics import Dubins
 
-__all__ = ["HORIZONS", "LQR", "dare_cost", "dare_gain", "riccati_gains"]
+__all__ = ["HORIZONS", "LQR", "dare_cost", "dare_gain", "riccati_gains", "terminal_pair"]
 
 # Relative singular-value threshold of the controllability matrix below which a direction counts as
 # uncontrollable. For the rover σ_min/σ_max ≈ 0.214·|v|, so this treats |v| < ~1e-4 m/s as stopped: below it
@@ -116,6 +119,23 @@ def dare_cost(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     return 0.5 * (P + P.T)
 
 
+def terminal_pair(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``[A.ravel(), B.ravel()]`` per candidate, ``(C, n² + n·m)``, each entry rounded to the nearest multiple of
+    ``2^(e − TERMINAL_BITS)``, ``2^e`` the power of two at or above the pair's largest entry magnitude (a grid set by
+    the pair alone, so the rounded pair does not depend on the batch it comes in).
+
+    Why: tails that end "at rest" reach the same state only up to rounding (the quadrotor's exact stop leaves a
+    roll of 1e-32 and a thrust 2e-15 off ``g``), and every last bit would otherwise be a DARE of its own. The
+    rounding moves an entry by at most ``2^−TERMINAL_BITS`` (≈ 1e-12) of the largest one; the terminal cost moves
+    by about that times the DARE's condition number."""
+    n, m = A.shape[-1], B.shape[-1]
+    flat = np.concatenate([np.reshape(A, (-1, n * n)), np.reshape(B, (-1, n * m))], axis=1).astype(float)
+    top = np.max(np.abs(flat), axis=1, keepdims=True)
+    _, e = np.frexp(np.where(top > 0, top, 1.0))  # top < 2^e
+    grid = np.ldexp(1.0, e - TERMINAL_BITS)  # a power of two: the division and the product below are exact
+    return np.round(flat / grid) * grid + 0.0  # (+ 0.0: −0 and 0 become the same bytes)
+
+
 def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray:
     """Finite-horizon time-varying LQR gains ``K (..., N, n_u, n_x)`` by the backward Riccati recursion
     ``K_k = (R + B_kᵀP_{k+1}B_k)⁻¹B_kᵀP_{k+1}A_k``, ``P_k = Q + A_kᵀP_{k+1}A_k − A_kᵀP_{k+1}B_k K_k`` from
@@ -165,6 +185,8 @@ SLOW_SPEED = 1e-2
 HORIZONS = ("pointwise", "finite")
 #: Terminal costs (DARE solutions) a controller remembers for the finite horizon before it starts over.
 DARE_CACHE_SIZE = 4096
+#: Terminal pairs are rounded to this many bits below their largest entry before the DARE (:func:`terminal_pair`).
+TERMINAL_BITS = 40
 
 
 class LQR(Controller):
@@ -320,25 +342,27 @@ class LQR(Controller):
     # -- finite horizon ---------------------------------------------------------------------------
     def terminal_cost(self, reference: Reference) -> np.ndarray:
         """``P_N (..., n_x, n_x)``: the DARE solution (:func:`dare_cost`) at each reference's final point, with ``A, B``
-        at ``(x̃_N, ũ_{N−1})``; one DARE per distinct terminal pair. The references need at least one step."""
+        at ``(x̃_N, ũ_{N−1})`` rounded by :func:`terminal_pair` (so that final states equal up to rounding share one
+        pair); one DARE per distinct rounded pair. The references need at least one step."""
         dyn = self.dynamics
         A, B = dyn.jacobians(reference.x[..., -1, :], reference.u[..., -1, :])
         n, m = A.shape[-1], B.shape[-1]
         batch = np.broadcast_shapes(A.shape[:-2], B.shape[:-2])
-        flat = np.concatenate([np.broadcast_to(A, batch + (n, n)).reshape(-1, n * n),
-                               np.broadcast_to(B, batch + (n, m)).reshape(-1, n * m)], axis=1)
+        flat = terminal_pair(np.broadcast_to(A, batch + (n, n)), np.broadcast_to(B, batch + (n, m)))
         if len(flat) > 1 and not (flat == flat[0]).all():
-            uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
-        else:  # one terminal pair (one candidate, or a batch whose tails end in the same state): no sort
+            first: dict[bytes, int] = {}
+            inverse = np.array([first.setdefault(r.tobytes(), len(first)) for r in flat], dtype=np.intp)
+            uniq = flat[np.unique(inverse, return_index=True)[1]]
+        else:  # one terminal pair (one candidate, or a batch whose tails end in the same state)
             uniq, inverse = flat[:1], np.zeros(len(flat), dtype=np.intp)
         Ps = np.stack([self._terminal_dare(r, n, m) for r in uniq])
         if len(Ps) == 1:  # shared: a read-only broadcast view
             return np.broadcast_to(Ps[0], batch + (n, n))
-        return Ps[np.ravel(inverse)].reshape(batch + (n, n))
+        return Ps[inverse].reshape(batch + (n, n))
 
     def _terminal_dare(self, row: np.ndarray, n: int, m: int) -> np.ndarray:
-        """:func:`dare_cost` of the pair ``row = [A.ravel(), B.ravel()]``, remembered per exact pair (consecutive
-        segments of a plan usually end in the same state: their batches then cost no DARE at all)."""
+        """:func:`dare_cost` of the (rounded) pair ``row = [A.ravel(), B.ravel()]``, remembered per pair
+        (consecutive segments of a plan usually end in the same state: their batches then cost no DARE at all)."""
         key = row.tobytes()
         P = self._dare_cache.get(key)
         if P is None:
