@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import time
 
 import numpy as np
@@ -31,7 +32,6 @@ from safeguard_core.checks import as_covariance
 from safeguard_core.interfaces import Dynamics
 from safeguard_core.references import make_references
 from safeguard_core.testing.systems import LinearSensor
-from safeguard_core.timing import median_time
 
 G = 9.81
 
@@ -202,6 +202,19 @@ def build(batch: int, model: str = "quadrotor", yaw_spread: bool = False, seed: 
     return dyn, sen, ekf, lqr_point, lqr_finite, set_type, one, many
 
 
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """Median wall-clock and median process-CPU milliseconds of ``repeats`` calls after one warm-up call (CPU time
+    sums the kernels' threads; it is far less sensitive than wall time to other load on a shared machine)."""
+    fn()
+    wall, cpu = [], []
+    for _ in range(max(1, repeats)):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - w)
+        cpu.append(time.process_time() - c)
+    return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", choices=["quadrotor", "like"], default="quadrotor")
@@ -225,22 +238,25 @@ def main() -> None:
         lqr_finite._dare_cache.clear()
         return lqr_finite.gains(many)
 
-    t = median_time(lambda: lqr_point.gains(sub), max(1, r // 3))
-    out["lqr_pointwise_ms_batch (scaled from the subset)"] = t * 1e3 * args.batch / len(sub.x)
-    out["lqr_pointwise_ms_one"] = median_time(lambda: lqr_point.gains(one), r) * 1e3
-    out["lqr_finite_ms_batch_cold"] = median_time(cold, r) * 1e3
-    out["lqr_finite_ms_batch_warm"] = median_time(lambda: lqr_finite.gains(many), r) * 1e3
-    out["lqr_finite_ms_one_warm"] = median_time(lambda: lqr_finite.gains(one), r * 5) * 1e3
-    out["ekf_ms_batch"] = median_time(lambda: ekf.gains(many, ekf.P0), r) * 1e3
-    out["ekf_numpy_ms_batch (gains_generic)"] = median_time(lambda: ekf.gains_generic(many, ekf.P0), max(1, r // 3)) * 1e3
-    out["ekf_ms_one"] = median_time(lambda: ekf.gains(one, ekf.P0), r * 5) * 1e3
+    scale = args.batch / len(sub.x)
+    w, c = timed(lambda: lqr_point.gains(sub), max(1, r // 3))
+    rows = {"lqr_pointwise_batch (scaled from the subset)": (w * scale, c * scale)}
+    rows["lqr_pointwise_one"] = timed(lambda: lqr_point.gains(one), r)
+    rows["lqr_finite_batch_cold"] = timed(cold, r)
+    rows["lqr_finite_batch_warm"] = timed(lambda: lqr_finite.gains(many), r)
+    rows["lqr_finite_one_warm"] = timed(lambda: lqr_finite.gains(one), r * 5)
+    rows["ekf_batch"] = timed(lambda: ekf.gains(many, ekf.P0), r)
+    rows["ekf_numpy_batch (gains_generic)"] = timed(lambda: ekf.gains_generic(many, ekf.P0), max(1, r // 3))
+    rows["ekf_one"] = timed(lambda: ekf.gains(one, ekf.P0), r * 5)
     args_f = (dyn, sen, ekf, lqr_finite, st, 3.0)
     args_p = (dyn, sen, ekf, lqr_point, st, 3.0)
-    out["reach_pointwise_ms_one"] = median_time(lambda: reach(one, *args_p, P0=ekf.P0), r * 3) * 1e3
-    out["reach_finite_ms_one"] = median_time(lambda: reach(one, *args_f, P0=ekf.P0), r * 5) * 1e3
-    tb = median_time(lambda: reach(many, *args_f, P0=ekf.P0), r)
-    out["reach_finite_ms_batch"] = tb * 1e3
-    out["reach_finite_us_per_candidate"] = tb / args.batch * 1e6
+    rows["reach_pointwise_one"] = timed(lambda: reach(one, *args_p, P0=ekf.P0), r * 3)
+    rows["reach_finite_one"] = timed(lambda: reach(one, *args_f, P0=ekf.P0), r * 5)
+    rows["reach_finite_batch"] = timed(lambda: reach(many, *args_f, P0=ekf.P0), r)
+    out["ms_wall_median"] = {k: round(a, 3) for k, (a, _) in rows.items()}
+    out["ms_cpu_median"] = {k: round(b, 3) for k, (_, b) in rows.items()}
+    out["reach_finite_ms_per_candidate_wall"] = rows["reach_finite_batch"][0] / args.batch
+    out["load_average_1min"] = os.getloadavg()[0]
     c, G, S = reach(one, *args_f, P0=ekf.P0).position.parts()
     out["position_3sigma_radius_end_m"] = float(np.max(np.abs(G[-1]).sum(-1) + 3 * np.sqrt(np.diag(S[-1]))))
     print(json.dumps(out, indent=1))

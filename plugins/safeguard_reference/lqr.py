@@ -28,11 +28,10 @@
   identical rounded pairs share one DARE (a batch whose tails end in the same state costs one) and a controller
   remembers the DAREs it solved (the next segment's batch usually costs none). The recursion runs as one
   compiled loop over candidates and steps (:func:`riccati_gains`, split over threads). Generic: it reads only the
-  Jacobians.
-  One DARE per batch instead of one per distinct point: for a robot whose Jacobians vary along every
-  reference (a quadrotor), that is the difference between milliseconds and seconds per batch. The gains
-  differ from the pointwise ones (they look ahead along the reference); with a constant ``(A, B)`` they are
-  exactly the DARE gain (``P_N`` is the recursion's fixed point).
+  Jacobians. For a robot whose Jacobians vary along every reference (a quadrotor) the pointwise gains cost one
+  DARE per candidate and step (seconds per batch), these one DARE per batch (milliseconds). The gains differ
+  from the pointwise ones (they look ahead along the reference); with a constant ``(A, B)`` they are the DARE
+  gain (``P_N`` is the recursion's fixed point).
 """
 from __future__ import annotations
 
