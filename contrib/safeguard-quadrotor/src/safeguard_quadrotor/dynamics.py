@@ -166,7 +166,7 @@ class Quadrotor(Dynamics):
         tau_attitude: float = 0.15,
         tau_yaw: float = 0.3,
         tau_thrust: float = 0.08,
-        Q: Any = (1e-6, 1e-6, 1e-6, 2e-4, 2e-4, 2e-4, 1e-5, 1e-5, 1e-5, 1e-3),
+        Q: Any = (1e-6, 1e-6, 1e-6, 5e-5, 5e-5, 5e-5, 2e-6, 2e-6, 2e-6, 2e-4),
     ) -> None:
         self.dt = as_positive_scalar("dt", dt)
         self.segment_steps = _int("segment_steps", segment_steps, 1)
