@@ -70,8 +70,8 @@ def gap(c1, h1, c2, h2):
 def test_reward_constants_are_the_documented_ones(task):
     assert (qt.PROGRESS_WEIGHT, qt.GOAL_BONUS, qt.COLLISION_PENALTY, qt.OUT_OF_WORLD_PENALTY, qt.TIME_PENALTY,
             qt.CLEARANCE_WEIGHT, qt.CLEARANCE_MARGIN, qt.SUBSTEPS) == (1.0, 10.0, 10.0, 10.0, 0.05, 0.5, 0.3, 4)
-    assert task.observation_dim == 12 + 7 * 4 == 40
-    assert QuadrotorForestTask(nearest=2).observation_dim == 26
+    assert task.observation_dim == 12 + 10 * 4 == 52
+    assert QuadrotorForestTask(nearest=2).observation_dim == 32
 
 
 # -- sampling ------------------------------------------------------------------------------------------------------------------------
@@ -233,12 +233,12 @@ def test_observation_layout_by_hand():
     x = np.array([0.0, 0.0, 2.0, 0.5, -0.2, 0.1, 2 * math.pi + 0.1, -0.05, 1.0, 10.31])
     obs = t.observe(w, x)
     expect = [0.0, 0.0, 2.0, 0.5, -0.2, 0.1, 0.1, -0.05, 0.5, 5.0, 0.0, -0.5,
-              1.0, 0.0, -0.5, 0.3, 0.3, 1.5, 1.0,       # nearest: the column at x = 1 (0.7)
-              0.0, -1.0, -0.5, 0.25, 0.25, 1.5, 1.0,    # then the column at y = -1 (0.75)
-              -2.0, 2.0, -1.0, 0.2, 0.3, 0.4, 1.0,      # then the box (2.55); floor and ceiling are not observed
-              0, 0, 0, 0, 0, 0, 0]                      # a fourth obstacle does not exist: zeros
+              1.0, 0.0, -0.5, 0.3, 0.3, 1.5, 0.7, 0.0, 0.0, 1.0,          # nearest: the column at x = 1 (0.7)
+              0.0, -1.0, -0.5, 0.25, 0.25, 1.5, 0.0, -0.75, 0.0, 1.0,     # then the column at y = -1 (0.75)
+              -2.0, 2.0, -1.0, 0.2, 0.3, 0.4, -1.8, 1.7, -0.6, 1.0,       # then the box (2.55); no floor, ceiling
+              0, 0, 0, 0, 0, 0, 0, 0, 0, 0]                               # a fourth obstacle does not exist
     np.testing.assert_allclose(obs, expect, atol=1e-12)
-    assert obs.shape == (40,) and obs.dtype == np.float64
+    assert obs.shape == (52,) and obs.dtype == np.float64
 
 
 def test_balls_are_observed_and_checked_as_their_bounding_box():
@@ -246,7 +246,7 @@ def test_balls_are_observed_and_checked_as_their_bounding_box():
               (Disk(np.array([0.0, 1.0, 1.0]), 0.4),), 0.0)
     t = QuadrotorForestTask(world=w)
     obs = t.observe(w, hover((0.0, 0.0, 1.0)))
-    np.testing.assert_allclose(obs[12:19], [0.0, 1.0, 0.0, 0.4, 0.4, 0.4, 1.0])
+    np.testing.assert_allclose(obs[12:22], [0.0, 1.0, 0.0, 0.4, 0.4, 0.4, 0.0, 0.6, 0.0, 1.0])
     # the box corner (0.38, 0.62, 1.0) is outside the ball but inside its bounding box: a collision (conservative)
     xs = np.stack([hover((0.38, 0.62, 1.0))] * 2)
     assert t.evaluate_segment([w], xs[:1], xs[None])[1][0] == COLLISION
@@ -263,8 +263,8 @@ def test_observe_batch_equals_observe_for_worlds_of_different_sizes(task):
     rev = task.observe_batch(worlds[::-1], x[::-1])                 # a new batch (the cache must notice)
     np.testing.assert_allclose(rev, batch[::-1], atol=1e-12)
     np.testing.assert_array_equal(batch[-1, 12:], 0.0)               # a world without obstacles
-    np.testing.assert_array_equal(batch[-2, 12 + 7:], 0.0)           # one obstacle, three empty rows
-    assert task.observe_batch([], np.zeros((0, 10))).shape == (0, 40)
+    np.testing.assert_array_equal(batch[-2, 12 + 10:], 0.0)          # one obstacle, three empty rows
+    assert task.observe_batch([], np.zeros((0, 10))).shape == (0, 52)
 
 
 @pytest.mark.parametrize("bad, pattern", [
@@ -280,7 +280,7 @@ def test_bad_reference_states_are_one_line(task, bad, pattern):
 
 def test_observations_stay_inside_the_declared_bounds(task, dyn):
     lo, hi = task.observation_bounds()
-    assert lo.shape == hi.shape == (40,) and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)
+    assert lo.shape == hi.shape == (52,) and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)
     rng = np.random.default_rng(4)
     worlds = task.sample(rng, 200)
     x = np.stack([w.start for w in worlds])
@@ -417,7 +417,7 @@ def test_task_batch_steps_and_resets(task, dyn):
     batch = TaskBatch(8, task=task, dynamics=dyn, max_segments=3)
     rng = np.random.default_rng(0)
     obs = batch.reset(rng)
-    assert obs.shape == (8, 40)
+    assert obs.shape == (8, 52)
     outcomes = []
     for _ in range(3):
         action = np.clip(obs[:, 9:12], dyn.param_low, dyn.param_high)   # straight at the goal
@@ -440,7 +440,7 @@ def test_gymnasium_env_checker_passes(task, dyn):
     env = TaskEnv(task=task, dynamics=dyn, scenario=load_scenario())
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=3)
-    assert obs.shape == (40,) and env.action_space.shape == (3,)
+    assert obs.shape == (52,) and env.action_space.shape == (3,)
 
 
 def test_default_world_is_the_quadrotor_scenarios_world():

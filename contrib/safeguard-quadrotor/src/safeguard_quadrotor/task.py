@@ -22,15 +22,16 @@ State layout (the ``quadrotor`` dynamics): ``x (10,) = [px, py, pz, vx, vy, vz, 
   ceiling (the framework checks obstacles, not bounds); they are not in the observation (they lie outside the
   world: the planner sees its altitude).
 
-* **Observation** (``observation_dim = 12 + 7·nearest`` floats, ``observe_batch`` vectorised)::
+* **Observation** (``observation_dim = 12 + 10·nearest`` floats, ``observe_batch`` vectorised)::
 
       0:3    reference position p (world frame)
       3:6    reference velocity v
       6:8    roll φ, pitch θ (wrapped to [−π, π))
       8      T − T_hover (collective thrust minus the hover thrust of [world] start)
       9:12   goal centre − p
-      12:    the ``nearest`` obstacles nearest to p (Euclidean distance to the box), nearest first, 7 each:
-             centre − p (3), half sizes (3), 1.0 (present); missing ones (fewer obstacles) are all zeros.
+      12:    the ``nearest`` obstacles nearest to p (Euclidean distance to the box), nearest first, 10 each:
+             centre − p (3), half sizes (3), nearest point of the box − p (3; 0 inside), 1.0 (present);
+             missing ones (fewer obstacles) are all zeros.
 
   Obstacles are taken as boxes: a ``Box`` as it is, a ball (``Disk``) or anything with 3-D ``vertices`` by its
   axis-aligned bounding box (conservative), a ``Moving`` one at ``at(0)``. Obstacles entirely outside the
@@ -79,7 +80,7 @@ POSITION_DIMS = (0, 1, 2)
 ANGLE_DIMS = (6, 7, 8)
 YAW, THRUST = 8, 9
 BASE_DIM = 12      # p, v, roll, pitch, T − T_hover, goal − p
-ROW = 7            # per observed obstacle: centre − p, half sizes, present
+ROW = 10           # per observed obstacle: centre − p, half sizes, nearest point − p, present
 SUBSTEPS = 4       # collision samples per dynamics step
 CANDIDATES = 16    # candidates drawn per obstacle and rejection round
 MAX_ROUNDS = 4     # rounds per obstacle (64 candidates) before its forest is started again
@@ -422,7 +423,7 @@ class QuadrotorForestTask(Task):
         if last is not None and len(last[0]) == len(worlds) and all(a is b for a, b in zip(last[0], worlds)):
             return last[1]
         arrs = [self._arrays(w) for w in worlds]
-        obs = _pad([a.rows for a in arrs], np.zeros(ROW))            # missing observed obstacle: all zeros
+        obs = _pad([a.rows for a in arrs], np.zeros(7))              # missing observed obstacle: all zeros
         # all obstacles (collision); a missing one is a point far away (no mask in the hot loop)
         ac = _pad([a.c for a in arrs], np.full(3, FAR))
         ah = _pad([a.h for a in arrs], np.zeros(3))
@@ -468,9 +469,14 @@ class QuadrotorForestTask(Task):
             dist[obs[:, :, 6] == 0.0] = np.inf                              # missing obstacles sort last
             k = min(self.nearest, m)
             order = np.argsort(dist, axis=1, kind="stable")[:, :k]
-            rows = obs[np.arange(B)[:, None], order]                        # (B, k, 7), a copy
-            rows[:, :, 0:3] -= p[:, None, :]
-            rows[:, :, 0:3] *= rows[:, :, 6:7]                              # missing obstacles: all zeros
+            sel = obs[np.arange(B)[:, None], order]                         # (B, k, 7): c, h, present
+            present = sel[:, :, 6:7]
+            rel = (sel[:, :, 0:3] - p[:, None, :]) * present                # missing obstacles: all zeros
+            rows = np.empty((B, k, ROW))
+            rows[:, :, 0:3] = rel
+            rows[:, :, 3:6] = sel[:, :, 3:6]
+            rows[:, :, 6:9] = np.sign(rel) * np.maximum(np.abs(rel) - sel[:, :, 3:6], 0.0)  # to the nearest point
+            rows[:, :, 9:10] = present
             out[:, BASE_DIM: BASE_DIM + ROW * k] = rows.reshape(B, ROW * k)
         return out
 
@@ -483,8 +489,8 @@ class QuadrotorForestTask(Task):
         T = 2 * max(abs(self._thrust), 1.0)
         lo = np.concatenate([b[:, 0] - 1, [-vmax] * 3, [-np.pi, -np.pi, -T], -span - 2])
         hi = np.concatenate([b[:, 1] + 1, [vmax] * 3, [np.pi, np.pi, T], span + 2])
-        row_lo = np.concatenate([-span - 2, np.zeros(3), [0.0]])
-        row_hi = np.concatenate([span + 2, span, [1.0]])
+        row_lo = np.concatenate([-span - 2, np.zeros(3), -span - 2, [0.0]])
+        row_hi = np.concatenate([span + 2, span, span + 2, [1.0]])
         return (np.concatenate([lo, np.tile(row_lo, self.nearest)]),
                 np.concatenate([hi, np.tile(row_hi, self.nearest)]))
 
