@@ -230,9 +230,12 @@ def main() -> None:
     sub = many[: args.pointwise_subset]
     r = args.repeats
     A_end, B_end = dyn.jacobians(many.x[:, -1], many.u[:, -1])
+    from safeguard_reference.lqr import terminal_pair
+
+    raw = np.concatenate([A_end.reshape(args.batch, -1), B_end.reshape(args.batch, -1)], 1)
     out = {"model": args.model, "batch": args.batch, "steps": int(many.n_steps), "threads": thread_count(),
-           "distinct_terminal_pairs": int(len(np.unique(np.concatenate([A_end.reshape(args.batch, -1),
-                                                                        B_end.reshape(args.batch, -1)], 1), axis=0)))}
+           "distinct_terminal_pairs": int(len(np.unique(raw, axis=0))),
+           "distinct_terminal_pairs_rounded": int(len(np.unique(terminal_pair(A_end, B_end), axis=0)))}
 
     def cold():  # a fresh controller's first batch: every distinct terminal pair costs its DARE
         lqr_finite._dare_cache.clear()
@@ -245,6 +248,8 @@ def main() -> None:
     rows["lqr_finite_batch_cold"] = timed(cold, r)
     rows["lqr_finite_batch_warm"] = timed(lambda: lqr_finite.gains(many), r)
     rows["lqr_finite_one_warm"] = timed(lambda: lqr_finite.gains(one), r * 5)
+    rows["jacobians_batch (one evaluation along the references)"] = timed(
+        lambda: dyn.jacobians(many.x[..., :-1, :], many.u), r)
     rows["ekf_batch"] = timed(lambda: ekf.gains(many, ekf.P0), r)
     rows["ekf_numpy_batch (gains_generic)"] = timed(lambda: ekf.gains_generic(many, ekf.P0), max(1, r // 3))
     rows["ekf_one"] = timed(lambda: ekf.gains(one, ekf.P0), r * 5)
