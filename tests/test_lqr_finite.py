@@ -26,8 +26,8 @@ from safeguard_core.interfaces import Reference
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
 from safeguard_core.testing.systems import LinearDynamics
-from safeguard_reference.lqr import (CONTROLLABILITY_RTOL, HORIZONS, LQR, TERMINAL_BITS, dare_cost, dare_gain,
-                                     riccati_gains, terminal_pair)
+from safeguard_reference.lqr import (CONTROLLABILITY_RTOL, HORIZONS, LQR, TERMINAL_BITS, _unique_rows, dare_cost,
+                                     dare_gain, riccati_gains, terminal_pair)
 
 
 def random_pd(rng: np.random.Generator, n: int, floor: float = 0.0) -> np.ndarray:
@@ -282,6 +282,27 @@ def test_terminal_pairs_equal_up_to_rounding_share_one_dare(monkeypatch):
     for i in (0, 39):
         Ko = loop_oracle(dyn, Reference(x[i], u[i], 0.1, 3), ctrl.Q, ctrl.R)
         np.testing.assert_allclose(K[i], Ko, rtol=0, atol=1e-9 * np.max(np.abs(Ko)))
+
+
+def test_unique_rows_groups_exactly_even_when_the_hash_collides():
+    rng = np.random.default_rng(9)
+    base = rng.normal(size=(5, 12))
+    rows = base[rng.integers(0, 5, 200)]
+    uniq, inverse = _unique_rows(rows)
+    assert len(uniq) == len({r.tobytes() for r in rows}) and np.array_equal(uniq[inverse], rows)
+    # two different rows with the same hash: (x + m₁t, y − m₀t) against (x, y) in the bits of two entries
+    mult = np.random.default_rng(0x5AFE).integers(1, 2**63, size=2, dtype=np.uint64) | np.uint64(1)
+    a = np.array([[1.0, 2.0]])
+    for t in range(1, 1000):
+        step = mult[::-1] * np.full(2, t, dtype=np.uint64)  # array arithmetic wraps modulo 2^64 silently
+        bits = a.view(np.uint64) + np.array([[1, 0]], dtype=np.uint64) * step - np.array([[0, 1]], dtype=np.uint64) * step
+        b = bits.view(np.float64)
+        if np.all(np.isfinite(b)):
+            break
+    rows = np.concatenate([a, b, a])
+    assert (rows.view(np.uint64) * mult).sum(axis=1, dtype=np.uint64)[0] == (b.view(np.uint64) * mult).sum(dtype=np.uint64)
+    uniq, inverse = _unique_rows(rows)
+    assert len(uniq) == 2 and np.array_equal(uniq[inverse], rows)
 
 
 def test_pointwise_stays_the_default_and_unknown_horizons_are_refused(rover):

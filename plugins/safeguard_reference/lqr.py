@@ -135,6 +135,20 @@ def terminal_pair(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.round(flat / grid) * grid + 0.0  # (+ 0.0: −0 and 0 become the same bytes)
 
 
+def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(unique rows, inverse)`` of a float64 matrix, ``rows == unique[inverse]``, by an exact integer hash of each
+    row's bits (wrapping products with fixed odd multipliers: equal rows, equal hashes) sorted as one 1-D array;
+    a hash collision (checked) falls back to ``np.unique(axis=0)``, whose row sort is ~20x slower."""
+    bits = np.ascontiguousarray(rows).view(np.uint64)
+    mult = np.random.default_rng(0x5AFE).integers(1, 2**63, size=bits.shape[1], dtype=np.uint64) | np.uint64(1)
+    _, first, inverse = np.unique((bits * mult).sum(axis=1, dtype=np.uint64), return_index=True, return_inverse=True)
+    inverse = np.ravel(inverse)
+    if np.array_equal(bits, bits[first[inverse]]):
+        return rows[first], inverse
+    uniq, inverse = np.unique(rows, axis=0, return_inverse=True)
+    return uniq, np.ravel(inverse)
+
+
 def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray:
     """Finite-horizon time-varying LQR gains ``K (..., N, n_u, n_x)`` by the backward Riccati recursion
     ``K_k = (R + B_kᵀP_{k+1}B_k)⁻¹B_kᵀP_{k+1}A_k``, ``P_k = Q + A_kᵀP_{k+1}A_k − A_kᵀP_{k+1}B_k K_k`` from
@@ -349,9 +363,7 @@ class LQR(Controller):
         batch = np.broadcast_shapes(A.shape[:-2], B.shape[:-2])
         flat = terminal_pair(np.broadcast_to(A, batch + (n, n)), np.broadcast_to(B, batch + (n, m)))
         if len(flat) > 1 and not (flat == flat[0]).all():
-            first: dict[bytes, int] = {}
-            inverse = np.array([first.setdefault(r.tobytes(), len(first)) for r in flat], dtype=np.intp)
-            uniq = flat[np.unique(inverse, return_index=True)[1]]
+            uniq, inverse = _unique_rows(flat)
         else:  # one terminal pair (one candidate, or a batch whose tails end in the same state)
             uniq, inverse = flat[:1], np.zeros(len(flat), dtype=np.intp)
         Ps = np.stack([self._terminal_dare(r, n, m) for r in uniq])
