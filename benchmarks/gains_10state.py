@@ -12,9 +12,9 @@ Jacobians). The sensor measures position and attitude (``n_z = 6``).
     PYTHONPATH=.:plugins:contrib/safeguard-quadrotor/src OPENBLAS_NUM_THREADS=1 \
         python benchmarks/gains_10state.py [--model quadrotor|like] [--batch 1000] [--repeats 9]
 
-``--model quadrotor`` (default) uses the contrib quadrotor's dynamics with the ``quadrotor`` scenario's EKF, LQR
-and set settings and a linear stand-in for its sensor (position + attitude, ``n_z = 6``); ``--model like`` the
-model here. Prints medians (ms): LQR gains pointwise (per-point DARE; timed on a subset and scaled, it takes
+``--model quadrotor`` (default) uses the registered scenario ``quadrotor`` (the contrib quadrotor's dynamics,
+``gnss-imu`` sensor, EKF ``P0``, LQR weights and set order; both horizons are timed); ``--model like`` the model
+here with a linear position + attitude sensor. Prints medians (ms): LQR gains pointwise (per-point DARE; timed on a subset and scaled, it takes
 seconds) and finite-horizon (a cold batch pays its terminal DAREs, a warm one finds them remembered), EKF gains
 (compiled and the numpy form), and reach (single candidate and the batch).
 """
@@ -166,26 +166,27 @@ class QuadrotorLike(Dynamics):
 
 
 def build(batch: int, model: str = "quadrotor", yaw_spread: bool = False, seed: int = 0, compiled: bool = True):
-    """The components and references: ``model = "quadrotor"`` (the contrib ``safeguard_quadrotor`` dynamics with the
-    scenario ``quadrotor``'s EKF ``P0``, LQR weights and set order) or ``"like"`` (the model above)."""
+    """The components and references: ``model = "quadrotor"`` (the registered scenario ``quadrotor``'s dynamics,
+    sensor, EKF ``P0``, LQR weights and set type) or ``"like"`` (the model above)."""
     from safeguard_reference.ekf import EKF
     from safeguard_reference.lqr import LQR
     from safeguard_reference.sets import ProbZonotopeType
 
-    C = np.zeros((6, 10))
-    C[0:3, 0:3] = np.eye(3)  # GNSS position
-    C[3:6, 6:9] = np.eye(3)  # attitude (AHRS)
-    if model == "quadrotor":  # needs contrib/safeguard-quadrotor/src on the path
-        from safeguard_quadrotor.dynamics import Quadrotor
+    if model == "quadrotor":  # the registered scenario 'quadrotor' (contrib/safeguard-quadrotor installed)
+        from safeguard_core import Session
+        from safeguard_core.scenario import resolve_scenario
 
-        dyn = Quadrotor()
-        sen = LinearSensor(C, [1e-3] * 3 + [1e-5] * 3, [0.05] * 3 + [0.005] * 3)  # stand-in for gnss-imu
-        P0 = [1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5, 1e-3]
-        Q, R = [4.0, 4.0, 4.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.1], [1.0, 5.0, 5.0, 5.0]
-        set_type = ProbZonotopeType(order=4)
-        x0 = dyn.hover(np.array([-5.0, 0.0, 1.5]))
+        session = Session()
+        scenario = resolve_scenario("quadrotor", session=session)
+        stack = scenario.build(session, kinds=("dynamics", "sensor", "estimator", "controller", "set_type"))
+        dyn, sen, set_type = stack.dynamics, stack.sensor, stack.set_type
+        P0, Q, R = stack.estimator.P0, stack.controller.Q, stack.controller.R
+        x0 = np.asarray(scenario.world.start, dtype=float)
     else:
         dyn = QuadrotorLike(yaw_spread=yaw_spread, compiled=compiled)
+        C = np.zeros((6, 10))
+        C[0:3, 0:3] = np.eye(3)  # position
+        C[3:6, 6:9] = np.eye(3)  # attitude
         sen = LinearSensor(C, [1e-2] * 3 + [1e-5] * 3, [0.05] * 3 + [0.002] * 3)
         P0 = [1e-4] * 3 + [1e-4] * 3 + [1e-6] * 3 + [1e-4]
         Q, R = [1.0] * 3 + [0.5] * 3 + [0.2] * 3 + [0.1], [1.0, 2.0, 2.0, 2.0]
