@@ -1,11 +1,22 @@
 """Collision checkers: the conformance suite for every registered checker, plus unit tests."""
+import math
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import lsq_linear
 
 from safeguard_core.errors import InputError
 from safeguard_core.obstacles import Box, Disk, Moving, Polygon
 from safeguard_core.registry import Session
-from safeguard_core.testing import check_checker_brute_force, checker_oracle_counts, collision_checker_checks
+from safeguard_core.testing import (
+    check_checker_brute_force,
+    check_checker_gauge_3d,
+    checker_gauge_counts,
+    checker_oracle_counts,
+    collision_checker_checks,
+)
 from safeguard_core.testing.sets import level_radius
 
 SESSION = Session()
@@ -15,9 +26,10 @@ PZ = SESSION.build("set_type", "probzonotope")
 
 
 # Batched brute force (safeguard_core.testing.check_checker_brute_force): the exact checker gets the kit's
-# default sizes (24,000 2-D sets, 6,000 3-D; about 4 s + 1.5 s single-core); fcl makes one python-fcl call per
-# set and obstacle, so it gets 2,000 2-D sets (about 1.5 s) and 200 3-D sets (about 2 s).
-SIZES = {"fcl": {"examples": 12, "n_sets": 2000, "n_sets_3d": 200}}
+# default sizes (24,000 2-D sets, 6,000 3-D; about 4 s + 1.5 s single-core; 400 sets for the 3-D gauge oracle,
+# about 8 s); fcl makes one python-fcl call per set and obstacle, so it gets 2,000 2-D sets (about 1.5 s), 200 3-D
+# sets (about 2 s) and 100 gauge-oracle sets (about 3 s).
+SIZES = {"fcl": {"examples": 12, "n_sets": 2000, "n_sets_3d": 200, "n_gauge_3d": 100}}
 DEFAULT_SIZES = {"examples": 40}
 
 
@@ -145,3 +157,170 @@ def test_the_kit_catches_answers_the_safeguard_would_refuse(answer):
 
     with pytest.raises(AssertionError, match="expected a boolean array"):
         check_checker_answer_type(Bad())
+
+
+# --- 3-D exact checker ---------------------------------------------------------------------------------------
+R3 = level_radius(3.0, 3)
+
+
+def _whitened_box_distance(c, G, S, o, h) -> float:
+    """Independent oracle (nonsingular Σ, no footprint): ``min_{|β|∞ <= 1} |Q^{-1/2}((c − o) + [G, diag h] β)|``
+    with ``Q = r²Σ`` — exactly a bounded least-squares problem, solved by scipy's BVLS. The set meets the box iff
+    it is <= 1."""
+    w, V = np.linalg.eigh(R3**2 * S)
+    W = (V / np.sqrt(w)) @ V.T
+    M = W @ np.concatenate([G, np.diag(h)], axis=1)
+    b = -W @ (c - o)
+    return float(np.linalg.norm(M @ lsq_linear(M, b, bounds=(-1.0, 1.0), method="bvls", tol=1e-15).x - b))
+
+
+def _touching_scale(c_dir, G, S, o, h) -> float:
+    """``t*`` with distance 1 at ``o + t* u`` (the distance is convex and non-decreasing in ``t >= 0`` and 0 at
+    ``t = 0``, so bisection finds it; relative accuracy 1e-8)."""
+    lo, hi = 0.0, 1.0
+    while _whitened_box_distance(o + hi * c_dir, G, S, o, h) <= 1.0:
+        lo, hi = hi, 2 * hi
+    while hi - lo > 1e-8 * hi:
+        mid = 0.5 * (lo + hi)
+        if _whitened_box_distance(o + mid * c_dir, G, S, o, h) <= 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+FACTORS = np.array([0.0, 0.5, 1 - 1e-2, 1 - 1e-5, 1 + 1e-5, 1 + 1e-2, 3.0])
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), g=st.sampled_from([0, 1, 3, 10, 60, 120]),
+       gs=st.sampled_from([0.003, 0.02, 0.2]), cov=st.sampled_from([0.02, 0.1, 0.3]),
+       cond=st.sampled_from([1e-1, 1e-4, 1e-8]))
+def test_exact_3d_agrees_with_bounded_least_squares(seed, g, gs, cov, cond):
+    """Against the BVLS whitened distance (an independent exact oracle): never "disjoint" at distance
+    < 1 − 1e-6 and always "disjoint" at distance > 1 + 1e-6, on sets moved along a random direction to 1 ± 1e-5,
+    1 ± 1e-2, inside and far (0 .. 120 generators, covariances down to condition number 1e-8)."""
+    rng = np.random.default_rng(seed)
+    o, h = rng.normal(size=3) * 0.3, rng.uniform(0.05, 1.0, size=3)
+    n = 4
+    G = rng.normal(size=(n, 3, g)) * gs
+    A = rng.normal(size=(n, 3, 3)) * cov
+    V = np.linalg.qr(A)[0]
+    lam = cov**2 * np.stack([np.ones(n), rng.uniform(cond, 1.0, n), np.full(n, cond)], axis=-1)
+    S = (V * lam[:, None, :]) @ np.swapaxes(V, -1, -2)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    t = np.array([_touching_scale(u[i], G[i], S[i], o, h) for i in range(n)])
+    c = o + (t[:, None] * FACTORS[None, :])[..., None] * u[:, None, :]  # (n, 7, 3)
+    box = Box(o, h)
+    got = REFERENCE.disjoint(PZ.wrap(c, G[:, None], S[:, None]), [box], 3.0)
+    dist = np.array([[_whitened_box_distance(c[i, k], G[i], S[i], o, h) for k in range(len(FACTORS))]
+                     for i in range(n)])
+    hit, free = dist < 1 - 1e-6, dist > 1 + 1e-6
+    assert hit.sum() >= 3 * n and free.sum() >= 3 * n  # both answers occur in every example
+    assert not np.any(got & hit), f"false 'disjoint' at distances {dist[got & hit]}"
+    assert np.all(got[free]), f"missed separations at distances {dist[free & ~got]}"
+
+
+def _one(c, G=None, S=None):
+    c = np.asarray(c, float)
+    return PZ.wrap(c[None, None], None if G is None else np.asarray(G, float)[None, None],
+                   None if S is None else np.asarray(S, float)[None, None])
+
+
+@pytest.mark.parametrize("delta, free", [(1e-7, True), (0.0, False), (-1e-7, False)])
+def test_exact_3d_degenerate_cases(delta, free):
+    """Known geometry at the knife edge: ``delta > 0`` separates by ``delta`` (times a size), 0 touches, < 0
+    overlaps — points, cubes and segments (face, edge, corner), a flat disk (singular Σ), 120 generators, a
+    flat segment Σ, balls and footprints (curved)."""
+    box = Box([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    d = delta
+    cases = [
+        (_one([1 + d, 0.2, -0.3]), [box], 0.0),  # point at a face
+        (_one([1 + d, 1 + d, 1 + d]), [box], 0.0),  # point at a corner
+        (_one([1.5 + d, 0.0, 0.0], 0.5 * np.eye(3)), [box], 0.0),  # cube face to face
+        (_one([1.5 + d, 1.5 + d, 1.5 + d], 0.5 * np.eye(3)), [box], 0.0),  # cube corner to corner
+        # a segment along (1, −1, 0) through (1 + d, 1 + d, 0): separated by the edge direction (1, 1, 0) only
+        (_one([1 + d, 1 + d, 0.0], [[0.7], [-0.7], [0.0]]), [box], 0.0),
+        # 120 generators along x summing to 0.6, beside the face
+        (_one([1.6 + d, 0.0, 0.3], np.r_[[np.full(120, 0.005)], np.zeros((2, 120))]), [box], 0.0),
+        # flat disk (Σ singular, radius 0.4) parallel above the top face, and edge-on beside a side face
+        (_one([0.3, 0.2, 1 + d], None, np.diag([0.16, 0.16, 0.0]) / R3**2), [box], 0.0),
+        (_one([1.4 + d, 0.0, 0.0], None, np.diag([0.16, 0.16, 0.0]) / R3**2), [box], 0.0),
+        # flat segment (rank-1 Σ, half length 0.5) pointing at the face, plus one generator across
+        (_one([1.5 + d, 0.0, 0.0], [[0.0], [0.3], [0.0]], np.diag([0.25, 0.0, 0.0]) / R3**2), [box], 0.0),
+        # sphere (radius 0.3) against a ball (radius 0.5): centres 0.8 + d apart; and with footprint 0.1
+        (_one([0.8 + d, 0.0, 0.0], None, np.eye(3) * 0.09 / R3**2), [Disk([0.0, 0.0, 0.0], 0.5)], 0.0),
+        (_one([0.9 + d, 0.0, 0.0], None, np.eye(3) * 0.09 / R3**2), [Disk([0.0, 0.0, 0.0], 0.5)], 0.1),
+        # a point with footprint 0.2 at a corner of the box (the footprint ball meets the corner)
+        (_one(np.ones(3) * (1 + (0.2 + d) / math.sqrt(3))), [box], 0.2),
+    ]
+    for i, (s, obs, f) in enumerate(cases):
+        assert REFERENCE.disjoint(s, obs, 3.0, footprint=f)[0, 0] == free, f"case {i}"
+
+
+def test_exact_3d_far_containing_and_contained():
+    box = Box([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    rng = np.random.default_rng(3)
+    G = rng.normal(size=(3, 60)) * 0.05
+    S = np.eye(3) * 0.01
+    assert REFERENCE.disjoint(_one([50.0, -40.0, 30.0], G, S), [box], 3.0)[0, 0]  # far away
+    assert not REFERENCE.disjoint(_one([0.1, 0.0, 0.0], G * 10, S * 100), [box], 3.0)[0, 0]  # set contains the box
+    assert not REFERENCE.disjoint(_one([0.1, 0.0, 0.0], G * 0.01, S * 1e-4), [box], 3.0)[0, 0]  # box contains it
+    # zero generators, zero covariance and a box of zero size: a point against a point
+    assert not REFERENCE.disjoint(_one([0.5, 0.5, 0.5]), [Box([0.5, 0.5, 0.5], [0.0, 0.0, 0.0])], 3.0)[0, 0]
+    assert REFERENCE.disjoint(_one([0.5, 0.5, 0.5 + 1e-8]), [Box([0.5, 0.5, 0.5], [0.0, 0.0, 0.0])], 3.0)[0, 0]
+
+
+def test_exact_3d_batches_moving_obstacles_and_many_sets():
+    """Batched answers equal one-by-one answers; a Moving obstacle equals its static shape per step."""
+    rng = np.random.default_rng(5)
+    B, T, g = 40, 6, 60
+    c = rng.normal(size=(B, T, 3)) * 1.5
+    G = rng.normal(size=(B, T, 3, g)) * 0.01
+    A = rng.normal(size=(B, T, 3, 3)) * 0.1
+    s = PZ.wrap(c, G, A @ np.swapaxes(A, -1, -2))
+    shapes = [Box([0.0, 0.0, 0.0], [0.8, 0.6, 0.7]), Disk([0.3, 0.0, 0.2], 0.9)]
+    mv = Moving(lambda k: shapes[k % 2], dim=3)
+    got = REFERENCE.disjoint(s, [mv], 3.0, footprint=0.05)
+    for t in range(T):
+        alone = REFERENCE.disjoint(PZ.wrap(c[:, t:t + 1], G[:, t:t + 1], (A @ np.swapaxes(A, -1, -2))[:, t:t + 1]),
+                                   [shapes[t % 2]], 3.0, footprint=0.05)
+        np.testing.assert_array_equal(got[:, t], alone[:, 0])
+    assert 0 < got.mean() < 1
+
+
+def test_exact_3d_whitening_is_the_sets_whitening():
+    """The kernel's compiled 3 x 3 whitening (Jacobi) is ``sets.whitening``: equal for well-conditioned Q; for
+    singular Q the same eigenvalues (the raised floor of the null space up to its round-off) and both enlarge the
+    ellipsoid: ``(WA)(WA)ᵀ ⪯ I`` for ``Q = AAᵀ`` (formed from ``WA``, which has no cancellation)."""
+    from safeguard_reference.gjk3d import whiten3
+    from safeguard_reference.sets import whitening
+
+    rng = np.random.default_rng(7)
+    n = 200
+    A = rng.normal(size=(n, 3, 3))
+    G = rng.normal(size=(n, 3, 5)) * 0.1
+    c = rng.normal(size=(n, 3))
+    Q = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(3)
+    np.testing.assert_allclose(whiten3(Q, G, c), whitening(Q, G, c), rtol=1e-9, atol=1e-12)
+    for rank in (0, 1, 2):
+        Ar = A.copy()
+        Ar[:, :, rank:] = 0.0
+        Q = Ar @ np.swapaxes(Ar, -1, -2)
+        W, Wref = whiten3(Q, G, c), whitening(Q, G, c)
+        np.testing.assert_allclose(np.linalg.eigvalsh(W), np.linalg.eigvalsh(Wref), rtol=1e-2)
+        WA = W @ Ar
+        assert np.all(np.linalg.eigvalsh(WA @ np.swapaxes(WA, -1, -2)) <= 1 + 1e-9)
+
+
+def test_gauge_oracle_decides_near_touching_sets_and_catches_a_one_percent_shrink_in_3d():
+    """The kit's exact 3-D oracle is not vacuous: on 400 sets, half of them moved to gauge 1 ± 1e-5 … 1e-2 (near
+    touching), it decides all but a few (a proof of collision or of separation by more than 1e-6), the exact
+    checker agrees with every decided one, and an ellipse shrunk by 1 % gives false "disjoint" answers."""
+    counts = checker_gauge_counts(REFERENCE, PZ, 400, seed=3)
+    assert counts.false_disjoint == 0 and counts.missed_separation == 0, counts.examples
+    assert counts.surely_hit > 0.25 * counts.sets and counts.surely_free > 0.5 * counts.sets
+    assert counts.surely_hit + counts.surely_free > 0.98 * counts.sets
+    with pytest.raises(AssertionError, match="false 'disjoint'"):
+        check_checker_gauge_3d(_ShrunkEllipse(0.99), PZ, 400, seed=0)

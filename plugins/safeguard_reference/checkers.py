@@ -1,4 +1,5 @@
-"""Collision checkers: ``exact`` (batched numpy geometry) and ``fcl`` (python-fcl, conservative, slow).
+"""Collision checkers: ``exact`` (batched numpy geometry in 2-D, a compiled kernel in 3-D) and ``fcl`` (python-fcl,
+conservative, slow).
 
 Both test the level-``m`` confidence set ``S = c + Gβ ⊕ {y : yᵀQ⁻¹y <= 1}`` (``Q = r²Σ``, see
 ``safeguard_reference.sets``) grown by the footprint disk ``D_f`` against every obstacle, batched over
@@ -22,11 +23,25 @@ over the distinct shapes they take (steps with the same shape kind are checked i
     the search accuracy (φ is quasi-concave on the arc where it is positive, so the refinement finds the
     maximum unless the positive arc is narrower than the scan step and misses both the start and the scan).
 ``exact``, 3-D
-    separating-axis test with the same exact support function of ``S ⊕ D_f`` on the candidate axes of
-    the enclosing polytope (``G``, the ellipsoid's scaled eigen-axes and the unit axes — pairwise cross
-    products, which include the box normals and all edge×edge axes) plus ``c − o``. Sound; exact for a
-    zonotope (``Σ = 0``, no footprint) against a box; otherwise at least as tight as the exact polytope test
-    of the eigen-axis box enclosure of the ellipsoid (and the cube around a ball/footprint).
+    a compiled (numba) kernel, ``gjk3d.exact3d_range``: one pass over every (set, time step) pair, split over
+    threads. ``S ⊕ D_f`` meets a box ``o + diag(h)β'`` (``R = f``) or a ball ``o ⊕ D_ρ`` (``h = 0``,
+    ``R = f + ρ``) iff ``0 ∈ P ⊕ Ell(Q)``, ``P = (c − o) ⊕ Z(0, G) ⊕ Z(0, diag h) ⊕ D_R``. It answers
+    "disjoint" *only with a certificate*, a direction ``l`` with ``lᵀ(c − o) − |Gᵀl|₁ − Σ_j h_j|l_j| − R|l|
+    − √(lᵀQl + e|l|²) > 1e-10·scale·|l|`` (exact support functions, the caller's ``Q``, original coordinates;
+    ``e`` bounds the round-off of ``lᵀQl``), so it is sound whatever the search does. Directions tried: the
+    three axes (interval hulls apart); then ``l = W v`` for every iterate ``v`` of GJK on ``A = W P`` against the
+    unit ball (``W = Q_ε^{-1/2}``, the formula of ``sets.whitening``, computed in the kernel; support mapping
+    ``O(g)``; ``|v| >= dist(0, A)``, and ``l`` certifies as soon as the whitened lower bound exceeds 1). A point
+    of ``A`` in the unit ball (``|v|² <= 1 + WHITENED_SLACK``) ends it "not disjoint". If whitened GJK stops
+    without either (a nearly singular ``Q``: ``W`` amplifies the round-off of ``v`` in ``l``), GJK on
+    ``P ⊕ Ell(Q)`` in the original coordinates tries further directions; none certifies: "not disjoint".
+    Exactness: against a box without footprint ``A`` is a polytope and GJK reaches its closest point in finitely
+    many steps, so the answer is exact up to ``Q_ε ⪰ Q`` (the ellipsoid grown by <= 3e-7 of its largest
+    semi-axis), the slack and the tolerance; with a curved term (``R > 0``) GJK converges without terminating and
+    stops after ``MAX_ITER = 128`` iterations, "not disjoint" for pairs undecided by then. Checked against two
+    independent exact oracles (scipy's BVLS whitened distance in tests/test_checkers.py, the gauge bracketed by
+    linear programs in ``safeguard_core.testing.check_checker_gauge_3d``): no false and no missed answer beyond
+    1e-6 of touching, singular ``Σ``, 0–120 generators, footprints and balls included.
 ``fcl``
     the confidence set's conservative polytope enclosure (``confidence_enclosure``: the ellipsoid boxed on
     its eigen-axes; the footprint disk boxed by a square/cube; 3-D enclosures first Girard-reduced to at
@@ -353,50 +368,38 @@ def _exact_2d_core(c, G, Q, V, R) -> np.ndarray:
     return free
 
 
-def _sat_3d(c, G, Q, grp_center, half, rho, footprint, chunk: int = 128) -> np.ndarray:
-    """Sound 3-D separating-axis test against a box (``half``) or a ball (``rho``)."""
+def _exact_3d(c, G, Q, grp_center, half, rho, footprint) -> np.ndarray:
+    """Batched exact 3-D test against a box (``half``) or a ball (``half is None``, radius ``rho``): the compiled
+    whitened GJK of :mod:`.gjk3d`, one pass over every (set, time step) pair, split over threads."""
+    from safeguard_core.threads import for_each_range
+
+    from .gjk3d import exact3d_range
+
     batch = c.shape[:-1]
     n = int(np.prod(batch, dtype=int))
-    d = 3
-    cf = c.reshape(n, d)
-    Gf = G.reshape(n, d, -1)
-    Qf = Q.reshape(n, d, d)
-    o = np.broadcast_to(grp_center, batch + (d,)).reshape(n, d)
-    hb = None if half is None else np.broadcast_to(half, batch + (d,)).reshape(n, d)
-    rb = np.broadcast_to(np.asarray(rho, dtype=float), batch).reshape(n)
-    w, V = np.linalg.eigh(Qf)
-    axes = V * np.sqrt(np.clip(w, 0.0, None))[:, None, :]
-    enc = np.concatenate([Gf, axes, np.broadcast_to(np.eye(d), (n, d, d))], axis=-1)  # (n, 3, k)
-    k = enc.shape[-1]
-    iu, ju = np.triu_indices(k, 1)
-    free = np.zeros(n, dtype=bool)
-    R = np.full(n, footprint)
-    for s in range(0, n, chunk):
-        sl = slice(s, min(n, s + chunk))
-        e = np.swapaxes(enc[sl], -1, -2)  # (b, k, 3)
-        ax = np.cross(e[:, iu], e[:, ju])  # (b, P, 3)
-        ax = np.concatenate([ax, (cf[sl] - o[sl])[:, None, :]], axis=1)
-        ax = np.concatenate([ax, -ax], axis=1)
-        hS = _support_set(ax, cf[sl], Gf[sl], Qf[sl], R[sl])
-        lo = np.einsum("bpd,bd->bp", ax, o[sl])
-        if hb is not None:
-            lo = lo - np.einsum("bpd,bd->bp", np.abs(ax), hb[sl])
-        else:
-            lo = lo - rb[sl, None] * np.linalg.norm(ax, axis=-1)
-        scale = 1.0 + np.abs(cf[sl]).sum(-1) + np.abs(o[sl]).sum(-1) + np.abs(Gf[sl]).sum((-2, -1))
-        scale = scale + np.sqrt(np.trace(Qf[sl], axis1=-2, axis2=-1)) + footprint + rb[sl]
-        if hb is not None:
-            scale = scale + hb[sl].sum(-1)
-        gap = lo - hS - 1e-10 * scale[:, None] * np.linalg.norm(ax, axis=-1)
-        free[sl] = np.any(gap > 0, axis=-1)
+    g = G.shape[-1]
+
+    def flat(a, shape):  # C-contiguous float64 (a copy only where a view is not): the kernel's one signature
+        return np.require(np.broadcast_to(a, batch + shape).reshape((n,) + shape), float, ["C"])
+
+    cf, Gf, Qf, o = flat(c, (3,)), flat(G, (3, g)), flat(Q, (3, 3)), flat(grp_center, (3,))
+    if half is None:
+        h = np.zeros((n, 3))
+        R = flat(np.asarray(rho, dtype=float) + footprint, ())
+    else:
+        h = flat(half, (3,))
+        R = np.full(n, float(footprint))
+    free = np.empty(n, dtype=bool)
+    if n:
+        for_each_range(n, exact3d_range, cf, o, Gf, Qf, h, R, free)
     return free.reshape(batch)
 
 
 class ExactChecker(_BaseChecker):
-    """Exact 2-D test of (zonotope ⊕ ellipsoid ⊕ footprint disk) against boxes, convex polygons and disks;
-    sound separating-axis test in 3-D."""
+    """Exact test of (zonotope ⊕ ellipsoid ⊕ footprint disk/ball) against boxes, convex polygons and disks in 2-D
+    and against boxes and balls in 3-D (compiled whitened GJK with a certified separating direction)."""
 
-    exact: ClassVar[bool] = True  # exact in 2-D (see the module docstring for the search accuracy)
+    exact: ClassVar[bool] = True  # exact in 2-D and 3-D up to the tolerances of the module docstring
 
     def geometry_only(self, c: np.ndarray, G: np.ndarray, Q: np.ndarray, box: Any) -> np.ndarray:
         """The exact 2-D geometry alone, every cheap certificate bypassed (the worst case ``safeguard bench
@@ -416,9 +419,9 @@ class ExactChecker(_BaseChecker):
         center = grp.center if grp.steps is None else grp.center[None]
         if grp.kind == "box3":
             half = grp.half if grp.steps is None else grp.half[None]
-            return _sat_3d(c, G, Q, center, half, 0.0, footprint)
+            return _exact_3d(c, G, Q, center, half, 0.0, footprint)
         rho = grp.radius if grp.steps is None else np.asarray(grp.radius)[None]
-        return _sat_3d(c, G, Q, center, None, rho, footprint)
+        return _exact_3d(c, G, Q, center, None, rho, footprint)
 
 
 # ---------------------------------------------------------------------------------------------------

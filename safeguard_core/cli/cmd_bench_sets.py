@@ -2,7 +2,9 @@
 
 Figures are medians over repeats, measured in one run (``time.perf_counter``). The scene mirrors the
 reference scenario: 1000 candidates × 26 steps of 2-D position sets (30 generators + covariance) against the
-scenario's two boxes.
+scenario's two boxes. The 3-D figure (``exact3d_*``) checks 500 candidates × 26 steps of 3-D sets (60 generators +
+a full covariance) against two boxes: 30 % of the sets anywhere in a 8 m cube (mostly far), the rest around a
+box face, edge or corner (straddling or just missing it, like the 2-D ``near`` scene).
 """
 from __future__ import annotations
 
@@ -39,6 +41,23 @@ def _scene(rng: np.random.Generator, n: int, T: int, g: int, near: bool):
     return c, G, S
 
 
+def _scene_3d(rng: np.random.Generator, n: int, T: int, g: int, boxes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """3-D sets around ``boxes`` (half sizes 0.8): set extents ~0.6; centres 0.8–1.7 from a box centre along one
+    axis and up to 1.2 along the others (faces, edges, corners), 30 % anywhere in ``[-4, 4]³``."""
+    side = rng.integers(0, 3, size=(n, T))
+    u = rng.uniform(-1.2, 1.2, size=(n, T, 3))
+    off = rng.choice([-1.0, 1.0], size=(n, T)) * (0.8 + rng.uniform(0.0, 0.9, size=(n, T)))
+    np.put_along_axis(u, side[..., None], off[..., None], axis=-1)
+    centres = np.stack([b.center for b in boxes])[rng.integers(0, len(boxes), size=(n, T))]
+    c = centres + u
+    far = rng.random((n, T)) < 0.3
+    c[far] = rng.uniform(-4.0, 4.0, size=(int(far.sum()), 3))
+    G = rng.normal(size=(n, T, 3, g)) * 0.01
+    A = rng.normal(size=(n, T, 3, 3)) * 0.03
+    S = A @ np.swapaxes(A, -1, -2) + 1e-4 * np.eye(3)
+    return c, G, S
+
+
 def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     """Run the set/checker benchmark and return its figures (``repeats >= 1``: a median of nothing is NaN)."""
     from ..checks import as_int
@@ -69,6 +88,16 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
             cf, Gf, Qf = c.reshape(-1, 2), G.reshape(-1, 2, g), 3.4394**2 * S.reshape(-1, 2, 2)
             dt = median_time(lambda: exact.geometry_only(cf, Gf, Qf, boxes[0]), repeats)
             out["exact_core_checks_per_s"] = n * T / dt
+    # 3-D exact checker (compiled whitened GJK): 500 candidates x 26 steps, 60 generators + full covariance, 2 boxes
+    boxes3 = [Box([-1.5, 0.5, 0.0], [0.8, 0.8, 0.8]), Box([1.5, -0.9, 0.3], [0.8, 0.8, 0.8])]
+    n3, g3 = 500, 60
+    sets3 = wrap(*_scene_3d(rng, n3, T, g3, boxes3))
+    dt = median_time(lambda: exact.disjoint(sets3, boxes3, 3.0), repeats)
+    out["exact3d_generators"] = g3
+    out["exact3d_pairs"] = n3 * T * len(boxes3)
+    out["exact3d_checks_per_s"] = n3 * T * len(boxes3) / dt
+    out["exact3d_batch_s"] = dt
+    out["exact3d_disjoint_fraction"] = float(np.mean(exact.disjoint(sets3, boxes3, 3.0)))
     # fcl on a slice of the realistic scene (one fcl call per set x obstacle)
     c, G, S = _scene(rng, 20, T, g, False)
     few = wrap(c, G, S)

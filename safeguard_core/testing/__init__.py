@@ -12,6 +12,7 @@ _SETS_NAMES = (
     "check_set_type", "set_type_checks", "check_collision_checker", "collision_checker_checks",
     "sample_level_set", "exact_parts", "brute_force_2d", "brute_force_3d", "level_radius",
     "check_checker_brute_force", "checker_oracle_counts", "random_sets_near", "OracleCounts",
+    "gauge_bounds_3d", "checker_gauge_counts", "check_checker_gauge_3d",
 )
 
 _SOUNDNESS_NAMES = ("check_reach_soundness", "reach_coverage", "linear_stack", "check_plan_soundness", "plan_coverage",

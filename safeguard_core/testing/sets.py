@@ -30,8 +30,12 @@ with any checker: explicit points ``c + Gβ + E u`` of the level-``m`` set (boun
 centre) tested by the obstacles' own point geometry, and obstacle points tested inside triangles of set
 points (:func:`brute_force_2d`, :func:`brute_force_3d`). :func:`check_checker_brute_force` runs it on
 thousands of random near-touching sets per vectorized ``disjoint`` call (``n_sets``, default 24,000 in 2-D and
-6,000 in 3-D, about 4 s and 1.5 s for the reference ``exact`` checker); the kit uses only the checker and the
-set type it is given (without one, the registered ``probzonotope`` through a ``Session``; no plugin import).
+6,000 in 3-D, about 4 s and 1.5 s for the reference ``exact`` checker). In 3-D the point witnesses only prove
+collisions; :func:`check_checker_gauge_3d` adds an exact oracle for both answers: the gauge of the obstacle centre
+with respect to the set ⊕ footprint ⊕ obstacle shape, bracketed by an exact support-function ratio from below and
+a linear program over an inscribed polytope from above (:func:`gauge_bounds_3d`), on sets placed within 1e-5 … 1e-2
+of touching. The kit uses only the checker and the set type it is given (without one, the registered
+``probzonotope`` through a ``Session``; no plugin import).
 """
 from __future__ import annotations
 
@@ -783,6 +787,260 @@ def check_checker_brute_force(checker: CollisionChecker, set_type: SetType | Non
     return counts
 
 
+# --- an exact 3-D oracle: the gauge of the obstacle centre, bracketed by a dual and a primal bound --
+#
+# ``S ⊕ D_f`` (``S = c + Gβ ⊕ {E u : |u| <= 1}``) meets a box ``o + diag(h) β'`` or a ball ``o ⊕ D_ρ`` iff
+# ``x = o − c`` lies in ``K = Z(0, G) ⊕ E·B ⊕ f·B ⊕ (Z(0, diag h) | ρ·B)`` (``B`` the unit ball; every summand is
+# centrally symmetric), i.e. iff the gauge ``γ(x) = min{t >= 0 : x ∈ tK}`` is at most 1. ``γ`` is positively
+# homogeneous (``γ(τx) = τγ(x)``), so it also tells how far a set is from touching.
+# Lower bound (dual): any direction ``l`` gives ``γ(x) >= lᵀx / h_K(l)`` with the exact support function
+# ``h_K(l) = |Gᵀl|₁ + |Eᵀl|₂ + f|l| + (Σ_j h_j|l_j| | ρ|l|)``; the ratio is quasi-concave (its super-level sets are
+# convex cones), so a batched pattern search on the gnomonic chart around the best of a few start directions
+# finds a good start direction. Upper bound (primal): a linear program (``scipy.optimize.linprog``, HiGHS)
+# ``max{y : y x ∈ K_in}`` over ``K_in ⊆ K``, each ball replaced by the polytope of ~370 unit vectors, uniform plus
+# rings refined at its support point in the current direction; its solution, checked by the residual ``r`` of
+# ``y x = point of K_in + r`` absorbed by subadditivity (``γ(r) <= |r| / (inradius of the box or ball ⊕ footprint)``
+# or ``√(rᵀ(EEᵀ)⁻¹r)``), bounds ``γ`` from above; its equality multipliers are a better direction, whose exact
+# ratio bounds it from below; at most ``GAUGE_LP_ROUNDS`` rounds. Nothing here calls a checker or shares its geometry (no
+# whitening, no GJK).
+GAUGE_MARGIN = 1e-6
+GAUGE_SETS_3D = 400
+GAUGE_LP_ROUNDS = 6
+
+
+def _gauge_support(L: np.ndarray, G: np.ndarray, E: np.ndarray, f: float, obs: Any) -> np.ndarray:
+    """``h_K(l)`` for directions ``L (n, k, 3)`` (see above); ``G (n, 3, g)``, ``E (n, 3, e)``."""
+    nl = np.linalg.norm(L, axis=-1)
+    h = np.abs(L @ G).sum(-1) + np.linalg.norm(L @ E, axis=-1) + f * nl
+    if isinstance(obs, Box):
+        return h + np.abs(L) @ obs.half_sizes
+    return h + obs.radius * nl
+
+
+def _gauge_ratio(L: np.ndarray, x: np.ndarray, G: np.ndarray, E: np.ndarray, f: float, obs: Any) -> np.ndarray:
+    """``lᵀx / h_K(l)`` (``+inf`` where ``h_K(l) = 0 < lᵀx``: ``x`` outside the span of a flat ``K``)."""
+    num = np.einsum("nkd,nd->nk", L, x)
+    den = _gauge_support(L, G, E, f, obs)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = num / den
+    return np.where(den > 0, r, np.where(num > 0, np.inf, 0.0))
+
+
+def _chart_basis(l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors ``(n, 3)`` orthogonal to each unit ``l (n, 3)`` and to each other."""
+    ax = np.eye(3)[np.argmin(np.abs(l), axis=-1)]
+    a1 = np.cross(l, ax)
+    a1 /= np.linalg.norm(a1, axis=-1, keepdims=True)
+    return a1, np.cross(l, a1)
+
+
+def _gauge_dual(x, G, E, f, obs, rng, iters: int = 600) -> tuple[np.ndarray, np.ndarray]:
+    """Batched ``(lower bound (n,), its direction (n, 3))`` by pattern search on the gnomonic chart."""
+    n = x.shape[0]
+    nx = np.linalg.norm(x, axis=-1, keepdims=True)
+    starts = [np.divide(x, nx, out=np.zeros_like(x), where=nx > 0)]
+    starts += [np.eye(3)[j] * np.where(x[:, j:j + 1] < 0, -1.0, 1.0) for j in range(3)]
+    starts += [rng.normal(size=(n, 3)) for _ in range(4)]
+    S = np.stack([np.broadcast_to(a, (n, 3)) for a in starts], axis=1)
+    S = S / np.maximum(np.linalg.norm(S, axis=-1, keepdims=True), 1e-300)
+    vals = _gauge_ratio(S, x, G, E, f, obs)
+    j = np.argmax(vals, axis=1)
+    best, l0 = vals[np.arange(n), j], S[np.arange(n), j]
+    step = np.full(n, 0.2)
+    live = np.isfinite(best)
+    K = 8
+    for it in range(iters):
+        if it % 25 == 0:  # re-centre the chart on the current direction
+            a1, a2 = _chart_basis(l0)
+        if not np.any(live):
+            break
+        th = 2 * np.pi * (np.arange(K)[None, :] + rng.uniform(size=(n, 1))) / K
+        cand = (l0[:, None, :] + step[:, None, None] * (np.cos(th)[..., None] * a1[:, None, :]
+                                                         + np.sin(th)[..., None] * a2[:, None, :]))
+        cand /= np.linalg.norm(cand, axis=-1, keepdims=True)
+        v = _gauge_ratio(cand, x, G, E, f, obs)
+        k = np.argmax(v, axis=1)
+        vk = v[np.arange(n), k]
+        up = live & (vk > best)
+        best = np.where(up, vk, best)
+        l0 = np.where(up[:, None], cand[np.arange(n), k], l0)
+        step = np.where(up, np.minimum(step * 1.5, 0.5), step * 0.6)
+        live &= step > 1e-15
+    return np.maximum(best, 0.0), l0
+
+
+def _ring_directions(u: np.ndarray, fib: np.ndarray) -> np.ndarray:
+    """Unit vectors ``(M, 3)`` for an inscribed polytope of the unit ball that is fine around the unit ``u``:
+    ``fib`` (nearly uniform) plus rings of 12 at angles ``10^{-k/2}``, ``k = 1 … 14``, around ``u`` and ``u`` itself."""
+    a1, a2 = _chart_basis(u[None])
+    ang = 2 * np.pi * np.arange(12) / 12
+    rings = [u[None]]
+    for k in range(1, 15):
+        rad = 10.0 ** (-k / 2)
+        rings.append(u + rad * (np.cos(ang)[:, None] * a1 + np.sin(ang)[:, None] * a2))
+    D = np.concatenate([fib, *rings])
+    return D / np.linalg.norm(D, axis=-1, keepdims=True)
+
+
+def _gauge_lp(x, G, E3, f, obs, l, fib) -> tuple[float, float, np.ndarray | None]:
+    """``(lower, upper, direction)`` for one set from one LP: ``γ_in(x) = 1 / max{y : y x ∈ K_in}`` where ``K_in ⊆ K``
+    replaces each ball by the polytope of :func:`_ring_directions` refined at its support point in direction
+    ``l`` (so ``γ(x) <= γ_in(x)``; the LP's multipliers give a new direction, whose exact ratio bounds from below)."""
+    from scipy.optimize import linprog
+
+    box = isinstance(obs, Box)
+    H = np.diag(obs.half_sizes) if box else np.zeros((3, 0))
+    Rb = f + (0.0 if box else float(obs.radius))
+    ln = l / np.linalg.norm(l)
+    eu = E3.T @ ln
+    ne = float(np.linalg.norm(eu))
+    DE = _ring_directions(eu / ne if ne > 0 else ln, fib)
+    DR = _ring_directions(ln, fib) if Rb > 0 else np.zeros((0, 3))
+    blocks = [G, H, E3 @ DE.T, Rb * DR.T]
+    A = np.concatenate([-x[:, None]] + blocks, axis=1)  # y x = Gβ + Hβ' + E D μ + R D ν
+    nz, nh, nm, nr = G.shape[1], H.shape[1], DE.shape[0], DR.shape[0]
+    cost = np.zeros(A.shape[1])
+    cost[0] = -1.0
+    ub_rows = np.zeros((2, A.shape[1]))
+    ub_rows[0, 1 + nz + nh:1 + nz + nh + nm] = 1.0
+    ub_rows[1, 1 + nz + nh + nm:] = 1.0
+    bounds = [(0.0, 1e12)] + [(-1.0, 1.0)] * (nz + nh) + [(0.0, None)] * (nm + nr)
+    for method in ("highs-ds", "highs-ipm"):  # the dual simplex; interior point if it reports trouble
+        res = linprog(cost, A_ub=ub_rows, b_ub=np.ones(2), A_eq=A, b_eq=np.zeros(3), bounds=bounds, method=method,
+                      options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10})
+        if res.status == 0 and res.x is not None:
+            break
+    else:
+        return 0.0, math.inf, None
+    z = res.x
+    y = z[0]
+    beta = np.clip(z[1:1 + nz + nh], -1.0, 1.0)
+    mu = np.clip(z[1 + nz + nh:1 + nz + nh + nm], 0.0, None)
+    nu = np.clip(z[1 + nz + nh + nm:], 0.0, None)
+    mu /= max(1.0, mu.sum())
+    nu /= max(1.0, nu.sum())
+    point = np.concatenate([G, H], axis=1) @ beta + E3 @ (DE.T @ mu) + Rb * (DR.T @ nu)
+    hi = math.inf
+    if y > 0:
+        r = y * x - point  # x = (point + r) / y and γ(point) <= 1
+        nr_ = float(np.linalg.norm(r))
+        inner = (float(np.min(obs.half_sizes)) if box else float(obs.radius)) + f
+        QE = E3 @ E3.T
+        w = np.linalg.eigvalsh(QE)
+        cands = [0.0 if nr_ == 0 else (nr_ / inner if inner > 0 else math.inf)]
+        if w[0] > 1e-12 * max(w[-1], 1e-300) and w[0] > 0:
+            cands.append(math.sqrt(max(float(r @ np.linalg.solve(QE, r)), 0.0)))
+        hi = (1.0 + min(cands)) / y
+    lam = getattr(res, "eqlin", None)
+    d = None if lam is None else np.asarray(lam.marginals, float)
+    lo = 0.0
+    if d is not None and np.any(d):
+        for dd in (d, -d):
+            lo = max(lo, float(_gauge_ratio(dd[None, None], x[None], G[None], E3[None], f, obs)[0, 0]))
+        d = d if d @ x > 0 else -d
+    return lo, hi, d
+
+
+def gauge_bounds_3d(s: ProbabilisticSet, obstacle: Any, m: float, footprint: float, seed: int = 0
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Independent bracket ``(lo, hi)`` (each of the set's batch shape) of the gauge ``γ`` of one static 3-D
+    ``Box`` or ball (``Disk``) with respect to the level-``m`` set grown by ``footprint`` (see the comment above):
+    the set meets the obstacle iff ``γ <= 1``; ``hi < 1`` proves a collision, ``lo > 1`` a separation."""
+    c, G, E, batch = _flat_parts(s, m)
+    if c.shape[-1] != 3:
+        raise InputError(f"gauge_bounds_3d: expected 3-D sets, got dimension {c.shape[-1]}")
+    if not isinstance(obstacle, (Box, Disk)) or obstacle.dim != 3:
+        raise InputError(f"gauge_bounds_3d: expected a 3-D Box or Disk, got {obstacle!r}")
+    E3 = _sqrtm(E @ np.swapaxes(E, -1, -2))  # the same ellipsoid with a 3 x 3 factor
+    x = np.asarray(obstacle.center, float) - c
+    f = float(footprint)
+    lo, l = _gauge_dual(x, G, E3, f, obstacle, np.random.default_rng(seed))
+    hi = np.full(lo.shape, math.inf)
+    fib = _directions_3d(200)
+    for i in range(c.shape[0]):
+        if not np.any(x[i]):
+            lo[i] = hi[i] = 0.0
+            continue
+        if not np.isfinite(lo[i]):
+            continue
+        d = l[i]
+        for _ in range(GAUGE_LP_ROUNDS):  # LP rounds, each refined at the last round's direction
+            a, b_, d_new = _gauge_lp(x[i], G[i], E3[i], f, obstacle, d, fib)
+            lo[i], hi[i] = max(lo[i], a), min(hi[i], b_)
+            if d_new is None or hi[i] - lo[i] <= 1e-10 * lo[i]:
+                break
+            d = d_new
+    return lo.reshape(batch), hi.reshape(batch)
+
+
+def checker_gauge_counts(checker: CollisionChecker, set_type: SetType, n_sets: int = GAUGE_SETS_3D, *,
+                         seed: int = 0, per_call: int = 50, margin: float = GAUGE_MARGIN) -> OracleCounts:
+    """Compare a checker's 3-D answers with :func:`gauge_bounds_3d` on ``n_sets`` random sets around one box or
+    ball per call (footprint 0, 0.05 or 0.2; 0..3, 8, 60 or 120 generators; covariances of every rank): half as
+    :func:`random_sets_near` draws them, half moved along ``o − c`` to gauge ``1 ± ε`` (``ε`` from 1e-5 to 1e-2:
+    near-touching). ``surely_hit``: ``hi < 1 − margin``; ``surely_free``: ``lo > 1 + margin``; a false
+    "disjoint" is one on a surely hit set, a missed separation (counted for ``checker.exact``) a "not disjoint"
+    on a surely free one."""
+    rng = np.random.default_rng(seed)
+    exact = bool(getattr(checker, "exact", False))
+    tot = hits = frees = fd = miss = 0
+    examples: list[str] = []
+    i = 0
+    while tot < n_sets:
+        n = min(int(per_call), int(n_sets) - tot)
+        centre = rng.normal(size=3) * 0.3
+        obs = Box(centre, rng.uniform(0.1, 1.0, size=3)) if i % 2 == 0 else Disk(centre, float(rng.uniform(0.1, 1.0)))
+        f = (0.0, 0.05, 0.2)[(i // 2) % 3]
+        g = (3, 8, 60, 120)[(i // 6) % 4]
+        p = random_sets_near(rng, n, [obs], f, 3, max_generators=g)
+        s = set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL)
+        cf, Gf, Ef, _ = _flat_parts(s, M_LEVEL)
+        x = obs.center - cf
+        lo, _ = _gauge_dual(x, Gf, Ef, f, obs, rng)
+        move = (np.arange(n) % 2 == 0) & np.isfinite(lo) & (lo > 0)
+        eps = rng.choice([-1e-2, -1e-4, -1e-5, 1e-5, 1e-4, 1e-2], n)
+        c = p.c.copy()
+        c[move] = obs.center - x[move] * ((1 + eps[move]) / lo[move])[:, None]
+        s = set_type.wrap(c[None], p.G[None], p.S[None], m=M_LEVEL)
+        res = np.asarray(checker.disjoint(s, [obs], M_LEVEL, footprint=f))
+        if res.shape != (1, n):
+            raise AssertionError(f"disjoint returned shape {res.shape} for sets of batch shape {(1, n)}")
+        if res.dtype != np.bool_:
+            raise AssertionError(f"disjoint returned dtype {res.dtype}, expected bool")
+        res = res[0]
+        glo, ghi = gauge_bounds_3d(s, obs, M_LEVEL, f, seed=int(rng.integers(2**31)))
+        hit, free = ghi[0] < 1 - margin, glo[0] > 1 + margin
+        bad = res & hit
+        missed = (free & ~res) if exact else np.zeros_like(bad)
+        for j in np.flatnonzero(bad | missed)[: max(0, 5 - len(examples))]:
+            examples.append(f"call {i} ({type(obs).__name__}, footprint {f}, <= {g} generators): set {j} centre "
+                            f"{np.round(c[j], 6).tolist()} gauge in [{glo[0, j]:.9g}, {ghi[0, j]:.9g}]: "
+                            f"{'false disjoint' if bad[j] else 'missed separation'}")
+        tot += n
+        hits += int(hit.sum())
+        frees += int(free.sum())
+        fd += int(bad.sum())
+        miss += int(missed.sum())
+        i += 1
+    return OracleCounts(tot, hits, frees, fd, miss, tuple(examples))
+
+
+def check_checker_gauge_3d(checker: CollisionChecker, set_type: SetType | None = None,
+                           n_sets: int = GAUGE_SETS_3D, *, seed: int = 0, margin: float = GAUGE_MARGIN
+                           ) -> OracleCounts:
+    """3-D soundness (and, for ``checker.exact``, exactness) against the exact gauge oracle
+    (:func:`gauge_bounds_3d`, :func:`checker_gauge_counts`): never "disjoint" where the oracle proves a
+    collision by more than ``margin``; an exact checker says "disjoint" wherever it proves a separation by more
+    than ``margin``. Deterministic for a given ``seed``. Returns the counts."""
+    counts = checker_gauge_counts(checker, _set_type(set_type), n_sets, seed=seed, margin=margin)
+    if counts.false_disjoint or counts.missed_separation:
+        raise AssertionError(
+            f"3-D gauge oracle on {counts.sets} sets: {counts.false_disjoint} false 'disjoint' "
+            f"(of {counts.surely_hit} surely hit), {counts.missed_separation} missed separations "
+            f"(of {counts.surely_free} surely free); e.g. " + "; ".join(counts.examples))
+    return counts
+
+
 def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 10) -> None:
     """Batched results equal per-step results; a ``Moving`` obstacle equals its static shape per step."""
     st_ = _set_type(set_type)
@@ -875,11 +1133,12 @@ BRUTE_FORCE_SETS_3D = 6000
 def collision_checker_checks(checker: CollisionChecker, reference_checker: CollisionChecker | None = None,
                              set_type: SetType | None = None, examples: int | None = None, *,
                              n_sets: int = BRUTE_FORCE_SETS_2D, n_sets_3d: int = BRUTE_FORCE_SETS_3D,
-                             seed: int = 0) -> Iterator[tuple[str, Callable[[], None]]]:
+                             n_gauge_3d: int = GAUGE_SETS_3D, seed: int = 0) -> Iterator[tuple[str, Callable[[], None]]]:
     """``(name, check)`` pairs for a collision checker (add ``reference_checker`` to compare conservatism).
 
     ``examples`` sizes the hypothesis-driven checks; ``n_sets`` / ``n_sets_3d`` the batched brute-force checks
-    (:func:`check_checker_brute_force`). The defaults catch, on the reference ``exact`` checker, a ``min``
+    (:func:`check_checker_brute_force`); ``n_gauge_3d`` the 3-D check against the exact gauge oracle
+    (:func:`check_checker_gauge_3d`, about 8 s for 400 sets, nearly all of it the oracle's linear programs). The defaults catch, on the reference ``exact`` checker, a ``min``
     turned ``max`` in its direction search and its ellipse term scaled by 0.9 (tests/test_checkers.py reports
     the counts); a slow checker (one call per set, like ``fcl``) may pass fewer and say so."""
     fns: list[Callable[..., None]] = [check_checker_answer_type, check_checker_sound_2d, check_checker_sound_3d,
@@ -893,6 +1152,8 @@ def collision_checker_checks(checker: CollisionChecker, reference_checker: Colli
     if n_sets_3d > 0:
         yield "check_checker_brute_force_3d", (
             lambda: check_checker_brute_force(checker, set_type, n_sets_3d, d=3, seed=seed))
+    if n_gauge_3d > 0:
+        yield "check_checker_gauge_3d", (lambda: check_checker_gauge_3d(checker, set_type, n_gauge_3d, seed=seed))
     if reference_checker is not None:
         kw = {} if examples is None else {"examples": examples}
         yield "check_checker_against_reference", (
