@@ -315,9 +315,9 @@ def test_exact_3d_whitening_is_the_sets_whitening():
 
 
 def test_gauge_oracle_decides_near_touching_sets_and_catches_a_one_percent_shrink_in_3d():
-    """The kit's exact 3-D oracle is not vacuous: on 400 sets, a third of them placed within 1e-5 of touching, it
-    decides all but a few (a proof of collision or of separation by more than 1e-6), the exact checker agrees with
-    every decided one, and an ellipse shrunk by 1 % gives false "disjoint" answers."""
+    """The kit's exact 3-D oracle is not vacuous: on 400 sets, half of them moved to gauge 1 ± 1e-5 … 1e-2 (near
+    touching), it decides all but a few (a proof of collision or of separation by more than 1e-6), the exact
+    checker agrees with every decided one, and an ellipse shrunk by 1 % gives false "disjoint" answers."""
     counts = checker_gauge_counts(REFERENCE, PZ, 400, seed=3)
     assert counts.false_disjoint == 0 and counts.missed_separation == 0, counts.examples
     assert counts.surely_hit > 0.25 * counts.sets and counts.surely_free > 0.5 * counts.sets

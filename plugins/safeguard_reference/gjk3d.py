@@ -16,17 +16,23 @@ releases the GIL, so :func:`safeguard_core.threads.for_each_range` runs shares i
   ``1e-13 λ_max + ε₀``, ``ε₀ = 1e-14 |G|²_F + 1e-24 (1 + |c|²)``: the formula of ``sets.whitening``) so the
   ellipsoid is the unit ball: collision iff ``dist(0, A) <= 1`` for ``A = W P``;
 * GJK on ``A`` (support mapping ``W (c − o − Σ g_i sgn(g_iᵀl) − h ∘ sgn(l) − R l/|l|)`` at ``l = W v``,
-  ``O(g)``; closest point of the simplex by trying every sub-simplex): each iterate ``v`` is an upper bound
-  ``|v| >= dist`` and its direction ``l = W v`` is tried as a certificate (``ψ(l) >= |v|(|v| − 1)`` — so the
-  certificate is found as soon as the whitened lower bound exceeds 1). Stops with "not disjoint" when
-  ``|v|² <= 1 + WHITENED_SLACK`` (a point of ``A`` in the unit ball), when the iterate stops improving
-  (``|v|² − vᵀw <= GAP_REL |v|²``: touching up to round-off), or after ``MAX_ITER`` iterations.
+  ``O(g)``; the simplex starts at the whitened centre offset, its closest point by trying every sub-simplex):
+  each iterate ``v`` is an upper bound ``|v| >= dist`` and its direction ``l = W v`` is tried as a certificate
+  (``ψ(l) >= vᵀw − |v|`` for the support point ``w``: a certificate as soon as the whitened lower bound
+  ``vᵀw/|v|`` exceeds 1). "Not disjoint" when ``|v|² <= 1 + WHITENED_SLACK`` (a point of ``A`` in the unit ball);
+  undecided when the iterate stops improving (``|v|² − vᵀw <= GAP_REL |v|²`` or ``|v|`` not decreasing) or after
+  ``MAX_ITER`` iterations;
+* undecided pairs: GJK in the original coordinates on ``P ⊕ Ell(Q)`` against the origin (support point of the
+  ellipsoid ``Ql/√(lᵀQl)``), every iterate's direction tried as a certificate; none: "not disjoint". Whitening
+  a nearly singular ``Q`` stretches ``A`` by up to ~1e7, and the round-off of a closest point on such slivers,
+  multiplied by ``W`` in ``l = W v``, can cost the whitened run its direction (seen on rank-2 covariances); the
+  original coordinates have no such amplification.
 
-Exactness: without a curved term (``R = 0``) ``A`` is a polytope and GJK reaches its closest point in finitely
-many steps, so the answer is exact up to the whitening's ``Q_ε ⪰ Q`` (ellipsoid grown by a relative <= 3e-7), the
-slack and the certificate tolerance. With ``R > 0`` (footprint, ball obstacle) ``A`` has a curved part and GJK
-converges without terminating; near-touching pairs that are still undecided after ``MAX_ITER`` iterations are
-answered "not disjoint" (sound; tests/test_checkers.py measures how rare that is).
+Exactness: against a box without footprint (``R = 0``) ``A`` is a polytope and GJK reaches its closest point in
+finitely many steps, so the answer is exact up to the whitening's ``Q_ε ⪰ Q`` (ellipsoid grown by <= 3e-7 of its
+largest semi-axis), the slack and the certificate tolerance. With ``R > 0`` (footprint, ball obstacle) ``A`` has
+a curved part and GJK converges without terminating; pairs still undecided after ``MAX_ITER`` iterations (in both
+runs) are answered "not disjoint" (sound; none beyond 1e-6 of touching in the conformance kit's gauge oracle).
 """
 from __future__ import annotations
 
