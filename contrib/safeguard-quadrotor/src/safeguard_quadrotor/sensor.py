@@ -23,8 +23,14 @@ Default numbers (chosen for a room-sized demo, not taken from a datasheet of one
 * attitude noise sd 0.01 rad (0.57°) roll/pitch, 0.02 rad (1.1°) yaw: the order of consumer MEMS AHRS
   specifications (≈0.5° static roll/pitch, 1–2° magnetic heading).
 * bias bound 0.05 m in each position coordinate (same size as the noise, like the paper's rover: 0.1 m bias
-  with 0.1 m noise), 0.005 rad roll/pitch, 0.01 rad yaw. No default region: a scenario puts one over the
-  forest band (``scenarios/quadrotor.toml``: 3x the horizontal bound there).
+  with 0.1 m noise), 0.005 rad roll/pitch, 0.01 rad yaw. No default region (the sensor does not know the
+  map); a scenario puts one over the forest band of its task, e.g. for the ``quadrotor-forest`` defaults
+  (band ``x, y ∈ [−3, 3]``, trunks up to 0.35 m wide) three times the position bound under the canopy::
+
+      [sensor]
+      plugin = "gnss-imu"
+      bias_regions = [{ center = [0.0, 0.0, 1.5], half_sizes = [3.5, 3.5, 1.5],
+                        bias_bound = [0.15, 0.15, 0.15, 0.005, 0.005, 0.01] }]
 
 The innovation ``difference`` wraps the three angle components to ``[−π, π)``.
 """
