@@ -86,10 +86,32 @@ def draw_obstacle(ax: Any, obs: Any, k: int = 0, dims: tuple[int, ...] = (0, 1),
             ax.add_patch(Circle((obs.center[i], obs.center[j]), obs.radius, **style))
 
 
+def outside_bounds(obs: Any, bounds: np.ndarray) -> bool:
+    """Whether the obstacle (at time 0) lies entirely outside ``bounds (d, 2)`` in some coordinate — a guard
+    such as a floor or ceiling slab that keeps the sets inside the world, not something in it."""
+    from .obstacles import Box, Disk, Polygon
+
+    obs = obs.at(0)
+    b = np.asarray(bounds, dtype=float)
+    if isinstance(obs, Box):
+        lo, hi = obs.center - obs.half_sizes, obs.center + obs.half_sizes
+    elif isinstance(obs, Disk):
+        lo, hi = obs.center - obs.radius, obs.center + obs.radius
+    elif isinstance(obs, Polygon):
+        lo, hi = obs.vertices.min(axis=0), obs.vertices.max(axis=0)
+    else:
+        return False
+    d = min(len(lo), b.shape[0])
+    return bool(np.any((hi[:d] <= b[:d, 0]) | (lo[:d] >= b[:d, 1])))
+
+
 def draw_world(ax: Any, world: Any, dims: tuple[int, ...] = (0, 1), names: Sequence[str] = ("x", "y", "z")) -> None:
     """Bounds, obstacles (grey) and goal (green), in the view of position coordinates ``dims`` (``names``:
-    the position coordinates' names, for the axis labels)."""
+    the position coordinates' names, for the axis labels). Obstacles entirely outside the bounds (guards such
+    as floor and ceiling slabs) are left out: in a top view they would cover everything."""
     for obs in world.obstacles:
+        if outside_bounds(obs, world.bounds):
+            continue
         draw_obstacle(ax, obs, dims=dims, facecolor="0.35", edgecolor="k", alpha=0.8)
     draw_obstacle(ax, world.goal, dims=dims, facecolor="tab:green", edgecolor="darkgreen", alpha=0.3)
     b = world.bounds

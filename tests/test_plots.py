@@ -194,3 +194,29 @@ def test_names_and_reach_output_in_3d(stack3d):
     lines = reach_text(data)
     assert lines[0].split() == ["k", "x0_ref", "x1_ref", "x2_ref", "gens", "sd_x0", "sd_x1", "sd_x2"]
     assert len(lines) == len(data["steps"]) + 1 and all(len(l.split()) == 8 for l in lines)
+
+
+def test_guards_outside_the_bounds_are_not_drawn():
+    """A floor slab below the world (a guard for the checker) would cover a whole top view: it is left out;
+    an obstacle inside, or straddling the boundary, is drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safeguard_core.obstacles import Box, Disk
+    from safeguard_core.plotting import draw_world, outside_bounds
+    from safeguard_core.scenario import World
+
+    bounds = np.array([[-6.0, 6.0], [-3.0, 3.0], [0.0, 3.0]])
+    floor = Box([0.0, 0.0, -0.5], [7.0, 4.0, 0.5])
+    column = Box([0.0, 0.0, 1.5], [0.3, 0.3, 1.5])
+    straddle = Box([5.9, 0.0, 1.0], [0.3, 0.3, 0.3])
+    ball = Disk([0.0, 0.0, 3.2], 0.1)
+    assert outside_bounds(floor, bounds) and outside_bounds(ball, bounds)
+    assert not outside_bounds(column, bounds) and not outside_bounds(straddle, bounds)
+    world = World(bounds, np.zeros(6), Box([5.0, 0.0, 1.5], [0.5, 0.5, 0.5]), (floor, column, straddle), 0.0)
+    fig, ax = plt.subplots()
+    draw_world(ax, world, dims=(0, 1))
+    assert len(ax.patches) == 3  # column, straddling box, goal — not the floor
+    plt.close(fig)
