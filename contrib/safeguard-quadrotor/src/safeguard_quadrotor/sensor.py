@@ -32,6 +32,11 @@ Default numbers (chosen for a room-sized demo, not taken from a datasheet of one
       bias_regions = [{ center = [0.0, 0.0, 1.5], half_sizes = [3.5, 3.5, 1.5],
                         bias_bound = [0.15, 0.15, 0.15, 0.005, 0.005, 0.01] }]
 
+  The ``quadrotor`` scenario itself uses an RTK-class receiver instead (sd 1.5 cm, bias 1.5 cm, doubled under
+  the canopy; AHRS sd 0.005 rad): with these defaults the m = 3 position sets at the end of a braking tail are
+  about ±0.3 m, and the safeguarded planner mostly ends in the fail-safe among trunks 1 m apart (measured on 8
+  forests of the task: 1 reached the goal, against 8 of 8 with the scenario's numbers).
+
 The innovation ``difference`` wraps the three angle components to ``[−π, π)``.
 """
 from __future__ import annotations
