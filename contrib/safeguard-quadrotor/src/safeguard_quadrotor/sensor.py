@@ -33,9 +33,10 @@ Default numbers (chosen for a room-sized demo, not taken from a datasheet of one
                         bias_bound = [0.15, 0.15, 0.15, 0.005, 0.005, 0.01] }]
 
   The ``quadrotor`` scenario itself uses an RTK-class receiver instead (sd 1.5 cm, bias 1.5 cm, doubled under
-  the canopy; AHRS sd 0.005 rad): with these defaults the m = 3 position sets at the end of a braking tail are
-  about ±0.3 m, and the safeguarded planner mostly ends in the fail-safe among trunks 1 m apart (measured on 8
-  forests of the task: 1 reached the goal, against 8 of 8 with the scenario's numbers).
+  the canopy; AHRS sd 0.005 rad). Measured on 8 forests of the task (``default_rng(7)``): with twice that (3 cm
+  noise and bias, 6 cm under the canopy, AHRS 0.01 rad) the m = 3 position sets reach about ±0.23 m at the end
+  of a braking tail and the safeguarded planner reached the goal in 1 of 8 (stuck among trunks 1 m apart, or
+  in the fail-safe); with the scenario's numbers in 8 of 8.
 
 The innovation ``difference`` wraps the three angle components to ``[−π, π)``.
 """
