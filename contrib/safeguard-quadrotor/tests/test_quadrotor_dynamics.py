@@ -142,3 +142,34 @@ def test_bad_parameters_are_one_line_errors(kwargs, match):
     with pytest.raises(InputError, match=match) as info:
         Quadrotor(**kwargs)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("angle", [1e10, 1e15, 1e16, 1e18, -3e17, 1e100])
+def test_interval_cos_sin_maxima_sound_at_huge_angles(angle):
+    """``a − π·rint(a/π)`` loses the angle for large |a| (float π); the interval maxima must still bound
+    |cos| and |sin| at the point itself (a start yaw of 1e16 is an accepted scenario value)."""
+    C, S = qd._max_abs_cos_sin(np.float64(angle), np.float64(0.0))
+    assert C >= abs(math.cos(angle)) and S >= abs(math.sin(angle)), (C, S)
+
+
+def test_remainder_sound_at_a_huge_yaw():
+    dyn = Quadrotor()
+    x = dyn.hover([0.0, 0.0, 1.5])
+    x[6:10] = [0.3, -0.2, 1e16, 12.0]
+    dx = np.zeros(10)
+    dx[6:10] = [0.05, 0.05, 0.05, 1.0]
+    u = np.zeros(4)
+    bound = dyn.remainder_bound(x, u, dx, np.zeros(4))
+    kernel, params = dyn.remainder_kernel
+    compiled = np.zeros((1, 2, 10))
+    kernel(x[None], u[None], np.stack([dx, dx])[None], np.zeros((1, 4)), params, compiled)
+    np.testing.assert_array_equal(compiled[0, 0], bound)
+    # brute force at the same yaw reduced exactly (x + δ at 1e16 would round δ away): f is 2π-periodic in yaw
+    y = x.copy()
+    y[8] = math.atan2(math.sin(x[8]), math.cos(x[8]))
+    A, _ = dyn.jacobians(y, u)
+    rng = np.random.default_rng(0)
+    d = rng.uniform(-1.0, 1.0, (4000, 10)) * dx
+    d[:16, 6:10] = np.sign(d[:16, 6:10]) * dx[6:10]
+    err = np.abs(dyn.step(y + d, u) - dyn.step(y, u) - d @ A.T)
+    assert np.all(err[:, :6] <= bound[:6] + 1e-12)

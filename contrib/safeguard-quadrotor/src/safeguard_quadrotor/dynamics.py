@@ -55,9 +55,13 @@ PX, PY, PZ, VX, VY, VZ, ROLL, PITCH, YAW, THRUST = range(10)
 def _max_abs_cos_sin(a, d):
     """``(max |cos t|, max |sin t|)`` over ``t ∈ [a − d, a + d]`` (numpy arrays or numba scalars): ``|cos|``
     falls off with the distance ``ρ ∈ [0, π/2]`` of ``t`` to the nearest multiple of π; ``|sin|`` with the
-    distance ``π/2 − ρ`` to the nearest ``π/2 + kπ``."""
-    rho = np.abs(a - np.pi * np.rint(a / np.pi))
-    return np.cos(np.maximum(rho - d, 0.0)), np.cos(np.maximum(np.pi / 2 - rho - d, 0.0))
+    distance ``π/2 − ρ`` to the nearest ``π/2 + kπ``. ``ρ = atan2(|sin a|, |cos a|)``, not ``|a − π rint(a/π)|``:
+    ``sin``/``cos`` reduce their argument exactly, a float multiple of π does not (at ``|a| = 1e10`` that is off
+    by 3e-7, beyond 1e16 by more than π/2, and the maxima would fall below the true values)."""
+    rho = np.arctan2(np.abs(np.sin(a)), np.abs(np.cos(a)))
+    # + 4e-16 (two ulps at 1) rounds outward: sin, cos and atan2 are each off by up to an ulp
+    return (np.minimum(np.cos(np.maximum(rho - d, 0.0)) + 4e-16, 1.0),
+            np.minimum(np.cos(np.maximum(np.pi / 2 - rho - d, 0.0)) + 4e-16, 1.0))
 
 
 def _accel_remainder(phi, th, psi, T, dphi, dth, dpsi, dT):
