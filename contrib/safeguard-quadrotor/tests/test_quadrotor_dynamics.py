@@ -134,7 +134,8 @@ def test_fail_safe_from_aggressive_states_ends_at_rest():
     (dict(tilt_limit_deg=75.0), "tilt_limit_deg: expected a tilt limit in"),
     (dict(thrust_to_weight=0.9), "thrust_to_weight: expected more than 1"),
     (dict(vertical_accel_limit=20.0), "vertical_accel_limit: expected at most"),
-    (dict(fail_safe_steps=2), r"fail_safe_steps: expected an integer in \[3,"),
+    (dict(fail_safe_steps=3), r"fail_safe_steps: expected an integer in \[4,"),
+    (dict(segment_steps=1), r"segment_steps: expected an integer in \[2,"),
     (dict(Q=[1.0] * 9), "Q"),
     (dict(dt=0.0), "dt"),
 ])

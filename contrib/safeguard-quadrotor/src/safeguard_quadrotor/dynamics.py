@@ -173,8 +173,9 @@ class Quadrotor(Dynamics):
         Q: Any = (1e-6, 1e-6, 1e-6, 5e-5, 5e-5, 5e-5, 2e-6, 2e-6, 2e-6, 2e-4),
     ) -> None:
         self.dt = as_positive_scalar("dt", dt)
-        self.segment_steps = _int("segment_steps", segment_steps, 1)
-        self.fail_safe_steps = _int("fail_safe_steps", fail_safe_steps, 3)
+        # the profile needs K >= 2 steps: for K = 1 the bell s(1 - s) vanishes on every step it acts on (0/0)
+        self.segment_steps = _int("segment_steps", segment_steps, 2)
+        self.fail_safe_steps = _int("fail_safe_steps", fail_safe_steps, 4)  # K + the two-step exact stop
         lim = as_array("speed_limits", speed_limits)
         if lim.shape != (3,) or not np.all(np.isfinite(lim)) or np.any(lim <= 0):
             raise InputError(f"speed_limits: expected 3 positive numbers (|vx|, |vy|, |vz| limits in m/s), got "
