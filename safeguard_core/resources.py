@@ -33,6 +33,9 @@ def package_file(spec: str) -> Path:
         found = importlib.util.find_spec(name)
     except (ImportError, ValueError):
         found = None
-    if found is None or found.submodule_search_locations is None:
+    if found is None:
         raise InputError(f"{spec}: expected an installed package named {name!r}, but none is importable")
+    if found.submodule_search_locations is None:
+        raise InputError(f"{spec}: expected an installed package named {name!r}, but {name!r} is a module, "
+                         f"not a package (a directory of files)")
     return Path(str(resources.files(name).joinpath(rel)))
