@@ -174,3 +174,23 @@ def test_remainder_sound_at_a_huge_yaw():
     d[:16, 6:10] = np.sign(d[:16, 6:10]) * dx[6:10]
     err = np.abs(dyn.step(y + d, u) - dyn.step(y, u) - d @ A.T)
     assert np.all(err[:, :6] <= bound[:6] + 1e-12)
+
+
+def test_fail_safe_length_keeps_the_tilt_and_thrust_limits():
+    """The shortest accepted tail brakes the fastest segment end within the tilt limit (a derivation-free check on
+    the rolled-out states); one step shorter is refused with a one-line error."""
+    base = Quadrotor()
+    F = base.braking_steps()
+    assert 4 <= F <= base.fail_safe_steps
+    dyn = Quadrotor(fail_safe_steps=F)
+    x0 = dyn.hover([0.0, 0.0, 1.5])
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * dyn.param_high
+    ref = make_references(dyn, x0[None], corners)
+    tail = ref.x[:, dyn.segment_steps:]
+    tilt = np.arccos(np.clip(np.cos(tail[..., 6]) * np.cos(tail[..., 7]), -1, 1))
+    assert tilt.max() <= dyn.tilt_limit + 1e-9 and tail[..., 9].max() <= dyn.thrust_limit
+    for i in range(len(corners)):
+        check_at_rest(dyn, ref.x[i, -1], "tail end")
+    with pytest.raises(InputError, match=f"fail_safe_steps: expected at least {F} to brake") as info:
+        Quadrotor(fail_safe_steps=F - 1)
+    assert "\n" not in str(info.value)

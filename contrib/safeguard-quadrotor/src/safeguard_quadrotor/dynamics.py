@@ -196,6 +196,12 @@ class Quadrotor(Dynamics):
                 f"vertical_accel_limit: expected at most {self.thrust_limit * math.cos(self.tilt_limit) - GRAVITY:.3g} "
                 f"m/s^2 (thrust limit {self.thrust_to_weight:g} g at {tilt:g} deg tilt) and below g, got {vertical_accel_limit!r}")
         self.vertical_accel_limit = az
+        needed = self.braking_steps()
+        if self.fail_safe_steps < needed:
+            raise InputError(
+                f"fail_safe_steps: expected at least {needed} to brake from the speed limits "
+                f"{self.param_high.tolist()} m/s within the {tilt:g} deg tilt and {az:g} m/s^2 vertical limits "
+                f"(dt = {self.dt:g}), got {self.fail_safe_steps}")
         self.tau_attitude = as_positive_scalar("tau_attitude", tau_attitude)
         self.tau_yaw = as_positive_scalar("tau_yaw", tau_yaw)
         self.tau_thrust = as_positive_scalar("tau_thrust", tau_thrust)
@@ -206,6 +212,20 @@ class Quadrotor(Dynamics):
         # lag state order [T, φ, θ, ψ] <- input order [T_cmd, φ_cmd, θ_cmd, ψ_cmd]
         self._lag_idx = [THRUST, ROLL, PITCH, YAW]
         self._profiles = {}
+
+    def braking_steps(self) -> int:
+        """Fewest fail-safe steps whose braking profile stops the fastest commanded velocity (a segment ends at it
+        with zero acceleration) without clipping: the bell's peak ``c/4`` per axis, horizontally within the tilt
+        cone left by the vertical braking, vertically within ``vertical_accel_limit``. Shorter tails would be
+        clipped and end with a large exact-stop jump that breaks the tilt and thrust limits."""
+        vh, vz = float(np.hypot(self.param_high[0], self.param_high[1])), float(self.param_high[2])
+        for F in range(4, MAX_STEPS + 1):
+            _, bell, _, bsum = _hermite_weights(F - 2)
+            peak = float(bell.max()) / (bsum * self.dt)  # peak acceleration per m/s of velocity change
+            az = vz * peak
+            if az <= self.vertical_accel_limit and vh * peak <= (GRAVITY - az) * math.tan(self.tilt_limit):
+                return F
+        return MAX_STEPS + 1
 
     def __repr__(self) -> str:
         return (f"Quadrotor(dt={self.dt}, segment_steps={self.segment_steps}, fail_safe_steps={self.fail_safe_steps}, "
