@@ -26,6 +26,7 @@ from .checks import (
 )
 from .errors import InputError, PluginError, ScenarioError, one_line
 from .hookspecs import HOOK_OF_KIND
+from .interfaces import wrap_angle
 from .obstacles import Box, Obstacle, obstacle_from_dict
 from .plain import to_plain
 from .references import check_at_rest
@@ -85,6 +86,16 @@ def check_world(w: "World", dyn: Any, where: str = "world", whose: str = "the dy
     if start.shape != (n_x,) or not np.all(np.isfinite(start)):
         raise error(f"{where} start: expected {n_x} finite numbers (the state of {whose}), got "
                     f"{start.tolist() if start.size <= 12 else 'shape ' + str(start.shape)}")
+    ang = [int(i) for i in getattr(dyn, "angle_dims", ())]
+    if ang and np.any(np.abs(start[ang]) > np.pi):
+        # an angle far from [−π, π] breaks the linearization in floating point (at 1e16 a perturbation rounds away)
+        bad = [i for i in ang if abs(start[i]) > np.pi]
+        def shown(a: float) -> str:
+            w = float(wrap_angle(a))
+            return f"{a:g}" + (f" (wrapped: {w:.6g})" if abs(w) <= np.pi else "")  # beyond ~1e15 nothing is exact
+
+        raise error(f"{where} start: expected angles (state dims {ang}) within [−π, π], got "
+                    + ", ".join(f"{shown(start[i])} at dim {i}" for i in bad))
     b = np.asarray(w.bounds, dtype=float)
     if b.shape != (len(pos), 2):
         raise error(f"{where} bounds: expected {len(pos)} rows (the position dimensions of {whose}), got "

@@ -369,3 +369,13 @@ def test_the_sweep_scales_region_bias_bounds_too():
     assert sc.scaled_uncertainty(2, 2, 1).components["sensor"]["bias_regions"][0]["bias_bound"] == [0.3, 0.3, 0]
     # no regions written: nothing is added to the scenario (its fingerprint, and so resuming, is unchanged)
     assert "bias_regions" not in resolve_scenario(None, []).scaled_uncertainty(1, 1, 3).components["sensor"]
+
+
+def test_world_start_angles_must_lie_in_minus_pi_pi(capsys):
+    """A start angle outside [−π, π] is refused (at 1e16 rad a perturbation rounds away, so no analysis describes
+    the robot there); within it, the same start builds."""
+    code, out, err = cli(capsys, "reach", "--set", "world.start=[-6.0,0.0,3.2,0.0]")
+    assert code == 2 and out == "" and "expected angles (state dims [2]) within [−π, π], got 3.2" in err
+    assert "wrapped: -3.08319" in err
+    code, out, err = cli(capsys, "reach", "--set", "world.start=[-6.0,0.0,3.14,0.0]", "--json")
+    assert code == 0, err
