@@ -46,6 +46,8 @@ def new_grid(rows: int, views: Sequence[tuple[int, ...]], size: tuple[float, flo
     FigureCanvasAgg(fig)
     axes = [[fig.add_subplot(rows, cols, r * cols + c + 1, **({"projection": "3d"} if len(v) == 3 else {}))
              for c, v in enumerate(views)] for r in range(rows)]
+    if any(len(v) == 3 for v in views):
+        fig.subplots_adjust(wspace=0.4)  # room for the 3-D axes' z label beside the next view
     return fig, axes
 
 
