@@ -51,7 +51,7 @@ State layout (the ``quadrotor`` dynamics): ``x (10,) = [px, py, pz, vx, vy, vz, 
   ``d`` is the distance to the goal box (0 inside), ``d_after`` where the event happened; ``c_min`` the
   smallest clearance (distance to an obstacle minus the footprint) along the segment up to the event. The
   rover task's design (potential-based progress, a time penalty, ±10 for the terminal events) plus one term:
-  the clearance penalty. Trunks are thin and the segments long (≈2 m), so the planner would otherwise learn
+  the clearance penalty. Trunks are thin and the segments long (up to 1.5 m: 1.5 s at up to 1 m/s), so the planner would otherwise learn
   to graze them; the safeguard then rejects those plans under noise and bias, and the planner alone collides
   more often. The penalty is zero beyond ``CLEARANCE_MARGIN`` (0.3 m) and at most ``CLEARANCE_WEIGHT`` (0.5,
   a quarter of one full-speed segment's progress) when touching.
