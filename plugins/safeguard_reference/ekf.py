@@ -409,6 +409,10 @@ def _compiled_generic_gains():
     solves per row), ``P = P̄ − L PCtᵀ``; symmetric matrices as their upper triangle, mirrored."""
     from numba import njit
 
+    from .small_linalg import cholesky_lower, cholesky_solve, jitted
+
+    jitted()
+
     @njit(cache=True, nogil=True, fastmath={"contract"})
     def generic_gains(lo, hi, dims, A, Cm, Rh, Q, P0, Lout, Pout, failed):
         n, nz = len(dims[0]), len(dims[1])
@@ -453,36 +457,13 @@ def _compiled_generic_gains():
                             s += Ck[i, l] * PCt[l, j]
                         S[i, j] = s
                         S[j, i] = s
-                ok = True
-                for j in range(nz):  # Cholesky S = L Lᵀ, L in the lower triangle of S
-                    s = S[j, j]
-                    for l in range(j):
-                        s -= S[j, l] * S[j, l]
-                    if not s > 0.0 or not s < np.inf:
-                        ok = False
-                        break
-                    dj = np.sqrt(s)
-                    S[j, j] = dj
-                    for i in range(j + 1, nz):
-                        s = S[i, j]
-                        for l in range(j):
-                            s -= S[i, l] * S[j, l]
-                        S[i, j] = s / dj
+                ok = cholesky_lower(S, nz)
                 if not ok:
                     failed[c] = True
                     break
                 Lk = Lout[c, k]
                 for r in range(n):  # row r of L solves S Lᵣᵀ = PCtᵣᵀ
-                    for i in range(nz):
-                        s = PCt[r, i]
-                        for l in range(i):
-                            s -= S[i, l] * Lk[r, l]
-                        Lk[r, i] = s / S[i, i]
-                    for i in range(nz - 1, -1, -1):
-                        s = Lk[r, i]
-                        for l in range(i + 1, nz):
-                            s -= S[l, i] * Lk[r, l]
-                        Lk[r, i] = s / S[i, i]
+                    cholesky_solve(S, nz, PCt[r], Lk[r])
                 P = Pout[c, k + 1]
                 for i in range(n):
                     for j in range(i, n):

@@ -478,6 +478,10 @@ def _compiled_riccati():
     ``S = LLᵀ``, ``K = S⁻¹H`` by two triangular solves, ``P_k = Q + Aᵀ(PA) − HᵀK`` (upper triangle, mirrored)."""
     from numba import njit
 
+    from .small_linalg import cholesky_lower, cholesky_solve, jitted
+
+    jitted()
+
     @njit(cache=True, nogil=True, fastmath={"contract"})
     def riccati(lo, hi, dims, A, B, Q, R, P_end, index, K, failed):
         n, m = len(dims[0]), len(dims[1])
@@ -513,35 +517,12 @@ def _compiled_riccati():
                         for l in range(n):
                             s += PB[l, i] * Ak[l, j]
                         H[i, j] = s
-                ok = True
-                for j in range(m):  # Cholesky S = L Lᵀ, L in the lower triangle of S
-                    s = S[j, j]
-                    for l in range(j):
-                        s -= S[j, l] * S[j, l]
-                    if not s > 0.0 or not s < np.inf:
-                        ok = False
-                        break
-                    dj = np.sqrt(s)
-                    S[j, j] = dj
-                    for i in range(j + 1, m):
-                        s = S[i, j]
-                        for l in range(j):
-                            s -= S[i, l] * S[j, l]
-                        S[i, j] = s / dj
+                ok = cholesky_lower(S, m)
                 if not ok:
                     failed[c] = True
                     break
                 for col in range(n):  # K = L⁻ᵀ L⁻¹ H, column by column
-                    for i in range(m):
-                        s = H[i, col]
-                        for l in range(i):
-                            s -= S[i, l] * Kk[l, col]
-                        Kk[i, col] = s / S[i, i]
-                    for i in range(m - 1, -1, -1):
-                        s = Kk[i, col]
-                        for l in range(i + 1, m):
-                            s -= S[l, i] * Kk[l, col]
-                        Kk[i, col] = s / S[i, i]
+                    cholesky_solve(S, m, H[:, col], Kk[:, col])
                 for i in range(n):
                     for j in range(i, n):
                         s = Q[i, j]
