@@ -374,6 +374,30 @@ RUNNING, GOAL, COLLISION, OUT_OF_WORLD, TIMEOUT = 0, 1, 2, 3, 4
 OUTCOME_NAMES = {RUNNING: "running", GOAL: "goal", COLLISION: "collision", OUT_OF_WORLD: "out_of_world", TIMEOUT: "timeout"}
 
 
+def earliest_outcome(hit: np.ndarray, out: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The first event along a segment from per-sample masks ``(B, T)`` (in collision, outside the world, at the
+    goal): ``(outcome (B,), index (B,))``. A collision beats leaving the world, and both beat the goal, at the
+    same sample; ``RUNNING`` with index ``T−1`` when nothing happens. For ``Task.evaluate_segment``."""
+    B, T = hit.shape
+
+    def first(mask: np.ndarray) -> np.ndarray:
+        return np.where(mask.any(1), mask.argmax(1), T)
+
+    k_hit, k_out, k_goal = first(hit), first(out), first(goal)
+    k_bad = np.minimum(k_hit, k_out)
+    outcome = np.full(B, RUNNING)
+    index = np.full(B, T - 1)
+    is_goal = k_goal < k_bad
+    is_bad = (k_bad < T) & ~is_goal
+    outcome[is_goal] = GOAL
+    index[is_goal] = k_goal[is_goal]
+    coll = is_bad & (k_hit <= k_out)
+    outcome[coll] = COLLISION
+    outcome[is_bad & ~coll] = OUT_OF_WORLD
+    index[is_bad] = k_bad[is_bad]
+    return outcome, index
+
+
 class Task(abc.ABC):
     """One planning problem for a robot: the distribution of its worlds, the planner's observation of a world
     and reference state, the goal test, and the reward and termination used for training.

@@ -21,7 +21,7 @@ import numpy as np
 from safeguard_core import hookimpl
 from safeguard_core.checks import as_array, is_number
 from safeguard_core.errors import InputError, ScenarioError
-from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, RUNNING, Task, wrap_angle
+from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
 from safeguard_core.obstacles import Box
 from safeguard_core.scenario import World
 
@@ -115,25 +115,7 @@ def first_event(p: np.ndarray, obstacles: np.ndarray, goal: np.ndarray, bounds: 
     bounds = np.asarray(bounds)
     lo, hi = bounds[..., None, :, 0], bounds[..., None, :, 1]
     out = np.any((p < lo) | (p > hi), axis=-1)
-    goal_hit = _inside(p, goal)
-    never = T
-
-    def first(mask: np.ndarray) -> np.ndarray:
-        return np.where(mask.any(1), mask.argmax(1), never)
-
-    k_hit, k_out, k_goal = first(hit), first(out), first(goal_hit)
-    outcome = np.full(B, RUNNING)
-    index = np.full(B, T - 1)
-    k_bad = np.minimum(k_hit, k_out)
-    is_goal = k_goal < k_bad
-    is_bad = (k_bad < never) & ~is_goal
-    outcome[is_goal] = GOAL
-    index[is_goal] = k_goal[is_goal]
-    coll = is_bad & (k_hit <= k_out)
-    outcome[coll] = COLLISION
-    outcome[is_bad & ~coll] = OUT_OF_WORLD
-    index[is_bad] = k_bad[is_bad]
-    return outcome, index
+    return earliest_outcome(hit, out, _inside(p, goal))
 
 
 def goal_distance(p: np.ndarray, goal: np.ndarray) -> np.ndarray:

@@ -69,7 +69,7 @@ from numba import njit
 from safeguard_core import hookimpl
 from safeguard_core.checks import as_array, as_int, check_last_dim, is_number
 from safeguard_core.errors import InputError, ScenarioError
-from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, RUNNING, Task, wrap_angle
+from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
 from safeguard_core.obstacles import Box
 from safeguard_core.scenario import World
 
@@ -166,27 +166,8 @@ def segment_samples(xs: np.ndarray, c: np.ndarray, h: np.ndarray, goal_c: np.nda
     return _samples(q, int(substeps) if q.shape[1] > 1 else 1, c, h, goal_c, goal_h, bounds)
 
 
-def first_event(hit: np.ndarray, out: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Earliest event from per-sample masks ``(B, T)``: ``(outcome (B,), index (B,))``. A collision beats
-    leaving the world, and both beat the goal, at the same sample; ``RUNNING`` with index ``T−1`` otherwise."""
-    B, T = hit.shape
-
-    def first(mask: np.ndarray) -> np.ndarray:
-        return np.where(mask.any(1), mask.argmax(1), T)
-
-    k_hit, k_out, k_goal = first(hit), first(out), first(goal)
-    k_bad = np.minimum(k_hit, k_out)
-    outcome = np.full(B, RUNNING)
-    index = np.full(B, T - 1)
-    is_goal = k_goal < k_bad
-    is_bad = (k_bad < T) & ~is_goal
-    outcome[is_goal] = GOAL
-    index[is_goal] = k_goal[is_goal]
-    coll = is_bad & (k_hit <= k_out)
-    outcome[coll] = COLLISION
-    outcome[is_bad & ~coll] = OUT_OF_WORLD
-    index[is_bad] = k_bad[is_bad]
-    return outcome, index
+#: Earliest event from per-sample masks (the framework's ``interfaces.earliest_outcome``).
+first_event = earliest_outcome
 
 
 def _as_box(ob: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
