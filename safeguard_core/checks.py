@@ -10,7 +10,7 @@ squaring (covariances, norms) overflows float64 and the analysis would print NaN
 from __future__ import annotations
 
 import numbers
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -118,6 +118,29 @@ def _want(shape: Sequence[int | None]) -> str:
 
 def _shape_ok(got: tuple[int, ...], shape: Sequence[int | None]) -> bool:
     return len(got) == len(shape) and all(s is None or s == a for s, a in zip(shape, got))
+
+
+def as_tables(name: str, value: Any, keys: Sequence[str], build: Any, built: type | tuple[type, ...] = ()) -> tuple:
+    """A list parameter of tables with exactly ``keys`` (e.g. a sensor's bias regions), each turned into an object by
+    ``build(spec, where)`` (``where`` = ``"name[i]"``); items already of type ``built`` pass as they are. One-line
+    ``InputError`` naming the item for anything else."""
+    listed = "{" + ", ".join(keys) + "}"
+    if not isinstance(value, (list, tuple)):
+        raise InputError(f"{name}: expected a list of tables {listed}, got {value!r}")
+    want, out = set(keys), []
+    for i, spec in enumerate(value):
+        where = f"{name}[{i}]"
+        if built and isinstance(spec, built):
+            out.append(spec)
+            continue
+        if not isinstance(spec, Mapping):
+            raise InputError(f"{where}: expected a table {listed}, got {spec!r}")
+        unknown, missing = sorted(set(spec) - want), sorted(want - set(spec))
+        if unknown or missing:
+            raise InputError(f"{where}: expected keys {', '.join(keys)}; "
+                             f"unknown {unknown or 'none'}, missing {missing or 'none'}")
+        out.append(build(spec, where))
+    return tuple(out)
 
 
 def check_finite(name: str, arr: np.ndarray, value: Any = None, max_abs: float = MAX_MAGNITUDE) -> np.ndarray:

@@ -43,11 +43,11 @@ The innovation ``difference`` wraps the three angle components to ``[−π, π)`
 from __future__ import annotations
 
 import functools
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-from safeguard_core.checks import as_covariance, as_nonnegative, as_vector
+from safeguard_core.checks import as_covariance, as_nonnegative, as_tables, as_vector
 from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Sensor, wrap_angle
@@ -76,23 +76,8 @@ class BiasRegion3D:
 
 
 def _regions(value: Any) -> tuple[BiasRegion3D, ...]:
-    if not isinstance(value, (list, tuple)):
-        raise InputError(f"bias_regions: expected a list of tables {{center, half_sizes, bias_bound}}, got {value!r}")
-    out = []
-    keys = {"center", "half_sizes", "bias_bound"}
-    for i, spec in enumerate(value):
-        where = f"bias_regions[{i}]"
-        if isinstance(spec, BiasRegion3D):
-            out.append(spec)
-            continue
-        if not isinstance(spec, Mapping):
-            raise InputError(f"{where}: expected a table {{center, half_sizes, bias_bound}}, got {spec!r}")
-        unknown, missing = sorted(set(spec) - keys), sorted(keys - set(spec))
-        if unknown or missing:
-            raise InputError(f"{where}: expected keys center, half_sizes, bias_bound; "
-                             f"unknown {unknown or 'none'}, missing {missing or 'none'}")
-        out.append(BiasRegion3D(spec["center"], spec["half_sizes"], spec["bias_bound"], where))
-    return tuple(out)
+    return as_tables("bias_regions", value, ("center", "half_sizes", "bias_bound"),
+                     lambda spec, where: BiasRegion3D(spec["center"], spec["half_sizes"], spec["bias_bound"], where), BiasRegion3D)
 
 
 @functools.lru_cache(maxsize=8)
