@@ -640,6 +640,15 @@ class OracleCounts:
     missed_separation: int  # exact checkers: "not disjoint" although surely free
     examples: tuple[str, ...] = ()  # a few of the false answers, for the error message
 
+    def assert_clean(self, oracle: str) -> "OracleCounts":
+        """Raise ``AssertionError`` naming ``oracle`` if any answer was unsound or (exact checkers) missed."""
+        if self.false_disjoint or self.missed_separation:
+            raise AssertionError(
+                f"{oracle} on {self.sets} sets: {self.false_disjoint} false 'disjoint' "
+                f"(of {self.surely_hit} surely hit), {self.missed_separation} missed separations "
+                f"(of {self.surely_free} surely free); e.g. " + "; ".join(self.examples))
+        return self
+
 
 def _random_obstacle(rng: np.random.Generator, d: int, kind: str) -> Any:
     centre = rng.normal(size=d) * 0.3
@@ -779,11 +788,7 @@ def check_checker_brute_force(checker: CollisionChecker, set_type: SetType | Non
     ``n_sets`` random near-touching sets: no false "disjoint" ever; an exact checker says "disjoint" whenever
     a direction separates by more than δ. Deterministic for a given ``seed``. Returns the counts."""
     counts = checker_oracle_counts(checker, _set_type(set_type), n_sets, d=d, seed=seed)
-    if counts.false_disjoint or counts.missed_separation:
-        raise AssertionError(
-            f"{d}-D brute force on {counts.sets} sets: {counts.false_disjoint} false 'disjoint' "
-            f"(of {counts.surely_hit} surely hit), {counts.missed_separation} missed separations "
-            f"(of {counts.surely_free} surely free); e.g. " + "; ".join(counts.examples))
+    counts.assert_clean(f"{d}-D brute force")
     return counts
 
 
@@ -1033,11 +1038,7 @@ def check_checker_gauge_3d(checker: CollisionChecker, set_type: SetType | None =
     collision by more than ``margin``; an exact checker says "disjoint" wherever it proves a separation by more
     than ``margin``. Deterministic for a given ``seed``. Returns the counts."""
     counts = checker_gauge_counts(checker, _set_type(set_type), n_sets, seed=seed, margin=margin)
-    if counts.false_disjoint or counts.missed_separation:
-        raise AssertionError(
-            f"3-D gauge oracle on {counts.sets} sets: {counts.false_disjoint} false 'disjoint' "
-            f"(of {counts.surely_hit} surely hit), {counts.missed_separation} missed separations "
-            f"(of {counts.surely_free} surely free); e.g. " + "; ".join(counts.examples))
+    counts.assert_clean("3-D gauge oracle")
     return counts
 
 
