@@ -161,8 +161,45 @@ class Sensor(abc.ABC):
         return sd[..., :, None] * np.eye(self.n_z) * sd[..., None, :]
 
 
+@dataclass(frozen=True)
+class ErrorModel:
+    """How a filter's estimation error ``ε = x̂ − x`` evolves along a reference, for Eqn (13) (``Estimator.error_model``).
+
+    Per step ``k`` (arrays ``(..., N, ·, ·)``, batch dims broadcastable to the reference's)::
+
+        ε_{k+1} = F_k ε_k + G_k (w_k + l^f_k − l^f̄_k) + H_k (v_{k+1} + b_{k+1} + l^h_{k+1} − l^h̄_{k+1})
+
+    with ``w`` the motion noise, ``v`` the sensor noise, ``b`` the bias, ``l^f``/``l^h`` the linearization errors of
+    the plant and sensor about the reference and ``l^f̄``/``l^h̄`` those of the filter's own prediction. A field
+    left ``None`` takes the Kalman-form value: ``F = (I − L C) A``, ``G = −(I − L C)``, ``H = L`` (``A_k``, ``C_{k+1}``
+    at the reference, ``L = gains(...)[0]``). The true-state rows are the plant's (``e_{k+1} = (A − BK) e − BK ε +
+    w + l^f``), so ``ε`` must not depend on ``e`` except through these terms.
+
+    ``spread (..., N, n_x)`` and ``weight``: for filters that evaluate ``f`` (and then ``h``) at points ``x̂_k + s_i``
+    spread around their estimate and average them with weights ``w_i`` (sigma points, cubature points), with
+    ``Σ w_i = 1`` and ``Σ w_i s_i = 0``: ``spread_k >= max_i |s_i|`` componentwise and ``weight >= Σ |w_i|`` (so
+    ``weight >= 1``). Reach then bounds the filter-side linearization errors over boxes widened by the spread:
+    ``|l^f̄| <= weight · r_f(x̃, |ê| + spread, |δu|)`` and ``|l^h̄| <= weight · r_h(x̃_{k+1}, |A − BK| |ê| + |A| spread +
+    r_f(...))`` (the derivation is in docs/math.md). ``None``: the filter evaluates ``f`` and ``h`` at its estimate.
+    """
+
+    F: np.ndarray | None = None  # (..., N, n_x, n_x)
+    G: np.ndarray | None = None  # (..., N, n_x, n_x)
+    H: np.ndarray | None = None  # (..., N, n_x, n_z)
+    spread: np.ndarray | None = None  # (..., N, n_x), non-negative
+    weight: float = 1.0
+
+
 class Estimator(abc.ABC):
-    """State estimator: a batched runtime filter for the simulator/robot and its linear analysis gains.
+    """State estimator: a batched runtime filter for the simulator/robot and the linear analysis Eqn (13) needs.
+
+    What the analysis assumes of a filter (``safeguard_core.testing.check_estimator`` verifies it): the
+    *Kalman form* — predict with the model, correct with a gain times the innovation,
+    ``x̂_{k+1} = x̄ + L_k (z_{k+1} ⊖ ẑ)`` with ``x̄ ≈ f(x̂_k, u_k)`` and ``ẑ ≈ h(x̄)`` — where the gains and
+    covariances that ``step`` applies at the reference (``x̂_k = x̃_k``, ``P_k`` from ``gains``) are exactly those
+    ``gains`` returns. At run time a filter may recompute its gains at its own estimate (the EKF's Jacobians at
+    ``x̂``); that difference is second order and, as in the paper, not bounded. A filter whose error dynamics are
+    not ``(I − LC) A``, or that averages ``f`` over points around its estimate, says so in :meth:`error_model`.
 
     ``P0`` (required attribute): the initial estimation-error covariance ``(n_x, n_x)``, symmetric positive
     semi-definite (``x_0 − x̂_0 ~ N(0, P0)``). The framework reads it, never sets it: the ``Safeguard`` (start
@@ -170,7 +207,7 @@ class Estimator(abc.ABC):
     (``simulate(..., P0, ...)``), and ``reach``/``simulate`` commands (``ξ_0`` of Eqn (13) and the rollouts'
     initial estimate). It is the ``P0`` that ``gains`` receives for the first segment of a plan; later segments
     pass the covariance carried from the previous segment's end (``ReachStart.P``), so ``gains`` must use its
-    argument, not this attribute.
+    argument, not this attribute (a *stale* ``P0``: the paper's public code had that bug).
     """
 
     P0: np.ndarray  # (n_x, n_x)
@@ -179,12 +216,18 @@ class Estimator(abc.ABC):
     def step(
         self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """One predict+correct: ``x̂ (..., n_x), P (..., n_x, n_x), u (..., n_u), z (..., n_z)`` -> ``(x̂, P)``."""
+        """One predict+correct, batched: ``x̂ (..., n_x), P (..., n_x, n_x), u (..., n_u), z (..., n_z)`` ->
+        ``(x̂, P)``: the estimate after applying ``u`` from ``x̂`` and fusing the measurement ``z`` of the next state."""
 
     @abc.abstractmethod
     def gains(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Analysis gains along a reference: ``L (..., N, n_x, n_z)`` where ``L[k]`` is the gain used at
-        step ``k+1``, and corrected covariances ``P (..., N+1, n_x, n_x)`` with ``P[0] = P0``."""
+        step ``k+1``, and corrected covariances ``P (..., N+1, n_x, n_x)`` with ``P[0] = P0`` (the argument)."""
+
+    def error_model(self, reference: Reference, L: np.ndarray, P: np.ndarray) -> ErrorModel | None:
+        """Optional: the filter's error dynamics along ``reference`` given its own ``gains`` ``(L, P)``; ``None``
+        (the default) is the Kalman form ``ε_{k+1} = (I − LC) A ε_k + …`` (see :class:`ErrorModel`)."""
+        return None
 
 
 class Controller(abc.ABC):
