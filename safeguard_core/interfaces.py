@@ -163,29 +163,33 @@ class Sensor(abc.ABC):
 
 @dataclass(frozen=True)
 class ErrorModel:
-    """How a filter's estimation error ``ε = x̂ − x`` evolves along a reference, for Eqn (13) (``Estimator.error_model``).
+    """A filter's ``step`` linearized at the reference, for Eqn (13) (``Estimator.error_model``).
 
-    Per step ``k`` (arrays ``(..., N, ·, ·)``, batch dims broadcastable to the reference's)::
+    Per step ``k`` (arrays ``(..., N, ·)``, batch dims broadcastable to the reference's), with ``ê = x̂ − x̃``,
+    ``δu = u − ũ`` and ``z`` the measurement of step ``k+1``::
 
-        ε_{k+1} = F_k ε_k + G_k (w_k + l^f_k − l^f̄_k) + H_k (v_{k+1} + b_{k+1} + l^h_{k+1} − l^h̄_{k+1})
+        x̂_{k+1} − x̃_{k+1} = offset_k + F_k ê_k + B_k δu_k + L_k (z ⊖ h(x̃_{k+1})) + (filter-side remainder)
 
-    with ``w`` the motion noise, ``v`` the sensor noise, ``b`` the bias, ``l^f``/``l^h`` the linearization errors of
-    the plant and sensor about the reference and ``l^f̄``/``l^h̄`` those of the filter's own prediction. A field
-    left ``None`` takes the Kalman-form value: ``F = (I − L C) A``, ``G = −(I − L C)``, ``H = L`` (``A_k``, ``C_{k+1}``
-    at the reference, ``L = gains(...)[0]``). The true-state rows are the plant's (``e_{k+1} = (A − BK) e − BK ε +
-    w + l^f``), so ``ε`` must not depend on ``e`` except through these terms.
+    ``F = ∂x̂⁺/∂x̂`` and ``B = ∂x̂⁺/∂u`` at ``(x̃_k, P_k, ũ_k, h(x̃_{k+1}))``; ``L`` is ``gains(...)[0]`` (``∂x̂⁺/∂z``).
+    A field left ``None`` takes its Kalman-form value — ``F = (I − L C) A``, ``B = (I − L C) B_f``, ``offset = 0``
+    (``A``, ``B_f`` the plant's Jacobians at ``(x̃_k, ũ_k)``, ``C`` the sensor's at ``x̃_{k+1}``) — for which the error
+    dynamics are ``ε_{k+1} = (I − LC) A ε_k + …`` (the separation principle). Other values couple ``ε`` to ``e``:
+    reach then uses the full ``Φ`` (docs/math.md). The filter-side remainder is bounded from the plant's and
+    sensor's ``remainder_bound`` (``(I − LC) l^f̄ − L l^h̄``), which is sound for a filter that predicts with ``f``
+    and ``h``; a filter that supplies its own ``F`` or ``B`` must be affine in ``x̂`` and ``u`` beyond them
+    (``safeguard_core.testing.check_estimator`` checks all of this against ``step`` by finite differences).
 
     ``spread (..., N, n_x)`` and ``weight``: for filters that evaluate ``f`` (and then ``h``) at points ``x̂_k + s_i``
     spread around their estimate and average them with weights ``w_i`` (sigma points, cubature points), with
     ``Σ w_i = 1`` and ``Σ w_i s_i = 0``: ``spread_k >= max_i |s_i|`` componentwise and ``weight >= Σ |w_i|`` (so
-    ``weight >= 1``). Reach then bounds the filter-side linearization errors over boxes widened by the spread:
+    ``weight >= 1``). Reach then bounds the filter-side errors over boxes widened by the spread:
     ``|l^f̄| <= weight · r_f(x̃, |ê| + spread, |δu|)`` and ``|l^h̄| <= weight · r_h(x̃_{k+1}, |A − BK| |ê| + |A| spread +
-    r_f(...))`` (the derivation is in docs/math.md). ``None``: the filter evaluates ``f`` and ``h`` at its estimate.
+    r_f(...))``. ``None``: the filter evaluates ``f`` and ``h`` at its estimate.
     """
 
     F: np.ndarray | None = None  # (..., N, n_x, n_x)
-    G: np.ndarray | None = None  # (..., N, n_x, n_x)
-    H: np.ndarray | None = None  # (..., N, n_x, n_z)
+    B: np.ndarray | None = None  # (..., N, n_x, n_u)
+    offset: np.ndarray | None = None  # (..., N, n_x)
     spread: np.ndarray | None = None  # (..., N, n_x), non-negative
     weight: float = 1.0
 
@@ -200,6 +204,8 @@ class Estimator(abc.ABC):
     ``gains`` returns. At run time a filter may recompute its gains at its own estimate (the EKF's Jacobians at
     ``x̂``); that difference is second order and, as in the paper, not bounded. A filter whose error dynamics are
     not ``(I − LC) A``, or that averages ``f`` over points around its estimate, says so in :meth:`error_model`.
+    ``step`` sees the true state only through ``z``, so its sensitivities ``∂x̂⁺/∂x̂``, ``∂x̂⁺/∂u`` and
+    ``∂x̂⁺/∂z = L`` at the reference determine the linearized error dynamics completely.
 
     ``P0`` (required attribute): the initial estimation-error covariance ``(n_x, n_x)``, symmetric positive
     semi-definite (``x_0 − x̂_0 ~ N(0, P0)``). The framework reads it, never sets it: the ``Safeguard`` (start

@@ -61,6 +61,7 @@ from .errors import InputError, PluginError, SafeguardError
 from .interfaces import (
     Controller,
     Dynamics,
+    ErrorModel,
     Estimator,
     ProbabilisticSet,
     Reference,
@@ -136,9 +137,14 @@ class LoopMatrices:
     J: np.ndarray  # (..., N, n, n): I − LC
     L: np.ndarray  # (..., N, n, n_z)
 
-    def __init__(self, Phi, noise_blocks, bias_gens, K, A_cl, P, J, L) -> None:
+    offset: np.ndarray | None  # (..., N, 2n): [0; offset] of the estimator's ErrorModel (None: zero)
+    spread: np.ndarray | None  # (..., N, n): the ErrorModel's sigma-point spread (None: zero)
+    weight: float  # the ErrorModel's Σ|w_i| (1 without a spread)
+
+    def __init__(self, Phi, noise_blocks, bias_gens, K, A_cl, P, J, L, offset=None, spread=None, weight=1.0) -> None:
         self.Phi, self.bias_gens = Phi, bias_gens
         self.K, self.A_cl, self.P, self.J, self.L = K, A_cl, P, J, L
+        self.offset, self.spread, self.weight = offset, spread, float(weight)
         # (Q (n, n), JQ = (I−LC)Q, NN = (I−LC)Q(I−LC)ᵀ + LRLᵀ), the last two (..., N, n, n): noise_cov's blocks
         self.noise_blocks = noise_blocks
 
@@ -225,6 +231,52 @@ def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estim
     return K, L, P
 
 
+def has_error_model(estimator: Estimator) -> bool:
+    """Whether the estimator's class overrides ``error_model`` (reach then runs the generic loop on its answer)."""
+    method = getattr(type(estimator), "error_model", None)  # duck-typed estimators may not have it at all
+    return method is not None and method is not Estimator.error_model
+
+
+def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Estimator, L: np.ndarray,
+                       P: np.ndarray) -> ErrorModel | None:
+    """The estimator's ``error_model`` checked as untrusted input: ``None`` or an ``ErrorModel`` whose arrays are
+    finite float64 of the documented shapes (batch dims broadcastable to the reference's), a non-negative spread
+    and a weight >= 1; anything else is a :class:`PluginError`."""
+    if not has_error_model(estimator):
+        return None
+    who = type(estimator).__name__
+    model = estimator.error_model(reference, L, P)
+    if model is None:
+        return None
+    if type(model) is not ErrorModel:
+        raise PluginError(f"{who}.error_model: expected an ErrorModel or None, got {type(model).__name__}")
+    N, n, n_u = reference.n_steps, int(dynamics.n_x), int(dynamics.n_u)
+    for name, tail in (("F", (N, n, n)), ("B", (N, n, n_u)), ("offset", (N, n)), ("spread", (N, n))):
+        arr = getattr(model, name)
+        if arr is None:
+            continue
+        shape = np.shape(arr)
+        ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[len(shape) - len(tail):] == tail
+        if ok:
+            try:
+                np.broadcast_shapes(shape[: len(shape) - len(tail)], reference.batch_shape)
+            except ValueError:
+                ok = False
+        if not ok:
+            raise PluginError(f"{who}.error_model: expected {name} as a float64 array of shape (..., "
+                              f"{', '.join(map(str, tail))}) for references of batch shape {reference.batch_shape}, got "
+                              f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}")
+        if not np.isfinite(arr).all():
+            raise PluginError(f"{who}.error_model: expected finite {name}, got NaN or infinity")
+        if name == "spread" and (arr < 0).any():
+            raise PluginError(f"{who}.error_model: expected a non-negative spread, got {float(arr.min())!r}")
+    w = model.weight
+    if not (isinstance(w, (int, float, np.floating)) and math.isfinite(float(w)) and float(w) >= 1.0 - 1e-12):
+        raise PluginError(f"{who}.error_model: expected a finite weight >= 1 (the sum of the absolute mean weights, "
+                          f"which sum to 1), got {w!r}")
+    return model
+
+
 def loop_matrices(
     reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator, controller: Controller,
     P0: np.ndarray,
@@ -239,6 +291,7 @@ def loop_matrices(
     A, B = dynamics.jacobians(xt[:-1], ut)
     C = sensor.jacobian(xt[1:])
     K, L, P = plugin_gains(reference, dynamics, sensor, estimator, controller, P0)
+    model = plugin_error_model(reference, dynamics, estimator, L, P)
     Kt, Lt = (np.moveaxis(K, -3, 0), np.moveaxis(L, -3, 0)) if tm else (K, L)
     shape = A.shape[:-2]
     if not (B.shape[:-2] == Kt.shape[:-2] == Lt.shape[:-2] == C.shape[:-2] == shape):
@@ -256,6 +309,32 @@ def loop_matrices(
     if J.shape[:-2] != shape:
         J = np.ascontiguousarray(np.broadcast_to(J, shape + (n, n)))
     np.matmul(J, A, out=Phi[..., n:, n:])
+    offset = spread = None
+    weight = 1.0
+    if model is not None:
+        # The filter's sensitivities F = ∂x̂⁺/∂x̂, B̂ = ∂x̂⁺/∂u differ from the Kalman form's (I − LC)A, (I − LC)B by
+        # ΔF, ΔB: then ε_{k+1} = (ΔF − ΔB K) e_k + ((I − LC)A + ΔF − ΔB K) ε_k + … (docs/math.md).
+        N = reference.n_steps
+
+        def time_major(a: np.ndarray) -> np.ndarray:  # (..., N, r, c) broadcast to the batch, then (N, ..., r, c)
+            a = np.broadcast_to(a, reference.batch_shape + a.shape[-3:])
+            return np.moveaxis(a, -3, 0) if tm else a
+
+        coupling = np.zeros(shape + (n, n))
+        if model.F is not None:
+            coupling += time_major(model.F) - Phi[..., n:, n:]
+        if model.B is not None:
+            coupling -= (time_major(model.B) - J @ B) @ Kt
+        if model.F is not None or model.B is not None:
+            Phi[..., n:, :n] = coupling
+            Phi[..., n:, n:] += coupling
+        if model.offset is not None:
+            off = np.broadcast_to(model.offset, reference.batch_shape + (N, n))
+            offset = np.zeros(reference.batch_shape + (N, d))
+            offset[..., n:] = off
+        if model.spread is not None:
+            spread = np.ascontiguousarray(np.broadcast_to(model.spread, reference.batch_shape + (N, n)))
+        weight = float(model.weight)
     Q = np.asarray(dynamics.Q, dtype=float)
     R = np.asarray(sensor.R, dtype=float)
     # M_f Q M_fᵀ + M_v R M_vᵀ by blocks: [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + L R Lᵀ]].
@@ -275,7 +354,7 @@ def loop_matrices(
         return np.moveaxis(a, 0, -3) if a.ndim > 3 else a
 
     return LoopMatrices(back(Phi), (Q, back(JQ), back(NN)), back(bias_gens), K, back(Phi[..., :n, :n]), P, back(J),
-                        back(Lb))
+                        back(Lb), offset, spread, weight)
 
 
 def _remainder_terms(
@@ -293,16 +372,28 @@ def _remainder_terms(
     du_rad = du_rad[..., 0]
     xk, uk = reference.x[..., k, :], reference.u[..., k, :]
     lf = dynamics.remainder_bound(xk, uk, e_rad, du_rad)
-    lfbar = dynamics.remainder_bound(xk, uk, ehat_rad, du_rad)
+    Phi = mats.Phi[..., k, :, :]
+    x_next = reference.x[..., k + 1, :]
+    # The filter's prediction: f at x̂ (spread 0) or averaged over points x̂ + s_i, |s_i| <= spread (ErrorModel).
+    spread = None if mats.spread is None else mats.spread[..., k, :]
+    if spread is None:
+        lfbar_point = dynamics.remainder_bound(xk, uk, ehat_rad, du_rad)
+        lfbar = lfbar_point
+        xbar_next = (np.abs(mats.A_cl[..., k, :, :]) @ ehat_rad[..., None])[..., 0] + lfbar_point
+    else:
+        lfbar_point = dynamics.remainder_bound(xk, uk, ehat_rad + spread, du_rad)
+        lfbar = mats.weight * lfbar_point
+        A = Phi[..., :n, :n] - Phi[..., :n, n:]  # (A − BK) − (−BK)
+        xbar_next = ((np.abs(mats.A_cl[..., k, :, :]) @ ehat_rad[..., None])[..., 0]
+                     + (np.abs(A) @ spread[..., None])[..., 0] + lfbar_point)
     maps = [mats.M_f[..., k, :, :], mats.M_fbar[..., k, :, :]]
     bounds = [lf, lfbar]
     # Sensor remainders (zero for linear h, e.g. the pose sensor): about x̃_{k+1} over the predicted boxes.
-    x_next = reference.x[..., k + 1, :]
-    Phi = mats.Phi[..., k, :, :]
     e_next = (np.abs(Phi[..., :n, :]) @ rad[..., None])[..., 0] + lf + m * np.sqrt(np.diag(dynamics.Q))
-    xbar_next = (np.abs(mats.A_cl[..., k, :, :]) @ ehat_rad[..., None])[..., 0] + lfbar
     lh = sensor.remainder_bound(x_next, e_next)
     lhbar = sensor.remainder_bound(x_next, xbar_next)
+    if spread is not None:
+        lhbar = mats.weight * lhbar
     if np.any(lh) or np.any(lhbar):
         M_v = mats.M_v[..., k, :, :]
         maps += [M_v, -M_v]
@@ -617,8 +708,11 @@ def reach(
         S = S.translate(np.zeros(batch + (2 * n,)))
     if N == 0:  # one state (a plan that failed safe at once): the start set is the whole result
         return _reach_no_steps(S, start, reference, keep, n, pos_dims)
-    general = linearization != "off" and type(sensor).remainder_bound is not Sensor.remainder_bound
-    if (getattr(S, "separable", False) and tuple(keep) == ("position",) and not general
+    # The general path bounds sensor remainders and the estimator's ErrorModel terms; the fast paths assume a
+    # linear sensor and a Kalman-form filter evaluated at its estimate.
+    custom_filter = has_error_model(estimator)
+    general = linearization != "off" and (type(sensor).remainder_bound is not Sensor.remainder_bound or custom_filter)
+    if (getattr(S, "separable", False) and tuple(keep) == ("position",) and not general and not custom_filter
             and linearization in ("gaussian", "off")):
         mats = LoopInputs(reference, dynamics, sensor, estimator, controller, start.P)
         pos, end = _reach_compiled(S, reference, mats, dynamics, m, n, order, limit, pos_dims, linearization)
@@ -682,6 +776,8 @@ def reach(
                     Ml = M_lin[..., k, :, :] * (bound * inv_m)[..., None, :]
                     cov = cov + Ml @ np.swapaxes(Ml, -1, -2)
             S = S.map_add(Phi[..., k, :, :], gens, cov)
+            if mats.offset is not None:
+                S = S.translate(mats.offset[..., k, :])
             if S.n_generators > limit:
                 # Hysteresis: reduce to half the limit, so a generator is re-boxed rarely (less wrapping) and
                 # the reduction's sort runs every few steps rather than every step.

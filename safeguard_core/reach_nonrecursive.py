@@ -67,6 +67,10 @@ def reach_nonrecursive(
     n = dynamics.n_x
     P0 = np.asarray(P0, dtype=float)
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, P0)
+    if mats.offset is not None or mats.spread is not None:
+        raise InputError(f"reach_nonrecursive: the baseline models filters that evaluate f and h at their estimate "
+                         f"with no offset; {type(estimator).__name__}.error_model declares "
+                         f"{'an offset' if mats.offset is not None else 'a spread'}")
     N = reference.n_steps
     batch = reference.batch_shape
     d = 2 * n
