@@ -7,7 +7,7 @@ import pytest
 from safeguard_core.references import make_references
 from safeguard_core.registry import Session
 from safeguard_core.scenario import resolve_scenario
-from safeguard_core.testing import check_checker_brute_force, check_checker_gauge_3d, check_reach_soundness
+from safeguard_core.testing import check_checker_brute_force, check_checker_gauge_3d, check_estimator, check_reach_soundness
 
 ANALYSIS = ("dynamics", "sensor", "estimator", "controller", "set_type", "collision_checker")
 
@@ -28,6 +28,13 @@ def _reference(quad, start, params):
 # crosses its boundary), and a climbing turn that yaw-free ZYX attitude couples in all three axes.
 REFERENCES = {"into-the-canopy": ([-4.2, 0.0, 1.5], [1.0, 0.2, 0.0]),
               "climbing-turn": ([0.0, -1.0, 1.0], [0.6, 1.0, 0.5])}
+
+
+@pytest.mark.parametrize("name", REFERENCES)
+def test_the_ekf_meets_the_estimator_contract_on_the_quadrotor(quad, name):
+    """The runtime EKF at each reference step applies the analysis gain and covariance (10 states, 6 measurements)."""
+    scenario, s = quad
+    check_estimator(s.estimator, s.dynamics, s.sensor, reference=_reference(quad, *REFERENCES[name])[None])
 
 
 @pytest.mark.parametrize("name", REFERENCES)
