@@ -179,18 +179,23 @@ class ErrorModel:
     and ``h``; a filter that supplies its own ``F`` or ``B`` must be affine in ``x̂`` and ``u`` beyond them
     (``safeguard_core.testing.check_estimator`` checks all of this against ``step`` by finite differences).
 
-    ``spread (..., N, n_x)`` and ``weight``: for filters that evaluate ``f`` (and then ``h``) at points ``x̂_k + s_i``
-    spread around their estimate and average them with weights ``w_i`` (sigma points, cubature points), with
-    ``Σ w_i = 1`` and ``Σ w_i s_i = 0``: ``spread_k >= max_i |s_i|`` componentwise and ``weight >= Σ |w_i|`` (so
-    ``weight >= 1``). Reach then bounds the filter-side errors over boxes widened by the spread:
-    ``|l^f̄| <= weight · r_f(x̃, |ê| + spread, |δu|)`` and ``|l^h̄| <= weight · r_h(x̃_{k+1}, |A − BK| |ê| + |A| spread +
-    r_f(...))``. ``None``: the filter evaluates ``f`` and ``h`` at its estimate.
+    ``spread (..., N, n_x)``, ``measurement_spread`` and ``weight``: for filters that evaluate ``f`` at points
+    ``x̂_k + s_i`` spread around their estimate and average them with weights ``w_i`` (sigma points, cubature points),
+    with ``Σ w_i = 1`` and ``Σ w_i s_i = 0``: ``spread_k >= max_i |s_i|`` componentwise and ``weight >= Σ |w_i|`` (so
+    ``weight >= 1``). The measurement is predicted either at the propagated points ``f(x̂_k + s_i)``
+    (``measurement_spread=None``) or at points ``x̄ + s'_j`` redrawn around the predicted mean (filterpy's UKF), with
+    ``measurement_spread_k >= max_j |s'_j|`` and the same weights. Reach then bounds the filter-side errors over
+    boxes widened by the spreads: ``|l^f̄| <= weight · r_f(x̃, |ê| + spread, |δu|)`` and ``|l^h̄| <= weight ·
+    r_h(x̃_{k+1}, box)`` with ``box = |A − BK| |ê| + |A| spread + r_f(...)`` (propagated points) or ``|A − BK| |ê| +
+    |l^f̄| + measurement_spread`` (redrawn points). ``spread=None``: the filter evaluates ``f`` and ``h`` at its
+    estimate (``measurement_spread`` needs a ``spread``).
     """
 
     F: np.ndarray | None = None  # (..., N, n_x, n_x)
     B: np.ndarray | None = None  # (..., N, n_x, n_u)
     offset: np.ndarray | None = None  # (..., N, n_x)
     spread: np.ndarray | None = None  # (..., N, n_x), non-negative
+    measurement_spread: np.ndarray | None = None  # (..., N, n_x), non-negative
     weight: float = 1.0
 
 

@@ -139,12 +139,15 @@ class LoopMatrices:
 
     offset: np.ndarray | None  # (..., N, 2n): [0; offset] of the estimator's ErrorModel (None: zero)
     spread: np.ndarray | None  # (..., N, n): the ErrorModel's sigma-point spread (None: zero)
+    measurement_spread: np.ndarray | None  # (..., N, n): spread of redrawn measurement points (None: propagated)
     weight: float  # the ErrorModel's Σ|w_i| (1 without a spread)
 
-    def __init__(self, Phi, noise_blocks, bias_gens, K, A_cl, P, J, L, offset=None, spread=None, weight=1.0) -> None:
+    def __init__(self, Phi, noise_blocks, bias_gens, K, A_cl, P, J, L, offset=None, spread=None,
+                 measurement_spread=None, weight=1.0) -> None:
         self.Phi, self.bias_gens = Phi, bias_gens
         self.K, self.A_cl, self.P, self.J, self.L = K, A_cl, P, J, L
         self.offset, self.spread, self.weight = offset, spread, float(weight)
+        self.measurement_spread = measurement_spread
         # (Q (n, n), JQ = (I−LC)Q, NN = (I−LC)Q(I−LC)ᵀ + LRLᵀ), the last two (..., N, n, n): noise_cov's blocks
         self.noise_blocks = noise_blocks
 
@@ -251,7 +254,11 @@ def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Esti
     if type(model) is not ErrorModel:
         raise PluginError(f"{who}.error_model: expected an ErrorModel or None, got {type(model).__name__}")
     N, n, n_u = reference.n_steps, int(dynamics.n_x), int(dynamics.n_u)
-    for name, tail in (("F", (N, n, n)), ("B", (N, n, n_u)), ("offset", (N, n)), ("spread", (N, n))):
+    if model.measurement_spread is not None and model.spread is None:
+        raise PluginError(f"{who}.error_model: expected a spread with the measurement_spread (the points the filter "
+                          f"predicts with), got measurement_spread alone")
+    for name, tail in (("F", (N, n, n)), ("B", (N, n, n_u)), ("offset", (N, n)), ("spread", (N, n)),
+                       ("measurement_spread", (N, n))):
         arr = getattr(model, name)
         if arr is None:
             continue
@@ -268,8 +275,8 @@ def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Esti
                               f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}")
         if not np.isfinite(arr).all():
             raise PluginError(f"{who}.error_model: expected finite {name}, got NaN or infinity")
-        if name == "spread" and (arr < 0).any():
-            raise PluginError(f"{who}.error_model: expected a non-negative spread, got {float(arr.min())!r}")
+        if name.endswith("spread") and (arr < 0).any():
+            raise PluginError(f"{who}.error_model: expected a non-negative {name}, got {float(arr.min())!r}")
     w = model.weight
     if not (isinstance(w, (int, float, np.floating)) and math.isfinite(float(w)) and float(w) >= 1.0 - 1e-12):
         raise PluginError(f"{who}.error_model: expected a finite weight >= 1 (the sum of the absolute mean weights, "
@@ -309,7 +316,7 @@ def loop_matrices(
     if J.shape[:-2] != shape:
         J = np.ascontiguousarray(np.broadcast_to(J, shape + (n, n)))
     np.matmul(J, A, out=Phi[..., n:, n:])
-    offset = spread = None
+    offset = spread = measurement_spread = None
     weight = 1.0
     if model is not None:
         # The filter's sensitivities F = ∂x̂⁺/∂x̂, B̂ = ∂x̂⁺/∂u differ from the Kalman form's (I − LC)A, (I − LC)B by
@@ -334,6 +341,9 @@ def loop_matrices(
             offset[..., n:] = off
         if model.spread is not None:
             spread = np.ascontiguousarray(np.broadcast_to(model.spread, reference.batch_shape + (N, n)))
+        if model.measurement_spread is not None:
+            measurement_spread = np.ascontiguousarray(np.broadcast_to(model.measurement_spread,
+                                                                      reference.batch_shape + (N, n)))
         weight = float(model.weight)
     Q = np.asarray(dynamics.Q, dtype=float)
     R = np.asarray(sensor.R, dtype=float)
@@ -354,7 +364,7 @@ def loop_matrices(
         return np.moveaxis(a, 0, -3) if a.ndim > 3 else a
 
     return LoopMatrices(back(Phi), (Q, back(JQ), back(NN)), back(bias_gens), K, back(Phi[..., :n, :n]), P, back(J),
-                        back(Lb), offset, spread, weight)
+                        back(Lb), offset, spread, measurement_spread, weight)
 
 
 def _remainder_terms(
@@ -383,9 +393,12 @@ def _remainder_terms(
     else:
         lfbar_point = dynamics.remainder_bound(xk, uk, ehat_rad + spread, du_rad)
         lfbar = mats.weight * lfbar_point
-        A = Phi[..., :n, :n] - Phi[..., :n, n:]  # (A − BK) − (−BK)
-        xbar_next = ((np.abs(mats.A_cl[..., k, :, :]) @ ehat_rad[..., None])[..., 0]
-                     + (np.abs(A) @ spread[..., None])[..., 0] + lfbar_point)
+        mean_box = (np.abs(mats.A_cl[..., k, :, :]) @ ehat_rad[..., None])[..., 0]
+        if mats.measurement_spread is None:  # h at the propagated points f(x̂ + s_i)
+            A = Phi[..., :n, :n] - Phi[..., :n, n:]  # (A − BK) − (−BK)
+            xbar_next = mean_box + (np.abs(A) @ spread[..., None])[..., 0] + lfbar_point
+        else:  # h at points redrawn around the predicted mean x̄
+            xbar_next = mean_box + lfbar + mats.measurement_spread[..., k, :]
     maps = [mats.M_f[..., k, :, :], mats.M_fbar[..., k, :, :]]
     bounds = [lf, lfbar]
     # Sensor remainders (zero for linear h, e.g. the pose sensor): about x̃_{k+1} over the predicted boxes.

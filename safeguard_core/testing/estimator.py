@@ -188,7 +188,11 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     if spread is not None:
         w = float(model.weight)
         rf = dyn.remainder_bound(xk, uk, spread, np.zeros(uk.shape))
-        rh = sen.remainder_bound(xn, (np.abs(A) @ spread[..., None])[..., 0] + rf)
+        if model.measurement_spread is None:
+            box = (np.abs(A) @ spread[..., None])[..., 0] + rf
+        else:
+            box = w * rf + np.broadcast_to(model.measurement_spread, batch + (N, n))
+        rh = sen.remainder_bound(xn, box)
         allowed = w * ((np.abs(J) @ rf[..., None])[..., 0] + (np.abs(L) @ rh[..., None])[..., 0])
     miss = np.abs(diff(x_base, xn) - offset)
     limit = allowed * (1 + 1e-9) + 1e-9 * (1.0 + np.abs(xn))
