@@ -29,6 +29,7 @@ COMMAND_MODULES: list[str] = [
     "safeguard_core.cli.cmd_planner",
     "safeguard_core.cli.cmd_campaign",
     "safeguard_core.cli.cmd_bench_sets",
+    "safeguard_core.cli.cmd_compare",
 ]
 
 

@@ -1,0 +1,158 @@
+"""Side-by-side comparison of scenario variants (``safeguard compare``): one scenario, several ``--set`` variants
+(two estimators, two set types, ...), the same references, seeds and environments for each.
+
+Per variant:
+
+- **sets**: the position sets along the scenario's reference (``[simulation] reference_params``): per step the
+  half-width of the level-``m`` set along each position axis (``(h(e_i) + h(−e_i)) / 2`` from the support
+  function), its mean and maximum over the steps, and the largest axis at the segment's end;
+- **coverage**: Monte Carlo coverage of the state and position sets under each bias model (``validate``:
+  false-alarm rate at most ``alpha`` per model, Bonferroni over steps);
+- **campaign**: a small Fig. 4 campaign at the scenario's own uncertainty (factor 1): safeguarded goal, fail-safe
+  and safe fractions, collisions, planning time and candidates per segment, and the planner alone's goal and
+  safe fractions.
+
+Writes ``compare.json`` and ``compare.md`` (the table for the docs) to ``--out`` (and each variant's campaign
+in ``--out/campaign-<i>``). Nothing robot-specific: any scenario, any variant keys.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..plain import to_plain
+
+__all__ = ["parse_variant", "run_compare", "compare_markdown", "set_widths"]
+
+MAX_VARIANTS = 8
+
+
+def parse_variant(text: str) -> tuple[str, ...]:
+    """``"SECTION.KEY=VALUE;SECTION.KEY=VALUE"`` -> the ``--set`` overrides of one variant."""
+    parts = tuple(p.strip() for p in str(text).split(";") if p.strip())
+    if not parts:
+        raise InputError(f"--variant: expected SECTION.KEY=VALUE[;SECTION.KEY=VALUE...], got {text!r}")
+    for p in parts:
+        if "=" not in p or "." not in p.split("=", 1)[0]:
+            raise InputError(f"--variant: expected SECTION.KEY=VALUE, got {p!r} in {text!r}")
+    return parts
+
+
+def set_widths(position: Any, m: float) -> np.ndarray:
+    """Half-widths ``(..., T, d)`` of level-``m`` position sets along each axis, from the support function."""
+    d = int(position.dim)
+    eye = np.eye(d)
+    return np.stack([(position.support(eye[i], m) + position.support(-eye[i], m)) / 2 for i in range(d)], axis=-1)
+
+
+def _sets(stack: Any) -> dict[str, Any]:
+    from ..cli.cmd_reach import check_candidate
+    from ..reach import reach
+    from ..references import make_references
+
+    sc = stack.scenario
+    p = check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
+    ref = make_references(stack.dynamics, sc.world.start, p)
+    t0 = time.perf_counter()
+    res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
+                P0=stack.estimator.P0, linearization=sc.linearization)
+    elapsed = time.perf_counter() - t0
+    w = set_widths(res.position, sc.m)  # (T, d)
+    if not np.isfinite(w).all():
+        raise InputError(f"{sc.name}: the reach sets diverged to NaN or infinity along the reference")
+    per_step = w.max(axis=-1)
+    return {"mean_half_width": float(per_step.mean()), "max_half_width": float(per_step.max()),
+            "end_half_width": float(per_step[ref.segment_end]), "half_width_per_step": per_step.round(6).tolist(),
+            "reach_ms": 1e3 * elapsed, "steps": int(ref.n_steps)}
+
+
+def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: int = 2000, alpha: float = 1e-3,
+                seed: int = 0, envs: int = 10, campaign_rollouts: int = 20, workers: int | None = None,
+                candidates: int = 200, progress: bool = False) -> dict[str, Any]:
+    """Compare ``variants`` of ``scenario`` (see the module docstring); returns the ``compare.json`` data."""
+    from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
+    from ..cli.cmd_reach import ANALYSIS_KINDS, validate_scenario
+    from ..registry import Session
+    from ..scenario import resolve_scenario
+    from ..simulate import BIAS_MODELS
+    from .campaign import run_campaign
+
+    if not 1 <= len(variants) <= MAX_VARIANTS:
+        raise InputError(f"--variant: expected 1 to {MAX_VARIANTS} variants, got {len(variants)}")
+    parsed = [parse_variant(v) for v in variants]
+    check_output_dir(out, ("compare.json", "compare.md"))
+    session = Session()
+    scenarios = [resolve_scenario(scenario, sets, session=session) for sets in parsed]
+    stacks = [sc.build(session, ANALYSIS_KINDS) for sc in scenarios]  # every variant is valid before any work
+    for sc in scenarios:
+        sc.build(session)
+    models = [b for b in BIAS_MODELS if b != "none"]
+    created = make_output_dir(out)
+    rows = []
+    try:
+        for i, (label, sc, stack) in enumerate(zip(variants, scenarios, stacks)):
+            row: dict[str, Any] = {"variant": label, "overrides": list(parsed[i]), "scenario": sc.name,
+                                   "sets": _sets(stack), "coverage": {}}
+            for model in models:
+                rep = validate_scenario(stack, rollouts, model, seed, alpha, sc.linearization)
+                row["coverage"][model] = {k: rep[k] for k in ("min_coverage", "nominal", "lower_bound", "passed",
+                                                              "rollouts", "alpha")}
+            camp = run_campaign(sc, factors=(1.0,), envs=envs, rollouts=campaign_rollouts, seed=seed, workers=workers,
+                                out=str(Path(out) / f"campaign-{i}"), candidates=candidates, progress=progress,
+                                session=session)
+            entry = camp["scenarios"][0]
+            sg, direct = entry["safeguarded"], entry["direct"]
+            row["campaign"] = {
+                "envs": envs, "rollouts_per_env": campaign_rollouts,
+                "safeguarded": {k: sg[k] for k in ("goal_fraction", "failsafe_fraction", "safe_fraction", "collisions",
+                                                   "planning_time_per_segment_s", "candidates_per_segment",
+                                                   "path_length")},
+                "direct": {k: direct[k] for k in ("goal_fraction", "safe_fraction", "collisions")},
+            }
+            rows.append(row)
+    except BaseException:
+        remove_created(created)
+        raise
+    data = {"scenario": scenarios[0].name, "rollouts": rollouts, "alpha": alpha, "seed": seed, "variants": rows}
+    with Outputs(out) as outputs:
+        outputs.add("compare.json", json.dumps(to_plain(data), indent=2, allow_nan=False) + "\n")
+        outputs.add("compare.md", compare_markdown(data))
+        outputs.commit()
+    return data
+
+
+def compare_markdown(data: dict[str, Any]) -> str:
+    """The comparison as a Markdown table, one column per variant."""
+    rows = data["variants"]
+    head = "| | " + " | ".join(f"`{r['variant']}`" for r in rows) + " |\n|---|" + "---|" * len(rows) + "\n"
+
+    def line(name: str, values: list[str]) -> str:
+        return f"| {name} | " + " | ".join(values) + " |\n"
+
+    out = head
+    out += line("position half-width, mean over steps (m)", [f"{r['sets']['mean_half_width']:.4f}" for r in rows])
+    out += line("position half-width, max over steps (m)", [f"{r['sets']['max_half_width']:.4f}" for r in rows])
+    for model in rows[0]["coverage"]:
+        out += line(f"min coverage, bias `{model}`",
+                    [f"{r['coverage'][model]['min_coverage']:.4f} ({'pass' if r['coverage'][model]['passed'] else 'FAIL'})"
+                     for r in rows])
+    out += line("safeguarded goal fraction", [f"{r['campaign']['safeguarded']['goal_fraction']:.3f}" for r in rows])
+    out += line("safeguarded fail-safe fraction", [f"{r['campaign']['safeguarded']['failsafe_fraction']:.3f}" for r in rows])
+    out += line("safeguarded collisions", [f"{r['campaign']['safeguarded']['collisions']}" for r in rows])
+    out += line("planning time per segment (ms)",
+                [f"{1e3 * r['campaign']['safeguarded']['planning_time_per_segment_s']:.1f}" for r in rows])
+    out += line("candidates per segment", [f"{r['campaign']['safeguarded']['candidates_per_segment']:.1f}" for r in rows])
+    out += line("planner alone: goal / safe fraction",
+                [f"{r['campaign']['direct']['goal_fraction']:.3f} / {r['campaign']['direct']['safe_fraction']:.3f}"
+                 for r in rows])
+    nominal = rows[0]["coverage"][next(iter(rows[0]["coverage"]))]["nominal"]
+    env = rows[0]["campaign"]
+    out += (f"\nCoverage: {data['rollouts']} rollouts per bias model along the scenario's reference, nominal "
+            f"{nominal:.4f}, false-alarm rate ≤ {data['alpha']:g} per model. Campaign: {env['envs']} environments × "
+            f"{env['rollouts_per_env']} rollouts at the scenario's uncertainty, seed {data['seed']}.\n")
+    return out

@@ -1,0 +1,80 @@
+"""``safeguard compare``: variants of one scenario side by side, checked against independent computations."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from safeguard_core import Session
+from safeguard_core.cli import run
+from safeguard_core.experiments.compare import parse_variant, run_compare
+from safeguard_core.reach import reach
+from safeguard_core.references import make_references
+from safeguard_core.scenario import resolve_scenario
+from safeguard_core.errors import InputError
+from safeguard_core.validate import tail_probability
+
+VARIANTS = ["set_type.plugin=probzonotope", "set_type.plugin=gaussian"]
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cmp")
+    data = run_compare(None, VARIANTS, str(out), rollouts=60, envs=1, campaign_rollouts=3, workers=1, candidates=40)
+    return out, data
+
+
+def test_half_widths_match_a_closed_form_of_the_sets(compared):
+    """Oracle: the half-width of ``c + Gβ ⊕ {y : yᵀΣ⁻¹y <= r²}`` along axis i is ``Σ_j |G_ij| + r √Σ_ii`` (r the
+    chi-square radius), computed here from the set's parts, not from its support function."""
+    out, data = compared
+    session = Session()
+    for row, variant in zip(data["variants"], VARIANTS):
+        sc = resolve_scenario(None, [variant], session=session)
+        st = sc.build(session, ("dynamics", "sensor", "estimator", "controller", "set_type"))
+        ref = make_references(st.dynamics, sc.world.start, np.asarray(sc.simulation["reference_params"], float))
+        pos = reach(ref, st.dynamics, st.sensor, st.estimator, st.controller, st.set_type, sc.m,
+                    P0=st.estimator.P0).position
+        c, G, E = pos.confidence_parts(sc.m)
+        r = float(np.sqrt(stats.chi2.isf(tail_probability(sc.m), 2)))
+        S = E @ np.swapaxes(E, -1, -2) / r**2
+        closed = np.abs(G).sum(-1) + r * np.sqrt(np.diagonal(S, axis1=-2, axis2=-1))
+        per_step = closed.max(-1)
+        np.testing.assert_allclose(row["sets"]["half_width_per_step"], per_step, rtol=1e-5, atol=1e-6)
+        assert row["sets"]["max_half_width"] == pytest.approx(per_step.max(), rel=1e-6)
+        assert row["sets"]["mean_half_width"] == pytest.approx(per_step.mean(), rel=1e-5)
+
+
+def test_the_gaussian_set_type_is_smaller_and_the_outputs_are_written(compared):
+    """The ``gaussian`` type turns each bias generator g into the covariance g gᵀ/3, so its sets are smaller at
+    every step with bias (docs/sets.md); the table and the JSON are written and agree."""
+    out, data = compared
+    pz, ga = data["variants"]
+    g, p = np.array(ga["sets"]["half_width_per_step"]), np.array(pz["sets"]["half_width_per_step"])
+    assert np.all(g <= p + 1e-12) and g[-1] < 0.9 * p[-1]
+    assert json.loads((out / "compare.json").read_text())["variants"][1]["variant"] == VARIANTS[1]
+    md = (out / "compare.md").read_text()
+    assert f"{pz['sets']['mean_half_width']:.4f}" in md and f"{ga['sets']['mean_half_width']:.4f}" in md
+    for row in data["variants"]:
+        assert set(row["coverage"]) == {"constant", "corners", "white", "walk"}
+        assert row["campaign"]["safeguarded"]["collisions"] == 0
+
+
+def test_the_campaign_part_is_the_campaign_with_the_same_seed(compared, tmp_path):
+    """Same environments and seeds: the variant's campaign equals ``safeguard campaign --factors 1`` run alone."""
+    out, data = compared
+    assert run(["campaign", "--set", VARIANTS[1], "--factors", "1", "--envs", "1", "--rollouts", "3", "--seed", "0",
+                "--workers", "1", "--candidates", "40", "--no-progress", "--out", str(tmp_path / "c")]) == 0
+    alone = json.loads((tmp_path / "c" / "campaign.json").read_text())["scenarios"][0]["safeguarded"]
+    mine = data["variants"][1]["campaign"]["safeguarded"]
+    for key in ("goal_fraction", "failsafe_fraction", "safe_fraction", "collisions", "candidates_per_segment"):
+        assert mine[key] == alone[key], key
+
+
+def test_variant_syntax():
+    assert parse_variant("estimator.plugin=ukf; estimator.alpha=0.5") == ("estimator.plugin=ukf", "estimator.alpha=0.5")
+    for bad in ("", ";", "estimator", "plugin=ukf"):
+        with pytest.raises(InputError, match="--variant: expected"):
+            parse_variant(bad)
