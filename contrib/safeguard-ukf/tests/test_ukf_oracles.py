@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+from hypothesis import given, strategies as st
 
 from safeguard_core.interfaces import wrap_angle
 from safeguard_core.references import make_references
@@ -42,6 +43,14 @@ def filterpy_step(fp, ukf, u, z):
     fp.predict(u=u)
     fp.update(z, R=ukf.sensor.overbounded_R(fp.x, ukf.m))  # R̂ at the predicted mean
     return fp.x, fp.P
+
+
+def test_the_oracle_redraws_its_sigma_points_after_predict(rover):
+    """What the oracle comparison relies on (filterpy >= 2.0): after ``predict`` the points that go through ``h``
+    are drawn afresh from the predicted mean and covariance, not the propagated ones (filterpy issue #172)."""
+    fp = filterpy_ukf(rover.ukf, [0.0, 0.0, 0.3, 0.4], np.diag([1e-3, 1e-3, 1e-3, 1e-3]))
+    fp.predict(u=np.array([0.2, 0.1]))
+    np.testing.assert_allclose(fp.sigmas_f, fp.points_fn.sigma_points(fp.x, fp.P), atol=1e-15)
 
 
 def _random_covariances(rng, count, n, singular_every=3):
@@ -164,6 +173,20 @@ def test_linear_gains_are_the_kalman_filters_for_any_sigma_points(linear, alpha,
     Lk, Pk = _kalman_recursion(params["A"], params["C"], params["Q"], Rh, params["P0"])
     np.testing.assert_allclose(L[0], Lk, rtol=0, atol=1e-9 * scale_L)
     np.testing.assert_allclose(P[0], Pk, rtol=0, atol=1e-9 * scale_P)
+
+
+@given(seed=st.integers(0, 10_000), n=st.integers(2, 5), alpha=st.floats(0.2, 2.0), beta=st.floats(0.0, 3.0),
+       kappa_offset=st.floats(0.5, 4.0))
+def test_property_linear_gains_equal_the_ekfs(linear, seed, n, alpha, beta, kappa_offset):
+    """Random stable linear loops of 2-5 states and random sigma-point parameters (``κ = κ_offset − n``, so
+    ``n + κ > 0``): the ukf's gains and covariances are the EKF's (= the Kalman filter's)."""
+    dyn, _, ukf, ekf, params = linear(seed=seed, n=n, alpha=alpha, beta=beta, kappa=kappa_offset - n)
+    rng = np.random.default_rng(seed)
+    refs = make_references(dyn, rng.normal(0, 0.5, (2, n)), rng.uniform(-1, 1, (2, 2)))
+    L, P = ukf.gains(refs, params["P0"])
+    Le, Pe = ekf.gains(refs, params["P0"])
+    np.testing.assert_allclose(L, Le, rtol=0, atol=1e-8 * np.abs(Le).max())
+    np.testing.assert_allclose(P, Pe, rtol=0, atol=1e-8 * np.abs(Pe).max())
 
 
 def test_linear_step_is_the_kalman_filter_step(linear):
