@@ -142,6 +142,22 @@ def test_runtime_wrapper_and_single_robot_calls_equal_the_batch(rover):
         RuntimeUKF(ukf, x[0]).update(u, z)  # a batch is not one robot
 
 
+def test_a_diverged_robot_does_not_stop_the_batch(rover):
+    """The simulator counts a non-finite state as a collision; the filter must carry NaN for that rollout (as the
+    EKF does) and keep filtering the others."""
+    ukf = rover.ukf
+    rng = np.random.default_rng(2)
+    x = np.stack([rng.uniform(-5, 5, 4), rng.uniform(-3, 3, 4), rng.uniform(-3, 3, 4), rng.uniform(0, 0.5, 4)], -1)
+    P = _random_covariances(rng, 4, 4)
+    u, z = rng.uniform(-0.5, 0.5, (4, 2)), x[:, :3] + rng.normal(0, 0.1, (4, 3))
+    good_x, good_P = ukf.step(x, P, u, z)
+    x[1, 2], P[2, 0, 0] = np.nan, np.inf
+    xb, Pb = ukf.step(x, P, u, z)
+    assert np.all(np.isnan(xb[1])) and np.all(np.isnan(xb[2])) and np.all(np.isnan(Pb[2]))
+    np.testing.assert_array_equal(xb[[0, 3]], good_x[[0, 3]])
+    np.testing.assert_array_equal(Pb[[0, 3]], good_P[[0, 3]])
+
+
 # -- linear systems: the UKF is the Kalman filter ------------------------------------------------------
 
 def _kalman_recursion(A, C, Q, Rh, P0):

@@ -42,9 +42,15 @@ def _mT(a: np.ndarray) -> np.ndarray:
 def symmetric_sqrt(M: np.ndarray) -> np.ndarray:
     """The symmetric PSD square root ``U = V diag(√max(w, 0)) Vᵀ`` of symmetric ``M (..., n, n)`` (batched
     ``eigh``): ``UᵀU = U² = M`` for PSD ``M``, also when ``M`` is singular; negative rounding-level eigenvalues
-    are clipped to 0. Only the lower triangle of ``M`` is read (``eigh``)."""
+    are clipped to 0. Only the lower triangle of ``M`` is read (``eigh``). A matrix with a NaN or infinity (a
+    diverged rollout) gets a NaN root instead of stopping the whole batch (``eigh`` raises on any such entry)."""
+    M = np.asarray(M, dtype=float)
+    bad = ~np.isfinite(M).all(axis=(-2, -1))
+    if bad.any():
+        M = np.where(bad[..., None, None], 0.0, M)
     w, V = np.linalg.eigh(M)
-    return (V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]) @ _mT(V)
+    U = (V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]) @ _mT(V)
+    return np.where(bad[..., None, None], np.nan, U) if bad.any() else U
 
 
 def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.ndarray, np.ndarray, float]:
