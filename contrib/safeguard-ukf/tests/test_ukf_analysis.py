@@ -106,33 +106,28 @@ def test_symmetric_sqrt_handles_singular_covariances():
 
 @pytest.mark.parametrize("alpha,kappa", [(1.0, 0.0), (0.5, 1.0)])
 def test_error_model_bounds_every_sigma_offset(session, rover, refs, alpha, kappa):
-    """``spread[k]`` bounds the offsets of both point sets of step k: about ``x̃_k`` (from ``(n+λ)P_k``) and the
-    ones redrawn about the prediction (from ``(n+λ)P̄_k``), for the filter's own square root and for a Cholesky
-    one; ``weight = Σ|w_i|``; the Kalman-form blocks are left to the framework."""
+    """``spread[k]`` bounds the offsets of the points about ``x̃_k`` (from ``(n+λ)P_k``) and ``measurement_spread[k]``
+    those redrawn about the prediction (from ``(n+λ)P̄_k``), for the filter's own square root and for a Cholesky
+    one; ``weight = Σ|w_i|``; the Kalman-form sensitivities and offset are left to the framework."""
     ukf = session.build("estimator", "ukf", {"alpha": alpha, "kappa": kappa}, dynamics=rover.dynamics,
                         sensor=rover.sensor, m=rover.m)
     L, P = ukf.gains(refs, P0_OTHER)
     em = ukf.error_model(refs, L, P)
-    assert em.F is None and em.G is None and em.H is None
-    assert em.spread.shape == (5, 25, 4) and np.all(em.spread >= 0)
+    assert em.F is None and em.B is None and em.offset is None
+    assert em.spread.shape == em.measurement_spread.shape == (5, 25, 4)
+    assert np.all(em.spread >= 0) and np.all(em.measurement_spread >= 0)
     assert em.weight == pytest.approx(np.abs(ukf.wm).sum()) and em.weight >= 1.0
     if alpha == 1.0 and kappa == 0.0:
         assert em.weight == pytest.approx(1.0)
     Pk = P[:, :-1]
     _, P_bar = ukf._predict(refs.x[:, :-1], Pk, refs.u)
-    for cov in (Pk, P_bar):
+    for cov, bound in ((Pk, em.spread), (P_bar, em.measurement_spread)):
         _, s = ukf._points(np.zeros(cov.shape[:-1]), cov)
-        assert np.all(np.abs(s).max(axis=-2) <= em.spread * (1 + 1e-12) + 1e-300)
+        assert np.all(np.abs(s).max(axis=-2) <= bound * (1 + 1e-12) + 1e-300)
         chol = np.linalg.cholesky(ukf.c * cov + 1e-18 * np.eye(4))  # (n+λ)P = LLᵀ: the rows of Lᵀ... any root
-        assert np.all(np.abs(chol).max(axis=-1) <= em.spread * (1 + 1e-6) + 1e-8)
-    # the spread is the f-stage bound of the brief or the redrawn points' one, whichever is larger
-    f_stage = np.sqrt(ukf.c * np.diagonal(Pk, axis1=-2, axis2=-1))
-    assert np.all(em.spread >= f_stage) and np.any(em.spread > f_stage * 1.01)
-    # the ErrorModel docstring's h-stage box holds |A|·spread: on the rover (A = I + E, E >= 0 off the diagonal
-    # in absolute value) it covers the redrawn points' offsets too
-    A, _ = rover.dynamics.jacobians(refs.x[:, :-1], refs.u)
-    h_stage = np.sqrt(ukf.c * np.diagonal(P_bar, axis1=-2, axis2=-1))
-    assert np.all(np.einsum("...ij,...j->...i", np.abs(A), em.spread) >= h_stage)
+        assert np.all(np.abs(chol).max(axis=-1) <= bound * (1 + 1e-6) + 1e-8)
+    # the redrawn points spread wider than the propagated covariance alone (P̄ includes Q)
+    assert np.any(em.measurement_spread > em.spread * 1.01)
 
 
 # -- headings near ±π -----------------------------------------------------------------------------------
@@ -220,3 +215,13 @@ def test_the_entry_point_module_registers_the_ukf():
     assert comp.factory is UKF
     assert {k: comp.defaults()[k] for k in ("alpha", "beta", "kappa")} == {"alpha": 1.0, "beta": 2.0, "kappa": 0.0}
     assert (DIST / "README.md").is_file() and (DIST / "docs" / "README.md").is_file()
+
+
+def test_the_kit_estimator_contract_holds_for_the_ukf(session, rover):
+    """``safeguard_core.testing.check_estimator``: the runtime step at the reference applies the analysis gain and
+    covariance, its sensitivities are the Kalman form's (within the sigma-point allowance) and its prediction stays
+    within the declared spread's bound."""
+    from safeguard_core.testing import check_estimator
+
+    ukf = session.build("estimator", "ukf", {}, dynamics=rover.dynamics, sensor=rover.sensor, m=rover.m)
+    check_estimator(ukf, rover.dynamics, rover.sensor, candidates=3)

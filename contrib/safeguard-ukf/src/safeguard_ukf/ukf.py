@@ -200,20 +200,24 @@ class UKF(Estimator):
         return L, Ps
 
     def error_model(self, reference: Reference, L: np.ndarray, P: np.ndarray) -> ErrorModel:
-        """Kalman-form error dynamics (``F, G, H`` left ``None``) with the sigma points' spread and ``Σ|w_i|``.
+        """Kalman-form error dynamics with the sigma points' spreads and ``Σ|w_i|``.
 
-        ``spread[k] = √((n+λ)·max(diag P_k, diag P̄_k))``: every offset of step ``k``'s sigma points, those about
-        ``x̃_k`` (rows of a root of ``(n+λ)P_k``) and those redrawn about the prediction (of ``(n+λ)P̄_k``),
-        since ``Σ_i U_ij² = (n+λ)P_jj`` bounds ``max_i |U_ij|`` for any square root ``U``. ``P̄_k`` is recomputed
-        along the reference for all steps at once. ``weight = Σ|w_i|`` (1 for the default ``α = 1, κ = 0``)."""
+        ``spread[k] = √((n+λ)·diag P_k)`` bounds every offset of the points about ``x̃_k`` (rows of a root ``U`` of
+        ``(n+λ)P_k``: ``Σ_i U_ij² = (n+λ)P_jj`` bounds ``max_i |U_ij|`` for any square root);
+        ``measurement_spread[k] = √((n+λ)·diag P̄_k)`` those redrawn about the prediction for the update (filterpy
+        2's UKF redraws). ``P̄_k`` is recomputed along the reference for all steps at once. ``weight = Σ|w_i|``
+        (1 for the default ``α = 1, κ = 0``)."""
         P = np.asarray(P, dtype=float)
         xr, ur = np.asarray(reference.x, dtype=float), np.asarray(reference.u, dtype=float)
         batch, N, n = reference.batch_shape, reference.n_steps, self.n_x
         Pk = np.broadcast_to(P[..., :N, :, :], batch + (N, n, n))
         _, P_bar = self._predict(xr[..., :N, :], Pk, ur)
-        var = np.maximum(np.diagonal(Pk, axis1=-2, axis2=-1), np.diagonal(P_bar, axis1=-2, axis2=-1))
-        spread = np.sqrt(self.c * np.clip(var, 0.0, None))
-        return ErrorModel(spread=spread, weight=self.weight)
+
+        def radius(cov: np.ndarray) -> np.ndarray:
+            return np.sqrt(self.c * np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
+
+        return ErrorModel(spread=np.ascontiguousarray(radius(Pk)), measurement_spread=np.ascontiguousarray(radius(P_bar)),
+                          weight=self.weight)
 
 
 class RuntimeUKF:
