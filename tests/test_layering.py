@@ -79,8 +79,18 @@ def test_framework_imports_no_plugin():
 
 
 @pytest.mark.parametrize("package", PLUGIN_PACKAGES)
+def package_dir(package: str) -> Path:
+    """Where a plugin package's source lives: ``plugins/NAME`` or a contrib distribution's ``src/NAME`` (or ``NAME``)."""
+    if (PLUGINS / package).is_dir():
+        return PLUGINS / package
+    found = sorted(CONTRIB.glob(f"*/src/{package}")) + sorted(CONTRIB.glob(f"*/{package}"))
+    assert found, f"no source folder for plugin package {package}"
+    return found[0]
+
+
 def test_plugins_import_only_safeguard_core(package):
-    files = py_files(PLUGINS / package)
+    files = py_files(package_dir(package))
+    assert files, f"{package}: no Python files found (the scan would check nothing)"
     assert violations(files, plugin_allows(package)) == []
     # and what they do import of the framework is safeguard_core (not e.g. the tests)
     tops = {m.split(".")[0] for p in files for _, m in imported_modules(p.read_text(encoding="utf-8"))}
