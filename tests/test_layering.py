@@ -78,7 +78,6 @@ def test_framework_imports_no_plugin():
     assert violations(py_files(CORE), core_allows) == []
 
 
-@pytest.mark.parametrize("package", PLUGIN_PACKAGES)
 def package_dir(package: str) -> Path:
     """Where a plugin package's source lives: ``plugins/NAME`` or a contrib distribution's ``src/NAME`` (or ``NAME``)."""
     if (PLUGINS / package).is_dir():
@@ -88,6 +87,7 @@ def package_dir(package: str) -> Path:
     return found[0]
 
 
+@pytest.mark.parametrize("package", PLUGIN_PACKAGES)
 def test_plugins_import_only_safeguard_core(package):
     files = py_files(package_dir(package))
     assert files, f"{package}: no Python files found (the scan would check nothing)"
