@@ -412,7 +412,8 @@ def _remainder_terms(
         maps += [M_v, -M_v]
         bounds += [lh, lhbar]
     M = np.concatenate(maps, axis=-1)
-    bound = np.concatenate([np.broadcast_to(b, np.broadcast_shapes(b.shape, bounds[0].shape)) for b in bounds], axis=-1)
+    batch = np.broadcast_shapes(*(b.shape[:-1] for b in bounds))  # the bounds are (..., n_x) and (..., n_z)
+    bound = np.concatenate([np.broadcast_to(b, batch + b.shape[-1:]) for b in bounds], axis=-1)
     return M, bound
 
 
