@@ -19,8 +19,9 @@ _SOUNDNESS_NAMES = ("check_reach_soundness", "reach_coverage", "linear_stack", "
                     "plan_references", "chained_reach", "contains_many", "sized_rollouts", "PlanCoverage")
 _SYSTEM_NAMES = ("LinearDynamics", "LinearSensor", "ConstantGain", "TestSystemsPlugin", "random_closed_loop")
 _DYNAMICS_NAMES = ("check_dynamics",)
+_SENSOR_NAMES = ("check_sensor",)
 
-__all__ = list(_SETS_NAMES + _SOUNDNESS_NAMES + _SYSTEM_NAMES + _DYNAMICS_NAMES)
+__all__ = list(_SETS_NAMES + _SOUNDNESS_NAMES + _SYSTEM_NAMES + _DYNAMICS_NAMES + _SENSOR_NAMES)
 
 
 def __getattr__(name: str) -> Any:
@@ -32,4 +33,6 @@ def __getattr__(name: str) -> Any:
         return getattr(importlib.import_module(".systems", __name__), name)
     if name in _DYNAMICS_NAMES:
         return getattr(importlib.import_module(".dynamics", __name__), name)
+    if name in _SENSOR_NAMES:
+        return getattr(importlib.import_module(".sensor", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
