@@ -119,6 +119,20 @@ PLUGIN_SOURCES = {
         def safeguard_register_sensors(register):
             register("quietpose", QuietPose)
     ''',
+    "safeguard_flat_plugin": '''
+        """A rover whose heading is not declared an angle: the ``beacons`` sensor needs (x, y, θ) with θ an angle."""
+        from safeguard_core import hookimpl
+        from safeguard_reference.dynamics import Dubins
+
+
+        class Flat(Dubins):
+            angle_dims = ()
+
+
+        @hookimpl
+        def safeguard_register_dynamics(register):
+            register("flat", Flat)
+    ''',
     "safeguard_scenarios_plugin": '''
         """Named scenarios: one clashing with the reference ``rover``."""
         from safeguard_core import hookimpl
@@ -147,6 +161,7 @@ PLUGIN_SOURCES = {
 PLUGIN_DISTS = {  # module -> (distribution, entry-point name)
     "safeguard_exit_plugin": ("safeguard-exit-plugin", "exits"),
     "safeguard_quiet_plugin": ("safeguard-quiet-plugin", "quiet"),
+    "safeguard_flat_plugin": ("safeguard-flat-plugin", "flat"),
     "safeguard_scenarios_plugin": ("safeguard-scenarios-plugin", "scenarios"),
     "safeguard_badscen_plugin": ("safeguard-badscen-plugin", "badscen"),
     "safeguard_toy_plugin": ("safeguard-toy-plugin", "toy"),

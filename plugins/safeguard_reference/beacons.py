@@ -68,7 +68,7 @@ class BeaconSensor(Sensor):
     #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): noise covariance and bias bound.
     uncertainty = {"sensor_noise": "R", "bias_bound": "bias_bound"}
 
-    def __init__(self, beacons: Any = DEFAULT_BEACONS, R: Any = (0.04, 0.0009), bias_bound: Any = (0.05, 0.01), *,
+    def __init__(self, beacons: Any = DEFAULT_BEACONS, R: Any = (0.01, 0.0004), bias_bound: Any = (0.1, 0.03), *,
                  dynamics: Dynamics | None = None) -> None:
         self.beacons = _positions(beacons)
         n = self.beacons.shape[0]
@@ -84,7 +84,7 @@ class BeaconSensor(Sensor):
         if dynamics is not None:
             pos, ang = tuple(dynamics.position_dims), tuple(getattr(dynamics, "angle_dims", ()))
             if int(dynamics.n_x) < 3 or pos != (0, 1) or 2 not in ang:
-                raise InputError(f"beacons: expected dynamics whose state starts (x, y, θ) (position_dims (0, 1), "
+                raise InputError(f"expected dynamics whose state starts (x, y, θ) (position_dims (0, 1), "
                                  f"2 in angle_dims), got n_x = {int(dynamics.n_x)}, position_dims = {pos}, "
                                  f"angle_dims = {ang}")
 
@@ -159,3 +159,12 @@ class BeaconSensor(Sensor):
 def safeguard_register_sensors(register) -> None:
     """Register the reference range-bearing sensor."""
     register("beacons", BeaconSensor)
+
+
+@hookimpl
+def safeguard_register_scenarios(register) -> None:
+    """Register the rover with beacons as ``rover-beacons`` (``scenarios/rover-beacons.toml`` in this package)."""
+    from importlib import resources
+
+    register("rover-beacons", resources.files("safeguard_reference").joinpath("scenarios", "rover-beacons.toml"),
+             "Dubins rover with range-bearing beacons (nonlinear sensor), EKF, LQR, probabilistic zonotopes")
