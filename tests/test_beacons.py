@@ -192,15 +192,16 @@ def test_bearing_uses_pi_fallback_when_the_box_may_wrap():
 
 @settings(max_examples=150)
 @given(beacon=st.tuples(st.floats(-6, 6), st.floats(-6, 6)), angle=st.floats(-math.pi, math.pi),
-       log_rho=st.floats(-3, 1), theta=st.floats(-7, 7), log_box=st.floats(-3, 0.5),
+       log_rho=st.floats(-3, 1), theta=st.floats(-7, 7), log_box=st.floats(-3, 0.5), log_th=st.floats(-3, 0.7),
        shape=st.tuples(*[st.floats(0, 1)] * 4), v=st.floats(-1, 1), seed=st.integers(0, 2**16))
-def test_remainder_bound_is_sound_by_sampling(beacon, angle, log_rho, theta, log_box, shape, v, seed):
-    """Random beacon, state at distance ρ ∈ [1e-3, 10] in any direction, heading beyond ±π, box half-widths up to
-    3ρ (so boxes far from, near and around the beacon): no sampled error exceeds the bound, which is finite."""
+def test_remainder_bound_is_sound_by_sampling(beacon, angle, log_rho, theta, log_box, log_th, shape, v, seed):
+    """Random beacon, state at distance ρ ∈ [1e-3, 10] in any direction, heading beyond ±π, position half-widths up
+    to 3ρ (boxes far from, near and around the beacon), heading half-widths up to 5 rad (the bearing may wrap):
+    no sampled error exceeds the bound, which is finite."""
     rho = 10.0 ** log_rho
     b = np.array([beacon])
     x = np.array([beacon[0] + rho * math.cos(angle), beacon[1] + rho * math.sin(angle), theta, v])
-    dx = rho * 10.0 ** log_box * np.array(shape)
+    dx = np.array(shape) * [rho * 10.0 ** log_box, rho * 10.0 ** log_box, 10.0 ** log_th, 1.0]
     sen = BeaconSensor(beacons=b)
     bound = sen.remainder_bound(x, dx).reshape(1, 2)
     assert np.all(np.isfinite(bound)) and np.all(bound >= 0)
