@@ -283,8 +283,9 @@ class UnwrappedDifference(BeaconSensor):
     (UnwrappedDifference, {}, "jacobian: column"),
 ])
 def test_kit_catches_broken_sensors(broken, kw, match):
-    """The test of the test: each deliberately broken variant fails ``check_sensor`` at the default settings (one
-    seed; the states include some near a beacon and some with a bearing at ±π)."""
+    """The test of the test: each deliberately broken variant fails ``check_sensor`` (seed 0; the states include some
+    near a beacon and some with a bearing at ±π), at the default box sizes except the wrap-around variant, which
+    needs heading boxes beyond ±π (``box_scale`` up to 8)."""
     with pytest.raises(AssertionError, match=match):
         check_sensor(broken(), _states(0), **kw)
 
