@@ -12,7 +12,7 @@ from safeguard_core.hookspecs import HOOK_OF_KIND
 from tests.plugin_dists import install_dist
 
 REFERENCE = {
-    ("dynamics", "dubins"), ("sensor", "pose"), ("estimator", "ekf"), ("controller", "lqr"),
+    ("dynamics", "dubins"), ("sensor", "pose"), ("sensor", "beacons"), ("estimator", "ekf"), ("controller", "lqr"),
     ("set_type", "probzonotope"), ("set_type", "zonotope"), ("set_type", "gaussian"),
     ("collision_checker", "exact"), ("collision_checker", "fcl"), ("planner", "ppo"),
 }
