@@ -63,7 +63,7 @@ def _positions(value: Any) -> np.ndarray:
 
 
 class BeaconSensor(Sensor):
-    """Range and bearing ``[r_1, φ_1, ...]`` to ``beacons`` from a state ``(x, y, θ, ...)``; see the module docstring."""
+    """Range and bearing ``[r_1, φ_1, ...]`` to ``beacons`` from a state ``(x, y, θ, ...)`` (see the module docs)."""
 
     #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): noise covariance and bias bound.
     uncertainty = {"sensor_noise": "R", "bias_bound": "bias_bound"}
