@@ -378,17 +378,8 @@ def test_reach_along_a_reference_is_sound(scenario):
     from safeguard_core.testing import check_reach_soundness, sized_rollouts
     from safeguard_core.validate import nominal_probability
 
-    from safeguard_core.reach import reach
-
     sc, s, _ = scenario
     ref = make_references(s.dynamics, np.array(sc.world.start, float), np.array(sc.simulation["reference_params"]))
-    try:
-        reach(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, sc.m, P0=s.estimator.P0)
-    except ValueError as exc:  # only this known bug, by its message; anything else fails the test
-        if "could not be broadcast" not in str(exc) and "cannot be broadcast" not in str(exc):
-            raise
-        pytest.xfail(f"safeguard_core/reach.py _remainder_terms broadcasts the dynamics bound (..., n_x) against the "
-                     f"sensor bound (..., n_z) as whole shapes ({exc}); broadcasting the batch shapes only fixes it")
     n = sized_rollouts(sc.m, 1e-3, 2 * (ref.n_steps + 1))
     assert n == 1765 and stats.power(n, nominal_probability(sc.m), 1e-3, 0.01, 52) >= 0.9
     check_reach_soundness(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, sc.m, s.estimator.P0,
