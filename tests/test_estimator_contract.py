@@ -60,10 +60,25 @@ class StaleP0(Estimator):
         return L, P
 
 
-@pytest.mark.parametrize("which", ["rover", "linear"])
-def test_the_reference_ekf_meets_the_contract(which, rover, linear):
-    stack = rover if which == "rover" else linear
+@pytest.fixture(scope="module")
+def beacons():
+    from safeguard_core.scenario import resolve_scenario
+
+    session = Session()
+    st = resolve_scenario("rover-beacons", session=session).build(session, kinds=KINDS)
+    return {kind: getattr(st, kind) for kind in KINDS}
+
+
+@pytest.mark.parametrize("which", ["rover", "linear", "beacons"])
+def test_the_reference_ekf_meets_the_contract(which, rover, linear, beacons):
+    stack = {"rover": rover, "linear": linear, "beacons": beacons}[which]
     check_estimator(stack["estimator"], stack["dynamics"], stack["sensor"], candidates=3)
+
+
+@pytest.mark.parametrize("factor", [0.3, 3.0])
+def test_a_wrong_runtime_gain_is_caught_with_the_nonlinear_sensor_too(factor, beacons):
+    with pytest.raises(AssertionError, match="the gain ∂x̂⁺/∂z at the reference differs"):
+        check_estimator(ScaledGain(beacons["estimator"], factor), beacons["dynamics"], beacons["sensor"])
 
 
 @pytest.mark.parametrize("factor", [0.3, 3.0])

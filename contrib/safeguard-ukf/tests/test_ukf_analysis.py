@@ -225,3 +225,29 @@ def test_the_kit_estimator_contract_holds_for_the_ukf(session, rover):
 
     ukf = session.build("estimator", "ukf", {}, dynamics=rover.dynamics, sensor=rover.sensor, m=rover.m)
     check_estimator(ukf, rover.dynamics, rover.sensor, candidates=3)
+
+
+def test_the_kit_estimator_contract_holds_for_the_ukf_with_range_bearing_beacons(session):
+    """The same contract with the nonlinear ``beacons`` sensor of ``rover-beacons`` (where the prediction offset at
+    the reference is not zero and must stay within the declared spread's bound)."""
+    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.testing import check_estimator
+
+    sc = resolve_scenario("rover-beacons", ["estimator.plugin=ukf"], session=session)
+    st = sc.build(session, kinds=("dynamics", "sensor", "estimator"))
+    check_estimator(st.estimator, st.dynamics, st.sensor, candidates=3)
+
+
+def test_a_ukf_that_hides_its_spread_is_caught_by_the_kit(session):
+    """Without the ErrorModel the analysis would treat the UKF as evaluating f and h at its estimate: its
+    sigma-point-averaged sensitivities and its mean at the reference are then held to the Kalman form's exact values,
+    which they miss (by about 1e-5 relative and its prediction offset)."""
+    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.testing import check_estimator
+
+    sc = resolve_scenario("rover-beacons", ["estimator.plugin=ukf"], session=session)
+    st = sc.build(session, kinds=("dynamics", "sensor", "estimator"))
+    hidden = type("HiddenSpread", (type(st.estimator),), {"error_model": lambda self, reference, L, P: None})
+    ukf = hidden(P0=st.estimator.P0, dynamics=st.dynamics, sensor=st.sensor, m=sc.m)
+    with pytest.raises(AssertionError, match=r"HiddenSpread.step: (∂x̂⁺/∂x̂ at the reference differs|.*misses x̃_\(k\+1\))"):
+        check_estimator(ukf, st.dynamics, st.sensor, candidates=3)
