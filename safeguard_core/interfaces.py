@@ -133,6 +133,8 @@ class Sensor(abc.ABC):
 
     n_z: int
     R: np.ndarray  # (n_z, n_z)
+    # Optional: the measurement components that are angles (``difference`` wraps them; informational).
+    angle_dims: tuple[int, ...] = ()
 
     @abc.abstractmethod
     def h(self, x: np.ndarray) -> np.ndarray:
@@ -147,7 +149,8 @@ class Sensor(abc.ABC):
         """``b̄(x)``, non-negative: ``(..., n_x) -> (..., n_z)`` (may depend on the region of the map)."""
 
     def remainder_bound(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
-        """Sound bound ``(..., n_z)`` on ``|h(x+δx) − h(x) − C δx|`` over ``|δx| <= dx``; 0 for linear ``h``."""
+        """Sound bound ``(..., n_z)`` on ``|h(x+δx) ⊖ h(x) − C δx|`` over ``|δx| <= dx`` (``⊖`` is ``difference``: angle
+        components wrapped); 0 for linear ``h``. ``safeguard_core.testing.check_sensor`` checks it by sampling."""
         return np.zeros(np.broadcast_shapes(np.shape(x)[:-1], np.shape(dx)[:-1]) + (self.n_z,))
 
     def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
