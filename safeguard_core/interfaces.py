@@ -165,7 +165,7 @@ class Sensor(abc.ABC):
 class ErrorModel:
     """A filter's ``step`` linearized at the reference, for Eqn (13) (``Estimator.error_model``).
 
-    Per step ``k`` (arrays ``(..., N, ·)``, batch dims broadcastable to the reference's), with ``ê = x̂ − x̃``,
+    Per step ``k`` (arrays ``(..., N, ·)``, batch dims that broadcast to the reference's), with ``ê = x̂ − x̃``,
     ``δu = u − ũ`` and ``z`` the measurement of step ``k+1``::
 
         x̂_{k+1} − x̃_{k+1} = offset_k + F_k ê_k + B_k δu_k + L_k (z ⊖ h(x̃_{k+1})) + (filter-side remainder)

@@ -207,10 +207,19 @@ class LoopMatrices:
         return np.abs(self.K)
 
 
+def _broadcasts_to(shape: tuple[int, ...], batch: tuple[int, ...]) -> bool:
+    """Whether batch dims ``shape`` broadcast *to* ``batch`` (not merely with it: a leading 1 for one reference, or
+    3 rows for a batch of 1, would give the loop arrays another batch shape than the reference's)."""
+    try:
+        return np.broadcast_shapes(shape, batch) == batch
+    except ValueError:
+        return False
+
+
 def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
                  controller: Controller, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``K, L, P`` from the controller and estimator plugins, checked as untrusted input: arrays of the shapes
-    their interfaces promise (batch dims broadcastable to the reference's) and finite. A gain that is NaN only
+    their interfaces promise (batch dims that broadcast to the reference's) and finite. A gain that is NaN only
     at a step no set depends on would otherwise pass unnoticed; anything wrong is a :class:`PluginError`."""
     N, n, n_u, n_z = reference.n_steps, int(dynamics.n_x), int(dynamics.n_u), int(sensor.n_z)
     K = controller.gains(reference)
@@ -220,11 +229,7 @@ def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estim
                                  (type(estimator).__name__, "P", P, (N + 1, n, n))):
         shape = np.shape(arr)
         ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[-3:] == tail  # no subclasses
-        if ok:
-            try:
-                np.broadcast_shapes(shape[:-3], reference.batch_shape)
-            except ValueError:
-                ok = False
+        ok = ok and _broadcasts_to(shape[:-3], reference.batch_shape)
         if not ok:
             raise PluginError(f"{who}.gains: expected {name} as a float64 array of shape (..., {', '.join(map(str, tail))}) "
                               f"for references of batch shape {reference.batch_shape}, got "
@@ -243,7 +248,7 @@ def has_error_model(estimator: Estimator) -> bool:
 def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Estimator, L: np.ndarray,
                        P: np.ndarray) -> ErrorModel | None:
     """The estimator's ``error_model`` checked as untrusted input: ``None`` or an ``ErrorModel`` whose arrays are
-    finite float64 of the documented shapes (batch dims broadcastable to the reference's), a non-negative spread
+    finite float64 of the documented shapes (batch dims that broadcast to the reference's), a non-negative spread
     and a weight >= 1; anything else is a :class:`PluginError`."""
     if not has_error_model(estimator):
         return None
@@ -264,11 +269,7 @@ def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Esti
             continue
         shape = np.shape(arr)
         ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[len(shape) - len(tail):] == tail
-        if ok:
-            try:
-                np.broadcast_shapes(shape[: len(shape) - len(tail)], reference.batch_shape)
-            except ValueError:
-                ok = False
+        ok = ok and _broadcasts_to(shape[: len(shape) - len(tail)], reference.batch_shape)
         if not ok:
             raise PluginError(f"{who}.error_model: expected {name} as a float64 array of shape (..., "
                               f"{', '.join(map(str, tail))}) for references of batch shape {reference.batch_shape}, got "

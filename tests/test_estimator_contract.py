@@ -270,3 +270,46 @@ def test_a_zero_spread_changes_nothing_and_a_spread_only_widens(rover):
     wider = widths(DeclaredSpread(ekf, 2.0, weight=3.0))
     assert np.all(wide >= base - 1e-12) and np.any(wide > base + 1e-9)
     assert np.all(wider >= wide - 1e-12) and np.any(wider > wide + 1e-9)
+
+
+def test_plugin_arrays_with_batch_dims_beyond_the_references_are_plugin_errors(rover):
+    """Batch dims that broadcast *with* the reference's but not *to* it (a leading 1 for one reference, 3 rows for
+    a batch of 1) are a PluginError of one line, not a numpy ValueError from inside reach."""
+    dyn, sen, ekf = rover["dynamics"], rover["sensor"], rover["estimator"]
+    rest = (rover["controller"], rover["set_type"], 3.0)
+    one = make_references(dyn, np.array([-6.0, 0.0, 0.2, 0.3]), np.array([0.3, 0.4]))
+    N, n = one.n_steps, dyn.n_x
+
+    class Answer(Estimator):
+        def __init__(self, model=None, lead=None):
+            self.model, self.lead, self.P0 = model, lead, ekf.P0
+
+        def step(self, x_hat, P, u, z):
+            return ekf.step(x_hat, P, u, z)
+
+        def gains(self, reference, P0):
+            L, P = ekf.gains(reference, P0)
+            if self.lead is not None:
+                L, P = (np.ascontiguousarray(np.broadcast_to(a, self.lead + a.shape)) for a in (L, P))
+            return L, P
+
+        def error_model(self, reference, L, P):
+            return self.model
+
+    cases = [(one, Answer(ErrorModel(F=np.zeros((1, N, n, n)))), "error_model: expected F"),
+             (one, Answer(ErrorModel(offset=np.zeros((1, N, n)))), "error_model: expected offset"),
+             (one, Answer(ErrorModel(spread=np.zeros((1, N, n)))), "error_model: expected spread"),
+             (one[None], Answer(ErrorModel(F=np.zeros((3, N, n, n)))), "error_model: expected F"),
+             (one, Answer(lead=(1,)), "gains: expected K|gains: expected L")]
+    for ref, est, match in cases:
+        with pytest.raises(PluginError, match=match) as info:
+            reach(ref, dyn, sen, est, *rest, P0=ekf.P0)
+        assert "\n" not in str(info.value)
+    # batch dims that do broadcast to the reference's still work: one model for a batch of identical references
+    two = one[None][[0, 0]]
+    F = (np.eye(n) - ekf.gains(one, ekf.P0)[0] @ sen.jacobian(one.x[1:])) @ dyn.jacobians(one.x[:-1], one.u)[0]
+    pos = reach(two, dyn, sen, Answer(ErrorModel(F=np.ascontiguousarray(F))), *rest, P0=ekf.P0).position
+    ref_pos = reach(one, dyn, sen, ekf, *rest, P0=ekf.P0).position
+    np.testing.assert_allclose(pos.support(np.array([1.0, 0.0]), 3.0)[1], ref_pos.support(np.array([1.0, 0.0]), 3.0),
+                               rtol=1e-9)
+
