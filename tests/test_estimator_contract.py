@@ -313,3 +313,34 @@ def test_plugin_arrays_with_batch_dims_beyond_the_references_are_plugin_errors(r
     np.testing.assert_allclose(pos.support(np.array([1.0, 0.0]), 3.0)[1], ref_pos.support(np.array([1.0, 0.0]), 3.0),
                                rtol=1e-9)
 
+
+class AsymmetricCovariance(Estimator):
+    """The EKF, reading only the symmetric part of its ``P`` and reporting covariances with an antisymmetric error
+    (gains, step and error dynamics all agree with each other; the next segment's ``gains`` then refuses the carried
+    covariance, and the safeguard faults on every segment after the first)."""
+
+    def __init__(self, ekf, size: float = 1e-3) -> None:
+        self.ekf, self.P0 = ekf, ekf.P0
+        self.S = np.zeros(ekf.P0.shape)
+        self.S[0, 1], self.S[1, 0] = size, -size
+
+    @staticmethod
+    def _sym(P):
+        return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+    def step(self, x_hat, P, u, z):
+        x, P_new = self.ekf.step(x_hat, self._sym(np.asarray(P, dtype=float)), u, z)
+        return x, P_new + self.S
+
+    def gains(self, reference, P0):
+        L, P = self.ekf.gains(reference, self._sym(np.asarray(P0, dtype=float)))
+        P = P.copy()
+        P[..., 1:, :, :] += self.S
+        P[..., 0, :, :] = P0
+        return L, P
+
+
+def test_a_covariance_that_is_not_symmetric_is_caught(rover):
+    with pytest.raises(AssertionError, match="gains: P: expected a symmetric matrix.*not a valid covariance"):
+        check_estimator(AsymmetricCovariance(rover["estimator"]), rover["dynamics"], rover["sensor"])
+    check_estimator(AsymmetricCovariance(rover["estimator"], 0.0), rover["dynamics"], rover["sensor"])

@@ -11,7 +11,8 @@ references, by finite differences of ``step`` at the reference (``x̂ = x̃_k``,
   (a different covariance than the attribute; a filter that reads ``self.P0`` there is *stale*);
 - the gain: ``∂x̂⁺/∂z`` (central differences, one standard deviation of ``R``: the Kalman form is affine in ``z``)
   equals ``L_k``, and the response to a larger measurement change is affine with that gain;
-- the covariance recursion: ``step``'s ``P`` equals ``P_{k+1}`` and does not depend on ``z``;
+- the covariance recursion: ``step``'s ``P`` equals ``P_{k+1}`` and does not depend on ``z``, and every ``P`` that
+  ``gains`` and ``step`` return is symmetric positive semi-definite (it is the next segment's ``P0``);
 - the error dynamics: ``∂x̂⁺/∂x̂`` and ``∂x̂⁺/∂u`` equal the ``ErrorModel``'s ``F`` and ``B`` (Kalman form:
   ``(I − LC) A`` and ``(I − LC) B``), and a filter that declares its own ``F`` or ``B`` is affine beyond them;
 - the prediction at the reference: ``x̂⁺(z₀) − x̃_{k+1}`` equals the model's ``offset`` (0) within the
@@ -55,6 +56,15 @@ def _close(what: str, got: np.ndarray, want: np.ndarray, rtol: float, where: str
                              f"{want[idx]:.6g} (|error| {err[idx]:.3g} > {rtol:g} of the scale {np.broadcast_to(scale, err.shape)[idx]:.3g})")
 
 
+def _covariances(what: str, P: np.ndarray) -> None:
+    """Every matrix of ``P (..., n, n)`` symmetric PSD: the covariance ``reach`` carries to the next segment is passed
+    to ``gains`` there (and checked by the safeguard), so an asymmetric one faults every later segment."""
+    try:
+        check_covariance(what, P)
+    except InputError as exc:
+        raise AssertionError(f"{exc} (not a valid covariance: the next segment's P0)") from None
+
+
 def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, reference: Reference | None = None, *,
                     x0: Any = None, candidates: int = 2, seed: int = 0, rtol: float = 1e-6,
                     spread_rtol: float = 0.05) -> None:
@@ -86,6 +96,7 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
         f"{name}.gains: expected L (..., {N}, {n}, {n_z}) and P (..., {N + 1}, {n}, {n}), got {L.shape} and {P.shape}")
     L = np.broadcast_to(L, batch + L.shape[-3:])
     P = np.broadcast_to(P, batch + P.shape[-3:])
+    _covariances(f"{name}.gains: P", P)
     gap = float(np.max(np.abs(P[..., 0, :, :] - P_arg)))
     assert gap <= 1e-12 * float(np.max(np.abs(P_arg))), (
         f"{name}.gains: P[0] differs from the P0 argument by {gap:.3g} (is P0 stale — read from the attribute instead "
@@ -121,6 +132,7 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
         f"{name}.step: on a batch of shape {batch + (N, V)} expected x̂ (..., {n}) and P (..., {n}, {n}), got {xo.shape} "
         f"and {Po.shape}")
     assert np.isfinite(xo).all() and np.isfinite(Po).all(), f"{name}.step: non-finite output at the reference"
+    _covariances(f"{name}.step: P", Po)
 
     def diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return dyn.difference(a, b)
