@@ -78,3 +78,30 @@ def test_variant_syntax():
     for bad in ("", ";", "estimator", "plugin=ukf"):
         with pytest.raises(InputError, match="--variant: expected"):
             parse_variant(bad)
+
+
+@pytest.mark.parametrize("kwargs,variant,match", [
+    ({}, "simulation.reference_params=[5.0, 5.0]", r"\[simulation\] reference_params: expected 2 numbers"),
+    ({"rollouts": 10**9}, "set_type.plugin=gaussian", r"--rollouts: expected at most \d+ rollouts"),
+    ({"campaign_rollouts": 10**8}, "set_type.plugin=gaussian", r"--campaign-rollouts: expected an integer in \[1, "),
+    ({"envs": 10**8}, "set_type.plugin=gaussian", r"--envs: expected an integer in \[1, "),
+    ({"candidates": 10**8}, "set_type.plugin=gaussian", r"--candidates: expected an integer in \[0, "),
+])
+def test_a_bad_later_variant_or_option_is_refused_before_any_work(tmp_path, kwargs, variant, match):
+    """Every variant and option is checked before the first variant's coverage and campaign run: nothing is written
+    to --out (no campaign-0 of the good first variant), and the message names compare's own option."""
+    out = tmp_path / "out"
+    args = dict(rollouts=10, envs=1, campaign_rollouts=1, workers=1, candidates=0)
+    args.update(kwargs)
+    with pytest.raises(InputError, match=match):
+        run_compare(None, ["set_type.plugin=probzonotope", variant], str(out), **args)
+    assert not out.exists()
+
+
+def test_a_campaign_dir_that_cannot_be_written_is_refused_before_any_work(tmp_path):
+    out = tmp_path / "out"
+    (out / "campaign-1").mkdir(parents=True)
+    (out / "campaign-1" / "campaign.json").mkdir()  # a directory where an output file belongs
+    with pytest.raises(InputError, match="campaign-1"):
+        run_compare(None, VARIANTS, str(out), rollouts=10, envs=1, campaign_rollouts=1, workers=1, candidates=0)
+    assert sorted(p.name for p in out.iterdir()) == ["campaign-1"]

@@ -76,21 +76,34 @@ def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: i
                 candidates: int = 200, progress: bool = False) -> dict[str, Any]:
     """Compare ``variants`` of ``scenario`` (see the module docstring); returns the ``compare.json`` data."""
     from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
-    from ..cli.cmd_reach import ANALYSIS_KINDS, validate_scenario
+    from ..checks import check_rollouts
+    from ..cli.cmd_reach import ANALYSIS_KINDS, check_candidate, validate_scenario
     from ..registry import Session
     from ..scenario import resolve_scenario
     from ..simulate import BIAS_MODELS
+    from .campaign import JOURNAL, LOCK, MAX_CANDIDATES, MAX_ENVS, MAX_ROLLOUTS, MAX_WORKERS, OUTPUTS, _check_int
     from .campaign import run_campaign
 
     if not 1 <= len(variants) <= MAX_VARIANTS:
         raise InputError(f"--variant: expected 1 to {MAX_VARIANTS} variants, got {len(variants)}")
     parsed = [parse_variant(v) for v in variants]
+    # The campaign's own checks, under compare's option names, before any variant's work.
+    _check_int("envs", envs, 1, MAX_ENVS)
+    _check_int("campaign-rollouts", campaign_rollouts, 1, MAX_ROLLOUTS, " (each rollout batch is held in memory)")
+    _check_int("candidates", candidates, 0, MAX_CANDIDATES)
+    if workers is not None:
+        _check_int("workers", workers, 1, MAX_WORKERS, " (each worker is a process of its own)")
     check_output_dir(out, ("compare.json", "compare.md"))
+    for i in range(len(variants)):
+        check_output_dir(Path(out) / f"campaign-{i}", OUTPUTS + (JOURNAL, LOCK))
     session = Session()
     scenarios = [resolve_scenario(scenario, sets, session=session) for sets in parsed]
     stacks = [sc.build(session, ANALYSIS_KINDS) for sc in scenarios]  # every variant is valid before any work
-    for sc in scenarios:
+    for sc, stack in zip(scenarios, stacks):
         sc.build(session)
+        dyn = stack.dynamics
+        check_rollouts("--rollouts", rollouts, int(dyn.segment_steps) + int(dyn.fail_safe_steps), dyn, stack.sensor)
+        check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
     models = [b for b in BIAS_MODELS if b != "none"]
     created = make_output_dir(out)
     rows = []
