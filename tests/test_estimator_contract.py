@@ -344,3 +344,19 @@ def test_a_covariance_that_is_not_symmetric_is_caught(rover):
     with pytest.raises(AssertionError, match="gains: P: expected a symmetric matrix.*not a valid covariance"):
         check_estimator(AsymmetricCovariance(rover["estimator"]), rover["dynamics"], rover["sensor"])
     check_estimator(AsymmetricCovariance(rover["estimator"], 0.0), rover["dynamics"], rover["sensor"])
+
+
+def test_the_plugin_guide_describes_the_error_model_the_code_has():
+    """docs/plugins.md: the estimator table is one table (a blank line split off its ``error_model`` row), that row
+    names every ``ErrorModel`` field, and docs/rover.md no longer describes the reach fix as pending."""
+    import dataclasses
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parent.parent / "docs"
+    guide = (docs / "plugins.md").read_text(encoding="utf-8")
+    table = guide.split("### estimator (`Estimator`)", 1)[1].split("\n\n", 2)[1]
+    row = next((line for line in table.splitlines() if line.startswith("| `error_model(")), None)
+    assert row is not None, "the error_model row is not part of the estimator table"
+    for field in dataclasses.fields(ErrorModel):
+        assert f"`{field.name}" in row, field.name
+    assert "Pending fix in `reach`" not in (docs / "rover.md").read_text(encoding="utf-8")
