@@ -170,7 +170,7 @@ def test_headings_near_pi_do_not_break_the_means(session, rover):
 
 @pytest.mark.parametrize("params,key", [
     ({"alpha": 0.0}, "alpha"), ({"alpha": -1.0}, "alpha"), ({"alpha": float("nan")}, "alpha"),
-    ({"alpha": "big"}, "alpha"), ({"alpha": True}, "alpha"),
+    ({"alpha": "big"}, "alpha"), ({"alpha": True}, "alpha"), ({"alpha": 1e-200}, "alpha, kappa"),
     ({"beta": float("inf")}, "beta"), ({"beta": "two"}, "beta"),
     ({"kappa": -4.0}, "kappa"), ({"kappa": -10.0}, "kappa"), ({"kappa": [0.0]}, "kappa"),
     ({"P0": [1e-4, 1e-4, 1e-5]}, "P0"), ({"P0": [1e-4, -1e-4, 1e-5, 0.0]}, "P0"),

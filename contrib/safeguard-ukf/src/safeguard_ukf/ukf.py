@@ -90,8 +90,9 @@ class UKF(Estimator):
         if not n + self.kappa > 0:  # n + λ = α²(n + κ) scales the covariance the points spread
             raise InputError(f"kappa: expected n_x + kappa > 0 (the sigma points spread (n+λ)P with n+λ = "
                              f"alpha²·(n_x + kappa)), got kappa = {self.kappa:g} with n_x = {n}")
-        self.wm, self.wc, self.c = merwe_weights(n, self.alpha, self.beta, self.kappa)
-        if not (np.all(np.isfinite(self.wm)) and np.all(np.isfinite(self.wc)) and self.c > 0):
+        c = self.alpha * self.alpha * (n + self.kappa)  # n + λ; 0 when α² underflows (merwe_weights divides by it)
+        self.wm, self.wc, self.c = merwe_weights(n, self.alpha, self.beta, self.kappa) if c > 0 else (None, None, c)
+        if not (self.c > 0 and np.all(np.isfinite(self.wm)) and np.all(np.isfinite(self.wc))):
             raise InputError(f"alpha, kappa: the sigma-point weights are not finite (alpha = {self.alpha:g}, "
                              f"kappa = {self.kappa:g}, n + λ = {self.c:g})")
         self.lam = self.c - n
