@@ -360,3 +360,18 @@ def test_the_plugin_guide_describes_the_error_model_the_code_has():
     for field in dataclasses.fields(ErrorModel):
         assert f"`{field.name}" in row, field.name
     assert "Pending fix in `reach`" not in (docs / "rover.md").read_text(encoding="utf-8")
+
+
+class OneDimensionalBatchOnly(DeclaredSpread):
+    """``error_model`` with the axes hard-coded for a 1-D batch of references: right for ``(B,)``, an AxisError for
+    one reference (``safeguard reach``/``validate``/``compare`` analyse one) and a wrong shape for ``(B1, B2)``."""
+
+    def error_model(self, reference, L, P):
+        sd = np.sqrt(np.clip(np.diagonal(P[:, :-1], axis1=2, axis2=3), 0.0, None))
+        return ErrorModel(spread=np.ascontiguousarray(self.scale * sd), weight=self.weight)
+
+
+def test_gains_and_error_model_are_checked_on_one_reference_and_a_2d_batch(rover):
+    with pytest.raises(AssertionError, match=r"error_model on one reference|error_model on a batch of shape"):
+        check_estimator(OneDimensionalBatchOnly(rover["estimator"], 0.5), rover["dynamics"], rover["sensor"])
+    check_estimator(DeclaredSpread(rover["estimator"], 0.5), rover["dynamics"], rover["sensor"])

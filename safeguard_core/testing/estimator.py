@@ -18,7 +18,8 @@ references, by finite differences of ``step`` at the reference (``x̂ = x̃_k``,
 - the prediction at the reference: ``x̂⁺(z₀) − x̃_{k+1}`` equals the model's ``offset`` (0) within the
   filter-side remainder bound at ``ê = 0`` (0 for a filter evaluated at its estimate; the sigma-point spread's
   bound for a UKF), so a mean shift the analysis does not know of is caught;
-- batching: one call on every case at once equals calls on single cases.
+- batching: one call on every case at once equals calls on single cases; ``gains`` and ``error_model`` on one
+  reference (batch ``()``) and with an extra leading batch axis equal the batch's entries.
 
 Tolerances are relative to the scale of each quantity; ``spread_rtol`` is the allowance for filters with a
 spread (their sigma-point-averaged Jacobians differ from the reference Jacobians by O(spread²)). Deterministic:
@@ -223,6 +224,42 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
                "with its own F, the filter is not affine in x̂ beyond it", atol=1e-12 * (1.0 + float(np.max(np.abs(ref.x)))))
 
     # -- batching ----------------------------------------------------------------------------------
+    # gains and error_model on one reference (what reach/validate/compare analyse) and with one more batch axis
+    # equal the entries of the batch above (a plugin with axes hard-coded for a 1-D batch fails one or the other)
+    fields = ("F", "B", "offset", "spread", "measurement_spread")
+    for what, sub, pick in (("one reference", ref[(0,) * len(batch)], (0,) * len(batch)),
+                            (f"a batch of shape {(1,) + batch}", ref[None], (slice(None),) * len(batch))):
+        try:
+            L1, P1 = est.gains(sub, P_arg)
+            m1 = est.error_model(sub, np.asarray(L1, dtype=float), np.asarray(P1, dtype=float)) \
+                if has_error_model(est) else None
+        except Exception as exc:  # noqa: BLE001 - reported as the contract violation it is
+            raise AssertionError(f"{name}.gains/error_model on {what} raised {type(exc).__name__}: {exc}") from None
+        got = [("gains: L", L1, L[pick]), ("gains: P", P1, P[pick])]
+        if (model is None) != (m1 is None):
+            raise AssertionError(f"{name}.error_model on {what}: returned {m1!r} where the batch got {model!r}")
+        if model is not None:
+            assert type(m1) is ErrorModel, f"{name}.error_model on {what}: expected an ErrorModel"
+            for f in fields:
+                a, b = getattr(m1, f), getattr(model, f)
+                if (a is None) != (b is None):
+                    raise AssertionError(f"{name}.error_model on {what}: {f} is {'None' if a is None else 'set'} "
+                                         f"where the batch's is {'None' if b is None else 'set'}")
+                if a is not None:
+                    b = np.broadcast_to(b, batch + np.shape(b)[np.ndim(b) - (3 if f in ('F', 'B') else 2):])
+                    got.append((f"error_model: {f}", a, b[pick]))
+            assert m1.weight == model.weight, f"{name}.error_model on {what}: weight {m1.weight} != {model.weight}"
+        for label, a, b in got:
+            a = np.asarray(a, dtype=float)
+            want = b if pick and pick[0] == 0 else b[None]
+            tail = want.shape[len(want.shape) - (np.ndim(b) - len(batch)):]
+            if a.shape[len(a.shape) - len(tail):] != tail:
+                raise AssertionError(f"{name}.{label.replace(': ', ' ', 1)} on {what}: shape {a.shape}, expected "
+                                     f"(..., {', '.join(map(str, tail))})")
+            a = np.broadcast_to(a, want.shape)
+            _close(f"{name}.{label.split(':')[0]}", a, want, 1e-12,
+                   f"on {what}, {label.split(': ')[1]} differs from the same reference in the batch", atol=1e-300)
+
     flat = int(np.prod(batch + (N, V)))
     for i in rng.choice(flat, size=min(4, flat), replace=False):
         ix = np.unravel_index(int(i), batch + (N, V))
