@@ -270,3 +270,108 @@ def test_a_zero_spread_changes_nothing_and_a_spread_only_widens(rover):
     wider = widths(DeclaredSpread(ekf, 2.0, weight=3.0))
     assert np.all(wide >= base - 1e-12) and np.any(wide > base + 1e-9)
     assert np.all(wider >= wide - 1e-12) and np.any(wider > wide + 1e-9)
+
+
+def test_plugin_arrays_with_batch_dims_beyond_the_references_are_plugin_errors(rover):
+    """Batch dims that broadcast *with* the reference's but not *to* it (a leading 1 for one reference, 3 rows for
+    a batch of 1) are a PluginError of one line, not a numpy ValueError from inside reach."""
+    dyn, sen, ekf = rover["dynamics"], rover["sensor"], rover["estimator"]
+    rest = (rover["controller"], rover["set_type"], 3.0)
+    one = make_references(dyn, np.array([-6.0, 0.0, 0.2, 0.3]), np.array([0.3, 0.4]))
+    N, n = one.n_steps, dyn.n_x
+
+    class Answer(Estimator):
+        def __init__(self, model=None, lead=None):
+            self.model, self.lead, self.P0 = model, lead, ekf.P0
+
+        def step(self, x_hat, P, u, z):
+            return ekf.step(x_hat, P, u, z)
+
+        def gains(self, reference, P0):
+            L, P = ekf.gains(reference, P0)
+            if self.lead is not None:
+                L, P = (np.ascontiguousarray(np.broadcast_to(a, self.lead + a.shape)) for a in (L, P))
+            return L, P
+
+        def error_model(self, reference, L, P):
+            return self.model
+
+    cases = [(one, Answer(ErrorModel(F=np.zeros((1, N, n, n)))), "error_model: expected F"),
+             (one, Answer(ErrorModel(offset=np.zeros((1, N, n)))), "error_model: expected offset"),
+             (one, Answer(ErrorModel(spread=np.zeros((1, N, n)))), "error_model: expected spread"),
+             (one[None], Answer(ErrorModel(F=np.zeros((3, N, n, n)))), "error_model: expected F"),
+             (one, Answer(lead=(1,)), "gains: expected K|gains: expected L")]
+    for ref, est, match in cases:
+        with pytest.raises(PluginError, match=match) as info:
+            reach(ref, dyn, sen, est, *rest, P0=ekf.P0)
+        assert "\n" not in str(info.value)
+    # batch dims that do broadcast to the reference's still work: one model for a batch of identical references
+    two = one[None][[0, 0]]
+    F = (np.eye(n) - ekf.gains(one, ekf.P0)[0] @ sen.jacobian(one.x[1:])) @ dyn.jacobians(one.x[:-1], one.u)[0]
+    pos = reach(two, dyn, sen, Answer(ErrorModel(F=np.ascontiguousarray(F))), *rest, P0=ekf.P0).position
+    ref_pos = reach(one, dyn, sen, ekf, *rest, P0=ekf.P0).position
+    np.testing.assert_allclose(pos.support(np.array([1.0, 0.0]), 3.0)[1], ref_pos.support(np.array([1.0, 0.0]), 3.0),
+                               rtol=1e-9)
+
+
+class AsymmetricCovariance(Estimator):
+    """The EKF, reading only the symmetric part of its ``P`` and reporting covariances with an antisymmetric error
+    (gains, step and error dynamics all agree with each other; the next segment's ``gains`` then refuses the carried
+    covariance, and the safeguard faults on every segment after the first)."""
+
+    def __init__(self, ekf, size: float = 1e-3) -> None:
+        self.ekf, self.P0 = ekf, ekf.P0
+        self.S = np.zeros(ekf.P0.shape)
+        self.S[0, 1], self.S[1, 0] = size, -size
+
+    @staticmethod
+    def _sym(P):
+        return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+    def step(self, x_hat, P, u, z):
+        x, P_new = self.ekf.step(x_hat, self._sym(np.asarray(P, dtype=float)), u, z)
+        return x, P_new + self.S
+
+    def gains(self, reference, P0):
+        L, P = self.ekf.gains(reference, self._sym(np.asarray(P0, dtype=float)))
+        P = P.copy()
+        P[..., 1:, :, :] += self.S
+        P[..., 0, :, :] = P0
+        return L, P
+
+
+def test_a_covariance_that_is_not_symmetric_is_caught(rover):
+    with pytest.raises(AssertionError, match="gains: P: expected a symmetric matrix.*not a valid covariance"):
+        check_estimator(AsymmetricCovariance(rover["estimator"]), rover["dynamics"], rover["sensor"])
+    check_estimator(AsymmetricCovariance(rover["estimator"], 0.0), rover["dynamics"], rover["sensor"])
+
+
+def test_the_plugin_guide_describes_the_error_model_the_code_has():
+    """docs/plugins.md: the estimator table is one table (a blank line split off its ``error_model`` row), that row
+    names every ``ErrorModel`` field, and docs/rover.md no longer describes the reach fix as pending."""
+    import dataclasses
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parent.parent / "docs"
+    guide = (docs / "plugins.md").read_text(encoding="utf-8")
+    table = guide.split("### estimator (`Estimator`)", 1)[1].split("\n\n", 2)[1]
+    row = next((line for line in table.splitlines() if line.startswith("| `error_model(")), None)
+    assert row is not None, "the error_model row is not part of the estimator table"
+    for field in dataclasses.fields(ErrorModel):
+        assert f"`{field.name}" in row, field.name
+    assert "Pending fix in `reach`" not in (docs / "rover.md").read_text(encoding="utf-8")
+
+
+class OneDimensionalBatchOnly(DeclaredSpread):
+    """``error_model`` with the axes hard-coded for a 1-D batch of references: right for ``(B,)``, an AxisError for
+    one reference (``safeguard reach``/``validate``/``compare`` analyse one) and a wrong shape for ``(B1, B2)``."""
+
+    def error_model(self, reference, L, P):
+        sd = np.sqrt(np.clip(np.diagonal(P[:, :-1], axis1=2, axis2=3), 0.0, None))
+        return ErrorModel(spread=np.ascontiguousarray(self.scale * sd), weight=self.weight)
+
+
+def test_gains_and_error_model_are_checked_on_one_reference_and_a_2d_batch(rover):
+    with pytest.raises(AssertionError, match=r"error_model on one reference|error_model on a batch of shape"):
+        check_estimator(OneDimensionalBatchOnly(rover["estimator"], 0.5), rover["dynamics"], rover["sensor"])
+    check_estimator(DeclaredSpread(rover["estimator"], 0.5), rover["dynamics"], rover["sensor"])
