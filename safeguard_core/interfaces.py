@@ -191,7 +191,9 @@ class ErrorModel:
     boxes widened by the spreads: ``|l^f̄| <= weight · r_f(x̃, |ê| + spread, |δu|)`` and ``|l^h̄| <= weight ·
     r_h(x̃_{k+1}, box)`` with ``box = |A − BK| |ê| + |A| spread + r_f(...)`` (propagated points) or ``|A − BK| |ê| +
     |l^f̄| + measurement_spread`` (redrawn points). ``spread=None``: the filter evaluates ``f`` and ``h`` at its
-    estimate (``measurement_spread`` needs a ``spread``).
+    estimate (``measurement_spread`` needs a ``spread``). The spreads are those of the analysis covariances
+    ``P_k``; a runtime filter that recomputes its covariance at its own estimate spreads its points with that
+    one (on ``rover-beacons`` up to 4 % wider, measured) — the same second-order gap as its gains, not bounded.
     """
 
     F: np.ndarray | None = None  # (..., N, n_x, n_x)

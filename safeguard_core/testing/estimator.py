@@ -22,7 +22,10 @@ references, by finite differences of ``step`` at the reference (``x̂ = x̃_k``,
   reference (batch ``()``) and with an extra leading batch axis equal the batch's entries.
 
 Tolerances are relative to the scale of each quantity; ``spread_rtol`` is the allowance for filters with a
-spread (their sigma-point-averaged Jacobians differ from the reference Jacobians by O(spread²)). Deterministic:
+spread (their sigma-point-averaged Jacobians differ from the reference Jacobians by O(spread²/ρ²), ρ the scale
+on which ``f`` or ``h`` bends; near a singularity of ``h`` — a state millimetres from a range-bearing beacon —
+pass a larger one: the reach analysis bounds that difference through the spread-widened remainder, this check
+only guards against a wrong ``F``). Deterministic:
 references come from ``numpy.random.default_rng(seed)``.
 """
 from __future__ import annotations

@@ -58,7 +58,9 @@ def check_sensor(sensor: Sensor, states: np.ndarray, examples: int = 30, seed: i
                  box_scale: tuple[float, float] = (1e-3, 1.0)) -> None:
     """Run every check at ``states (n, n_x)``; ``examples`` random boxes, ``points`` uniform points each (see the
     module docstring). Box half-widths are ``s · U(0, 1)`` per coordinate with ``log10 s`` uniform in
-    ``log10 box_scale``."""
+    ``log10 box_scale``. The default stays below π, where a linear ``h`` of an angle (the ``pose`` sensor's
+    zero bound) is exact; a sensor whose bound claims to handle the wrap-around (``beacons``) is checked with
+    boxes up to 8 as well (its tests do: a wrong wrap condition passes the default scales)."""
     X = np.asarray(states, dtype=float)
     assert X.ndim == 2 and X.shape[0] >= 1, f"states: expected shape (n, n_x), got {X.shape}"
     assert np.all(np.isfinite(X)), "states: expected finite states"
