@@ -245,6 +245,8 @@ def test_set_applies_on_every_command(name, capsys, tmp_path, monkeypatch):
         argv += ["--out", "OUT"]
     if name == "train":
         argv += ["--out", "w.pt"]
+    if name == "compare":
+        argv += ["--out", "OUT", "--variant", "estimator.plugin=ekf"]
     code, out, err = cli(capsys, *argv, "--set", "scenario.m=abc")
     assert (code, out) == (2, ""), err
     assert err == "error: [scenario] m: expected a number in (0, 8], got 'abc'\n"
