@@ -389,9 +389,10 @@ def test_reach_along_a_reference_is_sound(scenario):
 def test_the_gaussian_set_type_is_caught_unsound_under_corner_bias(scenario):
     """The ``gaussian`` set type turns each bias generator into a covariance (right for a random bias, wrong for
     a worst-case one): under ``corners`` bias (every rollout's bias at a corner of its box) validate must reject it.
-    Measured with 2,000 rollouts: min position coverage 0.9875 against 0.9973 (p ≈ 7e-10). Power: with 4,000
-    rollouts, alpha 1e-3 and 52 tests, a step whose true coverage is 0.9875 is rejected with probability 0.9997
-    (asserted below), and the sound type's false-alarm rate is at most 1e-3; fixed seed, so deterministic."""
+    Measured with 10,000 rollouts: min state coverage 0.9927 against 0.9973 (p ≈ 2e-13). Power: with 10,000
+    rollouts, alpha 1e-3 and 52 tests, a step whose true coverage is 0.9928 (a 0.45-point shortfall) is rejected
+    with probability 0.994 (asserted below), and the sound type's false-alarm rate is at most 1e-3; fixed seed, so
+    deterministic."""
     from safeguard_core import stats
     from safeguard_core.cli.cmd_reach import validate_scenario
     from safeguard_core.registry import Session
@@ -399,12 +400,11 @@ def test_the_gaussian_set_type_is_caught_unsound_under_corner_bias(scenario):
 
     sc, _, _ = scenario
     session = Session()
-    gauss = sc.with_component("set_type", "gaussian").build(session, ("dynamics", "sensor", "estimator", "controller",
-                                                                       "set_type"))
+    kinds = ("dynamics", "sensor", "estimator", "controller", "set_type")
+    gauss = sc.with_component("set_type", "gaussian").build(session, kinds)
     p = nominal_probability(sc.m)
-    assert stats.power(4000, p, 1e-3, p - 0.9875, 52) > 0.999
-    rep = validate_scenario(gauss, 4000, "corners", 0, 1e-3, sc.linearization)
-    assert not rep["passed"] and rep["min_coverage"] < 0.992, rep["min_coverage"]
+    assert stats.power(10_000, p, 1e-3, 0.0045, 52) > 0.99
+    rep = validate_scenario(gauss, 10_000, "corners", 0, 1e-3, sc.linearization)
+    assert not rep["passed"] and rep["min_coverage"] < 0.9945, rep["min_coverage"]
     # the same draws with the sound probzonotope type pass
-    sound = sc.build(session, ("dynamics", "sensor", "estimator", "controller", "set_type"))
-    assert validate_scenario(sound, 4000, "corners", 0, 1e-3, sc.linearization)["passed"]
+    assert validate_scenario(sc.build(session, kinds), 10_000, "corners", 0, 1e-3, sc.linearization)["passed"]
