@@ -105,3 +105,27 @@ def test_a_campaign_dir_that_cannot_be_written_is_refused_before_any_work(tmp_pa
     with pytest.raises(InputError, match="campaign-1"):
         run_compare(None, VARIANTS, str(out), rollouts=10, envs=1, campaign_rollouts=1, workers=1, candidates=0)
     assert sorted(p.name for p in out.iterdir()) == ["campaign-1"]
+
+
+def test_gain_differences_are_zero_for_the_same_estimator_and_measured_otherwise(compared, tmp_path):
+    """The two set-type variants share the estimator: their gains along the reference are identical. A variant
+    with another ``P0`` differs, by what the estimator's own gains give (max over steps of the largest entry change
+    relative to the first variant's largest entry)."""
+    _, data = compared
+    for row in data["variants"]:
+        assert row["sets"]["gain_difference_to_first"] == {"max": 0.0, "median": 0.0}
+    P0 = [4e-4, 4e-4, 1e-4, 0.0]
+    out = run_compare(None, ["estimator.plugin=ekf", f"estimator.P0={P0}"], str(tmp_path / "g"), rollouts=20, envs=1,
+                      campaign_rollouts=1, workers=1, candidates=5)
+    session = Session()
+    Ls = []
+    for sets in ([], [f"estimator.P0={P0}"]):
+        sc = resolve_scenario(None, sets, session=session)
+        st = sc.build(session, ("dynamics", "sensor", "estimator"))
+        ref = make_references(st.dynamics, sc.world.start, np.asarray(sc.simulation["reference_params"], float))
+        Ls.append(st.estimator.gains(ref, st.estimator.P0)[0])
+    rel = np.abs(Ls[1] - Ls[0]).max(axis=(-1, -2)) / np.abs(Ls[0]).max(axis=(-1, -2))
+    got = out["variants"][1]["sets"]["gain_difference_to_first"]
+    assert got["max"] == pytest.approx(rel.max()) and got["median"] == pytest.approx(np.median(rel))
+    assert got["max"] > 1e-3
+    assert "estimator gain vs" in (tmp_path / "g" / "compare.md").read_text()

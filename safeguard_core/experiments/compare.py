@@ -5,7 +5,8 @@ Per variant:
 
 - **sets**: the position sets along the scenario's reference (``[simulation] reference_params``): per step the
   half-width of the level-``m`` set along each position axis (``(h(e_i) + h(−e_i)) / 2`` from the support
-  function), its mean and maximum over the steps, and the largest axis at the segment's end;
+  function), its mean and maximum over the steps, and the largest axis at the segment's end; and the estimator
+  gains along that reference against the first variant's (largest and median relative difference over the steps);
 - **coverage**: Monte Carlo coverage of the state and position sets under each bias model (``validate``:
   false-alarm rate at most ``alpha`` per model, Bonferroni over steps);
 - **campaign**: a small Fig. 4 campaign at the scenario's own uncertainty (factor 1): safeguarded goal, fail-safe
@@ -62,13 +63,28 @@ def _sets(stack: Any) -> dict[str, Any]:
     res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
                 P0=stack.estimator.P0, linearization=sc.linearization)
     elapsed = time.perf_counter() - t0
+    L, _ = stack.estimator.gains(ref, stack.estimator.P0)
     w = set_widths(res.position, sc.m)  # (T, d)
     if not np.isfinite(w).all():
         raise InputError(f"{sc.name}: the reach sets diverged to NaN or infinity along the reference")
     per_step = w.max(axis=-1)
     return {"mean_half_width": float(per_step.mean()), "max_half_width": float(per_step.max()),
             "end_half_width": float(per_step[ref.segment_end]), "half_width_per_step": per_step.round(6).tolist(),
-            "reach_ms": 1e3 * elapsed, "steps": int(ref.n_steps)}
+            "reach_ms": 1e3 * elapsed, "steps": int(ref.n_steps), "_gains": np.asarray(L, dtype=float)}
+
+
+def _gain_differences(rows: list[dict[str, Any]]) -> None:
+    """Per variant: the largest and the median (over steps) relative difference of its estimator gains along the
+    reference to the first variant's (``max_k |L_k − L⁰_k| / max |L⁰_k|``); None when their shapes differ."""
+    first = rows[0]["sets"]["_gains"]
+    for row in rows:
+        L = row["sets"].pop("_gains")
+        if L.shape != first.shape:
+            row["sets"]["gain_difference_to_first"] = None
+            continue
+        scale = np.maximum(np.abs(first).max(axis=(-1, -2)), 1e-300)
+        rel = np.abs(L - first).max(axis=(-1, -2)) / scale
+        row["sets"]["gain_difference_to_first"] = {"max": float(rel.max()), "median": float(np.median(rel))}
 
 
 def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: int = 2000, alpha: float = 1e-3,
@@ -131,6 +147,7 @@ def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: i
     except BaseException:
         remove_created(created)
         raise
+    _gain_differences(rows)
     data = {"scenario": scenarios[0].name, "rollouts": rollouts, "alpha": alpha, "seed": seed, "variants": rows}
     with Outputs(out) as outputs:
         outputs.add("compare.json", json.dumps(to_plain(data), indent=2, allow_nan=False) + "\n")
@@ -150,6 +167,12 @@ def compare_markdown(data: dict[str, Any]) -> str:
     out = head
     out += line("position half-width, mean over steps (m)", [f"{r['sets']['mean_half_width']:.4f}" for r in rows])
     out += line("position half-width, max over steps (m)", [f"{r['sets']['max_half_width']:.4f}" for r in rows])
+
+    def gain(r: dict[str, Any]) -> str:
+        g = r["sets"].get("gain_difference_to_first")
+        return "—" if g is None else f"{g['max']:.2g} (median {g['median']:.2g})"
+
+    out += line(f"estimator gain vs `{rows[0]['variant']}`, max relative difference", [gain(r) for r in rows])
     for model in rows[0]["coverage"]:
         out += line(f"min coverage, bias `{model}`",
                     [f"{r['coverage'][model]['min_coverage']:.4f} ({'pass' if r['coverage'][model]['passed'] else 'FAIL'})"
