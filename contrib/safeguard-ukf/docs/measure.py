@@ -107,7 +107,7 @@ def main() -> None:
           f"max |P_ukf − P_ekf| = {np.abs(P - Pe).max():.2e}")
     em = ukf.error_model(ref, L, P)
     print(f"error model on that reference: spread max per state {em.spread.max(axis=0).round(4).tolist()}, "
-          f"weight {em.weight}")
+          f"measurement_spread {em.measurement_spread.max(axis=0).round(4).tolist()}, weight {em.weight}")
 
 
 if __name__ == "__main__":
