@@ -217,6 +217,12 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
         x = ref.x[ref.segment_end]
     from ..interfaces import Reference
 
+    # The non-recursive baseline models filters evaluated at their estimate: one whose ErrorModel has an offset or
+    # a spread (a UKF) has no baseline row (null, with the reason), instead of no benchmark at all.
+    from ..reach import plugin_error_model
+
+    model = plugin_error_model(one, dyn, stack.estimator, *stack.estimator.gains(one, P0))
+    baseline = model is None or (model.offset is None and model.spread is None)
     rows = [s for s in (1, 5, 10, 15, 20) if s <= segments]
     recursive, nonrecursive = [], []
     for s in rows:
@@ -228,10 +234,13 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
         run = Reference(np.concatenate(xs), np.concatenate(us), ref.dt, sum(r.segment_end for r in refs[:s]))
         nonrecursive.append(lambda run=run: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"))
     rec = median_times_interleaved(recursive, cheap)
-    non = median_times_interleaved(nonrecursive, max(1, min(repeats, 3)))
-    table = [{"segment": s, "recursive_ms": a * 1e3, "nonrecursive_ms": b * 1e3} for s, a, b in zip(rows, rec, non)]
+    non = median_times_interleaved(nonrecursive, max(1, min(repeats, 3))) if baseline else [None] * len(rows)
+    table = [{"segment": s, "recursive_ms": a * 1e3, "nonrecursive_ms": None if b is None else b * 1e3}
+             for s, a, b in zip(rows, rec, non)]
     first, last = table[0], table[-1]
-    return {
+    extra = {} if baseline else {"nonrecursive_skipped": f"{type(stack.estimator).__name__}.error_model declares an "
+                                                         "offset or spread, which the baseline does not model"}
+    return {**extra,
         "single_ms": single * 1e3,
         "batched_us_per_candidate": batched / batch * 1e6,
         "batched_gains_ms": gains * 1e3,
@@ -239,7 +248,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
         "steps_per_candidate": int(one.n_steps),
         "table1": table,
         "recursive_ratio_last_first": last["recursive_ms"] / first["recursive_ms"],
-        "nonrecursive_ratio_last_first": last["nonrecursive_ms"] / first["nonrecursive_ms"],
+        "nonrecursive_ratio_last_first": (last["nonrecursive_ms"] / first["nonrecursive_ms"]) if baseline else None,
         "repeats": repeats,
         "threads": thread_count(),
     }
@@ -347,5 +356,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         else:
             click.echo(f"single: {data['single_ms']:.3f} ms; batched: {data['batched_us_per_candidate']:.2f} us/candidate")
             for row in data["table1"]:
-                click.echo(f"segment {row['segment']:>2}: recursive {row['recursive_ms']:8.3f} ms, "
-                           f"non-recursive {row['nonrecursive_ms']:9.2f} ms")
+                non = "n/a" if row["nonrecursive_ms"] is None else f"{row['nonrecursive_ms']:9.2f} ms"
+                click.echo(f"segment {row['segment']:>2}: recursive {row['recursive_ms']:8.3f} ms, non-recursive {non}")
+            if "nonrecursive_skipped" in data:
+                click.echo(f"non-recursive baseline skipped: {data['nonrecursive_skipped']}")

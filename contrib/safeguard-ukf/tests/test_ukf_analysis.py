@@ -251,3 +251,17 @@ def test_a_ukf_that_hides_its_spread_is_caught_by_the_kit(session):
     ukf = hidden(P0=st.estimator.P0, dynamics=st.dynamics, sensor=st.sensor, m=sc.m)
     with pytest.raises(AssertionError, match=r"HiddenSpread.step: (∂x̂⁺/∂x̂ at the reference differs|.*misses x̃_\(k\+1\))"):
         check_estimator(ukf, st.dynamics, st.sensor, candidates=3)
+
+
+def test_bench_reach_runs_with_the_ukf_and_skips_only_the_baseline(capsys):
+    """``safeguard bench reach`` with a filter whose ErrorModel has a spread: the recursive timings are measured, the
+    non-recursive baseline (which models filters evaluated at their estimate) is null with its reason."""
+    import json
+
+    from safeguard_core.cli import run
+
+    assert run(["bench", "reach", "--set", "estimator.plugin=ukf", "--json", "--repeats", "1", "--batch", "8"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["single_ms"] > 0 and data["batched_us_per_candidate"] > 0
+    assert all(r["recursive_ms"] > 0 and r["nonrecursive_ms"] is None for r in data["table1"])
+    assert data["nonrecursive_ratio_last_first"] is None and "UKF.error_model" in data["nonrecursive_skipped"]
