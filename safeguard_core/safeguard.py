@@ -40,6 +40,9 @@ from .safety import finite_sets, is_reach_safe
 from .scenario import check_world
 
 DISTANCES = ("parameter", "trajectory")
+#: Candidates per reach call in :meth:`Safeguard.check`: large enough that the compiled kernels' threads have
+#: full blocks, small enough that a batch of any size stays at about 100 MB of working memory (rover).
+CHECK_CHUNK = 2048
 
 
 @dataclass(frozen=True)
@@ -241,7 +244,16 @@ class Safeguard:
 
     # -- one candidate batch -----------------------------------------------------------------------
     def check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
-        """Eqn (14) for a batch of references from ``start``: ``bool (batch)``."""
+        """Eqn (14) for a batch of references from ``start``: ``bool (batch)``. A flat batch larger than
+        ``CHECK_CHUNK`` is checked in chunks of that many candidates, so memory stays bounded for any batch (the
+        analysis holds about 50 KB per rover candidate: 100,000 at once peaked at 5.3 GB)."""
+        batch = refs.batch_shape
+        if len(batch) == 1 and batch[0] > CHECK_CHUNK:
+            return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset)
+                                   for i in range(0, batch[0], CHECK_CHUNK)])
+        return self._check(refs, start, time_offset)
+
+    def _check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
         s = self.stack
         res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
                     start=start, linearization=self.linearization)
