@@ -63,6 +63,12 @@ def safeguard_register_planners(register: Register) -> None:
     """Register planners (``Planner``); factories may take ``dynamics=`` and ``task=``."""
 
 
+@hookspec
+def safeguard_register_samplers(register: Register) -> None:
+    """Register candidate samplers for Algorithm 1 (``Sampler``; chosen in ``[safeguard] sampler``); factories may
+    take ``dynamics=``."""
+
+
 # kind -> hook name; the single source of truth for which kinds exist.
 HOOK_OF_KIND = {
     "dynamics": "safeguard_register_dynamics",
@@ -73,6 +79,7 @@ HOOK_OF_KIND = {
     "collision_checker": "safeguard_register_collision_checkers",
     "task": "safeguard_register_tasks",  # before the planner: planners receive the task
     "planner": "safeguard_register_planners",
+    "sampler": "safeguard_register_samplers",  # configured in [safeguard], not a section of its own
 }
 
 

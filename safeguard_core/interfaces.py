@@ -428,6 +428,33 @@ class Planner(abc.ABC):
         """``observation (n_obs,)`` -> distribution for the next segment."""
 
 
+class CandidateStream(abc.ABC):
+    """One segment's draws of a :class:`Sampler` (a fresh object per segment, so an abandoned segment's late calls
+    never disturb the next one)."""
+
+    @abc.abstractmethod
+    def propose(self, n: int) -> np.ndarray:
+        """The next ``n`` candidates ``(n, n_params)``, inside the dynamics' ``param_low/high`` (checked: anything
+        else is a fault that ends in the verified fail-safe)."""
+
+    def update(self, params: np.ndarray, safe: np.ndarray, distance: np.ndarray) -> None:
+        """Feedback once a batch is checked: ``params (n, n_params)``, ``safe bool (n)`` and each candidate's
+        ``distance (n)`` to the mode (the selection rule's; ``inf`` where unsafe). Read-only copies."""
+
+
+class Sampler(abc.ABC):
+    """How Algorithm 1 draws candidates once the planner's mode is unsafe (registered under the ``sampler`` kind,
+    chosen in the scenario's ``[safeguard]`` section). Whatever it proposes is checked by the same reach and
+    collision check, and the safe candidate closest to the mode is taken: a sampler changes which candidates are
+    tried, never what is accepted."""
+
+    @abc.abstractmethod
+    def begin(self, distribution: "TrajectoryDistribution", mode: np.ndarray, rng: np.random.Generator
+              ) -> CandidateStream:
+        """A stream of candidates for one segment: the planner's ``distribution``, its (unsafe) ``mode
+        (n_params,)`` and the plan's random generator (the only source of randomness)."""
+
+
 # Outcome of one training/evaluation segment (``Task.evaluate_segment``) and of an episode.
 RUNNING, GOAL, COLLISION, OUT_OF_WORLD, TIMEOUT = 0, 1, 2, 3, 4
 OUTCOME_NAMES = {RUNNING: "running", GOAL: "goal", COLLISION: "collision", OUT_OF_WORLD: "out_of_world", TIMEOUT: "timeout"}
@@ -509,4 +536,5 @@ KINDS: dict[str, type] = {
     "collision_checker": CollisionChecker,
     "task": Task,
     "planner": Planner,
+    "sampler": Sampler,
 }

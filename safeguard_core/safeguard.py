@@ -37,9 +37,9 @@ from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
 from .references import check_at_rest, make_references
 from .safety import finite_sets, is_reach_safe
-from .scenario import check_world
+from .sampling import RandomSampler
+from .scenario import DISTANCES, check_world
 
-DISTANCES = ("parameter", "trajectory")
 #: Candidates per reach call in :meth:`Safeguard.check`: large enough that the compiled kernels' threads have
 #: full blocks, small enough that a batch of any size stays at about 100 MB of working memory (rover).
 CHECK_CHUNK = 2048
@@ -66,6 +66,15 @@ class SafeguardConfig:
             v = self.max_seconds
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not 0 < v <= threading.TIMEOUT_MAX:
                 raise InputError(f"max_seconds: expected a number in (0, {threading.TIMEOUT_MAX:.3g}] or None, got {v!r}")
+
+    @classmethod
+    def from_scenario(cls, scenario: Any, **overrides: Any) -> "SafeguardConfig":
+        """The budget of the scenario's ``[safeguard]`` section; ``overrides`` that are not None win (command-line
+        options such as ``--candidates``)."""
+        sg = scenario.safeguard
+        values = {key: sg[key] for key in ("max_candidates", "batch_size", "max_seconds", "distance")}
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**values)
 
 
 @dataclass
@@ -212,7 +221,9 @@ class Safeguard:
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.stack = stack
         self.scenario = stack.scenario
-        self.config = config or SafeguardConfig()
+        self.config = config or SafeguardConfig.from_scenario(stack.scenario)
+        # the scenario's sampler when the stack was built with it; else the paper's draw from the distribution
+        self.sampler = stack.parts.get("sampler") or RandomSampler()
         self.world = self.scenario.world if world is None else world
         self.obstacles = tuple(self.world.obstacles)
         self.clock = clock
@@ -307,22 +318,27 @@ class Safeguard:
         checked = 1
         best: tuple[float, Reference, np.ndarray] | None = None
         drawn = 0
+        sampler_name = type(self.sampler).__name__
+        stream = self.sampler.begin(dist, readonly_copy(mode), rng) if cfg.max_candidates else None
         while drawn < cfg.max_candidates:
             if deadline is not None and self.clock() >= deadline:
                 break
             n = min(cfg.batch_size, cfg.max_candidates - drawn)
-            params = checked_params(dyn, dist.sample(rng, n), (n, n_p), "planner samples")
+            params = checked_params(dyn, stream.propose(n), (n, n_p), f"sampler {sampler_name} samples")
             drawn += n
             refs, ok = self._candidates(x_ref, params, start, time_offset)
             if deadline is not None and self.clock() > deadline:
                 break  # this batch arrived too late: its results are discarded
             checked += n
+            d = np.full(n, np.inf)
             if np.any(ok):
-                d = _distance(cfg.distance, refs, params, mode_ref, mode, list(dyn.position_dims))
-                d = np.where(ok, d, np.inf)
+                d = np.where(ok, _distance(cfg.distance, refs, params, mode_ref, mode, list(dyn.position_dims)), np.inf)
                 i = int(np.argmin(d))
                 if best is None or d[i] < best[0]:
                     best = (float(d[i]), refs[i], params[i])
+            safe_copy = np.array(ok, dtype=bool)
+            safe_copy.setflags(write=False)
+            stream.update(readonly_copy(params), safe_copy, readonly_copy(d))
         if best is None:
             return None, None, "fail-safe", checked
         return best[1], best[2], "sample", checked

@@ -36,7 +36,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
-KINDS = tuple(HOOK_OF_KIND)
+#: Component kinds with a scenario section of their own (``[dynamics]`` ... ``[planner]``); the ``sampler`` is
+#: named in ``[safeguard]`` with Algorithm 1's budget.
+KINDS = tuple(k for k in HOOK_OF_KIND if k != "sampler")
 META_KEYS = {"name": str, "description": str, "m": float, "seed": int, "max_segments": int, "linearization": str}
 #: ``m`` is accepted in ``(0, M_MAX]``: beyond about 8.3 the claimed probability ``erf(m/sqrt 2)`` rounds to 1 in
 #: float64 and every chi-square radius computed from it is infinite (``validate.nominal_probability``).
@@ -47,7 +49,9 @@ LINEARIZATION_MODES = ("gaussian", "zonotope", "off")
 WORLD_KEYS = ("bounds", "start", "goal", "footprint", "obstacles")
 SIM_KEYS = ("rollouts", "bias_model", "reference_params")
 BIAS_MODELS = ("constant", "corners", "white", "walk")
-SECTIONS = ("scenario", "world", "simulation") + KINDS
+SAFEGUARD_KEYS = ("sampler", "sampler_options", "max_candidates", "max_seconds", "batch_size", "distance")
+DISTANCES = ("parameter", "trajectory")
+SECTIONS = ("scenario", "world", "simulation", "safeguard") + KINDS
 #: Largest scenario file read (a scenario is a few hundred bytes; this bounds parse time and memory).
 MAX_SCENARIO_BYTES = 64 * 2**20
 
@@ -127,6 +131,9 @@ class Scenario:
     world: World
     simulation: dict[str, Any]
     components: dict[str, dict[str, Any]]  # kind -> {"plugin": name, **params}
+    # Algorithm 1's sampler and budget ([safeguard]): sampler, sampler_options, max_candidates, max_seconds (None:
+    # no wall-clock budget), batch_size, distance
+    safeguard: dict[str, Any] = field(default_factory=lambda: dict(SAFEGUARD_DEFAULTS))
     source: str = "<built-in>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
@@ -215,7 +222,7 @@ class Scenario:
                 comps[kind][key] = (arr * factor).tolist()
         return replace(self, components=comps, name=name)
 
-    def build(self, session: "Any", kinds: tuple[str, ...] = KINDS) -> "Stack":
+    def build(self, session: "Any", kinds: tuple[str, ...] = KINDS + ("sampler",)) -> "Stack":
         """Construct the named components (validating their parameters) in dependency order (``KINDS``:
         the task before the planner), whatever the order of ``kinds``.
 
@@ -227,6 +234,15 @@ class Scenario:
         deps: dict[str, Any] = {"m": self.m, "world": self.world}
         order = sorted(kinds, key=lambda k: KINDS.index(k) if k in KINDS else len(KINDS))
         for kind in order:
+            if kind == "sampler":
+                name = self.safeguard["sampler"]
+                try:
+                    obj = session.build(kind, name, self.safeguard["sampler_options"], **deps)
+                except (InputError, PluginError) as exc:  # its options live in [safeguard] sampler_options
+                    raise type(exc)(str(exc).replace(f"[sampler] {name}:", f"[safeguard] sampler '{name}':", 1)) from None
+                _check_interface(kind, name, obj)
+                built[kind] = obj
+                continue
             obj = session.build(kind, self.plugin(kind), self.params(kind), **deps)
             _check_interface(kind, self.plugin(kind), obj)
             built[kind] = obj
@@ -267,6 +283,10 @@ class Scenario:
                 merged[key] = to_plain(value)
             merged.update(self.components[kind])
             out[kind] = merged
+        comp = session.get("sampler", self.safeguard["sampler"])
+        options = {key: to_plain(value) for key, value in comp.defaults().items()}
+        options.update(self.safeguard["sampler_options"])
+        out["safeguard"] = {**{k: v for k, v in self.safeguard.items() if v is not None}, "sampler_options": options}
         return out
 
 
@@ -296,6 +316,7 @@ def _check_interface(kind: str, plugin: str, obj: Any) -> None:
 INTERFACE_OF_KIND = {
     "dynamics": "Dynamics", "sensor": "Sensor", "estimator": "Estimator", "controller": "Controller",
     "set_type": "SetType", "collision_checker": "CollisionChecker", "task": "Task", "planner": "Planner",
+    "sampler": "Sampler",
 }
 
 
@@ -403,6 +424,34 @@ def _simulation(table: Mapping[str, Any]) -> dict[str, Any]:
     return {"rollouts": rollouts, "bias_model": bias, "reference_params": params}
 
 
+SAFEGUARD_DEFAULTS: dict[str, Any] = {"sampler": "random", "sampler_options": {}, "max_candidates": 200,
+                                      "max_seconds": None, "batch_size": 100, "distance": "parameter"}
+
+
+def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
+    """``[safeguard]``: the sampler (a registered name and its options) and Algorithm 1's budget."""
+    _check_keys("safeguard", table, SAFEGUARD_KEYS)
+    out = {**SAFEGUARD_DEFAULTS, **table}
+    if not isinstance(out["sampler"], str) or not out["sampler"]:
+        raise ScenarioError(f"[safeguard] sampler: expected the name of an installed sampler, got {out['sampler']!r}")
+    if not isinstance(out["sampler_options"], Mapping):
+        raise ScenarioError(f"[safeguard] sampler_options: expected a table of the sampler's parameters, got "
+                            f"{out['sampler_options']!r}")
+    out["sampler_options"] = dict(out["sampler_options"])
+    for key, low in (("max_candidates", 0), ("batch_size", 1)):
+        v = out[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ScenarioError(f"[safeguard] {key}: expected an integer >= {low}, got {v!r}")
+    v = out["max_seconds"]
+    if v is not None and (not is_number(v) or not 0 < v <= 1e6):
+        raise ScenarioError(f"[safeguard] max_seconds: expected a number of seconds in (0, 1e6] (leave it out for no "
+                            f"wall-clock budget), got {v!r}")
+    out["max_seconds"] = None if v is None else float(v)
+    if out["distance"] not in DISTANCES:
+        raise ScenarioError(f"[safeguard] distance: expected one of {', '.join(DISTANCES)}, got {out['distance']!r}")
+    return out
+
+
 def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     """Validate plain scenario data; missing sections (and missing meta keys) come from the built-in default."""
     default = _parse(_default_text(), "<built-in rover.toml>")
@@ -416,8 +465,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
         given = data.get(section)
         if given is not None and not isinstance(given, Mapping):
             raise ScenarioError(f"{source}: [{section}] must be a table, got {type(given).__name__}")
-        if section in ("scenario", "world", "simulation"):
-            merged[section] = {**default[section], **(given or {})}
+        if section in ("scenario", "world", "simulation", "safeguard"):
+            merged[section] = {**default.get(section, {}), **(given or {})}
         else:
             merged[section] = dict(given) if given is not None else dict(default[section])
     components: dict[str, dict[str, Any]] = {}
@@ -432,7 +481,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
         name=meta["name"], description=meta["description"], m=meta["m"], seed=meta["seed"],
         max_segments=meta["max_segments"], linearization=meta["linearization"], world=_world(merged["world"]),
         simulation=_simulation(merged["simulation"]),
-        components=components, source=source, raw=merged,
+        components=components, source=source, raw=merged, safeguard=_safeguard(merged["safeguard"]),
     )
 
 

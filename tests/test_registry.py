@@ -131,7 +131,7 @@ def test_broken_plugin_names_its_distribution(tmp_path, monkeypatch):
 
 def test_every_kind_has_a_hook():
     assert set(HOOK_OF_KIND) == {"dynamics", "sensor", "estimator", "controller", "set_type",
-                                 "collision_checker", "task", "planner"}
+                                 "collision_checker", "task", "planner", "sampler"}
 
 
 def test_allow_list_names_must_exist(monkeypatch):

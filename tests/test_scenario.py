@@ -40,7 +40,8 @@ def test_builtin_scenario_matches_design_numbers():
 def test_builtin_scenario_builds_every_kind():
     stack = load_scenario().build(Session())
     assert set(stack.parts) == {"dynamics", "sensor", "estimator", "controller", "set_type",
-                                "collision_checker", "task", "planner"}
+                                "collision_checker", "task", "planner", "sampler"}
+    assert type(stack.sampler).__name__ == "RandomSampler"  # [safeguard] sampler = "random", the default
 
 
 def test_show_fills_in_plugin_defaults(capsys, tmp_path):

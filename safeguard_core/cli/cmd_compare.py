@@ -22,8 +22,8 @@ def register(main: click.Group, bench: click.Group) -> None:
     @click.option("--campaign-rollouts", type=click.IntRange(min=1), default=20, show_default=True,
                   help="Rollouts per plan and environment in the campaign.")
     @click.option("--workers", type=click.IntRange(min=1), default=None, help="Campaign workers (default: CPUs).")
-    @click.option("--candidates", type=click.IntRange(min=0), default=200, show_default=True,
-                  help="Sampled candidates per segment when the mode is unsafe.")
+    @click.option("--candidates", type=click.IntRange(min=0), default=None,
+                  help="Sampled candidates per segment when the mode is unsafe (default: [safeguard] max_candidates).")
     @click.option("--out", type=click.Path(file_okay=False), required=True, help="Output directory.")
     @click.option("--json", "as_json", is_flag=True, help="Print compare.json.")
     def compare_cmd(scenario_path, variants, rollouts, alpha, seed, envs, campaign_rollouts, workers, candidates, out,

@@ -168,8 +168,9 @@ def register(main: click.Group, bench: click.Group) -> None:
                   help="Rollouts per plan (default: [simulation] rollouts).")
     @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS)), default=None,
                   help="Bias model of the rollouts (default: [simulation] bias_model).")
-    @click.option("--candidates", type=click.IntRange(min=0), default=200, show_default=True,
-                  help="Sampled candidates per segment when the mode is unsafe (reproducible budget).")
+    @click.option("--candidates", type=click.IntRange(min=0), default=None,
+                  help="Sampled candidates per segment when the mode is unsafe (reproducible budget; default: "
+                       "[safeguard] max_candidates).")
     @click.option("--out", type=click.Path(file_okay=False), required=True, help="Output directory.")
     @click.option("--json", "as_json", is_flag=True, help="Also print summary.json.")
     def run_cmd(scenario_path, seed, rollouts, bias_model, candidates, out, as_json):
@@ -191,17 +192,21 @@ def register(main: click.Group, bench: click.Group) -> None:
             where = "--rollouts" if rollouts is not None else f"{scenario.source}: [simulation] rollouts"
             raise InputError(f"{where}: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is "
                              f"held in memory), got {n}")
+        if candidates is None:
+            candidates = scenario.safeguard["max_candidates"]
         if candidates > MAX_CANDIDATES:
-            raise InputError(f"--candidates: expected an integer in [0, {MAX_CANDIDATES}], got {candidates}")
+            where = "--candidates" if candidates is not None else f"{scenario.source}: [safeguard] max_candidates"
+            raise InputError(f"{where}: expected an integer in [0, {MAX_CANDIDATES}], got {candidates}")
         bias = bias_model or scenario.simulation["bias_model"]
         out_dir = Path(out)
         check_output_dir(out, RUN_OUTPUTS)  # before any work: nothing is created for a bad --out
         rng = np.random.default_rng(seed)
         result = run_episode(stack, scenario.world, rng, n, bias_model=bias,
-                             config=SafeguardConfig(max_candidates=candidates))
+                             config=SafeguardConfig.from_scenario(scenario, max_candidates=candidates))
         summary = {
             "scenario": scenario.name, "seed": seed, "rollouts": n, "bias_model": bias, "m": scenario.m,
             "linearization": scenario.linearization, "candidates_budget": candidates,
+            "sampler": scenario.safeguard["sampler"],
             "direct": result.metrics["direct"], "safeguarded": result.metrics["safeguarded"],
             "elapsed_s": None, "files": [],  # filled in as the files are written
         }

@@ -212,7 +212,7 @@ def scenario_fingerprint(scenario: Any, session: Any = None) -> str:
     data = {
         "m": scenario.m, "max_segments": scenario.max_segments, "linearization": scenario.linearization,
         "simulation": scenario.simulation,
-        "components": scenario.components,
+        "components": scenario.components, "safeguard": getattr(scenario, "safeguard", None),
         "world": {"bounds": w.bounds, "goal": [w.goal.center, w.goal.half_sizes], "footprint": w.footprint},
         "files": file_digests(scenario), "software": software_versions(scenario, session),
     }
@@ -270,7 +270,7 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
     world = spec["worlds"][ei]
     n = int(spec["rollouts"])
     res = run_episode(stack, world, unit_rng(spec["seed"], si, ei), n, bias_model=spec["bias_model"],
-                      config=SafeguardConfig(max_candidates=int(spec["candidates"])))
+                      config=SafeguardConfig.from_scenario(stack.scenario, max_candidates=int(spec["candidates"])))
     out: dict[str, Any] = {"scenario": si, "env": ei}
     for name in PLANNERS:
         m = res.metrics[name]
@@ -661,7 +661,7 @@ def fig4a_png(scenarios: list[dict[str, Any]], n_envs: int, rollouts: int) -> by
 # -- the campaign -----------------------------------------------------------------------------------------------------
 def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.0, 3.0), envs: int = 50,
                  rollouts: int = 100, seed: int | None = None, workers: int | None = None, backend: str = "local",
-                 out: str | os.PathLike[str] = "campaign", candidates: int = 200, progress: bool = True,
+                 out: str | os.PathLike[str] = "campaign", candidates: int | None = None, progress: bool = True,
                  bias_model: str | None = None, session: Any = None) -> dict[str, Any]:
     """Run (or resume) the Fig. 4 campaign and write ``campaign.json``, ``campaign.csv``, ``fig4a.png`` to ``out``.
 
@@ -680,7 +680,9 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     factors = parse_factors(factors)
     n_envs = _check_int("envs", envs, 1, MAX_ENVS)
     rollouts = _check_int("rollouts", rollouts, 1, MAX_ROLLOUTS, " (each rollout batch is held in memory)")
-    candidates = _check_int("candidates", candidates, 0, MAX_CANDIDATES)
+    # None: the scenario's [safeguard] max_candidates
+    candidates = _check_int("candidates", sc.safeguard["max_candidates"] if candidates is None else candidates, 0,
+                            MAX_CANDIDATES)
     if backend not in BACKENDS:
         raise InputError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if workers is None:

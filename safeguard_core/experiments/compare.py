@@ -89,7 +89,7 @@ def _gain_differences(rows: list[dict[str, Any]]) -> None:
 
 def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: int = 2000, alpha: float = 1e-3,
                 seed: int = 0, envs: int = 10, campaign_rollouts: int = 20, workers: int | None = None,
-                candidates: int = 200, progress: bool = False) -> dict[str, Any]:
+                candidates: int | None = None, progress: bool = False) -> dict[str, Any]:
     """Compare ``variants`` of ``scenario`` (see the module docstring); returns the ``compare.json`` data."""
     from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
     from ..checks import check_rollouts
@@ -106,7 +106,8 @@ def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: i
     # The campaign's own checks, under compare's option names, before any variant's work.
     _check_int("envs", envs, 1, MAX_ENVS)
     _check_int("campaign-rollouts", campaign_rollouts, 1, MAX_ROLLOUTS, " (each rollout batch is held in memory)")
-    _check_int("candidates", candidates, 0, MAX_CANDIDATES)
+    if candidates is not None:
+        _check_int("candidates", candidates, 0, MAX_CANDIDATES)
     if workers is not None:
         _check_int("workers", workers, 1, MAX_WORKERS, " (each worker is a process of its own)")
     check_output_dir(out, ("compare.json", "compare.md"))
