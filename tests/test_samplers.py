@@ -1,0 +1,190 @@
+"""Samplers (Algorithm 1's candidate draws): a sampler decides what is tried, never what is accepted.
+
+Garbage from a sampler is a fault ending in the verified fail-safe; a hostile but well-formed sampler cannot get an
+unsafe segment executed (checked against the kit's brute-force oracle, independent of the exact checker); the
+``cem`` sampler does what it is for (finds safe candidates closer to the mode than ``random`` in the same budget).
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from safeguard_core import Session, load_scenario
+from safeguard_core.interfaces import CandidateStream, Sampler
+from safeguard_core.safeguard import Safeguard, SafeguardConfig
+from safeguard_core.scenario import Stack, resolve_scenario
+from safeguard_core.testing import brute_force_2d, chained_reach, plan_references
+
+
+@pytest.fixture(scope="module")
+def base():
+    return load_scenario().build(Session())
+
+
+def with_sampler(base, sampler, **world):
+    sc = base.scenario
+    if world:
+        sc = replace(sc, world=replace(sc.world, **world))
+    return Stack(sc, dict(base.parts, sampler=sampler))
+
+
+class Garbage(Sampler):
+    """Proposes ``kind`` of garbage; records every stream it began."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind, self.streams = kind, []
+
+    def begin(self, distribution, mode, rng):
+        outer = self
+
+        class Stream(CandidateStream):
+            def propose(self, n):
+                if outer.kind == "raise":
+                    raise RuntimeError("no candidates today")
+                good = distribution.sample(rng, n)
+                return {"nan": np.full_like(good, np.nan), "outside": good * 10.0, "shape": good[:-1] if n > 1 else good[:0],
+                        "strings": [["a", "b"]] * n}[outer.kind]
+
+        stream = Stream()
+        self.streams.append(stream)
+        return stream
+
+
+@pytest.mark.parametrize("kind", ["nan", "outside", "shape", "strings", "raise"])
+def test_a_sampler_that_returns_garbage_ends_in_the_verified_fail_safe(base, kind):
+    stack = with_sampler(base, Garbage(kind))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=50)).plan(np.random.default_rng(0))
+    assert stack.sampler.streams, "the scenario must need samples for this test to mean anything"
+    assert plan.outcome == "fail-safe"
+    last = plan.segments[-1]
+    assert last.choice == "fail-safe" and last.fault and ("sampler" in last.fault or "no candidates" in last.fault)
+    assert all(s.choice == "mode" for s in plan.segments[:-1])  # only verified modes were executed before
+    ref = plan.reference
+    assert abs(ref.x[-1, 3]) < 1e-12  # it ends at rest
+
+
+class Hostile(Sampler):
+    """Well-formed candidates that drive at full speed into the nearest obstacle whenever it can: whatever the
+    planner wanted, it proposes the corner of the parameter box that turns toward the first box."""
+
+    def begin(self, distribution, mode, rng):
+        class Stream(CandidateStream):
+            def __init__(self):
+                self.seen = []
+
+            def propose(self, n):
+                corner = np.array([0.5, 0.5]) if rng.random() < 0.5 else np.array([-0.5, 0.5])
+                jitter = rng.uniform(-0.02, 0.02, size=(n, 2))
+                return np.clip(corner + jitter, -0.5, 0.5)
+
+            def update(self, params, safe, distance):
+                assert not params.flags.writeable and not safe.flags.writeable and not distance.flags.writeable
+                assert safe.dtype == bool and np.all(np.isinf(distance[~safe]))
+                self.seen.append(int(safe.sum()))
+
+        return Stream()
+
+
+def test_a_hostile_sampler_cannot_get_an_unsafe_segment_executed(base):
+    """Oracle: the executed plan re-analysed segment by segment (as Algorithm 1 chains them) and every step's set
+    tested against the obstacles by the kit's brute-force point oracle (explicit boundary points, no checker
+    code): no step may be surely hitting an obstacle."""
+    stack = with_sampler(base, Hostile())
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=100)).plan(np.random.default_rng(3))
+    executed = [s for s in plan.segments if s.params is not None]
+    assert any(s.choice == "sample" for s in executed) or plan.outcome == "fail-safe"
+    sc, dyn = stack.scenario, stack.dynamics
+    segs, _ = plan_references(dyn, np.asarray(sc.world.start, float), np.array([s.params for s in executed]))
+    results = chained_reach(segs, dyn, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
+                            np.asarray(stack.estimator.P0))
+    for i, (seg, res) in enumerate(zip(segs, results)):
+        hit, _ = brute_force_2d(res.position, sc.world.obstacles, sc.m, sc.world.footprint)
+        assert not hit.any(), f"segment {i}: step {int(np.argmax(hit))} of an executed set hits an obstacle"
+
+
+def test_each_segment_gets_a_fresh_stream_and_the_default_is_random(base):
+    class Counting(Sampler):
+        def __init__(self):
+            self.begun = 0
+
+        def begin(self, distribution, mode, rng):
+            self.begun += 1
+            assert not mode.flags.writeable
+
+            class Stream(CandidateStream):
+                def propose(self, n):
+                    return distribution.sample(rng, n)
+
+            return Stream()
+
+    counting = Counting()
+    plan = Safeguard(with_sampler(base, counting)).plan(np.random.default_rng(0))
+    sampled = sum(s.choice in ("sample", "fail-safe") and s.candidates_checked > 1 for s in plan.segments)
+    assert counting.begun == sampled >= 1
+    # the same draws as the default sampler (random: the planner's distribution), so the same plan
+    default = Safeguard(base).plan(np.random.default_rng(0))
+    np.testing.assert_array_equal(plan.reference.x, default.reference.x)
+    assert [s.choice for s in plan.segments] == [s.choice for s in default.segments]
+
+
+def test_the_scenario_chooses_the_sampler_and_its_budget():
+    session = Session()
+    sc = resolve_scenario(None, ["safeguard.sampler=cem", "safeguard.max_candidates=40", "safeguard.batch_size=20",
+                                 "safeguard.sampler_options.elite_fraction=0.5"], session=session)
+    stack = sc.build(session)
+    assert type(stack.sampler).__name__ == "CEMSampler" and stack.sampler.elite_fraction == 0.5
+    cfg = SafeguardConfig.from_scenario(sc)
+    assert (cfg.max_candidates, cfg.batch_size, cfg.max_seconds, cfg.distance) == (40, 20, None, "parameter")
+    assert SafeguardConfig.from_scenario(sc, max_candidates=7).max_candidates == 7
+    shown = sc.resolve(session)["safeguard"]
+    assert shown["sampler"] == "cem" and shown["sampler_options"]["smoothing"] == 0.7  # defaults filled in
+
+
+# -- cem does what it is for ---------------------------------------------------------------------------
+class Uniform:
+    """A planner distribution: uniform over the box (no information about where safety is)."""
+
+    def __init__(self, low, high):
+        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
+
+    def mode(self):
+        return np.zeros(2)
+
+    def sample(self, rng, n):
+        return rng.uniform(self.low, self.high, size=(n, 2))
+
+
+def _search(sampler, seed, budget=200, batch=20):
+    """Algorithm 1's loop on a synthetic problem: safe iff ``p0 >= 0.3 + 0.2 p1²`` (a curved boundary), mode at 0;
+    returns the distance of the best safe candidate found."""
+    rng = np.random.default_rng(seed)
+    stream = sampler.begin(Uniform([-1, -1], [1, 1]), np.zeros(2), rng)
+    best = np.inf
+    for _ in range(budget // batch):
+        p = stream.propose(batch)
+        assert p.shape == (batch, 2) and np.all(np.abs(p) <= 1)
+        safe = p[:, 0] >= 0.3 + 0.2 * p[:, 1] ** 2
+        d = np.where(safe, np.linalg.norm(p, axis=1), np.inf)
+        best = min(best, d.min())
+        stream.update(p, safe, d)
+    return best
+
+
+def test_cem_finds_safe_candidates_closer_to_the_mode_than_random_in_the_same_budget():
+    """The closest safe point is at distance 0.3. Over 40 seeds, CEM's best candidate after 200 draws is closer to
+    it than random's in most seeds and on average (measured: mean excess 0.0034 against random's 0.070, closer in
+    39 of 40 seeds; with its mean never refit, CEM's excess is 0.041 and it is closer in 25 of 40: this fails)."""
+    from safeguard_core.sampling import RandomSampler
+    from safeguard_reference.samplers import CEMSampler
+
+    class Box:
+        param_low, param_high = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+
+    cem, rnd = CEMSampler(dynamics=Box()), RandomSampler()
+    c = np.array([_search(cem, s) for s in range(40)])
+    r = np.array([_search(rnd, s) for s in range(40)])
+    assert np.all(c >= 0.3 - 1e-12) and np.all(r >= 0.3 - 1e-12)  # nothing unsafe counted
+    assert (c - 0.3).mean() < 0.5 * (r - 0.3).mean(), ((c - 0.3).mean(), (r - 0.3).mean())
+    assert np.mean(c < r) > 0.7
