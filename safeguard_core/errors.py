@@ -39,6 +39,10 @@ def one_line(text: Any) -> str:
 
 
 def describe_exception(exc: BaseException) -> str:
-    """``Type: message`` on one line (``Type`` alone when the message is empty): how a fault is reported."""
-    text = one_line(exc)
+    """``Type: message`` on one line (``Type`` alone when the message is empty): how a fault is reported. Never
+    raises for an exception whose ``__str__`` fails (a plugin's): reporting a fault must not escape the handler."""
+    try:
+        text = one_line(exc)
+    except Exception:  # noqa: BLE001 - an unprintable message is reported as such
+        text = "(its message could not be printed)"
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

@@ -188,3 +188,38 @@ def test_cem_finds_safe_candidates_closer_to_the_mode_than_random_in_the_same_bu
     assert np.all(c >= 0.3 - 1e-12) and np.all(r >= 0.3 - 1e-12)  # nothing unsafe counted
     assert (c - 0.3).mean() < 0.5 * (r - 0.3).mean(), ((c - 0.3).mean(), (r - 0.3).mean())
     assert np.mean(c < r) > 0.7
+
+
+class _Unprintable(Exception):
+    def __str__(self):
+        raise RuntimeError("the message itself fails")
+
+
+class _NotAString(Exception):
+    def __str__(self):
+        return 5  # str() raises TypeError
+
+
+class Raising(Sampler):
+    def __init__(self, exc):
+        self.exc = exc
+
+    def begin(self, distribution, mode, rng):
+        exc = self.exc
+
+        class Stream(CandidateStream):
+            def propose(self, n):
+                raise exc
+
+        return Stream()
+
+
+@pytest.mark.parametrize("max_seconds", [None, 30.0])
+@pytest.mark.parametrize("exc", [_Unprintable(), _NotAString()], ids=["str-raises", "str-not-a-string"])
+def test_a_sampler_exception_whose_message_fails_still_ends_in_the_fail_safe(base, exc, max_seconds):
+    """Reporting the fault must not be a second way out of the fault handler: ``plan`` never raises for a plugin."""
+    stack = with_sampler(base, Raising(exc))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20, max_seconds=max_seconds)).plan(np.random.default_rng(0))
+    assert plan.outcome == "fail-safe"
+    assert plan.segments[-1].fault.startswith(type(exc).__name__)
+    assert abs(plan.reference.x[-1, 3]) < 1e-12
