@@ -177,7 +177,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         """The main job: plan with the planner alone and safeguarded, simulate rollouts of both, write
         summary.json and plan.json, then run.png, to OUT (if the picture cannot be drawn, summary.json
         records why in plot_error)."""
-        from ..experiments.campaign import MAX_CANDIDATES, MAX_ROLLOUTS
+        from ..experiments.campaign import MAX_ROLLOUTS, budget_candidates
         from ..experiments.episode import run_episode
         from ..registry import Session
         from ..safeguard import SafeguardConfig
@@ -192,11 +192,7 @@ def register(main: click.Group, bench: click.Group) -> None:
             where = "--rollouts" if rollouts is not None else f"{scenario.source}: [simulation] rollouts"
             raise InputError(f"{where}: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is "
                              f"held in memory), got {n}")
-        if candidates is None:
-            candidates = scenario.safeguard["max_candidates"]
-        if candidates > MAX_CANDIDATES:
-            where = "--candidates" if candidates is not None else f"{scenario.source}: [safeguard] max_candidates"
-            raise InputError(f"{where}: expected an integer in [0, {MAX_CANDIDATES}], got {candidates}")
+        candidates = budget_candidates(scenario, candidates)  # None: [safeguard] max_candidates
         bias = bias_model or scenario.simulation["bias_model"]
         out_dir = Path(out)
         check_output_dir(out, RUN_OUTPUTS)  # before any work: nothing is created for a bad --out

@@ -125,6 +125,18 @@ def _check_int(name: str, v: Any, lo: int, hi: int | None, why: str = "") -> int
     return int(v)
 
 
+def budget_candidates(scenario: Any, candidates: Any) -> int:
+    """The sampled candidates per segment: ``candidates`` (``--candidates``) when given, else the scenario's
+    ``[safeguard] max_candidates``; either must be in ``[0, MAX_CANDIDATES]``, and the error names where it came from."""
+    if candidates is not None:
+        return _check_int("candidates", candidates, 0, MAX_CANDIDATES)
+    v = scenario.safeguard["max_candidates"]
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= MAX_CANDIDATES:
+        raise InputError(f"{scenario.source}: [safeguard] max_candidates: expected an integer in [0, {MAX_CANDIDATES}], "
+                         f"got {v!r}")
+    return int(v)
+
+
 def scenario_grid(factors: Sequence[float]) -> list[tuple[float, float, float]]:
     """The ``(q, r, b)`` factor triples; the list index is the scenario index."""
     return list(itertools.product(factors, repeat=3))
@@ -680,9 +692,7 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     factors = parse_factors(factors)
     n_envs = _check_int("envs", envs, 1, MAX_ENVS)
     rollouts = _check_int("rollouts", rollouts, 1, MAX_ROLLOUTS, " (each rollout batch is held in memory)")
-    # None: the scenario's [safeguard] max_candidates
-    candidates = _check_int("candidates", sc.safeguard["max_candidates"] if candidates is None else candidates, 0,
-                            MAX_CANDIDATES)
+    candidates = budget_candidates(sc, candidates)  # None: the scenario's [safeguard] max_candidates
     if backend not in BACKENDS:
         raise InputError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if workers is None:

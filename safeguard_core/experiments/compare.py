@@ -98,6 +98,7 @@ def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: i
     from ..scenario import resolve_scenario
     from ..simulate import BIAS_MODELS
     from .campaign import JOURNAL, LOCK, MAX_CANDIDATES, MAX_ENVS, MAX_ROLLOUTS, MAX_WORKERS, OUTPUTS, _check_int
+    from .campaign import budget_candidates
     from .campaign import run_campaign
 
     if not 1 <= len(variants) <= MAX_VARIANTS:
@@ -118,6 +119,7 @@ def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: i
     stacks = [sc.build(session, ANALYSIS_KINDS) for sc in scenarios]  # every variant is valid before any work
     for sc, stack in zip(scenarios, stacks):
         sc.build(session)
+        budget_candidates(sc, candidates)  # a variant's [safeguard] max_candidates, before the first variant's work
         dyn = stack.dynamics
         check_rollouts("--rollouts", rollouts, int(dyn.segment_steps) + int(dyn.fail_safe_steps), dyn, stack.sensor)
         check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
