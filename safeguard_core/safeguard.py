@@ -333,7 +333,10 @@ class Safeguard:
             d = np.full(n, np.inf)
             if np.any(ok):
                 d = np.where(ok, _distance(cfg.distance, refs, params, mode_ref, mode, list(dyn.position_dims)), np.inf)
-                i = int(np.argmin(d))
+                # among the safe candidates only: a safe one's distance may itself be inf (overflow), and argmin
+                # over an all-inf row would pick index 0 whether or not it is safe
+                idx = np.flatnonzero(ok)
+                i = int(idx[np.argmin(d[idx])])
                 if best is None or d[i] < best[0]:
                     best = (float(d[i]), refs[i], params[i])
             safe_copy = np.array(ok, dtype=bool)

@@ -223,3 +223,43 @@ def test_a_sampler_exception_whose_message_fails_still_ends_in_the_fail_safe(bas
     assert plan.outcome == "fail-safe"
     assert plan.segments[-1].fault.startswith(type(exc).__name__)
     assert abs(plan.reference.x[-1, 3]) < 1e-12
+
+
+def test_the_choice_is_a_safe_candidate_even_when_every_distance_is_infinite(base, monkeypatch):
+    """The selection rule's distance can overflow to inf for a safe candidate (a dynamics with huge positions, the
+    trajectory distance): the chosen candidate must still be one the check found safe, never index 0 of the
+    batch by default."""
+    from safeguard_core import safeguard as sg_module
+    from safeguard_core.reach import initial_start
+
+    g = Safeguard(base)
+    dyn = base.dynamics
+    x0 = np.array([-3.6, 0.4, 0.0, 0.0])  # before the first box: some candidates reach it
+    start = initial_start(base.set_type, g.P0, base.scenario.m, dyn.n_x)
+    pool = np.random.default_rng(0).uniform(dyn.param_low, dyn.param_high, size=(200, dyn.n_params))
+    _, ok = g._candidates(x0, pool, start, 0)
+    unsafe, safe = pool[~ok][:2], pool[ok][:1]
+    assert len(unsafe) == 2 and len(safe) == 1
+
+    class Dist:
+        def mode(self):
+            return unsafe[0]
+
+    class Planner:
+        def propose(self, observation):
+            return Dist()
+
+    class Fixed(Sampler):
+        def begin(self, distribution, mode, rng):
+            class Stream(CandidateStream):
+                def propose(self, n):
+                    return np.concatenate([unsafe[1:], safe])  # the unsafe one first
+
+            return Stream()
+
+    stack = Stack(base.scenario, dict(base.parts, planner=Planner(), sampler=Fixed()))
+    monkeypatch.setattr(sg_module, "_distance", lambda *a, **k: np.full(2, np.inf))
+    ref, params, choice, _ = Safeguard(stack, SafeguardConfig(max_candidates=2, batch_size=2)).plan_segment(
+        x0, start, 0, np.random.default_rng(0))
+    assert choice == "sample"
+    np.testing.assert_array_equal(params, safe[0])
