@@ -386,7 +386,10 @@ class Safeguard:
             raise TimeoutError(f"budget overrun: planning the segment did not return within {budget} s "
                                "(the worker was abandoned)")
         if "error" in box:
-            raise box["error"]
+            err = box["error"]
+            if isinstance(err, KeyboardInterrupt):  # Ctrl-C reaches the main thread only: a plugin raised this one
+                raise PluginError(f"the segment worker raised {describe_exception(err)} (a plugin's, not Ctrl-C)")
+            raise err
         return box["result"]
 
     # -- the whole run ------------------------------------------------------------------------------

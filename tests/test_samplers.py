@@ -263,3 +263,16 @@ def test_the_choice_is_a_safe_candidate_even_when_every_distance_is_infinite(bas
         x0, start, 0, np.random.default_rng(0))
     assert choice == "sample"
     np.testing.assert_array_equal(params, safe[0])
+
+
+def test_a_keyboard_interrupt_raised_in_the_segment_worker_is_a_plugin_fault(base):
+    """With ``max_seconds`` the segment runs in a worker thread; Python delivers Ctrl-C to the main thread only, so a
+    KeyboardInterrupt in the worker was raised by a plugin: a fault ending in the fail-safe, not an abort of plan."""
+    class MyInterrupt(KeyboardInterrupt):
+        pass
+
+    for exc in (KeyboardInterrupt("from a plugin"), MyInterrupt()):
+        stack = with_sampler(base, Raising(exc))
+        plan = Safeguard(stack, SafeguardConfig(max_candidates=20, max_seconds=30.0)).plan(np.random.default_rng(0))
+        assert plan.outcome == "fail-safe"
+        assert type(exc).__name__ in plan.segments[-1].fault
