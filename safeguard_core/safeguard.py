@@ -255,14 +255,19 @@ class Safeguard:
 
     # -- one candidate batch -----------------------------------------------------------------------
     def check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
-        """Eqn (14) for a batch of references from ``start``: ``bool (batch)``. A flat batch larger than
-        ``CHECK_CHUNK`` is checked in chunks of that many candidates, so memory stays bounded for any batch (the
-        analysis holds about 50 KB per rover candidate: 100,000 at once peaked at 5.3 GB)."""
+        """Eqn (14) for a batch of references from ``start``: ``bool (batch)``. A batch of more than ``CHECK_CHUNK``
+        candidates (a multi-dimensional one flattened first) is checked in chunks of that many, so memory stays
+        bounded for any batch (the analysis holds about 50 KB per rover candidate: 100,000 at once peaked at 5.3 GB)."""
         batch = refs.batch_shape
-        if len(batch) == 1 and batch[0] > CHECK_CHUNK:
-            return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset)
-                                   for i in range(0, batch[0], CHECK_CHUNK)])
-        return self._check(refs, start, time_offset)
+        n = int(np.prod(batch, dtype=np.int64))
+        if n <= CHECK_CHUNK:
+            return self._check(refs, start, time_offset)
+        if len(batch) > 1:  # a multi-dimensional batch: checked flat, answered in its shape
+            flat = Reference(refs.x.reshape((n,) + refs.x.shape[-2:]), refs.u.reshape((n,) + refs.u.shape[-2:]),
+                             refs.dt, refs.segment_end)
+            return self.check(flat, start, time_offset).reshape(batch)
+        return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset)
+                               for i in range(0, n, CHECK_CHUNK)])
 
     def _check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
         s = self.stack

@@ -76,3 +76,27 @@ def test_bench_check_json(capsys):
     assert data["batch"] == 40 and data["memory_candidates"] == 300 and data["memory_peak_mb"] > 0
     assert data["memory_kb_per_candidate"] == pytest.approx(data["memory_peak_mb"] * 1024 / 300)
     assert data["chunk"] == sg_module.CHECK_CHUNK
+
+
+def test_a_multi_dimensional_batch_is_chunked_too(guard, monkeypatch):
+    """``check``'s promise is bounded memory for any batch: a (3, 20) batch over a chunk of 8 is checked in calls of
+    at most 8 candidates, with the same answers in the batch's shape."""
+    g, stack = guard
+    dyn = stack.dynamics
+    x0 = np.array([-3.6, 0.4, 0.0, 0.0])
+    start = initial_start(stack.set_type, g.P0, stack.scenario.m, dyn.n_x)
+    params = _params(stack, 60, seed=2).reshape(3, 20, dyn.n_params)
+    refs, whole = g._candidates(x0, params, start, 0)
+    assert whole.shape == (3, 20) and 0 < whole.mean() < 1
+    sizes = []
+    inner = g._check
+
+    def spy(r, s, t):
+        sizes.append(r.batch_shape)
+        return inner(r, s, t)
+
+    monkeypatch.setattr(sg_module, "CHECK_CHUNK", 8)
+    monkeypatch.setattr(g, "_check", spy)
+    chunked = g.check(refs, start, 0)
+    assert sizes and all(len(b) == 1 and b[0] <= 8 for b in sizes), sizes
+    np.testing.assert_array_equal(chunked, whole)
