@@ -24,6 +24,7 @@ real-time guarantees run the safeguard in its own process under a robot-side wat
 """
 from __future__ import annotations
 
+import copy
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -377,10 +378,14 @@ class Safeguard:
             return self._step(x_ref, start, time_offset, rng)
         box: dict[str, Any] = {}
         done = threading.Event()
+        # The worker draws from a copy of the generator, whose state is handed back only when the worker answers in
+        # time: an abandoned worker runs on, and must not advance the caller's generator (run_episode simulates
+        # the rollouts with it) at a moment that depends on thread timing. Without a timeout: the same draws.
+        worker_rng = copy.deepcopy(rng)
 
         def work() -> None:
             try:
-                box["result"] = self._step(x_ref, start, time_offset, rng)
+                box["result"] = self._step(x_ref, start, time_offset, worker_rng)
             except BaseException as exc:  # noqa: BLE001 - handed to the planning thread
                 box["error"] = exc
             finally:
@@ -390,6 +395,7 @@ class Safeguard:
         if not done.wait(budget):
             raise TimeoutError(f"budget overrun: planning the segment did not return within {budget} s "
                                "(the worker was abandoned)")
+        rng.bit_generator.state = worker_rng.bit_generator.state  # answered in time (a result or a fault)
         if "error" in box:
             err = box["error"]
             if isinstance(err, KeyboardInterrupt):  # Ctrl-C reaches the main thread only: a plugin raised this one

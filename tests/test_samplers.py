@@ -276,3 +276,32 @@ def test_a_keyboard_interrupt_raised_in_the_segment_worker_is_a_plugin_fault(bas
         plan = Safeguard(stack, SafeguardConfig(max_candidates=20, max_seconds=30.0)).plan(np.random.default_rng(0))
         assert plan.outcome == "fail-safe"
         assert type(exc).__name__ in plan.segments[-1].fault
+
+
+def test_an_abandoned_segment_worker_never_draws_from_the_callers_generator(base):
+    """``max_seconds`` abandons a late segment's worker, which runs on: it must not keep drawing from the plan's
+    generator, which the caller goes on using (``run_episode`` simulates the rollouts with it), or the rollouts
+    depend on thread timing. Without a timeout the draws are the same as without ``max_seconds``."""
+    import time
+
+    class Slow(Sampler):
+        def begin(self, distribution, mode, rng):
+            class Stream(CandidateStream):
+                def propose(self, n):
+                    time.sleep(0.4)
+                    return distribution.sample(rng, n)
+
+            return Stream()
+
+    rng = np.random.default_rng(0)
+    plan = Safeguard(with_sampler(base, Slow()), SafeguardConfig(max_candidates=20, max_seconds=0.15)).plan(rng)
+    assert plan.outcome == "fail-safe" and "budget overrun" in plan.segments[-1].fault
+    after = rng.bit_generator.state
+    time.sleep(0.8)  # the worker wakes up and draws its batch
+    assert rng.bit_generator.state == after, "the abandoned worker drew from the caller's generator"
+    # the budget alone (nothing late) changes no draw
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    p1 = Safeguard(base, SafeguardConfig(max_candidates=40)).plan(r1)
+    p2 = Safeguard(base, SafeguardConfig(max_candidates=40, max_seconds=600.0)).plan(r2)
+    np.testing.assert_array_equal(p1.reference.x, p2.reference.x)
+    assert r1.bit_generator.state == r2.bit_generator.state
