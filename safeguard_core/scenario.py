@@ -133,7 +133,7 @@ class Scenario:
     components: dict[str, dict[str, Any]]  # kind -> {"plugin": name, **params}
     # Algorithm 1's sampler and budget ([safeguard]): sampler, sampler_options, max_candidates, max_seconds (None:
     # no wall-clock budget), batch_size, distance
-    safeguard: dict[str, Any] = field(default_factory=lambda: dict(SAFEGUARD_DEFAULTS))
+    safeguard: dict[str, Any] = field(default_factory=lambda: copy.deepcopy(SAFEGUARD_DEFAULTS))
     source: str = "<built-in>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 

@@ -305,3 +305,15 @@ def test_an_abandoned_segment_worker_never_draws_from_the_callers_generator(base
     p2 = Safeguard(base, SafeguardConfig(max_candidates=40, max_seconds=600.0)).plan(r2)
     np.testing.assert_array_equal(p1.reference.x, p2.reference.x)
     assert r1.bit_generator.state == r2.bit_generator.state
+
+
+def test_scenarios_built_without_a_safeguard_section_share_no_sampler_options():
+    """``Scenario.safeguard``'s default must be a fresh dict per scenario, its ``sampler_options`` included."""
+    from safeguard_core.scenario import SAFEGUARD_DEFAULTS, Scenario
+
+    sc = load_scenario()
+    fields = {k: getattr(sc, k) for k in ("name", "description", "m", "seed", "max_segments", "linearization",
+                                          "world", "simulation", "components")}
+    a, b = Scenario(**fields), Scenario(**fields)
+    a.safeguard["sampler_options"]["elite_fraction"] = 0.5
+    assert b.safeguard["sampler_options"] == {} and SAFEGUARD_DEFAULTS["sampler_options"] == {}
