@@ -811,6 +811,7 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
     data: dict[str, Any] = {
         "scenario": sc.name, "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed,
         "candidates": candidates, "bias_model": bias, "m": sc.m, "linearization": sc.linearization,
+        "safeguard": to_plain(sc.safeguard),  # the sampler and budget planned with (--candidates: "candidates")
         "backend": backend, "workers": workers, "units": total, "resumed_units": resumed,
         "computed_units": computed,
         "unit_time_s": float(sum(u.get("unit_s", 0.0) for u in done.values())),
