@@ -236,6 +236,8 @@ class Scenario:
         for kind in order:
             if kind == "sampler":
                 name = self.safeguard["sampler"]
+                if _core_default_sampler(session, self.safeguard):
+                    continue  # Safeguard draws with the core's RandomSampler when the stack has no sampler
                 try:
                     obj = session.build(kind, name, self.safeguard["sampler_options"], **deps)
                 except (InputError, PluginError) as exc:  # its options live in [safeguard] sampler_options
@@ -283,8 +285,11 @@ class Scenario:
                 merged[key] = to_plain(value)
             merged.update(self.components[kind])
             out[kind] = merged
-        comp = session.get("sampler", self.safeguard["sampler"])
-        options = {key: to_plain(value) for key, value in comp.defaults().items()}
+        if _core_default_sampler(session, self.safeguard):
+            options = {}
+        else:
+            comp = session.get("sampler", self.safeguard["sampler"])
+            options = {key: to_plain(value) for key, value in comp.defaults().items()}
         options.update(self.safeguard["sampler_options"])
         out["safeguard"] = {**{k: v for k, v in self.safeguard.items() if v is not None}, "sampler_options": options}
         return out
@@ -302,6 +307,13 @@ class Stack:
             return self.parts[kind]
         except KeyError:
             raise AttributeError(kind) from None
+
+
+def _core_default_sampler(session: Any, safeguard: Mapping[str, Any]) -> bool:
+    """``[safeguard] sampler = "random"`` without options and no plugin registering ``random`` (entry points
+    restricted, or not loaded): the core's own ``RandomSampler``, which needs no plugin."""
+    return (safeguard["sampler"] == SAFEGUARD_DEFAULTS["sampler"] and not safeguard["sampler_options"]
+            and SAFEGUARD_DEFAULTS["sampler"] not in session.components["sampler"])
 
 
 def _check_interface(kind: str, plugin: str, obj: Any) -> None:

@@ -317,3 +317,22 @@ def test_scenarios_built_without_a_safeguard_section_share_no_sampler_options():
     a, b = Scenario(**fields), Scenario(**fields)
     a.safeguard["sampler_options"]["elite_fraction"] = 0.5
     assert b.safeguard["sampler_options"] == {} and SAFEGUARD_DEFAULTS["sampler_options"] == {}
+
+
+def test_the_default_sampler_needs_no_entry_point(capsys, monkeypatch):
+    """``random`` is the core's own draw (``safeguard_core.sampling.RandomSampler``, what a stack without a sampler
+    uses): a session whose entry points are restricted to the eight component kinds (a setup that worked before
+    samplers existed) still builds and shows the default scenario. Another sampler still needs its plugin."""
+    from safeguard_core.cli import run
+    from safeguard_core.errors import PluginError
+
+    eight = "dubins,pose,ekf,lqr,sets,checkers,rover-boxes,ppo"
+    session = Session(allow=eight.split(","))
+    sc = load_scenario()
+    stack = sc.build(session)
+    assert type(Safeguard(stack).sampler).__name__ == "RandomSampler"
+    assert sc.resolve(session)["safeguard"]["sampler"] == "random"
+    monkeypatch.setenv("SAFEGUARD_PLUGINS", eight)
+    assert run(["scenario", "show"]) == 0, capsys.readouterr().err
+    with pytest.raises(PluginError, match="unknown sampler 'cem'"):
+        resolve_scenario(None, ["safeguard.sampler=cem"], session=session).build(session)
