@@ -7,7 +7,7 @@ from safeguard_core.errors import InputError
 from safeguard_core.experiments import campaign as C
 from safeguard_core.scenario import resolve_scenario
 
-SMALL = dict(factors="1", envs=1, rollouts=2, seed=0, candidates=10)
+SMALL = {"factors": "1", "envs": 1, "rollouts": 2, "seed": 0, "candidates": 10}
 
 
 def test_campaign_json_names_the_sampler_and_a_resume_with_another_is_refused(tmp_path):

@@ -197,7 +197,7 @@ class _Unprintable(Exception):
 
 class _NotAString(Exception):
     def __str__(self):
-        return 5  # str() raises TypeError
+        return 5  # noqa: PLE0307 - str() raises TypeError (the point)
 
 
 class Raising(Sampler):
@@ -259,7 +259,7 @@ def test_the_choice_is_a_safe_candidate_even_when_every_distance_is_infinite(bas
 
     stack = Stack(base.scenario, dict(base.parts, planner=Planner(), sampler=Fixed()))
     monkeypatch.setattr(sg_module, "_distance", lambda *a, **k: np.full(2, np.inf))
-    ref, params, choice, _ = Safeguard(stack, SafeguardConfig(max_candidates=2, batch_size=2)).plan_segment(
+    _, params, choice, _ = Safeguard(stack, SafeguardConfig(max_candidates=2, batch_size=2)).plan_segment(
         x0, start, 0, np.random.default_rng(0))
     assert choice == "sample"
     np.testing.assert_array_equal(params, safe[0])
