@@ -27,6 +27,10 @@ def test_run_writes_summary_plan_and_picture(run_dir):
         assert 0.0 <= m["safe_fraction"] <= 1.0
     # the safeguarded plan's rollouts are safe on the default scenario (100 % of 30 here)
     assert summary["safeguarded"]["safe_fraction"] == 1.0
+    # what planned it: the [safeguard] section (the scenario's sampler; --candidates overrides only the summary's
+    # candidates_budget, the section as written is kept)
+    assert summary["sampler"] == "random" and summary["candidates_budget"] == 60
+    assert summary["safeguard"]["batch_size"] == 100 and summary["safeguard"]["distance"] == "parameter"
     assert (run_dir / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -202,7 +202,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         summary = {
             "scenario": scenario.name, "seed": seed, "rollouts": n, "bias_model": bias, "m": scenario.m,
             "linearization": scenario.linearization, "candidates_budget": candidates,
-            "sampler": scenario.safeguard["sampler"],
+            "sampler": scenario.safeguard["sampler"], "safeguard": scenario.safeguard,
             "direct": result.metrics["direct"], "safeguarded": result.metrics["safeguarded"],
             "elapsed_s": None, "files": [],  # filled in as the files are written
         }
