@@ -650,6 +650,41 @@ class OracleCounts:
         return self
 
 
+def _disjoint_answer(checker: CollisionChecker, sets: ProbabilisticSet, obstacles: Sequence[Any], shape: tuple[int, ...],
+                     **kw: Any) -> np.ndarray:
+    """``checker.disjoint`` at ``M_LEVEL``, which must answer a bool array of the sets' batch ``shape``."""
+    res = np.asarray(checker.disjoint(sets, obstacles, M_LEVEL, **kw))
+    if res.shape != shape:
+        raise AssertionError(f"disjoint returned shape {res.shape} for sets of batch shape {shape}")
+    if res.dtype != np.bool_:
+        raise AssertionError(f"disjoint returned dtype {res.dtype}, expected bool")
+    return res
+
+
+class _Tally:
+    """Running :class:`OracleCounts` of a checker's answers against an oracle's surely-hit / surely-free sets."""
+
+    def __init__(self, exact: bool) -> None:
+        self.exact = exact
+        self.sets = self.hits = self.frees = self.false_disjoint = self.missed = 0
+        self.examples: list[str] = []
+
+    def add(self, res: np.ndarray, hit: np.ndarray, free: np.ndarray, describe: Callable[[int], str]) -> None:
+        """One call's flat answers; ``describe(j)`` names set ``j`` for the first few wrong answers."""
+        bad = res & hit
+        missed = (free & ~res) if self.exact else np.zeros_like(bad)
+        for j in np.flatnonzero(bad | missed)[: max(0, 5 - len(self.examples))]:
+            self.examples.append(f"{describe(int(j))}{'false disjoint' if bad[j] else 'missed separation'}")
+        self.sets += res.size
+        self.hits += int(hit.sum())
+        self.frees += int(free.sum())
+        self.false_disjoint += int(bad.sum())
+        self.missed += int(missed.sum())
+
+    def counts(self) -> OracleCounts:
+        return OracleCounts(self.sets, self.hits, self.frees, self.false_disjoint, self.missed, tuple(self.examples))
+
+
 def _random_obstacle(rng: np.random.Generator, d: int, kind: str) -> Any:
     centre = rng.normal(size=d) * 0.3
     if kind == "box":
@@ -722,8 +757,7 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
     exact = bool(getattr(checker, "exact", False)) and d == 2
     calls = max(1, -(-int(n_sets) // int(per_call)))
     configs = _configs(rng, d, calls)
-    tot = hits = frees = fd = miss = 0
-    examples: list[str] = []
+    tally = _Tally(exact)
 
     def oracle(p: Parts, obs: Sequence[Any], f: float) -> tuple[np.ndarray, np.ndarray]:
         s = set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL)
@@ -734,7 +768,7 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
             p.c.shape[0], bool)
 
     for i, (obs, f) in enumerate(configs):
-        n = min(int(per_call), int(n_sets) - tot)
+        n = min(int(per_call), int(n_sets) - tally.sets)
         if n <= 0:
             break
         moving = moving_shapes > 0 and i == len(configs) - 1 and len(configs) > 1
@@ -748,10 +782,8 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
             p = random_sets_near(rng, n, shapes, f, d)
             p = Parts(p.c.reshape(B, T, d), p.G.reshape(B, T, d, -1), p.S.reshape(B, T, d, d))
             mv = Moving(lambda k, shapes=shapes: shapes[(k - 7) % T], dim=d)
-            res = np.asarray(checker.disjoint(set_type.wrap(p.c, p.G, p.S, m=M_LEVEL), [mv], M_LEVEL,
-                                              time_indices=ti, footprint=f))
-            if res.shape != (B, T):
-                raise AssertionError(f"disjoint returned shape {res.shape} for sets of batch shape {(B, T)}")
+            res = _disjoint_answer(checker, set_type.wrap(p.c, p.G, p.S, m=M_LEVEL), [mv], (B, T), time_indices=ti,
+                                   footprint=f)
             hit, free = np.zeros((B, T), bool), np.zeros((B, T), bool)
             for t in range(T):
                 hit[:, t], free[:, t] = oracle(Parts(p.c[:, t], p.G[:, t], p.S[:, t]), [shapes[t]], f)
@@ -759,27 +791,14 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
             what = f"moving obstacle ({T} shapes), footprint {f}"
         else:
             p = random_sets_near(rng, n, obs, f, d)
-            res = np.asarray(checker.disjoint(set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL), obs,
-                                              M_LEVEL, footprint=f))
-            if res.shape != (1, n):
-                raise AssertionError(f"disjoint returned shape {res.shape} for sets of batch shape {(1, n)}")
-            res = res[0]
+            res = _disjoint_answer(checker, set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL), obs, (1, n),
+                                   footprint=f)[0]
             hit, free = oracle(p, obs, f)
             what = f"{', '.join(type(o).__name__ for o in obs)}, footprint {f}"
-        if res.dtype != np.bool_:
-            raise AssertionError(f"disjoint returned dtype {res.dtype}, expected bool")
-        bad = res & hit
-        missed = (free & ~res) if exact else np.zeros_like(bad)
-        for j in np.flatnonzero(bad | missed)[: max(0, 5 - len(examples))]:
-            cj = p.c.reshape(-1, d)[j]
-            examples.append(f"call {i} ({what}): set {j} centre {np.round(cj, 4).tolist()} "
-                            f"{'false disjoint' if bad[j] else 'missed separation'}")
-        tot += n
-        hits += int(hit.sum())
-        frees += int(free.sum())
-        fd += int(bad.sum())
-        miss += int(missed.sum())
-    return OracleCounts(tot, hits, frees, fd, miss, tuple(examples))
+        centres = p.c.reshape(-1, d)
+        tally.add(res, hit, free, lambda j, i=i, what=what, centres=centres:
+                  f"call {i} ({what}): set {j} centre {np.round(centres[j], 4).tolist()} ")
+    return tally.counts()
 
 
 def check_checker_brute_force(checker: CollisionChecker, set_type: SetType | None = None, n_sets: int = 24000,
@@ -987,12 +1006,10 @@ def checker_gauge_counts(checker: CollisionChecker, set_type: SetType, n_sets: i
     "disjoint" is one on a surely hit set, a missed separation (counted for ``checker.exact``) a "not disjoint"
     on a surely free one."""
     rng = np.random.default_rng(seed)
-    exact = bool(getattr(checker, "exact", False))
-    tot = hits = frees = fd = miss = 0
-    examples: list[str] = []
+    tally = _Tally(bool(getattr(checker, "exact", False)))
     i = 0
-    while tot < n_sets:
-        n = min(int(per_call), int(n_sets) - tot)
+    while tally.sets < n_sets:
+        n = min(int(per_call), int(n_sets) - tally.sets)
         centre = rng.normal(size=3) * 0.3
         obs = Box(centre, rng.uniform(0.1, 1.0, size=3)) if i % 2 == 0 else Disk(centre, float(rng.uniform(0.1, 1.0)))
         f = (0.0, 0.05, 0.2)[(i // 2) % 3]
@@ -1007,27 +1024,14 @@ def checker_gauge_counts(checker: CollisionChecker, set_type: SetType, n_sets: i
         c = p.c.copy()
         c[move] = obs.center - x[move] * ((1 + eps[move]) / lo[move])[:, None]
         s = set_type.wrap(c[None], p.G[None], p.S[None], m=M_LEVEL)
-        res = np.asarray(checker.disjoint(s, [obs], M_LEVEL, footprint=f))
-        if res.shape != (1, n):
-            raise AssertionError(f"disjoint returned shape {res.shape} for sets of batch shape {(1, n)}")
-        if res.dtype != np.bool_:
-            raise AssertionError(f"disjoint returned dtype {res.dtype}, expected bool")
-        res = res[0]
+        res = _disjoint_answer(checker, s, [obs], (1, n), footprint=f)[0]
         glo, ghi = gauge_bounds_3d(s, obs, M_LEVEL, f, seed=int(rng.integers(2**31)))
-        hit, free = ghi[0] < 1 - margin, glo[0] > 1 + margin
-        bad = res & hit
-        missed = (free & ~res) if exact else np.zeros_like(bad)
-        for j in np.flatnonzero(bad | missed)[: max(0, 5 - len(examples))]:
-            examples.append(f"call {i} ({type(obs).__name__}, footprint {f}, <= {g} generators): set {j} centre "
-                            f"{np.round(c[j], 6).tolist()} gauge in [{glo[0, j]:.9g}, {ghi[0, j]:.9g}]: "
-                            f"{'false disjoint' if bad[j] else 'missed separation'}")
-        tot += n
-        hits += int(hit.sum())
-        frees += int(free.sum())
-        fd += int(bad.sum())
-        miss += int(missed.sum())
+        tally.add(res, ghi[0] < 1 - margin, glo[0] > 1 + margin,
+                  lambda j, i=i, obs=obs, f=f, g=g, c=c, glo=glo, ghi=ghi:
+                  f"call {i} ({type(obs).__name__}, footprint {f}, <= {g} generators): set {j} centre "
+                  f"{np.round(c[j], 6).tolist()} gauge in [{glo[0, j]:.9g}, {ghi[0, j]:.9g}]: ")
         i += 1
-    return OracleCounts(tot, hits, frees, fd, miss, tuple(examples))
+    return tally.counts()
 
 
 def check_checker_gauge_3d(checker: CollisionChecker, set_type: SetType | None = None,
