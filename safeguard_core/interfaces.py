@@ -24,6 +24,16 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return a - (2 * np.pi) * np.floor((a + np.pi) * (0.5 / np.pi))
 
 
+def wrapped_difference(a: np.ndarray, b: np.ndarray, angle_dims: Sequence[int]) -> np.ndarray:
+    """``a − b`` with the components ``angle_dims`` wrapped to ``[−π, π)`` (a slice when they are contiguous)."""
+    d = np.asarray(a, dtype=float) - b
+    if angle_dims:
+        dims = [int(i) for i in angle_dims]
+        idx: Any = slice(dims[0], dims[-1] + 1) if dims == list(range(dims[0], dims[-1] + 1)) else dims
+        d[..., idx] = wrap_angle(d[..., idx])
+    return d
+
+
 # Keyword arguments a factory may declare to receive already-built components (and the scenario's
 # confidence level ``m``) instead of scenario parameters.
 DEPENDENCY_ARGS = ("dynamics", "sensor", "task", "world", "m")
@@ -121,11 +131,7 @@ class Dynamics(abc.ABC):
 
     def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """``a − b`` with the angle dimensions wrapped to ``[−π, π)``."""
-        d = np.asarray(a, dtype=float) - b
-        if self.angle_dims:
-            idx = list(self.angle_dims)
-            d[..., idx] = wrap_angle(d[..., idx])
-        return d
+        return wrapped_difference(a, b, self.angle_dims)
 
 
 class Sensor(abc.ABC):
@@ -133,7 +139,7 @@ class Sensor(abc.ABC):
 
     n_z: int
     R: np.ndarray  # (n_z, n_z)
-    # Optional: the measurement components that are angles (``difference`` wraps them; informational).
+    # Optional: the measurement components that are angles (``difference`` wraps them).
     angle_dims: tuple[int, ...] = ()
 
     @abc.abstractmethod
@@ -154,8 +160,14 @@ class Sensor(abc.ABC):
         return np.zeros(np.broadcast_shapes(np.shape(x)[:-1], np.shape(dx)[:-1]) + (self.n_z,))
 
     def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Innovation ``a − b``; override to wrap angle components."""
-        return np.asarray(a, dtype=float) - b
+        """Innovation ``a − b`` with the ``angle_dims`` components wrapped to ``[−π, π)``."""
+        d = wrapped_difference(a, b, self.angle_dims)
+        if d.ndim < 1 or d.shape[-1] != int(self.n_z):
+            from .errors import InputError
+
+            raise InputError(f"{type(self).__name__}.difference: expected measurements of shape (..., {int(self.n_z)}), "
+                             f"got shape {d.shape}")
+        return d
 
     def overbounded_R(self, x: np.ndarray, m: float) -> np.ndarray:
         """``R̂`` of the paper: diagonal ``((b̄_i + m√R_ii)/m)²``, ``(..., n_z, n_z)`` (bias folded into noise)."""

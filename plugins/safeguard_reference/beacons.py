@@ -148,12 +148,6 @@ class BeaconSensor(Sensor):
         out *= SAFETY
         return out.reshape(out.shape[:-2] + (self.n_z,))
 
-    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``a − b`` with the bearing components (odd indices) wrapped to ``[−π, π)``."""
-        d = np.asarray(a, dtype=float) - b
-        d[..., 1::2] = wrap_angle(d[..., 1::2])
-        return d
-
 
 @hookimpl
 def safeguard_register_sensors(register) -> None:

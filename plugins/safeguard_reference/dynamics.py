@@ -14,7 +14,7 @@ import numpy as np
 from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, check_last_dim
 from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Dynamics, wrap_angle
+from safeguard_core.interfaces import Dynamics
 
 __all__ = ["Dubins"]
 
@@ -254,11 +254,6 @@ class Dubins(Dynamics):
             out.append((a * cmax + b * smax, a * smax + b * cmax, 0.0, 0.0))
         return np.array(out).reshape(shape + (4,))
 
-    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``a − b`` with the heading wrapped to ``[−π, π)``."""
-        d = np.asarray(a, dtype=float) - b
-        d[..., 2] = wrap_angle(d[..., 2])
-        return d
 
     # -- manoeuvres -------------------------------------------------------------------------------
     def _accel(self, target_v: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -18,8 +18,6 @@ from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import Sensor
 from safeguard_core.obstacles import Box
 
-from safeguard_core.interfaces import wrap_angle
-
 __all__ = ["PoseSensor", "BiasRegion"]
 
 
@@ -101,12 +99,6 @@ class PoseSensor(Sensor):
         out = np.zeros(sd.shape + (3,))
         out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = sd[..., 0] ** 2, sd[..., 1] ** 2, sd[..., 2] ** 2
         return out
-
-    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``a − b`` with the heading wrapped to ``[−π, π)``."""
-        d = np.asarray(a, dtype=float) - b
-        d[..., 2] = wrap_angle(d[..., 2])
-        return d
 
 
 @hookimpl

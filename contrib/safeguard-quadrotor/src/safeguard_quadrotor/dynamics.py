@@ -40,7 +40,7 @@ import numpy as np
 from safeguard_core.checks import as_array, as_covariance, as_positive_scalar
 from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Dynamics, wrap_angle
+from safeguard_core.interfaces import Dynamics
 
 __all__ = ["Quadrotor", "GRAVITY", "CRAZYFLIE"]
 
@@ -395,12 +395,6 @@ class Quadrotor(Dynamics):
         """Brake to hover in ``fail_safe_steps`` steps (profile to rest, then the exact two-step stop)."""
         x_end = np.asarray(x_end, dtype=float)
         return self._track(x_end, np.zeros(x_end.shape[:-1] + (3,)), self.fail_safe_steps, stop=True)
-
-    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``a − b`` with roll, pitch and yaw wrapped to ``[−π, π)``."""
-        d = np.asarray(a, dtype=float) - b
-        d[..., 6:9] = wrap_angle(d[..., 6:9])
-        return d
 
 
 @hookimpl

@@ -50,7 +50,7 @@ import numpy as np
 from safeguard_core.checks import as_covariance, as_nonnegative, as_tables, as_vector
 from safeguard_core.errors import InputError
 from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Sensor, wrap_angle
+from safeguard_core.interfaces import Sensor
 
 __all__ = ["GnssImuSensor", "BiasRegion3D", "DEFAULT_R", "DEFAULT_BIAS_BOUND", "MEASURED_DIMS"]
 
@@ -161,14 +161,6 @@ class GnssImuSensor(Sensor):
         idx = np.arange(N_Z)
         out[..., idx, idx] = sd * sd
         return out
-
-    def difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``a − b`` with roll, pitch and yaw (components 3-5) wrapped to ``[−π, π)``."""
-        d = np.asarray(a, dtype=float) - b
-        if d.ndim < 1 or d.shape[-1] != N_Z:
-            raise InputError(f"gnss-imu difference: expected measurements of shape (..., {N_Z}), got shape {d.shape}")
-        d[..., 3:6] = wrap_angle(d[..., 3:6])
-        return d
 
 
 @hookimpl
