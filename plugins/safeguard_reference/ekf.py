@@ -20,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance, check_last_dim
+from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
+from safeguard_core.runtime import RuntimeFilter
 from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor, wrap_angle
 from safeguard_core.threads import for_each_range
 
@@ -476,24 +477,12 @@ def _compiled_generic_gains():
     return generic_gains
 
 
-class RuntimeEKF:
-    """One robot, one step per call: ``RuntimeEKF(ekf, x0, P0).update(u, z) -> x̂``."""
+class RuntimeEKF(RuntimeFilter):
+    """One robot, one step per call: ``RuntimeEKF(ekf, x0, P0).update(u, z) -> x̂`` (``safeguard_core.runtime.RuntimeFilter``)."""
 
     def __init__(self, ekf: EKF, x0: Any, P0: Any | None = None) -> None:
+        super().__init__(ekf, x0, P0, n_u=ekf.dynamics.n_u, n_z=ekf.n_z)
         self.ekf = ekf
-        self.x = check_last_dim("x0", np.array(x0, dtype=float), ekf.n_x).copy()
-        if self.x.ndim != 1:
-            raise InputError(f"x0: expected shape ({ekf.n_x},), got shape {self.x.shape}")
-        self.P = ekf.P0.copy() if P0 is None else as_covariance("P0", P0, ekf.n_x)
-
-    def update(self, u: Any, z: Any) -> np.ndarray:
-        """Apply input ``u`` (the one used since the last call) and fuse measurement ``z``; returns ``x̂``."""
-        u = check_last_dim("u", np.asarray(u, dtype=float), self.ekf.dynamics.n_u)
-        z = check_last_dim("z", np.asarray(z, dtype=float), self.ekf.n_z)
-        if u.ndim != 1 or z.ndim != 1:
-            raise InputError(f"RuntimeEKF.update: expected one u and one z, got shapes {u.shape} and {z.shape}")
-        self.x, self.P = self.ekf.step(self.x, self.P, u, z)
-        return self.x.copy()
 
 
 @hookimpl

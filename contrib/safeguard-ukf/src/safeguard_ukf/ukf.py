@@ -27,9 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, check_covariance, check_last_dim, is_number
+from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, check_covariance, is_number
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
+from safeguard_core.runtime import RuntimeFilter
 from safeguard_core.interfaces import Dynamics, ErrorModel, Estimator, Reference, Sensor
 
 __all__ = ["UKF", "RuntimeUKF", "merwe_weights", "symmetric_sqrt"]
@@ -221,24 +222,12 @@ class UKF(Estimator):
                           weight=self.weight)
 
 
-class RuntimeUKF:
-    """One robot, one step per call: ``RuntimeUKF(ukf, x0, P0).update(u, z) -> x̂``."""
+class RuntimeUKF(RuntimeFilter):
+    """One robot, one step per call: ``RuntimeUKF(ukf, x0, P0).update(u, z) -> x̂`` (``safeguard_core.runtime.RuntimeFilter``)."""
 
     def __init__(self, ukf: UKF, x0: Any, P0: Any | None = None) -> None:
+        super().__init__(ukf, x0, P0, n_u=ukf.dynamics.n_u, n_z=ukf.n_z)
         self.ukf = ukf
-        self.x = check_last_dim("x0", np.array(x0, dtype=float), ukf.n_x).copy()
-        if self.x.ndim != 1:
-            raise InputError(f"x0: expected shape ({ukf.n_x},), got shape {self.x.shape}")
-        self.P = ukf.P0.copy() if P0 is None else as_covariance("P0", P0, ukf.n_x)
-
-    def update(self, u: Any, z: Any) -> np.ndarray:
-        """Apply input ``u`` (the one used since the last call) and fuse measurement ``z``; returns ``x̂``."""
-        u = check_last_dim("u", np.asarray(u, dtype=float), self.ukf.dynamics.n_u)
-        z = check_last_dim("z", np.asarray(z, dtype=float), self.ukf.n_z)
-        if u.ndim != 1 or z.ndim != 1:
-            raise InputError(f"RuntimeUKF.update: expected one u and one z, got shapes {u.shape} and {z.shape}")
-        self.x, self.P = self.ukf.step(self.x, self.P, u, z)
-        return self.x.copy()
 
 
 @hookimpl
