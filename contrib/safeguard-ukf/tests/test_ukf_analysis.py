@@ -113,6 +113,10 @@ def test_error_model_bounds_every_sigma_offset(session, rover, refs, alpha, kapp
                         sensor=rover.sensor, m=rover.m)
     L, P = ukf.gains(refs, P0_OTHER)
     em = ukf.error_model(refs, L, P)
+    # the P̄ diagonals gains kept for this P equal a recomputation (a copy of P is not the array gains returned)
+    again = ukf.error_model(refs, L, P.copy())
+    np.testing.assert_allclose(em.measurement_spread, again.measurement_spread, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(em.spread, again.spread)
     assert em.F is None and em.B is None and em.offset is None
     assert em.spread.shape == em.measurement_spread.shape == (5, 25, 4)
     assert np.all(em.spread >= 0) and np.all(em.measurement_spread >= 0)

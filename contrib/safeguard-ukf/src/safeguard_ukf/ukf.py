@@ -128,8 +128,9 @@ class UKF(Estimator):
         P_bar = _mT(d * self.wc[:, None]) @ d + self.Q
         return x_bar, 0.5 * (P_bar + _mT(P_bar))
 
-    def _filter(self, x: np.ndarray, P: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The whole step but the measurement: ``(x̄, ẑ, K, P⁺)``; ``x̂⁺ = x̄ + K (z ⊖ ẑ)``."""
+    def _filter(self, x: np.ndarray, P: np.ndarray, u: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The whole step but the measurement: ``(x̄, ẑ, K, P⁺, P̄)``; ``x̂⁺ = x̄ + K (z ⊖ ẑ)``."""
         sen = self.sensor
         x_bar, P_bar = self._predict(x, P, u)
         chi, _ = self._points(x_bar, P_bar)  # redrawn about the prediction (filterpy >= 2.0)
@@ -145,7 +146,7 @@ class UKF(Estimator):
         except np.linalg.LinAlgError:
             raise SafeguardError("ukf: the innovation covariance P_zz + R̂ is singular") from None
         P_new = P_bar - K @ S @ _mT(K)
-        return x_bar, z_hat, K, 0.5 * (P_new + _mT(P_new))
+        return x_bar, z_hat, K, 0.5 * (P_new + _mT(P_new)), P_bar
 
     # -- runtime ----------------------------------------------------------------------------------
     def step(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +158,7 @@ class UKF(Estimator):
         batch = np.broadcast_shapes(x_hat.shape[:-1], P.shape[:-2], u.shape[:-1], z.shape[:-1])
         x_hat = np.broadcast_to(x_hat, batch + x_hat.shape[-1:])
         P = np.broadcast_to(P, batch + P.shape[-2:])
-        x_bar, z_hat, K, P_new = self._filter(x_hat, P, u)
+        x_bar, z_hat, K, P_new, _ = self._filter(x_hat, P, u)
         innov = self.sensor.difference(z, z_hat)
         return x_bar + np.einsum("...ij,...j->...i", K, innov), P_new
 
@@ -195,10 +196,13 @@ class UKF(Estimator):
         Ps = np.empty(batch + (N + 1, n, n))
         P = np.broadcast_to(P0, batch + (n, n))
         Ps[..., 0, :, :] = P
+        bar_var = np.empty(batch + (N, n))  # diag P̄_k, which error_model needs next: kept, not recomputed
         for k in range(N):
-            _, _, K, P = self._filter(xr[..., k, :], P, ur[..., k, :])
+            _, _, K, P, P_bar = self._filter(xr[..., k, :], P, ur[..., k, :])
             L[..., k, :, :] = K
             Ps[..., k + 1, :, :] = P
+            bar_var[..., k, :] = np.diagonal(P_bar, axis1=-2, axis2=-1)
+        self._last_gains = (Ps, bar_var)  # read by error_model when it is handed this very P (reach does)
         return L, Ps
 
     def error_model(self, reference: Reference, L: np.ndarray, P: np.ndarray) -> ErrorModel:
@@ -207,18 +211,24 @@ class UKF(Estimator):
         ``spread[k] = √((n+λ)·diag P_k)`` bounds every offset of the points about ``x̃_k`` (rows of a root ``U`` of
         ``(n+λ)P_k``: ``Σ_i U_ij² = (n+λ)P_jj`` bounds ``max_i |U_ij|`` for any square root);
         ``measurement_spread[k] = √((n+λ)·diag P̄_k)`` those redrawn about the prediction for the update (filterpy
-        2's UKF redraws). ``P̄_k`` is recomputed along the reference for all steps at once. ``weight = Σ|w_i|``
+        2's UKF redraws). ``diag P̄_k`` is the one ``gains`` kept when ``P`` is the array it returned, else recomputed
+        along the reference for all steps at once. ``weight = Σ|w_i|``
         (1 for the default ``α = 1, κ = 0``)."""
-        P = np.asarray(P, dtype=float)
-        xr, ur = np.asarray(reference.x, dtype=float), np.asarray(reference.u, dtype=float)
         batch, N, n = reference.batch_shape, reference.n_steps, self.n_x
+        last = getattr(self, "_last_gains", None)
+        P_in = P
+        P = np.asarray(P, dtype=float)
         Pk = np.broadcast_to(P[..., :N, :, :], batch + (N, n, n))
-        _, P_bar = self._predict(xr[..., :N, :], Pk, ur)
+        if last is not None and last[0] is P_in and last[1].shape == batch + (N, n):
+            bar_var = last[1]  # this P is what gains just returned: its P̄ diagonals are known
+        else:
+            xr, ur = np.asarray(reference.x, dtype=float), np.asarray(reference.u, dtype=float)
+            bar_var = np.diagonal(self._predict(xr[..., :N, :], Pk, ur)[1], axis1=-2, axis2=-1)
 
-        def radius(cov: np.ndarray) -> np.ndarray:
-            return np.sqrt(self.c * np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
+        def radius(var: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(np.sqrt(self.c * np.clip(var, 0.0, None)))
 
-        return ErrorModel(spread=np.ascontiguousarray(radius(Pk)), measurement_spread=np.ascontiguousarray(radius(P_bar)),
+        return ErrorModel(spread=radius(np.diagonal(Pk, axis1=-2, axis2=-1)), measurement_spread=radius(bar_var),
                           weight=self.weight)
 
 
