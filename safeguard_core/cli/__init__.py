@@ -64,6 +64,13 @@ def scenario_option(f):
     )(wrapper)
 
 
+#: ``--candidates``, the same on every planning command (run, campaign, compare): overrides [safeguard] max_candidates.
+candidates_option = click.option(
+    "--candidates", type=click.IntRange(min=0), default=None,
+    help="Sampled candidates per segment when the mode is unsafe (reproducible budget; default: "
+         "[safeguard] max_candidates).")
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="safeguard-core", prog_name="safeguard")
 def main() -> None:

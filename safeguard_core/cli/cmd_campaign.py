@@ -5,7 +5,7 @@ import click
 
 
 def register(main: click.Group, bench: click.Group) -> None:
-    from . import emit_json, scenario_option
+    from . import candidates_option, emit_json, scenario_option
 
     @main.command("campaign", short_help="The paper's Fig. 4 campaign: every (Q, R, b̄) scenario, both planners, rollouts.")
     @scenario_option
@@ -20,8 +20,7 @@ def register(main: click.Group, bench: click.Group) -> None:
                   help="Parallel workers (default: the number of CPUs).")
     @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True,
                   help="local: a process pool; ray: Ray tasks (needs safeguard-core[ray]).")
-    @click.option("--candidates", type=click.IntRange(min=0), default=None,
-                  help="Sampled candidates per segment when the mode is unsafe (default: [safeguard] max_candidates).")
+    @candidates_option
     @click.option("--out", type=click.Path(file_okay=False), required=True,
                   help="Output directory (holds the resumable journal; rerun with it to resume).")
     @click.option("--no-progress", is_flag=True, help="No progress bar on stderr.")

@@ -5,7 +5,7 @@ import click
 
 
 def register(main: click.Group, bench: click.Group) -> None:
-    from . import emit_json, scenario_option
+    from . import candidates_option, emit_json, scenario_option
 
     @main.command("compare", short_help="Scenario variants side by side: set sizes, coverage, a small campaign.")
     @scenario_option
@@ -22,8 +22,7 @@ def register(main: click.Group, bench: click.Group) -> None:
     @click.option("--campaign-rollouts", type=click.IntRange(min=1), default=20, show_default=True,
                   help="Rollouts per plan and environment in the campaign.")
     @click.option("--workers", type=click.IntRange(min=1), default=None, help="Campaign workers (default: CPUs).")
-    @click.option("--candidates", type=click.IntRange(min=0), default=None,
-                  help="Sampled candidates per segment when the mode is unsafe (default: [safeguard] max_candidates).")
+    @candidates_option
     @click.option("--out", type=click.Path(file_okay=False), required=True, help="Output directory.")
     @click.option("--json", "as_json", is_flag=True, help="Print compare.json.")
     def compare_cmd(scenario_path, variants, rollouts, alpha, seed, envs, campaign_rollouts, workers, candidates, out,

@@ -159,7 +159,7 @@ def write_run_outputs(out_dir: Path, result: Any, stack: Any, summary: dict[str,
 
 
 def register(main: click.Group, bench: click.Group) -> None:
-    from . import emit_json, scenario_option
+    from . import candidates_option, emit_json, scenario_option
 
     @main.command("run")
     @scenario_option
@@ -168,9 +168,7 @@ def register(main: click.Group, bench: click.Group) -> None:
                   help="Rollouts per plan (default: [simulation] rollouts).")
     @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS)), default=None,
                   help="Bias model of the rollouts (default: [simulation] bias_model).")
-    @click.option("--candidates", type=click.IntRange(min=0), default=None,
-                  help="Sampled candidates per segment when the mode is unsafe (reproducible budget; default: "
-                       "[safeguard] max_candidates).")
+    @candidates_option
     @click.option("--out", type=click.Path(file_okay=False), required=True, help="Output directory.")
     @click.option("--json", "as_json", is_flag=True, help="Also print summary.json.")
     def run_cmd(scenario_path, seed, rollouts, bias_model, candidates, out, as_json):
