@@ -319,6 +319,13 @@ class ProbabilisticSet(abc.ABC):
     def support(self, direction: np.ndarray, m: float) -> np.ndarray:
         """Support function of the level-``m`` confidence set: ``direction (..., d) -> (...)``."""
 
+    def relevel(self, levels: np.ndarray, m: float) -> "ProbabilisticSet | None":
+        """Optional: sets of this batch's shape whose level-``m`` confidence sets are this batch's level-``levels``
+        sets (``levels`` broadcasts to the batch shape). With it the plan risk bound (:mod:`safeguard_core.risk`)
+        bisects every step's level in one collision-checker call per round; ``None`` (the default) makes it call
+        the checker once per distinct level instead. ``safeguard_core.testing.check_relevel`` checks it."""
+        return None
+
     @abc.abstractmethod
     def contains(self, points: np.ndarray, m: float) -> np.ndarray:
         """Whether ``points (..., d)`` lie in the level-``m`` confidence set: ``-> bool (...)``."""

@@ -40,7 +40,7 @@ import math
 from typing import Any, Callable, ClassVar, Sequence
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri, erfc
 
 from safeguard_core.checks import PSD_TOL, SYMMETRY_TOL, is_number
 from safeguard_core.errors import InputError, SafeguardError
@@ -60,10 +60,19 @@ def chi2_radius(m: float, d: int) -> float:
         raise InputError(f"chi2_radius: expected a dimension d >= 1, got {d!r}")
     if not (np.isfinite(m) and m > 0):
         raise InputError(f"chi2_radius: expected a confidence level m > 0, got {m!r}")
-    p = math.erf(float(m) / math.sqrt(2.0))
     if d == 1:
-        return float(m)  # exact; avoids ppf round-off for p near 1
-    return float(np.sqrt(chi2.ppf(p, int(d))))
+        return float(m)  # exact
+    # χ²_d⁻¹(p) from the upper tail 1 − p = erfc(m/√2): accurate where p rounds to 1 (``chi2.ppf(erf(m/√2))``
+    # overstates r by 3e-4 at m = 8), and a special function, 40× cheaper than ``chi2.ppf`` for uncached levels
+    return float(np.sqrt(chdtri(int(d), math.erfc(float(m) / math.sqrt(2.0)))))
+
+
+def radii(levels: np.ndarray, d: int) -> np.ndarray:
+    """:func:`chi2_radius` elementwise for an array of levels ``> 0`` (the same formula, vectorized)."""
+    lv = np.asarray(levels, dtype=float)
+    if d == 1:
+        return lv.copy()
+    return np.sqrt(chdtri(int(d), erfc(lv / math.sqrt(2.0))))
 
 
 def _radius(m: float, d: int) -> float:
@@ -705,6 +714,20 @@ class ProbZonotope(ProbabilisticSet):
             np.clip(np.einsum("...ii->...i", self._S), 0.0, None)
         )
         return self._c - half, self._c + half
+
+    def relevel(self, levels: np.ndarray, m: float) -> "ProbZonotope":
+        """The level-``levels`` sets as level-``m`` sets: the level only scales the ellipsoid (``r(m)² Σ``), so
+        ``Σ`` is scaled by ``(r(levels) / r(m))²`` per set; centre and generators are kept."""
+        lv = np.asarray(levels, dtype=float)
+        if not np.all(np.isfinite(lv) & (lv > 0)):
+            raise InputError(f"relevel: expected confidence levels > 0, got {lv.ravel()[:4].tolist()}")
+        try:
+            lv = np.broadcast_to(lv, self.batch_shape)
+        except ValueError:
+            raise InputError(f"relevel: expected levels broadcastable to the batch shape {self.batch_shape}, "
+                             f"got shape {lv.shape}") from None
+        scale = radii(lv, self.dim) ** 2 / self.radius(m) ** 2
+        return self._new(self._c, self.generators, self._S * scale[..., None, None])
 
     def confidence_shape(self, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(c, G, Q)`` with the ellipsoid ``{y : yᵀQ⁻¹y <= 1}``, ``Q = r²Σ`` (no square root needed)."""

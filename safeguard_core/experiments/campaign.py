@@ -60,11 +60,13 @@ JOURNAL = "journal.jsonl"
 LOCK = "journal.lock"
 # 2: the header gained "files" (SHA-256 of the files component parameters name) and "software" (versions),
 #    and the scenario fingerprint covers both.
-JOURNAL_VERSION = 2
+# 3: each planner's record gained "risk_bound" (the plan's certified collision-probability bound), and each unit's
+#    random streams were split (planning, each planner's rollouts: ``run_episode``), which changes every number.
+JOURNAL_VERSION = 3
 BACKENDS = ("local", "ray")
 OUTPUTS = ("campaign.json", "campaign.csv", "fig4a.png")
 PLANNER_FIELDS = ("safe_fraction", "goal_fraction", "failsafe_fraction", "path_length",
-                  "planning_time_per_segment_s", "candidates_per_segment")
+                  "planning_time_per_segment_s", "candidates_per_segment", "risk_bound")
 TIMING_FIELDS = ("planning_time_per_segment_s", "unit_s", "unit_cpu_s")  # wall-clock: differ between otherwise equal runs
 CSV_COLUMNS = ("scenario", "q", "r", "b", "planner") + PLANNER_FIELDS + ("collisions", "rollouts", "envs",
                                                                           "unsafe_envs")
@@ -297,6 +299,7 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
             "path_length": float(m["path_length"]),
             "planning_time_per_segment_s": float(m["planning_time_per_segment_s"]),
             "candidates_per_segment": float(m["candidates_per_segment"]),
+            "risk_bound": float(m["risk_bound"]),
             "faults": [str(f) for f in m["faults"]],
         }
     out["unit_s"] = time.perf_counter() - t0
@@ -357,6 +360,7 @@ _RECORD_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "path_length": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
     "planning_time_per_segment_s": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
     "candidates_per_segment": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
+    "risk_bound": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a number in [0, 1]"),
     "faults": (lambda v: isinstance(v, list) and all(isinstance(f, str) for f in v), "a list of strings"),
 }
 
@@ -605,6 +609,8 @@ def aggregate(units: dict[tuple[int, int], dict[str, Any]], grid: list[tuple[flo
                 "path_length": float(np.mean([p["path_length"] for p in per])),
                 "planning_time_per_segment_s": float(np.mean([p["planning_time_per_segment_s"] for p in per])),
                 "candidates_per_segment": float(np.mean([p["candidates_per_segment"] for p in per])),
+                "risk_bound": float(np.mean([p["risk_bound"] for p in per])),  # mean over the plans
+                "max_risk_bound": float(np.max([p["risk_bound"] for p in per])),
                 "collisions": int(sum(p["collisions"] for p in per)),
                 "rollouts": n_envs * rollouts,
                 "unsafe_envs": [ei for ei, p in enumerate(per) if p["collisions"]],

@@ -2,7 +2,13 @@
 Monte Carlo rollouts tracking each planned reference to its end (goal + braking, or the fail-safe).
 
 A rollout is *safe* when its true position never enters an obstacle (point robot unless the world has a
-footprint); it *reaches the goal* when it is safe and its true position enters the goal box.
+footprint); it *reaches the goal* when it is safe and its true position enters the goal box. Each plan also gets
+its certified collision-probability bound (:func:`safeguard_core.risk.plan_risk`), ``risk_bound``, to hold the
+measured collision fraction against.
+
+Random streams: the episode's generator is split (``rng.spawn(3)``) into one stream for the safeguarded planning
+(the sampler's draws) and one per planner's rollouts, so the planner alone's rollouts do not move when the
+sampler or its budget changes: two samplers compared on the same seeds share the baseline exactly.
 """
 from __future__ import annotations
 
@@ -13,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..interfaces import Reference
+from ..risk import PlanRisk, plan_risk
 from ..safeguard import Plan, Safeguard, SafeguardConfig, plan_direct
 from ..scenario import World
 from ..simulate import simulate
@@ -28,6 +35,7 @@ class EpisodeResult:
     plans: dict[str, Plan]
     rollouts: dict[str, Any]
     metrics: dict[str, dict[str, Any]]
+    risks: dict[str, PlanRisk]
 
 
 def path_length(reference: Reference, position_dims: list[int]) -> float:
@@ -45,19 +53,23 @@ def rollout_metrics(rollouts: Any, world: World, position_dims: list[int]) -> di
 
 def run_episode(stack: Any, world: World, rng: np.random.Generator, n_rollouts: int, *,
                 bias_model: str | None = None, config: SafeguardConfig | None = None) -> EpisodeResult:
-    """Plan both ways in ``world`` and simulate ``n_rollouts`` rollouts of each plan (fixed-seed ``rng``)."""
+    """Plan both ways in ``world`` and simulate ``n_rollouts`` rollouts of each plan (fixed-seed ``rng``, split
+    into independent streams for the planning and each planner's rollouts)."""
     sc, dyn = stack.scenario, stack.dynamics
     pos_dims = list(dyn.position_dims)
     bias = bias_model or sc.simulation["bias_model"]
+    plan_rng, *sim_rngs = rng.spawn(1 + len(PLANNERS))
     t0 = time.perf_counter()
     plans = {"direct": plan_direct(stack, world)}
     t_direct = time.perf_counter() - t0
-    plans["safeguarded"] = Safeguard(stack, config, world=world).plan(rng)
+    guard = Safeguard(stack, config, world=world)
+    plans["safeguarded"] = guard.plan(plan_rng)
     P0 = np.asarray(stack.estimator.P0, dtype=float)
-    rollouts, metrics = {}, {}
-    for name, plan in plans.items():
-        sim = simulate(plan.reference, dyn, stack.sensor, stack.estimator, stack.controller, P0, rng, n_rollouts,
+    rollouts, metrics, risks = {}, {}, {}
+    for (name, plan), sim_rng in zip(plans.items(), sim_rngs):
+        sim = simulate(plan.reference, dyn, stack.sensor, stack.estimator, stack.controller, P0, sim_rng, n_rollouts,
                        bias, world.obstacles, world.footprint)
+        risks[name] = risk = plan_risk(stack, plan.reference, world, linearization=guard.linearization)
         rollouts[name] = sim
         summ = plan.summary()
         n_seg = max(1, len(plan.segments))
@@ -70,6 +82,7 @@ def run_episode(stack: Any, world: World, rng: np.random.Generator, n_rollouts: 
             "planning_time_per_segment_s": summ["planning_time_per_segment_s"] if name == "safeguarded" else t_direct / n_seg,
             "candidates_per_segment": summ["candidates_checked"] / n_seg,
             "faults": summ["faults"],
+            **risk.summary(),
         })
         metrics[name] = m
-    return EpisodeResult(world, plans, rollouts, metrics)
+    return EpisodeResult(world, plans, rollouts, metrics, risks)
