@@ -13,8 +13,12 @@ from typing import Any
 import numpy as np
 
 from .interfaces import ProbabilisticSet
+from .scenario import M_MAX
 
 N_DIRS = 96
+#: Colour map and range of sets coloured by their certified level m* (red: near an obstacle; green: clear).
+LEVEL_CMAP = "RdYlGn"
+LEVEL_MAX = M_MAX
 
 
 def new_figure(n_panels: int = 1, size: tuple[float, float] = (8.0, 5.5)) -> tuple[Any, list[Any]]:
@@ -187,27 +191,46 @@ def wireframe_points(sets: ProbabilisticSet, m: float, n_dirs: int = 48) -> np.n
     return pts.reshape(pts.shape[:-2] + (3, n_dirs, 3))
 
 
-def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, dims: tuple[int, ...] = (0, 1), **style: Any) -> None:
+def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, dims: tuple[int, ...] = (0, 1),
+              levels: np.ndarray | None = None, **style: Any) -> Any:
     """Outline every step's level-m position set (time is the last batch axis): its shadow on position
     coordinates ``dims`` (two of them), or, for three ``dims`` of a 3-D set, a wireframe of three rims. Sets with
     non-finite data (reach sets that diverged and overflowed: unbounded, never safe) have no outline and are
-    left out."""
+    left out. ``levels`` (one per set, e.g. the certified levels m* of :mod:`safeguard_core.risk`) colour the sets
+    on ``LEVEL_CMAP`` over ``[0, LEVEL_MAX]`` instead of orange; the collection is returned (for a colour bar)."""
+    if levels is not None:
+        from matplotlib import colormaps
+
+        lv = np.broadcast_to(np.asarray(levels, dtype=float), np.shape(sets.center)[:-1]).reshape(-1)
+        colours = colormaps[LEVEL_CMAP](np.clip(lv, 0.0, LEVEL_MAX) / LEVEL_MAX)
     if len(dims) == 3:
         from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
         pts = wireframe_points(sets, m)
         pts = pts.reshape(-1, pts.shape[-2], 3)
-        pts = pts[np.isfinite(pts).all(axis=(-2, -1))]
-        loops = [np.concatenate([p, p[:1]]) for p in pts]
-        ax.add_collection3d(Line3DCollection(loops, **{"colors": "tab:orange", "alpha": 0.35, "linewidths": 0.5,
-                                                       **style}))
-        return
+        keep = np.isfinite(pts).all(axis=(-2, -1))
+        loops = [np.concatenate([p, p[:1]]) for p in pts[keep]]
+        colour: Any = "tab:orange" if levels is None else np.repeat(colours, 3, axis=0)[keep]
+        coll = Line3DCollection(loops, **{"colors": colour, "alpha": 0.35, "linewidths": 0.5, **style})
+        ax.add_collection3d(coll)
+        return coll
     from matplotlib.collections import PolyCollection
 
     pts = outline_points(sets, m, tuple(dims)).reshape(-1, N_DIRS, 2)
-    pts = pts[np.isfinite(pts).all(axis=(-2, -1))]
-    ax.add_collection(PolyCollection(list(pts), **{"facecolor": "tab:orange", "edgecolor": "tab:orange",
-                                                   "alpha": 0.25, "lw": 0.5, **style}))
+    keep = np.isfinite(pts).all(axis=(-2, -1))
+    colour = "tab:orange" if levels is None else colours[keep]
+    coll = PolyCollection(list(pts[keep]), **{"facecolor": colour, "edgecolor": colour, "alpha": 0.25, "lw": 0.5,
+                                              **style})
+    ax.add_collection(coll)
+    return coll
+
+
+def level_colorbar(fig: Any, ax: Any, label: str = "certified level m* of the step's set") -> None:
+    """A colour bar for sets drawn with ``levels`` (``LEVEL_CMAP`` over ``[0, LEVEL_MAX]``)."""
+    from matplotlib import cm, colors
+
+    mappable = cm.ScalarMappable(norm=colors.Normalize(0.0, LEVEL_MAX), cmap=LEVEL_CMAP)
+    fig.colorbar(mappable, ax=ax, label=label, shrink=0.8)
 
 
 def draw_rollouts(ax: Any, rollouts: Any, dims: tuple[int, ...] = (0, 1), max_lines: int = 200) -> None:

@@ -37,6 +37,7 @@ from .errors import InputError, PluginError, describe_exception
 from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
 from .references import check_at_rest, make_references
+from .risk import certified_levels, step_risk
 from .safety import finite_sets, is_reach_safe
 from .sampling import RandomSampler
 from .scenario import DISTANCES, check_world
@@ -55,6 +56,7 @@ class SafeguardConfig:
     max_seconds: float | None = None
     distance: str = "parameter"
     linearization: str | None = None  # None: the scenario's [scenario] linearization
+    max_risk: float | None = None  # accept only candidates whose plan bound (risk.py, tail included) stays <= it
 
     def __post_init__(self) -> None:
         if self.distance not in DISTANCES:
@@ -63,6 +65,9 @@ class SafeguardConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise InputError(f"{name}: expected an integer >= {low}, got {v!r}")
+        v = self.max_risk
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not 0 < v <= 1):
+            raise InputError(f"max_risk: expected a collision-probability bound in (0, 1] or None, got {v!r}")
         if self.max_seconds is not None:
             v = self.max_seconds
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not 0 < v <= threading.TIMEOUT_MAX:
@@ -74,6 +79,7 @@ class SafeguardConfig:
         options such as ``--candidates``)."""
         sg = scenario.safeguard
         values = {key: sg[key] for key in ("max_candidates", "batch_size", "max_seconds", "distance")}
+        values["max_risk"] = sg.get("max_risk")
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
@@ -211,6 +217,7 @@ class _Step:
     checked: int
     start: ReachStart | None = None
     reached_goal: bool = False
+    risk: float = 0.0  # the executed steps' terms of the plan bound (computed with max_risk only)
 
 
 class Safeguard:
@@ -255,22 +262,59 @@ class Safeguard:
         self._end_of(ref, initial_start(self.stack.set_type, self.P0, self.scenario.m, dyn.n_x))
 
     # -- one candidate batch -----------------------------------------------------------------------
-    def check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
+    def check(self, refs: Reference, start: ReachStart, time_offset: int, risk_spent: float = 0.0) -> np.ndarray:
         """Eqn (14) for a batch of references from ``start``: ``bool (batch)``. A batch of more than ``CHECK_CHUNK``
         candidates (a multi-dimensional one flattened first) is checked in chunks of that many, so memory stays
-        bounded for any batch (the analysis holds about 50 KB per rover candidate: 100,000 at once peaked at 5.3 GB)."""
+        bounded for any batch (the analysis holds about 50 KB per rover candidate: 100,000 at once peaked at 5.3 GB).
+
+        With ``max_risk`` a safe candidate also needs its plan bound, ``risk_spent`` (the executed steps' terms) plus
+        its own steps' terms (segment and tail; :mod:`safeguard_core.risk`), to stay at most ``max_risk``."""
         batch = refs.batch_shape
         n = int(np.prod(batch, dtype=np.int64))
         if n <= CHECK_CHUNK:
-            return self._check(refs, start, time_offset)
+            return self._check(refs, start, time_offset, risk_spent)
         if len(batch) > 1:  # a multi-dimensional batch: checked flat, answered in its shape
             flat = Reference(refs.x.reshape((n,) + refs.x.shape[-2:]), refs.u.reshape((n,) + refs.u.shape[-2:]),
                              refs.dt, refs.segment_end)
-            return self.check(flat, start, time_offset).reshape(batch)
-        return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset)
+            return self.check(flat, start, time_offset, risk_spent).reshape(batch)
+        return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset, risk_spent)
                                for i in range(0, n, CHECK_CHUNK)])
 
-    def _check(self, refs: Reference, start: ReachStart, time_offset: int) -> np.ndarray:
+    def _levels(self, sets: Any, safe: np.ndarray | None, time_offset: int) -> np.ndarray:
+        """Certified levels (risk.py) of position sets ``(..., T)`` of candidates ``safe`` at the scenario's ``m``
+        (None: all of them): step terms ``(n_safe, T)`` with step 0 zeroed after the first segment (it is the
+        previous segment's end, counted there)."""
+        s = self.stack
+        kw = {"footprint": float(self.world.footprint), "time_offset": time_offset}
+        if safe is None or callable(getattr(sets, "__getitem__", None)):
+            sub = sets if safe is None else sets[safe]
+            levels = certified_levels(sub, s.collision_checker, self.obstacles, lower=self.scenario.m, **kw)
+        else:  # a set type without batch indexing: every candidate, from the narrowest level
+            levels = certified_levels(sets, s.collision_checker, self.obstacles, **kw)[safe]
+        terms = step_risk(levels)
+        if time_offset:
+            terms[..., 0] = 0.0
+        return terms
+
+    def _within_risk(self, sets: Any, safe: np.ndarray, time_offset: int, risk_spent: float) -> np.ndarray:
+        """``safe`` narrowed to the candidates whose plan bound ``risk_spent + Σ_k terms`` is <= ``max_risk``."""
+        out = np.array(safe, dtype=bool)
+        if not np.any(out):
+            return out
+        bound = risk_spent + np.sum(self._levels(sets, out, time_offset), axis=-1)
+        out[out] = bound <= self.config.max_risk
+        return out
+
+    def segment_risk(self, ref: Reference, start: ReachStart, time_offset: int) -> float:
+        """The terms of a chosen (checked, safe) reference's executed steps ``1..segment_end`` (and step 0 for the
+        first segment): what it adds to the plan's bound once executed."""
+        s = self.stack
+        res = reach(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
+                    start=start, linearization=self.linearization)
+        terms = self._levels(res.position, None, time_offset)
+        return float(np.sum(terms[..., : ref.segment_end + 1]))
+
+    def _check(self, refs: Reference, start: ReachStart, time_offset: int, risk_spent: float = 0.0) -> np.ndarray:
         s = self.stack
         res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
                     start=start, linearization=self.linearization)
@@ -280,8 +324,11 @@ class Safeguard:
             # e.g. a set type that drops the candidate axis: one answer would then stand for every candidate
             raise PluginError(f"set type {type(s.set_type).__name__}: expected position sets of batch shape {want} "
                               f"in {len(s.dynamics.position_dims)}-D, got centres of shape {got}")
-        return is_reach_safe(res, s.collision_checker, self.obstacles, self.scenario.m,
+        safe = is_reach_safe(res, s.collision_checker, self.obstacles, self.scenario.m,
                              footprint=self.world.footprint, time_offset=time_offset)
+        if self.config.max_risk is None:
+            return safe
+        return self._within_risk(res.position, safe, time_offset, risk_spent)
 
     def _end_of(self, ref: Reference, start: ReachStart) -> ReachStart:
         """The analysis state at ``ref``'s segment end, checked: a finite set and a valid covariance."""
@@ -296,18 +343,19 @@ class Safeguard:
             raise PluginError(f"estimator {type(s.estimator).__name__}: {exc}") from None
         return end
 
-    def _candidates(self, x_ref: np.ndarray, params: np.ndarray, start: ReachStart, time_offset: int
-                    ) -> tuple[Reference, np.ndarray]:
+    def _candidates(self, x_ref: np.ndarray, params: np.ndarray, start: ReachStart, time_offset: int,
+                    risk_spent: float = 0.0) -> tuple[Reference, np.ndarray]:
         """References for ``params (..., n_params)`` (checked) and whether each is safe."""
         dyn = self.stack.dynamics
         refs = make_references(dyn, np.broadcast_to(x_ref, params.shape[:-1] + x_ref.shape), params)
         _check_references(dyn, refs, x_ref)
-        return refs, self.check(refs, start, time_offset)
+        return refs, self.check(refs, start, time_offset, risk_spent)
 
-    def plan_segment(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator
-                     ) -> tuple[Reference | None, np.ndarray | None, str, int]:
+    def plan_segment(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator,
+                     risk_spent: float = 0.0) -> tuple[Reference | None, np.ndarray | None, str, int]:
         """Mode first, then sample batches. Returns ``(reference, params, choice, checked)``; reference is
-        None when nothing verified safe. Raises on faults (the caller turns them into the fail-safe)."""
+        None when nothing verified safe. Raises on faults (the caller turns them into the fail-safe).
+        ``risk_spent``: the executed plan's bound so far (used with ``max_risk``)."""
         s, cfg = self.stack, self.config
         dyn = s.dynamics
         t0 = self.clock()
@@ -315,7 +363,7 @@ class Safeguard:
         dist = s.planner.propose(s.task.observe(self.world, readonly_copy(x_ref)))
         n_p = int(dyn.n_params)
         mode = checked_params(dyn, dist.mode(), (n_p,), "planner mode")
-        mode_ref, ok = self._candidates(x_ref, mode, start, time_offset)
+        mode_ref, ok = self._candidates(x_ref, mode, start, time_offset, risk_spent)
         safe = bool(ok)
         if deadline is not None and self.clock() > deadline:
             raise TimeoutError(f"budget overrun: checking the mode took longer than {cfg.max_seconds} s")
@@ -332,7 +380,7 @@ class Safeguard:
             n = min(cfg.batch_size, cfg.max_candidates - drawn)
             params = checked_params(dyn, stream.propose(n), (n, n_p), f"sampler {sampler_name} samples")
             drawn += n
-            refs, ok = self._candidates(x_ref, params, start, time_offset)
+            refs, ok = self._candidates(x_ref, params, start, time_offset, risk_spent)
             if deadline is not None and self.clock() > deadline:
                 break  # this batch arrived too late: its results are discarded
             checked += n
@@ -352,10 +400,10 @@ class Safeguard:
             return None, None, "fail-safe", checked
         return best[1], best[2], "sample", checked
 
-    def _step(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator
-              ) -> _Step:
+    def _step(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator,
+              risk_spent: float = 0.0) -> _Step:
         """One segment under the fault handler's scope: plan it, then everything needed to continue from it."""
-        ref, params, choice, checked = self.plan_segment(x_ref, start, time_offset, rng)
+        ref, params, choice, checked = self.plan_segment(x_ref, start, time_offset, rng, risk_spent)
         if ref is None:
             return _Step(None, None, "fail-safe", checked)
         ref = _private(ref)
@@ -366,16 +414,17 @@ class Safeguard:
         check_at_rest(self.stack.dynamics, ref.x[-1], f"{type(self.stack.dynamics).__name__}.fail_safe: tail end")
         end = self._end_of(ref, start)
         goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
-        return _Step(ref, params, choice, checked, end, goal)
+        risk = 0.0 if self.config.max_risk is None else self.segment_risk(ref, start, time_offset)
+        return _Step(ref, params, choice, checked, end, goal, risk)
 
     def _step_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int,
-                            rng: np.random.Generator) -> _Step:
+                            rng: np.random.Generator, risk_spent: float = 0.0) -> _Step:
         """``_step``; with ``max_seconds`` in a worker thread that is abandoned when the budget is spent (a
         hanging planner, checker or estimator ends in the fail-safe instead of blocking ``plan``). The budget
         covers the whole segment: candidates, the chosen segment's end set and the goal test."""
         budget = self.config.max_seconds
         if budget is None:
-            return self._step(x_ref, start, time_offset, rng)
+            return self._step(x_ref, start, time_offset, rng, risk_spent)
         box: dict[str, Any] = {}
         done = threading.Event()
         # The worker draws from a copy of the generator, whose state is handed back only when the worker answers in
@@ -385,7 +434,7 @@ class Safeguard:
 
         def work() -> None:
             try:
-                box["result"] = self._step(x_ref, start, time_offset, worker_rng)
+                box["result"] = self._step(x_ref, start, time_offset, worker_rng, risk_spent)
             except BaseException as exc:  # noqa: BLE001 - handed to the planning thread
                 box["error"] = exc
             finally:
@@ -418,6 +467,7 @@ class Safeguard:
         executed = _Executed(x_ref, dyn.n_u)
         records: list[SegmentRecord] = []
         outcome = "max-segments"
+        risk_spent = 0.0  # the executed steps' terms of the plan bound (with max_risk)
         try:
             self.warm_up()
         except BaseException as exc:  # noqa: BLE001 - a broken stack faults in the first (timed, reported) segment
@@ -426,7 +476,7 @@ class Safeguard:
         for n in range(sc.max_segments):
             t0 = self.clock()
             try:
-                step, fault = self._step_within_budget(x_ref, start, executed.steps, rng), None
+                step, fault = self._step_within_budget(x_ref, start, executed.steps, rng, risk_spent), None
             except BaseException as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
                 if isinstance(exc, KeyboardInterrupt):
                     raise
@@ -437,6 +487,7 @@ class Safeguard:
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
             executed.append(step.reference)
+            risk_spent += step.risk
             start, x_ref = step.start, step.reference.x[step.reference.segment_end]
             if step.reached_goal:
                 outcome = "goal"

@@ -49,7 +49,7 @@ LINEARIZATION_MODES = ("gaussian", "zonotope", "off")
 WORLD_KEYS = ("bounds", "start", "goal", "footprint", "obstacles")
 SIM_KEYS = ("rollouts", "bias_model", "reference_params")
 BIAS_MODELS = ("constant", "corners", "white", "walk")
-SAFEGUARD_KEYS = ("sampler", "sampler_options", "max_candidates", "max_seconds", "batch_size", "distance")
+SAFEGUARD_KEYS = ("sampler", "sampler_options", "max_candidates", "max_seconds", "batch_size", "distance", "max_risk")
 DISTANCES = ("parameter", "trajectory")
 SECTIONS = ("scenario", "world", "simulation", "safeguard") + KINDS
 #: Largest scenario file read (a scenario is a few hundred bytes; this bounds parse time and memory).
@@ -437,7 +437,8 @@ def _simulation(table: Mapping[str, Any]) -> dict[str, Any]:
 
 
 SAFEGUARD_DEFAULTS: dict[str, Any] = {"sampler": "random", "sampler_options": {}, "max_candidates": 200,
-                                      "max_seconds": None, "batch_size": 100, "distance": "parameter"}
+                                      "max_seconds": None, "batch_size": 100, "distance": "parameter",
+                                      "max_risk": None}
 
 
 def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
@@ -461,6 +462,11 @@ def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
     out["max_seconds"] = None if v is None else float(v)
     if out["distance"] not in DISTANCES:
         raise ScenarioError(f"[safeguard] distance: expected one of {', '.join(DISTANCES)}, got {out['distance']!r}")
+    v = out["max_risk"]
+    if v is not None and (not is_number(v) or not 0 < v <= 1):
+        raise ScenarioError(f"[safeguard] max_risk: expected a collision-probability bound in (0, 1] (leave it out "
+                            f"for none), got {v!r}")
+    out["max_risk"] = None if v is None else float(v)
     return out
 
 

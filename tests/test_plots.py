@@ -30,6 +30,7 @@ from safeguard_core.plotting import (
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
 from safeguard_core.registry import Session
+from safeguard_core.risk import PlanRisk
 from safeguard_core.scenario import World
 from safeguard_core.simulate import simulate
 from safeguard_core.testing.systems import TestSystemsPlugin
@@ -99,12 +100,14 @@ def test_run_png_of_a_3d_plan(stack3d, position_sets):
     rng = np.random.default_rng(0)
     rest = make_references(stack3d.dynamics, stack3d.scenario.world.start, np.zeros(3))
     stopped = SimpleNamespace(x=rest.x[:1], u=rest.u[:0], dt=rest.dt, segment_end=0, n_steps=0)  # failed safe at once
-    plans, rollouts, metrics = {}, {}, {}
+    plans, rollouts, metrics, risks = {}, {}, {}, {}
     for name, r in (("direct", ref), ("safeguarded", stopped)):
         plans[name] = SimpleNamespace(reference=r, outcome="goal" if r is ref else "fail-safe", segments=[])
         sim, met = _episode(stack3d, ref, rng)
-        rollouts[name], metrics[name] = sim, met
-    result = SimpleNamespace(plans=plans, rollouts=rollouts, metrics=metrics, world=stack3d.scenario.world)
+        risks[name] = PlanRisk(np.linspace(0.0, 8.0, r.n_steps + 1), 0.5)  # sets coloured by their levels
+        rollouts[name], metrics[name] = sim, dict(met, risk_bound=0.5)
+    result = SimpleNamespace(plans=plans, rollouts=rollouts, metrics=metrics, risks=risks,
+                             world=stack3d.scenario.world)
     png = run_png(result, stack3d)
     if os.environ.get("SAFEGUARD_PLOT_DIR"):  # to look at it
         (Path(os.environ["SAFEGUARD_PLOT_DIR"]) / "run3d.png").write_bytes(png)

@@ -72,6 +72,7 @@ def run_png(result: Any, stack: Any) -> bytes:
         draw_rollouts,
         draw_sets,
         draw_world,
+        level_colorbar,
         new_figure,
         new_grid,
         position_views,
@@ -91,6 +92,7 @@ def run_png(result: Any, stack: Any) -> bytes:
     P0 = np.asarray(stack.estimator.P0, dtype=float)
     for row, name in zip(rows, ("direct", "safeguarded")):
         plan, sim, met = result.plans[name], result.rollouts[name], result.metrics[name]
+        levels = result.risks[name].levels
         res = None
         if plan.reference.n_steps:
             res = reach(plan.reference, dyn, stack.sensor, stack.estimator, stack.controller,
@@ -103,12 +105,15 @@ def run_png(result: Any, stack: Any) -> bytes:
                 start = np.asarray(result.world.start, dtype=float)
                 ax.plot(*(start[i] for i in sdims), "k^", ms=6, label="start")
             else:
-                draw_sets(ax, res.position, sc.m, view)
+                draw_sets(ax, res.position, sc.m, view, levels=levels)
             draw_rollouts(ax, sim, sdims, max_lines=100)
             draw_reference(ax, plan.reference, sdims)
-            ax.set_title(f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%}"
+            ax.set_title(f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%}, "
+                         f"risk bound {met['risk_bound']:.2g}"
                          if view == views[0] else ("top" if view == (0, 1) else "side"))
-    fig.suptitle(f"{sc.name}: m = {sc.m:g} position sets (orange), rollouts (blue; red = collided)")
+        level_colorbar(fig, row[-1])
+    fig.suptitle(f"{sc.name}: m = {sc.m:g} position sets coloured by the level m* at which each is certified clear, "
+                 "rollouts (blue; red = collided)")
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()

@@ -61,7 +61,7 @@ LOCK = "journal.lock"
 # 2: the header gained "files" (SHA-256 of the files component parameters name) and "software" (versions),
 #    and the scenario fingerprint covers both.
 # 3: each planner's record gained "risk_bound" (the plan's certified collision-probability bound), and each unit's
-#    random streams were split (planning, each planner's rollouts: ``run_episode``), which changes every number.
+#    rollouts got child streams of their own (``run_episode``), which changes every rollout figure.
 JOURNAL_VERSION = 3
 BACKENDS = ("local", "ray")
 OUTPUTS = ("campaign.json", "campaign.csv", "fig4a.png")

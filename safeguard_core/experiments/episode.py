@@ -6,9 +6,10 @@ footprint); it *reaches the goal* when it is safe and its true position enters t
 its certified collision-probability bound (:func:`safeguard_core.risk.plan_risk`), ``risk_bound``, to hold the
 measured collision fraction against.
 
-Random streams: the episode's generator is split (``rng.spawn(3)``) into one stream for the safeguarded planning
-(the sampler's draws) and one per planner's rollouts, so the planner alone's rollouts do not move when the
-sampler or its budget changes: two samplers compared on the same seeds share the baseline exactly.
+Random streams: the safeguarded planning (the sampler's draws) uses the episode's generator itself; each planner's
+rollouts use a child stream of their own (``rng.spawn``, which draws nothing from the parent), so the planner
+alone's rollouts do not move when the sampler or its budget changes: two samplers compared on the same seeds
+share the baseline exactly.
 """
 from __future__ import annotations
 
@@ -53,17 +54,17 @@ def rollout_metrics(rollouts: Any, world: World, position_dims: list[int]) -> di
 
 def run_episode(stack: Any, world: World, rng: np.random.Generator, n_rollouts: int, *,
                 bias_model: str | None = None, config: SafeguardConfig | None = None) -> EpisodeResult:
-    """Plan both ways in ``world`` and simulate ``n_rollouts`` rollouts of each plan (fixed-seed ``rng``, split
-    into independent streams for the planning and each planner's rollouts)."""
+    """Plan both ways in ``world`` and simulate ``n_rollouts`` rollouts of each plan (fixed-seed ``rng`` for the
+    planning; a child stream of it per planner's rollouts)."""
     sc, dyn = stack.scenario, stack.dynamics
     pos_dims = list(dyn.position_dims)
     bias = bias_model or sc.simulation["bias_model"]
-    plan_rng, *sim_rngs = rng.spawn(1 + len(PLANNERS))
+    sim_rngs = rng.spawn(len(PLANNERS))  # before planning: the children do not depend on how much it draws
     t0 = time.perf_counter()
     plans = {"direct": plan_direct(stack, world)}
     t_direct = time.perf_counter() - t0
     guard = Safeguard(stack, config, world=world)
-    plans["safeguarded"] = guard.plan(plan_rng)
+    plans["safeguarded"] = guard.plan(rng)
     P0 = np.asarray(stack.estimator.P0, dtype=float)
     rollouts, metrics, risks = {}, {}, {}
     for (name, plan), sim_rng in zip(plans.items(), sim_rngs):

@@ -1,0 +1,72 @@
+"""``[safeguard] max_risk``: Algorithm 1 accepts only candidates whose plan bound, tail included, stays at most it.
+
+The plan bound of :mod:`safeguard_core.risk` is recomputed here from scratch on the executed reference (one reach
+along the whole plan from ``P0``, then bisection of every step's level), independently of the per-segment terms the
+safeguard accumulated while choosing; the two must agree, and the recomputed bound must respect the budget.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safeguard_core import Session, load_scenario
+from safeguard_core.errors import InputError
+from safeguard_core.risk import M_TOL, plan_risk
+from safeguard_core.safeguard import Safeguard, SafeguardConfig
+from safeguard_core.validate import nominal_probability
+
+
+@pytest.fixture(scope="module")
+def stack():
+    return load_scenario().build(Session())
+
+
+@pytest.fixture(scope="module")
+def unbudgeted(stack):
+    """The demo world's safeguarded plan without a risk budget, and its bound."""
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=60)).plan(np.random.default_rng(0))
+    return plan, plan_risk(stack, plan.reference, stack.scenario.world)
+
+
+def test_every_step_of_a_safeguarded_plan_is_certified_at_least_at_m(stack, unbudgeted):
+    """Each executed step was checked at level m, so bisection finds m* >= m - M_TOL everywhere, and the bound is
+    at most the steps' count times the per-step claim 1 - erf(m/√2)."""
+    plan, risk = unbudgeted
+    m = stack.scenario.m
+    assert plan.reference.n_steps > 15, "the plan must have executed segments for this to test anything"
+    assert risk.levels.shape == (plan.reference.n_steps + 1,)
+    assert np.min(risk.levels) >= m - M_TOL
+    assert risk.bound <= (plan.reference.n_steps + 1) * (1.0 - nominal_probability(m))
+    assert risk.error is None
+
+
+@pytest.mark.parametrize("fraction", [0.8, 0.4])
+def test_a_risk_budget_holds_for_the_recomputed_plan_bound(stack, unbudgeted, fraction):
+    """A budget below the unbudgeted plan's bound binds: the plan changes, and its bound recomputed on the whole
+    executed reference stays within the budget (the per-segment terms Algorithm 1 summed agree with it)."""
+    _, free = unbudgeted
+    assert free.bound > 1e-3, "the demo world's plan must pass close enough to an obstacle for a budget to bind"
+    budget = fraction * free.bound
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=60, max_risk=budget)).plan(np.random.default_rng(0))
+    assert plan.reference.n_steps > 0, "a plan that never left the start tests nothing"
+    got = plan_risk(stack, plan.reference, stack.scenario.world)
+    assert got.bound <= budget * (1 + 1e-6) + 1e-12
+    assert got.bound < free.bound
+
+
+def test_without_accumulating_the_executed_risk_the_budget_would_be_broken(stack, unbudgeted, monkeypatch):
+    """The budget must count what earlier segments already spent: with each segment judged alone (the spent part
+    dropped), the recomputed plan bound exceeds the same budget. This shows the test above can fail."""
+    _, free = unbudgeted
+    budget = 0.4 * free.bound
+    original = Safeguard._within_risk
+    monkeypatch.setattr(Safeguard, "_within_risk",
+                        lambda self, sets, safe, offset, spent: original(self, sets, safe, offset, 0.0))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=60, max_risk=budget)).plan(np.random.default_rng(0))
+    assert plan_risk(stack, plan.reference, stack.scenario.world).bound > budget
+
+
+@pytest.mark.parametrize("bad", [0, -0.1, 1.5, float("nan"), True, "0.1"])
+def test_a_bad_max_risk_is_refused(bad):
+    with pytest.raises(InputError, match="max_risk: expected a collision-probability bound in"):
+        SafeguardConfig(max_risk=bad)
