@@ -70,3 +70,28 @@ def test_without_accumulating_the_executed_risk_the_budget_would_be_broken(stack
 def test_a_bad_max_risk_is_refused(bad):
     with pytest.raises(InputError, match="max_risk: expected a collision-probability bound in"):
         SafeguardConfig(max_risk=bad)
+
+
+def test_one_reach_along_the_executed_plan_gives_the_chained_segments_sets(stack, unbudgeted):
+    """plan_risk analyses the executed reference in one reach from P0; Algorithm 1 analysed it segment by segment,
+    each from the previous end set (the kit's chained_reach). Both must give the same sets (support functions
+    within 1e-9), or the bound reported and the budget enforced would be about different sets."""
+    from safeguard_core.reach import reach
+    from safeguard_core.testing import chained_reach, plan_references
+
+    plan, _ = unbudgeted
+    sc = stack.scenario
+    params = np.array([s.params for s in plan.segments if s.params is not None])
+    segments, executed = plan_references(stack.dynamics, sc.world.start, params)
+    np.testing.assert_allclose(executed.x, plan.reference.x, atol=1e-12)
+    chained = chained_reach(segments, stack.dynamics, stack.sensor, stack.estimator, stack.controller,
+                            stack.set_type, sc.m, stack.estimator.P0, sc.linearization)
+    full = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type,
+                 sc.m, P0=stack.estimator.P0, linearization=sc.linearization).position
+    pieces = [r.position[(slice(0 if i == 0 else 1, seg.segment_end + 1 if i < len(chained) - 1 else None),)]
+              for i, (r, seg) in enumerate(zip(chained, segments))]
+    directions = np.random.default_rng(0).normal(size=(8, 2))
+    got = np.concatenate([np.stack([p.support(l, sc.m) for l in directions], -1) for p in pieces])
+    want = np.stack([full.support(l, sc.m) for l in directions], -1)
+    assert got.shape == want.shape == (plan.reference.n_steps + 1, 8)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
