@@ -49,3 +49,18 @@ def register(main: click.Group, bench: click.Group) -> None:
                    f" of {data['total_rollouts_per_planner']} rollouts each; {data['computed_units']} units computed,"
                    f" {data['resumed_units']} resumed; {data['elapsed_s']:.1f} s")
         click.echo(f"wrote {out}/{', '.join(f for f in data['files'] if f != 'journal.jsonl')}")
+
+    @main.command("campaign-table", short_help="Finished campaigns side by side, as a Markdown table.")
+    @click.argument("directories", nargs=-1, required=True, type=click.Path(file_okay=False))
+    @click.option("--label", "labels", multiple=True, help="A column label per directory (default: the directory).")
+    def campaign_table_cmd(directories, labels):
+        """Print the campaign.json of each DIRECTORY side by side: per scenario, the planner alone's goal fraction
+        and each campaign's safeguarded goal, fail-safe and safe fractions, path length, candidates and planning
+        time per segment and mean risk bound. The campaigns must share environments, seeds and rollouts."""
+        from ..errors import InputError
+        from ..experiments.campaign import campaigns_markdown, read_campaign
+
+        if labels and len(labels) != len(directories):
+            raise InputError(f"--label: expected one per directory ({len(directories)}), got {len(labels)}")
+        campaigns = [read_campaign(d) for d in directories]
+        click.echo(campaigns_markdown(list(labels) or list(directories), campaigns), nl=False)

@@ -849,3 +849,73 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
         with contextlib.suppress(FileNotFoundError):
             (out_dir / "fig4a.png").unlink()
     return data
+
+
+# -- several campaigns side by side ----------------------------------------------------------------------------------
+#: What must agree between campaigns shown side by side: the same environments, seeds and rollouts.
+SAME_KEYS = ("envs", "rollouts", "seed", "factors", "bias_model", "m")
+TABLE_FIGURES = (("goal_fraction", "goal", "{:.2%}"), ("failsafe_fraction", "fail-safe", "{:.0%}"),
+                 ("safe_fraction", "safe", "{:.2%}"), ("path_length", "path [m]", "{:.2f}"),
+                 ("candidates_per_segment", "cand./seg.", "{:.1f}"),
+                 ("planning_time_per_segment_s", "ms/seg.", "{:.0f}"), ("risk_bound", "risk bound", "{:.2g}"))
+
+
+def read_campaign(directory: str | Path) -> dict[str, Any]:
+    """``DIR/campaign.json``, checked to be a finished campaign's (one :class:`InputError` line otherwise)."""
+    path = Path(directory) / "campaign.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        raise InputError(f"{path}: not a JSON file ({exc})") from None
+    need = SAME_KEYS + ("scenarios", "safeguard")
+    if not isinstance(data, dict) or any(k not in data for k in need) or not isinstance(data["scenarios"], list):
+        raise InputError(f"{path}: expected a campaign.json with {', '.join(need)}, got another file")
+    for s in data["scenarios"]:
+        for name in PLANNERS:
+            p = s.get(name) if isinstance(s, dict) else None
+            if not isinstance(p, dict) or any(not _is_real(p.get(k)) for k, _, _ in TABLE_FIGURES):
+                raise InputError(f"{path}: scenario {s.get('index') if isinstance(s, dict) else s!r}: expected "
+                                 f"{name} figures {', '.join(k for k, _, _ in TABLE_FIGURES)} (a campaign of an older "
+                                 "format? rerun it)")
+    return data
+
+
+def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]]) -> str:
+    """Campaigns of the same environments and seeds side by side: one row per scenario (ordered by total
+    uncertainty), the planner alone's goal fraction once, then each campaign's safeguarded figures; a totals row.
+    Campaigns whose parameters differ are refused (their rows would not be paired)."""
+    first = campaigns[0]
+    for label, c in zip(labels[1:], campaigns[1:]):
+        for k in SAME_KEYS:
+            if c[k] != first[k]:
+                raise InputError(f"campaign {label!r}: {k} is {c[k]!r}, but {first[k]!r} in {labels[0]!r}: "
+                                 "side by side needs the same environments, seeds and rollouts")
+    head = ["Q", "R", "b̄", "goal, planner alone"] + [f"{fig} ({label})" for label in labels for _, fig, _ in TABLE_FIGURES]
+    out = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
+    rows = [sorted(c["scenarios"], key=lambda s: (s["total"], s["q"], s["r"], s["b"])) for c in campaigns]
+
+    def cell(fmt: str, key: str, value: float) -> str:
+        return fmt.format(1e3 * value if key == "planning_time_per_segment_s" else value)
+
+    for per in zip(*rows):
+        s0 = per[0]
+        vals = [f"{s0['q']:g}", f"{s0['r']:g}", f"{s0['b']:g}", f"{s0['direct']['goal_fraction']:.2%}"]
+        for s in per:
+            vals += [cell(fmt, k, s["safeguarded"][k]) for k, _, fmt in TABLE_FIGURES]
+        out += "| " + " | ".join(vals) + " |\n"
+    means = ["all", "", "", f"{np.mean([s['direct']['goal_fraction'] for s in rows[0]]):.2%}"]
+    for per in rows:
+        means += [cell(fmt, k, float(np.mean([s["safeguarded"][k] for s in per]))) for k, _, fmt in TABLE_FIGURES]
+    out += "| " + " | ".join(means) + " |\n"
+    notes = []
+    for label, c in zip(labels, campaigns):
+        coll = sum(s["safeguarded"]["collisions"] for s in c["scenarios"])
+        below = [f"({s['q']:g}, {s['r']:g}, {s['b']:g})" for s in c["scenarios"]
+                 if s["safeguarded"]["goal_fraction"] < s["direct"]["goal_fraction"]]
+        notes.append(f"- `{label}` (sampler `{c['safeguard'].get('sampler')}`): {coll} safeguarded collisions in "
+                     f"{sum(s['safeguarded']['rollouts'] for s in c['scenarios'])} rollouts; safeguarded goal fraction "
+                     f"below the planner alone's in {len(below)} of {len(c['scenarios'])} scenarios"
+                     + (f": {', '.join(below)}" if below else ""))
+    return out + "\n" + "\n".join(notes) + "\n"

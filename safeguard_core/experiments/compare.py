@@ -143,8 +143,8 @@ def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: i
                 "envs": envs, "rollouts_per_env": campaign_rollouts,
                 "safeguarded": {k: sg[k] for k in ("goal_fraction", "failsafe_fraction", "safe_fraction", "collisions",
                                                    "planning_time_per_segment_s", "candidates_per_segment",
-                                                   "path_length")},
-                "direct": {k: direct[k] for k in ("goal_fraction", "safe_fraction", "collisions")},
+                                                   "path_length", "risk_bound")},
+                "direct": {k: direct[k] for k in ("goal_fraction", "safe_fraction", "collisions", "risk_bound")},
             }
             rows.append(row)
     except BaseException:
@@ -186,6 +186,9 @@ def compare_markdown(data: dict[str, Any]) -> str:
     out += line("planning time per segment (ms)",
                 [f"{1e3 * r['campaign']['safeguarded']['planning_time_per_segment_s']:.1f}" for r in rows])
     out += line("candidates per segment", [f"{r['campaign']['safeguarded']['candidates_per_segment']:.1f}" for r in rows])
+    out += line("risk bound per plan, mean: safeguarded / planner alone",
+                [f"{r['campaign']['safeguarded']['risk_bound']:.3g} / {r['campaign']['direct']['risk_bound']:.3g}"
+                 for r in rows])
     out += line("planner alone: goal / safe fraction",
                 [f"{r['campaign']['direct']['goal_fraction']:.3f} / {r['campaign']['direct']['safe_fraction']:.3f}"
                  for r in rows])

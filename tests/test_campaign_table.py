@@ -1,0 +1,65 @@
+"""``safeguard campaign-table``: finished campaigns side by side, paired by scenario; mismatched ones refused."""
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from safeguard_core.cli import main
+from safeguard_core.errors import InputError
+from safeguard_core.experiments.campaign import campaigns_markdown, read_campaign
+
+
+def planner(goal, failsafe=0.0, risk=0.01, collisions=0):
+    return {"goal_fraction": goal, "failsafe_fraction": failsafe, "safe_fraction": 1.0, "path_length": 12.5,
+            "candidates_per_segment": 10.0, "planning_time_per_segment_s": 0.004, "risk_bound": risk,
+            "collisions": collisions, "rollouts": 100}
+
+
+def campaign(goals, sampler="random", **over):
+    scenarios = [{"index": i, "q": q, "r": 1.0, "b": 1.0, "total": q + 2.0,
+                  "direct": planner(0.95), "safeguarded": planner(g, risk=0.02 * (i + 1))}
+                 for i, (q, g) in enumerate(goals)]
+    data = {"envs": 2, "rollouts": 50, "seed": 0, "factors": [1.0, 2.0], "bias_model": "constant", "m": 3.0,
+            "safeguard": {"sampler": sampler}, "scenarios": scenarios}
+    data.update(over)
+    return data
+
+
+def test_rows_pair_scenarios_in_order_of_total_uncertainty_and_count_shortfalls():
+    a = campaign([(2.0, 0.90), (1.0, 0.99)])  # listed out of order: the table sorts by total
+    b = campaign([(2.0, 0.97), (1.0, 0.96)], sampler="cem")
+    text = campaigns_markdown(["random", "cem"], [a, b])
+    lines = text.splitlines()
+    first, second, total = lines[2].split(" | "), lines[3].split(" | "), lines[4].split(" | ")
+    assert first[0] == "| 1" and first[4] == "99.00%" and first[11] == "96.00%"
+    assert second[0] == "| 2" and second[4] == "90.00%" and second[11] == "97.00%"
+    assert total[4] == "94.50%" and total[11] == "96.50%"  # means over the scenarios
+    assert first[9] == "4"  # ms per segment, from seconds
+    assert "below the planner alone's in 1 of 2 scenarios: (2, 1, 1)" in text  # random: 0.90 < 0.95
+    assert "`cem` (sampler `cem`): 0 safeguarded collisions in 200 rollouts" in text
+
+
+@pytest.mark.parametrize("key, value", [("seed", 1), ("envs", 3), ("factors", [1.0]), ("rollouts", 10)])
+def test_campaigns_of_other_environments_or_seeds_are_refused(key, value):
+    with pytest.raises(InputError, match=f"campaign 'b': {key} is"):
+        campaigns_markdown(["a", "b"], [campaign([(1.0, 0.9)]), campaign([(1.0, 0.9)], **{key: value})])
+
+
+def test_the_command_reads_directories_and_refuses_bad_ones(tmp_path):
+    for name, data in (("a", campaign([(1.0, 0.9)])), ("b", campaign([(1.0, 0.8)], sampler="cem"))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "campaign.json").write_text(json.dumps(data))
+    run = CliRunner().invoke(main, ["campaign-table", str(tmp_path / "a"), str(tmp_path / "b"),
+                                    "--label", "random", "--label", "cem"])
+    assert run.exit_code == 0, run.output
+    assert "goal (random)" in run.output.splitlines()[0] and "goal (cem)" in run.output.splitlines()[0]
+    assert "| 1 | 1 | 1 | 95.00% | 90.00% |" in run.output and "| 80.00% |" in run.output
+    old = campaign([(1.0, 0.9)])
+    del old["scenarios"][0]["safeguarded"]["risk_bound"]  # a campaign of format version 2
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "campaign.json").write_text(json.dumps(old))
+    with pytest.raises(InputError, match="a campaign of an older format"):
+        read_campaign(tmp_path / "old")
+    # one-line errors with exit 2 through the console script: docs/errors.md rows campaign-table-*
