@@ -63,9 +63,12 @@ def certified_levels(
     at which ``checker`` certified the step's set (grown by ``footprint``) disjoint from every obstacle, to within
     ``tol``; ``M_CAP`` if disjoint there, 0 if not even at ``M_FLOOR`` or the set is not finite.
 
-    ``lower``: a level at which every set is already known disjoint (the safeguard's ``m`` for a checked
-    candidate); bisection then starts from it instead of from ``M_FLOOR``. The checker's answers are untrusted:
-    anything but a boolean array of the probed batch shape is a :class:`~safeguard_core.errors.PluginError`."""
+    ``lower``: a level at which every set is already certified disjoint (the safeguard's ``m`` for a checked
+    candidate). The bisection runs on the same grid as without it (the dyadic points of ``[M_FLOOR, M_CAP]``), but
+    rounds probing at most ``lower`` take the known answer instead of asking (the level sets are nested), so the
+    result equals the one without ``lower`` for a checker monotone in ``m``: the terms Algorithm 1 sums under
+    ``max_risk`` and the bound recomputed afterwards agree. The checker's answers are untrusted: anything but a
+    boolean array of the probed batch shape is a :class:`~safeguard_core.errors.PluginError`."""
     c = np.asarray(sets.center)
     batch = c.shape[:-1]
     T = batch[-1]
@@ -105,14 +108,17 @@ def certified_levels(
         wide = disjoint_at(np.full(todo.size, M_CAP), todo)
         out[todo[wide]] = M_CAP
         todo = todo[~wide]
-    lo0 = M_FLOOR if lower is None else float(lower)
+    known = -np.inf if lower is None else float(lower)  # certified for every set already
     if todo.size and lower is None:
         todo = todo[disjoint_at(np.full(todo.size, M_FLOOR), todo)]  # the rest stay at 0: not even the narrowest
-    lo = np.full(todo.size, lo0)
+    lo = np.full(todo.size, M_FLOOR)
     hi = np.full(todo.size, M_CAP)
     while todo.size and float(np.max(hi - lo)) > tol:
-        mid = 0.5 * (lo + hi)  # shared dyadic points of [lo0, M_CAP]: few distinct levels in early rounds
-        free = disjoint_at(mid, todo)
+        mid = 0.5 * (lo + hi)  # shared dyadic points of [M_FLOOR, M_CAP]: few distinct levels in early rounds
+        free = mid <= known
+        unknown = np.flatnonzero(~free)
+        if unknown.size:
+            free[unknown] = disjoint_at(mid[unknown], todo[unknown])
         lo = np.where(free, mid, lo)
         hi = np.where(free, hi, mid)
     out[todo] = lo

@@ -95,3 +95,21 @@ def test_one_reach_along_the_executed_plan_gives_the_chained_segments_sets(stack
     want = np.stack([full.support(l, sc.m) for l in directions], -1)
     assert got.shape == want.shape == (plan.reference.n_steps + 1, 8)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+def test_levels_known_from_the_check_give_the_same_levels_as_bisecting_from_scratch(stack, unbudgeted):
+    """Under max_risk the safeguard bisects from lower = m (every step was certified at m); plan_risk bisects from
+    scratch. On the same grid both must give exactly the same m* per step (the reference checker is monotone in m),
+    or a plan at its budget would report a bound above it (seen: 0.030055 for max_risk 0.03 before they shared it)."""
+    from safeguard_core.reach import reach
+    from safeguard_core.risk import certified_levels
+
+    plan, _ = unbudgeted
+    sc = stack.scenario
+    pos = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type,
+                sc.m, P0=stack.estimator.P0, linearization=sc.linearization).position
+    kw = {"footprint": 0.0}
+    scratch = certified_levels(pos, stack.collision_checker, sc.world.obstacles, **kw)
+    known = certified_levels(pos, stack.collision_checker, sc.world.obstacles, lower=sc.m, **kw)
+    assert np.sum(scratch < 8.0) > 10, "the plan must pass near obstacles for this to test the bisection"
+    np.testing.assert_array_equal(known, scratch)
