@@ -108,9 +108,9 @@ def run_png(result: Any, stack: Any) -> bytes:
                 draw_sets(ax, res.position, sc.m, view, levels=levels)
             draw_rollouts(ax, sim, sdims, max_lines=100)
             draw_reference(ax, plan.reference, sdims)
-            ax.set_title(f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%}, "
-                         f"risk bound {met['risk_bound']:.2g}"
-                         if view == views[0] else ("top" if view == (0, 1) else "side"))
+            head = (f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%},"
+                    f" P(collision) ≤ {met['risk_bound']:.2g}")
+            ax.set_title(head if view == views[0] else ("top" if view == (0, 1) else "side"), fontsize="medium")
         level_colorbar(fig, row[-1])
     fig.suptitle(f"{sc.name}: m = {sc.m:g} position sets coloured by the level m* at which each is certified clear, "
                  "rollouts (blue; red = collided)")
