@@ -718,3 +718,32 @@ def test_monte_carlo_collisions_within_bound(case, bias_model):
     bad = np.flatnonzero(p_steps < a_step)
     assert bad.size == 0, [(int(k), int(hits[k]), float(per_step[k])) for k in bad]
     assert power_step[3] > 0.9
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# every registered set type: the per-step term must cover the true probability mass in the obstacle
+# ---------------------------------------------------------------------------------------------------------------
+SET_TYPES = sorted(SESSION.components["set_type"])
+
+
+@pytest.mark.parametrize("name", SET_TYPES)
+def test_step_term_covers_true_gaussian_mass(name):
+    """A pure Gaussian x ~ N(c, diag(s²)) (the data every set type is built from) next to axis-aligned boxes: the
+    certified step term erfc(m*/√2) must be at least P(x ∈ box), computed exactly from normal cdfs. This is the
+    claim the bound rests on, for whatever set type the scenario uses. (The ``zonotope`` type encloses the Gaussian
+    at its construction level only, so its level-m set does not grow with m: certifying M_CAP there claims 1e-15
+    where the mass is 1e-4.)"""
+    from scipy.stats import norm
+
+    st_ = SESSION.build("set_type", name)
+    s = np.array([1.0, 0.5])
+    cases = [Box([3.6 + 5.0, 0.0], [5.0, 10.0]), Box([0.0, -2.0 - 5.0], [10.0, 5.0]), Box([4.0, 1.5], [0.3, 0.3]),
+             Box([-2.2 - 1.0, 0.0], [1.0, 1.0])]
+    for m_build in (1.0, 3.0):
+        sets = st_.wrap(np.zeros((1, 2)), None, np.diag(s ** 2)[None], m=m_build)
+        for box in cases:
+            lo = (box.center - box.half_sizes) / s
+            hi = (box.center + box.half_sizes) / s
+            mass = float(np.prod(norm.cdf(hi) - norm.cdf(lo)))
+            lv = certified_levels(sets, EXACT, (box,))
+            assert step_risk(lv)[0] >= mass, (name, m_build, box, float(lv[0]), mass)
