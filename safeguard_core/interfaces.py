@@ -326,6 +326,14 @@ class ProbabilisticSet(abc.ABC):
         the checker once per distinct level instead. ``safeguard_core.testing.check_relevel`` checks it."""
         return None
 
+    @property
+    def max_level(self) -> float | None:
+        """Optional: the largest level ``m`` whose claim ``P(x ∈ level-m set) >= erf(m/√2)`` these sets vouch for;
+        None (the default): every level. A set type whose confidence sets stop growing with ``m`` (a bounded
+        zonotope that enclosed the entering Gaussians at one level) returns that level: the plan risk bound
+        (:mod:`safeguard_core.risk`) never certifies a step above it."""
+        return None
+
     @abc.abstractmethod
     def contains(self, points: np.ndarray, m: float) -> np.ndarray:
         """Whether ``points (..., d)`` lie in the level-``m`` confidence set: ``-> bool (...)``."""

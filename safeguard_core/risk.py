@@ -8,7 +8,9 @@ union bound over the steps of the executed reference (segments and the final fai
 
 ``m*_k`` is the largest level at which the collision checker *certified* the step's set disjoint, found by
 bisection on ``[M_FLOOR, M_CAP]`` (``m*_k = M_CAP`` when already the widest set misses everything; ``0`` when
-not even the level-``M_FLOOR`` set does, a vacuous term of 1). Only answers the checker gave are used: a level
+not even the level-``M_FLOOR`` set does, a vacuous term of 1). A set type may cap the levels it vouches for
+(``ProbabilisticSet.max_level``: a bounded zonotope covers its entering Gaussians at its construction level only, its
+set does not grow beyond it); the bisection then ends there instead of at ``M_CAP``. Only answers the checker gave are used: a level
 is recorded only where the checker said "disjoint" at it, so the bound is as sound as the checker and the set
 type's coverage claim, whatever the checker does between probes (monotone or not). The checker is called with
 one scalar level per call, as its interface asks, on the subset of sets that probe that level: the sets are
@@ -23,6 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.special import erfc
 
+from .checks import is_number
 from .errors import PluginError, describe_exception
 from .interfaces import CollisionChecker, Obstacle, ProbabilisticSet, Reference
 from .safety import checked_answer, finite_sets
@@ -61,7 +64,8 @@ def certified_levels(
 ) -> np.ndarray:
     """``m*`` per set, ``float (..., T)`` for sets of batch shape ``(..., T)`` (time last): the largest probed level
     at which ``checker`` certified the step's set (grown by ``footprint``) disjoint from every obstacle, to within
-    ``tol``; ``M_CAP`` if disjoint there, 0 if not even at ``M_FLOOR`` or the set is not finite.
+    ``tol``; the cap if disjoint there, 0 if not even at ``M_FLOOR`` or the set is not finite. The cap is
+    ``M_CAP``, or the sets' ``max_level`` when lower (the level their coverage claim holds to).
 
     ``lower``: a level at which every set is already known disjoint (the safeguard's ``m`` for a checked
     candidate); bisection then starts from it instead of from ``M_FLOOR``. The checker's answers are untrusted:
@@ -72,8 +76,9 @@ def certified_levels(
     flat_n = int(np.prod(batch, dtype=np.int64))
     out = np.zeros(flat_n)
     finite = np.asarray(finite_sets(sets, M_CAP), dtype=bool).reshape(flat_n)
+    cap = level_cap(sets)
     if not obstacles:
-        out[finite] = M_CAP
+        out[finite] = cap
         return out.reshape(batch)
     step = np.broadcast_to(np.arange(time_offset, time_offset + T), batch).reshape(flat_n)
     can_index = callable(getattr(sets, "__getitem__", None))
@@ -102,14 +107,16 @@ def certified_levels(
 
     todo = np.flatnonzero(finite)
     if todo.size:
-        wide = disjoint_at(np.full(todo.size, M_CAP), todo)
-        out[todo[wide]] = M_CAP
+        wide = disjoint_at(np.full(todo.size, cap), todo)
+        out[todo[wide]] = cap
         todo = todo[~wide]
-    lo0 = M_FLOOR if lower is None else float(lower)
+    if cap <= M_FLOOR:  # nothing between the floor and the cap to bisect: disjoint at the cap or 0
+        todo = todo[:0]
+    lo0 = M_FLOOR if lower is None else min(float(lower), cap)
     if todo.size and lower is None:
         todo = todo[disjoint_at(np.full(todo.size, M_FLOOR), todo)]  # the rest stay at 0: not even the narrowest
     lo = np.full(todo.size, lo0)
-    hi = np.full(todo.size, M_CAP)
+    hi = np.full(todo.size, cap)
     while todo.size and float(np.max(hi - lo)) > tol:
         mid = 0.5 * (lo + hi)  # shared dyadic points of [lo0, M_CAP]: few distinct levels in early rounds
         free = disjoint_at(mid, todo)
@@ -117,6 +124,17 @@ def certified_levels(
         hi = np.where(free, hi, mid)
     out[todo] = lo
     return out.reshape(batch)
+
+
+def level_cap(sets: ProbabilisticSet) -> float:
+    """The widest level to probe: ``M_CAP``, or the sets' optional ``max_level`` when lower (checked: a number
+    > 0; anything else is a :class:`~safeguard_core.errors.PluginError`)."""
+    value = getattr(sets, "max_level", None)
+    if value is None:
+        return M_CAP
+    if not is_number(value) or not float(value) > 0.0:
+        raise PluginError(f"set type {type(sets).__name__}.max_level: expected a level > 0 or None, got {value!r}")
+    return min(M_CAP, float(value))
 
 
 def relevel(sets: ProbabilisticSet, levels: np.ndarray) -> ProbabilisticSet | None:

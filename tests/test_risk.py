@@ -747,3 +747,42 @@ def test_step_term_covers_true_gaussian_mass(name):
             mass = float(np.prod(norm.cdf(hi) - norm.cdf(lo)))
             lv = certified_levels(sets, EXACT, (box,))
             assert step_risk(lv)[0] >= mass, (name, m_build, box, float(lv[0]), mass)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, "3", True])
+def test_bad_max_level_is_plugin_error(bad):
+    cls = type("BadCap", (PZ.set_class,), {"__slots__": (), "max_level": property(lambda self: bad)})
+    base = _random_sets(np.random.default_rng(0), 3)
+    with pytest.raises(PluginError):
+        certified_levels(cls(base.center, base.generators, base.covariance), EXACT, (Box([0.0, 0.0], [0.5, 0.5]),))
+
+
+@pytest.mark.parametrize("cap", [2.0, 1e-4])
+def test_max_level_caps_the_bisection(cap):
+    """With max_level = cap, levels are those of the uncapped run clipped to the cap (within M_TOL), never above it;
+    a cap below M_FLOOR leaves only "disjoint at the cap" or 0."""
+    cls = type("Capped", (PZ.set_class,), {"__slots__": (), "max_level": property(lambda self: cap)})
+    base = PZ.wrap(np.random.default_rng(2).uniform(-2.5, 2.5, (40, 2)), None,
+                   np.broadcast_to(0.1 * np.eye(2), (40, 2, 2)).copy())
+    obs = (Box([0.0, 0.0], [0.5, 0.5]),)
+    free = certified_levels(base, EXACT, obs)
+    capped = certified_levels(cls(base.center, base.generators, base.covariance), EXACT, obs)
+    assert np.all(capped <= cap)
+    assert np.any(free > cap) and np.any((free > 0) & (free < cap)) == (cap > M_FLOOR)
+    np.testing.assert_allclose(capped, np.minimum(free, cap), atol=M_TOL)
+    assert np.all((capped == 0) == (free == 0) | (cap < M_FLOOR) & (free < cap))
+
+
+def test_zonotope_reach_sets_carry_the_scenario_level():
+    """The zonotope type's cap is the level its reach sets were built at (the scenario's m), not a default."""
+    from safeguard_core.reach import reach
+
+    stack, ref = _stack()
+    sc = stack.scenario
+    zt = SESSION.build("set_type", "zonotope", order=16)
+    for m in (2.0, 3.0):
+        res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, zt, m,
+                    P0=np.asarray(stack.estimator.P0, dtype=float), linearization=sc.linearization)
+        assert res.position.max_level == m
+        lv = certified_levels(res.position, EXACT, tuple(sc.world.obstacles))
+        assert lv.max() <= m

@@ -935,6 +935,12 @@ class Zonotope(ProbZonotope):
     keeps_covariance: ClassVar[bool] = False
     __slots__ = ()
 
+    @property
+    def max_level(self) -> float:
+        """Entering Gaussians were enclosed at level ``m``: the set covers ``erf(m/√2)`` of them and no more at a
+        higher level (its confidence set does not depend on the level)."""
+        return self._m
+
     @classmethod
     def _convert(cls, G: np.ndarray, S: np.ndarray, m: float) -> tuple[np.ndarray, np.ndarray]:
         d = S.shape[-1]
