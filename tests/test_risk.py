@@ -673,12 +673,12 @@ def test_monte_carlo_collisions_within_bound(case, bias_model):
     Plan level: X = colliding rollouts; fail if P(X >= observed | p = bound) < α = 1e-3 (one-sided binomial; false
     alarm <= α when the bound holds). Power, computed below for the case's own bound: the probability of failing
     when the true rate is bound + 1 point, and when it is 1.5 × bound (for b0.1-gap0.3, bound ≈ 0.008: both ≈ 1; for
-    the cases with bound ≈ 0.4–0.5 only ≈ 0.1 and ≈ 1 — the union bound is loose, far from 1 there).
+    the cases with bound ≈ 0.4–0.5 only ≈ 0.4 and ≈ 1 — the union bound is loose, far from 1 there).
 
     Per step (much tighter than the union bound): X_k = rollouts whose true position at step k lies in the box; fail
     if P(X_k >= observed | p = erfc(m*_k/√2)) < α / (T+1) for some k (Bonferroni over the T+1 = 131 steps: false
     alarm <= α). Power, asserted below: at the worst step, a true rate of 3 × erfc(m*_k/√2) is detected with
-    probability >= 0.9 (printed with -s, also for 2 ×: from ≈ 0.6 at the smallest step bound, 0.0019, to ≈ 1).
+    probability >= 0.9 (printed with -s, also for 2 ×: ≈ 0.82 at the smallest worst-step term, 0.0019, ≈ 1 elsewhere).
     """
     from safeguard_core.obstacles import any_contains
     from safeguard_core.simulate import simulate
@@ -786,3 +786,18 @@ def test_zonotope_reach_sets_carry_the_scenario_level():
         assert res.position.max_level == m
         lv = certified_levels(res.position, EXACT, tuple(sc.world.obstacles))
         assert lv.max() <= m
+
+
+def test_run_episode_reports_the_plans_risk():
+    """run_episode's metrics carry each plan's risk summary, equal to plan_risk of the executed reference."""
+    from safeguard_core.experiments.episode import run_episode
+    from safeguard_core.safeguard import SafeguardConfig
+
+    stack, _ = _stack()
+    world = stack.scenario.world
+    res = run_episode(stack, world, np.random.default_rng(3), 20, config=SafeguardConfig(max_candidates=20, batch_size=20))
+    for name, m in res.metrics.items():
+        risk = plan_risk(stack, res.plans[name].reference, world)
+        assert m["risk_bound"] == risk.bound == res.risks[name].bound
+        assert m["min_level"] == float(risk.levels.min()) and m["worst_step"] == int(np.argmin(risk.levels))
+        assert "risk_error" not in m
