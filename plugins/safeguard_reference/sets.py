@@ -718,7 +718,10 @@ class ProbZonotope(ProbabilisticSet):
     def relevel(self, levels: np.ndarray, m: float) -> "ProbZonotope":
         """The level-``levels`` sets as level-``m`` sets: the level only scales the ellipsoid (``r(m)² Σ``), so
         ``Σ`` is scaled by ``(r(levels) / r(m))²`` per set; centre and generators are kept."""
-        lv = np.asarray(levels, dtype=float)
+        try:
+            lv = np.asarray(levels, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"relevel: expected confidence levels > 0, got {type(levels).__name__}") from None
         if not np.all(np.isfinite(lv) & (lv > 0)):
             raise InputError(f"relevel: expected confidence levels > 0, got {lv.ravel()[:4].tolist()}")
         try:

@@ -337,9 +337,36 @@ def check_bad_input(set_type: SetType, examples: int = 1) -> None:
         raise AssertionError(f"wrap accepted bad input c={c}, G={None if G is None else G.shape}, Σ={S}")
 
 
+def check_relevel(set_type: SetType, examples: int = 20) -> None:
+    """``relevel(levels, m)`` (optional; the risk bound's fast path): centres are kept and the level-``m`` support of
+    the result equals each set's own level-``levels`` support in random directions. A type without it (``relevel``
+    answers None) passes: the risk bound then asks the checker at every level itself."""
+
+    def body(p: Parts, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        s = _wrap(set_type, p)
+        batch = np.shape(s.center)[:-1]
+        levels = rng.uniform(0.05, 8.0, size=batch)
+        out = s.relevel(levels, M_LEVEL)
+        if out is None:
+            return
+        assert isinstance(out, ProbabilisticSet), f"relevel: expected a ProbabilisticSet, got {type(out).__name__}"
+        np.testing.assert_array_equal(np.asarray(out.center), np.asarray(s.center), err_msg="relevel moved centres")
+        for _ in range(4):
+            l = rng.normal(size=np.shape(s.center))
+            want = np.empty(batch)
+            for idx in np.ndindex(*batch):  # each set at its own level, by the set's own support function
+                want[idx] = np.asarray(s.support(l, float(levels[idx])))[idx]
+            np.testing.assert_allclose(np.asarray(out.support(l, M_LEVEL)), want, rtol=1e-9, atol=1e-9,
+                                       err_msg="relevel: the level-m support differs from the own level's")
+
+    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
+
+
 SET_CHECKS: tuple[Callable[..., None], ...] = (
     check_radius, check_from_parts, check_support, check_contains, check_linear_map, check_minkowski_sum,
     check_reduce, check_project, check_box, check_stack_and_batch, check_gaussian_coverage, check_bad_input,
+    check_relevel,
 )
 
 
