@@ -118,10 +118,9 @@ def oracle_levels(c, G, S, obstacle, R=0.0) -> tuple[float, float]:
 # ---------------------------------------------------------------------------------------------------------------
 SLACK = 1e-6  # in m: the oracle's angle refinement and the χ² inversions are accurate far beyond this
 
-#: Generator entries in [-1, 1]; magnitudes below 1e-100 are flushed to 0: the exact checker mis-sorts the edges of a
-#: generator whose squared norm underflows (see test_exact_checker_tiny_generator_is_unsound), a checker bug
-#: outside this module's subject that would otherwise mask everything else here.
-unit = st.floats(-1.0, 1.0, allow_nan=False).map(lambda v: v if abs(v) > 1e-100 else 0.0)
+#: Generator entries in [-1, 1], tiny magnitudes included (they found the pseudo-angle underflow of
+#: test_exact_checker_with_a_tiny_generator_stays_sound).
+unit = st.floats(-1.0, 1.0, allow_nan=False)
 
 
 @st.composite
@@ -220,17 +219,17 @@ def test_oracle_examples_cover_every_regime():
     assert got[5] == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="exact checker bug: a generator whose squared norm underflows (|g| < ~1e-154) "
-                   "gets pseudo-angle 0 in sets._angle_key, the Minkowski polygon is mis-sorted and a set crossing "
-                   "the box is called disjoint")
-def test_exact_checker_tiny_generator_is_unsound():
+def test_exact_checker_with_a_tiny_generator_stays_sound():
     """Found by the oracle test: the segment x = 0, y ∈ [−0.7, 1.7] crosses the box |x| <= 1, |y| <= 0.25, so no
-    level may be certified; a second, negligible generator (1e-170) must not change that."""
+    level may be certified; a second, negligible generator (1e-170, whose squared norm underflows) must not change
+    that. It did: the Minkowski sum's edges were sorted by a pseudo-angle computed with sqrt(x² + y²) = 0."""
     box = Box([0.0, 0.0], [1.0, 0.25])
     G = np.array([[[0.0, 0.0], [1.2, 1e-170]]])
     sets = PZ.wrap(np.array([[0.0, 0.5]]), G, np.zeros((1, 2, 2)))
     assert m_of_r(oracle_ratio(sets.center[0], G[0], np.zeros((2, 2)), box)) == 0.0
     assert certified_levels(sets, EXACT, (box,))[0] == 0.0
+    for m in (0.5, 3.0):
+        assert not EXACT.disjoint(sets, (box,), m)[0]
 
 
 def test_certified_level_is_an_answer_of_the_checker():

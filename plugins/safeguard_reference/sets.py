@@ -209,9 +209,11 @@ WHITENED_SLACK = 1e-8  # relative slack on whitened unit-disk tests (covers W's 
 # 2-D polygon geometry (batched), shared with the exact checker
 # ---------------------------------------------------------------------------------------------------
 def _angle_key(e: np.ndarray) -> np.ndarray:
-    """Monotone pseudo-angle of edge vectors ``(..., 2)`` over ``(−π, π]`` (cheaper than atan2)."""
+    """Monotone pseudo-angle of edge vectors ``(..., 2)`` over ``(−π, π]`` (cheaper than atan2). The norm is
+    ``hypot``: ``sqrt(x² + y²)`` underflows to 0 for edges shorter than about 1e-154, whose key then was that of
+    the +x direction, mis-sorting the Minkowski polygon (a set crossing a box was called disjoint)."""
     x, y = e[..., 0], e[..., 1]
-    n = np.sqrt(x * x + y * y)
+    n = np.hypot(x, y)
     cosv = np.where(n > 0, x / np.where(n > 0, n, 1.0), 1.0)
     upper = (y > 0) | ((y == 0) & (x < 0))  # angle in (0, π]
     return np.where(upper, -cosv, cosv - 2.0)
