@@ -114,6 +114,142 @@ def test_bad_inputs():
         REFERENCE.disjoint(s, [Box([0, 0], [1, 1])], 3.0, footprint=float("nan"))
 
 
+# --- compiled 2-D exact checker against the numpy reference and an independent support-function oracle ---------
+def _numpy_exact_2d(sets, obstacles, m, footprint):
+    """The numpy implementation of the 2-D exact test (``checkers._exact_2d``), obstacle by obstacle."""
+    from safeguard_reference import checkers as ck
+
+    parts = ck._set_parts(sets, m)
+    ti = np.arange(parts.batch[-1])
+    free = np.ones(parts.c.shape[:2], dtype=bool)
+    for grp in ck._groups(obstacles, 2, ti):
+        V = grp.verts if grp.kind == "polygon" else grp.center[None, :]
+        rho = 0.0 if grp.kind == "polygon" else grp.radius
+        free &= ck._exact_2d(parts.c, parts.G, parts.Q, V, rho, footprint)
+    return free.reshape(parts.batch)
+
+
+def _dense_separation(c, G, E, obs, f, K=4096):
+    """Independent oracle: ``max_l φ(l)`` over ``K`` directions, refined by a second grid of ``K`` around the best
+    (``φ(l) = min_{o∈O} lᵀo − max_{s∈S⊕D_f} lᵀs``, support functions written out here; > 0 proves disjointness, and
+    the true maximum exceeds the grid's by at most ``Lip·2π/K²``). ``c (n, 2)``, ``G (n, 2, g)``, ``E (n, 2, 2)``."""
+    def phi(th):  # th (n, K)
+        l = np.stack([np.cos(th), np.sin(th)], axis=-1)  # (n, K, 2)
+        sup = np.einsum("nkd,nd->nk", l, c) + np.abs(np.einsum("nkd,ndg->nkg", l, G)).sum(-1)
+        sup = sup + np.linalg.norm(np.einsum("nkd,nde->nke", l, E), axis=-1) + f
+        if isinstance(obs, Disk):
+            low = np.einsum("nkd,d->nk", l, obs.center) - obs.radius
+        else:
+            verts = obs.vertices if isinstance(obs, Polygon) else obs.center + obs.half_sizes * np.array(
+                [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+            low = np.einsum("nkd,vd->nkv", l, verts).min(-1)
+        return low - sup
+
+    th = np.broadcast_to(np.linspace(0, 2 * np.pi, K, endpoint=False), (c.shape[0], K))
+    v = phi(th)
+    best = th[np.arange(c.shape[0]), np.argmax(v, axis=-1)]
+    fine = best[:, None] + np.linspace(-2 * np.pi / K, 2 * np.pi / K, K)[None, :]
+    return np.maximum(v.max(-1), phi(fine).max(-1))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(["box", "polygon", "disk"]),
+       g=st.sampled_from([0, 1, 3, 12]), cov=st.sampled_from(["full", "thin", "singular", "zero"]),
+       footprint=st.sampled_from([0.0, 0.05]))
+def test_exact_2d_compiled_agrees_with_numpy_and_a_dense_oracle(seed, kind, g, cov, footprint):
+    """The compiled 2-D kernel (``exact2d``) answers as the numpy implementation it replaced (ties within 1e-7 of
+    touching excepted) and is sound against a dense support-function scan: never "disjoint" where the scan proves
+    a collision by more than its resolution, on sets moved along a random direction to 1 ± 1e-3, 1 ± 1e-7 of the
+    touching distance, inside and far — boxes, polygons and disks, 0 .. 12 generators, full, thin, singular and
+    zero covariances, with and without footprint."""
+    rng = np.random.default_rng(seed)
+    if kind == "box":
+        obs = Box(rng.normal(size=2), rng.uniform(0.1, 1.0, size=2))
+        anchor = obs.center
+    elif kind == "polygon":
+        ang = np.sort(rng.uniform(0, 2 * np.pi, size=int(rng.integers(3, 8))))
+        obs = Polygon(rng.normal(size=2) + rng.uniform(0.3, 1.0) * np.stack([np.cos(ang), np.sin(ang)], -1))
+        anchor = obs.vertices.mean(0)
+    else:
+        obs = Disk(rng.normal(size=2), float(rng.uniform(0.0, 0.8)))
+        anchor = obs.center
+    n = 16
+    G = rng.normal(size=(n, 2, g)) * rng.uniform(0.01, 0.3)
+    A = rng.normal(size=(n, 2, 2)) * 0.05
+    S = A @ np.swapaxes(A, -1, -2)
+    if cov == "thin":
+        S = S + 1e-9 * np.eye(2) - (S @ np.array([[1.0], [0.0]]) @ np.array([[1.0, 0.0]]) @ S) / S[:, :1, :1]
+    elif cov == "singular":
+        u = rng.normal(size=(n, 2, 1))
+        S = 0.01 * u @ np.swapaxes(u, -1, -2)
+    elif cov == "zero":
+        S = np.zeros((n, 2, 2))
+    S = 0.5 * (S + np.swapaxes(S, -1, -2))
+    u = rng.normal(size=(n, 2))
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    # touching distance along u (bisection on the numpy reference), then points around it
+    lo, hi = np.zeros(n), np.full(n, 8.0)
+    for _ in range(45):
+        mid = 0.5 * (lo + hi)
+        free = _numpy_exact_2d(PZ.wrap((anchor + mid[:, None] * u)[:, None], G[:, None], S[:, None]), [obs], 3.0,
+                               footprint)[:, 0]
+        lo, hi = np.where(free, lo, mid), np.where(free, mid, hi)
+    factors = np.array([0.0, 0.5, 1 - 1e-3, 1 - 1e-7, 1 + 1e-7, 1 + 1e-3, 2.0])
+    c = anchor + (hi[:, None] * factors)[..., None] * u[:, None, :]  # (n, 7, 2)
+    sets = PZ.wrap(c, G[:, None], S[:, None])
+    got = REFERENCE.disjoint(sets, [obs], 3.0, footprint=footprint)
+    want = _numpy_exact_2d(sets, [obs], 3.0, footprint)
+    cc, GG, E = (np.broadcast_to(a, c.shape[:2] + a.shape[2:]) for a in sets.confidence_parts(3.0))
+    k = c.shape[0] * c.shape[1]
+    sep = _dense_separation(cc.reshape(k, 2), GG.reshape(k, 2, GG.shape[-1]), E.reshape(k, 2, 2), obs,
+                            footprint).reshape(c.shape[:2])
+    scale = 1.0 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1))[:, None] + 3.5 * np.sqrt(np.trace(S, axis1=-2, axis2=-1))[:, None]
+    assert (got.sum() >= n) and ((~got).sum() >= n)  # both answers occur in every example
+    near = np.abs(sep) <= 1e-7 * scale
+    assert np.all((got == want) | near), f"compiled and numpy disagree away from touching: separations {sep[got != want]}"
+    assert not np.any(got & (sep < -1e-4 * scale)), f"false 'disjoint' at separations {sep[got & (sep < -1e-4 * scale)]}"
+    assert np.all(got[sep > 1e-6 * scale]), f"missed separations {sep[(sep > 1e-6 * scale) & ~got]}"
+
+
+def test_exact_2d_geometry_only_is_the_numpy_core():
+    """``geometry_only`` (the compiled whitened test alone) answers as ``checkers._exact_2d_core``."""
+    from safeguard_reference.checkers import _ccw_box, _exact_2d_core
+
+    rng = np.random.default_rng(3)
+    n, g = 4000, 6
+    box = Box([0.2, -0.1], [0.7, 0.4])
+    c = rng.normal(size=(n, 2)) * 1.5
+    G = rng.normal(size=(n, 2, g)) * 0.1
+    A = rng.normal(size=(n, 2, 2)) * 0.2
+    Q = A @ np.swapaxes(A, -1, -2)
+    got = REFERENCE.geometry_only(c, G, Q, box)
+    want = _exact_2d_core(c, G, Q, np.broadcast_to(_ccw_box(box.center, box.half_sizes), (n, 4, 2)), np.zeros(n))
+    assert 0.2 < got.mean() < 0.8
+    np.testing.assert_array_equal(got, want)
+
+
+def test_exact_2d_moving_mixed_shapes_and_many_obstacles():
+    """The kernel's obstacle table: a ``Moving`` obstacle that is a box at even and a disk at odd time indices, a
+    static triangle and a disk, time indices offset; the same answers as the numpy reference obstacle by obstacle."""
+    rng = np.random.default_rng(5)
+    mv = Moving(lambda k: Box([0.1 * k, 0.0], [0.3, 0.2]) if k % 2 == 0 else Disk([0.1 * k, 0.3], 0.25))
+    obstacles = [mv, Polygon([[1, 1], [2, 1], [1.5, 2]]), Disk([-1.0, -1.0], 0.4)]
+    c = rng.uniform(-2, 2.5, size=(50, 9, 2))
+    G = rng.normal(size=(50, 9, 2, 3)) * 0.1
+    S = np.eye(2) * 0.003
+    sets = PZ.wrap(c, G, S)
+    for ti, f in ((None, 0.0), (np.arange(9) + 3, 0.1)):
+        got = REFERENCE.disjoint(sets, obstacles, 3.0, time_indices=ti, footprint=f)
+        parts_free = np.ones(c.shape[:2], dtype=bool)
+        for j, obs in enumerate(obstacles):
+            steps = np.arange(9) if ti is None else ti
+            for t in range(9):
+                o = obs.at(int(steps[t])) if isinstance(obs, Moving) else obs
+                parts_free[:, t] &= _numpy_exact_2d(PZ.wrap(c[:, t:t + 1], G[:, t:t + 1], S), [o], 3.0, f)[:, 0]
+        assert 0.2 < got.mean() < 0.95
+        np.testing.assert_array_equal(got, parts_free)
+
+
 class _ShrunkEllipse:
     """A subtly unsound checker: the exact checker on the set with its ellipse shrunk by ``k`` (radius)."""
 

@@ -1,12 +1,19 @@
-"""Collision checkers: ``exact`` (batched numpy geometry in 2-D, a compiled kernel in 3-D) and ``fcl`` (python-fcl,
-conservative, slow).
+"""Collision checkers: ``exact`` (compiled kernels in 2-D and 3-D) and ``fcl`` (python-fcl, conservative, slow).
 
 Both test the level-``m`` confidence set ``S = c + Gβ ⊕ {y : yᵀQ⁻¹y <= 1}`` (``Q = r²Σ``, see
 ``safeguard_reference.sets``) grown by the footprint disk ``D_f`` against every obstacle, batched over
-candidates × time steps; the only Python loop is over the (few) obstacles — or, for ``Moving`` obstacles,
-over the distinct shapes they take (steps with the same shape kind are checked in one batched call).
+candidates × time steps. ``exact`` in 2-D checks every obstacle in one compiled pass (the obstacles, ``Moving`` ones
+at each step's time index, become a table of shapes, :func:`_table_2d`); otherwise the only Python loop is over the
+(few) obstacles — or, for ``Moving`` obstacles, over the distinct shapes they take (steps with the same shape kind
+are checked in one batched call).
 
 ``exact``, 2-D
+    a compiled (numba) kernel, ``exact2d.exact2d_range``: one pass over every (set, time step) pair, split over
+    threads, every obstacle per pair (two passes: the interval hulls of all pairs, then the rest for the pairs
+    some hull overlaps). It runs, step for step, the batched numpy implementation kept here as the tests' oracle
+    (``_exact_2d``, ``_exact_2d_core`` with ``sets.minkowski_polygon_2d``, ``sets.point_polygon_sqdist`` and
+    ``sets.whitening``), except that a NaN met anywhere in it (never with the validated finite input) answers
+    "not disjoint". The test:
     ``S ⊕ D_f`` meets a convex obstacle ``O`` iff ``c ∈ O ⊕ Z(0, G) ⊕ D_f ⊕ Ell(Q)`` (all summands but
     ``O`` are centrally symmetric). ``P = O ⊕ Z(0, G)`` is a convex polygon built batched by merging the
     edge directions of ``O`` and ``±2g_i`` sorted by angle. *No disk summand* (point robot and a polygon
@@ -207,6 +214,46 @@ def _groups(obstacles: Sequence[Obstacle], d: int, ti: np.ndarray) -> list[_Grou
     return groups
 
 
+def _table_2d(obstacles: Sequence[Obstacle], ti: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The 2-D obstacles as the compiled kernel's table: ``slot (J, T)`` (obstacle ``j``'s shape at step ``t``),
+    vertices ``V (S, kmax, 2)`` (CCW; a disk: its centre), vertex counts ``nv (S,)`` and disk radii ``rho (S,)``.
+    Validated as :func:`_groups` does (the same errors, in the same order)."""
+    if isinstance(obstacles, Obstacle):
+        obstacles = [obstacles]
+    shapes: list[tuple[np.ndarray, float]] = []
+    rows: list[np.ndarray] = []
+
+    def shape(kind: str, p: tuple) -> tuple[np.ndarray, float]:
+        if kind == "polygon":
+            return np.asarray(p[0], dtype=float).reshape(-1, 2), 0.0
+        return np.asarray(p[0], dtype=float).reshape(1, 2), float(p[1])
+
+    T = ti.shape[0]
+    for i, obs in enumerate(obstacles):
+        where = f"obstacle {i}"
+        if not isinstance(obs, Moving):
+            rows.append(np.full(T, len(shapes), dtype=np.int64))
+            shapes.append(shape(*_describe(obs, 2, where)))
+            continue
+        if obs.dim != 2:
+            raise InputError(f"{where}: expected a 2-D obstacle for 2-D sets, got a {obs.dim}-D Moving")
+        uniq, inv = np.unique(ti, return_inverse=True)
+        described = [_describe(obs.at(int(k)), 2, f"{where} at time index {int(k)}") for k in uniq]
+        rows.append(len(shapes) + inv.astype(np.int64).reshape(T))
+        shapes += [shape(*p) for p in described]
+    S = max(len(shapes), 1)
+    kmax = max([v.shape[0] for v, _ in shapes] + [1])
+    V = np.zeros((S, kmax, 2))
+    nv = np.ones(S, dtype=np.int64)
+    rho = np.zeros(S)
+    for j, (v, r) in enumerate(shapes):
+        V[j, : v.shape[0]] = v
+        nv[j] = v.shape[0]
+        rho[j] = r
+    slot = np.stack(rows) if rows else np.zeros((0, T), dtype=np.int64)
+    return slot, V, nv, rho
+
+
 def _make_group(kind: str, steps: np.ndarray | None, params: list[tuple], shared: bool) -> _Group:
     pick = (lambda k: params[0][k]) if shared else (lambda k: np.stack([np.asarray(p[k], dtype=float) for p in params]))
     if kind == "polygon":
@@ -236,6 +283,11 @@ class _BaseChecker(CollisionChecker):
             raise InputError(f"disjoint: expected 2-D or 3-D position sets, got dimension {d}")
         T = parts.batch[-1]
         ti = _time_indices(time_indices, T)
+        return self._check_all(parts, obstacles, d, ti, footprint).reshape(parts.batch)
+
+    def _check_all(self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray,
+                   footprint: float) -> np.ndarray:
+        """Disjoint ``bool (B, T)`` against every obstacle: one :meth:`_check` per group of shapes."""
         free = np.ones(parts.c.shape[:2], dtype=bool)
         for grp in _groups(obstacles, d, ti):
             if grp.steps is None:
@@ -243,7 +295,7 @@ class _BaseChecker(CollisionChecker):
             elif grp.steps.size:
                 s = grp.steps
                 free[:, s] &= self._check(parts.c[:, s], parts.G[:, s], parts.Q[:, s], grp, footprint)
-        return free.reshape(parts.batch)
+        return free
 
     def _check(self, c: np.ndarray, G: np.ndarray, Q: np.ndarray, grp: _Group, footprint: float) -> np.ndarray:
         raise NotImplementedError
@@ -368,6 +420,29 @@ def _exact_2d_core(c, G, Q, V, R) -> np.ndarray:
     return free
 
 
+def _exact_2d_compiled(c, G, Q, slot, V, nv, rho, footprint, certificates=True) -> np.ndarray:
+    """The compiled :mod:`.exact2d` kernel over flat sets ``c (B, T, 2)`` etc. against the obstacle table, one pass
+    over every (set, time step) pair, split over threads: disjoint ``bool (B, T)``."""
+    from safeguard_core.threads import for_each_range
+
+    from .exact2d import exact2d_range
+
+    B, T = c.shape[:2]
+    n = B * T
+    g = G.shape[-1]
+
+    def flat(a, shape):  # C-contiguous float64 (a copy only where a view is not): the kernel's one signature
+        return np.require(a.reshape((n,) + shape), float, ["C"])
+
+    free = np.empty(n, dtype=bool)
+    if n:
+        for_each_range(n, exact2d_range, T, flat(c, (2,)), flat(G, (2, g)), flat(Q, (2, 2)),
+                       np.require(slot, np.int64, ["C"]), np.require(V, float, ["C"]),
+                       np.require(nv, np.int64, ["C"]), np.require(rho, float, ["C"]), float(footprint),
+                       bool(certificates), free)
+    return free.reshape(B, T)
+
+
 def _exact_3d(c, G, Q, grp_center, half, rho, footprint) -> np.ndarray:
     """Batched exact 3-D test against a box (``half``) or a ball (``half is None``, radius ``rho``): the compiled
     whitened GJK of :mod:`.gjk3d`, one pass over every (set, time step) pair, split over threads."""
@@ -404,8 +479,19 @@ class ExactChecker(_BaseChecker):
     def geometry_only(self, c: np.ndarray, G: np.ndarray, Q: np.ndarray, box: Any) -> np.ndarray:
         """The exact 2-D geometry alone, every cheap certificate bypassed (the worst case ``safeguard bench
         sets`` times): flat ``c (n, 2)``, ``G (n, 2, g)``, ellipsoid ``Q (n, 2, 2)`` against one box."""
-        V = np.broadcast_to(_ccw_box(box.center, box.half_sizes), (c.shape[0], 4, 2))
-        return _exact_2d_core(c, G, Q, V, np.zeros(c.shape[0]))
+        V = _ccw_box(np.asarray(box.center, dtype=float), np.asarray(box.half_sizes, dtype=float))[None]
+        n = c.shape[0]
+        return _exact_2d_compiled(c[:, None], G[:, None], Q[:, None], np.zeros((1, 1), dtype=np.int64), V,
+                                  np.array([4]), np.zeros(1), 0.0, certificates=False).reshape(n)
+
+    def _check_all(self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray,
+                   footprint: float) -> np.ndarray:
+        if d != 2:
+            return super()._check_all(parts, obstacles, d, ti, footprint)
+        slot, V, nv, rho = _table_2d(obstacles, ti)
+        if not slot.shape[0]:
+            return np.ones(parts.c.shape[:2], dtype=bool)
+        return _exact_2d_compiled(parts.c, parts.G, parts.Q, slot, V, nv, rho, footprint)
 
     def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
         if grp.kind in ("polygon", "disk"):
