@@ -105,7 +105,16 @@ class _Group:
     radius: np.ndarray | float = 0.0  # () or (S,)
 
 
-def _set_parts(sets: ProbabilisticSet, m: float) -> _Parts:
+def _finite_generators(G: np.ndarray) -> None:
+    if not np.all(np.isfinite(G)):
+        raise InputError("disjoint: expected finite set data, got NaN or infinity in the generators")
+
+
+def _set_parts(sets: ProbabilisticSet, m: float, generators_later: bool = False) -> _Parts:
+    """The sets' ``(c, G, Q)`` validated and flattened to ``(B, T, ·)``. ``generators_later``: the caller tests the
+    generators for NaN and infinity itself (the compiled 2-D kernel does while it reads them) and calls
+    :func:`_finite_generators` before raising anything else; an error raised here then tests them first, so
+    every error is the one the full check in this order would raise (centre, generators, covariance, ...)."""
     if not isinstance(sets, ProbabilisticSet):
         raise InputError(f"disjoint: expected a ProbabilisticSet, got {type(sets).__name__}")
     if hasattr(sets, "confidence_shape"):
@@ -121,21 +130,38 @@ def _set_parts(sets: ProbabilisticSet, m: float) -> _Parts:
         raise InputError(f"disjoint: expected generators of shape (..., {d}, g), got shape {G.shape}")
     if Q.shape[-2:] != (d, d):
         raise InputError(f"disjoint: expected covariance of shape (..., {d}, {d}), got shape {Q.shape}")
-    for name, a in (("centre", c), ("generators", G), ("covariance", Q)):
-        if not np.all(np.isfinite(a)):
-            raise InputError(f"disjoint: expected finite set data, got NaN or infinity in the {name}")
+
+    def fail(message: str) -> None:
+        if generators_later:
+            _finite_generators(G)
+        raise InputError(message)
+
+    if not np.all(np.isfinite(c)):
+        raise InputError("disjoint: expected finite set data, got NaN or infinity in the centre")
+    if not generators_later:
+        _finite_generators(G)
+    if not np.all(np.isfinite(Q)):
+        fail("disjoint: expected finite set data, got NaN or infinity in the covariance")
     try:
         batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], Q.shape[:-2])
     except ValueError:
-        raise InputError(f"disjoint: set batch shapes {c.shape[:-1]}, {G.shape[:-2]}, {Q.shape[:-2]} do not broadcast") from None
+        fail(f"disjoint: set batch shapes {c.shape[:-1]}, {G.shape[:-2]}, {Q.shape[:-2]} do not broadcast")
     if Q.size:
-        scale = max(1.0, float(np.max(np.abs(Q))))
-        asym = float(np.max(np.abs(Q - np.swapaxes(Q, -1, -2))))
+        if d == 2:  # compiled, one pass (the same figures as the numpy lines below)
+            from .exact2d import covariance_stats_2d
+
+            scale, asym, low = covariance_stats_2d(np.require(Q.reshape(-1, 2, 2), float, ["C"]))
+            scale = max(1.0, scale)
+        else:
+            scale = max(1.0, float(np.max(np.abs(Q))))
+            asym = float(np.max(np.abs(Q - np.swapaxes(Q, -1, -2))))
+            low = None
         if asym > 1e-9 * scale:
-            raise InputError(f"disjoint: expected a symmetric covariance, got asymmetry {asym:.3g}")
-        low = float(np.min(min_eigenvalue(0.5 * (Q + np.swapaxes(Q, -1, -2)))))
+            fail(f"disjoint: expected a symmetric covariance, got asymmetry {asym:.3g}")
+        if low is None:
+            low = float(np.min(min_eigenvalue(0.5 * (Q + np.swapaxes(Q, -1, -2)))))
         if low < -1e-10 * scale:
-            raise InputError(f"disjoint: expected a positive semi-definite covariance, got eigenvalue {low:.3g}")
+            fail(f"disjoint: expected a positive semi-definite covariance, got eigenvalue {low:.3g}")
     T = batch[-1]
     B = int(np.prod(batch[:-1], dtype=int))
     g = G.shape[-1]
@@ -420,9 +446,10 @@ def _exact_2d_core(c, G, Q, V, R) -> np.ndarray:
     return free
 
 
-def _exact_2d_compiled(c, G, Q, slot, V, nv, rho, footprint, certificates=True) -> np.ndarray:
+def _exact_2d_compiled(c, G, Q, slot, V, nv, rho, footprint, certificates=True, with_status=False):
     """The compiled :mod:`.exact2d` kernel over flat sets ``c (B, T, 2)`` etc. against the obstacle table, one pass
-    over every (set, time step) pair, split over threads: disjoint ``bool (B, T)``."""
+    over every (set, time step) pair, split over threads: disjoint ``bool (B, T)`` (and, ``with_status``, whether
+    every hull sum of the generators was finite)."""
     from safeguard_core.threads import for_each_range
 
     from .exact2d import exact2d_range
@@ -435,11 +462,14 @@ def _exact_2d_compiled(c, G, Q, slot, V, nv, rho, footprint, certificates=True) 
         return np.require(a.reshape((n,) + shape), float, ["C"])
 
     free = np.empty(n, dtype=bool)
+    status = np.zeros(1, dtype=np.int64)
     if n:
         for_each_range(n, exact2d_range, T, flat(c, (2,)), flat(G, (2, g)), flat(Q, (2, 2)),
                        np.require(slot, np.int64, ["C"]), np.require(V, float, ["C"]),
                        np.require(nv, np.int64, ["C"]), np.require(rho, float, ["C"]), float(footprint),
-                       bool(certificates), free)
+                       bool(certificates), free, status)
+    if with_status:
+        return free.reshape(B, T), not status[0]
     return free.reshape(B, T)
 
 
@@ -476,6 +506,38 @@ class ExactChecker(_BaseChecker):
 
     exact: ClassVar[bool] = True  # exact in 2-D and 3-D up to the tolerances of the module docstring
 
+    def disjoint(
+        self,
+        sets: ProbabilisticSet,
+        obstacles: Sequence[Obstacle],
+        m: float,
+        time_indices: np.ndarray | None = None,
+        footprint: float = 0.0,
+    ) -> np.ndarray:
+        """``bool (..., T)``: True where the level-``m`` set grown by ``footprint`` misses every obstacle (the base
+        class's validation, in its order; in 2-D the kernel tests the generators for NaN and infinity as it reads
+        them, instead of a separate pass)."""
+        m, footprint = _check_scalars(m, footprint)
+        parts = _set_parts(sets, m, generators_later=True)
+        d = parts.c.shape[-1]
+        try:
+            if d not in (2, 3):
+                raise InputError(f"disjoint: expected 2-D or 3-D position sets, got dimension {d}")
+            ti = _time_indices(time_indices, parts.batch[-1])
+            table = _table_2d(obstacles, ti) if d == 2 else None
+        except InputError:
+            _finite_generators(parts.G)
+            raise
+        if table is None or not table[0].shape[0]:
+            _finite_generators(parts.G)
+            free = np.ones(parts.c.shape[:2], dtype=bool) if table is not None else \
+                super()._check_all(parts, obstacles, d, ti, footprint)
+            return free.reshape(parts.batch)
+        free, finite = _exact_2d_compiled(parts.c, parts.G, parts.Q, *table, footprint, with_status=True)
+        if not finite:  # a hull sum that is not finite: NaN or infinity in the generators (or an overflow)
+            _finite_generators(parts.G)
+        return free.reshape(parts.batch)
+
     def geometry_only(self, c: np.ndarray, G: np.ndarray, Q: np.ndarray, box: Any) -> np.ndarray:
         """The exact 2-D geometry alone, every cheap certificate bypassed (the worst case ``safeguard bench
         sets`` times): flat ``c (n, 2)``, ``G (n, 2, g)``, ellipsoid ``Q (n, 2, 2)`` against one box."""
@@ -484,14 +546,6 @@ class ExactChecker(_BaseChecker):
         return _exact_2d_compiled(c[:, None], G[:, None], Q[:, None], np.zeros((1, 1), dtype=np.int64), V,
                                   np.array([4]), np.zeros(1), 0.0, certificates=False).reshape(n)
 
-    def _check_all(self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray,
-                   footprint: float) -> np.ndarray:
-        if d != 2:
-            return super()._check_all(parts, obstacles, d, ti, footprint)
-        slot, V, nv, rho = _table_2d(obstacles, ti)
-        if not slot.shape[0]:
-            return np.ones(parts.c.shape[:2], dtype=bool)
-        return _exact_2d_compiled(parts.c, parts.G, parts.Q, slot, V, nv, rho, footprint)
 
     def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
         if grp.kind in ("polygon", "disk"):

@@ -426,17 +426,20 @@ def _ro(ndim: int, dtype=types.float64):
     return types.Array(dtype, ndim, "C", readonly=True)
 
 
-#: ``exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates, out)``: one compiled
+#: ``exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates, out, status)``: one compiled
 #: specialization; C-contiguous inputs, writable or not, ``out`` a bool array.
 EXACT2D_SIGNATURE = types.void(types.int64, types.int64, types.int64, _ro(2), _ro(3), _ro(3), _ro(2, types.int64),
-                               _ro(3), _ro(1, types.int64), _ro(1), types.float64, types.boolean, types.boolean[::1])
+                               _ro(3), _ro(1, types.int64), _ro(1), types.float64, types.boolean, types.boolean[::1],
+                               types.int64[::1])
 
 
 @njit(EXACT2D_SIGNATURE, **_OPTS)
-def exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates, out):
+def exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates, out, status):
     """``out[k]`` = set ``k`` (step ``k mod T``) misses every obstacle ``slot[:, k mod T]``, for ``k`` in
     ``lo … hi−1``. ``c (n, 2)``, ``G (n, 2, g)``, ``Q (n, 2, 2)``; the obstacle table ``V (S, kmax, 2)``,
     ``nv (S,)``, ``rho (S,)``. ``certificates=False``: the whitened exact test alone (``geometry_only``).
+    ``status[0]`` is set to 1 when a set's hull sum ``Σ|G_ij|`` is not finite (NaN or infinity in its generators,
+    or an overflow): the caller then tests the generators (the answers are meaningless for such a set).
     Two passes: the interval-hull test of every set against every obstacle (a tight loop: most sets end there),
     then the rest of the test (:func:`_full`) for the sets some obstacle's hull overlaps."""
     M = V.shape[1] + 2 * G.shape[2] + 1
@@ -453,6 +456,8 @@ def exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates,
         if certificates:
             t = k % T
             hgx, hgy = _hull_gens(k, G)
+            if not math.isfinite(hgx + hgy):
+                status[0] = 1
             apart = True
             for j in range(J):
                 s = slot[j, t]
@@ -467,3 +472,19 @@ def exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates,
     for i in range(npend):
         k = pending[i]
         out[k] = _full(k, k % T, c, G, Q, slot, V, nv, rho, footprint, certificates, w, E, P, keys, idx, tmp)
+
+
+@njit(types.UniTuple(types.float64, 3)(_ro(3)), **_OPTS)
+def covariance_stats_2d(Q):
+    """``(max|Q_ij|, max|Q − Qᵀ|, min λ_min(½(Q + Qᵀ)))`` over ``Q (n, 2, 2)`` (finite, ``n >= 1``) in one pass: the
+    figures of the checkers' symmetry and PSD tests (``sets.min_eigenvalue``'s closed form)."""
+    mx = 0.0
+    asym = 0.0
+    low = np.inf
+    for k in range(Q.shape[0]):
+        q00, q01, q10, q11 = Q[k, 0, 0], Q[k, 0, 1], Q[k, 1, 0], Q[k, 1, 1]
+        mx = max(mx, abs(q00), abs(q01), abs(q10), abs(q11))
+        asym = max(asym, abs(q01 - q10))
+        a, b, e = 0.5 * (q00 + q00), 0.5 * (q01 + q10), 0.5 * (q11 + q11)
+        low = min(low, 0.5 * (a + e) - math.sqrt(0.25 * (a - e) ** 2 + b * b))
+    return mx, asym, low
