@@ -250,6 +250,37 @@ def test_exact_2d_moving_mixed_shapes_and_many_obstacles():
         np.testing.assert_array_equal(got, parts_free)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_exact_errors_keep_their_order_when_the_kernel_tests_the_generators(dim, monkeypatch):
+    """The 2-D kernel tests the generators for NaN/inf while it reads them; every other error re-tests them first,
+    so the error is the one the full check raises in its order (centre, generators, covariance, ...)."""
+    c, G, Q = np.zeros((1, 3, dim)), np.zeros((1, 3, dim, 2)), np.tile(np.eye(dim), (1, 3, 1, 1))
+    Gn = G.copy()
+    Gn[0, 2, 1, 1] = np.nan
+    Qa = Q.copy()
+    Qa[0, 0, 0, 1] = 0.5
+    box = Box(np.zeros(dim), np.ones(dim))
+
+    def check(parts, **kw):
+        s = PZ.wrap(np.zeros((1, 3, dim)))
+        monkeypatch.setattr(type(s), "confidence_shape", lambda self, m: parts)
+        obstacles = kw.pop("obstacles", [box])
+        return REFERENCE.disjoint(s, obstacles, 3.0, **kw)
+
+    for parts, kw, match in [((c, Gn, Q), {}, "in the generators"), ((c, Gn, Qa), {}, "in the generators"),
+                             ((c, G, Qa), {}, "symmetric"), ((c, Gn, Q), {"time_indices": [0]}, "in the generators"),
+                             ((c, Gn, Q), {"obstacles": []}, "in the generators"),
+                             ((c, G + np.inf, Q), {}, "in the generators"),
+                             ((c, Gn, Q), {"obstacles": [Box(np.zeros(5 - dim), np.ones(5 - dim))]}, "in the generators"),
+                             ((np.full_like(c, np.nan), Gn, Q), {}, "in the centre"),
+                             ((c, G, np.where(Q > 0, np.inf, Q)), {}, "in the covariance")]:
+        with pytest.raises(InputError, match=match):
+            check(parts, **kw)
+    assert check((c + 5.0, G * 0.1, Q * 0.01)).all()
+    huge = np.full((1, 3, dim, 2), 1e308)  # finite, but their hull sums overflow: no error
+    check((c, huge, Q))
+
+
 class _ShrunkEllipse:
     """A subtly unsound checker: the exact checker on the set with its ellipse shrunk by ``k`` (radius)."""
 

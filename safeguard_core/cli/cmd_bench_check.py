@@ -3,7 +3,10 @@
 One check is what ``Safeguard`` does per candidate: build the reference (segment + fail-safe tail), run the
 recursive reach from the segment's start set, and collision-check every step's position set. Candidates start
 at the scenario's start with parameters uniform in the dynamics' limits (seed 0), against the scenario's
-obstacles. Figures are medians of repeats after a warm-up, measured in one run:
+obstacles. Figures are medians of repeats after a warm-up, measured in one run; the batched and the single checks
+are sampled round-robin (each round: one batched call, then five single ones), so that a slow phase of a shared
+machine hits both alike, and there are 21 rounds by default (7 rounds left the median of a batch on the shared
+2-core machine anywhere between 47 and 128 µs per candidate):
 
 - ``check_us_per_candidate``: a batch of ``--batch`` candidates in one call, per candidate;
 - ``single_check_ms``: one candidate per call;
@@ -25,14 +28,16 @@ MAX_BATCH = 20_000
 MAX_MEMORY_CANDIDATES = 200_000
 
 
-def bench_check(repeats: int = 7, batch: int = 1000, memory: int = 0, scenario: Any = None) -> dict[str, Any]:
+SINGLE_PER_ROUND = 5
+
+
+def bench_check(repeats: int = 21, batch: int = 1000, memory: int = 0, scenario: Any = None) -> dict[str, Any]:
     """The figures of the module docstring as a dict."""
     from ..reach import initial_start
     from ..registry import Session
     from ..safeguard import CHECK_CHUNK, Safeguard
     from ..scenario import resolve_scenario
     from ..threads import thread_count
-    from ..timing import median_time
 
     sc = resolve_scenario(scenario)
     stack = sc.build(Session())
@@ -44,9 +49,19 @@ def bench_check(repeats: int = 7, batch: int = 1000, memory: int = 0, scenario: 
     rng = np.random.default_rng(0)
     params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
     one = params[:1]
-    _, safe = guard._candidates(x0, params, start, 0)
-    batched = median_time(lambda: guard._candidates(x0, params, start, 0), repeats)
-    single = median_time(lambda: guard._candidates(x0, one, start, 0), repeats * 5)
+    _, safe = guard._candidates(x0, params, start, 0)  # warm-up
+    guard._candidates(x0, one, start, 0)
+    t_batch: list[float] = []
+    t_single: list[float] = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        guard._candidates(x0, params, start, 0)
+        t_batch.append(time.perf_counter() - t0)
+        for _ in range(SINGLE_PER_ROUND):
+            t0 = time.perf_counter()
+            guard._candidates(x0, one, start, 0)
+            t_single.append(time.perf_counter() - t0)
+    batched, single = float(np.median(t_batch)), float(np.median(t_single))
     per = batched / batch
     segment_s = float(dyn.segment_steps) * float(dyn.dt)
     out: dict[str, Any] = {
@@ -85,7 +100,8 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @bench.command("check")
     @scenario_option
-    @click.option("--repeats", type=click.IntRange(min=1), default=7, show_default=True)
+    @click.option("--repeats", type=click.IntRange(min=1), default=21, show_default=True,
+                  help="Rounds (one batched and five single checks each); the figures are their medians.")
     @click.option("--batch", type=click.IntRange(min=1, max=MAX_BATCH), default=1000, show_default=True)
     @click.option("--memory", type=click.IntRange(min=0, max=MAX_MEMORY_CANDIDATES), default=0, show_default=True,
                   help="Also trace the peak memory of one call checking this many candidates (e.g. 100000).")
