@@ -39,7 +39,7 @@ _INLINE = dict(_OPTS, inline="always")
 _GR = (math.sqrt(5) - 1) / 2
 
 
-@njit(**_INLINE)
+@njit(**_OPTS)
 def _whiten2(Q, G, c, k, out):
     """``W = Q_ε^{-1/2}`` of ``Q[k]`` into ``out (4,)`` as ``(W00, W01, W11)`` + unused: ``sets.whitening``, d = 2."""
     gg = 0.0
@@ -70,7 +70,7 @@ def _angle_key(x, y):
     return cosv - 2.0
 
 
-@njit(**_INLINE)
+@njit(**_OPTS)
 def _stable_argsort(keys, M, idx, tmp):
     """Indices ``idx[:M]`` sorting ``keys[:M]``, ties in index order (bottom-up merge sort; scratch ``tmp``)."""
     for i in range(M):
@@ -162,7 +162,7 @@ def _nanmax(a, b):
     return a if a >= b else b
 
 
-@njit(**_INLINE)
+@njit(**_OPTS)
 def _core(k, c, G, Q, V, s, nvs, R, w, E, P, keys, idx, tmp):
     """The whitened exact test and, for ``R > 0``, the certified search (``checkers._exact_2d_core``): disjoint?"""
     g = G.shape[2]
@@ -318,7 +318,7 @@ def _apart(k, c, Q, V, s, nvs, R, hgx, hgy):
     return c[k, 0] - hx > hi0 or c[k, 0] + hx < lo0 or c[k, 1] - hy > hi1 or c[k, 1] + hy < lo1
 
 
-@njit(**_INLINE)
+@njit(**_OPTS)
 def _obstacle(k, c, G, Q, V, s, nvs, rho, footprint, hgx, hgy, w, E, P, keys, idx, tmp):
     """Set ``k`` against obstacle shape ``s``: disjoint? (``checkers._exact_2d`` for one pair)."""
     g = G.shape[2]
