@@ -63,7 +63,7 @@ def _whiten2(Q, G, c, k, out):
 
 @njit(**_INLINE)
 def _angle_key(x, y):
-    n = math.sqrt(x * x + y * y)
+    n = math.hypot(x, y)  # sqrt(x² + y²) underflows for edges under ~1e-154 and mis-sorts the polygon
     cosv = x / n if n > 0 else 1.0
     if y > 0 or (y == 0 and x < 0):
         return -cosv
