@@ -91,9 +91,9 @@ def test_a_multi_dimensional_batch_is_chunked_too(guard, monkeypatch):
     sizes = []
     inner = g._check
 
-    def spy(r, s, t):
+    def spy(r, s, t, *rest):
         sizes.append(r.batch_shape)
-        return inner(r, s, t)
+        return inner(r, s, t, *rest)
 
     monkeypatch.setattr(sg_module, "CHECK_CHUNK", 8)
     monkeypatch.setattr(g, "_check", spy)
