@@ -426,6 +426,10 @@ class CollisionChecker(abc.ABC):
         where the step's set, grown by a disk of radius ``footprint``, misses every obstacle.
         ``time_indices (T,)`` selects time-indexed obstacles (default ``0..T-1``)."""
 
+    def warm_up(self, dim: int) -> None:
+        """Optional: load or compile what :meth:`disjoint` needs for ``dim``-D position sets, so that the first
+        timed segment does not pay for it (``Safeguard.warm_up`` calls it, untimed). Default: nothing."""
+
 
 @dataclass
 class TrajectoryDistribution(abc.ABC):

@@ -254,12 +254,16 @@ class Safeguard:
 
     def warm_up(self) -> None:
         """Analyse one candidate from the world's start, untimed, so that reach's compiled kernels are loaded
-        (compiled, on a fresh install: seconds) before the first timed segment. :meth:`plan` calls it; a robot
-        calls it at start-up, before its first :meth:`plan_segment`. The collision checker is not called."""
+        (compiled, on a fresh install: seconds) before the first timed segment, and the collision checker's, if it
+        has an optional ``warm_up(dim)`` (its answers are not read). :meth:`plan` calls it; a robot calls it at
+        start-up, before its first :meth:`plan_segment`."""
         dyn = self.stack.dynamics
         ref = make_references(dyn, np.asarray(self.world.start, dtype=float)[None],
                               0.5 * (np.asarray(dyn.param_low) + np.asarray(dyn.param_high))[None])
         self._end_of(ref, initial_start(self.stack.set_type, self.P0, self.scenario.m, dyn.n_x))
+        warm = getattr(self.stack.collision_checker, "warm_up", None)
+        if callable(warm):
+            warm(len(dyn.position_dims))
 
     # -- one candidate batch -----------------------------------------------------------------------
     def check(self, refs: Reference, start: ReachStart, time_offset: int, risk_spent: float = 0.0) -> np.ndarray:

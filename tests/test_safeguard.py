@@ -235,3 +235,30 @@ def test_real_planner_run_is_verified_end_to_end(base):
     plan = Safeguard(base, SafeguardConfig(max_candidates=100)).plan(np.random.default_rng(0))
     assert plan.outcome in ("goal", "fail-safe", "max-segments")
     assert verify_plan(base, plan)
+
+
+def test_plan_warms_the_checker_up_before_the_first_timed_segment(base):
+    """The compiled 2-D checker compiles on first use (about 12 s on a fresh install): ``Safeguard.warm_up`` calls the
+    checker's optional ``warm_up(dim)`` before any segment is timed, once per plan, with the position dimension; a
+    checker whose warm-up raises still plans (its fault, if any, shows in the first segment)."""
+    calls = []
+    real = base.collision_checker
+
+    class Spy(type(real)):
+        def warm_up(self, dim):
+            calls.append((dim, len(segments_timed)))
+            if dim == 2 and len(calls) > 1:
+                raise RuntimeError("warm-up trouble")
+            super().warm_up(dim)
+
+    segments_timed: list[float] = []
+
+    def clock():
+        segments_timed.append(0.0)
+        return float(len(segments_timed))
+
+    stack = Stack(base.scenario, dict(base.parts, collision_checker=Spy()))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=20), clock=clock).plan(np.random.default_rng(0))
+    assert calls == [(2, 0)], "warm_up must run once, with the position dimension, before the first segment's clock"
+    again = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
+    assert len(calls) == 2 and again.outcome == plan.outcome and again.reference.x.shape == plan.reference.x.shape

@@ -506,6 +506,16 @@ class ExactChecker(_BaseChecker):
 
     exact: ClassVar[bool] = True  # exact in 2-D and 3-D up to the tolerances of the module docstring
 
+    def warm_up(self, dim: int) -> None:
+        """Compile (on a fresh install, about 12 s in 2-D) or load the cached kernel of ``dim``-D sets: one check of
+        a small set against a box that its interval hull overlaps, so every stage of the kernel is reached."""
+        if dim not in (2, 3):
+            return
+        from .sets import ProbZonotope
+
+        sets = ProbZonotope.from_parts(np.zeros((1, dim)), 0.1 * np.eye(dim)[None], 0.01 * np.eye(dim)[None])
+        self.disjoint(sets, (Box(np.full(dim, 0.45), np.full(dim, 0.2)),), 3.0)
+
     def disjoint(
         self,
         sets: ProbabilisticSet,
