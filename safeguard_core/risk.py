@@ -9,10 +9,10 @@ union bound over the steps of the executed reference (segments and the final fai
 ``m*_k`` is the largest level at which the collision checker *certified* the step's set disjoint, found by
 bisection on ``[M_FLOOR, M_CAP]`` (``m*_k = M_CAP`` when already the widest set misses everything; ``0`` when
 not even the level-``M_FLOOR`` set does, a vacuous term of 1). A set type may cap the levels it vouches for
-(``ProbabilisticSet.max_level``: a bounded zonotope covers its entering Gaussians at its construction level only, its
-set does not grow beyond it); the bisection then ends there instead of at ``M_CAP``. Only answers the checker gave are used: a level
-is recorded only where the checker said "disjoint" at it, so the bound is as sound as the checker and the set
-type's coverage claim, whatever the checker does between probes (monotone or not). The checker is called with
+(``ProbabilisticSet.max_level``: a bounded zonotope covers its entering Gaussians at its construction level only,
+and its set does not grow beyond it); the bisection then ends there instead of at ``M_CAP``. Only answers the
+checker gave are used: a level is recorded only where the checker said "disjoint" at it, so the bound is as sound
+as the checker and the set type's coverage claim, whatever the checker does between probes (monotone or not). The checker is called with
 one scalar level per call, as its interface asks, on the subset of sets that probe that level: the sets are
 bisected in lockstep on one dyadic grid, so early rounds share few distinct levels.
 """
