@@ -17,7 +17,8 @@ from safeguard_core.testing import (
     checker_oracle_counts,
     collision_checker_checks,
 )
-from safeguard_core.testing.sets import level_radius
+from safeguard_core.testing.sets import brute_force_2d, level_radius
+from safeguard_reference.sets import WHITENED_SLACK, minkowski_polygon_2d, point_polygon_sqdist, whitening
 
 SESSION = Session()
 CHECKERS = sorted(SESSION.components["collision_checker"])
@@ -209,6 +210,47 @@ def test_exact_2d_compiled_agrees_with_numpy_and_a_dense_oracle(seed, kind, g, c
     assert np.all((got == want) | near), f"compiled and numpy disagree away from touching: separations {sep[got != want]}"
     assert not np.any(got & (sep < -1e-4 * scale)), f"false 'disjoint' at separations {sep[got & (sep < -1e-4 * scale)]}"
     assert np.all(got[sep > 1e-6 * scale]), f"missed separations {sep[(sep > 1e-6 * scale) & ~got]}"
+
+
+def _touching_point_cases(seed, n=64):
+    """``n`` sets next to a point obstacle (a disk of radius 0), 1 ∓ 1e-9 of the whitened test's touching distance:
+    150 collinear generators of length ~65 and a covariance of condition 1e12, 600 away from the origin (the whitened
+    polygon's vertices reach 1e7, so its round-off exceeds the whitened test's 1e-8 slack)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=2)
+    G = d[None, :, None] * rng.normal(size=(n, 1, 150)) * 65.0
+    u = rng.normal(size=(n, 2, 1))
+    S = 4e3 * (u @ np.swapaxes(u, -1, -2) + 1e-12 * np.eye(2))
+    v = rng.normal(size=(n, 2))
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    obs = Disk(rng.normal(size=2) * 600, 0.0)
+    lo, hi = np.zeros(n), np.full(n, 1e5)
+    for _ in range(60):  # touching as the whitened distance alone sees it (sets.py's polygon geometry)
+        mid = 0.5 * (lo + hi)
+        c, GG, Q = (a[:, 0] for a in PZ.wrap((obs.center + mid[:, None] * v)[:, None], G[:, None],
+                                               S[:, None]).confidence_shape(3.0))
+        W = whitening(Q, GG, c)
+        verts, edges = minkowski_polygon_2d(np.einsum("nij,j->ni", W, obs.center)[:, None], W @ GG)
+        d2, _ = point_polygon_sqdist(np.einsum("nij,nj->ni", W, c), verts, edges)
+        free = d2 > 1.0 + WHITENED_SLACK
+        lo, hi = np.where(free, lo, mid), np.where(free, mid, hi)
+    c = obs.center + (hi[:, None] * np.array([1 - 1e-9, 1 + 1e-9]))[..., None] * v[:, None, :]
+    return PZ.wrap(c, G[:, None], S[:, None]), obs
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+def test_exact_2d_never_calls_a_set_disjoint_that_a_witness_point_proves_hit(seed):
+    """Without a disk summand (a point robot) "disjoint" came from the whitened distance alone, ``d² > 1 + 1e-8``;
+    with whitened coordinates near 1e7 (nearly singular covariance, many long generators) its round-off exceeds the
+    slack, and sets the brute-force oracle proves hit (a point of the set strictly inside) were called disjoint.
+    "disjoint" now needs a separating direction certified in the original coordinates, as with a disk summand."""
+    sets, obs = _touching_point_cases(seed)
+    got = REFERENCE.disjoint(sets, [obs], 3.0)
+    hit, free = brute_force_2d(sets, [obs], 3.0, 0.0)
+    assert hit.sum() >= 4, "the construction must put some sets provably over the obstacle"
+    assert not np.any(got & hit), f"{int(np.sum(got & hit))} sets proved hit were called disjoint"
+    assert np.all(got[free]), "a set the oracle proves free was called colliding"
+    assert not np.any(_numpy_exact_2d(sets, [obs], 3.0, 0.0) & hit), "the numpy oracle decides alike"
 
 
 def test_exact_2d_geometry_only_is_the_numpy_core():

@@ -17,13 +17,17 @@ are checked in one batched call).
     ``S ⊕ D_f`` meets a convex obstacle ``O`` iff ``c ∈ O ⊕ Z(0, G) ⊕ D_f ⊕ Ell(Q)`` (all summands but
     ``O`` are centrally symmetric). ``P = O ⊕ Z(0, G)`` is a convex polygon built batched by merging the
     edge directions of ``O`` and ``±2g_i`` sorted by angle. *No disk summand* (point robot and a polygon
-    or box): whiten with ``W = Q_ε^{-1/2}`` (closed-form 2×2); then collision iff
-    ``dist(Wc, WP)² <= 1 + 1e-8`` — exact. ``Q_ε ⪰ Q`` raises Q's eigenvalues by ``1e-13 λ_max + ε₀``
+    or box): whiten with ``W = Q_ε^{-1/2}`` (closed-form 2×2); then collision if
+    ``dist(Wc, WP)² <= 1 + 1e-8``. ``Q_ε ⪰ Q`` raises Q's eigenvalues by ``1e-13 λ_max + ε₀``
     (``sets.whitening``): singular ``Q`` (pure zonotopes, flat covariances) needs it, and it only grows the
-    ellipsoid (conservative by a relative <= 3e-7). Cheap certificates run first (interval hulls apart;
-    centre inside; the support point towards the obstacle inside). *With a disk summand* (footprint ``f > 0`` or a disk obstacle of radius ``ρ``; ``R = f + ρ``):
+    ellipsoid (conservative by a relative <= 3e-7). A larger whitened distance is not trusted alone: its
+    round-off grows with the whitened coordinates (1e7 for a covariance of condition 1e12 next to 150 long
+    generators, beyond the 1e-8 slack: sets proved hit were called disjoint), so "disjoint" needs the certificate
+    below, whose first direction (the whitened test's) normally gives it at once. Cheap certificates run first
+    (interval hulls apart; centre inside; the support point towards the obstacle inside). *With a disk summand*
+    (footprint ``f > 0`` or a disk obstacle of radius ``ρ``; ``R = f + ρ``):
     Ell ⊕ disk is no ellipse. The whitened test is run with ``R = 0`` first (a collision there is a
-    collision with ``R > 0`` too); the rest goes to a search for a separating direction ``l``: disjoint iff ``max_{|l|=1} φ(l) > 0`` with
+    collision with ``R > 0`` too). Then, for every ``R``, a search for a separating direction ``l``: disjoint iff ``max_{|l|=1} φ(l) > 0`` with
     ``φ(l) = min_{o∈O} lᵀo − (lᵀc + |Gᵀl|₁ + √(lᵀQl) + R)`` — the exact support functions. The search
     starts at the whitened test's separating direction, scans 64 directions and refines the best by 30
     golden-section steps. A positive value is a certificate, so this path is *sound* always and exact up to
@@ -403,7 +407,7 @@ def _exact_2d_core(c, G, Q, V, R) -> np.ndarray:
     verts, edges = minkowski_polygon_2d(Vw, WG)
     d2, closest = point_polygon_sqdist(x, verts, edges)
     hit = d2 <= 1.0 + WHITENED_SLACK
-    todo = ~hit & (R > 0)
+    todo = ~hit  # "disjoint" only with a certificate in the original coordinates, R = 0 too (the module docstring)
     if not np.any(todo):
         return ~hit
     free = ~hit

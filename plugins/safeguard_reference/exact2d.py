@@ -12,8 +12,9 @@ with ``R = rho + f`` (``f`` the footprint), exactly the steps of the numpy versi
   inside the obstacle (within ``R`` of a disk centre): collision;
 * whitened exact test (``W = Q_ε^{-1/2}``, the formula of ``sets.whitening``; ``P = WO ⊕ Z(0, WG)`` built by
   merging the edge directions, stable-sorted by ``sets._angle_key``; the distance of ``Wc`` to ``P`` as
-  ``sets.point_polygon_sqdist``): collision iff ``dist² <= 1 + WHITENED_SLACK`` — the answer for ``R = 0``;
-* ``R > 0`` and no whitened collision: disjoint only if the certified separating-direction search finds
+  ``sets.point_polygon_sqdist``): collision if ``dist² <= 1 + WHITENED_SLACK``;
+* no whitened collision (any ``R``: for ``R = 0`` too, the whitened distance's round-off can exceed the slack when
+  the whitened coordinates are large): disjoint only if the certified separating-direction search finds
   ``φ(l) > 1e-10·scale`` (``φ(l) = min_{o∈O} lᵀo − (lᵀc + |Gᵀl|₁ + √(lᵀQl) + R)``, exact support functions):
   start at the whitened test's separating direction, scan ``SCAN_DIRECTIONS``, refine the best by
   ``GOLDEN_STEPS`` golden-section steps. A NaN anywhere in the search answers "not disjoint".
@@ -248,8 +249,8 @@ def _core(k, c, G, Q, V, s, nvs, R, w, E, P, keys, idx, tmp):
     d2, cx, cy = _sqdist(x0, x1, P, E, M, True)
     if not d2 > 1.0 + WHITENED_SLACK:  # (a NaN too)
         return False
-    if not R > 0:
-        return True
+    # "disjoint" needs a certificate in the original coordinates, R = 0 too: the whitened distance's round-off
+    # grows with the whitened coordinates (to 1e7 and beyond for a nearly singular Q) and can exceed the slack.
     # separating direction of the R = 0 test, back from whitened coordinates: l = W u
     ux = x0 - cx
     uy = x1 - cy
@@ -264,6 +265,8 @@ def _core(k, c, G, Q, V, s, nvs, R, w, E, P, keys, idx, tmp):
         vmax = max(vmax, abs(V[s, j, 0]), abs(V[s, j, 1]))
     scale = scale + gs + (math.sqrt(tr) if tr >= 0 else np.nan) + R + vmax
     tol = SEARCH_TOL * scale
+    if _phi(th0, k, c, G, Q, R, V, s, nvs) > tol:  # the search's first direction (the usual case): certified
+        return True
     step = 2 * np.pi / SCAN_DIRECTIONS
     best = -np.inf
     tb = th0
