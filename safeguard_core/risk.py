@@ -116,7 +116,7 @@ def certified_levels(
     if cap <= M_FLOOR:  # nothing between the floor and the cap to bisect: disjoint at the cap or 0
         todo = todo[:0]
     known = -np.inf if lower is None else min(float(lower), cap)  # certified for every set already
-    if todo.size and lower is None:
+    if todo.size and not known >= M_FLOOR:  # (a known level below the floor, m < M_FLOOR, says nothing about it)
         todo = todo[disjoint_at(np.full(todo.size, M_FLOOR), todo)]  # the rest stay at 0: not even the narrowest
     lo = np.full(todo.size, M_FLOOR)
     hi = np.full(todo.size, cap)

@@ -290,6 +290,17 @@ def test_lower_start_agrees_with_floor_start():
     assert np.all(np.abs(part - full[known]) <= M_TOL + 1e-12)
 
 
+
+def test_lower_below_the_floor_never_certifies_the_floor_unasked():
+    """A scenario may run at m < M_FLOOR (m is accepted in (0, 8]); a set certified there only (lower = m) must not get
+    m* = M_FLOOR, which nobody asked the checker about: the result equals the bisection from scratch (0 here)."""
+    sets = PZ.wrap(np.array([[0.52, 0.0]]), None, np.eye(2)[None])  # 0.02 from the box: clear at m = 2e-4, not 1e-3
+    obs = (Box([0.0, 0.0], [0.5, 0.5]),)
+    assert EXACT.disjoint(sets, obs, 2e-4)[0] and not EXACT.disjoint(sets, obs, M_FLOOR)[0]
+    scratch = certified_levels(sets, EXACT, obs)
+    np.testing.assert_array_equal(scratch, [0.0])
+    np.testing.assert_array_equal(certified_levels(sets, EXACT, obs, lower=2e-4), scratch)
+
 # ---------------------------------------------------------------------------------------------------------------
 # 2. relevel
 # ---------------------------------------------------------------------------------------------------------------
