@@ -63,3 +63,66 @@ def test_the_command_reads_directories_and_refuses_bad_ones(tmp_path):
     with pytest.raises(InputError, match="a campaign of an older format"):
         read_campaign(tmp_path / "old")
     # one-line errors with exit 2 through the console script: docs/errors.md rows campaign-table-*
+
+
+def _drop(path):
+    def edit(data):
+        *keys, last = path
+        d = data
+        for k in keys:
+            d = d[k]
+        del d[last]
+    return edit
+
+
+def _set(path, value):
+    def edit(data):
+        *keys, last = path
+        d = data
+        for k in keys:
+            d = d[k]
+        d[last] = value
+    return edit
+
+
+CORRUPT = {
+    "no-total": _drop(("scenarios", 0, "total")),
+    "no-q": _drop(("scenarios", 0, "q")),
+    "q-string": _set(("scenarios", 0, "q"), "x"),
+    "no-collisions": _drop(("scenarios", 0, "safeguarded", "collisions")),
+    "rollouts-string": _set(("scenarios", 0, "safeguarded", "rollouts"), "100"),
+    "safeguard-list": _set(("safeguard",), [1]),
+    "no-scenarios": _set(("scenarios",), []),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CORRUPT))
+def test_a_corrupt_campaign_json_is_one_input_error(tmp_path, name):
+    """Every figure the table reads is checked where the file is read: a missing or odd one is one InputError line
+    (it was an internal error, a KeyError or AttributeError, or a table of NaN for a campaign with no scenarios)."""
+    data = campaign([(1.0, 0.9)])
+    CORRUPT[name](data)
+    (tmp_path / "campaign.json").write_text(json.dumps(data))
+    with pytest.raises(InputError, match=str(tmp_path / "campaign.json")):
+        read_campaign(tmp_path)
+
+
+def test_campaigns_with_other_scenario_rows_are_refused_not_zipped():
+    """The rows are paired in order: campaigns whose scenario lists differ (a partial or edited campaign.json) would
+    be paired wrongly or silently cut to the shorter one."""
+    a = campaign([(1.0, 0.9), (2.0, 0.8)])
+    with pytest.raises(InputError, match="campaign 'b': scenarios"):
+        campaigns_markdown(["a", "b"], [a, campaign([(1.0, 0.9)])])
+    with pytest.raises(InputError, match="campaign 'b': scenarios"):
+        campaigns_markdown(["a", "b"], [a, campaign([(1.0, 0.9), (3.0, 0.8)])])
+
+
+@pytest.mark.parametrize("label", ["", "a|b", "two\nlines"])
+def test_labels_that_break_the_table_are_refused(tmp_path, label, capsys):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "campaign.json").write_text(json.dumps(campaign([(1.0, 0.9)])))
+    from safeguard_core.cli import run
+
+    assert run(["campaign-table", str(tmp_path / "a"), "--label", label]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --label:") and err.count("\n") == 1, err

@@ -62,5 +62,8 @@ def register(main: click.Group, bench: click.Group) -> None:
 
         if labels and len(labels) != len(directories):
             raise InputError(f"--label: expected one per directory ({len(directories)}), got {len(labels)}")
+        for label in labels:  # a Markdown table cell: not empty, one line, no column separator
+            if not label.strip() or "|" in label or not label.isprintable():
+                raise InputError(f"--label: expected a non-empty one-line label without a vertical bar, got {label!r}")
         campaigns = [read_campaign(d) for d in directories]
         click.echo(campaigns_markdown(list(labels) or list(directories), campaigns), nl=False)

@@ -870,15 +870,24 @@ def read_campaign(directory: str | Path) -> dict[str, Any]:
     except ValueError as exc:
         raise InputError(f"{path}: not a JSON file ({exc})") from None
     need = SAME_KEYS + ("scenarios", "safeguard")
-    if not isinstance(data, dict) or any(k not in data for k in need) or not isinstance(data["scenarios"], list):
+    if not isinstance(data, dict) or any(k not in data for k in need) or not isinstance(data["scenarios"], list) \
+            or not isinstance(data["safeguard"], dict):
         raise InputError(f"{path}: expected a campaign.json with {', '.join(need)}, got another file")
+    if not data["scenarios"]:
+        raise InputError(f"{path}: expected a finished campaign's scenarios, got none")
     for s in data["scenarios"]:
+        where = f"{path}: scenario {s.get('index') if isinstance(s, dict) else s!r}"
+        if isinstance(s, dict) and not all(_is_real(s.get(k)) for k in ("q", "r", "b", "total")):
+            raise InputError(f"{where}: expected numbers q, r, b and total")
         for name in PLANNERS:
             p = s.get(name) if isinstance(s, dict) else None
             if not isinstance(p, dict) or any(not _is_real(p.get(k)) for k, _, _ in TABLE_FIGURES):
-                raise InputError(f"{path}: scenario {s.get('index') if isinstance(s, dict) else s!r}: expected "
-                                 f"{name} figures {', '.join(k for k, _, _ in TABLE_FIGURES)} (a campaign of an older "
-                                 "format? rerun it)")
+                raise InputError(f"{where}: expected {name} figures {', '.join(k for k, _, _ in TABLE_FIGURES)} (a "
+                                 "campaign of an older format? rerun it)")
+        counts = s["safeguarded"]
+        if not all(isinstance(counts.get(k), int) and not isinstance(counts.get(k), bool) and counts[k] >= 0
+                   for k in ("collisions", "rollouts")):
+            raise InputError(f"{where}: expected safeguarded counts collisions and rollouts (integers >= 0)")
     return data
 
 
@@ -892,6 +901,14 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
             if c[k] != first[k]:
                 raise InputError(f"campaign {label!r}: {k} is {c[k]!r}, but {first[k]!r} in {labels[0]!r}: "
                                  "side by side needs the same environments, seeds and rollouts")
+
+    def factors(c: dict[str, Any]) -> list[tuple[float, float, float]]:
+        return sorted((s["q"], s["r"], s["b"]) for s in c["scenarios"])
+
+    for label, c in zip(labels[1:], campaigns[1:]):  # the rows are paired in order: the same scenarios, each once
+        if factors(c) != factors(first):
+            raise InputError(f"campaign {label!r}: scenarios (Q, R, b̄) {factors(c)}, but {factors(first)} in "
+                             f"{labels[0]!r}: side by side needs the same scenarios")
     head = ["Q", "R", "b̄", "goal, planner alone"] + [f"{fig} ({label})" for label in labels for _, fig, _ in TABLE_FIGURES]
     out = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     rows = [sorted(c["scenarios"], key=lambda s: (s["total"], s["q"], s["r"], s["b"])) for c in campaigns]
