@@ -26,7 +26,7 @@ import numpy as np
 from scipy.special import erfc
 
 from .checks import is_number
-from .errors import PluginError, describe_exception
+from .errors import InputError, PluginError, describe_exception
 from .interfaces import CollisionChecker, Obstacle, ProbabilisticSet, Reference
 from .safety import checked_answer, finite_sets
 from .scenario import M_MAX
@@ -75,6 +75,9 @@ def certified_levels(
     boolean array of the probed batch shape is a :class:`~safeguard_core.errors.PluginError`."""
     c = np.asarray(sets.center)
     batch = c.shape[:-1]
+    if not batch:
+        raise InputError(f"certified_levels: expected sets of batch shape (..., T) (time last), got a single set "
+                         f"(centre of shape {c.shape})")
     T = batch[-1]
     flat_n = int(np.prod(batch, dtype=np.int64))
     out = np.zeros(flat_n)

@@ -301,6 +301,15 @@ def test_lower_below_the_floor_never_certifies_the_floor_unasked():
     np.testing.assert_array_equal(scratch, [0.0])
     np.testing.assert_array_equal(certified_levels(sets, EXACT, obs, lower=2e-4), scratch)
 
+
+def test_a_set_without_a_time_axis_is_an_input_error():
+    """``certified_levels`` wants sets of batch shape ``(..., T)``: a single set (batch ``()``) is one InputError,
+    not an IndexError from inside."""
+    from safeguard_core.errors import InputError
+
+    with pytest.raises(InputError, match="certified_levels: expected sets of batch shape"):
+        certified_levels(PZ.wrap(np.array([2.0, 0.0]), None, 0.01 * np.eye(2)), EXACT, (Box([0.0, 0.0], [1.0, 1.0]),))
+
 # ---------------------------------------------------------------------------------------------------------------
 # 2. relevel
 # ---------------------------------------------------------------------------------------------------------------
