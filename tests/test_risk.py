@@ -356,7 +356,10 @@ def test_relevel_broadcasts_a_scalar_and_keeps_batch_shape():
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf, [1.0, 0.0, 2.0, 3.0], [1.0, 2.0, math.nan, 1.0],
-                                 np.ones(5), np.ones((3, 4)), None])
+                                 np.ones(5), np.ones((3, 4)), None,
+                                 # a bool is no level; beyond m = 8 the radius erfc-underflows to infinity (m = 40: a
+                                 # covariance of inf, and NaN where Σ is 0) — levels in (0, M_MAX] only
+                                 True, [1.0, 2.0, True, 1.0], 40.0, [1.0, 2.0, 9.0, 1.0]])
 def test_relevel_rejects_bad_levels(bad):
     rng = np.random.default_rng(2)
     sets = _random_sets(rng, 4)

@@ -46,6 +46,7 @@ from safeguard_core.checks import PSD_TOL, SYMMETRY_TOL, is_number
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.interfaces import ProbabilisticSet, SetType
+from safeguard_core.scenario import M_MAX
 
 REDUCTION_METHODS = ("girard", "pca")
 
@@ -720,12 +721,18 @@ class ProbZonotope(ProbabilisticSet):
     def relevel(self, levels: np.ndarray, m: float) -> "ProbZonotope":
         """The level-``levels`` sets as level-``m`` sets: the level only scales the ellipsoid (``r(m)² Σ``), so
         ``Σ`` is scaled by ``(r(levels) / r(m))²`` per set; centre and generators are kept."""
+        if not (isinstance(levels, np.ndarray) and levels.dtype.kind == "f"):  # (the risk bound's arrays: no scan)
+            raw = np.asarray(levels, dtype=object)
+            if any(isinstance(v, (bool, np.bool_)) for v in raw.ravel()):
+                raise InputError(f"relevel: expected confidence levels in (0, {M_MAX:g}], got a boolean")
         try:
             lv = np.asarray(levels, dtype=float)
         except (TypeError, ValueError):
-            raise InputError(f"relevel: expected confidence levels > 0, got {type(levels).__name__}") from None
-        if not np.all(np.isfinite(lv) & (lv > 0)):
-            raise InputError(f"relevel: expected confidence levels > 0, got {lv.ravel()[:4].tolist()}")
+            raise InputError(f"relevel: expected confidence levels in (0, {M_MAX:g}], got {type(levels).__name__}") from None
+        # (0, M_MAX]: beyond, erf(m/√2) rounds to 1 and the radius erfc-underflows to infinity near m = 38 (an
+        # infinite covariance, NaN where Σ is 0)
+        if not np.all(np.isfinite(lv) & (lv > 0) & (lv <= M_MAX)):
+            raise InputError(f"relevel: expected confidence levels in (0, {M_MAX:g}], got {lv.ravel()[:4].tolist()}")
         try:
             lv = np.broadcast_to(lv, self.batch_shape)
         except ValueError:
