@@ -26,7 +26,7 @@ import numpy as np
 from scipy.special import erfc
 
 from .checks import is_number
-from .errors import PluginError, describe_exception
+from .errors import InputError, PluginError, describe_exception
 from .interfaces import CollisionChecker, Obstacle, ProbabilisticSet, Reference
 from .safety import checked_answer, finite_sets
 from .scenario import M_MAX
@@ -75,6 +75,9 @@ def certified_levels(
     boolean array of the probed batch shape is a :class:`~safeguard_core.errors.PluginError`."""
     c = np.asarray(sets.center)
     batch = c.shape[:-1]
+    if not batch:
+        raise InputError(f"certified_levels: expected sets of batch shape (..., T) (time last), got a single set "
+                         f"(centre of shape {c.shape})")
     T = batch[-1]
     flat_n = int(np.prod(batch, dtype=np.int64))
     out = np.zeros(flat_n)
@@ -116,7 +119,7 @@ def certified_levels(
     if cap <= M_FLOOR:  # nothing between the floor and the cap to bisect: disjoint at the cap or 0
         todo = todo[:0]
     known = -np.inf if lower is None else min(float(lower), cap)  # certified for every set already
-    if todo.size and lower is None:
+    if todo.size and not known >= M_FLOOR:  # (a known level below the floor, m < M_FLOOR, says nothing about it)
         todo = todo[disjoint_at(np.full(todo.size, M_FLOOR), todo)]  # the rest stay at 0: not even the narrowest
     lo = np.full(todo.size, M_FLOOR)
     hi = np.full(todo.size, cap)

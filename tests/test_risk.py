@@ -290,6 +290,26 @@ def test_lower_start_agrees_with_floor_start():
     assert np.all(np.abs(part - full[known]) <= M_TOL + 1e-12)
 
 
+
+def test_lower_below_the_floor_never_certifies_the_floor_unasked():
+    """A scenario may run at m < M_FLOOR (m is accepted in (0, 8]); a set certified there only (lower = m) must not get
+    m* = M_FLOOR, which nobody asked the checker about: the result equals the bisection from scratch (0 here)."""
+    sets = PZ.wrap(np.array([[0.52, 0.0]]), None, np.eye(2)[None])  # 0.02 from the box: clear at m = 2e-4, not 1e-3
+    obs = (Box([0.0, 0.0], [0.5, 0.5]),)
+    assert EXACT.disjoint(sets, obs, 2e-4)[0] and not EXACT.disjoint(sets, obs, M_FLOOR)[0]
+    scratch = certified_levels(sets, EXACT, obs)
+    np.testing.assert_array_equal(scratch, [0.0])
+    np.testing.assert_array_equal(certified_levels(sets, EXACT, obs, lower=2e-4), scratch)
+
+
+def test_a_set_without_a_time_axis_is_an_input_error():
+    """``certified_levels`` wants sets of batch shape ``(..., T)``: a single set (batch ``()``) is one InputError,
+    not an IndexError from inside."""
+    from safeguard_core.errors import InputError
+
+    with pytest.raises(InputError, match="certified_levels: expected sets of batch shape"):
+        certified_levels(PZ.wrap(np.array([2.0, 0.0]), None, 0.01 * np.eye(2)), EXACT, (Box([0.0, 0.0], [1.0, 1.0]),))
+
 # ---------------------------------------------------------------------------------------------------------------
 # 2. relevel
 # ---------------------------------------------------------------------------------------------------------------
@@ -336,7 +356,10 @@ def test_relevel_broadcasts_a_scalar_and_keeps_batch_shape():
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf, [1.0, 0.0, 2.0, 3.0], [1.0, 2.0, math.nan, 1.0],
-                                 np.ones(5), np.ones((3, 4)), None])
+                                 np.ones(5), np.ones((3, 4)), None,
+                                 # a bool is no level; beyond m = 8 the radius erfc-underflows to infinity (m = 40: a
+                                 # covariance of inf, and NaN where Σ is 0) — levels in (0, M_MAX] only
+                                 True, [1.0, 2.0, True, 1.0], 40.0, [1.0, 2.0, 9.0, 1.0]])
 def test_relevel_rejects_bad_levels(bad):
     rng = np.random.default_rng(2)
     sets = _random_sets(rng, 4)
