@@ -35,6 +35,11 @@ from .scenario import M_MAX
 M_CAP = M_MAX
 #: The narrowest level probed (checkers accept m > 0 only); a step not disjoint at it contributes 1.
 M_FLOOR = 1e-3
+#: The level of the risk analysis' reach (its linearization-error boxes, and bounded types' enclosures of the
+#: Gaussians): the widest level probed, so that every level the bisection certifies is backed by the analysis. The
+#: safety check's reach at ``m`` bounds the linearization error over the level-``m`` box only, which says nothing
+#: about the set at a larger level (the error grows quadratically, the allowance linearly).
+RISK_LEVEL = M_CAP
 #: The level at which relevelled sets (``ProbabilisticSet.relevel``) are checked.
 M_REF = 3.0
 #: Bisection stops when the bracket ``[certified, refuted]`` is at most this wide in m: rounding m* down by
@@ -184,7 +189,8 @@ class PlanRisk:
 def plan_risk(stack: Any, reference: Reference, world: Any, *, linearization: str | None = None,
               P0: np.ndarray | None = None) -> PlanRisk:
     """The bound of one executed ``reference`` (segments and tail, from the world's start): reach along the whole
-    reference from ``P0`` (default the estimator's), then :func:`certified_levels` on every step's position set.
+    reference from ``P0`` (default the estimator's) at ``RISK_LEVEL``, then :func:`certified_levels` on every step's
+    position set.
 
     A plugin fault on the way (reach, the set type, the checker) certifies nothing: every level is 0, the bound
     the vacuous 1, and ``error`` says why (a report must not die after the plan was executed)."""
@@ -193,8 +199,8 @@ def plan_risk(stack: Any, reference: Reference, world: Any, *, linearization: st
     sc = stack.scenario
     try:
         P0 = np.asarray(stack.estimator.P0 if P0 is None else P0, dtype=float)
-        res = reach(reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                    P0=P0, linearization=linearization or sc.linearization)
+        res = reach(reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type,
+                    RISK_LEVEL, P0=P0, linearization=linearization or sc.linearization)
         levels = certified_levels(res.position, stack.collision_checker, tuple(world.obstacles),
                                   footprint=float(world.footprint))
     except Exception as exc:  # noqa: BLE001 - any plugin's fault: nothing certified

@@ -37,7 +37,7 @@ from .errors import InputError, PluginError, describe_exception
 from .interfaces import Reference
 from .reach import ReachStart, initial_start, reach
 from .references import check_at_rest, make_references
-from .risk import certified_levels, step_risk
+from .risk import RISK_LEVEL, certified_levels, step_risk
 from .safety import finite_sets, is_reach_safe
 from .sampling import RandomSampler
 from .scenario import DISTANCES, check_world
@@ -217,7 +217,16 @@ class _Step:
     checked: int
     start: ReachStart | None = None
     reached_goal: bool = False
-    risk: float = 0.0  # the executed steps' terms of the plan bound (computed with max_risk only)
+    risk: "RiskState | None" = None  # the plan bound's state after this segment (with max_risk only)
+
+
+@dataclass(frozen=True)
+class RiskState:
+    """Under ``max_risk``: the executed steps' terms of the plan bound so far, and the risk analysis' start (its reach
+    at ``RISK_LEVEL``, chained segment by segment like the safety analysis)."""
+
+    spent: float
+    start: ReachStart
 
 
 class Safeguard:
@@ -266,59 +275,55 @@ class Safeguard:
             warm(len(dyn.position_dims))
 
     # -- one candidate batch -----------------------------------------------------------------------
-    def check(self, refs: Reference, start: ReachStart, time_offset: int, risk_spent: float = 0.0) -> np.ndarray:
+    def check(self, refs: Reference, start: ReachStart, time_offset: int, risk: RiskState | None = None) -> np.ndarray:
         """Eqn (14) for a batch of references from ``start``: ``bool (batch)``. A batch of more than ``CHECK_CHUNK``
         candidates (a multi-dimensional one flattened first) is checked in chunks of that many, so memory stays
         bounded for any batch (the analysis holds about 50 KB per rover candidate: 100,000 at once peaked at 5.3 GB).
 
-        With ``max_risk`` a safe candidate also needs its plan bound, ``risk_spent`` (the executed steps' terms) plus
-        its own steps' terms (segment and tail; :mod:`safeguard_core.risk`), to stay at most ``max_risk``."""
+        With ``max_risk`` a safe candidate also needs its plan bound, ``risk.spent`` (the executed steps' terms) plus
+        its own steps' terms (segment and tail, from the risk analysis at ``risk.start``; :mod:`safeguard_core.risk`),
+        to stay at most ``max_risk``."""
         batch = refs.batch_shape
         n = int(np.prod(batch, dtype=np.int64))
         if n <= CHECK_CHUNK:
-            return self._check(refs, start, time_offset, risk_spent)
+            return self._check(refs, start, time_offset, risk)
         if len(batch) > 1:  # a multi-dimensional batch: checked flat, answered in its shape
             flat = Reference(refs.x.reshape((n,) + refs.x.shape[-2:]), refs.u.reshape((n,) + refs.u.shape[-2:]),
                              refs.dt, refs.segment_end)
-            return self.check(flat, start, time_offset, risk_spent).reshape(batch)
-        return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset, risk_spent)
+            return self.check(flat, start, time_offset, risk).reshape(batch)
+        return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset, risk)
                                for i in range(0, n, CHECK_CHUNK)])
 
-    def _levels(self, sets: Any, safe: np.ndarray | None, time_offset: int) -> np.ndarray:
-        """Certified levels (risk.py) of position sets ``(..., T)`` of candidates ``safe`` at the scenario's ``m``
-        (None: all of them): step terms ``(n_safe, T)`` with step 0 zeroed after the first segment (it is the
-        previous segment's end, counted there)."""
+    def _risk_terms(self, refs: Reference, risk: RiskState, time_offset: int) -> tuple[np.ndarray, Any]:
+        """The plan-bound terms ``(..., T)`` of ``refs``' steps by the risk analysis (reach at ``RISK_LEVEL`` from
+        ``risk.start``, then bisection of each step's certified level), step 0 zeroed after the first segment (it is
+        the previous segment's end, counted there); and that reach's result (its ``end`` continues the chain)."""
         s = self.stack
-        kw = {"footprint": float(self.world.footprint), "time_offset": time_offset}
-        if safe is None or callable(getattr(sets, "__getitem__", None)):
-            sub = sets if safe is None else sets[safe]
-            levels = certified_levels(sub, s.collision_checker, self.obstacles, lower=self.scenario.m, **kw)
-        else:  # a set type without batch indexing: every candidate, from the narrowest level
-            levels = certified_levels(sets, s.collision_checker, self.obstacles, **kw)[safe]
-        terms = step_risk(levels)
+        res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, RISK_LEVEL,
+                    start=risk.start, linearization=self.linearization)
+        terms = step_risk(certified_levels(res.position, s.collision_checker, self.obstacles,
+                                           footprint=float(self.world.footprint), time_offset=time_offset))
         if time_offset:
             terms[..., 0] = 0.0
-        return terms
+        return terms, res
 
-    def _within_risk(self, sets: Any, safe: np.ndarray, time_offset: int, risk_spent: float) -> np.ndarray:
-        """``safe`` narrowed to the candidates whose plan bound ``risk_spent + Σ_k terms`` is <= ``max_risk``."""
+    def _within_risk(self, refs: Reference, safe: np.ndarray, time_offset: int, risk: RiskState) -> np.ndarray:
+        """``safe`` narrowed to the candidates whose plan bound ``risk.spent + Σ_k terms`` is <= ``max_risk``."""
         out = np.array(safe, dtype=bool)
         if not np.any(out):
             return out
-        bound = risk_spent + np.sum(self._levels(sets, out, time_offset), axis=-1)
+        terms, _ = self._risk_terms(refs[out] if out.ndim else refs, risk, time_offset)
+        bound = risk.spent + np.sum(terms, axis=-1)
         out[out] = bound <= self.config.max_risk
         return out
 
-    def segment_risk(self, ref: Reference, start: ReachStart, time_offset: int) -> float:
-        """The terms of a chosen (checked, safe) reference's executed steps ``1..segment_end`` (and step 0 for the
-        first segment): what it adds to the plan's bound once executed."""
-        s = self.stack
-        res = reach(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
-                    start=start, linearization=self.linearization)
-        terms = self._levels(res.position, None, time_offset)
-        return float(np.sum(terms[..., : ref.segment_end + 1]))
+    def segment_risk(self, ref: Reference, risk: RiskState, time_offset: int) -> RiskState:
+        """The risk state after executing a chosen (checked) reference: its steps ``1..segment_end`` (and step 0 for
+        the first segment) added to the bound, and the risk analysis' set at its segment end."""
+        terms, res = self._risk_terms(ref, risk, time_offset)
+        return RiskState(risk.spent + float(np.sum(terms[..., : ref.segment_end + 1])), res.end)
 
-    def _check(self, refs: Reference, start: ReachStart, time_offset: int, risk_spent: float = 0.0) -> np.ndarray:
+    def _check(self, refs: Reference, start: ReachStart, time_offset: int, risk: RiskState | None = None) -> np.ndarray:
         s = self.stack
         res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
                     start=start, linearization=self.linearization)
@@ -330,9 +335,9 @@ class Safeguard:
                               f"in {len(s.dynamics.position_dims)}-D, got centres of shape {got}")
         safe = is_reach_safe(res, s.collision_checker, self.obstacles, self.scenario.m,
                              footprint=self.world.footprint, time_offset=time_offset)
-        if self.config.max_risk is None:
+        if self.config.max_risk is None or risk is None:
             return safe
-        return self._within_risk(res.position, safe, time_offset, risk_spent)
+        return self._within_risk(refs, safe, time_offset, risk)
 
     def _end_of(self, ref: Reference, start: ReachStart) -> ReachStart:
         """The analysis state at ``ref``'s segment end, checked: a finite set and a valid covariance."""
@@ -348,18 +353,18 @@ class Safeguard:
         return end
 
     def _candidates(self, x_ref: np.ndarray, params: np.ndarray, start: ReachStart, time_offset: int,
-                    risk_spent: float = 0.0) -> tuple[Reference, np.ndarray]:
+                    risk: RiskState | None = None) -> tuple[Reference, np.ndarray]:
         """References for ``params (..., n_params)`` (checked) and whether each is safe."""
         dyn = self.stack.dynamics
         refs = make_references(dyn, np.broadcast_to(x_ref, params.shape[:-1] + x_ref.shape), params)
         _check_references(dyn, refs, x_ref)
-        return refs, self.check(refs, start, time_offset, risk_spent)
+        return refs, self.check(refs, start, time_offset, risk)
 
     def plan_segment(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator,
-                     risk_spent: float = 0.0) -> tuple[Reference | None, np.ndarray | None, str, int]:
+                     risk: RiskState | None = None) -> tuple[Reference | None, np.ndarray | None, str, int]:
         """Mode first, then sample batches. Returns ``(reference, params, choice, checked)``; reference is
         None when nothing verified safe. Raises on faults (the caller turns them into the fail-safe).
-        ``risk_spent``: the executed plan's bound so far (used with ``max_risk``)."""
+        ``risk``: the executed plan's bound so far and its risk analysis' state (used with ``max_risk``)."""
         s, cfg = self.stack, self.config
         dyn = s.dynamics
         t0 = self.clock()
@@ -367,7 +372,7 @@ class Safeguard:
         dist = s.planner.propose(s.task.observe(self.world, readonly_copy(x_ref)))
         n_p = int(dyn.n_params)
         mode = checked_params(dyn, dist.mode(), (n_p,), "planner mode")
-        mode_ref, ok = self._candidates(x_ref, mode, start, time_offset, risk_spent)
+        mode_ref, ok = self._candidates(x_ref, mode, start, time_offset, risk)
         safe = bool(ok)
         if deadline is not None and self.clock() > deadline:
             raise TimeoutError(f"budget overrun: checking the mode took longer than {cfg.max_seconds} s")
@@ -384,7 +389,7 @@ class Safeguard:
             n = min(cfg.batch_size, cfg.max_candidates - drawn)
             params = checked_params(dyn, stream.propose(n), (n, n_p), f"sampler {sampler_name} samples")
             drawn += n
-            refs, ok = self._candidates(x_ref, params, start, time_offset, risk_spent)
+            refs, ok = self._candidates(x_ref, params, start, time_offset, risk)
             if deadline is not None and self.clock() > deadline:
                 break  # this batch arrived too late: its results are discarded
             checked += n
@@ -405,9 +410,9 @@ class Safeguard:
         return best[1], best[2], "sample", checked
 
     def _step(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator,
-              risk_spent: float = 0.0) -> _Step:
+              risk: RiskState | None = None) -> _Step:
         """One segment under the fault handler's scope: plan it, then everything needed to continue from it."""
-        ref, params, choice, checked = self.plan_segment(x_ref, start, time_offset, rng, risk_spent)
+        ref, params, choice, checked = self.plan_segment(x_ref, start, time_offset, rng, risk)
         if ref is None:
             return _Step(None, None, "fail-safe", checked)
         ref = _private(ref)
@@ -418,17 +423,17 @@ class Safeguard:
         check_at_rest(self.stack.dynamics, ref.x[-1], f"{type(self.stack.dynamics).__name__}.fail_safe: tail end")
         end = self._end_of(ref, start)
         goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
-        risk = 0.0 if self.config.max_risk is None else self.segment_risk(ref, start, time_offset)
-        return _Step(ref, params, choice, checked, end, goal, risk)
+        after = None if risk is None else self.segment_risk(ref, risk, time_offset)
+        return _Step(ref, params, choice, checked, end, goal, after)
 
     def _step_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int,
-                            rng: np.random.Generator, risk_spent: float = 0.0) -> _Step:
+                            rng: np.random.Generator, risk: RiskState | None = None) -> _Step:
         """``_step``; with ``max_seconds`` in a worker thread that is abandoned when the budget is spent (a
         hanging planner, checker or estimator ends in the fail-safe instead of blocking ``plan``). The budget
         covers the whole segment: candidates, the chosen segment's end set and the goal test."""
         budget = self.config.max_seconds
         if budget is None:
-            return self._step(x_ref, start, time_offset, rng, risk_spent)
+            return self._step(x_ref, start, time_offset, rng, risk)
         box: dict[str, Any] = {}
         done = threading.Event()
         # The worker draws from a copy of the generator, whose state is handed back only when the worker answers in
@@ -438,7 +443,7 @@ class Safeguard:
 
         def work() -> None:
             try:
-                box["result"] = self._step(x_ref, start, time_offset, worker_rng, risk_spent)
+                box["result"] = self._step(x_ref, start, time_offset, worker_rng, risk)
             except BaseException as exc:  # noqa: BLE001 - handed to the planning thread
                 box["error"] = exc
             finally:
@@ -471,7 +476,9 @@ class Safeguard:
         executed = _Executed(x_ref, dyn.n_u)
         records: list[SegmentRecord] = []
         outcome = "max-segments"
-        risk_spent = 0.0  # the executed steps' terms of the plan bound (with max_risk)
+        risk = None  # the plan bound's state, with max_risk: nothing spent, the risk analysis from P0
+        if self.config.max_risk is not None:
+            risk = RiskState(0.0, initial_start(s.set_type, self.P0, RISK_LEVEL, dyn.n_x))
         try:
             self.warm_up()
         except BaseException as exc:  # noqa: BLE001 - a broken stack faults in the first (timed, reported) segment
@@ -480,7 +487,7 @@ class Safeguard:
         for n in range(sc.max_segments):
             t0 = self.clock()
             try:
-                step, fault = self._step_within_budget(x_ref, start, executed.steps, rng, risk_spent), None
+                step, fault = self._step_within_budget(x_ref, start, executed.steps, rng, risk), None
             except BaseException as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
                 if isinstance(exc, KeyboardInterrupt):
                     raise
@@ -491,7 +498,7 @@ class Safeguard:
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
             executed.append(step.reference)
-            risk_spent += step.risk
+            risk = step.risk
             start, x_ref = step.start, step.reference.x[step.reference.segment_end]
             if step.reached_goal:
                 outcome = "goal"

@@ -644,18 +644,24 @@ def test_plan_risk_with_faulty_relevel_is_vacuous():
 
 
 def test_plan_risk_summary_matches_levels():
-    """``plan_risk`` = reach + certified_levels on every step's position set, union bound on top; the summary's
-    min_level / worst_step are those of the levels."""
+    """``plan_risk`` = reach at RISK_LEVEL (the widest level certified: its linearization boxes back every level up
+    to it) + certified_levels on every step's position set, union bound on top; the summary's min_level /
+    worst_step are those of the levels."""
     from safeguard_core.reach import reach
+    from safeguard_core.risk import RISK_LEVEL
 
     stack, ref = _stack()
     world = stack.scenario.world
     res = plan_risk(stack, ref, world)
     sc = stack.scenario
-    rr = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
+    rr = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, RISK_LEVEL,
                P0=np.asarray(stack.estimator.P0, dtype=float), linearization=sc.linearization)
     lv = certified_levels(rr.position, stack.collision_checker, tuple(world.obstacles))
     np.testing.assert_array_equal(res.levels, lv)
+    at_m = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
+                 P0=np.asarray(stack.estimator.P0, dtype=float), linearization=sc.linearization).position
+    assert not np.array_equal(certified_levels(at_m, stack.collision_checker, tuple(world.obstacles)), lv), \
+        "the safety analysis' sets at m are not the risk analysis': a bound from them would be certified for nothing"
     assert res.bound == pytest.approx(min(1.0, float(np.sum(2 * chi2.sf(lv ** 2, 1)))), rel=1e-9)
     summ = res.summary()
     assert summ["min_level"] == lv.min() and summ["worst_step"] == int(np.argmin(lv))

@@ -12,8 +12,7 @@ import pytest
 from safeguard_core import Session, load_scenario
 from safeguard_core.errors import InputError
 from safeguard_core.risk import M_TOL, plan_risk
-from safeguard_core.safeguard import Safeguard, SafeguardConfig
-from safeguard_core.validate import nominal_probability
+from safeguard_core.safeguard import RiskState, Safeguard, SafeguardConfig
 
 
 @pytest.fixture(scope="module")
@@ -28,16 +27,23 @@ def unbudgeted(stack):
     return plan, plan_risk(stack, plan.reference, stack.scenario.world)
 
 
-def test_every_step_of_a_safeguarded_plan_is_certified_at_least_at_m(stack, unbudgeted):
-    """Each executed step was checked at level m, so bisection finds m* >= m - M_TOL everywhere, and the bound is
-    at most the steps' count times the per-step claim 1 - erf(m/√2)."""
+def test_every_step_of_a_safeguarded_plan_is_certified_at_least_at_m_on_its_own_sets(stack, unbudgeted):
+    """Each executed step was checked at level m on the safety analysis' sets (reach at m), so bisecting those sets
+    finds m* >= m - M_TOL everywhere. The plan's reported bound comes from the risk analysis (reach at RISK_LEVEL,
+    wider linearization boxes); it is a probability, in (0, 1]."""
+    from safeguard_core.reach import reach
+    from safeguard_core.risk import certified_levels
+
     plan, risk = unbudgeted
     m = stack.scenario.m
     assert plan.reference.n_steps > 15, "the plan must have executed segments for this to test anything"
+    pos = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, m,
+                P0=stack.estimator.P0, linearization=stack.scenario.linearization).position
+    levels = certified_levels(pos, stack.collision_checker, stack.scenario.world.obstacles)
+    assert np.min(levels) >= m - M_TOL
+    assert np.sum(levels < 8.0) > 10, "the plan must pass near the obstacles"
     assert risk.levels.shape == (plan.reference.n_steps + 1,)
-    assert np.min(risk.levels) >= m - M_TOL
-    assert risk.bound <= (plan.reference.n_steps + 1) * (1.0 - nominal_probability(m))
-    assert risk.error is None
+    assert 0.0 < risk.bound <= 1.0 and risk.error is None
 
 
 @pytest.mark.parametrize("fraction", [0.8, 0.4])
@@ -61,7 +67,8 @@ def test_without_accumulating_the_executed_risk_the_budget_would_be_broken(stack
     budget = 0.4 * free.bound
     original = Safeguard._within_risk
     monkeypatch.setattr(Safeguard, "_within_risk",
-                        lambda self, sets, safe, offset, spent: original(self, sets, safe, offset, 0.0))
+                        lambda self, refs, safe, offset, risk: original(self, refs, safe, offset,
+                                                                        RiskState(0.0, risk.start)))
     plan = Safeguard(stack, SafeguardConfig(max_candidates=60, max_risk=budget)).plan(np.random.default_rng(0))
     assert plan_risk(stack, plan.reference, stack.scenario.world).bound > budget
 
