@@ -5,8 +5,10 @@ recursive reach from the segment's start set, and collision-check every step's p
 at the scenario's start with parameters uniform in the dynamics' limits (seed 0), against the scenario's
 obstacles. Figures are medians of repeats after a warm-up, measured in one run; the batched and the single checks
 are sampled round-robin (each round: one batched call, then five single ones), so that a slow phase of a shared
-machine hits both alike, and there are 21 rounds by default (7 rounds left the median of a batch on the shared
-2-core machine anywhere between 47 and 128 µs per candidate):
+machine hits both alike, and there are 101 rounds by default, about 4 s: the shared 2-core machine has slow phases
+of about a second, and a bench shorter than a few of them sits in one (7 rounds left the median of a batch
+anywhere between 47 and 128 µs per candidate; 21 rounds gave 32 to 73 in eight runs; 101 rounds gave 30.5 to 31.4
+in five):
 
 - ``check_us_per_candidate``: a batch of ``--batch`` candidates in one call, per candidate;
 - ``single_check_ms``: one candidate per call;
@@ -31,7 +33,7 @@ MAX_MEMORY_CANDIDATES = 200_000
 SINGLE_PER_ROUND = 5
 
 
-def bench_check(repeats: int = 21, batch: int = 1000, memory: int = 0, scenario: Any = None) -> dict[str, Any]:
+def bench_check(repeats: int = 101, batch: int = 1000, memory: int = 0, scenario: Any = None) -> dict[str, Any]:
     """The figures of the module docstring as a dict."""
     from ..reach import initial_start
     from ..registry import Session
@@ -100,7 +102,7 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @bench.command("check")
     @scenario_option
-    @click.option("--repeats", type=click.IntRange(min=1), default=21, show_default=True,
+    @click.option("--repeats", type=click.IntRange(min=1), default=101, show_default=True,
                   help="Rounds (one batched and five single checks each); the figures are their medians.")
     @click.option("--batch", type=click.IntRange(min=1, max=MAX_BATCH), default=1000, show_default=True)
     @click.option("--memory", type=click.IntRange(min=0, max=MAX_MEMORY_CANDIDATES), default=0, show_default=True,
