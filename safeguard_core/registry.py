@@ -17,11 +17,11 @@ import pluggy
 from . import hookspecs
 from .errors import InputError, PluginError, SafeguardError, ScenarioError, describe_exception, one_line
 from .hookspecs import HOOK_OF_KIND, PROJECT
+from .interfaces import DEPENDENCY_ARGS
 
 #: The uncertainty a component may declare for the sweep (``Scenario.scaled_uncertainty``): a class
 #: attribute ``uncertainty = {"motion_noise": "Q"}`` on the factory maps each to one of its parameters.
 UNCERTAINTY_QUANTITIES = ("motion_noise", "sensor_noise", "bias_bound")
-from .interfaces import DEPENDENCY_ARGS
 
 ENTRY_POINT_GROUP = "safeguard"
 AUTOLOAD_ENV = "SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD"

@@ -22,7 +22,7 @@ from safeguard_core.errors import InputError, PluginError
 from safeguard_core.interfaces import CollisionChecker, ProbabilisticSet
 from safeguard_core.obstacles import Box, Disk, Moving
 from safeguard_core.registry import Session
-from safeguard_core.risk import (M_CAP, M_FLOOR, M_REF, M_TOL, PlanRisk, certified_levels, plan_risk, risk_bound,
+from safeguard_core.risk import (M_CAP, M_FLOOR, M_REF, M_TOL, certified_levels, plan_risk, risk_bound,
                                  step_risk)
 
 SESSION = Session()
