@@ -314,7 +314,9 @@ class Safeguard:
             return out
         terms, _ = self._risk_terms(refs[out] if out.ndim else refs, risk, time_offset)
         bound = risk.spent + np.sum(terms, axis=-1)
-        out[out] = bound <= self.config.max_risk
+        # a relative 1e-12 below the budget: plan_risk sums the same terms in another order, and a plan accepted
+        # exactly at max_risk must not be reported one rounding step above it
+        out[out] = bound <= self.config.max_risk * (1.0 - 1e-12)
         return out
 
     def segment_risk(self, ref: Reference, risk: RiskState, time_offset: int) -> RiskState:

@@ -56,7 +56,7 @@ def test_a_risk_budget_holds_for_the_recomputed_plan_bound(stack, unbudgeted, fr
     plan = Safeguard(stack, SafeguardConfig(max_candidates=60, max_risk=budget)).plan(np.random.default_rng(0))
     assert plan.reference.n_steps > 0, "a plan that never left the start tests nothing"
     got = plan_risk(stack, plan.reference, stack.scenario.world)
-    assert got.bound <= budget * (1 + 1e-6) + 1e-12
+    assert got.bound <= budget
     assert got.bound < free.bound
 
 
