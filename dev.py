@@ -2,7 +2,7 @@
 """Bootstrap and run safeguard-core with nothing but Python >= 3.10 and the package registries.
 
     python3 dev.py demo   # set up .venv (once), run the safeguarded rover demo -> results/demo/
-    python3 dev.py test   # set up .venv (once), run the whole test suite
+    python3 dev.py test   # set up .venv (once), run the whole test suite with line coverage (fails below 80 %)
 
 Setup installs torch first, pinned to the CPU build this project is tested with (``torch==2.13.0``;
 override with SAFEGUARD_TORCH="torch==X" or SAFEGUARD_TORCH=skip), so that the project's own
@@ -29,7 +29,7 @@ TORCH = os.environ.get("SAFEGUARD_TORCH", "torch==2.13.0")
 
 # The main job: the most complete pipeline that exists (see README).
 DEMO = ["safeguard", "run", "--out", "results/demo"]
-TEST = ["pytest", "-n", "2", "-q"]
+TEST = ["pytest", "-n", "2", "-q", "--cov", "--cov-report=term"]  # coverage: [tool.coverage] in pyproject.toml
 
 
 def _run(cmd: list[str], **kw) -> None:
