@@ -79,7 +79,7 @@ def test_h_follows_the_injected_dynamics_layout():
     np.testing.assert_array_equal(sen.jacobian(x) @ x, [1, 2, 3, 5, 6, 7])
 
 
-# -- bias bound ---------------------------------------------------------------------------------------------------------
+# -- bias bound --------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("p, expect", [
     ((5.0, 0.0, 1.0), DEFAULT),                              # outside both
     ((-0.5, 0.5, 1.5), A_BOUND),                             # inside A only
@@ -118,7 +118,7 @@ def test_batched_bias_bound_matches_one_state_at_a_time(sensor):
     assert inside_a.any() and (~inside_a).any()  # the draw exercises both cases
 
 
-# -- R̂ ---------------------------------------------------------------------------------------------------------------------
+# -- R̂ ----------------------------------------------------------------------------------------------------------------
 def test_overbounded_R_is_the_papers_formula_by_hand():
     """R̂_ii = ((b̄_i + m√R_ii)/m)² with m = 3: numbers chosen so each entry is exact by hand."""
     R = [0.0025, 0.0025, 0.0025, 1e-4, 1e-4, 4e-4]        # sd 0.05, 0.05, 0.05, 0.01, 0.01, 0.02
@@ -150,7 +150,7 @@ def test_fast_overbounded_R_equals_the_base_class_formula(seed, m):
     np.testing.assert_allclose(sen.overbounded_R(x, m), Sensor.overbounded_R(sen, x, m), rtol=1e-13, atol=0)
 
 
-# -- innovation -------------------------------------------------------------------------------------------------------------
+# -- innovation --------------------------------------------------------------------------------------------------------
 def test_difference_wraps_roll_pitch_and_yaw_but_not_position():
     sen = GnssImuSensor()
     a = np.array([7.0, -3.0, 2.0, 3.1, -3.1, 3.1])
@@ -161,7 +161,7 @@ def test_difference_wraps_roll_pitch_and_yaw_but_not_position():
     assert np.all(np.abs(sen.difference(np.full(6, 100.0), np.zeros(6))[3:]) <= np.pi)
 
 
-# -- input errors -----------------------------------------------------------------------------------------------------------
+# -- input errors ------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs, pattern", [
     ({"R": [0.01] * 5}, r"^R: expected shape \(6, 6\) or its diagonal \(6,\), got shape \(5,\)$"),
     ({"R": [0.01, 0.01, 0.01, 0.001, 0.001, 0.0]}, r"^R: expected a positive definite matrix"),
@@ -213,7 +213,7 @@ def test_bad_scenario_value_names_the_section_and_key():
     assert isinstance(session.build("sensor", "gnss-imu", {}), GnssImuSensor)
 
 
-# -- the uncertainty sweep ----------------------------------------------------------------------------------------------------
+# -- the uncertainty sweep ---------------------------------------------------------------------------------------------
 def test_the_sweep_scales_R_and_every_bias_bound():
     from safeguard_core.registry import Session
     from safeguard_core.scenario import scenario_from_dict
@@ -233,7 +233,7 @@ def test_the_sweep_scales_R_and_every_bias_bound():
     np.testing.assert_allclose(np.diag(sen.R), 2 * np.array(DEFAULT_R))
 
 
-# -- soundness of the reach sets the sensor feeds (safeguard_core.testing) -------------------------------------------------------
+# -- soundness of the reach sets the sensor feeds (safeguard_core.testing) ---------------------------------------------
 def _linear_quadrotor_like():
     """A 10-state linear stand-in with the quadrotor's layout: per axis a double integrator (p, v) driven by an
     acceleration input, damped attitude and thrust states. Gains from the DARE."""

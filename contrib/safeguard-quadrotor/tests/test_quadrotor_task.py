@@ -66,7 +66,7 @@ def gap(c1, h1, c2, h2):
     return float(np.sqrt(d @ d))
 
 
-# -- documented numbers -------------------------------------------------------------------------------------------------------
+# -- documented numbers ------------------------------------------------------------------------------------------------
 def test_reward_constants_are_the_documented_ones(task):
     assert (qt.PROGRESS_WEIGHT, qt.GOAL_BONUS, qt.COLLISION_PENALTY, qt.OUT_OF_WORLD_PENALTY, qt.TIME_PENALTY,
             qt.CLEARANCE_WEIGHT, qt.CLEARANCE_MARGIN, qt.SUBSTEPS) == (1.0, 10.0, 10.0, 10.0, 0.05, 0.5, 0.3, 4)
@@ -74,7 +74,7 @@ def test_reward_constants_are_the_documented_ones(task):
     assert QuadrotorForestTask(nearest=2).observation_dim == 32
 
 
-# -- sampling ------------------------------------------------------------------------------------------------------------------------
+# -- sampling ----------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("seed", [0, 5, 2024])
 def test_same_seed_same_worlds_other_seed_other_worlds(task, seed):
     a = task.sample(np.random.default_rng(seed), 40)
@@ -224,7 +224,7 @@ def test_a_rover_world_or_dynamics_is_refused():
         QuadrotorForestTask(dynamics=Dubins())
 
 
-# -- observation ----------------------------------------------------------------------------------------------------------------------
+# -- observation -------------------------------------------------------------------------------------------------------
 def test_observation_layout_by_hand():
     t = QuadrotorForestTask(nearest=4)
     w = world([((1.0, 0.0, 1.5), (0.3, 0.3, 1.5)),      # column: gaps (0.7, 0, 0) -> 0.7
@@ -294,7 +294,7 @@ def test_observations_stay_inside_the_declared_bounds(task, dyn):
     assert np.all(obs >= lo) and np.all(obs <= hi)
 
 
-# -- segment outcome and reward -------------------------------------------------------------------------------------------------------
+# -- segment outcome and reward ----------------------------------------------------------------------------------------
 COLUMN = ((0.0, 0.0, 1.5), (0.3, 0.3, 1.5))
 FLOATER = ((2.0, 2.0, 1.5), (0.3, 0.3, 0.3))
 
@@ -412,7 +412,7 @@ def test_compiled_samples_match_a_numpy_reference():
     assert (dist == 0).any() and out.any() and at_goal.any()   # the draw exercises every case
 
 
-# -- the framework's environment, with the real dynamics ------------------------------------------------------------------------------
+# -- the framework's environment, with the real dynamics ---------------------------------------------------------------
 def test_task_batch_steps_and_resets(task, dyn):
     batch = TaskBatch(8, task=task, dynamics=dyn, max_segments=3)
     rng = np.random.default_rng(0)
