@@ -14,9 +14,9 @@ Jacobians). The sensor measures position and attitude (``n_z = 6``).
 
 ``--model quadrotor`` (default) uses the registered scenario ``quadrotor`` (the contrib quadrotor's dynamics,
 ``gnss-imu`` sensor, EKF ``P0``, LQR weights and set order; both horizons are timed); ``--model like`` the model
-here with a linear position + attitude sensor. Prints medians (ms): LQR gains pointwise (per-point DARE; timed on a subset and scaled, it takes
-seconds) and finite-horizon (a cold batch pays its terminal DAREs, a warm one finds them remembered), EKF gains
-(compiled and the numpy form), and reach (single candidate and the batch).
+here with a linear position + attitude sensor. Prints medians (ms): LQR gains pointwise (per-point DARE; timed on
+a subset and scaled, it takes seconds) and finite-horizon (a cold batch pays its terminal DAREs, a warm one finds them
+remembered), EKF gains (compiled and the numpy form), and reach (single candidate and the batch).
 """
 from __future__ import annotations
 

@@ -183,7 +183,8 @@ def check_output_dir(directory: str | os.PathLike[str], names: tuple[str, ...] =
     if not parent.is_dir():
         raise InputError(f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is not writable (permission denied)")
+        raise InputError(f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is not writable "
+                         "(permission denied)")
 
 
 def make_output_dir(directory: str | os.PathLike[str], option: str = "--out") -> list[Path]:

@@ -209,7 +209,8 @@ def as_covariance(name: str, value: Any, n: int | None = None, *, positive_defin
 
     The length of a diagonal is checked against ``n`` (or :data:`MAX_DIAGONAL`) before the matrix is made."""
     got = tuple(_shape(name, value)[0])  # the shape first: a long 1-D list never reaches np.diag
-    want = f"expected shape ({n}, {n}) or its diagonal ({n},)" if n is not None else "expected a square matrix or its diagonal"
+    want = (f"expected shape ({n}, {n}) or its diagonal ({n},)" if n is not None
+            else "expected a square matrix or its diagonal")
     if len(got) == 1:
         if n is not None and got[0] != n:
             raise InputError(f"{name}: {want}, got shape {got}")

@@ -165,8 +165,8 @@ class Sensor(abc.ABC):
         if d.ndim < 1 or d.shape[-1] != int(self.n_z):
             from .errors import InputError
 
-            raise InputError(f"{type(self).__name__}.difference: expected measurements of shape (..., {int(self.n_z)}), "
-                             f"got shape {d.shape}")
+            raise InputError(f"{type(self).__name__}.difference: expected measurements of shape "
+                             f"(..., {int(self.n_z)}), got shape {d.shape}")
         return d
 
     def overbounded_R(self, x: np.ndarray, m: float) -> np.ndarray:
@@ -278,7 +278,8 @@ class ProbabilisticSet(abc.ABC):
     @classmethod
     @abc.abstractmethod
     def from_parts(
-        cls, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None, **options: Any
+        cls, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None,
+        **options: Any
     ) -> "ProbabilisticSet":
         """Build from ``c (..., d)``, ``G (..., d, g)`` (or None) and ``Σ (..., d, d)`` (or None)."""
 
@@ -393,7 +394,8 @@ class SetType(abc.ABC):
     set_class: type[ProbabilisticSet]
     order: float = 20.0
 
-    def wrap(self, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None, m: float = 3.0) -> ProbabilisticSet:
+    def wrap(self, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None,
+             m: float = 3.0) -> ProbabilisticSet:
         return self.set_class.from_parts(center, generators, covariance, m=m)
 
 
@@ -488,7 +490,8 @@ class Sampler(abc.ABC):
 
 # Outcome of one training/evaluation segment (``Task.evaluate_segment``) and of an episode.
 RUNNING, GOAL, COLLISION, OUT_OF_WORLD, TIMEOUT = 0, 1, 2, 3, 4
-OUTCOME_NAMES = {RUNNING: "running", GOAL: "goal", COLLISION: "collision", OUT_OF_WORLD: "out_of_world", TIMEOUT: "timeout"}
+OUTCOME_NAMES = {RUNNING: "running", GOAL: "goal", COLLISION: "collision", OUT_OF_WORLD: "out_of_world",
+                 TIMEOUT: "timeout"}
 
 
 def earliest_outcome(hit: np.ndarray, out: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -532,7 +535,8 @@ class Task(abc.ABC):
 
     @abc.abstractmethod
     def observe(self, world: Any, x_ref: np.ndarray) -> np.ndarray:
-        """The planner's observation ``(observation_dim,)`` (float64) in ``world`` at reference state ``x_ref (n_x,)``."""
+        """The planner's observation ``(observation_dim,)`` (float64) in ``world`` at reference state
+        ``x_ref (n_x,)``."""
 
     def observe_batch(self, worlds: Sequence[Any], x_refs: np.ndarray) -> np.ndarray:
         """Observations ``(B, observation_dim)`` of ``B`` worlds at ``x_refs (B, n_x)``; override to vectorise."""

@@ -40,7 +40,8 @@ def position_views(n_pos: int) -> list[tuple[int, ...]]:
     return [(0, 1)]
 
 
-def new_grid(rows: int, views: Sequence[tuple[int, ...]], size: tuple[float, float] = (6.0, 5.0)) -> tuple[Any, list[list[Any]]]:
+def new_grid(rows: int, views: Sequence[tuple[int, ...]],
+             size: tuple[float, float] = (6.0, 5.0)) -> tuple[Any, list[list[Any]]]:
     """A figure of ``rows`` rows, one column per view (3-D axes for 3-coordinate views)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -165,7 +166,8 @@ def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = N_DIRS) -> n
     return support_points(sets, m, _circle(n_dirs))
 
 
-def outline_points(sets: ProbabilisticSet, m: float, dims: tuple[int, int] = (0, 1), n_dirs: int = N_DIRS) -> np.ndarray:
+def outline_points(sets: ProbabilisticSet, m: float, dims: tuple[int, int] = (0, 1),
+                   n_dirs: int = N_DIRS) -> np.ndarray:
     """Outline ``(..., n_dirs, 2)`` of the level-m sets seen along the other coordinates (their shadow on the
     coordinates ``dims``): the sets' support points in the directions of that plane, projected onto it. Every
     point is a point of the set (its shadow is exactly the image of the level-m set the checkers test, which is

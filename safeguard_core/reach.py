@@ -153,7 +153,8 @@ class LoopMatrices:
 
     @functools.cached_property
     def noise_cov(self) -> np.ndarray:
-        """``(..., N, 2n, 2n)``: T (M_w Q M_wᵀ + M_v R M_vᵀ) Tᵀ = [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + LRLᵀ]]."""
+        """``(..., N, 2n, 2n)``: T (M_w Q M_wᵀ + M_v R M_vᵀ) Tᵀ
+        = [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + LRLᵀ]]."""
         Q, JQ, NN = self.noise_blocks
         n = Q.shape[-1]
         tm = JQ.ndim > 3
@@ -231,7 +232,8 @@ def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estim
         ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[-3:] == tail  # no subclasses
         ok = ok and _broadcasts_to(shape[:-3], reference.batch_shape)
         if not ok:
-            raise PluginError(f"{who}.gains: expected {name} as a float64 array of shape (..., {', '.join(map(str, tail))}) "
+            raise PluginError(f"{who}.gains: expected {name} as a float64 array of shape "
+                              f"(..., {', '.join(map(str, tail))}) "
                               f"for references of batch shape {reference.batch_shape}, got "
                               f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}")
         if not np.isfinite(np.einsum("...ij->...", arr)).all():  # one sum per matrix: NaN and inf survive it
@@ -272,7 +274,8 @@ def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Esti
         ok = ok and _broadcasts_to(shape[: len(shape) - len(tail)], reference.batch_shape)
         if not ok:
             raise PluginError(f"{who}.error_model: expected {name} as a float64 array of shape (..., "
-                              f"{', '.join(map(str, tail))}) for references of batch shape {reference.batch_shape}, got "
+                              f"{', '.join(map(str, tail))}) for references of batch shape {reference.batch_shape}, "
+                              "got "
                               f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}")
         if not np.isfinite(arr).all():
             raise PluginError(f"{who}.error_model: expected finite {name}, got NaN or infinity")

@@ -104,7 +104,8 @@ def reach_nonrecursive(
         # The set at k+1 from all sources since time 0 (nothing is carried over from step k).
         T0 = T[..., 0, :, :]
         Tj = T[..., 1 : k + 2, :, :]
-        S = T0 @ S0 @ np.swapaxes(T0, -1, -2) + np.sum(Tj @ src_cov[..., : k + 1, :, :] @ np.swapaxes(Tj, -1, -2), axis=-3)
+        S = T0 @ S0 @ np.swapaxes(T0, -1, -2) + np.sum(Tj @ src_cov[..., : k + 1, :, :] @ np.swapaxes(Tj, -1, -2),
+                                                        axis=-3)
         Gk = np.moveaxis(Tj @ src_gen[..., : k + 1, :, :], -3, -2).reshape(batch + (d, (k + 1) * q))
         centers.append(np.zeros(batch + (d,)))
         gens.append(Gk)

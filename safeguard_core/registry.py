@@ -249,7 +249,8 @@ class Session:
         try:
             registered = self.pm.register(plugin, name=name)
         except pluggy.PluginValidationError as exc:
-            raise PluginError(f"plugin {name or plugin!r} is not a valid plugin: {(one_line(exc) or type(exc).__name__)}") from None
+            raise PluginError(f"plugin {name or plugin!r} is not a valid plugin: "
+                              f"{(one_line(exc) or type(exc).__name__)}") from None
         if registered is None:
             raise PluginError(f"plugin {name or plugin!r} is already registered")
         self._distribution.setdefault(registered, IN_PROCESS)
@@ -269,9 +270,11 @@ class Session:
 
                 def register(name: str, factory: Callable[..., Any], *, _impl=impl, _dist=dist, _kind=kind) -> None:
                     if not isinstance(name, str) or not name:
-                        raise PluginError(f"plugin '{_impl.plugin_name}' registered a {_kind} with an invalid name {name!r}")
+                        raise PluginError(f"plugin '{_impl.plugin_name}' registered a {_kind} "
+                                          f"with an invalid name {name!r}")
                     if not callable(factory):
-                        raise PluginError(f"plugin '{_impl.plugin_name}' registered {_kind} '{name}' with a non-callable")
+                        raise PluginError(f"plugin '{_impl.plugin_name}' registered {_kind} '{name}' "
+                                          "with a non-callable")
                     module = getattr(factory, "__module__", None) or getattr(_impl.plugin, "__name__", "?")
                     new = Component(_kind, name, factory, _dist, module, _impl.plugin_name)
                     old = table[_kind].get(name)
@@ -311,7 +314,8 @@ class Session:
 
             def register(name: str, source: Any, description: str | None = None, *, _impl=impl, _dist=dist) -> None:
                 if not isinstance(name, str) or not name:
-                    raise PluginError(f"plugin '{_impl.plugin_name}' registered a scenario with an invalid name {name!r}")
+                    raise PluginError(f"plugin '{_impl.plugin_name}' registered a scenario "
+                                      f"with an invalid name {name!r}")
                 if not (isinstance(source, (str, os.PathLike)) or hasattr(source, "read_text") or callable(source)):
                     raise PluginError(f"plugin '{_impl.plugin_name}' registered scenario '{name}' with {source!r}; "
                                       "expected a path or a callable returning the TOML text")

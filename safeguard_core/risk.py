@@ -12,9 +12,9 @@ not even the level-``M_FLOOR`` set does, a vacuous term of 1). A set type may ca
 (``ProbabilisticSet.max_level``: a bounded zonotope covers its entering Gaussians at its construction level only,
 and its set does not grow beyond it); the bisection then ends there instead of at ``M_CAP``. Only answers the
 checker gave are used: a level is recorded only where the checker said "disjoint" at it, so the bound is as sound
-as the checker and the set type's coverage claim, whatever the checker does between probes (monotone or not). The checker is called with
-one scalar level per call, as its interface asks, on the subset of sets that probe that level: the sets are
-bisected in lockstep on one dyadic grid, so early rounds share few distinct levels.
+as the checker and the set type's coverage claim, whatever the checker does between probes (monotone or not). The
+checker is called with one scalar level per call, as its interface asks, on the subset of sets that probe that level:
+the sets are bisected in lockstep on one dyadic grid, so early rounds share few distinct levels.
 """
 from __future__ import annotations
 

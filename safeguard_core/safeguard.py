@@ -71,7 +71,8 @@ class SafeguardConfig:
         if self.max_seconds is not None:
             v = self.max_seconds
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not 0 < v <= threading.TIMEOUT_MAX:
-                raise InputError(f"max_seconds: expected a number in (0, {threading.TIMEOUT_MAX:.3g}] or None, got {v!r}")
+                raise InputError(f"max_seconds: expected a number in (0, {threading.TIMEOUT_MAX:.3g}] or None, "
+                                 f"got {v!r}")
 
     @classmethod
     def from_scenario(cls, scenario: Any, **overrides: Any) -> "SafeguardConfig":
@@ -169,7 +170,8 @@ def checked_params(dynamics: Any, value: Any, shape: tuple[int, ...], who: str) 
     if arr.shape != shape:
         raise PluginError(f"{who}: expected shape {shape}, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise PluginError(f"{who}: expected finite numbers, got {np.round(arr, 6).tolist() if arr.size <= 8 else 'NaN or infinity'}")
+        raise PluginError(f"{who}: expected finite numbers, "
+                          f"got {np.round(arr, 6).tolist() if arr.size <= 8 else 'NaN or infinity'}")
     low, high = np.asarray(dynamics.param_low, dtype=float), np.asarray(dynamics.param_high, dtype=float)
     tol = 1e-9 * np.maximum(1.0, np.maximum(np.abs(low), np.abs(high)))
     bad = (arr < low - tol) | (arr > high + tol)

@@ -24,5 +24,6 @@ class _Draws(CandidateStream):
 class RandomSampler(Sampler):
     """Independent samples from the planner's distribution, batch after batch (no feedback)."""
 
-    def begin(self, distribution: TrajectoryDistribution, mode: np.ndarray, rng: np.random.Generator) -> CandidateStream:
+    def begin(self, distribution: TrajectoryDistribution, mode: np.ndarray,
+              rng: np.random.Generator) -> CandidateStream:
         return _Draws(distribution, rng)

@@ -241,7 +241,8 @@ class Scenario:
                 try:
                     obj = session.build(kind, name, self.safeguard["sampler_options"], **deps)
                 except (InputError, PluginError) as exc:  # its options live in [safeguard] sampler_options
-                    raise type(exc)(str(exc).replace(f"[sampler] {name}:", f"[safeguard] sampler '{name}':", 1)) from None
+                    raise type(exc)(str(exc).replace(f"[sampler] {name}:", f"[safeguard] sampler '{name}':",
+                                                     1)) from None
                 _check_interface(kind, name, obj)
                 built[kind] = obj
                 continue
@@ -369,7 +370,8 @@ def _world(table: Mapping[str, Any]) -> World:
                 raise ScenarioError(f"[world] obstacles[{i}]: expected a table, got {spec!r}")
             obs = obstacle_from_dict(spec, f"[world] obstacles[{i}]")
             if obs.dim != d:
-                raise ScenarioError(f"[world] obstacles[{i}]: expected a {d}-D obstacle (bounds are {d}-D), got {obs.dim}-D")
+                raise ScenarioError(f"[world] obstacles[{i}]: expected a {d}-D obstacle (bounds are {d}-D), "
+                                    f"got {obs.dim}-D")
             obstacles.append(obs)
         footprint = _nonnegative_number("[world] footprint", table.get("footprint", 0.0))
     except ScenarioError:
@@ -642,7 +644,8 @@ def resolve_scenario(spec: "str | Path | Scenario | None" = None, overrides: "An
     return scenario_from_dict(data, source)
 
 
-def scenario_data(spec: "str | Path | None", session: Any = None, option: str = "--scenario") -> tuple[dict[str, Any], str]:
+def scenario_data(spec: "str | Path | None", session: Any = None,
+                  option: str = "--scenario") -> tuple[dict[str, Any], str]:
     """The raw data and source name of a scenario file or registered name (see ``resolve_scenario``)."""
     if spec is not None and str(spec) == "":
         raise InputError(f"{option}: expected a scenario file or a registered scenario name, got ''")

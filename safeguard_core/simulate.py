@@ -112,7 +112,8 @@ def simulate(
 
     ``gains`` overrides ``controller.gains(reference)`` (``(N, n_u, n_x)``). ``obstacles`` may be time-indexed
     (``Obstacle.at(k)``); a rollout collides when a disk of radius ``footprint`` around its true position
-    touches one at any index ``0..T``, or when its true state stops being finite. The noise switches exist for tests (all off: the rollout is the reference).
+    touches one at any index ``0..T``, or when its true state stops being finite. The noise switches exist for tests
+    (all off: the rollout is the reference).
     """
     if not isinstance(rng, np.random.Generator):
         raise InputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")

@@ -72,7 +72,8 @@ def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = N
             self.batch = TaskBatch(n_envs, task=task, dynamics=dynamics, scenario=scenario)
             lo, hi = observation_space_bounds(self.batch.task)
             obs_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
-            act_space = gym.spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32), dtype=np.float32)
+            act_space = gym.spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32),
+                                       dtype=np.float32)
             self.render_mode = None
             super().__init__(n_envs, obs_space, act_space)
             self.rng = np.random.default_rng(seed)
@@ -234,7 +235,8 @@ def train(
 
         write_atomic(out, lambda fh: torch.save(sd, fh))
     res = TrainResult(sd, seconds, int(model.num_timesteps), int(seed), cb.episodes, out=str(out) if out else None,
-                      hyperparameters={**kwargs, "n_envs": int(n_envs), "log_std_init": LOG_STD_INIT, "net_arch": NET_ARCH},
+                      hyperparameters={**kwargs, "n_envs": int(n_envs), "log_std_init": LOG_STD_INIT,
+                                       "net_arch": NET_ARCH},
                       model=model)
     if recent:
         res.recent_goal_rate = float(np.mean([o == OUTCOME_NAMES[GOAL] for o, _ in recent]))

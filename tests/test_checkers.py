@@ -204,11 +204,14 @@ def test_exact_2d_compiled_agrees_with_numpy_and_a_dense_oracle(seed, kind, g, c
     k = c.shape[0] * c.shape[1]
     sep = _dense_separation(cc.reshape(k, 2), GG.reshape(k, 2, GG.shape[-1]), E.reshape(k, 2, 2), obs,
                             footprint).reshape(c.shape[:2])
-    scale = 1.0 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1))[:, None] + 3.5 * np.sqrt(np.trace(S, axis1=-2, axis2=-1))[:, None]
+    scale = (1.0 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1))[:, None]
+             + 3.5 * np.sqrt(np.trace(S, axis1=-2, axis2=-1))[:, None])
     assert (got.sum() >= n) and ((~got).sum() >= n)  # both answers occur in every example
     near = np.abs(sep) <= 1e-7 * scale
-    assert np.all((got == want) | near), f"compiled and numpy disagree away from touching: separations {sep[got != want]}"
-    assert not np.any(got & (sep < -1e-4 * scale)), f"false 'disjoint' at separations {sep[got & (sep < -1e-4 * scale)]}"
+    assert np.all((got == want) | near), \
+        f"compiled and numpy disagree away from touching: separations {sep[got != want]}"
+    assert not np.any(got & (sep < -1e-4 * scale)), \
+        f"false 'disjoint' at separations {sep[got & (sep < -1e-4 * scale)]}"
     assert np.all(got[sep > 1e-6 * scale]), f"missed separations {sep[(sep > 1e-6 * scale) & ~got]}"
 
 
@@ -313,7 +316,8 @@ def test_exact_errors_keep_their_order_when_the_kernel_tests_the_generators(dim,
                              ((c, G, Qa), {}, "symmetric"), ((c, Gn, Q), {"time_indices": [0]}, "in the generators"),
                              ((c, Gn, Q), {"obstacles": []}, "in the generators"),
                              ((c, G + np.inf, Q), {}, "in the generators"),
-                             ((c, Gn, Q), {"obstacles": [Box(np.zeros(5 - dim), np.ones(5 - dim))]}, "in the generators"),
+                             ((c, Gn, Q), {"obstacles": [Box(np.zeros(5 - dim), np.ones(5 - dim))]},
+                              "in the generators"),
                              ((np.full_like(c, np.nan), Gn, Q), {}, "in the centre"),
                              ((c, G, np.where(Q > 0, np.inf, Q)), {}, "in the covariance")]:
         with pytest.raises(InputError, match=match):
@@ -362,7 +366,8 @@ def test_the_kit_catches_answers_the_safeguard_would_refuse(answer):
     class Bad:
         def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
             free = exact.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint)
-            return {"floats": free.astype(float), "list": free.tolist(), "row": free.reshape(-1, free.shape[-1])[0]}[answer]
+            return {"floats": free.astype(float), "list": free.tolist(),
+                    "row": free.reshape(-1, free.shape[-1])[0]}[answer]
 
     with pytest.raises(AssertionError, match="expected a boolean array"):
         check_checker_answer_type(Bad())

@@ -96,7 +96,8 @@ def test_compiled_gains_equal_the_numpy_form(seed, sizes, sensor, batch, batched
     P0b = np.broadcast_to(P0, batch + (n, n))
     for idx in list(np.ndindex(*batch))[:2]:
         Lo, Po = loop_oracle(ekf, ref[idx], P0b[idx])
-        np.testing.assert_allclose(Lg[idx], Lo.reshape(Lg[idx].shape), rtol=0, atol=1e-9 * max(1.0, np.abs(Lo).max(initial=0)))
+        np.testing.assert_allclose(Lg[idx], Lo.reshape(Lg[idx].shape), rtol=0,
+                                   atol=1e-9 * max(1.0, np.abs(Lo).max(initial=0)))
         np.testing.assert_allclose(Pg[idx], Po, rtol=0, atol=1e-11 * max(1.0, np.abs(Po).max()))
 
 

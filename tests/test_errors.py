@@ -334,7 +334,8 @@ def _check(row: Row, code: int, out: str, err: str) -> None:
     lines = err.splitlines()
     assert len(lines) == 1, f"row {row.id}: expected one line on stderr, got {len(lines)}:\n{err}"
     assert lines[0].startswith("error: "), lines[0]
-    assert lines[0] == row.message, f"row {row.id} (docs/errors.md line {row.line}):\n got: {lines[0]}\nwant: {row.message}"
+    assert lines[0] == row.message, \
+        f"row {row.id} (docs/errors.md line {row.line}):\n got: {lines[0]}\nwant: {row.message}"
     assert code == 2, f"row {row.id}: exit code {code}"
     assert out == "", f"row {row.id}: printed on stdout before failing:\n{out}"
 
@@ -472,7 +473,8 @@ def test_sweep_refuses_a_component_without_the_parameter(tmp_path, monkeypatch):
         sc.scaled_uncertainty(2, 1, 1, session)
     mute = scenario_from_dict({"dynamics": {"plugin": "quiet"}, "sensor": {"plugin": "quietpose"}})
     assert mute.scaled_uncertainty(1, 1, 1, session).components == mute.components  # nothing asked, nothing scaled
-    with pytest.raises(ScenarioError, match="nothing to scale in scenario .*none of its components declares its uncertainty"):
+    with pytest.raises(ScenarioError,
+                       match="nothing to scale in scenario .*none of its components declares its uncertainty"):
         mute.scaled_uncertainty(1, 1, 3, session)
 
 

@@ -196,7 +196,8 @@ def test_the_error_model_is_untrusted_input(observer_case, linear):
 
     N = ref.n_steps
     cases = [("not an ErrorModel", {"F": 1}), ("shape", ErrorModel(F=np.zeros((N, 2, 2)))),
-             ("finite", ErrorModel(offset=np.full((N, 3), np.nan))), ("non-negative", ErrorModel(spread=-np.ones((N, 3)))),
+             ("finite", ErrorModel(offset=np.full((N, 3), np.nan))),
+             ("non-negative", ErrorModel(spread=-np.ones((N, 3)))),
              ("weight", ErrorModel(spread=np.zeros((N, 3)), weight=0.5))]
     for what, answer in cases:
         est = Bad(dyn, sen, A_est, L, P0, answer=answer)

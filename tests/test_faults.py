@@ -493,8 +493,8 @@ def test_a_diverged_candidate_does_not_cost_its_batch(base, monkeypatch):
         return replace(res, position=res.position.like(c, G, S))
 
     monkeypatch.setattr(sg_mod, "reach", poison_first)
-    stack = stack_of(base, obstacles=(AHEAD_BOX,), planner=FaultyPlanner(), collision_checker=Recording(base.collision_checker),
-                     max_segments=1)
+    stack = stack_of(base, obstacles=(AHEAD_BOX,), planner=FaultyPlanner(),
+                     collision_checker=Recording(base.collision_checker), max_segments=1)
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
     assert plan.segments[0].choice == "sample" and plan.segments[0].fault is None, plan.segments
     assert (9, 26, 2) in seen and (10, 26, 2) not in seen

@@ -79,7 +79,8 @@ def test_framework_imports_no_plugin():
 
 
 def package_dir(package: str) -> Path:
-    """Where a plugin package's source lives: ``plugins/NAME`` or a contrib distribution's ``src/NAME`` (or ``NAME``)."""
+    """Where a plugin package's source lives: ``plugins/NAME`` or a contrib distribution's ``src/NAME``
+    (or ``NAME``)."""
     if (PLUGINS / package).is_dir():
         return PLUGINS / package
     found = sorted(CONTRIB.glob(f"*/src/{package}")) + sorted(CONTRIB.glob(f"*/{package}"))

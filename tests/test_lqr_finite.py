@@ -295,12 +295,14 @@ def test_unique_rows_groups_exactly_even_when_the_hash_collides():
     a = np.array([[1.0, 2.0]])
     for t in range(1, 1000):
         step = mult[::-1] * np.full(2, t, dtype=np.uint64)  # array arithmetic wraps modulo 2^64 silently
-        bits = a.view(np.uint64) + np.array([[1, 0]], dtype=np.uint64) * step - np.array([[0, 1]], dtype=np.uint64) * step
+        bits = (a.view(np.uint64) + np.array([[1, 0]], dtype=np.uint64) * step
+                - np.array([[0, 1]], dtype=np.uint64) * step)
         b = bits.view(np.float64)
         if np.all(np.isfinite(b)):
             break
     rows = np.concatenate([a, b, a])
-    assert (rows.view(np.uint64) * mult).sum(axis=1, dtype=np.uint64)[0] == (b.view(np.uint64) * mult).sum(dtype=np.uint64)
+    assert ((rows.view(np.uint64) * mult).sum(axis=1, dtype=np.uint64)[0]
+            == (b.view(np.uint64) * mult).sum(dtype=np.uint64))
     uniq, inverse = _unique_rows(rows)
     assert len(uniq) == 2 and np.array_equal(uniq[inverse], rows)
 

@@ -259,7 +259,8 @@ def test_set_applies_on_every_command(name, capsys, tmp_path, monkeypatch):
 def test_rover_declares_its_uncertainty():
     session = Session()
     assert session.get("dynamics", "dubins").uncertainty() == {"motion_noise": ("Q",)}
-    assert session.get("sensor", "pose").uncertainty() == {"sensor_noise": ("R",), "bias_bound": ("bias_bound", "bias_regions[].bias_bound")}
+    assert session.get("sensor", "pose").uncertainty() == {"sensor_noise": ("R",),
+                                                           "bias_bound": ("bias_bound", "bias_regions[].bias_bound")}
     assert session.get("estimator", "ekf").uncertainty() == {}
 
 

@@ -300,8 +300,10 @@ def test_short_training_beats_a_random_policy(dynamics, scenario):
     trained = PPOPlanner(res.state_dict, dynamics=dynamics)
     envs = E.build_task(scenario)[1].sample(E.evaluation_rng(123), 200)
     rng = np.random.default_rng(0)
-    random_ret = E.run_episodes(lambda o: rng.uniform(-0.5, 0.5, (len(o), 2)), envs, dynamics=dynamics, scenario=scenario)["returns"]
-    trained_ret = E.run_episodes(lambda o: trained.propose_batch(o).mode(), envs, dynamics=dynamics, scenario=scenario)["returns"]
+    random_ret = E.run_episodes(lambda o: rng.uniform(-0.5, 0.5, (len(o), 2)), envs, dynamics=dynamics,
+                                scenario=scenario)["returns"]
+    trained_ret = E.run_episodes(lambda o: trained.propose_batch(o).mode(), envs, dynamics=dynamics,
+                                 scenario=scenario)["returns"]
     # difference of means with its standard error: a real, failable comparison
     diff = trained_ret.mean() - random_ret.mean()
     se = np.sqrt(trained_ret.var() / len(envs) + random_ret.var() / len(envs))
@@ -337,7 +339,8 @@ def test_cli_train_writes_a_loadable_state_dict(tmp_path, capsys, dynamics):
     from safeguard_core.cli import run
 
     out = tmp_path / "w.pt"
-    assert run(["train", "--steps", "512", "--envs", "8", "--seed", "2", "--out", str(out), "--no-progress", "--json"]) == 0
+    assert run(["train", "--steps", "512", "--envs", "8", "--seed", "2", "--out", str(out), "--no-progress",
+                "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["steps"] >= 512 and summary["seed"] == 2
     p = PPOPlanner(str(out), dynamics=dynamics)

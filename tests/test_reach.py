@@ -80,7 +80,8 @@ def test_chained_segments_equal_one_run(rover):
     np.testing.assert_allclose(r2.P, whole.P[seg:], atol=1e-14)
     for d in np.random.default_rng(0).normal(size=(8, 2)):
         np.testing.assert_allclose(r2.position.support(d, M), whole.position.support(d, M)[seg:], rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(r1.position.support(d, M)[: seg + 1], whole.position.support(d, M)[: seg + 1], rtol=1e-9)
+        np.testing.assert_allclose(r1.position.support(d, M)[: seg + 1], whole.position.support(d, M)[: seg + 1],
+                                   rtol=1e-9)
 
 
 def test_twenty_segments_stay_bounded_and_close_to_unreduced(rover):

@@ -125,7 +125,8 @@ def test_unknown_kind_and_name_list_what_exists():
 def test_broken_plugin_names_its_distribution(tmp_path, monkeypatch):
     site = install_dist(tmp_path / "site", "safeguard-broken-plugin", "broken", "safeguard_broken_plugin")
     monkeypatch.syspath_prepend(str(site))
-    with pytest.raises(PluginError, match=r"plugin 'broken' from distribution safeguard-broken-plugin failed to load.*boom"):
+    with pytest.raises(PluginError,
+                       match=r"plugin 'broken' from distribution safeguard-broken-plugin failed to load.*boom"):
         Session()
 
 

@@ -823,7 +823,8 @@ def test_run_episode_reports_the_plans_risk():
 
     stack, _ = _stack()
     world = stack.scenario.world
-    res = run_episode(stack, world, np.random.default_rng(3), 20, config=SafeguardConfig(max_candidates=20, batch_size=20))
+    res = run_episode(stack, world, np.random.default_rng(3), 20,
+                      config=SafeguardConfig(max_candidates=20, batch_size=20))
     for name, m in res.metrics.items():
         risk = plan_risk(stack, res.plans[name].reference, world)
         assert m["risk_bound"] == risk.bound == res.risks[name].bound

@@ -22,7 +22,8 @@ def stack():
 
 
 def _random_states(rng: np.random.Generator, n: int) -> np.ndarray:
-    return np.stack([rng.uniform(-7, 7, n), rng.uniform(-4, 4, n), rng.uniform(-4, 4, n), rng.uniform(-0.6, 0.6, n)], -1)
+    return np.stack([rng.uniform(-7, 7, n), rng.uniform(-4, 4, n), rng.uniform(-4, 4, n),
+                     rng.uniform(-0.6, 0.6, n)], -1)
 
 
 # -- DESIGN §6 check values ----------------------------------------------------------------------
@@ -152,7 +153,8 @@ def test_pose_sensor_model_and_bias_regions():
     ("sensor", {"bias_bound": [0.1, -0.1, 0.0]}, "bias_bound"),
     ("sensor", {"R": [[0.01, 0.0], [0.0, 0.01]]}, "R"),
     ("sensor", {"R": [0.01, -0.01, 0.001]}, "R"),
-    ("sensor", {"bias_regions": [{"center": [0, 0], "half_sizes": [1, 1], "bias_bound": [0.1, -1, 0]}]}, "bias_regions"),
+    ("sensor", {"bias_regions": [{"center": [0, 0], "half_sizes": [1, 1], "bias_bound": [0.1, -1, 0]}]},
+     "bias_regions"),
     ("estimator", {"P0": [1e-4, 1e-4, 1e-5]}, "P0"),
     ("controller", {"R": [5.0, 0.0]}, "R"),
     ("controller", {"Q": [1.0, -1.0, 5.0, 50.0]}, "Q"),

@@ -216,7 +216,8 @@ def test_every_fault_ends_in_the_verified_fail_safe(base, fault):
 def test_reaching_the_goal_stops_and_brakes(base):
     sc = base.scenario
     world = replace(sc.world, start=np.array([3.5, 0.0, 0.0, 0.0]), obstacles=())
-    stack = Stack(replace(sc, world=world), dict(base.parts, planner=ScriptedPlanner([((0.0, 0.5), [])]), task=StateTask()))
+    stack = Stack(replace(sc, world=world),
+                  dict(base.parts, planner=ScriptedPlanner([((0.0, 0.5), [])]), task=StateTask()))
     plan = Safeguard(stack).plan(np.random.default_rng(0))
     assert plan.outcome == "goal" and len(plan.segments) == 1
     assert abs(plan.reference.x[-1, 3]) < 1e-12

@@ -44,7 +44,8 @@ class Garbage(Sampler):
                 if outer.kind == "raise":
                     raise RuntimeError("no candidates today")
                 good = distribution.sample(rng, n)
-                return {"nan": np.full_like(good, np.nan), "outside": good * 10.0, "shape": good[:-1] if n > 1 else good[:0],
+                return {"nan": np.full_like(good, np.nan), "outside": good * 10.0,
+                        "shape": good[:-1] if n > 1 else good[:0],
                         "strings": [["a", "b"]] * n}[outer.kind]
 
         stream = Stream()

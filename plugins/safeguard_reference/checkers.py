@@ -27,8 +27,9 @@ are checked in one batched call).
     (interval hulls apart; centre inside; the support point towards the obstacle inside). *With a disk summand*
     (footprint ``f > 0`` or a disk obstacle of radius ``ρ``; ``R = f + ρ``):
     Ell ⊕ disk is no ellipse. The whitened test is run with ``R = 0`` first (a collision there is a
-    collision with ``R > 0`` too). Then, for every ``R``, a search for a separating direction ``l``: disjoint iff ``max_{|l|=1} φ(l) > 0`` with
-    ``φ(l) = min_{o∈O} lᵀo − (lᵀc + |Gᵀl|₁ + √(lᵀQl) + R)`` — the exact support functions. The search
+    collision with ``R > 0`` too). Then, for every ``R``, a search for a separating direction ``l``: disjoint iff
+    ``max_{|l|=1} φ(l) > 0`` with ``φ(l) = min_{o∈O} lᵀo − (lᵀc + |Gᵀl|₁ + √(lᵀQl) + R)`` — the exact support
+    functions. The search
     starts at the whitened test's separating direction, scans 64 directions and refines the best by 30
     golden-section steps. A positive value is a certificate, so this path is *sound* always and exact up to
     the search accuracy (φ is quasi-concave on the arc where it is positive, so the refinement finds the
@@ -193,7 +194,8 @@ def _time_indices(time_indices: Any, T: int) -> np.ndarray:
         return np.arange(T)
     ti = np.asarray(time_indices)
     if ti.shape != (T,) or not np.issubdtype(ti.dtype, np.integer):
-        raise InputError(f"disjoint: expected integer time_indices of shape ({T},), got {ti.dtype} array of shape {ti.shape}")
+        raise InputError(f"disjoint: expected integer time_indices of shape ({T},), "
+                         f"got {ti.dtype} array of shape {ti.shape}")
     return ti
 
 

@@ -140,7 +140,8 @@ class Dubins(Dynamics):
         if needed > MAX_STEPS:
             raise InputError(f"accel_limit: braking from |kv| = {vmax:g} at {self.accel_limit:g} m/s^2 takes {needed} "
                              f"steps of dt = {self.dt:g}; expected at most {MAX_STEPS}")
-        if isinstance(fail_safe_steps, str) and fail_safe_steps == "auto":  # enough steps to brake from the fastest speed
+        # "auto": enough steps to brake from the fastest speed
+        if isinstance(fail_safe_steps, str) and fail_safe_steps == "auto":
             fail_safe_steps = needed
         if isinstance(fail_safe_steps, bool) or not isinstance(fail_safe_steps, (int, np.integer)) or \
                 not needed <= fail_safe_steps <= MAX_STEPS:

@@ -86,7 +86,8 @@ def _inv3_sym(S: np.ndarray) -> np.ndarray:
 class EKF(Estimator):
     """Extended Kalman filter with ``R̂`` over-bounding the bias (``m``-sigma); ``P0`` is the initial covariance."""
 
-    def __init__(self, P0: Any = (1e-4, 1e-4, 1e-5, 0.0), *, dynamics: Dynamics, sensor: Sensor, m: float = 3.0) -> None:
+    def __init__(self, P0: Any = (1e-4, 1e-4, 1e-5, 0.0), *, dynamics: Dynamics, sensor: Sensor,
+                 m: float = 3.0) -> None:
         if dynamics is None or sensor is None:
             raise InputError("ekf: needs the dynamics and sensor components (dependencies dynamics=, sensor=)")
         self.dynamics = dynamics
@@ -114,7 +115,8 @@ class EKF(Estimator):
             return self._step_rover(x_hat, P, u, z)
         return self.step_generic(x_hat, P, u, z)
 
-    def step_generic(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def step_generic(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray,
+                     z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The plain matrix form of :meth:`step` for any dynamics/sensor pair."""
         dyn, sen = self.dynamics, self.sensor
         A, _ = dyn.jacobians(x_hat, u)
@@ -129,7 +131,8 @@ class EKF(Estimator):
         P_new = P_bar - L @ _mT(PCt)
         return x_new, 0.5 * (P_new + _mT(P_new))
 
-    def _step_rover(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _step_rover(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray,
+                    z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-form :meth:`step` for ``dubins`` + ``pose`` on the 10 unique entries of the symmetric ``P``.
 
         ``A = I + E`` with ``E`` nonzero only in rows 0-1, columns 2-3; ``C = [I₃ 0]``; ``R̂ = diag(r)``. With
@@ -478,7 +481,8 @@ def _compiled_generic_gains():
 
 
 class RuntimeEKF(RuntimeFilter):
-    """One robot, one step per call: ``RuntimeEKF(ekf, x0, P0).update(u, z) -> x̂`` (``safeguard_core.runtime.RuntimeFilter``)."""
+    """One robot, one step per call: ``RuntimeEKF(ekf, x0, P0).update(u, z) -> x̂``
+    (``safeguard_core.runtime.RuntimeFilter``)."""
 
     def __init__(self, ekf: EKF, x0: Any, P0: Any | None = None) -> None:
         super().__init__(ekf, x0, P0, n_u=ekf.dynamics.n_u, n_z=ekf.n_z)

@@ -166,7 +166,8 @@ def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray
     if A.shape[-2:] != (n, n) or B.shape[-3:] != (N, n, m) or P_terminal.shape[-2:] != (n, n) \
             or Q.shape != (n, n) or R.shape != (m, m):
         raise InputError(f"riccati_gains: expected A (..., N, n, n), B (..., N, n, m), Q (n, n), R (m, m) and "
-                         f"P_terminal (..., n, n), got {A.shape}, {B.shape}, {Q.shape}, {R.shape} and {P_terminal.shape}")
+                         f"P_terminal (..., n, n), got {A.shape}, {B.shape}, {Q.shape}, {R.shape} "
+                         f"and {P_terminal.shape}")
     batch = np.broadcast_shapes(A.shape[:-3], B.shape[:-3], P_terminal.shape[:-2])
     count = math.prod(batch)
     K = np.empty((count, N, m, n))
@@ -218,7 +219,8 @@ class LQR(Controller):
         if not isinstance(horizon, str) or horizon not in HORIZONS:
             raise InputError(f"horizon: expected one of {', '.join(HORIZONS)}, got {horizon!r}")
         self.horizon = horizon
-        if isinstance(table_nodes, bool) or not isinstance(table_nodes, (int, np.integer)) or not 2 <= table_nodes <= 200:
+        if (isinstance(table_nodes, bool) or not isinstance(table_nodes, (int, np.integer))
+                or not 2 <= table_nodes <= 200):
             raise InputError(f"table_nodes: expected an integer in [2, 200], got {table_nodes!r}")
         self.table_nodes = int(table_nodes)
         self.table_tol = as_positive_scalar("table_tol", table_tol)

@@ -34,7 +34,8 @@ SAMPLING_MODES = ("fixed", "policy")
 MAX_REDRAWS = 100  # rejection rounds before the remaining draws use the inverse CDF (same distribution)
 
 
-def expected_shapes(n_obs: int = ROVER_OBS_DIM, hidden: Sequence[int] = HIDDEN, n_act: int = N_ACTIONS) -> dict[str, tuple[int, ...]]:
+def expected_shapes(n_obs: int = ROVER_OBS_DIM, hidden: Sequence[int] = HIDDEN,
+                    n_act: int = N_ACTIONS) -> dict[str, tuple[int, ...]]:
     """Key -> shape of the state dict the planner loads (what ``safeguard train`` writes)."""
     shapes: dict[str, tuple[int, ...]] = {}
     width = n_obs
@@ -74,7 +75,8 @@ def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM, n_act: in
         elif isinstance(weights, (str, Path)):
             path = Path(weights).expanduser()
         else:
-            raise WeightsError(f"planner weights: expected \"builtin\", a file path or a state dict, got {type(weights).__name__}")
+            raise WeightsError("planner weights: expected \"builtin\", a file path or a state dict, "
+                               f"got {type(weights).__name__}")
         where = f"planner weights {path}"
         if path.is_dir():
             raise WeightsError(f"{where}: expected a torch state dict file, got a directory")
@@ -100,7 +102,8 @@ def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM, n_act: in
         try:
             arr = value.detach().cpu().double().numpy() if hasattr(value, "detach") else np.asarray(value, dtype=float)
         except (TypeError, ValueError):
-            raise WeightsError(f"{where}: {key}: expected a tensor of shape {shape}, got {type(value).__name__}") from None
+            raise WeightsError(f"{where}: {key}: expected a tensor of shape {shape}, "
+                               f"got {type(value).__name__}") from None
         if arr.shape != shape:
             raise WeightsError(f"{where}: {key}: expected shape {shape}, got {tuple(arr.shape)}")
         if not np.all(np.isfinite(arr)):
@@ -130,7 +133,8 @@ def _torch_load(path: Path, where: str) -> Any:
             what = g.group(1) if g else detail
             raise WeightsError(f"{where}: expected a plain state dict of tensors, got a pickle of other objects "
                                f"(refused to unpickle {what})") from None
-        raise WeightsError(f"{where}: expected a torch state dict file, got a file torch cannot read ({detail})") from None
+        raise WeightsError(f"{where}: expected a torch state dict file, "
+                           f"got a file torch cannot read ({detail})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError, KeyError, TypeError,
             IndexError, UnicodeDecodeError) as exc:
         detail = (str(exc).strip().splitlines() or [""])[0][:160]
@@ -233,7 +237,8 @@ class PPOPlanner(Planner):
         self.weights_source = "builtin" if isinstance(weights, str) and weights == "builtin" else (
             "<state dict>" if isinstance(weights, Mapping) else str(weights))
         self.params = load_weights(weights, self.n_obs, self.n_act)
-        self._layers = [(self.params[f"pi.{2 * i}.weight"], self.params[f"pi.{2 * i}.bias"]) for i in range(len(HIDDEN))]
+        self._layers = [(self.params[f"pi.{2 * i}.weight"], self.params[f"pi.{2 * i}.bias"])
+                        for i in range(len(HIDDEN))]
         self.policy_std = np.exp(self.params["log_std"])
 
     def __repr__(self) -> str:
@@ -249,7 +254,8 @@ class PPOPlanner(Planner):
         return h @ self.params["mean.weight"].T + self.params["mean.bias"]
 
     def _check_obs(self, observation: Any, batched: bool) -> np.ndarray:
-        obs = np.asarray(observation, dtype=float) if not isinstance(observation, np.ndarray) else observation.astype(float, copy=False)
+        obs = (np.asarray(observation, dtype=float) if not isinstance(observation, np.ndarray)
+               else observation.astype(float, copy=False))
         ok = obs.shape[-1:] == (self.n_obs,) and (obs.ndim >= 1 if batched else obs.ndim == 1)
         if not ok:
             want = f"(..., {self.n_obs})" if batched else f"({self.n_obs},)"
@@ -268,7 +274,8 @@ class PPOPlanner(Planner):
         return self._distribution(self.mean(self._check_obs(observation, batched=False)))
 
     def propose_batch(self, observations: np.ndarray) -> PPODistribution:
-        """Observations ``(..., n_obs)`` -> one batched distribution (``mode() (..., 2)``, ``sample -> (..., n, 2)``)."""
+        """Observations ``(..., n_obs)`` -> one batched distribution (``mode() (..., 2)``,
+        ``sample -> (..., n, 2)``)."""
         return self._distribution(self.mean(self._check_obs(observations, batched=True)))
 
     # -- parameters -> references ---------------------------------------------------------------------
@@ -283,7 +290,8 @@ class PPOPlanner(Planner):
         if p.shape[-1:] != (self.n_act,):
             raise InputError(f"ppo planner: expected parameters of shape (..., {self.n_act}), got {p.shape}")
         if np.any(p < self.low - 1e-12) or np.any(p > self.high + 1e-12):
-            raise InputError(f"ppo planner: expected parameters within [{self.low.tolist()}, {self.high.tolist()}], got values outside")
+            raise InputError(f"ppo planner: expected parameters within [{self.low.tolist()}, {self.high.tolist()}], "
+                             "got values outside")
         return make_references(self.dynamics, x0, p)
 
     def distribution_references(self, x0: np.ndarray, dist: PPODistribution, rng: np.random.Generator | None = None,

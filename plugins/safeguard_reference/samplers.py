@@ -84,7 +84,8 @@ class CEMSampler(Sampler):
         self.low = np.asarray(dynamics.param_low, dtype=float)
         self.high = np.asarray(dynamics.param_high, dtype=float)
 
-    def begin(self, distribution: TrajectoryDistribution, mode: np.ndarray, rng: np.random.Generator) -> CandidateStream:
+    def begin(self, distribution: TrajectoryDistribution, mode: np.ndarray,
+              rng: np.random.Generator) -> CandidateStream:
         return _CEMStream(self, distribution, mode, rng)
 
 

@@ -26,7 +26,8 @@ class BiasRegion:
 
     def __init__(self, center: Any, half_sizes: Any, bias_bound: Any, where: str = "bias_regions") -> None:
         try:
-            self.box = Box(as_vector(f"{where} center", center, 2), as_nonnegative(f"{where} half_sizes", half_sizes, 2))
+            self.box = Box(as_vector(f"{where} center", center, 2),
+                           as_nonnegative(f"{where} half_sizes", half_sizes, 2))
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from None
         self.bias_bound = as_nonnegative(f"{where} bias_bound", bias_bound, 3)
@@ -38,7 +39,8 @@ class BiasRegion:
 
 def _regions(value: Sequence[Any]) -> tuple[BiasRegion, ...]:
     return as_tables("bias_regions", value, ("center", "half_sizes", "bias_bound"),
-                     lambda spec, where: BiasRegion(spec["center"], spec["half_sizes"], spec["bias_bound"], where), BiasRegion)
+                     lambda spec, where: BiasRegion(spec["center"], spec["half_sizes"], spec["bias_bound"], where),
+                     BiasRegion)
 
 
 @functools.lru_cache(maxsize=4)
@@ -65,7 +67,8 @@ class PoseSensor(Sensor):
         self._sd = np.sqrt(np.diag(self.R))
 
     def __repr__(self) -> str:
-        return f"PoseSensor(R={np.diag(self.R).tolist()}, bias_bound={self.bias_bound_default.tolist()}, regions={len(self.bias_regions)})"
+        return (f"PoseSensor(R={np.diag(self.R).tolist()}, bias_bound={self.bias_bound_default.tolist()}, "
+                f"regions={len(self.bias_regions)})")
 
     def h(self, x: np.ndarray) -> np.ndarray:
         """``(x, y, θ)`` of each state."""

@@ -382,10 +382,12 @@ class ProbZonotope(ProbabilisticSet):
             d = c.shape[-1]
             if d < 1:
                 raise InputError(f"{cls.kind} center: expected shape (..., d) with d >= 1, got shape {c.shape}")
-            G = np.zeros(c.shape[:-1] + (d, 0)) if generators is None else _as_float(f"{cls.kind} generators", generators, 2)
+            G = (np.zeros(c.shape[:-1] + (d, 0)) if generators is None
+                 else _as_float(f"{cls.kind} generators", generators, 2))
             if G.shape[-2] != d:
                 raise InputError(f"{cls.kind} generators: expected shape (..., {d}, g), got shape {G.shape}")
-            S = np.zeros(c.shape[:-1] + (d, d)) if covariance is None else _as_float(f"{cls.kind} covariance", covariance, 2)
+            S = (np.zeros(c.shape[:-1] + (d, d)) if covariance is None
+                 else _as_float(f"{cls.kind} covariance", covariance, 2))
             if S.shape[-2:] != (d, d):
                 raise InputError(f"{cls.kind} covariance: expected shape (..., {d}, {d}), got shape {S.shape}")
             check_psd(f"{cls.kind} covariance", S)
@@ -728,7 +730,8 @@ class ProbZonotope(ProbabilisticSet):
         try:
             lv = np.asarray(levels, dtype=float)
         except (TypeError, ValueError):
-            raise InputError(f"relevel: expected confidence levels in (0, {M_MAX:g}], got {type(levels).__name__}") from None
+            raise InputError(f"relevel: expected confidence levels in (0, {M_MAX:g}], "
+                             f"got {type(levels).__name__}") from None
         # (0, M_MAX]: beyond, erf(m/√2) rounds to 1 and the radius erfc-underflows to infinity near m = 38 (an
         # infinite covariance, NaN where Σ is 0)
         if not np.all(np.isfinite(lv) & (lv > 0) & (lv <= M_MAX)):
@@ -828,7 +831,8 @@ class ProbZonotope(ProbabilisticSet):
 def _dims_index(dims: Sequence[int]) -> "slice | np.ndarray":
     """A contiguous ascending run of non-negative indices as a slice (views), otherwise an index array."""
     dims = list(dims)
-    if dims and all(isinstance(i, (int, np.integer)) and i >= 0 for i in dims) and dims == list(range(dims[0], dims[0] + len(dims))):
+    if (dims and all(isinstance(i, (int, np.integer)) and i >= 0 for i in dims)
+            and dims == list(range(dims[0], dims[0] + len(dims)))):
         return slice(int(dims[0]), int(dims[0]) + len(dims))
     return np.asarray(dims, dtype=int)
 

@@ -45,7 +45,8 @@ def obstacle_rows(obstacles: Sequence[Any]) -> np.ndarray:
     """Obstacle objects -> ``(2, 4)`` rows ``(cx, cy, half_x, half_y)``. Boxes are taken as they are; other
     convex obstacles by their axis-aligned bounding box (conservative). Exactly two are expected."""
     if len(obstacles) != N_OBSTACLES:
-        raise InputError(f"planner observation: expected {N_OBSTACLES} obstacles (the planner's training setup), got {len(obstacles)}")
+        raise InputError(f"planner observation: expected {N_OBSTACLES} obstacles (the planner's training setup), "
+                         f"got {len(obstacles)}")
     rows = []
     for i, ob in enumerate(obstacles):
         ob = ob.at(0) if hasattr(ob, "at") else ob
@@ -57,7 +58,8 @@ def obstacle_rows(obstacles: Sequence[Any]) -> np.ndarray:
         elif hasattr(ob, "radius"):
             c, h = np.asarray(ob.center, float), np.full(len(ob.center), float(ob.radius))
         else:
-            raise InputError(f"planner observation: obstacle {i}: expected a Box, Polygon or Disk, got {type(ob).__name__}")
+            raise InputError(f"planner observation: obstacle {i}: expected a Box, Polygon or Disk, "
+                             f"got {type(ob).__name__}")
         if len(c) != 2:
             raise InputError(f"planner observation: obstacle {i}: expected a 2-D obstacle, got {len(c)}-D")
         rows.append(np.concatenate([c, h]))
@@ -73,7 +75,8 @@ def make_observation(x_ref: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
     x = np.asarray(x_ref, float)
     ob = np.asarray(obstacles, float)
     if x.shape[-1:] != (4,) or ob.shape[-2:] != (N_OBSTACLES, 4):
-        raise InputError(f"planner observation: expected x_ref (..., 4) and obstacles (..., 2, 4), got {x.shape} and {ob.shape}")
+        raise InputError("planner observation: expected x_ref (..., 4) and obstacles (..., 2, 4), "
+                         f"got {x.shape} and {ob.shape}")
     x = x.copy()
     x[..., 2] = wrap_angle(x[..., 2])
     order = np.argsort(ob[..., 0], axis=-1, kind="stable")
@@ -101,7 +104,8 @@ def _inside(p: np.ndarray, box: np.ndarray) -> np.ndarray:
     return np.all(np.abs(p - c) <= h, axis=-1)
 
 
-def first_event(p: np.ndarray, obstacles: np.ndarray, goal: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def first_event(p: np.ndarray, obstacles: np.ndarray, goal: np.ndarray,
+                bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Earliest event along dense positions ``p (B, T, 2)`` with obstacle rows ``(B, k, 4)``, goal boxes
     ``(B, 4)`` (or ``(4,)``) and bounds ``(B, 2, 2)`` (or ``(2, 2)``): returns ``(outcome (B,), index (B,))``.
 
@@ -161,7 +165,8 @@ class RoverBoxesTask(Task):
                                 f"{list(self.ranges['obstacle_half_size'])}")
         lo, hi = self.ranges["obstacle_x"]
         if self.min_x_gap > hi - lo:
-            raise ScenarioError(f"[task] min_x_gap: expected at most the obstacle_x width {hi - lo}, got {self.min_x_gap}")
+            raise ScenarioError(f"[task] min_x_gap: expected at most the obstacle_x width {hi - lo}, "
+                                f"got {self.min_x_gap}")
         if dynamics is not None and (int(dynamics.n_x) != 4 or tuple(dynamics.position_dims) != (0, 1)):
             raise ScenarioError(f"[task] rover-boxes: expected dynamics with the state (x, y, θ, v), got n_x = "
                                 f"{int(dynamics.n_x)}, position_dims = {list(dynamics.position_dims)}")
@@ -232,7 +237,8 @@ class RoverBoxesTask(Task):
         """Reference state ``(4,)`` in ``world`` (its two obstacles) -> observation ``(12,)``."""
         x = np.asarray(x_ref, dtype=float)
         if x.shape != (4,) or not np.all(np.isfinite(x)):
-            raise InputError(f"rover-boxes task: expected a finite reference state (x, y, θ, v) of shape (4,), got {x.shape}")
+            raise InputError("rover-boxes task: expected a finite reference state (x, y, θ, v) of shape (4,), "
+                             f"got {x.shape}")
         return make_observation(x, obstacle_rows(world.obstacles))
 
     def observe_batch(self, worlds: Sequence[Any], x_refs: np.ndarray) -> np.ndarray:

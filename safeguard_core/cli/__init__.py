@@ -114,7 +114,8 @@ def scenario_group() -> None:
 
 
 @scenario_group.command("list")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON list of {name, distribution, module, path, description}.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print a JSON list of {name, distribution, module, path, description}.")
 def scenario_list(as_json: bool) -> None:
     """List the scenarios the installed plugins register (names for --scenario NAME)."""
     from ..registry import Session
@@ -137,7 +138,8 @@ def scenario_list(as_json: bool) -> None:
               help="The same as the NAME|FILE argument (as on every other command).")
 @click.option("--set", "scenario_sets", multiple=True, metavar="SECTION.KEY=VALUE", help=SET_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML-like text.")
-def scenario_show(scenario: str | None, scenario_opt: str | None, scenario_sets: tuple[str, ...], as_json: bool) -> None:
+def scenario_show(scenario: str | None, scenario_opt: str | None, scenario_sets: tuple[str, ...],
+                  as_json: bool) -> None:
     """Validate a registered scenario or a scenario file (default: rover), with any --set applied, and print
     it with every default filled in."""
     from ..errors import InputError

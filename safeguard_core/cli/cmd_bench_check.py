@@ -115,7 +115,8 @@ def register(main: click.Group, bench: click.Group) -> None:
             emit_json(data)
             return
         click.echo(f"check: {data['check_us_per_candidate']:.1f} us/candidate batched ({batch}), "
-                   f"{data['single_check_ms']:.3f} ms single; {data['candidates_per_segment_budget']} candidates fit in "
+                   f"{data['single_check_ms']:.3f} ms single; "
+                   f"{data['candidates_per_segment_budget']} candidates fit in "
                    f"one {data['segment_duration_s']:g} s segment")
         if memory:
             click.echo(f"memory: {data['memory_peak_mb']:.0f} MB peak for {memory} candidates "

@@ -7,7 +7,8 @@ import click
 def register(main: click.Group, bench: click.Group) -> None:
     from . import candidates_option, emit_json, scenario_option
 
-    @main.command("campaign", short_help="The paper's Fig. 4 campaign: every (Q, R, b̄) scenario, both planners, rollouts.")
+    @main.command("campaign",
+                  short_help="The paper's Fig. 4 campaign: every (Q, R, b̄) scenario, both planners, rollouts.")
     @scenario_option
     @click.option("--factors", default="1,2,3", show_default=True,
                   help="Comma-separated factors in (0, 1000]; each of Q, R and b̄ is scaled by each (len**3 scenarios).")
@@ -43,7 +44,8 @@ def register(main: click.Group, bench: click.Group) -> None:
                    f" {'goal direct':>11} {'goal safeg.':>11}")
         for s in sorted(data["scenarios"], key=lambda s: (s["total"], s["q"], s["r"], s["b"])):
             d, g = s["direct"], s["safeguarded"]
-            click.echo(f"{s['q']:>4g} {s['r']:>4g} {s['b']:>4g}  {d['safe_fraction']:>11.2%} {g['safe_fraction']:>16.2%}"
+            click.echo(f"{s['q']:>4g} {s['r']:>4g} {s['b']:>4g}  {d['safe_fraction']:>11.2%} "
+                       f"{g['safe_fraction']:>16.2%}"
                        f" {g['failsafe_fraction']:>9.0%} {d['goal_fraction']:>11.2%} {g['goal_fraction']:>11.2%}")
         click.echo(f"collisions: direct {data['direct_collisions']}, safeguarded {data['safeguarded_collisions']}"
                    f" of {data['total_rollouts_per_planner']} rollouts each; {data['computed_units']} units computed,"

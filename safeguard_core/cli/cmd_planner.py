@@ -44,7 +44,8 @@ def register(main: click.Group, bench: click.Group) -> None:
                   help="PPO transitions (segments) to train for [default: 3000000, about 6 min on 2 cores].")
     @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
                   help="Seed of PPO and of the environments.")
-    @click.option("--out", "out", type=click.Path(dir_okay=False), required=True, help="Where to write the state dict (.pt).")
+    @click.option("--out", "out", type=click.Path(dir_okay=False), required=True,
+                  help="Where to write the state dict (.pt).")
     @click.option("--envs", "n_envs", type=click.IntRange(min=1, max=4096), default=None,
                   help="Parallel environments [default: 32].")
     @click.option("--threads", type=click.IntRange(min=1, max=MAX_TRAIN_THREADS), default=1, show_default=True,

@@ -283,7 +283,8 @@ def register(main: click.Group, bench: click.Group) -> None:
     @main.command("validate")
     @scenario_option
     @click.option("--rollouts", type=click.IntRange(min=10), default=2000, show_default=True)
-    @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS) + ["all"]), default="all", show_default=True)
+    @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS) + ["all"]), default="all",
+                  show_default=True)
     @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
     @click.option("--alpha", type=click.FloatRange(1e-9, 0.5), default=1e-3, show_default=True,
                   callback=lambda ctx, param, v: v if v == v else _nan_option("--alpha"),  # NaN passes FloatRange
@@ -306,7 +307,8 @@ def register(main: click.Group, bench: click.Group) -> None:
         factors = list(itertools.product(FACTORS, repeat=3)) if sweep else [(1, 1, 1)]
         session = Session()
         # every scenario is built (and so validated) before the first Monte Carlo run
-        stacks = [(q, r, b, (base.scaled_uncertainty(q, r, b, session) if sweep else base).build(session, ANALYSIS_KINDS))
+        stacks = [(q, r, b,
+                   (base.scaled_uncertainty(q, r, b, session) if sweep else base).build(session, ANALYSIS_KINDS))
                   for (q, r, b) in factors]
         dyn, sensor = stacks[0][3].dynamics, stacks[0][3].sensor
         check_rollouts("--rollouts", rollouts, int(dyn.segment_steps) + int(dyn.fail_safe_steps), dyn, sensor)
@@ -339,7 +341,8 @@ def register(main: click.Group, bench: click.Group) -> None:
         if as_json:
             emit_json(summary)
         else:
-            click.echo(f"{'passed' if passed else 'FAILED'}: {sum(r['passed'] for r in results)}/{len(results)} validations")
+            click.echo(f"{'passed' if passed else 'FAILED'}: "
+                       f"{sum(r['passed'] for r in results)}/{len(results)} validations")
         if not passed:
             raise click.exceptions.Exit(1)
 
@@ -354,7 +357,8 @@ def register(main: click.Group, bench: click.Group) -> None:
         if as_json:
             emit_json(data)
         else:
-            click.echo(f"single: {data['single_ms']:.3f} ms; batched: {data['batched_us_per_candidate']:.2f} us/candidate")
+            click.echo(f"single: {data['single_ms']:.3f} ms; "
+                       f"batched: {data['batched_us_per_candidate']:.2f} us/candidate")
             for row in data["table1"]:
                 non = "n/a" if row["nonrecursive_ms"] is None else f"{row['nonrecursive_ms']:9.2f} ms"
                 click.echo(f"segment {row['segment']:>2}: recursive {row['recursive_ms']:8.3f} ms, non-recursive {non}")

@@ -215,7 +215,8 @@ def register(main: click.Group, bench: click.Group) -> None:
         else:
             for name in ("direct", "safeguarded"):
                 m = result.metrics[name]
-                click.echo(f"{name:>11}: {m['outcome']:<12} safe {m['safe_fraction']:6.1%}  goal {m['goal_fraction']:6.1%}"
+                click.echo(f"{name:>11}: {m['outcome']:<12} safe {m['safe_fraction']:6.1%}  "
+                           f"goal {m['goal_fraction']:6.1%}"
                            f"  segments {m['segments']:>2}  candidates/segment {m['candidates_per_segment']:7.1f}"
                            f"  planning {1e3 * m['planning_time_per_segment_s']:7.1f} ms/segment")
                 for fault in m["faults"]:  # why a plan ended in the fail-safe (or the planner alone stopped)

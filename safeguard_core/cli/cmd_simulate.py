@@ -89,7 +89,8 @@ def register(main: click.Group, bench: click.Group) -> None:
                   help="Seed of the numpy Generator (default: [scenario] seed).")
     @click.option("--out", "out", type=click.Path(file_okay=False), required=True,
                   help="Directory for simulate.json and simulate.png.")
-    def simulate_cmd(scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None, out: str) -> None:
+    def simulate_cmd(scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None,
+                     out: str) -> None:
         """Monte Carlo rollouts tracking the scenario's fixed reference; writes a JSON summary and a plot."""
         from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
         from ..checks import check_rollouts
@@ -147,7 +148,8 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @bench.command("simulate")
     @scenario_option
-    @click.option("--rollouts", type=click.IntRange(min=1), default=10000, show_default=True, help="Rollouts per batch.")
+    @click.option("--rollouts", type=click.IntRange(min=1), default=10000, show_default=True,
+                  help="Rollouts per batch.")
     @click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
                   help="Timed repeats (median reported).")
     @click.option("--bias", "bias", type=str, default="constant", show_default=True, help="Bias model.")
@@ -181,7 +183,8 @@ def register(main: click.Group, bench: click.Group) -> None:
             # CPU time of this process: less sensitive to other load on the machine than wall-clock time.
             "rollout_steps_per_cpu_s": steps / float(np.median(cpu)),
             "bias_model": model,
-            "includes": "controller.gains + per step: LQR law, nonlinear step, motion/sensor noise, bias, EKF, collision flag",
+            "includes": ("controller.gains + per step: LQR law, nonlinear step, motion/sensor noise, bias, EKF, "
+                         "collision flag"),
             "target_rollout_steps_per_s": 2_000_000,
         }
         if as_json:

@@ -3,9 +3,9 @@
 ``run_campaign`` sweeps ``len(factors)**3`` uncertainty scenarios (``Scenario.scaled_uncertainty(q, r, b)``
 for every ``q, r, b`` in ``factors``, in ``itertools.product`` order — that order defines the scenario
 index). The environments (worlds) are drawn once from ``default_rng(seed)`` by the scenario's task
-(``Task.sample``) and are the same for every scenario. One *work unit* is one (scenario, environment) pair: ``run_episode`` with the
-generator ``default_rng(SeedSequence([seed, scenario_index, env_index]))``, so each unit's result depends
-only on the campaign parameters and its indices, never on the worker count, backend or completion order
+(``Task.sample``) and are the same for every scenario. One *work unit* is one (scenario, environment) pair:
+``run_episode`` with the generator ``default_rng(SeedSequence([seed, scenario_index, env_index]))``, so each unit's
+result depends only on the campaign parameters and its indices, never on the worker count, backend or completion order
 (the timing fields are wall-clock measurements and naturally differ between runs).
 
 Finished units are appended (flushed and fsync'd, one JSON object per line) to ``journal.jsonl`` in the
@@ -67,7 +67,8 @@ BACKENDS = ("local", "ray")
 OUTPUTS = ("campaign.json", "campaign.csv", "fig4a.png")
 PLANNER_FIELDS = ("safe_fraction", "goal_fraction", "failsafe_fraction", "path_length",
                   "planning_time_per_segment_s", "candidates_per_segment", "risk_bound")
-TIMING_FIELDS = ("planning_time_per_segment_s", "unit_s", "unit_cpu_s")  # wall-clock: differ between otherwise equal runs
+# wall-clock: differ between otherwise equal runs
+TIMING_FIELDS = ("planning_time_per_segment_s", "unit_s", "unit_cpu_s")
 CSV_COLUMNS = ("scenario", "q", "r", "b", "planner") + PLANNER_FIELDS + ("collisions", "rollouts", "envs",
                                                                           "unsafe_envs")
 
@@ -129,13 +130,14 @@ def _check_int(name: str, v: Any, lo: int, hi: int | None, why: str = "") -> int
 
 def budget_candidates(scenario: Any, candidates: Any) -> int:
     """The sampled candidates per segment: ``candidates`` (``--candidates``) when given, else the scenario's
-    ``[safeguard] max_candidates``; either must be in ``[0, MAX_CANDIDATES]``, and the error names where it came from."""
+    ``[safeguard] max_candidates``; either must be in ``[0, MAX_CANDIDATES]``, and the error names where it came
+    from."""
     if candidates is not None:
         return _check_int("candidates", candidates, 0, MAX_CANDIDATES)
     v = scenario.safeguard["max_candidates"]
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= MAX_CANDIDATES:
-        raise InputError(f"{scenario.source}: [safeguard] max_candidates: expected an integer in [0, {MAX_CANDIDATES}], "
-                         f"got {v!r}")
+        raise InputError(f"{scenario.source}: [safeguard] max_candidates: expected an integer in "
+                         f"[0, {MAX_CANDIDATES}], got {v!r}")
     return int(v)
 
 
@@ -194,7 +196,8 @@ def file_digests(scenario: Any) -> dict[str, str]:
                     for block in iter(lambda: fh.read(1 << 20), b""):
                         h.update(block)
             except OSError as exc:
-                raise InputError(f"[{kind}] {where.split('.', 1)[-1]}: cannot read {path} ({exc.strerror or exc})") from None
+                raise InputError(f"[{kind}] {where.split('.', 1)[-1]}: cannot read {path} "
+                                 f"({exc.strerror or exc})") from None
             out[where] = h.hexdigest()
     return out
 
@@ -730,7 +733,8 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed, "candidates": candidates,
         "bias_model": bias,
     }
-    built = sc.build(session)  # every component validates its parameters (a missing weights file...) before --out is touched
+    # every component validates its parameters (a missing weights file...) before --out is touched
+    built = sc.build(session)
     # and the sweep can scale what the factors ask for (it fails alike for every factor other than 1)
     sc.scaled_uncertainty(*(next((f for f in factors if f != 1), 1.0) for _ in range(3)), session)
     journal, lock = out_dir / JOURNAL, out_dir / LOCK
@@ -909,7 +913,8 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
         if factors(c) != factors(first):
             raise InputError(f"campaign {label!r}: scenarios (Q, R, b̄) {factors(c)}, but {factors(first)} in "
                              f"{labels[0]!r}: side by side needs the same scenarios")
-    head = ["Q", "R", "b̄", "goal, planner alone"] + [f"{fig} ({label})" for label in labels for _, fig, _ in TABLE_FIGURES]
+    head = ["Q", "R", "b̄", "goal, planner alone"] + [f"{fig} ({label})" for label in labels
+                                                      for _, fig, _ in TABLE_FIGURES]
     out = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     rows = [sorted(c["scenarios"], key=lambda s: (s["total"], s["q"], s["r"], s["b"])) for c in campaigns]
 

@@ -178,14 +178,17 @@ def compare_markdown(data: dict[str, Any]) -> str:
     out += line(f"estimator gain vs `{rows[0]['variant']}`, max relative difference", [gain(r) for r in rows])
     for model in rows[0]["coverage"]:
         out += line(f"min coverage, bias `{model}`",
-                    [f"{r['coverage'][model]['min_coverage']:.4f} ({'pass' if r['coverage'][model]['passed'] else 'FAIL'})"
+                    [f"{r['coverage'][model]['min_coverage']:.4f} "
+                     f"({'pass' if r['coverage'][model]['passed'] else 'FAIL'})"
                      for r in rows])
     out += line("safeguarded goal fraction", [f"{r['campaign']['safeguarded']['goal_fraction']:.3f}" for r in rows])
-    out += line("safeguarded fail-safe fraction", [f"{r['campaign']['safeguarded']['failsafe_fraction']:.3f}" for r in rows])
+    out += line("safeguarded fail-safe fraction",
+                [f"{r['campaign']['safeguarded']['failsafe_fraction']:.3f}" for r in rows])
     out += line("safeguarded collisions", [f"{r['campaign']['safeguarded']['collisions']}" for r in rows])
     out += line("planning time per segment (ms)",
                 [f"{1e3 * r['campaign']['safeguarded']['planning_time_per_segment_s']:.1f}" for r in rows])
-    out += line("candidates per segment", [f"{r['campaign']['safeguarded']['candidates_per_segment']:.1f}" for r in rows])
+    out += line("candidates per segment",
+                [f"{r['campaign']['safeguarded']['candidates_per_segment']:.1f}" for r in rows])
     out += line("risk bound per plan, mean: safeguarded / planner alone",
                 [f"{r['campaign']['safeguarded']['risk_bound']:.3g} / {r['campaign']['direct']['risk_bound']:.3g}"
                  for r in rows])

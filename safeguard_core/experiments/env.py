@@ -19,7 +19,9 @@ import numpy as np
 from ..errors import InputError
 from ..interfaces import COLLISION, GOAL, OUT_OF_WORLD, OUTCOME_NAMES, RUNNING, TIMEOUT, Task
 
-__all__ = ["TaskBatch", "TaskEnv", "evaluate_planner", "evaluation_rng", "run_episodes", "build_task", "sample_worlds",
+# F822: TaskEnv is defined lazily by the module __getattr__ below (it imports gymnasium)
+__all__ = ["TaskBatch", "TaskEnv", "evaluate_planner", "evaluation_rng", "run_episodes",  # noqa: F822
+           "build_task", "sample_worlds",
            "RUNNING", "GOAL", "COLLISION", "OUT_OF_WORLD", "TIMEOUT", "OUTCOME_NAMES"]
 
 
@@ -149,7 +151,8 @@ class TaskBatch:
         if reward.shape != (self.n,) or not np.issubdtype(reward.dtype, np.number) or not np.all(np.isfinite(reward)):
             raise PluginError(f"{who}: expected {self.n} finite rewards, got {reward.dtype} of shape {reward.shape}")
         codes = (RUNNING, GOAL, COLLISION, OUT_OF_WORLD)
-        if outcome.shape != (self.n,) or not np.issubdtype(outcome.dtype, np.integer) or not np.all(np.isin(outcome, codes)):
+        if (outcome.shape != (self.n,) or not np.issubdtype(outcome.dtype, np.integer)
+                or not np.all(np.isin(outcome, codes))):
             raise PluginError(f"{who}: expected {self.n} integer outcomes in {list(codes)} (RUNNING, GOAL, COLLISION, "
                               f"OUT_OF_WORLD), got {outcome.dtype} of shape {outcome.shape}")
         reward = reward.astype(float)
@@ -196,7 +199,8 @@ def _make_gym_class() -> type:
             self.batch = TaskBatch(1, task=task, dynamics=dynamics, scenario=scenario, max_segments=max_segments)
             lo, hi = observation_space_bounds(self.batch.task)
             self.observation_space = spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
-            self.action_space = spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32), dtype=np.float32)
+            self.action_space = spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32),
+                                           dtype=np.float32)
 
         def _obs(self, obs: np.ndarray) -> np.ndarray:
             lo, hi = self.observation_space.low, self.observation_space.high

@@ -80,7 +80,8 @@ def run_episode(stack: Any, world: World, rng: np.random.Generator, n_rollouts: 
             "failsafe": plan.failsafe_used,
             "segments": summ["segments"],
             "path_length": path_length(plan.reference, pos_dims),
-            "planning_time_per_segment_s": summ["planning_time_per_segment_s"] if name == "safeguarded" else t_direct / n_seg,
+            "planning_time_per_segment_s": (summ["planning_time_per_segment_s"] if name == "safeguarded"
+                                            else t_direct / n_seg),
             "candidates_per_segment": summ["candidates_checked"] / n_seg,
             "faults": summ["faults"],
             **risk.summary(),

@@ -57,7 +57,8 @@ def _close(what: str, got: np.ndarray, want: np.ndarray, rtol: float, where: str
     if bad.any():
         idx = np.unravel_index(np.argmax(np.where(bad, err, -1.0)), err.shape)
         raise AssertionError(f"{what}: {where} at index {tuple(int(i) for i in idx)}: got {got[idx]:.6g}, expected "
-                             f"{want[idx]:.6g} (|error| {err[idx]:.3g} > {rtol:g} of the scale {np.broadcast_to(scale, err.shape)[idx]:.3g})")
+                             f"{want[idx]:.6g} (|error| {err[idx]:.3g} > {rtol:g} of the scale "
+                             f"{np.broadcast_to(scale, err.shape)[idx]:.3g})")
 
 
 def _covariances(what: str, P: np.ndarray) -> None:
@@ -133,8 +134,8 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     xo, Po = est.step(X, PV, U, Z)
     xo, Po = np.asarray(xo, dtype=float), np.asarray(Po, dtype=float)
     assert xo.shape == batch + (N, V, n) and Po.shape == batch + (N, V, n, n), (
-        f"{name}.step: on a batch of shape {batch + (N, V)} expected x̂ (..., {n}) and P (..., {n}, {n}), got {xo.shape} "
-        f"and {Po.shape}")
+        f"{name}.step: on a batch of shape {batch + (N, V)} expected x̂ (..., {n}) and P (..., {n}, {n}), "
+        f"got {xo.shape} and {Po.shape}")
     assert np.isfinite(xo).all() and np.isfinite(Po).all(), f"{name}.step: non-finite output at the reference"
     _covariances(f"{name}.step: P", Po)
 
@@ -155,7 +156,8 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
         region's edge, and only the one-sided difference on the reference's own side then shows its gain."""
         plus, minus = xo[..., lo:lo + count, :], xo[..., lo + count:lo + 2 * count, :]
         hh = h[..., :, None]
-        out = [diff(plus, minus) / (2 * hh), diff(plus, x_base[..., None, :]) / hh, diff(x_base[..., None, :], minus) / hh]
+        out = [diff(plus, minus) / (2 * hh), diff(plus, x_base[..., None, :]) / hh,
+               diff(x_base[..., None, :], minus) / hh]
         return np.swapaxes(np.stack(out), -1, -2)
 
     Ffd = sensitivity(s, n, hx)
@@ -170,8 +172,9 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     # covariance recursion, independent of z
     _close(f"{name}.step", Po[..., 0, :, :], P[..., 1:, :, :], max(rtol, 1e-9),
            "the covariance after the step at the reference differs from gains()'s P[k+1]")
-    _close(f"{name}.step", Po[..., 1:1 + 2 * n_z, :, :], np.broadcast_to(Po[..., :1, :, :], Po[..., 1:1 + 2 * n_z, :, :].shape),
-           max(rtol, 1e-9), "the covariance depends on the measurement z")
+    _close(f"{name}.step", Po[..., 1:1 + 2 * n_z, :, :],
+           np.broadcast_to(Po[..., :1, :, :], Po[..., 1:1 + 2 * n_z, :, :].shape), max(rtol, 1e-9),
+           "the covariance depends on the measurement z")
 
     # -- error dynamics ----------------------------------------------------------------------------
     from ..reach import has_error_model  # noqa: PLC0415 (reach imports the kit's interfaces only)
@@ -221,10 +224,12 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
 
     # a filter with its own F or B: affine in x̂ beyond them (reach bounds no other filter-side error)
     if model is not None and (model.F is not None or model.B is not None):
-        dx = 3.0 * np.sqrt(np.clip(np.diagonal(Pk, axis1=-2, axis2=-1), 0.0, None)) * rng.choice([-1.0, 1.0], size=batch + (N, n))
+        dx = (3.0 * np.sqrt(np.clip(np.diagonal(Pk, axis1=-2, axis2=-1), 0.0, None))
+              * rng.choice([-1.0, 1.0], size=batch + (N, n)))
         xa, _ = est.step(xk + dx, Pk, uk, z0)
         _close(f"{name}.step", diff(np.asarray(xa, float), x_base), np.einsum("...ij,...j->...i", F_want, dx), 1e-6,
-               "with its own F, the filter is not affine in x̂ beyond it", atol=1e-12 * (1.0 + float(np.max(np.abs(ref.x)))))
+               "with its own F, the filter is not affine in x̂ beyond it",
+               atol=1e-12 * (1.0 + float(np.max(np.abs(ref.x)))))
 
     # -- batching ----------------------------------------------------------------------------------
     # gains and error_model on one reference (what reach/validate/compare analyse) and with one more batch axis

@@ -249,7 +249,8 @@ def check_reduce(set_type: SetType, examples: int = 30) -> None:
         assert G.shape[-1] <= math.floor(order * p.dim + 1e-9), f"{G.shape[-1]} generators after reduce({order})"
         _assert_contains(red, sample_level_set(q, M_LEVEL, 64, rng), M_LEVEL, "reduce")
 
-    _run(body, examples, prob_zonotope_parts(max_generators=12), st.sampled_from([1.0, 1.5, 2.0]), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(max_generators=12), st.sampled_from([1.0, 1.5, 2.0]),
+         st.integers(0, 2**31))
 
 
 def check_project(set_type: SetType, examples: int = 30) -> None:
@@ -280,7 +281,8 @@ def check_box(set_type: SetType, examples: int = 20) -> None:
         sd = np.sqrt(np.clip(np.einsum("...ii->...i", q.S), 0, None))
         tol = 1e-9 * (1 + np.abs(hi) + np.abs(lo))
         assert np.all(pts >= lo - tol) and np.all(pts <= hi + tol), "a bounded-part sample is outside box(m)"
-        assert np.all(q.c + M_LEVEL * sd <= hi + tol) and np.all(q.c - M_LEVEL * sd >= lo - tol), "box(m) misses m sigma"
+        assert np.all(q.c + M_LEVEL * sd <= hi + tol) and np.all(q.c - M_LEVEL * sd >= lo - tol), \
+            "box(m) misses m sigma"
 
     _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
 
@@ -296,7 +298,8 @@ def check_stack_and_batch(set_type: SetType, examples: int = 15) -> None:
         l = rng.normal(size=p.dim)
         h = np.asarray(stacked.support(l, M_LEVEL))
         for k, s in enumerate(sets):
-            np.testing.assert_allclose(h[..., k], np.broadcast_to(s.support(l, M_LEVEL), h[..., k].shape), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(h[..., k], np.broadcast_to(s.support(l, M_LEVEL), h[..., k].shape),
+                                       rtol=1e-12, atol=1e-12)
 
     _run(body, examples, prob_zonotope_parts(batch_shapes=((), (2,))), st.integers(0, 2**31))
 
@@ -677,8 +680,8 @@ class OracleCounts:
         return self
 
 
-def _disjoint_answer(checker: CollisionChecker, sets: ProbabilisticSet, obstacles: Sequence[Any], shape: tuple[int, ...],
-                     **kw: Any) -> np.ndarray:
+def _disjoint_answer(checker: CollisionChecker, sets: ProbabilisticSet, obstacles: Sequence[Any],
+                     shape: tuple[int, ...], **kw: Any) -> np.ndarray:
     """``checker.disjoint`` at ``M_LEVEL``, which must answer a bool array of the sets' batch ``shape``."""
     res = np.asarray(checker.disjoint(sets, obstacles, M_LEVEL, **kw))
     if res.shape != shape:
@@ -852,8 +855,8 @@ def check_checker_brute_force(checker: CollisionChecker, set_type: SetType | Non
 # rings refined at its support point in the current direction; its solution, checked by the residual ``r`` of
 # ``y x = point of K_in + r`` absorbed by subadditivity (``γ(r) <= |r| / (inradius of the box or ball ⊕ footprint)``
 # or ``√(rᵀ(EEᵀ)⁻¹r)``), bounds ``γ`` from above; its equality multipliers are a better direction, whose exact
-# ratio bounds it from below; at most ``GAUGE_LP_ROUNDS`` rounds. Nothing here calls a checker or shares its geometry (no
-# whitening, no GJK).
+# ratio bounds it from below; at most ``GAUGE_LP_ROUNDS`` rounds. Nothing here calls a checker or shares its geometry
+# (no whitening, no GJK).
 GAUGE_MARGIN = 1e-6
 GAUGE_SETS_3D = 400
 GAUGE_LP_ROUNDS = 6
@@ -1073,7 +1076,8 @@ def check_checker_gauge_3d(checker: CollisionChecker, set_type: SetType | None =
     return counts
 
 
-def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType | None = None, examples: int = 10) -> None:
+def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType | None = None,
+                                   examples: int = 10) -> None:
     """Batched results equal per-step results; a ``Moving`` obstacle equals its static shape per step."""
     st_ = _set_type(set_type)
 
@@ -1165,13 +1169,15 @@ BRUTE_FORCE_SETS_3D = 6000
 def collision_checker_checks(checker: CollisionChecker, reference_checker: CollisionChecker | None = None,
                              set_type: SetType | None = None, examples: int | None = None, *,
                              n_sets: int = BRUTE_FORCE_SETS_2D, n_sets_3d: int = BRUTE_FORCE_SETS_3D,
-                             n_gauge_3d: int = GAUGE_SETS_3D, seed: int = 0) -> Iterator[tuple[str, Callable[[], None]]]:
+                             n_gauge_3d: int = GAUGE_SETS_3D,
+                             seed: int = 0) -> Iterator[tuple[str, Callable[[], None]]]:
     """``(name, check)`` pairs for a collision checker (add ``reference_checker`` to compare conservatism).
 
     ``examples`` sizes the hypothesis-driven checks; ``n_sets`` / ``n_sets_3d`` the batched brute-force checks
     (:func:`check_checker_brute_force`); ``n_gauge_3d`` the 3-D check against the exact gauge oracle
-    (:func:`check_checker_gauge_3d`, about 8 s for 400 sets, nearly all of it the oracle's linear programs). The defaults catch, on the reference ``exact`` checker, a ``min``
-    turned ``max`` in its direction search and its ellipse term scaled by 0.9 (tests/test_checkers.py reports
+    (:func:`check_checker_gauge_3d`, about 8 s for 400 sets, nearly all of it the oracle's linear programs). The
+    defaults catch, on the reference ``exact`` checker, a ``min`` turned ``max`` in its direction search and its ellipse
+    term scaled by 0.9 (tests/test_checkers.py reports
     the counts); a slow checker (one call per set, like ``fcl``) may pass fewer and say so."""
     fns: list[Callable[..., None]] = [check_checker_answer_type, check_checker_sound_2d, check_checker_sound_3d,
                                       check_checker_batch_and_moving, check_checker_bad_input]

@@ -7,7 +7,8 @@ import pytest
 from safeguard_core.references import make_references
 from safeguard_core.registry import Session
 from safeguard_core.scenario import resolve_scenario
-from safeguard_core.testing import check_checker_brute_force, check_checker_gauge_3d, check_estimator, check_reach_soundness
+from safeguard_core.testing import (check_checker_brute_force, check_checker_gauge_3d, check_estimator,
+                                    check_reach_soundness)
 
 ANALYSIS = ("dynamics", "sensor", "estimator", "controller", "set_type", "collision_checker")
 

@@ -175,7 +175,8 @@ def test_difference_wraps_roll_pitch_and_yaw_but_not_position():
     ({"bias_regions": [{"center": [0, 0, 0], "half_sizes": [1, -1, 1], "bias_bound": DEFAULT}]},
      r"^bias_regions\[0\] half_sizes: expected non-negative entries"),
     ({"bias_regions": [{"center": [0, 0, 0], "bias_bound": DEFAULT, "radius": 1}]},
-     r"^bias_regions\[0\]: expected keys center, half_sizes, bias_bound; unknown \['radius'\], missing \['half_sizes'\]$"),
+     r"^bias_regions\[0\]: expected keys center, half_sizes, bias_bound; "
+     r"unknown \['radius'\], missing \['half_sizes'\]$"),
     ({"bias_regions": ["region"]}, r"^bias_regions\[0\]: expected a table"),
 ])
 def test_bad_parameters_are_one_line_naming_expected_and_got(kwargs, pattern):
@@ -220,7 +221,8 @@ def test_the_sweep_scales_R_and_every_bias_bound():
     from safeguard_quadrotor import sensor as module
 
     session = Session(autoload=False, plugins=[module])
-    region = {"center": [0.0, 0.0, 1.5], "half_sizes": [3.0, 3.0, 1.5], "bias_bound": [0.15, 0.15, 0.15, 0.0, 0.0, 0.01]}
+    region = {"center": [0.0, 0.0, 1.5], "half_sizes": [3.0, 3.0, 1.5],
+              "bias_bound": [0.15, 0.15, 0.15, 0.0, 0.0, 0.01]}
     sc = scenario_from_dict({"sensor": {"plugin": "gnss-imu", "bias_regions": [region]}})
     scaled = sc.scaled_uncertainty(1.0, 2.0, 3.0, session=session)
     params = scaled.params("sensor")

@@ -191,9 +191,11 @@ def test_too_dense_a_forest_is_one_line():
 
 
 @pytest.mark.parametrize("kwargs, pattern", [
-    ({"start_x": (-6.5, -4.5)}, r"^\[task\] start_x/start_y/start_z: expected a start region inside the \[world\] bounds"),
+    ({"start_x": (-6.5, -4.5)},
+     r"^\[task\] start_x/start_y/start_z: expected a start region inside the \[world\] bounds"),
     ({"start_z": (0.05, 1.0)}, r"^\[task\] start_x/start_y/start_z: expected a start region inside"),
-    ({"start_x": (4.5, 5.0)}, r"^\[task\] start_x/start_y/start_z: expected a start region apart from the \[world\] goal"),
+    ({"start_x": (4.5, 5.0)},
+     r"^\[task\] start_x/start_y/start_z: expected a start region apart from the \[world\] goal"),
     ({"band_x": (3.0, -3.0)}, r"^\[task\] band_x: expected \[low, high\] with low <= high, got \[3.0, -3.0\]$"),
     ({"column_half_width": (-0.1, 0.2)}, r"^\[task\] column_half_width: expected values >= 0, got \[-0.1, 0.2\]$"),
     ({"box_z": (1.0,)}, r"^\[task\] box_z: expected shape \(2,\), got shape \(1,\)$"),
@@ -214,13 +216,15 @@ def test_a_rover_world_or_dynamics_is_refused():
     from safeguard_core.scenario import load_scenario
 
     rover = load_scenario()
-    with pytest.raises(ScenarioError, match=r"expected a 3-D \[world\] \(bounds \(3, 2\)\), got bounds of shape \(2, 2\)"):
+    with pytest.raises(ScenarioError,
+                       match=r"expected a 3-D \[world\] \(bounds \(3, 2\)\), got bounds of shape \(2, 2\)"):
         QuadrotorForestTask(world=rover.world)
 
     class Dubins:
         n_x, position_dims, angle_dims = 4, (0, 1), (2,)
 
-    with pytest.raises(ScenarioError, match=r"expected dynamics with the state .* got n_x = 4, position_dims = \[0, 1\]"):
+    with pytest.raises(ScenarioError,
+                       match=r"expected dynamics with the state .* got n_x = 4, position_dims = \[0, 1\]"):
         QuadrotorForestTask(dynamics=Dubins())
 
 
@@ -274,7 +278,8 @@ def test_observe_batch_equals_observe_for_worlds_of_different_sizes(task):
 def test_bad_reference_states_are_one_line(task, bad, pattern):
     with pytest.raises(InputError, match=pattern):
         task.observe(world(), bad)
-    with pytest.raises(InputError, match=r"observe_batch: expected x_refs of shape \(2, 10\) for 2 worlds, got shape \(3, 10\)"):
+    with pytest.raises(InputError,
+                       match=r"observe_batch: expected x_refs of shape \(2, 10\) for 2 worlds, got shape \(3, 10\)"):
         task.observe_batch([world(), world()], np.zeros((3, 10)))
 
 

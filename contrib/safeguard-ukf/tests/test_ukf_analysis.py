@@ -23,7 +23,8 @@ P0_OTHER = np.array([[2e-4, 3e-5, 0.0, 1e-5], [3e-5, 1e-4, 0.0, 0.0], [0.0, 0.0,
 @pytest.fixture(scope="module")
 def refs(rover):
     rng = np.random.default_rng(9)
-    x0 = np.stack([rng.uniform(-6, -4, 5), rng.uniform(-1, 1, 5), rng.uniform(-0.3, 0.3, 5), rng.uniform(0, 0.4, 5)], -1)
+    x0 = np.stack([rng.uniform(-6, -4, 5), rng.uniform(-1, 1, 5), rng.uniform(-0.3, 0.3, 5), rng.uniform(0, 0.4, 5)],
+                  -1)
     return make_references(rover.dynamics, x0, rng.uniform(-0.5, 0.5, (5, 2)))
 
 
@@ -253,7 +254,8 @@ def test_a_ukf_that_hides_its_spread_is_caught_by_the_kit(session):
     st = sc.build(session, kinds=("dynamics", "sensor", "estimator"))
     hidden = type("HiddenSpread", (type(st.estimator),), {"error_model": lambda self, reference, L, P: None})
     ukf = hidden(P0=st.estimator.P0, dynamics=st.dynamics, sensor=st.sensor, m=sc.m)
-    with pytest.raises(AssertionError, match=r"HiddenSpread.step: (∂x̂⁺/∂x̂ at the reference differs|.*misses x̃_\(k\+1\))"):
+    with pytest.raises(AssertionError,
+                       match=r"HiddenSpread.step: (∂x̂⁺/∂x̂ at the reference differs|.*misses x̃_\(k\+1\))"):
         check_estimator(ukf, st.dynamics, st.sensor, candidates=3)
 
 

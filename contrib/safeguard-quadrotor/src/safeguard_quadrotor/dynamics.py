@@ -187,14 +187,16 @@ class Quadrotor(Dynamics):
         self.tilt_limit = math.radians(tilt)
         self.thrust_to_weight = as_positive_scalar("thrust_to_weight", thrust_to_weight)
         if not self.thrust_to_weight > 1.0:
-            raise InputError(f"thrust_to_weight: expected more than 1 (it must be able to hover), got {thrust_to_weight!r}")
+            raise InputError("thrust_to_weight: expected more than 1 (it must be able to hover), "
+                             f"got {thrust_to_weight!r}")
         self.thrust_limit = self.thrust_to_weight * GRAVITY
         az = as_positive_scalar("vertical_accel_limit", vertical_accel_limit)
         # the thrust vector of the steepest, strongest commanded acceleration must stay within the thrust limit
         if not (GRAVITY + az) / math.cos(self.tilt_limit) <= self.thrust_limit or not az < GRAVITY:
             raise InputError(
                 f"vertical_accel_limit: expected at most {self.thrust_limit * math.cos(self.tilt_limit) - GRAVITY:.3g} "
-                f"m/s^2 (thrust limit {self.thrust_to_weight:g} g at {tilt:g} deg tilt) and below g, got {vertical_accel_limit!r}")
+                f"m/s^2 (thrust limit {self.thrust_to_weight:g} g at {tilt:g} deg tilt) and below g, "
+                f"got {vertical_accel_limit!r}")
         self.vertical_accel_limit = az
         needed = self.braking_steps()
         if self.fail_safe_steps < needed:

@@ -77,7 +77,8 @@ class BiasRegion3D:
 
 def _regions(value: Any) -> tuple[BiasRegion3D, ...]:
     return as_tables("bias_regions", value, ("center", "half_sizes", "bias_bound"),
-                     lambda spec, where: BiasRegion3D(spec["center"], spec["half_sizes"], spec["bias_bound"], where), BiasRegion3D)
+                     lambda spec, where: BiasRegion3D(spec["center"], spec["half_sizes"], spec["bias_bound"], where),
+                     BiasRegion3D)
 
 
 @functools.lru_cache(maxsize=8)

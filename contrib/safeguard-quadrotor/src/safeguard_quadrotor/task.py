@@ -12,8 +12,8 @@ State layout (the ``quadrotor`` dynamics): ``x (10,) = [px, py, pz, vx, vy, vz, 
   over worlds, by rejection: a candidate closer than ``min_gap`` (Euclidean box-to-box distance) to an earlier
   obstacle, to the start region (the box of all possible starts) or to the goal box is rejected (the first
   valid one of 16 candidates is taken, up to 64; a forest where some obstacle finds no room is drawn again from
-  scratch, so dense parameters do not skew the last obstacles). Only ``rng`` is drawn from, in a fixed order: the same seed gives
-  the same worlds.
+  scratch, so dense parameters do not skew the last obstacles). Only ``rng`` is drawn from, in a fixed order: the
+  same seed gives the same worlds.
 
   *Solvable*: every two obstacles are at least ``min_gap`` apart and ``min_gap >= 2·footprint`` (checked), so
   the robot's ball fits between any two of them; no single obstacle is as wide as the band. With
@@ -51,10 +51,10 @@ State layout (the ``quadrotor`` dynamics): ``x (10,) = [px, py, pz, vx, vy, vz, 
   ``d`` is the distance to the goal box (0 inside), ``d_after`` where the event happened; ``c_min`` the
   smallest clearance (distance to an obstacle minus the footprint) along the segment up to the event. The
   rover task's design (potential-based progress, a time penalty, ±10 for the terminal events) plus one term:
-  the clearance penalty. Trunks are thin and the segments long (up to 1.5 m: 1.5 s at up to 1 m/s), so the planner would otherwise learn
-  to graze them; the safeguard then rejects those plans under noise and bias, and the planner alone collides
-  more often. The penalty is zero beyond ``CLEARANCE_MARGIN`` (0.3 m) and at most ``CLEARANCE_WEIGHT`` (0.5,
-  a quarter of one full-speed segment's progress) when touching.
+  the clearance penalty. Trunks are thin and the segments long (up to 1.5 m: 1.5 s at up to 1 m/s), so the planner
+  would otherwise learn to graze them; the safeguard then rejects those plans under noise and bias, and the planner
+  alone collides more often. The penalty is zero beyond ``CLEARANCE_MARGIN`` (0.3 m) and at most ``CLEARANCE_WEIGHT``
+  (0.5, a quarter of one full-speed segment's progress) when touching.
 
 Scenario section ``[task]``: ``plugin = "quadrotor-forest"`` and the parameters of ``QuadrotorForestTask``.
 """
@@ -118,7 +118,8 @@ def box_distance(c1: np.ndarray, h1: np.ndarray, c2: np.ndarray, h2: np.ndarray)
 
 @njit(cache=True)
 def _samples(q: np.ndarray, substeps: int, c: np.ndarray, h: np.ndarray, gc: np.ndarray, gh: np.ndarray,
-             bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
+             bounds: np.ndarray,
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     B, T1, m = q.shape[0], q.shape[1], c.shape[1]
     P = (T1 - 1) * substeps + 1
     p = np.empty((B, P, 3))
@@ -258,9 +259,10 @@ class QuadrotorForestTask(Task):
                                 f"shape {b.shape}")
         if dynamics is not None and (int(dynamics.n_x) != N_X or tuple(dynamics.position_dims) != POSITION_DIMS
                                      or tuple(getattr(dynamics, "angle_dims", ())) != ANGLE_DIMS):
-            raise ScenarioError(f"[task] quadrotor-forest: expected dynamics with the state [p (3), v (3), roll, pitch, "
-                                f"yaw, T] (n_x = 10, position_dims = [0, 1, 2], angle_dims = [6, 7, 8]), got n_x = "
-                                f"{int(dynamics.n_x)}, position_dims = {list(dynamics.position_dims)}, angle_dims = "
+            raise ScenarioError("[task] quadrotor-forest: expected dynamics with the state "
+                                "[p (3), v (3), roll, pitch, yaw, T] (n_x = 10, position_dims = [0, 1, 2], "
+                                f"angle_dims = [6, 7, 8]), got n_x = {int(dynamics.n_x)}, "
+                                f"position_dims = {list(dynamics.position_dims)}, angle_dims = "
                                 f"{list(getattr(dynamics, 'angle_dims', ()))}")
         start = np.asarray(world.start, float)
         if start.shape != (N_X,):
@@ -285,8 +287,9 @@ class QuadrotorForestTask(Task):
             raise ScenarioError(f"[task] floor_and_ceiling: expected true or false, got {floor_and_ceiling!r}")
         self.floor_and_ceiling = bool(floor_and_ceiling)
         if self.min_gap < 2 * self.footprint:
-            raise ScenarioError(f"[task] min_gap: expected at least twice the [world] footprint ({2 * self.footprint:g}: "
-                                f"the robot must fit between two obstacles), got {self.min_gap:g}")
+            raise ScenarioError("[task] min_gap: expected at least twice the [world] footprint "
+                                f"({2 * self.footprint:g}: the robot must fit between two obstacles), "
+                                f"got {self.min_gap:g}")
         r = self.ranges
         lo = np.array([r["start_x"][0], r["start_y"][0], r["start_z"][0]])
         hi = np.array([r["start_x"][1], r["start_y"][1], r["start_z"][1]])
@@ -346,7 +349,8 @@ class QuadrotorForestTask(Task):
         else:
             raise InputError(f"[task] quadrotor-forest: could not place {self.columns} columns and {self.boxes} boxes "
                              f"at least min_gap = {self.min_gap:g} m apart and from the start region and the goal "
-                             f"({RESTARTS} attempts); use fewer or smaller obstacles, a smaller min_gap or a wider band")
+                             f"({RESTARTS} attempts); use fewer or smaller obstacles, "
+                             "a smaller min_gap or a wider band")
         bounds, goal, fp = self.bounds.copy(), Box(self.goal_c, self.goal_h), self.footprint
         return [World(bounds, starts[i], goal, tuple(Box(C[i, j], H[i, j]) for j in range(M)) + self._slabs, fp)
                 for i in range(n)]

@@ -233,7 +233,8 @@ class UKF(Estimator):
 
 
 class RuntimeUKF(RuntimeFilter):
-    """One robot, one step per call: ``RuntimeUKF(ukf, x0, P0).update(u, z) -> x̂`` (``safeguard_core.runtime.RuntimeFilter``)."""
+    """One robot, one step per call: ``RuntimeUKF(ukf, x0, P0).update(u, z) -> x̂``
+    (``safeguard_core.runtime.RuntimeFilter``)."""
 
     def __init__(self, ukf: UKF, x0: Any, P0: Any | None = None) -> None:
         super().__init__(ukf, x0, P0, n_u=ukf.dynamics.n_u, n_z=ukf.n_z)
