@@ -2,7 +2,7 @@
 """Bootstrap and run safeguard-core with nothing but Python >= 3.10 and the package registries.
 
     python3 dev.py demo   # set up .venv (once), run the safeguarded rover demo -> results/demo/
-    python3 dev.py test   # set up .venv (once), run the whole test suite
+    python3 dev.py test   # set up .venv (once), run ``ruff check .``, then the whole test suite
 
 Setup installs torch first, pinned to the CPU build this project is tested with (``torch==2.13.0``;
 override with SAFEGUARD_TORCH="torch==X" or SAFEGUARD_TORCH=skip), so that the project's own
@@ -10,6 +10,9 @@ override with SAFEGUARD_TORCH="torch==X" or SAFEGUARD_TORCH=skip), so that the p
 Then ``pip install -e .[test]`` together with every distribution under ``contrib/`` (each is shaped like a third
 party's plugin: its own ``pyproject.toml``, entry points and tests), all editable, in one pip call. A stamp file
 makes later runs skip setup until one of those ``pyproject.toml`` files changes.
+
+``test`` lints first: the venv's ruff (pinned in the ``test`` extra) runs ``ruff check .`` from the repository root
+with the settings in ``pyproject.toml``; a finding fails the command before pytest starts.
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ TORCH = os.environ.get("SAFEGUARD_TORCH", "torch==2.13.0")
 # The main job: the most complete pipeline that exists (see README).
 DEMO = ["safeguard", "run", "--out", "results/demo"]
 TEST = ["pytest", "-n", "2", "-q"]
+LINT = ["ruff", "check", "."]  # run before TEST; arguments after `test` go to pytest only
 
 
 def _run(cmd: list[str], **kw) -> None:
@@ -83,6 +87,11 @@ def main(argv: list[str]) -> int:
     cmd = {"demo": DEMO, "test": TEST, "setup": None}[argv[0]]
     if cmd is None:
         return 0
+    if argv[0] == "test":
+        try:
+            _run([str(BIN / LINT[0])] + LINT[1:], cwd=ROOT, env=env)
+        except subprocess.CalledProcessError as exc:
+            return exc.returncode
     cmd = [str(BIN / cmd[0])] + cmd[1:] + argv[1:]
     return subprocess.run(cmd, cwd=ROOT, env=env).returncode
 
