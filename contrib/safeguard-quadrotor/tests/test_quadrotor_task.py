@@ -66,7 +66,7 @@ def gap(c1, h1, c2, h2):
     return float(np.sqrt(d @ d))
 
 
-# -- documented numbers -------------------------------------------------------------------------------------------------------
+# -- documented numbers ------------------------------------------------------------------------------------------------
 def test_reward_constants_are_the_documented_ones(task):
     assert (qt.PROGRESS_WEIGHT, qt.GOAL_BONUS, qt.COLLISION_PENALTY, qt.OUT_OF_WORLD_PENALTY, qt.TIME_PENALTY,
             qt.CLEARANCE_WEIGHT, qt.CLEARANCE_MARGIN, qt.SUBSTEPS) == (1.0, 10.0, 10.0, 10.0, 0.05, 0.5, 0.3, 4)
@@ -74,7 +74,7 @@ def test_reward_constants_are_the_documented_ones(task):
     assert QuadrotorForestTask(nearest=2).observation_dim == 32
 
 
-# -- sampling ------------------------------------------------------------------------------------------------------------------------
+# -- sampling ----------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("seed", [0, 5, 2024])
 def test_same_seed_same_worlds_other_seed_other_worlds(task, seed):
     a = task.sample(np.random.default_rng(seed), 40)
@@ -191,9 +191,11 @@ def test_too_dense_a_forest_is_one_line():
 
 
 @pytest.mark.parametrize("kwargs, pattern", [
-    ({"start_x": (-6.5, -4.5)}, r"^\[task\] start_x/start_y/start_z: expected a start region inside the \[world\] bounds"),
+    ({"start_x": (-6.5, -4.5)},
+     r"^\[task\] start_x/start_y/start_z: expected a start region inside the \[world\] bounds"),
     ({"start_z": (0.05, 1.0)}, r"^\[task\] start_x/start_y/start_z: expected a start region inside"),
-    ({"start_x": (4.5, 5.0)}, r"^\[task\] start_x/start_y/start_z: expected a start region apart from the \[world\] goal"),
+    ({"start_x": (4.5, 5.0)},
+     r"^\[task\] start_x/start_y/start_z: expected a start region apart from the \[world\] goal"),
     ({"band_x": (3.0, -3.0)}, r"^\[task\] band_x: expected \[low, high\] with low <= high, got \[3.0, -3.0\]$"),
     ({"column_half_width": (-0.1, 0.2)}, r"^\[task\] column_half_width: expected values >= 0, got \[-0.1, 0.2\]$"),
     ({"box_z": (1.0,)}, r"^\[task\] box_z: expected shape \(2,\), got shape \(1,\)$"),
@@ -214,17 +216,19 @@ def test_a_rover_world_or_dynamics_is_refused():
     from safeguard_core.scenario import load_scenario
 
     rover = load_scenario()
-    with pytest.raises(ScenarioError, match=r"expected a 3-D \[world\] \(bounds \(3, 2\)\), got bounds of shape \(2, 2\)"):
+    with pytest.raises(ScenarioError,
+                       match=r"expected a 3-D \[world\] \(bounds \(3, 2\)\), got bounds of shape \(2, 2\)"):
         QuadrotorForestTask(world=rover.world)
 
     class Dubins:
         n_x, position_dims, angle_dims = 4, (0, 1), (2,)
 
-    with pytest.raises(ScenarioError, match=r"expected dynamics with the state .* got n_x = 4, position_dims = \[0, 1\]"):
+    with pytest.raises(ScenarioError,
+                       match=r"expected dynamics with the state .* got n_x = 4, position_dims = \[0, 1\]"):
         QuadrotorForestTask(dynamics=Dubins())
 
 
-# -- observation ----------------------------------------------------------------------------------------------------------------------
+# -- observation -------------------------------------------------------------------------------------------------------
 def test_observation_layout_by_hand():
     t = QuadrotorForestTask(nearest=4)
     w = world([((1.0, 0.0, 1.5), (0.3, 0.3, 1.5)),      # column: gaps (0.7, 0, 0) -> 0.7
@@ -274,7 +278,8 @@ def test_observe_batch_equals_observe_for_worlds_of_different_sizes(task):
 def test_bad_reference_states_are_one_line(task, bad, pattern):
     with pytest.raises(InputError, match=pattern):
         task.observe(world(), bad)
-    with pytest.raises(InputError, match=r"observe_batch: expected x_refs of shape \(2, 10\) for 2 worlds, got shape \(3, 10\)"):
+    with pytest.raises(InputError,
+                       match=r"observe_batch: expected x_refs of shape \(2, 10\) for 2 worlds, got shape \(3, 10\)"):
         task.observe_batch([world(), world()], np.zeros((3, 10)))
 
 
@@ -294,7 +299,7 @@ def test_observations_stay_inside_the_declared_bounds(task, dyn):
     assert np.all(obs >= lo) and np.all(obs <= hi)
 
 
-# -- segment outcome and reward -------------------------------------------------------------------------------------------------------
+# -- segment outcome and reward ----------------------------------------------------------------------------------------
 COLUMN = ((0.0, 0.0, 1.5), (0.3, 0.3, 1.5))
 FLOATER = ((2.0, 2.0, 1.5), (0.3, 0.3, 0.3))
 
@@ -412,7 +417,7 @@ def test_compiled_samples_match_a_numpy_reference():
     assert (dist == 0).any() and out.any() and at_goal.any()   # the draw exercises every case
 
 
-# -- the framework's environment, with the real dynamics ------------------------------------------------------------------------------
+# -- the framework's environment, with the real dynamics ---------------------------------------------------------------
 def test_task_batch_steps_and_resets(task, dyn):
     batch = TaskBatch(8, task=task, dynamics=dyn, max_segments=3)
     rng = np.random.default_rng(0)
