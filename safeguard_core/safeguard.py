@@ -209,6 +209,15 @@ def _private(ref: Reference) -> Reference:
 
 
 @dataclass(frozen=True)
+class RiskState:
+    """Under ``max_risk``: the executed steps' terms of the plan bound so far, and the risk analysis' start (its reach
+    at ``RISK_LEVEL``, chained segment by segment like the safety analysis)."""
+
+    spent: float
+    start: ReachStart
+
+
+@dataclass(frozen=True)
 class _Step:
     """A verified segment and everything needed to continue from it (all computed under the fault handler);
     ``reference`` None: nothing verified safe within the budget."""
@@ -219,16 +228,7 @@ class _Step:
     checked: int
     start: ReachStart | None = None
     reached_goal: bool = False
-    risk: "RiskState | None" = None  # the plan bound's state after this segment (with max_risk only)
-
-
-@dataclass(frozen=True)
-class RiskState:
-    """Under ``max_risk``: the executed steps' terms of the plan bound so far, and the risk analysis' start (its reach
-    at ``RISK_LEVEL``, chained segment by segment like the safety analysis)."""
-
-    spent: float
-    start: ReachStart
+    risk: RiskState | None = None  # the plan bound's state after this segment (with max_risk only)
 
 
 class Safeguard:

@@ -457,18 +457,15 @@ def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
         v = out[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise ScenarioError(f"[safeguard] {key}: expected an integer >= {low}, got {v!r}")
-    v = out["max_seconds"]
-    if v is not None and (not is_number(v) or not 0 < v <= 1e6):
-        raise ScenarioError(f"[safeguard] max_seconds: expected a number of seconds in (0, 1e6] (leave it out for no "
-                            f"wall-clock budget), got {v!r}")
-    out["max_seconds"] = None if v is None else float(v)
+    for key, high, what in (("max_seconds", 1e6, "a number of seconds in (0, 1e6] (leave it out for no wall-clock "
+                                                 "budget)"),
+                             ("max_risk", 1.0, "a collision-probability bound in (0, 1] (leave it out for none)")):
+        v = out[key]  # optional numbers in (0, high]
+        if v is not None and (not is_number(v) or not 0 < v <= high):
+            raise ScenarioError(f"[safeguard] {key}: expected {what}, got {v!r}")
+        out[key] = None if v is None else float(v)
     if out["distance"] not in DISTANCES:
         raise ScenarioError(f"[safeguard] distance: expected one of {', '.join(DISTANCES)}, got {out['distance']!r}")
-    v = out["max_risk"]
-    if v is not None and (not is_number(v) or not 0 < v <= 1):
-        raise ScenarioError(f"[safeguard] max_risk: expected a collision-probability bound in (0, 1] (leave it out "
-                            f"for none), got {v!r}")
-    out["max_risk"] = None if v is None else float(v)
     return out
 
 

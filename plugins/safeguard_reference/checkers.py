@@ -298,6 +298,8 @@ def _make_group(kind: str, steps: np.ndarray | None, params: list[tuple], shared
 class _BaseChecker(CollisionChecker):
     exact: ClassVar[bool] = False  # claims: disjoint whenever the set truly misses the obstacles
     position_dimensions: ClassVar[tuple[int, ...]] = (2, 3)  # what disjoint accepts (checked when a stack is built)
+    # True: _check_all tests the generators for NaN and infinity itself (while it reads them) instead of _set_parts
+    generators_in_check: ClassVar[bool] = False
 
     def disjoint(
         self,
@@ -307,18 +309,29 @@ class _BaseChecker(CollisionChecker):
         time_indices: np.ndarray | None = None,
         footprint: float = 0.0,
     ) -> np.ndarray:
-        """``bool (..., T)``: True where the level-``m`` set grown by ``footprint`` misses every obstacle."""
+        """``bool (..., T)``: True where the level-``m`` set grown by ``footprint`` misses every obstacle. Input errors
+        come in one order (scalars, centre, generators, covariance, dimension, time indices, obstacles) whichever
+        step tests the generators."""
         m, footprint = _check_scalars(m, footprint)
-        parts = _set_parts(sets, m)
+        parts = _set_parts(sets, m, generators_later=self.generators_in_check)
         d = parts.c.shape[-1]
-        if d not in (2, 3):
-            raise InputError(f"disjoint: expected 2-D or 3-D position sets, got dimension {d}")
-        T = parts.batch[-1]
-        ti = _time_indices(time_indices, T)
-        return self._check_all(parts, obstacles, d, ti, footprint).reshape(parts.batch)
+        try:
+            if d not in (2, 3):
+                raise InputError(f"disjoint: expected 2-D or 3-D position sets, got dimension {d}")
+            ti = _time_indices(time_indices, parts.batch[-1])
+            prepared = self._prepare(obstacles, d, ti)
+        except InputError:
+            if self.generators_in_check:
+                _finite_generators(parts.G)
+            raise
+        return self._check_all(parts, obstacles, d, ti, footprint, prepared).reshape(parts.batch)
+
+    def _prepare(self, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray) -> Any:
+        """Obstacle data validated before any check (default: nothing; :meth:`_check_all` validates as it goes)."""
+        return None
 
     def _check_all(self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray,
-                   footprint: float) -> np.ndarray:
+                   footprint: float, prepared: Any = None) -> np.ndarray:
         """Disjoint ``bool (B, T)`` against every obstacle: one :meth:`_check` per group of shapes."""
         free = np.ones(parts.c.shape[:2], dtype=bool)
         for grp in _groups(obstacles, d, ti):
@@ -522,37 +535,24 @@ class ExactChecker(_BaseChecker):
         sets = ProbZonotope.from_parts(np.zeros((1, dim)), 0.1 * np.eye(dim)[None], 0.01 * np.eye(dim)[None])
         self.disjoint(sets, (Box(np.full(dim, 0.45), np.full(dim, 0.2)),), 3.0)
 
-    def disjoint(
-        self,
-        sets: ProbabilisticSet,
-        obstacles: Sequence[Obstacle],
-        m: float,
-        time_indices: np.ndarray | None = None,
-        footprint: float = 0.0,
-    ) -> np.ndarray:
-        """``bool (..., T)``: True where the level-``m`` set grown by ``footprint`` misses every obstacle (the base
-        class's validation, in its order; in 2-D the kernel tests the generators for NaN and infinity as it reads
-        them, instead of a separate pass)."""
-        m, footprint = _check_scalars(m, footprint)
-        parts = _set_parts(sets, m, generators_later=True)
-        d = parts.c.shape[-1]
-        try:
-            if d not in (2, 3):
-                raise InputError(f"disjoint: expected 2-D or 3-D position sets, got dimension {d}")
-            ti = _time_indices(time_indices, parts.batch[-1])
-            table = _table_2d(obstacles, ti) if d == 2 else None
-        except InputError:
+    generators_in_check: ClassVar[bool] = True  # the 2-D kernel tests them while it sums their hulls
+
+    def _prepare(self, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray) -> Any:
+        """In 2-D the obstacles as the compiled kernel's table (:func:`_table_2d`); in 3-D nothing."""
+        return _table_2d(obstacles, ti) if d == 2 else None
+
+    def _check_all(self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray,
+                   footprint: float, prepared: Any = None) -> np.ndarray:
+        """2-D: one compiled pass over every (set, step) and obstacle; 3-D: the base class's loop over shapes."""
+        if prepared is None or not prepared[0].shape[0]:
             _finite_generators(parts.G)
-            raise
-        if table is None or not table[0].shape[0]:
-            _finite_generators(parts.G)
-            free = np.ones(parts.c.shape[:2], dtype=bool) if table is not None else \
-                super()._check_all(parts, obstacles, d, ti, footprint)
-            return free.reshape(parts.batch)
-        free, finite = _exact_2d_compiled(parts.c, parts.G, parts.Q, *table, footprint, with_status=True)
+            if prepared is not None:  # 2-D without obstacles
+                return np.ones(parts.c.shape[:2], dtype=bool)
+            return super()._check_all(parts, obstacles, d, ti, footprint)
+        free, finite = _exact_2d_compiled(parts.c, parts.G, parts.Q, *prepared, footprint, with_status=True)
         if not finite:  # a hull sum that is not finite: NaN or infinity in the generators (or an overflow)
             _finite_generators(parts.G)
-        return free.reshape(parts.batch)
+        return free
 
     def geometry_only(self, c: np.ndarray, G: np.ndarray, Q: np.ndarray, box: Any) -> np.ndarray:
         """The exact 2-D geometry alone, every cheap certificate bypassed (the worst case ``safeguard bench
@@ -564,14 +564,7 @@ class ExactChecker(_BaseChecker):
 
 
     def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
-        if grp.kind in ("polygon", "disk"):
-            if grp.kind == "polygon":
-                V = grp.verts if grp.steps is None else grp.verts[None]
-                rho = 0.0
-            else:
-                V = (grp.center[None, :] if grp.steps is None else grp.center[None, :, None, :])
-                rho = grp.radius if grp.steps is None else np.asarray(grp.radius)[None, :]
-            return _exact_2d(c, G, Q, V, rho, footprint)
+        """3-D groups (2-D ones go to the compiled pass of :meth:`_check_all`; ``_exact_2d`` is its numpy oracle)."""
         center = grp.center if grp.steps is None else grp.center[None]
         if grp.kind == "box3":
             half = grp.half if grp.steps is None else grp.half[None]

@@ -61,15 +61,13 @@ def chi2_radius(m: float, d: int) -> float:
         raise InputError(f"chi2_radius: expected a dimension d >= 1, got {d!r}")
     if not (np.isfinite(m) and m > 0):
         raise InputError(f"chi2_radius: expected a confidence level m > 0, got {m!r}")
-    if d == 1:
-        return float(m)  # exact
-    # χ²_d⁻¹(p) from the upper tail 1 − p = erfc(m/√2): accurate where p rounds to 1 (``chi2.ppf(erf(m/√2))``
-    # overstates r by 3e-4 at m = 8), and a special function, 40× cheaper than ``chi2.ppf`` for uncached levels
-    return float(np.sqrt(chdtri(int(d), math.erfc(float(m) / math.sqrt(2.0)))))
+    return float(radii(np.float64(m), int(d)))
 
 
 def radii(levels: np.ndarray, d: int) -> np.ndarray:
-    """:func:`chi2_radius` elementwise for an array of levels ``> 0`` (the same formula, vectorized)."""
+    """:func:`chi2_radius` elementwise for an array of levels ``> 0``: ``m`` itself in 1-D (exact); otherwise
+    ``χ²_d⁻¹(p)`` from the upper tail ``1 − p = erfc(m/√2)``, accurate where ``p`` rounds to 1 (``chi2.ppf(erf(m/√2))``
+    overstates r by 3e-4 at m = 8) and a special function, 40× cheaper than ``chi2.ppf`` for uncached levels."""
     lv = np.asarray(levels, dtype=float)
     if d == 1:
         return lv.copy()

@@ -900,17 +900,16 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
     uncertainty), the planner alone's goal fraction once, then each campaign's safeguarded figures; a totals row.
     Campaigns whose parameters differ are refused (their rows would not be paired)."""
     first = campaigns[0]
+
+    def factors(c: dict[str, Any]) -> list[tuple[float, float, float]]:
+        return sorted((s["q"], s["r"], s["b"]) for s in c["scenarios"])
+
     for label, c in zip(labels[1:], campaigns[1:]):
         for k in SAME_KEYS:
             if c[k] != first[k]:
                 raise InputError(f"campaign {label!r}: {k} is {c[k]!r}, but {first[k]!r} in {labels[0]!r}: "
                                  "side by side needs the same environments, seeds and rollouts")
-
-    def factors(c: dict[str, Any]) -> list[tuple[float, float, float]]:
-        return sorted((s["q"], s["r"], s["b"]) for s in c["scenarios"])
-
-    for label, c in zip(labels[1:], campaigns[1:]):  # the rows are paired in order: the same scenarios, each once
-        if factors(c) != factors(first):
+        if factors(c) != factors(first):  # the rows are paired in order: the same scenarios, each once
             raise InputError(f"campaign {label!r}: scenarios (Q, R, b̄) {factors(c)}, but {factors(first)} in "
                              f"{labels[0]!r}: side by side needs the same scenarios")
     head = ["Q", "R", "b̄", "goal, planner alone"] + [f"{fig} ({label})" for label in labels
