@@ -2,8 +2,8 @@
 """Bootstrap and run safeguard-core with nothing but Python >= 3.10 and the package registries.
 
     python3 dev.py demo   # set up .venv (once), run the safeguarded rover demo -> results/demo/
-    python3 dev.py test   # set up .venv (once), run ``ruff check .``, then the whole test suite with line
-                          # coverage (fails below 80 %)
+    python3 dev.py test   # set up .venv (once), then every check CI runs, in order (see CHECKS below):
+                          # lint, format, the whole test suite with line coverage (fails below 80 %)
 
 Setup installs torch first, pinned to the CPU build this project is tested with (``torch==2.13.0``;
 override with SAFEGUARD_TORCH="torch==X" or SAFEGUARD_TORCH=skip), so that the project's own
@@ -12,15 +12,18 @@ Then ``pip install -e .[test]`` together with every distribution under ``contrib
 party's plugin: its own ``pyproject.toml``, entry points and tests), all editable, in one pip call. A stamp file
 makes later runs skip setup until one of those ``pyproject.toml`` files changes.
 
-``test`` lints first: the venv's ruff (pinned in the ``test`` extra) runs ``ruff check .`` from the repository root
-with the settings in ``pyproject.toml``; a finding fails the command before pytest starts.
+``test`` runs the steps of ``CHECKS`` from the repository root with the venv's tools (pinned in the ``test`` extra,
+settings in ``pyproject.toml``), stops at the first that fails, and prints how long each step took. Arguments after
+``test`` go to pytest only.
 """
+
 from __future__ import annotations
 
 import hashlib
 import os
 import subprocess
 import sys
+import time
 import venv
 from pathlib import Path
 
@@ -34,7 +37,12 @@ TORCH = os.environ.get("SAFEGUARD_TORCH", "torch==2.13.0")
 # The main job: the most complete pipeline that exists (see README).
 DEMO = ["safeguard", "run", "--out", "results/demo"]
 TEST = ["pytest", "-n", "2", "-q", "--cov", "--cov-report=term"]  # coverage: [tool.coverage] in pyproject.toml
-LINT = ["ruff", "check", "."]  # run before TEST; arguments after `test` go to pytest only
+# What `python3 dev.py test` (and so CI) runs, in order: (name, command). TEST is the step named "tests".
+CHECKS: list[tuple[str, list[str]]] = [
+    ("lint", ["ruff", "check", "."]),
+    ("format", ["ruff", "format", "--check", "."]),
+    ("tests", TEST),
+]
 
 
 def _run(cmd: list[str], **kw) -> None:
@@ -85,16 +93,29 @@ def main(argv: list[str]) -> int:
     # Small batched matrices never gain from BLAS threads, and idle OpenBLAS threads spinning against the
     # worker processes of the tests/campaign cost up to 30x on 2 cores (measured on scipy's DARE).
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
-    cmd = {"demo": DEMO, "test": TEST, "setup": None}[argv[0]]
-    if cmd is None:
+    if argv[0] == "setup":
         return 0
-    if argv[0] == "test":
-        try:
-            _run([str(BIN / LINT[0])] + LINT[1:], cwd=ROOT, env=env)
-        except subprocess.CalledProcessError as exc:
-            return exc.returncode
-    cmd = [str(BIN / cmd[0])] + cmd[1:] + argv[1:]
-    return subprocess.run(cmd, cwd=ROOT, env=env).returncode
+    if argv[0] == "demo":
+        return subprocess.run([str(BIN / DEMO[0])] + DEMO[1:] + argv[1:], cwd=ROOT, env=env).returncode
+    return run_checks(env, argv[1:])
+
+
+def run_checks(env: dict[str, str], pytest_args: list[str]) -> int:
+    """Run CHECKS in order, stop at the first failure, and print each step's wall time."""
+    times: list[tuple[str, float, int]] = []
+    rc = 0
+    for name, cmd in CHECKS:
+        cmd = [str(BIN / cmd[0])] + cmd[1:] + (pytest_args if name == "tests" else [])
+        print("+", " ".join(cmd), flush=True)
+        start = time.perf_counter()
+        rc = subprocess.run(cmd, cwd=ROOT, env=env).returncode
+        times.append((name, time.perf_counter() - start, rc))
+        if rc:
+            break
+    print("\nstep        seconds  result", flush=True)
+    for name, sec, code in times:
+        print(f"{name:<10} {sec:8.1f}  {'ok' if code == 0 else f'FAILED (exit {code})'}", flush=True)
+    return rc
 
 
 if __name__ == "__main__":

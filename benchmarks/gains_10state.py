@@ -18,6 +18,7 @@ here with a linear position + attitude sensor. Prints medians (ms): LQR gains po
 a subset and scaled, it takes seconds) and finite-horizon (a cold batch pays its terminal DAREs, a warm one finds them
 remembered), EKF gains (compiled and the numpy form), and reach (single candidate and the batch).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,8 +66,14 @@ class QuadrotorLike(Dynamics):
     remainder_dims = (6, 7, 8, 9)
     remainder_uses_du = False
 
-    def __init__(self, dt: float = 0.1, segment_steps: int = 30, fail_safe_steps: int = 15, yaw_spread: bool = False,
-                 compiled: bool = True):
+    def __init__(
+        self,
+        dt: float = 0.1,
+        segment_steps: int = 30,
+        fail_safe_steps: int = 15,
+        yaw_spread: bool = False,
+        compiled: bool = True,
+    ):
         self.dt = float(dt)
         self.compiled = compiled
         self.segment_steps, self.fail_safe_steps = segment_steps, fail_safe_steps
@@ -80,10 +87,14 @@ class QuadrotorLike(Dynamics):
         r, p, y = x[..., 6], x[..., 7], x[..., 8]
         cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
         a = np.stack([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr], -1)
-        da = np.stack([  # da[..., i, j] = d a_i / d angle_j
-            np.stack([-cy * sp * sr + sy * cr, cy * cp * cr, -sy * sp * cr + cy * sr], -1),
-            np.stack([-sy * sp * sr - cy * cr, sy * cp * cr, cy * sp * cr + sy * sr], -1),
-            np.stack([-cp * sr, -sp * cr, np.zeros_like(r)], -1)], -2)
+        da = np.stack(
+            [  # da[..., i, j] = d a_i / d angle_j
+                np.stack([-cy * sp * sr + sy * cr, cy * cp * cr, -sy * sp * cr + cy * sr], -1),
+                np.stack([-sy * sp * sr - cy * cr, sy * cp * cr, cy * sp * cr + sy * sr], -1),
+                np.stack([-cp * sr, -sp * cr, np.zeros_like(r)], -1),
+            ],
+            -2,
+        )
         return a, da
 
     def step(self, x, u):
@@ -141,6 +152,7 @@ class QuadrotorLike(Dynamics):
             u[..., 0] = G / (np.cos(params[..., 1]) * np.cos(params[..., 2])) + params[..., 0]
             u[..., 1:] = params[..., 1:]
             return u
+
         return self._roll(x0, cmd, self.segment_steps)
 
     def fail_safe(self, x_end):
@@ -162,6 +174,7 @@ class QuadrotorLike(Dynamics):
             u[..., 2] = np.arctan2(ax, acc[..., 2])
             u[..., 3] = x[..., 8] + (yaw_end - x[..., 8]) / (steps - 1 - k)
             return u
+
         return self._roll(x_end, cmd, steps)
 
 
@@ -234,9 +247,14 @@ def main() -> None:
     from safeguard_reference.lqr import terminal_pair
 
     raw = np.concatenate([A_end.reshape(args.batch, -1), B_end.reshape(args.batch, -1)], 1)
-    out = {"model": args.model, "batch": args.batch, "steps": int(many.n_steps), "threads": thread_count(),
-           "distinct_terminal_pairs": int(len(np.unique(raw, axis=0))),
-           "distinct_terminal_pairs_rounded": int(len(np.unique(terminal_pair(A_end, B_end), axis=0)))}
+    out = {
+        "model": args.model,
+        "batch": args.batch,
+        "steps": int(many.n_steps),
+        "threads": thread_count(),
+        "distinct_terminal_pairs": int(len(np.unique(raw, axis=0))),
+        "distinct_terminal_pairs_rounded": int(len(np.unique(terminal_pair(A_end, B_end), axis=0))),
+    }
 
     def cold():  # a fresh controller's first batch: every distinct terminal pair costs its DARE
         lqr_finite._dare_cache.clear()
@@ -250,7 +268,8 @@ def main() -> None:
     rows["lqr_finite_batch_warm"] = timed(lambda: lqr_finite.gains(many), r)
     rows["lqr_finite_one_warm"] = timed(lambda: lqr_finite.gains(one), r * 5)
     rows["jacobians_batch (one evaluation along the references)"] = timed(
-        lambda: dyn.jacobians(many.x[..., :-1, :], many.u), r)
+        lambda: dyn.jacobians(many.x[..., :-1, :], many.u), r
+    )
     rows["ekf_batch"] = timed(lambda: ekf.gains(many, ekf.P0), r)
     rows["ekf_numpy_batch (gains_generic)"] = timed(lambda: ekf.gains_generic(many, ekf.P0), max(1, r // 3))
     rows["ekf_one"] = timed(lambda: ekf.gains(one, ekf.P0), r * 5)

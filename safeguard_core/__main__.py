@@ -1,4 +1,5 @@
 """``python -m safeguard_core`` = the ``safeguard`` command."""
+
 from .cli import entry
 
 entry()

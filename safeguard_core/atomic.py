@@ -11,6 +11,7 @@ any of them leaves every previous file of the set untouched. ``check_output_dir`
 directory (and the names that will be written into it) *without* creating anything, so that a command
 can refuse bad input before it leaves a half-written directory behind.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -155,8 +156,7 @@ class Outputs:
         self.discard()
 
 
-def check_output_dir(directory: str | os.PathLike[str], names: tuple[str, ...] = (),
-                     option: str = "--out") -> None:
+def check_output_dir(directory: str | os.PathLike[str], names: tuple[str, ...] = (), option: str = "--out") -> None:
     """Refuse (one ``InputError`` line) an output directory that cannot be used, creating nothing.
 
     ``directory`` must be a directory or not exist yet; the nearest existing ancestor must then be a
@@ -183,8 +183,9 @@ def check_output_dir(directory: str | os.PathLike[str], names: tuple[str, ...] =
     if not parent.is_dir():
         raise InputError(f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is not writable "
-                         "(permission denied)")
+        raise InputError(
+            f"{option}: cannot create {shown!r}: {os.fspath(parent)!r} is not writable (permission denied)"
+        )
 
 
 def make_output_dir(directory: str | os.PathLike[str], option: str = "--out") -> list[Path]:
@@ -198,8 +199,9 @@ def make_output_dir(directory: str | os.PathLike[str], option: str = "--out") ->
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise InputError(f"{option}: expected a writable directory, got {os.fspath(directory)!r} "
-                         f"({os_reason(exc)})") from None
+        raise InputError(
+            f"{option}: expected a writable directory, got {os.fspath(directory)!r} ({os_reason(exc)})"
+        ) from None
     return list(reversed(missing))
 
 

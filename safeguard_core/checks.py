@@ -7,6 +7,7 @@ ragged nesting and absurdly long lists are rejected *before* numpy sees them, so
 conversion allocates more than the data itself. Magnitudes are bounded by :data:`MAX_MAGNITUDE`: beyond it,
 squaring (covariances, norms) overflows float64 and the analysis would print NaN instead of failing.
 """
+
 from __future__ import annotations
 
 import numbers
@@ -53,12 +54,16 @@ def _structure(name: str, value: Any) -> tuple[tuple[int, ...], list[Any]]:
         n = len(level[0])
         for item in level:
             if not isinstance(item, (list, tuple)):
-                raise InputError(f"{name}: expected a rectangular array of numbers, got a number where a list "
-                                 f"belongs in {_describe(value)}")
+                raise InputError(
+                    f"{name}: expected a rectangular array of numbers, got a number where a list "
+                    f"belongs in {_describe(value)}"
+                )
             if len(item) != n:
                 lengths = sorted({len(x) for x in level})
-                raise InputError(f"{name}: expected rows of equal length, got ragged rows (lengths "
-                                 f"{', '.join(map(str, lengths[:6]))}) in {_describe(value)}")
+                raise InputError(
+                    f"{name}: expected rows of equal length, got ragged rows (lengths "
+                    f"{', '.join(map(str, lengths[:6]))}) in {_describe(value)}"
+                )
         count *= n
         if count > MAX_ENTRIES:
             raise InputError(f"{name}: expected at most {MAX_ENTRIES} numbers, got {count}")
@@ -70,8 +75,10 @@ def _structure(name: str, value: Any) -> tuple[tuple[int, ...], list[Any]]:
 def _check_leaves(name: str, value: Any, leaves: list[Any]) -> None:
     for item in leaves:
         if isinstance(item, (list, tuple)):  # a list next to numbers at the same depth
-            raise InputError(f"{name}: expected a rectangular array of numbers, got a list where a number "
-                             f"belongs in {_describe(value)}")
+            raise InputError(
+                f"{name}: expected a rectangular array of numbers, got a list where a number "
+                f"belongs in {_describe(value)}"
+            )
         if not is_number(item):
             where = "" if item is value else f" in {_describe(value)}"
             raise InputError(f"{name}: expected numbers, got {_describe(item)}{where}")
@@ -106,8 +113,9 @@ def _to_float(name: str, value: Any, checked: bool = False) -> np.ndarray:
     try:
         return np.asarray(value, dtype=float)
     except OverflowError:
-        raise InputError(f"{name}: expected numbers of magnitude at most {MAX_MAGNITUDE:g}, got an integer "
-                         "too large for a float") from None
+        raise InputError(
+            f"{name}: expected numbers of magnitude at most {MAX_MAGNITUDE:g}, got an integer too large for a float"
+        ) from None
     except (TypeError, ValueError):  # pragma: no cover - shape_of admits only numbers
         raise InputError(f"{name}: expected numbers, got {_describe(value)}") from None
 
@@ -137,8 +145,9 @@ def as_tables(name: str, value: Any, keys: Sequence[str], build: Any, built: typ
             raise InputError(f"{where}: expected a table {listed}, got {spec!r}")
         unknown, missing = sorted(set(spec) - want), sorted(want - set(spec))
         if unknown or missing:
-            raise InputError(f"{where}: expected keys {', '.join(keys)}; "
-                             f"unknown {unknown or 'none'}, missing {missing or 'none'}")
+            raise InputError(
+                f"{where}: expected keys {', '.join(keys)}; unknown {unknown or 'none'}, missing {missing or 'none'}"
+            )
         out.append(build(spec, where))
     return tuple(out)
 
@@ -146,11 +155,13 @@ def as_tables(name: str, value: Any, keys: Sequence[str], build: Any, built: typ
 def check_finite(name: str, arr: np.ndarray, value: Any = None, max_abs: float = MAX_MAGNITUDE) -> np.ndarray:
     """Raise unless every entry of ``arr`` is finite with magnitude at most ``max_abs``."""
     if not np.all(np.isfinite(arr)):
-        raise InputError(f"{name}: expected finite numbers, got NaN or infinity in "
-                         f"{_describe(arr if value is None else value)}")
+        raise InputError(
+            f"{name}: expected finite numbers, got NaN or infinity in {_describe(arr if value is None else value)}"
+        )
     if arr.size and float(np.max(np.abs(arr))) > max_abs:
-        raise InputError(f"{name}: expected numbers of magnitude at most {max_abs:g}, "
-                         f"got {float(np.max(np.abs(arr))):g}")
+        raise InputError(
+            f"{name}: expected numbers of magnitude at most {max_abs:g}, got {float(np.max(np.abs(arr))):g}"
+        )
     return arr
 
 
@@ -198,8 +209,13 @@ def as_int(name: str, value: Any, low: int | None = None, high: int | None = Non
         raise InputError(f"{name}: expected an integer, got {_describe(value)}")
     v = int(value)
     if (low is not None and v < low) or (high is not None and v > high):
-        want = (f"an integer in [{low}, {high}]" if low is not None and high is not None
-                else f"an integer >= {low}" if low is not None else f"an integer <= {high}")
+        want = (
+            f"an integer in [{low}, {high}]"
+            if low is not None and high is not None
+            else f"an integer >= {low}"
+            if low is not None
+            else f"an integer <= {high}"
+        )
         raise InputError(f"{name}: expected {want}, got {v}")
     return v
 
@@ -209,8 +225,11 @@ def as_covariance(name: str, value: Any, n: int | None = None, *, positive_defin
 
     The length of a diagonal is checked against ``n`` (or :data:`MAX_DIAGONAL`) before the matrix is made."""
     got = tuple(_shape(name, value)[0])  # the shape first: a long 1-D list never reaches np.diag
-    want = (f"expected shape ({n}, {n}) or its diagonal ({n},)" if n is not None
-            else "expected a square matrix or its diagonal")
+    want = (
+        f"expected shape ({n}, {n}) or its diagonal ({n},)"
+        if n is not None
+        else "expected a square matrix or its diagonal"
+    )
     if len(got) == 1:
         if n is not None and got[0] != n:
             raise InputError(f"{name}: {want}, got shape {got}")
@@ -270,8 +289,10 @@ def check_rollouts(name: str, n: Any, steps: int, dynamics: Any, sensor: Any, li
     each = rollout_bytes(int(steps), int(dynamics.n_x), int(dynamics.n_u), int(sensor.n_z))
     most = max(1, int(limit // each))
     if n > most:
-        raise InputError(f"{name}: expected at most {most} rollouts of {int(steps)} steps (the {_gib(limit)} "
-                         f"working-memory limit), got {n}")
+        raise InputError(
+            f"{name}: expected at most {most} rollouts of {int(steps)} steps (the {_gib(limit)} "
+            f"working-memory limit), got {n}"
+        )
     return n
 
 

@@ -2,6 +2,7 @@
 
 The CLI prints ``str(error)`` (one line, what was expected and what arrived) and exits with ``exit_code``.
 """
+
 from __future__ import annotations
 
 from typing import Any

@@ -9,6 +9,7 @@ component. ``factory`` is usually the class; it is called with the scenario's pa
     def safeguard_register_dynamics(register):
         register("quadrotor", Quadrotor)
 """
+
 from __future__ import annotations
 
 from typing import Callable

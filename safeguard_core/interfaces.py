@@ -10,6 +10,7 @@ scenario's parameters as keyword arguments; factories may also declare the keywo
 ``safeguard_core.scenario.World``) and ``m`` (the scenario's confidence level), which the framework injects.
 Parameter defaults are read from the factory's signature, so ``safeguard scenario show`` can print them.
 """
+
 from __future__ import annotations
 
 import abc
@@ -113,9 +114,7 @@ class Dynamics(abc.ABC):
         """``(A, B) = (df/dx, df/du)`` at ``(x, u)``: ``(..., n_x, n_x), (..., n_x, n_u)``."""
 
     @abc.abstractmethod
-    def remainder_bound(
-        self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray
-    ) -> np.ndarray:
+    def remainder_bound(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """Sound componentwise bound ``(..., n_x)`` on ``|f(x+δx, u+δu) − f(x,u) − A δx − B δu|``
         over the box ``|δx| <= dx``, ``|δu| <= du`` (``dx (..., n_x)``, ``du (..., n_u)`` non-negative)."""
 
@@ -165,8 +164,10 @@ class Sensor(abc.ABC):
         if d.ndim < 1 or d.shape[-1] != int(self.n_z):
             from .errors import InputError
 
-            raise InputError(f"{type(self).__name__}.difference: expected measurements of shape "
-                             f"(..., {int(self.n_z)}), got shape {d.shape}")
+            raise InputError(
+                f"{type(self).__name__}.difference: expected measurements of shape "
+                f"(..., {int(self.n_z)}), got shape {d.shape}"
+            )
         return d
 
     def overbounded_R(self, x: np.ndarray, m: float) -> np.ndarray:
@@ -241,9 +242,7 @@ class Estimator(abc.ABC):
     P0: np.ndarray  # (n_x, n_x)
 
     @abc.abstractmethod
-    def step(
-        self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One predict+correct, batched: ``x̂ (..., n_x), P (..., n_x, n_x), u (..., n_u), z (..., n_z)`` ->
         ``(x̂, P)``: the estimate after applying ``u`` from ``x̂`` and fusing the measurement ``z`` of the next state."""
 
@@ -278,8 +277,11 @@ class ProbabilisticSet(abc.ABC):
     @classmethod
     @abc.abstractmethod
     def from_parts(
-        cls, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None,
-        **options: Any
+        cls,
+        center: np.ndarray,
+        generators: np.ndarray | None = None,
+        covariance: np.ndarray | None = None,
+        **options: Any,
     ) -> "ProbabilisticSet":
         """Build from ``c (..., d)``, ``G (..., d, g)`` (or None) and ``Σ (..., d, d)`` (or None)."""
 
@@ -394,8 +396,13 @@ class SetType(abc.ABC):
     set_class: type[ProbabilisticSet]
     order: float = 20.0
 
-    def wrap(self, center: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None,
-             m: float = 3.0) -> ProbabilisticSet:
+    def wrap(
+        self,
+        center: np.ndarray,
+        generators: np.ndarray | None = None,
+        covariance: np.ndarray | None = None,
+        m: float = 3.0,
+    ) -> ProbabilisticSet:
         return self.set_class.from_parts(center, generators, covariance, m=m)
 
 
@@ -482,16 +489,22 @@ class Sampler(abc.ABC):
     tried, never what is accepted."""
 
     @abc.abstractmethod
-    def begin(self, distribution: "TrajectoryDistribution", mode: np.ndarray, rng: np.random.Generator
-              ) -> CandidateStream:
+    def begin(
+        self, distribution: "TrajectoryDistribution", mode: np.ndarray, rng: np.random.Generator
+    ) -> CandidateStream:
         """A stream of candidates for one segment: the planner's ``distribution``, its (unsafe) ``mode
         (n_params,)`` and the plan's random generator (the only source of randomness)."""
 
 
 # Outcome of one training/evaluation segment (``Task.evaluate_segment``) and of an episode.
 RUNNING, GOAL, COLLISION, OUT_OF_WORLD, TIMEOUT = 0, 1, 2, 3, 4
-OUTCOME_NAMES = {RUNNING: "running", GOAL: "goal", COLLISION: "collision", OUT_OF_WORLD: "out_of_world",
-                 TIMEOUT: "timeout"}
+OUTCOME_NAMES = {
+    RUNNING: "running",
+    GOAL: "goal",
+    COLLISION: "collision",
+    OUT_OF_WORLD: "out_of_world",
+    TIMEOUT: "timeout",
+}
 
 
 def earliest_outcome(hit: np.ndarray, out: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -549,8 +562,9 @@ class Task(abc.ABC):
         return world.goal.contains(position)
 
     @abc.abstractmethod
-    def evaluate_segment(self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate_segment(
+        self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Reward and outcome of one planned segment per world (training and ``evaluate-planner``):
         ``x_start (B, n_x)``, segment states ``xs (B, T+1, n_x)`` -> ``reward (B,)`` float and ``outcome (B,)``
         int, one of ``RUNNING``, ``GOAL``, ``COLLISION``, ``OUT_OF_WORLD`` (anything but ``RUNNING`` ends the

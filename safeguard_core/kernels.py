@@ -24,6 +24,7 @@ Per candidate and step ``k`` (``J = I − LC``, ``Σ̃ = m²Σ``):
 Girard reductions happen inside the kernel when the set type reduces exactly by :func:`girard` (it says so with
 ``reduces_by_girard``), otherwise between kernel calls with the set type's own ``reduce``.
 """
+
 from __future__ import annotations
 
 import functools
@@ -38,8 +39,12 @@ __all__ = ["REMAINDER_SIGNATURE", "advance", "first_class", "girard", "hull_radi
 #: candidates: ``f(x (b, n), u (b, n_u), dx (b, 2, n), du (b, n_u), params (p,), out (b, 2, n))`` writes into
 #: ``out[i, r]`` the bound of ``remainder_bound(x[i], u[i], dx[i, r], du[i])`` for both boxes ``r = 0, 1``.
 REMAINDER_SIGNATURE = types.void(
-    types.float64[:, ::1], types.float64[:, ::1], types.float64[:, :, ::1], types.float64[:, ::1],
-    types.float64[::1], types.float64[:, :, ::1],
+    types.float64[:, ::1],
+    types.float64[:, ::1],
+    types.float64[:, :, ::1],
+    types.float64[:, ::1],
+    types.float64[::1],
+    types.float64[:, :, ::1],
 )
 
 _OPTS = dict(cache=True, fastmath={"contract"})
@@ -62,8 +67,10 @@ class _FirstClass(types.WrapperAddressProtocol):
         if cres is None:
             from .errors import InputError
 
-            raise InputError("remainder_kernel: expected a numba function compiled for the signature "
-                             f"safeguard_core.kernels.REMAINDER_SIGNATURE ({REMAINDER_SIGNATURE}), got {fn!r}")
+            raise InputError(
+                "remainder_kernel: expected a numba function compiled for the signature "
+                f"safeguard_core.kernels.REMAINDER_SIGNATURE ({REMAINDER_SIGNATURE}), got {fn!r}"
+            )
         self.fn = fn
         self.addr = cres.library.get_pointer_to_function(cres.fndesc.llvm_cfunc_wrapper_name)
 
@@ -278,9 +285,46 @@ def _map_generators(dims, Gc, g, Acl, BK, M, bk, q, Gn):
 
 
 @njit(nogil=True, **_OPTS)
-def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, Rt, rd, lin, uses_du, x_ref,
-            u_ref, remainder, rem_params, lin_in, reduce_at, keep, c, c_nonzero, G, S, ps, inv_m2, Gpos, Spos, cpos,
-            G_end, S_end, c_end):
+def advance(
+    dims,
+    b_lo,
+    b_hi,
+    k0,
+    k1,
+    last,
+    seg,
+    g0,
+    A,
+    Bm,
+    K,
+    L,
+    C,
+    bias,
+    Qt,
+    Rt,
+    rd,
+    lin,
+    uses_du,
+    x_ref,
+    u_ref,
+    remainder,
+    rem_params,
+    lin_in,
+    reduce_at,
+    keep,
+    c,
+    c_nonzero,
+    G,
+    S,
+    ps,
+    inv_m2,
+    Gpos,
+    Spos,
+    cpos,
+    G_end,
+    S_end,
+    c_end,
+):
     """Steps ``k0 … k1−1`` of candidates ``b_lo … b_hi−1``, in place on the state ``(c (B, 2n), G (B, 2n, cap),
     Σ̃ (B, 2n, 2n))`` (``G`` holds ``g0`` columns at ``k0``). Records states ``k0 … k1−1`` (and ``k1`` when
     ``last``) into ``Gpos (B, N+1, p, g_used)``, ``Spos``, ``cpos``, and the end set at step ``seg``.
@@ -315,8 +359,23 @@ def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, R
         for k in range(k0, k1):
             for i in range(nb):
                 b = b0 + i
-                _record(k, seg, ps, cw[scur, i], c_nonzero, Gw[cur, i], g, Sw[scur, i], inv_m2, Gpos[b], Spos[b],
-                        cpos[b], G_end[b], S_end[b], c_end[b])
+                _record(
+                    k,
+                    seg,
+                    ps,
+                    cw[scur, i],
+                    c_nonzero,
+                    Gw[cur, i],
+                    g,
+                    Sw[scur, i],
+                    inv_m2,
+                    Gpos[b],
+                    Spos[b],
+                    cpos[b],
+                    G_end[b],
+                    S_end[b],
+                    c_end[b],
+                )
             if lin:
                 if remainder is None:
                     for i in range(nb):
@@ -324,8 +383,19 @@ def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, R
                 else:  # one call for the block: the candidates' bounds are independent
                     for i in range(nb):
                         b = b0 + i
-                        _radii(dims, rd, cw[scur, i], c_nonzero, Gw[cur, i], g, Sw[scur, i], K[b, k], uses_du,
-                               dxb[i], dub[i])
+                        _radii(
+                            dims,
+                            rd,
+                            cw[scur, i],
+                            c_nonzero,
+                            Gw[cur, i],
+                            g,
+                            Sw[scur, i],
+                            K[b, k],
+                            uses_du,
+                            dxb[i],
+                            dub[i],
+                        )
                         xb[i] = x_ref[b, k]
                         ub[i] = u_ref[b, k]
                     remainder(xb[:nb], ub[:nb], dxb[:nb], dub[:nb], rem_params, lfb[:nb])
@@ -356,8 +426,23 @@ def advance(dims, b_lo, b_hi, k0, k1, last, seg, g0, A, Bm, K, L, C, bias, Qt, R
         for i in range(nb):
             b = b0 + i
             if last:
-                _record(k1, seg, ps, cw[scur, i], c_nonzero, Gw[cur, i], g, Sw[scur, i], inv_m2, Gpos[b], Spos[b],
-                        cpos[b], G_end[b], S_end[b], c_end[b])
+                _record(
+                    k1,
+                    seg,
+                    ps,
+                    cw[scur, i],
+                    c_nonzero,
+                    Gw[cur, i],
+                    g,
+                    Sw[scur, i],
+                    inv_m2,
+                    Gpos[b],
+                    Spos[b],
+                    cpos[b],
+                    G_end[b],
+                    S_end[b],
+                    c_end[b],
+                )
             G[b, :, :g] = Gw[cur, i, :, :g]
             S[b] = Sw[scur, i]
             c[b] = cw[scur, i]

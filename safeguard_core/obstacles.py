@@ -2,6 +2,7 @@
 
 Static obstacles return themselves from ``at(k)``; ``Moving`` wraps a function ``k -> Obstacle``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -137,8 +138,9 @@ def obstacle_from_dict(spec: Mapping[str, Any], where: str = "obstacle") -> Obst
     unknown = sorted(set(spec) - set(shapes[kind]))
     missing = sorted(set(shapes[kind]) - set(spec))
     if unknown:
-        raise InputError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} for a {kind}; "
-                         f"accepted: {', '.join(shapes[kind])}")
+        raise InputError(
+            f"{where}: unknown key(s) {', '.join(map(repr, unknown))} for a {kind}; accepted: {', '.join(shapes[kind])}"
+        )
     if missing:
         raise InputError(f"{where}: missing key(s) {', '.join(missing)} for a {kind}")
     try:

@@ -4,6 +4,7 @@ JSON output is strict (RFC 8259 has no ``NaN``/``Infinity``): ``to_plain`` maps 
 ``None`` (JSON ``null``), so ``json.dumps(to_plain(x), allow_nan=False)`` never fails on a number and never
 emits a token that other JSON readers reject.
 """
+
 from __future__ import annotations
 
 import math

@@ -5,6 +5,7 @@ top (first–second coordinate) and side (first–third) projections (:func:`pos
 world, obstacle and set helpers index the *position* coordinates (obstacles and sets live in position space);
 ``dims`` of the rollout and reference helpers index the *state*.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -40,8 +41,9 @@ def position_views(n_pos: int) -> list[tuple[int, ...]]:
     return [(0, 1)]
 
 
-def new_grid(rows: int, views: Sequence[tuple[int, ...]],
-             size: tuple[float, float] = (6.0, 5.0)) -> tuple[Any, list[list[Any]]]:
+def new_grid(
+    rows: int, views: Sequence[tuple[int, ...]], size: tuple[float, float] = (6.0, 5.0)
+) -> tuple[Any, list[list[Any]]]:
     """A figure of ``rows`` rows, one column per view (3-D axes for 3-coordinate views)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -49,8 +51,13 @@ def new_grid(rows: int, views: Sequence[tuple[int, ...]],
     cols = len(views)
     fig = Figure(figsize=(size[0] * cols, size[1] * rows), dpi=110)
     FigureCanvasAgg(fig)
-    axes = [[fig.add_subplot(rows, cols, r * cols + c + 1, **({"projection": "3d"} if len(v) == 3 else {}))
-             for c, v in enumerate(views)] for r in range(rows)]
+    axes = [
+        [
+            fig.add_subplot(rows, cols, r * cols + c + 1, **({"projection": "3d"} if len(v) == 3 else {}))
+            for c, v in enumerate(views)
+        ]
+        for r in range(rows)
+    ]
     if any(len(v) == 3 for v in views):
         fig.subplots_adjust(wspace=0.4)  # room for the 3-D axes' z label beside the next view
     return fig, axes
@@ -77,9 +84,13 @@ def draw_obstacle(ax: Any, obs: Any, k: int = 0, dims: tuple[int, ...] = (0, 1),
             from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
             color = style.get("edgecolor", "k")
-            ax.add_collection3d(Line3DCollection(list(_cuboid_edges(obs.center - obs.half_sizes,
-                                                                    obs.center + obs.half_sizes)),
-                                                 colors=color, linewidths=0.8))
+            ax.add_collection3d(
+                Line3DCollection(
+                    list(_cuboid_edges(obs.center - obs.half_sizes, obs.center + obs.half_sizes)),
+                    colors=color,
+                    linewidths=0.8,
+                )
+            )
         return
     i, j = dims
     if isinstance(obs, Box):
@@ -166,8 +177,9 @@ def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = N_DIRS) -> n
     return support_points(sets, m, _circle(n_dirs))
 
 
-def outline_points(sets: ProbabilisticSet, m: float, dims: tuple[int, int] = (0, 1),
-                   n_dirs: int = N_DIRS) -> np.ndarray:
+def outline_points(
+    sets: ProbabilisticSet, m: float, dims: tuple[int, int] = (0, 1), n_dirs: int = N_DIRS
+) -> np.ndarray:
     """Outline ``(..., n_dirs, 2)`` of the level-m sets seen along the other coordinates (their shadow on the
     coordinates ``dims``): the sets' support points in the directions of that plane, projected onto it. Every
     point is a point of the set (its shadow is exactly the image of the level-m set the checkers test, which is
@@ -193,8 +205,14 @@ def wireframe_points(sets: ProbabilisticSet, m: float, n_dirs: int = 48) -> np.n
     return pts.reshape(pts.shape[:-2] + (3, n_dirs, 3))
 
 
-def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, dims: tuple[int, ...] = (0, 1),
-              levels: np.ndarray | None = None, **style: Any) -> Any:
+def draw_sets(
+    ax: Any,
+    sets: ProbabilisticSet,
+    m: float,
+    dims: tuple[int, ...] = (0, 1),
+    levels: np.ndarray | None = None,
+    **style: Any,
+) -> Any:
     """Outline every step's level-m position set (time is the last batch axis): its shadow on position
     coordinates ``dims`` (two of them), or, for three ``dims`` of a 3-D set, a wireframe of three rims. Sets with
     non-finite data (reach sets that diverged and overflowed: unbounded, never safe) have no outline and are
@@ -221,8 +239,9 @@ def draw_sets(ax: Any, sets: ProbabilisticSet, m: float, dims: tuple[int, ...] =
     pts = outline_points(sets, m, tuple(dims)).reshape(-1, N_DIRS, 2)
     keep = np.isfinite(pts).all(axis=(-2, -1))
     colour = "tab:orange" if levels is None else colours[keep]
-    coll = PolyCollection(list(pts[keep]), **{"facecolor": colour, "edgecolor": colour, "alpha": 0.25, "lw": 0.5,
-                                              **style})
+    coll = PolyCollection(
+        list(pts[keep]), **{"facecolor": colour, "edgecolor": colour, "alpha": 0.25, "lw": 0.5, **style}
+    )
     ax.add_collection(coll)
     return coll
 

@@ -48,6 +48,7 @@ Linearization errors (``linearization=``):
   diverge within about 6 segments (measured; docs/math.md). Use it for short horizons;
 - ``"off"``: ignore them (for linear systems and for the Table I timing baseline).
 """
+
 from __future__ import annotations
 
 import functools
@@ -142,8 +143,21 @@ class LoopMatrices:
     measurement_spread: np.ndarray | None  # (..., N, n): spread of redrawn measurement points (None: propagated)
     weight: float  # the ErrorModel's Σ|w_i| (1 without a spread)
 
-    def __init__(self, Phi, noise_blocks, bias_gens, K, A_cl, P, J, L, offset=None, spread=None,
-                 measurement_spread=None, weight=1.0) -> None:
+    def __init__(
+        self,
+        Phi,
+        noise_blocks,
+        bias_gens,
+        K,
+        A_cl,
+        P,
+        J,
+        L,
+        offset=None,
+        spread=None,
+        measurement_spread=None,
+        weight=1.0,
+    ) -> None:
         self.Phi, self.bias_gens = Phi, bias_gens
         self.K, self.A_cl, self.P, self.J, self.L = K, A_cl, P, J, L
         self.offset, self.spread, self.weight = offset, spread, float(weight)
@@ -217,25 +231,35 @@ def _broadcasts_to(shape: tuple[int, ...], batch: tuple[int, ...]) -> bool:
         return False
 
 
-def plugin_gains(reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
-                 controller: Controller, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def plugin_gains(
+    reference: Reference,
+    dynamics: Dynamics,
+    sensor: Sensor,
+    estimator: Estimator,
+    controller: Controller,
+    P0: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``K, L, P`` from the controller and estimator plugins, checked as untrusted input: arrays of the shapes
     their interfaces promise (batch dims that broadcast to the reference's) and finite. A gain that is NaN only
     at a step no set depends on would otherwise pass unnoticed; anything wrong is a :class:`PluginError`."""
     N, n, n_u, n_z = reference.n_steps, int(dynamics.n_x), int(dynamics.n_u), int(sensor.n_z)
     K = controller.gains(reference)
     L, P = estimator.gains(reference, P0)
-    for who, name, arr, tail in ((type(controller).__name__, "K", K, (N, n_u, n)),
-                                 (type(estimator).__name__, "L", L, (N, n, n_z)),
-                                 (type(estimator).__name__, "P", P, (N + 1, n, n))):
+    for who, name, arr, tail in (
+        (type(controller).__name__, "K", K, (N, n_u, n)),
+        (type(estimator).__name__, "L", L, (N, n, n_z)),
+        (type(estimator).__name__, "P", P, (N + 1, n, n)),
+    ):
         shape = np.shape(arr)
         ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[-3:] == tail  # no subclasses
         ok = ok and _broadcasts_to(shape[:-3], reference.batch_shape)
         if not ok:
-            raise PluginError(f"{who}.gains: expected {name} as a float64 array of shape "
-                              f"(..., {', '.join(map(str, tail))}) "
-                              f"for references of batch shape {reference.batch_shape}, got "
-                              f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}")
+            raise PluginError(
+                f"{who}.gains: expected {name} as a float64 array of shape "
+                f"(..., {', '.join(map(str, tail))}) "
+                f"for references of batch shape {reference.batch_shape}, got "
+                f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}"
+            )
         if not np.isfinite(np.einsum("...ij->...", arr)).all():  # one sum per matrix: NaN and inf survive it
             raise PluginError(f"{who}.gains: expected finite {name}, got NaN or infinity")
     return K, L, P
@@ -247,8 +271,9 @@ def has_error_model(estimator: Estimator) -> bool:
     return method is not None and method is not Estimator.error_model
 
 
-def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Estimator, L: np.ndarray,
-                       P: np.ndarray) -> ErrorModel | None:
+def plugin_error_model(
+    reference: Reference, dynamics: Dynamics, estimator: Estimator, L: np.ndarray, P: np.ndarray
+) -> ErrorModel | None:
     """The estimator's ``error_model`` checked as untrusted input: ``None`` or an ``ErrorModel`` whose arrays are
     finite float64 of the documented shapes (batch dims that broadcast to the reference's), a non-negative spread
     and a weight >= 1; anything else is a :class:`PluginError`."""
@@ -262,34 +287,49 @@ def plugin_error_model(reference: Reference, dynamics: Dynamics, estimator: Esti
         raise PluginError(f"{who}.error_model: expected an ErrorModel or None, got {type(model).__name__}")
     N, n, n_u = reference.n_steps, int(dynamics.n_x), int(dynamics.n_u)
     if model.measurement_spread is not None and model.spread is None:
-        raise PluginError(f"{who}.error_model: expected a spread with the measurement_spread (the points the filter "
-                          f"predicts with), got measurement_spread alone")
-    for name, tail in (("F", (N, n, n)), ("B", (N, n, n_u)), ("offset", (N, n)), ("spread", (N, n)),
-                       ("measurement_spread", (N, n))):
+        raise PluginError(
+            f"{who}.error_model: expected a spread with the measurement_spread (the points the filter "
+            f"predicts with), got measurement_spread alone"
+        )
+    for name, tail in (
+        ("F", (N, n, n)),
+        ("B", (N, n, n_u)),
+        ("offset", (N, n)),
+        ("spread", (N, n)),
+        ("measurement_spread", (N, n)),
+    ):
         arr = getattr(model, name)
         if arr is None:
             continue
         shape = np.shape(arr)
-        ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[len(shape) - len(tail):] == tail
+        ok = type(arr) is np.ndarray and arr.dtype == np.float64 and shape[len(shape) - len(tail) :] == tail
         ok = ok and _broadcasts_to(shape[: len(shape) - len(tail)], reference.batch_shape)
         if not ok:
-            raise PluginError(f"{who}.error_model: expected {name} as a float64 array of shape (..., "
-                              f"{', '.join(map(str, tail))}) for references of batch shape {reference.batch_shape}, "
-                              "got "
-                              f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}")
+            raise PluginError(
+                f"{who}.error_model: expected {name} as a float64 array of shape (..., "
+                f"{', '.join(map(str, tail))}) for references of batch shape {reference.batch_shape}, "
+                "got "
+                f"{'shape ' + str(shape) if type(arr) is np.ndarray else type(arr).__name__}"
+            )
         if not np.isfinite(arr).all():
             raise PluginError(f"{who}.error_model: expected finite {name}, got NaN or infinity")
         if name.endswith("spread") and (arr < 0).any():
             raise PluginError(f"{who}.error_model: expected a non-negative {name}, got {float(arr.min())!r}")
     w = model.weight
     if not (isinstance(w, (int, float, np.floating)) and math.isfinite(float(w)) and float(w) >= 1.0 - 1e-12):
-        raise PluginError(f"{who}.error_model: expected a finite weight >= 1 (the sum of the absolute mean weights, "
-                          f"which sum to 1), got {w!r}")
+        raise PluginError(
+            f"{who}.error_model: expected a finite weight >= 1 (the sum of the absolute mean weights, "
+            f"which sum to 1), got {w!r}"
+        )
     return model
 
 
 def loop_matrices(
-    reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator, controller: Controller,
+    reference: Reference,
+    dynamics: Dynamics,
+    sensor: Sensor,
+    estimator: Estimator,
+    controller: Controller,
     P0: np.ndarray,
 ) -> LoopMatrices:
     """Φ^ζ_k, the noise maps and the bias generators for all ``k`` at once (batched over candidates and time)."""
@@ -346,16 +386,20 @@ def loop_matrices(
         if model.spread is not None:
             spread = np.ascontiguousarray(np.broadcast_to(model.spread, reference.batch_shape + (N, n)))
         if model.measurement_spread is not None:
-            measurement_spread = np.ascontiguousarray(np.broadcast_to(model.measurement_spread,
-                                                                      reference.batch_shape + (N, n)))
+            measurement_spread = np.ascontiguousarray(
+                np.broadcast_to(model.measurement_spread, reference.batch_shape + (N, n))
+            )
         weight = float(model.weight)
     Q = np.asarray(dynamics.Q, dtype=float)
     R = np.asarray(sensor.R, dtype=float)
     # M_f Q M_fᵀ + M_v R M_vᵀ by blocks: [[Q, −Q(I−LC)ᵀ], [−(I−LC)Q, (I−LC)Q(I−LC)ᵀ + L R Lᵀ]].
     # Products with the constant Q and R as one 2-D GEMM over all stacked rows.
     JQ = (J.reshape(-1, n) @ Q).reshape(J.shape)
-    Lb = Lt if Lt.shape[:-2] == shape and Lt.flags.c_contiguous else np.ascontiguousarray(
-        np.broadcast_to(Lt, shape + L.shape[-2:]))
+    Lb = (
+        Lt
+        if Lt.shape[:-2] == shape and Lt.flags.c_contiguous
+        else np.ascontiguousarray(np.broadcast_to(Lt, shape + L.shape[-2:]))
+    )
     LR = (Lb.reshape(-1, Lb.shape[-1]) @ R).reshape(Lb.shape)
     NN = np.matmul(JQ, np.swapaxes(J, -1, -2))
     NN += np.matmul(LR, np.swapaxes(Lb, -1, -2))
@@ -367,13 +411,31 @@ def loop_matrices(
     def back(a: np.ndarray) -> np.ndarray:  # (N, ..., r, c) -> (..., N, r, c) view
         return np.moveaxis(a, 0, -3) if a.ndim > 3 else a
 
-    return LoopMatrices(back(Phi), (Q, back(JQ), back(NN)), back(bias_gens), K, back(Phi[..., :n, :n]), P, back(J),
-                        back(Lb), offset, spread, measurement_spread, weight)
+    return LoopMatrices(
+        back(Phi),
+        (Q, back(JQ), back(NN)),
+        back(bias_gens),
+        K,
+        back(Phi[..., :n, :n]),
+        P,
+        back(J),
+        back(Lb),
+        offset,
+        spread,
+        measurement_spread,
+        weight,
+    )
 
 
 def _remainder_terms(
-    S: ProbabilisticSet, k: int, reference: Reference, mats: LoopMatrices, dynamics: Dynamics, sensor: Sensor,
-    m: float, n: int,
+    S: ProbabilisticSet,
+    k: int,
+    reference: Reference,
+    mats: LoopMatrices,
+    dynamics: Dynamics,
+    sensor: Sensor,
+    m: float,
+    n: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Linearization-error maps and bounds at step ``k``: ``(M (..., 2n, q), bound (..., q))``, so that the
     error set is ``M · {δ : |δ| <= bound}`` (the general path, with sensor remainders)."""
@@ -514,8 +576,15 @@ class LoopInputs:
     Jacobian at ``x̃_{k+1}``; ``(1, 1, n_z, n)`` when the same for every step) and ``bias = L diag(b̄)`` (the ê rows
     of the bias generators, active columns only)."""
 
-    def __init__(self, reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
-                 controller: Controller, P0: np.ndarray) -> None:
+    def __init__(
+        self,
+        reference: Reference,
+        dynamics: Dynamics,
+        sensor: Sensor,
+        estimator: Estimator,
+        controller: Controller,
+        P0: np.ndarray,
+    ) -> None:
         x, u = reference.x, reference.u
         n, n_u, N = dynamics.n_x, dynamics.n_u, reference.n_steps
         self.B = B = math.prod(reference.batch_shape)
@@ -564,8 +633,16 @@ def _remainder_kernel(dynamics: Dynamics):
 
 
 def _reach_compiled(
-    S: ProbabilisticSet, reference: Reference, mats: LoopInputs, dynamics: Dynamics, m: float, n: int,
-    order: float, limit: float, pos_dims: list[int], linearization: str,
+    S: ProbabilisticSet,
+    reference: Reference,
+    mats: LoopInputs,
+    dynamics: Dynamics,
+    m: float,
+    n: int,
+    order: float,
+    limit: float,
+    pos_dims: list[int],
+    linearization: str,
 ) -> tuple[ProbabilisticSet, ProbabilisticSet]:
     """The loop of :func:`reach` on the raw parts ``(c, G, Σ)`` (in ζ) of a ``separable`` set, compiled
     (:func:`safeguard_core.kernels.advance`): position sets only, ``gaussian`` or ``off`` linearization, linear
@@ -622,9 +699,46 @@ def _reach_compiled(
     keep = target - d
 
     def part(lo: int, hi: int, k0: int, k1: int, last: bool, g: int) -> None:
-        kernels.advance(dims, lo, hi, k0, k1, last, seg, g, mats.A, mats.Bm, mats.K, mats.L, mats.C, mats.bias, Qt,
-                        Rt, rd, lin, uses_du, x_ref, u_ref, fn, params, lin_in, reduce_at, keep, c, c_nonzero, G, Sg,
-                        ps, 1.0 / m2, Gpos, Spos, cpos, G_end, S_end, c_end)
+        kernels.advance(
+            dims,
+            lo,
+            hi,
+            k0,
+            k1,
+            last,
+            seg,
+            g,
+            mats.A,
+            mats.Bm,
+            mats.K,
+            mats.L,
+            mats.C,
+            mats.bias,
+            Qt,
+            Rt,
+            rd,
+            lin,
+            uses_du,
+            x_ref,
+            u_ref,
+            fn,
+            params,
+            lin_in,
+            reduce_at,
+            keep,
+            c,
+            c_nonzero,
+            G,
+            Sg,
+            ps,
+            1.0 / m2,
+            Gpos,
+            Spos,
+            cpos,
+            G_end,
+            S_end,
+            c_end,
+        )
 
     def run(k0: int, k1: int, last: bool, g: int) -> int:
         """Steps ``k0 … k1−1`` (every candidate); returns the generator count after them."""
@@ -650,8 +764,10 @@ def _reach_compiled(
         if k1 in cuts:
             Gr = S.like(np.zeros((B, d)), G[:, :, :g], np.zeros((B, d, d))).reduce(order / 2).parts()[1]
             if Gr.shape[-2] != d or Gr.shape[-1] > target:
-                raise SafeguardError(f"{type(S).__name__}.reduce({order / 2}): expected at most {target} generators "
-                                     f"of dimension {d}, got shape {Gr.shape[-2:]}")
+                raise SafeguardError(
+                    f"{type(S).__name__}.reduce({order / 2}): expected at most {target} generators "
+                    f"of dimension {d}, got shape {Gr.shape[-2:]}"
+                )
             g = target
             G[:, :, :g] = 0.0  # fewer generators than the target: zero columns (the same set)
             G[:, :, : Gr.shape[-1]] = Gr
@@ -661,8 +777,9 @@ def _reach_compiled(
     return pos, end
 
 
-def _reach_no_steps(S: ProbabilisticSet, start: ReachStart, reference: Reference, keep: Sequence[str], n: int,
-                    pos_dims: list[int]) -> ReachResult:
+def _reach_no_steps(
+    S: ProbabilisticSet, start: ReachStart, reference: Reference, keep: Sequence[str], n: int, pos_dims: list[int]
+) -> ReachResult:
     """``reach`` of a reference with no steps: the start set at step 0 (no plugin is called)."""
     batch = reference.batch_shape
     P = np.broadcast_to(np.asarray(start.P, dtype=float)[..., None, :, :], batch + (1, n, n)).copy()
@@ -730,13 +847,19 @@ def reach(
     # linear sensor and a Kalman-form filter evaluated at its estimate.
     custom_filter = has_error_model(estimator)
     general = linearization != "off" and (type(sensor).remainder_bound is not Sensor.remainder_bound or custom_filter)
-    if (getattr(S, "separable", False) and tuple(keep) == ("position",) and not general and not custom_filter
-            and linearization in ("gaussian", "off")):
+    if (
+        getattr(S, "separable", False)
+        and tuple(keep) == ("position",)
+        and not general
+        and not custom_filter
+        and linearization in ("gaussian", "off")
+    ):
         mats = LoopInputs(reference, dynamics, sensor, estimator, controller, start.P)
         pos, end = _reach_compiled(S, reference, mats, dynamics, m, n, order, limit, pos_dims, linearization)
         seg = reference.segment_end
-        return ReachResult(pos.translate(reference.x[..., pos_dims]), None, None, mats.P,
-                           ReachStart(end, mats.P[..., seg, :, :]))
+        return ReachResult(
+            pos.translate(reference.x[..., pos_dims]), None, None, mats.P, ReachStart(end, mats.P[..., seg, :, :])
+        )
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
     # Initial capacity of the recorded generators: the bias generators (and the linearization bounds as
     # generators) entering per step, up to the reduction limit. A set type may add more per step on entry (a

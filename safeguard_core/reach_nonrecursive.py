@@ -9,6 +9,7 @@ and recomputed over the whole run for every new segment, so its cost grows with 
 step multiplies all earlier transition products) while ``reach.reach`` stays flat. It uses the same inputs
 and the same set-independent matrices (``reach.loop_matrices``); it keeps every generator (no reduction).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,8 +27,15 @@ from .reach import (
 
 
 def _remainder(
-    c: np.ndarray, G: np.ndarray, S: np.ndarray, k: int, reference: Reference, mats: LoopMatrices,
-    dynamics: Dynamics, m: float, n: int,
+    c: np.ndarray,
+    G: np.ndarray,
+    S: np.ndarray,
+    k: int,
+    reference: Reference,
+    mats: LoopMatrices,
+    dynamics: Dynamics,
+    m: float,
+    n: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     def hull(cc: np.ndarray, GG: np.ndarray, var: np.ndarray) -> np.ndarray:
         return np.abs(cc) + np.sum(np.abs(GG), axis=-1) + m * np.sqrt(np.clip(var, 0, None))
@@ -68,9 +76,11 @@ def reach_nonrecursive(
     P0 = np.asarray(P0, dtype=float)
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, P0)
     if mats.offset is not None or mats.spread is not None:
-        raise InputError(f"reach_nonrecursive: the baseline models filters that evaluate f and h at their estimate "
-                         f"with no offset; {type(estimator).__name__}.error_model declares "
-                         f"{'an offset' if mats.offset is not None else 'a spread'}")
+        raise InputError(
+            f"reach_nonrecursive: the baseline models filters that evaluate f and h at their estimate "
+            f"with no offset; {type(estimator).__name__}.error_model declares "
+            f"{'an offset' if mats.offset is not None else 'a spread'}"
+        )
     N = reference.n_steps
     batch = reference.batch_shape
     d = 2 * n
@@ -104,8 +114,9 @@ def reach_nonrecursive(
         # The set at k+1 from all sources since time 0 (nothing is carried over from step k).
         T0 = T[..., 0, :, :]
         Tj = T[..., 1 : k + 2, :, :]
-        S = T0 @ S0 @ np.swapaxes(T0, -1, -2) + np.sum(Tj @ src_cov[..., : k + 1, :, :] @ np.swapaxes(Tj, -1, -2),
-                                                        axis=-3)
+        S = T0 @ S0 @ np.swapaxes(T0, -1, -2) + np.sum(
+            Tj @ src_cov[..., : k + 1, :, :] @ np.swapaxes(Tj, -1, -2), axis=-3
+        )
         Gk = np.moveaxis(Tj @ src_gen[..., : k + 1, :, :], -3, -2).reshape(batch + (d, (k + 1) * q))
         centers.append(np.zeros(batch + (d,)))
         gens.append(Gk)

@@ -1,4 +1,5 @@
 """Building references: a planned segment followed by its fail-safe tail, batched over parameters."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -43,5 +44,7 @@ def check_at_rest(dynamics: Any, x: np.ndarray, who: str) -> None:
     fx = np.asarray(fx, dtype=float)
     gap = float(np.max(np.abs(dynamics.difference(fx, x)))) if fx.size else 0.0
     if not gap <= 1e-9 * max(1.0, float(np.max(np.abs(x)))):
-        raise PluginError(f"{who}: expected a state at rest (the fail-safe from it holds still), got "
-                          f"{np.round(x, 6).tolist()}, which the fail-safe moves by {gap:.3g}")
+        raise PluginError(
+            f"{who}: expected a state at rest (the fail-safe from it holds still), got "
+            f"{np.round(x, 6).tolist()}, which the fail-safe moves by {gap:.3g}"
+        )

@@ -4,6 +4,7 @@ Entry points in the group ``safeguard`` are loaded unless ``SAFEGUARD_DISABLE_PL
 ``SAFEGUARD_PLUGINS=a,b`` restricts loading to the named entry points. The reference plugins ship as
 entry points of the ``safeguard-core`` distribution and load exactly like a third party's.
 """
+
 from __future__ import annotations
 
 import inspect
@@ -66,19 +67,25 @@ class Component:
         who = f"{self.kind} '{self.name}' ({self.distribution}, {self.module})"
         example = "{'motion_noise': 'Q'}"
         if not isinstance(decl, Mapping):
-            raise PluginError(f"{who}: uncertainty: expected a mapping such as {example} from "
-                              f"{', '.join(UNCERTAINTY_QUANTITIES)} to parameter names, got {decl!r}")
+            raise PluginError(
+                f"{who}: uncertainty: expected a mapping such as {example} from "
+                f"{', '.join(UNCERTAINTY_QUANTITIES)} to parameter names, got {decl!r}"
+            )
         params = self.parameters()
         out: dict[str, tuple[str, ...]] = {}
         for quantity, keys in decl.items():
             if quantity not in UNCERTAINTY_QUANTITIES:
-                raise PluginError(f"{who}: uncertainty: unknown quantity {quantity!r}; expected one of "
-                                  f"{', '.join(UNCERTAINTY_QUANTITIES)}")
+                raise PluginError(
+                    f"{who}: uncertainty: unknown quantity {quantity!r}; expected one of "
+                    f"{', '.join(UNCERTAINTY_QUANTITIES)}"
+                )
             keys = (keys,) if isinstance(keys, str) else keys
             for key in keys if isinstance(keys, (list, tuple)) else (None,):
                 if not isinstance(key, str) or key.split("[]")[0] not in params:
-                    raise PluginError(f"{who}: uncertainty: {quantity} names {key!r}, which is not a parameter of "
-                                      f"the factory; parameters: {', '.join(params) or 'none'}")
+                    raise PluginError(
+                        f"{who}: uncertainty: {quantity} names {key!r}, which is not a parameter of "
+                        f"the factory; parameters: {', '.join(params) or 'none'}"
+                    )
             out[quantity] = tuple(keys)
         return out
 
@@ -133,8 +140,13 @@ class NamedScenario:
                 desc = meta.get("description", "") if isinstance(meta, Mapping) else ""
             except SafeguardError:
                 desc = ""
-        return {"name": self.name, "distribution": self.distribution, "module": self.module, "path": self.path,
-                "description": str(desc)}
+        return {
+            "name": self.name,
+            "distribution": self.distribution,
+            "module": self.module,
+            "path": self.path,
+            "description": str(desc),
+        }
 
 
 TRUE_WORDS = ("1", "true", "yes", "on")
@@ -149,8 +161,10 @@ def _env_flag(name: str) -> bool:
         return True
     if word in FALSE_WORDS:
         return False
-    raise InputError(f"{name}: expected one of {', '.join(TRUE_WORDS)} (or {', '.join(w for w in FALSE_WORDS if w)}, "
-                     f"or unset), got {raw!r}")
+    raise InputError(
+        f"{name}: expected one of {', '.join(TRUE_WORDS)} (or {', '.join(w for w in FALSE_WORDS if w)}, "
+        f"or unset), got {raw!r}"
+    )
 
 
 def _allow_list() -> set[str] | None:
@@ -194,11 +208,17 @@ class Session:
         allow_set = set(allow) if allow is not None else _allow_list()
         self._why_few = ""  # said when a lookup fails: the switch that restricted discovery
         if not autoload:
-            self._why_few = (f" (entry points not loaded: {AUTOLOAD_ENV}={os.environ[AUTOLOAD_ENV]!r})"
-                             if autoload_from_env else " (entry points not loaded: autoload=False)")
+            self._why_few = (
+                f" (entry points not loaded: {AUTOLOAD_ENV}={os.environ[AUTOLOAD_ENV]!r})"
+                if autoload_from_env
+                else " (entry points not loaded: autoload=False)"
+            )
         elif allow_set is not None:
-            self._why_few = (f" ({ALLOW_ENV}={os.environ[ALLOW_ENV]!r} restricts the entry points)"
-                             if from_env else " (allow= restricts the entry points)")
+            self._why_few = (
+                f" ({ALLOW_ENV}={os.environ[ALLOW_ENV]!r} restricts the entry points)"
+                if from_env
+                else " (allow= restricts the entry points)"
+            )
         if autoload:
             self._load_entry_points(allow_set, ALLOW_ENV if from_env else "allow")
         for plugin in plugins:
@@ -214,8 +234,9 @@ class Session:
             unknown = sorted(allow - {ep.name for ep in eps})
             if unknown:
                 installed = ", ".join(sorted({ep.name for ep in eps})) or "none"
-                raise PluginError(f"{allow_name}: unknown entry point(s) {', '.join(map(repr, unknown))}; "
-                                  f"installed: {installed}")
+                raise PluginError(
+                    f"{allow_name}: unknown entry point(s) {', '.join(map(repr, unknown))}; installed: {installed}"
+                )
         for ep in eps:
             dist = ep.dist.name if ep.dist is not None else "(unknown distribution)"
             if allow is not None and ep.name not in allow:
@@ -225,9 +246,7 @@ class Session:
             seen.add((ep.name, ep.value))
             if self.pm.get_plugin(ep.name) is not None:
                 other = self._distribution.get(ep.name, "?")
-                raise PluginError(
-                    f"duplicate plugin entry point '{ep.name}': provided by {other} and by {dist}"
-                )
+                raise PluginError(f"duplicate plugin entry point '{ep.name}': provided by {other} and by {dist}")
             try:
                 obj = ep.load()
             except BaseException as exc:  # a broken third-party plugin must be named, not crash obscurely
@@ -240,8 +259,10 @@ class Session:
             try:
                 self.pm.register(obj, name=ep.name)
             except (pluggy.PluginValidationError, ValueError) as exc:
-                raise PluginError(f"plugin '{ep.name}' from distribution {dist} is not a valid plugin: "
-                                  f"{(one_line(exc) or type(exc).__name__)}") from None
+                raise PluginError(
+                    f"plugin '{ep.name}' from distribution {dist} is not a valid plugin: "
+                    f"{(one_line(exc) or type(exc).__name__)}"
+                ) from None
             self._distribution[ep.name] = dist
 
     def register_plugin(self, plugin: object, name: str | None = None) -> None:
@@ -249,8 +270,9 @@ class Session:
         try:
             registered = self.pm.register(plugin, name=name)
         except pluggy.PluginValidationError as exc:
-            raise PluginError(f"plugin {name or plugin!r} is not a valid plugin: "
-                              f"{(one_line(exc) or type(exc).__name__)}") from None
+            raise PluginError(
+                f"plugin {name or plugin!r} is not a valid plugin: {(one_line(exc) or type(exc).__name__)}"
+            ) from None
         if registered is None:
             raise PluginError(f"plugin {name or plugin!r} is already registered")
         self._distribution.setdefault(registered, IN_PROCESS)
@@ -270,11 +292,13 @@ class Session:
 
                 def register(name: str, factory: Callable[..., Any], *, _impl=impl, _dist=dist, _kind=kind) -> None:
                     if not isinstance(name, str) or not name:
-                        raise PluginError(f"plugin '{_impl.plugin_name}' registered a {_kind} "
-                                          f"with an invalid name {name!r}")
+                        raise PluginError(
+                            f"plugin '{_impl.plugin_name}' registered a {_kind} with an invalid name {name!r}"
+                        )
                     if not callable(factory):
-                        raise PluginError(f"plugin '{_impl.plugin_name}' registered {_kind} '{name}' "
-                                          "with a non-callable")
+                        raise PluginError(
+                            f"plugin '{_impl.plugin_name}' registered {_kind} '{name}' with a non-callable"
+                        )
                     module = getattr(factory, "__module__", None) or getattr(_impl.plugin, "__name__", "?")
                     new = Component(_kind, name, factory, _dist, module, _impl.plugin_name)
                     old = table[_kind].get(name)
@@ -314,20 +338,27 @@ class Session:
 
             def register(name: str, source: Any, description: str | None = None, *, _impl=impl, _dist=dist) -> None:
                 if not isinstance(name, str) or not name:
-                    raise PluginError(f"plugin '{_impl.plugin_name}' registered a scenario "
-                                      f"with an invalid name {name!r}")
+                    raise PluginError(
+                        f"plugin '{_impl.plugin_name}' registered a scenario with an invalid name {name!r}"
+                    )
                 if not (isinstance(source, (str, os.PathLike)) or hasattr(source, "read_text") or callable(source)):
-                    raise PluginError(f"plugin '{_impl.plugin_name}' registered scenario '{name}' with {source!r}; "
-                                      "expected a path or a callable returning the TOML text")
+                    raise PluginError(
+                        f"plugin '{_impl.plugin_name}' registered scenario '{name}' with {source!r}; "
+                        "expected a path or a callable returning the TOML text"
+                    )
                 if description is not None and not isinstance(description, str):
-                    raise PluginError(f"plugin '{_impl.plugin_name}' registered scenario '{name}' with a "
-                                      f"non-string description {description!r}")
+                    raise PluginError(
+                        f"plugin '{_impl.plugin_name}' registered scenario '{name}' with a "
+                        f"non-string description {description!r}"
+                    )
                 module = getattr(_impl.plugin, "__name__", "?")
                 new = NamedScenario(name, source, _dist, module, _impl.plugin_name, description)
                 old = table.get(name)
                 if old is not None:
-                    raise PluginError(f"duplicate scenario '{name}': registered by {old.distribution} ({old.module}) "
-                                      f"and by {new.distribution} ({new.module})")
+                    raise PluginError(
+                        f"duplicate scenario '{name}': registered by {old.distribution} ({old.module}) "
+                        f"and by {new.distribution} ({new.module})"
+                    )
                 table[name] = new
 
             _call_register_hook(impl, dist, hook_name, register)
@@ -336,8 +367,9 @@ class Session:
     def get_scenario(self, name: str) -> NamedScenario:
         found = self.scenarios.get(name)
         if found is None:
-            raise ScenarioError(f"unknown scenario '{name}'; registered: "
-                                f"{', '.join(sorted(self.scenarios)) or 'none'}{self._why_few}")
+            raise ScenarioError(
+                f"unknown scenario '{name}'; registered: {', '.join(sorted(self.scenarios)) or 'none'}{self._why_few}"
+            )
         return found
 
     def list_components(self) -> list[Component]:
@@ -382,8 +414,10 @@ class Session:
         except (MemoryError, KeyboardInterrupt):
             raise
         except BaseException as exc:  # noqa: BLE001 - a plugin's constructor crashed (SystemExit too)
-            raise PluginError(f"[{kind}] {name}: the plugin ({comp.distribution}, {comp.module}) failed to build "
-                              f"from these parameters: {describe_exception(exc)}") from None
+            raise PluginError(
+                f"[{kind}] {name}: the plugin ({comp.distribution}, {comp.module}) failed to build "
+                f"from these parameters: {describe_exception(exc)}"
+            ) from None
 
 
 def _call_register_hook(impl: Any, dist: str, hook_name: str, register: Callable[..., None]) -> None:
@@ -395,8 +429,9 @@ def _call_register_hook(impl: Any, dist: str, hook_name: str, register: Callable
     except BaseException as exc:  # noqa: BLE001 - a third party's hook must not crash obscurely
         if isinstance(exc, KeyboardInterrupt):
             raise
-        raise PluginError(f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: "
-                          f"{describe_exception(exc)}") from None
+        raise PluginError(
+            f"plugin '{impl.plugin_name}' ({dist}) failed in {hook_name}: {describe_exception(exc)}"
+        ) from None
 
 
 def installed_distribution_version() -> str:

@@ -3,6 +3,7 @@
 A plugin distribution ships data next to its code (trained weights, maps); a scenario names such a file by
 package, so it works wherever the package is installed: ``weights = "package:safeguard_quadrotor/weights/ppo.pt"``.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -25,10 +26,10 @@ def package_file(spec: str) -> Path:
     """The path of ``"package:NAME/PATH"`` (``NAME`` an importable package). Raises a one-line ``InputError``
     for a malformed spec or a package that is not installed; the file itself need not exist (callers say what
     they expected of it)."""
-    body = spec[len(PREFIX):] if is_package_file(spec) else None
+    body = spec[len(PREFIX) :] if is_package_file(spec) else None
     name, _, rel = (body or "").partition("/")
     if not name or not rel or rel.startswith("/") or ".." in Path(rel).parts:
-        raise InputError(f"expected \"package:NAME/PATH\" (a file inside an installed package), got {spec!r}")
+        raise InputError(f'expected "package:NAME/PATH" (a file inside an installed package), got {spec!r}')
     try:
         found = importlib.util.find_spec(name)
     except (ImportError, ValueError):
@@ -36,6 +37,8 @@ def package_file(spec: str) -> Path:
     if found is None:
         raise InputError(f"{spec}: expected an installed package named {name!r}, but none is importable")
     if found.submodule_search_locations is None:
-        raise InputError(f"{spec}: expected an installed package named {name!r}, but {name!r} is a module, "
-                         f"not a package (a directory of files)")
+        raise InputError(
+            f"{spec}: expected an installed package named {name!r}, but {name!r} is a module, "
+            f"not a package (a directory of files)"
+        )
     return Path(str(resources.files(name).joinpath(rel)))

@@ -16,6 +16,7 @@ as the checker and the set type's coverage claim, whatever the checker does betw
 checker is called with one scalar level per call, as its interface asks, on the subset of sets that probe that level:
 the sets are bisected in lockstep on one dyadic grid, so early rounds share few distinct levels.
 """
+
 from __future__ import annotations
 
 import math
@@ -81,8 +82,10 @@ def certified_levels(
     c = np.asarray(sets.center)
     batch = c.shape[:-1]
     if not batch:
-        raise InputError(f"certified_levels: expected sets of batch shape (..., T) (time last), got a single set "
-                         f"(centre of shape {c.shape})")
+        raise InputError(
+            f"certified_levels: expected sets of batch shape (..., T) (time last), got a single set "
+            f"(centre of shape {c.shape})"
+        )
     T = batch[-1]
     flat_n = int(np.prod(batch, dtype=np.int64))
     out = np.zeros(flat_n)
@@ -100,8 +103,9 @@ def certified_levels(
         if can_index:  # a flat batch (n,): its "time" axis carries each set's own step
             ans = checker.disjoint(subsets, obstacles, m, time_indices=step[idx], footprint=footprint)
             return checked_answer(ans, (idx.size,), who)
-        ans = checker.disjoint(sets, obstacles, m, time_indices=np.arange(time_offset, time_offset + T),
-                               footprint=footprint)
+        ans = checker.disjoint(
+            sets, obstacles, m, time_indices=np.arange(time_offset, time_offset + T), footprint=footprint
+        )
         return checked_answer(ans, batch, who).reshape(flat_n)[idx]
 
     def disjoint_at(levels: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -163,8 +167,10 @@ def relevel(sets: ProbabilisticSet, levels: np.ndarray) -> ProbabilisticSet | No
     want = np.shape(sets.center)
     got = np.shape(getattr(out, "center", None))
     if not isinstance(out, ProbabilisticSet) or got != want or not np.array_equal(out.center, sets.center):
-        raise PluginError(f"set type {type(sets).__name__}.relevel: expected sets with the same centres of shape "
-                          f"{want}, got {type(out).__name__}" + (f" with centres of shape {got}" if got else ""))
+        raise PluginError(
+            f"set type {type(sets).__name__}.relevel: expected sets with the same centres of shape "
+            f"{want}, got {type(out).__name__}" + (f" with centres of shape {got}" if got else "")
+        )
     return out
 
 
@@ -178,16 +184,19 @@ class PlanRisk:
 
     def summary(self) -> dict[str, Any]:
         lv = self.levels
-        out = {"risk_bound": float(self.bound),
-               "min_level": float(np.min(lv)) if lv.size else M_CAP,
-               "worst_step": int(np.argmin(lv)) if lv.size else 0}
+        out = {
+            "risk_bound": float(self.bound),
+            "min_level": float(np.min(lv)) if lv.size else M_CAP,
+            "worst_step": int(np.argmin(lv)) if lv.size else 0,
+        }
         if self.error is not None:
             out["risk_error"] = self.error
         return out
 
 
-def plan_risk(stack: Any, reference: Reference, world: Any, *, linearization: str | None = None,
-              P0: np.ndarray | None = None) -> PlanRisk:
+def plan_risk(
+    stack: Any, reference: Reference, world: Any, *, linearization: str | None = None, P0: np.ndarray | None = None
+) -> PlanRisk:
     """The bound of one executed ``reference`` (segments and tail, from the world's start): reach along the whole
     reference from ``P0`` (default the estimator's) at ``RISK_LEVEL``, then :func:`certified_levels` on every step's
     position set.
@@ -199,10 +208,20 @@ def plan_risk(stack: Any, reference: Reference, world: Any, *, linearization: st
     sc = stack.scenario
     try:
         P0 = np.asarray(stack.estimator.P0 if P0 is None else P0, dtype=float)
-        res = reach(reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type,
-                    RISK_LEVEL, P0=P0, linearization=linearization or sc.linearization)
-        levels = certified_levels(res.position, stack.collision_checker, tuple(world.obstacles),
-                                  footprint=float(world.footprint))
+        res = reach(
+            reference,
+            stack.dynamics,
+            stack.sensor,
+            stack.estimator,
+            stack.controller,
+            stack.set_type,
+            RISK_LEVEL,
+            P0=P0,
+            linearization=linearization or sc.linearization,
+        )
+        levels = certified_levels(
+            res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
+        )
     except Exception as exc:  # noqa: BLE001 - any plugin's fault: nothing certified
         return PlanRisk(np.zeros(reference.n_steps + 1), 1.0, describe_exception(exc))
     return PlanRisk(levels, float(risk_bound(levels)))

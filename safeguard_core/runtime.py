@@ -1,4 +1,5 @@
 """One robot, one filter step per call: the wrapper a real robot runs around any batched ``Estimator``."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -31,7 +32,8 @@ class RuntimeFilter:
         u = check_last_dim("u", np.asarray(u, dtype=float), self.n_u)
         z = check_last_dim("z", np.asarray(z, dtype=float), self.n_z)
         if u.ndim != 1 or z.ndim != 1:
-            raise InputError(f"{type(self).__name__}.update: expected one u and one z, got shapes {u.shape} and "
-                             f"{z.shape}")
+            raise InputError(
+                f"{type(self).__name__}.update: expected one u and one z, got shapes {u.shape} and {z.shape}"
+            )
         self.x, self.P = self.estimator.step(self.x, self.P, u, z)
         return self.x.copy()

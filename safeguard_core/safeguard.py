@@ -22,6 +22,7 @@ abandoned work runs on until it returns (it stops drawing samples at its next bu
 holds the GIL without releasing it (a C extension in a tight loop) blocks the whole process. For hard
 real-time guarantees run the safeguard in its own process under a robot-side watchdog (docs/user-guide.md).
 """
+
 from __future__ import annotations
 
 import copy
@@ -71,8 +72,9 @@ class SafeguardConfig:
         if self.max_seconds is not None:
             v = self.max_seconds
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not 0 < v <= threading.TIMEOUT_MAX:
-                raise InputError(f"max_seconds: expected a number in (0, {threading.TIMEOUT_MAX:.3g}] or None, "
-                                 f"got {v!r}")
+                raise InputError(
+                    f"max_seconds: expected a number in (0, {threading.TIMEOUT_MAX:.3g}] or None, got {v!r}"
+                )
 
     @classmethod
     def from_scenario(cls, scenario: Any, **overrides: Any) -> "SafeguardConfig":
@@ -151,8 +153,14 @@ class _Executed:
         return Reference(x, u, dt, self.steps)
 
 
-def _distance(kind: str, cands: Reference, cand_params: np.ndarray, mode_ref: Reference, mode_params: np.ndarray,
-              pos_dims: list[int]) -> np.ndarray:
+def _distance(
+    kind: str,
+    cands: Reference,
+    cand_params: np.ndarray,
+    mode_ref: Reference,
+    mode_params: np.ndarray,
+    pos_dims: list[int],
+) -> np.ndarray:
     if kind == "parameter":
         return np.linalg.norm(cand_params - mode_params, axis=-1)
     seg = mode_ref.segment_end
@@ -170,15 +178,18 @@ def checked_params(dynamics: Any, value: Any, shape: tuple[int, ...], who: str) 
     if arr.shape != shape:
         raise PluginError(f"{who}: expected shape {shape}, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise PluginError(f"{who}: expected finite numbers, "
-                          f"got {np.round(arr, 6).tolist() if arr.size <= 8 else 'NaN or infinity'}")
+        raise PluginError(
+            f"{who}: expected finite numbers, got {np.round(arr, 6).tolist() if arr.size <= 8 else 'NaN or infinity'}"
+        )
     low, high = np.asarray(dynamics.param_low, dtype=float), np.asarray(dynamics.param_high, dtype=float)
     tol = 1e-9 * np.maximum(1.0, np.maximum(np.abs(low), np.abs(high)))
     bad = (arr < low - tol) | (arr > high + tol)
     if np.any(bad):
         worst = arr[int(np.argmax(np.any(bad, axis=-1)))] if arr.ndim > 1 else arr  # the first bad row
-        raise PluginError(f"{who}: expected values within the dynamics' limits [{low.tolist()}, {high.tolist()}], "
-                          f"got {np.round(worst, 6).tolist()}")
+        raise PluginError(
+            f"{who}: expected values within the dynamics' limits [{low.tolist()}, {high.tolist()}], "
+            f"got {np.round(worst, 6).tolist()}"
+        )
     return arr
 
 
@@ -190,8 +201,10 @@ def _check_references(dynamics: Any, refs: Reference, x_ref: np.ndarray) -> None
         raise PluginError(f"{who}: expected finite references, got NaN or infinity")
     gap = np.abs(dynamics.difference(refs.x[..., 0, :], x_ref))
     if not np.all(gap <= 1e-9 * np.maximum(1.0, np.abs(x_ref))):
-        raise PluginError(f"{who}: expected references starting at the reference state "
-                          f"{np.round(x_ref, 6).tolist()}, got a start off by {float(np.max(gap)):.3g}")
+        raise PluginError(
+            f"{who}: expected references starting at the reference state "
+            f"{np.round(x_ref, 6).tolist()}, got a start off by {float(np.max(gap)):.3g}"
+        )
 
 
 def checked_goal(task: Any, world: Any, position: np.ndarray) -> bool:
@@ -199,8 +212,10 @@ def checked_goal(task: Any, world: Any, position: np.ndarray) -> bool:
     ans = task.at_goal(world, readonly_copy(position))
     if isinstance(ans, (bool, np.bool_)) or (type(ans) is np.ndarray and ans.shape == () and ans.dtype == np.bool_):
         return bool(ans)
-    raise PluginError(f"{type(task).__name__}.at_goal: expected a boolean for one position, got "
-                      f"{type(ans).__name__}{'' if not isinstance(ans, np.ndarray) else ' of shape ' + str(ans.shape)}")
+    raise PluginError(
+        f"{type(task).__name__}.at_goal: expected a boolean for one position, got "
+        f"{type(ans).__name__}{'' if not isinstance(ans, np.ndarray) else ' of shape ' + str(ans.shape)}"
+    )
 
 
 def _private(ref: Reference) -> Reference:
@@ -236,8 +251,14 @@ class Safeguard:
     collision_checker, task, planner). The planner's observation is the task's (``task.observe(world, x_ref)``),
     the goal test ``task.at_goal``."""
 
-    def __init__(self, stack: Any, config: SafeguardConfig | None = None, *, world: Any = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        stack: Any,
+        config: SafeguardConfig | None = None,
+        *,
+        world: Any = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         self.stack = stack
         self.scenario = stack.scenario
         self.config = config or SafeguardConfig.from_scenario(stack.scenario)
@@ -250,8 +271,9 @@ class Safeguard:
         n_x = int(stack.dynamics.n_x)
         P0 = np.asarray(stack.estimator.P0, dtype=float)
         if P0.shape != (n_x, n_x):
-            raise PluginError(f"estimator {type(stack.estimator).__name__}: P0: expected shape ({n_x}, {n_x}), "
-                              f"got shape {P0.shape}")
+            raise PluginError(
+                f"estimator {type(stack.estimator).__name__}: P0: expected shape ({n_x}, {n_x}), got shape {P0.shape}"
+            )
         try:
             self.P0 = readonly_copy(check_covariance("P0", P0))  # validated once, a private copy
         except InputError as exc:
@@ -269,8 +291,11 @@ class Safeguard:
         has an optional ``warm_up(dim)`` (its answers are not read). :meth:`plan` calls it; a robot calls it at
         start-up, before its first :meth:`plan_segment`."""
         dyn = self.stack.dynamics
-        ref = make_references(dyn, np.asarray(self.world.start, dtype=float)[None],
-                              0.5 * (np.asarray(dyn.param_low) + np.asarray(dyn.param_high))[None])
+        ref = make_references(
+            dyn,
+            np.asarray(self.world.start, dtype=float)[None],
+            0.5 * (np.asarray(dyn.param_low) + np.asarray(dyn.param_high))[None],
+        )
         self._end_of(ref, initial_start(self.stack.set_type, self.P0, self.scenario.m, dyn.n_x))
         warm = getattr(self.stack.collision_checker, "warm_up", None)
         if callable(warm):
@@ -290,21 +315,42 @@ class Safeguard:
         if n <= CHECK_CHUNK:
             return self._check(refs, start, time_offset, risk)
         if len(batch) > 1:  # a multi-dimensional batch: checked flat, answered in its shape
-            flat = Reference(refs.x.reshape((n,) + refs.x.shape[-2:]), refs.u.reshape((n,) + refs.u.shape[-2:]),
-                             refs.dt, refs.segment_end)
+            flat = Reference(
+                refs.x.reshape((n,) + refs.x.shape[-2:]),
+                refs.u.reshape((n,) + refs.u.shape[-2:]),
+                refs.dt,
+                refs.segment_end,
+            )
             return self.check(flat, start, time_offset, risk).reshape(batch)
-        return np.concatenate([self._check(refs[i:i + CHECK_CHUNK], start, time_offset, risk)
-                               for i in range(0, n, CHECK_CHUNK)])
+        return np.concatenate(
+            [self._check(refs[i : i + CHECK_CHUNK], start, time_offset, risk) for i in range(0, n, CHECK_CHUNK)]
+        )
 
     def _risk_terms(self, refs: Reference, risk: RiskState, time_offset: int) -> tuple[np.ndarray, Any]:
         """The plan-bound terms ``(..., T)`` of ``refs``' steps by the risk analysis (reach at ``RISK_LEVEL`` from
         ``risk.start``, then bisection of each step's certified level), step 0 zeroed after the first segment (it is
         the previous segment's end, counted there); and that reach's result (its ``end`` continues the chain)."""
         s = self.stack
-        res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, RISK_LEVEL,
-                    start=risk.start, linearization=self.linearization)
-        terms = step_risk(certified_levels(res.position, s.collision_checker, self.obstacles,
-                                           footprint=float(self.world.footprint), time_offset=time_offset))
+        res = reach(
+            refs,
+            s.dynamics,
+            s.sensor,
+            s.estimator,
+            s.controller,
+            s.set_type,
+            RISK_LEVEL,
+            start=risk.start,
+            linearization=self.linearization,
+        )
+        terms = step_risk(
+            certified_levels(
+                res.position,
+                s.collision_checker,
+                self.obstacles,
+                footprint=float(self.world.footprint),
+                time_offset=time_offset,
+            )
+        )
         if time_offset:
             terms[..., 0] = 0.0
         return terms, res
@@ -329,16 +375,33 @@ class Safeguard:
 
     def _check(self, refs: Reference, start: ReachStart, time_offset: int, risk: RiskState | None = None) -> np.ndarray:
         s = self.stack
-        res = reach(refs, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
-                    start=start, linearization=self.linearization)
+        res = reach(
+            refs,
+            s.dynamics,
+            s.sensor,
+            s.estimator,
+            s.controller,
+            s.set_type,
+            self.scenario.m,
+            start=start,
+            linearization=self.linearization,
+        )
         want = refs.batch_shape + (refs.n_steps + 1,)
         got = np.shape(res.position.center)
         if got[:-1] != want or got[-1:] != (len(s.dynamics.position_dims),):
             # e.g. a set type that drops the candidate axis: one answer would then stand for every candidate
-            raise PluginError(f"set type {type(s.set_type).__name__}: expected position sets of batch shape {want} "
-                              f"in {len(s.dynamics.position_dims)}-D, got centres of shape {got}")
-        safe = is_reach_safe(res, s.collision_checker, self.obstacles, self.scenario.m,
-                             footprint=self.world.footprint, time_offset=time_offset)
+            raise PluginError(
+                f"set type {type(s.set_type).__name__}: expected position sets of batch shape {want} "
+                f"in {len(s.dynamics.position_dims)}-D, got centres of shape {got}"
+            )
+        safe = is_reach_safe(
+            res,
+            s.collision_checker,
+            self.obstacles,
+            self.scenario.m,
+            footprint=self.world.footprint,
+            time_offset=time_offset,
+        )
         if self.config.max_risk is None or risk is None:
             return safe
         return self._within_risk(refs, safe, time_offset, risk)
@@ -346,8 +409,17 @@ class Safeguard:
     def _end_of(self, ref: Reference, start: ReachStart) -> ReachStart:
         """The analysis state at ``ref``'s segment end, checked: a finite set and a valid covariance."""
         s = self.stack
-        end = reach(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, self.scenario.m,
-                    start=start, linearization=self.linearization).end
+        end = reach(
+            ref,
+            s.dynamics,
+            s.sensor,
+            s.estimator,
+            s.controller,
+            s.set_type,
+            self.scenario.m,
+            start=start,
+            linearization=self.linearization,
+        ).end
         if not np.all(finite_sets(end.joint, self.scenario.m)):
             raise PluginError("reach: the set at the segment end is not finite")
         try:
@@ -356,16 +428,23 @@ class Safeguard:
             raise PluginError(f"estimator {type(s.estimator).__name__}: {exc}") from None
         return end
 
-    def _candidates(self, x_ref: np.ndarray, params: np.ndarray, start: ReachStart, time_offset: int,
-                    risk: RiskState | None = None) -> tuple[Reference, np.ndarray]:
+    def _candidates(
+        self, x_ref: np.ndarray, params: np.ndarray, start: ReachStart, time_offset: int, risk: RiskState | None = None
+    ) -> tuple[Reference, np.ndarray]:
         """References for ``params (..., n_params)`` (checked) and whether each is safe."""
         dyn = self.stack.dynamics
         refs = make_references(dyn, np.broadcast_to(x_ref, params.shape[:-1] + x_ref.shape), params)
         _check_references(dyn, refs, x_ref)
         return refs, self.check(refs, start, time_offset, risk)
 
-    def plan_segment(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator,
-                     risk: RiskState | None = None) -> tuple[Reference | None, np.ndarray | None, str, int]:
+    def plan_segment(
+        self,
+        x_ref: np.ndarray,
+        start: ReachStart,
+        time_offset: int,
+        rng: np.random.Generator,
+        risk: RiskState | None = None,
+    ) -> tuple[Reference | None, np.ndarray | None, str, int]:
         """Mode first, then sample batches. Returns ``(reference, params, choice, checked)``; reference is
         None when nothing verified safe. Raises on faults (the caller turns them into the fail-safe).
         ``risk``: the executed plan's bound so far and its risk analysis' state (used with ``max_risk``)."""
@@ -413,8 +492,14 @@ class Safeguard:
             return None, None, "fail-safe", checked
         return best[1], best[2], "sample", checked
 
-    def _step(self, x_ref: np.ndarray, start: ReachStart, time_offset: int, rng: np.random.Generator,
-              risk: RiskState | None = None) -> _Step:
+    def _step(
+        self,
+        x_ref: np.ndarray,
+        start: ReachStart,
+        time_offset: int,
+        rng: np.random.Generator,
+        risk: RiskState | None = None,
+    ) -> _Step:
         """One segment under the fault handler's scope: plan it, then everything needed to continue from it."""
         ref, params, choice, checked = self.plan_segment(x_ref, start, time_offset, rng, risk)
         if ref is None:
@@ -422,16 +507,24 @@ class Safeguard:
         ref = _private(ref)
         seg = ref.segment_end
         if ref.batch_shape != () or not 0 < seg <= ref.n_steps:
-            raise PluginError(f"planned segment: expected one reference with 0 < segment_end <= {ref.n_steps}, "
-                              f"got batch shape {ref.batch_shape}, segment_end {seg}")
+            raise PluginError(
+                f"planned segment: expected one reference with 0 < segment_end <= {ref.n_steps}, "
+                f"got batch shape {ref.batch_shape}, segment_end {seg}"
+            )
         check_at_rest(self.stack.dynamics, ref.x[-1], f"{type(self.stack.dynamics).__name__}.fail_safe: tail end")
         end = self._end_of(ref, start)
         goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
         after = None if risk is None else self.segment_risk(ref, risk, time_offset)
         return _Step(ref, params, choice, checked, end, goal, after)
 
-    def _step_within_budget(self, x_ref: np.ndarray, start: ReachStart, time_offset: int,
-                            rng: np.random.Generator, risk: RiskState | None = None) -> _Step:
+    def _step_within_budget(
+        self,
+        x_ref: np.ndarray,
+        start: ReachStart,
+        time_offset: int,
+        rng: np.random.Generator,
+        risk: RiskState | None = None,
+    ) -> _Step:
         """``_step``; with ``max_seconds`` in a worker thread that is abandoned when the budget is spent (a
         hanging planner, checker or estimator ends in the fail-safe instead of blocking ``plan``). The budget
         covers the whole segment: candidates, the chosen segment's end set and the goal test."""
@@ -455,8 +548,9 @@ class Safeguard:
 
         threading.Thread(target=work, name="safeguard-segment", daemon=True).start()
         if not done.wait(budget):
-            raise TimeoutError(f"budget overrun: planning the segment did not return within {budget} s "
-                               "(the worker was abandoned)")
+            raise TimeoutError(
+                f"budget overrun: planning the segment did not return within {budget} s (the worker was abandoned)"
+            )
         rng.bit_generator.state = worker_rng.bit_generator.state  # answered in time (a result or a fault)
         if "error" in box:
             err = box["error"]
@@ -525,8 +619,12 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
     for n in range(sc.max_segments):
         t0 = time.perf_counter()
         try:
-            mode = checked_params(dyn, planner.propose(task.observe(world, readonly_copy(x_ref))).mode(),
-                                  (int(dyn.n_params),), "planner mode")
+            mode = checked_params(
+                dyn,
+                planner.propose(task.observe(world, readonly_copy(x_ref))).mode(),
+                (int(dyn.n_params),),
+                "planner mode",
+            )
             ref = make_references(dyn, x_ref, mode)
             _check_references(dyn, ref, x_ref)
             goal = checked_goal(task, world, ref.x[ref.segment_end, pos])

@@ -4,6 +4,7 @@ The collision checker is a plugin, so its answer is untrusted input: anything bu
 the sets' batch shape is a fault (:class:`~safeguard_core.errors.PluginError`), never read as "safe". A set
 that is not finite (centre, generators or ellipsoid) is never safe, whatever a checker says about it.
 """
+
 from __future__ import annotations
 
 from typing import Sequence

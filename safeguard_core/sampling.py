@@ -4,6 +4,7 @@
 as ``random``, the default of ``[safeguard] sampler``. Generic (no robot): it only calls
 ``TrajectoryDistribution.sample``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,6 +25,7 @@ class _Draws(CandidateStream):
 class RandomSampler(Sampler):
     """Independent samples from the planner's distribution, batch after batch (no feedback)."""
 
-    def begin(self, distribution: TrajectoryDistribution, mode: np.ndarray,
-              rng: np.random.Generator) -> CandidateStream:
+    def begin(
+        self, distribution: TrajectoryDistribution, mode: np.ndarray, rng: np.random.Generator
+    ) -> CandidateStream:
         return _Draws(distribution, rng)

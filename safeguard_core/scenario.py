@@ -4,6 +4,7 @@
 ``Scenario.build(session)`` constructs the components, which validate their own parameters (shapes, PSD
 covariances, non-negative bias bounds, finite numbers). ``resolve`` fills in every default.
 """
+
 from __future__ import annotations
 
 import copy
@@ -80,30 +81,37 @@ class World:
     footprint: float = 0.0
 
 
-def check_world(w: "World", dyn: Any, where: str = "world", whose: str = "the dynamics",
-                error: type[InputError] = InputError) -> None:
+def check_world(
+    w: "World", dyn: Any, where: str = "world", whose: str = "the dynamics", error: type[InputError] = InputError
+) -> None:
     """A world the dynamics can start in: a start state of the dynamics' shape, finite, at rest (until a segment
     is verified the fail-safe is to stay there), inside the bounds (one row per position dimension) and clear
     of every obstacle. For the scenario's ``[world]`` and for every world a task samples; one ``error`` line."""
     n_x, pos = int(dyn.n_x), list(dyn.position_dims)
     start = np.asarray(w.start, dtype=float)
     if start.shape != (n_x,) or not np.all(np.isfinite(start)):
-        raise error(f"{where} start: expected {n_x} finite numbers (the state of {whose}), got "
-                    f"{start.tolist() if start.size <= 12 else 'shape ' + str(start.shape)}")
+        raise error(
+            f"{where} start: expected {n_x} finite numbers (the state of {whose}), got "
+            f"{start.tolist() if start.size <= 12 else 'shape ' + str(start.shape)}"
+        )
     ang = [int(i) for i in getattr(dyn, "angle_dims", ())]
     if ang and np.any(np.abs(start[ang]) > np.pi):
         # an angle far from [−π, π] breaks the linearization in floating point (at 1e16 a perturbation rounds away)
         bad = [i for i in ang if abs(start[i]) > np.pi]
+
         def shown(a: float) -> str:
             w = float(wrap_angle(a))
             return f"{a:g}" + (f" (wrapped: {w:.6g})" if abs(w) <= np.pi else "")  # beyond ~1e15 nothing is exact
 
-        raise error(f"{where} start: expected angles (state dims {ang}) within [−π, π], got "
-                    + ", ".join(f"{shown(start[i])} at dim {i}" for i in bad))
+        raise error(
+            f"{where} start: expected angles (state dims {ang}) within [−π, π], got "
+            + ", ".join(f"{shown(start[i])} at dim {i}" for i in bad)
+        )
     b = np.asarray(w.bounds, dtype=float)
     if b.shape != (len(pos), 2):
-        raise error(f"{where} bounds: expected {len(pos)} rows (the position dimensions of {whose}), got "
-                    f"shape {b.shape}")
+        raise error(
+            f"{where} bounds: expected {len(pos)} rows (the position dimensions of {whose}), got shape {b.shape}"
+        )
     p = start[pos]
     if np.any(p < b[:, 0]) or np.any(p > b[:, 1]):
         raise error(f"{where} start: expected a position inside {where} bounds {b.tolist()}, got {p.tolist()}")
@@ -113,8 +121,10 @@ def check_world(w: "World", dyn: Any, where: str = "world", whose: str = "the dy
         raise error(str(exc)) from None
     for i, obs in enumerate(w.obstacles):
         if bool(obs.at(0).contains(p, w.footprint)):
-            raise error(f"{where} start: the start position {p.tolist()} is inside {where} obstacles[{i}] (the "
-                        "robot would start in collision)")
+            raise error(
+                f"{where} start: the start position {p.tolist()} is inside {where} obstacles[{i}] (the "
+                "robot would start in collision)"
+            )
 
 
 @dataclass(frozen=True)
@@ -190,16 +200,23 @@ class Scenario:
             if factor == 1:
                 continue
             if not declared[quantity]:
-                have = [f"{quantity_} ({kind} '{comps[kind]['plugin']}' {key})"
-                        for quantity_, entries in declared.items() for kind, key, _ in entries]
+                have = [
+                    f"{quantity_} ({kind} '{comps[kind]['plugin']}' {key})"
+                    for quantity_, entries in declared.items()
+                    for kind, key, _ in entries
+                ]
                 if not have:
-                    raise ScenarioError(f"uncertainty sweep: nothing to scale in scenario '{self.name}': none of its "
-                                        "components declares its uncertainty (a plugin factory attribute such as "
-                                        f"uncertainty = {{'motion_noise': 'Q'}}), so {quantity} cannot be scaled by "
-                                        f"{factor:g}")
-                raise ScenarioError(f"uncertainty sweep: cannot scale {quantity} by {factor:g} in scenario "
-                                    f"'{self.name}': its components declare only {', '.join(have)}; the sweep "
-                                    "would repeat one scenario")
+                    raise ScenarioError(
+                        f"uncertainty sweep: nothing to scale in scenario '{self.name}': none of its "
+                        "components declares its uncertainty (a plugin factory attribute such as "
+                        f"uncertainty = {{'motion_noise': 'Q'}}), so {quantity} cannot be scaled by "
+                        f"{factor:g}"
+                    )
+                raise ScenarioError(
+                    f"uncertainty sweep: cannot scale {quantity} by {factor:g} in scenario "
+                    f"'{self.name}': its components declare only {', '.join(have)}; the sweep "
+                    "would repeat one scenario"
+                )
             for kind, key, comp in declared[quantity]:
                 where = f"[{kind}] {key}"
                 if "[]." in key:  # a key of every table in a list parameter (none written: nothing to scale)
@@ -208,15 +225,20 @@ class Scenario:
                     if isinstance(tables, list) and tables:
                         comps[kind][param] = [
                             {**t, sub: (as_array(f"[{kind}] {param}[{i}].{sub}", t[sub]) * factor).tolist()}
-                            if isinstance(t, Mapping) and sub in t else t for i, t in enumerate(tables)]
+                            if isinstance(t, Mapping) and sub in t
+                            else t
+                            for i, t in enumerate(tables)
+                        ]
                     continue
                 if key in comps[kind]:
                     value = comps[kind][key]
                 else:
                     defaults = comp.defaults()
                     if key not in defaults:
-                        raise ScenarioError(f"{where}: cannot scale {quantity} by {factor:g}: the scenario does not "
-                                            f"set it and {kind} '{comps[kind]['plugin']}' has no default for it")
+                        raise ScenarioError(
+                            f"{where}: cannot scale {quantity} by {factor:g}: the scenario does not "
+                            f"set it and {kind} '{comps[kind]['plugin']}' has no default for it"
+                        )
                     value = to_plain(defaults[key])
                 arr = as_array(where, value)
                 comps[kind][key] = (arr * factor).tolist()
@@ -241,8 +263,9 @@ class Scenario:
                 try:
                     obj = session.build(kind, name, self.safeguard["sampler_options"], **deps)
                 except (InputError, PluginError) as exc:  # its options live in [safeguard] sampler_options
-                    raise type(exc)(str(exc).replace(f"[sampler] {name}:", f"[safeguard] sampler '{name}':",
-                                                     1)) from None
+                    raise type(exc)(
+                        str(exc).replace(f"[sampler] {name}:", f"[safeguard] sampler '{name}':", 1)
+                    ) from None
                 _check_interface(kind, name, obj)
                 built[kind] = obj
                 continue
@@ -259,9 +282,11 @@ class Scenario:
             d = len(built["dynamics"].position_dims)
             dims = getattr(built["collision_checker"], "position_dimensions", None)  # optional declaration
             if dims is not None and d not in tuple(dims):
-                raise ScenarioError(f"[collision_checker] {self.plugin('collision_checker')}: checks "
-                                    f"{' or '.join(f'{k}-D' for k in dims)} position sets, but dynamics "
-                                    f"'{self.plugin('dynamics')}' has {d} position dimensions")
+                raise ScenarioError(
+                    f"[collision_checker] {self.plugin('collision_checker')}: checks "
+                    f"{' or '.join(f'{k}-D' for k in dims)} position sets, but dynamics "
+                    f"'{self.plugin('dynamics')}' has {d} position dimensions"
+                )
         return Stack(self, built)
 
     def _check_against_dynamics(self, dyn: Any) -> None:
@@ -269,8 +294,10 @@ class Scenario:
         name = self.plugin("dynamics")
         params = np.asarray(self.simulation["reference_params"])
         if params.shape != (int(dyn.n_params),):
-            raise ScenarioError(f"[simulation] reference_params: expected {int(dyn.n_params)} numbers (the "
-                                f"trajectory parameters of dynamics '{name}'), got {params.tolist()}")
+            raise ScenarioError(
+                f"[simulation] reference_params: expected {int(dyn.n_params)} numbers (the "
+                f"trajectory parameters of dynamics '{name}'), got {params.tolist()}"
+            )
 
     def _check_rollouts(self, dyn: Any, sensor: Any) -> None:
         steps = self.max_segments * int(dyn.segment_steps) + int(dyn.fail_safe_steps)  # a whole episode
@@ -313,8 +340,11 @@ class Stack:
 def _core_default_sampler(session: Any, safeguard: Mapping[str, Any]) -> bool:
     """``[safeguard] sampler = "random"`` without options and no plugin registering ``random`` (entry points
     restricted, or not loaded): the core's own ``RandomSampler``, which needs no plugin."""
-    return (safeguard["sampler"] == SAFEGUARD_DEFAULTS["sampler"] and not safeguard["sampler_options"]
-            and SAFEGUARD_DEFAULTS["sampler"] not in session.components["sampler"])
+    return (
+        safeguard["sampler"] == SAFEGUARD_DEFAULTS["sampler"]
+        and not safeguard["sampler_options"]
+        and SAFEGUARD_DEFAULTS["sampler"] not in session.components["sampler"]
+    )
 
 
 def _check_interface(kind: str, plugin: str, obj: Any) -> None:
@@ -322,13 +352,21 @@ def _check_interface(kind: str, plugin: str, obj: Any) -> None:
 
     want = getattr(interfaces, INTERFACE_OF_KIND[kind])
     if not isinstance(obj, want):
-        raise ScenarioError(f"[{kind}] {plugin}: the plugin built a {type(obj).__name__}, expected a "
-                            f"safeguard_core.interfaces.{want.__name__} (subclass it)")
+        raise ScenarioError(
+            f"[{kind}] {plugin}: the plugin built a {type(obj).__name__}, expected a "
+            f"safeguard_core.interfaces.{want.__name__} (subclass it)"
+        )
 
 
 INTERFACE_OF_KIND = {
-    "dynamics": "Dynamics", "sensor": "Sensor", "estimator": "Estimator", "controller": "Controller",
-    "set_type": "SetType", "collision_checker": "CollisionChecker", "task": "Task", "planner": "Planner",
+    "dynamics": "Dynamics",
+    "sensor": "Sensor",
+    "estimator": "Estimator",
+    "controller": "Controller",
+    "set_type": "SetType",
+    "collision_checker": "CollisionChecker",
+    "task": "Task",
+    "planner": "Planner",
     "sampler": "Sampler",
 }
 
@@ -359,8 +397,10 @@ def _world(table: Mapping[str, Any]) -> World:
         missing = [k for k in ("center", "half_sizes") if k not in goal_spec]
         if missing:
             raise ScenarioError(f"[world] goal: missing key(s) {', '.join(missing)}")
-        goal = Box(as_vector("[world] goal center", goal_spec["center"], d),
-                   as_nonnegative("[world] goal half_sizes", goal_spec["half_sizes"], d))
+        goal = Box(
+            as_vector("[world] goal center", goal_spec["center"], d),
+            as_nonnegative("[world] goal half_sizes", goal_spec["half_sizes"], d),
+        )
         obs_specs = table.get("obstacles", [])
         if not isinstance(obs_specs, list):
             raise ScenarioError(f"[world] obstacles: expected a list of tables, got {type(obs_specs).__name__}")
@@ -370,8 +410,9 @@ def _world(table: Mapping[str, Any]) -> World:
                 raise ScenarioError(f"[world] obstacles[{i}]: expected a table, got {spec!r}")
             obs = obstacle_from_dict(spec, f"[world] obstacles[{i}]")
             if obs.dim != d:
-                raise ScenarioError(f"[world] obstacles[{i}]: expected a {d}-D obstacle (bounds are {d}-D), "
-                                    f"got {obs.dim}-D")
+                raise ScenarioError(
+                    f"[world] obstacles[{i}]: expected a {d}-D obstacle (bounds are {d}-D), got {obs.dim}-D"
+                )
             obstacles.append(obs)
         footprint = _nonnegative_number("[world] footprint", table.get("footprint", 0.0))
     except ScenarioError:
@@ -380,14 +421,18 @@ def _world(table: Mapping[str, Any]) -> World:
         raise ScenarioError(str(exc)) from None
     corners = goal.vertices
     if np.any(goal.center - goal.half_sizes > bounds[:, 1]) or np.any(goal.center + goal.half_sizes < bounds[:, 0]):
-        raise ScenarioError(f"[world] goal: expected a box that meets [world] bounds {bounds.tolist()}, got center "
-                            f"{goal.center.tolist()}, half_sizes {goal.half_sizes.tolist()}")
+        raise ScenarioError(
+            f"[world] goal: expected a box that meets [world] bounds {bounds.tolist()}, got center "
+            f"{goal.center.tolist()}, half_sizes {goal.half_sizes.tolist()}"
+        )
     for i, obs in enumerate(obstacles):
         # obstacles (inflated by the footprint) are convex: the goal box is inside iff its corners are
         if bool(np.all(obs.at(0).contains(corners, footprint))):
-            raise ScenarioError(f"[world] goal: the goal box (center {goal.center.tolist()}, half_sizes "
-                                f"{goal.half_sizes.tolist()}) lies entirely inside [world] obstacles[{i}]; "
-                                "no plan can reach it")
+            raise ScenarioError(
+                f"[world] goal: the goal box (center {goal.center.tolist()}, half_sizes "
+                f"{goal.half_sizes.tolist()}) lies entirely inside [world] obstacles[{i}]; "
+                "no plan can reach it"
+            )
     return World(bounds, start, goal, tuple(obstacles), footprint)
 
 
@@ -412,11 +457,14 @@ def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
         raise ScenarioError(f"[scenario] m: expected a number in (0, {M_MAX:g}], got {m!r}")
     out["m"] = as_positive_scalar("[scenario] m", m)
     if out["m"] > M_MAX:
-        raise ScenarioError(f"[scenario] m: expected a number in (0, {M_MAX:g}] (beyond it the claimed probability "
-                            f"erf(m/sqrt 2) rounds to 1 in double precision), got {out['m']:g}")
+        raise ScenarioError(
+            f"[scenario] m: expected a number in (0, {M_MAX:g}] (beyond it the claimed probability "
+            f"erf(m/sqrt 2) rounds to 1 in double precision), got {out['m']:g}"
+        )
     if not 1 <= out["max_segments"] <= MAX_SEGMENTS:
-        raise ScenarioError(f"[scenario] max_segments: expected an integer in [1, {MAX_SEGMENTS}], "
-                            f"got {out['max_segments']}")
+        raise ScenarioError(
+            f"[scenario] max_segments: expected an integer in [1, {MAX_SEGMENTS}], got {out['max_segments']}"
+        )
     if out["linearization"] not in LINEARIZATION_MODES:
         raise ScenarioError(
             f"[scenario] linearization: expected one of {', '.join(LINEARIZATION_MODES)}, got {out['linearization']!r}"
@@ -438,9 +486,15 @@ def _simulation(table: Mapping[str, Any]) -> dict[str, Any]:
     return {"rollouts": rollouts, "bias_model": bias, "reference_params": params}
 
 
-SAFEGUARD_DEFAULTS: dict[str, Any] = {"sampler": "random", "sampler_options": {}, "max_candidates": 200,
-                                      "max_seconds": None, "batch_size": 100, "distance": "parameter",
-                                      "max_risk": None}
+SAFEGUARD_DEFAULTS: dict[str, Any] = {
+    "sampler": "random",
+    "sampler_options": {},
+    "max_candidates": 200,
+    "max_seconds": None,
+    "batch_size": 100,
+    "distance": "parameter",
+    "max_risk": None,
+}
 
 
 def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
@@ -450,16 +504,18 @@ def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(out["sampler"], str) or not out["sampler"]:
         raise ScenarioError(f"[safeguard] sampler: expected the name of an installed sampler, got {out['sampler']!r}")
     if not isinstance(out["sampler_options"], Mapping):
-        raise ScenarioError(f"[safeguard] sampler_options: expected a table of the sampler's parameters, got "
-                            f"{out['sampler_options']!r}")
+        raise ScenarioError(
+            f"[safeguard] sampler_options: expected a table of the sampler's parameters, got {out['sampler_options']!r}"
+        )
     out["sampler_options"] = dict(out["sampler_options"])
     for key, low in (("max_candidates", 0), ("batch_size", 1)):
         v = out[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise ScenarioError(f"[safeguard] {key}: expected an integer >= {low}, got {v!r}")
-    for key, high, what in (("max_seconds", 1e6, "a number of seconds in (0, 1e6] (leave it out for no wall-clock "
-                                                 "budget)"),
-                             ("max_risk", 1.0, "a collision-probability bound in (0, 1] (leave it out for none)")):
+    for key, high, what in (
+        ("max_seconds", 1e6, "a number of seconds in (0, 1e6] (leave it out for no wall-clock budget)"),
+        ("max_risk", 1.0, "a collision-probability bound in (0, 1] (leave it out for none)"),
+    ):
         v = out[key]  # optional numbers in (0, high]
         if v is not None and (not is_number(v) or not 0 < v <= high):
             raise ScenarioError(f"[safeguard] {key}: expected {what}, got {v!r}")
@@ -495,10 +551,18 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
         components[kind] = spec
     meta = _meta(merged["scenario"])
     return Scenario(
-        name=meta["name"], description=meta["description"], m=meta["m"], seed=meta["seed"],
-        max_segments=meta["max_segments"], linearization=meta["linearization"], world=_world(merged["world"]),
+        name=meta["name"],
+        description=meta["description"],
+        m=meta["m"],
+        seed=meta["seed"],
+        max_segments=meta["max_segments"],
+        linearization=meta["linearization"],
+        world=_world(merged["world"]),
         simulation=_simulation(merged["simulation"]),
-        components=components, source=source, raw=merged, safeguard=_safeguard(merged["safeguard"]),
+        components=components,
+        source=source,
+        raw=merged,
+        safeguard=_safeguard(merged["safeguard"]),
     )
 
 
@@ -522,8 +586,10 @@ def _read_file(path: str | Path) -> tuple[dict[str, Any], str]:
     if not p.is_file():
         raise ScenarioError(f"{p}: expected a scenario file, got a device, pipe or socket")
     if p.stat().st_size > MAX_SCENARIO_BYTES:
-        raise ScenarioError(f"{p}: expected a scenario file of at most {MAX_SCENARIO_BYTES // 2**20} MiB, "
-                            f"got {p.stat().st_size / 2**20:.0f} MiB")
+        raise ScenarioError(
+            f"{p}: expected a scenario file of at most {MAX_SCENARIO_BYTES // 2**20} MiB, "
+            f"got {p.stat().st_size / 2**20:.0f} MiB"
+        )
     try:
         text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError:
@@ -537,8 +603,10 @@ def _read_file(path: str | Path) -> tuple[dict[str, Any], str]:
 #: The scenario every command uses without ``--scenario``: resolved by name through the plugins; when no
 #: plugin registers it (e.g. ``SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD=1``), the framework's packaged copy.
 DEFAULT_SCENARIO = "rover"
-SET_SYNTAX = ("expected SECTION.KEY=VALUE with a TOML value (a number, true/false, a [list], an {inline table}, "
-              'a "quoted string", or a bare word such as zonotope, taken as a string)')
+SET_SYNTAX = (
+    "expected SECTION.KEY=VALUE with a TOML value (a number, true/false, a [list], an {inline table}, "
+    'a "quoted string", or a bare word such as zonotope, taken as a string)'
+)
 _BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 #: A value TOML cannot read that is taken as a string: a word starting with a letter (zonotope, python-fcl,
 #: builtin, walk, v1.2) or a path starting with / or ~; anything else must be quoted.
@@ -554,8 +622,10 @@ def parse_override(text: str) -> tuple[tuple[str, ...], Any]:
     lhs, raw = text.split("=", 1)
     parts = tuple(lhs.strip().split("."))
     if len(parts) < 2 or not all(_BARE_KEY.fullmatch(p) for p in parts):
-        raise InputError(f"--set {shown}: expected SECTION.KEY before '=' (dotted bare keys, e.g. sensor.R or "
-                         f"world.goal.center), got {lhs.strip()!r}")
+        raise InputError(
+            f"--set {shown}: expected SECTION.KEY before '=' (dotted bare keys, e.g. sensor.R or "
+            f"world.goal.center), got {lhs.strip()!r}"
+        )
     if parts[0] not in SECTIONS:
         raise InputError(f"--set {shown}: unknown section {parts[0]!r}; expected one of {', '.join(SECTIONS)}")
     raw = raw.strip()
@@ -590,13 +660,15 @@ def apply_overrides(data: Mapping[str, Any], overrides: "Any") -> dict[str, Any]
         if section not in out:
             out[section] = copy.deepcopy(default.get(section, {}))
         if not isinstance(out[section], Mapping):
-            raise ScenarioError(f"--set {'.'.join(parts)}: [{section}] must be a table, got "
-                                f"{type(out[section]).__name__}")
+            raise ScenarioError(
+                f"--set {'.'.join(parts)}: [{section}] must be a table, got {type(out[section]).__name__}"
+            )
         out[section] = dict(out[section])
     # plugin changes first: they decide which section the other keys go to. The last --set KIND.plugin of a
     # kind is the one that counts (setting it away and back keeps the file's section).
-    final_plugin = {parts[0]: value for parts, value in parsed
-                    if len(parts) == 2 and parts[0] in KINDS and parts[1] == "plugin"}
+    final_plugin = {
+        parts[0]: value for parts, value in parsed if len(parts) == 2 and parts[0] in KINDS and parts[1] == "plugin"
+    }
     for kind, value in final_plugin.items():
         if out[kind].get("plugin") != value:
             out[kind] = {"plugin": value}
@@ -608,8 +680,10 @@ def apply_overrides(data: Mapping[str, Any], overrides: "Any") -> dict[str, Any]
                 inherited = _lookup(default, path) if parts[0] not in KINDS else None
                 table[key] = copy.deepcopy(inherited) if isinstance(inherited, Mapping) else {}
             elif not isinstance(table[key], Mapping):
-                raise ScenarioError(f"--set {'.'.join(parts)}: [{path[0]}] {'.'.join(path[1:])} is a "
-                                    f"{type(table[key]).__name__}, not a table")
+                raise ScenarioError(
+                    f"--set {'.'.join(parts)}: [{path[0]}] {'.'.join(path[1:])} is a "
+                    f"{type(table[key]).__name__}, not a table"
+                )
             else:
                 table[key] = dict(table[key])
             table = table[key]
@@ -625,8 +699,9 @@ def _lookup(data: Mapping[str, Any], path: list[str]) -> Any:
     return data
 
 
-def resolve_scenario(spec: "str | Path | Scenario | None" = None, overrides: "Any" = (), session: Any = None,
-                     option: str = "--scenario") -> Scenario:
+def resolve_scenario(
+    spec: "str | Path | Scenario | None" = None, overrides: "Any" = (), session: Any = None, option: str = "--scenario"
+) -> Scenario:
     """The scenario ``--scenario SPEC --set ...`` means: an existing file is a file, anything else a registered
     scenario name (``safeguard_register_scenarios``), ``None`` the default (``DEFAULT_SCENARIO`` by name, else
     the packaged copy); then the ``--set`` overrides, then validation. Unknown: one line listing the names."""
@@ -641,8 +716,9 @@ def resolve_scenario(spec: "str | Path | Scenario | None" = None, overrides: "An
     return scenario_from_dict(data, source)
 
 
-def scenario_data(spec: "str | Path | None", session: Any = None,
-                  option: str = "--scenario") -> tuple[dict[str, Any], str]:
+def scenario_data(
+    spec: "str | Path | None", session: Any = None, option: str = "--scenario"
+) -> tuple[dict[str, Any], str]:
     """The raw data and source name of a scenario file or registered name (see ``resolve_scenario``)."""
     if spec is not None and str(spec) == "":
         raise InputError(f"{option}: expected a scenario file or a registered scenario name, got ''")
@@ -658,8 +734,10 @@ def scenario_data(spec: "str | Path | None", session: Any = None,
         if spec is None:  # no plugin registers the default: the framework's packaged copy
             return _parse(_default_text(), "<built-in rover.toml>"), "<built-in rover.toml>"
         names = ", ".join(sorted(session.scenarios)) or "none"
-        raise ScenarioError(f"{spec}: expected a scenario file or a registered scenario name, but no such file "
-                            f"exists and no scenario has that name; registered: {names}{session.why_few}")
+        raise ScenarioError(
+            f"{spec}: expected a scenario file or a registered scenario name, but no such file "
+            f"exists and no scenario has that name; registered: {names}{session.why_few}"
+        )
     source = f"scenario '{entry.name}'"
     text = entry.text()
     if len(text.encode("utf-8", "surrogatepass")) > MAX_SCENARIO_BYTES:

@@ -15,6 +15,7 @@ random walk, step ``walk_step``), ``none``. Randomness only from the explicit ``
 Internally the per-step arrays are component-major (``(n, rollouts)``); the interfaces see ordinary
 ``(rollouts, n)`` views of them, so contiguous rows reach plugins that compute component-wise.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -125,8 +126,10 @@ def simulate(
         raise InputError(f"simulate: expected one reference (batch shape ()), got batch shape {reference.batch_shape}")
     nx, nu, nz = int(dynamics.n_x), int(dynamics.n_u), int(sensor.n_z)
     if reference.x.shape[-1] != nx or reference.u.shape[-1] != nu:
-        raise InputError(f"simulate: reference has n_x={reference.x.shape[-1]}, n_u={reference.u.shape[-1]}; "
-                         f"dynamics expects {nx}, {nu}")
+        raise InputError(
+            f"simulate: reference has n_x={reference.x.shape[-1]}, n_u={reference.u.shape[-1]}; "
+            f"dynamics expects {nx}, {nu}"
+        )
     footprint = float(as_nonnegative("footprint", [footprint], 1)[0])
     walk_step = float(as_nonnegative("walk_step", [walk_step], 1)[0])
     n, T = int(n_rollouts), reference.n_steps

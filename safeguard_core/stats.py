@@ -11,6 +11,7 @@ Bonferroni), i.e. when ``c <= c*`` with ``c*`` the :func:`critical_count`. So, e
 * :func:`rollouts_for_power` is the smallest ``n`` with power at least the target. Power is a saw-tooth in
   ``n`` (the critical count is an integer), so check the ``n`` you use, not a neighbour.
 """
+
 from __future__ import annotations
 
 import math
@@ -60,8 +61,9 @@ def power(n: int, p: float, alpha: float, shortfall: float = 0.01, tests: int = 
     return 0.0 if c < 0 else float(stats.binom.cdf(c, n, p - shortfall))
 
 
-def rollouts_for_power(p: float, alpha: float, shortfall: float = 0.01, tests: int = 1, target: float = 0.9,
-                       n_max: int = 10**7) -> int:
+def rollouts_for_power(
+    p: float, alpha: float, shortfall: float = 0.01, tests: int = 1, target: float = 0.9, n_max: int = 10**7
+) -> int:
     """Smallest ``n`` with :func:`power` ``>= target`` (bisection on a normal-approximation bracket, then a
     linear scan down to the first ``n`` that reaches the target)."""
     _check(1, p, alpha, tests)

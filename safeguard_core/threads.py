@@ -4,6 +4,7 @@
 a campaign set it to 1, like the BLAS threads, so that processes and threads never oversubscribe the cores.
 Results do not depend on the thread count: each thread computes its own candidates with the same arithmetic.
 """
+
 from __future__ import annotations
 
 import os

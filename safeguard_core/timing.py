@@ -1,4 +1,5 @@
 """Benchmark timing: medians of repeats after a warm-up (speed lives in benchmarks, never in tests)."""
+
 from __future__ import annotations
 
 import time

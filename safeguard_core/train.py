@@ -10,6 +10,7 @@ policy: the MLP trunk, the action-mean head and ``log_std``. Keys (what the ``pp
 with LeakyReLU (slope 0.01) after every ``pi`` layer (``n_obs`` is the task's ``observation_dim``, 12 for the
 reference ``rover-boxes`` task; 2 actions are the reference dynamics' parameters). Inference needs torch only.
 """
+
 from __future__ import annotations
 
 import time
@@ -29,7 +30,7 @@ DEFAULT_ENVS = 32
 
 # PPO hyper-parameters (the ones the shipped weights were trained with; docs/planner.md).
 PPO_KWARGS: dict[str, Any] = dict(
-    n_steps=128,          # per environment -> 4096 transitions per update with 32 envs
+    n_steps=128,  # per environment -> 4096 transitions per update with 32 envs
     batch_size=512,
     n_epochs=10,
     learning_rate=3e-4,
@@ -72,8 +73,9 @@ def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = N
             self.batch = TaskBatch(n_envs, task=task, dynamics=dynamics, scenario=scenario)
             lo, hi = observation_space_bounds(self.batch.task)
             obs_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
-            act_space = gym.spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32),
-                                       dtype=np.float32)
+            act_space = gym.spaces.Box(
+                self.batch.low.astype(np.float32), self.batch.high.astype(np.float32), dtype=np.float32
+            )
             self.render_mode = None
             super().__init__(n_envs, obs_space, act_space)
             self.rng = np.random.default_rng(seed)
@@ -127,9 +129,9 @@ def export_state_dict(model: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in sd.items():
         if key.startswith("mlp_extractor.policy_net."):
-            out["pi." + key[len("mlp_extractor.policy_net."):]] = value.detach().clone().cpu()
+            out["pi." + key[len("mlp_extractor.policy_net.") :]] = value.detach().clone().cpu()
         elif key.startswith("action_net."):
-            out["mean." + key[len("action_net."):]] = value.detach().clone().cpu()
+            out["mean." + key[len("action_net.") :]] = value.detach().clone().cpu()
         elif key == "log_std":
             out["log_std"] = value.detach().clone().cpu()
     return out
@@ -185,9 +187,14 @@ def train(
     kwargs["n_steps"] = max(8, min(kwargs["n_steps"], int(steps) // int(n_envs) or 8))
     kwargs["batch_size"] = min(kwargs["batch_size"], kwargs["n_steps"] * int(n_envs))
     model = PPO(
-        "MlpPolicy", env, seed=seed, device="cpu", verbose=0,
-        policy_kwargs=dict(net_arch=dict(pi=NET_ARCH, vf=NET_ARCH), activation_fn=torch.nn.LeakyReLU,
-                           log_std_init=LOG_STD_INIT),
+        "MlpPolicy",
+        env,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        policy_kwargs=dict(
+            net_arch=dict(pi=NET_ARCH, vf=NET_ARCH), activation_fn=torch.nn.LeakyReLU, log_std_init=LOG_STD_INIT
+        ),
         **kwargs,
     )
 
@@ -217,8 +224,12 @@ def train(
                 if self.n_calls % 50 == 0 and recent:
                     goals = np.mean([o == "goal" for o, _ in recent])
                     coll = np.mean([o == "collision" for o, _ in recent])
-                    self.bar.set_postfix(goal=f"{goals:.2f}", coll=f"{coll:.2f}",
-                                         ret=f"{np.nanmean([r for _, r in recent]):.2f}", refresh=False)
+                    self.bar.set_postfix(
+                        goal=f"{goals:.2f}",
+                        coll=f"{coll:.2f}",
+                        ret=f"{np.nanmean([r for _, r in recent]):.2f}",
+                        refresh=False,
+                    )
             return True
 
         def _on_training_end(self) -> None:
@@ -234,10 +245,16 @@ def train(
         from .atomic import write_atomic
 
         write_atomic(out, lambda fh: torch.save(sd, fh))
-    res = TrainResult(sd, seconds, int(model.num_timesteps), int(seed), cb.episodes, out=str(out) if out else None,
-                      hyperparameters={**kwargs, "n_envs": int(n_envs), "log_std_init": LOG_STD_INIT,
-                                       "net_arch": NET_ARCH},
-                      model=model)
+    res = TrainResult(
+        sd,
+        seconds,
+        int(model.num_timesteps),
+        int(seed),
+        cb.episodes,
+        out=str(out) if out else None,
+        hyperparameters={**kwargs, "n_envs": int(n_envs), "log_std_init": LOG_STD_INIT, "net_arch": NET_ARCH},
+        model=model,
+    )
     if recent:
         res.recent_goal_rate = float(np.mean([o == OUTCOME_NAMES[GOAL] for o, _ in recent]))
         res.recent_collision_rate = float(np.mean([o == OUTCOME_NAMES[COLLISION] for o, _ in recent]))

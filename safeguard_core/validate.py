@@ -7,6 +7,7 @@ at every step of both set families and reject when any p-value ``P(Bin(N, p) <= 
 (less in practice: the steps are positively correlated). ``lower_bound`` is the one-sided Clopper–Pearson
 lower confidence bound (level ``1 − alpha/tests``) of the worst step's coverage.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -83,8 +84,13 @@ def coverage_test(counts: np.ndarray, n: int, p: float, alpha: float) -> tuple[f
 
 
 def coverage(
-    states: np.ndarray, state_sets: ProbabilisticSet, position_sets: ProbabilisticSet, position_dims: list[int],
-    m: float, alpha: float = 1e-3, angle_dims: tuple[int, ...] = (),
+    states: np.ndarray,
+    state_sets: ProbabilisticSet,
+    position_sets: ProbabilisticSet,
+    position_dims: list[int],
+    m: float,
+    alpha: float = 1e-3,
+    angle_dims: tuple[int, ...] = (),
 ) -> CoverageReport:
     """Coverage of rollouts ``states (N, T, n)`` by sets with time batch axis ``T`` (absolute coordinates).
 
@@ -94,7 +100,7 @@ def coverage(
     n_roll = states.shape[0]
     count_state = count_pos = 0
     for lo in range(0, n_roll, COVERAGE_CHUNK):  # counts add up: the memory of `contains` stays bounded
-        block = states[lo:lo + COVERAGE_CHUNK]
+        block = states[lo : lo + COVERAGE_CHUNK]
         if angle_dims:
             centre = state_sets.center
             idx = list(angle_dims)
@@ -111,7 +117,15 @@ def coverage(
     min_p, lower, worst, passed = coverage_test(counts, n_roll, p, alpha)
     T = cov_state.shape[0]
     return CoverageReport(
-        state_coverage=cov_state, position_coverage=cov_pos, nominal=p, rollouts=n_roll, alpha=alpha,
-        min_coverage=float(counts.min() / n_roll), worst="state" if worst < T else "position",
-        worst_step=worst % T, lower_bound=lower, min_p_value=min_p, passed=passed,
+        state_coverage=cov_state,
+        position_coverage=cov_pos,
+        nominal=p,
+        rollouts=n_roll,
+        alpha=alpha,
+        min_coverage=float(counts.min() / n_roll),
+        worst="state" if worst < T else "position",
+        worst_step=worst % T,
+        lower_bound=lower,
+        min_p_value=min_p,
+        passed=passed,
     )

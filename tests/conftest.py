@@ -4,13 +4,18 @@ Statistical tests state their false-alarm rate in their docstrings; with fixed s
 in CI, and a failure means the property is violated for that drawn case, not bad luck on this run.
 Set HYPOTHESIS_PROFILE=explore locally to search with fresh random seeds.
 """
+
 import os
 
 import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
-    "ci", derandomize=True, deadline=None, max_examples=60, print_blob=True,
+    "ci",
+    derandomize=True,
+    deadline=None,
+    max_examples=60,
+    print_blob=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 settings.register_profile("explore", deadline=None, max_examples=500)

@@ -3,6 +3,7 @@
 This exercises the same ``importlib.metadata`` entry-point discovery a ``pip install`` would, without a
 network or a build step.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -11,8 +12,9 @@ from pathlib import Path
 HERE = Path(__file__).parent / "toy_plugin"
 
 
-def install_dist(target: Path, dist: str, entry_name: str, module: str, version: str = "1.0",
-                 source: str | None = None) -> Path:
+def install_dist(
+    target: Path, dist: str, entry_name: str, module: str, version: str = "1.0", source: str | None = None
+) -> Path:
     """Put ``module`` into ``target`` (``source`` text, else ``toy_plugin/<module>.py``) and write
     ``<dist>-<version>.dist-info`` declaring its entry point."""
     target.mkdir(parents=True, exist_ok=True)

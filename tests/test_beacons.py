@@ -3,6 +3,7 @@
 Expected values are written out by hand from the numbers in each test; the remainder-bound oracles are brute-force
 sampling of the box (uniform points plus corners) with range, bearing and Jacobian computed here with ``math`` and
 plain numpy, not with the sensor's code."""
+
 from __future__ import annotations
 
 import itertools
@@ -30,8 +31,9 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 def _h(beacons: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Oracle ``h`` for points ``x (k, n_x)``: ``(k, n_b, 2)`` range and wrapped bearing, plain numpy."""
     d = np.asarray(beacons)[None, :, :] - x[:, None, :2]
-    return np.stack([np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2),
-                     _wrap(np.arctan2(d[..., 1], d[..., 0]) - x[:, None, 2])], -1)
+    return np.stack(
+        [np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2), _wrap(np.arctan2(d[..., 1], d[..., 0]) - x[:, None, 2])], -1
+    )
 
 
 def _C(beacons: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -45,8 +47,9 @@ def _C(beacons: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _sampled_error(beacons: np.ndarray, x: np.ndarray, dx: np.ndarray, C: np.ndarray, n: int = 400,
-                   seed: int = 0) -> np.ndarray:
+def _sampled_error(
+    beacons: np.ndarray, x: np.ndarray, dx: np.ndarray, C: np.ndarray, n: int = 400, seed: int = 0
+) -> np.ndarray:
     """``max |h(x+δ) ⊖ h(x) − C δ|`` over ``n`` uniform points and the corners of ``|δ| <= dx``: ``(n_b, 2)``."""
     rng = np.random.default_rng(seed)
     corners = np.array(list(itertools.product((-1.0, 1.0), repeat=x.shape[-1])))
@@ -130,8 +133,9 @@ def test_batching(batch):
 
 
 def test_noise_and_bias_per_beacon_and_overbounded_R():
-    sen = BeaconSensor(beacons=[[0.0, 5.0], [5.0, 0.0]], R=[[0.04, 0.0009], [0.01, 0.0004]],
-                       bias_bound=[[0.3, 0.03], [0.0, 0.06]])
+    sen = BeaconSensor(
+        beacons=[[0.0, 5.0], [5.0, 0.0]], R=[[0.04, 0.0009], [0.01, 0.0004]], bias_bound=[[0.3, 0.03], [0.0, 0.06]]
+    )
     np.testing.assert_array_equal(np.diag(sen.R), [0.04, 0.0009, 0.01, 0.0004])
     np.testing.assert_array_equal(sen.bias_bound(np.zeros((2, 4)))[1], [0.3, 0.03, 0.0, 0.06])
     # R̂_ii = ((b_i + 3 sd_i)/3)²: ((0.3 + 0.6)/3)², ((0.03 + 0.09)/3)², (0.3/3)², ((0.06 + 0.06)/3)²
@@ -182,7 +186,7 @@ def test_bearing_uses_pi_fallback_when_the_box_may_wrap():
     sen = BeaconSensor(beacons=b)
     x, dx = np.array([0.0, 0.0, 3.0, 0.0]), np.array([0.05, 0.9, 0.0, 0.0])
     # s_φ = (|b| dx + |a| dy)/ρ² = 0.9; ρ_min = 0.95: ½D²/ρ_min² = 0.450 < π − 0.9
-    np.testing.assert_allclose(sen.remainder_bound(x, dx)[1], 0.5 * (0.05 ** 2 + 0.81) / 0.95 ** 2 * SAFETY, rtol=1e-12)
+    np.testing.assert_allclose(sen.remainder_bound(x, dx)[1], 0.5 * (0.05**2 + 0.81) / 0.95**2 * SAFETY, rtol=1e-12)
     x, dx = np.zeros(4), np.array([0.0, 0.5, 3.0, 0.0])
     bound = sen.remainder_bound(x, dx)[1]
     np.testing.assert_allclose(bound, (math.pi + 3.5) * SAFETY, rtol=1e-14)  # s_φ = 0.5 + 3
@@ -191,17 +195,25 @@ def test_bearing_uses_pi_fallback_when_the_box_may_wrap():
 
 
 @settings(max_examples=150)
-@given(beacon=st.tuples(st.floats(-6, 6), st.floats(-6, 6)), angle=st.floats(-math.pi, math.pi),
-       log_rho=st.floats(-3, 1), theta=st.floats(-7, 7), log_box=st.floats(-3, 0.5), log_th=st.floats(-3, 0.7),
-       shape=st.tuples(*[st.floats(0, 1)] * 4), v=st.floats(-1, 1), seed=st.integers(0, 2**16))
+@given(
+    beacon=st.tuples(st.floats(-6, 6), st.floats(-6, 6)),
+    angle=st.floats(-math.pi, math.pi),
+    log_rho=st.floats(-3, 1),
+    theta=st.floats(-7, 7),
+    log_box=st.floats(-3, 0.5),
+    log_th=st.floats(-3, 0.7),
+    shape=st.tuples(*[st.floats(0, 1)] * 4),
+    v=st.floats(-1, 1),
+    seed=st.integers(0, 2**16),
+)
 def test_remainder_bound_is_sound_by_sampling(beacon, angle, log_rho, theta, log_box, log_th, shape, v, seed):
     """Random beacon, state at distance ρ ∈ [1e-3, 10] in any direction, heading beyond ±π, position half-widths up
     to 3ρ (boxes far from, near and around the beacon), heading half-widths up to 5 rad (the bearing may wrap):
     no sampled error exceeds the bound, which is finite."""
-    rho = 10.0 ** log_rho
+    rho = 10.0**log_rho
     b = np.array([beacon])
     x = np.array([beacon[0] + rho * math.cos(angle), beacon[1] + rho * math.sin(angle), theta, v])
-    dx = np.array(shape) * [rho * 10.0 ** log_box, rho * 10.0 ** log_box, 10.0 ** log_th, 1.0]
+    dx = np.array(shape) * [rho * 10.0**log_box, rho * 10.0**log_box, 10.0**log_th, 1.0]
     sen = BeaconSensor(beacons=b)
     bound = sen.remainder_bound(x, dx).reshape(1, 2)
     assert np.all(np.isfinite(bound)) and np.all(bound >= 0)
@@ -224,10 +236,16 @@ def _states(seed: int, n: int = 60) -> np.ndarray:
 def test_kit_passes_for_beacons_and_pose():
     for seed in range(3):
         check_sensor(BeaconSensor(), _states(seed), seed=seed)
-        check_sensor(BeaconSensor(beacons=BEACONS, R=[[0.04, 0.001], [0.01, 0.0], [0.09, 0.002]]), _states(seed),
-                     seed=seed, box_scale=(1e-2, 5.0))
-    check_sensor(PoseSensor(bias_regions=[{"center": [0.0, 0.0], "half_sizes": [3.0, 2.0],
-                                           "bias_bound": [0.3, 0.3, 0.02]}]), _states(0))
+        check_sensor(
+            BeaconSensor(beacons=BEACONS, R=[[0.04, 0.001], [0.01, 0.0], [0.09, 0.002]]),
+            _states(seed),
+            seed=seed,
+            box_scale=(1e-2, 5.0),
+        )
+    check_sensor(
+        PoseSensor(bias_regions=[{"center": [0.0, 0.0], "half_sizes": [3.0, 2.0], "bias_bound": [0.3, 0.3, 0.02]}]),
+        _states(0),
+    )
 
 
 class Shrunk(BeaconSensor):
@@ -255,7 +273,7 @@ class NoWrapFallback(BeaconSensor):
         dx = np.abs(dx)
         rho_min = np.hypot(np.maximum(np.abs(a) - dx[..., 0:1], 0), np.maximum(np.abs(b) - dx[..., 1:2], 0))
         with np.errstate(divide="ignore"):
-            out[..., 1::2] = 0.5 * (dx[..., 0:1] ** 2 + dx[..., 1:2] ** 2) / rho_min ** 2
+            out[..., 1::2] = 0.5 * (dx[..., 0:1] ** 2 + dx[..., 1:2] ** 2) / rho_min**2
         return out
 
 
@@ -275,13 +293,16 @@ class UnwrappedDifference(BeaconSensor):
         return np.asarray(a, dtype=float) - b
 
 
-@pytest.mark.parametrize("broken,kw,match", [
-    (Shrunk, {}, "remainder_bound is not sound"),
-    (IgnoresY, {}, "remainder_bound is not sound"),
-    (NoWrapFallback, {"box_scale": (0.1, 8.0)}, "remainder_bound is not sound"),
-    (FlippedJacobian, {}, "jacobian: column 2"),
-    (UnwrappedDifference, {}, "jacobian: column"),
-])
+@pytest.mark.parametrize(
+    "broken,kw,match",
+    [
+        (Shrunk, {}, "remainder_bound is not sound"),
+        (IgnoresY, {}, "remainder_bound is not sound"),
+        (NoWrapFallback, {"box_scale": (0.1, 8.0)}, "remainder_bound is not sound"),
+        (FlippedJacobian, {}, "jacobian: column 2"),
+        (UnwrappedDifference, {}, "jacobian: column"),
+    ],
+)
 def test_kit_catches_broken_sensors(broken, kw, match):
     """The test of the test: each deliberately broken variant fails ``check_sensor`` (seed 0; the states include some
     near a beacon and some with a bearing at ±π), at the default box sizes except the wrap-around variant, which
@@ -291,19 +312,30 @@ def test_kit_catches_broken_sensors(broken, kw, match):
 
 
 # -- bad input --------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("kw,message", [
-    ({"beacons": []}, "beacons: expected at least one beacon position [x, y], got none"),
-    ({"beacons": [1.0, 2.0]}, "beacons: expected a list of [x, y] positions, shape (n, 2), got shape (2,)"),
-    ({"beacons": [[1.0, 2.0, 3.0]]}, "beacons: expected a list of [x, y] positions, shape (n, 2), got shape (1, 3)"),
-    ({"beacons": "here"}, "beacons: expected numbers, got 'here'"),
-    ({"beacons": [[0.0, 1.0]] * 1001}, "beacons: expected at most 1000 beacons, got 1001"),
-    ({"R": [0.01, 0.001, 0.01]}, "R: expected one [range, bearing] pair for every beacon, shape (2,), or one per "
-                                 "beacon, shape (3, 2), got shape (3,)"),
-    ({"R": [[0.01, 0.001], [0.01, -0.001], [0.01, 0.001]]}, "R: expected non-negative variances, got [0.01, -0.001] "
-                                                           "for beacon 1"),
-    ({"bias_bound": [0.1, -0.01]}, "bias_bound: expected non-negative bounds, got [0.1, -0.01] for beacon 0"),
-    ({"bias_bound": [0.1, float("nan")]}, "bias_bound: expected finite numbers, got NaN or infinity in [0.1, nan]"),
-])
+@pytest.mark.parametrize(
+    "kw,message",
+    [
+        ({"beacons": []}, "beacons: expected at least one beacon position [x, y], got none"),
+        ({"beacons": [1.0, 2.0]}, "beacons: expected a list of [x, y] positions, shape (n, 2), got shape (2,)"),
+        (
+            {"beacons": [[1.0, 2.0, 3.0]]},
+            "beacons: expected a list of [x, y] positions, shape (n, 2), got shape (1, 3)",
+        ),
+        ({"beacons": "here"}, "beacons: expected numbers, got 'here'"),
+        ({"beacons": [[0.0, 1.0]] * 1001}, "beacons: expected at most 1000 beacons, got 1001"),
+        (
+            {"R": [0.01, 0.001, 0.01]},
+            "R: expected one [range, bearing] pair for every beacon, shape (2,), or one per "
+            "beacon, shape (3, 2), got shape (3,)",
+        ),
+        (
+            {"R": [[0.01, 0.001], [0.01, -0.001], [0.01, 0.001]]},
+            "R: expected non-negative variances, got [0.01, -0.001] for beacon 1",
+        ),
+        ({"bias_bound": [0.1, -0.01]}, "bias_bound: expected non-negative bounds, got [0.1, -0.01] for beacon 0"),
+        ({"bias_bound": [0.1, float("nan")]}, "bias_bound: expected finite numbers, got NaN or infinity in [0.1, nan]"),
+    ],
+)
 def test_bad_parameters_get_one_line(kw, message):
     with pytest.raises(InputError) as exc:
         BeaconSensor(**kw)
@@ -312,17 +344,30 @@ def test_bad_parameters_get_one_line(kw, message):
 
 def test_bad_states_and_dynamics():
     sen = BeaconSensor()
-    with pytest.raises(InputError, match=r"^beacons: expected states \(\.\.\., n_x\) with n_x >= 3 \(x, y, θ first\), "
-                                         r"got shape \(5, 2\)$"):
+    with pytest.raises(
+        InputError,
+        match=r"^beacons: expected states \(\.\.\., n_x\) with n_x >= 3 \(x, y, θ first\), "
+        r"got shape \(5, 2\)$",
+    ):
         sen.h(np.zeros((5, 2)))
     from safeguard_core.testing import LinearDynamics
 
-    dyn = LinearDynamics(np.eye(3), np.eye(3), Q=[1e-4] * 3, dt=0.1, position_dims=(0, 1), segment_steps=2,
-                         fail_safe_steps=1, param_limit=1.0)
+    dyn = LinearDynamics(
+        np.eye(3),
+        np.eye(3),
+        Q=[1e-4] * 3,
+        dt=0.1,
+        position_dims=(0, 1),
+        segment_steps=2,
+        fail_safe_steps=1,
+        param_limit=1.0,
+    )
     with pytest.raises(InputError) as exc:
         BeaconSensor(dynamics=dyn)
-    assert str(exc.value) == ("expected dynamics whose state starts (x, y, θ) (position_dims (0, 1), 2 in "
-                              "angle_dims), got n_x = 3, position_dims = (0, 1), angle_dims = ()")
+    assert str(exc.value) == (
+        "expected dynamics whose state starts (x, y, θ) (position_dims (0, 1), 2 in "
+        "angle_dims), got n_x = 3, position_dims = (0, 1), angle_dims = ()"
+    )
 
 
 # -- the scenario -----------------------------------------------------------------------------------------------------
@@ -353,8 +398,9 @@ def test_scenario_sweep_scales_noise_and_bias(scenario):
     scaled = sc.scaled_uncertainty(1, 2, 3, session=session).build(session, kinds=("dynamics", "sensor"))
     base = sc.build(session, kinds=("dynamics", "sensor"))
     np.testing.assert_allclose(scaled.sensor.R, 2 * base.sensor.R, rtol=1e-15)
-    np.testing.assert_allclose(scaled.sensor.bias_bound(np.zeros(4)), 3 * base.sensor.bias_bound(np.zeros(4)),
-                               rtol=1e-15)
+    np.testing.assert_allclose(
+        scaled.sensor.bias_bound(np.zeros(4)), 3 * base.sensor.bias_bound(np.zeros(4)), rtol=1e-15
+    )
 
 
 def test_kit_on_the_scenario_sensor_along_a_plan(scenario):
@@ -363,8 +409,11 @@ def test_kit_on_the_scenario_sensor_along_a_plan(scenario):
     rng = np.random.default_rng(5)
     from safeguard_core.references import make_references
 
-    refs = make_references(stack.dynamics, np.broadcast_to(np.array(sc.world.start, float), (20, 4)),
-                           rng.uniform(stack.dynamics.param_low, stack.dynamics.param_high, (20, 2)))
+    refs = make_references(
+        stack.dynamics,
+        np.broadcast_to(np.array(sc.world.start, float), (20, 4)),
+        rng.uniform(stack.dynamics.param_low, stack.dynamics.param_high, (20, 2)),
+    )
     check_sensor(stack.sensor, refs.x.reshape(-1, 4)[::7])
 
 
@@ -382,8 +431,9 @@ def test_reach_along_a_reference_is_sound(scenario):
     ref = make_references(s.dynamics, np.array(sc.world.start, float), np.array(sc.simulation["reference_params"]))
     n = sized_rollouts(sc.m, 1e-3, 2 * (ref.n_steps + 1))
     assert n == 1765 and stats.power(n, nominal_probability(sc.m), 1e-3, 0.01, 52) >= 0.9
-    check_reach_soundness(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, sc.m, s.estimator.P0,
-                          seed=3)
+    check_reach_soundness(
+        ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, sc.m, s.estimator.P0, seed=3
+    )
 
 
 def test_the_gaussian_set_type_is_caught_unsound_under_corner_bias(scenario):

@@ -1,4 +1,5 @@
 """Issue 7 item 3: ``safeguard campaign`` (the paper's Fig. 4) — outputs, resume, parameter checks, Ray backend."""
+
 from __future__ import annotations
 
 import csv
@@ -20,8 +21,14 @@ from safeguard_core.experiments import campaign as C
 # A small campaign run in this process (workers=1): 1 scenario x 3 environments.
 SMALL = dict(factors="2", envs=3, rollouts=10, seed=0, candidates=50)
 REAL_WORK_UNIT = C._work_unit
-PLANNER_KEYS = {"safe_fraction", "goal_fraction", "failsafe_fraction", "path_length",
-                "planning_time_per_segment_s", "candidates_per_segment"}
+PLANNER_KEYS = {
+    "safe_fraction",
+    "goal_fraction",
+    "failsafe_fraction",
+    "path_length",
+    "planning_time_per_segment_s",
+    "candidates_per_segment",
+}
 
 
 def comparable(data: dict) -> list:
@@ -70,14 +77,42 @@ def reference(tmp_path_factory):
 def test_small_campaign_end_to_end(tmp_path, capsys):
     """factors 1,3 -> 8 scenarios, 2 envs x 20 rollouts, 2 worker processes, through the CLI."""
     out = tmp_path / "c"
-    code = cli_run(["campaign", "--factors", "1,3", "--envs", "2", "--rollouts", "20", "--workers", "2",
-                    "--candidates", "50", "--seed", "0", "--out", str(out), "--json", "--no-progress"])
+    code = cli_run(
+        [
+            "campaign",
+            "--factors",
+            "1,3",
+            "--envs",
+            "2",
+            "--rollouts",
+            "20",
+            "--workers",
+            "2",
+            "--candidates",
+            "50",
+            "--seed",
+            "0",
+            "--out",
+            str(out),
+            "--json",
+            "--no-progress",
+        ]
+    )
     assert code == 0
     printed = json.loads(capsys.readouterr().out)
     data = json.loads((out / "campaign.json").read_text())
     assert printed == data
-    for key in ("scenarios", "elapsed_s", "envs", "rollouts", "seed", "safeguarded_collisions", "direct_collisions",
-                "factors", "units"):
+    for key in (
+        "scenarios",
+        "elapsed_s",
+        "envs",
+        "rollouts",
+        "seed",
+        "safeguarded_collisions",
+        "direct_collisions",
+        "factors",
+        "units",
+    ):
         assert key in data
     assert (data["envs"], data["rollouts"], data["seed"], data["units"]) == (2, 20, 0, 16)
     assert len(data["scenarios"]) == 8
@@ -129,9 +164,27 @@ def test_killed_process_loses_no_finished_unit(tmp_path, monkeypatch, reference)
     """SIGKILL a real campaign process mid-run, then resume: finished units are kept, a torn line dropped."""
     _, ref = reference
     out = tmp_path / "c"
-    args = [sys.executable, "-m", "safeguard_core", "campaign", "--factors", SMALL["factors"], "--envs",
-            str(SMALL["envs"]), "--rollouts", str(SMALL["rollouts"]), "--seed", str(SMALL["seed"]),
-            "--candidates", str(SMALL["candidates"]), "--workers", "1", "--no-progress", "--out", str(out)]
+    args = [
+        sys.executable,
+        "-m",
+        "safeguard_core",
+        "campaign",
+        "--factors",
+        SMALL["factors"],
+        "--envs",
+        str(SMALL["envs"]),
+        "--rollouts",
+        str(SMALL["rollouts"]),
+        "--seed",
+        str(SMALL["seed"]),
+        "--candidates",
+        str(SMALL["candidates"]),
+        "--workers",
+        "1",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     proc = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = out / C.JOURNAL
@@ -161,8 +214,26 @@ def test_parameter_mismatch_on_resume_is_a_clear_error(tmp_path, capsys, referen
     ref_dir, _ = reference
     out = tmp_path / "c"
     shutil.copytree(ref_dir, out)
-    code = cli_run(["campaign", "--factors", "2", "--envs", "3", "--rollouts", "11", "--seed", "0",
-                    "--candidates", "50", "--workers", "1", "--no-progress", "--out", str(out)])
+    code = cli_run(
+        [
+            "campaign",
+            "--factors",
+            "2",
+            "--envs",
+            "3",
+            "--rollouts",
+            "11",
+            "--seed",
+            "0",
+            "--candidates",
+            "50",
+            "--workers",
+            "1",
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1
     assert "different parameters" in err and "rollouts: 10 there, 11 now" in err and "new --out" in err
@@ -201,8 +272,12 @@ def test_ray_backend_matches_local(tmp_path, reference):
     _, ref = reference
     started = not ray.is_initialized()
     if started:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}})
+        ray.init(
+            num_cpus=2,
+            include_dashboard=False,
+            log_to_driver=False,
+            runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}},
+        )
     try:
         data = C.run_campaign(None, backend="ray", workers=2, out=tmp_path / "c", progress=False, **SMALL)
     finally:

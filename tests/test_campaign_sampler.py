@@ -1,4 +1,5 @@
 """A campaign records the ``[safeguard]`` section it planned with, and refuses to resume with a different sampler."""
+
 from __future__ import annotations
 
 import pytest
@@ -17,5 +18,6 @@ def test_campaign_json_names_the_sampler_and_a_resume_with_another_is_refused(tm
     assert data["safeguard"]["sampler"] == "cem"
     assert data["safeguard"]["sampler_options"] == {"elite_fraction": 0.3}
     with pytest.raises(InputError, match="scenario_fingerprint"):
-        C.run_campaign(resolve_scenario(None, ["safeguard.sampler=random"]), workers=1, out=out, progress=False,
-                       **SMALL)
+        C.run_campaign(
+            resolve_scenario(None, ["safeguard.sampler=random"]), workers=1, out=out, progress=False, **SMALL
+        )

@@ -1,4 +1,5 @@
 """``safeguard campaign-table``: finished campaigns side by side, paired by scenario; mismatched ones refused."""
+
 from __future__ import annotations
 
 import json
@@ -12,17 +13,42 @@ from safeguard_core.experiments.campaign import campaigns_markdown, read_campaig
 
 
 def planner(goal, failsafe=0.0, risk=0.01, collisions=0):
-    return {"goal_fraction": goal, "failsafe_fraction": failsafe, "safe_fraction": 1.0, "path_length": 12.5,
-            "candidates_per_segment": 10.0, "planning_time_per_segment_s": 0.004, "risk_bound": risk,
-            "collisions": collisions, "rollouts": 100}
+    return {
+        "goal_fraction": goal,
+        "failsafe_fraction": failsafe,
+        "safe_fraction": 1.0,
+        "path_length": 12.5,
+        "candidates_per_segment": 10.0,
+        "planning_time_per_segment_s": 0.004,
+        "risk_bound": risk,
+        "collisions": collisions,
+        "rollouts": 100,
+    }
 
 
 def campaign(goals, sampler="random", **over):
-    scenarios = [{"index": i, "q": q, "r": 1.0, "b": 1.0, "total": q + 2.0,
-                  "direct": planner(0.95), "safeguarded": planner(g, risk=0.02 * (i + 1))}
-                 for i, (q, g) in enumerate(goals)]
-    data = {"envs": 2, "rollouts": 50, "seed": 0, "factors": [1.0, 2.0], "bias_model": "constant", "m": 3.0,
-            "safeguard": {"sampler": sampler}, "scenarios": scenarios}
+    scenarios = [
+        {
+            "index": i,
+            "q": q,
+            "r": 1.0,
+            "b": 1.0,
+            "total": q + 2.0,
+            "direct": planner(0.95),
+            "safeguarded": planner(g, risk=0.02 * (i + 1)),
+        }
+        for i, (q, g) in enumerate(goals)
+    ]
+    data = {
+        "envs": 2,
+        "rollouts": 50,
+        "seed": 0,
+        "factors": [1.0, 2.0],
+        "bias_model": "constant",
+        "m": 3.0,
+        "safeguard": {"sampler": sampler},
+        "scenarios": scenarios,
+    }
     data.update(over)
     return data
 
@@ -51,8 +77,9 @@ def test_the_command_reads_directories_and_refuses_bad_ones(tmp_path):
     for name, data in (("a", campaign([(1.0, 0.9)])), ("b", campaign([(1.0, 0.8)], sampler="cem"))):
         (tmp_path / name).mkdir()
         (tmp_path / name / "campaign.json").write_text(json.dumps(data))
-    run = CliRunner().invoke(main, ["campaign-table", str(tmp_path / "a"), str(tmp_path / "b"),
-                                    "--label", "random", "--label", "cem"])
+    run = CliRunner().invoke(
+        main, ["campaign-table", str(tmp_path / "a"), str(tmp_path / "b"), "--label", "random", "--label", "cem"]
+    )
     assert run.exit_code == 0, run.output
     assert "goal (random)" in run.output.splitlines()[0] and "goal (cem)" in run.output.splitlines()[0]
     assert "| 1 | 1 | 1 | 95.00% | 90.00% |" in run.output and "| 80.00% |" in run.output
@@ -72,6 +99,7 @@ def _drop(path):
         for k in keys:
             d = d[k]
         del d[last]
+
     return edit
 
 
@@ -82,6 +110,7 @@ def _set(path, value):
         for k in keys:
             d = d[k]
         d[last] = value
+
     return edit
 
 

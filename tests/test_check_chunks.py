@@ -1,4 +1,5 @@
 """The safety check in chunks: same answers as one call, bounded memory for any batch; ``safeguard bench check``."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """Collision checkers: the conformance suite for every registered checker, plus unit tests."""
+
 import math
 
 import numpy as np
@@ -134,6 +135,7 @@ def _dense_separation(c, G, E, obs, f, K=4096):
     """Independent oracle: ``max_l φ(l)`` over ``K`` directions, refined by a second grid of ``K`` around the best
     (``φ(l) = min_{o∈O} lᵀo − max_{s∈S⊕D_f} lᵀs``, support functions written out here; > 0 proves disjointness, and
     the true maximum exceeds the grid's by at most ``Lip·2π/K²``). ``c (n, 2)``, ``G (n, 2, g)``, ``E (n, 2, 2)``."""
+
     def phi(th):  # th (n, K)
         l = np.stack([np.cos(th), np.sin(th)], axis=-1)  # (n, K, 2)
         sup = np.einsum("nkd,nd->nk", l, c) + np.abs(np.einsum("nkd,ndg->nkg", l, G)).sum(-1)
@@ -141,8 +143,11 @@ def _dense_separation(c, G, E, obs, f, K=4096):
         if isinstance(obs, Disk):
             low = np.einsum("nkd,d->nk", l, obs.center) - obs.radius
         else:
-            verts = obs.vertices if isinstance(obs, Polygon) else obs.center + obs.half_sizes * np.array(
-                [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+            verts = (
+                obs.vertices
+                if isinstance(obs, Polygon)
+                else obs.center + obs.half_sizes * np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+            )
             low = np.einsum("nkd,vd->nkv", l, verts).min(-1)
         return low - sup
 
@@ -154,9 +159,13 @@ def _dense_separation(c, G, E, obs, f, K=4096):
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(["box", "polygon", "disk"]),
-       g=st.sampled_from([0, 1, 3, 12]), cov=st.sampled_from(["full", "thin", "singular", "zero"]),
-       footprint=st.sampled_from([0.0, 0.05]))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    kind=st.sampled_from(["box", "polygon", "disk"]),
+    g=st.sampled_from([0, 1, 3, 12]),
+    cov=st.sampled_from(["full", "thin", "singular", "zero"]),
+    footprint=st.sampled_from([0.0, 0.05]),
+)
 def test_exact_2d_compiled_agrees_with_numpy_and_a_dense_oracle(seed, kind, g, cov, footprint):
     """The compiled 2-D kernel (``exact2d``) answers as the numpy implementation it replaced (ties within 1e-7 of
     touching excepted) and is sound against a dense support-function scan: never "disjoint" where the scan proves
@@ -192,8 +201,9 @@ def test_exact_2d_compiled_agrees_with_numpy_and_a_dense_oracle(seed, kind, g, c
     lo, hi = np.zeros(n), np.full(n, 8.0)
     for _ in range(45):
         mid = 0.5 * (lo + hi)
-        free = _numpy_exact_2d(PZ.wrap((anchor + mid[:, None] * u)[:, None], G[:, None], S[:, None]), [obs], 3.0,
-                               footprint)[:, 0]
+        free = _numpy_exact_2d(
+            PZ.wrap((anchor + mid[:, None] * u)[:, None], G[:, None], S[:, None]), [obs], 3.0, footprint
+        )[:, 0]
         lo, hi = np.where(free, lo, mid), np.where(free, mid, hi)
     factors = np.array([0.0, 0.5, 1 - 1e-3, 1 - 1e-7, 1 + 1e-7, 1 + 1e-3, 2.0])
     c = anchor + (hi[:, None] * factors)[..., None] * u[:, None, :]  # (n, 7, 2)
@@ -202,16 +212,23 @@ def test_exact_2d_compiled_agrees_with_numpy_and_a_dense_oracle(seed, kind, g, c
     want = _numpy_exact_2d(sets, [obs], 3.0, footprint)
     cc, GG, E = (np.broadcast_to(a, c.shape[:2] + a.shape[2:]) for a in sets.confidence_parts(3.0))
     k = c.shape[0] * c.shape[1]
-    sep = _dense_separation(cc.reshape(k, 2), GG.reshape(k, 2, GG.shape[-1]), E.reshape(k, 2, 2), obs,
-                            footprint).reshape(c.shape[:2])
-    scale = (1.0 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1))[:, None]
-             + 3.5 * np.sqrt(np.trace(S, axis1=-2, axis2=-1))[:, None])
+    sep = _dense_separation(
+        cc.reshape(k, 2), GG.reshape(k, 2, GG.shape[-1]), E.reshape(k, 2, 2), obs, footprint
+    ).reshape(c.shape[:2])
+    scale = (
+        1.0
+        + np.abs(c).sum(-1)
+        + np.abs(G).sum((-2, -1))[:, None]
+        + 3.5 * np.sqrt(np.trace(S, axis1=-2, axis2=-1))[:, None]
+    )
     assert (got.sum() >= n) and ((~got).sum() >= n)  # both answers occur in every example
     near = np.abs(sep) <= 1e-7 * scale
-    assert np.all((got == want) | near), \
+    assert np.all((got == want) | near), (
         f"compiled and numpy disagree away from touching: separations {sep[got != want]}"
-    assert not np.any(got & (sep < -1e-4 * scale)), \
+    )
+    assert not np.any(got & (sep < -1e-4 * scale)), (
         f"false 'disjoint' at separations {sep[got & (sep < -1e-4 * scale)]}"
+    )
     assert np.all(got[sep > 1e-6 * scale]), f"missed separations {sep[(sep > 1e-6 * scale) & ~got]}"
 
 
@@ -230,8 +247,10 @@ def _touching_point_cases(seed, n=64):
     lo, hi = np.zeros(n), np.full(n, 1e5)
     for _ in range(60):  # touching as the whitened distance alone sees it (sets.py's polygon geometry)
         mid = 0.5 * (lo + hi)
-        c, GG, Q = (a[:, 0] for a in PZ.wrap((obs.center + mid[:, None] * v)[:, None], G[:, None],
-                                               S[:, None]).confidence_shape(3.0))
+        c, GG, Q = (
+            a[:, 0]
+            for a in PZ.wrap((obs.center + mid[:, None] * v)[:, None], G[:, None], S[:, None]).confidence_shape(3.0)
+        )
         W = whitening(Q, GG, c)
         verts, edges = minkowski_polygon_2d(np.einsum("nij,j->ni", W, obs.center)[:, None], W @ GG)
         d2, _ = point_polygon_sqdist(np.einsum("nij,nj->ni", W, c), verts, edges)
@@ -290,7 +309,7 @@ def test_exact_2d_moving_mixed_shapes_and_many_obstacles():
             steps = np.arange(9) if ti is None else ti
             for t in range(9):
                 o = obs.at(int(steps[t])) if isinstance(obs, Moving) else obs
-                parts_free[:, t] &= _numpy_exact_2d(PZ.wrap(c[:, t:t + 1], G[:, t:t + 1], S), [o], 3.0, f)[:, 0]
+                parts_free[:, t] &= _numpy_exact_2d(PZ.wrap(c[:, t : t + 1], G[:, t : t + 1], S), [o], 3.0, f)[:, 0]
         assert 0.2 < got.mean() < 0.95
         np.testing.assert_array_equal(got, parts_free)
 
@@ -312,14 +331,17 @@ def test_exact_errors_keep_their_order_when_the_kernel_tests_the_generators(dim,
         obstacles = kw.pop("obstacles", [box])
         return REFERENCE.disjoint(s, obstacles, 3.0, **kw)
 
-    for parts, kw, match in [((c, Gn, Q), {}, "in the generators"), ((c, Gn, Qa), {}, "in the generators"),
-                             ((c, G, Qa), {}, "symmetric"), ((c, Gn, Q), {"time_indices": [0]}, "in the generators"),
-                             ((c, Gn, Q), {"obstacles": []}, "in the generators"),
-                             ((c, G + np.inf, Q), {}, "in the generators"),
-                             ((c, Gn, Q), {"obstacles": [Box(np.zeros(5 - dim), np.ones(5 - dim))]},
-                              "in the generators"),
-                             ((np.full_like(c, np.nan), Gn, Q), {}, "in the centre"),
-                             ((c, G, np.where(Q > 0, np.inf, Q)), {}, "in the covariance")]:
+    for parts, kw, match in [
+        ((c, Gn, Q), {}, "in the generators"),
+        ((c, Gn, Qa), {}, "in the generators"),
+        ((c, G, Qa), {}, "symmetric"),
+        ((c, Gn, Q), {"time_indices": [0]}, "in the generators"),
+        ((c, Gn, Q), {"obstacles": []}, "in the generators"),
+        ((c, G + np.inf, Q), {}, "in the generators"),
+        ((c, Gn, Q), {"obstacles": [Box(np.zeros(5 - dim), np.ones(5 - dim))]}, "in the generators"),
+        ((np.full_like(c, np.nan), Gn, Q), {}, "in the centre"),
+        ((c, G, np.where(Q > 0, np.inf, Q)), {}, "in the covariance"),
+    ]:
         with pytest.raises(InputError, match=match):
             check(parts, **kw)
     assert check((c + 5.0, G * 0.1, Q * 0.01)).all()
@@ -366,8 +388,9 @@ def test_the_kit_catches_answers_the_safeguard_would_refuse(answer):
     class Bad:
         def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
             free = exact.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint)
-            return {"floats": free.astype(float), "list": free.tolist(),
-                    "row": free.reshape(-1, free.shape[-1])[0]}[answer]
+            return {"floats": free.astype(float), "list": free.tolist(), "row": free.reshape(-1, free.shape[-1])[0]}[
+                answer
+            ]
 
     with pytest.raises(AssertionError, match="expected a boolean array"):
         check_checker_answer_type(Bad())
@@ -407,9 +430,13 @@ FACTORS = np.array([0.0, 0.5, 1 - 1e-2, 1 - 1e-5, 1 + 1e-5, 1 + 1e-2, 3.0])
 
 
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), g=st.sampled_from([0, 1, 3, 10, 60, 120]),
-       gs=st.sampled_from([0.003, 0.02, 0.2]), cov=st.sampled_from([0.02, 0.1, 0.3]),
-       cond=st.sampled_from([1e-1, 1e-4, 1e-8]))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    g=st.sampled_from([0, 1, 3, 10, 60, 120]),
+    gs=st.sampled_from([0.003, 0.02, 0.2]),
+    cov=st.sampled_from([0.02, 0.1, 0.3]),
+    cond=st.sampled_from([1e-1, 1e-4, 1e-8]),
+)
 def test_exact_3d_agrees_with_bounded_least_squares(seed, g, gs, cov, cond):
     """Against the BVLS whitened distance (an independent exact oracle): never "disjoint" at distance
     < 1 − 1e-6 and always "disjoint" at distance > 1 + 1e-6, on sets moved along a random direction to 1 ± 1e-5,
@@ -428,8 +455,9 @@ def test_exact_3d_agrees_with_bounded_least_squares(seed, g, gs, cov, cond):
     c = o + (t[:, None] * FACTORS[None, :])[..., None] * u[:, None, :]  # (n, 7, 3)
     box = Box(o, h)
     got = REFERENCE.disjoint(PZ.wrap(c, G[:, None], S[:, None]), [box], 3.0)
-    dist = np.array([[_whitened_box_distance(c[i, k], G[i], S[i], o, h) for k in range(len(FACTORS))]
-                     for i in range(n)])
+    dist = np.array(
+        [[_whitened_box_distance(c[i, k], G[i], S[i], o, h) for k in range(len(FACTORS))] for i in range(n)]
+    )
     hit, free = dist < 1 - 1e-6, dist > 1 + 1e-6
     assert hit.sum() >= 3 * n and free.sum() >= 3 * n  # both answers occur in every example
     assert not np.any(got & hit), f"false 'disjoint' at distances {dist[got & hit]}"
@@ -438,8 +466,11 @@ def test_exact_3d_agrees_with_bounded_least_squares(seed, g, gs, cov, cond):
 
 def _one(c, G=None, S=None):
     c = np.asarray(c, float)
-    return PZ.wrap(c[None, None], None if G is None else np.asarray(G, float)[None, None],
-                   None if S is None else np.asarray(S, float)[None, None])
+    return PZ.wrap(
+        c[None, None],
+        None if G is None else np.asarray(G, float)[None, None],
+        None if S is None else np.asarray(S, float)[None, None],
+    )
 
 
 @pytest.mark.parametrize("delta, free", [(1e-7, True), (0.0, False), (-1e-7, False)])
@@ -498,8 +529,12 @@ def test_exact_3d_batches_moving_obstacles_and_many_sets():
     mv = Moving(lambda k: shapes[k % 2], dim=3)
     got = REFERENCE.disjoint(s, [mv], 3.0, footprint=0.05)
     for t in range(T):
-        alone = REFERENCE.disjoint(PZ.wrap(c[:, t:t + 1], G[:, t:t + 1], (A @ np.swapaxes(A, -1, -2))[:, t:t + 1]),
-                                   [shapes[t % 2]], 3.0, footprint=0.05)
+        alone = REFERENCE.disjoint(
+            PZ.wrap(c[:, t : t + 1], G[:, t : t + 1], (A @ np.swapaxes(A, -1, -2))[:, t : t + 1]),
+            [shapes[t % 2]],
+            3.0,
+            footprint=0.05,
+        )
         np.testing.assert_array_equal(got[:, t], alone[:, 0])
     assert 0 < got.mean() < 1
 

@@ -1,4 +1,5 @@
 """``safeguard compare``: variants of one scenario side by side, checked against independent computations."""
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,9 @@ def test_half_widths_match_a_closed_form_of_the_sets(compared):
         sc = resolve_scenario(None, [variant], session=session)
         st = sc.build(session, ("dynamics", "sensor", "estimator", "controller", "set_type"))
         ref = make_references(st.dynamics, sc.world.start, np.asarray(sc.simulation["reference_params"], float))
-        pos = reach(ref, st.dynamics, st.sensor, st.estimator, st.controller, st.set_type, sc.m,
-                    P0=st.estimator.P0).position
+        pos = reach(
+            ref, st.dynamics, st.sensor, st.estimator, st.controller, st.set_type, sc.m, P0=st.estimator.P0
+        ).position
         c, G, E = pos.confidence_parts(sc.m)
         r = float(np.sqrt(stats.chi2.isf(tail_probability(sc.m), 2)))
         S = E @ np.swapaxes(E, -1, -2) / r**2
@@ -65,8 +67,31 @@ def test_the_gaussian_set_type_is_smaller_and_the_outputs_are_written(compared):
 def test_the_campaign_part_is_the_campaign_with_the_same_seed(compared, tmp_path):
     """Same environments and seeds: the variant's campaign equals ``safeguard campaign --factors 1`` run alone."""
     out, data = compared
-    assert run(["campaign", "--set", VARIANTS[1], "--factors", "1", "--envs", "1", "--rollouts", "3", "--seed", "0",
-                "--workers", "1", "--candidates", "40", "--no-progress", "--out", str(tmp_path / "c")]) == 0
+    assert (
+        run(
+            [
+                "campaign",
+                "--set",
+                VARIANTS[1],
+                "--factors",
+                "1",
+                "--envs",
+                "1",
+                "--rollouts",
+                "3",
+                "--seed",
+                "0",
+                "--workers",
+                "1",
+                "--candidates",
+                "40",
+                "--no-progress",
+                "--out",
+                str(tmp_path / "c"),
+            ]
+        )
+        == 0
+    )
     alone = json.loads((tmp_path / "c" / "campaign.json").read_text())["scenarios"][0]["safeguarded"]
     mine = data["variants"][1]["campaign"]["safeguarded"]
     for key in ("goal_fraction", "failsafe_fraction", "safe_fraction", "collisions", "candidates_per_segment"):
@@ -80,13 +105,20 @@ def test_variant_syntax():
             parse_variant(bad)
 
 
-@pytest.mark.parametrize("kwargs,variant,match", [
-    ({}, "simulation.reference_params=[5.0, 5.0]", r"\[simulation\] reference_params: expected 2 numbers"),
-    ({"rollouts": 10**9}, "set_type.plugin=gaussian", r"--rollouts: expected at most \d+ rollouts"),
-    ({"campaign_rollouts": 10**8}, "set_type.plugin=gaussian", r"--campaign-rollouts: expected an integer in \[1, "),
-    ({"envs": 10**8}, "set_type.plugin=gaussian", r"--envs: expected an integer in \[1, "),
-    ({"candidates": 10**8}, "set_type.plugin=gaussian", r"--candidates: expected an integer in \[0, "),
-])
+@pytest.mark.parametrize(
+    "kwargs,variant,match",
+    [
+        ({}, "simulation.reference_params=[5.0, 5.0]", r"\[simulation\] reference_params: expected 2 numbers"),
+        ({"rollouts": 10**9}, "set_type.plugin=gaussian", r"--rollouts: expected at most \d+ rollouts"),
+        (
+            {"campaign_rollouts": 10**8},
+            "set_type.plugin=gaussian",
+            r"--campaign-rollouts: expected an integer in \[1, ",
+        ),
+        ({"envs": 10**8}, "set_type.plugin=gaussian", r"--envs: expected an integer in \[1, "),
+        ({"candidates": 10**8}, "set_type.plugin=gaussian", r"--candidates: expected an integer in \[0, "),
+    ],
+)
 def test_a_bad_later_variant_or_option_is_refused_before_any_work(tmp_path, kwargs, variant, match):
     """Every variant and option is checked before the first variant's coverage and campaign run: nothing is written
     to --out (no campaign-0 of the good first variant), and the message names compare's own option."""
@@ -115,8 +147,16 @@ def test_gain_differences_are_zero_for_the_same_estimator_and_measured_otherwise
     for row in data["variants"]:
         assert row["sets"]["gain_difference_to_first"] == {"max": 0.0, "median": 0.0}
     P0 = [4e-4, 4e-4, 1e-4, 0.0]
-    out = run_compare(None, ["estimator.plugin=ekf", f"estimator.P0={P0}"], str(tmp_path / "g"), rollouts=20, envs=1,
-                      campaign_rollouts=1, workers=1, candidates=5)
+    out = run_compare(
+        None,
+        ["estimator.plugin=ekf", f"estimator.P0={P0}"],
+        str(tmp_path / "g"),
+        rollouts=20,
+        envs=1,
+        campaign_rollouts=1,
+        workers=1,
+        candidates=5,
+    )
     session = Session()
     Ls = []
     for sets in ([], [f"estimator.P0={P0}"]):

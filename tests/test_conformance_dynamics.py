@@ -1,4 +1,5 @@
 """``safeguard_core.testing.check_dynamics`` passes on the shipped dynamics and catches broken ones."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -57,13 +58,16 @@ class _WrongJacobian(Dubins):
         return A, 2.0 * B
 
 
-@pytest.mark.parametrize("broken, message", [
-    (_ClaimsTooFewDims(), "remainder_dims"),
-    (_HalfBound(), "not sound"),
-    (_WrongJacobian(), "column"),
-    (_KernelWithWrongParams(), "remainder_kernel: differs"),
-    (_KernelNotCompiled(), "remainder_kernel: expected a numba function"),
-])
+@pytest.mark.parametrize(
+    "broken, message",
+    [
+        (_ClaimsTooFewDims(), "remainder_dims"),
+        (_HalfBound(), "not sound"),
+        (_WrongJacobian(), "column"),
+        (_KernelWithWrongParams(), "remainder_kernel: differs"),
+        (_KernelNotCompiled(), "remainder_kernel: expected a numba function"),
+    ],
+)
 def test_broken_dynamics_are_caught(broken, message):
     with pytest.raises(AssertionError, match=message):
         check_dynamics(broken, examples=40)
@@ -78,6 +82,7 @@ def test_claim_about_inputs_is_checked():
 
 def test_check_dynamics_catches_a_fail_safe_that_does_not_stop():
     """Half the braking deceleration: the rover's tail ends still moving, which the safeguard refuses."""
+
     class WeakBrakes(Dubins):
         def fail_safe(self, x_end):
             xs, us = super().fail_safe(x_end)

@@ -1,6 +1,7 @@
 """Every ``contrib/*`` distribution is installed by the README's setup (``dev.py``) exactly like a third party's
 plugin: its own distribution metadata, its declared entry points, listed by ``safeguard plugins`` under its own
 distribution name, and no module of ``safeguard_core`` imports it."""
+
 import json
 import subprocess
 import sys
@@ -43,8 +44,9 @@ def test_installed_with_its_own_metadata_and_entry_points(dist):
 @pytest.mark.parametrize("dist", DISTS, ids=lambda d: d.name)
 def test_plugins_command_lists_them_under_their_distribution(dist):
     project = _project(dist)
-    out = subprocess.run([sys.executable, "-m", "safeguard_core", "plugins", "--json"], capture_output=True,
-                         text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "safeguard_core", "plugins", "--json"], capture_output=True, text=True, check=True
+    ).stdout
     rows = json.loads(out)
     modules = set(project["entry-points"]["safeguard"].values())
     mine = [r for r in rows if r["module"] in modules]

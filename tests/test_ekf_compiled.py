@@ -1,6 +1,7 @@
 """The reference ``ekf``'s compiled generic analysis gains (any dynamics/sensor pair but the rover's) against its
 plain batched numpy form ``gains_generic``, and ``gains_generic`` itself against a per-candidate loop written here
 (``np.linalg.inv``, Joseph-form covariance update: a different algebra for the same filter)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,7 +40,8 @@ class FullRhatSensor(LinearSensor):
         base = super().overbounded_R(x, m)
         nz = self.n_z
         return base + 0.3 * np.min(np.diagonal(base, axis1=-2, axis2=-1), axis=-1)[..., None, None] * (
-            np.ones((nz, nz)) - np.eye(nz)) / max(nz - 1, 1)
+            np.ones((nz, nz)) - np.eye(nz)
+        ) / max(nz - 1, 1)
 
 
 def loop_oracle(ekf: EKF, ref: Reference, P0: np.ndarray):
@@ -62,8 +64,14 @@ def system(seed: int, n: int, nz: int, sensor: str):
     rng = np.random.default_rng(seed)
     M = rng.normal(size=(n, n))
     A = M / max(np.abs(np.linalg.eigvals(M))) * rng.uniform(0.8, 1.05)
-    dyn = LinearDynamics(A, rng.normal(size=(n, 2)), np.diag(rng.uniform(1e-4, 1e-3, n)), nonlinearity=0.2,
-                         segment_steps=6, fail_safe_steps=3)
+    dyn = LinearDynamics(
+        A,
+        rng.normal(size=(n, 2)),
+        np.diag(rng.uniform(1e-4, 1e-3, n)),
+        nonlinearity=0.2,
+        segment_steps=6,
+        fail_safe_steps=3,
+    )
     C = rng.normal(size=(nz, n))
     cls = {"linear": LinearSensor, "bent": BentSensor, "full": FullRhatSensor}[sensor]
     sen = cls(C, np.diag(rng.uniform(1e-3, 1e-2, nz)), rng.uniform(0.0, 0.05, nz))
@@ -76,9 +84,14 @@ SIZES = [(1, 1), (2, 1), (3, 2), (5, 3)]
 
 
 @settings(max_examples=30)
-@given(seed=st.integers(0, 2**31 - 1), sizes=st.sampled_from(SIZES),
-       sensor=st.sampled_from(["linear", "bent", "full"]), batch=st.sampled_from([(), (1,), (4,), (2, 3)]),
-       batched_P0=st.booleans(), N=st.integers(0, 7))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    sizes=st.sampled_from(SIZES),
+    sensor=st.sampled_from(["linear", "bent", "full"]),
+    batch=st.sampled_from([(), (1,), (4,), (2, 3)]),
+    batched_P0=st.booleans(),
+    N=st.integers(0, 7),
+)
 def test_compiled_gains_equal_the_numpy_form(seed, sizes, sensor, batch, batched_P0, N):
     n, nz = sizes
     ekf, rng = system(seed, n, nz, sensor)
@@ -96,8 +109,9 @@ def test_compiled_gains_equal_the_numpy_form(seed, sizes, sensor, batch, batched
     P0b = np.broadcast_to(P0, batch + (n, n))
     for idx in list(np.ndindex(*batch))[:2]:
         Lo, Po = loop_oracle(ekf, ref[idx], P0b[idx])
-        np.testing.assert_allclose(Lg[idx], Lo.reshape(Lg[idx].shape), rtol=0,
-                                   atol=1e-9 * max(1.0, np.abs(Lo).max(initial=0)))
+        np.testing.assert_allclose(
+            Lg[idx], Lo.reshape(Lg[idx].shape), rtol=0, atol=1e-9 * max(1.0, np.abs(Lo).max(initial=0))
+        )
         np.testing.assert_allclose(Pg[idx], Po, rtol=0, atol=1e-11 * max(1.0, np.abs(Po).max()))
 
 

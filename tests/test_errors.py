@@ -11,6 +11,7 @@ After changing a message, rewrite the Message column from what the CLI prints an
 
     python -m tests.test_errors --update
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -39,8 +40,14 @@ DOC = ROOT / "docs" / "errors.md"
 TOY = Path(__file__).parent / "toy_plugin"
 
 # Rows that also run through a real subprocess of the console script (covers cli.entry and sys.exit).
-SUBPROCESS = {"option-unknown", "env-threads-zero", "sensor-R-string", "plugin-broken", "out-is-a-file",
-              "validate-rollouts-memory"}
+SUBPROCESS = {
+    "option-unknown",
+    "env-threads-zero",
+    "sensor-R-string",
+    "plugin-broken",
+    "out-is-a-file",
+    "validate-rollouts-memory",
+}
 
 # Plugin modules the setup can install as their own distributions (besides tests/toy_plugin/*.py).
 PLUGIN_SOURCES = {
@@ -232,8 +239,9 @@ def parse_rows(text: str) -> list[Row]:
         assert argv[0] == "safeguard", (i, command)
         (message,) = _code(msg)
         toml = _code(scen)
-        rows.append(Row(rid.strip("` "), section, argv[1:], "\n".join(toml) + "\n" if toml else None, _code(setup),
-                        message, i))
+        rows.append(
+            Row(rid.strip("` "), section, argv[1:], "\n".join(toml) + "\n" if toml else None, _code(setup), message, i)
+        )
     return rows
 
 
@@ -334,8 +342,9 @@ def _check(row: Row, code: int, out: str, err: str) -> None:
     lines = err.splitlines()
     assert len(lines) == 1, f"row {row.id}: expected one line on stderr, got {len(lines)}:\n{err}"
     assert lines[0].startswith("error: "), lines[0]
-    assert lines[0] == row.message, \
+    assert lines[0] == row.message, (
         f"row {row.id} (docs/errors.md line {row.line}):\n got: {lines[0]}\nwant: {row.message}"
+    )
     assert code == 2, f"row {row.id}: exit code {code}"
     assert out == "", f"row {row.id}: printed on stdout before failing:\n{out}"
 
@@ -373,13 +382,17 @@ def test_row_through_the_console_script(row, tmp_path):
     work = tmp_path / "w"
     env, site = prepare(row, work)
     before = snapshot(work)
-    full = {k: v for k, v in os.environ.items()
-            if k not in ("SAFEGUARD_THREADS", "SAFEGUARD_PLUGINS", "SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD")}
+    full = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("SAFEGUARD_THREADS", "SAFEGUARD_PLUGINS", "SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD")
+    }
     full.update(env)
     if site is not None:
         full["PYTHONPATH"] = os.pathsep.join([str(site)] + ([full["PYTHONPATH"]] if full.get("PYTHONPATH") else []))
-    proc = subprocess.run([_console_script(), *row.argv], cwd=work, env=full, capture_output=True, text=True,
-                          timeout=300)
+    proc = subprocess.run(
+        [_console_script(), *row.argv], cwd=work, env=full, capture_output=True, text=True, timeout=300
+    )
     _check(row, proc.returncode, proc.stdout, proc.stderr)
     assert snapshot(work) == before
 
@@ -407,21 +420,24 @@ def test_a_scenario_nested_too_deeply_is_one_line(tmp_path):
         load_scenario(s)
 
 
-@pytest.mark.parametrize("value, fragment", [
-    ("3", "expected numbers, got '3'"),
-    (True, "expected numbers, got True"),
-    ([1.0, "x"], "expected numbers, got 'x' in [1.0, 'x']"),
-    ([[1.0, 2.0], [3.0]], "expected rows of equal length"),
-    ([[1.0, 2.0], 3.0], "got a number where a list belongs"),
-    ([1.0, [2.0]], "got a list where a number belongs"),
-    ([None, 1.0], "expected numbers, got None"),
-    ({"a": 1.0}, "expected numbers, got {'a': 1.0}"),
-    ([1e300], "expected numbers of magnitude at most 1e+150, got 1e+300"),
-    (10**400, "an integer too large for a float"),
-    ([float("nan")], "expected finite numbers"),
-    (np.array([True, False]), "expected numbers, got an array of bool values"),
-    (np.array(["1.0"]), "expected numbers, got an array of <U3 values"),
-])
+@pytest.mark.parametrize(
+    "value, fragment",
+    [
+        ("3", "expected numbers, got '3'"),
+        (True, "expected numbers, got True"),
+        ([1.0, "x"], "expected numbers, got 'x' in [1.0, 'x']"),
+        ([[1.0, 2.0], [3.0]], "expected rows of equal length"),
+        ([[1.0, 2.0], 3.0], "got a number where a list belongs"),
+        ([1.0, [2.0]], "got a list where a number belongs"),
+        ([None, 1.0], "expected numbers, got None"),
+        ({"a": 1.0}, "expected numbers, got {'a': 1.0}"),
+        ([1e300], "expected numbers of magnitude at most 1e+150, got 1e+300"),
+        (10**400, "an integer too large for a float"),
+        ([float("nan")], "expected finite numbers"),
+        (np.array([True, False]), "expected numbers, got an array of bool values"),
+        (np.array(["1.0"]), "expected numbers, got an array of <U3 values"),
+    ],
+)
 def test_as_array_rejects_junk_without_coercing(value, fragment):
     from safeguard_core.checks import as_array
 
@@ -457,8 +473,13 @@ def test_sweep_scales_the_plugin_defaults_when_the_file_does_not_write_them():
                 np.testing.assert_allclose(np.diag(stack.dynamics.Q), q * np.array([1e-4, 1e-4, 5e-4, 1e-4]))
                 np.testing.assert_allclose(np.diag(stack.sensor.R), r * np.array([0.01, 0.01, 0.001]))
                 np.testing.assert_allclose(stack.sensor.bias_bound_default, b * np.array([0.1, 0.1, 0.0]))
-                seen.add((tuple(np.diag(stack.dynamics.Q)), tuple(np.diag(stack.sensor.R)),
-                          tuple(stack.sensor.bias_bound_default)))
+                seen.add(
+                    (
+                        tuple(np.diag(stack.dynamics.Q)),
+                        tuple(np.diag(stack.sensor.R)),
+                        tuple(stack.sensor.bias_bound_default),
+                    )
+                )
     assert len(seen) == 27
 
 
@@ -468,13 +489,17 @@ def test_sweep_refuses_a_component_without_the_parameter(tmp_path, monkeypatch):
     session = Session()
     sc = scenario_from_dict({"dynamics": {"plugin": "quiet"}})
     assert sc.scaled_uncertainty(1, 2, 3, session).params("sensor")["R"] == [0.02, 0.02, 0.002]
-    with pytest.raises(ScenarioError, match=r"cannot scale motion_noise by 2 .*declare only sensor_noise "
-                                            r"\(sensor 'pose' R\), bias_bound \(sensor 'pose' bias_bound\)"):
+    with pytest.raises(
+        ScenarioError,
+        match=r"cannot scale motion_noise by 2 .*declare only sensor_noise "
+        r"\(sensor 'pose' R\), bias_bound \(sensor 'pose' bias_bound\)",
+    ):
         sc.scaled_uncertainty(2, 1, 1, session)
     mute = scenario_from_dict({"dynamics": {"plugin": "quiet"}, "sensor": {"plugin": "quietpose"}})
     assert mute.scaled_uncertainty(1, 1, 1, session).components == mute.components  # nothing asked, nothing scaled
-    with pytest.raises(ScenarioError,
-                       match="nothing to scale in scenario .*none of its components declares its uncertainty"):
+    with pytest.raises(
+        ScenarioError, match="nothing to scale in scenario .*none of its components declares its uncertainty"
+    ):
         mute.scaled_uncertainty(1, 1, 3, session)
 
 
@@ -515,8 +540,9 @@ def test_validate_exit_codes_in_process(tmp_path, monkeypatch, capsys):
 
 def test_validate_failure_exits_1_through_the_console_script(tmp_path):
     (tmp_path / "S").write_text(UNSOUND)
-    proc = subprocess.run([_console_script(), *FAILING, "--json"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=300)
+    proc = subprocess.run(
+        [_console_script(), *FAILING, "--json"], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 1, proc.stderr
     assert json.loads(proc.stdout)["passed"] is False
     assert proc.stderr == ""
@@ -545,8 +571,12 @@ def _update() -> None:  # pragma: no cover - a maintenance tool
     lines = DOC.read_text(encoding="utf-8").splitlines()
     for row in ROWS:
         cap = _Capsys()
-        with tempfile.TemporaryDirectory() as tmp, MonkeyPatch.context() as mp, \
-                contextlib.redirect_stderr(cap.err), contextlib.redirect_stdout(cap.out):
+        with (
+            tempfile.TemporaryDirectory() as tmp,
+            MonkeyPatch.context() as mp,
+            contextlib.redirect_stderr(cap.err),
+            contextlib.redirect_stdout(cap.out),
+        ):
             code, out, err, before, after = run_in_process(row, Path(tmp) / "w", mp, cap)
         got = err.strip().splitlines()
         msg = got[0] if len(got) == 1 else "?? " + " / ".join(got)

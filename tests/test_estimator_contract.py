@@ -1,6 +1,7 @@
 """The estimator contract: ``safeguard_core.testing.check_estimator`` accepts the reference EKF and catches runtime
 filters that do not do what the analysis assumes (0.3× and 3× the analysis gain, a stale ``P0``); an
 ``ErrorModel`` makes a non-Kalman-form filter analysable, and the Monte Carlo oracle agrees that it is needed."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -195,10 +196,13 @@ def test_the_error_model_is_untrusted_input(observer_case, linear):
             return self.answer
 
     N = ref.n_steps
-    cases = [("not an ErrorModel", {"F": 1}), ("shape", ErrorModel(F=np.zeros((N, 2, 2)))),
-             ("finite", ErrorModel(offset=np.full((N, 3), np.nan))),
-             ("non-negative", ErrorModel(spread=-np.ones((N, 3)))),
-             ("weight", ErrorModel(spread=np.zeros((N, 3)), weight=0.5))]
+    cases = [
+        ("not an ErrorModel", {"F": 1}),
+        ("shape", ErrorModel(F=np.zeros((N, 2, 2)))),
+        ("finite", ErrorModel(offset=np.full((N, 3), np.nan))),
+        ("non-negative", ErrorModel(spread=-np.ones((N, 3)))),
+        ("weight", ErrorModel(spread=np.zeros((N, 3)), weight=0.5)),
+    ]
     for what, answer in cases:
         est = Bad(dyn, sen, A_est, L, P0, answer=answer)
         with pytest.raises(PluginError, match="error_model: expected") as info:
@@ -230,8 +234,13 @@ def test_reach_propagates_a_declared_error_model_exactly_on_a_linear_system(obse
         cov = M @ cov @ M.T + Nw @ dyn.Q @ Nw.T + Nv @ R @ Nv.T
         got_c = np.asarray(res.joint.center[k + 1])
         got_S = np.asarray(res.joint.covariance[k + 1])
-        np.testing.assert_allclose(got_c, mean - np.concatenate([ref.x[k + 1], ref.x[k + 1]]), rtol=1e-9, atol=1e-11,
-                                   err_msg=f"centre at step {k + 1}")
+        np.testing.assert_allclose(
+            got_c,
+            mean - np.concatenate([ref.x[k + 1], ref.x[k + 1]]),
+            rtol=1e-9,
+            atol=1e-11,
+            err_msg=f"centre at step {k + 1}",
+        )
         np.testing.assert_allclose(got_S, cov, rtol=1e-9, atol=1e-13, err_msg=f"covariance at step {k + 1}")
 
 
@@ -297,11 +306,13 @@ def test_plugin_arrays_with_batch_dims_beyond_the_references_are_plugin_errors(r
         def error_model(self, reference, L, P):
             return self.model
 
-    cases = [(one, Answer(ErrorModel(F=np.zeros((1, N, n, n)))), "error_model: expected F"),
-             (one, Answer(ErrorModel(offset=np.zeros((1, N, n)))), "error_model: expected offset"),
-             (one, Answer(ErrorModel(spread=np.zeros((1, N, n)))), "error_model: expected spread"),
-             (one[None], Answer(ErrorModel(F=np.zeros((3, N, n, n)))), "error_model: expected F"),
-             (one, Answer(lead=(1,)), "gains: expected K|gains: expected L")]
+    cases = [
+        (one, Answer(ErrorModel(F=np.zeros((1, N, n, n)))), "error_model: expected F"),
+        (one, Answer(ErrorModel(offset=np.zeros((1, N, n)))), "error_model: expected offset"),
+        (one, Answer(ErrorModel(spread=np.zeros((1, N, n)))), "error_model: expected spread"),
+        (one[None], Answer(ErrorModel(F=np.zeros((3, N, n, n)))), "error_model: expected F"),
+        (one, Answer(lead=(1,)), "gains: expected K|gains: expected L"),
+    ]
     for ref, est, match in cases:
         with pytest.raises(PluginError, match=match) as info:
             reach(ref, dyn, sen, est, *rest, P0=ekf.P0)
@@ -311,8 +322,9 @@ def test_plugin_arrays_with_batch_dims_beyond_the_references_are_plugin_errors(r
     F = (np.eye(n) - ekf.gains(one, ekf.P0)[0] @ sen.jacobian(one.x[1:])) @ dyn.jacobians(one.x[:-1], one.u)[0]
     pos = reach(two, dyn, sen, Answer(ErrorModel(F=np.ascontiguousarray(F))), *rest, P0=ekf.P0).position
     ref_pos = reach(one, dyn, sen, ekf, *rest, P0=ekf.P0).position
-    np.testing.assert_allclose(pos.support(np.array([1.0, 0.0]), 3.0)[1], ref_pos.support(np.array([1.0, 0.0]), 3.0),
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        pos.support(np.array([1.0, 0.0]), 3.0)[1], ref_pos.support(np.array([1.0, 0.0]), 3.0), rtol=1e-9
+    )
 
 
 class AsymmetricCovariance(Estimator):

@@ -14,6 +14,7 @@ The faults are answers a buggy plugin really gives: exceptions, NaN and infinity
 a hang. A fault "right for the mode, NaN for sample batches" is the case that once let a plan through with
 46 % of its rollouts colliding.
 """
+
 from __future__ import annotations
 
 import time
@@ -67,9 +68,15 @@ class FaultyPlanner(Planner):
         if f == "propose-hangs":
             time.sleep(3.0)
         low, high = np.array([-0.5, -0.5]), np.array([0.5, 0.5])
-        modes = {"mode-nan": [np.nan, 0.5], "mode-inf": [0.0, np.inf], "mode-shape-112": [[[0.0, 0.5]]],
-                 "mode-shape-3": [0.0, 0.5, 0.0], "mode-kv-5": [0.0, 5.0], "mode-string": "straight",
-                 "mode-none": None}
+        modes = {
+            "mode-nan": [np.nan, 0.5],
+            "mode-inf": [0.0, np.inf],
+            "mode-shape-112": [[[0.0, 0.5]]],
+            "mode-shape-3": [0.0, 0.5, 0.0],
+            "mode-kv-5": [0.0, 5.0],
+            "mode-string": "straight",
+            "mode-none": None,
+        }
 
         def mode():
             if f == "mode-raises":
@@ -237,13 +244,32 @@ def assert_verified_fail_safe(base, stack, plan, first_segment: bool):
     assert abs(ref.x[-1, 3]) < 1e-12  # at rest
     # Independent re-verification with the real components from P0 (not the faulty ones).
     sc = stack.scenario
-    res = reach(ref, base.dynamics, base.sensor, base.estimator, base.controller, base.set_type, sc.m,
-                P0=base.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        ref,
+        base.dynamics,
+        base.sensor,
+        base.estimator,
+        base.controller,
+        base.set_type,
+        sc.m,
+        P0=base.estimator.P0,
+        linearization=sc.linearization,
+    )
     assert bool(is_reach_safe(res, base.collision_checker, sc.world.obstacles, sc.m))
 
 
-PLANNER_FAULTS = ["propose-raises", "observe-raises", "mode-raises", "mode-nan", "mode-inf", "mode-shape-112",
-                  "mode-shape-3", "mode-kv-5", "mode-string", "mode-none"]
+PLANNER_FAULTS = [
+    "propose-raises",
+    "observe-raises",
+    "mode-raises",
+    "mode-nan",
+    "mode-inf",
+    "mode-shape-112",
+    "mode-shape-3",
+    "mode-kv-5",
+    "mode-string",
+    "mode-none",
+]
 SAMPLE_FAULTS = ["samples-raise", "samples-nan", "samples-shape", "samples-count", "samples-outside"]
 CHECKER_FAULTS = ["raises", "nan", "half", "minus-one", "row", "list", "scalar", "short"]
 
@@ -280,14 +306,34 @@ def test_checker_right_for_the_mode_and_nan_for_samples_lets_nothing_through(bas
     stack = stack_of(base, planner=FaultyPlanner(), collision_checker=checker)
     plan = Safeguard(stack, SafeguardConfig(max_candidates=50)).plan(np.random.default_rng(1))
     assert "PluginError" in plan.segments[-1].fault and "boolean array" in plan.segments[-1].fault
-    sim = simulate(plan.reference, base.dynamics, base.sensor, base.estimator, base.controller, base.estimator.P0,
-                   np.random.default_rng(2), 300, "corners", stack.scenario.world.obstacles)
+    sim = simulate(
+        plan.reference,
+        base.dynamics,
+        base.sensor,
+        base.estimator,
+        base.controller,
+        base.estimator.P0,
+        np.random.default_rng(2),
+        300,
+        "corners",
+        stack.scenario.world.obstacles,
+    )
     assert not sim.collided.any()
 
 
-@pytest.mark.parametrize("fault,at", [("raises", 1), ("nan-gain", 1), ("gain-shape", 1), ("raises", 3),
-                                      ("nan-gain", 3), ("gain-shape", 3), ("covariance-not-psd", 3),
-                                      ("covariance-inf", 3)])
+@pytest.mark.parametrize(
+    "fault,at",
+    [
+        ("raises", 1),
+        ("nan-gain", 1),
+        ("gain-shape", 1),
+        ("raises", 3),
+        ("nan-gain", 3),
+        ("gain-shape", 3),
+        ("covariance-not-psd", 3),
+        ("covariance-inf", 3),
+    ],
+)
 def test_estimator_fault(base, fault, at):
     """``at``: the first faulty ``gains`` call (1: warm-up and segment 1 already; 3: after warm-up, the
     mode check of segment 1; a bad covariance is caught where the segment's end state is formed)."""
@@ -308,8 +354,12 @@ def test_controller_fault(base, fault):
 def test_dynamics_fault(base, fault):
     """Corrupted segments from segment 2 on: NaN states, or a segment that does not start at the reference
     state (its deviation sets would describe another trajectory)."""
-    stack = stack_of(base, obstacles=(Box([0.0, 4.0], [0.5, 0.5]),), planner=FaultyPlanner(),
-                     dynamics=FaultyDynamics(base.dynamics, fault))
+    stack = stack_of(
+        base,
+        obstacles=(Box([0.0, 4.0], [0.5, 0.5]),),
+        planner=FaultyPlanner(),
+        dynamics=FaultyDynamics(base.dynamics, fault),
+    )
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
     assert_verified_fail_safe(base, stack, plan, first_segment=False)
 
@@ -360,8 +410,18 @@ def test_non_finite_rollouts_are_unsafe(base):
 
     ref = make_references(base.dynamics, np.array([4.0, 0.0, 0.0, 0.5]), STRAIGHT)
     dyn = Diverging(base.dynamics, "none")
-    sim = simulate(ref, dyn, base.sensor, base.estimator, base.controller, base.estimator.P0,
-                   np.random.default_rng(0), 50, "constant", ())
+    sim = simulate(
+        ref,
+        dyn,
+        base.sensor,
+        base.estimator,
+        base.controller,
+        base.estimator.P0,
+        np.random.default_rng(0),
+        50,
+        "constant",
+        (),
+    )
     assert not np.all(np.isfinite(sim.x)) and sim.collided.all()
     assert np.all(sim.first_collision > 0)
 
@@ -396,8 +456,10 @@ def faulty_site(tmp_path, monkeypatch):
     return site
 
 
-@pytest.mark.parametrize("fault,checker", [("raise", "exact"), ("nan", "exact"), ("kv", "exact"), ("shape", "exact"),
-                                           ("none", "nan-for-batches")])
+@pytest.mark.parametrize(
+    "fault,checker",
+    [("raise", "exact"), ("nan", "exact"), ("kv", "exact"), ("shape", "exact"), ("none", "nan-for-batches")],
+)
 def test_safeguard_run_with_a_faulty_plugin(base, faulty_site, tmp_path, capsys, fault, checker):
     """Faults from the second segment on (after one verified straight segment), through the CLI."""
     import json
@@ -424,8 +486,17 @@ def test_safeguard_run_with_a_faulty_plugin(base, faulty_site, tmp_path, capsys,
     np.testing.assert_allclose(x, make_references(base.dynamics, START, STRAIGHT).x, atol=1e-9)
     assert abs(x[-1, 3]) < 1e-9
     sc = base.scenario
-    res = reach(ref, base.dynamics, base.sensor, base.estimator, base.controller, base.set_type, sc.m,
-                P0=base.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        ref,
+        base.dynamics,
+        base.sensor,
+        base.estimator,
+        base.controller,
+        base.set_type,
+        sc.m,
+        P0=base.estimator.P0,
+        linearization=sc.linearization,
+    )
     assert bool(is_reach_safe(res, base.collision_checker, (WALL,), sc.m))
 
 
@@ -493,8 +564,13 @@ def test_a_diverged_candidate_does_not_cost_its_batch(base, monkeypatch):
         return replace(res, position=res.position.like(c, G, S))
 
     monkeypatch.setattr(sg_mod, "reach", poison_first)
-    stack = stack_of(base, obstacles=(AHEAD_BOX,), planner=FaultyPlanner(),
-                     collision_checker=Recording(base.collision_checker), max_segments=1)
+    stack = stack_of(
+        base,
+        obstacles=(AHEAD_BOX,),
+        planner=FaultyPlanner(),
+        collision_checker=Recording(base.collision_checker),
+        max_segments=1,
+    )
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
     assert plan.segments[0].choice == "sample" and plan.segments[0].fault is None, plan.segments
     assert (9, 26, 2) in seen and (10, 26, 2) not in seen
@@ -511,10 +587,28 @@ def test_safeguard_campaign_with_a_planner_that_raises(faulty_site, tmp_path, ca
     from safeguard_core.cli import run
 
     scenario = tmp_path / "faulty.toml"
-    scenario.write_text("[planner]\nplugin = \"faulty\"\nfault = \"raise\"\nafter_x = -100.0\n")
+    scenario.write_text('[planner]\nplugin = "faulty"\nfault = "raise"\nafter_x = -100.0\n')
     out = tmp_path / "campaign"
-    code = run(["campaign", "--scenario", str(scenario), "--out", str(out), "--factors", "1", "--envs", "2",
-                "--rollouts", "10", "--candidates", "5", "--workers", "1", "--no-progress"])
+    code = run(
+        [
+            "campaign",
+            "--scenario",
+            str(scenario),
+            "--out",
+            str(out),
+            "--factors",
+            "1",
+            "--envs",
+            "2",
+            "--rollouts",
+            "10",
+            "--candidates",
+            "5",
+            "--workers",
+            "1",
+            "--no-progress",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 0 and "Traceback" not in err, err
     data = json.loads((out / "campaign.json").read_text())
@@ -602,8 +696,12 @@ class WeakBrakes(FaultyDynamics):
 
 
 def test_a_fail_safe_that_does_not_end_at_rest_is_a_fault(base):
-    stack = stack_of(base, obstacles=(Box([0.0, 4.0], [0.5, 0.5]),), planner=FaultyPlanner(),
-                     dynamics=WeakBrakes(base.dynamics, "none"))
+    stack = stack_of(
+        base,
+        obstacles=(Box([0.0, 4.0], [0.5, 0.5]),),
+        planner=FaultyPlanner(),
+        dynamics=WeakBrakes(base.dynamics, "none"),
+    )
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
     assert plan.outcome == "fail-safe" and plan.reference.x.shape == (1, 4)
     assert "expected a state at rest" in plan.segments[-1].fault
@@ -669,9 +767,18 @@ def test_a_plugin_raising_systemexit_is_a_fault(base, exc, budget):
     assert direct.outcome == "fault"
 
 
-@pytest.mark.parametrize("kw", [dict(max_candidates=2.5), dict(max_candidates=True), dict(batch_size=0),
-                                dict(max_seconds=float("inf")), dict(max_seconds=1e300), dict(max_seconds=True),
-                                dict(max_seconds=float("nan"))])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(max_candidates=2.5),
+        dict(max_candidates=True),
+        dict(batch_size=0),
+        dict(max_seconds=float("inf")),
+        dict(max_seconds=1e300),
+        dict(max_seconds=True),
+        dict(max_seconds=float("nan")),
+    ],
+)
 def test_bad_budgets_are_refused(kw):
     from safeguard_core import InputError
 

@@ -4,6 +4,7 @@ third-party libraries); ``contrib/*`` never imports the reference plugins' inter
 Every ``.py`` file is parsed with ``ast``: ``import a.b``, ``from a.b import c`` (at any depth, lazy imports in
 functions included) and ``importlib.import_module("a.b")`` / ``__import__("a.b")`` calls with a string literal.
 """
+
 from __future__ import annotations
 
 import ast
@@ -19,8 +20,14 @@ CONTRIB = ROOT / "contrib"
 
 #: Top-level packages that are plugins shipped in this repository (what the framework must not import): the
 #: reference plugins and every contrib distribution's packages (``contrib/*/src/*`` or ``contrib/*/*``).
-CONTRIB_PACKAGES = sorted({p.parent.name for p in CONTRIB.glob("*/src/*/__init__.py")}
-                          | {p.parent.name for p in CONTRIB.glob("*/*/__init__.py")}) if CONTRIB.is_dir() else []
+CONTRIB_PACKAGES = (
+    sorted(
+        {p.parent.name for p in CONTRIB.glob("*/src/*/__init__.py")}
+        | {p.parent.name for p in CONTRIB.glob("*/*/__init__.py")}
+    )
+    if CONTRIB.is_dir()
+    else []
+)
 REFERENCE_PACKAGES = sorted(p.name for p in PLUGINS.iterdir() if (p / "__init__.py").is_file())
 PLUGIN_PACKAGES = REFERENCE_PACKAGES + CONTRIB_PACKAGES
 
@@ -39,8 +46,12 @@ def imported_modules(source: str, filename: str = "<string>") -> list[tuple[int,
             f = node.func
             name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
             arg = node.args[0]
-            if name in ("import_module", "__import__") and isinstance(arg, ast.Constant) \
-                    and isinstance(arg.value, str) and not arg.value.startswith("."):
+            if (
+                name in ("import_module", "__import__")
+                and isinstance(arg, ast.Constant)
+                and isinstance(arg.value, str)
+                and not arg.value.startswith(".")
+            ):
                 found.append((node.lineno, arg.value))
     return found
 
@@ -102,6 +113,7 @@ def test_contrib_imports_no_reference_internals(tmp_path):
     """A contrib distribution is shaped like a third party's: it may find the reference components by their
     registered names (a ``Session``), never by importing ``plugins/*``. (Before ``contrib/`` exists the scan
     has nothing to read; the same scan must still catch a contrib-shaped file that does import them.)"""
+
     def contrib_allows(top: str) -> bool:
         return top not in REFERENCE_PACKAGES
 
@@ -110,36 +122,45 @@ def test_contrib_imports_no_reference_internals(tmp_path):
     fake.parent.mkdir(parents=True)
     fake.write_text("from safeguard_reference.sets import ProbZonotope\n")
     assert violations(py_files(tmp_path / "contrib"), contrib_allows, tmp_path) == [
-        "contrib/safeguard-x/safeguard_x/plugin.py:1: imports safeguard_reference.sets"]
+        "contrib/safeguard-x/safeguard_x/plugin.py:1: imports safeguard_reference.sets"
+    ]
 
 
 # --- the checker itself can fail ----------------------------------------------------------------------
 
-@pytest.mark.parametrize("source", [
-    "import safeguard_reference\n",
-    "import safeguard_reference.dynamics as d\n",
-    "from safeguard_reference.sets import ProbZonotope\n",
-    "def f():\n    from safeguard_reference import ekf\n    return ekf\n",
-    "import importlib\nm = importlib.import_module('safeguard_reference.lqr')\n",
-    "from importlib import import_module\nm = import_module('safeguard_reference')\n",
-    "m = __import__('safeguard_reference.checkers')\n",
-    "try:\n    import numpy\nexcept ImportError:\n    import safeguard_reference\n",
-])
+
+@pytest.mark.parametrize(
+    "source",
+    [
+        "import safeguard_reference\n",
+        "import safeguard_reference.dynamics as d\n",
+        "from safeguard_reference.sets import ProbZonotope\n",
+        "def f():\n    from safeguard_reference import ekf\n    return ekf\n",
+        "import importlib\nm = importlib.import_module('safeguard_reference.lqr')\n",
+        "from importlib import import_module\nm = import_module('safeguard_reference')\n",
+        "m = __import__('safeguard_reference.checkers')\n",
+        "try:\n    import numpy\nexcept ImportError:\n    import safeguard_reference\n",
+    ],
+)
 def test_checker_catches_plugin_imports(tmp_path, source):
     bad = tmp_path / "bad.py"
     bad.write_text(source)
-    assert all(m.split(".")[0] == "safeguard_reference" or m in ("numpy", "importlib")
-               for _, m in imported_modules(source))
+    assert all(
+        m.split(".")[0] == "safeguard_reference" or m in ("numpy", "importlib") for _, m in imported_modules(source)
+    )
     assert any(m.split(".")[0] == "safeguard_reference" for _, m in imported_modules(source))
 
 
-@pytest.mark.parametrize("source", [
-    "from . import sets\n",
-    "from .sets import x\n",
-    "import numpy as np\nfrom safeguard_core.interfaces import Dynamics\n",
-    "import importlib\nm = importlib.import_module('.sets', __name__)\n",
-    "s = 'import safeguard_reference'\n",  # a string, not an import
-])
+@pytest.mark.parametrize(
+    "source",
+    [
+        "from . import sets\n",
+        "from .sets import x\n",
+        "import numpy as np\nfrom safeguard_core.interfaces import Dynamics\n",
+        "import importlib\nm = importlib.import_module('.sets', __name__)\n",
+        "s = 'import safeguard_reference'\n",  # a string, not an import
+    ],
+)
 def test_checker_allows_framework_imports(source):
     assert all(m.split(".")[0] != "safeguard_reference" for _, m in imported_modules(source))
 

@@ -12,6 +12,7 @@
 * Along references: a per-candidate Python loop written here (Joseph form, ``np.linalg.solve``) with the
   terminal DARE from ``control.dare``.
 """
+
 from __future__ import annotations
 
 import control
@@ -26,8 +27,17 @@ from safeguard_core.interfaces import Reference
 from safeguard_core.reach import reach
 from safeguard_core.references import make_references
 from safeguard_core.testing.systems import LinearDynamics
-from safeguard_reference.lqr import (CONTROLLABILITY_RTOL, HORIZONS, LQR, TERMINAL_BITS, _unique_rows, dare_cost,
-                                     dare_gain, riccati_gains, terminal_pair)
+from safeguard_reference.lqr import (
+    CONTROLLABILITY_RTOL,
+    HORIZONS,
+    LQR,
+    TERMINAL_BITS,
+    _unique_rows,
+    dare_cost,
+    dare_gain,
+    riccati_gains,
+    terminal_pair,
+)
 
 
 def random_pd(rng: np.random.Generator, n: int, floor: float = 0.0) -> np.ndarray:
@@ -61,7 +71,7 @@ def condensed_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, 
         for t in range(T):
             Ak, Bk = A[j + t], B[j + t]
             Pt, Gt = Ak @ Pt, Ak @ Gt
-            Gt[:, t * m:(t + 1) * m] += Bk
+            Gt[:, t * m : (t + 1) * m] += Bk
             Phi[t], Gam[t] = Pt, Gt
         W = [Wq] * (T - 1) + [Wp]
         rows_u = np.vstack([W[t] @ Gam[t] for t in range(T)] + [np.kron(np.eye(T), Wr)])
@@ -76,8 +86,14 @@ SIZES = [(1, 1), (2, 1), (3, 2), (4, 2)]
 
 
 @settings(max_examples=30)
-@given(seed=st.integers(0, 2**31 - 1), sizes=st.sampled_from(SIZES), N=st.integers(1, 6),
-       batch=st.sampled_from([(), (1,), (3,), (2, 2)]), share_A=st.booleans(), shared_PN=st.booleans())
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    sizes=st.sampled_from(SIZES),
+    N=st.integers(1, 6),
+    batch=st.sampled_from([(), (1,), (3,), (2, 2)]),
+    share_A=st.booleans(),
+    shared_PN=st.booleans(),
+)
 def test_riccati_gains_are_the_least_squares_optimum(seed, sizes, N, batch, share_A, shared_PN):
     n, m = sizes
     rng = np.random.default_rng(seed)
@@ -85,8 +101,11 @@ def test_riccati_gains_are_the_least_squares_optimum(seed, sizes, N, batch, shar
     if share_A:  # one time-varying A for every candidate (broadcast), B per candidate
         A = A[(0,) * len(batch)] if batch else A
     Q, R = random_pd(rng, n), random_pd(rng, m, floor=0.1)
-    PN = random_pd(rng, n) if shared_PN else np.stack([random_pd(rng, n) for _ in range(int(np.prod(batch)))]).reshape(
-        batch + (n, n))
+    PN = (
+        random_pd(rng, n)
+        if shared_PN
+        else np.stack([random_pd(rng, n) for _ in range(int(np.prod(batch)))]).reshape(batch + (n, n))
+    )
     K = riccati_gains(A, B, Q, R, PN)
     assert K.shape == batch + (N, m, n) and K.dtype == np.float64
     Ab, PNb = np.broadcast_to(A, batch + (N, n, n)), np.broadcast_to(PN, batch + (n, n))
@@ -186,8 +205,9 @@ def nonlinear_system(seed: int, n: int = 4, n_u: int = 2) -> LinearDynamics:
     rng = np.random.default_rng(seed)
     M = rng.normal(size=(n, n))
     A = M / max(np.abs(np.linalg.eigvals(M))) * 0.95
-    return LinearDynamics(A, rng.normal(size=(n, n_u)), 1e-4 * np.eye(n), nonlinearity=0.3, segment_steps=8,
-                          fail_safe_steps=5)
+    return LinearDynamics(
+        A, rng.normal(size=(n, n_u)), 1e-4 * np.eye(n), nonlinearity=0.3, segment_steps=8, fail_safe_steps=5
+    )
 
 
 def test_finite_gains_along_references_equal_a_per_candidate_loop():
@@ -261,7 +281,7 @@ def test_terminal_pairs_equal_up_to_rounding_share_one_dare(monkeypatch):
     jitter = np.stack([A + rng.normal(size=(4, 4)) * scale * 1e-15 for _ in range(50)] + [A * (1 + 1e-16)])
     q = terminal_pair(jitter, np.broadcast_to(B, (51, 4, 2)))
     assert len(np.unique(q, axis=0)) <= 2  # a residue straddling a grid point may split a group in two, no more
-    np.testing.assert_allclose(q[:, :16].reshape(-1, 4, 4), jitter, rtol=0, atol=scale * 2.0 ** -TERMINAL_BITS)
+    np.testing.assert_allclose(q[:, :16].reshape(-1, 4, 4), jitter, rtol=0, atol=scale * 2.0**-TERMINAL_BITS)
     np.testing.assert_array_equal(terminal_pair(jitter[7:8], B[None]), q[7:8])  # the same alone as in a batch
     far = terminal_pair(np.stack([A, A + scale * 1e-9]), np.stack([B, B]))
     assert not np.array_equal(far[0], far[1])
@@ -295,14 +315,16 @@ def test_unique_rows_groups_exactly_even_when_the_hash_collides():
     a = np.array([[1.0, 2.0]])
     for t in range(1, 1000):
         step = mult[::-1] * np.full(2, t, dtype=np.uint64)  # array arithmetic wraps modulo 2^64 silently
-        bits = (a.view(np.uint64) + np.array([[1, 0]], dtype=np.uint64) * step
-                - np.array([[0, 1]], dtype=np.uint64) * step)
+        bits = (
+            a.view(np.uint64) + np.array([[1, 0]], dtype=np.uint64) * step - np.array([[0, 1]], dtype=np.uint64) * step
+        )
         b = bits.view(np.float64)
         if np.all(np.isfinite(b)):
             break
     rows = np.concatenate([a, b, a])
-    assert ((rows.view(np.uint64) * mult).sum(axis=1, dtype=np.uint64)[0]
-            == (b.view(np.uint64) * mult).sum(dtype=np.uint64))
+    assert (rows.view(np.uint64) * mult).sum(axis=1, dtype=np.uint64)[0] == (b.view(np.uint64) * mult).sum(
+        dtype=np.uint64
+    )
     uniq, inverse = _unique_rows(rows)
     assert len(uniq) == 2 and np.array_equal(uniq[inverse], rows)
 

@@ -12,6 +12,7 @@ DARE itself (residual), and the plugin's closed loop against ``dlqr``'s closed-l
 (Without slycot python-control solves the DARE with scipy; the gain formula, the subspace reduction and the
 plugin's tables, rotation and preconditioning are what is compared independently.) About 0.5 s single-core.
 """
+
 from __future__ import annotations
 
 import control
@@ -99,8 +100,9 @@ def test_gains_along_references_match_control_dlqr(stack):
     dyn, ctrl = stack.dynamics, stack.controller
     rng = np.random.default_rng(19)
     n = 8
-    x0 = np.stack([rng.uniform(-7, 7, n), rng.uniform(-4, 4, n), rng.uniform(-np.pi, np.pi, n),
-                   rng.uniform(-0.5, 0.5, n)], -1)
+    x0 = np.stack(
+        [rng.uniform(-7, 7, n), rng.uniform(-4, 4, n), rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.5, 0.5, n)], -1
+    )
     x0[:3, 3] = 0.0
     x0[3:5, 3] = [0.7, -0.65]  # beyond the tables: the DARE fallback
     refs = make_references(dyn, x0, rng.uniform(-0.5, 0.5, (n, 2)))

@@ -6,6 +6,7 @@ moving obstacle whose verdict for segment 2 depends on the offset, in opposite d
 of ``Safeguard.plan``: checking segment 2 at local time (offset 0) fails one of them either way. Single-core
 about 1 s each (a few reach calls; the kernels are compiled and cached on disk).
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -53,8 +54,17 @@ def _segment2_safe(stack, offset):
 def _plan_reverifies(stack, plan):
     """The whole executed reference, analysed from P0 at global time 0, misses the moving obstacle."""
     s, sc = stack, stack.scenario
-    res = reach(plan.reference, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, sc.m,
-                P0=s.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        plan.reference,
+        s.dynamics,
+        s.sensor,
+        s.estimator,
+        s.controller,
+        s.set_type,
+        sc.m,
+        P0=s.estimator.P0,
+        linearization=sc.linearization,
+    )
     return bool(is_reach_safe(res, s.collision_checker, sc.world.obstacles, sc.m, time_offset=0))
 
 

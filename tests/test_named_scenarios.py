@@ -1,5 +1,6 @@
 """Named scenarios (``safeguard_register_scenarios``), ``--scenario NAME|FILE``, ``--set SECTION.KEY=VALUE``, and
 the uncertainty sweep over what components declare (issue 13, items 2-4)."""
+
 from __future__ import annotations
 
 import json
@@ -99,8 +100,14 @@ def _registered() -> str:
     import subprocess
     import sys
 
-    rows = json.loads(subprocess.run([sys.executable, "-m", "safeguard_core", "scenario", "list", "--json"],
-                                     capture_output=True, text=True, check=True).stdout)
+    rows = json.loads(
+        subprocess.run(
+            [sys.executable, "-m", "safeguard_core", "scenario", "list", "--json"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )
     names = sorted(r["name"] for r in rows)
     assert "rover" in names
     return "registered: " + ", ".join(names)
@@ -122,8 +129,10 @@ def test_registering_a_non_source_is_a_plugin_error(source):
 
 def test_duplicate_scenario_names_name_both_distributions(tmp_path, monkeypatch):
     site = tmp_path / "site"
-    src = ('from safeguard_core import hookimpl\n\n@hookimpl\ndef safeguard_register_scenarios(register):\n'
-           '    register("shared", __file__)\n')
+    src = (
+        "from safeguard_core import hookimpl\n\n@hookimpl\ndef safeguard_register_scenarios(register):\n"
+        '    register("shared", __file__)\n'
+    )
     install_dist(site, "safeguard-one", "one", "safeguard_one_scen", source=src)
     install_dist(site, "safeguard-two", "two", "safeguard_two_scen", source=src)
     monkeypatch.syspath_prepend(str(site))
@@ -140,39 +149,45 @@ def test_a_name_registered_twice_in_process_is_a_duplicate():
 
 
 # -- --set parsing ------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("text, parts, value", [
-    ("scenario.m=2.5", ("scenario", "m"), 2.5),
-    ("scenario.seed=7", ("scenario", "seed"), 7),
-    ("sensor.bias_bound=[0.3,0.3,0]", ("sensor", "bias_bound"), [0.3, 0.3, 0]),
-    ("sensor.R = [ 0.02, 0.02, 0.002 ]", ("sensor", "R"), [0.02, 0.02, 0.002]),
-    ("world.goal={center=[5,0],half_sizes=[1,1]}", ("world", "goal"), {"center": [5, 0], "half_sizes": [1, 1]}),
-    ("world.goal.center=[4.0,0.5]", ("world", "goal", "center"), [4.0, 0.5]),
-    ("planner.std=inf", ("planner", "std"), float("inf")),
-    ("set_type.plugin=zonotope", ("set_type", "plugin"), "zonotope"),
-    ("collision_checker.plugin=exact", ("collision_checker", "plugin"), "exact"),
-    ("simulation.bias_model=walk", ("simulation", "bias_model"), "walk"),
-    ('scenario.name="two words"', ("scenario", "name"), "two words"),
-    ("scenario.name='x=y'", ("scenario", "name"), "x=y"),
-    ("planner.weights=/tmp/w.pt", ("planner", "weights"), "/tmp/w.pt"),
-    ("scenario.m=true", ("scenario", "m"), True),  # valid TOML: a bool (validation rejects it for m)
-])
+@pytest.mark.parametrize(
+    "text, parts, value",
+    [
+        ("scenario.m=2.5", ("scenario", "m"), 2.5),
+        ("scenario.seed=7", ("scenario", "seed"), 7),
+        ("sensor.bias_bound=[0.3,0.3,0]", ("sensor", "bias_bound"), [0.3, 0.3, 0]),
+        ("sensor.R = [ 0.02, 0.02, 0.002 ]", ("sensor", "R"), [0.02, 0.02, 0.002]),
+        ("world.goal={center=[5,0],half_sizes=[1,1]}", ("world", "goal"), {"center": [5, 0], "half_sizes": [1, 1]}),
+        ("world.goal.center=[4.0,0.5]", ("world", "goal", "center"), [4.0, 0.5]),
+        ("planner.std=inf", ("planner", "std"), float("inf")),
+        ("set_type.plugin=zonotope", ("set_type", "plugin"), "zonotope"),
+        ("collision_checker.plugin=exact", ("collision_checker", "plugin"), "exact"),
+        ("simulation.bias_model=walk", ("simulation", "bias_model"), "walk"),
+        ('scenario.name="two words"', ("scenario", "name"), "two words"),
+        ("scenario.name='x=y'", ("scenario", "name"), "x=y"),
+        ("planner.weights=/tmp/w.pt", ("planner", "weights"), "/tmp/w.pt"),
+        ("scenario.m=true", ("scenario", "m"), True),  # valid TOML: a bool (validation rejects it for m)
+    ],
+)
 def test_set_values_are_toml(text, parts, value):
     assert parse_override(text) == (parts, value)
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ("sensor.R", "--set sensor.R: expected SECTION.KEY=VALUE with a TOML value"),
-    ("sensor.R=[0.1,", "--set sensor.R=[0.1,: expected SECTION.KEY=VALUE with a TOML value"),
-    ("sensor.R=", "--set sensor.R=: expected SECTION.KEY=VALUE"),
-    ("sensor.R=0.1 0.2", "got '0.1 0.2', which is not one"),
-    ("sensor.R=1e-2x", "got '1e-2x', which is not one"),
-    ("scenario.name=./w.pt", "got './w.pt', which is not one"),
-    ("scenario.m=3\nseed = 4", "expected SECTION.KEY=VALUE"),
-    ("m=3", "expected SECTION.KEY before '='"),
-    (".m=3", "expected SECTION.KEY before '='"),
-    ("sensor..R=3", "expected SECTION.KEY before '='"),
-    ("sensr.R=3", "unknown section 'sensr'; expected one of scenario, world"),
-])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("sensor.R", "--set sensor.R: expected SECTION.KEY=VALUE with a TOML value"),
+        ("sensor.R=[0.1,", "--set sensor.R=[0.1,: expected SECTION.KEY=VALUE with a TOML value"),
+        ("sensor.R=", "--set sensor.R=: expected SECTION.KEY=VALUE"),
+        ("sensor.R=0.1 0.2", "got '0.1 0.2', which is not one"),
+        ("sensor.R=1e-2x", "got '1e-2x', which is not one"),
+        ("scenario.name=./w.pt", "got './w.pt', which is not one"),
+        ("scenario.m=3\nseed = 4", "expected SECTION.KEY=VALUE"),
+        ("m=3", "expected SECTION.KEY before '='"),
+        (".m=3", "expected SECTION.KEY before '='"),
+        ("sensor..R=3", "expected SECTION.KEY before '='"),
+        ("sensr.R=3", "unknown section 'sensr'; expected one of scenario, world"),
+    ],
+)
 def test_set_errors_are_one_line_naming_the_key_and_syntax(text, fragment):
     with pytest.raises(InputError) as info:
         parse_override(text)
@@ -210,8 +225,9 @@ def test_set_changes_what_a_command_computes(capsys):
     g0 = np.abs(np.asarray(json.loads(base)["steps"][-1]["generators"])).sum()
     g1 = np.abs(np.asarray(json.loads(wider)["steps"][-1]["generators"])).sum()
     assert g1 > g0
-    code, out, err = cli(capsys, "scenario", "show", "rover", "--json", "--set", "set_type.plugin=zonotope",
-                         "--set", "scenario.m=2")
+    code, out, err = cli(
+        capsys, "scenario", "show", "rover", "--json", "--set", "set_type.plugin=zonotope", "--set", "scenario.m=2"
+    )
     assert code == 0, err
     data = json.loads(out)
     assert data["set_type"]["plugin"] == "zonotope" and data["scenario"]["m"] == 2
@@ -230,8 +246,7 @@ SCENARIO_COMMANDS = list(_scenario_commands(main))
 
 def test_every_command_with_scenario_has_set():
     names = {" ".join(n) for n, _ in SCENARIO_COMMANDS}
-    assert {"run", "reach", "validate", "simulate", "campaign", "train", "evaluate-planner",
-            "bench simulate"} <= names
+    assert {"run", "reach", "validate", "simulate", "campaign", "train", "evaluate-planner", "bench simulate"} <= names
     for name, cmd in SCENARIO_COMMANDS:
         params = {p.name: p for p in cmd.params}
         assert "scenario_sets" in params and params["scenario_sets"].multiple, name
@@ -259,8 +274,10 @@ def test_set_applies_on_every_command(name, capsys, tmp_path, monkeypatch):
 def test_rover_declares_its_uncertainty():
     session = Session()
     assert session.get("dynamics", "dubins").uncertainty() == {"motion_noise": ("Q",)}
-    assert session.get("sensor", "pose").uncertainty() == {"sensor_noise": ("R",),
-                                                           "bias_bound": ("bias_bound", "bias_regions[].bias_bound")}
+    assert session.get("sensor", "pose").uncertainty() == {
+        "sensor_noise": ("R",),
+        "bias_bound": ("bias_bound", "bias_regions[].bias_bound"),
+    }
     assert session.get("estimator", "ekf").uncertainty() == {}
 
 
@@ -312,15 +329,21 @@ def test_the_sweep_scales_a_declared_parameter_of_any_name_and_its_default():
     assert out.params("sensor") == {"noise": [0.08, 0.08, 0.008]}  # the default, scaled
     stack = out.build(session, ("dynamics", "sensor"))
     np.testing.assert_allclose(np.diag(stack.sensor.R), [0.08, 0.08, 0.008])
-    with pytest.raises(ScenarioError, match="cannot scale bias_bound by 3 .*declare only motion_noise "
-                                            r"\(dynamics 'dubins' Q\), sensor_noise \(sensor 'noisy' noise\)"):
+    with pytest.raises(
+        ScenarioError,
+        match="cannot scale bias_bound by 3 .*declare only motion_noise "
+        r"\(dynamics 'dubins' Q\), sensor_noise \(sensor 'noisy' noise\)",
+    ):
         sc.scaled_uncertainty(1, 1, 3, session)
 
 
-@pytest.mark.parametrize("plugin, fragment", [
-    ("junk", "uncertainty: expected a mapping such as {'motion_noise': 'Q'}"),
-    ("missing", "uncertainty: motion_noise names 'Qm', which is not a parameter of the factory"),
-])
+@pytest.mark.parametrize(
+    "plugin, fragment",
+    [
+        ("junk", "uncertainty: expected a mapping such as {'motion_noise': 'Q'}"),
+        ("missing", "uncertainty: motion_noise names 'Qm', which is not a parameter of the factory"),
+    ],
+)
 def test_a_bad_declaration_is_a_plugin_error(plugin, fragment):
     session = Session(plugins=[Components()])
     sc = scenario_from_dict({"dynamics": {"plugin": plugin}})
@@ -349,8 +372,16 @@ def test_campaign_checks_the_sweep_before_touching_out(tmp_path, monkeypatch):
     monkeypatch.setattr(campaign, "_WORKER", {})
     sc = scenario_from_dict({"dynamics": {"plugin": "quiet"}, "sensor": {"plugin": "quietpose"}})
     with pytest.raises(ScenarioError, match="nothing to scale in scenario 'rover-reference'"):
-        campaign.run_campaign(sc, (1.0, 2.0), envs=1, rollouts=1, workers=1, out=tmp_path / "OUT", progress=False,
-                              session=Session(plugins=[Mute()]))
+        campaign.run_campaign(
+            sc,
+            (1.0, 2.0),
+            envs=1,
+            rollouts=1,
+            workers=1,
+            out=tmp_path / "OUT",
+            progress=False,
+            session=Session(plugins=[Mute()]),
+        )
     assert not (tmp_path / "OUT").exists()
 
 

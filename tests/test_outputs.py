@@ -4,6 +4,7 @@ does, and no NaN token reaches a JSON file.
 
 Every test here goes through the real CLI (``safeguard_core.cli.run``) or the public library API.
 """
+
 from __future__ import annotations
 
 import errno
@@ -19,8 +20,21 @@ from safeguard_core.cli import run as cli_run
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.experiments import campaign as C
 
-SMALL_ARGS = ["--factors", "1", "--envs", "2", "--rollouts", "5", "--candidates", "10", "--seed", "0",
-              "--workers", "1", "--no-progress"]
+SMALL_ARGS = [
+    "--factors",
+    "1",
+    "--envs",
+    "2",
+    "--rollouts",
+    "5",
+    "--candidates",
+    "10",
+    "--seed",
+    "0",
+    "--workers",
+    "1",
+    "--no-progress",
+]
 SMALL = dict(factors="1", envs=2, rollouts=5, candidates=10, seed=0, workers=1, progress=False)
 RUN_ARGS = ["--rollouts", "5", "--candidates", "10"]
 OUTPUTS = ("campaign.json", "campaign.csv", "fig4a.png")
@@ -45,6 +59,7 @@ rollouts = 5
 
 def strict_loads(text: str):
     """json.loads that refuses NaN/Infinity tokens (Python's default accepts them)."""
+
     def bad(token):
         raise AssertionError(f"non-standard JSON token {token}")
 
@@ -83,12 +98,15 @@ def finished(done_campaign, tmp_path):
 
 
 # -- item 7: never write a file that is not ours ---------------------------------------------------------------
-@pytest.mark.parametrize("content", [
-    b'{"a": 1}\n{"b": 2',                       # someone's JSON lines, last one without a newline
-    b"my notes\nline two\nno newline at the end",
-    b"a single line without a newline",
-    b"",                                        # empty: still not ours
-])
+@pytest.mark.parametrize(
+    "content",
+    [
+        b'{"a": 1}\n{"b": 2',  # someone's JSON lines, last one without a newline
+        b"my notes\nline two\nno newline at the end",
+        b"a single line without a newline",
+        b"",  # empty: still not ours
+    ],
+)
 def test_foreign_journal_is_refused_and_left_byte_for_byte(tmp_path, capsys, content):
     out = tmp_path / "c"
     out.mkdir()
@@ -376,19 +394,22 @@ def _edit_line(journal: Path, k: int, edit) -> None:
     journal.write_text("\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize("edit, expected", [
-    (lambda r: r.pop("direct"), "'direct'"),
-    (lambda r: r.update(scenario=999), "'scenario': expected an index in [0, 0], got 999"),
-    (lambda r: r.update(env=-1), "'env'"),
-    (lambda r: r.update(env="1"), "'env'"),
-    (lambda r: r["safeguarded"].pop("collisions"), "safeguarded.collisions: missing"),
-    (lambda r: r["direct"].update(safe_fraction="1"), "direct.safe_fraction"),
-    (lambda r: r["direct"].update(safe_fraction=2.0), "direct.safe_fraction"),
-    (lambda r: r["direct"].update(failsafe=0), "direct.failsafe"),
-    (lambda r: r["safeguarded"].update(faults="none"), "safeguarded.faults"),
-    (lambda r: r["direct"].update(collisions=6), "direct.collisions"),
-    (lambda r: r.clear() or r.update(x=[1]), "'scenario'"),
-])
+@pytest.mark.parametrize(
+    "edit, expected",
+    [
+        (lambda r: r.pop("direct"), "'direct'"),
+        (lambda r: r.update(scenario=999), "'scenario': expected an index in [0, 0], got 999"),
+        (lambda r: r.update(env=-1), "'env'"),
+        (lambda r: r.update(env="1"), "'env'"),
+        (lambda r: r["safeguarded"].pop("collisions"), "safeguarded.collisions: missing"),
+        (lambda r: r["direct"].update(safe_fraction="1"), "direct.safe_fraction"),
+        (lambda r: r["direct"].update(safe_fraction=2.0), "direct.safe_fraction"),
+        (lambda r: r["direct"].update(failsafe=0), "direct.failsafe"),
+        (lambda r: r["safeguarded"].update(faults="none"), "safeguarded.faults"),
+        (lambda r: r["direct"].update(collisions=6), "direct.collisions"),
+        (lambda r: r.clear() or r.update(x=[1]), "'scenario'"),
+    ],
+)
 def test_invalid_journal_record_is_one_line_naming_file_and_line(finished, capsys, edit, expected):
     journal = finished / C.JOURNAL
     _edit_line(journal, 3, edit)
@@ -461,12 +482,14 @@ def test_lock_held_by_another_process_blocks_until_that_process_dies(finished, c
     import sys
 
     pytest.importorskip("fcntl")
-    code = ("import fcntl, os, sys, time\n"
-            f"fh = open({str(finished / LOCK)!r}, 'a+')\n"
-            "fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)\n"
-            "fh.truncate(0); fh.write(f'{os.getpid()}\\n'); fh.flush()\n"
-            "print('locked', flush=True)\n"
-            "time.sleep(120)\n")
+    code = (
+        "import fcntl, os, sys, time\n"
+        f"fh = open({str(finished / LOCK)!r}, 'a+')\n"
+        "fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)\n"
+        "fh.truncate(0); fh.write(f'{os.getpid()}\\n'); fh.flush()\n"
+        "print('locked', flush=True)\n"
+        "time.sleep(120)\n"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "locked"
@@ -521,8 +544,15 @@ def test_foreign_lock_file_is_not_overwritten(finished, capsys):
 def test_to_plain_maps_non_finite_numbers_to_none():
     from safeguard_core.plain import to_plain
 
-    data = {"a": float("nan"), "b": np.float32("inf"), "c": np.array([1.0, -np.inf, np.nan]),
-            "d": (np.float64("nan"), 2), "e": np.int64(3), "f": True, "g": 1.5}
+    data = {
+        "a": float("nan"),
+        "b": np.float32("inf"),
+        "c": np.array([1.0, -np.inf, np.nan]),
+        "d": (np.float64("nan"), 2),
+        "e": np.int64(3),
+        "f": True,
+        "g": 1.5,
+    }
     plain = to_plain(data)
     assert plain == {"a": None, "b": None, "c": [1.0, None, None], "d": [None, 2], "e": 3, "f": True, "g": 1.5}
     json.dumps(plain, allow_nan=False)
@@ -546,17 +576,20 @@ def test_campaign_json_is_strict_even_with_non_finite_figures(finished, capsys, 
         strict_loads(line)
 
 
-@pytest.mark.parametrize("args, expected", [
-    (["--factors", "1e300"], "expected factors in (0, 1000]"),
-    (["--factors", "1,1001"], "expected factors in (0, 1000]"),
-    (["--factors", ",".join(str(i) for i in range(1, 102))], "at most 100 factors"),
-    (["--factors", "1e400"], "positive finite"),
-    (["--rollouts", "1000000000"], "--rollouts: expected an integer in [1, 100000]"),
-    (["--envs", "1000000000"], "--envs: expected an integer in [1, 100000]"),
-    (["--factors", "1,2,3,4,5,6,7,8,9,10", "--envs", "1001"], "at most 1000000 units"),
-    (["--candidates", "1000000000"], "--candidates: expected an integer in [0, 100000]"),
-    (["--workers", "100000"], "--workers: expected an integer in [1, 256]"),
-])
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--factors", "1e300"], "expected factors in (0, 1000]"),
+        (["--factors", "1,1001"], "expected factors in (0, 1000]"),
+        (["--factors", ",".join(str(i) for i in range(1, 102))], "at most 100 factors"),
+        (["--factors", "1e400"], "positive finite"),
+        (["--rollouts", "1000000000"], "--rollouts: expected an integer in [1, 100000]"),
+        (["--envs", "1000000000"], "--envs: expected an integer in [1, 100000]"),
+        (["--factors", "1,2,3,4,5,6,7,8,9,10", "--envs", "1001"], "at most 1000000 units"),
+        (["--candidates", "1000000000"], "--candidates: expected an integer in [0, 100000]"),
+        (["--workers", "100000"], "--workers: expected an integer in [1, 256]"),
+    ],
+)
 def test_absurd_campaign_options_are_one_line_and_create_nothing(tmp_path, capsys, args, expected):
     out = tmp_path / "c"
     code = cli_run(["campaign", *SMALL_ARGS, *args, "--out", str(out)])

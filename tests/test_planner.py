@@ -1,5 +1,6 @@
 """Issue 6: random environments (the ``rover-boxes`` task), the gym env, PPO training, the ``ppo`` planner
 plugin and its commands."""
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,10 @@ def planner(dynamics, task):
 
 def arrays(worlds):
     """Starts ``(n, 4)`` and obstacle rows ``(n, 2, 4)`` of rover-boxes worlds."""
-    return (np.stack([w.start for w in worlds]),
-            np.stack([[np.r_[o.center, o.half_sizes] for o in w.obstacles] for w in worlds]))
+    return (
+        np.stack([w.start for w in worlds]),
+        np.stack([[np.r_[o.center, o.half_sizes] for o in w.obstacles] for w in worlds]),
+    )
 
 
 # -- environments -------------------------------------------------------------------------------------------
@@ -101,8 +104,13 @@ def test_env_terminates_on_collision_goal_and_world(dynamics, task, scenario):
     far = np.array([[[0.0, 4.5, 0.8, 0.3], [0.0, -4.5, 0.8, 0.3]]])
 
     def one(start, obstacles):
-        return [replace(scenario.world, start=np.array(start, float),
-                        obstacles=tuple(Box(o[:2], o[2:]) for o in np.asarray(obstacles, float)[0]))]
+        return [
+            replace(
+                scenario.world,
+                start=np.array(start, float),
+                obstacles=tuple(Box(o[:2], o[2:]) for o in np.asarray(obstacles, float)[0]),
+            )
+        ]
 
     def run(worlds, params):
         b = E.TaskBatch(1, task=task, dynamics=dynamics, scenario=scenario)
@@ -200,14 +208,27 @@ def test_references_have_fail_safe_tails(planner, dynamics, task, scenario):
 
 
 obs_strategy = st.tuples(
-    st.floats(-8, 8), st.floats(-5, 5), st.floats(-10, 10), st.floats(-0.5, 0.5),
-    st.floats(-3.5, 3.5), st.floats(-0.25, 3), st.floats(0.75, 0.85), st.floats(0.75, 0.85),
-    st.floats(-3.5, 3.5), st.floats(-3, 0.25), st.floats(0.75, 0.85), st.floats(0.75, 0.85),
+    st.floats(-8, 8),
+    st.floats(-5, 5),
+    st.floats(-10, 10),
+    st.floats(-0.5, 0.5),
+    st.floats(-3.5, 3.5),
+    st.floats(-0.25, 3),
+    st.floats(0.75, 0.85),
+    st.floats(0.75, 0.85),
+    st.floats(-3.5, 3.5),
+    st.floats(-3, 0.25),
+    st.floats(0.75, 0.85),
+    st.floats(0.75, 0.85),
 )
 
 
-@given(obs=obs_strategy, std=st.floats(0.01, 5.0), sampling=st.sampled_from(["fixed", "policy"]),
-       seed=st.integers(0, 2**32 - 1))
+@given(
+    obs=obs_strategy,
+    std=st.floats(0.01, 5.0),
+    sampling=st.sampled_from(["fixed", "policy"]),
+    seed=st.integers(0, 2**32 - 1),
+)
 def test_samples_and_mode_respect_the_limits(planner, obs, std, sampling, seed):
     p = PPOPlanner(planner.params, sampling=sampling, std=std, dynamics=planner.dynamics)
     d = p.propose(np.array(obs))
@@ -300,10 +321,12 @@ def test_short_training_beats_a_random_policy(dynamics, scenario):
     trained = PPOPlanner(res.state_dict, dynamics=dynamics)
     envs = E.build_task(scenario)[1].sample(E.evaluation_rng(123), 200)
     rng = np.random.default_rng(0)
-    random_ret = E.run_episodes(lambda o: rng.uniform(-0.5, 0.5, (len(o), 2)), envs, dynamics=dynamics,
-                                scenario=scenario)["returns"]
-    trained_ret = E.run_episodes(lambda o: trained.propose_batch(o).mode(), envs, dynamics=dynamics,
-                                 scenario=scenario)["returns"]
+    random_ret = E.run_episodes(
+        lambda o: rng.uniform(-0.5, 0.5, (len(o), 2)), envs, dynamics=dynamics, scenario=scenario
+    )["returns"]
+    trained_ret = E.run_episodes(lambda o: trained.propose_batch(o).mode(), envs, dynamics=dynamics, scenario=scenario)[
+        "returns"
+    ]
     # difference of means with its standard error: a real, failable comparison
     diff = trained_ret.mean() - random_ret.mean()
     se = np.sqrt(trained_ret.var() / len(envs) + random_ret.var() / len(envs))
@@ -339,8 +362,10 @@ def test_cli_train_writes_a_loadable_state_dict(tmp_path, capsys, dynamics):
     from safeguard_core.cli import run
 
     out = tmp_path / "w.pt"
-    assert run(["train", "--steps", "512", "--envs", "8", "--seed", "2", "--out", str(out), "--no-progress",
-                "--json"]) == 0
+    assert (
+        run(["train", "--steps", "512", "--envs", "8", "--seed", "2", "--out", str(out), "--no-progress", "--json"])
+        == 0
+    )
     summary = json.loads(capsys.readouterr().out)
     assert summary["steps"] >= 512 and summary["seed"] == 2
     p = PPOPlanner(str(out), dynamics=dynamics)

@@ -1,6 +1,7 @@
 """Pictures and command output for robots other than the rover: a 3-D double integrator built here from the
 test systems (position ``(px, py, pz)``, velocity, acceleration input), drawn with a 3-D view plus the top and
 side views; the outlines of the set projections are support points of the sets."""
+
 from __future__ import annotations
 
 import io
@@ -54,23 +55,40 @@ def double_integrator_3d(dt: float = 0.2):
 def stack3d():
     A, B, K = double_integrator_3d()
     session = Session(plugins=[TestSystemsPlugin()])
-    dyn = session.build("dynamics", "linear", {"A": A, "B": B, "Q": np.diag([1e-4] * 3 + [4e-4] * 3),
-                                               "position_dims": (0, 1, 2), "segment_steps": 12, "fail_safe_steps": 6,
-                                               "param_limit": 1.0})
-    sen = session.build("sensor", "linear", {"C": np.eye(6), "R": np.diag([4e-3] * 3 + [1e-2] * 3),
-                                             "bias_bound": [0.05, 0.05, 0.05, 0, 0, 0]})
+    dyn = session.build(
+        "dynamics",
+        "linear",
+        {
+            "A": A,
+            "B": B,
+            "Q": np.diag([1e-4] * 3 + [4e-4] * 3),
+            "position_dims": (0, 1, 2),
+            "segment_steps": 12,
+            "fail_safe_steps": 6,
+            "param_limit": 1.0,
+        },
+    )
+    sen = session.build(
+        "sensor",
+        "linear",
+        {"C": np.eye(6), "R": np.diag([4e-3] * 3 + [1e-2] * 3), "bias_bound": [0.05, 0.05, 0.05, 0, 0, 0]},
+    )
     est = session.build("estimator", "ekf", {"P0": np.diag([1e-3] * 6)}, dynamics=dyn, sensor=sen, m=M)
     ctl = session.build("controller", "constant-gain", {"K": K})
     sets = session.build("set_type", "probzonotope", {})
-    world = World(bounds=np.array([[-1.0, 3.0], [-2.0, 2.0], [0.0, 3.0]]),
-                  start=np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.2]),
-                  goal=Box(np.array([2.5, 0.0, 1.5]), np.array([0.3, 0.3, 0.3])),
-                  obstacles=(Box(np.array([1.2, 1.0, 1.0]), np.array([0.3, 0.4, 1.0])),
-                             Box(np.array([1.5, -1.0, 2.0]), np.array([0.2, 0.3, 0.5]))))
-    scenario = SimpleNamespace(name="di3d", m=M, linearization="gaussian", world=world,
-                               simulation={"reference_params": [0.3, 0.0, 0.1]})
-    return SimpleNamespace(dynamics=dyn, sensor=sen, estimator=est, controller=ctl, set_type=sets,
-                           scenario=scenario)
+    world = World(
+        bounds=np.array([[-1.0, 3.0], [-2.0, 2.0], [0.0, 3.0]]),
+        start=np.array([0.0, 0.0, 1.0, 0.5, 0.0, 0.2]),
+        goal=Box(np.array([2.5, 0.0, 1.5]), np.array([0.3, 0.3, 0.3])),
+        obstacles=(
+            Box(np.array([1.2, 1.0, 1.0]), np.array([0.3, 0.4, 1.0])),
+            Box(np.array([1.5, -1.0, 2.0]), np.array([0.2, 0.3, 0.5])),
+        ),
+    )
+    scenario = SimpleNamespace(
+        name="di3d", m=M, linearization="gaussian", world=world, simulation={"reference_params": [0.3, 0.0, 0.1]}
+    )
+    return SimpleNamespace(dynamics=dyn, sensor=sen, estimator=est, controller=ctl, set_type=sets, scenario=scenario)
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +105,18 @@ def _is_png(data: bytes) -> bool:
 
 
 def _episode(stack, ref, rng):
-    sim = simulate(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.estimator.P0,
-                   rng, 20, "constant", stack.scenario.world.obstacles)
+    sim = simulate(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.estimator.P0,
+        rng,
+        20,
+        "constant",
+        stack.scenario.world.obstacles,
+    )
     metrics = {"safe_fraction": float(1 - sim.collided.mean()), "goal_fraction": 0.5, "outcome": "goal"}
     return sim, metrics
 
@@ -106,8 +134,7 @@ def test_run_png_of_a_3d_plan(stack3d, position_sets):
         sim, met = _episode(stack3d, ref, rng)
         risks[name] = PlanRisk(np.linspace(0.0, 8.0, r.n_steps + 1), 0.5)  # sets coloured by their levels
         rollouts[name], metrics[name] = sim, dict(met, risk_bound=0.5)
-    result = SimpleNamespace(plans=plans, rollouts=rollouts, metrics=metrics, risks=risks,
-                             world=stack3d.scenario.world)
+    result = SimpleNamespace(plans=plans, rollouts=rollouts, metrics=metrics, risks=risks, world=stack3d.scenario.world)
     png = run_png(result, stack3d)
     if os.environ.get("SAFEGUARD_PLOT_DIR"):  # to look at it
         (Path(os.environ["SAFEGUARD_PLOT_DIR"]) / "run3d.png").write_bytes(png)

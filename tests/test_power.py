@@ -4,6 +4,7 @@ that validation actually runs (``validate.coverage_test``). About 1.5 s single-c
 Monte Carlo tolerances are 4.5 standard errors of a binomial proportion (a false alarm of this file is
 below 1e-4 per comparison); all seeds are fixed, so the file is deterministic.
 """
+
 from __future__ import annotations
 
 import math

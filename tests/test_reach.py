@@ -5,6 +5,7 @@ Statistical tests: each coverage validation rejects with probability at most alp
 are sound (one-sided binomial, Bonferroni over steps). All draws use fixed seeds (hypothesis profile "ci"
 is derandomized), so the suite is deterministic; a failure means the property failed on that drawn case.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,7 +20,11 @@ from safeguard_core.reach_nonrecursive import reach_nonrecursive
 from safeguard_core.references import make_references
 from safeguard_core import stats
 from safeguard_core.testing.soundness import (
-    BIAS_MODELS, check_reach_soundness, linear_stack, sized_rollouts, stacks_parts,
+    BIAS_MODELS,
+    check_reach_soundness,
+    linear_stack,
+    sized_rollouts,
+    stacks_parts,
 )
 from safeguard_core.testing.systems import random_closed_loop
 from safeguard_core.validate import nominal_probability
@@ -80,8 +85,9 @@ def test_chained_segments_equal_one_run(rover):
     np.testing.assert_allclose(r2.P, whole.P[seg:], atol=1e-14)
     for d in np.random.default_rng(0).normal(size=(8, 2)):
         np.testing.assert_allclose(r2.position.support(d, M), whole.position.support(d, M)[seg:], rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(r1.position.support(d, M)[: seg + 1], whole.position.support(d, M)[: seg + 1],
-                                   rtol=1e-9)
+        np.testing.assert_allclose(
+            r1.position.support(d, M)[: seg + 1], whole.position.support(d, M)[: seg + 1], rtol=1e-9
+        )
 
 
 def test_twenty_segments_stay_bounded_and_close_to_unreduced(rover):
@@ -140,8 +146,15 @@ def test_reach_sound_on_random_systems(seed, nonlinear):
     ref = linear_reference(stack, seed)
     n = sized_rollouts(M, 1e-3, 2 * (ref.n_steps + 1))
     assert stats.power(n, nominal_probability(M), 1e-3, 0.01, 2 * (ref.n_steps + 1)) >= 0.9
-    check_reach_soundness(ref, *stacks_parts(stack), M, stack["estimator"].P0, n_rollouts=n, seed=seed,
-                          linearization="gaussian" if nonlinear else "off")
+    check_reach_soundness(
+        ref,
+        *stacks_parts(stack),
+        M,
+        stack["estimator"].P0,
+        n_rollouts=n,
+        seed=seed,
+        linearization="gaussian" if nonlinear else "off",
+    )
 
 
 FACTORS = [(q, r, b) for q in (1, 2, 3) for r in (1, 2, 3) for b in (1, 2, 3)]
@@ -157,8 +170,9 @@ def test_rover_sound_in_all_27_scenarios(q, r, b):
     n = sized_rollouts(M, 1e-3, 52)
     assert n == 1765 and stats.power(n, nominal_probability(M), 1e-3, 0.01, 52) >= 0.9
     for i, model in enumerate(BIAS_MODELS):
-        res = validate_scenario(stack, n, model, seed=100 * q + 10 * r + b + i, alpha=1e-3,
-                                linearization=stack.scenario.linearization)
+        res = validate_scenario(
+            stack, n, model, seed=100 * q + 10 * r + b + i, alpha=1e-3, linearization=stack.scenario.linearization
+        )
         assert res["passed"], (model, res["min_coverage"], res["worst"])
 
 
@@ -217,8 +231,15 @@ def test_recorded_sets_are_the_loop_sets_for_every_set_type(set_name, linearizat
     second = make_references(dyn, first.x[first.segment_end], np.array([-0.2, 0.5]))
     seg = first.segment_end
     run = Reference(np.concatenate([first.x[:seg], second.x]), np.concatenate([first.u[:seg], second.u]), first.dt, seg)
-    res = reach(run, *rover_parts(stack), M, P0=stack.estimator.P0, keep=("state", "joint"), order=order,
-                linearization=linearization)
+    res = reach(
+        run,
+        *rover_parts(stack),
+        M,
+        P0=stack.estimator.P0,
+        keep=("state", "joint"),
+        order=order,
+        linearization=linearization,
+    )
     assert res.position.center.shape == (run.n_steps + 1, 2)
     e = res.joint.project(list(range(dyn.n_x)))  # ξ = [e; ê]: the true-state deviation
     rng = np.random.default_rng(0)

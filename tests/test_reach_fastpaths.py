@@ -6,6 +6,7 @@ generic path uses only the ``ProbabilisticSet`` interface. A set type that hides
 forces the generic path, and both must give the same sets. The closed-form EKF gains, the small-box
 remainder bound and the compiled evaluation of the LQR table are checked against their generic forms.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -83,8 +84,12 @@ def assert_same(a, b, what=""):
 
 def compare(ref, stack, what, **kw):
     fast = reach(ref, *parts(stack), M, **kw)
-    slow = reach(ref, *parts(stack, hidden(stack.set_type)), M, **{**kw, **(
-        {"start": _hide(kw["start"])} if "start" in kw else {})})
+    slow = reach(
+        ref,
+        *parts(stack, hidden(stack.set_type)),
+        M,
+        **{**kw, **({"start": _hide(kw["start"])} if "start" in kw else {})},
+    )
     assert_same(fast.position, slow.position, what + " position")
     assert_same(fast.end.joint, slow.end.joint, what + " end")
     for name in ("state", "joint"):
@@ -112,8 +117,14 @@ def test_rover_fast_loop_equals_generic(rover, linearization, batch):
         params = rng.uniform(dyn.param_low, dyn.param_high, size=(batch, dyn.n_params))
         ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.0, 0.0, 0.0]), (batch, 4)), params)
     compare(ref, rover, f"{linearization}/{batch}", P0=rover.estimator.P0, linearization=linearization)
-    compare(ref, rover, f"{linearization}/{batch}/state", P0=rover.estimator.P0, linearization=linearization,
-            keep=("state", "joint"))
+    compare(
+        ref,
+        rover,
+        f"{linearization}/{batch}/state",
+        P0=rover.estimator.P0,
+        linearization=linearization,
+        keep=("state", "joint"),
+    )
 
 
 @pytest.mark.parametrize("batch", [None, 100])
@@ -141,8 +152,9 @@ def _first(end):
     from safeguard_core.reach import ReachStart
 
     j = end.joint
-    return ReachStart(j.like(np.array(j.center[0]), np.array(j.generators[0]), np.array(j.covariance[0])),
-                      np.array(end.P[0]))
+    return ReachStart(
+        j.like(np.array(j.center[0]), np.array(j.generators[0]), np.array(j.covariance[0])), np.array(end.P[0])
+    )
 
 
 @pytest.mark.parametrize("batch", [1, 6, 37])
@@ -180,8 +192,9 @@ def test_nonzero_centre_start_equals_generic(rover):
             compare(ref, rover, f"centre {lin}/{batch}", start=st, linearization=lin)
 
 
-@pytest.mark.parametrize("seed, correlated, unbiased", [(0, False, False), (1, False, True), (2, True, False),
-                                                        (3, True, True)])
+@pytest.mark.parametrize(
+    "seed, correlated, unbiased", [(0, False, False), (1, False, True), (2, True, False), (3, True, True)]
+)
 def test_linear_system_fast_loop_equals_generic(seed, correlated, unbiased):
     """Also with non-diagonal Q and R, and with an unbiased sensor (no generators at all)."""
     params = random_closed_loop(np.random.default_rng(seed), nonlinearity=0.05 if correlated else 0.0)
@@ -257,17 +270,55 @@ def test_lqr_compiled_table_gains_equal_chebval_and_flag_the_rest(rover):
     (neg, pos), (s_neg, s_pos) = table["pieces"], table["stop_speeds"]
     vmax = table["vmax"]
     rng = np.random.default_rng(3)
-    v = np.concatenate([rng.uniform(-vmax, vmax, 500), rng.uniform(-s_neg, s_pos, 50), [
-        0.0, 1e-12, -1e-12, 1e-10, -1e-10, 2e-10, s_pos, -s_neg, s_pos * 1.01, -s_neg * 1.01, s_pos * 0.5,
-        vmax, -vmax, vmax * 1.5, -vmax * 1.5]])
+    v = np.concatenate(
+        [
+            rng.uniform(-vmax, vmax, 500),
+            rng.uniform(-s_neg, s_pos, 50),
+            [
+                0.0,
+                1e-12,
+                -1e-12,
+                1e-10,
+                -1e-10,
+                2e-10,
+                s_pos,
+                -s_neg,
+                s_pos * 1.01,
+                -s_neg * 1.01,
+                s_pos * 0.5,
+                vmax,
+                -vmax,
+                vmax * 1.5,
+                -vmax * 1.5,
+            ],
+        ]
+    )
     th = rng.uniform(-4, 4, v.size)
     K = np.empty((v.size, 2, 4))
     todo = np.empty(v.size, dtype=bool)
     slow_neg, slow_pos = table["slow"]
     assert slow_neg["ok"] and slow_pos["ok"], (slow_neg["verified_error"], slow_pos["verified_error"])
-    _compiled_table_gains()(0, v.size, th, v, neg["coef"], pos["coef"], neg["lo"], pos["hi"], True, True,
-                            slow_neg["coef"], slow_pos["coef"], True, True, s_neg, s_pos,
-                            np.ascontiguousarray(table["stopped"]), K, todo)
+    _compiled_table_gains()(
+        0,
+        v.size,
+        th,
+        v,
+        neg["coef"],
+        pos["coef"],
+        neg["lo"],
+        pos["hi"],
+        True,
+        True,
+        slow_neg["coef"],
+        slow_pos["coef"],
+        True,
+        True,
+        s_neg,
+        s_pos,
+        np.ascontiguousarray(table["stopped"]),
+        K,
+        todo,
+    )
     stopped = np.where(v < 0, -v <= s_neg, v <= s_pos)
     at_stop_speed = (v == s_pos) | (v == -s_neg)
     expected_todo = at_stop_speed | (np.abs(v) > vmax)
@@ -275,8 +326,12 @@ def test_lqr_compiled_table_gains_equal_chebval_and_flag_the_rest(rover):
     Kb = np.empty((v.size, 8))
     rest = stopped & (np.abs(v) <= 1e-10)
     slow = stopped & ~rest & ~todo
-    for piece, sel in ((pos, (v > 0) & ~todo & ~stopped), (neg, (v < 0) & ~todo & ~stopped),
-                       (slow_pos, slow & (v > 0)), (slow_neg, slow & (v < 0))):
+    for piece, sel in (
+        (pos, (v > 0) & ~todo & ~stopped),
+        (neg, (v < 0) & ~todo & ~stopped),
+        (slow_pos, slow & (v > 0)),
+        (slow_neg, slow & (v < 0)),
+    ):
         t = (2.0 * v[sel] - (piece["hi"] + piece["lo"])) / (piece["hi"] - piece["lo"])
         Kb[sel] = np.polynomial.chebyshev.chebval(t, piece["coef"]).T
     Kb[rest] = table["stopped"].reshape(-1)
@@ -294,8 +349,12 @@ def test_lqr_stop_speed_equals_the_per_point_controllability_test(rover):
     rng = np.random.default_rng(9)
     for sign, v_stop in zip((-1.0, 1.0), lqr.table["stop_speeds"]):
         assert 1e-6 < v_stop < 1e-3
-        speeds = np.concatenate([v_stop * (1 + np.array([-1e-9, -1e-12, 0.0, 1e-12, 1e-9])),
-                                 10.0 ** rng.uniform(-9, -2, 200)]) * sign
+        speeds = (
+            np.concatenate(
+                [v_stop * (1 + np.array([-1e-9, -1e-12, 0.0, 1e-12, 1e-9])), 10.0 ** rng.uniform(-9, -2, 200)]
+            )
+            * sign
+        )
         z = np.zeros_like(speeds)
         A0, B0 = dyn.jacobians(np.stack([z, z, z, speeds], -1), np.zeros((speeds.size, 2)))
         expected = lqr._uncontrollable(A0, B0)
@@ -304,12 +363,20 @@ def test_lqr_stop_speed_equals_the_per_point_controllability_test(rover):
 
 
 @settings(max_examples=25)
-@given(seed=st.integers(0, 2**31 - 1), batch=st.sampled_from([None, 1, 3, 9, 14]),
-       order=st.sampled_from([2.0, 2.5, 4.0, 16.0]), lin=st.sampled_from(["gaussian", "off"]),
-       nonlinearity=st.sampled_from([0.0, 0.1]), correlated=st.booleans(), centred=st.booleans(),
-       compiled=st.booleans(), own_reduce=st.booleans())
-def test_fast_loop_equals_generic_on_random_systems(seed, batch, order, lin, nonlinearity, correlated, centred,
-                                                    compiled, own_reduce):
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    batch=st.sampled_from([None, 1, 3, 9, 14]),
+    order=st.sampled_from([2.0, 2.5, 4.0, 16.0]),
+    lin=st.sampled_from(["gaussian", "off"]),
+    nonlinearity=st.sampled_from([0.0, 0.1]),
+    correlated=st.booleans(),
+    centred=st.booleans(),
+    compiled=st.booleans(),
+    own_reduce=st.booleans(),
+)
+def test_fast_loop_equals_generic_on_random_systems(
+    seed, batch, order, lin, nonlinearity, correlated, centred, compiled, own_reduce
+):
     """Property: on random closed loops, single candidates and batches, reduction
     orders with and without in-segment reductions, both linearization modes, (non-)diagonal noise and
     (non-)zero start centres, the remainder bound inside the loop kernel or between its steps, and Girard
@@ -400,7 +467,7 @@ class _ReadsOneDimAndDu:
         dx, du = np.asarray(dx), np.asarray(du)
         shape = np.broadcast_shapes(np.shape(x), dx.shape)
         out = np.zeros(shape)
-        out[..., :] = (0.5 * abs(self.eps) * dx[..., :1] ** 2 + 0.05 * np.sum(du, axis=-1, keepdims=True))
+        out[..., :] = 0.5 * abs(self.eps) * dx[..., :1] ** 2 + 0.05 * np.sum(du, axis=-1, keepdims=True)
         return out
 
 
@@ -412,16 +479,22 @@ def test_partial_remainder_dims_with_du_equal_generic(batch):
     stack = linear_stack(params)
     base = stack["dynamics"]
     dyn = type("ReadsOneDimAndDu", (_ReadsOneDimAndDu, LinearDynamics), {})(
-        base.A, base.B, base.Q, nonlinearity=0.1, segment_steps=base.segment_steps,
-        fail_safe_steps=base.fail_safe_steps)
+        base.A, base.B, base.Q, nonlinearity=0.1, segment_steps=base.segment_steps, fail_safe_steps=base.fail_safe_steps
+    )
     stack["dynamics"] = dyn
     rng = np.random.default_rng(5)
     shape = () if batch is None else (batch,)
     ref = make_references(dyn, rng.normal(size=shape + (dyn.n_x,)), rng.uniform(-0.5, 0.5, size=shape + (dyn.n_u,)))
     P0 = stack["estimator"].P0
     start = initial_start(stack["set_type"], P0, M, dyn.n_x)
-    start = type(start)(start.joint.like(np.array(start.joint.center), rng.normal(scale=0.01, size=(2 * dyn.n_x, 4)),
-                                         np.array(start.joint.covariance)), start.P)
+    start = type(start)(
+        start.joint.like(
+            np.array(start.joint.center),
+            rng.normal(scale=0.01, size=(2 * dyn.n_x, 4)),
+            np.array(start.joint.covariance),
+        ),
+        start.P,
+    )
     a = reach(ref, *stacks_parts(stack), M, start=start, order=3)
     st_ = list(stacks_parts(stack))
     st_[-1] = hidden(stack["set_type"])
@@ -453,6 +526,7 @@ class _TooManyZonotope(ProbZonotope):
 def test_own_reduce_returning_fewer_generators_is_padded_with_zero_generators(rover):
     """The fast loop's state after a reduction has the scheduled count: fewer generators are padded with zero
     columns (the same set). Its sets equal the generic loop's with a reduce that pads itself."""
+
     class BoxOnlyType(ProbZonotopeType):
         set_class = _BoxOnlyZonotope
 
@@ -489,7 +563,6 @@ def test_own_reduce_returning_too_many_generators_is_a_clear_error(rover):
         set_class = _TooManyZonotope
 
     dyn = rover.dynamics
-    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (3, 4)),
-                          np.tile([0.1, 0.4], (3, 1)))
+    ref = make_references(dyn, np.broadcast_to(np.array([-5.0, 0.5, 0.2, 0.1]), (3, 4)), np.tile([0.1, 0.4], (3, 1)))
     with pytest.raises(SafeguardError, match=r"_TooManyZonotope.reduce\(1.25\): expected at most 10 generators"):
         reach(ref, *parts(rover, TooManyType(order=2.5)), M, P0=rover.estimator.P0)

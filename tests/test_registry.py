@@ -1,4 +1,5 @@
 """Plugin discovery: entry points of installed distributions, autoload switch, allow-list, duplicates."""
+
 from __future__ import annotations
 
 import json
@@ -12,9 +13,17 @@ from safeguard_core.hookspecs import HOOK_OF_KIND
 from tests.plugin_dists import install_dist
 
 REFERENCE = {
-    ("dynamics", "dubins"), ("sensor", "pose"), ("sensor", "beacons"), ("estimator", "ekf"), ("controller", "lqr"),
-    ("set_type", "probzonotope"), ("set_type", "zonotope"), ("set_type", "gaussian"),
-    ("collision_checker", "exact"), ("collision_checker", "fcl"), ("planner", "ppo"),
+    ("dynamics", "dubins"),
+    ("sensor", "pose"),
+    ("sensor", "beacons"),
+    ("estimator", "ekf"),
+    ("controller", "lqr"),
+    ("set_type", "probzonotope"),
+    ("set_type", "zonotope"),
+    ("set_type", "gaussian"),
+    ("collision_checker", "exact"),
+    ("collision_checker", "fcl"),
+    ("planner", "ppo"),
 }
 
 
@@ -49,13 +58,19 @@ def test_out_of_tree_distribution_in_cli_json(toy_site):
     env_path = f"{toy_site}"
     out = subprocess.run(
         [sys.executable, "-m", "safeguard_core", "plugins", "--json"],
-        capture_output=True, text=True, env={**__import__("os").environ, "PYTHONPATH": env_path},
+        capture_output=True,
+        text=True,
+        env={**__import__("os").environ, "PYTHONPATH": env_path},
     )
     assert out.returncode == 0, out.stderr
     rows = json.loads(out.stdout)
     assert all(set(r) == {"kind", "name", "distribution", "module"} for r in rows)
-    assert {"kind": "dynamics", "name": "toy", "distribution": "safeguard-toy-plugin",
-            "module": "safeguard_toy_plugin"} in rows
+    assert {
+        "kind": "dynamics",
+        "name": "toy",
+        "distribution": "safeguard-toy-plugin",
+        "module": "safeguard_toy_plugin",
+    } in rows
 
 
 def test_autoload_disabled_loads_no_entry_points(toy_site, monkeypatch):
@@ -125,14 +140,24 @@ def test_unknown_kind_and_name_list_what_exists():
 def test_broken_plugin_names_its_distribution(tmp_path, monkeypatch):
     site = install_dist(tmp_path / "site", "safeguard-broken-plugin", "broken", "safeguard_broken_plugin")
     monkeypatch.syspath_prepend(str(site))
-    with pytest.raises(PluginError,
-                       match=r"plugin 'broken' from distribution safeguard-broken-plugin failed to load.*boom"):
+    with pytest.raises(
+        PluginError, match=r"plugin 'broken' from distribution safeguard-broken-plugin failed to load.*boom"
+    ):
         Session()
 
 
 def test_every_kind_has_a_hook():
-    assert set(HOOK_OF_KIND) == {"dynamics", "sensor", "estimator", "controller", "set_type",
-                                 "collision_checker", "task", "planner", "sampler"}
+    assert set(HOOK_OF_KIND) == {
+        "dynamics",
+        "sensor",
+        "estimator",
+        "controller",
+        "set_type",
+        "collision_checker",
+        "task",
+        "planner",
+        "sampler",
+    }
 
 
 def test_allow_list_names_must_exist(monkeypatch):
@@ -143,8 +168,9 @@ def test_allow_list_names_must_exist(monkeypatch):
         Session()
 
 
-@pytest.mark.parametrize("value, autoload", [("1", False), ("TRUE", False), (" on ", False), ("0", True),
-                                             ("off", True), ("", True)])
+@pytest.mark.parametrize(
+    "value, autoload", [("1", False), ("TRUE", False), (" on ", False), ("0", True), ("off", True), ("", True)]
+)
 def test_autoload_switch_accepts_the_usual_words(monkeypatch, value, autoload):
     monkeypatch.setenv("SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD", value)
     assert bool(Session().plugin_names) is autoload

@@ -5,6 +5,7 @@ Oracles are independent of the code under test: the level-``m`` set of ``Z(c, G,
 direction separates them, brute-forced on a fine angle grid with local refinement. Set types and checkers come
 from a ``Session`` (registered names), never from the plugin modules.
 """
+
 from __future__ import annotations
 
 import math
@@ -22,8 +23,7 @@ from safeguard_core.errors import InputError, PluginError
 from safeguard_core.interfaces import CollisionChecker, ProbabilisticSet
 from safeguard_core.obstacles import Box, Disk, Moving
 from safeguard_core.registry import Session
-from safeguard_core.risk import (M_CAP, M_FLOOR, M_REF, M_TOL, certified_levels, plan_risk, risk_bound,
-                                 step_risk)
+from safeguard_core.risk import M_CAP, M_FLOOR, M_REF, M_TOL, certified_levels, plan_risk, risk_bound, step_risk
 
 SESSION = Session()
 PZ = SESSION.build("set_type", "probzonotope")
@@ -96,8 +96,12 @@ def _refine(f, th, vals, step) -> float:
     if not np.isfinite(best):
         return best
     for i in np.argsort(vals)[-4:]:
-        res = minimize_scalar(lambda t: -float(f(t)[0]), bounds=(th[i] - 2 * step, th[i] + 2 * step),
-                              method="bounded", options={"xatol": 1e-12})
+        res = minimize_scalar(
+            lambda t: -float(f(t)[0]),
+            bounds=(th[i] - 2 * step, th[i] + 2 * step),
+            method="bounded",
+            options={"xatol": 1e-12},
+        )
         best = max(best, -float(res.fun))
     return best
 
@@ -142,8 +146,10 @@ def prob_zonotope_2d(draw):
 @st.composite
 def obstacle_2d(draw, kind):
     if kind == "box":
-        return Box([draw(st.floats(-0.5, 0.5)), draw(st.floats(-0.5, 0.5))],
-                   [draw(st.floats(0.05, 1.2)), draw(st.floats(0.05, 1.2))])
+        return Box(
+            [draw(st.floats(-0.5, 0.5)), draw(st.floats(-0.5, 0.5))],
+            [draw(st.floats(0.05, 1.2)), draw(st.floats(0.05, 1.2))],
+        )
     return Disk([draw(st.floats(-0.5, 0.5)), draw(st.floats(-0.5, 0.5))], draw(st.floats(0.05, 1.2)))
 
 
@@ -162,8 +168,10 @@ def _check_against_oracle(parts, obstacle, footprint):
     assert got.shape == (len(parts),)
     for (c, G, S), lv in zip(parts, got):
         m_true, m_cons = oracle_levels(c, G, S, obstacle, footprint)
-        what = f"set c={c.tolist()} G={G.tolist()} Σ={S.tolist()} vs {obstacle}, footprint {footprint}: " \
-               f"certified {lv!r}, oracle m*={m_true!r} (conservative {m_cons!r})"
+        what = (
+            f"set c={c.tolist()} G={G.tolist()} Σ={S.tolist()} vs {obstacle}, footprint {footprint}: "
+            f"certified {lv!r}, oracle m*={m_true!r} (conservative {m_cons!r})"
+        )
         assert lv == 0.0 or M_FLOOR <= lv <= M_CAP, what
         # soundness: never certified above the truth
         assert lv <= min(m_true, M_CAP) + SLACK, what
@@ -290,7 +298,6 @@ def test_lower_start_agrees_with_floor_start():
     assert np.all(np.abs(part - full[known]) <= M_TOL + 1e-12)
 
 
-
 def test_lower_below_the_floor_never_certifies_the_floor_unasked():
     """A scenario may run at m < M_FLOOR (m is accepted in (0, 8]); a set certified there only (lower = m) must not get
     m* = M_FLOOR, which nobody asked the checker about: the result equals the bisection from scratch (0 here)."""
@@ -309,6 +316,7 @@ def test_a_set_without_a_time_axis_is_an_input_error():
 
     with pytest.raises(InputError, match="certified_levels: expected sets of batch shape"):
         certified_levels(PZ.wrap(np.array([2.0, 0.0]), None, 0.01 * np.eye(2)), EXACT, (Box([0.0, 0.0], [1.0, 1.0]),))
+
 
 # ---------------------------------------------------------------------------------------------------------------
 # 2. relevel
@@ -355,11 +363,26 @@ def test_relevel_broadcasts_a_scalar_and_keeps_batch_shape():
     assert np.allclose(same.covariance, sets.covariance, rtol=1e-12)
 
 
-@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf, [1.0, 0.0, 2.0, 3.0], [1.0, 2.0, math.nan, 1.0],
-                                 np.ones(5), np.ones((3, 4)), None,
-                                 # a bool is no level; beyond m = 8 the radius erfc-underflows to infinity (m = 40: a
-                                 # covariance of inf, and NaN where Σ is 0) — levels in (0, M_MAX] only
-                                 True, [1.0, 2.0, True, 1.0], 40.0, [1.0, 2.0, 9.0, 1.0]])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        0.0,
+        -1.0,
+        math.nan,
+        math.inf,
+        [1.0, 0.0, 2.0, 3.0],
+        [1.0, 2.0, math.nan, 1.0],
+        np.ones(5),
+        np.ones((3, 4)),
+        None,
+        # a bool is no level; beyond m = 8 the radius erfc-underflows to infinity (m = 40: a
+        # covariance of inf, and NaN where Σ is 0) — levels in (0, M_MAX] only
+        True,
+        [1.0, 2.0, True, 1.0],
+        40.0,
+        [1.0, 2.0, 9.0, 1.0],
+    ],
+)
 def test_relevel_rejects_bad_levels(bad):
     rng = np.random.default_rng(2)
     sets = _random_sets(rng, 4)
@@ -434,8 +457,11 @@ def test_relevel_and_fallback_paths_agree_exactly(monkeypatch, footprint):
     relevel path asks the checker exactly once per bisection round, at M_REF."""
     rng = np.random.default_rng(21)
     n = 30
-    sets = PZ.wrap(rng.uniform(-2.5, 2.5, (n, 2)), 0.1 * rng.standard_normal((n, 2, 2)),
-                   np.broadcast_to(0.05 * np.eye(2), (n, 2, 2)) * rng.uniform(0.2, 3.0, (n, 1, 1)))
+    sets = PZ.wrap(
+        rng.uniform(-2.5, 2.5, (n, 2)),
+        0.1 * rng.standard_normal((n, 2, 2)),
+        np.broadcast_to(0.05 * np.eye(2), (n, 2, 2)) * rng.uniform(0.2, 3.0, (n, 1, 1)),
+    )
     obs = (Box([0.0, 0.0], [0.6, 0.6]), Disk([0.0, 1.6], 0.4))
     counting = _Counting(EXACT)
     with_relevel = certified_levels(sets, counting, obs, footprint=footprint)
@@ -491,6 +517,7 @@ def test_bad_checker_answer_is_plugin_error(name, hide_relevel, monkeypatch):
         def answer(shape, m):
             calls.append(m)
             return np.zeros(shape, dtype=bool) if len(calls) == 1 else np.ones(shape)
+
     with pytest.raises(PluginError):
         certified_levels(sets, _Answers(answer), (Box([0.0, 0.0], [0.5, 0.5]),))
 
@@ -613,9 +640,15 @@ class _Raises(CollisionChecker):
         raise RuntimeError("checker exploded")
 
 
-@pytest.mark.parametrize("checker", [_Raises(), _Answers(lambda shape, m: np.ones(shape)),
-                                     _Answers(lambda shape, m: np.ones(shape[:-1] + (shape[-1] + 1,), dtype=bool))],
-                         ids=["raises", "floats", "wrong-shape"])
+@pytest.mark.parametrize(
+    "checker",
+    [
+        _Raises(),
+        _Answers(lambda shape, m: np.ones(shape)),
+        _Answers(lambda shape, m: np.ones(shape[:-1] + (shape[-1] + 1,), dtype=bool)),
+    ],
+    ids=["raises", "floats", "wrong-shape"],
+)
 def test_plan_risk_with_faulty_checker_is_vacuous(checker):
     stack, ref = _stack()
     world = stack.scenario.world
@@ -654,15 +687,34 @@ def test_plan_risk_summary_matches_levels():
     world = stack.scenario.world
     res = plan_risk(stack, ref, world)
     sc = stack.scenario
-    rr = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, RISK_LEVEL,
-               P0=np.asarray(stack.estimator.P0, dtype=float), linearization=sc.linearization)
+    rr = reach(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        RISK_LEVEL,
+        P0=np.asarray(stack.estimator.P0, dtype=float),
+        linearization=sc.linearization,
+    )
     lv = certified_levels(rr.position, stack.collision_checker, tuple(world.obstacles))
     np.testing.assert_array_equal(res.levels, lv)
-    at_m = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                 P0=np.asarray(stack.estimator.P0, dtype=float), linearization=sc.linearization).position
-    assert not np.array_equal(certified_levels(at_m, stack.collision_checker, tuple(world.obstacles)), lv), \
+    at_m = reach(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=np.asarray(stack.estimator.P0, dtype=float),
+        linearization=sc.linearization,
+    ).position
+    assert not np.array_equal(certified_levels(at_m, stack.collision_checker, tuple(world.obstacles)), lv), (
         "the safety analysis' sets at m are not the risk analysis': a bound from them would be certified for nothing"
-    assert res.bound == pytest.approx(min(1.0, float(np.sum(2 * chi2.sf(lv ** 2, 1)))), rel=1e-9)
+    )
+    assert res.bound == pytest.approx(min(1.0, float(np.sum(2 * chi2.sf(lv**2, 1)))), rel=1e-9)
     summ = res.summary()
     assert summ["min_level"] == lv.min() and summ["worst_step"] == int(np.argmin(lv))
     # the reference world's direct plan passes both obstacles: some steps are far from M_CAP
@@ -676,8 +728,11 @@ ALPHA = 1e-3
 N_ROLLOUTS = 20000
 #: (q, r, b) uncertainty scales and the lateral gap between the direct plan's position at step 40 and a 0.4 × 0.4 box
 #: placed beside it: collisions happen (0.01–1 % of rollouts) and the bound is below 1.
-MC_CASES = {"b0.1-gap0.2": ((1.0, 1.0, 0.1), 0.2), "b0.1-gap0.3": ((1.0, 1.0, 0.1), 0.3),
-            "paper-gap0.3": ((1.0, 1.0, 1.0), 0.3)}
+MC_CASES = {
+    "b0.1-gap0.2": ((1.0, 1.0, 0.1), 0.2),
+    "b0.1-gap0.3": ((1.0, 1.0, 0.1), 0.3),
+    "paper-gap0.3": ((1.0, 1.0, 1.0), 0.3),
+}
 
 
 def _near_world(stack, ref, gap, k=40, half=0.2):
@@ -717,16 +772,28 @@ def test_monte_carlo_collisions_within_bound(case, bias_model):
     risk = plan_risk(stack, ref, world)
     assert risk.error is None and 0.0 < risk.bound < 1.0, risk.bound
     rng = np.random.default_rng(20240607)
-    sim = simulate(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller,
-                   np.asarray(stack.estimator.P0, dtype=float), rng, N_ROLLOUTS, bias_model, world.obstacles,
-                   world.footprint)
+    sim = simulate(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        np.asarray(stack.estimator.P0, dtype=float),
+        rng,
+        N_ROLLOUTS,
+        bias_model,
+        world.obstacles,
+        world.footprint,
+    )
     n = N_ROLLOUTS
     x = int(np.sum(sim.collided))
     p_value = binom.sf(x - 1, n, risk.bound)
     power_1pt = binom.sf(_crit(n, risk.bound, ALPHA) - 1, n, min(1.0, risk.bound + 0.01))
     power_15 = binom.sf(_crit(n, risk.bound, ALPHA) - 1, n, min(1.0, 1.5 * risk.bound))
-    print(f"{case} {bias_model}: bound {risk.bound:.4g}, collided {x}/{n} = {x / n:.4g}, p-value {p_value:.3g}, "
-          f"power(+1pt) {power_1pt:.3f}, power(1.5x) {power_15:.3f}")
+    print(
+        f"{case} {bias_model}: bound {risk.bound:.4g}, collided {x}/{n} = {x / n:.4g}, p-value {p_value:.3g}, "
+        f"power(+1pt) {power_1pt:.3f}, power(1.5x) {power_15:.3f}"
+    )
     assert p_value >= ALPHA, f"collision rate {x / n} exceeds the bound {risk.bound} (p = {p_value:.3g})"
     assert power_15 > 0.9
 
@@ -739,9 +806,11 @@ def test_monte_carlo_collisions_within_bound(case, bias_model):
     a_step = ALPHA / T1
     power_step = {f: binom.sf(_crit(n, per_step[worst], a_step) - 1, n, min(1.0, f * per_step[worst])) for f in (2, 3)}
     k_max = int(np.argmax(hits / per_step))
-    print(f"   per step: worst step {worst} m* {risk.levels[worst]:.3f} bound {per_step[worst]:.4g} in-box "
-          f"{hits[worst] / n:.4g}; max ratio {hits[k_max] / n / per_step[k_max]:.3f} at step {k_max}; "
-          f"min p {p_steps.min():.3g}; power(2x) {power_step[2]:.3f}, power(3x) {power_step[3]:.3f}")
+    print(
+        f"   per step: worst step {worst} m* {risk.levels[worst]:.3f} bound {per_step[worst]:.4g} in-box "
+        f"{hits[worst] / n:.4g}; max ratio {hits[k_max] / n / per_step[k_max]:.3f} at step {k_max}; "
+        f"min p {p_steps.min():.3g}; power(2x) {power_step[2]:.3f}, power(3x) {power_step[3]:.3f}"
+    )
     assert hits.sum() > 0 or x == 0
     bad = np.flatnonzero(p_steps < a_step)
     assert bad.size == 0, [(int(k), int(hits[k]), float(per_step[k])) for k in bad]
@@ -765,10 +834,14 @@ def test_step_term_covers_true_gaussian_mass(name):
 
     st_ = SESSION.build("set_type", name)
     s = np.array([1.0, 0.5])
-    cases = [Box([3.6 + 5.0, 0.0], [5.0, 10.0]), Box([0.0, -2.0 - 5.0], [10.0, 5.0]), Box([4.0, 1.5], [0.3, 0.3]),
-             Box([-2.2 - 1.0, 0.0], [1.0, 1.0])]
+    cases = [
+        Box([3.6 + 5.0, 0.0], [5.0, 10.0]),
+        Box([0.0, -2.0 - 5.0], [10.0, 5.0]),
+        Box([4.0, 1.5], [0.3, 0.3]),
+        Box([-2.2 - 1.0, 0.0], [1.0, 1.0]),
+    ]
     for m_build in (1.0, 3.0):
-        sets = st_.wrap(np.zeros((1, 2)), None, np.diag(s ** 2)[None], m=m_build)
+        sets = st_.wrap(np.zeros((1, 2)), None, np.diag(s**2)[None], m=m_build)
         for box in cases:
             lo = (box.center - box.half_sizes) / s
             hi = (box.center + box.half_sizes) / s
@@ -790,8 +863,9 @@ def test_max_level_caps_the_bisection(cap):
     """With max_level = cap, levels are those of the uncapped run clipped to the cap (within M_TOL), never above it;
     a cap below M_FLOOR leaves only "disjoint at the cap" or 0."""
     cls = type("Capped", (PZ.set_class,), {"__slots__": (), "max_level": property(lambda self: cap)})
-    base = PZ.wrap(np.random.default_rng(2).uniform(-2.5, 2.5, (40, 2)), None,
-                   np.broadcast_to(0.1 * np.eye(2), (40, 2, 2)).copy())
+    base = PZ.wrap(
+        np.random.default_rng(2).uniform(-2.5, 2.5, (40, 2)), None, np.broadcast_to(0.1 * np.eye(2), (40, 2, 2)).copy()
+    )
     obs = (Box([0.0, 0.0], [0.5, 0.5]),)
     free = certified_levels(base, EXACT, obs)
     capped = certified_levels(cls(base.center, base.generators, base.covariance), EXACT, obs)
@@ -809,8 +883,17 @@ def test_zonotope_reach_sets_carry_the_scenario_level():
     sc = stack.scenario
     zt = SESSION.build("set_type", "zonotope", order=16)
     for m in (2.0, 3.0):
-        res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, zt, m,
-                    P0=np.asarray(stack.estimator.P0, dtype=float), linearization=sc.linearization)
+        res = reach(
+            ref,
+            stack.dynamics,
+            stack.sensor,
+            stack.estimator,
+            stack.controller,
+            zt,
+            m,
+            P0=np.asarray(stack.estimator.P0, dtype=float),
+            linearization=sc.linearization,
+        )
         assert res.position.max_level == m
         lv = certified_levels(res.position, EXACT, tuple(sc.world.obstacles))
         assert lv.max() <= m
@@ -823,8 +906,9 @@ def test_run_episode_reports_the_plans_risk():
 
     stack, _ = _stack()
     world = stack.scenario.world
-    res = run_episode(stack, world, np.random.default_rng(3), 20,
-                      config=SafeguardConfig(max_candidates=20, batch_size=20))
+    res = run_episode(
+        stack, world, np.random.default_rng(3), 20, config=SafeguardConfig(max_candidates=20, batch_size=20)
+    )
     for name, m in res.metrics.items():
         risk = plan_risk(stack, res.plans[name].reference, world)
         assert m["risk_bound"] == risk.bound == res.risks[name].bound

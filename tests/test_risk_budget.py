@@ -4,6 +4,7 @@ The plan bound of :mod:`safeguard_core.risk` is recomputed here from scratch on 
 along the whole plan from ``P0``, then bisection of every step's level), independently of the per-segment terms the
 safeguard accumulated while choosing; the two must agree, and the recomputed bound must respect the budget.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,8 +38,17 @@ def test_every_step_of_a_safeguarded_plan_is_certified_at_least_at_m_on_its_own_
     plan, risk = unbudgeted
     m = stack.scenario.m
     assert plan.reference.n_steps > 15, "the plan must have executed segments for this to test anything"
-    pos = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, m,
-                P0=stack.estimator.P0, linearization=stack.scenario.linearization).position
+    pos = reach(
+        plan.reference,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        m,
+        P0=stack.estimator.P0,
+        linearization=stack.scenario.linearization,
+    ).position
     levels = certified_levels(pos, stack.collision_checker, stack.scenario.world.obstacles)
     assert np.min(levels) >= m - M_TOL
     assert np.sum(levels < 8.0) > 10, "the plan must pass near the obstacles"
@@ -66,9 +76,11 @@ def test_without_accumulating_the_executed_risk_the_budget_would_be_broken(stack
     _, free = unbudgeted
     budget = 0.4 * free.bound
     original = Safeguard._within_risk
-    monkeypatch.setattr(Safeguard, "_within_risk",
-                        lambda self, refs, safe, offset, risk: original(self, refs, safe, offset,
-                                                                        RiskState(0.0, risk.start)))
+    monkeypatch.setattr(
+        Safeguard,
+        "_within_risk",
+        lambda self, refs, safe, offset, risk: original(self, refs, safe, offset, RiskState(0.0, risk.start)),
+    )
     plan = Safeguard(stack, SafeguardConfig(max_candidates=60, max_risk=budget)).plan(np.random.default_rng(0))
     assert plan_risk(stack, plan.reference, stack.scenario.world).bound > budget
 
@@ -91,12 +103,32 @@ def test_one_reach_along_the_executed_plan_gives_the_chained_segments_sets(stack
     params = np.array([s.params for s in plan.segments if s.params is not None])
     segments, executed = plan_references(stack.dynamics, sc.world.start, params)
     np.testing.assert_allclose(executed.x, plan.reference.x, atol=1e-12)
-    chained = chained_reach(segments, stack.dynamics, stack.sensor, stack.estimator, stack.controller,
-                            stack.set_type, sc.m, stack.estimator.P0, sc.linearization)
-    full = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type,
-                 sc.m, P0=stack.estimator.P0, linearization=sc.linearization).position
-    pieces = [r.position[(slice(0 if i == 0 else 1, seg.segment_end + 1 if i < len(chained) - 1 else None),)]
-              for i, (r, seg) in enumerate(zip(chained, segments))]
+    chained = chained_reach(
+        segments,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        stack.estimator.P0,
+        sc.linearization,
+    )
+    full = reach(
+        plan.reference,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=stack.estimator.P0,
+        linearization=sc.linearization,
+    ).position
+    pieces = [
+        r.position[(slice(0 if i == 0 else 1, seg.segment_end + 1 if i < len(chained) - 1 else None),)]
+        for i, (r, seg) in enumerate(zip(chained, segments))
+    ]
     directions = np.random.default_rng(0).normal(size=(8, 2))
     got = np.concatenate([np.stack([p.support(l, sc.m) for l in directions], -1) for p in pieces])
     want = np.stack([full.support(l, sc.m) for l in directions], -1)
@@ -113,8 +145,17 @@ def test_levels_known_from_the_check_give_the_same_levels_as_bisecting_from_scra
 
     plan, _ = unbudgeted
     sc = stack.scenario
-    pos = reach(plan.reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type,
-                sc.m, P0=stack.estimator.P0, linearization=sc.linearization).position
+    pos = reach(
+        plan.reference,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=stack.estimator.P0,
+        linearization=sc.linearization,
+    ).position
     kw = {"footprint": 0.0}
     scratch = certified_levels(pos, stack.collision_checker, sc.world.obstacles, **kw)
     known = certified_levels(pos, stack.collision_checker, sc.world.obstacles, lower=sc.m, **kw)

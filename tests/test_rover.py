@@ -1,4 +1,5 @@
 """The reference rover stack: dubins dynamics, pose sensor, EKF, LQR (DESIGN §6 check values included)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,11 +23,13 @@ def stack():
 
 
 def _random_states(rng: np.random.Generator, n: int) -> np.ndarray:
-    return np.stack([rng.uniform(-7, 7, n), rng.uniform(-4, 4, n), rng.uniform(-4, 4, n),
-                     rng.uniform(-0.6, 0.6, n)], -1)
+    return np.stack(
+        [rng.uniform(-7, 7, n), rng.uniform(-4, 4, n), rng.uniform(-4, 4, n), rng.uniform(-0.6, 0.6, n)], -1
+    )
 
 
 # -- DESIGN §6 check values ----------------------------------------------------------------------
+
 
 def test_reference_check_values(stack):
     ref = make_references(stack.dynamics, np.array([-5.0, 0, 0, 0]), np.array([0.2, 0.5]))
@@ -44,6 +47,7 @@ def test_lqr_check_value(stack):
 
 
 # -- dynamics ---------------------------------------------------------------------------------------
+
 
 def test_segment_and_fail_safe_semantics(stack):
     dyn = stack.dynamics
@@ -86,8 +90,13 @@ def test_jacobians_match_finite_differences(stack):
 
 
 @given(
-    th=st.floats(-7.0, 7.0), v=st.floats(-1.0, 1.0), dth=st.floats(0.0, 2.0), dv=st.floats(0.0, 0.6),
-    dpos=st.floats(0.0, 1.0), du=st.floats(0.0, 1.0), seed=st.integers(0, 2**31),
+    th=st.floats(-7.0, 7.0),
+    v=st.floats(-1.0, 1.0),
+    dth=st.floats(0.0, 2.0),
+    dv=st.floats(0.0, 0.6),
+    dpos=st.floats(0.0, 1.0),
+    du=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**31),
 )
 def test_remainder_bound_holds_on_random_boxes(th, v, dth, dv, dpos, du, seed):
     """Sampled points (and the box corners) never exceed the bound; round-off allowance 1e-12."""
@@ -128,11 +137,16 @@ def test_difference_wraps_heading(stack):
 
 # -- sensor -----------------------------------------------------------------------------------------
 
+
 def test_pose_sensor_model_and_bias_regions():
-    sen = PoseSensor(R=[0.01, 0.01, 0.001], bias_bound=[0.1, 0.1, 0.0], bias_regions=[
-        {"center": [0.0, 0.0], "half_sizes": [1.0, 1.0], "bias_bound": [0.3, 0.2, 0.01]},
-        {"center": [1.0, 0.0], "half_sizes": [0.5, 0.5], "bias_bound": [0.05, 0.4, 0.0]},
-    ])
+    sen = PoseSensor(
+        R=[0.01, 0.01, 0.001],
+        bias_bound=[0.1, 0.1, 0.0],
+        bias_regions=[
+            {"center": [0.0, 0.0], "half_sizes": [1.0, 1.0], "bias_bound": [0.3, 0.2, 0.01]},
+            {"center": [1.0, 0.0], "half_sizes": [0.5, 0.5], "bias_bound": [0.05, 0.4, 0.0]},
+        ],
+    )
     x = np.array([[5.0, 5.0, 0.1, 0.2], [-0.5, 0.0, 0.1, 0.2], [0.9, 0.1, 0.0, 0.0]])
     np.testing.assert_array_equal(sen.h(x), x[:, :3])
     np.testing.assert_array_equal(sen.jacobian(x), np.broadcast_to(np.eye(3, 4), (3, 3, 4)))
@@ -144,21 +158,27 @@ def test_pose_sensor_model_and_bias_regions():
     np.testing.assert_allclose(sen.difference(np.array([0, 0, 3.1]), np.array([0, 0, -3.1])), [0, 0, 6.2 - 2 * np.pi])
 
 
-@pytest.mark.parametrize("kind, change, key", [
-    ("dynamics", {"Q": [[1e-4, 2e-4, 0, 0], [2e-4, 1e-4, 0, 0], [0, 0, 1e-4, 0], [0, 0, 0, 1e-4]]}, "Q"),
-    ("dynamics", {"Q": [1e-4, 1e-4, 1e-4]}, "Q"),
-    ("dynamics", {"param_limits": [0.5, -0.5]}, "param_limits"),
-    ("dynamics", {"dt": -0.2}, "dt"),
-    ("dynamics", {"fail_safe_steps": 5}, "fail_safe_steps"),
-    ("sensor", {"bias_bound": [0.1, -0.1, 0.0]}, "bias_bound"),
-    ("sensor", {"R": [[0.01, 0.0], [0.0, 0.01]]}, "R"),
-    ("sensor", {"R": [0.01, -0.01, 0.001]}, "R"),
-    ("sensor", {"bias_regions": [{"center": [0, 0], "half_sizes": [1, 1], "bias_bound": [0.1, -1, 0]}]},
-     "bias_regions"),
-    ("estimator", {"P0": [1e-4, 1e-4, 1e-5]}, "P0"),
-    ("controller", {"R": [5.0, 0.0]}, "R"),
-    ("controller", {"Q": [1.0, -1.0, 5.0, 50.0]}, "Q"),
-])
+@pytest.mark.parametrize(
+    "kind, change, key",
+    [
+        ("dynamics", {"Q": [[1e-4, 2e-4, 0, 0], [2e-4, 1e-4, 0, 0], [0, 0, 1e-4, 0], [0, 0, 0, 1e-4]]}, "Q"),
+        ("dynamics", {"Q": [1e-4, 1e-4, 1e-4]}, "Q"),
+        ("dynamics", {"param_limits": [0.5, -0.5]}, "param_limits"),
+        ("dynamics", {"dt": -0.2}, "dt"),
+        ("dynamics", {"fail_safe_steps": 5}, "fail_safe_steps"),
+        ("sensor", {"bias_bound": [0.1, -0.1, 0.0]}, "bias_bound"),
+        ("sensor", {"R": [[0.01, 0.0], [0.0, 0.01]]}, "R"),
+        ("sensor", {"R": [0.01, -0.01, 0.001]}, "R"),
+        (
+            "sensor",
+            {"bias_regions": [{"center": [0, 0], "half_sizes": [1, 1], "bias_bound": [0.1, -1, 0]}]},
+            "bias_regions",
+        ),
+        ("estimator", {"P0": [1e-4, 1e-4, 1e-5]}, "P0"),
+        ("controller", {"R": [5.0, 0.0]}, "R"),
+        ("controller", {"Q": [1.0, -1.0, 5.0, 50.0]}, "Q"),
+    ],
+)
 def test_bad_scenario_values_are_rejected_naming_the_key(kind, change, key):
     scenario = load_scenario().with_params(kind, **change)
     with pytest.raises(InputError) as info:
@@ -173,6 +193,7 @@ def test_unknown_scenario_key_is_a_scenario_error():
 
 
 # -- EKF --------------------------------------------------------------------------------------------
+
 
 class _FilterpyEKF(ExtendedKalmanFilter):
     """filterpy's EKF with the nonlinear prediction ``x ← f(x, u)`` (filterpy's default is ``F x + B u``)."""
@@ -262,6 +283,7 @@ def test_ekf_analysis_gains_match_filterpy_along_reference(stack):
 
 
 # -- LQR --------------------------------------------------------------------------------------------
+
 
 def test_lqr_fast_path_equals_per_point_dare_on_random_references(stack):
     ctrl, dyn = stack.controller, stack.dynamics
@@ -405,9 +427,22 @@ def test_rover_position_sets_sound_through_the_compiled_path(analysis, compiled_
     bound 8.1e-4); power 1.000 against a one-step coverage of p − 0.01 (1.000 at p − 0.005, 0.91 at
     p − 0.003). About 0.5 s single-core."""
     s = analysis
-    rep = plan_coverage(s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, s.scenario.m, s.estimator.P0,
-                        np.array([-5.0, 0.0, 0.0, 0.0]), np.array([[0.2, 0.5]]), bias_model="corners",
-                        n_rollouts=N_COMPILED, seed=7, alpha=ALPHA, linearization="gaussian")
+    rep = plan_coverage(
+        s.dynamics,
+        s.sensor,
+        s.estimator,
+        s.controller,
+        s.set_type,
+        s.scenario.m,
+        s.estimator.P0,
+        np.array([-5.0, 0.0, 0.0, 0.0]),
+        np.array([[0.2, 0.5]]),
+        bias_model="corners",
+        n_rollouts=N_COMPILED,
+        seed=7,
+        alpha=ALPHA,
+        linearization="gaussian",
+    )
     assert compiled_calls == [1], "the analysis did not take reach's compiled path"
     assert rep.tests == 26 and rep.rollouts == N_COMPILED
     _assert_power(N_COMPILED, rep.tests, 0.999)
@@ -416,8 +451,9 @@ def test_rover_position_sets_sound_through_the_compiled_path(analysis, compiled_
 
 
 N_LONG = 12000
-LONG_PARAMS = np.array([[0.2, 0.5], [-0.3, 0.4], [0.1, 0.5], [0.3, 0.3], [-0.2, 0.5], [0.0, 0.4], [-0.1, 0.5],
-                        [0.25, 0.35]])
+LONG_PARAMS = np.array(
+    [[0.2, 0.5], [-0.3, 0.4], [0.1, 0.5], [0.3, 0.3], [-0.2, 0.5], [0.0, 0.4], [-0.1, 0.5], [0.25, 0.35]]
+)
 
 
 def test_rover_eight_segment_plan_sound_with_girard_reductions(analysis, compiled_calls):
@@ -428,9 +464,22 @@ def test_rover_eight_segment_plan_sound_with_girard_reductions(analysis, compile
     against a one-step coverage of p − 0.01 (1.000 at p − 0.005, 0.83 at p − 0.003). About 2.5 s single-core."""
     s = analysis
     limit = s.set_type.order * 2 * s.dynamics.n_x
-    rep = plan_coverage(s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, s.scenario.m, s.estimator.P0,
-                        np.array([-7.0, 0.0, 0.0, 0.0]), LONG_PARAMS, bias_model="corners", n_rollouts=N_LONG,
-                        seed=8, alpha=ALPHA, linearization="gaussian")
+    rep = plan_coverage(
+        s.dynamics,
+        s.sensor,
+        s.estimator,
+        s.controller,
+        s.set_type,
+        s.scenario.m,
+        s.estimator.P0,
+        np.array([-7.0, 0.0, 0.0, 0.0]),
+        LONG_PARAMS,
+        bias_model="corners",
+        n_rollouts=N_LONG,
+        seed=8,
+        alpha=ALPHA,
+        linearization="gaussian",
+    )
     assert compiled_calls == [1] * len(LONG_PARAMS)
     g = np.array(rep.end_generators)
     assert g.max() <= limit and np.any(np.diff(g) < 0), g  # reductions happened and kept the count bounded
@@ -451,7 +500,8 @@ def test_rover_state_and_position_sets_sound_under_worst_case_bias(b):
     bound 4.6e-4); power 1.000 against a one-step coverage of p − 0.01 (0.72 at p − 0.005). About 1.5 s each
     single-core. (tests/test_reach.py's 27-scenario sweep uses 1,000 rollouts: power 0.50 there.)"""
     stack = load_scenario().scaled_uncertainty(1, 1, b).build(Session(), ANALYSIS_KINDS)
-    res = validate_scenario(stack, N_GENERIC, "corners", seed=40 + b, alpha=ALPHA,
-                            linearization=stack.scenario.linearization)
+    res = validate_scenario(
+        stack, N_GENERIC, "corners", seed=40 + b, alpha=ALPHA, linearization=stack.scenario.linearization
+    )
     _assert_power(N_GENERIC, 52, 0.999)
     assert res["passed"], (res["min_coverage"], res["worst"], res["min_p_value"])

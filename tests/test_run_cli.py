@@ -1,4 +1,5 @@
 """`safeguard run`, the README's main command: files, keys, replayable plans, clear errors."""
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,16 @@ def test_run_writes_summary_plan_and_picture(run_dir):
     summary = json.loads((run_dir / "summary.json").read_text())
     for planner in ("direct", "safeguarded"):
         m = summary[planner]
-        for key in ("safe_fraction", "goal_fraction", "segments", "failsafe", "planning_time_per_segment_s",
-                    "candidates_per_segment", "path_length", "outcome"):
+        for key in (
+            "safe_fraction",
+            "goal_fraction",
+            "segments",
+            "failsafe",
+            "planning_time_per_segment_s",
+            "candidates_per_segment",
+            "path_length",
+            "outcome",
+        ):
             assert key in m, (planner, key)
         assert 0.0 <= m["safe_fraction"] <= 1.0
     # the safeguarded plan's rollouts are safe on the default scenario (100 % of 30 here)

@@ -1,5 +1,6 @@
 """Algorithm 1: each branch (mode safe; a safe sample closest to the mode; none safe -> previous
 fail-safe), every injected fault ending in the verified fail-safe, and the executed plan re-verified."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -86,16 +87,34 @@ def safe_single(stack, params, start=None, x0=START):
     """Independent check of one candidate from the start: Eqn (14) via reach + checker."""
     s, sc = stack, stack.scenario
     ref = make_references(s.dynamics, x0, np.asarray(params, float))
-    res = reach(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, sc.m,
-                P0=s.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        ref,
+        s.dynamics,
+        s.sensor,
+        s.estimator,
+        s.controller,
+        s.set_type,
+        sc.m,
+        P0=s.estimator.P0,
+        linearization=sc.linearization,
+    )
     return bool(is_reach_safe(res, s.collision_checker, sc.world.obstacles, sc.m))
 
 
 def verify_plan(stack, plan):
     """The executed reference (all segments + final tail) is safe by the same analysis from the start."""
     s, sc = stack, stack.scenario
-    res = reach(plan.reference, s.dynamics, s.sensor, s.estimator, s.controller, s.set_type, sc.m,
-                P0=s.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        plan.reference,
+        s.dynamics,
+        s.sensor,
+        s.estimator,
+        s.controller,
+        s.set_type,
+        sc.m,
+        P0=s.estimator.P0,
+        linearization=sc.linearization,
+    )
     return bool(is_reach_safe(res, s.collision_checker, sc.world.obstacles, sc.m))
 
 
@@ -216,8 +235,9 @@ def test_every_fault_ends_in_the_verified_fail_safe(base, fault):
 def test_reaching_the_goal_stops_and_brakes(base):
     sc = base.scenario
     world = replace(sc.world, start=np.array([3.5, 0.0, 0.0, 0.0]), obstacles=())
-    stack = Stack(replace(sc, world=world),
-                  dict(base.parts, planner=ScriptedPlanner([((0.0, 0.5), [])]), task=StateTask()))
+    stack = Stack(
+        replace(sc, world=world), dict(base.parts, planner=ScriptedPlanner([((0.0, 0.5), [])]), task=StateTask())
+    )
     plan = Safeguard(stack).plan(np.random.default_rng(0))
     assert plan.outcome == "goal" and len(plan.segments) == 1
     assert abs(plan.reference.x[-1, 3]) < 1e-12

@@ -4,6 +4,7 @@ Garbage from a sampler is a fault ending in the verified fail-safe; a hostile bu
 unsafe segment executed (checked against the kit's brute-force oracle, independent of the exact checker); the
 ``cem`` sampler does what it is for (finds safe candidates closer to the mode than ``random`` in the same budget).
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -44,9 +45,12 @@ class Garbage(Sampler):
                 if outer.kind == "raise":
                     raise RuntimeError("no candidates today")
                 good = distribution.sample(rng, n)
-                return {"nan": np.full_like(good, np.nan), "outside": good * 10.0,
-                        "shape": good[:-1] if n > 1 else good[:0],
-                        "strings": [["a", "b"]] * n}[outer.kind]
+                return {
+                    "nan": np.full_like(good, np.nan),
+                    "outside": good * 10.0,
+                    "shape": good[:-1] if n > 1 else good[:0],
+                    "strings": [["a", "b"]] * n,
+                }[outer.kind]
 
         stream = Stream()
         self.streams.append(stream)
@@ -98,8 +102,9 @@ def test_a_hostile_sampler_cannot_get_an_unsafe_segment_executed(base):
     assert any(s.choice == "sample" for s in executed) or plan.outcome == "fail-safe"
     sc, dyn = stack.scenario, stack.dynamics
     segs, _ = plan_references(dyn, np.asarray(sc.world.start, float), np.array([s.params for s in executed]))
-    results = chained_reach(segs, dyn, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                            np.asarray(stack.estimator.P0))
+    results = chained_reach(
+        segs, dyn, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m, np.asarray(stack.estimator.P0)
+    )
     for i, (seg, res) in enumerate(zip(segs, results)):
         hit, _ = brute_force_2d(res.position, sc.world.obstacles, sc.m, sc.world.footprint)
         assert not hit.any(), f"segment {i}: step {int(np.argmax(hit))} of an executed set hits an obstacle"
@@ -132,8 +137,16 @@ def test_each_segment_gets_a_fresh_stream_and_the_default_is_random(base):
 
 def test_the_scenario_chooses_the_sampler_and_its_budget():
     session = Session()
-    sc = resolve_scenario(None, ["safeguard.sampler=cem", "safeguard.max_candidates=40", "safeguard.batch_size=20",
-                                 "safeguard.sampler_options.elite_fraction=0.5"], session=session)
+    sc = resolve_scenario(
+        None,
+        [
+            "safeguard.sampler=cem",
+            "safeguard.max_candidates=40",
+            "safeguard.batch_size=20",
+            "safeguard.sampler_options.elite_fraction=0.5",
+        ],
+        session=session,
+    )
     stack = sc.build(session)
     assert type(stack.sampler).__name__ == "CEMSampler" and stack.sampler.elite_fraction == 0.5
     cfg = SafeguardConfig.from_scenario(sc)
@@ -261,7 +274,8 @@ def test_the_choice_is_a_safe_candidate_even_when_every_distance_is_infinite(bas
     stack = Stack(base.scenario, dict(base.parts, planner=Planner(), sampler=Fixed()))
     monkeypatch.setattr(sg_module, "_distance", lambda *a, **k: np.full(2, np.inf))
     _, params, choice, _ = Safeguard(stack, SafeguardConfig(max_candidates=2, batch_size=2)).plan_segment(
-        x0, start, 0, np.random.default_rng(0))
+        x0, start, 0, np.random.default_rng(0)
+    )
     assert choice == "sample"
     np.testing.assert_array_equal(params, safe[0])
 
@@ -269,6 +283,7 @@ def test_the_choice_is_a_safe_candidate_even_when_every_distance_is_infinite(bas
 def test_a_keyboard_interrupt_raised_in_the_segment_worker_is_a_plugin_fault(base):
     """With ``max_seconds`` the segment runs in a worker thread; Python delivers Ctrl-C to the main thread only, so a
     KeyboardInterrupt in the worker was raised by a plugin: a fault ending in the fail-safe, not an abort of plan."""
+
     class MyInterrupt(KeyboardInterrupt):
         pass
 
@@ -313,8 +328,20 @@ def test_scenarios_built_without_a_safeguard_section_share_no_sampler_options():
     from safeguard_core.scenario import SAFEGUARD_DEFAULTS, Scenario
 
     sc = load_scenario()
-    fields = {k: getattr(sc, k) for k in ("name", "description", "m", "seed", "max_segments", "linearization",
-                                          "world", "simulation", "components")}
+    fields = {
+        k: getattr(sc, k)
+        for k in (
+            "name",
+            "description",
+            "m",
+            "seed",
+            "max_segments",
+            "linearization",
+            "world",
+            "simulation",
+            "components",
+        )
+    }
     a, b = Scenario(**fields), Scenario(**fields)
     a.safeguard["sampler_options"]["elite_fraction"] = 0.5
     assert b.safeguard["sampler_options"] == {} and SAFEGUARD_DEFAULTS["sampler_options"] == {}

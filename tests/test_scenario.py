@@ -1,4 +1,5 @@
 """Scenario files: the built-in default, defaults filled in, and every rejected input as one clear line."""
+
 from __future__ import annotations
 
 import json
@@ -39,8 +40,17 @@ def test_builtin_scenario_matches_design_numbers():
 
 def test_builtin_scenario_builds_every_kind():
     stack = load_scenario().build(Session())
-    assert set(stack.parts) == {"dynamics", "sensor", "estimator", "controller", "set_type",
-                                "collision_checker", "task", "planner", "sampler"}
+    assert set(stack.parts) == {
+        "dynamics",
+        "sensor",
+        "estimator",
+        "controller",
+        "set_type",
+        "collision_checker",
+        "task",
+        "planner",
+        "sampler",
+    }
     assert type(stack.sampler).__name__ == "RandomSampler"  # [safeguard] sampler = "random", the default
 
 

@@ -20,6 +20,7 @@ Also per set type: Monte Carlo soundness of reach on a random nonlinear closed l
 ``validate`` checks on the rover, on a system where the bounded sets do not grow huge), and a candidate
 whose sets diverge (overflow) leaves the other candidates of its batch untouched.
 """
+
 from __future__ import annotations
 
 import json
@@ -99,8 +100,17 @@ def test_reach_json(name, tmp_path, capsys):
     stack = sc.build(Session(), ANALYSIS_KINDS)
     dyn = stack.dynamics
     ref = make_references(dyn, sc.world.start, np.asarray(sc.simulation["reference_params"], dtype=float))
-    res = reach(ref, dyn, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                P0=stack.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        ref,
+        dyn,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=stack.estimator.P0,
+        linearization=sc.linearization,
+    )
     steps = data["steps"]
     assert [s["k"] for s in steps] == list(range(ref.n_steps + 1))
     dirs = np.random.default_rng(0).normal(size=(16, 2))
@@ -137,7 +147,8 @@ def test_validate_verdict_is_the_documented_claim(name, tmp_path, capsys):
     assert data["set_type"] == name and data["bias_model"] == "corners" and data["rollouts"] == 300
     assert data["passed"] is sound, (
         f"{name} declares sound_for_bounded = {sound}, but validation "
-        f"{'failed' if sound else 'passed'} (min coverage {data['min_coverage']:.4f}, nominal {data['nominal']:.4f})")
+        f"{'failed' if sound else 'passed'} (min coverage {data['min_coverage']:.4f}, nominal {data['nominal']:.4f})"
+    )
     if not sound:
         assert data["min_coverage"] < 0.95
     assert rc == (0 if data["passed"] else 1)  # a failed validation exits 1
@@ -172,16 +183,41 @@ def test_run(name, tmp_path):
     np.testing.assert_allclose(x[0], sc.world.start)
     assert abs(x[-1, 3]) < 1e-9  # at rest
     ref = Reference(x, u, p["dt"], p["tail_start"])
-    res = reach(ref, dyn, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                P0=stack.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        ref,
+        dyn,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=stack.estimator.P0,
+        linearization=sc.linearization,
+    )
     assert bool(is_reach_safe(res, stack.collision_checker, sc.world.obstacles, sc.m, footprint=sc.world.footprint))
 
 
 @pytest.mark.parametrize("name", SET_TYPES)
 def test_campaign(name, tmp_path):
     out = tmp_path / "campaign"
-    args = ["campaign", "--scenario", scenario_file(tmp_path, name), "--factors", "1", "--envs", "1",
-            "--rollouts", "3", "--candidates", "5", "--workers", "1", "--no-progress", "--out", str(out)]
+    args = [
+        "campaign",
+        "--scenario",
+        scenario_file(tmp_path, name),
+        "--factors",
+        "1",
+        "--envs",
+        "1",
+        "--rollouts",
+        "3",
+        "--candidates",
+        "5",
+        "--workers",
+        "1",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
     assert run(args) == 0
     data = _strict_json((out / "campaign.json").read_text())
     (row,) = data["scenarios"]
@@ -204,8 +240,16 @@ def test_reach_is_sound_on_a_random_nonlinear_system(name):
     stack = linear_stack(random_closed_loop(rng, nonlinearity=0.05, bias_scale=0.1), set_type=name)
     dyn = stack["dynamics"]
     ref = make_references(dyn, rng.normal(size=dyn.n_x), rng.uniform(-0.5, 0.5, size=dyn.n_u))
-    check_reach_soundness(ref, *stacks_parts(stack), 3.0, stack["estimator"].P0, bias_models=bias,
-                          n_rollouts=2000, seed=7, linearization="gaussian")
+    check_reach_soundness(
+        ref,
+        *stacks_parts(stack),
+        3.0,
+        stack["estimator"].P0,
+        bias_models=bias,
+        n_rollouts=2000,
+        seed=7,
+        linearization="gaussian",
+    )
 
 
 @pytest.mark.parametrize("name", SET_TYPES)
@@ -221,8 +265,9 @@ def test_a_diverging_candidate_leaves_its_batch_alone(name, linearization):
     s0 = initial_start(stack.set_type, P0, m, dyn.n_x).joint
     G = np.zeros((2, 2 * dyn.n_x, 1))
     G[1, 0, 0] = 1e120  # candidate 1 starts absurdly wide: its remainder bounds overflow
-    start = ReachStart(stack.set_type.wrap(np.zeros((2, 2 * dyn.n_x)), G, np.broadcast_to(s0.covariance, (2, 8, 8)),
-                                           m=m), P0)
+    start = ReachStart(
+        stack.set_type.wrap(np.zeros((2, 2 * dyn.n_x)), G, np.broadcast_to(s0.covariance, (2, 8, 8)), m=m), P0
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         both = reach(refs, *parts, m, start=start, linearization=linearization)

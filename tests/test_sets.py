@@ -73,7 +73,7 @@ def test_compiled_girard_equals_the_vectorised_formula(shape):
     red = _pz().wrap(np.zeros(shape[:-1]), G).reduce(order)
     metric = np.sum(np.abs(G), axis=-2) - np.max(np.abs(G), axis=-2)
     idx = np.argsort(metric, axis=-1, kind="stable")
-    want_kept = np.take_along_axis(G, idx[..., g - keep:][..., None, :], axis=-1)
+    want_kept = np.take_along_axis(G, idx[..., g - keep :][..., None, :], axis=-1)
     want_box = np.sum(np.abs(np.take_along_axis(G, idx[..., : g - keep][..., None, :], axis=-1)), axis=-1)
     np.testing.assert_array_equal(red.generators[..., :keep], want_kept)
     box = red.generators[..., keep:]
@@ -228,8 +228,12 @@ def test_contains_many_points_per_set_equals_bvls(d, layout):
     WG = W @ GG
     flat_y = yw.reshape(-1, d)
     flat_A = np.broadcast_to(WG, yw.shape[:-1] + WG.shape[-2:]).reshape(-1, d, g)
-    truth = np.array([np.sum((y - A @ lsq_linear(A, y, bounds=(-1, 1), method="bvls", tol=1e-13).x) ** 2)
-                      for y, A in zip(flat_y, flat_A)]).reshape(got.shape)
+    truth = np.array(
+        [
+            np.sum((y - A @ lsq_linear(A, y, bounds=(-1, 1), method="bvls", tol=1e-13).x) ** 2)
+            for y, A in zip(flat_y, flat_A)
+        ]
+    ).reshape(got.shape)
     decided = np.abs(truth - 1.0) > 1e-6  # points on the boundary itself may go either way
     assert decided.mean() > 0.99 and 0.1 < got.mean() < 0.95
     np.testing.assert_array_equal(got[decided], truth[decided] <= 1.0)

@@ -1,4 +1,5 @@
 """The batched closed-loop Monte Carlo simulator and the ``simulate`` CLI commands."""
+
 from __future__ import annotations
 
 import json
@@ -29,11 +30,22 @@ def rover():
 
 def _run(rover, n=64, bias_model="constant", seed=0, **kw):
     _, s, ref = rover
-    return simulate(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.estimator.P0,
-                    np.random.default_rng(seed), n, bias_model, **kw)
+    return simulate(
+        ref,
+        s.dynamics,
+        s.sensor,
+        s.estimator,
+        s.controller,
+        s.estimator.P0,
+        np.random.default_rng(seed),
+        n,
+        bias_model,
+        **kw,
+    )
 
 
 # -- basic semantics ------------------------------------------------------------------------------
+
 
 def test_without_noise_and_bias_a_rollout_is_the_reference(rover):
     _, s, ref = rover
@@ -90,17 +102,19 @@ def test_same_seed_same_rollouts_and_explicit_generator_required(rover):
         simulate(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.estimator.P0, 0, 4)
 
 
-@pytest.mark.parametrize("bad, match", [
-    ({"bias_model": "pink"}, "bias_model"),
-    ({"n_rollouts": 0}, "n_rollouts"),
-    ({"footprint": -1.0}, "footprint"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"bias_model": "pink"}, "bias_model"),
+        ({"n_rollouts": 0}, "n_rollouts"),
+        ({"footprint": -1.0}, "footprint"),
+    ],
+)
 def test_bad_arguments_are_rejected(rover, bad, match):
     _, s, ref = rover
     args = {"n_rollouts": 4, "bias_model": "constant", "footprint": 0.0, **bad}
     with pytest.raises(InputError, match=match):
-        simulate(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.estimator.P0,
-                 np.random.default_rng(0), **args)
+        simulate(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.estimator.P0, np.random.default_rng(0), **args)
 
 
 def test_batched_reference_is_rejected(rover):
@@ -112,13 +126,18 @@ def test_batched_reference_is_rejected(rover):
 
 # -- bias models ----------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("model", BIAS_MODELS)
 def test_bias_respects_the_bound_for_every_model(rover, model):
     _, s, ref = rover
-    sensor = PoseSensor(R=s.sensor.R, bias_bound=[0.1, 0.1, 0.0], bias_regions=[
-        {"center": [-4.5, 0.2], "half_sizes": [0.3, 2.0], "bias_bound": [0.3, 0.05, 0.02]}])
-    r = simulate(ref, s.dynamics, sensor, s.estimator, s.controller, s.estimator.P0,
-                 np.random.default_rng(1), 300, model)
+    sensor = PoseSensor(
+        R=s.sensor.R,
+        bias_bound=[0.1, 0.1, 0.0],
+        bias_regions=[{"center": [-4.5, 0.2], "half_sizes": [0.3, 2.0], "bias_bound": [0.3, 0.05, 0.02]}],
+    )
+    r = simulate(
+        ref, s.dynamics, sensor, s.estimator, s.controller, s.estimator.P0, np.random.default_rng(1), 300, model
+    )
     bound = sensor.bias_bound(r.x[:, 1:])
     assert np.all(np.abs(r.bias) <= bound + 1e-15)
     beta = np.divide(r.bias, bound, out=np.zeros_like(r.bias), where=bound > 0)
@@ -141,6 +160,7 @@ def test_bias_respects_the_bound_for_every_model(rover, model):
 
 
 # -- collisions -----------------------------------------------------------------------------------
+
 
 def test_collision_flags_point_robot_footprint_and_moving_obstacles(rover):
     _, s, ref = rover
@@ -169,12 +189,17 @@ def test_collision_flags_point_robot_footprint_and_moving_obstacles(rover):
 
 # -- linear-Gaussian statistics ---------------------------------------------------------------------
 
+
 def double_integrator(dt: float = 0.1, q: float = 1e-3) -> dict:
     """1-D double integrator ``p, v`` with acceleration input, position measured (no bias)."""
     return {
-        "A": [[1.0, dt], [0.0, 1.0]], "B": [[0.5 * dt * dt], [dt]], "dt": dt, "position_dims": (0,),
-        "Q": (np.array([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]]) + 1e-5 * np.eye(2)).tolist(),
-        "segment_steps": 12, "fail_safe_steps": 8,
+        "A": [[1.0, dt], [0.0, 1.0]],
+        "B": [[0.5 * dt * dt], [dt]],
+        "dt": dt,
+        "position_dims": (0,),
+        "Q": (np.array([[q * dt**3 / 3, q * dt**2 / 2], [q * dt**2 / 2, q * dt]]) + 1e-5 * np.eye(2)).tolist(),
+        "segment_steps": 12,
+        "fail_safe_steps": 8,
     }
 
 
@@ -237,6 +262,7 @@ def test_statistics_test_detects_a_wrong_prediction():
 
 
 # -- CLI ----------------------------------------------------------------------------------------------
+
 
 def test_cli_simulate_writes_json_and_png(tmp_path: Path, capsys):
     out = tmp_path / "sim"

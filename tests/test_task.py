@@ -1,6 +1,7 @@
 """Issue 13, item 1: the ``task`` kind. The reference ``rover-boxes`` task samples valid worlds, the same for
 the same seed; and ``evaluate-planner``, the gymnasium env and ``train`` run a 3-D toy robot through the task
 interface alone (no rover state, no two boxes, no 12-number observation in the framework)."""
+
 from __future__ import annotations
 
 import json
@@ -70,8 +71,9 @@ def test_evaluate_planner_runs_a_3d_robot_through_the_task_only(toy, capsys):
 
     assert run(["evaluate-planner", "--scenario", str(toy), "--envs", "6", "--seed", "3", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["envs"] == 6 and res["goal_rate"] + res["collision_rate"] + res["out_of_world_rate"] \
-        + res["timeout_rate"] == pytest.approx(1.0)
+    assert res["envs"] == 6 and res["goal_rate"] + res["collision_rate"] + res["out_of_world_rate"] + res[
+        "timeout_rate"
+    ] == pytest.approx(1.0)
     assert res["goal_rate"] > 0  # the go-to-goal planner gets there in the worlds it does not collide in
     # the same seed, the same worlds and results
     assert run(["evaluate-planner", "--scenario", str(toy), "--envs", "6", "--seed", "3", "--json"]) == 0
@@ -148,8 +150,20 @@ def test_worlds_a_task_samples_are_checked_before_any_experiment(rover, bad):
         E.evaluate_planner(rover.planner, 3, seed=0, task=Bad(), dynamics=rover.dynamics)
 
 
-@pytest.mark.parametrize("bad", ["reward-nan", "reward-shape", "outcome-code", "outcome-float", "observe-nan",
-                                 "observe-short", "raises", "mode-outside", "mode-nan"])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "reward-nan",
+        "reward-shape",
+        "outcome-code",
+        "outcome-float",
+        "observe-nan",
+        "observe-short",
+        "raises",
+        "mode-outside",
+        "mode-nan",
+    ],
+)
 def test_evaluation_checks_what_the_task_and_planner_answer(rover, bad):
     """evaluate-planner and training step through TaskBatch: a task's NaN reward, an outcome code that does not
     exist, a short or NaN observation, an exception, or a planner mode outside the limits is one PluginError

@@ -7,6 +7,7 @@ output is checked for content, not only for running: 3-D position sets that cont
 safeguarded plan that re-verifies from P0 and ends at rest, Monte Carlo coverage, campaign counts.
 About 20 s single-core in all (the 3-D exact check dominates).
 """
+
 from __future__ import annotations
 
 import json
@@ -77,8 +78,12 @@ def _json(capsys):
 def test_the_toy_is_discovered_as_a_third_party_distribution(toy, capsys):
     assert run(["plugins", "--json"]) == 0
     rows = {(r["kind"], r["name"]): r["distribution"] for r in _json(capsys)}
-    for key in (("dynamics", "double-integrator-3d"), ("sensor", "position-3d"), ("task", "boxes-3d"),
-                ("planner", "go-to-goal-3d")):
+    for key in (
+        ("dynamics", "double-integrator-3d"),
+        ("sensor", "position-3d"),
+        ("task", "boxes-3d"),
+        ("planner", "go-to-goal-3d"),
+    ):
         assert rows[key] == "safeguard-toy3d"
 
 
@@ -115,15 +120,23 @@ def test_run_safeguards_the_toy_and_its_plan_reverifies(toy, tmp_path, capsys):
     assert np.abs(x[-1, 3:]).max() < 1e-9  # ends at rest
     sc = load_scenario(toy)
     st = sc.build(Session())
-    res = reach(Reference(x, u, p["dt"], p["tail_start"]), st.dynamics, st.sensor, st.estimator, st.controller,
-                st.set_type, sc.m, P0=st.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        Reference(x, u, p["dt"], p["tail_start"]),
+        st.dynamics,
+        st.sensor,
+        st.estimator,
+        st.controller,
+        st.set_type,
+        sc.m,
+        P0=st.estimator.P0,
+        linearization=sc.linearization,
+    )
     assert bool(is_reach_safe(res, st.collision_checker, sc.world.obstacles, sc.m))
 
 
 def test_validate_sweep_on_the_toy(toy, capsys):
     """27 scaled scenarios (the toy declares its Q, R and bias bound as uncertainty) x one bias model."""
-    assert run(["validate", "--scenario", str(toy), "--sweep", "--bias", "corners", "--rollouts", "300",
-                "--json"]) == 0
+    assert run(["validate", "--scenario", str(toy), "--sweep", "--bias", "corners", "--rollouts", "300", "--json"]) == 0
     data = _json(capsys)
     runs = data["runs"] if isinstance(data, dict) and "runs" in data else data
     assert len(runs) == 27 and all(r["passed"] for r in runs)
@@ -131,8 +144,30 @@ def test_validate_sweep_on_the_toy(toy, capsys):
 
 def test_campaign_and_evaluate_planner_on_the_toy(toy, tmp_path, capsys):
     out = tmp_path / "campaign"
-    assert run(["campaign", "--scenario", str(toy), "--out", str(out), "--factors", "1", "--envs", "2",
-                "--rollouts", "10", "--candidates", "20", "--workers", "1", "--no-progress", "--json"]) == 0
+    assert (
+        run(
+            [
+                "campaign",
+                "--scenario",
+                str(toy),
+                "--out",
+                str(out),
+                "--factors",
+                "1",
+                "--envs",
+                "2",
+                "--rollouts",
+                "10",
+                "--candidates",
+                "20",
+                "--workers",
+                "1",
+                "--no-progress",
+                "--json",
+            ]
+        )
+        == 0
+    )
     data = _json(capsys)
     assert data["units"] == 2 and data["safeguarded_collisions"] == 0
     assert data["total_rollouts_per_planner"] == 20
@@ -146,8 +181,9 @@ def test_a_short_train_on_the_toy(toy, tmp_path, capsys):
     import torch
 
     out = tmp_path / "toy.pt"
-    assert run(["train", "--scenario", str(toy), "--out", str(out), "--steps", "64", "--envs", "2",
-                "--no-progress"]) == 0
+    assert (
+        run(["train", "--scenario", str(toy), "--out", str(out), "--steps", "64", "--envs", "2", "--no-progress"]) == 0
+    )
     sd = torch.load(out, weights_only=True)
     assert sd["pi.0.weight"].shape[1] == 9 + 6 * 2  # the toy task's observation
     assert any(v.shape[0] == 3 for v in sd.values() if v.ndim == 1)  # three trajectory parameters
@@ -158,12 +194,32 @@ def test_the_ppo_planner_runs_the_toy_with_weights_trained_for_it(toy, tmp_path,
     loads it for this robot (its sizes come from the task and the dynamics) and the safeguard runs with it;
     the rover's built-in weights are refused for the toy with one line naming the shapes."""
     weights = tmp_path / "toy.pt"
-    assert run(["train", "--scenario", str(toy), "--out", str(weights), "--steps", "64", "--envs", "2",
-                "--no-progress"]) == 0
+    assert (
+        run(["train", "--scenario", str(toy), "--out", str(weights), "--steps", "64", "--envs", "2", "--no-progress"])
+        == 0
+    )
     capsys.readouterr()
     out = tmp_path / "run"
-    assert run(["run", "--scenario", str(toy), "--set", "planner.plugin=ppo", "--set", f"planner.weights={weights}",
-                "--out", str(out), "--rollouts", "10", "--candidates", "10"]) == 0
+    assert (
+        run(
+            [
+                "run",
+                "--scenario",
+                str(toy),
+                "--set",
+                "planner.plugin=ppo",
+                "--set",
+                f"planner.weights={weights}",
+                "--out",
+                str(out),
+                "--rollouts",
+                "10",
+                "--candidates",
+                "10",
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["safeguarded"]["safe_fraction"] == 1.0 and summary["safeguarded"]["faults"] == []
     assert run(["scenario", "show", "--scenario", str(toy), "--set", "planner.plugin=ppo"]) == 2

@@ -15,6 +15,7 @@ range and ``½D²/ρ_min²`` for the (continuous) bearing; the latter is the wra
 everywhere: the range is 1-Lipschitz (``D + s_r``), a wrapped difference is at most π (``π + s_φ``). Every bound is
 the minimum of the valid ones, grown by a relative ``1e-12`` for rounding. Details: docs/rover.md.
 """
+
 from __future__ import annotations
 
 import math
@@ -41,8 +42,10 @@ def _pairs(name: str, value: Any, n: int, what: str) -> np.ndarray:
     """``(n, 2)`` non-negative ``[range, bearing]`` pairs from one pair for all beacons or one per beacon."""
     shape = shape_of(name, value)
     if shape not in ((2,), (n, 2)):
-        raise InputError(f"{name}: expected one [range, bearing] pair for every beacon, shape (2,), or one per "
-                         f"beacon, shape ({n}, 2), got shape {shape}")
+        raise InputError(
+            f"{name}: expected one [range, bearing] pair for every beacon, shape (2,), or one per "
+            f"beacon, shape ({n}, 2), got shape {shape}"
+        )
     arr = np.array(np.broadcast_to(as_array(name, value, shape), (n, 2)))
     bad = np.flatnonzero(np.any(arr < 0, axis=1))
     if bad.size:
@@ -68,8 +71,14 @@ class BeaconSensor(Sensor):
     #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): noise covariance and bias bound.
     uncertainty = {"sensor_noise": "R", "bias_bound": "bias_bound"}
 
-    def __init__(self, beacons: Any = DEFAULT_BEACONS, R: Any = (0.01, 0.0004), bias_bound: Any = (0.1, 0.03), *,
-                 dynamics: Dynamics | None = None) -> None:
+    def __init__(
+        self,
+        beacons: Any = DEFAULT_BEACONS,
+        R: Any = (0.01, 0.0004),
+        bias_bound: Any = (0.1, 0.03),
+        *,
+        dynamics: Dynamics | None = None,
+    ) -> None:
         self.beacons = _positions(beacons)
         n = self.beacons.shape[0]
         self.n_beacons, self.n_z = n, 2 * n
@@ -84,13 +93,17 @@ class BeaconSensor(Sensor):
         if dynamics is not None:
             pos, ang = tuple(dynamics.position_dims), tuple(getattr(dynamics, "angle_dims", ()))
             if int(dynamics.n_x) < 3 or pos != (0, 1) or 2 not in ang:
-                raise InputError(f"expected dynamics whose state starts (x, y, θ) (position_dims (0, 1), "
-                                 f"2 in angle_dims), got n_x = {int(dynamics.n_x)}, position_dims = {pos}, "
-                                 f"angle_dims = {ang}")
+                raise InputError(
+                    f"expected dynamics whose state starts (x, y, θ) (position_dims (0, 1), "
+                    f"2 in angle_dims), got n_x = {int(dynamics.n_x)}, position_dims = {pos}, "
+                    f"angle_dims = {ang}"
+                )
 
     def __repr__(self) -> str:
-        return (f"BeaconSensor(beacons={self.beacons.tolist()}, R={np.diag(self.R).tolist()}, "
-                f"bias_bound={self._bias.tolist()})")
+        return (
+            f"BeaconSensor(beacons={self.beacons.tolist()}, R={np.diag(self.R).tolist()}, "
+            f"bias_bound={self._bias.tolist()})"
+        )
 
     def _offsets(self, x: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(a, b, θ)``: beacon minus position ``(..., n_beacons)`` each, and the heading ``(..., 1)``."""
@@ -160,5 +173,8 @@ def safeguard_register_scenarios(register) -> None:
     """Register the rover with beacons as ``rover-beacons`` (``scenarios/rover-beacons.toml`` in this package)."""
     from importlib import resources
 
-    register("rover-beacons", resources.files("safeguard_reference").joinpath("scenarios", "rover-beacons.toml"),
-             "Dubins rover with range-bearing beacons (nonlinear sensor), EKF, LQR, probabilistic zonotopes")
+    register(
+        "rover-beacons",
+        resources.files("safeguard_reference").joinpath("scenarios", "rover-beacons.toml"),
+        "Dubins rover with range-bearing beacons (nonlinear sensor), EKF, LQR, probabilistic zonotopes",
+    )

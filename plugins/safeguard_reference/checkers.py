@@ -62,6 +62,7 @@ are checked in one batched call).
     enclosure is inflated by a relative 1e-7 so GJK round-off cannot report a touching pair disjoint.
     Never less conservative than ``exact``; slow (one fcl call per set × obstacle).
 """
+
 from __future__ import annotations
 
 import math
@@ -194,8 +195,9 @@ def _time_indices(time_indices: Any, T: int) -> np.ndarray:
         return np.arange(T)
     ti = np.asarray(time_indices)
     if ti.shape != (T,) or not np.issubdtype(ti.dtype, np.integer):
-        raise InputError(f"disjoint: expected integer time_indices of shape ({T},), "
-                         f"got {ti.dtype} array of shape {ti.shape}")
+        raise InputError(
+            f"disjoint: expected integer time_indices of shape ({T},), got {ti.dtype} array of shape {ti.shape}"
+        )
     return ti
 
 
@@ -330,8 +332,15 @@ class _BaseChecker(CollisionChecker):
         """Obstacle data validated before any check (default: nothing; :meth:`_check_all` validates as it goes)."""
         return None
 
-    def _check_all(self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray,
-                   footprint: float, prepared: Any = None) -> np.ndarray:
+    def _check_all(
+        self,
+        parts: _Parts,
+        obstacles: Sequence[Obstacle],
+        d: int,
+        ti: np.ndarray,
+        footprint: float,
+        prepared: Any = None,
+    ) -> np.ndarray:
         """Disjoint ``bool (B, T)`` against every obstacle: one :meth:`_check` per group of shapes."""
         free = np.ones(parts.c.shape[:2], dtype=bool)
         for grp in _groups(obstacles, d, ti):
@@ -483,10 +492,22 @@ def _exact_2d_compiled(c, G, Q, slot, V, nv, rho, footprint, certificates=True, 
     free = np.empty(n, dtype=bool)
     status = np.zeros(1, dtype=np.int64)
     if n:
-        for_each_range(n, exact2d_range, T, flat(c, (2,)), flat(G, (2, g)), flat(Q, (2, 2)),
-                       np.require(slot, np.int64, ["C"]), np.require(V, float, ["C"]),
-                       np.require(nv, np.int64, ["C"]), np.require(rho, float, ["C"]), float(footprint),
-                       bool(certificates), free, status)
+        for_each_range(
+            n,
+            exact2d_range,
+            T,
+            flat(c, (2,)),
+            flat(G, (2, g)),
+            flat(Q, (2, 2)),
+            np.require(slot, np.int64, ["C"]),
+            np.require(V, float, ["C"]),
+            np.require(nv, np.int64, ["C"]),
+            np.require(rho, float, ["C"]),
+            float(footprint),
+            bool(certificates),
+            free,
+            status,
+        )
     if with_status:
         return free.reshape(B, T), not status[0]
     return free.reshape(B, T)
@@ -541,8 +562,15 @@ class ExactChecker(_BaseChecker):
         """In 2-D the obstacles as the compiled kernel's table (:func:`_table_2d`); in 3-D nothing."""
         return _table_2d(obstacles, ti) if d == 2 else None
 
-    def _check_all(self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray,
-                   footprint: float, prepared: Any = None) -> np.ndarray:
+    def _check_all(
+        self,
+        parts: _Parts,
+        obstacles: Sequence[Obstacle],
+        d: int,
+        ti: np.ndarray,
+        footprint: float,
+        prepared: Any = None,
+    ) -> np.ndarray:
         """2-D: one compiled pass over every (set, step) and obstacle; 3-D: the base class's loop over shapes."""
         if prepared is None or not prepared[0].shape[0]:
             _finite_generators(parts.G)
@@ -559,9 +587,17 @@ class ExactChecker(_BaseChecker):
         sets`` times): flat ``c (n, 2)``, ``G (n, 2, g)``, ellipsoid ``Q (n, 2, 2)`` against one box."""
         V = _ccw_box(np.asarray(box.center, dtype=float), np.asarray(box.half_sizes, dtype=float))[None]
         n = c.shape[0]
-        return _exact_2d_compiled(c[:, None], G[:, None], Q[:, None], np.zeros((1, 1), dtype=np.int64), V,
-                                  np.array([4]), np.zeros(1), 0.0, certificates=False).reshape(n)
-
+        return _exact_2d_compiled(
+            c[:, None],
+            G[:, None],
+            Q[:, None],
+            np.zeros((1, 1), dtype=np.int64),
+            V,
+            np.array([4]),
+            np.zeros(1),
+            0.0,
+            certificates=False,
+        ).reshape(n)
 
     def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
         """3-D groups (2-D ones go to the compiled pass of :meth:`_check_all`; ``_exact_2d`` is its numpy oracle)."""

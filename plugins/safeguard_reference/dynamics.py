@@ -3,6 +3,7 @@
 ``f(x, u) = [x + dt·v·cosθ, y + dt·v·sinθ, θ + dt·ω, v + dt·a]``. Only ``v·cosθ`` and ``v·sinθ`` are
 nonlinear; ``remainder_bound`` bounds their second-order Lagrange remainder over a box (see docs/rover.md).
 """
+
 from __future__ import annotations
 
 import functools
@@ -128,8 +129,11 @@ class Dubins(Dynamics):
     ) -> None:
         self.dt = as_positive_scalar("dt", dt)
         self.accel_limit = as_positive_scalar("accel_limit", accel_limit)
-        if isinstance(segment_steps, bool) or not isinstance(segment_steps, (int, np.integer)) or \
-                not 1 <= segment_steps <= MAX_STEPS:
+        if (
+            isinstance(segment_steps, bool)
+            or not isinstance(segment_steps, (int, np.integer))
+            or not 1 <= segment_steps <= MAX_STEPS
+        ):
             raise InputError(f"segment_steps: expected an integer in [1, {MAX_STEPS}], got {segment_steps!r}")
         self.segment_steps = int(segment_steps)
         self.param_low, self.param_high = _param_limits(param_limits)
@@ -138,22 +142,29 @@ class Dubins(Dynamics):
         # Steps to brake from the fastest commanded speed; the tiny slack absorbs 0.5/0.05 = 10.000000000000002.
         needed = max(1, math.ceil(vmax / (self.accel_limit * self.dt) - 1e-9))
         if needed > MAX_STEPS:
-            raise InputError(f"accel_limit: braking from |kv| = {vmax:g} at {self.accel_limit:g} m/s^2 takes {needed} "
-                             f"steps of dt = {self.dt:g}; expected at most {MAX_STEPS}")
+            raise InputError(
+                f"accel_limit: braking from |kv| = {vmax:g} at {self.accel_limit:g} m/s^2 takes {needed} "
+                f"steps of dt = {self.dt:g}; expected at most {MAX_STEPS}"
+            )
         # "auto": enough steps to brake from the fastest speed
         if isinstance(fail_safe_steps, str) and fail_safe_steps == "auto":
             fail_safe_steps = needed
-        if isinstance(fail_safe_steps, bool) or not isinstance(fail_safe_steps, (int, np.integer)) or \
-                not needed <= fail_safe_steps <= MAX_STEPS:
+        if (
+            isinstance(fail_safe_steps, bool)
+            or not isinstance(fail_safe_steps, (int, np.integer))
+            or not needed <= fail_safe_steps <= MAX_STEPS
+        ):
             raise InputError(
-                f"fail_safe_steps: expected \"auto\" or an integer in [{needed}, {MAX_STEPS}] (steps to brake from "
+                f'fail_safe_steps: expected "auto" or an integer in [{needed}, {MAX_STEPS}] (steps to brake from '
                 f"|kv| = {vmax:g}), got {fail_safe_steps!r}"
             )
         self.fail_safe_steps = int(fail_safe_steps)
 
     def __repr__(self) -> str:
-        return (f"Dubins(dt={self.dt}, accel_limit={self.accel_limit}, segment_steps={self.segment_steps}, "
-                f"fail_safe_steps={self.fail_safe_steps})")
+        return (
+            f"Dubins(dt={self.dt}, accel_limit={self.accel_limit}, segment_steps={self.segment_steps}, "
+            f"fail_safe_steps={self.fail_safe_steps})"
+        )
 
     # -- model ------------------------------------------------------------------------------------
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -232,8 +243,14 @@ class Dubins(Dynamics):
         """:meth:`remainder_bound` for at most two boxes (one candidate's ``l^f`` and ``l^f̄`` in reach) on Python
         floats, the same formulas and operation order: numpy's per-call overhead dominates at this size."""
         xs, ds = x.shape[:-1], dx.shape[:-1]
-        if x.size == 4 and len(xs) <= len(ds) and u.size <= 2 and du.size <= 2 \
-                and u.ndim <= len(ds) + 1 and du.ndim <= len(ds) + 1:
+        if (
+            x.size == 4
+            and len(xs) <= len(ds)
+            and u.size <= 2
+            and du.size <= 2
+            and u.ndim <= len(ds) + 1
+            and du.ndim <= len(ds) + 1
+        ):
             shape = ds  # the common case (reach: one state against its two boxes)
             db = dx.reshape(-1, 4).tolist()
             xb = [x.reshape(4).tolist()] * len(db)
@@ -254,7 +271,6 @@ class Dubins(Dynamics):
             b = (dt * dth) * dv
             out.append((a * cmax + b * smax, a * smax + b * cmax, 0.0, 0.0))
         return np.array(out).reshape(shape + (4,))
-
 
     # -- manoeuvres -------------------------------------------------------------------------------
     def _accel(self, target_v: np.ndarray, v: np.ndarray) -> np.ndarray:

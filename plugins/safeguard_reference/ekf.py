@@ -12,6 +12,7 @@ analysis ``gains`` of the generic path run as one compiled loop over candidates 
 (:func:`_compiled_generic_gains`, any ``n_x``, ``n_z``: the ``S⁻¹`` by a Cholesky factorization); ``gains_generic``
 is the same recursion in plain batched numpy (the reference the tests compare it with).
 """
+
 from __future__ import annotations
 
 import functools
@@ -71,8 +72,9 @@ def sym3_inverse(a, b, c, d, e, f):
 
 def _inv3_sym(S: np.ndarray) -> np.ndarray:
     """Inverse of symmetric 3x3 matrices ``(..., 3, 3)``."""
-    i00, i01, i02, i11, i12, i22 = sym3_inverse(S[..., 0, 0], S[..., 0, 1], S[..., 0, 2],
-                                                S[..., 1, 1], S[..., 1, 2], S[..., 2, 2])
+    i00, i01, i02, i11, i12, i22 = sym3_inverse(
+        S[..., 0, 0], S[..., 0, 1], S[..., 0, 2], S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
+    )
     inv = np.empty(S.shape)
     inv[..., 0, 0] = i00
     inv[..., 0, 1] = inv[..., 1, 0] = i01
@@ -86,8 +88,9 @@ def _inv3_sym(S: np.ndarray) -> np.ndarray:
 class EKF(Estimator):
     """Extended Kalman filter with ``R̂`` over-bounding the bias (``m``-sigma); ``P0`` is the initial covariance."""
 
-    def __init__(self, P0: Any = (1e-4, 1e-4, 1e-5, 0.0), *, dynamics: Dynamics, sensor: Sensor,
-                 m: float = 3.0) -> None:
+    def __init__(
+        self, P0: Any = (1e-4, 1e-4, 1e-5, 0.0), *, dynamics: Dynamics, sensor: Sensor, m: float = 3.0
+    ) -> None:
         if dynamics is None or sensor is None:
             raise InputError("ekf: needs the dynamics and sensor components (dependencies dynamics=, sensor=)")
         self.dynamics = dynamics
@@ -115,8 +118,9 @@ class EKF(Estimator):
             return self._step_rover(x_hat, P, u, z)
         return self.step_generic(x_hat, P, u, z)
 
-    def step_generic(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray,
-                     z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def step_generic(
+        self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The plain matrix form of :meth:`step` for any dynamics/sensor pair."""
         dyn, sen = self.dynamics, self.sensor
         A, _ = dyn.jacobians(x_hat, u)
@@ -131,8 +135,9 @@ class EKF(Estimator):
         P_new = P_bar - L @ _mT(PCt)
         return x_new, 0.5 * (P_new + _mT(P_new))
 
-    def _step_rover(self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray,
-                    z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _step_rover(
+        self, x_hat: np.ndarray, P: np.ndarray, u: np.ndarray, z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Closed-form :meth:`step` for ``dubins`` + ``pose`` on the 10 unique entries of the symmetric ``P``.
 
         ``A = I + E`` with ``E`` nonzero only in rows 0-1, columns 2-3; ``C = [I₃ 0]``; ``R̂ = diag(r)``. With
@@ -299,11 +304,24 @@ class EKF(Estimator):
         else:
             P0f = np.require(np.broadcast_to(P0, batch + (n, n)), float, ["C", "W"]).reshape(count, n, n)
         failed = np.zeros(count, dtype=np.bool_)
-        for_each_range(count, _compiled_generic_gains(), ((0,) * n, (0,) * nz), Af, Cf, Rf,
-                       np.require(self.Q, float, ["C", "W"]), P0f, L, Ps, failed)
+        for_each_range(
+            count,
+            _compiled_generic_gains(),
+            ((0,) * n, (0,) * nz),
+            Af,
+            Cf,
+            Rf,
+            np.require(self.Q, float, ["C", "W"]),
+            P0f,
+            L,
+            Ps,
+            failed,
+        )
         if failed.any():
-            raise SafeguardError(f"ekf: the innovation covariance C P̄ Cᵀ + R̂ is not numerically positive definite in "
-                                 f"{int(failed.sum())} of {count} reference(s)")
+            raise SafeguardError(
+                f"ekf: the innovation covariance C P̄ Cᵀ + R̂ is not numerically positive definite in "
+                f"{int(failed.sum())} of {count} reference(s)"
+            )
         return L.reshape(batch + (N, n, nz)), Ps.reshape(batch + (N + 1, n, n))
 
     def _gains_rover(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

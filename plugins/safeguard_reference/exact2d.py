@@ -22,6 +22,7 @@ with ``R = rho + f`` (``f`` the footprint), exactly the steps of the numpy versi
 The module docstring of :mod:`.checkers` states what this decides and why it is sound. The numpy functions stay
 there as the oracle the tests compare this kernel with.
 """
+
 from __future__ import annotations
 
 import math
@@ -431,9 +432,22 @@ def _ro(ndim: int, dtype=types.float64):
 
 #: ``exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates, out, status)``: one compiled
 #: specialization; C-contiguous inputs, writable or not, ``out`` a bool array.
-EXACT2D_SIGNATURE = types.void(types.int64, types.int64, types.int64, _ro(2), _ro(3), _ro(3), _ro(2, types.int64),
-                               _ro(3), _ro(1, types.int64), _ro(1), types.float64, types.boolean, types.boolean[::1],
-                               types.int64[::1])
+EXACT2D_SIGNATURE = types.void(
+    types.int64,
+    types.int64,
+    types.int64,
+    _ro(2),
+    _ro(3),
+    _ro(3),
+    _ro(2, types.int64),
+    _ro(3),
+    _ro(1, types.int64),
+    _ro(1),
+    types.float64,
+    types.boolean,
+    types.boolean[::1],
+    types.int64[::1],
+)
 
 
 @njit(EXACT2D_SIGNATURE, **_OPTS)

@@ -34,6 +34,7 @@ largest semi-axis), the slack and the certificate tolerance. With ``R > 0`` (foo
 a curved part and GJK converges without terminating; pairs still undecided after ``MAX_ITER`` iterations (in both
 runs) are answered "not disjoint" (sound; none beyond 1e-6 of touching in the conformance kit's gauge oracle).
 """
+
 from __future__ import annotations
 
 import math
@@ -321,8 +322,23 @@ def _pair(k, c, o, G, Q, h, R, A, V, W, Y, T):
         for j in range(3):
             qs += abs(Q[k, i, j])
     qerr = Q_ROUNDOFF * qs
-    scale = (1.0 + abs(c[k, 0]) + abs(c[k, 1]) + abs(c[k, 2]) + abs(o[k, 0]) + abs(o[k, 1]) + abs(o[k, 2])
-             + r0 + r1 + r2 + math.sqrt(max(Q[k, 0, 0] + Q[k, 1, 1] + Q[k, 2, 2], 0.0)) + Rk + h0 + h1 + h2)
+    scale = (
+        1.0
+        + abs(c[k, 0])
+        + abs(c[k, 1])
+        + abs(c[k, 2])
+        + abs(o[k, 0])
+        + abs(o[k, 1])
+        + abs(o[k, 2])
+        + r0
+        + r1
+        + r2
+        + math.sqrt(max(Q[k, 0, 0] + Q[k, 1, 1] + Q[k, 2, 2], 0.0))
+        + Rk
+        + h0
+        + h1
+        + h2
+    )
     tol = CERT_TOL * scale
     # cheap certificate: interval hulls apart (ψ on the axis directions)
     if abs(x0) - r0 - h0 - Rk - math.sqrt(max(Q[k, 0, 0], 0.0) + qerr) > tol:
@@ -345,8 +361,9 @@ def _ro(ndim: int):
 
 #: ``exact3d_range(lo, hi, c, o, G, Q, h, R, out)``: one compiled specialization; the inputs are C-contiguous
 #: float64 arrays, writable or not (read-only views of the caller's data need no copy), ``out`` a bool array.
-EXACT3D_SIGNATURE = types.void(types.int64, types.int64, _ro(2), _ro(2), _ro(3), _ro(3), _ro(2), _ro(1),
-                               types.boolean[::1])
+EXACT3D_SIGNATURE = types.void(
+    types.int64, types.int64, _ro(2), _ro(2), _ro(3), _ro(3), _ro(2), _ro(1), types.boolean[::1]
+)
 
 
 @njit(EXACT3D_SIGNATURE, **_OPTS)

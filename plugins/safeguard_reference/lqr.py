@@ -33,6 +33,7 @@
   from the pointwise ones (they look ahead along the reference); with a constant ``(A, B)`` they are the DARE
   gain (``P_N`` is the recursion's fixed point).
 """
+
 from __future__ import annotations
 
 import functools
@@ -163,11 +164,18 @@ def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray
     P_terminal = np.asarray(P_terminal, dtype=float)
     Q, R = np.asarray(Q, dtype=float), np.asarray(R, dtype=float)
     n, m, N = A.shape[-1], B.shape[-1], A.shape[-3]
-    if A.shape[-2:] != (n, n) or B.shape[-3:] != (N, n, m) or P_terminal.shape[-2:] != (n, n) \
-            or Q.shape != (n, n) or R.shape != (m, m):
-        raise InputError(f"riccati_gains: expected A (..., N, n, n), B (..., N, n, m), Q (n, n), R (m, m) and "
-                         f"P_terminal (..., n, n), got {A.shape}, {B.shape}, {Q.shape}, {R.shape} "
-                         f"and {P_terminal.shape}")
+    if (
+        A.shape[-2:] != (n, n)
+        or B.shape[-3:] != (N, n, m)
+        or P_terminal.shape[-2:] != (n, n)
+        or Q.shape != (n, n)
+        or R.shape != (m, m)
+    ):
+        raise InputError(
+            f"riccati_gains: expected A (..., N, n, n), B (..., N, n, m), Q (n, n), R (m, m) and "
+            f"P_terminal (..., n, n), got {A.shape}, {B.shape}, {Q.shape}, {R.shape} "
+            f"and {P_terminal.shape}"
+        )
     batch = np.broadcast_shapes(A.shape[:-3], B.shape[:-3], P_terminal.shape[:-2])
     count = math.prod(batch)
     K = np.empty((count, N, m, n))
@@ -184,11 +192,24 @@ def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray
     else:
         P_end, index = flat(P_terminal, (n, n)), np.arange(count, dtype=np.intp)
     failed = np.zeros(count, dtype=np.bool_)
-    for_each_range(count, _compiled_riccati(), ((0,) * n, (0,) * m), flat(A, (N, n, n)), flat(B, (N, n, m)),
-                   np.require(Q, float, ["C", "W"]), np.require(R, float, ["C", "W"]), P_end, index, K, failed)
+    for_each_range(
+        count,
+        _compiled_riccati(),
+        ((0,) * n, (0,) * m),
+        flat(A, (N, n, n)),
+        flat(B, (N, n, m)),
+        np.require(Q, float, ["C", "W"]),
+        np.require(R, float, ["C", "W"]),
+        P_end,
+        index,
+        K,
+        failed,
+    )
     if failed.any():
-        raise SafeguardError(f"lqr: the Riccati recursion lost positive definiteness of R + BᵀPB in "
-                             f"{int(failed.sum())} of {count} reference(s) (the cost-to-go overflowed)")
+        raise SafeguardError(
+            f"lqr: the Riccati recursion lost positive definiteness of R + BᵀPB in "
+            f"{int(failed.sum())} of {count} reference(s) (the cost-to-go overflowed)"
+        )
     return K.reshape(batch + (N, m, n))
 
 
@@ -206,9 +227,17 @@ TERMINAL_BITS = 40
 class LQR(Controller):
     """Time-varying LQR tracking gains with state weight ``Q`` and input weight ``R``."""
 
-    def __init__(self, Q: Any = (1.0, 1.0, 5.0, 50.0), R: Any = (5.0, 1.0), *, dynamics: Dynamics,
-                 fast: bool = True, table_nodes: int = 24, table_tol: float = 1e-9,
-                 horizon: str = "pointwise") -> None:
+    def __init__(
+        self,
+        Q: Any = (1.0, 1.0, 5.0, 50.0),
+        R: Any = (5.0, 1.0),
+        *,
+        dynamics: Dynamics,
+        fast: bool = True,
+        table_nodes: int = 24,
+        table_tol: float = 1e-9,
+        horizon: str = "pointwise",
+    ) -> None:
         if dynamics is None:
             raise InputError("lqr: needs the dynamics component (dependency dynamics=)")
         self.dynamics = dynamics
@@ -219,21 +248,33 @@ class LQR(Controller):
         if not isinstance(horizon, str) or horizon not in HORIZONS:
             raise InputError(f"horizon: expected one of {', '.join(HORIZONS)}, got {horizon!r}")
         self.horizon = horizon
-        if (isinstance(table_nodes, bool) or not isinstance(table_nodes, (int, np.integer))
-                or not 2 <= table_nodes <= 200):
+        if (
+            isinstance(table_nodes, bool)
+            or not isinstance(table_nodes, (int, np.integer))
+            or not 2 <= table_nodes <= 200
+        ):
             raise InputError(f"table_nodes: expected an integer in [2, 200], got {table_nodes!r}")
         self.table_nodes = int(table_nodes)
         self.table_tol = as_positive_scalar("table_tol", table_tol)
         Qp = self.Q
         # the rover's table path (pointwise gains only)
-        self.fast = bool(fast) and horizon == "pointwise" and type(dynamics) is Dubins and Qp[0, 0] == Qp[1, 1] \
-            and Qp[0, 1] == 0.0 and not np.any(Qp[0:2, 2:]) and not np.any(Qp[2:, 0:2])
+        self.fast = (
+            bool(fast)
+            and horizon == "pointwise"
+            and type(dynamics) is Dubins
+            and Qp[0, 0] == Qp[1, 1]
+            and Qp[0, 1] == 0.0
+            and not np.any(Qp[0:2, 2:])
+            and not np.any(Qp[2:, 0:2])
+        )
         self._table: dict[str, Any] | None = None
         self._dare_cache: dict[bytes, np.ndarray] = {}  # terminal costs of the finite horizon, per exact (A, B)
 
     def __repr__(self) -> str:
-        return (f"LQR(Q={np.diag(self.Q).tolist()}, R={np.diag(self.R).tolist()}, fast={self.fast}, "
-                f"horizon={self.horizon!r})")
+        return (
+            f"LQR(Q={np.diag(self.Q).tolist()}, R={np.diag(self.R).tolist()}, fast={self.fast}, "
+            f"horizon={self.horizon!r})"
+        )
 
     # -- exact path -------------------------------------------------------------------------------
     def gain_at(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -249,7 +290,7 @@ class LQR(Controller):
         uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
         if not len(uniq):  # a reference without steps has no gains
             return np.zeros(reference.u.shape[:-1] + (m, n))
-        Ks = np.stack([dare_gain(r[: n * n].reshape(n, n), r[n * n:].reshape(n, m), self.Q, self.R) for r in uniq])
+        Ks = np.stack([dare_gain(r[: n * n].reshape(n, n), r[n * n :].reshape(n, m), self.Q, self.R) for r in uniq])
         return Ks[np.ravel(inverse)].reshape(A.shape[:-2] + (m, n))
 
     # -- fast path (rover) ------------------------------------------------------------------------
@@ -275,8 +316,13 @@ class LQR(Controller):
             err = float(np.max(np.abs(np.polynomial.chebyshev.chebval(tc, coef).T - Kc)))
             pieces.append({"lo": lo, "hi": hi, "coef": coef, "verified_error": err, "ok": err <= self.table_tol})
         stop = (self._stop_speed(-1.0), self._stop_speed(1.0))
-        return {"vmax": vmax, "pieces": pieces, "stopped": self._body_gain(0.0), "stop_speeds": stop,
-                "slow": [self._slow_piece(-stop[0], 0.0), self._slow_piece(0.0, stop[1])]}
+        return {
+            "vmax": vmax,
+            "pieces": pieces,
+            "stopped": self._body_gain(0.0),
+            "stop_speeds": stop,
+            "slow": [self._slow_piece(-stop[0], 0.0), self._slow_piece(0.0, stop[1])],
+        }
 
     def _slow_piece(self, lo: float, hi: float, nodes: int = 4) -> dict[str, Any]:
         """Chebyshev table of the reduced-DARE gain on the stopped speeds ``(lo, hi)`` strictly inside (``|v|``
@@ -296,6 +342,7 @@ class LQR(Controller):
         """Largest ``|v|`` (on the side ``sign``) at which the body-frame pair fails the controllability test of
         :func:`dare_gain`, by bisection: the test's ``σ_min/σ_max`` grows with ``|v|`` (≈ 0.214·|v|), so a speed
         is uncontrollable exactly when ``|v|`` is at most this. Replaces a per-point SVD for slow speeds."""
+
         def fails(speed: float) -> bool:
             A0, B0 = self.dynamics.jacobians(np.array([[0.0, 0.0, 0.0, sign * speed]]), np.zeros((1, 2)))
             return bool(self._uncontrollable(A0, B0)[0])
@@ -331,9 +378,27 @@ class LQR(Controller):
         K = np.empty((v.size, 2, 4))
         todo = np.empty(v.size, dtype=np.bool_)
         stopped_gain = np.require(table["stopped"], float, ["C", "W"])
-        for_each_range(v.size, _compiled_table_gains(), th, v, p_neg["coef"], p_pos["coef"], p_neg["lo"], p_pos["hi"],
-                       bool(p_neg["ok"]), bool(p_pos["ok"]), s_neg["coef"], s_pos["coef"], bool(s_neg["ok"]),
-                       bool(s_pos["ok"]), stop[0], stop[1], stopped_gain, K, todo)
+        for_each_range(
+            v.size,
+            _compiled_table_gains(),
+            th,
+            v,
+            p_neg["coef"],
+            p_pos["coef"],
+            p_neg["lo"],
+            p_pos["hi"],
+            bool(p_neg["ok"]),
+            bool(p_pos["ok"]),
+            s_neg["coef"],
+            s_pos["coef"],
+            bool(s_neg["ok"]),
+            bool(s_pos["ok"]),
+            stop[0],
+            stop[1],
+            stopped_gain,
+            K,
+            todo,
+        )
         if np.any(todo):  # exact DARE per distinct speed, rotated like the table gains
             vals, inv = np.unique(v[todo], return_inverse=True)
             Kb = np.stack([self._body_gain(float(vi)) for vi in vals])[np.ravel(inv)]
@@ -379,7 +444,7 @@ class LQR(Controller):
         key = row.tobytes()
         P = self._dare_cache.get(key)
         if P is None:
-            P = dare_cost(row[: n * n].reshape(n, n), row[n * n:].reshape(n, m), self.Q, self.R)
+            P = dare_cost(row[: n * n].reshape(n, n), row[n * n :].reshape(n, m), self.Q, self.R)
             if len(self._dare_cache) >= DARE_CACHE_SIZE:
                 self._dare_cache.clear()
             self._dare_cache[key] = P
@@ -423,8 +488,27 @@ def _compiled_table_gains():
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def table_gains(p_lo, p_hi, th, v, coef_neg, coef_pos, lo, hi, ok_neg, ok_pos, slow_neg, slow_pos, ok_slow_neg,
-                    ok_slow_pos, stop_neg, stop_pos, K_stopped, K, todo):
+    def table_gains(
+        p_lo,
+        p_hi,
+        th,
+        v,
+        coef_neg,
+        coef_pos,
+        lo,
+        hi,
+        ok_neg,
+        ok_pos,
+        slow_neg,
+        slow_pos,
+        ok_slow_neg,
+        ok_slow_pos,
+        stop_neg,
+        stop_pos,
+        K_stopped,
+        K,
+        todo,
+    ):
         for p in range(p_lo, p_hi):
             vp = v[p]
             todo[p] = False

@@ -9,6 +9,7 @@ Scenario parameters (``[planner]``): ``weights`` ("builtin", a path, or ``"packa
 inside an installed package, e.g. a plugin distribution's own trained weights), ``sampling`` ("fixed": std ``std``
 around the mean, the paper's code; "policy": the policy's own learned std), ``std`` (0.5).
 """
+
 from __future__ import annotations
 
 import math
@@ -34,8 +35,9 @@ SAMPLING_MODES = ("fixed", "policy")
 MAX_REDRAWS = 100  # rejection rounds before the remaining draws use the inverse CDF (same distribution)
 
 
-def expected_shapes(n_obs: int = ROVER_OBS_DIM, hidden: Sequence[int] = HIDDEN,
-                    n_act: int = N_ACTIONS) -> dict[str, tuple[int, ...]]:
+def expected_shapes(
+    n_obs: int = ROVER_OBS_DIM, hidden: Sequence[int] = HIDDEN, n_act: int = N_ACTIONS
+) -> dict[str, tuple[int, ...]]:
     """Key -> shape of the state dict the planner loads (what ``safeguard train`` writes)."""
     shapes: dict[str, tuple[int, ...]] = {}
     width = n_obs
@@ -75,8 +77,9 @@ def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM, n_act: in
         elif isinstance(weights, (str, Path)):
             path = Path(weights).expanduser()
         else:
-            raise WeightsError("planner weights: expected \"builtin\", a file path or a state dict, "
-                               f"got {type(weights).__name__}")
+            raise WeightsError(
+                f'planner weights: expected "builtin", a file path or a state dict, got {type(weights).__name__}'
+            )
         where = f"planner weights {path}"
         if path.is_dir():
             raise WeightsError(f"{where}: expected a torch state dict file, got a directory")
@@ -102,8 +105,9 @@ def load_weights(weights: Any = "builtin", n_obs: int = ROVER_OBS_DIM, n_act: in
         try:
             arr = value.detach().cpu().double().numpy() if hasattr(value, "detach") else np.asarray(value, dtype=float)
         except (TypeError, ValueError):
-            raise WeightsError(f"{where}: {key}: expected a tensor of shape {shape}, "
-                               f"got {type(value).__name__}") from None
+            raise WeightsError(
+                f"{where}: {key}: expected a tensor of shape {shape}, got {type(value).__name__}"
+            ) from None
         if arr.shape != shape:
             raise WeightsError(f"{where}: {key}: expected shape {shape}, got {tuple(arr.shape)}")
         if not np.all(np.isfinite(arr)):
@@ -131,16 +135,31 @@ def _torch_load(path: Path, where: str) -> Any:
         g = re.search(r"GLOBAL (\S+)", detail)
         if g or "Unsupported global" in detail or "Unsupported class" in detail:
             what = g.group(1) if g else detail
-            raise WeightsError(f"{where}: expected a plain state dict of tensors, got a pickle of other objects "
-                               f"(refused to unpickle {what})") from None
-        raise WeightsError(f"{where}: expected a torch state dict file, "
-                           f"got a file torch cannot read ({detail})") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError, KeyError, TypeError,
-            IndexError, UnicodeDecodeError) as exc:
+            raise WeightsError(
+                f"{where}: expected a plain state dict of tensors, got a pickle of other objects "
+                f"(refused to unpickle {what})"
+            ) from None
+        raise WeightsError(
+            f"{where}: expected a torch state dict file, got a file torch cannot read ({detail})"
+        ) from None
+    except (
+        RuntimeError,
+        EOFError,
+        zipfile.BadZipFile,
+        OSError,
+        ValueError,
+        AttributeError,
+        KeyError,
+        TypeError,
+        IndexError,
+        UnicodeDecodeError,
+    ) as exc:
         detail = (str(exc).strip().splitlines() or [""])[0][:160]
         kind = "an empty file" if path.stat().st_size == 0 else "a truncated or corrupt file"
-        raise WeightsError(f"{where}: expected a torch state dict file, got {kind} "
-                           f"({type(exc).__name__}{': ' + detail if detail else ''})") from None
+        raise WeightsError(
+            f"{where}: expected a torch state dict file, got {kind} "
+            f"({type(exc).__name__}{': ' + detail if detail else ''})"
+        ) from None
 
 
 def _ndtr(x: np.ndarray) -> np.ndarray:
@@ -208,8 +227,13 @@ class PPODistribution(TrajectoryDistribution):
         return redraw_into_limits(rng, self.mean, self.std, self.low, self.high, int(n))
 
     def __getitem__(self, index: Any) -> "PPODistribution":
-        return PPODistribution(self.low, self.high, self.mean[index], np.broadcast_to(self.std, self.mean.shape)[index],
-                               np.broadcast_to(self.policy_std, self.mean.shape)[index])
+        return PPODistribution(
+            self.low,
+            self.high,
+            self.mean[index],
+            np.broadcast_to(self.std, self.mean.shape)[index],
+            np.broadcast_to(self.policy_std, self.mean.shape)[index],
+        )
 
 
 class PPOPlanner(Planner):
@@ -217,8 +241,15 @@ class PPOPlanner(Planner):
     ``rover-boxes`` task when built without a task); ``propose``/``propose_batch`` -> ``PPODistribution``;
     ``references(x0, params)`` -> segment + fail-safe tail via ``make_references``."""
 
-    def __init__(self, weights: Any = "builtin", sampling: str = "fixed", std: float = 0.5, *, dynamics: Any = None,
-                 task: Any = None) -> None:
+    def __init__(
+        self,
+        weights: Any = "builtin",
+        sampling: str = "fixed",
+        std: float = 0.5,
+        *,
+        dynamics: Any = None,
+        task: Any = None,
+    ) -> None:
         if sampling not in SAMPLING_MODES:
             raise InputError(f"sampling: expected one of {', '.join(SAMPLING_MODES)}, got {sampling!r}")
         if isinstance(std, bool) or not isinstance(std, (int, float)) or not math.isfinite(std) or std <= 0:
@@ -234,11 +265,15 @@ class PPOPlanner(Planner):
         else:  # the reference scenario's limits
             self.low, self.high = np.full(N_ACTIONS, -0.5), np.full(N_ACTIONS, 0.5)
         self.n_act = int(self.low.shape[0])
-        self.weights_source = "builtin" if isinstance(weights, str) and weights == "builtin" else (
-            "<state dict>" if isinstance(weights, Mapping) else str(weights))
+        self.weights_source = (
+            "builtin"
+            if isinstance(weights, str) and weights == "builtin"
+            else ("<state dict>" if isinstance(weights, Mapping) else str(weights))
+        )
         self.params = load_weights(weights, self.n_obs, self.n_act)
-        self._layers = [(self.params[f"pi.{2 * i}.weight"], self.params[f"pi.{2 * i}.bias"])
-                        for i in range(len(HIDDEN))]
+        self._layers = [
+            (self.params[f"pi.{2 * i}.weight"], self.params[f"pi.{2 * i}.bias"]) for i in range(len(HIDDEN))
+        ]
         self.policy_std = np.exp(self.params["log_std"])
 
     def __repr__(self) -> str:
@@ -254,8 +289,11 @@ class PPOPlanner(Planner):
         return h @ self.params["mean.weight"].T + self.params["mean.bias"]
 
     def _check_obs(self, observation: Any, batched: bool) -> np.ndarray:
-        obs = (np.asarray(observation, dtype=float) if not isinstance(observation, np.ndarray)
-               else observation.astype(float, copy=False))
+        obs = (
+            np.asarray(observation, dtype=float)
+            if not isinstance(observation, np.ndarray)
+            else observation.astype(float, copy=False)
+        )
         ok = obs.shape[-1:] == (self.n_obs,) and (obs.ndim >= 1 if batched else obs.ndim == 1)
         if not ok:
             want = f"(..., {self.n_obs})" if batched else f"({self.n_obs},)"
@@ -266,8 +304,13 @@ class PPOPlanner(Planner):
 
     def _distribution(self, mean: np.ndarray) -> PPODistribution:
         std = self.policy_std if self.sampling == "policy" else np.full(self.n_act, self.std)
-        return PPODistribution(self.low, self.high, mean, np.broadcast_to(std, mean.shape).copy(),
-                               np.broadcast_to(self.policy_std, mean.shape).copy())
+        return PPODistribution(
+            self.low,
+            self.high,
+            mean,
+            np.broadcast_to(std, mean.shape).copy(),
+            np.broadcast_to(self.policy_std, mean.shape).copy(),
+        )
 
     def propose(self, observation: np.ndarray) -> PPODistribution:
         """``observation (n_obs,)`` -> the distribution for the next segment."""
@@ -290,12 +333,15 @@ class PPOPlanner(Planner):
         if p.shape[-1:] != (self.n_act,):
             raise InputError(f"ppo planner: expected parameters of shape (..., {self.n_act}), got {p.shape}")
         if np.any(p < self.low - 1e-12) or np.any(p > self.high + 1e-12):
-            raise InputError(f"ppo planner: expected parameters within [{self.low.tolist()}, {self.high.tolist()}], "
-                             "got values outside")
+            raise InputError(
+                f"ppo planner: expected parameters within [{self.low.tolist()}, {self.high.tolist()}], "
+                "got values outside"
+            )
         return make_references(self.dynamics, x0, p)
 
-    def distribution_references(self, x0: np.ndarray, dist: PPODistribution, rng: np.random.Generator | None = None,
-                                n: int = 0) -> tuple[np.ndarray, Reference]:
+    def distribution_references(
+        self, x0: np.ndarray, dist: PPODistribution, rng: np.random.Generator | None = None, n: int = 0
+    ) -> tuple[np.ndarray, Reference]:
         """The mode followed by ``n`` samples as one batch: returns ``(params (1+n, 2), references)``."""
         params = dist.mode()[None, :]
         if n:

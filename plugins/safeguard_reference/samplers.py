@@ -8,6 +8,7 @@ previous proposal. A batch with no safe candidate widens the proposal by ``widen
 candidate is still checked by the same reach and collision check: the sampler decides what is tried, never what
 is accepted.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -31,8 +32,9 @@ def _fraction(name: str, value: Any) -> float:
 
 
 class _CEMStream(CandidateStream):
-    def __init__(self, cem: "CEMSampler", distribution: TrajectoryDistribution, mode: np.ndarray,
-                 rng: np.random.Generator) -> None:
+    def __init__(
+        self, cem: "CEMSampler", distribution: TrajectoryDistribution, mode: np.ndarray, rng: np.random.Generator
+    ) -> None:
         self.cem, self.distribution, self.rng = cem, distribution, rng
         self.low, self.high = cem.low, cem.high
         span = self.high - self.low
@@ -66,9 +68,17 @@ class _CEMStream(CandidateStream):
 class CEMSampler(Sampler):
     """Cross-entropy refits of the proposal toward the safe candidates closest to the mode (see the module)."""
 
-    def __init__(self, elite_fraction: float = 0.2, smoothing: float = 0.7, init_std: float = 0.25,
-                 min_std: float = 0.02, widen: float = 1.5, first_from_planner: bool = True, *,
-                 dynamics: Dynamics) -> None:
+    def __init__(
+        self,
+        elite_fraction: float = 0.2,
+        smoothing: float = 0.7,
+        init_std: float = 0.25,
+        min_std: float = 0.02,
+        widen: float = 1.5,
+        first_from_planner: bool = True,
+        *,
+        dynamics: Dynamics,
+    ) -> None:
         if dynamics is None:
             raise InputError("cem: needs the dynamics (dependency dynamics=): it samples in their parameter limits")
         self.elite_fraction = _fraction("elite_fraction", elite_fraction)
@@ -84,8 +94,9 @@ class CEMSampler(Sampler):
         self.low = np.asarray(dynamics.param_low, dtype=float)
         self.high = np.asarray(dynamics.param_high, dtype=float)
 
-    def begin(self, distribution: TrajectoryDistribution, mode: np.ndarray,
-              rng: np.random.Generator) -> CandidateStream:
+    def begin(
+        self, distribution: TrajectoryDistribution, mode: np.ndarray, rng: np.random.Generator
+    ) -> CandidateStream:
         return _CEMStream(self, distribution, mode, rng)
 
 

@@ -4,6 +4,7 @@
 position plane), where the region's own bound applies; where regions overlap, the elementwise maximum.
 The innovation ``difference`` wraps the heading component to ``[−π, π)``.
 """
+
 from __future__ import annotations
 
 import functools
@@ -26,21 +27,29 @@ class BiasRegion:
 
     def __init__(self, center: Any, half_sizes: Any, bias_bound: Any, where: str = "bias_regions") -> None:
         try:
-            self.box = Box(as_vector(f"{where} center", center, 2),
-                           as_nonnegative(f"{where} half_sizes", half_sizes, 2))
+            self.box = Box(
+                as_vector(f"{where} center", center, 2), as_nonnegative(f"{where} half_sizes", half_sizes, 2)
+            )
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from None
         self.bias_bound = as_nonnegative(f"{where} bias_bound", bias_bound, 3)
 
     def describe(self) -> dict[str, list[float]]:
-        return {"center": self.box.center.tolist(), "half_sizes": self.box.half_sizes.tolist(),
-                "bias_bound": self.bias_bound.tolist()}
+        return {
+            "center": self.box.center.tolist(),
+            "half_sizes": self.box.half_sizes.tolist(),
+            "bias_bound": self.bias_bound.tolist(),
+        }
 
 
 def _regions(value: Sequence[Any]) -> tuple[BiasRegion, ...]:
-    return as_tables("bias_regions", value, ("center", "half_sizes", "bias_bound"),
-                     lambda spec, where: BiasRegion(spec["center"], spec["half_sizes"], spec["bias_bound"], where),
-                     BiasRegion)
+    return as_tables(
+        "bias_regions",
+        value,
+        ("center", "half_sizes", "bias_bound"),
+        lambda spec, where: BiasRegion(spec["center"], spec["half_sizes"], spec["bias_bound"], where),
+        BiasRegion,
+    )
 
 
 @functools.lru_cache(maxsize=4)
@@ -59,16 +68,19 @@ class PoseSensor(Sensor):
     #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): noise covariance and bias bound.
     uncertainty = {"sensor_noise": "R", "bias_bound": ["bias_bound", "bias_regions[].bias_bound"]}
 
-    def __init__(self, R: Any = (0.01, 0.01, 0.001), bias_bound: Any = (0.1, 0.1, 0.0),
-                 bias_regions: Sequence[Any] = ()) -> None:
+    def __init__(
+        self, R: Any = (0.01, 0.01, 0.001), bias_bound: Any = (0.1, 0.1, 0.0), bias_regions: Sequence[Any] = ()
+    ) -> None:
         self.R = as_covariance("R", R, 3)
         self.bias_bound_default = as_nonnegative("bias_bound", bias_bound, 3)
         self.bias_regions = _regions(bias_regions)
         self._sd = np.sqrt(np.diag(self.R))
 
     def __repr__(self) -> str:
-        return (f"PoseSensor(R={np.diag(self.R).tolist()}, bias_bound={self.bias_bound_default.tolist()}, "
-                f"regions={len(self.bias_regions)})")
+        return (
+            f"PoseSensor(R={np.diag(self.R).tolist()}, bias_bound={self.bias_bound_default.tolist()}, "
+            f"regions={len(self.bias_regions)})"
+        )
 
     def h(self, x: np.ndarray) -> np.ndarray:
         """``(x, y, θ)`` of each state."""

@@ -33,6 +33,7 @@ A set made by ``map_add``/``reduce`` therefore stays valid until two further ``m
 on its chain; touching a stale set raises ``SafeguardError``; ``copy()`` (and ``project``, ``stack``,
 ``linear_map`` ...) give independent arrays.
 """
+
 from __future__ import annotations
 
 import functools
@@ -261,8 +262,9 @@ def minkowski_polygon_2d(V: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.n
     return verts, edges
 
 
-def point_polygon_sqdist(x: np.ndarray, verts: np.ndarray, edges: np.ndarray,
-                         closest: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+def point_polygon_sqdist(
+    x: np.ndarray, verts: np.ndarray, edges: np.ndarray, closest: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Squared distance ``(...)`` from ``x (..., 2)`` to the convex CCW polygon (0 inside) and the
     closest boundary point ``(..., 2)`` (None with ``closest=False``; the polygon may then be shared by
     every point, ``verts``/``edges`` broadcasting against ``x``)."""
@@ -380,12 +382,18 @@ class ProbZonotope(ProbabilisticSet):
             d = c.shape[-1]
             if d < 1:
                 raise InputError(f"{cls.kind} center: expected shape (..., d) with d >= 1, got shape {c.shape}")
-            G = (np.zeros(c.shape[:-1] + (d, 0)) if generators is None
-                 else _as_float(f"{cls.kind} generators", generators, 2))
+            G = (
+                np.zeros(c.shape[:-1] + (d, 0))
+                if generators is None
+                else _as_float(f"{cls.kind} generators", generators, 2)
+            )
             if G.shape[-2] != d:
                 raise InputError(f"{cls.kind} generators: expected shape (..., {d}, g), got shape {G.shape}")
-            S = (np.zeros(c.shape[:-1] + (d, d)) if covariance is None
-                 else _as_float(f"{cls.kind} covariance", covariance, 2))
+            S = (
+                np.zeros(c.shape[:-1] + (d, d))
+                if covariance is None
+                else _as_float(f"{cls.kind} covariance", covariance, 2)
+            )
             if S.shape[-2:] != (d, d):
                 raise InputError(f"{cls.kind} covariance: expected shape (..., {d}, {d}), got shape {S.shape}")
             check_psd(f"{cls.kind} covariance", S)
@@ -614,7 +622,7 @@ class ProbZonotope(ProbabilisticSet):
             red = idx[..., : g - keep]
             Gr = np.take_along_axis(G, red[..., None, :], axis=-1)
             if keep:
-                out[..., :keep] = np.take_along_axis(G, idx[..., g - keep:][..., None, :], axis=-1)
+                out[..., :keep] = np.take_along_axis(G, idx[..., g - keep :][..., None, :], axis=-1)
             _, U = eigh_batch(Gr @ np.swapaxes(Gr, -1, -2))
             w = np.sum(np.abs(np.swapaxes(U, -1, -2) @ Gr), axis=-1) * (1.0 + 1e-12)
             out[..., keep:] = U * w[..., None, :]
@@ -728,8 +736,9 @@ class ProbZonotope(ProbabilisticSet):
         try:
             lv = np.asarray(levels, dtype=float)
         except (TypeError, ValueError):
-            raise InputError(f"relevel: expected confidence levels in (0, {M_MAX:g}], "
-                             f"got {type(levels).__name__}") from None
+            raise InputError(
+                f"relevel: expected confidence levels in (0, {M_MAX:g}], got {type(levels).__name__}"
+            ) from None
         # (0, M_MAX]: beyond, erf(m/√2) rounds to 1 and the radius erfc-underflows to infinity near m = 38 (an
         # infinite covariance, NaN where Σ is 0)
         if not np.all(np.isfinite(lv) & (lv > 0) & (lv <= M_MAX)):
@@ -737,8 +746,9 @@ class ProbZonotope(ProbabilisticSet):
         try:
             lv = np.broadcast_to(lv, self.batch_shape)
         except ValueError:
-            raise InputError(f"relevel: expected levels broadcastable to the batch shape {self.batch_shape}, "
-                             f"got shape {lv.shape}") from None
+            raise InputError(
+                f"relevel: expected levels broadcastable to the batch shape {self.batch_shape}, got shape {lv.shape}"
+            ) from None
         scale = radii(lv, self.dim) ** 2 / self.radius(m) ** 2
         return self._new(self._c, self.generators, self._S * scale[..., None, None])
 
@@ -768,8 +778,12 @@ class ProbZonotope(ProbabilisticSet):
         if p.ndim < 1 or p.shape[-1] != self.dim:
             raise InputError(f"contains: expected points of shape (..., {self.dim}), got shape {p.shape}")
         c, G, Q = self.confidence_shape(m)
-        finite = (np.isfinite(c).all(axis=-1) & np.isfinite(G).all(axis=(-2, -1)) & np.isfinite(Q).all(axis=(-2, -1))
-                  & np.isfinite(p).all(axis=-1))
+        finite = (
+            np.isfinite(c).all(axis=-1)
+            & np.isfinite(G).all(axis=(-2, -1))
+            & np.isfinite(Q).all(axis=(-2, -1))
+            & np.isfinite(p).all(axis=-1)
+        )
         if finite.all():
             return self._contains(p, c, G, Q)
         with np.errstate(invalid="ignore", over="ignore"):
@@ -829,8 +843,11 @@ class ProbZonotope(ProbabilisticSet):
 def _dims_index(dims: Sequence[int]) -> "slice | np.ndarray":
     """A contiguous ascending run of non-negative indices as a slice (views), otherwise an index array."""
     dims = list(dims)
-    if (dims and all(isinstance(i, (int, np.integer)) and i >= 0 for i in dims)
-            and dims == list(range(dims[0], dims[0] + len(dims)))):
+    if (
+        dims
+        and all(isinstance(i, (int, np.integer)) and i >= 0 for i in dims)
+        and dims == list(range(dims[0], dims[0] + len(dims)))
+    ):
         return slice(int(dims[0]), int(dims[0]) + len(dims))
     return np.asarray(dims, dtype=int)
 
@@ -872,8 +889,17 @@ def _group_by_set(y: np.ndarray, set_batch: tuple[int, ...]):
     return yg, restore
 
 
-def _apg_box_ls(y: np.ndarray, A: np.ndarray, beta: np.ndarray, z: np.ndarray, tk: float, its: range,
-                check: Callable[[int], bool], inside: np.ndarray, outside: np.ndarray):
+def _apg_box_ls(
+    y: np.ndarray,
+    A: np.ndarray,
+    beta: np.ndarray,
+    z: np.ndarray,
+    tk: float,
+    its: range,
+    check: Callable[[int], bool],
+    inside: np.ndarray,
+    outside: np.ndarray,
+):
     """Accelerated projected gradient on ``min_{|β|∞<=1} ½|y − Aβ|²`` for points ``y (S, P, d)`` against
     ``A (S, d, g)``, with the primal (inside) and dual (separating direction) certificates updated in place at
     the iterations where ``check(it)``. Returns the iterate ``(beta, z, tk)`` to continue from."""
@@ -919,8 +945,17 @@ def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400, grouped_it
     inside = np.zeros((S, P), dtype=bool)
     outside = np.zeros((S, P), dtype=bool)
     first = min(iters, grouped_iters)
-    beta, z, tk = _apg_box_ls(y, A, np.zeros((S, P, g)), np.zeros((S, P, g)), 1.0, range(first),
-                              lambda it: it in (first // 2 - 1, first - 1), inside, outside)
+    beta, z, tk = _apg_box_ls(
+        y,
+        A,
+        np.zeros((S, P, g)),
+        np.zeros((S, P, g)),
+        1.0,
+        range(first),
+        lambda it: it in (first // 2 - 1, first - 1),
+        inside,
+        outside,
+    )
     out = inside.copy()
     si, pi = np.nonzero(~(inside | outside))
     if si.size == 0:
@@ -928,8 +963,17 @@ def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400, grouped_it
     yu, Au = y[si, pi][:, None, :], A[si]  # the undecided points, one problem each
     ins = np.zeros((si.size, 1), dtype=bool)
     outs = np.zeros((si.size, 1), dtype=bool)
-    _apg_box_ls(yu, Au, beta[si, pi][:, None, :], z[si, pi][:, None, :], tk, range(first, iters),
-                lambda it: it % 20 == 19 or it == iters - 1, ins, outs)
+    _apg_box_ls(
+        yu,
+        Au,
+        beta[si, pi][:, None, :],
+        z[si, pi][:, None, :],
+        tk,
+        range(first, iters),
+        lambda it: it % 20 == 19 or it == iters - 1,
+        ins,
+        outs,
+    )
     out[si, pi] = ins[:, 0]
     undecided = np.flatnonzero(~(ins | outs)[:, 0])
     if undecided.size:

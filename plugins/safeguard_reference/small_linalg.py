@@ -5,6 +5,7 @@ Plain Python on array views; the kernels make them callable from compiled code w
 disk cache keys a kernel on its own file, so after editing this file clear ``__pycache__/*.nbi`` (or touch
 ``ekf.py`` and ``lqr.py``).
 """
+
 from __future__ import annotations
 
 import functools

@@ -11,6 +11,7 @@
 
 Scenario section ``[task]``: ``plugin = "rover-boxes"`` and the ranges above (defaults: the paper's).
 """
+
 from __future__ import annotations
 
 import math
@@ -36,8 +37,15 @@ COLLISION_PENALTY = 10.0
 OUT_OF_WORLD_PENALTY = 10.0
 TIME_PENALTY = 0.05
 
-RANGE_KEYS = ("start_x", "start_y", "start_theta", "obstacle_half_size", "obstacle_x", "upper_obstacle_y",
-              "lower_obstacle_y")
+RANGE_KEYS = (
+    "start_x",
+    "start_y",
+    "start_theta",
+    "obstacle_half_size",
+    "obstacle_x",
+    "upper_obstacle_y",
+    "lower_obstacle_y",
+)
 
 
 # -- observations -----------------------------------------------------------------------------------------
@@ -45,8 +53,10 @@ def obstacle_rows(obstacles: Sequence[Any]) -> np.ndarray:
     """Obstacle objects -> ``(2, 4)`` rows ``(cx, cy, half_x, half_y)``. Boxes are taken as they are; other
     convex obstacles by their axis-aligned bounding box (conservative). Exactly two are expected."""
     if len(obstacles) != N_OBSTACLES:
-        raise InputError(f"planner observation: expected {N_OBSTACLES} obstacles (the planner's training setup), "
-                         f"got {len(obstacles)}")
+        raise InputError(
+            f"planner observation: expected {N_OBSTACLES} obstacles (the planner's training setup), "
+            f"got {len(obstacles)}"
+        )
     rows = []
     for i, ob in enumerate(obstacles):
         ob = ob.at(0) if hasattr(ob, "at") else ob
@@ -58,8 +68,9 @@ def obstacle_rows(obstacles: Sequence[Any]) -> np.ndarray:
         elif hasattr(ob, "radius"):
             c, h = np.asarray(ob.center, float), np.full(len(ob.center), float(ob.radius))
         else:
-            raise InputError(f"planner observation: obstacle {i}: expected a Box, Polygon or Disk, "
-                             f"got {type(ob).__name__}")
+            raise InputError(
+                f"planner observation: obstacle {i}: expected a Box, Polygon or Disk, got {type(ob).__name__}"
+            )
         if len(c) != 2:
             raise InputError(f"planner observation: obstacle {i}: expected a 2-D obstacle, got {len(c)}-D")
         rows.append(np.concatenate([c, h]))
@@ -75,8 +86,9 @@ def make_observation(x_ref: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
     x = np.asarray(x_ref, float)
     ob = np.asarray(obstacles, float)
     if x.shape[-1:] != (4,) or ob.shape[-2:] != (N_OBSTACLES, 4):
-        raise InputError("planner observation: expected x_ref (..., 4) and obstacles (..., 2, 4), "
-                         f"got {x.shape} and {ob.shape}")
+        raise InputError(
+            f"planner observation: expected x_ref (..., 4) and obstacles (..., 2, 4), got {x.shape} and {ob.shape}"
+        )
     x = x.copy()
     x[..., 2] = wrap_angle(x[..., 2])
     order = np.argsort(ob[..., 0], axis=-1, kind="stable")
@@ -104,8 +116,9 @@ def _inside(p: np.ndarray, box: np.ndarray) -> np.ndarray:
     return np.all(np.abs(p - c) <= h, axis=-1)
 
 
-def first_event(p: np.ndarray, obstacles: np.ndarray, goal: np.ndarray,
-                bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def first_event(
+    p: np.ndarray, obstacles: np.ndarray, goal: np.ndarray, bounds: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Earliest event along dense positions ``p (B, T, 2)`` with obstacle rows ``(B, k, 4)``, goal boxes
     ``(B, 4)`` (or ``(4,)``) and bounds ``(B, 2, 2)`` (or ``(2, 2)``): returns ``(outcome (B,), index (B,))``.
 
@@ -146,13 +159,29 @@ class RoverBoxesTask(Task):
 
     observation_dim = OBS_DIM
 
-    def __init__(self, start_x: Any = (-7.0, -5.0), start_y: Any = (-1.0, 1.0),
-                 start_theta: Any = (-math.pi / 10, math.pi / 10), obstacle_half_size: Any = (0.75, 0.85),
-                 obstacle_x: Any = (-3.5, 3.5), upper_obstacle_y: Any = (-0.25, 3.0),
-                 lower_obstacle_y: Any = (-3.0, 0.25), min_x_gap: float = 2.0, *, world: Any = None,
-                 dynamics: Any = None) -> None:
-        given = dict(start_x=start_x, start_y=start_y, start_theta=start_theta, obstacle_half_size=obstacle_half_size,
-                     obstacle_x=obstacle_x, upper_obstacle_y=upper_obstacle_y, lower_obstacle_y=lower_obstacle_y)
+    def __init__(
+        self,
+        start_x: Any = (-7.0, -5.0),
+        start_y: Any = (-1.0, 1.0),
+        start_theta: Any = (-math.pi / 10, math.pi / 10),
+        obstacle_half_size: Any = (0.75, 0.85),
+        obstacle_x: Any = (-3.5, 3.5),
+        upper_obstacle_y: Any = (-0.25, 3.0),
+        lower_obstacle_y: Any = (-3.0, 0.25),
+        min_x_gap: float = 2.0,
+        *,
+        world: Any = None,
+        dynamics: Any = None,
+    ) -> None:
+        given = dict(
+            start_x=start_x,
+            start_y=start_y,
+            start_theta=start_theta,
+            obstacle_half_size=obstacle_half_size,
+            obstacle_x=obstacle_x,
+            upper_obstacle_y=upper_obstacle_y,
+            lower_obstacle_y=lower_obstacle_y,
+        )
         self.ranges = {k: _range(k, given[k]) for k in RANGE_KEYS}
         if not is_number(min_x_gap):
             raise ScenarioError(f"[task] min_x_gap: expected a non-negative number, got {min_x_gap!r}")
@@ -161,22 +190,29 @@ class RoverBoxesTask(Task):
             raise ScenarioError(f"[task] min_x_gap: expected a non-negative number, got {min_x_gap!r}")
         self.min_x_gap = float(gap)
         if self.ranges["obstacle_half_size"][0] < 0:
-            raise ScenarioError(f"[task] obstacle_half_size: expected non-negative half sizes, got "
-                                f"{list(self.ranges['obstacle_half_size'])}")
+            raise ScenarioError(
+                f"[task] obstacle_half_size: expected non-negative half sizes, got "
+                f"{list(self.ranges['obstacle_half_size'])}"
+            )
         lo, hi = self.ranges["obstacle_x"]
         if self.min_x_gap > hi - lo:
-            raise ScenarioError(f"[task] min_x_gap: expected at most the obstacle_x width {hi - lo}, "
-                                f"got {self.min_x_gap}")
+            raise ScenarioError(
+                f"[task] min_x_gap: expected at most the obstacle_x width {hi - lo}, got {self.min_x_gap}"
+            )
         if dynamics is not None and (int(dynamics.n_x) != 4 or tuple(dynamics.position_dims) != (0, 1)):
-            raise ScenarioError(f"[task] rover-boxes: expected dynamics with the state (x, y, θ, v), got n_x = "
-                                f"{int(dynamics.n_x)}, position_dims = {list(dynamics.position_dims)}")
+            raise ScenarioError(
+                f"[task] rover-boxes: expected dynamics with the state (x, y, θ, v), got n_x = "
+                f"{int(dynamics.n_x)}, position_dims = {list(dynamics.position_dims)}"
+            )
         if world is None:
             from safeguard_core.scenario import load_scenario
 
             world = load_scenario().world
         if np.asarray(world.bounds).shape != (2, 2):
-            raise ScenarioError(f"[task] rover-boxes: expected a 2-D [world] (bounds (2, 2)), got bounds of shape "
-                                f"{np.asarray(world.bounds).shape}")
+            raise ScenarioError(
+                f"[task] rover-boxes: expected a 2-D [world] (bounds (2, 2)), got bounds of shape "
+                f"{np.asarray(world.bounds).shape}"
+            )
         self.world = world
 
     def __repr__(self) -> str:
@@ -215,8 +251,10 @@ class RoverBoxesTask(Task):
         self._check_worlds(start, obstacles)
         bounds = np.asarray(w.bounds, float)
         goal = Box(np.asarray(w.goal.center, float), np.asarray(w.goal.half_sizes, float))
-        return [World(bounds, start[i], goal, tuple(Box(o[:2], o[2:]) for o in obstacles[i]), float(w.footprint))
-                for i in range(n)]
+        return [
+            World(bounds, start[i], goal, tuple(Box(o[:2], o[2:]) for o in obstacles[i]), float(w.footprint))
+            for i in range(n)
+        ]
 
     def _check_worlds(self, start: np.ndarray, obstacles: np.ndarray) -> None:
         """Ranges that draw a start outside the bounds or inside an obstacle make no valid world (every
@@ -229,16 +267,19 @@ class RoverBoxesTask(Task):
         for bad, what in ((outside, f"outside [world] bounds {b.tolist()}"), (inside, "inside one of its obstacles")):
             if np.any(bad):
                 i = int(np.argmax(bad))
-                raise InputError(f"[task]: environment {i} starts at {np.round(p[i], 3).tolist()}, {what}; "
-                                 "make the start and obstacle ranges exclusive")
+                raise InputError(
+                    f"[task]: environment {i} starts at {np.round(p[i], 3).tolist()}, {what}; "
+                    "make the start and obstacle ranges exclusive"
+                )
 
     # -- observation ----------------------------------------------------------------------------------------
     def observe(self, world: Any, x_ref: np.ndarray) -> np.ndarray:
         """Reference state ``(4,)`` in ``world`` (its two obstacles) -> observation ``(12,)``."""
         x = np.asarray(x_ref, dtype=float)
         if x.shape != (4,) or not np.all(np.isfinite(x)):
-            raise InputError("rover-boxes task: expected a finite reference state (x, y, θ, v) of shape (4,), "
-                             f"got {x.shape}")
+            raise InputError(
+                f"rover-boxes task: expected a finite reference state (x, y, θ, v) of shape (4,), got {x.shape}"
+            )
         return make_observation(x, obstacle_rows(world.obstacles))
 
     def observe_batch(self, worlds: Sequence[Any], x_refs: np.ndarray) -> np.ndarray:
@@ -257,8 +298,9 @@ class RoverBoxesTask(Task):
         return lo, hi
 
     # -- training -----------------------------------------------------------------------------------------------
-    def evaluate_segment(self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate_segment(
+        self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Reward per segment: ``PROGRESS_WEIGHT·(d_before − d_after) − TIME_PENALTY`` with ``d`` the distance
         to the goal box, plus ``GOAL_BONUS`` on reaching it, minus ``COLLISION_PENALTY`` /
         ``OUT_OF_WORLD_PENALTY``. On an event the position used for ``d_after`` is the one where it happened."""

@@ -7,6 +7,7 @@ switch, plugin); 130 interrupted. ``docs/errors.md`` lists the one-line messages
 Feature modules attach their own commands: each module in ``COMMAND_MODULES`` defines
 ``register(main: click.Group, bench: click.Group)``.
 """
+
 from __future__ import annotations
 
 import errno
@@ -41,8 +42,10 @@ def emit_json(data: Any) -> None:
     click.echo(json.dumps(to_plain(data), indent=2, allow_nan=False))
 
 
-SET_HELP = ("Override one scenario key, SECTION.KEY=VALUE with a TOML value (repeatable), e.g. "
-            "--set sensor.bias_bound=[0.3,0.3,0] --set set_type.plugin=zonotope.")
+SET_HELP = (
+    "Override one scenario key, SECTION.KEY=VALUE with a TOML value (repeatable), e.g. "
+    "--set sensor.bias_bound=[0.3,0.3,0] --set set_type.plugin=zonotope."
+)
 
 
 def scenario_option(f):
@@ -59,16 +62,22 @@ def scenario_option(f):
 
     wrapper = click.option("--set", "scenario_sets", multiple=True, metavar="SECTION.KEY=VALUE", help=SET_HELP)(wrapper)
     return click.option(
-        "--scenario", "scenario_path", default=None, metavar="NAME|FILE",
+        "--scenario",
+        "scenario_path",
+        default=None,
+        metavar="NAME|FILE",
         help="A registered scenario (safeguard scenario list) or a scenario TOML file (default: rover).",
     )(wrapper)
 
 
 #: ``--candidates``, the same on every planning command (run, campaign, compare): overrides [safeguard] max_candidates.
 candidates_option = click.option(
-    "--candidates", type=click.IntRange(min=0), default=None,
+    "--candidates",
+    type=click.IntRange(min=0),
+    default=None,
     help="Sampled candidates per segment when the mode is unsafe (reproducible budget; default: "
-         "[safeguard] max_candidates).")
+    "[safeguard] max_candidates).",
+)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -114,8 +123,9 @@ def scenario_group() -> None:
 
 
 @scenario_group.command("list")
-@click.option("--json", "as_json", is_flag=True,
-              help="Print a JSON list of {name, distribution, module, path, description}.")
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print a JSON list of {name, distribution, module, path, description}."
+)
 def scenario_list(as_json: bool) -> None:
     """List the scenarios the installed plugins register (names for --scenario NAME)."""
     from ..registry import Session
@@ -126,7 +136,8 @@ def scenario_list(as_json: bool) -> None:
         emit_json(rows)
         return
     table = [("NAME", "DISTRIBUTION", "PATH", "DESCRIPTION")] + [
-        (r["name"], r["distribution"], r["path"], one_line(r["description"])) for r in rows]
+        (r["name"], r["distribution"], r["path"], one_line(r["description"])) for r in rows
+    ]
     widths = [max(len(r[i]) for r in table) for i in range(3)]
     for r in table:
         click.echo("  ".join([v.ljust(w) for v, w in zip(r[:3], widths)] + [r[3]]).rstrip())
@@ -134,12 +145,18 @@ def scenario_list(as_json: bool) -> None:
 
 @scenario_group.command("show")
 @click.argument("scenario", required=False, metavar="[NAME|FILE]")
-@click.option("--scenario", "scenario_opt", default=None, metavar="NAME|FILE",
-              help="The same as the NAME|FILE argument (as on every other command).")
+@click.option(
+    "--scenario",
+    "scenario_opt",
+    default=None,
+    metavar="NAME|FILE",
+    help="The same as the NAME|FILE argument (as on every other command).",
+)
 @click.option("--set", "scenario_sets", multiple=True, metavar="SECTION.KEY=VALUE", help=SET_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML-like text.")
-def scenario_show(scenario: str | None, scenario_opt: str | None, scenario_sets: tuple[str, ...],
-                  as_json: bool) -> None:
+def scenario_show(
+    scenario: str | None, scenario_opt: str | None, scenario_sets: tuple[str, ...], as_json: bool
+) -> None:
     """Validate a registered scenario or a scenario file (default: rover), with any --set applied, and print
     it with every default filled in."""
     from ..errors import InputError
@@ -147,8 +164,9 @@ def scenario_show(scenario: str | None, scenario_opt: str | None, scenario_sets:
     from ..scenario import resolve_scenario
 
     if scenario is not None and scenario_opt is not None and scenario != scenario_opt:
-        raise InputError(f"--scenario: expected one scenario, got the argument {scenario!r} and --scenario "
-                         f"{scenario_opt!r}")
+        raise InputError(
+            f"--scenario: expected one scenario, got the argument {scenario!r} and --scenario {scenario_opt!r}"
+        )
     scenario = scenario if scenario is not None else scenario_opt
     session = Session()
     scenario = resolve_scenario(scenario, scenario_sets, session, option="SCENARIO")
@@ -193,8 +211,18 @@ _attach_command_modules()
 
 
 #: ``OSError`` numbers that mean the user named a path that cannot be used (exit 2, like other bad input).
-BAD_PATH_ERRNOS = {errno.EACCES, errno.EPERM, errno.EISDIR, errno.ENOTDIR, errno.ENOENT, errno.EROFS,
-                   errno.EEXIST, errno.ENAMETOOLONG, errno.ELOOP, errno.EINVAL}
+BAD_PATH_ERRNOS = {
+    errno.EACCES,
+    errno.EPERM,
+    errno.EISDIR,
+    errno.ENOTDIR,
+    errno.ENOENT,
+    errno.EROFS,
+    errno.EEXIST,
+    errno.ENAMETOOLONG,
+    errno.ELOOP,
+    errno.EINVAL,
+}
 
 
 def _fail(message: str, code: int) -> int:
@@ -237,8 +265,9 @@ def run(argv: list[str] | None = None) -> int:
         import traceback
 
         frame = traceback.extract_tb(exc.__traceback__)[-1]
-        return _fail(f"internal error: {type(exc).__name__}: {exc} (at {frame.filename}:{frame.lineno}; "
-                     "please report it)", 1)
+        return _fail(
+            f"internal error: {type(exc).__name__}: {exc} (at {frame.filename}:{frame.lineno}; please report it)", 1
+        )
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 

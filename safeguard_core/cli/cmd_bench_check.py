@@ -17,6 +17,7 @@ in five):
 - with ``--memory N``: the peak of traced allocations (``tracemalloc``; numpy's buffers) of one call checking
   ``N`` candidates, total and per candidate (the check works in chunks of ``safeguard.CHECK_CHUNK``).
 """
+
 from __future__ import annotations
 
 import math
@@ -91,9 +92,14 @@ def bench_check(repeats: int = 101, batch: int = 1000, memory: int = 0, scenario
             _, peak = tracemalloc.get_traced_memory()
         finally:
             tracemalloc.stop()
-        out.update({"memory_candidates": memory, "memory_peak_mb": peak / 2**20,
-                    "memory_kb_per_candidate": peak / memory / 1024,
-                    "memory_check_us_per_candidate": elapsed / memory * 1e6})
+        out.update(
+            {
+                "memory_candidates": memory,
+                "memory_peak_mb": peak / 2**20,
+                "memory_kb_per_candidate": peak / memory / 1024,
+                "memory_check_us_per_candidate": elapsed / memory * 1e6,
+            }
+        )
     return out
 
 
@@ -102,11 +108,21 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @bench.command("check")
     @scenario_option
-    @click.option("--repeats", type=click.IntRange(min=1), default=101, show_default=True,
-                  help="Rounds (one batched and five single checks each); the figures are their medians.")
+    @click.option(
+        "--repeats",
+        type=click.IntRange(min=1),
+        default=101,
+        show_default=True,
+        help="Rounds (one batched and five single checks each); the figures are their medians.",
+    )
     @click.option("--batch", type=click.IntRange(min=1, max=MAX_BATCH), default=1000, show_default=True)
-    @click.option("--memory", type=click.IntRange(min=0, max=MAX_MEMORY_CANDIDATES), default=0, show_default=True,
-                  help="Also trace the peak memory of one call checking this many candidates (e.g. 100000).")
+    @click.option(
+        "--memory",
+        type=click.IntRange(min=0, max=MAX_MEMORY_CANDIDATES),
+        default=0,
+        show_default=True,
+        help="Also trace the peak memory of one call checking this many candidates (e.g. 100000).",
+    )
     @click.option("--json", "as_json", is_flag=True)
     def bench_check_cmd(scenario_path, repeats, batch, memory, as_json):
         """Safety-check cost per candidate (reach + fail-safe tail + collision check), batched and single."""
@@ -114,10 +130,14 @@ def register(main: click.Group, bench: click.Group) -> None:
         if as_json:
             emit_json(data)
             return
-        click.echo(f"check: {data['check_us_per_candidate']:.1f} us/candidate batched ({batch}), "
-                   f"{data['single_check_ms']:.3f} ms single; "
-                   f"{data['candidates_per_segment_budget']} candidates fit in "
-                   f"one {data['segment_duration_s']:g} s segment")
+        click.echo(
+            f"check: {data['check_us_per_candidate']:.1f} us/candidate batched ({batch}), "
+            f"{data['single_check_ms']:.3f} ms single; "
+            f"{data['candidates_per_segment_budget']} candidates fit in "
+            f"one {data['segment_duration_s']:g} s segment"
+        )
         if memory:
-            click.echo(f"memory: {data['memory_peak_mb']:.0f} MB peak for {memory} candidates "
-                       f"({data['memory_kb_per_candidate']:.1f} KB each)")
+            click.echo(
+                f"memory: {data['memory_peak_mb']:.0f} MB peak for {memory} candidates "
+                f"({data['memory_kb_per_candidate']:.1f} KB each)"
+            )

@@ -6,6 +6,7 @@ scenario's two boxes. The 3-D figure (``exact3d_*``) checks 500 candidates × 26
 a full covariance) against two boxes: 30 % of the sets anywhere in a 8 m cube (mostly far), the rest around a
 box face, edge or corner (straddling or just missing it, like the 2-D ``near`` scene).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -75,8 +76,14 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     boxes = [Box([-1.5, 0.5], [0.8, 0.8]), Box([1.5, -0.9], [0.8, 0.8])]
     n, T, g = 1000, 26, 30
-    out: dict[str, Any] = {"seed": seed, "repeats": repeats, "candidates": n, "steps": T, "obstacles": 2,
-                           "generators": g}
+    out: dict[str, Any] = {
+        "seed": seed,
+        "repeats": repeats,
+        "candidates": n,
+        "steps": T,
+        "obstacles": 2,
+        "generators": g,
+    }
     for label, near in (("", False), ("_near", True)):
         c, G, S = _scene(rng, n, T, g, near)
         sets = wrap(c, G, S)
@@ -141,8 +148,13 @@ def register(main, bench) -> None:
 
     @bench.command("sets")
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
-    @click.option("--repeats", type=click.IntRange(min=1, max=1000), default=5, show_default=True,
-                  help="Timing repeats (medians are reported).")
+    @click.option(
+        "--repeats",
+        type=click.IntRange(min=1, max=1000),
+        default=5,
+        show_default=True,
+        help="Timing repeats (medians are reported).",
+    )
     def bench_sets_cmd(as_json: bool, repeats: int) -> None:
         """Collision-check throughput (exact, fcl) and order-reduction cost."""
         res = bench_sets(repeats=repeats)

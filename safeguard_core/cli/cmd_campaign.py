@@ -1,4 +1,5 @@
 """CLI: ``safeguard campaign`` — the paper's Fig. 4: all (Q, R, b̄) factor scenarios × random environments."""
+
 from __future__ import annotations
 
 import click
@@ -7,49 +8,91 @@ import click
 def register(main: click.Group, bench: click.Group) -> None:
     from . import candidates_option, emit_json, scenario_option
 
-    @main.command("campaign",
-                  short_help="The paper's Fig. 4 campaign: every (Q, R, b̄) scenario, both planners, rollouts.")
+    @main.command(
+        "campaign", short_help="The paper's Fig. 4 campaign: every (Q, R, b̄) scenario, both planners, rollouts."
+    )
     @scenario_option
-    @click.option("--factors", default="1,2,3", show_default=True,
-                  help="Comma-separated factors in (0, 1000]; each of Q, R and b̄ is scaled by each (len**3 scenarios).")
-    @click.option("--envs", type=click.IntRange(min=1), default=50, show_default=True,
-                  help="Random environments (the same ones for every scenario).")
-    @click.option("--rollouts", type=click.IntRange(min=1), default=100, show_default=True,
-                  help="Rollouts per plan and environment.")
+    @click.option(
+        "--factors",
+        default="1,2,3",
+        show_default=True,
+        help="Comma-separated factors in (0, 1000]; each of Q, R and b̄ is scaled by each (len**3 scenarios).",
+    )
+    @click.option(
+        "--envs",
+        type=click.IntRange(min=1),
+        default=50,
+        show_default=True,
+        help="Random environments (the same ones for every scenario).",
+    )
+    @click.option(
+        "--rollouts",
+        type=click.IntRange(min=1),
+        default=100,
+        show_default=True,
+        help="Rollouts per plan and environment.",
+    )
     @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed (default: [scenario] seed).")
-    @click.option("--workers", type=click.IntRange(min=1), default=None,
-                  help="Parallel workers (default: the number of CPUs).")
-    @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-                  help="local: a process pool; ray: Ray tasks (needs safeguard-core[ray]).")
+    @click.option(
+        "--workers", type=click.IntRange(min=1), default=None, help="Parallel workers (default: the number of CPUs)."
+    )
+    @click.option(
+        "--backend",
+        type=click.Choice(["local", "ray"]),
+        default="local",
+        show_default=True,
+        help="local: a process pool; ray: Ray tasks (needs safeguard-core[ray]).",
+    )
     @candidates_option
-    @click.option("--out", type=click.Path(file_okay=False), required=True,
-                  help="Output directory (holds the resumable journal; rerun with it to resume).")
+    @click.option(
+        "--out",
+        type=click.Path(file_okay=False),
+        required=True,
+        help="Output directory (holds the resumable journal; rerun with it to resume).",
+    )
     @click.option("--no-progress", is_flag=True, help="No progress bar on stderr.")
     @click.option("--json", "as_json", is_flag=True, help="Print campaign.json.")
-    def campaign_cmd(scenario_path, factors, envs, rollouts, seed, workers, backend, candidates, out, no_progress,
-                     as_json):
+    def campaign_cmd(
+        scenario_path, factors, envs, rollouts, seed, workers, backend, candidates, out, no_progress, as_json
+    ):
         """Fig. 4: for every (Q, R, b̄) factor scenario, plan with the planner alone and safeguarded in the
         same random environments and simulate rollouts; writes campaign.json, campaign.csv and fig4a.png
         to OUT. Interrupted campaigns resume from OUT/journal.jsonl; one campaign at a time per OUT."""
         from ..experiments.campaign import parse_factors, run_campaign
 
-        data = run_campaign(scenario_path, parse_factors(factors), envs, rollouts, seed, workers, backend, out,
-                            candidates, progress=not no_progress)
+        data = run_campaign(
+            scenario_path,
+            parse_factors(factors),
+            envs,
+            rollouts,
+            seed,
+            workers,
+            backend,
+            out,
+            candidates,
+            progress=not no_progress,
+        )
         if "plot_error" in data:
             click.echo(f"warning: {data['plot_error']}", err=True)
         if as_json:
             emit_json(data)
             return
-        click.echo(f"{'q':>4} {'r':>4} {'b':>4}  {'safe direct':>11} {'safe safeguarded':>16} {'fail-safe':>9}"
-                   f" {'goal direct':>11} {'goal safeg.':>11}")
+        click.echo(
+            f"{'q':>4} {'r':>4} {'b':>4}  {'safe direct':>11} {'safe safeguarded':>16} {'fail-safe':>9}"
+            f" {'goal direct':>11} {'goal safeg.':>11}"
+        )
         for s in sorted(data["scenarios"], key=lambda s: (s["total"], s["q"], s["r"], s["b"])):
             d, g = s["direct"], s["safeguarded"]
-            click.echo(f"{s['q']:>4g} {s['r']:>4g} {s['b']:>4g}  {d['safe_fraction']:>11.2%} "
-                       f"{g['safe_fraction']:>16.2%}"
-                       f" {g['failsafe_fraction']:>9.0%} {d['goal_fraction']:>11.2%} {g['goal_fraction']:>11.2%}")
-        click.echo(f"collisions: direct {data['direct_collisions']}, safeguarded {data['safeguarded_collisions']}"
-                   f" of {data['total_rollouts_per_planner']} rollouts each; {data['computed_units']} units computed,"
-                   f" {data['resumed_units']} resumed; {data['elapsed_s']:.1f} s")
+            click.echo(
+                f"{s['q']:>4g} {s['r']:>4g} {s['b']:>4g}  {d['safe_fraction']:>11.2%} "
+                f"{g['safe_fraction']:>16.2%}"
+                f" {g['failsafe_fraction']:>9.0%} {d['goal_fraction']:>11.2%} {g['goal_fraction']:>11.2%}"
+            )
+        click.echo(
+            f"collisions: direct {data['direct_collisions']}, safeguarded {data['safeguarded_collisions']}"
+            f" of {data['total_rollouts_per_planner']} rollouts each; {data['computed_units']} units computed,"
+            f" {data['resumed_units']} resumed; {data['elapsed_s']:.1f} s"
+        )
         click.echo(f"wrote {out}/{', '.join(f for f in data['files'] if f != 'journal.jsonl')}")
 
     @main.command("campaign-table", short_help="Finished campaigns side by side, as a Markdown table.")

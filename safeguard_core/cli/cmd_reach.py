@@ -1,4 +1,5 @@
 """CLI: ``safeguard reach``, ``safeguard validate`` and ``safeguard bench reach``."""
+
 from __future__ import annotations
 
 import itertools
@@ -83,8 +84,10 @@ def check_finite_result(what: str, *arrays: np.ndarray) -> None:
     uncertainty is too large for the analysis, e.g. a heading variance whose linearization error diverges)."""
     for a in arrays:
         if not np.all(np.isfinite(np.asarray(a, dtype=float))):
-            raise InputError(f"{what}: the reach sets diverged to NaN or infinity (the uncertainty in Q, R, P0 or "
-                             "bias_bound is too large for the analysis to bound)")
+            raise InputError(
+                f"{what}: the reach sets diverged to NaN or infinity (the uncertainty in Q, R, P0 or "
+                "bias_bound is too large for the analysis to bound)"
+            )
 
 
 def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
@@ -94,8 +97,17 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
 
     sc = stack.scenario
     ref = make_references(stack.dynamics, sc.world.start, params)
-    res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                P0=stack.estimator.P0, linearization=linearization)
+    res = reach(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=stack.estimator.P0,
+        linearization=linearization,
+    )
     c, G, E = res.position.confidence_parts(sc.m)
     from scipy import stats
 
@@ -108,26 +120,50 @@ def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> di
     for k in range(c.shape[0]):
         g = G[k]
         g = g[:, np.any(g != 0, axis=0)]
-        steps.append({"k": k, "reference": ref.x[k].tolist(), "center": c[k].tolist(), "generators": g.tolist(),
-                      "covariance": cov[k].tolist(), "radius": r})
+        steps.append(
+            {
+                "k": k,
+                "reference": ref.x[k].tolist(),
+                "center": c[k].tolist(),
+                "generators": g.tolist(),
+                "covariance": cov[k].tolist(),
+                "radius": r,
+            }
+        )
     dyn = stack.dynamics
-    return {"params": np.asarray(params).tolist(), "param_names": param_names(dyn),
-            "state_names": state_names(dyn), "position_dims": [int(i) for i in dyn.position_dims],
-            "position_names": position_names(dyn), "m": sc.m, "segment_end": ref.segment_end,
-            "dt": ref.dt, "linearization": linearization, "steps": steps}
+    return {
+        "params": np.asarray(params).tolist(),
+        "param_names": param_names(dyn),
+        "state_names": state_names(dyn),
+        "position_dims": [int(i) for i in dyn.position_dims],
+        "position_names": position_names(dyn),
+        "m": sc.m,
+        "segment_end": ref.segment_end,
+        "dt": ref.dt,
+        "linearization": linearization,
+        "steps": steps,
+    }
 
 
 def reach_text(data: dict[str, Any]) -> list[str]:
     """``reach``'s table: per step the reference's position coordinates, the number of generators and the
     position set's standard deviations (one column per position coordinate, named by ``state_names``)."""
     names, dims = data["position_names"], data["position_dims"]
-    lines = [f"{'k':>3} " + " ".join(f"{n + '_ref':>8}" for n in names) + f" {'gens':>5} "
-             + " ".join(f"{'sd_' + n:>8}" for n in names)]
+    lines = [
+        f"{'k':>3} "
+        + " ".join(f"{n + '_ref':>8}" for n in names)
+        + f" {'gens':>5} "
+        + " ".join(f"{'sd_' + n:>8}" for n in names)
+    ]
     for s in data["steps"]:
         sd = np.sqrt(np.diagonal(np.asarray(s["covariance"])))
         gens = len(s["generators"][0]) if s["generators"] else 0
-        lines.append(f"{s['k']:>3} " + " ".join(f"{s['reference'][i]:8.3f}" for i in dims) + f" {gens:>5} "
-                     + " ".join(f"{v:8.4f}" for v in sd))
+        lines.append(
+            f"{s['k']:>3} "
+            + " ".join(f"{s['reference'][i]:8.3f}" for i in dims)
+            + f" {gens:>5} "
+            + " ".join(f"{v:8.4f}" for v in sd)
+        )
     return lines
 
 
@@ -135,8 +171,9 @@ def _nan_option(name: str) -> float:
     raise click.BadParameter("expected a number, got nan", param_hint=f"'{name}'")
 
 
-def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: float, linearization: str,
-                      params: np.ndarray | None = None) -> dict[str, Any]:
+def validate_scenario(
+    stack, rollouts: int, bias_model: str, seed: int, alpha: float, linearization: str, params: np.ndarray | None = None
+) -> dict[str, Any]:
     """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
     from ..reach import reach
     from ..references import make_references
@@ -144,17 +181,46 @@ def validate_scenario(stack, rollouts: int, bias_model: str, seed: int, alpha: f
     from ..validate import coverage
 
     sc = stack.scenario
-    p = check_candidate(stack, sc.simulation["reference_params"] if params is None else params,
-                        "[simulation] reference_params" if params is None else "params")
+    p = check_candidate(
+        stack,
+        sc.simulation["reference_params"] if params is None else params,
+        "[simulation] reference_params" if params is None else "params",
+    )
     ref = make_references(stack.dynamics, sc.world.start, p)
-    res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                P0=stack.estimator.P0, linearization=linearization, keep=("state",))
+    res = reach(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=stack.estimator.P0,
+        linearization=linearization,
+        keep=("state",),
+    )
     c, G, E = res.position.confidence_parts(sc.m)
     check_finite_result("validate", res.state.center, c, G, E)
-    sim = simulate(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.estimator.P0,
-                   np.random.default_rng(seed), rollouts, bias_model)
-    rep = coverage(sim.x, res.state, res.position, list(stack.dynamics.position_dims), sc.m, alpha,
-                   angle_dims=tuple(stack.dynamics.angle_dims))
+    sim = simulate(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.estimator.P0,
+        np.random.default_rng(seed),
+        rollouts,
+        bias_model,
+    )
+    rep = coverage(
+        sim.x,
+        res.state,
+        res.position,
+        list(stack.dynamics.position_dims),
+        sc.m,
+        alpha,
+        angle_dims=tuple(stack.dynamics.angle_dims),
+    )
     out = rep.as_dict()
     out.update({"bias_model": bias_model, "seed": seed, "scenario": sc.name})
     return out
@@ -235,12 +301,21 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
         nonrecursive.append(lambda run=run: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"))
     rec = median_times_interleaved(recursive, cheap)
     non = median_times_interleaved(nonrecursive, max(1, min(repeats, 3))) if baseline else [None] * len(rows)
-    table = [{"segment": s, "recursive_ms": a * 1e3, "nonrecursive_ms": None if b is None else b * 1e3}
-             for s, a, b in zip(rows, rec, non)]
+    table = [
+        {"segment": s, "recursive_ms": a * 1e3, "nonrecursive_ms": None if b is None else b * 1e3}
+        for s, a, b in zip(rows, rec, non)
+    ]
     first, last = table[0], table[-1]
-    extra = {} if baseline else {"nonrecursive_skipped": f"{type(stack.estimator).__name__}.error_model declares an "
-                                                         "offset or spread, which the baseline does not model"}
-    return {**extra,
+    extra = (
+        {}
+        if baseline
+        else {
+            "nonrecursive_skipped": f"{type(stack.estimator).__name__}.error_model declares an "
+            "offset or spread, which the baseline does not model"
+        }
+    )
+    return {
+        **extra,
         "single_ms": single * 1e3,
         "batched_us_per_candidate": batched / batch * 1e6,
         "batched_gains_ms": gains * 1e3,
@@ -259,18 +334,28 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @main.command("reach")
     @scenario_option
-    @click.option("--params", "params_text", default=None, metavar="V1,V2,...",
-                  help="Trajectory parameters of the candidate, comma-separated, in the order of the dynamics' "
-                       "param_names (default: the scenario's [simulation] reference_params).")
-    @click.option("--linearization", type=click.Choice(["gaussian", "zonotope", "off"]), default=None,
-                  help="Override the scenario's linearization-error model.")
+    @click.option(
+        "--params",
+        "params_text",
+        default=None,
+        metavar="V1,V2,...",
+        help="Trajectory parameters of the candidate, comma-separated, in the order of the dynamics' "
+        "param_names (default: the scenario's [simulation] reference_params).",
+    )
+    @click.option(
+        "--linearization",
+        type=click.Choice(["gaussian", "zonotope", "off"]),
+        default=None,
+        help="Override the scenario's linearization-error model.",
+    )
     @click.option("--json", "as_json", is_flag=True, help="Print the per-step position sets as JSON.")
     def reach_cmd(scenario_path, params_text, linearization, as_json):
         """Position sets of one candidate (segment + braking tail) from the scenario's start."""
         stack = _stack(scenario_path)
         if params_text is None:
-            params = check_candidate(stack, stack.scenario.simulation["reference_params"],
-                                     "[simulation] reference_params")
+            params = check_candidate(
+                stack, stack.scenario.simulation["reference_params"], "[simulation] reference_params"
+            )
         else:
             params = parse_params(stack, params_text)
         data = reach_json(stack, params, linearization or stack.scenario.linearization)
@@ -283,15 +368,25 @@ def register(main: click.Group, bench: click.Group) -> None:
     @main.command("validate")
     @scenario_option
     @click.option("--rollouts", type=click.IntRange(min=10), default=2000, show_default=True)
-    @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS) + ["all"]), default="all",
-                  show_default=True)
+    @click.option(
+        "--bias", "bias_model", type=click.Choice(list(BIAS_MODELS) + ["all"]), default="all", show_default=True
+    )
     @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-    @click.option("--alpha", type=click.FloatRange(1e-9, 0.5), default=1e-3, show_default=True,
-                  callback=lambda ctx, param, v: v if v == v else _nan_option("--alpha"),  # NaN passes FloatRange
-                  help="False-alarm rate of each validation (Bonferroni over steps).")
+    @click.option(
+        "--alpha",
+        type=click.FloatRange(1e-9, 0.5),
+        default=1e-3,
+        show_default=True,
+        callback=lambda ctx, param, v: v if v == v else _nan_option("--alpha"),  # NaN passes FloatRange
+        help="False-alarm rate of each validation (Bonferroni over steps).",
+    )
     @click.option("--set-type", default=None, help="Override the scenario's set type (e.g. gaussian).")
-    @click.option("--linearization", type=click.Choice(["gaussian", "zonotope", "off"]), default=None,
-                  help="Override the scenario's linearization-error model.")
+    @click.option(
+        "--linearization",
+        type=click.Choice(["gaussian", "zonotope", "off"]),
+        default=None,
+        help="Override the scenario's linearization-error model.",
+    )
     @click.option("--sweep", is_flag=True, help="All 27 (Q, R, b) factor scenarios of the paper.")
     @click.option("--json", "as_json", is_flag=True)
     def validate_cmd(scenario_path, rollouts, bias_model, seed, alpha, set_type, linearization, sweep, as_json):
@@ -307,15 +402,16 @@ def register(main: click.Group, bench: click.Group) -> None:
         factors = list(itertools.product(FACTORS, repeat=3)) if sweep else [(1, 1, 1)]
         session = Session()
         # every scenario is built (and so validated) before the first Monte Carlo run
-        stacks = [(q, r, b,
-                   (base.scaled_uncertainty(q, r, b, session) if sweep else base).build(session, ANALYSIS_KINDS))
-                  for (q, r, b) in factors]
+        stacks = [
+            (q, r, b, (base.scaled_uncertainty(q, r, b, session) if sweep else base).build(session, ANALYSIS_KINDS))
+            for (q, r, b) in factors
+        ]
         dyn, sensor = stacks[0][3].dynamics, stacks[0][3].sensor
         check_rollouts("--rollouts", rollouts, int(dyn.segment_steps) + int(dyn.fail_safe_steps), dyn, sensor)
         for _, _, _, st in stacks:
             check_candidate(st, st.scenario.simulation["reference_params"], "[simulation] reference_params")
         results = []
-        for (q, r, b, stack) in stacks:
+        for q, r, b, stack in stacks:
             sc = stack.scenario
             for model in models:
                 res = validate_scenario(stack, rollouts, model, seed, alpha, linearization or sc.linearization)
@@ -323,8 +419,10 @@ def register(main: click.Group, bench: click.Group) -> None:
                 results.append(res)
                 if not as_json:
                     mark = "ok  " if res["passed"] else "FAIL"
-                    click.echo(f"{mark} q={q} r={r} b={b} bias={model:<8} min_coverage={res['min_coverage']:.4f} "
-                               f"nominal={res['nominal']:.4f} lower_bound={res['lower_bound']:.4f}")
+                    click.echo(
+                        f"{mark} q={q} r={r} b={b} bias={model:<8} min_coverage={res['min_coverage']:.4f} "
+                        f"nominal={res['nominal']:.4f} lower_bound={res['lower_bound']:.4f}"
+                    )
         passed = all(r["passed"] for r in results)
         summary = {
             "passed": passed,
@@ -341,8 +439,9 @@ def register(main: click.Group, bench: click.Group) -> None:
         if as_json:
             emit_json(summary)
         else:
-            click.echo(f"{'passed' if passed else 'FAILED'}: "
-                       f"{sum(r['passed'] for r in results)}/{len(results)} validations")
+            click.echo(
+                f"{'passed' if passed else 'FAILED'}: {sum(r['passed'] for r in results)}/{len(results)} validations"
+            )
         if not passed:
             raise click.exceptions.Exit(1)
 
@@ -357,8 +456,9 @@ def register(main: click.Group, bench: click.Group) -> None:
         if as_json:
             emit_json(data)
         else:
-            click.echo(f"single: {data['single_ms']:.3f} ms; "
-                       f"batched: {data['batched_us_per_candidate']:.2f} us/candidate")
+            click.echo(
+                f"single: {data['single_ms']:.3f} ms; batched: {data['batched_us_per_candidate']:.2f} us/candidate"
+            )
             for row in data["table1"]:
                 non = "n/a" if row["nonrecursive_ms"] is None else f"{row['nonrecursive_ms']:9.2f} ms"
                 click.echo(f"segment {row['segment']:>2}: recursive {row['recursive_ms']:8.3f} ms, non-recursive {non}")

@@ -1,4 +1,5 @@
 """CLI: ``safeguard run`` — the main demo: the planner alone vs safeguarded on one world, with rollouts."""
+
 from __future__ import annotations
 
 import contextlib
@@ -43,8 +44,11 @@ def plan_json(result: Any, stack: Any) -> dict[str, Any]:
     for name, plan in result.plans.items():
         ref = plan.reference
         plans[name] = {
-            "outcome": plan.outcome, "dt": ref.dt, "tail_start": ref.segment_end,
-            "x_ref": ref.x.round(10).tolist(), "u_ref": ref.u.round(10).tolist(),
+            "outcome": plan.outcome,
+            "dt": ref.dt,
+            "tail_start": ref.segment_end,
+            "x_ref": ref.x.round(10).tolist(),
+            "u_ref": ref.u.round(10).tolist(),
             "segments": [s.__dict__ for s in plan.segments],
         }
     return {
@@ -95,8 +99,17 @@ def run_png(result: Any, stack: Any) -> bytes:
         levels = result.risks[name].levels
         res = None
         if plan.reference.n_steps:
-            res = reach(plan.reference, dyn, stack.sensor, stack.estimator, stack.controller,
-                        stack.set_type, sc.m, P0=P0, linearization=sc.linearization)
+            res = reach(
+                plan.reference,
+                dyn,
+                stack.sensor,
+                stack.estimator,
+                stack.controller,
+                stack.set_type,
+                sc.m,
+                P0=P0,
+                linearization=sc.linearization,
+            )
         title = "planner alone" if name == "direct" else "safeguarded"
         for ax, view in zip(row, views):
             sdims = tuple(pos[i] for i in view)  # state coordinates of this view
@@ -108,12 +121,16 @@ def run_png(result: Any, stack: Any) -> bytes:
                 draw_sets(ax, res.position, sc.m, view, levels=levels)
             draw_rollouts(ax, sim, sdims, max_lines=100)
             draw_reference(ax, plan.reference, sdims)
-            head = (f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%},"
-                    f" P(collision) ≤ {met['risk_bound']:.2g}")
+            head = (
+                f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%},"
+                f" P(collision) ≤ {met['risk_bound']:.2g}"
+            )
             ax.set_title(head if view == views[0] else ("top" if view == (0, 1) else "side"), fontsize="medium")
         level_colorbar(fig, row[-1])
-    fig.suptitle(f"{sc.name}: m = {sc.m:g} position sets coloured by the level m* at which each is certified clear, "
-                 "rollouts (blue; red = collided)")
+    fig.suptitle(
+        f"{sc.name}: m = {sc.m:g} position sets coloured by the level m* at which each is certified clear, "
+        "rollouts (blue; red = collided)"
+    )
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()
@@ -169,10 +186,19 @@ def register(main: click.Group, bench: click.Group) -> None:
     @main.command("run")
     @scenario_option
     @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed (default: [scenario] seed).")
-    @click.option("--rollouts", type=click.IntRange(min=1), default=None,
-                  help="Rollouts per plan (default: [simulation] rollouts).")
-    @click.option("--bias", "bias_model", type=click.Choice(list(BIAS_MODELS)), default=None,
-                  help="Bias model of the rollouts (default: [simulation] bias_model).")
+    @click.option(
+        "--rollouts",
+        type=click.IntRange(min=1),
+        default=None,
+        help="Rollouts per plan (default: [simulation] rollouts).",
+    )
+    @click.option(
+        "--bias",
+        "bias_model",
+        type=click.Choice(list(BIAS_MODELS)),
+        default=None,
+        help="Bias model of the rollouts (default: [simulation] bias_model).",
+    )
     @candidates_option
     @click.option("--out", type=click.Path(file_okay=False), required=True, help="Output directory.")
     @click.option("--json", "as_json", is_flag=True, help="Also print summary.json.")
@@ -193,21 +219,36 @@ def register(main: click.Group, bench: click.Group) -> None:
         n = scenario.simulation["rollouts"] if rollouts is None else rollouts
         if n > MAX_ROLLOUTS:  # the rollout batch is held in memory (≈ 40 kB per rollout, see campaign.py)
             where = "--rollouts" if rollouts is not None else f"{scenario.source}: [simulation] rollouts"
-            raise InputError(f"{where}: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is "
-                             f"held in memory), got {n}")
+            raise InputError(
+                f"{where}: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is held in memory), got {n}"
+            )
         candidates = budget_candidates(scenario, candidates)  # None: [safeguard] max_candidates
         bias = bias_model or scenario.simulation["bias_model"]
         out_dir = Path(out)
         check_output_dir(out, RUN_OUTPUTS)  # before any work: nothing is created for a bad --out
         rng = np.random.default_rng(seed)
-        result = run_episode(stack, scenario.world, rng, n, bias_model=bias,
-                             config=SafeguardConfig.from_scenario(scenario, max_candidates=candidates))
+        result = run_episode(
+            stack,
+            scenario.world,
+            rng,
+            n,
+            bias_model=bias,
+            config=SafeguardConfig.from_scenario(scenario, max_candidates=candidates),
+        )
         summary = {
-            "scenario": scenario.name, "seed": seed, "rollouts": n, "bias_model": bias, "m": scenario.m,
-            "linearization": scenario.linearization, "candidates_budget": candidates,
-            "sampler": scenario.safeguard["sampler"], "safeguard": scenario.safeguard,
-            "direct": result.metrics["direct"], "safeguarded": result.metrics["safeguarded"],
-            "elapsed_s": None, "files": [],  # filled in as the files are written
+            "scenario": scenario.name,
+            "seed": seed,
+            "rollouts": n,
+            "bias_model": bias,
+            "m": scenario.m,
+            "linearization": scenario.linearization,
+            "candidates_budget": candidates,
+            "sampler": scenario.safeguard["sampler"],
+            "safeguard": scenario.safeguard,
+            "direct": result.metrics["direct"],
+            "safeguarded": result.metrics["safeguarded"],
+            "elapsed_s": None,
+            "files": [],  # filled in as the files are written
         }
         summary = write_run_outputs(out_dir, result, stack, summary, t0)
         if as_json:
@@ -215,10 +256,12 @@ def register(main: click.Group, bench: click.Group) -> None:
         else:
             for name in ("direct", "safeguarded"):
                 m = result.metrics[name]
-                click.echo(f"{name:>11}: {m['outcome']:<12} safe {m['safe_fraction']:6.1%}  "
-                           f"goal {m['goal_fraction']:6.1%}"
-                           f"  segments {m['segments']:>2}  candidates/segment {m['candidates_per_segment']:7.1f}"
-                           f"  planning {1e3 * m['planning_time_per_segment_s']:7.1f} ms/segment")
+                click.echo(
+                    f"{name:>11}: {m['outcome']:<12} safe {m['safe_fraction']:6.1%}  "
+                    f"goal {m['goal_fraction']:6.1%}"
+                    f"  segments {m['segments']:>2}  candidates/segment {m['candidates_per_segment']:7.1f}"
+                    f"  planning {1e3 * m['planning_time_per_segment_s']:7.1f} ms/segment"
+                )
                 for fault in m["faults"]:  # why a plan ended in the fail-safe (or the planner alone stopped)
                     click.echo(f"{'':>11}  fault: {fault}")
             click.echo(f"wrote {out_dir}/{', '.join(summary['files'])} ({summary['elapsed_s']:.1f} s)")

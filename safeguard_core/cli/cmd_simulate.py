@@ -1,4 +1,5 @@
 """``safeguard simulate`` (Monte Carlo along the scenario's fixed reference) and ``safeguard bench simulate``."""
+
 from __future__ import annotations
 
 import json
@@ -42,8 +43,9 @@ def _check_bias(bias: str | None, default: str) -> str:
     return model
 
 
-def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200,
-                  names: Any = None) -> None:
+def plot_rollouts(
+    path: Any, scenario: Any, result: Rollouts, dims: tuple[int, ...], max_lines: int = 200, names: Any = None
+) -> None:
     """Write a PNG (to a path or a binary file) of the world (bounds, obstacles, goal), the reference and up
     to ``max_lines`` rollouts. ``dims``: the dynamics' position dimensions (two: one top view; three: a 3-D
     view, the top and the side view); ``names``: their names (default x, y, z)."""
@@ -63,8 +65,10 @@ def plot_rollouts(path: Any, scenario: Any, result: Rollouts, dims: tuple[int, .
         axes = [ax]
     else:
         fig, (axes,) = new_grid(1, views)
-    title = (f"{scenario.name}: {result.n_rollouts} rollouts, bias {result.bias_model}, "
-             f"{int(result.collided.sum())} collided")
+    title = (
+        f"{scenario.name}: {result.n_rollouts} rollouts, bias {result.bias_model}, "
+        f"{int(result.collided.sum())} collided"
+    )
     for ax, view in zip(axes, views):
         sdims = tuple(dims[i] for i in view)
         draw_world(ax, scenario.world, view, names)
@@ -81,16 +85,35 @@ def register(main: click.Group, bench: click.Group) -> None:
 
     @main.command("simulate")
     @scenario_option
-    @click.option("--rollouts", type=click.IntRange(min=1), default=None,
-                  help="Number of rollouts (default: [simulation] rollouts).")
-    @click.option("--bias", "bias", type=str, default=None,
-                  help=f"Bias model: {' | '.join(BIAS_MODELS)} (default: [simulation] bias_model).")
-    @click.option("--seed", type=click.IntRange(min=0), default=None,
-                  help="Seed of the numpy Generator (default: [scenario] seed).")
-    @click.option("--out", "out", type=click.Path(file_okay=False), required=True,
-                  help="Directory for simulate.json and simulate.png.")
-    def simulate_cmd(scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None,
-                     out: str) -> None:
+    @click.option(
+        "--rollouts",
+        type=click.IntRange(min=1),
+        default=None,
+        help="Number of rollouts (default: [simulation] rollouts).",
+    )
+    @click.option(
+        "--bias",
+        "bias",
+        type=str,
+        default=None,
+        help=f"Bias model: {' | '.join(BIAS_MODELS)} (default: [simulation] bias_model).",
+    )
+    @click.option(
+        "--seed",
+        type=click.IntRange(min=0),
+        default=None,
+        help="Seed of the numpy Generator (default: [scenario] seed).",
+    )
+    @click.option(
+        "--out",
+        "out",
+        type=click.Path(file_okay=False),
+        required=True,
+        help="Directory for simulate.json and simulate.png.",
+    )
+    def simulate_cmd(
+        scenario_path: str | None, rollouts: int | None, bias: str | None, seed: int | None, out: str
+    ) -> None:
         """Monte Carlo rollouts tracking the scenario's fixed reference; writes a JSON summary and a plot."""
         from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
         from ..checks import check_rollouts
@@ -100,12 +123,28 @@ def register(main: click.Group, bench: click.Group) -> None:
         scenario, stack, reference, P0 = _setup(scenario_path)
         model = _check_bias(bias, scenario.simulation["bias_model"])
         n = scenario.simulation["rollouts"] if rollouts is None else rollouts
-        n = check_rollouts("--rollouts" if rollouts is not None else "[simulation] rollouts", n,
-                           reference.n_steps, stack.dynamics, stack.sensor)
+        n = check_rollouts(
+            "--rollouts" if rollouts is not None else "[simulation] rollouts",
+            n,
+            reference.n_steps,
+            stack.dynamics,
+            stack.sensor,
+        )
         seed = scenario.seed if seed is None else seed
         dyn = stack.dynamics
-        result = simulate(reference, dyn, stack.sensor, stack.estimator, stack.controller, P0,
-                          np.random.default_rng(seed), n, model, scenario.world.obstacles, scenario.world.footprint)
+        result = simulate(
+            reference,
+            dyn,
+            stack.sensor,
+            stack.estimator,
+            stack.controller,
+            P0,
+            np.random.default_rng(seed),
+            n,
+            model,
+            scenario.world.obstacles,
+            scenario.world.footprint,
+        )
         dev = result.max_position_deviation(dyn)
         summary = {
             "scenario": scenario.name,
@@ -136,22 +175,28 @@ def register(main: click.Group, bench: click.Group) -> None:
         try:
             with Outputs(out_dir) as outputs:  # both complete, or neither replaced
                 outputs.add("simulate.json", text)
-                outputs.add("simulate.png", lambda fh: plot_rollouts(fh, scenario, result, tuple(dyn.position_dims),
-                                                                    names=pnames))
+                outputs.add(
+                    "simulate.png",
+                    lambda fh: plot_rollouts(fh, scenario, result, tuple(dyn.position_dims), names=pnames),
+                )
                 outputs.commit()
         except BaseException:
             remove_created(created)
             raise
-        click.echo(f"{n} rollouts ({model} bias, seed {seed}): {summary['collisions']} collided "
-                   f"({summary['collision_fraction']:.1%}), max deviation {summary['max_deviation']:.3f} m "
-                   f"-> {out_dir / 'simulate.json'}, {out_dir / 'simulate.png'}")
+        click.echo(
+            f"{n} rollouts ({model} bias, seed {seed}): {summary['collisions']} collided "
+            f"({summary['collision_fraction']:.1%}), max deviation {summary['max_deviation']:.3f} m "
+            f"-> {out_dir / 'simulate.json'}, {out_dir / 'simulate.png'}"
+        )
 
     @bench.command("simulate")
     @scenario_option
-    @click.option("--rollouts", type=click.IntRange(min=1), default=10000, show_default=True,
-                  help="Rollouts per batch.")
-    @click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
-                  help="Timed repeats (median reported).")
+    @click.option(
+        "--rollouts", type=click.IntRange(min=1), default=10000, show_default=True, help="Rollouts per batch."
+    )
+    @click.option(
+        "--repeats", type=click.IntRange(min=1), default=5, show_default=True, help="Timed repeats (median reported)."
+    )
     @click.option("--bias", "bias", type=str, default="constant", show_default=True, help="Bias model.")
     @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
     def bench_simulate(scenario_path: str | None, rollouts: int, repeats: int, bias: str, as_json: bool) -> None:
@@ -183,12 +228,15 @@ def register(main: click.Group, bench: click.Group) -> None:
             # CPU time of this process: less sensitive to other load on the machine than wall-clock time.
             "rollout_steps_per_cpu_s": steps / float(np.median(cpu)),
             "bias_model": model,
-            "includes": ("controller.gains + per step: LQR law, nonlinear step, motion/sensor noise, bias, EKF, "
-                         "collision flag"),
+            "includes": (
+                "controller.gains + per step: LQR law, nonlinear step, motion/sensor noise, bias, EKF, collision flag"
+            ),
             "target_rollout_steps_per_s": 2_000_000,
         }
         if as_json:
             emit_json(data)
         else:
-            click.echo(f"simulate: {data['rollout_steps_per_s']:,.0f} rollout-steps/s "
-                       f"({rollouts} rollouts x {reference.n_steps} steps, median of {repeats}: {med * 1e3:.1f} ms)")
+            click.echo(
+                f"simulate: {data['rollout_steps_per_s']:,.0f} rollout-steps/s "
+                f"({rollouts} rollouts x {reference.n_steps} steps, median of {repeats}: {med * 1e3:.1f} ms)"
+            )

@@ -25,6 +25,7 @@ Outputs: ``campaign.json``, ``campaign.csv`` (one row per scenario × planner) a
 to a temporary file and renamed into place (``safeguard_core.atomic``), so that a full disk leaves the previous
 files intact. JSON is strict: no ``NaN``/``Infinity`` tokens.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -65,12 +66,20 @@ LOCK = "journal.lock"
 JOURNAL_VERSION = 3
 BACKENDS = ("local", "ray")
 OUTPUTS = ("campaign.json", "campaign.csv", "fig4a.png")
-PLANNER_FIELDS = ("safe_fraction", "goal_fraction", "failsafe_fraction", "path_length",
-                  "planning_time_per_segment_s", "candidates_per_segment", "risk_bound")
+PLANNER_FIELDS = (
+    "safe_fraction",
+    "goal_fraction",
+    "failsafe_fraction",
+    "path_length",
+    "planning_time_per_segment_s",
+    "candidates_per_segment",
+    "risk_bound",
+)
 # wall-clock: differ between otherwise equal runs
 TIMING_FIELDS = ("planning_time_per_segment_s", "unit_s", "unit_cpu_s")
-CSV_COLUMNS = ("scenario", "q", "r", "b", "planner") + PLANNER_FIELDS + ("collisions", "rollouts", "envs",
-                                                                          "unsafe_envs")
+CSV_COLUMNS = (
+    ("scenario", "q", "r", "b", "planner") + PLANNER_FIELDS + ("collisions", "rollouts", "envs", "unsafe_envs")
+)
 
 # Bounds of the options, checked before anything is written. They are far beyond any useful campaign and
 # stop the ones that would otherwise overflow or exhaust memory/time with a traceback instead of one line.
@@ -78,7 +87,7 @@ CSV_COLUMNS = ("scenario", "q", "r", "b", "planner") + PLANNER_FIELDS + ("collis
 # and b̄ = 0.1 m into 100 m on a 16 m × 10 m world — already meaningless — while ×1e300 overflows the
 # reach sets' arithmetic to inf/NaN.
 MAX_FACTOR = 1e3
-MAX_FACTORS = 100        # 100³ = 10⁶ scenarios, the unit limit below
+MAX_FACTORS = 100  # 100³ = 10⁶ scenarios, the unit limit below
 # A unit costs ≈ 0.37 CPU-s (docs/campaign.md): 10⁶ units ≈ 4 CPU-days; the to-do list, the futures and
 # the journal (≈ 1 kB per unit) grow with the unit count.
 MAX_UNITS = 1_000_000
@@ -102,8 +111,9 @@ def parse_factors(text: Any) -> tuple[float, ...]:
     if not items or any(isinstance(s, str) and not s for s in items):
         raise InputError(f"--factors: expected a comma-separated list of positive numbers such as 1,2,3, got {text!r}")
     if len(items) > MAX_FACTORS:
-        raise InputError(f"--factors: expected at most {MAX_FACTORS} factors ({MAX_FACTORS}³ scenarios), "
-                         f"got {len(items)}")
+        raise InputError(
+            f"--factors: expected at most {MAX_FACTORS} factors ({MAX_FACTORS}³ scenarios), got {len(items)}"
+        )
     out = []
     for s in items:
         try:
@@ -113,8 +123,10 @@ def parse_factors(text: Any) -> tuple[float, ...]:
         if not (math.isfinite(f) and f > 0):
             raise InputError(f"--factors: expected positive finite numbers, got {s!r} in {text!r}")
         if f > MAX_FACTOR:
-            raise InputError(f"--factors: expected factors in (0, {MAX_FACTOR:g}], got {s!r} in {text!r} (a larger "
-                             "scaling of Q, R and the bias bound has no physical meaning and overflows reach)")
+            raise InputError(
+                f"--factors: expected factors in (0, {MAX_FACTOR:g}], got {s!r} in {text!r} (a larger "
+                "scaling of Q, R and the bias bound has no physical meaning and overflows reach)"
+            )
         out.append(f)
     if len(set(out)) != len(out):
         raise InputError(f"--factors: expected distinct factors, got {text!r}")
@@ -136,8 +148,9 @@ def budget_candidates(scenario: Any, candidates: Any) -> int:
         return _check_int("candidates", candidates, 0, MAX_CANDIDATES)
     v = scenario.safeguard["max_candidates"]
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= MAX_CANDIDATES:
-        raise InputError(f"{scenario.source}: [safeguard] max_candidates: expected an integer in "
-                         f"[0, {MAX_CANDIDATES}], got {v!r}")
+        raise InputError(
+            f"{scenario.source}: [safeguard] max_candidates: expected an integer in [0, {MAX_CANDIDATES}], got {v!r}"
+        )
     return int(v)
 
 
@@ -196,8 +209,9 @@ def file_digests(scenario: Any) -> dict[str, str]:
                     for block in iter(lambda: fh.read(1 << 20), b""):
                         h.update(block)
             except OSError as exc:
-                raise InputError(f"[{kind}] {where.split('.', 1)[-1]}: cannot read {path} "
-                                 f"({exc.strerror or exc})") from None
+                raise InputError(
+                    f"[{kind}] {where.split('.', 1)[-1]}: cannot read {path} ({exc.strerror or exc})"
+                ) from None
             out[where] = h.hexdigest()
     return out
 
@@ -227,11 +241,15 @@ def scenario_fingerprint(scenario: Any, session: Any = None) -> str:
     distributions too when ``session`` is given)."""
     w = scenario.world
     data = {
-        "m": scenario.m, "max_segments": scenario.max_segments, "linearization": scenario.linearization,
+        "m": scenario.m,
+        "max_segments": scenario.max_segments,
+        "linearization": scenario.linearization,
         "simulation": scenario.simulation,
-        "components": scenario.components, "safeguard": getattr(scenario, "safeguard", None),
+        "components": scenario.components,
+        "safeguard": getattr(scenario, "safeguard", None),
         "world": {"bounds": w.bounds, "goal": [w.goal.center, w.goal.half_sizes], "footprint": w.footprint},
-        "files": file_digests(scenario), "software": software_versions(scenario, session),
+        "files": file_digests(scenario),
+        "software": software_versions(scenario, session),
     }
     text = json.dumps(to_plain(data), sort_keys=True, default=repr, allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -286,8 +304,14 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
     stack = _stack(spec, si)
     world = spec["worlds"][ei]
     n = int(spec["rollouts"])
-    res = run_episode(stack, world, unit_rng(spec["seed"], si, ei), n, bias_model=spec["bias_model"],
-                      config=SafeguardConfig.from_scenario(stack.scenario, max_candidates=int(spec["candidates"])))
+    res = run_episode(
+        stack,
+        world,
+        unit_rng(spec["seed"], si, ei),
+        n,
+        bias_model=spec["bias_model"],
+        config=SafeguardConfig.from_scenario(stack.scenario, max_candidates=int(spec["candidates"])),
+    )
     out: dict[str, Any] = {"scenario": si, "env": ei}
     for name in PLANNERS:
         m = res.metrics[name]
@@ -394,8 +418,9 @@ def check_record(rec: Any, n_scenarios: int, n_envs: int, rollouts: int) -> str 
     return None
 
 
-def _read_journal(path: Path, header: dict[str, Any], n_scenarios: int | None = None,
-                  n_envs: int | None = None) -> dict[tuple[int, int], dict[str, Any]]:
+def _read_journal(
+    path: Path, header: dict[str, Any], n_scenarios: int | None = None, n_envs: int | None = None
+) -> dict[tuple[int, int], dict[str, Any]]:
     """Finished units of an existing journal with the same header (a new journal if there is none).
 
     Nothing is written to a file that has not proved to be this campaign's journal: the header is read
@@ -421,25 +446,30 @@ def _read_journal(path: Path, header: dict[str, Any], n_scenarios: int | None = 
     if not isinstance(first, dict):
         raise InputError(not_ours)
     if first.get("version") != header["version"]:
-        raise InputError(f"--out {path.parent} holds a campaign journal of format version {first.get('version')!r}; "
-                         f"this safeguard-core writes version {header['version']} and cannot resume it: use a new "
-                         "--out directory")
+        raise InputError(
+            f"--out {path.parent} holds a campaign journal of format version {first.get('version')!r}; "
+            f"this safeguard-core writes version {header['version']} and cannot resume it: use a new "
+            "--out directory"
+        )
     if first != header:
         keys = list(header) + [k for k in first if k not in header]
         diff = [f"{k}: {first.get(k)!r} there, {header.get(k)!r} now" for k in keys if first.get(k) != header.get(k)]
-        raise InputError(f"--out {path.parent} holds a campaign with different parameters ({'; '.join(diff)}); "
-                         "use a new --out directory or the matching options to resume it")
+        raise InputError(
+            f"--out {path.parent} holds a campaign with different parameters ({'; '.join(diff)}); "
+            "use a new --out directory or the matching options to resume it"
+        )
     good = raw.rfind(b"\n") + 1  # everything after the last newline is a torn write
     done: dict[tuple[int, int], dict[str, Any]] = {}
-    for k, line in enumerate(raw[end + 1:good].split(b"\n")[:-1], start=2):
+    for k, line in enumerate(raw[end + 1 : good].split(b"\n")[:-1], start=2):
         try:
             rec = json.loads(line.decode("utf-8"))
         except (ValueError, UnicodeDecodeError):
             raise InputError(f"--out: {path} line {k} is corrupt (not JSON); use a new --out directory") from None
         problem = check_record(rec, n_scenarios, n_envs, int(header["rollouts"]))
         if problem:
-            raise InputError(f"--out: {path} line {k} is not a valid unit record ({problem}); "
-                             "use a new --out directory")
+            raise InputError(
+                f"--out: {path} line {k} is not a valid unit record ({problem}); use a new --out directory"
+            )
         done[(rec["scenario"], rec["env"])] = rec
     if good < len(raw):
         try:
@@ -501,8 +531,10 @@ def _campaign_lock(out_dir: Path) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
-            raise InputError(f"--out {out_dir} is in use by another campaign (pid {pid}); wait for it to "
-                             "finish or use another --out directory") from None
+            raise InputError(
+                f"--out {out_dir} is in use by another campaign (pid {pid}); wait for it to "
+                "finish or use another --out directory"
+            ) from None
         except OSError as exc:
             raise output_error(path, exc, "lock") from None
         old = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
@@ -545,8 +577,12 @@ def _run_pool(spec: dict[str, Any], todo: list[tuple[int, int]], workers: int) -
     # spawn: fresh interpreters (no forked torch/OpenBLAS thread state); the variable must be set before
     # the children import numpy, hence in the environment they inherit.
     with _env_var("OPENBLAS_NUM_THREADS", "1"):
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker, initargs=(spec,))
+        pool = ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(spec,),
+        )
         try:
             pending = {pool.submit(_pool_unit, si, ei): (si, ei) for si, ei in todo}
             while pending:
@@ -562,12 +598,17 @@ def _run_ray(spec: dict[str, Any], todo: list[tuple[int, int]], workers: int) ->
     try:
         import ray
     except ImportError:
-        raise SafeguardError("--backend ray: ray is not installed; install safeguard-core[ray] "
-                             "(pip install 'safeguard-core[ray]') or use --backend local") from None
+        raise SafeguardError(
+            "--backend ray: ray is not installed; install safeguard-core[ray] "
+            "(pip install 'safeguard-core[ray]') or use --backend local"
+        ) from None
     if not ray.is_initialized():
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
-                                           "SAFEGUARD_THREADS": "1"}})
+        ray.init(
+            num_cpus=workers,
+            include_dashboard=False,
+            log_to_driver=False,
+            runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "SAFEGUARD_THREADS": "1"}},
+        )
     task = ray.remote(num_cpus=1)(_ray_unit)
     spec_ref = ray.put(spec)
     pending = {task.remote(spec_ref, si, ei): (si, ei) for si, ei in todo}
@@ -592,8 +633,9 @@ def _result(get: Callable[[], dict[str, Any]], si: int, ei: int) -> dict[str, An
 
 
 # -- aggregation and outputs ------------------------------------------------------------------------------------------
-def aggregate(units: dict[tuple[int, int], dict[str, Any]], grid: list[tuple[float, float, float]], n_envs: int,
-              rollouts: int) -> list[dict[str, Any]]:
+def aggregate(
+    units: dict[tuple[int, int], dict[str, Any]], grid: list[tuple[float, float, float]], n_envs: int, rollouts: int
+) -> list[dict[str, Any]]:
     """Per scenario and planner: the Fig. 4 figures over all environments (equal rollouts per environment,
     so the mean of the per-environment fractions is the fraction of all rollouts)."""
     scenarios = []
@@ -632,9 +674,11 @@ def csv_text(scenarios: list[dict[str, Any]], n_envs: int) -> str:
     for s in scenarios:
         for name in PLANNERS:
             p = s[name]
-            w.writerow([s["index"], f"{s['q']:g}", f"{s['r']:g}", f"{s['b']:g}", name]
-                       + [repr(p[k]) for k in PLANNER_FIELDS]
-                       + [p["collisions"], p["rollouts"], n_envs, len(p["unsafe_envs"])])
+            w.writerow(
+                [s["index"], f"{s['q']:g}", f"{s['r']:g}", f"{s['b']:g}", name]
+                + [repr(p[k]) for k in PLANNER_FIELDS]
+                + [p["collisions"], p["rollouts"], n_envs, len(p["unsafe_envs"])]
+            )
     return buf.getvalue()
 
 
@@ -680,10 +724,20 @@ def fig4a_png(scenarios: list[dict[str, Any]], n_envs: int, rollouts: int) -> by
 
 
 # -- the campaign -----------------------------------------------------------------------------------------------------
-def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.0, 3.0), envs: int = 50,
-                 rollouts: int = 100, seed: int | None = None, workers: int | None = None, backend: str = "local",
-                 out: str | os.PathLike[str] = "campaign", candidates: int | None = None, progress: bool = True,
-                 bias_model: str | None = None, session: Any = None) -> dict[str, Any]:
+def run_campaign(
+    scenario: Any = None,
+    factors: Sequence[float] | str = (1.0, 2.0, 3.0),
+    envs: int = 50,
+    rollouts: int = 100,
+    seed: int | None = None,
+    workers: int | None = None,
+    backend: str = "local",
+    out: str | os.PathLike[str] = "campaign",
+    candidates: int | None = None,
+    progress: bool = True,
+    bias_model: str | None = None,
+    session: Any = None,
+) -> dict[str, Any]:
     """Run (or resume) the Fig. 4 campaign and write ``campaign.json``, ``campaign.csv``, ``fig4a.png`` to ``out``.
 
     ``scenario``: a ``Scenario``, a TOML path, or None for the built-in one. ``seed`` defaults to the
@@ -715,8 +769,10 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         raise InputError(f"bias_model: expected one of {', '.join(BIAS_MODELS)}, got {bias!r}")
     total = len(factors) ** 3 * n_envs
     if total > MAX_UNITS:
-        raise InputError(f"--factors/--envs: expected at most {MAX_UNITS} units (scenarios × environments), got "
-                         f"{len(factors)}³ × {n_envs} = {total}")
+        raise InputError(
+            f"--factors/--envs: expected at most {MAX_UNITS} units (scenarios × environments), got "
+            f"{len(factors)}³ × {n_envs} = {total}"
+        )
     grid = scenario_grid(factors)
 
     out_dir = Path(out)
@@ -728,9 +784,16 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     session = _WORKER["session"] = Session() if session is None else session
     _WORKER.pop("stacks", None)
     header = {
-        "version": JOURNAL_VERSION, "scenario": sc.name, "scenario_fingerprint": scenario_fingerprint(sc, session),
-        "files": file_digests(sc), "software": software_versions(sc, session),
-        "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed, "candidates": candidates,
+        "version": JOURNAL_VERSION,
+        "scenario": sc.name,
+        "scenario_fingerprint": scenario_fingerprint(sc, session),
+        "files": file_digests(sc),
+        "software": software_versions(sc, session),
+        "factors": list(factors),
+        "envs": n_envs,
+        "rollouts": rollouts,
+        "seed": seed,
+        "candidates": candidates,
         "bias_model": bias,
     }
     # every component validates its parameters (a missing weights file...) before --out is touched
@@ -743,8 +806,24 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
     try:
         with _campaign_lock(out_dir):
             try:
-                return _locked_campaign(sc, out_dir, header, grid, factors, n_envs, rollouts, seed, candidates,
-                                        bias, backend, workers, progress, t0, built.task, built.dynamics)
+                return _locked_campaign(
+                    sc,
+                    out_dir,
+                    header,
+                    grid,
+                    factors,
+                    n_envs,
+                    rollouts,
+                    seed,
+                    candidates,
+                    bias,
+                    backend,
+                    workers,
+                    progress,
+                    t0,
+                    built.task,
+                    built.dynamics,
+                )
             except BaseException:
                 # Nothing half-written: a campaign that fails before its first finished unit leaves no journal
                 # (it held only our header) and no lock file it created; a journal with units stays (resume).
@@ -759,26 +838,49 @@ def run_campaign(scenario: Any = None, factors: Sequence[float] | str = (1.0, 2.
         remove_created(created)  # the directories this call created, if they are empty again
 
 
-def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[tuple[float, float, float]],
-                     factors: tuple[float, ...], n_envs: int, rollouts: int, seed: int, candidates: int, bias: str,
-                     backend: str, workers: int, progress: bool, t0: float, task: Any, dynamics: Any
-                     ) -> dict[str, Any]:
+def _locked_campaign(
+    sc: Any,
+    out_dir: Path,
+    header: dict[str, Any],
+    grid: list[tuple[float, float, float]],
+    factors: tuple[float, ...],
+    n_envs: int,
+    rollouts: int,
+    seed: int,
+    candidates: int,
+    bias: str,
+    backend: str,
+    workers: int,
+    progress: bool,
+    t0: float,
+    task: Any,
+    dynamics: Any,
+) -> dict[str, Any]:
     journal = out_dir / JOURNAL
     if not journal.exists():
         # Without a journal nothing proves that outputs already in --out are ours: do not overwrite them.
         foreign = [name for name in OUTPUTS if (out_dir / name).exists()]
         if foreign:
-            raise InputError(f"--out {out_dir} holds {', '.join(foreign)} but no {JOURNAL}: not this campaign's "
-                             "outputs; use a new --out directory (or remove those files)")
+            raise InputError(
+                f"--out {out_dir} holds {', '.join(foreign)} but no {JOURNAL}: not this campaign's "
+                "outputs; use a new --out directory (or remove those files)"
+            )
     done = _read_journal(journal, header, len(grid), n_envs)
     resumed = len(done)
     todo = [(si, ei) for si in range(len(grid)) for ei in range(n_envs) if (si, ei) not in done]
 
     # the task's worlds (checked), the same for every scenario
     worlds = sample_worlds(task, dynamics, np.random.default_rng(seed), n_envs)
-    spec = {"scenario": sc, "grid": grid, "worlds": list(worlds), "rollouts": rollouts, "seed": seed,
-            "candidates": candidates, "bias_model": bias,
-            "token": hashlib.sha256(json.dumps(header, sort_keys=True, allow_nan=False).encode()).hexdigest()}
+    spec = {
+        "scenario": sc,
+        "grid": grid,
+        "worlds": list(worlds),
+        "rollouts": rollouts,
+        "seed": seed,
+        "candidates": candidates,
+        "bias_model": bias,
+        "token": hashlib.sha256(json.dumps(header, sort_keys=True, allow_nan=False).encode()).hexdigest(),
+    }
     total = len(grid) * n_envs
     computed = 0
     bar = None
@@ -803,8 +905,10 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
             for rec in results:
                 problem = check_record(rec, len(grid), n_envs, rollouts)
                 if problem:  # what is written must read back: refuse it now, not on resume
-                    raise SafeguardError(f"campaign unit (scenario {rec.get('scenario')}, env {rec.get('env')}) "
-                                         f"returned an invalid record ({problem})")
+                    raise SafeguardError(
+                        f"campaign unit (scenario {rec.get('scenario')}, env {rec.get('env')}) "
+                        f"returned an invalid record ({problem})"
+                    )
                 try:
                     _append(fh, rec)
                 except OSError as exc:
@@ -819,10 +923,20 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
 
     scenarios = aggregate(done, grid, n_envs, rollouts)
     data: dict[str, Any] = {
-        "scenario": sc.name, "factors": list(factors), "envs": n_envs, "rollouts": rollouts, "seed": seed,
-        "candidates": candidates, "bias_model": bias, "m": sc.m, "linearization": sc.linearization,
+        "scenario": sc.name,
+        "factors": list(factors),
+        "envs": n_envs,
+        "rollouts": rollouts,
+        "seed": seed,
+        "candidates": candidates,
+        "bias_model": bias,
+        "m": sc.m,
+        "linearization": sc.linearization,
         "safeguard": to_plain(sc.safeguard),  # the sampler and budget planned with (--candidates: "candidates")
-        "backend": backend, "workers": workers, "units": total, "resumed_units": resumed,
+        "backend": backend,
+        "workers": workers,
+        "units": total,
+        "resumed_units": resumed,
         "computed_units": computed,
         "unit_time_s": float(sum(u.get("unit_s", 0.0) for u in done.values())),
         "unit_cpu_s": float(sum(u.get("unit_cpu_s", 0.0) for u in done.values())),
@@ -858,10 +972,15 @@ def _locked_campaign(sc: Any, out_dir: Path, header: dict[str, Any], grid: list[
 # -- several campaigns side by side ----------------------------------------------------------------------------------
 #: What must agree between campaigns shown side by side: the same environments, seeds and rollouts.
 SAME_KEYS = ("envs", "rollouts", "seed", "factors", "bias_model", "m")
-TABLE_FIGURES = (("goal_fraction", "goal", "{:.2%}"), ("failsafe_fraction", "fail-safe", "{:.0%}"),
-                 ("safe_fraction", "safe", "{:.2%}"), ("path_length", "path [m]", "{:.2f}"),
-                 ("candidates_per_segment", "cand./seg.", "{:.1f}"),
-                 ("planning_time_per_segment_s", "ms/seg.", "{:.0f}"), ("risk_bound", "risk bound", "{:.2g}"))
+TABLE_FIGURES = (
+    ("goal_fraction", "goal", "{:.2%}"),
+    ("failsafe_fraction", "fail-safe", "{:.0%}"),
+    ("safe_fraction", "safe", "{:.2%}"),
+    ("path_length", "path [m]", "{:.2f}"),
+    ("candidates_per_segment", "cand./seg.", "{:.1f}"),
+    ("planning_time_per_segment_s", "ms/seg.", "{:.0f}"),
+    ("risk_bound", "risk bound", "{:.2g}"),
+)
 
 
 def read_campaign(directory: str | Path) -> dict[str, Any]:
@@ -874,8 +993,12 @@ def read_campaign(directory: str | Path) -> dict[str, Any]:
     except ValueError as exc:
         raise InputError(f"{path}: not a JSON file ({exc})") from None
     need = SAME_KEYS + ("scenarios", "safeguard")
-    if not isinstance(data, dict) or any(k not in data for k in need) or not isinstance(data["scenarios"], list) \
-            or not isinstance(data["safeguard"], dict):
+    if (
+        not isinstance(data, dict)
+        or any(k not in data for k in need)
+        or not isinstance(data["scenarios"], list)
+        or not isinstance(data["safeguard"], dict)
+    ):
         raise InputError(f"{path}: expected a campaign.json with {', '.join(need)}, got another file")
     if not data["scenarios"]:
         raise InputError(f"{path}: expected a finished campaign's scenarios, got none")
@@ -886,11 +1009,15 @@ def read_campaign(directory: str | Path) -> dict[str, Any]:
         for name in PLANNERS:
             p = s.get(name) if isinstance(s, dict) else None
             if not isinstance(p, dict) or any(not _is_real(p.get(k)) for k, _, _ in TABLE_FIGURES):
-                raise InputError(f"{where}: expected {name} figures {', '.join(k for k, _, _ in TABLE_FIGURES)} (a "
-                                 "campaign of an older format? rerun it)")
+                raise InputError(
+                    f"{where}: expected {name} figures {', '.join(k for k, _, _ in TABLE_FIGURES)} (a "
+                    "campaign of an older format? rerun it)"
+                )
         counts = s["safeguarded"]
-        if not all(isinstance(counts.get(k), int) and not isinstance(counts.get(k), bool) and counts[k] >= 0
-                   for k in ("collisions", "rollouts")):
+        if not all(
+            isinstance(counts.get(k), int) and not isinstance(counts.get(k), bool) and counts[k] >= 0
+            for k in ("collisions", "rollouts")
+        ):
             raise InputError(f"{where}: expected safeguarded counts collisions and rollouts (integers >= 0)")
     return data
 
@@ -907,13 +1034,18 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
     for label, c in zip(labels[1:], campaigns[1:]):
         for k in SAME_KEYS:
             if c[k] != first[k]:
-                raise InputError(f"campaign {label!r}: {k} is {c[k]!r}, but {first[k]!r} in {labels[0]!r}: "
-                                 "side by side needs the same environments, seeds and rollouts")
+                raise InputError(
+                    f"campaign {label!r}: {k} is {c[k]!r}, but {first[k]!r} in {labels[0]!r}: "
+                    "side by side needs the same environments, seeds and rollouts"
+                )
         if factors(c) != factors(first):  # the rows are paired in order: the same scenarios, each once
-            raise InputError(f"campaign {label!r}: scenarios (Q, R, b̄) {factors(c)}, but {factors(first)} in "
-                             f"{labels[0]!r}: side by side needs the same scenarios")
-    head = ["Q", "R", "b̄", "goal, planner alone"] + [f"{fig} ({label})" for label in labels
-                                                      for _, fig, _ in TABLE_FIGURES]
+            raise InputError(
+                f"campaign {label!r}: scenarios (Q, R, b̄) {factors(c)}, but {factors(first)} in "
+                f"{labels[0]!r}: side by side needs the same scenarios"
+            )
+    head = ["Q", "R", "b̄", "goal, planner alone"] + [
+        f"{fig} ({label})" for label in labels for _, fig, _ in TABLE_FIGURES
+    ]
     out = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     rows = [sorted(c["scenarios"], key=lambda s: (s["total"], s["q"], s["r"], s["b"])) for c in campaigns]
 
@@ -933,10 +1065,15 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
     notes = []
     for label, c in zip(labels, campaigns):
         coll = sum(s["safeguarded"]["collisions"] for s in c["scenarios"])
-        below = [f"({s['q']:g}, {s['r']:g}, {s['b']:g})" for s in c["scenarios"]
-                 if s["safeguarded"]["goal_fraction"] < s["direct"]["goal_fraction"]]
-        notes.append(f"- `{label}` (sampler `{c['safeguard'].get('sampler')}`): {coll} safeguarded collisions in "
-                     f"{sum(s['safeguarded']['rollouts'] for s in c['scenarios'])} rollouts; safeguarded goal fraction "
-                     f"below the planner alone's in {len(below)} of {len(c['scenarios'])} scenarios"
-                     + (f": {', '.join(below)}" if below else ""))
+        below = [
+            f"({s['q']:g}, {s['r']:g}, {s['b']:g})"
+            for s in c["scenarios"]
+            if s["safeguarded"]["goal_fraction"] < s["direct"]["goal_fraction"]
+        ]
+        notes.append(
+            f"- `{label}` (sampler `{c['safeguard'].get('sampler')}`): {coll} safeguarded collisions in "
+            f"{sum(s['safeguarded']['rollouts'] for s in c['scenarios'])} rollouts; safeguarded goal fraction "
+            f"below the planner alone's in {len(below)} of {len(c['scenarios'])} scenarios"
+            + (f": {', '.join(below)}" if below else "")
+        )
     return out + "\n" + "\n".join(notes) + "\n"

@@ -16,6 +16,7 @@ Per variant:
 Writes ``compare.json`` and ``compare.md`` (the table for the docs) to ``--out`` (and each variant's campaign
 in ``--out/campaign-<i>``). Nothing robot-specific: any scenario, any variant keys.
 """
+
 from __future__ import annotations
 
 import json
@@ -60,17 +61,32 @@ def _sets(stack: Any) -> dict[str, Any]:
     p = check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
     ref = make_references(stack.dynamics, sc.world.start, p)
     t0 = time.perf_counter()
-    res = reach(ref, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, sc.m,
-                P0=stack.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.set_type,
+        sc.m,
+        P0=stack.estimator.P0,
+        linearization=sc.linearization,
+    )
     elapsed = time.perf_counter() - t0
     L, _ = stack.estimator.gains(ref, stack.estimator.P0)
     w = set_widths(res.position, sc.m)  # (T, d)
     if not np.isfinite(w).all():
         raise InputError(f"{sc.name}: the reach sets diverged to NaN or infinity along the reference")
     per_step = w.max(axis=-1)
-    return {"mean_half_width": float(per_step.mean()), "max_half_width": float(per_step.max()),
-            "end_half_width": float(per_step[ref.segment_end]), "half_width_per_step": per_step.round(6).tolist(),
-            "reach_ms": 1e3 * elapsed, "steps": int(ref.n_steps), "_gains": np.asarray(L, dtype=float)}
+    return {
+        "mean_half_width": float(per_step.mean()),
+        "max_half_width": float(per_step.max()),
+        "end_half_width": float(per_step[ref.segment_end]),
+        "half_width_per_step": per_step.round(6).tolist(),
+        "reach_ms": 1e3 * elapsed,
+        "steps": int(ref.n_steps),
+        "_gains": np.asarray(L, dtype=float),
+    }
 
 
 def _gain_differences(rows: list[dict[str, Any]]) -> None:
@@ -87,9 +103,20 @@ def _gain_differences(rows: list[dict[str, Any]]) -> None:
         row["sets"]["gain_difference_to_first"] = {"max": float(rel.max()), "median": float(np.median(rel))}
 
 
-def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: int = 2000, alpha: float = 1e-3,
-                seed: int = 0, envs: int = 10, campaign_rollouts: int = 20, workers: int | None = None,
-                candidates: int | None = None, progress: bool = False) -> dict[str, Any]:
+def run_compare(
+    scenario: Any,
+    variants: Sequence[str],
+    out: str,
+    *,
+    rollouts: int = 2000,
+    alpha: float = 1e-3,
+    seed: int = 0,
+    envs: int = 10,
+    campaign_rollouts: int = 20,
+    workers: int | None = None,
+    candidates: int | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
     """Compare ``variants`` of ``scenario`` (see the module docstring); returns the ``compare.json`` data."""
     from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
     from ..checks import check_rollouts
@@ -128,22 +155,48 @@ def run_compare(scenario: Any, variants: Sequence[str], out: str, *, rollouts: i
     rows = []
     try:
         for i, (label, sc, stack) in enumerate(zip(variants, scenarios, stacks)):
-            row: dict[str, Any] = {"variant": label, "overrides": list(parsed[i]), "scenario": sc.name,
-                                   "sets": _sets(stack), "coverage": {}}
+            row: dict[str, Any] = {
+                "variant": label,
+                "overrides": list(parsed[i]),
+                "scenario": sc.name,
+                "sets": _sets(stack),
+                "coverage": {},
+            }
             for model in models:
                 rep = validate_scenario(stack, rollouts, model, seed, alpha, sc.linearization)
-                row["coverage"][model] = {k: rep[k] for k in ("min_coverage", "nominal", "lower_bound", "passed",
-                                                              "rollouts", "alpha")}
-            camp = run_campaign(sc, factors=(1.0,), envs=envs, rollouts=campaign_rollouts, seed=seed, workers=workers,
-                                out=str(Path(out) / f"campaign-{i}"), candidates=candidates, progress=progress,
-                                session=session)
+                row["coverage"][model] = {
+                    k: rep[k] for k in ("min_coverage", "nominal", "lower_bound", "passed", "rollouts", "alpha")
+                }
+            camp = run_campaign(
+                sc,
+                factors=(1.0,),
+                envs=envs,
+                rollouts=campaign_rollouts,
+                seed=seed,
+                workers=workers,
+                out=str(Path(out) / f"campaign-{i}"),
+                candidates=candidates,
+                progress=progress,
+                session=session,
+            )
             entry = camp["scenarios"][0]
             sg, direct = entry["safeguarded"], entry["direct"]
             row["campaign"] = {
-                "envs": envs, "rollouts_per_env": campaign_rollouts,
-                "safeguarded": {k: sg[k] for k in ("goal_fraction", "failsafe_fraction", "safe_fraction", "collisions",
-                                                   "planning_time_per_segment_s", "candidates_per_segment",
-                                                   "path_length", "risk_bound")},
+                "envs": envs,
+                "rollouts_per_env": campaign_rollouts,
+                "safeguarded": {
+                    k: sg[k]
+                    for k in (
+                        "goal_fraction",
+                        "failsafe_fraction",
+                        "safe_fraction",
+                        "collisions",
+                        "planning_time_per_segment_s",
+                        "candidates_per_segment",
+                        "path_length",
+                        "risk_bound",
+                    )
+                },
                 "direct": {k: direct[k] for k in ("goal_fraction", "safe_fraction", "collisions", "risk_bound")},
             }
             rows.append(row)
@@ -177,27 +230,44 @@ def compare_markdown(data: dict[str, Any]) -> str:
 
     out += line(f"estimator gain vs `{rows[0]['variant']}`, max relative difference", [gain(r) for r in rows])
     for model in rows[0]["coverage"]:
-        out += line(f"min coverage, bias `{model}`",
-                    [f"{r['coverage'][model]['min_coverage']:.4f} "
-                     f"({'pass' if r['coverage'][model]['passed'] else 'FAIL'})"
-                     for r in rows])
+        out += line(
+            f"min coverage, bias `{model}`",
+            [
+                f"{r['coverage'][model]['min_coverage']:.4f} ({'pass' if r['coverage'][model]['passed'] else 'FAIL'})"
+                for r in rows
+            ],
+        )
     out += line("safeguarded goal fraction", [f"{r['campaign']['safeguarded']['goal_fraction']:.3f}" for r in rows])
-    out += line("safeguarded fail-safe fraction",
-                [f"{r['campaign']['safeguarded']['failsafe_fraction']:.3f}" for r in rows])
+    out += line(
+        "safeguarded fail-safe fraction", [f"{r['campaign']['safeguarded']['failsafe_fraction']:.3f}" for r in rows]
+    )
     out += line("safeguarded collisions", [f"{r['campaign']['safeguarded']['collisions']}" for r in rows])
-    out += line("planning time per segment (ms)",
-                [f"{1e3 * r['campaign']['safeguarded']['planning_time_per_segment_s']:.1f}" for r in rows])
-    out += line("candidates per segment",
-                [f"{r['campaign']['safeguarded']['candidates_per_segment']:.1f}" for r in rows])
-    out += line("risk bound per plan, mean: safeguarded / planner alone",
-                [f"{r['campaign']['safeguarded']['risk_bound']:.3g} / {r['campaign']['direct']['risk_bound']:.3g}"
-                 for r in rows])
-    out += line("planner alone: goal / safe fraction",
-                [f"{r['campaign']['direct']['goal_fraction']:.3f} / {r['campaign']['direct']['safe_fraction']:.3f}"
-                 for r in rows])
+    out += line(
+        "planning time per segment (ms)",
+        [f"{1e3 * r['campaign']['safeguarded']['planning_time_per_segment_s']:.1f}" for r in rows],
+    )
+    out += line(
+        "candidates per segment", [f"{r['campaign']['safeguarded']['candidates_per_segment']:.1f}" for r in rows]
+    )
+    out += line(
+        "risk bound per plan, mean: safeguarded / planner alone",
+        [
+            f"{r['campaign']['safeguarded']['risk_bound']:.3g} / {r['campaign']['direct']['risk_bound']:.3g}"
+            for r in rows
+        ],
+    )
+    out += line(
+        "planner alone: goal / safe fraction",
+        [
+            f"{r['campaign']['direct']['goal_fraction']:.3f} / {r['campaign']['direct']['safe_fraction']:.3f}"
+            for r in rows
+        ],
+    )
     nominal = rows[0]["coverage"][next(iter(rows[0]["coverage"]))]["nominal"]
     env = rows[0]["campaign"]
-    out += (f"\nCoverage: {data['rollouts']} rollouts per bias model along the scenario's reference, nominal "
-            f"{nominal:.4f}, false-alarm rate ≤ {data['alpha']:g} per model. Campaign: {env['envs']} environments × "
-            f"{env['rollouts_per_env']} rollouts at the scenario's uncertainty, seed {data['seed']}.\n")
+    out += (
+        f"\nCoverage: {data['rollouts']} rollouts per bias model along the scenario's reference, nominal "
+        f"{nominal:.4f}, false-alarm rate ≤ {data['alpha']:g} per model. Campaign: {env['envs']} environments × "
+        f"{env['rollouts_per_env']} rollouts at the scenario's uncertainty, seed {data['seed']}.\n"
+    )
     return out

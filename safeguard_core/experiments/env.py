@@ -10,6 +10,7 @@ Three layers, all numpy and batched over worlds:
   is used (it is in the ``train``/``test`` extras, not a runtime dependency).
 * ``evaluate_planner`` runs a planner alone (the mode of every segment) on random worlds of the task.
 """
+
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -20,9 +21,21 @@ from ..errors import InputError
 from ..interfaces import COLLISION, GOAL, OUT_OF_WORLD, OUTCOME_NAMES, RUNNING, TIMEOUT, Task
 
 # F822: TaskEnv is defined lazily by the module __getattr__ below (it imports gymnasium)
-__all__ = ["TaskBatch", "TaskEnv", "evaluate_planner", "evaluation_rng", "run_episodes",  # noqa: F822
-           "build_task", "sample_worlds",
-           "RUNNING", "GOAL", "COLLISION", "OUT_OF_WORLD", "TIMEOUT", "OUTCOME_NAMES"]
+__all__ = [
+    "TaskBatch",
+    "TaskEnv",  # noqa: F822
+    "evaluate_planner",
+    "evaluation_rng",
+    "run_episodes",
+    "build_task",
+    "sample_worlds",
+    "RUNNING",
+    "GOAL",
+    "COLLISION",
+    "OUT_OF_WORLD",
+    "TIMEOUT",
+    "OUTCOME_NAMES",
+]
 
 
 def _scenario(scenario: Any) -> Any:
@@ -74,8 +87,14 @@ class TaskBatch:
     the scenario's (the built-in one if ``scenario`` is None); ``max_segments`` to ``[scenario] max_segments``.
     """
 
-    def __init__(self, n: int, task: Task | None = None, dynamics: Any = None, scenario: Any = None,
-                 max_segments: int | None = None) -> None:
+    def __init__(
+        self,
+        n: int,
+        task: Task | None = None,
+        dynamics: Any = None,
+        scenario: Any = None,
+        max_segments: int | None = None,
+    ) -> None:
         self.scenario = _scenario(scenario)
         if task is None or dynamics is None:
             dyn, tsk = build_task(self.scenario)
@@ -101,8 +120,9 @@ class TaskBatch:
         for i, w in zip(idx, worlds):
             start = np.asarray(w.start, dtype=float)
             if start.shape != (n_x,):
-                raise InputError(f"task worlds: expected a start state of shape ({n_x},) (the dynamics' state), "
-                                 f"got {start.shape}")
+                raise InputError(
+                    f"task worlds: expected a start state of shape ({n_x},) (the dynamics' state), got {start.shape}"
+                )
             self.worlds[i] = w
             self.state[i] = start
         self.segments[idx] = 0
@@ -130,8 +150,10 @@ class TaskBatch:
         obs = np.asarray(self._task("observe_batch", self.worlds, self.state), dtype=float)
         want = (self.n, int(self.task.observation_dim))
         if obs.shape != want or not np.all(np.isfinite(obs)):
-            raise PluginError(f"task {type(self.task).__name__}.observe: expected finite observations of shape "
-                              f"{want}, got {'shape ' + str(obs.shape) if obs.shape != want else 'NaN or infinity'}")
+            raise PluginError(
+                f"task {type(self.task).__name__}.observe: expected finite observations of shape "
+                f"{want}, got {'shape ' + str(obs.shape) if obs.shape != want else 'NaN or infinity'}"
+            )
         return obs
 
     def step(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -151,10 +173,15 @@ class TaskBatch:
         if reward.shape != (self.n,) or not np.issubdtype(reward.dtype, np.number) or not np.all(np.isfinite(reward)):
             raise PluginError(f"{who}: expected {self.n} finite rewards, got {reward.dtype} of shape {reward.shape}")
         codes = (RUNNING, GOAL, COLLISION, OUT_OF_WORLD)
-        if (outcome.shape != (self.n,) or not np.issubdtype(outcome.dtype, np.integer)
-                or not np.all(np.isin(outcome, codes))):
-            raise PluginError(f"{who}: expected {self.n} integer outcomes in {list(codes)} (RUNNING, GOAL, COLLISION, "
-                              f"OUT_OF_WORLD), got {outcome.dtype} of shape {outcome.shape}")
+        if (
+            outcome.shape != (self.n,)
+            or not np.issubdtype(outcome.dtype, np.integer)
+            or not np.all(np.isin(outcome, codes))
+        ):
+            raise PluginError(
+                f"{who}: expected {self.n} integer outcomes in {list(codes)} (RUNNING, GOAL, COLLISION, "
+                f"OUT_OF_WORLD), got {outcome.dtype} of shape {outcome.shape}"
+            )
         reward = reward.astype(float)
         self.trajectory = [xs]
         self.state = xs[:, -1].copy()
@@ -193,14 +220,16 @@ def _make_gym_class() -> type:
 
         metadata = {"render_modes": []}
 
-        def __init__(self, task: Task | None = None, dynamics: Any = None, scenario: Any = None,
-                     max_segments: int | None = None) -> None:
+        def __init__(
+            self, task: Task | None = None, dynamics: Any = None, scenario: Any = None, max_segments: int | None = None
+        ) -> None:
             super().__init__()
             self.batch = TaskBatch(1, task=task, dynamics=dynamics, scenario=scenario, max_segments=max_segments)
             lo, hi = observation_space_bounds(self.batch.task)
             self.observation_space = spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
-            self.action_space = spaces.Box(self.batch.low.astype(np.float32), self.batch.high.astype(np.float32),
-                                           dtype=np.float32)
+            self.action_space = spaces.Box(
+                self.batch.low.astype(np.float32), self.batch.high.astype(np.float32), dtype=np.float32
+            )
 
         def _obs(self, obs: np.ndarray) -> np.ndarray:
             lo, hi = self.observation_space.low, self.observation_space.high
@@ -236,8 +265,9 @@ def evaluation_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng([EVAL_STREAM, int(seed)])
 
 
-def run_episodes(act: Any, worlds: Sequence[Any], *, task: Task | None = None, dynamics: Any = None,
-                 scenario: Any = None) -> dict[str, np.ndarray]:
+def run_episodes(
+    act: Any, worlds: Sequence[Any], *, task: Task | None = None, dynamics: Any = None, scenario: Any = None
+) -> dict[str, np.ndarray]:
     """Run ``act(observations (B, observation_dim)) -> params (B, n_params)`` in every world until each ends.
 
     Returns arrays over worlds: ``outcome`` (codes), ``segments`` and ``returns`` (undiscounted sum of the
@@ -262,8 +292,16 @@ def run_episodes(act: Any, worlds: Sequence[Any], *, task: Task | None = None, d
     return {"outcome": outcome, "segments": segments, "returns": returns}
 
 
-def evaluate_planner(planner: Any, n_envs: int = 500, seed: int = 0, *, task: Task | None = None,
-                     dynamics: Any = None, scenario: Any = None, worlds: Sequence[Any] | None = None) -> dict[str, Any]:
+def evaluate_planner(
+    planner: Any,
+    n_envs: int = 500,
+    seed: int = 0,
+    *,
+    task: Task | None = None,
+    dynamics: Any = None,
+    scenario: Any = None,
+    worlds: Sequence[Any] | None = None,
+) -> dict[str, Any]:
     """Run the planner alone (the mode of every segment, no uncertainty) on ``n_envs`` random worlds of the
     task (drawn from ``evaluation_rng(seed)`` unless ``worlds`` is given).
 
@@ -293,6 +331,7 @@ def evaluate_planner(planner: Any, n_envs: int = 500, seed: int = 0, *, task: Ta
         # the planner alone executes its mode as it is: finite and inside the dynamics' limits, as plan_direct
         # requires (a clip here would evaluate another planner than the one deployed)
         return checked_params(dyn, modes(obs), (obs.shape[0], int(dyn.n_params)), "planner mode")
+
     res = run_episodes(act, worlds, task=tsk, dynamics=dyn, scenario=sc)
     outcome, segments = res["outcome"], res["segments"]
     goal = outcome == GOAL

@@ -11,6 +11,7 @@ rollouts use a child stream of their own (``rng.spawn``, which draws nothing fro
 alone's rollouts do not move when the sampler or its budget changes: two samplers compared on the same seeds
 share the baseline exactly.
 """
+
 from __future__ import annotations
 
 import time
@@ -52,8 +53,15 @@ def rollout_metrics(rollouts: Any, world: World, position_dims: list[int]) -> di
     return {"safe_fraction": float(np.mean(safe)), "goal_fraction": float(np.mean(safe & np.any(in_goal, axis=-1)))}
 
 
-def run_episode(stack: Any, world: World, rng: np.random.Generator, n_rollouts: int, *,
-                bias_model: str | None = None, config: SafeguardConfig | None = None) -> EpisodeResult:
+def run_episode(
+    stack: Any,
+    world: World,
+    rng: np.random.Generator,
+    n_rollouts: int,
+    *,
+    bias_model: str | None = None,
+    config: SafeguardConfig | None = None,
+) -> EpisodeResult:
     """Plan both ways in ``world`` and simulate ``n_rollouts`` rollouts of each plan (fixed-seed ``rng`` for the
     planning; a child stream of it per planner's rollouts)."""
     sc, dyn = stack.scenario, stack.dynamics
@@ -68,23 +76,37 @@ def run_episode(stack: Any, world: World, rng: np.random.Generator, n_rollouts: 
     P0 = np.asarray(stack.estimator.P0, dtype=float)
     rollouts, metrics, risks = {}, {}, {}
     for (name, plan), sim_rng in zip(plans.items(), sim_rngs):
-        sim = simulate(plan.reference, dyn, stack.sensor, stack.estimator, stack.controller, P0, sim_rng, n_rollouts,
-                       bias, world.obstacles, world.footprint)
+        sim = simulate(
+            plan.reference,
+            dyn,
+            stack.sensor,
+            stack.estimator,
+            stack.controller,
+            P0,
+            sim_rng,
+            n_rollouts,
+            bias,
+            world.obstacles,
+            world.footprint,
+        )
         risks[name] = risk = plan_risk(stack, plan.reference, world, linearization=guard.linearization)
         rollouts[name] = sim
         summ = plan.summary()
         n_seg = max(1, len(plan.segments))
         m = rollout_metrics(sim, world, pos_dims)
-        m.update({
-            "outcome": plan.outcome,
-            "failsafe": plan.failsafe_used,
-            "segments": summ["segments"],
-            "path_length": path_length(plan.reference, pos_dims),
-            "planning_time_per_segment_s": (summ["planning_time_per_segment_s"] if name == "safeguarded"
-                                            else t_direct / n_seg),
-            "candidates_per_segment": summ["candidates_checked"] / n_seg,
-            "faults": summ["faults"],
-            **risk.summary(),
-        })
+        m.update(
+            {
+                "outcome": plan.outcome,
+                "failsafe": plan.failsafe_used,
+                "segments": summ["segments"],
+                "path_length": path_length(plan.reference, pos_dims),
+                "planning_time_per_segment_s": (
+                    summ["planning_time_per_segment_s"] if name == "safeguarded" else t_direct / n_seg
+                ),
+                "candidates_per_segment": summ["candidates_checked"] / n_seg,
+                "faults": summ["faults"],
+                **risk.summary(),
+            }
+        )
         metrics[name] = m
     return EpisodeResult(world, plans, rollouts, metrics, risks)

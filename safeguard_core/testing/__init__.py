@@ -3,20 +3,43 @@
 Kept lightweight: submodules are imported on first use of a name (``from safeguard_core.testing import
 check_set_type`` imports ``safeguard_core.testing.sets``, which needs hypothesis).
 """
+
 from __future__ import annotations
 
 import importlib
 from typing import Any
 
 _SETS_NAMES = (
-    "check_set_type", "set_type_checks", "check_collision_checker", "collision_checker_checks",
-    "sample_level_set", "exact_parts", "brute_force_2d", "brute_force_3d", "level_radius",
-    "check_checker_brute_force", "checker_oracle_counts", "random_sets_near", "OracleCounts",
-    "gauge_bounds_3d", "checker_gauge_counts", "check_checker_gauge_3d",
+    "check_set_type",
+    "set_type_checks",
+    "check_collision_checker",
+    "collision_checker_checks",
+    "sample_level_set",
+    "exact_parts",
+    "brute_force_2d",
+    "brute_force_3d",
+    "level_radius",
+    "check_checker_brute_force",
+    "checker_oracle_counts",
+    "random_sets_near",
+    "OracleCounts",
+    "gauge_bounds_3d",
+    "checker_gauge_counts",
+    "check_checker_gauge_3d",
 )
 
-_SOUNDNESS_NAMES = ("check_reach_soundness", "reach_coverage", "linear_stack", "check_plan_soundness", "plan_coverage",
-                    "plan_references", "chained_reach", "contains_many", "sized_rollouts", "PlanCoverage")
+_SOUNDNESS_NAMES = (
+    "check_reach_soundness",
+    "reach_coverage",
+    "linear_stack",
+    "check_plan_soundness",
+    "plan_coverage",
+    "plan_references",
+    "chained_reach",
+    "contains_many",
+    "sized_rollouts",
+    "PlanCoverage",
+)
 _SYSTEM_NAMES = ("LinearDynamics", "LinearSensor", "ConstantGain", "TestSystemsPlugin", "random_closed_loop")
 _DYNAMICS_NAMES = ("check_dynamics",)
 _ESTIMATOR_NAMES = ("check_estimator",)

@@ -17,6 +17,7 @@ and checks, raising ``AssertionError`` with the case that failed:
 
 Deterministic: every draw comes from ``numpy.random.default_rng(seed)``.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -42,8 +43,9 @@ def _states(dyn: Dynamics, rng: np.random.Generator, count: int) -> tuple[np.nda
     return xs[np.arange(count), k], us[np.arange(count), k]
 
 
-def check_dynamics(dynamics: Dynamics, examples: int = 30, seed: int = 0, points: int = 200, *,
-                   fail_safe_at_rest: bool = True) -> None:
+def check_dynamics(
+    dynamics: Dynamics, examples: int = 30, seed: int = 0, points: int = 200, *, fail_safe_at_rest: bool = True
+) -> None:
     """Run every check on ``examples`` sampled (state, input, box) cases; see the module docstring.
     ``fail_safe_at_rest=False`` skips the at-rest check, for models without a real fail-safe (test systems
     that only exercise the analysis; the safeguard refuses them)."""
@@ -86,17 +88,22 @@ def check_dynamics(dynamics: Dynamics, examples: int = 30, seed: int = 0, points
         tol = 1e-12 * (1.0 + np.abs(dyn.step(x, u)))
         assert np.all(worst <= bound + tol), (
             f"remainder_bound is not sound at x={x.tolist()}, u={u.tolist()}, dx={dx.tolist()}, du={du.tolist()}: "
-            f"sampled error {worst.tolist()} exceeds bound {bound.tolist()}")
+            f"sampled error {worst.tolist()} exceeds bound {bound.tolist()}"
+        )
         if others:
             dx2 = dx.copy()
             dx2[others] = rng.uniform(0.0, 10.0, len(others))
             np.testing.assert_array_equal(
-                dyn.remainder_bound(x, u, dx2, du), bound,
-                err_msg=f"remainder_dims={dims}: the bound changed when dx changed in dims {others}")
+                dyn.remainder_bound(x, u, dx2, du),
+                bound,
+                err_msg=f"remainder_dims={dims}: the bound changed when dx changed in dims {others}",
+            )
         if not uses_du:
             np.testing.assert_array_equal(
-                dyn.remainder_bound(x, u, dx, rng.uniform(0.0, 10.0, nu)), bound,
-                err_msg="remainder_uses_du=False: the bound changed when du changed")
+                dyn.remainder_bound(x, u, dx, rng.uniform(0.0, 10.0, nu)),
+                bound,
+                err_msg="remainder_uses_du=False: the bound changed when du changed",
+            )
     if fail_safe_at_rest:
         _check_fail_safe(dyn, rng, examples)
     if getattr(dyn, "remainder_kernel", None) is not None:
@@ -112,8 +119,12 @@ def _check_fail_safe(dyn: Dynamics, rng: np.random.Generator, count: int) -> Non
     params = rng.uniform(dyn.param_low, dyn.param_high, size=(count, dyn.n_params))
     ref = make_references(dyn, np.broadcast_to(x0, (count, dyn.n_x)), params)
     seg = ref.segment_end
-    np.testing.assert_allclose(dyn.difference(dyn.step(ref.x[:, seg:-1], ref.u[:, seg:]), ref.x[:, seg + 1:]), 0.0,
-                               atol=1e-9, err_msg="fail_safe: its states do not follow step(x, u)")
+    np.testing.assert_allclose(
+        dyn.difference(dyn.step(ref.x[:, seg:-1], ref.u[:, seg:]), ref.x[:, seg + 1 :]),
+        0.0,
+        atol=1e-9,
+        err_msg="fail_safe: its states do not follow step(x, u)",
+    )
     for i in range(count):
         try:
             check_at_rest(dyn, ref.x[i, -1], "fail_safe: tail end")
@@ -142,12 +153,30 @@ def _check_remainder_kernel(dyn: Dynamics, X: np.ndarray, U: np.ndarray, rng: np
     got = np.full((count, 2, n), np.nan)
     for lo in range(0, count, BLOCK):  # blocks as reach passes them, and single candidates
         hi = min(count, lo + BLOCK)
-        fn(np.ascontiguousarray(X[lo:hi]), np.ascontiguousarray(U[lo:hi]), np.ascontiguousarray(dx[lo:hi]),
-           np.ascontiguousarray(du[lo:hi]), params, got[lo:hi])
+        fn(
+            np.ascontiguousarray(X[lo:hi]),
+            np.ascontiguousarray(U[lo:hi]),
+            np.ascontiguousarray(dx[lo:hi]),
+            np.ascontiguousarray(du[lo:hi]),
+            params,
+            got[lo:hi],
+        )
     one = np.full((1, 2, n), np.nan)
-    fn(np.ascontiguousarray(X[-1:]), np.ascontiguousarray(U[-1:]), np.ascontiguousarray(dx[-1:]),
-       np.ascontiguousarray(du[-1:]), params, one)
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15,
-                               err_msg="remainder_kernel: differs from remainder_bound (block calls)")
-    np.testing.assert_allclose(one[0], want[-1], rtol=1e-12, atol=1e-15,
-                               err_msg="remainder_kernel: differs from remainder_bound (one candidate)")
+    fn(
+        np.ascontiguousarray(X[-1:]),
+        np.ascontiguousarray(U[-1:]),
+        np.ascontiguousarray(dx[-1:]),
+        np.ascontiguousarray(du[-1:]),
+        params,
+        one,
+    )
+    np.testing.assert_allclose(
+        got, want, rtol=1e-12, atol=1e-15, err_msg="remainder_kernel: differs from remainder_bound (block calls)"
+    )
+    np.testing.assert_allclose(
+        one[0],
+        want[-1],
+        rtol=1e-12,
+        atol=1e-15,
+        err_msg="remainder_kernel: differs from remainder_bound (one candidate)",
+    )

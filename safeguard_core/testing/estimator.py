@@ -28,6 +28,7 @@ pass a larger one: the reach analysis bounds that difference through the spread-
 only guards against a wrong ``F``). Deterministic:
 references come from ``numpy.random.default_rng(seed)``.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -50,15 +51,20 @@ def _references(dyn: Dynamics, x0: Any, rng: np.random.Generator, count: int) ->
 
 def _close(what: str, got: np.ndarray, want: np.ndarray, rtol: float, where: str, atol: float = 0.0) -> None:
     """``|got − want| <= rtol · max|want| + atol`` per matrix (the scale of the quantity), with the worst case named."""
-    scale = np.max(np.abs(want), axis=tuple(range(want.ndim - 2, want.ndim)), keepdims=True) if want.ndim >= 2 else \
-        np.max(np.abs(want))
+    scale = (
+        np.max(np.abs(want), axis=tuple(range(want.ndim - 2, want.ndim)), keepdims=True)
+        if want.ndim >= 2
+        else np.max(np.abs(want))
+    )
     err = np.abs(got - want)
     bad = err > rtol * (scale + 1e-300) + atol
     if bad.any():
         idx = np.unravel_index(np.argmax(np.where(bad, err, -1.0)), err.shape)
-        raise AssertionError(f"{what}: {where} at index {tuple(int(i) for i in idx)}: got {got[idx]:.6g}, expected "
-                             f"{want[idx]:.6g} (|error| {err[idx]:.3g} > {rtol:g} of the scale "
-                             f"{np.broadcast_to(scale, err.shape)[idx]:.3g})")
+        raise AssertionError(
+            f"{what}: {where} at index {tuple(int(i) for i in idx)}: got {got[idx]:.6g}, expected "
+            f"{want[idx]:.6g} (|error| {err[idx]:.3g} > {rtol:g} of the scale "
+            f"{np.broadcast_to(scale, err.shape)[idx]:.3g})"
+        )
 
 
 def _covariances(what: str, P: np.ndarray) -> None:
@@ -70,9 +76,18 @@ def _covariances(what: str, P: np.ndarray) -> None:
         raise AssertionError(f"{exc} (not a valid covariance: the next segment's P0)") from None
 
 
-def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, reference: Reference | None = None, *,
-                    x0: Any = None, candidates: int = 2, seed: int = 0, rtol: float = 1e-6,
-                    spread_rtol: float = 0.05) -> None:
+def check_estimator(
+    estimator: Estimator,
+    dynamics: Dynamics,
+    sensor: Sensor,
+    reference: Reference | None = None,
+    *,
+    x0: Any = None,
+    candidates: int = 2,
+    seed: int = 0,
+    rtol: float = 1e-6,
+    spread_rtol: float = 0.05,
+) -> None:
     """Run every check along ``reference`` (default: ``candidates`` segments plus tails from ``x0`` with random
     parameters); see the module docstring. Raises ``AssertionError`` on the first violation."""
     est, dyn, sen = estimator, dynamics, sensor
@@ -83,7 +98,8 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     # -- P0 ----------------------------------------------------------------------------------------
     P0 = getattr(est, "P0", None)
     assert isinstance(P0, np.ndarray) and P0.shape == (n, n), (
-        f"{name}.P0: expected an array of shape ({n}, {n}), got {type(P0).__name__} {np.shape(P0)}")
+        f"{name}.P0: expected an array of shape ({n}, {n}), got {type(P0).__name__} {np.shape(P0)}"
+    )
     try:
         check_covariance(f"{name}.P0", np.asarray(P0, dtype=float))
     except InputError as exc:
@@ -98,14 +114,16 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     L, P = est.gains(ref, P_arg)
     L, P = np.asarray(L, dtype=float), np.asarray(P, dtype=float)
     assert L.shape[-3:] == (N, n, n_z) and P.shape[-3:] == (N + 1, n, n), (
-        f"{name}.gains: expected L (..., {N}, {n}, {n_z}) and P (..., {N + 1}, {n}, {n}), got {L.shape} and {P.shape}")
+        f"{name}.gains: expected L (..., {N}, {n}, {n_z}) and P (..., {N + 1}, {n}, {n}), got {L.shape} and {P.shape}"
+    )
     L = np.broadcast_to(L, batch + L.shape[-3:])
     P = np.broadcast_to(P, batch + P.shape[-3:])
     _covariances(f"{name}.gains: P", P)
     gap = float(np.max(np.abs(P[..., 0, :, :] - P_arg)))
     assert gap <= 1e-12 * float(np.max(np.abs(P_arg))), (
         f"{name}.gains: P[0] differs from the P0 argument by {gap:.3g} (is P0 stale — read from the attribute instead "
-        f"of the argument?)")
+        f"of the argument?)"
+    )
 
     # -- the cases: every step of every candidate, with perturbations of z, x̂ and u -----------------
     xk, uk, xn = ref.x[..., :-1, :], ref.u, ref.x[..., 1:, :]  # (..., N, ·)
@@ -123,19 +141,20 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     U = np.broadcast_to(uk[..., None, :], batch + (N, V, n_u)).copy()
     Z = np.broadcast_to(z0[..., None, :], batch + (N, V, n_z)).copy()
     s = 1
-    Z[..., s:s + 2 * n_z, :] += deltas_z * hz[..., None, :]
+    Z[..., s : s + 2 * n_z, :] += deltas_z * hz[..., None, :]
     s += 2 * n_z
-    X[..., s:s + 2 * n, :] += np.concatenate([eye_x, -eye_x]) * hx[..., None, :]
+    X[..., s : s + 2 * n, :] += np.concatenate([eye_x, -eye_x]) * hx[..., None, :]
     s += 2 * n
-    U[..., s:s + 2 * n_u, :] += np.concatenate([eye_u, -eye_u]) * hu[..., None, :]
+    U[..., s : s + 2 * n_u, :] += np.concatenate([eye_u, -eye_u]) * hu[..., None, :]
     s += 2 * n_u
-    Z[..., s:s + 3, :] += draws * hz[..., None, :]
+    Z[..., s : s + 3, :] += draws * hz[..., None, :]
     PV = np.broadcast_to(Pk[..., None, :, :], batch + (N, V, n, n))
     xo, Po = est.step(X, PV, U, Z)
     xo, Po = np.asarray(xo, dtype=float), np.asarray(Po, dtype=float)
     assert xo.shape == batch + (N, V, n) and Po.shape == batch + (N, V, n, n), (
         f"{name}.step: on a batch of shape {batch + (N, V)} expected x̂ (..., {n}) and P (..., {n}, {n}), "
-        f"got {xo.shape} and {Po.shape}")
+        f"got {xo.shape} and {Po.shape}"
+    )
     assert np.isfinite(xo).all() and np.isfinite(Po).all(), f"{name}.step: non-finite output at the reference"
     _covariances(f"{name}.step: P", Po)
 
@@ -145,7 +164,7 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     x_base = xo[..., 0, :]
     # gain ∂x̂⁺/∂z by central differences (steps of one standard deviation: affine in z)
     s = 1
-    Lfd = diff(xo[..., s:s + n_z, :], xo[..., s + n_z:s + 2 * n_z, :]) / (2 * hz[..., :, None])  # (..., N, n_z, n)
+    Lfd = diff(xo[..., s : s + n_z, :], xo[..., s + n_z : s + 2 * n_z, :]) / (2 * hz[..., :, None])  # (..., N, n_z, n)
     Lfd = np.swapaxes(Lfd, -1, -2)
     _close(f"{name}.step", Lfd, L, max(rtol, 1e-7), "the gain ∂x̂⁺/∂z at the reference differs from gains()'s L")
     s += 2 * n_z
@@ -154,10 +173,13 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
         """Central, forward and backward differences ``(3, ..., n_x, count)``: a measurement bias bound that is
         piecewise constant in the state (a bias region) makes the filter's gain jump where the reference touches a
         region's edge, and only the one-sided difference on the reference's own side then shows its gain."""
-        plus, minus = xo[..., lo:lo + count, :], xo[..., lo + count:lo + 2 * count, :]
+        plus, minus = xo[..., lo : lo + count, :], xo[..., lo + count : lo + 2 * count, :]
         hh = h[..., :, None]
-        out = [diff(plus, minus) / (2 * hh), diff(plus, x_base[..., None, :]) / hh,
-               diff(x_base[..., None, :], minus) / hh]
+        out = [
+            diff(plus, minus) / (2 * hh),
+            diff(plus, x_base[..., None, :]) / hh,
+            diff(x_base[..., None, :], minus) / hh,
+        ]
         return np.swapaxes(np.stack(out), -1, -2)
 
     Ffd = sensitivity(s, n, hx)
@@ -166,15 +188,29 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
     s += 2 * n_u
     # affine in z: x̂⁺(z₀ + Δ) = x̂⁺(z₀) + L Δ
     want = np.einsum("...ij,...vj->...vi", L, draws * hz[..., None, :])
-    _close(f"{name}.step", diff(xo[..., s:s + 3, :], x_base[..., None, :]), want, max(rtol, 1e-7),
-           "the response to a measurement change is not the gain times the innovation (Kalman form)",
-           atol=1e-12 * (1.0 + float(np.max(np.abs(ref.x)))))
+    _close(
+        f"{name}.step",
+        diff(xo[..., s : s + 3, :], x_base[..., None, :]),
+        want,
+        max(rtol, 1e-7),
+        "the response to a measurement change is not the gain times the innovation (Kalman form)",
+        atol=1e-12 * (1.0 + float(np.max(np.abs(ref.x)))),
+    )
     # covariance recursion, independent of z
-    _close(f"{name}.step", Po[..., 0, :, :], P[..., 1:, :, :], max(rtol, 1e-9),
-           "the covariance after the step at the reference differs from gains()'s P[k+1]")
-    _close(f"{name}.step", Po[..., 1:1 + 2 * n_z, :, :],
-           np.broadcast_to(Po[..., :1, :, :], Po[..., 1:1 + 2 * n_z, :, :].shape), max(rtol, 1e-9),
-           "the covariance depends on the measurement z")
+    _close(
+        f"{name}.step",
+        Po[..., 0, :, :],
+        P[..., 1:, :, :],
+        max(rtol, 1e-9),
+        "the covariance after the step at the reference differs from gains()'s P[k+1]",
+    )
+    _close(
+        f"{name}.step",
+        Po[..., 1 : 1 + 2 * n_z, :, :],
+        np.broadcast_to(Po[..., :1, :, :], Po[..., 1 : 1 + 2 * n_z, :, :].shape),
+        max(rtol, 1e-9),
+        "the covariance depends on the measurement z",
+    )
 
     # -- error dynamics ----------------------------------------------------------------------------
     from ..reach import has_error_model  # noqa: PLC0415 (reach imports the kit's interfaces only)
@@ -195,14 +231,31 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
         pick = np.argmin(err, axis=0)
         return np.take_along_axis(fd, pick[None, ..., None, :], axis=0)[0]
 
-    _close(f"{name}.step", best(Ffd, F_want), F_want, tol, "∂x̂⁺/∂x̂ at the reference differs from the error model's F "
-           f"({'declared' if model is not None and model.F is not None else 'Kalman form (I − LC) A'})", atol=1e-9)
-    _close(f"{name}.step", best(Bfd, B_want), B_want, tol, "∂x̂⁺/∂u at the reference differs from the error model's B "
-           f"({'declared' if model is not None and model.B is not None else 'Kalman form (I − LC) B'})", atol=1e-9)
+    _close(
+        f"{name}.step",
+        best(Ffd, F_want),
+        F_want,
+        tol,
+        "∂x̂⁺/∂x̂ at the reference differs from the error model's F "
+        f"({'declared' if model is not None and model.F is not None else 'Kalman form (I − LC) A'})",
+        atol=1e-9,
+    )
+    _close(
+        f"{name}.step",
+        best(Bfd, B_want),
+        B_want,
+        tol,
+        "∂x̂⁺/∂u at the reference differs from the error model's B "
+        f"({'declared' if model is not None and model.B is not None else 'Kalman form (I − LC) B'})",
+        atol=1e-9,
+    )
 
     # prediction at the reference: x̂⁺(z₀) − x̃_{k+1} = offset within the filter-side remainder bound at ê = 0
-    offset = np.zeros(batch + (N, n)) if model is None or model.offset is None else \
-        np.broadcast_to(model.offset, batch + (N, n))
+    offset = (
+        np.zeros(batch + (N, n))
+        if model is None or model.offset is None
+        else np.broadcast_to(model.offset, batch + (N, n))
+    )
     allowed = np.zeros(batch + (N, n))
     if spread is not None:
         w = float(model.weight)
@@ -220,27 +273,41 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
         raise AssertionError(
             f"{name}.step: at the reference (x̂ = x̃_k, z = h(x̃_(k+1))) the estimate misses x̃_(k+1) + offset by "
             f"{miss[idx]:.3g} at index {tuple(int(i) for i in idx)}, more than the filter-side remainder bound "
-            f"{allowed[idx]:.3g} the error model allows (an undeclared offset or spread)")
+            f"{allowed[idx]:.3g} the error model allows (an undeclared offset or spread)"
+        )
 
     # a filter with its own F or B: affine in x̂ beyond them (reach bounds no other filter-side error)
     if model is not None and (model.F is not None or model.B is not None):
-        dx = (3.0 * np.sqrt(np.clip(np.diagonal(Pk, axis1=-2, axis2=-1), 0.0, None))
-              * rng.choice([-1.0, 1.0], size=batch + (N, n)))
+        dx = (
+            3.0
+            * np.sqrt(np.clip(np.diagonal(Pk, axis1=-2, axis2=-1), 0.0, None))
+            * rng.choice([-1.0, 1.0], size=batch + (N, n))
+        )
         xa, _ = est.step(xk + dx, Pk, uk, z0)
-        _close(f"{name}.step", diff(np.asarray(xa, float), x_base), np.einsum("...ij,...j->...i", F_want, dx), 1e-6,
-               "with its own F, the filter is not affine in x̂ beyond it",
-               atol=1e-12 * (1.0 + float(np.max(np.abs(ref.x)))))
+        _close(
+            f"{name}.step",
+            diff(np.asarray(xa, float), x_base),
+            np.einsum("...ij,...j->...i", F_want, dx),
+            1e-6,
+            "with its own F, the filter is not affine in x̂ beyond it",
+            atol=1e-12 * (1.0 + float(np.max(np.abs(ref.x)))),
+        )
 
     # -- batching ----------------------------------------------------------------------------------
     # gains and error_model on one reference (what reach/validate/compare analyse) and with one more batch axis
     # equal the entries of the batch above (a plugin with axes hard-coded for a 1-D batch fails one or the other)
     fields = ("F", "B", "offset", "spread", "measurement_spread")
-    for what, sub, pick in (("one reference", ref[(0,) * len(batch)], (0,) * len(batch)),
-                            (f"a batch of shape {(1,) + batch}", ref[None], (slice(None),) * len(batch))):
+    for what, sub, pick in (
+        ("one reference", ref[(0,) * len(batch)], (0,) * len(batch)),
+        (f"a batch of shape {(1,) + batch}", ref[None], (slice(None),) * len(batch)),
+    ):
         try:
             L1, P1 = est.gains(sub, P_arg)
-            m1 = est.error_model(sub, np.asarray(L1, dtype=float), np.asarray(P1, dtype=float)) \
-                if has_error_model(est) else None
+            m1 = (
+                est.error_model(sub, np.asarray(L1, dtype=float), np.asarray(P1, dtype=float))
+                if has_error_model(est)
+                else None
+            )
         except Exception as exc:  # noqa: BLE001 - reported as the contract violation it is
             raise AssertionError(f"{name}.gains/error_model on {what} raised {type(exc).__name__}: {exc}") from None
         got = [("gains: L", L1, L[pick]), ("gains: P", P1, P[pick])]
@@ -251,30 +318,50 @@ def check_estimator(estimator: Estimator, dynamics: Dynamics, sensor: Sensor, re
             for f in fields:
                 a, b = getattr(m1, f), getattr(model, f)
                 if (a is None) != (b is None):
-                    raise AssertionError(f"{name}.error_model on {what}: {f} is {'None' if a is None else 'set'} "
-                                         f"where the batch's is {'None' if b is None else 'set'}")
+                    raise AssertionError(
+                        f"{name}.error_model on {what}: {f} is {'None' if a is None else 'set'} "
+                        f"where the batch's is {'None' if b is None else 'set'}"
+                    )
                 if a is not None:
-                    b = np.broadcast_to(b, batch + np.shape(b)[np.ndim(b) - (3 if f in ('F', 'B') else 2):])
+                    b = np.broadcast_to(b, batch + np.shape(b)[np.ndim(b) - (3 if f in ("F", "B") else 2) :])
                     got.append((f"error_model: {f}", a, b[pick]))
             assert m1.weight == model.weight, f"{name}.error_model on {what}: weight {m1.weight} != {model.weight}"
         for label, a, b in got:
             a = np.asarray(a, dtype=float)
             want = b if pick and pick[0] == 0 else b[None]
-            tail = want.shape[len(want.shape) - (np.ndim(b) - len(batch)):]
-            if a.shape[len(a.shape) - len(tail):] != tail:
-                raise AssertionError(f"{name}.{label.replace(': ', ' ', 1)} on {what}: shape {a.shape}, expected "
-                                     f"(..., {', '.join(map(str, tail))})")
+            tail = want.shape[len(want.shape) - (np.ndim(b) - len(batch)) :]
+            if a.shape[len(a.shape) - len(tail) :] != tail:
+                raise AssertionError(
+                    f"{name}.{label.replace(': ', ' ', 1)} on {what}: shape {a.shape}, expected "
+                    f"(..., {', '.join(map(str, tail))})"
+                )
             a = np.broadcast_to(a, want.shape)
-            _close(f"{name}.{label.split(':')[0]}", a, want, 1e-12,
-                   f"on {what}, {label.split(': ')[1]} differs from the same reference in the batch", atol=1e-300)
+            _close(
+                f"{name}.{label.split(':')[0]}",
+                a,
+                want,
+                1e-12,
+                f"on {what}, {label.split(': ')[1]} differs from the same reference in the batch",
+                atol=1e-300,
+            )
 
     flat = int(np.prod(batch + (N, V)))
     for i in rng.choice(flat, size=min(4, flat), replace=False):
         ix = np.unravel_index(int(i), batch + (N, V))
         x1, P1 = est.step(X[ix], PV[ix], U[ix], Z[ix])
-        _close(f"{name}.step", np.asarray(x1, float)[None, None], xo[ix][None, None], 1e-12,
-               f"one case alone differs from the same case in a batch (case {tuple(int(j) for j in ix)})",
-               atol=1e-14)
-        _close(f"{name}.step", np.asarray(P1, float), Po[ix], 1e-12,
-               f"one case alone differs from the same case in a batch (case {tuple(int(j) for j in ix)}), covariance",
-               atol=1e-18)
+        _close(
+            f"{name}.step",
+            np.asarray(x1, float)[None, None],
+            xo[ix][None, None],
+            1e-12,
+            f"one case alone differs from the same case in a batch (case {tuple(int(j) for j in ix)})",
+            atol=1e-14,
+        )
+        _close(
+            f"{name}.step",
+            np.asarray(P1, float),
+            Po[ix],
+            1e-12,
+            f"one case alone differs from the same case in a batch (case {tuple(int(j) for j in ix)}), covariance",
+            atol=1e-18,
+        )

@@ -17,6 +17,7 @@ your own dynamics, e.g. along its segments) and checks, raising ``AssertionError
 
 Deterministic: every draw comes from ``numpy.random.default_rng(seed)``.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -50,12 +51,24 @@ def _batching(name: str, fn, X: np.ndarray, flat: np.ndarray, tail: tuple[int, .
     if half:
         two = np.asarray(fn(X[: 2 * half].reshape(2, half, X.shape[-1])))
         assert two.shape == (2, half) + tail, f"{name}: a (2, {half}) batch gave shape {two.shape}"
-        np.testing.assert_allclose(two.reshape((2 * half,) + tail), flat[: 2 * half], rtol=1e-12, atol=1e-15,
-                                   err_msg=f"{name}: a 2-D batch differs from the flat batch")
+        np.testing.assert_allclose(
+            two.reshape((2 * half,) + tail),
+            flat[: 2 * half],
+            rtol=1e-12,
+            atol=1e-15,
+            err_msg=f"{name}: a 2-D batch differs from the flat batch",
+        )
 
 
-def check_sensor(sensor: Sensor, states: np.ndarray, examples: int = 30, seed: int = 0, points: int = 200, *,
-                 box_scale: tuple[float, float] = (1e-3, 1.0)) -> None:
+def check_sensor(
+    sensor: Sensor,
+    states: np.ndarray,
+    examples: int = 30,
+    seed: int = 0,
+    points: int = 200,
+    *,
+    box_scale: tuple[float, float] = (1e-3, 1.0),
+) -> None:
     """Run every check at ``states (n, n_x)``; ``examples`` random boxes, ``points`` uniform points each (see the
     module docstring). Box half-widths are ``s · U(0, 1)`` per coordinate with ``log10 s`` uniform in
     ``log10 box_scale``. The default stays below π, where a linear ``h`` of an angle (the ``pose`` sensor's
@@ -83,9 +96,12 @@ def check_sensor(sensor: Sensor, states: np.ndarray, examples: int = 30, seed: i
     Rh = np.asarray(sensor.overbounded_R(X, M))
     assert Rh.shape == (count, nz, nz), f"overbounded_R: expected shape {(count, nz, nz)}, got {Rh.shape}"
     _psd("overbounded_R", Rh)
-    for name, fn, flat, tail in (("h", sensor.h, hx, (nz,)), ("jacobian", sensor.jacobian, C, (nz, n)),
-                                 ("bias_bound", sensor.bias_bound, b, (nz,)),
-                                 ("overbounded_R", lambda x: sensor.overbounded_R(x, M), Rh, (nz, nz))):
+    for name, fn, flat, tail in (
+        ("h", sensor.h, hx, (nz,)),
+        ("jacobian", sensor.jacobian, C, (nz, n)),
+        ("bias_bound", sensor.bias_bound, b, (nz,)),
+        ("overbounded_R", lambda x: sensor.overbounded_R(x, M), Rh, (nz, nz)),
+    ):
         _batching(name, fn, X, flat, tail)
     zero = np.asarray(sensor.difference(hx, hx))
     assert zero.shape == hx.shape and np.all(zero == 0), "difference(z, z): expected zeros"
@@ -119,14 +135,23 @@ def check_sensor(sensor: Sensor, states: np.ndarray, examples: int = 30, seed: i
         tol = 1e-12 * (1.0 + np.abs(hx[j]) + np.abs(C[j]) @ dx)
         assert np.all(worst <= bound + tol), (
             f"remainder_bound is not sound at x={x.tolist()}, dx={dx.tolist()}: sampled error {worst.tolist()} "
-            f"exceeds bound {bound.tolist()}")
+            f"exceeds bound {bound.tolist()}"
+        )
     batched = np.asarray(sensor.remainder_bound(X[cases], DX))
     assert batched.shape == (examples, nz), f"remainder_bound: a batch gave shape {batched.shape}"
-    np.testing.assert_allclose(batched, bounds, rtol=1e-12, atol=1e-15,
-                               err_msg="remainder_bound: the batch differs from one case at a time")
-    for name, got in (("one state, many boxes", sensor.remainder_bound(X[cases[0]], DX)),
-                      ("many states, one box", sensor.remainder_bound(X[cases], DX[0]))):
+    np.testing.assert_allclose(
+        batched, bounds, rtol=1e-12, atol=1e-15, err_msg="remainder_bound: the batch differs from one case at a time"
+    )
+    for name, got in (
+        ("one state, many boxes", sensor.remainder_bound(X[cases[0]], DX)),
+        ("many states, one box", sensor.remainder_bound(X[cases], DX[0])),
+    ):
         got = np.asarray(got)
         assert got.shape == (examples, nz), f"remainder_bound ({name}): shape {got.shape}, expected {(examples, nz)}"
-    np.testing.assert_allclose(np.asarray(sensor.remainder_bound(X[cases[0]], DX))[0], bounds[0], rtol=1e-12,
-                               atol=1e-15, err_msg="remainder_bound: broadcasting one state differs")
+    np.testing.assert_allclose(
+        np.asarray(sensor.remainder_bound(X[cases[0]], DX))[0],
+        bounds[0],
+        rtol=1e-12,
+        atol=1e-15,
+        err_msg="remainder_bound: broadcasting one state differs",
+    )

@@ -37,6 +37,7 @@ a linear program over an inscribed polytope from above (:func:`gauge_bounds_3d`)
 of touching. The kit uses only the checker and the set type it is given (without one, the registered
 ``probzonotope`` through a ``Session``; no plugin import).
 """
+
 from __future__ import annotations
 
 import math
@@ -202,15 +203,31 @@ def check_linear_map(set_type: SetType, examples: int = 30) -> None:
         Sn = A @ A.T
         fused = s.map_add(M, Gn, Sn)
         if _sound(set_type):
-            ex2 = Parts(ex.c, np.concatenate([np.broadcast_to(ex.G, ex.G.shape[:-1] + (ex.G.shape[-1],)),
-                                              np.broadcast_to(Gn, ex.G.shape[:-2] + Gn.shape)], -1), ex.S + Sn)
+            ex2 = Parts(
+                ex.c,
+                np.concatenate(
+                    [
+                        np.broadcast_to(ex.G, ex.G.shape[:-1] + (ex.G.shape[-1],)),
+                        np.broadcast_to(Gn, ex.G.shape[:-2] + Gn.shape),
+                    ],
+                    -1,
+                ),
+                ex.S + Sn,
+            )
             _assert_contains(fused, sample_level_set(ex2, M_LEVEL, 48, rng), M_LEVEL, "map_add")
         else:
-            _check_moments(fused, Parts(ex.c, np.concatenate(
-                [ex.G, np.broadcast_to(Gn, ex.G.shape[:-2] + Gn.shape)], -1), ex.S + Sn), "map_add")
+            _check_moments(
+                fused,
+                Parts(ex.c, np.concatenate([ex.G, np.broadcast_to(Gn, ex.G.shape[:-2] + Gn.shape)], -1), ex.S + Sn),
+                "map_add",
+            )
         again = fused.map_add(np.eye(d2))  # ping-pong reuse must not corrupt the previous result
-        np.testing.assert_allclose(np.asarray(again.support(np.ones(d2), M_LEVEL)),
-                                   np.asarray(fused.support(np.ones(d2), M_LEVEL)), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(again.support(np.ones(d2), M_LEVEL)),
+            np.asarray(fused.support(np.ones(d2), M_LEVEL)),
+            rtol=1e-9,
+            atol=1e-12,
+        )
 
     _run(body, examples, prob_zonotope_parts(dims=(1, 2, 3)), st.data(), st.integers(0, 2**31))
 
@@ -221,14 +238,23 @@ def check_minkowski_sum(set_type: SetType, examples: int = 30) -> None:
     def body(p: Parts, seed: int) -> None:
         rng = np.random.default_rng(seed)
         a = _wrap(set_type, p)
-        q = Parts(rng.normal(size=p.c.shape), rng.normal(size=p.c.shape + (2,)) * 0.2,
-                  np.eye(p.dim) * rng.uniform(0, 0.2))
+        q = Parts(
+            rng.normal(size=p.c.shape), rng.normal(size=p.c.shape + (2,)) * 0.2, np.eye(p.dim) * rng.uniform(0, 0.2)
+        )
         b = _wrap(set_type, q)
         pa, pb = exact_parts(a), exact_parts(b)
         ssum = a.minkowski_sum(b)
-        ex = Parts(pa.c + pb.c, np.concatenate([np.broadcast_to(pa.G, pa.c.shape + pa.G.shape[-1:]),
-                                                np.broadcast_to(pb.G, pb.c.shape + pb.G.shape[-1:])], -1),
-                   pa.S + pb.S)
+        ex = Parts(
+            pa.c + pb.c,
+            np.concatenate(
+                [
+                    np.broadcast_to(pa.G, pa.c.shape + pa.G.shape[-1:]),
+                    np.broadcast_to(pb.G, pb.c.shape + pb.G.shape[-1:]),
+                ],
+                -1,
+            ),
+            pa.S + pb.S,
+        )
         _assert_contains(ssum, sample_level_set(ex, M_LEVEL, 48, rng), M_LEVEL, "minkowski_sum")
         v = rng.normal(size=p.dim)
         moved = a.translate(v)
@@ -249,8 +275,9 @@ def check_reduce(set_type: SetType, examples: int = 30) -> None:
         assert G.shape[-1] <= math.floor(order * p.dim + 1e-9), f"{G.shape[-1]} generators after reduce({order})"
         _assert_contains(red, sample_level_set(q, M_LEVEL, 64, rng), M_LEVEL, "reduce")
 
-    _run(body, examples, prob_zonotope_parts(max_generators=12), st.sampled_from([1.0, 1.5, 2.0]),
-         st.integers(0, 2**31))
+    _run(
+        body, examples, prob_zonotope_parts(max_generators=12), st.sampled_from([1.0, 1.5, 2.0]), st.integers(0, 2**31)
+    )
 
 
 def check_project(set_type: SetType, examples: int = 30) -> None:
@@ -281,8 +308,9 @@ def check_box(set_type: SetType, examples: int = 20) -> None:
         sd = np.sqrt(np.clip(np.einsum("...ii->...i", q.S), 0, None))
         tol = 1e-9 * (1 + np.abs(hi) + np.abs(lo))
         assert np.all(pts >= lo - tol) and np.all(pts <= hi + tol), "a bounded-part sample is outside box(m)"
-        assert np.all(q.c + M_LEVEL * sd <= hi + tol) and np.all(q.c - M_LEVEL * sd >= lo - tol), \
+        assert np.all(q.c + M_LEVEL * sd <= hi + tol) and np.all(q.c - M_LEVEL * sd >= lo - tol), (
             "box(m) misses m sigma"
+        )
 
     _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
 
@@ -298,8 +326,9 @@ def check_stack_and_batch(set_type: SetType, examples: int = 15) -> None:
         l = rng.normal(size=p.dim)
         h = np.asarray(stacked.support(l, M_LEVEL))
         for k, s in enumerate(sets):
-            np.testing.assert_allclose(h[..., k], np.broadcast_to(s.support(l, M_LEVEL), h[..., k].shape),
-                                       rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(
+                h[..., k], np.broadcast_to(s.support(l, M_LEVEL), h[..., k].shape), rtol=1e-12, atol=1e-12
+            )
 
     _run(body, examples, prob_zonotope_parts(batch_shapes=((), (2,))), st.integers(0, 2**31))
 
@@ -360,15 +389,30 @@ def check_relevel(set_type: SetType, examples: int = 20) -> None:
             want = np.empty(batch)
             for idx in np.ndindex(*batch):  # each set at its own level, by the set's own support function
                 want[idx] = np.asarray(s.support(l, float(levels[idx])))[idx]
-            np.testing.assert_allclose(np.asarray(out.support(l, M_LEVEL)), want, rtol=1e-9, atol=1e-9,
-                                       err_msg="relevel: the level-m support differs from the own level's")
+            np.testing.assert_allclose(
+                np.asarray(out.support(l, M_LEVEL)),
+                want,
+                rtol=1e-9,
+                atol=1e-9,
+                err_msg="relevel: the level-m support differs from the own level's",
+            )
 
     _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
 
 
 SET_CHECKS: tuple[Callable[..., None], ...] = (
-    check_radius, check_from_parts, check_support, check_contains, check_linear_map, check_minkowski_sum,
-    check_reduce, check_project, check_box, check_stack_and_batch, check_gaussian_coverage, check_bad_input,
+    check_radius,
+    check_from_parts,
+    check_support,
+    check_contains,
+    check_linear_map,
+    check_minkowski_sum,
+    check_reduce,
+    check_project,
+    check_box,
+    check_stack_and_batch,
+    check_gaussian_coverage,
+    check_bad_input,
     check_relevel,
 )
 
@@ -509,8 +553,12 @@ def _flat_parts(s: ProbabilisticSet, m: float) -> tuple[np.ndarray, np.ndarray, 
     batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], E.shape[:-2])
     d, g = c.shape[-1], G.shape[-1]
     n = int(np.prod(batch, dtype=int))
-    return (np.broadcast_to(c, batch + (d,)).reshape(n, d), np.broadcast_to(G, batch + (d, g)).reshape(n, d, g),
-            np.broadcast_to(E, batch + E.shape[-2:]).reshape(n, d, E.shape[-1]), batch)
+    return (
+        np.broadcast_to(c, batch + (d,)).reshape(n, d),
+        np.broadcast_to(G, batch + (d, g)).reshape(n, d, g),
+        np.broadcast_to(E, batch + E.shape[-2:]).reshape(n, d, E.shape[-1]),
+        batch,
+    )
 
 
 def _scale(c: np.ndarray, G: np.ndarray, E: np.ndarray, footprint: float) -> np.ndarray:
@@ -560,9 +608,16 @@ def _hits_2d(c, G, E, obs, f, K, J, margin):
     return hit, free
 
 
-def brute_force_2d(s: ProbabilisticSet, obstacles: Sequence[Any], m: float, footprint: float,
-                   K: int = ORACLE_DIRECTIONS_2D, J: int = ORACLE_CHORD_POINTS, margin: float = ORACLE_MARGIN,
-                   chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+def brute_force_2d(
+    s: ProbabilisticSet,
+    obstacles: Sequence[Any],
+    m: float,
+    footprint: float,
+    K: int = ORACLE_DIRECTIONS_2D,
+    J: int = ORACLE_CHORD_POINTS,
+    margin: float = ORACLE_MARGIN,
+    chunk: int = 1024,
+) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth by explicit points: ``(surely_hit, surely_free)``, each ``bool`` of the set's batch shape.
 
     surely_hit (a witness proves it): a point of the level-``m`` set ``S`` — one of the ``K`` boundary points
@@ -590,9 +645,17 @@ def brute_force_2d(s: ProbabilisticSet, obstacles: Sequence[Any], m: float, foot
     return hit.reshape(batch), free.reshape(batch)
 
 
-def brute_force_3d(s: ProbabilisticSet, obstacles: Sequence[Any], m: float, footprint: float,
-                   K: int = ORACLE_DIRECTIONS_3D, interior: int = ORACLE_INTERIOR_3D, margin: float = ORACLE_MARGIN,
-                   seed: int = 0, chunk: int = 512) -> np.ndarray:
+def brute_force_3d(
+    s: ProbabilisticSet,
+    obstacles: Sequence[Any],
+    m: float,
+    footprint: float,
+    K: int = ORACLE_DIRECTIONS_3D,
+    interior: int = ORACLE_INTERIOR_3D,
+    margin: float = ORACLE_MARGIN,
+    seed: int = 0,
+    chunk: int = 512,
+) -> np.ndarray:
     """3-D ground truth by explicit points: ``surely_hit bool (batch)``. Witnesses: ``K`` boundary points
     (Fibonacci directions, as in :func:`brute_force_2d`), ``interior`` points ``c + Gβ + E u`` (β at random
     vertices, ``u`` uniform in the ball) and ``c``; one with signed distance ``< footprint − δ`` to an obstacle
@@ -676,12 +739,14 @@ class OracleCounts:
             raise AssertionError(
                 f"{oracle} on {self.sets} sets: {self.false_disjoint} false 'disjoint' "
                 f"(of {self.surely_hit} surely hit), {self.missed_separation} missed separations "
-                f"(of {self.surely_free} surely free); e.g. " + "; ".join(self.examples))
+                f"(of {self.surely_free} surely free); e.g. " + "; ".join(self.examples)
+            )
         return self
 
 
-def _disjoint_answer(checker: CollisionChecker, sets: ProbabilisticSet, obstacles: Sequence[Any],
-                     shape: tuple[int, ...], **kw: Any) -> np.ndarray:
+def _disjoint_answer(
+    checker: CollisionChecker, sets: ProbabilisticSet, obstacles: Sequence[Any], shape: tuple[int, ...], **kw: Any
+) -> np.ndarray:
     """``checker.disjoint`` at ``M_LEVEL``, which must answer a bool array of the sets' batch ``shape``."""
     res = np.asarray(checker.disjoint(sets, obstacles, M_LEVEL, **kw))
     if res.shape != shape:
@@ -735,8 +800,15 @@ def _obstacle_extent(obs: Any, l: np.ndarray) -> np.ndarray:
     return np.max(l @ (obs.vertices - _obstacle_anchor(obs)).T, axis=-1)
 
 
-def random_sets_near(rng: np.random.Generator, n: int, obstacles: Sequence[Any], footprint: float, d: int = 2,
-                     max_generators: int = 5, m: float = M_LEVEL) -> Parts:
+def random_sets_near(
+    rng: np.random.Generator,
+    n: int,
+    obstacles: Sequence[Any],
+    footprint: float,
+    d: int = 2,
+    max_generators: int = 5,
+    m: float = M_LEVEL,
+) -> Parts:
     """``n`` random ``Z(c, G, Σ)`` (flat batch) around ``obstacles``: 0..``max_generators`` generators and a
     covariance of any rank on independent scales. Half are placed touching a random obstacle along a random
     direction up to a random gap of ±60 % of the set's extent there (near-touching, shallow and deep overlaps);
@@ -756,7 +828,8 @@ def random_sets_near(rng: np.random.Generator, n: int, obstacles: Sequence[Any],
         sel = which == i
         ext[sel] = _obstacle_extent(o, l[sel])
     own = np.sum(np.abs(np.einsum("nd,ndg->ng", l, G)), -1) + level_radius(m, d) * np.sqrt(
-        np.einsum("nd,nde,ne->n", l, S, l))
+        np.einsum("nd,nde,ne->n", l, S, l)
+    )
     gap = rng.uniform(-0.6, 0.6, n) * (own + footprint + 0.05)
     c = anchor + l * (ext + own + footprint + gap)[:, None]
     loose = rng.random(n) < 0.5
@@ -775,9 +848,17 @@ def _configs(rng: np.random.Generator, d: int, calls: int) -> list[tuple[list[An
     return out
 
 
-def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: int = 24000, *, d: int = 2,
-                          seed: int = 0, per_call: int = 1000, moving_shapes: int = 6,
-                          margin: float = ORACLE_MARGIN) -> OracleCounts:
+def checker_oracle_counts(
+    checker: CollisionChecker,
+    set_type: SetType,
+    n_sets: int = 24000,
+    *,
+    d: int = 2,
+    seed: int = 0,
+    per_call: int = 1000,
+    moving_shapes: int = 6,
+    margin: float = ORACLE_MARGIN,
+) -> OracleCounts:
     """Compare ``checker`` with the brute-force oracle (:func:`brute_force_2d` / :func:`brute_force_3d`) on
     ``n_sets`` random sets (:func:`random_sets_near`), ``per_call`` sets per ``disjoint`` call (one vectorized call
     per obstacle configuration: 1–2 boxes, disks, polygons; footprint 0, 0.05 or 0.2). The last call uses
@@ -795,7 +876,8 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
             h, fr = brute_force_2d(s, obs, M_LEVEL, f, margin=margin)
             return h[0], fr[0]
         return brute_force_3d(s, obs, M_LEVEL, f, margin=margin, seed=int(rng.integers(2**31)))[0], np.zeros(
-            p.c.shape[0], bool)
+            p.c.shape[0], bool
+        )
 
     for i, (obs, f) in enumerate(configs):
         n = min(int(per_call), int(n_sets) - tally.sets)
@@ -803,8 +885,10 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
             break
         moving = moving_shapes > 0 and i == len(configs) - 1 and len(configs) > 1
         if moving:
-            shapes = [_random_obstacle(rng, d, ("box", "disk", "polygon")[k % (3 if d == 2 else 2)])
-                      for k in range(moving_shapes)]
+            shapes = [
+                _random_obstacle(rng, d, ("box", "disk", "polygon")[k % (3 if d == 2 else 2)])
+                for k in range(moving_shapes)
+            ]
             T = len(shapes)
             B = max(1, n // T)
             n = B * T
@@ -812,8 +896,9 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
             p = random_sets_near(rng, n, shapes, f, d)
             p = Parts(p.c.reshape(B, T, d), p.G.reshape(B, T, d, -1), p.S.reshape(B, T, d, d))
             mv = Moving(lambda k, shapes=shapes: shapes[(k - 7) % T], dim=d)
-            res = _disjoint_answer(checker, set_type.wrap(p.c, p.G, p.S, m=M_LEVEL), [mv], (B, T), time_indices=ti,
-                                   footprint=f)
+            res = _disjoint_answer(
+                checker, set_type.wrap(p.c, p.G, p.S, m=M_LEVEL), [mv], (B, T), time_indices=ti, footprint=f
+            )
             hit, free = np.zeros((B, T), bool), np.zeros((B, T), bool)
             for t in range(T):
                 hit[:, t], free[:, t] = oracle(Parts(p.c[:, t], p.G[:, t], p.S[:, t]), [shapes[t]], f)
@@ -821,18 +906,26 @@ def checker_oracle_counts(checker: CollisionChecker, set_type: SetType, n_sets: 
             what = f"moving obstacle ({T} shapes), footprint {f}"
         else:
             p = random_sets_near(rng, n, obs, f, d)
-            res = _disjoint_answer(checker, set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL), obs, (1, n),
-                                   footprint=f)[0]
+            res = _disjoint_answer(
+                checker, set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL), obs, (1, n), footprint=f
+            )[0]
             hit, free = oracle(p, obs, f)
             what = f"{', '.join(type(o).__name__ for o in obs)}, footprint {f}"
         centres = p.c.reshape(-1, d)
-        tally.add(res, hit, free, lambda j, i=i, what=what, centres=centres:
-                  f"call {i} ({what}): set {j} centre {np.round(centres[j], 4).tolist()} ")
+        tally.add(
+            res,
+            hit,
+            free,
+            lambda j, i=i, what=what, centres=centres: (
+                f"call {i} ({what}): set {j} centre {np.round(centres[j], 4).tolist()} "
+            ),
+        )
     return tally.counts()
 
 
-def check_checker_brute_force(checker: CollisionChecker, set_type: SetType | None = None, n_sets: int = 24000,
-                              *, d: int = 2, seed: int = 0) -> OracleCounts:
+def check_checker_brute_force(
+    checker: CollisionChecker, set_type: SetType | None = None, n_sets: int = 24000, *, d: int = 2, seed: int = 0
+) -> OracleCounts:
     """Batched soundness (and, for ``checker.exact`` in 2-D, exactness) against the brute-force oracle on
     ``n_sets`` random near-touching sets: no false "disjoint" ever; an exact checker says "disjoint" whenever
     a direction separates by more than δ. Deterministic for a given ``seed``. Returns the counts."""
@@ -893,7 +986,7 @@ def _gauge_dual(x, G, E, f, obs, rng, iters: int = 600) -> tuple[np.ndarray, np.
     n = x.shape[0]
     nx = np.linalg.norm(x, axis=-1, keepdims=True)
     starts = [np.divide(x, nx, out=np.zeros_like(x), where=nx > 0)]
-    starts += [np.eye(3)[j] * np.where(x[:, j:j + 1] < 0, -1.0, 1.0) for j in range(3)]
+    starts += [np.eye(3)[j] * np.where(x[:, j : j + 1] < 0, -1.0, 1.0) for j in range(3)]
     starts += [rng.normal(size=(n, 3)) for _ in range(4)]
     S = np.stack([np.broadcast_to(a, (n, 3)) for a in starts], axis=1)
     S = S / np.maximum(np.linalg.norm(S, axis=-1, keepdims=True), 1e-300)
@@ -909,8 +1002,9 @@ def _gauge_dual(x, G, E, f, obs, rng, iters: int = 600) -> tuple[np.ndarray, np.
         if not np.any(live):
             break
         th = 2 * np.pi * (np.arange(K)[None, :] + rng.uniform(size=(n, 1))) / K
-        cand = (l0[:, None, :] + step[:, None, None] * (np.cos(th)[..., None] * a1[:, None, :]
-                                                         + np.sin(th)[..., None] * a2[:, None, :]))
+        cand = l0[:, None, :] + step[:, None, None] * (
+            np.cos(th)[..., None] * a1[:, None, :] + np.sin(th)[..., None] * a2[:, None, :]
+        )
         cand /= np.linalg.norm(cand, axis=-1, keepdims=True)
         v = _gauge_ratio(cand, x, G, E, f, obs)
         k = np.argmax(v, axis=1)
@@ -956,21 +1050,29 @@ def _gauge_lp(x, G, E3, f, obs, l, fib) -> tuple[float, float, np.ndarray | None
     cost = np.zeros(A.shape[1])
     cost[0] = -1.0
     ub_rows = np.zeros((2, A.shape[1]))
-    ub_rows[0, 1 + nz + nh:1 + nz + nh + nm] = 1.0
-    ub_rows[1, 1 + nz + nh + nm:] = 1.0
+    ub_rows[0, 1 + nz + nh : 1 + nz + nh + nm] = 1.0
+    ub_rows[1, 1 + nz + nh + nm :] = 1.0
     bounds = [(0.0, 1e12)] + [(-1.0, 1.0)] * (nz + nh) + [(0.0, None)] * (nm + nr)
     for method in ("highs-ds", "highs-ipm"):  # the dual simplex; interior point if it reports trouble
-        res = linprog(cost, A_ub=ub_rows, b_ub=np.ones(2), A_eq=A, b_eq=np.zeros(3), bounds=bounds, method=method,
-                      options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10})
+        res = linprog(
+            cost,
+            A_ub=ub_rows,
+            b_ub=np.ones(2),
+            A_eq=A,
+            b_eq=np.zeros(3),
+            bounds=bounds,
+            method=method,
+            options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+        )
         if res.status == 0 and res.x is not None:
             break
     else:
         return 0.0, math.inf, None
     z = res.x
     y = z[0]
-    beta = np.clip(z[1:1 + nz + nh], -1.0, 1.0)
-    mu = np.clip(z[1 + nz + nh:1 + nz + nh + nm], 0.0, None)
-    nu = np.clip(z[1 + nz + nh + nm:], 0.0, None)
+    beta = np.clip(z[1 : 1 + nz + nh], -1.0, 1.0)
+    mu = np.clip(z[1 + nz + nh : 1 + nz + nh + nm], 0.0, None)
+    nu = np.clip(z[1 + nz + nh + nm :], 0.0, None)
     mu /= max(1.0, mu.sum())
     nu /= max(1.0, nu.sum())
     point = np.concatenate([G, H], axis=1) @ beta + E3 @ (DE.T @ mu) + Rb * (DR.T @ nu)
@@ -995,8 +1097,9 @@ def _gauge_lp(x, G, E3, f, obs, l, fib) -> tuple[float, float, np.ndarray | None
     return lo, hi, d
 
 
-def gauge_bounds_3d(s: ProbabilisticSet, obstacle: Any, m: float, footprint: float, seed: int = 0
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def gauge_bounds_3d(
+    s: ProbabilisticSet, obstacle: Any, m: float, footprint: float, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Independent bracket ``(lo, hi)`` (each of the set's batch shape) of the gauge ``γ`` of one static 3-D
     ``Box`` or ball (``Disk``) with respect to the level-``m`` set grown by ``footprint`` (see the comment above):
     the set meets the obstacle iff ``γ <= 1``; ``hi < 1`` proves a collision, ``lo > 1`` a separation."""
@@ -1027,8 +1130,15 @@ def gauge_bounds_3d(s: ProbabilisticSet, obstacle: Any, m: float, footprint: flo
     return lo.reshape(batch), hi.reshape(batch)
 
 
-def checker_gauge_counts(checker: CollisionChecker, set_type: SetType, n_sets: int = GAUGE_SETS_3D, *,
-                         seed: int = 0, per_call: int = 50, margin: float = GAUGE_MARGIN) -> OracleCounts:
+def checker_gauge_counts(
+    checker: CollisionChecker,
+    set_type: SetType,
+    n_sets: int = GAUGE_SETS_3D,
+    *,
+    seed: int = 0,
+    per_call: int = 50,
+    margin: float = GAUGE_MARGIN,
+) -> OracleCounts:
     """Compare a checker's 3-D answers with :func:`gauge_bounds_3d` on ``n_sets`` random sets around one box or
     ball per call (footprint 0, 0.05 or 0.2; 0..3, 8, 60 or 120 generators; covariances of every rank): half as
     :func:`random_sets_near` draws them, half moved along ``o − c`` to gauge ``1 ± ε`` (``ε`` from 1e-5 to 1e-2:
@@ -1056,17 +1166,27 @@ def checker_gauge_counts(checker: CollisionChecker, set_type: SetType, n_sets: i
         s = set_type.wrap(c[None], p.G[None], p.S[None], m=M_LEVEL)
         res = _disjoint_answer(checker, s, [obs], (1, n), footprint=f)[0]
         glo, ghi = gauge_bounds_3d(s, obs, M_LEVEL, f, seed=int(rng.integers(2**31)))
-        tally.add(res, ghi[0] < 1 - margin, glo[0] > 1 + margin,
-                  lambda j, i=i, obs=obs, f=f, g=g, c=c, glo=glo, ghi=ghi:
-                  f"call {i} ({type(obs).__name__}, footprint {f}, <= {g} generators): set {j} centre "
-                  f"{np.round(c[j], 6).tolist()} gauge in [{glo[0, j]:.9g}, {ghi[0, j]:.9g}]: ")
+        tally.add(
+            res,
+            ghi[0] < 1 - margin,
+            glo[0] > 1 + margin,
+            lambda j, i=i, obs=obs, f=f, g=g, c=c, glo=glo, ghi=ghi: (
+                f"call {i} ({type(obs).__name__}, footprint {f}, <= {g} generators): set {j} centre "
+                f"{np.round(c[j], 6).tolist()} gauge in [{glo[0, j]:.9g}, {ghi[0, j]:.9g}]: "
+            ),
+        )
         i += 1
     return tally.counts()
 
 
-def check_checker_gauge_3d(checker: CollisionChecker, set_type: SetType | None = None,
-                           n_sets: int = GAUGE_SETS_3D, *, seed: int = 0, margin: float = GAUGE_MARGIN
-                           ) -> OracleCounts:
+def check_checker_gauge_3d(
+    checker: CollisionChecker,
+    set_type: SetType | None = None,
+    n_sets: int = GAUGE_SETS_3D,
+    *,
+    seed: int = 0,
+    margin: float = GAUGE_MARGIN,
+) -> OracleCounts:
     """3-D soundness (and, for ``checker.exact``, exactness) against the exact gauge oracle
     (:func:`gauge_bounds_3d`, :func:`checker_gauge_counts`): never "disjoint" where the oracle proves a
     collision by more than ``margin``; an exact checker says "disjoint" wherever it proves a separation by more
@@ -1076,8 +1196,9 @@ def check_checker_gauge_3d(checker: CollisionChecker, set_type: SetType | None =
     return counts
 
 
-def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType | None = None,
-                                   examples: int = 10) -> None:
+def check_checker_batch_and_moving(
+    checker: CollisionChecker, set_type: SetType | None = None, examples: int = 10
+) -> None:
     """Batched results equal per-step results; a ``Moving`` obstacle equals its static shape per step."""
     st_ = _set_type(set_type)
 
@@ -1091,8 +1212,14 @@ def check_checker_batch_and_moving(checker: CollisionChecker, set_type: SetType 
         ti = np.arange(T) + 1
         got = np.asarray(checker.disjoint(s, [mv], M_LEVEL, time_indices=ti, footprint=f))
         for t in range(T):
-            single = np.asarray(checker.disjoint(_wrap(st_, Parts(p.c[:, t:t + 1], p.G[:, t:t + 1], p.S[:, t:t + 1])),
-                                                 [shapes[(t + 1) % 2]], M_LEVEL, footprint=f))
+            single = np.asarray(
+                checker.disjoint(
+                    _wrap(st_, Parts(p.c[:, t : t + 1], p.G[:, t : t + 1], p.S[:, t : t + 1])),
+                    [shapes[(t + 1) % 2]],
+                    M_LEVEL,
+                    footprint=f,
+                )
+            )
             np.testing.assert_array_equal(got[:, t], single[:, 0])
 
     _run(body, examples, checker_cases(d=2))
@@ -1132,8 +1259,10 @@ def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None 
     # Corrupt data inside an already built set (the raw constructor of sets like ``ProbZonotope(c, G, Σ)``
     # skips validation): the checker must not trust it. Skipped for set classes without such a constructor.
     raw = type(good)
-    for c, G, S in ((np.zeros((1, 2)), np.zeros((1, 2, 0)), np.array([[[1.0, 0.0], [0.0, -1.0]]])),
-                    (np.array([[np.nan, 0.0]]), np.zeros((1, 2, 0)), np.zeros((1, 2, 2)))):
+    for c, G, S in (
+        (np.zeros((1, 2)), np.zeros((1, 2, 0)), np.array([[[1.0, 0.0], [0.0, -1.0]]])),
+        (np.array([[np.nan, 0.0]]), np.zeros((1, 2, 0)), np.zeros((1, 2, 2))),
+    ):
         try:
             bad_set = raw(c, G, S)
         except Exception:  # noqa: BLE001 - no raw constructor: nothing to corrupt
@@ -1147,8 +1276,9 @@ def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None 
         raise AssertionError(f"bad input #{i} was accepted")
 
 
-def check_checker_against_reference(checker: CollisionChecker, reference: CollisionChecker,
-                                    set_type: SetType | None = None, examples: int = 20) -> None:
+def check_checker_against_reference(
+    checker: CollisionChecker, reference: CollisionChecker, set_type: SetType | None = None, examples: int = 20
+) -> None:
     """``checker`` is never less conservative than ``reference``: checker disjoint ⇒ reference disjoint."""
     st_ = _set_type(set_type)
 
@@ -1166,11 +1296,17 @@ BRUTE_FORCE_SETS_2D = 24000
 BRUTE_FORCE_SETS_3D = 6000
 
 
-def collision_checker_checks(checker: CollisionChecker, reference_checker: CollisionChecker | None = None,
-                             set_type: SetType | None = None, examples: int | None = None, *,
-                             n_sets: int = BRUTE_FORCE_SETS_2D, n_sets_3d: int = BRUTE_FORCE_SETS_3D,
-                             n_gauge_3d: int = GAUGE_SETS_3D,
-                             seed: int = 0) -> Iterator[tuple[str, Callable[[], None]]]:
+def collision_checker_checks(
+    checker: CollisionChecker,
+    reference_checker: CollisionChecker | None = None,
+    set_type: SetType | None = None,
+    examples: int | None = None,
+    *,
+    n_sets: int = BRUTE_FORCE_SETS_2D,
+    n_sets_3d: int = BRUTE_FORCE_SETS_3D,
+    n_gauge_3d: int = GAUGE_SETS_3D,
+    seed: int = 0,
+) -> Iterator[tuple[str, Callable[[], None]]]:
     """``(name, check)`` pairs for a collision checker (add ``reference_checker`` to compare conservatism).
 
     ``examples`` sizes the hypothesis-driven checks; ``n_sets`` / ``n_sets_3d`` the batched brute-force checks
@@ -1179,29 +1315,47 @@ def collision_checker_checks(checker: CollisionChecker, reference_checker: Colli
     defaults catch, on the reference ``exact`` checker, a ``min`` turned ``max`` in its direction search and its ellipse
     term scaled by 0.9 (tests/test_checkers.py reports
     the counts); a slow checker (one call per set, like ``fcl``) may pass fewer and say so."""
-    fns: list[Callable[..., None]] = [check_checker_answer_type, check_checker_sound_2d, check_checker_sound_3d,
-                                      check_checker_batch_and_moving, check_checker_bad_input]
+    fns: list[Callable[..., None]] = [
+        check_checker_answer_type,
+        check_checker_sound_2d,
+        check_checker_sound_3d,
+        check_checker_batch_and_moving,
+        check_checker_bad_input,
+    ]
     for fn in fns:
         kw = {} if examples is None else {"examples": examples}
         yield fn.__name__, (lambda fn=fn, kw=kw: fn(checker, set_type, **kw))
     if n_sets > 0:
-        yield "check_checker_brute_force_2d", (
-            lambda: check_checker_brute_force(checker, set_type, n_sets, d=2, seed=seed))
+        yield (
+            "check_checker_brute_force_2d",
+            (lambda: check_checker_brute_force(checker, set_type, n_sets, d=2, seed=seed)),
+        )
     if n_sets_3d > 0:
-        yield "check_checker_brute_force_3d", (
-            lambda: check_checker_brute_force(checker, set_type, n_sets_3d, d=3, seed=seed))
+        yield (
+            "check_checker_brute_force_3d",
+            (lambda: check_checker_brute_force(checker, set_type, n_sets_3d, d=3, seed=seed)),
+        )
     if n_gauge_3d > 0:
         yield "check_checker_gauge_3d", (lambda: check_checker_gauge_3d(checker, set_type, n_gauge_3d, seed=seed))
     if reference_checker is not None:
         kw = {} if examples is None else {"examples": examples}
-        yield "check_checker_against_reference", (
-            lambda kw=kw: check_checker_against_reference(checker, reference_checker, set_type, **kw))
+        yield (
+            "check_checker_against_reference",
+            (lambda kw=kw: check_checker_against_reference(checker, reference_checker, set_type, **kw)),
+        )
 
 
-def check_collision_checker(checker: CollisionChecker, reference_checker: CollisionChecker | None = None,
-                            set_type: SetType | None = None, examples: int | None = None, *,
-                            n_sets: int = BRUTE_FORCE_SETS_2D, n_sets_3d: int = BRUTE_FORCE_SETS_3D) -> None:
+def check_collision_checker(
+    checker: CollisionChecker,
+    reference_checker: CollisionChecker | None = None,
+    set_type: SetType | None = None,
+    examples: int | None = None,
+    *,
+    n_sets: int = BRUTE_FORCE_SETS_2D,
+    n_sets_3d: int = BRUTE_FORCE_SETS_3D,
+) -> None:
     """Run every collision-checker check."""
-    for _, check in collision_checker_checks(checker, reference_checker, set_type, examples, n_sets=n_sets,
-                                             n_sets_3d=n_sets_3d):
+    for _, check in collision_checker_checks(
+        checker, reference_checker, set_type, examples, n_sets=n_sets, n_sets_3d=n_sets_3d
+    ):
         check()

@@ -14,6 +14,7 @@ rate is at most ``alpha``, and the probability of rejecting when one step's true
 ``stats.power(n, p, alpha, 0.01, tests)``. Left at ``None``, ``n_rollouts`` is sized to power 0.9 for that
 1-point shortfall (``stats.rollouts_for_power``); the reports carry both numbers.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -41,23 +42,63 @@ BIAS_MODELS = ("constant", "corners", "white", "walk")
 
 
 def reach_coverage(
-    reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator, controller: Controller,
-    set_type: SetType, m: float, P0: np.ndarray, *, bias_model: str, n_rollouts: int, seed: int,
-    alpha: float = 1e-3, linearization: str = "gaussian",
+    reference: Reference,
+    dynamics: Dynamics,
+    sensor: Sensor,
+    estimator: Estimator,
+    controller: Controller,
+    set_type: SetType,
+    m: float,
+    P0: np.ndarray,
+    *,
+    bias_model: str,
+    n_rollouts: int,
+    seed: int,
+    alpha: float = 1e-3,
+    linearization: str = "gaussian",
 ) -> CoverageReport:
     """Coverage report of one (reference, bias model) pair."""
-    res = reach(reference, dynamics, sensor, estimator, controller, set_type, m, P0=P0,
-                linearization=linearization, keep=("state",))
-    sim = simulate(reference, dynamics, sensor, estimator, controller, P0, np.random.default_rng(seed),
-                   n_rollouts, bias_model)
-    return coverage(sim.x, res.state, res.position, list(dynamics.position_dims), m, alpha,
-                    angle_dims=tuple(getattr(dynamics, "angle_dims", ())))
+    res = reach(
+        reference,
+        dynamics,
+        sensor,
+        estimator,
+        controller,
+        set_type,
+        m,
+        P0=P0,
+        linearization=linearization,
+        keep=("state",),
+    )
+    sim = simulate(
+        reference, dynamics, sensor, estimator, controller, P0, np.random.default_rng(seed), n_rollouts, bias_model
+    )
+    return coverage(
+        sim.x,
+        res.state,
+        res.position,
+        list(dynamics.position_dims),
+        m,
+        alpha,
+        angle_dims=tuple(getattr(dynamics, "angle_dims", ())),
+    )
 
 
 def check_reach_soundness(
-    reference: Reference, dynamics: Dynamics, sensor: Sensor, estimator: Estimator, controller: Controller,
-    set_type: SetType, m: float, P0: np.ndarray, *, bias_models: Iterable[str] = BIAS_MODELS,
-    n_rollouts: int | None = None, seed: int = 0, alpha: float = 1e-3, linearization: str = "gaussian",
+    reference: Reference,
+    dynamics: Dynamics,
+    sensor: Sensor,
+    estimator: Estimator,
+    controller: Controller,
+    set_type: SetType,
+    m: float,
+    P0: np.ndarray,
+    *,
+    bias_models: Iterable[str] = BIAS_MODELS,
+    n_rollouts: int | None = None,
+    seed: int = 0,
+    alpha: float = 1e-3,
+    linearization: str = "gaussian",
 ) -> list[CoverageReport]:
     """Assert that the reach sets contain the rollouts at ``>= p`` for every bias model.
 
@@ -71,9 +112,21 @@ def check_reach_soundness(
         n_rollouts = sized_rollouts(m, alpha, 2 * (reference.n_steps + 1))
     reports = []
     for i, model in enumerate(bias_models):
-        rep = reach_coverage(reference, dynamics, sensor, estimator, controller, set_type, m, P0,
-                             bias_model=model, n_rollouts=n_rollouts, seed=seed + i, alpha=alpha,
-                             linearization=linearization)
+        rep = reach_coverage(
+            reference,
+            dynamics,
+            sensor,
+            estimator,
+            controller,
+            set_type,
+            m,
+            P0,
+            bias_model=model,
+            n_rollouts=n_rollouts,
+            seed=seed + i,
+            alpha=alpha,
+            linearization=linearization,
+        )
         if not rep.passed:
             raise AssertionError(
                 f"reach sets not sound under bias model {model!r}: {rep.worst} set at step {rep.worst_step} "
@@ -84,18 +137,34 @@ def check_reach_soundness(
     return reports
 
 
-def linear_stack(params: dict[str, Any], *, segment_steps: int = 10, fail_safe_steps: int = 5, m: float = 3.0,
-                 set_type: str = "probzonotope") -> dict[str, Any]:
+def linear_stack(
+    params: dict[str, Any],
+    *,
+    segment_steps: int = 10,
+    fail_safe_steps: int = 5,
+    m: float = 3.0,
+    set_type: str = "probzonotope",
+) -> dict[str, Any]:
     """Build a linear (or mildly nonlinear) closed loop from ``random_closed_loop`` parameters, with the
     reference EKF and set type found through a ``Session`` (so installed plugins are what is tested)."""
     from ..registry import Session
     from .systems import TestSystemsPlugin
 
     session = Session(plugins=[TestSystemsPlugin()])
-    dyn = session.build("dynamics", "linear", {
-        "A": params["A"], "B": params["B"], "Q": params["Q"], "nonlinearity": params.get("nonlinearity", 0.0),
-        "position_dims": (0, 1), "segment_steps": segment_steps, "fail_safe_steps": fail_safe_steps,
-        "compiled_remainder": bool(params.get("compiled_remainder", False))})
+    dyn = session.build(
+        "dynamics",
+        "linear",
+        {
+            "A": params["A"],
+            "B": params["B"],
+            "Q": params["Q"],
+            "nonlinearity": params.get("nonlinearity", 0.0),
+            "position_dims": (0, 1),
+            "segment_steps": segment_steps,
+            "fail_safe_steps": fail_safe_steps,
+            "compiled_remainder": bool(params.get("compiled_remainder", False)),
+        },
+    )
     sen = session.build("sensor", "linear", {"C": params["C"], "R": params["R"], "bias_bound": params["bias_bound"]})
     est = session.build("estimator", "ekf", {"P0": params["P0"]}, dynamics=dyn, sensor=sen, m=m)
     ctl = session.build("controller", "constant-gain", {"K": params["K"]})
@@ -167,15 +236,23 @@ def plan_references(dynamics: Dynamics, x0: np.ndarray, params: np.ndarray) -> t
         segments.append(ref)
         x = ref.x[ref.segment_end]
     last = segments[-1]
-    xs = [segments[0].x[:1]] + [r.x[1: r.segment_end + 1] for r in segments] + [last.x[last.segment_end + 1:]]
-    us = [r.u[: r.segment_end] for r in segments] + [segments[-1].u[segments[-1].segment_end:]]
+    xs = [segments[0].x[:1]] + [r.x[1 : r.segment_end + 1] for r in segments] + [last.x[last.segment_end + 1 :]]
+    us = [r.u[: r.segment_end] for r in segments] + [segments[-1].u[segments[-1].segment_end :]]
     steps = sum(r.segment_end for r in segments)
     return segments, Reference(np.concatenate(xs), np.concatenate(us), segments[0].dt, steps)
 
 
-def chained_reach(segments: Sequence[Reference], dynamics: Dynamics, sensor: Sensor, estimator: Estimator,
-                  controller: Controller, set_type: SetType, m: float, P0: np.ndarray,
-                  linearization: str = "gaussian") -> list[ReachResult]:
+def chained_reach(
+    segments: Sequence[Reference],
+    dynamics: Dynamics,
+    sensor: Sensor,
+    estimator: Estimator,
+    controller: Controller,
+    set_type: SetType,
+    m: float,
+    P0: np.ndarray,
+    linearization: str = "gaussian",
+) -> list[ReachResult]:
     """Algorithm 1's analysis: segment ``i`` from ``ξ_0`` (``i = 0``) or from segment ``i−1``'s end set and EKF
     covariance; position sets only (``reach``'s default, its compiled path for a separable set type)."""
     start = initial_start(set_type, P0, m, dynamics.n_x)
@@ -188,9 +265,21 @@ def chained_reach(segments: Sequence[Reference], dynamics: Dynamics, sensor: Sen
 
 
 def plan_coverage(
-    dynamics: Dynamics, sensor: Sensor, estimator: Estimator, controller: Controller, set_type: SetType, m: float,
-    P0: np.ndarray, x0: np.ndarray, params: np.ndarray, *, bias_model: str = "corners", n_rollouts: int | None = None,
-    seed: int = 0, alpha: float = 1e-3, linearization: str = "gaussian",
+    dynamics: Dynamics,
+    sensor: Sensor,
+    estimator: Estimator,
+    controller: Controller,
+    set_type: SetType,
+    m: float,
+    P0: np.ndarray,
+    x0: np.ndarray,
+    params: np.ndarray,
+    *,
+    bias_model: str = "corners",
+    n_rollouts: int | None = None,
+    seed: int = 0,
+    alpha: float = 1e-3,
+    linearization: str = "gaussian",
 ) -> PlanCoverage:
     """Coverage of the executed reference of a plan (segments ``params``) by its chained position sets: step
     ``k`` of segment ``i`` is global step ``i·segment_end + k``; each segment's sets are used up to its end,
@@ -208,19 +297,29 @@ def plan_coverage(
         k = ref.x.shape[-2] if last else ref.segment_end
         # the executed reference continues past a segment's end: its states there belong to the next segment,
         # so the tail's sets get their own centres (trivially inside, decided before any contains call)
-        pts = sim.x[:, g0: g0 + ref.x.shape[-2]][..., pos]
+        pts = sim.x[:, g0 : g0 + ref.x.shape[-2]][..., pos]
         pts[:, k:] = np.asarray(res.position.center)[k:]
         inside = contains_many(res.position, pts, m)[:, :k]
-        counts[g0: g0 + k] = inside.sum(axis=0)
+        counts[g0 : g0 + k] = inside.sum(axis=0)
         g0 += k
     assert g0 == T
     p = nominal_probability(m)
     min_p, lower, worst, passed = coverage_test(counts, n, p, alpha)
     return PlanCoverage(
-        coverage=counts / n, rollouts=n, nominal=p, alpha=alpha, tests=T, min_coverage=float(counts.min() / n),
-        worst_step=worst, min_p_value=min_p, lower_bound=lower, passed=passed,
+        coverage=counts / n,
+        rollouts=n,
+        nominal=p,
+        alpha=alpha,
+        tests=T,
+        min_coverage=float(counts.min() / n),
+        worst_step=worst,
+        min_p_value=min_p,
+        lower_bound=lower,
+        passed=passed,
         end_generators=tuple(int(r.end.joint.n_generators) for r in results),
-        false_alarm_rate=stats.false_alarm_rate(n, p, alpha, T), power=stats.power(n, p, alpha, SHORTFALL, T))
+        false_alarm_rate=stats.false_alarm_rate(n, p, alpha, T),
+        power=stats.power(n, p, alpha, SHORTFALL, T),
+    )
 
 
 def check_plan_soundness(*args: Any, **kwargs: Any) -> PlanCoverage:
@@ -230,5 +329,6 @@ def check_plan_soundness(*args: Any, **kwargs: Any) -> PlanCoverage:
     if not rep.passed:
         raise AssertionError(
             f"chained position sets not sound: step {rep.worst_step} covers {rep.min_coverage:.4f} < nominal "
-            f"{rep.nominal:.4f} (p-value {rep.min_p_value:.2e}, alpha {rep.alpha}, {rep.rollouts} rollouts)")
+            f"{rep.nominal:.4f} (p-value {rep.min_p_value:.2e}, alpha {rep.alpha}, {rep.rollouts} rollouts)"
+        )
     return rep

@@ -3,6 +3,7 @@
 Arrays are generated from a drawn seed plus drawn structure (dimension, generator count, covariance rank,
 batch shape, scale), so examples are cheap, reproducible and shrink towards small cases.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -4,6 +4,7 @@ a constant-gain controller, and a hypothesis strategy that draws random stable c
 They implement the same interfaces as the reference plugins, so ``reach``, ``simulate`` and the reference
 EKF run on them unchanged.
 """
+
 from __future__ import annotations
 
 import functools
@@ -41,9 +42,19 @@ class LinearDynamics(Dynamics):
     that bound as a compiled ``remainder_kernel`` (reach then evaluates it inside its loop kernel).
     """
 
-    def __init__(self, A: Any, B: Any, Q: Any, dt: float = 0.1, position_dims: tuple[int, ...] = (0, 1),
-                 nonlinearity: float = 0.0, segment_steps: int = 10, fail_safe_steps: int = 5,
-                 param_limit: float = 1.0, compiled_remainder: bool = False) -> None:
+    def __init__(
+        self,
+        A: Any,
+        B: Any,
+        Q: Any,
+        dt: float = 0.1,
+        position_dims: tuple[int, ...] = (0, 1),
+        nonlinearity: float = 0.0,
+        segment_steps: int = 10,
+        fail_safe_steps: int = 5,
+        param_limit: float = 1.0,
+        compiled_remainder: bool = False,
+    ) -> None:
         self.A = as_array("A", A, (None, None))
         n = self.A.shape[0]
         self.B = as_array("B", B, (n, None))
@@ -120,8 +131,9 @@ class ConstantGain(Controller):
         return np.broadcast_to(self.K, reference.u.shape[:-1] + self.K.shape)
 
 
-def random_closed_loop(rng: np.random.Generator, n: int = 3, n_u: int = 2, nonlinearity: float = 0.0,
-                       bias_scale: float = 0.05) -> dict[str, Any]:
+def random_closed_loop(
+    rng: np.random.Generator, n: int = 3, n_u: int = 2, nonlinearity: float = 0.0, bias_scale: float = 0.05
+) -> dict[str, Any]:
     """A random stable plant with a position-measuring biased sensor and a stabilising constant gain.
 
     ``A`` is a random rotation-ish matrix with spectral radius in [0.85, 1.02] (mildly unstable allowed,
@@ -139,8 +151,17 @@ def random_closed_loop(rng: np.random.Generator, n: int = 3, n_u: int = 2, nonli
     r = rng.uniform(1e-3, 1e-2, size=n_z)
     b = rng.uniform(0.0, bias_scale, size=n_z)
     C = np.eye(n)[:n_z]
-    return {"A": A, "B": B, "Q": np.diag(q), "C": C, "R": np.diag(r), "bias_bound": b, "K": K,
-            "P0": np.diag(rng.uniform(1e-5, 1e-3, size=n)), "nonlinearity": nonlinearity}
+    return {
+        "A": A,
+        "B": B,
+        "Q": np.diag(q),
+        "C": C,
+        "R": np.diag(r),
+        "bias_bound": b,
+        "K": K,
+        "P0": np.diag(rng.uniform(1e-5, 1e-3, size=n)),
+        "nonlinearity": nonlinearity,
+    }
 
 
 class TestSystemsPlugin:

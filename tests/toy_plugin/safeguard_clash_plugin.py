@@ -1,4 +1,5 @@
 """A broken third-party plugin: it registers a name the reference set already uses."""
+
 from safeguard_core import hookimpl
 
 

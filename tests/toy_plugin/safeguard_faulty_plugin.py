@@ -2,6 +2,7 @@
 whose answers turn into a chosen fault from a chosen segment on, and the task ``faulty-state`` its scenarios use
 (the observation is the reference state; one fixed world). Installed as its own distribution, so
 ``safeguard run`` meets the faults exactly as it would meet a buggy plugin of a user."""
+
 import numpy as np
 
 from safeguard_core import Session, hookimpl
@@ -33,8 +34,12 @@ class FaultyPlanner(Planner):
         if bad and self.fault == "raise":
             raise RuntimeError("policy exploded")
         mode = {"nan": [np.nan, 0.5], "kv": [0.0, 5.0], "shape": [[[0.0, 0.5]]]}.get(self.fault) if bad else None
-        return _Dist(self.low, self.high, np.array([0.0, 0.5]) if mode is None else np.array(mode),
-                     lambda rng, n: rng.uniform(self.low, self.high, (n, self.low.size)))
+        return _Dist(
+            self.low,
+            self.high,
+            np.array([0.0, 0.5]) if mode is None else np.array(mode),
+            lambda rng, n: rng.uniform(self.low, self.high, (n, self.low.size)),
+        )
 
 
 class FaultyChecker(CollisionChecker):

@@ -3,14 +3,24 @@
 and a trivial planner that heads for the goal. It exists to prove that every command runs for a robot the
 framework has never heard of (issue 13): nothing in ``safeguard_core`` knows its state, its parameters or
 its world. The reference ``ekf``, ``lqr``, ``probzonotope`` and ``exact`` components serve it unchanged."""
+
 from __future__ import annotations
 
 import numpy as np
 
 from safeguard_core import hookimpl
 from safeguard_core.checks import as_covariance, as_nonnegative, as_positive_scalar
-from safeguard_core.interfaces import (COLLISION, GOAL, OUT_OF_WORLD, RUNNING, Dynamics, Planner, Sensor, Task,
-                                       TrajectoryDistribution)
+from safeguard_core.interfaces import (
+    COLLISION,
+    GOAL,
+    OUT_OF_WORLD,
+    RUNNING,
+    Dynamics,
+    Planner,
+    Sensor,
+    Task,
+    TrajectoryDistribution,
+)
 from safeguard_core.obstacles import Box
 from safeguard_core.scenario import World
 
@@ -27,8 +37,15 @@ class DoubleIntegrator3D(Dynamics):
     remainder_uses_du = False
     uncertainty = {"motion_noise": "Q"}  # what the sweep scales
 
-    def __init__(self, dt: float = 0.2, accel_limit: float = 0.5, speed_limit: float = 0.5, segment_steps: int = 10,
-                 fail_safe_steps: int = 8, Q=(1e-5, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4)):
+    def __init__(
+        self,
+        dt: float = 0.2,
+        accel_limit: float = 0.5,
+        speed_limit: float = 0.5,
+        segment_steps: int = 10,
+        fail_safe_steps: int = 8,
+        Q=(1e-5, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4),
+    ):
         self.dt = as_positive_scalar("dt", dt)
         self.accel_limit = as_positive_scalar("accel_limit", accel_limit)
         speed = as_positive_scalar("speed_limit", speed_limit)
@@ -93,8 +110,18 @@ class Boxes3D(Task):
     """Worlds of ``boxes`` random 3-D boxes between a start region and the ``[world]`` goal; the planner sees
     its reference state, the goal centre and every box (centre, half sizes)."""
 
-    def __init__(self, boxes: int = 2, start_low=(-3.5, -1.0, -1.0), start_high=(-2.5, 1.0, 1.0),
-                 box_low=(-1.0, -1.5, -1.5), box_high=(1.0, 1.5, 1.5), half_size=(0.3, 0.6), *, world, dynamics):
+    def __init__(
+        self,
+        boxes: int = 2,
+        start_low=(-3.5, -1.0, -1.0),
+        start_high=(-2.5, 1.0, 1.0),
+        box_low=(-1.0, -1.5, -1.5),
+        box_high=(1.0, 1.5, 1.5),
+        half_size=(0.3, 0.6),
+        *,
+        world,
+        dynamics,
+    ):
         self.boxes, self.world = int(boxes), world
         self.start_low, self.start_high = np.asarray(start_low, float), np.asarray(start_high, float)
         self.box_low, self.box_high = np.asarray(box_low, float), np.asarray(box_high, float)
@@ -106,9 +133,16 @@ class Boxes3D(Task):
         starts = rng.uniform(self.start_low, self.start_high, (n, 3))
         centres = rng.uniform(self.box_low, self.box_high, (n, self.boxes, 3))
         halves = rng.uniform(self.half_size[0], self.half_size[1], (n, self.boxes, 3))
-        return [World(self.world.bounds, np.concatenate([starts[i], np.zeros(self.n_x - 3)]), self.world.goal,
-                      tuple(Box(c, h) for c, h in zip(centres[i], halves[i])), self.world.footprint)
-                for i in range(n)]
+        return [
+            World(
+                self.world.bounds,
+                np.concatenate([starts[i], np.zeros(self.n_x - 3)]),
+                self.world.goal,
+                tuple(Box(c, h) for c, h in zip(centres[i], halves[i])),
+                self.world.footprint,
+            )
+            for i in range(n)
+        ]
 
     def observe(self, world, x_ref):
         """Always ``observation_dim`` floats: the first ``boxes`` obstacles, padded with empty boxes."""
@@ -123,8 +157,9 @@ class Boxes3D(Task):
     def evaluate_segment(self, worlds, x_start, xs):
         goal = np.stack([w.goal.center for w in worlds])
         p, end = xs[..., :3], xs[:, -1, :3]
-        hit = np.array([any(bool(np.any(o.contains(p[i]))) for o in w.obstacles) for i, w in enumerate(worlds)],
-                       dtype=bool)
+        hit = np.array(
+            [any(bool(np.any(o.contains(p[i]))) for o in w.obstacles) for i, w in enumerate(worlds)], dtype=bool
+        )
         b = np.stack([w.bounds for w in worlds])
         out = np.any((end < b[..., 0]) | (end > b[..., 1]), axis=-1)
         at = np.array([bool(w.goal.contains(end[i])) for i, w in enumerate(worlds)], dtype=bool)

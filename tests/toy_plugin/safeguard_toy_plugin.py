@@ -1,5 +1,6 @@
 """A tiny third-party plugin used by the tests: it is installed as its own distribution (dist-info with
 entry points) and must be discovered exactly like the reference plugins."""
+
 import numpy as np
 
 from safeguard_core import hookimpl

@@ -1,4 +1,5 @@
 """The quadrotor through the real CLI with its shipped weights: the demo (`run`), the planner alone, the weights."""
+
 import json
 
 import numpy as np
@@ -45,8 +46,17 @@ def test_demo_run_is_safe_and_its_plan_reverifies(tmp_path, capsys):
     session = Session()
     sc = resolve_scenario("quadrotor", session=session)
     st = sc.build(session)
-    res = reach(Reference(x, u, p["dt"], p["tail_start"]), st.dynamics, st.sensor, st.estimator, st.controller,
-                st.set_type, sc.m, P0=st.estimator.P0, linearization=sc.linearization)
+    res = reach(
+        Reference(x, u, p["dt"], p["tail_start"]),
+        st.dynamics,
+        st.sensor,
+        st.estimator,
+        st.controller,
+        st.set_type,
+        sc.m,
+        P0=st.estimator.P0,
+        linearization=sc.linearization,
+    )
     assert bool(is_reach_safe(res, st.collision_checker, sc.world.obstacles, sc.m, footprint=sc.world.footprint))
 
 

@@ -1,4 +1,5 @@
 """The ``quadrotor`` dynamics: the conformance kit's contract, the physics by derivation, and the references."""
+
 import math
 
 import numpy as np
@@ -19,8 +20,9 @@ def test_conformance_kit():
 
 
 def test_conformance_kit_other_parameters():
-    check_dynamics(Quadrotor(dt=0.05, segment_steps=30, fail_safe_steps=40, tau_attitude=0.3, speed_limits=(2, 2, 1)),
-                   seed=3)
+    check_dynamics(
+        Quadrotor(dt=0.05, segment_steps=30, fail_safe_steps=40, tau_attitude=0.3, speed_limits=(2, 2, 1)), seed=3
+    )
 
 
 @pytest.mark.parametrize("mutation", ["no_thrust_cross_term", "no_cross_angle_terms", "radius_0.9"])
@@ -45,8 +47,16 @@ def test_kit_catches_a_broken_remainder(monkeypatch, mutation):
         check_dynamics(dyn, examples=60)
 
 
-@given(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(-math.pi, math.pi), st.floats(2.0, 20.0),
-       st.floats(1e-4, 0.3), st.floats(1e-4, 0.3), st.floats(1e-4, 0.3), st.floats(1e-4, 3.0))
+@given(
+    st.floats(-0.6, 0.6),
+    st.floats(-0.6, 0.6),
+    st.floats(-math.pi, math.pi),
+    st.floats(2.0, 20.0),
+    st.floats(1e-4, 0.3),
+    st.floats(1e-4, 0.3),
+    st.floats(1e-4, 0.3),
+    st.floats(1e-4, 3.0),
+)
 def test_remainder_sound_and_useful(phi, th, psi, T, dphi, dth, dpsi, dT):
     """Soundness against brute force (corners and random points of the box), and tightness: the bound is
     within a factor of 4 of the sampled worst error for boxes this size (a loose-but-sound bound would pass
@@ -128,17 +138,20 @@ def test_fail_safe_from_aggressive_states_ends_at_rest():
         check_at_rest(dyn, fx[i, -1], "tail end")
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(speed_limits=(1.0, -1.0, 0.5)), "speed_limits: expected 3 positive numbers"),
-    (dict(speed_limits=(1.0, 1.0)), "speed_limits: expected 3 positive numbers"),
-    (dict(tilt_limit_deg=75.0), "tilt_limit_deg: expected a tilt limit in"),
-    (dict(thrust_to_weight=0.9), "thrust_to_weight: expected more than 1"),
-    (dict(vertical_accel_limit=20.0), "vertical_accel_limit: expected at most"),
-    (dict(fail_safe_steps=3), r"fail_safe_steps: expected an integer in \[4,"),
-    (dict(segment_steps=1), r"segment_steps: expected an integer in \[2,"),
-    (dict(Q=[1.0] * 9), "Q"),
-    (dict(dt=0.0), "dt"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(speed_limits=(1.0, -1.0, 0.5)), "speed_limits: expected 3 positive numbers"),
+        (dict(speed_limits=(1.0, 1.0)), "speed_limits: expected 3 positive numbers"),
+        (dict(tilt_limit_deg=75.0), "tilt_limit_deg: expected a tilt limit in"),
+        (dict(thrust_to_weight=0.9), "thrust_to_weight: expected more than 1"),
+        (dict(vertical_accel_limit=20.0), "vertical_accel_limit: expected at most"),
+        (dict(fail_safe_steps=3), r"fail_safe_steps: expected an integer in \[4,"),
+        (dict(segment_steps=1), r"segment_steps: expected an integer in \[2,"),
+        (dict(Q=[1.0] * 9), "Q"),
+        (dict(dt=0.0), "dt"),
+    ],
+)
 def test_bad_parameters_are_one_line_errors(kwargs, match):
     with pytest.raises(InputError, match=match) as info:
         Quadrotor(**kwargs)
@@ -186,7 +199,7 @@ def test_fail_safe_length_keeps_the_tilt_and_thrust_limits():
     x0 = dyn.hover([0.0, 0.0, 1.5])
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * dyn.param_high
     ref = make_references(dyn, x0[None], corners)
-    tail = ref.x[:, dyn.segment_steps:]
+    tail = ref.x[:, dyn.segment_steps :]
     tilt = np.arccos(np.clip(np.cos(tail[..., 6]) * np.cos(tail[..., 7]), -1, 1))
     assert tilt.max() <= dyn.tilt_limit + 1e-9 and tail[..., 9].max() <= dyn.thrust_limit
     for i in range(len(corners)):

@@ -1,14 +1,19 @@
 """The conformance kit on the quadrotor's own stack, one line per check, as a plugin author writes them: the whole
 analysis (quadrotor + gnss-imu + the reference ekf, lqr, probzonotope) against Monte Carlo under every bias model,
 and the exact 3-D collision check against the kit's exact oracle on the scenario's set type."""
+
 import numpy as np
 import pytest
 
 from safeguard_core.references import make_references
 from safeguard_core.registry import Session
 from safeguard_core.scenario import resolve_scenario
-from safeguard_core.testing import (check_checker_brute_force, check_checker_gauge_3d, check_estimator,
-                                    check_reach_soundness)
+from safeguard_core.testing import (
+    check_checker_brute_force,
+    check_checker_gauge_3d,
+    check_estimator,
+    check_reach_soundness,
+)
 
 ANALYSIS = ("dynamics", "sensor", "estimator", "controller", "set_type", "collision_checker")
 
@@ -27,8 +32,10 @@ def _reference(quad, start, params):
 
 # Two references: straight into the forest band (where the GNSS bias region doubles the bias: the reference
 # crosses its boundary), and a climbing turn that yaw-free ZYX attitude couples in all three axes.
-REFERENCES = {"into-the-canopy": ([-4.2, 0.0, 1.5], [1.0, 0.2, 0.0]),
-              "climbing-turn": ([0.0, -1.0, 1.0], [0.6, 1.0, 0.5])}
+REFERENCES = {
+    "into-the-canopy": ([-4.2, 0.0, 1.5], [1.0, 0.2, 0.0]),
+    "climbing-turn": ([0.0, -1.0, 1.0], [0.6, 1.0, 0.5]),
+}
 
 
 @pytest.mark.parametrize("name", REFERENCES)
@@ -61,8 +68,17 @@ def test_the_soundness_check_catches_shrunken_sets(quad):
     shrunk = Shrunk(order=s.set_type.order)
     ref = _reference(quad, *REFERENCES["into-the-canopy"])
     with pytest.raises(AssertionError, match="not sound"):
-        check_reach_soundness(ref, s.dynamics, s.sensor, s.estimator, s.controller, shrunk, scenario.m,
-                              s.estimator.P0, bias_models=("corners",))
+        check_reach_soundness(
+            ref,
+            s.dynamics,
+            s.sensor,
+            s.estimator,
+            s.controller,
+            shrunk,
+            scenario.m,
+            s.estimator.P0,
+            bias_models=("corners",),
+        )
 
 
 def test_exact_3d_checker_against_the_exact_oracle(quad):

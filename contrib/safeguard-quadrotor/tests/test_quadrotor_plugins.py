@@ -3,6 +3,7 @@ names, and the named ``quadrotor`` scenario builds with them: what a user gets a
 
 The entry points are installed into a temporary ``*.dist-info`` (the same ``importlib.metadata`` discovery a
 ``pip install`` gives), so the test does not depend on how this environment installed the distribution."""
+
 from __future__ import annotations
 
 import sys

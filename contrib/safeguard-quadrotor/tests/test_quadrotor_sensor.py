@@ -2,6 +2,7 @@
 input errors, the sweep declaration, and Monte Carlo soundness of the reach sets it feeds (conformance kit).
 
 Expected values are written out by hand from the numbers in each test, not recomputed with the sensor's code."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -80,15 +81,18 @@ def test_h_follows_the_injected_dynamics_layout():
 
 
 # -- bias bound --------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("p, expect", [
-    ((5.0, 0.0, 1.0), DEFAULT),                              # outside both
-    ((-0.5, 0.5, 1.5), A_BOUND),                             # inside A only
-    ((2.0, -0.5, 0.5), B_BOUND),                             # inside B only
-    ((0.8, 0.0, 1.0), [0.2, 0.4, 0.3, 0.01, 0.02, 0.05]),    # inside both: elementwise max
-    ((1.0, 1.0, 2.0), [0.2, 0.4, 0.3, 0.01, 0.02, 0.05]),    # on both boundaries (boxes are closed)
-    ((0.0, 0.0, 2.01), DEFAULT),                              # just above both
-    ((0.0, 0.0, -0.01), DEFAULT),                             # just below both
-])
+@pytest.mark.parametrize(
+    "p, expect",
+    [
+        ((5.0, 0.0, 1.0), DEFAULT),  # outside both
+        ((-0.5, 0.5, 1.5), A_BOUND),  # inside A only
+        ((2.0, -0.5, 0.5), B_BOUND),  # inside B only
+        ((0.8, 0.0, 1.0), [0.2, 0.4, 0.3, 0.01, 0.02, 0.05]),  # inside both: elementwise max
+        ((1.0, 1.0, 2.0), [0.2, 0.4, 0.3, 0.01, 0.02, 0.05]),  # on both boundaries (boxes are closed)
+        ((0.0, 0.0, 2.01), DEFAULT),  # just above both
+        ((0.0, 0.0, -0.01), DEFAULT),  # just below both
+    ],
+)
 def test_bias_bound_inside_outside_and_overlapping_regions(sensor, p, expect):
     np.testing.assert_allclose(sensor.bias_bound(state(p=p)), expect)
 
@@ -121,11 +125,12 @@ def test_batched_bias_bound_matches_one_state_at_a_time(sensor):
 # -- R̂ ----------------------------------------------------------------------------------------------------------------
 def test_overbounded_R_is_the_papers_formula_by_hand():
     """R̂_ii = ((b̄_i + m√R_ii)/m)² with m = 3: numbers chosen so each entry is exact by hand."""
-    R = [0.0025, 0.0025, 0.0025, 1e-4, 1e-4, 4e-4]        # sd 0.05, 0.05, 0.05, 0.01, 0.01, 0.02
+    R = [0.0025, 0.0025, 0.0025, 1e-4, 1e-4, 4e-4]  # sd 0.05, 0.05, 0.05, 0.01, 0.01, 0.02
     b_out = [0.15, 0.0, 0.3, 0.03, 0.0, 0.06]
     b_in = [0.45, 0.15, 0.0, 0.0, 0.03, 0.0]
-    sen = GnssImuSensor(R=R, bias_bound=b_out,
-                        bias_regions=[{"center": [0, 0, 1], "half_sizes": [1, 1, 1], "bias_bound": b_in}])
+    sen = GnssImuSensor(
+        R=R, bias_bound=b_out, bias_regions=[{"center": [0, 0, 1], "half_sizes": [1, 1, 1], "bias_bound": b_in}]
+    )
     # outside: ((0.15 + 0.15)/3)² = 0.01, (0.15/3)² = 0.0025, ((0.3 + 0.15)/3)² = 0.0225,
     #          ((0.03 + 0.03)/3)² = 4e-4, (0.03/3)² = 1e-4, ((0.06 + 0.06)/3)² = 1.6e-3
     out = sen.overbounded_R(state(p=(3.0, 0.0, 1.0)), 3.0)
@@ -143,9 +148,18 @@ def test_overbounded_R_is_the_papers_formula_by_hand():
 @given(st.integers(0, 2**32 - 1), st.floats(0.5, 5.0))
 def test_fast_overbounded_R_equals_the_base_class_formula(seed, m):
     rng = np.random.default_rng(seed)
-    sen = GnssImuSensor(R=rng.uniform(1e-4, 1e-2, 6), bias_bound=rng.uniform(0, 0.2, 6), bias_regions=[
-        {"center": rng.uniform(-1, 1, 3), "half_sizes": rng.uniform(0.2, 1.5, 3), "bias_bound": rng.uniform(0, 0.5, 6)}
-        for _ in range(int(rng.integers(0, 4)))])
+    sen = GnssImuSensor(
+        R=rng.uniform(1e-4, 1e-2, 6),
+        bias_bound=rng.uniform(0, 0.2, 6),
+        bias_regions=[
+            {
+                "center": rng.uniform(-1, 1, 3),
+                "half_sizes": rng.uniform(0.2, 1.5, 3),
+                "bias_bound": rng.uniform(0, 0.5, 6),
+            }
+            for _ in range(int(rng.integers(0, 4)))
+        ],
+    )
     x = np.concatenate([rng.uniform(-2, 2, (7, 3)), rng.normal(size=(7, 7))], -1)
     np.testing.assert_allclose(sen.overbounded_R(x, m), Sensor.overbounded_R(sen, x, m), rtol=1e-13, atol=0)
 
@@ -155,30 +169,42 @@ def test_difference_wraps_roll_pitch_and_yaw_but_not_position():
     sen = GnssImuSensor()
     a = np.array([7.0, -3.0, 2.0, 3.1, -3.1, 3.1])
     b = np.array([0.0, 3.5, -2.0, -3.1, 3.1, -3.1])
-    np.testing.assert_allclose(sen.difference(a, b), [7.0, -6.5, 4.0, 6.2 - 2 * np.pi, 2 * np.pi - 6.2,
-                                                      6.2 - 2 * np.pi], atol=1e-12)
+    np.testing.assert_allclose(
+        sen.difference(a, b), [7.0, -6.5, 4.0, 6.2 - 2 * np.pi, 2 * np.pi - 6.2, 6.2 - 2 * np.pi], atol=1e-12
+    )
     np.testing.assert_allclose(sen.difference(np.zeros((4, 6)), np.full(6, 0.1)), np.full((4, 6), -0.1))
     assert np.all(np.abs(sen.difference(np.full(6, 100.0), np.zeros(6))[3:]) <= np.pi)
 
 
 # -- input errors ------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("kwargs, pattern", [
-    ({"R": [0.01] * 5}, r"^R: expected shape \(6, 6\) or its diagonal \(6,\), got shape \(5,\)$"),
-    ({"R": [0.01, 0.01, 0.01, 0.001, 0.001, 0.0]}, r"^R: expected a positive definite matrix"),
-    ({"bias_bound": [0.1, -0.1, 0, 0, 0, 0]}, r"^bias_bound: expected non-negative entries, got"),
-    ({"bias_bound": [0.1, 0.1, 0.1]}, r"^bias_bound: expected shape \(6,\), got shape \(3,\)$"),
-    ({"bias_regions": {"center": [0, 0, 0]}}, r"^bias_regions: expected a list of tables"),
-    ({"bias_regions": [{"center": [0, 0], "half_sizes": [1, 1, 1], "bias_bound": DEFAULT}]},
-     r"^bias_regions\[0\] center: expected shape \(3,\), got shape \(2,\)$"),
-    ({"bias_regions": [{"center": [0, 0, 0], "half_sizes": [1, 1, 1], "bias_bound": [0.1] * 3}]},
-     r"^bias_regions\[0\] bias_bound: expected shape \(6,\), got shape \(3,\)$"),
-    ({"bias_regions": [{"center": [0, 0, 0], "half_sizes": [1, -1, 1], "bias_bound": DEFAULT}]},
-     r"^bias_regions\[0\] half_sizes: expected non-negative entries"),
-    ({"bias_regions": [{"center": [0, 0, 0], "bias_bound": DEFAULT, "radius": 1}]},
-     r"^bias_regions\[0\]: expected keys center, half_sizes, bias_bound; "
-     r"unknown \['radius'\], missing \['half_sizes'\]$"),
-    ({"bias_regions": ["region"]}, r"^bias_regions\[0\]: expected a table"),
-])
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        ({"R": [0.01] * 5}, r"^R: expected shape \(6, 6\) or its diagonal \(6,\), got shape \(5,\)$"),
+        ({"R": [0.01, 0.01, 0.01, 0.001, 0.001, 0.0]}, r"^R: expected a positive definite matrix"),
+        ({"bias_bound": [0.1, -0.1, 0, 0, 0, 0]}, r"^bias_bound: expected non-negative entries, got"),
+        ({"bias_bound": [0.1, 0.1, 0.1]}, r"^bias_bound: expected shape \(6,\), got shape \(3,\)$"),
+        ({"bias_regions": {"center": [0, 0, 0]}}, r"^bias_regions: expected a list of tables"),
+        (
+            {"bias_regions": [{"center": [0, 0], "half_sizes": [1, 1, 1], "bias_bound": DEFAULT}]},
+            r"^bias_regions\[0\] center: expected shape \(3,\), got shape \(2,\)$",
+        ),
+        (
+            {"bias_regions": [{"center": [0, 0, 0], "half_sizes": [1, 1, 1], "bias_bound": [0.1] * 3}]},
+            r"^bias_regions\[0\] bias_bound: expected shape \(6,\), got shape \(3,\)$",
+        ),
+        (
+            {"bias_regions": [{"center": [0, 0, 0], "half_sizes": [1, -1, 1], "bias_bound": DEFAULT}]},
+            r"^bias_regions\[0\] half_sizes: expected non-negative entries",
+        ),
+        (
+            {"bias_regions": [{"center": [0, 0, 0], "bias_bound": DEFAULT, "radius": 1}]},
+            r"^bias_regions\[0\]: expected keys center, half_sizes, bias_bound; "
+            r"unknown \['radius'\], missing \['half_sizes'\]$",
+        ),
+        ({"bias_regions": ["region"]}, r"^bias_regions\[0\]: expected a table"),
+    ],
+)
 def test_bad_parameters_are_one_line_naming_expected_and_got(kwargs, pattern):
     with pytest.raises(InputError, match=pattern) as info:
         GnssImuSensor(**kwargs)
@@ -188,8 +214,11 @@ def test_bad_parameters_are_one_line_naming_expected_and_got(kwargs, pattern):
 @pytest.mark.parametrize("method", ["h", "jacobian", "bias_bound"])
 def test_a_state_too_short_is_one_line_naming_expected_and_got(method):
     sen = GnssImuSensor()
-    with pytest.raises(InputError, match=rf"^gnss-imu {method}: expected states of shape \(\.\.\., n_x\) with "
-                                         rf"n_x >= 9 .*got shape \(3, 4\)$") as info:
+    with pytest.raises(
+        InputError,
+        match=rf"^gnss-imu {method}: expected states of shape \(\.\.\., n_x\) with "
+        rf"n_x >= 9 .*got shape \(3, 4\)$",
+    ) as info:
         getattr(sen, method)(np.zeros((3, 4)))
     assert "\n" not in str(info.value)
 
@@ -198,8 +227,11 @@ def test_dynamics_without_three_angles_is_refused():
     class Rover:
         position_dims, angle_dims = (0, 1), (2,)
 
-    with pytest.raises(InputError, match=r"^gnss-imu: expected dynamics with 3 position and 3 angle .* got "
-                                         r"position_dims \[0, 1\] and angle_dims \[2\]$"):
+    with pytest.raises(
+        InputError,
+        match=r"^gnss-imu: expected dynamics with 3 position and 3 angle .* got "
+        r"position_dims \[0, 1\] and angle_dims \[2\]$",
+    ):
         GnssImuSensor(dynamics=Rover())
 
 
@@ -221,12 +253,15 @@ def test_the_sweep_scales_R_and_every_bias_bound():
     from safeguard_quadrotor import sensor as module
 
     session = Session(autoload=False, plugins=[module])
-    region = {"center": [0.0, 0.0, 1.5], "half_sizes": [3.0, 3.0, 1.5],
-              "bias_bound": [0.15, 0.15, 0.15, 0.0, 0.0, 0.01]}
+    region = {
+        "center": [0.0, 0.0, 1.5],
+        "half_sizes": [3.0, 3.0, 1.5],
+        "bias_bound": [0.15, 0.15, 0.15, 0.0, 0.0, 0.01],
+    }
     sc = scenario_from_dict({"sensor": {"plugin": "gnss-imu", "bias_regions": [region]}})
     scaled = sc.scaled_uncertainty(1.0, 2.0, 3.0, session=session)
     params = scaled.params("sensor")
-    np.testing.assert_allclose(params["R"], 2 * np.array(DEFAULT_R))               # the default, scaled
+    np.testing.assert_allclose(params["R"], 2 * np.array(DEFAULT_R))  # the default, scaled
     np.testing.assert_allclose(params["bias_bound"], 3 * np.array(DEFAULT))
     np.testing.assert_allclose(params["bias_regions"][0]["bias_bound"], [0.45, 0.45, 0.45, 0.0, 0.0, 0.03])
     sen = session.build("sensor", "gnss-imu", params)
@@ -264,10 +299,21 @@ def test_reach_sets_with_a_bias_region_contain_monte_carlo_rollouts(bias_model):
     from safeguard_core.testing import ConstantGain, LinearDynamics, check_reach_soundness
 
     A, B, K = _linear_quadrotor_like()
-    dyn = LinearDynamics(A, B, Q=[1e-5] * 3 + [1e-4] * 3 + [1e-6] * 4, dt=0.1, position_dims=(0, 1, 2),
-                         segment_steps=16, fail_safe_steps=4, param_limit=2.0)
-    sen = GnssImuSensor(bias_regions=[{"center": [1.0, 0.0, 1.0], "half_sizes": [0.5, 1.0, 1.0],
-                                       "bias_bound": [0.2, 0.2, 0.15, 0.01, 0.01, 0.02]}])
+    dyn = LinearDynamics(
+        A,
+        B,
+        Q=[1e-5] * 3 + [1e-4] * 3 + [1e-6] * 4,
+        dt=0.1,
+        position_dims=(0, 1, 2),
+        segment_steps=16,
+        fail_safe_steps=4,
+        param_limit=2.0,
+    )
+    sen = GnssImuSensor(
+        bias_regions=[
+            {"center": [1.0, 0.0, 1.0], "half_sizes": [0.5, 1.0, 1.0], "bias_bound": [0.2, 0.2, 0.15, 0.01, 0.01, 0.02]}
+        ]
+    )
     session = Session()
     P0 = np.diag([1e-4] * 3 + [1e-5] * 3 + [1e-5] * 3 + [0.0])
     est = session.build("estimator", "ekf", {"P0": P0}, dynamics=dyn, sensor=sen, m=3.0)
@@ -277,6 +323,7 @@ def test_reach_sets_with_a_bias_region_contain_monte_carlo_rollouts(bias_model):
     ref = Reference(xs, us, dyn.dt, dyn.segment_steps)
     inside = np.all(np.abs(xs[:, :3] - [1.0, 0.0, 1.0]) <= [0.5, 1.0, 1.0], -1)
     assert inside.any() and (~inside).any()  # the region changes the bound along the reference
-    reports = check_reach_soundness(ref, dyn, sen, est, ConstantGain(K), sets, 3.0, P0, bias_models=(bias_model,),
-                                    seed=11)
+    reports = check_reach_soundness(
+        ref, dyn, sen, est, ConstantGain(K), sets, 3.0, P0, bias_models=(bias_model,), seed=11
+    )
     assert reports[0].passed and reports[0].min_coverage > 0.99

@@ -3,6 +3,7 @@ solvability), the observation (layout by hand, bounds, batching), segment outcom
 trajectories (expected values by hand), and the framework's environment around it with the real dynamics.
 
 Expected values are computed from the numbers in each test, not with the task's own helpers."""
+
 from __future__ import annotations
 
 import math
@@ -21,8 +22,8 @@ from safeguard_quadrotor.task import DEFAULT_WORLD, QuadrotorForestTask
 
 G = 9.81
 BOUNDS = np.array([[-6.0, 6.0], [-3.0, 3.0], [0.0, 3.0]])
-FLOOR = Box([0.0, 0.0, -0.25], [6.5, 3.5, 0.25])      # what the task adds below z = 0 ...
-CEILING = Box([0.0, 0.0, 3.25], [6.5, 3.5, 0.25])     # ... and above z = 3 (slabs 0.5 m thick)
+FLOOR = Box([0.0, 0.0, -0.25], [6.5, 3.5, 0.25])  # what the task adds below z = 0 ...
+CEILING = Box([0.0, 0.0, 3.25], [6.5, 3.5, 0.25])  # ... and above z = 3 (slabs 0.5 m thick)
 
 
 @pytest.fixture(scope="module")
@@ -49,13 +50,18 @@ def line(a, b, steps):
 
 def world(obstacles=(), slabs=True, footprint=0.1, goal=((5.0, 0.0, 1.5), (0.75, 1.5, 0.75))):
     obs = tuple(Box(np.array(c, float), np.array(h, float)) for c, h in obstacles)
-    return World(BOUNDS.copy(), hover((-5.0, 0.0, 1.5)), Box(np.array(goal[0]), np.array(goal[1])),
-                 obs + ((FLOOR, CEILING) if slabs else ()), footprint)
+    return World(
+        BOUNDS.copy(),
+        hover((-5.0, 0.0, 1.5)),
+        Box(np.array(goal[0]), np.array(goal[1])),
+        obs + ((FLOOR, CEILING) if slabs else ()),
+        footprint,
+    )
 
 
 def goal_distance(p, c=(5.0, 0.0, 1.5), h=(0.75, 1.5, 0.75)):
     gap = np.maximum(np.abs(np.asarray(p, float) - c) - h, 0.0)
-    return float(np.sqrt(np.sum(gap ** 2)))
+    return float(np.sqrt(np.sum(gap**2)))
 
 
 def gap(c1, h1, c2, h2):
@@ -68,8 +74,16 @@ def gap(c1, h1, c2, h2):
 
 # -- documented numbers ------------------------------------------------------------------------------------------------
 def test_reward_constants_are_the_documented_ones(task):
-    assert (qt.PROGRESS_WEIGHT, qt.GOAL_BONUS, qt.COLLISION_PENALTY, qt.OUT_OF_WORLD_PENALTY, qt.TIME_PENALTY,
-            qt.CLEARANCE_WEIGHT, qt.CLEARANCE_MARGIN, qt.SUBSTEPS) == (1.0, 10.0, 10.0, 10.0, 0.05, 0.5, 0.3, 4)
+    assert (
+        qt.PROGRESS_WEIGHT,
+        qt.GOAL_BONUS,
+        qt.COLLISION_PENALTY,
+        qt.OUT_OF_WORLD_PENALTY,
+        qt.TIME_PENALTY,
+        qt.CLEARANCE_WEIGHT,
+        qt.CLEARANCE_MARGIN,
+        qt.SUBSTEPS,
+    ) == (1.0, 10.0, 10.0, 10.0, 0.05, 0.5, 0.3, 4)
     assert task.observation_dim == 12 + 10 * 4 == 52
     assert QuadrotorForestTask(nearest=2).observation_dim == 32
 
@@ -91,8 +105,10 @@ def test_same_seed_same_worlds_other_seed_other_worlds(task, seed):
     assert task.sample(np.random.default_rng(seed), 0) == []
 
 
-@pytest.mark.parametrize("rng, n", [(0, 3), (np.random.default_rng(0), -1), (np.random.default_rng(0), 2.5),
-                                     (np.random.default_rng(0), True)])
+@pytest.mark.parametrize(
+    "rng, n",
+    [(0, 3), (np.random.default_rng(0), -1), (np.random.default_rng(0), 2.5), (np.random.default_rng(0), True)],
+)
 def test_sample_rejects_bad_arguments(task, rng, n):
     with pytest.raises(InputError, match=r"^sample: expected (a numpy.random.Generator|an integer n >= 0), got"):
         task.sample(rng, n)
@@ -109,7 +125,7 @@ def test_sampled_worlds_pass_the_frameworks_checks_with_the_real_dynamics(task, 
 def test_forest_geometry_clearances_and_starts(seed):
     t = QuadrotorForestTask(start_yaw=(-0.2, 0.3), min_gap=0.9)
     worlds = t.sample(np.random.default_rng(seed), 150)
-    start_c, start_h = np.array([-5.0, 0.0, 1.5]), np.array([0.5, 1.5, 0.5])   # [-5.5, -4.5] x [-1.5, 1.5] x [1, 2]
+    start_c, start_h = np.array([-5.0, 0.0, 1.5]), np.array([0.5, 1.5, 0.5])  # [-5.5, -4.5] x [-1.5, 1.5] x [1, 2]
     goal_c, goal_h = np.array([5.0, 0.0, 1.5]), np.array([0.75, 1.5, 0.75])
     for w in worlds:
         assert len(w.obstacles) == 6 + 2 + 2
@@ -123,7 +139,7 @@ def test_forest_geometry_clearances_and_starts(seed):
             if i < 6:  # columns: square, 0.2-0.35 half width, floor to ceiling
                 assert h[0] == h[1] and 0.2 <= h[0] <= 0.35
                 assert c[2] - h[2] == pytest.approx(0.0) and c[2] + h[2] == pytest.approx(3.0)
-            else:      # floating boxes
+            else:  # floating boxes
                 assert np.all((h >= 0.2) & (h <= 0.45)) and 0.8 <= c[2] <= 2.2
             assert gap(c, h, start_c, start_h) >= 0.9 - 1e-12
             assert gap(c, h, goal_c, goal_h) >= 0.9 - 1e-12
@@ -135,7 +151,7 @@ def test_forest_geometry_clearances_and_starts(seed):
         np.testing.assert_array_equal(w.bounds, BOUNDS)
         assert w.footprint == 0.1
     starts = np.stack([w.start for w in worlds])
-    assert np.ptp(starts[:, 1]) > 2.0 and np.ptp(starts[:, 8]) > 0.3   # the ranges are really drawn from
+    assert np.ptp(starts[:, 1]) > 2.0 and np.ptp(starts[:, 8]) > 0.3  # the ranges are really drawn from
 
 
 def test_no_floor_and_ceiling_means_only_the_forest():
@@ -170,42 +186,52 @@ def _connected(w, a, b):
 
 
 def test_sampled_forests_leave_a_path_from_start_to_goal():
-    t = QuadrotorForestTask(columns=8, boxes=3, min_gap=0.8)   # denser than the defaults
+    t = QuadrotorForestTask(columns=8, boxes=3, min_gap=0.8)  # denser than the defaults
     for w in t.sample(np.random.default_rng(9), 12):
         assert _connected(w, w.start[:3], w.goal.center)
 
 
 def test_the_path_check_sees_a_blocked_forest():
     """The negative control of the test above: a wall of trunks closer than the robot's diameter blocks it."""
-    wall = [((0.0, y, 1.5), (0.3, 0.3, 1.5)) for y in np.arange(-2.75, 3.0, 0.65)]   # 0.05 m gaps
+    wall = [((0.0, y, 1.5), (0.3, 0.3, 1.5)) for y in np.arange(-2.75, 3.0, 0.65)]  # 0.05 m gaps
     assert not _connected(world(wall), (-5.0, 0.0, 1.5), (5.0, 0.0, 1.5))
-    assert _connected(world(wall[1:]), (-5.0, 0.0, 1.5), (5.0, 0.0, 1.5))           # one trunk less: a way round
+    assert _connected(world(wall[1:]), (-5.0, 0.0, 1.5), (5.0, 0.0, 1.5))  # one trunk less: a way round
 
 
 def test_too_dense_a_forest_is_one_line():
     t = QuadrotorForestTask(columns=60, min_gap=1.0)
-    with pytest.raises(InputError, match=r"^\[task\] quadrotor-forest: could not place 60 columns and 2 boxes at "
-                                         r"least min_gap = 1 m apart .*wider band$") as info:
+    with pytest.raises(
+        InputError,
+        match=r"^\[task\] quadrotor-forest: could not place 60 columns and 2 boxes at "
+        r"least min_gap = 1 m apart .*wider band$",
+    ) as info:
         t.sample(np.random.default_rng(0), 2)
     assert "\n" not in str(info.value)
 
 
-@pytest.mark.parametrize("kwargs, pattern", [
-    ({"start_x": (-6.5, -4.5)},
-     r"^\[task\] start_x/start_y/start_z: expected a start region inside the \[world\] bounds"),
-    ({"start_z": (0.05, 1.0)}, r"^\[task\] start_x/start_y/start_z: expected a start region inside"),
-    ({"start_x": (4.5, 5.0)},
-     r"^\[task\] start_x/start_y/start_z: expected a start region apart from the \[world\] goal"),
-    ({"band_x": (3.0, -3.0)}, r"^\[task\] band_x: expected \[low, high\] with low <= high, got \[3.0, -3.0\]$"),
-    ({"column_half_width": (-0.1, 0.2)}, r"^\[task\] column_half_width: expected values >= 0, got \[-0.1, 0.2\]$"),
-    ({"box_z": (1.0,)}, r"^\[task\] box_z: expected shape \(2,\), got shape \(1,\)$"),
-    ({"min_gap": 0.1}, r"^\[task\] min_gap: expected at least twice the \[world\] footprint \(0.2"),
-    ({"min_gap": "1"}, r"^\[task\] min_gap: expected a non-negative number, got '1'$"),
-    ({"columns": 2.5}, r"^\[task\] columns: expected an integer, got 2.5$"),
-    ({"boxes": -1}, r"^\[task\] boxes: expected an integer in \[0, 100\], got -1$"),
-    ({"nearest": 0}, r"^\[task\] nearest: expected an integer in \[1, 64\], got 0$"),
-    ({"floor_and_ceiling": "yes"}, r"^\[task\] floor_and_ceiling: expected true or false, got 'yes'$"),
-])
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        (
+            {"start_x": (-6.5, -4.5)},
+            r"^\[task\] start_x/start_y/start_z: expected a start region inside the \[world\] bounds",
+        ),
+        ({"start_z": (0.05, 1.0)}, r"^\[task\] start_x/start_y/start_z: expected a start region inside"),
+        (
+            {"start_x": (4.5, 5.0)},
+            r"^\[task\] start_x/start_y/start_z: expected a start region apart from the \[world\] goal",
+        ),
+        ({"band_x": (3.0, -3.0)}, r"^\[task\] band_x: expected \[low, high\] with low <= high, got \[3.0, -3.0\]$"),
+        ({"column_half_width": (-0.1, 0.2)}, r"^\[task\] column_half_width: expected values >= 0, got \[-0.1, 0.2\]$"),
+        ({"box_z": (1.0,)}, r"^\[task\] box_z: expected shape \(2,\), got shape \(1,\)$"),
+        ({"min_gap": 0.1}, r"^\[task\] min_gap: expected at least twice the \[world\] footprint \(0.2"),
+        ({"min_gap": "1"}, r"^\[task\] min_gap: expected a non-negative number, got '1'$"),
+        ({"columns": 2.5}, r"^\[task\] columns: expected an integer, got 2.5$"),
+        ({"boxes": -1}, r"^\[task\] boxes: expected an integer in \[0, 100\], got -1$"),
+        ({"nearest": 0}, r"^\[task\] nearest: expected an integer in \[1, 64\], got 0$"),
+        ({"floor_and_ceiling": "yes"}, r"^\[task\] floor_and_ceiling: expected true or false, got 'yes'$"),
+    ],
+)
 def test_bad_parameters_are_one_line_naming_the_key(kwargs, pattern):
     with pytest.raises(InputError, match=pattern) as info:
         QuadrotorForestTask(**kwargs)
@@ -216,38 +242,98 @@ def test_a_rover_world_or_dynamics_is_refused():
     from safeguard_core.scenario import load_scenario
 
     rover = load_scenario()
-    with pytest.raises(ScenarioError,
-                       match=r"expected a 3-D \[world\] \(bounds \(3, 2\)\), got bounds of shape \(2, 2\)"):
+    with pytest.raises(
+        ScenarioError, match=r"expected a 3-D \[world\] \(bounds \(3, 2\)\), got bounds of shape \(2, 2\)"
+    ):
         QuadrotorForestTask(world=rover.world)
 
     class Dubins:
         n_x, position_dims, angle_dims = 4, (0, 1), (2,)
 
-    with pytest.raises(ScenarioError,
-                       match=r"expected dynamics with the state .* got n_x = 4, position_dims = \[0, 1\]"):
+    with pytest.raises(
+        ScenarioError, match=r"expected dynamics with the state .* got n_x = 4, position_dims = \[0, 1\]"
+    ):
         QuadrotorForestTask(dynamics=Dubins())
 
 
 # -- observation -------------------------------------------------------------------------------------------------------
 def test_observation_layout_by_hand():
     t = QuadrotorForestTask(nearest=4)
-    w = world([((1.0, 0.0, 1.5), (0.3, 0.3, 1.5)),      # column: gaps (0.7, 0, 0) -> 0.7
-               ((-2.0, 2.0, 1.0), (0.2, 0.3, 0.4)),     # box: gaps (1.8, 1.7, 0.6) -> 2.55
-               ((0.0, -1.0, 1.5), (0.25, 0.25, 1.5))])  # column: gaps (0, 0.75, 0) -> 0.75
+    w = world(
+        [
+            ((1.0, 0.0, 1.5), (0.3, 0.3, 1.5)),  # column: gaps (0.7, 0, 0) -> 0.7
+            ((-2.0, 2.0, 1.0), (0.2, 0.3, 0.4)),  # box: gaps (1.8, 1.7, 0.6) -> 2.55
+            ((0.0, -1.0, 1.5), (0.25, 0.25, 1.5)),
+        ]
+    )  # column: gaps (0, 0.75, 0) -> 0.75
     x = np.array([0.0, 0.0, 2.0, 0.5, -0.2, 0.1, 2 * math.pi + 0.1, -0.05, 1.0, 10.31])
     obs = t.observe(w, x)
-    expect = [0.0, 0.0, 2.0, 0.5, -0.2, 0.1, 0.1, -0.05, 0.5, 5.0, 0.0, -0.5,
-              1.0, 0.0, -0.5, 0.3, 0.3, 1.5, 0.7, 0.0, 0.0, 1.0,          # nearest: the column at x = 1 (0.7)
-              0.0, -1.0, -0.5, 0.25, 0.25, 1.5, 0.0, -0.75, 0.0, 1.0,     # then the column at y = -1 (0.75)
-              -2.0, 2.0, -1.0, 0.2, 0.3, 0.4, -1.8, 1.7, -0.6, 1.0,       # then the box (2.55); no floor, ceiling
-              0, 0, 0, 0, 0, 0, 0, 0, 0, 0]                               # a fourth obstacle does not exist
+    expect = [
+        0.0,
+        0.0,
+        2.0,
+        0.5,
+        -0.2,
+        0.1,
+        0.1,
+        -0.05,
+        0.5,
+        5.0,
+        0.0,
+        -0.5,
+        1.0,
+        0.0,
+        -0.5,
+        0.3,
+        0.3,
+        1.5,
+        0.7,
+        0.0,
+        0.0,
+        1.0,  # nearest: the column at x = 1 (0.7)
+        0.0,
+        -1.0,
+        -0.5,
+        0.25,
+        0.25,
+        1.5,
+        0.0,
+        -0.75,
+        0.0,
+        1.0,  # then the column at y = -1 (0.75)
+        -2.0,
+        2.0,
+        -1.0,
+        0.2,
+        0.3,
+        0.4,
+        -1.8,
+        1.7,
+        -0.6,
+        1.0,  # then the box (2.55); no floor, ceiling
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    ]  # a fourth obstacle does not exist
     np.testing.assert_allclose(obs, expect, atol=1e-12)
     assert obs.shape == (52,) and obs.dtype == np.float64
 
 
 def test_balls_are_observed_and_checked_as_their_bounding_box():
-    w = World(BOUNDS.copy(), hover((-5, 0, 1.5)), Box(np.array([5.0, 0, 1.5]), np.array([0.75, 1.5, 0.75])),
-              (Disk(np.array([0.0, 1.0, 1.0]), 0.4),), 0.0)
+    w = World(
+        BOUNDS.copy(),
+        hover((-5, 0, 1.5)),
+        Box(np.array([5.0, 0, 1.5]), np.array([0.75, 1.5, 0.75])),
+        (Disk(np.array([0.0, 1.0, 1.0]), 0.4),),
+        0.0,
+    )
     t = QuadrotorForestTask(world=w)
     obs = t.observe(w, hover((0.0, 0.0, 1.0)))
     np.testing.assert_allclose(obs[12:22], [0.0, 1.0, 0.0, 0.4, 0.4, 0.4, 0.0, 0.6, 0.0, 1.0])
@@ -264,22 +350,32 @@ def test_observe_batch_equals_observe_for_worlds_of_different_sizes(task):
     batch = task.observe_batch(worlds, x)
     single = np.stack([task.observe(w, xi) for w, xi in zip(worlds, x)])
     np.testing.assert_allclose(batch, single, atol=1e-12)
-    rev = task.observe_batch(worlds[::-1], x[::-1])                 # a new batch (the cache must notice)
+    rev = task.observe_batch(worlds[::-1], x[::-1])  # a new batch (the cache must notice)
     np.testing.assert_allclose(rev, batch[::-1], atol=1e-12)
-    np.testing.assert_array_equal(batch[-1, 12:], 0.0)               # a world without obstacles
-    np.testing.assert_array_equal(batch[-2, 12 + 10:], 0.0)          # one obstacle, three empty rows
+    np.testing.assert_array_equal(batch[-1, 12:], 0.0)  # a world without obstacles
+    np.testing.assert_array_equal(batch[-2, 12 + 10 :], 0.0)  # one obstacle, three empty rows
     assert task.observe_batch([], np.zeros((0, 10))).shape == (0, 52)
 
 
-@pytest.mark.parametrize("bad, pattern", [
-    (np.zeros(9), r"^quadrotor-forest observe: expected a finite reference state of shape \(10,\), got shape \(9,\)$"),
-    (np.full(10, np.nan), r"^quadrotor-forest observe: expected a finite reference state of shape \(10,\), got NaN"),
-])
+@pytest.mark.parametrize(
+    "bad, pattern",
+    [
+        (
+            np.zeros(9),
+            r"^quadrotor-forest observe: expected a finite reference state of shape \(10,\), got shape \(9,\)$",
+        ),
+        (
+            np.full(10, np.nan),
+            r"^quadrotor-forest observe: expected a finite reference state of shape \(10,\), got NaN",
+        ),
+    ],
+)
 def test_bad_reference_states_are_one_line(task, bad, pattern):
     with pytest.raises(InputError, match=pattern):
         task.observe(world(), bad)
-    with pytest.raises(InputError,
-                       match=r"observe_batch: expected x_refs of shape \(2, 10\) for 2 worlds, got shape \(3, 10\)"):
+    with pytest.raises(
+        InputError, match=r"observe_batch: expected x_refs of shape \(2, 10\) for 2 worlds, got shape \(3, 10\)"
+    ):
         task.observe_batch([world(), world()], np.zeros((3, 10)))
 
 
@@ -313,7 +409,7 @@ def test_running_far_from_everything():
     t, w = QuadrotorForestTask(), world([COLUMN, FLOATER])
     xs = line((-4.0, -2.0, 1.5), (-2.0, -2.0, 1.5), 20)
     r, o = evaluate(t, w, xs)
-    d0, d1 = math.sqrt(8.25 ** 2 + 0.5 ** 2), math.sqrt(6.25 ** 2 + 0.5 ** 2)  # to the goal box's face
+    d0, d1 = math.sqrt(8.25**2 + 0.5**2), math.sqrt(6.25**2 + 0.5**2)  # to the goal box's face
     assert o == RUNNING and r == pytest.approx(d0 - d1 - 0.05, abs=1e-12)
 
 
@@ -334,26 +430,26 @@ def test_floor_is_a_collision_with_the_slabs_and_out_of_world_without():
     xs = line((-4.0, 0.0, 0.51), (-4.0, 0.0, -0.49), 10)  # down 1 m: samples every 0.025 m from z = 0.51
     t = QuadrotorForestTask()
     r, o = evaluate(t, world([COLUMN]), xs)
-    d0 = math.sqrt(8.25 ** 2 + 0.24 ** 2)                 # below the goal box (z >= 0.75)
-    d_floor = math.sqrt(8.25 ** 2 + (0.75 - 0.085) ** 2)  # the ball touches the floor slab at z = 0.085 (<= 0.1)
+    d0 = math.sqrt(8.25**2 + 0.24**2)  # below the goal box (z >= 0.75)
+    d_floor = math.sqrt(8.25**2 + (0.75 - 0.085) ** 2)  # the ball touches the floor slab at z = 0.085 (<= 0.1)
     assert o == COLLISION and r == pytest.approx(d0 - d_floor - 0.05 - 0.5 - 10.0, abs=1e-9)
     t_open = QuadrotorForestTask(floor_and_ceiling=False)
     r, o = evaluate(t_open, world([COLUMN], slabs=False), xs)
-    d_out = math.sqrt(8.25 ** 2 + (0.75 + 0.015) ** 2)    # first sample below z = 0: z = −0.015
+    d_out = math.sqrt(8.25**2 + (0.75 + 0.015) ** 2)  # first sample below z = 0: z = −0.015
     assert o == OUT_OF_WORLD and r == pytest.approx(d0 - d_out - 0.05 - 10.0, abs=1e-9)
 
 
 def test_leaving_sideways_is_out_of_world():
     t, w = QuadrotorForestTask(), world([COLUMN])
-    xs = line((-4.0, 2.51, 1.5), (-4.0, 3.51, 1.5), 10)    # first sample beyond y = 3: y = 3.01
+    xs = line((-4.0, 2.51, 1.5), (-4.0, 3.51, 1.5), 10)  # first sample beyond y = 3: y = 3.01
     r, o = evaluate(t, w, xs)
-    d0, d_out = math.sqrt(8.25 ** 2 + 1.01 ** 2), math.sqrt(8.25 ** 2 + 1.51 ** 2)
+    d0, d_out = math.sqrt(8.25**2 + 1.01**2), math.sqrt(8.25**2 + 1.51**2)
     assert o == OUT_OF_WORLD and r == pytest.approx(d0 - d_out - 0.05 - 10.0, abs=1e-9)
 
 
 def test_reaching_the_goal():
     t, w = QuadrotorForestTask(), world([COLUMN, FLOATER])
-    xs = line((3.51, 0.0, 1.5), (4.51, 0.0, 1.5), 10)      # enters the goal box (x >= 4.25) at x = 4.26
+    xs = line((3.51, 0.0, 1.5), (4.51, 0.0, 1.5), 10)  # enters the goal box (x >= 4.25) at x = 4.26
     r, o = evaluate(t, w, xs)
     assert o == GOAL and r == pytest.approx(0.74 - 0.0 - 0.05 + 10.0, abs=1e-9)
 
@@ -364,16 +460,16 @@ def test_grazing_a_trunk_costs_the_clearance_penalty():
     xs = line((-1.0, 0.55, 1.5), (1.0, 0.55, 1.5), 20)
     r, o = evaluate(t, w, xs)
     assert o == RUNNING and r == pytest.approx(2.0 - 0.05 - 0.25, abs=1e-9)
-    r_far, _ = evaluate(t, w, line((-1.0, 0.75, 1.5), (1.0, 0.75, 1.5), 20))   # 0.35 m: no penalty
+    r_far, _ = evaluate(t, w, line((-1.0, 0.75, 1.5), (1.0, 0.75, 1.5), 20))  # 0.35 m: no penalty
     assert r_far == pytest.approx(2.0 - 0.05, abs=1e-9)
 
 
 def test_a_collision_beats_the_goal_at_the_same_sample():
     t = QuadrotorForestTask()
-    w = world([((4.6, 0.0, 1.5), (0.2, 0.2, 0.2))])        # a box inside the goal box
-    xs = line((3.51, 0.0, 1.5), (4.51, 0.0, 1.5), 10)      # goal from x = 4.26, the box's ball from x >= 4.3
+    w = world([((4.6, 0.0, 1.5), (0.2, 0.2, 0.2))])  # a box inside the goal box
+    xs = line((3.51, 0.0, 1.5), (4.51, 0.0, 1.5), 10)  # goal from x = 4.26, the box's ball from x >= 4.3
     assert evaluate(t, w, xs)[1] == GOAL
-    xs = line((4.31, 0.0, 1.5), (4.51, 0.0, 1.5), 2)       # starts in the goal and touching the box
+    xs = line((4.31, 0.0, 1.5), (4.51, 0.0, 1.5), 2)  # starts in the goal and touching the box
     assert evaluate(t, w, xs)[1] == COLLISION
 
 
@@ -387,7 +483,7 @@ def test_batched_evaluation_equals_one_world_at_a_time(task, dyn):
     r, o = task.evaluate_segment(worlds, x0, xs)
     assert r.shape == o.shape == (8,) and r.dtype == np.float64 and np.issubdtype(o.dtype, np.integer)
     for i, w in enumerate(worlds):
-        ri, oi = task.evaluate_segment([w], x0[i:i + 1], xs[i:i + 1])
+        ri, oi = task.evaluate_segment([w], x0[i : i + 1], xs[i : i + 1])
         assert oi[0] == o[i] and ri[0] == pytest.approx(r[i], abs=1e-12)
     assert o[6] == COLLISION
     with pytest.raises(InputError, match=r"expected x_start \(8, 10\) and xs \(8, T\+1, 10\) for 8 worlds"):
@@ -414,7 +510,7 @@ def test_compiled_samples_match_a_numpy_reference():
     np.testing.assert_allclose(dist, d, atol=1e-12)
     np.testing.assert_array_equal(out, np.any(np.abs(ref) > 1.5, -1))
     np.testing.assert_array_equal(at_goal, np.all(np.abs(ref - gc[:, None]) <= gh[:, None], -1))
-    assert (dist == 0).any() and out.any() and at_goal.any()   # the draw exercises every case
+    assert (dist == 0).any() and out.any() and at_goal.any()  # the draw exercises every case
 
 
 # -- the framework's environment, with the real dynamics ---------------------------------------------------------------
@@ -425,14 +521,14 @@ def test_task_batch_steps_and_resets(task, dyn):
     assert obs.shape == (8, 52)
     outcomes = []
     for _ in range(3):
-        action = np.clip(obs[:, 9:12], dyn.param_low, dyn.param_high)   # straight at the goal
+        action = np.clip(obs[:, 9:12], dyn.param_low, dyn.param_high)  # straight at the goal
         start = batch.state.copy()
         obs, reward, term, trunc, outcome = batch.step(action)
         np.testing.assert_allclose(obs[:, 9:12], np.stack([w.goal.center for w in batch.worlds]) - batch.state[:, :3])
-        assert np.all(batch.state[:, 0] > start[:, 0])       # moving toward the goal
+        assert np.all(batch.state[:, 0] > start[:, 0])  # moving toward the goal
         outcomes += list(outcome)
     assert set(outcomes) <= {RUNNING, COLLISION, GOAL, OUT_OF_WORLD, 4}
-    assert np.all(trunc | term)                               # after max_segments every episode has ended
+    assert np.all(trunc | term)  # after max_segments every episode has ended
 
 
 def test_gymnasium_env_checker_passes(task, dyn):

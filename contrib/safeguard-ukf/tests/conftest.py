@@ -3,6 +3,7 @@
 Fixtures build every component through a ``Session`` (a contrib distribution finds the reference components by
 their registered names, never by importing ``plugins/*``). The ``ukf`` comes from its entry point once this
 distribution is installed (``python3 dev.py setup``); from a source tree it is registered in-process."""
+
 from __future__ import annotations
 
 import os
@@ -19,7 +20,11 @@ from safeguard_core.testing import TestSystemsPlugin
 import safeguard_ukf.ukf as ukf_module
 
 settings.register_profile(
-    "ci", derandomize=True, deadline=None, max_examples=60, print_blob=True,
+    "ci",
+    derandomize=True,
+    deadline=None,
+    max_examples=60,
+    print_blob=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 settings.register_profile("explore", deadline=None, max_examples=500)
@@ -66,8 +71,17 @@ def linear(session):
 
 
 def _build_linear(session: Session, params: dict, **ukf_params):
-    dyn = session.build("dynamics", "linear", {"A": params["A"], "B": params["B"], "Q": params["Q"],
-                                               "nonlinearity": params["nonlinearity"], "position_dims": (0, 1)})
+    dyn = session.build(
+        "dynamics",
+        "linear",
+        {
+            "A": params["A"],
+            "B": params["B"],
+            "Q": params["Q"],
+            "nonlinearity": params["nonlinearity"],
+            "position_dims": (0, 1),
+        },
+    )
     sen = session.build("sensor", "linear", {"C": params["C"], "R": params["R"], "bias_bound": params["bias_bound"]})
     ukf = session.build("estimator", "ukf", {"P0": params["P0"], **ukf_params}, dynamics=dyn, sensor=sen, m=3.0)
     ekf = session.build("estimator", "ekf", {"P0": params["P0"]}, dynamics=dyn, sensor=sen, m=3.0)

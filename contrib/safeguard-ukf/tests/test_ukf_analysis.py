@@ -1,6 +1,7 @@
 """The estimator contract of the ukf: ``gains`` is what ``step`` applies at the reference, it uses its ``P0``
 argument, the error model bounds the sigma points it spreads, headings near ±π, one-line input errors, and the
 packaging (the entry point registers ``ukf``)."""
+
 from __future__ import annotations
 
 import importlib
@@ -23,12 +24,14 @@ P0_OTHER = np.array([[2e-4, 3e-5, 0.0, 1e-5], [3e-5, 1e-4, 0.0, 0.0], [0.0, 0.0,
 @pytest.fixture(scope="module")
 def refs(rover):
     rng = np.random.default_rng(9)
-    x0 = np.stack([rng.uniform(-6, -4, 5), rng.uniform(-1, 1, 5), rng.uniform(-0.3, 0.3, 5), rng.uniform(0, 0.4, 5)],
-                  -1)
+    x0 = np.stack(
+        [rng.uniform(-6, -4, 5), rng.uniform(-1, 1, 5), rng.uniform(-0.3, 0.3, 5), rng.uniform(0, 0.4, 5)], -1
+    )
     return make_references(rover.dynamics, x0, rng.uniform(-0.5, 0.5, (5, 2)))
 
 
 # -- gains are what step applies at the reference --------------------------------------------------
+
 
 @pytest.mark.parametrize("P0", ["scenario", "other"])
 def test_gains_are_what_step_applies_at_the_reference(rover, refs, P0):
@@ -86,6 +89,7 @@ def test_rover_gains_are_close_to_the_ekfs(rover, refs):
 
 # -- weights, square roots and the error model --------------------------------------------------------
 
+
 def test_merwe_weights_and_the_default_points():
     for n, a, b, k in [(4, 1.0, 2.0, 0.0), (4, 0.5, 2.0, 1.0), (10, 0.1, 2.0, 0.0), (3, 2.0, 0.0, -1.0)]:
         wm, wc, c = merwe_weights(n, a, b, k)
@@ -110,8 +114,9 @@ def test_error_model_bounds_every_sigma_offset(session, rover, refs, alpha, kapp
     """``spread[k]`` bounds the offsets of the points about ``x̃_k`` (from ``(n+λ)P_k``) and ``measurement_spread[k]``
     those redrawn about the prediction (from ``(n+λ)P̄_k``), for the filter's own square root and for a Cholesky
     one; ``weight = Σ|w_i|``; the Kalman-form sensitivities and offset are left to the framework."""
-    ukf = session.build("estimator", "ukf", {"alpha": alpha, "kappa": kappa}, dynamics=rover.dynamics,
-                        sensor=rover.sensor, m=rover.m)
+    ukf = session.build(
+        "estimator", "ukf", {"alpha": alpha, "kappa": kappa}, dynamics=rover.dynamics, sensor=rover.sensor, m=rover.m
+    )
     L, P = ukf.gains(refs, P0_OTHER)
     em = ukf.error_model(refs, L, P)
     # the P̄ diagonals gains kept for this P equal a recomputation (a copy of P is not the array gains returned)
@@ -136,6 +141,7 @@ def test_error_model_bounds_every_sigma_offset(session, rover, refs, alpha, kapp
 
 
 # -- headings near ±π -----------------------------------------------------------------------------------
+
 
 def test_headings_near_pi_do_not_break_the_means(session, rover):
     """A rover model whose ``step`` wraps the heading to [−π, π) (so propagated sigma points land on both sides
@@ -173,14 +179,27 @@ def test_headings_near_pi_do_not_break_the_means(session, rover):
 
 # -- input errors -------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("params,key", [
-    ({"alpha": 0.0}, "alpha"), ({"alpha": -1.0}, "alpha"), ({"alpha": float("nan")}, "alpha"),
-    ({"alpha": "big"}, "alpha"), ({"alpha": True}, "alpha"), ({"alpha": 1e-200}, "alpha, kappa"),
-    ({"beta": float("inf")}, "beta"), ({"beta": "two"}, "beta"),
-    ({"kappa": -4.0}, "kappa"), ({"kappa": -10.0}, "kappa"), ({"kappa": [0.0]}, "kappa"),
-    ({"P0": [1e-4, 1e-4, 1e-5]}, "P0"), ({"P0": [1e-4, -1e-4, 1e-5, 0.0]}, "P0"),
-    ({"P0": [[1e-4, 0, 0], [0, 1e-4, 0], [0, 0, 1e-4], [0, 0, 0]]}, "P0"), ({"m": 0.0}, "m"),
-])
+
+@pytest.mark.parametrize(
+    "params,key",
+    [
+        ({"alpha": 0.0}, "alpha"),
+        ({"alpha": -1.0}, "alpha"),
+        ({"alpha": float("nan")}, "alpha"),
+        ({"alpha": "big"}, "alpha"),
+        ({"alpha": True}, "alpha"),
+        ({"alpha": 1e-200}, "alpha, kappa"),
+        ({"beta": float("inf")}, "beta"),
+        ({"beta": "two"}, "beta"),
+        ({"kappa": -4.0}, "kappa"),
+        ({"kappa": -10.0}, "kappa"),
+        ({"kappa": [0.0]}, "kappa"),
+        ({"P0": [1e-4, 1e-4, 1e-5]}, "P0"),
+        ({"P0": [1e-4, -1e-4, 1e-5, 0.0]}, "P0"),
+        ({"P0": [[1e-4, 0, 0], [0, 1e-4, 0], [0, 0, 1e-4], [0, 0, 0]]}, "P0"),
+        ({"m": 0.0}, "m"),
+    ],
+)
 def test_bad_parameters_are_one_line_input_errors(session, rover, params, key):
     with pytest.raises(InputError) as info:
         params = dict(params)
@@ -193,8 +212,12 @@ def test_bad_parameters_are_one_line_input_errors(session, rover, params, key):
 def test_gains_reject_a_bad_P0_in_one_line_every_time(rover, refs):
     ukf = rover.ukf
     bad_psd = np.diag([1e-4, 1e-4, -1e-3, 0.0])
-    for bad, word in [(np.eye(3) * 1e-4, "shape"), (np.ones(4), "shape"), (bad_psd, "semi-definite"),
-                      (np.broadcast_to(P0_OTHER, (3, 4, 4)), "broadcast")]:
+    for bad, word in [
+        (np.eye(3) * 1e-4, "shape"),
+        (np.ones(4), "shape"),
+        (bad_psd, "semi-definite"),
+        (np.broadcast_to(P0_OTHER, (3, 4, 4)), "broadcast"),
+    ]:
         for _ in range(2):  # a cached validation must not let it through the second time
             with pytest.raises(InputError, match=word) as info:
                 ukf.gains(refs, bad)
@@ -207,6 +230,7 @@ def test_components_need_their_dependencies(rover):
 
 
 # -- packaging ------------------------------------------------------------------------------------------
+
 
 def test_the_entry_point_module_registers_the_ukf():
     """What ``pyproject.toml`` declares is what an installed copy registers: each entry point's module, alone in
@@ -254,8 +278,9 @@ def test_a_ukf_that_hides_its_spread_is_caught_by_the_kit(session):
     st = sc.build(session, kinds=("dynamics", "sensor", "estimator"))
     hidden = type("HiddenSpread", (type(st.estimator),), {"error_model": lambda self, reference, L, P: None})
     ukf = hidden(P0=st.estimator.P0, dynamics=st.dynamics, sensor=st.sensor, m=sc.m)
-    with pytest.raises(AssertionError,
-                       match=r"HiddenSpread.step: (∂x̂⁺/∂x̂ at the reference differs|.*misses x̃_\(k\+1\))"):
+    with pytest.raises(
+        AssertionError, match=r"HiddenSpread.step: (∂x̂⁺/∂x̂ at the reference differs|.*misses x̃_\(k\+1\))"
+    ):
         check_estimator(ukf, st.dynamics, st.sensor, candidates=3)
 
 

@@ -1,5 +1,6 @@
 """The ukf against independent oracles: filterpy's UnscentedKalmanFilter (one filter per robot, the batched step on
 all robots at once) and, on linear systems, the Kalman filter (closed form here, and the reference EKF)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,9 +33,19 @@ def filterpy_ukf(ukf, x0, P0):
         return sigmas[0] + Wm @ sen.difference(sigmas, sigmas[0])
 
     points = MerweScaledSigmaPoints(dyn.n_x, ukf.alpha, ukf.beta, ukf.kappa, sqrt_method=_sqrt)
-    fp = UnscentedKalmanFilter(dyn.n_x, sen.n_z, dyn.dt, hx=sen.h, fx=lambda x, dt, u: dyn.step(x, u), points=points,
-                               sqrt_fn=_sqrt, x_mean_fn=x_mean, z_mean_fn=z_mean,
-                               residual_x=dyn.difference, residual_z=sen.difference)
+    fp = UnscentedKalmanFilter(
+        dyn.n_x,
+        sen.n_z,
+        dyn.dt,
+        hx=sen.h,
+        fx=lambda x, dt, u: dyn.step(x, u),
+        points=points,
+        sqrt_fn=_sqrt,
+        x_mean_fn=x_mean,
+        z_mean_fn=z_mean,
+        residual_x=dyn.difference,
+        residual_z=sen.difference,
+    )
     fp.x, fp.P, fp.Q = np.array(x0, float), np.array(P0, float), np.array(dyn.Q, float)
     return fp
 
@@ -80,14 +91,26 @@ def _compare_rollout(ukf, x0, P0, us, zs):
 def test_batched_step_matches_filterpy_per_robot_on_the_rover(session, rover, alpha, beta, kappa):
     """12 rovers, each with its own start, covariance (every third PSD-singular), inputs and measurements
     (headings reported wrapped to [−π, π), some robots driving through ±π): 25 batched steps equal filterpy's."""
-    ukf = session.build("estimator", "ukf", {"alpha": alpha, "beta": beta, "kappa": kappa},
-                        dynamics=rover.dynamics, sensor=rover.sensor, m=rover.m)
+    ukf = session.build(
+        "estimator",
+        "ukf",
+        {"alpha": alpha, "beta": beta, "kappa": kappa},
+        dynamics=rover.dynamics,
+        sensor=rover.sensor,
+        m=rover.m,
+    )
     dyn, sen = rover.dynamics, rover.sensor
     rng = np.random.default_rng(7)
     count, T = 12, 25
-    x_true = np.stack([rng.uniform(-5, 5, count), rng.uniform(-3, 3, count),
-                       np.where(np.arange(count) % 2 == 0, np.pi - 0.05, rng.uniform(-3, 3, count)),
-                       rng.uniform(0.0, 0.5, count)], -1)
+    x_true = np.stack(
+        [
+            rng.uniform(-5, 5, count),
+            rng.uniform(-3, 3, count),
+            np.where(np.arange(count) % 2 == 0, np.pi - 0.05, rng.uniform(-3, 3, count)),
+            rng.uniform(0.0, 0.5, count),
+        ],
+        -1,
+    )
     P0 = _random_covariances(rng, count, 4)
     x0 = x_true + rng.normal(0, 0.02, (count, 4))
     us = np.stack([rng.uniform(-0.5, 0.5, (count, T)), rng.uniform(-0.25, 0.25, (count, T))], -1)
@@ -160,6 +183,7 @@ def test_a_diverged_robot_does_not_stop_the_batch(rover):
 
 # -- linear systems: the UKF is the Kalman filter ------------------------------------------------------
 
+
 def _kalman_recursion(A, C, Q, Rh, P0):
     """The textbook Kalman filter covariance recursion: ``P̄ = A P Aᵀ + Q``, ``K = P̄Cᵀ(CP̄Cᵀ + R̂)⁻¹``,
     ``P = (I − KC) P̄``, one reference at a time."""
@@ -191,8 +215,13 @@ def test_linear_gains_are_the_kalman_filters_for_any_sigma_points(linear, alpha,
     np.testing.assert_allclose(P[0], Pk, rtol=0, atol=1e-9 * scale_P)
 
 
-@given(seed=st.integers(0, 10_000), n=st.integers(2, 5), alpha=st.floats(0.2, 2.0), beta=st.floats(0.0, 3.0),
-       kappa_offset=st.floats(0.5, 4.0))
+@given(
+    seed=st.integers(0, 10_000),
+    n=st.integers(2, 5),
+    alpha=st.floats(0.2, 2.0),
+    beta=st.floats(0.0, 3.0),
+    kappa_offset=st.floats(0.5, 4.0),
+)
 def test_property_linear_gains_equal_the_ekfs(linear, seed, n, alpha, beta, kappa_offset):
     """Random stable linear loops of 2-5 states and random sigma-point parameters (``κ = κ_offset − n``, so
     ``n + κ > 0``): the ukf's gains and covariances are the EKF's (= the Kalman filter's)."""

@@ -4,4 +4,5 @@ Components (entry-point group ``safeguard``): dynamics ``quadrotor``, sensor ``g
 ``quadrotor-forest``, and the named scenario ``quadrotor`` (which uses the reference ``ekf``, ``lqr``,
 ``probzonotope``, ``exact`` and ``ppo`` with the weights shipped in ``weights/``).
 """
+
 __version__ = "0.1.0"

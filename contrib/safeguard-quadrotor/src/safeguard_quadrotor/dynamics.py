@@ -29,6 +29,7 @@ Linearisation error: only ``a(x)`` is nonlinear (in ``φ, θ, ψ, T``); ``remain
 Lagrange remainder with every Hessian entry bounded over the box by interval maxima of ``|cos|`` and ``|sin|``
 (``contrib/safeguard-quadrotor/README.md`` derives it), and ``remainder_kernel`` is the same bound compiled.
 """
+
 from __future__ import annotations
 
 import functools
@@ -60,8 +61,10 @@ def _max_abs_cos_sin(a, d):
     by 3e-7, beyond 1e16 by more than π/2, and the maxima would fall below the true values)."""
     rho = np.arctan2(np.abs(np.sin(a)), np.abs(np.cos(a)))
     # + 4e-16 (two ulps at 1) rounds outward: sin, cos and atan2 are each off by up to an ulp
-    return (np.minimum(np.cos(np.maximum(rho - d, 0.0)) + 4e-16, 1.0),
-            np.minimum(np.cos(np.maximum(np.pi / 2 - rho - d, 0.0)) + 4e-16, 1.0))
+    return (
+        np.minimum(np.cos(np.maximum(rho - d, 0.0)) + 4e-16, 1.0),
+        np.minimum(np.cos(np.maximum(np.pi / 2 - rho - d, 0.0)) + 4e-16, 1.0),
+    )
 
 
 def _accel_remainder(phi, th, psi, T, dphi, dth, dpsi, dT):
@@ -77,11 +80,16 @@ def _accel_remainder(phi, th, psi, T, dphi, dth, dpsi, dT):
     Ct, St = _max_abs_cos_sin(th, dth)
     Cp, Sp = _max_abs_cos_sin(psi, dpsi)
     Tb = np.abs(T) + dT
+
     # Each term: (m_φ, f_φ, m_θ, f_θ, m_ψ, f_ψ); an absent angle has m = 1, f = 0 and no second derivative.
     def term(mf, ff, sf, mt, ft, st, mp, fp, sp):
         # s_α: bound of the second derivative's factor in α alone (= m_α, or 0 if the angle is absent)
-        q = (sf * mt * mp * dphi * dphi + st * mf * mp * dth * dth + sp * mf * mt * dpsi * dpsi
-             + 2.0 * (ff * ft * mp * dphi * dth + ff * fp * mt * dphi * dpsi + ft * fp * mf * dth * dpsi))
+        q = (
+            sf * mt * mp * dphi * dphi
+            + st * mf * mp * dth * dth
+            + sp * mf * mt * dpsi * dpsi
+            + 2.0 * (ff * ft * mp * dphi * dth + ff * fp * mt * dphi * dpsi + ft * fp * mf * dth * dpsi)
+        )
         lin = (ff * mt * mp * dphi + ft * mf * mp * dth + fp * mf * mt * dpsi) * dT
         return 0.5 * Tb * q + lin
 
@@ -112,8 +120,16 @@ def _compiled_remainder():
         hv, hp = dt, 0.5 * dt * dt
         for i in range(x.shape[0]):
             for r in range(2):
-                rx, ry, rz = core(x[i, 6], x[i, 7], x[i, 8], x[i, 9],
-                                  abs(dx[i, r, 6]), abs(dx[i, r, 7]), abs(dx[i, r, 8]), abs(dx[i, r, 9]))
+                rx, ry, rz = core(
+                    x[i, 6],
+                    x[i, 7],
+                    x[i, 8],
+                    x[i, 9],
+                    abs(dx[i, r, 6]),
+                    abs(dx[i, r, 7]),
+                    abs(dx[i, r, 8]),
+                    abs(dx[i, r, 9]),
+                )
                 out[i, r, 0] = hp * rx
                 out[i, r, 1] = hp * ry
                 out[i, r, 2] = hp * rz
@@ -178,8 +194,10 @@ class Quadrotor(Dynamics):
         self.fail_safe_steps = _int("fail_safe_steps", fail_safe_steps, 4)  # K + the two-step exact stop
         lim = as_array("speed_limits", speed_limits)
         if lim.shape != (3,) or not np.all(np.isfinite(lim)) or np.any(lim <= 0):
-            raise InputError(f"speed_limits: expected 3 positive numbers (|vx|, |vy|, |vz| limits in m/s), got "
-                             f"{lim.tolist() if lim.size < 10 else lim.shape}")
+            raise InputError(
+                f"speed_limits: expected 3 positive numbers (|vx|, |vy|, |vz| limits in m/s), got "
+                f"{lim.tolist() if lim.size < 10 else lim.shape}"
+            )
         self.param_low, self.param_high = -lim, lim.copy()
         tilt = as_positive_scalar("tilt_limit_deg", tilt_limit_deg)
         if not tilt < 60.0:
@@ -187,8 +205,9 @@ class Quadrotor(Dynamics):
         self.tilt_limit = math.radians(tilt)
         self.thrust_to_weight = as_positive_scalar("thrust_to_weight", thrust_to_weight)
         if not self.thrust_to_weight > 1.0:
-            raise InputError("thrust_to_weight: expected more than 1 (it must be able to hover), "
-                             f"got {thrust_to_weight!r}")
+            raise InputError(
+                f"thrust_to_weight: expected more than 1 (it must be able to hover), got {thrust_to_weight!r}"
+            )
         self.thrust_limit = self.thrust_to_weight * GRAVITY
         az = as_positive_scalar("vertical_accel_limit", vertical_accel_limit)
         # the thrust vector of the steepest, strongest commanded acceleration must stay within the thrust limit
@@ -196,21 +215,29 @@ class Quadrotor(Dynamics):
             raise InputError(
                 f"vertical_accel_limit: expected at most {self.thrust_limit * math.cos(self.tilt_limit) - GRAVITY:.3g} "
                 f"m/s^2 (thrust limit {self.thrust_to_weight:g} g at {tilt:g} deg tilt) and below g, "
-                f"got {vertical_accel_limit!r}")
+                f"got {vertical_accel_limit!r}"
+            )
         self.vertical_accel_limit = az
         needed = self.braking_steps()
         if self.fail_safe_steps < needed:
             raise InputError(
                 f"fail_safe_steps: expected at least {needed} to brake from the speed limits "
                 f"{self.param_high.tolist()} m/s within the {tilt:g} deg tilt and {az:g} m/s^2 vertical limits "
-                f"(dt = {self.dt:g}), got {self.fail_safe_steps}")
+                f"(dt = {self.dt:g}), got {self.fail_safe_steps}"
+            )
         self.tau_attitude = as_positive_scalar("tau_attitude", tau_attitude)
         self.tau_yaw = as_positive_scalar("tau_yaw", tau_yaw)
         self.tau_thrust = as_positive_scalar("tau_thrust", tau_thrust)
         self.Q = as_covariance("Q", Q, N_X)
         dt = self.dt
-        self._alpha = np.array([math.exp(-dt / self.tau_thrust), math.exp(-dt / self.tau_attitude),
-                                math.exp(-dt / self.tau_attitude), math.exp(-dt / self.tau_yaw)])
+        self._alpha = np.array(
+            [
+                math.exp(-dt / self.tau_thrust),
+                math.exp(-dt / self.tau_attitude),
+                math.exp(-dt / self.tau_attitude),
+                math.exp(-dt / self.tau_yaw),
+            ]
+        )
         # lag state order [T, φ, θ, ψ] <- input order [T_cmd, φ_cmd, θ_cmd, ψ_cmd]
         self._lag_idx = [THRUST, ROLL, PITCH, YAW]
         self._profiles = {}
@@ -230,8 +257,10 @@ class Quadrotor(Dynamics):
         return MAX_STEPS + 1
 
     def __repr__(self) -> str:
-        return (f"Quadrotor(dt={self.dt}, segment_steps={self.segment_steps}, fail_safe_steps={self.fail_safe_steps}, "
-                f"speed_limits={self.param_high.tolist()}, tilt_limit_deg={math.degrees(self.tilt_limit):g})")
+        return (
+            f"Quadrotor(dt={self.dt}, segment_steps={self.segment_steps}, fail_safe_steps={self.fail_safe_steps}, "
+            f"speed_limits={self.param_high.tolist()}, tilt_limit_deg={math.degrees(self.tilt_limit):g})"
+        )
 
     @property
     def remainder_kernel(self):
@@ -316,8 +345,16 @@ class Quadrotor(Dynamics):
         x = np.asarray(x, dtype=float)
         dx = np.abs(np.asarray(dx, dtype=float))
         batch = np.broadcast_shapes(x.shape[:-1], dx.shape[:-1], np.shape(u)[:-1], np.shape(du)[:-1])
-        rx, ry, rz = _accel_remainder(x[..., ROLL], x[..., PITCH], x[..., YAW], x[..., THRUST],
-                                      dx[..., ROLL], dx[..., PITCH], dx[..., YAW], dx[..., THRUST])
+        rx, ry, rz = _accel_remainder(
+            x[..., ROLL],
+            x[..., PITCH],
+            x[..., YAW],
+            x[..., THRUST],
+            dx[..., ROLL],
+            dx[..., PITCH],
+            dx[..., YAW],
+            dx[..., THRUST],
+        )
         dt = self.dt
         out = np.zeros(batch + (N_X,))
         r = np.stack(np.broadcast_arrays(rx, ry, rz), axis=-1)
@@ -410,5 +447,8 @@ def safeguard_register_scenarios(register) -> None:
     """Register the ``quadrotor`` scenario (``scenarios/quadrotor.toml`` in this package)."""
     from importlib import resources
 
-    register("quadrotor", resources.files("safeguard_quadrotor").joinpath("scenarios", "quadrotor.toml"),
-             "Quadrotor in a 3-D forest (safeguard-quadrotor)")
+    register(
+        "quadrotor",
+        resources.files("safeguard_quadrotor").joinpath("scenarios", "quadrotor.toml"),
+        "Quadrotor in a 3-D forest (safeguard-quadrotor)",
+    )

@@ -40,6 +40,7 @@ Default numbers (chosen for a room-sized demo, not taken from a datasheet of one
 
 The innovation ``difference`` wraps the three angle components to ``[−π, π)``.
 """
+
 from __future__ import annotations
 
 import functools
@@ -57,7 +58,7 @@ __all__ = ["GnssImuSensor", "BiasRegion3D", "DEFAULT_R", "DEFAULT_BIAS_BOUND", "
 N_Z = 6
 #: Default measured state coordinates (the quadrotor layout: position 0-2, roll/pitch/yaw 6-8).
 MEASURED_DIMS = (0, 1, 2, 6, 7, 8)
-DEFAULT_R = (0.05 ** 2, 0.05 ** 2, 0.075 ** 2, 0.01 ** 2, 0.01 ** 2, 0.02 ** 2)
+DEFAULT_R = (0.05**2, 0.05**2, 0.075**2, 0.01**2, 0.01**2, 0.02**2)
 DEFAULT_BIAS_BOUND = (0.05, 0.05, 0.05, 0.005, 0.005, 0.01)
 ANGLE_COMPONENTS = (3, 4, 5)  # roll, pitch, yaw in z
 
@@ -71,14 +72,21 @@ class BiasRegion3D:
         self.bias_bound = as_nonnegative(f"{where} bias_bound", bias_bound, N_Z)
 
     def describe(self) -> dict[str, list[float]]:
-        return {"center": self.center.tolist(), "half_sizes": self.half_sizes.tolist(),
-                "bias_bound": self.bias_bound.tolist()}
+        return {
+            "center": self.center.tolist(),
+            "half_sizes": self.half_sizes.tolist(),
+            "bias_bound": self.bias_bound.tolist(),
+        }
 
 
 def _regions(value: Any) -> tuple[BiasRegion3D, ...]:
-    return as_tables("bias_regions", value, ("center", "half_sizes", "bias_bound"),
-                     lambda spec, where: BiasRegion3D(spec["center"], spec["half_sizes"], spec["bias_bound"], where),
-                     BiasRegion3D)
+    return as_tables(
+        "bias_regions",
+        value,
+        ("center", "half_sizes", "bias_bound"),
+        lambda spec, where: BiasRegion3D(spec["center"], spec["half_sizes"], spec["bias_bound"], where),
+        BiasRegion3D,
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -97,8 +105,14 @@ class GnssImuSensor(Sensor):
     #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): noise covariance and bias bounds.
     uncertainty = {"sensor_noise": "R", "bias_bound": ["bias_bound", "bias_regions[].bias_bound"]}
 
-    def __init__(self, R: Any = DEFAULT_R, bias_bound: Any = DEFAULT_BIAS_BOUND, bias_regions: Sequence[Any] = (),
-                 *, dynamics: Any = None) -> None:
+    def __init__(
+        self,
+        R: Any = DEFAULT_R,
+        bias_bound: Any = DEFAULT_BIAS_BOUND,
+        bias_regions: Sequence[Any] = (),
+        *,
+        dynamics: Any = None,
+    ) -> None:
         self.R = as_covariance("R", R, N_Z, positive_definite=True)
         self.bias_bound_default = as_nonnegative("bias_bound", bias_bound, N_Z)
         self.bias_regions = _regions(bias_regions)
@@ -107,25 +121,31 @@ class GnssImuSensor(Sensor):
         if dynamics is not None:
             pos, ang = tuple(int(i) for i in dynamics.position_dims), tuple(int(i) for i in dynamics.angle_dims)
             if len(pos) != 3 or len(ang) != 3:
-                raise InputError(f"gnss-imu: expected dynamics with 3 position and 3 angle (roll, pitch, yaw) "
-                                 f"dimensions, got position_dims {list(pos)} and angle_dims {list(ang)}")
+                raise InputError(
+                    f"gnss-imu: expected dynamics with 3 position and 3 angle (roll, pitch, yaw) "
+                    f"dimensions, got position_dims {list(pos)} and angle_dims {list(ang)}"
+                )
             self.dims = pos + ang
         self._n_min = max(self.dims) + 1
         self._pos = list(self.dims[:3])
         if self.bias_regions:
-            self._rc = np.stack([r.center for r in self.bias_regions])        # (n_regions, 3)
-            self._rh = np.stack([r.half_sizes for r in self.bias_regions])    # (n_regions, 3)
-            self._rb = np.stack([r.bias_bound for r in self.bias_regions])    # (n_regions, 6)
+            self._rc = np.stack([r.center for r in self.bias_regions])  # (n_regions, 3)
+            self._rh = np.stack([r.half_sizes for r in self.bias_regions])  # (n_regions, 3)
+            self._rb = np.stack([r.bias_bound for r in self.bias_regions])  # (n_regions, 6)
 
     def __repr__(self) -> str:
-        return (f"GnssImuSensor(R={np.diag(self.R).tolist()}, bias_bound={self.bias_bound_default.tolist()}, "
-                f"regions={len(self.bias_regions)})")
+        return (
+            f"GnssImuSensor(R={np.diag(self.R).tolist()}, bias_bound={self.bias_bound_default.tolist()}, "
+            f"regions={len(self.bias_regions)})"
+        )
 
     def _states(self, x: Any, what: str) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         if x.ndim < 1 or x.shape[-1] < self._n_min:
-            raise InputError(f"gnss-imu {what}: expected states of shape (..., n_x) with n_x >= {self._n_min} "
-                             f"(measured coordinates {list(self.dims)}), got shape {x.shape}")
+            raise InputError(
+                f"gnss-imu {what}: expected states of shape (..., n_x) with n_x >= {self._n_min} "
+                f"(measured coordinates {list(self.dims)}), got shape {x.shape}"
+            )
         return x
 
     def h(self, x: np.ndarray) -> np.ndarray:
@@ -150,8 +170,8 @@ class GnssImuSensor(Sensor):
         if not self.bias_regions:
             return np.broadcast_to(self.bias_bound_default, batch + (N_Z,)).copy()
         p = x[..., self._pos]
-        inside = np.all(np.abs(p[..., None, :] - self._rc) <= self._rh, axis=-1)       # (..., n_regions)
-        region = np.where(inside[..., None], self._rb, -np.inf).max(axis=-2)          # (..., 6)
+        inside = np.all(np.abs(p[..., None, :] - self._rc) <= self._rh, axis=-1)  # (..., n_regions)
+        region = np.where(inside[..., None], self._rb, -np.inf).max(axis=-2)  # (..., 6)
         return np.where(inside.any(axis=-1)[..., None], region, self.bias_bound_default)
 
     def overbounded_R(self, x: np.ndarray, m: float) -> np.ndarray:

@@ -58,6 +58,7 @@ State layout (the ``quadrotor`` dynamics): ``x (10,) = [px, py, pz, vx, vy, vz, 
 
 Scenario section ``[task]``: ``plugin = "quadrotor-forest"`` and the parameters of ``QuadrotorForestTask``.
 """
+
 from __future__ import annotations
 
 import math
@@ -79,15 +80,15 @@ N_X = 10
 POSITION_DIMS = (0, 1, 2)
 ANGLE_DIMS = (6, 7, 8)
 YAW, THRUST = 8, 9
-BASE_DIM = 12      # p, v, roll, pitch, T − T_hover, goal − p
-ROW = 10           # per observed obstacle: centre − p, half sizes, nearest point − p, present
-SUBSTEPS = 4       # collision samples per dynamics step
-CANDIDATES = 16    # candidates drawn per obstacle and rejection round
-MAX_ROUNDS = 4     # rounds per obstacle (64 candidates) before its forest is started again
-RESTARTS = 100     # forests started again before the parameters are declared too dense
-SLAB = 0.5         # thickness of the floor and ceiling slabs (m)
+BASE_DIM = 12  # p, v, roll, pitch, T − T_hover, goal − p
+ROW = 10  # per observed obstacle: centre − p, half sizes, nearest point − p, present
+SUBSTEPS = 4  # collision samples per dynamics step
+CANDIDATES = 16  # candidates drawn per obstacle and rejection round
+MAX_ROUNDS = 4  # rounds per obstacle (64 candidates) before its forest is started again
+RESTARTS = 100  # forests started again before the parameters are declared too dense
+SLAB = 0.5  # thickness of the floor and ceiling slabs (m)
 CACHE_SIZE = 4096  # worlds whose obstacle arrays are kept
-FAR = 1e9          # centre of a padding obstacle (fewer obstacles in one world than in another of the batch)
+FAR = 1e9  # centre of a padding obstacle (fewer obstacles in one world than in another of the batch)
 
 # Reward (module doc).
 PROGRESS_WEIGHT = 1.0
@@ -117,9 +118,15 @@ def box_distance(c1: np.ndarray, h1: np.ndarray, c2: np.ndarray, h2: np.ndarray)
 
 
 @njit(cache=True)
-def _samples(q: np.ndarray, substeps: int, c: np.ndarray, h: np.ndarray, gc: np.ndarray, gh: np.ndarray,
-             bounds: np.ndarray,
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
+def _samples(
+    q: np.ndarray,
+    substeps: int,
+    c: np.ndarray,
+    h: np.ndarray,
+    gc: np.ndarray,
+    gh: np.ndarray,
+    bounds: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     B, T1, m = q.shape[0], q.shape[1], c.shape[1]
     P = (T1 - 1) * substeps + 1
     p = np.empty((B, P, 3))
@@ -155,8 +162,15 @@ def _samples(q: np.ndarray, substeps: int, c: np.ndarray, h: np.ndarray, gc: np.
     return p, dist, out, goal
 
 
-def segment_samples(xs: np.ndarray, c: np.ndarray, h: np.ndarray, goal_c: np.ndarray, goal_h: np.ndarray,
-                    bounds: np.ndarray, substeps: int = SUBSTEPS) -> tuple[np.ndarray, ...]:
+def segment_samples(
+    xs: np.ndarray,
+    c: np.ndarray,
+    h: np.ndarray,
+    goal_c: np.ndarray,
+    goal_h: np.ndarray,
+    bounds: np.ndarray,
+    substeps: int = SUBSTEPS,
+) -> tuple[np.ndarray, ...]:
     """Dense samples of segments ``xs (B, T+1, n_x)`` (positions linearly interpolated, ``substeps`` per step) and
     what happens there, in one compiled pass (numba; the broadcast numpy form costs ~5x more on a training batch):
     positions ``(B, P, 3)`` with ``P = T·substeps + 1``, distance to the nearest of the boxes ``c, h (B, m, 3)``
@@ -183,8 +197,10 @@ def _as_box(ob: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
         v = np.asarray(ob.vertices, float)
         c, h = (v.max(0) + v.min(0)) / 2, (v.max(0) - v.min(0)) / 2
     else:
-        raise InputError(f"quadrotor-forest: obstacle {i}: expected a Box, a ball (Disk) or an obstacle with "
-                         f"vertices, got {type(ob).__name__}")
+        raise InputError(
+            f"quadrotor-forest: obstacle {i}: expected a Box, a ball (Disk) or an obstacle with "
+            f"vertices, got {type(ob).__name__}"
+        )
     if c.shape != (3,):
         raise InputError(f"quadrotor-forest: obstacle {i}: expected a 3-D obstacle, got {c.shape[0]}-D")
     return c, h
@@ -246,39 +262,68 @@ def _pad(blocks: list[np.ndarray], fill: np.ndarray) -> np.ndarray:
 class QuadrotorForestTask(Task):
     """Random forests (columns and floating boxes) between a start region and the goal; see the module doc."""
 
-    def __init__(self, start_x: Any = (-5.5, -4.5), start_y: Any = (-1.5, 1.5), start_z: Any = (1.0, 2.0),
-                 start_yaw: Any = (-math.pi / 10, math.pi / 10), band_x: Any = (-3.0, 3.0), band_y: Any = (-3.0, 3.0),
-                 columns: int = 6, column_half_width: Any = (0.2, 0.35), boxes: int = 2,
-                 box_half_size: Any = (0.2, 0.45), box_z: Any = (0.8, 2.2), min_gap: float = 1.0, nearest: int = 4,
-                 floor_and_ceiling: bool = True, *, world: Any = None, dynamics: Any = None) -> None:
+    def __init__(
+        self,
+        start_x: Any = (-5.5, -4.5),
+        start_y: Any = (-1.5, 1.5),
+        start_z: Any = (1.0, 2.0),
+        start_yaw: Any = (-math.pi / 10, math.pi / 10),
+        band_x: Any = (-3.0, 3.0),
+        band_y: Any = (-3.0, 3.0),
+        columns: int = 6,
+        column_half_width: Any = (0.2, 0.35),
+        boxes: int = 2,
+        box_half_size: Any = (0.2, 0.45),
+        box_z: Any = (0.8, 2.2),
+        min_gap: float = 1.0,
+        nearest: int = 4,
+        floor_and_ceiling: bool = True,
+        *,
+        world: Any = None,
+        dynamics: Any = None,
+    ) -> None:
         if world is None:
             world = DEFAULT_WORLD
         b = np.asarray(world.bounds, float)
         if b.shape != (3, 2):
-            raise ScenarioError(f"[task] quadrotor-forest: expected a 3-D [world] (bounds (3, 2)), got bounds of "
-                                f"shape {b.shape}")
-        if dynamics is not None and (int(dynamics.n_x) != N_X or tuple(dynamics.position_dims) != POSITION_DIMS
-                                     or tuple(getattr(dynamics, "angle_dims", ())) != ANGLE_DIMS):
-            raise ScenarioError("[task] quadrotor-forest: expected dynamics with the state "
-                                "[p (3), v (3), roll, pitch, yaw, T] (n_x = 10, position_dims = [0, 1, 2], "
-                                f"angle_dims = [6, 7, 8]), got n_x = {int(dynamics.n_x)}, "
-                                f"position_dims = {list(dynamics.position_dims)}, angle_dims = "
-                                f"{list(getattr(dynamics, 'angle_dims', ()))}")
+            raise ScenarioError(
+                f"[task] quadrotor-forest: expected a 3-D [world] (bounds (3, 2)), got bounds of shape {b.shape}"
+            )
+        if dynamics is not None and (
+            int(dynamics.n_x) != N_X
+            or tuple(dynamics.position_dims) != POSITION_DIMS
+            or tuple(getattr(dynamics, "angle_dims", ())) != ANGLE_DIMS
+        ):
+            raise ScenarioError(
+                "[task] quadrotor-forest: expected dynamics with the state "
+                "[p (3), v (3), roll, pitch, yaw, T] (n_x = 10, position_dims = [0, 1, 2], "
+                f"angle_dims = [6, 7, 8]), got n_x = {int(dynamics.n_x)}, "
+                f"position_dims = {list(dynamics.position_dims)}, angle_dims = "
+                f"{list(getattr(dynamics, 'angle_dims', ()))}"
+            )
         start = np.asarray(world.start, float)
         if start.shape != (N_X,):
-            raise ScenarioError(f"[task] quadrotor-forest: expected a [world] start of 10 numbers (a hover state of "
-                                f"the quadrotor), got shape {start.shape}")
+            raise ScenarioError(
+                f"[task] quadrotor-forest: expected a [world] start of 10 numbers (a hover state of "
+                f"the quadrotor), got shape {start.shape}"
+            )
         self.world, self.bounds, self.template = world, b, start.copy()
         self.goal_c = np.asarray(world.goal.center, float)
         self.goal_h = np.asarray(world.goal.half_sizes, float)
         if self.goal_c.shape != (3,):
             raise ScenarioError(f"[task] quadrotor-forest: expected a 3-D [world] goal, got {self.goal_c.shape[0]}-D")
         self.footprint = float(world.footprint)
-        self.ranges = {"start_x": _range("start_x", start_x), "start_y": _range("start_y", start_y),
-                       "start_z": _range("start_z", start_z), "start_yaw": _range("start_yaw", start_yaw),
-                       "band_x": _range("band_x", band_x), "band_y": _range("band_y", band_y),
-                       "column_half_width": _range("column_half_width", column_half_width, 0.0),
-                       "box_half_size": _range("box_half_size", box_half_size, 0.0), "box_z": _range("box_z", box_z)}
+        self.ranges = {
+            "start_x": _range("start_x", start_x),
+            "start_y": _range("start_y", start_y),
+            "start_z": _range("start_z", start_z),
+            "start_yaw": _range("start_yaw", start_yaw),
+            "band_x": _range("band_x", band_x),
+            "band_y": _range("band_y", band_y),
+            "column_half_width": _range("column_half_width", column_half_width, 0.0),
+            "box_half_size": _range("box_half_size", box_half_size, 0.0),
+            "box_z": _range("box_z", box_z),
+        }
         self.columns = as_int("[task] columns", columns, 0, 100)
         self.boxes = as_int("[task] boxes", boxes, 0, 100)
         self.nearest = as_int("[task] nearest", nearest, 1, 64)
@@ -287,22 +332,31 @@ class QuadrotorForestTask(Task):
             raise ScenarioError(f"[task] floor_and_ceiling: expected true or false, got {floor_and_ceiling!r}")
         self.floor_and_ceiling = bool(floor_and_ceiling)
         if self.min_gap < 2 * self.footprint:
-            raise ScenarioError("[task] min_gap: expected at least twice the [world] footprint "
-                                f"({2 * self.footprint:g}: the robot must fit between two obstacles), "
-                                f"got {self.min_gap:g}")
+            raise ScenarioError(
+                "[task] min_gap: expected at least twice the [world] footprint "
+                f"({2 * self.footprint:g}: the robot must fit between two obstacles), "
+                f"got {self.min_gap:g}"
+            )
         r = self.ranges
         lo = np.array([r["start_x"][0], r["start_y"][0], r["start_z"][0]])
         hi = np.array([r["start_x"][1], r["start_y"][1], r["start_z"][1]])
         if np.any(lo < b[:, 0] + self.footprint) or np.any(hi > b[:, 1] - self.footprint):
-            raise ScenarioError(f"[task] start_x/start_y/start_z: expected a start region inside the [world] bounds "
-                                f"{b.tolist()} (less the footprint), got {np.stack([lo, hi], 1).tolist()}")
+            raise ScenarioError(
+                f"[task] start_x/start_y/start_z: expected a start region inside the [world] bounds "
+                f"{b.tolist()} (less the footprint), got {np.stack([lo, hi], 1).tolist()}"
+            )
         self.start_c, self.start_h = (lo + hi) / 2, (hi - lo) / 2
         if box_distance(self.start_c, self.start_h, self.goal_c, self.goal_h) <= 0:
-            raise ScenarioError("[task] start_x/start_y/start_z: expected a start region apart from the [world] goal, "
-                                "got one that overlaps it")
+            raise ScenarioError(
+                "[task] start_x/start_y/start_z: expected a start region apart from the [world] goal, "
+                "got one that overlaps it"
+            )
         self.observation_dim = BASE_DIM + ROW * self.nearest
-        vmax = float(np.max(np.abs(np.concatenate([dynamics.param_low, dynamics.param_high])))) \
-            if dynamics is not None else 1.0
+        vmax = (
+            float(np.max(np.abs(np.concatenate([dynamics.param_low, dynamics.param_high]))))
+            if dynamics is not None
+            else 1.0
+        )
         self._vmax = vmax
         self._thrust = float(start[THRUST])
         self._slabs = self._slab_boxes()
@@ -310,8 +364,10 @@ class QuadrotorForestTask(Task):
         self._last: tuple[list[Any], tuple[np.ndarray, ...]] | None = None
 
     def __repr__(self) -> str:
-        return (f"QuadrotorForestTask(columns={self.columns}, boxes={self.boxes}, min_gap={self.min_gap}, "
-                f"nearest={self.nearest}, {self.ranges})")
+        return (
+            f"QuadrotorForestTask(columns={self.columns}, boxes={self.boxes}, min_gap={self.min_gap}, "
+            f"nearest={self.nearest}, {self.ranges})"
+        )
 
     def _slab_boxes(self) -> tuple[Box, ...]:
         if not self.floor_and_ceiling:
@@ -347,13 +403,17 @@ class QuadrotorForestTask(Task):
             if todo.size == 0:
                 break
         else:
-            raise InputError(f"[task] quadrotor-forest: could not place {self.columns} columns and {self.boxes} boxes "
-                             f"at least min_gap = {self.min_gap:g} m apart and from the start region and the goal "
-                             f"({RESTARTS} attempts); use fewer or smaller obstacles, "
-                             "a smaller min_gap or a wider band")
+            raise InputError(
+                f"[task] quadrotor-forest: could not place {self.columns} columns and {self.boxes} boxes "
+                f"at least min_gap = {self.min_gap:g} m apart and from the start region and the goal "
+                f"({RESTARTS} attempts); use fewer or smaller obstacles, "
+                "a smaller min_gap or a wider band"
+            )
         bounds, goal, fp = self.bounds.copy(), Box(self.goal_c, self.goal_h), self.footprint
-        return [World(bounds, starts[i], goal, tuple(Box(C[i, j], H[i, j]) for j in range(M)) + self._slabs, fp)
-                for i in range(n)]
+        return [
+            World(bounds, starts[i], goal, tuple(Box(C[i, j], H[i, j]) for j in range(M)) + self._slabs, fp)
+            for i in range(n)
+        ]
 
     def _place(self, uni: Any, C: np.ndarray, H: np.ndarray, worlds: np.ndarray) -> np.ndarray:
         """Place every obstacle of ``worlds`` (indices into ``C, H (n, M, 3)``) one after the other by rejection,
@@ -380,8 +440,10 @@ class QuadrotorForestTask(Task):
                 bad = box_distance(c, h, self.start_c, self.start_h) < self.min_gap
                 bad |= box_distance(c, h, self.goal_c, self.goal_h) < self.min_gap
                 if j:
-                    bad |= np.any(box_distance(c[:, :, None], h[:, :, None], C[rows, None, :j], H[rows, None, :j])
-                                  < self.min_gap, axis=2)
+                    bad |= np.any(
+                        box_distance(c[:, :, None], h[:, :, None], C[rows, None, :j], H[rows, None, :j]) < self.min_gap,
+                        axis=2,
+                    )
                 ok = ~bad
                 found = ok.any(axis=1)
                 pick = ok.argmax(axis=1)[found]
@@ -408,7 +470,7 @@ class QuadrotorForestTask(Task):
         if last is not None and len(last[0]) == len(worlds) and all(a is b for a, b in zip(last[0], worlds)):
             return last[1]
         arrs = [self._arrays(w) for w in worlds]
-        obs = _pad([a.rows for a in arrs], np.zeros(7))              # missing observed obstacle: all zeros
+        obs = _pad([a.rows for a in arrs], np.zeros(7))  # missing observed obstacle: all zeros
         # all obstacles (collision); a missing one is a point far away (no mask in the hot loop)
         ac = _pad([a.c for a in arrs], np.full(3, FAR))
         ah = _pad([a.h for a in arrs], np.zeros(3))
@@ -425,8 +487,10 @@ class QuadrotorForestTask(Task):
         """Reference state ``(10,)`` in ``world`` -> observation ``(observation_dim,)`` (module doc)."""
         x = np.asarray(x_ref, dtype=float)
         if x.shape != (N_X,) or not np.all(np.isfinite(x)):
-            raise InputError(f"quadrotor-forest observe: expected a finite reference state of shape (10,), got "
-                             f"{'shape ' + str(x.shape) if x.shape != (N_X,) else 'NaN or infinity'}")
+            raise InputError(
+                f"quadrotor-forest observe: expected a finite reference state of shape (10,), got "
+                f"{'shape ' + str(x.shape) if x.shape != (N_X,) else 'NaN or infinity'}"
+            )
         return self.observe_batch([world], x[None])[0]
 
     def observe_batch(self, worlds: Sequence[Any], x_refs: np.ndarray) -> np.ndarray:
@@ -434,8 +498,10 @@ class QuadrotorForestTask(Task):
         x = check_last_dim("quadrotor-forest observe_batch x_refs", x_refs, N_X)
         B = len(worlds)
         if x.shape != (B, N_X):
-            raise InputError(f"quadrotor-forest observe_batch: expected x_refs of shape ({B}, 10) for {B} worlds, got "
-                             f"shape {x.shape}")
+            raise InputError(
+                f"quadrotor-forest observe_batch: expected x_refs of shape ({B}, 10) for {B} worlds, got "
+                f"shape {x.shape}"
+            )
         out = np.zeros((B, self.observation_dim))
         if B == 0:
             return out
@@ -451,18 +517,18 @@ class QuadrotorForestTask(Task):
             gap -= obs[:, :, 3:6]
             np.maximum(gap, 0.0, out=gap)
             dist = np.einsum("bmi,bmi->bm", gap, gap)
-            dist[obs[:, :, 6] == 0.0] = np.inf                              # missing obstacles sort last
+            dist[obs[:, :, 6] == 0.0] = np.inf  # missing obstacles sort last
             k = min(self.nearest, m)
             order = np.argsort(dist, axis=1, kind="stable")[:, :k]
-            sel = obs[np.arange(B)[:, None], order]                         # (B, k, 7): c, h, present
+            sel = obs[np.arange(B)[:, None], order]  # (B, k, 7): c, h, present
             present = sel[:, :, 6:7]
-            rel = (sel[:, :, 0:3] - p[:, None, :]) * present                # missing obstacles: all zeros
+            rel = (sel[:, :, 0:3] - p[:, None, :]) * present  # missing obstacles: all zeros
             rows = np.empty((B, k, ROW))
             rows[:, :, 0:3] = rel
             rows[:, :, 3:6] = sel[:, :, 3:6]
             rows[:, :, 6:9] = np.sign(rel) * np.maximum(np.abs(rel) - sel[:, :, 3:6], 0.0)  # to the nearest point
             rows[:, :, 9:10] = present
-            out[:, BASE_DIM: BASE_DIM + ROW * k] = rows.reshape(B, ROW * k)
+            out[:, BASE_DIM : BASE_DIM + ROW * k] = rows.reshape(B, ROW * k)
         return out
 
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -476,19 +542,24 @@ class QuadrotorForestTask(Task):
         hi = np.concatenate([b[:, 1] + 1, [vmax] * 3, [np.pi, np.pi, T], span + 2])
         row_lo = np.concatenate([-span - 2, np.zeros(3), -span - 2, [0.0]])
         row_hi = np.concatenate([span + 2, span, span + 2, [1.0]])
-        return (np.concatenate([lo, np.tile(row_lo, self.nearest)]),
-                np.concatenate([hi, np.tile(row_hi, self.nearest)]))
+        return (
+            np.concatenate([lo, np.tile(row_lo, self.nearest)]),
+            np.concatenate([hi, np.tile(row_hi, self.nearest)]),
+        )
 
     # -- training -----------------------------------------------------------------------------------------------------
-    def evaluate_segment(self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate_segment(
+        self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Reward and outcome per world (module doc): ``x_start (B, 10)``, ``xs (B, T+1, 10)``."""
         B = len(worlds)
         xs = np.asarray(xs, float)
         x0 = np.asarray(x_start, float)
         if xs.ndim != 3 or xs.shape[0] != B or xs.shape[2] != N_X or xs.shape[1] < 1 or x0.shape != (B, N_X):
-            raise InputError(f"quadrotor-forest evaluate_segment: expected x_start ({B}, 10) and xs ({B}, T+1, 10) "
-                             f"for {B} worlds, got {x0.shape} and {xs.shape}")
+            raise InputError(
+                f"quadrotor-forest evaluate_segment: expected x_start ({B}, 10) and xs ({B}, T+1, 10) "
+                f"for {B} worlds, got {x0.shape} and {xs.shape}"
+            )
         if B == 0:
             return np.zeros(0), np.zeros(0, dtype=int)
         _, ac, ah, gc, gh, bounds, fp = self._batch(worlds)

@@ -5,4 +5,5 @@ one-robot wrapper :class:`safeguard_ukf.ukf.RuntimeUKF`. It serves any dynamics/
 interfaces (``step``, ``h``, ``difference``, ``overbounded_R``); use it in a scenario with
 ``[estimator] plugin = "ukf"``.
 """
+
 __version__ = "0.1.0"

@@ -21,6 +21,7 @@ components), and the means are taken relative to the centre point, so headings n
 ``ũ_k``): ``L[k] = K`` and ``P[k+1]`` are exactly what ``step(x̃_k, P_k, ũ_k, z)`` applies (one shared function).
 ``error_model`` reports the sigma-point spread and ``Σ|w_i|`` (README.md has the derivation).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -76,8 +77,17 @@ class UKF(Estimator):
     """Unscented Kalman filter (Merwe scaled sigma points ``α, β, κ``) with ``R̂`` over-bounding the bias
     (``m``-sigma, at the predicted mean); ``P0`` is the initial covariance (PSD, may be singular)."""
 
-    def __init__(self, P0: Any = (1e-4, 1e-4, 1e-5, 0.0), alpha: float = 1.0, beta: float = 2.0,
-                 kappa: float = 0.0, *, dynamics: Dynamics, sensor: Sensor, m: float = 3.0) -> None:
+    def __init__(
+        self,
+        P0: Any = (1e-4, 1e-4, 1e-5, 0.0),
+        alpha: float = 1.0,
+        beta: float = 2.0,
+        kappa: float = 0.0,
+        *,
+        dynamics: Dynamics,
+        sensor: Sensor,
+        m: float = 3.0,
+    ) -> None:
         if dynamics is None or sensor is None:
             raise InputError("ukf: needs the dynamics and sensor components (dependencies dynamics=, sensor=)")
         self.dynamics = dynamics
@@ -89,13 +99,17 @@ class UKF(Estimator):
         self.beta = _finite_scalar("beta", beta)
         self.kappa = _finite_scalar("kappa", kappa)
         if not n + self.kappa > 0:  # n + λ = α²(n + κ) scales the covariance the points spread
-            raise InputError(f"kappa: expected n_x + kappa > 0 (the sigma points spread (n+λ)P with n+λ = "
-                             f"alpha²·(n_x + kappa)), got kappa = {self.kappa:g} with n_x = {n}")
+            raise InputError(
+                f"kappa: expected n_x + kappa > 0 (the sigma points spread (n+λ)P with n+λ = "
+                f"alpha²·(n_x + kappa)), got kappa = {self.kappa:g} with n_x = {n}"
+            )
         c = self.alpha * self.alpha * (n + self.kappa)  # n + λ; 0 when α² underflows (merwe_weights divides by it)
         self.wm, self.wc, self.c = merwe_weights(n, self.alpha, self.beta, self.kappa) if c > 0 else (None, None, c)
         if not (self.c > 0 and np.all(np.isfinite(self.wm)) and np.all(np.isfinite(self.wc))):
-            raise InputError(f"alpha, kappa: the sigma-point weights are not finite (alpha = {self.alpha:g}, "
-                             f"kappa = {self.kappa:g}, n + λ = {self.c:g})")
+            raise InputError(
+                f"alpha, kappa: the sigma-point weights are not finite (alpha = {self.alpha:g}, "
+                f"kappa = {self.kappa:g}, n + λ = {self.c:g})"
+            )
         self.lam = self.c - n
         self.weight = float(np.sum(np.abs(self.wm)))  # Σ|w_i| >= Σ w_i = 1 (ErrorModel.weight)
         self.P0 = np.array(as_covariance("P0", P0, n))  # own copy, validated once
@@ -104,8 +118,10 @@ class UKF(Estimator):
         self.Q = np.asarray(dynamics.Q, dtype=float)
 
     def __repr__(self) -> str:
-        return (f"UKF(alpha={self.alpha:g}, beta={self.beta:g}, kappa={self.kappa:g}, m={self.m}, "
-                f"dynamics={self.dynamics!r}, sensor={self.sensor!r})")
+        return (
+            f"UKF(alpha={self.alpha:g}, beta={self.beta:g}, kappa={self.kappa:g}, m={self.m}, "
+            f"dynamics={self.dynamics!r}, sensor={self.sensor!r})"
+        )
 
     # -- the shared recursion ---------------------------------------------------------------------
     def _points(self, center: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -114,8 +130,8 @@ class UKF(Estimator):
         U = symmetric_sqrt(self.c * P)
         n = self.n_x
         s = np.zeros(U.shape[:-2] + (2 * n + 1, n))
-        s[..., 1:n + 1, :] = U
-        s[..., n + 1:, :] = -U
+        s[..., 1 : n + 1, :] = U
+        s[..., n + 1 :, :] = -U
         return center[..., None, :] + s, s
 
     def _predict(self, x: np.ndarray, P: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -128,8 +144,9 @@ class UKF(Estimator):
         P_bar = _mT(d * self.wc[:, None]) @ d + self.Q
         return x_bar, 0.5 * (P_bar + _mT(P_bar))
 
-    def _filter(self, x: np.ndarray, P: np.ndarray, u: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _filter(
+        self, x: np.ndarray, P: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The whole step but the measurement: ``(x̄, ẑ, K, P⁺, P̄)``; ``x̂⁺ = x̄ + K (z ⊖ ẑ)``."""
         sen = self.sensor
         x_bar, P_bar = self._predict(x, P, u)
@@ -228,8 +245,9 @@ class UKF(Estimator):
         def radius(var: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(np.sqrt(self.c * np.clip(var, 0.0, None)))
 
-        return ErrorModel(spread=radius(np.diagonal(Pk, axis1=-2, axis2=-1)), measurement_spread=radius(bar_var),
-                          weight=self.weight)
+        return ErrorModel(
+            spread=radius(np.diagonal(Pk, axis1=-2, axis2=-1)), measurement_spread=radius(bar_var), weight=self.weight
+        )
 
 
 class RuntimeUKF(RuntimeFilter):
