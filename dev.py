@@ -3,7 +3,8 @@
 
     python3 dev.py demo   # set up .venv (once), run the safeguarded rover demo -> results/demo/
     python3 dev.py test   # set up .venv (once), then every check CI runs, in order (see CHECKS below):
-                          # lint, format, the whole test suite with line coverage (fails below 80 %)
+                          # lint, format, docs, the whole test suite with line coverage (fails below 80 %)
+    python3 dev.py docs   # set up .venv (once), build the documentation site -> docs/_build/html/index.html
 
 Setup installs torch first, pinned to the CPU build this project is tested with (``torch==2.13.0``;
 override with SAFEGUARD_TORCH="torch==X" or SAFEGUARD_TORCH=skip), so that the project's own
@@ -36,11 +37,14 @@ TORCH = os.environ.get("SAFEGUARD_TORCH", "torch==2.13.0")
 
 # The main job: the most complete pipeline that exists (see README).
 DEMO = ["safeguard", "run", "--out", "results/demo"]
+# The Sphinx site (docs/conf.py): warnings are errors, and every warning is reported before the build fails.
+DOCS = ["sphinx-build", "-W", "--keep-going", "-b", "html", "docs", "docs/_build/html"]
 TEST = ["pytest", "-n", "2", "-q", "--cov", "--cov-report=term"]  # coverage: [tool.coverage] in pyproject.toml
 # What `python3 dev.py test` (and so CI) runs, in order: (name, command). TEST is the step named "tests".
 CHECKS: list[tuple[str, list[str]]] = [
     ("lint", ["ruff", "check", "."]),
     ("format", ["ruff", "format", "--check", "."]),
+    ("docs", DOCS),
     ("tests", TEST),
 ]
 
@@ -85,7 +89,7 @@ def setup() -> None:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("demo", "test", "setup"):
+    if not argv or argv[0] not in ("demo", "test", "docs", "setup"):
         print(__doc__.strip())
         return 2
     setup()
@@ -97,6 +101,8 @@ def main(argv: list[str]) -> int:
         return 0
     if argv[0] == "demo":
         return subprocess.run([str(BIN / DEMO[0])] + DEMO[1:] + argv[1:], cwd=ROOT, env=env).returncode
+    if argv[0] == "docs":
+        return subprocess.run([str(BIN / DOCS[0])] + DOCS[1:] + argv[1:], cwd=ROOT, env=env).returncode
     return run_checks(env, argv[1:])
 
 
