@@ -1,7 +1,7 @@
 """Hook specifications: one register-hook per component kind (the tox 4 / simonw-llm pattern).
 
 A plugin module implements any of these with ``@hookimpl`` and calls ``register(name, factory)`` once per
-component. ``factory`` is usually the class; it is called with the scenario's parameters as keywords.
+component. ``factory`` is usually the class; it is called with the scenario's parameters as keywords. For example::
 
     from safeguard_core import hookimpl
 

@@ -24,6 +24,7 @@ the loop over time steps does one fused map-and-add per step, a linearization-er
 interval hull (both bounds ``l^f``, ``l^f̄`` in one ``remainder_bound`` call), and a sound order reduction.
 
 Fast paths (same sets; tests/test_reach_fastpaths.py runs both against a set type that hides them):
+
 - a ``separable`` set (``ProbZonotope``: entering parts kept as they are) with position-only output,
   ``gaussian``/``off`` linearization and a linear sensor runs the loop on its raw parts ``(c, G, Σ)`` in ζ in
   a compiled kernel (:func:`_reach_compiled`, :mod:`safeguard_core.kernels`): blocks of candidates carried
@@ -41,6 +42,7 @@ sets diverge (the bounded zonotope on the rover: worst-case noise and the quadra
 other) overflows to non-finite sets in the candidates concerned only; those sets are never safe.
 
 Linearization errors (``linearization=``):
+
 - ``"gaussian"`` (default, the paper's choice): a zero-mean Gaussian with ``σ = bound / m``;
 - ``"zonotope"``: the Lagrange-remainder bound over the set's m-sigma box enters as bounded generators —
   a sound bound at each step, but the remainder is quadratic in the box and the box includes the

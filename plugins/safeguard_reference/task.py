@@ -290,7 +290,7 @@ class RoverBoxesTask(Task):
         return np.stack([obstacle_rows(w.obstacles) for w in worlds]) if len(worlds) else np.zeros((0, N_OBSTACLES, 4))
 
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Loose bounds: the world box (+2), θ ∈ [−π, π], |v| <= 1, obstacle centres in the world, half sizes."""
+        """Loose bounds: the world box (+2), θ ∈ [−π, π], ``|v| <= 1``, obstacle centres in the world, half sizes."""
         b = np.asarray(self.world.bounds, float)
         span = float(np.max(b[:, 1] - b[:, 0]))
         lo = np.array([b[0, 0] - 2, b[1, 0] - 2, -np.pi, -1.0] + [b[0, 0], b[1, 0], 0.0, 0.0] * 2)

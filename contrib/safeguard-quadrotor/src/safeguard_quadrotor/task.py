@@ -532,8 +532,9 @@ class QuadrotorForestTask(Task):
         return out
 
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Finite bounds: positions in the world ±1 m, |v| <= 2·v_max + 1, angles ±π, |T − T_hover| <= 2·T_hover,
-        relative offsets within the world's extent (+2 m), half sizes in [0, extent], presence in [0, 1]."""
+        """Finite bounds: positions in the world ±1 m, ``|v| <= 2·v_max + 1``, angles ±π,
+        ``|T − T_hover| <= 2·T_hover``, relative offsets within the world's extent (+2 m), half sizes in [0, extent],
+        presence in [0, 1]."""
         b = self.bounds
         span = b[:, 1] - b[:, 0]
         vmax = 2 * self._vmax + 1
