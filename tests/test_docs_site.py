@@ -1,0 +1,95 @@
+"""The documentation site (docs/conf.py, built by ``python3 dev.py docs`` and by the test command's ``docs`` step):
+its API reference covers every module, every plugin kind has its page, and conf.py's two source hooks rewrite
+what they must and nothing else. The build itself (warnings are errors) is the ``docs`` step of ``CHECKS``."""
+
+import importlib.util
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+sys.path.insert(0, str(ROOT))
+import dev  # noqa: E402
+
+from safeguard_core.hookspecs import HOOK_OF_KIND  # noqa: E402
+
+PACKAGES = {
+    "safeguard_core": ROOT / "safeguard_core",
+    "safeguard_reference": ROOT / "plugins" / "safeguard_reference",
+    "safeguard_ukf": ROOT / "contrib" / "safeguard-ukf" / "src" / "safeguard_ukf",
+    "safeguard_quadrotor": ROOT / "contrib" / "safeguard-quadrotor" / "src" / "safeguard_quadrotor",
+}
+NOT_DOCUMENTED = {"safeguard_core.__main__"}  # running it is the command line; importing it would run it
+
+
+def _conf():
+    spec = importlib.util.spec_from_file_location("_safeguard_docs_conf", DOCS / "conf.py")
+    conf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conf)
+    return conf
+
+
+def _modules() -> set[str]:
+    names = set()
+    for pkg, folder in PACKAGES.items():
+        for path in folder.rglob("*.py"):
+            parts = path.relative_to(folder).with_suffix("").parts
+            if any(p.startswith("_") and p != "__init__" for p in parts):
+                continue
+            parts = parts[:-1] if parts[-1] == "__init__" else parts
+            names.add(".".join((pkg, *parts)))
+    return names - NOT_DOCUMENTED
+
+
+def test_api_reference_has_every_module():
+    documented = set()
+    for page in (DOCS / "api").glob("*.rst"):
+        documented |= set(re.findall(r"^\.\. automodule:: (\S+)$", page.read_text(), re.M))
+    modules = _modules()
+    assert "safeguard_core.testing.sets" in modules and "safeguard_quadrotor.task" in modules
+    assert sorted(modules - documented) == [], "modules missing from docs/api/*.rst"
+    assert sorted(documented - modules) == [], "docs/api/*.rst names modules that do not exist"
+
+
+@pytest.mark.parametrize("kind", sorted(HOOK_OF_KIND))
+def test_every_kind_has_a_page_with_its_hook(kind):
+    page = DOCS / "kinds" / f"{kind.replace('_', '-')}.md"
+    text = page.read_text()
+    assert f"autofunction:: safeguard_core.hookspecs.{HOOK_OF_KIND[kind]}" in text
+    assert page.stem in (DOCS / "kinds" / "index.md").read_text().split("```{toctree}")[1]
+
+
+def test_docs_step_runs_before_the_tests_with_warnings_as_errors():
+    names = [name for name, _ in dev.CHECKS]
+    assert names.index("docs") < names.index("tests")
+    cmd = dict(dev.CHECKS)["docs"]
+    assert cmd[0] == "sphinx-build" and "-W" in cmd and cmd[-2:] == ["docs", "docs/_build/html"]
+
+
+def test_included_links_point_at_the_site_pages():
+    conf = _conf()
+    text = [
+        "A quadrotor for [safeguard-core](../../README.md), see [the EKF](../../docs/estimators.md#the-ekf), "
+        "[the tests](tests/test_quadrotor.py), [web](https://example.org/x.md) and [here](#usage)."
+    ]
+    conf._site_links(None, Path("../contrib/safeguard-quadrotor/README.md"), "quadrotor", text)
+    assert text[0] == (
+        "A quadrotor for [safeguard-core](/index.md), see [the EKF](/estimators.md#the-ekf), "
+        "[the tests](tests/test_quadrotor.py), [web](https://example.org/x.md) and [here](#usage)."
+    )
+
+
+def test_gallery_entry_dropped_only_without_the_gallery():
+    conf = _conf()
+    index = ["```{toctree}\n:maxdepth: 1\n\nauto_examples/index\n```\n"]
+    for have, kept in ((True, True), (False, False)):
+        conf.HAVE_GALLERY = have
+        source = list(index)
+        conf._drop_gallery_entry(None, "index", source)
+        assert ("auto_examples/index" in source[0]) is kept
+        other = list(index)
+        conf._drop_gallery_entry(None, "user-guide", other)
+        assert other == index
