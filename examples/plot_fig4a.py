@@ -9,11 +9,11 @@ the learned planner alone (the mode of every segment, planned from the reference
 and each plan is tracked by Monte Carlo rollouts to its end (goal and braking, or the fail-safe).
 
 **Sizes.** Factors 1 and 3 (2³ = 8 scenarios instead of the paper's 27), 2 random environments (seed 0, the
-scenario's) instead of 50, 40 rollouts per plan instead of 100, one process. At this size the fractions move
-by whole environments: read the picture for its shape, not its numbers. The full-size command is
-``safeguard campaign --out DIR`` (27 scenarios × 50 environments × 100 rollouts, about 2 minutes on two idle
-cores); ``docs/campaign.md`` has its full numbers (no safeguarded rollout collided among 135 000; 2.4 % of the
-planner alone's did).
+scenario's) instead of 50, 40 rollouts per plan instead of 100, a budget of 100 candidates per segment instead
+of the scenario's 200, one process. At this size the fractions move by whole environments: read the picture
+for its shape, not its numbers. The full-size command is ``safeguard campaign --out DIR`` (27 scenarios × 50
+environments × 100 rollouts, about 2 minutes on two idle cores); ``docs/campaign.md`` has its full numbers (no
+safeguarded rollout collided among 135 000; 2.4 % of the planner alone's did).
 """
 
 # %%
@@ -38,10 +38,17 @@ from safeguard_core.experiments.campaign import run_campaign
 FACTORS = (1, 3)
 ENVS = 2
 ROLLOUTS = 40
+CANDIDATES = 100  # per segment (the mode not counted)
 
 with tempfile.TemporaryDirectory() as tmp:
     data = run_campaign(
-        factors=FACTORS, envs=ENVS, rollouts=ROLLOUTS, workers=1, out=Path(tmp) / "campaign", progress=False
+        factors=FACTORS,
+        envs=ENVS,
+        rollouts=ROLLOUTS,
+        candidates=CANDIDATES,
+        workers=1,
+        out=Path(tmp) / "campaign",
+        progress=False,
     )
 print(f"{data['units']} units (scenarios × environments), seed {data['seed']}, {data['elapsed_s']:.1f} s")
 
