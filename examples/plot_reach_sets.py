@@ -76,9 +76,9 @@ print(f"smallest certified level m* = {levels[worst]:.2f} at step {worst}; P(col
 # %%
 # Per-step extent
 # ---------------
-# The half-widths of each m-level set along x and y (support functions), the table ``safeguard reach`` prints
-# as standard deviations. The sets grow while the rover turns and accelerates, and keep growing a little along
-# the braking tail: the tail must be checked too.
+# The half-widths of each m-level set along x and y, from its support function (``safeguard reach`` prints the
+# standard deviations of the sets' Gaussian part per step instead). The sets grow while the rover turns and
+# accelerates, and keep growing along the braking tail: the tail must be checked too.
 
 ex, ey = np.eye(2)
 half_x = 0.5 * (sets.support(ex, m) + sets.support(-ex, m))

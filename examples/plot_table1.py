@@ -10,8 +10,8 @@ plus the new segment's tail, so its cost grows with every segment.
 
 **Sizes.** A 20-segment run of the built-in ``rover`` scenario, segments around its reference parameters;
 rows at segments 1, 5, 10, 15 and 20. Medians of 3 calls per row (45 for the cheap recursive rows), measured
-round-robin so that a slow phase of a shared machine hits both columns alike; the single-candidate and batched
-timings of the same benchmark use a batch of 100 candidates. The full benchmark is ``safeguard bench reach``
+round-robin so that a slow phase of a shared machine hits both columns alike; the benchmark's batched timing
+uses 100 candidates. The full benchmark is ``safeguard bench reach``
 (7 repeats, a batch of 1 000); absolute times depend on the machine, the ratios much less.
 """
 

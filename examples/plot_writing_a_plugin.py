@@ -12,9 +12,10 @@ A plugin is an object with hook implementations. Shipped to others it is a modul
 the group ``safeguard`` (``docs/plugins.md``, section 2); in a script, a notebook or a test it can be registered
 in-process instead, with ``Session(plugins=[...])``, which is what this page does.
 
-**Sizes.** The conformance checks of ``safeguard_core.testing`` at their default sizes (a few hundred
-sampled cases each), a Monte Carlo soundness check with the rollout count it sizes itself (power 0.9 against a
-coverage shortfall of one point) for two bias models, and one safeguarded plan with 40 rollouts per planner.
+**Sizes.** The conformance checks of ``safeguard_core.testing`` at their default sizes (30 random cases of
+200 points each for the dynamics and the sensor, 2 random references for the estimator), a Monte Carlo
+soundness check with the rollout count it sizes itself (power 0.9 against a coverage shortfall of one
+percentage point) for two bias models, and one safeguarded plan with 40 rollouts per planner.
 """
 
 # %%
