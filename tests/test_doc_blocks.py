@@ -331,14 +331,25 @@ def _scenario_of(tokens: list[str]) -> str | None:
 
 
 def check_command(cmd: Command, workdir: Path) -> str:
-    """Run or check one documented shell command (see the module docstring); returns what was done."""
+    """Run or check one documented shell command (see the module docstring); returns what was done. Any failure
+    is an ``AssertionError`` naming the doc line and the command."""
+    from safeguard_core.errors import SafeguardError
+
+    try:
+        return _check_command(cmd, workdir)
+    except (AssertionError, SafeguardError, click.ClickException) as exc:
+        message = exc.format_message() if isinstance(exc, click.ClickException) else str(exc)
+        raise AssertionError(f"{cmd.where}: {cmd.text}: {message}") from None
+
+
+def _check_command(cmd: Command, workdir: Path) -> str:
     tokens = shlex.split(cmd.text)
     if tokens[:2] == ["python3", "dev.py"]:
         assert len(tokens) >= 3 and tokens[2] in _dev_commands(), (
-            f"{cmd.where}: {cmd.text}: expected a dev.py subcommand ({', '.join(sorted(_dev_commands()))})"
+            f"expected a dev.py subcommand ({', '.join(sorted(_dev_commands()))})"
         )
         return "dev.py subcommand"
-    assert tokens[0] == "safeguard", f"{cmd.where}: {cmd.text}: no rule for this command in tests/test_doc_blocks.py"
+    assert tokens[0] == "safeguard", "no rule for this command in tests/test_doc_blocks.py"
     if is_synopsis(tokens):
         check_synopsis(tokens)
         return "synopsis"
@@ -348,7 +359,7 @@ def check_command(cmd: Command, workdir: Path) -> str:
         check_without_running(argv)
         return "checked"
     rc, output = _run_cli(argv)
-    assert rc == 0, f"{cmd.where}: {cmd.text} exited {rc}:\n{output[-2000:]}"
+    assert rc == 0, f"exited {rc}:\n{output[-2000:]}"
     return "ran"
 
 
@@ -365,8 +376,9 @@ def workdir(tmp_path, monkeypatch):
     before = set(sys.modules)
     yield tmp_path
     for name in set(sys.modules) - before:
-        mod = sys.modules.get(name)
-        if str(tmp_path) in str(getattr(mod, "__file__", "") or "") or getattr(mod, "__file__", 1) is None:
+        spec = getattr(sys.modules.get(name), "__spec__", None)
+        places = [getattr(spec, "origin", None) or "", *(getattr(spec, "submodule_search_locations", None) or [])]
+        if any(str(p).startswith(str(tmp_path)) for p in places):
             del sys.modules[name]
 
 
@@ -466,16 +478,14 @@ def _check_params(where: str, shown: ast.FunctionDef, real: Any) -> None:
     args = shown.args
     names = [a.arg for a in args.posonlyargs + args.args + args.kwonlyargs]
     it = iter(real_names)
-    assert all(n in it for n in names), f"{where}: {shown.name}{tuple(names)}: the real parameters are {real_names}"
+    assert all(n in it for n in names), f"{where}{tuple(names)}: the real parameters are {real_names}"
     positional = args.posonlyargs + args.args
     pairs = list(zip(positional[len(positional) - len(args.defaults) :], args.defaults))
     pairs += [(a, d) for a, d in zip(args.kwonlyargs, args.kw_defaults) if d is not None]
     for a, d in pairs:
         value = _literal(d)
         if value is not ... and a.arg in defaults:
-            assert _same(value, defaults[a.arg]), (
-                f"{where}: {shown.name}({a.arg}={value!r}): the real default is {defaults[a.arg]!r}"
-            )
+            assert _same(value, defaults[a.arg]), f"{where}({a.arg}={value!r}): the real default is {defaults[a.arg]!r}"
 
 
 def check_abridged(block: Block) -> None:
@@ -631,13 +641,16 @@ def console_sessions(block: Block) -> list[tuple[str, list[str]]]:
 
 
 # -- the tests -----------------------------------------------------------------------------------------------------
+def known_kind(block: Block) -> bool:
+    if block.info in MYST_DIRECTIVES:
+        return True
+    if block.kind == "python":
+        return block.markers <= PYTHON_MARKERS and len(block.markers) <= 1
+    return block.kind in KINDS and not block.markers
+
+
 def test_every_block_has_a_known_kind():
-    unknown = [
-        f"{b.where}: {b.info!r}"
-        for b in BLOCKS
-        if b.info not in MYST_DIRECTIVES
-        and not (b.kind in KINDS and (b.kind == "python" and b.markers <= PYTHON_MARKERS or not b.markers))
-    ]
+    unknown = [f"{b.where}: {b.info!r}" for b in BLOCKS if not known_kind(b)]
     assert not unknown, (
         f"code blocks of no known kind (expected {', '.join(sorted(KINDS))}, python with one of "
         f"{', '.join(sorted(PYTHON_MARKERS))}, or a MyST directive): " + "; ".join(unknown)
@@ -680,3 +693,141 @@ def test_console_block(block, workdir):
         rc, output = _run_cli(tokens[1:])
         assert output.rstrip("\n").splitlines() == expected, f"{block.where}: $ {command}\n{output}"
         assert (rc != 0) == any(line.startswith("error:") for line in expected), f"{block.where}: exit code {rc}"
+
+
+# -- the checks themselves can fail --------------------------------------------------------------------------------
+STALE = """
+Unlabeled:
+
+```
+safeguard plugins
+```
+
+- in a list item:
+
+  ```pyhton
+  print("typo in the language")
+  ```
+
+~~~toml
+[sensor]
+plugin = "pose"
+bias_bounds = [0.1, 0.1, 0.0]
+~~~
+
+```bash
+safeguard run --out DIR [--seed S] [--rollout N]
+safeguard bench sets|simulate|reach|chek --json
+safeguard campaign [--backend local|spark] --out DIR
+safeguard validate --scenario quadrotor --set sensor.R=-1 --sweep
+safeguard compare --variant estimator.plugin=ukz --out DIR
+safeguard reach --params 0.1,0.2,0.3
+safeguard scenario list --jsn
+python3 dev.py docz
+pip install safeguard-core
+```
+
+```console
+$ safeguard validate --rollout 3
+error: No such option '--rollout'.
+```
+
+```python abridged
+# safeguard_quadrotor/sensor.py (abridged)
+class GnssImuSensor(Sensor):
+    n_z = 7
+
+    def h(self, x, y): ...
+```
+
+```python abridged
+# safeguard_quadrotor/dynamics.py
+class Quadrotor:
+    def __init__(self, dt: float = 0.2): ...
+```
+
+```python sketch
+# a sketch
+from safeguard_core import Sesion
+```
+
+```python
+from safeguard_core import load_scenario
+
+load_scenario().build()
+```
+
+```python
+from safeguard_core import hookimpl
+
+
+@hookimpl
+def safeguard_register_dynamic(register):
+    pass
+```
+"""
+STALE_BLOCKS = parse_blocks(STALE, "stale.md")
+
+
+def test_the_parser_finds_every_fence_and_flags_unknown_kinds():
+    assert [b.info for b in STALE_BLOCKS] == [
+        "",
+        "pyhton",
+        "toml",
+        "bash",
+        "console",
+        "python abridged",
+        "python abridged",
+        "python sketch",
+        "python",
+        "python",
+    ]
+    assert STALE_BLOCKS[1].text == 'print("typo in the language")\n'  # a list item's indentation removed
+    assert [known_kind(b) for b in STALE_BLOCKS[:3]] == [False, False, True]
+    with pytest.raises(AssertionError, match="never closed"):
+        parse_blocks("```python\nprint(1)\n", "open.md")
+
+
+@pytest.mark.parametrize(
+    "k, match",
+    [
+        (0, r"stale.md:\d+: .*safeguard run: no option --rollout; it has: .*--rollouts"),
+        (1, "no subcommand 'chek' of 'bench'"),
+        (2, r"--backend spark: .*'spark' is not one of 'local', 'ray'"),
+        (3, r"\[sensor\] gnss-imu: R: expected shape"),
+        (4, "unknown estimator 'ukz'"),
+        (5, r"exited 2:\n\s*error: --params: expected 2 numbers"),
+        (6, "No such option '--jsn'"),
+        (7, "expected a dev.py subcommand"),
+        (8, "no rule for this command"),
+    ],
+)
+def test_a_stale_command_fails(k, match, workdir):
+    cmd = commands(STALE_BLOCKS[3])[k]
+    with pytest.raises(AssertionError, match=match):
+        check_command(cmd, workdir)
+
+
+def test_a_stale_console_output_fails(workdir):
+    with pytest.raises(AssertionError, match="validate --rollout 3"):
+        test_console_block(STALE_BLOCKS[4], workdir)
+
+
+def test_a_stale_scenario_fragment_fails(workdir):
+    with pytest.raises(AssertionError, match="unknown key.*'bias_bounds'"):
+        check_toml(STALE_BLOCKS[2], workdir, [])
+
+
+@pytest.mark.parametrize(
+    "k, match",
+    [
+        (5, r"GnssImuSensor.n_z = 7: the real value is 6"),
+        (6, r"Quadrotor.__init__\(dt=0.2\): the real default is 0.1"),
+        (7, "cannot import name 'Sesion'"),
+        (8, r"the block raised ScenarioError|missing 1 required positional argument"),
+        (9, "unknown hook 'safeguard_register_dynamic'"),
+    ],
+)
+def test_a_stale_python_block_fails(k, match, workdir):
+    with pytest.raises((AssertionError, ImportError, TypeError), match=match):
+        run_python_blocks([STALE_BLOCKS[k]], workdir)
