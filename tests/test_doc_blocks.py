@@ -642,7 +642,7 @@ def console_sessions(block: Block) -> list[tuple[str, list[str]]]:
 
 # -- the tests -----------------------------------------------------------------------------------------------------
 def known_kind(block: Block) -> bool:
-    if block.info in MYST_DIRECTIVES:
+    if block.kind in MYST_DIRECTIVES:  # the directive, whatever its argument (`{include} ../README.md`)
         return True
     if block.kind == "python":
         return block.markers <= PYTHON_MARKERS and len(block.markers) <= 1
