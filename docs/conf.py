@@ -7,7 +7,6 @@ MathJax in the reader's browser.
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 
@@ -15,7 +14,7 @@ DOCS = Path(__file__).resolve().parent
 ROOT = DOCS.parent
 # The framework, the reference plugins and the contrib distributions, importable from this checkout even without
 # the editable install (autodoc imports them; none of them does expensive work at import time).
-for path in [ROOT, ROOT / "plugins", *sorted((ROOT / "contrib").glob("*/src"))]:
+for path in [ROOT, ROOT / "plugins", *sorted((ROOT / "contrib").glob("*/src")), DOCS / "sphinxext"]:
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
 
@@ -30,6 +29,8 @@ extensions = [
     "sphinx.ext.napoleon",
     "sphinx.ext.viewcode",
     "sphinx.ext.mathjax",
+    "sphinx_gallery.gen_gallery",
+    "safeguard_docs",  # sphinxext/safeguard_docs.py: example time limit, figure check, links of included files
 ]
 
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
@@ -56,54 +57,14 @@ html_title = "safeguard-core"
 html_static_path: list[str] = []
 
 # The example gallery (sphinx-gallery): examples/plot_*.py run at build time, output in docs/auto_examples/.
-# A failing example fails the build. Without examples/README.rst (a checkout without the gallery) the gallery
-# is left out, and so is its entry in the table of contents.
-HAVE_GALLERY = (ROOT / "examples" / "README.rst").is_file()
-abort_on_example_error = True
-if HAVE_GALLERY:
-    extensions.append("sphinx_gallery.gen_gallery")
-    sphinx_gallery_conf = {
-        "examples_dirs": ["../examples"],
-        "gallery_dirs": ["auto_examples"],
-        "filename_pattern": "/plot_",
-        "abort_on_example_error": True,
-        "download_all_examples": False,
-        "remove_config_comments": True,
-    }
-else:
-    exclude_patterns.append("auto_examples")
-
-GALLERY_ENTRY = "auto_examples/index"
-
-
-def _drop_gallery_entry(app, docname, source):
-    """Without the gallery, remove its line from the index's table of contents (else: a missing-document
-    warning, which is an error here)."""
-    if docname == "index" and not HAVE_GALLERY:
-        source[0] = "\n".join(line for line in source[0].splitlines() if line.strip() != GALLERY_ENTRY)
-
-
-_LINK = re.compile(r"\]\((?![a-z]+:|#|/)([^)\s#]+\.md)(#[^)\s]*)?\)")
-
-
-def _site_links(app, relative_path, parent_docname, content):
-    """Links in Markdown files included from outside docs/ (the contrib READMEs) are relative to where those
-    files live, for a reader on the repository. On the site, point them at the pages that show the same text:
-    a guide under docs/ at its page, the repository's README at the index; anything else stays as it is."""
-    here = (DOCS / relative_path).resolve().parent
-
-    def page(match):
-        target = (here / match.group(1)).resolve()
-        anchor = match.group(2) or ""
-        if target == ROOT / "README.md":
-            return f"](/index.md{anchor})"
-        if target.is_relative_to(DOCS):
-            return f"](/{target.relative_to(DOCS).as_posix()}{anchor})"
-        return match.group(0)
-
-    content[0] = _LINK.sub(page, content[0])
-
-
-def setup(app):
-    app.connect("source-read", _drop_gallery_entry)
-    app.connect("include-read", _site_links)
+# A failing example fails the build; so does one over its time limit or without a figure (sphinxext/safeguard_docs.py).
+sphinx_gallery_conf = {
+    "examples_dirs": ["../examples"],
+    "gallery_dirs": ["auto_examples"],
+    "filename_pattern": "/plot_",
+    "abort_on_example_error": True,
+    "download_all_examples": False,
+    "remove_config_comments": True,
+    "reset_modules": ("matplotlib", "safeguard_docs.example_time_limit"),
+    "reset_modules_order": "both",
+}

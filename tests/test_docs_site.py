@@ -1,9 +1,11 @@
 """The documentation site (docs/conf.py, built by ``python3 dev.py docs`` and by the test command's ``docs`` step):
-its API reference covers every module, every plugin kind has its page, and conf.py's two source hooks rewrite
-what they must and nothing else. The build itself (warnings are errors) is the ``docs`` step of ``CHECKS``."""
+its API reference covers every module, every plugin kind has its page, and the site's extension
+(docs/sphinxext/safeguard_docs.py) rewrites included links, stops slow examples and finds pages without their
+figures. The build itself (warnings are errors) is the ``docs`` step of ``CHECKS``."""
 
 import importlib.util
 import re
+import signal
 import sys
 from pathlib import Path
 
@@ -26,7 +28,8 @@ NOT_DOCUMENTED = {"safeguard_core.__main__"}  # running it is the command line; 
 
 
 def _conf():
-    spec = importlib.util.spec_from_file_location("_safeguard_docs_conf", DOCS / "conf.py")
+    """The site's extension (docs/sphinxext/safeguard_docs.py), where conf.py's hooks live."""
+    spec = importlib.util.spec_from_file_location("_safeguard_docs_ext", DOCS / "sphinxext" / "safeguard_docs.py")
     conf = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(conf)
     return conf
@@ -75,21 +78,49 @@ def test_included_links_point_at_the_site_pages():
         "A quadrotor for [safeguard-core](../../README.md), see [the EKF](../../docs/estimators.md#the-ekf), "
         "[the tests](tests/test_quadrotor.py), [web](https://example.org/x.md) and [here](#usage)."
     ]
-    conf._site_links(None, Path("../contrib/safeguard-quadrotor/README.md"), "quadrotor", text)
+    conf.site_links(None, Path("../contrib/safeguard-quadrotor/README.md"), "quadrotor", text)
     assert text[0] == (
         "A quadrotor for [safeguard-core](/index.md), see [the EKF](/estimators.md#the-ekf), "
         "[the tests](tests/test_quadrotor.py), [web](https://example.org/x.md) and [here](#usage)."
     )
 
 
-def test_gallery_entry_dropped_only_without_the_gallery():
+def test_missing_figures_finds_broken_images_and_figureless_examples(tmp_path):
     conf = _conf()
-    index = ["```{toctree}\n:maxdepth: 1\n\nauto_examples/index\n```\n"]
-    for have, kept in ((True, True), (False, False)):
-        conf.HAVE_GALLERY = have
-        source = list(index)
-        conf._drop_gallery_entry(None, "index", source)
-        assert ("auto_examples/index" in source[0]) is kept
-        other = list(index)
-        conf._drop_gallery_entry(None, "user-guide", other)
-        assert other == index
+    (tmp_path / "_images").mkdir()
+    (tmp_path / "_images" / "run.png").write_bytes(b"png")
+    (tmp_path / "_images" / "sphx_glr_plot_a_001.png").write_bytes(b"png")
+    (tmp_path / "auto_examples").mkdir()
+    (tmp_path / "guide.html").write_text('<img alt="x" src="_images/run.png"/> <img src="https://example.org/a.png">')
+    (tmp_path / "auto_examples" / "plot_a.html").write_text(
+        '<img class="sphx-glr" src="../_images/sphx_glr_plot_a_001.png">'
+    )
+    (tmp_path / "auto_examples" / "index.html").write_text("<p>gallery</p>")
+    assert conf.missing_figures(tmp_path) == []
+    (tmp_path / "guide.html").write_text('<img src="_images/gone.png">')
+    (tmp_path / "auto_examples" / "plot_b.html").write_text('<img src="../_images/sphx_glr_plot_a_001.png">')
+    assert conf.missing_figures(tmp_path) == [
+        "auto_examples/plot_b.html: the example drew no figure",
+        "guide.html: no file _images/gone.png",
+    ]
+
+
+def test_an_example_over_the_time_limit_is_stopped(monkeypatch):
+    conf = _conf()
+    monkeypatch.setattr(conf, "EXAMPLE_SECONDS", 1)
+    conf.example_time_limit({}, "plot_slow.py", "before")
+    try:
+        with pytest.raises(TimeoutError, match="longer than 1 s"):
+            import time
+
+            time.sleep(3)
+    finally:
+        conf.example_time_limit({}, "plot_slow.py", "after")
+    assert signal.alarm(0) == 0  # disarmed after the example
+    # and the gallery arms it around every example, failing the build on an example error
+    spec = importlib.util.spec_from_file_location("_safeguard_docs_conf", DOCS / "conf.py")
+    site = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(site)
+    gallery = site.sphinx_gallery_conf
+    assert "safeguard_docs.example_time_limit" in gallery["reset_modules"]
+    assert gallery["reset_modules_order"] == "both" and gallery["abort_on_example_error"] is True

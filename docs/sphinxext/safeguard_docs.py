@@ -1,0 +1,85 @@
+"""The site's own Sphinx extension (docs/conf.py loads it): a time limit for each gallery example, a check that the
+built pages show their figures, and site links in the Markdown files included from outside docs/.
+
+It is a module, not code in conf.py, so that sphinx-gallery can name ``example_time_limit`` by its qualified name
+(a function object in the configuration cannot be pickled: a warning, and warnings are errors here).
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parents[1]
+ROOT = DOCS.parent
+
+# A failing example fails the build, and so does one that runs longer than EXAMPLE_SECONDS (SIGALRM, armed before
+# and disarmed after each example by sphinx-gallery's reset hook) or draws no figure (checked when the build ends).
+# The limit covers a clean clone, where the first examples compile the numba kernels (51 s measured at load 6).
+EXAMPLE_SECONDS = 180
+
+
+def example_time_limit(gallery_conf, fname, when):
+    """Arm a SIGALRM of EXAMPLE_SECONDS before an example runs, disarm it after (POSIX; elsewhere no limit)."""
+    if hasattr(signal, "SIGALRM") and fname is not None:
+        signal.signal(signal.SIGALRM, _example_timed_out)
+        signal.alarm(EXAMPLE_SECONDS if when == "before" else 0)
+
+
+def _example_timed_out(signum, frame):
+    raise TimeoutError(f"a gallery example ran longer than {EXAMPLE_SECONDS} s (EXAMPLE_SECONDS in docs/sphinxext)")
+
+
+_IMG = re.compile(r'<img[^>]*\ssrc="([^"]+)"')
+
+
+def missing_figures(outdir: Path) -> list[str]:
+    """What the built HTML under ``outdir`` fails to show: an ``<img>`` whose file is not in the build, or a
+    gallery example page with no figure of its own (``sphx_glr_<example>_NNN``)."""
+    problems = []
+    for page in sorted(outdir.rglob("*.html")):
+        html = page.read_text(encoding="utf-8")
+        sources = [src for src in _IMG.findall(html) if not re.match(r"[a-z]+:", src)]
+        problems += [
+            f"{page.relative_to(outdir)}: no file {src}" for src in sources if not (page.parent / src).is_file()
+        ]
+        if page.parent.name == "auto_examples" and page.stem.startswith("plot_"):
+            if not any(Path(src).name.startswith(f"sphx_glr_{page.stem}_0") for src in sources):
+                problems.append(f"{page.relative_to(outdir)}: the example drew no figure")
+    return problems
+
+
+def check_figures(app, exception):
+    """Fail the HTML build when a page would show a broken image or an example page no figure."""
+    if exception is None and app.builder.format == "html":
+        problems = missing_figures(Path(app.outdir))
+        if problems:
+            raise RuntimeError("pages without their figures: " + "; ".join(problems))
+
+
+_LINK = re.compile(r"\]\((?![a-z]+:|#|/)([^)\s#]+\.md)(#[^)\s]*)?\)")
+
+
+def site_links(app, relative_path, parent_docname, content):
+    """Links in Markdown files included from outside docs/ (the contrib READMEs) are relative to where those
+    files live, for a reader on the repository. On the site, point them at the pages that show the same text:
+    a guide under docs/ at its page, the repository's README at the index; anything else stays as it is."""
+    here = (DOCS / relative_path).resolve().parent
+
+    def page(match):
+        target = (here / match.group(1)).resolve()
+        anchor = match.group(2) or ""
+        if target == ROOT / "README.md":
+            return f"](/index.md{anchor})"
+        if target.is_relative_to(DOCS):
+            return f"](/{target.relative_to(DOCS).as_posix()}{anchor})"
+        return match.group(0)
+
+    content[0] = _LINK.sub(page, content[0])
+
+
+def setup(app):
+    app.connect("build-finished", check_figures)
+    app.connect("include-read", site_links)
+    return {"parallel_read_safe": True, "parallel_write_safe": True}
