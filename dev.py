@@ -42,6 +42,8 @@ CHECKS: list[tuple[str, list[str]]] = [
     ("lint", ["ruff", "check", "."]),
     ("format", ["ruff", "format", "--check", "."]),
     ("tests", TEST),
+    # every public function of safeguard_core ran in the tests step (reads its .coverage; tests/exercised.py)
+    ("exercised", ["python", "-m", "tests.exercised"]),
 ]
 
 
