@@ -133,3 +133,38 @@ def test_an_overflowing_covariance_is_an_error_not_nan():
     ekf.dynamics.A[:] = 1e200 * np.eye(3)  # P̄ = A P Aᵀ overflows to inf at the first step
     with pytest.raises(SafeguardError, match="innovation covariance"):
         ekf.gains(ref, ekf.P0)
+
+
+def test_python_bodies_of_the_compiled_gains_equal_compiled_and_the_numpy_form(monkeypatch):
+    """The compiled EKF loops run as Python (``.py_func``, traced by coverage; with ``small_linalg``'s Cholesky and
+    ``sym3_inverse`` in Python too): the generic kernel on a bent sensor, the rover's closed-form kernel on the
+    rover; equal to the compiled loops and to ``gains_generic``."""
+    from safeguard_core import Session, load_scenario
+    from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
+    from safeguard_core.references import make_references
+    from safeguard_reference import ekf as ekf_module
+
+    ekf, rng = system(4, 3, 2, "bent")
+    ref = Reference(rng.normal(size=(2, 6, 3)), rng.normal(size=(2, 5, 2)), 0.1, 3)
+    rover = load_scenario().build(Session(), ANALYSIS_KINDS)
+    dyn = rover.dynamics
+    params = rng.uniform(dyn.param_low, dyn.param_high, size=(2, dyn.n_params))
+    rref = make_references(dyn, np.broadcast_to(np.array([-5.0, 1.0, 0.4, 0.2]), (2, 4)), params)
+    compiled = [ekf.gains(ref, ekf.P0), rover.estimator.gains(rref, rover.estimator.P0)]
+    calls = []
+    for name in ("_compiled_generic_gains", "_compiled_rover_gains"):
+        kernel = getattr(ekf_module, name)().py_func
+
+        def python(*args, _kernel=kernel, _name=name):
+            calls.append(_name)
+            return _kernel(*args)
+
+        monkeypatch.setattr(ekf_module, name, lambda _python=python: _python)
+    python = [ekf.gains(ref, ekf.P0), rover.estimator.gains(rref, rover.estimator.P0)]
+    assert set(calls) == {"_compiled_generic_gains", "_compiled_rover_gains"}
+    numpy = [ekf.gains_generic(ref, ekf.P0), rover.estimator.gains_generic(rref, rover.estimator.P0)]
+    for (L, P), (Lc, Pc), (Lg, Pg) in zip(python, compiled, numpy):
+        np.testing.assert_allclose(L, Lc, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(P, Pc, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(L, Lg, rtol=0, atol=1e-10 * max(1.0, np.max(np.abs(Lg))))
+        np.testing.assert_allclose(P, Pg, rtol=0, atol=1e-12 * max(1.0, np.max(np.abs(Pg))))

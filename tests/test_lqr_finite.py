@@ -367,3 +367,28 @@ def test_the_scenario_key_reaches_the_controller():
     scenario = scenario_from_dict({"controller": {"plugin": "lqr", "horizon": "finite"}})
     assert scenario.build(Session(), kinds=("dynamics", "controller")).controller.horizon == "finite"
     assert load_scenario().build(Session(), kinds=("dynamics", "controller")).controller.horizon == "pointwise"
+
+
+def test_python_body_of_the_compiled_riccati_equals_compiled_and_least_squares(monkeypatch):
+    """The compiled backward Riccati recursion run as Python (``.py_func``, traced by coverage; ``small_linalg``'s
+    Cholesky in Python too) equals the compiled kernel and the condensed least-squares optimum."""
+    from safeguard_reference import lqr as lqr_module
+
+    rng = np.random.default_rng(17)
+    A, B = random_system(rng, (2,), 4, 3, 2)
+    Q, R, PN = random_pd(rng, 3), random_pd(rng, 2, floor=0.1), random_pd(rng, 3)
+    compiled = riccati_gains(A, B, Q, R, PN)
+    kernel = lqr_module._compiled_riccati().py_func
+    calls = []
+
+    def python(*args):
+        calls.append(1)
+        return kernel(*args)
+
+    monkeypatch.setattr(lqr_module, "_compiled_riccati", lambda: python)
+    K = riccati_gains(A, B, Q, R, PN)
+    assert calls
+    np.testing.assert_allclose(K, compiled, rtol=1e-12, atol=1e-14)
+    for i in range(2):
+        Ko = condensed_gains(A[i], B[i], Q, R, PN)
+        np.testing.assert_allclose(K[i], Ko, rtol=0, atol=1e-8 * max(1.0, np.max(np.abs(Ko))))
