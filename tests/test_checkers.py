@@ -573,3 +573,23 @@ def test_gauge_oracle_decides_near_touching_sets_and_catches_a_one_percent_shrin
     assert counts.surely_hit + counts.surely_free > 0.98 * counts.sets
     with pytest.raises(AssertionError, match="false 'disjoint'"):
         check_checker_gauge_3d(_ShrunkEllipse(0.99), PZ, 400, seed=0)
+
+
+def test_check_collision_checker_runs_every_check_in_order_and_stops_at_the_first_failure(monkeypatch):
+    from safeguard_core.testing import sets as kit
+
+    ran = []
+
+    def fake(checker, reference_checker, set_type, examples, n_sets, n_sets_3d):
+        assert (checker, reference_checker, examples, n_sets, n_sets_3d) == (REFERENCE, None, 3, 10, 5)
+
+        def fail():
+            ran.append("b")
+            raise AssertionError("b failed")
+
+        return iter([("a", lambda: ran.append("a")), ("b", fail), ("c", lambda: ran.append("c"))])
+
+    monkeypatch.setattr(kit, "collision_checker_checks", fake)
+    with pytest.raises(AssertionError, match="b failed"):
+        kit.check_collision_checker(REFERENCE, None, PZ, 3, n_sets=10, n_sets_3d=5)
+    assert ran == ["a", "b"]

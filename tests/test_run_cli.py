@@ -77,3 +77,46 @@ def test_a_closed_pipe_is_not_an_error_line():
     err = proc.stderr.read().decode()
     proc.wait(timeout=60)
     assert err == "" and proc.returncode in (0, 1)
+
+
+def test_plot_run_writes_run_png_completely_or_not_at_all(tmp_path, monkeypatch):
+    from safeguard_core.cli import cmd_run
+
+    seen = []
+    monkeypatch.setattr(cmd_run, "run_png", lambda result, stack: seen.append((result, stack)) or b"\x89PNG-run")
+    cmd_run.plot_run(tmp_path / "run.png", "result", "stack")
+    assert seen == [("result", "stack")] and (tmp_path / "run.png").read_bytes() == b"\x89PNG-run"
+
+    def broken(result, stack):
+        raise MemoryError
+
+    monkeypatch.setattr(cmd_run, "run_png", broken)
+    with pytest.raises(MemoryError):
+        cmd_run.plot_run(tmp_path / "again.png", None, None)
+    assert [p.name for p in tmp_path.iterdir()] == ["run.png"]
+
+
+def test_entry_exits_with_the_commands_exit_code(monkeypatch, capsys):
+    import sys
+
+    from safeguard_core.cli import entry
+
+    monkeypatch.setattr(sys, "argv", ["safeguard", "plugins", "--json"])
+    with pytest.raises(SystemExit) as exc:
+        entry()
+    assert exc.value.code == 0
+    assert any(row["name"] == "dubins" for row in json.loads(capsys.readouterr().out))
+    monkeypatch.setattr(sys, "argv", ["safeguard", "--no-such-option"])
+    with pytest.raises(SystemExit) as exc:
+        entry()
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "no-such-option" in err
+
+
+def test_bench_sets_refuses_a_repeat_count_below_one():
+    from safeguard_core.cli.cmd_bench_sets import bench_sets
+    from safeguard_core.errors import InputError
+
+    with pytest.raises(InputError, match="repeats"):
+        bench_sets(repeats=0)

@@ -283,3 +283,16 @@ def test_plan_warms_the_checker_up_before_the_first_timed_segment(base):
     assert calls == [(2, 0)], "warm_up must run once, with the position dimension, before the first segment's clock"
     again = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
     assert len(calls) == 2 and again.outcome == plan.outcome and again.reference.x.shape == plan.reference.x.shape
+
+
+def test_plan_fault_count_counts_the_segments_with_a_fault():
+    from safeguard_core.safeguard import Plan, SegmentRecord
+
+    segs = [
+        SegmentRecord(0, "mode", [0.1, 0.2], 1, 0.01),
+        SegmentRecord(1, "fail-safe", None, 0, 0.02, "RuntimeError: boom"),
+        SegmentRecord(2, "sample", [0.0, 0.3], 5, 0.03),
+        SegmentRecord(3, "fault", None, 0, 0.0, "ValueError: nan"),
+    ]
+    assert Plan(None, segs, "fault").fault_count == 2
+    assert Plan(None, segs[:1], "goal").fault_count == 0

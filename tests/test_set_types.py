@@ -286,3 +286,26 @@ def test_a_diverging_candidate_leaves_its_batch_alone(name, linearization):
         drawable = int(np.isfinite(boundary_points(both.position, m)).all(axis=(-2, -1)).sum())
         draw_sets(ax, both.position, m)
     assert len(ax.collections[0].get_paths()) == drawable >= refs.n_steps + 1
+
+
+def test_check_set_type_runs_every_check_in_order_and_stops_at_the_first_failure(monkeypatch):
+    from safeguard_core.testing import sets as kit
+
+    ran = []
+
+    def fake(set_type, examples):
+        assert (set_type, examples) == ("the type", 4)
+
+        def fail():
+            ran.append("b")
+            raise AssertionError("b failed")
+
+        return iter([("a", lambda: ran.append("a")), ("b", fail), ("c", lambda: ran.append("c"))])
+
+    monkeypatch.setattr(kit, "set_type_checks", fake)
+    with pytest.raises(AssertionError, match="b failed"):
+        kit.check_set_type("the type", 4)
+    assert ran == ["a", "b"]
+    monkeypatch.setattr(kit, "set_type_checks", lambda set_type, examples: iter([("a", lambda: ran.append("ok"))]))
+    kit.check_set_type("the type")
+    assert ran == ["a", "b", "ok"]

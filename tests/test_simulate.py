@@ -301,3 +301,15 @@ def test_cli_bench_simulate_json(capsys):
     assert run(["bench", "simulate", "--json", "--rollouts", "500", "--repeats", "2"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["rollout_steps_per_s"] > 0 and data["rollouts"] == 500 and len(data["times_s"]) == 2
+
+
+def test_estimation_error_is_the_angle_wrapped_estimate_minus_the_true_state(rover):
+    _, s, _ = rover
+    sim = _run(rover, n=16)
+    err = sim.estimation_error(s.dynamics)
+    want = sim.x_hat - sim.x
+    for i in s.dynamics.angle_dims:
+        want[..., i] = (want[..., i] + np.pi) % (2 * np.pi) - np.pi
+    assert err.shape == sim.x.shape
+    np.testing.assert_allclose(err, want, rtol=0, atol=1e-12)
+    assert np.any(err != 0)
