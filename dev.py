@@ -46,6 +46,8 @@ CHECKS: list[tuple[str, list[str]]] = [
     ("format", ["ruff", "format", "--check", "."]),
     ("docs", DOCS),
     ("tests", TEST),
+    # every public function of safeguard_core ran in the tests step (reads its .coverage; tests/exercised.py)
+    ("exercised", ["python", "-m", "tests.exercised"]),
 ]
 
 
