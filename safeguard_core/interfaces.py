@@ -15,19 +15,25 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Any, ClassVar, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar, Sequence
 
 import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from .scenario import World
 
 
-def wrap_angle(a: np.ndarray) -> np.ndarray:
+def wrap_angle(a: NDArray[np.float64]) -> NDArray[np.float64]:
     """Wrap angles to ``[−π, π)`` (a floor instead of ``%``: about 3x faster on large batches)."""
     return a - (2 * np.pi) * np.floor((a + np.pi) * (0.5 / np.pi))
 
 
-def wrapped_difference(a: np.ndarray, b: np.ndarray, angle_dims: Sequence[int]) -> np.ndarray:
+def wrapped_difference(
+    a: NDArray[np.float64], b: NDArray[np.float64], angle_dims: Sequence[int]
+) -> NDArray[np.float64]:
     """``a − b`` with the components ``angle_dims`` wrapped to ``[−π, π)`` (a slice when they are contiguous)."""
-    d = np.asarray(a, dtype=float) - b
+    d = np.asarray(a, dtype=np.float64) - b
     if angle_dims:
         dims = [int(i) for i in angle_dims]
         idx: Any = slice(dims[0], dims[-1] + 1) if dims == list(range(dims[0], dims[-1] + 1)) else dims
@@ -63,7 +69,7 @@ class Reference:
 
     @property
     def n_steps(self) -> int:
-        return self.u.shape[-2]
+        return int(self.u.shape[-2])
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -409,10 +415,17 @@ class SetType(abc.ABC):
 class Obstacle(abc.ABC):
     """A convex unsafe region in position space; ``at(k)`` gives it at time index ``k`` (static: itself)."""
 
-    dim: int
+    @property
+    @abc.abstractmethod
+    def dim(self) -> int:
+        """The dimension ``d`` of its position space (a subclass may make it a plain attribute)."""
 
     def at(self, k: int) -> "Obstacle":
         return self
+
+    @abc.abstractmethod
+    def contains(self, points: np.ndarray, footprint: float = 0.0) -> np.ndarray:
+        """Whether a disk (ball) of radius ``footprint`` around ``points (..., d)`` touches it: ``-> bool (...)``."""
 
 
 class CollisionChecker(abc.ABC):
@@ -507,13 +520,15 @@ OUTCOME_NAMES = {
 }
 
 
-def earliest_outcome(hit: np.ndarray, out: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def earliest_outcome(
+    hit: NDArray[np.bool_], out: NDArray[np.bool_], goal: NDArray[np.bool_]
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """The first event along a segment from per-sample masks ``(B, T)`` (in collision, outside the world, at the
     goal): ``(outcome (B,), index (B,))``. A collision beats leaving the world, and both beat the goal, at the
     same sample; ``RUNNING`` with index ``T−1`` when nothing happens. For ``Task.evaluate_segment``."""
-    B, T = hit.shape
+    B, T = map(int, hit.shape)
 
-    def first(mask: np.ndarray) -> np.ndarray:
+    def first(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
         return np.where(mask.any(1), mask.argmax(1), T)
 
     k_hit, k_out, k_goal = first(hit), first(out), first(goal)
@@ -543,27 +558,27 @@ class Task(abc.ABC):
     observation_dim: int  # length of the observation vector
 
     @abc.abstractmethod
-    def sample(self, rng: np.random.Generator, n: int) -> list[Any]:
+    def sample(self, rng: np.random.Generator, n: int) -> list[World]:
         """``n`` random worlds (a list of ``World``) drawn with ``rng`` only (same seed, same worlds)."""
 
     @abc.abstractmethod
-    def observe(self, world: Any, x_ref: np.ndarray) -> np.ndarray:
+    def observe(self, world: World, x_ref: np.ndarray) -> np.ndarray:
         """The planner's observation ``(observation_dim,)`` (float64) in ``world`` at reference state
         ``x_ref (n_x,)``."""
 
-    def observe_batch(self, worlds: Sequence[Any], x_refs: np.ndarray) -> np.ndarray:
+    def observe_batch(self, worlds: Sequence[World], x_refs: np.ndarray) -> np.ndarray:
         """Observations ``(B, observation_dim)`` of ``B`` worlds at ``x_refs (B, n_x)``; override to vectorise."""
         if len(worlds) == 0:
             return np.zeros((0, int(self.observation_dim)))
         return np.stack([np.asarray(self.observe(w, x), dtype=float) for w, x in zip(worlds, x_refs)])
 
-    def at_goal(self, world: Any, position: np.ndarray) -> np.ndarray:
+    def at_goal(self, world: World, position: np.ndarray) -> np.ndarray:
         """Whether positions ``(..., d)`` are at the goal: ``-> bool (...)``. Default: inside ``world.goal``."""
         return world.goal.contains(position)
 
     @abc.abstractmethod
     def evaluate_segment(
-        self, worlds: Sequence[Any], x_start: np.ndarray, xs: np.ndarray
+        self, worlds: Sequence[World], x_start: np.ndarray, xs: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Reward and outcome of one planned segment per world (training and ``evaluate-planner``):
         ``x_start (B, n_x)``, segment states ``xs (B, T+1, n_x)`` -> ``reward (B,)`` float and ``outcome (B,)``

@@ -290,7 +290,14 @@ class Session:
             for impl in hook.get_hookimpls():
                 dist = self._distribution.get(impl.plugin_name, IN_PROCESS)
 
-                def register(name: str, factory: Callable[..., Any], *, _impl=impl, _dist=dist, _kind=kind) -> None:
+                def register(
+                    name: str,
+                    factory: Callable[..., Any],
+                    *,
+                    _impl: pluggy.HookImpl = impl,
+                    _dist: str = dist,
+                    _kind: str = kind,
+                ) -> None:
                     if not isinstance(name, str) or not name:
                         raise PluginError(
                             f"plugin '{_impl.plugin_name}' registered a {_kind} with an invalid name {name!r}"
@@ -299,7 +306,7 @@ class Session:
                         raise PluginError(
                             f"plugin '{_impl.plugin_name}' registered {_kind} '{name}' with a non-callable"
                         )
-                    module = getattr(factory, "__module__", None) or getattr(_impl.plugin, "__name__", "?")
+                    module = str(getattr(factory, "__module__", None) or getattr(_impl.plugin, "__name__", "?"))
                     new = Component(_kind, name, factory, _dist, module, _impl.plugin_name)
                     old = table[_kind].get(name)
                     if old is not None:
@@ -336,7 +343,14 @@ class Session:
         for impl in getattr(self.pm.hook, hook_name).get_hookimpls():
             dist = self._distribution.get(impl.plugin_name, IN_PROCESS)
 
-            def register(name: str, source: Any, description: str | None = None, *, _impl=impl, _dist=dist) -> None:
+            def register(
+                name: str,
+                source: Any,
+                description: str | None = None,
+                *,
+                _impl: pluggy.HookImpl = impl,
+                _dist: str = dist,
+            ) -> None:
                 if not isinstance(name, str) or not name:
                     raise PluginError(
                         f"plugin '{_impl.plugin_name}' registered a scenario with an invalid name {name!r}"
@@ -420,7 +434,7 @@ class Session:
             ) from None
 
 
-def _call_register_hook(impl: Any, dist: str, hook_name: str, register: Callable[..., None]) -> None:
+def _call_register_hook(impl: pluggy.HookImpl, dist: str, hook_name: str, register: Callable[..., None]) -> None:
     """Call one plugin's register hook; anything it raises (SystemExit too) is one PluginError naming it."""
     try:
         impl.function(register=register)

@@ -8,6 +8,7 @@ covariances, non-negative bias bounds, finite numbers). ``resolve`` fills in eve
 from __future__ import annotations
 
 import copy
+import os
 import re
 import sys
 from dataclasses import dataclass, field, replace
@@ -100,7 +101,7 @@ def check_world(
         bad = [i for i in ang if abs(start[i]) > np.pi]
 
         def shown(a: float) -> str:
-            w = float(wrap_angle(a))
+            w = float(wrap_angle(np.asarray(a, dtype=np.float64)))
             return f"{a:g}" + (f" (wrapped: {w:.6g})" if abs(w) <= np.pi else "")  # beyond ~1e15 nothing is exact
 
         raise error(
@@ -566,7 +567,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
     )
 
 
-def load_scenario(path: "str | Path | Scenario | None" = None) -> Scenario:
+def load_scenario(path: "str | os.PathLike[str] | Scenario | None" = None) -> Scenario:
     """Read a scenario file (``None``: the built-in reference rover scenario) and validate its data. A
     ``Scenario`` is returned as it is (the CLI resolves ``--scenario NAME|FILE`` and ``--set`` first)."""
     if isinstance(path, Scenario):
@@ -576,7 +577,7 @@ def load_scenario(path: "str | Path | Scenario | None" = None) -> Scenario:
     return scenario_from_dict(*_read_file(path))
 
 
-def _read_file(path: str | Path) -> tuple[dict[str, Any], str]:
+def _read_file(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str]:
     """The parsed data of a scenario file and its name (one-line ``ScenarioError`` if it cannot be used)."""
     p = Path(path)
     if p.is_dir():
