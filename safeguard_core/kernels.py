@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Literal, TypedDict
 
 import numpy as np
 from numba import njit, types
@@ -47,13 +48,22 @@ REMAINDER_SIGNATURE = types.void(
     types.float64[:, :, ::1],
 )
 
-_OPTS = dict(cache=True, fastmath={"contract"})
+
+class _JitOptions(TypedDict, total=False):
+    """The ``numba.njit`` keywords the kernels share (a TypedDict so that ``njit(**opts)`` type-checks)."""
+
+    cache: bool
+    fastmath: set[str]
+    inline: Literal["never", "always"]
+
+
+_OPTS: _JitOptions = {"cache": True, "fastmath": {"contract"}}
 #: Candidates stepped in lockstep by :func:`advance`: the remainder kernel is called once per block and step
 #: (an opaque call inside the per-candidate step measured ~200 ns of lost optimisation per call). Measured on
 #: the rover bench batch, one thread, 31 alternating runs: 4, 6, 8 -> 24.3-24.4 ms, 16 -> 25.5, 32 -> 26.1
 #: (the block's double-buffered state then outgrows the 48 KB L1 cache).
 BLOCK = 8
-_INLINE = dict(_OPTS, inline="always")
+_INLINE: _JitOptions = {**_OPTS, "inline": "always"}
 
 
 class _FirstClass(types.WrapperAddressProtocol):

@@ -54,7 +54,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Protocol, Sequence, cast
 
 import numpy as np
 
@@ -500,6 +500,24 @@ def _hull_radii(S: ProbabilisticSet, m: float, n: int) -> tuple[np.ndarray, np.n
     return np.maximum(np.abs(lo), np.abs(hi)), _sum_hull_radius(S, m, n)
 
 
+class _FastSet(Protocol):
+    """Optional methods of a set type that reach's fast paths use when its sets have them (the reference
+    ``ProbZonotope`` does): its raw parts ``(c, G, Σ)`` (a ``separable`` type), a set of its type and options from raw
+    parts, and its projection written into preallocated per-step arrays (see :class:`_Recorder`)."""
+
+    def parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+    def like(self, c: np.ndarray, G: np.ndarray, S: np.ndarray) -> ProbabilisticSet: ...
+
+    def project_into(self, dims: Sequence[int], c: np.ndarray, G: np.ndarray, S: np.ndarray, k: int) -> int: ...
+
+
+def _fast(S: ProbabilisticSet) -> _FastSet:
+    """``S`` seen through its optional fast-path methods: the caller has checked that its type has those it calls
+    (``separable`` promises ``parts`` and ``like``; :class:`_Recorder` looks for ``project_into`` and ``like``)."""
+    return cast(_FastSet, S)
+
+
 class _Recorder:
     """Collects the per-step projections of the loop's sets. Generic: a list and ``stack``; sets with the
     optional ``project_into`` / ``like`` methods write into arrays preallocated for all steps instead.
@@ -517,9 +535,9 @@ class _Recorder:
         if self.fast:
             batch = S.center.shape[:-1]
             p = len(dims)
-            self.c = np.empty(batch + (steps, p))
-            self.G = np.zeros(batch + (steps, p, g_cap))
-            self.S = np.empty(batch + (steps, p, p))
+            self.c: np.ndarray = np.empty(batch + (steps, p))
+            self.G: np.ndarray = np.zeros(batch + (steps, p, g_cap))
+            self.S: np.ndarray = np.empty(batch + (steps, p, p))
             self.g_used = 0
             self.k = 0
             self.proto = S
@@ -537,7 +555,7 @@ class _Recorder:
         if self.fast:
             if S.n_generators > self.G.shape[-1]:
                 self._grow(S.n_generators)
-            g = S.project_into(self.dims, self.c, self.G, self.S, self.k)
+            g = _fast(S).project_into(self.dims, self.c, self.G, self.S, self.k)
             self.g_used = max(self.g_used, g)
             self.k += 1
         else:
@@ -546,7 +564,7 @@ class _Recorder:
     def result(self) -> ProbabilisticSet:
         if self.fast:
             G = self.G if self.g_used == self.G.shape[-1] else np.ascontiguousarray(self.G[..., : self.g_used])
-            return self.proto.like(self.c, G, self.S)
+            return _fast(self.proto).like(self.c, G, self.S)
         return type(self.sets[0]).stack(self.sets)
 
 
@@ -661,7 +679,7 @@ def _reach_compiled(
     from . import kernels
 
     N, batch, B, d = reference.n_steps, reference.batch_shape, mats.B, 2 * n
-    c0, G0, S0 = S.parts()
+    c0, G0, S0 = _fast(S).parts()
     g0, q = G0.shape[-1], mats.bias.shape[-1]
     target = int(np.floor(order / 2 * d + 1e-9))  # generators after a reduction
     schedule = _generator_schedule(g0, q, N, limit, target)
@@ -692,7 +710,8 @@ def _reach_compiled(
     dims = kernels.size_tag(n, mats.K.shape[2], mats.L.shape[3])
     per_step = lin and fn is None
     lin_in = np.zeros((B if per_step else 1, 2, n))
-    dx, du = (np.empty((B, 2, n)), np.empty((B, mats.K.shape[2]))) if per_step else (None, None)
+    b_step = B if per_step else 0  # the remainder's inputs, formed per step only without a compiled remainder
+    dx, du = np.empty((b_step, 2, n)), np.empty((b_step, mats.K.shape[2]))
 
     in_kernel = bool(getattr(S, "reduces_by_girard", False))
     reduce_at = np.array([red and in_kernel for _, red in schedule], dtype=np.bool_)
@@ -762,7 +781,7 @@ def _reach_compiled(
         else:
             g = run(k0, k1, last, g)
         if k1 in cuts:
-            Gr = S.like(np.zeros((B, d)), G[:, :, :g], np.zeros((B, d, d))).reduce(order / 2).parts()[1]
+            Gr = _fast(_fast(S).like(np.zeros((B, d)), G[:, :, :g], np.zeros((B, d, d))).reduce(order / 2)).parts()[1]
             if Gr.shape[-2] != d or Gr.shape[-1] > target:
                 raise SafeguardError(
                     f"{type(S).__name__}.reduce({order / 2}): expected at most {target} generators "
@@ -772,8 +791,9 @@ def _reach_compiled(
             G[:, :, :g] = 0.0  # fewer generators than the target: zero columns (the same set)
             G[:, :, : Gr.shape[-1]] = Gr
     cp = cpos.reshape(batch + (N + 1, p)) if c_nonzero else np.zeros(batch + (N + 1, p))
-    pos = S.like(cp, Gpos.reshape(batch + Gpos.shape[1:]), Spos.reshape(batch + Spos.shape[1:]))
-    end = S.like(c_end.reshape(batch + (d,)), G_end.reshape(batch + (d, g_end)), S_end.reshape(batch + (d, d)))
+    raw = _fast(S)
+    pos = raw.like(cp, Gpos.reshape(batch + Gpos.shape[1:]), Spos.reshape(batch + Spos.shape[1:]))
+    end = raw.like(c_end.reshape(batch + (d,)), G_end.reshape(batch + (d, g_end)), S_end.reshape(batch + (d, d)))
     return pos, end
 
 
@@ -825,6 +845,10 @@ def reach(
         )
     if not (np.all(np.isfinite(reference.x)) and np.all(np.isfinite(reference.u))):
         raise InputError("reference: expected finite states and inputs, got NaN or infinity")
+    if not 0 <= reference.segment_end <= reference.n_steps:  # else no end set (the next segment's start)
+        raise InputError(
+            f"reference segment_end: expected an index in 0..{reference.n_steps}, got {reference.segment_end}"
+        )
     if start is None:
         if P0 is None:
             raise InputError("reach: expected a start set or an initial covariance P0, got neither")
@@ -854,11 +878,15 @@ def reach(
         and not custom_filter
         and linearization in ("gaussian", "off")
     ):
-        mats = LoopInputs(reference, dynamics, sensor, estimator, controller, start.P)
-        pos, end = _reach_compiled(S, reference, mats, dynamics, m, n, order, limit, pos_dims, linearization)
+        inputs = LoopInputs(reference, dynamics, sensor, estimator, controller, start.P)
+        pos, at_end = _reach_compiled(S, reference, inputs, dynamics, m, n, order, limit, pos_dims, linearization)
         seg = reference.segment_end
         return ReachResult(
-            pos.translate(reference.x[..., pos_dims]), None, None, mats.P, ReachStart(end, mats.P[..., seg, :, :])
+            pos.translate(reference.x[..., pos_dims]),
+            None,
+            None,
+            inputs.P,
+            ReachStart(at_end, inputs.P[..., seg, :, :]),
         )
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
     # Initial capacity of the recorded generators: the bias generators (and the linearization bounds as
@@ -934,4 +962,5 @@ def reach(
     state = states.result().translate(reference.x) if states is not None else None
     joint = type(joints[0]).stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None
     seg = reference.segment_end
+    assert end is not None  # recorded at step segment_end, checked above to be a step of the reference
     return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]))

@@ -137,6 +137,8 @@ def simulate(
         K = np.asarray(gains, dtype=float)
     elif T == 0:  # a plan that failed safe at once: the robot stays at rest, no controller is asked
         K = np.zeros((0, nu, nx))
+    elif controller is None:
+        raise InputError("simulate: expected a controller or gains=, got neither")
     else:
         K = controller.gains(reference)
     if K.shape != (T, nu, nx):

@@ -122,6 +122,18 @@ def test_reach_rejects_bad_input(rover):
         reach(ref, *rover_parts(rover), M)
 
 
+@pytest.mark.parametrize("segment_end", [-1, "past"])
+@pytest.mark.parametrize("keep", [("position",), ("position", "state")])  # the compiled loop and the generic one
+def test_reach_rejects_a_segment_end_outside_the_reference(rover, segment_end, keep):
+    # Found by mypy: with segment_end outside 0..N the end set was never recorded (a ReachStart holding None, or
+    # an IndexError on the covariances) instead of a one-line InputError.
+    ref = make_references(rover.dynamics, np.array([-5.0, 0, 0, 0]), np.array([0.2, 0.5]))
+    seg = ref.n_steps + 1 if segment_end == "past" else segment_end
+    bad = Reference(ref.x, ref.u, ref.dt, seg)
+    with pytest.raises(InputError, match=rf"segment_end: expected an index in 0\.\.{ref.n_steps}, got {seg}"):
+        reach(bad, *rover_parts(rover), M, P0=rover.estimator.P0, keep=keep)
+
+
 def test_batched_equals_one_by_one(rover):
     dyn = rover.dynamics
     params = np.random.default_rng(3).uniform(-0.5, 0.5, size=(6, 2))

@@ -102,6 +102,17 @@ def test_same_seed_same_rollouts_and_explicit_generator_required(rover):
         simulate(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.estimator.P0, 0, 4)
 
 
+def test_no_controller_and_no_gains_is_an_input_error(rover):
+    # Found by mypy: controller=None without gains= crashed with an AttributeError on None.
+    _, s, ref = rover
+    with pytest.raises(InputError, match="simulate: expected a controller or gains=, got neither"):
+        simulate(ref, s.dynamics, s.sensor, s.estimator, None, s.estimator.P0, np.random.default_rng(0), 4)
+    K = s.controller.gains(ref)
+    a = simulate(ref, s.dynamics, s.sensor, s.estimator, None, s.estimator.P0, np.random.default_rng(0), 4, gains=K)
+    b = simulate(ref, s.dynamics, s.sensor, s.estimator, s.controller, s.estimator.P0, np.random.default_rng(0), 4)
+    np.testing.assert_array_equal(a.x, b.x)
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from typing import Any
+from typing import Any, TypedDict
 
 import click
 import numpy as np
@@ -13,6 +13,14 @@ from ..scenario import BIAS_MODELS
 
 ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
 FACTORS = (1, 2, 3)
+
+
+class Table1Row(TypedDict):
+    """One row of ``safeguard bench reach``'s Table I: the run's time after ``segment`` segments, both analyses."""
+
+    segment: int
+    recursive_ms: float
+    nonrecursive_ms: float | None  # None: the estimator has no non-recursive baseline
 
 
 def _stack(scenario_path: str | None):
@@ -199,6 +207,7 @@ def validate_scenario(
         linearization=linearization,
         keep=("state",),
     )
+    assert res.state is not None  # kept: keep=("state",)
     c, G, E = res.position.confidence_parts(sc.m)
     check_finite_result("validate", res.state.center, c, G, E)
     sim = simulate(
@@ -301,11 +310,12 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
         nonrecursive.append(lambda run=run: reach_nonrecursive(run, *args, P0=P0, linearization="gaussian"))
     rec = median_times_interleaved(recursive, cheap)
     non = median_times_interleaved(nonrecursive, max(1, min(repeats, 3))) if baseline else [None] * len(rows)
-    table = [
+    table: list[Table1Row] = [
         {"segment": s, "recursive_ms": a * 1e3, "nonrecursive_ms": None if b is None else b * 1e3}
         for s, a, b in zip(rows, rec, non)
     ]
     first, last = table[0], table[-1]
+    non_first, non_last = first["nonrecursive_ms"], last["nonrecursive_ms"]
     extra = (
         {}
         if baseline
@@ -323,7 +333,9 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
         "steps_per_candidate": int(one.n_steps),
         "table1": table,
         "recursive_ratio_last_first": last["recursive_ms"] / first["recursive_ms"],
-        "nonrecursive_ratio_last_first": (last["nonrecursive_ms"] / first["nonrecursive_ms"]) if baseline else None,
+        "nonrecursive_ratio_last_first": (
+            non_last / non_first if non_first is not None and non_last is not None else None  # None: no baseline
+        ),
         "repeats": repeats,
         "threads": thread_count(),
     }
