@@ -177,21 +177,19 @@ def boundary_points(sets: ProbabilisticSet, m: float, n_dirs: int = N_DIRS) -> n
     return support_points(sets, m, _circle(n_dirs))
 
 
-def outline_points(
-    sets: ProbabilisticSet, m: float, dims: tuple[int, int] = (0, 1), n_dirs: int = N_DIRS
-) -> np.ndarray:
+def outline_points(sets: ProbabilisticSet, m: float, dims: Sequence[int] = (0, 1), n_dirs: int = N_DIRS) -> np.ndarray:
     """Outline ``(..., n_dirs, 2)`` of the level-m sets seen along the other coordinates (their shadow on the
     coordinates ``dims``): the sets' support points in the directions of that plane, projected onto it. Every
     point is a point of the set (its shadow is exactly the image of the level-m set the checkers test, which is
     larger than the level-m set of ``sets.project(dims)``: the confidence radius grows with the dimension), so
     the polygon is inscribed in the shadow and converges to it. 2-D sets and ``dims = (0, 1)``: exactly
     :func:`boundary_points`."""
-    dims = tuple(int(i) for i in dims)
-    if sets.dim == 2 and dims == (0, 1):
+    ds = tuple(int(i) for i in dims)
+    if sets.dim == 2 and ds == (0, 1):
         return boundary_points(sets, m, n_dirs)
     d = np.zeros((n_dirs, sets.dim))
-    d[:, list(dims)] = _circle(n_dirs)
-    return support_points(sets, m, d)[..., list(dims)]
+    d[:, list(ds)] = _circle(n_dirs)
+    return support_points(sets, m, d)[..., list(ds)]
 
 
 def wireframe_points(sets: ProbabilisticSet, m: float, n_dirs: int = 48) -> np.ndarray:

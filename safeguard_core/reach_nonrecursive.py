@@ -86,7 +86,7 @@ def reach_nonrecursive(
     d = 2 * n
     # Same coordinates as reach.reach (ζ = [e; ê − e]); no reduction, so the choice changes nothing here.
     Tz, Tinv = error_coordinates(n)
-    S0 = Tz @ np.pad(P0, [(0, 0)] * (P0.ndim - 2) + [(0, n), (0, n)]) @ Tz.T
+    S0: np.ndarray = Tz @ np.pad(P0, [(0, 0)] * (P0.ndim - 2) + [(0, n), (0, n)]) @ Tz.T
     S0 = np.broadcast_to(S0, batch + (d, d))
     eye = np.broadcast_to(np.eye(d), batch + (d, d))
     # T[..., j] = T(k, j) for j = 0..k; the sources entering at step j are mapped by T(k, j+1).
@@ -123,8 +123,8 @@ def reach_nonrecursive(
         covs.append(S)
     g_max = gens[-1].shape[-1]
     G = np.zeros(batch + (N + 1, d, g_max))
-    for k, Gk in enumerate(gens):
-        G[..., k, :, : Gk.shape[-1]] = Gk
+    for k, G_k in enumerate(gens):
+        G[..., k, :, : G_k.shape[-1]] = G_k
     joint = set_type.wrap(np.stack(centers, axis=-2), G, np.stack(covs, axis=-3), m=m).linear_map(Tinv)
     pos_dims = list(dynamics.position_dims)
     pos = joint.project(pos_dims).translate(reference.x[..., pos_dims])

@@ -29,7 +29,7 @@ from scipy.special import erfc
 from .checks import is_number
 from .errors import InputError, PluginError, describe_exception
 from .interfaces import CollisionChecker, Obstacle, ProbabilisticSet, Reference
-from .safety import checked_answer, finite_sets
+from .safety import can_select, checked_answer, finite_sets, select
 from .scenario import M_MAX
 
 #: The widest level probed: erfc(8/√2) ≈ 1.2e-15 per step, the term of a step whose widest set misses everything.
@@ -95,7 +95,7 @@ def certified_levels(
         out[finite] = cap
         return out.reshape(batch)
     step = np.broadcast_to(np.arange(time_offset, time_offset + T), batch).reshape(flat_n)
-    can_index = callable(getattr(sets, "__getitem__", None))
+    can_index = can_select(sets)
     who = f"collision checker {type(checker).__name__}.disjoint"
 
     def ask(subsets: ProbabilisticSet, m: float, idx: np.ndarray) -> np.ndarray:
@@ -110,14 +110,14 @@ def certified_levels(
 
     def disjoint_at(levels: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """Whether the sets ``idx`` are certified disjoint, each at its own level ``levels``."""
-        sub = sets[np.unravel_index(idx, batch)] if can_index else sets
+        sub = select(sets, np.unravel_index(idx, batch)) if can_index else sets
         relevelled = relevel(sub, levels) if can_index else None
         if relevelled is not None:  # one call: every set at its own level, as level-M_REF sets
             return ask(relevelled, M_REF, idx)
         free = np.empty(idx.size, dtype=bool)
         for level in np.unique(levels):
             pick = np.flatnonzero(levels == level)
-            free[pick] = ask(sub[pick] if can_index else sets, float(level), idx[pick])
+            free[pick] = ask(select(sub, pick) if can_index else sets, float(level), idx[pick])
         return free
 
     todo = np.flatnonzero(finite)
@@ -165,7 +165,8 @@ def relevel(sets: ProbabilisticSet, levels: np.ndarray) -> ProbabilisticSet | No
     if out is None:
         return None
     want = np.shape(sets.center)
-    got = np.shape(getattr(out, "center", None))
+    out_center: Any = getattr(out, "center", None)  # a plugin's answer, checked here
+    got = np.shape(out_center)
     if not isinstance(out, ProbabilisticSet) or got != want or not np.array_equal(out.center, sets.center):
         raise PluginError(
             f"set type {type(sets).__name__}.relevel: expected sets with the same centres of shape "
@@ -184,7 +185,7 @@ class PlanRisk:
 
     def summary(self) -> dict[str, Any]:
         lv = self.levels
-        out = {
+        out: dict[str, float | int | str] = {
             "risk_bound": float(self.bound),
             "min_level": float(np.min(lv)) if lv.size else M_CAP,
             "worst_step": int(np.argmin(lv)) if lv.size else 0,

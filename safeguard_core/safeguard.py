@@ -134,7 +134,8 @@ class _Executed:
     nothing new was verified). ``append`` cannot fail: it is called only with references already checked."""
 
     def __init__(self, x0: np.ndarray, n_u: int) -> None:
-        self.xs, self.us = [x0[None, :]], []
+        self.xs: list[np.ndarray] = [x0[None, :]]
+        self.us: list[np.ndarray] = []
         # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
         self.tail_x, self.tail_u = np.zeros((0, x0.shape[-1])), np.zeros((0, n_u))
         self.steps = 0
@@ -364,7 +365,9 @@ class Safeguard:
         bound = risk.spent + np.sum(terms, axis=-1)
         # a relative 1e-12 below the budget: plan_risk sums the same terms in another order, and a plan accepted
         # exactly at max_risk must not be reported one rounding step above it
-        out[out] = bound <= self.config.max_risk * (1.0 - 1e-12)
+        max_risk = self.config.max_risk
+        assert max_risk is not None  # a RiskState exists only under max_risk
+        out[out] = bound <= max_risk * (1.0 - 1e-12)
         return out
 
     def segment_risk(self, ref: Reference, risk: RiskState, time_offset: int) -> RiskState:
@@ -470,6 +473,7 @@ class Safeguard:
             if deadline is not None and self.clock() >= deadline:
                 break
             n = min(cfg.batch_size, cfg.max_candidates - drawn)
+            assert stream is not None  # begun: max_candidates > 0
             params = checked_params(dyn, stream.propose(n), (n, n_p), f"sampler {sampler_name} samples")
             drawn += n
             refs, ok = self._candidates(x_ref, params, start, time_offset, risk)
@@ -590,7 +594,7 @@ class Safeguard:
                 if isinstance(exc, KeyboardInterrupt):
                     raise
                 step, fault = _Step(None, None, "fail-safe", 0), describe_exception(exc)
-            if step.reference is None or step.start is None:
+            if step.reference is None or step.start is None or step.params is None:
                 records.append(SegmentRecord(n, "fail-safe", None, step.checked, self.clock() - t0, fault))
                 outcome = "fail-safe"
                 break

@@ -7,13 +7,29 @@ that is not finite (centre, generators or ellipsoid) is never safe, whatever a c
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Protocol, Sequence, cast
 
 import numpy as np
 
 from .errors import PluginError
 from .interfaces import CollisionChecker, Obstacle, ProbabilisticSet
 from .reach import ReachResult
+
+
+class _Selectable(Protocol):
+    """A set type's optional ``sets[index]``: the sets of the selected batch entries (docs/plugins.md)."""
+
+    def __getitem__(self, index: Any) -> ProbabilisticSet: ...
+
+
+def can_select(sets: ProbabilisticSet) -> bool:
+    """Whether the set type has the optional ``__getitem__``."""
+    return callable(getattr(sets, "__getitem__", None))
+
+
+def select(sets: ProbabilisticSet, index: Any) -> ProbabilisticSet:
+    """``sets[index]``, for a set type that :func:`can_select`."""
+    return cast(_Selectable, sets)[index]
 
 
 def finite_sets(sets: ProbabilisticSet, m: float) -> np.ndarray:
@@ -62,10 +78,10 @@ def is_reach_safe(
     finite = np.all(finite_sets(pos, m), axis=-1)  # per candidate
     if not obstacles or not np.any(finite):
         return finite
-    if not np.all(finite) and batch[:-1] and callable(getattr(pos, "__getitem__", None)):
+    if not np.all(finite) and batch[:-1] and can_select(pos):
         # Only finite candidates go to the checker (it may rightly refuse NaN input, which would fault the
         # whole batch); the others are unsafe already.
-        pos, batch = pos[finite], (int(np.count_nonzero(finite)), T)
+        pos, batch = select(pos, finite), (int(np.count_nonzero(finite)), T)
     steps = np.arange(time_offset, time_offset + T)
     free = checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=footprint)
     free = np.all(checked_answer(free, batch, f"collision checker {type(checker).__name__}.disjoint"), axis=-1)

@@ -26,7 +26,7 @@ from .checks import (
     check_rollouts,
     is_number,
 )
-from .errors import InputError, PluginError, ScenarioError, one_line
+from .errors import InputError, PluginError, SafeguardError, ScenarioError, one_line
 from .hookspecs import HOOK_OF_KIND
 from .interfaces import wrap_angle
 from .obstacles import Box, Obstacle, obstacle_from_dict
@@ -83,7 +83,11 @@ class World:
 
 
 def check_world(
-    w: "World", dyn: Any, where: str = "world", whose: str = "the dynamics", error: type[InputError] = InputError
+    w: "World",
+    dyn: Any,
+    where: str = "world",
+    whose: str = "the dynamics",
+    error: type[SafeguardError] = InputError,
 ) -> None:
     """A world the dynamics can start in: a start state of the dynamics' shape, finite, at rest (until a segment
     is verified the fail-safe is to stay there), inside the bounds (one row per position dimension) and clear

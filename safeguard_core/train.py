@@ -91,6 +91,7 @@ def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = N
             self._actions = np.asarray(actions, float)
 
         def step_wait(self):
+            assert self._actions is not None  # step_async comes first (the VecEnv protocol)
             obs, reward, term, trunc, outcome = self.batch.step(self._actions)
             done = term | trunc
             infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
@@ -109,16 +110,16 @@ def make_vec_env(n_envs: int, seed: int, dynamics: Any = None, scenario: Any = N
             pass
 
         def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-            return [getattr(self, attr_name)] * len(self._get_indices(indices))
+            return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
 
         def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
             setattr(self, attr_name, value)
 
         def env_method(self, method_name: str, *args: Any, indices: Any = None, **kwargs: Any) -> list[Any]:
-            return [getattr(self, method_name)(*args, **kwargs)] * len(self._get_indices(indices))
+            return [getattr(self, method_name)(*args, **kwargs)] * len(list(self._get_indices(indices)))
 
         def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-            return [False] * len(self._get_indices(indices))
+            return [False] * len(list(self._get_indices(indices)))
 
     return BatchedTaskVecEnv()
 

@@ -98,7 +98,8 @@ def coverage(
     """
     states = np.asarray(states, dtype=float)
     n_roll = states.shape[0]
-    count_state = count_pos = 0
+    count_state: int | np.ndarray = 0
+    count_pos: int | np.ndarray = 0
     for lo in range(0, n_roll, COVERAGE_CHUNK):  # counts add up: the memory of `contains` stays bounded
         block = states[lo : lo + COVERAGE_CHUNK]
         if angle_dims:

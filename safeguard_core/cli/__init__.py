@@ -169,9 +169,9 @@ def scenario_show(
         )
     scenario = scenario if scenario is not None else scenario_opt
     session = Session()
-    scenario = resolve_scenario(scenario, scenario_sets, session, option="SCENARIO")
-    scenario.build(session)  # validates every component's parameters
-    resolved = scenario.resolve(session)
+    sc = resolve_scenario(scenario, scenario_sets, session, option="SCENARIO")
+    sc.build(session)  # validates every component's parameters
+    resolved = sc.resolve(session)
     if as_json:
         emit_json(resolved)
     else:

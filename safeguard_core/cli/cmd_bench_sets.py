@@ -74,7 +74,7 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
     wrap = session.build("set_type", "probzonotope", {}).wrap
 
     rng = np.random.default_rng(seed)
-    boxes = [Box([-1.5, 0.5], [0.8, 0.8]), Box([1.5, -0.9], [0.8, 0.8])]
+    boxes = [Box(np.array([-1.5, 0.5]), np.array([0.8, 0.8])), Box(np.array([1.5, -0.9]), np.array([0.8, 0.8]))]
     n, T, g = 1000, 26, 30
     out: dict[str, Any] = {
         "seed": seed,
@@ -96,7 +96,8 @@ def bench_sets(repeats: int = 5, seed: int = 0) -> dict[str, Any]:
             dt = median_time(lambda: exact.geometry_only(cf, Gf, Qf, boxes[0]), repeats)
             out["exact_core_checks_per_s"] = n * T / dt
     # 3-D exact checker (compiled whitened GJK): 500 candidates x 26 steps, 60 generators + full covariance, 2 boxes
-    boxes3 = [Box([-1.5, 0.5, 0.0], [0.8, 0.8, 0.8]), Box([1.5, -0.9, 0.3], [0.8, 0.8, 0.8])]
+    half3 = np.array([0.8, 0.8, 0.8])
+    boxes3 = [Box(np.array([-1.5, 0.5, 0.0]), half3), Box(np.array([1.5, -0.9, 0.3]), half3)]
     n3, g3 = 500, 60
     sets3 = wrap(*_scene_3d(rng, n3, T, g3, boxes3))
     dt = median_time(lambda: exact.disjoint(sets3, boxes3, 3.0), repeats)

@@ -39,7 +39,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence, TypeGuard
 
 import numpy as np
 
@@ -156,7 +156,7 @@ def budget_candidates(scenario: Any, candidates: Any) -> int:
 
 def scenario_grid(factors: Sequence[float]) -> list[tuple[float, float, float]]:
     """The ``(q, r, b)`` factor triples; the list index is the scenario index."""
-    return list(itertools.product(factors, repeat=3))
+    return [(q, r, b) for q, r, b in itertools.product(factors, repeat=3)]
 
 
 def unit_rng(seed: int, scenario_index: int, env_index: int) -> np.random.Generator:
@@ -369,7 +369,7 @@ def _ray_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
 # -- journal --------------------------------------------------------------------------------------------------------
 # Fields of one planner's result in a unit record: (check, what is expected). Extra fields are allowed (the
 # format may grow); these are the ones aggregation reads.
-def _is_int(v: Any) -> bool:
+def _is_int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
@@ -799,7 +799,8 @@ def run_campaign(
     # every component validates its parameters (a missing weights file...) before --out is touched
     built = sc.build(session)
     # and the sweep can scale what the factors ask for (it fails alike for every factor other than 1)
-    sc.scaled_uncertainty(*(next((f for f in factors if f != 1), 1.0) for _ in range(3)), session)
+    other = next((f for f in factors if f != 1), 1.0)
+    sc.scaled_uncertainty(other, other, other, session)
     journal, lock = out_dir / JOURNAL, out_dir / LOCK
     fresh_journal, fresh_lock = not journal.exists(), not lock.exists()
     created = make_output_dir(out_dir)
@@ -1059,8 +1060,10 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
             vals += [cell(fmt, k, s["safeguarded"][k]) for k, _, fmt in TABLE_FIGURES]
         out += "| " + " | ".join(vals) + " |\n"
     means = ["all", "", "", f"{np.mean([s['direct']['goal_fraction'] for s in rows[0]]):.2%}"]
-    for per in rows:
-        means += [cell(fmt, k, float(np.mean([s["safeguarded"][k] for s in per]))) for k, _, fmt in TABLE_FIGURES]
+    for campaign_rows in rows:
+        means += [
+            cell(fmt, k, float(np.mean([s["safeguarded"][k] for s in campaign_rows]))) for k, _, fmt in TABLE_FIGURES
+        ]
     out += "| " + " | ".join(means) + " |\n"
     notes = []
     for label, c in zip(labels, campaigns):

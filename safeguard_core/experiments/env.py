@@ -219,6 +219,7 @@ def _make_gym_class() -> type:
         """
 
         metadata = {"render_modes": []}
+        observation_space: spaces.Box
 
         def __init__(
             self, task: Task | None = None, dynamics: Any = None, scenario: Any = None, max_segments: int | None = None

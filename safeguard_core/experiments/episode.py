@@ -93,7 +93,7 @@ def run_episode(
         rollouts[name] = sim
         summ = plan.summary()
         n_seg = max(1, len(plan.segments))
-        m = rollout_metrics(sim, world, pos_dims)
+        m: dict[str, Any] = rollout_metrics(sim, world, pos_dims)
         m.update(
             {
                 "outcome": plan.outcome,

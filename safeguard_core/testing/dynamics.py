@@ -21,6 +21,7 @@ Deterministic: every draw comes from ``numpy.random.default_rng(seed)``.
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
 import numpy as np
 
@@ -106,8 +107,9 @@ def check_dynamics(
             )
     if fail_safe_at_rest:
         _check_fail_safe(dyn, rng, examples)
-    if getattr(dyn, "remainder_kernel", None) is not None:
-        _check_remainder_kernel(dyn, X, U, rng)
+    kernel = getattr(dyn, "remainder_kernel", None)
+    if kernel is not None:
+        _check_remainder_kernel(dyn, kernel, X, U, rng)
 
 
 def _check_fail_safe(dyn: Dynamics, rng: np.random.Generator, count: int) -> None:
@@ -132,12 +134,14 @@ def _check_fail_safe(dyn: Dynamics, rng: np.random.Generator, count: int) -> Non
             raise AssertionError(f"{exc} (segment parameters {params[i].tolist()})") from None
 
 
-def _check_remainder_kernel(dyn: Dynamics, X: np.ndarray, U: np.ndarray, rng: np.random.Generator) -> None:
+def _check_remainder_kernel(
+    dyn: Dynamics, kernel: tuple[Any, np.ndarray], X: np.ndarray, U: np.ndarray, rng: np.random.Generator
+) -> None:
     """The compiled bound equals ``remainder_bound`` on the sampled states, two random boxes each."""
     from ..errors import InputError
     from ..kernels import BLOCK
 
-    fn, params = dyn.remainder_kernel
+    fn, params = kernel
     try:
         from ..kernels import first_class
 

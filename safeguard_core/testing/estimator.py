@@ -96,7 +96,7 @@ def check_estimator(
     name = type(est).__name__
 
     # -- P0 ----------------------------------------------------------------------------------------
-    P0 = getattr(est, "P0", None)
+    P0: Any = getattr(est, "P0", None)  # the plugin's attribute, checked here
     assert isinstance(P0, np.ndarray) and P0.shape == (n, n), (
         f"{name}.P0: expected an array of shape ({n}, {n}), got {type(P0).__name__} {np.shape(P0)}"
     )
@@ -257,7 +257,7 @@ def check_estimator(
         else np.broadcast_to(model.offset, batch + (N, n))
     )
     allowed = np.zeros(batch + (N, n))
-    if spread is not None:
+    if model is not None and spread is not None:  # (a spread comes from the model)
         w = float(model.weight)
         rf = dyn.remainder_bound(xk, uk, spread, np.zeros(uk.shape))
         if model.measurement_spread is None:

@@ -70,6 +70,7 @@ def reach_coverage(
         linearization=linearization,
         keep=("state",),
     )
+    assert res.state is not None  # kept: keep=("state",)
     sim = simulate(
         reference, dynamics, sensor, estimator, controller, P0, np.random.default_rng(seed), n_rollouts, bias_model
     )
