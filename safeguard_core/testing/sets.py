@@ -40,6 +40,7 @@ of touching. The kit uses only the checker and the set type it is given (without
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
@@ -50,7 +51,7 @@ from hypothesis import strategies as st
 from scipy.stats import binom, chi2
 
 from ..errors import InputError
-from ..interfaces import CollisionChecker, ProbabilisticSet, SetType
+from ..interfaces import CollisionChecker, Obstacle, ProbabilisticSet, SetType
 from ..obstacles import Box, Disk, Moving, Polygon
 from .strategies import Parts, checker_cases, linear_maps, prob_zonotope_parts
 
@@ -421,9 +422,9 @@ def set_type_checks(set_type: SetType, examples: int | None = None) -> Iterator[
     """``(name, check)`` pairs for ``pytest.mark.parametrize``; each ``check()`` raises on failure."""
     for fn in SET_CHECKS:
         if examples is None:
-            yield fn.__name__, (lambda fn=fn: fn(set_type))
+            yield fn.__name__, functools.partial(fn, set_type)
         else:
-            yield fn.__name__, (lambda fn=fn: fn(set_type, examples))
+            yield fn.__name__, functools.partial(fn, set_type, examples)
 
 
 def check_set_type(set_type: SetType, examples: int | None = None) -> None:
@@ -895,11 +896,16 @@ def checker_oracle_counts(
             ti = np.arange(T) + 7  # time indices differ from positions
             p = random_sets_near(rng, n, shapes, f, d)
             p = Parts(p.c.reshape(B, T, d), p.G.reshape(B, T, d, -1), p.S.reshape(B, T, d, d))
-            mv = Moving(lambda k, shapes=shapes: shapes[(k - 7) % T], dim=d)
+
+            def shape_at(k: int, shapes: list[Obstacle] = shapes) -> Obstacle:
+                return shapes[(k - 7) % T]
+
+            mv = Moving(shape_at, dim=d)
             res = _disjoint_answer(
                 checker, set_type.wrap(p.c, p.G, p.S, m=M_LEVEL), [mv], (B, T), time_indices=ti, footprint=f
             )
-            hit, free = np.zeros((B, T), bool), np.zeros((B, T), bool)
+            hit: np.ndarray = np.zeros((B, T), bool)
+            free: np.ndarray = np.zeros((B, T), bool)
             for t in range(T):
                 hit[:, t], free[:, t] = oracle(Parts(p.c[:, t], p.G[:, t], p.S[:, t]), [shapes[t]], f)
             res, hit, free = res.ravel(), hit.ravel(), free.ravel()
@@ -912,14 +918,11 @@ def checker_oracle_counts(
             hit, free = oracle(p, obs, f)
             what = f"{', '.join(type(o).__name__ for o in obs)}, footprint {f}"
         centres = p.c.reshape(-1, d)
-        tally.add(
-            res,
-            hit,
-            free,
-            lambda j, i=i, what=what, centres=centres: (
-                f"call {i} ({what}): set {j} centre {np.round(centres[j], 4).tolist()} "
-            ),
-        )
+
+        def describe(j: int, i: int = i, what: str = what, centres: np.ndarray = centres) -> str:
+            return f"call {i} ({what}): set {j} centre {np.round(centres[j], 4).tolist()} "
+
+        tally.add(res, hit, free, describe)
     return tally.counts()
 
 
@@ -1166,15 +1169,23 @@ def checker_gauge_counts(
         s = set_type.wrap(c[None], p.G[None], p.S[None], m=M_LEVEL)
         res = _disjoint_answer(checker, s, [obs], (1, n), footprint=f)[0]
         glo, ghi = gauge_bounds_3d(s, obs, M_LEVEL, f, seed=int(rng.integers(2**31)))
-        tally.add(
-            res,
-            ghi[0] < 1 - margin,
-            glo[0] > 1 + margin,
-            lambda j, i=i, obs=obs, f=f, g=g, c=c, glo=glo, ghi=ghi: (
+
+        def describe(
+            j: int,
+            i: int = i,
+            obs: Box | Disk = obs,
+            f: float = f,
+            g: int = g,
+            c: np.ndarray = c,
+            glo: np.ndarray = glo,
+            ghi: np.ndarray = ghi,
+        ) -> str:
+            return (
                 f"call {i} ({type(obs).__name__}, footprint {f}, <= {g} generators): set {j} centre "
                 f"{np.round(c[j], 6).tolist()} gauge in [{glo[0, j]:.9g}, {ghi[0, j]:.9g}]: "
-            ),
-        )
+            )
+
+        tally.add(res, ghi[0] < 1 - margin, glo[0] > 1 + margin, describe)
         i += 1
     return tally.counts()
 
@@ -1233,7 +1244,7 @@ def check_checker_answer_type(checker: CollisionChecker, set_type: SetType | Non
     from ..safety import checked_answer
 
     st_ = _set_type(set_type)
-    box = Box([3.0, 0.0], [0.5, 0.5])
+    box = Box(np.array([3.0, 0.0]), np.array([0.5, 0.5]))
     for batch in ((4, 3), (3,), (2, 2, 3)):
         sets = st_.wrap(np.zeros(batch + (2,)), np.full(batch + (2, 1), 0.1), np.eye(2) * 0.01)
         got = checker.disjoint(sets, [box], M_LEVEL)
@@ -1247,18 +1258,18 @@ def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None 
     """Wrong shapes, NaN, non-PSD covariance, negative footprint and wrong obstacle dimension raise ``InputError``."""
     st_ = _set_type(set_type)
     good = st_.wrap(np.zeros((2, 3, 2)), np.ones((2, 3, 2, 1)) * 0.1, np.eye(2) * 0.01)
-    box = Box([3.0, 0.0], [0.5, 0.5])
+    box = Box(np.array([3.0, 0.0]), np.array([0.5, 0.5]))
     calls = [
         lambda: checker.disjoint(good, [box], M_LEVEL, footprint=-1.0),
         lambda: checker.disjoint(good, [box], float("nan")),
         lambda: checker.disjoint(good, [box], M_LEVEL, time_indices=np.arange(5)),
-        lambda: checker.disjoint(good, [Box([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])], M_LEVEL),
+        lambda: checker.disjoint(good, [Box(np.zeros(3), np.ones(3))], M_LEVEL),
         lambda: checker.disjoint(st_.wrap(np.zeros(2)), [box], M_LEVEL),
-        lambda: checker.disjoint(good, ["not an obstacle"], M_LEVEL),
+        lambda: checker.disjoint(good, ["not an obstacle"], M_LEVEL),  # type: ignore[list-item]  # the bad input
     ]
     # Corrupt data inside an already built set (the raw constructor of sets like ``ProbZonotope(c, G, Σ)``
     # skips validation): the checker must not trust it. Skipped for set classes without such a constructor.
-    raw = type(good)
+    raw: Callable[..., ProbabilisticSet] = type(good)  # its constructor, if it takes raw (c, G, Σ)
     for c, G, S in (
         (np.zeros((1, 2)), np.zeros((1, 2, 0)), np.array([[[1.0, 0.0], [0.0, -1.0]]])),
         (np.array([[np.nan, 0.0]]), np.zeros((1, 2, 0)), np.zeros((1, 2, 2))),
@@ -1267,7 +1278,7 @@ def check_checker_bad_input(checker: CollisionChecker, set_type: SetType | None 
             bad_set = raw(c, G, S)
         except Exception:  # noqa: BLE001 - no raw constructor: nothing to corrupt
             continue
-        calls.append(lambda bad_set=bad_set: checker.disjoint(bad_set, [box], M_LEVEL))
+        calls.append(functools.partial(checker.disjoint, bad_set, [box], M_LEVEL))
     for i, call in enumerate(calls):
         try:
             call()
@@ -1306,7 +1317,7 @@ def collision_checker_checks(
     n_sets_3d: int = BRUTE_FORCE_SETS_3D,
     n_gauge_3d: int = GAUGE_SETS_3D,
     seed: int = 0,
-) -> Iterator[tuple[str, Callable[[], None]]]:
+) -> Iterator[tuple[str, Callable[[], object]]]:
     """``(name, check)`` pairs for a collision checker (add ``reference_checker`` to compare conservatism).
 
     ``examples`` sizes the hypothesis-driven checks; ``n_sets`` / ``n_sets_3d`` the batched brute-force checks
@@ -1324,7 +1335,7 @@ def collision_checker_checks(
     ]
     for fn in fns:
         kw = {} if examples is None else {"examples": examples}
-        yield fn.__name__, (lambda fn=fn, kw=kw: fn(checker, set_type, **kw))
+        yield fn.__name__, functools.partial(fn, checker, set_type, **kw)
     if n_sets > 0:
         yield (
             "check_checker_brute_force_2d",
@@ -1341,7 +1352,7 @@ def collision_checker_checks(
         kw = {} if examples is None else {"examples": examples}
         yield (
             "check_checker_against_reference",
-            (lambda kw=kw: check_checker_against_reference(checker, reference_checker, set_type, **kw)),
+            functools.partial(check_checker_against_reference, checker, reference_checker, set_type, **kw),
         )
 
 
