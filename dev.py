@@ -41,6 +41,7 @@ TEST = ["pytest", "-n", "2", "-q", "--cov", "--cov-report=term"]  # coverage: [t
 CHECKS: list[tuple[str, list[str]]] = [
     ("lint", ["ruff", "check", "."]),
     ("format", ["ruff", "format", "--check", "."]),
+    ("types", ["mypy"]),  # safeguard_core; settings (strict on the plugin interfaces) in [tool.mypy]
     ("tests", TEST),
 ]
 
