@@ -3,7 +3,8 @@
 
     python3 dev.py demo   # set up .venv (once), run the safeguarded rover demo -> results/demo/
     python3 dev.py test   # set up .venv (once), then every check CI runs, in order (see CHECKS below):
-                          # lint, format, docs, the whole test suite with line coverage (fails below 80 %)
+                          # lint, format, types, docs with the gallery, the whole test suite with line coverage
+                          # (fails below 80 %), every public function of safeguard_core exercised
     python3 dev.py docs   # set up .venv (once), build the documentation site -> docs/_build/html/index.html
 
 Setup installs torch first, pinned to the CPU build this project is tested with (``torch==2.13.0``;
@@ -44,6 +45,7 @@ TEST = ["pytest", "-n", "2", "-q", "--cov", "--cov-report=term"]  # coverage: [t
 CHECKS: list[tuple[str, list[str]]] = [
     ("lint", ["ruff", "check", "."]),
     ("format", ["ruff", "format", "--check", "."]),
+    ("types", ["mypy"]),  # safeguard_core; settings (strict on the plugin interfaces) in [tool.mypy]
     ("docs", DOCS),
     ("tests", TEST),
     # every public function of safeguard_core ran in the tests step (reads its .coverage; tests/exercised.py)
