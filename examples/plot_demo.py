@@ -32,8 +32,7 @@ import numpy as np
 
 from safeguard_core import Session, load_scenario
 from safeguard_core.experiments.episode import run_episode
-from safeguard_core.plotting import draw_reference, draw_rollouts, draw_sets, draw_world, level_colorbar
-from safeguard_core.reach import reach
+from safeguard_core.cli.cmd_run import run_figure
 from safeguard_core.safeguard import SafeguardConfig
 
 ROLLOUTS = 50  # per plan
@@ -74,33 +73,10 @@ for name in ("direct", "safeguarded"):
 # The view of ``run.png`` (the paper's Fig. 3/4): obstacles (grey), the goal box (green), each plan's
 # reference (black; the dot is where its braking tail starts), the m-level position set of every step coloured
 # by the level m* at which it is certified clear of the obstacles, and the rollouts (blue; red = collided).
-# The sets are recomputed along each executed reference from the estimator's initial covariance, as
-# ``safeguard run`` does for its picture.
+# The sets are recomputed along each executed reference from the estimator's initial covariance.
+# :func:`~safeguard_core.cli.cmd_run.run_figure` is what ``safeguard run`` draws ``run.png`` with.
 
-fig, axes = plt.subplots(1, 2, figsize=(14, 5), layout="constrained")
-for ax, name in zip(axes, ("direct", "safeguarded")):
-    plan, rollouts, met = result.plans[name], result.rollouts[name], result.metrics[name]
-    sets = reach(
-        plan.reference,
-        stack.dynamics,
-        stack.sensor,
-        stack.estimator,
-        stack.controller,
-        stack.set_type,
-        scenario.m,
-        P0=stack.estimator.P0,
-        linearization=scenario.linearization,
-    ).position
-    draw_world(ax, result.world)
-    draw_sets(ax, sets, scenario.m, levels=result.risks[name].levels)
-    draw_rollouts(ax, rollouts, (0, 1), max_lines=ROLLOUTS)
-    draw_reference(ax, plan.reference, (0, 1))
-    title = "planner alone" if name == "direct" else "safeguarded"
-    ax.set_title(
-        f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%},"
-        f" P(collision) ≤ {met['risk_bound']:.2g}"
-    )
-level_colorbar(fig, axes[-1])
+run_figure(result, stack, fig=plt.figure())  # the figure of run.png, drawn into a pyplot figure
 
 # %%
 # Where each plan came from

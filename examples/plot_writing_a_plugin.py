@@ -385,42 +385,9 @@ for name in ("direct", "safeguarded"):
 # Its reach sets
 # --------------
 # The level-m position sets along both executed references (3-D wireframes, and their shadows on the top
-# and side views), coloured by the level m* at which each is certified clear, with the rollouts. The drawing
-# helpers of :mod:`safeguard_core.plotting` take any 2-D or 3-D position space.
+# and side views), coloured by the level m* at which each is certified clear, with the rollouts: the picture
+# ``safeguard run`` draws, whose helpers (:mod:`safeguard_core.plotting`) take any 2-D or 3-D position space.
 
-from safeguard_core.plotting import (  # noqa: E402
-    draw_reference,
-    draw_rollouts,
-    draw_sets,
-    draw_world,
-    level_colorbar,
-    position_views,
-)
-from safeguard_core.reach import reach  # noqa: E402
+from safeguard_core.cli.cmd_run import run_figure  # noqa: E402
 
-views = position_views(3)  # [(0, 1, 2), (0, 1), (0, 2)]: 3-D, top, side
-fig = plt.figure(figsize=(16, 9))
-fig.subplots_adjust(wspace=0.45, hspace=0.3, left=0.03, right=0.95)  # room for the 3-D z label
-for row, name in enumerate(("direct", "safeguarded")):
-    plan = result.plans[name]
-    sets = reach(
-        plan.reference,
-        dyn,
-        sensor,
-        stack.estimator,
-        stack.controller,
-        stack.set_type,
-        scenario.m,
-        P0=stack.estimator.P0,
-        linearization=scenario.linearization,
-    ).position
-    for col, view in enumerate(views):
-        ax = fig.add_subplot(2, 3, 3 * row + col + 1, **({"projection": "3d"} if len(view) == 3 else {}))
-        draw_world(ax, result.world, view)
-        draw_sets(ax, sets, scenario.m, view, levels=result.risks[name].levels)
-        draw_rollouts(ax, result.rollouts[name], view, max_lines=40)
-        draw_reference(ax, plan.reference, view)
-        title = "planner alone" if name == "direct" else "safeguarded"
-        head = f"{title}: {plan.outcome}, safe {result.metrics[name]['safe_fraction']:.0%}"
-        ax.set_title(head if len(view) == 3 else ("top" if view == (0, 1) else "side"))
-    level_colorbar(fig, ax)
+run_figure(result, stack, fig=plt.figure())  # what `safeguard run --scenario toy-3d` writes as run.png

@@ -22,12 +22,24 @@ LEVEL_CMAP = "RdYlGn"
 LEVEL_MAX = M_MAX
 
 
-def new_figure(n_panels: int = 1, size: tuple[float, float] = (8.0, 5.5)) -> tuple[Any, list[Any]]:
+def _figure(figsize: tuple[float, float], fig: Any = None) -> Any:
+    """A figure of ``figsize`` inches: a new Agg-backed one that pyplot does not manage (the commands run
+    without a screen and in threads), or ``fig`` (one of pyplot's, say) resized and cleared."""
+    if fig is not None:
+        fig.clf()
+        fig.set_size_inches(*figsize)
+        return fig
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(size[0] * n_panels, size[1]), dpi=110)
+    fig = Figure(figsize=figsize, dpi=110)
     FigureCanvasAgg(fig)
+    return fig
+
+
+def new_figure(n_panels: int = 1, size: tuple[float, float] = (8.0, 5.5), fig: Any = None) -> tuple[Any, list[Any]]:
+    """A figure of ``n_panels`` panels side by side, each ``size`` inches; drawn into ``fig`` if given."""
+    fig = _figure((size[0] * n_panels, size[1]), fig)
     return fig, [fig.add_subplot(1, n_panels, i + 1) for i in range(n_panels)]
 
 
@@ -42,15 +54,12 @@ def position_views(n_pos: int) -> list[tuple[int, ...]]:
 
 
 def new_grid(
-    rows: int, views: Sequence[tuple[int, ...]], size: tuple[float, float] = (6.0, 5.0)
+    rows: int, views: Sequence[tuple[int, ...]], size: tuple[float, float] = (6.0, 5.0), fig: Any = None
 ) -> tuple[Any, list[list[Any]]]:
-    """A figure of ``rows`` rows, one column per view (3-D axes for 3-coordinate views)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+    """A figure of ``rows`` rows, one column per view (3-D axes for 3-coordinate views); drawn into ``fig`` if
+    given."""
     cols = len(views)
-    fig = Figure(figsize=(size[0] * cols, size[1] * rows), dpi=110)
-    FigureCanvasAgg(fig)
+    fig = _figure((size[0] * cols, size[1] * rows), fig)
     axes = [
         [
             fig.add_subplot(rows, cols, r * cols + c + 1, **({"projection": "3d"} if len(v) == 3 else {}))

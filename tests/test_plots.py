@@ -19,7 +19,7 @@ from safeguard_core.cli.cmd_reach import (
     reach_text,
     state_names,
 )
-from safeguard_core.cli.cmd_run import plan_json, run_png
+from safeguard_core.cli.cmd_run import plan_json, run_figure, run_png
 from safeguard_core.cli.cmd_simulate import plot_rollouts
 from safeguard_core.obstacles import Box
 from safeguard_core.plotting import (
@@ -141,6 +141,15 @@ def test_run_png_of_a_3d_plan(stack3d, position_sets):
     assert _is_png(png)
     w, h = Image.open(io.BytesIO(png)).size
     assert w > h  # three views per row, two rows
+    # run_figure draws the same picture into a figure it is given (a pyplot one, say), clearing what was there
+    from matplotlib.figure import Figure
+
+    target = Figure(figsize=(2.0, 2.0))
+    stale = target.add_subplot(1, 1, 1)
+    drawn = run_figure(result, stack3d, fig=target)
+    assert drawn is target and stale not in target.axes
+    assert [ax.name for ax in target.axes[:3]] == ["3d", "rectilinear", "rectilinear"]  # 3-D, top, side
+    assert tuple(target.get_size_inches()) == (18.0, 10.0)  # new_grid's 6 x 5 inches per view, 3 views, 2 rows
     data = plan_json(result, stack3d)
     assert data["state"] == ["x0", "x1", "x2", "x3", "x4", "x5"]
     assert [o["half_sizes"] for o in data["obstacles"]] == [[0.3, 0.4, 1.0], [0.2, 0.3, 0.5]]

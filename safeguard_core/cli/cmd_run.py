@@ -62,15 +62,23 @@ def plan_json(result: Any, stack: Any) -> dict[str, Any]:
 
 
 def run_png(result: Any, stack: Any) -> bytes:
-    """Fig. 3/4-style picture as PNG bytes: both plans with their m-level position sets and rollouts.
+    """:func:`run_figure` as PNG bytes (``run.png``)."""
+    import io
+
+    buf = io.BytesIO()
+    run_figure(result, stack).savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
+    """Fig. 3/4-style picture of an episode (``run_episode``'s result): both plans with their m-level position
+    sets and rollouts. Drawn into ``fig`` if given (a pyplot figure, say), else into a new Agg figure; returned.
 
     Two position coordinates: one top view per plan (left: planner alone, right: safeguarded). Three: one row
     per plan with a 3-D view, the top view (first–second coordinate) and the side view (first–third).
     A plan that failed safe at its first segment has a reference of one state and no input: its panels show
     the world, the start and the rollouts (which stay at the start), and no reachable sets.
     """
-    import io
-
     from ..plotting import (
         draw_reference,
         draw_rollouts,
@@ -89,10 +97,10 @@ def run_png(result: Any, stack: Any) -> bytes:
     names = position_names(dyn)
     views = position_views(len(pos))
     if len(views) == 1:
-        fig, axes = new_figure(2)
+        fig, axes = new_figure(2, fig=fig)
         rows = [[ax] for ax in axes]
     else:
-        fig, rows = new_grid(2, views)
+        fig, rows = new_grid(2, views, fig=fig)
     P0 = np.asarray(stack.estimator.P0, dtype=float)
     for row, name in zip(rows, ("direct", "safeguarded")):
         plan, sim, met = result.plans[name], result.rollouts[name], result.metrics[name]
@@ -131,9 +139,7 @@ def run_png(result: Any, stack: Any) -> bytes:
         f"{sc.name}: m = {sc.m:g} position sets coloured by the level m* at which each is certified clear, "
         "rollouts (blue; red = collided)"
     )
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return buf.getvalue()
+    return fig
 
 
 def plot_run(path: Path, result: Any, stack: Any) -> None:
