@@ -63,6 +63,9 @@ sphinx_gallery_conf = {
     "gallery_dirs": ["auto_examples"],
     "filename_pattern": "/plot_",
     "abort_on_example_error": True,
+    # Run every example on every build, also those whose source did not change since the last build (by default
+    # sphinx-gallery reuses their old output): an example broken by a change elsewhere must fail the build.
+    "run_stale_examples": True,
     "download_all_examples": False,
     "remove_config_comments": True,
     "reset_modules": ("matplotlib", "safeguard_docs.example_time_limit"),

@@ -124,3 +124,13 @@ def test_an_example_over_the_time_limit_is_stopped(monkeypatch):
     gallery = site.sphinx_gallery_conf
     assert "safeguard_docs.example_time_limit" in gallery["reset_modules"]
     assert gallery["reset_modules_order"] == "both" and gallery["abort_on_example_error"] is True
+
+
+def test_every_build_reruns_every_example():
+    """sphinx-gallery skips an example whose source is unchanged since the last build and reuses its old output
+    (docs/auto_examples/): a change to the library that breaks an example would pass ``dev.py docs`` / ``dev.py
+    test`` on any checkout that was built before, and fail only on a clean clone."""
+    spec = importlib.util.spec_from_file_location("_safeguard_docs_conf", DOCS / "conf.py")
+    site = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(site)
+    assert site.sphinx_gallery_conf.get("run_stale_examples") is True
