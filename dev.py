@@ -38,8 +38,9 @@ TORCH = os.environ.get("SAFEGUARD_TORCH", "torch==2.13.0")
 
 # The main job: the most complete pipeline that exists (see README).
 DEMO = ["safeguard", "run", "--out", "results/demo"]
-# The Sphinx site (docs/conf.py): warnings are errors, and every warning is reported before the build fails.
-DOCS = ["sphinx-build", "-W", "--keep-going", "-b", "html", "docs", "docs/_build/html"]
+# The Sphinx site (docs/conf.py): warnings are errors, and every warning is reported before the build fails; -E
+# re-reads every page (a rebuild would not repeat the warnings of unchanged pages).
+DOCS = ["sphinx-build", "-E", "-W", "--keep-going", "-b", "html", "docs", "docs/_build/html"]
 TEST = ["pytest", "-n", "2", "-q", "--cov", "--cov-report=term"]  # coverage: [tool.coverage] in pyproject.toml
 # What `python3 dev.py test` (and so CI) runs, in order: (name, command). TEST is the step named "tests".
 CHECKS: list[tuple[str, list[str]]] = [

@@ -1,6 +1,6 @@
 """Sphinx configuration of the safeguard-core documentation site.
 
-Build it with ``python3 dev.py docs`` (or, with the venv's tools, ``sphinx-build -W --keep-going -b html docs
+Build it with ``python3 dev.py docs`` (or, with the venv's tools, ``sphinx-build -E -W --keep-going -b html docs
 docs/_build/html``). Warnings are errors. The build needs no network: no intersphinx, and math is rendered by
 MathJax in the reader's browser.
 """

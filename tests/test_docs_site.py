@@ -134,3 +134,10 @@ def test_every_build_reruns_every_example():
     site = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(site)
     assert site.sphinx_gallery_conf.get("run_stale_examples") is True
+
+
+def test_the_docs_step_rereads_every_page():
+    """Sphinx keeps the pages it read in docs/_build/html/.doctrees and, without ``-E``, re-reads only the changed
+    ones, so the warnings of unchanged pages are not reported again: a build that failed on a docstring's RST
+    error passed when run a second time with the error still there."""
+    assert "-E" in dict(dev.CHECKS)["docs"]
