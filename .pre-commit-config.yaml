@@ -18,5 +18,5 @@ repos:
         name: mypy
         entry: mypy
         language: system
-        types: [python]
+        types_or: [python, toml]  # toml: a change of [tool.mypy] in pyproject.toml re-runs it
         pass_filenames: false  # the whole package, as in dev.py: files = ["safeguard_core"] in [tool.mypy]

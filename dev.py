@@ -16,7 +16,7 @@ makes later runs skip setup until one of those ``pyproject.toml`` files changes.
 
 ``test`` runs the steps of ``CHECKS`` from the repository root with the venv's tools (pinned in the ``test`` extra,
 settings in ``pyproject.toml``), stops at the first that fails, and prints how long each step took. Arguments after
-``test`` go to pytest only.
+``test`` go to pytest only; with them, the ``exercised`` step (which reads the whole suite's coverage) is skipped.
 """
 
 from __future__ import annotations
@@ -93,9 +93,15 @@ def setup() -> None:
     STAMP.write_text(_fingerprint())
 
 
+COMMANDS = ("demo", "test", "docs", "setup")
+
+
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("demo", "test", "docs", "setup"):
+    if not argv or argv[0] not in COMMANDS:
         print(__doc__.strip())
+        if argv and argv[0] not in ("-h", "--help"):
+            got = f"got {argv[0]!r}"
+            print(f"error: dev.py: expected a command ({', '.join(COMMANDS)}), {got}", file=sys.stderr)
         return 2
     setup()
     env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
@@ -116,6 +122,9 @@ def run_checks(env: dict[str, str], pytest_args: list[str]) -> int:
     times: list[tuple[str, float, int]] = []
     rc = 0
     for name, cmd in CHECKS:
+        if name == "exercised" and pytest_args:  # a subset of the tests ran: their coverage says nothing of the rest
+            print("- exercised: skipped (pytest arguments given; it checks the whole suite's coverage)", flush=True)
+            continue
         cmd = [str(BIN / cmd[0])] + cmd[1:] + (pytest_args if name == "tests" else [])
         print("+", " ".join(cmd), flush=True)
         start = time.perf_counter()
@@ -125,7 +134,7 @@ def run_checks(env: dict[str, str], pytest_args: list[str]) -> int:
             break
     print("\nstep        seconds  result", flush=True)
     for name, sec, code in times:
-        print(f"{name:<10} {sec:8.1f}  {'ok' if code == 0 else f'FAILED (exit {code})'}", flush=True)
+        print(f"{name:<10} {sec:8.2f}  {'ok' if code == 0 else f'FAILED (exit {code})'}", flush=True)
     return rc
 
 

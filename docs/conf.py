@@ -26,7 +26,6 @@ release = version = "0.1.0"
 extensions = [
     "myst_parser",
     "sphinx.ext.autodoc",
-    "sphinx.ext.napoleon",
     "sphinx.ext.viewcode",
     "sphinx.ext.mathjax",
     "sphinx_gallery.gen_gallery",
@@ -44,13 +43,18 @@ myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence"]
 myst_heading_anchors = 3
 myst_dmath_double_inline = True
 
-# API reference: docstrings in source order, numpy/Google style sections through napoleon.
+# API reference: docstrings in source order. They are reST prose (no napoleon: it would read the first line of an
+# attribute's ``#:`` comment, "Name: text", as "type: description").
 autodoc_member_order = "bysource"
 autodoc_default_options = {"members": True, "show-inheritance": True}
 autodoc_typehints = "signature"
 autodoc_preserve_defaults = True
-napoleon_google_docstring = True
-napoleon_numpy_docstring = True
+# Every cross-reference must resolve (a renamed function breaks the build), except names of other libraries (no
+# intersphinx: the build is offline) and private names (not in the reference), which render as plain text.
+nitpicky = True
+EXTERNAL = r"(numpy|np|abc|pathlib|os|collections|typing|types|enum|io|inspect|dataclasses|concurrent|hypothesis|click"
+EXTERNAL += r"|matplotlib|torch|pluggy|gymnasium|scipy|numba|fcl)(\..+)?"
+nitpick_ignore_regex = [(r"py:.*", EXTERNAL), (r"py:.*", r"(.+\.)?_\w+")]
 
 html_theme = "furo"
 html_title = "safeguard-core"

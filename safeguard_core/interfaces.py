@@ -54,9 +54,13 @@ class Reference:
     begins; ``x[..., segment_end, :]`` is where the next segment starts.
     """
 
+    #: States ``(..., N+1, n_x)``.
     x: np.ndarray
+    #: Inputs ``(..., N, n_u)``.
     u: np.ndarray
+    #: Time step (s).
     dt: float
+    #: Index of the state where the planned segment ends and the fail-safe tail begins.
     segment_end: int
 
     def __post_init__(self) -> None:
@@ -83,32 +87,44 @@ class Reference:
 class Dynamics(abc.ABC):
     """Discrete-time motion model ``x_{k+1} = f(x_k, u_k) + w``, its linearization and its manoeuvres."""
 
+    #: State dimension.
     n_x: int
+    #: Input dimension.
     n_u: int
+    #: Time step (s).
     dt: float
+    #: The state coordinates that are the robot's position (obstacles and sets live in these), e.g. ``(0, 1)``.
     position_dims: tuple[int, ...]
+    #: The state coordinates that are angles (``difference`` wraps them to ``[−π, π)``).
     angle_dims: tuple[int, ...] = ()
-    Q: np.ndarray  # process-noise covariance (n_x, n_x)
-    n_params: int  # dimension of the planner's trajectory parameters
-    param_low: np.ndarray  # (n_params,)
-    param_high: np.ndarray  # (n_params,)
-    segment_steps: int  # steps per planned segment
-    fail_safe_steps: int  # steps of the fail-safe tail (fixed, so batches stay rectangular)
-    # Optional: the state coordinates ``remainder_bound`` depends on (None: all of them), and whether it depends
-    # on ``du`` at all. When it does not read ``du``, reach computes interval hulls for those coordinates only
-    # and may pass anything (e.g. zeros) elsewhere (``du = |K| r_ê`` needs every row, so with ``du`` all rows are
-    # formed). ``safeguard_core.testing.check_dynamics`` verifies both claims.
+    #: Process-noise covariance ``(n_x, n_x)``.
+    Q: np.ndarray
+    #: Dimension of the planner's trajectory parameters.
+    n_params: int
+    #: Lower bounds of the trajectory parameters ``(n_params,)``.
+    param_low: np.ndarray
+    #: Upper bounds of the trajectory parameters ``(n_params,)``.
+    param_high: np.ndarray
+    #: Steps per planned segment.
+    segment_steps: int
+    #: Steps of the fail-safe tail (fixed, so batches stay rectangular).
+    fail_safe_steps: int
+    #: Optional: the state coordinates ``remainder_bound`` depends on (None: all of them). With
+    #: ``remainder_uses_du`` false, reach computes interval hulls for those coordinates only and may pass anything
+    #: (e.g. zeros) elsewhere (``du = |K| r_ê`` needs every row, so with ``du`` all rows are formed).
+    #: ``safeguard_core.testing.check_dynamics`` verifies the claim.
     remainder_dims: tuple[int, ...] | None = None
+    #: Optional: whether ``remainder_bound`` reads ``du`` at all (``check_dynamics`` verifies a ``False``).
     remainder_uses_du: bool = True
-    # Optional: ``(fn, params)`` with ``fn`` an ``@numba.njit(safeguard_core.kernels.REMAINDER_SIGNATURE)``
-    # function computing ``remainder_bound`` for a block of states and their two boxes each, ``fn(x (b, n),
-    # u (b, n_u), dx (b, 2, n), du (b, n_u), params, out (b, 2, n))``. reach then evaluates the bound inside its
-    # compiled loop; without it reach calls ``remainder_bound`` once per step for the whole batch.
-    # ``check_dynamics`` verifies the two agree.
+    #: Optional: ``(fn, params)`` with ``fn`` an ``@numba.njit(safeguard_core.kernels.REMAINDER_SIGNATURE)``
+    #: function computing ``remainder_bound`` for a block of states and their two boxes each, ``fn(x (b, n),
+    #: u (b, n_u), dx (b, 2, n), du (b, n_u), params, out (b, 2, n))``. reach then evaluates the bound inside its
+    #: compiled loop; without it reach calls ``remainder_bound`` once per step for the whole batch.
+    #: ``check_dynamics`` verifies the two agree.
     remainder_kernel: tuple[Any, np.ndarray] | None = None
-    # Optional: names of the trajectory parameters (default ``p0, p1, ...``) and of the state coordinates
-    # (default ``x0, x1, ...``), used by commands, JSON and plots.
+    #: Optional: names of the trajectory parameters (default ``p0, p1, ...``), used by commands, JSON and plots.
     param_names: tuple[str, ...] | None = None
+    #: Optional: names of the state coordinates (default ``x0, x1, ...``), used by commands, JSON and plots.
     state_names: tuple[str, ...] | None = None
 
     @abc.abstractmethod
@@ -142,9 +158,11 @@ class Dynamics(abc.ABC):
 class Sensor(abc.ABC):
     """Measurement model ``z = h(x) + b + ε`` with ``ε ~ N(0, R)`` and bounded bias ``|b| <= b̄(x)``."""
 
+    #: Measurement dimension.
     n_z: int
-    R: np.ndarray  # (n_z, n_z)
-    # Optional: the measurement components that are angles (``difference`` wraps them).
+    #: Measurement-noise covariance ``(n_z, n_z)``.
+    R: np.ndarray
+    #: Optional: the measurement components that are angles (``difference`` wraps them).
     angle_dims: tuple[int, ...] = ()
 
     @abc.abstractmethod
@@ -215,11 +233,17 @@ class ErrorModel:
     one (on ``rover-beacons`` up to 4 % wider, measured) — the same second-order gap as its gains, not bounded.
     """
 
-    F: np.ndarray | None = None  # (..., N, n_x, n_x)
-    B: np.ndarray | None = None  # (..., N, n_x, n_u)
-    offset: np.ndarray | None = None  # (..., N, n_x)
-    spread: np.ndarray | None = None  # (..., N, n_x), non-negative
-    measurement_spread: np.ndarray | None = None  # (..., N, n_x), non-negative
+    #: ``∂x̂⁺/∂x̂`` per step ``(..., N, n_x, n_x)``; None: the Kalman form's.
+    F: np.ndarray | None = None
+    #: ``∂x̂⁺/∂u`` per step ``(..., N, n_x, n_u)``; None: the Kalman form's.
+    B: np.ndarray | None = None
+    #: Prediction offset per step ``(..., N, n_x)`` (a centre shift of the error); None: zero.
+    offset: np.ndarray | None = None
+    #: Half-widths of the points' spread around the estimate ``(..., N, n_x)``, non-negative; None: no points.
+    spread: np.ndarray | None = None
+    #: Half-widths of the redrawn measurement points' spread ``(..., N, n_x)``, non-negative; None: propagated.
+    measurement_spread: np.ndarray | None = None
+    #: A bound on ``Σ |w_i|`` of the points' weights (at least 1).
     weight: float = 1.0
 
 
@@ -278,6 +302,7 @@ class ProbabilisticSet(abc.ABC):
     entry what it keeps: a bounded zonotope encloses Σ at level m, a Gaussian turns G into a covariance, etc.
     """
 
+    #: The family's name in messages (the probabilistic zonotope's is ``"probzonotope"``).
     kind: ClassVar[str] = ""
 
     @classmethod
@@ -399,7 +424,9 @@ class SetType(abc.ABC):
     reduction order reach analysis keeps.
     """
 
+    #: The :class:`ProbabilisticSet` subclass this type builds.
     set_class: type[ProbabilisticSet]
+    #: The reduction order reach analysis keeps (generators per dimension).
     order: float = 20.0
 
     def wrap(
@@ -431,8 +458,8 @@ class Obstacle(abc.ABC):
 class CollisionChecker(abc.ABC):
     """Decides whether level-``m`` position sets are disjoint from obstacles (sound: never a false "disjoint")."""
 
-    # Optional: the position dimensions ``disjoint`` accepts (e.g. ``(2, 3)``); a scenario whose dynamics has
-    # another number of position dimensions is then refused when it is built, not at every planned segment.
+    #: Optional: the position dimensions ``disjoint`` accepts (e.g. ``(2, 3)``); a scenario whose dynamics has
+    #: another number of position dimensions is then refused when it is built, not at every planned segment.
     position_dimensions: ClassVar[tuple[int, ...] | None] = None
 
     @abc.abstractmethod
@@ -457,7 +484,9 @@ class CollisionChecker(abc.ABC):
 class TrajectoryDistribution(abc.ABC):
     """What a planner proposes for one segment: a distribution over trajectory parameters."""
 
+    #: Lower bounds of the parameters ``(n_params,)``.
     low: np.ndarray
+    #: Upper bounds of the parameters ``(n_params,)``.
     high: np.ndarray
 
     @abc.abstractmethod
@@ -555,7 +584,8 @@ class Task(abc.ABC):
     only this interface; nothing else in the framework knows what the worlds or observations look like.
     """
 
-    observation_dim: int  # length of the observation vector
+    #: Length of the observation vector.
+    observation_dim: int
 
     @abc.abstractmethod
     def sample(self, rng: np.random.Generator, n: int) -> list[World]:

@@ -1,5 +1,5 @@
 """Compiled (numba) kernels of reach's fast loop: Eqn (13) on the raw parts ``(c, G, Σ)`` of a probabilistic
-zonotope in ζ = [e; ε] coordinates, a block of :data:`BLOCK` candidates at a time.
+zonotope in ζ = [e; ε] coordinates, a block of ``BLOCK`` candidates at a time.
 
 Why compiled: in numpy the loop is memory-bound. Every call streams the whole batch through memory, so a step
 reads and writes each candidate's generators several times (measured: ~16 MB per step for 1000 candidates).
@@ -133,7 +133,7 @@ def _radii(dims, rd, c, c_nonzero, G, g, S, K, uses_du, dx, du):
 
 @njit(**_OPTS)
 def hull_radii(dims, k, rd, c, c_nonzero, G, g, S, K, uses_du, dx_out, du_out):
-    """:func:`_radii` of every candidate of the state ``(c (B, 2n), G (B, 2n, ·), Σ̃ (B, 2n, 2n))`` at step ``k``
+    """``_radii`` of every candidate of the state ``(c (B, 2n), G (B, 2n, ·), Σ̃ (B, 2n, 2n))`` at step ``k``
     (``K`` ``(B, N, n_u, n)``) into ``dx_out (B, 2, n)``, ``du_out (B, n_u)``."""
     for b in range(S.shape[0]):
         _radii(dims, rd, c[b], c_nonzero, G[b], g, S[b], K[b, k], uses_du, dx_out[b], du_out[b])
@@ -192,7 +192,7 @@ def _girard(G, g, keep, out, metric):
 
 @njit(**_OPTS)
 def girard(G, keep, out):
-    """Girard's reduction (:func:`_girard`) of every ``G (B, d, g)`` into ``out (B, d, keep + d)``."""
+    """Girard's reduction (``_girard``) of every ``G (B, d, g)`` into ``out (B, d, keep + d)``."""
     metric = np.empty(G.shape[2])
     for b in range(G.shape[0]):
         _girard(G[b], G.shape[2], keep, out[b], metric)
@@ -342,7 +342,7 @@ def advance(
     Per-step inputs are candidate-major ``(B, N, ·, ·)``: ``A``, ``Bm``, ``K`` (the gain, ``δu = −Kê``), ``L``,
     ``C`` (``(1, 1, ·, ·)`` when constant), ``bias`` (ê rows of the bias generators). ``lin``: add the
     linearization errors; with ``remainder`` None they come from ``lin_in (B, 2, n)`` (one step per call).
-    ``reduce_at[k]``: Girard-reduce (:func:`_girard`) to ``keep + 2n`` generators after step ``k``.
+    ``reduce_at[k]``: Girard-reduce (``_girard``) to ``keep + 2n`` generators after step ``k``.
     Releases the GIL: disjoint candidate ranges may run in parallel threads."""
     n, n_u, n_z = len(dims[0]), len(dims[1]), len(dims[2])
     d = 2 * n

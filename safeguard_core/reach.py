@@ -27,7 +27,7 @@ Fast paths (same sets; tests/test_reach_fastpaths.py runs both against a set typ
 
 - a ``separable`` set (``ProbZonotope``: entering parts kept as they are) with position-only output,
   ``gaussian``/``off`` linearization and a linear sensor runs the loop on its raw parts ``(c, G, Σ)`` in ζ in
-  a compiled kernel (:func:`_reach_compiled`, :mod:`safeguard_core.kernels`): blocks of candidates carried
+  a compiled kernel (``_reach_compiled``, :mod:`safeguard_core.kernels`): blocks of candidates carried
   through the whole horizon in cache, the noise in closed form, the remainder bound and Girard's reduction
   inside the kernel when the plugins provide compiled forms, candidates split over threads;
 - otherwise the generic loop uses the set's optional ``hull_radii`` (interval hulls of ζ and ê) and
@@ -243,7 +243,8 @@ def plugin_gains(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``K, L, P`` from the controller and estimator plugins, checked as untrusted input: arrays of the shapes
     their interfaces promise (batch dims that broadcast to the reference's) and finite. A gain that is NaN only
-    at a step no set depends on would otherwise pass unnoticed; anything wrong is a :class:`PluginError`."""
+    at a step no set depends on would otherwise pass unnoticed; anything wrong is a
+    :class:`~safeguard_core.errors.PluginError`."""
     N, n, n_u, n_z = reference.n_steps, int(dynamics.n_x), int(dynamics.n_u), int(sensor.n_z)
     K = controller.gains(reference)
     L, P = estimator.gains(reference, P0)
@@ -278,7 +279,7 @@ def plugin_error_model(
 ) -> ErrorModel | None:
     """The estimator's ``error_model`` checked as untrusted input: ``None`` or an ``ErrorModel`` whose arrays are
     finite float64 of the documented shapes (batch dims that broadcast to the reference's), a non-negative spread
-    and a weight >= 1; anything else is a :class:`PluginError`."""
+    and a weight >= 1; anything else is a :class:`~safeguard_core.errors.PluginError`."""
     if not has_error_model(estimator):
         return None
     who = type(estimator).__name__
@@ -505,7 +506,7 @@ def _hull_radii(S: ProbabilisticSet, m: float, n: int) -> tuple[np.ndarray, np.n
 class _FastSet(Protocol):
     """Optional methods of a set type that reach's fast paths use when its sets have them (the reference
     ``ProbZonotope`` does): its raw parts ``(c, G, Σ)`` (a ``separable`` type), a set of its type and options from raw
-    parts, and its projection written into preallocated per-step arrays (see :class:`_Recorder`)."""
+    parts, and its projection written into preallocated per-step arrays (see ``_Recorder``)."""
 
     def parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
@@ -516,7 +517,7 @@ class _FastSet(Protocol):
 
 def _fast(S: ProbabilisticSet) -> _FastSet:
     """``S`` seen through its optional fast-path methods: the caller has checked that its type has those it calls
-    (``separable`` promises ``parts`` and ``like``; :class:`_Recorder` looks for ``project_into`` and ``like``)."""
+    (``separable`` promises ``parts`` and ``like``; ``_Recorder`` looks for ``project_into`` and ``like``)."""
     return cast(_FastSet, S)
 
 
@@ -669,7 +670,7 @@ def _reach_compiled(
     sensor. Same sets as the generic loop up to rounding.
 
     - In Gaussian (or no) linearization the generators never depend on the covariance, so the generator count
-      after each step is the same for every candidate (:func:`_generator_schedule`). A set type whose reduction
+      after each step is the same for every candidate (``_generator_schedule``). A set type whose reduction
       is the kernels' Girard (``reduces_by_girard``) is reduced inside the kernel (one call for the horizon);
       otherwise the kernel runs the steps between reductions in one call and the set type's ``reduce`` acts
       in between; a reduce that returns fewer than ``floor(order/2 · 2n)`` generators is padded with zero

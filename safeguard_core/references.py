@@ -39,7 +39,8 @@ def make_references(dynamics: Dynamics, x0: np.ndarray, params: np.ndarray) -> R
 
 def check_at_rest(dynamics: Any, x: np.ndarray, who: str) -> None:
     """``x`` must be a state at rest: the dynamics' own fail-safe from ``x`` holds it still (its contract: "once
-    stopped it holds still"). Every executed plan ends in such a state; raises :class:`PluginError`."""
+    stopped it holds still"). Every executed plan ends in such a state; raises
+    :class:`~safeguard_core.errors.PluginError`."""
     fx, _ = dynamics.fail_safe(np.asarray(x, dtype=float))
     fx = np.asarray(fx, dtype=float)
     gap = float(np.max(np.abs(dynamics.difference(fx, x)))) if fx.size else 0.0

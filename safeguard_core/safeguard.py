@@ -171,7 +171,7 @@ def _distance(
 
 def checked_params(dynamics: Any, value: Any, shape: tuple[int, ...], who: str) -> np.ndarray:
     """A planner's parameters as a fresh float64 array of exactly ``shape``, finite and inside the dynamics'
-    ``[param_low, param_high]``; anything else raises :class:`PluginError` (a planner fault)."""
+    ``[param_low, param_high]``; anything else raises :class:`~safeguard_core.errors.PluginError` (a planner fault)."""
     try:
         arr = np.array(value, dtype=float)  # a copy: a planner cannot change them after the check
     except (TypeError, ValueError):
@@ -196,7 +196,7 @@ def checked_params(dynamics: Any, value: Any, shape: tuple[int, ...], who: str) 
 
 def _check_references(dynamics: Any, refs: Reference, x_ref: np.ndarray) -> None:
     """References built by the dynamics plugin must be finite and start at the reference state ``x_ref``
-    (the deviation sets are relative to them); anything else raises :class:`PluginError`."""
+    (the deviation sets are relative to them); anything else raises :class:`~safeguard_core.errors.PluginError`."""
     who = f"{type(dynamics).__name__}.segment/fail_safe"
     if not (np.all(np.isfinite(refs.x)) and np.all(np.isfinite(refs.u))):
         raise PluginError(f"{who}: expected finite references, got NaN or infinity")

@@ -48,7 +48,7 @@ def finite_sets(sets: ProbabilisticSet, m: float) -> np.ndarray:
 
 def checked_answer(free: object, shape: tuple[int, ...], who: str) -> np.ndarray:
     """``free`` if it is a boolean ``numpy.ndarray`` (not a subclass) of exactly ``shape``; otherwise a
-    :class:`PluginError`.
+    :class:`~safeguard_core.errors.PluginError`.
 
     ``np.asarray(x, dtype=bool)`` would turn NaN, 0.5, -1 or a broadcastable row into True: never cast."""
     # exactly ndarray: a subclass (a masked array, one with its own ``all``) could answer for itself later
@@ -71,7 +71,8 @@ def is_reach_safe(
     """``bool (...)`` per candidate: True iff ``X_k^{mσ} ∩ X_k^unsafe = ∅`` for every step ``k`` of the
     reference (segment and fail-safe tail). ``time_offset`` is the global index of the reference's first
     step, so time-indexed obstacles are evaluated at the right time. A non-finite set is never safe; a
-    checker answer that is not a boolean array of the sets' batch shape raises :class:`PluginError`."""
+    checker answer that is not a boolean array of the sets' batch shape raises
+    :class:`~safeguard_core.errors.PluginError`."""
     pos = result.position
     batch = pos.center.shape[:-1]
     T = batch[-1]

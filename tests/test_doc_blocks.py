@@ -41,6 +41,10 @@ MyST directives (``{toctree}``, ``{include}``, ``{eval-rst}``, ``{math}``)
     Not code: skipped.
 
 The files named in commands (``my.toml``, ``bad.toml``, ...) are ``FIXTURES``.
+
+Examples in docstrings (the API reference shows them): every ``::`` literal block of a module, class or function
+docstring of ``safeguard_core``, the reference plugins and the contrib distributions that is Python with an import
+is checked like a ``python sketch``, and its ``@hookimpl`` functions against the hook specifications.
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ import re
 import shlex
 import shutil
 import sys
+import textwrap
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -693,6 +698,74 @@ def test_console_block(block, workdir):
         rc, output = _run_cli(tokens[1:])
         assert output.rstrip("\n").splitlines() == expected, f"{block.where}: $ {command}\n{output}"
         assert (rc != 0) == any(line.startswith("error:") for line in expected), f"{block.where}: exit code {rc}"
+
+
+# -- examples in docstrings (the API reference shows them) ---------------------------------------------------------
+def docstring_examples(package_dirs: list[Path]) -> list[Block]:
+    """The ``::`` literal blocks of every module, class and function docstring under ``package_dirs`` that are
+    Python with an import (formulas and shapes in literal blocks are not code)."""
+    found = []
+    for folder in package_dirs:
+        for path in sorted(folder.rglob("*.py")):
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            nodes = [tree] + [n for n in ast.walk(tree) if isinstance(n, (ast.ClassDef, ast.FunctionDef))]
+            for node in nodes:
+                doc = ast.get_docstring(node, clean=True)
+                for m in re.finditer(r"::\n\n((?:(?: {4}.*)?\n)+)", (doc or "") + "\n"):
+                    text = textwrap.dedent(m.group(1))
+                    try:
+                        code = ast.parse(text)
+                    except SyntaxError:
+                        continue
+                    if any(isinstance(n, (ast.Import, ast.ImportFrom)) for n in code.body):
+                        line = getattr(node, "lineno", 1)
+                        found.append(Block(str(path.relative_to(ROOT)), line, "python sketch", text))
+    return found
+
+
+DOCSTRING_EXAMPLES = docstring_examples([ROOT / "safeguard_core", ROOT / "plugins", *(ROOT / "contrib").glob("*/src")])
+
+
+def check_docstring_example(block: Block) -> int:
+    """Its imports run, every ``safeguard*`` attribute it reads exists, and the hook implementations it defines
+    (``@hookimpl`` functions, bodies not run) match the project's hook specifications; returns how many."""
+    tree = ast.parse(block.text, block.where)
+    ns: dict[str, Any] = {}
+    exec(compile(_imports_only(tree), block.where, "exec"), ns)
+    _check_attributes(block, tree, ns)
+    hooks = [
+        n
+        for n in tree.body
+        if isinstance(n, ast.FunctionDef) and any(ast.unparse(d) == "hookimpl" for d in n.decorator_list)
+    ]
+    exec(compile(ast.Module(body=hooks, type_ignores=[]), block.where, "exec"), ns)
+    return _hook_check(block.where, ns)
+
+
+def test_docstring_examples_are_found():
+    found = {b.doc for b in DOCSTRING_EXAMPLES}
+    assert {"safeguard_core/hookspecs.py", "safeguard_core/testing/sets.py"} <= found, found
+
+
+@pytest.mark.parametrize("block", DOCSTRING_EXAMPLES, ids=lambda b: b.where)
+def test_docstring_example(block):
+    hooks = check_docstring_example(block)
+    assert hooks == ("@hookimpl" in block.text), f"{block.where}: {hooks} hook implementations checked"
+
+
+def test_a_stale_docstring_example_fails():
+    renamed = Block(
+        "x.py",
+        1,
+        "python sketch",
+        "from safeguard_core import hookimpl\n\n@hookimpl\n"
+        "def safeguard_register_dynamic(register):\n    register('q', Q)\n",
+    )
+    with pytest.raises(AssertionError, match="safeguard_register_dynamic"):
+        check_docstring_example(renamed)
+    gone = Block("x.py", 1, "python sketch", "from safeguard_core.testing import check_set_typo\n")
+    with pytest.raises(ImportError, match="check_set_typo"):
+        check_docstring_example(gone)
 
 
 # -- the checks themselves can fail --------------------------------------------------------------------------------

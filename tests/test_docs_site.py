@@ -70,6 +70,17 @@ def test_docs_step_runs_before_the_tests_with_warnings_as_errors():
     assert names.index("docs") < names.index("tests")
     cmd = dict(dev.CHECKS)["docs"]
     assert cmd[0] == "sphinx-build" and "-W" in cmd and cmd[-2:] == ["docs", "docs/_build/html"]
+    # and an unresolved cross-reference is a warning (nitpicky), except other libraries' and private names
+    spec = importlib.util.spec_from_file_location("_safeguard_docs_conf_n", DOCS / "conf.py")
+    site = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(site)
+    assert site.nitpicky is True
+
+    def ignored(target: str) -> bool:
+        return any(re.fullmatch(pattern, target) for _, pattern in site.nitpick_ignore_regex)
+
+    assert ignored("numpy.ndarray") and ignored("click.core.Group") and ignored("safeguard_reference.sets._Base")
+    assert not ignored("safeguard_core.testing.check_set_typo") and not ignored("PluginError")
 
 
 def test_included_links_point_at_the_site_pages():
@@ -85,22 +96,29 @@ def test_included_links_point_at_the_site_pages():
     )
 
 
-def test_missing_figures_finds_broken_images_and_figureless_examples(tmp_path):
+def test_missing_figures_finds_broken_blank_and_missing_example_figures(tmp_path):
+    from PIL import Image, ImageDraw
+
     conf = _conf()
-    (tmp_path / "_images").mkdir()
-    (tmp_path / "_images" / "run.png").write_bytes(b"png")
-    (tmp_path / "_images" / "sphx_glr_plot_a_001.png").write_bytes(b"png")
+    images = tmp_path / "_images"
+    images.mkdir()
+    drawn = Image.new("RGB", (40, 30), "white")
+    ImageDraw.Draw(drawn).line((0, 0, 39, 29), fill="black")
+    for name in ("run.png", "sphx_glr_plot_a_001.png"):
+        drawn.save(images / name)
+    Image.new("RGB", (40, 30), "white").save(images / "sphx_glr_plot_c_001.png")  # an empty figure
     (tmp_path / "auto_examples").mkdir()
     (tmp_path / "guide.html").write_text('<img alt="x" src="_images/run.png"/> <img src="https://example.org/a.png">')
-    (tmp_path / "auto_examples" / "plot_a.html").write_text(
-        '<img class="sphx-glr" src="../_images/sphx_glr_plot_a_001.png">'
-    )
+    example = '<img class="sphx-glr" src="../_images/sphx_glr_plot_a_001.png">'
+    (tmp_path / "auto_examples" / "plot_a.html").write_text(example)
     (tmp_path / "auto_examples" / "index.html").write_text("<p>gallery</p>")
     assert conf.missing_figures(tmp_path) == []
     (tmp_path / "guide.html").write_text('<img src="_images/gone.png">')
-    (tmp_path / "auto_examples" / "plot_b.html").write_text('<img src="../_images/sphx_glr_plot_a_001.png">')
+    (tmp_path / "auto_examples" / "plot_b.html").write_text(example)  # shows another example's figure only
+    (tmp_path / "auto_examples" / "plot_c.html").write_text('<img src="../_images/sphx_glr_plot_c_001.png">')
     assert conf.missing_figures(tmp_path) == [
         "auto_examples/plot_b.html: the example drew no figure",
+        "auto_examples/plot_c.html: ../_images/sphx_glr_plot_c_001.png is blank",
         "guide.html: no file _images/gone.png",
     ]
 

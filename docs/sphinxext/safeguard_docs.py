@@ -35,18 +35,27 @@ _IMG = re.compile(r'<img[^>]*\ssrc="([^"]+)"')
 
 
 def missing_figures(outdir: Path) -> list[str]:
-    """What the built HTML under ``outdir`` fails to show: an ``<img>`` whose file is not in the build, or a
-    gallery example page with no figure of its own (``sphx_glr_<example>_NNN``)."""
+    """What the built HTML under ``outdir`` fails to show: an ``<img>`` whose file is not in the build, a gallery
+    example page with no figure of its own (``sphx_glr_<example>_NNN``), or one whose figure is blank (one colour:
+    an empty figure)."""
+    from PIL import Image
+
     problems = []
     for page in sorted(outdir.rglob("*.html")):
         html = page.read_text(encoding="utf-8")
+        where = page.relative_to(outdir)
         sources = [src for src in _IMG.findall(html) if not re.match(r"[a-z]+:", src)]
-        problems += [
-            f"{page.relative_to(outdir)}: no file {src}" for src in sources if not (page.parent / src).is_file()
-        ]
+        problems += [f"{where}: no file {src}" for src in sources if not (page.parent / src).is_file()]
         if page.parent.name == "auto_examples" and page.stem.startswith("plot_"):
-            if not any(Path(src).name.startswith(f"sphx_glr_{page.stem}_0") for src in sources):
-                problems.append(f"{page.relative_to(outdir)}: the example drew no figure")
+            own = [src for src in sources if Path(src).name.startswith(f"sphx_glr_{page.stem}_0")]
+            if not own:
+                problems.append(f"{where}: the example drew no figure")
+            for src in own:
+                if (page.parent / src).is_file():
+                    with Image.open(page.parent / src) as image:
+                        low, high = image.convert("L").getextrema()
+                    if low == high:
+                        problems.append(f"{where}: {src} is blank")
     return problems
 
 

@@ -3,7 +3,7 @@
 Both test the level-``m`` confidence set ``S = c + Gβ ⊕ {y : yᵀQ⁻¹y <= 1}`` (``Q = r²Σ``, see
 ``safeguard_reference.sets``) grown by the footprint disk ``D_f`` against every obstacle, batched over
 candidates × time steps. ``exact`` in 2-D checks every obstacle in one compiled pass (the obstacles, ``Moving`` ones
-at each step's time index, become a table of shapes, :func:`_table_2d`); otherwise the only Python loop is over the
+at each step's time index, become a table of shapes, ``_table_2d``); otherwise the only Python loop is over the
 (few) obstacles — or, for ``Moving`` obstacles, over the distinct shapes they take (steps with the same shape kind
 are checked in one batched call).
 
@@ -119,7 +119,7 @@ def _finite_generators(G: np.ndarray) -> None:
 def _set_parts(sets: ProbabilisticSet, m: float, generators_later: bool = False) -> _Parts:
     """The sets' ``(c, G, Q)`` validated and flattened to ``(B, T, ·)``. ``generators_later``: the caller tests the
     generators for NaN and infinity itself (the compiled 2-D kernel does while it reads them) and calls
-    :func:`_finite_generators` before raising anything else; an error raised here then tests them first, so
+    ``_finite_generators`` before raising anything else; an error raised here then tests them first, so
     every error is the one the full check in this order would raise (centre, generators, covariance, ...)."""
     if not isinstance(sets, ProbabilisticSet):
         raise InputError(f"disjoint: expected a ProbabilisticSet, got {type(sets).__name__}")
@@ -251,7 +251,7 @@ def _groups(obstacles: Sequence[Obstacle], d: int, ti: np.ndarray) -> list[_Grou
 def _table_2d(obstacles: Sequence[Obstacle], ti: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The 2-D obstacles as the compiled kernel's table: ``slot (J, T)`` (obstacle ``j``'s shape at step ``t``),
     vertices ``V (S, kmax, 2)`` (CCW; a disk: its centre), vertex counts ``nv (S,)`` and disk radii ``rho (S,)``.
-    Validated as :func:`_groups` does (the same errors, in the same order)."""
+    Validated as ``_groups`` does (the same errors, in the same order)."""
     if isinstance(obstacles, Obstacle):
         obstacles = [obstacles]
     shapes: list[tuple[np.ndarray, float]] = []
@@ -329,7 +329,7 @@ class _BaseChecker(CollisionChecker):
         return self._check_all(parts, obstacles, d, ti, footprint, prepared).reshape(parts.batch)
 
     def _prepare(self, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray) -> Any:
-        """Obstacle data validated before any check (default: nothing; :meth:`_check_all` validates as it goes)."""
+        """Obstacle data validated before any check (default: nothing; ``_check_all`` validates as it goes)."""
         return None
 
     def _check_all(
@@ -341,7 +341,7 @@ class _BaseChecker(CollisionChecker):
         footprint: float,
         prepared: Any = None,
     ) -> np.ndarray:
-        """Disjoint ``bool (B, T)`` against every obstacle: one :meth:`_check` per group of shapes."""
+        """Disjoint ``bool (B, T)`` against every obstacle: one ``_check`` per group of shapes."""
         free = np.ones(parts.c.shape[:2], dtype=bool)
         for grp in _groups(obstacles, d, ti):
             if grp.steps is None:
@@ -559,7 +559,7 @@ class ExactChecker(_BaseChecker):
     generators_in_check: ClassVar[bool] = True  # the 2-D kernel tests them while it sums their hulls
 
     def _prepare(self, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray) -> Any:
-        """In 2-D the obstacles as the compiled kernel's table (:func:`_table_2d`); in 3-D nothing."""
+        """In 2-D the obstacles as the compiled kernel's table (``_table_2d``); in 3-D nothing."""
         return _table_2d(obstacles, ti) if d == 2 else None
 
     def _check_all(
@@ -600,7 +600,7 @@ class ExactChecker(_BaseChecker):
         ).reshape(n)
 
     def _check(self, c, G, Q, grp: _Group, footprint: float) -> np.ndarray:
-        """3-D groups (2-D ones go to the compiled pass of :meth:`_check_all`; ``_exact_2d`` is its numpy oracle)."""
+        """3-D groups (2-D ones go to the compiled pass of ``_check_all``; ``_exact_2d`` is its numpy oracle)."""
         center = grp.center if grp.steps is None else grp.center[None]
         if grp.kind == "box3":
             half = grp.half if grp.steps is None else grp.half[None]

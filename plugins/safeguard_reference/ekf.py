@@ -9,7 +9,7 @@ Per step: ``x̄ = f(x̂, u)``, ``P̄ = A P Aᵀ + Q`` (``A`` at ``(x̂, u)``), `
 closed-form compiled kernel on the 10 unique entries of ``P`` replaces the generic batched matrix products (same
 arithmetic as one loop over candidates and steps); any other dynamics/sensor pair takes the generic path. The
 analysis ``gains`` of the generic path run as one compiled loop over candidates and steps too
-(:func:`_compiled_generic_gains`, any ``n_x``, ``n_z``: the ``S⁻¹`` by a Cholesky factorization); ``gains_generic``
+(``_compiled_generic_gains``, any ``n_x``, ``n_z``: the ``S⁻¹`` by a Cholesky factorization); ``gains_generic``
 is the same recursion in plain batched numpy (the reference the tests compare it with).
 """
 
@@ -266,7 +266,7 @@ class EKF(Estimator):
         return sen.overbounded_R(x, self.m)
 
     def _gains_compiled(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`gains_generic` as one compiled loop over candidates and steps (:func:`_compiled_generic_gains`),
+        """:meth:`gains_generic` as one compiled loop over candidates and steps (``_compiled_generic_gains``),
         split over threads. A sensor Jacobian or ``R̂`` that is the same at every step is passed once."""
         dyn, sen = self.dynamics, self.sensor
         xr, ur = reference.x, reference.u
@@ -327,7 +327,7 @@ class EKF(Estimator):
     def _gains_rover(self, reference: Reference, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closed-form :meth:`gains` for ``dubins`` + ``pose`` (same formulas as :meth:`gains_generic`:
         ``P̄ = A P Aᵀ + Q``, ``L = P̄Cᵀ S⁻¹``, ``P = P̄ − L C P̄`` with ``C = [I₃ 0]``), on the 10 unique entries of
-        ``P``, compiled (:func:`_compiled_rover_gains`). Outputs are candidate-major ``(..., N, ·, ·)`` memory."""
+        ``P``, compiled (``_compiled_rover_gains``). Outputs are candidate-major ``(..., N, ·, ·)`` memory."""
         xr = reference.x
         batch, N = reference.batch_shape, reference.n_steps
         B = math.prod(batch)

@@ -458,7 +458,7 @@ def exact2d_range(lo, hi, T, c, G, Q, slot, V, nv, rho, footprint, certificates,
     ``status[0]`` is set to 1 when a set's hull sum ``Σ|G_ij|`` is not finite (NaN or infinity in its generators,
     or an overflow): the caller then tests the generators (the answers are meaningless for such a set).
     Two passes: the interval-hull test of every set against every obstacle (a tight loop: most sets end there),
-    then the rest of the test (:func:`_full`) for the sets some obstacle's hull overlaps."""
+    then the rest of the test (``_full``) for the sets some obstacle's hull overlaps."""
     M = V.shape[1] + 2 * G.shape[2] + 1
     w = np.empty(4)
     E = np.empty((M, 2))

@@ -159,7 +159,8 @@ def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray
     ``A (..., N, n, n)``, ``B (..., N, n, m)``, ``P_terminal (..., n, n)`` (batch dims broadcast), ``Q (n, n)``
     symmetric PSD, ``R (m, m)`` symmetric PD, ``P_terminal`` symmetric PSD (trusted, not checked). One compiled
     loop over candidates (split over threads) and steps; the ``m x m`` solve is a Cholesky factorization.
-    Raises :class:`SafeguardError` when ``R + BᵀPB`` is not numerically positive definite (``P`` overflowed)."""
+    Raises :class:`~safeguard_core.errors.SafeguardError` when ``R + BᵀPB`` is not numerically positive definite
+    (``P`` overflowed)."""
     A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
     P_terminal = np.asarray(P_terminal, dtype=float)
     Q, R = np.asarray(Q, dtype=float), np.asarray(R, dtype=float)
@@ -368,7 +369,7 @@ class LQR(Controller):
         return self._table
 
     def _gains_fast(self, reference: Reference) -> np.ndarray:
-        """``K(θ, v) = K_body(v) T(θ)`` from the tables, compiled (:func:`_compiled_table_gains`); speeds the
+        """``K(θ, v) = K_body(v) T(θ)`` from the tables, compiled (``_compiled_table_gains``); speeds the
         tables do not cover (outside them, failed verification, or slow but not at rest) take the DARE."""
         table = self.table
         x = reference.x[..., :-1, :]

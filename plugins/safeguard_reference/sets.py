@@ -926,7 +926,7 @@ def _apg_box_ls(
 def _contains_general(y: np.ndarray, A: np.ndarray, iters: int = 400, grouped_iters: int = 10) -> np.ndarray:
     """Whether ``min_{|β|∞<=1} |y − Aβ|₂ <= 1`` for points ``y (S, P, d)`` against their set's ``A (S, d, g)``.
 
-    The first ``grouped_iters`` iterations of :func:`_apg_box_ls` run on every point with one matrix product
+    The first ``grouped_iters`` iterations of ``_apg_box_ls`` run on every point with one matrix product
     per set; most points are decided by then. The rest continue on their own (each its own ``(1, d)`` problem),
     and points still undecided after ``iters`` iterations (within the solver tolerance of the boundary) go to
     scipy's BVLS. -> ``bool (S, P)``."""

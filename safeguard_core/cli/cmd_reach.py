@@ -246,7 +246,7 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
     """(a) one candidate unbatched, (b) ``batch`` candidates at once, (c) Table I: per-segment time of the
     recursive and the non-recursive analysis at segments 1, 5, 10, 15, 20 of a ``segments``-segment run.
 
-    Medians of ``repeats`` calls (``repeats`` x :data:`CHEAP_REPEAT_FACTOR` for (a) and the recursive rows of
+    Medians of ``repeats`` calls (``repeats`` x ``CHEAP_REPEAT_FACTOR`` for (a) and the recursive rows of
     (c)) after a warm-up; the rows of (c) are sampled round-robin, so their ratios survive slow phases of a
     shared machine. ``batched_gains_ms`` is the part of (b) spent in the estimator's and controller's
     ``gains`` (plugin code, the same for every set type). ``threads``: the kernels' thread count

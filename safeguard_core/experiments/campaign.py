@@ -985,7 +985,8 @@ TABLE_FIGURES = (
 
 
 def read_campaign(directory: str | Path) -> dict[str, Any]:
-    """``DIR/campaign.json``, checked to be a finished campaign's (one :class:`InputError` line otherwise)."""
+    """``DIR/campaign.json``, checked to be a finished campaign's (one
+    :class:`~safeguard_core.errors.InputError` line otherwise)."""
     path = Path(directory) / "campaign.json"
     try:
         data = json.loads(path.read_text(encoding="utf-8"))

@@ -1035,7 +1035,7 @@ def _ring_directions(u: np.ndarray, fib: np.ndarray) -> np.ndarray:
 
 def _gauge_lp(x, G, E3, f, obs, l, fib) -> tuple[float, float, np.ndarray | None]:
     """``(lower, upper, direction)`` for one set from one LP: ``γ_in(x) = 1 / max{y : y x ∈ K_in}`` where ``K_in ⊆ K``
-    replaces each ball by the polytope of :func:`_ring_directions` refined at its support point in direction
+    replaces each ball by the polytope of ``_ring_directions`` refined at its support point in direction
     ``l`` (so ``γ(x) <= γ_in(x)``; the LP's multipliers give a new direction, whose exact ratio bounds from below)."""
     from scipy.optimize import linprog
 
