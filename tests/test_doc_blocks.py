@@ -52,6 +52,7 @@ from __future__ import annotations
 import ast
 import contextlib
 import importlib
+import importlib.util
 import inspect
 import io
 import re
@@ -317,13 +318,12 @@ def _run_cli(argv: list[str]) -> tuple[int, str]:
 
 
 def _dev_commands() -> set[str]:
-    """The subcommands ``dev.py``'s ``main`` accepts: the tuple in its ``argv[0] not in (...)`` test."""
-    tree = ast.parse((ROOT / "dev.py").read_text(encoding="utf-8"))
-    main = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "main")
-    for node in ast.walk(main):
-        if isinstance(node, ast.Compare) and isinstance(node.ops[0], ast.NotIn) and "argv[0]" in ast.unparse(node):
-            return set(ast.literal_eval(node.comparators[0]))
-    raise AssertionError("dev.py: cannot find the subcommands main() accepts (argv[0] not in (...))")
+    """The subcommands ``dev.py``'s ``main`` accepts (``dev.COMMANDS``, loaded from the file, not run)."""
+    spec = importlib.util.spec_from_file_location("_safeguard_dev", ROOT / "dev.py")
+    assert spec is not None and spec.loader is not None
+    dev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(dev)
+    return set(dev.COMMANDS)
 
 
 def _scenario_of(tokens: list[str]) -> str | None:
