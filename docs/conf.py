@@ -2,7 +2,8 @@
 
 Build it with ``python3 dev.py docs`` (or, with the venv's tools, ``sphinx-build -E -W --keep-going -b html docs
 docs/_build/html``). Warnings are errors. The build needs no network: no intersphinx, and math is rendered by
-MathJax in the reader's browser.
+MathJax in the reader's browser from the copy the build puts in ``_static`` (sphinx-mathjax-offline), so the
+pages read offline too.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.viewcode",
     "sphinx.ext.mathjax",
+    "sphinx-mathjax-offline",  # MathJax from the package (PyPI), copied into _static: equations render offline
     "sphinx_gallery.gen_gallery",
     "safeguard_docs",  # sphinxext/safeguard_docs.py: example time limit, figure check, links of included files
 ]

@@ -123,6 +123,20 @@ def test_missing_figures_finds_broken_blank_and_missing_example_figures(tmp_path
     ]
 
 
+def test_unrendered_math_finds_pages_whose_mathjax_is_remote_or_missing(tmp_path):
+    conf = _conf()
+    (tmp_path / "_static" / "mathjax").mkdir(parents=True)
+    (tmp_path / "_static" / "mathjax" / "tex-chtml.js").write_text("// MathJax")
+    local = '<script defer="defer" src="_static/mathjax/tex-chtml.js"></script><span class="math">x</span>'
+    (tmp_path / "math.html").write_text(local)
+    (tmp_path / "plain.html").write_text('<script src="https://cdn.example.org/mathjax/tex.js"></script><p>no math</p>')
+    assert conf.unrendered_math(tmp_path) == []
+    remote = '<script src="https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js"></script>'
+    (tmp_path / "cdn.html").write_text(remote + '<div class="math notranslate">x</div>')
+    (tmp_path / "gone.html").write_text(local.replace("tex-chtml", "tex-svg"))
+    assert [p.split(":")[0] for p in conf.unrendered_math(tmp_path)] == ["cdn.html", "gone.html"]
+
+
 def test_an_example_over_the_time_limit_is_stopped(monkeypatch):
     conf = _conf()
     monkeypatch.setattr(conf, "EXAMPLE_SECONDS", 1)

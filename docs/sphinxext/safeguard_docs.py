@@ -1,5 +1,6 @@
 """The site's own Sphinx extension (docs/conf.py loads it): a time limit for each gallery example, a check that the
-built pages show their figures, and site links in the Markdown files included from outside docs/.
+built pages show their figures and typeset their equations offline, and site links in the Markdown files included
+from outside docs/.
 
 It is a module, not code in conf.py, so that sphinx-gallery can name ``example_time_limit`` by its qualified name
 (a function object in the configuration cannot be pickled: a warning, and warnings are errors here).
@@ -59,12 +60,30 @@ def missing_figures(outdir: Path) -> list[str]:
     return problems
 
 
-def check_figures(app, exception):
-    """Fail the HTML build when a page would show a broken image or an example page no figure."""
+_SCRIPT = re.compile(r'<script[^>]*\ssrc="([^"]+)"')
+
+
+def unrendered_math(outdir: Path) -> list[str]:
+    """Pages with equations whose MathJax is not in the build (a CDN address needs the network to read them)."""
+    problems = []
+    for page in sorted(outdir.rglob("*.html")):
+        html = page.read_text(encoding="utf-8")
+        if 'class="math' not in html:
+            continue
+        mathjax = [src for src in _SCRIPT.findall(html) if "mathjax" in src.lower()]
+        local = [src for src in mathjax if not re.match(r"[a-z]+:|//", src) and (page.parent / src).is_file()]
+        if not local:
+            problems.append(f"{page.relative_to(outdir)}: equations without a local MathJax (scripts: {mathjax})")
+    return problems
+
+
+def check_pages(app, exception):
+    """Fail the HTML build when a page would show a broken image, an example page no figure, or equations no
+    typesetting without the network."""
     if exception is None and app.builder.format == "html":
-        problems = missing_figures(Path(app.outdir))
+        problems = missing_figures(Path(app.outdir)) + unrendered_math(Path(app.outdir))
         if problems:
-            raise RuntimeError("pages without their figures: " + "; ".join(problems))
+            raise RuntimeError("pages that would not show what they hold: " + "; ".join(problems))
 
 
 _LINK = re.compile(r"\]\((?![a-z]+:|#|/)([^)\s#]+\.md)(#[^)\s]*)?\)")
@@ -89,6 +108,6 @@ def site_links(app, relative_path, parent_docname, content):
 
 
 def setup(app):
-    app.connect("build-finished", check_figures)
+    app.connect("build-finished", check_pages)
     app.connect("include-read", site_links)
     return {"parallel_read_safe": True, "parallel_write_safe": True}
