@@ -68,6 +68,7 @@ sphinx_gallery_conf = {
     "examples_dirs": ["../examples"],
     "gallery_dirs": ["auto_examples"],
     "filename_pattern": "/plot_",
+    "ignore_pattern": r"__init__\.py|safeguard_toy3d_plugin\.py",  # a module the plugin example imports, not a page
     "abort_on_example_error": True,
     # Run every example on every build, also those whose source did not change since the last build (by default
     # sphinx-gallery reuses their old output): an example broken by a change elsewhere must fail the build.

@@ -6,6 +6,7 @@ Set HYPOTHESIS_PROFILE=explore locally to search with fresh random seeds.
 """
 
 import os
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -22,14 +23,20 @@ settings.register_profile("explore", deadline=None, max_examples=500)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+#: The 3-D toy robot plugin: the gallery's "Writing a plugin" shows and runs it, the tests install it.
+TOY3D = Path(__file__).resolve().parents[1] / "examples" / "safeguard_toy3d_plugin.py"
+
+
 @pytest.fixture
 def toy(tmp_path, monkeypatch):
-    """The 3-D toy robot (tests/toy_plugin/safeguard_toy3d_plugin.py) installed as its own distribution, and
+    """The 3-D toy robot (examples/safeguard_toy3d_plugin.py) installed as its own distribution, and
     the path of its scenario file (tests/test_toy_robot.py SCENARIO)."""
     from tests.plugin_dists import install_dist
     from tests.test_toy_robot import SCENARIO
 
-    site = install_dist(tmp_path / "site", "safeguard-toy3d", "toy3d", "safeguard_toy3d_plugin")
+    site = install_dist(
+        tmp_path / "site", "safeguard-toy3d", "toy3d", "safeguard_toy3d_plugin", source=TOY3D.read_text()
+    )
     monkeypatch.syspath_prepend(str(site))
     path = tmp_path / "toy.toml"
     path.write_text(SCENARIO)

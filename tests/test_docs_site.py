@@ -129,6 +129,8 @@ def test_unrendered_math_finds_pages_whose_mathjax_is_remote_or_missing(tmp_path
     (tmp_path / "_static" / "mathjax" / "tex-chtml.js").write_text("// MathJax")
     local = '<script defer="defer" src="_static/mathjax/tex-chtml.js"></script><span class="math">x</span>'
     (tmp_path / "math.html").write_text(local)
+    rebuilt = local.replace(".js", ".js?v=20daa33d")  # Sphinx's checksum, once the file is in the build
+    (tmp_path / "again.html").write_text(rebuilt)
     (tmp_path / "plain.html").write_text('<script src="https://cdn.example.org/mathjax/tex.js"></script><p>no math</p>')
     assert conf.unrendered_math(tmp_path) == []
     remote = '<script src="https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js"></script>'

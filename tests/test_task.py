@@ -65,7 +65,7 @@ def test_rover_task_parameters_come_from_the_task_section():
         task.sample(0, 3)
 
 
-# -- a 3-D toy robot, installed like a third party's plugin (tests/toy_plugin/safeguard_toy3d_plugin.py) -----------
+# -- a 3-D toy robot, installed like a third party's plugin (examples/safeguard_toy3d_plugin.py) -----------
 def test_evaluate_planner_runs_a_3d_robot_through_the_task_only(toy, capsys):
     from safeguard_core.cli import run
 

@@ -1,6 +1,6 @@
 """Issue 13's acceptance: a robot the framework has never heard of runs every command through the real CLI.
 
-The toy (tests/toy_plugin/safeguard_toy3d_plugin.py) is a 3-D double integrator with a position sensor, a task
+The toy (examples/safeguard_toy3d_plugin.py) is a 3-D double integrator with a position sensor, a task
 of random 3-D boxes and a go-to-goal planner, installed as its own distribution exactly like a third party's.
 The reference ``ekf``, ``lqr``, ``probzonotope`` and ``exact`` components serve it unchanged. Each command's
 output is checked for content, not only for running: 3-D position sets that contain the reference, a

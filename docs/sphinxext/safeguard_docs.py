@@ -32,7 +32,7 @@ def _example_timed_out(signum, frame):
     raise TimeoutError(f"a gallery example ran longer than {EXAMPLE_SECONDS} s (EXAMPLE_SECONDS in docs/sphinxext)")
 
 
-_IMG = re.compile(r'<img[^>]*\ssrc="([^"]+)"')
+_IMG = re.compile(r'<img[^>]*\ssrc="([^"?#]+)')  # the file: without Sphinx's "?v=<checksum>" of a rebuild
 
 
 def missing_figures(outdir: Path) -> list[str]:
@@ -60,7 +60,7 @@ def missing_figures(outdir: Path) -> list[str]:
     return problems
 
 
-_SCRIPT = re.compile(r'<script[^>]*\ssrc="([^"]+)"')
+_SCRIPT = re.compile(r'<script[^>]*\ssrc="([^"?#]+)')
 
 
 def unrendered_math(outdir: Path) -> list[str]:

@@ -1,8 +1,9 @@
-"""A toy robot written entirely in the test suite, shaped like a third party's plugin: a 3-D double integrator
-(state ``[p (3), v (3)]``, input an acceleration) with a position sensor, a world of 3-D boxes as its task,
-and a trivial planner that heads for the goal. It exists to prove that every command runs for a robot the
-framework has never heard of (issue 13): nothing in ``safeguard_core`` knows its state, its parameters or
-its world. The reference ``ekf``, ``lqr``, ``probzonotope`` and ``exact`` components serve it unchanged."""
+"""A toy robot shaped like a third party's plugin: a 3-D double integrator (state ``[p (3), v (3)]``, input an
+acceleration) with a position sensor, a world of 3-D boxes as its task, and a trivial planner that heads for the
+goal. The gallery's "Writing a plugin" shows and runs it (``plot_writing_a_plugin.py``); the test suite installs
+it as its own distribution to prove that every command runs for a robot the framework has never heard of (issue
+13): nothing in ``safeguard_core`` knows its state, its parameters or its world. The reference ``ekf``, ``lqr``,
+``probzonotope`` and ``exact`` components serve it unchanged."""
 
 from __future__ import annotations
 
