@@ -31,7 +31,7 @@ import numpy as np
 from scipy import stats
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.reach import reach
+from safeguard_core.reach import reach_with_stack
 from safeguard_core.references import make_references
 from safeguard_core.simulate import simulate
 from safeguard_core.validate import coverage
@@ -44,18 +44,7 @@ scenario = load_scenario()
 stack = scenario.build(Session(), ("dynamics", "sensor", "estimator", "controller", "set_type"))
 dyn, m, P0 = stack.dynamics, scenario.m, stack.estimator.P0
 ref = make_references(dyn, scenario.world.start, np.asarray(scenario.simulation["reference_params"]))
-res = reach(
-    ref,
-    dyn,
-    stack.sensor,
-    stack.estimator,
-    stack.controller,
-    stack.set_type,
-    m,
-    P0=P0,
-    linearization=scenario.linearization,
-    keep=("state",),
-)
+res = reach_with_stack(stack, ref, keep=("state",))  # reach() with the stack's components, also keeping the state sets
 
 reports = {}
 for seed, model in enumerate(BIAS_MODELS):

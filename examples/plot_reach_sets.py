@@ -31,7 +31,7 @@ from matplotlib.patches import Patch
 
 from safeguard_core import Session
 from safeguard_core.plotting import draw_reference, draw_sets, draw_world
-from safeguard_core.reach import reach
+from safeguard_core.reach import reach_with_stack
 from safeguard_core.references import make_references
 from safeguard_core.risk import certified_levels, risk_bound
 from safeguard_core.safety import is_reach_safe
@@ -45,17 +45,7 @@ scenario = resolve_scenario(None, [START])  # the default scenario (``rover``) w
 stack = scenario.build(Session(), ("dynamics", "sensor", "estimator", "controller", "set_type", "collision_checker"))
 dyn, m = stack.dynamics, scenario.m
 ref = make_references(dyn, scenario.world.start, PARAMS)
-res = reach(
-    ref,
-    dyn,
-    stack.sensor,
-    stack.estimator,
-    stack.controller,
-    stack.set_type,
-    m,
-    P0=stack.estimator.P0,
-    linearization=scenario.linearization,
-)
+res = reach_with_stack(stack, ref)  # reach() with the stack's components, at the scenario's m, from the estimator's P0
 sets, end = res.position, ref.segment_end
 print(f"{ref.n_steps} steps: segment 0..{end}, braking tail {end}..{ref.n_steps}; dt = {ref.dt} s")
 

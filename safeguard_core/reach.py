@@ -56,7 +56,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Protocol, Sequence, cast
+from typing import Any, Protocol, Sequence, cast
 
 import numpy as np
 
@@ -967,3 +967,17 @@ def reach(
     seg = reference.segment_end
     assert end is not None  # recorded at step segment_end, checked above to be a step of the reference
     return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]))
+
+
+def reach_with_stack(stack: Any, reference: Reference, m: float | None = None, **options: Any) -> ReachResult:
+    """:func:`reach` of ``reference`` with the components of a built ``stack`` (``Scenario.build``'s, or any
+    object with the same attributes): at level ``m`` (the scenario's by default), from ``P0 = estimator.P0``
+    unless a ``start`` or ``P0`` is given, with the scenario's ``linearization`` unless one is given; the other
+    keywords go to :func:`reach` as they are."""
+    if options.get("start") is None:
+        options.setdefault("P0", stack.estimator.P0)
+    options.setdefault("linearization", stack.scenario.linearization)
+    level = stack.scenario.m if m is None else m
+    return reach(
+        reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, level, **options
+    )

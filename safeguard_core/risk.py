@@ -204,22 +204,12 @@ def plan_risk(
 
     A plugin fault on the way (reach, the set type, the checker) certifies nothing: every level is 0, the bound
     the vacuous 1, and ``error`` says why (a report must not die after the plan was executed)."""
-    from .reach import reach
+    from .reach import reach_with_stack
 
     sc = stack.scenario
     try:
         P0 = np.asarray(stack.estimator.P0 if P0 is None else P0, dtype=float)
-        res = reach(
-            reference,
-            stack.dynamics,
-            stack.sensor,
-            stack.estimator,
-            stack.controller,
-            stack.set_type,
-            RISK_LEVEL,
-            P0=P0,
-            linearization=linearization or sc.linearization,
-        )
+        res = reach_with_stack(stack, reference, RISK_LEVEL, P0=P0, linearization=linearization or sc.linearization)
         levels = certified_levels(
             res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
         )

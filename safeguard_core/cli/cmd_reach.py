@@ -100,22 +100,12 @@ def check_finite_result(what: str, *arrays: np.ndarray) -> None:
 
 def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
     """Position sets of one candidate (segment + braking tail) from the scenario's start, as JSON data."""
-    from ..reach import reach
+    from ..reach import reach_with_stack
     from ..references import make_references
 
     sc = stack.scenario
     ref = make_references(stack.dynamics, sc.world.start, params)
-    res = reach(
-        ref,
-        stack.dynamics,
-        stack.sensor,
-        stack.estimator,
-        stack.controller,
-        stack.set_type,
-        sc.m,
-        P0=stack.estimator.P0,
-        linearization=linearization,
-    )
+    res = reach_with_stack(stack, ref, linearization=linearization)
     c, G, E = res.position.confidence_parts(sc.m)
     from scipy import stats
 
@@ -183,7 +173,7 @@ def validate_scenario(
     stack, rollouts: int, bias_model: str, seed: int, alpha: float, linearization: str, params: np.ndarray | None = None
 ) -> dict[str, Any]:
     """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
-    from ..reach import reach
+    from ..reach import reach_with_stack
     from ..references import make_references
     from ..simulate import simulate
     from ..validate import coverage
@@ -195,18 +185,7 @@ def validate_scenario(
         "[simulation] reference_params" if params is None else "params",
     )
     ref = make_references(stack.dynamics, sc.world.start, p)
-    res = reach(
-        ref,
-        stack.dynamics,
-        stack.sensor,
-        stack.estimator,
-        stack.controller,
-        stack.set_type,
-        sc.m,
-        P0=stack.estimator.P0,
-        linearization=linearization,
-        keep=("state",),
-    )
+    res = reach_with_stack(stack, ref, linearization=linearization, keep=("state",))
     assert res.state is not None  # kept: keep=("state",)
     c, G, E = res.position.confidence_parts(sc.m)
     check_finite_result("validate", res.state.center, c, G, E)

@@ -89,7 +89,7 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
         new_grid,
         position_views,
     )
-    from ..reach import reach
+    from ..reach import reach_with_stack
     from .cmd_reach import position_names
 
     sc, dyn = stack.scenario, stack.dynamics
@@ -101,23 +101,12 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
         rows = [[ax] for ax in axes]
     else:
         fig, rows = new_grid(2, views, fig=fig)
-    P0 = np.asarray(stack.estimator.P0, dtype=float)
     for row, name in zip(rows, ("direct", "safeguarded")):
         plan, sim, met = result.plans[name], result.rollouts[name], result.metrics[name]
         levels = result.risks[name].levels
         res = None
         if plan.reference.n_steps:
-            res = reach(
-                plan.reference,
-                dyn,
-                stack.sensor,
-                stack.estimator,
-                stack.controller,
-                stack.set_type,
-                sc.m,
-                P0=P0,
-                linearization=sc.linearization,
-            )
+            res = reach_with_stack(stack, plan.reference)
         title = "planner alone" if name == "direct" else "safeguarded"
         for ax, view in zip(row, views):
             sdims = tuple(pos[i] for i in view)  # state coordinates of this view

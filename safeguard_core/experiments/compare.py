@@ -54,24 +54,14 @@ def set_widths(position: Any, m: float) -> np.ndarray:
 
 def _sets(stack: Any) -> dict[str, Any]:
     from ..cli.cmd_reach import check_candidate
-    from ..reach import reach
+    from ..reach import reach_with_stack
     from ..references import make_references
 
     sc = stack.scenario
     p = check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
     ref = make_references(stack.dynamics, sc.world.start, p)
     t0 = time.perf_counter()
-    res = reach(
-        ref,
-        stack.dynamics,
-        stack.sensor,
-        stack.estimator,
-        stack.controller,
-        stack.set_type,
-        sc.m,
-        P0=stack.estimator.P0,
-        linearization=sc.linearization,
-    )
+    res = reach_with_stack(stack, ref)
     elapsed = time.perf_counter() - t0
     L, _ = stack.estimator.gains(ref, stack.estimator.P0)
     w = set_widths(res.position, sc.m)  # (T, d)
