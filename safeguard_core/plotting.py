@@ -218,23 +218,28 @@ def draw_sets(
     m: float,
     dims: tuple[int, ...] = (0, 1),
     levels: np.ndarray | None = None,
+    select: np.ndarray | None = None,
     **style: Any,
 ) -> Any:
     """Outline every step's level-m position set (time is the last batch axis): its shadow on position
     coordinates ``dims`` (two of them), or, for three ``dims`` of a 3-D set, a wireframe of three rims. Sets with
     non-finite data (reach sets that diverged and overflowed: unbounded, never safe) have no outline and are
-    left out. ``levels`` (one per set, e.g. the certified levels m* of :mod:`safeguard_core.risk`) colour the sets
-    on ``LEVEL_CMAP`` over ``[0, LEVEL_MAX]`` instead of orange; the collection is returned (for a colour bar)."""
+    left out (:func:`diverged_steps` finds them, to mark them as a fault). ``select`` (flat indices into the batch)
+    draws only those sets (a verified candidate's executed steps). ``levels`` (one per drawn set, e.g. the
+    certified levels of a plan certificate) colour the sets on ``LEVEL_CMAP`` over ``[0, LEVEL_MAX]`` instead of
+    orange; the collection is returned (for a colour bar)."""
+    n_sets = int(np.prod(np.shape(sets.center)[:-1], dtype=np.int64))
+    pick = np.arange(n_sets) if select is None else np.asarray(select, dtype=np.intp).reshape(-1)
     if levels is not None:
         from matplotlib import colormaps
 
-        lv = np.broadcast_to(np.asarray(levels, dtype=float), np.shape(sets.center)[:-1]).reshape(-1)
+        lv = np.broadcast_to(np.asarray(levels, dtype=float).reshape(-1), pick.shape)
         colours = colormaps[LEVEL_CMAP](np.clip(lv, 0.0, LEVEL_MAX) / LEVEL_MAX)
     if len(dims) == 3:
         from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
         pts = wireframe_points(sets, m)
-        pts = pts.reshape(-1, pts.shape[-2], 3)
+        pts = pts.reshape((n_sets, 3) + pts.shape[-2:])[pick].reshape(-1, pts.shape[-2], 3)
         keep = np.isfinite(pts).all(axis=(-2, -1))
         loops = [np.concatenate([p, p[:1]]) for p in pts[keep]]
         colour: Any = "tab:orange" if levels is None else np.repeat(colours, 3, axis=0)[keep]
@@ -243,7 +248,7 @@ def draw_sets(
         return coll
     from matplotlib.collections import PolyCollection
 
-    pts = outline_points(sets, m, tuple(dims)).reshape(-1, N_DIRS, 2)
+    pts = outline_points(sets, m, tuple(dims)).reshape(-1, N_DIRS, 2)[pick]
     keep = np.isfinite(pts).all(axis=(-2, -1))
     colour = "tab:orange" if levels is None else colours[keep]
     coll = PolyCollection(
@@ -251,6 +256,16 @@ def draw_sets(
     )
     ax.add_collection(coll)
     return coll
+
+
+def diverged_steps(sets: ProbabilisticSet, m: float, extent: float) -> np.ndarray:
+    """Flat indices of the sets whose level-``m`` set is not finite or reaches farther than ``extent`` from its
+    centre along a coordinate (an analysis that diverged: drawn as a marked fault, never as a filled region)."""
+    lo, hi = sets.box(m)
+    c = np.asarray(sets.center)
+    with np.errstate(invalid="ignore", over="ignore"):
+        reach_ = np.maximum(np.abs(np.asarray(hi) - c), np.abs(c - np.asarray(lo))).reshape(-1, c.shape[-1])
+    return np.flatnonzero(~np.all(reach_ <= extent, axis=-1))
 
 
 def level_colorbar(fig: Any, ax: Any, label: str = "certified level m* of the step's set") -> None:

@@ -90,7 +90,8 @@ class ReachResult:
 
     ``position``/``state`` are in absolute coordinates (centred on the reference); ``joint`` is the joint
     deviation set ``ξ_k`` (kept only when asked for). ``P (..., N+1, n, n)`` is the estimator covariance.
-    ``end`` is the start of the next segment (the set at ``reference.segment_end``).
+    ``end`` is the start of the next segment (the set at ``reference.segment_end``). ``K (..., N, n_u, n)`` are the
+    controller gains the analysis used (checked plugin output): what the robot must run for these sets to hold.
     """
 
     position: ProbabilisticSet
@@ -98,6 +99,7 @@ class ReachResult:
     joint: ProbabilisticSet | None
     P: np.ndarray
     end: ReachStart
+    K: np.ndarray | None = None
 
 
 @functools.lru_cache(maxsize=16)
@@ -618,6 +620,7 @@ class LoopInputs:
         def flat(a: np.ndarray, r: int, c: int) -> np.ndarray:
             return _candidate_major(a, lead + (r, c)).reshape(B, N, r, c)
 
+        self.gains = K  # as the controller answered (checked), for ReachResult.K
         self.A, self.Bm, self.K, self.L = flat(A, n, n), flat(Bm, n, n_u), flat(K, n_u, n), flat(L, n, n_z)
         Cc = _constant_matrix(C)
         self.C = flat(C, n_z, n) if Cc is None else _candidate_major(Cc, (1, 1, n_z, n))
@@ -890,6 +893,7 @@ def reach(
             None,
             inputs.P,
             ReachStart(at_end, inputs.P[..., seg, :, :]),
+            inputs.gains,
         )
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
     # Initial capacity of the recorded generators: the bias generators (and the linearization bounds as
@@ -966,7 +970,7 @@ def reach(
     joint = type(joints[0]).stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None
     seg = reference.segment_end
     assert end is not None  # recorded at step segment_end, checked above to be a step of the reference
-    return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]))
+    return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]), mats.K)
 
 
 def reach_with_stack(stack: Any, reference: Reference, m: float | None = None, **options: Any) -> ReachResult:

@@ -10,7 +10,12 @@ from .checks import check_last_dim
 from .errors import PluginError
 from .interfaces import Dynamics, Reference
 
-__all__ = ["check_at_rest", "make_references"]
+__all__ = ["CONSISTENCY_TOL", "check_at_rest", "check_consistent", "make_references"]
+
+#: Dynamic consistency (``check_consistent``): ``|f(x̃_k, ũ_k) ⊖ x̃_{k+1}| <= CONSISTENCY_TOL · max(1, |x̃_{k+1}|)`` per
+#: component. Rounding of one step of a well-behaved model is about 1e-16 relative; 1e-9 leaves room for models that
+#: build their references with another, mathematically equal, formula than ``step``.
+CONSISTENCY_TOL = 1e-9
 
 
 def make_references(dynamics: Dynamics, x0: np.ndarray, params: np.ndarray) -> Reference:
@@ -48,4 +53,36 @@ def check_at_rest(dynamics: Any, x: np.ndarray, who: str) -> None:
         raise PluginError(
             f"{who}: expected a state at rest (the fail-safe from it holds still), got "
             f"{np.round(x, 6).tolist()}, which the fail-safe moves by {gap:.3g}"
+        )
+
+
+def consistency_gap(dynamics: Any, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``|f(x̃_k, ũ_k) ⊖ x̃_{k+1}|`` scaled by ``max(1, |x̃_{k+1}|)``, the largest component per step ``(..., N)``: how far
+    a reference is from satisfying the dynamics' own ``step`` (the model the analysis linearizes)."""
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    if u.shape[-2] == 0:
+        return np.zeros(u.shape[:-1])
+    xs, us = np.array(x[..., :-1, :]), np.array(u)  # copies: the plugin cannot reach the caller's arrays
+    xs.setflags(write=False)
+    us.setflags(write=False)
+    fx = np.asarray(dynamics.step(xs, us), dtype=float)
+    if fx.shape != xs.shape:
+        raise PluginError(f"{type(dynamics).__name__}.step: expected states of shape {xs.shape}, got {fx.shape}")
+    gap = np.abs(dynamics.difference(fx, x[..., 1:, :])) / np.maximum(1.0, np.abs(x[..., 1:, :]))
+    return np.where(np.isfinite(gap), gap, np.inf).max(axis=-1)
+
+
+def check_consistent(dynamics: Any, reference: Reference, who: str) -> None:
+    """The reference must satisfy ``x̃_{k+1} = f(x̃_k, ũ_k)`` (the dynamics' own ``step``) to ``CONSISTENCY_TOL`` at
+    every step: the analysis linearizes ``step`` about it, so a reference that ``segment`` or ``fail_safe`` built
+    with another motion than ``step`` would be tracked by a controller that the sets do not describe. Raises
+    :class:`~safeguard_core.errors.PluginError` naming the first step off."""
+    gap = consistency_gap(dynamics, reference.x, reference.u)
+    bad = np.flatnonzero(~(gap <= CONSISTENCY_TOL))
+    if bad.size:
+        k = int(bad[0])
+        raise PluginError(
+            f"{who}: expected a reference that satisfies the dynamics' own step, x[k+1] = f(x[k], u[k]) (to "
+            f"{CONSISTENCY_TOL:g} relative), got a gap of {float(gap[k]):.3g} at step {k} ({bad.size} steps off)"
         )

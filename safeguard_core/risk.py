@@ -177,42 +177,71 @@ def relevel(sets: ProbabilisticSet, levels: np.ndarray) -> ProbabilisticSet | No
 
 @dataclass(frozen=True)
 class PlanRisk:
-    """The certified levels of a plan's steps and its collision-probability bound."""
+    """The certified levels of a plan's steps and its collision-probability bound, with what it rests on: ``claim``
+    (:data:`safeguard_core.certificate.CLAIMS`; ``bound`` is None where the sets claim nothing) and a note why."""
 
     levels: np.ndarray  # m*_k per step of the executed reference, (N+1,)
-    bound: float  # min(1, Σ_k erfc(m*_k/√2))
+    bound: float | None  # min(1, Σ_k erfc(m*_k/√2)); None: the sets claim nothing
     error: str | None = None  # why no level could be certified (a plugin fault): the bound is then 1
+    claim: str = "approximation"
+    note: str | None = None
 
     def summary(self) -> dict[str, Any]:
         lv = self.levels
-        out: dict[str, float | int | str] = {
-            "risk_bound": float(self.bound),
+        out: dict[str, float | int | str | None] = {
+            "risk_bound": None if self.bound is None else float(self.bound),
+            "risk_claim": self.claim,
             "min_level": float(np.min(lv)) if lv.size else M_CAP,
             "worst_step": int(np.argmin(lv)) if lv.size else 0,
         }
+        if self.claim != "sound" and self.note:
+            out["risk_note"] = self.note
         if self.error is not None:
             out["risk_error"] = self.error
         return out
 
 
 def plan_risk(
-    stack: Any, reference: Reference, world: Any, *, linearization: str | None = None, P0: np.ndarray | None = None
+    stack: Any,
+    reference: Reference,
+    world: Any,
+    *,
+    linearization: str | None = None,
+    P0: np.ndarray | None = None,
+    gains: np.ndarray | None = None,
 ) -> PlanRisk:
-    """The bound of one executed ``reference`` (segments and tail, from the world's start): reach along the whole
-    reference from ``P0`` (default the estimator's) at ``RISK_LEVEL``, then :func:`certified_levels` on every step's
-    position set.
+    """The bound of a plan that was *not* verified (the planner alone's, for comparison): reach along the whole
+    ``reference`` (segments and tail, from the world's start) from ``P0`` (default the estimator's) at ``RISK_LEVEL``
+    with the plan's gain schedule ``gains`` (default: the controller's for the whole reference), then
+    :func:`certified_levels` on every step's position set. A safeguarded plan's bound is its certificate's
+    (:class:`safeguard_core.certificate.Certificate`), never this second analysis.
 
     A plugin fault on the way (reach, the set type, the checker) certifies nothing: every level is 0, the bound
     the vacuous 1, and ``error`` says why (a report must not die after the plan was executed)."""
-    from .reach import reach_with_stack
+    from .certificate import ScheduledGains, analysis_claim
+    from .reach import reach
 
     sc = stack.scenario
+    lin = linearization or sc.linearization
+    claim, note = analysis_claim(stack.set_type, lin)
     try:
         P0 = np.asarray(stack.estimator.P0 if P0 is None else P0, dtype=float)
-        res = reach_with_stack(stack, reference, RISK_LEVEL, P0=P0, linearization=linearization or sc.linearization)
+        controller = stack.controller if gains is None or reference.n_steps == 0 else ScheduledGains(gains)
+        res = reach(
+            reference,
+            stack.dynamics,
+            stack.sensor,
+            stack.estimator,
+            controller,
+            stack.set_type,
+            RISK_LEVEL,
+            P0=P0,
+            linearization=lin,
+        )
         levels = certified_levels(
             res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
         )
     except Exception as exc:  # noqa: BLE001 - any plugin's fault: nothing certified
-        return PlanRisk(np.zeros(reference.n_steps + 1), 1.0, describe_exception(exc))
-    return PlanRisk(levels, float(risk_bound(levels)))
+        return PlanRisk(np.zeros(reference.n_steps + 1), 1.0, describe_exception(exc), claim, note)
+    bound = None if claim == "none" else float(risk_bound(levels))
+    return PlanRisk(levels, bound, None, claim, note)

@@ -33,12 +33,13 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .certificate import Certificate, SetSpan, analysis_claim, fingerprint
 from .checks import check_covariance, readonly_copy
 from .errors import InputError, PluginError, describe_exception
-from .interfaces import Reference
-from .reach import ReachStart, initial_start, reach
-from .references import check_at_rest, make_references
-from .risk import RISK_LEVEL, certified_levels, step_risk
+from .interfaces import ProbabilisticSet, Reference
+from .reach import ReachResult, ReachStart, initial_start, reach
+from .references import check_at_rest, check_consistent, make_references
+from .risk import M_CAP, RISK_LEVEL, certified_levels, step_risk
 from .safety import finite_sets, is_reach_safe
 from .sampling import RandomSampler
 from .scenario import DISTANCES, check_world
@@ -101,11 +102,18 @@ class SegmentRecord:
 
 @dataclass
 class Plan:
-    """An executed plan: the concatenated verified reference (segments + final tail) and its history."""
+    """An executed plan: the concatenated reference (segments + final tail), the gain schedule that runs with it,
+    its history and, when the safeguard planned it, its :class:`~safeguard_core.certificate.Certificate`.
+
+    ``gains (N, n_u, n_x)``: each segment's part of its candidate's gains (the candidate = segment + its own tail,
+    as Algorithm 1 verified it), then the final tail's part of the last candidate's. Rollouts, the robot and
+    ``safeguard verify`` run exactly these; nobody asks the controller for the whole plan's gains."""
 
     reference: Reference
     segments: list[SegmentRecord]
     outcome: str  # "goal" | "fail-safe" | "max-segments" | "fault" (the planner alone only)
+    gains: np.ndarray | None = None
+    certificate: Certificate | None = None  # None: the planner alone (nothing was verified)
 
     @property
     def fault_count(self) -> int:
@@ -129,29 +137,72 @@ class Plan:
 
 
 class _Executed:
-    """The executed reference as it grows: segment parts, the last verified tail, and the step count.
-    ``finish`` appends that tail (braking after the goal or the last segment, or the previous fail-safe when
-    nothing new was verified). ``append`` cannot fail: it is called only with references already checked."""
+    """The executed plan as it grows: segment parts (states, inputs, gains, verified sets and levels), the last
+    verified tail, and the step count. ``finish`` appends that tail (braking after the goal or the last segment, or
+    the previous fail-safe when nothing new was verified). ``append`` cannot fail: it is called only with what was
+    already checked (private read-only arrays no plugin holds)."""
 
     def __init__(self, x0: np.ndarray, n_u: int) -> None:
+        n_x = x0.shape[-1]
         self.xs: list[np.ndarray] = [x0[None, :]]
         self.us: list[np.ndarray] = []
+        self.Ks: list[np.ndarray] = []
+        self.spans: list[SetSpan] = []
+        self.levels: list[np.ndarray] = []
+        self.segment_of: list[np.ndarray] = []
         # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
-        self.tail_x, self.tail_u = np.zeros((0, x0.shape[-1])), np.zeros((0, n_u))
+        self.tail_x, self.tail_u = np.zeros((0, n_x)), np.zeros((0, n_u))
+        self.tail_K = np.zeros((0, n_u, n_x))
+        self.tail_span: SetSpan | None = None
+        self.tail_levels = np.zeros(0)
         self.steps = 0
+        self.n_segments = 0
 
-    def append(self, ref: Reference) -> None:
-        """Add a checked segment (read-only arrays no plugin holds: ``_private`` or fresh from the core)."""
+    def append(
+        self,
+        ref: Reference,
+        K: np.ndarray | None = None,
+        sets: ProbabilisticSet | None = None,
+        levels: np.ndarray | None = None,
+    ) -> None:
+        """Add a checked segment; with ``K``, ``sets`` and ``levels`` (the verified candidate's gains, level-m position
+        sets and certified levels, one per step of the candidate) their executed parts too."""
         seg = ref.segment_end
+        first = 0 if self.steps == 0 and not self.us else 1  # the first segment brings its step 0 too
         self.xs.append(ref.x[1 : seg + 1])
         self.us.append(ref.u[:seg])
         self.tail_x, self.tail_u = ref.x[seg + 1 :], ref.u[seg:]
+        if K is not None:
+            self.Ks.append(K[:seg])
+            self.tail_K = K[seg:]
+        if sets is not None and levels is not None:
+            local = np.arange(first, seg + 1)
+            self.spans.append(SetSpan(sets, local, self.steps))
+            self.levels.append(levels[local])
+            self.segment_of.append(np.full(local.size, self.n_segments))
+            tail = np.arange(seg + 1, ref.n_steps + 1)
+            self.tail_span = SetSpan(sets, tail, self.steps)
+            self.tail_levels = levels[tail]
         self.steps += seg
+        self.n_segments += 1
 
-    def finish(self, dt: float) -> Reference:
+    def finish(self, dt: float) -> tuple[Reference, np.ndarray]:
+        """The executed reference and its gain schedule (read-only)."""
         x = np.concatenate(self.xs + [self.tail_x], axis=0)
         u = np.concatenate(self.us + [self.tail_u], axis=0)
-        return Reference(x, u, dt, self.steps)
+        K = np.concatenate(self.Ks + [self.tail_K], axis=0)
+        for a in (x, u, K):
+            a.setflags(write=False)
+        return Reference(x, u, dt, self.steps), K
+
+    def certified(self) -> tuple[tuple[SetSpan, ...], np.ndarray, np.ndarray] | None:
+        """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified."""
+        if not self.spans or self.tail_span is None:
+            return None
+        spans = tuple(self.spans) + ((self.tail_span,) if self.tail_span.local.size else ())
+        levels = np.concatenate(self.levels + [self.tail_levels])
+        seg_of = np.concatenate(self.segment_of + [np.full(self.tail_levels.size, self.n_segments - 1)])
+        return spans, levels, seg_of
 
 
 def _distance(
@@ -220,14 +271,29 @@ def checked_goal(task: Any, world: Any, position: np.ndarray) -> bool:
 
 
 def _private(ref: Reference) -> Reference:
-    """The chosen reference as private read-only arrays, taken when it was chosen: what is executed."""
+    """The chosen reference as private read-only arrays, taken when it was chosen: what is executed. No plugin ever
+    receives these arrays (``_handout`` gives plugins copies), so none can change them afterwards."""
     return Reference(readonly_copy(ref.x), readonly_copy(ref.u), ref.dt, ref.segment_end)
+
+
+_handout = _private  # a fresh read-only copy for the plugins: a plugin that writes into it changes only its copy
+
+
+def _check_unchanged(handed: Reference, private: Reference) -> None:
+    """A plugin that changed the copy of the reference it was handed (``setflags(write=True)`` and a write) is a
+    fault: the analysis it took part in may have seen other states than the ones executed."""
+    if not (np.array_equal(handed.x, private.x) and np.array_equal(handed.u, private.u)):
+        raise PluginError(
+            "a plugin changed the reference it was handed during the analysis of the chosen segment (the "
+            "states or inputs differ from the ones checked); the plan's verified fail-safe is taken"
+        )
 
 
 @dataclass(frozen=True)
 class RiskState:
-    """Under ``max_risk``: the executed steps' terms of the plan bound so far, and the risk analysis' start (its reach
-    at ``RISK_LEVEL``, chained segment by segment like the safety analysis)."""
+    """The executed steps' terms of the plan bound so far, and the risk analysis' start (its reach at ``RISK_LEVEL``,
+    chained segment by segment like the safety analysis, with the same gains): the certificate's levels come from it,
+    and ``max_risk`` reads ``spent``."""
 
     spent: float
     start: ReachStart
@@ -244,7 +310,10 @@ class _Step:
     checked: int
     start: ReachStart | None = None
     reached_goal: bool = False
-    risk: RiskState | None = None  # the plan bound's state after this segment (with max_risk only)
+    risk: RiskState | None = None  # the plan bound's state after this segment
+    gains: np.ndarray | None = None  # the verified candidate's gains (N_c, n_u, n_x)
+    sets: ProbabilisticSet | None = None  # its level-m position sets (N_c + 1,)
+    levels: np.ndarray | None = None  # the level each of its steps is certified clear at (>= m)
 
 
 class Safeguard:
@@ -269,6 +338,15 @@ class Safeguard:
         self.obstacles = tuple(self.world.obstacles)
         self.clock = clock
         self.linearization = self.config.linearization or self.scenario.linearization
+        self._fingerprint: tuple[str, dict[str, Any]] | None = None
+        if self.config.max_risk is not None:
+            steps = int(stack.dynamics.segment_steps) + int(stack.dynamics.fail_safe_steps) + 1
+            floor = steps * float(step_risk(np.asarray(M_CAP)))
+            if self.config.max_risk < floor:
+                raise InputError(
+                    f"max_risk: expected at least {floor:.3g} (the bound's floor: the {steps} steps of one candidate "
+                    f"at the widest level probed, m = {M_CAP:g}, each add erfc(m/sqrt 2)), got {self.config.max_risk:g}"
+                )
         n_x = int(stack.dynamics.n_x)
         P0 = np.asarray(stack.estimator.P0, dtype=float)
         if P0.shape != (n_x, n_x):
@@ -328,30 +406,11 @@ class Safeguard:
         )
 
     def _risk_terms(self, refs: Reference, risk: RiskState, time_offset: int) -> tuple[np.ndarray, Any]:
-        """The plan-bound terms ``(..., T)`` of ``refs``' steps by the risk analysis (reach at ``RISK_LEVEL`` from
-        ``risk.start``, then bisection of each step's certified level), step 0 zeroed after the first segment (it is
-        the previous segment's end, counted there); and that reach's result (its ``end`` continues the chain)."""
-        s = self.stack
-        res = reach(
-            refs,
-            s.dynamics,
-            s.sensor,
-            s.estimator,
-            s.controller,
-            s.set_type,
-            RISK_LEVEL,
-            start=risk.start,
-            linearization=self.linearization,
-        )
-        terms = step_risk(
-            certified_levels(
-                res.position,
-                s.collision_checker,
-                self.obstacles,
-                footprint=float(self.world.footprint),
-                time_offset=time_offset,
-            )
-        )
+        """The plan-bound terms ``(..., T)`` of ``refs``' steps (``erfc(max(m, m*_k)/√2)`` for candidates already safe
+        at ``m``; ``m*_k`` by the risk analysis: reach at ``RISK_LEVEL`` from ``risk.start``, then bisection), step 0
+        zeroed after the first segment (it is the previous segment's end, counted there); and that reach's result."""
+        res = self._analyse(refs, risk.start, RISK_LEVEL)
+        terms = step_risk(self._levels(res.position, time_offset, float(self.scenario.m)))
         if time_offset:
             terms[..., 0] = 0.0
         return terms, res
@@ -369,12 +428,6 @@ class Safeguard:
         assert max_risk is not None  # a RiskState exists only under max_risk
         out[out] = bound <= max_risk * (1.0 - 1e-12)
         return out
-
-    def segment_risk(self, ref: Reference, risk: RiskState, time_offset: int) -> RiskState:
-        """The risk state after executing a chosen (checked) reference: its steps ``1..segment_end`` (and step 0 for
-        the first segment) added to the bound, and the risk analysis' set at its segment end."""
-        terms, res = self._risk_terms(ref, risk, time_offset)
-        return RiskState(risk.spent + float(np.sum(terms[..., : ref.segment_end + 1])), res.end)
 
     def _check(self, refs: Reference, start: ReachStart, time_offset: int, risk: RiskState | None = None) -> np.ndarray:
         s = self.stack
@@ -411,25 +464,7 @@ class Safeguard:
 
     def _end_of(self, ref: Reference, start: ReachStart) -> ReachStart:
         """The analysis state at ``ref``'s segment end, checked: a finite set and a valid covariance."""
-        s = self.stack
-        end = reach(
-            ref,
-            s.dynamics,
-            s.sensor,
-            s.estimator,
-            s.controller,
-            s.set_type,
-            self.scenario.m,
-            start=start,
-            linearization=self.linearization,
-        ).end
-        if not np.all(finite_sets(end.joint, self.scenario.m)):
-            raise PluginError("reach: the set at the segment end is not finite")
-        try:
-            check_covariance("estimator covariance at the segment end", np.asarray(end.P, dtype=float))
-        except InputError as exc:
-            raise PluginError(f"estimator {type(s.estimator).__name__}: {exc}") from None
-        return end
+        return self._checked_end(self._analyse(ref, start, float(self.scenario.m)).end)
 
     def _candidates(
         self, x_ref: np.ndarray, params: np.ndarray, start: ReachStart, time_offset: int, risk: RiskState | None = None
@@ -504,7 +539,8 @@ class Safeguard:
         rng: np.random.Generator,
         risk: RiskState | None = None,
     ) -> _Step:
-        """One segment under the fault handler's scope: plan it, then everything needed to continue from it."""
+        """One segment under the fault handler's scope: plan it, then verify the chosen candidate once more on the
+        safeguard's private copy (:meth:`verify_chosen`) and everything needed to continue from it."""
         ref, params, choice, checked = self.plan_segment(x_ref, start, time_offset, rng, risk)
         if ref is None:
             return _Step(None, None, "fail-safe", checked)
@@ -515,11 +551,99 @@ class Safeguard:
                 f"planned segment: expected one reference with 0 < segment_end <= {ref.n_steps}, "
                 f"got batch shape {ref.batch_shape}, segment_end {seg}"
             )
-        check_at_rest(self.stack.dynamics, ref.x[-1], f"{type(self.stack.dynamics).__name__}.fail_safe: tail end")
-        end = self._end_of(ref, start)
+        if risk is None:
+            risk = RiskState(0.0, initial_start(self.stack.set_type, self.P0, RISK_LEVEL, int(self.stack.dynamics.n_x)))
+        end, K, sets, levels, after = self.verify_chosen(ref, start, time_offset, risk)
         goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
-        after = None if risk is None else self.segment_risk(ref, risk, time_offset)
-        return _Step(ref, params, choice, checked, end, goal, after)
+        return _Step(ref, params, choice, checked, end, goal, after, K, sets, levels)
+
+    def verify_chosen(
+        self, ref: Reference, start: ReachStart, time_offset: int, risk: RiskState
+    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, np.ndarray, RiskState]:
+        """Defence in depth for the chosen candidate ``ref`` (the safeguard's private copy): it must satisfy the
+        dynamics' own ``step`` (``check_consistent``) and end at rest; then it is analysed once more, with plugins
+        handed copies of it, and its level-``m`` sets must be safe again (Eqn 14) — these sets, the gains that
+        analysis used and the end set are what the certificate keeps and the robot runs. The risk analysis (at
+        ``RISK_LEVEL`` from ``risk.start``) must use the same gains bit for bit; it gives each step's certified level
+        ``max(m, m*_k)``. A plugin that changed its copy of the reference, a controller that answers other gains for
+        the same reference, a set that is not safe again: :class:`~safeguard_core.errors.PluginError` (a fault).
+
+        Returns ``(end, K, sets, levels, risk after the segment)``."""
+        s, m = self.stack, float(self.scenario.m)
+        dyn = s.dynamics
+        who = type(dyn).__name__
+        check_consistent(dyn, ref, f"{who}.segment/fail_safe: the chosen reference")
+        check_at_rest(dyn, ref.x[-1], f"{who}.fail_safe: tail end")
+        handed = _handout(ref)
+        res = self._analyse(handed, start, m)
+        K = self._checked_gains(res, ref)
+        safe = is_reach_safe(
+            res, s.collision_checker, self.obstacles, m, footprint=self.world.footprint, time_offset=time_offset
+        )
+        if not bool(np.all(safe)):
+            raise PluginError(
+                "the chosen candidate is not safe when analysed again on the safeguard's own copy (a plugin answers "
+                "differently for the same reference)"
+            )
+        end = self._checked_end(res.end)
+        risk_ref = _handout(ref)
+        risk_res = self._analyse(risk_ref, risk.start, RISK_LEVEL)
+        if risk_res.K is None or not np.array_equal(np.asarray(risk_res.K), K):
+            raise PluginError(
+                f"controller {type(s.controller).__name__}.gains: answered different gains for the same reference "
+                "(the risk analysis and the safety analysis must run the gains the robot runs)"
+            )
+        _check_unchanged(handed, ref)
+        _check_unchanged(risk_ref, ref)
+        levels = self._levels(risk_res.position, time_offset, m)
+        terms = step_risk(levels)
+        if time_offset:
+            terms[0] = 0.0  # the previous segment's end, counted there
+        after = RiskState(risk.spent + float(np.sum(terms[: ref.segment_end + 1])), risk_res.end)
+        return end, K, res.position, readonly_copy(levels), after
+
+    def _analyse(self, ref: Reference, start: ReachStart, level: float) -> ReachResult:
+        s = self.stack
+        return reach(
+            ref,
+            s.dynamics,
+            s.sensor,
+            s.estimator,
+            s.controller,
+            s.set_type,
+            level,
+            start=start,
+            linearization=self.linearization,
+        )
+
+    def _checked_gains(self, res: ReachResult, ref: Reference) -> np.ndarray:
+        dyn = self.stack.dynamics
+        want = ref.batch_shape + (ref.n_steps, int(dyn.n_u), int(dyn.n_x))
+        if res.K is None or np.shape(res.K) != want:
+            raise PluginError(f"reach: expected the gains it ran of shape {want}, got {np.shape(res.K)}")
+        return readonly_copy(res.K)
+
+    def _levels(self, positions: ProbabilisticSet, time_offset: int, m: float) -> np.ndarray:
+        """Each step's certified level: ``max(m, m*_k)`` with ``m*_k`` from the risk analysis' sets (the step's level-m
+        set of the safety analysis is certified clear already; either claim bounds the step's probability)."""
+        levels = certified_levels(
+            positions,
+            self.stack.collision_checker,
+            self.obstacles,
+            footprint=float(self.world.footprint),
+            time_offset=time_offset,
+            lower=m,
+        )
+        return np.maximum(levels, m)
+
+    def _checked_end(self, end: ReachStart) -> ReachStart:
+        if not np.all(finite_sets(end.joint, self.scenario.m)):
+            raise PluginError("reach: the set at the segment end is not finite")
+        try:
+            check_covariance("estimator covariance at the segment end", np.asarray(end.P, dtype=float))
+        except InputError as exc:
+            raise PluginError(f"estimator {type(self.stack.estimator).__name__}: {exc}") from None
+        return end
 
     def _step_within_budget(
         self,
@@ -578,9 +702,7 @@ class Safeguard:
         executed = _Executed(x_ref, dyn.n_u)
         records: list[SegmentRecord] = []
         outcome = "max-segments"
-        risk = None  # the plan bound's state, with max_risk: nothing spent, the risk analysis from P0
-        if self.config.max_risk is not None:
-            risk = RiskState(0.0, initial_start(s.set_type, self.P0, RISK_LEVEL, dyn.n_x))
+        risk = RiskState(0.0, initial_start(s.set_type, self.P0, RISK_LEVEL, dyn.n_x))  # nothing spent, from P0
         try:
             self.warm_up()
         except BaseException as exc:  # noqa: BLE001 - a broken stack faults in the first (timed, reported) segment
@@ -599,13 +721,58 @@ class Safeguard:
                 outcome = "fail-safe"
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
-            executed.append(step.reference)
+            executed.append(step.reference, step.gains, step.sets, step.levels)
+            assert step.risk is not None  # verify_chosen always continues the risk chain
             risk = step.risk
             start, x_ref = step.start, step.reference.x[step.reference.segment_end]
             if step.reached_goal:
                 outcome = "goal"
                 break
-        return Plan(executed.finish(float(dyn.dt)), records, outcome)
+        reference, gains = executed.finish(float(dyn.dt))
+        return Plan(reference, records, outcome, gains, self._certificate(executed, reference))
+
+    def fingerprint(self) -> tuple[str, dict[str, Any]]:
+        """The scenario fingerprint of this safeguard's plans (:func:`safeguard_core.certificate.fingerprint`)."""
+        if self._fingerprint is None:
+            self._fingerprint = fingerprint(self.stack, self.world, self.linearization)
+        return self._fingerprint
+
+    def _certificate(self, executed: _Executed, reference: Reference) -> Certificate:
+        """The certificate of an executed plan from what ``verify_chosen`` kept per segment. Before any verified
+        segment the robot stays at rest at the start: step 0's set is ``ξ_0``'s (no plugin is asked for it) and its
+        level comes from the start set itself (0 if the checker faults: nothing certified)."""
+        s, m = self.stack, float(self.scenario.m)
+        got = executed.certified()
+        if got is None:
+            x0 = reference.x[:1]
+            ref0 = Reference(x0, reference.u[:0], reference.dt, 0)
+            n_x = int(s.dynamics.n_x)
+            sets0 = self._analyse(ref0, initial_start(s.set_type, self.P0, m, n_x), m).position
+            try:
+                wide = self._analyse(ref0, initial_start(s.set_type, self.P0, RISK_LEVEL, n_x), RISK_LEVEL).position
+                levels = certified_levels(
+                    wide, s.collision_checker, self.obstacles, footprint=float(self.world.footprint)
+                )
+            except Exception:  # noqa: BLE001 - a plugin's fault: nothing certified for the start
+                levels = np.zeros(1)
+            spans, seg_of = (SetSpan(sets0, np.arange(1), 0),), np.full(1, -1)
+        else:
+            spans, levels, seg_of = got
+        claim, reason = analysis_claim(s.set_type, self.linearization)
+        fp, data = self.fingerprint()
+        return Certificate(
+            m=m,
+            linearization=self.linearization,
+            claim=claim,
+            claim_reason=reason,
+            P0=self.P0,
+            spans=spans,
+            levels=readonly_copy(levels),
+            segment_of_step=seg_of,
+            tail_start=reference.segment_end,
+            fingerprint=fp,
+            fingerprint_data=data,
+        )
 
 
 def plan_direct(stack: Any, world: Any = None) -> Plan:
@@ -632,16 +799,34 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
             ref = make_references(dyn, x_ref, mode)
             _check_references(dyn, ref, x_ref)
             goal = checked_goal(task, world, ref.x[ref.segment_end, pos])
+            elapsed = time.perf_counter() - t0  # the planner's time; the gains are the controller's (untimed)
+            K = controller_gains(stack.controller, ref, dyn)
         except BaseException as exc:  # noqa: BLE001 - the baseline records its fault and stops
             if isinstance(exc, KeyboardInterrupt):
                 raise
             records.append(SegmentRecord(n, "fault", None, 0, time.perf_counter() - t0, describe_exception(exc)))
             outcome = "fault"
             break
-        records.append(SegmentRecord(n, "mode", mode.tolist(), 0, time.perf_counter() - t0))
-        executed.append(ref)
+        records.append(SegmentRecord(n, "mode", mode.tolist(), 0, elapsed))
+        executed.append(ref, K)
         x_ref = ref.x[ref.segment_end]
         if goal:
             outcome = "goal"
             break
-    return Plan(executed.finish(float(dyn.dt)), records, outcome)
+    reference, gains = executed.finish(float(dyn.dt))
+    return Plan(reference, records, outcome, gains)
+
+
+def controller_gains(controller: Any, ref: Reference, dynamics: Any) -> np.ndarray:
+    """``controller.gains(ref)`` for one reference, checked (a finite float array of shape ``(N, n_u, n_x)``) and
+    copied read-only; anything else is a :class:`~safeguard_core.errors.PluginError`."""
+    want = (ref.n_steps, int(dynamics.n_u), int(dynamics.n_x))
+    K = controller.gains(_handout(ref))
+    if type(K) is not np.ndarray or K.shape != want:
+        raise PluginError(
+            f"{type(controller).__name__}.gains: expected gains of shape {want}, got "
+            f"{'shape ' + str(K.shape) if type(K) is np.ndarray else type(K).__name__}"
+        )
+    if not np.all(np.isfinite(K)):
+        raise PluginError(f"{type(controller).__name__}.gains: expected finite gains, got NaN or infinity")
+    return readonly_copy(K)

@@ -258,6 +258,7 @@ class Scenario:
         the simulation settings are checked against them (start length, position dimensions, start inside
         the bounds and clear of the obstacles, reference parameters, rollouts that fit in memory)."""
         built: dict[str, Any] = {}
+        provenance: dict[str, dict[str, Any]] = {}
         deps: dict[str, Any] = {"m": self.m, "world": self.world}
         order = sorted(kinds, key=lambda k: KINDS.index(k) if k in KINDS else len(KINDS))
         for kind in order:
@@ -273,10 +274,12 @@ class Scenario:
                     ) from None
                 _check_interface(kind, name, obj)
                 built[kind] = obj
+                provenance[kind] = _provenance(session, kind, name, self.safeguard["sampler_options"])
                 continue
             obj = session.build(kind, self.plugin(kind), self.params(kind), **deps)
             _check_interface(kind, self.plugin(kind), obj)
             built[kind] = obj
+            provenance[kind] = _provenance(session, kind, self.plugin(kind), self.params(kind))
             if kind in ("dynamics", "sensor", "task"):
                 deps[kind] = obj
             if kind == "dynamics":
@@ -292,7 +295,7 @@ class Scenario:
                     f"{' or '.join(f'{k}-D' for k in dims)} position sets, but dynamics "
                     f"'{self.plugin('dynamics')}' has {d} position dimensions"
                 )
-        return Stack(self, built)
+        return Stack(self, built, provenance)
 
     def _check_against_dynamics(self, dyn: Any) -> None:
         check_world(self.world, dyn, "[world]", f"dynamics '{self.plugin('dynamics')}'", ScenarioError)
@@ -334,12 +337,29 @@ class Stack:
 
     scenario: Scenario
     parts: dict[str, Any]
+    #: Per kind: the plugin, its parameters with defaults filled in, its distribution and version (what a plan's
+    #: fingerprint binds: :func:`safeguard_core.certificate.fingerprint`).
+    provenance: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __getattr__(self, kind: str) -> Any:
         try:
             return self.parts[kind]
         except KeyError:
             raise AttributeError(kind) from None
+
+
+def _provenance(session: Any, kind: str, name: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """What built a component: plugin name, parameters (defaults filled in, plain data), distribution, version."""
+    from importlib import metadata
+
+    comp = session.get(kind, name)
+    merged = {key: to_plain(value) for key, value in comp.defaults().items()}
+    merged.update(to_plain(dict(params)))
+    try:
+        version = metadata.version(comp.distribution)
+    except (metadata.PackageNotFoundError, ValueError):
+        version = "unknown"
+    return {"plugin": name, "params": merged, "distribution": comp.distribution, "version": version}
 
 
 def _core_default_sampler(session: Any, safeguard: Mapping[str, Any]) -> bool:

@@ -279,6 +279,12 @@ class PPOPlanner(Planner):
     def __repr__(self) -> str:
         return f"PPOPlanner(weights={self.weights_source!r}, sampling={self.sampling!r}, std={self.std})"
 
+    def content_fingerprint(self) -> str:
+        """The loaded weights by content hash (a plan certificate's fingerprint binds them, not their file name)."""
+        from safeguard_core.certificate import array_digest
+
+        return array_digest(self.params)
+
     # -- inference ----------------------------------------------------------------------------------
     def mean(self, observations: np.ndarray) -> np.ndarray:
         """Raw (unclipped) policy mean ``(..., n_act)`` for observations ``(..., n_obs)``."""

@@ -32,6 +32,7 @@ COMMAND_MODULES: list[str] = [
     "safeguard_core.cli.cmd_bench_sets",
     "safeguard_core.cli.cmd_compare",
     "safeguard_core.cli.cmd_bench_check",
+    "safeguard_core.cli.cmd_verify",
 ]
 
 

@@ -27,36 +27,36 @@ RUN_OUTPUTS = ("summary.json", "plan.json", RUN_PNG)
 
 
 def plan_json(result: Any, stack: Any) -> dict[str, Any]:
-    """Both planned references (x̃, ũ per step, dt) with start, obstacles and goal: replayable anywhere."""
+    """Both planned references (x̃, ũ per step at full precision, dt) with the gain schedule that runs (``K``), the
+    world, and the safeguarded plan's certificate (:func:`safeguard_core.certificate.certificate_json`): replayable
+    anywhere, and re-checkable by ``safeguard verify``."""
+    from ..certificate import certificate_json, world_data
     from .cmd_reach import state_names
 
     world = result.world
-
-    def obstacle(o: Any) -> dict[str, Any]:
-        o = o.at(0)
-        if hasattr(o, "half_sizes"):
-            return {"type": "box", "center": o.center.tolist(), "half_sizes": o.half_sizes.tolist()}
-        if hasattr(o, "radius"):
-            return {"type": "disk", "center": o.center.tolist(), "radius": o.radius}
-        return {"type": "polygon", "vertices": o.vertices.tolist()}
-
+    wd = world_data(world)
     plans = {}
     for name, plan in result.plans.items():
         ref = plan.reference
-        plans[name] = {
+        entry: dict[str, Any] = {
             "outcome": plan.outcome,
             "dt": ref.dt,
             "tail_start": ref.segment_end,
-            "x_ref": ref.x.round(10).tolist(),
-            "u_ref": ref.u.round(10).tolist(),
+            "x_ref": ref.x.tolist(),
+            "u_ref": ref.u.tolist(),
+            "K": np.asarray(plan.gains).tolist(),
             "segments": [s.__dict__ for s in plan.segments],
         }
+        if plan.certificate is not None:
+            entry["certificate"] = certificate_json(plan.certificate)
+        plans[name] = entry
     return {
         "state": state_names(stack.dynamics),
-        "start": np.asarray(world.start).tolist(),
-        "obstacles": [obstacle(o) for o in world.obstacles],
-        "goal": {"center": world.goal.center.tolist(), "half_sizes": world.goal.half_sizes.tolist()},
-        "footprint": world.footprint,
+        "world": wd,
+        "start": wd["start"],
+        "obstacles": wd["obstacles"],
+        "goal": wd["goal"],
+        "footprint": wd["footprint"],
         "plans": plans,
     }
 
@@ -74,12 +74,19 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
     """Fig. 3/4-style picture of an episode (``run_episode``'s result): both plans with their m-level position
     sets and rollouts. Drawn into ``fig`` if given (a pyplot figure, say), else into a new Agg figure; returned.
 
+    The safeguarded plan shows its certificate's sets, coloured by the level each step is certified clear at: the
+    sets Algorithm 1 verified, not a second analysis. The planner alone was never verified: its sets come from an
+    analysis of its plan with its own gain schedule (dashed outline); steps where that analysis diverged are marked
+    as a fault (a red cross and a note), never drawn as a filled region.
+
     Two position coordinates: one top view per plan (left: planner alone, right: safeguarded). Three: one row
     per plan with a 3-D view, the top view (first–second coordinate) and the side view (first–third).
     A plan that failed safe at its first segment has a reference of one state and no input: its panels show
-    the world, the start and the rollouts (which stay at the start), and no reachable sets.
+    the world, the start and the rollouts (which stay at the start).
     """
+    from ..certificate import ScheduledGains
     from ..plotting import (
+        diverged_steps,
         draw_reference,
         draw_rollouts,
         draw_sets,
@@ -89,7 +96,7 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
         new_grid,
         position_views,
     )
-    from ..reach import reach_with_stack
+    from ..reach import reach
     from .cmd_reach import position_names
 
     sc, dyn = stack.scenario, stack.dynamics
@@ -101,32 +108,69 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
         rows = [[ax] for ax in axes]
     else:
         fig, rows = new_grid(2, views, fig=fig)
+    bounds = np.asarray(result.world.bounds, dtype=float)
+    extent = 10.0 * float(np.max(bounds[:, 1] - bounds[:, 0]))
     for row, name in zip(rows, ("direct", "safeguarded")):
         plan, sim, met = result.plans[name], result.rollouts[name], result.metrics[name]
-        levels = result.risks[name].levels
-        res = None
-        if plan.reference.n_steps:
-            res = reach_with_stack(stack, plan.reference)
+        cert = plan.certificate
+        # (sets, their executed steps, levels) to draw
+        layers: list[tuple[Any, np.ndarray, np.ndarray]] = []
+        fault: str | None = None
+        if cert is not None:
+            layers = [(sp.sets, sp.local, cert.levels[sp.offset + sp.local]) for sp in cert.spans]
+        elif plan.reference.n_steps:
+            try:
+                sets = reach(
+                    plan.reference,
+                    dyn,
+                    stack.sensor,
+                    stack.estimator,
+                    ScheduledGains(plan.gains),
+                    stack.set_type,
+                    sc.m,
+                    P0=stack.estimator.P0,
+                    linearization=sc.linearization,
+                ).position
+                steps = np.arange(plan.reference.n_steps + 1)
+                bad = diverged_steps(sets, sc.m, extent)
+                if bad.size:
+                    fault = f"analysis diverged from step {int(bad[0])} (not drawn)"
+                layers = [(sets, np.setdiff1d(steps, bad), result.risks[name].levels[np.setdiff1d(steps, bad)])]
+            except Exception as exc:  # noqa: BLE001 - the baseline's picture: its analysis may fault
+                fault = f"no sets: {type(exc).__name__}"
         title = "planner alone" if name == "direct" else "safeguarded"
+        bound = met.get("risk_bound")
+        claim = met.get("risk_claim", "approximation")
+        risk_text = (
+            "no risk bound (the sets claim nothing)"
+            if bound is None
+            else f"P(collision) ≤ {bound:.2g}" + ("" if claim == "sound" else " (approx.)")
+        )
         for ax, view in zip(row, views):
             sdims = tuple(pos[i] for i in view)  # state coordinates of this view
             draw_world(ax, result.world, view, names)
-            if res is None:  # fail-safe at segment 0: nothing to reach; mark the start instead
+            if not plan.reference.n_steps:  # fail-safe at segment 0: mark the start
                 start = np.asarray(result.world.start, dtype=float)
                 ax.plot(*(start[i] for i in sdims), "k^", ms=6, label="start")
-            else:
-                draw_sets(ax, res.position, sc.m, view, levels=levels)
+            for sets, steps, levels in layers:
+                if steps.size:
+                    style = {} if cert is not None else {"linestyle": "--"}
+                    draw_sets(ax, sets, sc.m, view, levels=levels, select=steps, **style)
+            if fault is not None:
+                x_bad = plan.reference.x[-1]
+                ax.plot(*(x_bad[i] for i in sdims), "rx", ms=10, mew=2)
+                ax.text(0.02, 0.02, fault, transform=ax.transAxes, color="red", fontsize="small")
             draw_rollouts(ax, sim, sdims, max_lines=100)
             draw_reference(ax, plan.reference, sdims)
             head = (
-                f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%},"
-                f" P(collision) ≤ {met['risk_bound']:.2g}"
+                f"{title}: {plan.outcome}, safe {met['safe_fraction']:.0%}, goal {met['goal_fraction']:.0%}, "
+                + risk_text
             )
             ax.set_title(head if view == views[0] else ("top" if view == (0, 1) else "side"), fontsize="medium")
         level_colorbar(fig, row[-1])
     fig.suptitle(
-        f"{sc.name}: m = {sc.m:g} position sets coloured by the level m* at which each is certified clear, "
-        "rollouts (blue; red = collided)"
+        f"{sc.name}: m = {sc.m:g} position sets coloured by the level at which each is certified clear "
+        "(safeguarded: the verified sets), rollouts (blue; red = collided)"
     )
     return fig
 

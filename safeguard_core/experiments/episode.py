@@ -2,9 +2,11 @@
 Monte Carlo rollouts tracking each planned reference to its end (goal + braking, or the fail-safe).
 
 A rollout is *safe* when its true position never enters an obstacle (point robot unless the world has a
-footprint); it *reaches the goal* when it is safe and its true position enters the goal box. Each plan also gets
-its certified collision-probability bound (:func:`safeguard_core.risk.plan_risk`), ``risk_bound``, to hold the
-measured collision fraction against.
+footprint); it *reaches the goal* when it is safe and its true position enters the goal box. Rollouts run the plan's
+own gain schedule (``Plan.gains``: what was verified), never the controller's gains for the whole plan. The
+safeguarded plan's ``risk_bound`` and ``min_level`` are its certificate's (the levels Algorithm 1 certified, with the
+claim they rest on); the planner alone was never verified, so its bound comes from an analysis of its plan with its
+own gain schedule (:func:`safeguard_core.risk.plan_risk`), for comparison only.
 
 Random streams: the safeguarded planning (the sampler's draws) uses the episode's generator itself; each planner's
 rollouts use a child stream of their own (``rng.spawn``, which draws nothing from the parent), so the planner
@@ -73,23 +75,29 @@ def run_episode(
     t_direct = time.perf_counter() - t0
     guard = Safeguard(stack, config, world=world)
     plans["safeguarded"] = guard.plan(rng)
-    P0 = np.asarray(stack.estimator.P0, dtype=float)
     rollouts, metrics, risks = {}, {}, {}
     for (name, plan), sim_rng in zip(plans.items(), sim_rngs):
+        cert = plan.certificate
+        P0 = np.asarray(stack.estimator.P0 if cert is None else cert.P0, dtype=float)
         sim = simulate(
             plan.reference,
             dyn,
             stack.sensor,
             stack.estimator,
-            stack.controller,
+            None,
             P0,
             sim_rng,
             n_rollouts,
             bias,
             world.obstacles,
             world.footprint,
+            gains=plan.gains,
         )
-        risks[name] = risk = plan_risk(stack, plan.reference, world, linearization=guard.linearization)
+        if cert is not None:
+            risk = PlanRisk(cert.levels, cert.risk_bound, claim=cert.claim, note=cert.claim_reason)
+        else:
+            risk = plan_risk(stack, plan.reference, world, linearization=guard.linearization, gains=plan.gains)
+        risks[name] = risk
         rollouts[name] = sim
         summ = plan.summary()
         n_seg = max(1, len(plan.segments))

@@ -1,0 +1,320 @@
+"""``safeguard verify``: an independent checker of a plan certificate, like a proof checker.
+
+From plan.json alone and a named scenario it rebuilds the analysis (Eqn 13) from ``P0`` along the executed
+reference, running the file's own gain schedule (:class:`~safeguard_core.certificate.ScheduledGains`), and checks
+every claim the certificate makes:
+
+``fingerprint``  the scenario's components, parameters, versions, weights, level, linearization and the file's world
+                 hash to the certificate's fingerprint (and the fingerprint to its own data);
+``start``        the reference starts at the world's start;
+``dynamics``     ``x̃_{k+1} = f(x̃_k, ũ_k)`` with the dynamics' own ``step`` at every step;
+``at rest``      the plan ends in a state the fail-safe holds still (the robot stops there);
+``sets``         the rebuilt level-``m`` position sets equal the certificate's (so the file's gains are the ones the
+                 sets were computed with);
+``clear``        every rebuilt level-``m`` set misses every obstacle (the collision checker, Eqn 14);
+``levels``       each step's certified level ``m_k > m`` holds on the rebuilt risk analysis (reach at ``RISK_LEVEL``);
+``risk bound``   ``risk_bound = min(1, Σ erfc(m_k/√2))`` and the claim matches what the set type and linearization
+                 support (``null`` where they claim nothing).
+
+Each failed claim is one line; the command exits 0 only if every claim holds. A file that is not a plan.json
+(not JSON, a missing key, a field of the wrong type) is bad input: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.special import erfc
+
+from .certificate import CERTIFICATE_FORMAT, ScheduledGains, analysis_claim, digest, fingerprint
+from .errors import InputError, SafeguardError
+from .interfaces import Reference
+from .obstacles import obstacle_from_dict
+from .reach import initial_start, reach
+from .references import CONSISTENCY_TOL, check_at_rest, consistency_gap
+from .risk import RISK_LEVEL, level_cap
+from .safety import checked_answer, finite_sets
+from .scenario import World, _world
+
+#: Largest plan.json read (a 20-segment rover plan is about 1 MB).
+MAX_PLAN_BYTES = 512 * 2**20
+#: Rebuilt sets must equal the certificate's to this, relative to the largest entry of the step's set.
+SET_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class PlanFile:
+    """The parts of a plan.json entry that ``verify`` checks."""
+
+    world: World
+    world_data: dict[str, Any]
+    x: np.ndarray
+    u: np.ndarray
+    K: np.ndarray
+    dt: float
+    tail_start: int
+    cert: dict[str, Any]
+
+
+def read_plan_file(path: str | os.PathLike[str], plan: str = "safeguarded") -> PlanFile:
+    """Read and shape-check one plan of a plan.json; a one-line :class:`~safeguard_core.errors.InputError` otherwise."""
+    p = Path(path)
+    try:
+        st = p.lstat()
+    except OSError:
+        raise InputError(f"{p}: expected a plan.json file, but no such file exists") from None
+    if stat.S_ISLNK(st.st_mode):
+        st = p.stat() if p.exists() else st
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{p}: expected a plan.json file, got {'a directory' if p.is_dir() else 'not a regular file'}")
+    if st.st_size > MAX_PLAN_BYTES:
+        raise InputError(f"{p}: expected a plan.json of at most {MAX_PLAN_BYTES // 2**20} MiB, got {st.st_size} bytes")
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise InputError(f"{p}: not a plan.json (not valid JSON: {str(exc).splitlines()[0]})") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read it ({exc.strerror or exc})") from None
+    where = f"{p}"
+    if not isinstance(data, dict) or not isinstance(data.get("plans"), dict):
+        raise InputError(f"{where}: not a plan.json (expected an object with 'plans', as `safeguard run` writes)")
+    plans = data["plans"]
+    if plan not in plans:
+        raise InputError(f"{where}: no plan {plan!r}; the file has {', '.join(map(repr, plans)) or 'none'}")
+    entry = plans[plan]
+    if not isinstance(entry, dict):
+        raise InputError(f"{where}: plans.{plan}: expected an object, got {type(entry).__name__}")
+    cert = entry.get("certificate")
+    if not isinstance(cert, dict):
+        raise InputError(
+            f"{where}: plans.{plan} has no certificate"
+            + (" (the planner alone is not verified)" if plan == "direct" else " (written by an older version?)")
+        )
+    if cert.get("format") != CERTIFICATE_FORMAT:
+        raise InputError(
+            f"{where}: plans.{plan}.certificate: expected format {CERTIFICATE_FORMAT}, got {cert.get('format')!r}"
+        )
+    if not isinstance(data.get("world"), dict):
+        raise InputError(f"{where}: expected a 'world' object (start, bounds, goal, obstacles), got none")
+    try:
+        world = _world(_world_table(data["world"]))
+    except SafeguardError as exc:
+        raise InputError(f"{where}: world: {exc}") from None
+
+    def array(name: str, value: Any, ndim: int) -> np.ndarray:
+        try:
+            a = np.array(value, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: plans.{plan}.{name}: expected a {ndim}-D array of numbers") from None
+        if a.ndim != ndim and not (a.size == 0 and ndim > 1):
+            raise InputError(f"{where}: plans.{plan}.{name}: expected a {ndim}-D array, got shape {a.shape}")
+        return a
+
+    x = array("x_ref", entry.get("x_ref"), 2)
+    u = array("u_ref", entry.get("u_ref"), 2)
+    K = array("K", entry.get("K"), 3)
+    dt, tail = entry.get("dt"), entry.get("tail_start")
+    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or not dt > 0:
+        raise InputError(f"{where}: plans.{plan}.dt: expected a time step > 0, got {dt!r}")
+    if not isinstance(tail, int) or isinstance(tail, bool):
+        raise InputError(f"{where}: plans.{plan}.tail_start: expected an integer, got {tail!r}")
+    return PlanFile(world, data["world"], x, u, K, float(dt), tail, cert)
+
+
+def _world_table(w: dict[str, Any]) -> dict[str, Any]:
+    """plan.json's world as a scenario ``[world]`` table (obstacles checked: a type ``verify`` cannot re-check is
+    bad input)."""
+    obstacles = w.get("obstacles", [])
+    if isinstance(obstacles, list):
+        for i, o in enumerate(obstacles):
+            if isinstance(o, dict) and o.get("type") not in ("box", "disk", "polygon"):
+                raise InputError(f"obstacles[{i}]: type {o.get('type')!r} cannot be re-checked (box, disk, polygon)")
+        for o in obstacles:
+            if isinstance(o, dict):
+                obstacle_from_dict(dict(o))
+    return {k: w[k] for k in ("bounds", "start", "goal", "footprint", "obstacles") if k in w}
+
+
+def _diff(a: Any, b: Any, path: str = "") -> list[str]:
+    """Paths where two plain-data trees differ (for the fingerprint message)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{path}.{k}" if path else str(k))
+        return out
+    return [] if a == b else [path or "(all)"]
+
+
+def verify_plan(stack: Any, plan: PlanFile) -> list[str]:
+    """Every failed claim of ``plan`` against the built scenario ``stack``, one line each (empty: all hold)."""
+    fails: list[str] = []
+    dyn = stack.dynamics
+    cert = plan.cert
+    n_x, n_u = int(dyn.n_x), int(dyn.n_u)
+    x, u, K = plan.x, plan.u, plan.K
+    T = u.shape[0] if u.ndim == 2 else -1
+
+    lin = cert.get("linearization")
+    fp, data = fingerprint(stack, plan.world, lin if isinstance(lin, str) else None)
+    if cert.get("fingerprint") != digest(cert.get("fingerprint_data")):
+        fails.append("fingerprint: the certificate's fingerprint is not the hash of its own fingerprint_data (edited)")
+    if cert.get("fingerprint") != fp:
+        where = _diff(cert.get("fingerprint_data"), data)
+        fails.append(
+            f"fingerprint: the plan was not made with this scenario (differs in: {', '.join(where[:6]) or 'the hash'}"
+            + (", ..." if len(where) > 6 else "")
+            + ")"
+        )
+    # the shapes every other claim needs
+    if x.shape != (T + 1, n_x) or u.shape != (T, n_u) or K.shape != (T, n_u, n_x):
+        fails.append(
+            f"shapes: expected x_ref (N+1, {n_x}), u_ref (N, {n_u}) and K (N, {n_u}, {n_x}), got {x.shape}, "
+            f"{u.shape} and {K.shape}"
+        )
+        return fails
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(K))):
+        fails.append("numbers: expected finite states, inputs and gains, got NaN or infinity")
+        return fails
+    start = np.asarray(plan.world.start, dtype=float)
+    if not np.array_equal(x[0], start):
+        fails.append(f"start: the reference starts at {x[0].tolist()}, the world's start is {start.tolist()}")
+    gap = consistency_gap(dyn, x, u)
+    bad = np.flatnonzero(~(gap <= CONSISTENCY_TOL))
+    if bad.size:
+        fails.append(
+            f"dynamics: x[k+1] = f(x[k], u[k]) fails at {bad.size} step(s), first at step {int(bad[0])} "
+            f"(gap {float(gap[bad[0]]):.3g}, tolerance {CONSISTENCY_TOL:g})"
+        )
+    try:
+        check_at_rest(dyn, x[-1], "end")
+    except SafeguardError as exc:
+        fails.append(f"at rest: the plan does not end at rest ({exc})")
+    if not 0 <= plan.tail_start <= T:
+        fails.append(f"tail: tail_start {plan.tail_start} is not a step of the plan (0..{T})")
+
+    m = cert.get("m")
+    if not isinstance(m, (int, float)) or isinstance(m, bool) or not 0 < float(m) <= 8:
+        fails.append(f"level: expected the certificate's m in (0, 8], got {m!r}")
+        return fails
+    m = float(m)
+    if lin not in ("gaussian", "zonotope", "off"):
+        fails.append(f"linearization: expected gaussian, zonotope or off, got {lin!r}")
+        return fails
+    claim, _ = analysis_claim(stack.set_type, lin)
+    if cert.get("claim") != claim:
+        fails.append(
+            f"claim: the certificate claims {cert.get('claim')!r}; the set type and linearization support {claim!r}"
+        )
+    try:
+        P0 = np.array(cert.get("P0"), dtype=float)
+        levels = np.array(cert.get("levels"), dtype=float)
+        sets = cert.get("position_sets") or {}
+        c0, G0, E0 = (np.array(sets.get(k), dtype=float) for k in ("center", "generators", "ellipsoid"))
+    except (TypeError, ValueError):
+        fails.append("certificate: P0, levels and position_sets must be arrays of numbers")
+        return fails
+    p = len(dyn.position_dims)
+    if levels.shape != (T + 1,) or c0.shape != (T + 1, p) or E0.shape != (T + 1, p, p) or G0.shape[:2] != (T + 1, p):
+        fails.append(
+            f"certificate: expected levels and position sets for the plan's {T + 1} steps, got levels of shape "
+            f"{levels.shape} and centres of shape {c0.shape}"
+        )
+        return fails
+    if P0.shape != (n_x, n_x):
+        fails.append(f"certificate: expected P0 of shape ({n_x}, {n_x}), got {P0.shape}")
+        return fails
+
+    ref = Reference(x, u, plan.dt, plan.tail_start if 0 <= plan.tail_start <= T else T)
+    schedule = ScheduledGains(K) if T else None
+    obstacles = tuple(plan.world.obstacles)
+    foot = float(plan.world.footprint)
+    steps = np.arange(T + 1)
+
+    def analysis(level: float) -> Any:
+        return reach(
+            ref,
+            dyn,
+            stack.sensor,
+            stack.estimator,
+            schedule if schedule is not None else stack.controller,
+            stack.set_type,
+            level,
+            start=initial_start(stack.set_type, P0, level, n_x),
+            linearization=lin,
+        ).position
+
+    try:
+        pos = analysis(m)
+        c, G, E = (np.asarray(a, dtype=float) for a in pos.confidence_parts(m))
+    except SafeguardError as exc:
+        fails.append(f"sets: the analysis cannot be rebuilt ({exc})")
+        return fails
+    scale = np.maximum(1.0, np.max(np.abs(np.concatenate([c0, E0.reshape(T + 1, -1)], axis=-1)), axis=-1))
+    g = max(G.shape[-1], G0.shape[-1])
+    Gp = np.concatenate([G, np.zeros(G.shape[:-1] + (g - G.shape[-1],))], -1)
+    G0p = np.concatenate([G0, np.zeros(G0.shape[:-1] + (g - G0.shape[-1],))], -1)
+    err = np.maximum.reduce(
+        [
+            np.max(np.abs(c - c0), axis=-1),
+            np.max(np.abs(E - E0), axis=(-2, -1)),
+            np.max(np.abs(Gp - G0p), axis=(-2, -1)) if g else np.zeros(T + 1),
+        ]
+    ) / np.maximum(scale, np.max(np.abs(G0p), axis=(-2, -1)) if g else scale)
+    off = np.flatnonzero(~(err <= SET_TOL))
+    if off.size:
+        fails.append(
+            f"sets: the rebuilt level-{m:g} position sets differ from the certificate's at {off.size} step(s), first "
+            f"at step {int(off[0])} (relative {float(err[off[0]]):.3g}): the gains, P0 or reference are not the ones "
+            "the sets were computed with"
+        )
+    checker = stack.collision_checker
+    who = f"collision checker {type(checker).__name__}.disjoint"
+    verified = T > 0 or plan.tail_start > 0
+    finite = np.asarray(finite_sets(pos, m), dtype=bool)
+    if verified and not np.all(finite):
+        fails.append(f"clear: the rebuilt level-{m:g} sets are not finite at {int(np.sum(~finite))} step(s)")
+    elif obstacles and verified:
+        clear = checked_answer(
+            checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=foot), (T + 1,), who
+        )
+        if not np.all(clear):
+            first = int(np.flatnonzero(~clear)[0])
+            fails.append(
+                f"clear: the rebuilt level-{m:g} sets touch an obstacle at {int(np.sum(~clear))} step(s), first at "
+                f"step {first}"
+            )
+    if verified and np.any(levels < m):
+        fails.append(f"levels: every step of a verified plan is certified at m = {m:g} at least, got {levels.min():g}")
+    high = levels > (m if verified else 0.0)
+    if np.any(high) and obstacles:
+        wide = analysis(RISK_LEVEL)
+        cap = level_cap(wide)
+        if np.any(levels[high] > cap):
+            fails.append(f"levels: a level above the sets' cap {cap:g}: {levels.max():g}")
+        bad_steps: list[int] = []
+        for level in np.unique(levels[high]):
+            at = levels == level
+            ans = checked_answer(
+                checker.disjoint(wide, obstacles, float(level), time_indices=steps, footprint=foot), (T + 1,), who
+            )
+            bad_steps += np.flatnonzero(at & ~ans).tolist()
+        if bad_steps:
+            fails.append(
+                f"levels: the certified level of {len(bad_steps)} step(s) does not hold on the rebuilt risk analysis, "
+                f"first at step {min(bad_steps)} (m = {levels[min(bad_steps)]:g})"
+            )
+    bound = cert.get("risk_bound")
+    want = None if claim == "none" else float(min(1.0, float(np.sum(erfc(levels / math.sqrt(2.0))))))
+    if want is None:
+        if bound is not None:
+            fails.append(f"risk bound: the sets claim nothing ({claim}), but the certificate states {bound!r}")
+    elif isinstance(bound, bool) or not isinstance(bound, (int, float)) or not abs(bound - want) <= 1e-12 * max(1, want):
+        fails.append(f"risk bound: the levels give {want:.6g}, the certificate states {bound!r}")
+    return fails
