@@ -126,6 +126,10 @@ class Dynamics(abc.ABC):
     param_names: tuple[str, ...] | None = None
     #: Optional: names of the state coordinates (default ``x0, x1, ...``), used by commands, JSON and plots.
     state_names: tuple[str, ...] | None = None
+    #: Whether the built-in scenario's component sections (the reference rover's: its sensor, EKF, LQR gains, task
+    #: and planner) apply to this dynamics, so that a scenario may leave them out. False for every other robot: a
+    #: missing section is then an error naming it, not the rover's numbers taken silently.
+    rover_defaults: bool = False
 
     @abc.abstractmethod
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ from .interfaces import ProbabilisticSet, Reference
 from .reach import ReachResult, ReachStart, initial_start, reach
 from .references import check_at_rest, check_consistent, make_references
 from .risk import M_CAP, RISK_LEVEL, certified_levels, step_risk
-from .safety import finite_sets, is_reach_safe
+from .safety import can_select, finite_sets, is_reach_safe, select
 from .sampling import RandomSampler
 from .scenario import DISTANCES, check_world
 
@@ -148,13 +148,15 @@ class _Executed:
         self.us: list[np.ndarray] = []
         self.Ks: list[np.ndarray] = []
         self.spans: list[SetSpan] = []
-        self.levels: list[np.ndarray] = []
+        self.levels: list[np.ndarray | None] = []
+        self.wide: list[tuple[ProbabilisticSet | None, np.ndarray, int]] = []  # risk-analysis sets, local, offset
         self.segment_of: list[np.ndarray] = []
         # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
         self.tail_x, self.tail_u = np.zeros((0, n_x)), np.zeros((0, n_u))
         self.tail_K = np.zeros((0, n_u, n_x))
         self.tail_span: SetSpan | None = None
-        self.tail_levels = np.zeros(0)
+        self.tail_levels: np.ndarray | None = np.zeros(0)
+        self.tail_wide: tuple[ProbabilisticSet | None, np.ndarray, int] | None = None
         self.steps = 0
         self.n_segments = 0
 
@@ -164,9 +166,11 @@ class _Executed:
         K: np.ndarray | None = None,
         sets: ProbabilisticSet | None = None,
         levels: np.ndarray | None = None,
+        wide: ProbabilisticSet | None = None,
     ) -> None:
-        """Add a checked segment; with ``K``, ``sets`` and ``levels`` (the verified candidate's gains, level-m position
-        sets and certified levels, one per step of the candidate) their executed parts too."""
+        """Add a checked segment; with ``K`` and ``sets`` (the verified candidate's gains and level-m position sets)
+        their executed parts too, and its certified ``levels`` (one per step of the candidate) or, when they are
+        not computed yet, the risk analysis' sets ``wide`` they come from (``Safeguard._certificate``)."""
         seg = ref.segment_end
         first = 0 if self.steps == 0 and not self.us else 1  # the first segment brings its step 0 too
         self.xs.append(ref.x[1 : seg + 1])
@@ -175,14 +179,16 @@ class _Executed:
         if K is not None:
             self.Ks.append(K[:seg])
             self.tail_K = K[seg:]
-        if sets is not None and levels is not None:
+        if sets is not None:
             local = np.arange(first, seg + 1)
-            self.spans.append(SetSpan(sets, local, self.steps))
-            self.levels.append(levels[local])
-            self.segment_of.append(np.full(local.size, self.n_segments))
             tail = np.arange(seg + 1, ref.n_steps + 1)
+            self.spans.append(SetSpan(sets, local, self.steps))
+            self.levels.append(None if levels is None else levels[local])
+            self.wide.append((wide, local, self.steps))
+            self.segment_of.append(np.full(local.size, self.n_segments))
             self.tail_span = SetSpan(sets, tail, self.steps)
-            self.tail_levels = levels[tail]
+            self.tail_levels = None if levels is None else levels[tail]
+            self.tail_wide = (wide, tail, self.steps)
         self.steps += seg
         self.n_segments += 1
 
@@ -195,14 +201,19 @@ class _Executed:
             a.setflags(write=False)
         return Reference(x, u, dt, self.steps), K
 
-    def certified(self) -> tuple[tuple[SetSpan, ...], np.ndarray, np.ndarray] | None:
-        """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified."""
-        if not self.spans or self.tail_span is None:
+    def certified(
+        self, levels_of: Callable[[ProbabilisticSet | None, np.ndarray, int], np.ndarray]
+    ) -> tuple[tuple[SetSpan, ...], np.ndarray, np.ndarray] | None:
+        """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified;
+        ``levels_of(wide, local, offset)`` gives the levels not computed during planning."""
+        if not self.spans or self.tail_span is None or self.tail_wide is None:
             return None
-        spans = tuple(self.spans) + ((self.tail_span,) if self.tail_span.local.size else ())
-        levels = np.concatenate(self.levels + [self.tail_levels])
-        seg_of = np.concatenate(self.segment_of + [np.full(self.tail_levels.size, self.n_segments - 1)])
-        return spans, levels, seg_of
+        tail = self.tail_span.local
+        spans = tuple(self.spans) + ((self.tail_span,) if tail.size else ())
+        parts = [lv if lv is not None else levels_of(*w) for lv, w in zip(self.levels, self.wide)]
+        parts.append(self.tail_levels if self.tail_levels is not None else levels_of(*self.tail_wide))
+        seg_of = np.concatenate(self.segment_of + [np.full(tail.size, self.n_segments - 1)])
+        return spans, np.concatenate(parts), seg_of
 
 
 def _distance(
@@ -313,7 +324,8 @@ class _Step:
     risk: RiskState | None = None  # the plan bound's state after this segment
     gains: np.ndarray | None = None  # the verified candidate's gains (N_c, n_u, n_x)
     sets: ProbabilisticSet | None = None  # its level-m position sets (N_c + 1,)
-    levels: np.ndarray | None = None  # the level each of its steps is certified clear at (>= m)
+    levels: np.ndarray | None = None  # the level each of its steps is certified clear at (>= m), under max_risk
+    wide: ProbabilisticSet | None = None  # its risk analysis' position sets (the levels come from them)
 
 
 class Safeguard:
@@ -553,22 +565,24 @@ class Safeguard:
             )
         if risk is None:
             risk = RiskState(0.0, initial_start(self.stack.set_type, self.P0, RISK_LEVEL, int(self.stack.dynamics.n_x)))
-        end, K, sets, levels, after = self.verify_chosen(ref, start, time_offset, risk)
+        end, K, sets, wide, levels, after = self.verify_chosen(ref, start, time_offset, risk)
         goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
-        return _Step(ref, params, choice, checked, end, goal, after, K, sets, levels)
+        return _Step(ref, params, choice, checked, end, goal, after, K, sets, levels, wide)
 
     def verify_chosen(
         self, ref: Reference, start: ReachStart, time_offset: int, risk: RiskState
-    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, np.ndarray, RiskState]:
+    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, ProbabilisticSet, np.ndarray | None, RiskState]:
         """Defence in depth for the chosen candidate ``ref`` (the safeguard's private copy): it must satisfy the
         dynamics' own ``step`` (``check_consistent``) and end at rest; then it is analysed once more, with plugins
         handed copies of it, and its level-``m`` sets must be safe again (Eqn 14) — these sets, the gains that
         analysis used and the end set are what the certificate keeps and the robot runs. The risk analysis (at
-        ``RISK_LEVEL`` from ``risk.start``) must use the same gains bit for bit; it gives each step's certified level
-        ``max(m, m*_k)``. A plugin that changed its copy of the reference, a controller that answers other gains for
-        the same reference, a set that is not safe again: :class:`~safeguard_core.errors.PluginError` (a fault).
+        ``RISK_LEVEL`` from ``risk.start``) must use the same gains bit for bit; its sets give each step's certified
+        level ``max(m, m*_k)`` (computed here under ``max_risk``, whose budget needs them now; else once the plan is
+        done, ``_certificate``: the bisection is not on the robot's planning path). A plugin that changed its copy of
+        the reference, a controller that answers other gains for the same reference, a set that is not safe again:
+        :class:`~safeguard_core.errors.PluginError` (a fault).
 
-        Returns ``(end, K, sets, levels, risk after the segment)``."""
+        Returns ``(end, K, sets, risk sets, levels or None, risk after the segment)``."""
         s, m = self.stack, float(self.scenario.m)
         dyn = s.dynamics
         who = type(dyn).__name__
@@ -595,12 +609,14 @@ class Safeguard:
             )
         _check_unchanged(handed, ref)
         _check_unchanged(risk_ref, ref)
+        if self.config.max_risk is None:
+            return end, K, res.position, risk_res.position, None, RiskState(risk.spent, risk_res.end)
         levels = self._levels(risk_res.position, time_offset, m)
         terms = step_risk(levels)
         if time_offset:
             terms[0] = 0.0  # the previous segment's end, counted there
         after = RiskState(risk.spent + float(np.sum(terms[: ref.segment_end + 1])), risk_res.end)
-        return end, K, res.position, readonly_copy(levels), after
+        return end, K, res.position, risk_res.position, readonly_copy(levels), after
 
     def _analyse(self, ref: Reference, start: ReachStart, level: float) -> ReachResult:
         s = self.stack
@@ -721,7 +737,7 @@ class Safeguard:
                 outcome = "fail-safe"
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
-            executed.append(step.reference, step.gains, step.sets, step.levels)
+            executed.append(step.reference, step.gains, step.sets, step.levels, step.wide)
             assert step.risk is not None  # verify_chosen always continues the risk chain
             risk = step.risk
             start, x_ref = step.start, step.reference.x[step.reference.segment_end]
@@ -737,12 +753,27 @@ class Safeguard:
             self._fingerprint = fingerprint(self.stack, self.world, self.linearization)
         return self._fingerprint
 
+    def _span_levels(self, wide: ProbabilisticSet | None, local: np.ndarray, offset: int) -> np.ndarray:
+        """The certified levels of a verified candidate's executed steps ``local`` (consecutive) from its risk
+        analysis' sets ``wide``: ``max(m, m*_k)``; ``m`` alone if the bisection faults (the level-m check stands)."""
+        m = float(self.scenario.m)
+        if not local.size:
+            return np.zeros(0)
+        if wide is None:
+            return np.full(local.size, m)
+        try:
+            sub = select(wide, local) if can_select(wide) else wide
+            lv = self._levels(sub, offset + int(local[0]) if can_select(wide) else offset, m)
+            return lv if can_select(wide) else lv[local]
+        except Exception:  # noqa: BLE001 - a plugin's fault after planning: the level-m certification stands
+            return np.full(local.size, m)
+
     def _certificate(self, executed: _Executed, reference: Reference) -> Certificate:
         """The certificate of an executed plan from what ``verify_chosen`` kept per segment. Before any verified
         segment the robot stays at rest at the start: step 0's set is ``ξ_0``'s (no plugin is asked for it) and its
         level comes from the start set itself (0 if the checker faults: nothing certified)."""
         s, m = self.stack, float(self.scenario.m)
-        got = executed.certified()
+        got = executed.certified(self._span_levels)
         if got is None:
             x0 = reference.x[:1]
             ref0 = Reference(x0, reference.u[:0], reference.dt, 0)
@@ -781,6 +812,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
     a mode that is not a finite ``(n_params,)`` vector inside the dynamics' limits) ends the plan there, with
     outcome ``"fault"``: the segments before it and the last one's braking tail are what was executed."""
     sc, dyn, planner, task = stack.scenario, stack.dynamics, stack.planner, stack.task
+    controller = getattr(stack, "controller", None)  # a stack built without one (training) has no gain schedule
     world = sc.world if world is None else world
     x_ref = np.array(world.start, dtype=float)
     pos = list(dyn.position_dims)
@@ -800,7 +832,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
             _check_references(dyn, ref, x_ref)
             goal = checked_goal(task, world, ref.x[ref.segment_end, pos])
             elapsed = time.perf_counter() - t0  # the planner's time; the gains are the controller's (untimed)
-            K = controller_gains(stack.controller, ref, dyn)
+            K = None if controller is None else controller_gains(controller, ref, dyn)
         except BaseException as exc:  # noqa: BLE001 - the baseline records its fault and stops
             if isinstance(exc, KeyboardInterrupt):
                 raise
@@ -814,7 +846,7 @@ def plan_direct(stack: Any, world: Any = None) -> Plan:
             outcome = "goal"
             break
     reference, gains = executed.finish(float(dyn.dt))
-    return Plan(reference, records, outcome, gains)
+    return Plan(reference, records, outcome, gains if controller is not None else None)
 
 
 def controller_gains(controller: Any, ref: Reference, dynamics: Any) -> np.ndarray:

@@ -54,6 +54,9 @@ BIAS_MODELS = ("constant", "corners", "white", "walk")
 SAFEGUARD_KEYS = ("sampler", "sampler_options", "max_candidates", "max_seconds", "batch_size", "distance", "max_risk")
 DISTANCES = ("parameter", "trajectory")
 SECTIONS = ("scenario", "world", "simulation", "safeguard") + KINDS
+#: Top-level key of raw scenario data listing component sections ``apply_overrides`` started from the built-in
+#: rover scenario (``Scenario.inherited``); not a section.
+INHERITED_KEY = "__inherited__"
 #: Largest scenario file read (a scenario is a few hundred bytes; this bounds parse time and memory).
 MAX_SCENARIO_BYTES = 64 * 2**20
 
@@ -151,6 +154,9 @@ class Scenario:
     safeguard: dict[str, Any] = field(default_factory=lambda: copy.deepcopy(SAFEGUARD_DEFAULTS))
     source: str = "<built-in>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    #: Component sections taken from the built-in rover scenario (left out of the file, or started from it by a
+    #: ``--set``): they apply only to dynamics that declare ``rover_defaults`` (the rover's; ``build`` checks).
+    inherited: tuple[str, ...] = ()
 
     def plugin(self, kind: str) -> str:
         return self.components[kind]["plugin"]
@@ -283,6 +289,7 @@ class Scenario:
             if kind in ("dynamics", "sensor", "task"):
                 deps[kind] = obj
             if kind == "dynamics":
+                self._check_inherited(obj)
                 self._check_against_dynamics(obj)
         if "dynamics" in built and "sensor" in built:
             self._check_rollouts(built["dynamics"], built["sensor"])
@@ -296,6 +303,20 @@ class Scenario:
                     f"'{self.plugin('dynamics')}' has {d} position dimensions"
                 )
         return Stack(self, built, provenance)
+
+    def _check_inherited(self, dyn: Any) -> None:
+        """The built-in sections are the rover's: for any other dynamics (one that does not declare
+        ``rover_defaults``) a component section the scenario leaves out is an error naming it, not the rover's
+        numbers taken silently."""
+        if not self.inherited or getattr(dyn, "rover_defaults", False) is True:
+            return
+        names = ", ".join(f"[{k}]" for k in self.inherited)
+        one = len(self.inherited) == 1
+        raise ScenarioError(
+            f"{self.source}: {names} {'is' if one else 'are'} missing; the built-in sections are the rover's and "
+            f"fill in only for its dynamics, but this scenario's dynamics is '{self.plugin('dynamics')}': add "
+            f"{'a table' if one else 'tables'} naming {'its' if one else 'their'} plugin (plugin = ...)"
+        )
 
     def _check_against_dynamics(self, dyn: Any) -> None:
         check_world(self.world, dyn, "[world]", f"dynamics '{self.plugin('dynamics')}'", ScenarioError)
@@ -314,6 +335,7 @@ class Scenario:
     def resolve(self, session: "Any") -> dict[str, Any]:
         """The scenario as plain data with every plugin default filled in (``safeguard scenario show``)."""
         out = copy.deepcopy(self.raw)
+        out.pop(INHERITED_KEY, None)
         for kind in KINDS:
             comp = session.get(kind, self.plugin(kind))
             merged = {"plugin": comp.name}
@@ -553,20 +575,27 @@ def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
 def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     """Validate plain scenario data; missing sections (and missing meta keys) come from the built-in default."""
     default = _parse(_default_text(), "<built-in rover.toml>")
-    unknown = sorted(set(data) - set(SECTIONS))
+    unknown = sorted(set(data) - set(SECTIONS) - {INHERITED_KEY})
     if unknown:
         raise ScenarioError(
             f"{source}: unknown section(s) {', '.join(map(repr, unknown))}; expected: {', '.join(SECTIONS)}"
         )
     merged: dict[str, Any] = {}
+    inherited = {str(k) for k in data.get(INHERITED_KEY, ()) if k in KINDS}
     for section in SECTIONS:
         given = data.get(section)
         if given is not None and not isinstance(given, Mapping):
             raise ScenarioError(f"{source}: [{section}] must be a table, got {type(given).__name__}")
         if section in ("scenario", "world", "simulation", "safeguard"):
             merged[section] = {**default.get(section, {}), **(given or {})}
+        elif given is not None:
+            merged[section] = dict(given)
         else:
-            merged[section] = dict(given) if given is not None else dict(default[section])
+            merged[section] = dict(default[section])
+            inherited.add(section)
+    inherited.discard("dynamics")
+    if inherited:
+        merged[INHERITED_KEY] = sorted(inherited)  # kept in raw: a re-resolved Scenario (overrides) still knows
     components: dict[str, dict[str, Any]] = {}
     for kind in KINDS:
         spec = merged[kind]
@@ -588,6 +617,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
         source=source,
         raw=merged,
         safeguard=_safeguard(merged["safeguard"]),
+        inherited=tuple(k for k in KINDS if k in inherited),
     )
 
 
@@ -673,30 +703,42 @@ def apply_overrides(data: Mapping[str, Any], overrides: "Any") -> dict[str, Any]
     """A copy of raw scenario ``data`` with ``overrides`` (``"SECTION.KEY=VALUE"`` strings or parsed pairs)
     applied, before validation (so every check applies to the result).
 
-    Sections the data leaves out start from the built-in default (as ``scenario_from_dict`` would fill them).
-    ``KIND.plugin=NAME`` naming another plugin than the data's *replaces* that component's section: its other
-    keys no longer apply (they belong to the old plugin), only the other ``--set KIND.KEY`` of the same call,
-    whatever their order; the same plugin name keeps the section."""
+    Sections the data leaves out start from the built-in default (as ``scenario_from_dict`` would fill them; a
+    component section so started is still the rover's, ``Scenario.inherited``), except that ``KIND.plugin=NAME``
+    for a section the data leaves out starts it as that plugin with its defaults. ``KIND.plugin=NAME`` naming
+    another plugin than the data's *replaces* that component's section: its other keys no longer apply (they
+    belong to the old plugin), only the other ``--set KIND.KEY`` of the same call, whatever their order; the same
+    plugin name keeps the section. ``safeguard.sampler=NAME`` naming another sampler drops ``sampler_options``
+    likewise."""
     parsed = [parse_override(o) if isinstance(o, str) else (tuple(o[0]), o[1]) for o in overrides]
     out = copy.deepcopy(dict(data))
     default = _parse(_default_text(), "<built-in rover.toml>")
-    for parts, value in parsed:
-        section = parts[0]
-        if section not in out:
-            out[section] = copy.deepcopy(default.get(section, {}))
-        if not isinstance(out[section], Mapping):
-            raise ScenarioError(
-                f"--set {'.'.join(parts)}: [{section}] must be a table, got {type(out[section]).__name__}"
-            )
-        out[section] = dict(out[section])
     # plugin changes first: they decide which section the other keys go to. The last --set KIND.plugin of a
     # kind is the one that counts (setting it away and back keeps the file's section).
     final_plugin = {
         parts[0]: value for parts, value in parsed if len(parts) == 2 and parts[0] in KINDS and parts[1] == "plugin"
     }
+    for parts, value in parsed:
+        section = parts[0]
+        if section not in out:
+            out[section] = copy.deepcopy(default.get(section, {}))
+            if section in final_plugin:  # the user names the plugin: its section starts from that alone
+                out[section] = {"plugin": final_plugin[section]}
+            elif section in KINDS and section != "dynamics":  # still the rover's section (Scenario.inherited)
+                out[INHERITED_KEY] = sorted(set(out.get(INHERITED_KEY, ())) | {section})
+        if not isinstance(out[section], Mapping):
+            raise ScenarioError(
+                f"--set {'.'.join(parts)}: [{section}] must be a table, got {type(out[section]).__name__}"
+            )
+        out[section] = dict(out[section])
     for kind, value in final_plugin.items():
         if out[kind].get("plugin") != value:
             out[kind] = {"plugin": value}
+    # likewise the sampler: another sampler's options do not apply to the new one (unless given in the same call)
+    sampler = [v for parts, v in parsed if parts == ("safeguard", "sampler")]
+    before = dict(data.get("safeguard") or default.get("safeguard") or {}).get("sampler", SAFEGUARD_DEFAULTS["sampler"])
+    if sampler and sampler[-1] != before and isinstance(out.get("safeguard"), Mapping):
+        out["safeguard"] = {k: v for k, v in out["safeguard"].items() if k != "sampler_options"}
     for parts, value in parsed:
         table, path = out, []
         for key in parts[:-1]:

@@ -40,7 +40,7 @@ from .obstacles import obstacle_from_dict
 from .reach import initial_start, reach
 from .references import CONSISTENCY_TOL, check_at_rest, consistency_gap
 from .risk import RISK_LEVEL, level_cap
-from .safety import checked_answer, finite_sets
+from .safety import can_select, checked_answer, finite_sets, select
 from .scenario import World, _world
 
 #: Largest plan.json read (a 20-segment rover plan is about 1 MB).
@@ -281,9 +281,7 @@ def verify_plan(stack: Any, plan: PlanFile) -> list[str]:
     if verified and not np.all(finite):
         fails.append(f"clear: the rebuilt level-{m:g} sets are not finite at {int(np.sum(~finite))} step(s)")
     elif obstacles and verified:
-        clear = checked_answer(
-            checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=foot), (T + 1,), who
-        )
+        clear = checked_answer(checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=foot), (T + 1,), who)
         if not np.all(clear):
             first = int(np.flatnonzero(~clear)[0])
             fails.append(
@@ -298,13 +296,17 @@ def verify_plan(stack: Any, plan: PlanFile) -> list[str]:
         cap = level_cap(wide)
         if np.any(levels[high] > cap):
             fails.append(f"levels: a level above the sets' cap {cap:g}: {levels.max():g}")
-        bad_steps: list[int] = []
-        for level in np.unique(levels[high]):
-            at = levels == level
-            ans = checked_answer(
-                checker.disjoint(wide, obstacles, float(level), time_indices=steps, footprint=foot), (T + 1,), who
-            )
-            bad_steps += np.flatnonzero(at & ~ans).tolist()
+        wide_finite = np.asarray(finite_sets(wide, RISK_LEVEL), dtype=bool)
+        bad_steps = np.flatnonzero(high & ~wide_finite).tolist()  # a level above m needs a finite wide set
+        for level in np.unique(levels[high & wide_finite]):
+            idx = np.flatnonzero((levels == level) & wide_finite)
+            if can_select(wide):  # only the steps that claim this level (the others may rightly not be finite)
+                ans = checker.disjoint(select(wide, idx), obstacles, float(level), time_indices=idx, footprint=foot)
+                ok = checked_answer(ans, (idx.size,), who)
+            else:
+                ans = checker.disjoint(wide, obstacles, float(level), time_indices=steps, footprint=foot)
+                ok = checked_answer(ans, (T + 1,), who)[idx]
+            bad_steps += idx[~ok].tolist()
         if bad_steps:
             fails.append(
                 f"levels: the certified level of {len(bad_steps)} step(s) does not hold on the rebuilt risk analysis, "
@@ -315,6 +317,6 @@ def verify_plan(stack: Any, plan: PlanFile) -> list[str]:
     if want is None:
         if bound is not None:
             fails.append(f"risk bound: the sets claim nothing ({claim}), but the certificate states {bound!r}")
-    elif isinstance(bound, bool) or not isinstance(bound, (int, float)) or not abs(bound - want) <= 1e-12 * max(1, want):
+    elif isinstance(bound, bool) or not isinstance(bound, (int, float)) or not abs(bound - want) <= 1e-12 * want:
         fails.append(f"risk bound: the levels give {want:.6g}, the certificate states {bound!r}")
     return fails

@@ -262,6 +262,8 @@ def test_set_applies_on_every_command(name, capsys, tmp_path, monkeypatch):
         argv += ["--out", "w.pt"]
     if name == "compare":
         argv += ["--out", "OUT", "--variant", "estimator.plugin=ekf"]
+    if name == "verify":
+        argv += ["plan.json"]  # no such file: the scenario is checked first
     code, out, err = cli(capsys, *argv, "--set", "scenario.m=abc")
     assert (code, out) == (2, ""), err
     assert err == "error: [scenario] m: expected a number in (0, 8], got 'abc'\n"

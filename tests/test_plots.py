@@ -130,7 +130,10 @@ def test_run_png_of_a_3d_plan(stack3d, position_sets):
     stopped = SimpleNamespace(x=rest.x[:1], u=rest.u[:0], dt=rest.dt, segment_end=0, n_steps=0)  # failed safe at once
     plans, rollouts, metrics, risks = {}, {}, {}, {}
     for name, r in (("direct", ref), ("safeguarded", stopped)):
-        plans[name] = SimpleNamespace(reference=r, outcome="goal" if r is ref else "fail-safe", segments=[])
+        gains = stack3d.controller.gains(ref) if r is ref else np.zeros((0, stack3d.dynamics.n_u, stack3d.dynamics.n_x))
+        plans[name] = SimpleNamespace(
+            reference=r, outcome="goal" if r is ref else "fail-safe", segments=[], gains=gains, certificate=None
+        )
         sim, met = _episode(stack3d, ref, rng)
         risks[name] = PlanRisk(np.linspace(0.0, 8.0, r.n_steps + 1), 0.5)  # sets coloured by their levels
         rollouts[name], metrics[name] = sim, dict(met, risk_bound=0.5)

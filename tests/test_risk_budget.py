@@ -12,7 +12,7 @@ import pytest
 
 from safeguard_core import Session, load_scenario
 from safeguard_core.errors import InputError
-from safeguard_core.risk import M_TOL, plan_risk
+from safeguard_core.risk import M_TOL, plan_risk, risk_bound
 from safeguard_core.safeguard import RiskState, Safeguard, SafeguardConfig
 
 
@@ -65,9 +65,18 @@ def test_a_risk_budget_holds_for_the_recomputed_plan_bound(stack, unbudgeted, fr
     budget = fraction * free.bound
     plan = Safeguard(stack, SafeguardConfig(max_candidates=60, max_risk=budget)).plan(np.random.default_rng(0))
     assert plan.reference.n_steps > 0, "a plan that never left the start tests nothing"
-    got = plan_risk(stack, plan.reference, stack.scenario.world)
-    assert got.bound <= budget
-    assert got.bound < free.bound
+    assert plan.certificate.risk_bound <= budget
+    got = recomputed_bound(stack, plan)
+    assert got <= budget * (1 + 1e-9)
+    assert got < free.bound
+
+
+def recomputed_bound(stack, plan):
+    """The plan's bound recomputed independently of Algorithm 1's chain: one reach along the whole executed reference
+    with its gain schedule (``plan_risk``), each step's level at least ``m`` (every executed step was certified at
+    ``m`` by the safety check), the union bound over the steps."""
+    levels = plan_risk(stack, plan.reference, stack.scenario.world, gains=plan.gains).levels
+    return float(risk_bound(np.maximum(levels, stack.scenario.m)))
 
 
 def test_without_accumulating_the_executed_risk_the_budget_would_be_broken(stack, unbudgeted, monkeypatch):
@@ -82,7 +91,7 @@ def test_without_accumulating_the_executed_risk_the_budget_would_be_broken(stack
         lambda self, refs, safe, offset, risk: original(self, refs, safe, offset, RiskState(0.0, risk.start)),
     )
     plan = Safeguard(stack, SafeguardConfig(max_candidates=60, max_risk=budget)).plan(np.random.default_rng(0))
-    assert plan_risk(stack, plan.reference, stack.scenario.world).bound > budget
+    assert recomputed_bound(stack, plan) > budget
 
 
 @pytest.mark.parametrize("bad", [0, -0.1, 1.5, float("nan"), True, "0.1"])

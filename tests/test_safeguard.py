@@ -200,7 +200,8 @@ class BrokenChecker:
 def test_every_fault_ends_in_the_verified_fail_safe(base, fault):
     script = [((0.0, 0.5), []), ((0.0, 0.5), [[0.2, 0.5]] * 4)]
     planner = ScriptedPlanner(script, fail={1: fault} if fault in ("raise", "nan") else None)
-    checker = BrokenChecker(base.collision_checker, fail_on_call=2) if fault == "checker" else None
+    # checker calls: segment 1's mode check, its re-check on the private copy (verify_chosen), then segment 2's mode
+    checker = BrokenChecker(base.collision_checker, fail_on_call=3) if fault == "checker" else None
     obstacles = [Box([0.0, 4.0], [0.5, 0.5])]
     if fault == "bad-samples":  # mode unsafe at segment 2 and samples outside the limits
         planner = ScriptedPlanner([((0.0, 0.5), []), ((0.0, 0.5), [[0.9, 0.5]] * 4)])

@@ -110,6 +110,8 @@ class Dubins(Dynamics):
     state_names = ("x", "y", "theta", "v")
     remainder_dims = (2, 3)  # the bound uses only the heading and speed intervals ...
     remainder_uses_du = False  # ... and no input interval (θ and v are affine in the input)
+    #: The built-in scenario's component sections (DESIGN §6) are this robot's: a scenario may leave them out.
+    rover_defaults = True
     #: What the uncertainty sweep scales (``Scenario.scaled_uncertainty``): the motion-noise covariance.
     uncertainty = {"motion_noise": "Q"}
 

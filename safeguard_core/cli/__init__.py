@@ -272,5 +272,28 @@ def run(argv: list[str] | None = None) -> int:
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 
+#: Environment variables that set the thread count of a BLAS or OpenMP library; when the user sets any of them, the
+#: command leaves the threads alone.
+LIBRARY_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS")
+
+
+def limit_library_threads() -> bool:
+    """One BLAS/OpenMP thread for this process and its children, unless the user set one of
+    ``LIBRARY_THREAD_VARS``: the analysis multiplies many small matrices, where library threads only contend with
+    the kernels' own candidate threads (a 4-state car's planning went from 2626 to 216 ms per segment). Returns
+    whether it limited them."""
+    import os
+
+    if any(os.environ.get(v) for v in LIBRARY_THREAD_VARS):
+        return False
+    for v in LIBRARY_THREAD_VARS:
+        os.environ[v] = "1"  # worker processes (campaign) start with it
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)  # libraries already loaded in this process
+    return True
+
+
 def entry() -> None:  # console-script target
+    limit_library_threads()
     sys.exit(run())

@@ -63,7 +63,10 @@ LOCK = "journal.lock"
 #    and the scenario fingerprint covers both.
 # 3: each planner's record gained "risk_bound" (the plan's certified collision-probability bound), and each unit's
 #    rollouts got child streams of their own (``run_episode``), which changes every rollout figure.
-JOURNAL_VERSION = 3
+# 4: rollouts run the plan's verified gain schedule (``Plan.gains``; with a finite-horizon LQR the whole plan's
+#    gains ran before), the safeguarded "risk_bound" is the plan certificate's (levels max(m, m*_k)), and it is null
+#    where the sets claim nothing (``certificate.analysis_claim``).
+JOURNAL_VERSION = 4
 BACKENDS = ("local", "ray")
 OUTPUTS = ("campaign.json", "campaign.csv", "fig4a.png")
 PLANNER_FIELDS = (
@@ -326,7 +329,7 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
             "path_length": float(m["path_length"]),
             "planning_time_per_segment_s": float(m["planning_time_per_segment_s"]),
             "candidates_per_segment": float(m["candidates_per_segment"]),
-            "risk_bound": float(m["risk_bound"]),
+            "risk_bound": None if m["risk_bound"] is None else float(m["risk_bound"]),
             "faults": [str(f) for f in m["faults"]],
         }
     out["unit_s"] = time.perf_counter() - t0
@@ -373,6 +376,16 @@ def _is_int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+def _mean_or_none(values: Sequence[Any]) -> float | None:
+    have = [float(v) for v in values if v is not None]
+    return float(np.mean(have)) if have else None
+
+
+def _max_or_none(values: Sequence[Any]) -> float | None:
+    have = [float(v) for v in values if v is not None]
+    return float(np.max(have)) if have else None
+
+
 def _is_real(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -387,7 +400,7 @@ _RECORD_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "path_length": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
     "planning_time_per_segment_s": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
     "candidates_per_segment": (lambda v: _is_real(v) and v >= 0, "a finite number >= 0"),
-    "risk_bound": (lambda v: _is_real(v) and 0.0 <= v <= 1.0, "a number in [0, 1]"),
+    "risk_bound": (lambda v: v is None or (_is_real(v) and 0.0 <= v <= 1.0), "a number in [0, 1] or null"),
     "faults": (lambda v: isinstance(v, list) and all(isinstance(f, str) for f in v), "a list of strings"),
 }
 
@@ -654,8 +667,9 @@ def aggregate(
                 "path_length": float(np.mean([p["path_length"] for p in per])),
                 "planning_time_per_segment_s": float(np.mean([p["planning_time_per_segment_s"] for p in per])),
                 "candidates_per_segment": float(np.mean([p["candidates_per_segment"] for p in per])),
-                "risk_bound": float(np.mean([p["risk_bound"] for p in per])),  # mean over the plans
-                "max_risk_bound": float(np.max([p["risk_bound"] for p in per])),
+                # mean over the plans that have one (null where the sets claim nothing)
+                "risk_bound": _mean_or_none([p["risk_bound"] for p in per]),
+                "max_risk_bound": _max_or_none([p["risk_bound"] for p in per]),
                 "collisions": int(sum(p["collisions"] for p in per)),
                 "rollouts": n_envs * rollouts,
                 "unsafe_envs": [ei for ei, p in enumerate(per) if p["collisions"]],
@@ -1010,7 +1024,10 @@ def read_campaign(directory: str | Path) -> dict[str, Any]:
             raise InputError(f"{where}: expected numbers q, r, b and total")
         for name in PLANNERS:
             p = s.get(name) if isinstance(s, dict) else None
-            if not isinstance(p, dict) or any(not _is_real(p.get(k)) for k, _, _ in TABLE_FIGURES):
+            if not isinstance(p, dict) or any(
+                k not in p or (not _is_real(p[k]) and not (k == "risk_bound" and p[k] is None))
+                for k, _, _ in TABLE_FIGURES
+            ):
                 raise InputError(
                     f"{where}: expected {name} figures {', '.join(k for k, _, _ in TABLE_FIGURES)} (a "
                     "campaign of an older format? rerun it)"
@@ -1051,7 +1068,9 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
     out = "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
     rows = [sorted(c["scenarios"], key=lambda s: (s["total"], s["q"], s["r"], s["b"])) for c in campaigns]
 
-    def cell(fmt: str, key: str, value: float) -> str:
+    def cell(fmt: str, key: str, value: float | None) -> str:
+        if value is None:  # a risk bound where the sets claim nothing
+            return "n/a"
         return fmt.format(1e3 * value if key == "planning_time_per_segment_s" else value)
 
     for per in zip(*rows):
@@ -1063,7 +1082,7 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
     means = ["all", "", "", f"{np.mean([s['direct']['goal_fraction'] for s in rows[0]]):.2%}"]
     for campaign_rows in rows:
         means += [
-            cell(fmt, k, float(np.mean([s["safeguarded"][k] for s in campaign_rows]))) for k, _, fmt in TABLE_FIGURES
+            cell(fmt, k, _mean_or_none([s["safeguarded"][k] for s in campaign_rows])) for k, _, fmt in TABLE_FIGURES
         ]
     out += "| " + " | ".join(means) + " |\n"
     notes = []

@@ -242,7 +242,7 @@ def compare_markdown(data: dict[str, Any]) -> str:
     out += line(
         "risk bound per plan, mean: safeguarded / planner alone",
         [
-            f"{r['campaign']['safeguarded']['risk_bound']:.3g} / {r['campaign']['direct']['risk_bound']:.3g}"
+            f"{_bound(r['campaign']['safeguarded']['risk_bound'])} / {_bound(r['campaign']['direct']['risk_bound'])}"
             for r in rows
         ],
     )
@@ -261,3 +261,8 @@ def compare_markdown(data: dict[str, Any]) -> str:
         f"{env['rollouts_per_env']} rollouts at the scenario's uncertainty, seed {data['seed']}.\n"
     )
     return out
+
+
+def _bound(value: float | None) -> str:
+    """A risk bound for the table: ``n/a`` where the sets claim nothing."""
+    return "n/a" if value is None else f"{value:.3g}"
