@@ -47,6 +47,19 @@ from .scenario import DISTANCES, check_world
 #: Candidates per reach call in :meth:`Safeguard.check`: large enough that the compiled kernels' threads have
 #: full blocks, small enough that a batch of any size stays at about 100 MB of working memory (rover).
 CHECK_CHUNK = 2048
+#: Working memory one chunk of :meth:`Safeguard.check` may claim by ``reach_bytes``' estimate: long candidates
+#: (``segment_steps = 5000``) are checked in smaller chunks instead of exhausting the machine.
+CHECK_MEMORY = 2**30
+
+
+def reach_bytes(n_steps: int, n_x: int, n_u: int, n_z: int, n_pos: int, n_generators: int) -> int:
+    """Estimated peak bytes of one candidate's analysis (reach and the check) over ``n_steps`` steps: the recorded
+    position sets (centre, ``n_generators`` generators, covariance per step) and the per-step loop matrices (Φ, the
+    noise covariance, the gains, Jacobians and covariances), with a factor 2 for temporaries (the rover measured
+    about 50 KB for 26 steps; this gives 100 KB)."""
+    d = 2 * n_x
+    per_step = n_pos * (n_generators + 1 + n_pos) + 2 * d * d + n_x * (3 * n_x + 2 * n_u + 2 * n_z) + d * n_z
+    return 16 * (n_steps + 1) * per_step
 
 
 @dataclass(frozen=True)
@@ -403,7 +416,8 @@ class Safeguard:
         to stay at most ``max_risk``."""
         batch = refs.batch_shape
         n = int(np.prod(batch, dtype=np.int64))
-        if n <= CHECK_CHUNK:
+        chunk = self.check_chunk(refs.n_steps)
+        if n <= chunk:
             return self._check(refs, start, time_offset, risk)
         if len(batch) > 1:  # a multi-dimensional batch: checked flat, answered in its shape
             flat = Reference(
@@ -413,9 +427,16 @@ class Safeguard:
                 refs.segment_end,
             )
             return self.check(flat, start, time_offset, risk).reshape(batch)
-        return np.concatenate(
-            [self._check(refs[i : i + CHECK_CHUNK], start, time_offset, risk) for i in range(0, n, CHECK_CHUNK)]
-        )
+        return np.concatenate([self._check(refs[i : i + chunk], start, time_offset, risk) for i in range(0, n, chunk)])
+
+    def check_chunk(self, n_steps: int) -> int:
+        """Candidates per reach call for references of ``n_steps`` steps: ``CHECK_CHUNK``, fewer when
+        :func:`reach_bytes` says that many would claim more than ``CHECK_MEMORY``; at least one."""
+        s = self.stack
+        dyn = s.dynamics
+        g = int(float(getattr(s.set_type, "order", 20.0)) * 2 * int(dyn.n_x))
+        each = reach_bytes(n_steps, int(dyn.n_x), int(dyn.n_u), int(s.sensor.n_z), len(dyn.position_dims), g)
+        return max(1, min(CHECK_CHUNK, CHECK_MEMORY // each))
 
     def _risk_terms(self, refs: Reference, risk: RiskState, time_offset: int) -> tuple[np.ndarray, Any]:
         """The plan-bound terms ``(..., T)`` of ``refs``' steps (``erfc(max(m, m*_k)/√2)`` for candidates already safe

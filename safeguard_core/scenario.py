@@ -289,7 +289,7 @@ class Scenario:
             if kind in ("dynamics", "sensor", "task"):
                 deps[kind] = obj
             if kind == "dynamics":
-                self._check_inherited(obj)
+                self._check_inherited(obj, kinds)
                 self._check_against_dynamics(obj)
         if "dynamics" in built and "sensor" in built:
             self._check_rollouts(built["dynamics"], built["sensor"])
@@ -304,14 +304,15 @@ class Scenario:
                 )
         return Stack(self, built, provenance)
 
-    def _check_inherited(self, dyn: Any) -> None:
+    def _check_inherited(self, dyn: Any, kinds: tuple[str, ...]) -> None:
         """The built-in sections are the rover's: for any other dynamics (one that does not declare
         ``rover_defaults``) a component section the scenario leaves out is an error naming it, not the rover's
-        numbers taken silently."""
-        if not self.inherited or getattr(dyn, "rover_defaults", False) is True:
+        numbers taken silently (among the ``kinds`` being built: training builds the dynamics and the task only)."""
+        missing = [k for k in self.inherited if k in kinds or (k == "sampler" and "sampler" in kinds)]
+        if not missing or getattr(dyn, "rover_defaults", False) is True:
             return
-        names = ", ".join(f"[{k}]" for k in self.inherited)
-        one = len(self.inherited) == 1
+        names = ", ".join(f"[{k}]" for k in missing)
+        one = len(missing) == 1
         raise ScenarioError(
             f"{self.source}: {names} {'is' if one else 'are'} missing; the built-in sections are the rover's and "
             f"fill in only for its dynamics, but this scenario's dynamics is '{self.plugin('dynamics')}': add "
@@ -622,13 +623,14 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
 
 
 def load_scenario(path: "str | os.PathLike[str] | Scenario | None" = None) -> Scenario:
-    """Read a scenario file (``None``: the built-in reference rover scenario) and validate its data. A
-    ``Scenario`` is returned as it is (the CLI resolves ``--scenario NAME|FILE`` and ``--set`` first)."""
+    """Read a scenario file or a registered scenario name, as ``--scenario`` takes them (``None``: the built-in
+    reference rover scenario), and validate its data. A ``Scenario`` is returned as it is (the CLI resolves
+    ``--scenario NAME|FILE`` and ``--set`` first)."""
     if isinstance(path, Scenario):
         return path
     if path is None:
         return scenario_from_dict(_parse(_default_text(), "<built-in rover.toml>"), "<built-in rover.toml>")
-    return scenario_from_dict(*_read_file(path))
+    return resolve_scenario(path)
 
 
 def _read_file(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str]:
@@ -789,8 +791,14 @@ def scenario_data(
     """The raw data and source name of a scenario file or registered name (see ``resolve_scenario``)."""
     if spec is not None and str(spec) == "":
         raise InputError(f"{option}: expected a scenario file or a registered scenario name, got ''")
+    if session is None and spec is not None and Path(spec).is_dir():  # a directory may be named like a scenario
+        from .registry import Session
+
+        session = Session()
     if spec is not None and (Path(spec).exists() or Path(spec).is_symlink()):
-        return _read_file(spec)
+        if not (Path(spec).is_dir() and str(spec) in session.scenarios):
+            return _read_file(spec)
+        # a directory named like a registered scenario does not hide it (a file of that name would be the file)
     if session is None:
         from .registry import Session
 

@@ -75,7 +75,9 @@ def test_rollouts_run_the_plan_gains_not_the_whole_plans():
     controller's gains for the whole plan (which is what ran before, 3 % off on the quadrotor)."""
     stack = _stack(*QUADROTOR)
     stack = replace(stack, scenario=replace(stack.scenario, max_segments=3))
-    res = run_episode(stack, stack.scenario.world, np.random.default_rng(1), 8, config=SafeguardConfig(max_candidates=30))
+    res = run_episode(
+        stack, stack.scenario.world, np.random.default_rng(1), 8, config=SafeguardConfig(max_candidates=30)
+    )
     plan, sim = res.plans["safeguarded"], res.rollouts["safeguarded"]
     ref = plan.reference
     d = stack.dynamics.difference(sim.x_hat[:, :-1], ref.x[:-1])  # (n, T, n_x)

@@ -193,16 +193,19 @@ def write_run_outputs(out_dir: Path, result: Any, stack: Any, summary: dict[str,
     """
     summary = dict(summary, files=["summary.json", "plan.json"])
     created = make_output_dir(out_dir)
+    stale = out_dir / RUN_PNG
     try:
         with Outputs(out_dir) as outputs:
             outputs.add("plan.json", json.dumps(to_plain(plan_json(result, stack)), indent=1, allow_nan=False))
             summary["elapsed_s"] = time.perf_counter() - t0
             outputs.add("summary.json", _json(summary))
+            # an earlier run's picture must not stay beside the new results, even if Ctrl-C comes while drawing
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
             outputs.commit()
     except BaseException:
         remove_created(created)
         raise
-    stale = out_dir / RUN_PNG
     try:
         png: bytes | None = run_png(result, stack)
     except Exception as exc:  # a drawing bug (a plugin's sets, matplotlib) must not lose the summary
@@ -217,6 +220,32 @@ def write_run_outputs(out_dir: Path, result: Any, stack: Any, summary: dict[str,
     summary["elapsed_s"] = time.perf_counter() - t0
     write_atomic(out_dir / "summary.json", _json(summary))
     return summary
+
+
+def _run_and_write(
+    stack: Any, scenario: Any, seed: int, n: int, bias: str, candidates: Any, config: Any, out_dir: Path, t0: float
+) -> dict[str, Any]:
+    """The demo's work under the --out lock: both plans, their rollouts, then the files."""
+    from ..experiments.episode import run_episode
+
+    rng = np.random.default_rng(seed)
+    result = run_episode(stack, scenario.world, rng, n, bias_model=bias, config=config)
+    summary = {
+        "scenario": scenario.name,
+        "seed": seed,
+        "rollouts": n,
+        "bias_model": bias,
+        "m": scenario.m,
+        "linearization": scenario.linearization,
+        "candidates_budget": candidates,
+        "sampler": scenario.safeguard["sampler"],
+        "safeguard": scenario.safeguard,
+        "direct": result.metrics["direct"],
+        "safeguarded": result.metrics["safeguarded"],
+        "elapsed_s": None,
+        "files": [],  # filled in as the files are written
+    }
+    return write_run_outputs(out_dir, result, stack, summary, t0)
 
 
 def register(main: click.Group, bench: click.Group) -> None:
@@ -245,10 +274,10 @@ def register(main: click.Group, bench: click.Group) -> None:
         """The main job: plan with the planner alone and safeguarded, simulate rollouts of both, write
         summary.json and plan.json, then run.png, to OUT (if the picture cannot be drawn, summary.json
         records why in plot_error)."""
-        from ..experiments.campaign import MAX_ROLLOUTS, budget_candidates
-        from ..experiments.episode import run_episode
+        from ..experiments.campaign import MAX_ROLLOUTS, budget_candidates, output_lock
+        from ..checks import check_rollouts
         from ..registry import Session
-        from ..safeguard import SafeguardConfig
+        from ..safeguard import Safeguard, SafeguardConfig
         from ..scenario import load_scenario
 
         t0 = time.perf_counter()
@@ -261,40 +290,27 @@ def register(main: click.Group, bench: click.Group) -> None:
             raise InputError(
                 f"{where}: expected an integer in [1, {MAX_ROLLOUTS}] (each rollout batch is held in memory), got {n}"
             )
+        dyn = stack.dynamics
+        steps = scenario.max_segments * int(dyn.segment_steps) + int(dyn.fail_safe_steps)  # the longest episode
+        check_rollouts("--rollouts" if rollouts is not None else "[simulation] rollouts", n, steps, dyn, stack.sensor)
         candidates = budget_candidates(scenario, candidates)  # None: [safeguard] max_candidates
         bias = bias_model or scenario.simulation["bias_model"]
         out_dir = Path(out)
         check_output_dir(out, RUN_OUTPUTS)  # before any work: nothing is created for a bad --out
-        rng = np.random.default_rng(seed)
-        result = run_episode(
-            stack,
-            scenario.world,
-            rng,
-            n,
-            bias_model=bias,
-            config=SafeguardConfig.from_scenario(scenario, max_candidates=candidates),
-        )
-        summary = {
-            "scenario": scenario.name,
-            "seed": seed,
-            "rollouts": n,
-            "bias_model": bias,
-            "m": scenario.m,
-            "linearization": scenario.linearization,
-            "candidates_budget": candidates,
-            "sampler": scenario.safeguard["sampler"],
-            "safeguard": scenario.safeguard,
-            "direct": result.metrics["direct"],
-            "safeguarded": result.metrics["safeguarded"],
-            "elapsed_s": None,
-            "files": [],  # filled in as the files are written
-        }
-        summary = write_run_outputs(out_dir, result, stack, summary, t0)
+        config = SafeguardConfig.from_scenario(scenario, max_candidates=candidates)
+        Safeguard(stack, config)  # its own checks (max_risk's floor, P0) before any work
+        created = make_output_dir(out_dir)
+        try:
+            with output_lock(out_dir, "run"):  # a campaign or another run into the same --out waits for none
+                summary = _run_and_write(stack, scenario, seed, n, bias, candidates, config, out_dir, t0)
+        except BaseException:
+            remove_created(created)
+            raise
         if as_json:
             emit_json(summary)
         else:
             for name in ("direct", "safeguarded"):
-                m = result.metrics[name]
+                m = summary[name]
                 click.echo(
                     f"{name:>11}: {m['outcome']:<12} safe {m['safe_fraction']:6.1%}  "
                     f"goal {m['goal_fraction']:6.1%}"

@@ -29,6 +29,7 @@ files intact. JSON is strict: no ``NaN``/``Infinity`` tokens.
 from __future__ import annotations
 
 import contextlib
+import errno
 import csv
 import hashlib
 import io
@@ -52,6 +53,7 @@ from ..atomic import (
     write_atomic,
 )
 from ..errors import InputError, SafeguardError
+from ..checks import MEMORY_LIMIT, check_rollouts
 from ..plain import to_plain
 from ..resources import is_package_file, package_file
 from .env import sample_worlds
@@ -521,8 +523,10 @@ def _append(fh: Any, record: dict[str, Any]) -> None:
 
 
 @contextlib.contextmanager
-def _campaign_lock(out_dir: Path) -> Iterator[None]:
-    """Hold an exclusive, non-blocking ``flock`` on ``out_dir/journal.lock`` (holding our pid) meanwhile.
+def _campaign_lock(out_dir: Path, who: str = "campaign") -> Iterator[None]:
+    """Hold an exclusive, non-blocking ``flock`` on ``out_dir/journal.lock`` (holding our pid) meanwhile: a campaign
+    and ``safeguard run`` (``who``) into the same ``--out`` exclude each other. A lock file that is a symbolic link
+    is refused, not followed (it could point anywhere).
 
     ``flock`` belongs to the open file and the kernel drops it when the process ends, however it ends: a
     lock file left by a dead process does not block (its stale pid is simply overwritten). The file is
@@ -535,9 +539,14 @@ def _campaign_lock(out_dir: Path) -> Iterator[None]:
         yield
         return
     path = out_dir / LOCK
+    if path.is_symlink():
+        raise InputError(f"--out: {path} is a symbolic link; refusing to follow it (remove it or use another --out)")
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)  # not O_TRUNC: the holder's pid stays readable
+        # not O_TRUNC: the holder's pid stays readable; O_NOFOLLOW: no symlink swapped in after the check above
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
     except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise InputError(f"--out: {path} is a symbolic link; refusing to follow it") from None
         raise output_error(path, exc, "create the lock file") from None
     try:
         try:
@@ -545,7 +554,7 @@ def _campaign_lock(out_dir: Path) -> Iterator[None]:
         except BlockingIOError:
             pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
             raise InputError(
-                f"--out {out_dir} is in use by another campaign (pid {pid}); wait for it to "
+                f"--out {out_dir} is in use by another campaign or run (pid {pid}); wait for it to "
                 "finish or use another --out directory"
             ) from None
         except OSError as exc:
@@ -561,6 +570,21 @@ def _campaign_lock(out_dir: Path) -> Iterator[None]:
         yield
     finally:
         os.close(fd)  # releases the lock
+
+
+@contextlib.contextmanager
+def output_lock(out_dir: Path, who: str = "run") -> Iterator[None]:
+    """The campaign's ``--out`` lock for another command (``safeguard run``): held meanwhile; a lock file this call
+    created is removed before the lock is released (a finished run leaves only its outputs)."""
+    path = out_dir / LOCK
+    fresh = not (path.exists() or path.is_symlink())
+    with _campaign_lock(out_dir, who):
+        try:
+            yield
+        finally:
+            if fresh:
+                with contextlib.suppress(OSError):
+                    path.unlink()
 
 
 # -- backends -------------------------------------------------------------------------------------------------------
@@ -812,6 +836,9 @@ def run_campaign(
     }
     # every component validates its parameters (a missing weights file...) before --out is touched
     built = sc.build(session)
+    # each worker holds one environment's rollout batch of the longest episode (estimated before any is allocated)
+    steps = sc.max_segments * int(built.dynamics.segment_steps) + int(built.dynamics.fail_safe_steps)
+    check_rollouts("--rollouts", rollouts, steps, built.dynamics, built.sensor, MEMORY_LIMIT / workers)
     # and the sweep can scale what the factors ask for (it fails alike for every factor other than 1)
     other = next((f for f in factors if f != 1), 1.0)
     sc.scaled_uncertainty(other, other, other, session)

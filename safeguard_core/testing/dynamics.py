@@ -9,8 +9,9 @@ and checks, raising ``AssertionError`` with the case that failed:
   linearization error than the bound;
 - the optional claims reach relies on for speed: the bound does not change when ``dx`` changes outside
   ``remainder_dims``, nor when ``du`` changes if ``remainder_uses_du`` is False;
-- every fail-safe tail ends at rest (the fail-safe from its last state holds still: the safeguard refuses a
-  tail that does not) and follows ``step``;
+- every segment and fail-safe tail follows ``step`` to ``references.CONSISTENCY_TOL`` (the safeguard refuses a
+  reference that does not: the analysis linearizes ``step``), and every tail ends at rest (the fail-safe from its
+  last state holds still);
 - the optional compiled ``remainder_kernel``: compiled for ``safeguard_core.kernels.REMAINDER_SIGNATURE`` and
   equal to ``remainder_bound`` (to 1e-12 relative) on every sampled case, both boxes, in blocks of 1 and of
   many candidates.
@@ -113,14 +114,23 @@ def check_dynamics(
 
 
 def _check_fail_safe(dyn: Dynamics, rng: np.random.Generator, count: int) -> None:
-    """Tails from the ends of random segments follow ``step`` and end at rest."""
+    """Random segments and the tails from their ends follow ``step`` (as the safeguard demands), and end at rest."""
     from ..errors import SafeguardError
-    from ..references import check_at_rest, make_references
+    from ..references import CONSISTENCY_TOL, check_at_rest, consistency_gap, make_references
 
     x0 = _states(dyn, rng, 1)[0][0]
     params = rng.uniform(dyn.param_low, dyn.param_high, size=(count, dyn.n_params))
     ref = make_references(dyn, np.broadcast_to(x0, (count, dyn.n_x)), params)
     seg = ref.segment_end
+    gap = consistency_gap(dyn, ref.x, ref.u)  # (count, N), relative
+    bad = np.argwhere(~(gap <= CONSISTENCY_TOL))
+    if bad.size:
+        i, k = (int(v) for v in bad[0])
+        raise AssertionError(
+            f"segment/fail_safe: the reference does not follow step(x, u): x[k+1] differs from f(x[k], u[k]) by "
+            f"{float(gap[i, k]):.3g} (relative) at step {k} ({'segment' if k < seg else 'tail'}) for segment "
+            f"parameters {params[i].tolist()}; the safeguard refuses such references"
+        )
     np.testing.assert_allclose(
         dyn.difference(dyn.step(ref.x[:, seg:-1], ref.u[:, seg:]), ref.x[:, seg + 1 :]),
         0.0,
