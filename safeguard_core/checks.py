@@ -306,3 +306,17 @@ def readonly_copy(a: Any) -> np.ndarray:
     out = np.array(a, dtype=float)
     out.setflags(write=False)
     return out
+
+
+def check_filter_noise(sensor: Any) -> None:
+    """For an estimator plugin: the run-time filter divides by the innovation covariance ``C P Cᵀ + R``, which is
+    singular as soon as the estimate is exact in a measured direction (``P0 = 0``, ``Q = 0``: a zero-noise scenario)
+    unless the sensor noise ``R`` is positive definite; such an ``R`` is refused here, naming the cause
+    (:class:`~safeguard_core.errors.InputError`), instead of a singular matrix mid-run."""
+    R = np.asarray(sensor.R, dtype=float)
+    w = np.linalg.eigvalsh(R) if R.size else np.zeros(0)
+    if w.size and not float(np.min(w)) > 0.0:
+        raise InputError(
+            "expected the sensor's noise covariance R to be positive definite (the filter divides by C P C^T + R), "
+            f"got R with smallest eigenvalue {float(np.min(w)):g}: a noise-free sensor needs a small positive R"
+        )

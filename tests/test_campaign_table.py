@@ -46,6 +46,7 @@ def campaign(goals, sampler="random", **over):
         "factors": [1.0, 2.0],
         "bias_model": "constant",
         "m": 3.0,
+        "baseline_fingerprint": "rover0123456789a",
         "safeguard": {"sampler": sampler},
         "scenarios": scenarios,
     }

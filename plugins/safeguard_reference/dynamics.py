@@ -145,8 +145,9 @@ class Dubins(Dynamics):
         needed = max(1, math.ceil(vmax / (self.accel_limit * self.dt) - 1e-9))
         if needed > MAX_STEPS:
             raise InputError(
-                f"accel_limit: braking from |kv| = {vmax:g} at {self.accel_limit:g} m/s^2 takes {needed} "
-                f"steps of dt = {self.dt:g}; expected at most {MAX_STEPS}"
+                f"{'dt' if self.dt < 1e-3 else 'accel_limit'}: braking from |kv| = {vmax:g} at "
+                f"{self.accel_limit:g} m/s^2 takes {needed if needed < 1e15 else format(needed, '.3g')} steps of "
+                f"dt = {self.dt:g}; expected at most {MAX_STEPS} (a larger dt or accel_limit)"
             )
         # "auto": enough steps to brake from the fastest speed
         if isinstance(fail_safe_steps, str) and fail_safe_steps == "auto":

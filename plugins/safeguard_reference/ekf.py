@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance
+from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance, check_filter_noise
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.runtime import RuntimeFilter
@@ -103,6 +103,7 @@ class EKF(Estimator):
         self._valid_P0: set[tuple[tuple[int, ...], bytes]] = set()  # contents of P0s already validated
         self.Q = np.asarray(dynamics.Q, dtype=float)
         self._rover = type(dynamics) is Dubins and type(sensor) is PoseSensor
+        check_filter_noise(sensor)
 
     def __repr__(self) -> str:
         return f"EKF(m={self.m}, dynamics={self.dynamics!r}, sensor={self.sensor!r})"

@@ -37,6 +37,7 @@ import itertools
 import json
 import math
 import os
+import stat
 import sys
 import time
 from pathlib import Path
@@ -219,6 +220,23 @@ def file_digests(scenario: Any) -> dict[str, str]:
                 ) from None
             out[where] = h.hexdigest()
     return out
+
+
+def baseline_fingerprint(scenario: Any) -> str:
+    """A hash of what makes two campaigns' rows comparable side by side (``campaign-table``): the robot
+    (dynamics), the environments (task, world, seed handled by ``SAME_KEYS``) and the planner alone's baseline
+    (planner, with the contents of the files its parameters name). Campaigns that differ only in the safeguard's
+    components (sampler, estimator, set type, ...) share it."""
+    w = scenario.world
+    kinds = ("dynamics", "task", "planner")
+    data = {
+        "components": {k: scenario.components.get(k) for k in kinds},
+        "files": {k: v for k, v in file_digests(scenario).items() if k.split(".", 1)[0] in kinds},
+        "world": {"start": w.start, "bounds": w.bounds, "goal": [w.goal.center, w.goal.half_sizes]},
+        "max_segments": scenario.max_segments,
+    }
+    text = json.dumps(to_plain(data), sort_keys=True, default=repr, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def software_versions(scenario: Any, session: Any = None) -> dict[str, str]:
@@ -775,8 +793,12 @@ def run_campaign(
     progress: bool = True,
     bias_model: str | None = None,
     session: Any = None,
-) -> dict[str, Any]:
+    check_only: bool = False,
+) -> dict[str, Any] | None:
     """Run (or resume) the Fig. 4 campaign and write ``campaign.json``, ``campaign.csv``, ``fig4a.png`` to ``out``.
+
+    ``check_only``: every check below, an existing journal in ``out`` included (it must be this campaign's to be
+    resumed), and return None without any work or file (``compare`` checks every variant before the first).
 
     ``scenario``: a ``Scenario``, a TOML path, or None for the built-in one. ``seed`` defaults to the
     scenario's seed, ``workers`` to ``os.cpu_count()`` (``workers == 1`` with the local backend runs in this
@@ -844,6 +866,10 @@ def run_campaign(
     sc.scaled_uncertainty(other, other, other, session)
     journal, lock = out_dir / JOURNAL, out_dir / LOCK
     fresh_journal, fresh_lock = not journal.exists(), not lock.exists()
+    if check_only:
+        if journal.exists():
+            _read_journal(journal, header, len(grid), n_envs)  # one line if it is not this campaign's
+        return None
     created = make_output_dir(out_dir)
     try:
         with _campaign_lock(out_dir):
@@ -966,6 +992,8 @@ def _locked_campaign(
     scenarios = aggregate(done, grid, n_envs, rollouts)
     data: dict[str, Any] = {
         "scenario": sc.name,
+        "scenario_fingerprint": header["scenario_fingerprint"],
+        "baseline_fingerprint": baseline_fingerprint(sc),
         "factors": list(factors),
         "envs": n_envs,
         "rollouts": rollouts,
@@ -1013,7 +1041,9 @@ def _locked_campaign(
 
 # -- several campaigns side by side ----------------------------------------------------------------------------------
 #: What must agree between campaigns shown side by side: the same environments, seeds and rollouts.
-SAME_KEYS = ("envs", "rollouts", "seed", "factors", "bias_model", "m")
+SAME_KEYS = ("envs", "rollouts", "seed", "factors", "bias_model", "m", "baseline_fingerprint")
+#: Largest campaign.json ``campaign-table`` reads (a 27-scenario campaign's is about 60 KB).
+MAX_CAMPAIGN_JSON_BYTES = 64 * 2**20
 TABLE_FIGURES = (
     ("goal_fraction", "goal", "{:.2%}"),
     ("failsafe_fraction", "fail-safe", "{:.0%}"),
@@ -1029,6 +1059,17 @@ def read_campaign(directory: str | Path) -> dict[str, Any]:
     """``DIR/campaign.json``, checked to be a finished campaign's (one
     :class:`~safeguard_core.errors.InputError` line otherwise)."""
     path = Path(directory) / "campaign.json"
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: expected a regular file (a finished campaign's campaign.json), got another kind")
+    if st.st_size > MAX_CAMPAIGN_JSON_BYTES:
+        raise InputError(
+            f"{path}: expected a campaign.json of at most {MAX_CAMPAIGN_JSON_BYTES // 2**20} MiB, "
+            f"got {st.st_size} bytes"
+        )
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
@@ -1080,9 +1121,13 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
     for label, c in zip(labels[1:], campaigns[1:]):
         for k in SAME_KEYS:
             if c[k] != first[k]:
+                what = (
+                    "the same robot, task, world and planner (another scenario?)"
+                    if k == "baseline_fingerprint"
+                    else "the same environments, seeds and rollouts"
+                )
                 raise InputError(
-                    f"campaign {label!r}: {k} is {c[k]!r}, but {first[k]!r} in {labels[0]!r}: "
-                    "side by side needs the same environments, seeds and rollouts"
+                    f"campaign {label!r}: {k} is {c[k]!r}, but {first[k]!r} in {labels[0]!r}: side by side needs {what}"
                 )
         if factors(c) != factors(first):  # the rows are paired in order: the same scenarios, each once
             raise InputError(

@@ -140,6 +140,20 @@ def run_compare(
         dyn = stack.dynamics
         check_rollouts("--rollouts", rollouts, int(dyn.segment_steps) + int(dyn.fail_safe_steps), dyn, stack.sensor)
         check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
+    for i, sc in enumerate(scenarios):  # every variant's campaign (its journal, if resumed) before any work
+        run_campaign(
+            sc,
+            factors=(1.0,),
+            envs=envs,
+            rollouts=campaign_rollouts,
+            seed=seed,
+            workers=workers,
+            out=str(Path(out) / f"campaign-{i}"),
+            candidates=candidates,
+            progress=False,
+            session=session,
+            check_only=True,
+        )
     models = [b for b in BIAS_MODELS if b != "none"]
     created = make_output_dir(out)
     rows = []
@@ -169,6 +183,7 @@ def run_compare(
                 progress=progress,
                 session=session,
             )
+            assert camp is not None  # not check_only
             entry = camp["scenarios"][0]
             sg, direct = entry["safeguarded"], entry["direct"]
             row["campaign"] = {

@@ -157,6 +157,11 @@ def _hermite_weights(K: int) -> tuple[np.ndarray, np.ndarray, float, float]:
     return h, bell, float(h[:-1].sum()), float(bell[:-1].sum())
 
 
+#: The longest step the model is used with: the tracking loop runs once per step, and far beyond the lags' time
+#: constants the linearized closed loop is ill-conditioned (measured on the scenario: 2 s works, 5 s diverges).
+MAX_DT = 1.0
+
+
 class Quadrotor(Dynamics):
     """A Crazyflie-class quadrotor with a first-order attitude and thrust loop; segments track a desired 3-D
     velocity, the fail-safe brakes to hover."""
@@ -189,6 +194,12 @@ class Quadrotor(Dynamics):
         Q: Any = (1e-6, 1e-6, 1e-6, 5e-5, 5e-5, 5e-5, 2e-6, 2e-6, 2e-6, 2e-4),
     ) -> None:
         self.dt = as_positive_scalar("dt", dt)
+        if not self.dt <= MAX_DT:
+            raise InputError(
+                f"dt: expected a step of at most {MAX_DT:g} s (one step holds the command while the attitude and "
+                f"thrust lags, tau {tau_attitude:g}/{tau_yaw:g}/{tau_thrust:g} s, settle; at 5 s the linearized loop's "
+                f"sets diverge, at 30 s the tracking LQR has no solution), got {dt!r}"
+            )
         # the profile needs K >= 2 steps: for K = 1 the bell s(1 - s) vanishes on every step it acts on (0/0)
         self.segment_steps = _int("segment_steps", segment_steps, 2)
         self.fail_safe_steps = _int("fail_safe_steps", fail_safe_steps, 4)  # K + the two-step exact stop

@@ -28,7 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, check_covariance, is_number
+from safeguard_core.checks import (
+    as_array,
+    as_covariance,
+    as_positive_scalar,
+    check_covariance,
+    is_number,
+    check_filter_noise,
+)
 from safeguard_core.errors import InputError, SafeguardError
 from safeguard_core.hookspecs import hookimpl
 from safeguard_core.runtime import RuntimeFilter
@@ -95,6 +102,7 @@ class UKF(Estimator):
         self.m = as_positive_scalar("m", m)
         self.n_x = n = int(dynamics.n_x)
         self.n_z = int(sensor.n_z)
+        check_filter_noise(sensor)
         self.alpha = as_positive_scalar("alpha", alpha)
         self.beta = _finite_scalar("beta", beta)
         self.kappa = _finite_scalar("kappa", kappa)
@@ -104,6 +112,15 @@ class UKF(Estimator):
                 f"alpha²·(n_x + kappa)), got kappa = {self.kappa:g} with n_x = {n}"
             )
         c = self.alpha * self.alpha * (n + self.kappa)  # n + λ; 0 when α² underflows (merwe_weights divides by it)
+        # filterpy forms λ = α²(n + κ) − n and then divides by n + λ: for a tiny α that sum is lost to rounding
+        # (α = 1e-150: λ = −n exactly, a division by zero), so the spread must survive it
+        kept = n + (c - n)
+        if not (c > 0 and kept > 0 and abs(kept - c) <= 1e-6 * c):
+            raise InputError(
+                f"alpha: expected a sigma-point spread n + λ = alpha²·(n_x + kappa) that survives rounding in "
+                f"double precision (it is {c:.3g}, computed as {kept:.3g}; alpha >= about 1e-5), got alpha = "
+                f"{self.alpha:g}"
+            )
         self.wm, self.wc, self.c = merwe_weights(n, self.alpha, self.beta, self.kappa) if c > 0 else (None, None, c)
         if not (self.c > 0 and np.all(np.isfinite(self.wm)) and np.all(np.isfinite(self.wc))):
             raise InputError(
