@@ -656,9 +656,10 @@ class Safeguard:
     def _checked_gains(self, res: ReachResult, ref: Reference) -> np.ndarray:
         dyn = self.stack.dynamics
         want = ref.batch_shape + (ref.n_steps, int(dyn.n_u), int(dyn.n_x))
-        if res.K is None or np.shape(res.K) != want:
-            raise PluginError(f"reach: expected the gains it ran of shape {want}, got {np.shape(res.K)}")
-        return readonly_copy(res.K)
+        K = res.K
+        if K is None or np.shape(K) != want:
+            raise PluginError(f"reach: expected the gains it ran of shape {want}, got {None if K is None else K.shape}")
+        return readonly_copy(K)
 
     def _levels(self, positions: ProbabilisticSet, time_offset: int, m: float) -> np.ndarray:
         """Each step's certified level: ``max(m, m*_k)`` with ``m*_k`` from the risk analysis' sets (the step's level-m
@@ -807,7 +808,8 @@ class Safeguard:
                 )
             except Exception:  # noqa: BLE001 - a plugin's fault: nothing certified for the start
                 levels = np.zeros(1)
-            spans, seg_of = (SetSpan(sets0, np.arange(1), 0),), np.full(1, -1)
+            spans: tuple[SetSpan, ...] = (SetSpan(sets0, np.arange(1), 0),)
+            seg_of = np.full(1, -1)
         else:
             spans, levels, seg_of = got
         claim, reason = analysis_claim(s.set_type, self.linearization)

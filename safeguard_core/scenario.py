@@ -632,7 +632,7 @@ def load_scenario(path: "str | os.PathLike[str] | Scenario | None" = None) -> Sc
         return path
     if path is None:
         return scenario_from_dict(_parse(_default_text(), "<built-in rover.toml>"), "<built-in rover.toml>")
-    return resolve_scenario(path)
+    return resolve_scenario(Path(path) if not isinstance(path, str) else path)
 
 
 def _read_file(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str]:

@@ -72,6 +72,7 @@ def register(main: click.Group, bench: click.Group) -> None:
             candidates,
             progress=not no_progress,
         )
+        assert data is not None  # not check_only
         if "plot_error" in data:
             click.echo(f"warning: {data['plot_error']}", err=True)
         if as_json:

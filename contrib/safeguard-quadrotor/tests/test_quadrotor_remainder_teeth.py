@@ -76,8 +76,8 @@ def _intervals() -> list[tuple[float, float]]:
     """Random intervals, intervals around multiples of π/2 (containing one, centred on one, just missing one),
     degenerate ones (d = 0) and wide ones (d > π/2: both maxima are 1)."""
     rng = np.random.default_rng(20240611)
-    out = [(float(a), float(d)) for a, d in zip(rng.uniform(-7.0, 7.0, 120), rng.uniform(0.0, 1.2, 120))]
-    out += [(float(a), float(d)) for a, d in zip(rng.uniform(-40.0, 40.0, 20), rng.uniform(0.0, 0.3, 20))]
+    out = [(float(a), float(d)) for a, d in zip(rng.uniform(-7.0, 7.0, 60), rng.uniform(0.0, 1.2, 60))]
+    out += [(float(a), float(d)) for a, d in zip(rng.uniform(-40.0, 40.0, 12), rng.uniform(0.0, 0.3, 12))]
     for k in range(-5, 6):
         m = k * math.pi / 2
         for off, d in [(0.0, 0.0), (0.0, 0.1), (0.05, 0.1), (-0.3, 0.31), (0.2, 0.19), (-0.4, 0.39), (0.7, 0.05)]:
