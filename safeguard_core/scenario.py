@@ -134,6 +134,9 @@ def check_world(
             raise error(
                 f"{where} start: the start position {p.tolist()} is inside {where} obstacles[{i}] (the "
                 "robot would start in collision)"
+                if bool(obs.at(0).contains(p, 0.0))
+                else f"{where} start: the robot's footprint (radius {w.footprint:g}) at the start position "
+                f"{p.tolist()} overlaps {where} obstacles[{i}] (the robot would start in collision)"
             )
 
 

@@ -29,7 +29,8 @@ def test_compiled_reach_position_sets_cover_closed_loop_rollouts(monkeypatch):
     """Per step, the level-3 position set from the compiled path must contain the true positions of the rollouts at
     ``p = erf(3/√2) = 0.9973``: one-sided binomial test of each step's covered count against ``Bin(4000, p)``,
     rejected when ``P(Bin(4000, p) <= count) < alpha / 26`` (i.e. 3,973 or fewer of 4,000 covered), Bonferroni over
-    the 26 steps. False-alarm rate at most ``alpha = 1e-3`` (exactly 6.1e-4: ``stats.false_alarm_rate``), fixed seed.
+    the 26 steps. False-alarm rate at most ``alpha = 1e-3`` (the integer counts give 6.1e-4:
+    ``stats.false_alarm_rate``); fixed seed.
 
     The scenario is the rover with the sensor noise x0.25 and the bias bound x3 (``scaled_uncertainty(1, 0.25, 3)``):
     a trusted, biased sensor, so the bias generators dominate the late sets. Rollouts draw the bias at the corners
@@ -37,8 +38,10 @@ def test_compiled_reach_position_sets_cover_closed_loop_rollouts(monkeypatch):
 
     Power: against one step whose true coverage is ``p − 0.01``, 0.9999 (``stats.power(4000, p, 1e-3, 0.01, 26)``).
     Against the bias halved in the compiled path's inputs (``LoopInputs.bias × 0.5``) the measured coverage (40,000
-    rollouts, another seed) falls to 0.994, 0.990, 0.984, 0.979 over the last steps of the braking tail, so the test
-    rejects with probability ≈ 1 (``1 − Π_k P(Bin(4000, q_k) > 3973)``); measured: the last step covers 3,917.
+    rollouts, another seed) falls from 0.994 at step 18 to 0.979 at step 25 (the braking tail), so the test
+    rejects with probability ≈ 1 (``1 − Π_k P(Bin(4000, q_k) > 3973)``; the last step alone: ``P(Bin(4000, 0.979)
+    <= 3973)`` > 0.999999). Measured with this seed: the current code's worst step covers 3,986 of 4,000 (step 4), the
+    halved bias's last step 3,902 (p-value 2e-58).
     """
     calls = []
     compiled = reach_module._reach_compiled

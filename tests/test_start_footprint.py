@@ -110,7 +110,7 @@ def test_check_world_inflates_obstacles_by_the_footprint(stack, case):
     """``check_world`` directly: the footprint that reaches the obstacle is refused (one line, naming
     ``obstacles[1]``), the one that does not is accepted, and so is footprint 0 (the centre is clear)."""
     _, _, _, reaches, clear = CASES[case]
-    with pytest.raises(ScenarioError, match=r"world start: .* inside world obstacles\[1\]") as info:
+    with pytest.raises(ScenarioError, match=r"world start: the robot's footprint .* overlaps world obstacles\[1\]") as info:
         check_world(_world(case, reaches), stack.dynamics, "world", "the rover", ScenarioError)
     assert "\n" not in str(info.value)
     check_world(_world(case, clear), stack.dynamics, "world", "the rover", ScenarioError)
@@ -124,7 +124,7 @@ def test_safeguard_refuses_a_start_whose_footprint_overlaps_an_obstacle(stack, c
     start moved clear of the inflated obstacle (the check reads the footprint, not just the centre)."""
     _, _, xy, reaches, _ = CASES[case]
     bad = _world(case, reaches)
-    match = r"start: the start position .* inside world obstacles\[1\]"
+    match = r"start: the robot's footprint \(radius .*\) at the start position .* overlaps world obstacles\[1\]"
     with pytest.raises(InputError, match=match):
         Safeguard(Stack(replace(stack.scenario, world=bad), stack.parts))
     with pytest.raises(InputError, match=match):
