@@ -110,7 +110,9 @@ def test_check_world_inflates_obstacles_by_the_footprint(stack, case):
     """``check_world`` directly: the footprint that reaches the obstacle is refused (one line, naming
     ``obstacles[1]``), the one that does not is accepted, and so is footprint 0 (the centre is clear)."""
     _, _, _, reaches, clear = CASES[case]
-    with pytest.raises(ScenarioError, match=r"world start: the robot's footprint .* overlaps world obstacles\[1\]") as info:
+    with pytest.raises(
+        ScenarioError, match=r"world start: the robot's footprint .* overlaps world obstacles\[1\]"
+    ) as info:
         check_world(_world(case, reaches), stack.dynamics, "world", "the rover", ScenarioError)
     assert "\n" not in str(info.value)
     check_world(_world(case, clear), stack.dynamics, "world", "the rover", ScenarioError)
