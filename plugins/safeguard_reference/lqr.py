@@ -234,7 +234,7 @@ class LQR(Controller):
         R: Any = (5.0, 1.0),
         *,
         dynamics: Dynamics,
-        fast: bool = True,
+        fast: bool | str = "auto",
         table_nodes: int = 24,
         table_tol: float = 1e-9,
         horizon: str = "pointwise",
@@ -244,8 +244,8 @@ class LQR(Controller):
         self.dynamics = dynamics
         self.Q = as_covariance("Q", Q, dynamics.n_x)
         self.R = as_covariance("R", R, dynamics.n_u, positive_definite=True)
-        if not isinstance(fast, (bool, np.bool_)):
-            raise InputError(f"fast: expected true or false, got {fast!r}")
+        if not (isinstance(fast, (bool, np.bool_)) or (isinstance(fast, str) and fast == "auto")):
+            raise InputError(f'fast: expected "auto", true or false, got {fast!r}')
         if not isinstance(horizon, str) or horizon not in HORIZONS:
             raise InputError(f"horizon: expected one of {', '.join(HORIZONS)}, got {horizon!r}")
         self.horizon = horizon
@@ -258,16 +258,21 @@ class LQR(Controller):
         self.table_nodes = int(table_nodes)
         self.table_tol = as_positive_scalar("table_tol", table_tol)
         Qp = self.Q
-        # the rover's table path (pointwise gains only)
-        self.fast = (
-            bool(fast)
-            and horizon == "pointwise"
+        # the rover's table path (pointwise gains only): "auto" takes it where it applies; true demands it
+        applies = (
+            horizon == "pointwise"
             and type(dynamics) is Dubins
             and Qp[0, 0] == Qp[1, 1]
             and Qp[0, 1] == 0.0
             and not np.any(Qp[0:2, 2:])
             and not np.any(Qp[2:, 0:2])
         )
+        if fast is True and not applies:
+            raise InputError(
+                "fast: the table path exists only for the rover's dynamics (dubins) with horizon = \"pointwise\" and "
+                f"Q isotropic in x, y; got {type(dynamics).__name__} with horizon = {horizon!r} (leave fast = \"auto\")"
+            )
+        self.fast = bool(applies) if isinstance(fast, str) else bool(fast) and applies
         self._table: dict[str, Any] | None = None
         self._dare_cache: dict[bytes, np.ndarray] = {}  # terminal costs of the finite horizon, per exact (A, B)
 
