@@ -167,3 +167,12 @@ def test_diverged_baseline_sets_are_a_marked_fault(monkeypatch):
             for path in coll.get_paths():
                 extent = np.ptp(path.vertices, axis=0)
                 assert np.all(extent < 10 * (bounds[:, 1] - bounds[:, 0]))
+
+
+def test_bench_reach_reports_divergence_in_one_line(capsys):
+    """A heading noise that makes the chained Table I run diverge: reach's divergence message, exit 1 (a result
+    failed), not a set type's complaint about NaN input."""
+    code = run(["bench", "reach", "--set", "dynamics.Q=[1e-4,1e-4,0.5,1e-4]", "--repeats", "1", "--batch", "10"])
+    err = capsys.readouterr().err
+    assert code == 1 and err.count("\n") == 1
+    assert "the reach sets diverged to NaN or infinity at segment" in err

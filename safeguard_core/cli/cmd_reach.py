@@ -263,11 +263,19 @@ def bench_reach(repeats: int = 7, batch: int = 1000, segments: int = 20, scenari
     refs, starts = [], []
     start = initial_start(stack.set_type, P0, sc.m, dyn.n_x)
     x = x0
+    from ..errors import SafeguardError
+    from ..safety import finite_sets
+
     for s in range(segments):
         ref = make_references(dyn, x, seg_params[s])
         refs.append(ref)
         starts.append(start)
         start = reach(ref, *args, start=start).end
+        if not np.all(finite_sets(start.joint, sc.m)):  # reach's own message, for the chained Table I run
+            raise SafeguardError(
+                f"bench reach: the reach sets diverged to NaN or infinity at segment {s + 1} of the {segments}-segment "
+                "Table I run (the uncertainty in Q, R, P0 or bias_bound is too large for the analysis to bound)"
+            )
         x = ref.x[ref.segment_end]
     from ..interfaces import Reference
 
