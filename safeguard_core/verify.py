@@ -33,13 +33,13 @@ from typing import Any
 import numpy as np
 from scipy.special import erfc
 
-from .certificate import CERTIFICATE_FORMAT, ScheduledGains, analysis_claim, digest, fingerprint
-from .errors import InputError, SafeguardError
+from .certificate import CERTIFICATE_FORMAT, ScheduledGains, analysis_claim, digest, fingerprint, world_data
+from .errors import InputError, SafeguardError, describe_exception
 from .interfaces import Reference
 from .obstacles import obstacle_from_dict
 from .reach import initial_start, reach
 from .references import CONSISTENCY_TOL, check_at_rest, consistency_gap
-from .risk import RISK_LEVEL, level_cap
+from .risk import M_CAP, RISK_LEVEL, level_cap
 from .safety import can_select, checked_answer, finite_sets, select
 from .scenario import World, _world
 
@@ -55,6 +55,12 @@ class PlanFile:
 
     world: World
     world_data: dict[str, Any]
+
+    @property
+    def world_data_checked(self) -> dict[str, Any]:
+        """The file's world in the form :func:`safeguard_core.certificate.world_data` writes (for comparisons)."""
+        return world_data(self.world)
+
     x: np.ndarray
     u: np.ndarray
     K: np.ndarray
@@ -97,7 +103,8 @@ def read_plan_file(path: str | os.PathLike[str], plan: str = "safeguarded") -> P
             f"{where}: plans.{plan} has no certificate"
             + (" (the planner alone is not verified)" if plan == "direct" else " (written by an older version?)")
         )
-    if cert.get("format") != CERTIFICATE_FORMAT:
+    fmt = cert.get("format")
+    if type(fmt) is not int or fmt != CERTIFICATE_FORMAT:
         raise InputError(
             f"{where}: plans.{plan}.certificate: expected format {CERTIFICATE_FORMAT}, got {cert.get('format')!r}"
         )
@@ -109,10 +116,9 @@ def read_plan_file(path: str | os.PathLike[str], plan: str = "safeguarded") -> P
         raise InputError(f"{where}: world: {exc}") from None
 
     def array(name: str, value: Any, ndim: int) -> np.ndarray:
-        try:
-            a = np.array(value, dtype=float)
-        except (TypeError, ValueError):
-            raise InputError(f"{where}: plans.{plan}.{name}: expected a {ndim}-D array of numbers") from None
+        a = numbers(value)
+        if a is None:
+            raise InputError(f"{where}: plans.{plan}.{name}: expected a {ndim}-D array of numbers")
         if a.ndim != ndim and not (a.size == 0 and ndim > 1):
             raise InputError(f"{where}: plans.{plan}.{name}: expected a {ndim}-D array, got shape {a.shape}")
         return a
@@ -126,6 +132,18 @@ def read_plan_file(path: str | os.PathLike[str], plan: str = "safeguarded") -> P
     if not isinstance(tail, int) or isinstance(tail, bool):
         raise InputError(f"{where}: plans.{plan}.tail_start: expected an integer, got {tail!r}")
     return PlanFile(world, data["world"], x, u, K, float(dt), tail, cert)
+
+
+def numbers(value: Any) -> np.ndarray | None:
+    """``value`` as a float array when it is a (nested, rectangular) list of JSON numbers — not strings, not
+    booleans — else None."""
+    try:
+        a = np.asarray(value)
+    except (TypeError, ValueError):
+        return None
+    if a.dtype.kind not in "iuf" and not (a.size == 0 and a.dtype.kind in "f"):
+        return None
+    return np.array(a, dtype=float)
 
 
 def _world_table(w: dict[str, Any]) -> dict[str, Any]:
@@ -152,18 +170,58 @@ def _diff(a: Any, b: Any, path: str = "") -> list[str]:
     return [] if a == b else [path or "(all)"]
 
 
-def verify_plan(stack: Any, plan: PlanFile) -> list[str]:
-    """Every failed claim of ``plan`` against the built scenario ``stack``, one line each (empty: all hold)."""
+def verify_plan(stack: Any, plan: PlanFile, world: str = "scenario") -> list[str]:
+    """Every failed claim of ``plan`` against the built scenario ``stack``, one line each (empty: all hold).
+
+    ``world``: ``"scenario"`` (default) — the plan must have been made in the scenario's ``[world]`` (what
+    ``safeguard run`` does), so that the obstacles checked are the user's, not the file's; ``"file"`` — re-check it
+    in the world the file carries (a plan made in a world the task sampled), which the fingerprint binds but nothing
+    else vouches for. A check that cannot even run on the file's data is a failed claim too, never a crash."""
+    try:
+        return _verify(stack, plan, world)
+    except (SafeguardError, ArithmeticError, ValueError, TypeError, AttributeError, IndexError, KeyError) as exc:
+        return [f"certificate: cannot be checked ({describe_exception(exc)})"]
+
+
+def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
     fails: list[str] = []
     dyn = stack.dynamics
+    sc = stack.scenario
     cert = plan.cert
     n_x, n_u = int(dyn.n_x), int(dyn.n_u)
     x, u, K = plan.x, plan.u, plan.K
+    if u.size == 0 and x.shape[:1] == (1,):  # a plan that failed safe at once: JSON [] has lost the shapes
+        u, K = u.reshape(0, n_u), K.reshape(0, n_u, n_x)
     T = u.shape[0] if u.ndim == 2 else -1
 
     lin = cert.get("linearization")
+    if world == "scenario":
+        mine, theirs = world_data(sc.world), plan.world_data_checked
+        if mine != theirs:
+            where = _diff(theirs, mine)
+            fails.append(
+                f"world: the plan's world is not the scenario's [world] (differs in: {', '.join(where[:6])}); "
+                "verify --world file re-checks it in the file's own world"
+            )
+    # the analysis the certificate claims must be the scenario's own: level, linearization, P0, time step
+    if cert.get("m") != sc.m:
+        fails.append(f"level: the certificate's m is {cert.get('m')!r}, the scenario's m is {sc.m:g}")
+    if lin != sc.linearization:
+        fails.append(
+            f"linearization: the certificate's is {lin!r}, the scenario's is {sc.linearization!r} "
+            f"(--set scenario.linearization={lin} if the plan was made so)"
+        )
+    P0_file = numbers(cert.get("P0"))
+    if P0_file is None or not np.array_equal(P0_file, np.asarray(stack.estimator.P0, dtype=float)):
+        fails.append("P0: the certificate's start covariance is not the scenario estimator's P0")
+    if plan.dt != float(dyn.dt):
+        fails.append(f"dt: the plan's time step is {plan.dt!r}, the dynamics' is {float(dyn.dt)!r}")
     fp, data = fingerprint(stack, plan.world, lin if isinstance(lin, str) else None)
-    if cert.get("fingerprint") != digest(cert.get("fingerprint_data")):
+    try:
+        own = digest(cert.get("fingerprint_data"))
+    except (TypeError, ValueError):  # NaN or another non-JSON value in it
+        own = None
+    if cert.get("fingerprint") != own:
         fails.append("fingerprint: the certificate's fingerprint is not the hash of its own fingerprint_data (edited)")
     if cert.get("fingerprint") != fp:
         where = _diff(cert.get("fingerprint_data"), data)
@@ -172,6 +230,8 @@ def verify_plan(stack: Any, plan: PlanFile) -> list[str]:
             + (", ..." if len(where) > 6 else "")
             + ")"
         )
+    if any(f.split(":", 1)[0] in ("level", "linearization", "P0", "dt") for f in fails):
+        return fails  # the analysis the file claims is not the scenario's: nothing below would check the user's
     # the shapes every other claim needs
     if x.shape != (T + 1, n_x) or u.shape != (T, n_u) or K.shape != (T, n_u, n_x):
         fails.append(
@@ -212,23 +272,33 @@ def verify_plan(stack: Any, plan: PlanFile) -> list[str]:
         fails.append(
             f"claim: the certificate claims {cert.get('claim')!r}; the set type and linearization support {claim!r}"
         )
-    try:
-        P0 = np.array(cert.get("P0"), dtype=float)
-        levels = np.array(cert.get("levels"), dtype=float)
-        sets = cert.get("position_sets") or {}
-        c0, G0, E0 = (np.array(sets.get(k), dtype=float) for k in ("center", "generators", "ellipsoid"))
-    except (TypeError, ValueError):
-        fails.append("certificate: P0, levels and position_sets must be arrays of numbers")
+    sets = cert.get("position_sets")
+    arrays = [numbers(cert.get("P0")), numbers(cert.get("levels"))]
+    arrays += [numbers(sets.get(k)) for k in ("center", "generators", "ellipsoid")] if isinstance(sets, dict) else []
+    if len(arrays) != 5 or any(a is None for a in arrays):
+        fails.append(
+            "certificate: P0, levels and position_sets (center, generators, ellipsoid) must be arrays of numbers"
+        )
         return fails
+    P0, levels, c0, G0, E0 = (a for a in arrays if a is not None)
     p = len(dyn.position_dims)
-    if levels.shape != (T + 1,) or c0.shape != (T + 1, p) or E0.shape != (T + 1, p, p) or G0.shape[:2] != (T + 1, p):
+    if G0.size == 0 and G0.ndim < 3 and T >= 0:  # no generators at all: JSON [[], ...] loses the last axis
+        G0 = np.zeros((T + 1, p, 0)) if G0.shape[:2] in ((T + 1, p), (T + 1,)) else G0
+    shapes_ok = levels.shape == (T + 1,) and c0.shape == (T + 1, p) and E0.shape == (T + 1, p, p)
+    if not shapes_ok or G0.ndim != 3 or G0.shape[:2] != (T + 1, p):
         fails.append(
             f"certificate: expected levels and position sets for the plan's {T + 1} steps, got levels of shape "
             f"{levels.shape} and centres of shape {c0.shape}"
         )
         return fails
-    if P0.shape != (n_x, n_x):
-        fails.append(f"certificate: expected P0 of shape ({n_x}, {n_x}), got {P0.shape}")
+    if P0.shape != (n_x, n_x) or not np.all(np.isfinite(P0)):
+        fails.append(f"certificate: expected a finite P0 of shape ({n_x}, {n_x}), got shape {P0.shape}")
+        return fails
+    if not (np.all(np.isfinite(c0)) and np.all(np.isfinite(G0)) and np.all(np.isfinite(E0))):
+        fails.append("sets: the certificate's position sets are not finite")
+        return fails
+    if not np.all((levels >= 0) & (levels <= M_CAP)):  # NaN fails too
+        fails.append(f"levels: expected levels in [0, {M_CAP:g}], got values outside (or NaN)")
         return fails
 
     ref = Reference(x, u, plan.dt, plan.tail_start if 0 <= plan.tail_start <= T else T)

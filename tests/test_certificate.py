@@ -356,3 +356,81 @@ def test_simulate_needs_gains_or_controller():
         simulate(
             ref, stack.dynamics, stack.sensor, stack.estimator, None, stack.estimator.P0, np.random.default_rng(0), 2
         )
+
+
+# -- found by review: what verify must bind to the named scenario ----------------------------------------------------
+def _resign(data):
+    """Recompute the certificate's fingerprint from its (edited) fingerprint_data, as a forger would."""
+    from safeguard_core.certificate import digest
+
+    cert = data["plans"]["safeguarded"]["certificate"]
+    cert["fingerprint"] = digest(cert["fingerprint_data"])
+    return data
+
+
+def test_verify_checks_the_plan_in_the_scenarios_world(tmp_path, capsys):
+    """An honest plan made in another world (both obstacles moved away) must not verify against the rover's
+    [world], where it ends inside an obstacle; ``--world file`` re-checks it in its own world."""
+    (tmp_path / "away.toml").write_text(
+        "[world]\nbounds = [[-8.0, 8.0], [-5.0, 5.0]]\nstart = [-6.0, 0.0, 0.0, 0.0]\n"
+        "goal = { center = [5.0, 0.0], half_sizes = [1.0, 2.0] }\n"
+        'obstacles = [{ type = "box", center = [-1.5, 4.0], half_sizes = [0.8, 0.8] }]\n'
+    )
+    out = tmp_path / "out"
+    args = ["--set", "scenario.max_segments=3"]
+    assert run(["run", "--scenario", str(tmp_path / "away.toml"), "--out", str(out), "--rollouts", "2", *args]) == 0
+    capsys.readouterr()
+    assert run(["verify", str(out / "plan.json"), *args]) == 1
+    assert "FAILED world: the plan's world is not the scenario's [world]" in capsys.readouterr().out
+    assert run(["verify", str(out / "plan.json"), "--world", "file", *args]) == 0
+
+
+@pytest.mark.parametrize(
+    "field, value, claim",
+    [("m", 1.0, "level"), ("linearization", "off", "linearization"), ("P0", "zero", "P0"), ("dt", 1e-300, "dt")],
+)
+def test_verify_binds_the_analysis_to_the_scenario(rover_plan, tmp_path, capsys, field, value, claim):
+    """A re-signed certificate that claims another level, linearization, start covariance or time step than the
+    scenario's is refused (before: m = 1 made a plan that fails at m = 3 verify)."""
+    data = json.loads(rover_plan.read_text())
+    p = data["plans"]["safeguarded"]
+    cert = p["certificate"]
+    if field == "dt":
+        p["dt"] = value
+    elif field == "P0":
+        cert["P0"] = np.zeros_like(np.array(cert["P0"])).tolist()
+    else:
+        cert[field] = value
+        cert["fingerprint_data"][field] = value
+    path = _write(tmp_path, _resign(data))
+    assert run(["verify", path]) == 1
+    assert f"FAILED {claim}:" in capsys.readouterr().out
+
+
+def test_verify_accepts_a_plan_that_failed_safe_at_once(tmp_path, capsys):
+    """A plan of the start alone (JSON [] for its inputs and gains) is a plan: it verifies."""
+    from safeguard_core.safeguard import Plan
+
+    stack = _stack("rover")
+    plan = Safeguard(stack).plan(np.random.default_rng(0))
+    guard = Safeguard(stack)
+    still = guard._certificate(
+        __import__("safeguard_core.safeguard", fromlist=["_Executed"])._Executed(
+            np.array(stack.scenario.world.start, float), 2
+        ),
+        replace(plan.reference, x=plan.reference.x[:1], u=plan.reference.u[:0], segment_end=0),
+    )
+    zero = Plan(
+        replace(plan.reference, x=plan.reference.x[:1], u=plan.reference.u[:0], segment_end=0),
+        [],
+        "fail-safe",
+        np.zeros((0, 2, 4)),
+        still,
+    )
+    from safeguard_core.verify import verify_plan
+
+    pf = plan_file_of(zero, stack)
+    pf = replace(
+        pf, u=np.array(json.loads(json.dumps(pf.u.tolist()))), K=np.array(json.loads(json.dumps(pf.K.tolist())))
+    )
+    assert pf.u.shape == (0,) and verify_plan(stack, pf) == []

@@ -116,5 +116,7 @@ def run_episode(
                 **risk.summary(),
             }
         )
+        if cert is not None:
+            m["fingerprint"] = cert.fingerprint
         metrics[name] = m
     return EpisodeResult(world, plans, rollouts, metrics, risks)
