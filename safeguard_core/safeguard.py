@@ -163,6 +163,7 @@ class _Executed:
         self.spans: list[SetSpan] = []
         self.levels: list[np.ndarray | None] = []
         self.wide: list[tuple[ProbabilisticSet | None, np.ndarray, int]] = []  # risk-analysis sets, local, offset
+        self.chosen: list[tuple[Reference, np.ndarray]] = []  # each verified candidate and its gains, in order
         self.segment_of: list[np.ndarray] = []
         # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
         self.tail_x, self.tail_u = np.zeros((0, n_x)), np.zeros((0, n_u))
@@ -192,6 +193,7 @@ class _Executed:
         if K is not None:
             self.Ks.append(K[:seg])
             self.tail_K = K[seg:]
+            self.chosen.append((ref, K))
         if sets is not None:
             local = np.arange(first, seg + 1)
             tail = np.arange(seg + 1, ref.n_steps + 1)
@@ -215,16 +217,25 @@ class _Executed:
         return Reference(x, u, dt, self.steps), K
 
     def certified(
-        self, levels_of: Callable[[ProbabilisticSet | None, np.ndarray, int], np.ndarray]
+        self,
+        levels_of: Callable[[ProbabilisticSet | None, np.ndarray, int], np.ndarray],
+        chain: Callable[[list[tuple[Reference, np.ndarray]]], list[ProbabilisticSet | None]],
     ) -> tuple[tuple[SetSpan, ...], np.ndarray, np.ndarray] | None:
-        """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified;
-        ``levels_of(wide, local, offset)`` gives the levels not computed during planning."""
+        """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified.
+        Levels not computed during planning come from ``levels_of(wide, local, offset)`` on the risk analysis' sets,
+        which ``chain(chosen)`` computes for every verified candidate in order when planning did not."""
         if not self.spans or self.tail_span is None or self.tail_wide is None:
             return None
         tail = self.tail_span.local
         spans = tuple(self.spans) + ((self.tail_span,) if tail.size else ())
-        parts = [lv if lv is not None else levels_of(*w) for lv, w in zip(self.levels, self.wide)]
-        parts.append(self.tail_levels if self.tail_levels is not None else levels_of(*self.tail_wide))
+        wide = self.wide
+        if any(lv is None for lv in self.levels) or self.tail_levels is None:
+            if all(w is None for w, _, _ in wide):
+                sets = chain(self.chosen)
+                wide = [(w, local, off) for w, (_, local, off) in zip(sets, wide)]
+        parts = [lv if lv is not None else levels_of(*w) for lv, w in zip(self.levels, wide)]
+        last, _, last_off = wide[-1]
+        parts.append(self.tail_levels if self.tail_levels is not None else levels_of(last, tail, last_off))
         seg_of = np.concatenate(self.segment_of + [np.full(tail.size, self.n_segments - 1)])
         return spans, np.concatenate(parts), seg_of
 
@@ -592,18 +603,18 @@ class Safeguard:
 
     def verify_chosen(
         self, ref: Reference, start: ReachStart, time_offset: int, risk: RiskState
-    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, ProbabilisticSet, np.ndarray | None, RiskState]:
+    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, ProbabilisticSet | None, np.ndarray | None, RiskState]:
         """Defence in depth for the chosen candidate ``ref`` (the safeguard's private copy): it must satisfy the
         dynamics' own ``step`` (``check_consistent``) and end at rest; then it is analysed once more, with plugins
         handed copies of it, and its level-``m`` sets must be safe again (Eqn 14) — these sets, the gains that
         analysis used and the end set are what the certificate keeps and the robot runs. The risk analysis (at
-        ``RISK_LEVEL`` from ``risk.start``) must use the same gains bit for bit; its sets give each step's certified
-        level ``max(m, m*_k)`` (computed here under ``max_risk``, whose budget needs them now; else once the plan is
-        done, ``_certificate``: the bisection is not on the robot's planning path). A plugin that changed its copy of
-        the reference, a controller that answers other gains for the same reference, a set that is not safe again:
-        :class:`~safeguard_core.errors.PluginError` (a fault).
+        ``RISK_LEVEL``, chained from ``risk.start``) must use the same gains bit for bit; its sets give each step's
+        certified level ``max(m, m*_k)``. Under ``max_risk``, whose budget needs them now, it runs here; otherwise the
+        levels only report, and the chain runs once the plan is done (``_certificate``), off the robot's planning
+        path. A plugin that changed its copy of the reference, a controller that answers other gains for the same
+        reference, a set that is not safe again: :class:`~safeguard_core.errors.PluginError` (a fault).
 
-        Returns ``(end, K, sets, risk sets, levels or None, risk after the segment)``."""
+        Returns ``(end, K, sets, risk sets or None, levels or None, risk after the segment)``."""
         s, m = self.stack, float(self.scenario.m)
         dyn = s.dynamics
         who = type(dyn).__name__
@@ -621,6 +632,9 @@ class Safeguard:
                 "differently for the same reference)"
             )
         end = self._checked_end(res.end)
+        _check_unchanged(handed, ref)
+        if self.config.max_risk is None:  # the levels only report: the risk chain runs once the plan is done
+            return end, K, res.position, None, None, risk
         risk_ref = _handout(ref)
         risk_res = self._analyse(risk_ref, risk.start, RISK_LEVEL)
         if risk_res.K is None or not np.array_equal(np.asarray(risk_res.K), K):
@@ -628,10 +642,7 @@ class Safeguard:
                 f"controller {type(s.controller).__name__}.gains: answered different gains for the same reference "
                 "(the risk analysis and the safety analysis must run the gains the robot runs)"
             )
-        _check_unchanged(handed, ref)
         _check_unchanged(risk_ref, ref)
-        if self.config.max_risk is None:
-            return end, K, res.position, risk_res.position, None, RiskState(risk.spent, risk_res.end)
         levels = self._levels(risk_res.position, time_offset, m)
         terms = step_risk(levels)
         if time_offset:
@@ -775,6 +786,26 @@ class Safeguard:
             self._fingerprint = fingerprint(self.stack, self.world, self.linearization)
         return self._fingerprint
 
+    def _risk_chain(self, chosen: list[tuple[Reference, np.ndarray]]) -> list[ProbabilisticSet | None]:
+        """The risk analysis (reach at ``RISK_LEVEL``) of each verified candidate in order, chained like the safety
+        analysis and with its gains (checked bit for bit): the sets the levels are bisected on. From a fault on (a
+        plugin that answers differently now), None: those steps keep the level ``m`` their safety check certified."""
+        s = self.stack
+        start = initial_start(s.set_type, self.P0, RISK_LEVEL, int(s.dynamics.n_x))
+        out: list[ProbabilisticSet | None] = []
+        for ref, K in chosen:
+            try:
+                handed = _handout(ref)
+                res = self._analyse(handed, start, RISK_LEVEL)
+                if res.K is None or not np.array_equal(np.asarray(res.K), K):
+                    raise PluginError("the controller answered other gains than the verified ones")
+                _check_unchanged(handed, ref)
+            except Exception:  # noqa: BLE001 - a plugin's fault after planning: the level-m certification stands
+                return out + [None] * (len(chosen) - len(out))
+            out.append(res.position)
+            start = res.end
+        return out
+
     def _span_levels(self, wide: ProbabilisticSet | None, local: np.ndarray, offset: int) -> np.ndarray:
         """The certified levels of a verified candidate's executed steps ``local`` (consecutive) from its risk
         analysis' sets ``wide``: ``max(m, m*_k)``; ``m`` alone if the bisection faults (the level-m check stands)."""
@@ -795,7 +826,7 @@ class Safeguard:
         segment the robot stays at rest at the start: step 0's set is ``ξ_0``'s (no plugin is asked for it) and its
         level comes from the start set itself (0 if the checker faults: nothing certified)."""
         s, m = self.stack, float(self.scenario.m)
-        got = executed.certified(self._span_levels)
+        got = executed.certified(self._span_levels, self._risk_chain)
         if got is None:
             x0 = reference.x[:1]
             ref0 = Reference(x0, reference.u[:0], reference.dt, 0)

@@ -16,7 +16,6 @@ share the baseline exactly.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,9 +69,9 @@ def run_episode(
     pos_dims = list(dyn.position_dims)
     bias = bias_model or sc.simulation["bias_model"]
     sim_rngs = rng.spawn(len(PLANNERS))  # before planning: the children do not depend on how much it draws
-    t0 = time.perf_counter()
     plans = {"direct": plan_direct(stack, world)}
-    t_direct = time.perf_counter() - t0
+    # the planner's own time per segment (its records; the controller's gains for the schedule are not planning)
+    t_direct = sum(s.planning_time_s for s in plans["direct"].segments)
     guard = Safeguard(stack, config, world=world)
     plans["safeguarded"] = guard.plan(rng)
     rollouts, metrics, risks = {}, {}, {}
