@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 from click.testing import CliRunner
@@ -156,3 +157,26 @@ def test_labels_that_break_the_table_are_refused(tmp_path, label, capsys):
     assert run(["campaign-table", str(tmp_path / "a"), "--label", label]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: --label:") and err.count("\n") == 1, err
+
+
+def test_campaigns_of_another_robot_or_planner_are_refused(tmp_path):
+    """Side by side needs the same robot, task, world and planner (baseline_fingerprint): a quadrotor campaign with
+    the rover's seeds and sizes is refused, not paired row by row."""
+    a = campaign([(1.0, 0.9)])
+    b = campaign([(1.0, 0.8)], baseline_fingerprint="quadrotor456789ab")
+    with pytest.raises(InputError, match="baseline_fingerprint .* the same robot, task, world and planner"):
+        campaigns_markdown(["rover", "quadrotor"], [a, b])
+
+
+def test_campaign_json_must_be_a_bounded_regular_file(tmp_path, monkeypatch):
+    from safeguard_core.experiments import campaign as campaign_module
+
+    (tmp_path / "fifo").mkdir()
+    os.mkfifo(tmp_path / "fifo" / "campaign.json")  # reading it would block for ever
+    with pytest.raises(InputError, match="expected a regular file"):
+        read_campaign(tmp_path / "fifo")
+    (tmp_path / "big").mkdir()
+    (tmp_path / "big" / "campaign.json").write_text(json.dumps(campaign([(1.0, 0.9)])))
+    monkeypatch.setattr(campaign_module, "MAX_CAMPAIGN_JSON_BYTES", 100)
+    with pytest.raises(InputError, match="expected a campaign.json of at most"):
+        read_campaign(tmp_path / "big")

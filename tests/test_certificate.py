@@ -434,3 +434,32 @@ def test_verify_accepts_a_plan_that_failed_safe_at_once(tmp_path, capsys):
         pf, u=np.array(json.loads(json.dumps(pf.u.tolist()))), K=np.array(json.loads(json.dumps(pf.K.tolist())))
     )
     assert pf.u.shape == (0,) and verify_plan(stack, pf) == []
+
+
+def test_a_four_state_car_omitting_controller_is_refused(tmp_path):
+    """A third party's 4-state car (the rover's equations, but its own plugin: not a rover variant) whose scenario
+    names its dynamics, sensor and estimator but no [controller]: refused, naming [controller], instead of running
+    the rover's LQR weights silently; with the section it builds."""
+    from safeguard_core import hookimpl
+    from safeguard_core.errors import ScenarioError
+    from safeguard_reference.dynamics import Dubins
+
+    class Car(Dubins):
+        rover_defaults = False  # a robot of its own
+
+    class CarPlugin:
+        @hookimpl
+        def safeguard_register_dynamics(self, register):
+            register("car", Car)
+
+    session = Session(plugins=[CarPlugin()])
+    text = '[dynamics]\nplugin = "car"\n[sensor]\nplugin = "pose"\n[estimator]\nplugin = "ekf"\n'
+    rest = (
+        '[set_type]\nplugin = "probzonotope"\n[collision_checker]\nplugin = "exact"\n[task]\nplugin = "rover-boxes"\n'
+    )
+    rest += '[planner]\nplugin = "ppo"\n'
+    (tmp_path / "car.toml").write_text(text + rest)
+    with pytest.raises(ScenarioError, match=r"\[controller\] is missing; .* dynamics is 'car'"):
+        resolve_scenario(str(tmp_path / "car.toml"), (), session).build(session)
+    (tmp_path / "car2.toml").write_text(text + rest + '[controller]\nplugin = "lqr"\nQ = [1, 1, 5, 50]\nR = [5, 1]\n')
+    assert resolve_scenario(str(tmp_path / "car2.toml"), (), session).build(session).controller is not None

@@ -169,3 +169,37 @@ def test_gain_differences_are_zero_for_the_same_estimator_and_measured_otherwise
     assert got["max"] == pytest.approx(rel.max()) and got["median"] == pytest.approx(np.median(rel))
     assert got["max"] > 1e-3
     assert "estimator gain vs" in (tmp_path / "g" / "compare.md").read_text()
+
+
+def test_a_later_variants_foreign_journal_is_refused_before_any_work(tmp_path):
+    """campaign-1 holds the journal of another campaign (other parameters): refused before variant 0's coverage
+    and campaign run, and both directories are left as they were (issue #24: compare checked it only when it got
+    there, after minutes of work)."""
+    out = tmp_path / "out"
+    other = out / "campaign-1"
+    assert (
+        run(
+            [
+                "campaign",
+                "--factors",
+                "1",
+                "--envs",
+                "1",
+                "--rollouts",
+                "1",
+                "--workers",
+                "1",
+                "--out",
+                str(other),
+                "--no-progress",
+                "--candidates",
+                "0",
+            ]
+        )
+        == 0
+    )
+    before = {p.name: p.read_bytes() for p in other.iterdir()}
+    with pytest.raises(InputError, match=r"campaign-1 holds a campaign with different parameters"):
+        run_compare(None, VARIANTS, str(out), rollouts=10, envs=2, campaign_rollouts=1, workers=1, candidates=0)
+    assert sorted(p.name for p in out.iterdir()) == ["campaign-1"]
+    assert {p.name: p.read_bytes() for p in other.iterdir()} == before
