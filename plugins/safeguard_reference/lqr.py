@@ -269,8 +269,8 @@ class LQR(Controller):
         )
         if fast is True and not applies:
             raise InputError(
-                "fast: the table path exists only for the rover's dynamics (dubins) with horizon = \"pointwise\" and "
-                f"Q isotropic in x, y; got {type(dynamics).__name__} with horizon = {horizon!r} (leave fast = \"auto\")"
+                'fast: the table path exists only for the rover\'s dynamics (dubins) with horizon = "pointwise" and '
+                f'Q isotropic in x, y; got {type(dynamics).__name__} with horizon = {horizon!r} (leave fast = "auto")'
             )
         self.fast = bool(applies) if isinstance(fast, str) else bool(fast) and applies
         self._table: dict[str, Any] | None = None
