@@ -4,7 +4,7 @@ A :class:`Certificate` holds, for every executed step ``k`` of a safeguarded pla
 safeguard checked (the chosen candidates' own sets, never a second analysis), the level ``m_k`` at which the step
 is certified clear, the segment it belongs to, and for the whole plan the start covariance ``P0``, the level ``m``,
 the linearization mode, what the sets claim (:func:`analysis_claim`) and the scenario fingerprint
-(:func:`fingerprint`). The gain schedule that runs is :attr:`safeguard_core.safeguard.Plan.gains`: each segment's
+(:func:`fingerprint`). The gain schedule that runs is ``Plan.gains`` (:class:`safeguard_core.safeguard.Plan`): each segment's
 part of its verified candidate's gains, then the final tail's. ``simulate``, ``run.png``, ``risk_bound``,
 ``min_level``, ``plan.json`` and ``safeguard verify`` (:mod:`safeguard_core.verify`) all read these; nothing
 downstream recomputes gains or sets for the executed plan.
@@ -27,7 +27,7 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.special import erfc
@@ -224,11 +224,6 @@ class Certificate:
         if self.claim != "sound":
             out["risk_note"] = self.claim_reason
         return out
-
-
-def concatenate_levels(spans: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """The plan's levels from ``(levels of a candidate, its executed local steps)`` pairs, in order."""
-    return np.concatenate([np.asarray(lv, dtype=float)[local] for lv, local in spans])
 
 
 def certificate_json(cert: Certificate) -> dict[str, Any]:

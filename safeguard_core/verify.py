@@ -4,17 +4,20 @@ From plan.json alone and a named scenario it rebuilds the analysis (Eqn 13) from
 reference, running the file's own gain schedule (:class:`~safeguard_core.certificate.ScheduledGains`), and checks
 every claim the certificate makes:
 
-``fingerprint``  the scenario's components, parameters, versions, weights, level, linearization and the file's world
-                 hash to the certificate's fingerprint (and the fingerprint to its own data);
-``start``        the reference starts at the world's start;
-``dynamics``     ``x̃_{k+1} = f(x̃_k, ũ_k)`` with the dynamics' own ``step`` at every step;
-``at rest``      the plan ends in a state the fail-safe holds still (the robot stops there);
-``sets``         the rebuilt level-``m`` position sets equal the certificate's (so the file's gains are the ones the
-                 sets were computed with);
-``clear``        every rebuilt level-``m`` set misses every obstacle (the collision checker, Eqn 14);
-``levels``       each step's certified level ``m_k > m`` holds on the rebuilt risk analysis (reach at ``RISK_LEVEL``);
-``risk bound``   ``risk_bound = min(1, Σ erfc(m_k/√2))`` and the claim matches what the set type and linearization
-                 support (``null`` where they claim nothing).
+- ``world``, ``level``, ``linearization``, ``P0``, ``dt``: the plan was made in the scenario's ``[world]`` (or, with
+  ``--world file``, in the world the file carries) with the scenario's level, linearization, start covariance and
+  time step;
+- ``fingerprint``: the scenario's components, parameters, versions, weights, level, linearization and the world
+  hash to the certificate's fingerprint (and the fingerprint to its own data);
+- ``start``: the reference starts at the world's start;
+- ``dynamics``: ``x̃_{k+1} = f(x̃_k, ũ_k)`` with the dynamics' own ``step`` at every step;
+- ``at rest``: the plan ends in a state the fail-safe holds still (the robot stops there);
+- ``sets``: the rebuilt level-``m`` position sets equal the certificate's (so the file's gains are the ones the sets
+  were computed with);
+- ``clear``: every rebuilt level-``m`` set misses every obstacle (the collision checker, Eqn 14);
+- ``levels``: each step's certified level ``m_k > m`` holds on the rebuilt risk analysis (reach at ``RISK_LEVEL``);
+- ``risk bound``: ``risk_bound = min(1, Σ erfc(m_k/√2))``, and the claim matches what the set type and
+  linearization support (``null`` where they claim nothing).
 
 Each failed claim is one line; the command exits 0 only if every claim holds. A file that is not a plan.json
 (not JSON, a missing key, a field of the wrong type) is bad input: one line, exit 2.
