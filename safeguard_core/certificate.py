@@ -4,8 +4,8 @@ A :class:`Certificate` holds, for every executed step ``k`` of a safeguarded pla
 safeguard checked (the chosen candidates' own sets, never a second analysis), the level ``m_k`` at which the step
 is certified clear, the segment it belongs to, and for the whole plan the start covariance ``P0``, the level ``m``,
 the linearization mode, what the sets claim (:func:`analysis_claim`) and the scenario fingerprint
-(:func:`fingerprint`). The gain schedule that runs is ``Plan.gains`` (:class:`safeguard_core.safeguard.Plan`): each segment's
-part of its verified candidate's gains, then the final tail's. ``simulate``, ``run.png``, ``risk_bound``,
+(:func:`fingerprint`). The gain schedule that runs is ``Plan.gains`` (:class:`safeguard_core.safeguard.Plan`): each
+segment's part of its verified candidate's gains, then the final tail's. ``simulate``, ``run.png``, ``risk_bound``,
 ``min_level``, ``plan.json`` and ``safeguard verify`` (:mod:`safeguard_core.verify`) all read these; nothing
 downstream recomputes gains or sets for the executed plan.
 
