@@ -110,7 +110,7 @@ def check_world(
         def shown(a: float) -> str:
             w = float(wrap_angle(np.asarray(a, dtype=np.float64)))
             if abs(a) < 4.0:  # just beyond ±π (one ulp, say): %g would print ±3.14159, which looks inside
-                return f"{float(a)!r} ({abs(float(a)) - np.pi:.3g} beyond π; wrapped: {w!r})"
+                return f"{float(a)!r} ({abs(float(a)) - np.pi:.3g} beyond π; wrapped: {w:.6g})"
             return f"{a:g}" + (f" (wrapped: {w:.6g})" if abs(w) <= np.pi else "")  # beyond ~1e15 nothing is exact
 
         raise error(

@@ -660,7 +660,7 @@ def test_run_summary_is_written_before_the_picture_is_drawn(tmp_path, monkeypatc
     seen = {}
 
     def spy(*a):
-        seen["files"] = sorted(p.name for p in out.iterdir())
+        seen["files"] = sorted(p.name for p in out.iterdir() if p.name != LOCK)  # the run holds --out's lock meanwhile
         seen["summary"] = json.loads((out / "summary.json").read_text())
         return real(*a)
 

@@ -40,7 +40,7 @@ def test_run_holds_the_campaign_lock(tmp_path, capsys):
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     try:
         assert run(["run", "--out", str(out), "--rollouts", "2", "--set", "scenario.max_segments=1"]) == 2
-        assert "in use by another campaign or run (pid 4242)" in capsys.readouterr().err
+        assert "in use by another run or campaign (pid 4242)" in capsys.readouterr().err
     finally:
         os.close(fd)
     (out / "journal.lock").unlink()

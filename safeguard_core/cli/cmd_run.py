@@ -199,13 +199,13 @@ def write_run_outputs(out_dir: Path, result: Any, stack: Any, summary: dict[str,
             outputs.add("plan.json", json.dumps(to_plain(plan_json(result, stack)), indent=1, allow_nan=False))
             summary["elapsed_s"] = time.perf_counter() - t0
             outputs.add("summary.json", _json(summary))
-            # an earlier run's picture must not stay beside the new results, even if Ctrl-C comes while drawing
-            with contextlib.suppress(FileNotFoundError):
-                stale.unlink()
             outputs.commit()
-    except BaseException:
+    except BaseException:  # nothing new was written: the previous outputs, run.png included, stay as they were
         remove_created(created)
         raise
+    # an earlier run's picture must not stay beside the new results, even if Ctrl-C comes while drawing
+    with contextlib.suppress(FileNotFoundError):
+        stale.unlink()
     try:
         png: bytes | None = run_png(result, stack)
     except Exception as exc:  # a drawing bug (a plugin's sets, matplotlib) must not lose the summary

@@ -572,7 +572,8 @@ def _campaign_lock(out_dir: Path, who: str = "campaign") -> Iterator[None]:
         except BlockingIOError:
             pid = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
             raise InputError(
-                f"--out {out_dir} is in use by another campaign or run (pid {pid}); wait for it to "
+                f"--out {out_dir} is in use by another {'campaign' if who == 'campaign' else 'run or campaign'} "
+                f"(pid {pid}); wait for it to "
                 "finish or use another --out directory"
             ) from None
         except OSError as exc:

@@ -117,7 +117,7 @@ class UKF(Estimator):
         kept = n + (c - n)
         if not (c > 0 and kept > 0 and abs(kept - c) <= 1e-6 * c):
             raise InputError(
-                f"alpha: expected a sigma-point spread n + λ = alpha²·(n_x + kappa) that survives rounding in "
+                f"alpha, kappa: expected a sigma-point spread n + λ = alpha²·(n_x + kappa) that survives rounding in "
                 f"double precision (it is {c:.3g}, computed as {kept:.3g}; alpha >= about 1e-5), got alpha = "
                 f"{self.alpha:g}"
             )
