@@ -176,3 +176,28 @@ def test_bench_reach_reports_divergence_in_one_line(capsys):
     err = capsys.readouterr().err
     assert code == 1 and err.count("\n") == 1
     assert "the reach sets diverged to NaN or infinity at segment" in err
+
+
+def test_a_beacon_on_the_path_is_named_when_nothing_is_verified(tmp_path, capsys):
+    """A range-bearing beacon 1 m ahead of the start: the safeguard fails safe at its second segment with no fault;
+    the sensor's note names the beacon (the real cause), in summary.json and on the console. Without it, the
+    default rover-beacons world gets no note."""
+    out = tmp_path / "o"
+    args = ["run", "--scenario", "rover-beacons", "--rollouts", "2", "--set", "scenario.max_segments=3"]
+    near = ["--set", "sensor.beacons=[[-5.0,0.0],[0.0,3.0],[3.0,-3.0]]"]
+    assert run([*args, *near, "--out", str(out)]) == 0
+    console = capsys.readouterr().out
+    sg = json.loads((out / "summary.json").read_text())["safeguarded"]
+    assert sg["outcome"] == "fail-safe" and sg["faults"] == []
+    assert len(sg["notes"]) == 1 and "beacon 0 at [-5.0, 0.0]" in sg["notes"][0]
+    assert "note: beacons: the reference passes" in console
+
+
+def test_beacon_notes_only_near_a_beacon():
+    stack = resolve_scenario("rover-beacons", ["sensor.beacons=[[0.0,0.0],[5.0,5.0]]"], Session()).build(Session())
+    xs = np.zeros((3, 4))
+    xs[:, 0] = [-3.0, -0.9, 2.0]
+    notes = stack.sensor.reference_notes(xs)
+    assert len(notes) == 1 and "0.9 m from beacon 0" in notes[0] and "(step 1)" in notes[0]
+    xs[1, 0] = -1.1
+    assert stack.sensor.reference_notes(xs) == []
