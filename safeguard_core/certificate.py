@@ -186,10 +186,6 @@ class Certificate:
     fingerprint: str
     fingerprint_data: dict[str, Any] = field(repr=False)
 
-    @property
-    def n_steps(self) -> int:
-        return int(self.levels.shape[0]) - 1
-
     def position_parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The verified level-``m`` position sets of every step as ``(c (T+1, p), G (T+1, p, g), E (T+1, p, p))``:
         ``{c + G β + E u : |β|∞ <= 1, |u|₂ <= 1}``, the form the collision checkers test (``confidence_parts``);
