@@ -198,6 +198,13 @@ class Sensor(abc.ABC):
             )
         return d
 
+    def reference_notes(self, x: np.ndarray) -> list[str]:
+        """Optional: plain-language notes on a reference ``x (N+1, n_x)`` where this sensor's model is singular or
+        uninformative (the reference passes over a range-bearing beacon, say). Algorithm 1 adds them to a segment
+        that ends in the fail-safe because no candidate was verified safe, so the user learns the cause; the
+        default has none."""
+        return []
+
     def overbounded_R(self, x: np.ndarray, m: float) -> np.ndarray:
         """``R̂`` of the paper: diagonal ``((b̄_i + m√R_ii)/m)²``, ``(..., n_z, n_z)`` (bias folded into noise)."""
         b = self.bias_bound(x)

@@ -111,6 +111,7 @@ class SegmentRecord:
     candidates_checked: int
     planning_time_s: float
     fault: str | None = None
+    note: str | None = None  # why nothing was verified safe, when a plugin can tell (Sensor.reference_notes)
 
 
 @dataclass
@@ -143,6 +144,7 @@ class Plan:
             "segments": len([s for s in self.segments if s.choice in ("mode", "sample")]),
             "failsafe_used": self.failsafe_used,
             "faults": [s.fault for s in self.segments if s.fault],
+            "notes": [s.note for s in self.segments if s.note],
             "candidates_checked": int(sum(s.candidates_checked for s in self.segments)),
             "planning_time_per_segment_s": float(np.mean(times)) if times else 0.0,
             "choices": [s.choice for s in self.segments],
@@ -375,6 +377,7 @@ class Safeguard:
         self.clock = clock
         self.linearization = self.config.linearization or self.scenario.linearization
         self._fingerprint: tuple[str, dict[str, Any]] | None = None
+        self._last_mode_x: np.ndarray | None = None  # the mode of a segment nothing was verified for
         if self.config.max_risk is not None:
             steps = int(stack.dynamics.segment_steps) + int(stack.dynamics.fail_safe_steps) + 1
             floor = steps * float(step_risk(np.asarray(M_CAP)))
@@ -572,8 +575,24 @@ class Safeguard:
             safe_copy.setflags(write=False)
             stream.update(readonly_copy(params), safe_copy, readonly_copy(d))
         if best is None:
+            self._last_mode_x = readonly_copy(mode_ref.x)
             return None, None, "fail-safe", checked
         return best[1], best[2], "sample", checked
+
+    def _notes(self, x: np.ndarray) -> str | None:
+        """The sensor's notes (``Sensor.reference_notes``) on states ``x`` — the plan executed so far and the
+        mode that could not be verified — joined; None when it has none or its answer is not a list of strings (a
+        note is advice, never a fault)."""
+        method = getattr(self.stack.sensor, "reference_notes", None)
+        if not callable(method):
+            return None
+        try:
+            notes = method(readonly_copy(x))
+        except Exception:  # noqa: BLE001 - advice only
+            return None
+        if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes) or not notes:
+            return None
+        return "; ".join(n.replace("\n", " ") for n in notes)[:2000]
 
     def _step(
         self,
@@ -759,6 +778,7 @@ class Safeguard:
                 raise
         for n in range(sc.max_segments):
             t0 = self.clock()
+            self._last_mode_x = None
             try:
                 step, fault = self._step_within_budget(x_ref, start, executed.steps, rng, risk), None
             except BaseException as exc:  # noqa: BLE001 - every fault must end in the verified fail-safe
@@ -766,7 +786,10 @@ class Safeguard:
                     raise
                 step, fault = _Step(None, None, "fail-safe", 0), describe_exception(exc)
             if step.reference is None or step.start is None or step.params is None:
-                records.append(SegmentRecord(n, "fail-safe", None, step.checked, self.clock() - t0, fault))
+                note = None
+                if fault is None and self._last_mode_x is not None:  # nothing verified: can a plugin tell why?
+                    note = self._notes(np.concatenate(executed.xs + [self._last_mode_x], axis=0))
+                records.append(SegmentRecord(n, "fail-safe", None, step.checked, self.clock() - t0, fault, note))
                 outcome = "fail-safe"
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))

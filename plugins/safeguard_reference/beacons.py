@@ -36,6 +36,9 @@ DEFAULT_BEACONS = ((-4.0, 3.5), (0.0, -3.5), (4.0, 3.5))
 MAX_BEACONS = 1000
 #: Relative growth of every remainder bound: covers the rounding of the few operations that compute it.
 SAFETY = 1.0 + 1e-12
+#: A reference closer than this to a beacon gets a note (``reference_notes``): there the bearing's linearization error
+#: bound grows as (position error / distance)² and the filter loses the bearing (a planned rover failed safe at 0.76 m).
+NEAR = 1.0
 
 
 def _pairs(name: str, value: Any, n: int, what: str) -> np.ndarray:
@@ -136,6 +139,22 @@ class BeaconSensor(Sensor):
     def bias_bound(self, x: np.ndarray) -> np.ndarray:
         """``b̄``: the same ``(n_z,)`` bound at every state (a read-only broadcast view)."""
         return np.broadcast_to(self._bias, np.shape(x)[:-1] + (self.n_z,))
+
+    def reference_notes(self, x: np.ndarray) -> list[str]:
+        """Beacons the reference passes within ``NEAR`` of: so close, the bearing's linearization error grows as
+        (position error / distance)² (at the beacon the bearing is undefined), so the estimate and the sets grow."""
+        pos = np.asarray(x, dtype=float)[..., :2].reshape(-1, 2)
+        notes = []
+        for i, beacon in enumerate(self.beacons):
+            d = np.hypot(*(pos - beacon).T)
+            k = int(np.argmin(d))
+            if d[k] < NEAR:
+                notes.append(
+                    f"beacons: the reference passes {d[k]:.2g} m from beacon {i} at {np.round(beacon, 3).tolist()} "
+                    f"(step {k}): so close, its bearing's linearization error grows as (position error / distance)^2 "
+                    f"and the estimate and the sets grow with it (keep beacons at least {NEAR:g} m off the path)"
+                )
+        return notes
 
     def remainder_bound(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
         """Sound bound ``(..., n_z)`` on ``|h(x+δ) ⊖ h(x) − C δ|`` over ``|δ| <= dx`` (``⊖`` wraps the bearings)."""

@@ -319,6 +319,8 @@ def register(main: click.Group, bench: click.Group) -> None:
                 )
                 for fault in m["faults"]:  # why a plan ended in the fail-safe (or the planner alone stopped)
                     click.echo(f"{'':>11}  fault: {fault}")
+                for note in m.get("notes", ()):  # why nothing was verified, when a plugin can tell
+                    click.echo(f"{'':>11}  note: {note}")
             click.echo(f"wrote {out_dir}/{', '.join(summary['files'])} ({summary['elapsed_s']:.1f} s)")
         if "plot_error" in summary:
             click.echo(f"warning: {summary['plot_error']}", err=True)

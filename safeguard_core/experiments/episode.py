@@ -112,6 +112,7 @@ def run_episode(
                 ),
                 "candidates_per_segment": summ["candidates_checked"] / n_seg,
                 "faults": summ["faults"],
+                "notes": summ["notes"],
                 **risk.summary(),
             }
         )
