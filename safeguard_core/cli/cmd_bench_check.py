@@ -15,7 +15,8 @@ in five):
 - ``candidates_per_segment_budget``: how many batched checks fit in one segment's duration
   (``segment_steps · dt``; the rover: 3 s), the budget a wall-clock ``max_seconds`` buys;
 - with ``--memory N``: the peak of traced allocations (``tracemalloc``; numpy's buffers) of one call checking
-  ``N`` candidates, total and per candidate (the check works in chunks of ``safeguard.CHECK_CHUNK``).
+  ``N`` candidates, total and per candidate (the check works in chunks of ``safeguard.CHECK_CHUNK`` candidates,
+  fewer for long candidates: ``Safeguard.check_chunk``, reported as ``chunk``).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def bench_check(repeats: int = 101, batch: int = 1000, memory: int = 0, scenario
     """The figures of the module docstring as a dict."""
     from ..reach import initial_start
     from ..registry import Session
-    from ..safeguard import CHECK_CHUNK, Safeguard
+    from ..safeguard import Safeguard
     from ..scenario import resolve_scenario
     from ..threads import thread_count
 
@@ -76,7 +77,7 @@ def bench_check(repeats: int = 101, batch: int = 1000, memory: int = 0, scenario
         "batch": batch,
         "safe_fraction": float(np.mean(safe)),
         "steps_per_candidate": int(dyn.segment_steps) + int(dyn.fail_safe_steps),
-        "chunk": CHECK_CHUNK,
+        "chunk": guard.check_chunk(int(dyn.segment_steps) + int(dyn.fail_safe_steps)),  # candidates per reach call
         "repeats": repeats,
         "threads": thread_count(),
     }
