@@ -140,8 +140,10 @@ def run_compare(
         dyn = stack.dynamics
         check_rollouts("--rollouts", rollouts, int(dyn.segment_steps) + int(dyn.fail_safe_steps), dyn, stack.sensor)
         check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
-    for i, sc in enumerate(scenarios):  # every variant's campaign (its journal, if resumed) before any work
-        run_campaign(
+
+    def variant_campaign(i: int, sc: Any, **options: Any) -> dict[str, Any] | None:
+        """Variant ``i``'s one-scenario campaign into ``OUT/campaign-i``."""
+        return run_campaign(
             sc,
             factors=(1.0,),
             envs=envs,
@@ -150,10 +152,12 @@ def run_compare(
             workers=workers,
             out=str(Path(out) / f"campaign-{i}"),
             candidates=candidates,
-            progress=False,
             session=session,
-            check_only=True,
+            **options,
         )
+
+    for i, sc in enumerate(scenarios):  # every variant's campaign (its journal, if resumed) before any work
+        variant_campaign(i, sc, progress=False, check_only=True)
     models = [b for b in BIAS_MODELS if b != "none"]
     created = make_output_dir(out)
     rows = []
@@ -171,18 +175,7 @@ def run_compare(
                 row["coverage"][model] = {
                     k: rep[k] for k in ("min_coverage", "nominal", "lower_bound", "passed", "rollouts", "alpha")
                 }
-            camp = run_campaign(
-                sc,
-                factors=(1.0,),
-                envs=envs,
-                rollouts=campaign_rollouts,
-                seed=seed,
-                workers=workers,
-                out=str(Path(out) / f"campaign-{i}"),
-                candidates=candidates,
-                progress=progress,
-                session=session,
-            )
+            camp = variant_campaign(i, sc, progress=progress)
             assert camp is not None  # not check_only
             entry = camp["scenarios"][0]
             sg, direct = entry["safeguarded"], entry["direct"]
