@@ -7,10 +7,20 @@ from typing import Any
 import numpy as np
 
 from .checks import check_last_dim
-from .errors import PluginError
+from .errors import InputError, PluginError
 from .interfaces import Dynamics, Reference
 
-__all__ = ["CONSISTENCY_TOL", "check_at_rest", "check_consistent", "make_references"]
+__all__ = [
+    "CONSISTENCY_TOL",
+    "check_at_rest",
+    "check_candidate",
+    "check_consistent",
+    "expected_params",
+    "make_references",
+    "param_names",
+    "position_names",
+    "state_names",
+]
 
 #: Dynamic consistency (``check_consistent``): ``|f(x̃_k, ũ_k) ⊖ x̃_{k+1}| <= CONSISTENCY_TOL · max(1, |x̃_{k+1}|)`` per
 #: component. Rounding of one step of a well-behaved model is about 1e-16 relative; 1e-9 leaves room for models that
@@ -86,3 +96,48 @@ def check_consistent(dynamics: Any, reference: Reference, who: str) -> None:
             f"{who}: expected a reference that satisfies the dynamics' own step, x[k+1] = f(x[k], u[k]) (to "
             f"{CONSISTENCY_TOL:g} relative), got a gap of {float(gap[k]):.3g} at step {k} ({bad.size} steps off)"
         )
+
+
+# -- trajectory parameters and coordinate names (commands, JSON and plots) -------------------------------------------
+def _names(dyn: Any, attr: str, n: int, prefix: str) -> list[str]:
+    names = getattr(dyn, attr, None)
+    if names is None:
+        return [f"{prefix}{i}" for i in range(n)]
+    names = list(names)
+    if len(names) != n or not all(isinstance(s, str) and s for s in names):
+        raise InputError(f"dynamics {type(dyn).__name__}.{attr}: expected {n} names, got {names!r}")
+    return names
+
+
+def param_names(dyn: Any) -> list[str]:
+    """Names of the trajectory parameters: the dynamics' ``param_names``, default ``p0, p1, ...``."""
+    return _names(dyn, "param_names", int(dyn.n_params), "p")
+
+
+def state_names(dyn: Any) -> list[str]:
+    """Names of the state coordinates: the dynamics' ``state_names``, default ``x0, x1, ...``."""
+    return _names(dyn, "state_names", int(dyn.n_x), "x")
+
+
+def position_names(dyn: Any) -> list[str]:
+    """Names of the position coordinates (``state_names`` at ``position_dims``)."""
+    names = state_names(dyn)
+    return [names[i] for i in dyn.position_dims]
+
+
+def expected_params(dyn: Any) -> str:
+    """What a candidate's trajectory parameters must be, for messages: their count, names and limits."""
+    lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
+    n = int(dyn.n_params)
+    parts = ", ".join(f"{name} in [{a:g}, {b:g}]" for name, a, b in zip(param_names(dyn), lo, hi))
+    return f"{n} number{'s' if n != 1 else ''} ({parts})"
+
+
+def check_candidate(stack: Any, params: Any, name: str) -> np.ndarray:
+    """Trajectory parameters of one candidate: finite, ``(n_params,)``, within the dynamics' limits."""
+    dyn = stack.dynamics
+    p = np.asarray(params, dtype=float)
+    lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
+    if p.shape != (int(dyn.n_params),) or not np.all(np.isfinite(p)) or np.any(p < lo) or np.any(p > hi):
+        raise InputError(f"{name}: expected {expected_params(dyn)}, got {p.tolist()}")
+    return p

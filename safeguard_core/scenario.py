@@ -41,6 +41,8 @@ else:  # pragma: no cover - exercised on 3.10 only
 #: Component kinds with a scenario section of their own (``[dynamics]`` ... ``[planner]``); the ``sampler`` is
 #: named in ``[safeguard]`` with Algorithm 1's budget.
 KINDS = tuple(k for k in HOOK_OF_KIND if k != "sampler")
+#: The kinds one reach analysis needs (``safeguard reach``/``validate``, ``compare``'s set sizes and coverage).
+ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
 META_KEYS = {"name": str, "description": str, "m": float, "seed": int, "max_segments": int, "linearization": str}
 #: ``m`` is accepted in ``(0, M_MAX]``: beyond about 8.3 the claimed probability ``erf(m/sqrt 2)`` rounds to 1 in
 #: float64 and every chi-square radius computed from it is infinite (``validate.nominal_probability``).

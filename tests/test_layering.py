@@ -169,3 +169,42 @@ if __name__ == "__main__":  # pragma: no cover - a quick report from the command
     problems = violations(py_files(CORE), core_allows)
     print("\n".join(problems) or "ok")
     sys.exit(1 if problems else 0)
+
+
+def absolute_imports(path: Path, root: Path = ROOT) -> list[tuple[int, str]]:
+    """``(line, module)`` for every import in ``path``, relative ones resolved against the file's package."""
+    package = list(path.relative_to(root).with_suffix("").parts[:-1])
+    found = list(imported_modules(path.read_text(encoding="utf-8"), str(path)))
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level > 0:
+            base = package[: len(package) - (node.level - 1)]
+            found.append((node.lineno, ".".join(base + ([node.module] if node.module else []))))
+    return found
+
+
+def cli_importers(files: list[Path], root: Path = ROOT) -> list[str]:
+    """``file:line: module`` for every import of ``safeguard_core.cli`` outside the command line itself (``cli/``
+    and ``__main__.py``): the layers below the face of the program must not reach up into it."""
+    bad = []
+    for path in files:
+        rel = path.relative_to(root)
+        if rel.parts[:2] == ("safeguard_core", "cli") or rel.name == "__main__.py":
+            continue
+        for line, module in absolute_imports(path, root):
+            if module == "safeguard_core.cli" or module.startswith("safeguard_core.cli."):
+                bad.append(f"{rel}:{line}: imports {module}")
+    return bad
+
+
+def test_only_the_command_line_imports_the_command_line():
+    assert cli_importers(py_files(CORE)) == []
+
+
+def test_the_cli_check_sees_relative_imports(tmp_path):
+    pkg = tmp_path / "safeguard_core" / "experiments"
+    pkg.mkdir(parents=True)
+    (pkg / "x.py").write_text("def f():\n    from ..cli.cmd_reach import check_candidate\n")
+    (pkg / "y.py").write_text("from ..validate import validate_scenario\n")
+    assert cli_importers(sorted(pkg.glob("*.py")), tmp_path) == [
+        "safeguard_core/experiments/x.py:2: imports safeguard_core.cli.cmd_reach"
+    ]

@@ -9,9 +9,11 @@ import click
 import numpy as np
 
 from ..errors import InputError
-from ..scenario import BIAS_MODELS
+from ..references import check_candidate, expected_params, param_names, position_names, state_names
+from ..scenario import ANALYSIS_KINDS, BIAS_MODELS
+from ..validate import check_finite_result, validate_scenario
 
-ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
+
 FACTORS = (1, 2, 3)
 
 
@@ -30,49 +32,6 @@ def _stack(scenario_path: str | None):
     return load_scenario(scenario_path).build(Session(), ANALYSIS_KINDS)
 
 
-def _names(dyn, attr: str, n: int, prefix: str) -> list[str]:
-    names = getattr(dyn, attr, None)
-    if names is None:
-        return [f"{prefix}{i}" for i in range(n)]
-    names = list(names)
-    if len(names) != n or not all(isinstance(s, str) and s for s in names):
-        raise InputError(f"dynamics {type(dyn).__name__}.{attr}: expected {n} names, got {names!r}")
-    return names
-
-
-def param_names(dyn) -> list[str]:
-    """Names of the trajectory parameters: the dynamics' ``param_names``, default ``p0, p1, ...``."""
-    return _names(dyn, "param_names", int(dyn.n_params), "p")
-
-
-def state_names(dyn) -> list[str]:
-    """Names of the state coordinates: the dynamics' ``state_names``, default ``x0, x1, ...``."""
-    return _names(dyn, "state_names", int(dyn.n_x), "x")
-
-
-def position_names(dyn) -> list[str]:
-    """Names of the position coordinates (``state_names`` at ``position_dims``)."""
-    names = state_names(dyn)
-    return [names[i] for i in dyn.position_dims]
-
-
-def _expected(dyn) -> str:
-    lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
-    n = int(dyn.n_params)
-    parts = ", ".join(f"{name} in [{a:g}, {b:g}]" for name, a, b in zip(param_names(dyn), lo, hi))
-    return f"{n} number{'s' if n != 1 else ''} ({parts})"
-
-
-def check_candidate(stack, params: Any, name: str) -> np.ndarray:
-    """Trajectory parameters of one candidate: finite, ``(n_params,)``, within the dynamics' limits."""
-    dyn = stack.dynamics
-    p = np.asarray(params, dtype=float)
-    lo, hi = np.asarray(dyn.param_low, dtype=float), np.asarray(dyn.param_high, dtype=float)
-    if p.shape != (int(dyn.n_params),) or not np.all(np.isfinite(p)) or np.any(p < lo) or np.any(p > hi):
-        raise InputError(f"{name}: expected {_expected(dyn)}, got {p.tolist()}")
-    return p
-
-
 def parse_params(stack, text: str, name: str = "--params") -> np.ndarray:
     """``--params v1,v2,...``: the candidate's trajectory parameters, checked against the dynamics' names and
     limits (wrong count, non-numbers, NaN and values outside the limits are one line naming both)."""
@@ -84,18 +43,7 @@ def parse_params(stack, text: str, name: str = "--params") -> np.ndarray:
     try:
         return check_candidate(stack, values, name)
     except InputError:
-        raise InputError(f"{name}: expected {_expected(dyn)}, got {text!r}") from None
-
-
-def check_finite_result(what: str, *arrays: np.ndarray) -> None:
-    """The analysis must not hand NaN or infinity to the user as if it were a set (exit 2: the scenario's
-    uncertainty is too large for the analysis, e.g. a heading variance whose linearization error diverges)."""
-    for a in arrays:
-        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
-            raise InputError(
-                f"{what}: the reach sets diverged to NaN or infinity (the uncertainty in Q, R, P0 or "
-                "bias_bound is too large for the analysis to bound)"
-            )
+        raise InputError(f"{name}: expected {expected_params(dyn)}, got {text!r}") from None
 
 
 def reach_json(stack, params: np.ndarray, linearization: str = "gaussian") -> dict[str, Any]:
@@ -167,51 +115,6 @@ def reach_text(data: dict[str, Any]) -> list[str]:
 
 def _nan_option(name: str) -> float:
     raise click.BadParameter("expected a number, got nan", param_hint=f"'{name}'")
-
-
-def validate_scenario(
-    stack, rollouts: int, bias_model: str, seed: int, alpha: float, linearization: str, params: np.ndarray | None = None
-) -> dict[str, Any]:
-    """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
-    from ..reach import reach_with_stack
-    from ..references import make_references
-    from ..simulate import simulate
-    from ..validate import coverage
-
-    sc = stack.scenario
-    p = check_candidate(
-        stack,
-        sc.simulation["reference_params"] if params is None else params,
-        "[simulation] reference_params" if params is None else "params",
-    )
-    ref = make_references(stack.dynamics, sc.world.start, p)
-    res = reach_with_stack(stack, ref, linearization=linearization, keep=("state",))
-    assert res.state is not None  # kept: keep=("state",)
-    c, G, E = res.position.confidence_parts(sc.m)
-    check_finite_result("validate", res.state.center, c, G, E)
-    sim = simulate(
-        ref,
-        stack.dynamics,
-        stack.sensor,
-        stack.estimator,
-        stack.controller,
-        stack.estimator.P0,
-        np.random.default_rng(seed),
-        rollouts,
-        bias_model,
-    )
-    rep = coverage(
-        sim.x,
-        res.state,
-        res.position,
-        list(stack.dynamics.position_dims),
-        sc.m,
-        alpha,
-        angle_dims=tuple(stack.dynamics.angle_dims),
-    )
-    out = rep.as_dict()
-    out.update({"bias_model": bias_model, "seed": seed, "scenario": sc.name})
-    return out
 
 
 # Millisecond-scale timings (one candidate, recursive Table I rows) take this many times more samples than the

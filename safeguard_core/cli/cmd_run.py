@@ -31,7 +31,7 @@ def plan_json(result: Any, stack: Any) -> dict[str, Any]:
     world, and the safeguarded plan's certificate (:func:`safeguard_core.certificate.certificate_json`): replayable
     anywhere, and re-checkable by ``safeguard verify``."""
     from ..certificate import certificate_json, world_data
-    from .cmd_reach import state_names
+    from ..references import state_names
 
     world = result.world
     wd = world_data(world)
@@ -97,7 +97,7 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
         position_views,
     )
     from ..reach import reach
-    from .cmd_reach import position_names
+    from ..references import position_names
 
     sc, dyn = stack.scenario, stack.dynamics
     pos = tuple(int(i) for i in dyn.position_dims)

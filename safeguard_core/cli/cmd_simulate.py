@@ -22,7 +22,7 @@ def _setup(scenario_path: str | None) -> tuple[Any, Any, Any, np.ndarray]:
     from ..references import make_references
     from ..registry import Session
     from ..scenario import load_scenario
-    from .cmd_reach import check_candidate
+    from ..references import check_candidate
 
     scenario = load_scenario(scenario_path)
     stack = scenario.build(Session(), kinds=STACK_KINDS)  # also checks the start against the dynamics
@@ -168,7 +168,7 @@ def register(main: click.Group, bench: click.Group) -> None:
             "png": "simulate.png",
         }
         text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
-        from .cmd_reach import position_names
+        from ..references import position_names
 
         pnames = position_names(dyn)
         created = make_output_dir(out_dir)

@@ -53,9 +53,8 @@ def set_widths(position: Any, m: float) -> np.ndarray:
 
 
 def _sets(stack: Any) -> dict[str, Any]:
-    from ..cli.cmd_reach import check_candidate
     from ..reach import reach_with_stack
-    from ..references import make_references
+    from ..references import check_candidate, make_references
 
     sc = stack.scenario
     p = check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
@@ -110,10 +109,11 @@ def run_compare(
     """Compare ``variants`` of ``scenario`` (see the module docstring); returns the ``compare.json`` data."""
     from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
     from ..checks import check_rollouts
-    from ..cli.cmd_reach import ANALYSIS_KINDS, check_candidate, validate_scenario
+    from ..references import check_candidate
     from ..registry import Session
-    from ..scenario import resolve_scenario
+    from ..scenario import ANALYSIS_KINDS, resolve_scenario
     from ..simulate import BIAS_MODELS
+    from ..validate import validate_scenario
     from .campaign import JOURNAL, LOCK, MAX_CANDIDATES, MAX_ENVS, MAX_ROLLOUTS, MAX_WORKERS, OUTPUTS, _check_int
     from .campaign import budget_candidates
     from .campaign import run_campaign
