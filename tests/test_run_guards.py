@@ -101,10 +101,12 @@ def test_check_chunks_shrink_for_long_candidates():
     stack = load_scenario().build(Session())
     guard = Safeguard(stack)
     assert guard.check_chunk(25) == CHECK_CHUNK
-    long = guard.check_chunk(5010)
-    assert 1 <= long < 100
-    each = reach_bytes(5010, 4, 2, 3, 2, 128)
-    assert long * each <= CHECK_MEMORY < (long + 1) * each
+    # by hand, per step of one rover candidate: its position set (2 x 128 generators + centre + 2 x 2 covariance),
+    # two 8 x 8 loop matrices, 4 x (3·4 + 2·2 + 2·3) for the gains, Jacobians and covariances, 8 x 3 for L: 502
+    # doubles, 16 bytes each with the factor 2 for temporaries, over 5011 states: 40.2 MB; 1 GiB holds 26 of them
+    each = 16 * 5011 * (2 * (128 + 1 + 2) + 2 * 64 + 4 * (12 + 4 + 6) + 8 * 3)
+    assert reach_bytes(5010, 4, 2, 3, 2, 128) == each == 40_248_352
+    assert guard.check_chunk(5010) == CHECK_MEMORY // each == 26
 
 
 def test_reach_bytes_bounds_the_measured_peak():
