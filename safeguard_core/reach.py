@@ -973,15 +973,17 @@ def reach(
     return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]), mats.K)
 
 
-def reach_with_stack(stack: Any, reference: Reference, m: float | None = None, **options: Any) -> ReachResult:
+def reach_with_stack(
+    stack: Any, reference: Reference, m: float | None = None, *, controller: Controller | None = None, **options: Any
+) -> ReachResult:
     """:func:`reach` of ``reference`` with the components of a built ``stack`` (``Scenario.build``'s, or any
     object with the same attributes): at level ``m`` (the scenario's by default), from ``P0 = estimator.P0``
-    unless a ``start`` or ``P0`` is given, with the scenario's ``linearization`` unless one is given; the other
-    keywords go to :func:`reach` as they are."""
+    unless a ``start`` or ``P0`` is given, with the scenario's ``linearization`` unless one is given, and the
+    stack's controller unless ``controller`` is given (a plan's gain schedule,
+    :class:`safeguard_core.certificate.ScheduledGains`); the other keywords go to :func:`reach` as they are."""
     if options.get("start") is None:
         options.setdefault("P0", stack.estimator.P0)
     options.setdefault("linearization", stack.scenario.linearization)
     level = stack.scenario.m if m is None else m
-    return reach(
-        reference, stack.dynamics, stack.sensor, stack.estimator, stack.controller, stack.set_type, level, **options
-    )
+    ctrl = stack.controller if controller is None else controller
+    return reach(reference, stack.dynamics, stack.sensor, stack.estimator, ctrl, stack.set_type, level, **options)

@@ -219,25 +219,15 @@ def plan_risk(
     A plugin fault on the way (reach, the set type, the checker) certifies nothing: every level is 0, the bound
     the vacuous 1, and ``error`` says why (a report must not die after the plan was executed)."""
     from .certificate import ScheduledGains, analysis_claim
-    from .reach import reach
+    from .reach import reach_with_stack
 
     sc = stack.scenario
     lin = linearization or sc.linearization
     claim, note = analysis_claim(stack.set_type, lin)
     try:
         P0 = np.asarray(stack.estimator.P0 if P0 is None else P0, dtype=float)
-        controller = stack.controller if gains is None or reference.n_steps == 0 else ScheduledGains(gains)
-        res = reach(
-            reference,
-            stack.dynamics,
-            stack.sensor,
-            stack.estimator,
-            controller,
-            stack.set_type,
-            RISK_LEVEL,
-            P0=P0,
-            linearization=lin,
-        )
+        controller = None if gains is None or reference.n_steps == 0 else ScheduledGains(gains)
+        res = reach_with_stack(stack, reference, RISK_LEVEL, controller=controller, P0=P0, linearization=lin)
         levels = certified_levels(
             res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
         )

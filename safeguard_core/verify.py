@@ -40,7 +40,7 @@ from .certificate import CERTIFICATE_FORMAT, ScheduledGains, analysis_claim, dig
 from .errors import InputError, SafeguardError, describe_exception
 from .interfaces import Reference
 from .obstacles import obstacle_from_dict
-from .reach import initial_start, reach
+from .reach import reach_with_stack
 from .references import CONSISTENCY_TOL, check_at_rest, consistency_gap
 from .risk import M_CAP, RISK_LEVEL, level_cap
 from .safety import can_select, checked_answer, finite_sets, select
@@ -311,17 +311,7 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
     steps = np.arange(T + 1)
 
     def analysis(level: float) -> Any:
-        return reach(
-            ref,
-            dyn,
-            stack.sensor,
-            stack.estimator,
-            schedule if schedule is not None else stack.controller,
-            stack.set_type,
-            level,
-            start=initial_start(stack.set_type, P0, level, n_x),
-            linearization=lin,
-        ).position
+        return reach_with_stack(stack, ref, level, controller=schedule, P0=P0, linearization=lin).position
 
     try:
         pos = analysis(m)

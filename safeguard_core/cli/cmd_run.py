@@ -96,7 +96,7 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
         new_grid,
         position_views,
     )
-    from ..reach import reach
+    from ..reach import reach_with_stack
     from ..references import position_names
 
     sc, dyn = stack.scenario, stack.dynamics
@@ -120,17 +120,7 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
             layers = [(sp.sets, sp.local, cert.levels[sp.offset + sp.local]) for sp in cert.spans]
         elif plan.reference.n_steps:
             try:
-                sets = reach(
-                    plan.reference,
-                    dyn,
-                    stack.sensor,
-                    stack.estimator,
-                    ScheduledGains(plan.gains),
-                    stack.set_type,
-                    sc.m,
-                    P0=stack.estimator.P0,
-                    linearization=sc.linearization,
-                ).position
+                sets = reach_with_stack(stack, plan.reference, controller=ScheduledGains(plan.gains)).position
                 steps = np.arange(plan.reference.n_steps + 1)
                 bad = diverged_steps(sets, sc.m, extent)
                 if bad.size:
