@@ -164,7 +164,6 @@ class _Executed:
         self.Ks: list[np.ndarray] = []
         self.spans: list[SetSpan] = []
         self.levels: list[np.ndarray | None] = []
-        self.wide: list[tuple[ProbabilisticSet | None, np.ndarray, int]] = []  # risk-analysis sets, local, offset
         self.chosen: list[tuple[Reference, np.ndarray]] = []  # each verified candidate and its gains, in order
         self.segment_of: list[np.ndarray] = []
         # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
@@ -172,7 +171,6 @@ class _Executed:
         self.tail_K = np.zeros((0, n_u, n_x))
         self.tail_span: SetSpan | None = None
         self.tail_levels: np.ndarray | None = np.zeros(0)
-        self.tail_wide: tuple[ProbabilisticSet | None, np.ndarray, int] | None = None
         self.steps = 0
         self.n_segments = 0
 
@@ -182,11 +180,10 @@ class _Executed:
         K: np.ndarray | None = None,
         sets: ProbabilisticSet | None = None,
         levels: np.ndarray | None = None,
-        wide: ProbabilisticSet | None = None,
     ) -> None:
         """Add a checked segment; with ``K`` and ``sets`` (the verified candidate's gains and level-m position sets)
-        their executed parts too, and its certified ``levels`` (one per step of the candidate) or, when they are
-        not computed yet, the risk analysis' sets ``wide`` they come from (``Safeguard._certificate``)."""
+        their executed parts too, and its certified ``levels`` (one per step of the candidate) when planning
+        computed them (under ``max_risk``; else ``Safeguard._certificate`` does, from ``chosen``)."""
         seg = ref.segment_end
         first = 0 if self.steps == 0 and not self.us else 1  # the first segment brings its step 0 too
         self.xs.append(ref.x[1 : seg + 1])
@@ -201,11 +198,9 @@ class _Executed:
             tail = np.arange(seg + 1, ref.n_steps + 1)
             self.spans.append(SetSpan(sets, local, self.steps))
             self.levels.append(None if levels is None else levels[local])
-            self.wide.append((wide, local, self.steps))
             self.segment_of.append(np.full(local.size, self.n_segments))
             self.tail_span = SetSpan(sets, tail, self.steps)
             self.tail_levels = None if levels is None else levels[tail]
-            self.tail_wide = (wide, tail, self.steps)
         self.steps += seg
         self.n_segments += 1
 
@@ -224,21 +219,19 @@ class _Executed:
         chain: Callable[[list[tuple[Reference, np.ndarray]]], list[ProbabilisticSet | None]],
     ) -> tuple[tuple[SetSpan, ...], np.ndarray, np.ndarray] | None:
         """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified.
-        Levels not computed during planning come from ``levels_of(wide, local, offset)`` on the risk analysis' sets,
-        which ``chain(chosen)`` computes for every verified candidate in order when planning did not."""
-        if not self.spans or self.tail_span is None or self.tail_wide is None:
+        Levels planning did not compute (no ``max_risk``) come from ``levels_of(wide, local, offset)`` on the risk
+        analysis' sets of each verified candidate, which ``chain(chosen)`` computes in order."""
+        if not self.spans or self.tail_span is None:
             return None
-        tail = self.tail_span.local
-        spans = tuple(self.spans) + ((self.tail_span,) if tail.size else ())
-        wide = self.wide
-        if any(lv is None for lv in self.levels) or self.tail_levels is None:
-            if all(w is None for w, _, _ in wide):
-                sets = chain(self.chosen)
-                wide = [(w, local, off) for w, (_, local, off) in zip(sets, wide)]
-        parts = [lv if lv is not None else levels_of(*w) for lv, w in zip(self.levels, wide)]
-        last, _, last_off = wide[-1]
-        parts.append(self.tail_levels if self.tail_levels is not None else levels_of(last, tail, last_off))
-        seg_of = np.concatenate(self.segment_of + [np.full(tail.size, self.n_segments - 1)])
+        tail = self.tail_span
+        spans = tuple(self.spans) + ((tail,) if tail.local.size else ())
+        if self.tail_levels is not None:  # computed while planning (max_risk): every segment's are
+            parts = [lv for lv in self.levels if lv is not None] + [self.tail_levels]
+        else:
+            wide = chain(self.chosen)
+            parts = [levels_of(w, span.local, span.offset) for w, span in zip(wide, self.spans)]
+            parts.append(levels_of(wide[-1], tail.local, tail.offset))
+        seg_of = np.concatenate(self.segment_of + [np.full(tail.local.size, self.n_segments - 1)])
         return spans, np.concatenate(parts), seg_of
 
 
@@ -351,7 +344,6 @@ class _Step:
     gains: np.ndarray | None = None  # the verified candidate's gains (N_c, n_u, n_x)
     sets: ProbabilisticSet | None = None  # its level-m position sets (N_c + 1,)
     levels: np.ndarray | None = None  # the level each of its steps is certified clear at (>= m), under max_risk
-    wide: ProbabilisticSet | None = None  # its risk analysis' position sets (the levels come from them)
 
 
 class Safeguard:
@@ -616,13 +608,13 @@ class Safeguard:
             )
         if risk is None:
             risk = RiskState(0.0, initial_start(self.stack.set_type, self.P0, RISK_LEVEL, int(self.stack.dynamics.n_x)))
-        end, K, sets, wide, levels, after = self.verify_chosen(ref, start, time_offset, risk)
+        end, K, sets, levels, after = self.verify_chosen(ref, start, time_offset, risk)
         goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
-        return _Step(ref, params, choice, checked, end, goal, after, K, sets, levels, wide)
+        return _Step(ref, params, choice, checked, end, goal, after, K, sets, levels)
 
     def verify_chosen(
         self, ref: Reference, start: ReachStart, time_offset: int, risk: RiskState
-    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, ProbabilisticSet | None, np.ndarray | None, RiskState]:
+    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, np.ndarray | None, RiskState]:
         """Defence in depth for the chosen candidate ``ref`` (the safeguard's private copy): it must satisfy the
         dynamics' own ``step`` (``check_consistent``) and end at rest; then it is analysed once more, with plugins
         handed copies of it, and its level-``m`` sets must be safe again (Eqn 14) — these sets, the gains that
@@ -633,7 +625,7 @@ class Safeguard:
         path. A plugin that changed its copy of the reference, a controller that answers other gains for the same
         reference, a set that is not safe again: :class:`~safeguard_core.errors.PluginError` (a fault).
 
-        Returns ``(end, K, sets, risk sets or None, levels or None, risk after the segment)``."""
+        Returns ``(end, K, sets, levels or None, risk after the segment)``."""
         s, m = self.stack, float(self.scenario.m)
         dyn = s.dynamics
         who = type(dyn).__name__
@@ -653,7 +645,7 @@ class Safeguard:
         end = self._checked_end(res.end)
         _check_unchanged(handed, ref)
         if self.config.max_risk is None:  # the levels only report: the risk chain runs once the plan is done
-            return end, K, res.position, None, None, risk
+            return end, K, res.position, None, risk
         risk_ref = _handout(ref)
         risk_res = self._analyse(risk_ref, risk.start, RISK_LEVEL)
         if risk_res.K is None or not np.array_equal(np.asarray(risk_res.K), K):
@@ -667,7 +659,7 @@ class Safeguard:
         if time_offset:
             terms[0] = 0.0  # the previous segment's end, counted there
         after = RiskState(risk.spent + float(np.sum(terms[: ref.segment_end + 1])), risk_res.end)
-        return end, K, res.position, risk_res.position, readonly_copy(levels), after
+        return end, K, res.position, readonly_copy(levels), after
 
     def _analyse(self, ref: Reference, start: ReachStart, level: float) -> ReachResult:
         s = self.stack
@@ -793,7 +785,7 @@ class Safeguard:
                 outcome = "fail-safe"
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
-            executed.append(step.reference, step.gains, step.sets, step.levels, step.wide)
+            executed.append(step.reference, step.gains, step.sets, step.levels)
             assert step.risk is not None  # verify_chosen always continues the risk chain
             risk = step.risk
             start, x_ref = step.start, step.reference.x[step.reference.segment_end]
