@@ -39,7 +39,6 @@ from scipy.special import erfc
 from .certificate import CERTIFICATE_FORMAT, ScheduledGains, analysis_claim, digest, fingerprint, world_data
 from .errors import InputError, SafeguardError, describe_exception
 from .interfaces import Reference
-from .obstacles import obstacle_from_dict
 from .reach import reach_with_stack
 from .references import CONSISTENCY_TOL, check_at_rest, consistency_gap
 from .risk import M_CAP, RISK_LEVEL, level_cap
@@ -150,16 +149,8 @@ def numbers(value: Any) -> np.ndarray | None:
 
 
 def _world_table(w: dict[str, Any]) -> dict[str, Any]:
-    """plan.json's world as a scenario ``[world]`` table (obstacles checked: a type ``verify`` cannot re-check is
-    bad input)."""
-    obstacles = w.get("obstacles", [])
-    if isinstance(obstacles, list):
-        for i, o in enumerate(obstacles):
-            if isinstance(o, dict) and o.get("type") not in ("box", "disk", "polygon"):
-                raise InputError(f"obstacles[{i}]: type {o.get('type')!r} cannot be re-checked (box, disk, polygon)")
-        for o in obstacles:
-            if isinstance(o, dict):
-                obstacle_from_dict(dict(o))
+    """plan.json's world as a scenario ``[world]`` table (the scenario's own parser checks it, obstacles included:
+    a type ``verify`` cannot re-check is bad input there)."""
     return {k: w[k] for k in ("bounds", "start", "goal", "footprint", "obstacles") if k in w}
 
 

@@ -222,6 +222,12 @@ def file_digests(scenario: Any) -> dict[str, str]:
     return out
 
 
+def _short_hash(data: Any) -> str:
+    """16 hex digits of the SHA-256 of plain data in canonical JSON (the campaign's fingerprints)."""
+    text = json.dumps(to_plain(data), sort_keys=True, default=repr, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def baseline_fingerprint(scenario: Any) -> str:
     """A hash of what makes two campaigns' rows comparable side by side (``campaign-table``): the robot
     (dynamics), the environments (task, world, seed handled by ``SAME_KEYS``) and the planner alone's baseline
@@ -235,8 +241,7 @@ def baseline_fingerprint(scenario: Any) -> str:
         "world": {"start": w.start, "bounds": w.bounds, "goal": [w.goal.center, w.goal.half_sizes]},
         "max_segments": scenario.max_segments,
     }
-    text = json.dumps(to_plain(data), sort_keys=True, default=repr, allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return _short_hash(data)
 
 
 def software_versions(scenario: Any, session: Any = None) -> dict[str, str]:
@@ -274,8 +279,7 @@ def scenario_fingerprint(scenario: Any, session: Any = None) -> str:
         "files": file_digests(scenario),
         "software": software_versions(scenario, session),
     }
-    text = json.dumps(to_plain(data), sort_keys=True, default=repr, allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return _short_hash(data)
 
 
 # -- one work unit -------------------------------------------------------------------------------------------------
@@ -396,14 +400,11 @@ def _is_int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _mean_or_none(values: Sequence[Any]) -> float | None:
+def _reduce_or_none(reduce: Callable[[list[float]], Any], values: Sequence[Any]) -> float | None:
+    """``reduce`` (``np.mean``, ``np.max``) of the values that are not None (risk bounds: null where nothing is
+    claimed); None when all are."""
     have = [float(v) for v in values if v is not None]
-    return float(np.mean(have)) if have else None
-
-
-def _max_or_none(values: Sequence[Any]) -> float | None:
-    have = [float(v) for v in values if v is not None]
-    return float(np.max(have)) if have else None
+    return float(reduce(have)) if have else None
 
 
 def _is_real(v: Any) -> bool:
@@ -711,8 +712,8 @@ def aggregate(
                 "planning_time_per_segment_s": float(np.mean([p["planning_time_per_segment_s"] for p in per])),
                 "candidates_per_segment": float(np.mean([p["candidates_per_segment"] for p in per])),
                 # mean over the plans that have one (null where the sets claim nothing)
-                "risk_bound": _mean_or_none([p["risk_bound"] for p in per]),
-                "max_risk_bound": _max_or_none([p["risk_bound"] for p in per]),
+                "risk_bound": _reduce_or_none(np.mean, [p["risk_bound"] for p in per]),
+                "max_risk_bound": _reduce_or_none(np.max, [p["risk_bound"] for p in per]),
                 "collisions": int(sum(p["collisions"] for p in per)),
                 "rollouts": n_envs * rollouts,
                 "unsafe_envs": [ei for ei, p in enumerate(per) if p["collisions"]],
@@ -1155,7 +1156,8 @@ def campaigns_markdown(labels: Sequence[str], campaigns: Sequence[dict[str, Any]
     means = ["all", "", "", f"{np.mean([s['direct']['goal_fraction'] for s in rows[0]]):.2%}"]
     for campaign_rows in rows:
         means += [
-            cell(fmt, k, _mean_or_none([s["safeguarded"][k] for s in campaign_rows])) for k, _, fmt in TABLE_FIGURES
+            cell(fmt, k, _reduce_or_none(np.mean, [s["safeguarded"][k] for s in campaign_rows]))
+            for k, _, fmt in TABLE_FIGURES
         ]
     out += "| " + " | ".join(means) + " |\n"
     notes = []
