@@ -56,13 +56,6 @@ class PlanFile:
     """The parts of a plan.json entry that ``verify`` checks."""
 
     world: World
-    world_data: dict[str, Any]
-
-    @property
-    def world_data_checked(self) -> dict[str, Any]:
-        """The file's world in the form :func:`safeguard_core.certificate.world_data` writes (for comparisons)."""
-        return world_data(self.world)
-
     x: np.ndarray
     u: np.ndarray
     K: np.ndarray
@@ -75,11 +68,9 @@ def read_plan_file(path: str | os.PathLike[str], plan: str = "safeguarded") -> P
     """Read and shape-check one plan of a plan.json; a one-line :class:`~safeguard_core.errors.InputError` otherwise."""
     p = Path(path)
     try:
-        st = p.lstat()
+        st = p.stat()  # through a symlink: what it points to must be a regular file
     except OSError:
         raise InputError(f"{p}: expected a plan.json file, but no such file exists") from None
-    if stat.S_ISLNK(st.st_mode):
-        st = p.stat() if p.exists() else st
     if not stat.S_ISREG(st.st_mode):
         raise InputError(f"{p}: expected a plan.json file, got {'a directory' if p.is_dir() else 'not a regular file'}")
     if st.st_size > MAX_PLAN_BYTES:
@@ -133,7 +124,7 @@ def read_plan_file(path: str | os.PathLike[str], plan: str = "safeguarded") -> P
         raise InputError(f"{where}: plans.{plan}.dt: expected a time step > 0, got {dt!r}")
     if not isinstance(tail, int) or isinstance(tail, bool):
         raise InputError(f"{where}: plans.{plan}.tail_start: expected an integer, got {tail!r}")
-    return PlanFile(world, data["world"], x, u, K, float(dt), tail, cert)
+    return PlanFile(world, x, u, K, float(dt), tail, cert)
 
 
 def numbers(value: Any) -> np.ndarray | None:
@@ -190,7 +181,7 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
 
     lin = cert.get("linearization")
     if world == "scenario":
-        mine, theirs = world_data(sc.world), plan.world_data_checked
+        mine, theirs = world_data(sc.world), world_data(plan.world)
         if mine != theirs:
             where = _diff(theirs, mine)
             fails.append(

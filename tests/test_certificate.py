@@ -253,15 +253,13 @@ def test_reference_inconsistent_with_step_is_a_fault():
 
 def plan_file_of(plan, stack):
     """The PlanFile ``safeguard verify`` would read for ``plan`` (as plan.json stores it)."""
-    from safeguard_core.certificate import certificate_json, world_data
+    from safeguard_core.certificate import certificate_json
     from safeguard_core.verify import PlanFile
 
     world = stack.scenario.world
     cert = json.loads(json.dumps(certificate_json(plan.certificate)))
     ref = plan.reference
-    return PlanFile(
-        world, world_data(world), np.array(ref.x), np.array(ref.u), np.array(plan.gains), ref.dt, ref.segment_end, cert
-    )
+    return PlanFile(world, np.array(ref.x), np.array(ref.u), np.array(plan.gains), ref.dt, ref.segment_end, cert)
 
 
 @pytest.mark.parametrize("when", ["at once", "later"])
