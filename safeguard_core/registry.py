@@ -448,6 +448,14 @@ def _call_register_hook(impl: pluggy.HookImpl, dist: str, hook_name: str, regist
         ) from None
 
 
+def distribution_version(dist: str) -> str:
+    """The installed version of distribution ``dist``; ``"unknown"`` when it is not installed (in-process plugins)."""
+    try:
+        return metadata.version(dist)
+    except (metadata.PackageNotFoundError, ValueError):
+        return "unknown"
+
+
 def installed_distribution_version() -> str:
     try:
         return metadata.version("safeguard-core")

@@ -315,7 +315,7 @@ class Scenario:
         """The built-in sections are the rover's: for any other dynamics (one that does not declare
         ``rover_defaults``) a component section the scenario leaves out is an error naming it, not the rover's
         numbers taken silently (among the ``kinds`` being built: training builds the dynamics and the task only)."""
-        missing = [k for k in self.inherited if k in kinds or (k == "sampler" and "sampler" in kinds)]
+        missing = [k for k in self.inherited if k in kinds]
         if not missing or getattr(dyn, "rover_defaults", False) is True:
             return
         names = ", ".join(f"[{k}]" for k in missing)
@@ -346,17 +346,13 @@ class Scenario:
         out.pop(INHERITED_KEY, None)
         for kind in KINDS:
             comp = session.get(kind, self.plugin(kind))
-            merged = {"plugin": comp.name}
-            for key, value in comp.defaults().items():
-                merged[key] = to_plain(value)
-            merged.update(self.components[kind])
-            out[kind] = merged
+            out[kind] = {"plugin": comp.name, **_with_defaults(comp, self.components[kind])}
         if _core_default_sampler(session, self.safeguard):
-            options = {}
+            options = dict(self.safeguard["sampler_options"])
         else:
-            comp = session.get("sampler", self.safeguard["sampler"])
-            options = {key: to_plain(value) for key, value in comp.defaults().items()}
-        options.update(self.safeguard["sampler_options"])
+            options = _with_defaults(
+                session.get("sampler", self.safeguard["sampler"]), self.safeguard["sampler_options"]
+            )
         out["safeguard"] = {**{k: v for k, v in self.safeguard.items() if v is not None}, "sampler_options": options}
         return out
 
@@ -378,18 +374,22 @@ class Stack:
             raise AttributeError(kind) from None
 
 
+def _with_defaults(comp: Any, params: Mapping[str, Any]) -> dict[str, Any]:
+    """A component's parameters with its factory's defaults filled in, as plain data."""
+    return {**{key: to_plain(value) for key, value in comp.defaults().items()}, **to_plain(dict(params))}
+
+
 def _provenance(session: Any, kind: str, name: str, params: Mapping[str, Any]) -> dict[str, Any]:
     """What built a component: plugin name, parameters (defaults filled in, plain data), distribution, version."""
-    from importlib import metadata
+    from .registry import distribution_version
 
     comp = session.get(kind, name)
-    merged = {key: to_plain(value) for key, value in comp.defaults().items()}
-    merged.update(to_plain(dict(params)))
-    try:
-        version = metadata.version(comp.distribution)
-    except (metadata.PackageNotFoundError, ValueError):
-        version = "unknown"
-    return {"plugin": name, "params": merged, "distribution": comp.distribution, "version": version}
+    return {
+        "plugin": name,
+        "params": _with_defaults(comp, params),
+        "distribution": comp.distribution,
+        "version": distribution_version(comp.distribution),
+    }
 
 
 def _core_default_sampler(session: Any, safeguard: Mapping[str, Any]) -> bool:

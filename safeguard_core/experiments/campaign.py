@@ -246,13 +246,7 @@ def baseline_fingerprint(scenario: Any) -> str:
 
 def software_versions(scenario: Any, session: Any = None) -> dict[str, str]:
     """Versions of safeguard-core and of the distributions providing the scenario's plugins."""
-    from importlib import metadata
-
-    def version(dist: str) -> str:
-        try:
-            return metadata.version(dist)
-        except (metadata.PackageNotFoundError, ValueError):
-            return "unknown"
+    from ..registry import distribution_version as version
 
     out = {"safeguard-core": version("safeguard-core")}
     if session is not None:
