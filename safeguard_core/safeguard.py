@@ -37,7 +37,7 @@ from .certificate import Certificate, SetSpan, analysis_claim, fingerprint
 from .checks import check_covariance, readonly_copy
 from .errors import InputError, PluginError, describe_exception
 from .interfaces import ProbabilisticSet, Reference
-from .reach import ReachResult, ReachStart, initial_start, reach
+from .reach import ReachResult, ReachStart, initial_start, reach_with_stack
 from .references import check_at_rest, check_consistent, make_references
 from .risk import M_CAP, RISK_LEVEL, certified_levels, step_risk
 from .safety import can_select, finite_sets, is_reach_safe, select
@@ -470,17 +470,7 @@ class Safeguard:
 
     def _check(self, refs: Reference, start: ReachStart, time_offset: int, risk: RiskState | None = None) -> np.ndarray:
         s = self.stack
-        res = reach(
-            refs,
-            s.dynamics,
-            s.sensor,
-            s.estimator,
-            s.controller,
-            s.set_type,
-            self.scenario.m,
-            start=start,
-            linearization=self.linearization,
-        )
+        res = self._analyse(refs, start, float(self.scenario.m))
         want = refs.batch_shape + (refs.n_steps + 1,)
         got = np.shape(res.position.center)
         if got[:-1] != want or got[-1:] != (len(s.dynamics.position_dims),):
@@ -662,18 +652,9 @@ class Safeguard:
         return end, K, res.position, readonly_copy(levels), after
 
     def _analyse(self, ref: Reference, start: ReachStart, level: float) -> ReachResult:
-        s = self.stack
-        return reach(
-            ref,
-            s.dynamics,
-            s.sensor,
-            s.estimator,
-            s.controller,
-            s.set_type,
-            level,
-            start=start,
-            linearization=self.linearization,
-        )
+        """Eqn (13) along ``ref`` from ``start`` at ``level`` with the stack's components and this safeguard's
+        linearization mode: every reach Algorithm 1 runs goes through here."""
+        return reach_with_stack(self.stack, ref, level, start=start, linearization=self.linearization)
 
     def _checked_gains(self, res: ReachResult, ref: Reference) -> np.ndarray:
         dyn = self.stack.dynamics

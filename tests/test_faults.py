@@ -524,7 +524,7 @@ def test_finite_sets_finds_any_non_finite_entry(base):
 def test_sets_that_lost_the_candidate_axis_are_a_fault(base, monkeypatch):
     """Position sets of the wrong batch shape (a plugin set type or a reach extension that collapsed the
     candidate axis) would let one candidate's verdict stand for a whole batch: a fault instead."""
-    import safeguard_core.safeguard as sg_mod
+    import safeguard_core.reach as sg_mod  # Algorithm 1's reach calls go through it (Safeguard._analyse)
 
     real = sg_mod.reach
 
@@ -542,7 +542,7 @@ def test_sets_that_lost_the_candidate_axis_are_a_fault(base, monkeypatch):
 def test_a_diverged_candidate_does_not_cost_its_batch(base, monkeypatch):
     """Candidates whose sets are not finite are unsafe on their own; the checker sees only the others (a
     checker may rightly refuse NaN input, which would otherwise fault the whole batch)."""
-    import safeguard_core.safeguard as sg_mod
+    import safeguard_core.reach as sg_mod  # Algorithm 1's reach calls go through it (Safeguard._analyse)
 
     real, seen = sg_mod.reach, []
 
