@@ -215,12 +215,12 @@ class _Executed:
 
     def certified(
         self,
-        levels_of: Callable[[ProbabilisticSet | None, np.ndarray, int], np.ndarray],
+        levels_of: Callable[[list[tuple[ProbabilisticSet | None, np.ndarray, int]]], np.ndarray],
         chain: Callable[[list[tuple[Reference, np.ndarray]]], list[ProbabilisticSet | None]],
     ) -> tuple[tuple[SetSpan, ...], np.ndarray, np.ndarray] | None:
         """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified.
-        Levels planning did not compute (no ``max_risk``) come from ``levels_of(wide, local, offset)`` on the risk
-        analysis' sets of each verified candidate, which ``chain(chosen)`` computes in order."""
+        Levels planning did not compute (no ``max_risk``) come from ``levels_of([(wide, local, offset), ...])`` on
+        the risk analysis' sets of each verified candidate, which ``chain(chosen)`` computes in order."""
         if not self.spans or self.tail_span is None:
             return None
         tail = self.tail_span
@@ -229,8 +229,8 @@ class _Executed:
             parts = [lv for lv in self.levels if lv is not None] + [self.tail_levels]
         else:
             wide = chain(self.chosen)
-            parts = [levels_of(w, span.local, span.offset) for w, span in zip(wide, self.spans)]
-            parts.append(levels_of(wide[-1], tail.local, tail.offset))
+            pieces = [(w, span.local, span.offset) for w, span in zip(wide, self.spans)]
+            parts = [levels_of(pieces + [(wide[-1], tail.local, tail.offset)])]
         seg_of = np.concatenate(self.segment_of + [np.full(tail.local.size, self.n_segments - 1)])
         return spans, np.concatenate(parts), seg_of
 
@@ -802,6 +802,23 @@ class Safeguard:
             start = res.end
         return out
 
+    def _plan_levels(self, pieces: list[tuple[ProbabilisticSet | None, np.ndarray, int]]) -> np.ndarray:
+        """The certified levels of every executed step, from ``(risk sets of a candidate, its executed steps, its
+        offset)`` in order. The executed steps' sets are gathered into one batch (``__getitem__`` and ``stack``), so
+        the bisection asks the checker a dozen times for the whole plan rather than per segment; a set type
+        without them is bisected piece by piece."""
+        try:
+            steps = [select(w, int(k)) for w, local, _ in pieces if w is not None and can_select(w) for k in local]
+            if len(steps) != sum(local.size for _, local, _ in pieces):
+                raise NotImplementedError("a piece without risk sets or selection")
+            gathered = type(steps[0]).stack(steps)
+        except Exception:  # noqa: BLE001 - no gathering: per piece (the same levels, more checker calls)
+            return np.concatenate([self._span_levels(w, local, off) for w, local, off in pieces])
+        try:
+            return self._levels(gathered, 0, float(self.scenario.m))  # the pieces' steps are the plan's 0..T
+        except Exception:  # noqa: BLE001 - a plugin's fault after planning: the level-m certification stands
+            return np.full(len(steps), float(self.scenario.m))
+
     def _span_levels(self, wide: ProbabilisticSet | None, local: np.ndarray, offset: int) -> np.ndarray:
         """The certified levels of a verified candidate's executed steps ``local`` (consecutive) from its risk
         analysis' sets ``wide``: ``max(m, m*_k)``; ``m`` alone if the bisection faults (the level-m check stands)."""
@@ -822,7 +839,7 @@ class Safeguard:
         segment the robot stays at rest at the start: step 0's set is ``ξ_0``'s (no plugin is asked for it) and its
         level comes from the start set itself (0 if the checker faults: nothing certified)."""
         s, m = self.stack, float(self.scenario.m)
-        got = executed.certified(self._span_levels, self._risk_chain)
+        got = executed.certified(self._plan_levels, self._risk_chain)
         if got is None:
             x0 = reference.x[:1]
             ref0 = Reference(x0, reference.u[:0], reference.dt, 0)

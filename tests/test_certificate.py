@@ -461,3 +461,26 @@ def test_a_four_state_car_omitting_controller_is_refused(tmp_path):
         resolve_scenario(str(tmp_path / "car.toml"), (), session).build(session)
     (tmp_path / "car2.toml").write_text(text + rest + '[controller]\nplugin = "lqr"\nQ = [1, 1, 5, 50]\nR = [5, 1]\n')
     assert resolve_scenario(str(tmp_path / "car2.toml"), (), session).build(session).controller is not None
+
+
+def test_gathered_levels_equal_the_per_segment_bisection():
+    """The certificate bisects all executed steps in one batch; per segment (a set type without ``stack``) must give
+    the same levels, which must hold on the checker: each step's set at its level is disjoint."""
+    stack = _stack("rover")
+    stack = replace(stack, scenario=replace(stack.scenario, max_segments=5))
+    guard = Safeguard(stack)
+    plan = guard.plan(np.random.default_rng(0))
+    cert = plan.certificate
+    chosen = []  # each verified candidate and its gains, rebuilt from the plan's records
+    x = np.array(stack.scenario.world.start, float)
+    for rec in plan.segments:
+        cand = make_references(stack.dynamics, x, np.array(rec.params))
+        chosen.append((cand, stack.controller.gains(cand)))
+        x = cand.x[cand.segment_end]
+    wide = guard._risk_chain(chosen)
+    pieces = [(w, sp.local, sp.offset) for w, sp in zip(wide, cert.spans)]  # the segments' steps
+    tail = cert.spans[-1]
+    pieces.append((wide[-1], tail.local, tail.offset))  # and the last candidate's tail
+    per_piece = np.concatenate([guard._span_levels(w, local, off) for w, local, off in pieces])
+    assert wide[0] is not None and np.array_equal(guard._plan_levels(pieces), per_piece)
+    assert np.array_equal(per_piece, cert.levels)
