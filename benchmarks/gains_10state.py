@@ -29,9 +29,9 @@ import time
 
 import numpy as np
 
-from safeguard_core.checks import as_covariance
-from safeguard_core.interfaces import Dynamics
-from safeguard_core.references import make_references
+from safeguard_core.contract.checks import as_covariance
+from safeguard_core.contract.kinds import Dynamics
+from safeguard_core.contract.references import make_references
 from safeguard_core.testing.systems import LinearSensor
 
 G = 9.81
@@ -42,7 +42,7 @@ def _compiled_remainder():
     """:meth:`QuadrotorLike.remainder_bound` as a ``remainder_kernel`` (``params = [dt]``)."""
     from numba import njit
 
-    from safeguard_core.kernels import REMAINDER_SIGNATURE
+    from safeguard_core.analysis.kernels import REMAINDER_SIGNATURE
 
     @njit(REMAINDER_SIGNATURE, cache=True)
     def remainder(x, u, dx, du, params, out):  # noqa: ARG001
@@ -187,7 +187,7 @@ def build(batch: int, model: str = "quadrotor", yaw_spread: bool = False, seed: 
 
     if model == "quadrotor":  # the registered scenario 'quadrotor' (contrib/safeguard-quadrotor installed)
         from safeguard_core import Session
-        from safeguard_core.scenario import resolve_scenario
+        from safeguard_core.scenarios.files import resolve_scenario
 
         session = Session()
         scenario = resolve_scenario("quadrotor", session=session)
@@ -237,8 +237,8 @@ def main() -> None:
     ap.add_argument("--pointwise-subset", type=int, default=25, help="candidates the per-point DARE is timed on")
     ap.add_argument("--yaw-spread", action="store_true", help="(like) a distinct final yaw per candidate")
     args = ap.parse_args()
-    from safeguard_core.reach import reach
-    from safeguard_core.threads import thread_count
+    from safeguard_core.analysis.reach import reach
+    from safeguard_core.analysis.threads import thread_count
 
     dyn, sen, ekf, lqr_point, lqr_finite, st, one, many = build(args.batch, args.model, args.yaw_spread)
     sub = many[: args.pointwise_subset]

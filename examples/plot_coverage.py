@@ -18,9 +18,9 @@ repeats it for the 27 uncertainty scenarios of the paper.
 # %%
 # Sets and rollouts
 # -----------------
-# The sets come from :func:`~safeguard_core.reach.reach` (``keep=("state",)`` also returns the full-state
-# sets), the rollouts from :func:`~safeguard_core.simulate.simulate`, the counts and the test from
-# :func:`~safeguard_core.validate.coverage`.
+# The sets come from :func:`~safeguard_core.analysis.reach.reach` (``keep=("state",)`` also returns the full-state
+# sets), the rollouts from :func:`~safeguard_core.simulation.simulate.simulate`, the counts and the test from
+# :func:`~safeguard_core.analysis.coverage.coverage`.
 
 import matplotlib
 
@@ -31,10 +31,10 @@ import numpy as np
 from scipy import stats
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.reach import reach_with_stack
-from safeguard_core.references import make_references
-from safeguard_core.simulate import simulate
-from safeguard_core.validate import coverage
+from safeguard_core.analysis.coverage import coverage
+from safeguard_core.analysis.reach import reach_with_stack
+from safeguard_core.contract.references import make_references
+from safeguard_core.simulation.simulate import simulate
 
 ROLLOUTS = 2000
 BIAS_MODELS = ("constant", "corners")

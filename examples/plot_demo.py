@@ -32,8 +32,8 @@ import numpy as np
 
 from safeguard_core import Session, load_scenario
 from safeguard_core.experiments.episode import run_episode
-from safeguard_core.cli.cmd_run import run_figure
-from safeguard_core.safeguard import SafeguardConfig
+from safeguard_core.experiments.run import run_figure
+from safeguard_core.planning.safeguard import SafeguardConfig
 
 ROLLOUTS = 50  # per plan
 
@@ -74,7 +74,7 @@ for name in ("direct", "safeguarded"):
 # reference (black; the dot is where its braking tail starts), the m-level position set of every step coloured
 # by the level m* at which it is certified clear of the obstacles, and the rollouts (blue; red = collided).
 # The sets are recomputed along each executed reference from the estimator's initial covariance.
-# :func:`~safeguard_core.cli.cmd_run.run_figure` is what ``safeguard run`` draws ``run.png`` with.
+# :func:`~safeguard_core.experiments.run.run_figure` is what ``safeguard run`` draws ``run.png`` with.
 
 run_figure(result, stack, fig=plt.figure())  # the figure of run.png, drawn into a pyplot figure
 

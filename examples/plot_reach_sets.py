@@ -17,8 +17,8 @@ milliseconds.
 # %%
 # The candidate and its sets
 # --------------------------
-# :func:`~safeguard_core.references.make_references` builds the segment plus its braking tail;
-# :func:`~safeguard_core.reach.reach` propagates the sets along it from the estimator's initial covariance.
+# :func:`~safeguard_core.contract.references.make_references` builds the segment plus its braking tail;
+# :func:`~safeguard_core.analysis.reach.reach` propagates the sets along it from the estimator's initial covariance.
 # Time is the last batch axis of the returned sets: ``sets[k]`` is step ``k``.
 
 import matplotlib
@@ -30,12 +30,12 @@ import numpy as np
 from matplotlib.patches import Patch
 
 from safeguard_core import Session
-from safeguard_core.plotting import draw_reference, draw_sets, draw_world
-from safeguard_core.reach import reach_with_stack
-from safeguard_core.references import make_references
-from safeguard_core.risk import certified_levels, risk_bound
-from safeguard_core.safety import is_reach_safe
-from safeguard_core.scenario import resolve_scenario
+from safeguard_core.analysis.reach import reach_with_stack
+from safeguard_core.analysis.risk import certified_levels, risk_bound
+from safeguard_core.analysis.safety import is_reach_safe
+from safeguard_core.contract.references import make_references
+from safeguard_core.output.plotting import draw_reference, draw_sets, draw_world
+from safeguard_core.scenarios.files import resolve_scenario
 
 START = "world.start=[-3.0, -1.3, 0.0, 0.0]"  # a --set override, as on the command line
 PARAMS = np.array([0.2, 0.5])  # (k_omega, k_v)
@@ -53,7 +53,7 @@ print(f"{ref.n_steps} steps: segment 0..{end}, braking tail {end}..{ref.n_steps}
 # Is it safe?
 # -----------
 # ISREACHSAFE at the scenario's level ``m = 3`` (per-step probability 99.73 %), and the largest level m* at
-# which each step's set is still certified clear (:func:`~safeguard_core.risk.certified_levels`); the union
+# which each step's set is still certified clear (:func:`~safeguard_core.analysis.risk.certified_levels`); the union
 # bound over the steps is the candidate's certified collision-probability bound.
 
 obstacles = scenario.world.obstacles

@@ -3,9 +3,9 @@ Table I: recursive vs non-recursive analysis
 ============================================
 
 The paper's Table I: the time to compute the reach sets of one trajectory segment as the run grows longer.
-The recursive analysis (Eqn 13, ``safeguard_core.reach``) starts each segment from the stored set at the end of
+The recursive analysis (Eqn 13, ``safeguard_core.analysis.reach``) starts each segment from the stored set at the end of
 the previous one, so its cost per segment stays flat. The earlier non-recursive analysis ([14],
-``safeguard_core.reach_nonrecursive``, kept as the baseline) recomputes from time 0 over the whole run so far
+``safeguard_core.analysis.baseline``, kept as the baseline) recomputes from time 0 over the whole run so far
 plus the new segment's tail, so its cost grows with every segment.
 
 **Sizes.** A 20-segment run of the built-in ``rover`` scenario, segments around its reference parameters;
@@ -27,7 +27,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from safeguard_core.cli.cmd_reach import bench_reach
+from safeguard_core.experiments.table1 import bench_reach
 
 REPEATS = 3
 BATCH = 100

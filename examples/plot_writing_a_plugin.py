@@ -21,9 +21,9 @@ percentage point) for two bias models, and one safeguarded plan with 40 rollouts
 # %%
 # The components
 # --------------
-# Each kind subclasses its interface in :mod:`safeguard_core.interfaces`. The factory's keyword arguments are
+# Each kind subclasses its interface in :mod:`safeguard_core.contract.kinds`. The factory's keyword arguments are
 # the scenario section's keys (its signature is the schema); ``dynamics``, ``sensor``, ``task`` and ``world``
-# are injected by the framework. Parameters are validated with :mod:`safeguard_core.checks`, which raise the
+# are injected by the framework. Parameters are validated with :mod:`safeguard_core.contract.checks`, which raise the
 # one-line :class:`~safeguard_core.InputError`. Everything is batched over leading dimensions. One
 # ``@hookimpl`` function per kind hands each class to the ``register(name, factory)`` callable it receives.
 # The whole module:
@@ -117,10 +117,10 @@ class ToyScenario:
 # ----------------------
 # The session still loads the installed entry points (the reference ``ekf``, ``lqr``, ``probzonotope``,
 # ``exact``); the toy's components show as ``(in-process)`` where ``safeguard plugins`` would name a
-# distribution. :func:`~safeguard_core.scenario.resolve_scenario` finds the scenario by name, as
+# distribution. :func:`~safeguard_core.scenarios.files.resolve_scenario` finds the scenario by name, as
 # ``--scenario toy-3d`` would, and ``build`` validates every section against its factory.
 
-from safeguard_core.scenario import resolve_scenario  # noqa: E402
+from safeguard_core.scenarios.files import resolve_scenario  # noqa: E402
 
 session = Session(plugins=[toy, ToyScenario()])
 for c in session.list_components():
@@ -141,7 +141,7 @@ print(f"{type(stack.estimator).__name__}, {type(stack.controller).__name__}, {ty
 # analysis gains and runtime step to their contract on this robot's references; ``check_reach_soundness`` is
 # the Monte Carlo coverage test of ``safeguard validate`` (binomial, Bonferroni over the steps).
 
-from safeguard_core.references import make_references  # noqa: E402
+from safeguard_core.contract.references import make_references  # noqa: E402
 from safeguard_core.testing import check_dynamics, check_estimator, check_reach_soundness, check_sensor  # noqa: E402
 
 dyn, sensor = stack.dynamics, stack.sensor
@@ -178,7 +178,7 @@ for model, rep in zip(("constant", "corners"), reports):
 # (plus the braking tail) with the exact checker and takes a sampled detour where the mode is unsafe.
 
 from safeguard_core.experiments.episode import run_episode  # noqa: E402
-from safeguard_core.safeguard import SafeguardConfig  # noqa: E402
+from safeguard_core.planning.safeguard import SafeguardConfig  # noqa: E402
 
 result = run_episode(
     stack, scenario.world, np.random.default_rng(scenario.seed), 40, config=SafeguardConfig.from_scenario(scenario)
@@ -195,8 +195,8 @@ for name in ("direct", "safeguarded"):
 # --------------
 # The level-m position sets along both executed references (3-D wireframes, and their shadows on the top
 # and side views), coloured by the level m* at which each is certified clear, with the rollouts: the picture
-# ``safeguard run`` draws, whose helpers (:mod:`safeguard_core.plotting`) take any 2-D or 3-D position space.
+# ``safeguard run`` draws, whose helpers (:mod:`safeguard_core.output.plotting`) take any 2-D or 3-D position space.
 
-from safeguard_core.cli.cmd_run import run_figure  # noqa: E402
+from safeguard_core.experiments.run import run_figure  # noqa: E402
 
 run_figure(result, stack, fig=plt.figure())  # what `safeguard run --scenario toy-3d` writes as run.png

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from safeguard_core import hookimpl
-from safeguard_core.checks import as_covariance, as_nonnegative, as_positive_scalar
-from safeguard_core.interfaces import (
+from safeguard_core.contract.checks import as_covariance, as_nonnegative, as_positive_scalar
+from safeguard_core.contract.kinds import (
     COLLISION,
     GOAL,
     OUT_OF_WORLD,
@@ -22,8 +22,7 @@ from safeguard_core.interfaces import (
     Task,
     TrajectoryDistribution,
 )
-from safeguard_core.obstacles import Box
-from safeguard_core.scenario import World
+from safeguard_core.contract.world import Box, World
 
 
 class DoubleIntegrator3D(Dynamics):

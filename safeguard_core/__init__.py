@@ -1,13 +1,20 @@
 """safeguard-core: safeguard learning-based planners with recursive reachability analysis.
 
-Components are pluggy plugins (``safeguard_core.hookspecs``); a ``Session`` discovers them.
+Components are pluggy plugins (``safeguard_core.contract.hooks``); a ``Session`` discovers them. The package is
+layered (``safeguard_core.layers``, docs/architecture.md): contract, analysis, planning, simulation, the kit
+(``testing``), scenarios, output, experiments, cli. The names below are the public face.
 """
 
-from .errors import InputError, PluginError, SafeguardError, ScenarioError, WeightsError
-from .hookspecs import hookimpl
-from .interfaces import Reference
-from .registry import Session
-from .scenario import Scenario, load_scenario
+from .contract.errors import InputError, PluginError, SafeguardError, ScenarioError, WeightsError
+from .contract.hooks import hookimpl
+from .contract.kinds import Reference
+from .contract.world import World
+from .contract.registry import Session
+from .scenarios.files import load_scenario
+from .scenarios.scenario import Scenario
+from ._moved import install as _install_moved_paths
+
+_install_moved_paths()  # the flat layout's module paths, deprecated
 
 __version__ = "0.1.0"
 
@@ -17,6 +24,7 @@ __all__ = [
     "Scenario",
     "load_scenario",
     "Reference",
+    "World",
     "SafeguardError",
     "InputError",
     "ScenarioError",

@@ -42,7 +42,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from safeguard_core.errors import InputError
+from safeguard_core.contract.errors import InputError
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = "safeguard_core"

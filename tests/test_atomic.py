@@ -1,17 +1,15 @@
-"""``safeguard_core.atomic.Outputs``: the staged names before a commit, nothing in place until it."""
+"""``safeguard_core.output.atomic.Outputs``: nothing in place until the commit, then every staged file."""
 
 from __future__ import annotations
 
-from safeguard_core.atomic import Outputs
+from safeguard_core.output.atomic import Outputs
 
 
-def test_outputs_names_lists_the_staged_files_until_commit(tmp_path):
+def test_outputs_stage_nothing_in_place_until_commit(tmp_path):
     out = Outputs(tmp_path)
-    assert out.names == []
     out.add("a.json", "{}")
     out.add("b.txt", b"bytes")
-    assert out.names == ["a.json", "b.txt"]
     assert not (tmp_path / "a.json").exists() and not (tmp_path / "b.txt").exists()
     assert out.commit() == ["a.json", "b.txt"]
-    assert out.names == []
     assert (tmp_path / "a.json").read_text() == "{}" and (tmp_path / "b.txt").read_bytes() == b"bytes"
+    assert out.commit() == []  # committed files are not staged again

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from safeguard_core import InputError, Session
-from safeguard_core.interfaces import Sensor
-from safeguard_core.testing import check_sensor
 from safeguard_reference.beacons import DEFAULT_BEACONS, SAFETY, BeaconSensor
 from safeguard_reference.sensor import PoseSensor
+
+from safeguard_core import InputError, Session
+from safeguard_core.contract.kinds import Sensor
+from safeguard_core.testing import check_sensor
 
 BEACONS = [[3.0, 4.0], [-2.0, 1.0], [0.5, -3.0]]
 ANALYSIS = ("dynamics", "sensor", "estimator", "controller", "set_type")
@@ -373,7 +373,7 @@ def test_bad_states_and_dynamics():
 # -- the scenario -----------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def scenario():
-    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.scenarios.files import resolve_scenario
 
     session = Session()
     sc = resolve_scenario("rover-beacons", session=session)
@@ -407,7 +407,7 @@ def test_kit_on_the_scenario_sensor_along_a_plan(scenario):
     """``check_sensor`` at states of the rover's own segments from the scenario start."""
     sc, stack, _ = scenario
     rng = np.random.default_rng(5)
-    from safeguard_core.references import make_references
+    from safeguard_core.contract.references import make_references
 
     refs = make_references(
         stack.dynamics,
@@ -422,10 +422,10 @@ def test_reach_along_a_reference_is_sound(scenario):
     (``check_reach_soundness``: per-step coverage of the state and position sets >= p = erf(3/√2); one-sided
     binomial, Bonferroni over the 52 tests; false-alarm rate <= 1e-3 per bias model, so <= 4e-3 here; the kit sizes
     the rollouts, 1,765, for power 0.9 against one step covering p − 0.01, checked below)."""
-    from safeguard_core import stats
-    from safeguard_core.references import make_references
+    from safeguard_core.analysis import stats
+    from safeguard_core.analysis.coverage import nominal_probability
+    from safeguard_core.contract.references import make_references
     from safeguard_core.testing import check_reach_soundness, sized_rollouts
-    from safeguard_core.validate import nominal_probability
 
     sc, s, _ = scenario
     ref = make_references(s.dynamics, np.array(sc.world.start, float), np.array(sc.simulation["reference_params"]))
@@ -443,10 +443,10 @@ def test_the_gaussian_set_type_is_caught_unsound_under_corner_bias(scenario):
     rollouts, alpha 1e-3 and 52 tests, a step whose true coverage is 0.9928 (a 0.45-point shortfall) is rejected
     with probability 0.994 (asserted below), and the sound type's false-alarm rate is at most 1e-3; fixed seed, so
     deterministic."""
-    from safeguard_core import stats
-    from safeguard_core.cli.cmd_reach import validate_scenario
-    from safeguard_core.registry import Session
-    from safeguard_core.validate import nominal_probability
+    from safeguard_core.analysis import stats
+    from safeguard_core.analysis.coverage import nominal_probability
+    from safeguard_core.simulation.validate import validate_scenario
+    from safeguard_core.contract.registry import Session
 
     sc, _, _ = scenario
     session = Session()

@@ -33,8 +33,8 @@ def test_the_option_is_still_named_when_given(tmp_path, capsys):
 def test_compare_checks_every_variants_budget_before_any_work(tmp_path, capsys, monkeypatch):
     """The second variant's budget is too large: compare must say so before the first variant's validation and
     campaign run (on a real compare minutes of work, then thrown away)."""
-    from safeguard_core import validate
     from safeguard_core.experiments import campaign
+    from safeguard_core.simulation import validate
 
     def no_work(*args, **kwargs):
         raise AssertionError("work started before every variant was checked")

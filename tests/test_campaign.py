@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from safeguard_core.cli import run as cli_run
-from safeguard_core.errors import InputError, SafeguardError
+from safeguard_core.contract.errors import InputError, SafeguardError
 from safeguard_core.experiments import campaign as C
 
 # A small campaign run in this process (workers=1): 1 scenario x 3 environments.
@@ -285,20 +285,3 @@ def test_ray_backend_matches_local(tmp_path, reference):
             ray.shutdown()
     assert data["backend"] == "ray"
     assert comparable(data) == comparable(ref)
-
-
-def test_write_csv_and_plot_fig4a_write_their_producers_output_completely_or_not_at_all(tmp_path, monkeypatch):
-    monkeypatch.setattr(C, "csv_text", lambda scenarios, n_envs: f"index,n\n{len(scenarios)},{n_envs}\n")
-    C.write_csv(tmp_path / "campaign.csv", [{}, {}], 5)
-    assert (tmp_path / "campaign.csv").read_text() == "index,n\n2,5\n"
-    monkeypatch.setattr(C, "fig4a_png", lambda scenarios, n_envs, rollouts: b"\x89PNG" + bytes([n_envs, rollouts]))
-    C.plot_fig4a(tmp_path / "fig4a.png", [], 3, 7)
-    assert (tmp_path / "fig4a.png").read_bytes() == b"\x89PNG\x03\x07"
-
-    def broken(*a):
-        raise RuntimeError("no fonts")
-
-    monkeypatch.setattr(C, "fig4a_png", broken)
-    with pytest.raises(RuntimeError, match="no fonts"):
-        C.plot_fig4a(tmp_path / "other.png", [], 3, 7)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["campaign.csv", "fig4a.png"]  # nothing half-written

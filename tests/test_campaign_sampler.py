@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from safeguard_core.errors import InputError
+from safeguard_core.contract.errors import InputError
 from safeguard_core.experiments import campaign as C
-from safeguard_core.scenario import resolve_scenario
+from safeguard_core.scenarios.files import resolve_scenario
 
 SMALL = {"factors": "1", "envs": 1, "rollouts": 2, "seed": 0, "candidates": 10}
 

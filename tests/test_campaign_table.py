@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from safeguard_core.cli import main
-from safeguard_core.errors import InputError
+from safeguard_core.contract.errors import InputError
 from safeguard_core.experiments.campaign import campaigns_markdown, read_campaign
 
 

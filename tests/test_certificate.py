@@ -18,11 +18,11 @@ import pytest
 
 from safeguard_core import Session
 from safeguard_core.cli import run
+from safeguard_core.contract.references import make_references
 from safeguard_core.experiments.episode import run_episode
-from safeguard_core.references import make_references
-from safeguard_core.safeguard import Safeguard, SafeguardConfig
-from safeguard_core.scenario import resolve_scenario
-from safeguard_core.simulate import simulate
+from safeguard_core.planning.safeguard import Safeguard, SafeguardConfig
+from safeguard_core.scenarios.files import resolve_scenario
+from safeguard_core.simulation.simulate import simulate
 
 QUADROTOR = ("quadrotor", ())  # finite-horizon LQR: the whole plan's gains differ from the verified ones
 ROVER_FINITE = ("rover", ("controller.horizon=finite",))
@@ -121,7 +121,7 @@ def test_unsound_set_type_has_no_risk_bound():
 
 
 def test_sound_claim_only_for_bounded_linearization():
-    from safeguard_core.certificate import analysis_claim
+    from safeguard_core.analysis.certificate import analysis_claim
 
     stack = _stack("rover")
     assert analysis_claim(stack.set_type, "zonotope")[0] == "sound"
@@ -253,8 +253,8 @@ def test_reference_inconsistent_with_step_is_a_fault():
 
 def plan_file_of(plan, stack):
     """The PlanFile ``safeguard verify`` would read for ``plan`` (as plan.json stores it)."""
-    from safeguard_core.certificate import certificate_json
-    from safeguard_core.verify import PlanFile
+    from safeguard_core.analysis.certificate import certificate_json
+    from safeguard_core.planning.verify import PlanFile
 
     world = stack.scenario.world
     cert = json.loads(json.dumps(certificate_json(plan.certificate)))
@@ -268,7 +268,7 @@ def test_a_plugin_that_moves_what_it_was_handed_cannot_move_what_runs(when):
     once, or later, in arrays it kept from an earlier call (the issue: the executed segment was 2.0 m from the checked
     one, no fault). Whatever happens, what runs is what was verified: the executed plan re-verifies against a clean
     scenario (dynamics, sets, obstacles, levels)."""
-    from safeguard_core.verify import verify_plan
+    from safeguard_core.planning.verify import verify_plan
 
     stack = _stack("rover")
     stack = replace(stack, scenario=replace(stack.scenario, max_segments=4))
@@ -298,7 +298,7 @@ def test_a_plugin_that_moves_what_it_was_handed_cannot_move_what_runs(when):
 
 
 def test_max_risk_below_the_floor_is_refused():
-    from safeguard_core.errors import InputError
+    from safeguard_core.contract.errors import InputError
 
     stack = _stack("rover")
     with pytest.raises(InputError, match="max_risk: expected at least"):
@@ -348,7 +348,7 @@ def test_entry_point_runs_blas_single_threaded(monkeypatch):
 def test_simulate_needs_gains_or_controller():
     stack = _stack("rover")
     ref = make_references(stack.dynamics, np.array(stack.scenario.world.start), np.array([0.1, 0.3]))
-    from safeguard_core.errors import InputError
+    from safeguard_core.contract.errors import InputError
 
     with pytest.raises(InputError, match="expected a controller or gains"):
         simulate(
@@ -359,7 +359,7 @@ def test_simulate_needs_gains_or_controller():
 # -- found by review: what verify must bind to the named scenario ----------------------------------------------------
 def _resign(data):
     """Recompute the certificate's fingerprint from its (edited) fingerprint_data, as a forger would."""
-    from safeguard_core.certificate import digest
+    from safeguard_core.analysis.certificate import digest
 
     cert = data["plans"]["safeguarded"]["certificate"]
     cert["fingerprint"] = digest(cert["fingerprint_data"])
@@ -407,13 +407,13 @@ def test_verify_binds_the_analysis_to_the_scenario(rover_plan, tmp_path, capsys,
 
 def test_verify_accepts_a_plan_that_failed_safe_at_once(tmp_path, capsys):
     """A plan of the start alone (JSON [] for its inputs and gains) is a plan: it verifies."""
-    from safeguard_core.safeguard import Plan
+    from safeguard_core.planning.safeguard import Plan
 
     stack = _stack("rover")
     plan = Safeguard(stack).plan(np.random.default_rng(0))
     guard = Safeguard(stack)
     still = guard._certificate(
-        __import__("safeguard_core.safeguard", fromlist=["_Executed"])._Executed(
+        __import__("safeguard_core.planning.safeguard", fromlist=["_Executed"])._Executed(
             np.array(stack.scenario.world.start, float), 2
         ),
         replace(plan.reference, x=plan.reference.x[:1], u=plan.reference.u[:0], segment_end=0),
@@ -425,7 +425,7 @@ def test_verify_accepts_a_plan_that_failed_safe_at_once(tmp_path, capsys):
         np.zeros((0, 2, 4)),
         still,
     )
-    from safeguard_core.verify import verify_plan
+    from safeguard_core.planning.verify import verify_plan
 
     pf = plan_file_of(zero, stack)
     pf = replace(
@@ -438,9 +438,10 @@ def test_a_four_state_car_omitting_controller_is_refused(tmp_path):
     """A third party's 4-state car (the rover's equations, but its own plugin: not a rover variant) whose scenario
     names its dynamics, sensor and estimator but no [controller]: refused, naming [controller], instead of running
     the rover's LQR weights silently; with the section it builds."""
-    from safeguard_core import hookimpl
-    from safeguard_core.errors import ScenarioError
     from safeguard_reference.dynamics import Dubins
+
+    from safeguard_core import hookimpl
+    from safeguard_core.contract.errors import ScenarioError
 
     class Car(Dubins):
         rover_defaults = False  # a robot of its own

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core import safeguard as sg_module
+from safeguard_core.analysis.reach import initial_start
 from safeguard_core.cli import run
-from safeguard_core.reach import initial_start
-from safeguard_core.safeguard import Safeguard
+from safeguard_core.planning import safeguard as sg_module
+from safeguard_core.planning.safeguard import Safeguard
 
 
 @pytest.fixture(scope="module")

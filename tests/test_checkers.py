@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from safeguard_reference.sets import WHITENED_SLACK, minkowski_polygon_2d, point_polygon_sqdist, whitening
 from scipy.optimize import lsq_linear
 
-from safeguard_core.errors import InputError
-from safeguard_core.obstacles import Box, Disk, Moving, Polygon
-from safeguard_core.registry import Session
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.registry import Session
+from safeguard_core.contract.world import Box, Disk, Moving, Polygon
 from safeguard_core.testing import (
     check_checker_brute_force,
     check_checker_gauge_3d,
@@ -19,7 +20,6 @@ from safeguard_core.testing import (
     collision_checker_checks,
 )
 from safeguard_core.testing.sets import brute_force_2d, level_radius
-from safeguard_reference.sets import WHITENED_SLACK, minkowski_polygon_2d, point_polygon_sqdist, whitening
 
 SESSION = Session()
 CHECKERS = sorted(SESSION.components["collision_checker"])

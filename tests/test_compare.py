@@ -9,13 +9,13 @@ import pytest
 from scipy import stats
 
 from safeguard_core import Session
+from safeguard_core.analysis.coverage import tail_probability
+from safeguard_core.analysis.reach import reach
 from safeguard_core.cli import run
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.references import make_references
 from safeguard_core.experiments.compare import parse_variant, run_compare
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
-from safeguard_core.scenario import resolve_scenario
-from safeguard_core.errors import InputError
-from safeguard_core.validate import tail_probability
+from safeguard_core.scenarios.files import resolve_scenario
 
 VARIANTS = ["set_type.plugin=probzonotope", "set_type.plugin=gaussian"]
 

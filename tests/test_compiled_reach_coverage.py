@@ -3,7 +3,7 @@
 The compiled loop runs for the default rover stack (probabilistic zonotope, gaussian linearization, linear pose
 sensor, position sets only) and is otherwise checked only for equality with the generic loop: a fault in the inputs
 both share, or one the comparison test's set type hides, would go unseen. Here the oracle is the closed loop itself
-(:func:`safeguard_core.simulate.simulate`: true nonlinear rover, motion and sensor noise, runtime EKF, LQR,
+(:func:`safeguard_core.simulation.simulate.simulate`: true nonlinear rover, motion and sensor noise, runtime EKF, LQR,
 worst-case constant bias corners), counted against the sets with their own ``contains``.
 """
 
@@ -12,12 +12,12 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats
 
-import safeguard_core.reach as reach_module
+import safeguard_core.analysis.reach as reach_module
 from safeguard_core import Session, load_scenario
-from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
-from safeguard_core.references import make_references
-from safeguard_core.simulate import simulate
-from safeguard_core.validate import nominal_probability
+from safeguard_core.analysis.coverage import nominal_probability
+from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
+from safeguard_core.contract.references import make_references
+from safeguard_core.simulation.simulate import simulate
 
 M = 3.0
 ROLLOUTS = 4000

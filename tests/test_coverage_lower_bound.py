@@ -17,10 +17,11 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy import stats
 
-from safeguard_core.validate import CoverageReport, coverage, coverage_test
+from safeguard_core.analysis.coverage import CoverageReport, coverage, coverage_test
 
 
 def exact_lower(k: int, n: int, level: float) -> float:

@@ -274,12 +274,13 @@ def parse_command(argv: list[str]) -> tuple[click.Command, click.Context]:
 def check_without_running(argv: list[str]) -> None:
     """What the command checks before its work starts: the exact arguments parse, the scenario with its ``--set``
     overrides builds, and the command's own inputs (variants, sweep, factors, budget, rollouts) are valid."""
-    from safeguard_core.checks import check_rollouts
-    from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS, check_candidate
+    from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
+    from safeguard_core.contract.references import check_candidate
+    from safeguard_core.contract.checks import check_rollouts
+    from safeguard_core.contract.registry import Session
     from safeguard_core.experiments.campaign import budget_candidates, parse_factors
     from safeguard_core.experiments.compare import parse_variant
-    from safeguard_core.registry import Session
-    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.scenarios.files import resolve_scenario
 
     cmd, ctx = parse_command(argv)
     params = ctx.params
@@ -338,7 +339,7 @@ def _scenario_of(tokens: list[str]) -> str | None:
 def check_command(cmd: Command, workdir: Path) -> str:
     """Run or check one documented shell command (see the module docstring); returns what was done. Any failure
     is an ``AssertionError`` naming the doc line and the command."""
-    from safeguard_core.errors import SafeguardError
+    from safeguard_core.contract.errors import SafeguardError
 
     try:
         return _check_command(cmd, workdir)
@@ -394,7 +395,7 @@ _PATH_COMMENT = re.compile(r"^#\s*(?P<path>[\w./-]+\.py)\b")
 def _hook_check(where: str, objects: dict[str, Any]) -> int:
     """Register the hook implementations among ``objects`` with the project's hook specifications; returns how
     many there were. An unknown hook or argument fails."""
-    from safeguard_core import hookspecs
+    from safeguard_core.contract import hooks as hookspecs
 
     impls = {k: v for k, v in objects.items() if callable(v) and hasattr(v, f"{hookspecs.PROJECT}_impl")}
     if not impls:
@@ -579,7 +580,7 @@ def run_python_blocks(blocks: list[Block], workdir: Path) -> list[str]:
 
 # -- TOML ----------------------------------------------------------------------------------------------------------
 def _pyproject_modules(block: Block, data: dict[str, Any]) -> None:
-    from safeguard_core.registry import ENTRY_POINT_GROUP
+    from safeguard_core.contract.registry import ENTRY_POINT_GROUP
 
     groups = data.get("project", {}).get("entry-points", {})
     if not groups:
@@ -603,7 +604,7 @@ def _subset(shown: Any, real: Any, where: str, path: str = "") -> None:
 
 
 def check_toml(block: Block, workdir: Path, files_of_doc: list[Block]) -> str:
-    from safeguard_core.scenario import SECTIONS
+    from safeguard_core.scenarios.scenario import SECTIONS
 
     try:
         data = tomllib.loads(block.text)
@@ -744,7 +745,7 @@ def check_docstring_example(block: Block) -> int:
 
 def test_docstring_examples_are_found():
     found = {b.doc for b in DOCSTRING_EXAMPLES}
-    assert {"safeguard_core/hookspecs.py", "safeguard_core/testing/sets.py"} <= found, found
+    assert {"safeguard_core/contract/hooks.py", "safeguard_core/testing/sets.py"} <= found, found
 
 
 @pytest.mark.parametrize("block", DOCSTRING_EXAMPLES, ids=lambda b: b.where)

@@ -15,8 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 sys.path.insert(0, str(ROOT))
 import dev  # noqa: E402
-
-from safeguard_core.hookspecs import HOOK_OF_KIND  # noqa: E402
+from safeguard_core.contract.hooks import HOOK_OF_KIND  # noqa: E402
 
 PACKAGES = {
     "safeguard_core": ROOT / "safeguard_core",
@@ -57,11 +56,50 @@ def test_api_reference_has_every_module():
     assert sorted(documented - modules) == [], "docs/api/*.rst names modules that do not exist"
 
 
+def test_the_api_reference_is_one_page_per_layer_generated_from_the_map(tmp_path):
+    """docs/api/<layer>.rst and the index are what the build writes from ``safeguard_core.layers`` (a module added
+    without regenerating, or a page edited by hand, fails here); a layer's module shows up on its page alone."""
+    from safeguard_core.layers import LAYERS
+
+    pages = _conf().layer_api_pages()
+    assert sorted(pages) == sorted([f"{layer.name}.rst" for layer in LAYERS] + ["index.rst"])
+    for name, text in pages.items():
+        assert (DOCS / "api" / name).read_text(encoding="utf-8") == text, f"docs/api/{name} is stale"
+    # the generator lists what is in the folder: a new module appears on its layer's page
+    core = tmp_path / "safeguard_core"
+    for layer in LAYERS:
+        (core / layer.name).mkdir(parents=True)
+        (core / layer.name / "__init__.py").write_text("")
+    (core / "analysis" / "new_bound.py").write_text("")
+    fake = _conf().layer_api_pages(core)
+    assert ".. automodule:: safeguard_core.analysis.new_bound" in fake["analysis.rst"]
+    assert all("new_bound" not in t for n, t in fake.items() if n != "analysis.rst")
+
+
+def test_the_architecture_page_draws_the_map_as_it_is():
+    """docs/architecture.md names every layer in the map's order (diagram top first, table bottom first) and every
+    module of each layer in that layer's table row."""
+    from safeguard_core.layers import LAYERS
+
+    text = (DOCS / "architecture.md").read_text(encoding="utf-8")
+    diagram = re.search(r"```text\n(.*?)```", text, re.S).group(1)
+    drawn = [line.split()[0] for line in diagram.splitlines() if line.strip() and line.split()[0].isidentifier()]
+    assert drawn == [layer.name for layer in reversed(LAYERS)]
+    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| `(\w+)` \|[^|]*\|(.*)\|$", text, re.M)}
+    assert list(rows) == [layer.name for layer in LAYERS]
+    for layer in LAYERS:
+        if layer.name == "cli":
+            continue  # one cmd_* per command: the row says so
+        modules = {p.stem for p in (ROOT / "safeguard_core" / layer.name).glob("*.py") if not p.stem.startswith("_")}
+        missing = sorted(m for m in modules if f"`{m}`" not in rows[layer.name])
+        assert missing == [], f"docs/architecture.md: the {layer.name} row does not name {missing}"
+
+
 @pytest.mark.parametrize("kind", sorted(HOOK_OF_KIND))
 def test_every_kind_has_a_page_with_its_hook(kind):
     page = DOCS / "kinds" / f"{kind.replace('_', '-')}.md"
     text = page.read_text()
-    assert f"autofunction:: safeguard_core.hookspecs.{HOOK_OF_KIND[kind]}" in text
+    assert f"autofunction:: safeguard_core.contract.hooks.{HOOK_OF_KIND[kind]}" in text
     assert page.stem in (DOCS / "kinds" / "index.md").read_text().split("```{toctree}")[1]
 
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from safeguard_reference.ekf import EKF
 
 from safeguard_core import SafeguardError
-from safeguard_core.interfaces import Reference
+from safeguard_core.contract.kinds import Reference
 from safeguard_core.testing.systems import LinearDynamics, LinearSensor
-from safeguard_reference.ekf import EKF
 
 
 class BentSensor(LinearSensor):
@@ -139,10 +139,11 @@ def test_python_bodies_of_the_compiled_gains_equal_compiled_and_the_numpy_form(m
     """The compiled EKF loops run as Python (``.py_func``, traced by coverage; with ``small_linalg``'s Cholesky and
     ``sym3_inverse`` in Python too): the generic kernel on a bent sensor, the rover's closed-form kernel on the
     rover; equal to the compiled loops and to ``gains_generic``."""
-    from safeguard_core import Session, load_scenario
-    from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
-    from safeguard_core.references import make_references
     from safeguard_reference import ekf as ekf_module
+
+    from safeguard_core import Session, load_scenario
+    from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
+    from safeguard_core.contract.references import make_references
 
     ekf, rng = system(4, 3, 2, "bent")
     ref = Reference(rng.normal(size=(2, 6, 3)), rng.normal(size=(2, 5, 2)), 0.1, 3)

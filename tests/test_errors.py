@@ -32,8 +32,8 @@ import pytest
 
 from safeguard_core import InputError, ScenarioError, Session, load_scenario
 from safeguard_core.cli import emit_json, run
+from safeguard_core.scenarios.scenario import scenario_from_dict
 from tests.plugin_dists import install_dist
-from safeguard_core.scenario import scenario_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "errors.md"
@@ -407,7 +407,7 @@ def test_a_2m_entry_list_is_rejected_by_its_shape_before_any_allocation():
         PoseSensor(R=long)
     with pytest.raises(InputError, match=r"\[sensor\] pose: R: expected shape \(3, 3\)"):
         scenario_from_dict({"sensor": {"plugin": "pose", "R": long}}).build(Session())
-    from safeguard_core.checks import as_covariance
+    from safeguard_core.contract.checks import as_covariance
 
     with pytest.raises(InputError, match="expected at most 10000 diagonal entries, got 2000000"):
         as_covariance("S", long)  # no prescribed size: still no 2M x 2M matrix
@@ -439,7 +439,7 @@ def test_a_scenario_nested_too_deeply_is_one_line(tmp_path):
     ],
 )
 def test_as_array_rejects_junk_without_coercing(value, fragment):
-    from safeguard_core.checks import as_array
+    from safeguard_core.contract.checks import as_array
 
     with pytest.raises(InputError) as info:
         as_array("v", value)
@@ -447,7 +447,7 @@ def test_as_array_rejects_junk_without_coercing(value, fragment):
 
 
 def test_as_array_still_takes_numbers_of_every_kind():
-    from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, as_vector
+    from safeguard_core.contract.checks import as_array, as_covariance, as_positive_scalar, as_vector
 
     assert as_array("v", [[1, 2.5], (3, np.float32(4))]).tolist() == [[1, 2.5], [3, 4]]
     assert as_positive_scalar("m", np.int64(3)) == 3.0

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.errors import PluginError
-from safeguard_core.interfaces import ErrorModel, Estimator, Reference
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
+from safeguard_core.analysis.reach import reach
+from safeguard_core.contract.errors import PluginError
+from safeguard_core.contract.kinds import ErrorModel, Estimator, Reference
+from safeguard_core.contract.references import make_references
 from safeguard_core.testing import check_estimator, check_reach_soundness, linear_stack, random_closed_loop
 
 KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
@@ -63,7 +63,7 @@ class StaleP0(Estimator):
 
 @pytest.fixture(scope="module")
 def beacons():
-    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.scenarios.files import resolve_scenario
 
     session = Session()
     st = resolve_scenario("rover-beacons", session=session).build(session, kinds=KINDS)

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from safeguard_core.obstacles import Box, Disk, Moving, Polygon
 from safeguard_reference import exact2d
+
+from safeguard_core.contract.world import Box, Disk, Moving, Polygon
 from tests.pure_python import pure_python
 from tests.test_checkers import PZ, REFERENCE, _numpy_exact_2d
 

@@ -16,7 +16,7 @@ OURS = ("safeguard_core", "safeguard_reference", "safeguard_ukf", "safeguard_qua
 
 def private_imports(source: str) -> list[str]:
     """Names imported from the project's packages that are private: a module path or an imported name with a
-    leading underscore (``from safeguard_core.reach import _reach_compiled``, ``import safeguard_core._x``)."""
+    leading underscore (``from safeguard_core.analysis.reach import _reach_compiled``, ``import safeguard_core._x``)."""
     found = []
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in OURS:
@@ -84,17 +84,17 @@ def test_examples_run_standalone_without_a_screen(script):
 
 
 def test_the_checks_catch_what_they_are_for():
-    assert private_imports("from safeguard_core.reach import _reach_compiled, reach") == [
-        "safeguard_core.reach._reach_compiled"
+    assert private_imports("from safeguard_core.analysis.reach import _reach_compiled, reach") == [
+        "safeguard_core.analysis.reach._reach_compiled"
     ]
     assert private_imports("from safeguard_core._hidden import x\nimport safeguard_reference._y") == [
         "safeguard_core._hidden.x",
         "safeguard_reference._y",
     ]
-    assert private_imports("import safeguard_core\nsafeguard_core.scenario._parse('')") == [
-        "safeguard_core.scenario._parse"
+    assert private_imports("import safeguard_core\nsafeguard_core.scenarios.scenario._default_text()") == [
+        "safeguard_core.scenarios.scenario._default_text"
     ]
-    assert private_imports("from safeguard_core.reach import reach\nfrom numpy import _core") == []
+    assert private_imports("from safeguard_core.analysis.reach import reach\nfrom numpy import _core") == []
     assert backend_problems("import matplotlib.pyplot as plt\nimport matplotlib\nmatplotlib.use('Agg')") == [
         "line 1: matplotlib.pyplot imported before matplotlib.use('Agg')"
     ]

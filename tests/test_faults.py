@@ -24,14 +24,14 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.interfaces import Planner, Task, TrajectoryDistribution
-from safeguard_core.obstacles import Box
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
-from safeguard_core.safeguard import Safeguard, SafeguardConfig, plan_direct
-from safeguard_core.safety import is_reach_safe
-from safeguard_core.scenario import Stack
-from safeguard_core.simulate import simulate
+from safeguard_core.analysis.reach import reach
+from safeguard_core.analysis.safety import is_reach_safe
+from safeguard_core.contract.kinds import Planner, Task, TrajectoryDistribution
+from safeguard_core.contract.references import make_references
+from safeguard_core.contract.world import Box
+from safeguard_core.planning.safeguard import Safeguard, SafeguardConfig, plan_direct
+from safeguard_core.scenarios.scenario import Stack
+from safeguard_core.simulation.simulate import simulate
 
 START = np.array([-6.0, 0.0, 0.0, 0.0])
 STRAIGHT = np.array([0.0, 0.5])
@@ -480,7 +480,7 @@ def test_safeguard_run_with_a_faulty_plugin(base, faulty_site, tmp_path, capsys,
     if checker == "exact":  # the baseline met the same planner fault: recorded, not fatal
         assert summary["direct"]["outcome"] == "fault" and len(summary["direct"]["faults"]) == 1
     x, u = np.array(plan["plans"]["safeguarded"]["x_ref"]), np.array(plan["plans"]["safeguarded"]["u_ref"])
-    from safeguard_core.interfaces import Reference
+    from safeguard_core.contract.kinds import Reference
 
     ref = Reference(x, u, plan["plans"]["safeguarded"]["dt"], plan["plans"]["safeguarded"]["tail_start"])
     np.testing.assert_allclose(x, make_references(base.dynamics, START, STRAIGHT).x, atol=1e-9)
@@ -503,7 +503,7 @@ def test_safeguard_run_with_a_faulty_plugin(base, faulty_site, tmp_path, capsys,
 def test_finite_sets_finds_any_non_finite_entry(base):
     """Brute force over every entry of a small batch: one NaN, +inf or −inf anywhere in c, G or Σ makes
     exactly that set not finite (and no other)."""
-    from safeguard_core.safety import finite_sets
+    from safeguard_core.analysis.safety import finite_sets
 
     rng = np.random.default_rng(0)
     c, G = rng.normal(size=(3, 2)), rng.normal(size=(3, 2, 4))
@@ -524,7 +524,7 @@ def test_finite_sets_finds_any_non_finite_entry(base):
 def test_sets_that_lost_the_candidate_axis_are_a_fault(base, monkeypatch):
     """Position sets of the wrong batch shape (a plugin set type or a reach extension that collapsed the
     candidate axis) would let one candidate's verdict stand for a whole batch: a fault instead."""
-    import safeguard_core.reach as sg_mod  # Algorithm 1's reach calls go through it (Safeguard._analyse)
+    import safeguard_core.analysis.reach as sg_mod  # Algorithm 1's reach calls go through it (Safeguard._analyse)
 
     real = sg_mod.reach
 
@@ -542,7 +542,7 @@ def test_sets_that_lost_the_candidate_axis_are_a_fault(base, monkeypatch):
 def test_a_diverged_candidate_does_not_cost_its_batch(base, monkeypatch):
     """Candidates whose sets are not finite are unsafe on their own; the checker sees only the others (a
     checker may rightly refuse NaN input, which would otherwise fault the whole batch)."""
-    import safeguard_core.reach as sg_mod  # Algorithm 1's reach calls go through it (Safeguard._analyse)
+    import safeguard_core.analysis.reach as sg_mod  # Algorithm 1's reach calls go through it (Safeguard._analyse)
 
     real, seen = sg_mod.reach, []
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from safeguard_core.obstacles import Box, Disk
 from safeguard_reference import gjk3d
 from safeguard_reference.sets import whitening
+
+from safeguard_core.contract.world import Box, Disk
 from tests.pure_python import pure_python
 from tests.test_checkers import PZ, REFERENCE, _whitened_box_distance
 

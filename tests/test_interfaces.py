@@ -1,4 +1,4 @@
-"""The default implementations of the abstract interfaces (``safeguard_core.interfaces``), on a minimal set type
+"""The default implementations of the abstract interfaces (``safeguard_core.contract.kinds``), on a minimal set type
 that implements only the abstract methods (delegating to the reference probabilistic zonotope), against
 independent numpy oracles and the reference set's own overrides."""
 
@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from safeguard_core.interfaces import Estimator, ProbabilisticSet, SetType, Task
 from safeguard_reference.sets import ProbZonotope
+
+from safeguard_core.contract.kinds import Estimator, ProbabilisticSet, SetType, Task
 
 
 class Minimal(ProbabilisticSet):

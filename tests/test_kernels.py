@@ -1,4 +1,5 @@
-"""``safeguard_core.kernels`` run as Python (``.py_func``, traced by coverage) equals the compiled kernels and the
+"""``safeguard_core.analysis.kernels`` run as Python (``.py_func``, traced by coverage) equals the compiled kernels
+and the
 numpy oracles: a direct numpy form of ``girard`` and ``hull_radii``, and for ``advance`` reach's generic loop
 (the ``ProbabilisticSet`` interface only, ``tests/test_reach_fastpaths.py``)."""
 
@@ -7,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safeguard_core import kernels
-from safeguard_core.reach import initial_start, reach
-from safeguard_core.references import make_references
+from safeguard_core.analysis import kernels
+from safeguard_core.analysis.reach import initial_start, reach
+from safeguard_core.contract.references import make_references
 from tests.pure_python import pure_python
 from tests.test_reach_fastpaths import M, OwnReduceType, assert_same, hidden, parts
 
@@ -105,7 +106,7 @@ def test_size_tag_lengths_are_the_dimensions():
 @pytest.fixture(scope="module")
 def rover():
     from safeguard_core import Session, load_scenario
-    from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
+    from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
 
     return load_scenario().build(Session(), ANALYSIS_KINDS)
 
@@ -156,7 +157,7 @@ def test_advance_python_body_equals_compiled_and_the_generic_loop(rover, monkeyp
         joint = rover.set_type.wrap(
             rng.normal(scale=0.01, size=d), rng.normal(scale=0.01, size=(d, 5)), start.joint.covariance, m=M
         )
-        from safeguard_core.reach import ReachStart
+        from safeguard_core.analysis.reach import ReachStart
 
         kw["start"] = ReachStart(joint, start.P)
     compiled = reach(ref, *parts(rover, set_type), M, **kw)

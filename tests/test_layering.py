@@ -1,5 +1,8 @@
-"""Layering (DESIGN.md §8): the framework imports no plugin; plugins import only ``safeguard_core`` (and
-third-party libraries); ``contrib/*`` never imports the reference plugins' internals.
+"""Layering. Inside ``safeguard_core``: the architecture map (``safeguard_core.layers``, docs/architecture.md) — a
+module imports only its own layer and the layers below it, and no modules import each other in a circle
+(imports in functions and under ``TYPE_CHECKING`` included). Around it (DESIGN.md §8): the framework imports no
+plugin; plugins import only ``safeguard_core`` (and third-party libraries); ``contrib/*`` never imports the
+reference plugins' internals.
 
 Every ``.py`` file is parsed with ``ast``: ``import a.b``, ``from a.b import c`` (at any depth, lazy imports in
 functions included) and ``importlib.import_module("a.b")`` / ``__import__("a.b")`` calls with a string literal.
@@ -8,10 +11,14 @@ functions included) and ``importlib.import_module("a.b")`` / ``__import__("a.b")
 from __future__ import annotations
 
 import ast
-import sys
+import graphlib
+import warnings
 from pathlib import Path
 
 import pytest
+
+from safeguard_core._moved import MOVED
+from safeguard_core.layers import LAYERS, TOP_LEVEL
 
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ROOT / "safeguard_core"
@@ -156,7 +163,7 @@ def test_checker_catches_plugin_imports(tmp_path, source):
     [
         "from . import sets\n",
         "from .sets import x\n",
-        "import numpy as np\nfrom safeguard_core.interfaces import Dynamics\n",
+        "import numpy as np\nfrom safeguard_core.contract.kinds import Dynamics\n",
         "import importlib\nm = importlib.import_module('.sets', __name__)\n",
         "s = 'import safeguard_reference'\n",  # a string, not an import
     ],
@@ -165,46 +172,226 @@ def test_checker_allows_framework_imports(source):
     assert all(m.split(".")[0] != "safeguard_reference" for _, m in imported_modules(source))
 
 
-if __name__ == "__main__":  # pragma: no cover - a quick report from the command line
-    problems = violations(py_files(CORE), core_allows)
-    print("\n".join(problems) or "ok")
-    sys.exit(1 if problems else 0)
+# --- the architecture map: layers inside safeguard_core --------------------------------------------------------
+
+RANK = {layer.name: i for i, layer in enumerate(LAYERS)}
 
 
-def absolute_imports(path: Path, root: Path = ROOT) -> list[tuple[int, str]]:
-    """``(line, module)`` for every import in ``path``, relative ones resolved against the file's package."""
-    package = list(path.relative_to(root).with_suffix("").parts[:-1])
-    found = list(imported_modules(path.read_text(encoding="utf-8"), str(path)))
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
-        if isinstance(node, ast.ImportFrom) and node.level > 0:
-            base = package[: len(package) - (node.level - 1)]
-            found.append((node.lineno, ".".join(base + ([node.module] if node.module else []))))
-    return found
+def core_sources(core: Path = CORE) -> dict[str, str]:
+    """``{module name: source}`` for every module of the package (``safeguard_core.analysis.reach``; a package's
+    ``__init__`` is the package's name)."""
+    out = {}
+    for path in py_files(core):
+        parts = list(path.relative_to(core.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out[".".join(parts)] = path.read_text(encoding="utf-8")
+    return out
 
 
-def cli_importers(files: list[Path], root: Path = ROOT) -> list[str]:
-    """``file:line: module`` for every import of ``safeguard_core.cli`` outside the command line itself (``cli/``
-    and ``__main__.py``): the layers below the face of the program must not reach up into it."""
-    bad = []
-    for path in files:
-        rel = path.relative_to(root)
-        if rel.parts[:2] == ("safeguard_core", "cli") or rel.name == "__main__.py":
+def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
+    """Module -> the package modules it imports: absolute and relative imports anywhere in the file (functions,
+    ``TYPE_CHECKING``), ``import_module("...")`` strings; ``from PKG import NAME`` is ``PKG.NAME`` when that is a
+    module."""
+    graph: dict[str, set[str]] = {}
+    for name, source in sources.items():
+        is_package = f"{name}.__init__" not in sources and any(m.startswith(name + ".") for m in sources)
+        package = name.split(".") if is_package else name.split(".")[:-1]
+        targets: set[str] = set()
+        tree = ast.parse(source, name)
+        for _, module in imported_modules(source, name):
+            targets.add(module)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package[: len(package) - (node.level - 1)]
+                    module = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    module = node.module or ""
+                targets.add(module)
+                targets.update(f"{module}.{a.name}" for a in node.names if f"{module}.{a.name}" in sources)
+        found = set()
+        for t in targets:
+            while t and t not in sources:  # a name inside a module: the module
+                t = t.rpartition(".")[0]
+            if t and t != name:
+                found.add(t)
+        graph[name] = found
+    return graph
+
+
+def layer_of(module: str) -> str | None:
+    """The layer a module belongs to (its folder under ``safeguard_core``), ``None`` at the top level."""
+    parts = module.split(".")
+    if len(parts) >= 2 and parts[1] in RANK:
+        return parts[1]
+    return None
+
+
+def layering_problems(sources: dict[str, str]) -> list[str]:
+    """Every way ``sources`` break the map: an upward import, a layer importing the package's top level, a
+    module in no layer beyond ``TOP_LEVEL``, a folder that is no layer, and every import cycle."""
+    graph = import_graph(sources)
+    problems = []
+    for module in sorted(graph):
+        parts = module.split(".")
+        own = layer_of(module)
+        if len(parts) == 2 and own is None and parts[1] not in TOP_LEVEL:
+            problems.append(f"{module}: a module at the top level outside the map's TOP_LEVEL {TOP_LEVEL}")
+        if len(parts) >= 3 and own is None:
+            problems.append(f"{module}: in a folder that is no layer of the map")
+        if own is None:
             continue
-        for line, module in absolute_imports(path, root):
-            if module == "safeguard_core.cli" or module.startswith("safeguard_core.cli."):
-                bad.append(f"{rel}:{line}: imports {module}")
-    return bad
+        for target in sorted(graph[module]):
+            other = layer_of(target)
+            if other is None and target.startswith("safeguard_core"):
+                problems.append(f"{module} imports {target}: a layer must not import the package's top level")
+            elif other is not None and RANK[other] > RANK[own]:
+                problems.append(f"{module} imports {target}: {own} may not import {other} (a layer above it)")
+    try:
+        graphlib.TopologicalSorter({m: graph[m] for m in graph}).prepare()
+    except graphlib.CycleError as exc:
+        problems.append("import cycle: " + " -> ".join(exc.args[1]))
+    return problems
 
 
-def test_only_the_command_line_imports_the_command_line():
-    assert cli_importers(py_files(CORE)) == []
+def test_the_package_follows_the_architecture_map():
+    assert layering_problems(core_sources()) == []
 
 
-def test_the_cli_check_sees_relative_imports(tmp_path):
-    pkg = tmp_path / "safeguard_core" / "experiments"
-    pkg.mkdir(parents=True)
-    (pkg / "x.py").write_text("def f():\n    from ..cli.cmd_reach import check_candidate\n")
-    (pkg / "y.py").write_text("from ..validate import validate_scenario\n")
-    assert cli_importers(sorted(pkg.glob("*.py")), tmp_path) == [
-        "safeguard_core/experiments/x.py:2: imports safeguard_core.cli.cmd_reach"
+def test_every_layer_is_a_folder_and_the_top_level_is_small():
+    folders = sorted(p.parent.name for p in CORE.glob("*/__init__.py"))
+    assert folders == sorted(RANK), "every package folder is a layer of the map, every layer a folder"
+    top = sorted(p.stem for p in CORE.glob("*.py"))
+    assert top == sorted(TOP_LEVEL) and len(top) <= 8
+
+
+def test_the_map_orders_what_the_issue_asks_for():
+    """The contract at the bottom, the command line on top, the kit below everything that reads scenario files."""
+    names = [layer.name for layer in LAYERS]
+    assert names[0] == "contract" and names[-1] == "cli"
+    assert names.index("analysis") < names.index("planning") < names.index("simulation") < names.index("experiments")
+    assert names.index("testing") < names.index("scenarios")
+
+
+# the checker fails on each kind of violation, injected into a copy of the real sources
+INJECTED = [
+    # an upward import, at module level
+    ("safeguard_core.contract.kinds", "from ..planning.safeguard import Plan\n", "contract may not import planning"),
+    # ... lazily inside a function
+    (
+        "safeguard_core.analysis.reach",
+        "def _f():\n    from ..simulation.simulate import simulate\n",
+        "analysis may not",
+    ),
+    # ... under TYPE_CHECKING
+    (
+        "safeguard_core.planning.safeguard",
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from ..scenarios.scenario import Scenario\n",
+        "planning may not import scenarios",
+    ),
+    # ... absolute, and through importlib
+    ("safeguard_core.simulation.simulate", "import safeguard_core.experiments.campaign\n", "simulation may not"),
+    (
+        "safeguard_core.experiments.compare",
+        "import importlib\nm = importlib.import_module('safeguard_core.cli')\n",
+        "experiments may not import cli",
+    ),
+    # the kit reading scenario files
+    (
+        "safeguard_core.testing.sets",
+        "from ..scenarios.files import load_scenario\n",
+        "testing may not import scenarios",
+    ),
+    # a layer importing the package face
+    ("safeguard_core.analysis.risk", "from safeguard_core import Session\n", "must not import the package's top level"),
+    ("safeguard_core.analysis.risk", "from .. import Session\n", "must not import the package's top level"),
+    # a cycle inside one layer (no upward arrow), under TYPE_CHECKING
+    (
+        "safeguard_core.analysis.safety",
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .risk import PlanRisk\n",
+        "import cycle",
+    ),
+]
+
+
+@pytest.mark.parametrize("module, line, message", INJECTED)
+def test_the_layering_check_fails_on_an_injected_violation(module, line, message):
+    sources = core_sources()
+    assert module in sources
+    sources[module] = sources[module] + "\n" + line
+    problems = layering_problems(sources)
+    assert any(message in p for p in problems), problems
+
+
+def test_the_layering_check_fails_on_a_module_outside_the_map():
+    sources = core_sources()
+    sources["safeguard_core.helpers"] = "x = 1\n"
+    sources["safeguard_core.misc.__init__"] = ""  # keeps misc a package name
+    sources["safeguard_core.misc.tools"] = "y = 2\n"
+    problems = layering_problems(sources)
+    assert any("safeguard_core.helpers: a module at the top level" in p for p in problems), problems
+    assert any("safeguard_core.misc.tools: in a folder that is no layer" in p for p in problems), problems
+
+
+def test_the_gallery_and_the_benchmarks_import_nothing_from_the_command_line():
+    """The examples are what users copy: they call the layers, never the CLI's internals (its face is the
+    ``safeguard`` command)."""
+    files = py_files(ROOT / "examples") + py_files(ROOT / "benchmarks")
+    assert files
+    bad = [
+        f"{p.relative_to(ROOT)}:{line}: {m}"
+        for p in files
+        for line, m in imported_modules(p.read_text(encoding="utf-8"))
+        if m == "safeguard_core.cli" or m.startswith("safeguard_core.cli.")
     ]
+    assert bad == []
+
+
+# --- the flat layout's module paths: deprecated aliases, and nothing of ours uses them ---------------------------
+
+
+@pytest.mark.parametrize("old", sorted(MOVED))
+def test_an_old_module_path_warns_and_gives_the_same_objects(old):
+    import importlib
+    import sys
+
+    sys.modules.pop(f"safeguard_core.{old}", None)
+    with pytest.warns(DeprecationWarning, match=rf"safeguard_core\.{old} is deprecated") as caught:
+        alias = importlib.import_module(f"safeguard_core.{old}")
+    assert caught[0].filename == __file__  # the warning points at the importing line
+    news = [importlib.import_module(f"safeguard_core.{n}") for n in MOVED[old]]
+    if len(news) == 1:
+        assert alias is news[0] and alias.__spec__.name == news[0].__name__  # the real module, its own spec
+    else:
+        for new in news:
+            public = [a for a in dir(new) if not a.startswith("_")]
+            assert public and all(
+                getattr(alias, a) is getattr(news[[hasattr(n, a) for n in news].index(True)], a) for a in public
+            )
+        with pytest.raises(AttributeError):
+            alias.no_such_name
+    sys.modules.pop(f"safeguard_core.{old}", None)
+
+
+def test_old_paths_cover_the_flat_layout_and_nothing_of_ours_uses_them():
+    import subprocess
+
+    flat = subprocess.run(
+        ["git", "-C", str(ROOT), "show", "d041162:safeguard_core"], capture_output=True, text=True
+    ).stdout.split()
+    flat_modules = {f[:-3] for f in flat if f.endswith(".py") and not f.startswith("__")}
+    if flat:  # a clone without that commit (shallow) has nothing to compare with
+        assert flat_modules == set(MOVED)
+    ours = py_files(ROOT / "plugins") + py_files(ROOT / "contrib") + py_files(ROOT / "examples") + py_files(CORE)
+    ours += [p for p in py_files(ROOT / "tests") if p.name != "test_layering.py"]
+    used = [
+        f"{p.relative_to(ROOT)}:{line}: {m}"
+        for p in ours
+        for line, m in imported_modules(p.read_text(encoding="utf-8"))
+        if m.split(".")[:2][-1] in MOVED and m.startswith("safeguard_core.")
+    ]
+    assert used == []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        import safeguard_core  # noqa: F401  (importing the package itself warns about nothing)

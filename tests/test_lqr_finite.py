@@ -21,12 +21,6 @@ import pytest
 import scipy.linalg
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-
-from safeguard_core import InputError, SafeguardError, Session, load_scenario
-from safeguard_core.interfaces import Reference
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
-from safeguard_core.testing.systems import LinearDynamics
 from safeguard_reference.lqr import (
     CONTROLLABILITY_RTOL,
     HORIZONS,
@@ -38,6 +32,12 @@ from safeguard_reference.lqr import (
     riccati_gains,
     terminal_pair,
 )
+
+from safeguard_core import InputError, SafeguardError, Session, load_scenario
+from safeguard_core.analysis.reach import reach
+from safeguard_core.contract.kinds import Reference
+from safeguard_core.contract.references import make_references
+from safeguard_core.testing.systems import LinearDynamics
 
 
 def random_pd(rng: np.random.Generator, n: int, floor: float = 0.0) -> np.ndarray:
@@ -362,7 +362,7 @@ def test_riccati_gains_refuses_mismatched_shapes_and_reports_overflow():
 def test_the_scenario_key_reaches_the_controller():
     """``[controller] horizon = "finite"`` (a TOML section) builds the finite-horizon controller; the default
     scenario's controller stays pointwise."""
-    from safeguard_core.scenario import scenario_from_dict
+    from safeguard_core.scenarios.scenario import scenario_from_dict
 
     scenario = scenario_from_dict({"controller": {"plugin": "lqr", "horizon": "finite"}})
     assert scenario.build(Session(), kinds=("dynamics", "controller")).controller.horizon == "finite"

@@ -19,11 +19,11 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg
+from safeguard_reference.lqr import CONTROLLABILITY_RTOL, LQR
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.interfaces import Reference
-from safeguard_core.references import make_references
-from safeguard_reference.lqr import CONTROLLABILITY_RTOL, LQR
+from safeguard_core.contract.kinds import Reference
+from safeguard_core.contract.references import make_references
 
 DESIGN_K = np.array([[0, 0.397, 1.108, 0], [0.510, 0, 0, 3.799]])  # DESIGN §6 at θ = 0, v = 0.5
 

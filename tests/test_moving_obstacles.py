@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.obstacles import Box, Moving
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
-from safeguard_core.safeguard import Safeguard, SafeguardConfig
-from safeguard_core.safety import is_reach_safe
-from safeguard_core.scenario import Stack
+from safeguard_core.analysis.reach import reach
+from safeguard_core.analysis.safety import is_reach_safe
+from safeguard_core.contract.references import make_references
+from safeguard_core.contract.world import Box, Moving
+from safeguard_core.planning.safeguard import Safeguard, SafeguardConfig
+from safeguard_core.scenarios.scenario import Stack
 from tests.test_safeguard import ScriptedPlanner, StateTask  # per segment a mode and its samples; the last repeats
 
 START = np.array([-6.0, 0.0, 0.0, 0.0])

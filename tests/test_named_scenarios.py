@@ -9,13 +9,14 @@ from pathlib import Path
 import click
 import numpy as np
 import pytest
+from safeguard_reference.dynamics import Dubins
+from safeguard_reference.sensor import PoseSensor
 
 from safeguard_core import Session, hookimpl, load_scenario
 from safeguard_core.cli import main, run
-from safeguard_core.errors import InputError, PluginError, ScenarioError
-from safeguard_core.scenario import apply_overrides, parse_override, resolve_scenario, scenario_from_dict
-from safeguard_reference.dynamics import Dubins
-from safeguard_reference.sensor import PoseSensor
+from safeguard_core.contract.errors import InputError, PluginError, ScenarioError
+from safeguard_core.scenarios.files import apply_overrides, parse_override, resolve_scenario
+from safeguard_core.scenarios.scenario import scenario_from_dict
 
 from .plugin_dists import install_dist
 
@@ -396,7 +397,7 @@ def test_bad_factors_are_refused(factor):
 def test_the_sweep_scales_region_bias_bounds_too():
     """The pose sensor's bias bound inside ``bias_regions`` is bias too: "b x3" scales it with the rest
     (it stayed at x1, so a campaign row labelled b x3 kept the region bias at x1)."""
-    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.scenarios.files import resolve_scenario
 
     sc = resolve_scenario(None, ["sensor.bias_regions=[{center=[0,0],half_sizes=[2,2],bias_bound=[0.3,0.3,0]}]"])
     scaled = sc.scaled_uncertainty(1, 1, 3).components["sensor"]

@@ -1,11 +1,11 @@
-"""``contains`` of the 2-D obstacles (``safeguard_core.obstacles``) against independent formulas: a rotated square
+"""``contains`` of the 2-D obstacles (``safeguard_core.contract.world``) against independent formulas: a rotated square
 is a box in its own frame (distance ``|max(|p'| − h, 0)|``), a disk a distance to its centre."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from safeguard_core.obstacles import Box, Disk, Moving, Polygon
+from safeguard_core.contract.world import Box, Disk, Moving, Polygon
 
 
 def _square(angle, half=0.5, center=(0.3, -0.2)):

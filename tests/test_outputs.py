@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from safeguard_core.cli import run as cli_run
-from safeguard_core.errors import InputError, SafeguardError
+from safeguard_core.contract.errors import InputError, SafeguardError
 from safeguard_core.experiments import campaign as C
 
 SMALL_ARGS = [
@@ -542,7 +542,7 @@ def test_foreign_lock_file_is_not_overwritten(finished, capsys):
 
 # -- item 5 (part): strict JSON and bounded options ------------------------------------------------------------
 def test_to_plain_maps_non_finite_numbers_to_none():
-    from safeguard_core.plain import to_plain
+    from safeguard_core.contract.plain import to_plain
 
     data = {
         "a": float("nan"),
@@ -631,7 +631,7 @@ def test_run_whose_plan_fails_safe_at_segment_0_writes_everything(boxed, tmp_pat
 
 
 def test_run_plot_failure_keeps_summary_and_plan(tmp_path, capsys, monkeypatch):
-    from safeguard_core.cli import cmd_run
+    from safeguard_core.experiments import run as demo
 
     out = tmp_path / "o"
     out.mkdir()
@@ -640,7 +640,7 @@ def test_run_plot_failure_keeps_summary_and_plan(tmp_path, capsys, monkeypatch):
     def broken(*a):
         raise np.linalg.LinAlgError("Singular matrix")
 
-    monkeypatch.setattr(cmd_run, "run_png", broken)
+    monkeypatch.setattr(demo, "run_png", broken)
     assert cli_run(["run", *RUN_ARGS, "--out", str(out)]) == 0
     err = capsys.readouterr().err.strip()
     assert err == "warning: run.png not drawn: LinAlgError: Singular matrix"
@@ -653,10 +653,10 @@ def test_run_plot_failure_keeps_summary_and_plan(tmp_path, capsys, monkeypatch):
 
 
 def test_run_summary_is_written_before_the_picture_is_drawn(tmp_path, monkeypatch):
-    from safeguard_core.cli import cmd_run
+    from safeguard_core.experiments import run as demo
 
     out = tmp_path / "o"
-    real = cmd_run.run_png
+    real = demo.run_png
     seen = {}
 
     def spy(*a):
@@ -664,7 +664,7 @@ def test_run_summary_is_written_before_the_picture_is_drawn(tmp_path, monkeypatc
         seen["summary"] = json.loads((out / "summary.json").read_text())
         return real(*a)
 
-    monkeypatch.setattr(cmd_run, "run_png", spy)
+    monkeypatch.setattr(demo, "run_png", spy)
     assert cli_run(["run", *RUN_ARGS, "--out", str(out)]) == 0
     assert seen["files"] == ["plan.json", "summary.json"]
     assert seen["summary"]["files"] == ["summary.json", "plan.json"]
@@ -732,7 +732,7 @@ def test_run_json_outputs_are_strict_with_non_finite_metrics(tmp_path, capsys, m
 
 # -- the helper itself ------------------------------------------------------------------------------------------
 def test_write_atomic_replaces_whole_or_not_at_all(tmp_path, monkeypatch):
-    from safeguard_core.atomic import Outputs, write_atomic
+    from safeguard_core.output.atomic import Outputs, write_atomic
 
     p = tmp_path / "a.json"
     write_atomic(p, '{"v": 1}')
@@ -769,8 +769,8 @@ def test_outputs_never_replace_a_fifo_or_device_and_write_through_symlinks(tmp_p
     import os
 
     from safeguard_core import InputError
-    from safeguard_core.atomic import Outputs, write_atomic
     from safeguard_core.cli import run
+    from safeguard_core.output.atomic import Outputs, write_atomic
 
     fifo = tmp_path / "fifo.pt"
     os.mkfifo(fifo)

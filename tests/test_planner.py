@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safeguard_core.errors import InputError, SafeguardError, WeightsError
+from safeguard_core.contract.errors import InputError, SafeguardError, WeightsError
+from safeguard_core.contract.registry import Session
+from safeguard_core.contract.world import Box
 from safeguard_core.experiments import env as E
-from safeguard_core.obstacles import Box
-from safeguard_core.registry import Session
-from safeguard_core.scenario import load_scenario
+from safeguard_core.scenarios.files import load_scenario
 
 gym = pytest.importorskip("gymnasium")
 planner_mod = pytest.importorskip("safeguard_reference.planner")
@@ -315,7 +315,7 @@ def test_short_training_beats_a_random_policy(dynamics, scenario):
     trained mode already makes progress toward the goal. Also checks that the exported state dict is the
     sb3 policy: the planner's mode equals sb3's deterministic action."""
     pytest.importorskip("stable_baselines3")
-    from safeguard_core.train import train
+    from safeguard_core.experiments.train import train
 
     res = train(30_000, seed=0, n_envs=16, progress=False, scenario=scenario, dynamics=dynamics)
     trained = PPOPlanner(res.state_dict, dynamics=dynamics)

@@ -12,28 +12,16 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from safeguard_core.cli.cmd_reach import (
-    param_names,
-    position_names,
-    reach_json,
-    reach_text,
-    state_names,
-)
-from safeguard_core.cli.cmd_run import plan_json, run_figure, run_png
-from safeguard_core.cli.cmd_simulate import plot_rollouts
-from safeguard_core.obstacles import Box
-from safeguard_core.plotting import (
-    boundary_points,
-    outline_points,
-    support_points,
-    wireframe_points,
-)
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
-from safeguard_core.registry import Session
-from safeguard_core.risk import PlanRisk
-from safeguard_core.scenario import World
-from safeguard_core.simulate import simulate
+from safeguard_core.analysis.reach import reach
+from safeguard_core.analysis.risk import PlanRisk
+from safeguard_core.contract.references import make_references, param_names, position_names, state_names
+from safeguard_core.contract.registry import Session
+from safeguard_core.contract.world import Box, World
+from safeguard_core.experiments.reach_report import reach_json, reach_text
+from safeguard_core.experiments.rollouts import plot_rollouts
+from safeguard_core.experiments.run import plan_json, run_figure, run_png
+from safeguard_core.output.plotting import boundary_points, outline_points, support_points, wireframe_points
+from safeguard_core.simulation.simulate import simulate
 from safeguard_core.testing.systems import TestSystemsPlugin
 
 M = 3.0
@@ -246,9 +234,8 @@ def test_guards_outside_the_bounds_are_not_drawn():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from safeguard_core.obstacles import Box, Disk
-    from safeguard_core.plotting import draw_world, outside_bounds
-    from safeguard_core.scenario import World
+    from safeguard_core.contract.world import Box, Disk, World
+    from safeguard_core.output.plotting import draw_world, outside_bounds
 
     bounds = np.array([[-6.0, 6.0], [-3.0, 3.0], [0.0, 3.0]])
     floor = Box([0.0, 0.0, -0.5], [7.0, 4.0, 0.5])

@@ -1,4 +1,4 @@
-"""safeguard_core.stats (size and power of the coverage tests) against brute-force simulation of the test
+"""safeguard_core.analysis.stats (size and power of the coverage tests) against brute-force simulation of the test
 that validation actually runs (``validate.coverage_test``). About 1.5 s single-core.
 
 Monte Carlo tolerances are 4.5 standard errors of a binomial proportion (a false alarm of this file is
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from safeguard_core import stats
-from safeguard_core.errors import InputError
-from safeguard_core.validate import coverage_test, nominal_probability
+from safeguard_core.analysis import stats
+from safeguard_core.analysis.coverage import coverage_test, nominal_probability
+from safeguard_core.contract.errors import InputError
 
 P = nominal_probability(3.0)  # 0.9973
 ALPHA = 1e-3

@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from safeguard_core import InputError, Session, load_scenario
-from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS, validate_scenario
-from safeguard_core.interfaces import Reference
-from safeguard_core.reach import initial_start, reach
-from safeguard_core.reach_nonrecursive import reach_nonrecursive
-from safeguard_core.references import make_references
-from safeguard_core import stats
+from safeguard_core.analysis import stats
+from safeguard_core.analysis.baseline import reach_nonrecursive
+from safeguard_core.analysis.coverage import nominal_probability
+from safeguard_core.analysis.reach import initial_start, reach
+from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
+from safeguard_core.simulation.validate import validate_scenario
+from safeguard_core.contract.kinds import Reference
+from safeguard_core.contract.references import make_references
 from safeguard_core.testing.soundness import (
     BIAS_MODELS,
     check_reach_soundness,
@@ -27,7 +30,6 @@ from safeguard_core.testing.soundness import (
     stacks_parts,
 )
 from safeguard_core.testing.systems import random_closed_loop
-from safeguard_core.validate import nominal_probability
 
 M = 3.0
 
@@ -203,7 +205,7 @@ def test_gaussian_set_type_is_caught_under_worst_case_bias():
 
 def test_coverage_test_can_fail():
     """The binomial test rejects a coverage clearly below p (and accepts p itself)."""
-    from safeguard_core.validate import coverage_test
+    from safeguard_core.analysis.coverage import coverage_test
 
     p = 0.9973
     assert not coverage_test(np.array([990, 1000]), 1000, p, 1e-3)[3]

@@ -11,16 +11,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
-
-from safeguard_core import Session, load_scenario
-from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
-from safeguard_core.reach import initial_start, reach
-from safeguard_core.references import make_references
-from safeguard_core.testing.soundness import linear_stack, stacks_parts
-from safeguard_core.testing.systems import random_closed_loop
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from safeguard_reference.lqr import _compiled_table_gains
 from safeguard_reference.sets import ProbZonotope, ProbZonotopeType
+
+from safeguard_core import Session, load_scenario
+from safeguard_core.analysis.reach import initial_start, reach
+from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
+from safeguard_core.contract.references import make_references
+from safeguard_core.testing.soundness import linear_stack, stacks_parts
+from safeguard_core.testing.systems import random_closed_loop
 
 M = 3.0
 TOL = 1e-10
@@ -100,7 +101,7 @@ def compare(ref, stack, what, **kw):
 
 
 def _hide(start):
-    from safeguard_core.reach import ReachStart
+    from safeguard_core.analysis.reach import ReachStart
 
     c, G, S = start.joint.center, start.joint.generators, start.joint.covariance
     return ReachStart(HiddenZonotope(np.array(c), np.array(G), np.array(S), m=M), start.P)
@@ -149,7 +150,7 @@ def test_rover_chained_segments_with_reductions_equal_generic(rover, batch):
 
 def _first(end):
     """The end set of candidate 0 (a chain continues from one executed candidate)."""
-    from safeguard_core.reach import ReachStart
+    from safeguard_core.analysis.reach import ReachStart
 
     j = end.joint
     return ReachStart(
@@ -182,7 +183,7 @@ def test_nonzero_centre_start_equals_generic(rover):
     A = rng.normal(scale=0.01, size=(d, d))
     start = initial_start(rover.set_type, rover.estimator.P0, M, dyn.n_x)
     joint = rover.set_type.wrap(rng.normal(scale=0.01, size=d), G, A @ A.T + start.joint.covariance, m=M)
-    from safeguard_core.reach import ReachStart
+    from safeguard_core.analysis.reach import ReachStart
 
     st = ReachStart(joint, start.P)
     for batch in (3, 40):
@@ -398,7 +399,7 @@ def test_fast_loop_equals_generic_on_random_systems(
     P0 = stack["estimator"].P0
     start = initial_start(stack["set_type"], P0, M, n)
     if centred:
-        from safeguard_core.reach import ReachStart
+        from safeguard_core.analysis.reach import ReachStart
 
         G = rng.normal(scale=0.01, size=(2 * n, 3))
         j = start.joint
@@ -431,8 +432,8 @@ def test_results_do_not_depend_on_the_thread_count(rover, monkeypatch):
 
 @pytest.mark.parametrize("value", ["0", "-2", "two"])
 def test_bad_thread_count_is_a_clear_error(monkeypatch, value):
-    from safeguard_core.errors import InputError
-    from safeguard_core.threads import thread_count
+    from safeguard_core.analysis.threads import thread_count
+    from safeguard_core.contract.errors import InputError
 
     monkeypatch.setenv("SAFEGUARD_THREADS", value)
     with pytest.raises(InputError, match=f"SAFEGUARD_THREADS: expected a positive integer, got '{value}'"):
@@ -442,7 +443,7 @@ def test_bad_thread_count_is_a_clear_error(monkeypatch, value):
 def test_lqr_slow_speed_gains_equal_the_reduced_dare(rover):
     """Speeds below the stop speed (braking tails end there) come from the verified slow table: equal to the DARE
     on the controllable subspace at random such speeds, both signs, to the tables' tolerance."""
-    from safeguard_core.interfaces import Reference
+    from safeguard_core.contract.kinds import Reference
 
     lqr = rover.controller
     s_neg, s_pos = lqr.table["stop_speeds"]
@@ -557,7 +558,7 @@ def test_own_reduce_returning_fewer_generators_is_padded_with_zero_generators(ro
 
 
 def test_own_reduce_returning_too_many_generators_is_a_clear_error(rover):
-    from safeguard_core.errors import SafeguardError
+    from safeguard_core.contract.errors import SafeguardError
 
     class TooManyType(ProbZonotopeType):
         set_class = _TooManyZonotope

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from safeguard_core import PluginError, Session, hookimpl
-from safeguard_core.hookspecs import HOOK_OF_KIND
+from safeguard_core.contract.hooks import HOOK_OF_KIND
 from tests.plugin_dists import install_dist
 
 REFERENCE = {
@@ -211,17 +211,3 @@ def test_a_lookup_failure_says_which_switch_restricted_discovery(monkeypatch):
     monkeypatch.setenv("SAFEGUARD_PLUGINS", "dubins")
     with pytest.raises(PluginError, match=r"unknown sensor 'pose'; installed: none \(SAFEGUARD_PLUGINS='dubins'"):
         Session().get("sensor", "pose")
-
-
-def test_installed_distribution_version_is_the_metadata_version_or_unknown_from_a_source_tree(monkeypatch):
-    from importlib import metadata
-
-    from safeguard_core import registry
-
-    assert registry.installed_distribution_version() == metadata.version("safeguard-core")
-
-    def missing(name):
-        raise metadata.PackageNotFoundError(name)
-
-    monkeypatch.setattr(registry.metadata, "version", missing)
-    assert registry.installed_distribution_version() == "0+unknown"

@@ -1,4 +1,4 @@
-"""The certified plan risk bound (safeguard_core.risk) and the sets' ``relevel``.
+"""The certified plan risk bound (safeguard_core.analysis.risk) and the sets' ``relevel``.
 
 Oracles are independent of the code under test: the level-``m`` set of ``Z(c, G, Σ)`` is
 ``c ⊕ Z(G) ⊕ r(m)·Ell(Σ)`` with ``erfc(m/√2) = χ²₂.sf(r²)`` (scipy.stats), and two convex sets are disjoint iff a
@@ -19,11 +19,20 @@ from scipy.optimize import minimize_scalar
 from scipy.special import erfcinv
 from scipy.stats import binom, chi2
 
-from safeguard_core.errors import InputError, PluginError
-from safeguard_core.interfaces import CollisionChecker, ProbabilisticSet
-from safeguard_core.obstacles import Box, Disk, Moving
-from safeguard_core.registry import Session
-from safeguard_core.risk import M_CAP, M_FLOOR, M_REF, M_TOL, certified_levels, plan_risk, risk_bound, step_risk
+from safeguard_core.analysis.risk import (
+    M_CAP,
+    M_FLOOR,
+    M_REF,
+    M_TOL,
+    certified_levels,
+    plan_risk,
+    risk_bound,
+    step_risk,
+)
+from safeguard_core.contract.errors import InputError, PluginError
+from safeguard_core.contract.kinds import CollisionChecker, ProbabilisticSet
+from safeguard_core.contract.registry import Session
+from safeguard_core.contract.world import Box, Disk, Moving
 
 SESSION = Session()
 PZ = SESSION.build("set_type", "probzonotope")
@@ -312,7 +321,7 @@ def test_lower_below_the_floor_never_certifies_the_floor_unasked():
 def test_a_set_without_a_time_axis_is_an_input_error():
     """``certified_levels`` wants sets of batch shape ``(..., T)``: a single set (batch ``()``) is one InputError,
     not an IndexError from inside."""
-    from safeguard_core.errors import InputError
+    from safeguard_core.contract.errors import InputError
 
     with pytest.raises(InputError, match="certified_levels: expected sets of batch shape"):
         certified_levels(PZ.wrap(np.array([2.0, 0.0]), None, 0.01 * np.eye(2)), EXACT, (Box([0.0, 0.0], [1.0, 1.0]),))
@@ -619,7 +628,7 @@ _STACKS: dict = {}
 def _stack(q=1.0, r=1.0, b=1.0):
     """The reference rover scenario (uncertainty scaled by q, r, b), built once per worker, and its direct plan."""
     from safeguard_core import load_scenario
-    from safeguard_core.safeguard import plan_direct
+    from safeguard_core.planning.safeguard import plan_direct
 
     key = (q, r, b)
     if key not in _STACKS:
@@ -630,7 +639,7 @@ def _stack(q=1.0, r=1.0, b=1.0):
 
 
 def _with(stack, **parts):
-    from safeguard_core.scenario import Stack
+    from safeguard_core.scenarios.scenario import Stack
 
     return Stack(stack.scenario, dict(stack.parts, **parts))
 
@@ -680,8 +689,8 @@ def test_plan_risk_summary_matches_levels():
     """``plan_risk`` = reach at RISK_LEVEL (the widest level certified: its linearization boxes back every level up
     to it) + certified_levels on every step's position set, union bound on top; the summary's min_level /
     worst_step are those of the levels."""
-    from safeguard_core.reach import reach
-    from safeguard_core.risk import RISK_LEVEL
+    from safeguard_core.analysis.reach import reach
+    from safeguard_core.analysis.risk import RISK_LEVEL
 
     stack, ref = _stack()
     world = stack.scenario.world
@@ -763,8 +772,8 @@ def test_monte_carlo_collisions_within_bound(case, bias_model):
     alarm <= α). Power, asserted below: at the worst step, a true rate of 3 × erfc(m*_k/√2) is detected with
     probability >= 0.9 (printed with -s, also for 2 ×: ≈ 0.82 at the smallest worst-step term, 0.0019, ≈ 1 elsewhere).
     """
-    from safeguard_core.obstacles import any_contains
-    from safeguard_core.simulate import simulate
+    from safeguard_core.contract.world import any_contains
+    from safeguard_core.simulation.simulate import simulate
 
     scales, gap = MC_CASES[case]
     stack, ref = _stack(*scales)
@@ -877,7 +886,7 @@ def test_max_level_caps_the_bisection(cap):
 
 def test_zonotope_reach_sets_carry_the_scenario_level():
     """The zonotope type's cap is the level its reach sets were built at (the scenario's m), not a default."""
-    from safeguard_core.reach import reach
+    from safeguard_core.analysis.reach import reach
 
     stack, ref = _stack()
     sc = stack.scenario
@@ -902,7 +911,7 @@ def test_zonotope_reach_sets_carry_the_scenario_level():
 def test_run_episode_reports_the_plans_risk():
     """run_episode's metrics carry each plan's risk summary, equal to plan_risk of the executed reference."""
     from safeguard_core.experiments.episode import run_episode
-    from safeguard_core.safeguard import SafeguardConfig
+    from safeguard_core.planning.safeguard import SafeguardConfig
 
     stack, _ = _stack()
     world = stack.scenario.world

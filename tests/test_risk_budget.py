@@ -1,6 +1,7 @@
 """``[safeguard] max_risk``: Algorithm 1 accepts only candidates whose plan bound, tail included, stays at most it.
 
-The plan bound of :mod:`safeguard_core.risk` is recomputed here from scratch on the executed reference (one reach
+The plan bound of :mod:`safeguard_core.analysis.risk` is recomputed here from scratch on the executed reference (one
+reach
 along the whole plan from ``P0``, then bisection of every step's level), independently of the per-segment terms the
 safeguard accumulated while choosing; the two must agree, and the recomputed bound must respect the budget.
 """
@@ -11,9 +12,9 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.errors import InputError
-from safeguard_core.risk import M_TOL, plan_risk, risk_bound
-from safeguard_core.safeguard import RiskState, Safeguard, SafeguardConfig
+from safeguard_core.analysis.risk import M_TOL, plan_risk, risk_bound
+from safeguard_core.contract.errors import InputError
+from safeguard_core.planning.safeguard import RiskState, Safeguard, SafeguardConfig
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +33,8 @@ def test_every_step_of_a_safeguarded_plan_is_certified_at_least_at_m_on_its_own_
     """Each executed step was checked at level m on the safety analysis' sets (reach at m), so bisecting those sets
     finds m* >= m - M_TOL everywhere. The plan's reported bound comes from the risk analysis (reach at RISK_LEVEL,
     wider linearization boxes); it is a probability, in (0, 1]."""
-    from safeguard_core.reach import reach
-    from safeguard_core.risk import certified_levels
+    from safeguard_core.analysis.reach import reach
+    from safeguard_core.analysis.risk import certified_levels
 
     plan, risk = unbudgeted
     m = stack.scenario.m
@@ -104,7 +105,7 @@ def test_one_reach_along_the_executed_plan_gives_the_chained_segments_sets(stack
     """plan_risk analyses the executed reference in one reach from P0; Algorithm 1 analysed it segment by segment,
     each from the previous end set (the kit's chained_reach). Both must give the same sets (support functions
     within 1e-9), or the bound reported and the budget enforced would be about different sets."""
-    from safeguard_core.reach import reach
+    from safeguard_core.analysis.reach import reach
     from safeguard_core.testing import chained_reach, plan_references
 
     plan, _ = unbudgeted
@@ -149,8 +150,8 @@ def test_levels_known_from_the_check_give_the_same_levels_as_bisecting_from_scra
     """Under max_risk the safeguard bisects from lower = m (every step was certified at m); plan_risk bisects from
     scratch. On the same grid both must give exactly the same m* per step (the reference checker is monotone in m),
     or a plan at its budget would report a bound above it (seen: 0.030055 for max_risk 0.03 before they shared it)."""
-    from safeguard_core.reach import reach
-    from safeguard_core.risk import certified_levels
+    from safeguard_core.analysis.reach import reach
+    from safeguard_core.analysis.risk import certified_levels
 
     plan, _ = unbudgeted
     sc = stack.scenario

@@ -14,10 +14,10 @@ import pytest
 from scipy.special import erfc
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.obstacles import Box
-from safeguard_core.risk import plan_risk
-from safeguard_core.safeguard import Safeguard, SafeguardConfig
-from safeguard_core.scenario import Stack
+from safeguard_core.analysis.risk import plan_risk
+from safeguard_core.contract.world import Box
+from safeguard_core.planning.safeguard import Safeguard, SafeguardConfig
+from safeguard_core.scenarios.scenario import Stack
 from tests.test_safeguard import ScriptedPlanner, StateTask
 
 KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type", "collision_checker")

@@ -5,14 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
-from hypothesis import given, strategies as st
-
-from safeguard_core import InputError, ScenarioError, Session, load_scenario
-from safeguard_core.references import make_references
+from hypothesis import given
+from hypothesis import strategies as st
 from safeguard_reference.dynamics import Dubins
 from safeguard_reference.ekf import EKF, RuntimeEKF
 from safeguard_reference.lqr import LQR, dare_gain
 from safeguard_reference.sensor import PoseSensor
+
+from safeguard_core import InputError, ScenarioError, Session, load_scenario
+from safeguard_core.contract.references import make_references
 
 KINDS = ("dynamics", "sensor", "estimator", "controller")
 
@@ -374,7 +375,7 @@ def test_ekf_gains_reject_a_bad_P0_every_time():
             stack.estimator.gains(ref, bad)
 
 
-# -- Monte Carlo soundness, sized by power (safeguard_core.stats) -----------------------------------
+# -- Monte Carlo soundness, sized by power (safeguard_core.analysis.stats) -----------------------------------
 #
 # Each test below rejects when some step's covered count c has P(Bin(n, p) <= c) < alpha / tests (one-sided
 # binomial, Bonferroni over its steps and set families); p = erf(3/√2). False-alarm rate <= alpha = 1e-3 for
@@ -382,10 +383,11 @@ def test_ekf_gains_reject_a_bad_P0_every_time():
 # Every test asserts the power it states, so the docstrings cannot drift from the sizes. Seeds are fixed:
 # each test is deterministic; a failure means the property failed for these rollouts.
 
-from safeguard_core import stats  # noqa: E402
-from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS, validate_scenario  # noqa: E402
+from safeguard_core.analysis import stats  # noqa: E402
+from safeguard_core.analysis.coverage import nominal_probability  # noqa: E402
+from safeguard_core.scenarios.scenario import ANALYSIS_KINDS  # noqa: E402
+from safeguard_core.simulation.validate import validate_scenario  # noqa: E402
 from safeguard_core.testing.soundness import plan_coverage  # noqa: E402
-from safeguard_core.validate import nominal_probability  # noqa: E402
 
 ALPHA = 1e-3
 P_NOMINAL = nominal_probability(3.0)
@@ -404,7 +406,7 @@ def _assert_power(n, tests, at_least):
 @pytest.fixture
 def compiled_calls(monkeypatch):
     """Counts calls of reach's compiled fast path (the loop Algorithm 1 runs for the probabilistic zonotope)."""
-    import safeguard_core.reach as reach_mod
+    import safeguard_core.analysis.reach as reach_mod
 
     calls = []
     inner = reach_mod._reach_compiled

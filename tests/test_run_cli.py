@@ -79,23 +79,6 @@ def test_a_closed_pipe_is_not_an_error_line():
     assert err == "" and proc.returncode in (0, 1)
 
 
-def test_plot_run_writes_run_png_completely_or_not_at_all(tmp_path, monkeypatch):
-    from safeguard_core.cli import cmd_run
-
-    seen = []
-    monkeypatch.setattr(cmd_run, "run_png", lambda result, stack: seen.append((result, stack)) or b"\x89PNG-run")
-    cmd_run.plot_run(tmp_path / "run.png", "result", "stack")
-    assert seen == [("result", "stack")] and (tmp_path / "run.png").read_bytes() == b"\x89PNG-run"
-
-    def broken(result, stack):
-        raise MemoryError
-
-    monkeypatch.setattr(cmd_run, "run_png", broken)
-    with pytest.raises(MemoryError):
-        cmd_run.plot_run(tmp_path / "again.png", None, None)
-    assert [p.name for p in tmp_path.iterdir()] == ["run.png"]
-
-
 def test_entry_exits_with_the_commands_exit_code(monkeypatch, capsys):
     import sys
 
@@ -115,8 +98,8 @@ def test_entry_exits_with_the_commands_exit_code(monkeypatch, capsys):
 
 
 def test_bench_sets_refuses_a_repeat_count_below_one():
-    from safeguard_core.cli.cmd_bench_sets import bench_sets
-    from safeguard_core.errors import InputError
+    from safeguard_core.contract.errors import InputError
+    from safeguard_core.experiments.bench import bench_sets
 
     with pytest.raises(InputError, match="repeats"):
         bench_sets(repeats=0)

@@ -13,7 +13,7 @@ import pytest
 
 from safeguard_core import Session
 from safeguard_core.cli import run
-from safeguard_core.scenario import load_scenario, resolve_scenario
+from safeguard_core.scenarios.files import load_scenario, resolve_scenario
 
 
 def test_run_refuses_a_lock_file_that_is_a_symlink(tmp_path, capsys):
@@ -51,7 +51,7 @@ def test_run_holds_the_campaign_lock(tmp_path, capsys):
 def test_an_interrupted_picture_leaves_no_stale_run_png(tmp_path, monkeypatch):
     """Ctrl-C while run.png is drawn: the new summary.json and plan.json are complete, and no earlier run's run.png
     sits beside them (it was removed with the commit of the new results)."""
-    from safeguard_core.cli import cmd_run
+    from safeguard_core.experiments import run as demo
 
     out = tmp_path / "out"
     out.mkdir()
@@ -60,7 +60,7 @@ def test_an_interrupted_picture_leaves_no_stale_run_png(tmp_path, monkeypatch):
     def interrupted(result, stack):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cmd_run, "run_png", interrupted)
+    monkeypatch.setattr(demo, "run_png", interrupted)
     assert run(["run", "--out", str(out), "--rollouts", "2", "--set", "scenario.max_segments=1"]) == 130
     assert sorted(p.name for p in out.iterdir()) == ["plan.json", "summary.json"]
     assert json.loads((out / "summary.json").read_text())["rollouts"] == 2
@@ -68,7 +68,7 @@ def test_an_interrupted_picture_leaves_no_stale_run_png(tmp_path, monkeypatch):
 
 def test_load_scenario_takes_registered_names():
     assert load_scenario("quadrotor").name == load_scenario("quadrotor").name == "quadrotor-forest"
-    from safeguard_core.errors import ScenarioError
+    from safeguard_core.contract.errors import ScenarioError
 
     with pytest.raises(ScenarioError, match="no scenario has that name; registered: .*quadrotor"):
         load_scenario("quadrotr")
@@ -96,7 +96,7 @@ def test_switching_the_sampler_drops_the_old_samplers_options():
 def test_check_chunks_shrink_for_long_candidates():
     """A check of long candidates (segment_steps = 5000) works in chunks whose estimated memory fits CHECK_MEMORY,
     instead of 2048 candidates of ~40 MB each (killed by the machine before)."""
-    from safeguard_core.safeguard import CHECK_CHUNK, CHECK_MEMORY, Safeguard, reach_bytes
+    from safeguard_core.planning.safeguard import CHECK_CHUNK, CHECK_MEMORY, Safeguard, reach_bytes
 
     stack = load_scenario().build(Session())
     guard = Safeguard(stack)
@@ -113,9 +113,9 @@ def test_reach_bytes_bounds_the_measured_peak():
     """The estimate must not be below what one check really allocates (tracemalloc of a 200-candidate check)."""
     import tracemalloc
 
-    from safeguard_core.reach import initial_start
-    from safeguard_core.references import make_references
-    from safeguard_core.safeguard import Safeguard, reach_bytes
+    from safeguard_core.analysis.reach import initial_start
+    from safeguard_core.contract.references import make_references
+    from safeguard_core.planning.safeguard import Safeguard, reach_bytes
 
     stack = load_scenario().build(Session())
     guard = Safeguard(stack)
@@ -138,16 +138,16 @@ def test_diverged_baseline_sets_are_a_marked_fault(monkeypatch):
     world is drawn; a red cross and the note 'analysis diverged' mark it."""
     from matplotlib.collections import PolyCollection
 
-    from safeguard_core.cli import cmd_run
     from safeguard_core.experiments.episode import run_episode
-    from safeguard_core.safeguard import SafeguardConfig
+    from safeguard_core.experiments.run import run_figure
+    from safeguard_core.planning.safeguard import SafeguardConfig
 
     stack = load_scenario().build(Session())
     stack = replace(stack, scenario=replace(stack.scenario, max_segments=2))
     result = run_episode(
         stack, stack.scenario.world, np.random.default_rng(0), 3, config=SafeguardConfig(max_candidates=5)
     )
-    import safeguard_core.reach as reach_module
+    import safeguard_core.analysis.reach as reach_module
 
     original = reach_module.reach
 
@@ -159,7 +159,7 @@ def test_diverged_baseline_sets_are_a_marked_fault(monkeypatch):
         return replace(res, position=res.position.like(c, G * grow[..., None, None], S * grow[..., None, None] ** 2))
 
     monkeypatch.setattr(reach_module, "reach", blown_up)
-    fig = cmd_run.run_figure(result, stack)
+    fig = run_figure(result, stack)
     direct_ax = fig.axes[0]
     texts = [t.get_text() for t in direct_ax.texts]
     assert any("analysis diverged from step 10" in t for t in texts), texts

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.interfaces import Planner, Task, TrajectoryDistribution
-from safeguard_core.obstacles import Box
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
-from safeguard_core.safeguard import Safeguard, SafeguardConfig
-from safeguard_core.safety import is_reach_safe
-from safeguard_core.scenario import Stack
+from safeguard_core.analysis.reach import reach
+from safeguard_core.analysis.safety import is_reach_safe
+from safeguard_core.contract.kinds import Planner, Task, TrajectoryDistribution
+from safeguard_core.contract.references import make_references
+from safeguard_core.contract.world import Box
+from safeguard_core.planning.safeguard import Safeguard, SafeguardConfig
+from safeguard_core.scenarios.scenario import Stack
 
 START = np.array([-6.0, 0.0, 0.0, 0.0])
 LOW, HIGH = np.array([-0.5, -0.5]), np.array([0.5, 0.5])
@@ -284,16 +284,3 @@ def test_plan_warms_the_checker_up_before_the_first_timed_segment(base):
     assert calls == [(2, 0)], "warm_up must run once, with the position dimension, before the first segment's clock"
     again = Safeguard(stack, SafeguardConfig(max_candidates=20)).plan(np.random.default_rng(0))
     assert len(calls) == 2 and again.outcome == plan.outcome and again.reference.x.shape == plan.reference.x.shape
-
-
-def test_plan_fault_count_counts_the_segments_with_a_fault():
-    from safeguard_core.safeguard import Plan, SegmentRecord
-
-    segs = [
-        SegmentRecord(0, "mode", [0.1, 0.2], 1, 0.01),
-        SegmentRecord(1, "fail-safe", None, 0, 0.02, "RuntimeError: boom"),
-        SegmentRecord(2, "sample", [0.0, 0.3], 5, 0.03),
-        SegmentRecord(3, "fault", None, 0, 0.0, "ValueError: nan"),
-    ]
-    assert Plan(None, segs, "fault").fault_count == 2
-    assert Plan(None, segs[:1], "goal").fault_count == 0

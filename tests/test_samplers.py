@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.interfaces import CandidateStream, Sampler
-from safeguard_core.safeguard import Safeguard, SafeguardConfig
-from safeguard_core.scenario import Stack, resolve_scenario
+from safeguard_core.contract.kinds import CandidateStream, Sampler
+from safeguard_core.planning.safeguard import Safeguard, SafeguardConfig
+from safeguard_core.scenarios.files import resolve_scenario
+from safeguard_core.scenarios.scenario import Stack
 from safeguard_core.testing import brute_force_2d, chained_reach, plan_references
 
 
@@ -190,8 +191,9 @@ def test_cem_finds_safe_candidates_closer_to_the_mode_than_random_in_the_same_bu
     """The closest safe point is at distance 0.3. Over 40 seeds, CEM's best candidate after 200 draws is closer to
     it than random's in most seeds and on average (measured: mean excess 0.0034 against random's 0.070, closer in
     39 of 40 seeds; with its mean never refit, CEM's excess is 0.041 and it is closer in 25 of 40: this fails)."""
-    from safeguard_core.sampling import RandomSampler
     from safeguard_reference.samplers import CEMSampler
+
+    from safeguard_core.planning.sampling import RandomSampler
 
     class Box:
         param_low, param_high = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
@@ -243,8 +245,8 @@ def test_the_choice_is_a_safe_candidate_even_when_every_distance_is_infinite(bas
     """The selection rule's distance can overflow to inf for a safe candidate (a dynamics with huge positions, the
     trajectory distance): the chosen candidate must still be one the check found safe, never index 0 of the
     batch by default."""
-    from safeguard_core import safeguard as sg_module
-    from safeguard_core.reach import initial_start
+    from safeguard_core.analysis.reach import initial_start
+    from safeguard_core.planning import safeguard as sg_module
 
     g = Safeguard(base)
     dyn = base.dynamics
@@ -325,7 +327,7 @@ def test_an_abandoned_segment_worker_never_draws_from_the_callers_generator(base
 
 def test_scenarios_built_without_a_safeguard_section_share_no_sampler_options():
     """``Scenario.safeguard``'s default must be a fresh dict per scenario, its ``sampler_options`` included."""
-    from safeguard_core.scenario import SAFEGUARD_DEFAULTS, Scenario
+    from safeguard_core.scenarios.scenario import SAFEGUARD_DEFAULTS, Scenario
 
     sc = load_scenario()
     fields = {
@@ -348,11 +350,12 @@ def test_scenarios_built_without_a_safeguard_section_share_no_sampler_options():
 
 
 def test_the_default_sampler_needs_no_entry_point(capsys, monkeypatch):
-    """``random`` is the core's own draw (``safeguard_core.sampling.RandomSampler``, what a stack without a sampler
+    """``random`` is the core's own draw (``safeguard_core.planning.sampling.RandomSampler``, what a stack without a
+    sampler
     uses): a session whose entry points are restricted to the eight component kinds (a setup that worked before
     samplers existed) still builds and shows the default scenario. Another sampler still needs its plugin."""
     from safeguard_core.cli import run
-    from safeguard_core.errors import PluginError
+    from safeguard_core.contract.errors import PluginError
 
     eight = "dubins,pose,ekf,lqr,sets,checkers,rover-boxes,ppo"
     session = Session(allow=eight.split(","))

@@ -13,7 +13,7 @@ import pytest
 
 from safeguard_core import ScenarioError, Session, load_scenario
 from safeguard_core.cli import run
-from safeguard_core.scenario import scenario_from_dict
+from safeguard_core.scenarios.scenario import scenario_from_dict
 
 
 def show(capsys, *args: str) -> tuple[int, str, str]:
@@ -153,7 +153,7 @@ def test_a_checker_that_cannot_check_the_robots_dimension_is_refused_at_build():
     """The exact checker takes 2-D and 3-D position sets; a robot with 1 or 4 position dimensions would only
     ever fault at every segment (every plan fails safe): one line when the stack is built instead."""
     from safeguard_core import ScenarioError, Session, load_scenario
-    from safeguard_core.interfaces import CollisionChecker
+    from safeguard_core.contract.kinds import CollisionChecker
 
     class FlatChecker(CollisionChecker):
         position_dimensions = (3,)
@@ -172,19 +172,3 @@ def test_a_checker_that_cannot_check_the_robots_dimension_is_refused_at_build():
     with pytest.raises(ScenarioError, match="checks 3-D position sets, but dynamics 'dubins' has 2"):
         sc.build(Session(plugins=[OnlyThis()]))
     load_scenario().build(Session())  # the exact checker declares (2, 3): the rover builds
-
-
-def test_load_and_build_is_load_scenario_then_build(tmp_path):
-    from safeguard_core import Session, load_scenario
-    from safeguard_core.errors import PluginError
-    from safeguard_core.scenario import load_and_build
-
-    kinds = ("dynamics", "sensor")
-    got = load_and_build(None, Session(), kinds)
-    want = load_scenario(None).build(Session(), kinds)
-    assert type(got.dynamics) is type(want.dynamics) and got.dynamics.dt == want.dynamics.dt
-    np.testing.assert_array_equal(got.sensor.R, want.sensor.R)
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[sensor]\nplugin = 'no-such-sensor'\n")
-    with pytest.raises(PluginError, match="unknown sensor 'no-such-sensor'"):
-        load_and_build(bad, Session(), kinds)

@@ -6,22 +6,22 @@
 (``r_k`` the radius of the level-m box of ζ_k = [e_k; ε_k]): a bound on the predicted true-state error
 ``|x_{k+1} ⊖ x̃_{k+1}|`` before the measurement, motion noise ``w_k ~ N(0, Q)`` included. A sensor's bound is only as
 sound as the box it is handed, so the box must contain the true next states of closed-loop Monte Carlo rollouts at
-the analysis' confidence level. The oracle is :func:`safeguard_core.simulate.simulate` (true nonlinear rover,
+the analysis' confidence level. The oracle is :func:`safeguard_core.simulation.simulate.simulate` (true nonlinear rover,
 motion noise, runtime EKF, LQR, worst-case constant bias corners), not the reach code.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from safeguard_reference.sensor import PoseSensor
 from scipy import stats
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
-from safeguard_core.reach import reach
-from safeguard_core.references import make_references
-from safeguard_core.simulate import simulate
-from safeguard_core.validate import tail_probability
-from safeguard_reference.sensor import PoseSensor
+from safeguard_core.analysis.coverage import tail_probability
+from safeguard_core.analysis.reach import reach
+from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
+from safeguard_core.contract.references import make_references
+from safeguard_core.simulation.simulate import simulate
 
 M = 3.0
 ROLLOUTS = 4000

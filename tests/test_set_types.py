@@ -30,12 +30,12 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
+from safeguard_core.analysis.reach import ReachStart, initial_start, reach
+from safeguard_core.analysis.safety import is_reach_safe
 from safeguard_core.cli import run
-from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
-from safeguard_core.interfaces import Reference
-from safeguard_core.reach import ReachStart, initial_start, reach
-from safeguard_core.references import make_references
-from safeguard_core.safety import is_reach_safe
+from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
+from safeguard_core.contract.kinds import Reference
+from safeguard_core.contract.references import make_references
 from safeguard_core.testing.soundness import check_reach_soundness, linear_stack, stacks_parts
 from safeguard_core.testing.systems import random_closed_loop
 
@@ -278,7 +278,7 @@ def test_a_diverging_candidate_leaves_its_batch_alone(name, linearization):
     assert np.all(np.isfinite(alone.position.support(np.array([1.0, 0.0]), m)))
     assert not np.all(np.isfinite(wide.support(np.array([1.0, 0.0]), m))) or linearization == "off"
     # the pictures (safeguard run) draw the finite sets and leave the others out, quietly
-    from safeguard_core.plotting import boundary_points, draw_sets, new_figure
+    from safeguard_core.output.plotting import boundary_points, draw_sets, new_figure
 
     _, (ax,) = new_figure(1)
     with warnings.catch_warnings():

@@ -5,8 +5,8 @@ import warnings
 import numpy as np
 import pytest
 
-from safeguard_core.errors import InputError, SafeguardError
-from safeguard_core.registry import Session
+from safeguard_core.contract.errors import InputError, SafeguardError
+from safeguard_core.contract.registry import Session
 from safeguard_core.testing import set_type_checks
 from safeguard_core.testing.sets import level_radius, sample_level_set
 from safeguard_core.testing.strategies import Parts
@@ -201,9 +201,8 @@ def test_contains_many_points_per_set_equals_bvls(d, layout):
     """``contains`` groups points by the set they are tested against (validate: rollouts x steps against one
     set per step). Every decision equals scipy's BVLS on ``min_{|β|<=1} |W(y − c) − WGβ|`` for points drawn
     across the boundary, in both broadcast layouts."""
-    from scipy.optimize import lsq_linear
-
     from safeguard_reference.sets import ProbZonotope, whitening
+    from scipy.optimize import lsq_linear
 
     rng = np.random.default_rng(d)
     T, R, g = 3, 400, 5

@@ -7,15 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from safeguard_reference.ekf import RuntimeEKF
+from safeguard_reference.sensor import PoseSensor
 
 from safeguard_core import InputError, Session, load_scenario
 from safeguard_core.cli import run
-from safeguard_core.obstacles import Box, Moving
-from safeguard_core.references import make_references
-from safeguard_core.simulate import BIAS_MODELS, simulate
+from safeguard_core.contract.references import make_references
+from safeguard_core.contract.world import Box, Moving
+from safeguard_core.simulation.simulate import BIAS_MODELS, simulate
 from safeguard_core.testing.systems import TestSystemsPlugin
-from safeguard_reference.ekf import RuntimeEKF
-from safeguard_reference.sensor import PoseSensor
 
 KINDS = ("dynamics", "sensor", "estimator", "controller")
 
@@ -312,15 +312,3 @@ def test_cli_bench_simulate_json(capsys):
     assert run(["bench", "simulate", "--json", "--rollouts", "500", "--repeats", "2"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["rollout_steps_per_s"] > 0 and data["rollouts"] == 500 and len(data["times_s"]) == 2
-
-
-def test_estimation_error_is_the_angle_wrapped_estimate_minus_the_true_state(rover):
-    _, s, _ = rover
-    sim = _run(rover, n=16)
-    err = sim.estimation_error(s.dynamics)
-    want = sim.x_hat - sim.x
-    for i in s.dynamics.angle_dims:
-        want[..., i] = (want[..., i] + np.pi) % (2 * np.pi) - np.pi
-    assert err.shape == sim.x.shape
-    np.testing.assert_allclose(err, want, rtol=0, atol=1e-12)
-    assert np.any(err != 0)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from safeguard_core import Session, load_scenario
-from safeguard_core.cli.cmd_reach import ANALYSIS_KINDS
+from safeguard_core.scenarios.scenario import ANALYSIS_KINDS
 from safeguard_core.testing import soundness
 
 

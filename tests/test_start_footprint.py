@@ -16,9 +16,10 @@ import pytest
 
 from safeguard_core import InputError, ScenarioError, Session, load_scenario
 from safeguard_core.cli import run
-from safeguard_core.obstacles import Box, Disk, Polygon
-from safeguard_core.safeguard import Safeguard
-from safeguard_core.scenario import Stack, World, check_world
+from safeguard_core.contract.references import check_world
+from safeguard_core.contract.world import Box, Disk, Polygon, World
+from safeguard_core.planning.safeguard import Safeguard
+from safeguard_core.scenarios.scenario import Stack
 
 GOAL = "{ center = [5.0, 0.0], half_sizes = [1.0, 2.0] }"
 FAR = '{ type = "box", center = [6.0, -4.0], half_sizes = [0.5, 0.5] }'  # obstacles[0]: far from every start

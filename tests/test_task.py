@@ -9,12 +9,13 @@ import json
 import numpy as np
 import pytest
 
-from safeguard_core.errors import InputError
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.kinds import GOAL, Task
+from safeguard_core.contract.registry import Session
+from safeguard_core.contract.world import Box, World
 from safeguard_core.experiments import env as E
-from safeguard_core.interfaces import GOAL, Task
-from safeguard_core.obstacles import Box
-from safeguard_core.registry import Session
-from safeguard_core.scenario import World, load_scenario, scenario_from_dict
+from safeguard_core.scenarios.files import load_scenario
+from safeguard_core.scenarios.scenario import scenario_from_dict
 
 
 # -- the reference task --------------------------------------------------------------------------------------------
@@ -85,7 +86,7 @@ def test_gym_env_and_training_run_a_3d_robot_through_the_task_only(toy):
     pytest.importorskip("stable_baselines3")
     from gymnasium.utils.env_checker import check_env
 
-    from safeguard_core.train import train
+    from safeguard_core.experiments.train import train
 
     sc = load_scenario(toy)
     stack = sc.build(Session(), kinds=("dynamics", "task", "planner"))
@@ -94,7 +95,7 @@ def test_gym_env_and_training_run_a_3d_robot_through_the_task_only(toy):
     obs, _ = env.reset(seed=1)
     assert obs.shape == (stack.task.observation_dim,) == (21,)
     # the safeguard-free baseline gets the task's observation and goal test
-    from safeguard_core.safeguard import plan_direct
+    from safeguard_core.planning.safeguard import plan_direct
 
     seen = []
     real = stack.task.observe
@@ -115,7 +116,7 @@ def test_worlds_a_task_samples_are_checked_before_any_experiment(rover, bad):
     that returns the wrong number of them, is one PluginError naming the world: never a silent experiment."""
     from dataclasses import replace
 
-    from safeguard_core.errors import PluginError
+    from safeguard_core.contract.errors import PluginError
     from safeguard_core.experiments.env import sample_worlds
 
     inner = rover.task
@@ -168,7 +169,7 @@ def test_evaluation_checks_what_the_task_and_planner_answer(rover, bad):
     """evaluate-planner and training step through TaskBatch: a task's NaN reward, an outcome code that does not
     exist, a short or NaN observation, an exception, or a planner mode outside the limits is one PluginError
     naming the plugin (not a silent mean_return of NaN, a float cast to a code, or a clipped planner)."""
-    from safeguard_core.errors import PluginError
+    from safeguard_core.contract.errors import PluginError
 
     inner = rover.task
 

@@ -15,12 +15,12 @@ import json
 import numpy as np
 import pytest
 
+from safeguard_core.analysis.reach import reach
+from safeguard_core.analysis.safety import is_reach_safe
 from safeguard_core.cli import run
-from safeguard_core.interfaces import Reference
-from safeguard_core.reach import reach
-from safeguard_core.registry import Session
-from safeguard_core.safety import is_reach_safe
-from safeguard_core.scenario import load_scenario
+from safeguard_core.contract.kinds import Reference
+from safeguard_core.contract.registry import Session
+from safeguard_core.scenarios.files import load_scenario
 
 SCENARIO = """
 [scenario]

@@ -107,7 +107,55 @@ def site_links(app, relative_path, parent_docname, content):
     content[0] = _LINK.sub(page, content[0])
 
 
+API_DIR = Path(__file__).resolve().parents[1] / "api"
+CORE_DIR = Path(__file__).resolve().parents[2] / "safeguard_core"
+
+
+def _section(module: str) -> str:
+    title = f"``{module}``"
+    return f"{title}\n{'-' * len(title)}\n\n.. automodule:: {module}\n"
+
+
+def layer_api_pages(core: Path = CORE_DIR) -> dict[str, str]:
+    """The API reference, one page per layer of the architecture map (``safeguard_core.layers``), in the map's
+    order, each listing every module of its folder: ``{file name under docs/api: text}``, the index included."""
+    from safeguard_core.layers import LAYERS
+
+    pages = {}
+    for layer in LAYERS:
+        package = f"safeguard_core.{layer.name}"
+        modules = sorted(f"{package}.{p.stem}" for p in (core / layer.name).glob("*.py") if not p.stem.startswith("_"))
+        head = f"{layer.title}: ``{package}``"
+        pages[f"{layer.name}.rst"] = (
+            f"{head}\n{'=' * len(head)}\n\n{layer.holds}\n\n.. automodule:: {package}\n\n"
+            + "\n".join(_section(m) for m in modules)
+        )
+    toc = "\n".join(f"   {layer.name}" for layer in LAYERS)
+    pages["index.rst"] = (
+        "API reference\n=============\n\n"
+        "Generated from the docstrings, one page per layer of the :doc:`architecture map <../architecture>`, bottom "
+        "first (a layer imports only the layers before it), then the reference plugins and the two contrib "
+        "distributions. The interfaces a plugin implements are in :mod:`safeguard_core.contract.kinds` (and, one "
+        "per kind, in :doc:`../kinds/index`). This index and the layer pages are written by "
+        "``docs/sphinxext/safeguard_docs.py`` from ``safeguard_core.layers``.\n\n"
+        ".. automodule:: safeguard_core\n\n.. automodule:: safeguard_core.layers\n\n"
+        f".. toctree::\n   :caption: The layers\n   :maxdepth: 2\n\n{toc}\n\n"
+        ".. toctree::\n   :caption: Plugins\n   :maxdepth: 2\n\n"
+        "   safeguard_reference\n   safeguard_ukf\n   safeguard_quadrotor\n"
+    )
+    return pages
+
+
+def write_layer_api_pages(app=None) -> None:
+    """Write :func:`layer_api_pages` into docs/api (only files whose text changed, so the build stays incremental)."""
+    for name, text in layer_api_pages().items():
+        path = API_DIR / name
+        if not path.is_file() or path.read_text(encoding="utf-8") != text:
+            path.write_text(text, encoding="utf-8")
+
+
 def setup(app):
+    app.connect("builder-inited", write_layer_api_pages)
     app.connect("build-finished", check_pages)
     app.connect("include-read", site_links)
     return {"parallel_read_safe": True, "parallel_write_safe": True}

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_array, shape_of
-from safeguard_core.errors import InputError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Dynamics, Sensor, wrap_angle
+from safeguard_core.contract.checks import as_array, shape_of
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Dynamics, Sensor, wrap_angle
 
 __all__ = ["BeaconSensor", "DEFAULT_BEACONS", "MAX_BEACONS"]
 

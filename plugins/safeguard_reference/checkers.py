@@ -71,10 +71,10 @@ from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
-from safeguard_core.errors import InputError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import CollisionChecker, Obstacle, ProbabilisticSet
-from safeguard_core.obstacles import Box, Disk, Moving, Polygon
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import CollisionChecker, ProbabilisticSet
+from safeguard_core.contract.world import Box, Disk, Moving, Obstacle, Polygon
 
 from .sets import (
     WHITENED_SLACK,
@@ -478,7 +478,7 @@ def _exact_2d_compiled(c, G, Q, slot, V, nv, rho, footprint, certificates=True, 
     """The compiled :mod:`.exact2d` kernel over flat sets ``c (B, T, 2)`` etc. against the obstacle table, one pass
     over every (set, time step) pair, split over threads: disjoint ``bool (B, T)`` (and, ``with_status``, whether
     every hull sum of the generators was finite)."""
-    from safeguard_core.threads import for_each_range
+    from safeguard_core.analysis.threads import for_each_range
 
     from .exact2d import exact2d_range
 
@@ -516,7 +516,7 @@ def _exact_2d_compiled(c, G, Q, slot, V, nv, rho, footprint, certificates=True, 
 def _exact_3d(c, G, Q, grp_center, half, rho, footprint) -> np.ndarray:
     """Batched exact 3-D test against a box (``half``) or a ball (``half is None``, radius ``rho``): the compiled
     whitened GJK of :mod:`.gjk3d`, one pass over every (set, time step) pair, split over threads."""
-    from safeguard_core.threads import for_each_range
+    from safeguard_core.analysis.threads import for_each_range
 
     from .gjk3d import exact3d_range
 

@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_array, as_covariance, as_positive_scalar, check_last_dim
-from safeguard_core.errors import InputError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Dynamics
+from safeguard_core.contract.checks import as_array, as_covariance, as_positive_scalar, check_last_dim
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Dynamics
 
 __all__ = ["Dubins"]
 
@@ -42,7 +42,7 @@ def _compiled_remainder():
     disk): same formulas and operation order, a block of candidates' two boxes per call; ``params = [dt]``."""
     from numba import njit
 
-    from safeguard_core.kernels import REMAINDER_SIGNATURE
+    from safeguard_core.analysis.kernels import REMAINDER_SIGNATURE
 
     @njit(REMAINDER_SIGNATURE, cache=True)
     def dubins_remainder(x, u, dx, du, params, out):  # noqa: ARG001 (u, du: θ and v are affine in the input)

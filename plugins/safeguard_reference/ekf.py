@@ -21,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_covariance, as_positive_scalar, check_covariance, check_filter_noise
-from safeguard_core.errors import InputError, SafeguardError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.runtime import RuntimeFilter
-from safeguard_core.interfaces import Dynamics, Estimator, Reference, Sensor, wrap_angle
-from safeguard_core.threads import for_each_range
+from safeguard_core.analysis.threads import for_each_range
+from safeguard_core.contract.checks import as_covariance, as_positive_scalar, check_covariance, check_filter_noise
+from safeguard_core.contract.errors import InputError, SafeguardError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Dynamics, Estimator, Reference, Sensor, wrap_angle
+from safeguard_core.planning.runtime import RuntimeFilter
 
 from .dynamics import Dubins
 from .sensor import PoseSensor
@@ -501,7 +501,7 @@ def _compiled_generic_gains():
 
 class RuntimeEKF(RuntimeFilter):
     """One robot, one step per call: ``RuntimeEKF(ekf, x0, P0).update(u, z) -> x̂``
-    (``safeguard_core.runtime.RuntimeFilter``)."""
+    (``safeguard_core.planning.runtime.RuntimeFilter``)."""
 
     def __init__(self, ekf: EKF, x0: Any, P0: Any | None = None) -> None:
         super().__init__(ekf, x0, P0, n_u=ekf.dynamics.n_u, n_z=ekf.n_z)

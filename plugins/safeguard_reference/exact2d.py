@@ -1,7 +1,8 @@
 """Compiled (numba) 2-D ``exact`` collision test: the numpy reference ``checkers._exact_2d`` in one pass.
 
 One set (one time step of one candidate) at a time, a contiguous range of sets per call (``exact2d_range(lo, hi,
-...)``; it releases the GIL, so :func:`safeguard_core.threads.for_each_range` runs shares in threads). Set ``k``
+...)``; it releases the GIL, so :func:`safeguard_core.analysis.threads.for_each_range` runs shares in threads). Set
+``k``
 is step ``t = k mod T``; it is tested against every obstacle ``j`` in the shape ``slot[j, t]`` of the obstacle
 table (vertices ``V[s, :nv[s]]`` counter-clockwise, ``nv = 1``: a disk centre of radius ``rho[s]``), and answered
 "disjoint" only when it misses all of them (the first obstacle it may touch ends its loop). Per (set, obstacle),

@@ -1,7 +1,7 @@
 """Compiled (numba) 3-D ``exact`` collision test: whitened GJK with a certified separating direction.
 
 One (set, obstacle) pair at a time, a contiguous range of pairs per call (``exact3d_range(lo, hi, ...)``; it
-releases the GIL, so :func:`safeguard_core.threads.for_each_range` runs shares in threads). For pair ``k``:
+releases the GIL, so :func:`safeguard_core.analysis.threads.for_each_range` runs shares in threads). For pair ``k``:
 
 * the set is ``S = c + Gβ ⊕ Ell(Q) ⊕ D_f`` (``|β|∞ <= 1``, ``Ell(Q) = {y : yᵀQ⁻¹y <= 1}``, ``D_f`` the footprint
   ball), the obstacle a box ``o + diag(h) β'`` or a ball ``o ⊕ D_ρ`` (``h = 0``); ``R = f (+ ρ)``;

@@ -43,11 +43,11 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from safeguard_core.checks import as_covariance, as_positive_scalar
-from safeguard_core.errors import InputError, SafeguardError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Controller, Dynamics, Reference
-from safeguard_core.threads import for_each_range
+from safeguard_core.analysis.threads import for_each_range
+from safeguard_core.contract.checks import as_covariance, as_positive_scalar
+from safeguard_core.contract.errors import InputError, SafeguardError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Controller, Dynamics, Reference
 
 from .dynamics import Dubins
 
@@ -159,7 +159,8 @@ def riccati_gains(A: Any, B: Any, Q: Any, R: Any, P_terminal: Any) -> np.ndarray
     ``A (..., N, n, n)``, ``B (..., N, n, m)``, ``P_terminal (..., n, n)`` (batch dims broadcast), ``Q (n, n)``
     symmetric PSD, ``R (m, m)`` symmetric PD, ``P_terminal`` symmetric PSD (trusted, not checked). One compiled
     loop over candidates (split over threads) and steps; the ``m x m`` solve is a Cholesky factorization.
-    Raises :class:`~safeguard_core.errors.SafeguardError` when ``R + BᵀPB`` is not numerically positive definite
+    Raises :class:`~safeguard_core.contract.errors.SafeguardError` when ``R + BᵀPB`` is not numerically positive
+    definite
     (``P`` overflowed)."""
     A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
     P_terminal = np.asarray(P_terminal, dtype=float)
@@ -564,7 +565,7 @@ def _compiled_riccati():
     ``f(lo, hi, dims, A (C, N, n, n), B (C, N, n, m), Q, R, P_end (·, n, n), index (C,), K (C, N, m, n), failed (C,))``
     for candidates ``lo … hi−1`` (it releases the GIL: shares run in threads), starting candidate ``c`` from
     ``P_end[index[c]]``. ``dims = ((0,)·n, (0,)·m)``: the sizes are compile-time constants (their tuple lengths),
-    so the small matrix loops unroll (one specialization per system size, as in ``safeguard_core.kernels``).
+    so the small matrix loops unroll (one specialization per system size, as in ``safeguard_core.analysis.kernels``).
 
     Per step, with ``P = P_{k+1}`` (symmetric): ``PB = P B``, ``H = (PB)ᵀ A = BᵀPA``, ``S = R + Bᵀ(PB)``, Cholesky
     ``S = LLᵀ``, ``K = S⁻¹H`` by two triangular solves, ``P_k = Q + Aᵀ(PA) − HᵀK`` (upper triangle, mirrored)."""

@@ -22,9 +22,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from safeguard_core import hookimpl
-from safeguard_core.errors import InputError, WeightsError
-from safeguard_core.interfaces import Planner, Reference, TrajectoryDistribution
-from safeguard_core.resources import is_package_file, package_file
+from safeguard_core.contract.errors import InputError, WeightsError
+from safeguard_core.contract.kinds import Planner, Reference, TrajectoryDistribution
+from safeguard_core.contract.resources import is_package_file, package_file
 
 from .task import OBS_DIM as ROVER_OBS_DIM
 
@@ -281,7 +281,7 @@ class PPOPlanner(Planner):
 
     def content_fingerprint(self) -> str:
         """The loaded weights by content hash (a plan certificate's fingerprint binds them, not their file name)."""
-        from safeguard_core.certificate import array_digest
+        from safeguard_core.analysis.certificate import array_digest
 
         return array_digest(self.params)
 
@@ -333,7 +333,7 @@ class PPOPlanner(Planner):
         batch shape ``params.shape[:-1]``; ``segment_end`` marks where the tail begins."""
         if self.dynamics is None:
             raise InputError("ppo planner: references() needs the dynamics; build the planner with dynamics=...")
-        from safeguard_core.references import make_references
+        from safeguard_core.contract.references import make_references
 
         p = np.asarray(params, dtype=float)
         if p.shape[-1:] != (self.n_act,):

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from safeguard_core.checks import as_positive_scalar
-from safeguard_core.errors import InputError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import CandidateStream, Dynamics, Sampler, TrajectoryDistribution
-from safeguard_core.sampling import RandomSampler
+from safeguard_core.contract.checks import as_positive_scalar
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import CandidateStream, Dynamics, Sampler, TrajectoryDistribution
+from safeguard_core.planning.sampling import RandomSampler
 
 __all__ = ["CEMSampler"]
 

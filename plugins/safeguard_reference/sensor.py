@@ -8,16 +8,15 @@ The innovation ``difference`` wraps the heading component to ``[−π, π)``.
 from __future__ import annotations
 
 import functools
-
 from typing import Any, Sequence
 
 import numpy as np
 
-from safeguard_core.checks import as_covariance, as_nonnegative, as_tables, as_vector
-from safeguard_core.errors import InputError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Sensor
-from safeguard_core.obstacles import Box
+from safeguard_core.contract.checks import as_covariance, as_nonnegative, as_tables, as_vector
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Sensor
+from safeguard_core.contract.world import Box
 
 __all__ = ["PoseSensor", "BiasRegion"]
 

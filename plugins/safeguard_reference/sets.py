@@ -43,11 +43,10 @@ from typing import Any, Callable, ClassVar, Sequence
 import numpy as np
 from scipy.special import chdtri, erfc
 
-from safeguard_core.checks import PSD_TOL, SYMMETRY_TOL, is_number
-from safeguard_core.errors import InputError, SafeguardError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import ProbabilisticSet, SetType
-from safeguard_core.scenario import M_MAX
+from safeguard_core.contract.checks import PSD_TOL, SYMMETRY_TOL, is_number
+from safeguard_core.contract.errors import InputError, SafeguardError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import M_MAX, ProbabilisticSet, SetType
 
 REDUCTION_METHODS = ("girard", "pca")
 
@@ -325,9 +324,10 @@ def _as_float(name: str, value: Any, min_ndim: int) -> np.ndarray:
 def _girard_into(G: np.ndarray, keep: int, out: np.ndarray) -> None:
     """Girard's reduction of ``G (..., d, g)`` into ``out (..., d, keep + d)``: the ``keep`` generators with the
     largest ``|g|₁ − |g|∞`` (stable order, as ``np.argsort(kind="stable")``), then ``diag(Σ|g_i|)·(1 + 1e-12)`` of
-    the rest. Compiled (:func:`safeguard_core.kernels.girard`, the routine reach's loop kernel also reduces with):
+    the rest. Compiled (:func:`safeguard_core.analysis.kernels.girard`, the routine reach's loop kernel also reduces
+    with):
     the ~15 numpy calls of the vectorised form cost more than the arithmetic at one candidate."""
-    from safeguard_core.kernels import girard
+    from safeguard_core.analysis.kernels import girard
 
     d, g = G.shape[-2], G.shape[-1]
     Gf = np.ascontiguousarray(G, dtype=float).reshape(-1, d, g)
@@ -706,7 +706,8 @@ class ProbZonotope(ProbabilisticSet):
 
     @property
     def reduces_by_girard(self) -> bool:
-        """True when ``reduce`` is exactly :func:`safeguard_core.kernels.girard` (this class's ``reduce``, method
+        """True when ``reduce`` is exactly :func:`safeguard_core.analysis.kernels.girard` (this class's ``reduce``,
+        method
         ``girard``): reach may then reduce inside its compiled loop."""
         return self._method == "girard" and type(self).reduce is ProbZonotope.reduce
 

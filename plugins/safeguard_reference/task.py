@@ -20,11 +20,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from safeguard_core import hookimpl
-from safeguard_core.checks import as_array, is_number
-from safeguard_core.errors import InputError, ScenarioError
-from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
-from safeguard_core.obstacles import Box
-from safeguard_core.scenario import World
+from safeguard_core.contract.checks import as_array, is_number
+from safeguard_core.contract.errors import InputError, ScenarioError
+from safeguard_core.contract.kinds import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
+from safeguard_core.contract.world import Box, World
 
 OBS_DIM = 12
 N_OBSTACLES = 2
@@ -205,7 +204,7 @@ class RoverBoxesTask(Task):
                 f"{int(dynamics.n_x)}, position_dims = {list(dynamics.position_dims)}"
             )
         if world is None:
-            from safeguard_core.scenario import load_scenario
+            from safeguard_core.scenarios.files import load_scenario
 
             world = load_scenario().world
         if np.asarray(world.bounds).shape != (2, 2):

@@ -20,7 +20,7 @@ from typing import Any
 
 import click
 
-from ..errors import SafeguardError, one_line
+from ..contract.errors import SafeguardError, one_line
 
 # Modules that add commands (each owns its commands and their tests).
 COMMAND_MODULES: list[str] = [
@@ -38,7 +38,7 @@ COMMAND_MODULES: list[str] = [
 
 def emit_json(data: Any) -> None:
     """Print strict JSON (numpy scalars/arrays converted; NaN and infinity as ``null``) to stdout."""
-    from ..plain import to_plain
+    from ..contract.plain import to_plain
 
     click.echo(json.dumps(to_plain(data), indent=2, allow_nan=False))
 
@@ -56,7 +56,7 @@ def scenario_option(f):
 
     @functools.wraps(f)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from ..scenario import resolve_scenario
+        from ..scenarios.files import resolve_scenario
 
         kwargs["scenario_path"] = resolve_scenario(kwargs["scenario_path"], kwargs.pop("scenario_sets"))
         return f(*args, **kwargs)
@@ -90,8 +90,8 @@ def main() -> None:
 
 def check_environment() -> None:
     """Validate the environment switches before any command runs (one line, exit 2, on a bad value)."""
-    from ..registry import check_environment as check_plugin_switches
-    from ..threads import thread_count
+    from ..analysis.threads import thread_count
+    from ..contract.registry import check_environment as check_plugin_switches
 
     thread_count()  # SAFEGUARD_THREADS
     check_plugin_switches()  # SAFEGUARD_DISABLE_PLUGIN_AUTOLOAD, SAFEGUARD_PLUGINS
@@ -106,7 +106,7 @@ def bench() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON list of {kind, name, distribution, module}.")
 def plugins_cmd(as_json: bool) -> None:
     """List the installed components."""
-    from ..registry import Session
+    from ..contract.registry import Session
 
     comps = Session().list_components()
     if as_json:
@@ -129,7 +129,7 @@ def scenario_group() -> None:
 )
 def scenario_list(as_json: bool) -> None:
     """List the scenarios the installed plugins register (names for --scenario NAME)."""
-    from ..registry import Session
+    from ..contract.registry import Session
 
     session = Session()
     rows = [session.scenarios[n].describe() for n in sorted(session.scenarios)]
@@ -160,9 +160,9 @@ def scenario_show(
 ) -> None:
     """Validate a registered scenario or a scenario file (default: rover), with any --set applied, and print
     it with every default filled in."""
-    from ..errors import InputError
-    from ..registry import Session
-    from ..scenario import resolve_scenario
+    from ..contract.errors import InputError
+    from ..contract.registry import Session
+    from ..scenarios.files import resolve_scenario
 
     if scenario is not None and scenario_opt is not None and scenario != scenario_opt:
         raise InputError(

@@ -103,7 +103,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         """Print the campaign.json of each DIRECTORY side by side: per scenario, the planner alone's goal fraction
         and each campaign's safeguarded goal, fail-safe and safe fractions, path length, candidates and planning
         time per segment and mean risk bound. The campaigns must share environments, seeds and rollouts."""
-        from ..errors import InputError
+        from ..contract.errors import InputError
         from ..experiments.campaign import campaigns_markdown, read_campaign
 
         if labels and len(labels) != len(directories):

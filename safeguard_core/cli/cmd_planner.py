@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from ..errors import InputError
+from ..contract.errors import InputError
 from . import emit_json, scenario_option
 
 #: Most random environments ``evaluate-planner`` runs at once (about 6 KB of working memory each).
@@ -32,8 +32,8 @@ def _check_weights_out(out: str) -> None:
 
 
 def _build(scenario_path: str | None, weights: str | None, kinds: tuple[str, ...] = ("dynamics", "task", "planner")):
-    from ..registry import Session
-    from ..scenario import load_scenario
+    from ..contract.registry import Session
+    from ..scenarios.files import load_scenario
 
     scenario = load_scenario(scenario_path)
     if weights is not None:
@@ -74,8 +74,8 @@ def register(main: click.Group, bench: click.Group) -> None:
     @scenario_option
     def train_cmd(steps, seed, out, n_envs, threads, no_progress, as_json, scenario_path):
         """Train the PPO planner without uncertainty and save its policy as a plain torch state dict."""
-        from ..scenario import load_scenario
-        from ..train import DEFAULT_ENVS, DEFAULT_STEPS, train
+        from ..experiments.train import DEFAULT_ENVS, DEFAULT_STEPS, train
+        from ..scenarios.files import load_scenario
 
         _check_weights_out(out)
         scenario = load_scenario(scenario_path)

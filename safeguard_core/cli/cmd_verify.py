@@ -1,4 +1,5 @@
-"""CLI: ``safeguard verify PLAN.json`` — re-check a plan certificate independently (:mod:`safeguard_core.verify`)."""
+"""CLI: ``safeguard verify PLAN.json`` — re-check a plan certificate independently
+(:mod:`safeguard_core.planning.verify`)."""
 
 from __future__ import annotations
 
@@ -35,9 +36,9 @@ def register(main: click.Group, bench: click.Group) -> None:
         dynamics, the fail-safe end at rest, the sets, the obstacles, the levels and the risk bound; the world, the
         level m, the linearization, P0 and dt must be the scenario's. One line per failed claim; exit 0 only if every
         claim holds, 1 if one fails, 2 for a file that is not a plan.json."""
-        from ..registry import Session
-        from ..scenario import load_scenario
-        from ..verify import read_plan_file, verify_plan
+        from ..contract.registry import Session
+        from ..planning.verify import read_plan_file, verify_plan
+        from ..scenarios.files import load_scenario
 
         plan = read_plan_file(plan_file, plan_name)  # bad input (exit 2) before any work
         stack = load_scenario(scenario_path).build(Session())

@@ -22,15 +22,15 @@ campaign into the same directory fails at once. The operating system releases th
 ends, however it ends, so a lock file left by a dead process never blocks.
 
 Outputs: ``campaign.json``, ``campaign.csv`` (one row per scenario × planner) and ``fig4a.png``, each written
-to a temporary file and renamed into place (``safeguard_core.atomic``), so that a full disk leaves the previous
+to a temporary file and renamed into place (``safeguard_core.output.atomic``), so that a full disk leaves the previous
 files intact. JSON is strict: no ``NaN``/``Infinity`` tokens.
 """
 
 from __future__ import annotations
 
 import contextlib
-import errno
 import csv
+import errno
 import hashlib
 import io
 import itertools
@@ -45,18 +45,11 @@ from typing import Any, Callable, Iterator, Sequence, TypeGuard
 
 import numpy as np
 
-from ..atomic import (
-    Outputs,
-    check_output_dir,
-    make_output_dir,
-    output_error,
-    remove_created,
-    write_atomic,
-)
-from ..errors import InputError, SafeguardError
-from ..checks import MEMORY_LIMIT, check_rollouts
-from ..plain import to_plain
-from ..resources import is_package_file, package_file
+from ..contract.checks import MEMORY_LIMIT, check_rollouts
+from ..contract.errors import InputError, SafeguardError
+from ..contract.plain import to_plain
+from ..contract.resources import is_package_file, package_file
+from ..output.atomic import Outputs, check_output_dir, make_output_dir, output_error, remove_created, write_atomic
 from .env import sample_worlds
 from .episode import PLANNERS
 
@@ -246,7 +239,7 @@ def baseline_fingerprint(scenario: Any) -> str:
 
 def software_versions(scenario: Any, session: Any = None) -> dict[str, str]:
     """Versions of safeguard-core and of the distributions providing the scenario's plugins."""
-    from ..registry import distribution_version as version
+    from ..contract.registry import distribution_version as version
 
     out = {"safeguard-core": version("safeguard-core")}
     if session is not None:
@@ -291,7 +284,7 @@ def _limit_threads() -> None:
 
 def _session() -> Any:
     if "session" not in _WORKER:
-        from ..registry import Session
+        from ..contract.registry import Session
 
         _limit_threads()
         _WORKER["session"] = Session()
@@ -318,7 +311,7 @@ def _work_unit(spec: dict[str, Any], si: int, ei: int) -> dict[str, Any]:
     for every unit. The stack's only state is such deterministic caches, so a unit's result does not
     depend on which units the worker ran before (the Ray-vs-local test checks this).
     """
-    from ..safeguard import SafeguardConfig
+    from ..planning.safeguard import SafeguardConfig
     from .episode import run_episode
 
     t0, c0 = time.perf_counter(), time.process_time()
@@ -734,18 +727,9 @@ def csv_text(scenarios: list[dict[str, Any]], n_envs: int) -> str:
     return buf.getvalue()
 
 
-def write_csv(path: Path, scenarios: list[dict[str, Any]], n_envs: int) -> None:
-    write_atomic(path, csv_text(scenarios, n_envs))
-
-
-def plot_fig4a(path: Path, scenarios: list[dict[str, Any]], n_envs: int, rollouts: int) -> None:
-    """Fig. 4(a) written to ``path`` (complete or not at all)."""
-    write_atomic(path, fig4a_png(scenarios, n_envs, rollouts))
-
-
 def fig4a_png(scenarios: list[dict[str, Any]], n_envs: int, rollouts: int) -> bytes:
     """Fig. 4(a) as PNG bytes: safe fraction per scenario for both planners, ordered by total uncertainty."""
-    from ..plotting import new_figure
+    from ..output.plotting import new_figure
 
     order = sorted(scenarios, key=lambda s: (s["total"], s["q"], s["r"], s["b"]))
     fig, (ax,) = new_figure(1, size=(max(8.0, 0.45 * len(order) + 2), 5.0))
@@ -804,7 +788,8 @@ def run_campaign(
     Every parameter (and ``out``) is checked before anything is created. If ``fig4a.png`` cannot be drawn,
     ``campaign.json`` says so (``plot_error``) and the other outputs are still written.
     """
-    from ..scenario import BIAS_MODELS, load_scenario
+    from ..scenarios.files import load_scenario
+    from ..scenarios.scenario import BIAS_MODELS
 
     t0 = time.perf_counter()
     sc = load_scenario(scenario) if scenario is None or isinstance(scenario, (str, os.PathLike)) else scenario
@@ -833,7 +818,7 @@ def run_campaign(
 
     out_dir = Path(out)
     check_output_dir(out, OUTPUTS + (JOURNAL, LOCK))
-    from ..registry import Session
+    from ..contract.registry import Session
 
     # A fresh session per campaign unless one is given (it sees the plugins installed now; a cached one from an
     # earlier call in this process would not), shared with the in-process units (pool workers make their own).
@@ -1053,7 +1038,7 @@ TABLE_FIGURES = (
 
 def read_campaign(directory: str | Path) -> dict[str, Any]:
     """``DIR/campaign.json``, checked to be a finished campaign's (one
-    :class:`~safeguard_core.errors.InputError` line otherwise)."""
+    :class:`~safeguard_core.contract.errors.InputError` line otherwise)."""
     path = Path(directory) / "campaign.json"
     try:
         st = path.stat()

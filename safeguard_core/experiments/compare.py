@@ -26,8 +26,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import InputError
-from ..plain import to_plain
+from ..contract.errors import InputError
+from ..contract.plain import to_plain
 
 __all__ = ["parse_variant", "run_compare", "compare_markdown", "set_widths"]
 
@@ -53,8 +53,8 @@ def set_widths(position: Any, m: float) -> np.ndarray:
 
 
 def _sets(stack: Any) -> dict[str, Any]:
-    from ..reach import reach_with_stack
-    from ..references import check_candidate, make_references
+    from ..analysis.reach import reach_with_stack
+    from ..contract.references import check_candidate, make_references
 
     sc = stack.scenario
     p = check_candidate(stack, sc.simulation["reference_params"], "[simulation] reference_params")
@@ -107,16 +107,26 @@ def run_compare(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Compare ``variants`` of ``scenario`` (see the module docstring); returns the ``compare.json`` data."""
-    from ..atomic import Outputs, check_output_dir, make_output_dir, remove_created
-    from ..checks import check_rollouts
-    from ..references import check_candidate
-    from ..registry import Session
-    from ..scenario import ANALYSIS_KINDS, resolve_scenario
-    from ..simulate import BIAS_MODELS
-    from ..validate import validate_scenario
-    from .campaign import JOURNAL, LOCK, MAX_CANDIDATES, MAX_ENVS, MAX_ROLLOUTS, MAX_WORKERS, OUTPUTS, _check_int
-    from .campaign import budget_candidates
-    from .campaign import run_campaign
+    from ..contract.checks import check_rollouts
+    from ..contract.references import check_candidate
+    from ..contract.registry import Session
+    from ..output.atomic import Outputs, check_output_dir, make_output_dir, remove_created
+    from ..scenarios.files import resolve_scenario
+    from ..scenarios.scenario import ANALYSIS_KINDS
+    from ..simulation.simulate import BIAS_MODELS
+    from ..simulation.validate import validate_scenario
+    from .campaign import (
+        JOURNAL,
+        LOCK,
+        MAX_CANDIDATES,
+        MAX_ENVS,
+        MAX_ROLLOUTS,
+        MAX_WORKERS,
+        OUTPUTS,
+        _check_int,
+        budget_candidates,
+        run_campaign,
+    )
 
     if not 1 <= len(variants) <= MAX_VARIANTS:
         raise InputError(f"--variant: expected 1 to {MAX_VARIANTS} variants, got {len(variants)}")

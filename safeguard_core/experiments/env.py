@@ -17,8 +17,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import InputError
-from ..interfaces import COLLISION, GOAL, OUT_OF_WORLD, OUTCOME_NAMES, RUNNING, TIMEOUT, Task
+from ..contract.errors import InputError
+from ..contract.kinds import COLLISION, GOAL, OUT_OF_WORLD, OUTCOME_NAMES, RUNNING, TIMEOUT, Task
 
 # F822: TaskEnv is defined lazily by the module __getattr__ below (it imports gymnasium)
 __all__ = [
@@ -40,7 +40,7 @@ __all__ = [
 
 def _scenario(scenario: Any) -> Any:
     if scenario is None or isinstance(scenario, str):
-        from ..scenario import load_scenario
+        from ..scenarios.files import load_scenario
 
         return load_scenario(scenario)
     return scenario
@@ -48,7 +48,7 @@ def _scenario(scenario: Any) -> Any:
 
 def build_task(scenario: Any = None) -> tuple[Any, Any]:
     """``(dynamics, task)`` of a scenario (the built-in one if None), built through a ``Session``."""
-    from ..registry import Session
+    from ..contract.registry import Session
 
     stack = _scenario(scenario).build(Session(), kinds=("dynamics", "task"))
     return stack.dynamics, stack.task
@@ -58,8 +58,8 @@ def sample_worlds(task: Task, dynamics: Any, rng: np.random.Generator, n: int) -
     """``task.sample(rng, n)``, checked: exactly ``n`` worlds, each one the dynamics can start in (its state's
     shape, finite, at rest, inside the bounds, clear of the obstacles: ``scenario.check_world``). A task that
     samples anything else is one ``PluginError`` naming the first bad world, never a wrong experiment."""
-    from ..errors import PluginError
-    from ..scenario import check_world
+    from ..contract.errors import PluginError
+    from ..contract.references import check_world
 
     worlds = task.sample(rng, int(n))
     who = f"task {type(task).__name__}.sample"
@@ -134,7 +134,7 @@ class TaskBatch:
 
     def _task(self, method: str, *args: Any) -> Any:
         """Call a task method; anything it raises is one PluginError naming the task (a plugin's fault)."""
-        from ..errors import PluginError, SafeguardError
+        from ..contract.errors import PluginError, SafeguardError
 
         try:
             return getattr(self.task, method)(*args)
@@ -145,7 +145,7 @@ class TaskBatch:
 
     def observe(self) -> np.ndarray:
         """Observations ``(B, observation_dim)``, checked: finite, of the task's declared size."""
-        from ..errors import PluginError
+        from ..contract.errors import PluginError
 
         obs = np.asarray(self._task("observe_batch", self.worlds, self.state), dtype=float)
         want = (self.n, int(self.task.observation_dim))
@@ -160,7 +160,7 @@ class TaskBatch:
         """One segment per world; reward and outcome are the task's (``Task.evaluate_segment``), checked.
         Actions are clipped into the dynamics' limits (a training policy's Gaussian samples exceed them);
         non-finite actions are a PluginError."""
-        from ..errors import PluginError
+        from ..contract.errors import PluginError
 
         params = np.asarray(params, float).reshape(self.n, -1)
         if not np.all(np.isfinite(params)):
@@ -321,7 +321,7 @@ def evaluate_planner(
         dyn, tsk = (d if dyn is None else dyn), (t if tsk is None else tsk)
     if worlds is None:
         worlds = sample_worlds(tsk, dyn, evaluation_rng(seed), int(n_envs))
-    from ..safeguard import checked_params
+    from ..planning.safeguard import checked_params
 
     def modes(obs: np.ndarray) -> np.ndarray:
         if hasattr(planner, "propose_batch"):

@@ -6,7 +6,7 @@ footprint); it *reaches the goal* when it is safe and its true position enters t
 own gain schedule (``Plan.gains``: what was verified), never the controller's gains for the whole plan. The
 safeguarded plan's ``risk_bound`` and ``min_level`` are its certificate's (the levels Algorithm 1 certified, with the
 claim they rest on); the planner alone was never verified, so its bound comes from an analysis of its plan with its
-own gain schedule (:func:`safeguard_core.risk.plan_risk`), for comparison only.
+own gain schedule (:func:`safeguard_core.analysis.risk.plan_risk`), for comparison only.
 
 Random streams: the safeguarded planning (the sampler's draws) uses the episode's generator itself; each planner's
 rollouts use a child stream of their own (``rng.spawn``, which draws nothing from the parent), so the planner
@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from ..interfaces import Reference
-from ..risk import PlanRisk, plan_risk
-from ..safeguard import Plan, Safeguard, SafeguardConfig, plan_direct
-from ..scenario import World
-from ..simulate import simulate
+from ..analysis.risk import PlanRisk, plan_risk
+from ..contract.kinds import Reference
+from ..contract.world import World
+from ..planning.safeguard import Plan, Safeguard, SafeguardConfig, plan_direct
+from ..simulation.simulate import simulate
 
 PLANNERS = ("direct", "safeguarded")
 

@@ -12,7 +12,7 @@ and checks, raising ``AssertionError`` with the case that failed:
 - every segment and fail-safe tail follows ``step`` to ``references.CONSISTENCY_TOL`` (the safeguard refuses a
   reference that does not: the analysis linearizes ``step``), and every tail ends at rest (the fail-safe from its
   last state holds still);
-- the optional compiled ``remainder_kernel``: compiled for ``safeguard_core.kernels.REMAINDER_SIGNATURE`` and
+- the optional compiled ``remainder_kernel``: compiled for ``safeguard_core.analysis.kernels.REMAINDER_SIGNATURE`` and
   equal to ``remainder_bound`` (to 1e-12 relative) on every sampled case, both boxes, in blocks of 1 and of
   many candidates.
 
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ..interfaces import Dynamics
+from ..contract.kinds import Dynamics
 
 __all__ = ["check_dynamics"]
 
@@ -115,8 +115,8 @@ def check_dynamics(
 
 def _check_fail_safe(dyn: Dynamics, rng: np.random.Generator, count: int) -> None:
     """Random segments and the tails from their ends follow ``step`` (as the safeguard demands), and end at rest."""
-    from ..errors import SafeguardError
-    from ..references import CONSISTENCY_TOL, check_at_rest, consistency_gap, make_references
+    from ..contract.errors import SafeguardError
+    from ..contract.references import CONSISTENCY_TOL, check_at_rest, consistency_gap, make_references
 
     x0 = _states(dyn, rng, 1)[0][0]
     params = rng.uniform(dyn.param_low, dyn.param_high, size=(count, dyn.n_params))
@@ -148,12 +148,12 @@ def _check_remainder_kernel(
     dyn: Dynamics, kernel: tuple[Any, np.ndarray], X: np.ndarray, U: np.ndarray, rng: np.random.Generator
 ) -> None:
     """The compiled bound equals ``remainder_bound`` on the sampled states, two random boxes each."""
-    from ..errors import InputError
-    from ..kernels import BLOCK
+    from ..analysis.kernels import BLOCK
+    from ..contract.errors import InputError
 
     fn, params = kernel
     try:
-        from ..kernels import first_class
+        from ..analysis.kernels import first_class
 
         first_class(fn)
     except InputError as exc:

@@ -35,10 +35,10 @@ from typing import Any
 
 import numpy as np
 
-from ..checks import check_covariance
-from ..errors import InputError
-from ..interfaces import Dynamics, ErrorModel, Estimator, Reference, Sensor
-from ..references import make_references
+from ..contract.checks import check_covariance
+from ..contract.errors import InputError
+from ..contract.kinds import Dynamics, ErrorModel, Estimator, Reference, Sensor
+from ..contract.references import make_references
 
 __all__ = ["check_estimator"]
 
@@ -213,7 +213,7 @@ def check_estimator(
     )
 
     # -- error dynamics ----------------------------------------------------------------------------
-    from ..reach import has_error_model  # noqa: PLC0415 (reach imports the kit's interfaces only)
+    from ..analysis.reach import has_error_model  # noqa: PLC0415 (reach imports the kit's interfaces only)
 
     model = est.error_model(ref, L, P) if has_error_model(est) else None
     assert model is None or type(model) is ErrorModel, f"{name}.error_model: expected an ErrorModel or None"

@@ -24,7 +24,7 @@ import itertools
 
 import numpy as np
 
-from ..interfaces import Sensor
+from ..contract.kinds import Sensor
 
 __all__ = ["check_sensor"]
 

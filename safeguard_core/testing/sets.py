@@ -50,9 +50,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import binom, chi2
 
-from ..errors import InputError
-from ..interfaces import CollisionChecker, Obstacle, ProbabilisticSet, SetType
-from ..obstacles import Box, Disk, Moving, Polygon
+from ..contract.errors import InputError
+from ..contract.kinds import CollisionChecker, ProbabilisticSet, SetType
+from ..contract.world import Box, Disk, Moving, Obstacle, Polygon
 from .strategies import Parts, checker_cases, linear_maps, prob_zonotope_parts
 
 SHRINK = 1e-7
@@ -441,7 +441,7 @@ def _set_type(set_type: SetType | None) -> SetType:
     plugin; pass ``set_type`` when the reference plugins are not installed)."""
     if set_type is not None:
         return set_type
-    from ..registry import Session
+    from ..contract.registry import Session
 
     return Session().build("set_type", "probzonotope")
 
@@ -1241,7 +1241,7 @@ def check_checker_answer_type(checker: CollisionChecker, set_type: SetType | Non
     of dtype bool with the sets' batch shape, for a batch ``(B, T)``, one reference ``(T,)`` and a deeper batch.
     Anything else (floats, a list, a subclass, a broadcastable row) is a fault there, so the safeguard would
     only ever execute the fail-safe with this checker."""
-    from ..safety import checked_answer
+    from ..analysis.safety import checked_answer
 
     st_ = _set_type(set_type)
     box = Box(np.array([3.0, 0.0]), np.array([0.5, 0.5]))

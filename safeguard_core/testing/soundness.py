@@ -9,7 +9,7 @@ segment's end set, position sets only — for a ``separable`` set type with a li
 compiled path — with the set type's reductions), on the executed reference. Swap in your own estimator, set
 type or dynamics and call them from your test suite.
 
-Size and power (``safeguard_core.stats``): with ``n`` rollouts and ``tests`` per-step checks the false-alarm
+Size and power (``safeguard_core.analysis.stats``): with ``n`` rollouts and ``tests`` per-step checks the false-alarm
 rate is at most ``alpha``, and the probability of rejecting when one step's true coverage is ``p − 0.01`` is
 ``stats.power(n, p, alpha, 0.01, tests)``. Left at ``None``, ``n_rollouts`` is sized to power 0.9 for that
 1-point shortfall (``stats.rollouts_for_power``); the reports carry both numbers.
@@ -22,12 +22,12 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .. import stats
-from ..interfaces import Controller, Dynamics, Estimator, Reference, Sensor, SetType
-from ..reach import ReachResult, initial_start, reach
-from ..references import make_references
-from ..simulate import simulate
-from ..validate import CoverageReport, coverage, coverage_test, nominal_probability
+from ..analysis import stats
+from ..analysis.coverage import CoverageReport, coverage, coverage_test, nominal_probability
+from ..analysis.reach import ReachResult, initial_start, reach
+from ..contract.kinds import Controller, Dynamics, Estimator, Reference, Sensor, SetType
+from ..contract.references import make_references
+from ..simulation.simulate import simulate
 
 SHORTFALL = 0.01  # the coverage shortfall (1 percentage point) the sized tests detect with power >= POWER
 POWER = 0.9
@@ -148,7 +148,7 @@ def linear_stack(
 ) -> dict[str, Any]:
     """Build a linear (or mildly nonlinear) closed loop from ``random_closed_loop`` parameters, with the
     reference EKF and set type found through a ``Session`` (so installed plugins are what is tested)."""
-    from ..registry import Session
+    from ..contract.registry import Session
     from .systems import TestSystemsPlugin
 
     session = Session(plugins=[TestSystemsPlugin()])

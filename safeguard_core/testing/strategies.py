@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 from hypothesis import strategies as st
 
-from ..obstacles import Box, Disk, Polygon
+from ..contract.world import Box, Disk, Polygon
 
 BATCH_SHAPES: tuple[tuple[int, ...], ...] = ((), (3,), (2, 3))
 

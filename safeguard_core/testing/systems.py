@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from ..checks import as_array, as_covariance, as_nonnegative
-from ..hookspecs import hookimpl
-from ..interfaces import Controller, Dynamics, Reference, Sensor
+from ..contract.checks import as_array, as_covariance, as_nonnegative
+from ..contract.hooks import hookimpl
+from ..contract.kinds import Controller, Dynamics, Reference, Sensor
 
 
 @functools.lru_cache(maxsize=1)
@@ -22,7 +22,7 @@ def _compiled_sine_remainder():
     """:meth:`LinearDynamics.remainder_bound` as a ``remainder_kernel`` (``params = [|ε|]``)."""
     from numba import njit
 
-    from ..kernels import REMAINDER_SIGNATURE
+    from ..analysis.kernels import REMAINDER_SIGNATURE
 
     @njit(REMAINDER_SIGNATURE, cache=True)
     def sine_remainder(x, u, dx, du, params, out):  # noqa: ARG001

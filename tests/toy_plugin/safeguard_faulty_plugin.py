@@ -6,7 +6,7 @@ whose answers turn into a chosen fault from a chosen segment on, and the task ``
 import numpy as np
 
 from safeguard_core import Session, hookimpl
-from safeguard_core.interfaces import RUNNING, CollisionChecker, Planner, Task, TrajectoryDistribution
+from safeguard_core.contract.kinds import RUNNING, CollisionChecker, Planner, Task, TrajectoryDistribution
 
 
 class _Dist(TrajectoryDistribution):

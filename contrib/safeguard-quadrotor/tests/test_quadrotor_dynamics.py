@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
-
-from safeguard_core.errors import InputError
-from safeguard_core.references import check_at_rest, make_references
+from hypothesis import given
+from hypothesis import strategies as st
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.references import check_at_rest, make_references
 from safeguard_core.testing import check_dynamics
 
 import safeguard_quadrotor.dynamics as qd

@@ -4,10 +4,9 @@ and the exact 3-D collision check against the kit's exact oracle on the scenario
 
 import numpy as np
 import pytest
-
-from safeguard_core.references import make_references
-from safeguard_core.registry import Session
-from safeguard_core.scenario import resolve_scenario
+from safeguard_core.contract.references import make_references
+from safeguard_core.contract.registry import Session
+from safeguard_core.scenarios.files import resolve_scenario
 from safeguard_core.testing import (
     check_checker_brute_force,
     check_checker_gauge_3d,

@@ -35,7 +35,8 @@ def installed(tmp_path, monkeypatch):
 
 
 def test_entry_points_register_the_sensor_and_the_task(installed):
-    from safeguard_core.registry import Session
+    from safeguard_core.contract.registry import Session
+
     from safeguard_quadrotor.sensor import GnssImuSensor
     from safeguard_quadrotor.task import QuadrotorForestTask
 
@@ -52,9 +53,9 @@ def test_entry_points_register_the_sensor_and_the_task(installed):
 def test_the_quadrotor_scenario_builds_with_them(installed):
     """The named scenario (its dynamics, the reference estimator/controller/sets/checker, this sensor and task):
     the sensor measures the dynamics' coordinates, the task's worlds pass the framework's checks."""
+    from safeguard_core.contract.registry import Session
     from safeguard_core.experiments.env import sample_worlds
-    from safeguard_core.registry import Session
-    from safeguard_core.scenario import load_scenario
+    from safeguard_core.scenarios.files import load_scenario
 
     session = Session()
     named = session.get_scenario("quadrotor")
@@ -68,7 +69,7 @@ def test_the_quadrotor_scenario_builds_with_them(installed):
     worlds = sample_worlds(task, dyn, np.random.default_rng(0), 5)
     assert task.observe_batch(worlds, np.stack([w.start for w in worlds])).shape == (5, task.observation_dim)
     # the analysis gains run on a reference of this robot with this sensor (R̂ along the reference)
-    from safeguard_core.interfaces import Reference
+    from safeguard_core.contract.kinds import Reference
 
     xs, us = dyn.segment(worlds[0].start, np.array([0.8, 0.2, 0.0]))
     L, P = stack.estimator.gains(Reference(xs, us, dyn.dt, dyn.segment_steps), stack.estimator.P0)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.kinds import Sensor
 
-from safeguard_core.errors import InputError
-from safeguard_core.interfaces import Sensor
 from safeguard_quadrotor.sensor import DEFAULT_BIAS_BOUND, DEFAULT_R, GnssImuSensor
 
 DEFAULT = [0.05, 0.05, 0.05, 0.005, 0.005, 0.01]
@@ -237,7 +237,8 @@ def test_dynamics_without_three_angles_is_refused():
 
 def test_bad_scenario_value_names_the_section_and_key():
     """Built through a Session (as a scenario builds it), the message gains the section."""
-    from safeguard_core.registry import Session
+    from safeguard_core.contract.registry import Session
+
     from safeguard_quadrotor import sensor as module
 
     session = Session(autoload=False, plugins=[module])
@@ -248,8 +249,9 @@ def test_bad_scenario_value_names_the_section_and_key():
 
 # -- the uncertainty sweep ---------------------------------------------------------------------------------------------
 def test_the_sweep_scales_R_and_every_bias_bound():
-    from safeguard_core.registry import Session
-    from safeguard_core.scenario import scenario_from_dict
+    from safeguard_core.contract.registry import Session
+    from safeguard_core.scenarios.scenario import scenario_from_dict
+
     from safeguard_quadrotor import sensor as module
 
     session = Session(autoload=False, plugins=[module])
@@ -294,8 +296,8 @@ def test_reach_sets_with_a_bias_region_contain_monte_carlo_rollouts(bias_model):
     linear 10-state plant whose reference flies into a multipath region half-way: per-step coverage of the
     state and position sets must reach p = erf(3/√2) (one-sided binomial, Bonferroni over steps; false-alarm
     rate <= 1e-3 per bias model, power 0.9 against a one-point shortfall at one step: ``check_reach_soundness``)."""
-    from safeguard_core.interfaces import Reference
-    from safeguard_core.registry import Session
+    from safeguard_core.contract.kinds import Reference
+    from safeguard_core.contract.registry import Session
     from safeguard_core.testing import ConstantGain, LinearDynamics, check_reach_soundness
 
     A, B, K = _linear_quadrotor_like()

@@ -10,13 +10,12 @@ import math
 
 import numpy as np
 import pytest
+from safeguard_core.contract.errors import InputError, ScenarioError
+from safeguard_core.contract.kinds import COLLISION, GOAL, OUT_OF_WORLD, RUNNING
+from safeguard_core.contract.world import Box, Disk, World
+from safeguard_core.experiments.env import TaskBatch, sample_worlds
 
 import safeguard_quadrotor.task as qt
-from safeguard_core.errors import InputError, ScenarioError
-from safeguard_core.experiments.env import TaskBatch, sample_worlds
-from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, RUNNING
-from safeguard_core.obstacles import Box, Disk
-from safeguard_core.scenario import World
 from safeguard_quadrotor.dynamics import Quadrotor
 from safeguard_quadrotor.task import DEFAULT_WORLD, QuadrotorForestTask
 
@@ -239,7 +238,7 @@ def test_bad_parameters_are_one_line_naming_the_key(kwargs, pattern):
 
 
 def test_a_rover_world_or_dynamics_is_refused():
-    from safeguard_core.scenario import load_scenario
+    from safeguard_core.scenarios.files import load_scenario
 
     rover = load_scenario()
     with pytest.raises(
@@ -534,9 +533,8 @@ def test_task_batch_steps_and_resets(task, dyn):
 def test_gymnasium_env_checker_passes(task, dyn):
     pytest.importorskip("gymnasium")
     from gymnasium.utils.env_checker import check_env
-
     from safeguard_core.experiments.env import TaskEnv
-    from safeguard_core.scenario import load_scenario
+    from safeguard_core.scenarios.files import load_scenario
 
     env = TaskEnv(task=task, dynamics=dyn, scenario=load_scenario())
     check_env(env, skip_render_check=True)
@@ -545,8 +543,9 @@ def test_gymnasium_env_checker_passes(task, dyn):
 
 
 def test_default_world_is_the_quadrotor_scenarios_world():
-    from safeguard_core.scenario import load_scenario
     from importlib import resources
+
+    from safeguard_core.scenarios.files import load_scenario
 
     sc = load_scenario(resources.files("safeguard_quadrotor").joinpath("scenarios", "quadrotor.toml"))
     np.testing.assert_array_equal(DEFAULT_WORLD.bounds, sc.world.bounds)

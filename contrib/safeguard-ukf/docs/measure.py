@@ -12,11 +12,10 @@ import time
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-
-from safeguard_core.interfaces import wrap_angle
-from safeguard_core.references import make_references
-from safeguard_core.registry import Session
-from safeguard_core.scenario import load_scenario
+from safeguard_core.contract.kinds import wrap_angle
+from safeguard_core.contract.references import make_references
+from safeguard_core.contract.registry import Session
+from safeguard_core.scenarios.files import load_scenario
 
 import safeguard_ukf.ukf as ukf_module
 

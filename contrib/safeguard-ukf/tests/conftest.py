@@ -12,9 +12,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
-
-from safeguard_core.registry import Session
-from safeguard_core.scenario import load_scenario
+from safeguard_core.contract.registry import Session
+from safeguard_core.scenarios.files import load_scenario
 from safeguard_core.testing import TestSystemsPlugin
 
 import safeguard_ukf.ukf as ukf_module

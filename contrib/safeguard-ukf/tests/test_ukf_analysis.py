@@ -5,16 +5,16 @@ packaging (the entry point registers ``ukf``)."""
 from __future__ import annotations
 
 import importlib
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-
+import tomllib
 from safeguard_core import InputError
-from safeguard_core.interfaces import wrap_angle
-from safeguard_core.references import make_references
-from safeguard_core.registry import Session
+from safeguard_core.contract.kinds import wrap_angle
+from safeguard_core.contract.references import make_references
+from safeguard_core.contract.registry import Session
+
 from safeguard_ukf.ukf import UKF, merwe_weights, symmetric_sqrt
 
 DIST = Path(__file__).resolve().parents[1]
@@ -259,7 +259,7 @@ def test_the_kit_estimator_contract_holds_for_the_ukf(session, rover):
 def test_the_kit_estimator_contract_holds_for_the_ukf_with_range_bearing_beacons(session):
     """The same contract with the nonlinear ``beacons`` sensor of ``rover-beacons`` (where the prediction offset at
     the reference is not zero and must stay within the declared spread's bound)."""
-    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.scenarios.files import resolve_scenario
     from safeguard_core.testing import check_estimator
 
     sc = resolve_scenario("rover-beacons", ["estimator.plugin=ukf"], session=session)
@@ -271,7 +271,7 @@ def test_a_ukf_that_hides_its_spread_is_caught_by_the_kit(session):
     """Without the ErrorModel the analysis would treat the UKF as evaluating f and h at its estimate: its
     sigma-point-averaged sensitivities and its mean at the reference are then held to the Kalman form's exact values,
     which they miss (by about 1e-5 relative and its prediction offset)."""
-    from safeguard_core.scenario import resolve_scenario
+    from safeguard_core.scenarios.files import resolve_scenario
     from safeguard_core.testing import check_estimator
 
     sc = resolve_scenario("rover-beacons", ["estimator.plugin=ukf"], session=session)

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-from hypothesis import given, strategies as st
-
-from safeguard_core.interfaces import wrap_angle
-from safeguard_core.references import make_references
+from hypothesis import given
+from hypothesis import strategies as st
+from safeguard_core.contract.kinds import wrap_angle
+from safeguard_core.contract.references import make_references
 
 TOL = 1e-10
 SIGMA_PARAMS = [(1.0, 2.0, 0.0), (0.5, 2.0, 1.0), (0.3, 0.0, 0.5)]  # (alpha, beta, kappa)
@@ -138,8 +138,9 @@ def test_batched_step_matches_filterpy_per_robot_on_a_linear_system(linear, nonl
 
 
 def test_runtime_wrapper_and_single_robot_calls_equal_the_batch(rover):
-    from safeguard_ukf.ukf import RuntimeUKF
     from safeguard_core import InputError
+
+    from safeguard_ukf.ukf import RuntimeUKF
 
     ukf = rover.ukf
     rng = np.random.default_rng(5)

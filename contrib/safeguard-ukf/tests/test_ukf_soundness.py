@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from safeguard_core import stats
-from safeguard_core.references import make_references
-from safeguard_core.scenario import load_scenario
+from safeguard_core.analysis import stats
+from safeguard_core.analysis.coverage import nominal_probability
+from safeguard_core.contract.references import make_references
+from safeguard_core.scenarios.files import load_scenario
 from safeguard_core.testing import check_reach_soundness
 from safeguard_core.testing.soundness import BIAS_MODELS, sized_rollouts
-from safeguard_core.validate import nominal_probability
 
 ALPHA = 1e-3
 P_NOMINAL = nominal_probability(3.0)

@@ -37,11 +37,10 @@ import math
 from typing import Any
 
 import numpy as np
-
-from safeguard_core.checks import as_array, as_covariance, as_positive_scalar
-from safeguard_core.errors import InputError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Dynamics
+from safeguard_core.contract.checks import as_array, as_covariance, as_positive_scalar
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Dynamics
 
 __all__ = ["Quadrotor", "GRAVITY", "CRAZYFLIE"]
 
@@ -107,8 +106,7 @@ def _compiled_remainder():
     """:meth:`Quadrotor.remainder_bound` compiled for reach's loop (``params = [dt]``): the same formulas."""
     from numba import njit
     from numba.extending import register_jitable
-
-    from safeguard_core.kernels import REMAINDER_SIGNATURE
+    from safeguard_core.analysis.kernels import REMAINDER_SIGNATURE
 
     # the very functions remainder_bound calls on arrays, made callable from compiled code as well
     register_jitable(_max_abs_cos_sin)

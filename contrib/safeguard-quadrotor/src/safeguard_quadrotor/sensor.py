@@ -47,11 +47,10 @@ import functools
 from typing import Any, Sequence
 
 import numpy as np
-
-from safeguard_core.checks import as_covariance, as_nonnegative, as_tables, as_vector
-from safeguard_core.errors import InputError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.interfaces import Sensor
+from safeguard_core.contract.checks import as_covariance, as_nonnegative, as_tables, as_vector
+from safeguard_core.contract.errors import InputError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Sensor
 
 __all__ = ["GnssImuSensor", "BiasRegion3D", "DEFAULT_R", "DEFAULT_BIAS_BOUND", "MEASURED_DIMS"]
 

@@ -66,13 +66,11 @@ from typing import Any, Sequence
 
 import numpy as np
 from numba import njit
-
 from safeguard_core import hookimpl
-from safeguard_core.checks import as_array, as_int, check_last_dim, is_number
-from safeguard_core.errors import InputError, ScenarioError
-from safeguard_core.interfaces import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
-from safeguard_core.obstacles import Box
-from safeguard_core.scenario import World
+from safeguard_core.contract.checks import as_array, as_int, check_last_dim, is_number
+from safeguard_core.contract.errors import InputError, ScenarioError
+from safeguard_core.contract.kinds import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
+from safeguard_core.contract.world import Box, World
 
 __all__ = ["QuadrotorForestTask", "DEFAULT_WORLD", "box_distance", "first_event", "segment_samples"]
 

@@ -27,19 +27,18 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
-from safeguard_core.checks import (
+from safeguard_core.contract.checks import (
     as_array,
     as_covariance,
     as_positive_scalar,
     check_covariance,
-    is_number,
     check_filter_noise,
+    is_number,
 )
-from safeguard_core.errors import InputError, SafeguardError
-from safeguard_core.hookspecs import hookimpl
-from safeguard_core.runtime import RuntimeFilter
-from safeguard_core.interfaces import Dynamics, ErrorModel, Estimator, Reference, Sensor
+from safeguard_core.contract.errors import InputError, SafeguardError
+from safeguard_core.contract.hooks import hookimpl
+from safeguard_core.contract.kinds import Dynamics, ErrorModel, Estimator, Reference, Sensor
+from safeguard_core.planning.runtime import RuntimeFilter
 
 __all__ = ["UKF", "RuntimeUKF", "merwe_weights", "symmetric_sqrt"]
 
@@ -269,7 +268,7 @@ class UKF(Estimator):
 
 class RuntimeUKF(RuntimeFilter):
     """One robot, one step per call: ``RuntimeUKF(ukf, x0, P0).update(u, z) -> x̂``
-    (``safeguard_core.runtime.RuntimeFilter``)."""
+    (``safeguard_core.planning.runtime.RuntimeFilter``)."""
 
     def __init__(self, ukf: UKF, x0: Any, P0: Any | None = None) -> None:
         super().__init__(ukf, x0, P0, n_u=ukf.dynamics.n_u, n_z=ukf.n_z)

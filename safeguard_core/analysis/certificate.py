@@ -1,0 +1,248 @@
+"""The plan certificate: what Algorithm 1 verified, carried as one object to every consumer (DESIGN §9).
+
+A :class:`Certificate` holds, for every executed step ``k`` of a safeguarded plan, the level-``m`` position set the
+safeguard checked (the chosen candidates' own sets, never a second analysis), the level ``m_k`` at which the step
+is certified clear, the segment it belongs to, and for the whole plan the start covariance ``P0``, the level ``m``,
+the linearization mode, what the sets claim (:func:`analysis_claim`) and the scenario fingerprint
+(:func:`fingerprint`). The gain schedule that runs is ``Plan.gains``
+(:class:`safeguard_core.planning.safeguard.Plan`): each
+segment's part of its verified candidate's gains, then the final tail's. ``simulate``, ``run.png``, ``risk_bound``,
+``min_level``, ``plan.json`` and ``safeguard verify`` (:mod:`safeguard_core.planning.verify`) all read these; nothing
+downstream recomputes gains or sets for the executed plan.
+
+The claim (:data:`CLAIMS`) says what the sets rest on:
+
+- ``"sound"``: bounded linearization errors (``linearization = "zonotope"``) in a set type that declares itself
+  sound for bounded quantities (``sound_for_bounded = True``): sound by construction, given the plugins' own
+  bounds (remainder, bias). The risk bound is *certified*.
+- ``"approximation"``: the paper's ``"gaussian"`` linearization, which enters the Lagrange remainder (a hard bound) as
+  a Gaussian with σ = bound / m. Checked by Monte Carlo (``safeguard validate``), not sound by construction; the
+  risk bound is reported as an approximation, not as certified.
+- ``"none"``: linearization errors ignored (``"off"``), or a set type that declares itself unsound for bounded
+  quantities (``sound_for_bounded = False``, e.g. ``gaussian``). No risk bound (``null``, with the reason).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.special import erfc
+
+from ..contract.errors import PluginError
+from ..contract.kinds import Controller, ProbabilisticSet, Reference
+
+#: What a plan's sets claim, strongest first (see the module docstring).
+CLAIMS = ("sound", "approximation", "none")
+#: Version of the certificate's JSON layout in plan.json.
+CERTIFICATE_FORMAT = 1
+
+
+def analysis_claim(set_type: Any, linearization: str) -> tuple[str, str]:
+    """``(claim, reason)`` of the sets a set type and a linearization mode produce (one of :data:`CLAIMS`)."""
+    cls = getattr(set_type, "set_class", type(set_type))
+    name = getattr(cls, "kind", "") or cls.__name__
+    sound_bounded = getattr(cls, "sound_for_bounded", None)
+    if sound_bounded is False:
+        return "none", (
+            f"set type '{name}' declares sound_for_bounded = False: its sets do not bound worst-case quantities "
+            "(the sensor bias, linearization errors)"
+        )
+    if linearization == "off":
+        return "none", 'linearization errors are ignored (linearization = "off")'
+    if sound_bounded is not True:
+        return "none", f"set type '{name}' does not declare sound_for_bounded: its soundness is unknown"
+    if linearization == "gaussian":
+        return "approximation", (
+            "the Lagrange remainder, a hard bound, enters as a Gaussian with sigma = bound / m (the paper's "
+            "approximation): checked by Monte Carlo (safeguard validate), not sound by construction"
+        )
+    return "sound", (
+        f"linearization errors bounded as zonotopes in set type '{name}' (sound_for_bounded = True): sound by "
+        "construction, given the plugins' remainder and bias bounds"
+    )
+
+
+def _canonical(data: Any) -> bytes:
+    return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def digest(data: Any) -> str:
+    """``sha256:<hex>`` of plain JSON data in canonical form (sorted keys, no spaces)."""
+    return "sha256:" + hashlib.sha256(_canonical(data)).hexdigest()
+
+
+def array_digest(arrays: dict[str, np.ndarray]) -> str:
+    """``sha256:<hex>`` of named arrays by content (name, dtype, shape and bytes; sorted by name): how a component
+    fingerprints its weights (``content_fingerprint``)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return "sha256:" + h.hexdigest()
+
+
+def world_data(world: Any) -> dict[str, Any]:
+    """A world as plain data (what plan.json stores and the fingerprint binds): bounds, start, goal, footprint and
+    the obstacles (``box``, ``disk``, ``polygon``; another type is written with its class name and cannot be
+    re-checked by ``safeguard verify``)."""
+
+    def obstacle(o: Any) -> dict[str, Any]:
+        if hasattr(o, "half_sizes") and hasattr(o, "center"):
+            return {"type": "box", "center": np.asarray(o.center).tolist(), "half_sizes": o.half_sizes.tolist()}
+        if hasattr(o, "radius") and hasattr(o, "center"):
+            return {"type": "disk", "center": np.asarray(o.center).tolist(), "radius": float(o.radius)}
+        if hasattr(o, "vertices"):
+            return {"type": "polygon", "vertices": np.asarray(o.vertices).tolist()}
+        return {"type": type(o).__name__}
+
+    return {
+        "bounds": np.asarray(world.bounds, dtype=float).tolist(),
+        "start": np.asarray(world.start, dtype=float).tolist(),
+        "goal": {"center": world.goal.center.tolist(), "half_sizes": world.goal.half_sizes.tolist()},
+        "footprint": float(world.footprint),
+        "obstacles": [obstacle(o) for o in world.obstacles],
+    }
+
+
+def fingerprint(stack: Any, world: Any, linearization: str | None = None) -> tuple[str, dict[str, Any]]:
+    """``(fingerprint, data)``: what a plan's verification depends on, hashed (:func:`digest`) — every component's
+    plugin, parameters (defaults filled in), distribution and version, and content (an optional
+    ``content_fingerprint()`` of the built component, e.g. the planner's weights by hash), the level ``m``, the
+    linearization mode and the world. ``data`` is the plain data hashed (for messages)."""
+    sc = stack.scenario
+    prov = dict(getattr(stack, "provenance", {}) or {})
+    components: dict[str, Any] = {}
+    for kind, part in stack.parts.items():
+        entry = dict(prov.get(kind, {"plugin": type(part).__name__}))
+        content = getattr(part, "content_fingerprint", None)
+        if callable(content):
+            value = content()
+            if not isinstance(value, str):
+                raise PluginError(
+                    f"{kind} {type(part).__name__}.content_fingerprint: expected a string, got {type(value).__name__}"
+                )
+            entry["content"] = value
+        components[kind] = entry
+    data = {
+        "components": components,
+        "m": float(sc.m),
+        "linearization": linearization or sc.linearization,
+        "world": world_data(world),
+    }
+    return digest(data), data
+
+
+class ScheduledGains(Controller):
+    """A controller that answers a fixed gain schedule ``K (N, n_u, n_x)`` for the one reference it belongs to: how
+    ``safeguard verify`` and the robot run the verified gains instead of asking the controller plugin again."""
+
+    def __init__(self, K: np.ndarray) -> None:
+        K = np.array(K, dtype=float)
+        if K.ndim != 3 or not np.all(np.isfinite(K)):
+            raise PluginError(f"gain schedule: expected finite gains of shape (N, n_u, n_x), got shape {K.shape}")
+        K.setflags(write=False)
+        self.K = K
+
+    def gains(self, reference: Reference) -> np.ndarray:
+        N = reference.n_steps
+        if reference.batch_shape != () or N != self.K.shape[0]:
+            raise PluginError(
+                f"gain schedule: it holds gains for one reference of {self.K.shape[0]} steps, asked for batch shape "
+                f"{reference.batch_shape} with {N} steps"
+            )
+        return np.array(self.K)
+
+
+@dataclass(frozen=True)
+class SetSpan:
+    """The executed steps of one verified candidate: its level-``m`` position sets ``sets`` (batch ``(T_c+1,)``), the
+    candidate's step indices that were executed (``local``), and the plan's step index of its step 0 (``offset``)."""
+
+    sets: ProbabilisticSet
+    local: np.ndarray
+    offset: int
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """What Algorithm 1 verified for one executed plan (see the module docstring)."""
+
+    m: float
+    linearization: str
+    claim: str
+    claim_reason: str
+    P0: np.ndarray
+    spans: tuple[SetSpan, ...]
+    levels: np.ndarray  # (T+1,): the level each step's set is certified clear at (>= m)
+    segment_of_step: np.ndarray  # (T+1,): the planned segment each step belongs to (tail: the last one's)
+    tail_start: int
+    fingerprint: str
+    fingerprint_data: dict[str, Any] = field(repr=False)
+
+    def position_parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The verified level-``m`` position sets of every step as ``(c (T+1, p), G (T+1, p, g), E (T+1, p, p))``:
+        ``{c + G β + E u : |β|∞ <= 1, |u|₂ <= 1}``, the form the collision checkers test (``confidence_parts``);
+        generator counts zero-padded to the largest."""
+        parts = []
+        for span in self.spans:
+            c, G, E = (np.asarray(a, dtype=float) for a in span.sets.confidence_parts(self.m))
+            parts.append((c[span.local], G[span.local], E[span.local]))
+        g = max((G.shape[-1] for _, G, _ in parts), default=0)
+        c = np.concatenate([p[0] for p in parts], axis=0)
+        E = np.concatenate([p[2] for p in parts], axis=0)
+        pad = [np.concatenate([p[1], np.zeros(p[1].shape[:-1] + (g - p[1].shape[-1],))], axis=-1) for p in parts]
+        G = np.concatenate(pad, axis=0)
+        return c, G, E
+
+    @property
+    def risk_bound(self) -> float | None:
+        """``min(1, Σ_k erfc(m_k/√2))`` over the executed steps, or None when the sets claim nothing (``"none"``)."""
+        if self.claim == "none":
+            return None
+        return float(min(1.0, float(np.sum(erfc(self.levels / math.sqrt(2.0))))))
+
+    def summary(self) -> dict[str, Any]:
+        lv = self.levels
+        out: dict[str, Any] = {
+            "risk_bound": self.risk_bound,
+            "risk_claim": self.claim,
+            "min_level": float(np.min(lv)),
+            "worst_step": int(np.argmin(lv)),
+            "fingerprint": self.fingerprint,
+        }
+        if self.claim != "sound":
+            out["risk_note"] = self.claim_reason
+        return out
+
+
+def certificate_json(cert: Certificate) -> dict[str, Any]:
+    """The certificate as plan.json stores it (full float precision: ``safeguard verify`` rebuilds and compares)."""
+    c, G, E = cert.position_parts()
+    return {
+        "format": CERTIFICATE_FORMAT,
+        "fingerprint": cert.fingerprint,
+        "fingerprint_data": cert.fingerprint_data,
+        "m": cert.m,
+        "linearization": cert.linearization,
+        "claim": cert.claim,
+        "claim_reason": cert.claim_reason,
+        "risk_bound": cert.risk_bound,
+        "P0": np.asarray(cert.P0).tolist(),
+        "levels": np.asarray(cert.levels).tolist(),
+        "segment_of_step": np.asarray(cert.segment_of_step).tolist(),
+        "position_sets": {
+            "level": cert.m,
+            "form": "c + G beta + E u, |beta|_inf <= 1, |u|_2 <= 1 (confidence_parts at level m)",
+            "center": c.tolist(),
+            "generators": G.tolist(),
+            "ellipsoid": E.tolist(),
+        },
+    }

@@ -1,0 +1,72 @@
+"""Validation of one scenario: its reference's reach sets against closed-loop Monte Carlo rollouts (the
+statistics are :mod:`safeguard_core.analysis.coverage`'s)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..analysis.coverage import coverage
+from ..contract.errors import InputError
+
+
+def check_finite_result(what: str, *arrays: np.ndarray) -> None:
+    """The analysis must not hand NaN or infinity to the user as if it were a set (exit 2: the scenario's
+    uncertainty is too large for the analysis, e.g. a heading variance whose linearization error diverges)."""
+    for a in arrays:
+        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+            raise InputError(
+                f"{what}: the reach sets diverged to NaN or infinity (the uncertainty in Q, R, P0 or "
+                "bias_bound is too large for the analysis to bound)"
+            )
+
+
+def validate_scenario(
+    stack: Any,
+    rollouts: int,
+    bias_model: str,
+    seed: int,
+    alpha: float,
+    linearization: str,
+    params: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
+    from ..analysis.reach import reach_with_stack
+    from ..contract.references import check_candidate, make_references
+    from .simulate import simulate
+
+    sc = stack.scenario
+    p = check_candidate(
+        stack,
+        sc.simulation["reference_params"] if params is None else params,
+        "[simulation] reference_params" if params is None else "params",
+    )
+    ref = make_references(stack.dynamics, sc.world.start, p)
+    res = reach_with_stack(stack, ref, linearization=linearization, keep=("state",))
+    assert res.state is not None  # kept: keep=("state",)
+    c, G, E = res.position.confidence_parts(sc.m)
+    check_finite_result("validate", res.state.center, c, G, E)
+    sim = simulate(
+        ref,
+        stack.dynamics,
+        stack.sensor,
+        stack.estimator,
+        stack.controller,
+        stack.estimator.P0,
+        np.random.default_rng(seed),
+        rollouts,
+        bias_model,
+    )
+    rep = coverage(
+        sim.x,
+        res.state,
+        res.position,
+        list(stack.dynamics.position_dims),
+        sc.m,
+        alpha,
+        angle_dims=tuple(stack.dynamics.angle_dims),
+    )
+    out = rep.as_dict()
+    out.update({"bias_model": bias_model, "seed": seed, "scenario": sc.name})
+    return out
