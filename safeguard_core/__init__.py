@@ -16,6 +16,19 @@ from ._moved import install as _install_moved_paths
 
 _install_moved_paths()  # the flat layout's module paths, deprecated
 
+
+def __getattr__(name: str) -> object:
+    """``safeguard_core.interfaces`` and the other flat-layout modules as attributes (the flat package imported
+    several of them with itself): the deprecated alias, imported on first use."""
+    from ._moved import MOVED
+
+    if name in MOVED:
+        import importlib
+
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __version__ = "0.1.0"
 
 __all__ = [

@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import importlib.abc
 import importlib.machinery
+import os
 import sys
 import types
 import warnings
@@ -57,13 +58,22 @@ MOVED: dict[str, tuple[str, ...]] = {
 PACKAGE = __name__.rpartition(".")[0]
 
 
+_IMPORTLIB_DIR = os.path.dirname(importlib.__file__)
+
+
+def _is_import_machinery(filename: str) -> bool:
+    """The frozen bootstrap or a file of the ``importlib`` package (not a user's file with that word in its path)."""
+    return filename.startswith("<frozen importlib") or os.path.dirname(filename) == _IMPORTLIB_DIR
+
+
 def _importer_level() -> int:
     """The ``stacklevel`` of the first frame outside the import machinery and this module: the importing line
     (``warnings`` itself skips the ``importlib._bootstrap`` frames when it counts)."""
     frame: types.FrameType | None = sys._getframe(1)
     level = 1
-    while frame is not None and (frame.f_code.co_filename == __file__ or "importlib" in frame.f_code.co_filename):
-        internal = "importlib" in frame.f_code.co_filename and "_bootstrap" in frame.f_code.co_filename
+    ours = (__file__, os.path.join(os.path.dirname(__file__), "__init__.py"))  # the package's __getattr__ too
+    while frame is not None and (frame.f_code.co_filename in ours or _is_import_machinery(frame.f_code.co_filename)):
+        internal = frame.f_code.co_filename.startswith("<frozen importlib._bootstrap")
         frame, level = frame.f_back, level + (0 if internal else 1)
     return level
 
@@ -82,17 +92,46 @@ def _warn(old: str, new: Sequence[str]) -> None:
 
 
 class _SplitView(types.ModuleType):
-    """The old module of names now spread over several modules: each attribute from the first that has it."""
+    """The old module of names now spread over several modules: each attribute read from the first part that has
+    it, and written there too (``mock.patch``/``monkeypatch`` through the old path patch the real module)."""
 
     def __init__(self, name: str, parts: Sequence[types.ModuleType]) -> None:
         super().__init__(name, f"Deprecated: see {', '.join(p.__name__ for p in parts)}.")
-        self._parts = tuple(parts)
+        object.__setattr__(self, "_parts", tuple(parts))
+        object.__setattr__(self, "_patched", {})  # name -> (owner, value before the first patch through the view)
+        public = {a for p in parts for a in getattr(p, "__all__", [n for n in vars(p) if not n.startswith("_")])}
+        object.__setattr__(self, "__all__", sorted(public))  # ``from old import *``: every part's public names
 
-    def __getattr__(self, attr: str) -> Any:
+    def _owner(self, attr: str) -> types.ModuleType | None:
         for part in self.__dict__.get("_parts", ()):
             if hasattr(part, attr):
-                return getattr(part, attr)
-        raise AttributeError(f"module {self.__name__!r} has no attribute {attr!r}")
+                return part
+        return None
+
+    def __getattr__(self, attr: str) -> Any:
+        owner = self._owner(attr)
+        if owner is None:
+            raise AttributeError(f"module {self.__name__!r} has no attribute {attr!r}")
+        return getattr(owner, attr)
+
+    def __setattr__(self, attr: str, value: Any) -> None:
+        owner = None if attr.startswith("__") else self._owner(attr)
+        if owner is not None:
+            self.__dict__["_patched"].setdefault(attr, (owner, getattr(owner, attr)))
+            setattr(owner, attr, value)
+        else:
+            super().__setattr__(attr, value)
+
+    def __delattr__(self, attr: str) -> None:
+        patched = self.__dict__["_patched"].pop(attr, None)
+        if patched is not None:  # undoing a patch made through this view (mock.patch deletes, then restores)
+            setattr(patched[0], attr, patched[1])
+            return
+        owner = None if attr.startswith("__") else self._owner(attr)
+        if owner is not None:
+            delattr(owner, attr)
+        else:
+            super().__delattr__(attr)
 
     def __dir__(self) -> list[str]:
         return sorted({a for p in self._parts for a in dir(p)})

@@ -66,6 +66,13 @@ LAYERS: tuple[Layer, ...] = (
     Layer("cli", "The command line", "``safeguard``: one thin command per module over the layers below."),
 )
 
-#: Modules at the top of the package, outside every layer: the public face (``__init__``), ``python -m``
-#: (``__main__``), this map, and the deprecated aliases of the pre-layer module paths (``_moved``).
-TOP_LEVEL: tuple[str, ...] = ("__init__", "__main__", "layers", "_moved")
+#: Modules at the top of the package, outside every layer, and what each may import: the public face (``__init__``:
+#: the contract, the scenario files and the aliases), ``python -m`` (``__main__``: the command line), this map
+#: (nothing: it must not depend on what it describes) and the deprecated aliases of the flat layout's module paths
+#: (``_moved``: nothing by name; it imports the moved modules by computed name when an old path is used).
+TOP_LEVEL: dict[str, tuple[str, ...]] = {
+    "__init__": ("contract", "scenarios", "_moved"),
+    "__main__": ("cli",),
+    "layers": (),
+    "_moved": (),
+}

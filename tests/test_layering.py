@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import ast
 import graphlib
-import warnings
 from pathlib import Path
 
 import pytest
@@ -189,18 +188,63 @@ def core_sources(core: Path = CORE) -> dict[str, str]:
     return out
 
 
+IMPORT_CALLS = {"import_module", "__import__", "resolve_name"}
+
+
+def _call_imports(tree: ast.AST, package: list[str]) -> set[str]:
+    """Modules named by literal strings in ``importlib.import_module(name, package)`` (relative names anchored at
+    ``package``; keyword arguments too), ``__import__(name, globals, locals, fromlist, level)`` and
+    ``pkgutil.resolve_name("a.b:c")``, including under another name (``from importlib import import_module as
+    load``)."""
+    aliases = set(IMPORT_CALLS)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module in ("importlib", "pkgutil"):
+            aliases |= {a.asname or a.name for a in node.names if a.name in IMPORT_CALLS}
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Call):
+            continue
+        f = node.func
+        fname = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
+        if fname not in aliases:
+            continue
+        args = dict(enumerate(node.args))
+        keywords = {k.arg: k.value for k in node.keywords}
+        name = args.get(0, keywords.get("name"))
+        if not (isinstance(name, ast.Constant) and isinstance(name.value, str)):
+            continue
+        text = name.value.split(":")[0]
+        dots = len(text) - len(text.lstrip("."))
+        names: list[str] = []
+        anchor = package
+        if fname == "__import__":
+            lv = args.get(4, keywords.get("level"))
+            dots = lv.value if isinstance(lv, ast.Constant) and isinstance(lv.value, int) else dots
+            fromlist = args.get(3, keywords.get("fromlist"))
+            names = [e.value for e in getattr(fromlist, "elts", []) if isinstance(e, ast.Constant)]
+        else:
+            given = args.get(1, keywords.get("package"))
+            if isinstance(given, ast.Constant) and isinstance(given.value, str):
+                anchor = given.value.split(".")
+        rest = text.lstrip(".")
+        base = (anchor[: len(anchor) - (dots - 1)] if dots else []) + ([rest] if rest else [])
+        module = ".".join(base)
+        found.add(module)
+        found |= {f"{module}.{n}" for n in names}
+    return found
+
+
 def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
     """Module -> the package modules it imports: absolute and relative imports anywhere in the file (functions,
-    ``TYPE_CHECKING``), ``import_module("...")`` strings; ``from PKG import NAME`` is ``PKG.NAME`` when that is a
-    module."""
+    ``TYPE_CHECKING``, ``try`` blocks), literal names given to ``import_module``/``__import__``/``resolve_name``;
+    ``from PKG import NAME`` is ``PKG.NAME`` when that is a module. An import of a flat-layout path
+    (``safeguard_core.reach``) stays that name (no module of the package has it)."""
     graph: dict[str, set[str]] = {}
     for name, source in sources.items():
-        is_package = f"{name}.__init__" not in sources and any(m.startswith(name + ".") for m in sources)
+        is_package = any(m.startswith(name + ".") for m in sources)
         package = name.split(".") if is_package else name.split(".")[:-1]
-        targets: set[str] = set()
         tree = ast.parse(source, name)
-        for _, module in imported_modules(source, name):
-            targets.add(module)
+        targets: set[str] = {m for _, m in imported_modules(source, name)} | _call_imports(tree, package)
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom):
                 if node.level:
@@ -209,9 +253,14 @@ def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
                 else:
                     module = node.module or ""
                 targets.add(module)
-                targets.update(f"{module}.{a.name}" for a in node.names if f"{module}.{a.name}" in sources)
+                targets.update(f"{module}.{a.name}" for a in node.names)
         found = set()
         for t in targets:
+            if not t.startswith("safeguard_core"):
+                continue
+            if t.split(".")[1:2] and t.split(".")[1] in MOVED and t not in sources:
+                found.add(".".join(t.split(".")[:2]))  # a deprecated flat-layout path
+                continue
             while t and t not in sources:  # a name inside a module: the module
                 t = t.rpartition(".")[0]
             if t and t != name:
@@ -230,21 +279,32 @@ def layer_of(module: str) -> str | None:
 
 def layering_problems(sources: dict[str, str]) -> list[str]:
     """Every way ``sources`` break the map: an upward import, a layer importing the package's top level, a
-    module in no layer beyond ``TOP_LEVEL``, a folder that is no layer, and every import cycle."""
+    top-level module importing beyond what ``TOP_LEVEL`` allows it, a module in no layer beyond ``TOP_LEVEL``, a
+    folder that is no layer, an import of a deprecated flat-layout path, and every import cycle."""
     graph = import_graph(sources)
     problems = []
     for module in sorted(graph):
         parts = module.split(".")
         own = layer_of(module)
-        if len(parts) == 2 and own is None and parts[1] not in TOP_LEVEL:
-            problems.append(f"{module}: a module at the top level outside the map's TOP_LEVEL {TOP_LEVEL}")
+        top = parts[1] if len(parts) == 2 and own is None else "__init__" if len(parts) == 1 else None
+        if top is not None and top not in TOP_LEVEL:
+            problems.append(f"{module}: a module at the top level outside the map's TOP_LEVEL {sorted(TOP_LEVEL)}")
         if len(parts) >= 3 and own is None:
             problems.append(f"{module}: in a folder that is no layer of the map")
-        if own is None:
-            continue
         for target in sorted(graph[module]):
             other = layer_of(target)
-            if other is None and target.startswith("safeguard_core"):
+            tparts = target.split(".")
+            if len(tparts) == 2 and tparts[1] in MOVED and target not in sources:
+                new = " / ".join(f"safeguard_core.{n}" for n in MOVED[tparts[1]])
+                problems.append(f"{module} imports {target}: a deprecated flat-layout path (use {new})")
+            elif top is not None:
+                key = other or (tparts[1] if len(tparts) == 2 else "__init__")
+                if key not in TOP_LEVEL.get(top, ()):
+                    allowed = ", ".join(TOP_LEVEL.get(top, ())) or "nothing of the package"
+                    problems.append(f"{module} imports {target}: the top-level {top} may import {allowed}")
+            elif own is None:
+                continue
+            elif other is None and target.startswith("safeguard_core"):
                 problems.append(f"{module} imports {target}: a layer must not import the package's top level")
             elif other is not None and RANK[other] > RANK[own]:
                 problems.append(f"{module} imports {target}: {own} may not import {other} (a layer above it)")
@@ -306,6 +366,46 @@ INJECTED = [
     # a layer importing the package face
     ("safeguard_core.analysis.risk", "from safeguard_core import Session\n", "must not import the package's top level"),
     ("safeguard_core.analysis.risk", "from .. import Session\n", "must not import the package's top level"),
+    # the forms a module can be named in a call: anchored relative, keyword, aliased, __import__ with a level
+    (
+        "safeguard_core.contract.kinds",
+        "import importlib\nimportlib.import_module('.cli', 'safeguard_core')\n",
+        "contract may not import cli",
+    ),
+    (
+        "safeguard_core.contract.kinds",
+        "import importlib\nimportlib.import_module(name='safeguard_core.cli')\n",
+        "contract may not import cli",
+    ),
+    (
+        "safeguard_core.contract.kinds",
+        "from importlib import import_module as load\nload('safeguard_core.experiments.campaign')\n",
+        "contract may not import experiments",
+    ),
+    (
+        "safeguard_core.contract.kinds",
+        "__import__('experiments', globals(), None, ['campaign'], 2)\n",
+        "contract may not import experiments",
+    ),
+    (
+        "safeguard_core.contract.kinds",
+        "import pkgutil\npkgutil.resolve_name('safeguard_core.cli:entry')\n",
+        "contract may not import cli",
+    ),
+    # the top level: the map imports nothing, the aliases nothing by name, the face no experiment
+    ("safeguard_core.layers", "from .cli import entry\n", "the top-level layers may import nothing"),
+    (
+        "safeguard_core._moved",
+        "from .experiments.campaign import run_campaign\n",
+        "the top-level _moved may import nothing",
+    ),
+    ("safeguard_core", "from .experiments.campaign import run_campaign\n", "the top-level __init__ may import"),
+    # a deprecated flat-layout path, inside the package
+    (
+        "safeguard_core.analysis.risk",
+        "from ..reach import reach\n",
+        "a deprecated flat-layout path (use safeguard_core.analysis.reach)",
+    ),
     # a cycle inside one layer (no upward arrow), under TYPE_CHECKING
     (
         "safeguard_core.analysis.safety",
@@ -392,6 +492,18 @@ def test_old_paths_cover_the_flat_layout_and_nothing_of_ours_uses_them():
         if m.split(".")[:2][-1] in MOVED and m.startswith("safeguard_core.")
     ]
     assert used == []
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        import safeguard_core  # noqa: F401  (importing the package itself warns about nothing)
+
+
+def test_importing_every_module_of_the_package_warns_about_nothing():
+    """In a fresh interpreter (the package not yet imported), with deprecation warnings as errors: nothing of ours
+    reaches an old path, through any import the package makes itself."""
+    import subprocess
+    import sys
+
+    modules = sorted(m for m in core_sources() if not m.endswith("__main__"))
+    code = "import importlib\nfor m in %r:\n    importlib.import_module(m)\nprint(len(%r))" % (modules, modules)
+    out = subprocess.run(
+        [sys.executable, "-W", "error::DeprecationWarning", "-c", code], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == str(len(modules)) and len(modules) > 60

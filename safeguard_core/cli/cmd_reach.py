@@ -151,3 +151,26 @@ def register(main: click.Group, bench: click.Group) -> None:
                 click.echo(f"segment {row['segment']:>2}: recursive {row['recursive_ms']:8.3f} ms, non-recursive {non}")
             if "nonrecursive_skipped" in data:
                 click.echo(f"non-recursive baseline skipped: {data['nonrecursive_skipped']}")
+
+
+#: Names this module held before the CLI became a thin face (issue #25), and where they live now: still importable
+#: from here for a release, with a ``DeprecationWarning``.
+_MOVED_NAMES = {
+    "bench_reach": "experiments.table1",
+    "Table1Row": "experiments.table1",
+    "CHEAP_REPEAT_FACTOR": "experiments.table1",
+    "FACTORS": "experiments.validation",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _MOVED_NAMES:
+        import importlib
+        import warnings
+
+        where = f"safeguard_core.{_MOVED_NAMES[name]}"
+        warnings.warn(
+            f"{__name__}.{name} is deprecated: it moved to {where}; import it from there", DeprecationWarning, 2
+        )
+        return getattr(importlib.import_module(where), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

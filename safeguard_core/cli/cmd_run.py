@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 from pathlib import Path
 
 import click
@@ -90,3 +91,27 @@ def register(main: click.Group, bench: click.Group) -> None:
             click.echo(f"wrote {out_dir}/{', '.join(summary['files'])} ({summary['elapsed_s']:.1f} s)")
         if "plot_error" in summary:
             click.echo(f"warning: {summary['plot_error']}", err=True)
+
+
+#: Names this module held before the CLI became a thin face (issue #25), and where they live now: still importable
+#: from here for a release, with a ``DeprecationWarning``.
+_MOVED_NAMES = {
+    "run_figure": "experiments.run",
+    "run_png": "experiments.run",
+    "plan_json": "experiments.run",
+    "write_run_outputs": "experiments.run",
+    "RUN_PNG": "experiments.run",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _MOVED_NAMES:
+        import importlib
+        import warnings
+
+        where = f"safeguard_core.{_MOVED_NAMES[name]}"
+        warnings.warn(
+            f"{__name__}.{name} is deprecated: it moved to {where}; import it from there", DeprecationWarning, 2
+        )
+        return getattr(importlib.import_module(where), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

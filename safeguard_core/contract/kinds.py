@@ -373,7 +373,7 @@ class ProbabilisticSet(abc.ABC):
         sets (``levels`` broadcasts to the batch shape). With it the plan risk bound
         (:mod:`safeguard_core.analysis.risk`)
         bisects every step's level in one collision-checker call per round; ``None`` (the default) makes it call
-        the checker once per distinct level instead. ``safeguard_core.testing.check_relevel`` checks it."""
+        the checker once per distinct level instead. ``safeguard_core.testing.sets.check_relevel`` checks it."""
         return None
 
     @property

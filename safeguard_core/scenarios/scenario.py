@@ -14,7 +14,6 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..analysis.reach import LINEARIZATION_MODES
 from ..contract.checks import as_array, as_positive_scalar, as_vector, check_rollouts, is_number
 from ..contract.errors import InputError, PluginError, ScenarioError
 from ..contract.hooks import HOOK_OF_KIND
@@ -22,7 +21,6 @@ from ..contract.kinds import M_MAX
 from ..contract.plain import parse_toml, to_plain
 from ..contract.references import check_world
 from ..contract.world import World, check_keys, world_from_table
-from ..planning.safeguard import DISTANCES
 
 #: Component kinds with a scenario section of their own (``[dynamics]`` ... ``[planner]``); the ``sampler`` is
 #: named in ``[safeguard]`` with Algorithm 1's budget.
@@ -332,6 +330,8 @@ INTERFACE_OF_KIND = {
 
 
 def _meta(table: Mapping[str, Any]) -> dict[str, Any]:
+    from ..analysis.reach import LINEARIZATION_MODES  # the analysis' vocabulary (imported here: keeps import cheap)
+
     check_keys("scenario", table, tuple(META_KEYS))
     out = {}
     for key, typ in META_KEYS.items():
@@ -387,6 +387,8 @@ SAFEGUARD_DEFAULTS: dict[str, Any] = {
 
 
 def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
+    from ..planning.safeguard import DISTANCES  # Algorithm 1's vocabulary (imported here: keeps import cheap)
+
     """``[safeguard]``: the sampler (a registered name and its options) and Algorithm 1's budget."""
     check_keys("safeguard", table, SAFEGUARD_KEYS)
     out = {**SAFEGUARD_DEFAULTS, **table}
