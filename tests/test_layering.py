@@ -507,3 +507,27 @@ def test_importing_every_module_of_the_package_warns_about_nothing():
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == str(len(modules)) and len(modules) > 60
+
+
+def test_patching_a_name_through_a_split_old_path_patches_its_new_module_and_undoes_exactly():
+    from unittest import mock
+
+    import safeguard_core.scenarios.files as files
+    import safeguard_core.simulation.validate as validate
+
+    real_validate, real_load = validate.validate_scenario, files.load_scenario
+    with pytest.warns(DeprecationWarning):
+        import safeguard_core.validate as old_validate  # noqa: F401 (the alias is what mock resolves)
+    with mock.patch("safeguard_core.validate.validate_scenario", lambda *a: "patched"):
+        assert validate.validate_scenario() == "patched"
+    assert validate.validate_scenario is real_validate
+    mp = pytest.MonkeyPatch()
+    with pytest.warns(DeprecationWarning):
+        import safeguard_core.scenario as old_scenario
+    mp.setattr(old_scenario, "load_scenario", lambda *a: "patched")
+    assert files.load_scenario() == "patched"
+    mp.undo()
+    assert files.load_scenario is real_load
+    namespace: dict = {}
+    exec("from safeguard_core.scenario import *", namespace)
+    assert {"Scenario", "load_scenario", "World", "scenario_from_dict", "M_MAX"} <= set(namespace)
