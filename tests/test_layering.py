@@ -531,3 +531,25 @@ def test_patching_a_name_through_a_split_old_path_patches_its_new_module_and_und
     namespace: dict = {}
     exec("from safeguard_core.scenario import *", namespace)
     assert {"Scenario", "load_scenario", "World", "scenario_from_dict", "M_MAX"} <= set(namespace)
+
+
+@pytest.mark.parametrize(
+    "cli_module, name, new_module",
+    [
+        ("cmd_run", "run_figure", "run"),
+        ("cmd_run", "plan_json", "run"),
+        ("cmd_run", "write_run_outputs", "run"),
+        ("cmd_reach", "Table1Row", "table1"),
+        ("cmd_reach", "FACTORS", "validation"),
+    ],
+)
+def test_names_that_left_the_cli_still_import_from_it_with_a_warning(cli_module, name, new_module):
+    import importlib
+
+    old = importlib.import_module(f"safeguard_core.cli.{cli_module}")
+    new = importlib.import_module(f"safeguard_core.experiments.{new_module}")
+    with pytest.warns(DeprecationWarning, match=rf"cli\.{cli_module}\.{name} is deprecated: it moved to"):
+        got = getattr(old, name)
+    assert got is getattr(new, name)
+    with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
+        old.no_such_name

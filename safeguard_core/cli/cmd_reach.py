@@ -156,7 +156,6 @@ def register(main: click.Group, bench: click.Group) -> None:
 #: Names this module held before the CLI became a thin face (issue #25), and where they live now: still importable
 #: from here for a release, with a ``DeprecationWarning``.
 _MOVED_NAMES = {
-    "bench_reach": "experiments.table1",
     "Table1Row": "experiments.table1",
     "CHEAP_REPEAT_FACTOR": "experiments.table1",
     "FACTORS": "experiments.validation",
