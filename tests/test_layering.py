@@ -252,8 +252,11 @@ def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
                     module = ".".join(base + ([node.module] if node.module else []))
                 else:
                     module = node.module or ""
-                targets.add(module)
-                targets.update(f"{module}.{a.name}" for a in node.names)
+                subs = [f"{module}.{a.name}" for a in node.names if f"{module}.{a.name}" in sources]
+                targets.update(subs)
+                if len(subs) < len(node.names):  # a name from the module itself (``from . import x``: only x)
+                    targets.add(module)
+                    targets.update(f"{module}.{a.name}" for a in node.names)
         found = set()
         for t in targets:
             if not t.startswith("safeguard_core"):
