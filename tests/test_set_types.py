@@ -293,8 +293,8 @@ def test_check_set_type_runs_every_check_in_order_and_stops_at_the_first_failure
 
     ran = []
 
-    def fake(set_type, examples):
-        assert (set_type, examples) == ("the type", 4)
+    def fake(set_type, examples, seed=0):
+        assert (set_type, examples, seed) == ("the type", 4, 0)
 
         def fail():
             ran.append("b")
@@ -306,6 +306,8 @@ def test_check_set_type_runs_every_check_in_order_and_stops_at_the_first_failure
     with pytest.raises(AssertionError, match="b failed"):
         kit.check_set_type("the type", 4)
     assert ran == ["a", "b"]
-    monkeypatch.setattr(kit, "set_type_checks", lambda set_type, examples: iter([("a", lambda: ran.append("ok"))]))
+    monkeypatch.setattr(
+        kit, "set_type_checks", lambda set_type, examples, seed: iter([("a", lambda: ran.append("ok"))])
+    )
     kit.check_set_type("the type")
     assert ran == ["a", "b", "ok"]

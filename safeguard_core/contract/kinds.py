@@ -14,6 +14,7 @@ Parameter defaults are read from the factory's signature, so ``safeguard scenari
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Sequence
 
@@ -392,6 +393,31 @@ class ProbabilisticSet(abc.ABC):
     def confidence_parts(self, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The level-``m`` set as ``{c + G β + E u : |β|∞ <= 1, |u|₂ <= 1}``: ``c (..., d)``, ``G (..., d, g)``,
         ``E (..., d, d)`` (``E = r Σ^{1/2}`` with ``r = √χ²_d⁻¹(erf(m/√2))``). Checkers consume this."""
+
+    def sample_bounded(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` points ``(n, ..., d)`` of the bounded (worst-case) part of the random vector these sets stand for,
+        the first half extreme points (vertices, boundary points): the conformance kit pushes them through each
+        operation and checks that the result holds their images. Generic default, for sets whose
+        ``confidence_parts`` carry zonotope data: ``c + G β``, ``β`` at box vertices, then uniform in the box. A
+        type whose bounded part is not ``c + G β`` (say, an ellipsoid) overrides it."""
+        c, G, _ = self.confidence_parts(1.0)
+        batch = np.broadcast_shapes(np.shape(c)[:-1], np.shape(G)[:-2])
+        beta = rng.uniform(-1.0, 1.0, size=(n,) + batch + (np.shape(G)[-1],))
+        beta[: (n + 1) // 2] = np.where(beta[: (n + 1) // 2] < 0, -1.0, 1.0)
+        return np.asarray(c + np.einsum("...dg,n...g->n...d", G, beta), dtype=float)
+
+    def sample_gaussian(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` draws ``(n, ..., d)`` of the zero-mean Gaussian part of the random vector these sets stand for.
+        Generic default, for zonotope data: ``E z / r`` from ``confidence_parts(1.0)`` (``E = r Σ^{1/2}``, ``r`` the
+        χ²_d radius of level 1), ``z`` standard normal. A type whose ``E`` also holds bounded shapes overrides it."""
+        from scipy.stats import chi2  # only the kit samples: keep the contract's import light
+
+        c, _, E = self.confidence_parts(1.0)
+        d = int(np.shape(c)[-1])
+        r = float(np.sqrt(chi2.ppf(math.erf(1.0 / math.sqrt(2.0)), d)))
+        batch = np.broadcast_shapes(np.shape(c)[:-1], np.shape(E)[:-2])
+        z = rng.normal(size=(n,) + batch + (d,))
+        return np.asarray(np.einsum("...de,n...e->n...d", E, z) / r, dtype=float)
 
     def map_add(
         self, M: np.ndarray, generators: np.ndarray | None = None, covariance: np.ndarray | None = None

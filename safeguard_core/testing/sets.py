@@ -8,22 +8,24 @@ Use them on your own plugin::
     def test_my_set_type(name, check):
         check()
 
-Semantics checked. A set ``Z(c, G, Σ)`` is the random vector ``c + Gβ + w``, ``β ∈ [−1, 1]^g`` worst-case,
-``w ~ N(0, Σ)``; its level-``m`` set is ``c + Gβ ⊕ {E u : |u| <= 1}``, ``E = r_d Σ^{1/2}``. For each operation
-the suite computes the *exact* result data from the operands' ``confidence_parts`` and samples its level-``m``
-set (``β`` uniform in the box and at vertices; ``u`` on and inside the unit sphere). A set type declares
-``sound_for_bounded`` (class attribute of its set class):
+Semantics checked. A set stands for the random vector ``x = b + w``: ``b`` any point of its bounded (worst-case)
+part, ``w`` its zero-mean Gaussian part, which the set itself samples (``sample_bounded``, ``sample_gaussian``;
+generic defaults for zonotope data ``c + Gβ`` and ``E = r Σ^{1/2}``). Each operation is judged by
+:mod:`safeguard_core.testing.oracle` against the true image of its *inputs'* random vectors, never against data
+read back from the result: the result's level-``m`` set must hold every pushed bounded point (extreme points and
+random ones; a hard check) and, for a fixed bounded point, the pushed Gaussian draws with probability at least
+``erf(m/√2)`` (pooled Monte Carlo, false-alarm rate 1e-6 per check, power in :func:`check_gaussian_coverage`).
+``from_parts`` is judged by the data it was given, ``c + Gβ + N(0, Σ)``. A set type declares ``sound_for_bounded``
+(class attribute of its set class):
 
-* True: every such sample of the exact result must lie in the computed result (``contains``), for
-  ``from_parts``, ``linear_map``, ``translate``, ``project``, ``minkowski_sum``, ``map_add``, ``reduce``
-  and ``stack``;
-* False (e.g. ``gaussian``): where bounded data enters (``from_parts``/``map_add`` with generators) the type
-  only has to match the mean and the covariance ``Σ + G Gᵀ/3`` of the uniform-β model; everything else is
-  checked as above.
+* True: the oracle checks ``from_parts``, ``linear_map``, ``map_add``, ``translate``, ``minkowski_sum``,
+  ``reduce`` and ``project`` as above;
+* False (e.g. ``gaussian``): where bounded data enters (``from_parts``/``map_add``/``minkowski_sum`` with
+  generators) the type only has to match the mean and the covariance ``Σ + G Gᵀ/3`` of the uniform-β model; its
+  Gaussian part is still checked by :func:`check_gaussian_coverage`.
 
-Samples are shrunk towards the centre by a relative 1e-7 before ``contains`` (boundary points are a
-knife edge in floating point). Statistical coverage checks use a binomial bound whose false-alarm rate is
-stated in their docstrings.
+Every check takes a ``seed`` (the same seed gives the same examples and draws) and hypothesis keeps no example
+database: a kit run writes nothing into the user's tree and does not replay an earlier run's failures.
 
 Collision checkers (``collision_checker_checks``) are compared with a brute-force oracle that shares nothing
 with any checker: explicit points ``c + Gβ + E u`` of the level-``m`` set (boundary points, chord points, the
@@ -47,12 +49,14 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 from hypothesis import given, settings
+from hypothesis import seed as hypothesis_seed
 from hypothesis import strategies as st
-from scipy.stats import binom, chi2
+from scipy.stats import chi2
 
 from ..contract.errors import InputError
 from ..contract.kinds import CollisionChecker, ProbabilisticSet, SetType
 from ..contract.world import Box, Disk, Moving, Obstacle, Polygon
+from . import oracle
 from .strategies import Parts, checker_cases, linear_maps, prob_zonotope_parts
 
 SHRINK = 1e-7
@@ -99,6 +103,20 @@ def _assert_contains(s: ProbabilisticSet, pts: np.ndarray, m: float, what: str) 
         raise AssertionError(f"{what}: {int(np.sum(~ok))} of {ok.size} sampled points are not contained")
 
 
+def _align(a: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """Samples ``a (n, ..., d)`` shaped to pair with ``like (n, ..., d)``: missing batch axes inserted after the sample
+    axis (numpy would align them from the right), then broadcast."""
+    a = a.reshape(a.shape[:1] + (1,) * (like.ndim - a.ndim) + a.shape[1:])
+    return np.broadcast_to(a, np.broadcast_shapes(a.shape, like.shape))
+
+
+def _no_bounded_misses(s: ProbabilisticSet, img: oracle.Image, what: str) -> None:
+    """Every bounded image point is in the level-``M_LEVEL`` result (at once, so hypothesis shrinks the example)."""
+    out = oracle.bounded_misses(s, img, M_LEVEL)
+    if out:
+        raise AssertionError(f"{what}: {out} of {img.bounded[..., 0].size} bounded image points are not contained")
+
+
 def _wrap(st_: SetType, p: Parts) -> ProbabilisticSet:
     return st_.wrap(p.c, p.G, p.S, m=M_LEVEL)
 
@@ -116,14 +134,17 @@ def _check_moments(s: ProbabilisticSet, p: Parts, what: str) -> None:
     np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), rtol=1e-7, atol=1e-9, err_msg=what)
 
 
-def _run(fn: Callable[..., None], examples: int, *strategies: Any) -> None:
-    settings(max_examples=examples, deadline=None)(given(*strategies)(fn))()
+def _run(fn: Callable[..., None], examples: int, *strategies: Any, seed: int = 0) -> None:
+    """``fn`` over ``examples`` hypothesis examples, reproducibly: a fixed ``seed`` and no example database (the kit
+    writes nothing into the user's tree and does not replay failures of earlier runs)."""
+    test = settings(max_examples=examples, deadline=None, database=None)(given(*strategies)(fn))
+    hypothesis_seed(seed)(test)()
 
 
 # ---------------------------------------------------------------------------------------------------
 # set type checks
 # ---------------------------------------------------------------------------------------------------
-def check_radius(set_type: SetType, examples: int = 10) -> None:
+def check_radius(set_type: SetType, examples: int = 10, seed: int = 0) -> None:
     """A unit Gaussian's level-m set has support ``√χ²_d⁻¹(erf(m/√2))`` in every unit direction."""
     for d in (1, 2, 3):
         s = set_type.wrap(np.zeros(d), None, np.eye(d), m=M_LEVEL)
@@ -132,21 +153,26 @@ def check_radius(set_type: SetType, examples: int = 10) -> None:
             np.testing.assert_allclose(s.support(e, M_LEVEL), level_radius(M_LEVEL, d), rtol=1e-9)
 
 
-def check_from_parts(set_type: SetType, examples: int = 30) -> None:
-    """Points of the given ``Z(c, G, Σ)`` lie in the wrapped set (or moments match, if not bound-sound)."""
+def check_from_parts(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
+    """The wrapped set holds the random vector ``c + Gβ + N(0, Σ)`` of the data it was built from (the oracle
+    samples the data, not the set); not-bound-sound types must match its mean and covariance instead."""
+    tally = oracle.Tally("from_parts", M_LEVEL)
 
-    def body(p: Parts, seed: int) -> None:
+    def body(p: Parts, draw_seed: int) -> None:
         s = _wrap(set_type, p)
         assert s.dim == p.dim
         if _sound(set_type):
-            _assert_contains(s, sample_level_set(p, M_LEVEL, 64, np.random.default_rng(seed)), M_LEVEL, "from_parts")
+            img = oracle.image_of_parts(p.c, p.G, p.S, np.random.default_rng(draw_seed))
+            _no_bounded_misses(s, img, "from_parts")
+            tally.add(s, img, "from_parts")
         else:
             _check_moments(s, p, "from_parts")
 
-    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
+    tally.verdict()
 
 
-def check_support(set_type: SetType, examples: int = 30) -> None:
+def check_support(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
     """``support`` bounds every sample and is attained (its support point is contained)."""
 
     def body(p: Parts, seed: int) -> None:
@@ -167,10 +193,10 @@ def check_support(set_type: SetType, examples: int = 30) -> None:
         np.testing.assert_allclose(np.einsum("...d,...d->...", x, l), h, rtol=1e-8, atol=1e-9)
         _assert_contains(s, x[None], M_LEVEL, "support point")
 
-    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
 
 
-def check_contains(set_type: SetType, examples: int = 30) -> None:
+def check_contains(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
     """``contains`` accepts samples and rejects points beyond a supporting hyperplane."""
 
     def body(p: Parts, seed: int) -> None:
@@ -184,39 +210,38 @@ def check_contains(set_type: SetType, examples: int = 30) -> None:
         out = q.c + l * ((h - np.einsum("...d,...d->...", l, q.c) + delta) / np.sum(l * l, -1))[..., None]
         assert not np.any(s.contains(out, M_LEVEL)), "a point beyond the support hyperplane is contained"
 
-    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
 
 
-def check_linear_map(set_type: SetType, examples: int = 30) -> None:
-    """``linear_map`` and ``map_add``: samples of the exact image lie in the computed set."""
+def check_linear_map(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
+    """``linear_map`` and ``map_add``: the result holds the image of the input's own random vector (its
+    ``sample_bounded``/``sample_gaussian``), plus, for ``map_add``, the entering ``Gβ + N(0, Σ)``."""
+    maps, fused_tally = oracle.Tally("linear_map", M_LEVEL), oracle.Tally("map_add", M_LEVEL)
 
-    def body(p: Parts, data: Any, seed: int) -> None:
-        rng = np.random.default_rng(seed)
+    def body(p: Parts, data: Any, draw_seed: int) -> None:
+        rng = np.random.default_rng(draw_seed)
         s = _wrap(set_type, p)
-        q = exact_parts(s)
         M = data.draw(linear_maps(p.dim))
         img = s.linear_map(M)
-        ex = Parts(np.einsum("ij,...j->...i", M, q.c), M @ q.G, M @ q.S @ M.T)
-        _assert_contains(img, sample_level_set(ex, M_LEVEL, 48, rng), M_LEVEL, "linear_map")
         d2 = M.shape[0]
         Gn = rng.normal(size=(d2, 2)) * 0.3
         A = rng.normal(size=(d2, d2)) * 0.2
         Sn = A @ A.T
         fused = s.map_add(M, Gn, Sn)
         if _sound(set_type):
-            ex2 = Parts(
-                ex.c,
-                np.concatenate(
-                    [
-                        np.broadcast_to(ex.G, ex.G.shape[:-1] + (ex.G.shape[-1],)),
-                        np.broadcast_to(Gn, ex.G.shape[:-2] + Gn.shape),
-                    ],
-                    -1,
-                ),
-                ex.S + Sn,
+            x = oracle.image_of(s, rng).map(lambda v: np.einsum("ij,...j->...i", M, v))
+            _no_bounded_misses(img, x, "linear_map")
+            maps.add(img, x, "linear_map")
+            entering = oracle.image_of_parts(np.zeros(d2), Gn, Sn, rng, nb=x.bounded.shape[0], ng=x.gaussian.shape[0])
+            y = oracle.Image(
+                x.bounded + _align(entering.bounded, x.bounded), x.gaussian + _align(entering.gaussian, x.gaussian)
             )
-            _assert_contains(fused, sample_level_set(ex2, M_LEVEL, 48, rng), M_LEVEL, "map_add")
+            _no_bounded_misses(fused, y, "map_add")
+            fused_tally.add(fused, y, "map_add")
         else:
+            q = exact_parts(s)
+            ex = Parts(np.einsum("ij,...j->...i", M, q.c), M @ q.G, M @ q.S @ M.T)
+            _assert_contains(img, sample_level_set(ex, M_LEVEL, 48, rng), M_LEVEL, "linear_map")
             _check_moments(
                 fused,
                 Parts(ex.c, np.concatenate([ex.G, np.broadcast_to(Gn, ex.G.shape[:-2] + Gn.shape)], -1), ex.S + Sn),
@@ -230,75 +255,112 @@ def check_linear_map(set_type: SetType, examples: int = 30) -> None:
             atol=1e-12,
         )
 
-    _run(body, examples, prob_zonotope_parts(dims=(1, 2, 3)), st.data(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(dims=(1, 2, 3)), st.data(), st.integers(0, 2**31), seed=seed)
+    maps.verdict()
+    fused_tally.verdict()
 
 
-def check_minkowski_sum(set_type: SetType, examples: int = 30) -> None:
-    """``minkowski_sum`` (and ``translate``): exact sum of independent operands is contained."""
+def check_minkowski_sum(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
+    """``minkowski_sum`` (and ``translate``): the sum holds ``x_a + x_b`` of the operands' own independent random
+    vectors (extreme points paired with extreme points: every vertex sum of two zonotopes is such a pair)."""
+    sums, moves = oracle.Tally("minkowski_sum", M_LEVEL), oracle.Tally("translate", M_LEVEL)
 
-    def body(p: Parts, seed: int) -> None:
-        rng = np.random.default_rng(seed)
+    def body(p: Parts, draw_seed: int) -> None:
+        rng = np.random.default_rng(draw_seed)
         a = _wrap(set_type, p)
         q = Parts(
             rng.normal(size=p.c.shape), rng.normal(size=p.c.shape + (2,)) * 0.2, np.eye(p.dim) * rng.uniform(0, 0.2)
         )
         b = _wrap(set_type, q)
-        pa, pb = exact_parts(a), exact_parts(b)
         ssum = a.minkowski_sum(b)
-        ex = Parts(
-            pa.c + pb.c,
-            np.concatenate(
-                [
-                    np.broadcast_to(pa.G, pa.c.shape + pa.G.shape[-1:]),
-                    np.broadcast_to(pb.G, pb.c.shape + pb.G.shape[-1:]),
-                ],
-                -1,
-            ),
-            pa.S + pb.S,
-        )
-        _assert_contains(ssum, sample_level_set(ex, M_LEVEL, 48, rng), M_LEVEL, "minkowski_sum")
         v = rng.normal(size=p.dim)
         moved = a.translate(v)
-        _assert_contains(moved, sample_level_set(Parts(pa.c + v, pa.G, pa.S), M_LEVEL, 32, rng), M_LEVEL, "translate")
+        if _sound(set_type):
+            xa, xb = oracle.image_of(a, rng), oracle.image_of(b, rng)
+            x = oracle.Image(
+                xa.bounded + _align(xb.bounded, xa.bounded), xa.gaussian + _align(xb.gaussian, xa.gaussian)
+            )
+            _no_bounded_misses(ssum, x, "minkowski_sum")
+            sums.add(ssum, x, "minkowski_sum")
+            y = xa.map(lambda u: u + v, lambda u: u)
+            _no_bounded_misses(moved, y, "translate")
+            moves.add(moved, y, "translate")
+        else:
+            _check_moments(
+                ssum,
+                Parts(
+                    p.c + q.c,
+                    np.concatenate(
+                        [
+                            np.broadcast_to(p.G, p.c.shape + p.G.shape[-1:]),
+                            np.broadcast_to(q.G, q.c.shape + q.G.shape[-1:]),
+                        ],
+                        -1,
+                    ),
+                    p.S + q.S,
+                ),
+                "minkowski_sum",
+            )
 
-    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
+    sums.verdict()
+    moves.verdict()
 
 
-def check_reduce(set_type: SetType, examples: int = 30) -> None:
-    """``reduce(order)`` keeps at most ``floor(order·d)`` generators and encloses the original set."""
+def check_reduce(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
+    """``reduce(order)`` keeps at most ``floor(order·d)`` generators and holds the original set's random vector."""
+    tally = oracle.Tally("reduce", M_LEVEL)
 
-    def body(p: Parts, order: float, seed: int) -> None:
-        rng = np.random.default_rng(seed)
+    def body(p: Parts, order: float, draw_seed: int) -> None:
+        rng = np.random.default_rng(draw_seed)
         s = _wrap(set_type, p)
-        q = exact_parts(s)
+        x = oracle.image_of(s, rng) if _sound(set_type) else None
         red = s.reduce(order)
         c, G, E = red.confidence_parts(M_LEVEL)
         assert G.shape[-1] <= math.floor(order * p.dim + 1e-9), f"{G.shape[-1]} generators after reduce({order})"
-        _assert_contains(red, sample_level_set(q, M_LEVEL, 64, rng), M_LEVEL, "reduce")
+        if x is not None:
+            _no_bounded_misses(red, x, "reduce")
+            tally.add(red, x, "reduce")
+        else:
+            _assert_contains(red, sample_level_set(exact_parts(s), M_LEVEL, 64, rng), M_LEVEL, "reduce")
 
     _run(
-        body, examples, prob_zonotope_parts(max_generators=12), st.sampled_from([1.0, 1.5, 2.0]), st.integers(0, 2**31)
+        body,
+        examples,
+        prob_zonotope_parts(max_generators=12),
+        st.sampled_from([1.0, 1.5, 2.0]),
+        st.integers(0, 2**31),
+        seed=seed,
     )
+    tally.verdict()
 
 
-def check_project(set_type: SetType, examples: int = 30) -> None:
-    """``project(dims)``: samples of the exact projection (at the projected dimension's radius) lie inside."""
+def check_project(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
+    """``project(dims)`` holds the projection of the set's own random vector (the level-m claim in the projected
+    dimension: a smaller χ² radius than the full set's, which the projection may use)."""
+    tally = oracle.Tally("project", M_LEVEL)
 
-    def body(p: Parts, data: Any, seed: int) -> None:
-        rng = np.random.default_rng(seed)
+    def body(p: Parts, data: Any, draw_seed: int) -> None:
+        rng = np.random.default_rng(draw_seed)
         s = _wrap(set_type, p)
-        q = exact_parts(s)
         dims = data.draw(st.lists(st.integers(0, p.dim - 1), min_size=1, max_size=p.dim, unique=True))
         pr = s.project(dims)
         assert pr.dim == len(dims)
         idx = np.array(dims)
-        ex = Parts(q.c[..., idx], q.G[..., idx, :], q.S[..., idx[:, None], idx])
-        _assert_contains(pr, sample_level_set(ex, M_LEVEL, 48, rng), M_LEVEL, "project")
+        if _sound(set_type):
+            x = oracle.image_of(s, rng).map(lambda u: u[..., idx])
+            _no_bounded_misses(pr, x, "project")
+            tally.add(pr, x, "project")
+        else:
+            q = exact_parts(s)
+            ex = Parts(q.c[..., idx], q.G[..., idx, :], q.S[..., idx[:, None], idx])
+            _assert_contains(pr, sample_level_set(ex, M_LEVEL, 48, rng), M_LEVEL, "project")
 
-    _run(body, examples, prob_zonotope_parts(), st.data(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(), st.data(), st.integers(0, 2**31), seed=seed)
+    tally.verdict()
 
 
-def check_box(set_type: SetType, examples: int = 20) -> None:
+def check_box(set_type: SetType, examples: int = 20, seed: int = 0) -> None:
     """``box(m)`` holds every sample of the bounded part plus the per-coordinate m-sigma interval."""
 
     def body(p: Parts, seed: int) -> None:
@@ -313,10 +375,10 @@ def check_box(set_type: SetType, examples: int = 20) -> None:
             "box(m) misses m sigma"
         )
 
-    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
 
 
-def check_stack_and_batch(set_type: SetType, examples: int = 15) -> None:
+def check_stack_and_batch(set_type: SetType, examples: int = 15, seed: int = 0) -> None:
     """``stack`` adds a trailing batch axis; batched queries equal per-element queries."""
 
     def body(p: Parts, seed: int) -> None:
@@ -331,29 +393,47 @@ def check_stack_and_batch(set_type: SetType, examples: int = 15) -> None:
                 h[..., k], np.broadcast_to(s.support(l, M_LEVEL), h[..., k].shape), rtol=1e-12, atol=1e-12
             )
 
-    _run(body, examples, prob_zonotope_parts(batch_shapes=((), (2,))), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(batch_shapes=((), (2,))), st.integers(0, 2**31), seed=seed)
 
 
-def check_gaussian_coverage(set_type: SetType, examples: int = 1) -> None:
-    """Monte Carlo: ``c + Gβ + N(0, Σ)`` (β a fixed vertex; G = 0 for non-bound-sound types) falls in
-    the level-3 set with probability >= erf(3/√2). 20,000 draws per dimension d = 1..3; the check fails
-    when the miss count exceeds the binomial quantile at 1 − 1e-6, so the false-alarm rate is <= 3e-6."""
-    rng = np.random.default_rng(12345)
-    p = math.erf(M_LEVEL / math.sqrt(2))
+def check_gaussian_coverage(set_type: SetType, examples: int = 1, seed: int = 0) -> None:
+    """Monte Carlo, with power: every operation on purely Gaussian inputs (``G = 0``, ``d = 1..3``, where the Gaussian
+    part alone decides) holds ``N(0, Σ)``'s image with probability >= erf(3/√2), pooled over the dimensions:
+    60,000 draws per operation. The false-alarm rate is ``oracle.ALPHA`` = 1e-6 per operation; the power
+    (``oracle.power``) against a miss rate 1.5× the nominal 0.27 % is 0.86, against 2× 1 − 5e-9 (a χ² radius
+    ×0.9 in 2-D misses 0.83 %, 3.1×: power 1 − 1e-16). Bound-sound types only check the Gaussian part here; the bounded
+    part is each operation's own check."""
+    rng = np.random.default_rng(12345 + seed)
     n = 20000
+    tallies = {
+        name: oracle.Tally(f"gaussian coverage of {name}", M_LEVEL)
+        for name in ("from_parts", "linear_map", "map_add", "minkowski_sum", "project", "reduce")
+    }
     for d in (1, 2, 3):
         A = rng.normal(size=(d, d))
         S = A @ A.T
-        G = rng.normal(size=(d, 3)) if _sound(set_type) else np.zeros((d, 0))
-        s = set_type.wrap(np.zeros(d), G, S, m=M_LEVEL)
-        beta = np.sign(rng.normal(size=G.shape[-1]))
-        x = G @ beta + rng.multivariate_normal(np.zeros(d), S, size=n)
-        misses = int(np.sum(~np.asarray(s.contains(x, M_LEVEL))))
-        limit = binom.ppf(1 - 1e-6, n, 1 - p)
-        assert misses <= limit, f"d={d}: {misses} of {n} Gaussian draws outside the level-3 set (limit {limit})"
+        s = set_type.wrap(np.zeros(d), None, S, m=M_LEVEL)
+        x = oracle.image_of_parts(np.zeros(d), np.zeros((d, 0)), S, rng, nb=1, ng=n)
+        tallies["from_parts"].add(s, x, f"d={d}")
+        M = rng.normal(size=(d, d))
+        tallies["linear_map"].add(s.linear_map(M), x.map(lambda v: v @ M.T), f"d={d}")
+        B = rng.normal(size=(d, d)) * 0.5
+        Sn = B @ B.T
+        entering = oracle.image_of_parts(np.zeros(d), np.zeros((d, 0)), Sn, rng, nb=1, ng=n)
+        y = oracle.Image(x.bounded @ M.T, x.gaussian @ M.T + entering.gaussian)
+        tallies["map_add"].add(s.map_add(M, None, Sn), y, f"d={d}")
+        other = set_type.wrap(np.zeros(d), None, Sn, m=M_LEVEL)
+        tallies["minkowski_sum"].add(
+            s.minkowski_sum(other), oracle.Image(x.bounded, x.gaussian + entering.gaussian), f"d={d}"
+        )
+        dims = list(range(0, d, 2)) or [0]
+        tallies["project"].add(s.project(dims), x.map(lambda v: v[..., dims]), f"d={d}")
+        tallies["reduce"].add(s.reduce(1.0), x, f"d={d}")
+    for t in tallies.values():
+        t.verdict()
 
 
-def check_bad_input(set_type: SetType, examples: int = 1) -> None:
+def check_bad_input(set_type: SetType, examples: int = 1, seed: int = 0) -> None:
     """Wrong shapes, NaN and non-PSD covariances raise ``InputError``."""
     bad = [
         (np.zeros(2), np.zeros((3, 1)), None),
@@ -370,7 +450,7 @@ def check_bad_input(set_type: SetType, examples: int = 1) -> None:
         raise AssertionError(f"wrap accepted bad input c={c}, G={None if G is None else G.shape}, Σ={S}")
 
 
-def check_relevel(set_type: SetType, examples: int = 20) -> None:
+def check_relevel(set_type: SetType, examples: int = 20, seed: int = 0) -> None:
     """``relevel(levels, m)`` (optional; the risk bound's fast path): centres are kept and the level-``m`` support of
     the result equals each set's own level-``levels`` support in random directions. A type without it (``relevel``
     answers None) passes: the risk bound then asks the checker at every level itself."""
@@ -398,7 +478,7 @@ def check_relevel(set_type: SetType, examples: int = 20) -> None:
                 err_msg="relevel: the level-m support differs from the own level's",
             )
 
-    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31))
+    _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
 
 
 SET_CHECKS: tuple[Callable[..., None], ...] = (
@@ -418,18 +498,21 @@ SET_CHECKS: tuple[Callable[..., None], ...] = (
 )
 
 
-def set_type_checks(set_type: SetType, examples: int | None = None) -> Iterator[tuple[str, Callable[[], None]]]:
-    """``(name, check)`` pairs for ``pytest.mark.parametrize``; each ``check()`` raises on failure."""
+def set_type_checks(
+    set_type: SetType, examples: int | None = None, seed: int = 0
+) -> Iterator[tuple[str, Callable[[], None]]]:
+    """``(name, check)`` pairs for ``pytest.mark.parametrize``; each ``check()`` raises on failure. The same
+    ``seed`` gives the same examples and draws (no hypothesis database is read or written)."""
     for fn in SET_CHECKS:
         if examples is None:
-            yield fn.__name__, functools.partial(fn, set_type)
+            yield fn.__name__, functools.partial(fn, set_type, seed=seed)
         else:
-            yield fn.__name__, functools.partial(fn, set_type, examples)
+            yield fn.__name__, functools.partial(fn, set_type, examples, seed=seed)
 
 
-def check_set_type(set_type: SetType, examples: int | None = None) -> None:
+def check_set_type(set_type: SetType, examples: int | None = None, seed: int = 0) -> None:
     """Run every set-type check (raises ``AssertionError`` on the first failure)."""
-    for _, check in set_type_checks(set_type, examples):
+    for _, check in set_type_checks(set_type, examples, seed):
         check()
 
 
