@@ -29,6 +29,17 @@ def parse_params(stack, text: str, name: str = "--params") -> np.ndarray:
         raise InputError(f"{name}: expected {expected_params(dyn)}, got {text!r}") from None
 
 
+def tightness_line(t: dict[str, Any]) -> str:
+    """The text line of one validation's tightness (``validate_scenario``'s ``"tightness"``): per family the worst
+    step's scale and the mean over the steps."""
+    st, pos = t["state"], t["position"]
+    return (
+        f"     tightness: state {st['tightness_scale']:.4g} (mean {st['mean_scale']:.4g}) "
+        f"position {pos['tightness_scale']:.4g} (mean {pos['mean_scale']:.4g}); "
+        f"Monte Carlo, {t['rank']} of {t['rollouts']} rollouts"
+    )
+
+
 def _nan_option(name: str) -> float:
     raise click.BadParameter("expected a number, got nan", param_hint=f"'{name}'")
 
@@ -121,6 +132,7 @@ def register(main: click.Group, bench: click.Group) -> None:
                     f"min_coverage={res['min_coverage']:.4f} "
                     f"nominal={res['nominal']:.4f} lower_bound={res['lower_bound']:.4f}"
                 )
+                click.echo(tightness_line(res["tightness"]))
         passed = all(r["passed"] for r in results)
         summary = validation_summary(results, rollouts, alpha, base.plugin("set_type"), sweep or len(models) > 1)
         if as_json:

@@ -8,7 +8,10 @@ Per variant:
   function), its mean and maximum over the steps, and the largest axis at the segment's end; and the estimator
   gains along that reference against the first variant's (largest and median relative difference over the steps);
 - **coverage**: Monte Carlo coverage of the state and position sets under each bias model (``validate``:
-  false-alarm rate at most ``alpha`` per model, Bonferroni over steps);
+  false-alarm rate at most ``alpha`` per model, Bonferroni over steps), and beside it their **tightness**: per
+  family the smallest scale of each step's set about its centre that still holds the nominal fraction of the same
+  rollouts (worst step, mean over the steps, every step; a Monte Carlo estimate:
+  :func:`safeguard_core.analysis.coverage.tightness`) — two sound variants with the same coverage differ in it;
 - **campaign**: a small Fig. 4 campaign at the scenario's own uncertainty (factor 1): safeguarded goal, fail-safe
   and safe fractions, collisions, planning time and candidates per segment, and the planner alone's goal and
   safe fractions.
@@ -185,6 +188,7 @@ def run_compare(
                 row["coverage"][model] = {
                     k: rep[k] for k in ("min_coverage", "nominal", "lower_bound", "passed", "rollouts", "alpha")
                 }
+                row["coverage"][model]["tightness"] = rep["tightness"]
             camp = variant_campaign(i, sc, progress=progress)
             assert camp is not None  # not check_only
             entry = camp["scenarios"][0]
@@ -245,6 +249,10 @@ def compare_markdown(data: dict[str, Any]) -> str:
                 for r in rows
             ],
         )
+        out += line(
+            f"tightness scale, bias `{model}`: position / state, worst step (mean)",
+            [_tightness(r["coverage"][model]["tightness"]) for r in rows],
+        )
     out += line("safeguarded goal fraction", [f"{r['campaign']['safeguarded']['goal_fraction']:.3f}" for r in rows])
     out += line(
         "safeguarded fail-safe fraction", [f"{r['campaign']['safeguarded']['failsafe_fraction']:.3f}" for r in rows]
@@ -275,10 +283,25 @@ def compare_markdown(data: dict[str, Any]) -> str:
     env = rows[0]["campaign"]
     out += (
         f"\nCoverage: {data['rollouts']} rollouts per bias model along the scenario's reference, nominal "
-        f"{nominal:.4f}, false-alarm rate ≤ {data['alpha']:g} per model. Campaign: {env['envs']} environments × "
+        f"{nominal:.4f}, false-alarm rate ≤ {data['alpha']:g} per model. Tightness: per step the smallest scale of "
+        "the set about its centre that still holds the nominal fraction of the same rollouts (below 1: the set could "
+        "shrink; above 1: it undercovers at that step), a Monte Carlo estimate. Campaign: "
+        f"{env['envs']} environments × "
         f"{env['rollouts_per_env']} rollouts at the scenario's uncertainty, seed {data['seed']}.\n"
     )
     return out
+
+
+def _tightness(t: dict[str, Any]) -> str:
+    """One variant's tightness figure for the table: the worst step's scale of the position and the state sets,
+    each with its mean over the steps."""
+
+    def num(v: float | None, fmt: str) -> str:
+        return "n/a" if v is None else format(v, fmt)  # None: infinite in compare.json
+
+    return " / ".join(
+        f"{num(t[f]['tightness_scale'], '.4g')} ({num(t[f]['mean_scale'], '.3g')})" for f in ("position", "state")
+    )
 
 
 def _bound(value: float | None) -> str:

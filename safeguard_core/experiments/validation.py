@@ -47,7 +47,8 @@ def iter_validations(
 def validation_summary(
     results: list[dict[str, Any]], rollouts: int, alpha: float, set_type: str, runs: bool
 ) -> dict[str, Any]:
-    """The verdict over ``results``: passed only if every validation passed, the worst coverage and bound;
+    """The verdict over ``results``: passed only if every validation passed, the worst coverage and bound, and the
+    worst tightness scale per set family (``tightness_scale``: the largest over the validations and their steps);
     ``runs``: list every result (a sweep or several bias models), else the single result's keys are merged in."""
     passed = all(r["passed"] for r in results)
     summary = {
@@ -58,6 +59,9 @@ def validation_summary(
         "rollouts": rollouts,
         "alpha": alpha,
         "set_type": set_type,
+        "tightness_scale": {
+            family: max(r["tightness"][family]["tightness_scale"] for r in results) for family in ("state", "position")
+        },
         "runs": results if runs else None,
     }
     if len(results) == 1:

@@ -1,5 +1,5 @@
 """Validation of one scenario: its reference's reach sets against closed-loop Monte Carlo rollouts (the
-statistics are :mod:`safeguard_core.analysis.coverage`'s)."""
+statistics, coverage and tightness, are :mod:`safeguard_core.analysis.coverage`'s)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.coverage import coverage
+from ..analysis.coverage import coverage, tightness
 from ..contract.errors import InputError
 
 
@@ -31,7 +31,9 @@ def validate_scenario(
     linearization: str,
     params: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets."""
+    """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets, and
+    their tightness (``"tightness"``: per family the smallest scale about each step's centre that still holds the
+    nominal fraction of the same rollouts; :func:`safeguard_core.analysis.coverage.tightness`)."""
     from ..analysis.reach import reach_with_stack
     from ..contract.references import check_candidate, make_references
     from .simulate import simulate
@@ -67,6 +69,9 @@ def validate_scenario(
         alpha,
         angle_dims=tuple(stack.dynamics.angle_dims),
     )
+    tight = tightness(
+        sim.x, res.state, res.position, list(stack.dynamics.position_dims), sc.m, tuple(stack.dynamics.angle_dims)
+    )
     out = rep.as_dict()
-    out.update({"bias_model": bias_model, "seed": seed, "scenario": sc.name})
+    out.update({"bias_model": bias_model, "seed": seed, "scenario": sc.name, "tightness": tight.as_dict()})
     return out
