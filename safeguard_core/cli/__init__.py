@@ -36,6 +36,23 @@ COMMAND_MODULES: list[str] = [
 ]
 
 
+def moved_names(module: str, moved: dict[str, str]) -> Any:
+    """A module ``__getattr__`` for the names a command module held before the CLI became a thin face (issue #25):
+    ``moved`` maps each to the module (under ``safeguard_core``) it lives in now; reading one there warns
+    (``DeprecationWarning``) and returns it from its new home."""
+
+    def __getattr__(name: str) -> Any:
+        if name in moved:
+            where = f"safeguard_core.{moved[name]}"
+            warnings.warn(
+                f"{module}.{name} is deprecated: it moved to {where}; import it from there", DeprecationWarning, 2
+            )
+            return getattr(importlib.import_module(where), name)
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+
+    return __getattr__
+
+
 def emit_json(data: Any) -> None:
     """Print strict JSON (numpy scalars/arrays converted; NaN and infinity as ``null``) to stdout."""
     from ..contract.plain import to_plain

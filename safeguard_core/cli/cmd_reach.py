@@ -13,6 +13,7 @@ from ..experiments.reach_report import analysis_stack, reach_json, reach_text
 from ..experiments.table1 import bench_reach
 from ..experiments.validation import iter_validations, validation_stacks, validation_summary
 from ..scenarios.scenario import BIAS_MODELS
+from . import moved_names
 
 
 def parse_params(stack, text: str, name: str = "--params") -> np.ndarray:
@@ -167,21 +168,11 @@ def register(main: click.Group, bench: click.Group) -> None:
 
 #: Names this module held before the CLI became a thin face (issue #25), and where they live now: still importable
 #: from here for a release, with a ``DeprecationWarning``.
-_MOVED_NAMES = {
-    "Table1Row": "experiments.table1",
-    "CHEAP_REPEAT_FACTOR": "experiments.table1",
-    "FACTORS": "experiments.validation",
-}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _MOVED_NAMES:
-        import importlib
-        import warnings
-
-        where = f"safeguard_core.{_MOVED_NAMES[name]}"
-        warnings.warn(
-            f"{__name__}.{name} is deprecated: it moved to {where}; import it from there", DeprecationWarning, 2
-        )
-        return getattr(importlib.import_module(where), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = moved_names(
+    __name__,
+    {
+        "Table1Row": "experiments.table1",
+        "CHEAP_REPEAT_FACTOR": "experiments.table1",
+        "FACTORS": "experiments.validation",
+    },
+)

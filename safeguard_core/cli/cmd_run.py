@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import time
-from typing import Any
 from pathlib import Path
 
 import click
@@ -13,6 +12,7 @@ from ..contract.errors import InputError
 from ..experiments.run import RUN_OUTPUTS, run_and_write
 from ..output.atomic import check_output_dir, make_output_dir, remove_created
 from ..scenarios.scenario import BIAS_MODELS
+from . import moved_names
 
 
 def register(main: click.Group, bench: click.Group) -> None:
@@ -95,23 +95,13 @@ def register(main: click.Group, bench: click.Group) -> None:
 
 #: Names this module held before the CLI became a thin face (issue #25), and where they live now: still importable
 #: from here for a release, with a ``DeprecationWarning``.
-_MOVED_NAMES = {
-    "run_figure": "experiments.run",
-    "run_png": "experiments.run",
-    "plan_json": "experiments.run",
-    "write_run_outputs": "experiments.run",
-    "RUN_PNG": "experiments.run",
-}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _MOVED_NAMES:
-        import importlib
-        import warnings
-
-        where = f"safeguard_core.{_MOVED_NAMES[name]}"
-        warnings.warn(
-            f"{__name__}.{name} is deprecated: it moved to {where}; import it from there", DeprecationWarning, 2
-        )
-        return getattr(importlib.import_module(where), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = moved_names(
+    __name__,
+    {
+        "run_figure": "experiments.run",
+        "run_png": "experiments.run",
+        "plan_json": "experiments.run",
+        "write_run_outputs": "experiments.run",
+        "RUN_PNG": "experiments.run",
+    },
+)
