@@ -38,28 +38,69 @@ REFERENCE_PACKAGES = sorted(p.name for p in PLUGINS.iterdir() if (p / "__init__.
 PLUGIN_PACKAGES = REFERENCE_PACKAGES + CONTRIB_PACKAGES
 
 
-def imported_modules(source: str, filename: str = "<string>") -> list[tuple[int, str]]:
-    """``(line, module)`` for every absolute import in ``source`` (relative imports are the file's own
-    package and are left out), including ``importlib.import_module("...")`` and ``__import__("...")``."""
+IMPORT_CALLS = {"import_module", "__import__", "resolve_name"}
+
+
+def _call_imports(tree: ast.AST, package: list[str] | None) -> list[tuple[int, str]]:
+    """``(line, module)`` for the modules named by literal strings in ``importlib.import_module(name, package)``
+    (relative names anchored at the call's ``package`` or else the file's ``package``; keyword arguments too),
+    ``__import__(name, globals, locals, fromlist, level)`` and ``pkgutil.resolve_name("a.b:c")``, including under
+    another name (``from importlib import import_module as load``). With ``package`` None a relative name that the
+    call does not anchor itself is left out."""
+    aliases = set(IMPORT_CALLS)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module in ("importlib", "pkgutil"):
+            aliases |= {a.asname or a.name for a in node.names if a.name in IMPORT_CALLS}
     found: list[tuple[int, str]] = []
-    for node in ast.walk(ast.parse(source, filename)):
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Call):
+            continue
+        f = node.func
+        fname = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
+        if fname not in aliases:
+            continue
+        args = dict(enumerate(node.args))
+        keywords = {k.arg: k.value for k in node.keywords}
+        name = args.get(0, keywords.get("name"))
+        if not (isinstance(name, ast.Constant) and isinstance(name.value, str)):
+            continue
+        text = name.value.split(":")[0]
+        dots = len(text) - len(text.lstrip("."))
+        names: list[str] = []
+        anchor = package
+        if fname == "__import__":
+            lv = args.get(4, keywords.get("level"))
+            dots = lv.value if isinstance(lv, ast.Constant) and isinstance(lv.value, int) else dots
+            fromlist = args.get(3, keywords.get("fromlist"))
+            names = [e.value for e in getattr(fromlist, "elts", []) if isinstance(e, ast.Constant)]
+        else:
+            given = args.get(1, keywords.get("package"))
+            if isinstance(given, ast.Constant) and isinstance(given.value, str):
+                anchor = given.value.split(".")
+        if dots and anchor is None:
+            continue
+        rest = text.lstrip(".")
+        base = (anchor[: len(anchor) - (dots - 1)] if dots and anchor else []) + ([rest] if rest else [])
+        module = ".".join(base)
+        found += [(node.lineno, module)] + [(node.lineno, f"{module}.{n}") for n in names]
+    return found
+
+
+def imported_modules(
+    source: str, filename: str = "<string>", package: list[str] | None = None
+) -> list[tuple[int, str]]:
+    """``(line, module)`` for every absolute import in ``source`` (``import a.b``, ``from a.b import c``) and every
+    module named in an import call (:func:`_call_imports`; relative names only when ``package``, the file's own
+    package, is given — the ``from .x import`` statements are :func:`import_graph`'s)."""
+    tree = ast.parse(source, filename)
+    found: list[tuple[int, str]] = []
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             found += [(node.lineno, a.name) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level == 0 and node.module:
                 found.append((node.lineno, node.module))
-        elif isinstance(node, ast.Call) and node.args:
-            f = node.func
-            name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
-            arg = node.args[0]
-            if (
-                name in ("import_module", "__import__")
-                and isinstance(arg, ast.Constant)
-                and isinstance(arg.value, str)
-                and not arg.value.startswith(".")
-            ):
-                found.append((node.lineno, arg.value))
-    return found
+    return found + _call_imports(tree, package)
 
 
 def violations(files: list[Path], allowed, root: Path = ROOT) -> list[str]:
@@ -188,52 +229,6 @@ def core_sources(core: Path = CORE) -> dict[str, str]:
     return out
 
 
-IMPORT_CALLS = {"import_module", "__import__", "resolve_name"}
-
-
-def _call_imports(tree: ast.AST, package: list[str]) -> set[str]:
-    """Modules named by literal strings in ``importlib.import_module(name, package)`` (relative names anchored at
-    ``package``; keyword arguments too), ``__import__(name, globals, locals, fromlist, level)`` and
-    ``pkgutil.resolve_name("a.b:c")``, including under another name (``from importlib import import_module as
-    load``)."""
-    aliases = set(IMPORT_CALLS)
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.module in ("importlib", "pkgutil"):
-            aliases |= {a.asname or a.name for a in node.names if a.name in IMPORT_CALLS}
-    found: set[str] = set()
-    for node in ast.walk(tree):
-        if not isinstance(node, ast.Call):
-            continue
-        f = node.func
-        fname = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
-        if fname not in aliases:
-            continue
-        args = dict(enumerate(node.args))
-        keywords = {k.arg: k.value for k in node.keywords}
-        name = args.get(0, keywords.get("name"))
-        if not (isinstance(name, ast.Constant) and isinstance(name.value, str)):
-            continue
-        text = name.value.split(":")[0]
-        dots = len(text) - len(text.lstrip("."))
-        names: list[str] = []
-        anchor = package
-        if fname == "__import__":
-            lv = args.get(4, keywords.get("level"))
-            dots = lv.value if isinstance(lv, ast.Constant) and isinstance(lv.value, int) else dots
-            fromlist = args.get(3, keywords.get("fromlist"))
-            names = [e.value for e in getattr(fromlist, "elts", []) if isinstance(e, ast.Constant)]
-        else:
-            given = args.get(1, keywords.get("package"))
-            if isinstance(given, ast.Constant) and isinstance(given.value, str):
-                anchor = given.value.split(".")
-        rest = text.lstrip(".")
-        base = (anchor[: len(anchor) - (dots - 1)] if dots else []) + ([rest] if rest else [])
-        module = ".".join(base)
-        found.add(module)
-        found |= {f"{module}.{n}" for n in names}
-    return found
-
-
 def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
     """Module -> the package modules it imports: absolute and relative imports anywhere in the file (functions,
     ``TYPE_CHECKING``, ``try`` blocks), literal names given to ``import_module``/``__import__``/``resolve_name``;
@@ -244,7 +239,7 @@ def import_graph(sources: dict[str, str]) -> dict[str, set[str]]:
         is_package = any(m.startswith(name + ".") for m in sources)
         package = name.split(".") if is_package else name.split(".")[:-1]
         tree = ast.parse(source, name)
-        targets: set[str] = {m for _, m in imported_modules(source, name)} | _call_imports(tree, package)
+        targets: set[str] = {m for _, m in imported_modules(source, name, package)}
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom):
                 if node.level:
