@@ -73,7 +73,7 @@ import numpy as np
 
 from safeguard_core.contract.errors import InputError
 from safeguard_core.contract.hooks import hookimpl
-from safeguard_core.contract.kinds import CollisionChecker, ProbabilisticSet
+from safeguard_core.contract.kinds import CollisionChecker, ProbabilisticSet, outer_ellipsoid, sqrt_psd
 from safeguard_core.contract.world import Box, Disk, Moving, Obstacle, Polygon
 
 from .sets import (
@@ -88,6 +88,25 @@ SCAN_DIRECTIONS = 64
 GOLDEN_STEPS = 30
 
 
+def _half_circle(n: int = 128) -> np.ndarray:
+    """``n`` unit directions over a half turn (a sum of ellipsoids' weights depend on ``l`` up to sign)."""
+    a = (np.arange(n) + 0.5) * np.pi / n
+    return np.stack([np.cos(a), np.sin(a)], axis=-1)
+
+
+def _hemisphere(n: int = 512) -> np.ndarray:
+    """``n`` unit directions spread over a hemisphere (Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    z = i / n
+    phi = np.pi * (1.0 + math.sqrt(5.0)) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+#: Directions whose best weights ``ExactChecker._refine_sum`` tries, per dimension.
+SUM_DIRECTIONS = {2: _half_circle, 3: _hemisphere}
+
+
 # ---------------------------------------------------------------------------------------------------
 # input handling shared by both checkers
 # ---------------------------------------------------------------------------------------------------
@@ -95,8 +114,11 @@ GOLDEN_STEPS = 30
 class _Parts:
     c: np.ndarray  # (B, T, d)
     G: np.ndarray  # (B, T, d, g)
-    Q: np.ndarray  # (B, T, d, d)
+    Q: np.ndarray  # (B, T, d, d): the ellipsoid, or a sound outer ellipsoid of the sum of ellipsoids below
     batch: tuple[int, ...]  # original batch shape (..., T)
+    # (B, T, k+1, d, d): shape matrices of the bounded ellipsoids and the Gaussian one, whose sum Q encloses;
+    # None: Q is the set's one ellipsoid
+    ellipsoids: np.ndarray | None = None
 
 
 @dataclass
@@ -123,12 +145,34 @@ def _set_parts(sets: ProbabilisticSet, m: float, generators_later: bool = False)
     every error is the one the full check in this order would raise (centre, generators, covariance, ...)."""
     if not isinstance(sets, ProbabilisticSet):
         raise InputError(f"disjoint: expected a ProbabilisticSet, got {type(sets).__name__}")
+    shapes = None
     if hasattr(sets, "confidence_shape"):
         c, G, Q = sets.confidence_shape(m)
     else:
-        c, G, E = sets.confidence_parts(m)
-        Q = E @ np.swapaxes(E, -1, -2)
-    c, G, Q = (np.asarray(a, dtype=float) for a in (c, G, Q))
+        c, G, F, E = (np.asarray(a, dtype=float) for a in sets.confidence_shapes(m))
+        if F.ndim < 3 or F.shape[-2:] != E.shape[-2:] or E.ndim < 2:
+            raise InputError(
+                f"disjoint: expected bounded ellipsoids of shape (..., k, d, d) beside a Gaussian part (..., d, d), "
+                f"got shapes {F.shape} and {E.shape}"
+            )
+        if F.shape[-3] == 0:
+            Q = E @ np.swapaxes(E, -1, -2)
+        else:
+            if not np.all(np.isfinite(F)):
+                raise InputError("disjoint: expected finite set data, got NaN or infinity in the bounded ellipsoids")
+            try:
+                fb = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
+            except ValueError:
+                raise InputError(
+                    f"disjoint: set batch shapes {F.shape[:-3]} (bounded ellipsoids) and {E.shape[:-2]} (Gaussian "
+                    "part) do not broadcast"
+                ) from None
+            d_ = E.shape[-1]
+            all_F = np.concatenate(
+                [np.broadcast_to(F, fb + F.shape[-3:]), np.broadcast_to(E[..., None, :, :], fb + (1, d_, d_))], axis=-3
+            )
+            shapes = all_F @ np.swapaxes(all_F, -1, -2)
+            Q = outer_ellipsoid(shapes)
     if c.ndim < 2:
         raise InputError(f"disjoint: expected sets with batch shape (..., T), got a centre of shape {c.shape}")
     d = c.shape[-1]
@@ -174,7 +218,10 @@ def _set_parts(sets: ProbabilisticSet, m: float, generators_later: bool = False)
     c = np.broadcast_to(c, batch + (d,)).reshape(B, T, d)
     G = np.broadcast_to(G, batch + (d, g)).reshape(B, T, d, g)
     Q = np.broadcast_to(Q, batch + (d, d)).reshape(B, T, d, d)
-    return _Parts(c, G, Q, batch)
+    if shapes is not None:
+        k = shapes.shape[-3]
+        shapes = np.broadcast_to(shapes, batch + (k, d, d)).reshape(B, T, k, d, d)
+    return _Parts(c, G, Q, batch, shapes)
 
 
 def _check_scalars(m: Any, footprint: Any) -> tuple[float, float]:
@@ -571,7 +618,66 @@ class ExactChecker(_BaseChecker):
         footprint: float,
         prepared: Any = None,
     ) -> np.ndarray:
-        """2-D: one compiled pass over every (set, step) and obstacle; 3-D: the base class's loop over shapes."""
+        """2-D: one compiled pass over every (set, step) and obstacle; 3-D: the base class's loop over shapes. Sets
+        with bounded ellipsoids: that test on an outer ellipsoid of their sum, then :meth:`_refine_sum` for the
+        pairs it does not clear."""
+        free = self._check_one_ellipsoid(parts, obstacles, d, ti, footprint, prepared)
+        if parts.ellipsoids is None or bool(np.all(free)):
+            return free
+        return self._refine_sum(parts, obstacles, d, ti, footprint, free)
+
+    def _refine_sum(
+        self, parts: _Parts, obstacles: Sequence[Obstacle], d: int, ti: np.ndarray, footprint: float, free: np.ndarray
+    ) -> np.ndarray:
+        """Exact answers for ``c ⊕ Z(0, G) ⊕ Ell(Q_1) ⊕ … ⊕ Ell(Q_J)`` where the trace-minimal outer ellipsoid
+        found a hit. The sum's support is ``h(l) = h_Z(l) + Σ_j √(lᵀQ_j l) = min_w h_Z(l) + √(lᵀQ_w l)`` over the
+        outer ellipsoids ``Q_w = Σ_j Q_j / w_j`` (``Σ w = 1``; equality at ``w_j ∝ √(lᵀQ_j l)``), so the sum misses a
+        convex obstacle iff one ``c ⊕ Z ⊕ Ell(Q_w)`` does (a direction separating the sum separates that ``Q_w``).
+        A pair whose *inner* ellipsoid ``(Σ_j Q_j^{1/2})²`` (``{Σ_j Q_j^{1/2} u}``, inside the sum) hits an obstacle
+        is a hit; the rest are tested, obstacle by obstacle, with the weights of ``SUM_DIRECTIONS[d]`` directions
+        until one clears it. Sound always (every ``Q_w`` holds the sum); exact up to the direction scan (the
+        support's excess at a scan step ``δ`` from the best direction is of order ``δ²``)."""
+        b, t = np.nonzero(~free)
+        shapes = parts.ellipsoids[b, t]  # type: ignore[index]  # (n, J, d, d)
+        n = b.size
+        c, G, ti_sub = parts.c[b, t][None], parts.G[b, t][None], ti[t]
+
+        def clear(Q: np.ndarray, obs: Sequence[Obstacle], sel: np.ndarray) -> np.ndarray:
+            sub = _Parts(c[:, sel], G[:, sel], Q[None], (1, sel.size))
+            return self._check_one_ellipsoid(sub, obs, d, ti_sub[sel], footprint, self._prepare(obs, d, ti_sub[sel]))[0]
+
+        everything = np.arange(n)
+        inner = np.sum(sqrt_psd(shapes), axis=-3)
+        maybe = clear(inner @ np.swapaxes(inner, -1, -2), obstacles, everything)
+        idx = np.flatnonzero(maybe)
+        if not idx.size:
+            return free
+        dirs = SUM_DIRECTIONS[d]()
+        weights = np.sqrt(np.clip(np.einsum("Di,njik,Dk->nDj", dirs, shapes[idx], dirs), 0.0, None))  # (n', D, J)
+        listed = [obstacles] if isinstance(obstacles, Obstacle) else list(obstacles)
+        result = np.ones(idx.size, dtype=bool)
+        for obs in listed:
+            ok = clear(parts.Q[b[idx], t[idx]], [obs], idx)
+            for k in range(dirs.shape[0]):
+                todo = np.flatnonzero(~ok)
+                if not todo.size:
+                    break
+                Q = outer_ellipsoid(shapes[idx[todo]], weights[todo, k])
+                ok[todo] = clear(Q, [obs], idx[todo])
+            result &= ok
+        free[b[idx], t[idx]] = result
+        return free
+
+    def _check_one_ellipsoid(
+        self,
+        parts: _Parts,
+        obstacles: Sequence[Obstacle],
+        d: int,
+        ti: np.ndarray,
+        footprint: float,
+        prepared: Any = None,
+    ) -> np.ndarray:
+        """The test of ``c ⊕ Z(0, G) ⊕ Ell(Q)`` (``parts.Q``) against every obstacle."""
         if prepared is None or not prepared[0].shape[0]:
             _finite_generators(parts.G)
             if prepared is not None:  # 2-D without obstacles

@@ -16,7 +16,7 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar, Sequence
+from typing import Any, ClassVar, NamedTuple, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -311,11 +311,50 @@ class Controller(abc.ABC):
         """``K (..., N, n_u, n_x)`` along the reference."""
 
 
+class ConfidenceShapes(NamedTuple):
+    """A level-``m`` confidence set ``c ⊕ Z(0, G) ⊕ Ell(F_1) ⊕ … ⊕ Ell(F_k) ⊕ Ell(E)`` with each part labelled by
+    what it stands for (``Ell(F) = {F u : |u|₂ <= 1}``). *Bounded* parts hold worst cases (bias bounds,
+    linearization remainders): ``generators`` (a zonotope) and ``ellipsoids``; the *Gaussian* part is the
+    ellipsoid ``gaussian`` ``E = r Σ^{1/2}`` (``r`` the χ²_d radius of level ``m``), the only part that grows with
+    ``m``."""
+
+    #: ``c (..., d)``.
+    center: np.ndarray
+    #: Bounded zonotope generators ``G (..., d, g)``: ``{G β : |β|∞ <= 1}``.
+    generators: np.ndarray
+    #: Bounded ellipsoids' factors ``F (..., k, d, d)`` (``k`` may be 0).
+    ellipsoids: np.ndarray
+    #: The Gaussian part at level ``m``: ``E (..., d, d)``.
+    gaussian: np.ndarray
+
+
+def outer_ellipsoid(shapes: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Shape matrix ``Q (..., d, d)`` of an ellipsoid ``{y : yᵀQ⁻¹y <= 1}`` holding the Minkowski sum of the
+    ellipsoids of shape matrices ``shapes (..., k, d, d)`` (``Q_j = F_j F_jᵀ`` for ``Ell(F_j)``):
+    ``Q = Σ_j Q_j / w_j`` for weights ``w > 0`` summing to 1 (Cauchy–Schwarz: ``(Σ_j a_j)² <= Σ_j a_j² / w_j``,
+    equality at ``w_j ∝ a_j``, so every weight gives a sound bound and the sum's support in a direction ``l`` is
+    the least of them, reached at ``w_j ∝ √(lᵀQ_j l)``). Default weights ``w_j ∝ √tr Q_j``: the trace-minimal
+    bound. ``weights (..., k)`` broadcast over the batch."""
+    Q = np.asarray(shapes, dtype=float)
+    size = np.einsum("...kii->...k", Q)
+    w = np.sqrt(size) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), size.shape)
+    # a zero ellipsoid takes no weight (its term is 0); any other keeps a positive one (floored at 1e-6 of the
+    # total: the bound stays sound, and finite); all zero: the sum is the point 0
+    total = np.sum(np.where(size > 0, np.abs(w), 0.0), axis=-1, keepdims=True)
+    w = np.where(size > 0, np.maximum(np.abs(w), 1e-6 * total), 0.0)
+    w = w / np.where(total > 0, np.sum(w, axis=-1, keepdims=True), 1.0)
+    inv = np.divide(1.0, w, out=np.zeros_like(w), where=w > 0)
+    return np.asarray(np.einsum("...k,...kij->...ij", inv, Q), dtype=float)
+
+
 class ProbabilisticSet(abc.ABC):
     """A batch of sets in ``R^d``: arrays with leading batch dims. Instances are immutable values.
 
     Every set type is built from probabilistic-zonotope data ``Z(c, G, Σ)`` (``from_parts``) and decides on
-    entry what it keeps: a bounded zonotope encloses Σ at level m, a Gaussian turns G into a covariance, etc.
+    entry what it keeps: a bounded zonotope encloses Σ at level m, a Gaussian turns G into a covariance, an
+    ellipsoid type encloses G in a bounded ellipsoid. It describes its level-``m`` set by
+    :meth:`confidence_shapes` (labelled parts, bounded ellipsoids included) or :meth:`confidence_parts` (the
+    three-part form ``c + Gβ + E u``); it implements at least one, and the other derives from it.
     """
 
     #: The family's name in messages (the probabilistic zonotope's is ``"probzonotope"``).
@@ -389,30 +428,73 @@ class ProbabilisticSet(abc.ABC):
     def contains(self, points: np.ndarray, m: float) -> np.ndarray:
         """Whether ``points (..., d)`` lie in the level-``m`` confidence set: ``-> bool (...)``."""
 
-    @abc.abstractmethod
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        base = ProbabilisticSet
+        # ABCMeta has not set __abstractmethods__ yet: a class with an abstract method left is not checked
+        abstract = any(getattr(getattr(cls, name, None), "__isabstractmethod__", False) for name in dir(cls))
+        if (
+            not abstract
+            and cls.confidence_parts is base.confidence_parts
+            and cls.confidence_shapes is base.confidence_shapes
+        ):
+            raise TypeError(
+                f"{cls.__name__}: a ProbabilisticSet implements confidence_shapes or confidence_parts (got neither)"
+            )
+
+    def confidence_shapes(self, m: float) -> ConfidenceShapes:
+        """The level-``m`` set as labelled parts (:class:`ConfidenceShapes`). Exact checkers and plots consume it.
+        Generic default, for a type that implements :meth:`confidence_parts`: its ``(c, G, E)`` and no bounded
+        ellipsoid."""
+        c, G, E = (np.asarray(a, dtype=float) for a in self.confidence_parts(m))
+        d = int(c.shape[-1])
+        batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], E.shape[:-2])
+        return ConfidenceShapes(c, G, np.zeros(batch + (0, d, d)), E)
+
     def confidence_parts(self, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The level-``m`` set as ``{c + G β + E u : |β|∞ <= 1, |u|₂ <= 1}``: ``c (..., d)``, ``G (..., d, g)``,
-        ``E (..., d, d)`` (``E = r Σ^{1/2}`` with ``r = √χ²_d⁻¹(erf(m/√2))``). Checkers consume this."""
+        """The level-``m`` set, or a sound enclosure of it, as ``{c + G β + E u : |β|∞ <= 1, |u|₂ <= 1}``:
+        ``c (..., d)``, ``G (..., d, g)``, ``E (..., d, d)`` (``E = r Σ^{1/2}`` with ``r = √χ²_d⁻¹(erf(m/√2))``).
+        Generic default, for a type that implements :meth:`confidence_shapes`: its bounded ellipsoids and its
+        Gaussian ellipsoid folded into one trace-minimal outer ellipsoid (:func:`outer_ellipsoid`), exact when there
+        is no bounded ellipsoid. Consumers that need no exactness (``box``, finiteness tests) read this."""
+        c, G, F, E = (np.asarray(a, dtype=float) for a in self.confidence_shapes(m))
+        if F.shape[-3] == 0:
+            return c, G, E
+        b = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
+        d = E.shape[-1]
+        every = np.concatenate(
+            [np.broadcast_to(F, b + F.shape[-3:]), np.broadcast_to(E[..., None, :, :], b + (1, d, d))], -3
+        )
+        return c, G, sqrt_psd(outer_ellipsoid(every @ np.swapaxes(every, -1, -2)))
 
     def sample_bounded(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """``n`` points ``(n, ..., d)`` of the bounded (worst-case) part of the random vector these sets stand for,
         the first half extreme points (vertices, boundary points): the conformance kit pushes them through each
-        operation and checks that the result holds their images. Generic default, for sets whose
-        ``confidence_parts`` carry zonotope data: ``c + G β``, ``β`` at box vertices, then uniform in the box. A
-        type whose bounded part is not ``c + G β`` (say, an ellipsoid) overrides it."""
-        c, G, _ = self.confidence_parts(1.0)
-        batch = np.broadcast_shapes(np.shape(c)[:-1], np.shape(G)[:-2])
+        operation and checks that the result holds their images. Generic default, from
+        :meth:`confidence_shapes`: ``c + G β + Σ_j F_j u_j``, the first half with ``β`` at box vertices and every
+        ``u_j`` on its sphere, then ``β`` uniform in the box and ``u_j`` uniform in the ball. A type whose bounded
+        part is some other shape overrides it."""
+        c, G, F, _ = self.confidence_shapes(1.0)
+        batch = np.broadcast_shapes(np.shape(c)[:-1], np.shape(G)[:-2], np.shape(F)[:-3])
+        half = (n + 1) // 2
         beta = rng.uniform(-1.0, 1.0, size=(n,) + batch + (np.shape(G)[-1],))
-        beta[: (n + 1) // 2] = np.where(beta[: (n + 1) // 2] < 0, -1.0, 1.0)
-        return np.asarray(c + np.einsum("...dg,n...g->n...d", G, beta), dtype=float)
+        beta[:half] = np.where(beta[:half] < 0, -1.0, 1.0)
+        out = c + np.einsum("...dg,n...g->n...d", G, beta)
+        k, d = np.shape(F)[-3], np.shape(F)[-1]
+        if k:
+            u = rng.normal(size=(n,) + batch + (k, d))
+            u /= np.linalg.norm(u, axis=-1, keepdims=True)
+            u[half:] *= rng.uniform(size=(n - half,) + batch + (k, 1)) ** (1.0 / d)  # uniform in the ball
+            out = out + np.einsum("...kde,n...ke->n...d", F, u)
+        return np.asarray(out, dtype=float)
 
     def sample_gaussian(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """``n`` draws ``(n, ..., d)`` of the zero-mean Gaussian part of the random vector these sets stand for.
-        Generic default, for zonotope data: ``E z / r`` from ``confidence_parts(1.0)`` (``E = r Σ^{1/2}``, ``r`` the
-        χ²_d radius of level 1), ``z`` standard normal. A type whose ``E`` also holds bounded shapes overrides it."""
+        Generic default: ``E z / r`` from ``confidence_shapes(1.0)`` (``E = r Σ^{1/2}``, ``r`` the χ²_d radius of
+        level 1), ``z`` standard normal."""
         from scipy.stats import chi2  # only the kit samples: keep the contract's import light
 
-        c, _, E = self.confidence_parts(1.0)
+        c, _, _, E = self.confidence_shapes(1.0)
         d = int(np.shape(c)[-1])
         r = float(np.sqrt(chi2.ppf(math.erf(1.0 / math.sqrt(2.0)), d)))
         batch = np.broadcast_shapes(np.shape(c)[:-1], np.shape(E)[:-2])
@@ -450,13 +532,22 @@ class ProbabilisticSet(abc.ABC):
         raise NotImplementedError(f"{cls.__name__}.stack")
 
     def confidence_enclosure(self, m: float) -> tuple[np.ndarray, np.ndarray]:
-        """A conservative zonotope ``(c, G)`` of the level-``m`` set: the ellipsoid boxed along its eigen-axes."""
-        c, G, E = self.confidence_parts(m)
-        # E E^T = r^2 Σ; its eigen-decomposition boxes the ellipsoid along its axes.
-        S = E @ np.swapaxes(E, -1, -2)
-        w, V = np.linalg.eigh(S)
-        axes = V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]
-        return c, np.concatenate([G, axes], axis=-1)
+        """A conservative zonotope ``(c, G)`` of the level-``m`` set: every ellipsoid of :meth:`confidence_shapes`
+        (bounded and Gaussian) boxed along its eigen-axes."""
+        c, G, F, E = (np.asarray(a, dtype=float) for a in self.confidence_shapes(m))
+        # F F^T's eigen-decomposition boxes each ellipsoid along its axes
+        shapes = np.concatenate([F, E[..., None, :, :]], axis=-3)
+        w, V = np.linalg.eigh(shapes @ np.swapaxes(shapes, -1, -2))
+        axes = V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]  # (..., k+1, d, d)
+        axes = np.swapaxes(axes, -3, -2).reshape(axes.shape[:-3] + (axes.shape[-2], -1))
+        b = np.broadcast_shapes(G.shape[:-2], axes.shape[:-2])
+        return c, np.concatenate([np.broadcast_to(G, b + G.shape[-2:]), np.broadcast_to(axes, b + axes.shape[-2:])], -1)
+
+
+def sqrt_psd(Q: np.ndarray) -> np.ndarray:
+    """Symmetric PSD square root of ``Q (..., d, d)`` (negative round-off eigenvalues clipped to 0)."""
+    w, V = np.linalg.eigh(np.asarray(Q, dtype=float))
+    return np.asarray((V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]) @ np.swapaxes(V, -1, -2), dtype=float)
 
 
 class SetType(abc.ABC):
