@@ -95,6 +95,35 @@ def sample_level_set(p: Parts, m: float, n: int, rng: np.random.Generator) -> np
     return c + np.einsum("...dg,n...g->n...d", G, beta) + np.einsum("...de,n...e->n...d", E, u)
 
 
+def sample_confidence_set(s: ProbabilisticSet, m: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points ``(n, ..., d)`` of the set's own level-``m`` set ``c ⊕ Z(0, G) ⊕ Σ_j Ell(F_j) ⊕ Ell(E)``
+    (:meth:`~safeguard_core.contract.kinds.ProbabilisticSet.confidence_shapes`, every part as the type labels it):
+    the first half with ``β`` at box vertices and every ellipsoid term on its sphere, the rest inside."""
+    c, G, F, E = (np.asarray(a, dtype=float) for a in s.confidence_shapes(m))
+    d = c.shape[-1]
+    every = np.concatenate([F, np.broadcast_to(E[..., None, :, :], F.shape[:-3] + (1, d, d))], axis=-3)
+    batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], every.shape[:-3])
+    half = n // 2
+    beta = rng.uniform(-1, 1, size=(n,) + batch + (G.shape[-1],))
+    beta[:half] = np.sign(beta[:half])
+    u = rng.normal(size=(n,) + batch + (every.shape[-3], d))
+    u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-300)
+    u[half:] *= rng.uniform(0, 1, size=(n - half,) + batch + (every.shape[-3], 1)) ** (1.0 / d)
+    return c + np.einsum("...dg,n...g->n...d", G, beta) + np.einsum("...kde,n...ke->n...d", every, u)
+
+
+def support_point(s: ProbabilisticSet, l: np.ndarray, m: float) -> np.ndarray:
+    """A point ``(..., d)`` of the level-``m`` set maximising ``lᵀx``, from its own parts: ``c + G sign(Gᵀl) +
+    Σ_j F_j F_jᵀl / |F_jᵀl|`` over every ellipsoid (bounded ones and the Gaussian ``E``)."""
+    c, G, F, E = (np.asarray(a, dtype=float) for a in s.confidence_shapes(m))
+    d = c.shape[-1]
+    every = np.concatenate([F, np.broadcast_to(E[..., None, :, :], F.shape[:-3] + (1, d, d))], axis=-3)
+    x = c + np.einsum("...dg,...g->...d", G, np.sign(np.einsum("...dg,...d->...g", G, l)))
+    Fl = np.einsum("...kde,...d->...ke", every, l)
+    n = np.linalg.norm(Fl, axis=-1, keepdims=True)
+    return x + np.einsum("...kde,...ke->...d", every, Fl / np.where(n > 0, n, 1.0))
+
+
 def _assert_contains(s: ProbabilisticSet, pts: np.ndarray, m: float, what: str) -> None:
     c = np.asarray(s.center)
     inner = c + (pts - c) * (1 - SHRINK)
@@ -178,18 +207,13 @@ def check_support(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
     def body(p: Parts, seed: int) -> None:
         rng = np.random.default_rng(seed)
         s = _wrap(set_type, p)
-        q = exact_parts(s)
-        l = rng.normal(size=q.c.shape)
+        l = rng.normal(size=np.shape(s.center))
         h = np.asarray(s.support(l, M_LEVEL))
-        pts = sample_level_set(q, M_LEVEL, 128, rng)
+        pts = sample_confidence_set(s, M_LEVEL, 128, rng)
         proj = np.einsum("n...d,...d->n...", pts, l)
         scale = 1 + np.abs(h)
         assert np.all(proj <= h + 1e-9 * scale), "a sample exceeds the support function"
-        c, G, E = s.confidence_parts(M_LEVEL)
-        El = np.einsum("...de,...d->...e", E, l)
-        nEl = np.linalg.norm(El, axis=-1, keepdims=True)
-        x = c + np.einsum("...dg,...g->...d", G, np.sign(np.einsum("...dg,...d->...g", G, l)))
-        x = x + np.einsum("...de,...e->...d", E, El / np.where(nEl > 0, nEl, 1.0))
+        x = support_point(s, l, M_LEVEL)
         np.testing.assert_allclose(np.einsum("...d,...d->...", x, l), h, rtol=1e-8, atol=1e-9)
         _assert_contains(s, x[None], M_LEVEL, "support point")
 
@@ -202,12 +226,12 @@ def check_contains(set_type: SetType, examples: int = 30, seed: int = 0) -> None
     def body(p: Parts, seed: int) -> None:
         rng = np.random.default_rng(seed)
         s = _wrap(set_type, p)
-        q = exact_parts(s)
-        _assert_contains(s, sample_level_set(q, M_LEVEL, 64, rng), M_LEVEL, "contains(samples)")
-        l = rng.normal(size=q.c.shape)
+        _assert_contains(s, sample_confidence_set(s, M_LEVEL, 64, rng), M_LEVEL, "contains(samples)")
+        c = np.asarray(s.center)
+        l = rng.normal(size=c.shape)
         h = np.asarray(s.support(l, M_LEVEL))
         delta = 1e-3 * (1 + np.abs(h))
-        out = q.c + l * ((h - np.einsum("...d,...d->...", l, q.c) + delta) / np.sum(l * l, -1))[..., None]
+        out = c + l * ((h - np.einsum("...d,...d->...", l, c) + delta) / np.sum(l * l, -1))[..., None]
         assert not np.any(s.contains(out, M_LEVEL)), "a point beyond the support hyperplane is contained"
 
     _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
@@ -308,16 +332,21 @@ def check_minkowski_sum(set_type: SetType, examples: int = 30, seed: int = 0) ->
 
 
 def check_reduce(set_type: SetType, examples: int = 30, seed: int = 0) -> None:
-    """``reduce(order)`` keeps at most ``floor(order·d)`` generators and holds the original set's random vector."""
+    """``reduce(order)`` keeps at most ``floor(order·d)`` generators and holds the original set's random vector. The
+    reduced set is a sum of four wrapped operands, as reach builds them step by step, so a type that keeps each
+    operand's bounded part as its own piece (an ellipsoid per sum) has something to reduce."""
     tally = oracle.Tally("reduce", M_LEVEL)
 
     def body(p: Parts, order: float, draw_seed: int) -> None:
         rng = np.random.default_rng(draw_seed)
         s = _wrap(set_type, p)
+        for _ in range(3):
+            q = Parts(np.zeros(p.c.shape), rng.normal(size=p.c.shape + (2,)) * 0.3, np.zeros(p.S.shape))
+            s = s.minkowski_sum(_wrap(set_type, q))
         x = oracle.image_of(s, rng) if _sound(set_type) else None
         red = s.reduce(order)
-        c, G, E = red.confidence_parts(M_LEVEL)
-        assert G.shape[-1] <= math.floor(order * p.dim + 1e-9), f"{G.shape[-1]} generators after reduce({order})"
+        g = red.n_generators
+        assert g <= math.floor(order * p.dim + 1e-9), f"{g} generators after reduce({order})"
         if x is not None:
             _no_bounded_misses(red, x, "reduce")
             tally.add(red, x, "reduce")
@@ -365,13 +394,17 @@ def check_box(set_type: SetType, examples: int = 20, seed: int = 0) -> None:
 
     def body(p: Parts, seed: int) -> None:
         s = _wrap(set_type, p)
-        q = exact_parts(s)
         lo, hi = s.box(M_LEVEL)
-        pts = sample_level_set(Parts(q.c, q.G, q.S * 0), M_LEVEL, 64, np.random.default_rng(seed))
-        sd = np.sqrt(np.clip(np.einsum("...ii->...i", q.S), 0, None))
+        pts = s.sample_bounded(np.random.default_rng(seed), 64)  # the type's own bounded part, extremes first
+        c, _, _, E = s.confidence_shapes(1.0)  # the Gaussian part: E = r Σ^{1/2}
+        r1 = level_radius(1.0, s.dim)
+        sd = np.sqrt(np.clip(np.einsum("...ij,...ij->...i", E, E), 0, None)) / r1
         tol = 1e-9 * (1 + np.abs(hi) + np.abs(lo))
         assert np.all(pts >= lo - tol) and np.all(pts <= hi + tol), "a bounded-part sample is outside box(m)"
-        assert np.all(q.c + M_LEVEL * sd <= hi + tol) and np.all(q.c - M_LEVEL * sd >= lo - tol), (
+        # the m-sigma interval about the bounded part's extremes in each coordinate (box's claim per coordinate)
+        pad = M_LEVEL * sd
+        assert np.all(pts.max(0) + pad <= hi + tol) and np.all(pts.min(0) - pad >= lo - tol), "box(m) misses m sigma"
+        assert np.all(np.asarray(c) + pad <= hi + tol) and np.all(np.asarray(c) - pad >= lo - tol), (
             "box(m) misses m sigma"
         )
 

@@ -1,0 +1,235 @@
+"""The probellipsoid set type: safeguard-core's conformance kit (``safeguard_core.testing.sets``) passes it and
+catches each planted slip of a set-type author; its own numerics (Cauchy–Schwarz bound, membership of a sum of
+ellipsoids, reduction) against oracles that share no code with it (support-function derivations, explicit
+decompositions, brute-force direction scans)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from safeguard_core.contract.errors import InputError
+from safeguard_core.testing.sets import (
+    check_from_parts,
+    check_gaussian_coverage,
+    check_linear_map,
+    check_minkowski_sum,
+    check_project,
+    check_radius,
+    check_reduce,
+    set_type_checks,
+)
+
+from safeguard_probellipsoid.sets import ProbEllipsoid, ProbEllipsoidType, cauchy_schwarz_shape
+
+CHECKS = [name for name, _ in set_type_checks(ProbEllipsoidType())]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("check_name", CHECKS)
+def test_the_kit_passes_probellipsoid(session, check_name, seed):
+    st_ = session.build("set_type", "probellipsoid", {})
+    dict(set_type_checks(st_, seed=seed))[check_name]()
+
+
+# --- planted slips: each breaks one thing, as a set-type author might ------------------------------------------
+class InnerSum(ProbEllipsoid):
+    """``minkowski_sum`` keeps only its own bounded ellipsoids (the other operand's worst cases are lost)."""
+
+    def minkowski_sum(self, other):
+        full = super().minkowski_sum(other)
+        return ProbEllipsoid(
+            full.center, np.broadcast_to(self.shapes, full.center.shape[:-1] + self.shapes.shape[-3:]), full.covariance
+        )
+
+
+class InnerSumEverywhere(InnerSum):
+    """... and ``map_add`` drops the entering generators too."""
+
+    def map_add(self, M, generators=None, covariance=None):
+        return super().map_add(M, None, covariance)
+
+
+class ShortRadius(ProbEllipsoid):
+    """The χ² radius of every level ×0.9."""
+
+    def radius(self, m):
+        return 0.9 * super().radius(m)
+
+
+class NoSumFactor(ProbEllipsoid):
+    """The zonotope-to-ellipsoid bound without its ``Σ|g_i|`` factor: ``Q = Σ_i g_i g_iᵀ / |g_i|``."""
+
+    @classmethod
+    def from_parts(cls, center, generators=None, covariance=None, **kw):
+        s = ProbEllipsoid.from_parts(center, None, covariance, **kw)
+        if generators is None or not np.any(np.asarray(generators)):
+            return cls(s.center, s.shapes, s.covariance)
+        G = np.asarray(generators, dtype=float)
+        full = cauchy_schwarz_shape(G)
+        Q = full / np.sum(np.linalg.norm(G, axis=-2), axis=-1)[..., None, None]
+        Q = np.broadcast_to(Q[..., None, :, :], s.center.shape[:-1] + (1,) + Q.shape[-2:])
+        return cls(s.center, Q, s.covariance)
+
+
+class ProjectDropsGaussian(ProbEllipsoid):
+    def project(self, dims):
+        p = super().project(dims)
+        return ProbEllipsoid(p.center, p.shapes, np.zeros_like(p.covariance))
+
+
+class ReduceAddsShapes(ProbEllipsoid):
+    """``reduce`` folds the extra ellipsoids into ``Σ_j Q_j`` (an ellipsoid inside their sum, not around it)."""
+
+    def reduce(self, order):
+        keep = max(1, int(math.floor(order + 1e-9)))
+        Q = self.shapes
+        if Q.shape[-3] <= keep:
+            return self
+        folded = np.sum(Q[..., keep - 1 :, :, :], axis=-3, keepdims=True)
+        return ProbEllipsoid(self.center, np.concatenate([Q[..., : keep - 1, :, :], folded], -3), self.covariance)
+
+
+def planted(cls):
+    return type(f"{cls.__name__}Type", (ProbEllipsoidType,), {"set_class": cls, "wrap": _wrap_with(cls)})()
+
+
+def _wrap_with(cls):
+    def wrap(self, center, generators=None, covariance=None, m=3.0):
+        return cls.from_parts(center, generators, covariance, m=m)
+
+    return wrap
+
+
+PLANTED = [
+    (InnerSum, [check_minkowski_sum]),
+    (InnerSumEverywhere, [check_minkowski_sum, check_linear_map]),
+    (ShortRadius, [check_gaussian_coverage, check_radius]),
+    (NoSumFactor, [check_from_parts]),
+    (ProjectDropsGaussian, [check_project, check_gaussian_coverage]),
+    (ReduceAddsShapes, [check_reduce]),
+]
+
+
+@pytest.mark.parametrize("bug, checks", PLANTED, ids=[b.__name__ for b, _ in PLANTED])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_kit_catches_each_planted_slip(bug, checks, seed):
+    st_ = planted(bug)
+    for check in checks:
+        with pytest.raises(AssertionError):
+            check(st_, seed=seed)
+
+
+# --- the type's own numerics against independent oracles --------------------------------------------------------
+@given(seed=st.integers(0, 2**31 - 1), d=st.integers(1, 4), g=st.integers(1, 6))
+def test_cauchy_schwarz_shape_holds_the_zonotope_and_touches_it_for_one_generator(seed, d, g):
+    """Support of ``Ell(Q)`` (``√(lᵀQl)``) >= the zonotope's ``Σ_i |lᵀg_i|`` in every direction (the zonotope's
+    support, derived, not read from the code); for a single generator the two are equal (a segment is an
+    ellipsoid)."""
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(d, g)) * rng.uniform(0.01, 3.0, size=g)
+    l = rng.normal(size=(200, d))
+    h_Z = np.abs(l @ G).sum(-1)
+    h_E = np.sqrt(np.einsum("ni,ij,nj->n", l, cauchy_schwarz_shape(G), l))
+    assert np.all(h_E >= h_Z * (1 - 1e-9))
+    one = G[:, :1]
+    np.testing.assert_allclose(
+        np.sqrt(np.einsum("ni,ij,nj->n", l, cauchy_schwarz_shape(one), l)), np.abs(l @ one)[:, 0], rtol=1e-9, atol=1e-12
+    )
+
+
+def _random_set(rng, d, k, flat=False):
+    c = rng.normal(size=d)
+    F = rng.normal(size=(k, d, d)) * rng.uniform(0.05, 1.0, size=(k, 1, 1))
+    if flat:
+        F[:, :, -1] = 0.0  # every bounded ellipsoid flat
+    A = rng.normal(size=(d, d)) * 0.3
+    return ProbEllipsoid(c, F @ np.swapaxes(F, -1, -2), A @ A.T), F, A
+
+
+@pytest.mark.parametrize("d, flat", [(2, False), (2, True), (3, False)])
+def test_contains_agrees_with_explicit_decompositions_and_a_direction_scan(d, flat):
+    """Inside: points built as ``c + Σ_j F_j u_j + r A u`` with ``|u| <= 1 − 1e-5`` (a decomposition is a proof).
+    Outside: points the brute-force scan puts beyond a supporting hyperplane by 1e-4 (a separating direction is a
+    proof). Every random point the scan decides by 1e-4 either way gets the scan's answer."""
+    rng = np.random.default_rng(d + 10 * flat)
+    dirs = rng.normal(size=(20000, d))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    wrong_in = wrong_out = decided = 0
+    for _ in range(30):
+        s, F, A = _random_set(rng, d, k=3, flat=flat)
+        r = s.radius(3.0)
+        every = np.concatenate([F, (r * A)[None]], 0)
+        u = rng.normal(size=(400, every.shape[0], d))
+        u /= np.linalg.norm(u, axis=-1, keepdims=True)
+        u *= (1 - 1e-5) * rng.uniform(0.5, 1.0, size=u.shape[:-1] + (1,)) ** 0.1
+        inner = s.center + np.einsum("kde,nke->nd", every, u)
+        wrong_in += int(np.sum(~s.contains(inner, 3.0)))
+        # random points about the set; the scan's signed gap max_l lᵀ(p − c) − h(l), relative to the set's size
+        h = s.support(dirs, 3.0) - dirs @ s.center  # (D,)
+        p = s.center + rng.normal(size=(400, d)) * np.max(h) * 0.6
+        gap = np.max((p - s.center) @ dirs.T / h - 1.0, axis=-1)
+        got = s.contains(p, 3.0)
+        wrong_out += int(np.sum(got & (gap > 1e-4)))
+        wrong_in += int(np.sum(~got & (gap < -1e-3)))  # the scan under-estimates the gap by its step: a margin
+        decided += int(np.sum((gap > 1e-4) | (gap < -1e-3)))
+    assert wrong_in == 0 and wrong_out == 0
+    assert decided > 0.9 * 30 * 400
+
+
+def test_reduce_keeps_at_most_order_ellipsoids_and_holds_the_set():
+    rng = np.random.default_rng(5)
+    s, _, _ = _random_set(rng, 3, k=9)
+    red = s.reduce(4)
+    assert red.shapes.shape[-3] == 4 and red.n_generators == 12
+    l = rng.normal(size=(500, 3))
+    assert np.all(red.support(l, 3.0) >= s.support(l, 3.0) - 1e-12)
+    assert s.reduce(9) is s
+
+
+def test_operations_are_exact_where_the_math_is():
+    """Bounded parts: ``h_{M S}(l) = h_S(Mᵀl)``, ``h_{A ⊕ B} = h_A + h_B``, a projection's support is the support in
+    the embedded direction (support-function identities, derived). Gaussian parts: ``M Σ Mᵀ`` and ``Σ_A + Σ_B``
+    (the random vector's own laws)."""
+    rng = np.random.default_rng(8)
+    a, _, A = _random_set(rng, 3, 2)
+    b, _, _ = _random_set(rng, 3, 1)
+    a0 = ProbEllipsoid(a.center, a.shapes, np.zeros((3, 3)))  # bounded part alone
+    b0 = ProbEllipsoid(b.center, b.shapes, np.zeros((3, 3)))
+    M = rng.normal(size=(2, 3))
+    l2, l3 = rng.normal(size=(50, 2)), rng.normal(size=(50, 3))
+    np.testing.assert_allclose(a0.linear_map(M).support(l2, 3.0), a0.support(l2 @ M, 3.0), rtol=1e-9)
+    np.testing.assert_allclose(
+        a0.minkowski_sum(b0).support(l3, 3.0), a0.support(l3, 3.0) + b0.support(l3, 3.0), rtol=1e-9
+    )
+    np.testing.assert_allclose(
+        a0.project([2, 0]).support(l2, 3.0),
+        a0.support(np.stack([l2[:, 1], np.zeros(50), l2[:, 0]], -1), 3.0),
+        rtol=1e-9,
+    )
+    np.testing.assert_allclose(a.linear_map(M).covariance, M @ (A @ A.T) @ M.T, rtol=1e-9)
+    np.testing.assert_allclose(a.minkowski_sum(b).covariance, a.covariance + b.covariance, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ((np.zeros(2), np.zeros((3, 1)), None), "generators: expected shape"),
+        ((np.zeros(2), None, np.zeros((3, 3))), "covariance: expected shape"),
+        ((np.array([np.nan, 0.0]), None, None), "finite"),
+        ((np.zeros(2), None, np.array([[1.0, 0.0], [0.0, -1.0]])), "positive semi-definite"),
+        ((np.zeros((3, 2)), None, np.zeros((2, 2, 2))), "do not broadcast"),
+    ],
+)
+def test_bad_input_gets_one_line_errors(args, message):
+    with pytest.raises(InputError, match=message) as err:
+        ProbEllipsoid.from_parts(*args)
+    assert "\n" not in str(err.value)
+
+
+def test_order_is_validated():
+    with pytest.raises(InputError, match=r"order: expected a number in \[2, 1000\], got 1"):
+        ProbEllipsoidType(order=1)
