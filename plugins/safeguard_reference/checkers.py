@@ -658,12 +658,15 @@ class ExactChecker(_BaseChecker):
         result = np.ones(idx.size, dtype=bool)
         for obs in listed:
             ok = clear(parts.Q[b[idx], t[idx]], [obs], idx)
-            for k in range(dirs.shape[0]):
+            # every eighth direction first, then all: one batched call per stage (not one per direction)
+            for stage in (slice(None, None, 8), slice(None)):
                 todo = np.flatnonzero(~ok)
                 if not todo.size:
                     break
-                Q = outer_ellipsoid(shapes[idx[todo]], weights[todo, k])
-                ok[todo] = clear(Q, [obs], idx[todo])
+                w = weights[todo, stage]  # (n'', D', J)
+                Q = outer_ellipsoid(shapes[idx[todo]][:, None], w)  # (n'', D', d, d)
+                sel = np.repeat(idx[todo], w.shape[1])
+                ok[todo] = clear(Q.reshape((-1, d, d)), [obs], sel).reshape(w.shape[:2]).any(axis=-1)
             result &= ok
         free[b[idx], t[idx]] = result
         return free

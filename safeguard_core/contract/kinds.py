@@ -334,10 +334,15 @@ def outer_ellipsoid(shapes: np.ndarray, weights: np.ndarray | None = None) -> np
     ``Q = Σ_j Q_j / w_j`` for weights ``w > 0`` summing to 1 (Cauchy–Schwarz: ``(Σ_j a_j)² <= Σ_j a_j² / w_j``,
     equality at ``w_j ∝ a_j``, so every weight gives a sound bound and the sum's support in a direction ``l`` is
     the least of them, reached at ``w_j ∝ √(lᵀQ_j l)``). Default weights ``w_j ∝ √tr Q_j``: the trace-minimal
-    bound. ``weights (..., k)`` broadcast over the batch."""
+    bound. ``weights (..., k)`` broadcast with the batch (several weightings of one sum in one call)."""
     Q = np.asarray(shapes, dtype=float)
     size = np.einsum("...kii->...k", Q)
-    w = np.sqrt(size) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), size.shape)
+    if weights is None:
+        w = np.sqrt(size)
+    else:
+        w = np.asarray(weights, dtype=float)
+        both = np.broadcast_shapes(size.shape, w.shape)
+        size, w = np.broadcast_to(size, both), np.broadcast_to(w, both)
     # a zero ellipsoid takes no weight (its term is 0); any other keeps a positive one (floored at 1e-6 of the
     # total: the bound stays sound, and finite); all zero: the sum is the point 0
     total = np.sum(np.where(size > 0, np.abs(w), 0.0), axis=-1, keepdims=True)
