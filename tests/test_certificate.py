@@ -98,8 +98,8 @@ def test_certificate_sets_are_the_chosen_candidates_sets_and_levels_at_least_m()
     m = stack.scenario.m
     T = plan.reference.n_steps
     assert cert.levels.shape == (T + 1,) and np.all(cert.levels >= m)
-    c, G, E = cert.position_parts()
-    assert c.shape == (T + 1, 2)
+    c, G, F, E = cert.position_parts()
+    assert c.shape == (T + 1, 2) and F.shape == (T + 1, 0, 2, 2)  # a probabilistic zonotope: no bounded ellipsoid
     # the sets are centred on the executed reference's positions (deviation sets have zero mean here)
     assert np.allclose(c, plan.reference.x[:, :2], atol=1e-12)
     # the risk bound is the union bound over the certificate's own levels
@@ -169,7 +169,7 @@ def _tampered(data, how):
         p["x_ref"], p["u_ref"], p["K"] = p["x_ref"][: t + 1], p["u_ref"][:t], p["K"][:t]
         c = p["certificate"]
         c["levels"] = c["levels"][: t + 1]
-        for k in ("center", "generators", "ellipsoid"):
+        for k in ("center", "generators", "bounded_ellipsoids", "ellipsoid"):
             c["position_sets"][k] = c["position_sets"][k][: t + 1]
     elif how == "wrong fingerprint":
         p["certificate"]["fingerprint"] = "sha256:" + "0" * 64

@@ -76,10 +76,12 @@ def _strict_json(text: str):
     return json.loads(text, parse_constant=no_constant)
 
 
-def _support(c, G, S, r, l):
-    """Support function of the level set ``c + Gβ ⊕ {y : yᵀΣ⁻¹y <= r²}`` (independent of the set classes)."""
+def _support(c, G, S, r, l, F=()):
+    """Support function of the level set ``c + Gβ ⊕ Ell(F_1) ⊕ … ⊕ {y : yᵀΣ⁻¹y <= r²}`` (independent of the set
+    classes; ``Ell(F) = {F u : |u| <= 1}`` has support ``|Fᵀl|``)."""
     gen = np.abs(l @ G).sum(axis=-1) if G.size else 0.0
-    return l @ c + gen + r * np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", l, S, l), 0.0))
+    ell = sum(np.linalg.norm(l @ np.asarray(f), axis=-1) for f in F)
+    return l @ c + gen + ell + r * np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", l, S, l), 0.0))
 
 
 @pytest.mark.parametrize("name", SET_TYPES)
@@ -121,7 +123,8 @@ def test_reach_json(name, tmp_path, capsys):
         c, G, S = np.array(s["center"]), np.array(s["generators"]), np.array(s["covariance"])
         assert c.shape == (2,) and G.shape[0] == 2 and S.shape == (2, 2)
         x_ref = np.array(s["reference"])[pos]
-        h = _support(c, G.reshape(2, -1), S, s["radius"], dirs)
+        F = np.array(s["ellipsoids"]).reshape(-1, 2, 2)  # bounded ellipsoids (covariance: the Gaussian part only)
+        h = _support(c, G.reshape(2, -1), S, s["radius"], dirs, F)
         assert np.all(h >= dirs @ x_ref - 1e-12), f"step {s['k']}: the set misses its reference position"
         np.testing.assert_allclose(h, want[s["k"]], rtol=1e-9, atol=1e-12, err_msg=f"step {s['k']}")
         if not _claim(name, "keeps_covariance"):

@@ -34,12 +34,16 @@ import numpy as np
 from scipy.special import erfc
 
 from ..contract.errors import PluginError
-from ..contract.kinds import Controller, ProbabilisticSet, Reference
+from ..contract.kinds import ConfidenceShapes, Controller, ProbabilisticSet, Reference
 
 #: What a plan's sets claim, strongest first (see the module docstring).
 CLAIMS = ("sound", "approximation", "none")
-#: Version of the certificate's JSON layout in plan.json.
-CERTIFICATE_FORMAT = 1
+#: Version of the certificate's JSON layout in plan.json. 2: ``position_sets`` holds the exact parts of
+#: ``confidence_shapes`` (``bounded_ellipsoids`` beside ``generators``, ``ellipsoid`` the Gaussian part alone); 1 held
+#: ``confidence_parts``, whose ``ellipsoid`` folds any bounded ellipsoid into an outer one.
+CERTIFICATE_FORMAT = 2
+#: Which parts of ``position_sets`` are bounded (worst-case; they do not grow with the level) and which Gaussian.
+POSITION_SET_PARTS = {"bounded": ["generators", "bounded_ellipsoids"], "gaussian": ["ellipsoid"]}
 
 
 def analysis_claim(set_type: Any, linearization: str) -> tuple[str, str]:
@@ -161,6 +165,13 @@ class ScheduledGains(Controller):
         return np.array(self.K)
 
 
+def _pad(a: np.ndarray, n: int, axis: int) -> np.ndarray:
+    """``a`` zero-padded along ``axis`` to length ``n`` (zero generators, zero ellipsoids)."""
+    shape = list(a.shape)
+    shape[axis] = n - shape[axis]
+    return np.concatenate([a, np.zeros(shape)], axis=axis)
+
+
 @dataclass(frozen=True)
 class SetSpan:
     """The executed steps of one verified candidate: its level-``m`` position sets ``sets`` (batch ``(T_c+1,)``), the
@@ -187,20 +198,25 @@ class Certificate:
     fingerprint: str
     fingerprint_data: dict[str, Any] = field(repr=False)
 
-    def position_parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The verified level-``m`` position sets of every step as ``(c (T+1, p), G (T+1, p, g), E (T+1, p, p))``:
-        ``{c + G β + E u : |β|∞ <= 1, |u|₂ <= 1}``, the form the collision checkers test (``confidence_parts``);
-        generator counts zero-padded to the largest."""
+    def position_parts(self) -> ConfidenceShapes:
+        """The verified level-``m`` position sets of every step, exactly as the set type describes them
+        (``confidence_shapes``): ``(c (T+1, p), G (T+1, p, g), F (T+1, k, p, p), E (T+1, p, p))``, the set
+        ``{c + G β + Σ_j F_j u_j + E u : |β|∞ <= 1, |u_j|₂ <= 1, |u|₂ <= 1}`` with the bounded parts ``G`` and
+        ``F`` and the Gaussian part ``E``; generator and bounded-ellipsoid counts zero-padded to the largest."""
         parts = []
         for span in self.spans:
-            c, G, E = (np.asarray(a, dtype=float) for a in span.sets.confidence_parts(self.m))
-            parts.append((c[span.local], G[span.local], E[span.local]))
-        g = max((G.shape[-1] for _, G, _ in parts), default=0)
+            c, G, F, E = (np.asarray(a, dtype=float) for a in span.sets.confidence_shapes(self.m))
+            b = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], F.shape[:-3], E.shape[:-2])
+            # a part may broadcast over the batch (a shared ellipsoid): every step gets its own copy
+            c, G, F, E = (np.broadcast_to(a, b + a.shape[-n:]) for a, n in ((c, 1), (G, 2), (F, 3), (E, 2)))
+            parts.append((c[span.local], G[span.local], F[span.local], E[span.local]))
+        g = max((p[1].shape[-1] for p in parts), default=0)
+        k = max((p[2].shape[-3] for p in parts), default=0)
         c = np.concatenate([p[0] for p in parts], axis=0)
-        E = np.concatenate([p[2] for p in parts], axis=0)
-        pad = [np.concatenate([p[1], np.zeros(p[1].shape[:-1] + (g - p[1].shape[-1],))], axis=-1) for p in parts]
-        G = np.concatenate(pad, axis=0)
-        return c, G, E
+        E = np.concatenate([p[3] for p in parts], axis=0)
+        G = np.concatenate([_pad(p[1], g, -1) for p in parts], axis=0)
+        F = np.concatenate([_pad(p[2], k, -3) for p in parts], axis=0)
+        return ConfidenceShapes(c, G, F, E)
 
     @property
     def risk_bound(self) -> float | None:
@@ -225,7 +241,7 @@ class Certificate:
 
 def certificate_json(cert: Certificate) -> dict[str, Any]:
     """The certificate as plan.json stores it (full float precision: ``safeguard verify`` rebuilds and compares)."""
-    c, G, E = cert.position_parts()
+    c, G, F, E = cert.position_parts()
     return {
         "format": CERTIFICATE_FORMAT,
         "fingerprint": cert.fingerprint,
@@ -240,9 +256,15 @@ def certificate_json(cert: Certificate) -> dict[str, Any]:
         "segment_of_step": np.asarray(cert.segment_of_step).tolist(),
         "position_sets": {
             "level": cert.m,
-            "form": "c + G beta + E u, |beta|_inf <= 1, |u|_2 <= 1 (confidence_parts at level m)",
+            "form": (
+                "c + G beta + sum_j F_j u_j + E u, |beta|_inf <= 1, |u_j|_2 <= 1, |u|_2 <= 1 (confidence_shapes at "
+                "level m): bounded (worst-case) parts G (generators) and F_j (bounded_ellipsoids), Gaussian part "
+                "E = r Sigma^(1/2) (ellipsoid)"
+            ),
+            "parts": {key: list(names) for key, names in POSITION_SET_PARTS.items()},
             "center": c.tolist(),
             "generators": G.tolist(),
+            "bounded_ellipsoids": F.tolist(),
             "ellipsoid": E.tolist(),
         },
     }

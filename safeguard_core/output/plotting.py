@@ -159,18 +159,26 @@ def draw_world(ax: Any, world: Any, dims: tuple[int, ...] = (0, 1), names: Seque
 
 
 def support_points(sets: ProbabilisticSet, m: float, directions: np.ndarray) -> np.ndarray:
-    """Support points ``(..., D, d)`` of the level-m sets ``c + Gβ + E u`` in ``directions (D, d)``: points of
-    the sets (on their boundary) maximising ``dᵀx``. Sets with non-finite data (or too large for float64
-    arithmetic, ~1e150) give non-finite points, without warnings."""
+    """Support points ``(..., D, d)`` of the level-m sets ``c + Gβ + Σ_j F_j u_j + E u`` (``confidence_shapes``:
+    the zonotope, every bounded ellipsoid and the Gaussian one) in ``directions (D, d)``: points of the sets (on
+    their boundary) maximising ``dᵀx``, the sum of each part's support point (``G sign(Gᵀd)``; ``F Fᵀd / |Fᵀd|``,
+    0 where ``Fᵀd = 0``). Sets with non-finite data (or too large for float64 arithmetic, ~1e150) give non-finite
+    points, without warnings."""
     with np.errstate(over="ignore", invalid="ignore"):
-        c, G, E = sets.confidence_parts(m)
+        c, G, F, E = (np.asarray(a, dtype=float) for a in sets.confidence_shapes(m))
         d = np.asarray(directions, dtype=float)
         gd = np.einsum("...ig,Di->...Dg", G, d)
         zpart = np.einsum("...ig,...Dg->...Di", G, np.sign(gd))
-        Ed = np.einsum("...ij,Di->...Dj", E, d)  # Eᵀd
-        norm = np.linalg.norm(Ed, axis=-1, keepdims=True)
-        epart = np.einsum("...ij,...Dj->...Di", E, np.divide(Ed, norm, out=np.zeros_like(Ed), where=norm > 0))
-        return c[..., None, :] + zpart + epart
+        # the ellipsoids: the bounded ones and the Gaussian one last, (..., k+1, d, d)
+        b = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
+        every = np.concatenate(
+            [np.broadcast_to(F, b + F.shape[-3:]), np.broadcast_to(E, b + E.shape[-2:])[..., None, :, :]], -3
+        )
+        Fd = np.einsum("...kij,Di->...kDj", every, d)  # Fᵀd
+        norm = np.linalg.norm(Fd, axis=-1, keepdims=True)
+        unit = np.divide(Fd, norm, out=np.zeros_like(Fd), where=norm > 0)
+        epart = np.einsum("...kij,...kDj->...Di", every, unit)
+        return np.asarray(c[..., None, :] + zpart + epart, dtype=float)
 
 
 def _circle(n_dirs: int) -> np.ndarray:

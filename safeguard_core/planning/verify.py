@@ -13,8 +13,9 @@ every claim the certificate makes:
 - ``start``: the reference starts at the world's start;
 - ``dynamics``: ``x̃_{k+1} = f(x̃_k, ũ_k)`` with the dynamics' own ``step`` at every step;
 - ``at rest``: the plan ends in a state the fail-safe holds still (the robot stops there);
-- ``sets``: the rebuilt level-``m`` position sets equal the certificate's (so the file's gains are the ones the sets
-  were computed with);
+- ``sets``: the rebuilt level-``m`` position sets equal the certificate's, part by part (centres, generators, bounded
+  ellipsoids and the Gaussian ellipsoid of ``confidence_shapes``), so the file's gains are the ones the sets were
+  computed with;
 - ``clear``: every rebuilt level-``m`` set misses every obstacle (the collision checker, Eqn 14);
 - ``levels``: each step's certified level ``m_k > m`` holds on the rebuilt risk analysis (reach at ``RISK_LEVEL``);
 - ``risk bound``: ``risk_bound = min(1, Σ erfc(m_k/√2))``, and the claim matches what the set type and
@@ -101,8 +102,10 @@ def read_plan_file(path: str | os.PathLike[str], plan: str = "safeguarded") -> P
         )
     fmt = cert.get("format")
     if type(fmt) is not int or fmt != CERTIFICATE_FORMAT:
+        older = type(fmt) is int and 0 < fmt < CERTIFICATE_FORMAT
         raise InputError(
             f"{where}: plans.{plan}.certificate: expected format {CERTIFICATE_FORMAT}, got {cert.get('format')!r}"
+            + (" (written by an older version: re-plan with `safeguard run`)" if older else "")
         )
     if not isinstance(data.get("world"), dict):
         raise InputError(f"{where}: expected a 'world' object (start, bounds, goal, obstacles), got none")
@@ -261,17 +264,27 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
             f"claim: the certificate claims {cert.get('claim')!r}; the set type and linearization support {claim!r}"
         )
     sets = cert.get("position_sets")
-    arrays = [numbers(cert.get("P0")), numbers(cert.get("levels"))]
-    arrays += [numbers(sets.get(k)) for k in ("center", "generators", "ellipsoid")] if isinstance(sets, dict) else []
-    if len(arrays) != 5 or any(a is None for a in arrays):
+    if isinstance(sets, dict) and "bounded_ellipsoids" not in sets:
         fails.append(
-            "certificate: P0, levels and position_sets (center, generators, ellipsoid) must be arrays of numbers"
+            "certificate: position_sets has no bounded_ellipsoids (a certificate of format 1, from before bounded "
+            "ellipsoids?): re-plan with `safeguard run`"
         )
         return fails
-    P0, levels, c0, G0, E0 = (a for a in arrays if a is not None)
+    names = ("center", "generators", "bounded_ellipsoids", "ellipsoid")
+    arrays = [numbers(cert.get("P0")), numbers(cert.get("levels"))]
+    arrays += [numbers(sets.get(k)) for k in names] if isinstance(sets, dict) else []
+    if len(arrays) != 6 or any(a is None for a in arrays):
+        fails.append(
+            "certificate: P0, levels and position_sets (center, generators, bounded_ellipsoids, ellipsoid) must be "
+            "arrays of numbers"
+        )
+        return fails
+    P0, levels, c0, G0, F0, E0 = (a for a in arrays if a is not None)
     p = len(dyn.position_dims)
     if G0.size == 0 and G0.ndim < 3 and T >= 0:  # no generators at all: JSON [[], ...] loses the last axis
         G0 = np.zeros((T + 1, p, 0)) if G0.shape[:2] in ((T + 1, p), (T + 1,)) else G0
+    if F0.size == 0 and F0.ndim < 4 and T >= 0:  # no bounded ellipsoids: JSON [[], ...] loses the last axes
+        F0 = np.zeros((T + 1, 0, p, p)) if F0.shape in ((T + 1, 0), (T + 1,)) else F0
     shapes_ok = levels.shape == (T + 1,) and c0.shape == (T + 1, p) and E0.shape == (T + 1, p, p)
     if not shapes_ok or G0.ndim != 3 or G0.shape[:2] != (T + 1, p):
         fails.append(
@@ -279,10 +292,16 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
             f"{levels.shape} and centres of shape {c0.shape}"
         )
         return fails
+    if F0.ndim != 4 or F0.shape[:1] + F0.shape[2:] != (T + 1, p, p):
+        fails.append(
+            f"certificate: expected bounded ellipsoids of shape ({T + 1}, k, {p}, {p}) for the plan's {T + 1} steps, "
+            f"got shape {F0.shape}"
+        )
+        return fails
     if P0.shape != (n_x, n_x) or not np.all(np.isfinite(P0)):
         fails.append(f"certificate: expected a finite P0 of shape ({n_x}, {n_x}), got shape {P0.shape}")
         return fails
-    if not (np.all(np.isfinite(c0)) and np.all(np.isfinite(G0)) and np.all(np.isfinite(E0))):
+    if not all(np.all(np.isfinite(a)) for a in (c0, G0, F0, E0)):
         fails.append("sets: the certificate's position sets are not finite")
         return fails
     if not np.all((levels >= 0) & (levels <= M_CAP)):  # NaN fails too
@@ -300,21 +319,31 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
 
     try:
         pos = analysis(m)
-        c, G, E = (np.asarray(a, dtype=float) for a in pos.confidence_parts(m))
+        c, G, F, E = (np.asarray(a, dtype=float) for a in pos.confidence_shapes(m))
     except SafeguardError as exc:
         fails.append(f"sets: the analysis cannot be rebuilt ({exc})")
         return fails
+    b = (T + 1,)
+    c, G, F, E = (np.broadcast_to(a, b + a.shape[-n:]) for a, n in ((c, 1), (G, 2), (F, 3), (E, 2)))
+    g, k = max(G.shape[-1], G0.shape[-1]), max(F.shape[-3], F0.shape[-3])
+    Gp, G0p = (np.concatenate([a, np.zeros(a.shape[:-1] + (g - a.shape[-1],))], -1) for a in (G, G0))
+    Fp, F0p = (np.concatenate([a, np.zeros(a.shape[:-3] + (k - a.shape[-3],) + a.shape[-2:])], -3) for a in (F, F0))
     scale = np.maximum(1.0, np.max(np.abs(np.concatenate([c0, E0.reshape(T + 1, -1)], axis=-1)), axis=-1))
-    g = max(G.shape[-1], G0.shape[-1])
-    Gp = np.concatenate([G, np.zeros(G.shape[:-1] + (g - G.shape[-1],))], -1)
-    G0p = np.concatenate([G0, np.zeros(G0.shape[:-1] + (g - G0.shape[-1],))], -1)
+    zero = np.zeros(T + 1)
     err = np.maximum.reduce(
         [
             np.max(np.abs(c - c0), axis=-1),
             np.max(np.abs(E - E0), axis=(-2, -1)),
-            np.max(np.abs(Gp - G0p), axis=(-2, -1)) if g else np.zeros(T + 1),
+            np.max(np.abs(Gp - G0p), axis=(-2, -1)) if g else zero,
+            np.max(np.abs(Fp - F0p), axis=(-3, -2, -1)) if k else zero,
         ]
-    ) / np.maximum(scale, np.max(np.abs(G0p), axis=(-2, -1)) if g else scale)
+    ) / np.maximum.reduce(
+        [
+            scale,
+            np.max(np.abs(G0p), axis=(-2, -1)) if g else scale,
+            np.max(np.abs(F0p), axis=(-3, -2, -1)) if k else scale,
+        ]
+    )
     off = np.flatnonzero(~(err <= SET_TOL))
     if off.size:
         fails.append(
