@@ -190,9 +190,11 @@ def _gauge_bounds(z: np.ndarray, centred: ProbabilisticSet, m: float) -> tuple[n
 
     Lower: ``g(z) >= ⟨l, z⟩ / h(l)`` for every direction ``l`` (``h`` the support function; the set is inside the
     half-space ``⟨l, x⟩ <= h(l)``), in the axis directions, along ``z`` and along ``S⁺z`` with ``S = AAᵀ`` of
-    ``confidence_parts`` ``A = [G E]`` (the direction that is exact for an ellipsoid). Upper: every decomposition
-    ``z = Gβ + Eu`` shows ``z ∈ max(|β|∞, |u|₂) · (X − c)``; the least-norm ones of ``[G, wE]`` for a few weights
-    ``w``. ``contains`` decides every point the bounds leave open."""
+    ``confidence_shapes`` ``A = [G F_1 … F_k E]`` (the direction that is exact for an ellipsoid). Upper: every
+    decomposition ``z = Gβ + Σ_j F_j u_j + Eu`` shows ``z ∈ max(|β|∞, |u_j|₂, |u|₂) · (X − c)``; the least-norm ones
+    of ``[G, wF_1, …, wF_k, wE]`` for a few weights ``w``. The parts are the set's own, labelled (a folded outer
+    ellipsoid would give upper bounds below the true gauge). ``contains`` decides every point the bounds leave
+    open."""
     d = z.shape[-1]
     lower = np.zeros(z.shape[:-1])
     eye = np.eye(d)
@@ -202,7 +204,11 @@ def _gauge_bounds(z: np.ndarray, centred: ProbabilisticSet, m: float) -> tuple[n
                 h = np.asarray(centred.support(sign * eye[i], m), dtype=float)  # (T,)
                 lower = np.fmax(lower, _ratio(sign * z[..., i], h))
         lower = np.fmax(lower, _ratio(np.einsum("...i,...i->...", z, z), centred.support(z, m)))
-        c0, G, E = (np.asarray(a, dtype=float) for a in centred.confidence_parts(m))
+        c0, G, F, E1 = (np.asarray(a, dtype=float) for a in centred.confidence_shapes(m))
+        # every ellipsoid (bounded ones, then the Gaussian one) as a block of d columns of E
+        every = np.concatenate([F, np.broadcast_to(E1[..., None, :, :], F.shape[:-3] + (1, d, d))], axis=-3)
+        n_ell = every.shape[-3]
+        E = np.swapaxes(every, -3, -2).reshape(every.shape[:-3] + (d, n_ell * d))
         upper = np.full(z.shape[:-1], np.inf)
         scale = np.abs(G).sum(axis=-1).max(axis=-1) + np.abs(E).sum(axis=-1).max(axis=-1)  # (T,)
         usable = np.isfinite(scale) & (np.abs(c0).max(axis=-1) <= 1e-12 * scale)  # centred as the interface says
@@ -219,8 +225,9 @@ def _gauge_bounds(z: np.ndarray, centred: ProbabilisticSet, m: float) -> tuple[n
                 Aw = np.concatenate([G, w * E], axis=-1)
                 coef = (np.linalg.pinv(Aw) @ z[..., None])[..., 0]  # least-norm [β; u/w]
                 residual = np.abs(z - (Aw @ coef[..., None])[..., 0]).max(axis=-1)
+                blocks = coef[..., g:].reshape(coef.shape[:-1] + (n_ell, d))  # one block per ellipsoid
                 bound = np.fmax(
-                    np.abs(coef[..., :g]).max(axis=-1, initial=0.0), w * np.linalg.norm(coef[..., g:], axis=-1)
+                    np.abs(coef[..., :g]).max(axis=-1, initial=0.0), w * np.linalg.norm(blocks, axis=-1).max(axis=-1)
                 )
                 exact = usable & (residual <= 1e-12 * size) & np.isfinite(bound)
                 upper = np.where(exact, np.fmin(upper, bound), upper)

@@ -233,3 +233,29 @@ def test_bad_input_gets_one_line_errors(args, message):
 def test_order_is_validated():
     with pytest.raises(InputError, match=r"order: expected a number in \[2, 1000\], got 1"):
         ProbEllipsoidType(order=1)
+
+
+def test_the_tightness_scale_is_the_brute_force_gauge_quantile():
+    """``safeguard_core.analysis.coverage.scale_quantile`` (``validate``'s tightness) on sums of ellipsoids against
+    the gauge ``γ(z) = max_l lᵀz / h(l)`` of the centred set over 20,000 directions (a support-function identity):
+    the ``⌈pN⌉``-th smallest gauge, per step. Its decomposition bounds must use every part (a folded outer ellipsoid
+    gives gauges below the true ones)."""
+    from safeguard_core.analysis.coverage import nominal_probability, nominal_rank, scale_quantile
+
+    rng = np.random.default_rng(11)
+    T, n = 4, 400
+    sets = []
+    for _ in range(T):
+        s, _, _ = _random_set(rng, 2, k=3)
+        sets.append(s)
+    stacked = ProbEllipsoid.stack(sets)
+    pts = stacked.center + rng.normal(size=(n, T, 2)) * 0.5
+    got = scale_quantile(pts, stacked, 3.0)
+    a = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
+    dirs = np.stack([np.cos(a), np.sin(a)], -1)
+    rank = nominal_rank(nominal_probability(3.0), n)
+    for k, s in enumerate(sets):
+        h = s.support(dirs, 3.0) - dirs @ s.center
+        gauge = np.max((pts[:, k] - s.center) @ dirs.T / h, axis=-1)
+        want = np.sort(gauge)[rank - 1]
+        assert math.isclose(got[k], want, rel_tol=2e-4), (k, got[k], want)
