@@ -201,11 +201,13 @@ class PlanCoverage:
 
 def contains_many(sets: Any, points: np.ndarray, m: float) -> np.ndarray:
     """``sets.contains(points, m)`` for many rollouts ``points (n, T, d)`` against sets of batch ``(T,)``, with
-    the sure part decided first: a point ``c + E u`` with ``|u| <= 1 − 1e-9`` (β = 0) lies in the level-``m`` set
-    ``c + Gβ ⊕ E·ball`` by definition (``E`` from the set's own ``confidence_parts``). Only the other points (a
-    small fraction for Monte Carlo rollouts) go to ``contains``, packed per step (padded with the centre)."""
+    the sure part decided first: a point ``c + E u`` with ``|u| <= 1 − 1e-9`` (every other part at 0) lies in the
+    level-``m`` set ``c ⊕ Z(0, G) ⊕ Σ_j Ell(F_j) ⊕ Ell(E)`` by definition (``E`` the Gaussian part of the set's own
+    ``confidence_shapes``; not ``confidence_parts``, whose ``E`` may be an outer ellipsoid of bounded parts too).
+    Only the other points (a small fraction for Monte Carlo rollouts) go to ``contains``, packed per step (padded
+    with the centre)."""
     pts = np.asarray(points, dtype=float)
-    c, _, E = (np.asarray(a, float) for a in sets.confidence_parts(m))
+    c, _, _, E = (np.asarray(a, float) for a in sets.confidence_shapes(m))
     y = pts - c  # (n, T, d)
     w, V = np.linalg.eigh(E @ np.swapaxes(E, -1, -2))  # E Eᵀ = V diag(w) Vᵀ: inside iff yᵀ(EEᵀ)⁻¹y <= 1
     ok = w.min(axis=-1) > 1e-12 * np.maximum(w.max(axis=-1), 1e-300)  # (T,): a well-conditioned ellipse

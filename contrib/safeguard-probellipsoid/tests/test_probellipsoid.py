@@ -259,3 +259,23 @@ def test_the_tightness_scale_is_the_brute_force_gauge_quantile():
         gauge = np.max((pts[:, k] - s.center) @ dirs.T / h, axis=-1)
         want = np.sort(gauge)[rank - 1]
         assert math.isclose(got[k], want, rel_tol=2e-4), (k, got[k], want)
+
+
+def test_the_soundness_kits_shortcut_counts_what_contains_counts():
+    """``safeguard_core.testing.soundness.contains_many`` decides the points inside the Gaussian ellipsoid without
+    ``contains``: on sums of ellipsoids it must agree with ``contains`` point by point (an outer ellipsoid of the
+    bounded parts as its shortcut would count points outside the sum)."""
+    from safeguard_core.testing.soundness import contains_many
+
+    rng = np.random.default_rng(12)
+    sets = []
+    for _ in range(5):
+        s, _, _ = _random_set(rng, 2, k=3)
+        sets.append(ProbEllipsoid(s.center, s.shapes, s.covariance * 4.0))
+    stacked = ProbEllipsoid.stack(sets)
+    dirs = np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], -1)
+    size = np.max([stacked.support(np.broadcast_to(l, (5, 2)), 3.0) - stacked.center @ l for l in dirs], axis=0)
+    pts = stacked.center + rng.normal(size=(2000, 5, 2)) * 0.6 * size[:, None]
+    want = stacked.contains(pts, 3.0)
+    assert 0.2 < want.mean() < 0.8
+    np.testing.assert_array_equal(contains_many(stacked, pts, 3.0), want)
