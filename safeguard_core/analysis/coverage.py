@@ -268,7 +268,7 @@ def scale_quantile(points: np.ndarray, sets: ProbabilisticSet, m: float, p: floa
     unwrapped onto the centres). ``s_k`` is the ``⌈pN⌉``-th smallest gauge ``g(y) = inf{s > 0 : y − c_k ∈ s (X_k^m
     − c_k)}`` of the ``N`` points: 0 when that many points sit on the centre, infinity when that many lie off the
     set's affine hull (a degenerate set). The gauge of a convex set containing its centre is computed through the
-    set's interface alone, without a solver: bounds from ``support`` and ``confidence_parts`` decide most points,
+    set's interface alone, without a solver: bounds from ``support`` and ``confidence_shapes`` decide most points,
     and a bisection on each step's scale (geometric, to a relative ``TIGHTNESS_RTOL``) asks ``contains`` about
     the points the bounds leave open at each candidate scale, all steps in one call per round. The result holds
     to that precision on top of ``contains``'s own tolerance."""

@@ -666,7 +666,14 @@ def _extreme_points(c: np.ndarray, G: np.ndarray, E: np.ndarray, L: np.ndarray) 
 
 
 def _flat_parts(s: ProbabilisticSet, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]:
-    c, G, E = (np.asarray(a, float) for a in s.confidence_parts(m))
+    c, G, F, E = (np.asarray(a, float) for a in s.confidence_shapes(m))
+    if F.shape[-3] and np.any(F):
+        # the witnesses below are points c + Gβ + Eu of one ellipsoid: a folded outer ellipsoid would give points
+        # outside a sum of ellipsoids, i.e. false "hit" proofs
+        raise NotImplementedError(
+            f"brute-force checker oracle: expected sets c + Gβ + Eu, got {type(s).__name__} sets with "
+            f"{F.shape[-3]} bounded ellipsoid(s) (a sum of ellipsoids: see tests/test_ellipsoid_sums.py)"
+        )
     batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], E.shape[:-2])
     d, g = c.shape[-1], G.shape[-1]
     n = int(np.prod(batch, dtype=int))
@@ -827,7 +834,7 @@ def check_checker_sound_3d(checker: CollisionChecker, set_type: SetType | None =
         s = _wrap(st_, p)
         res = np.asarray(checker.disjoint(s, obs, M_LEVEL, footprint=f))
         rng = np.random.default_rng(seed)
-        pts = sample_level_set(exact_parts(s), M_LEVEL, 400, rng)
+        pts = sample_confidence_set(s, M_LEVEL, 400, rng)
         u = rng.normal(size=pts.shape)
         pts = pts + f * u / np.linalg.norm(u, axis=-1, keepdims=True)
         hit = np.zeros(res.shape, bool)

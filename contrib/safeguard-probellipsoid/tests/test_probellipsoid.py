@@ -279,3 +279,19 @@ def test_the_soundness_kits_shortcut_counts_what_contains_counts():
     want = stacked.contains(pts, 3.0)
     assert 0.2 < want.mean() < 0.8
     np.testing.assert_array_equal(contains_many(stacked, pts, 3.0), want)
+
+
+def test_the_checker_kit_samples_the_sum_or_refuses(session):
+    """``check_checker_sound_3d`` samples the level set from its own parts, so the exact checker passes on
+    probellipsoid sets; the 2-D brute-force oracle, whose witnesses are points of one ellipsoid, refuses sets with
+    bounded ellipsoids in one line instead of reading a folded outer ellipsoid as the set."""
+    from safeguard_core.contract.world import Box
+    from safeguard_core.testing.sets import brute_force_2d, check_checker_sound_3d
+
+    exact = session.build("collision_checker", "exact", {})
+    st_ = session.build("set_type", "probellipsoid", {})
+    check_checker_sound_3d(exact, st_, examples=10)
+    s = st_.wrap(np.zeros((1, 2)), np.eye(2)[None] * 0.3, np.eye(2)[None] * 0.01)
+    with pytest.raises(NotImplementedError, match="1 bounded ellipsoid") as err:
+        brute_force_2d(s, [Box(np.ones(2), np.ones(2))], 3.0, 0.0)
+    assert "\n" not in str(err.value)
