@@ -21,6 +21,7 @@ from typing import Any, ClassVar, NamedTuple, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from .errors import InputError
 from .world import Obstacle, World
 
 
@@ -335,18 +336,35 @@ def outer_ellipsoid(shapes: np.ndarray, weights: np.ndarray | None = None) -> np
     equality at ``w_j ∝ a_j``, so every weight gives a sound bound and the sum's support in a direction ``l`` is
     the least of them, reached at ``w_j ∝ √(lᵀQ_j l)``). Default weights ``w_j ∝ √tr Q_j``: the trace-minimal
     bound. ``weights (..., k)`` broadcast with the batch (several weightings of one sum in one call)."""
-    Q = np.asarray(shapes, dtype=float)
+    try:
+        Q = np.asarray(shapes, dtype=float)
+        w_in = None if weights is None else np.asarray(weights, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError("outer_ellipsoid: expected arrays of numbers (shape matrices, weights)") from None
+    if Q.ndim < 3 or Q.shape[-1] != Q.shape[-2]:
+        raise InputError(f"outer_ellipsoid: expected shape matrices of shape (..., k, d, d), got shape {Q.shape}")
     size = np.einsum("...kii->...k", Q)
-    if weights is None:
-        w = np.sqrt(size)
+    trace_weights = np.sqrt(np.clip(size, 0.0, None))
+    if w_in is None:
+        w = trace_weights
     else:
-        w = np.asarray(weights, dtype=float)
-        both = np.broadcast_shapes(size.shape, w.shape)
-        size, w = np.broadcast_to(size, both), np.broadcast_to(w, both)
+        w = w_in
+        try:
+            both = np.broadcast_shapes(size.shape, w.shape)
+        except ValueError:
+            raise InputError(
+                f"outer_ellipsoid: expected weights broadcastable to {size.shape}, got shape {w.shape}"
+            ) from None
+        size, trace_weights, w = (np.broadcast_to(a, both) for a in (size, trace_weights, w))
+        # non-finite weights count as 0; weights that give no non-zero part a weight are no weighting at all (every
+        # direction's best weights can be all zero in round-off): the trace weights instead, so the bound stays sound
+        w = np.where(np.isfinite(w), np.abs(w), 0.0)
+        given = np.sum(np.where(size > 0, w, 0.0), axis=-1, keepdims=True)
+        w = np.where(given > 0, w, trace_weights)
     # a zero ellipsoid takes no weight (its term is 0); any other keeps a positive one (floored at 1e-6 of the
     # total: the bound stays sound, and finite); all zero: the sum is the point 0
-    total = np.sum(np.where(size > 0, np.abs(w), 0.0), axis=-1, keepdims=True)
-    w = np.where(size > 0, np.maximum(np.abs(w), 1e-6 * total), 0.0)
+    total = np.sum(np.where(size > 0, w, 0.0), axis=-1, keepdims=True)
+    w = np.where(size > 0, np.maximum(w, 1e-6 * total), 0.0)
     w = w / np.where(total > 0, np.sum(w, axis=-1, keepdims=True), 1.0)
     inv = np.divide(1.0, w, out=np.zeros_like(w), where=w > 0)
     return np.asarray(np.einsum("...k,...kij->...ij", inv, Q), dtype=float)
@@ -479,6 +497,7 @@ class ProbabilisticSet(abc.ABC):
         :meth:`confidence_shapes`: ``c + G β + Σ_j F_j u_j``, the first half with ``β`` at box vertices and every
         ``u_j`` on its sphere, then ``β`` uniform in the box and ``u_j`` uniform in the ball. A type whose bounded
         part is some other shape overrides it."""
+        _check_draws("sample_bounded", n)
         c, G, F, _ = self.confidence_shapes(1.0)
         batch = np.broadcast_shapes(np.shape(c)[:-1], np.shape(G)[:-2], np.shape(F)[:-3])
         half = (n + 1) // 2
@@ -499,6 +518,7 @@ class ProbabilisticSet(abc.ABC):
         level 1), ``z`` standard normal."""
         from scipy.stats import chi2  # only the kit samples: keep the contract's import light
 
+        _check_draws("sample_gaussian", n)
         c, _, _, E = self.confidence_shapes(1.0)
         d = int(np.shape(c)[-1])
         r = float(np.sqrt(chi2.ppf(math.erf(1.0 / math.sqrt(2.0)), d)))
@@ -547,6 +567,11 @@ class ProbabilisticSet(abc.ABC):
         axes = np.swapaxes(axes, -3, -2).reshape(axes.shape[:-3] + (axes.shape[-2], -1))
         b = np.broadcast_shapes(G.shape[:-2], axes.shape[:-2])
         return c, np.concatenate([np.broadcast_to(G, b + G.shape[-2:]), np.broadcast_to(axes, b + axes.shape[-2:])], -1)
+
+
+def _check_draws(name: str, n: Any) -> None:
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"{name}: expected a number of draws n >= 1, got {n!r}")
 
 
 def sqrt_psd(Q: np.ndarray) -> np.ndarray:

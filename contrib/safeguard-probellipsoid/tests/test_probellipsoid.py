@@ -222,12 +222,54 @@ def test_operations_are_exact_where_the_math_is():
         ((np.array([np.nan, 0.0]), None, None), "finite"),
         ((np.zeros(2), None, np.array([[1.0, 0.0], [0.0, -1.0]])), "positive semi-definite"),
         ((np.zeros((3, 2)), None, np.zeros((2, 2, 2))), "do not broadcast"),
+        ((np.array([True, False]), None, None), "got booleans"),
+        ((np.zeros(2), np.array([[1e200], [0.0]]), None), "the bound overflows"),
     ],
 )
 def test_bad_input_gets_one_line_errors(args, message):
     with pytest.raises(InputError, match=message) as err:
         ProbEllipsoid.from_parts(*args)
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda s: s.support(np.ones(2), -3.0), r"confidence level m in \(0, 8\], got -3"),
+        (lambda s: s.contains(np.ones(2), float("nan")), "confidence level"),
+        (lambda s: s.box("a"), "confidence level"),
+        (lambda s: s.relevel(np.ones((2, 3)), 0), "confidence level"),
+        (lambda s: s.support(np.ones((5, 2)), 3.0), r"batch shape \(5,\) does not broadcast with \(2, 3\)"),
+        (lambda s: s.contains("p", 3.0), "expected an array of numbers, got str"),
+        (lambda s: s.linear_map(np.ones((2, 3))), r"expected shape \(\.\.\., d', 2\)"),
+        (lambda s: s.project(0), "list of coordinate indices"),
+        (lambda s: s.project([0.5]), "integer indices"),
+        (lambda s: s.reduce(float("inf")), "finite order >= 1"),
+        (lambda s: s.reduce(0.5), "finite order >= 1"),
+        (lambda s: s[5], "bad batch index 5"),
+        (lambda s: ProbEllipsoid.stack(s), "expected a list of ProbEllipsoid sets"),
+        (lambda s: s.sample_bounded(np.random.default_rng(0), -1), "number of draws n >= 1"),
+        (lambda s: ProbEllipsoid.from_parts(np.zeros(2), m=-1.0), "confidence level"),
+    ],
+)
+def test_bad_arguments_to_operations_get_one_line_errors(call, message):
+    rng = np.random.default_rng(0)
+    s = ProbEllipsoid.from_parts(rng.normal(size=(2, 3, 2)), rng.normal(size=(2, 3, 2, 2)), np.eye(2) * 0.1)
+    with pytest.raises(InputError, match=message) as err:
+        call(s)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("weights", [[0.0, 0.0], [np.nan, 1.0], [np.inf, 1.0]])
+def test_outer_ellipsoid_stays_sound_for_degenerate_weights(weights):
+    """Weights that are all zero or not finite (a direction's best weights can round to 0 for flat parts) still
+    give an ellipsoid holding the sum: support >= the sum of supports (derived)."""
+    from safeguard_core.contract.kinds import outer_ellipsoid
+
+    Q = np.array([np.diag([1.0, 0.0]), np.diag([0.0, 1.0])])
+    l = np.random.default_rng(1).normal(size=(100, 2))
+    out = outer_ellipsoid(Q, np.array(weights))
+    assert np.all(np.sqrt(np.einsum("ni,ij,nj->n", l, out, l)) >= np.abs(l).sum(-1) * (1 - 1e-9))
 
 
 def test_order_is_validated():

@@ -54,6 +54,8 @@ def cauchy_schwarz_shape(G: np.ndarray) -> np.ndarray:
 
 
 def _as_float(name: str, value: Any, min_ndim: int) -> np.ndarray:
+    if np.asarray(value).dtype.kind == "b":
+        raise InputError(f"{name}: expected an array of numbers, got booleans")
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -62,6 +64,28 @@ def _as_float(name: str, value: Any, min_ndim: int) -> np.ndarray:
         raise InputError(f"{name}: expected at least {min_ndim} dimension(s), got shape {a.shape}")
     if not np.all(np.isfinite(a)):
         raise InputError(f"{name}: expected finite numbers, got NaN or infinity")
+    return a
+
+
+def _level(what: str, m: Any) -> float:
+    if isinstance(m, (bool, np.bool_)) or not is_number(m) or not (math.isfinite(float(m)) and 0 < float(m) <= M_MAX):
+        raise InputError(f"{what}: expected a confidence level m in (0, {M_MAX:g}], got {m!r}")
+    return float(m)
+
+
+def _argument(what: str, value: Any, d: int, batch: tuple[int, ...], tail: int = 1) -> np.ndarray:
+    """``value`` as a float array whose last axis has length ``d`` and whose batch dims broadcast with ``batch``."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: expected an array of numbers, got {type(value).__name__}") from None
+    if a.ndim < tail or a.shape[-1] != d:
+        want = "(..., d', " + str(d) + ")" if tail == 2 else f"(..., {d})"
+        raise InputError(f"{what}: expected shape {want}, got shape {a.shape}")
+    try:
+        np.broadcast_shapes(a.shape[: a.ndim - tail], batch)
+    except ValueError:
+        raise InputError(f"{what}: batch shape {a.shape[: a.ndim - tail]} does not broadcast with {batch}") from None
     return a
 
 
@@ -95,6 +119,8 @@ class ProbEllipsoid(ProbabilisticSet):
         :func:`cauchy_schwarz_shape`) and ``Σ (..., d, d)`` or None (validated: shapes, finiteness, PSD)."""
         if options:
             raise InputError(f"probellipsoid set: unknown option(s) {', '.join(sorted(options))}; accepted: m")
+        if validate:
+            _level("probellipsoid set", m)
         c = _as_float("probellipsoid center", center, 1) if validate else np.asarray(center, dtype=float)
         d = c.shape[-1]
         if d < 1:
@@ -122,7 +148,13 @@ class ProbEllipsoid(ProbabilisticSet):
                 f"covariance {S.shape[:-2]} do not broadcast"
             ) from None
         if G.shape[-1] and np.any(G != 0):
-            Q = cauchy_schwarz_shape(G)[..., None, :, :]
+            with np.errstate(over="ignore", invalid="ignore"):
+                Q = cauchy_schwarz_shape(G)[..., None, :, :]
+            if validate and not np.all(np.isfinite(Q)):
+                raise InputError(
+                    "probellipsoid generators: expected generators whose ellipsoid bound is finite, got "
+                    f"generators of magnitude up to {float(np.max(np.abs(G))):g} (the bound overflows)"
+                )
         else:
             Q = np.zeros(G.shape[:-2] + (0, d, d))
         c = np.broadcast_to(c, batch + (d,))
@@ -162,17 +194,19 @@ class ProbEllipsoid(ProbabilisticSet):
         idx = index if isinstance(index, tuple) else (index,)
         if any(i is Ellipsis for i in idx) or len(idx) > len(self.batch_shape):
             raise InputError(f"probellipsoid: expected at most {len(self.batch_shape)} batch indices, got {index!r}")
-        return type(self)(self._c[idx], self._Q[idx], self._S[idx])
+        try:
+            return type(self)(self._c[idx], self._Q[idx], self._S[idx])
+        except (IndexError, TypeError) as exc:
+            raise InputError(
+                f"probellipsoid: bad batch index {index!r} for batch shape {self.batch_shape}: {exc}"
+            ) from None
 
     def __repr__(self) -> str:
         return f"ProbEllipsoid(batch={self.batch_shape}, d={self.dim}, ellipsoids={self._Q.shape[-3]})"
 
     # -- exact operations -----------------------------------------------------------------------------
     def _matrix(self, M: Any) -> np.ndarray:
-        M = np.asarray(M, dtype=float)
-        if M.ndim < 2 or M.shape[-1] != self.dim:
-            raise InputError(f"linear_map: expected a matrix of shape (..., d', {self.dim}), got shape {M.shape}")
-        return M
+        return _argument("linear_map", M, self.dim, self.batch_shape, tail=2)
 
     def linear_map(self, M: np.ndarray) -> "ProbEllipsoid":
         """``{M x}``: ``c → Mc``, ``Q_j → M Q_j Mᵀ``, ``Σ → M Σ Mᵀ`` (exact)."""
@@ -214,9 +248,7 @@ class ProbEllipsoid(ProbabilisticSet):
         return out.minkowski_sum(type(self).from_parts(zero, generators, covariance, validate=False))
 
     def translate(self, v: np.ndarray) -> "ProbEllipsoid":
-        v = np.asarray(v, dtype=float)
-        if v.ndim < 1 or v.shape[-1] != self.dim:
-            raise InputError(f"translate: expected a vector of shape (..., {self.dim}), got shape {v.shape}")
+        v = _argument("translate", v, self.dim, self.batch_shape)
         c = self._c + v
         b = c.shape[:-1]
         return type(self)(
@@ -225,17 +257,20 @@ class ProbEllipsoid(ProbabilisticSet):
 
     def project(self, dims: Sequence[int]) -> "ProbEllipsoid":
         """The coordinates ``dims`` (exact: rows and columns of every shape matrix and of ``Σ``)."""
-        idx = np.asarray(list(dims), dtype=int)
-        if idx.ndim != 1 or idx.size == 0 or np.any((idx < 0) | (idx >= self.dim)):
-            raise InputError(f"project: expected indices in [0, {self.dim}), got {list(dims)}")
+        try:
+            idx = np.asarray(list(dims))
+        except TypeError:
+            raise InputError(f"project: expected a list of coordinate indices, got {dims!r}") from None
+        if idx.dtype.kind not in "iu" or idx.ndim != 1 or idx.size == 0 or np.any((idx < 0) | (idx >= self.dim)):
+            raise InputError(f"project: expected integer indices in [0, {self.dim}), got {list(dims)}")
         return type(self)(self._c[..., idx], self._Q[..., idx[:, None], idx], self._S[..., idx[:, None], idx])
 
     # -- bounded enclosure ----------------------------------------------------------------------------
     def reduce(self, order: float) -> "ProbEllipsoid":
         """At most ``max(1, floor(order))`` bounded ellipsoids: the largest (by trace) kept, the rest folded into
         their trace-minimal outer ellipsoid. Sound; unchanged when already small enough."""
-        if not is_number(order) or not order > 0:
-            raise InputError(f"reduce: expected an order > 0, got {order!r}")
+        if isinstance(order, (bool, np.bool_)) or not is_number(order) or not (1 <= float(order) < math.inf):
+            raise InputError(f"reduce: expected a finite order >= 1, got {order!r}")
         keep = max(1, int(math.floor(float(order) + 1e-9)))
         k = self._Q.shape[-3]
         if k <= keep:
@@ -248,7 +283,8 @@ class ProbEllipsoid(ProbabilisticSet):
 
     # -- confidence queries ---------------------------------------------------------------------------
     def radius(self, m: float) -> float:
-        return chi2_radius(m, self.dim)
+        """``√χ²_d⁻¹(erf(m/√2))`` for this set's dimension (``m`` checked)."""
+        return chi2_radius(_level("probellipsoid", m), self.dim)
 
     def confidence_shapes(self, m: float) -> ConfidenceShapes:
         """``c``, no generators, the bounded ellipsoids' factors ``Q_j^{1/2}`` and the Gaussian ``E = r Σ^{1/2}``."""
@@ -259,9 +295,7 @@ class ProbEllipsoid(ProbabilisticSet):
 
     def support(self, direction: np.ndarray, m: float) -> np.ndarray:
         """``h(l) = lᵀc + Σ_j √(lᵀQ_j l) + r √(lᵀΣl)`` (the support of a sum is the sum of supports)."""
-        l = np.asarray(direction, dtype=float)
-        if l.ndim < 1 or l.shape[-1] != self.dim:
-            raise InputError(f"support: expected direction of shape (..., {self.dim}), got shape {l.shape}")
+        l = _argument("support", direction, self.dim, self.batch_shape)
         bounded = np.sqrt(np.clip(np.einsum("...i,...kij,...j->...k", l, self._Q, l), 0.0, None)).sum(-1)
         gauss = np.sqrt(np.clip(np.einsum("...i,...ij,...j->...", l, self._S, l), 0.0, None))
         return np.einsum("...i,...i->...", l, self._c) + bounded + self.radius(m) * gauss
@@ -269,13 +303,20 @@ class ProbEllipsoid(ProbabilisticSet):
     def box(self, m: float) -> tuple[np.ndarray, np.ndarray]:
         """Per-coordinate box ``c ± (Σ_j √Q_j,ii + m √Σ_ii)``: the bounded part exactly, the Gaussian part at m
         sigma per coordinate (the paper's interval hull, as the probabilistic zonotope's ``box``)."""
+        m = _level("box", m)
         half = np.sqrt(np.clip(np.einsum("...kii->...ki", self._Q), 0.0, None)).sum(-2)
         half = half + m * np.sqrt(np.clip(np.einsum("...ii->...i", self._S), 0.0, None))
         return self._c - half, self._c + half
 
     def relevel(self, levels: np.ndarray, m: float) -> "ProbEllipsoid":
         """The level-``levels`` sets as level-``m`` sets: ``Σ`` scaled by ``(r(levels) / r(m))²``."""
-        lv = np.asarray(levels, dtype=float)
+        m = _level("relevel", m)
+        try:
+            lv = np.asarray(levels, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(
+                f"relevel: expected confidence levels in (0, {M_MAX:g}], got {type(levels).__name__}"
+            ) from None
         if not np.all(np.isfinite(lv) & (lv > 0) & (lv <= M_MAX)):
             raise InputError(f"relevel: expected confidence levels in (0, {M_MAX:g}], got {lv.ravel()[:4].tolist()}")
         try:
@@ -295,9 +336,7 @@ class ProbEllipsoid(ProbabilisticSet):
         ``max_j √(y_jᵀA_j⁻¹y_j) <= 1`` proves it inside. The update ``w_j ∝ √(lᵀA_j l)``, ``l = Q_w⁻¹y`` (the
         best weights for the direction ``l``) drives both tests to the same number. Non-finite points or sets:
         False."""
-        p = np.asarray(points, dtype=float)
-        if p.ndim < 1 or p.shape[-1] != self.dim:
-            raise InputError(f"contains: expected points of shape (..., {self.dim}), got shape {p.shape}")
+        p = _argument("contains", points, self.dim, self.batch_shape)
         d = self.dim
         batch = np.broadcast_shapes(p.shape[:-1], self.batch_shape)
         A = np.concatenate([self._Q, (self.radius(m) ** 2 * self._S)[..., None, :, :]], axis=-3)
@@ -312,32 +351,40 @@ class ProbEllipsoid(ProbabilisticSet):
         inside[todo[zero]] = np.all(y[zero] == 0, axis=-1)
         todo, y, A = todo[~zero], y[~zero], A[~zero]
         w = outer_weights(A)
+        l = y.copy()
         for _ in range(CONTAINS_ITERATIONS):
             if not todo.size:
                 break
-            l = _solve_psd(np.einsum("nk,nkij->nij", np.divide(1.0, w, out=np.zeros_like(w), where=w > 0), A), y)
+            inv = np.divide(1.0, w, out=np.zeros_like(w), where=w > 0)
+            Qw = np.einsum("nk,nkij->nij", inv, A)
+            l = _solve_psd(Qw, y)
             out = np.einsum("ni,ni->n", y, l) > (1.0 + CONTAINS_TOL) ** 2
             a = np.sqrt(np.clip(np.einsum("ni,nkij,nj->nk", l, A, l), 0.0, None))
             parts = np.where(w > 0, a / np.maximum(w, 1e-300), 0.0)
-            isin = np.max(parts, axis=-1) <= 1.0 + CONTAINS_TOL
+            # the parts y_j = A_j l / w_j sum to Q_w l: a proof of "inside" only where that is y
+            residual = np.linalg.norm(np.einsum("nij,nj->ni", Qw, l) - y, axis=-1)
+            # (to 1e-7 of the set's size Σ_j √tr A_j: within CONTAINS_TOL of a point of the set)
+            exact = residual <= 1e-7 * np.sqrt(np.clip(np.einsum("nkii->nk", A), 0.0, None)).sum(-1)
+            isin = (np.max(parts, axis=-1) <= 1.0 + CONTAINS_TOL) & exact
             decided = out | isin
             inside[todo[isin & ~out]] = True
             keep = ~decided
-            todo, y, A = todo[keep], y[keep], A[keep]
+            todo, y, A, l = todo[keep], y[keep], A[keep], l[keep]
             total = np.sum(a[keep], axis=-1, keepdims=True)
             w = np.where(total > 0, a[keep] / np.where(total > 0, total, 1.0), w[keep])
             # a part of non-zero size keeps a weight >= 1e-9 (a zero one would make Q_w infinite)
             w = np.where(np.einsum("nkii->nk", A) > 0, np.maximum(w, 1e-9), 0.0)
             w = w / np.sum(w, axis=-1, keepdims=True)
-        if todo.size:  # undecided after the iterations: on the boundary to within CONTAINS_TOL
-            Qw = np.einsum("nk,nkij->nij", np.divide(1.0, w, out=np.zeros_like(w), where=w > 0), A)
-            inside[todo] = np.einsum("ni,ni->n", y, _solve_psd(Qw, y)) <= (1.0 + CONTAINS_TOL) ** 2
+        for i in range(todo.size):  # undecided (slow convergence near the boundary): the concave program itself
+            inside[todo[i]] = not _separated(y[i], A[i], l[i])
         return inside.reshape(batch)
 
     # -- batching -------------------------------------------------------------------------------------
     @classmethod
     def stack(cls, sets: Sequence[ProbabilisticSet]) -> "ProbEllipsoid":
         """Stack along a new trailing batch axis (time); ellipsoid counts are padded with zero ellipsoids."""
+        if not isinstance(sets, (list, tuple)):
+            raise InputError(f"stack: expected a list of ProbEllipsoid sets, got {type(sets).__name__}")
         sets = list(sets)
         if not sets or not all(isinstance(s, ProbEllipsoid) for s in sets):
             raise InputError(f"stack: expected ProbEllipsoid sets, got {sorted({type(s).__name__ for s in sets})}")
@@ -358,6 +405,29 @@ class ProbEllipsoid(ProbabilisticSet):
         c = np.stack([np.broadcast_to(s._c, b + (d,)) for s in pe], axis=len(b))
         S = np.stack([np.broadcast_to(s._S, b + (d, d)) for s in pe], axis=len(b))
         return cls(c, np.stack(Qs, axis=len(b)), S)
+
+
+def _separated(y: np.ndarray, A: np.ndarray, l0: np.ndarray) -> bool:
+    """Whether ``y (d,)`` lies outside ``Σ_j Ell(A_j)`` (``A (k, d, d)``) by more than ``CONTAINS_TOL`` of the set's
+    size ``Σ_j √tr A_j`` (flat parts' round-off directions are noise at that scale): the maximum over ``|l| <= 1``
+    of the concave ``φ(l) = lᵀy − Σ_j √(lᵀA_j l)`` (scipy's SLSQP, started at ``l0``; a local maximum of a concave
+    function is the global one) exceeds that."""
+    from scipy.optimize import minimize
+
+    def phi(l: np.ndarray) -> tuple[float, np.ndarray]:
+        q = np.sqrt(np.clip(np.einsum("i,kij,j->k", l, A, l), 1e-300, None))
+        grad = y - np.einsum("kij,j,k->i", A, l, 1.0 / q)  # ∇φ: y − Σ_j A_j l / √(lᵀA_j l)
+        return -(float(l @ y) - float(q.sum())), -grad
+
+    start = l0 / max(float(np.linalg.norm(l0)), 1e-300)
+    unit_ball = {"type": "ineq", "fun": lambda l: 1.0 - l @ l, "jac": lambda l: -2.0 * l}
+    options = {"ftol": 1e-15, "maxiter": 500}
+    best = minimize(phi, start, jac=True, method="SLSQP", constraints=[unit_ball], options=options)
+    l = best.x if np.all(np.isfinite(best.x)) else start
+    extent = float(np.sqrt(np.clip(np.einsum("i,kij,j->k", l, A, l), 0.0, None)).sum())
+    size = float(np.sqrt(np.clip(np.einsum("kii->k", A), 0.0, None)).sum())  # the set's size, as for the residual
+    gap = float(l @ y) - extent
+    return gap > CONTAINS_TOL * size
 
 
 def _solve_psd(Q: np.ndarray, y: np.ndarray) -> np.ndarray:
