@@ -337,3 +337,25 @@ def test_the_checker_kit_samples_the_sum_or_refuses(session):
     with pytest.raises(NotImplementedError, match="1 bounded ellipsoid") as err:
         brute_force_2d(s, [Box(np.ones(2), np.ones(2))], 3.0, 0.0)
     assert "\n" not in str(err.value)
+
+
+def test_flat_parts_perpendicular_to_a_scan_direction_are_not_cleared(session):
+    """Regression (hostile review): two flat ellipses in the plane perpendicular to one of the exact checker's
+    refinement directions. There every part's ``lᵀQ_j l`` rounds to 0 or below; all-zero best weights once
+    collapsed the outer bound to the centre, and a box inside the sum (witness ``|u_1| = |u_2| = 0.945``) was called
+    disjoint."""
+    from safeguard_core.contract.world import Box
+    from safeguard_reference.checkers import _hemisphere
+
+    l = _hemisphere()[9]
+    a = np.cross(l, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(l, a)
+    M1, M2 = np.outer(a, a) + 0.1 * np.outer(b, b), np.outer(b, b) + 0.1 * np.outer(a, a)
+    ball = session.build("set_type", "probellipsoid", {}).wrap(np.zeros(3), np.eye(3))  # Ell(3 I)
+    s = ball.linear_map(M1 / np.sqrt(3)).minkowski_sum(ball.linear_map(M2 / np.sqrt(3))).translate(np.zeros((1, 3)))
+    x = 0.95 * (a + b)
+    u = np.linalg.lstsq(np.hstack([M1, M2]), x, rcond=None)[0]
+    assert np.allclose(np.hstack([M1, M2]) @ u, x) and max(np.linalg.norm(u[:3]), np.linalg.norm(u[3:])) < 1
+    exact = session.build("collision_checker", "exact", {})
+    assert not exact.disjoint(s, [Box(x, np.full(3, 0.01))], 3.0)[0]
