@@ -134,14 +134,14 @@ def layer_api_pages(core: Path = CORE_DIR) -> dict[str, str]:
     pages["index.rst"] = (
         "API reference\n=============\n\n"
         "Generated from the docstrings, one page per layer of the :doc:`architecture map <../architecture>`, bottom "
-        "first (a layer imports only the layers before it), then the reference plugins and the two contrib "
+        "first (a layer imports only the layers before it), then the reference plugins and the contrib "
         "distributions. The interfaces a plugin implements are in :mod:`safeguard_core.contract.kinds` (and, one "
         "per kind, in :doc:`../kinds/index`). This index and the layer pages are written by "
         "``docs/sphinxext/safeguard_docs.py`` from ``safeguard_core.layers``.\n\n"
         ".. automodule:: safeguard_core\n\n.. automodule:: safeguard_core.layers\n\n"
         f".. toctree::\n   :caption: The layers\n   :maxdepth: 2\n\n{toc}\n\n"
         ".. toctree::\n   :caption: Plugins\n   :maxdepth: 2\n\n"
-        "   safeguard_reference\n   safeguard_ukf\n   safeguard_quadrotor\n"
+        "   safeguard_reference\n   safeguard_ukf\n   safeguard_quadrotor\n   safeguard_probellipsoid\n"
     )
     return pages
 

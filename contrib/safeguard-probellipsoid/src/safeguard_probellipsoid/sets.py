@@ -47,7 +47,7 @@ def chi2_radius(m: float, d: int) -> float:
 def cauchy_schwarz_shape(G: np.ndarray) -> np.ndarray:
     """Shape matrix ``Q (..., d, d)`` of an ellipsoid holding the zonotope ``Z(0, G)``, ``G (..., d, g)``:
     ``Q = (Σ_i |g_i|) Σ_i g_i g_iᵀ / |g_i|`` (zero columns skipped). Sound: for every ``l``,
-    ``h_Z(l)² = (Σ_i |lᵀg_i|)² <= (Σ_i |g_i|)(Σ_i (lᵀg_i)²/|g_i|) = lᵀQl`` (Cauchy–Schwarz with weights |g_i|)."""
+    ``h_Z(l)² = (Σ_i |lᵀg_i|)² <= (Σ_i |g_i|)(Σ_i (lᵀg_i)²/|g_i|) = lᵀQl`` (Cauchy–Schwarz with weights ``|g_i|``)."""
     norms = np.linalg.norm(G, axis=-2)  # (..., g)
     inv = np.divide(1.0, norms, out=np.zeros_like(norms), where=norms > 0)
     return np.sum(norms, axis=-1)[..., None, None] * ((G * inv[..., None, :]) @ np.swapaxes(G, -1, -2))
