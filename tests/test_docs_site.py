@@ -20,8 +20,8 @@ from safeguard_core.contract.hooks import HOOK_OF_KIND  # noqa: E402
 PACKAGES = {
     "safeguard_core": ROOT / "safeguard_core",
     "safeguard_reference": ROOT / "plugins" / "safeguard_reference",
-    "safeguard_ukf": ROOT / "contrib" / "safeguard-ukf" / "src" / "safeguard_ukf",
-    "safeguard_quadrotor": ROOT / "contrib" / "safeguard-quadrotor" / "src" / "safeguard_quadrotor",
+    # every contrib distribution's packages (a new distribution needs its API page)
+    **{p.name: p for p in sorted((ROOT / "contrib").glob("*/src/*")) if (p / "__init__.py").is_file()},
 }
 NOT_DOCUMENTED = {"safeguard_core.__main__"}  # running it is the command line; importing it would run it
 

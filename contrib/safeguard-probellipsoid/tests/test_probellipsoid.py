@@ -345,9 +345,11 @@ def test_flat_parts_perpendicular_to_a_scan_direction_are_not_cleared(session):
     collapsed the outer bound to the centre, and a box inside the sum (witness ``|u_1| = |u_2| = 0.945``) was called
     disjoint."""
     from safeguard_core.contract.world import Box
-    from safeguard_reference.checkers import _hemisphere
 
-    l = _hemisphere()[9]
+    # the 10th of the exact checker's 512 Fibonacci hemisphere directions, written out
+    i, n = 9.5, 512
+    z, phi = i / n, math.pi * (1 + math.sqrt(5)) * i
+    l = np.array([math.sqrt(1 - z * z) * math.cos(phi), math.sqrt(1 - z * z) * math.sin(phi), z])
     a = np.cross(l, [1.0, 0.0, 0.0])
     a /= np.linalg.norm(a)
     b = np.cross(l, a)
