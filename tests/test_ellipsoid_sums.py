@@ -254,3 +254,17 @@ def test_bad_bounded_ellipsoids_get_one_line_errors(F, E, message):
     with pytest.raises(InputError, match=message) as err:
         EXACT.disjoint(sets, [Box(np.ones(2) * 5, np.ones(2))], 3.0)
     assert "\n" not in str(err.value)
+
+
+def test_confidence_enclosure_broadcasts_shared_bounded_ellipsoids():
+    """Bounded ellipsoids shared by the whole batch (``F (1, k, d, d)`` beside ``E (n, d, d)``): the boxed enclosure
+    has the batch's shape and holds every set (support comparison in 200 directions)."""
+    rng = np.random.default_rng(4)
+    F = rng.normal(size=(1, 2, 2, 2)) * 0.3
+    E = rng.normal(size=(3, 2, 2)) * 0.2
+    s = EllipsoidSum(rng.normal(size=(3, 2)), np.zeros((3, 2, 0)), F, E)
+    c, G = s.confidence_enclosure(3.0)
+    assert G.shape == (3, 2, 6)
+    for l in rng.normal(size=(200, 2)):
+        h_box = c @ l + np.abs(np.einsum("ndg,d->ng", G, l)).sum(-1)
+        assert np.all(h_box >= s.support(np.broadcast_to(l, (3, 2)), 3.0) - 1e-12)

@@ -561,7 +561,11 @@ class ProbabilisticSet(abc.ABC):
         (bounded and Gaussian) boxed along its eigen-axes."""
         c, G, F, E = (np.asarray(a, dtype=float) for a in self.confidence_shapes(m))
         # F F^T's eigen-decomposition boxes each ellipsoid along its axes
-        shapes = np.concatenate([F, E[..., None, :, :]], axis=-3)
+        fb = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
+        shapes = np.concatenate(
+            [np.broadcast_to(F, fb + F.shape[-3:]), np.broadcast_to(E[..., None, :, :], fb + (1,) + E.shape[-2:])],
+            axis=-3,
+        )
         w, V = np.linalg.eigh(shapes @ np.swapaxes(shapes, -1, -2))
         axes = V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]  # (..., k+1, d, d)
         axes = np.swapaxes(axes, -3, -2).reshape(axes.shape[:-3] + (axes.shape[-2], -1))
