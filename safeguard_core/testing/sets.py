@@ -656,37 +656,47 @@ def _directions_3d(K: int) -> np.ndarray:
 
 
 def _extreme_points(c: np.ndarray, G: np.ndarray, E: np.ndarray, L: np.ndarray) -> np.ndarray:
-    """``(n, K, d)``: for each direction ``l``, the point ``c + Gβ + E u`` with β the vertex ``sign(Gᵀl)`` and ``u``
-    the unit vector ``Eᵀl/|Eᵀl|`` (a boundary point of ``S``; ``u = 0`` where ``Eᵀl = 0``)."""
+    """``(n, K, d)``: for each direction ``l``, the point ``c + Gβ + Σ_j E_j u_j`` with β the vertex ``sign(Gᵀl)`` and
+    ``u_j`` the unit vector ``E_jᵀl/|E_jᵀl|`` (a boundary point of ``S``, the sum of every part's support point;
+    ``u_j = 0`` where ``E_jᵀl = 0``). ``E (n, J, d, d)``: every ellipsoid, bounded ones and the Gaussian one."""
     beta = np.sign(L @ G)  # (n, K, g)
-    u = L @ E
+    u = L @ E  # (n, J, K, d): rows l_kᵀ E_j
     nu = np.linalg.norm(u, axis=-1, keepdims=True)
     u = np.divide(u, nu, out=np.zeros_like(u), where=nu > 0)
-    return c[:, None, :] + beta @ np.swapaxes(G, -1, -2) + u @ np.swapaxes(E, -1, -2)
+    return c[:, None, :] + beta @ np.swapaxes(G, -1, -2) + np.sum(u @ np.swapaxes(E, -1, -2), axis=1)
 
 
 def _flat_parts(s: ProbabilisticSet, m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]:
+    """``(c (n, d), G (n, d, g), E (n, J, d, d), batch)``: the level-``m`` set's own parts (``confidence_shapes``),
+    flat over the batch; ``E`` stacks every ellipsoid, the bounded ones first and the Gaussian one last."""
     c, G, F, E = (np.asarray(a, float) for a in s.confidence_shapes(m))
-    if F.shape[-3] and np.any(F):
-        # the witnesses below are points c + Gβ + Eu of one ellipsoid: a folded outer ellipsoid would give points
-        # outside a sum of ellipsoids, i.e. false "hit" proofs
-        raise NotImplementedError(
-            f"brute-force checker oracle: expected sets c + Gβ + Eu, got {type(s).__name__} sets with "
-            f"{F.shape[-3]} bounded ellipsoid(s) (a sum of ellipsoids: see tests/test_ellipsoid_sums.py)"
-        )
-    batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], E.shape[:-2])
+    batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], F.shape[:-3], E.shape[:-2])
     d, g = c.shape[-1], G.shape[-1]
     n = int(np.prod(batch, dtype=int))
+    every = np.concatenate(
+        [np.broadcast_to(F, batch + F.shape[-3:]), np.broadcast_to(E, batch + E.shape[-2:])[..., None, :, :]], axis=-3
+    )
     return (
         np.broadcast_to(c, batch + (d,)).reshape(n, d),
         np.broadcast_to(G, batch + (d, g)).reshape(n, d, g),
-        np.broadcast_to(E, batch + E.shape[-2:]).reshape(n, d, E.shape[-1]),
+        every.reshape((n,) + every.shape[-3:]),
         batch,
     )
 
 
+def _one_ellipsoid(E: np.ndarray, what: str) -> np.ndarray:
+    """The single ellipsoid ``(n, d, d)`` of sets without bounded ellipsoids (the gauge oracle's linear programs
+    take one); sets with bounded ellipsoids are refused in one line."""
+    if E.shape[1] > 1 and np.any(E[:, :-1]):
+        raise NotImplementedError(
+            f"{what}: expected sets c + Gβ + Eu (one ellipsoid), got sets with {E.shape[1] - 1} bounded ellipsoid(s); "
+            "brute_force_2d / brute_force_3d handle sums of ellipsoids"
+        )
+    return E[:, -1]
+
+
 def _scale(c: np.ndarray, G: np.ndarray, E: np.ndarray, footprint: float) -> np.ndarray:
-    return 1 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1)) + np.abs(E).sum((-2, -1)) + footprint
+    return 1 + np.abs(c).sum(-1) + np.abs(G).sum((-2, -1)) + np.abs(E).sum((-3, -2, -1)) + footprint
 
 
 def _hits_2d(c, G, E, obs, f, K, J, margin):
@@ -727,7 +737,7 @@ def _hits_2d(c, G, E, obs, f, K, J, margin):
             dirs = np.concatenate([L, -obs.halfspaces()[0]])
             lo = np.min(dirs @ _ccw_outline(obs).T, axis=-1)
         cr, Gr, Er = c[rest], G[rest], E[rest]
-        hS = cr @ dirs.T + np.sum(np.abs(dirs @ Gr), -1) + np.linalg.norm(dirs @ Er, axis=-1) + f
+        hS = cr @ dirs.T + np.sum(np.abs(dirs @ Gr), -1) + np.linalg.norm(dirs @ Er, axis=-1).sum(axis=1) + f
         free[rest] = np.any(lo[None, :] - hS > delta[rest, None], axis=-1)
     return hit, free
 
@@ -796,9 +806,9 @@ def brute_force_3d(
         cc, GG, EE = c[sl], G[sl], E[sl]
         b = cc.shape[0]
         beta = np.sign(rng.uniform(-1, 1, (b, interior, GG.shape[-1])))
-        u = rng.normal(size=(b, interior, EE.shape[-1]))
-        u *= rng.uniform(0, 1, (b, interior, 1)) ** (1 / 3) / np.linalg.norm(u, axis=-1, keepdims=True)
-        inner = cc[:, None, :] + np.einsum("ndg,nkg->nkd", GG, beta) + np.einsum("nde,nke->nkd", EE, u)
+        u = rng.normal(size=(b, interior, EE.shape[1], EE.shape[-1]))  # one unit-ball point per ellipsoid
+        u *= rng.uniform(0, 1, (b, interior, EE.shape[1], 1)) ** (1 / 3) / np.linalg.norm(u, axis=-1, keepdims=True)
+        inner = cc[:, None, :] + np.einsum("ndg,nkg->nkd", GG, beta) + np.einsum("njde,nkje->nkd", EE, u)
         pts = np.concatenate([_extreme_points(cc, GG, EE, L), inner, cc[:, None, :]], axis=1)
         for obs in obstacles:
             delta = margin * (_scale(cc, GG, EE, footprint) + np.abs(_obstacle_anchor(obs)).sum())
@@ -1229,9 +1239,10 @@ def gauge_bounds_3d(
     """Independent bracket ``(lo, hi)`` (each of the set's batch shape) of the gauge ``γ`` of one static 3-D
     ``Box`` or ball (``Disk``) with respect to the level-``m`` set grown by ``footprint`` (see the comment above):
     the set meets the obstacle iff ``γ <= 1``; ``hi < 1`` proves a collision, ``lo > 1`` a separation."""
-    c, G, E, batch = _flat_parts(s, m)
+    c, G, Es, batch = _flat_parts(s, m)
     if c.shape[-1] != 3:
         raise InputError(f"gauge_bounds_3d: expected 3-D sets, got dimension {c.shape[-1]}")
+    E = _one_ellipsoid(Es, "gauge_bounds_3d")
     if not isinstance(obstacle, (Box, Disk)) or obstacle.dim != 3:
         raise InputError(f"gauge_bounds_3d: expected a 3-D Box or Disk, got {obstacle!r}")
     E3 = _sqrtm(E @ np.swapaxes(E, -1, -2))  # the same ellipsoid with a 3 x 3 factor
@@ -1282,7 +1293,8 @@ def checker_gauge_counts(
         g = (3, 8, 60, 120)[(i // 6) % 4]
         p = random_sets_near(rng, n, [obs], f, 3, max_generators=g)
         s = set_type.wrap(p.c[None], p.G[None], p.S[None], m=M_LEVEL)
-        cf, Gf, Ef, _ = _flat_parts(s, M_LEVEL)
+        cf, Gf, Es, _ = _flat_parts(s, M_LEVEL)
+        Ef = _one_ellipsoid(Es, "checker_gauge_counts")
         x = obs.center - cf
         lo, _ = _gauge_dual(x, Gf, Ef, f, obs, rng)
         move = (np.arange(n) % 2 == 0) & np.isfinite(lo) & (lo > 0)

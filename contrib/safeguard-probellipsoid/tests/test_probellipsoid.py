@@ -323,19 +323,32 @@ def test_the_soundness_kits_shortcut_counts_what_contains_counts():
     np.testing.assert_array_equal(contains_many(stacked, pts, 3.0), want)
 
 
-def test_the_checker_kit_samples_the_sum_or_refuses(session):
-    """``check_checker_sound_3d`` samples the level set from its own parts, so the exact checker passes on
-    probellipsoid sets; the 2-D brute-force oracle, whose witnesses are points of one ellipsoid, refuses sets with
-    bounded ellipsoids in one line instead of reading a folded outer ellipsoid as the set."""
+def test_the_checker_kit_judges_checkers_on_sums_of_ellipsoids(session):
+    """The kit's checker oracles take the set's own parts: on probellipsoid sets (a bounded ellipsoid beside the
+    Gaussian one) the exact checker passes the 2-D and 3-D brute force and the 3-D sampling check; a checker that
+    ignores the bounded ellipsoids is caught; the 3-D gauge oracle (linear programs over one ellipsoid) refuses such
+    sets in one line."""
+    from safeguard_core.contract.kinds import CollisionChecker
     from safeguard_core.contract.world import Box
-    from safeguard_core.testing.sets import brute_force_2d, check_checker_sound_3d
+    from safeguard_core.testing.sets import check_checker_brute_force, check_checker_sound_3d, gauge_bounds_3d
 
     exact = session.build("collision_checker", "exact", {})
     st_ = session.build("set_type", "probellipsoid", {})
+    counts = check_checker_brute_force(exact, st_, n_sets=3000)
+    assert counts.surely_hit > 300 and counts.surely_free > 300
+    assert check_checker_brute_force(exact, st_, n_sets=600, d=3).surely_hit > 50
     check_checker_sound_3d(exact, st_, examples=10)
-    s = st_.wrap(np.zeros((1, 2)), np.eye(2)[None] * 0.3, np.eye(2)[None] * 0.01)
+
+    class IgnoresBoundedEllipsoids(CollisionChecker):
+        def disjoint(self, sets, obstacles, m, time_indices=None, footprint=0.0):
+            gaussian_only = ProbEllipsoid(sets.center, sets.shapes[..., :0, :, :], sets.covariance)
+            return exact.disjoint(gaussian_only, obstacles, m, time_indices=time_indices, footprint=footprint)
+
+    with pytest.raises(AssertionError, match="false 'disjoint'"):
+        check_checker_brute_force(IgnoresBoundedEllipsoids(), st_, n_sets=3000)
+    s = st_.wrap(np.zeros((1, 3)), np.eye(3)[None] * 0.3, np.eye(3)[None] * 0.01)
     with pytest.raises(NotImplementedError, match="1 bounded ellipsoid") as err:
-        brute_force_2d(s, [Box(np.ones(2), np.ones(2))], 3.0, 0.0)
+        gauge_bounds_3d(s, Box(np.ones(3), np.ones(3)), 3.0, 0.0)
     assert "\n" not in str(err.value)
 
 
