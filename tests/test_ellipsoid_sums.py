@@ -268,3 +268,22 @@ def test_confidence_enclosure_broadcasts_shared_bounded_ellipsoids():
     for l in rng.normal(size=(200, 2)):
         h_box = c @ l + np.abs(np.einsum("ndg,d->ng", G, l)).sum(-1)
         assert np.all(h_box >= s.support(np.broadcast_to(l, (3, 2)), 3.0) - 1e-12)
+
+
+def test_the_kits_level_set_samples_and_support_points_take_shared_bounded_ellipsoids():
+    """``safeguard_core.testing.sets.support_point`` attains the support (derived: the sum of the parts' supports)
+    and ``sample_confidence_set`` stays below it, for bounded ellipsoids shared by the batch (``F (1, k, d, d)``)."""
+    from safeguard_core.testing.sets import sample_confidence_set, support_point
+
+    rng = np.random.default_rng(6)
+    s = EllipsoidSum(
+        rng.normal(size=(3, 2)),
+        rng.normal(size=(3, 2, 1)) * 0.1,
+        rng.normal(size=(1, 2, 2, 2)) * 0.3,
+        rng.normal(size=(3, 2, 2)) * 0.2,
+    )
+    l = rng.normal(size=(3, 2))
+    h = s.support(l, 3.0)
+    np.testing.assert_allclose(np.einsum("nd,nd->n", support_point(s, l, 3.0), l), h, rtol=1e-12)
+    pts = sample_confidence_set(s, 3.0, 200, rng)
+    assert pts.shape == (200, 3, 2) and np.all(np.einsum("pnd,nd->pn", pts, l) <= h + 1e-12)
