@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -203,3 +204,22 @@ def test_a_later_variants_foreign_journal_is_refused_before_any_work(tmp_path):
         run_compare(None, VARIANTS, str(out), rollouts=10, envs=2, campaign_rollouts=1, workers=1, candidates=0)
     assert sorted(p.name for p in out.iterdir()) == ["campaign-1"]
     assert {p.name: p.read_bytes() for p in other.iterdir()} == before
+
+
+def test_without_out_the_table_is_printed_and_nothing_is_kept(tmp_path, monkeypatch, capsys):
+    """``safeguard compare`` without ``--out``: the Markdown table (tightness rows for every variant) on stdout, no
+    file in the working directory and no scratch directory left behind."""
+    import tempfile
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "scratch"))
+    (tmp_path / "scratch").mkdir()
+    args = ["compare", "--variant", "set_type.plugin=probzonotope", "--variant", "set_type.order=20"]
+    args += ["--rollouts", "60", "--envs", "1", "--campaign-rollouts", "2", "--workers", "1", "--candidates", "40"]
+    assert run(args) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| tightness scale, bias `constant`")]
+    cells = [c.strip() for c in rows[0].strip("|").split("|")[1:]] if len(rows) == 1 else []
+    figure = r"\d+\.\d+ \(\d+\.\d+\) / \d+\.\d+ \(\d+\.\d+\)"  # worst (mean) of position / state sets
+    assert len(cells) == 2 and all(re.fullmatch(figure, c) for c in cells), rows
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scratch"] and not any((tmp_path / "scratch").iterdir())

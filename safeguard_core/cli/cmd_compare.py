@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 
@@ -50,29 +52,39 @@ def register(main: click.Group, bench: click.Group) -> None:
     )
     @click.option("--workers", type=click.IntRange(min=1), default=None, help="Campaign workers (default: CPUs).")
     @candidates_option
-    @click.option("--out", type=click.Path(file_okay=False), required=True, help="Output directory.")
+    @click.option(
+        "--out",
+        type=click.Path(file_okay=False),
+        default=None,
+        help="Output directory for compare.json, compare.md and the campaigns (default: none; the table is printed "
+        "and nothing is kept).",
+    )
     @click.option("--json", "as_json", is_flag=True, help="Print compare.json.")
     def compare_cmd(
         scenario_path, variants, rollouts, alpha, seed, envs, campaign_rollouts, workers, candidates, out, as_json
     ):
-        """Run each variant of the scenario on the same reference, seeds and environments; write compare.json and
-        compare.md (a Markdown table) to OUT. Exits 1 when a variant's coverage test fails."""
+        """Run each variant of the scenario on the same reference, seeds and environments; print the comparison (a
+        Markdown table) and, with --out, write compare.json and compare.md there. Exits 1 when a variant's coverage
+        test fails."""
+        import tempfile
+
         from ..experiments.compare import compare_markdown, run_compare
 
         if alpha != alpha:
             raise click.BadParameter("expected a number, got nan", param_hint="'--alpha'")
-        data = run_compare(
-            scenario_path,
-            list(variants),
-            out,
-            rollouts=rollouts,
-            alpha=alpha,
-            seed=seed,
-            envs=envs,
-            campaign_rollouts=campaign_rollouts,
-            workers=workers,
-            candidates=candidates,
-        )
+        with tempfile.TemporaryDirectory(prefix="safeguard-compare-") as scratch:
+            data = run_compare(
+                scenario_path,
+                list(variants),
+                out if out is not None else str(Path(scratch) / "compare"),  # no --out: nothing is kept
+                rollouts=rollouts,
+                alpha=alpha,
+                seed=seed,
+                envs=envs,
+                campaign_rollouts=campaign_rollouts,
+                workers=workers,
+                candidates=candidates,
+            )
         if as_json:
             emit_json(data)
         else:
