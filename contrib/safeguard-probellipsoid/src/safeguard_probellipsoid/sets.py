@@ -334,8 +334,9 @@ class ProbEllipsoid(ProbabilisticSet):
         and ``r²Σ``). For weights ``w`` on the simplex, ``Q_w = Σ_j A_j / w_j`` holds the sum, so
         ``yᵀQ_w⁻¹y > 1`` proves ``y = p − c`` outside; ``y_j = A_j Q_w⁻¹ y / w_j`` sum to ``y``, so
         ``max_j √(y_jᵀA_j⁻¹y_j) <= 1`` proves it inside. The update ``w_j ∝ √(lᵀA_j l)``, ``l = Q_w⁻¹y`` (the
-        best weights for the direction ``l``) drives both tests to the same number. Non-finite points or sets:
-        False."""
+        best weights for the direction ``l``) drives both tests to the same number; the points it leaves open after
+        ``CONTAINS_ITERATIONS`` (slow near the boundary of ill-conditioned sums) are decided by the concave program
+        of ``_separated``. Both answers to a relative ``CONTAINS_TOL``. Non-finite points or sets: False."""
         p = _argument("contains", points, self.dim, self.batch_shape)
         d = self.dim
         batch = np.broadcast_shapes(p.shape[:-1], self.batch_shape)
