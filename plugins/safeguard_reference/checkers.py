@@ -73,7 +73,13 @@ import numpy as np
 
 from safeguard_core.contract.errors import InputError
 from safeguard_core.contract.hooks import hookimpl
-from safeguard_core.contract.kinds import CollisionChecker, ProbabilisticSet, outer_ellipsoid, sqrt_psd
+from safeguard_core.contract.kinds import (
+    CollisionChecker,
+    ProbabilisticSet,
+    every_ellipsoid,
+    outer_ellipsoid,
+    sqrt_psd,
+)
 from safeguard_core.contract.world import Box, Disk, Moving, Obstacle, Polygon
 
 from .sets import (
@@ -161,16 +167,12 @@ def _set_parts(sets: ProbabilisticSet, m: float, generators_later: bool = False)
             if not np.all(np.isfinite(F)):
                 raise InputError("disjoint: expected finite set data, got NaN or infinity in the bounded ellipsoids")
             try:
-                fb = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
+                all_F = every_ellipsoid(F, E)
             except ValueError:
                 raise InputError(
                     f"disjoint: set batch shapes {F.shape[:-3]} (bounded ellipsoids) and {E.shape[:-2]} (Gaussian "
                     "part) do not broadcast"
                 ) from None
-            d_ = E.shape[-1]
-            all_F = np.concatenate(
-                [np.broadcast_to(F, fb + F.shape[-3:]), np.broadcast_to(E[..., None, :, :], fb + (1, d_, d_))], axis=-3
-            )
             shapes = all_F @ np.swapaxes(all_F, -1, -2)
             Q = outer_ellipsoid(shapes)
     if c.ndim < 2:

@@ -28,7 +28,7 @@ import numpy as np
 from scipy import stats
 
 from ..contract.errors import InputError
-from ..contract.kinds import ProbabilisticSet, wrap_angle
+from ..contract.kinds import ProbabilisticSet, every_ellipsoid, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -206,7 +206,7 @@ def _gauge_bounds(z: np.ndarray, centred: ProbabilisticSet, m: float) -> tuple[n
         lower = np.fmax(lower, _ratio(np.einsum("...i,...i->...", z, z), centred.support(z, m)))
         c0, G, F, E1 = (np.asarray(a, dtype=float) for a in centred.confidence_shapes(m))
         # every ellipsoid (bounded ones, then the Gaussian one) as a block of d columns of E
-        every = np.concatenate([F, np.broadcast_to(E1[..., None, :, :], F.shape[:-3] + (1, d, d))], axis=-3)
+        every = every_ellipsoid(F, E1)
         n_ell = every.shape[-3]
         E = np.swapaxes(every, -3, -2).reshape(every.shape[:-3] + (d, n_ell * d))
         upper = np.full(z.shape[:-1], np.inf)

@@ -329,6 +329,16 @@ class ConfidenceShapes(NamedTuple):
     gaussian: np.ndarray
 
 
+def every_ellipsoid(ellipsoids: np.ndarray, gaussian: np.ndarray) -> np.ndarray:
+    """The bounded ellipsoids' factors ``(..., k, d, d)`` and the Gaussian part ``E (..., d, d)`` of
+    :class:`ConfidenceShapes` as one stack ``(..., k+1, d, d)``, the Gaussian one last (batch dims broadcast): the
+    set's ellipsoidal summands, for consumers that treat them alike (support points, boxes, outer bounds)."""
+    F, E = np.asarray(ellipsoids, dtype=float), np.asarray(gaussian, dtype=float)
+    b = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
+    every = [np.broadcast_to(F, b + F.shape[-3:]), np.broadcast_to(E, b + E.shape[-2:])[..., None, :, :]]
+    return np.concatenate(every, axis=-3)
+
+
 def outer_ellipsoid(shapes: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Shape matrix ``Q (..., d, d)`` of an ellipsoid ``{y : yᵀQ⁻¹y <= 1}`` holding the Minkowski sum of the
     ellipsoids of shape matrices ``shapes (..., k, d, d)`` (``Q_j = F_j F_jᵀ`` for ``Ell(F_j)``):
@@ -483,11 +493,7 @@ class ProbabilisticSet(abc.ABC):
         c, G, F, E = (np.asarray(a, dtype=float) for a in self.confidence_shapes(m))
         if F.shape[-3] == 0:
             return c, G, E
-        b = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
-        d = E.shape[-1]
-        every = np.concatenate(
-            [np.broadcast_to(F, b + F.shape[-3:]), np.broadcast_to(E[..., None, :, :], b + (1, d, d))], -3
-        )
+        every = every_ellipsoid(F, E)
         return c, G, sqrt_psd(outer_ellipsoid(every @ np.swapaxes(every, -1, -2)))
 
     def sample_bounded(self, rng: np.random.Generator, n: int) -> np.ndarray:
@@ -561,11 +567,7 @@ class ProbabilisticSet(abc.ABC):
         (bounded and Gaussian) boxed along its eigen-axes."""
         c, G, F, E = (np.asarray(a, dtype=float) for a in self.confidence_shapes(m))
         # F F^T's eigen-decomposition boxes each ellipsoid along its axes
-        fb = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
-        shapes = np.concatenate(
-            [np.broadcast_to(F, fb + F.shape[-3:]), np.broadcast_to(E[..., None, :, :], fb + (1,) + E.shape[-2:])],
-            axis=-3,
-        )
+        shapes = every_ellipsoid(F, E)
         w, V = np.linalg.eigh(shapes @ np.swapaxes(shapes, -1, -2))
         axes = V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]  # (..., k+1, d, d)
         axes = np.swapaxes(axes, -3, -2).reshape(axes.shape[:-3] + (axes.shape[-2], -1))

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..contract.kinds import M_MAX, ProbabilisticSet
+from ..contract.kinds import M_MAX, ProbabilisticSet, every_ellipsoid
 
 N_DIRS = 96
 #: Colour map and range of sets coloured by their certified level m* (red: near an obstacle; green: clear).
@@ -170,10 +170,7 @@ def support_points(sets: ProbabilisticSet, m: float, directions: np.ndarray) -> 
         gd = np.einsum("...ig,Di->...Dg", G, d)
         zpart = np.einsum("...ig,...Dg->...Di", G, np.sign(gd))
         # the ellipsoids: the bounded ones and the Gaussian one last, (..., k+1, d, d)
-        b = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
-        every = np.concatenate(
-            [np.broadcast_to(F, b + F.shape[-3:]), np.broadcast_to(E, b + E.shape[-2:])[..., None, :, :]], -3
-        )
+        every = every_ellipsoid(F, E)
         Fd = np.einsum("...kij,Di->...kDj", every, d)  # Fᵀd
         norm = np.linalg.norm(Fd, axis=-1, keepdims=True)
         unit = np.divide(Fd, norm, out=np.zeros_like(Fd), where=norm > 0)

@@ -54,7 +54,7 @@ from hypothesis import strategies as st
 from scipy.stats import chi2
 
 from ..contract.errors import InputError
-from ..contract.kinds import CollisionChecker, ProbabilisticSet, SetType
+from ..contract.kinds import CollisionChecker, ProbabilisticSet, SetType, every_ellipsoid
 from ..contract.world import Box, Disk, Moving, Obstacle, Polygon
 from . import oracle
 from .strategies import Parts, checker_cases, linear_maps, prob_zonotope_parts
@@ -95,22 +95,13 @@ def sample_level_set(p: Parts, m: float, n: int, rng: np.random.Generator) -> np
     return c + np.einsum("...dg,n...g->n...d", G, beta) + np.einsum("...de,n...e->n...d", E, u)
 
 
-def _every_ellipsoid(F: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """The bounded ellipsoids ``F (..., k, d, d)`` and the Gaussian one ``E (..., d, d)`` as one stack
-    ``(..., k+1, d, d)`` (batch dims broadcast)."""
-    b = np.broadcast_shapes(F.shape[:-3], E.shape[:-2])
-    return np.concatenate(
-        [np.broadcast_to(F, b + F.shape[-3:]), np.broadcast_to(E, b + E.shape[-2:])[..., None, :, :]], -3
-    )
-
-
 def sample_confidence_set(s: ProbabilisticSet, m: float, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` points ``(n, ..., d)`` of the set's own level-``m`` set ``c ⊕ Z(0, G) ⊕ Σ_j Ell(F_j) ⊕ Ell(E)``
     (:meth:`~safeguard_core.contract.kinds.ProbabilisticSet.confidence_shapes`, every part as the type labels it):
     the first half with ``β`` at box vertices and every ellipsoid term on its sphere, the rest inside."""
     c, G, F, E = (np.asarray(a, dtype=float) for a in s.confidence_shapes(m))
     d = c.shape[-1]
-    every = _every_ellipsoid(F, E)
+    every = every_ellipsoid(F, E)
     batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], every.shape[:-3])
     half = n // 2
     beta = rng.uniform(-1, 1, size=(n,) + batch + (G.shape[-1],))
@@ -125,7 +116,7 @@ def support_point(s: ProbabilisticSet, l: np.ndarray, m: float) -> np.ndarray:
     """A point ``(..., d)`` of the level-``m`` set maximising ``lᵀx``, from its own parts: ``c + G sign(Gᵀl) +
     Σ_j F_j F_jᵀl / |F_jᵀl|`` over every ellipsoid (bounded ones and the Gaussian ``E``)."""
     c, G, F, E = (np.asarray(a, dtype=float) for a in s.confidence_shapes(m))
-    every = _every_ellipsoid(F, E)
+    every = every_ellipsoid(F, E)
     x = c + np.einsum("...dg,...g->...d", G, np.sign(np.einsum("...dg,...d->...g", G, l)))
     Fl = np.einsum("...kde,...d->...ke", every, l)
     n = np.linalg.norm(Fl, axis=-1, keepdims=True)
@@ -681,9 +672,7 @@ def _flat_parts(s: ProbabilisticSet, m: float) -> tuple[np.ndarray, np.ndarray, 
     batch = np.broadcast_shapes(c.shape[:-1], G.shape[:-2], F.shape[:-3], E.shape[:-2])
     d, g = c.shape[-1], G.shape[-1]
     n = int(np.prod(batch, dtype=int))
-    every = np.concatenate(
-        [np.broadcast_to(F, batch + F.shape[-3:]), np.broadcast_to(E, batch + E.shape[-2:])[..., None, :, :]], axis=-3
-    )
+    every = np.broadcast_to(every_ellipsoid(F, E), batch + (F.shape[-3] + 1, d, d))
     return (
         np.broadcast_to(c, batch + (d,)).reshape(n, d),
         np.broadcast_to(G, batch + (d, g)).reshape(n, d, g),
