@@ -466,10 +466,11 @@ def test_a_four_state_car_omitting_controller_is_refused(tmp_path):
 
 def test_gathered_levels_equal_the_per_segment_bisection():
     """The certificate bisects all executed steps in one batch; per segment (a set type without ``stack``) must give
-    the same levels, which must hold on the checker: each step's set at its level is disjoint."""
+    the same levels, which must hold on the checker: each step's set at its level is disjoint. (Point checks: in
+    continuous mode a set type without ``stack`` keeps ``m``, tests/test_intervals.py.)"""
     stack = _stack("rover")
     stack = replace(stack, scenario=replace(stack.scenario, max_segments=5))
-    guard = Safeguard(stack)
+    guard = Safeguard(stack, SafeguardConfig.from_scenario(stack.scenario, continuous=False))
     plan = guard.plan(np.random.default_rng(0))
     cert = plan.certificate
     chosen = []  # each verified candidate and its gains, rebuilt from the plan's records
@@ -482,6 +483,6 @@ def test_gathered_levels_equal_the_per_segment_bisection():
     pieces = [(w, sp.local, sp.offset) for w, sp in zip(wide, cert.spans)]  # the segments' steps
     tail = cert.spans[-1]
     pieces.append((wide[-1], tail.local, tail.offset))  # and the last candidate's tail
-    per_piece = np.concatenate([guard._span_levels(w, local, off) for w, local, off in pieces])
+    per_piece = np.concatenate([guard._span_levels(w[0] if w else None, local, off) for w, local, off in pieces])
     assert wide[0] is not None and np.array_equal(guard._plan_levels(pieces), per_piece)
     assert np.array_equal(per_piece, cert.levels)

@@ -207,6 +207,27 @@ class Dubins(Dynamics):
         B[..., 7] = dt
         return A.reshape(batch + (4, 4)), B.reshape(batch + (4, 2))
 
+    # -- intra-step motion ------------------------------------------------------------------------
+    #: The chord-deviation bound reads no state interval: the Euler step's position moves on the chord.
+    chord_deviation_dims: tuple[int, ...] = ()
+
+    def intra_step(self, x: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Positions ``(..., S, 2)`` at fractions ``s`` of the step: ``p + s·dt·v·(cosθ, sinθ)``. The Euler step moves
+        at the step's initial velocity, so the motion it stands for is the straight line to the next position
+        (a robot turning within the step bulges off it by at most ``|v|·|ω|·dt²/8``, 1.25 mm at the built-in
+        limits: model error of Euler's own order, docs/rover.md)."""
+        x = np.asarray(x, dtype=float)
+        s = np.asarray(s, dtype=float)
+        dv = self.dt * x[..., 3]
+        vel = np.stack([dv * np.cos(x[..., 2]), dv * np.sin(x[..., 2])], axis=-1)
+        batch = np.broadcast_shapes(x.shape[:-1], np.shape(u)[:-1])
+        out = x[..., None, 0:2] + s[:, None] * vel[..., None, :]
+        return np.broadcast_to(out, batch + out.shape[-2:])
+
+    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """0: every intra-step position lies on the chord (see :meth:`intra_step`)."""
+        return np.zeros(np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1], np.shape(dx)[:-1]))
+
     def remainder_bound(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """Sound bound on the linearization error over ``|δx| <= dx, |δu| <= du``.
 

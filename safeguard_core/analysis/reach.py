@@ -61,7 +61,17 @@ from typing import Any, Protocol, Sequence, cast
 import numpy as np
 
 from ..contract.errors import InputError, PluginError, SafeguardError
-from ..contract.kinds import Controller, Dynamics, ErrorModel, Estimator, ProbabilisticSet, Reference, Sensor, SetType
+from ..contract.kinds import (
+    Controller,
+    Dynamics,
+    ErrorModel,
+    Estimator,
+    ProbabilisticSet,
+    Reference,
+    Sensor,
+    SetType,
+    declares_intra_step,
+)
 from .threads import for_each_range
 
 LINEARIZATION_MODES = ("gaussian", "zonotope", "off")
@@ -83,6 +93,9 @@ class ReachResult:
     deviation set ``ξ_k`` (kept only when asked for). ``P (..., N+1, n, n)`` is the estimator covariance.
     ``end`` is the start of the next segment (the set at ``reference.segment_end``). ``K (..., N, n_u, n)`` are the
     controller gains the analysis used (checked plugin output): what the robot must run for these sets to hold.
+    ``chord (..., N)`` (only when reach is asked for it) bounds each step's intra-step distance from the chord
+    (``Dynamics.chord_deviation`` over the level-``m`` state box): the time-interval sets' growth
+    (:mod:`safeguard_core.analysis.intervals`).
     """
 
     position: ProbabilisticSet
@@ -91,6 +104,7 @@ class ReachResult:
     P: np.ndarray
     end: ReachStart
     K: np.ndarray | None = None
+    chord: np.ndarray | None = None
 
 
 @functools.lru_cache(maxsize=16)
@@ -809,7 +823,51 @@ def _reach_no_steps(
     pos = recorded(pos_dims).translate(reference.x[..., pos_dims])
     state = recorded(list(range(n))).translate(reference.x) if "state" in keep else None
     joint = type(S).stack([S]).linear_map(error_coordinates(n)[1]) if "joint" in keep else None
-    return ReachResult(pos, state, joint, P, ReachStart(S.copy(), P[..., 0, :, :]))
+    chord = np.zeros(batch + (0,))
+    return ReachResult(pos, state, joint, P, ReachStart(S.copy(), P[..., 0, :, :]), chord=chord)
+
+
+def chord_dims_of(dynamics: Dynamics) -> list[int]:
+    """The state rows ``chord_deviation`` reads (``chord_deviation_dims``; all when None), checked."""
+    if not declares_intra_step(dynamics):
+        raise InputError(
+            f"dynamics {type(dynamics).__name__} declares no intra-step motion (intra_step and chord_deviation, or "
+            "max_speed; docs/kinds/dynamics.md), which continuous checks and sub-stepped rollouts need; "
+            "set [safeguard] continuous = false to check the time steps only"
+        )
+    n = int(dynamics.n_x)
+    cd = getattr(dynamics, "chord_deviation_dims", None)
+    dims = list(range(n)) if cd is None else sorted({int(i) for i in cd})
+    if any(not 0 <= i < n for i in dims):
+        raise PluginError(
+            f"dynamics {type(dynamics).__name__}: chord_deviation_dims: expected indices in 0..{n - 1}, got {cd}"
+        )
+    return dims
+
+
+def _chord(
+    dynamics: Dynamics, reference: Reference, deviation: ProbabilisticSet | None, dims: list[int], m: float
+) -> np.ndarray:
+    """``chord_deviation`` per step ``(..., N)`` over the level-``m`` box of the state deviations ``deviation``
+    (rows ``dims``, steps ``0..N``; None when ``dims`` is empty), checked: finite and >= 0."""
+    x, u = reference.x[..., :-1, :], reference.u
+    dx = np.zeros(x.shape)
+    if deviation is not None and dims:
+        lo, hi = deviation.box(m)
+        dx[..., dims] = np.maximum(np.abs(lo), np.abs(hi))[..., :-1, :]
+    who = f"dynamics {type(dynamics).__name__}.chord_deviation"
+    try:
+        out = np.asarray(dynamics.chord_deviation(x.copy(), u.copy(), dx), dtype=float)
+    except (InputError, PluginError):
+        raise
+    except Exception as exc:  # noqa: BLE001 - a plugin's failure is a fault with its name
+        raise PluginError(f"{who}: raised {type(exc).__name__}: {exc}") from None
+    want = reference.batch_shape + (reference.n_steps,)
+    if out.shape != want:
+        raise PluginError(f"{who}: expected bounds of shape {want}, got shape {out.shape}")
+    if not np.all(out >= 0) or not np.all(np.isfinite(out)):
+        raise PluginError(f"{who}: expected finite bounds >= 0, got {out[~(np.isfinite(out) & (out >= 0))][:3]}")
+    return out
 
 
 def reach(
@@ -825,12 +883,14 @@ def reach(
     linearization: str = "gaussian",
     keep: Sequence[str] = ("position",),
     order: float | None = None,
+    chord: bool = False,
 ) -> ReachResult:
     """Eqn (13) along ``reference`` (batch shape ``(...)``) from ``start`` (default ``ξ_0`` built from ``P0``).
 
     ``keep`` selects which per-step sets to return besides positions: ``"state"``, ``"joint"`` (in ξ).
     ``order`` overrides the set type's reduction order: when a step leaves more than ``order · 2n``
-    generators, Girard reduction brings them down to ``order · n``.
+    generators, Girard reduction brings them down to ``order · n``. ``chord``: also bound each step's intra-step
+    deviation from the chord (``ReachResult.chord``, for time-interval sets).
     """
     if linearization not in LINEARIZATION_MODES:
         raise InputError(f"linearization: expected one of {', '.join(LINEARIZATION_MODES)}, got {linearization!r}")
@@ -857,6 +917,7 @@ def reach(
     N = reference.n_steps
     pos_dims = list(dynamics.position_dims)
     state_dims = list(range(n))
+    cdims = chord_dims_of(dynamics) if chord else []
     # Broadcast the start set over the candidate batch.
     batch = reference.batch_shape
     S = start.joint
@@ -876,7 +937,16 @@ def reach(
         and linearization in ("gaussian", "off")
     ):
         inputs = LoopInputs(reference, dynamics, sensor, estimator, controller, start.P)
-        pos, at_end = _reach_compiled(S, reference, inputs, dynamics, m, n, order, limit, pos_dims, linearization)
+        # the chord bound's state rows are recorded beside the positions (one projection, split below)
+        rec = pos_dims + cdims
+        pos, at_end = _reach_compiled(S, reference, inputs, dynamics, m, n, order, limit, rec, linearization)
+        p = len(pos_dims)
+        chord_dev = None
+        if chord:
+            extra = pos.project(list(range(p, len(rec)))) if cdims else None
+            chord_dev = _chord(dynamics, reference, extra, cdims, m)
+            if cdims:
+                pos = pos.project(list(range(p)))
         seg = reference.segment_end
         return ReachResult(
             pos.translate(reference.x[..., pos_dims]),
@@ -885,6 +955,7 @@ def reach(
             inputs.P,
             ReachStart(at_end, inputs.P[..., seg, :, :]),
             inputs.gains,
+            chord_dev,
         )
     mats = loop_matrices(reference, dynamics, sensor, estimator, controller, start.P)
     # Initial capacity of the recorded generators: the bias generators (and the linearization bounds as
@@ -898,6 +969,9 @@ def reach(
     states = _Recorder(S, state_dims, N + 1, g_cap, int(limit)) if "state" in keep else None
     if states is not None:
         states.add(S)
+    chords = _Recorder(S, cdims, N + 1, g_cap, int(limit)) if cdims else None
+    if chords is not None:
+        chords.add(S)
     joints = [S] if "joint" in keep else None
     end = S.copy() if reference.segment_end == 0 else None
     # Linear sensors (the base class's zero remainder) need no sensor-remainder terms: the fused path below.
@@ -952,6 +1026,8 @@ def reach(
             positions.add(S)
             if states is not None:
                 states.add(S)
+            if chords is not None:
+                chords.add(S)
             if joints is not None:
                 joints.append(S.copy())  # the loop's sets share buffers: keep independent copies
             if k + 1 == reference.segment_end:
@@ -961,7 +1037,10 @@ def reach(
     joint = type(joints[0]).stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None
     seg = reference.segment_end
     assert end is not None  # recorded at step segment_end, checked above to be a step of the reference
-    return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]), mats.K)
+    chord_dev = (
+        _chord(dynamics, reference, chords.result() if chords is not None else None, cdims, m) if chord else None
+    )
+    return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]), mats.K, chord_dev)
 
 
 def reach_with_stack(

@@ -30,7 +30,7 @@ from ..contract.checks import is_number
 from ..contract.errors import InputError, PluginError, describe_exception
 from ..contract.kinds import M_MAX, CollisionChecker, ProbabilisticSet, Reference
 from ..contract.world import Obstacle
-from .safety import can_select, checked_answer, finite_sets, select
+from .safety import can_select, checked_answer, finite_sets, interval_disjoint, select
 
 #: The widest level probed: erfc(8/√2) ≈ 1.2e-15 per step, the term of a step whose widest set misses everything.
 M_CAP = M_MAX
@@ -67,6 +67,7 @@ def certified_levels(
     time_offset: int = 0,
     lower: float | None = None,
     tol: float = M_TOL,
+    intervals: bool = False,
 ) -> np.ndarray:
     """``m*`` per set, ``float (..., T)`` for sets of batch shape ``(..., T)`` (time last): the largest probed level
     at which ``checker`` certified the step's set (grown by ``footprint``) disjoint from every obstacle, to within
@@ -78,7 +79,10 @@ def certified_levels(
     rounds probing at most ``lower`` take the known answer instead of asking (the level sets are nested), so the
     result equals the one without ``lower`` for a checker monotone in ``m``: the terms Algorithm 1 sums under
     ``max_risk`` and the bound recomputed afterwards agree. The checker's answers are untrusted: anything but a
-    boolean array of the probed batch shape is a :class:`~safeguard_core.contract.errors.PluginError`."""
+    boolean array of the probed batch shape is a :class:`~safeguard_core.contract.errors.PluginError`.
+
+    ``intervals``: the sets are time-interval sets ``[k, k+1]`` (index ``k``), checked against moving obstacles at
+    both ends (:func:`~safeguard_core.analysis.safety.interval_disjoint`)."""
     c = np.asarray(sets.center)
     batch = c.shape[:-1]
     if not batch:
@@ -98,15 +102,16 @@ def certified_levels(
     can_index = can_select(sets)
     who = f"collision checker {type(checker).__name__}.disjoint"
 
+    def answer(subsets: ProbabilisticSet, m: float, ti: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        if intervals:
+            return interval_disjoint(checker, subsets, obstacles, m, ti, footprint, who, shape)
+        return checked_answer(checker.disjoint(subsets, obstacles, m, time_indices=ti, footprint=footprint), shape, who)
+
     def ask(subsets: ProbabilisticSet, m: float, idx: np.ndarray) -> np.ndarray:
         """The checker's answer at level ``m`` for the flat set indices ``idx``, whose sets are ``subsets``."""
         if can_index:  # a flat batch (n,): its "time" axis carries each set's own step
-            ans = checker.disjoint(subsets, obstacles, m, time_indices=step[idx], footprint=footprint)
-            return checked_answer(ans, (idx.size,), who)
-        ans = checker.disjoint(
-            sets, obstacles, m, time_indices=np.arange(time_offset, time_offset + T), footprint=footprint
-        )
-        return checked_answer(ans, batch, who).reshape(flat_n)[idx]
+            return answer(subsets, m, step[idx], (idx.size,))
+        return answer(sets, m, np.arange(time_offset, time_offset + T), batch).reshape(flat_n)[idx]
 
     def disjoint_at(levels: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """Whether the sets ``idx`` are certified disjoint, each at its own level ``levels``."""
@@ -210,6 +215,7 @@ def plan_risk(
     linearization: str | None = None,
     P0: np.ndarray | None = None,
     gains: np.ndarray | None = None,
+    continuous: bool = False,
 ) -> PlanRisk:
     """The bound of a plan that was *not* verified (the planner alone's, for comparison): reach along the whole
     ``reference`` (segments and tail, from the world's start) from ``P0`` (default the estimator's) at ``RISK_LEVEL``
@@ -218,7 +224,8 @@ def plan_risk(
     (:class:`safeguard_core.analysis.certificate.Certificate`), never this second analysis.
 
     A plugin fault on the way (reach, the set type, the checker) certifies nothing: every level is 0, the bound
-    the vacuous 1, and ``error`` says why (a report must not die after the plan was executed)."""
+    the vacuous 1, and ``error`` says why (a report must not die after the plan was executed). ``continuous``: the
+    time-interval sets are bisected and each step takes the smaller level of its intervals, as the safeguard does."""
     from .certificate import ScheduledGains, analysis_claim
     from .reach import reach_with_stack
 
@@ -228,10 +235,25 @@ def plan_risk(
     try:
         P0 = np.asarray(stack.estimator.P0 if P0 is None else P0, dtype=float)
         controller = None if gains is None or reference.n_steps == 0 else ScheduledGains(gains)
-        res = reach_with_stack(stack, reference, RISK_LEVEL, controller=controller, P0=P0, linearization=lin)
-        levels = certified_levels(
-            res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
+        res = reach_with_stack(
+            stack, reference, RISK_LEVEL, controller=controller, P0=P0, linearization=lin, chord=continuous
         )
+        if continuous and reference.n_steps >= 1:
+            from .intervals import interval_sets, step_levels
+
+            assert res.chord is not None  # asked for
+            lv = certified_levels(
+                interval_sets(res.position, res.chord),
+                stack.collision_checker,
+                tuple(world.obstacles),
+                footprint=float(world.footprint),
+                intervals=True,
+            )
+            levels = step_levels(lv)
+        else:
+            levels = certified_levels(
+                res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
+            )
     except Exception as exc:  # noqa: BLE001 - any plugin's fault: nothing certified
         return PlanRisk(np.zeros(reference.n_steps + 1), 1.0, describe_exception(exc), claim, note)
     bound = None if claim == "none" else float(risk_bound(levels))

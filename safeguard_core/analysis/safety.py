@@ -14,6 +14,7 @@ import numpy as np
 from ..contract.errors import PluginError
 from ..contract.kinds import CollisionChecker, ProbabilisticSet
 from ..contract.world import Obstacle
+from .intervals import interval_sets
 from .reach import ReachResult
 
 
@@ -61,6 +62,42 @@ def checked_answer(free: object, shape: tuple[int, ...], who: str) -> np.ndarray
     return free
 
 
+def time_varying(obstacles: Sequence[Obstacle]) -> bool:
+    """Whether any obstacle changes with the time index (its class overrides ``Obstacle.at``)."""
+    return any(type(o).at is not Obstacle.at for o in obstacles)
+
+
+def interval_disjoint(
+    checker: CollisionChecker,
+    sets: ProbabilisticSet,
+    obstacles: Sequence[Obstacle],
+    m: float,
+    time_indices: np.ndarray,
+    footprint: float,
+    who: str,
+    shape: tuple[int, ...],
+) -> np.ndarray:
+    """The checker's (checked) answer for time-interval sets ``[k, k+1]`` (``time_indices`` = the ``k``): against
+    the obstacles at ``k`` and, when some obstacle moves, at ``k + 1`` too."""
+    free = checked_answer(
+        checker.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint), shape, who
+    )
+    if time_varying(obstacles):
+        later = checker.disjoint(sets, obstacles, m, time_indices=time_indices + 1, footprint=footprint)
+        free = free & checked_answer(later, shape, who)
+    return free
+
+
+def checked_sets(result: ReachResult) -> tuple[ProbabilisticSet, bool]:
+    """The sets Eqn (14) checks for a reach result and whether they are time-interval sets: the intervals
+    ``(..., N)`` when reach bounded the chord deviations (continuous mode) and there is an interval, else the step
+    sets ``(..., N+1)``."""
+    chord = result.chord
+    if chord is not None and np.shape(result.position.center)[-2] >= 2:
+        return interval_sets(result.position, chord), True
+    return result.position, False
+
+
 def is_reach_safe(
     result: ReachResult,
     checker: CollisionChecker,
@@ -71,10 +108,11 @@ def is_reach_safe(
 ) -> np.ndarray:
     """``bool (...)`` per candidate: True iff ``X_k^{mσ} ∩ X_k^unsafe = ∅`` for every step ``k`` of the
     reference (segment and fail-safe tail). ``time_offset`` is the global index of the reference's first
-    step, so time-indexed obstacles are evaluated at the right time. A non-finite set is never safe; a
-    checker answer that is not a boolean array of the sets' batch shape raises
+    step, so time-indexed obstacles are evaluated at the right time. With chord deviations in ``result``
+    (continuous mode) every time-interval set is checked instead (they hold the step sets). A non-finite set is
+    never safe; a checker answer that is not a boolean array of the sets' batch shape raises
     :class:`~safeguard_core.contract.errors.PluginError`."""
-    pos = result.position
+    pos, intervals = checked_sets(result)
     batch = pos.center.shape[:-1]
     T = batch[-1]
     finite = np.all(finite_sets(pos, m), axis=-1)  # per candidate
@@ -85,8 +123,12 @@ def is_reach_safe(
         # whole batch); the others are unsafe already.
         pos, batch = select(pos, finite), (int(np.count_nonzero(finite)), T)
     steps = np.arange(time_offset, time_offset + T)
-    free = checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=footprint)
-    free = np.all(checked_answer(free, batch, f"collision checker {type(checker).__name__}.disjoint"), axis=-1)
+    who = f"collision checker {type(checker).__name__}.disjoint"
+    if intervals:
+        free = np.all(interval_disjoint(checker, pos, obstacles, m, steps, footprint, who, batch), axis=-1)
+    else:
+        free = checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=footprint)
+        free = np.all(checked_answer(free, batch, who), axis=-1)
     if free.shape == finite.shape:
         return free & finite
     out = np.zeros(finite.shape, dtype=bool)

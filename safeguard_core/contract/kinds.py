@@ -164,6 +164,56 @@ class Dynamics(abc.ABC):
         """``a − b`` with the angle dimensions wrapped to ``[−π, π)``."""
         return wrapped_difference(a, b, self.angle_dims)
 
+    # -- intra-step motion (time-interval sets, sub-stepped rollouts; docs/kinds/dynamics.md) -------------------
+    #: Optional: a bound on the robot's speed ``|ṗ|`` (m/s) along any motion between two steps. Declaring only this
+    #: gives the generic intra-step model: the position moves along the chord in the rollouts and the analysis
+    #: allows ``max_speed · dt / 2`` off it (a path of speed <= v from ``p_k`` to ``p_{k+1}`` within ``dt`` stays
+    #: within ``2 v dt s(1 − s) <= v dt / 2`` of the chord at fraction ``s``).
+    max_speed: float | None = None
+    #: Optional: the state coordinates :meth:`chord_deviation` reads (None: all of them; ``()`` for a bound that
+    #: depends on the reference only). reach forms the level-``m`` interval hulls of these coordinates only.
+    chord_deviation_dims: tuple[int, ...] | None = None
+
+    def intra_step(self, x: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Positions ``(..., S, d)`` at the fractions ``s (S,)`` of ``[0, 1]`` of the step from ``x (..., n_x)``
+        under the held input ``u (..., n_u)``, noise-free: the motion ``f`` stands for between two time steps.
+        ``s = 0`` gives ``x``'s position and ``s = 1`` that of ``step(x, u)`` (the kit checks both). Process noise
+        accrues at a constant rate over the step (the rollouts add ``s·w``).
+
+        Default (a dynamics that declares ``max_speed`` only): the chord between the two positions."""
+        if self.max_speed is None:
+            raise NotImplementedError(
+                f"{type(self).__name__} declares no intra-step motion (intra_step and chord_deviation, or max_speed)"
+            )
+        pos = list(self.position_dims)
+        x = np.asarray(x, dtype=float)
+        a, b = x[..., pos], np.asarray(self.step(x, u), dtype=float)[..., pos]
+        frac = np.asarray(s, dtype=float)[:, None]
+        out: np.ndarray = a[..., None, :] + frac * (b - a)[..., None, :]
+        return out
+
+    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """Sound bound ``(...)`` on the distance of the intra-step position from the chord,
+        ``|p(s) − ((1 − s) p(0) + s p(1))|`` over ``s ∈ [0, 1]`` (``p = intra_step``), for every state in the box
+        ``|δx| <= dx`` about ``x (..., n_x)`` and the input ``u (..., n_u)`` (``dx (..., n_x)``; only the
+        ``chord_deviation_dims`` rows are meaningful). The time-interval set of the step grows by it.
+
+        Default (a dynamics that declares ``max_speed`` only): ``max_speed · dt / 2``."""
+        if self.max_speed is None:
+            raise NotImplementedError(
+                f"{type(self).__name__} declares no intra-step motion (intra_step and chord_deviation, or max_speed)"
+            )
+        batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1], np.shape(dx)[:-1])
+        return np.full(batch, 0.5 * float(self.max_speed) * float(self.dt))
+
+
+def declares_intra_step(dynamics: Dynamics) -> bool:
+    """Whether ``dynamics`` declares its motion between steps: its own ``intra_step`` and ``chord_deviation``, or a
+    ``max_speed`` for the generic chord model (what continuous checks and sub-stepped rollouts need)."""
+    cls = type(dynamics)
+    own = cls.intra_step is not Dynamics.intra_step and cls.chord_deviation is not Dynamics.chord_deviation
+    return own or getattr(dynamics, "max_speed", None) is not None
+
 
 class Sensor(abc.ABC):
     """Measurement model ``z = h(x) + b + ε`` with ``ε ~ N(0, R)`` and bounded bias ``|b| <= b̄(x)``."""

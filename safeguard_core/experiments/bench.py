@@ -11,7 +11,10 @@ there are 101 rounds by default, about 4 s: the shared 2-core machine has slow p
 bench shorter than a few of them sits in one (7 rounds left the median of a batch anywhere between 47 and 128 µs
 per candidate; 21 rounds gave 32 to 73 in eight runs; 101 rounds gave 30.5 to 31.4 in five):
 
-- ``check_us_per_candidate``: a batch of ``--batch`` candidates in one call, per candidate;
+- ``check_us_per_candidate``: a batch of ``--batch`` candidates in one call, per candidate, in the scenario's mode
+  (``[safeguard] continuous``);
+- ``point_check_us_per_candidate`` and ``continuous_check_us_per_candidate``: the same batch checked at the time
+  steps only and with time-interval sets (sampled in the same rounds), and their ratio ``continuous_over_point``;
 - ``single_check_ms``: one candidate per call;
 - ``candidates_per_segment_budget``: how many batched checks fit in one segment's duration
   (``segment_steps · dt``; the rover: 3 s), the budget a wall-clock ``max_seconds`` buys;
@@ -50,10 +53,13 @@ def bench_check(repeats: int = 101, batch: int = 1000, memory: int = 0, scenario
     from ..planning.safeguard import Safeguard
     from ..scenarios.files import resolve_scenario
 
+    from ..planning.safeguard import SafeguardConfig
+
     sc = resolve_scenario(scenario)
     stack = sc.build(Session())
     guard = Safeguard(stack)
     guard.warm_up()
+    modes = {flag: Safeguard(stack, SafeguardConfig.from_scenario(sc, continuous=flag)) for flag in (False, True)}
     dyn = stack.dynamics
     start = initial_start(stack.set_type, guard.P0, sc.m, dyn.n_x)
     x0 = np.asarray(sc.world.start, dtype=float)
@@ -62,22 +68,34 @@ def bench_check(repeats: int = 101, batch: int = 1000, memory: int = 0, scenario
     one = params[:1]
     _, safe = guard._candidates(x0, params, start, 0)  # warm-up
     guard._candidates(x0, one, start, 0)
+    for g in modes.values():
+        g._candidates(x0, params, start, 0)
     t_batch: list[float] = []
     t_single: list[float] = []
+    t_mode: dict[bool, list[float]] = {False: [], True: []}
     for _ in range(repeats):
         t0 = time.perf_counter()
         guard._candidates(x0, params, start, 0)
         t_batch.append(time.perf_counter() - t0)
+        for flag, g in modes.items():
+            t0 = time.perf_counter()
+            g._candidates(x0, params, start, 0)
+            t_mode[flag].append(time.perf_counter() - t0)
         for _ in range(SINGLE_PER_ROUND):
             t0 = time.perf_counter()
             guard._candidates(x0, one, start, 0)
             t_single.append(time.perf_counter() - t0)
     batched, single = float(np.median(t_batch)), float(np.median(t_single))
     per = batched / batch
+    point, cont = (float(np.median(t_mode[f])) / batch for f in (False, True))
     segment_s = float(dyn.segment_steps) * float(dyn.dt)
     out: dict[str, Any] = {
         "scenario": sc.name,
         "check_us_per_candidate": per * 1e6,
+        "continuous": guard.continuous,
+        "point_check_us_per_candidate": point * 1e6,
+        "continuous_check_us_per_candidate": cont * 1e6,
+        "continuous_over_point": cont / point,
         "single_check_ms": single * 1e3,
         "candidates_per_segment_budget": int(math.floor(segment_s / per)),
         "segment_duration_s": segment_s,

@@ -91,11 +91,19 @@ def run_episode(
             world.obstacles,
             world.footprint,
             gains=plan.gains,
+            substeps=int(sc.simulation["substeps"]),
         )
         if cert is not None:
             risk = PlanRisk(cert.levels, cert.risk_bound, claim=cert.claim, note=cert.claim_reason)
         else:
-            risk = plan_risk(stack, plan.reference, world, linearization=guard.linearization, gains=plan.gains)
+            risk = plan_risk(
+                stack,
+                plan.reference,
+                world,
+                linearization=guard.linearization,
+                gains=plan.gains,
+                continuous=guard.continuous,
+            )
         risks[name] = risk
         rollouts[name] = sim
         summ = plan.summary()

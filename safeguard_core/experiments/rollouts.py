@@ -53,6 +53,7 @@ def simulate_rollouts(
         model,
         scenario.world.obstacles,
         scenario.world.footprint,
+        substeps=int(scenario.simulation["substeps"]),
     )
     dev = result.max_position_deviation(dyn)
     summary = {
@@ -63,6 +64,7 @@ def simulate_rollouts(
         "collision_fraction": result.collision_fraction,
         "seed": seed,
         "bias_model": model,
+        "substeps": result.substeps,
         "footprint": scenario.world.footprint,
         "max_deviation": float(dev.max()),
         "mean_max_deviation": float(dev.mean()),

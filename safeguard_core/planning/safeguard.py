@@ -34,7 +34,8 @@ from typing import Any, Callable
 import numpy as np
 
 from ..analysis.certificate import Certificate, SetSpan, analysis_claim, fingerprint
-from ..analysis.reach import ReachResult, ReachStart, initial_start, reach_with_stack
+from ..analysis.intervals import interval_sets, step_levels
+from ..analysis.reach import ReachResult, ReachStart, chord_dims_of, initial_start, reach_with_stack
 from ..analysis.risk import M_CAP, RISK_LEVEL, certified_levels, step_risk
 from ..analysis.safety import can_select, finite_sets, is_reach_safe, select
 from ..contract.checks import check_covariance, readonly_copy
@@ -75,6 +76,7 @@ class SafeguardConfig:
     distance: str = "parameter"
     linearization: str | None = None  # None: the scenario's [scenario] linearization
     max_risk: float | None = None  # accept only candidates whose plan bound (risk.py, tail included) stays <= it
+    continuous: bool | None = None  # None: the scenario's [safeguard] continuous (check time-interval sets)
 
     def __post_init__(self) -> None:
         if self.distance not in DISTANCES:
@@ -100,6 +102,7 @@ class SafeguardConfig:
         sg = scenario.safeguard
         values = {key: sg[key] for key in ("max_candidates", "batch_size", "max_seconds", "distance")}
         values["max_risk"] = sg.get("max_risk")
+        values["continuous"] = sg.get("continuous")
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
@@ -165,6 +168,8 @@ class _Executed:
         self.levels: list[np.ndarray | None] = []
         self.chosen: list[tuple[Reference, np.ndarray]] = []  # each verified candidate and its gains, in order
         self.segment_of: list[np.ndarray] = []
+        self.chords: list[np.ndarray] = []  # the executed intervals' chord deviations, per segment (continuous)
+        self.tail_chord: np.ndarray | None = np.zeros(0)
         # Until a segment is verified the fail-safe is to stay at rest at the start: no extra steps.
         self.tail_x, self.tail_u = np.zeros((0, n_x)), np.zeros((0, n_u))
         self.tail_K = np.zeros((0, n_u, n_x))
@@ -179,6 +184,7 @@ class _Executed:
         K: np.ndarray | None = None,
         sets: ProbabilisticSet | None = None,
         levels: np.ndarray | None = None,
+        chord: np.ndarray | None = None,
     ) -> None:
         """Add a checked segment; with ``K`` and ``sets`` (the verified candidate's gains and level-m position sets)
         their executed parts too, and its certified ``levels`` (one per step of the candidate) when planning
@@ -200,6 +206,11 @@ class _Executed:
             self.segment_of.append(np.full(local.size, self.n_segments))
             self.tail_span = SetSpan(sets, tail, self.steps)
             self.tail_levels = None if levels is None else levels[tail]
+            if chord is None:
+                self.tail_chord = None
+            else:  # intervals 0..seg−1 run in this segment (the first starts at the previous segment's end)
+                self.chords.append(chord[:seg])
+                self.tail_chord = chord[seg:]
         self.steps += seg
         self.n_segments += 1
 
@@ -212,19 +223,29 @@ class _Executed:
             a.setflags(write=False)
         return Reference(x, u, dt, self.steps), K
 
+    def executed_chord(self) -> np.ndarray | None:
+        """The chord deviations of every executed interval ``(T,)`` (continuous mode; else None)."""
+        if self.tail_chord is None or not self.chords:
+            return None
+        out = np.concatenate(self.chords + [self.tail_chord])
+        out.setflags(write=False)
+        return out
+
     def certified(
         self,
-        levels_of: Callable[[list[tuple[ProbabilisticSet | None, np.ndarray, int]]], np.ndarray],
-        chain: Callable[[list[tuple[Reference, np.ndarray]]], list[ProbabilisticSet | None]],
+        levels_of: Callable[[list[tuple[Any, np.ndarray, int]]], np.ndarray],
+        chain: Callable[[list[tuple[Reference, np.ndarray]]], list[Any]],
+        recompute: bool = False,
     ) -> tuple[tuple[SetSpan, ...], np.ndarray, np.ndarray] | None:
         """``(spans, levels, segment_of_step)`` over every executed step, or None when no segment was verified.
-        Levels planning did not compute (no ``max_risk``) come from ``levels_of([(wide, local, offset), ...])`` on
-        the risk analysis' sets of each verified candidate, which ``chain(chosen)`` computes in order."""
+        Levels planning did not compute (no ``max_risk``; or ``recompute``: continuous mode, where a segment boundary's
+        level also depends on the next segment's first interval) come from ``levels_of([(wide, local, offset), ...])``
+        on the risk analysis of each verified candidate, which ``chain(chosen)`` computes in order."""
         if not self.spans or self.tail_span is None:
             return None
         tail = self.tail_span
         spans = tuple(self.spans) + ((tail,) if tail.local.size else ())
-        if self.tail_levels is not None:  # computed while planning (max_risk): every segment's are
+        if self.tail_levels is not None and not recompute:  # computed while planning (max_risk): every segment's are
             parts = [lv for lv in self.levels if lv is not None] + [self.tail_levels]
         else:
             wide = chain(self.chosen)
@@ -345,6 +366,7 @@ class _Step:
     gains: np.ndarray | None = None  # the verified candidate's gains (N_c, n_u, n_x)
     sets: ProbabilisticSet | None = None  # its level-m position sets (N_c + 1,)
     levels: np.ndarray | None = None  # the level each of its steps is certified clear at (>= m), under max_risk
+    chord: np.ndarray | None = None  # its chord deviations (N_c,), continuous mode
 
 
 class Safeguard:
@@ -369,6 +391,11 @@ class Safeguard:
         self.obstacles = tuple(self.world.obstacles)
         self.clock = clock
         self.linearization = self.config.linearization or self.scenario.linearization
+        cont = self.config.continuous
+        #: Whether Eqn (14) checks time-interval sets (every position between steps), not the steps alone.
+        self.continuous = bool(self.scenario.safeguard.get("continuous", True) if cont is None else cont)
+        if self.continuous:
+            chord_dims_of(stack.dynamics)  # a dynamics that declares no intra-step motion: one line, here
         self._fingerprint: tuple[str, dict[str, Any]] | None = None
         self._last_mode_x: np.ndarray | None = None  # the mode of a segment nothing was verified for
         if self.config.max_risk is not None:
@@ -451,8 +478,9 @@ class Safeguard:
         at ``m``; ``m*_k`` by the risk analysis: reach at ``RISK_LEVEL`` from ``risk.start``, then bisection), step 0
         zeroed after the first segment (it is the previous segment's end, counted there); and that reach's result."""
         res = self._analyse(refs, risk.start, RISK_LEVEL)
-        terms = step_risk(self._levels(res.position, time_offset, float(self.scenario.m)))
-        if time_offset:
+        terms = step_risk(self._levels(res.position, time_offset, float(self.scenario.m), res.chord))
+        if time_offset and not self.continuous:
+            # the previous segment's end, counted there (continuous: counted again, at this segment's first interval)
             terms[..., 0] = 0.0
         return terms, res
 
@@ -600,13 +628,13 @@ class Safeguard:
             )
         if risk is None:
             risk = RiskState(0.0, initial_start(self.stack.set_type, self.P0, RISK_LEVEL, int(self.stack.dynamics.n_x)))
-        end, K, sets, levels, after = self.verify_chosen(ref, start, time_offset, risk)
+        end, K, sets, levels, after, chord = self.verify_chosen(ref, start, time_offset, risk)
         goal = checked_goal(self.stack.task, self.world, ref.x[seg, list(self.stack.dynamics.position_dims)])
-        return _Step(ref, params, choice, checked, end, goal, after, K, sets, levels)
+        return _Step(ref, params, choice, checked, end, goal, after, K, sets, levels, chord)
 
     def verify_chosen(
         self, ref: Reference, start: ReachStart, time_offset: int, risk: RiskState
-    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, np.ndarray | None, RiskState]:
+    ) -> tuple[ReachStart, np.ndarray, ProbabilisticSet, np.ndarray | None, RiskState, np.ndarray | None]:
         """Defence in depth for the chosen candidate ``ref`` (the safeguard's private copy): it must satisfy the
         dynamics' own ``step`` (``check_consistent``) and end at rest; then it is analysed once more, with plugins
         handed copies of it, and its level-``m`` sets must be safe again (Eqn 14) — these sets, the gains that
@@ -617,7 +645,7 @@ class Safeguard:
         path. A plugin that changed its copy of the reference, a controller that answers other gains for the same
         reference, a set that is not safe again: :class:`~safeguard_core.contract.errors.PluginError` (a fault).
 
-        Returns ``(end, K, sets, levels or None, risk after the segment)``."""
+        Returns ``(end, K, sets, levels or None, risk after the segment, chord deviations or None)``."""
         s, m = self.stack, float(self.scenario.m)
         dyn = s.dynamics
         who = type(dyn).__name__
@@ -636,8 +664,9 @@ class Safeguard:
             )
         end = self._checked_end(res.end)
         _check_unchanged(handed, ref)
+        chord = None if res.chord is None else readonly_copy(res.chord)
         if self.config.max_risk is None:  # the levels only report: the risk chain runs once the plan is done
-            return end, K, res.position, None, risk
+            return end, K, res.position, None, risk, chord
         risk_ref = _handout(ref)
         risk_res = self._analyse(risk_ref, risk.start, RISK_LEVEL)
         if risk_res.K is None or not np.array_equal(np.asarray(risk_res.K), K):
@@ -646,17 +675,19 @@ class Safeguard:
                 "(the risk analysis and the safety analysis must run the gains the robot runs)"
             )
         _check_unchanged(risk_ref, ref)
-        levels = self._levels(risk_res.position, time_offset, m)
+        levels = self._levels(risk_res.position, time_offset, m, risk_res.chord)
         terms = step_risk(levels)
-        if time_offset:
-            terms[0] = 0.0  # the previous segment's end, counted there
+        if time_offset and not self.continuous:
+            terms[0] = 0.0  # the previous segment's end, counted there (continuous: again, see _risk_terms)
         after = RiskState(risk.spent + float(np.sum(terms[: ref.segment_end + 1])), risk_res.end)
-        return end, K, res.position, readonly_copy(levels), after
+        return end, K, res.position, readonly_copy(levels), after, chord
 
     def _analyse(self, ref: Reference, start: ReachStart, level: float) -> ReachResult:
         """Eqn (13) along ``ref`` from ``start`` at ``level`` with the stack's components and this safeguard's
         linearization mode: every reach Algorithm 1 runs goes through here."""
-        return reach_with_stack(self.stack, ref, level, start=start, linearization=self.linearization)
+        return reach_with_stack(
+            self.stack, ref, level, start=start, linearization=self.linearization, chord=self.continuous
+        )
 
     def _checked_gains(self, res: ReachResult, ref: Reference) -> np.ndarray:
         dyn = self.stack.dynamics
@@ -666,9 +697,24 @@ class Safeguard:
             raise PluginError(f"reach: expected the gains it ran of shape {want}, got {None if K is None else K.shape}")
         return readonly_copy(K)
 
-    def _levels(self, positions: ProbabilisticSet, time_offset: int, m: float) -> np.ndarray:
+    def _levels(
+        self, positions: ProbabilisticSet, time_offset: int, m: float, chord: np.ndarray | None = None
+    ) -> np.ndarray:
         """Each step's certified level: ``max(m, m*_k)`` with ``m*_k`` from the risk analysis' sets (the step's level-m
-        set of the safety analysis is certified clear already; either claim bounds the step's probability)."""
+        set of the safety analysis is certified clear already; either claim bounds the step's probability). With
+        ``chord`` (continuous mode) the time-interval sets are bisected and each step takes the smaller level of its
+        two intervals (:func:`~safeguard_core.analysis.intervals.step_levels`)."""
+        if chord is not None and np.shape(positions.center)[-2] >= 2:
+            lv = certified_levels(
+                interval_sets(positions, chord),
+                self.stack.collision_checker,
+                self.obstacles,
+                footprint=float(self.world.footprint),
+                time_offset=time_offset,
+                lower=m,
+                intervals=True,
+            )
+            return np.maximum(step_levels(lv), m)
         levels = certified_levels(
             positions,
             self.stack.collision_checker,
@@ -768,7 +814,7 @@ class Safeguard:
                 outcome = "fail-safe"
                 break
             records.append(SegmentRecord(n, step.choice, step.params.tolist(), step.checked, self.clock() - t0))
-            executed.append(step.reference, step.gains, step.sets, step.levels)
+            executed.append(step.reference, step.gains, step.sets, step.levels, step.chord)
             assert step.risk is not None  # verify_chosen always continues the risk chain
             risk = step.risk
             start, x_ref = step.start, step.reference.x[step.reference.segment_end]
@@ -785,13 +831,15 @@ class Safeguard:
             self._fingerprint = fingerprint(self.stack, self.world, self.linearization)
         return self._fingerprint
 
-    def _risk_chain(self, chosen: list[tuple[Reference, np.ndarray]]) -> list[ProbabilisticSet | None]:
+    def _risk_chain(
+        self, chosen: list[tuple[Reference, np.ndarray]]
+    ) -> list[tuple[ProbabilisticSet, np.ndarray | None] | None]:
         """The risk analysis (reach at ``RISK_LEVEL``) of each verified candidate in order, chained like the safety
         analysis and with its gains (checked bit for bit): the sets the levels are bisected on. From a fault on (a
         plugin that answers differently now), None: those steps keep the level ``m`` their safety check certified."""
         s = self.stack
         start = initial_start(s.set_type, self.P0, RISK_LEVEL, int(s.dynamics.n_x))
-        out: list[ProbabilisticSet | None] = []
+        out: list[tuple[ProbabilisticSet, np.ndarray | None] | None] = []
         for ref, K in chosen:
             try:
                 handed = _handout(ref)
@@ -801,26 +849,45 @@ class Safeguard:
                 _check_unchanged(handed, ref)
             except Exception:  # noqa: BLE001 - a plugin's fault after planning: the level-m certification stands
                 return out + [None] * (len(chosen) - len(out))
-            out.append(res.position)
+            out.append((res.position, res.chord))
             start = res.end
         return out
 
-    def _plan_levels(self, pieces: list[tuple[ProbabilisticSet | None, np.ndarray, int]]) -> np.ndarray:
-        """The certified levels of every executed step, from ``(risk sets of a candidate, its executed steps, its
-        offset)`` in order. The executed steps' sets are gathered into one batch (``__getitem__`` and ``stack``), so
-        the bisection asks the checker a dozen times for the whole plan rather than per segment; a set type
-        without them is bisected piece by piece."""
+    def _plan_levels(
+        self, pieces: list[tuple[tuple[ProbabilisticSet, np.ndarray | None] | None, np.ndarray, int]]
+    ) -> np.ndarray:
+        """The certified levels of every executed step, from ``((risk sets, chord deviations) of a candidate, its
+        executed steps, its offset)`` in order. The executed steps' sets are gathered into one batch (``__getitem__``
+        and ``stack``), so the bisection asks the checker a dozen times for the whole plan rather than per segment; a
+        set type without them is bisected piece by piece. Continuous mode: the executed intervals' chord deviations
+        are gathered too (a candidate's executed steps ``local`` end the intervals ``local − 1``) and the plan's
+        interval sets bisected; without gathering every step keeps ``m`` (each executed interval was checked clear
+        at ``m`` in its candidate)."""
+        m = float(self.scenario.m)
         try:
-            steps = [select(w, int(k)) for w, local, _ in pieces if w is not None and can_select(w) for k in local]
+            steps = [
+                select(w[0], int(k)) for w, local, _ in pieces if w is not None and can_select(w[0]) for k in local
+            ]
             if len(steps) != sum(local.size for _, local, _ in pieces):
                 raise NotImplementedError("a piece without risk sets or selection")
             gathered = type(steps[0]).stack(steps)
+            chord = None
+            if self.continuous:
+                parts = []
+                for w, local, _ in pieces:
+                    assert w is not None and w[1] is not None  # every piece has risk sets (checked above), chord mode
+                    parts.append(np.asarray(w[1])[local[local > 0] - 1])
+                chord = np.concatenate(parts)
         except Exception:  # noqa: BLE001 - no gathering: per piece (the same levels, more checker calls)
-            return np.concatenate([self._span_levels(w, local, off) for w, local, off in pieces])
+            if self.continuous:
+                return np.full(sum(local.size for _, local, _ in pieces), m)
+            return np.concatenate(
+                [self._span_levels(None if w is None else w[0], local, off) for w, local, off in pieces]
+            )
         try:
-            return self._levels(gathered, 0, float(self.scenario.m))  # the pieces' steps are the plan's 0..T
+            return self._levels(gathered, 0, m, chord)  # the pieces' steps are the plan's 0..T
         except Exception:  # noqa: BLE001 - a plugin's fault after planning: the level-m certification stands
-            return np.full(len(steps), float(self.scenario.m))
+            return np.full(len(steps), m)
 
     def _span_levels(self, wide: ProbabilisticSet | None, local: np.ndarray, offset: int) -> np.ndarray:
         """The certified levels of a verified candidate's executed steps ``local`` (consecutive) from its risk
@@ -842,7 +909,7 @@ class Safeguard:
         segment the robot stays at rest at the start: step 0's set is ``ξ_0``'s (no plugin is asked for it) and its
         level comes from the start set itself (0 if the checker faults: nothing certified)."""
         s, m = self.stack, float(self.scenario.m)
-        got = executed.certified(self._plan_levels, self._risk_chain)
+        got = executed.certified(self._plan_levels, self._risk_chain, recompute=self.continuous)
         if got is None:
             x0 = reference.x[:1]
             ref0 = Reference(x0, reference.u[:0], reference.dt, 0)

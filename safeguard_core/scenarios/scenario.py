@@ -30,9 +30,20 @@ ANALYSIS_KINDS = ("dynamics", "sensor", "estimator", "controller", "set_type")
 META_KEYS = {"name": str, "description": str, "m": float, "seed": int, "max_segments": int, "linearization": str}
 #: Segments a plan may have (``[scenario] max_segments``): a bound on the run time of one episode.
 MAX_SEGMENTS = 10_000
-SIM_KEYS = ("rollouts", "bias_model", "reference_params")
+SIM_KEYS = ("rollouts", "bias_model", "reference_params", "substeps")
+#: Rollout sub-steps per time step by default: collisions are counted at ``substeps − 1`` intra-step points too.
+DEFAULT_SUBSTEPS = 5
 BIAS_MODELS = ("constant", "corners", "white", "walk")
-SAFEGUARD_KEYS = ("sampler", "sampler_options", "max_candidates", "max_seconds", "batch_size", "distance", "max_risk")
+SAFEGUARD_KEYS = (
+    "sampler",
+    "sampler_options",
+    "max_candidates",
+    "max_seconds",
+    "batch_size",
+    "distance",
+    "max_risk",
+    "continuous",
+)
 SECTIONS = ("scenario", "world", "simulation", "safeguard") + KINDS
 #: Top-level key of raw scenario data listing component sections ``apply_overrides`` started from the built-in
 #: rover scenario (``Scenario.inherited``); not a section.
@@ -372,7 +383,10 @@ def _simulation(table: Mapping[str, Any]) -> dict[str, Any]:
     if bias not in BIAS_MODELS:
         raise ScenarioError(f"[simulation] bias_model: expected one of {', '.join(BIAS_MODELS)}, got {bias!r}")
     params = as_vector("[simulation] reference_params", table["reference_params"]).tolist()
-    return {"rollouts": rollouts, "bias_model": bias, "reference_params": params}
+    substeps = table.get("substeps", DEFAULT_SUBSTEPS)
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 1000:
+        raise ScenarioError(f"[simulation] substeps: expected an integer in [1, 1000], got {substeps!r}")
+    return {"rollouts": rollouts, "bias_model": bias, "reference_params": params, "substeps": substeps}
 
 
 SAFEGUARD_DEFAULTS: dict[str, Any] = {
@@ -383,6 +397,7 @@ SAFEGUARD_DEFAULTS: dict[str, Any] = {
     "batch_size": 100,
     "distance": "parameter",
     "max_risk": None,
+    "continuous": True,
 }
 
 
@@ -411,6 +426,8 @@ def _safeguard(table: Mapping[str, Any]) -> dict[str, Any]:
         if v is not None and (not is_number(v) or not 0 < v <= high):
             raise ScenarioError(f"[safeguard] {key}: expected {what}, got {v!r}")
         out[key] = None if v is None else float(v)
+    if not isinstance(out["continuous"], bool):
+        raise ScenarioError(f"[safeguard] continuous: expected true or false, got {out['continuous']!r}")
     if out["distance"] not in DISTANCES:
         raise ScenarioError(f"[safeguard] distance: expected one of {', '.join(DISTANCES)}, got {out['distance']!r}")
     return out

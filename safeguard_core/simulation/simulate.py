@@ -25,7 +25,7 @@ import numpy as np
 
 from ..contract.checks import as_nonnegative, check_covariance
 from ..contract.errors import InputError
-from ..contract.kinds import Controller, Dynamics, Estimator, Reference, Sensor
+from ..contract.kinds import Controller, Dynamics, Estimator, Reference, Sensor, declares_intra_step
 from ..contract.world import Obstacle, any_contains
 
 __all__ = ["BIAS_MODELS", "Rollouts", "simulate", "covariance_factor"]
@@ -36,7 +36,9 @@ BIAS_MODELS = ("constant", "corners", "white", "walk", "none")
 @dataclass(frozen=True)
 class Rollouts:
     """Monte Carlo result: ``x``, ``x_hat (n, T+1, n_x)``, ``u (n, T, n_u)``, ``z``, ``bias (n, T, n_z)``
-    (``z[:, k]`` is measured at step ``k+1``), ``collided (n,)`` and the first colliding index (−1: none)."""
+    (``z[:, k]`` is measured at step ``k+1``), ``collided (n,)`` and the first colliding index (−1: none; a collision
+    between steps ``k`` and ``k+1`` counts at ``k``). ``sub_positions (n, T, S−1, d)``: the true positions at the
+    fractions ``j/S`` of each step (``substeps = S``; None unless kept)."""
 
     reference: Reference
     x: np.ndarray
@@ -47,6 +49,8 @@ class Rollouts:
     collided: np.ndarray
     first_collision: np.ndarray
     bias_model: str
+    substeps: int = 1
+    sub_positions: np.ndarray | None = None
 
     @property
     def n_rollouts(self) -> int:
@@ -104,6 +108,8 @@ def simulate(
     sensor_noise: bool = True,
     initial_noise: bool = True,
     walk_step: float = 0.1,
+    substeps: int = 1,
+    keep_substeps: bool = False,
 ) -> Rollouts:
     """Simulate ``n_rollouts`` closed-loop rollouts tracking one ``reference`` (batch shape ``()``).
 
@@ -111,6 +117,10 @@ def simulate(
     (``Obstacle.at(k)``); a rollout collides when a disk of radius ``footprint`` around its true position
     touches one at any index ``0..T``, or when its true state stops being finite. The noise switches exist for tests
     (all off: the rollout is the reference).
+
+    ``substeps = S > 1``: each step is also followed at the fractions ``j/S`` (``j = 1..S−1``) along the dynamics'
+    declared intra-step motion (``Dynamics.intra_step``) plus ``(j/S)·w_k`` of the step's process noise, and a
+    collision there counts too; ``keep_substeps`` returns those positions (``Rollouts.sub_positions``).
     """
     if not isinstance(rng, np.random.Generator):
         raise InputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
@@ -127,6 +137,14 @@ def simulate(
             f"dynamics expects {nx}, {nu}"
         )
     footprint = float(as_nonnegative("footprint", [footprint], 1)[0])
+    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or not 1 <= substeps <= 1000:
+        raise InputError(f"substeps: expected an integer in [1, 1000], got {substeps!r}")
+    S = int(substeps)
+    if S > 1 and not declares_intra_step(dynamics):
+        raise InputError(
+            f"substeps: dynamics {type(dynamics).__name__} declares no intra-step motion (intra_step and "
+            "chord_deviation, or max_speed; docs/kinds/dynamics.md); set [simulation] substeps = 1"
+        )
     walk_step = float(as_nonnegative("walk_step", [walk_step], 1)[0])
     n, T = int(n_rollouts), reference.n_steps
     if gains is not None:
@@ -174,6 +192,8 @@ def simulate(
 
     collided = np.zeros(n, dtype=bool)
     first = np.full(n, -1, dtype=np.int64)
+    fractions = np.arange(1, S) / S
+    sub = np.empty((n, T, S - 1, len(pos))) if keep_substeps and S > 1 else None
 
     def check(k: int, xk: np.ndarray) -> None:
         # A state that is not finite (a diverged estimator, an overflowing model) is nowhere in particular:
@@ -192,8 +212,26 @@ def simulate(
         np.subtract(ur[k][:, None], np.einsum("ij,jn->in", K[k], d), out=uk)
         u = uk.T
         xn = _soa(dynamics.step(x, u))
-        if motion_noise:
-            np.add(xn, _mix(Sq, rng.standard_normal((nx, n))), out=X[k + 1])
+        w = _mix(Sq, rng.standard_normal((nx, n))) if motion_noise else None
+        if S > 1:
+            inner = np.asarray(dynamics.intra_step(x, u, fractions), dtype=float)  # (n, S−1, d)
+            if inner.shape != (n, S - 1, len(pos)):
+                raise InputError(
+                    f"dynamics {type(dynamics).__name__}.intra_step: expected positions of shape "
+                    f"{(n, S - 1, len(pos))}, got shape {inner.shape}"
+                )
+            if w is not None:
+                inner = inner + fractions[:, None] * w[pos].T[:, None, :]
+            if sub is not None:
+                sub[:, k] = inner
+            hit = ~np.all(np.isfinite(inner), axis=(-2, -1))
+            if obstacles:
+                hit |= np.any(any_contains(obstacles, inner, footprint, k), axis=-1)
+            new = hit & ~collided
+            first[new] = k
+            collided |= hit
+        if w is not None:
+            np.add(xn, w, out=X[k + 1])
         else:
             X[k + 1] = xn
         x = X[k + 1].T
@@ -225,4 +263,6 @@ def simulate(
         collided=collided,
         first_collision=first,
         bias_model=bias_model,
+        substeps=S,
+        sub_positions=sub,
     )

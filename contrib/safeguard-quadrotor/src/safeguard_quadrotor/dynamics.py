@@ -348,6 +348,46 @@ class Quadrotor(Dynamics):
             B[..., row, j] = 1.0 - al
         return A, B
 
+    # -- intra-step motion ------------------------------------------------------------------------
+    #: :meth:`chord_deviation` reads the roll, pitch and thrust intervals (``|a|`` does not depend on the yaw).
+    chord_deviation_dims = (ROLL, PITCH, THRUST)
+
+    def intra_step(self, x: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Positions ``(..., S, 3)`` at fractions ``s`` of the step: the step holds ``a(x)``, so
+        ``p(s) = p + s·dt·v + ½ (s·dt)² a(x)`` (the parabola whose end is ``step``'s position)."""
+        x = np.asarray(x, dtype=float)
+        s = np.asarray(s, dtype=float)[:, None]
+        a = self.acceleration(x)[..., None, :]
+        t = s * self.dt
+        out = x[..., None, 0:3] + t * x[..., None, 3:6] + (0.5 * t * t) * a
+        return np.broadcast_to(out, np.broadcast_shapes(x.shape[:-1], np.shape(u)[:-1]) + out.shape[-2:])
+
+    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """``dt²/8 · max |a|`` over the box: ``p(s) − chord(s) = −½ dt² s(1 − s) a``, largest at ``s = ½``. With
+        ``r = R e₃`` a unit vector and ``r_z = cos φ cos θ``, ``|a|² = T² − 2 g T cos φ cos θ + g²`` is convex in
+        ``T`` and linear in ``c = cos φ cos θ``: its maximum over the box is at a corner of ``[T] × [c]``, with
+        ``[c]`` the product of the two cosines' interval ranges (rounded outward)."""
+        x = np.asarray(x, dtype=float)
+        dx = np.abs(np.asarray(dx, dtype=float))
+        ranges = []
+        for i in (ROLL, PITCH):
+            a, d = x[..., i], dx[..., i]
+            rho = np.abs(np.arctan2(np.sin(a), np.cos(a)))  # distance to the nearest multiple of 2π
+            hi = np.cos(np.maximum(rho - d, 0.0)) + 4e-16
+            lo = np.where(rho + d >= np.pi, -1.0, np.cos(np.minimum(rho + d, np.pi))) - 4e-16
+            ranges.append((lo, hi))
+        (l1, h1), (l2, h2) = ranges
+        prods = np.stack([l1 * l2, l1 * h2, h1 * l2, h1 * h2])
+        c_lo, c_hi = prods.min(axis=0), prods.max(axis=0)
+        T, dT = x[..., THRUST], dx[..., THRUST]
+        g = GRAVITY
+        worst = np.zeros(np.broadcast_shapes(T.shape, dT.shape, c_lo.shape))
+        for t in (T - dT, T + dT):
+            for c in (c_lo, c_hi):
+                np.maximum(worst, t * t + g * g - 2.0 * g * t * c, out=worst)
+        bound = (self.dt * self.dt / 8.0) * np.sqrt(worst) * (1.0 + 1e-12)
+        return np.broadcast_to(bound, np.broadcast_shapes(bound.shape, np.shape(u)[:-1]))
+
     def remainder_bound(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """Sound bound on ``|f(x+δx, u+δu) − f(x,u) − A δx − B δu|`` over ``|δx| <= dx``: ``½ dt²`` (position
         rows) and ``dt`` (velocity rows) times the remainder of ``a(x)`` (``_accel_remainder``); 0 elsewhere."""
