@@ -67,6 +67,20 @@ class DoubleIntegrator3D(Dynamics):
     def remainder_bound(self, x, u, dx, du):  # linear: no linearization error
         return np.zeros(np.broadcast_shapes(np.shape(x)[:-1], np.shape(dx)[:-1]) + (6,))
 
+    # Between steps the acceleration is held: p(s) = p + s·dt·v + ½(s·dt)²·u, which leaves the chord by
+    # dt²|u|/8 at s = ½. The applied input is the tracking loop's, so the bound reads the input box du.
+    chord_deviation_dims = ()
+    chord_uses_du = True
+
+    def intra_step(self, x, u, s):
+        x, u, s = np.asarray(x, float), np.asarray(u, float), np.asarray(s, float)[:, None]
+        t = s * self.dt
+        return x[..., None, :3] + t * x[..., None, 3:] + 0.5 * t * t * u[..., None, :]
+
+    def chord_deviation(self, x, u, dx, du):
+        worst = np.linalg.norm(np.abs(np.asarray(u, float)) + np.asarray(du, float), axis=-1)
+        return self.dt * self.dt / 8.0 * worst * (1.0 + 1e-12)
+
     def _roll(self, x0, target_v, steps):
         xs, us = [np.asarray(x0, float)], []
         for _ in range(steps):

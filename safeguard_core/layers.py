@@ -31,8 +31,8 @@ LAYERS: tuple[Layer, ...] = (
         "analysis",
         "The analysis",
         "The paper's math, one module per equation or algorithm: recursive reachability (Eqn 13), the "
-        "non-recursive baseline, the safety check (Eqn 14), the risk bound, the plan certificate, the compiled "
-        "kernels, the coverage statistics.",
+        "non-recursive baseline, the safety check (Eqn 14), the time-interval sets between steps, the risk bound, "
+        "the plan certificate, the compiled kernels, the coverage statistics.",
     ),
     Layer(
         "planning",

@@ -573,7 +573,8 @@ def test_a_diverged_candidate_does_not_cost_its_batch(base, monkeypatch):
     )
     plan = Safeguard(stack, SafeguardConfig(max_candidates=20, batch_size=10)).plan(np.random.default_rng(0))
     assert plan.segments[0].choice == "sample" and plan.segments[0].fault is None, plan.segments
-    assert (9, 26, 2) in seen and (10, 26, 2) not in seen
+    # the time-interval sets of the 9 finite candidates (25 intervals of 26 steps) reach the checker, never all 10
+    assert (9, 25, 2) in seen and (10, 25, 2) not in seen
 
 
 AHEAD_BOX = Box([-4.3, 0.0], [0.3, 0.3])  # straight ahead of the start: the mode is unsafe, turns are not

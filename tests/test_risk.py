@@ -909,7 +909,8 @@ def test_zonotope_reach_sets_carry_the_scenario_level():
 
 
 def test_run_episode_reports_the_plans_risk():
-    """run_episode's metrics carry each plan's risk summary, equal to plan_risk of the executed reference."""
+    """run_episode's metrics carry each plan's risk summary, equal to plan_risk of the executed reference (with
+    time-interval sets, as the safeguard checked it)."""
     from safeguard_core.experiments.episode import run_episode
     from safeguard_core.planning.safeguard import SafeguardConfig
 
@@ -919,7 +920,12 @@ def test_run_episode_reports_the_plans_risk():
         stack, world, np.random.default_rng(3), 20, config=SafeguardConfig(max_candidates=20, batch_size=20)
     )
     for name, m in res.metrics.items():
-        risk = plan_risk(stack, res.plans[name].reference, world)
-        assert m["risk_bound"] == risk.bound == res.risks[name].bound
-        assert m["min_level"] == float(risk.levels.min()) and m["worst_step"] == int(np.argmin(risk.levels))
+        plan = res.plans[name]
+        risk = plan_risk(stack, plan.reference, world, continuous=True, gains=plan.gains)
+        levels = risk.levels
+        if name == "safeguarded":  # every executed interval was checked clear at m: its steps are certified there
+            levels = np.maximum(levels, stack.scenario.m)
+        assert np.allclose(res.risks[name].levels, levels, rtol=0, atol=1e-12)
+        assert m["risk_bound"] == res.risks[name].bound and np.isclose(m["risk_bound"], risk_bound(levels), rtol=1e-12)
+        assert m["min_level"] == float(levels.min()) and m["worst_step"] == int(np.argmin(levels))
         assert "risk_error" not in m

@@ -2,7 +2,9 @@
 start set's included. The first segment's terms bring step 0 (later segments zero theirs: it is the previous segment's
 end, counted there), so ``RiskState.spent`` after a segment is the sum of the certified terms of global steps
 ``0 … end``. A budget that forgot step 0 would accept plans whose certified bound exceeds ``max_risk`` by exactly
-that term; the test below builds a world where the term is large enough for that to change the plan.
+that term; the test below builds a world where the term is large enough for that to change the plan. Point checks
+(``continuous=False``): the world is built so that the riskier mode passes the step sets; with time-interval sets it
+does not, and their budget (each boundary step counted again) is tested in tests/test_intervals.py.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def scripted(base, first):
 def unbudgeted_bound(base, first_params):
     """The certified bound of the plan that takes ``first_params`` and then ``LATER`` (no budget), and its step-0
     term."""
-    plan = Safeguard(scripted(base, (first_params, [])), SafeguardConfig(max_candidates=0)).plan(
+    plan = Safeguard(scripted(base, (first_params, [])), SafeguardConfig(max_candidates=0, continuous=False)).plan(
         np.random.default_rng(0)
     )
     assert [s.choice for s in plan.segments] == ["mode"] * 3
@@ -83,7 +85,9 @@ def test_the_risk_budget_counts_the_start_sets_term(base, monkeypatch):
 
     monkeypatch.setattr(Safeguard, "verify_chosen", spy)
     stack = scripted(base, (STRAIGHT, [AWAY]))
-    plan = Safeguard(stack, SafeguardConfig(max_candidates=1, max_risk=budget)).plan(np.random.default_rng(0))
+    plan = Safeguard(stack, SafeguardConfig(max_candidates=1, max_risk=budget, continuous=False)).plan(
+        np.random.default_rng(0)
+    )
     cert = plan.certificate
 
     assert cert.risk_bound <= budget, (

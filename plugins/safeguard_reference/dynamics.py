@@ -224,9 +224,9 @@ class Dubins(Dynamics):
         out = x[..., None, 0:2] + s[:, None] * vel[..., None, :]
         return np.broadcast_to(out, batch + out.shape[-2:])
 
-    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """0: every intra-step position lies on the chord (see :meth:`intra_step`)."""
-        return np.zeros(np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1], np.shape(dx)[:-1]))
+        return np.zeros(np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1], np.shape(dx)[:-1], np.shape(du)[:-1]))
 
     def remainder_bound(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """Sound bound on the linearization error over ``|δx| <= dx, |δu| <= du``.
@@ -350,3 +350,8 @@ def safeguard_register_scenarios(register) -> None:
     from importlib import resources
 
     register("rover", resources.files("safeguard_core").joinpath("scenarios", "rover.toml"))
+    register(
+        "rover-thin-wall",
+        resources.files("safeguard_reference").joinpath("scenarios", "rover-thin-wall.toml"),
+        "Dubins rover, a 4 cm wall with a gap, near-zero noise: a between-step collision point checks let through",
+    )

@@ -41,7 +41,9 @@ CLAIMS = ("sound", "approximation", "none")
 #: Version of the certificate's JSON layout in plan.json. 2: ``position_sets`` holds the exact parts of
 #: ``confidence_shapes`` (``bounded_ellipsoids`` beside ``generators``, ``ellipsoid`` the Gaussian part alone); 1 held
 #: ``confidence_parts``, whose ``ellipsoid`` folds any bounded ellipsoid into an outer one.
-CERTIFICATE_FORMAT = 2
+#: 3: ``continuous`` and, when true, ``intervals`` (the chord deviations and the time-interval sets checked between
+#: the steps).
+CERTIFICATE_FORMAT = 3
 #: Which parts of ``position_sets`` are bounded (worst-case; they do not grow with the level) and which Gaussian.
 POSITION_SET_PARTS = {"bounded": ["generators", "bounded_ellipsoids"], "gaussian": ["ellipsoid"]}
 
@@ -197,6 +199,27 @@ class Certificate:
     tail_start: int
     fingerprint: str
     fingerprint_data: dict[str, Any] = field(repr=False)
+    #: Whether Algorithm 1 checked time-interval sets (``[safeguard] continuous``); then ``chord (T,)`` holds each
+    #: executed interval's chord deviation, from which the interval sets are rebuilt exactly (``interval_sets``).
+    continuous: bool = False
+    chord: np.ndarray | None = None
+
+    def executed_sets(self) -> ProbabilisticSet:
+        """The verified position sets of every executed step as one batch ``(T+1,)`` (``__getitem__`` and ``stack``)."""
+        from .safety import select
+
+        steps = [select(span.sets, int(k)) for span in self.spans for k in span.local]
+        return type(steps[0]).stack(steps)
+
+    def interval_sets(self) -> ProbabilisticSet | None:
+        """The time-interval sets ``(T,)`` checked between the executed steps (continuous mode; else None): the
+        enclosures of consecutive verified step sets grown by ``chord``
+        (:func:`safeguard_core.analysis.intervals.interval_sets`)."""
+        if not self.continuous or self.chord is None or self.chord.size == 0:
+            return None
+        from .intervals import interval_sets
+
+        return interval_sets(self.executed_sets(), self.chord)
 
     def position_parts(self) -> ConfidenceShapes:
         """The verified level-``m`` position sets of every step, exactly as the set type describes them
@@ -239,6 +262,24 @@ class Certificate:
         return out
 
 
+def _intervals_json(cert: Certificate) -> dict[str, Any] | None:
+    """The time-interval sets of a continuous certificate, as ``position_sets`` stores the step sets (None when it
+    checked the steps only)."""
+    sets = cert.interval_sets()
+    if sets is None or cert.chord is None:
+        return None
+    c, G, F, E = (np.asarray(a, dtype=float) for a in sets.confidence_shapes(cert.m))
+    return {
+        "level": cert.m,
+        "form": "interval k holds every position between steps k and k+1; its parts as position_sets'",
+        "chord_deviation": np.asarray(cert.chord).tolist(),
+        "center": c.tolist(),
+        "generators": G.tolist(),
+        "bounded_ellipsoids": F.tolist(),
+        "ellipsoid": E.tolist(),
+    }
+
+
 def certificate_json(cert: Certificate) -> dict[str, Any]:
     """The certificate as plan.json stores it (full float precision: ``safeguard verify`` rebuilds and compares)."""
     c, G, F, E = cert.position_parts()
@@ -254,6 +295,8 @@ def certificate_json(cert: Certificate) -> dict[str, Any]:
         "P0": np.asarray(cert.P0).tolist(),
         "levels": np.asarray(cert.levels).tolist(),
         "segment_of_step": np.asarray(cert.segment_of_step).tolist(),
+        "continuous": cert.continuous,
+        "intervals": _intervals_json(cert),
         "position_sets": {
             "level": cert.m,
             "form": (

@@ -150,6 +150,96 @@ def coverage(
     )
 
 
+# -- time-interval sets at the sub-steps ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IntervalCoverageReport:
+    """Coverage of rollouts' sub-step positions by the time-interval sets (:func:`interval_coverage`)."""
+
+    coverage: np.ndarray  # (N, S−1): fraction of rollouts whose position at fraction j/S of interval k is inside
+    nominal: float  # what an interval set claims: 1 − 2(1 − p) (both ends inside their level-m sets)
+    step_nominal: float  # p = erf(m/√2), the per-step claim (reported beside)
+    violations: int  # sub-step points outside their interval set although both ends are inside their step sets
+    rollouts: int
+    alpha: float
+    min_coverage: float
+    worst_interval: int
+    worst_fraction: float
+    lower_bound: float
+    min_p_value: float
+    power: float  # of the coverage test against a 1-point shortfall of one (interval, fraction)
+    passed: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "passed": self.passed,
+            "violations": self.violations,
+            "min_coverage": self.min_coverage,
+            "nominal": self.nominal,
+            "step_nominal": self.step_nominal,
+            "lower_bound": self.lower_bound,
+            "min_p_value": self.min_p_value,
+            "power_1pt": self.power,
+            "rollouts": self.rollouts,
+            "alpha": self.alpha,
+            "worst": {"interval": self.worst_interval, "fraction": self.worst_fraction},
+            "coverage": self.coverage.round(6).tolist(),
+        }
+
+
+def interval_coverage(
+    sub_positions: np.ndarray,
+    step_positions: np.ndarray,
+    intervals: ProbabilisticSet,
+    position_sets: ProbabilisticSet,
+    m: float,
+    alpha: float = 1e-3,
+) -> IntervalCoverageReport:
+    """Two tests of the time-interval sets ``(N,)`` on rollouts' positions at the sub-steps ``sub_positions
+    (n, N, S−1, d)`` (``Rollouts.sub_positions``) and at the steps ``step_positions (n, N+1, d)``:
+
+    - *implication* (no statistics): a sub-step point whose interval's two end positions lie in their level-``m``
+      step sets must lie in the interval set — the claim the enclosure and the chord-deviation bound make; one
+      violation fails (it is a bug, not bad luck; up to the level-``m`` state box the chord bound rests on);
+    - *coverage*: per (interval, fraction) a one-sided binomial test of ``H0: q >= 1 − 2(1 − p)`` (Bonferroni over
+      the ``N·(S−1)`` tests; false-alarm rate at most ``alpha``), the probability the union bound guarantees."""
+    from . import stats
+
+    sub = np.asarray(sub_positions, dtype=float)
+    pts = np.asarray(step_positions, dtype=float)
+    n, N, S1, _ = sub.shape
+    inside_steps = np.zeros((n, N + 1), dtype=bool)
+    inside_sub = np.zeros((n, N, S1), dtype=bool)
+    for lo in range(0, n, COVERAGE_CHUNK):
+        hi = min(n, lo + COVERAGE_CHUNK)
+        inside_steps[lo:hi] = position_sets.contains(pts[lo:hi], m)
+        for j in range(S1):
+            inside_sub[lo:hi, :, j] = intervals.contains(sub[lo:hi, :, j], m)
+    both = inside_steps[:, :-1] & inside_steps[:, 1:]
+    violations = int(np.count_nonzero(both[:, :, None] & ~inside_sub))
+    counts = inside_sub.sum(axis=0)  # (N, S−1)
+    p = nominal_probability(m)
+    nominal = max(0.0, 1.0 - 2.0 * tail_probability(m))
+    min_p, lower, worst, passed = coverage_test(counts, n, nominal, alpha)
+    power = stats.power(n, nominal, alpha, 0.01, counts.size) if nominal > 0.01 else 0.0
+    return IntervalCoverageReport(
+        coverage=counts / n,
+        nominal=nominal,
+        step_nominal=p,
+        violations=violations,
+        rollouts=n,
+        alpha=alpha,
+        min_coverage=float(counts.min() / n),
+        worst_interval=int(worst // S1),
+        worst_fraction=float((worst % S1 + 1) / (S1 + 1)),
+        lower_bound=lower,
+        min_p_value=min_p,
+        power=float(power),
+        passed=bool(passed and violations == 0),
+    )
+
+
 # -- tightness: how much a sound set could shrink -------------------------------------------------------------------
 
 #: Relative width of the bracket at which the bisection of a tightness scale stops.

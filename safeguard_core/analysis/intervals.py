@@ -285,6 +285,9 @@ def interval_sets(position: ProbabilisticSet, chord: np.ndarray | None) -> Proba
     """The time-interval enclosures ``(..., N)`` of position sets ``(..., N+1)`` (time last) grown by the chord
     deviations ``chord (..., N)`` (None: 0), as sets of the same type. Needs a set type with ``parts()`` and
     ``like()`` (one ``InputError`` line otherwise)."""
+    own = getattr(position, "interval_sets", None)
+    if callable(own) and not has_raw_parts(position):  # the set type's own enclosures (an optional method)
+        return _checked_own(position, own, chord)
     if not has_raw_parts(position):
         raise InputError(
             f"continuous checks: set type {type(position).__name__} has no parts()/like() to build time-interval "
@@ -307,6 +310,25 @@ def interval_sets(position: ProbabilisticSet, chord: np.ndarray | None) -> Proba
         if delta.shape != want or not np.all(delta >= 0):  # NaN fails too
             raise InputError(f"interval_sets: expected chord deviations >= 0 of shape {want}, got shape {delta.shape}")
     return raw.like(*interval_parts(c, G, S, delta))
+
+
+def _checked_own(position: ProbabilisticSet, own: Any, chord: np.ndarray | None) -> ProbabilisticSet:
+    """A set type's ``interval_sets(chord)`` answer, checked: a set of batch shape ``(..., N)``."""
+    from ..contract.errors import PluginError
+
+    c = np.shape(position.center)
+    want = c[:-2] + (c[-2] - 1,)
+    delta = np.zeros(want) if chord is None else np.asarray(chord, dtype=float)
+    if delta.shape != want or not np.all(delta >= 0):
+        raise InputError(f"interval_sets: expected chord deviations >= 0 of shape {want}, got shape {delta.shape}")
+    out = own(delta)
+    if not isinstance(out, ProbabilisticSet) or np.shape(out.center) != want + c[-1:]:
+        got = np.shape(out.center) if isinstance(out, ProbabilisticSet) else type(out).__name__
+        raise PluginError(
+            f"set type {type(position).__name__}.interval_sets: expected sets with centres of shape {want + c[-1:]}, "
+            f"got {got}"
+        )
+    return out
 
 
 def step_levels(interval_levels: np.ndarray) -> np.ndarray:

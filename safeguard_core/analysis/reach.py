@@ -845,19 +845,24 @@ def chord_dims_of(dynamics: Dynamics) -> list[int]:
     return dims
 
 
-def _chord(
-    dynamics: Dynamics, reference: Reference, deviation: ProbabilisticSet | None, dims: list[int], m: float
-) -> np.ndarray:
-    """``chord_deviation`` per step ``(..., N)`` over the level-``m`` box of the state deviations ``deviation``
-    (rows ``dims``, steps ``0..N``; None when ``dims`` is empty), checked: finite and >= 0."""
-    x, u = reference.x[..., :-1, :], reference.u
-    dx = np.zeros(x.shape)
+def _box_radii(deviation: ProbabilisticSet | None, dims: list[int], reference: Reference, m: float) -> np.ndarray:
+    """``dx (..., N, n)``: the level-``m`` box radii of the state deviations ``deviation`` (rows ``dims``, steps
+    ``0..N``; None when ``dims`` is empty: zeros) at the steps ``0..N−1``."""
+    dx = np.zeros(reference.x[..., :-1, :].shape)
     if deviation is not None and dims:
         lo, hi = deviation.box(m)
         dx[..., dims] = np.maximum(np.abs(lo), np.abs(hi))[..., :-1, :]
+    return dx
+
+
+def _chord(dynamics: Dynamics, reference: Reference, dx: np.ndarray, du: np.ndarray | None) -> np.ndarray:
+    """``chord_deviation`` per step ``(..., N)`` over the boxes ``dx (..., N, n)`` and ``du (..., N, n_u)`` (None:
+    zeros), checked: finite and >= 0."""
+    x, u = reference.x[..., :-1, :], reference.u
+    du = np.zeros(u.shape) if du is None else du
     who = f"dynamics {type(dynamics).__name__}.chord_deviation"
     try:
-        out = np.asarray(dynamics.chord_deviation(x.copy(), u.copy(), dx), dtype=float)
+        out = np.asarray(dynamics.chord_deviation(x.copy(), u.copy(), dx, du), dtype=float)
     except (InputError, PluginError):
         raise
     except Exception as exc:  # noqa: BLE001 - a plugin's failure is a fault with its name
@@ -918,6 +923,7 @@ def reach(
     pos_dims = list(dynamics.position_dims)
     state_dims = list(range(n))
     cdims = chord_dims_of(dynamics) if chord else []
+    chord_du = chord and bool(getattr(dynamics, "chord_uses_du", False))
     # Broadcast the start set over the candidate batch.
     batch = reference.batch_shape
     S = start.joint
@@ -935,6 +941,7 @@ def reach(
         and not general
         and not custom_filter
         and linearization in ("gaussian", "off")
+        and not chord_du
     ):
         inputs = LoopInputs(reference, dynamics, sensor, estimator, controller, start.P)
         # the chord bound's state rows are recorded beside the positions (one projection, split below)
@@ -944,7 +951,7 @@ def reach(
         chord_dev = None
         if chord:
             extra = pos.project(list(range(p, len(rec)))) if cdims else None
-            chord_dev = _chord(dynamics, reference, extra, cdims, m)
+            chord_dev = _chord(dynamics, reference, _box_radii(extra, cdims, reference, m), None)
             if cdims:
                 pos = pos.project(list(range(p)))
         seg = reference.segment_end
@@ -969,9 +976,8 @@ def reach(
     states = _Recorder(S, state_dims, N + 1, g_cap, int(limit)) if "state" in keep else None
     if states is not None:
         states.add(S)
-    chords = _Recorder(S, cdims, N + 1, g_cap, int(limit)) if cdims else None
-    if chords is not None:
-        chords.add(S)
+    chord_dx = np.zeros(batch + (N, n))  # the chord bound's boxes, per step from the set the step starts from
+    chord_du_box = np.zeros(batch + (N, dynamics.n_u)) if chord_du else None
     joints = [S] if "joint" in keep else None
     end = S.copy() if reference.segment_end == 0 else None
     # Linear sensors (the base class's zero remainder) need no sensor-remainder terms: the fused path below.
@@ -991,6 +997,11 @@ def reach(
         for k in range(N):
             gens = bias_gens[..., k, :, :]
             cov = noise_cov[..., k, :, :]
+            if chord and (cdims or chord_du):
+                rad_k, rad_hk = _hull_radii(S, m, n)
+                chord_dx[..., k, cdims] = rad_k[..., cdims]
+                if chord_du_box is not None:
+                    chord_du_box[..., k, :] = (mats.abs_K[..., k, :, :] @ rad_hk[..., :, None])[..., 0]
             if general:
                 M_l, bound = _remainder_terms(S, k, reference, mats, dynamics, sensor, m, n)
                 active = np.any(bound != 0, axis=tuple(range(bound.ndim - 1)))  # NaN (diverged) stays in
@@ -1026,8 +1037,6 @@ def reach(
             positions.add(S)
             if states is not None:
                 states.add(S)
-            if chords is not None:
-                chords.add(S)
             if joints is not None:
                 joints.append(S.copy())  # the loop's sets share buffers: keep independent copies
             if k + 1 == reference.segment_end:
@@ -1037,9 +1046,7 @@ def reach(
     joint = type(joints[0]).stack(joints).linear_map(error_coordinates(n)[1]) if joints is not None else None
     seg = reference.segment_end
     assert end is not None  # recorded at step segment_end, checked above to be a step of the reference
-    chord_dev = (
-        _chord(dynamics, reference, chords.result() if chords is not None else None, cdims, m) if chord else None
-    )
+    chord_dev = _chord(dynamics, reference, chord_dx, chord_du_box) if chord else None
     return ReachResult(pos, state, joint, mats.P, ReachStart(end, mats.P[..., seg, :, :]), mats.K, chord_dev)
 
 

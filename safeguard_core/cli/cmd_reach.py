@@ -108,8 +108,15 @@ def register(main: click.Group, bench: click.Group) -> None:
         help="Override the scenario's linearization-error model.",
     )
     @click.option("--sweep", is_flag=True, help="All 27 (Q, R, b) factor scenarios of the paper.")
+    @click.option(
+        "--continuous",
+        is_flag=True,
+        help="Sub-stepped rollouts ([simulation] substeps): test the time-interval sets at every sub-step too.",
+    )
     @click.option("--json", "as_json", is_flag=True)
-    def validate_cmd(scenario_path, rollouts, bias_model, seed, alpha, set_type, linearization, sweep, as_json):
+    def validate_cmd(
+        scenario_path, rollouts, bias_model, seed, alpha, set_type, linearization, sweep, continuous, as_json
+    ):
         """Monte Carlo coverage of the m-level state and position sets; exits 1 when significantly below p."""
         from ..contract.checks import check_rollouts
         from ..scenarios.files import load_scenario
@@ -124,7 +131,7 @@ def register(main: click.Group, bench: click.Group) -> None:
         for _, _, _, st in stacks:
             check_candidate(st, st.scenario.simulation["reference_params"], "[simulation] reference_params")
         results = []
-        for res in iter_validations(stacks, models, rollouts, seed, alpha, linearization):
+        for res in iter_validations(stacks, models, rollouts, seed, alpha, linearization, continuous):
             results.append(res)
             if not as_json:
                 mark = "ok  " if res["passed"] else "FAIL"
@@ -134,6 +141,13 @@ def register(main: click.Group, bench: click.Group) -> None:
                     f"nominal={res['nominal']:.4f} lower_bound={res['lower_bound']:.4f}"
                 )
                 click.echo(tightness_line(res["tightness"]))
+                if "intervals" in res:
+                    iv = res["intervals"]
+                    click.echo(
+                        f"     intervals: violations={iv['violations']} min_coverage={iv['min_coverage']:.4f} "
+                        f"nominal={iv['nominal']:.4f} lower_bound={iv['lower_bound']:.4f} "
+                        f"({iv['substeps']} substeps, max chord deviation {iv['max_chord_deviation']:.3g} m)"
+                    )
         passed = all(r["passed"] for r in results)
         summary = validation_summary(results, rollouts, alpha, base.plugin("set_type"), sweep or len(models) > 1)
         if as_json:

@@ -173,6 +173,9 @@ class Dynamics(abc.ABC):
     #: Optional: the state coordinates :meth:`chord_deviation` reads (None: all of them; ``()`` for a bound that
     #: depends on the reference only). reach forms the level-``m`` interval hulls of these coordinates only.
     chord_deviation_dims: tuple[int, ...] | None = None
+    #: Optional: whether :meth:`chord_deviation` reads ``du`` (the input box ``|K| r_ê`` of the tracking loop). Reach
+    #: forms it only then (on its general path); a motion that depends on the applied input must say True.
+    chord_uses_du: bool = False
 
     def intra_step(self, x: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
         """Positions ``(..., S, d)`` at the fractions ``s (S,)`` of ``[0, 1]`` of the step from ``x (..., n_x)``
@@ -192,27 +195,32 @@ class Dynamics(abc.ABC):
         out: np.ndarray = a[..., None, :] + frac * (b - a)[..., None, :]
         return out
 
-    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """Sound bound ``(...)`` on the distance of the intra-step position from the chord,
         ``|p(s) − ((1 − s) p(0) + s p(1))|`` over ``s ∈ [0, 1]`` (``p = intra_step``), for every state in the box
-        ``|δx| <= dx`` about ``x (..., n_x)`` and the input ``u (..., n_u)`` (``dx (..., n_x)``; only the
-        ``chord_deviation_dims`` rows are meaningful). The time-interval set of the step grows by it.
+        ``|δx| <= dx`` about ``x (..., n_x)`` and every input in ``|δu| <= du`` about ``u (..., n_u)`` (only the
+        ``chord_deviation_dims`` rows of ``dx`` are meaningful; ``du`` only with ``chord_uses_du``, else zeros).
+        The time-interval set of the step grows by it.
 
         Default (a dynamics that declares ``max_speed`` only): ``max_speed · dt / 2``."""
         if self.max_speed is None:
             raise NotImplementedError(
                 f"{type(self).__name__} declares no intra-step motion (intra_step and chord_deviation, or max_speed)"
             )
-        batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1], np.shape(dx)[:-1])
+        batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1], np.shape(dx)[:-1], np.shape(du)[:-1])
         return np.full(batch, 0.5 * float(self.max_speed) * float(self.dt))
 
 
 def declares_intra_step(dynamics: Dynamics) -> bool:
     """Whether ``dynamics`` declares its motion between steps: its own ``intra_step`` and ``chord_deviation``, or a
     ``max_speed`` for the generic chord model (what continuous checks and sub-stepped rollouts need)."""
-    cls = type(dynamics)
-    own = cls.intra_step is not Dynamics.intra_step and cls.chord_deviation is not Dynamics.chord_deviation
-    return own or getattr(dynamics, "max_speed", None) is not None
+    # through the instance: a wrapper that forwards to a dynamics (``__getattr__``) declares what it forwards
+    step, dev = getattr(dynamics, "intra_step", None), getattr(dynamics, "chord_deviation", None)
+    if callable(step) and callable(dev):
+        if getattr(step, "__func__", step) is not Dynamics.intra_step:
+            if getattr(dev, "__func__", dev) is not Dynamics.chord_deviation:
+                return True
+    return getattr(dynamics, "max_speed", None) is not None
 
 
 class Sensor(abc.ABC):

@@ -33,13 +33,16 @@ def iter_validations(
     seed: int,
     alpha: float,
     linearization: str | None,
+    continuous: bool = False,
 ) -> Iterator[dict[str, Any]]:
     """One validation per scenario and bias model, in order, each result with its factors ``q``, ``r``, ``b``
     (yielded one at a time, so that a caller can report progress)."""
     for q, r, b, stack in stacks:
         sc = stack.scenario
         for model in models:
-            res = validate_scenario(stack, rollouts, model, seed, alpha, linearization or sc.linearization)
+            res = validate_scenario(
+                stack, rollouts, model, seed, alpha, linearization or sc.linearization, continuous=continuous
+            )
             res.update({"q": q, "r": r, "b": b})
             yield res
 

@@ -940,6 +940,8 @@ class Safeguard:
             tail_start=reference.segment_end,
             fingerprint=fp,
             fingerprint_data=data,
+            continuous=self.continuous,
+            chord=executed.executed_chord() if self.continuous and got is not None else None,
         )
 
 

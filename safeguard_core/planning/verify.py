@@ -18,6 +18,9 @@ every claim the certificate makes:
   computed with;
 - ``clear``: every rebuilt level-``m`` set misses every obstacle (the collision checker, Eqn 14);
 - ``levels``: each step's certified level ``m_k > m`` holds on the rebuilt risk analysis (reach at ``RISK_LEVEL``);
+- ``intervals`` (a certificate with ``continuous: true``): the rebuilt chord deviations and time-interval sets equal
+  the certificate's, every rebuilt level-``m`` interval set misses every obstacle, and each interval is clear at the
+  larger level of its two steps on the rebuilt risk analysis (what the steps' levels claim between the steps);
 - ``risk bound``: ``risk_bound = min(1, Σ erfc(m_k/√2))``, and the claim matches what the set type and
   linearization support (``null`` where they claim nothing).
 
@@ -174,6 +177,77 @@ def verify_plan(stack: Any, plan: PlanFile, world: str = "scenario") -> list[str
         return [f"certificate: cannot be checked ({describe_exception(exc)})"]
 
 
+def _verify_intervals(
+    cert: dict[str, Any],
+    res_m: Any,
+    analysis: Any,
+    levels: np.ndarray,
+    m: float,
+    T: int,
+    obstacles: tuple[Any, ...],
+    foot: float,
+    checker: Any,
+    who: str,
+) -> list[str]:
+    """The ``intervals`` claims of a continuous certificate (module docstring)."""
+    from ..analysis.intervals import interval_sets
+    from ..analysis.safety import interval_disjoint
+
+    iv = cert.get("intervals")
+    stored = {k: numbers(iv.get(k)) for k in ("chord_deviation", "center", "ellipsoid")} if isinstance(iv, dict) else {}
+    if any(v is None for v in stored.values()) or not stored:
+        return ["intervals: a continuous certificate needs intervals (chord_deviation, center, ellipsoid) as numbers"]
+    chord0, c0, E0 = stored["chord_deviation"], stored["center"], stored["ellipsoid"]
+    assert chord0 is not None and c0 is not None and E0 is not None  # checked above
+    chord = np.asarray(res_m.chord, dtype=float)
+    if chord0.shape != (T,) or not np.all(np.abs(chord - chord0) <= SET_TOL * np.maximum(1.0, np.abs(chord0))):
+        return [
+            f"intervals: the rebuilt chord deviations differ from the certificate's ({T} intervals expected, got "
+            f"{chord0.shape[0] if chord0.ndim == 1 else chord0.shape})"
+        ]
+    inter = interval_sets(res_m.position, chord)
+    c, _, _, E = (np.asarray(a, dtype=float) for a in inter.confidence_shapes(m))
+    c, E = np.broadcast_to(c, (T,) + c.shape[-1:]), np.broadcast_to(E, (T,) + E.shape[-2:])
+    if c0.shape != c.shape or E0.shape != E.shape:
+        return [f"intervals: expected interval sets for the plan's {T} intervals, got centres of shape {c0.shape}"]
+    scale = np.maximum(1.0, np.max(np.abs(c0), axis=-1))
+    err = np.maximum(np.max(np.abs(c - c0), axis=-1), np.max(np.abs(E - E0), axis=(-2, -1))) / scale
+    fails = []
+    off = np.flatnonzero(~(err <= SET_TOL))
+    if off.size:
+        fails.append(
+            f"intervals: the rebuilt level-{m:g} interval sets differ from the certificate's at {off.size} "
+            f"interval(s), first at {int(off[0])} (relative {float(err[off[0]]):.3g})"
+        )
+    if not obstacles:
+        return fails
+    ti = np.arange(T)
+    clear = interval_disjoint(checker, inter, obstacles, m, ti, foot, who, (T,))
+    if not np.all(clear):
+        fails.append(
+            f"clear: the rebuilt level-{m:g} interval sets touch an obstacle at {int(np.sum(~clear))} interval(s), "
+            f"first between steps {int(np.flatnonzero(~clear)[0])} and {int(np.flatnonzero(~clear)[0]) + 1}"
+        )
+    need = np.maximum(levels[:-1], levels[1:])  # an interval vouches for both its steps' levels
+    high = need > m
+    if np.any(high):
+        wide = analysis(RISK_LEVEL)
+        wide_int = interval_sets(wide.position, np.asarray(wide.chord, dtype=float))
+        bad = []
+        for level in np.unique(need[high]):
+            idx = np.flatnonzero(need == level)
+            ans = interval_disjoint(
+                checker, select(wide_int, idx), obstacles, float(level), idx, foot, who, (idx.size,)
+            )
+            bad += idx[~ans].tolist()
+        if bad:
+            fails.append(
+                f"levels: {len(bad)} interval(s) are not clear at the larger level of their two steps on the rebuilt "
+                f"risk analysis, first between steps {min(bad)} and {min(bad) + 1}"
+            )
+    return fails
+
+
 def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
     fails: list[str] = []
     dyn = stack.dynamics
@@ -314,11 +388,17 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
     foot = float(plan.world.footprint)
     steps = np.arange(T + 1)
 
+    cont = cert.get("continuous")
+    if not isinstance(cont, bool):
+        fails.append(f"continuous: expected true or false, got {cont!r}")
+        return fails
+
     def analysis(level: float) -> Any:
-        return reach_with_stack(stack, ref, level, controller=schedule, P0=P0, linearization=lin).position
+        return reach_with_stack(stack, ref, level, controller=schedule, P0=P0, linearization=lin, chord=cont)
 
     try:
-        pos = analysis(m)
+        res_m = analysis(m)
+        pos = res_m.position
         c, G, F, E = (np.asarray(a, dtype=float) for a in pos.confidence_shapes(m))
     except SafeguardError as exc:
         fails.append(f"sets: the analysis cannot be rebuilt ({exc})")
@@ -365,11 +445,13 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
                 f"clear: the rebuilt level-{m:g} sets touch an obstacle at {int(np.sum(~clear))} step(s), first at "
                 f"step {first}"
             )
+    if cont and T >= 1 and verified:
+        fails += _verify_intervals(cert, res_m, analysis, levels, m, T, obstacles, foot, checker, who)
     if verified and np.any(levels < m):
         fails.append(f"levels: every step of a verified plan is certified at m = {m:g} at least, got {levels.min():g}")
     high = levels > (m if verified else 0.0)
     if np.any(high) and obstacles:
-        wide = analysis(RISK_LEVEL)
+        wide = analysis(RISK_LEVEL).position
         cap = level_cap(wide)
         if np.any(levels[high] > cap):
             fails.append(f"levels: a level above the sets' cap {cap:g}: {levels.max():g}")

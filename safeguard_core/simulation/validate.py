@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.coverage import coverage, tightness
+from ..analysis.coverage import coverage, interval_coverage, tightness
 from ..contract.errors import InputError
 
 
@@ -30,10 +30,14 @@ def validate_scenario(
     alpha: float,
     linearization: str,
     params: np.ndarray | None = None,
+    continuous: bool = False,
 ) -> dict[str, Any]:
     """Coverage of one scenario's reference (``[simulation] reference_params`` by default) by its reach sets, and
     their tightness (``"tightness"``: per family the smallest scale about each step's centre that still holds the
-    nominal fraction of the same rollouts; :func:`safeguard_core.analysis.coverage.tightness`)."""
+    nominal fraction of the same rollouts; :func:`safeguard_core.analysis.coverage.tightness`). ``continuous``: the
+    rollouts are sub-stepped (``[simulation] substeps``, at least 2) and the time-interval sets tested at every
+    sub-step too (``"intervals"``, :func:`safeguard_core.analysis.coverage.interval_coverage`); ``passed`` needs
+    both."""
     from ..analysis.reach import reach_with_stack
     from ..contract.references import check_candidate, make_references
     from .simulate import simulate
@@ -45,7 +49,10 @@ def validate_scenario(
         "[simulation] reference_params" if params is None else "params",
     )
     ref = make_references(stack.dynamics, sc.world.start, p)
-    res = reach_with_stack(stack, ref, linearization=linearization, keep=("state",))
+    substeps = int(sc.simulation.get("substeps", 1))
+    if continuous and substeps < 2:
+        raise InputError(f"--continuous: expected [simulation] substeps >= 2 to test between the steps, got {substeps}")
+    res = reach_with_stack(stack, ref, linearization=linearization, keep=("state",), chord=continuous)
     assert res.state is not None  # kept: keep=("state",)
     c, G, E = res.position.confidence_parts(sc.m)
     check_finite_result("validate", res.state.center, c, G, E)
@@ -59,6 +66,8 @@ def validate_scenario(
         np.random.default_rng(seed),
         rollouts,
         bias_model,
+        substeps=substeps if continuous else 1,
+        keep_substeps=continuous,
     )
     rep = coverage(
         sim.x,
@@ -74,4 +83,14 @@ def validate_scenario(
     )
     out = rep.as_dict()
     out.update({"bias_model": bias_model, "seed": seed, "scenario": sc.name, "tightness": tight.as_dict()})
+    if continuous:
+        from ..analysis.intervals import interval_sets
+
+        assert res.chord is not None and sim.sub_positions is not None  # asked for
+        pos = list(stack.dynamics.position_dims)
+        irep = interval_coverage(
+            sim.sub_positions, sim.x[..., pos], interval_sets(res.position, res.chord), res.position, sc.m, alpha
+        )
+        out["intervals"] = {**irep.as_dict(), "substeps": substeps, "max_chord_deviation": float(np.max(res.chord))}
+        out["passed"] = bool(out["passed"] and irep.passed)
     return out

@@ -39,9 +39,10 @@ _SOUNDNESS_NAMES = (
     "contains_many",
     "sized_rollouts",
     "PlanCoverage",
+    "check_interval_soundness",
 )
 _SYSTEM_NAMES = ("LinearDynamics", "LinearSensor", "ConstantGain", "TestSystemsPlugin", "random_closed_loop")
-_DYNAMICS_NAMES = ("check_dynamics",)
+_DYNAMICS_NAMES = ("check_dynamics", "check_intra_step")
 _ESTIMATOR_NAMES = ("check_estimator",)
 _SENSOR_NAMES = ("check_sensor",)
 

@@ -14,7 +14,13 @@ and checks, raising ``AssertionError`` with the case that failed:
   last state holds still);
 - the optional compiled ``remainder_kernel``: compiled for ``safeguard_core.analysis.kernels.REMAINDER_SIGNATURE`` and
   equal to ``remainder_bound`` (to 1e-12 relative) on every sampled case, both boxes, in blocks of 1 and of
-  many candidates.
+  many candidates;
+- the intra-step declaration, when the dynamics makes one (``intra_step`` and ``chord_deviation``, or
+  ``max_speed``; what time-interval sets and sub-stepped rollouts rest on): ``intra_step`` starts at the state's
+  position and ends at ``step``'s; followed on a fine grid of fractions (``fine`` points of ``[0, 1]``) from every
+  sampled point of a random box of states (and of inputs, with ``chord_uses_du``; corners included), it never
+  leaves the chord by more than ``chord_deviation`` of the box; the bound ignores ``dx`` outside
+  ``chord_deviation_dims``; with ``max_speed`` the motion's speed on the grid stays below it.
 
 Deterministic: every draw comes from ``numpy.random.default_rng(seed)``.
 """
@@ -26,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from ..contract.kinds import Dynamics
+from ..contract.kinds import Dynamics, declares_intra_step
 
-__all__ = ["check_dynamics"]
+__all__ = ["check_dynamics", "check_intra_step"]
 
 
 def _states(dyn: Dynamics, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +117,79 @@ def check_dynamics(
     kernel = getattr(dyn, "remainder_kernel", None)
     if kernel is not None:
         _check_remainder_kernel(dyn, kernel, X, U, rng)
+    if declares_intra_step(dyn):
+        check_intra_step(dyn, examples=examples, seed=seed, points=points)
+
+
+def check_intra_step(dynamics: Dynamics, examples: int = 30, seed: int = 0, points: int = 200, fine: int = 257) -> None:
+    """The intra-step declaration's checks (the module docstring), on ``examples`` sampled (state, input, box) cases
+    with ``points`` states per box, each followed at ``fine`` fractions of the step."""
+    dyn = dynamics
+    if not declares_intra_step(dyn):
+        raise AssertionError(
+            f"{type(dyn).__name__} declares no intra-step motion (intra_step and chord_deviation, or max_speed)"
+        )
+    rng = np.random.default_rng(seed + 1)
+    n, pos = dyn.n_x, list(dyn.position_dims)
+    X, U = _states(dyn, rng, examples)
+    s = np.linspace(0.0, 1.0, fine)
+    P = np.asarray(dyn.intra_step(X, U, s), dtype=float)
+    assert P.shape == (examples, fine, len(pos)), (
+        f"intra_step: expected shape {(examples, fine, len(pos))}, got {P.shape}"
+    )
+    scale = 1.0 + np.abs(X[:, pos])
+    np.testing.assert_allclose(
+        P[:, 0], X[:, pos], atol=1e-12, rtol=1e-12, err_msg="intra_step: at s = 0 it is not the state's position"
+    )
+    np.testing.assert_allclose(
+        P[:, -1],
+        dyn.step(X, U)[:, pos],
+        atol=1e-12 * float(scale.max()),
+        rtol=1e-12,
+        err_msg="intra_step: at s = 1 it is not step(x, u)'s position",
+    )
+    cd = getattr(dyn, "chord_deviation_dims", None)
+    uses_du = bool(getattr(dyn, "chord_uses_du", False))
+    others = [i for i in range(n) if cd is not None and i not in cd]
+    vmax = getattr(dyn, "max_speed", None)
+    nu = dyn.n_u
+    for case in range(examples):
+        x, u = X[case], U[case]
+        scale = 10.0 ** rng.uniform(-3, 0)
+        dx = scale * rng.uniform(0.0, 1.0, n)
+        du = scale * rng.uniform(0.0, 1.0, nu) if uses_du else np.zeros(nu)
+        bound = np.asarray(dyn.chord_deviation(x, u, dx, du), dtype=np.float64)
+        assert bound.shape == () and bool(np.isfinite(bound)) and float(bound) >= 0, f"chord_deviation: got {bound!r}"
+        dims = list(range(n)) if cd is None else [int(i) for i in cd]
+        free = dims + [n + j for j in range(nu)] if uses_du else dims  # the box coordinates the bound covers
+        corners = np.array(list(itertools.product((-1.0, 1.0), repeat=len(free)))) if len(free) <= 12 else None
+        unit = rng.uniform(-1.0, 1.0, (points, n + nu))
+        if corners is not None:
+            extra = np.zeros((min(len(corners), 4 * points), n + nu))
+            extra[:, free] = corners[: 4 * points]
+            unit = np.concatenate([unit, extra])
+        xs, us = x + unit[:, :n] * dx, u + unit[:, n:] * du
+        Ps = np.asarray(dyn.intra_step(xs, us, s), dtype=float)
+        chord = Ps[:, :1] + s[:, None] * (Ps[:, -1:] - Ps[:, :1])
+        worst = float(np.max(np.linalg.norm(Ps - chord, axis=-1)))
+        tol = 1e-12 * float(1.0 + np.max(np.abs(Ps)))
+        assert worst <= float(bound) + tol, (
+            f"chord_deviation is not sound at x={x.tolist()}, u={u.tolist()}, dx={dx.tolist()}: the intra-step "
+            f"motion leaves the chord by {worst:.6g}, the bound is {float(bound):.6g}"
+        )
+        if others:
+            dx2 = dx.copy()
+            dx2[others] = rng.uniform(0.0, 10.0, len(others))
+            np.testing.assert_array_equal(
+                dyn.chord_deviation(x, u, dx2, du),
+                bound,
+                err_msg=f"chord_deviation_dims={cd}: the bound changed when dx changed in dims {others}",
+            )
+        if vmax is not None:
+            speed = np.linalg.norm(np.diff(Ps, axis=1), axis=-1) / (np.diff(s) * float(dyn.dt))
+            assert float(speed.max()) <= float(vmax) * (1.0 + 1e-9), (
+                f"max_speed = {vmax}: the intra-step motion from x={x.tolist()} moves at {float(speed.max()):.6g}"
+            )
 
 
 def _check_fail_safe(dyn: Dynamics, rng: np.random.Generator, count: int) -> None:

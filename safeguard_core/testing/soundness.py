@@ -23,7 +23,14 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ..analysis import stats
-from ..analysis.coverage import CoverageReport, coverage, coverage_test, nominal_probability
+from ..analysis.coverage import (
+    CoverageReport,
+    IntervalCoverageReport,
+    coverage,
+    coverage_test,
+    interval_coverage,
+    nominal_probability,
+)
 from ..analysis.reach import ReachResult, initial_start, reach
 from ..contract.kinds import Controller, Dynamics, Estimator, Reference, Sensor, SetType
 from ..contract.references import make_references
@@ -138,6 +145,75 @@ def check_reach_soundness(
     return reports
 
 
+def check_interval_soundness(
+    reference: Reference,
+    dynamics: Dynamics,
+    sensor: Sensor,
+    estimator: Estimator,
+    controller: Controller,
+    set_type: SetType,
+    m: float,
+    P0: np.ndarray,
+    *,
+    bias_models: Iterable[str] = BIAS_MODELS,
+    n_rollouts: int = 2000,
+    substeps: int = 4,
+    seed: int = 0,
+    alpha: float = 1e-3,
+    linearization: str = "gaussian",
+) -> list[IntervalCoverageReport]:
+    """Assert that the time-interval sets hold the rollouts between the steps, for every bias model: sub-stepped
+    rollouts (``substeps``, along the dynamics' ``intra_step``) against the enclosures of reach's step sets grown by
+    its chord deviations (:func:`safeguard_core.analysis.coverage.interval_coverage`: no point outside its interval
+    set whose two end positions are inside their step sets, and per (interval, fraction) coverage at least
+    ``1 − 2(1 − p)``). False-alarm rate of the coverage test: at most ``alpha`` per bias model; the implication has
+    none (one violation is a bug). Each report carries its power against a 1-point shortfall."""
+    from ..analysis.intervals import interval_sets
+
+    reports = []
+    for i, model in enumerate(bias_models):
+        res = reach(
+            reference,
+            dynamics,
+            sensor,
+            estimator,
+            controller,
+            set_type,
+            m,
+            P0=P0,
+            linearization=linearization,
+            chord=True,
+        )
+        assert res.chord is not None  # asked for
+        sim = simulate(
+            reference,
+            dynamics,
+            sensor,
+            estimator,
+            controller,
+            P0,
+            np.random.default_rng(seed + i),
+            n_rollouts,
+            model,
+            substeps=substeps,
+            keep_substeps=True,
+        )
+        assert sim.sub_positions is not None  # kept
+        pos = list(dynamics.position_dims)
+        rep = interval_coverage(
+            sim.sub_positions, sim.x[..., pos], interval_sets(res.position, res.chord), res.position, m, alpha
+        )
+        if not rep.passed:
+            raise AssertionError(
+                f"time-interval sets not sound under bias model {model!r}: {rep.violations} sub-step point(s) outside "
+                f"their interval set with both ends inside their step sets; worst coverage {rep.min_coverage:.4f} "
+                f"(nominal {rep.nominal:.4f}, p-value {rep.min_p_value:.2e}) at interval {rep.worst_interval}, "
+                f"fraction {rep.worst_fraction:.3g}"
+            )
+        reports.append(rep)
+    return reports
+
+
 def linear_stack(
     params: dict[str, Any],
     *,
@@ -164,6 +240,7 @@ def linear_stack(
             "segment_steps": segment_steps,
             "fail_safe_steps": fail_safe_steps,
             "compiled_remainder": bool(params.get("compiled_remainder", False)),
+            "bulge": float(params.get("bulge", 0.0)),
         },
     )
     sen = session.build("sensor", "linear", {"C": params["C"], "R": params["R"], "bias_bound": params["bias_bound"]})

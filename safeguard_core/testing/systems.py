@@ -40,7 +40,13 @@ class LinearDynamics(Dynamics):
     The sine term's Lagrange remainder is bounded by ``ε δ²/2`` per component (``|sin''| <= 1``).
     Segments hold ``u = params`` constant; the fail-safe holds ``u = 0``. ``compiled_remainder`` also provides
     that bound as a compiled ``remainder_kernel`` (reach then evaluates it inside its loop kernel).
+
+    Intra-step motion: the chord between the two positions plus a bulge ``4 s(1 − s)·bulge`` along the first
+    position axis (``chord_deviation = bulge``, exact at ``s = ½``): a declared motion that leaves the chord, for
+    testing time-interval sets.
     """
+
+    chord_deviation_dims: tuple[int, ...] = ()
 
     def __init__(
         self,
@@ -54,6 +60,7 @@ class LinearDynamics(Dynamics):
         fail_safe_steps: int = 5,
         param_limit: float = 1.0,
         compiled_remainder: bool = False,
+        bulge: float = 0.0,
     ) -> None:
         self.A = as_array("A", A, (None, None))
         n = self.A.shape[0]
@@ -69,6 +76,20 @@ class LinearDynamics(Dynamics):
         self.segment_steps, self.fail_safe_steps = int(segment_steps), int(fail_safe_steps)
         if compiled_remainder:
             self.remainder_kernel = (_compiled_sine_remainder(), np.array([abs(self.eps)]))
+        self.bulge = float(bulge)
+
+    def intra_step(self, x: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+        pos = list(self.position_dims)
+        x = np.asarray(x, dtype=float)
+        a, b = x[..., pos], self.step(x, u)[..., pos]
+        s = np.asarray(s, dtype=float)[:, None]
+        out = a[..., None, :] + s * (b - a)[..., None, :]
+        out[..., 0] += 4.0 * self.bulge * (s[:, 0] * (1.0 - s[:, 0]))
+        return out
+
+    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
+        shape = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1], np.shape(dx)[:-1], np.shape(du)[:-1])
+        return np.full(shape, self.bulge)
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         out = x @ self.A.T + u @ self.B.T

@@ -255,6 +255,33 @@ class ProbEllipsoid(ProbabilisticSet):
             c, np.broadcast_to(self._Q, b + self._Q.shape[-3:]), np.broadcast_to(self._S, b + self._S.shape[-2:])
         )
 
+    def interval_sets(self, chord: np.ndarray) -> "ProbEllipsoid":
+        """Time-interval enclosures ``(..., N)`` of these sets ``(..., N+1)`` (time last) grown by ``chord (..., N)``
+        (the optional method ``safeguard_core.analysis.intervals.interval_sets`` asks for): centre
+        ``½(c_k + c_{k+1})``, the segment ``[−d, d]`` (``d = ½(c_k − c_{k+1})``) as the degenerate ellipsoid of shape
+        ``d dᵀ``, each bounded ellipsoid pair covered by one shape ``⪰`` both, the chord ball ``δ² I``, and a
+        covariance ``⪰`` both Gaussians (``covering_covariance``): a convex set holding both step sets, so their
+        hull."""
+        from safeguard_core.analysis.intervals import covering_covariance
+
+        c, Q, S = self._c, self._Q, self._S
+        T, d = c.shape[-2], c.shape[-1]
+        Q = np.broadcast_to(Q, c.shape[:-1] + Q.shape[-3:])
+        S = np.broadcast_to(S, c.shape[:-1] + (d, d))
+        gap = 0.5 * (c[..., :-1, :] - c[..., 1:, :])
+        extra = [gap[..., None, :, None] * gap[..., None, None, :]]  # (..., N, 1, d, d)
+        delta = np.asarray(chord, dtype=float)
+        if delta.shape != c.shape[:-2] + (T - 1,):
+            raise InputError(
+                f"interval_sets: expected chord deviations of shape {c.shape[:-2] + (T - 1,)}, got {delta.shape}"
+            )
+        extra.append((delta**2)[..., None, None, None] * np.eye(d))
+        covered = covering_covariance(Q[..., :-1, :, :, :], Q[..., 1:, :, :, :]) if Q.shape[-3] else Q[..., 1:, :, :, :]
+        Qi = np.concatenate([covered] + extra, axis=-3)
+        return type(self)(
+            0.5 * (c[..., :-1, :] + c[..., 1:, :]), Qi, covering_covariance(S[..., :-1, :, :], S[..., 1:, :, :])
+        )
+
     def project(self, dims: Sequence[int]) -> "ProbEllipsoid":
         """The coordinates ``dims`` (exact: rows and columns of every shape matrix and of ``Σ``)."""
         try:

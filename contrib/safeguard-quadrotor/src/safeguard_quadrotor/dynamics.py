@@ -362,7 +362,7 @@ class Quadrotor(Dynamics):
         out = x[..., None, 0:3] + t * x[..., None, 3:6] + (0.5 * t * t) * a
         return np.broadcast_to(out, np.broadcast_shapes(x.shape[:-1], np.shape(u)[:-1]) + out.shape[-2:])
 
-    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    def chord_deviation(self, x: np.ndarray, u: np.ndarray, dx: np.ndarray, du: np.ndarray) -> np.ndarray:
         """``dt²/8 · max |a|`` over the box: ``p(s) − chord(s) = −½ dt² s(1 − s) a``, largest at ``s = ½``. With
         ``r = R e₃`` a unit vector and ``r_z = cos φ cos θ``, ``|a|² = T² − 2 g T cos φ cos θ + g²`` is convex in
         ``T`` and linear in ``c = cos φ cos θ``: its maximum over the box is at a corner of ``[T] × [c]``, with
