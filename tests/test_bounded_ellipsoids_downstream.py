@@ -189,7 +189,7 @@ def test_certificate_json_pads_bounded_ellipsoids_and_keeps_the_exact_gaussian_p
     np.testing.assert_array_equal(F[3:], b[2])
     np.testing.assert_array_equal(E, np.concatenate([a[3][:3], b[3]]))
     data = json.loads(json.dumps(certificate_json(cert)))
-    assert data["format"] == CERTIFICATE_FORMAT == 2
+    assert data["format"] == CERTIFICATE_FORMAT == 3
     ps = data["position_sets"]
     assert ps["parts"] == {"bounded": ["generators", "bounded_ellipsoids"], "gaussian": ["ellipsoid"]}
     assert "sum_j F_j u_j" in ps["form"] and "confidence_shapes" in ps["form"]

@@ -178,6 +178,13 @@ def _tampered(data, how):
     elif how == "raised level":
         lv = p["certificate"]["levels"]
         lv[int(np.argmin(lv))] = 8.0
+    elif how == "grown chord":
+        iv = p["certificate"]["intervals"]
+        iv["chord_deviation"][20] += 0.01
+    elif how == "moved interval":
+        p["certificate"]["intervals"]["center"][33][1] += 0.01
+    elif how == "continuous as text":
+        p["certificate"]["continuous"] = "yes"
     return d
 
 
@@ -190,6 +197,9 @@ def _tampered(data, how):
         ("wrong fingerprint", "fingerprint"),
         ("removed obstacle", "fingerprint"),
         ("raised level", "levels"),
+        ("grown chord", "intervals"),
+        ("moved interval", "intervals"),
+        ("continuous as text", "continuous"),
     ],
 )
 def test_verify_rejects_a_tampered_plan(rover_plan, tmp_path, capsys, how, claim):

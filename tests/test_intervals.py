@@ -333,3 +333,51 @@ def test_continuous_needs_a_declaration(thin_wall):
     stack = replace(thin_wall, parts=dict(thin_wall.parts, dynamics=dyn))
     with pytest.raises(InputError, match="continuous = false"):
         Safeguard(stack)
+
+
+# -- the certificate, verify, the risk budget and validate in continuous mode --------------------------------------
+
+
+def test_plan_json_carries_the_interval_sets_it_checked(tmp_path):
+    """plan.json (format 3) says the plan was checked between the steps and carries, per executed interval, the
+    chord deviation and the interval set — those the certificate rebuilds from its own step sets."""
+    import json
+
+    from safeguard_core.cli import run
+
+    assert run(["run", "--out", str(tmp_path), "--rollouts", "2", "--set", "scenario.max_segments=3"]) == 0
+    cert = json.loads((tmp_path / "plan.json").read_text())["plans"]["safeguarded"]["certificate"]
+    T = len(cert["levels"]) - 1
+    assert cert["format"] == 3 and cert["continuous"] is True
+    iv = cert["intervals"]
+    assert len(iv["chord_deviation"]) == len(iv["center"]) == T and np.all(np.array(iv["chord_deviation"]) >= 0)
+    c = np.array(iv["center"])
+    steps = np.array(cert["position_sets"]["center"])
+    np.testing.assert_allclose(c, 0.5 * (steps[1:] + steps[:-1]), atol=1e-12)
+
+
+def test_max_risk_holds_with_interval_sets():
+    """Under max_risk the running sum counts a segment boundary twice; the certificate's bound (each step once, at
+    the smaller level of its two executed intervals) stays within the budget."""
+    session = Session()
+    stack = resolve_scenario("rover", session=session).build(session)
+    stack = replace(stack, scenario=replace(stack.scenario, max_segments=4))
+    for budget in (0.05, 0.2):
+        cfg = SafeguardConfig.from_scenario(stack.scenario, max_risk=budget, continuous=True)
+        plan = Safeguard(stack, cfg).plan(np.random.default_rng(0))
+        cert = plan.certificate
+        assert cert.continuous and cert.risk_bound <= budget
+        ivs = cert.interval_sets()
+        assert ivs is not None and ivs.center.shape[0] == plan.reference.n_steps
+
+
+def test_validate_continuous_tests_every_substep():
+    from safeguard_core.simulation.validate import validate_scenario
+
+    session = Session()
+    stack = resolve_scenario("rover", session=session).build(session)
+    rep = validate_scenario(stack, 1000, "corners", 0, 1e-3, "gaussian", continuous=True)
+    iv = rep["intervals"]
+    assert rep["passed"] and iv["passed"] and iv["violations"] == 0
+    assert np.shape(iv["coverage"]) == (stack.dynamics.segment_steps + stack.dynamics.fail_safe_steps, 4)
+    assert iv["nominal"] < iv["step_nominal"] <= iv["min_coverage"] + 0.01

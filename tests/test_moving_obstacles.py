@@ -69,15 +69,18 @@ def _plan_reverifies(stack, plan):
 
 
 def test_obstacle_that_arrives_at_segment_2s_global_time_is_avoided(base):
-    """A wall ahead (x ∈ [−3.9, −2.1]) appears at global step 26, after segment 1's braking tail has ended
-    (that tail stays behind x = −4.05). Segment 2's straight mode (global steps 15–40, its sets reach
-    x = −4.4 by step 26) runs into it; at local time (0–25) the wall would not be there yet. Algorithm 1 must
-    reject the mode and take the safe sample (stop: kv = 0)."""
+    """A wall ahead (x ∈ [−3.9, −2.1]) appears at global step 26 and stays, after segment 1's braking tail has
+    ended (that tail stays behind x = −4.05). Segment 2's straight mode (global steps 15–40, its sets reach
+    x = −4.4 by step 26) runs into it; at local time (0–25) its sets would miss the wall (the offset decides the
+    sets' check; its rest state at x = −3 lies where the wall will be, which the rest-state check sees at either
+    offset). Algorithm 1 must reject the mode and take the safe sample (stop: kv = 0)."""
     wall = Box([-3.0, 0.0], [0.9, 1.0])
-    mv = Moving(lambda k: wall if k >= 26 else AWAY)
+    mv = Moving(lambda k: wall if k >= 26 else AWAY, forever=lambda k: [wall])  # it stays once there
     planner = ScriptedPlanner([(STRAIGHT, []), (STRAIGHT, [STRAIGHT, STOP])])
     stack = _stack(base, planner, [mv])
-    assert not _segment2_safe(stack, SEGMENT) and _segment2_safe(stack, 0)  # the offset decides
+    sets_only = _stack(base, planner, [Moving(mv.obstacle_at)])  # no declared future: the steps' sets alone
+    assert not _segment2_safe(sets_only, SEGMENT) and _segment2_safe(sets_only, 0)  # the offset decides
+    assert not _segment2_safe(stack, 0)  # ... and the rest state lies in the wall's future
     plan = Safeguard(stack, SafeguardConfig(max_candidates=2, batch_size=2)).plan(np.random.default_rng(0))
     assert [s.choice for s in plan.segments] == ["mode", "sample"], plan.segments
     np.testing.assert_allclose(plan.segments[1].params, STOP)
@@ -90,7 +93,7 @@ def test_obstacle_gone_by_segment_2s_global_time_does_not_block_it(base):
     until then. Segment 2 (global steps 15–40) never meets it, but its local steps 5–12 would: checked at local
     time, Algorithm 1 would refuse the mode and, with no samples, fall back to segment 1's fail-safe."""
     wall = Box([-3.8, 0.0], [0.8, 1.0])
-    mv = Moving(lambda k: wall if k <= 12 else AWAY)
+    mv = Moving(lambda k: wall if k <= 12 else AWAY, forever=lambda k: [wall] if k <= 12 else [])  # gone for good
     planner = ScriptedPlanner([(STRAIGHT, []), (STRAIGHT, [])])
     stack = _stack(base, planner, [mv])
     assert _segment2_safe(stack, SEGMENT) and not _segment2_safe(stack, 0)  # the offset decides

@@ -80,7 +80,7 @@ def test_the_risk_budget_counts_the_start_sets_term(base, monkeypatch):
 
     def spy(self, ref, start, time_offset, risk):
         out = original(self, ref, start, time_offset, risk)
-        spent.append((time_offset + ref.segment_end, out[-1].spent))
+        spent.append((time_offset + ref.segment_end, out[4].spent))  # (end, K, sets, levels, risk, chord)
         return out
 
     monkeypatch.setattr(Safeguard, "verify_chosen", spy)

@@ -355,3 +355,8 @@ def safeguard_register_scenarios(register) -> None:
         resources.files("safeguard_reference").joinpath("scenarios", "rover-thin-wall.toml"),
         "Dubins rover, a 4 cm wall with a gap, near-zero noise: a between-step collision point checks let through",
     )
+    register(
+        "rover-crossing",
+        resources.files("safeguard_reference").joinpath("scenarios", "rover-crossing.toml"),
+        "Dubins rover, a pedestrian-sized disk crossing the corridor that the planner does not see",
+    )

@@ -23,7 +23,7 @@ from safeguard_core import hookimpl
 from safeguard_core.contract.checks import as_array, is_number
 from safeguard_core.contract.errors import InputError, ScenarioError
 from safeguard_core.contract.kinds import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
-from safeguard_core.contract.world import Box, World
+from safeguard_core.contract.world import Box, Moving, World
 
 OBS_DIM = 12
 N_OBSTACLES = 2
@@ -48,6 +48,12 @@ RANGE_KEYS = (
 
 
 # -- observations -----------------------------------------------------------------------------------------
+def static_obstacles(obstacles: Sequence[Any]) -> list[Any]:
+    """The obstacles the planner sees: the static ones (it was trained on static boxes; a moving obstacle is the
+    safeguard's to handle, as a pedestrian the planner's perception does not report)."""
+    return [o for o in obstacles if not isinstance(o, Moving)]
+
+
 def obstacle_rows(obstacles: Sequence[Any]) -> np.ndarray:
     """Obstacle objects -> ``(2, 4)`` rows ``(cx, cy, half_x, half_y)``. Boxes are taken as they are; other
     convex obstacles by their axis-aligned bounding box (conservative). Exactly two are expected."""
@@ -279,10 +285,11 @@ class RoverBoxesTask(Task):
             raise InputError(
                 f"rover-boxes task: expected a finite reference state (x, y, θ, v) of shape (4,), got {x.shape}"
             )
-        return make_observation(x, obstacle_rows(world.obstacles))
+        return make_observation(x, obstacle_rows(static_obstacles(world.obstacles)))
 
     def observe_batch(self, worlds: Sequence[Any], x_refs: np.ndarray) -> np.ndarray:
-        return make_observation(np.asarray(x_refs, float), self._rows(worlds))
+        rows = [obstacle_rows(static_obstacles(w.obstacles)) for w in worlds]
+        return make_observation(np.asarray(x_refs, float), np.stack(rows) if rows else np.zeros((0, N_OBSTACLES, 4)))
 
     @staticmethod
     def _rows(worlds: Sequence[Any]) -> np.ndarray:

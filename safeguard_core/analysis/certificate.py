@@ -101,6 +101,8 @@ def world_data(world: Any) -> dict[str, Any]:
     re-checked by ``safeguard verify``)."""
 
     def obstacle(o: Any) -> dict[str, Any]:
+        if callable(getattr(o, "to_dict", None)):  # a moving obstacle: its scenario table
+            return dict(o.to_dict())
         if hasattr(o, "half_sizes") and hasattr(o, "center"):
             return {"type": "box", "center": np.asarray(o.center).tolist(), "half_sizes": o.half_sizes.tolist()}
         if hasattr(o, "radius") and hasattr(o, "center"):

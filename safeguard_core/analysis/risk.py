@@ -20,7 +20,7 @@ the sets are bisected in lockstep on one dyadic grid, so early rounds share few 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -238,6 +238,9 @@ def plan_risk(
         res = reach_with_stack(
             stack, reference, RISK_LEVEL, controller=controller, P0=P0, linearization=lin, chord=continuous
         )
+        from ..contract.world import bound_obstacles
+
+        world = replace(world, obstacles=bound_obstacles(world.obstacles, float(stack.dynamics.dt)))
         if continuous and reference.n_steps >= 1:
             from .intervals import interval_sets, step_levels
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..contract.errors import PluginError
 from ..contract.kinds import CollisionChecker, ProbabilisticSet
-from ..contract.world import Obstacle
+from ..contract.world import Moving, MovingObstacle, Obstacle
 from .intervals import interval_sets
 from .reach import ReachResult
 
@@ -67,6 +67,23 @@ def time_varying(obstacles: Sequence[Obstacle]) -> bool:
     return any(type(o).at is not Obstacle.at for o in obstacles)
 
 
+def rest_obstacles(obstacles: Sequence[Obstacle], k: int) -> list[Obstacle]:
+    """Static obstacles holding every place the moving ones may occupy at any time index ``>= k`` (their declared
+    ``Moving.forever``), which a plan's rest state (its last set) must miss."""
+    out: list[Obstacle] = []
+    for o in obstacles:
+        forever = getattr(o, "forever", None)
+        if isinstance(o, Moving) and callable(forever):
+            out += list(forever(int(k)))
+    return out
+
+
+def interval_view(obstacles: Sequence[Obstacle]) -> list[Obstacle]:
+    """The obstacles as the time-interval checks see them: a :class:`MovingObstacle` by its occupancy over each
+    interval ``[k, k+1]`` (``during``); the others as they are."""
+    return [Moving(o.during, o.dim) if isinstance(o, MovingObstacle) else o for o in obstacles]
+
+
 def interval_disjoint(
     checker: CollisionChecker,
     sets: ProbabilisticSet,
@@ -77,15 +94,40 @@ def interval_disjoint(
     who: str,
     shape: tuple[int, ...],
 ) -> np.ndarray:
-    """The checker's (checked) answer for time-interval sets ``[k, k+1]`` (``time_indices`` = the ``k``): against
-    the obstacles at ``k`` and, when some obstacle moves, at ``k + 1`` too."""
-    free = checked_answer(
-        checker.disjoint(sets, obstacles, m, time_indices=time_indices, footprint=footprint), shape, who
-    )
-    if time_varying(obstacles):
-        later = checker.disjoint(sets, obstacles, m, time_indices=time_indices + 1, footprint=footprint)
+    """The checker's (checked) answer for time-interval sets ``[k, k+1]`` (``time_indices`` = the ``k``): a
+    :class:`MovingObstacle` by its occupancy over the interval; any other time-indexed ``Moving`` at ``k`` and at
+    ``k + 1`` (its shapes are defined at the steps only)."""
+    view = interval_view(obstacles)
+    free = checked_answer(checker.disjoint(sets, view, m, time_indices=time_indices, footprint=footprint), shape, who)
+    if any(isinstance(o, Moving) and not isinstance(o, MovingObstacle) for o in obstacles):
+        later = checker.disjoint(sets, view, m, time_indices=time_indices + 1, footprint=footprint)
         free = free & checked_answer(later, shape, who)
     return free
+
+
+def rest_clear(
+    positions: ProbabilisticSet,
+    checker: CollisionChecker,
+    obstacles: Sequence[Obstacle],
+    m: float,
+    footprint: float,
+    time_offset: int,
+) -> np.ndarray | None:
+    """``bool (...)`` per candidate: whether the last step's set (the rest state the fail-safe ends in, taken to hold
+    while the robot stays there) misses every place the moving obstacles may occupy from then on
+    (:func:`rest_obstacles`); None when no obstacle moves with a declared end."""
+    T = int(np.shape(positions.center)[-2])
+    rest = rest_obstacles(obstacles, time_offset + T - 1)
+    if not rest:
+        return None
+    who = f"collision checker {type(checker).__name__}.disjoint (rest state)"
+    batch = np.shape(positions.center)[:-1]
+    index = (slice(None),) * (len(batch) - 1) + (slice(T - 1, T),)
+    last = select(positions, index) if can_select(positions) else positions
+    width = 1 if can_select(positions) else T  # without selection every step is checked (stronger, still sound)
+    ti = np.full(width, time_offset + T - 1)
+    ans = checker.disjoint(last, rest, m, time_indices=ti, footprint=footprint)
+    return np.all(checked_answer(ans, batch[:-1] + (width,), who), axis=-1)
 
 
 def checked_sets(result: ReachResult) -> tuple[ProbabilisticSet, bool]:
@@ -109,8 +151,9 @@ def is_reach_safe(
     """``bool (...)`` per candidate: True iff ``X_k^{mσ} ∩ X_k^unsafe = ∅`` for every step ``k`` of the
     reference (segment and fail-safe tail). ``time_offset`` is the global index of the reference's first
     step, so time-indexed obstacles are evaluated at the right time. With chord deviations in ``result``
-    (continuous mode) every time-interval set is checked instead (they hold the step sets). A non-finite set is
-    never safe; a checker answer that is not a boolean array of the sets' batch shape raises
+    (continuous mode) every time-interval set is checked instead (they hold the step sets). The last step's set (the
+    rest state) must also miss every place a moving obstacle may occupy from then on (:func:`rest_clear`). A
+    non-finite set is never safe; a checker answer that is not a boolean array of the sets' batch shape raises
     :class:`~safeguard_core.contract.errors.PluginError`."""
     pos, intervals = checked_sets(result)
     batch = pos.center.shape[:-1]
@@ -129,6 +172,10 @@ def is_reach_safe(
     else:
         free = checker.disjoint(pos, obstacles, m, time_indices=steps, footprint=footprint)
         free = np.all(checked_answer(free, batch, who), axis=-1)
+    steps_pos = result.position if free.shape == finite.shape else select(result.position, finite)
+    rest = rest_clear(steps_pos, checker, obstacles, m, footprint, time_offset)
+    if rest is not None:
+        free = free & rest
     if free.shape == finite.shape:
         return free & finite
     out = np.zeros(finite.shape, dtype=bool)

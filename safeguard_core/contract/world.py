@@ -8,7 +8,7 @@ Static obstacles return themselves from ``at(k)``; ``Moving`` wraps a function `
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -134,10 +134,13 @@ class Disk(Obstacle):
 
 @dataclass(frozen=True)
 class Moving(Obstacle):
-    """A time-indexed obstacle: ``obstacle_at(k)`` is the (static) obstacle at time index ``k``."""
+    """A time-indexed obstacle: ``obstacle_at(k)`` is the (static) obstacle at time index ``k``. ``forever(k)``, when
+    given, declares how its motion continues: static obstacles holding every place it may occupy at any index
+    ``>= k`` (what a fail-safe's rest state must stay clear of; Algorithm 1 refuses a ``Moving`` without it)."""
 
     obstacle_at: Callable[[int], Obstacle]
     dim: int = 2
+    forever: Callable[[int], Sequence[Obstacle]] | None = None
 
     def at(self, k: int) -> Obstacle:
         return self.obstacle_at(int(k))
@@ -146,13 +149,211 @@ class Moving(Obstacle):
         return self.at(k).contains(points, footprint)
 
 
-def obstacle_from_dict(spec: Mapping[str, Any], where: str = "obstacle") -> Obstacle:
-    """Parse one TOML obstacle table (``type = "box" | "polygon" | "disk"``)."""
+#: How a :class:`MovingObstacle`'s motion continues after its last waypoint.
+MOTION_ENDS = ("stop", "leave")
+
+
+@dataclass(frozen=True, eq=False)
+class MovingObstacle(Moving):
+    """A box or disk that moves along a piecewise-linear path in continuous time, with a prediction error that grows
+    with time (an occupancy set, as CommonRoad's set-based prediction for traffic participants).
+
+    ``shape`` is the obstacle at the origin of its path (its centre is replaced by the path's); ``times (W,)`` in
+    seconds (increasing) and ``centers (W, d)`` are the waypoints (one waypoint: it stands still). Before the first
+    time it waits at the first waypoint; after the last it stops there (``after = "stop"``: the error stops growing,
+    its place is known again) or leaves at its last velocity (``"leave"``) until it is beyond ``bounds`` (the
+    world's). The occupancy at
+    time ``t`` is the shape at ``c(t)`` grown by ``error + error_rate · t`` (a box by that much per side, a disk in
+    radius). ``dt`` binds the time index ``k`` to ``t = k·dt`` (``bound(dt)``; :meth:`Scenario.build` binds the
+    scenario's world to the dynamics' time step); ``at(k)`` is the occupancy at ``k``, :meth:`during` the occupancy
+    over ``[k, k+1]`` (time-interval checks), :meth:`forever_from` every place at any time ``>= k``."""
+
+    obstacle_at: Any = None
+    dim: int = 2
+    forever: Any = None
+    shape: Any = None
+    times: Any = None
+    centers: Any = None
+    error: float = 0.0
+    error_rate: float = 0.0
+    after: str = "stop"
+    bounds: Any = None
+    dt: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.shape, (Box, Disk)):
+            raise InputError(f"moving obstacle: expected a box or disk shape, got {type(self.shape).__name__}")
+        d = self.shape.dim
+        t = as_vector("moving obstacle times", self.times)
+        c = as_array("moving obstacle waypoints", self.centers, (t.shape[0], d))
+        if t.shape[0] < 1 or np.any(np.diff(t) <= 0):
+            raise InputError(f"moving obstacle waypoints: expected increasing times, got {t.tolist()}")
+        if self.after not in MOTION_ENDS:
+            raise InputError(f"moving obstacle after: expected one of {', '.join(MOTION_ENDS)}, got {self.after!r}")
+        for name in ("error", "error_rate"):
+            object.__setattr__(
+                self, name, float(as_nonnegative(f"moving obstacle {name}", [getattr(self, name)], 1)[0])
+            )
+        if self.after == "leave" and self.bounds is None:
+            raise InputError('moving obstacle: after = "leave" needs the world bounds it leaves')
+        if self.bounds is not None:
+            object.__setattr__(self, "bounds", readonly_copy(as_array("moving obstacle bounds", self.bounds, (d, 2))))
+        if self.dt is not None and not (is_number(self.dt) and float(self.dt) > 0):
+            raise InputError(f"moving obstacle dt: expected a positive time step, got {self.dt!r}")
+        object.__setattr__(self, "times", readonly_copy(t))
+        object.__setattr__(self, "centers", readonly_copy(c))
+        object.__setattr__(self, "dim", d)
+        object.__setattr__(self, "obstacle_at", self._at_index)
+        object.__setattr__(self, "forever", self.forever_from)
+
+    # -- the path ---------------------------------------------------------------------------------------------
+    @property
+    def end_velocity(self) -> np.ndarray:
+        """The velocity on the last path piece (0 with one waypoint)."""
+        t, c = self.times, self.centers
+        return np.zeros(self.dim) if t.shape[0] < 2 else (c[-1] - c[-2]) / (t[-1] - t[-2])
+
+    def center_at(self, t: float) -> np.ndarray:
+        """The path's centre at time ``t`` (seconds)."""
+        tt, c = self.times, self.centers
+        if t <= tt[0]:
+            return np.array(c[0])
+        if t >= tt[-1]:
+            return c[-1] + (self.end_velocity * (t - tt[-1]) if self.after == "leave" else 0.0)
+        return np.array([np.interp(t, tt, c[:, i]) for i in range(self.dim)])
+
+    def error_at(self, t: float) -> float:
+        """The prediction error at time ``t``: ``error + error_rate · t`` (frozen at the last waypoint if it stops)."""
+        t = max(0.0, float(t))
+        if self.after == "stop":
+            t = min(t, float(self.times[-1]))
+        return self.error + self.error_rate * t
+
+    def occupancy(self, lo: np.ndarray, hi: np.ndarray, r: float) -> Obstacle:
+        """The shape swept over centres in the box ``[lo, hi]``, grown by ``r``: a box (for a box) or a disk."""
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        if isinstance(self.shape, Box):
+            return Box(mid, self.shape.half_sizes + half + r)
+        return Disk(mid, self.shape.radius + r + float(np.linalg.norm(half)))
+
+    def at_time(self, t: float) -> Obstacle:
+        """The occupancy at time ``t`` (seconds)."""
+        c = self.center_at(t)
+        return self.occupancy(c, c, self.error_at(t))
+
+    def _step(self) -> float:
+        if self.dt is None:
+            raise InputError(
+                "moving obstacle: its time step is not bound (MovingObstacle.bound(dt); a scenario's "
+                "world is bound to its dynamics' dt when it is built)"
+            )
+        return float(self.dt)
+
+    def _at_index(self, k: int) -> Obstacle:
+        return self.at_time(k * self._step())
+
+    def during_time(self, t0: float, t1: float) -> Obstacle:
+        """The occupancy over ``[t0, t1]``: the shape swept over the box of the path's centres in it (the ends and the
+        waypoints between), grown by the larger error (at ``t1``)."""
+        pts = [self.center_at(t0), self.center_at(t1)]
+        pts += [c for t, c in zip(self.times, self.centers) if t0 < t < t1]
+        P = np.stack(pts)
+        return self.occupancy(P.min(axis=0), P.max(axis=0), self.error_at(t1))
+
+    def during(self, k: int) -> Obstacle:
+        """The occupancy over the step interval ``[k, k+1]``."""
+        dt = self._step()
+        return self.during_time(k * dt, (k + 1) * dt)
+
+    def _end_time(self, t0: float) -> float:
+        """When its motion ends: the last waypoint (stop), or when its shape is beyond the bounds (leave)."""
+        t_end = float(self.times[-1])
+        if self.after == "stop":
+            return max(t_end, t0)
+        v = self.end_velocity
+        assert self.bounds is not None  # checked in __post_init__
+        extent = float(np.max(self.shape.half_sizes)) if isinstance(self.shape, Box) else float(self.shape.radius)
+        extent += self.error_at(t_end)
+        out = t_end
+        for i in range(self.dim):
+            if v[i] > 0:
+                out = max(out, t_end + (self.bounds[i, 1] + extent - self.centers[-1, i]) / v[i])
+            elif v[i] < 0:
+                out = max(out, t_end + (self.bounds[i, 0] - extent - self.centers[-1, i]) / v[i])
+        if not np.any(v):
+            out = t_end
+        return max(out, t0)
+
+    def forever_from_time(self, t0: float, chunk: float | None = None) -> list[Obstacle]:
+        """Static obstacles holding every place it may occupy at any time ``>= t0``: the path from ``t0`` to the end
+        of its motion in chunks no longer than ``chunk`` (default: the shape's size, at least 0.1), each swept; then
+        its final occupancy if it stops (none if it left the world)."""
+        size = float(np.min(self.shape.half_sizes)) if isinstance(self.shape, Box) else float(self.shape.radius)
+        chunk = max(size, 0.1) if chunk is None else float(chunk)
+        t_end = self._end_time(t0)
+        cuts = [t0] + [float(t) for t in self.times if t0 < t < t_end] + [t_end]
+        out: list[Obstacle] = []
+        for ta, tb in zip(cuts[:-1], cuts[1:]):
+            length = float(np.linalg.norm(self.center_at(tb) - self.center_at(ta)))
+            n = max(1, int(np.ceil(length / chunk)))
+            edges = np.linspace(ta, tb, n + 1)
+            out += [self.during_time(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:])]
+        if self.after == "stop":
+            out.append(self.at_time(max(t_end, t0)))
+        return out
+
+    def forever_from(self, k: int) -> list[Obstacle]:
+        """:meth:`forever_from_time` at the time of index ``k``."""
+        return self.forever_from_time(k * self._step())
+
+    def bound(self, dt: float) -> "MovingObstacle":
+        """The same obstacle with its time index bound to ``t = k·dt``."""
+        return replace(self, dt=float(dt))
+
+    def contains(self, points: np.ndarray, footprint: float = 0.0, k: int = 0) -> np.ndarray:
+        return self.at(k).contains(points, footprint)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scenario table it was read from (plan.json's world)."""
+        base = (
+            {"type": "box", "half_sizes": self.shape.half_sizes.tolist()}
+            if isinstance(self.shape, Box)
+            else {"type": "disk", "radius": float(self.shape.radius)}
+        )
+        wp = np.concatenate([self.times[:, None], self.centers], axis=1).tolist()
+        out: dict[str, Any] = {**base, "waypoints": wp, "after": self.after}
+        if self.error or self.error_rate:
+            out.update({"prediction_error": self.error, "error_rate": self.error_rate})
+        return out
+
+
+def bound_obstacles(obstacles: Sequence[Obstacle], dt: float) -> tuple[Obstacle, ...]:
+    """``obstacles`` with every :class:`MovingObstacle` bound to the time step ``dt`` (the others as they are)."""
+    return tuple(o.bound(dt) if isinstance(o, MovingObstacle) else o for o in obstacles)
+
+
+#: The keys that make a box or disk move (:class:`MovingObstacle`).
+MOTION_KEYS = ("velocity", "until", "waypoints", "prediction_error", "error_rate", "after")
+
+
+def obstacle_from_dict(spec: Mapping[str, Any], where: str = "obstacle", bounds: Any = None) -> Obstacle:
+    """Parse one TOML obstacle table (``type = "box" | "polygon" | "disk"``). A box or disk moves with
+    ``velocity`` (from ``center``, until ``until`` seconds, then ``after``: default ``"leave"`` without ``until``,
+    ``"stop"`` with it) or ``waypoints = [[t, x, y], ...]`` (instead of ``center``; default ``after = "stop"``),
+    optionally with ``prediction_error`` (m) growing by ``error_rate`` (m/s): a :class:`MovingObstacle`."""
     spec = dict(spec)
     kind = spec.pop("type", None)
     shapes = {"box": ("center", "half_sizes"), "polygon": ("vertices",), "disk": ("center", "radius")}
     if kind not in shapes:
         raise InputError(f"{where}: expected type one of {', '.join(shapes)}, got {kind!r}")
+    motion = {k: spec.pop(k) for k in MOTION_KEYS if k in spec}
+    if motion:
+        if kind == "polygon":
+            raise InputError(f"{where}: a polygon cannot move ({', '.join(motion)}); make it a box or a disk")
+        try:
+            return _moving_from_dict(kind, spec, motion, bounds, where)
+        except InputError as exc:
+            raise InputError(f"{where}: {exc}") from None
     unknown = sorted(set(spec) - set(shapes[kind]))
     missing = sorted(set(shapes[kind]) - set(spec))
     if unknown:
@@ -169,6 +370,61 @@ def obstacle_from_dict(spec: Mapping[str, Any], where: str = "obstacle") -> Obst
         return Disk(spec["center"], spec["radius"])
     except InputError as exc:
         raise InputError(f"{where}: {exc}") from None
+
+
+def _moving_from_dict(kind: str, spec: dict[str, Any], motion: dict[str, Any], bounds: Any, where: str) -> Obstacle:
+    """The :class:`MovingObstacle` of an obstacle table with motion keys (see :func:`obstacle_from_dict`)."""
+    size_key = "half_sizes" if kind == "box" else "radius"
+    allowed = {size_key, "center"}
+    unknown = sorted(set(spec) - allowed)
+    if unknown:
+        raise InputError(
+            f"unknown key(s) {', '.join(map(repr, unknown))} for a moving {kind}; accepted: center, {size_key}, "
+            + ", ".join(MOTION_KEYS)
+        )
+    if size_key not in spec:
+        raise InputError(f"missing key {size_key} for a {kind}")
+    has_wp, has_v = "waypoints" in motion, "velocity" in motion
+    if has_wp == has_v:
+        raise InputError(
+            f"expected velocity (with center) or waypoints (instead of center), got {'both' if has_wp else 'neither'}"
+        )
+    if has_wp:
+        if "center" in spec or "until" in motion:
+            raise InputError("waypoints give the path: leave out center and until")
+        wp = as_array("waypoints", motion["waypoints"], (None, None))
+        if wp.shape[0] < 1 or wp.shape[1] < 3:
+            raise InputError(f"waypoints: expected rows [t, x, y(, z)], got shape {wp.shape}")
+        times, centers = wp[:, 0], wp[:, 1:]
+        after = motion.get("after", "stop")
+    else:
+        if "center" not in spec:
+            raise InputError("velocity needs center (where it is at t = 0)")
+        c = as_vector("center", spec["center"])
+        v = as_vector("velocity", motion["velocity"], c.shape[0])
+        if "until" in motion:
+            until = motion["until"]
+            if not is_number(until) or not float(until) > 0:
+                raise InputError(f"until: expected a time in seconds > 0, got {until!r}")
+            times, centers = np.array([0.0, float(until)]), np.stack([c, c + float(until) * v])
+            after = motion.get("after", "stop")
+        else:
+            times, centers = np.array([0.0, 1.0]), np.stack([c, c + v])
+            after = motion.get("after", "leave")
+            if after != "leave":
+                raise InputError(f"after = {after!r} needs until (when the constant-velocity motion ends)")
+    d = centers.shape[1]
+    zero = np.zeros(d)
+    shape = Box(zero, spec["half_sizes"]) if kind == "box" else Disk(zero, spec["radius"])
+    return MovingObstacle(
+        shape=shape,
+        times=times,
+        centers=centers,
+        error=motion.get("prediction_error", 0.0),
+        error_rate=motion.get("error_rate", 0.0),
+        after=after,
+        bounds=bounds,
+    )
 
 
 def any_contains(obstacles: Sequence[Obstacle], points: np.ndarray, footprint: float = 0.0, k: int = 0) -> np.ndarray:
@@ -233,7 +489,7 @@ def world_from_table(table: Mapping[str, Any]) -> World:
         for i, spec in enumerate(obs_specs):
             if not isinstance(spec, Mapping):
                 raise ScenarioError(f"[world] obstacles[{i}]: expected a table, got {spec!r}")
-            obs = obstacle_from_dict(spec, f"[world] obstacles[{i}]")
+            obs = obstacle_from_dict(spec, f"[world] obstacles[{i}]", bounds)
             if obs.dim != d:
                 raise ScenarioError(
                     f"[world] obstacles[{i}]: expected a {d}-D obstacle (bounds are {d}-D), got {obs.dim}-D"
@@ -252,7 +508,8 @@ def world_from_table(table: Mapping[str, Any]) -> World:
         )
     for i, obs in enumerate(obstacles):
         # obstacles (inflated by the footprint) are convex: the goal box is inside iff its corners are
-        if bool(np.all(obs.at(0).contains(corners, footprint))):
+        now = obs.at_time(0.0) if isinstance(obs, MovingObstacle) else obs.at(0)
+        if bool(np.all(now.contains(corners, footprint))):
             raise ScenarioError(
                 f"[world] goal: the goal box (center {goal.center.tolist()}, half_sizes "
                 f"{goal.half_sizes.tolist()}) lies entirely inside [world] obstacles[{i}]; "

@@ -131,11 +131,43 @@ def outside_bounds(obs: Any, bounds: np.ndarray) -> bool:
     return bool(np.any((hi[:d] <= b[:d, 0]) | (lo[:d] >= b[:d, 1])))
 
 
+#: Snapshots drawn of a moving obstacle's occupancy (time colour: viridis, early dark to late yellow).
+MOVING_SNAPSHOTS = 7
+
+
+def draw_moving(ax: Any, obs: Any, bounds: np.ndarray, dims: tuple[int, ...] = (0, 1)) -> None:
+    """A moving obstacle over time: its occupancy (path grown by the prediction error) at ``MOVING_SNAPSHOTS`` times
+    from the start to the end of its motion in the world, coloured by time and labelled at both ends, and its path."""
+    import matplotlib
+
+    t_end = obs._end_time(0.0)
+    if t_end <= 0.0:
+        t_end = float(obs.times[-1]) or 1.0
+    times = np.linspace(0.0, t_end, MOVING_SNAPSHOTS)
+    cmap = matplotlib.colormaps["viridis"]
+    for n, t in enumerate(times):
+        colour = cmap(n / max(1, len(times) - 1))
+        draw_obstacle(ax, obs.at_time(float(t)), dims=dims, facecolor=colour, edgecolor=colour, alpha=0.35)
+        if len(dims) == 2 and n in (0, len(times) - 1):
+            c = obs.center_at(float(t))
+            ax.annotate(f"t = {t:.1f} s", (c[dims[0]], c[dims[1]]), fontsize=7, ha="center", va="bottom")
+    path = np.stack([obs.center_at(float(t)) for t in np.linspace(0.0, t_end, 50)])
+    if len(dims) == 2:
+        ax.plot(path[:, dims[0]], path[:, dims[1]], ls="--", lw=0.8, color="0.3")
+    else:
+        ax.plot(path[:, dims[0]], path[:, dims[1]], path[:, dims[2]], ls="--", lw=0.8, color="0.3")
+
+
 def draw_world(ax: Any, world: Any, dims: tuple[int, ...] = (0, 1), names: Sequence[str] = ("x", "y", "z")) -> None:
     """Bounds, obstacles (grey) and goal (green), in the view of position coordinates ``dims`` (``names``:
     the position coordinates' names, for the axis labels). Obstacles entirely outside the bounds (guards such
     as floor and ceiling slabs) are left out: in a top view they would cover everything."""
+    from ..contract.world import MovingObstacle
+
     for obs in world.obstacles:
+        if isinstance(obs, MovingObstacle):
+            draw_moving(ax, obs, world.bounds, dims)
+            continue
         if outside_bounds(obs, world.bounds):
             continue
         draw_obstacle(ax, obs, dims=dims, facecolor="0.35", edgecolor="k", alpha=0.8)

@@ -37,11 +37,12 @@ from ..analysis.certificate import Certificate, SetSpan, analysis_claim, fingerp
 from ..analysis.intervals import interval_sets, step_levels
 from ..analysis.reach import ReachResult, ReachStart, chord_dims_of, initial_start, reach_with_stack
 from ..analysis.risk import M_CAP, RISK_LEVEL, certified_levels, step_risk
-from ..analysis.safety import can_select, finite_sets, is_reach_safe, select
+from ..analysis.safety import can_select, finite_sets, is_reach_safe, rest_clear, select
 from ..contract.checks import check_covariance, readonly_copy
 from ..contract.errors import InputError, PluginError, describe_exception
 from ..contract.kinds import ProbabilisticSet, Reference
 from ..contract.references import check_at_rest, check_consistent, check_world, make_references
+from ..contract.world import Moving, MovingObstacle, bound_obstacles
 from .sampling import RandomSampler
 
 #: Candidates per reach call in :meth:`Safeguard.check`: large enough that the compiled kernels' threads have
@@ -387,7 +388,18 @@ class Safeguard:
         self.config = config or SafeguardConfig.from_scenario(stack.scenario)
         # the scenario's sampler when the stack was built with it; else the paper's draw from the distribution
         self.sampler = stack.parts.get("sampler") or RandomSampler()
-        self.world = self.scenario.world if world is None else world
+        world = self.scenario.world if world is None else world
+        dt = float(stack.dynamics.dt)
+        if any(isinstance(o, MovingObstacle) for o in world.obstacles):  # a task's world: bound here
+            world = replace(world, obstacles=bound_obstacles(world.obstacles, dt))
+        for i, o in enumerate(world.obstacles):
+            if isinstance(o, Moving) and not callable(getattr(o, "forever", None)):
+                raise InputError(
+                    f"world obstacles[{i}]: a Moving obstacle must declare how its motion continues (forever=...: "
+                    "every place it may occupy from a time index on), so that a fail-safe's rest state can be "
+                    "checked for all future time; got none"
+                )
+        self.world = world
         self.obstacles = tuple(self.world.obstacles)
         self.clock = clock
         self.linearization = self.config.linearization or self.scenario.linearization
@@ -920,6 +932,9 @@ class Safeguard:
                 levels = certified_levels(
                     wide, s.collision_checker, self.obstacles, footprint=float(self.world.footprint)
                 )
+                rest = rest_clear(sets0, s.collision_checker, self.obstacles, m, float(self.world.footprint), 0)
+                if rest is not None and not bool(np.all(rest)):  # a moving obstacle reaches the start later
+                    levels = np.zeros(1)
             except Exception:  # noqa: BLE001 - a plugin's fault: nothing certified for the start
                 levels = np.zeros(1)
             spans: tuple[SetSpan, ...] = (SetSpan(sets0, np.arange(1), 0),)

@@ -17,6 +17,7 @@ every claim the certificate makes:
   ellipsoids and the Gaussian ellipsoid of ``confidence_shapes``), so the file's gains are the ones the sets were
   computed with;
 - ``clear``: every rebuilt level-``m`` set misses every obstacle (the collision checker, Eqn 14);
+- ``rest``: the last set misses every place a moving obstacle may occupy after the plan (``Moving.forever``);
 - ``levels``: each step's certified level ``m_k > m`` holds on the rebuilt risk analysis (reach at ``RISK_LEVEL``);
 - ``intervals`` (a certificate with ``continuous: true``): the rebuilt chord deviations and time-interval sets equal
   the certificate's, every rebuilt level-``m`` interval set misses every obstacle, and each interval is clear at the
@@ -48,7 +49,7 @@ from ..analysis.safety import can_select, checked_answer, finite_sets, select
 from ..contract.errors import InputError, SafeguardError, describe_exception
 from ..contract.kinds import Reference
 from ..contract.references import CONSISTENCY_TOL, check_at_rest, consistency_gap
-from ..contract.world import World
+from ..contract.world import World, bound_obstacles
 from ..contract.world import world_from_table as _world
 
 #: Largest plan.json read (a 20-segment rover plan is about 1 MB).
@@ -384,7 +385,7 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
 
     ref = Reference(x, u, plan.dt, plan.tail_start if 0 <= plan.tail_start <= T else T)
     schedule = ScheduledGains(K) if T else None
-    obstacles = tuple(plan.world.obstacles)
+    obstacles = bound_obstacles(plan.world.obstacles, float(dyn.dt))
     foot = float(plan.world.footprint)
     steps = np.arange(T + 1)
 
@@ -444,6 +445,15 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
             fails.append(
                 f"clear: the rebuilt level-{m:g} sets touch an obstacle at {int(np.sum(~clear))} step(s), first at "
                 f"step {first}"
+            )
+    if verified and obstacles and np.all(finite):
+        from ..analysis.safety import rest_clear
+
+        rest = rest_clear(pos, checker, obstacles, m, foot, 0)
+        if rest is not None and not bool(np.all(rest)):
+            fails.append(
+                f"rest: the plan's rest state (its last level-{m:g} set) is not clear of every place the moving "
+                "obstacles may occupy after the plan ends"
             )
     if cont and T >= 1 and verified:
         fails += _verify_intervals(cert, res_m, analysis, levels, m, T, obstacles, foot, checker, who)

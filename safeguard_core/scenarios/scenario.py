@@ -20,7 +20,7 @@ from ..contract.hooks import HOOK_OF_KIND
 from ..contract.kinds import M_MAX
 from ..contract.plain import parse_toml, to_plain
 from ..contract.references import check_world
-from ..contract.world import World, check_keys, world_from_table
+from ..contract.world import MovingObstacle, World, bound_obstacles, check_keys, world_from_table
 
 #: Component kinds with a scenario section of their own (``[dynamics]`` ... ``[planner]``); the ``sampler`` is
 #: named in ``[safeguard]`` with Algorithm 1's budget.
@@ -187,6 +187,7 @@ class Scenario:
         built: dict[str, Any] = {}
         provenance: dict[str, dict[str, Any]] = {}
         deps: dict[str, Any] = {"m": self.m, "world": self.world}
+        sc = self  # with the world's moving obstacles bound to the dynamics' time step, once it is built
         order = sorted(kinds, key=lambda k: KINDS.index(k) if k in KINDS else len(KINDS))
         for kind in order:
             if kind == "sampler":
@@ -211,7 +212,11 @@ class Scenario:
                 deps[kind] = obj
             if kind == "dynamics":
                 self._check_inherited(obj, kinds)
-                self._check_against_dynamics(obj)
+                if any(isinstance(o, MovingObstacle) for o in self.world.obstacles):
+                    world = replace(self.world, obstacles=bound_obstacles(self.world.obstacles, float(obj.dt)))
+                    sc = replace(self, world=world)
+                    deps["world"] = world
+                sc._check_against_dynamics(obj)
         if "dynamics" in built and "sensor" in built:
             self._check_rollouts(built["dynamics"], built["sensor"])
         if "dynamics" in built and "collision_checker" in built:
@@ -223,7 +228,7 @@ class Scenario:
                     f"{' or '.join(f'{k}-D' for k in dims)} position sets, but dynamics "
                     f"'{self.plugin('dynamics')}' has {d} position dimensions"
                 )
-        return Stack(self, built, provenance)
+        return Stack(sc, built, provenance)
 
     def _check_inherited(self, dyn: Any, kinds: tuple[str, ...]) -> None:
         """The built-in sections are the rover's: for any other dynamics (one that does not declare

@@ -26,7 +26,7 @@ import numpy as np
 from ..contract.checks import as_nonnegative, check_covariance
 from ..contract.errors import InputError
 from ..contract.kinds import Controller, Dynamics, Estimator, Reference, Sensor, declares_intra_step
-from ..contract.world import Obstacle, any_contains
+from ..contract.world import MovingObstacle, Obstacle, any_contains, bound_obstacles
 
 __all__ = ["BIAS_MODELS", "Rollouts", "simulate", "covariance_factor"]
 
@@ -120,7 +120,10 @@ def simulate(
 
     ``substeps = S > 1``: each step is also followed at the fractions ``j/S`` (``j = 1..S−1``) along the dynamics'
     declared intra-step motion (``Dynamics.intra_step``) plus ``(j/S)·w_k`` of the step's process noise, and a
-    collision there counts too; ``keep_substeps`` returns those positions (``Rollouts.sub_positions``).
+    collision there counts too, a moving obstacle (:class:`~safeguard_core.contract.world.MovingObstacle`) taken where
+    it is at that time; ``keep_substeps`` returns those positions (``Rollouts.sub_positions``). A moving obstacle is
+    its occupancy (nominal path grown by its prediction error): the rollouts count a collision wherever the
+    obstacle may be.
     """
     if not isinstance(rng, np.random.Generator):
         raise InputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
@@ -140,6 +143,7 @@ def simulate(
     if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or not 1 <= substeps <= 1000:
         raise InputError(f"substeps: expected an integer in [1, 1000], got {substeps!r}")
     S = int(substeps)
+    obstacles = bound_obstacles(obstacles, float(dynamics.dt))
     if S > 1 and not declares_intra_step(dynamics):
         raise InputError(
             f"substeps: dynamics {type(dynamics).__name__} declares no intra-step motion (intra_step and "
@@ -225,8 +229,10 @@ def simulate(
             if sub is not None:
                 sub[:, k] = inner
             hit = ~np.all(np.isfinite(inner), axis=(-2, -1))
-            if obstacles:
-                hit |= np.any(any_contains(obstacles, inner, footprint, k), axis=-1)
+            for j, frac in enumerate(fractions):  # each obstacle where it is at the sub-step's time
+                for o in obstacles:
+                    shape = o.at_time((k + frac) * float(dynamics.dt)) if isinstance(o, MovingObstacle) else o.at(k)
+                    hit |= shape.contains(inner[:, j], footprint)
             new = hit & ~collided
             first[new] = k
             collided |= hit
