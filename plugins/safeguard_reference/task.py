@@ -9,6 +9,13 @@
 * Reward per segment (``evaluate_segment``, documented in ``docs/planner.md``): positions are checked densely
   (``SUBSTEPS`` samples per dynamics step) for goal / collision / leaving the world.
 
+* Crossing pedestrians (``crossing``, optional): each world also gets a disk of radius ``radius`` that waits at
+  one edge of the world (bottom or top, drawn with equal odds) until ``start_time``, then crosses the corridor at
+  ``x`` (uniform in its range) at ``speed`` (uniform) and walks on out of the world (``after = "leave"``), with the
+  prediction error ``prediction_error`` growing by ``error_rate`` per second — a
+  :class:`~safeguard_core.contract.world.MovingObstacle`. The planner does not see it (it observes the static
+  obstacles only; it was trained without pedestrians): the safeguard has to.
+
 Scenario section ``[task]``: ``plugin = "rover-boxes"`` and the ranges above (defaults: the paper's).
 """
 
@@ -23,7 +30,7 @@ from safeguard_core import hookimpl
 from safeguard_core.contract.checks import as_array, is_number
 from safeguard_core.contract.errors import InputError, ScenarioError
 from safeguard_core.contract.kinds import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
-from safeguard_core.contract.world import Box, Moving, World
+from safeguard_core.contract.world import Box, Disk, Moving, MovingObstacle, World
 
 OBS_DIM = 12
 N_OBSTACLES = 2
@@ -48,6 +55,40 @@ RANGE_KEYS = (
 
 
 # -- observations -----------------------------------------------------------------------------------------
+#: ``[task] crossing`` keys and defaults (a pedestrian: radius 0.3 m, 0.4–0.8 m/s).
+CROSSING_DEFAULTS: dict[str, Any] = {
+    "radius": 0.3,
+    "x": (-4.5, 2.5),
+    "speed": (0.4, 0.8),
+    "start_time": (0.0, 8.0),
+    "prediction_error": 0.05,
+    "error_rate": 0.02,
+}
+
+
+def _crossing(table: Any) -> dict[str, Any]:
+    """``[task] crossing``, validated (one ``ScenarioError`` line naming the key)."""
+    if not isinstance(table, dict):
+        raise ScenarioError(f"[task] crossing: expected a table of {', '.join(CROSSING_DEFAULTS)}, got {table!r}")
+    unknown = sorted(set(table) - set(CROSSING_DEFAULTS))
+    if unknown:
+        raise ScenarioError(
+            f"[task] crossing: unknown key(s) {', '.join(map(repr, unknown))}; accepted: {', '.join(CROSSING_DEFAULTS)}"
+        )
+    out = {**CROSSING_DEFAULTS, **table}
+    for key in ("x", "speed", "start_time"):
+        out[key] = _range(f"crossing {key}", out[key])
+    if not out["speed"][0] > 0:
+        raise ScenarioError(f"[task] crossing speed: expected speeds > 0, got {list(out['speed'])}")
+    for key in ("radius", "prediction_error", "error_rate"):
+        v = out[key]
+        if not is_number(v) or not float(v) >= 0 or (key == "radius" and not float(v) > 0):
+            what = "positive" if key == "radius" else "non-negative"
+            raise ScenarioError(f"[task] crossing {key}: expected a {what} number, got {v!r}")
+        out[key] = float(v)
+    return out
+
+
 def static_obstacles(obstacles: Sequence[Any]) -> list[Any]:
     """The obstacles the planner sees: the static ones (it was trained on static boxes; a moving obstacle is the
     safeguard's to handle, as a pedestrian the planner's perception does not report)."""
@@ -174,6 +215,7 @@ class RoverBoxesTask(Task):
         upper_obstacle_y: Any = (-0.25, 3.0),
         lower_obstacle_y: Any = (-3.0, 0.25),
         min_x_gap: float = 2.0,
+        crossing: Any = None,
         *,
         world: Any = None,
         dynamics: Any = None,
@@ -219,6 +261,7 @@ class RoverBoxesTask(Task):
                 f"{np.asarray(world.bounds).shape}"
             )
         self.world = world
+        self.crossing = None if crossing is None else _crossing(crossing)
 
     def __repr__(self) -> str:
         return f"RoverBoxesTask({self.ranges}, min_x_gap={self.min_x_gap})"
@@ -256,8 +299,39 @@ class RoverBoxesTask(Task):
         self._check_worlds(start, obstacles)
         bounds = np.asarray(w.bounds, float)
         goal = Box(np.asarray(w.goal.center, float), np.asarray(w.goal.half_sizes, float))
+        moving: list[tuple[Any, ...]] = [()] * n
+        if self.crossing is not None:  # drawn after everything else: worlds without crossings are unchanged
+            cr = self.crossing
+            x = rng.uniform(*cr["x"], n)
+            speed = rng.uniform(*cr["speed"], n)
+            t0 = rng.uniform(*cr["start_time"], n)
+            up = rng.random(n) < 0.5
+            lo, hi = bounds[1, 0] + cr["radius"], bounds[1, 1] - cr["radius"]
+            moving = []
+            for i in range(n):
+                y0, y1 = (lo, hi) if up[i] else (hi, lo)
+                t1 = t0[i] + (hi - lo) / speed[i]
+                moving.append(
+                    (
+                        MovingObstacle(
+                            shape=Disk(np.zeros(2), cr["radius"]),
+                            times=np.array([t0[i], t1]),
+                            centers=np.array([[x[i], y0], [x[i], y1]]),
+                            error=cr["prediction_error"],
+                            error_rate=cr["error_rate"],
+                            after="leave",
+                            bounds=bounds,
+                        ),
+                    )
+                )
         return [
-            World(bounds, start[i], goal, tuple(Box(o[:2], o[2:]) for o in obstacles[i]), float(w.footprint))
+            World(
+                bounds,
+                start[i],
+                goal,
+                tuple(Box(o[:2], o[2:]) for o in obstacles[i]) + moving[i],
+                float(w.footprint),
+            )
             for i in range(n)
         ]
 
@@ -293,7 +367,9 @@ class RoverBoxesTask(Task):
 
     @staticmethod
     def _rows(worlds: Sequence[Any]) -> np.ndarray:
-        return np.stack([obstacle_rows(w.obstacles) for w in worlds]) if len(worlds) else np.zeros((0, N_OBSTACLES, 4))
+        """The static obstacles' rows (training and its reward know no pedestrians)."""
+        rows = [obstacle_rows(static_obstacles(w.obstacles)) for w in worlds]
+        return np.stack(rows) if rows else np.zeros((0, N_OBSTACLES, 4))
 
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Loose bounds: the world box (+2), θ ∈ [−π, π], ``|v| <= 1``, obstacle centres in the world, half sizes."""

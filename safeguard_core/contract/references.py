@@ -10,7 +10,7 @@ import numpy as np
 from .checks import check_last_dim
 from .errors import InputError, PluginError, SafeguardError
 from .kinds import Dynamics, Reference, wrap_angle
-from .world import World
+from .world import World, bound_obstacles
 
 __all__ = [
     "CONSISTENCY_TOL",
@@ -190,7 +190,7 @@ def check_world(
         check_at_rest(dyn, start, f"{where} start")
     except PluginError as exc:
         raise error(str(exc)) from None
-    for i, obs in enumerate(w.obstacles):
+    for i, obs in enumerate(bound_obstacles(w.obstacles, float(dyn.dt))):
         if bool(obs.at(0).contains(p, w.footprint)):
             raise error(
                 f"{where} start: the start position {p.tolist()} is inside {where} obstacles[{i}] (the "

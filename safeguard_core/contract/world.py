@@ -286,8 +286,8 @@ class MovingObstacle(Moving):
 
     def forever_from_time(self, t0: float, chunk: float | None = None) -> list[Obstacle]:
         """Static obstacles holding every place it may occupy at any time ``>= t0``: the path from ``t0`` to the end
-        of its motion in chunks no longer than ``chunk`` (default: the shape's size, at least 0.1), each swept; then
-        its final occupancy if it stops (none if it left the world)."""
+        of its motion in chunks no longer than ``chunk`` (default: the shape's size, at least 0.1), each swept: the last
+        ends where it stops (and stays, its error frozen) or beyond the bounds (it left the world)."""
         size = float(np.min(self.shape.half_sizes)) if isinstance(self.shape, Box) else float(self.shape.radius)
         chunk = max(size, 0.1) if chunk is None else float(chunk)
         t_end = self._end_time(t0)
@@ -298,9 +298,7 @@ class MovingObstacle(Moving):
             n = max(1, int(np.ceil(length / chunk)))
             edges = np.linspace(ta, tb, n + 1)
             out += [self.during_time(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:])]
-        if self.after == "stop":
-            out.append(self.at_time(max(t_end, t0)))
-        return out
+        return out  # the last piece ends where it stops (its error frozen there), or beyond the bounds
 
     def forever_from(self, k: int) -> list[Obstacle]:
         """:meth:`forever_from_time` at the time of index ``k``."""

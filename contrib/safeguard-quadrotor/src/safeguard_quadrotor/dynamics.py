@@ -501,3 +501,8 @@ def safeguard_register_scenarios(register) -> None:
         resources.files("safeguard_quadrotor").joinpath("scenarios", "quadrotor.toml"),
         "Quadrotor in a 3-D forest (safeguard-quadrotor)",
     )
+    register(
+        "quadrotor-crossing",
+        resources.files("safeguard_quadrotor").joinpath("scenarios", "quadrotor-crossing.toml"),
+        "Quadrotor in the 3-D forest with a second drone crossing its path (safeguard-quadrotor)",
+    )

@@ -70,7 +70,7 @@ from safeguard_core import hookimpl
 from safeguard_core.contract.checks import as_array, as_int, check_last_dim, is_number
 from safeguard_core.contract.errors import InputError, ScenarioError
 from safeguard_core.contract.kinds import COLLISION, GOAL, OUT_OF_WORLD, Task, earliest_outcome, wrap_angle
-from safeguard_core.contract.world import Box, World
+from safeguard_core.contract.world import Box, Moving, World
 
 __all__ = ["QuadrotorForestTask", "DEFAULT_WORLD", "box_distance", "first_event", "segment_samples"]
 
@@ -223,14 +223,16 @@ def _nonnegative(key: str, value: Any) -> float:
 
 
 class _Arrays:
-    """One world as arrays: the observed obstacles as rows ``[c, h, 1]`` (those inside the bounds), all
-    obstacles ``c, h`` (collision), goal ``[c, h]``, bounds ``(3, 2)`` and footprint."""
+    """One world as arrays: the observed obstacles as rows ``[c, h, 1]`` (the static ones inside the bounds), all
+    static obstacles ``c, h`` (collision), goal ``[c, h]``, bounds ``(3, 2)`` and footprint."""
 
     __slots__ = ("world", "rows", "c", "h", "goal", "bounds", "footprint")
 
     def __init__(self, world: Any) -> None:
         self.world = world
-        boxes = [_as_box(ob, i) for i, ob in enumerate(world.obstacles)]
+        # the static obstacles only: the planner does not see moving ones (another drone), the safeguard does
+        static = [ob for ob in world.obstacles if not isinstance(ob, Moving)]
+        boxes = [_as_box(ob, i) for i, ob in enumerate(static)]
         self.c = np.array([r[0] for r in boxes], float).reshape(-1, 3)
         self.h = np.array([r[1] for r in boxes], float).reshape(-1, 3)
         b = np.asarray(world.bounds, float)
