@@ -221,3 +221,33 @@ def test_a_world_file_with_a_moving_obstacle_inside_the_goal_is_refused():
     }
     with pytest.raises(ScenarioError, match="entirely inside"):
         world_from_table(table)
+
+
+def test_the_rest_states_level_enters_the_risk_bound(rover):
+    """A disk that stops 0.6 m from where the robot rests, after the plan: every step is clear at its own time (the
+    disk is far), but the bound must count the rest state against the disk's final place: the last level is the one
+    at which the last set clears that place (an independent check against the static disk there; it comes straight
+    at the rest position, so its final place is its nearest)."""
+    from safeguard_core.analysis.risk import RISK_LEVEL, certified_levels, with_rest_level
+
+    stack = rover
+    start = np.asarray(stack.scenario.world.start)[:2]
+    near = start + [0.6, 0.0]
+    disk = MovingObstacle(
+        shape=Disk([0, 0], 0.3),
+        times=np.array([0.0, 20.0, 25.0]),
+        centers=np.stack([start + [4.0, 0.0]] * 2 + [near]),
+        after="stop",
+        bounds=stack.scenario.world.bounds,
+        dt=float(stack.dynamics.dt),
+    )
+    ref = make_references(stack.dynamics, stack.scenario.world.start, np.array([0.0, 0.0]))
+    wide = reach_with_stack(stack, ref, RISK_LEVEL).position
+    checker = stack.collision_checker
+    steps = certified_levels(wide, checker, [disk])
+    assert np.all(steps == RISK_LEVEL)  # at every step's own time the disk is far away
+    with_rest = with_rest_level(steps, wide, checker, [disk])
+    T = ref.n_steps
+    alone = certified_levels(wide[T : T + 1], checker, [Disk(near, 0.3 + disk.error_at(25.0))], time_offset=T)
+    assert 0 < with_rest[-1] < RISK_LEVEL and with_rest[-1] == alone[0]
+    assert np.array_equal(with_rest[:-1], steps[:-1])

@@ -30,7 +30,7 @@ from ..contract.checks import is_number
 from ..contract.errors import InputError, PluginError, describe_exception
 from ..contract.kinds import M_MAX, CollisionChecker, ProbabilisticSet, Reference
 from ..contract.world import Obstacle
-from .safety import can_select, checked_answer, finite_sets, interval_disjoint, select
+from .safety import can_select, checked_answer, finite_sets, interval_disjoint, rest_obstacles, select
 
 #: The widest level probed: erfc(8/√2) ≈ 1.2e-15 per step, the term of a step whose widest set misses everything.
 M_CAP = M_MAX
@@ -207,6 +207,33 @@ class PlanRisk:
         return out
 
 
+def with_rest_level(
+    levels: np.ndarray,
+    sets: ProbabilisticSet,
+    checker: CollisionChecker,
+    obstacles: Sequence[Obstacle],
+    *,
+    footprint: float = 0.0,
+    time_offset: int = 0,
+    lower: float | None = None,
+) -> np.ndarray:
+    """``levels (..., T)`` with the last step's level lowered to the one at which its set (the rest state after the
+    plan) is certified clear of every place a moving obstacle may occupy from then on (``Moving.forever``): a
+    collision while the robot stays at rest needs the rest position outside that set. Unchanged without such
+    obstacles (or for a set type without selection, whose rest check ran on every step: the levels stand)."""
+    T = int(np.shape(sets.center)[-2])
+    k = time_offset + T - 1
+    pieces = rest_obstacles(obstacles, k)
+    if not pieces or not can_select(sets):
+        return levels
+    batch = np.shape(sets.center)[:-1]
+    last = select(sets, (slice(None),) * (len(batch) - 1) + (slice(T - 1, T),))
+    rest = certified_levels(last, checker, pieces, footprint=footprint, time_offset=k, lower=lower)
+    out = np.array(levels, dtype=float)
+    out[..., -1] = np.minimum(out[..., -1], rest[..., 0])
+    return out
+
+
 def plan_risk(
     stack: Any,
     reference: Reference,
@@ -257,6 +284,9 @@ def plan_risk(
             levels = certified_levels(
                 res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
             )
+        levels = with_rest_level(
+            levels, res.position, stack.collision_checker, tuple(world.obstacles), footprint=float(world.footprint)
+        )
     except Exception as exc:  # noqa: BLE001 - any plugin's fault: nothing certified
         return PlanRisk(np.zeros(reference.n_steps + 1), 1.0, describe_exception(exc), claim, note)
     bound = None if claim == "none" else float(risk_bound(levels))

@@ -36,7 +36,7 @@ import numpy as np
 from ..analysis.certificate import Certificate, SetSpan, analysis_claim, fingerprint
 from ..analysis.intervals import interval_sets, step_levels
 from ..analysis.reach import ReachResult, ReachStart, chord_dims_of, initial_start, reach_with_stack
-from ..analysis.risk import M_CAP, RISK_LEVEL, certified_levels, step_risk
+from ..analysis.risk import M_CAP, RISK_LEVEL, certified_levels, step_risk, with_rest_level
 from ..analysis.safety import can_select, finite_sets, is_reach_safe, rest_clear, select
 from ..contract.checks import check_covariance, readonly_copy
 from ..contract.errors import InputError, PluginError, describe_exception
@@ -726,8 +726,26 @@ class Safeguard:
                 lower=m,
                 intervals=True,
             )
-            return np.maximum(step_levels(lv), m)
+            rest = with_rest_level(
+                step_levels(lv),
+                positions,
+                self.stack.collision_checker,
+                self.obstacles,
+                footprint=float(self.world.footprint),
+                time_offset=time_offset,
+                lower=m,
+            )
+            return np.maximum(rest, m)
         levels = certified_levels(
+            positions,
+            self.stack.collision_checker,
+            self.obstacles,
+            footprint=float(self.world.footprint),
+            time_offset=time_offset,
+            lower=m,
+        )
+        levels = with_rest_level(
+            levels,
             positions,
             self.stack.collision_checker,
             self.obstacles,

@@ -476,6 +476,15 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
                 ans = checker.disjoint(wide, obstacles, float(level), time_indices=steps, footprint=foot)
                 ok = checked_answer(ans, (T + 1,), who)[idx]
             bad_steps += idx[~ok].tolist()
+        from ..analysis.safety import rest_obstacles
+
+        pieces = rest_obstacles(obstacles, T)
+        if pieces and high[-1] and wide_finite[-1] and can_select(wide):  # the rest state after the plan, too
+            ans = checker.disjoint(
+                select(wide, np.array([T])), pieces, float(levels[-1]), time_indices=np.array([T]), footprint=foot
+            )
+            if not bool(checked_answer(ans, (1,), who)[0]):
+                bad_steps.append(T)
         if bad_steps:
             fails.append(
                 f"levels: the certified level of {len(bad_steps)} step(s) does not hold on the rebuilt risk analysis, "
