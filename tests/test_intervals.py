@@ -381,3 +381,27 @@ def test_validate_continuous_tests_every_substep():
     assert rep["passed"] and iv["passed"] and iv["violations"] == 0
     assert np.shape(iv["coverage"]) == (stack.dynamics.segment_steps + stack.dynamics.fail_safe_steps, 4)
     assert iv["nominal"] < iv["step_nominal"] <= iv["min_coverage"] + 0.01
+
+
+def test_covering_nearly_proportional_covariances():
+    """Consecutive steps' covariances are nearly proportional: the scale λ_max(Σ₁⁻¹Σ₂) = 1 + ε must not lose ε to
+    cancellation (the trace/determinant form loses √eps ≈ 1.5e-8 there, more than its slack): Σ ⪰ Σ₂ to 1e-15
+    relative, both paths, 2-D and 3-D."""
+    rng = np.random.default_rng(11)
+    for d in (2, 3):
+        for _ in range(300):
+            Q, _ = np.linalg.qr(rng.normal(size=(d, d)))
+            S1 = (Q * 10.0 ** -rng.uniform(0, 3, d)) @ Q.T
+            eps = 10.0 ** -rng.uniform(6, 10)
+            L = np.linalg.cholesky(S1)
+            R, _ = np.linalg.qr(rng.normal(size=(d, d)))
+            S2 = L @ R @ np.diag([1.0 + eps, 1.0 - eps] + [1.0] * (d - 2)) @ R.T @ L.T  # Σ₁⁻¹Σ₂ has 1 ± ε
+            S2 = 0.5 * (S2 + S2.T)
+            S = np.stack([S1, S2])[None]
+            zeros = np.zeros((1, 2, d, 0))
+            for cov in (
+                covering_covariance(S1, S2),
+                interval_parts(np.zeros((1, 2, d)), zeros, S, np.zeros((1, 1)))[2][0, 0],
+            ):
+                for A in (S1, S2):
+                    assert np.linalg.eigvalsh(cov - A).min() >= -1e-15 * np.abs(A).max()

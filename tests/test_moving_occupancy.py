@@ -99,8 +99,10 @@ def _shape_points(shape, n, rng):
 def test_occupancy_holds_the_obstacle_at_every_time(seed, box, after):
     rng = np.random.default_rng(seed)
     W = int(rng.integers(1, 5))
-    times = np.cumsum(rng.uniform(0.2, 3.0, W)) - 0.2
+    times = np.cumsum(rng.uniform(0.2, 3.0, W)) - rng.choice([0.2, 5.0])  # also a path that began before t = 0
     centers = rng.uniform(-4, 4, (W, 2))
+    if rng.random() < 0.2:  # a standing or a slowly drifting obstacle
+        centers[:] = centers[0] + (rng.random() < 0.5) * 1e-3 * np.arange(W)[:, None]
     shape = Box([0, 0], rng.uniform(0.05, 0.6, 2)) if box else Disk([0, 0], rng.uniform(0.05, 0.6))
     mo = MovingObstacle(
         shape=shape,
@@ -113,7 +115,8 @@ def test_occupancy_holds_the_obstacle_at_every_time(seed, box, after):
         dt=float(rng.choice([0.1, 0.2, 0.5])),
     )
     dt = mo.dt
-    for k in rng.integers(0, int(times[-1] / dt) + 20, 6):
+    reach = 1e3 * float(np.max(BOUNDS[:, 1] - BOUNDS[:, 0]))  # the slabs beyond the bounds reach this far out
+    for k in rng.integers(0, max(0, int(times[-1] / dt)) + 20, 6):
         occ = mo.during(int(k))
         fine = np.linspace(k * dt, (k + 1) * dt, 41)
         pts = np.concatenate([_shape_points(mo.at_time(float(t)), 12, rng) for t in fine])
@@ -121,10 +124,10 @@ def test_occupancy_holds_the_obstacle_at_every_time(seed, box, after):
         pieces = mo.forever_from(int(k))
         horizon = mo._end_time(k * dt) + 5.0
         later = rng.uniform(k * dt, horizon, 60)
+        later = np.concatenate([later, [horizon + 100.0, 1e4]])  # long after it left (or stopped)
         for t in later:
-            if after == "leave" and t > mo._end_time(k * dt):
-                continue  # it has left the world: nothing to hold
             p = _shape_points(mo.at_time(float(t)), 8, rng)
+            p = p[np.all(np.abs(p) < reach, axis=1)]  # no robot rests a thousand worlds away
             inside = np.zeros(len(p), bool)
             for piece in pieces:
                 inside |= piece.contains(p, 1e-9)
@@ -251,3 +254,17 @@ def test_the_rest_states_level_enters_the_risk_bound(rover):
     alone = certified_levels(wide[T : T + 1], checker, [Disk(near, 0.3 + disk.error_at(25.0))], time_offset=T)
     assert 0 < with_rest[-1] < RISK_LEVEL and with_rest[-1] == alone[0]
     assert np.array_equal(with_rest[:-1], steps[:-1])
+
+
+def test_a_campaign_over_rover_crossing(tmp_path):
+    """The task samples a pedestrian per world (``[task] crossing``): over 10 worlds the planner alone collides with
+    some of them and the safeguard never does, counted at sub-steps."""
+    import json
+
+    from safeguard_core.cli import run
+
+    out = tmp_path / "c"
+    args = ["campaign", "--scenario", "rover-crossing", "--factors", "1", "--envs", "10", "--rollouts", "10"]
+    assert run(args + ["--out", str(out), "--no-progress", "--workers", "1"]) == 0
+    data = json.loads((out / "campaign.json").read_text())
+    assert data["safeguarded_collisions"] == 0 and data["direct_collisions"] > 0

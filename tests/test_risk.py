@@ -922,9 +922,7 @@ def test_run_episode_reports_the_plans_risk():
     for name, m in res.metrics.items():
         plan = res.plans[name]
         risk = plan_risk(stack, plan.reference, world, continuous=True, gains=plan.gains)
-        levels = risk.levels
-        if name == "safeguarded":  # every executed interval was checked clear at m: its steps are certified there
-            levels = np.maximum(levels, stack.scenario.m)
+        levels = risk.levels  # continuous mode: the risk analysis alone vouches for each step (no max with m)
         assert np.allclose(res.risks[name].levels, levels, rtol=0, atol=1e-12)
         assert m["risk_bound"] == res.risks[name].bound and np.isclose(m["risk_bound"], risk_bound(levels), rtol=1e-12)
         assert m["min_level"] == float(levels.min()) and m["worst_step"] == int(np.argmin(levels))

@@ -262,6 +262,13 @@ class RoverBoxesTask(Task):
             )
         self.world = world
         self.crossing = None if crossing is None else _crossing(crossing)
+        if self.crossing is not None:
+            b = np.asarray(world.bounds, float)
+            if not 2 * self.crossing["radius"] < b[1, 1] - b[1, 0]:
+                raise ScenarioError(
+                    f"[task] crossing radius: expected less than half the world's height {b[1, 1] - b[1, 0]:g}, got "
+                    f"{self.crossing['radius']:g}"
+                )
 
     def __repr__(self) -> str:
         return f"RoverBoxesTask({self.ranges}, min_x_gap={self.min_x_gap})"

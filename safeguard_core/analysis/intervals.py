@@ -55,14 +55,16 @@ def _max_generalized_eig(S1: np.ndarray, S2: np.ndarray) -> np.ndarray:
     """``λ_max(S1⁻¹ S2)`` for positive definite ``S1 (..., d, d)`` (closed form in 2-D, ``eigh`` otherwise)."""
     d = S1.shape[-1]
     if d == 2:
-        a, b, c = S1[..., 0, 0], S1[..., 0, 1], S1[..., 1, 1]
-        det1 = a * c - b * b
-        # S1⁻¹ S2 = adj(S1) S2 / det1: trace and determinant of the 2×2 product
+        # M = L⁻¹ S2 L⁻ᵀ with S1 = L Lᵀ (closed-form Cholesky), symmetric; λ_max = mean + hypot(half-gap, m12):
+        # a sum of non-negative terms, no cancellation (the trace/determinant form loses √eps when S2 ∝ S1)
+        l11 = np.sqrt(S1[..., 0, 0])
+        l21 = S1[..., 1, 0] / l11
+        l22 = np.sqrt(np.maximum(S1[..., 1, 1] - l21 * l21, 0.0))
         p, q, r = S2[..., 0, 0], S2[..., 0, 1], S2[..., 1, 1]
-        tr = (c * p - 2.0 * b * q + a * r) / det1
-        det = (p * r - q * q) / det1
-        disc = np.maximum(0.25 * tr * tr - det, 0.0)
-        return 0.5 * tr + np.sqrt(disc)
+        m11 = p / (l11 * l11)
+        m12 = (q - l21 * p / l11) / (l11 * l22)
+        m22 = (r - 2.0 * l21 * q / l11 + l21 * l21 * p / (l11 * l11)) / (l22 * l22)
+        return 0.5 * (m11 + m22) + np.hypot(0.5 * (m11 - m22), m12)
     L = np.linalg.cholesky(S1)
     Li = np.linalg.inv(L)
     M = Li @ S2 @ np.swapaxes(Li, -1, -2)
@@ -136,9 +138,16 @@ def _kernel_2d():
                     lo, hi = 0.5 * tr - disc, 0.5 * tr + disc
                     if not (lo > 0.0 and hi < COND_LIMIT * lo):
                         continue
-                    mt = (cc * x - 2.0 * bb * y + a * z) / det
-                    md = (x * z - y * y) / det
-                    lam = 0.5 * mt + math.sqrt(max(0.25 * mt * mt - md, 0.0))
+                    # M = L⁻¹ S_b L⁻ᵀ, S_a = L Lᵀ: λ_max = mean + hypot (no cancellation)
+                    l11 = math.sqrt(a)
+                    l21 = bb / l11
+                    l22 = math.sqrt(max(cc - l21 * l21, 0.0))
+                    if not l22 > 0.0:
+                        continue
+                    m11 = x / (l11 * l11)
+                    m12 = (y - l21 * x / l11) / (l11 * l22)
+                    m22 = (z - 2.0 * l21 * y / l11 + l21 * l21 * x / (l11 * l11)) / (l22 * l22)
+                    lam = 0.5 * (m11 + m22) + math.hypot(0.5 * (m11 - m22), m12)
                     lam = max(lam, 1.0) * (1.0 + SCALE_SLACK + ROUND_SLACK * (hi / lo))
                     if lam * tr < best:
                         best = lam * tr

@@ -220,17 +220,22 @@ def with_rest_level(
     """``levels (..., T)`` with the last step's level lowered to the one at which its set (the rest state after the
     plan) is certified clear of every place a moving obstacle may occupy from then on (``Moving.forever``): a
     collision while the robot stays at rest needs the rest position outside that set. Unchanged without such
-    obstacles (or for a set type without selection, whose rest check ran on every step: the levels stand)."""
+    obstacles."""
     T = int(np.shape(sets.center)[-2])
     k = time_offset + T - 1
     pieces = rest_obstacles(obstacles, k)
-    if not pieces or not can_select(sets):
+    if not pieces:
         return levels
-    batch = np.shape(sets.center)[:-1]
-    last = select(sets, (slice(None),) * (len(batch) - 1) + (slice(T - 1, T),))
-    rest = certified_levels(last, checker, pieces, footprint=footprint, time_offset=k, lower=lower)
     out = np.array(levels, dtype=float)
-    out[..., -1] = np.minimum(out[..., -1], rest[..., 0])
+    if can_select(sets):
+        batch = np.shape(sets.center)[:-1]
+        last = select(sets, (slice(None),) * (len(batch) - 1) + (slice(T - 1, T),))
+        rest = certified_levels(last, checker, pieces, footprint=footprint, time_offset=k, lower=lower)[..., 0]
+    else:  # no selection: every step's set against the pieces, the last one's level taken
+        rest = certified_levels(sets, checker, pieces, footprint=footprint, time_offset=time_offset, lower=lower)[
+            ..., -1
+        ]
+    out[..., -1] = np.minimum(out[..., -1], rest)
     return out
 
 

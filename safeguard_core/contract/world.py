@@ -151,6 +151,8 @@ class Moving(Obstacle):
 
 #: How a :class:`MovingObstacle`'s motion continues after its last waypoint.
 MOTION_ENDS = ("stop", "leave")
+#: Most pieces :meth:`MovingObstacle.forever_from_time` cuts a path into (longer paths get longer pieces).
+MAX_PIECES = 400
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,12 +162,12 @@ class MovingObstacle(Moving):
 
     ``shape`` is the obstacle at the origin of its path (its centre is replaced by the path's); ``times (W,)`` in
     seconds (increasing) and ``centers (W, d)`` are the waypoints (one waypoint: it stands still). Before the first
-    time it waits at the first waypoint; after the last it stops there (``after = "stop"``: the error stops growing,
-    its place is known again) or leaves at its last velocity (``"leave"``) until it is beyond ``bounds`` (the
-    world's). The occupancy at
-    time ``t`` is the shape at ``c(t)`` grown by ``error + error_rate · t`` (a box by that much per side, a disk in
-    radius). ``dt`` binds the time index ``k`` to ``t = k·dt`` (``bound(dt)``; :meth:`Scenario.build` binds the
-    scenario's world to the dynamics' time step); ``at(k)`` is the occupancy at ``k``, :meth:`during` the occupancy
+    time it waits at the first waypoint; after the last it stops there (``after = "stop"``) or leaves at its last
+    velocity (``"leave"``) until it is beyond ``bounds`` (the world's), and may then be anywhere beyond them. The
+    occupancy at time ``t`` is the shape at ``c(t)`` grown by ``error + error_rate · t`` (a box by that much per side,
+    a disk in radius), the error frozen at the last waypoint (after it the motion is declared). ``dt`` binds the time
+    index ``k`` to ``t = k·dt`` (``bound(dt)``; :meth:`Scenario.build` binds the scenario's world to the dynamics'
+    time step); ``at(k)`` is the occupancy at ``k``, :meth:`during` the occupancy
     over ``[k, k+1]`` (time-interval checks), :meth:`forever_from` every place at any time ``>= k``."""
 
     obstacle_at: Any = None
@@ -223,10 +225,10 @@ class MovingObstacle(Moving):
         return np.array([np.interp(t, tt, c[:, i]) for i in range(self.dim)])
 
     def error_at(self, t: float) -> float:
-        """The prediction error at time ``t``: ``error + error_rate · t`` (frozen at the last waypoint if it stops)."""
-        t = max(0.0, float(t))
-        if self.after == "stop":
-            t = min(t, float(self.times[-1]))
+        """The prediction error at time ``t``: ``error + error_rate · t``, growing from ``t = 0`` while the declared
+        path lasts and frozen at its last waypoint (after it the motion is declared: it stops there or goes on at
+        its last velocity)."""
+        t = min(max(0.0, float(t)), max(0.0, float(self.times[-1])))
         return self.error + self.error_rate * t
 
     def occupancy(self, lo: np.ndarray, hi: np.ndarray, r: float) -> Obstacle:
@@ -274,15 +276,32 @@ class MovingObstacle(Moving):
         assert self.bounds is not None  # checked in __post_init__
         extent = float(np.max(self.shape.half_sizes)) if isinstance(self.shape, Box) else float(self.shape.radius)
         extent += self.error_at(t_end)
-        out = t_end
-        for i in range(self.dim):
+        if not np.any(v):  # "leaves" at zero velocity: it stays where it is, forever
+            return max(t_end, t0)
+        out = np.inf
+        for i in range(self.dim):  # beyond the bounds in one coordinate is outside the world: the first such time
             if v[i] > 0:
-                out = max(out, t_end + (self.bounds[i, 1] + extent - self.centers[-1, i]) / v[i])
+                out = min(out, t_end + max(0.0, (self.bounds[i, 1] + extent - self.centers[-1, i]) / v[i]))
             elif v[i] < 0:
-                out = max(out, t_end + (self.bounds[i, 0] - extent - self.centers[-1, i]) / v[i])
-        if not np.any(v):
-            out = t_end
-        return max(out, t0)
+                out = min(out, t_end + max(0.0, (self.bounds[i, 0] - extent - self.centers[-1, i]) / v[i]))
+        return max(float(out), t0)
+
+    def beyond_bounds(self) -> list[Obstacle]:
+        """The world beyond its bounds, as slabs along every face reaching a thousand world sizes out: where a leaving
+        obstacle may be once it has left (a rest state out there is not clear of it)."""
+        assert self.bounds is not None  # a leaving obstacle has them (__post_init__)
+        b = self.bounds
+        span = float(np.max(b[:, 1] - b[:, 0]))
+        far = 1e3 * max(span, 1.0)
+        out: list[Obstacle] = []
+        for i in range(self.dim):
+            for side, edge in ((-1.0, b[i, 0]), (1.0, b[i, 1])):
+                center = 0.5 * (b[:, 0] + b[:, 1])
+                half = 0.5 * (b[:, 1] - b[:, 0]) + far
+                center[i] = edge + side * 0.5 * far
+                half[i] = 0.5 * far
+                out.append(Box(center, half))
+        return out
 
     def forever_from_time(self, t0: float, chunk: float | None = None) -> list[Obstacle]:
         """Static obstacles holding every place it may occupy at any time ``>= t0``: the path from ``t0`` to the end
@@ -292,12 +311,19 @@ class MovingObstacle(Moving):
         chunk = max(size, 0.1) if chunk is None else float(chunk)
         t_end = self._end_time(t0)
         cuts = [t0] + [float(t) for t in self.times if t0 < t < t_end] + [t_end]
+        lengths = [
+            float(np.linalg.norm(self.center_at(tb) - self.center_at(ta))) for ta, tb in zip(cuts[:-1], cuts[1:])
+        ]
+        total = sum(lengths)
+        if total / chunk > MAX_PIECES:  # a very long path: coarser pieces (each still swept: as sound, looser)
+            chunk = total / MAX_PIECES
         out: list[Obstacle] = []
-        for ta, tb in zip(cuts[:-1], cuts[1:]):
-            length = float(np.linalg.norm(self.center_at(tb) - self.center_at(ta)))
+        for (ta, tb), length in zip(zip(cuts[:-1], cuts[1:]), lengths):
             n = max(1, int(np.ceil(length / chunk)))
             edges = np.linspace(ta, tb, n + 1)
             out += [self.during_time(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:])]
+        if self.after == "leave" and np.any(self.end_velocity):
+            out += self.beyond_bounds()  # it left the world: it may be anywhere out there
         return out  # the last piece ends where it stops (its error frozen there), or beyond the bounds
 
     def forever_from(self, k: int) -> list[Obstacle]:
@@ -382,6 +408,8 @@ def _moving_from_dict(kind: str, spec: dict[str, Any], motion: dict[str, Any], b
         )
     if size_key not in spec:
         raise InputError(f"missing key {size_key} for a {kind}")
+    if "after" in motion and motion["after"] not in MOTION_ENDS:
+        raise InputError(f"after: expected one of {', '.join(MOTION_ENDS)}, got {motion['after']!r}")
     has_wp, has_v = "waypoints" in motion, "velocity" in motion
     if has_wp == has_v:
         raise InputError(
@@ -412,6 +440,11 @@ def _moving_from_dict(kind: str, spec: dict[str, Any], motion: dict[str, Any], b
             if after != "leave":
                 raise InputError(f"after = {after!r} needs until (when the constant-velocity motion ends)")
     d = centers.shape[1]
+    if bounds is not None and np.shape(bounds)[0] != d:
+        what = "waypoints" if has_wp else "center and velocity"
+        raise InputError(
+            f"{what}: expected {np.shape(bounds)[0]}-D positions (the world is {np.shape(bounds)[0]}-D), got {d}-D"
+        )
     zero = np.zeros(d)
     shape = Box(zero, spec["half_sizes"]) if kind == "box" else Disk(zero, spec["radius"])
     return MovingObstacle(

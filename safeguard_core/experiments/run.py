@@ -67,8 +67,10 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
     sets and rollouts. Drawn into ``fig`` if given (a pyplot figure, say), else into a new Agg figure; returned.
 
     The safeguarded plan shows its certificate's sets, coloured by the level each step is certified clear at: the
-    sets Algorithm 1 verified, not a second analysis. The planner alone was never verified: its sets come from an
-    analysis of its plan with its own gain schedule (dashed outline); steps where that analysis diverged are marked
+    sets Algorithm 1 verified, not a second analysis; in continuous mode the time-interval sets it checked between
+    the steps are outlined in grey (rebuilt exactly from the certificate's step sets and chord deviations). The
+    planner alone was never verified: its sets come from an analysis of its plan with its own gain schedule (dashed
+    outline); steps where that analysis diverged are marked
     as a fault (a red cross and a note), never drawn as a filled region.
 
     Two position coordinates: one top view per plan (left: planner alone, right: safeguarded). Three: one row
@@ -108,8 +110,13 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
         # (sets, their executed steps, levels) to draw
         layers: list[tuple[Any, np.ndarray, np.ndarray]] = []
         fault: str | None = None
+        intervals = None
         if cert is not None:
             layers = [(sp.sets, sp.local, cert.levels[sp.offset + sp.local]) for sp in cert.spans]
+            try:  # continuous mode: the interval sets it checked between the steps, outlined
+                intervals = cert.interval_sets()
+            except Exception:  # noqa: BLE001 - a picture, not a check: a set type that cannot rebuild them
+                intervals = None
         elif plan.reference.n_steps:
             try:
                 sets = reach_with_stack(stack, plan.reference, controller=ScheduledGains(plan.gains)).position
@@ -138,6 +145,8 @@ def run_figure(result: Any, stack: Any, fig: Any = None) -> Any:
                 if steps.size:
                     style = {} if cert is not None else {"linestyle": "--"}
                     draw_sets(ax, sets, sc.m, view, levels=levels, select=steps, **style)
+            if intervals is not None:
+                draw_sets(ax, intervals, sc.m, view, facecolor="none", edgecolor="0.25", alpha=0.5, lw=0.3)
             if fault is not None:
                 x_bad = plan.reference.x[-1]
                 ax.plot(*(x_bad[i] for i in sdims), "rx", ms=10, mew=2)

@@ -37,7 +37,7 @@ from ..analysis.certificate import Certificate, SetSpan, analysis_claim, fingerp
 from ..analysis.intervals import interval_sets, step_levels
 from ..analysis.reach import ReachResult, ReachStart, chord_dims_of, initial_start, reach_with_stack
 from ..analysis.risk import M_CAP, RISK_LEVEL, certified_levels, step_risk, with_rest_level
-from ..analysis.safety import can_select, finite_sets, is_reach_safe, rest_clear, select
+from ..analysis.safety import can_select, finite_sets, is_reach_safe, select
 from ..contract.checks import check_covariance, readonly_copy
 from ..contract.errors import InputError, PluginError, describe_exception
 from ..contract.kinds import ProbabilisticSet, Reference
@@ -715,7 +715,9 @@ class Safeguard:
         """Each step's certified level: ``max(m, m*_k)`` with ``m*_k`` from the risk analysis' sets (the step's level-m
         set of the safety analysis is certified clear already; either claim bounds the step's probability). With
         ``chord`` (continuous mode) the time-interval sets are bisected and each step takes the smaller level of its
-        two intervals (:func:`~safeguard_core.analysis.intervals.step_levels`)."""
+        two intervals (:func:`~safeguard_core.analysis.intervals.step_levels`), from the risk analysis alone: an
+        interval couples its two steps, so one analysis must vouch for both (no ``max`` with the safety analysis'
+        ``m``, which vouches for its own sets; a step may then be certified below ``m``)."""
         if chord is not None and np.shape(positions.center)[-2] >= 2:
             lv = certified_levels(
                 interval_sets(positions, chord),
@@ -723,19 +725,16 @@ class Safeguard:
                 self.obstacles,
                 footprint=float(self.world.footprint),
                 time_offset=time_offset,
-                lower=m,
                 intervals=True,
             )
-            rest = with_rest_level(
+            return with_rest_level(
                 step_levels(lv),
                 positions,
                 self.stack.collision_checker,
                 self.obstacles,
                 footprint=float(self.world.footprint),
                 time_offset=time_offset,
-                lower=m,
             )
-            return np.maximum(rest, m)
         levels = certified_levels(
             positions,
             self.stack.collision_checker,
@@ -910,7 +909,7 @@ class Safeguard:
                 chord = np.concatenate(parts)
         except Exception:  # noqa: BLE001 - no gathering: per piece (the same levels, more checker calls)
             if self.continuous:
-                return np.full(sum(local.size for _, local, _ in pieces), m)
+                return np.full(sum(local.size for _, local, _ in pieces), m)  # the safety analysis' own claim, for all
             return np.concatenate(
                 [self._span_levels(None if w is None else w[0], local, off) for w, local, off in pieces]
             )
@@ -947,12 +946,10 @@ class Safeguard:
             sets0 = self._analyse(ref0, initial_start(s.set_type, self.P0, m, n_x), m).position
             try:
                 wide = self._analyse(ref0, initial_start(s.set_type, self.P0, RISK_LEVEL, n_x), RISK_LEVEL).position
-                levels = certified_levels(
-                    wide, s.collision_checker, self.obstacles, footprint=float(self.world.footprint)
-                )
-                rest = rest_clear(sets0, s.collision_checker, self.obstacles, m, float(self.world.footprint), 0)
-                if rest is not None and not bool(np.all(rest)):  # a moving obstacle reaches the start later
-                    levels = np.zeros(1)
+                foot = float(self.world.footprint)
+                levels = certified_levels(wide, s.collision_checker, self.obstacles, footprint=foot)
+                # staying at the start: clear of every place a moving obstacle may still reach, at which level
+                levels = with_rest_level(levels, wide, s.collision_checker, self.obstacles, footprint=foot)
             except Exception:  # noqa: BLE001 - a plugin's fault: nothing certified for the start
                 levels = np.zeros(1)
             spans: tuple[SetSpan, ...] = (SetSpan(sets0, np.arange(1), 0),)

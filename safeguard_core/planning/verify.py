@@ -230,7 +230,7 @@ def _verify_intervals(
             f"first between steps {int(np.flatnonzero(~clear)[0])} and {int(np.flatnonzero(~clear)[0]) + 1}"
         )
     need = np.maximum(levels[:-1], levels[1:])  # an interval vouches for both its steps' levels
-    high = need > m
+    high = need > 0.0  # every level: in continuous mode the risk analysis alone vouches for them
     if np.any(high):
         wide = analysis(RISK_LEVEL)
         wide_int = interval_sets(wide.position, np.asarray(wide.chord, dtype=float))
@@ -393,6 +393,13 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
     if not isinstance(cont, bool):
         fails.append(f"continuous: expected true or false, got {cont!r}")
         return fails
+    want_cont = bool(sc.safeguard.get("continuous", True))
+    if cont != want_cont:
+        fails.append(
+            f"continuous: the certificate's is {str(cont).lower()}, the scenario's [safeguard] continuous is "
+            f"{str(want_cont).lower()} (--set safeguard.continuous={str(cont).lower()} if the plan was made so)"
+        )
+        return fails
 
     def analysis(level: float) -> Any:
         return reach_with_stack(stack, ref, level, controller=schedule, P0=P0, linearization=lin, chord=cont)
@@ -457,7 +464,7 @@ def _verify(stack: Any, plan: PlanFile, world: str) -> list[str]:
             )
     if cont and T >= 1 and verified:
         fails += _verify_intervals(cert, res_m, analysis, levels, m, T, obstacles, foot, checker, who)
-    if verified and np.any(levels < m):
+    if verified and not cont and np.any(levels < m):
         fails.append(f"levels: every step of a verified plan is certified at m = {m:g} at least, got {levels.min():g}")
     high = levels > (m if verified else 0.0)
     if np.any(high) and obstacles:
