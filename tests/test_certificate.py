@@ -90,14 +90,20 @@ def test_rollouts_run_the_plan_gains_not_the_whole_plans():
     assert np.max(np.abs(sim.u - law(whole))) > 1e-4
 
 
-def test_certificate_sets_are_the_chosen_candidates_sets_and_levels_at_least_m():
+@pytest.mark.parametrize("continuous", [False, True])
+def test_certificate_sets_are_the_chosen_candidates_sets_and_levels_at_least_m(continuous):
+    """Point checks: every level >= m (the safety analysis vouches for m). Continuous: the risk analysis alone
+    vouches for the levels (math.md), which may fall below m; its interval sets hold every executed step set."""
     stack = _stack("rover")
     stack = replace(stack, scenario=replace(stack.scenario, max_segments=5))
-    plan = Safeguard(stack).plan(np.random.default_rng(0))
+    plan = Safeguard(stack, SafeguardConfig.from_scenario(stack.scenario, continuous=continuous)).plan(
+        np.random.default_rng(0)
+    )
     cert = plan.certificate
     m = stack.scenario.m
     T = plan.reference.n_steps
-    assert cert.levels.shape == (T + 1,) and np.all(cert.levels >= m)
+    assert cert.levels.shape == (T + 1,) and np.all(cert.levels >= (0.0 if continuous else m))
+    assert cert.continuous == continuous and (cert.interval_sets() is not None) == continuous
     c, G, F, E = cert.position_parts()
     assert c.shape == (T + 1, 2) and F.shape == (T + 1, 0, 2, 2)  # a probabilistic zonotope: no bounded ellipsoid
     # the sets are centred on the executed reference's positions (deviation sets have zero mean here)
