@@ -513,6 +513,50 @@ def check_relevel(set_type: SetType, examples: int = 20, seed: int = 0) -> None:
     _run(body, examples, prob_zonotope_parts(), st.integers(0, 2**31), seed=seed)
 
 
+def check_interval_sets(set_type: SetType, examples: int = 20, seed: int = 0) -> None:
+    """Time-interval sets (``safeguard_core.analysis.intervals.interval_sets``: the type's own ``interval_sets`` or
+    the generic hull of ``parts``/``like`` types): for step sets of this type along a short random motion (each
+    step's generators carried on a little, as reach's are) and random chord deviations ``δ``, every point of the hull
+    of two consecutive level-m sets grown by ``δ`` — the sets' own points (``confidence_shapes``, box vertices and
+    ellipsoid spheres included), random convex combinations, offsets of length ``<= δ`` — is ``contains``-ed by the
+    interval set. A type that supports neither is refused in one line (continuous checks then need
+    ``[safeguard] continuous = false``)."""
+    from ..analysis.intervals import interval_sets
+
+    rng = np.random.default_rng(seed)
+    for _ in range(examples):
+        d, g, T = int(rng.choice([2, 3])), int(rng.integers(0, 6)), 3
+        c = np.cumsum(rng.normal(size=(T, d)) * rng.choice([0.01, 0.3]), axis=0)
+        G = np.empty((T, d, g))
+        G[0] = rng.normal(size=(d, g)) * 0.1
+        for k in range(1, T):
+            G[k] = G[k - 1] + rng.normal(size=(d, g)) * 0.02
+        A = rng.normal(size=(T, d, d)) * 10.0 ** rng.uniform(-2, -0.5)
+        S = A @ np.swapaxes(A, -1, -2)
+        sets = set_type.wrap(c, G, S, m=M_LEVEL)
+        delta = rng.uniform(0.0, 0.05, T - 1) * (rng.random(T - 1) < 0.7)
+        try:
+            inter = interval_sets(sets, delta)
+        except InputError as exc:
+            assert "continuous = false" in str(exc) and "\n" not in str(exc), f"interval_sets: {exc}"
+            return
+        n = 64
+        pts = sample_confidence_set(sets, M_LEVEL, n, rng)  # (n, T, d)
+        for k in range(T - 1):
+            s = rng.uniform(0.0, 1.0, (n, 1))
+            s[: n // 4], s[n // 4 : n // 2] = 0.0, 1.0
+            e = rng.normal(size=(n, d))
+            e *= (delta[k] * rng.uniform(0, 1, (n, 1)) ** (1 / d)) / np.maximum(
+                np.linalg.norm(e, axis=1, keepdims=True), 1e-300
+            )
+            q = (1 - s) * pts[:, k] + s * pts[rng.permutation(n), k + 1] + e
+            inside = np.asarray(inter.contains(q[:, None, :], M_LEVEL))[:, k]
+            assert inside.all(), (
+                f"interval_sets: {int(np.count_nonzero(~inside))} of {n} points of the hull of steps {k} and {k + 1} "
+                f"(grown by {delta[k]:.3g}) outside interval {k} ({d}-D, {g} generators)"
+            )
+
+
 SET_CHECKS: tuple[Callable[..., None], ...] = (
     check_radius,
     check_from_parts,
@@ -527,6 +571,7 @@ SET_CHECKS: tuple[Callable[..., None], ...] = (
     check_gaussian_coverage,
     check_bad_input,
     check_relevel,
+    check_interval_sets,
 )
 
 
