@@ -62,11 +62,6 @@ def checked_answer(free: object, shape: tuple[int, ...], who: str) -> np.ndarray
     return free
 
 
-def time_varying(obstacles: Sequence[Obstacle]) -> bool:
-    """Whether any obstacle changes with the time index (its class overrides ``Obstacle.at``)."""
-    return any(type(o).at is not Obstacle.at for o in obstacles)
-
-
 def rest_obstacles(obstacles: Sequence[Obstacle], k: int) -> list[Obstacle]:
     """Static obstacles holding every place the moving ones may occupy at any time index ``>= k`` (their declared
     ``Moving.forever``), which a plan's rest state (its last set) must miss."""
