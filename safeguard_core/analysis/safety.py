@@ -74,8 +74,9 @@ def rest_obstacles(obstacles: Sequence[Obstacle], k: int) -> list[Obstacle]:
 
 
 def interval_view(obstacles: Sequence[Obstacle]) -> list[Obstacle]:
-    """The obstacles as the time-interval checks see them: a :class:`MovingObstacle` by its occupancy over each
-    interval ``[k, k+1]`` (``during``); the others as they are."""
+    """The obstacles as the time-interval checks see them: a
+    :class:`~safeguard_core.contract.world.MovingObstacle` by its occupancy over each interval ``[k, k+1]``
+    (``during``); the others as they are."""
     return [Moving(o.during, o.dim) if isinstance(o, MovingObstacle) else o for o in obstacles]
 
 
@@ -90,8 +91,8 @@ def interval_disjoint(
     shape: tuple[int, ...],
 ) -> np.ndarray:
     """The checker's (checked) answer for time-interval sets ``[k, k+1]`` (``time_indices`` = the ``k``): a
-    :class:`MovingObstacle` by its occupancy over the interval; any other time-indexed ``Moving`` at ``k`` and at
-    ``k + 1`` (its shapes are defined at the steps only)."""
+    :class:`~safeguard_core.contract.world.MovingObstacle` by its occupancy over the interval; any other
+    time-indexed ``Moving`` at ``k`` and at ``k + 1`` (its shapes are defined at the steps only)."""
     view = interval_view(obstacles)
     free = checked_answer(checker.disjoint(sets, view, m, time_indices=time_indices, footprint=footprint), shape, who)
     if any(isinstance(o, Moving) and not isinstance(o, MovingObstacle) for o in obstacles):

@@ -166,8 +166,8 @@ class MovingObstacle(Moving):
     velocity (``"leave"``) until it is beyond ``bounds`` (the world's), and may then be anywhere beyond them. The
     occupancy at time ``t`` is the shape at ``c(t)`` grown by ``error + error_rate · t`` (a box by that much per side,
     a disk in radius), the error frozen at the last waypoint (after it the motion is declared). ``dt`` binds the time
-    index ``k`` to ``t = k·dt`` (``bound(dt)``; :meth:`Scenario.build` binds the scenario's world to the dynamics'
-    time step); ``at(k)`` is the occupancy at ``k``, :meth:`during` the occupancy
+    index ``k`` to ``t = k·dt`` (``bound(dt)``; :meth:`~safeguard_core.scenarios.scenario.Scenario.build` binds the
+    scenario's world to the dynamics' time step); ``at(k)`` is the occupancy at ``k``, :meth:`during` the occupancy
     over ``[k, k+1]`` (time-interval checks), :meth:`forever_from` every place at any time ``>= k``."""
 
     obstacle_at: Any = None
