@@ -352,8 +352,3 @@ def step_levels(interval_levels: np.ndarray) -> np.ndarray:
     out[..., -1] = lv[..., -1]
     np.minimum(lv[..., :-1], lv[..., 1:], out=out[..., 1:-1])
     return out
-
-
-def chord_of(result: Any) -> np.ndarray | None:
-    """A reach result's chord deviations (None when reach was not asked for them)."""
-    return getattr(result, "chord", None)

@@ -334,9 +334,6 @@ class MovingObstacle(Moving):
         """The same obstacle with its time index bound to ``t = k·dt``."""
         return replace(self, dt=float(dt))
 
-    def contains(self, points: np.ndarray, footprint: float = 0.0, k: int = 0) -> np.ndarray:
-        return self.at(k).contains(points, footprint)
-
     def to_dict(self) -> dict[str, Any]:
         """The scenario table it was read from (plan.json's world)."""
         base = (
