@@ -101,77 +101,15 @@ def covering_covariance(S1: np.ndarray, S2: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=1)
-def _kernel_2d():
-    """The 2-D enclosure compiled (on first use, cached on disk): the same formulas as the numpy path, one pass."""
+def _kernel():
+    """The enclosure compiled (on first use, cached on disk), one pass: the generators as the numpy path; the
+    covering scale in 2-D by the same closed form, in higher dimensions by a Cholesky ``S_a = L Lᵀ`` by hand,
+    ``M = L⁻¹ S_b L⁻ᵀ`` by substitution and ``λ_max(M)`` bounded by Gershgorin's largest absolute row sum (sound;
+    ``M`` is close to the identity for consecutive steps, so the bound is nearly exact)."""
     from numba import njit
 
     @njit(cache=True, nogil=True)
-    def hull_2d(c, G, S, delta, ci, Gi, Si):  # pragma: no cover - compiled (tests compare it with the numpy path)
-        B, T, _, g = G.shape
-        for b in range(B):
-            for k in range(T - 1):
-                for r in range(2):
-                    ci[b, k, r] = 0.5 * (c[b, k, r] + c[b, k + 1, r])
-                    box = 0.0
-                    for j in range(g):
-                        a1 = G[b, k, r, j]
-                        a2 = G[b, k + 1, r, j]
-                        Gi[b, k, r, j] = 0.5 * (a1 + a2)
-                        box += abs(a1 - a2)
-                    Gi[b, k, r, g] = 0.5 * (c[b, k, r] - c[b, k + 1, r])
-                    Gi[b, k, r, g + 1] = 0.0
-                    Gi[b, k, r, g + 2] = 0.0
-                    Gi[b, k, r, g + 1 + r] = 0.5 * box + delta[b, k]
-                p1, q1, r1 = S[b, k, 0, 0], S[b, k, 0, 1], S[b, k, 1, 1]
-                p2, q2, r2 = S[b, k + 1, 0, 0], S[b, k + 1, 0, 1], S[b, k + 1, 1, 1]
-                # S1 + S2 covers both; a scaled copy of either, when well conditioned, if its trace is smaller
-                op, oq, orr = p1 + p2, q1 + q2, r1 + r2
-                best = op + orr
-                for side in range(2):
-                    if side == 0:
-                        a, bb, cc, x, y, z = p1, q1, r1, p2, q2, r2
-                    else:
-                        a, bb, cc, x, y, z = p2, q2, r2, p1, q1, r1
-                    tr = a + cc
-                    det = a * cc - bb * bb
-                    disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
-                    lo, hi = 0.5 * tr - disc, 0.5 * tr + disc
-                    if not (lo > 0.0 and hi < COND_LIMIT * lo):
-                        continue
-                    # M = L⁻¹ S_b L⁻ᵀ, S_a = L Lᵀ: λ_max = mean + hypot (no cancellation)
-                    l11 = math.sqrt(a)
-                    l21 = bb / l11
-                    l22 = math.sqrt(max(cc - l21 * l21, 0.0))
-                    if not l22 > 0.0:
-                        continue
-                    m11 = x / (l11 * l11)
-                    m12 = (y - l21 * x / l11) / (l11 * l22)
-                    m22 = (z - 2.0 * l21 * y / l11 + l21 * l21 * x / (l11 * l11)) / (l22 * l22)
-                    lam = 0.5 * (m11 + m22) + math.hypot(0.5 * (m11 - m22), m12)
-                    lam = max(lam, 1.0) * (1.0 + SCALE_SLACK + ROUND_SLACK * (hi / lo))
-                    if lam * tr < best:
-                        best = lam * tr
-                        op, oq, orr = lam * a, lam * bb, lam * cc
-                Si[b, k, 0, 0] = op
-                Si[b, k, 0, 1] = oq
-                Si[b, k, 1, 0] = oq
-                Si[b, k, 1, 1] = orr
-
-    import math
-
-    COND_LIMIT, SCALE_SLACK, ROUND_SLACK = _COND_LIMIT, _SCALE_SLACK, _ROUND_SLACK
-    return hull_2d
-
-
-@functools.lru_cache(maxsize=1)
-def _kernel_nd():
-    """The enclosure for any dimension compiled: Cholesky ``S_a = L Lᵀ`` by hand, ``M = L⁻¹ S_b L⁻ᵀ`` by
-    substitution, and ``λ_max(M)`` bounded by Gershgorin's largest absolute row sum (sound; ``M`` is close to the
-    identity for consecutive steps, so the bound is nearly exact)."""
-    from numba import njit
-
-    @njit(cache=True, nogil=True)
-    def hull_nd(c, G, S, delta, ci, Gi, Si):  # pragma: no cover - compiled (tests compare it with the numpy path)
+    def hull(c, G, S, delta, ci, Gi, Si):  # pragma: no cover - compiled (tests compare it with the numpy path)
         B, T, d, g = G.shape
         L = np.empty((d, d))
         Y = np.empty((d, d))
@@ -190,6 +128,42 @@ def _kernel_nd():
                     for q in range(d):
                         Gi[b, k, r, g + 1 + q] = 0.0
                     Gi[b, k, r, g + 1 + r] = 0.5 * box + delta[b, k]
+                if d == 2:  # closed form: λ_max of the whitened 2×2 by mean + hypot
+                    p1, q1, r1 = S[b, k, 0, 0], S[b, k, 0, 1], S[b, k, 1, 1]
+                    p2, q2, r2 = S[b, k + 1, 0, 0], S[b, k + 1, 0, 1], S[b, k + 1, 1, 1]
+                    # S1 + S2 covers both; a scaled copy of either, when well conditioned, if its trace is smaller
+                    op, oq, orr = p1 + p2, q1 + q2, r1 + r2
+                    best = op + orr
+                    for side in range(2):
+                        if side == 0:
+                            a, bb, cc, x, y, z = p1, q1, r1, p2, q2, r2
+                        else:
+                            a, bb, cc, x, y, z = p2, q2, r2, p1, q1, r1
+                        tr = a + cc
+                        det = a * cc - bb * bb
+                        disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
+                        lo, hi = 0.5 * tr - disc, 0.5 * tr + disc
+                        if not (lo > 0.0 and hi < COND_LIMIT * lo):
+                            continue
+                        # M = L⁻¹ S_b L⁻ᵀ, S_a = L Lᵀ: λ_max = mean + hypot (no cancellation)
+                        l11 = math.sqrt(a)
+                        l21 = bb / l11
+                        l22 = math.sqrt(max(cc - l21 * l21, 0.0))
+                        if not l22 > 0.0:
+                            continue
+                        m11 = x / (l11 * l11)
+                        m12 = (y - l21 * x / l11) / (l11 * l22)
+                        m22 = (z - 2.0 * l21 * y / l11 + l21 * l21 * x / (l11 * l11)) / (l22 * l22)
+                        lam = 0.5 * (m11 + m22) + math.hypot(0.5 * (m11 - m22), m12)
+                        lam = max(lam, 1.0) * (1.0 + SCALE_SLACK + ROUND_SLACK * (hi / lo))
+                        if lam * tr < best:
+                            best = lam * tr
+                            op, oq, orr = lam * a, lam * bb, lam * cc
+                    Si[b, k, 0, 0] = op
+                    Si[b, k, 0, 1] = oq
+                    Si[b, k, 1, 0] = oq
+                    Si[b, k, 1, 1] = orr
+                    continue
                 best = 0.0
                 for r in range(d):
                     best += S[b, k, r, r] + S[b, k + 1, r, r]
@@ -249,7 +223,7 @@ def _kernel_nd():
     import math
 
     COND_LIMIT, SCALE_SLACK, ROUND_SLACK = _COND_LIMIT, _SCALE_SLACK, _ROUND_SLACK
-    return hull_nd
+    return hull
 
 
 def _interval_parts_numpy(
@@ -285,8 +259,7 @@ def interval_parts(
 
     N = T - 1
     ci, Gi, Si = np.empty((B, N, d)), np.empty((B, N, d, g + 1 + d)), np.empty((B, N, d, d))
-    kernel = _kernel_2d() if d == 2 else _kernel_nd()
-    kernel(flat(c, (T, d)), flat(G, (T, d, g)), flat(S, (T, d, d)), flat(delta, (N,)), ci, Gi, Si)
+    _kernel()(flat(c, (T, d)), flat(G, (T, d, g)), flat(S, (T, d, d)), flat(delta, (N,)), ci, Gi, Si)
     return ci.reshape(batch + (N, d)), Gi.reshape(batch + (N, d, g + 1 + d)), Si.reshape(batch + (N, d, d))
 
 
