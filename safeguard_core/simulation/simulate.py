@@ -197,6 +197,8 @@ def simulate(
     collided = np.zeros(n, dtype=bool)
     first = np.full(n, -1, dtype=np.int64)
     fractions = np.arange(1, S) / S
+    moving = [o for o in obstacles if isinstance(o, MovingObstacle)]
+    fixed = [o for o in obstacles if not isinstance(o, MovingObstacle)]
     sub = np.empty((n, T, S - 1, len(pos))) if keep_substeps and S > 1 else None
 
     def check(k: int, xk: np.ndarray) -> None:
@@ -229,10 +231,11 @@ def simulate(
             if sub is not None:
                 sub[:, k] = inner
             hit = ~np.all(np.isfinite(inner), axis=(-2, -1))
-            for j, frac in enumerate(fractions):  # each obstacle where it is at the sub-step's time
-                for o in obstacles:
-                    shape = o.at_time((k + frac) * float(dynamics.dt)) if isinstance(o, MovingObstacle) else o.at(k)
-                    hit |= shape.contains(inner[:, j], footprint)
+            if fixed:  # every sub-step at once against the obstacles that do not move within the step
+                hit |= np.any(any_contains(fixed, inner, footprint, k), axis=-1)
+            for j, frac in enumerate(fractions):  # a moving obstacle where it is at the sub-step's time
+                for o in moving:
+                    hit |= o.at_time((k + frac) * float(dynamics.dt)).contains(inner[:, j], footprint)
             new = hit & ~collided
             first[new] = k
             collided |= hit
