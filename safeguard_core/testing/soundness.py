@@ -170,39 +170,17 @@ def check_interval_soundness(
     none (one violation is a bug). Each report carries its power against a 1-point shortfall."""
     from ..analysis.intervals import interval_sets
 
+    parts = (dynamics, sensor, estimator, controller)
+    res = reach(reference, *parts, set_type, m, P0=P0, linearization=linearization, chord=True)
+    assert res.chord is not None  # asked for
+    intervals = interval_sets(res.position, res.chord)  # the analysis is the same for every bias model
     reports = []
     for i, model in enumerate(bias_models):
-        res = reach(
-            reference,
-            dynamics,
-            sensor,
-            estimator,
-            controller,
-            set_type,
-            m,
-            P0=P0,
-            linearization=linearization,
-            chord=True,
-        )
-        assert res.chord is not None  # asked for
-        sim = simulate(
-            reference,
-            dynamics,
-            sensor,
-            estimator,
-            controller,
-            P0,
-            np.random.default_rng(seed + i),
-            n_rollouts,
-            model,
-            substeps=substeps,
-            keep_substeps=True,
-        )
+        rng = np.random.default_rng(seed + i)
+        sim = simulate(reference, *parts, P0, rng, n_rollouts, model, substeps=substeps, keep_substeps=True)
         assert sim.sub_positions is not None  # kept
         pos = list(dynamics.position_dims)
-        rep = interval_coverage(
-            sim.sub_positions, sim.x[..., pos], interval_sets(res.position, res.chord), res.position, m, alpha
-        )
+        rep = interval_coverage(sim.sub_positions, sim.x[..., pos], intervals, res.position, m, alpha)
         if not rep.passed:
             raise AssertionError(
                 f"time-interval sets not sound under bias model {model!r}: {rep.violations} sub-step point(s) outside "
