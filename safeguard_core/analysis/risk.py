@@ -30,7 +30,7 @@ from ..contract.checks import is_number
 from ..contract.errors import InputError, PluginError, describe_exception
 from ..contract.kinds import M_MAX, CollisionChecker, ProbabilisticSet, Reference
 from ..contract.world import Obstacle
-from .safety import can_select, checked_answer, finite_sets, interval_disjoint, rest_obstacles, select
+from .safety import can_select, checked_answer, finite_sets, interval_disjoint, last_step, rest_obstacles, select
 
 #: The widest level probed: erfc(8/√2) ≈ 1.2e-15 per step, the term of a step whose widest set misses everything.
 M_CAP = M_MAX
@@ -228,9 +228,9 @@ def with_rest_level(
         return levels
     out = np.array(levels, dtype=float)
     if can_select(sets):
-        batch = np.shape(sets.center)[:-1]
-        last = select(sets, (slice(None),) * (len(batch) - 1) + (slice(T - 1, T),))
-        rest = certified_levels(last, checker, pieces, footprint=footprint, time_offset=k, lower=lower)[..., 0]
+        rest = certified_levels(last_step(sets), checker, pieces, footprint=footprint, time_offset=k, lower=lower)[
+            ..., 0
+        ]
     else:  # no selection: every step's set against the pieces, the last one's level taken
         rest = certified_levels(sets, checker, pieces, footprint=footprint, time_offset=time_offset, lower=lower)[
             ..., -1

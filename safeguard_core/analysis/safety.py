@@ -101,6 +101,12 @@ def interval_disjoint(
     return free
 
 
+def last_step(sets: ProbabilisticSet) -> ProbabilisticSet:
+    """The sets of the last time step as a batch ``(..., 1)`` (a type that :func:`can_select`)."""
+    batch = np.shape(sets.center)[:-1]
+    return select(sets, (slice(None),) * (len(batch) - 1) + (slice(batch[-1] - 1, batch[-1]),))
+
+
 def rest_clear(
     positions: ProbabilisticSet,
     checker: CollisionChecker,
@@ -118,8 +124,7 @@ def rest_clear(
         return None
     who = f"collision checker {type(checker).__name__}.disjoint (rest state)"
     batch = np.shape(positions.center)[:-1]
-    index = (slice(None),) * (len(batch) - 1) + (slice(T - 1, T),)
-    last = select(positions, index) if can_select(positions) else positions
+    last = last_step(positions) if can_select(positions) else positions
     width = 1 if can_select(positions) else T  # without selection every step is checked (stronger, still sound)
     ti = np.full(width, time_offset + T - 1)
     ans = checker.disjoint(last, rest, m, time_indices=ti, footprint=footprint)
